@@ -1,0 +1,175 @@
+"""Whole-city build: OSM extract -> map -> graph (+ ground-truth BSDs) -> routes -> published
+version. The same step functions are called by ``bsdpipe build`` (sequentially, or with a
+thread pool for the route shards) and by the Prefect flow ``flows/build_city.py`` (one task
+per step, route shards through Prefect's task runner).
+
+A build is keyed by a digest of the input file's sha256, the bbox and the config. If the
+city's published versions already hold that digest the build is skipped; otherwise it runs in
+``<city>/.build-<digest>/`` where completed stages survive an interruption (``kill -9``) and
+are reused by the next run, and is published atomically as a new version at the end.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .config import Config
+from .errors import InputError
+from .warehouse import City, Version, Warehouse, now_iso, sha256_file
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BuildPlan:
+    """What a build will do: which city, which input, which folder; ``skip`` if up to date."""
+
+    city: City
+    osm_path: Path
+    osm_sha256: str
+    cfg: Config
+    bbox: tuple[float, float, float, float] | None
+    digest: str
+    skip: bool
+    published: Version | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def version(self) -> Version:
+        return self.city.build_dir(self.digest)
+
+
+def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
+    blob = json.dumps({"osm": osm_sha256, "config": cfg.to_dict(),
+                       "bbox": list(bbox) if bbox else None}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
+               bbox: tuple[float, float, float, float] | None = None,
+               force: bool = False) -> BuildPlan:
+    wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
+    c = wh.city(city)
+    p = Path(osm_path)
+    if not p.is_file():
+        raise InputError(f"OSM extract {p}: no such file; pass an existing .osm/.osm.pbf/.osm.bz2 path.")
+    sha = sha256_file(p)
+    digest = build_digest(sha, cfg, bbox)
+    published = c.find_published(digest)
+    current = c.current() if c.has_current() else None
+    skip = (not force and published is not None and current is not None
+            and current.path == published.path)
+    return BuildPlan(c, p.resolve(), sha, cfg, bbox, digest, skip, published if skip else None)
+
+
+def start(plan: BuildPlan) -> Version:
+    v = plan.version
+    v.update_manifest(
+        inputs={"osm": {"path": str(plan.osm_path), "sha256": plan.osm_sha256,
+                        "bytes": plan.osm_path.stat().st_size}},
+        config=plan.cfg.to_dict(), bbox_arg=list(plan.bbox) if plan.bbox else None,
+    )
+    return v
+
+
+def _timed(plan: BuildPlan, name: str, fn: Callable[[], Any]) -> Any:
+    t = time.perf_counter()
+    out = fn()
+    plan.timings[name] = round(time.perf_counter() - t, 3)
+    return out
+
+
+def step_map(plan: BuildPlan) -> Path:
+    from . import osm
+
+    v = plan.version
+    if v.has_stage("map"):
+        log.info("map: done already, skipped")
+        return v.stage_path("map")
+    return _timed(plan, "map", lambda: osm.ingest_stage(v, plan.osm_path, plan.cfg, plan.bbox))
+
+
+def step_graph(plan: BuildPlan) -> Path:
+    from . import graph
+
+    v = plan.version
+    if v.has_stage("graph"):
+        log.info("graph: done already, skipped")
+        return v.stage_path("graph")
+    return _timed(plan, "graph", lambda: graph.graph_stage(v, plan.cfg))
+
+
+def route_shard_count(plan: BuildPlan) -> int:
+    from . import routes
+
+    return routes.shard_count(plan.version, plan.cfg)
+
+
+def step_route_shard(plan: BuildPlan, index: int, n_shards: int) -> Path:
+    from . import routes
+
+    return routes.route_shard(plan.version, plan.cfg, index, n_shards)
+
+
+def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path]) -> Path:
+    from . import routes
+
+    return routes.finalize_routes(plan.version, plan.cfg, shard_paths)
+
+
+def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
+    v = plan.version
+    v.require("map", "graph", "routes")
+    m = v.manifest()
+    timings = {**(m.get("timings") or {}), **plan.timings}
+    v.update_manifest(timings=timings, finished=now_iso())
+    return plan.city.publish(v, keep=keep)
+
+
+def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
+               bbox: tuple[float, float, float, float] | None = None, workers: int = 1,
+               keep: int = 3, force: bool = False) -> dict[str, Any]:
+    """Run the whole build in-process (the same steps the Prefect flow runs as tasks)."""
+    t0 = time.perf_counter()
+    plan = plan_build(warehouse, city, osm_path, cfg, bbox, force)
+    if plan.skip:
+        log.info("%s: inputs and config unchanged since %s; build skipped", city,
+                 plan.published.name)
+        return summary(plan.published, skipped=True)
+    start(plan)
+    step_map(plan)
+    step_graph(plan)
+    if not plan.version.has_stage("routes"):
+        t = time.perf_counter()
+        n = route_shard_count(plan)
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as ex:
+                shards = list(ex.map(lambda i: step_route_shard(plan, i, n), range(n)))
+        else:
+            shards = [step_route_shard(plan, i, n) for i in range(n)]
+        step_routes_finalize(plan, shards)
+        plan.timings["routes"] = round(time.perf_counter() - t, 3)
+    plan.timings["total"] = round(time.perf_counter() - t0, 3)
+    v = step_publish(plan, keep)
+    return summary(v, skipped=False)
+
+
+def summary(v: Version, skipped: bool) -> dict[str, Any]:
+    m = v.manifest()
+    stages = m.get("stages") or {}
+    routes = stages.get("routes") or {}
+    return {
+        "city": m.get("city"), "version": v.name, "path": str(v.path), "skipped": skipped,
+        "map": {k: val for k, val in (stages.get("map") or {}).items() if not isinstance(val, (dict, list))},
+        "graph": {k: val for k, val in (stages.get("graph") or {}).items() if not isinstance(val, (dict, list))},
+        "routes_total": routes.get("total"),
+        "routes_per_length": {k: d.get("rows") for k, d in (routes.get("lengths") or {}).items()},
+        "timings_s": m.get("timings"),
+    }

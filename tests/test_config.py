@@ -1,0 +1,37 @@
+import pytest
+
+from bsdpipe.config import Config, preset
+from bsdpipe.errors import ConfigError
+
+
+def test_unknown_keys_rejected():
+    with pytest.raises(ConfigError, match="unknown key"):
+        Config.from_dict({"graph": {"spacing": 10}})
+    with pytest.raises(ConfigError, match="unknown key"):
+        Config.from_dict({"grpah": {}})
+
+
+@pytest.mark.parametrize("section,key,value,msg", [
+    ("graph", "spacing_m", -5, "spacing_m must be > 0"),
+    ("graph", "turn_threshold_deg", 0, "turn_threshold_deg"),
+    ("descriptors", "radius_m", 0, "radius_m"),
+    ("routes", "max_len", 0, "max_len"),
+    ("routes", "max_len", 65, "max_len"),
+    ("map", "road_classes", ["cars"], "unknown class"),
+    ("graph", "spacing_m", "ten", "expected a number"),
+])
+def test_bad_values(section, key, value, msg):
+    with pytest.raises(ConfigError, match=msg):
+        Config.from_dict({section: {key: value}})
+
+
+def test_presets_and_digest():
+    a, b = preset("paper"), preset("paper-service")
+    assert a.routes.max_len == 40 and a.descriptors.radius_m == 30 and a.graph.turn_threshold_deg == 60
+    assert "service" in b.map.highways and "service" not in a.map.highways
+    assert a.digest() != b.digest()
+    assert a.digest("graph") == b.digest("graph")
+    assert Config.from_dict(a.to_dict()) == a
+    assert a.replace(graph={"spacing_m": 5}).graph.spacing_m == 5
+    with pytest.raises(ConfigError, match="unknown config preset"):
+        preset("nope")
