@@ -28,3 +28,20 @@ def extract(name: str) -> Path:
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     return DATA
+
+
+# A small real-London bbox (around St Paul's / Cheapside), ~450 m x 330 m. Session fixtures
+# build it once; tests that need a whole warehouse (graph + routes) share it.
+LONDON_SMALL_BBOX = (-0.1010, 51.5125, -0.0945, 51.5155)
+
+
+@pytest.fixture(scope="session")
+def london_small(tmp_path_factory):
+    """A published warehouse Version of a small clip of real London (car roads, M = 40)."""
+    from bsdpipe.build import build_city
+    from bsdpipe.config import preset
+    from bsdpipe.warehouse import Warehouse
+
+    root = tmp_path_factory.mktemp("wh")
+    build_city(root, "london-small", extract("london"), preset("paper"), LONDON_SMALL_BBOX)
+    return Warehouse(root).current("london-small")

@@ -1,0 +1,132 @@
+"""Prefect flow: build one city's warehouse. Thin: every task calls one bsdpipe function.
+
+    python flows/build_city.py --city london [--osm FILE] [--preset paper-service]
+    python flows/build_city.py --city london --dask tcp://scheduler:8786   # a Dask cluster
+    python flows/build_city.py --city london --dask local:2                # local 2-worker cluster
+
+Runs offline with no Prefect server configured (Prefect starts a temporary local one).
+Route enumeration runs as parallel shards through the flow's task runner.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+from prefect import flow, task  # noqa: E402
+from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
+
+from bsdpipe import build  # noqa: E402
+from bsdpipe.config import Config, preset  # noqa: E402
+from bsdpipe.data import locate_extract  # noqa: E402
+
+
+@task(retries=2, retry_delay_seconds=5)
+def fetch(city: str, osm_path: str | None) -> Path:
+    return locate_extract(city, explicit=osm_path)
+
+
+@task
+def plan(warehouse: str, city: str, osm_path: Path, config: dict, bbox, force: bool):
+    return build.plan_build(warehouse, city, osm_path, Config.from_dict(config),
+                            tuple(bbox) if bbox else None, force)
+
+
+@task
+def start(p):
+    build.start(p)
+    return p
+
+
+@task
+def ingest(p):
+    return build.step_map(p)
+
+
+@task
+def graph(p, _map_done):
+    return build.step_graph(p)
+
+
+@task
+def shard_count(p, _graph_done) -> int:
+    return build.route_shard_count(p)
+
+
+@task
+def route_shard(p, index: int, n_shards: int):
+    return build.step_route_shard(p, index, n_shards)
+
+
+@task
+def finalize_routes(p, shards):
+    return build.step_routes_finalize(p, shards)
+
+
+@task
+def publish(p, _routes_done, keep: int):
+    return build.summary(build.step_publish(p, keep), skipped=False)
+
+
+@flow(name="build_city", task_runner=ThreadPoolTaskRunner(max_workers=2))
+def build_city(city: str, osm_path: str | None = None, config: dict | None = None,
+               preset_name: str = "paper", bbox: list[float] | None = None,
+               warehouse: str = "warehouse", keep: int = 3, force: bool = False) -> dict:
+    cfg = preset(preset_name) if config is None else Config.from_dict(config)
+    src = fetch(city, osm_path)
+    p = plan(warehouse, city, src, cfg.to_dict(), bbox, force)
+    if p.skip:
+        return build.summary(p.published, skipped=True)
+    p = start(p)
+    g = graph(p, ingest(p))
+    if p.version.has_stage("routes"):
+        done = p.version.stage_path("routes")
+    else:
+        n = shard_count(p, g)
+        futures = [route_shard.submit(p, i, n) for i in range(n)]
+        done = finalize_routes(p, [f.result() for f in futures])
+    return publish(p, done, keep)
+
+
+def runner_for(dask: str | None):
+    """``None``: threads; ``local:N``: a local N-worker Dask cluster; else a scheduler address."""
+    if not dask:
+        return None
+    from prefect_dask import DaskTaskRunner
+
+    if dask.startswith("local"):
+        n = int(dask.split(":")[1]) if ":" in dask else 2
+        return DaskTaskRunner(cluster_kwargs={"n_workers": n, "threads_per_worker": 1,
+                                              "dashboard_address": None})
+    return DaskTaskRunner(address=dask)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--city", required=True)
+    ap.add_argument("--osm")
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--bbox", help="W,S,E,N")
+    ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
+    ap.add_argument("--keep", type=int, default=3)
+    ap.add_argument("--force", action="store_true")
+    ap.add_argument("--dask", help="Dask scheduler address, or local:N for a local cluster")
+    a = ap.parse_args(argv)
+    bbox = [float(x) for x in a.bbox.split(",")] if a.bbox else None
+    fl = build_city
+    r = runner_for(a.dask)
+    if r is not None:
+        fl = build_city.with_options(task_runner=r)
+    out = fl(city=a.city, osm_path=a.osm, preset_name=a.preset, bbox=bbox,
+             warehouse=a.warehouse, keep=a.keep, force=a.force)
+    print(json.dumps(out, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
