@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
@@ -41,8 +42,15 @@ class MapConfig:
     building_roof: bool = False  # building=roof (canopies) counts as a building
     building_parts: bool = False  # building:part ways count as buildings
     allow_no_buildings: bool = False  # an extract with no buildings is an error unless True
+    # Buildings and junctions up to this far (m) outside the clip box are kept, so that the
+    # descriptors of locations near the edge see them; must be >= descriptors.radius_m.
+    context_m: float = 50.0
+    level_height_m: float = 3.0  # height_m = building:levels x this when there is no height tag
 
     def __post_init__(self) -> None:
+        _check(self.context_m >= 0, f"map.context_m must be >= 0, got {self.context_m}.")
+        _check(self.level_height_m > 0,
+               f"map.level_height_m must be > 0, got {self.level_height_m}.")
         unknown = [c for c in self.road_classes if c not in HIGHWAY_CLASSES]
         _check(not unknown, f"map.road_classes: unknown class(es) {unknown}; "
                             f"choose from {sorted(HIGHWAY_CLASSES)}.")
@@ -73,8 +81,11 @@ class DescriptorConfig:
     gap_sector_deg: float = 90.0
     gap_ray_step_deg: float = 5.0
     gap_min_open_rays: int = 3
+    touch_tolerance_m: float = 0.05  # buildings this close count as touching (no gap between)
 
     def __post_init__(self) -> None:
+        _check(self.touch_tolerance_m >= 0,
+               f"descriptors.touch_tolerance_m must be >= 0, got {self.touch_tolerance_m}.")
         _check(self.radius_m > 0, f"descriptors.radius_m must be > 0, got {self.radius_m}.")
         _check(0 <= self.min_junction_m < self.radius_m,
                f"descriptors.min_junction_m must be in [0, radius_m), got {self.min_junction_m}.")
@@ -94,13 +105,77 @@ class RouteConfig:
     max_len: int = 40  # M
     shard_start_nodes: int = 2000  # start nodes per enumeration shard (bounds memory)
     zstd_level: int = 9
+    bucket_rows: int = 262144  # target rows per (length, bucket) file: picks n_buckets per length
+    max_buckets: int = 64  # n_buckets is a power of two <= this
+    row_group_rows: int = 131072  # Parquet row group size (tp statistics prune row groups)
 
     def __post_init__(self) -> None:
-        _check(1 <= self.max_len <= 48,
-               f"routes.max_len (M) must be in 1..48 (192-bit descriptor, 64-bit turn pattern), "
-               f"got {self.max_len}.")
+        _check(1 <= self.max_len <= 64,
+               f"routes.max_len (M) must be in 1..48, got {self.max_len}: a route has at least "
+               "one node and the turn pattern is one uint64 (64 edges).")
+        _check(self.max_len <= 48,
+               f"routes.max_len (M) = {self.max_len} exceeds 48: the packed descriptor d0..d2 "
+               "holds 192 bits = 48 steps of 4 bits (a 4th word is not supported); use M <= 48.")
         _check(self.shard_start_nodes >= 1,
                f"routes.shard_start_nodes must be >= 1, got {self.shard_start_nodes}.")
+        _check(1 <= self.zstd_level <= 22,
+               f"routes.zstd_level must be in 1..22, got {self.zstd_level}.")
+        _check(self.bucket_rows >= 1, f"routes.bucket_rows must be >= 1, got {self.bucket_rows}.")
+        _check(1 <= self.max_buckets <= 64 and self.max_buckets & (self.max_buckets - 1) == 0,
+               f"routes.max_buckets must be a power of two in 1..64, got {self.max_buckets}.")
+        _check(self.row_group_rows >= 1024,
+               f"routes.row_group_rows must be >= 1024, got {self.row_group_rows}.")
+
+
+LOCALISE_METHODS: tuple[str, ...] = ("turns", "bsd", "bsd+turns")
+_CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3})$")
+
+
+@dataclass(frozen=True)
+class LocaliseConfig:
+    """Localiser (paper: "Localisation and bootstrapping") and batch evaluation (bsdpipe.evaluate)."""
+
+    method: str = "bsd+turns"  # one of LOCALISE_METHODS, for the single-sequence localiser
+    criterion: str = "paper"  # paper | untied | margin:N (see bsdpipe.localise.Criterion)
+    consistency_steps: int = 5  # successive steps whose best route overlaps the previous one
+    consistency_share: float = 0.8  # overlap, as a share of the previous best route's locations
+    k: int = 10  # candidates per query (second best, ties, margin)
+    q: float = 0.75  # per-bit classifier accuracy: simulated flips and the likelihood ratio
+    q_junction: float | None = None  # overrides q for the F/B junction bits
+    q_gap: float | None = None  # overrides q for the L/R gap bits
+    q_sweep: tuple[float, ...] = (0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0)
+    n_routes: int = 150  # test routes drawn by the evaluation
+    route_len: int = 40  # nodes per test route (M)
+    seed: int = 0
+    methods: tuple[str, ...] = LOCALISE_METHODS  # evaluated side by side
+    engine: str = "numpy"  # search engine: numpy | duckdb
+    tracking: bool = True  # after localisation, slide a fixed-length window (paper)
+
+    def __post_init__(self) -> None:
+        bad = [m for m in (self.method, *self.methods) if m not in LOCALISE_METHODS]
+        _check(not bad, f"localise: unknown method(s) {bad}; choose from {list(LOCALISE_METHODS)}.")
+        _check(len(self.methods) > 0, "localise.methods must name at least one method.")
+        _check(bool(_CRITERION.match(self.criterion)),
+               f"localise.criterion {self.criterion!r} unknown; use paper, untied or margin:N "
+               "(N bits, e.g. margin:2).")
+        _check(isinstance(self.consistency_steps, int) and self.consistency_steps >= 1,
+               f"localise.consistency_steps must be an integer >= 1, got {self.consistency_steps}.")
+        _check(0 < self.consistency_share <= 1,
+               f"localise.consistency_share must be in (0, 1], got {self.consistency_share}.")
+        _check(self.k >= 2, f"localise.k must be >= 2 (best and second best), got {self.k}.")
+        for name in ("q", "q_junction", "q_gap"):
+            v = getattr(self, name)
+            if v is None and name != "q":
+                continue
+            _check(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0,
+                   f"localise.{name} must be a probability in [0, 1], got {v!r}.")
+        bad_q = [v for v in self.q_sweep if not 0.0 <= v <= 1.0]
+        _check(not bad_q and len(self.q_sweep) > 0,
+               f"localise.q_sweep must be probabilities in [0, 1], got {list(self.q_sweep)}.")
+        _check(self.n_routes >= 1, f"localise.n_routes must be >= 1, got {self.n_routes}.")
+        _check(self.route_len >= 2, f"localise.route_len must be >= 2, got {self.route_len}.")
+        _check(self.engine in ("numpy", "duckdb"),
+               f"localise.engine must be numpy or duckdb, got {self.engine!r}.")
 
 
 @dataclass(frozen=True)
@@ -109,6 +184,7 @@ class Config:
     graph: GraphConfig = field(default_factory=GraphConfig)
     descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     routes: RouteConfig = field(default_factory=RouteConfig)
+    localise: LocaliseConfig = field(default_factory=LocaliseConfig)
 
     # -- construction -------------------------------------------------------------------
     @classmethod
