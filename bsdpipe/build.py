@@ -46,8 +46,12 @@ class BuildPlan:
         return self.city.build_dir(self.digest)
 
 
+BUILD_SECTIONS = ("map", "graph", "descriptors", "routes")  # what a warehouse version depends on
+
+
 def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
-    blob = json.dumps({"osm": osm_sha256, "config": cfg.to_dict(),
+    conf = {k: v for k, v in cfg.to_dict().items() if k in BUILD_SECTIONS}
+    blob = json.dumps({"osm": osm_sha256, "config": conf,
                        "bbox": list(bbox) if bbox else None}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -74,7 +78,8 @@ def start(plan: BuildPlan) -> Version:
     v.update_manifest(
         inputs={"osm": {"path": str(plan.osm_path), "sha256": plan.osm_sha256,
                         "bytes": plan.osm_path.stat().st_size}},
-        config=plan.cfg.to_dict(), bbox_arg=list(plan.bbox) if plan.bbox else None,
+        config={k: v for k, v in plan.cfg.to_dict().items() if k in BUILD_SECTIONS},
+        bbox_arg=list(plan.bbox) if plan.bbox else None,
     )
     return v
 
