@@ -108,6 +108,7 @@ class RouteConfig:
     bucket_rows: int = 262144  # target rows per (length, bucket) file: picks n_buckets per length
     max_buckets: int = 64  # n_buckets is a power of two <= this
     row_group_rows: int = 131072  # Parquet row group size (tp statistics prune row groups)
+    max_frontier: int = 262144  # partial routes expanded at once (bounds enumeration memory)
 
     def __post_init__(self) -> None:
         _check(1 <= self.max_len <= 64,
@@ -123,12 +124,14 @@ class RouteConfig:
         _check(self.bucket_rows >= 1, f"routes.bucket_rows must be >= 1, got {self.bucket_rows}.")
         _check(1 <= self.max_buckets <= 64 and self.max_buckets & (self.max_buckets - 1) == 0,
                f"routes.max_buckets must be a power of two in 1..64, got {self.max_buckets}.")
+        _check(self.max_frontier >= 1,
+               f"routes.max_frontier must be >= 1, got {self.max_frontier}.")
         _check(self.row_group_rows >= 1024,
                f"routes.row_group_rows must be >= 1024, got {self.row_group_rows}.")
 
 
 LOCALISE_METHODS: tuple[str, ...] = ("turns", "bsd", "bsd+turns")
-_CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3})$")
+_CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3}|confident:[0-9]{1,3})$")
 
 
 @dataclass(frozen=True)
@@ -136,7 +139,7 @@ class LocaliseConfig:
     """Localiser (paper: "Localisation and bootstrapping") and batch evaluation (bsdpipe.evaluate)."""
 
     method: str = "bsd+turns"  # one of LOCALISE_METHODS, for the single-sequence localiser
-    criterion: str = "paper"  # paper | untied | margin:N (see bsdpipe.localise.Criterion)
+    criterion: str = "paper"  # paper | untied | margin:N | confident:N (localise.Criterion)
     consistency_steps: int = 5  # successive steps whose best route overlaps the previous one
     consistency_share: float = 0.8  # overlap, as a share of the previous best route's locations
     k: int = 10  # candidates per query (second best, ties, margin)
@@ -156,8 +159,8 @@ class LocaliseConfig:
         _check(not bad, f"localise: unknown method(s) {bad}; choose from {list(LOCALISE_METHODS)}.")
         _check(len(self.methods) > 0, "localise.methods must name at least one method.")
         _check(bool(_CRITERION.match(self.criterion)),
-               f"localise.criterion {self.criterion!r} unknown; use paper, untied or margin:N "
-               "(N bits, e.g. margin:2).")
+               f"localise.criterion {self.criterion!r} unknown; use paper, untied, margin:N or "
+               "confident:N (N bits, e.g. margin:2, confident:3).")
         _check(isinstance(self.consistency_steps, int) and self.consistency_steps >= 1,
                f"localise.consistency_steps must be an integer >= 1, got {self.consistency_steps}.")
         _check(0 < self.consistency_share <= 1,

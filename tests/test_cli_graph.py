@@ -1,0 +1,197 @@
+"""``bsdpipe graph``: counts + BSD histogram, publish, capture import, bad input -> exit 2 and
+nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import polars as pl
+import pytest
+from conftest import extract
+from test_graph import capture_tables
+from test_osm import SMALL, t_junction_map, write_osm
+
+from bsdpipe.cli import main
+from bsdpipe.warehouse import Warehouse
+
+BBOX = ",".join(str(v) for v in SMALL["london"])
+
+
+def run(capsys, *argv) -> tuple[int, dict | str, str]:
+    rc = main(list(argv))
+    out = capsys.readouterr()
+    try:
+        return rc, json.loads(out.out), out.err
+    except json.JSONDecodeError:
+        return rc, out.out, out.err
+
+
+def tree(root: Path) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")} if root.exists() else set()
+
+
+def test_graph_osm_json_and_publish(tmp_path, capsys):
+    wh = tmp_path / "wh"
+    rc, r, err = run(capsys, "graph", "--osm", str(extract("london")), "--city", "london",
+                     f"--bbox={BBOX}", "--warehouse", str(wh), "--json")
+    assert rc == 0, err
+    for k in ("road_km", "junctions", "buildings", "locations", "nodes", "edges", "bsd_histogram"):
+        assert k in r
+    assert len(r["bsd_histogram"]) == 16 and sum(r["bsd_histogram"].values()) == r["nodes"]
+    assert set(r["bsd_histogram"]) == {format(i, "04b") for i in range(16)}
+    assert r["version"] == "v0001" and not r["skipped"]
+    v = Warehouse(wh).current("london")
+    assert v.has_stage("map") and v.has_stage("graph")
+    m = v.manifest()
+    assert m["stages"]["graph"]["nodes"] == r["nodes"]
+    assert m["inputs"]["osm"]["sha256"] == m["stages"]["map"]["input_sha256"]
+    # unchanged inputs + config: kept, not rebuilt
+    rc, r2, _ = run(capsys, "graph", "--osm", str(extract("london")), "--city", "london",
+                    f"--bbox={BBOX}", "--warehouse", str(wh), "--json")
+    assert rc == 0 and r2["skipped"] and r2["version"] == "v0001"
+    # service roads: another config, a new version with more locations
+    rc, r3, _ = run(capsys, "graph", "--osm", str(extract("london")), "--city", "london",
+                    f"--bbox={BBOX}", "--service", "--warehouse", str(wh), "--json")
+    assert rc == 0 and r3["version"] == "v0002" and r3["locations"] > r["locations"]
+    # turn threshold and spacing reach the graph
+    rc, r4, _ = run(capsys, "graph", "--osm", str(extract("london")), "--city", "london",
+                    f"--bbox={BBOX}", "--spacing", "5", "--turn-threshold", "30",
+                    "--warehouse", str(wh), "--json")
+    assert rc == 0 and r4["locations"] > 1.8 * r["locations"]
+    assert r4["turn_edges"] / r4["edges"] != pytest.approx(r["turn_edges"] / r["edges"], abs=1e-4)
+
+
+def test_graph_text_output(tmp_path, capsys):
+    rc, out, _ = run(capsys, "graph", "--osm", str(t_junction_map(tmp_path)), "--city", "t",
+                     "--warehouse", str(tmp_path / "wh"))
+    assert rc == 0
+    assert "BSD histogram" in out and "locations          30" in out
+    assert "0000" in out and "1111" in out and "OpenStreetMap contributors" in out
+
+
+@pytest.mark.parametrize("name", ["../x", "a/b", "A", "..", "x y", "/abs"])
+def test_bad_city_names_write_nothing(tmp_path, capsys, name):
+    wh = tmp_path / "sub" / "wh"
+    before = tree(tmp_path)
+    rc, _, err = run(capsys, "graph", "--osm", str(extract("nyc")), "--city", name,
+                     "--warehouse", str(wh))
+    assert rc == 2 and "not a plain slug" in err
+    assert tree(tmp_path) == before
+    assert not (tmp_path / "x").exists() and not wh.exists()
+
+
+def _assert_nothing_written(tmp_path: Path, wh: Path, before: set[str]):
+    assert tree(tmp_path) == before, tree(tmp_path) - before
+    assert not wh.exists()
+
+
+def test_bad_inputs_exit_2_and_write_nothing(tmp_path, capsys):
+    wh = tmp_path / "wh"
+    trunc = tmp_path / "trunc.osm.pbf"
+    trunc.write_bytes(extract("london").read_bytes()[:300_000])
+    nob = write_osm(tmp_path / "nob.osm", {1: (0, 0), 2: (50, 0)},
+                    [(10, [1, 2], {"highway": "residential"})])
+    noroad = write_osm(tmp_path / "nor.osm", {1: (0, 0), 2: (50, 0)},
+                       [(10, [1, 2], {"highway": "footway"})])
+    cases = [
+        (["--osm", str(tmp_path / "missing.osm.pbf")], "does not exist"),
+        (["--osm", str(trunc)], "truncated or corrupt"),
+        (["--osm", str(nob)], "no buildings"),
+        (["--osm", str(noroad)], "no roads"),
+        (["--osm", str(extract("nyc")), "--bbox", "10,10,10.1,10.1"], "outside the data"),
+        (["--osm", str(extract("nyc")), "--bbox", "1,2,3"], "four finite numbers"),
+        (["--osm", str(extract("nyc")), "--spacing", "-5"], "spacing_m must be > 0"),
+        (["--osm", str(extract("nyc")), "--turn-threshold", "0"], "turn_threshold_deg"),
+    ]
+    before = tree(tmp_path)
+    for extra, msg in cases:
+        rc, _, err = run(capsys, "graph", "--city", "c", "--warehouse", str(wh), *extra)
+        assert rc == 2, (extra, err)
+        assert msg in err, (extra, err)
+        assert err.count("\n") == 1  # one clear line
+        _assert_nothing_written(tmp_path, wh, before)
+    # the explicit override accepts the extract without buildings
+    rc, r, err = run(capsys, "graph", "--city", "c", "--warehouse", str(wh), "--osm", str(nob),
+                     "--allow-no-buildings", "--json")
+    assert rc == 0, err
+    assert r["buildings"] == 0 and r["bsd_histogram"]["0000"] + r["bsd_histogram"]["1000"] + \
+        r["bsd_histogram"]["0100"] + r["bsd_histogram"]["1100"] == r["nodes"]
+
+
+def test_failed_rebuild_keeps_published_version(tmp_path, capsys):
+    wh = tmp_path / "wh"
+    p = t_junction_map(tmp_path)
+    assert run(capsys, "graph", "--osm", str(p), "--city", "t", "--warehouse", str(wh))[0] == 0
+    before = tree(wh)
+    bad = tmp_path / "bad.osm"
+    bad.write_text(p.read_text()[:300])
+    rc, _, err = run(capsys, "graph", "--osm", str(bad), "--city", "t", "--warehouse", str(wh))
+    assert rc == 2 and "truncated or corrupt" in err
+    assert tree(wh) == before
+    assert Warehouse(wh).current("t").name == "v0001"
+
+
+def test_capture_import_csv_and_parquet(tmp_path, capsys):
+    nodes, edges = capture_tables()
+    nodes.write_csv(tmp_path / "nodes.csv")
+    edges.write_parquet(tmp_path / "edges.parquet")
+    wh = tmp_path / "wh"
+    rc, r, err = run(capsys, "graph", "--nodes", str(tmp_path / "nodes.csv"), "--edges",
+                     str(tmp_path / "edges.parquet"), "--city", "cap", "--warehouse", str(wh),
+                     "--json")
+    assert rc == 0, err
+    assert (r["locations"], r["nodes"], r["edges"], r["turn_edges"]) == (3, 6, 4, 2)
+    assert r["source"] == "capture" and r["bsd_histogram"]["0101"] == 1
+    v = Warehouse(wh).current("cap")
+    assert v.has_stage("graph") and not v.has_stage("map")
+    g = pl.read_parquet(v.stage_path("graph") / "nodes.parquet")
+    assert g["node_id"].to_list() == list(range(6))
+    # capture with no positions
+    nodes.with_columns(pl.lit(None).alias("lon"), pl.lit(None).alias("lat")).write_csv(
+        tmp_path / "nopos.csv")
+    rc, r, err = run(capsys, "graph", "--nodes", str(tmp_path / "nopos.csv"), "--edges",
+                     str(tmp_path / "edges.parquet"), "--city", "cap2", "--warehouse", str(wh),
+                     "--json")
+    assert rc == 0, err
+
+
+def test_capture_import_errors_write_nothing(tmp_path, capsys):
+    nodes, edges = capture_tables()
+    nodes.with_columns(pl.Series("node_id", [100, 100, 102, 103, 104, 105])).write_csv(
+        tmp_path / "dup.csv")
+    nodes.with_columns(pl.Series("heading_deg", [0.0, 400.0, 0, 180, 90, 270])).write_csv(
+        tmp_path / "head.csv")
+    edges.write_csv(tmp_path / "edges.csv")
+    wh = tmp_path / "wh"
+    before = tree(tmp_path)
+    for f, msg in (("dup.csv", "duplicate id"), ("head.csv", "outside [0, 360)"),
+                   ("missing.csv", "no such file")):
+        rc, _, err = run(capsys, "graph", "--nodes", str(tmp_path / f), "--edges",
+                         str(tmp_path / "edges.csv"), "--city", "cap", "--warehouse", str(wh))
+        assert rc == 2 and msg in err, err
+        _assert_nothing_written(tmp_path, wh, before)
+    rc, _, err = run(capsys, "graph", "--nodes", str(tmp_path / "dup.csv"), "--city", "cap",
+                     "--warehouse", str(wh))
+    assert rc == 2 and "both --nodes FILE and --edges FILE" in err
+
+
+def test_warehouse_env_default(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("BSDPIPE_WAREHOUSE", str(tmp_path / "envwh"))
+    monkeypatch.chdir(tmp_path)
+    # the default is read when the parser is built
+    rc, r, err = run(capsys, "graph", "--osm", str(t_junction_map(tmp_path)), "--city", "t", "--json")
+    assert rc == 0, err
+    assert Path(r["path"]).is_relative_to((tmp_path / "envwh").resolve())
+    assert os.path.isdir(tmp_path / "envwh" / "t" / "v0001")
+
+
+def test_bench_graph_smoke(capsys):
+    """One repetition on the small NYC extract (not a timing assertion: the fields exist and
+    the child process really ran the stages)."""
+    rc, r, err = run(capsys, "bench", "graph", "--osm", str(extract("nyc")), "--car-only",
+                     "--runs", "1", "--json")
+    assert rc == 0, err
+    assert r["counts"]["locations"] > 1000 and r["peak_rss_mb"] > 50
+    assert 0 < r["median_stages_s"] < r["median_process_s"]
