@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 from .config import Config
 from .errors import InputError
-from .warehouse import City, Version, Warehouse, now_iso, sha256_file
+from .warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +54,15 @@ def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
     blob = json.dumps({"osm": osm_sha256, "config": conf,
                        "bbox": list(bbox) if bbox else None}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def resolve_extract(city: str, osm_path: str | Path | None = None) -> Path:
+    """The OSM extract for ``city``: an explicit path, else located/downloaded for the registry
+    city (``bsdpipe.data.locate_extract``). The city name is checked first (a slug)."""
+    from .data import locate_extract
+
+    check_city(city)
+    return Path(locate_extract(city, explicit=osm_path))
 
 
 def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,

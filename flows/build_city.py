@@ -23,12 +23,11 @@ from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
 from bsdpipe import build  # noqa: E402
 from bsdpipe.config import Config, preset  # noqa: E402
-from bsdpipe.data import locate_extract  # noqa: E402
 
 
 @task(retries=2, retry_delay_seconds=5)
 def fetch(city: str, osm_path: str | None) -> Path:
-    return locate_extract(city, explicit=osm_path)
+    return build.resolve_extract(city, osm_path)
 
 
 @task

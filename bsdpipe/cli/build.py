@@ -9,9 +9,9 @@ from ._common import add_config_args, config_from_args, parse_bbox
 
 
 def _locate(args) -> Path:
-    from ..data import locate_extract
+    from ..build import resolve_extract
 
-    return locate_extract(args.city, explicit=args.osm)
+    return resolve_extract(args.city, args.osm)
 
 
 def _run(args):

@@ -1,0 +1,109 @@
+"""Prefect deployments: one scheduled rebuild of flows/build_city.py per registry city.
+
+    python flows/deployments.py list                      # what would be served (no server)
+    python flows/deployments.py serve                     # every registry city, its own cron
+    python flows/deployments.py serve --city london --dask tcp://scheduler:8786
+
+Schedules come from the registry (``schedule``, cron in UTC; weekly by default). A run
+rebuilds only when the extract (sha256) or the config changed: otherwise the build is skipped
+and the published version stays. Each city's deployment allows one run at a time.
+
+Scheduled runs need a Prefect server (an ephemeral one cannot schedule)::
+
+    prefect server start                                   # terminal 1 (healthy after ~12 s)
+    export PREFECT_API_URL=http://127.0.0.1:4200/api       # terminal 2
+    python flows/deployments.py serve
+    prefect deployment run 'build_city/rebuild-london'     # a run now, outside the schedule
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from build_city import build_city, runner_for
+
+from bsdpipe.registry import Registry, load_registry
+
+log = logging.getLogger("bsdpipe.deployments")
+
+
+def deployment_specs(registry: Registry, cities: list[str] | None = None,
+                     warehouse: str | Path = "warehouse") -> list[dict[str, Any]]:
+    """Name, cron and flow parameters of each city's deployment (plain data, testable)."""
+    names = cities or registry.names()
+    wh = str(Path(warehouse).resolve())
+    out = []
+    for name in names:
+        e = registry.get(name)
+        out.append({
+            "name": f"rebuild-{e.name}",
+            "cron": e.schedule,
+            "timezone": "UTC",
+            "parameters": {"city": e.name, "config": e.config().to_dict(), "bbox": list(e.bbox),
+                           "warehouse": wh, "keep": e.keep},
+            "tags": ["bsdpipe", "rebuild", e.name],
+            "description": f"Rebuild {e.name} ({e.title}) when its OSM extract or config changed; "
+                           f"source: {e.source.describe()}.",
+        })
+    return out
+
+
+def deployments(registry: Registry, cities: list[str] | None = None,
+                warehouse: str | Path = "warehouse", dask: str | None = None) -> list:
+    from prefect.schedules import Cron
+
+    fl = build_city
+    runner = runner_for(dask)
+    if runner is not None:
+        fl = build_city.with_options(task_runner=runner)
+    return [
+        fl.to_deployment(name=s["name"], schedules=[Cron(s["cron"], timezone=s["timezone"])],
+                         parameters=s["parameters"], tags=s["tags"],
+                         description=s["description"], concurrency_limit=1)
+        for s in deployment_specs(registry, cities, warehouse)
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("action", choices=("list", "serve"))
+    ap.add_argument("--city", action="append", help="only this registry city (repeatable)")
+    ap.add_argument("--registry", help="registry file (default: $BSDPIPE_CITIES or the shipped one)")
+    ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
+    ap.add_argument("--dask", help="run the route shards on a Dask cluster: a scheduler address "
+                    "(tcp://host:8786) or local:N")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    reg = load_registry(a.registry)
+    if a.action == "list":
+        specs = deployment_specs(reg, a.city, a.warehouse)
+        if a.json:
+            print(json.dumps(specs, indent=2))
+        else:
+            for s in specs:
+                print(f"build_city/{s['name']:<16} cron '{s['cron']}' {s['timezone']}  "
+                      f"bbox {s['parameters']['bbox']}  keep {s['parameters']['keep']}")
+        return 0
+    if not os.environ.get("PREFECT_API_URL"):
+        log.warning("PREFECT_API_URL is not set: an ephemeral Prefect server cannot run schedules. "
+                    "Start `prefect server start` and export "
+                    "PREFECT_API_URL=http://127.0.0.1:4200/api first.")
+    from prefect import serve
+
+    serve(*deployments(reg, a.city, a.warehouse, a.dask))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
