@@ -15,13 +15,14 @@ import hashlib
 import json
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .config import Config
-from .errors import InputError
+from .errors import BsdpipeError, InputError
 from .warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,21 @@ def resolve_extract(city: str, osm_path: str | Path | None = None) -> Path:
 
     check_city(city)
     return Path(locate_extract(city, explicit=osm_path))
+
+
+def default_bbox(city: str, osm_path: str | Path) -> tuple[float, float, float, float] | None:
+    """The clip box when none is given: the extract's header bbox, else (for a download with no
+    header box, e.g. Overpass XML) the registry city's bbox."""
+    from .osm import header_bbox
+
+    if header_bbox(osm_path) is not None:
+        return None  # the ingest clips to the header bbox itself
+    try:
+        from .registry import load_registry
+
+        return tuple(load_registry().get(city).bbox)
+    except BsdpipeError:  # not a registry city: ingest reports the missing bbox itself
+        return None
 
 
 def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,

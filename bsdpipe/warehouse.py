@@ -23,8 +23,9 @@ import logging
 import os
 import re
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from .errors import InputError, WarehouseError
 
@@ -61,7 +62,7 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
 
 
 def now_iso() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:

@@ -18,11 +18,11 @@ from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
-from prefect import flow, task  # noqa: E402
-from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
+from prefect import flow, task
+from prefect.task_runners import ThreadPoolTaskRunner
 
-from bsdpipe import build  # noqa: E402
-from bsdpipe.config import Config, preset  # noqa: E402
+from bsdpipe import build
+from bsdpipe.config import Config, preset
 
 
 @task(retries=2, retry_delay_seconds=5)

@@ -16,8 +16,9 @@ import logging
 import os
 import pkgutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from ..errors import BsdpipeError
 
@@ -81,13 +82,19 @@ def main(argv: list[str] | None = None) -> int:
     except BsdpipeError as e:
         print(f"bsdpipe {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `bsdpipe sql ... | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print(f"bsdpipe {args.command}: interrupted; published data is unchanged.", file=sys.stderr)
         return 130
-    if args.json:
-        print(json.dumps(result, indent=2, default=str))
-    else:
-        print((args._render or _default_render)(result))
+    try:
+        if args.json:
+            print(json.dumps(result, indent=2, default=str))
+        else:
+            print((args._render or _default_render)(result))
+    except BrokenPipeError:
+        sys.stderr.close()
     return 0
 
 

@@ -8,18 +8,13 @@ from . import command
 from ._common import add_config_args, config_from_args, parse_bbox
 
 
-def _locate(args) -> Path:
-    from ..build import resolve_extract
-
-    return resolve_extract(args.city, args.osm)
-
-
 def _run(args):
-    from ..build import build_city
+    from ..build import build_city, default_bbox, resolve_extract
 
     cfg = config_from_args(args)
-    osm_path = _locate(args)
-    return build_city(args.warehouse, args.city, osm_path, cfg, parse_bbox(args.bbox),
+    osm_path = resolve_extract(args.city, args.osm)
+    bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)
+    return build_city(args.warehouse, args.city, osm_path, cfg, bbox,
                       workers=args.workers, keep=args.keep, force=args.force)
 
 

@@ -11,14 +11,14 @@ from ._common import add_config_args, config_from_args, parse_bbox
 
 
 def _run(args):
-    from ..build import build_city, resolve_extract
+    from ..build import build_city, default_bbox, resolve_extract
     from ..evaluate import evaluate_city
     from ..warehouse import Warehouse
 
     cfg = config_from_args(args)
-    osm = resolve_extract(args.city, args.osm)
-    built = build_city(args.warehouse, args.city, osm, cfg, parse_bbox(args.bbox),
-                       workers=args.workers)
+    osm_path = resolve_extract(args.city, args.osm)
+    bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)
+    built = build_city(args.warehouse, args.city, osm_path, cfg, bbox, workers=args.workers)
     version = Warehouse(args.warehouse).current(args.city)
     lc = dataclasses.replace(cfg.localise, n_routes=args.routes, q=args.q, seed=args.seed)
     ev = evaluate_city(version, lc, sweep=False)
