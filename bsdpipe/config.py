@@ -104,8 +104,8 @@ class DescriptorConfig:
 class RouteConfig:
     max_len: int = 40  # M
     shard_start_nodes: int = 2000  # start nodes per enumeration shard (bounds memory)
-    zstd_level: int = 9
-    bucket_rows: int = 262144  # target rows per (length, bucket) file: picks n_buckets per length
+    zstd_level: int = 6  # London+service: 7.6 B/route at 6, 7.4 at 9 (2x the write time), 8.3 at 3
+    bucket_rows: int = 524288  # target rows per (length, bucket) file: picks n_buckets per length
     max_buckets: int = 64  # n_buckets is a power of two <= this
     row_group_rows: int = 131072  # Parquet row group size (tp statistics prune row groups)
     max_frontier: int = 262144  # partial routes expanded at once (bounds enumeration memory)
@@ -136,7 +136,7 @@ _CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3}|confident:[0-9]{1,3})
 
 @dataclass(frozen=True)
 class LocaliseConfig:
-    """Localiser (paper: "Localisation and bootstrapping") and batch evaluation (bsdpipe.evaluate)."""
+    """Localiser (paper: "Localisation and bootstrapping") and evaluation (bsdpipe.evaluate)."""
 
     method: str = "bsd+turns"  # one of LOCALISE_METHODS, for the single-sequence localiser
     criterion: str = "paper"  # paper | untied | margin:N | confident:N (localise.Criterion)
@@ -191,14 +191,14 @@ class Config:
 
     # -- construction -------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "Config":
+    def from_dict(cls, data: dict[str, Any] | None) -> Config:
         """Build a config from nested dicts; unknown sections or keys are an error."""
         return _from_dict(cls, data or {}, "config")
 
     def to_dict(self) -> dict[str, Any]:
         return _to_jsonable(dataclasses.asdict(self))
 
-    def replace(self, **sections: Any) -> "Config":
+    def replace(self, **sections: Any) -> Config:
         """``cfg.replace(graph={"spacing_m": 5})``: a new config with some keys changed."""
         merged = self.to_dict()
         for name, values in sections.items():
