@@ -42,9 +42,14 @@ class BuildPlan:
     published: Version | None = None
     timings: dict[str, float] = field(default_factory=dict)
 
+    _version: Version | None = field(default=None, repr=False)
+
     @property
     def version(self) -> Version:
-        return self.city.build_dir(self.digest)
+        """The build folder, opened (and cleaned of interrupted writes) once per plan."""
+        if self._version is None:
+            self._version = self.city.build_dir(self.digest)
+        return self._version
 
 
 BUILD_SECTIONS = ("map", "graph", "descriptors", "routes")  # what a warehouse version depends on
@@ -155,8 +160,11 @@ def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path]) -> Path:
 
 
 def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
+    from . import routes
+
     v = plan.version
     v.require("map", "graph", "routes")
+    routes._drop_work(v)  # scratch left if a build was killed right after the routes stage
     m = v.manifest()
     timings = {**(m.get("timings") or {}), **plan.timings}
     v.update_manifest(timings=timings, finished=now_iso())

@@ -104,8 +104,11 @@ class DescriptorConfig:
 class RouteConfig:
     max_len: int = 40  # M
     shard_start_nodes: int = 2000  # start nodes per enumeration shard (bounds memory)
-    zstd_level: int = 6  # London+service: 7.6 B/route at 6, 7.4 at 9 (2x the write time), 8.3 at 3
-    bucket_rows: int = 524288  # target rows per (length, bucket) file: picks n_buckets per length
+    zstd_level: int = 6  # London+service: 8.6 B/route at 6; level 9 saves ~3% for 2x the time
+    # target rows per (length, bucket) file, which picks n_buckets per length: ~one row group
+    # per bucket, so an exact-tp query reads one file of <= ~2 row groups. Fewer, bigger
+    # buckets compress better (London+service n=40: 1 bucket 7.5 B/route, 8 buckets 10.0).
+    bucket_rows: int = 131072
     max_buckets: int = 64  # n_buckets is a power of two <= this
     row_group_rows: int = 131072  # Parquet row group size (tp statistics prune row groups)
     max_frontier: int = 262144  # partial routes expanded at once (bounds enumeration memory)

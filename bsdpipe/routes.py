@@ -741,7 +741,9 @@ def _writer_kwargs(rc: RouteConfig) -> dict[str, Any]:
     # without dictionaries 7.3 B/route; dictionary on tp 8.2; DELTA_BINARY_PACKED on
     # start/path 8.2; BYTE_STREAM_SPLIT on d0..d2 15.9 (it breaks the 8-byte matches that
     # zstd finds between rows sharing descriptor words). Rows in (tp, start, path) order beat
-    # depth-first (tp, start, choice sequence) order: 7.3 vs 8.9 B/route.
+    # depth-first (tp, start, choice sequence) order: 7.3 vs 8.9 B/route. Page size and row
+    # group size (128 K vs 1 M rows) change < 1%; splitting a length into more buckets costs
+    # (1 bucket 7.5, 2: 8.4, 4: 9.3, 8: 10.0 B/route at zstd 6).
     return {"compression": "zstd", "compression_level": rc.zstd_level, "use_dictionary": False,
             "write_statistics": ["tp", "start"]}
 

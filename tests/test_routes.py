@@ -181,7 +181,8 @@ def test_toy_equals_brute_force(m):
         assert (4, 6, 11) in nodes and (2, 4, 8, 10) in nodes and (0, 2, 4, 6) in nodes
         assert not any(11 in seq[:-1] for seq in nodes)  # node 11 has no out-edge
         assert (0, 2, 4, 6, 0) not in nodes  # the loop closes on L0: not a route
-        assert max(len(s) for s in nodes) == 6  # e.g. 9 -> 5 -> 3 -> 1 -> 7 -> ... dead
+        assert max(len(s) for s in nodes) == 6  # 6 -> 0 -> 2 -> 4 -> 8 -> 10 (dead end)
+        assert (6, 0, 2, 4, 8, 10) in nodes
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -310,7 +311,7 @@ def test_n_buckets_per_length():
     rc = Config().routes
     assert R.n_buckets_for(1, 10_000, rc) == 1  # one possible turn pattern
     assert R.n_buckets_for(3, 10**7, rc) == 4  # 2^(n-1) patterns at most
-    assert R.n_buckets_for(40, 1_340_000, rc) == 4
+    assert R.n_buckets_for(40, 1_340_000, rc) == 16
     assert R.n_buckets_for(40, 10**9, rc) == 64
 
 
@@ -440,6 +441,37 @@ def test_kill_9_then_rerun_equals_clean_build(tmp_path, kill_at):
     R.write_routes(v, cfg)
     assert R.content_hash(v) == clean_hash and R.routes_info(v)["total"] == clean_total
     assert not list(v.path.glob(".tmp-*")) and not work.exists()
+
+
+def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
+    ga = grid_graph(3, 2, 3, seed=8)
+    v = new_version(tmp_path, ga)
+    R.write_routes(v, cfg_m(5))
+    old = R.content_hash(v)
+    orig = R._write_length
+    calls = []
+
+    def failing(tmp, length, tables, rc):
+        calls.append(length)
+        if len(calls) == 3:
+            raise OSError("disk full (simulated)")
+        return orig(tmp, length, tables, rc)
+
+    monkeypatch.setattr(R, "_write_length", failing)
+    with pytest.raises(OSError, match="disk full"):
+        R.write_routes(v, cfg_m(9))
+    assert R.content_hash(v) == old and R.routes_info(v)["max_len"] == 5
+    assert not list(v.path.glob(".tmp-routes-*"))  # write_stage removed its temporary folder
+    shards = list(v.stage_path(R.WORK_DIR).glob("*/shard-*"))
+    assert shards  # enumeration results kept for the rerun
+    monkeypatch.setattr(R, "_write_length", orig)
+
+    def no_enumeration(*a, **k):
+        raise AssertionError("finished shards must not be enumerated again")
+
+    monkeypatch.setattr(R, "enumerate_routes", no_enumeration)
+    R.write_routes(v, cfg_m(9))  # every shard was done: only finalize runs
+    assert stored_rows(v) == R.brute_force_routes(ga, 9)
 
 
 # --------------------------------------------------------------------------------------
@@ -593,3 +625,35 @@ def test_london_csr_matches_graph_module(london_small):
                        .column(0).to_numpy().max()) for k in info["lengths"])
     assert info["max_path_bits"] == max_path.bit_length() > 0
     assert info["max_code_bits"] >= info["max_path_bits"]
+
+
+@pytest.mark.slow
+def test_full_london_service_warehouse(tmp_path_factory):
+    """The whole London extract with service roads (~7 M routes): manifest counts equal the
+    files, random rows of every length decode to their stored descriptors and turns."""
+    from conftest import extract
+
+    from bsdpipe.build import build_city
+    from bsdpipe.config import preset
+
+    root = tmp_path_factory.mktemp("wh-full")
+    build_city(root, "london-service", extract("london"), preset("paper-service"), workers=2)
+    v = Warehouse(root).current("london-service")
+    ga = R.load_graph_arrays(v)
+    info = R.routes_info(v)
+    assert info["max_len"] == 40 and info["total"] > 5_000_000
+    assert sorted(int(k) for k in info["lengths"]) == list(range(1, 41))
+    rng = np.random.default_rng(1)
+    for k, e in info["lengths"].items():
+        n = int(k)
+        files = R.route_files(v, n)
+        assert sum(pq.ParquetFile(f).metadata.num_rows for f in files) == e["rows"]
+        assert len(files) == len(e["buckets"]) and e["n_buckets"] <= 64
+        t = R.routes_table(v, n)
+        idx = rng.choice(t.num_rows, size=min(200, t.num_rows), replace=False)
+        cols = {c: t.column(c).to_numpy()[idx] for c in R.COLUMNS}
+        rec = R.describe_routes(ga, R.decode_batch(cols["start"], cols["path"], n, ga), n)
+        assert rec["adjacent"].all() and rec["simple"].all()
+        for c in ("tp", "d0", "d1", "d2"):
+            assert np.array_equal(rec[c], cols[c]), (n, c)
+    assert info["bytes_per_route"] <= 16

@@ -174,6 +174,7 @@ def run_benchmark(city: str, osm: str | Path | None = None, cfg_args: list[str] 
     if "build" in result:
         met["build_s"] = result["build"]["wall_s"] <= TARGET_BUILD_S
         met["peak_rss_mb"] = result["build"]["peak_rss_mb"] <= TARGET_RSS_MB
+        met["bytes_per_route"] = result["build"]["bytes_per_route"] <= TARGET_BYTES_PER_ROUTE
     if "routes" in result:
         met["bytes_per_route"] = result["routes"]["bytes_per_route"] <= TARGET_BYTES_PER_ROUTE
         met.setdefault("peak_rss_mb", result["routes"]["peak_rss_mb"] <= TARGET_RSS_MB)
@@ -199,6 +200,7 @@ def _render(r: dict[str, Any]) -> str:
         lines.append(f"  whole build  {b['wall_s']:8.2f} s (target {TARGET_BUILD_S:.0f})  peak RSS "
                      f"{b['peak_rss_mb']:7.0f} MB (target {TARGET_RSS_MB:.0f})  routes step "
                      f"{b['routes_s']:.2f} s")
+        lines.append(f"               {b['routes']:,} routes, {b['bytes_per_route']:.2f} B/route")
     if "routes" in r:
         s = r["routes"]
         lines.append(f"  route stage  {s['stage_s']:8.2f} s (enumerate {s['enumerate_s']:.2f} "
