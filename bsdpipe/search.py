@@ -9,7 +9,8 @@ Two engines give identical answers (same rows, same order, ties included):
   so a turn-filtered query is a ``searchsorted`` slice; distances are ``np.bitwise_count`` of
   ``xor`` over only the descriptor words a route of that length can use (d0 for n <= 16,
   d0-d1 for n <= 32). The scan without a turn filter runs in cache-sized chunks with a running
-  top-k, several queries per pass.
+  top-k; a chunk whose minimum distance cannot enter the top-k costs one ``min()`` pass.
+  ``search_batch`` groups turn-filtered queries by pattern (one distance matrix per group).
 - ``duckdb``: one connection per process (Parquet metadata cache on); the SQL in
   ``sql/search/*.sql`` with every value bound as a parameter, including the file glob of the
   length (``read_parquet($glob, hive_partitioning = true)``: a ``CREATE VIEW`` cannot take
@@ -20,8 +21,8 @@ Two engines give identical answers (same rows, same order, ties included):
   register the queries as a table and join (``min_by(.., k)`` per query).
 
 Measured choices (London, see ``bsdpipe bench search``): the full scan runs one query per
-pass over 16K-row chunks; passes of several queries per chunk were slower with numpy's
-per-call costs. Result rows are decoded from route keys with a small Python-int loop (k
+pass over 16K-row chunks (``SCAN_QUERIES = 1``); passes of several queries per chunk
+(``SCAN_QUERIES > 1``, kept and tested) were slower with numpy's per-call costs. Result rows are decoded from route keys with a small Python-int loop (k
 rows), 3.5x faster than numpy calls on arrays of k elements.
 
 Total order for ties: ``(hamming, start, path)`` ascending. A result is a polars frame
@@ -57,7 +58,7 @@ _U64 = np.uint64
 _MASK32 = np.uint64(0xFFFFFFFF)
 
 #: rows per chunk of the full scan (x words x 8 bytes stays in L2) and queries per pass
-SCAN_CHUNK = 16384
+SCAN_CHUNK = 16384  # measured best of 4K..64K (8K and 16K tie)
 SCAN_QUERIES = 1  # measured: blocks of several queries per chunk were slower (see bench)
 
 SearchResult = pl.DataFrame  # rank, start, path, length, hamming, node_ids, end_node, lon, lat
@@ -259,6 +260,9 @@ def _routes_stage(v: Version) -> RoutesStage:
     info = (m.get("stages") or {}).get("routes")
     if not root.is_dir():
         partial = sorted(p.name for p in v.path.glob(".tmp-routes-*"))
+        from .routes import WORK_DIR  # route shards of an interrupted enumeration
+
+        partial += [WORK_DIR] if (v.path / WORK_DIR).is_dir() else []
         if partial:
             raise WarehouseError(
                 f"{v.path}: the routes stage is half-written ({partial[0]} left by an "
@@ -605,6 +609,8 @@ def _scan_words(words: np.ndarray, qw: np.ndarray, k: int, chunk: int | None = N
     out: list[np.ndarray] = []
     if nrows == 0:
         return [np.empty(0, _U64) for _ in range(nq)]
+    if block == 1:
+        return [_scan_one(words, qw[i, :w], k, chunk) for i in range(nq)]
     for b0 in range(0, nq, block):
         q = np.ascontiguousarray(qw[b0:b0 + block, :w])[:, :, None]
         nb = len(q)
@@ -622,14 +628,22 @@ def _scan_words(words: np.ndarray, qw: np.ndarray, k: int, chunk: int | None = N
                 np.bitwise_count(xs[:, 0, :], out=hs)
             else:
                 np.bitwise_count(xs, out=hws)
-                np.sum(hws, axis=1, dtype=np.uint8, out=hs)
+                np.add(hws[:, 0], hws[:, 1], out=hs)
+                if w == 3:
+                    np.add(hs, hws[:, 2], out=hs)
             if m > k:  # a query not yet holding k keys keeps only this chunk's k best (+ ties)
                 for r in np.flatnonzero(thr[:, 0] == 255):
                     thr[r, 0] = int(np.partition(hs[r], k - 1)[k - 1]) + 1
+            # once thresholds settle most chunks hold no candidate: one min() pass says so
+            # (measured 6.6 -> 2.4 ms per full scan at length 40, London)
             if nb == 1:
+                if hs[0].min() >= thr[0, 0]:
+                    continue
                 ci = np.flatnonzero(hs[0] < thr[0, 0])
                 qi = np.zeros(ci.size, dtype=np.int64)
             else:
+                if (hs.min(axis=1) >= thr[:, 0]).all():
+                    continue
                 qi, ci = np.nonzero(hs < thr)
             if qi.size == 0:
                 continue
@@ -646,6 +660,41 @@ def _scan_words(words: np.ndarray, qw: np.ndarray, k: int, chunk: int | None = N
                     thr[r, 0] = int(merged.max() >> _U64(32))
         out.extend(np.sort(bk) for bk in best)
     return out
+
+
+def _scan_one(words: np.ndarray, q1: np.ndarray, k: int, chunk: int) -> np.ndarray:
+    """:func:`_scan_words` for one query with 2-D buffers (the default path)."""
+    w, nrows = words.shape
+    q = np.ascontiguousarray(q1[:w])[:, None]
+    m0 = min(chunk, nrows)
+    x = np.empty((w, m0), dtype=_U64)
+    hw = np.empty((w, m0), dtype=np.uint8)
+    h = np.empty(m0, dtype=np.uint8)
+    best = np.empty(0, _U64)
+    thr = 255  # candidates need hamming < thr (max is 192)
+    for a in range(0, nrows, chunk):
+        m = min(chunk, nrows - a)
+        xs, hws, hs = x[:, :m], hw[:, :m], h[:m]
+        np.bitwise_xor(words[:, a:a + m], q, out=xs)
+        if w == 1:
+            np.bitwise_count(xs[0], out=hs)
+        else:
+            np.bitwise_count(xs, out=hws)
+            np.add(hws[0], hws[1], out=hs)
+            if w == 3:
+                np.add(hs, hws[2], out=hs)
+        if best.size < k and m > k:  # keep only this chunk's k best (+ ties) to start
+            thr = int(np.partition(hs, k - 1)[k - 1]) + 1
+        if hs.min() >= thr:  # most chunks, once thr settles: one pass says "nothing here"
+            continue
+        c = np.flatnonzero(hs < thr)
+        keys = (hs[c].astype(_U64) << _U64(32)) | (c + a).astype(_U64)
+        best = np.concatenate((best, keys))
+        if best.size > k:
+            best = np.partition(best, k - 1)[:k]
+        if best.size == k:
+            thr = int(best.max() >> _U64(32))
+    return np.sort(best)
 
 
 def _numpy_any(arr: LengthArrays, qw: np.ndarray, k: int, block: int | None = None

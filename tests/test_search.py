@@ -329,8 +329,11 @@ def test_missing_and_half_written(fixture_wh, tmp_path, engine):
     with pytest.raises(WarehouseError, match="no routes stage"):
         run_search(v, "0101", engine=engine)
     # an interrupted write: only the temporary folder is there
-    (v.path / ".tmp-routes-123-1").mkdir()
-    with pytest.raises(WarehouseError, match="half-written"):
+    (v.path / "_routes_work").mkdir()  # route shards of an interrupted build
+    with pytest.raises(WarehouseError, match="half-written .*_routes_work"):
+        run_search(v, "0101", engine=engine)
+    (v.path / ".tmp-routes-123-1").mkdir()  # an interrupted stage write
+    with pytest.raises(WarehouseError, match=r"half-written \(.tmp-routes-123-1"):
         run_search(v, "0101", engine=engine)
 
     # routes folder present but never recorded as complete in the manifest
