@@ -114,10 +114,17 @@ def start(plan: BuildPlan) -> Version:
     return v
 
 
+def record_timing(plan: BuildPlan, name: str, seconds: float) -> None:
+    """Keep a step's wall time on the plan and in the build's manifest (so it survives the
+    plan being copied between processes, as Prefect/Dask task runners do)."""
+    plan.timings[name] = round(seconds, 3)
+    plan.version.update_manifest(timings={name: round(seconds, 3)})
+
+
 def _timed(plan: BuildPlan, name: str, fn: Callable[[], Any]) -> Any:
     t = time.perf_counter()
     out = fn()
-    plan.timings[name] = round(time.perf_counter() - t, 3)
+    record_timing(plan, name, time.perf_counter() - t)
     return out
 
 
@@ -193,8 +200,8 @@ def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
         else:
             shards = [step_route_shard(plan, i, n) for i in range(n)]
         step_routes_finalize(plan, shards)
-        plan.timings["routes"] = round(time.perf_counter() - t, 3)
-    plan.timings["total"] = round(time.perf_counter() - t0, 3)
+        record_timing(plan, "routes", time.perf_counter() - t)
+    record_timing(plan, "total", time.perf_counter() - t0)
     v = step_publish(plan, keep)
     return summary(v, skipped=False)
 

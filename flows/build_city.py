@@ -14,6 +14,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -68,6 +69,11 @@ def finalize_routes(p, shards):
 
 
 @task
+def timing(p, name: str, t0: float, _after=None) -> None:
+    build.record_timing(p, name, time.time() - t0)
+
+
+@task
 def publish(p, _routes_done, keep: int):
     return build.summary(build.step_publish(p, keep), skipped=False)
 
@@ -76,6 +82,7 @@ def publish(p, _routes_done, keep: int):
 def build_city(city: str, osm_path: str | None = None, config: dict | None = None,
                preset_name: str = "paper", bbox: list[float] | None = None,
                warehouse: str = "warehouse", keep: int = 3, force: bool = False) -> dict:
+    t0 = time.time()
     cfg = preset(preset_name) if config is None else Config.from_dict(config)
     src = fetch(city, osm_path)
     p = plan(warehouse, city, src, cfg.to_dict(), bbox, force)
@@ -86,9 +93,12 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
     if p.version.has_stage("routes"):
         done = p.version.stage_path("routes")
     else:
+        t_routes = time.time()
         n = shard_count(p, g)
         futures = [route_shard.submit(p, i, n) for i in range(n)]
         done = finalize_routes(p, [f.result() for f in futures])
+        timing(p, "routes", t_routes, done)
+    timing(p, "total", t0, done)
     return publish(p, done, keep)
 
 
