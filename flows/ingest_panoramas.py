@@ -1,0 +1,77 @@
+"""Prefect flow: panoramas -> a city's ``panoramas[-<set>]`` stage. Thin: each task calls one
+bsdpipe function.
+
+    python flows/ingest_panoramas.py --city london --folder /data/gsv/london      # real images
+    python flows/ingest_panoramas.py --city london --render default --n 500       # rendered
+
+With ``--render PRESET`` the panoramas are first rendered from the city's own map
+(``renders/<PRESET>/``, JPEG + manifest) and then ingested exactly like real ones (stage
+``panoramas-render-<PRESET>``). Runs offline with no Prefect server configured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+from prefect import flow, task  # noqa: E402
+
+from bsdpipe.vision.config import CropConfig, SnapConfig, render_preset  # noqa: E402
+from bsdpipe.vision.panorama import ingest_panoramas  # noqa: E402
+from bsdpipe.vision.render import render_stage  # noqa: E402
+from bsdpipe.warehouse import Warehouse  # noqa: E402
+
+
+@task
+def render(warehouse: str, city: str, preset: str, name: str, n: int | None, seed: int) -> str:
+    v = Warehouse(warehouse).current(city)
+    return render_stage(v, render_preset(preset, seed=seed), name=name, n=n)["folder"]
+
+
+@task(retries=2, retry_delay_seconds=5)  # reads files: a flaky network share may recover
+def ingest(warehouse: str, city: str, folder: str, manifest: str | None, set_name: str | None,
+           crop: dict, snap: dict) -> dict:
+    v = Warehouse(warehouse).current(city)
+    return ingest_panoramas(v, folder, manifest=manifest, crop=CropConfig(**crop),
+                            snap=SnapConfig(**snap), set_name=set_name)
+
+
+@flow(name="ingest_panoramas")
+def ingest_panoramas_flow(city: str, folder: str | None = None, manifest: str | None = None,
+                          render_preset_name: str | None = None, n: int | None = None,
+                          seed: int = 0, set_name: str | None = None,
+                          warehouse: str = "warehouse", crop: dict | None = None,
+                          snap: dict | None = None) -> dict:
+    if (folder is None) == (render_preset_name is None):
+        raise ValueError("pass exactly one of folder or render_preset_name")
+    if render_preset_name is not None:
+        name = set_name or render_preset_name  # renders/<name>/ -> panoramas-render-<name>
+        folder = render(warehouse, city, render_preset_name, name, n, seed)
+        set_name = f"render-{name}"
+    return ingest(warehouse, city, folder, manifest, set_name, crop or {}, snap or {})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--city", required=True)
+    ap.add_argument("--folder")
+    ap.add_argument("--manifest")
+    ap.add_argument("--render", help="render preset (default | hard) instead of --folder")
+    ap.add_argument("--n", type=int)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set")
+    ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
+    a = ap.parse_args(argv)
+    out = ingest_panoramas_flow(city=a.city, folder=a.folder, manifest=a.manifest,
+                                render_preset_name=a.render, n=a.n, seed=a.seed, set_name=a.set,
+                                warehouse=a.warehouse)
+    print(json.dumps(out, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
