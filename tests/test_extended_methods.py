@@ -1,0 +1,166 @@
+"""Extended methods on a small clip of real London: with q = 1, on-location captures and
+routes that are unique in the warehouse, every method localises every route correctly;
+off-location captures computed from the map agree with the graph's BSDs on the locations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bsdpipe.errors import ConfigError
+from bsdpipe.extended_methods import (
+    EXTENDED_METHODS,
+    ExtendedConfig,
+    ExtendedContext,
+    choose_threshold,
+    route_distances,
+    route_motion,
+    run_routes,
+    with_threshold,
+)
+from bsdpipe.likelihood_search import signed_pattern
+from bsdpipe.observation import ObservationModel, route_signs
+
+LEN = 20
+
+
+@pytest.fixture(scope="module")
+def setup(london_small):
+    from bsdpipe.evaluate import draw_test_routes
+    from bsdpipe.localise import GraphIndex
+
+    ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
+    routes = draw_test_routes(GraphIndex.from_version(london_small), 40, LEN, seed=4)
+    return ctx, routes
+
+
+def _unique(ctx, routes):
+    """Routes whose (descriptor, signed turns) occurs once among all routes of length LEN."""
+    tab = ctx.table(LEN)
+    rt = tab.signed.rt
+    keys = {}
+    for i in range(tab.start.size):
+        k = (int(tab.tp[i]), int(rt[i]), int(tab.words[0][i]), int(tab.words[1][i]))
+        keys[k] = keys.get(k, 0) + 1
+    out = []
+    for r in range(routes.n):
+        v = routes.nodes[r, :LEN]
+        big = 0
+        for i, x in enumerate(v):
+            big |= int(ctx.ga.bsd[x]) << (4 * i)
+        tp, rr = signed_pattern(route_signs(ctx.ga, v))
+        k = (tp, rr, big & (2**64 - 1), big >> 64)
+        out.append(keys.get(k, 0) == 1)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("method", ["ll+signed", "hmm", "hmm+heading", "hmm+odometry",
+                                    "hmm+viterbi"])
+def test_q1_unique_routes_localised_correctly(setup, method):
+    ctx, routes = setup
+    uniq = _unique(ctx, routes)
+    assert uniq.sum() >= 20  # the check has teeth
+    nodes = routes.nodes[uniq, :LEN]
+    lengths = np.full(nodes.shape[0], LEN)
+    est = ctx.ga.bsd[nodes]
+    signs, heads = route_motion(ctx.ga, nodes, lengths, noise_deg=0.0, seed=0)
+    dists = route_distances(ctx.ga, nodes, lengths, noise_m=0.0, seed=0)
+    run = run_routes(method, ctx, nodes, lengths, est, signs, heads, show_progress=False,
+                     dists=dists)
+    assert (run.first > 0).all(), f"{method}: not localised: {np.flatnonzero(run.first == 0)}"
+    assert run.correct.all(), f"{method}: wrong at first localisation: {np.flatnonzero(~run.correct)}"
+    # and at the last step the best location is the true one
+    assert (run.location[:, -1] == ctx.ga.node_loc[nodes[:, -1]]).all()
+
+
+def test_threshold_choice_and_noise(setup):
+    ctx0, routes = setup
+    ctx = ExtendedContext(ctx0.ga, ObservationModel.symmetric(0.75), ExtendedConfig(),
+                          version=ctx0.version)
+    nodes = routes.nodes[:, :LEN]
+    lengths = np.full(routes.n, LEN)
+    rng = np.random.default_rng(0)
+    est = ObservationModel.symmetric(0.75).sample(ctx.ga.bsd[nodes], rng)
+    signs, heads = route_motion(ctx.ga, nodes, lengths, 5.0, 0)
+    run = run_routes("hmm", ctx, nodes, lengths, est, signs, heads, show_progress=False)
+    lo, hi = with_threshold(run, 0.5), with_threshold(run, 0.999)
+    # a lower threshold localises earlier or as early, for every route
+    f_lo = np.where(lo.first > 0, lo.first, 99)
+    f_hi = np.where(hi.first > 0, hi.first, 99)
+    assert (f_lo <= f_hi).all()
+    ch = choose_threshold(run, lengths, max_false_pct=100.0)
+    assert ch["threshold"] in [r["threshold"] for r in ch["table"]]
+    with pytest.raises(ConfigError, match="consistency criterion has no threshold"):
+        with_threshold(run_routes("hmm+viterbi", ctx, nodes[:2], lengths[:2], est[:2],
+                                  signs[:2], heads[:2], show_progress=False), 0.9)
+    with pytest.raises(ConfigError, match="unknown"):
+        run_routes("hmm+magic", ctx, nodes, lengths, est, signs, heads)
+    assert set(EXTENDED_METHODS) >= {"ll+signed", "hmm"}
+
+
+def test_offmap_captures_match_graph_on_locations(london_small, setup):
+    from bsdpipe.offmap import (
+        OffMapConfig,
+        advance_probabilities,
+        load_map_inputs,
+        simulate_captures,
+    )
+
+    ctx, routes = setup
+    jxy, bld, gh, dcfg = load_map_inputs(london_small)
+    cfg = OffMapConfig(position_noise_m=0.0, captures=12)
+    caps = simulate_captures(ctx.ga, gh, routes.nodes, routes.length, cfg, 1, jxy, bld, dcfg)
+    # the first capture of every route sits exactly on the route's first location
+    np.testing.assert_array_equal(caps.true_bsd[:, 0], ctx.ga.bsd[routes.nodes[:, 0]])
+    assert np.allclose(caps.offset_m[:, 0], 0.0)
+    valid = caps.nearest_node >= 0
+    # captures 6-14 m apart on ~10 m spacing: mostly 1 node per capture, some 0 and 2
+    p0, p1, p2 = advance_probabilities(caps)
+    assert p1 > 0.5 and p0 > 0 and p2 > 0
+    # most (not all) captures see what their nearest location sees
+    agree = np.mean(caps.true_bsd[valid] == ctx.ga.bsd[caps.nearest_node[valid]])
+    assert 0.5 < agree < 1.0
+    with pytest.raises(ConfigError, match="spacing"):
+        OffMapConfig(spacing_min_m=10, spacing_max_m=5)
+
+
+def test_method_run_plugs_into_evaluate(setup):
+    """An extended method's run goes through engineer E's metrics and results table."""
+    from bsdpipe.evaluate import EvalResult, Setting, TestRoutes, results_frame, run_metrics
+    from bsdpipe.extended_methods import method_run
+    from bsdpipe.localise import Criterion, GraphIndex
+
+    ctx, routes = setup
+    nodes = routes.nodes[:6, :LEN]
+    lengths = np.full(6, LEN, np.int32)
+    est = ctx.ga.bsd[nodes]
+    signs, heads = route_motion(ctx.ga, nodes, lengths, 0.0, 0)
+    run = run_routes("hmm", ctx, nodes, lengths, est, signs, heads, show_progress=False)
+    crit = [Criterion.parse("paper"), Criterion.parse("untied")]
+    setting = Setting("q=1.00", est, 1.0, 1.0, 1.0)
+    tr = TestRoutes(np.arange(6, dtype=np.int64), nodes.astype(np.int32), lengths)
+    mr = method_run(run, setting, crit)
+    m = run_metrics(mr, tr, crit)
+    assert m["method"] == "hmm" and m["criteria"]["paper"]["within"]["20"] == 100.0
+    index = GraphIndex.from_version(ctx.version)
+    frame = results_frame(EvalResult(tr, crit, [mr], 0.0), index)
+    assert frame.height == 6 * LEN and frame["correct_location"].sum() > 0
+
+
+def test_soft_probabilities_path(setup):
+    """Per-bit probabilities: confident, mostly right probabilities localise like q = 1; an
+    uncertain bit (p = 0.5) costs nothing either way."""
+    from bsdpipe.extended_methods import run_method
+
+    ctx, routes = setup
+    uniq = np.flatnonzero(_unique(ctx, routes))[:5]
+    rng = np.random.default_rng(3)
+    for r in uniq:
+        v = routes.nodes[r, :LEN]
+        bits = (ctx.ga.bsd[v][:, None] >> np.array([3, 2, 1, 0])) & 1  # FBLR
+        p = np.where(bits == 1, 0.9, 0.1)
+        p[rng.random(p.shape) < 0.1] = 0.5  # some bits the classifier cannot call
+        signs = route_signs(ctx.ga, v)
+        for m in ("ll+signed", "hmm"):
+            tr = run_method(m, ctx, np.zeros(LEN, np.uint8), signs, probs=p)
+            assert tr.location[-1] == ctx.ga.node_loc[v[-1]], (m, r)
