@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import duckdb
+import numpy as np
 import pyarrow as pa
 
 from .errors import InputError, SchemaError, WarehouseError
@@ -277,15 +278,16 @@ def _turns(query: str, name: str, value: Any) -> tuple[bool, ...]:
 
 
 def pack_descriptor(bsds: tuple[int, ...]) -> tuple[int, int, int]:
-    """Step i's BSD at bits [4i, 4i+4) of a 192-bit integer -> (d0, d1, d2) words."""
-    v = 0
-    for i, b in enumerate(bsds):
-        v |= (int(b) & 15) << (4 * i)
-    return v & U64, (v >> 64) & U64, (v >> 128) & U64
+    """Step i's BSD at bits [4i, 4i+4) of a 192-bit integer -> (d0, d1, d2) words (ints)."""
+    from .routes import pack
+
+    return tuple(int(w[0]) for w in pack(np.asarray(bsds, dtype=np.int64)))
 
 
 def pack_turns(turns: tuple[bool, ...]) -> int:
-    return sum(1 << i for i, t in enumerate(turns) if t)
+    from .routes import turn_pattern
+
+    return int(turn_pattern(np.asarray(turns, dtype=bool))[0])
 
 
 def bind_params(query: Query, params: Mapping[str, Any] | None) -> tuple[dict[str, Any], dict[str, Any]]:

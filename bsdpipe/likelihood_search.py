@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from . import routes
 from .errors import ConfigError, InputError
 from .observation import N_TERMS, N_WORDS, WEIGHT_SCALE, GraphArrays, Term
 
@@ -48,10 +49,7 @@ def pack_query(bsd: Sequence[int]) -> tuple[int, int, int]:
         raise InputError(f"query: expected 1..{16 * N_WORDS} BSDs, got shape {b.shape}.")
     if b.min() < 0 or b.max() > 15:
         raise InputError("query: BSD values must be 0..15.")
-    big = 0
-    for i, v in enumerate(b.tolist()):
-        big |= int(v) << (4 * i)
-    return tuple((big >> (64 * i)) & _ALL for i in range(N_WORDS))
+    return tuple(int(w[0]) for w in routes.pack(b))
 
 
 def pack_bits(bits: Sequence[bool] | np.ndarray) -> int:

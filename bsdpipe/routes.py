@@ -281,11 +281,12 @@ def pack(bsd_seq: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise InputError(f"pack: {a.shape[1]} steps exceed {MAX_DESCRIPTOR_STEPS} (192 bits).")
     if a.size and (a.min() < 0 or a.max() > 15):
         raise InputError("pack: BSD values must be in 0..15.")
-    a = a.astype(np.uint64)
-    words = np.zeros((3, a.shape[0]), dtype=np.uint64)
-    for i in range(a.shape[1]):
-        words[i // 16] |= a[:, i] << np.uint64(4 * (i % 16))
-    return words[0], words[1], words[2]
+    # a fixed number of numpy calls whatever n: pad to 48 steps, shift each 16-step word
+    padded = np.zeros((a.shape[0], MAX_DESCRIPTOR_STEPS), dtype=np.uint64)
+    padded[:, : a.shape[1]] = a
+    shift = (np.arange(16, dtype=np.uint64) * np.uint64(4))[None, None, :]
+    words = (padded.reshape(a.shape[0], 3, 16) << shift).sum(axis=2, dtype=np.uint64)
+    return words[:, 0].copy(), words[:, 1].copy(), words[:, 2].copy()
 
 
 def unpack(d0: Any, d1: Any, d2: Any, n: int) -> np.ndarray:
@@ -304,10 +305,8 @@ def turn_pattern(turn_seq: Any) -> np.ndarray:
         a = a[None, :]
     if a.shape[1] > MAX_TURN_STEPS:
         raise InputError(f"turn_pattern: {a.shape[1]} edges exceed 64 bits.")
-    tp = np.zeros(a.shape[0], dtype=np.uint64)
-    for i in range(a.shape[1]):
-        tp |= a[:, i].astype(np.uint64) << np.uint64(i)
-    return tp
+    shift = np.arange(a.shape[1], dtype=np.uint64)[None, :]
+    return (a.astype(np.uint64) << shift).sum(axis=1, dtype=np.uint64)
 
 
 def unpack_turns(tp: Any, n: int) -> np.ndarray:

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from . import routes
 from .errors import InputError, SchemaError, WarehouseError
 from .warehouse import Version
 
@@ -164,30 +165,21 @@ def n_words(n: int) -> int:
     return (4 * n + 63) // 64
 
 
-_SHIFT4 = (np.arange(16, dtype=np.uint64) * np.uint64(4))[None, None, :]
-_SHIFT1 = np.arange(64, dtype=np.uint64)[None, :]
-
-
 def pack_descriptors(bsd: np.ndarray) -> np.ndarray:
-    """(Q, n) uint8 BSDs -> (Q, 3) uint64 words d0, d1, d2: step i at bits [4i, 4i+4) of the
-    192-bit integer (the layout of ``routes.pack``; a fixed number of numpy calls, whatever
-    n, as this runs once per query)."""
+    """(Q, n) uint8 BSDs -> (Q, 3) uint64 words d0, d1, d2 (``routes.pack``'s layout)."""
     bsd = np.asarray(bsd, dtype=np.uint8)
-    q, n = bsd.shape
-    if n > 48:
-        raise InputError(f"query descriptor of {n} BSDs: at most 48 fit the 192-bit descriptor.")
-    padded = np.zeros((q, 48), dtype=np.uint64)
-    padded[:, :n] = bsd
-    return (padded.reshape(q, 3, 16) << _SHIFT4).sum(axis=2, dtype=np.uint64)
+    if bsd.shape[1] > 48:
+        raise InputError(f"query descriptor of {bsd.shape[1]} BSDs: at most 48 fit the "
+                         "192-bit descriptor.")
+    return np.stack(routes.pack(bsd), axis=1)
 
 
 def pack_turns(turns: np.ndarray) -> np.ndarray:
-    """(Q, n-1) bool -> (Q,) uint64 turn patterns, bit i = turn between steps i and i+1 (the
-    layout of ``routes.turn_pattern``)."""
+    """(Q, n-1) bool -> (Q,) uint64 turn patterns (``routes.turn_pattern``'s layout)."""
     t = np.asarray(turns, dtype=bool)
     if t.shape[1] > 64:
         raise InputError(f"turn pattern of {t.shape[1]} steps: at most 64 fit in tp (uint64).")
-    return (t.astype(np.uint64) << _SHIFT1[:, :t.shape[1]]).sum(axis=1, dtype=np.uint64)
+    return routes.turn_pattern(t)
 
 
 # -- the routes stage of a version ----------------------------------------------------------
@@ -285,9 +277,7 @@ def _routes_stage(v: Version) -> RoutesStage:
 
 
 def _bucket_of(tp: int, n_buckets: int) -> int:
-    from .routes import bucket_of
-
-    return int(bucket_of(tp, n_buckets))
+    return int(routes.bucket_of(tp, n_buckets))
 
 
 # -- graph side: decode route keys, end locations ---------------------------------------------
