@@ -160,10 +160,11 @@ def step_route_shard(plan: BuildPlan, index: int, n_shards: int) -> Path:
     return routes.route_shard(plan.version, plan.cfg, index, n_shards)
 
 
-def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path]) -> Path:
+def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
+                         workers: int | None = None) -> Path:
     from . import routes
 
-    return routes.finalize_routes(plan.version, plan.cfg, shard_paths)
+    return routes.finalize_routes(plan.version, plan.cfg, shard_paths, workers=workers)
 
 
 def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
@@ -199,7 +200,7 @@ def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
                 shards = list(ex.map(lambda i: step_route_shard(plan, i, n), range(n)))
         else:
             shards = [step_route_shard(plan, i, n) for i in range(n)]
-        step_routes_finalize(plan, shards)
+        step_routes_finalize(plan, shards, workers)
         record_timing(plan, "routes", time.perf_counter() - t)
     record_timing(plan, "total", time.perf_counter() - t0)
     v = step_publish(plan, keep)

@@ -1,0 +1,112 @@
+"""The build_city flow on a local 2-worker Dask cluster (prefect-dask DaskTaskRunner, what
+``python flows/build_city.py --dask local:2`` runs) builds the same warehouse content as the
+library build with the default runner, and leaves no Dask worker processes behind."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import pytest
+from conftest import LONDON_SMALL_BBOX, REPO, extract
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+sys.path.insert(0, str(REPO))
+
+# Few start nodes per shard, so that the small clip's route stage runs as several shards spread
+# over both Dask workers. shard_start_nodes is not part of the routes content (nor of its
+# digest): the rows must be identical to the one-shard library build.
+SHARD_START_NODES = 60
+
+
+@pytest.fixture(scope="module")
+def harness():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+def _children() -> dict[int, str]:
+    import psutil
+
+    out = {}
+    for c in psutil.Process().children(recursive=True):
+        try:
+            out[c.pid] = " ".join(c.cmdline())
+        except psutil.Error:  # exited meanwhile
+            pass
+    return out
+
+
+class _Sampler:
+    """Records the child processes that appear while the flow runs (polled every 0.1 s)."""
+
+    def __init__(self):
+        import threading
+
+        self.before = set(_children())
+        self.seen: dict[int, str] = {}
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            for p, c in _children().items():
+                if p not in self.before:
+                    self.seen.setdefault(p, c)
+            self._stop.wait(0.1)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+
+
+def _wait_gone(pids: set[int], timeout: float = 15.0) -> set[int]:
+    import psutil
+
+    t = time.monotonic() + timeout
+    alive = set(pids)
+    while alive and time.monotonic() < t:
+        alive = {p for p in alive if psutil.pid_exists(p)
+                 and psutil.Process(p).status() != psutil.STATUS_ZOMBIE}
+        time.sleep(0.2)
+    return alive
+
+
+def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_path, london_small):
+    from bsdpipe import routes
+    from bsdpipe.config import preset
+    from bsdpipe.warehouse import Warehouse
+    from flows.build_city import build_city as flow_build
+    from flows.build_city import runner_for
+
+    cfg = preset("paper")
+    cfg = cfg.replace(routes={"shard_start_nodes": SHARD_START_NODES})
+    runner = runner_for("local:2")
+    assert type(runner).__name__ == "DaskTaskRunner"
+    with _Sampler() as s:
+        out = flow_build.with_options(task_runner=runner)(
+            city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
+            bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path))
+    assert out["skipped"] is False and out["version"] == "v0001"
+
+    v = Warehouse(tmp_path).current("london-small")
+    info = routes.routes_info(v)
+    assert info["n_shards"] == routes.shard_count(v, cfg) >= 3  # really sharded
+    assert routes.routes_info(london_small)["n_shards"] == 1
+    assert info["total"] == routes.routes_info(london_small)["total"] > 0
+    assert routes.content_hash(v) == routes.content_hash(london_small)
+
+    # the flow really ran on 2 worker processes, and closed the cluster: none is left running
+    # (Dask's nannies spawn each worker via multiprocessing; the interpreter's one
+    # multiprocessing resource_tracker helper lives until pytest exits, by design)
+    workers = {p: c for p, c in s.seen.items() if "multiprocessing.spawn" in c}
+    assert len(workers) >= 2, f"expected 2 Dask worker processes, saw {s.seen}"
+    left = _wait_gone(set(workers))
+    assert not left, f"processes left after the Dask flow: {[workers[p] for p in left]}"
