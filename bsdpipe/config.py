@@ -133,7 +133,17 @@ class RouteConfig:
                f"routes.row_group_rows must be >= 1024, got {self.row_group_rows}.")
 
 
-LOCALISE_METHODS: tuple[str, ...] = ("turns", "bsd", "bsd+turns")
+LOCALISE_METHODS: tuple[str, ...] = ("turns", "bsd", "bsd+turns")  # the paper's methods
+
+
+def known_methods() -> tuple[str, ...]:
+    """Every method the evaluation and the localiser accept: the paper's ``LOCALISE_METHODS``
+    and the extended methods of issue 8 (``bsdpipe.extended_methods.EXTENDED_METHODS``)."""
+    from .extended_methods import EXTENDED_METHODS  # lazy: config stays import-light
+
+    return LOCALISE_METHODS + tuple(EXTENDED_METHODS)
+
+
 _CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3}|confident:[0-9]{1,3})$")
 
 
@@ -141,7 +151,7 @@ _CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3}|confident:[0-9]{1,3})
 class LocaliseConfig:
     """Localiser (paper: "Localisation and bootstrapping") and evaluation (bsdpipe.evaluate)."""
 
-    method: str = "bsd+turns"  # one of LOCALISE_METHODS, for the single-sequence localiser
+    method: str = "bsd+turns"  # one of known_methods(), for the single-sequence localiser
     criterion: str = "paper"  # paper | untied | margin:N | confident:N (localise.Criterion)
     consistency_steps: int = 5  # successive steps whose best route overlaps the previous one
     consistency_share: float = 0.8  # overlap, as a share of the previous best route's locations
@@ -153,13 +163,18 @@ class LocaliseConfig:
     n_routes: int = 150  # test routes drawn by the evaluation
     route_len: int = 40  # nodes per test route (M)
     seed: int = 0
-    methods: tuple[str, ...] = LOCALISE_METHODS  # evaluated side by side
+    methods: tuple[str, ...] = LOCALISE_METHODS  # evaluated side by side (known_methods())
     engine: str = "numpy"  # search engine: numpy | duckdb
     tracking: bool = True  # after localisation, slide a fixed-length window (paper)
 
     def __post_init__(self) -> None:
-        bad = [m for m in (self.method, *self.methods) if m not in LOCALISE_METHODS]
-        _check(not bad, f"localise: unknown method(s) {bad}; choose from {list(LOCALISE_METHODS)}.")
+        names = (self.method, *self.methods)
+        known = LOCALISE_METHODS if all(m in LOCALISE_METHODS for m in names) else known_methods()
+        bad = [m for m in names if m not in known]
+        _check(not bad, f"localise: unknown method(s) {bad}; known methods: paper "
+               f"{list(LOCALISE_METHODS)}, extended {list(known[len(LOCALISE_METHODS):])}.")
+        dup = sorted({m for m in self.methods if self.methods.count(m) > 1})
+        _check(not dup, f"localise.methods names {dup} more than once; name each method once.")
         _check(len(self.methods) > 0, "localise.methods must name at least one method.")
         _check(bool(_CRITERION.match(self.criterion)),
                f"localise.criterion {self.criterion!r} unknown; use paper, untied, margin:N or "

@@ -19,6 +19,15 @@ the consistency criteria are then evaluated on the sequences of best routes (all
 from the same searches), and tracking (fixed window of the localisation length) is searched
 in one batch per window length.
 
+Methods: the paper's (``turns``, ``bsd``, ``bsd+turns``, searched as above) and the extended
+ones of issue 8 (``ll+signed``, ``ll+turns``, ``hmm``, ``hmm+heading``, ``hmm+viterbi``,
+``hmm+odometry``; :class:`ExtendedRunner`), side by side on the same routes and estimates.
+An extended method runs ``bsdpipe.extended_methods.run_routes`` with the setting's known q as
+its observation model (or the estimates table's per-bit probabilities), signed turns from the
+graph and simulated heading-change / odometry noise (seeded by the run's seed); its own
+localisation rule stands in for every criterion, and its tracking numbers are its own
+estimates at the steps after localisation.
+
 Metrics per method and q (and criterion)
 ----------------------------------------
 - ``within[L]``: % of routes correctly localised within L nodes: the criterion first holds at
@@ -60,7 +69,7 @@ from typing import Any, Sequence
 import numpy as np
 import polars as pl
 
-from .config import LOCALISE_METHODS, Config, LocaliseConfig
+from .config import LOCALISE_METHODS, Config, LocaliseConfig, known_methods
 from .errors import ConfigError, InputError, SchemaError, raise_all
 from .localise import (Criterion, GraphIndex, SearchFn, location_share,
                        method_query, summarise, version_search)
@@ -324,6 +333,29 @@ def estimates_from_frame(frame: pl.DataFrame, index: GraphIndex, name: str = "es
     return out
 
 
+#: per-bit probability columns of an estimates table (FBLR): the vision stage's names, and
+#: the short names ``observation.PROB_COLUMNS`` uses
+PROB_COLUMN_NAMES = (("p_front", "p_back", "p_left", "p_right"), ("p_f", "p_b", "p_l", "p_r"))
+
+
+def estimate_probs(version: Version, name: str, index: GraphIndex) -> np.ndarray | None:
+    """``estimates/<name>.parquet``'s per-bit probabilities -> (n_nodes, 4) float64 FBLR
+    (nan where a node has no estimate), or None when the table has no probability columns."""
+    frame = pl.read_parquet(estimates_path(version, name))
+    cols = next((c for c in PROB_COLUMN_NAMES if all(x in frame.columns for x in c)), None)
+    if cols is None:
+        return None
+    p = np.column_stack([frame[c].cast(pl.Float64).fill_null(np.nan).to_numpy() for c in cols])
+    bad = ~np.isfinite(p).all(1) | (p < 0).any(1) | (p > 1).any(1)
+    if bad.any():
+        raise InputError(f"estimates {name!r}: {int(bad.sum())} row(s) with per-bit "
+                         f"probabilities ({', '.join(cols)}) missing or outside [0, 1]; "
+                         "fix the table or drop those columns.")
+    out = np.full((index.n_nodes, 4), np.nan)
+    out[frame["node_id"].to_numpy().astype(np.int64)] = p
+    return out
+
+
 def estimates_for_routes(est_by_node: np.ndarray, routes: TestRoutes, name: str = "estimates"
                          ) -> np.ndarray:
     valid = routes.nodes >= 0
@@ -347,6 +379,10 @@ class Setting:
     q_junction: float  # used by the likelihood ratio
     q_gap: float
     source: str = "simulated"
+    #: (N, W, 4) per-bit P(bit = 1), FBLR, from an estimates table that carries them
+    #: (p_front, p_back, p_left, p_right); the extended methods use them (soft likelihoods),
+    #: the paper's methods use ``est``
+    probs: np.ndarray | None = None
 
 
 def simulated_settings(true_bsd: np.ndarray, cfg: LocaliseConfig, sweep: bool,
@@ -480,23 +516,141 @@ def _run_method(index: GraphIndex, search: SearchFn, routes: TestRoutes, turns: 
                      time.perf_counter() - t0, queries)
 
 
+def check_methods(methods: Sequence[str], what: str = "methods") -> list[str]:
+    """The method names, or one ConfigError naming the unknown ones and listing the known."""
+    methods = list(methods)
+    known = known_methods()
+    bad = [m for m in methods if m not in known]
+    if bad or not methods:
+        ext = [m for m in known if m not in LOCALISE_METHODS]
+        raise ConfigError(f"{what}: unknown method(s) {bad or '(none given)'}; known methods: "
+                          f"paper {list(LOCALISE_METHODS)}, extended {ext} (e.g. --methods "
+                          "bsd+turns,ll+signed,hmm+heading).")
+    return methods
+
+
+def is_extended(method: str) -> bool:
+    return method not in LOCALISE_METHODS
+
+
+class ExtendedRunner:
+    """Runs the extended methods (``bsdpipe.extended_methods``) over the evaluation's test
+    routes, with the same estimates as the paper's methods: per setting an observation model
+    ``ObservationModel.symmetric(q_junction, q_gap)`` (the known simulated accuracy, as the
+    paper's confidence uses), observed signed turns from the graph, heading changes with
+    ``heading_noise_deg`` noise and odometry with ``odometry_noise_m`` noise drawn from
+    ``seed`` (shared by every setting and method: common random numbers). Each method's own
+    localisation rule (thresholds in ``ExtendedConfig``) stands in for every criterion."""
+
+    def __init__(self, version: Any, seed: int = 0, cfg: Any = None):
+        from .extended_methods import ExtendedContext
+        from .observation import ObservationModel
+
+        self.seed = int(seed)
+        self.base = ExtendedContext.from_version(version, ObservationModel.symmetric(1.0), cfg)
+        self._ctx: dict[tuple[float, float], Any] = {}
+        self._motion: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    @property
+    def cfg(self) -> Any:
+        return self.base.cfg
+
+    def context(self, setting: Setting) -> Any:
+        from .extended_methods import ExtendedContext
+        from .observation import ObservationModel
+
+        key = (float(setting.q_junction), float(setting.q_gap))
+        if key not in self._ctx:
+            model = ObservationModel.symmetric(key[0], key[1])
+            ctx = ExtendedContext(self.base.ga, model, self.base.cfg, version=self.base.version)
+            ctx._tables = self.base._tables  # route tables do not depend on the model
+            self._ctx[key] = ctx
+        return self._ctx[key]
+
+    def motion(self, routes: TestRoutes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(signs, heading changes, distances) of the routes' moves, cached per routes."""
+        from .extended_methods import route_distances, route_motion
+
+        key = routes.digest()
+        if key not in self._motion:
+            ga = self.base.ga
+            signs, heads = route_motion(ga, routes.nodes, routes.length,
+                                        self.cfg.heading_noise_deg, self.seed)
+            dists = route_distances(ga, routes.nodes, routes.length, self.cfg.odometry_noise_m,
+                                    self.seed)
+            self._motion[key] = (signs, heads, dists)
+        return self._motion[key]
+
+    def run(self, method: str, routes: TestRoutes, setting: Setting,
+            criteria: Sequence[Criterion], show_progress: bool = False) -> MethodRun:
+        from .extended_methods import method_run, run_routes
+
+        signs, heads, dists = self.motion(routes)
+        rr = run_routes(method, self.context(setting), routes.nodes, routes.length,
+                        setting.est, signs, heads, dists=dists, show_progress=show_progress,
+                        probs=setting.probs)
+        mr = method_run(rr, setting, criteria)
+        # tracking: the method's own estimate at every step after its localisation step
+        after = (np.arange(routes.width)[None, :] >= rr.first[:, None]) & (rr.first[:, None] > 0)
+        after &= np.arange(routes.width)[None, :] < routes.length[:, None]
+        mr.track_node = np.where(after, rr.node, -1).astype(np.int32)
+        mr.track_loc = np.where(after, rr.location, -1).astype(np.int32)
+        return mr
+
+    def describe(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        from .extended_methods import EXTENDED_METHODS
+
+        return {"methods": EXTENDED_METHODS, "config": _jsonable(asdict(self.cfg)),
+                "observation_model": "symmetric(q_junction, q_gap) of each setting",
+                "seed": self.seed}
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
 def evaluate_routes(index: GraphIndex, search: SearchFn, routes: TestRoutes,
                     settings: Sequence[Setting], methods: Sequence[str],
                     criteria: Sequence[Criterion], k: int = 10, tracking: bool = True,
-                    show_progress: bool = True) -> EvalResult:
-    """Run every (setting, method) over all routes; criteria[0] drives tracking."""
-    bad = [m for m in methods if m not in LOCALISE_METHODS]
-    if bad:
-        raise ConfigError(f"unknown method(s) {bad}; choose from {list(LOCALISE_METHODS)}.")
+                    show_progress: bool = True, extended: ExtendedRunner | None = None
+                    ) -> EvalResult:
+    """Run every (setting, method) over all routes; criteria[0] drives tracking.
+
+    Methods are the paper's (``LOCALISE_METHODS``, through ``search``) and the extended
+    ones (``EXTENDED_METHODS``, through ``extended``, an :class:`ExtendedRunner` over the
+    same warehouse version; required when one is named). Extended runs have no separate
+    tracking search: their tracking numbers are their own estimates at the steps after
+    localisation."""
+    methods = check_methods(methods)
+    ext = [m for m in methods if is_extended(m)]
+    if ext and extended is None:
+        raise ConfigError(f"methods {ext} are extended methods: they need the warehouse "
+                          "version (pass extended=ExtendedRunner(version, seed), or use "
+                          "bsdpipe.evaluate.run_inputs / evaluate_city).")
+    if ext:
+        for s in settings:  # every setting's observation model, before any work (clear error)
+            extended.context(s)
     t0 = time.perf_counter()
     turns = route_turns(index, routes)
     # "turns" ignores the descriptors: one run serves every setting
-    n_jobs = sum(1 for m in methods if m != "turns") * len(settings) + ("turns" in methods)
-    prog = Progress(n_jobs * routes.width, "evaluate (steps)") if show_progress else None
+    paper = [m for m in methods if not is_extended(m)]
+    n_jobs = sum(1 for m in paper if m != "turns") * len(settings) + ("turns" in paper)
+    prog = (Progress(n_jobs * routes.width, "evaluate (steps)") if show_progress and n_jobs
+            else None)
     runs: list[MethodRun] = []
     turns_run: MethodRun | None = None
     for s in settings:
         for m in methods:
+            if is_extended(m):
+                runs.append(extended.run(m, routes, s, criteria, show_progress=show_progress))
+                log.debug("%s %s: %.2fs", s.label, m, runs[-1].seconds)
+                continue
             if m == "turns" and turns_run is not None:
                 runs.append(MethodRun(s, m, turns_run.steps, turns_run.first, turns_run.correct,
                                       turns_run.track_node, turns_run.track_loc, 0.0, 0))
@@ -577,10 +731,38 @@ def summarise_result(res: EvalResult, index: GraphIndex) -> dict[str, Any]:
                                  else None)
         m["seconds"] = round(run.seconds, 3)
         m["queries"] = run.queries
+        m["kind"] = "extended" if is_extended(run.method) else "paper"
+        if is_extended(run.method):
+            m["rule"] = extended_rule(run.method, res.info.get("extended"))
         items.append(m)
-    return {"criterion": res.primary.name, "criteria": [c.name for c in res.criteria],
-            "routes": res.routes.n, "route_len": res.routes.width,
-            "seconds": round(res.seconds, 2), "results": items}
+    out = {"criterion": res.primary.name, "criteria": [c.name for c in res.criteria],
+           "routes": res.routes.n, "route_len": res.routes.width,
+           "seconds": round(res.seconds, 2), "results": items}
+    if "extended" in res.info:
+        out["extended"] = res.info["extended"]
+    return out
+
+
+def extended_rule(method: str, info: dict[str, Any] | None = None) -> str:
+    """One line: the localisation rule an extended method uses in place of the criteria."""
+    from .extended_methods import EXTENDED_METHODS, ExtendedConfig
+
+    c = (info or {}).get("config") or asdict_cfg(ExtendedConfig())
+    spec = EXTENDED_METHODS[method]
+    if spec["kind"] == "db":
+        return (f"route-database posterior of the best end {c['db_posterior_by']} >= "
+                f"{c['db_threshold']} and no route at the lowest cost ending elsewhere")
+    if spec.get("rule") == "consistency":
+        return (f"paper's consistency rule on the Viterbi paths, a step counting only when the "
+                f"best path beats every path ending elsewhere by {c['viterbi_margin']:.3g} nats")
+    return (f"forward-filter posterior mass within {c['localise_radius_m']:g} m of the best "
+            f"location >= {c['hmm_threshold']}")
+
+
+def asdict_cfg(cfg: Any) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return asdict(cfg)
 
 
 def _masked(values: np.ndarray, valid: np.ndarray) -> pl.Series:
@@ -719,7 +901,12 @@ def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.
                                    name=f"estimates {estimates!r}")
         qj = cfg.q if cfg.q_junction is None else cfg.q_junction
         qg = cfg.q if cfg.q_gap is None else cfg.q_gap
-        settings = [Setting(f"estimates={estimates}", est, None, qj, qg, source="table")]
+        probs = estimate_probs(version, estimates, index)
+        if probs is not None:  # per route; 0.5 (no information) past a route's end
+            probs = np.where((routes.nodes >= 0)[..., None],
+                             probs[np.clip(routes.nodes, 0, None)], 0.5)
+        settings = [Setting(f"estimates={estimates}", est, None, qj, qg, source="table",
+                            probs=probs)]
     else:
         u = flip_uniforms(routes.nodes.shape, cfg.seed)
         settings = simulated_settings(true.astype(np.uint8), cfg, sweep, u)
@@ -733,10 +920,18 @@ def run_inputs(inputs: EvalInputs, search: SearchFn | None = None,
     """Search and score every (setting, method) of ``inputs``."""
     if search is None:
         search = version_search(inputs.version, inputs.index, inputs.cfg.engine)
+    ext = None
+    if any(is_extended(m) for m in inputs.cfg.methods):
+        ext = ExtendedRunner(inputs.version, seed=inputs.cfg.seed)
     res = evaluate_routes(inputs.index, search, inputs.routes, inputs.settings,
                           inputs.cfg.methods, inputs.criteria, k=inputs.cfg.k,
-                          tracking=inputs.cfg.tracking, show_progress=show_progress)
+                          tracking=inputs.cfg.tracking, show_progress=show_progress,
+                          extended=ext)
     res.info.update(engine=inputs.cfg.engine)
+    if ext is not None:
+        res.info["extended"] = ext.describe()
+        res.info["extended"]["soft_probabilities"] = any(s.probs is not None
+                                                         for s in inputs.settings)
     return res
 
 
@@ -817,9 +1012,11 @@ def criteria_table(items: list[dict], criteria: Sequence[str]) -> str:
     lines = ["| method | criterion | 0-10 | 0-20 | 0-30 | 0-40 | false | false, tied best | "
              "median n (correct) |", "|" + "---|" * 9]
     for m in items:
-        for cname in criteria:
+        # an extended method has one rule: every criterion name holds the same numbers
+        for cname in (criteria[:1] if m.get("kind") == "extended" else criteria):
             c = m["criteria"][cname]
-            lines.append(f"| {m['method']} | {cname} | " + " | ".join(
+            label = "own rule" if m.get("kind") == "extended" else cname
+            lines.append(f"| {m['method']} | {label} | " + " | ".join(
                 _fmt(c["within"][str(L)]) for L in (10, 20, 30, 40))
                 + f" | {_fmt(c['false'])} | {_fmt(c['false_with_tied_best'])} | "
                   f"{_fmt(c['median_steps_correct'])} |")
@@ -860,6 +1057,31 @@ def sweep_table(items: list[dict], method: str, criterion: str) -> str:
     return "\n".join(lines)
 
 
+def _extended_section(items: list[dict], summary: dict[str, Any]) -> list[str]:
+    ext = [m for m in items if m.get("kind") == "extended"]
+    if not ext:
+        return []
+    info = summary.get("extended") or {}
+    c = info.get("config") or {}
+    out = ["## Extended methods (issue 8)", "",
+           ("Same test routes and estimates as the paper's methods. Each extended method has "
+           "its own localisation rule, which stands in for every criterion name (the tables "
+           "show it under the configured criterion); their tracking is their own estimate at the "
+           "steps after localisation (no separate fixed-window search). Observation "
+           "model: each setting's known q (symmetric per bit type); observed signed turns from "
+           f"the graph, heading changes with {c.get('heading_noise_deg', '?')} deg noise, "
+           f"odometry with {c.get('odometry_noise_m', '?')} m noise (seed "
+           f"{info.get('seed', '?')}). Thresholds are ExtendedConfig's defaults, not tuned on "
+           "these routes.")]
+    if info.get("soft_probabilities"):
+        out += ["", "The estimates table carries per-bit probabilities: the extended methods "
+                "use them (soft likelihoods in the filter, confidence-level terms in the "
+                "database score); the paper's methods use its hard bsd column."]
+    out += [""]
+    out += [f"- `{m['method']}`: {m.get('rule', '')}" for m in ext] + [""]
+    return out
+
+
 def report_markdown(inputs: EvalInputs, summary: dict[str, Any]) -> str:
     crit = summary["criterion"]
     main = inputs.main_setting.label
@@ -886,6 +1108,7 @@ def report_markdown(inputs: EvalInputs, summary: dict[str, Any]) -> str:
         "",
         within_table(items, crit),
         "",
+        *_extended_section(items, summary),
         f"## Criteria side by side ({main})",
         "",
         "\n".join(f"- {cdesc[c]}" for c in summary["criteria"]),

@@ -339,10 +339,12 @@ class RoutesRun:
 def run_routes(name: str, ctx: ExtendedContext, nodes: np.ndarray, lengths: np.ndarray,
                est: np.ndarray, signs: np.ndarray, heads: np.ndarray | None,
                true_xy: np.ndarray | None = None, correct_radius_m: float = 0.0,
-               show_progress: bool = True, dists: np.ndarray | None = None) -> RoutesRun:
+               show_progress: bool = True, dists: np.ndarray | None = None,
+               probs: np.ndarray | None = None) -> RoutesRun:
     """Run ``name`` over N routes. Correct at a step: the estimated location is the true
     node's location (on-location), or, given ``true_xy`` (N, W, 2) capture positions, lies
-    within ``correct_radius_m`` of the capture (off-location)."""
+    within ``correct_radius_m`` of the capture (off-location). ``probs`` (N, W, 4): per-bit
+    classifier probabilities (FBLR) instead of the hard ``est`` (see ``run_method``)."""
     check_method(name)
     t0 = time.perf_counter()
     n_r, width = nodes.shape
@@ -358,7 +360,8 @@ def run_routes(name: str, ctx: ExtendedContext, nodes: np.ndarray, lengths: np.n
         L = int(lengths[r])
         tr = run_method(name, ctx, est[r, :L], signs[r, :L - 1],
                         None if heads is None else heads[r, :L - 1],
-                        distances=None if dists is None else dists[r, :L - 1])
+                        distances=None if dists is None else dists[r, :L - 1],
+                        probs=None if probs is None else probs[r, :L])
         out["node"][r, :L] = tr.node
         out["location"][r, :L] = tr.location
         conf[r, :L] = tr.confidence

@@ -9,7 +9,9 @@ from typing import Any
 
 from . import command
 
-METHODS_HELP = "comma-separated methods: turns, bsd, bsd+turns (default: all three)"
+METHODS_HELP = ("comma-separated methods, side by side on the same routes and estimates: the "
+                "paper's turns, bsd, bsd+turns (default: these three) and the extended "
+                "ll+signed, ll+turns, hmm, hmm+heading, hmm+viterbi, hmm+odometry (issue 8)")
 CRITERION_HELP = ("consistency criterion: paper (the paper's rule, ties by the fixed order), "
                   "untied (a best route tied with one ending elsewhere does not count) or "
                   "margin:N (the best must beat every route ending elsewhere by N bits), "
@@ -28,8 +30,11 @@ def _localise_cfg(args, **extra: Any):
         v = getattr(args, attr, None)
         if v is not None:
             d[key] = v
-    if getattr(args, "methods", None):
-        d["methods"] = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if getattr(args, "methods", None) is not None:
+        from ..evaluate import check_methods
+
+        d["methods"] = check_methods([m.strip() for m in args.methods.split(",") if m.strip()],
+                                     "--methods")
     if getattr(args, "no_tracking", False):
         d["tracking"] = False
     d.update(extra)
@@ -60,7 +65,8 @@ def _evaluate(args) -> dict[str, Any]:
          "never_localised": m["criteria"][summary["criterion"]]["never"],
          "top1_last5": m["top1_last5"], "top1_end": m["top1_end"],
          "tracking_correct": m["tracking_correct"],
-         "criteria": m["criteria"], "seconds": m["seconds"]}
+         "criteria": m["criteria"], "seconds": m["seconds"],
+         "kind": m.get("kind", "paper"), **({"rule": m["rule"]} if "rule" in m else {})}
         for m in summary["results"]]
     return out
 
@@ -71,7 +77,7 @@ def _render_evaluate(r: dict[str, Any]) -> str:
     lines = [f"eval {r['run']} ({r['city']} {r['version']}): {r['routes']} routes x "
              f"{r['route_len']} nodes, criterion {r['criterion']}, engine {r['engine']}, "
              f"{r['seconds']} s", f"  written to {r['path']}", ""]
-    head = f"{'setting':<12} {'method':<10} " + " ".join(f"{'0-' + str(L):>5}" for L in BOUNDS)
+    head = f"{'setting':<12} {'method':<13} " + " ".join(f"{'0-' + str(L):>5}" for L in BOUNDS)
     head += f" {'false':>6} {'top1@20':>8} {'top1@40':>8}"
     lines.append("% correctly localised within 0-L nodes")
     lines.append(head)
@@ -79,9 +85,14 @@ def _render_evaluate(r: dict[str, Any]) -> str:
         w = m["localised_within"]
         t20 = m["top1_last5"].get("20")
         t40 = m["top1_last5"].get(str(r["route_len"]))
-        lines.append(f"{m['setting']:<12} {m['method']:<10} "
+        lines.append(f"{m['setting']:<12} {m['method']:<13} "
                      + " ".join(f"{w[str(L)]:5.1f}" for L in BOUNDS)
                      + f" {m['false_localisation']:6.1f} {_f(t20):>8} {_f(t40):>8}")
+    rules = [m for m in r["results"] if m.get("rule")]
+    if rules:
+        lines += ["", "extended methods use their own localisation rule:"]
+        lines += [f"  {m}: {rule}" for m, rule in {x["method"]: x["rule"]
+                                                   for x in rules}.items()]
     lines += ["", f"report: {r['path']}/report.md", OSM_CREDIT]
     return "\n".join(lines)
 
@@ -92,9 +103,18 @@ def _f(x) -> str:
 
 # -- localise ----------------------------------------------------------------------------------
 def _localise(args) -> dict[str, Any]:
-    from ..localise import Localiser
+    from ..config import LOCALISE_METHODS
+    from ..errors import InputError
+    from ..localise import Localiser, localise_extended
 
     cfg = _localise_cfg(args)
+    if cfg.method not in LOCALISE_METHODS:
+        r = localise_extended(_version(args), cfg.method, args.bsd, args.turns, args.headings,
+                              args.distances, config=cfg)
+        return {"city": args.city, "kind": "extended", "q": cfg.q, **r}
+    if args.headings is not None or args.distances is not None:
+        raise InputError(f"--headings / --distances feed the extended methods only; method "
+                         f"{cfg.method} uses --turns (0/1 per move).")
     loc = Localiser(_version(args), method=cfg.method, engine=cfg.engine, config=cfg)
     steps = loc.run(args.bsd, args.turns)
     return {"city": args.city, "method": cfg.method, "criterion": cfg.criterion,
@@ -102,8 +122,30 @@ def _localise(args) -> dict[str, Any]:
             "steps": [s.to_dict() for s in steps]}
 
 
+def _render_extended_localise(r: dict[str, Any]) -> str:
+    from ..evaluate import OSM_CREDIT
+
+    lines = [f"{r['city']}: extended method {r['method']}, q {r['q']}",
+             f"  rule: {r['rule']}",
+             (f"{'step':>4} {'node':>6} {'loc':>6} {'lon':>10} {'lat':>10} {'conf':>7} "
+              f"{'holds':>5} localised")]
+    for s in r["steps"]:
+        conf = "-" if s["confidence"] is None else f"{s['confidence']:.3f}"
+        lines.append(f"{s['step']:>4} {_n(s['node_id']):>6} {_n(s['location_id']):>6} "
+                     f"{_c(s['lon']):>10} {_c(s['lat']):>10} {conf:>7} "
+                     f"{'yes' if s['criterion_holds'] else '':>5} "
+                     f"{'LOCALISED' if s['localised'] else 'no'}")
+    la = r["localised_at"]
+    lines.append(f"localised at step {la}" if la else "not localised")
+    lines.append(OSM_CREDIT)
+    return "\n".join(lines)
+
+
 def _render_localise(r: dict[str, Any]) -> str:
     from ..evaluate import OSM_CREDIT
+
+    if r.get("kind") == "extended":
+        return _render_extended_localise(r)
 
     lines = [f"{r['city']}: method {r['method']}, criterion {r['criterion']}, q {r['q']}",
              f"{'step':>4} {'phase':<9} {'len':>3} {'node':>6} {'lon':>10} {'lat':>10} "
@@ -169,8 +211,18 @@ def register(sub) -> None:
     p.add_argument("--city", required=True, help="city name in the warehouse")
     p.add_argument("--bsd", required=True, help="observed BSDs, e.g. 0000,0101,1000 (FBLR)")
     p.add_argument("--turns", help="turn flags between consecutive BSDs, e.g. 01 (n-1 of them)")
-    p.add_argument("--method", choices=("turns", "bsd", "bsd+turns"),
-                   help="matching method (default bsd+turns)")
+    p.add_argument("--method",
+                   help="matching method: turns, bsd, bsd+turns (paper; default bsd+turns) or "
+                        "an extended one: ll+turns (needs --turns or --headings), ll+signed, "
+                        "hmm, hmm+viterbi, hmm+heading (need --headings), hmm+odometry "
+                        "(--headings and --distances)")
+    p.add_argument("--headings",
+                   help="observed heading changes between consecutive captures, degrees, "
+                        "positive = clockwise (right), e.g. --headings=0,88,-3 (write '=' "
+                        "when the list starts with a minus sign; n-1 of them; extended methods)")
+    p.add_argument("--distances",
+                   help="metres travelled between consecutive captures, e.g. 10.2,9.8 "
+                        "(hmm+odometry)")
     p.add_argument("--criterion", help=CRITERION_HELP + " (default paper)")
     p.add_argument("--q", type=float, help="classifier accuracy for the confidence (default 0.75)")
     p.add_argument("--engine", choices=("numpy", "duckdb"), help="search engine (default numpy)")
