@@ -62,17 +62,25 @@ import json
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import polars as pl
 
 from .config import LOCALISE_METHODS, Config, LocaliseConfig, known_methods
 from .errors import ConfigError, InputError, SchemaError, raise_all
-from .localise import (Criterion, GraphIndex, SearchFn, location_share,
-                       method_query, summarise, version_search)
+from .localise import (
+    Criterion,
+    GraphIndex,
+    SearchFn,
+    location_share,
+    method_query,
+    summarise,
+    version_search,
+)
 from .progress import Progress
 from .warehouse import Version, now_iso
 
@@ -333,15 +341,14 @@ def estimates_from_frame(frame: pl.DataFrame, index: GraphIndex, name: str = "es
     return out
 
 
-#: per-bit probability columns of an estimates table (FBLR): the vision stage's names, and
-#: the short names ``observation.PROB_COLUMNS`` uses
-PROB_COLUMN_NAMES = (("p_front", "p_back", "p_left", "p_right"), ("p_f", "p_b", "p_l", "p_r"))
 
 
 def estimate_probs(version: Version, name: str, index: GraphIndex) -> np.ndarray | None:
     """``estimates/<name>.parquet``'s per-bit probabilities -> (n_nodes, 4) float64 FBLR
     (nan where a node has no estimate), or None when the table has no probability columns."""
     frame = pl.read_parquet(estimates_path(version, name))
+    from .observation import PROB_COLUMN_NAMES
+
     cols = next((c for c in PROB_COLUMN_NAMES if all(x in frame.columns for x in c)), None)
     if cols is None:
         return None

@@ -47,7 +47,9 @@ WEIGHT_SCALE = 1000  # fixed-point units per nat (milli-nats)
 N_TERMS = 4  # (mask, weight) terms the SQL query takes; unused terms have a zero mask
 N_WORDS = 3  # 192-bit route descriptors: d0, d1, d2
 _EPS = 1e-6  # smallest error rate used (q = 1 would give infinite weights)
-PROB_COLUMNS = ("p_f", "p_b", "p_l", "p_r")  # per-bit P(bit = 1) in FBLR order
+# per-bit P(bit = 1) columns of an estimates table, FBLR order: the vision stage's names
+# (bsdpipe.vision.classify) first, then the short form
+PROB_COLUMN_NAMES = (("p_front", "p_back", "p_left", "p_right"), ("p_f", "p_b", "p_l", "p_r"))
 _BIT_OF_COLUMN = (3, 2, 1, 0)
 _U64 = np.uint64
 
@@ -262,11 +264,12 @@ def check_probs(probs: np.ndarray, what: str = "per-bit probabilities") -> np.nd
 
 
 def probs_from_table(df: Any) -> np.ndarray | None:
-    """(n, 4) FBLR probabilities from an estimates table's ``p_f, p_b, p_l, p_r``, or None."""
-    if not all(c in df.columns for c in PROB_COLUMNS):
+    """(n, 4) FBLR probabilities from an estimates table (``PROB_COLUMN_NAMES``), or None."""
+    cols = next((c for c in PROB_COLUMN_NAMES if all(x in df.columns for x in c)), None)
+    if cols is None:
         return None
-    return check_probs(np.column_stack([df[c].to_numpy() for c in PROB_COLUMNS]),
-                       "estimates table p_f/p_b/p_l/p_r")
+    return check_probs(np.column_stack([df[c].to_numpy() for c in cols]),
+                       f"estimates table {'/'.join(cols)}")
 
 
 def hard_decisions(probs: np.ndarray) -> np.ndarray:
