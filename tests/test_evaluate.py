@@ -6,16 +6,23 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 import pytest
+from test_localise import brute_search, grid_graph
 
 from bsdpipe.config import LocaliseConfig
 from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.evaluate import (draw_test_routes, estimates_for_routes,
-                              estimates_from_frame, evaluate_routes, flip_uniforms,
-                              route_turns, simulate_estimates, simulated_settings,
-                              summarise_result, validate_test_routes)
+from bsdpipe.evaluate import (
+    draw_test_routes,
+    estimates_for_routes,
+    estimates_from_frame,
+    evaluate_routes,
+    flip_uniforms,
+    route_turns,
+    simulate_estimates,
+    simulated_settings,
+    summarise_result,
+    validate_test_routes,
+)
 from bsdpipe.localise import Criterion, Localiser
-
-from test_localise import brute_search, grid_graph
 
 
 def test_drawn_routes_are_simple_paths_and_seeded():

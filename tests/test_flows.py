@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import LONDON_SMALL_BBOX, REPO, extract
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -24,9 +23,9 @@ def harness():
 
 
 def test_build_city_flow_matches_library_and_skips_rerun(harness, tmp_path, london_small):
-    from flows.build_city import build_city as flow_build
     from bsdpipe import routes
     from bsdpipe.warehouse import Warehouse
+    from flows.build_city import build_city as flow_build
 
     out = flow_build(city="london-small", osm_path=str(extract("london")),
                      bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path))

@@ -10,8 +10,7 @@ import pytest
 
 from bsdpipe.config import LocaliseConfig
 from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.localise import (Candidates, Criterion, GraphIndex, Localiser, location_share,
-                              summarise)
+from bsdpipe.localise import Candidates, Criterion, GraphIndex, Localiser, location_share, summarise
 
 
 # --------------------------------------------------------------------------------------------

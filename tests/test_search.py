@@ -39,13 +39,13 @@ def grid_graph(nx: int, ny: int, seed: int, bsd_choices=(0, 5, 10, 15, 3)):
     rng = np.random.default_rng(seed)
     loc = {(i, j): n for n, (i, j) in enumerate((i, j) for i in range(nx) for j in range(ny))}
     src, dst, turn = [], [], []
-    for (i, j), l in loc.items():
+    for (i, j), loc_id in loc.items():
         for h in range(4):
             nb = (i + STEP[h][0], j + STEP[h][1])
             if nb in loc:
                 for h2 in range(4):
                     if h2 != (h + 2) % 4:
-                        src.append(4 * l + h)
+                        src.append(4 * loc_id + h)
                         dst.append(4 * loc[nb] + h2)
                         turn.append(h2 != h)
     nl = len(loc)
