@@ -138,7 +138,7 @@ LOCALISE_METHODS: tuple[str, ...] = ("turns", "bsd", "bsd+turns")  # the paper's
 
 def known_methods() -> tuple[str, ...]:
     """Every method the evaluation and the localiser accept: the paper's ``LOCALISE_METHODS``
-    and the extended methods of issue 8 (``bsdpipe.extended_methods.EXTENDED_METHODS``)."""
+    and the extended methods beyond the paper (``bsdpipe.extended_methods.EXTENDED_METHODS``)."""
     from .extended_methods import EXTENDED_METHODS  # lazy: config stays import-light
 
     return LOCALISE_METHODS + tuple(EXTENDED_METHODS)

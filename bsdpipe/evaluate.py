@@ -20,7 +20,7 @@ from the same searches), and tracking (fixed window of the localisation length) 
 in one batch per window length.
 
 Methods: the paper's (``turns``, ``bsd``, ``bsd+turns``, searched as above) and the extended
-ones of issue 8 (``ll+signed``, ``ll+turns``, ``hmm``, ``hmm+heading``, ``hmm+viterbi``,
+ones beyond the paper (``ll+signed``, ``ll+turns``, ``hmm``, ``hmm+heading``, ``hmm+viterbi``,
 ``hmm+odometry``; :class:`ExtendedRunner`), side by side on the same routes and estimates.
 An extended method runs ``bsdpipe.extended_methods.run_routes`` with the setting's known q as
 its observation model (or the estimates table's per-bit probabilities), signed turns from the
@@ -1070,7 +1070,7 @@ def _extended_section(items: list[dict], summary: dict[str, Any]) -> list[str]:
         return []
     info = summary.get("extended") or {}
     c = info.get("config") or {}
-    out = ["## Extended methods (issue 8)", "",
+    out = ["## Extended methods", "",
            ("Same test routes and estimates as the paper's methods. Each extended method has "
            "its own localisation rule, which stands in for every criterion name (the tables "
            "show it under the configured criterion); their tracking is their own estimate at the "

@@ -1,4 +1,4 @@
-"""The extended localisation methods (issue 8) as functions an evaluation loop can call.
+"""The extended localisation methods as functions an evaluation loop can call.
 
 Methods (``EXTENDED_METHODS``):
 
@@ -19,7 +19,7 @@ Methods (``EXTENDED_METHODS``):
 - ``hmm+viterbi``: the forward filter's Viterbi path with the paper's consistency criterion
   (5 successive best paths overlapping >= 80%), a step counting only when the best path beats
   every path ending at another location by ``viterbi_margin`` nats (a tied best never counts:
-  with ties allowed the criterion fires on one of several tied paths, issue 5's finding).
+  with ties allowed the criterion fires on one of several tied paths, the evaluation's finding).
 
 A method maps one observed sequence to a :class:`bsdpipe.hmm.Trace` (per step: best node,
 location, confidence, localised, best path). ``run_routes`` runs a method over a batch of

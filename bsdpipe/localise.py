@@ -555,7 +555,7 @@ class Localiser:
 
 
 # --------------------------------------------------------------------------------------------
-# the extended methods (issue 8) over one observed sequence
+# the extended methods over one observed sequence
 # --------------------------------------------------------------------------------------------
 #: what each extended method's motion model needs besides the BSDs
 _EXT_NEEDS = {"turn": "turn flags (--turns) or heading changes (--headings)",

@@ -1,4 +1,4 @@
-"""Observation and motion models for the extended localisers (issue 8).
+"""Observation and motion models for the extended localisers.
 
 Observation model
 -----------------

@@ -9,7 +9,7 @@ the maximum over runs).
   first build wrote: ``routes.write_routes`` only (shards + finalize), reporting its own
   enumerate / write split.
 
-Targets (issue 3, 2-core machine): whole build <= 60 s, peak RSS <= 2 GB, <= 16 B/route.
+Targets (2-core machine): whole build <= 60 s, peak RSS <= 2 GB, <= 16 B/route.
 ``--city london-service`` means the registry city ``london`` with service roads.
 """
 

@@ -4,7 +4,7 @@ Each repetition runs in a fresh Python process (``python -m bsdpipe.benchmarks.g
 writes the ``map/`` and ``graph/`` stages of a throw-away warehouse version and reports its own
 timings and ``ru_maxrss``; the parent also times the whole process (interpreter start and
 imports included). Results are medians over the runs (peak RSS: the maximum).
-Target (issue 2): whole London extract with service roads in <= 20 s and <= 1.5 GB.
+Target: whole London extract with service roads in <= 20 s and <= 1.5 GB.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ observed sequence (a random route's estimated BSDs at q and its signed turns / h
 changes); the time of every ``step`` call is recorded and the median over all steps of
 ``repeats`` passes is reported, with the time per move (should stay flat: linear growth).
 Also reported: per step the fastest of the passes (``step_ms_best``), which is robust to
-other load on a shared machine. Target (issue 8): <= 1 ms per step on London.
+other load on a shared machine. Target: <= 1 ms per step on London.
 """
 
 from __future__ import annotations

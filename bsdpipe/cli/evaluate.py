@@ -11,7 +11,7 @@ from . import command
 
 METHODS_HELP = ("comma-separated methods, side by side on the same routes and estimates: the "
                 "paper's turns, bsd, bsd+turns (default: these three) and the extended "
-                "ll+signed, ll+turns, hmm, hmm+heading, hmm+viterbi, hmm+odometry (issue 8)")
+                "ll+signed, ll+turns, hmm, hmm+heading, hmm+viterbi, hmm+odometry")
 CRITERION_HELP = ("consistency criterion: paper (the paper's rule, ties by the fixed order), "
                   "untied (a best route tied with one ending elsewhere does not count) or "
                   "margin:N (the best must beat every route ending elsewhere by N bits), "

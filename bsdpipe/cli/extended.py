@@ -39,7 +39,7 @@ def _render(r: dict[str, Any]) -> str:
 
 def register(sub) -> None:
     p = command(sub, "extended", _run,
-                "compare the paper's bsd+turns with the extended methods (issue 8)", _render)
+                "compare the paper's bsd+turns with the extended methods", _render)
     p.add_argument("--city", required=True, help="city in the warehouse")
     p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
     p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")
