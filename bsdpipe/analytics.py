@@ -463,15 +463,21 @@ def _execute(q: Query, con: duckdb.DuckDBPyConnection, bound: dict[str, Any], v:
         return con.sql(q.sql, params=args or None).to_arrow_table()
     except duckdb.CatalogException as e:
         m = re.search(r"Table with name (\w+) does not exist", str(e))
+        if m and m.group(1).split("_")[0] not in _VIEW_OF_STAGE:
+            raise InputError(
+                f"analytics query {q.name} ({q.path}): no table or view {m.group(1)!r}; the "
+                f"views are {', '.join(_VIEW_OF_STAGE)} (`bsdpipe shell --city ... "
+                "--print-init` shows them).") from None
         if m:
             view = m.group(1)
             stage = _VIEW_OF_STAGE.get(view.split("_")[0], view)
             raise WarehouseError(
                 f"analytics query {q.name}: needs the {view!r} view, but {v.path} has no "
                 f"{stage} stage; build it first (`bsdpipe build --city ...`).") from None
-        raise InputError(f"analytics query {q.name} ({q.path}): {e}") from None
+        raise InputError(f"analytics query {q.name} ({q.path}): {' '.join(str(e).split())}") from None
     except duckdb.Error as e:
-        raise InputError(f"analytics query {q.name} ({q.path}) failed: {e}") from None
+        msg = " ".join(str(e).split())  # DuckDB's message spans lines: keep the error one line
+        raise InputError(f"analytics query {q.name} ({q.path}) failed: {msg}") from None
 
 
 def run_sql(name_or_file: str | Path, version: Version | str | Path,

@@ -179,6 +179,24 @@ def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
     return plan.city.publish(v, keep=keep)
 
 
+def _drop_empty_build(plan: BuildPlan, city_existed: bool) -> None:
+    """Remove the build folder of a failed build if no stage of it completed (and the city
+    folder, if this build created it and nothing else is in it)."""
+    import shutil
+
+    v = plan.version
+    try:
+        done = bool(v.manifest().get("stages"))
+    except BsdpipeError:
+        done = False
+    if done:
+        return
+    shutil.rmtree(v.path, ignore_errors=True)
+    p = plan.city.path
+    if not city_existed and p.is_dir() and not any(p.iterdir()):
+        p.rmdir()
+
+
 def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
                bbox: tuple[float, float, float, float] | None = None, workers: int = 1,
                keep: int = 3, force: bool = False) -> dict[str, Any]:
@@ -189,8 +207,13 @@ def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
         log.info("%s: inputs and config unchanged since %s; build skipped", city,
                  plan.published.name)
         return summary(plan.published, skipped=True)
-    start(plan)
-    step_map(plan)
+    city_existed = plan.city.path.exists()
+    try:
+        start(plan)
+        step_map(plan)
+    except BsdpipeError:  # bad input (corrupt extract, bbox outside it): leave no empty build
+        _drop_empty_build(plan, city_existed)
+        raise
     step_graph(plan)
     if not plan.version.has_stage("routes"):
         t = time.perf_counter()

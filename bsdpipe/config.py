@@ -147,6 +147,10 @@ def known_methods() -> tuple[str, ...]:
 _CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3}|confident:[0-9]{1,3})$")
 
 
+#: largest number of evaluation test routes accepted (150 is the paper's; 1e5 x 40 nodes = 16 MB)
+MAX_TEST_ROUTES = 100_000
+
+
 @dataclass(frozen=True)
 class LocaliseConfig:
     """Localiser (paper: "Localisation and bootstrapping") and evaluation (bsdpipe.evaluate)."""
@@ -194,6 +198,10 @@ class LocaliseConfig:
         _check(not bad_q and len(self.q_sweep) > 0,
                f"localise.q_sweep must be probabilities in [0, 1], got {list(self.q_sweep)}.")
         _check(self.n_routes >= 1, f"localise.n_routes must be >= 1, got {self.n_routes}.")
+        _check(self.n_routes <= MAX_TEST_ROUTES,
+               f"localise.n_routes = {self.n_routes} (--routes) is more than {MAX_TEST_ROUTES} "
+               "test routes (their node table alone would not fit in memory, and 150 routes "
+               "take seconds); evaluate fewer, or several runs with different --seed.")
         _check(self.route_len >= 2, f"localise.route_len must be >= 2, got {self.route_len}.")
         _check(self.engine in ("numpy", "duckdb"),
                f"localise.engine must be numpy or duckdb, got {self.engine!r}.")

@@ -107,7 +107,8 @@ def locate_extract(city_or_path: str | Path | None = None, *, osm: str | Path | 
         p = Path(explicit).expanduser()
         if not p.is_file():
             raise InputError(f"OSM extract {p}: no such file; pass an existing "
-                             ".osm / .osm.pbf / .osm.bz2 path (or a registry city name).")
+                             ".osm / .osm.pbf / .osm.bz2 path, or leave the path out to use "
+                             "the registry city's extract (`bsdpipe cities list`).")
         entry = None
         if city is not None:
             reg = registry if registry is not None else _try_registry()

@@ -141,8 +141,13 @@ class Version:
     def require(self, *stages: str) -> None:
         missing = [s for s in stages if not self.has_stage(s)]
         if missing:
+            hint = {"panoramas": "bsdpipe ingest-panoramas", "renders": "bsdpipe render",
+                    "models": "bsdpipe train", "estimates": "bsdpipe classify"}
+            cmds = sorted({next((c for k, c in hint.items() if s.startswith(k)), "bsdpipe build")
+                           for s in missing})
             raise WarehouseError(
-                f"{self.path}: stage(s) {missing} missing; run `bsdpipe build` for this city first."
+                f"{self.path}: stage(s) {missing} missing; run "
+                f"{' and '.join(f'`{c}`' for c in cmds)} for this city first."
             )
 
     @contextlib.contextmanager
@@ -247,6 +252,8 @@ class City:
 
     def publish(self, build: Version, keep: int = 3) -> Version:
         """Rename a finished build to the next ``vNNNN`` and point ``current`` at it."""
+        if keep < 1:  # checked before anything is renamed: a failed publish publishes nothing
+            raise InputError(f"keep must be >= 1, got {keep}.")
         existing = self.versions()
         n = int(_VERSION.match(existing[-1].name)[1]) + 1 if existing else 1
         name = f"v{n:04d}"

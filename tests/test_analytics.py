@@ -250,6 +250,15 @@ def test_bad_query_file_rejected(tmp_path, version):
         load_query(f)
     f.write_text("-- fine\n-- param n: integer\nselect $n::INTEGER * 2 as x\n")
     assert run_sql(f, version, {"n": 21}).rows() == [{"x": 42}]
+    # a syntax error: DuckDB's multi-line message becomes one line
+    f.write_text("-- typo\nselec nonsense from\n")
+    with pytest.raises(InputError, match="failed: Parser Error") as e:
+        run_sql(f, version)
+    assert "\n" not in str(e.value)
+    # an unknown table is not a missing warehouse stage
+    f.write_text("-- unknown table\nselect * from no_such_table\n")
+    with pytest.raises(InputError, match="no table or view 'no_such_table'; the views are"):
+        run_sql(f, version)
 
 
 # -- missing stages, snapshots ----------------------------------------------------------------

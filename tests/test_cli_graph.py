@@ -195,3 +195,88 @@ def test_bench_graph_smoke(capsys):
     assert rc == 0, err
     assert r["counts"]["locations"] > 1000 and r["peak_rss_mb"] > 50
     assert 0 < r["median_stages_s"] < r["median_process_s"]
+
+
+def test_build_bad_input_and_bad_keep_write_nothing(tmp_path, capsys):
+    """A build that fails on its input (corrupt extract, bbox outside it) or on --keep 0 leaves
+    no empty build folder or city folder behind, and --keep 0 publishes nothing."""
+    wh = tmp_path / "wh"
+    trunc = tmp_path / "trunc.osm.pbf"
+    trunc.write_bytes(extract("nyc").read_bytes()[:5000])
+    cases = [(["build", "--city", "c", "--osm", str(trunc)], "truncated or corrupt"),
+             (["build", "--city", "c", "--osm", str(extract("nyc")), "--bbox", "10,10,10.1,10.1"],
+              "outside the data"),
+             (["build", "--city", "c", "--osm", str(extract("nyc")), "--keep", "0"], "--keep 0"),
+             (["graph", "--city", "c", "--osm", str(extract("nyc")), "--keep", "0"], "--keep 0")]
+    for argv, msg in cases:
+        rc, _, err = run(capsys, *argv, "--warehouse", str(wh))
+        assert rc == 2 and msg in err and err.count("\n") == 1, (argv, err)
+        assert tree(wh) == set(), (argv, tree(wh))
+
+
+def test_publish_keep_0_publishes_nothing(tmp_path):
+    from bsdpipe.errors import InputError
+
+    city = Warehouse(tmp_path).city("t")
+    v = city.build_dir("abc")
+    with pytest.raises(InputError, match="keep must be >= 1"):
+        city.publish(v, keep=0)
+    assert not city.has_current() and city.versions() == []
+
+
+def test_usage_errors_are_one_line_and_json_is_strict(tmp_path, capsys):
+    """argparse errors: one line naming the problem, exit 2; --json never writes NaN."""
+    from bsdpipe.cli import _json_safe
+
+    for argv, msg in ((["search", "--city", "x"], "required: --bsd"),
+                      (["routes", "decode", "--city", "x"], "required"),
+                      (["bench", "search", "--city", "x", "--queries", "y"], "invalid int")):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and msg in err and err.count("\n") == 1, err
+    out = _json_safe({"a": float("nan"), "b": [1.5, float("inf")], "c": (2, None)})
+    assert out == {"a": None, "b": [1.5, None], "c": [2, None]}
+    json.dumps(out, allow_nan=False)
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["bench", "search", "--city", "x", "--queries", "0"], "--queries must be an integer >= 1"),
+    (["bench", "search", "--city", "x", "--flip", "2"], "--flip must be a bit flip rate"),
+    (["bench", "hmm", "--city", "x", "--repeats", "0"], "--repeats must be an integer >= 1"),
+    (["bench", "hmm", "--city", "x", "--tiles", "a"], "--tiles 'a': expected comma separated"),
+    (["render", "--city", "x", "--n", "0"], "--n 0: render at least 1"),
+    (["extended", "--city", "x", "--tune-routes", "0"], "--tune-routes must be an integer >= 1"),
+    (["extended", "--city", "x", "--max-false", "200"], "--max-false is a percentage"),
+])
+def test_bad_numeric_options_exit_2(tmp_path, capsys, argv, msg):
+    rc, _, err = run(capsys, *argv, "--warehouse", str(tmp_path / "wh"))
+    assert rc == 2 and msg in err and err.count("\n") == 1, err
+    assert not (tmp_path / "wh").exists()
+
+
+def test_graph_does_not_replace_a_full_build(tmp_path, capsys):
+    """`bsdpipe graph` on a city whose current version is a full build (with routes) refuses
+    (search would fail on a graph-only version) unless --force."""
+    wh = tmp_path / "wh"
+    p = t_junction_map(tmp_path)
+    rc, r, err = run(capsys, "build", "--osm", str(p), "--city", "t", "--warehouse", str(wh),
+                     "--max-len", "5", "--json")
+    assert rc == 0, err
+    rc, _, err = run(capsys, "graph", "--osm", str(p), "--city", "t", "--warehouse", str(wh),
+                     "--service")
+    assert rc == 2 and "is a full build" in err and err.count("\n") == 1, err
+    assert Warehouse(wh).current("t").name == r["version"]
+    rc, _, err = run(capsys, "graph", "--osm", str(p), "--city", "t", "--warehouse", str(wh),
+                     "--service", "--force")
+    assert rc == 0, err
+    assert not Warehouse(wh).current("t").has_stage("routes")
+
+
+def test_file_system_errors_are_one_line(tmp_path, capsys):
+    """--warehouse naming a file (or any refusal by the file system): one line, exit 2."""
+    f = tmp_path / "not-a-folder"
+    f.write_text("x")
+    rc, _, err = run(capsys, "graph", "--osm", str(t_junction_map(tmp_path)), "--city", "t",
+                     "--warehouse", str(f))
+    assert rc == 2 and "Not a directory" in err and err.count("\n") == 1, err

@@ -19,6 +19,7 @@ def test_unknown_keys_rejected():
     ("routes", "max_len", 65, "max_len"),
     ("map", "road_classes", ["cars"], "unknown class"),
     ("graph", "spacing_m", "ten", "expected a number"),
+    ("localise", "n_routes", 100_000_000, "more than 100000 test routes"),
 ])
 def test_bad_values(section, key, value, msg):
     with pytest.raises(ConfigError, match=msg):

@@ -345,6 +345,13 @@ def test_localise_cli_prints_steps(london_small, capsys):
     rc = main(["localise", "--warehouse", str(root), "--city", "london-small",
                "--bsd", "0000,0101", "--turns", "01"])
     assert rc == 2
+    capsys.readouterr()
+    # bsd+turns without --turns is an error (it used to assume "no turns" silently)
+    rc = main(["localise", "--warehouse", str(root), "--city", "london-small",
+               "--bsd", "0000,0101,0000"])
+    assert rc == 2 and "needs the turn pattern (--turns" in capsys.readouterr().err
+    assert main(["localise", "--warehouse", str(root), "--city", "london-small",
+                 "--bsd", "0000,0101,0000", "--method", "bsd"]) == 0
 
 
 def test_evaluate_flow_matches_the_library(london_small):

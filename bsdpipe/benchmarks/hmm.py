@@ -115,9 +115,19 @@ def run_benchmark(version, tiles=(1, 10, 50), steps: int = 40, repeats: int = 3,
 
 
 def _run(args) -> dict[str, Any]:
+    from ..errors import InputError
     from ..warehouse import Warehouse
 
-    tiles = tuple(int(x) for x in args.tiles.split(",") if x.strip())
+    try:
+        tiles = tuple(int(x) for x in args.tiles.split(",") if x.strip())
+    except ValueError:
+        raise InputError(f"--tiles {args.tiles!r}: expected comma separated integers, "
+                         "e.g. 1,10,50.") from None
+    if not tiles or min(tiles) < 1:
+        raise InputError(f"--tiles {args.tiles!r}: tile counts must be integers >= 1.")
+    for flag, val, lo in (("--steps", args.steps, 2), ("--repeats", args.repeats, 1)):
+        if val < lo:
+            raise InputError(f"{flag} must be an integer >= {lo}, got {val}.")
     return run_benchmark(Warehouse(args.warehouse).current(args.city), tiles=tiles,
                          steps=args.steps, repeats=args.repeats, q=args.q, seed=args.seed)
 

@@ -43,14 +43,34 @@ def command(sub: argparse._SubParsersAction, name: str, handler: Callable[[argpa
     return p
 
 
+def _json_safe(x: Any) -> Any:
+    """``x`` with NaN / +-inf floats (numpy's too) replaced by None: strict JSON has no NaN."""
+    if isinstance(x, float):
+        return x if x == x and x not in (float("inf"), float("-inf")) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if hasattr(x, "dtype") and getattr(x, "ndim", None) == 0:  # numpy scalar
+        return _json_safe(x.item())
+    return x
+
+
 def _default_render(result: Any) -> str:
     if isinstance(result, str):
         return result
     return json.dumps(result, indent=2, default=str)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (exit status 2), like the library's errors."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="bsdpipe",
         description="Localise a camera in a city by reading the map: binary semantic descriptors "
                     "over OpenStreetMap (map data (c) OpenStreetMap contributors, ODbL 1.0).",
@@ -85,12 +105,20 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. `bsdpipe sql ... | head`
         sys.stderr.close()
         return 0
+    except OSError as e:  # the file system said no (not a folder, permissions, disk full)
+        if args.verbose:
+            raise
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"bsdpipe {args.command}: error: {e.strerror or e}{where}; check the path "
+              "(--warehouse, input files), its permissions and the free disk space.",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"bsdpipe {args.command}: interrupted; published data is unchanged.", file=sys.stderr)
         return 130
     try:
         if args.json:
-            print(json.dumps(result, indent=2, default=str))
+            print(json.dumps(_json_safe(result), indent=2, default=str, allow_nan=False))
         else:
             print((args._render or _default_render)(result))
     except BrokenPipeError:

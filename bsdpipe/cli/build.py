@@ -13,6 +13,10 @@ def _run(args):
 
     cfg = config_from_args(args)
     osm_path = resolve_extract(args.city, args.osm)
+    if args.keep < 1:
+        from ..errors import InputError
+
+        raise InputError(f"--keep {args.keep}: keep at least 1 published version.")
     bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)
     return build_city(args.warehouse, args.city, osm_path, cfg, bbox,
                       workers=args.workers, keep=args.keep, force=args.force)

@@ -77,7 +77,8 @@ def _render_evaluate(r: dict[str, Any]) -> str:
     lines = [f"eval {r['run']} ({r['city']} {r['version']}): {r['routes']} routes x "
              f"{r['route_len']} nodes, criterion {r['criterion']}, engine {r['engine']}, "
              f"{r['seconds']} s", f"  written to {r['path']}", ""]
-    head = f"{'setting':<12} {'method':<13} " + " ".join(f"{'0-' + str(L):>5}" for L in BOUNDS)
+    sw = max([12] + [len(str(m["setting"])) for m in r["results"]])
+    head = f"{'setting':<{sw}} {'method':<13} " + " ".join(f"{'0-' + str(L):>5}" for L in BOUNDS)
     head += f" {'false':>6} {'top1@20':>8} {'top1@40':>8}"
     lines.append("% correctly localised within 0-L nodes")
     lines.append(head)
@@ -85,7 +86,7 @@ def _render_evaluate(r: dict[str, Any]) -> str:
         w = m["localised_within"]
         t20 = m["top1_last5"].get("20")
         t40 = m["top1_last5"].get(str(r["route_len"]))
-        lines.append(f"{m['setting']:<12} {m['method']:<13} "
+        lines.append(f"{m['setting']:<{sw}} {m['method']:<13} "
                      + " ".join(f"{w[str(L)]:5.1f}" for L in BOUNDS)
                      + f" {m['false_localisation']:6.1f} {_f(t20):>8} {_f(t40):>8}")
     rules = [m for m in r["results"] if m.get("rule")]
@@ -115,6 +116,9 @@ def _localise(args) -> dict[str, Any]:
     if args.headings is not None or args.distances is not None:
         raise InputError(f"--headings / --distances feed the extended methods only; method "
                          f"{cfg.method} uses --turns (0/1 per move).")
+    if cfg.method in ("turns", "bsd+turns") and args.turns is None and "," in args.bsd.strip(","):
+        raise InputError(f"method {cfg.method} needs the turn pattern (--turns, one 0/1 per step "
+                         "between BSDs, e.g. --turns 010); pass it, or use --method bsd.")
     loc = Localiser(_version(args), method=cfg.method, engine=cfg.engine, config=cfg)
     steps = loc.run(args.bsd, args.turns)
     return {"city": args.city, "method": cfg.method, "criterion": cfg.criterion,

@@ -18,6 +18,11 @@ def _run(args) -> dict[str, Any]:
     bad = [m for m in methods if m not in EXTENDED_METHODS]
     if bad:
         raise ConfigError(f"--methods: unknown {bad}; choose from {list(EXTENDED_METHODS)}.")
+    for flag, val in (("--routes", args.routes), ("--tune-routes", args.tune_routes)):
+        if val < 1:
+            raise ConfigError(f"{flag} must be an integer >= 1, got {val}.")
+    if not 0.0 <= args.max_false <= 100.0:
+        raise ConfigError(f"--max-false is a percentage in [0, 100], got {args.max_false}.")
     cfg = ExtendedConfig(heading_noise_deg=args.heading_noise, heading_sigma_deg=args.heading_sigma)
     ocfg = None
     if args.off_location:

@@ -62,6 +62,8 @@ def _run(args) -> dict[str, Any]:
     from ..warehouse import Warehouse, check_city, sha256_file
 
     check_city(args.city)  # before anything touches the disk
+    if args.keep < 1:
+        raise InputError(f"--keep {args.keep}: keep at least 1 published version.")
     capture = args.nodes is not None or args.edges is not None
     if capture and args.osm is not None:
         raise InputError("pass either --osm FILE or --nodes FILE --edges FILE, not both.")
@@ -92,6 +94,13 @@ def _run(args) -> dict[str, Any]:
         log.info("%s: inputs and config unchanged, current version %s kept", args.city,
                  published.name)
         return _summary(published, skipped=True)
+    if not args.force and city.has_current() and city.current().has_stage("routes"):
+        cur = city.current()
+        raise InputError(
+            f"city {args.city!r}: the current version {cur.name} is a full build (with routes); "
+            "publishing a graph-only version over it would make search / localise / evaluate "
+            f"fail until the next build. Use another --city name (e.g. {args.city}-graph), or "
+            "pass --force to publish it anyway.")
 
     root_existed, city_existed = wh.root.exists(), city.path.exists()
     v = city.build_dir(digest)

@@ -16,11 +16,12 @@ def _run(args):
     from ..warehouse import Warehouse
 
     cfg = config_from_args(args)
+    # checked before the build, so that a bad --q / --routes does not wait for one
+    lc = dataclasses.replace(cfg.localise, n_routes=args.routes, q=args.q, seed=args.seed)
     osm_path = resolve_extract(args.city, args.osm)
     bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)
     built = build_city(args.warehouse, args.city, osm_path, cfg, bbox, workers=args.workers)
     version = Warehouse(args.warehouse).current(args.city)
-    lc = dataclasses.replace(cfg.localise, n_routes=args.routes, q=args.q, seed=args.seed)
     ev = evaluate_city(version, lc, sweep=False)
     return {"build": built, "evaluation": ev}
 

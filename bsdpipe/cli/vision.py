@@ -43,6 +43,8 @@ def _render(args) -> dict[str, Any]:
     from ..vision.config import render_preset
     from ..vision.render import render_stage
 
+    if args.n is not None and args.n < 1:
+        raise InputError(f"--n {args.n}: render at least 1 location (leave --n out for all).")
     over = _overrides(args.option)
     if args.seed is not None:
         over["seed"] = args.seed
