@@ -280,3 +280,30 @@ def test_file_system_errors_are_one_line(tmp_path, capsys):
     rc, _, err = run(capsys, "graph", "--osm", str(t_junction_map(tmp_path)), "--city", "t",
                      "--warehouse", str(f))
     assert rc == 2 and "Not a directory" in err and err.count("\n") == 1, err
+
+
+def test_capture_graph_gets_a_route_warehouse_and_search(tmp_path, capsys):
+    """An imported capture graph (no OSM) -> `routes build` -> exact search finds its routes."""
+    from bsdpipe import routes as R
+    from bsdpipe.search import search
+
+    nodes, edges = capture_tables()
+    nodes.write_parquet(tmp_path / "nodes.parquet")
+    edges.write_parquet(tmp_path / "edges.parquet")
+    wh = tmp_path / "wh"
+    assert run(capsys, "graph", "--nodes", str(tmp_path / "nodes.parquet"), "--edges",
+               str(tmp_path / "edges.parquet"), "--city", "cap", "--warehouse", str(wh))[0] == 0
+    rc, r, err = run(capsys, "routes", "build", "--city", "cap", "--warehouse", str(wh), "--json")
+    assert rc == 0, err
+    v = Warehouse(wh).current("cap")
+    ga = R.load_graph_arrays(v)
+    assert r["total"] == len(R.brute_force_routes(ga, 40)) > 0
+    # every 2-node route is found at Hamming 0 by its own descriptor and turn
+    for row in R.routes_table(v, 2).to_pylist():
+        seq = R.decode(row["start"], row["path"], 2, ga)
+        res = search(v, ga.bsd[seq].tolist(), R.unpack_turns(row["tp"], 2)[0].tolist(), k=5)
+        assert res["hamming"][0] == 0
+    # a second build is a no-op; a missing city is one clear error
+    assert run(capsys, "routes", "build", "--city", "cap", "--warehouse", str(wh))[0] == 0
+    rc, _, err = run(capsys, "routes", "build", "--city", "nowhere", "--warehouse", str(wh))
+    assert rc == 2 and "nowhere" in err

@@ -1,4 +1,5 @@
-"""``bsdpipe routes decode|stats``: look inside a city's route warehouse."""
+"""``bsdpipe routes decode|stats|build``: look inside a city's route warehouse, or build it for
+a published graph-only version (an imported capture graph has no OSM behind it)."""
 
 from __future__ import annotations
 
@@ -139,6 +140,27 @@ def _render_stats(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _build(args) -> dict[str, Any]:
+    from .. import routes as R
+    from ..warehouse import Warehouse
+    from ._common import config_from_args
+
+    v = Warehouse(args.warehouse).current(args.city)
+    v.require("graph")
+    cfg = config_from_args(args)
+    R.write_routes(v, cfg, workers=args.workers)  # atomic stage; skipped if already built
+    info = R.routes_info(v)
+    return {"city": args.city, "version": v.name, "max_len": info.get("max_len"),
+            "total": info.get("total"),
+            "per_length": {k: d.get("rows") for k, d in (info.get("lengths") or {}).items()}}
+
+
+def _render_build(r: dict[str, Any]) -> str:
+    per = r["per_length"]
+    show = "  ".join(f"n={k}:{per[k]}" for k in sorted(per, key=int) if int(k) in (1, 5, 10, 20, 30, 40))
+    return f"{r['city']} {r['version']}: {r['total']} routes of 1..{r['max_len']} nodes\n  {show}"
+
+
 def register(sub) -> None:
     p = sub.add_parser("routes", help="inspect a city's route warehouse (decode, stats)",
                        description="Inspect a city's route warehouse.")
@@ -149,5 +171,11 @@ def register(sub) -> None:
     d.add_argument("--length", type=int, required=True, help="route length n (nodes)")
     d.add_argument("--start", type=int, required=True, help="start node id")
     d.add_argument("--path", type=int, required=True, help="path code (mixed radix)")
+    b = command(rsub, "build", _build, "build the route warehouse of the city's published version "
+                "(e.g. an imported capture graph); skipped if it has one", _render_build)
+    b.add_argument("--city", required=True, help="city name")
+    b.add_argument("--max-len", type=int, help="longest route M (default 40)")
+    b.add_argument("--workers", type=int, default=1, help="route shard threads")
+    b.set_defaults(preset="paper", config=None)
     s = command(rsub, "stats", _stats, "route counts, buckets and bytes per length", _render_stats)
     s.add_argument("--city", required=True, help="city name")
