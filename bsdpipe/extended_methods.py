@@ -16,6 +16,10 @@ Methods (``EXTENDED_METHODS``):
 - ``hmm+odometry``: ``hmm+heading`` plus the likelihood of the travelled distance since the
   previous capture (odometry, noise ``odometry_noise_m``) given the move's length (sigma
   ``distance_sigma_m``): beyond the issue, it tells the filter how many nodes it passed.
+- ``hmm+edge``: forward filter whose state is the position along a directed edge at
+  sub-node resolution (``bsdpipe.hmm.EdgeFilter``: bins of ``edge_bin_m``), moved by each
+  capture's odometry distance (Gaussian, ``edge_sigma_m``), soft heading-change likelihood,
+  descriptor scored against the node nearest to the sub-position; same posterior rule.
 - ``hmm+viterbi``: the forward filter's Viterbi path with the paper's consistency criterion
   (5 successive best paths overlapping >= 80%), a step counting only when the best path beats
   every path ending at another location by ``viterbi_margin`` nats (a tied best never counts:
@@ -39,7 +43,15 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, InputError
-from .hmm import FilterConfig, ForwardFilter, Observation, Trace, consistency
+from .hmm import (
+    EdgeFilter,
+    EdgeFilterConfig,
+    FilterConfig,
+    ForwardFilter,
+    Observation,
+    Trace,
+    consistency,
+)
 from .likelihood_search import RouteTable, posterior_step, warehouse_table
 from .observation import (
     GraphArrays,
@@ -63,6 +75,8 @@ EXTENDED_METHODS: dict[str, dict[str, str]] = {
     "hmm+heading": {"kind": "hmm", "motion": "heading", "rule": "posterior"},
     "hmm+viterbi": {"kind": "hmm", "motion": "signed", "rule": "consistency"},
     "hmm+odometry": {"kind": "hmm", "motion": "heading", "rule": "posterior", "odometry": "yes"},
+    "hmm+edge": {"kind": "hmm", "motion": "heading", "rule": "posterior", "odometry": "yes",
+                 "state": "edge"},
 }
 BOUNDS = (5, 10, 15, 20, 25, 30, 35, 40)
 
@@ -83,6 +97,8 @@ class ExtendedConfig:
     odometry_noise_m: float = 0.5  # simulated noise of the travelled distance
     motion_floor: float = 0.0  # forward filter: weight of a move the signed filter rejects
     off_motion_floor: float = 0.02  # the same for off-location captures (noisy turn classes)
+    edge_bin_m: float = 2.5  # hmm+edge: sub-position spacing along an edge
+    edge_sigma_m: float = 1.2  # hmm+edge: odometry vs move length (noise + bin quantisation)
 
     def __post_init__(self) -> None:
         for name in ("db_threshold", "hmm_threshold"):
@@ -144,6 +160,16 @@ class ExtendedContext:
             self._tables[n] = warehouse_table(self.version, n, self.ga)
         return self._tables[n]
 
+    def edge_filter(self) -> EdgeFilter:
+        """``hmm+edge``'s filter (cached): sub-node positions along directed edges."""
+        if "edge" not in self._filters:
+            c = self.cfg
+            self._filters["edge"] = EdgeFilter(self.ga, self.model, EdgeFilterConfig(
+                bin_m=c.edge_bin_m, distance_sigma_m=c.edge_sigma_m,
+                heading_sigma_deg=c.heading_sigma_deg, motion_floor=c.motion_floor,
+                localise_threshold=c.hmm_threshold, localise_radius_m=c.localise_radius_m))
+        return self._filters["edge"]
+
     def forward_filter(self, motion: str, odometry: bool = False) -> ForwardFilter:
         key = f"{motion}+odometry" if odometry else motion
         if key not in self._filters:
@@ -197,7 +223,10 @@ def run_method(name: str, ctx: ExtendedContext, est: np.ndarray, signs: np.ndarr
     if spec["kind"] == "db":
         return _run_db(name, ctx, est, None if signs is None else np.asarray(signs),
                        spec["motion"], probs)
-    ff = ctx.forward_filter(spec["motion"], odometry=spec.get("odometry") == "yes")
+    if spec.get("state") == "edge":
+        ff = ctx.edge_filter()
+    else:
+        ff = ctx.forward_filter(spec["motion"], odometry=spec.get("odometry") == "yes")
     obs = make_observations(est, signs, heading_changes, probs, distances)
     tr = ff.run(obs, viterbi=False, method=name)
     margins: list[float] = []
@@ -671,7 +700,7 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
                        off_radius_m)
         r["method"] = "ON-LOC bsd+turns (paper)"
         results.append(r)
-        for m in [x for x in methods if x in ("hmm", "hmm+heading", "hmm+odometry")]:
+        for m in [x for x in methods if x in ("hmm", "hmm+heading", "hmm+odometry", "hmm+edge")]:
             run = run_routes(m, on_ctx, nodes, lengths, est, signs, heads, xy, off_radius_m,
                              show_progress=show_progress, dists=dists)
             trun = run_routes(m, on_ctx, *on_u[:5], txy, off_radius_m,

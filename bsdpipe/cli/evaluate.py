@@ -11,7 +11,7 @@ from . import command
 
 METHODS_HELP = ("comma-separated methods, side by side on the same routes and estimates: the "
                 "paper's turns, bsd, bsd+turns (default: these three) and the extended "
-                "ll+signed, ll+turns, hmm, hmm+heading, hmm+viterbi, hmm+odometry")
+                "ll+signed, ll+turns, hmm, hmm+heading, hmm+viterbi, hmm+odometry, hmm+edge")
 CRITERION_HELP = ("consistency criterion: paper (the paper's rule, ties by the fixed order), "
                   "untied (a best route tied with one ending elsewhere does not count) or "
                   "margin:N (the best must beat every route ending elsewhere by N bits), "
@@ -219,14 +219,14 @@ def register(sub) -> None:
                    help="matching method: turns, bsd, bsd+turns (paper; default bsd+turns) or "
                         "an extended one: ll+turns (needs --turns or --headings), ll+signed, "
                         "hmm, hmm+viterbi, hmm+heading (need --headings), hmm+odometry "
-                        "(--headings and --distances)")
+                        "and hmm+edge (--headings and --distances)")
     p.add_argument("--headings",
                    help="observed heading changes between consecutive captures, degrees, "
                         "positive = clockwise (right), e.g. --headings=0,88,-3 (write '=' "
                         "when the list starts with a minus sign; n-1 of them; extended methods)")
     p.add_argument("--distances",
                    help="metres travelled between consecutive captures, e.g. 10.2,9.8 "
-                        "(hmm+odometry)")
+                        "(hmm+odometry, hmm+edge)")
     p.add_argument("--criterion", help=CRITERION_HELP + " (default paper)")
     p.add_argument("--q", type=float, help="classifier accuracy for the confidence (default 0.75)")
     p.add_argument("--engine", choices=("numpy", "duckdb"), help="search engine (default numpy)")
