@@ -35,13 +35,13 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 
-from .errors import InputError, SchemaError, WarehouseError
-from .warehouse import Version, Warehouse
+from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
+from bsdpipe.core.resources import sql_dir
+from bsdpipe.store import layout
+from bsdpipe.store.warehouse import Version, Warehouse
 
 log = logging.getLogger(__name__)
 
-_REPO_SQL = Path(__file__).resolve().parents[1] / "sql" / "analytics"
-_PKG_SQL = Path(__file__).resolve().parent / "sql" / "analytics"
 TYPES = ("integer", "ubigint", "double", "boolean", "varchar", "bsdseq", "turns")
 _PARAM = re.compile(
     r"^--\s*param\s+([a-z_][a-z0-9_]*)\s*:\s*([a-z]+)\s*(?:=\s*(\S+))?\s*(?:--\s*(.*))?$")
@@ -53,7 +53,7 @@ U64 = (1 << 64) - 1
 
 
 def query_dirs() -> list[Path]:
-    return [d for d in (_REPO_SQL, _PKG_SQL) if d.is_dir()]
+    return [d for d in (sql_dir("analytics"),) if d.is_dir()]
 
 
 @dataclass(frozen=True)
@@ -279,13 +279,13 @@ def _turns(query: str, name: str, value: Any) -> tuple[bool, ...]:
 
 def pack_descriptor(bsds: tuple[int, ...]) -> tuple[int, int, int]:
     """Step i's BSD at bits [4i, 4i+4) of a 192-bit integer -> (d0, d1, d2) words (ints)."""
-    from .routes import pack
+    from bsdpipe.stages.routes import pack
 
     return tuple(int(w[0]) for w in pack(np.asarray(bsds, dtype=np.int64)))
 
 
 def pack_turns(turns: tuple[bool, ...]) -> int:
-    from .routes import turn_pattern
+    from bsdpipe.stages.routes import turn_pattern
 
     return int(turn_pattern(np.asarray(turns, dtype=bool))[0])
 
@@ -374,8 +374,8 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     if j.is_file():
         stmts.append(f"CREATE OR REPLACE VIEW junctions AS SELECT * FROM read_parquet({_lit(j)});")
     r = version.stage_path("routes")
-    if r.is_dir() and any(r.glob("length=*/bucket=*/*.parquet")):
-        pattern = r / "length=*" / "bucket=*" / "*.parquet"
+    if layout.has_route_files(r):
+        pattern = layout.all_routes_glob(r)
         stmts.append(
             f"CREATE OR REPLACE VIEW routes AS SELECT * FROM read_parquet({_lit(pattern)}, "
             "hive_partitioning = true, hive_types = {'length': INTEGER, 'bucket': INTEGER});")

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import Config
-from .errors import BsdpipeError, InputError
-from .warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
+from bsdpipe.core.config import Config
+from bsdpipe.core.errors import BsdpipeError, InputError
+from bsdpipe.store.warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +64,8 @@ def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
 
 def resolve_extract(city: str, osm_path: str | Path | None = None) -> Path:
     """The OSM extract for ``city``: an explicit path, else located/downloaded for the registry
-    city (``bsdpipe.data.locate_extract``). The city name is checked first (a slug)."""
-    from .data import locate_extract
+    city (``bsdpipe.ingest.data.locate_extract``). The city name is checked first (a slug)."""
+    from bsdpipe.ingest.data import locate_extract
 
     check_city(city)
     return Path(locate_extract(city, explicit=osm_path))
@@ -74,12 +74,12 @@ def resolve_extract(city: str, osm_path: str | Path | None = None) -> Path:
 def default_bbox(city: str, osm_path: str | Path) -> tuple[float, float, float, float] | None:
     """The clip box when none is given: the extract's header bbox, else (for a download with no
     header box, e.g. Overpass XML) the registry city's bbox."""
-    from .osm import header_bbox
+    from bsdpipe.ingest.osm import header_bbox
 
     if header_bbox(osm_path) is not None:
         return None  # the ingest clips to the header bbox itself
     try:
-        from .registry import load_registry
+        from bsdpipe.ingest.registry import load_registry
 
         return tuple(load_registry().get(city).bbox)
     except BsdpipeError:  # not a registry city: ingest reports the missing bbox itself
@@ -129,7 +129,7 @@ def _timed(plan: BuildPlan, name: str, fn: Callable[[], Any]) -> Any:
 
 
 def step_map(plan: BuildPlan) -> Path:
-    from . import osm
+    from bsdpipe.ingest import osm
 
     v = plan.version
     if v.has_stage("map"):
@@ -139,7 +139,7 @@ def step_map(plan: BuildPlan) -> Path:
 
 
 def step_graph(plan: BuildPlan) -> Path:
-    from . import graph
+    from bsdpipe.stages import graph
 
     v = plan.version
     if v.has_stage("graph"):
@@ -149,26 +149,26 @@ def step_graph(plan: BuildPlan) -> Path:
 
 
 def route_shard_count(plan: BuildPlan) -> int:
-    from . import routes
+    from bsdpipe.stages import routes
 
     return routes.shard_count(plan.version, plan.cfg)
 
 
 def step_route_shard(plan: BuildPlan, index: int, n_shards: int) -> Path:
-    from . import routes
+    from bsdpipe.stages import routes
 
     return routes.route_shard(plan.version, plan.cfg, index, n_shards)
 
 
 def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
                          workers: int | None = None) -> Path:
-    from . import routes
+    from bsdpipe.stages import routes
 
     return routes.finalize_routes(plan.version, plan.cfg, shard_paths, workers=workers)
 
 
 def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
-    from . import routes
+    from bsdpipe.stages import routes
 
     v = plan.version
     v.require("map", "graph", "routes")

@@ -23,7 +23,7 @@ from prefect import flow, task
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from bsdpipe import build
-from bsdpipe.config import Config, preset
+from bsdpipe.core.config import Config, preset
 
 
 @task(retries=2, retry_delay_seconds=5)

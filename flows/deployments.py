@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from build_city import build_city, runner_for
 
-from bsdpipe.registry import Registry, load_registry
+from bsdpipe.ingest.registry import Registry, load_registry
 
 log = logging.getLogger("bsdpipe.deployments")
 

@@ -21,8 +21,8 @@ from prefect import flow, task  # noqa: E402
 from prefect.cache_policies import NO_CACHE  # noqa: E402
 
 from bsdpipe import evaluate  # noqa: E402
-from bsdpipe.config import Config  # noqa: E402
-from bsdpipe.warehouse import Warehouse  # noqa: E402
+from bsdpipe.core.config import Config  # noqa: E402
+from bsdpipe.store.warehouse import Warehouse  # noqa: E402
 
 
 @task(cache_policy=NO_CACHE)

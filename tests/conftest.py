@@ -39,8 +39,8 @@ LONDON_SMALL_BBOX = (-0.1010, 51.5125, -0.0945, 51.5155)
 def london_small(tmp_path_factory):
     """A published warehouse Version of a small clip of real London (car roads, M = 40)."""
     from bsdpipe.build import build_city
-    from bsdpipe.config import preset
-    from bsdpipe.warehouse import Warehouse
+    from bsdpipe.core.config import preset
+    from bsdpipe.store.warehouse import Warehouse
 
     root = tmp_path_factory.mktemp("wh")
     build_city(root, "london-small", extract("london"), preset("paper"), LONDON_SMALL_BBOX)

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bsdpipe.observation import GraphArrays, wrap_deg
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.store.graph_io import GraphArrays
 
 
 def street_grid(nx: int = 3, ny: int = 3, block_m: float = 40.0, spacing_m: float = 10.0,
@@ -52,7 +53,7 @@ def street_grid(nx: int = 3, ny: int = 3, block_m: float = 40.0, spacing_m: floa
                 if u < v:
                     adj.add((u, v))
     L = len(loc_xy)
-    node_loc = np.repeat(np.arange(L), 2)
+    node_location = np.repeat(np.arange(L), 2)
     heading = np.stack([loc_head, (loc_head + 180) % 360], axis=1).ravel()
     edges = set()
     for u, v in adj:
@@ -60,35 +61,36 @@ def street_grid(nx: int = 3, ny: int = 3, block_m: float = 40.0, spacing_m: floa
             dx, dy = loc_xy[b] - loc_xy[a]
             bear = np.degrees(np.arctan2(dx, dy)) % 360
             for na in (2 * a, 2 * a + 1):
-                if abs(wrap_deg(heading[na] - bear)) < 90:
+                if abs(wrap_signed_deg(heading[na] - bear)) < 90:
                     for nb in (2 * b, 2 * b + 1):
-                        if abs(wrap_deg(heading[nb] - bear)) < 90:
+                        if abs(wrap_signed_deg(heading[nb] - bear)) < 90:
                             edges.add((na, nb))
     edges = sorted(edges)
     src = np.array([e[0] for e in edges], dtype=np.int64)
     dst = np.array([e[1] for e in edges], dtype=np.int32)
     indptr = np.searchsorted(src, np.arange(2 * L + 1)).astype(np.int64)
-    turn = np.abs(wrap_deg(heading[dst] - heading[src])) >= 60
+    turn = np.abs(wrap_signed_deg(heading[dst] - heading[src])) >= 60
     bsd = rng.integers(0, 16, 2 * L).astype(np.uint8)
-    return GraphArrays(indptr, dst, turn, node_loc.astype(np.int32), heading, bsd, loc_xy)
+    return GraphArrays(node_location=node_location.astype(np.int32), bsd=bsd, indptr=indptr,
+                       dst=dst, turn=turn, heading=heading, loc_xy=loc_xy)
 
 
 def random_walk(ga: GraphArrays, n: int, rng: np.random.Generator, simple: bool = True):
     """A random route of n nodes (no location twice when simple), or None if stuck."""
     for _ in range(200):
         v = [int(rng.integers(ga.n_nodes))]
-        seen = {int(ga.node_loc[v[0]])}
+        seen = {int(ga.node_location[v[0]])}
         while len(v) < n:
             nb = ga.dst[ga.indptr[v[-1]]:ga.indptr[v[-1] + 1]]
             if len(v) >= 2:
-                nb = nb[ga.node_loc[nb] != ga.node_loc[v[-2]]]
+                nb = nb[ga.node_location[nb] != ga.node_location[v[-2]]]
             if simple:
-                nb = np.array([w for w in nb if int(ga.node_loc[w]) not in seen], dtype=int)
+                nb = np.array([w for w in nb if int(ga.node_location[w]) not in seen], dtype=int)
             if nb.size == 0:
                 break
             w = int(rng.choice(nb))
             v.append(w)
-            seen.add(int(ga.node_loc[w]))
+            seen.add(int(ga.node_location[w]))
         if len(v) == n:
             return np.array(v)
     return None
@@ -106,9 +108,9 @@ def enumerate_routes(ga: GraphArrays, n: int):
         u = seq[-1]
         nb = ga.dst[ga.indptr[u]:ga.indptr[u + 1]]
         deg = len(nb)
-        locs = {int(ga.node_loc[x]) for x in seq}
+        locs = {int(ga.node_location[x]) for x in seq}
         for c, w in enumerate(nb):
-            if int(ga.node_loc[w]) in locs:
+            if int(ga.node_location[w]) in locs:
                 continue
             rec(seq + [int(w)], key + c * mult, mult * deg)
 

@@ -1,6 +1,6 @@
 """Analytics queries against hand-computed answers on a tiny hand-made warehouse.
 
-The warehouse (written through bsdpipe.warehouse, in the CONTRACTS.md layout) has 6 nodes,
+The warehouse (written through bsdpipe.store.warehouse, in the CONTRACTS.md layout) has 6 nodes,
 two estimates tables and routes of lengths 1, 2 and 33 (33 steps reach the d1 and d2 words).
 Every expected number below is worked out by hand in the comments.
 """
@@ -16,8 +16,8 @@ import pytest
 from bsdpipe import analytics
 from bsdpipe.analytics import bind_params, connect, load_query, pack_descriptor, run_sql
 from bsdpipe.cli import main
-from bsdpipe.errors import InputError, WarehouseError
-from bsdpipe.warehouse import Warehouse
+from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.store.warehouse import Warehouse
 
 U64 = pa.uint64()
 # truth: n0 0000, n1 0000, n2 1000, n3 0100, n4 0011, n5 1111
@@ -340,7 +340,7 @@ def test_unknown_or_malformed_estimates_table(version, tmp_path):
         run_sql("bit_agreement", version, {"estimates": "cnn"})
     bad = tmp_path / "bad.parquet"
     _write(bad, {"node": [0], "bits": [1]}, {"node": pa.int32(), "bits": pa.uint8()})
-    from bsdpipe.errors import SchemaError
+    from bsdpipe.core.errors import SchemaError
 
     with pytest.raises(SchemaError, match="cannot define a view .*node_id, bsd"):
         run_sql("bsd_histogram", version, {}, extra_estimates={"bad": bad})

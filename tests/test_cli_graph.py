@@ -14,7 +14,7 @@ from test_graph import capture_tables
 from test_osm import SMALL, t_junction_map, write_osm
 
 from bsdpipe.cli import main
-from bsdpipe.warehouse import Warehouse
+from bsdpipe.store.warehouse import Warehouse
 
 BBOX = ",".join(str(v) for v in SMALL["london"])
 
@@ -215,7 +215,7 @@ def test_build_bad_input_and_bad_keep_write_nothing(tmp_path, capsys):
 
 
 def test_publish_keep_0_publishes_nothing(tmp_path):
-    from bsdpipe.errors import InputError
+    from bsdpipe.core.errors import InputError
 
     city = Warehouse(tmp_path).city("t")
     v = city.build_dir("abc")
@@ -284,8 +284,8 @@ def test_file_system_errors_are_one_line(tmp_path, capsys):
 
 def test_capture_graph_gets_a_route_warehouse_and_search(tmp_path, capsys):
     """An imported capture graph (no OSM) -> `routes build` -> exact search finds its routes."""
-    from bsdpipe import routes as R
     from bsdpipe.search import search
+    from bsdpipe.stages import routes as R
 
     nodes, edges = capture_tables()
     nodes.write_parquet(tmp_path / "nodes.parquet")

@@ -1,7 +1,7 @@
 import pytest
 
-from bsdpipe.config import Config, preset
-from bsdpipe.errors import ConfigError
+from bsdpipe.core.config import Config, preset
+from bsdpipe.core.errors import ConfigError
 
 
 def test_unknown_keys_rejected():

@@ -80,9 +80,9 @@ def _wait_gone(pids: set[int], timeout: float = 15.0) -> set[int]:
 
 
 def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_path, london_small):
-    from bsdpipe import routes
-    from bsdpipe.config import preset
-    from bsdpipe.warehouse import Warehouse
+    from bsdpipe.core.config import preset
+    from bsdpipe.stages import routes
+    from bsdpipe.store.warehouse import Warehouse
     from flows.build_city import build_city as flow_build
     from flows.build_city import runner_for
 

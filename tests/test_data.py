@@ -17,12 +17,12 @@ import osmium
 import pytest
 from conftest import extract
 
-from bsdpipe import data
 from bsdpipe.cli import main
-from bsdpipe.data import locate_extract, overpass_query
-from bsdpipe.errors import InputError
-from bsdpipe.registry import parse_registry
-from bsdpipe.warehouse import sha256_file
+from bsdpipe.core.errors import InputError
+from bsdpipe.ingest import data
+from bsdpipe.ingest.data import locate_extract, overpass_query
+from bsdpipe.ingest.registry import parse_registry
+from bsdpipe.store.warehouse import sha256_file
 
 LONDON_SHA = "7495f6978eb64ba9da1af34aca1a3716e562f79105fa40b765b52e929c7641ff"
 
@@ -288,7 +288,7 @@ def test_failing_download_keeps_the_published_version(server, tmp_path, monkeypa
     from test_analytics import make_version
 
     from bsdpipe.analytics import run_sql
-    from bsdpipe.warehouse import Warehouse
+    from bsdpipe.store.warehouse import Warehouse
 
     wh = Warehouse(tmp_path / "wh")
     make_version(wh, city="tiny")

@@ -12,8 +12,9 @@ import shapely
 from shapely.affinity import rotate
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box
 
-from bsdpipe.config import DescriptorConfig
-from bsdpipe.descriptors import (
+from bsdpipe.core.config import DescriptorConfig
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.stages.descriptors import (
     bsd_str,
     compute_bsd,
     first_hits,
@@ -23,7 +24,6 @@ from bsdpipe.descriptors import (
     reverse_bsd,
     synthetic_city,
 )
-from bsdpipe.errors import ConfigError, InputError
 
 CFG = DescriptorConfig()
 NOJ = np.zeros((0, 2))
@@ -400,8 +400,8 @@ def road_nodes(roads, spacing=10.0):
 def test_real_london_clip_matches_reference():
     from conftest import LONDON_SMALL_BBOX, extract
 
-    from bsdpipe import osm
-    from bsdpipe.config import MapConfig
+    from bsdpipe.core.config import MapConfig
+    from bsdpipe.ingest import osm
 
     md = osm.read_osm(extract("london"), MapConfig(), bbox=LONDON_SMALL_BBOX)
     bld, junc = md.building_geoms(), md.junctions_xy()

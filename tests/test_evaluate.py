@@ -8,8 +8,8 @@ import polars as pl
 import pytest
 from test_localise import brute_search, grid_graph
 
-from bsdpipe.config import LocaliseConfig
-from bsdpipe.errors import ConfigError, InputError
+from bsdpipe.core.config import LocaliseConfig
+from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.evaluate import (
     draw_test_routes,
     estimates_for_routes,
@@ -118,7 +118,7 @@ def test_estimates_for_unknown_nodes_are_rejected():
 
 
 def _setting(idx, routes, q, seed=0):
-    true = np.where(routes.nodes >= 0, idx.node_bsd[np.clip(routes.nodes, 0, None)], 0)
+    true = np.where(routes.nodes >= 0, idx.bsd[np.clip(routes.nodes, 0, None)], 0)
     cfg = LocaliseConfig(q=q)
     return simulated_settings(true.astype(np.uint8), cfg, False,
                               flip_uniforms(routes.nodes.shape, seed))[0]
@@ -159,12 +159,12 @@ def unique_flags(idx, fn, routes, turns) -> np.ndarray:
     pattern, by brute force over all routes."""
     count: dict = {}
     for r in fn.routes:
-        key = (tuple(int(idx.node_bsd[v]) for v in r["nodes"]), tuple(r["turns"]))
+        key = (tuple(int(idx.bsd[v]) for v in r["nodes"]), tuple(r["turns"]))
         count[key] = count.get(key, 0) + 1
     out = np.zeros(routes.nodes.shape, bool)
     for i in range(routes.n):
         for n in range(1, routes.width + 1):
-            key = (tuple(idx.node_bsd[routes.nodes[i, :n]].tolist()),
+            key = (tuple(idx.bsd[routes.nodes[i, :n]].tolist()),
                    tuple(turns[i, :n - 1].tolist()))
             out[i, n - 1] = count[key] == 1
     return out
@@ -190,7 +190,7 @@ def test_exact_bsds_localise_every_unique_route_on_the_grid():
     routes = draw_test_routes(idx, 60, m, seed=9)
     turns = route_turns(idx, routes)
     setting = _setting(idx, routes, 1.0)
-    assert np.array_equal(setting.est, idx.node_bsd[routes.nodes])
+    assert np.array_equal(setting.est, idx.bsd[routes.nodes])
     crits = [Criterion.parse("untied"), Criterion.parse("paper")]
     res = evaluate_routes(idx, fn, routes, [setting], ["bsd+turns"], crits, k=5,
                           show_progress=False)
@@ -224,7 +224,7 @@ def _unique_on_warehouse(version, index, routes, turns) -> np.ndarray:
     from bsdpipe.search import load_length, pack_descriptors, pack_turns, routes_stage
 
     stage = routes_stage(version)
-    true = index.node_bsd[routes.nodes]
+    true = index.bsd[routes.nodes]
     out = np.zeros(routes.nodes.shape, bool)
     for n in range(1, routes.width + 1):
         arr = load_length(stage, n)

@@ -11,8 +11,9 @@ import polars as pl
 import pytest
 from test_extended_methods import _unique
 
-from bsdpipe.config import LocaliseConfig
-from bsdpipe.errors import ConfigError, InputError
+from bsdpipe.core.config import LocaliseConfig
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.store.graph_io import load_graph_arrays
 
 LEN = 20
 METHODS = ("bsd+turns", "ll+signed", "hmm+heading")
@@ -30,9 +31,8 @@ def q1_run(london_small):
 
 def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
     from bsdpipe.evaluate import draw_test_routes, evaluate_city
-    from bsdpipe.extended_methods import ExtendedContext
-    from bsdpipe.localise import GraphIndex
-    from bsdpipe.observation import ObservationModel
+    from bsdpipe.localise.beyond.observation import ObservationModel
+    from bsdpipe.localise.beyond.runner import ExtendedContext
 
     _, summary = q1_run
     d = london_small.stage_path("eval/ext-q1")
@@ -53,7 +53,7 @@ def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
 
     # q = 1, on-location: every route unique in the warehouse (BSDs + signed turns over its
     # LEN nodes, counted over all routes of that length) is localised, and correctly
-    routes = draw_test_routes(GraphIndex.from_version(london_small), 16, LEN, seed=4)
+    routes = draw_test_routes(load_graph_arrays(london_small), 16, LEN, seed=4)
     tr = pl.read_parquet(d / "test_routes.parquet").sort("route_id", "step")
     assert np.array_equal(tr["node_id"].to_numpy().reshape(16, LEN), routes.nodes)
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
@@ -127,12 +127,12 @@ def test_q_sweep_covers_the_extended_methods(london_small):
 def test_localise_cli_runs_an_extended_method(london_small, capsys):
     from bsdpipe.cli import main
     from bsdpipe.evaluate import draw_test_routes
-    from bsdpipe.extended_methods import ExtendedContext
-    from bsdpipe.localise import GraphIndex, localise_extended
-    from bsdpipe.observation import ObservationModel, route_heading_changes
+    from bsdpipe.localise import localise_extended
+    from bsdpipe.localise.beyond.observation import ObservationModel, route_heading_changes
+    from bsdpipe.localise.beyond.runner import ExtendedContext
 
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
-    routes = draw_test_routes(GraphIndex.from_version(london_small), 16, LEN, seed=4)
+    routes = draw_test_routes(load_graph_arrays(london_small), 16, LEN, seed=4)
     r = int(np.flatnonzero(_unique(ctx, routes))[0])
     v = routes.nodes[r]
     bsd = ",".join(format(int(b), "04b") for b in ctx.ga.bsd[v])
@@ -146,9 +146,9 @@ def test_localise_cli_runs_an_extended_method(london_small, capsys):
         assert [s["step"] for s in out["steps"]] == list(range(1, LEN + 1))
         assert out["localised_at"] is not None, method
         last = out["steps"][-1]
-        assert last["localised"] and last["location_id"] == int(ctx.ga.node_loc[v[-1]])
+        assert last["localised"] and last["location_id"] == int(ctx.ga.node_location[v[-1]])
         at = out["steps"][out["localised_at"] - 1]
-        assert at["location_id"] == int(ctx.ga.node_loc[v[out["localised_at"] - 1]])
+        assert at["location_id"] == int(ctx.ga.node_location[v[out["localised_at"] - 1]])
     # the human table prints too
     assert main(["localise", "--warehouse", root, "--city", "london-small", "--bsd", bsd,
                  "--headings", heads, "--method", "hmm", "--q", "1"]) == 0
@@ -175,8 +175,8 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
     the classifier cannot call (p = 0.5, hard decision 1) cost the soft extended methods
     nothing, while under q = 1 a hard wrong bit rules the true route out."""
     from bsdpipe.evaluate import estimates_path, prepare, run_inputs, summarise_result
-    from bsdpipe.extended_methods import ExtendedContext
-    from bsdpipe.observation import ObservationModel
+    from bsdpipe.localise.beyond.observation import ObservationModel
+    from bsdpipe.localise.beyond.runner import ExtendedContext
 
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
     n = ctx.ga.n_nodes
@@ -205,7 +205,7 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
         assert (r.first["paper"][uniq] > 0).all() and r.correct["paper"][uniq].all(), m
         # and at the last step the best location is the true one for every unique route
         last = r.steps["end_loc"][uniq, -1]
-        assert (last == ctx.ga.node_loc[inputs.routes.nodes[uniq, -1]]).all(), m
+        assert (last == ctx.ga.node_location[inputs.routes.nodes[uniq, -1]]).all(), m
     summ = summarise_result(res, inputs.index)
     assert summ["extended"]["soft_probabilities"] is True
     # without the probabilities (same hard bsd), q = 1 cannot explain the wrong bits

@@ -7,8 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bsdpipe.errors import ConfigError
-from bsdpipe.extended_methods import (
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.localise.beyond.likelihood import signed_pattern
+from bsdpipe.localise.beyond.observation import ObservationModel, route_signs
+from bsdpipe.localise.beyond.runner import (
     EXTENDED_METHODS,
     ExtendedConfig,
     ExtendedContext,
@@ -18,8 +20,7 @@ from bsdpipe.extended_methods import (
     run_routes,
     with_threshold,
 )
-from bsdpipe.likelihood_search import signed_pattern
-from bsdpipe.observation import ObservationModel, route_signs
+from bsdpipe.store.graph_io import load_graph_arrays
 
 LEN = 20
 
@@ -27,10 +28,9 @@ LEN = 20
 @pytest.fixture(scope="module")
 def setup(london_small):
     from bsdpipe.evaluate import draw_test_routes
-    from bsdpipe.localise import GraphIndex
 
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
-    routes = draw_test_routes(GraphIndex.from_version(london_small), 40, LEN, seed=4)
+    routes = draw_test_routes(load_graph_arrays(london_small), 40, LEN, seed=4)
     return ctx, routes
 
 
@@ -70,7 +70,7 @@ def test_q1_unique_routes_localised_correctly(setup, method):
     assert (run.first > 0).all(), f"{method}: not localised: {np.flatnonzero(run.first == 0)}"
     assert run.correct.all(), f"{method}: wrong at first localisation: {np.flatnonzero(~run.correct)}"
     # and at the last step the best location is the true one
-    assert (run.location[:, -1] == ctx.ga.node_loc[nodes[:, -1]]).all()
+    assert (run.location[:, -1] == ctx.ga.node_location[nodes[:, -1]]).all()
 
 
 def test_threshold_choice_and_noise(setup):
@@ -99,7 +99,7 @@ def test_threshold_choice_and_noise(setup):
 
 
 def test_offmap_captures_match_graph_on_locations(london_small, setup):
-    from bsdpipe.offmap import (
+    from bsdpipe.localise.beyond.offmap import (
         OffMapConfig,
         advance_probabilities,
         load_map_inputs,
@@ -127,8 +127,8 @@ def test_offmap_captures_match_graph_on_locations(london_small, setup):
 def test_method_run_plugs_into_evaluate(setup):
     """An extended method's run goes through engineer E's metrics and results table."""
     from bsdpipe.evaluate import EvalResult, Setting, TestRoutes, results_frame, run_metrics
-    from bsdpipe.extended_methods import method_run
-    from bsdpipe.localise import Criterion, GraphIndex
+    from bsdpipe.localise import Criterion
+    from bsdpipe.localise.beyond.runner import method_run
 
     ctx, routes = setup
     nodes = routes.nodes[:6, :LEN]
@@ -142,7 +142,7 @@ def test_method_run_plugs_into_evaluate(setup):
     mr = method_run(run, setting, crit)
     m = run_metrics(mr, tr, crit)
     assert m["method"] == "hmm" and m["criteria"]["paper"]["within"]["20"] == 100.0
-    index = GraphIndex.from_version(ctx.version)
+    index = load_graph_arrays(ctx.version)
     frame = results_frame(EvalResult(tr, crit, [mr], 0.0), index)
     assert frame.height == 6 * LEN and frame["correct_location"].sum() > 0
 
@@ -150,7 +150,7 @@ def test_method_run_plugs_into_evaluate(setup):
 def test_soft_probabilities_path(setup):
     """Per-bit probabilities: confident, mostly right probabilities localise like q = 1; an
     uncertain bit (p = 0.5) costs nothing either way."""
-    from bsdpipe.extended_methods import run_method
+    from bsdpipe.localise.beyond.runner import run_method
 
     ctx, routes = setup
     uniq = np.flatnonzero(_unique(ctx, routes))[:5]
@@ -163,4 +163,4 @@ def test_soft_probabilities_path(setup):
         signs = route_signs(ctx.ga, v)
         for m in ("ll+signed", "hmm"):
             tr = run_method(m, ctx, np.zeros(LEN, np.uint8), signs, probs=p)
-            assert tr.location[-1] == ctx.ga.node_loc[v[-1]], (m, r)
+            assert tr.location[-1] == ctx.ga.node_location[v[-1]], (m, r)

@@ -23,8 +23,8 @@ def harness():
 
 
 def test_build_city_flow_matches_library_and_skips_rerun(harness, tmp_path, london_small):
-    from bsdpipe import routes
-    from bsdpipe.warehouse import Warehouse
+    from bsdpipe.stages import routes
+    from bsdpipe.store.warehouse import Warehouse
     from flows.build_city import build_city as flow_build
 
     out = flow_build(city="london-small", osm_path=str(extract("london")),

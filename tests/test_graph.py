@@ -11,10 +11,11 @@ from conftest import extract
 from pyproj import Geod
 from test_osm import SMALL, box_building, t_junction_map, write_osm
 
-from bsdpipe.config import Config, GraphConfig, MapConfig
-from bsdpipe.errors import ConfigError, SchemaError
-from bsdpipe.geo import angle_diff_deg
-from bsdpipe.graph import (
+from bsdpipe.core.config import Config, GraphConfig, MapConfig
+from bsdpipe.core.errors import ConfigError, SchemaError
+from bsdpipe.core.geo import angle_diff_deg
+from bsdpipe.ingest.osm import ingest_stage, read_osm
+from bsdpipe.stages.graph import (
     Graph,
     build_graph,
     graph_stage,
@@ -22,8 +23,7 @@ from bsdpipe.graph import (
     load_graph,
     write_graph,
 )
-from bsdpipe.osm import ingest_stage, read_osm
-from bsdpipe.warehouse import Warehouse
+from bsdpipe.store.warehouse import Warehouse
 
 GEOD = Geod(ellps="WGS84")
 
@@ -366,7 +366,7 @@ def test_import_capture_errors(change, msg):
 # -- stage with descriptors -----------------------------------------------------------------
 
 def test_graph_stage_writes_bsd(tmp_path):
-    """T junction with a building: the stage fills BSDs (via bsdpipe.descriptors) and records
+    """T junction with a building: the stage fills BSDs (via bsdpipe.stages.descriptors) and records
     counts + histogram; the node 5 m before J heading for it sees the junction in front."""
     cfg = Config()
     v = Warehouse(tmp_path / "wh").city("t").build_dir("d")

@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 from extended_helpers import random_walk, street_grid
 
-from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.hmm import (
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.hmm import (
     FilterConfig,
     ForwardFilter,
     Observation,
     consistency,
     observations_from_route,
 )
-from bsdpipe.observation import ObservationModel, turn_class, wrap_deg
+from bsdpipe.localise.beyond.observation import ObservationModel, turn_class
 
 
 def brute_force(ga, model, cfg, obs):
@@ -25,7 +26,7 @@ def brute_force(ga, model, cfg, obs):
     ech = ga.edge_change()
 
     def dist(a, b):
-        return float(np.hypot(*(ga.loc_xy[ga.node_loc[a]] - ga.loc_xy[ga.node_loc[b]])))
+        return float(np.hypot(*(ga.loc_xy[ga.node_location[a]] - ga.loc_xy[ga.node_location[b]])))
 
     def out(v):
         return [(int(ga.dst[e]), float(ech[e]), int(esign[e]))
@@ -34,11 +35,11 @@ def brute_force(ga, model, cfg, obs):
     def options(pred, v):
         opts = {0: [(pred, v, 0.0, 0, 0.0)], 1: [], 2: []}
         for w, c1, s1 in out(v):
-            if pred is not None and ga.node_loc[w] == ga.node_loc[pred]:
+            if pred is not None and ga.node_location[w] == ga.node_location[pred]:
                 continue
             opts[1].append((v, w, c1, s1, dist(v, w)))
             for x, c2, _ in out(w):
-                if ga.node_loc[x] == ga.node_loc[v]:
+                if ga.node_location[x] == ga.node_location[v]:
                     continue
                 c = c1 + c2
                 opts[2].append((w, x, c, int(turn_class(c, ga.turn_threshold_deg)),
@@ -69,7 +70,7 @@ def brute_force(ga, model, cfg, obs):
                     if cfg.motion == "signed":
                         mw = 1.0 if s == o.sign else cfg.motion_floor
                     elif cfg.motion == "heading":
-                        d = float(wrap_deg(o.heading_change - c)) / cfg.heading_sigma_deg
+                        d = float(wrap_signed_deg(o.heading_change - c)) / cfg.heading_sigma_deg
                         mw = np.exp(-0.5 * d * d)
                     else:
                         mw = 1.0
@@ -100,8 +101,8 @@ def _obs(ga, model, n, seed, noise=0.0):
     est = model.sample(ga.bsd[route], rng)
     obs = observations_from_route(ga, route, est, heading_noise_deg=noise, rng=rng)
     for i, o in enumerate(obs[1:], start=1):  # odometry: the travelled distance, noisy
-        o.distance_m = float(np.hypot(*(ga.loc_xy[ga.node_loc[route[i]]]
-                                        - ga.loc_xy[ga.node_loc[route[i - 1]]]))
+        o.distance_m = float(np.hypot(*(ga.loc_xy[ga.node_location[route[i]]]
+                                        - ga.loc_xy[ga.node_location[route[i - 1]]]))
                              + rng.normal(0, 2.0))
     return route, obs
 
@@ -135,7 +136,7 @@ def test_no_immediate_reversal_and_no_mass_loss():
     mv = ff.moves
     E = ga.n_edges
     ee = (mv.frm < E) & (mv.adv == 1)
-    assert np.all(ga.node_loc[ga.dst[mv.to[ee]]] != ga.node_loc[ga.src[mv.frm[ee]]])
+    assert np.all(ga.node_location[ga.dst[mv.to[ee]]] != ga.node_location[ga.src[mv.frm[ee]]])
     rng = np.random.default_rng(0)
     for _ in range(10):
         route = random_walk(ga, 8, rng)
@@ -173,8 +174,8 @@ def test_q1_localises_true_route_on_grid():
         tr = ff.run(observations_from_route(ga, route, ga.bsd[route]), viterbi=True)
         k = tr.first_localised
         assert k is not None
-        assert tr.location[k] == ga.node_loc[route[k]]
-        assert tr.location[-1] == ga.node_loc[route[-1]]
+        assert tr.location[k] == ga.node_location[route[k]]
+        assert tr.location[-1] == ga.node_location[route[-1]]
         np.testing.assert_array_equal(tr.paths[-1], route)
 
 

@@ -1,4 +1,4 @@
-"""hmm+edge (bsdpipe.hmm.EdgeFilter): the forward filter whose state is the position along a
+"""hmm+edge (bsdpipe.localise.beyond.hmm.EdgeFilter): the forward filter whose state is the position along a
 directed edge at sub-node resolution. Checked against a brute-force enumeration of every
 sub-step walk on a hand-made grid, and on a small clip of real London: with q = 1, exact
 odometry and heading changes and on-location captures, every unique route is localised
@@ -10,17 +10,19 @@ import numpy as np
 import pytest
 from extended_helpers import random_walk, street_grid
 
-from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.extended_methods import (
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.hmm import EdgeFilter, EdgeFilterConfig, Observation
+from bsdpipe.localise.beyond.likelihood import signed_pattern
+from bsdpipe.localise.beyond.observation import ObservationModel, route_heading_changes, route_signs
+from bsdpipe.localise.beyond.runner import (
     EXTENDED_METHODS,
     ExtendedContext,
     route_distances,
     route_motion,
     run_routes,
 )
-from bsdpipe.hmm import EdgeFilter, EdgeFilterConfig, Observation
-from bsdpipe.likelihood_search import signed_pattern
-from bsdpipe.observation import ObservationModel, route_heading_changes, route_signs, wrap_deg
+from bsdpipe.store.graph_io import load_graph_arrays
 
 LEN = 20
 
@@ -32,7 +34,7 @@ def brute_force(ff: EdgeFilter, obs: list[Observation], viterbi: bool = False) -
     ga, cfg = ff.ga, ff.ecfg
     lik = ff.model.likelihood_table()
     src = ga.src
-    elen = np.hypot(*(ga.loc_xy[ga.node_loc[ga.dst]] - ga.loc_xy[ga.node_loc[src]]).T)
+    elen = np.hypot(*(ga.loc_xy[ga.node_location[ga.dst]] - ga.loc_xy[ga.node_location[src]]).T)
     m = np.maximum(1, np.rint(elen / cfg.bin_m)).astype(int)
     states = [(e, k) for e in range(ga.n_edges) for k in range(m[e])]
     index = {s: i for i, s in enumerate(states)}
@@ -48,7 +50,7 @@ def brute_force(ff: EdgeFilter, obs: list[Observation], viterbi: bool = False) -
             return [((e, k + 1), 1.0, step)]
         v = int(ga.dst[e])
         nxt = [f for f in range(ga.indptr[v], ga.indptr[v + 1])
-               if ga.node_loc[ga.dst[f]] != ga.node_loc[src[e]]]
+               if ga.node_location[ga.dst[f]] != ga.node_location[src[e]]]
         return [((f, 0), 1.0 / len(nxt), step) for f in nxt]
 
     def walks(s, limit):  # every walk from s of length <= limit: (end, probability, metres)
@@ -75,8 +77,8 @@ def brute_force(ff: EdgeFilter, obs: list[Observation], viterbi: bool = False) -
             for end, p, d in walks(s, o.distance_m + 5 * cfg.distance_sigma_m):
                 if abs(d - o.distance_m) > 5 * cfg.distance_sigma_m:
                     continue
-                ch = float(wrap_deg(ga.heading[node(end)] - ga.heading[node(s)]))
-                hz = float(wrap_deg(o.heading_change - ch)) / cfg.heading_sigma_deg
+                ch = float(wrap_signed_deg(ga.heading[node(end)] - ga.heading[node(s)]))
+                hz = float(wrap_signed_deg(o.heading_change - ch)) / cfg.heading_sigma_deg
                 dz = (d - o.distance_m) / cfg.distance_sigma_m
                 w = (alpha[i] * p * np.exp(-0.5 * hz * hz - 0.5 * dz * dz)
                      * lik[ga.bsd[node(end)], o.bsd])
@@ -105,7 +107,7 @@ def test_posterior_equals_brute_force_on_hand_made_grid(seed):
     v = np.asarray(random_walk(ga, 6, rng))
     est = model.sample(ga.bsd[v], rng)
     ch = route_heading_changes(ga, v) + rng.normal(0, 5, v.size - 1)
-    d = np.hypot(*np.diff(ga.loc_xy[ga.node_loc[v]], axis=0).T) + rng.normal(0, 1.0, v.size - 1)
+    d = np.hypot(*np.diff(ga.loc_xy[ga.node_location[v]], axis=0).T) + rng.normal(0, 1.0, v.size - 1)
     obs = [Observation(bsd=int(est[0]))] + [
         Observation(bsd=int(est[i]), heading_change=float(ch[i - 1]), distance_m=float(d[i - 1]))
         for i in range(1, v.size)]
@@ -128,11 +130,10 @@ def test_posterior_equals_brute_force_on_hand_made_grid(seed):
 
 def test_q1_exact_odometry_unique_routes_localised_correctly(london_small):
     from bsdpipe.evaluate import draw_test_routes
-    from bsdpipe.localise import GraphIndex
 
     assert "hmm+edge" in EXTENDED_METHODS
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
-    routes = draw_test_routes(GraphIndex.from_version(london_small), 40, LEN, seed=4)
+    routes = draw_test_routes(load_graph_arrays(london_small), 40, LEN, seed=4)
     # routes whose (descriptor, signed turns) occurs once among all routes of length LEN
     tab = ctx.table(LEN)
     keys: dict = {}
@@ -156,11 +157,11 @@ def test_q1_exact_odometry_unique_routes_localised_correctly(london_small):
                      dists=dists)
     assert (run.first > 0).all(), f"not localised: {np.flatnonzero(run.first == 0)}"
     assert run.correct.all(), f"wrong at first localisation: {np.flatnonzero(~run.correct)}"
-    assert (run.location[:, -1] == ctx.ga.node_loc[nodes[:, -1]]).all()
+    assert (run.location[:, -1] == ctx.ga.node_location[nodes[:, -1]]).all()
     assert run.top1_last5[:, -1].all()  # the Viterbi path's last 5 nodes are the true ones
     # the posterior over sub-positions is a distribution after every step
     ff = ctx.edge_filter()
-    from bsdpipe.extended_methods import make_observations
+    from bsdpipe.localise.beyond.runner import make_observations
 
     obs = make_observations(est[0], signs[0], heads[0], distances=dists[0])
     alpha = ff.initial(obs[0])

@@ -9,8 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 from extended_helpers import enumerate_routes, route_arrays, street_grid
 
-from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.likelihood_search import (
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.localise.beyond.likelihood import (
     RouteTable,
     decode_signed,
     duckdb_scores,
@@ -23,8 +23,13 @@ from bsdpipe.likelihood_search import (
     signed_pattern,
     weighted_cost,
 )
-from bsdpipe.observation import BitConfusion, ObservationModel, route_signs, soft_terms
-from bsdpipe.routes import bucket_of
+from bsdpipe.localise.beyond.observation import (
+    BitConfusion,
+    ObservationModel,
+    route_signs,
+    soft_terms,
+)
+from bsdpipe.stages.routes import bucket_of
 
 N_BUCKETS = 3
 
@@ -182,10 +187,10 @@ def test_q1_unique_routes_posterior_localises(grid, routes_dir):
     for i in range(0, cols["start"].size, 7):
         seq = seqs[(int(cols["start"][i]), int(cols["path"][i]))]
         signs = route_signs(grid, np.array(seq))
-        res = posterior_step(table, grid.bsd[seq], terms, signs, grid.node_loc)
+        res = posterior_step(table, grid.bsd[seq], terms, signs, grid.node_location)
         if seen[keys[i]] == 1:
             checked += 1
-            assert res["best_loc"] == grid.node_loc[seq[-1]]
+            assert res["best_loc"] == grid.node_location[seq[-1]]
             assert res["confidence"] > 0.999 and not res["tie_elsewhere"]
     assert checked > 20
 

@@ -8,15 +8,23 @@ import math
 import numpy as np
 import pytest
 
-from bsdpipe.config import LocaliseConfig
-from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.localise import Candidates, Criterion, GraphIndex, Localiser, location_share, summarise
+from bsdpipe.core.config import LocaliseConfig
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.localise import (
+    Candidates,
+    Criterion,
+    GraphArrays,
+    Localiser,
+    location_share,
+    summarise,
+)
+from bsdpipe.store.graph_io import from_tables as graph_from_tables
 
 
 # --------------------------------------------------------------------------------------------
 # a tiny graph and an obviously-correct search over all of its routes
 # --------------------------------------------------------------------------------------------
-def grid_graph(side: int = 4, seed: int = 0) -> GraphIndex:
+def grid_graph(side: int = 4, seed: int = 0) -> GraphArrays:
     """side x side grid of locations, one node each, edges both ways between neighbours,
     random BSDs and random turn flags per edge."""
     rng = np.random.default_rng(seed)
@@ -33,10 +41,10 @@ def grid_graph(side: int = 4, seed: int = 0) -> GraphIndex:
     turn = rng.random(len(src)) < 0.4
     bsd = rng.integers(0, 16, n)
     lon = np.arange(n, dtype=float) * 1e-4
-    return GraphIndex.from_tables(np.arange(n), np.arange(n), bsd, src, dst, turn, lon, lon)
+    return graph_from_tables(np.arange(n), np.arange(n), bsd, src, dst, turn, lon, lon)
 
 
-def all_routes(index: GraphIndex, max_len: int) -> list[dict]:
+def all_routes(index: GraphArrays, max_len: int) -> list[dict]:
     """Every route (no location twice) of 1..max_len nodes with its key, by recursion."""
     out = []
     ip, dst, turn, loc = index.indptr, index.dst, index.turn, index.node_location
@@ -59,7 +67,7 @@ def all_routes(index: GraphIndex, max_len: int) -> list[dict]:
     return out
 
 
-def brute_search(index: GraphIndex, max_len: int):
+def brute_search(index: GraphArrays, max_len: int):
     """Every route enumerated by recursion; a query scores all routes of its length (numpy
     popcount of the per-step xor) and sorts by (hamming, start, path)."""
     routes = all_routes(index, max_len)
@@ -69,7 +77,7 @@ def brute_search(index: GraphIndex, max_len: int):
         if not rs:
             continue
         nodes = np.array([r["nodes"] for r in rs], np.int32)
-        by_len[n] = {"nodes": nodes, "bsd": index.node_bsd[nodes],
+        by_len[n] = {"nodes": nodes, "bsd": index.bsd[nodes],
                      "turns": np.array([r["turns"] for r in rs], bool).reshape(len(rs), n - 1),
                      "start": np.array([r["start"] for r in rs], np.int64),
                      "path": np.array([r["path"] for r in rs], np.uint64)}
@@ -216,12 +224,12 @@ def hand_candidates(rows):
 
 def test_confidence_is_the_papers_likelihood_ratio():
     # one node per location, all BSDs 0; query bits set so the two routes differ by 2 bits
-    idx = GraphIndex.from_tables(np.arange(6), np.arange(6), np.zeros(6, int),
+    idx = graph_from_tables(np.arange(6), np.arange(6), np.zeros(6, int),
                                  [0, 1, 2, 3, 4], [1, 2, 3, 4, 5], [False] * 5)
     query = np.array([[0b0011, 0b0000]], np.uint8)  # 2 gap bits at the first step
     c = hand_candidates([(2, 0, [0, 1]), (4, 2, [2, 3])])
     # node bsd are 0, so both candidates are at 2 from the query by node bsd; patch bsd
-    idx.arrays.bsd[2] = 0b1100  # route 2 has 2 more (junction) bits wrong
+    idx.bsd[2] = 0b1100  # route 2 has 2 more (junction) bits wrong
     s = summarise(c, idx, query, 0.75, 0.75)
     assert 10 ** s.log10_conf[0] == pytest.approx(9.0)  # (0.75 / 0.25) ^ 2
     # per type: junction bits at 0.9 -> (0.9 / 0.1) ^ 2 = 81
@@ -232,7 +240,7 @@ def test_confidence_is_the_papers_likelihood_ratio():
 
 
 def test_ties_elsewhere_and_same_place():
-    idx = GraphIndex.from_tables(np.arange(6), np.arange(6), np.zeros(6, int),
+    idx = graph_from_tables(np.arange(6), np.arange(6), np.zeros(6, int),
                                  [0, 1, 2, 3, 4, 0], [1, 2, 3, 4, 5, 2], [False] * 6)
     # second best ties and ends at the same location (node 2): not a tie "elsewhere"
     c = hand_candidates([(1, 0, [0, 1, 2]), (1, 1, [1, 0, 2]), (3, 3, [3, 4, 5])])
@@ -250,7 +258,7 @@ def test_ties_elsewhere_and_same_place():
 # --------------------------------------------------------------------------------------------
 # the online localiser on the tiny graph
 # --------------------------------------------------------------------------------------------
-def true_route(index: GraphIndex, fn, n: int, seed: int = 1) -> list[int]:
+def true_route(index: GraphArrays, fn, n: int, seed: int = 1) -> list[int]:
     rng = np.random.default_rng(seed)
     longs = [r for r in fn.routes if len(r["nodes"]) == n]
     return longs[int(rng.integers(len(longs)))]
@@ -260,7 +268,7 @@ def test_localiser_with_exact_bsds_finds_the_route():
     idx = grid_graph()
     fn = brute_search(idx, 9)
     r = true_route(idx, fn, 9)
-    bsd = [int(idx.node_bsd[v]) for v in r["nodes"]]
+    bsd = [int(idx.bsd[v]) for v in r["nodes"]]
     cfg = LocaliseConfig(q=1.0)
     loc = Localiser(fn, idx, config=cfg, max_len=9)
     steps = loc.run(bsd, r["turns"])
@@ -281,7 +289,7 @@ def test_localiser_tracks_with_a_fixed_window():
     idx = grid_graph(5, seed=3)
     fn = brute_search(idx, 12)
     r = true_route(idx, fn, 12, seed=4)
-    bsd = [int(idx.node_bsd[v]) for v in r["nodes"]]
+    bsd = [int(idx.bsd[v]) for v in r["nodes"]]
     loc = Localiser(fn, idx, config=LocaliseConfig(q=1.0, criterion="paper"), max_len=12)
     steps = loc.run(bsd, r["turns"])
     la = steps[-1].localised_at

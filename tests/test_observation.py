@@ -8,21 +8,20 @@ import polars as pl
 import pytest
 from extended_helpers import random_walk, street_grid
 
-from bsdpipe.errors import ConfigError, InputError, SchemaError
-from bsdpipe.observation import (
+from bsdpipe.core.errors import ConfigError, InputError, SchemaError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.observation import (
     WEIGHT_SCALE,
     BitConfusion,
     ObservationModel,
     calibrate,
     calibrate_from_tables,
-    edge_index,
     hard_decisions,
     probs_from_table,
     route_signs,
     soft_likelihood,
     soft_terms,
     turn_class,
-    wrap_deg,
 )
 
 TRUE = ObservationModel(BitConfusion(p_fp=0.10, p_fn=0.35), BitConfusion(p_fp=0.30, p_fn=0.15))
@@ -119,7 +118,7 @@ def test_soft_probabilities():
 
 
 def test_signed_turns():
-    np.testing.assert_allclose(wrap_deg([190, -190, 180, -180, 360]), [-170, 170, 180, 180, 0])
+    np.testing.assert_allclose(wrap_signed_deg([190, -190, 180, -180, 360]), [-170, 170, 180, 180, 0])
     assert turn_class(np.array([90.0, -90.0, 30.0, 270.0]), 60).tolist() == [1, -1, 0, -1]
     ga = street_grid(3, 3, seed=3)
     rng = np.random.default_rng(4)
@@ -127,12 +126,12 @@ def test_signed_turns():
     for _ in range(20):
         r = random_walk(ga, 15, rng)
         s = route_signs(ga, r)
-        e = edge_index(ga, r[:-1], r[1:])
+        e = ga.edge_index(r[:-1], r[1:])
         assert np.array_equal(s != 0, ga.turn[e])
         n_turns += int((s != 0).sum())
         # on the grid a right turn is +90 deg of heading
-        ch = wrap_deg(ga.heading[r[1:]] - ga.heading[r[:-1]])
+        ch = wrap_signed_deg(ga.heading[r[1:]] - ga.heading[r[:-1]])
         assert np.all(np.abs(ch[s != 0] - 90 * s[s != 0]) < 1e-6)
     assert n_turns > 0
     with pytest.raises(InputError, match="not joined by an edge"):
-        edge_index(ga, np.array([0]), np.array([0]))
+        ga.edge_index(np.array([0]), np.array([0]))

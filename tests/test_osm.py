@@ -13,10 +13,10 @@ import pytest
 import shapely
 from conftest import extract
 
-from bsdpipe.config import Config, MapConfig
-from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.geo import LocalProjection, angle_diff_deg, utm_crs
-from bsdpipe.osm import load_map, read_osm, write_map
+from bsdpipe.core.config import Config, MapConfig
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.core.geo import LocalProjection, angle_diff_deg, utm_crs
+from bsdpipe.ingest.osm import load_map, read_osm, write_map
 
 # All hand-made maps are drawn in metres on the UTM grid of zone 30 around a point in London.
 CRS = "EPSG:32630"
@@ -395,12 +395,12 @@ def test_config_checks():
 
 
 def test_ingest_stage_context_must_cover_radius(tmp_path):
-    from bsdpipe.warehouse import Warehouse
+    from bsdpipe.store.warehouse import Warehouse
 
     cfg = Config.from_dict({"map": {"context_m": 10.0}})
     v = Warehouse(tmp_path / "wh").city("t").build_dir("d")
     with pytest.raises(ConfigError, match=r"context_m.*radius_m"):
-        from bsdpipe.osm import ingest_stage
+        from bsdpipe.ingest.osm import ingest_stage
 
         ingest_stage(v, t_junction_map(tmp_path), cfg)
     assert not v.has_stage("map")
@@ -422,7 +422,7 @@ def test_real_extract_small_bbox(city):
     assert md.roads.height > 10 and md.buildings.height > 50 and md.junctions.height > 3
     # every road segment lies inside the clip box (tolerance: 1 mm)
     proj = md.projection
-    from bsdpipe.geo import bbox_polygon_metric
+    from bsdpipe.core.geo import bbox_polygon_metric
 
     clip = shapely.buffer(bbox_polygon_metric(proj, md.bbox), 0.001)
     assert shapely.covered_by(md.road_geoms(), clip).all()
@@ -466,7 +466,7 @@ def test_multipolygon_with_two_outers(tmp_path):
 
 
 def test_no_header_bbox_clips_to_road_extent(tmp_path):
-    from bsdpipe.osm import header_bbox
+    from bsdpipe.ingest.osm import header_bbox
 
     bn, bw = box_building(100, 900, 10, 10, 30, 30)
     p = write_osm(tmp_path / "nb.osm", {1: (-50, 0), 2: (50, 5), **bn},

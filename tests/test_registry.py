@@ -8,8 +8,8 @@ import pytest
 from conftest import EXTRACTS
 
 from bsdpipe.cli import main
-from bsdpipe.errors import ConfigError, InputError
-from bsdpipe.registry import check_cron, load_registry, parse_registry
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.ingest.registry import check_cron, load_registry, parse_registry
 
 
 def test_shipped_registry_matches_the_shared_extracts():

@@ -15,10 +15,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from bsdpipe import routes as R
-from bsdpipe.config import Config
-from bsdpipe.errors import ConfigError, InputError, SchemaError, WarehouseError
-from bsdpipe.warehouse import Warehouse
+from bsdpipe.core.config import Config
+from bsdpipe.core.errors import ConfigError, InputError, SchemaError, WarehouseError
+from bsdpipe.stages import routes as R
+from bsdpipe.store.warehouse import Warehouse
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -387,9 +387,9 @@ def test_shards_skip_and_finalize_checks(tmp_path):
 
 _KILL_SCRIPT = textwrap.dedent("""
     import os, signal, sys
-    from bsdpipe import routes as R
-    from bsdpipe.config import Config
-    from bsdpipe.warehouse import Warehouse
+    from bsdpipe.stages import routes as R
+    from bsdpipe.core.config import Config
+    from bsdpipe.store.warehouse import Warehouse
     root, city, m, kill_at = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     v = Warehouse(root).city(city).build_dir("test")
     orig_write, orig_shard = R._write_length, R.route_shard
@@ -614,7 +614,7 @@ def test_london_enumeration_equals_brute_force(london_small):
 
 
 def test_london_csr_matches_graph_module(london_small):
-    from bsdpipe.graph import load_graph
+    from bsdpipe.stages.graph import load_graph
 
     ga = R.load_graph_arrays(london_small)
     indptr, dst, turn = load_graph(london_small.stage_path("graph")).csr()
@@ -634,7 +634,7 @@ def test_full_london_service_warehouse(tmp_path_factory):
     from conftest import extract
 
     from bsdpipe.build import build_city
-    from bsdpipe.config import preset
+    from bsdpipe.core.config import preset
 
     root = tmp_path_factory.mktemp("wh-full")
     build_city(root, "london-service", extract("london"), preset("paper-service"), workers=2)

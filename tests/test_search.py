@@ -3,7 +3,7 @@ tie order on a hand-made graph; every bad input.
 
 The fixture warehouse is a hand-made grid graph (4 directed nodes per location, no U-turns)
 with random BSDs drawn from a few values (many ties), its routes written by the real
-``bsdpipe.routes`` writer with small buckets / row groups, so that hive and row-group pruning
+``bsdpipe.stages.routes`` writer with small buckets / row groups, so that hive and row-group pruning
 and several buckets per length are exercised.
 """
 
@@ -19,14 +19,15 @@ import polars as pl
 import pyarrow.parquet as pq
 import pytest
 
-from bsdpipe import routes, search
+from bsdpipe import search
 from bsdpipe.cli import main as cli_main
-from bsdpipe.config import Config
-from bsdpipe.errors import InputError, SchemaError, WarehouseError
+from bsdpipe.core.config import Config
+from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
 from bsdpipe.search import search as run_search
 from bsdpipe.search import search_batch
-from bsdpipe.search_ref import BKTreeSearch, python_search
-from bsdpipe.warehouse import Version, Warehouse
+from bsdpipe.search.reference import BKTreeSearch, python_search
+from bsdpipe.stages import routes
+from bsdpipe.store.warehouse import Version, Warehouse
 
 FIXTURE_M = 10
 STEP = {0: (0, 1), 1: (1, 0), 2: (0, -1), 3: (-1, 0)}
@@ -207,18 +208,20 @@ def test_result_frame(fixture_wh):
         assert (row["lon"], row["lat"]) == (locs["lon"][loc], locs["lat"][loc])
 
 
-def test_decode_matches_routes_module(fixture_wh):
-    """search's decoder (Python-int path for small results, numpy path for large ones)
-    gives the node sequences of ``routes.decode_batch``."""
-    ga = search._graph_arrays(fixture_wh)
+def test_decode_small_and_large_paths_agree(fixture_wh):
+    """The one decoder (Python ints for a few keys, numpy for many) gives the same node
+    sequences both ways, and search reports keys of another graph as a broken warehouse."""
+    from bsdpipe.store import graph_io
+
+    ga = graph_io.load_graph_arrays(fixture_wh)
     t = routes.routes_table(fixture_wh, FIXTURE_M)
     start, path = t.column("start").to_numpy(), t.column("path").to_numpy()
-    want = routes.decode_batch(start, path, FIXTURE_M, ga.csr)
-    assert start.size * FIXTURE_M > search._DECODE_PY_MAX
-    assert np.array_equal(search._decode(start, path, FIXTURE_M, ga), want)
-    assert np.array_equal(search._decode(start[:20], path[:20], FIXTURE_M, ga), want[:20])
+    want = routes.decode_batch(start, path, FIXTURE_M, ga.csr)  # numpy path (a tuple csr)
+    assert start.size * FIXTURE_M > graph_io.DECODE_PY_MAX
+    assert np.array_equal(graph_io.decode_batch(start, path, FIXTURE_M, ga), want)
+    assert np.array_equal(graph_io.decode_batch(start[:20], path[:20], FIXTURE_M, ga), want[:20])
     with pytest.raises(SchemaError, match="do not decode"):
-        search._decode(start[:3], path[:3] + np.uint64(10**12), FIXTURE_M, ga)
+        search.decode_keys(ga, start[:3], path[:3] + np.uint64(10**12), FIXTURE_M)
 
 
 # -- tie order on a hand-made graph ---------------------------------------------------------

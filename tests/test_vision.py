@@ -15,11 +15,17 @@ import pyproj
 import pytest
 import shapely
 
-from bsdpipe.errors import ConfigError, InputError, SchemaError
+from bsdpipe.core.errors import ConfigError, InputError, SchemaError
+from bsdpipe.core.vision_config import (
+    CropConfig,
+    RenderConfig,
+    SnapConfig,
+    TrainConfig,
+    render_preset,
+)
+from bsdpipe.store.warehouse import Warehouse
 from bsdpipe.vision import panorama as P
 from bsdpipe.vision import render as R
-from bsdpipe.vision.config import CropConfig, RenderConfig, SnapConfig, TrainConfig, render_preset
-from bsdpipe.warehouse import Warehouse
 
 CRS = "EPSG:32630"
 E0, N0 = 699000.0, 5710000.0
@@ -403,9 +409,9 @@ def test_reverse_bits_swaps_front_back_and_left_right():
 def _real_city(wh_root, name, bbox):
     from conftest import extract
 
-    from bsdpipe.config import preset
-    from bsdpipe.graph import graph_stage
-    from bsdpipe.osm import ingest_stage
+    from bsdpipe.core.config import preset
+    from bsdpipe.ingest.osm import ingest_stage
+    from bsdpipe.stages.graph import graph_stage
 
     cfg = preset("paper")
     city = Warehouse(wh_root).city(name)

@@ -3,8 +3,8 @@ import os
 
 import pytest
 
-from bsdpipe.errors import InputError, WarehouseError
-from bsdpipe.warehouse import SCHEMA_VERSION, Warehouse, check_city
+from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.store.warehouse import SCHEMA_VERSION, Warehouse, check_city
 
 
 @pytest.mark.parametrize("bad", ["../x", "a/b", "", "London", ".hidden", "x" * 80, "a b", "/abs"])

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..cli import command
+from bsdpipe.cli import command
 
 TARGET_BUILD_S = 60.0
 TARGET_RSS_MB = 2048.0
@@ -52,10 +52,10 @@ def _child_routes(version_path: str, cfg_json: str, workers: int) -> dict[str, A
     import resource
 
     t_imp = time.perf_counter()
-    from .. import routes as R
-    from ..config import Config
-    from ..progress import set_enabled
-    from ..warehouse import Version
+    from bsdpipe.core.config import Config
+    from bsdpipe.core.progress import set_enabled
+    from bsdpipe.stages import routes as R
+    from bsdpipe.store.warehouse import Version
 
     set_enabled(False)
     imports_s = time.perf_counter() - t_imp
@@ -84,9 +84,9 @@ def run_benchmark(city: str, osm: str | Path | None = None, cfg_args: list[str] 
                   keep: str | Path | None = None) -> dict[str, Any]:
     import argparse
 
-    from ..cli._common import add_config_args, config_from_args
-    from ..data import locate_extract
-    from ..errors import InputError
+    from bsdpipe.cli._common import add_config_args, config_from_args
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.ingest.data import locate_extract
 
     base, service = city, False
     if city.endswith("-service"):
@@ -121,7 +121,7 @@ def run_benchmark(city: str, osm: str | Path | None = None, cfg_args: list[str] 
                 raise InputError(f"bench build: `{' '.join(argv)}` failed (exit {rc}): "
                                  f"{err.strip().splitlines()[-1] if err.strip() else ''}")
             r = json.loads(out)
-            from ..warehouse import Warehouse
+            from bsdpipe.store.warehouse import Warehouse
 
             v = Warehouse(wh).current("bench")
             routes_bytes = sum(f.stat().st_size for f in v.stage_path("routes").rglob("*.parquet"))
@@ -187,7 +187,7 @@ def run_benchmark(city: str, osm: str | Path | None = None, cfg_args: list[str] 
 
 
 def _schema_version() -> int:
-    from ..warehouse import SCHEMA_VERSION
+    from bsdpipe.store.warehouse import SCHEMA_VERSION
 
     return SCHEMA_VERSION
 

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..cli import command
+from bsdpipe.cli import command
 
 TARGET_S = 20.0
 TARGET_RSS_MB = 1536.0
@@ -29,11 +29,11 @@ def _child(osm_path: str, service: bool, out_dir: str) -> dict[str, Any]:
     import resource
 
     t_imp = time.perf_counter()
-    from ..config import preset
-    from ..graph import graph_stage
-    from ..osm import ingest_stage
-    from ..progress import set_enabled
-    from ..warehouse import Warehouse
+    from bsdpipe.core.config import preset
+    from bsdpipe.core.progress import set_enabled
+    from bsdpipe.ingest.osm import ingest_stage
+    from bsdpipe.stages.graph import graph_stage
+    from bsdpipe.store.warehouse import Warehouse
 
     set_enabled(False)
     imports_s = time.perf_counter() - t_imp
@@ -56,7 +56,7 @@ def _child(osm_path: str, service: bool, out_dir: str) -> dict[str, Any]:
 
 def run_benchmark(osm_path: str | Path, service: bool = True, runs: int = 3) -> dict[str, Any]:
     if runs < 1:
-        from ..errors import InputError
+        from bsdpipe.core.errors import InputError
 
         raise InputError(f"--runs must be >= 1, got {runs}.")
     reps = []
@@ -68,7 +68,7 @@ def run_benchmark(osm_path: str | Path, service: bool = True, runs: int = 3) -> 
             proc = subprocess.run(cmd, check=False, capture_output=True, text=True)
             wall = time.perf_counter() - t
             if proc.returncode != 0:
-                from ..errors import InputError
+                from bsdpipe.core.errors import InputError
 
                 raise InputError(f"bench graph: run {i + 1} failed:\n{proc.stderr.strip()[-2000:]}")
             rep = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -94,7 +94,7 @@ def run_benchmark(osm_path: str | Path, service: bool = True, runs: int = 3) -> 
 
 
 def _run(args) -> dict[str, Any]:
-    from ..data import locate_extract
+    from bsdpipe.ingest.data import locate_extract
 
     path = locate_extract(args.osm, download=False).path
     return run_benchmark(path, service=not args.car_only, runs=args.runs)

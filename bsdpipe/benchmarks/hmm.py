@@ -17,17 +17,17 @@ from typing import Any
 
 import numpy as np
 
-from ..cli import command
+from bsdpipe.cli import command
 
 TARGET_MS = 1.0
 
 
 def tile(ga, times: int):
     """``times`` disjoint copies of a GraphArrays (locations shifted east by the extent)."""
-    from ..observation import GraphArrays
+    from bsdpipe.store.graph_io import GraphArrays
 
     if times < 1:
-        from ..errors import InputError
+        from bsdpipe.core.errors import InputError
 
         raise InputError(f"tile: times must be >= 1, got {times}.")
     N, E, L = ga.n_nodes, ga.n_edges, ga.loc_xy.shape[0]
@@ -37,39 +37,45 @@ def tile(ga, times: int):
     indptr = np.concatenate([[0], (ga.indptr[1:][None, :] + (k * E)[:, None]).ravel()])
     dst = (ga.dst[None, :] + (k * N)[:, None]).ravel().astype(np.int32)
     xy = np.concatenate([ga.loc_xy + np.array([i * width, 0.0]) for i in range(times)])
-    return GraphArrays(indptr.astype(np.int64), dst, np.tile(ga.turn, times),
-                       (ga.node_loc[None, :] + (k * L)[:, None]).ravel().astype(np.int32),
-                       np.tile(ga.heading, times), np.tile(ga.bsd, times), xy,
-                       ga.turn_threshold_deg)
+    return GraphArrays(
+        node_location=(ga.node_location[None, :] + (k * L)[:, None]).ravel().astype(np.int32),
+        bsd=np.tile(ga.bsd, times), indptr=indptr.astype(np.int64), dst=dst,
+        turn=np.tile(ga.turn, times), heading=np.tile(ga.heading, times), loc_xy=xy,
+        turn_threshold_deg=ga.turn_threshold_deg)
 
 
 def run_benchmark(version, tiles=(1, 10, 50), steps: int = 40, repeats: int = 3,
                   q: float = 0.75, seed: int = 0, motions=("signed", "heading")) -> dict[str, Any]:
-    from ..extended_methods import ExtendedConfig, make_observations
-    from ..graph import load_graph
-    from ..hmm import ForwardFilter
-    from ..observation import GraphArrays, ObservationModel, route_heading_changes, route_signs
+    from bsdpipe.core.config import ExtendedConfig
+    from bsdpipe.localise.beyond.hmm import ForwardFilter
+    from bsdpipe.localise.beyond.observation import (
+        ObservationModel,
+        route_heading_changes,
+        route_signs,
+    )
+    from bsdpipe.localise.beyond.runner import filter_config, make_observations
+    from bsdpipe.store.graph_io import load_graph_arrays
 
-    ga0 = GraphArrays.from_graph(load_graph(version.stage_path("graph")))
+    ga0 = load_graph_arrays(version)
     model = ObservationModel.symmetric(q)
     rng = np.random.default_rng(seed)
     # one route of `steps` nodes: a random walk without revisiting locations
     route = None
     for _ in range(1000):
         v = [int(rng.integers(ga0.n_nodes))]
-        seen = {int(ga0.node_loc[v[0]])}
+        seen = {int(ga0.node_location[v[0]])}
         while len(v) < steps:
             nb = [int(w) for w in ga0.dst[ga0.indptr[v[-1]]:ga0.indptr[v[-1] + 1]]
-                  if int(ga0.node_loc[w]) not in seen]
+                  if int(ga0.node_location[w]) not in seen]
             if not nb:
                 break
             v.append(nb[int(rng.integers(len(nb)))])
-            seen.add(int(ga0.node_loc[v[-1]]))
+            seen.add(int(ga0.node_location[v[-1]]))
         if len(v) == steps:
             route = np.array(v)
             break
     if route is None:
-        from ..errors import InputError
+        from bsdpipe.core.errors import InputError
 
         raise InputError(f"bench hmm: no route of {steps} nodes found in this graph.")
     est = model.sample(ga0.bsd[route], rng)
@@ -81,7 +87,7 @@ def run_benchmark(version, tiles=(1, 10, 50), steps: int = 40, repeats: int = 3,
         ga = tile(ga0, int(t))
         for motion in motions:
             t0 = time.perf_counter()
-            ff = ForwardFilter(ga, model, cfg.filter_config(motion))
+            ff = ForwardFilter(ga, model, filter_config(cfg, motion))
             build_s = time.perf_counter() - t0
             per_step, best_s = [], []
             for _ in range(repeats):
@@ -115,8 +121,8 @@ def run_benchmark(version, tiles=(1, 10, 50), steps: int = 40, repeats: int = 3,
 
 
 def _run(args) -> dict[str, Any]:
-    from ..errors import InputError
-    from ..warehouse import Warehouse
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.store.warehouse import Warehouse
 
     try:
         tiles = tuple(int(x) for x in args.tiles.split(",") if x.strip())

@@ -9,7 +9,7 @@ hits both sides alike:
   (``routes.route_shard``, one task per shard of start nodes) on a
   ``ProcessPoolExecutor(N)`` (spawned workers: true parallelism, no shared GIL, the way a Dask
   cluster runs them), ``routes.finalize_routes(workers=N)``, publish. The pool is started and
-  warmed (every worker imported ``bsdpipe.routes``) before the route stage clock starts;
+  warmed (every worker imported ``bsdpipe.stages.routes``) before the route stage clock starts;
   its start-up time is reported on its own and counted in the whole build.
 - ``thread``: ``build.build_city(workers=N)``, exactly what ``bsdpipe build --workers N`` runs
   (shards on a thread pool; finalize always with its default of up to 2 threads).
@@ -34,15 +34,15 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from ..cli import command
+from bsdpipe.cli import command
 
 MODES = ("process", "thread")
 
 
 def _warm(_: int) -> int:
     """Pool warm-up job: import the route module in the worker."""
-    from .. import routes  # noqa: F401
-    from ..progress import set_enabled
+    from bsdpipe import routes  # noqa: F401
+    from bsdpipe.core.progress import set_enabled
 
     set_enabled(False)
     time.sleep(0.2)  # keep this worker busy so the next warm-up job starts another one
@@ -51,9 +51,9 @@ def _warm(_: int) -> int:
 
 def _shard_job(version_path: str, cfg_dict: dict, index: int, n_shards: int) -> tuple[str, int]:
     """One route shard in a pool worker; returns (shard folder, worker pid)."""
-    from .. import routes
-    from ..config import Config
-    from ..warehouse import Version
+    from bsdpipe.core.config import Config
+    from bsdpipe.stages import routes
+    from bsdpipe.store.warehouse import Version
 
     out = routes.route_shard(Version(Path(version_path)), Config.from_dict(cfg_dict), index,
                              n_shards)
@@ -76,7 +76,8 @@ def _load1() -> float | None:
 
 
 def _build_process(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, Any]:
-    from .. import build, routes
+    from bsdpipe import build
+    from bsdpipe.stages import routes
 
     t0 = time.perf_counter()
     plan = build.plan_build(wh, "bench", osm, cfg, bbox, force=True)
@@ -112,8 +113,9 @@ def _build_process(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, An
 
 
 def _build_thread(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, Any]:
-    from .. import build, routes
-    from ..warehouse import Warehouse
+    from bsdpipe import build
+    from bsdpipe.stages import routes
+    from bsdpipe.store.warehouse import Warehouse
 
     t0 = time.perf_counter()
     build.build_city(wh, "bench", osm, cfg, bbox, workers=workers, force=True)
@@ -143,12 +145,12 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
                   shard_start_nodes: int | None = None, modes: tuple[str, ...] = MODES,
                   keep: str | Path | None = None,
                   tmp_dir: str | Path | None = None) -> dict[str, Any]:
-    from .. import routes
-    from ..build import default_bbox
-    from ..config import preset
-    from ..data import locate_extract
-    from ..errors import InputError
-    from ..progress import Progress
+    from bsdpipe.build import default_bbox
+    from bsdpipe.core.config import preset
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.core.progress import Progress
+    from bsdpipe.ingest.data import locate_extract
+    from bsdpipe.stages import routes
 
     if runs < 1:
         raise InputError(f"bench scaleout: --runs must be >= 1, got {runs}.")

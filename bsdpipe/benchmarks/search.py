@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..cli import command
+from bsdpipe.cli import command
 
 TARGETS = {"duckdb_turns_p50_ms_at_40": 10.0, "numpy_turns_p50_ms_at_40": 1.0,
            "numpy_any_vs_floor": 3.0, "speedup_vs_bktree": 100.0}
@@ -54,7 +54,7 @@ def _stats(ts: list[float]) -> dict[str, float]:
 def draw_queries(arr, count: int, flip: float, rng: np.random.Generator
                  ) -> tuple[np.ndarray, np.ndarray]:
     """(Q, n) BSDs of random true routes with bits flipped at rate ``flip``, (Q, n-1) turns."""
-    from ..routes import unpack, unpack_turns
+    from bsdpipe.stages.routes import unpack, unpack_turns
 
     n = arr.n
     rows = rng.integers(0, arr.rows, count)
@@ -90,9 +90,9 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
                   batch: int = 1000, k: int = 10, flip: float = 0.25, seed: int = 0,
                   bktree: bool = True, bk_per_length: bool = True,
                   bandwidth_mb: int = 256) -> dict[str, Any]:
-    from .. import search as S
-    from ..progress import Progress
-    from ..search_ref import BKTreeSearch
+    from bsdpipe import search as S
+    from bsdpipe.core.progress import Progress
+    from bsdpipe.search.reference import BKTreeSearch
 
     stage = S.routes_stage(version)
     for n in lengths:
@@ -252,8 +252,8 @@ def _targets(out: dict[str, Any]) -> dict[str, Any]:
 
 
 def _handler(args) -> dict[str, Any]:
-    from ..errors import InputError
-    from ..warehouse import Warehouse
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.store.warehouse import Warehouse
 
     try:
         lengths = [int(x) for x in args.lengths.split(",") if x]

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ..cli import command
+from bsdpipe.cli import command
 
 
 def _median_rate(n: int, secs: list[float]) -> float:
@@ -26,7 +26,7 @@ def _median_rate(n: int, secs: list[float]) -> float:
 
 
 def bench_render(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
-    from ..vision import render as R
+    from bsdpipe.vision import render as R
 
     t0 = time.perf_counter()
     scene = R.prepare_scene(mapdata, cfg)
@@ -53,10 +53,10 @@ def bench_render(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
 
 
 def bench_ingest(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
-    from ..vision.config import CropConfig
-    from ..vision.panorama import ingest_panoramas
-    from ..vision.render import choose_nodes, render_city
-    from ..warehouse import Warehouse
+    from bsdpipe.core.vision_config import CropConfig
+    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.vision.panorama import ingest_panoramas
+    from bsdpipe.vision.render import choose_nodes, render_city
 
     big = type(cfg)(**{**cfg.__dict__, "width": 2048, "height": 1024})
     with tempfile.TemporaryDirectory() as d:
@@ -87,11 +87,11 @@ def bench_ingest(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
 def bench_inference(n: int, runs: int) -> dict[str, Any]:
     import torch
 
-    from ..vision.classify import build_net, predict_proba
+    from bsdpipe.vision.classify import build_net, predict_proba
 
     out: dict[str, Any] = {"crops": n, "batch": 256}
     rng = np.random.default_rng(0)
-    from ..vision.config import TrainConfig
+    from bsdpipe.core.vision_config import TrainConfig
 
     for arch in ("small", "alexnet"):
         size = TrainConfig(arch=arch).size  # the input size the trained models use
@@ -112,10 +112,10 @@ def bench_inference(n: int, runs: int) -> dict[str, Any]:
 
 
 def _run(args) -> dict[str, Any]:
-    from ..graph import load_graph
-    from ..osm import load_map
-    from ..vision.config import render_preset
-    from ..warehouse import Warehouse
+    from bsdpipe.core.vision_config import render_preset
+    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.stages.graph import load_graph
+    from bsdpipe.store.warehouse import Warehouse
 
     res: dict[str, Any] = {"runs": args.runs, "note": "medians of runs; shared machine, noisy"}
     parts = set(args.only.split(",")) if args.only else {"render", "ingest", "inference"}

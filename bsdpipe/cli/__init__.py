@@ -20,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..errors import BsdpipeError
+from bsdpipe.core.errors import BsdpipeError
 
 log = logging.getLogger("bsdpipe")
 

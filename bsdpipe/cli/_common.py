@@ -6,8 +6,8 @@ import argparse
 import tomllib
 from pathlib import Path
 
-from ..config import Config, preset
-from ..errors import ConfigError, InputError
+from bsdpipe.core.config import Config, preset
+from bsdpipe.core.errors import ConfigError, InputError
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

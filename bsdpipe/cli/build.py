@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from . import command
-from ._common import add_config_args, config_from_args, parse_bbox
+from bsdpipe.cli import command
+from bsdpipe.cli._common import add_config_args, config_from_args, parse_bbox
 
 
 def _run(args):
-    from ..build import build_city, default_bbox, resolve_extract
+    from bsdpipe.build import build_city, default_bbox, resolve_extract
 
     cfg = config_from_args(args)
     osm_path = resolve_extract(args.city, args.osm)
     if args.keep < 1:
-        from ..errors import InputError
+        from bsdpipe.core.errors import InputError
 
         raise InputError(f"--keep {args.keep}: keep at least 1 published version.")
     bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ..errors import InputError
-from . import command, common
+from bsdpipe.cli import command, common
+from bsdpipe.core.errors import InputError
 
 
 def _no_action(args: argparse.Namespace) -> Any:
@@ -14,9 +14,9 @@ def _no_action(args: argparse.Namespace) -> Any:
 
 
 def list_handler(args: argparse.Namespace) -> Any:
-    from ..data import cached_extract, city_cache_dir, find_local
-    from ..registry import load_registry
-    from ..warehouse import Warehouse
+    from bsdpipe.ingest.data import cached_extract, city_cache_dir, find_local
+    from bsdpipe.ingest.registry import load_registry
+    from bsdpipe.store.warehouse import Warehouse
 
     reg = load_registry(args.registry)
     wh = Warehouse(args.warehouse)
@@ -55,8 +55,8 @@ def list_render(result: dict[str, Any]) -> str:
 
 
 def fetch_handler(args: argparse.Namespace) -> Any:
-    from ..data import locate_extract
-    from ..registry import load_registry
+    from bsdpipe.ingest.data import locate_extract
+    from bsdpipe.ingest.registry import load_registry
 
     if args.refresh and args.no_download:
         raise InputError("bsdpipe cities fetch: --refresh and --no-download contradict each other.")
@@ -73,7 +73,7 @@ def fetch_render(r: dict[str, Any]) -> str:
 
 def register(sub) -> None:
     p = sub.add_parser("cities", help="the city registry: list cities, fetch their OSM extracts",
-                       description="The city registry (bsdpipe/cities.toml or $BSDPIPE_CITIES).")
+                       description="The city registry (bsdpipe/ingest/cities.toml or $BSDPIPE_CITIES).")
     common(p)
     p.set_defaults(_handler=_no_action, _render=None)
     csub = p.add_subparsers(dest="cities_command", metavar="ACTION")

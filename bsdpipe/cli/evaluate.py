@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from . import command
+from bsdpipe.cli import command
 
 METHODS_HELP = ("comma-separated methods, side by side on the same routes and estimates: the "
                 "paper's turns, bsd, bsd+turns (default: these three) and the extended "
@@ -19,7 +19,7 @@ CRITERION_HELP = ("consistency criterion: paper (the paper's rule, ties by the f
 
 
 def _localise_cfg(args, **extra: Any):
-    from ..config import Config
+    from bsdpipe.core.config import Config
 
     d: dict[str, Any] = {}
     for key, attr in (("q", "q"), ("q_junction", "q_junction"), ("q_gap", "q_gap"),
@@ -31,7 +31,7 @@ def _localise_cfg(args, **extra: Any):
         if v is not None:
             d[key] = v
     if getattr(args, "methods", None) is not None:
-        from ..evaluate import check_methods
+        from bsdpipe.evaluate import check_methods
 
         d["methods"] = check_methods([m.strip() for m in args.methods.split(",") if m.strip()],
                                      "--methods")
@@ -42,14 +42,14 @@ def _localise_cfg(args, **extra: Any):
 
 
 def _version(args):
-    from ..warehouse import Warehouse
+    from bsdpipe.store.warehouse import Warehouse
 
     return Warehouse(args.warehouse).current(args.city)
 
 
 # -- evaluate ----------------------------------------------------------------------------------
 def _evaluate(args) -> dict[str, Any]:
-    from ..evaluate import evaluate_city
+    from bsdpipe.evaluate import evaluate_city
 
     cfg = _localise_cfg(args)
     summary = evaluate_city(_version(args), cfg, test_routes=args.test_routes,
@@ -72,7 +72,7 @@ def _evaluate(args) -> dict[str, Any]:
 
 
 def _render_evaluate(r: dict[str, Any]) -> str:
-    from ..evaluate import BOUNDS, OSM_CREDIT
+    from bsdpipe.evaluate import BOUNDS, OSM_CREDIT
 
     lines = [f"eval {r['run']} ({r['city']} {r['version']}): {r['routes']} routes x "
              f"{r['route_len']} nodes, criterion {r['criterion']}, engine {r['engine']}, "
@@ -104,9 +104,9 @@ def _f(x) -> str:
 
 # -- localise ----------------------------------------------------------------------------------
 def _localise(args) -> dict[str, Any]:
-    from ..config import LOCALISE_METHODS
-    from ..errors import InputError
-    from ..localise import Localiser, localise_extended
+    from bsdpipe.core.config import LOCALISE_METHODS
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.localise import Localiser, localise_extended
 
     cfg = _localise_cfg(args)
     if cfg.method not in LOCALISE_METHODS:
@@ -127,7 +127,7 @@ def _localise(args) -> dict[str, Any]:
 
 
 def _render_extended_localise(r: dict[str, Any]) -> str:
-    from ..evaluate import OSM_CREDIT
+    from bsdpipe.evaluate import OSM_CREDIT
 
     lines = [f"{r['city']}: extended method {r['method']}, q {r['q']}",
              f"  rule: {r['rule']}",
@@ -146,7 +146,7 @@ def _render_extended_localise(r: dict[str, Any]) -> str:
 
 
 def _render_localise(r: dict[str, Any]) -> str:
-    from ..evaluate import OSM_CREDIT
+    from bsdpipe.evaluate import OSM_CREDIT
 
     if r.get("kind") == "extended":
         return _render_extended_localise(r)

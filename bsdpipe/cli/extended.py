@@ -5,14 +5,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from . import command
+from bsdpipe.cli import command
 
 
 def _run(args) -> dict[str, Any]:
-    from ..errors import ConfigError
-    from ..extended_methods import EXTENDED_METHODS, ExtendedConfig, compare
-    from ..offmap import OffMapConfig
-    from ..warehouse import Warehouse
+    from bsdpipe.core.config import ExtendedConfig, OffMapConfig
+    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.core.methods import EXTENDED_METHODS
+    from bsdpipe.localise.beyond.runner import compare
+    from bsdpipe.store.warehouse import Warehouse
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in EXTENDED_METHODS]
@@ -37,7 +38,7 @@ def _run(args) -> dict[str, Any]:
 
 
 def _render(r: dict[str, Any]) -> str:
-    from ..extended_methods import render_compare
+    from bsdpipe.localise.beyond.runner import render_compare
 
     return render_compare(r)
 
@@ -57,7 +58,7 @@ def register(sub) -> None:
     p.add_argument("--methods", default="ll+signed,hmm,hmm+heading,hmm+odometry,hmm+viterbi",
                    help="extended methods (bsd+turns is always run)")
     p.add_argument("--off-location", action="store_true",
-                   help="captures off the map's locations (bsdpipe.offmap)")
+                   help="captures off the map's locations (bsdpipe.localise.beyond.offmap)")
     p.add_argument("--spacing", type=float, nargs=2, default=(6.0, 14.0), metavar=("MIN", "MAX"),
                    help="capture spacing range in metres (off-location)")
     p.add_argument("--position-noise", type=float, default=1.5, help="metres per axis")

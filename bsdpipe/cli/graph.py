@@ -10,8 +10,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from . import command
-from ._common import add_config_args, config_from_args
+from bsdpipe.cli import command
+from bsdpipe.cli._common import add_config_args, config_from_args
 
 log = logging.getLogger(__name__)
 ATTRIBUTION = "map data (c) OpenStreetMap contributors, ODbL 1.0"
@@ -58,8 +58,8 @@ def _cleanup_failed(version, city, root: Path, root_existed: bool, city_existed:
 
 
 def _run(args) -> dict[str, Any]:
-    from ..errors import InputError
-    from ..warehouse import Warehouse, check_city, sha256_file
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.store.warehouse import Warehouse, check_city, sha256_file
 
     check_city(args.city)  # before anything touches the disk
     if args.keep < 1:
@@ -72,7 +72,7 @@ def _run(args) -> dict[str, Any]:
     cfg = config_from_args(args)
     bbox = None
     if args.bbox is not None:
-        from ..osm import check_bbox
+        from bsdpipe.ingest.osm import check_bbox
 
         bbox = check_bbox(args.bbox, "--bbox")
     if capture:
@@ -114,13 +114,13 @@ def _run(args) -> dict[str, Any]:
         v.update_manifest(config=cfg.to_dict(), inputs=inputs, bbox_arg=list(bbox) if bbox else None,
                           kind="capture-graph" if capture else "osm-graph")
         if capture:
-            from ..graph import import_stage
+            from bsdpipe.stages.graph import import_stage
 
             if not v.has_stage("graph"):
                 import_stage(v, args.nodes, args.edges, cfg)
         else:
-            from ..graph import graph_stage
-            from ..osm import ingest_stage
+            from bsdpipe.ingest.osm import ingest_stage
+            from bsdpipe.stages.graph import graph_stage
 
             if not v.has_stage("map"):
                 ingest_stage(v, osm_path, cfg, bbox)
@@ -134,14 +134,14 @@ def _run(args) -> dict[str, Any]:
 
 
 def _locate(args) -> Path:
-    from ..errors import InputError
+    from bsdpipe.core.errors import InputError
 
     if args.osm is not None:
-        from ..osm import check_osm_path
+        from bsdpipe.ingest.osm import check_osm_path
 
         return check_osm_path(args.osm)
     try:
-        from ..data import locate_extract
+        from bsdpipe.ingest.data import locate_extract
     except ImportError:  # pragma: no cover - data.py is optional
         raise InputError("no --osm FILE given; pass the extract to read.") from None
     return Path(locate_extract(args.city, download=not args.no_download).path)

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from . import command
+from bsdpipe.cli import command
+from bsdpipe.store import layout
 
 
 def _version(args):
-    from ..warehouse import Warehouse
+    from bsdpipe.store.warehouse import Warehouse
 
     return Warehouse(args.warehouse).current(args.city)
 
@@ -19,8 +20,8 @@ def _decode(args) -> dict[str, Any]:
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    from .. import routes as R
-    from ..errors import InputError
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.stages import routes as R
 
     v = _version(args)
     info = R.routes_info(v)
@@ -36,7 +37,7 @@ def _decode(args) -> dict[str, Any]:
     graph = v.stage_path("graph")
     loc_ids = ga.node_location[nodes]
     lonlat = {}
-    lp = graph / "locations.parquet"
+    lp = layout.graph_file(graph, "locations")
     if lp.is_file():
         lt = pq.read_table(lp, columns=["location_id", "lon", "lat"])
         ids = lt.column("location_id").to_numpy()
@@ -45,9 +46,9 @@ def _decode(args) -> dict[str, Any]:
         lonlat = {int(i): (float(lon[pos[int(i)]]), float(lat[pos[int(i)]])) for i in loc_ids
                   if int(i) in pos}
     heading = None
-    nschema = pq.read_schema(graph / "nodes.parquet")
+    nschema = pq.read_schema(layout.graph_file(graph, "nodes"))
     if "heading_deg" in nschema.names:
-        heading = pq.read_table(graph / "nodes.parquet",
+        heading = pq.read_table(layout.graph_file(graph, "nodes"),
                                 columns=["heading_deg"]).column(0).to_numpy()
     turns = R.unpack_turns(rec["tp"], n)[0]
     bsds = R.unpack(rec["d0"], rec["d1"], rec["d2"], n)[0]
@@ -113,7 +114,7 @@ def _render_decode(r: dict[str, Any]) -> str:
 
 
 def _stats(args) -> dict[str, Any]:
-    from .. import routes as R
+    from bsdpipe.stages import routes as R
 
     v = _version(args)
     info = R.routes_info(v)
@@ -141,9 +142,9 @@ def _render_stats(r: dict[str, Any]) -> str:
 
 
 def _build(args) -> dict[str, Any]:
-    from .. import routes as R
-    from ..warehouse import Warehouse
-    from ._common import config_from_args
+    from bsdpipe.cli._common import config_from_args
+    from bsdpipe.stages import routes as R
+    from bsdpipe.store.warehouse import Warehouse
 
     v = Warehouse(args.warehouse).current(args.city)
     v.require("graph")

@@ -6,14 +6,14 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from . import command
-from ._common import add_config_args, config_from_args, parse_bbox
+from bsdpipe.cli import command
+from bsdpipe.cli._common import add_config_args, config_from_args, parse_bbox
 
 
 def _run(args):
-    from ..build import build_city, default_bbox, resolve_extract
-    from ..evaluate import evaluate_city
-    from ..warehouse import Warehouse
+    from bsdpipe.build import build_city, default_bbox, resolve_extract
+    from bsdpipe.evaluate import evaluate_city
+    from bsdpipe.store.warehouse import Warehouse
 
     cfg = config_from_args(args)
     # checked before the build, so that a bad --q / --routes does not wait for one
@@ -27,7 +27,7 @@ def _run(args):
 
 
 def _render(r) -> str:
-    from .build import _render as build_render
+    from bsdpipe.cli.build import _render as build_render
 
     ev = r["evaluation"]
     out = [build_render(r["build"]), "", f"evaluation: {ev.get('path')}"]

@@ -5,12 +5,12 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from . import command
+from bsdpipe.cli import command
 
 
 def _handler(args) -> dict[str, Any]:
-    from ..search import parse_descriptor, parse_turns, search
-    from ..warehouse import Warehouse
+    from bsdpipe.search import parse_descriptor, parse_turns, search
+    from bsdpipe.store.warehouse import Warehouse
 
     bsd = parse_descriptor(args.bsd)  # errors before touching the warehouse
     turns = parse_turns(args.turns, len(bsd))

@@ -15,8 +15,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
-from . import command
+from bsdpipe.cli import command
+from bsdpipe.core.errors import InputError
+from bsdpipe.store import layout
 
 
 def _kv(items: list[str] | None, what: str) -> dict[str, str]:
@@ -35,7 +36,7 @@ def _kv(items: list[str] | None, what: str) -> dict[str, str]:
 
 
 def _version(args: argparse.Namespace):
-    from ..analytics import resolve_version
+    from bsdpipe.analytics import resolve_version
 
     return resolve_version(warehouse=args.warehouse, city=args.city, name=args.version)
 
@@ -94,7 +95,7 @@ def _csv(columns: list[str], rows: list[dict[str, Any]]) -> str:
 
 
 def sql_handler(args: argparse.Namespace) -> Any:
-    from ..analytics import list_queries, run_sql
+    from bsdpipe.analytics import list_queries, run_sql
 
     if args.list:
         return {"queries": [q.to_dict() for q in list_queries()]}
@@ -108,7 +109,7 @@ def sql_handler(args: argparse.Namespace) -> Any:
     res = run_sql(args.query, v, params, extra_estimates=extra)
     rows = [{k: _plain(x) for k, x in r.items()} for r in res.rows()]
     if args.plot:
-        from ..analytics import plot_result
+        from bsdpipe.analytics import plot_result
 
         plot_result(res, args.plot)
     result: dict[str, Any] = {
@@ -120,7 +121,7 @@ def sql_handler(args: argparse.Namespace) -> Any:
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        tmp = layout.scratch_file(out)
         if args.format == "parquet":
             import pyarrow.parquet as pq
 
@@ -159,7 +160,7 @@ def sql_render(result: dict[str, Any]) -> str:
 
 
 def shell_handler(args: argparse.Namespace) -> Any:
-    from ..analytics import connect, view_statements
+    from bsdpipe.analytics import connect, view_statements
 
     v = _version(args)
     extra = _kv(args.estimates, "--estimates")
@@ -189,7 +190,7 @@ def shell_handler(args: argparse.Namespace) -> Any:
         return con.sql(sql, params=params or None).pl()
 
     def run(name: str, **params: Any):
-        from ..analytics import run_sql
+        from bsdpipe.analytics import run_sql
 
         return run_sql(name, v, params, con=con).to_polars()
 

@@ -13,12 +13,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError, InputError
-from . import command
+from bsdpipe.cli import command
+from bsdpipe.core.errors import ConfigError, InputError
 
 
 def _version(args):
-    from ..warehouse import Warehouse
+    from bsdpipe.store.warehouse import Warehouse
 
     return Warehouse(args.warehouse).current(args.city)
 
@@ -40,8 +40,8 @@ def _overrides(pairs: list[str] | None) -> dict[str, Any]:
 # -- render -------------------------------------------------------------------------------
 
 def _render(args) -> dict[str, Any]:
-    from ..vision.config import render_preset
-    from ..vision.render import render_stage
+    from bsdpipe.core.vision_config import render_preset
+    from bsdpipe.vision.render import render_stage
 
     if args.n is not None and args.n < 1:
         raise InputError(f"--n {args.n}: render at least 1 location (leave --n out for all).")
@@ -73,8 +73,8 @@ def _render_text(r: dict[str, Any]) -> str:
 # -- ingest -------------------------------------------------------------------------------
 
 def _ingest(args) -> dict[str, Any]:
-    from ..vision.config import CropConfig, SnapConfig
-    from ..vision.panorama import ingest_panoramas
+    from bsdpipe.core.vision_config import CropConfig, SnapConfig
+    from bsdpipe.vision.panorama import ingest_panoramas
 
     v = _version(args)
     if (args.folder is None) == (args.rendered is None):
@@ -112,8 +112,8 @@ def _ingest_text(r: dict[str, Any]) -> str:
 # -- train / classify ---------------------------------------------------------------------
 
 def _train(args) -> dict[str, Any]:
-    from ..vision.classify import train_classifiers
-    from ..vision.config import TrainConfig, from_dict
+    from bsdpipe.core.vision_config import TrainConfig, from_dict
+    from bsdpipe.vision.classify import train_classifiers
 
     over = _overrides(args.option)
     for k in ("arch", "epochs", "input_size", "max_per_class", "seed", "threads", "lr",
@@ -144,7 +144,7 @@ def _train_text(r: dict[str, Any]) -> str:
 
 
 def _classify(args) -> dict[str, Any]:
-    from ..vision.classify import classify_city
+    from bsdpipe.vision.classify import classify_city
 
     return classify_city(args.warehouse, args.city, args.model, set_name=args.set,
                          model_city=args.model_city, model_dir=args.model_dir,
@@ -161,7 +161,7 @@ def _classify_text(r: dict[str, Any]) -> str:
 def _figure(args) -> dict[str, Any]:
     import polars as pl
 
-    from ..vision.figures import example_figure
+    from bsdpipe.vision.figures import example_figure
 
     v = _version(args)
     est = None

@@ -34,10 +34,10 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from ..errors import InputError, WarehouseError
-from ..progress import Progress
-from .config import VIEW_BIT, VIEWS, TrainConfig, to_dict
-from .panorama import decode_crops, read_crops, read_index, stage_name
+from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.vision_config import VIEW_BIT, VIEWS, TrainConfig, to_dict
+from bsdpipe.vision.panorama import decode_crops, read_crops, read_index, stage_name
 
 log = logging.getLogger(__name__)
 
@@ -200,7 +200,7 @@ def binary_metrics(y: np.ndarray, p: np.ndarray, thr: float = 0.5) -> dict[str, 
 # ---------------------------------------------------------------------------------------
 
 def _graph_bsd(version: Any) -> np.ndarray:
-    from ..graph import load_graph
+    from bsdpipe.stages.graph import load_graph
 
     version.require("graph")
     g = load_graph(version.stage_path("graph"))
@@ -259,7 +259,7 @@ def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_c
     """Train JUNC + BGAP on ``train_cities``, test on ``test_city``; write
     ``models/<name>/`` into the test city's current version. Returns the metrics."""
     cfg = cfg or TrainConfig()
-    from ..warehouse import Warehouse
+    from bsdpipe.store.warehouse import Warehouse
 
     torch = _torch()
     torch.set_num_threads(cfg.threads)
@@ -344,8 +344,8 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
                   model_city: str | None = None, model_dir: str | Path | None = None,
                   name: str | None = None, threads: int = 1) -> dict[str, Any]:
     """Classify every ingested panorama of ``city``: ``estimates/<name>.parquet``."""
-    from ..graph import load_graph
-    from ..warehouse import Warehouse
+    from bsdpipe.stages.graph import load_graph
+    from bsdpipe.store.warehouse import Warehouse
 
     torch = _torch()
     torch.set_num_threads(threads)

@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import polars as pl
 
-from ..errors import InputError
-from .config import VIEW_BIT, VIEW_OFFSETS_DEG, VIEWS
-from .panorama import decode_crops, read_crops, read_index, stage_name
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.vision_config import VIEW_BIT, VIEW_OFFSETS_DEG, VIEWS
+from bsdpipe.vision.panorama import decode_crops, read_crops, read_index, stage_name
 
 CREDIT = "map data (c) OpenStreetMap contributors, ODbL 1.0"
 VIEW_NAMES = {"F": "front (JUNC)", "B": "back (JUNC)", "L": "left (BGAP)", "R": "right (BGAP)"}
@@ -49,7 +49,7 @@ def example_figure(version: Any, out_path: str | Path, set_name: str | None = No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..graph import load_graph
+    from bsdpipe.stages.graph import load_graph
 
     idx = read_index(version, set_name)
     g = load_graph(version.stage_path("graph"))

@@ -44,9 +44,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from ..errors import InputError, SchemaError, WarehouseError
-from ..progress import Progress
-from .config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, SnapConfig
+from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, SnapConfig
 
 log = logging.getLogger(__name__)
 
@@ -385,9 +385,9 @@ def snap_to_nodes(lon: np.ndarray, lat: np.ndarray, travel_heading_deg: np.ndarr
 
 def _load_graph(version: Any) -> Any:
     try:
-        from ..graph import load_graph
+        from bsdpipe.stages.graph import load_graph
     except ImportError as e:  # pragma: no cover - graph module missing
-        raise WarehouseError(f"bsdpipe.graph is not available ({e}); cannot snap panoramas.") from None
+        raise WarehouseError(f"bsdpipe.stages.graph is not available ({e}); cannot snap panoramas.") from None
     version.require("graph")
     return load_graph(version.stage_path("graph"))
 

@@ -37,10 +37,10 @@ import numpy as np
 import polars as pl
 import shapely
 
-from ..errors import InputError, SchemaError
-from ..progress import Progress
-from .config import RenderConfig, to_dict
-from .panorama import _cv_threads
+from bsdpipe.core.errors import InputError, SchemaError
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.vision_config import RenderConfig, to_dict
+from bsdpipe.vision.panorama import _cv_threads
 
 log = logging.getLogger(__name__)
 
@@ -724,8 +724,8 @@ def render_city(mapdata: Any, graph: Any, out_dir: str | Path, cfg: RenderConfig
 def render_stage(version: Any, cfg: RenderConfig, name: str = "default", n: int | None = None,
                  workers: int = 2) -> dict[str, Any]:
     """Render panoramas of a city version into its stage ``renders/<name>`` (atomic)."""
-    from ..graph import load_graph
-    from ..osm import load_map
+    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.stages.graph import load_graph
 
     if not all(c.isalnum() or c in "-_" for c in name) or not name:
         raise InputError(f"render set name {name!r}: use letters, digits, '-' or '_'.")

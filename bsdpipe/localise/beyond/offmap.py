@@ -5,7 +5,7 @@ drawn uniformly from ``[spacing_min_m, spacing_max_m]`` along the polyline throu
 locations, each displaced by isotropic Gaussian position noise (``position_noise_m`` per
 axis). A capture looks along the road of the route node nearest to it (its grid heading).
 Its TRUE descriptor is computed from the map at the capture's own position and heading with
-``bsdpipe.descriptors.compute_bsd`` (the same junctions and buildings as the graph's BSDs);
+``bsdpipe.stages.descriptors.compute_bsd`` (the same junctions and buildings as the graph's BSDs);
 the estimate is that descriptor corrupted by the observation model (flip rate 1 - q). The
 travelled distance between captures (odometry) is the arc-length spacing plus Gaussian noise
 (``odometry_noise_m``). The
@@ -25,29 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, InputError
-from .observation import GraphArrays, ObservationModel, turn_class, wrap_deg
+from bsdpipe.core.config import OffMapConfig
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.observation import ObservationModel, turn_class
+from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class OffMapConfig:
-    spacing_min_m: float = 6.0
-    spacing_max_m: float = 14.0
-    position_noise_m: float = 1.5
-    heading_noise_deg: float = 5.0
-    odometry_noise_m: float = 0.5
-    captures: int = 40
-
-    def __post_init__(self) -> None:
-        if not 0 < self.spacing_min_m <= self.spacing_max_m:
-            raise ConfigError(f"offmap: need 0 < spacing_min_m <= spacing_max_m, got "
-                              f"{self.spacing_min_m}, {self.spacing_max_m}.")
-        if self.position_noise_m < 0 or self.heading_noise_deg < 0:
-            raise ConfigError("offmap: position_noise_m and heading_noise_deg must be >= 0.")
-        if self.captures < 1:
-            raise ConfigError(f"offmap: captures must be >= 1, got {self.captures}.")
 
 
 @dataclass
@@ -79,7 +63,7 @@ def simulate_captures(ga: GraphArrays, grid_heading: np.ndarray, nodes: np.ndarr
                       junctions_xy: np.ndarray, buildings: Any,
                       descriptor_cfg: Any = None) -> Captures:
     """Captures along N true routes (node sequences (N, K)); see the module docstring."""
-    from .descriptors import compute_bsd
+    from bsdpipe.stages.descriptors import compute_bsd
 
     if not np.isfinite(ga.loc_xy).all():
         raise InputError("offmap: the graph has no location positions (a capture graph?); "
@@ -101,7 +85,7 @@ def simulate_captures(ga: GraphArrays, grid_heading: np.ndarray, nodes: np.ndarr
     length = np.zeros(n_r, np.int32)
     for r in range(n_r):  # per route: a few dozen vectorised ops each
         v = nodes[r, :int(lengths[r])]
-        pts = ga.loc_xy[ga.node_loc[v]]
+        pts = ga.loc_xy[ga.node_location[v]]
         seg = np.hypot(*np.diff(pts, axis=0).T)
         cum = np.concatenate([[0.0], np.cumsum(seg)])
         steps = rng.uniform(cfg.spacing_min_m, cfg.spacing_max_m, W - 1)
@@ -132,9 +116,9 @@ def simulate_captures(ga: GraphArrays, grid_heading: np.ndarray, nodes: np.ndarr
                                             buildings, descriptor_cfg), dtype=np.uint8)
     # observed heading changes: nearest nodes' true headings, plus noise
     th = np.where(valid, ga.heading[np.clip(near, 0, None)], np.nan)
-    ch = wrap_deg(th[:, 1:] - th[:, :-1])
+    ch = wrap_signed_deg(th[:, 1:] - th[:, :-1])
     if cfg.heading_noise_deg > 0:
-        ch = wrap_deg(ch + rng.normal(0.0, cfg.heading_noise_deg, ch.shape))
+        ch = wrap_signed_deg(ch + rng.normal(0.0, cfg.heading_noise_deg, ch.shape))
     pair = valid[:, 1:] & valid[:, :-1]
     ch = np.where(pair, ch, np.nan)
     signs = np.where(pair, turn_class(np.nan_to_num(ch), ga.turn_threshold_deg), 0).astype(np.int8)
@@ -143,7 +127,7 @@ def simulate_captures(ga: GraphArrays, grid_heading: np.ndarray, nodes: np.ndarr
     if cfg.odometry_noise_m > 0:
         dist = dist + rng.normal(0.0, cfg.odometry_noise_m, dist.shape)
     dist = np.where(pair, dist, np.nan)
-    return Captures(x, y, hh, bsd, near, np.where(valid, ga.node_loc[np.clip(near, 0, None)], -1)
+    return Captures(x, y, hh, bsd, near, np.where(valid, ga.node_location[np.clip(near, 0, None)], -1)
                     .astype(np.int32), ch, signs, adv, dist, off, length)
 
 
@@ -161,9 +145,9 @@ def advance_probabilities(caps: Captures, floor: float = 0.01) -> tuple[float, f
 
 def load_map_inputs(version: Any) -> tuple[np.ndarray, Any, np.ndarray, Any]:
     """(junctions_xy, buildings, node grid headings, descriptor config) of a version."""
-    from .config import Config
-    from .graph import load_graph
-    from .osm import load_map
+    from bsdpipe.core.config import Config
+    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.stages.graph import load_graph
 
     md = load_map(version.stage_path("map"))
     g = load_graph(version.stage_path("graph"))

@@ -1,8 +1,8 @@
-"""City registry (``bsdpipe/cities.toml``): name, bbox, OSM source, config preset, schedule.
+"""City registry (``bsdpipe/ingest/cities.toml``): name, bbox, OSM source, config preset, schedule.
 
 ``load_registry()`` reads and validates the whole file once (every problem is collected and
-reported in one :class:`~bsdpipe.errors.ConfigError`); ``Registry.get(name)`` returns a
-:class:`CityEntry` or raises :class:`~bsdpipe.errors.InputError` for an unknown city. The
+reported in one :class:`~bsdpipe.core.errors.ConfigError`); ``Registry.get(name)`` returns a
+:class:`CityEntry` or raises :class:`~bsdpipe.core.errors.InputError` for an unknown city. The
 registry used is ``$BSDPIPE_CITIES`` if set, else the file shipped in the package.
 """
 
@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import PRESETS, Config, preset
-from .errors import BsdpipeError, ConfigError, InputError, raise_all
-from .warehouse import check_city
+from bsdpipe.core.config import PRESETS, Config, preset
+from bsdpipe.core.errors import BsdpipeError, ConfigError, InputError, raise_all
+from bsdpipe.store.warehouse import check_city
 
 DEFAULT_REGISTRY = Path(__file__).with_name("cities.toml")
 DEFAULT_OVERPASS = "https://overpass-api.de/api/interpreter"

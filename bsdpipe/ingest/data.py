@@ -25,10 +25,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
-from .progress import Progress
-from .registry import CityEntry, Registry, load_registry
-from .warehouse import check_city, now_iso, sha256_file
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.resources import repo_root
+from bsdpipe.ingest.registry import CityEntry, Registry, load_registry
+from bsdpipe.store.warehouse import check_city, now_iso, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +39,6 @@ _CHUNK = 1 << 16
 _counter = 0
 
 
-def repo_root() -> Path:
-    return Path(__file__).resolve().parents[1]
 
 
 def shared_data_dir() -> Path:

@@ -14,7 +14,9 @@ import re
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
-from .errors import ConfigError
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.methods import PAPER_METHODS, known_methods
+from bsdpipe.core.vision_config import VisionConfig
 
 # Highway classes, as a readable table (OrienterNet style). "car" is the default set.
 HIGHWAY_CLASSES: dict[str, tuple[str, ...]] = {
@@ -133,15 +135,7 @@ class RouteConfig:
                f"routes.row_group_rows must be >= 1024, got {self.row_group_rows}.")
 
 
-LOCALISE_METHODS: tuple[str, ...] = ("turns", "bsd", "bsd+turns")  # the paper's methods
-
-
-def known_methods() -> tuple[str, ...]:
-    """Every method the evaluation and the localiser accept: the paper's ``LOCALISE_METHODS``
-    and the extended methods beyond the paper (``bsdpipe.extended_methods.EXTENDED_METHODS``)."""
-    from .extended_methods import EXTENDED_METHODS  # lazy: config stays import-light
-
-    return LOCALISE_METHODS + tuple(EXTENDED_METHODS)
+LOCALISE_METHODS = PAPER_METHODS  # the paper's methods (the evaluation's default)
 
 
 _CRITERION = re.compile(r"^(paper|untied|margin:[0-9]{1,3}|confident:[0-9]{1,3})$")
@@ -208,12 +202,65 @@ class LocaliseConfig:
 
 
 @dataclass(frozen=True)
+class ExtendedConfig:
+    db_threshold: float = 0.95  # posterior of the best end location (route database)
+    hmm_threshold: float = 0.95  # posterior mass near the best location (forward filter)
+    localise_radius_m: float = 5.0
+    heading_sigma_deg: float = 10.0  # motion model's heading-change noise (2 x the simulated)
+    heading_noise_deg: float = 5.0  # simulated noise of observed heading changes
+    transition: str = "uniform"
+    advance: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    max_len: int = 40  # longest route in the warehouse (query grows to M, then slides)
+    viterbi_margin: float = 1.0986  # nats (log 3: one bit at q = 0.75) for hmm+viterbi
+    db_posterior_by: str = "location"  # route-database posterior over end locations | nodes
+    distance_sigma_m: float = 4.0  # hmm+odometry: travelled distance vs the move's length
+    odometry_noise_m: float = 0.5  # simulated noise of the travelled distance
+    motion_floor: float = 0.0  # forward filter: weight of a move the signed filter rejects
+    off_motion_floor: float = 0.02  # the same for off-location captures (noisy turn classes)
+    edge_bin_m: float = 2.5  # hmm+edge: sub-position spacing along an edge
+    edge_sigma_m: float = 1.2  # hmm+edge: odometry vs move length (noise + bin quantisation)
+
+    def __post_init__(self) -> None:
+        for name in ("db_threshold", "hmm_threshold"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise ConfigError(f"extended.{name} must be in (0, 1], got {v}.")
+        if self.heading_noise_deg < 0:
+            raise ConfigError(f"extended.heading_noise_deg must be >= 0, got "
+                              f"{self.heading_noise_deg}.")
+        if self.max_len < 1:
+            raise ConfigError(f"extended.max_len must be >= 1, got {self.max_len}.")
+
+
+@dataclass(frozen=True)
+class OffMapConfig:
+    spacing_min_m: float = 6.0
+    spacing_max_m: float = 14.0
+    position_noise_m: float = 1.5
+    heading_noise_deg: float = 5.0
+    odometry_noise_m: float = 0.5
+    captures: int = 40
+
+    def __post_init__(self) -> None:
+        if not 0 < self.spacing_min_m <= self.spacing_max_m:
+            raise ConfigError(f"offmap: need 0 < spacing_min_m <= spacing_max_m, got "
+                              f"{self.spacing_min_m}, {self.spacing_max_m}.")
+        if self.position_noise_m < 0 or self.heading_noise_deg < 0:
+            raise ConfigError("offmap: position_noise_m and heading_noise_deg must be >= 0.")
+        if self.captures < 1:
+            raise ConfigError(f"offmap: captures must be >= 1, got {self.captures}.")
+
+
+@dataclass(frozen=True)
 class Config:
     map: MapConfig = field(default_factory=MapConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     routes: RouteConfig = field(default_factory=RouteConfig)
     localise: LocaliseConfig = field(default_factory=LocaliseConfig)
+    extended: ExtendedConfig = field(default_factory=ExtendedConfig)
+    offmap: OffMapConfig = field(default_factory=OffMapConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
 
     # -- construction -------------------------------------------------------------------
     @classmethod

@@ -13,7 +13,7 @@ Nodes
 Edges
     Along a segment: forward node i -> i+1 and backward node i+1 -> i. Across a vertex where
     segment ends meet (a junction, or a joint between two ways; same OSM node and same vertex
-    layer, see ``bsdpipe.osm``): from the node that arrives at the vertex (the last location
+    layer, see ``bsdpipe.ingest.osm``): from the node that arrives at the vertex (the last location
     of a segment travelled towards it) to every node that leaves it through another segment
     end; never through the same end (no U-turns) and never back onto the same location.
     ``turn`` = smallest absolute angle between the two nodes' headings >= turn_threshold_deg.
@@ -32,10 +32,11 @@ import polars as pl
 import pyarrow.parquet as pq
 import shapely
 
-from .config import Config, GraphConfig
-from .errors import InputError, SchemaError, raise_all
-from .geo import LocalProjection, angle_diff_deg, grid_bearing, utm_crs, wrap_deg
-from .progress import Progress
+from bsdpipe.core.config import Config, GraphConfig
+from bsdpipe.core.errors import InputError, SchemaError, raise_all
+from bsdpipe.core.geo import LocalProjection, angle_diff_deg, grid_bearing, utm_crs, wrap_deg
+from bsdpipe.core.progress import Progress
+from bsdpipe.store import layout
 
 log = logging.getLogger(__name__)
 
@@ -192,9 +193,9 @@ def _turns(h_src: np.ndarray, h_dst: np.ndarray, tau: float) -> np.ndarray:
 
 
 def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
-    """Locations, nodes and edges of the roads in ``mapdata`` (a ``bsdpipe.osm.MapData``).
+    """Locations, nodes and edges of the roads in ``mapdata`` (a ``bsdpipe.ingest.osm.MapData``).
 
-    ``nodes.bsd`` is left null; ``graph_stage`` fills it with ``bsdpipe.descriptors``.
+    ``nodes.bsd`` is left null; ``graph_stage`` fills it with ``bsdpipe.stages.descriptors``.
     """
     cfg = cfg or GraphConfig()
     roads = mapdata.roads
@@ -257,11 +258,11 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     fwd = np.concatenate([[0], np.cumsum(per_loc)[:-1]]).astype(np.int64)  # node id of fwd
     bwd = np.where(has_bwd, fwd + 1, -1)
     n_node = int(per_loc.sum())
-    node_loc = np.repeat(np.arange(n_loc), per_loc)
+    node_location = np.repeat(np.arange(n_loc), per_loc)
     is_bwd = np.zeros(n_node, bool)
     is_bwd[bwd[has_bwd]] = True
-    node_h = wrap_deg(th[node_loc] + np.where(is_bwd, 180.0, 0.0))
-    node_gh = wrap_deg(gh[node_loc] + np.where(is_bwd, 180.0, 0.0))
+    node_h = wrap_deg(th[node_location] + np.where(is_bwd, 180.0, 0.0))
+    node_gh = wrap_deg(gh[node_location] + np.where(is_bwd, 180.0, 0.0))
 
     # edges along segments
     nxt = np.flatnonzero(loc_seg[1:] == loc_seg[:-1])  # location pairs (i, i+1)
@@ -291,7 +292,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
         (pl.col("end") != pl.col("end2")) & (pl.col("arrive") >= 0) & (pl.col("depart") >= 0))
     ja = pairs["arrive"].to_numpy()
     jd = pairs["depart"].to_numpy()
-    ok = node_loc[ja] != node_loc[jd]
+    ok = node_location[ja] != node_location[jd]
     src.append(ja[ok])
     dst.append(jd[ok])
     src_a = np.concatenate(src).astype(np.int64)
@@ -301,7 +302,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     turn = _turns(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg)
 
     nodes = pl.DataFrame({
-        "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_loc.astype(np.int32),
+        "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
         "heading_deg": node_h, "grid_heading_deg": node_gh,
         "bsd": pl.Series("bsd", [None] * n_node, dtype=pl.UInt8),
     }, schema=NODE_SCHEMA)
@@ -430,9 +431,9 @@ def import_capture_graph(nodes: pl.DataFrame, edges: pl.DataFrame,
     raise_all(p, SchemaError, f"capture graph {name!r}")
     # uniq is sorted, so its index is the new dense id
     s_new, d_new = si, di
-    node_loc = lnew  # dense location of each input row
+    node_location = lnew  # dense location of each input row
     loc_of_new = np.empty(nid.size, np.int64)
-    loc_of_new[new_id] = node_loc
+    loc_of_new[new_id] = node_location
     self_loop = s_new == d_new
     same_loc = loc_of_new[s_new] == loc_of_new[d_new]
     if self_loop.any():
@@ -452,7 +453,7 @@ def import_capture_graph(nodes: pl.DataFrame, edges: pl.DataFrame,
     bsd_new[new_id] = bsd
     # locations: position = mean of its nodes' positions; heading = its first node's heading
     n_loc = luniq.size
-    ldf = pl.DataFrame({"loc": node_loc, "lon": lon_np, "lat": lat_np,
+    ldf = pl.DataFrame({"loc": node_location, "lon": lon_np, "lat": lat_np,
                         "h": h.to_numpy(), "nid": nid}).sort("nid")
     agg = ldf.group_by("loc").agg(pl.col("lon").mean(), pl.col("lat").mean(),
                                   pl.col("h").first()).sort("loc")
@@ -513,10 +514,10 @@ def write_graph(graph: Graph, folder: str | Path) -> None:
     graph.validate()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    pq.write_table(graph.locations.to_arrow(), folder / "locations.parquet", compression="zstd")
-    pq.write_table(graph.nodes.to_arrow(), folder / "nodes.parquet", compression="zstd")
-    pq.write_table(graph.edges.to_arrow(), folder / "edges.parquet", compression="zstd")
-    with open(folder / "graph.json", "w") as f:
+    pq.write_table(graph.locations.to_arrow(), layout.graph_file(folder, "locations"), compression="zstd")
+    pq.write_table(graph.nodes.to_arrow(), layout.graph_file(folder, "nodes"), compression="zstd")
+    pq.write_table(graph.edges.to_arrow(), layout.graph_file(folder, "edges"), compression="zstd")
+    with open(layout.graph_file(folder, layout.GRAPH_META), "w") as f:
         doc = {"crs": graph.crs, "meta": graph.meta, "counts": graph.counts(),
                "bsd_histogram": graph.bsd_histogram()}
         if graph.meta.get("source") == "osm":
@@ -526,14 +527,14 @@ def write_graph(graph: Graph, folder: str | Path) -> None:
 
 def load_graph(folder: str | Path) -> Graph:
     folder = Path(folder)
-    files = ("locations.parquet", "nodes.parquet", "edges.parquet")
+    files = tuple(layout.graph_file(folder, n).name for n in layout.GRAPH_FILES)
     missing = [f for f in files if not (folder / f).exists()]
     if missing:
         raise SchemaError(f"{folder}: graph stage incomplete ({missing} missing); rebuild it "
                           "with `bsdpipe graph`.")
     meta = {}
-    if (folder / "graph.json").exists():
-        with open(folder / "graph.json") as f:
+    if (layout.graph_file(folder, layout.GRAPH_META)).exists():
+        with open(layout.graph_file(folder, layout.GRAPH_META)) as f:
             meta = json.load(f)
     g = Graph(pl.read_parquet(folder / files[0]), pl.read_parquet(folder / files[1]),
               pl.read_parquet(folder / files[2]), crs=meta.get("crs"), meta=meta.get("meta", {}))
@@ -542,8 +543,8 @@ def load_graph(folder: str | Path) -> Graph:
 
 def graph_stage(version, cfg: Config) -> Path:
     """Load ``map/``, build the graph, compute ground-truth BSDs, write ``graph/``."""
-    from . import descriptors
-    from .osm import load_map
+    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.stages import descriptors
 
     version.require("map")
     prog = Progress(4, "graph")
@@ -568,7 +569,7 @@ def graph_stage(version, cfg: Config) -> Path:
 
 def import_stage(version, nodes_path: str | Path, edges_path: str | Path, cfg: Config) -> Path:
     """Write a user-supplied capture graph as ``graph/`` of ``version``."""
-    from .warehouse import sha256_file
+    from bsdpipe.store.warehouse import sha256_file
 
     nodes = read_table(nodes_path, "capture node")
     edges = read_table(edges_path, "capture edge")

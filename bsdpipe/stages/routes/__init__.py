@@ -53,17 +53,27 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .config import Config, RouteConfig
-from .errors import ConfigError, InputError, SchemaError, WarehouseError, raise_all
-from .progress import Progress
-from .warehouse import Version
+from bsdpipe.core.config import Config, RouteConfig
+from bsdpipe.core.errors import ConfigError, InputError, WarehouseError, raise_all
+from bsdpipe.core.progress import Progress
+from bsdpipe.store import layout
+from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
+    GraphArrays,
+    decode,
+    decode_batch,
+    from_graph,
+    graph_arrays,
+    load_graph_arrays,
+    require_columns,
+)
+from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1  # bump when the on-disk route format or enumeration semantics change
 MAX_DESCRIPTOR_STEPS = 48  # 3 x 64 bits / 4 bits per step
 MAX_TURN_STEPS = 64  # tp is one uint64: 64 edges, so routes of up to 65 nodes
-WORK_DIR = "_routes_work"  # scratch folder (inside the version) for shards being built
+WORK_DIR = layout.ROUTES_WORK_DIR
 BUCKET_HASH = "splitmix64(tp) % n_buckets"
 COLUMNS = ("start", "path", "tp", "d0", "d1", "d2")
 SCHEMA = pa.schema([
@@ -76,178 +86,6 @@ U64_MAX = np.uint64(0xFFFFFFFFFFFFFFFF)
 # --------------------------------------------------------------------------------------
 # graph arrays + validation
 # --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class GraphArrays:
-    """The directed node graph as flat numpy arrays (what enumeration and decoding need).
-
-    ``indptr`` int64[N+1], ``dst`` int32[E], ``turn`` bool[E]: CSR with each node's out-edges
-    sorted by dst ascending (the order a route key's choice index refers to).
-    """
-
-    node_location: np.ndarray  # int32[N]
-    bsd: np.ndarray  # uint8[N]
-    indptr: np.ndarray  # int64[N+1]
-    dst: np.ndarray  # int32[E]
-    turn: np.ndarray  # bool[E]
-
-    @property
-    def n_nodes(self) -> int:
-        return int(self.node_location.shape[0])
-
-    @property
-    def n_locations(self) -> int:
-        return int(self.node_location.max()) + 1 if self.n_nodes else 0
-
-    @property
-    def outdeg(self) -> np.ndarray:
-        return np.diff(self.indptr)
-
-    @property
-    def csr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.indptr, self.dst, self.turn
-
-    def digest(self) -> str:
-        """sha256 of the arrays (the graph's identity for idempotent route builds)."""
-        h = hashlib.sha256()
-        for a in (self.node_location.astype("<i4"), self.bsd.astype("u1"),
-                  self.indptr.astype("<i8"), self.dst.astype("<i4"), self.turn.astype("u1")):
-            h.update(np.ascontiguousarray(a).tobytes())
-            h.update(b"|")
-        return h.hexdigest()[:16]
-
-
-def graph_arrays(node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any, turn: Any,
-                 name: str = "graph") -> GraphArrays:
-    """Validate node and edge columns and build the CSR. Every problem is reported at once.
-
-    Node ids must be exactly 0..N-1 (any order), unique; BSDs integers in 0..15; edges must
-    refer to existing nodes, join nodes at different locations, and be unique.
-    """
-    problems: list[str] = []
-
-    def arr(x: Any, what: str) -> np.ndarray:
-        a = x.to_numpy() if hasattr(x, "to_numpy") else np.asarray(x)
-        if a.dtype == object and any(v is None for v in a):
-            problems.append(f"{what} has null values")
-            a = np.array([(-1 if v is None else v) for v in a])
-        return a
-
-    node_id = arr(node_id, "nodes.node_id")
-    location_id = arr(location_id, "nodes.location_id")
-    bsd = arr(bsd, "nodes.bsd")
-    src = arr(src, "edges.src")
-    dst = arr(dst, "edges.dst")
-    turn = arr(turn, "edges.turn")
-    if problems:
-        raise_all(problems, SchemaError, name)
-    n = node_id.shape[0]
-    if not (location_id.shape[0] == bsd.shape[0] == n):
-        raise SchemaError(f"{name}: node columns have different lengths "
-                          f"({n}, {location_id.shape[0]}, {bsd.shape[0]}).")
-    if not (src.shape[0] == dst.shape[0] == turn.shape[0]):
-        raise SchemaError(f"{name}: edge columns have different lengths.")
-    for a, what in ((node_id, "nodes.node_id"), (location_id, "nodes.location_id"),
-                    (bsd, "nodes.bsd"), (src, "edges.src"), (dst, "edges.dst")):
-        if a.size and not np.issubdtype(a.dtype, np.integer):
-            if np.issubdtype(a.dtype, np.floating) and np.all(np.isfinite(a)) \
-                    and np.all(a == np.round(a)):
-                continue
-            problems.append(f"{what} must be integers, got dtype {a.dtype}")
-    if problems:
-        raise_all(problems, SchemaError, name)
-    node_id = node_id.astype(np.int64)
-    location_id = location_id.astype(np.int64)
-    bsd_i = bsd.astype(np.int64)
-    src = src.astype(np.int64)
-    dst = dst.astype(np.int64)
-    turn = turn.astype(bool)
-
-    if n == 0:
-        raise InputError(f"{name}: the graph has no nodes; there are no routes to enumerate "
-                         "(check the bbox and road classes of the build).")
-    uniq, counts = np.unique(node_id, return_counts=True)
-    dup = uniq[counts > 1]
-    if dup.size:
-        problems.append(f"duplicate node ids ({dup.size}, e.g. {dup[:5].tolist()}): node_id "
-                        "must be unique")
-    if uniq.size and (uniq[0] != 0 or uniq[-1] != uniq.size - 1) and not dup.size:
-        problems.append(f"node ids must be dense 0..N-1 (N={n}); got range "
-                        f"{int(uniq[0])}..{int(uniq[-1])}")
-    bad_bsd = (bsd_i < 0) | (bsd_i > 15)
-    if bad_bsd.any():
-        problems.append(f"{int(bad_bsd.sum())} BSD value(s) outside 0..15 (e.g. "
-                        f"{np.unique(bsd_i[bad_bsd])[:5].tolist()}): a BSD has 4 bits")
-    if (location_id < 0).any():
-        problems.append("negative location ids")
-    elif location_id.size and location_id.max() > np.iinfo(np.int32).max:
-        problems.append("location ids exceed int32")
-    dangling = ~np.isin(src, node_id) | ~np.isin(dst, node_id)
-    if dangling.any():
-        k = np.flatnonzero(dangling)[:5]
-        problems.append(f"{int(dangling.sum())} dangling edge(s) referring to missing nodes "
-                        f"(e.g. {[(int(src[i]), int(dst[i])) for i in k]})")
-    if problems:
-        raise_all(problems, SchemaError, name)
-
-    order = np.argsort(node_id, kind="stable")
-    loc = location_id[order].astype(np.int32)
-    bsd_u8 = bsd_i[order].astype(np.uint8)
-    same = loc[src] == loc[dst]
-    if same.any():
-        k = np.flatnonzero(same)[:5]
-        problems.append(f"{int(same.sum())} edge(s) join two nodes of the same location "
-                        f"(e.g. {[(int(src[i]), int(dst[i])) for i in k]}); edges must move "
-                        "to another location")
-    eorder = np.lexsort((dst, src))
-    s_sorted, d_sorted = src[eorder], dst[eorder]
-    dupe = (s_sorted[1:] == s_sorted[:-1]) & (d_sorted[1:] == d_sorted[:-1])
-    if dupe.any():
-        k = np.flatnonzero(dupe)[:5]
-        problems.append(f"{int(dupe.sum())} duplicate edge(s) (e.g. "
-                        f"{[(int(s_sorted[i]), int(d_sorted[i])) for i in k]})")
-    if problems:
-        raise_all(problems, SchemaError, name)
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(s_sorted, minlength=n), out=indptr[1:])
-    return GraphArrays(loc, bsd_u8, indptr, d_sorted.astype(np.int32), turn[eorder])
-
-
-def from_graph(graph: Any, name: str = "graph") -> GraphArrays:
-    """GraphArrays from a ``bsdpipe.graph.Graph`` (polars ``nodes`` and ``edges`` frames)."""
-    nodes, edges = graph.nodes, graph.edges
-    _require_columns(nodes, ("node_id", "location_id", "bsd"), f"{name}.nodes")
-    _require_columns(edges, ("src", "dst", "turn"), f"{name}.edges")
-    return graph_arrays(nodes["node_id"], nodes["location_id"], nodes["bsd"],
-                        edges["src"], edges["dst"], edges["turn"], name=name)
-
-
-def _require_columns(frame: Any, cols: Sequence[str], what: str) -> None:
-    have = set(frame.names if isinstance(frame, pa.Schema) else frame.columns)
-    missing = [c for c in cols if c not in have]
-    if missing:
-        raise SchemaError(f"{what}: missing column(s) {missing}; the graph contract "
-                          "(docs/CONTRACTS.md) needs them. Rebuild the graph stage.")
-
-
-def load_graph_arrays(version: Version) -> GraphArrays:
-    """Read the graph stage's ``nodes.parquet`` and ``edges.parquet`` (contract columns only)."""
-    folder = version.stage_path("graph")
-    files = {k: folder / f"{k}.parquet" for k in ("nodes", "edges")}
-    missing = [str(p) for p in files.values() if not p.is_file()]
-    if missing:
-        raise WarehouseError(f"{version.path}: graph stage incomplete, missing {missing}; run "
-                             "`bsdpipe build` (or `bsdpipe graph`) for this city first.")
-    tabs = {}
-    wanted = (("nodes", ("node_id", "location_id", "bsd")), ("edges", ("src", "dst", "turn")))
-    for k, cols in wanted:
-        schema = pq.read_schema(files[k])
-        _require_columns(schema, cols, str(files[k]))
-        tabs[k] = pq.read_table(files[k], columns=list(cols))
-    nd, ed = tabs["nodes"], tabs["edges"]
-    return graph_arrays(nd["node_id"], nd["location_id"], nd["bsd"], ed["src"], ed["dst"],
-                        ed["turn"], name=str(folder))
-
-
 def check_max_len(max_len: int) -> int:
     """M must be 1..48: 4 bits per step in 192 bits (d0..d2); tp alone would allow 64."""
     if isinstance(max_len, bool) or not isinstance(max_len, (int, np.integer)):
@@ -523,58 +361,6 @@ def brute_force_routes(ga: GraphArrays, max_len: int, starts: Any = None
 # --------------------------------------------------------------------------------------
 # decoding
 # --------------------------------------------------------------------------------------
-def decode(start: int, path: int, n: int, csr: Any) -> np.ndarray:
-    """Node ids (int32[n]) of the route (start, path) of n nodes. ``csr`` = (indptr, dst, turn)
-    or a GraphArrays. Raises InputError if the key does not describe a route of this graph."""
-    nodes = decode_batch(np.array([start]), np.array([path], dtype=np.uint64), n, csr)
-    return nodes[0]
-
-
-def decode_batch(start: Any, path: Any, n: Any, csr: Any, check: bool = True) -> np.ndarray:
-    """Vectorised :func:`decode`: (B, max n) int32 node ids, padded with -1 after each route's
-    length. ``n`` is one length or one per route. With ``check``, a key whose path code is not
-    used up exactly (or whose start is not a node) raises InputError."""
-    indptr, dst = (csr.indptr, csr.dst) if isinstance(csr, GraphArrays) else (csr[0], csr[1])
-    start = np.atleast_1d(np.asarray(start)).astype(np.int64)
-    p = np.atleast_1d(np.asarray(path, dtype=np.uint64)).copy()
-    lens = np.broadcast_to(np.atleast_1d(np.asarray(n, dtype=np.int64)), start.shape)
-    n_nodes = indptr.shape[0] - 1
-    if start.size and (start.min() < 0 or start.max() >= n_nodes):
-        raise InputError(f"decode: start node(s) outside 0..{n_nodes - 1}.")
-    if lens.size and (lens.min() < 1 or lens.max() > MAX_TURN_STEPS + 1):
-        raise InputError(f"decode: route length must be in 1..{MAX_TURN_STEPS + 1}.")
-    width = int(lens.max()) if lens.size else 0
-    out = np.full((start.size, width), -1, dtype=np.int32)
-    if width == 0:
-        return out
-    cur = start.copy()
-    out[:, 0] = cur
-    bad = np.zeros(start.size, dtype=bool)
-    for i in range(1, width):
-        act = lens > i
-        deg = (indptr[cur + 1] - indptr[cur]).astype(np.uint64)
-        dead = act & (deg == 0)
-        bad |= dead
-        act &= ~dead
-        safe = np.where(deg == 0, np.uint64(1), deg)
-        c = p % safe
-        p = np.where(act, p // safe, p)
-        if dst.size:
-            nxt = dst[np.minimum(indptr[cur] + c.astype(np.int64), dst.shape[0] - 1)]
-        else:
-            nxt = cur
-        cur = np.where(act, nxt, cur)
-        out[:, i] = np.where(act, cur, -1)
-    bad |= p != 0
-    if check and bad.any():
-        k = int(np.flatnonzero(bad)[0])
-        pk = int(np.atleast_1d(np.asarray(path, dtype=np.uint64))[k])
-        raise InputError(f"decode: route key (start={int(start[k])}, path={pk}, "
-                         f"n={int(lens[k])}) does not describe a route of this graph "
-                         "(path code not used up, or a dead end before n nodes).")
-    return out
-
-
 def describe_routes(ga: GraphArrays, nodes: np.ndarray, lengths: Any) -> dict[str, np.ndarray]:
     """Recompute (tp, d0, d1, d2, adjacent, simple) from decoded node matrices (for checks)."""
     nodes = np.asarray(nodes)
@@ -618,7 +404,7 @@ def routes_digest(ga: GraphArrays, cfg: Config) -> str:
 
 
 def _n_nodes(version: Version) -> int:
-    p = version.stage_path("graph") / "nodes.parquet"
+    p = layout.graph_file(version.stage_path("graph"), "nodes")
     if not p.is_file():
         raise WarehouseError(f"{version.path}: graph stage missing ({p}); build the graph first.")
     return int(pq.ParquetFile(p).metadata.num_rows)
@@ -649,7 +435,7 @@ def _graph_for(version: Version, graph: Any) -> GraphArrays:
         return graph
     if graph is not None:
         return from_graph(graph)
-    nodes = version.stage_path("graph") / "nodes.parquet"
+    nodes = layout.graph_file(version.stage_path("graph"), "nodes")
     st = nodes.stat() if nodes.exists() else None
     key = (str(nodes), (st.st_mtime_ns, st.st_size) if st else None)
     with _CACHE_LOCK:
@@ -787,9 +573,9 @@ def _write_length(tmp: Path, length: int, tables: list[pa.Table], rc: RouteConfi
             continue
         order = _sort_rows(tp, st, pth, idx, length)
         sub = t.take(order)
-        folder = tmp / f"length={length:02d}" / f"bucket={bucket:02d}"
+        folder = layout.bucket_dir(tmp, length, bucket)
         folder.mkdir(parents=True)
-        path = folder / "part-0.parquet"
+        path = layout.route_part(tmp, length, bucket)
         with pq.ParquetWriter(path, SCHEMA, **kw) as w:
             w.write_table(sub, row_group_size=rc.row_group_rows)
         entry["buckets"][str(bucket)] = int(order.size)
@@ -924,10 +710,7 @@ def routes_info(version: Version) -> dict[str, Any]:
 
 def route_files(version: Version, length: int, bucket: int | None = None) -> list[Path]:
     """Parquet files of one length (one bucket, if given). Empty buckets have no file."""
-    base = version.stage_path("routes") / f"length={int(length):02d}"
-    if bucket is not None:
-        base = base / f"bucket={int(bucket):02d}"
-    return sorted(base.rglob("part-*.parquet")) if base.is_dir() else []
+    return layout.length_files(version.stage_path("routes"), length, bucket)
 
 
 def routes_table(version: Version, length: int, bucket: int | None = None,

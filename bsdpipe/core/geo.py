@@ -19,7 +19,7 @@ from collections.abc import Iterable
 import numpy as np
 import pyproj
 
-from .errors import InputError
+from bsdpipe.core.errors import InputError
 
 WGS84 = "EPSG:4326"
 
@@ -46,6 +46,13 @@ def wrap_deg(a: np.ndarray | float) -> np.ndarray:
     """Angles in degrees wrapped to [0, 360) (exactly; 360 - tiny rounds to 0)."""
     out = np.mod(np.asarray(a, dtype=np.float64), 360.0)
     return np.where(out >= 360.0, 0.0, out)
+
+
+def wrap_signed_deg(a: np.ndarray | float) -> np.ndarray:
+    """Signed angles (e.g. heading changes) wrapped to (-180, 180]; positive = clockwise."""
+    a = np.asarray(a, dtype=np.float64)
+    w = np.mod(a + 180.0, 360.0) - 180.0
+    return np.where(w == -180.0, 180.0, w)
 
 
 def angle_diff_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -16,8 +16,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from bsdpipe.evaluate.inputs import route_turns
+from bsdpipe.evaluate.metrics import BOUNDS
+from bsdpipe.store import layout
+
 if TYPE_CHECKING:  # pragma: no cover
-    from .evaluate import EvalInputs, EvalResult
+    from bsdpipe.evaluate.results import EvalInputs, EvalResult
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +41,6 @@ def _figure(w: float, h: float):
 
 
 def plot_within(items: list[dict], criterion: str, path: Path, title: str) -> Path:
-    from .evaluate import BOUNDS
 
     fig = _figure(7.5, 4.2)
     ax = fig.add_subplot(111)
@@ -60,7 +63,6 @@ def plot_within(items: list[dict], criterion: str, path: Path, title: str) -> Pa
 
 def plot_vs_q(results: list[dict], criterion: str, methods: list[str], path: Path,
               title: str) -> Path:
-    from .evaluate import BOUNDS
 
     methods = [m for m in methods if m != "turns"] or methods
     fig = _figure(5.5 * len(methods), 4.2)
@@ -95,7 +97,7 @@ def all_distances(version: Any, bsd: np.ndarray, turns: np.ndarray | None
                   ) -> tuple[np.ndarray, np.ndarray]:
     """(hamming, row) of every route of length len(bsd) (with the turn pattern if given),
     computed over the arrays ``bsdpipe.search`` loads; rows index ``load_length``'s arrays."""
-    from .search import load_length, pack_descriptors, pack_turns, routes_stage
+    from bsdpipe.search import load_length, pack_descriptors, pack_turns, routes_stage
 
     n = len(bsd)
     arr = load_length(routes_stage(version), n)
@@ -114,13 +116,12 @@ def all_distances(version: Any, bsd: np.ndarray, turns: np.ndarray | None
 
 
 def plot_hamming(inputs: "EvalInputs", route: int, lengths: tuple[int, ...], path: Path) -> Path:
-    from .evaluate import route_turns
 
     setting = inputs.main_setting
     nodes = inputs.routes.nodes[route]
     est = setting.est[route]
     turns = route_turns(inputs.index, inputs.routes)[route]
-    true_bsd = inputs.index.node_bsd[nodes[nodes >= 0]]
+    true_bsd = inputs.index.bsd[nodes[nodes >= 0]]
     lengths = tuple(n for n in lengths if n <= int(inputs.routes.length[route]))
     fig = _figure(4.5 * len(lengths), 6.5)
     for j, n in enumerate(lengths):
@@ -180,12 +181,11 @@ def plot_map(inputs: "EvalInputs", res: "EvalResult", route: int, steps: tuple[i
              path: Path) -> Path:
     import pyarrow.parquet as pq
 
-    from .evaluate import route_turns
-    from .routes import decode_batch
-    from .search import load_length, routes_stage
+    from bsdpipe.search import load_length, routes_stage
+    from bsdpipe.stages.routes import decode_batch
 
     v, idx = inputs.version, inputs.index
-    t = pq.read_table(v.stage_path("graph") / "locations.parquet",
+    t = pq.read_table(layout.graph_file(v.stage_path("graph"), "locations"),
                       columns=["location_id", "x_m", "y_m"])
     n_loc = idx.loc_lon.shape[0]
     xy = np.full((n_loc, 2), np.nan)
@@ -209,7 +209,7 @@ def plot_map(inputs: "EvalInputs", res: "EvalResult", route: int, steps: tuple[i
         use_turns = run.method != "bsd"
         h, rows = all_distances(v, est[:n], turns[:n - 1] if use_turns else None)
         arr = load_length(stage, n)
-        ends = decode_batch(arr.start[rows], arr.path[rows], n, idx.arrays.csr)[:, -1]
+        ends = decode_batch(arr.start[rows], arr.path[rows], n, idx.csr)[:, -1]
         loc = idx.node_location[ends]
         best = np.full(n_loc, np.iinfo(np.int32).max, np.int64)
         np.minimum.at(best, loc, h)

@@ -18,7 +18,7 @@ from typing import Any
 import pyarrow.parquet as pq
 import pybktree
 
-from .search import (
+from bsdpipe.search import (
     RoutesStage,
     as_version,
     load_length,
@@ -28,7 +28,8 @@ from .search import (
     parse_turns,
     routes_stage,
 )
-from .warehouse import Version
+from bsdpipe.store import layout
+from bsdpipe.store.warehouse import Version
 
 
 def _query(stage: RoutesStage, descriptor: Any, turns: Any) -> tuple[int, int, int | None]:
@@ -55,7 +56,7 @@ def python_search(version: Version | str | Path, descriptor: Any, turns: Any = N
     stage = routes_stage(version)
     n, qd, qtp = _query(stage, descriptor, turns)
     scored = []
-    for f in sorted((stage.root / f"length={n:02d}").glob("bucket=*/*.parquet")):
+    for f in layout.length_files(stage.root, n):
         for s, p, tp, d0, d1, d2 in _file_rows(str(f), f.stat().st_mtime_ns):
             if qtp is not None and tp != qtp:
                 continue

@@ -51,9 +51,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .config import LOCALISE_METHODS, LocaliseConfig
-from .errors import ConfigError, InputError
-from .search import parse_descriptor, parse_turns
+from bsdpipe.core.config import LOCALISE_METHODS, LocaliseConfig
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.search import parse_descriptor, parse_turns
+from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
+from bsdpipe.store.graph_io import from_tables as graph_from_tables  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -61,93 +63,6 @@ log = logging.getLogger(__name__)
 NO_COMPETITOR = 10_000
 JUNCTION_BITS = 0b1100  # F (bit 3), B (bit 2)
 GAP_BITS = 0b0011  # L (bit 1), R (bit 0)
-
-
-# --------------------------------------------------------------------------------------------
-# graph lookups
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class GraphIndex:
-    """The graph arrays localisation and evaluation need: ``routes.GraphArrays`` (validated
-    nodes, BSDs, CSR in the order route keys refer to) plus each location's lon/lat."""
-
-    arrays: Any  # bsdpipe.routes.GraphArrays
-    loc_lon: np.ndarray  # float64 (L,)
-    loc_lat: np.ndarray  # float64 (L,)
-
-    @property
-    def node_location(self) -> np.ndarray:
-        return self.arrays.node_location
-
-    @property
-    def node_bsd(self) -> np.ndarray:
-        return self.arrays.bsd
-
-    @property
-    def indptr(self) -> np.ndarray:
-        return self.arrays.indptr
-
-    @property
-    def dst(self) -> np.ndarray:
-        return self.arrays.dst
-
-    @property
-    def turn(self) -> np.ndarray:
-        return self.arrays.turn
-
-    @property
-    def n_nodes(self) -> int:
-        return self.arrays.n_nodes
-
-    @classmethod
-    def from_tables(cls, node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any,
-                    turn: Any, loc_lon: Any = None, loc_lat: Any = None,
-                    name: str = "graph") -> "GraphIndex":
-        """From node and edge columns (validated by ``routes.graph_arrays``)."""
-        from .routes import graph_arrays
-
-        ga = graph_arrays(node_id, location_id, bsd, src, dst, turn, name=name)
-        n_loc = ga.n_locations
-        lon = np.zeros(n_loc) if loc_lon is None else np.asarray(loc_lon, np.float64)
-        lat = np.zeros(n_loc) if loc_lat is None else np.asarray(loc_lat, np.float64)
-        if lon.shape[0] < n_loc or lat.shape[0] < n_loc:
-            raise InputError(f"{name}: lon/lat given for {lon.shape[0]} locations but nodes "
-                             f"refer to {n_loc}.")
-        return cls(ga, lon, lat)
-
-    @classmethod
-    def from_version(cls, version: Any) -> "GraphIndex":
-        """Read a warehouse version's graph stage (nodes, edges, locations)."""
-        import pyarrow.parquet as pq
-
-        from .errors import WarehouseError
-        from .routes import load_graph_arrays
-
-        ga = load_graph_arrays(version)
-        f = version.stage_path("graph") / "locations.parquet"
-        if not f.is_file():
-            raise WarehouseError(f"{version.path}: graph stage has no locations.parquet; rebuild "
-                                 "the city with `bsdpipe build`.")
-        t = pq.read_table(f, columns=["location_id", "lon", "lat"])
-        lid = t.column("location_id").to_numpy()
-        n_loc = max(ga.n_locations, int(lid.max()) + 1 if lid.size else 0)
-        lon, lat = np.full(n_loc, np.nan), np.full(n_loc, np.nan)
-        lon[lid] = t.column("lon").to_numpy()
-        lat[lid] = t.column("lat").to_numpy()
-        return cls(ga, lon, lat)
-
-    def edge_ids(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Edge index (CSR order) of each a -> b, -1 where it is not an edge (vectorised)."""
-        a = np.asarray(a, np.int64)
-        b = np.asarray(b, np.int64)
-        n = np.int64(self.n_nodes)
-        src = np.repeat(np.arange(self.n_nodes, dtype=np.int64), np.diff(self.indptr))
-        keys = src * n + self.dst.astype(np.int64)  # sorted: CSR is by src, then dst
-        want = a * n + b
-        if keys.size == 0:
-            return np.full(a.shape, -1, np.int64)
-        pos = np.minimum(np.searchsorted(keys, want), keys.size - 1)
-        return np.where(keys[pos] == want, pos, -1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -206,7 +121,7 @@ def _qlogit(q: float) -> float:
     return math.log10(q / (1.0 - q))
 
 
-def summarise(c: Candidates, index: GraphIndex, query: np.ndarray | None,
+def summarise(c: Candidates, index: GraphArrays, query: np.ndarray | None,
               q_junction: float, q_gap: float) -> StepBatch:
     """Best route, ties, margin and confidence per query, vectorised over queries."""
     nq, k = c.hamming.shape
@@ -231,7 +146,7 @@ def summarise(c: Candidates, index: GraphIndex, query: np.ndarray | None,
     # confidence: per bit type Hamming of best and second best from their node sequences
     if query is not None and c.n and k > 1:
         both = c.nodes[:, :2, :]
-        bsd = index.node_bsd[np.clip(both, 0, None)]
+        bsd = index.bsd[np.clip(both, 0, None)]
         x = np.bitwise_xor(bsd, query[:, None, :].astype(np.uint8))
         hj = np.bitwise_count(x & JUNCTION_BITS).sum(2).astype(np.int64)
         hg = np.bitwise_count(x & GAP_BITS).sum(2).astype(np.int64)
@@ -393,7 +308,7 @@ class StepResult:
         return d
 
 
-def version_search(version: Any, index: GraphIndex, engine: str = "numpy") -> SearchFn:
+def version_search(version: Any, index: GraphArrays, engine: str = "numpy") -> SearchFn:
     """A :data:`SearchFn` over a warehouse version.
 
     ``bsd`` and ``bsd+turns`` queries go to ``bsdpipe.search.search_batch`` (engine
@@ -402,14 +317,14 @@ def version_search(version: Any, index: GraphIndex, engine: str = "numpy") -> Se
     slice of the per-length arrays that search loads, whatever the engine: there is no
     distance to compute. Node sequences are decoded with ``routes.decode_batch``.
     """
-    from . import routes as _routes
-    from . import search as _search
+    from bsdpipe import search as _search
+    from bsdpipe.stages import routes as _routes
 
     if engine not in _search.ENGINES:
         raise ConfigError(f"search engine {engine!r} unknown; choose one of "
                           f"{list(_search.ENGINES)}.")
     stage = _search.routes_stage(version)
-    csr = index.arrays.csr
+    csr = index.csr
 
     def fn(desc: np.ndarray | None, turns: np.ndarray | None, n: int, k: int) -> Candidates:
         nq = (desc if desc is not None else turns).shape[0]
@@ -451,13 +366,13 @@ class Localiser:
     ``max_len``: longest route in the warehouse (read from the manifest when omitted).
     """
 
-    def __init__(self, search: Any, index: GraphIndex | None = None,
+    def __init__(self, search: Any, index: GraphArrays | None = None,
                  method: str | None = None, engine: str | None = None,
                  config: LocaliseConfig | None = None, max_len: int | None = None):
         self.cfg = config or LocaliseConfig()
         self.method = method or self.cfg.method
         if self.method not in LOCALISE_METHODS:
-            from .config import known_methods
+            from bsdpipe.core.config import known_methods
 
             if self.method in known_methods():
                 raise ConfigError(f"Localiser runs the paper's methods {list(LOCALISE_METHODS)}; "
@@ -470,10 +385,10 @@ class Localiser:
         if callable(search):
             self._search: SearchFn = search
             if index is None:
-                raise InputError("Localiser: pass index= (GraphIndex) with a search function.")
+                raise InputError("Localiser: pass index= (GraphArrays) with a search function.")
         else:
             if index is None:
-                index = GraphIndex.from_version(search)
+                index = load_graph_arrays(search)
             self._search = version_search(search, index, engine or self.cfg.engine)
             if max_len is None:
                 max_len = int(((search.manifest().get("stages") or {}).get("routes") or {})
@@ -588,8 +503,8 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
                       headings: Sequence[float] | str | None = None,
                       distances: Sequence[float] | str | None = None,
                       config: LocaliseConfig | None = None, ext_config: Any = None,
-                      index: GraphIndex | None = None) -> dict[str, Any]:
-    """Run extended method ``method`` (``bsdpipe.extended_methods``) over one observed
+                      index: GraphArrays | None = None) -> dict[str, Any]:
+    """Run extended method ``method`` (``bsdpipe.localise.beyond.runner``) over one observed
     sequence; one entry per step, each computed from the observations up to that step only
     (forward filter: the posterior after the step; route database: the query ending at the
     step; Viterbi: the best path of the prefix), so the list is what an online localiser
@@ -604,9 +519,9 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
     """
     from dataclasses import asdict
 
-    from .evaluate import extended_rule
-    from .extended_methods import EXTENDED_METHODS, ExtendedContext, run_method
-    from .observation import ObservationModel, turn_class
+    from bsdpipe.evaluate import extended_rule
+    from bsdpipe.localise.beyond.observation import ObservationModel, turn_class
+    from bsdpipe.localise.beyond.runner import EXTENDED_METHODS, ExtendedContext, run_method
 
     cfg = config or LocaliseConfig()
     if method not in EXTENDED_METHODS:
@@ -636,7 +551,7 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
     qj = cfg.q if cfg.q_junction is None else cfg.q_junction
     qg = cfg.q if cfg.q_gap is None else cfg.q_gap
     ctx = ExtendedContext.from_version(version, ObservationModel.symmetric(qj, qg), ext_config)
-    index = index or GraphIndex.from_version(version)
+    index = index or load_graph_arrays(version)
     signs = None
     if n > 1:
         if heads is not None:

@@ -9,7 +9,7 @@ import time
 from typing import Iterable, Iterator, TypeVar
 
 T = TypeVar("T")
-log = logging.getLogger("bsdpipe.progress")
+log = logging.getLogger("bsdpipe.core.progress")
 _enabled = True
 
 

@@ -32,7 +32,6 @@ with columns rank, start, path, length, hamming, node_ids (list[int32]), end_nod
 
 from __future__ import annotations
 
-import functools
 import logging
 import re
 import threading
@@ -44,9 +43,12 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from . import routes
-from .errors import InputError, SchemaError, WarehouseError
-from .warehouse import Version
+from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
+from bsdpipe.core.resources import load_sql, sql_path  # noqa: F401
+from bsdpipe.stages import routes
+from bsdpipe.store import graph_io, layout
+from bsdpipe.store.graph_io import GraphArrays, decode_batch, load_graph_arrays
+from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger(__name__)
 
@@ -63,26 +65,6 @@ SCAN_CHUNK = 16384  # measured best of 4K..64K (8K and 16K tie)
 SCAN_QUERIES = 1  # measured: blocks of several queries per chunk were slower (see bench)
 
 SearchResult = pl.DataFrame  # rank, start, path, length, hamming, node_ids, end_node, lon, lat
-
-
-# -- SQL files ----------------------------------------------------------------------------
-def sql_path(name: str) -> Path:
-    """Path of ``sql/<name>`` (e.g. ``"search/candidates.sql"``): the package's copy when
-    installed (``bsdpipe/sql``), else the repository's ``sql/`` folder."""
-    here = Path(__file__).resolve().parent
-    for base in (here / "sql", here.parent / "sql"):
-        p = base / name
-        if p.is_file():
-            return p
-    raise WarehouseError(
-        f"SQL file sql/{name} not found next to the package ({here / 'sql'}) or in the "
-        f"repository ({here.parent / 'sql'}); reinstall bsdpipe."
-    )
-
-
-@functools.cache
-def load_sql(name: str) -> str:
-    return sql_path(name).read_text()
 
 
 # -- query parsing and packing ------------------------------------------------------------
@@ -200,10 +182,10 @@ class RoutesStage:
     def glob(self, n: int) -> str:
         """The files of one length (hive columns length and bucket come from the path; the
         bucket is pruned by ``WHERE bucket = $bucket``)."""
-        return str(self.length_dir(n) / "bucket=*" / "*.parquet")
+        return layout.length_glob(self.root, n)
 
     def length_dir(self, n: int) -> Path:
-        return self.root / f"length={n:02d}"
+        return layout.length_dir(self.root, n)
 
     def n_buckets(self, n: int) -> int:
         return int(self.lengths[n]["n_buckets"]) if n in self.lengths else 1
@@ -251,10 +233,7 @@ def _routes_stage(v: Version) -> RoutesStage:
     root = v.stage_path("routes")
     info = (m.get("stages") or {}).get("routes")
     if not root.is_dir():
-        partial = sorted(p.name for p in v.path.glob(".tmp-routes-*"))
-        from .routes import WORK_DIR  # route shards of an interrupted enumeration
-
-        partial += [WORK_DIR] if (v.path / WORK_DIR).is_dir() else []
+        partial = layout.partial_routes(v.path)
         if partial:
             raise WarehouseError(
                 f"{v.path}: the routes stage is half-written ({partial[0]} left by an "
@@ -280,131 +259,23 @@ def _bucket_of(tp: int, n_buckets: int) -> int:
     return int(routes.bucket_of(tp, n_buckets))
 
 
-# -- graph side: decode route keys, end locations ---------------------------------------------
-@dataclass
-class _GraphArrays:
-    csr: tuple[np.ndarray, np.ndarray, np.ndarray]
-    node_location: np.ndarray
-    loc_lon: np.ndarray
-    loc_lat: np.ndarray
-    _lists: tuple[list[int], list[int]] | None = None
-
-    def csr_lists(self) -> tuple[list[int], list[int]]:
-        if self._lists is None:
-            self._lists = (self.csr[0].tolist(), self.csr[1].tolist())
-        return self._lists
-
-
-_graph_cache: dict[tuple[str, int], _GraphArrays] = {}
-_lock = threading.RLock()
-
-
-def _graph_arrays(v: Version) -> _GraphArrays:
-    """CSR (to decode route keys) and location lon/lat of a version's graph, cached."""
-    from .routes import graph_arrays
-
-    g = v.stage_path("graph")
+def decode_keys(ga: GraphArrays, start: np.ndarray, path: np.ndarray, n: int) -> np.ndarray:
+    """(B, n) int32 node ids of a result's route keys; SchemaError when they do not decode
+    (the routes and graph stages do not belong together)."""
     try:
-        key = (str(v.path), (g / "nodes.parquet").stat().st_mtime_ns)
-    except OSError:
-        key = (str(v.path), 0)
-    with _lock:
-        if key in _graph_cache:
-            return _graph_cache[key]
-    if not g.is_dir():
-        raise WarehouseError(f"{v.path}: no graph stage (search needs it to decode route keys "
-                             "into nodes); run `bsdpipe build` for this city.")
-    tables = {}
-    for name, cols in (("nodes", ["node_id", "location_id", "bsd"]), ("edges", ["src", "dst", "turn"]),
-                       ("locations", ["location_id", "lon", "lat"])):
-        f = g / f"{name}.parquet"
-        try:
-            tables[name] = pl.read_parquet(f, columns=cols)
-        except Exception as e:  # noqa: BLE001 - any read failure is a broken stage
-            raise WarehouseError(f"{f}: cannot read columns {cols} ({e}); rebuild the city's "
-                                 "graph stage.") from None
-    nd, ed = tables["nodes"], tables["edges"]
-    ga = graph_arrays(nd["node_id"], nd["location_id"], nd["bsd"], ed["src"], ed["dst"],
-                      ed["turn"], name=str(g))  # validated CSR, out-edges by dst ascending
-    f = g / "locations.parquet"
-    locs = tables["locations"].sort("location_id")
-    lid = locs["location_id"].to_numpy()
-    if not np.array_equal(lid, np.arange(len(lid))) or (ga.n_nodes and ga.node_location.max() >= len(lid)):
-        raise SchemaError(f"{f}: location_id must be dense 0..L-1 and cover every node's "
-                          "location; rebuild the graph stage.")
-    out = _GraphArrays(ga.csr, ga.node_location.astype(np.int64), locs["lon"].to_numpy(),
-                       locs["lat"].to_numpy())
-    with _lock:
-        _graph_cache[key] = out
-    return out
-
-
-def _decode(starts: np.ndarray, paths: np.ndarray, n: int, ga: _GraphArrays) -> np.ndarray:
-    """(B, n) int32 node ids of route keys (start, path) of n nodes: the mixed-radix digits of
-    ``path`` are the choice indices among each node's out-edges (``routes.decode_batch``
-    semantics). A lean version for the few rows of a result (~7 numpy calls per step), as
-    ``routes.decode_batch`` costs ~2 ms for 10 routes of 40 nodes."""
-    indptr, dst, _ = ga.csr
-    b = len(starts)
-    out = np.empty((b, n), dtype=np.int32)
-    if b == 0:
-        return out
-    cur = np.asarray(starts, dtype=np.int64)
-    p = np.array(paths, dtype=_U64)
-    if cur.min() < 0 or cur.max() >= len(indptr) - 1:
-        raise SchemaError("route key start node outside the graph: the routes and graph stages "
-                          "do not belong together; rebuild the city.")
-    if b * n <= _DECODE_PY_MAX:
-        return _decode_py(cur, p, n, ga, out)
-    out[:, 0] = cur
-    bad = np.zeros(b, dtype=bool)
-    for i in range(1, n):
-        lo = indptr[cur]
-        deg = (indptr[cur + 1] - lo).astype(_U64)
-        bad |= deg == 0
-        deg[deg == 0] = 1
-        c = p % deg
-        p //= deg
-        cur = dst[np.minimum(lo + c.astype(np.int64), len(dst) - 1)].astype(np.int64)
-        out[:, i] = cur
-    bad |= p != 0
-    if bad.any():
+        return decode_batch(np.asarray(start), np.asarray(path, dtype=np.uint64), n, ga)
+    except InputError:
         raise SchemaError("route key(s) do not decode to routes of this graph (the routes and "
-                          "graph stages do not belong together); rebuild the city.")
-    return out
-
-
-#: a result of at most this many (route, step) cells is decoded with Python ints: for the
-#: k <= ~50 rows of one search this is ~3.5x faster than numpy calls on tiny arrays
-#: (measured 0.19 vs 0.69 ms for 10 routes of 40 nodes)
-_DECODE_PY_MAX = 2048
-
-
-def _decode_py(cur: np.ndarray, p: np.ndarray, n: int, ga: _GraphArrays, out: np.ndarray
-               ) -> np.ndarray:
-    ip, ds = ga.csr_lists()
-    for r, (node, code) in enumerate(zip(cur.tolist(), p.tolist())):
-        row = out[r]
-        row[0] = node
-        for i in range(1, n):
-            lo = ip[node]
-            deg = ip[node + 1] - lo
-            if deg == 0:
-                code = -1
-                break
-            code, c = divmod(code, deg)
-            node = ds[lo + c]
-            row[i] = node
-        if code != 0:
-            raise SchemaError("route key(s) do not decode to routes of this graph (the routes "
-                              "and graph stages do not belong together); rebuild the city.")
-    return out
+                          "graph stages do not belong together); rebuild the city.") from None
 
 
 def _frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
            hamming: np.ndarray) -> SearchResult:
-    ga = _graph_arrays(stage.version)
-    node_ids = _decode(start, path, n, ga)
+    ga = load_graph_arrays(stage.version)
+    if ga.loc_lon is None:
+        raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
+                             "(search reports each route's end location); rebuild the city.")
+    node_ids = decode_keys(ga, start, path, n)
     end = node_ids[:, -1].astype(np.int64)
     loc = ga.node_location[end]
     return pl.DataFrame({
@@ -453,7 +324,7 @@ _arrays_cache: dict[tuple[str, str, int], LengthArrays] = {}
 
 def length_files(stage: RoutesStage, n: int) -> list[Path]:
     d = stage.length_dir(n)
-    files = sorted(d.glob("bucket=*/*.parquet")) if d.is_dir() else []
+    files = layout.length_files(stage.root, n)
     if stage.rows(n) > 0 and not files:
         raise WarehouseError(f"{d}: no Parquet files, but the manifest records "
                              f"{stage.rows(n)} routes of length {n}; rebuild the city.")
@@ -530,12 +401,15 @@ def load_length(stage: RoutesStage, n: int) -> LengthArrays:
     return arr
 
 
+_lock = threading.RLock()
+
+
 def clear_cache() -> None:
     """Drop the per-process caches (arrays, graph, DuckDB connection)."""
     global _con
     with _lock:
         _arrays_cache.clear()
-        _graph_cache.clear()
+        graph_io.clear_cache()
         _stage_cache.clear()
         if _con is not None:
             _con.close()

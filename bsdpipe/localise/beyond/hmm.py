@@ -42,8 +42,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ConfigError, InputError
-from .observation import GraphArrays, ObservationModel, turn_class, wrap_deg
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.observation import ObservationModel, turn_class
+from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +158,7 @@ class Moves:
 def build_moves(ga: GraphArrays, cfg: FilterConfig) -> tuple[Moves, np.ndarray]:
     """All moves of the model and ``node_of_state`` (S,)."""
     E, N = ga.n_edges, ga.n_nodes
-    src, dst, loc = ga.src.astype(np.int64), ga.dst.astype(np.int64), ga.node_loc
+    src, dst, loc = ga.src.astype(np.int64), ga.dst.astype(np.int64), ga.node_location
     echange = ga.edge_change()
     esign = ga.edge_sign()
     exy = ga.loc_xy[loc[dst]] - ga.loc_xy[loc[src]]
@@ -242,7 +244,7 @@ class ForwardFilter:
         self.S = self.E + self.N
         moves, self.node_of_state = build_moves(ga, self.cfg)
         self.moves = moves
-        self.loc_of_state = ga.node_loc[self.node_of_state].astype(np.int64)
+        self.loc_of_state = ga.node_location[self.node_of_state].astype(np.int64)
         self.bsd_of_state = ga.bsd[self.node_of_state].astype(np.intp)
         self.n_locations = int(ga.loc_xy.shape[0])
         # states at each location (CSR), for the best node at the best location
@@ -474,7 +476,7 @@ class ForwardFilter:
 # ---------------------------------------------------------------------------------------
 # consistency criterion (the paper's rule) on a sequence of best paths
 # ---------------------------------------------------------------------------------------
-def consistency(paths: Sequence[np.ndarray], node_loc: np.ndarray, successive: int = 5,
+def consistency(paths: Sequence[np.ndarray], node_location: np.ndarray, successive: int = 5,
                 overlap: float = 0.8, good: np.ndarray | None = None) -> np.ndarray:
     """Localised at step k when the best paths of ``successive`` steps ending at k each share
     >= ``overlap`` of the previous step's locations (DESIGN.md's rule); ``good`` (per step,
@@ -486,8 +488,8 @@ def consistency(paths: Sequence[np.ndarray], node_loc: np.ndarray, successive: i
         if k == 0:
             run = 1
         else:
-            prev = set(node_loc[paths[k - 1]].tolist())
-            cur = set(node_loc[paths[k]].tolist())
+            prev = set(node_location[paths[k - 1]].tolist())
+            cur = set(node_location[paths[k]].tolist())
             share = len(prev & cur) / max(len(prev), 1)
             run = run + 1 if share >= overlap else 1
         if good is not None and not good[k]:
@@ -501,7 +503,7 @@ def observations_from_route(ga: GraphArrays, node_ids: np.ndarray, est_bsd: np.n
                             rng: np.random.Generator | None = None) -> list[Observation]:
     """Observations of an on-location route: estimated BSDs + signed turns / heading changes
     of the true route (heading changes with optional Gaussian noise)."""
-    from .observation import route_heading_changes, route_signs
+    from bsdpipe.localise.beyond.observation import route_heading_changes, route_signs
 
     v = np.asarray(node_ids, dtype=np.int64)
     est = np.asarray(est_bsd)
@@ -511,7 +513,7 @@ def observations_from_route(ga: GraphArrays, node_ids: np.ndarray, est_bsd: np.n
     ch = route_heading_changes(ga, v)
     if heading_noise_deg > 0:
         rng = rng or np.random.default_rng(0)
-        ch = wrap_deg(ch + rng.normal(0, heading_noise_deg, ch.size))
+        ch = wrap_signed_deg(ch + rng.normal(0, heading_noise_deg, ch.size))
     obs = [Observation(bsd=int(est[0]))]
     for i in range(1, v.size):
         obs.append(Observation(bsd=int(est[i]), sign=int(signs[i - 1]), turn=bool(signs[i - 1]),
@@ -578,7 +580,7 @@ class EdgeFilter(ForwardFilter):
         self._lik_table = model.likelihood_table() if model is not None else None
         E, N = ga.n_edges, ga.n_nodes
         self.E, self.N = E, N
-        src, dst, loc = ga.src.astype(np.int64), ga.dst.astype(np.int64), ga.node_loc
+        src, dst, loc = ga.src.astype(np.int64), ga.dst.astype(np.int64), ga.node_location
         exy = ga.loc_xy[loc[dst]] - ga.loc_xy[loc[src]]
         elen = np.nan_to_num(np.hypot(exy[:, 0], exy[:, 1]))
         m = np.maximum(1, np.rint(elen / self.ecfg.bin_m)).astype(np.int64)
@@ -591,7 +593,7 @@ class EdgeFilter(ForwardFilter):
         self.edge_of_state = edge
         self.offset_of_state = k * (elen / m)[edge]
         self.node_of_state = np.where(2 * k < m[edge], src[edge], dst[edge])
-        self.loc_of_state = ga.node_loc[self.node_of_state].astype(np.int64)
+        self.loc_of_state = ga.node_location[self.node_of_state].astype(np.int64)
         self.bsd_of_state = ga.bsd[self.node_of_state].astype(np.intp)
         self.n_locations = int(ga.loc_xy.shape[0])
         order = np.argsort(self.loc_of_state, kind="stable")
@@ -647,7 +649,7 @@ class EdgeFilter(ForwardFilter):
         self.mv_logw = logw[order]
         self.mv_len = length[order]
         h = self.ga.heading[self.node_of_state]
-        self.mv_change = wrap_deg(h[self.mv_to] - h[self.mv_frm])
+        self.mv_change = wrap_signed_deg(h[self.mv_to] - h[self.mv_frm])
         self._built_to = max_len
         # Viterbi: the same moves in length buckets of 2 sigma, each grouped by destination
         bw = 2 * self.ecfg.distance_sigma_m

@@ -36,7 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, InputError, SchemaError
+from bsdpipe.core.errors import ConfigError, InputError, SchemaError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
 
@@ -334,122 +336,23 @@ def soft_terms(probs: np.ndarray, levels: int = N_TERMS, floor: float = 1e-3
 # ---------------------------------------------------------------------------------------
 # graph arrays + motion model
 # ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class GraphArrays:
-    """The numpy view of a directed-node graph that the extended methods need.
-
-    ``indptr``/``dst``/``turn``: CSR of out-edges sorted by dst (``Graph.csr()`` order, which
-    route keys refer to); ``node_loc``, ``heading`` (true bearing, deg), ``bsd`` per node;
-    ``loc_xy`` (L, 2) metric positions of locations (NaN when unknown).
-    """
-
-    indptr: np.ndarray
-    dst: np.ndarray
-    turn: np.ndarray
-    node_loc: np.ndarray
-    heading: np.ndarray
-    bsd: np.ndarray
-    loc_xy: np.ndarray
-    turn_threshold_deg: float = 60.0
-
-    def __post_init__(self) -> None:
-        n = self.node_loc.shape[0]
-        problems = []
-        if self.indptr.shape != (n + 1,) or self.indptr[0] != 0 or self.indptr[-1] != self.dst.size:
-            problems.append("indptr must have N+1 entries from 0 to E")
-        if self.turn.shape != self.dst.shape:
-            problems.append("turn must have one entry per edge")
-        if self.heading.shape != (n,) or self.bsd.shape != (n,):
-            problems.append("heading and bsd must have one entry per node")
-        if self.dst.size and (self.dst.min() < 0 or self.dst.max() >= n):
-            problems.append("dst holds node ids outside 0..N-1")
-        if n and (self.node_loc.min() < 0 or self.node_loc.max() >= self.loc_xy.shape[0]):
-            problems.append("node_loc holds location ids outside 0..L-1")
-        if problems:
-            raise SchemaError("graph arrays: " + "; ".join(problems) + ".")
-
-    @property
-    def n_nodes(self) -> int:
-        return int(self.node_loc.shape[0])
-
-    @property
-    def n_edges(self) -> int:
-        return int(self.dst.shape[0])
-
-    @property
-    def src(self) -> np.ndarray:
-        return np.repeat(np.arange(self.n_nodes, dtype=np.int32), np.diff(self.indptr))
-
-    @property
-    def outdeg(self) -> np.ndarray:
-        return np.diff(self.indptr)
-
-    @classmethod
-    def from_graph(cls, graph: Any, turn_threshold_deg: float | None = None) -> GraphArrays:
-        """From engineer A's ``bsdpipe.graph.Graph`` (polars nodes/edges/locations + csr())."""
-        indptr, dst, turn = graph.csr()
-        nodes = graph.nodes.sort("node_id")
-        locs = graph.locations.sort("location_id")
-        if "x_m" in locs.columns and locs["x_m"].null_count() == 0:
-            xy = np.column_stack([locs["x_m"].to_numpy(), locs["y_m"].to_numpy()]).astype(float)
-        else:
-            xy = np.full((locs.height, 2), np.nan)
-        tau = turn_threshold_deg
-        if tau is None:
-            tau = float((getattr(graph, "meta", None) or {}).get("turn_threshold_deg") or 60.0)
-        return cls(np.asarray(indptr, dtype=np.int64), np.asarray(dst, dtype=np.int32),
-                   np.asarray(turn, dtype=bool), nodes["location_id"].to_numpy().astype(np.int32),
-                   nodes["heading_deg"].to_numpy().astype(np.float64),
-                   nodes["bsd"].to_numpy().astype(np.uint8), xy, float(tau))
-
-    def edge_change(self) -> np.ndarray:
-        """Signed heading change per edge, degrees in (-180, 180], positive = clockwise."""
-        return wrap_deg(self.heading[self.dst] - self.heading[self.src])
-
-    def edge_sign(self) -> np.ndarray:
-        """Signed turn per edge: -1 left, 0 straight (no turn), +1 right (int8)."""
-        ch = self.edge_change()
-        return np.where(self.turn, np.where(ch > 0, 1, -1), 0).astype(np.int8)
-
-
-def wrap_deg(a: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped into (-180, 180]."""
-    a = np.asarray(a, dtype=np.float64)
-    w = np.mod(a + 180.0, 360.0) - 180.0
-    return np.where(w == -180.0, 180.0, w)
-
-
 def turn_class(change_deg: np.ndarray, tau: float) -> np.ndarray:
     """Signed turn class of heading changes: -1 left, 0 straight, +1 right (int8)."""
-    c = wrap_deg(change_deg)
+    c = wrap_signed_deg(change_deg)
     return np.where(np.abs(c) >= tau, np.sign(c), 0).astype(np.int8)
 
 
 def route_heading_changes(ga: GraphArrays, node_ids: np.ndarray) -> np.ndarray:
     """Signed heading changes between consecutive nodes of a route (n - 1 values)."""
     v = np.asarray(node_ids, dtype=np.int64)
-    return wrap_deg(ga.heading[v[1:]] - ga.heading[v[:-1]])
+    return wrap_signed_deg(ga.heading[v[1:]] - ga.heading[v[:-1]])
 
 
 def route_signs(ga: GraphArrays, node_ids: np.ndarray) -> np.ndarray:
     """Signed turns of a route's edges as the graph defines them (uses the edges' turn flag)."""
     v = np.asarray(node_ids, dtype=np.int64)
     ch = route_heading_changes(ga, v)
-    e = edge_index(ga, v[:-1], v[1:])
+    e = ga.edge_index(v[:-1], v[1:])
     return np.where(ga.turn[e], np.where(ch > 0, 1, -1), 0).astype(np.int8)
 
 
-def edge_index(ga: GraphArrays, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Index of edge u -> v in the CSR (InputError if some pair is not an edge)."""
-    u = np.asarray(u, dtype=np.int64)
-    v = np.asarray(v, dtype=np.int64)
-    key = ga.src.astype(np.int64) * ga.n_nodes + ga.dst  # sorted (CSR, dst ascending)
-    want = u * ga.n_nodes + v
-    pos = np.searchsorted(key, want)
-    pos = np.clip(pos, 0, max(key.size - 1, 0))
-    ok = key.size > 0 and np.all(key[pos] == want) if want.size else True
-    if not ok:
-        bad = int(np.nonzero(key[pos] != want)[0][0])
-        raise InputError(f"route: nodes {int(u[bad])} -> {int(v[bad])} are not joined by an edge "
-                         "of the graph; a route must be a path in the graph.")
-    return pos

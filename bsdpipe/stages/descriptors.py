@@ -72,8 +72,9 @@ import numpy as np
 import shapely
 from shapely import STRtree
 
-from .config import DescriptorConfig
-from .errors import InputError
+from bsdpipe.core.config import DescriptorConfig
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.geo import wrap_signed_deg
 
 log = logging.getLogger(__name__)
 
@@ -170,11 +171,6 @@ def _buildings(buildings: Any) -> np.ndarray:
     return b
 
 
-def _wrap180(a: np.ndarray) -> np.ndarray:
-    """Angle difference folded into [-180, 180)."""
-    return np.mod(a + 180.0, 360.0) - 180.0
-
-
 def _unique_locations(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distinct (x, y) -> (L, 2) coordinates and the per-node location index."""
     xy = np.column_stack([x, y])
@@ -235,10 +231,10 @@ def _junc_bits(x, y, h, jxy, bld, cfg, loc=None, btree=None) -> np.ndarray:
     pair = np.repeat(np.arange(len(li)), rep)
     offs = np.arange(len(pair)) - np.repeat(np.cumsum(rep) - rep, rep)
     node = order[starts[li][pair] + offs]
-    diff = _wrap180(bearing[pair] - h[node])
+    diff = wrap_signed_deg(bearing[pair] - h[node])
     half = cfg.junction_sector_deg / 2.0 + 1e-9
     front = np.abs(diff) <= half
-    back = np.abs(_wrap180(diff + 180.0)) <= half
+    back = np.abs(wrap_signed_deg(diff + 180.0)) <= half
     out[:, 0] = np.bincount(node[front], minlength=n) > 0
     out[:, 1] = np.bincount(node[back], minlength=n) > 0
     return out

@@ -1,7 +1,7 @@
 """Log-likelihood scoring over the route warehouse, with signed turns as an exact filter.
 
 Score of a route with packed descriptor ``d`` against the packed query ``q`` (see
-``bsdpipe.observation``): for each term ``t`` (a bit type, or a confidence level of soft
+``bsdpipe.localise.beyond.observation``): for each term ``t`` (a bit type, or a confidence level of soft
 probabilities) ``cost = w_miss[t] * bit_count(d & ~q & mask_t) + w_false[t] * bit_count(~d & q
 & mask_t)``, summed over the descriptor words, in fixed point (int64): the numpy engine here
 and the DuckDB query ``sql/search/weighted.sql`` give identical integers. Lower cost = more
@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from . import routes
-from .errors import ConfigError, InputError
-from .observation import N_TERMS, N_WORDS, WEIGHT_SCALE, GraphArrays, Term
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.localise.beyond.observation import N_TERMS, N_WORDS, WEIGHT_SCALE, Term
+from bsdpipe.stages import routes
+from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
 
@@ -217,7 +218,7 @@ _lock = threading.RLock()
 def warehouse_table(version: Any, n: int, ga: GraphArrays) -> RouteTable:
     """A version's routes of length n through engineer D's loader (``search.load_length``),
     cached per process; the signed index is built on first use."""
-    from . import search as _search
+    from bsdpipe import search as _search
 
     stage = _search.routes_stage(version)
     key = (str(stage.version.path), stage.written, n)
@@ -284,7 +285,7 @@ def search_weighted(table: RouteTable, bsd: Sequence[int], terms: Sequence[Term]
 
 
 def posterior_step(table: RouteTable, bsd: Sequence[int], terms: Sequence[Term],
-                   signs: Sequence[int] | None, node_loc: np.ndarray,
+                   signs: Sequence[int] | None, node_location: np.ndarray,
                    by: str = "location") -> dict[str, Any]:
     """Posterior over end locations (``by="location"``) or end nodes (``by="node"``), every
     candidate route weighted by exp(-cost).
@@ -298,7 +299,7 @@ def posterior_step(table: RouteTable, bsd: Sequence[int], terms: Sequence[Term],
     if s.rows.size == 0:
         return {"found": False}
     end = table.signed.end[s.rows]
-    locs = node_loc[end]
+    locs = node_location[end]
     place = locs if by == "location" else end
     w = np.exp(-(s.cost - s.cost[0]) / WEIGHT_SCALE)
     uniq, inv = np.unique(place, return_inverse=True)
@@ -342,7 +343,7 @@ def duckdb_scores(glob: str, n: int, bucket: int | None, tp: int | None, q: Sequ
     ``tp``/``bucket`` None = every turn pattern; ``k`` None = all rows."""
     import duckdb
 
-    from .search import load_sql
+    from bsdpipe.search import load_sql
 
     sql = load_sql("search/weighted.sql")
     params: dict[str, Any] = {"glob": glob, "length": int(n),

@@ -11,7 +11,7 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any
 
-from ..errors import ConfigError
+from bsdpipe.core.errors import ConfigError
 
 VIEWS = ("F", "B", "L", "R")  # crop order everywhere: front, back, left, right
 VIEW_OFFSETS_DEG = (0.0, 180.0, -90.0, 90.0)  # relative to the node's travel heading
@@ -204,3 +204,13 @@ class TrainConfig:
         if self.input_size:
             return self.input_size
         return 48 if self.arch == "small" else 67
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """The vision side as one config section: crops, snapping, rendering, training."""
+
+    crop: CropConfig = dataclasses.field(default_factory=CropConfig)
+    snap: SnapConfig = dataclasses.field(default_factory=SnapConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)

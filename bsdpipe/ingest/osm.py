@@ -62,10 +62,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from .config import Config, MapConfig
-from .errors import InputError, SchemaError
-from .geo import LocalProjection, bbox_polygon_metric, utm_crs
-from .progress import Progress
+from bsdpipe.core.config import Config, MapConfig
+from bsdpipe.core.errors import InputError, SchemaError
+from bsdpipe.core.geo import LocalProjection, bbox_polygon_metric, utm_crs
+from bsdpipe.core.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -752,10 +752,10 @@ def load_map(folder: str | Path) -> MapData:
 
 def ingest_stage(version, osm_path: str | Path, cfg: Config, bbox: Any = None) -> Path:
     """Read the extract and write ``map/`` of ``version`` atomically; returns the stage path."""
-    from .warehouse import sha256_file
+    from bsdpipe.store.warehouse import sha256_file
 
     if cfg.map.context_m < cfg.descriptors.radius_m:
-        from .errors import ConfigError
+        from bsdpipe.core.errors import ConfigError
 
         raise ConfigError(
             f"map.context_m ({cfg.map.context_m}) must be >= descriptors.radius_m "

@@ -27,7 +27,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError, WarehouseError
+from bsdpipe.core.errors import InputError, WarehouseError
 
 log = logging.getLogger(__name__)
 
