@@ -172,7 +172,7 @@ def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
 
     v = plan.version
     v.require("map", "graph", "routes")
-    routes._drop_work(v)  # scratch left if a build was killed right after the routes stage
+    routes.drop_work(v)  # scratch left if a build was killed right after the routes stage
     m = v.manifest()
     timings = {**(m.get("timings") or {}), **plan.timings}
     v.update_manifest(timings=timings, finished=now_iso())

@@ -20,8 +20,8 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 from prefect import flow, task  # noqa: E402
 
-from bsdpipe.store.warehouse import Warehouse  # noqa: E402
 from bsdpipe.core.vision_config import CropConfig, SnapConfig, render_preset  # noqa: E402
+from bsdpipe.store.warehouse import Warehouse  # noqa: E402
 from bsdpipe.vision.panorama import ingest_panoramas  # noqa: E402
 from bsdpipe.vision.render import render_stage  # noqa: E402
 

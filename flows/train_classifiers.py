@@ -20,8 +20,8 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 from prefect import flow, task  # noqa: E402
 
-from bsdpipe.vision.classify import classify_city, train_classifiers  # noqa: E402
 from bsdpipe.core.vision_config import TrainConfig, from_dict  # noqa: E402
+from bsdpipe.vision.classify import classify_city, train_classifiers  # noqa: E402
 
 
 @task

@@ -8,17 +8,16 @@ import numpy as np
 import pytest
 
 from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.methods import EXTENDED_METHODS
+from bsdpipe.evaluate.extended import choose_threshold, with_threshold
 from bsdpipe.localise.beyond.likelihood import signed_pattern
 from bsdpipe.localise.beyond.observation import ObservationModel, route_signs
 from bsdpipe.localise.beyond.runner import (
-    EXTENDED_METHODS,
     ExtendedConfig,
     ExtendedContext,
-    choose_threshold,
     route_distances,
     route_motion,
     run_routes,
-    with_threshold,
 )
 from bsdpipe.store.graph_io import load_graph_arrays
 
@@ -127,8 +126,8 @@ def test_offmap_captures_match_graph_on_locations(london_small, setup):
 def test_method_run_plugs_into_evaluate(setup):
     """An extended method's run goes through engineer E's metrics and results table."""
     from bsdpipe.evaluate import EvalResult, Setting, TestRoutes, results_frame, run_metrics
+    from bsdpipe.evaluate.extended import method_run
     from bsdpipe.localise import Criterion
-    from bsdpipe.localise.beyond.runner import method_run
 
     ctx, routes = setup
     nodes = routes.nodes[:6, :LEN]

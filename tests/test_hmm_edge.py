@@ -12,11 +12,11 @@ from extended_helpers import random_walk, street_grid
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.core.methods import EXTENDED_METHODS
 from bsdpipe.localise.beyond.hmm import EdgeFilter, EdgeFilterConfig, Observation
 from bsdpipe.localise.beyond.likelihood import signed_pattern
 from bsdpipe.localise.beyond.observation import ObservationModel, route_heading_changes, route_signs
 from bsdpipe.localise.beyond.runner import (
-    EXTENDED_METHODS,
     ExtendedContext,
     route_distances,
     route_motion,

@@ -10,14 +10,8 @@ import pytest
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError
-from bsdpipe.localise import (
-    Candidates,
-    Criterion,
-    GraphArrays,
-    Localiser,
-    location_share,
-    summarise,
-)
+from bsdpipe.localise import Candidates, Criterion, Localiser, location_share, summarise
+from bsdpipe.store.graph_io import GraphArrays
 from bsdpipe.store.graph_io import from_tables as graph_from_tables
 
 

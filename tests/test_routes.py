@@ -18,6 +18,7 @@ import pytest
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import ConfigError, InputError, SchemaError, WarehouseError
 from bsdpipe.stages import routes as R
+from bsdpipe.stages.routes import write as W
 from bsdpipe.store.warehouse import Warehouse
 
 REPO = Path(__file__).resolve().parents[1]
@@ -388,17 +389,18 @@ def test_shards_skip_and_finalize_checks(tmp_path):
 _KILL_SCRIPT = textwrap.dedent("""
     import os, signal, sys
     from bsdpipe.stages import routes as R
+    from bsdpipe.stages.routes import write as W
     from bsdpipe.core.config import Config
     from bsdpipe.store.warehouse import Warehouse
     root, city, m, kill_at = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     v = Warehouse(root).city(city).build_dir("test")
-    orig_write, orig_shard = R._write_length, R.route_shard
+    orig_write, orig_shard = W.write_length, R.route_shard
     def write(tmp, length, tables, rc):
         out = orig_write(tmp, length, tables, rc)
         if kill_at == "finalize" and length == m // 2:
             os.kill(os.getpid(), signal.SIGKILL)
         return out
-    R._write_length = write
+    W.write_length = write
     if kill_at == "shard":
         import numpy as np
         orig_enum = R.enumerate_routes
@@ -407,7 +409,7 @@ _KILL_SCRIPT = textwrap.dedent("""
                 if starts is not None and starts[0] > 0 and b.length == 5:
                     os.kill(os.getpid(), signal.SIGKILL)
                 yield b
-        R.enumerate_routes = enum
+        W.enumerate_routes = enum
     cfg = Config().replace(routes={"max_len": m, "shard_start_nodes": 20, "bucket_rows": 100})
     R.write_routes(v, cfg)
 """)
@@ -448,7 +450,7 @@ def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
     v = new_version(tmp_path, ga)
     R.write_routes(v, cfg_m(5))
     old = R.content_hash(v)
-    orig = R._write_length
+    orig = W.write_length
     calls = []
 
     def failing(tmp, length, tables, rc):
@@ -457,19 +459,19 @@ def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
             raise OSError("disk full (simulated)")
         return orig(tmp, length, tables, rc)
 
-    monkeypatch.setattr(R, "_write_length", failing)
+    monkeypatch.setattr(W, "write_length", failing)
     with pytest.raises(OSError, match="disk full"):
         R.write_routes(v, cfg_m(9))
     assert R.content_hash(v) == old and R.routes_info(v)["max_len"] == 5
     assert not list(v.path.glob(".tmp-routes-*"))  # write_stage removed its temporary folder
     shards = list(v.stage_path(R.WORK_DIR).glob("*/shard-*"))
     assert shards  # enumeration results kept for the rerun
-    monkeypatch.setattr(R, "_write_length", orig)
+    monkeypatch.setattr(W, "write_length", orig)
 
     def no_enumeration(*a, **k):
         raise AssertionError("finished shards must not be enumerated again")
 
-    monkeypatch.setattr(R, "enumerate_routes", no_enumeration)
+    monkeypatch.setattr(W, "enumerate_routes", no_enumeration)
     R.write_routes(v, cfg_m(9))  # every shard was done: only finalize runs
     assert stored_rows(v) == R.brute_force_routes(ga, 9)
 
@@ -519,7 +521,7 @@ def test_bad_graph_stage_writes_nothing(tmp_path, bad):
     with v.write_stage("graph") as tmp:
         pq.write_table(pa.table(nodes), tmp / "nodes.parquet")
         pq.write_table(pa.table(edges), tmp / "edges.parquet")
-    R._GRAPH_CACHE.clear()
+    W.GRAPH_CACHE.clear()
     with pytest.raises(SchemaError):
         R.write_routes(v, cfg_m(6))
     assert R.content_hash(v) == before and R.routes_info(v)["max_len"] == 5

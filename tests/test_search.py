@@ -23,8 +23,8 @@ from bsdpipe import search
 from bsdpipe.cli import main as cli_main
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
+from bsdpipe.search import numpy_engine, search_batch
 from bsdpipe.search import search as run_search
-from bsdpipe.search import search_batch
 from bsdpipe.search.reference import BKTreeSearch, python_search
 from bsdpipe.stages import routes
 from bsdpipe.store.warehouse import Version, Warehouse
@@ -137,8 +137,8 @@ def random_queries(version: Version, count: int, seed: int, max_len: int,
 def test_engines_agree_with_reference(fixture_wh, monkeypatch, chunk):
     """300 random queries: numpy == duckdb == plain-loop reference, same rows, same order."""
     if chunk:  # force many chunks and several query blocks in the full scan
-        monkeypatch.setattr(search, "SCAN_CHUNK", chunk)
-        monkeypatch.setattr(search, "SCAN_QUERIES", 3)
+        monkeypatch.setattr(numpy_engine, "SCAN_CHUNK", chunk)
+        monkeypatch.setattr(numpy_engine, "SCAN_QUERIES", 3)
     queries = random_queries(fixture_wh, 200 if chunk is None else 60, seed=7, max_len=FIXTURE_M)
     nonempty = ties = 0
     for bsd, turns in queries:
@@ -164,9 +164,9 @@ def test_bktree_agrees(fixture_wh, per_tp):
 
 @pytest.mark.parametrize("engine", ["numpy", "duckdb"])
 def test_batch_equals_single(fixture_wh, monkeypatch, engine):
-    monkeypatch.setattr(search, "SCAN_CHUNK", 200)
-    monkeypatch.setattr(search, "SCAN_QUERIES", 4)
-    monkeypatch.setattr(search, "DIRECT_MAX", 500)  # big tp groups through the chunked scan
+    monkeypatch.setattr(numpy_engine, "SCAN_CHUNK", 200)
+    monkeypatch.setattr(numpy_engine, "SCAN_QUERIES", 4)
+    monkeypatch.setattr(numpy_engine, "DIRECT_MAX", 500)  # big tp groups through the chunked scan
     rng = np.random.default_rng(3)
     for n in (1, 2, 6, FIXTURE_M):
         qs = random_queries(fixture_wh, 25, seed=n, max_len=FIXTURE_M)

@@ -41,8 +41,8 @@ MODES = ("process", "thread")
 
 def _warm(_: int) -> int:
     """Pool warm-up job: import the route module in the worker."""
-    from bsdpipe import routes  # noqa: F401
     from bsdpipe.core.progress import set_enabled
+    from bsdpipe.stages import routes  # noqa: F401
 
     set_enabled(False)
     time.sleep(0.2)  # keep this worker busy so the next warm-up job starts another one
@@ -188,7 +188,7 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
                 for w in order:
                     wh = tmp / f"{mode}-{w}-{i}"
                     shutil.rmtree(wh, ignore_errors=True)
-                    routes._GRAPH_CACHE.clear()  # no graph arrays carried between builds
+                    routes.write.GRAPH_CACHE.clear()  # no graph arrays carried between builds
                     load = _load1()
                     c0 = _cpu_s()
                     r = fns[mode](wh, osm_path, cfg, bbox, w)

@@ -31,7 +31,7 @@ def _localise_cfg(args, **extra: Any):
         if v is not None:
             d[key] = v
     if getattr(args, "methods", None) is not None:
-        from bsdpipe.evaluate import check_methods
+        from bsdpipe.core.methods import check_methods
 
         d["methods"] = check_methods([m.strip() for m in args.methods.split(",") if m.strip()],
                                      "--methods")

@@ -12,7 +12,7 @@ def _run(args) -> dict[str, Any]:
     from bsdpipe.core.config import ExtendedConfig, OffMapConfig
     from bsdpipe.core.errors import ConfigError
     from bsdpipe.core.methods import EXTENDED_METHODS
-    from bsdpipe.localise.beyond.runner import compare
+    from bsdpipe.evaluate.extended import compare
     from bsdpipe.store.warehouse import Warehouse
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -38,7 +38,7 @@ def _run(args) -> dict[str, Any]:
 
 
 def _render(r: dict[str, Any]) -> str:
-    from bsdpipe.localise.beyond.runner import render_compare
+    from bsdpipe.evaluate.extended import render_compare
 
     return render_compare(r)
 

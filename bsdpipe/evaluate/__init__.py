@@ -42,7 +42,6 @@ from bsdpipe.evaluate.metrics import (  # noqa: F401
     BOUNDS,
     OSM_CREDIT,
     asdict_cfg,
-    extended_rule,
     first_and_correct,
     jsonable,
     localisation_frame,

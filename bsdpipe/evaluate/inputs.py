@@ -12,9 +12,7 @@ import polars as pl
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError, SchemaError, raise_all
-from bsdpipe.localise import (
-    GraphArrays,
-)
+from bsdpipe.store.graph_io import GraphArrays
 from bsdpipe.store.warehouse import Version
 
 

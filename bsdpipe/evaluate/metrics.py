@@ -9,20 +9,17 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from bsdpipe.core.config import ExtendedConfig
 from bsdpipe.core.methods import (
-    EXTENDED_METHODS,
     is_extended,
 )
 from bsdpipe.evaluate.inputs import TestRoutes
 from bsdpipe.evaluate.results import EvalResult, MethodRun
-from bsdpipe.localise import (
-    Criterion,
-    GraphArrays,
-)
+from bsdpipe.localise import Criterion
 from bsdpipe.localise.beyond.runner import (
     RoutesRun,
+    method_rule,
 )
+from bsdpipe.store.graph_io import GraphArrays
 
 BOUNDS = (5, 10, 15, 20, 25, 30, 35, 40)
 OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
@@ -103,7 +100,7 @@ def summarise_result(res: EvalResult, index: GraphArrays) -> dict[str, Any]:
         m["queries"] = run.queries
         m["kind"] = "extended" if is_extended(run.method) else "paper"
         if is_extended(run.method):
-            m["rule"] = extended_rule(run.method, res.info.get("extended"))
+            m["rule"] = method_rule(run.method, res.info.get("extended"))
         items.append(m)
     out = {"criterion": res.primary.name, "criteria": [c.name for c in res.criteria],
            "routes": res.routes.n, "route_len": res.routes.width,
@@ -111,21 +108,6 @@ def summarise_result(res: EvalResult, index: GraphArrays) -> dict[str, Any]:
     if "extended" in res.info:
         out["extended"] = res.info["extended"]
     return out
-
-
-def extended_rule(method: str, info: dict[str, Any] | None = None) -> str:
-    """One line: the localisation rule an extended method uses in place of the criteria."""
-
-    c = (info or {}).get("config") or asdict_cfg(ExtendedConfig())
-    spec = EXTENDED_METHODS[method]
-    if spec["kind"] == "db":
-        return (f"route-database posterior of the best end {c['db_posterior_by']} >= "
-                f"{c['db_threshold']} and no route at the lowest cost ending elsewhere")
-    if spec.get("rule") == "consistency":
-        return (f"paper's consistency rule on the Viterbi paths, a step counting only when the "
-                f"best path beats every path ending elsewhere by {c['viterbi_margin']:.3g} nats")
-    return (f"forward-filter posterior mass within {c['localise_radius_m']:g} m of the best "
-            f"location >= {c['hmm_threshold']}")
 
 
 def asdict_cfg(cfg: Any) -> dict[str, Any]:

@@ -10,14 +10,8 @@ import numpy as np
 from bsdpipe.core.progress import Progress
 from bsdpipe.evaluate.inputs import Setting, TestRoutes
 from bsdpipe.evaluate.results import MethodRun
-from bsdpipe.localise import (
-    Criterion,
-    GraphArrays,
-    SearchFn,
-    location_share,
-    method_query,
-    summarise,
-)
+from bsdpipe.localise import Criterion, SearchFn, location_share, method_query, summarise
+from bsdpipe.store.graph_io import GraphArrays
 
 
 def run_method(index: GraphArrays, search: SearchFn, routes: TestRoutes, turns: np.ndarray,

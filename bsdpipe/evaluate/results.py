@@ -9,10 +9,8 @@ import numpy as np
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.evaluate.inputs import Setting, TestRoutes
-from bsdpipe.localise import (
-    Criterion,
-    GraphArrays,
-)
+from bsdpipe.localise import Criterion
+from bsdpipe.store.graph_io import GraphArrays
 from bsdpipe.store.warehouse import Version
 
 # --------------------------------------------------------------------------------------------

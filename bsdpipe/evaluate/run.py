@@ -52,7 +52,7 @@ Output ``eval/<run>/`` (written atomically by ``Version.write_stage``)
 - ``localisation.parquet``: one row per route x method x setting x criterion: localised_at
   (null: never), correct, false, tied_elsewhere_at, margin_at.
 - ``summary.json`` (what ``--json`` prints), ``report.md`` (tables), PNG figures
-  (``bsdpipe.figures``).
+  (``bsdpipe.evaluate.figures``).
 """
 
 from __future__ import annotations
@@ -94,13 +94,8 @@ from bsdpipe.evaluate.metrics import localisation_frame, results_frame, summaris
 from bsdpipe.evaluate.paper import run_method
 from bsdpipe.evaluate.report import report_markdown
 from bsdpipe.evaluate.results import EvalInputs, EvalResult, MethodRun
-from bsdpipe.localise import (
-    Criterion,
-    GraphArrays,
-    SearchFn,
-    version_search,
-)
-from bsdpipe.store.graph_io import load_graph_arrays
+from bsdpipe.localise import Criterion, SearchFn, version_search
+from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 from bsdpipe.store.warehouse import Version, now_iso
 
 log = logging.getLogger(__name__)

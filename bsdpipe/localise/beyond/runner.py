@@ -34,6 +34,7 @@ with the same definitions (DESIGN.md).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -45,7 +46,7 @@ import numpy as np
 from bsdpipe.core.config import ExtendedConfig
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import wrap_signed_deg
-from bsdpipe.core.methods import method_spec
+from bsdpipe.core.methods import EXTENDED_METHODS, method_spec
 from bsdpipe.core.progress import Progress
 from bsdpipe.localise.beyond.hmm import (
     EdgeFilter,
@@ -385,3 +386,18 @@ def first_correct(loc_ok: np.ndarray, correct_loc: np.ndarray) -> tuple[np.ndarr
     rows = np.arange(n_r)
     correct = (first > 0) & correct_loc[rows, np.clip(first - 1, 0, None)]
     return first, correct
+
+
+def method_rule(method: str, info: dict[str, Any] | None = None) -> str:
+    """One line: the localisation rule an extended method uses in place of the criteria."""
+
+    c = (info or {}).get("config") or dataclasses.asdict(ExtendedConfig())
+    spec = EXTENDED_METHODS[method]
+    if spec["kind"] == "db":
+        return (f"route-database posterior of the best end {c['db_posterior_by']} >= "
+                f"{c['db_threshold']} and no route at the lowest cost ending elsewhere")
+    if spec.get("rule") == "consistency":
+        return (f"paper's consistency rule on the Viterbi paths, a step counting only when the "
+                f"best path beats every path ending elsewhere by {c['viterbi_margin']:.3g} nats")
+    return (f"forward-filter posterior mass within {c['localise_radius_m']:g} m of the best "
+            f"location >= {c['hmm_threshold']}")
