@@ -10,18 +10,18 @@ from test_localise import brute_search, grid_graph
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError
-from bsdpipe.evaluate import (
+from bsdpipe.evaluate.inputs import (
     draw_test_routes,
     estimates_for_routes,
     estimates_from_frame,
-    evaluate_routes,
     flip_uniforms,
     route_turns,
     simulate_estimates,
     simulated_settings,
-    summarise_result,
     validate_test_routes,
 )
+from bsdpipe.evaluate.metrics import summarise_result
+from bsdpipe.evaluate.run import evaluate_routes
 from bsdpipe.localise import Criterion, Localiser
 
 
@@ -242,7 +242,7 @@ def _unique_on_warehouse(version, index, routes, turns) -> np.ndarray:
 
 
 def test_q1_localises_unique_routes_on_real_london(london_small):
-    from bsdpipe.evaluate import prepare, run_inputs
+    from bsdpipe.evaluate.run import prepare, run_inputs
 
     cfg = LocaliseConfig(q=1.0, n_routes=40, seed=11, methods=("bsd+turns",), criterion="untied")
     inputs = prepare(london_small, cfg, criteria=("untied", "paper"))
@@ -265,7 +265,7 @@ def test_q1_localises_unique_routes_on_real_london(london_small):
 
 
 def test_online_localiser_equals_batch_on_real_london(london_small):
-    from bsdpipe.evaluate import prepare, run_inputs
+    from bsdpipe.evaluate.run import prepare, run_inputs
 
     cfg = LocaliseConfig(n_routes=6, seed=2, methods=("bsd+turns", "turns"))
     inputs = prepare(london_small, cfg, criteria=("paper",))
@@ -282,7 +282,8 @@ def test_online_localiser_equals_batch_on_real_london(london_small):
 
 
 def test_engines_give_identical_evaluations(london_small):
-    from bsdpipe.evaluate import prepare, results_frame, run_inputs
+    from bsdpipe.evaluate.metrics import results_frame
+    from bsdpipe.evaluate.run import prepare, run_inputs
 
     out = []
     for engine in ("numpy", "duckdb"):
@@ -366,7 +367,7 @@ def test_evaluate_flow_matches_the_library(london_small):
     sys.path.insert(0, str(REPO))
     from prefect.testing.utilities import prefect_test_harness
 
-    from bsdpipe.evaluate import evaluate_city
+    from bsdpipe.evaluate.run import evaluate_city
     from flows.evaluate import evaluate_flow
 
     cfg = {"n_routes": 6, "route_len": 15, "seed": 8}

@@ -21,7 +21,7 @@ METHODS = ("bsd+turns", "ll+signed", "hmm+heading")
 
 @pytest.fixture(scope="module")
 def q1_run(london_small):
-    from bsdpipe.evaluate import evaluate_city
+    from bsdpipe.evaluate.run import evaluate_city
 
     cfg = LocaliseConfig(q=1.0, n_routes=16, route_len=LEN, seed=4, methods=METHODS)
     summary = evaluate_city(london_small, cfg, run="ext-q1", figures=False,
@@ -30,7 +30,8 @@ def q1_run(london_small):
 
 
 def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
-    from bsdpipe.evaluate import draw_test_routes, evaluate_city
+    from bsdpipe.evaluate.inputs import draw_test_routes
+    from bsdpipe.evaluate.run import evaluate_city
     from bsdpipe.localise.beyond.observation import ObservationModel
     from bsdpipe.localise.beyond.runner import ExtendedContext
 
@@ -82,7 +83,7 @@ def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
 
 def test_unknown_method_is_a_clear_error(london_small, capsys):
     from bsdpipe.cli import main
-    from bsdpipe.evaluate import evaluate_routes, prepare
+    from bsdpipe.evaluate.run import evaluate_routes, prepare
 
     with pytest.raises(ConfigError, match=r"unknown method\(s\) \['hmm\+magic'\].*ll\+signed"):
         LocaliseConfig(methods=("bsd+turns", "hmm+magic"))
@@ -108,7 +109,8 @@ def test_unknown_method_is_a_clear_error(london_small, capsys):
 def test_q_sweep_covers_the_extended_methods(london_small):
     """--q-sweep: every q (0.5 included) for the extended methods too, with common random
     numbers (the same uniforms, so q = 1 is the true BSDs)."""
-    from bsdpipe.evaluate import prepare, results_frame, run_inputs, summarise_result
+    from bsdpipe.evaluate.metrics import results_frame, summarise_result
+    from bsdpipe.evaluate.run import prepare, run_inputs
 
     cfg = LocaliseConfig(n_routes=3, route_len=10, seed=2, methods=("bsd", "hmm"),
                          q_sweep=(0.5, 1.0))
@@ -126,7 +128,7 @@ def test_q_sweep_covers_the_extended_methods(london_small):
 
 def test_localise_cli_runs_an_extended_method(london_small, capsys):
     from bsdpipe.cli import main
-    from bsdpipe.evaluate import draw_test_routes
+    from bsdpipe.evaluate.inputs import draw_test_routes
     from bsdpipe.localise import localise_extended
     from bsdpipe.localise.beyond.observation import ObservationModel, route_heading_changes
     from bsdpipe.localise.beyond.runner import ExtendedContext
@@ -174,7 +176,9 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
     """An estimates table with per-bit probabilities (the vision stage's p_front ...): bits
     the classifier cannot call (p = 0.5, hard decision 1) cost the soft extended methods
     nothing, while under q = 1 a hard wrong bit rules the true route out."""
-    from bsdpipe.evaluate import estimates_path, prepare, run_inputs, summarise_result
+    from bsdpipe.evaluate.inputs import estimates_path
+    from bsdpipe.evaluate.metrics import summarise_result
+    from bsdpipe.evaluate.run import prepare, run_inputs
     from bsdpipe.localise.beyond.observation import ObservationModel
     from bsdpipe.localise.beyond.runner import ExtendedContext
 

@@ -7,13 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bsdpipe.core.config import ExtendedConfig
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.methods import EXTENDED_METHODS
 from bsdpipe.evaluate.extended import choose_threshold, with_threshold
 from bsdpipe.localise.beyond.likelihood import signed_pattern
 from bsdpipe.localise.beyond.observation import ObservationModel, route_signs
 from bsdpipe.localise.beyond.runner import (
-    ExtendedConfig,
     ExtendedContext,
     route_distances,
     route_motion,
@@ -26,7 +26,7 @@ LEN = 20
 
 @pytest.fixture(scope="module")
 def setup(london_small):
-    from bsdpipe.evaluate import draw_test_routes
+    from bsdpipe.evaluate.inputs import draw_test_routes
 
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
     routes = draw_test_routes(load_graph_arrays(london_small), 40, LEN, seed=4)
@@ -124,9 +124,11 @@ def test_offmap_captures_match_graph_on_locations(london_small, setup):
 
 
 def test_method_run_plugs_into_evaluate(setup):
-    """An extended method's run goes through engineer E's metrics and results table."""
-    from bsdpipe.evaluate import EvalResult, Setting, TestRoutes, results_frame, run_metrics
+    """An extended method's run goes through the evaluation's metrics and results table."""
     from bsdpipe.evaluate.extended import method_run
+    from bsdpipe.evaluate.inputs import Setting, TestRoutes
+    from bsdpipe.evaluate.metrics import results_frame, run_metrics
+    from bsdpipe.evaluate.results import EvalResult
     from bsdpipe.localise import Criterion
 
     ctx, routes = setup

@@ -12,10 +12,10 @@ from bsdpipe.localise.beyond.hmm import (
     FilterConfig,
     ForwardFilter,
     Observation,
-    consistency,
     observations_from_route,
 )
 from bsdpipe.localise.beyond.observation import ObservationModel, turn_class
+from bsdpipe.localise.criterion import Criterion, path_shares
 
 
 def brute_force(ga, model, cfg, obs):
@@ -179,6 +179,13 @@ def test_q1_localises_true_route_on_grid():
         np.testing.assert_array_equal(tr.paths[-1], route)
 
 
+def consistency(paths, loc):
+    """The paper's criterion (the one rule in bsdpipe.localise.criterion) on a path sequence."""
+    crit = Criterion()
+    share = path_shares(paths, loc)
+    return crit.holds(crit.good(share, np.ones(share.size, bool), np.zeros(share.size)))
+
+
 def test_consistency_rule():
     loc = np.arange(20)
     same = [np.arange(max(0, k - 3), k + 1) for k in range(8)]
@@ -187,12 +194,13 @@ def test_consistency_rule():
     assert not ok.any()
     growing = [np.arange(k + 1) for k in range(8)]
     ok = consistency(growing, loc)
-    assert ok.tolist() == [False] * 4 + [True] * 4
+    # 5 successive steps each sharing >= 80% with the previous one: steps 2..6
+    assert ok.tolist() == [False] * 5 + [True] * 3
     growing = [np.arange(k + 1) for k in range(10)]
     jump = growing[:3] + [np.arange(10, 14)] + growing[4:]
     # the jump and the step after it both share nothing with their predecessor: the run of
-    # consistent steps restarts at step 4 and reaches 5 at step 8
-    assert consistency(jump, loc).tolist() == [False] * 8 + [True] * 2
+    # consistent steps restarts at step 6 and reaches 5 at step 10
+    assert consistency(jump, loc).tolist() == [False] * 9 + [True]
 
 
 def test_bad_config_and_input():

@@ -13,7 +13,8 @@ from extended_helpers import random_walk, street_grid
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.methods import EXTENDED_METHODS
-from bsdpipe.localise.beyond.hmm import EdgeFilter, EdgeFilterConfig, Observation
+from bsdpipe.localise.beyond.edge import EdgeFilter, EdgeFilterConfig
+from bsdpipe.localise.beyond.hmm import Observation
 from bsdpipe.localise.beyond.likelihood import signed_pattern
 from bsdpipe.localise.beyond.observation import ObservationModel, route_heading_changes, route_signs
 from bsdpipe.localise.beyond.runner import (
@@ -129,7 +130,7 @@ def test_posterior_equals_brute_force_on_hand_made_grid(seed):
 
 
 def test_q1_exact_odometry_unique_routes_localised_correctly(london_small):
-    from bsdpipe.evaluate import draw_test_routes
+    from bsdpipe.evaluate.inputs import draw_test_routes
 
     assert "hmm+edge" in EXTENDED_METHODS
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))

@@ -16,7 +16,8 @@ from conftest import extract
 from bsdpipe.core.config import Config, MapConfig
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.geo import LocalProjection, angle_diff_deg, utm_crs
-from bsdpipe.ingest.osm import load_map, read_osm, write_map
+from bsdpipe.ingest.mapdata import load_map
+from bsdpipe.ingest.osm import read_osm, write_map
 
 # All hand-made maps are drawn in metres on the UTM grid of zone 30 around a point in London.
 CRS = "EPSG:32630"

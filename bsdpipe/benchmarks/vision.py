@@ -113,7 +113,7 @@ def bench_inference(n: int, runs: int) -> dict[str, Any]:
 
 def _run(args) -> dict[str, Any]:
     from bsdpipe.core.vision_config import render_preset
-    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.store.warehouse import Warehouse
 

@@ -39,7 +39,7 @@ def command(sub: argparse._SubParsersAction, name: str, handler: Callable[[argpa
             help: str, render: Callable[[Any], str] | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser(name, help=help, description=help)
     common(p)
-    p.set_defaults(_handler=handler, _render=render)
+    p.set_defaults(_handler=handler, render_build=render)
     return p
 
 
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             print(json.dumps(_json_safe(result), indent=2, default=str, allow_nan=False))
         else:
-            print((args._render or _default_render)(result))
+            print((args.render_build or _default_render)(result))
     except BrokenPipeError:
         sys.stderr.close()
     return 0

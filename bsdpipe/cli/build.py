@@ -22,7 +22,7 @@ def _run(args):
                       workers=args.workers, keep=args.keep, force=args.force)
 
 
-def _render(r) -> str:
+def render_build(r) -> str:
     lines = [f"{r['city']} {r['version']}{' (unchanged: build skipped)' if r['skipped'] else ''}",
              f"  path: {r['path']}"]
     for sect in ("map", "graph"):
@@ -41,7 +41,7 @@ def _render(r) -> str:
 
 def register(sub) -> None:
     p = command(sub, "build", _run, "build a city's warehouse: OSM -> graph + BSDs -> routes -> publish",
-                _render)
+                render_build)
     p.add_argument("--city", required=True, help="city name (a slug, e.g. london)")
     p.add_argument("--osm", type=Path, help="OSM extract (.osm/.osm.pbf/.osm.bz2); default: located "
                    "via $BSDPIPE_DATA, ../shared/data/osm, or downloaded for the registry city")

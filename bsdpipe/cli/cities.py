@@ -75,7 +75,7 @@ def register(sub) -> None:
     p = sub.add_parser("cities", help="the city registry: list cities, fetch their OSM extracts",
                        description="The city registry (bsdpipe/ingest/cities.toml or $BSDPIPE_CITIES).")
     common(p)
-    p.set_defaults(_handler=_no_action, _render=None)
+    p.set_defaults(_handler=_no_action, render_build=None)
     csub = p.add_subparsers(dest="cities_command", metavar="ACTION")
     lp = command(csub, "list", list_handler, "list registry cities, where each extract is found "
                  "and each city's published warehouse version", list_render)

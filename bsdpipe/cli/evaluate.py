@@ -49,13 +49,13 @@ def _version(args):
 
 # -- evaluate ----------------------------------------------------------------------------------
 def _evaluate(args) -> dict[str, Any]:
-    from bsdpipe.evaluate import evaluate_city
+    from bsdpipe.evaluate.run import evaluate_city
 
     cfg = _localise_cfg(args)
     summary = evaluate_city(_version(args), cfg, test_routes=args.test_routes,
                             estimates=args.estimates, sweep=args.q_sweep, run=args.run,
                             figures=not args.no_figures)
-    # the JSON answer: per method (and q) what the issue asks, plus the rest of the summary
+    # the JSON answer: per method (and q) the headline numbers, plus the rest of the summary
     out = {k: v for k, v in summary.items() if k != "results"}
     out["results"] = [
         {"method": m["method"], "setting": m["setting"], "q": m["q"],
@@ -72,7 +72,8 @@ def _evaluate(args) -> dict[str, Any]:
 
 
 def _render_evaluate(r: dict[str, Any]) -> str:
-    from bsdpipe.evaluate import BOUNDS, OSM_CREDIT
+    from bsdpipe.evaluate import OSM_CREDIT
+    from bsdpipe.evaluate.metrics import BOUNDS
 
     lines = [f"eval {r['run']} ({r['city']} {r['version']}): {r['routes']} routes x "
              f"{r['route_len']} nodes, criterion {r['criterion']}, engine {r['engine']}, "

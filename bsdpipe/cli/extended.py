@@ -37,7 +37,7 @@ def _run(args) -> dict[str, Any]:
                    max_false_pct=args.max_false)
 
 
-def _render(r: dict[str, Any]) -> str:
+def render_build(r: dict[str, Any]) -> str:
     from bsdpipe.evaluate.extended import render_compare
 
     return render_compare(r)
@@ -45,7 +45,7 @@ def _render(r: dict[str, Any]) -> str:
 
 def register(sub) -> None:
     p = command(sub, "extended", _run,
-                "compare the paper's bsd+turns with the extended methods", _render)
+                "compare the paper's bsd+turns with the extended methods", render_build)
     p.add_argument("--city", required=True, help="city in the warehouse")
     p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
     p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")

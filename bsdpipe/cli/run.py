@@ -12,7 +12,7 @@ from bsdpipe.cli._common import add_config_args, config_from_args, parse_bbox
 
 def _run(args):
     from bsdpipe.build import build_city, default_bbox, resolve_extract
-    from bsdpipe.evaluate import evaluate_city
+    from bsdpipe.evaluate.run import evaluate_city
     from bsdpipe.store.warehouse import Warehouse
 
     cfg = config_from_args(args)
@@ -26,8 +26,8 @@ def _run(args):
     return {"build": built, "evaluation": ev}
 
 
-def _render(r) -> str:
-    from bsdpipe.cli.build import _render as build_render
+def render_build(r) -> str:
+    from bsdpipe.cli.build import render_build as build_render
 
     ev = r["evaluation"]
     out = [build_render(r["build"]), "", f"evaluation: {ev.get('path')}"]
@@ -39,7 +39,7 @@ def _render(r) -> str:
 
 def register(sub) -> None:
     p = command(sub, "run", _run, "the main job: build the city (if changed) and evaluate "
-                "localisation on test routes", _render)
+                "localisation on test routes", render_build)
     p.add_argument("--city", default="london", help="registry city (default london)")
     p.add_argument("--osm", type=Path, help="OSM extract (default: located for the city)")
     p.add_argument("--bbox", help="clip box W,S,E,N")

@@ -32,7 +32,7 @@ def _handler(args) -> dict[str, Any]:
     }
 
 
-def _render(out: dict[str, Any]) -> str:
+def render_build(out: dict[str, Any]) -> str:
     q = out["query"]
     head = (f"{out['city']} {out['version']}: top {q['k']} routes of {q['length']} nodes for "
             f"{q['bsd']}" + (f" with turns {q['turns']}" if q["turns"] is not None else
@@ -53,7 +53,7 @@ def _render(out: dict[str, Any]) -> str:
 def register(sub) -> None:
     p = command(sub, "search", _handler,
                 "top-k routes by Hamming distance of the BSD sequence (exact turn pattern "
-                "with --turns)", _render)
+                "with --turns)", render_build)
     p.add_argument("--city", required=True, help="city name in the warehouse, e.g. london")
     p.add_argument("--bsd", required=True,
                    help="observed BSDs, oldest first, comma separated FBLR tokens: 0000,0101,...")

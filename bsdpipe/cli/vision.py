@@ -39,7 +39,7 @@ def _overrides(pairs: list[str] | None) -> dict[str, Any]:
 
 # -- render -------------------------------------------------------------------------------
 
-def _render(args) -> dict[str, Any]:
+def render_build(args) -> dict[str, Any]:
     from bsdpipe.core.vision_config import render_preset
     from bsdpipe.vision.render import render_stage
 
@@ -191,7 +191,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--title")
     p.add_argument("--seed", type=int, default=0)
 
-    p = command(sub, "render", _render, "render street-view panoramas of a city from its map "
+    p = command(sub, "render", render_build, "render street-view panoramas of a city from its map "
                 "(buildings, roads, occluders; seeded difficulty preset) into renders/<set>/",
                 _render_text)
     p.add_argument("--city", required=True)

@@ -179,13 +179,13 @@ def method_run(run: RoutesRun, setting: Any, criteria: Sequence[Any]) -> Any:
 
 
 # ---------------------------------------------------------------------------------------
-# side-by-side comparison with the paper's method (the issue's must-show)
+# side-by-side comparison with the paper's method
 # ---------------------------------------------------------------------------------------
 def paper_run(version: Any, index: Any, nodes: np.ndarray, lengths: np.ndarray,
                est: np.ndarray, turns: np.ndarray, q: float, criterion: str = "paper",
                ga: GraphArrays | None = None, true_xy: np.ndarray | None = None,
                radius_m: float = 0.0) -> dict[str, Any]:
-    """The paper's ``bsd+turns`` through engineer E's evaluation (same routes, same estimates,
+    """The paper's ``bsd+turns`` through the paper-method evaluation (same routes, same estimates,
     same observed turns). With ``true_xy`` (off-location) correctness is recomputed as
     "within ``radius_m`` of the capture", as for the extended methods."""
 
@@ -301,7 +301,7 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
     for crit in ("paper", "untied"):
         results.append(paper_run(version, index, nodes, lengths, est, turns, q, crit, ga,
                                   xy_of(caps), rad))
-    # the independent prototype's rule: node posterior > 0.95, ll+signed (no tuning)
+    # a fixed rule without tuning: node posterior > 0.95, ll+signed
     proto = ExtendedContext(ga, model, replace(ecfg, advance=(0.0, 1.0, 0.0),
                                                db_posterior_by="node", db_threshold=0.95),
                             version=version)

@@ -15,10 +15,7 @@ from bsdpipe.core.methods import (
 from bsdpipe.evaluate.inputs import TestRoutes
 from bsdpipe.evaluate.results import EvalResult, MethodRun
 from bsdpipe.localise import Criterion
-from bsdpipe.localise.beyond.runner import (
-    RoutesRun,
-    method_rule,
-)
+from bsdpipe.localise.beyond.runner import RoutesRun, method_rule
 from bsdpipe.store.graph_io import GraphArrays
 
 BOUNDS = (5, 10, 15, 20, 25, 30, 35, 40)

@@ -6,10 +6,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from bsdpipe.evaluate.metrics import (
-    BOUNDS,
-    OSM_CREDIT,
-)
+from bsdpipe.evaluate.metrics import BOUNDS, OSM_CREDIT
 from bsdpipe.evaluate.results import EvalInputs
 
 

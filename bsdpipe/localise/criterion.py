@@ -5,8 +5,8 @@ successive steps each share >= ``share`` of the previous step's best-route locat
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -91,6 +91,16 @@ class Criterion:
         margin holds)."""
         return (np.asarray(streak) >= self.steps) & self.final(margin)
 
+    def holds(self, good: np.ndarray) -> np.ndarray:
+        """(T,) bool of good steps of one sequence -> (T,) whether the criterion holds at each
+        step (``steps`` successive good steps end there)."""
+        streak = 0
+        out = np.zeros(len(good), dtype=bool)
+        for j, g in enumerate(np.asarray(good, dtype=bool)):
+            streak = streak + 1 if g else 0
+            out[j] = bool(self.declares(streak, NO_COMPETITOR))
+        return out
+
     def first_localised(self, good: np.ndarray, margin: np.ndarray | None = None) -> np.ndarray:
         """(Q, T) bool of good steps (column j = step j+1) [and (Q, T) margins] -> first step
         (1-based) at which the criterion declares localisation; 0 where never."""
@@ -109,3 +119,14 @@ class Criterion:
 def criteria_from_config(cfg: LocaliseConfig, extra: Sequence[str] = ()) -> list[Criterion]:
     names = [cfg.criterion, *[e for e in extra if e != cfg.criterion]]
     return [Criterion.parse(n, cfg.consistency_steps, cfg.consistency_share) for n in names]
+
+
+def path_shares(paths: Sequence[np.ndarray], node_location: np.ndarray) -> np.ndarray:
+    """(T,) share of each step's best path's locations that the previous step's best path
+    also has, as a share of the previous one's locations (NaN at the first step)."""
+    out = np.full(len(paths), np.nan)
+    for k in range(1, len(paths)):
+        prev = set(node_location[paths[k - 1]].tolist())
+        cur = set(node_location[paths[k]].tolist())
+        out[k] = len(prev & cur) / max(len(prev), 1)
+    return out

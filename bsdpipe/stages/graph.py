@@ -543,7 +543,7 @@ def load_graph(folder: str | Path) -> Graph:
 
 def graph_stage(version, cfg: Config) -> Path:
     """Load ``map/``, build the graph, compute ground-truth BSDs, write ``graph/``."""
-    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages import descriptors
 
     version.require("map")

@@ -393,7 +393,7 @@ def _load_graph(version: Any) -> Any:
 
 
 @contextlib.contextmanager
-def _cv_threads(n: int) -> Iterator[None]:
+def cv_threads(n: int) -> Iterator[None]:
     """One OpenCV thread per worker while ingesting: OpenCV's own pool on top of our worker
     threads oversubscribes a small shared machine (measured 44 -> 64 panoramas/s, 1 worker)."""
     old = cv2.getNumThreads()
@@ -490,7 +490,7 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
     info: dict[str, Any] = {}
     n_crops = 0
     prog = Progress(len(work), "ingest panoramas")
-    with _cv_threads(1), version.write_stage(stage, info) as tmp:
+    with cv_threads(1), version.write_stage(stage, info) as tmp:
         writer = pq.ParquetWriter(tmp / "crops.parquet", CROPS_SCHEMA, compression="none")
         try:
             with ThreadPoolExecutor(max_workers=crop.workers) as ex:

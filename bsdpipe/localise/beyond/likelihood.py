@@ -216,7 +216,7 @@ _lock = threading.RLock()
 
 
 def warehouse_table(version: Any, n: int, ga: GraphArrays) -> RouteTable:
-    """A version's routes of length n through engineer D's loader (``search.load_length``),
+    """A version's routes of length n through the numpy engine's loader (``search.load_length``),
     cached per process; the signed index is built on first use."""
     from bsdpipe import search as _search
 

@@ -146,7 +146,7 @@ def advance_probabilities(caps: Captures, floor: float = 0.01) -> tuple[float, f
 def load_map_inputs(version: Any) -> tuple[np.ndarray, Any, np.ndarray, Any]:
     """(junctions_xy, buildings, node grid headings, descriptor config) of a version."""
     from bsdpipe.core.config import Config
-    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
 
     md = load_map(version.stage_path("map"))

@@ -15,7 +15,7 @@ Methods (``EXTENDED_METHODS``):
   change with noise ``heading_noise_deg``; model sigma ``heading_sigma_deg``).
 - ``hmm+odometry``: ``hmm+heading`` plus the likelihood of the travelled distance since the
   previous capture (odometry, noise ``odometry_noise_m``) given the move's length (sigma
-  ``distance_sigma_m``): beyond the issue, it tells the filter how many nodes it passed.
+  ``distance_sigma_m``): it tells the filter how many nodes it passed.
 - ``hmm+edge``: forward filter whose state is the position along a directed edge at
   sub-node resolution (``bsdpipe.localise.beyond.hmm.EdgeFilter``: bins of ``edge_bin_m``), moved by each
   capture's odometry distance (Gaussian, ``edge_sigma_m``), soft heading-change likelihood,
@@ -48,14 +48,12 @@ from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.methods import EXTENDED_METHODS, method_spec
 from bsdpipe.core.progress import Progress
+from bsdpipe.localise.beyond.edge import EdgeFilter, EdgeFilterConfig
 from bsdpipe.localise.beyond.hmm import (
-    EdgeFilter,
-    EdgeFilterConfig,
     FilterConfig,
     ForwardFilter,
     Observation,
     Trace,
-    consistency,
 )
 from bsdpipe.localise.beyond.likelihood import RouteTable, posterior_step, warehouse_table
 from bsdpipe.localise.beyond.observation import (
@@ -67,6 +65,7 @@ from bsdpipe.localise.beyond.observation import (
     soft_terms,
     turn_class,
 )
+from bsdpipe.localise.criterion import NO_COMPETITOR, Criterion, path_shares
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
@@ -185,8 +184,10 @@ def run_method(name: str, ctx: ExtendedContext, est: np.ndarray, signs: np.ndarr
     if spec.get("rule") == "consistency":
         # paper's rule on the Viterbi paths; a step counts only when the best path beats every
         # path ending at another location by viterbi_margin nats (no tied best)
-        tr.localised = consistency(tr.paths, ctx.ga.node_location,
-                                   good=np.array(margins) >= ctx.cfg.viterbi_margin)
+        crit = Criterion()
+        share = path_shares(tr.paths, ctx.ga.node_location)
+        good = crit.good(share, np.ones(share.size, bool), np.full(share.size, NO_COMPETITOR))
+        tr.localised = crit.holds(good & (np.array(margins) >= ctx.cfg.viterbi_margin))
         # the Viterbi path's end is the estimate the criterion speaks for
         ends = np.array([p[-1] for p in tr.paths], dtype=np.int32)
         tr.node = ends
