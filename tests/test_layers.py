@@ -57,7 +57,7 @@ def room(mod: str) -> str:
 
 
 def test_no_relative_imports_and_no_prefect():
-    for mod, p in modules().items():
+    for p in modules().values():
         tree = ast.parse(p.read_text())
         rel = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level]
         assert not rel, f"{p}: relative imports at lines {rel}; import bsdpipe.<room>.<module>"

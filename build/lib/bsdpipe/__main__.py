@@ -1,0 +1,5 @@
+import sys
+
+from bsdpipe.cli import main
+
+sys.exit(main())

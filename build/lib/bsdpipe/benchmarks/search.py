@@ -1,0 +1,341 @@
+"""``bsdpipe bench search --city NAME``: candidate search latency, engines side by side.
+
+Queries are true route descriptors drawn from the warehouse with each descriptor bit flipped
+at rate ``--flip`` (0.25), with the route's true turn pattern (turn-filtered mode) or none.
+For every query the engines run back to back (interleaved, so the noise of a shared machine
+hits them alike) and their answers are compared. Reported per length and mode: median and
+p95 latency of ``search()`` end to end (numpy, duckdb), of the numpy scan alone (``core``:
+``search_batch`` of one query, no decoding), and of the BK-tree (the paper's structure; on
+the first ``--bk-queries`` queries, trees prebuilt), plus queries/s for a batch of
+``--batch`` queries. The floor is the bytes a query must touch (the descriptor words of
+every candidate row: all rows of the length, or the rows of its turn pattern) divided by the
+memory bandwidth measured in the same run (numpy sum of a 256 MB array, single thread).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.cli import command
+
+TARGETS = {"duckdb_turns_p50_ms_at_40": 10.0, "numpy_turns_p50_ms_at_40": 1.0,
+           "numpy_any_vs_floor": 3.0, "speedup_vs_bktree": 100.0}
+
+
+def memory_bandwidth(mbytes: int = 256, reps: int = 5) -> dict[str, float]:
+    """Single-thread read (sum) and copy bandwidth in GB/s, best and median of ``reps``."""
+    a = np.ones(mbytes * (1 << 20) // 8, dtype=np.uint64)
+    b = np.empty_like(a)
+    reads, copies = [], []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a.sum()
+        reads.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        np.copyto(b, a)
+        copies.append(time.perf_counter() - t)
+    gb = a.nbytes / 1e9
+    return {"read_GBps_median": gb / float(np.median(reads)), "read_GBps_best": gb / min(reads),
+            "copy_GBps_median": 2 * gb / float(np.median(copies))}
+
+
+def _stats(ts: list[float]) -> dict[str, float]:
+    if not ts:
+        return {}
+    a = np.asarray(ts) * 1000
+    return {"p50_ms": round(float(np.median(a)), 4), "p95_ms": round(float(np.percentile(a, 95)), 4),
+            "n": int(a.size)}
+
+
+def draw_queries(arr, count: int, flip: float, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, n) BSDs of random true routes with bits flipped at rate ``flip``, (Q, n-1) turns."""
+    from bsdpipe.stages.routes import unpack, unpack_turns
+
+    n = arr.n
+    rows = rng.integers(0, arr.rows, count)
+    words = [arr.words[j][rows] if j < arr.words.shape[0] else np.zeros(count, np.uint64)
+             for j in range(3)]
+    bsd = unpack(*words, n)
+    bits = (bsd[:, :, None] >> np.arange(4)) & 1
+    bits ^= (rng.random(bits.shape) < flip).astype(bits.dtype)
+    bsd = (bits << np.arange(4)).sum(axis=2).astype(np.uint8)
+    tp_of_row = np.empty(arr.rows, dtype=np.uint64)
+    tp_of_row[arr.tp_perm] = arr.tp_sorted
+    return bsd, unpack_turns(tp_of_row[rows], n)
+
+
+def _explain_summary(text: str) -> dict[str, Any]:
+    def grab(pattern: str) -> str | None:
+        m = re.search(pattern, text)
+        return m.group(1).strip() if m else None
+
+    scan = text[text.find("READ_PARQUET"):] if "READ_PARQUET" in text else text
+    rows = re.findall(r"([\d,]+) rows", scan)
+    files = grab(r"Scanning Files:\s*([\d/ ]+)")
+    total = grab(r"Total Files Read:\s*(\d+)")
+    if files is None and total:
+        files = f"{total}/{total}"  # DuckDB prints no "Scanning Files" when none was pruned
+    return {"files": files,
+            "row_groups": grab(r"Row Groups Scanned:\s*([\d/ ]+)"),
+            "rows_scanned": int(rows[0].replace(",", "")) if rows else None,
+            "data_read": grab(r"Data Read:\s*([^\n│]+)")}
+
+
+def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: int = 20,
+                  batch: int = 1000, k: int = 10, flip: float = 0.25, seed: int = 0,
+                  bktree: bool = True, bk_per_length: bool = True,
+                  bandwidth_mb: int = 256) -> dict[str, Any]:
+    from bsdpipe import search as S
+    from bsdpipe.core.progress import Progress
+    from bsdpipe.search.reference import BKTreeSearch
+
+    stage = S.routes_stage(version)
+    for n in lengths:
+        stage.check_length(n)
+    rng = np.random.default_rng(seed)
+    bw0 = memory_bandwidth(bandwidth_mb)
+    out: dict[str, Any] = {"version": str(stage.version.path), "k": k, "flip": flip,
+                           "seed": seed, "queries": queries, "bk_queries": bk_queries,
+                           "batch": batch, "lengths": {}}
+    bk_tp = BKTreeSearch(stage.version, per_tp=True) if bktree else None
+    bk_len = BKTreeSearch(stage.version, per_tp=False) if bktree and bk_per_length else None
+    bws = [bw0["read_GBps_median"]]
+    for n in lengths:
+        t0 = time.perf_counter()
+        arr = S.load_length(stage, n)
+        load_s = time.perf_counter() - t0
+        bsd, turns = draw_queries(arr, queries, flip, rng)
+        w = arr.words.shape[0]
+        res_n: dict[str, Any] = {"rows": arr.rows, "descriptor_words": w,
+                                 "numpy_load_s": round(load_s, 3),
+                                 "numpy_resident_MB": round(arr.nbytes / 1e6, 1)}
+        for mode in ("turns", "any"):
+            lat: dict[str, list[float]] = {"numpy": [], "numpy_core": [], "duckdb": []}
+            mism = 0
+            slice_rows = []
+            prog = Progress(queries, f"bench search n={n} {mode}")
+            for eng in S.ENGINES:  # warm-up (first-call costs: metadata, buffers), untimed
+                S.search(stage.version, bsd[0], None if mode == "any" else turns[0], k=k,
+                         engine=eng)
+            for i in range(queries):
+                t = None if mode == "any" else turns[i]
+                if t is not None:
+                    tp = int(S.pack_turns(t[None, :])[0])
+                    slice_rows.append(int(np.searchsorted(arr.tp_sorted, tp, "right")
+                                          - np.searchsorted(arr.tp_sorted, tp, "left")))
+                t1 = time.perf_counter()
+                r_np = S.search(stage.version, bsd[i], t, k=k, engine="numpy")
+                t2 = time.perf_counter()
+                r_db = S.search(stage.version, bsd[i], t, k=k, engine="duckdb")
+                t3 = time.perf_counter()
+                core = S.search_batch(stage.version, bsd[i:i + 1],
+                                      None if t is None else t[None, :], k=k)
+                t4 = time.perf_counter()
+                lat["numpy"].append(t2 - t1)
+                lat["duckdb"].append(t3 - t2)
+                lat["numpy_core"].append(t4 - t3)
+                a = list(zip(r_np["start"], r_np["path"], r_np["hamming"]))
+                if a != list(zip(r_db["start"], r_db["path"], r_db["hamming"])) or \
+                        a != list(zip(core.start[0, :core.count[0]], core.path[0, :core.count[0]],
+                                      core.hamming[0, :core.count[0]])):
+                    mism += 1
+                prog.update()
+            prog.close()
+            m: dict[str, Any] = {e: _stats(v) for e, v in lat.items()}
+            m["engine_mismatches"] = mism
+            # BK-trees on the first bk_queries queries (trees prebuilt, build time reported)
+            nbk = min(bk_queries, queries)
+            for label, bk in (("bktree_per_tp", bk_tp), ("bktree_per_length", bk_len)):
+                if bk is None or nbk == 0:
+                    continue
+                if label == "bktree_per_tp" and mode == "any":
+                    continue  # without a turn filter both variants are the same per-length tree
+                tb = time.perf_counter()
+                keys = {(n, None if (mode == "any" or not bk.per_tp)
+                         else int(S.pack_turns(turns[i][None, :])[0])) for i in range(nbk)}
+                for key in keys:
+                    bk.tree(*key)
+                build_s = time.perf_counter() - tb
+                ts, bad = [], 0
+                for i in range(nbk):
+                    t = None if mode == "any" else turns[i]
+                    t1 = time.perf_counter()
+                    got = bk.search(bsd[i], t, k=k)
+                    ts.append(time.perf_counter() - t1)
+                    ref = S.search_batch(stage.version, bsd[i:i + 1],
+                                         None if t is None else t[None, :], k=k)
+                    c = int(ref.count[0])
+                    bad += got != list(zip(ref.start[0, :c].tolist(), ref.path[0, :c].tolist(),
+                                           ref.hamming[0, :c].tolist()))
+                name = "bktree" if mode == "any" else label
+                m[name] = {**_stats(ts), "build_s": round(build_s, 2), "mismatches": bad}
+                sub = {e: float(np.median(lat[e][:nbk])) for e in ("numpy", "duckdb", "numpy_core")}
+                m[name]["speedup"] = {e: float(f"{float(np.median(ts)) / v:.3g}") for e, v in sub.items()}
+            bw = memory_bandwidth(bandwidth_mb, reps=3)["read_GBps_median"]
+            bws.append(bw)
+            touched = (float(np.median(slice_rows)) if mode == "turns" else arr.rows) * 8 * w
+            m["bytes_touched"] = int(touched)
+            m["floor_ms"] = round(touched / (bw * 1e9) * 1000, 5)
+            m["bandwidth_GBps"] = round(bw, 2)
+            if mode == "turns":
+                m["median_rows_with_pattern"] = float(np.median(slice_rows))
+            if m["floor_ms"] > 0:
+                m["numpy_core_vs_floor"] = round(m["numpy_core"]["p50_ms"] / m["floor_ms"], 2)
+            # EXPLAIN ANALYZE of the first queries: files, row groups, rows (typical = median)
+            plans = [_explain_summary(S.explain(stage.version, bsd[i],
+                                                None if mode == "any" else turns[i], k=k))
+                     for i in range(min(queries, 20 if mode == "turns" else 3))]
+            rows_scanned = [p["rows_scanned"] for p in plans if p["rows_scanned"] is not None]
+            m["duckdb_explain"] = {
+                "queries": len(plans),
+                "files": max({p["files"] for p in plans}, key=[p["files"] for p in plans].count),
+                "row_groups": max({p["row_groups"] for p in plans},
+                                  key=[p["row_groups"] for p in plans].count),
+                "rows_scanned": float(np.median(rows_scanned)) if rows_scanned else None,
+                "rows_scanned_max": max(rows_scanned) if rows_scanned else None,
+                "first_plan": plans[0] if plans else None}
+            # batch throughput
+            if batch:
+                bb, bt = draw_queries(arr, batch, flip, rng)
+                tb_arg = None if mode == "any" else bt
+                thr: dict[str, Any] = {}
+                results = {}
+                for eng in ("numpy", "duckdb"):
+                    t1 = time.perf_counter()
+                    results[eng] = S.search_batch(stage.version, bb, tb_arg, k=k, engine=eng)
+                    dt = time.perf_counter() - t1
+                    thr[eng] = {"seconds": round(dt, 3), "queries_per_s": round(batch / dt, 1)}
+                same = all(np.array_equal(getattr(results["numpy"], f), getattr(results["duckdb"], f))
+                           for f in ("start", "path", "hamming", "count"))
+                thr["identical"] = bool(same)
+                m["batch"] = thr
+            res_n[mode] = m
+        out["lengths"][str(n)] = res_n
+    out["bandwidth"] = {**{k2: round(v, 2) for k2, v in bw0.items()},
+                        "read_GBps_median_over_run": round(float(np.median(bws)), 2)}
+    out["targets"] = _targets(out)
+    return out
+
+
+def _targets(out: dict[str, Any]) -> dict[str, Any]:
+    t: dict[str, Any] = {}
+    L = out["lengths"].get("40")
+    if L:
+        t["duckdb_turns_p50_ms_at_40"] = {"value": L["turns"]["duckdb"]["p50_ms"],
+                                          "target": TARGETS["duckdb_turns_p50_ms_at_40"]}
+        t["numpy_turns_p50_ms_at_40"] = {"value": L["turns"]["numpy"]["p50_ms"],
+                                         "core": L["turns"]["numpy_core"]["p50_ms"],
+                                         "target": TARGETS["numpy_turns_p50_ms_at_40"]}
+    for n, L in out["lengths"].items():
+        if "numpy_core_vs_floor" in L["any"]:
+            t[f"numpy_any_vs_floor_at_{n}"] = {"value": L["any"]["numpy_core_vs_floor"],
+                                               "target": TARGETS["numpy_any_vs_floor"]}
+        for mode in ("turns", "any"):
+            for name in ("bktree", "bktree_per_tp", "bktree_per_length"):
+                if name in L[mode]:
+                    sp = L[mode][name]["speedup"]
+                    t[f"speedup_{name}_{mode}_at_{n}"] = {
+                        "numpy": sp["numpy"], "duckdb": sp["duckdb"],
+                        "target": TARGETS["speedup_vs_bktree"]}
+    for v in t.values():
+        val = v.get("value")
+        if val is not None:
+            v["met"] = bool(val <= v["target"])
+        else:
+            v["met"] = bool(min(v["numpy"], v["duckdb"]) >= v["target"])
+    return t
+
+
+def _handler(args) -> dict[str, Any]:
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.store.warehouse import Warehouse
+
+    try:
+        lengths = [int(x) for x in args.lengths.split(",") if x]
+    except ValueError:
+        raise InputError(f"--lengths {args.lengths!r}: expected comma separated integers, "
+                         "e.g. 10,20,40.") from None
+    if not lengths or min(lengths) < 1:
+        raise InputError(f"--lengths {args.lengths!r}: route lengths must be integers >= 1.")
+    for flag, val, lo in (("--queries", args.queries, 1), ("--bk-queries", args.bk_queries, 0),
+                          ("--batch", args.batch, 0), ("-k", args.k, 1),
+                          ("--bandwidth-mb", args.bandwidth_mb, 1)):
+        if val < lo:
+            raise InputError(f"{flag} must be an integer >= {lo}, got {val}.")
+    if not 0.0 <= args.flip <= 1.0:
+        raise InputError(f"--flip must be a bit flip rate in [0, 1], got {args.flip}.")
+    v = Warehouse(args.warehouse).current(args.city)
+    res = run_benchmark(v, lengths, args.queries, args.bk_queries, args.batch, args.k,
+                        args.flip, args.seed, bktree=not args.no_bktree,
+                        bk_per_length=not args.no_bk_per_length, bandwidth_mb=args.bandwidth_mb)
+    res["city"] = args.city
+    return res
+
+
+def _fmt(s: dict[str, Any]) -> str:
+    return f"{s['p50_ms']:9.3f} {s['p95_ms']:9.3f}" if s else f"{'-':>9} {'-':>9}"
+
+
+def _render(out: dict[str, Any]) -> str:
+    bw = out["bandwidth"]
+    lines = [(f"search benchmark: {out.get('city')} ({out['version']}), k={out['k']}, "
+              f"{out['queries']} queries per cell (BK-tree {out['bk_queries']}), flip rate "
+              f"{out['flip']}, seed {out['seed']}"),
+             (f"memory bandwidth (1 thread): read {bw['read_GBps_median']} GB/s (median over "
+              f"run {bw['read_GBps_median_over_run']}), copy {bw['copy_GBps_median']} GB/s"),
+             "",
+             f"{'n':>3} {'mode':<6} {'engine':<18} {'p50 ms':>9} {'p95 ms':>9}  notes"]
+    for n, L in out["lengths"].items():
+        for mode in ("turns", "any"):
+            m = L[mode]
+            note_floor = (f"floor {m['floor_ms']:.4f} ms ({m['bytes_touched'] / 1e6:.2f} MB), "
+                          f"core/floor {m.get('numpy_core_vs_floor', '-')}")
+            rows = [("numpy", m["numpy"], f"rows {L['rows']}, {note_floor}"),
+                    ("numpy core", m["numpy_core"], "scan only, no decode/frame"),
+                    ("duckdb", m["duckdb"],
+                     (f"files {m['duckdb_explain']['files']}, row groups "
+                      f"{m['duckdb_explain']['row_groups']} (most common), rows scanned median "
+                      f"{m['duckdb_explain']['rows_scanned']:.0f} max "
+                      f"{m['duckdb_explain']['rows_scanned_max']}"))]
+            for name in ("bktree", "bktree_per_tp", "bktree_per_length"):
+                if name in m:
+                    b = m[name]
+                    note = (f"build {b['build_s']} s, speedup numpy x{b['speedup']['numpy']}"
+                            f" duckdb x{b['speedup']['duckdb']}, mismatches {b['mismatches']}")
+                    rows.append((name.replace("_", " "), b, note))
+            for eng, s, note in rows:
+                lines.append(f"{n:>3} {mode:<6} {eng:<18} {_fmt(s)}  {note}")
+            if "batch" in m:
+                b = m["batch"]
+                lines.append(f"{'':>3} {'':<6} {'batch ' + str(out['batch']):<18} numpy "
+                             f"{b['numpy']['queries_per_s']:.0f} q/s, duckdb "
+                             f"{b['duckdb']['queries_per_s']:.0f} q/s, identical {b['identical']}")
+            lines.append(f"{'':>3} {'':<6} engines disagree on {m['engine_mismatches']} queries")
+    lines += ["", "targets:"]
+    for name, t in out["targets"].items():
+        lines.append(f"  {name}: {t} ")
+    return "\n".join(lines)
+
+
+def register(sub) -> None:
+    p = command(sub, "search", _handler,
+                "candidate search latency: duckdb vs numpy vs BK-tree, with and without the "
+                "turn filter, plus batch throughput and the memory-bandwidth floor", _render)
+    p.add_argument("--city", required=True)
+    p.add_argument("--lengths", default="10,20,40", help="route lengths (default 10,20,40)")
+    p.add_argument("--queries", type=int, default=200, help="queries per length and mode")
+    p.add_argument("--bk-queries", type=int, default=20, help="of which run on the BK-tree")
+    p.add_argument("--batch", type=int, default=1000, help="batch size for queries/s (0: skip)")
+    p.add_argument("-k", type=int, default=10)
+    p.add_argument("--flip", type=float, default=0.25, help="bit flip rate of the queries")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-bktree", action="store_true", help="skip the BK-tree baseline")
+    p.add_argument("--bandwidth-mb", type=int, default=256,
+                   help="array size for the memory-bandwidth measurement (default 256 MB)")
+    p.add_argument("--no-bk-per-length", action="store_true",
+                   help="skip the per-length BK-tree with the turn filter (slowest)")

@@ -1,0 +1,156 @@
+"""``bsdpipe bench vision``: render, ingest and inference throughput (medians of runs).
+
+- render: ``render_panorama`` at the given size on a city's map (one thread; the scene is
+  built once and timed separately), and ``render_city`` with 2 threads (+ JPEG encode).
+- ingest: 2048 x 1024 JPEG panoramas (rendered at that size) through ``ingest_panoramas``
+  end to end: read + decode + snap + 4 crops + encode + write, into a scratch warehouse.
+- inference: crops/s of the small net (48 px) and the AlexNet-style net (67 px), batch 256,
+  1 and 2 torch threads, random weights (speed does not depend on them).
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.cli import command
+
+
+def _median_rate(n: int, secs: list[float]) -> float:
+    return round(n / statistics.median(secs), 2)
+
+
+def bench_render(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
+    from bsdpipe.vision import render as R
+
+    t0 = time.perf_counter()
+    scene = R.prepare_scene(mapdata, cfg)
+    t_scene = time.perf_counter() - t0
+    ids = R.choose_nodes(graph, n * runs, seed=1)
+    nd = graph.nodes.join(graph.locations.select("location_id", "x_m", "y_m"), on="location_id")
+    nd = nd.filter(nd["node_id"].is_in(ids.tolist()))
+    xs, ys, hs = (nd[c].to_numpy() for c in ("x_m", "y_m", "grid_heading_deg"))
+    secs = []
+    for r in range(runs):
+        t = time.perf_counter()
+        for i in range(r * n, min((r + 1) * n, len(xs))):
+            R.render_panorama(scene, xs[i], ys[i], hs[i], cfg, seed=i)
+        secs.append(time.perf_counter() - t)
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        info = R.render_city(mapdata, graph, Path(d) / "r", cfg, node_ids=ids[:n], workers=2,
+                             scene=scene)
+        t_city = time.perf_counter() - t
+    return {"size": [cfg.width, cfg.height], "scene_seconds": round(t_scene, 2),
+            "segments": scene.counts["segments"], "panoramas_per_run": n,
+            "render_panoramas_per_s_1thread": _median_rate(n, secs),
+            "render_city_panoramas_per_s_2threads_with_jpeg": round(info["panoramas"] / t_city, 2)}
+
+
+def bench_ingest(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import CropConfig
+    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.vision.panorama import ingest_panoramas
+    from bsdpipe.vision.render import choose_nodes, render_city
+
+    big = type(cfg)(**{**cfg.__dict__, "width": 2048, "height": 1024})
+    with tempfile.TemporaryDirectory() as d:
+        folder = Path(d) / "panos"
+        render_city(mapdata, graph, folder, big, node_ids=choose_nodes(graph, n, seed=2))
+        sizes = [p.stat().st_size for p in folder.glob("*.jpg")]
+        v = Warehouse(Path(d) / "wh").city("bench").build_dir("bench")
+        out: dict[str, Any] = {"panorama_size": [2048, 1024], "panoramas": n,
+                               "mean_jpeg_kb": round(float(np.mean(sizes)) / 1024, 1)}
+        for workers in (1, 2):
+            secs = []
+            for _ in range(runs):
+                t = time.perf_counter()
+                ingest_panoramas(v, folder, crop=CropConfig(workers=workers), graph=graph,
+                                 set_name="bench")
+                secs.append(time.perf_counter() - t)
+            out[f"ingest_panoramas_per_s_{workers}worker"] = _median_rate(n, secs)
+        secs = []
+        for _ in range(runs):
+            t = time.perf_counter()
+            ingest_panoramas(v, folder, crop=CropConfig(reduced_decode=False, workers=2),
+                             graph=graph, set_name="bench")
+            secs.append(time.perf_counter() - t)
+        out["ingest_panoramas_per_s_2workers_full_decode"] = _median_rate(n, secs)
+    return out
+
+
+def bench_inference(n: int, runs: int) -> dict[str, Any]:
+    import torch
+
+    from bsdpipe.vision.classify import build_net, predict_proba
+
+    out: dict[str, Any] = {"crops": n, "batch": 256}
+    rng = np.random.default_rng(0)
+    from bsdpipe.core.vision_config import TrainConfig
+
+    for arch in ("small", "alexnet"):
+        size = TrainConfig(arch=arch).size  # the input size the trained models use
+        net = build_net(arch)
+        net.eval()
+        x = rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8)
+        predict_proba(net, x[:256])  # warm up
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            secs = []
+            for _ in range(runs):
+                t = time.perf_counter()
+                predict_proba(net, x)
+                secs.append(time.perf_counter() - t)
+            out[f"{arch}_{size}px_crops_per_s_{threads}thread"] = _median_rate(n, secs)
+        out[f"{arch}_params"] = int(sum(p.numel() for p in net.parameters()))
+    return out
+
+
+def _run(args) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import render_preset
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.stages.graph import load_graph
+    from bsdpipe.store.warehouse import Warehouse
+
+    res: dict[str, Any] = {"runs": args.runs, "note": "medians of runs; shared machine, noisy"}
+    parts = set(args.only.split(",")) if args.only else {"render", "ingest", "inference"}
+    if parts & {"render", "ingest"}:
+        v = Warehouse(args.warehouse).current(args.city)
+        md = load_map(v.stage_path("map"))
+        g = load_graph(v.stage_path("graph"))
+        cfg = render_preset(args.preset)
+        res["city"] = args.city
+        res["preset"] = args.preset
+        if "render" in parts:
+            res["render"] = bench_render(md, g, cfg, args.n, args.runs)
+        if "ingest" in parts:
+            res["ingest"] = bench_ingest(md, g, cfg, args.n_ingest, args.runs)
+    if "inference" in parts:
+        res["inference"] = bench_inference(args.crops, args.runs)
+    return res
+
+
+def _text(r: dict[str, Any]) -> str:
+    lines = [f"vision benchmark ({r['note']}; {r['runs']} runs)"]
+    for part in ("render", "ingest", "inference"):
+        if part in r:
+            lines.append(f"  {part}:")
+            for k, v in r[part].items():
+                lines.append(f"    {k:50s} {v}")
+    return "\n".join(lines)
+
+
+def register(sub) -> None:
+    p = command(sub, "vision", _run, "render / ingest / inference throughput", _text)
+    p.add_argument("--city", default="london", help="city whose map is rendered (default london)")
+    p.add_argument("--preset", default="default")
+    p.add_argument("--n", type=int, default=40, help="panoramas per run (default 40)")
+    p.add_argument("--n-ingest", type=int, default=80, help="2048 x 1024 panoramas per ingest run")
+    p.add_argument("--crops", type=int, default=1024, help="crops per inference run")
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--only", help="comma-separated subset of render,ingest,inference")

@@ -1,0 +1,244 @@
+"""Whole-city build: OSM extract -> map -> graph (+ ground-truth BSDs) -> routes -> published
+version. The same step functions are called by ``bsdpipe build`` (sequentially, or with a
+thread pool for the route shards) and by the Prefect flow ``flows/build_city.py`` (one task
+per step, route shards through Prefect's task runner).
+
+A build is keyed by a digest of the input file's sha256, the bbox and the config. If the
+city's published versions already hold that digest the build is skipped; otherwise it runs in
+``<city>/.build-<digest>/`` where completed stages survive an interruption (``kill -9``) and
+are reused by the next run, and is published atomically as a new version at the end.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bsdpipe.core.config import Config
+from bsdpipe.core.errors import BsdpipeError, InputError
+from bsdpipe.store.warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BuildPlan:
+    """What a build will do: which city, which input, which folder; ``skip`` if up to date."""
+
+    city: City
+    osm_path: Path
+    osm_sha256: str
+    cfg: Config
+    bbox: tuple[float, float, float, float] | None
+    digest: str
+    skip: bool
+    published: Version | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    _version: Version | None = field(default=None, repr=False)
+
+    @property
+    def version(self) -> Version:
+        """The build folder, opened (and cleaned of interrupted writes) once per plan."""
+        if self._version is None:
+            self._version = self.city.build_dir(self.digest)
+        return self._version
+
+
+BUILD_SECTIONS = ("map", "graph", "descriptors", "routes")  # what a warehouse version depends on
+
+
+def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
+    conf = {k: v for k, v in cfg.to_dict().items() if k in BUILD_SECTIONS}
+    blob = json.dumps({"osm": osm_sha256, "config": conf,
+                       "bbox": list(bbox) if bbox else None}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def resolve_extract(city: str, osm_path: str | Path | None = None) -> Path:
+    """The OSM extract for ``city``: an explicit path, else located/downloaded for the registry
+    city (``bsdpipe.ingest.data.locate_extract``). The city name is checked first (a slug)."""
+    from bsdpipe.ingest.data import locate_extract
+
+    check_city(city)
+    return Path(locate_extract(city, explicit=osm_path))
+
+
+def default_bbox(city: str, osm_path: str | Path) -> tuple[float, float, float, float] | None:
+    """The clip box when none is given: the extract's header bbox, else (for a download with no
+    header box, e.g. Overpass XML) the registry city's bbox."""
+    from bsdpipe.ingest.osm import header_bbox
+
+    if header_bbox(osm_path) is not None:
+        return None  # the ingest clips to the header bbox itself
+    try:
+        from bsdpipe.ingest.registry import load_registry
+
+        return tuple(load_registry().get(city).bbox)
+    except BsdpipeError:  # not a registry city: ingest reports the missing bbox itself
+        return None
+
+
+def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
+               bbox: tuple[float, float, float, float] | None = None,
+               force: bool = False) -> BuildPlan:
+    wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
+    c = wh.city(city)
+    p = Path(osm_path)
+    if not p.is_file():
+        raise InputError(f"OSM extract {p}: no such file; pass an existing .osm/.osm.pbf/.osm.bz2 path.")
+    sha = sha256_file(p)
+    digest = build_digest(sha, cfg, bbox)
+    published = c.find_published(digest)
+    current = c.current() if c.has_current() else None
+    skip = (not force and published is not None and current is not None
+            and current.path == published.path)
+    return BuildPlan(c, p.resolve(), sha, cfg, bbox, digest, skip, published if skip else None)
+
+
+def start(plan: BuildPlan) -> Version:
+    v = plan.version
+    v.update_manifest(
+        inputs={"osm": {"path": str(plan.osm_path), "sha256": plan.osm_sha256,
+                        "bytes": plan.osm_path.stat().st_size}},
+        config={k: v for k, v in plan.cfg.to_dict().items() if k in BUILD_SECTIONS},
+        bbox_arg=list(plan.bbox) if plan.bbox else None,
+    )
+    return v
+
+
+def record_timing(plan: BuildPlan, name: str, seconds: float) -> None:
+    """Keep a step's wall time on the plan and in the build's manifest (so it survives the
+    plan being copied between processes, as Prefect/Dask task runners do)."""
+    plan.timings[name] = round(seconds, 3)
+    plan.version.update_manifest(timings={name: round(seconds, 3)})
+
+
+def _timed(plan: BuildPlan, name: str, fn: Callable[[], Any]) -> Any:
+    t = time.perf_counter()
+    out = fn()
+    record_timing(plan, name, time.perf_counter() - t)
+    return out
+
+
+def step_map(plan: BuildPlan) -> Path:
+    from bsdpipe.ingest import osm
+
+    v = plan.version
+    if v.has_stage("map"):
+        log.info("map: done already, skipped")
+        return v.stage_path("map")
+    return _timed(plan, "map", lambda: osm.ingest_stage(v, plan.osm_path, plan.cfg, plan.bbox))
+
+
+def step_graph(plan: BuildPlan) -> Path:
+    from bsdpipe.stages import graph
+
+    v = plan.version
+    if v.has_stage("graph"):
+        log.info("graph: done already, skipped")
+        return v.stage_path("graph")
+    return _timed(plan, "graph", lambda: graph.graph_stage(v, plan.cfg))
+
+
+def route_shard_count(plan: BuildPlan) -> int:
+    from bsdpipe.stages import routes
+
+    return routes.shard_count(plan.version, plan.cfg)
+
+
+def step_route_shard(plan: BuildPlan, index: int, n_shards: int) -> Path:
+    from bsdpipe.stages import routes
+
+    return routes.route_shard(plan.version, plan.cfg, index, n_shards)
+
+
+def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
+                         workers: int | None = None) -> Path:
+    from bsdpipe.stages import routes
+
+    return routes.finalize_routes(plan.version, plan.cfg, shard_paths, workers=workers)
+
+
+def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
+    from bsdpipe.stages import routes
+
+    v = plan.version
+    v.require("map", "graph", "routes")
+    routes.drop_work(v)  # scratch left if a build was killed right after the routes stage
+    m = v.manifest()
+    timings = {**(m.get("timings") or {}), **plan.timings}
+    v.update_manifest(timings=timings, finished=now_iso())
+    return plan.city.publish(v, keep=keep)
+
+
+def _drop_empty_build(plan: BuildPlan, city_existed: bool) -> None:
+    """Remove the build folder of a failed build if no stage of it completed (and the city
+    folder, if this build created it and nothing else is in it)."""
+    import shutil
+
+    v = plan.version
+    try:
+        done = bool(v.manifest().get("stages"))
+    except BsdpipeError:
+        done = False
+    if done:
+        return
+    shutil.rmtree(v.path, ignore_errors=True)
+    p = plan.city.path
+    if not city_existed and p.is_dir() and not any(p.iterdir()):
+        p.rmdir()
+
+
+def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
+               bbox: tuple[float, float, float, float] | None = None, workers: int = 1,
+               keep: int = 3, force: bool = False) -> dict[str, Any]:
+    """Run the whole build in-process (the same steps the Prefect flow runs as tasks)."""
+    t0 = time.perf_counter()
+    plan = plan_build(warehouse, city, osm_path, cfg, bbox, force)
+    if plan.skip:
+        log.info("%s: inputs and config unchanged since %s; build skipped", city,
+                 plan.published.name)
+        return summary(plan.published, skipped=True)
+    city_existed = plan.city.path.exists()
+    try:
+        start(plan)
+        step_map(plan)
+    except BsdpipeError:  # bad input (corrupt extract, bbox outside it): leave no empty build
+        _drop_empty_build(plan, city_existed)
+        raise
+    step_graph(plan)
+    if not plan.version.has_stage("routes"):
+        t = time.perf_counter()
+        n = route_shard_count(plan)
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as ex:
+                shards = list(ex.map(lambda i: step_route_shard(plan, i, n), range(n)))
+        else:
+            shards = [step_route_shard(plan, i, n) for i in range(n)]
+        step_routes_finalize(plan, shards, workers)
+        record_timing(plan, "routes", time.perf_counter() - t)
+    record_timing(plan, "total", time.perf_counter() - t0)
+    v = step_publish(plan, keep)
+    return summary(v, skipped=False)
+
+
+def summary(v: Version, skipped: bool) -> dict[str, Any]:
+    m = v.manifest()
+    stages = m.get("stages") or {}
+    routes = stages.get("routes") or {}
+    return {
+        "city": m.get("city"), "version": v.name, "path": str(v.path), "skipped": skipped,
+        "map": {k: val for k, val in (stages.get("map") or {}).items() if not isinstance(val, (dict, list))},
+        "graph": {k: val for k, val in (stages.get("graph") or {}).items() if not isinstance(val, (dict, list))},
+        "routes_total": routes.get("total"),
+        "routes_per_length": {k: d.get("rows") for k, d in (routes.get("lengths") or {}).items()},
+        "timings_s": m.get("timings"),
+    }

@@ -1,0 +1,130 @@
+"""``bsdpipe`` command line: one entry point, one module per command group.
+
+Each module in ``bsdpipe/cli/`` defines ``register(subparsers)`` that adds its commands; a
+command's handler takes the parsed args and returns a JSON-able result (dict/list) that is
+printed as text, or as JSON with ``--json``. Errors from the library (``BsdpipeError``) are
+printed as one line on stderr and exit with status 2; nothing is half-written because
+every stage writes atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import os
+import pkgutil
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from bsdpipe.core.errors import BsdpipeError
+
+log = logging.getLogger("bsdpipe")
+
+
+def common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Options every command takes."""
+    parser.add_argument("--warehouse", type=Path,
+                        default=Path(os.environ.get("BSDPIPE_WAREHOUSE", "warehouse")),
+                        help="warehouse root folder (default: $BSDPIPE_WAREHOUSE or ./warehouse)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress at debug level")
+    return parser
+
+
+def command(sub: argparse._SubParsersAction, name: str, handler: Callable[[argparse.Namespace], Any],
+            help: str, render: Callable[[Any], str] | None = None) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, help=help, description=help)
+    common(p)
+    p.set_defaults(_handler=handler, render_build=render)
+    return p
+
+
+def _json_safe(x: Any) -> Any:
+    """``x`` with NaN / +-inf floats (numpy's too) replaced by None: strict JSON has no NaN."""
+    if isinstance(x, float):
+        return x if x == x and x not in (float("inf"), float("-inf")) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if hasattr(x, "dtype") and getattr(x, "ndim", None) == 0:  # numpy scalar
+        return _json_safe(x.item())
+    return x
+
+
+def _default_render(result: Any) -> str:
+    if isinstance(result, str):
+        return result
+    return json.dumps(result, indent=2, default=str)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (exit status 2), like the library's errors."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="bsdpipe",
+        description="Localise a camera in a city by reading the map: binary semantic descriptors "
+                    "over OpenStreetMap (map data (c) OpenStreetMap contributors, ODbL 1.0).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    pkg = importlib.import_module(__name__)
+    for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        if mod.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{__name__}.{mod.name}")
+        if hasattr(module, "register"):
+            module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_handler", None):
+        parser.print_help()
+        return 1
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+    try:
+        result = args._handler(args)
+    except BsdpipeError as e:
+        print(f"bsdpipe {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # e.g. `bsdpipe sql ... | head`
+        sys.stderr.close()
+        return 0
+    except OSError as e:  # the file system said no (not a folder, permissions, disk full)
+        if args.verbose:
+            raise
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"bsdpipe {args.command}: error: {e.strerror or e}{where}; check the path "
+              "(--warehouse, input files), its permissions and the free disk space.",
+              file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"bsdpipe {args.command}: interrupted; published data is unchanged.", file=sys.stderr)
+        return 130
+    try:
+        if args.json:
+            print(json.dumps(_json_safe(result), indent=2, default=str, allow_nan=False))
+        else:
+            print((args.render_build or _default_render)(result))
+    except BrokenPipeError:
+        sys.stderr.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

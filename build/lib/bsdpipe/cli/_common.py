@@ -1,0 +1,71 @@
+"""Argument helpers shared by CLI modules (config presets/files, bbox parsing)."""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from pathlib import Path
+
+from bsdpipe.core.config import Config, preset
+from bsdpipe.core.errors import ConfigError, InputError
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="paper", help="config preset: paper | paper-service")
+    p.add_argument("--config", type=Path, help="TOML file of config sections overriding the preset")
+    p.add_argument("--service", action="store_true", help="include highway=service roads")
+    p.add_argument("--spacing", type=float, help="location spacing in metres (default 10)")
+    p.add_argument("--turn-threshold", type=float, help="turn threshold tau in degrees (default 60)")
+    p.add_argument("--max-len", type=int, help="longest route M (default 40)")
+    p.add_argument("--respect-oneway", action="store_true", help="one-way roads get one node per location")
+    p.add_argument("--allow-no-buildings", action="store_true",
+                   help="accept an extract without buildings (every gap bit is then 0)")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    cfg = preset(args.preset)
+    if getattr(args, "config", None):
+        try:
+            data = tomllib.loads(Path(args.config).read_text())
+        except FileNotFoundError:
+            raise InputError(f"config file {args.config}: no such file.") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {args.config}: not valid TOML ({e}).") from None
+        merged = cfg.to_dict()
+        for k, v in data.items():
+            if k not in merged or not isinstance(v, dict):
+                raise ConfigError(f"config file {args.config}: unknown section [{k}]; "
+                                  f"known: {sorted(merged)}.")
+            merged[k] = {**merged[k], **v}
+        cfg = Config.from_dict(merged)
+    over: dict[str, dict] = {}
+    if getattr(args, "service", False) and "service" not in cfg.map.road_classes:
+        over.setdefault("map", {})["road_classes"] = [*cfg.map.road_classes, "service"]
+    if getattr(args, "allow_no_buildings", False):
+        over.setdefault("map", {})["allow_no_buildings"] = True
+    if getattr(args, "spacing", None) is not None:
+        over.setdefault("graph", {})["spacing_m"] = args.spacing
+    if getattr(args, "turn_threshold", None) is not None:
+        over.setdefault("graph", {})["turn_threshold_deg"] = args.turn_threshold
+    if getattr(args, "respect_oneway", False):
+        over.setdefault("graph", {})["respect_oneway"] = True
+    if getattr(args, "max_len", None) is not None:
+        over.setdefault("routes", {})["max_len"] = args.max_len
+    return cfg.replace(**over) if over else cfg
+
+
+def parse_bbox(text: str | None) -> tuple[float, float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        w, s, e, n = (float(x) for x in text.split(","))
+    except ValueError:
+        raise InputError(f"--bbox {text!r}: expected four numbers W,S,E,N (lon/lat degrees).") from None
+    problems = []
+    if not (-180 <= w < e <= 180):
+        problems.append("need -180 <= W < E <= 180")
+    if not (-90 <= s < n <= 90):
+        problems.append("need -90 <= S < N <= 90")
+    if problems:
+        raise InputError(f"--bbox {text!r}: " + "; ".join(problems) + ".")
+    return (w, s, e, n)

@@ -1,0 +1,249 @@
+"""``bsdpipe render | ingest-panoramas | train | classify``: the vision side.
+
+render            panoramas rendered from a city's map at its graph nodes -> renders/<set>/
+ingest-panoramas  a folder of equirectangular JPEG/PNG + manifest -> panoramas[-<set>]/
+train             DETECT_JUNC + DETECT_BGAP CNNs on some cities, tested on a held-out one
+classify          every panorama of a city -> estimates/<model>.parquet
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from bsdpipe.cli import command
+from bsdpipe.core.errors import ConfigError, InputError
+
+
+def _version(args):
+    from bsdpipe.store.warehouse import Warehouse
+
+    return Warehouse(args.warehouse).current(args.city)
+
+
+def _overrides(pairs: list[str] | None) -> dict[str, Any]:
+    """``--set-option key=value`` pairs (values parsed as JSON when possible)."""
+    out: dict[str, Any] = {}
+    for p in pairs or []:
+        if "=" not in p:
+            raise ConfigError(f"option {p!r}: expected KEY=VALUE.")
+        k, v = p.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+# -- render -------------------------------------------------------------------------------
+
+def render_build(args) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import render_preset
+    from bsdpipe.vision.render import render_stage
+
+    if args.n is not None and args.n < 1:
+        raise InputError(f"--n {args.n}: render at least 1 location (leave --n out for all).")
+    over = _overrides(args.option)
+    if args.seed is not None:
+        over["seed"] = args.seed
+    if args.size:
+        w = int(args.size)
+        over.update(width=w, height=w // 2)
+    cfg = render_preset(args.preset, **over)
+    v = _version(args)
+    name = args.set or args.preset
+    info = render_stage(v, cfg, name=name, n=args.n, workers=args.workers)
+    return {"city": args.city, "set": name, "preset": args.preset, "folder": info["folder"],
+            "panoramas": info["panoramas"], "size": info["size"],
+            "panoramas_per_s": info["panoramas_per_s"], "render_seconds": info["render_seconds"],
+            "scene_seconds": info["scene_seconds"], "scene": info["scene"],
+            "next": f"bsdpipe ingest-panoramas --city {args.city} --rendered {name}",
+            "credit": info["credit"]}
+
+
+def _render_text(r: dict[str, Any]) -> str:
+    return (f"rendered {r['panoramas']} panoramas ({r['size'][0]}x{r['size'][1]}, preset "
+            f"{r['preset']}) of {r['city']} into {r['folder']}\n"
+            f"  {r['panoramas_per_s']} panoramas/s (scene {r['scene_seconds']} s); scene: "
+            f"{r['scene']}\n  next: {r['next']}\n  {r['credit']}")
+
+
+# -- ingest -------------------------------------------------------------------------------
+
+def _ingest(args) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import CropConfig, SnapConfig
+    from bsdpipe.vision.panorama import ingest_panoramas
+
+    v = _version(args)
+    if (args.folder is None) == (args.rendered is None):
+        raise InputError("ingest-panoramas: pass exactly one of --folder DIR or --rendered SET.")
+    set_name = args.set
+    if args.rendered is not None:
+        folder = v.stage_path(f"renders/{args.rendered}")
+        if not folder.is_dir():
+            raise InputError(f"no rendered set {args.rendered!r} in {v.path}; run "
+                             f"`bsdpipe render --city {args.city} --set {args.rendered}` first.")
+        set_name = set_name or f"render-{args.rendered}"
+    else:
+        folder = args.folder
+    crop = CropConfig(size=args.crop_size, hfov_deg=args.hfov, workers=args.workers)
+    snap = SnapConfig(max_distance_m=args.max_distance, max_heading_diff_deg=args.max_heading_diff)
+    info = ingest_panoramas(v, folder, manifest=args.manifest, crop=crop, snap=snap,
+                            set_name=set_name)
+    secs = info["seconds"] or 1e-9
+    return {"city": args.city, "stage": info["stage"], "folder": info["folder"],
+            "manifest_rows": info["manifest_rows"], "ingested": info["ingested"],
+            "rejected": info["rejected"], "reject_reasons": info["reject_reasons"],
+            "crops": info["crops"], "seconds": info["seconds"],
+            "panoramas_per_s": round(info["manifest_rows"] / secs, 1)}
+
+
+def _ingest_text(r: dict[str, Any]) -> str:
+    lines = [f"{r['city']}/{r['stage']}: {r['ingested']} of {r['manifest_rows']} panoramas "
+             f"ingested, {r['rejected']} rejected, {r['crops']} crops, {r['seconds']} s "
+             f"({r['panoramas_per_s']}/s)"]
+    for k, n in sorted(r["reject_reasons"].items(), key=lambda kv: -kv[1]):
+        lines.append(f"  rejected {n:5d}  {k}")
+    return "\n".join(lines)
+
+
+# -- train / classify ---------------------------------------------------------------------
+
+def _train(args) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import TrainConfig, from_dict
+    from bsdpipe.vision.classify import train_classifiers
+
+    over = _overrides(args.option)
+    for k in ("arch", "epochs", "input_size", "max_per_class", "seed", "threads", "lr",
+              "batch_size", "width"):
+        val = getattr(args, k, None)
+        if val is not None:
+            over[k] = val
+    cfg = from_dict(TrainConfig, over, "train")
+    train = [c.strip() for c in args.train_cities.split(",") if c.strip()]
+    res = train_classifiers(args.warehouse, train, args.test_city, set_name=args.set,
+                            cfg=cfg, name=args.name)
+    return res
+
+
+def _train_text(r: dict[str, Any]) -> str:
+    lines = [f"model {r['name']} ({r['arch']}, input {r['input_size']}px) trained on "
+             f"{', '.join(r['train_cities'])}, tested on {r['test_city']} -> {r['path']}"]
+    for task in ("junc", "bgap"):
+        m = r["metrics"][task]
+        for split in ("test_balanced", "test_all"):
+            t = m[split]
+            lines.append(
+                f"  {task.upper():4s} {split:13s} n={t['n']:5d} acc={t['accuracy']:.3f} "
+                f"P1={t['precision_1']:.3f} R1={t['recall_1']:.3f} "
+                f"P0={t['precision_0']:.3f} R0={t['recall_0']:.3f}")
+        lines.append(f"  {task.upper():4s} train n={m['train']['n']} ({m['train_seconds']:.0f} s)")
+    return "\n".join(lines)
+
+
+def _classify(args) -> dict[str, Any]:
+    from bsdpipe.vision.classify import classify_city
+
+    return classify_city(args.warehouse, args.city, args.model, set_name=args.set,
+                         model_city=args.model_city, model_dir=args.model_dir,
+                         name=args.name, threads=args.threads)
+
+
+def _classify_text(r: dict[str, Any]) -> str:
+    return (f"{r['city']}: {r['panoramas']} panoramas classified with {r['model']} -> "
+            f"{r['path']} ({r['nodes']} nodes, {r['crops_per_s']} crops/s)\n"
+            f"  bit accuracy vs ground truth: {r['bit_accuracy']}\n"
+            f"  next: bsdpipe evaluate --city {r['city']} --estimates {r['name']}")
+
+
+def _figure(args) -> dict[str, Any]:
+    import polars as pl
+
+    from bsdpipe.vision.figures import example_figure
+
+    v = _version(args)
+    est = None
+    if args.estimates:
+        p = v.stage_path("estimates") / f"{args.estimates}.parquet"
+        if not p.is_file():
+            raise InputError(f"no estimates {args.estimates!r} ({p}); run `bsdpipe classify`.")
+        est = pl.read_parquet(p)
+    pats = [int(x, 2) for x in args.patterns.split(",")] if args.patterns else None
+    kw = {"patterns": pats} if pats else {}
+    shown = example_figure(v, args.out, set_name=args.set, pano_ids=args.pano, estimates=est,
+                           title=args.title or f"{args.city} {args.set or 'panoramas'}",
+                           seed=args.seed, **kw)
+    return {"out": str(args.out), "panoramas": shown}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = command(sub, "vision-figure", _figure, "PNG of panoramas with their four crops and "
+                "ground-truth bits (and estimates if given)")
+    p.add_argument("--city", required=True)
+    p.add_argument("--set", help="panorama set (e.g. render-default)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--pano", action="append", help="panorama id (repeatable; default: examples "
+                   "of --patterns)")
+    p.add_argument("--patterns", help="comma-separated BSDs to show, e.g. 1010,1001,0000")
+    p.add_argument("--estimates", help="estimates name to print next to the truth")
+    p.add_argument("--title")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = command(sub, "render", render_build, "render street-view panoramas of a city from its map "
+                "(buildings, roads, occluders; seeded difficulty preset) into renders/<set>/",
+                _render_text)
+    p.add_argument("--city", required=True)
+    p.add_argument("--preset", default="default", help="difficulty preset: default | hard")
+    p.add_argument("--set", help="name of the rendered set (default: the preset name)")
+    p.add_argument("--n", type=int, help="render this many locations (seeded sample; default all)")
+    p.add_argument("--seed", type=int, help="render seed (default 0)")
+    p.add_argument("--size", type=int, help="panorama width in px (height = width / 2; default 1024)")
+    p.add_argument("--workers", type=int, default=2, help="render threads (default 2)")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="override one render config key (repeatable), e.g. cars_per_100m=10")
+
+    p = command(sub, "ingest-panoramas", _ingest, "ingest equirectangular panoramas (folder + "
+                "manifest) into panoramas[-<set>]/: snap to graph nodes, cut 4 crops; bad items "
+                "go to rejects", _ingest_text)
+    p.add_argument("--city", required=True)
+    p.add_argument("--folder", type=Path, help="folder of panoramas (+ manifest.csv)")
+    p.add_argument("--rendered", help="ingest the rendered set renders/<SET> of the city")
+    p.add_argument("--manifest", type=Path, help="manifest CSV/Parquet (default FOLDER/manifest.csv)")
+    p.add_argument("--set", help="panorama set name: stage panoramas-<set> (default: panoramas; "
+                   "render-<SET> with --rendered)")
+    p.add_argument("--crop-size", type=int, default=227)
+    p.add_argument("--hfov", type=float, default=90.0)
+    p.add_argument("--max-distance", type=float, default=8.0, help="snap distance tolerance (m)")
+    p.add_argument("--max-heading-diff", type=float, default=45.0, help="snap heading tolerance (deg)")
+    p.add_argument("--workers", type=int, default=2)
+
+    p = command(sub, "train", _train, "train DETECT_JUNC and DETECT_BGAP on the panorama crops of "
+                "some cities and test on a held-out city -> models/<name>/ of the test city",
+                _train_text)
+    p.add_argument("--train-cities", required=True, help="comma-separated, e.g. munich,monaco,nyc")
+    p.add_argument("--test-city", required=True)
+    p.add_argument("--set", help="panorama set (e.g. render-default); default: panoramas")
+    p.add_argument("--name", help="model name (default <arch>-<set>)")
+    p.add_argument("--arch", choices=["small", "alexnet"])
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--input-size", dest="input_size", type=int)
+    p.add_argument("--max-per-class", dest="max_per_class", type=int)
+    p.add_argument("--batch-size", dest="batch_size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--width", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--threads", type=int)
+    p.add_argument("--option", action="append", metavar="KEY=VALUE")
+
+    p = command(sub, "classify", _classify, "classify every panorama of a city with a trained "
+                "model -> estimates/<name>.parquet (node_id, bsd, p_front..p_right)",
+                _classify_text)
+    p.add_argument("--city", required=True)
+    p.add_argument("--model", required=True, help="model name (models/<name>/)")
+    p.add_argument("--model-city", help="city whose version holds models/<name>/ (default --city)")
+    p.add_argument("--model-dir", type=Path, help="a model folder anywhere (overrides --model-city)")
+    p.add_argument("--set", help="panorama set (default: panoramas)")
+    p.add_argument("--name", help="estimates name (default: the model name)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")

@@ -1,0 +1,216 @@
+"""Configuration of the vision side: panorama crops, snapping, rendering, training.
+
+Frozen dataclasses, checked in ``__post_init__`` (one sentence per problem), built from dicts
+with unknown keys rejected (``from_dict``). Render difficulty presets live in
+``RENDER_PRESETS``; they are fixed here and never tuned to a classifier accuracy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any
+
+from bsdpipe.core.errors import ConfigError
+
+VIEWS = ("F", "B", "L", "R")  # crop order everywhere: front, back, left, right
+VIEW_OFFSETS_DEG = (0.0, 180.0, -90.0, 90.0)  # relative to the node's travel heading
+VIEW_BIT = {"F": 3, "B": 2, "L": 1, "R": 0}  # BSD bit of each view (FBLR, bit 3 = F)
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+def from_dict(cls: type, data: dict[str, Any] | None, where: str = "vision") -> Any:
+    """Build dataclass ``cls`` from a dict; unknown keys are an error."""
+    data = data or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table of keys, got {type(data).__name__}.")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys: {sorted(known)}.")
+    return cls(**data)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+@dataclass(frozen=True)
+class CropConfig:
+    """Four perspective crops per panorama (the paper: 90 deg HFOV, 227 x 227)."""
+
+    size: int = 227
+    hfov_deg: float = 90.0
+    encoding: str = "jpeg"  # crop bytes in the store: "jpeg" or "png"
+    jpeg_quality: int = 92
+    # Decode JPEGs at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling) when the reduced panorama
+    # still has at least the crop's pixel density (size px per hfov): same crop, less work.
+    reduced_decode: bool = True
+    workers: int = 2  # decode/crop threads (OpenCV releases the GIL)
+
+    def __post_init__(self) -> None:
+        _check(16 <= self.size <= 1024, f"crops.size must be in 16..1024 px, got {self.size}.")
+        _check(10.0 <= self.hfov_deg <= 150.0,
+               f"crops.hfov_deg must be in [10, 150] (a pinhole view), got {self.hfov_deg}.")
+        _check(self.encoding in ("jpeg", "png"),
+               f"crops.encoding must be 'jpeg' or 'png', got {self.encoding!r}.")
+        _check(1 <= self.jpeg_quality <= 100,
+               f"crops.jpeg_quality must be in 1..100, got {self.jpeg_quality}.")
+        _check(self.workers >= 1, f"crops.workers must be >= 1, got {self.workers}.")
+
+    @property
+    def focal_px(self) -> float:
+        import math
+        return (self.size / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+
+@dataclass(frozen=True)
+class SnapConfig:
+    """Snapping a panorama's position (and travel heading) to the nearest graph node."""
+
+    max_distance_m: float = 8.0
+    max_heading_diff_deg: float = 45.0
+    aspect_tolerance: float = 0.01  # |w / h - 2| / 2 allowed
+
+    def __post_init__(self) -> None:
+        _check(self.max_distance_m > 0,
+               f"snap.max_distance_m must be > 0, got {self.max_distance_m}.")
+        _check(0 < self.max_heading_diff_deg <= 180,
+               f"snap.max_heading_diff_deg must be in (0, 180], got {self.max_heading_diff_deg}.")
+        _check(0 <= self.aspect_tolerance < 0.5,
+               f"snap.aspect_tolerance must be in [0, 0.5), got {self.aspect_tolerance}.")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Street-view panoramas rendered from the map, with seeded difficulties."""
+
+    width: int = 1024
+    height: int = 512
+    camera_height_m: float = 2.5  # street-view cameras sit ~2.5 m above the road
+    max_distance_m: float = 90.0  # segments farther than this are not cast against
+    layers: int = 3  # nearest hits painted per column (a tall building behind a car, ...)
+    seed: int = 0
+    jpeg_quality: int = 90
+    # building heights: tags first (height, else levels * level_height_m + 1), else
+    # lognormal(median_levels) levels, seeded by building id
+    level_height_m: float = 3.2
+    median_levels: float = 4.0
+    levels_sigma: float = 0.35
+    # appearance
+    facade_variation: float = 0.5  # 0: all facades one colour .. 1: wide palette
+    texture: float = 0.5  # window contrast / grain
+    lighting_variation: float = 0.3  # sun direction, exposure, colour cast per panorama
+    image_noise: float = 0.01  # std of per-pixel noise (fraction of 255)
+    blur_px: float = 0.0
+    # occluders along the roads (per 100 m of road side)
+    cars_per_100m: float = 6.0
+    trees_per_100m: float = 2.0
+    # camera pose noise (the image is taken there; the manifest reports the node's pose)
+    position_noise_m: float = 0.5
+    heading_noise_deg: float = 2.0
+    # map errors: share of map buildings not drawn, extra (unmapped) buildings per map building
+    missing_building_share: float = 0.02
+    extra_building_share: float = 0.02
+    raster_res_m: float = 0.5  # road-surface raster cell size
+
+    def __post_init__(self) -> None:
+        _check(self.width >= 64 and self.width == 2 * self.height,
+               f"render.width must be >= 64 and exactly 2 x height (equirectangular), "
+               f"got {self.width} x {self.height}.")
+        _check(0.5 <= self.camera_height_m <= 10,
+               f"render.camera_height_m must be in [0.5, 10], got {self.camera_height_m}.")
+        _check(self.max_distance_m > 10,
+               f"render.max_distance_m must be > 10, got {self.max_distance_m}.")
+        _check(1 <= self.layers <= 8, f"render.layers must be in 1..8, got {self.layers}.")
+        _check(1 <= self.jpeg_quality <= 100,
+               f"render.jpeg_quality must be in 1..100, got {self.jpeg_quality}.")
+        for name in ("facade_variation", "texture", "lighting_variation",
+                     "missing_building_share", "extra_building_share"):
+            v = getattr(self, name)
+            _check(0.0 <= v <= 1.0, f"render.{name} must be in [0, 1], got {v}.")
+        for name in ("image_noise", "blur_px", "cars_per_100m", "trees_per_100m",
+                     "position_noise_m", "heading_noise_deg", "levels_sigma"):
+            v = getattr(self, name)
+            _check(v >= 0, f"render.{name} must be >= 0, got {v}.")
+        _check(self.median_levels >= 1, f"render.median_levels must be >= 1, got {self.median_levels}.")
+        _check(0.1 <= self.raster_res_m <= 2,
+               f"render.raster_res_m must be in [0.1, 2], got {self.raster_res_m}.")
+
+
+# Difficulty presets. "default": a clean-ish street with moderate variation; "hard": stronger
+# appearance changes, more occluders, more pose noise and more map errors. Fixed by eye from
+# what real street views show, not tuned to any classifier accuracy.
+RENDER_PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "hard": {
+        "facade_variation": 1.0, "texture": 0.9, "lighting_variation": 0.8,
+        "image_noise": 0.04, "blur_px": 0.8,
+        "cars_per_100m": 14.0, "trees_per_100m": 8.0,
+        "position_noise_m": 2.0, "heading_noise_deg": 8.0,
+        "missing_building_share": 0.08, "extra_building_share": 0.08,
+        "jpeg_quality": 75,
+    },
+}
+
+
+def render_preset(name: str, **overrides: Any) -> RenderConfig:
+    if name not in RENDER_PRESETS:
+        raise ConfigError(f"unknown render preset {name!r}; choose from {sorted(RENDER_PRESETS)}.")
+    return from_dict(RenderConfig, {**RENDER_PRESETS[name], **overrides}, "render")
+
+
+ARCHS = ("small", "alexnet")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """CNN training for DETECT_JUNC (front/back crops) and DETECT_BGAP (left/right crops)."""
+
+    arch: str = "small"  # "small" (fast) or "alexnet" (AlexNet-style, as in the paper)
+    input_size: int = 0  # 0: the arch's default (small 48, alexnet 67: CPU-sized, see classify)
+    width: float = 1.0  # channel multiplier
+    epochs: int = 5
+    batch_size: int = 64
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    max_per_class: int = 1500  # balanced: at most this many positives (and as many negatives)
+    val_fraction: float = 0.1
+    augment: bool = True  # horizontal flips + brightness jitter
+    seed: int = 0
+    # torch.set_num_threads. 1 by default: on this shared 2-core machine a 2-thread step was
+    # 7x slower than a 1-thread one under load (threads wait for each other at every op)
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        _check(self.arch in ARCHS, f"train.arch must be one of {ARCHS}, got {self.arch!r}.")
+        _check(self.input_size == 0 or 32 <= self.input_size <= 512,
+               f"train.input_size must be 0 (arch default) or in 32..512, got {self.input_size}.")
+        _check(0.1 <= self.width <= 4, f"train.width must be in [0.1, 4], got {self.width}.")
+        _check(self.epochs >= 1, f"train.epochs must be >= 1, got {self.epochs}.")
+        _check(self.batch_size >= 2, f"train.batch_size must be >= 2, got {self.batch_size}.")
+        _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}.")
+        _check(self.max_per_class >= 1, f"train.max_per_class must be >= 1, got {self.max_per_class}.")
+        _check(0 <= self.val_fraction < 0.5,
+               f"train.val_fraction must be in [0, 0.5), got {self.val_fraction}.")
+        _check(1 <= self.threads <= 64, f"train.threads must be in 1..64, got {self.threads}.")
+
+    @property
+    def size(self) -> int:
+        if self.input_size:
+            return self.input_size
+        return 48 if self.arch == "small" else 67
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """The vision side as one config section: crops, snapping, rendering, training."""
+
+    crop: CropConfig = dataclasses.field(default_factory=CropConfig)
+    snap: SnapConfig = dataclasses.field(default_factory=SnapConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)

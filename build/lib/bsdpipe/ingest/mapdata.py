@@ -1,0 +1,154 @@
+"""The map stage's tables (roads, junctions, buildings) and their files: GeoParquet roads and
+buildings (WKB geometry, CRS as PROJJSON), plain junctions, ``map.json``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+import shapely
+
+from bsdpipe.core.errors import SchemaError
+from bsdpipe.core.geo import LocalProjection
+
+ATTRIBUTION = "(c) OpenStreetMap contributors, ODbL 1.0"
+
+ROAD_SCHEMA = {
+    "segment_id": pl.Int64, "way_id": pl.Int64, "highway": pl.Utf8, "name": pl.Utf8,
+    "oneway": pl.Int8, "layer": pl.Int8, "u": pl.Int64, "v": pl.Int64,
+    "u_layer": pl.Int8, "v_layer": pl.Int8, "length_m": pl.Float64, "geometry": pl.Binary,
+}
+JUNCTION_SCHEMA = {
+    "osm_node_id": pl.Int64, "layer": pl.Int8, "x_m": pl.Float64, "y_m": pl.Float64,
+    "lon": pl.Float64, "lat": pl.Float64, "degree": pl.Int16,
+}
+BUILDING_SCHEMA = {
+    "building_id": pl.Int64, "osm_id": pl.Int64, "osm_type": pl.Utf8, "building": pl.Utf8,
+    "height_m": pl.Float64, "levels": pl.Float64, "geometry": pl.Binary,
+}
+
+
+@dataclass
+class MapData:
+    crs: str
+    bbox: tuple[float, float, float, float]
+    roads: pl.DataFrame
+    junctions: pl.DataFrame
+    buildings: pl.DataFrame
+    info: dict[str, Any] = field(default_factory=dict)
+
+    # -- convenience --------------------------------------------------------------------
+    @property
+    def projection(self) -> LocalProjection:
+        return LocalProjection(self.crs)
+
+    def road_geoms(self) -> np.ndarray:
+        return shapely.from_wkb(self.roads["geometry"].to_numpy())
+
+    def building_geoms(self) -> np.ndarray:
+        return shapely.from_wkb(self.buildings["geometry"].to_numpy())
+
+    def junctions_xy(self) -> np.ndarray:
+        return np.column_stack([self.junctions["x_m"].to_numpy(), self.junctions["y_m"].to_numpy()])
+
+    @property
+    def road_km(self) -> float:
+        return float(self.roads["length_m"].sum()) / 1000.0 if self.roads.height else 0.0
+
+    def counts(self) -> dict[str, Any]:
+        return {
+            "road_km": round(self.road_km, 3),
+            "segments": self.roads.height,
+            "junctions": self.junctions.height,
+            "buildings": self.buildings.height,
+            "crs": self.crs,
+            "bbox": list(self.bbox),
+        }
+
+
+# ---------------------------------------------------------------------------------------
+# GeoParquet I/O
+# ---------------------------------------------------------------------------------------
+
+def _geo_metadata(crs: str, geoms: np.ndarray) -> bytes:
+    types = sorted({str(t) for t in shapely.get_type_id(geoms)}) if geoms.size else []
+    names = {"1": "LineString", "3": "Polygon", "5": "MultiLineString", "6": "MultiPolygon"}
+    bounds = list(shapely.total_bounds(geoms)) if geoms.size else []
+    meta = {
+        "version": "1.1.0",
+        "primary_column": "geometry",
+        "columns": {"geometry": {
+            "encoding": "WKB",
+            "geometry_types": [names.get(t, t) for t in types],
+            "crs": LocalProjection(crs).projjson(),
+            **({"bbox": [float(v) for v in bounds]} if bounds and np.isfinite(bounds).all() else {}),
+        }},
+    }
+    return json.dumps(meta).encode()
+
+
+def write_geoparquet(df: pl.DataFrame, path: Path, crs: str, extra: dict | None = None) -> None:
+    table = df.to_arrow()
+    geoms = shapely.from_wkb(df["geometry"].to_numpy()) if df.height else np.zeros(0, object)
+    md = dict(table.schema.metadata or {})
+    md[b"geo"] = _geo_metadata(crs, geoms)
+    if extra:
+        md[b"bsdpipe"] = json.dumps(extra).encode()
+    pq.write_table(table.replace_schema_metadata(md), path, compression="zstd")
+
+
+def read_geoparquet(path: Path) -> tuple[pl.DataFrame, dict, dict]:
+    try:
+        t = pq.read_table(path)
+    except (OSError, pa.ArrowInvalid) as e:
+        raise SchemaError(f"{path}: not a readable Parquet file ({e}); rebuild the map stage.") from None
+    md = t.schema.metadata or {}
+    if b"geo" not in md:
+        raise SchemaError(f"{path}: no GeoParquet 'geo' metadata; rebuild the map stage.")
+    geo = json.loads(md[b"geo"])
+    extra = json.loads(md[b"bsdpipe"]) if b"bsdpipe" in md else {}
+    return pl.from_arrow(t), geo, extra
+
+
+def _check_columns(df: pl.DataFrame, schema: dict, where: str) -> pl.DataFrame:
+    missing = [c for c in schema if c not in df.columns]
+    if missing:
+        raise SchemaError(f"{where}: missing column(s) {missing}; rebuild the map stage.")
+    return df.select(list(schema)).cast(schema)
+
+
+def write_map(md: MapData, folder: str | Path) -> None:
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    extra = {"crs": md.crs, "bbox": list(md.bbox), "attribution": ATTRIBUTION}
+    write_geoparquet(md.roads, folder / "roads.parquet", md.crs, extra)
+    write_geoparquet(md.buildings, folder / "buildings.parquet", md.crs, extra)
+    pq.write_table(md.junctions.to_arrow(), folder / "junctions.parquet", compression="zstd")
+    with open(folder / "map.json", "w") as f:
+        json.dump({**extra, "info": md.info, "counts": md.counts()}, f, indent=2, default=str)
+
+
+def load_map(folder: str | Path) -> MapData:
+    folder = Path(folder)
+    for name in ("roads.parquet", "buildings.parquet", "junctions.parquet", "map.json"):
+        if not (folder / name).exists():
+            raise SchemaError(f"{folder}: map stage incomplete ({name} missing); rebuild it "
+                              "with `bsdpipe graph --osm FILE --city NAME`.")
+    with open(folder / "map.json") as f:
+        meta = json.load(f)
+    roads, _, _ = read_geoparquet(folder / "roads.parquet")
+    buildings, _, _ = read_geoparquet(folder / "buildings.parquet")
+    junctions = pl.read_parquet(folder / "junctions.parquet")
+    return MapData(
+        crs=meta["crs"], bbox=tuple(meta["bbox"]),
+        roads=_check_columns(roads, ROAD_SCHEMA, f"{folder}/roads.parquet"),
+        junctions=_check_columns(junctions, JUNCTION_SCHEMA, f"{folder}/junctions.parquet"),
+        buildings=_check_columns(buildings, BUILDING_SCHEMA, f"{folder}/buildings.parquet"),
+        info=meta.get("info", {}),
+    )

@@ -1,0 +1,647 @@
+"""OSM ingest: roads, junctions and building footprints from an .osm / .osm.pbf / .osm.bz2 file.
+
+One pass of pyosmium (``FileProcessor`` with node locations and the area assembler for
+building multipolygons) collects the road ways of the selected highway classes
+(``config.HIGHWAY_CLASSES``) and the building areas. Everything after that is vectorised
+numpy / shapely 2:
+
+Roads
+    A way is a road if its ``highway`` is in the selected classes and it is not an area
+    (``area=yes``). Ways with no street-level view (``tunnel`` other than ``no``,
+    ``covered=yes``) produce no road segments when ``map.exclude_tunnels`` (the default), but
+    they still count as part of the physical network for junction detection (a tunnel mouth
+    where a side road joins is a visible junction).
+    ``oneway``: ``yes``/``1``/``true`` one-way along the geometry, ``-1``/``reverse`` one-way
+    against it (the geometry is reversed so that 1 always means "along the geometry");
+    ``junction=roundabout``/``circular`` and ``highway=motorway`` imply one-way unless
+    ``oneway=no``. ``reversible``/``alternating`` count as two-way.
+
+Junctions (computed on the WHOLE file's network, before clipping)
+    Every (node, way) incidence is a segment end count: 1 if the node is the way's first or
+    last node, 2 if it is inside the way. Ways on different ``layer`` s never join, except
+    where a node is an endpoint of the ways concerned (bridge and tunnel ends). Precisely:
+    at a node whose incidences all have one layer, all incidences share one vertex. At a node
+    with several layers, an incidence inside its way belongs to the vertex ``(node, its
+    layer)``; an end incidence belongs to the vertex of its own layer if an inside incidence
+    has that layer, else to the vertex of the nearest layer that has an inside incidence
+    (ties: the lower layer), else (all incidences are ends) to one shared vertex. A vertex is a
+    junction if >= 3 segment ends meet there and at least one incident way is visible (not a
+    tunnel / covered), so a junction inside a tunnel does not count.
+
+Segments
+    Visible road ways are split at junction vertices; a segment therefore runs between
+    junctions, way ends (joints with another way, dead ends) and clip points. ``u``/``v`` are
+    the OSM node ids at the start / end (-1 at a clip point) and ``u_layer``/``v_layer`` the
+    layer of that vertex: two segment ends meet iff (node, layer) are equal.
+    Segments are clipped to the box (the file header's bbox, or a user bbox) by a vectorised
+    Liang-Barsky clipper in lon/lat (the box edges are meridians and parallels), which keeps
+    the direction of the geometry; then projected to the UTM zone of the box centre.
+
+Buildings
+    Areas (closed ways and multipolygon relations, assembled by osmium) tagged ``building``
+    (not ``no``; ``building=roof`` only with ``map.building_roof``) and, with
+    ``map.building_parts``, ``building:part``. Kept if they come within ``map.context_m`` of the
+    box. ``height_m`` from ``height`` (metres; ``ft``/``'`` converted), else ``building:levels``
+    x ``map.level_height_m``; ``levels`` from ``building:levels``."""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import osmium
+import polars as pl
+import shapely
+
+from bsdpipe.core.config import Config, MapConfig
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.geo import LocalProjection, bbox_polygon_metric, utm_crs
+from bsdpipe.core.progress import Progress
+from bsdpipe.ingest.mapdata import (
+    ATTRIBUTION,
+    BUILDING_SCHEMA,
+    JUNCTION_SCHEMA,
+    ROAD_SCHEMA,
+    MapData,
+    write_map,
+)
+
+log = logging.getLogger(__name__)
+
+
+OSM_SUFFIXES = (".osm", ".osm.pbf", ".pbf", ".osm.bz2", ".osm.gz", ".xml", ".xml.bz2", ".osm.xml")
+_ONEWAY_FWD = {"yes", "1", "true"}
+_ONEWAY_REV = {"-1", "reverse"}
+_ONEWAY_NO = {"no", "0", "false"}
+_NUM = re.compile(r"^\s*([-+]?\d+(?:[.,]\d+)?)\s*(m|meters?|metres?|ft|feet|')?\s*$", re.IGNORECASE)
+
+
+# ---------------------------------------------------------------------------------------
+# reading
+# ---------------------------------------------------------------------------------------
+
+def check_osm_path(path: str | Path) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"OSM file {str(p)!r} does not exist; pass the path of an .osm, "
+                         ".osm.pbf or .osm.bz2 extract.")
+    if not p.is_file():
+        raise InputError(f"OSM file {str(p)!r} is not a file; pass the path of an extract.")
+    name = p.name.lower()
+    if not name.endswith(OSM_SUFFIXES):
+        raise InputError(f"OSM file {str(p)!r}: unknown format (name must end in one of "
+                         f"{', '.join(OSM_SUFFIXES)}); rename it or convert it with osmium-tool.")
+    if p.stat().st_size == 0:
+        raise InputError(f"OSM file {str(p)!r} is empty; download the extract again.")
+    return p
+
+
+def _osm_error(p: Path, e: Exception) -> InputError:
+    return InputError(f"OSM file {str(p)!r} is truncated or corrupt ({e}); download or "
+                      "export the extract again.")
+
+
+def header_bbox(path: str | Path) -> tuple[float, float, float, float] | None:
+    """The bbox (W, S, E, N) in the file header (``<bounds>`` in XML), or None."""
+    p = check_osm_path(path)
+    try:
+        r = osmium.io.Reader(str(p), osmium.osm.NOTHING)
+        try:
+            box = r.header().box()
+        finally:
+            r.close()
+    except RuntimeError as e:
+        raise _osm_error(p, e) from None
+    if not box.valid():
+        return None
+    bl, tr = box.bottom_left, box.top_right
+    return (bl.lon, bl.lat, tr.lon, tr.lat)
+
+
+def check_bbox(bbox: Any, what: str = "bbox") -> tuple[float, float, float, float]:
+    """Parse and check a lon/lat box: a 'W,S,E,N' string or a 4-sequence."""
+    try:
+        if isinstance(bbox, str):
+            vals = [float(v) for v in bbox.split(",")]
+        else:
+            vals = [float(v) for v in bbox]
+    except (TypeError, ValueError):
+        raise InputError(f"{what} {bbox!r}: expected four numbers W,S,E,N "
+                         "(e.g. -0.114,51.511,-0.093,51.523).") from None
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"{what} {bbox!r}: expected four finite numbers W,S,E,N.")
+    w, s, e, n = vals
+    if not (-180 <= w < e <= 180 and -90 <= s < n <= 90):
+        raise InputError(f"{what} {bbox!r}: need -180 <= W < E <= 180 and -90 <= S < N <= 90 "
+                         "(lon/lat degrees, west,south,east,north).")
+    return (w, s, e, n)
+
+
+def _tag_height(v: str | None) -> float | None:
+    if v is None:
+        return None
+    m = _NUM.match(v)
+    if not m:
+        return None
+    x = float(m.group(1).replace(",", "."))
+    unit = (m.group(2) or "m").lower()
+    if unit in ("ft", "feet", "'"):
+        x *= 0.3048
+    return x if x >= 0 else None
+
+
+def _tag_float(v: str | None) -> float | None:
+    if v is None:
+        return None
+    try:
+        x = float(v.replace(",", ".").split(";")[0])
+    except ValueError:
+        return None
+    return x if math.isfinite(x) and x >= 0 else None
+
+
+def _tag_layer(v: str | None) -> int:
+    if v is None:
+        return 0
+    try:
+        x = round(float(v.split(";")[0]))
+    except ValueError:
+        return 0
+    return max(-100, min(100, x))
+
+
+def _oneway(tags) -> int:
+    """+1 one-way along the way, -1 against it, 0 two-way."""
+    ow = (tags.get("oneway") or "").strip().lower()
+    if ow in _ONEWAY_FWD:
+        return 1
+    if ow in _ONEWAY_REV:
+        return -1
+    if ow in _ONEWAY_NO:
+        return 0
+    if tags.get("junction") in ("roundabout", "circular") or tags.get("highway") == "motorway":
+        return 1
+    return 0
+
+
+class _Collector:
+    """Python-side accumulation of the few things pyosmium must hand over per object."""
+
+    def __init__(self, cfg: MapConfig):
+        self.cfg = cfg
+        self.highways = cfg.highways
+        # roads
+        self.w_id: list[int] = []
+        self.w_hw: list[str] = []
+        self.w_name: list[str | None] = []
+        self.w_oneway: list[int] = []
+        self.w_layer: list[int] = []
+        self.w_visible: list[bool] = []
+        self.w_n: list[int] = []
+        self.refs: list[int] = []
+        self.lons: list[float] = []
+        self.lats: list[float] = []
+        self.n_tunnel = 0
+        self.n_bad_ways = 0
+        # buildings: one record per ring
+        self.b_osm_id: list[int] = []
+        self.b_type: list[str] = []
+        self.b_building: list[str] = []
+        self.b_height: list[float | None] = []
+        self.b_levels: list[float | None] = []
+        self.r_area: list[int] = []  # building index of each ring
+        self.r_poly: list[int] = []  # polygon index (global) of each ring
+        self.r_n: list[int] = []
+        self.r_lon: list[float] = []
+        self.r_lat: list[float] = []
+        self.n_poly = 0
+        self.n_bad_areas = 0
+
+    def way(self, w) -> None:
+        tags = w.tags
+        hw = tags.get("highway")
+        if hw not in self.highways or tags.get("area") == "yes":
+            return
+        refs, lons, lats = [], [], []
+        for nd in w.nodes:
+            if not nd.location.valid():
+                self.n_bad_ways += 1
+                return
+            if refs and refs[-1] == nd.ref:  # repeated node
+                continue
+            refs.append(nd.ref)
+            lons.append(nd.lon)
+            lats.append(nd.lat)
+        if len(refs) < 2:
+            return
+        ow = _oneway(tags)
+        if ow == -1:
+            refs.reverse()
+            lons.reverse()
+            lats.reverse()
+        tunnel = tags.get("tunnel")
+        hidden = (tunnel is not None and tunnel != "no") or tags.get("covered") == "yes"
+        self.n_tunnel += hidden
+        self.w_id.append(w.id)
+        self.w_hw.append(hw)
+        self.w_name.append(tags.get("name"))
+        self.w_oneway.append(1 if ow else 0)
+        self.w_layer.append(_tag_layer(tags.get("layer")))
+        self.w_visible.append(not (hidden and self.cfg.exclude_tunnels))
+        self.w_n.append(len(refs))
+        self.refs.extend(refs)
+        self.lons.extend(lons)
+        self.lats.extend(lats)
+
+    def area(self, a) -> None:
+        tags = a.tags
+        b = tags.get("building")
+        if b is not None and b != "no":
+            if b == "roof" and not self.cfg.building_roof:
+                return
+        elif self.cfg.building_parts and tags.get("building:part") not in (None, "no"):
+            b = "part:" + tags.get("building:part")
+        else:
+            return
+        k = len(self.b_osm_id)
+        nrings = 0
+        try:
+            for outer in a.outer_rings():
+                shell = [(n.lon, n.lat) for n in outer]
+                if len(shell) < 4:  # degenerate shell: skip the polygon with its holes
+                    continue
+                rings = [shell] + [[(n.lon, n.lat) for n in r] for r in a.inner_rings(outer)]
+                for pts in rings:
+                    if len(pts) < 4:
+                        continue
+                    self.r_area.append(k)
+                    self.r_poly.append(self.n_poly)
+                    self.r_n.append(len(pts))
+                    for lon, lat in pts:
+                        self.r_lon.append(lon)
+                        self.r_lat.append(lat)
+                    nrings += 1
+                self.n_poly += 1
+        except (osmium.InvalidLocationError, RuntimeError):  # a node missing from the file
+            self.n_bad_areas += 1
+            # drop rings already appended for this area
+            while self.r_area and self.r_area[-1] == k:
+                n = self.r_n.pop()
+                self.r_area.pop()
+                self.r_poly.pop()
+                del self.r_lon[-n:]
+                del self.r_lat[-n:]
+            return
+        if nrings == 0:
+            return
+        levels = _tag_float(tags.get("building:levels"))
+        height = _tag_height(tags.get("height"))
+        if height is None and levels is not None:
+            height = levels * self.cfg.level_height_m
+        self.b_osm_id.append(a.orig_id())
+        self.b_type.append("way" if a.from_way() else "relation")
+        self.b_building.append(b)
+        self.b_height.append(height)
+        self.b_levels.append(levels)
+
+
+def _read_file(p: Path, cfg: MapConfig) -> _Collector:
+    from osmium.filter import EntityFilter, KeyFilter
+
+    col = _Collector(cfg)
+    keys = ["building"] + (["building:part"] if cfg.building_parts else [])
+    way_or_area = osmium.osm.WAY | osmium.osm.AREA
+    try:
+        fp = (
+            osmium.FileProcessor(str(p))
+            .with_locations()
+            .with_areas(KeyFilter(*keys))
+            .with_filter(EntityFilter(way_or_area))
+            .with_filter(KeyFilter("highway", *keys).enable_for(way_or_area))
+        )
+        for obj in fp:
+            if obj.is_area():
+                col.area(obj)
+            elif obj.is_way():
+                col.way(obj)
+    except RuntimeError as e:
+        raise _osm_error(p, e) from None
+    if col.n_bad_ways or col.n_bad_areas:
+        log.warning("%s: skipped %d road ways and %d building areas that refer to nodes missing "
+                    "from the file", p, col.n_bad_ways, col.n_bad_areas)
+    return col
+
+
+# ---------------------------------------------------------------------------------------
+# junctions (whole network) and segments
+# ---------------------------------------------------------------------------------------
+
+def _vertex_layers(refs: np.ndarray, inc_layer: np.ndarray, is_end: np.ndarray) -> np.ndarray:
+    """Layer of the vertex each incidence belongs to (see module docstring for the rule)."""
+    vlayer = inc_layer.copy()
+    df = pl.DataFrame({"ref": refs, "layer": inc_layer})
+    multi = (df.group_by("ref").agg(pl.col("layer").n_unique().alias("k"))
+             .filter(pl.col("k") > 1)["ref"].to_numpy())
+    if multi.size == 0:
+        return vlayer
+    # rare case (nodes shared by ways on several layers): resolve them one node at a time
+    idx = np.flatnonzero(np.isin(refs, multi))
+    order = idx[np.argsort(refs[idx], kind="stable")]
+    bounds = np.flatnonzero(np.diff(refs[order])) + 1
+    for group in np.split(order, bounds):
+        lay, end = inc_layer[group], is_end[group]
+        inner = np.unique(lay[~end])
+        if inner.size == 0:
+            vlayer[group] = lay.min()
+            continue
+        for j in group[end]:
+            own = inc_layer[j]
+            if own in inner:
+                continue
+            d = np.abs(inner - own)
+            vlayer[j] = inner[np.flatnonzero(d == d.min())[0]]
+    return vlayer
+
+
+def _liang_barsky(x0, y0, x1, y1, box):
+    """Parameter interval [t0, t1] of each edge p0->p1 inside the box (t0 >= t1: outside)."""
+    w, s, e, n = box
+    dx, dy = x1 - x0, y1 - y0
+    t0 = np.zeros_like(x0)
+    t1 = np.ones_like(x0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for p, q in ((-dx, x0 - w), (dx, e - x0), (-dy, y0 - s), (dy, n - y0)):
+            r = q / p
+            par = p == 0
+            out = par & (q < 0)
+            t0 = np.where(out, 1.0, t0)
+            t1 = np.where(out, 0.0, t1)
+            enter = (p < 0) & ~par
+            leave = (p > 0) & ~par
+            t0 = np.where(enter, np.maximum(t0, r), t0)
+            t1 = np.where(leave, np.minimum(t1, r), t1)
+    return t0, t1
+
+
+def _build_roads(col: _Collector, box, proj: LocalProjection):
+    """Junctions on the whole network + clipped, projected segments."""
+    n_ways = len(col.w_id)
+    w_n = np.asarray(col.w_n, np.int64)
+    refs = np.asarray(col.refs, np.int64)
+    lon = np.asarray(col.lons, np.float64)
+    lat = np.asarray(col.lats, np.float64)
+    way_of = np.repeat(np.arange(n_ways), w_n)
+    start = np.concatenate([[0], np.cumsum(w_n)[:-1]]) if n_ways else np.zeros(0, np.int64)
+    pos = np.arange(refs.size) - np.repeat(start, w_n)
+    is_end = (pos == 0) | (pos == np.repeat(w_n, w_n) - 1)
+    w_layer = np.asarray(col.w_layer, np.int64)
+    w_visible = np.asarray(col.w_visible, bool)
+    inc_layer = w_layer[way_of]
+    vlayer = _vertex_layers(refs, inc_layer, is_end)
+
+    # vertex degree = number of segment ends (1 at a way end, 2 inside a way)
+    vdf = pl.DataFrame({"ref": refs, "vl": vlayer, "ends": np.where(is_end, 1, 2),
+                        "vis": w_visible[way_of], "lon": lon, "lat": lat})
+    verts = vdf.group_by(["ref", "vl"]).agg(
+        pl.col("ends").sum().alias("degree"), pl.col("vis").any().alias("vis"),
+        pl.col("lon").first(), pl.col("lat").first())
+    junc = verts.filter((pl.col("degree") >= 3) & pl.col("vis"))
+    jkeys = vdf.join(junc.select("ref", "vl").with_columns(pl.lit(True).alias("j")),
+                     on=["ref", "vl"], how="left", maintain_order="left")["j"].fill_null(False)
+    is_junc = jkeys.to_numpy()
+
+    # split visible ways at inside junction incidences: a split incidence is duplicated
+    vis_inc = w_visible[way_of]
+    split = is_junc & ~is_end & vis_inc
+    keep = np.flatnonzero(vis_inc)
+    rep = 1 + split[keep].astype(np.int64)
+    exp = np.repeat(keep, rep)
+    second = np.zeros(exp.size, bool)
+    second[np.cumsum(rep)[rep == 2] - 1] = True  # the second copy starts the next segment
+    # segment number within its way = splits strictly before this incidence (+1 for 2nd copy)
+    csplit = np.cumsum(split)  # inclusive, over all incidences
+    way_base = np.concatenate([[0], csplit])[start]  # splits before each way's first incidence
+    before = csplit[exp] - split[exp] - way_base[way_of[exp]]
+    seg_local = before + second
+    seg_key = way_of[exp] * (refs.size + 1) + seg_local
+    _, seg_of = np.unique(seg_key, return_inverse=True)  # seg_key is non-decreasing along exp
+    n_seg = int(seg_of.max()) + 1 if seg_of.size else 0
+    seg_way = np.zeros(n_seg, np.int64)
+    seg_way[seg_of] = way_of[exp]
+
+    # edges of each segment, clipped to the box (lon/lat, direction kept)
+    same = seg_of[1:] == seg_of[:-1]
+    e_idx = np.flatnonzero(same)  # edge from exp[e] to exp[e+1]
+    a, b = exp[e_idx], exp[e_idx + 1]
+    t0, t1 = _liang_barsky(lon[a], lat[a], lon[b], lat[b], box)
+    inside = t1 > t0
+    e_seg = seg_of[e_idx]
+    first_edge = np.zeros(e_idx.size, bool)
+    last_edge = np.zeros(e_idx.size, bool)
+    if e_idx.size:
+        first_edge[0] = True
+        first_edge[1:] = e_seg[1:] != e_seg[:-1]
+        last_edge[-1] = True
+        last_edge[:-1] = e_seg[1:] != e_seg[:-1]
+    # keep inside edges; a piece starts where t0 > 0 or the previous edge was not continued
+    ki = np.flatnonzero(inside)
+    if ki.size == 0:
+        return junc, None
+    kt0, kt1, kseg = t0[ki], t1[ki], e_seg[ki]
+    cont = np.zeros(ki.size, bool)  # continues the previous kept edge
+    cont[1:] = (ki[1:] == ki[:-1] + 1) & (kseg[1:] == kseg[:-1]) & (t1[ki[:-1]] >= 1.0) & (kt0[1:] <= 0.0)
+    piece_start = ~cont
+    piece_of = np.cumsum(piece_start) - 1
+    ax, ay = lon[a[ki]], lat[a[ki]]
+    bx, by = lon[b[ki]], lat[b[ki]]
+    p0x, p0y = ax + kt0 * (bx - ax), ay + kt0 * (by - ay)
+    p1x, p1y = ax + kt1 * (bx - ax), ay + kt1 * (by - ay)
+    # emitted coordinates: start point for piece starts, then the end point of every edge
+    nrep = 1 + piece_start.astype(np.int64)
+    cx = np.empty(int(nrep.sum()))
+    cy = np.empty_like(cx)
+    end_pos = np.cumsum(nrep) - 1
+    cx[end_pos], cy[end_pos] = p1x, p1y
+    sp = end_pos[piece_start] - 1
+    cx[sp], cy[sp] = p0x[piece_start], p0y[piece_start]
+    c_piece = np.repeat(piece_of, nrep)
+
+    n_piece = int(piece_of[-1]) + 1
+    pstart_edge = ki[piece_start]
+    pend_edge = ki[np.r_[piece_start[1:], True]]
+    p_seg = e_seg[pstart_edge]
+    p_way = seg_way[p_seg]
+    u_is_node = first_edge[pstart_edge] & (t0[pstart_edge] <= 0.0)
+    v_is_node = last_edge[pend_edge] & (t1[pend_edge] >= 1.0)
+    u = np.where(u_is_node, refs[a[pstart_edge]], -1)
+    v = np.where(v_is_node, refs[b[pend_edge]], -1)
+    u_layer = np.where(u_is_node, vlayer[a[pstart_edge]], 0)
+    v_layer = np.where(v_is_node, vlayer[b[pend_edge]], 0)
+
+    mx, my = proj.to_metric(cx, cy)
+    geoms = shapely.linestrings(np.column_stack([mx, my]), indices=c_piece)
+    length = shapely.length(geoms)
+    ok = length > 0
+    w_id = np.asarray(col.w_id, np.int64)
+    roads = pl.DataFrame({
+        "segment_id": np.arange(n_piece, dtype=np.int64),
+        "way_id": w_id[p_way],
+        "highway": np.asarray(col.w_hw, dtype=object)[p_way].tolist(),
+        "name": [col.w_name[i] for i in p_way],
+        "oneway": np.asarray(col.w_oneway, np.int8)[p_way],
+        "layer": w_layer[p_way].astype(np.int8),
+        "u": u, "v": v,
+        "u_layer": u_layer.astype(np.int8), "v_layer": v_layer.astype(np.int8),
+        "length_m": length,
+        "geometry": shapely.to_wkb(geoms),
+    }, schema=ROAD_SCHEMA).filter(pl.Series(ok))
+    roads = roads.with_columns(pl.int_range(pl.len(), dtype=pl.Int64).alias("segment_id"))
+    return junc, roads
+
+
+def _build_buildings(col: _Collector, proj: LocalProjection, keep_area) -> pl.DataFrame:
+    if not col.b_osm_id:
+        return pl.DataFrame(schema=BUILDING_SCHEMA)
+    r_n = np.asarray(col.r_n, np.int64)
+    x, y = proj.to_metric(np.asarray(col.r_lon), np.asarray(col.r_lat))
+    rings = shapely.linearrings(np.column_stack([x, y]), indices=np.repeat(np.arange(r_n.size), r_n))
+    r_poly = np.asarray(col.r_poly, np.int64)
+    _, poly_idx = np.unique(r_poly, return_inverse=True)
+    polys = shapely.polygons(rings, indices=poly_idx)
+    poly_area = np.zeros(polys.size, np.int64)
+    poly_area[poly_idx] = np.asarray(col.r_area, np.int64)
+    single = np.bincount(poly_area, minlength=len(col.b_osm_id)) == 1
+    multi = shapely.multipolygons(polys, indices=poly_area)
+    # a building with one polygon is stored as a Polygon, else a MultiPolygon
+    first_poly = np.full(len(col.b_osm_id), -1)
+    first_poly[poly_area[::-1]] = np.arange(polys.size)[::-1]
+    geoms = np.where(single, polys[np.maximum(first_poly, 0)], multi)
+    bad = ~shapely.is_valid(geoms)
+    if bad.any():
+        geoms[bad] = shapely.make_valid(geoms[bad])
+        log.info("repaired %d invalid building polygons", int(bad.sum()))
+    keep = shapely.intersects(geoms, keep_area) & ~shapely.is_empty(geoms)
+    keep &= np.isin(shapely.get_type_id(geoms), (3, 6))  # Polygon / MultiPolygon
+    idx = np.flatnonzero(keep)
+    return pl.DataFrame({
+        "building_id": np.arange(idx.size, dtype=np.int64),
+        "osm_id": np.asarray(col.b_osm_id, np.int64)[idx],
+        "osm_type": [col.b_type[i] for i in idx],
+        "building": [col.b_building[i] for i in idx],
+        "height_m": [col.b_height[i] for i in idx],
+        "levels": [col.b_levels[i] for i in idx],
+        "geometry": shapely.to_wkb(geoms[idx]),
+    }, schema=BUILDING_SCHEMA)
+
+
+def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -> MapData:
+    """Roads, junctions and buildings of an OSM extract, clipped to ``bbox`` (or the header's).
+
+    A user ``bbox`` ('W,S,E,N' or a 4-sequence of lon/lat) is intersected with the header's
+    (the extract holds no complete data outside it); with neither, the extent of the roads is
+    used. Raises ``InputError`` for a missing, truncated or corrupt file, a bbox outside the data,
+    an extract with no roads of the selected classes in the box, or one with no buildings
+    (unless ``cfg.allow_no_buildings``).
+    """
+    cfg = cfg or MapConfig()
+    p = check_osm_path(path)
+    hdr = header_bbox(p)
+    user_box = check_bbox(bbox) if bbox is not None else None
+    col = _read_file(p, cfg)
+    if not col.w_id:
+        raise InputError(
+            f"OSM file {str(p)!r} has no roads of the selected classes {list(cfg.road_classes)} "
+            f"(highway={sorted(cfg.highways)}); pick another extract or add classes "
+            "(e.g. --service).")
+    data_box = None
+    if col.lons:
+        data_box = (min(col.lons), min(col.lats), max(col.lons), max(col.lats))
+    if user_box is not None:
+        ref = hdr or data_box
+        if ref is not None and not _boxes_overlap(user_box, ref):
+            raise InputError(
+                f"bbox {user_box} lies outside the data of {str(p)!r} (extent {tuple(round(v, 5) for v in ref)}); "
+                "pass a bbox inside the extract.")
+        box = user_box
+        if hdr is not None:  # never clip beyond the data actually covered by the extract
+            box = (max(box[0], hdr[0]), max(box[1], hdr[1]), min(box[2], hdr[2]), min(box[3], hdr[3]))
+    elif hdr is not None:
+        box = hdr
+    else:
+        log.warning("%s has no bbox in its header; clipping to the extent of its roads", p)
+        box = data_box
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    proj = LocalProjection(utm_crs(cx, cy))
+    junc, roads = _build_roads(col, box, proj)
+    if roads is None or roads.height == 0:
+        raise InputError(
+            f"OSM file {str(p)!r}: no roads of the selected classes {list(cfg.road_classes)} "
+            f"inside the bbox {tuple(box)} (tunnels excluded); pass a bbox that contains roads, "
+            "or add road classes (e.g. --service).")
+    clip_poly = bbox_polygon_metric(proj, box)
+    context = shapely.buffer(clip_poly, cfg.context_m, join_style="mitre")
+    # junctions within the context area
+    jx, jy = proj.to_metric(junc["lon"].to_numpy(), junc["lat"].to_numpy())
+    jin = shapely.contains_xy(context, jx, jy)
+    junctions = pl.DataFrame({
+        "osm_node_id": junc["ref"].to_numpy(), "layer": junc["vl"].to_numpy().astype(np.int8),
+        "x_m": jx, "y_m": jy, "lon": junc["lon"].to_numpy(), "lat": junc["lat"].to_numpy(),
+        "degree": junc["degree"].to_numpy().astype(np.int16),
+    }, schema=JUNCTION_SCHEMA).filter(pl.Series(jin)).sort("osm_node_id", "layer")
+    buildings = _build_buildings(col, proj, context)
+    if buildings.height == 0 and not cfg.allow_no_buildings:
+        raise InputError(
+            f"OSM file {str(p)!r} has no buildings within {cfg.context_m} m of the bbox "
+            f"{tuple(box)}: every gap bit would be 0. Use an extract with building footprints, "
+            "or pass --allow-no-buildings (map.allow_no_buildings) to accept this.")
+    info = {
+        "source": str(p), "header_bbox": list(hdr) if hdr else None,
+        "road_ways": len(col.w_id), "hidden_ways": col.n_tunnel,
+        "skipped_ways": col.n_bad_ways, "skipped_areas": col.n_bad_areas,
+        "attribution": ATTRIBUTION,
+    }
+    md = MapData(crs=proj.name, bbox=tuple(float(v) for v in box), roads=roads,
+                 junctions=junctions, buildings=buildings, info=info)
+    log.info("read %s: %.2f km road in %d segments, %d junctions, %d buildings", p.name,
+             md.road_km, roads.height, junctions.height, buildings.height)
+    return md
+
+
+def _boxes_overlap(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+# ---------------------------------------------------------------------------------------
+# stage
+# ---------------------------------------------------------------------------------------
+
+def ingest_stage(version, osm_path: str | Path, cfg: Config, bbox: Any = None) -> Path:
+    """Read the extract and write ``map/`` of ``version`` atomically; returns the stage path."""
+    from bsdpipe.store.warehouse import sha256_file
+
+    if cfg.map.context_m < cfg.descriptors.radius_m:
+        from bsdpipe.core.errors import ConfigError
+
+        raise ConfigError(
+            f"map.context_m ({cfg.map.context_m}) must be >= descriptors.radius_m "
+            f"({cfg.descriptors.radius_m}) so that locations near the bbox edge see every "
+            "building and junction in range.")
+    p = check_osm_path(osm_path)
+    prog = Progress(3, f"ingest {p.name}")
+    sha = sha256_file(p)
+    prog.update()
+    md = read_osm(p, cfg.map, bbox)
+    prog.update()
+    info = {**md.counts(), "input": str(p.resolve()), "input_sha256": sha,
+            "config_digest": cfg.digest("map"), "attribution": ATTRIBUTION}
+    with version.write_stage("map", info) as tmp:
+        md.info["input_sha256"] = sha
+        write_map(md, tmp)
+    prog.update()
+    prog.close()
+    version.update_manifest(crs=md.crs, bbox=list(md.bbox))
+    return version.stage_path("map")

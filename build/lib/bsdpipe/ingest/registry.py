@@ -1,0 +1,283 @@
+"""City registry (``bsdpipe/ingest/cities.toml``): name, bbox, OSM source, config preset, schedule.
+
+``load_registry()`` reads and validates the whole file once (every problem is collected and
+reported in one :class:`~bsdpipe.core.errors.ConfigError`); ``Registry.get(name)`` returns a
+:class:`CityEntry` or raises :class:`~bsdpipe.core.errors.InputError` for an unknown city. The
+registry used is ``$BSDPIPE_CITIES`` if set, else the file shipped in the package.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bsdpipe.core.config import PRESETS, Config, preset
+from bsdpipe.core.errors import BsdpipeError, ConfigError, InputError, raise_all
+from bsdpipe.store.warehouse import check_city
+
+DEFAULT_REGISTRY = Path(__file__).with_name("cities.toml")
+DEFAULT_OVERPASS = "https://overpass-api.de/api/interpreter"
+DEFAULT_SCHEDULE = "0 3 * * 0"  # weekly, Sunday 03:00 UTC
+
+_CITY_KEYS = {"title", "bbox", "preset", "config", "schedule", "keep", "source"}
+_SOURCE_KEYS = {"file", "url", "sha256", "overpass"}
+_DEFAULT_KEYS = {"preset", "schedule", "keep", "overpass_url"}
+_SHA = re.compile(r"^[0-9a-f]{64}$")
+# minute, hour, day of month, month, day of week (0 or 7 = Sunday)
+_CRON_RANGES = ((0, 59), (0, 23), (1, 31), (1, 12), (0, 7))
+_CRON_NAMES = ("minute", "hour", "day-of-month", "month", "day-of-week")
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where a city's OSM extract comes from (see cities.toml for the meaning of each key)."""
+
+    file: str | None = None
+    url: str | None = None
+    sha256: str | None = None
+    overpass: str | None = None  # endpoint URL, resolved from `true` to the default endpoint
+
+    @property
+    def downloadable(self) -> bool:
+        return self.url is not None or self.overpass is not None
+
+    def describe(self) -> str:
+        parts = []
+        if self.file:
+            parts.append(f"file {self.file}")
+        if self.url:
+            parts.append(f"url {self.url}")
+        if self.overpass:
+            parts.append(f"overpass {self.overpass}")
+        return ", ".join(parts)
+
+
+@dataclass(frozen=True)
+class CityEntry:
+    name: str
+    bbox: tuple[float, float, float, float]  # west, south, east, north
+    source: Source
+    preset: str = "paper"
+    title: str = ""
+    schedule: str = DEFAULT_SCHEDULE
+    keep: int = 3
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def config(self) -> Config:
+        """The build config: the preset with this city's overrides applied."""
+        cfg = preset(self.preset)
+        return cfg.replace(**self.overrides) if self.overrides else cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "title": self.title, "bbox": list(self.bbox),
+            "preset": self.preset, "config": self.overrides, "schedule": self.schedule,
+            "keep": self.keep,
+            "source": {k: v for k, v in vars(self.source).items() if v is not None},
+        }
+
+
+@dataclass(frozen=True)
+class Registry:
+    path: Path
+    cities: dict[str, CityEntry]
+
+    def names(self) -> list[str]:
+        return sorted(self.cities)
+
+    def get(self, name: str) -> CityEntry:
+        if name not in self.cities:
+            hint = f"known cities: {', '.join(self.names())}" if self.cities else "it is empty"
+            raise InputError(
+                f"city {name!r} is not in the registry {self.path} ({hint}); add a "
+                f"[cities.{name}] table with bbox and source, or pass --osm FILE."
+            )
+        return self.cities[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.cities
+
+    def __iter__(self):
+        return iter(self.cities[n] for n in self.names())
+
+
+def registry_path(path: str | Path | None = None) -> Path:
+    if path is not None:
+        return Path(path)
+    env = os.environ.get("BSDPIPE_CITIES")
+    return Path(env) if env else DEFAULT_REGISTRY
+
+
+def load_registry(path: str | Path | None = None) -> Registry:
+    """Read and validate a registry file; all problems are reported in one ConfigError."""
+    p = registry_path(path)
+    try:
+        with open(p, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise InputError(f"city registry {p}: no such file; set $BSDPIPE_CITIES or pass an "
+                         "existing cities.toml.") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"city registry {p}: not valid TOML ({e}); fix the file.") from None
+    return parse_registry(data, p)
+
+
+def parse_registry(data: dict[str, Any], path: str | Path = "<registry>") -> Registry:
+    p = Path(path)
+    problems: list[str] = []
+    unknown = sorted(set(data) - {"defaults", "cities"})
+    if unknown:
+        problems.append(f"unknown top-level table(s) {unknown}; expected [defaults] and [cities.<name>]")
+    defaults = data.get("defaults", {})
+    if not isinstance(defaults, dict):
+        problems.append("[defaults] must be a table")
+        defaults = {}
+    bad = sorted(set(defaults) - _DEFAULT_KEYS)
+    if bad:
+        problems.append(f"[defaults]: unknown key(s) {bad}; known: {sorted(_DEFAULT_KEYS)}")
+    cities_raw = data.get("cities", {})
+    if not isinstance(cities_raw, dict):
+        problems.append("[cities] must be a table of [cities.<name>] tables")
+        cities_raw = {}
+    cities: dict[str, CityEntry] = {}
+    for name, raw in cities_raw.items():
+        entry = _parse_city(name, raw, defaults, problems)
+        if entry is not None:
+            cities[name] = entry
+    raise_all(problems, ConfigError, prefix=f"city registry {p}")
+    return Registry(p, cities)
+
+
+def _parse_city(name: str, raw: Any, defaults: dict[str, Any], problems: list[str]) -> CityEntry | None:
+    where = f"[cities.{name}]"
+    n0 = len(problems)
+    try:
+        check_city(name)
+    except InputError as e:
+        problems.append(f"{where}: {e}")
+    if not isinstance(raw, dict):
+        problems.append(f"{where} must be a table")
+        return None
+    bad = sorted(set(raw) - _CITY_KEYS)
+    if bad:
+        problems.append(f"{where}: unknown key(s) {bad}; known: {sorted(_CITY_KEYS)}")
+
+    bbox = _parse_bbox(raw.get("bbox"), where, problems)
+    source = _parse_source(raw.get("source"), where, defaults, problems)
+
+    preset_name = raw.get("preset", defaults.get("preset", "paper"))
+    if preset_name not in PRESETS:
+        problems.append(f"{where}: unknown preset {preset_name!r}; choose from {sorted(PRESETS)}")
+    overrides = raw.get("config", {})
+    if not isinstance(overrides, dict) or not all(isinstance(v, dict) for v in overrides.values()):
+        problems.append(f"{where}: config must be a table of sections, e.g. "
+                        "config.graph = { spacing_m = 5.0 }")
+        overrides = {}
+    schedule = raw.get("schedule", defaults.get("schedule", DEFAULT_SCHEDULE))
+    cron_problem = check_cron(schedule)
+    if cron_problem:
+        problems.append(f"{where}: schedule {schedule!r}: {cron_problem}")
+    keep = raw.get("keep", defaults.get("keep", 3))
+    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        problems.append(f"{where}: keep must be an integer >= 1, got {keep!r}")
+    title = raw.get("title", "")
+    if len(problems) > n0:
+        return None
+    entry = CityEntry(name=name, bbox=bbox, source=source, preset=preset_name, title=str(title),
+                      schedule=schedule, keep=keep, overrides=overrides)
+    try:
+        entry.config()
+    except BsdpipeError as e:
+        problems.append(f"{where}: config: {e}")
+        return None
+    return entry
+
+
+def _parse_bbox(value: Any, where: str, problems: list[str]):
+    if value is None:
+        problems.append(f"{where}: no bbox; add bbox = [west, south, east, north] in WGS84 degrees "
+                        "(see ../shared/data/osm/SOURCES.md for the shipped extracts)")
+        return None
+    if (not isinstance(value, list) or len(value) != 4
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        problems.append(f"{where}: bbox must be 4 numbers [west, south, east, north], got {value!r}")
+        return None
+    w, s, e, n = (float(v) for v in value)
+    if not all(math.isfinite(v) for v in (w, s, e, n)):
+        problems.append(f"{where}: bbox has a non-finite value: {value!r}")
+        return None
+    if not (-180 <= w < e <= 180):
+        problems.append(f"{where}: bbox west {w} must be < east {e}, both in [-180, 180] "
+                        "(order is [west, south, east, north])")
+    if not (-90 <= s < n <= 90):
+        problems.append(f"{where}: bbox south {s} must be < north {n}, both in [-90, 90] "
+                        "(order is [west, south, east, north])")
+    return (w, s, e, n)
+
+
+def _parse_source(value: Any, where: str, defaults: dict[str, Any], problems: list[str]):
+    if value is None:
+        problems.append(f"{where}: no source; add source = {{ file = \"NAME.osm.pbf\" }} and/or "
+                        "url = \"https://...osm.pbf\" or overpass = true")
+        return None
+    if isinstance(value, str):
+        value = {"file": value}
+    if not isinstance(value, dict):
+        problems.append(f"{where}: source must be a table (file / url / sha256 / overpass), got {value!r}")
+        return None
+    bad = sorted(set(value) - _SOURCE_KEYS)
+    if bad:
+        problems.append(f"{where}: source: unknown key(s) {bad}; known: {sorted(_SOURCE_KEYS)}")
+    file, url, sha, op = (value.get(k) for k in ("file", "url", "sha256", "overpass"))
+    n0 = len(problems)
+    for k, v in (("file", file), ("url", url)):
+        if v is not None and (not isinstance(v, str) or not v):
+            problems.append(f"{where}: source.{k} must be a non-empty string, got {v!r}")
+    if url is not None and isinstance(url, str) and not re.match(r"^(https?|file)://", url):
+        problems.append(f"{where}: source.url {url!r} must start with http://, https:// or file://")
+    if sha is not None:
+        if not isinstance(sha, str) or not _SHA.match(sha.lower()):
+            problems.append(f"{where}: source.sha256 must be 64 hex digits, got {sha!r}")
+        elif url is None:
+            problems.append(f"{where}: source.sha256 checks the file downloaded from source.url; "
+                            "there is no url")
+    if op is True:
+        op = defaults.get("overpass_url", DEFAULT_OVERPASS)
+    elif op is False:
+        op = None
+    elif op is not None and (not isinstance(op, str) or not re.match(r"^https?://", op)):
+        problems.append(f"{where}: source.overpass must be true/false or an http(s) endpoint URL, "
+                        f"got {op!r}")
+    if len(problems) > n0:
+        return None
+    if not (file or url or op):
+        problems.append(f"{where}: source names no file, url or overpass endpoint; give at least one")
+        return None
+    return Source(file=file, url=url, sha256=sha.lower() if sha else None, overpass=op)
+
+
+def check_cron(expr: Any) -> str | None:
+    """None if ``expr`` is a valid 5-field numeric cron expression, else what is wrong."""
+    if not isinstance(expr, str):
+        return "must be a string of 5 cron fields"
+    fields_ = expr.split()
+    if len(fields_) != 5:
+        return f"has {len(fields_)} fields; a cron expression has 5 (minute hour day month weekday)"
+    for text, (lo, hi), what in zip(fields_, _CRON_RANGES, _CRON_NAMES):
+        for part in text.split(","):
+            m = re.fullmatch(r"(\*|(\d+)(?:-(\d+))?)(?:/(\d+))?", part)
+            if not m:
+                return f"{what} field {text!r} is not '*', N, N-M or a list of these (with /STEP)"
+            nums = [int(g) for g in (m.group(2), m.group(3)) if g is not None]
+            if any(not lo <= x <= hi for x in nums):
+                return f"{what} field {text!r} is outside {lo}-{hi}"
+            if len(nums) == 2 and nums[0] > nums[1]:
+                return f"{what} field {text!r}: range start after end"
+            if m.group(4) is not None and int(m.group(4)) == 0:
+                return f"{what} field {text!r}: step 0"
+    return None

@@ -1,0 +1,92 @@
+"""Candidate search: the top-k routes of the query's length by Hamming distance of the packed
+BSD descriptors, optionally restricted to the identical turn pattern (the paper's "closest
+route").
+
+Two engines give identical answers (same rows, same order, ties included):
+
+- ``numpy``: per length, the Parquet files of ``routes/length=NN/`` are loaded once per
+  process into arrays held in (start, path) order, with a permutation sorted by turn pattern
+  so a turn-filtered query is a ``searchsorted`` slice; distances are ``np.bitwise_count`` of
+  ``xor`` over only the descriptor words a route of that length can use (d0 for n <= 16,
+  d0-d1 for n <= 32). The scan without a turn filter runs in cache-sized chunks with a running
+  top-k; a chunk whose minimum distance cannot enter the top-k costs one ``min()`` pass.
+  ``search_batch`` groups turn-filtered queries by pattern (one distance matrix per group).
+- ``duckdb``: one connection per process (Parquet metadata cache on); the SQL in
+  ``sql/search/*.sql`` with every value bound as a parameter, including the file glob of the
+  length (``read_parquet($glob, hive_partitioning = true)``: a ``CREATE VIEW`` cannot take
+  bound parameters in DuckDB 2.0, so views would need the path formatted into SQL). A
+  turn-filtered query reads one hive partition (``WHERE length = $length AND bucket =
+  $bucket`` with ``bucket = routes.bucket_of(tp, n_buckets)``) and, inside it, only the row
+  groups whose tp statistics can hold the pattern (check with :func:`explain`). Batches
+  register the queries as a table and join (``min_by(.., k)`` per query).
+
+Measured choices (London, see ``bsdpipe bench search``): the full scan runs one query per
+pass over 16K-row chunks (``SCAN_QUERIES = 1``); passes of several queries per chunk
+(``SCAN_QUERIES > 1``, kept and tested) were slower with numpy's per-call costs. Result rows are decoded from route keys with a small Python-int loop (k
+rows), 3.5x faster than numpy calls on arrays of k elements.
+
+Total order for ties: ``(hamming, start, path)`` ascending. A result is a polars frame
+with columns rank, start, path, length, hamming, node_ids (list[int32]), end_node, lon, lat
+(the end location of the route, where the camera is now).
+
+Rooms: ``query`` (parsing, packing), ``stage`` (the routes stage as search sees it, result
+frames), ``numpy_engine``, ``duckdb_engine``, ``api`` (``search``, ``search_batch``);
+``reference`` holds the slow references for tests and benchmarks. This face re-exports their
+public names.
+"""
+
+from __future__ import annotations
+
+from bsdpipe.core.resources import load_sql, sql_path  # noqa: F401,E402
+from bsdpipe.search.api import (  # noqa: F401
+    ENGINES,
+    BatchResult,
+    clear_cache,
+    search,
+    search_batch,
+)
+from bsdpipe.search.duckdb_engine import (  # noqa: F401
+    close_connection,
+    connection,
+    duckdb_batch,
+    duckdb_one,
+    explain,
+)
+from bsdpipe.search.numpy_engine import (  # noqa: F401
+    ARRAYS_CACHE,
+    DIRECT_MAX,
+    SCAN_CHUNK,
+    SCAN_QUERIES,
+    LengthArrays,
+    length_files,
+    load_length,
+    numpy_any,
+    numpy_turns,
+    read_length_table,
+    scan_one,
+    scan_words,
+    topk_rows,
+)
+from bsdpipe.search.query import (  # noqa: F401
+    BSD_TOKEN,
+    MASK32,
+    U64,
+    n_words,
+    pack_descriptors,
+    pack_turns,
+    parse_descriptor,
+    parse_turns,
+)
+from bsdpipe.search.stage import (  # noqa: F401
+    CACHE_LOCK,
+    ROUTE_COLUMNS,
+    ROUTE_TYPES,
+    STAGE_CACHE,
+    RoutesStage,
+    SearchResult,
+    as_version,
+    bucket_for,
+    decode_keys,
+    result_frame,
+    routes_stage,
+)

@@ -1,0 +1,157 @@
+"""The search API: ``search`` (one query) and ``search_batch`` (many), engines numpy and duckdb."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from bsdpipe.core.errors import InputError
+from bsdpipe.search.duckdb_engine import close_connection, duckdb_batch, duckdb_one
+from bsdpipe.search.numpy_engine import ARRAYS_CACHE, load_length, numpy_any, numpy_turns
+from bsdpipe.search.query import (
+    MASK32,
+    U64,
+    pack_descriptors,
+    pack_turns,
+    parse_descriptor,
+    parse_turns,
+)
+from bsdpipe.search.stage import CACHE_LOCK, STAGE_CACHE, SearchResult, result_frame, routes_stage
+from bsdpipe.store import graph_io
+from bsdpipe.store.warehouse import Version
+
+ENGINES = ("numpy", "duckdb")
+
+
+def clear_cache() -> None:
+    """Drop the per-process caches (arrays, graph, DuckDB connection)."""
+    with CACHE_LOCK:
+        ARRAYS_CACHE.clear()
+        graph_io.clear_cache()
+        STAGE_CACHE.clear()
+        close_connection()
+
+
+# -- public API -----------------------------------------------------------------------------
+def _check_engine(engine: str) -> None:
+    if engine not in ENGINES:
+        raise InputError(f"search engine {engine!r} unknown; choose one of {list(ENGINES)}.")
+
+
+def _check_k(k: Any) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or int(k) < 1:
+        raise InputError(f"k = {k!r}: the number of routes to return must be an integer >= 1.")
+    return int(k)
+
+
+def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k: int = 10,
+           engine: str = "numpy") -> SearchResult:
+    """Top-k routes whose length equals the query's, by Hamming distance; with ``turns`` only
+    routes with the identical turn pattern. Ties: (hamming, start, path) ascending."""
+    _check_engine(engine)
+    k = _check_k(k)
+    bsd = parse_descriptor(descriptor)
+    n = len(bsd)
+    t = parse_turns(turns, n)
+    stage = routes_stage(version)
+    stage.check_length(n)
+    qw = pack_descriptors(bsd[None, :])
+    tp = None if t is None else int(pack_turns(t[None, :])[0])
+    if engine == "duckdb":
+        start, path, ham = duckdb_one(stage, n, qw[0], tp, k)
+    else:
+        arr = load_length(stage, n)
+        keys = (numpy_any(arr, qw, k, block=1) if tp is None
+                else numpy_turns(arr, qw, np.array([tp], dtype=U64), k))[0]
+        rows = (keys & MASK32).astype(np.int64)
+        start, path, ham = arr.start[rows], arr.path[rows], (keys >> U64(32)).astype(np.int32)
+    return result_frame(stage, n, start, path, ham)
+
+
+@dataclass
+class BatchResult:
+    """Top-k of Q queries of one length: arrays (Q, k), padded where a query has fewer than k
+    matches (``count`` per query; padding has hamming -1)."""
+
+    length: int
+    start: np.ndarray    # (Q, k) uint32
+    path: np.ndarray     # (Q, k) uint64
+    hamming: np.ndarray  # (Q, k) int32, -1 = no route
+    count: np.ndarray    # (Q,) int32
+
+    def __len__(self) -> int:
+        return len(self.count)
+
+    def to_polars(self) -> pl.DataFrame:
+        """Long frame: query, rank, start, path, length, hamming (valid rows only)."""
+        q, r = np.nonzero(self.hamming >= 0)
+        return pl.DataFrame({
+            "query": pl.Series(q.astype(np.int32)), "rank": pl.Series((r + 1).astype(np.int32)),
+            "start": pl.Series(self.start[q, r]), "path": pl.Series(self.path[q, r]),
+            "length": pl.Series(np.full(len(q), self.length, np.int32)),
+            "hamming": pl.Series(self.hamming[q, r]),
+        })
+
+    def frame(self, version: Version | str | Path, i: int) -> SearchResult:
+        """Query i as a full SearchResult (decoded node ids, end location)."""
+        c = int(self.count[i])
+        return result_frame(routes_stage(version), self.length, self.start[i, :c], self.path[i, :c],
+                      self.hamming[i, :c])
+
+
+def _parse_batch(descriptors: Any, turns: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    d = np.asarray(descriptors)
+    if d.ndim != 2 or d.shape[1] == 0:
+        raise InputError(f"descriptors: expected a (Q, n) array of BSDs, got shape {d.shape}.")
+    if d.dtype.kind not in "ui" or (d.size and (d.min() < 0 or d.max() > 15)):
+        raise InputError("descriptors: BSDs must be integers 0..15 (4 bits each).")
+    d = d.astype(np.uint8)
+    if turns is None:
+        return d, None
+    t = np.asarray(turns)
+    if t.ndim != 2 or t.shape != (d.shape[0], d.shape[1] - 1):
+        raise InputError(f"turns: expected shape (Q, n-1) = ({d.shape[0]}, {d.shape[1] - 1}) "
+                         f"for descriptors of shape {d.shape}, got {t.shape}.")
+    if t.dtype != bool and (t.dtype.kind not in "ui" or (t.size and not np.isin(t, (0, 1)).all())):
+        raise InputError("turns: entries must be bools or 0/1.")
+    return d, t.astype(bool)
+
+
+def search_batch(version: Version | str | Path, descriptors: Any, turns: Any = None, k: int = 10,
+                 engine: str = "numpy") -> BatchResult:
+    """Many queries of one length n at once: descriptors (Q, n) uint8, turns (Q, n-1) bool or
+    None (no turn filter for any). Row i of the result equals ``search(descriptors[i], ...)``."""
+    _check_engine(engine)
+    k = _check_k(k)
+    d, t = _parse_batch(descriptors, turns)
+    nq, n = d.shape
+    stage = routes_stage(version)
+    stage.check_length(n)
+    qw = pack_descriptors(d)
+    tps = None if t is None else pack_turns(t)
+    start = np.zeros((nq, k), np.uint32)
+    path = np.zeros((nq, k), np.uint64)
+    ham = np.full((nq, k), -1, np.int32)
+    count = np.zeros(nq, np.int32)
+    if nq == 0:
+        return BatchResult(n, start, path, ham, count)
+    if engine == "duckdb":
+        qid, s, p, h = duckdb_batch(stage, n, qw, tps, k)
+        first = np.searchsorted(qid, np.arange(nq))
+        rank = np.arange(len(qid)) - first[qid]
+        start[qid, rank], path[qid, rank], ham[qid, rank] = s, p, h
+        count[:] = np.bincount(qid, minlength=nq)
+    else:
+        arr = load_length(stage, n)
+        keys = numpy_any(arr, qw, k) if tps is None else numpy_turns(arr, qw, tps, k)
+        for i, kk in enumerate(keys):
+            c = len(kk)
+            rows = (kk & MASK32).astype(np.int64)
+            start[i, :c], path[i, :c] = arr.start[rows], arr.path[rows]
+            ham[i, :c] = (kk >> U64(32)).astype(np.int32)
+            count[i] = c
+    return BatchResult(n, start, path, ham, count)

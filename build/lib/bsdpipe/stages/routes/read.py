@@ -1,0 +1,76 @@
+"""Reading a version's routes stage: its manifest entry, files, tables, content hash, disk use."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bsdpipe.core.errors import WarehouseError
+from bsdpipe.stages.routes.pack import COLUMNS, SCHEMA
+from bsdpipe.store import layout
+from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
+    GraphArrays,
+    decode,
+    decode_batch,
+    from_graph,
+    graph_arrays,
+    load_graph_arrays,
+    require_columns,
+)
+from bsdpipe.store.warehouse import Version
+
+
+# --------------------------------------------------------------------------------------
+# readers
+# --------------------------------------------------------------------------------------
+def routes_info(version: Version) -> dict[str, Any]:
+    version.require("routes")
+    info = version.stage_info("routes")
+    if not info or "lengths" not in info:
+        raise WarehouseError(f"{version.path}: the manifest has no routes entry; rebuild the city.")
+    return info
+
+
+def route_files(version: Version, length: int, bucket: int | None = None) -> list[Path]:
+    """Parquet files of one length (one bucket, if given). Empty buckets have no file."""
+    return layout.length_files(version.stage_path("routes"), length, bucket)
+
+
+def routes_table(version: Version, length: int, bucket: int | None = None,
+                 columns: Sequence[str] | None = None) -> pa.Table:
+    """All routes of one length (or one bucket of it) as one Arrow table (contract columns)."""
+    files = route_files(version, length, bucket)
+    cols = list(columns) if columns else list(COLUMNS)
+    if not files:
+        return pa.table({c: pa.array([], SCHEMA.field(c).type) for c in cols})
+    return pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
+
+
+def content_hash(version: Version) -> str:
+    """sha256 of every route row, sorted by (length, start, path): independent of files,
+    buckets and row order."""
+    info = routes_info(version)
+    h = hashlib.sha256()
+    for length in sorted(int(k) for k in info["lengths"]):
+        t = routes_table(version, length)
+        cols = {c: t.column(c).to_numpy() for c in COLUMNS}
+        order = np.lexsort((cols["path"], cols["start"]))
+        h.update(f"length={length};rows={t.num_rows};".encode())
+        for c in COLUMNS:
+            a = cols[c][order]
+            h.update(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes())
+    return h.hexdigest()
+
+
+def disk_usage(version: Version) -> dict[str, Any]:
+    """Bytes of the routes stage on disk (all files) and per route."""
+    root = version.stage_path("routes")
+    total = sum(p.stat().st_size for p in root.rglob("*.parquet"))
+    rows = routes_info(version)["total"]
+    return {"bytes": total, "rows": rows, "bytes_per_route": total / rows if rows else None}

@@ -1,0 +1,66 @@
+"""Every on-disk name of a warehouse version below its stage folders: graph files, route
+partitions and their globs, scratch folders. Nothing else in the library spells them.
+
+(The version-level layout, ``<city>/vNNNN``, ``current``, ``manifest.json``, stage folders and
+atomic ``.tmp-`` stage folders, belongs to :mod:`bsdpipe.store.warehouse`.)
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+GRAPH_FILES = ("locations", "nodes", "edges")
+GRAPH_META = "graph.json"
+#: scratch folder (inside a version) for route shards being built
+ROUTES_WORK_DIR = "_routes_work"
+#: prefix of a stage folder being written (renamed into place when complete)
+TMP_PREFIX = ".tmp-"
+ROUTE_PART = "part-0.parquet"
+
+
+def graph_file(folder: Path, name: str) -> Path:
+    """``graph/<name>.parquet`` (name in GRAPH_FILES) or ``graph/graph.json``."""
+    return folder / (name if name.endswith(".json") else f"{name}.parquet")
+
+
+def length_dir(routes_root: Path, length: int) -> Path:
+    return routes_root / f"length={int(length):02d}"
+
+
+def bucket_dir(routes_root: Path, length: int, bucket: int) -> Path:
+    return length_dir(routes_root, length) / f"bucket={int(bucket):02d}"
+
+
+def route_part(routes_root: Path, length: int, bucket: int) -> Path:
+    return bucket_dir(routes_root, length, bucket) / ROUTE_PART
+
+
+def length_glob(routes_root: Path, length: int) -> str:
+    """Glob of one length's files (hive columns ``length`` and ``bucket`` come from the path)."""
+    return str(length_dir(routes_root, length) / "bucket=*" / "*.parquet")
+
+
+def length_files(routes_root: Path, length: int, bucket: int | None = None) -> list[Path]:
+    base = (length_dir(routes_root, length) if bucket is None
+            else bucket_dir(routes_root, length, bucket))
+    return sorted(base.glob("**/*.parquet")) if base.is_dir() else []
+
+
+def all_routes_glob(routes_root: Path) -> str:
+    return str(routes_root / "length=*" / "bucket=*" / "*.parquet")
+
+
+def has_route_files(routes_root: Path) -> bool:
+    return routes_root.is_dir() and any(routes_root.glob("length=*/bucket=*/*.parquet"))
+
+
+def partial_routes(version_path: Path) -> list[str]:
+    """Names of half-written routes folders left by an interrupted build."""
+    out = sorted(p.name for p in version_path.glob(f"{TMP_PREFIX}routes-*"))
+    return out + ([ROUTES_WORK_DIR] if (version_path / ROUTES_WORK_DIR).is_dir() else [])
+
+
+def scratch_file(target: Path, pid: int | None = None) -> Path:
+    """A hidden sibling of ``target`` to write first and rename onto it."""
+    return target.with_name(f".{target.name}.tmp-{os.getpid() if pid is None else pid}")
