@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from bsdpipe.core.errors import BsdpipeError
+from bsdpipe.core.jsonio import to_jsonable
 
 log = logging.getLogger("bsdpipe")
 
@@ -41,19 +42,6 @@ def command(sub: argparse._SubParsersAction, name: str, handler: Callable[[argpa
     common(p)
     p.set_defaults(_handler=handler, render_build=render)
     return p
-
-
-def _json_safe(x: Any) -> Any:
-    """``x`` with NaN / +-inf floats (numpy's too) replaced by None: strict JSON has no NaN."""
-    if isinstance(x, float):
-        return x if x == x and x not in (float("inf"), float("-inf")) else None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if hasattr(x, "dtype") and getattr(x, "ndim", None) == 0:  # numpy scalar
-        return _json_safe(x.item())
-    return x
 
 
 def _default_render(result: Any) -> str:
@@ -118,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     try:
         if args.json:
-            print(json.dumps(_json_safe(result), indent=2, default=str, allow_nan=False))
+            print(json.dumps(to_jsonable(result, strict=True), indent=2, default=str, allow_nan=False))
         else:
             print((args.render_build or _default_render)(result))
     except BrokenPipeError:

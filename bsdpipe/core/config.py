@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
 from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.jsonio import to_jsonable
 from bsdpipe.core.methods import PAPER_METHODS, known_methods
 from bsdpipe.core.vision_config import VisionConfig
 
@@ -200,6 +201,11 @@ class LocaliseConfig:
         _check(self.engine in ("numpy", "duckdb"),
                f"localise.engine must be numpy or duckdb, got {self.engine!r}.")
 
+    def bit_accuracy(self) -> tuple[float, float]:
+        """(q_junction, q_gap): the per-bit accuracies, each defaulting to ``q``."""
+        return (self.q if self.q_junction is None else self.q_junction,
+                self.q if self.q_gap is None else self.q_gap)
+
 
 @dataclass(frozen=True)
 class ExtendedConfig:
@@ -269,7 +275,7 @@ class Config:
         return _from_dict(cls, data or {}, "config")
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_jsonable(dataclasses.asdict(self))
+        return to_jsonable(dataclasses.asdict(self))
 
     def replace(self, **sections: Any) -> Config:
         """``cfg.replace(graph={"spacing_m": 5})``: a new config with some keys changed."""
@@ -287,14 +293,6 @@ class Config:
             d = {s: d[s] for s in sections}
         blob = json.dumps(d, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
-
-
-def _to_jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_to_jsonable(v) for v in x]
-    return x
 
 
 def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:

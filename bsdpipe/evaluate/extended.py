@@ -13,6 +13,7 @@ import numpy as np
 
 from bsdpipe.core.config import ExtendedConfig
 from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.jsonio import to_jsonable
 from bsdpipe.core.methods import (
     EXTENDED_METHODS,
     method_spec,
@@ -27,7 +28,6 @@ from bsdpipe.evaluate.inputs import (
 from bsdpipe.evaluate.metrics import (
     BOUNDS,
     first_and_correct,
-    jsonable,
     routes_metrics,
     run_metrics,
 )
@@ -73,9 +73,7 @@ class ExtendedRunner:
         key = (float(setting.q_junction), float(setting.q_gap))
         if key not in self._ctx:
             model = ObservationModel.symmetric(key[0], key[1])
-            ctx = ExtendedContext(self.base.ga, model, self.base.cfg, version=self.base.version)
-            ctx._tables = self.base._tables  # route tables do not depend on the model
-            self._ctx[key] = ctx
+            self._ctx[key] = self.base.with_model(model)
         return self._ctx[key]
 
     def motion(self, routes: TestRoutes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -110,7 +108,7 @@ class ExtendedRunner:
         from dataclasses import asdict
 
 
-        return {"methods": EXTENDED_METHODS, "config": jsonable(asdict(self.cfg)),
+        return {"methods": EXTENDED_METHODS, "config": to_jsonable(asdict(self.cfg)),
                 "observation_model": "symmetric(q_junction, q_gap) of each setting",
                 "seed": self.seed}
 
@@ -288,8 +286,7 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
         info["capture_bsd_equals_nearest_node"] = round(float(np.mean(
             test_obs[5].true_bsd[test_obs[0] >= 0] == ga.bsd[test_obs[0][test_obs[0] >= 0]])), 4)
     ctx = ExtendedContext(ga, model, ecfg, version=version)
-    ctx_on = ExtendedContext(ga, model, replace(ecfg, advance=(0.0, 1.0, 0.0)), version=version)
-    ctx_on._tables = ctx._tables  # share the route tables
+    ctx_on = ctx.with_model(model, replace(ecfg, advance=(0.0, 1.0, 0.0)))
     results = []
     nodes, lengths, est, signs, heads, caps, dists = test_obs
     turns = signs != 0
@@ -302,10 +299,8 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
         results.append(paper_run(version, index, nodes, lengths, est, turns, q, crit, ga,
                                   xy_of(caps), rad))
     # a fixed rule without tuning: node posterior > 0.95, ll+signed
-    proto = ExtendedContext(ga, model, replace(ecfg, advance=(0.0, 1.0, 0.0),
-                                               db_posterior_by="node", db_threshold=0.95),
-                            version=version)
-    proto._tables = ctx._tables
+    proto = ctx.with_model(model, replace(ecfg, advance=(0.0, 1.0, 0.0),
+                                          db_posterior_by="node", db_threshold=0.95))
     if "ll+signed" in methods:
         run = run_routes("ll+signed", proto, nodes, lengths, est, signs, heads, xy_of(caps), rad,
                          show_progress=show_progress, dists=dists)
@@ -338,9 +333,7 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
         # reference: the same test routes' first M nodes captured ON the locations, same
         # correctness radius, thresholds chosen the same way (on-location tuning routes)
         on_t, on_u = observe(test, seed, on=True), observe(tune, tune_seed, on=True)
-        on_ctx = ExtendedContext(ga, base_model, replace(base.cfg, localise_radius_m=off_radius_m),
-                                 version=version)
-        on_ctx._tables = ctx._tables
+        on_ctx = ctx.with_model(base_model, replace(base.cfg, localise_radius_m=off_radius_m))
         nodes, lengths, est, signs, heads, _, dists = on_t
         xy = ga.loc_xy[ga.node_location[np.clip(nodes, 0, None)]]
         txy = ga.loc_xy[ga.node_location[np.clip(on_u[0], 0, None)]]

@@ -324,8 +324,7 @@ def simulated_settings(true_bsd: np.ndarray, cfg: LocaliseConfig, sweep: bool,
             raise ConfigError("a q sweep uses the same q for junction and gap bits; drop "
                               "--q-junction / --q-gap or the sweep.")
     else:
-        qj = cfg.q if cfg.q_junction is None else cfg.q_junction
-        qg = cfg.q if cfg.q_gap is None else cfg.q_gap
+        qj, qg = cfg.bit_accuracy()
         pairs = [(cfg.q, qj, qg)]
     out = []
     for q, qj, qg in pairs:

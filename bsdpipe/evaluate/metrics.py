@@ -22,19 +22,19 @@ BOUNDS = (5, 10, 15, 20, 25, 30, 35, 40)
 OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
 
 
-def jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    return x
-
-
 # --------------------------------------------------------------------------------------------
 # metrics, tables
 # --------------------------------------------------------------------------------------------
 def pct(x: np.ndarray) -> float:
     return round(100.0 * float(np.mean(x)), 2) if x.size else float("nan")
+
+
+def localisation_pcts(first: np.ndarray, correct: np.ndarray) -> dict[str, Any]:
+    """% correctly localised within each L of BOUNDS, % false, % never localised, from the
+    first localised step of each route (1-based, 0 = never) and whether it was correct."""
+    loc = first > 0
+    return {"within": {str(L): pct(loc & (first <= L) & correct) for L in BOUNDS},
+            "false": pct(loc & ~correct), "never": pct(~loc)}
 
 
 def run_metrics(run: MethodRun, routes: TestRoutes, criteria: Sequence[Criterion]
@@ -51,9 +51,7 @@ def run_metrics(run: MethodRun, routes: TestRoutes, criteria: Sequence[Criterion
         at = np.clip(f - 1, 0, None)
         tied = run.steps["tied_elsewhere"][rows, at] & loc
         m = {
-            "within": {str(L): pct(loc & (f <= L) & ok) for L in BOUNDS},
-            "false": pct(loc & ~ok),
-            "never": pct(~loc),
+            **localisation_pcts(f, ok),
             "median_steps_correct": float(np.median(f[ok])) if ok.any() else None,
             "false_with_tied_best": pct(loc & ~ok & tied),
         }
@@ -205,15 +203,8 @@ def routes_metrics(first: np.ndarray, correct: np.ndarray, top1_last5: np.ndarra
             lengths: np.ndarray) -> dict[str, Any]:
     """The evaluation's numbers (DESIGN.md): % correctly localised within L, % false, %
     never, per-length top-1 (last 5 nodes)."""
-    loc = first > 0
-
-    def pct(x):
-        return round(100.0 * float(np.mean(x)), 2) if np.size(x) else float("nan")
-
     width = top1_last5.shape[1]
     return {
-        "within": {str(L): pct(loc & (first <= L) & correct) for L in BOUNDS},
-        "false": pct(loc & ~correct),
-        "never": pct(~loc),
+        **localisation_pcts(first, correct),
         "top1_last5": {str(n): pct(top1_last5[lengths >= n, n - 1]) for n in range(1, width + 1)},
     }

@@ -182,8 +182,7 @@ def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.
                               "--estimates (a table has one accuracy).")
         est = estimates_for_routes(load_estimates(version, estimates, index), routes,
                                    name=f"estimates {estimates!r}")
-        qj = cfg.q if cfg.q_junction is None else cfg.q_junction
-        qg = cfg.q if cfg.q_gap is None else cfg.q_gap
+        qj, qg = cfg.bit_accuracy()
         probs = estimate_probs(version, estimates, index)
         if probs is not None:  # per route; 0.5 (no information) past a route's end
             probs = np.where((routes.nodes >= 0)[..., None],

@@ -138,8 +138,7 @@ class Localiser:
                               .get("max_len", 40))
         self.index = index
         self.max_len = int(max_len or 40)
-        qj = self.cfg.q if self.cfg.q_junction is None else self.cfg.q_junction
-        qg = self.cfg.q if self.cfg.q_gap is None else self.cfg.q_gap
+        qj, qg = self.cfg.bit_accuracy()
         self.q_junction, self.q_gap = qj, qg
         self.reset()
 

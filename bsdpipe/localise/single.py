@@ -90,8 +90,7 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
         if spec.get("odometry") == "yes" and dists is None:
             raise InputError(f"method {method} needs the travelled distances between captures "
                              "(--distances, metres).")
-    qj = cfg.q if cfg.q_junction is None else cfg.q_junction
-    qg = cfg.q if cfg.q_gap is None else cfg.q_gap
+    qj, qg = cfg.bit_accuracy()
     ctx = ExtendedContext.from_version(version, ObservationModel.symmetric(qj, qg), ext_config)
     index = index or load_graph_arrays(version)
     signs = None

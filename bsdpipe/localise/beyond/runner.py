@@ -94,6 +94,14 @@ class ExtendedContext:
         self._filters: dict[str, ForwardFilter] = {}
         self.terms = model.terms()
 
+    def with_model(self, model: ObservationModel, cfg: ExtendedConfig | None = None
+                   ) -> ExtendedContext:
+        """A context for another observation model (and config) sharing this one's route
+        tables (they do not depend on the model): loaded once, used by both."""
+        ctx = ExtendedContext(self.ga, model, cfg or self.cfg, version=self.version)
+        ctx._tables = self._tables
+        return ctx
+
     @classmethod
     def from_version(cls, version: Any, model: ObservationModel,
                      cfg: ExtendedConfig | None = None) -> ExtendedContext:
