@@ -141,3 +141,26 @@ def route_arrays(ga: GraphArrays, n: int) -> dict[str, np.ndarray]:
     order = np.lexsort((path, start, tp))
     return {"start": start[order], "path": path[order], "tp": tp[order],
             "d0": words[order, 0], "d1": words[order, 1], "d2": words[order, 2]}
+
+
+def unique_on_routes(ctx, routes, length: int = 20):
+    """Routes whose (descriptor, signed turns) occurs once among all routes of ``length``."""
+    from bsdpipe.localise.beyond.likelihood import signed_pattern
+    from bsdpipe.localise.beyond.observation import route_signs
+
+    tab = ctx.table(length)
+    rt = tab.signed.rt
+    keys = {}
+    for i in range(tab.start.size):
+        k = (int(tab.tp[i]), int(rt[i]), int(tab.words[0][i]), int(tab.words[1][i]))
+        keys[k] = keys.get(k, 0) + 1
+    out = []
+    for r in range(routes.n):
+        v = routes.nodes[r, :length]
+        big = 0
+        for i, x in enumerate(v):
+            big |= int(ctx.ga.bsd[x]) << (4 * i)
+        tp, rr = signed_pattern(route_signs(ctx.ga, v))
+        k = (tp, rr, big & (2**64 - 1), big >> 64)
+        out.append(keys.get(k, 0) == 1)
+    return np.array(out)

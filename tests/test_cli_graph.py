@@ -10,8 +10,8 @@ from pathlib import Path
 import polars as pl
 import pytest
 from conftest import extract
-from test_graph import capture_tables
-from test_osm import SMALL, t_junction_map, write_osm
+from graphs import capture_tables
+from osm_maps import SMALL, t_junction_map, write_osm
 
 from bsdpipe.cli import main
 from bsdpipe.store.warehouse import Warehouse
@@ -226,7 +226,7 @@ def test_publish_keep_0_publishes_nothing(tmp_path):
 
 def test_usage_errors_are_one_line_and_json_is_strict(tmp_path, capsys):
     """argparse errors: one line naming the problem, exit 2; --json never writes NaN."""
-    from bsdpipe.cli import _json_safe
+    from bsdpipe.core.jsonio import to_jsonable
 
     for argv, msg in ((["search", "--city", "x"], "required: --bsd"),
                       (["routes", "decode", "--city", "x"], "required"),
@@ -235,7 +235,7 @@ def test_usage_errors_are_one_line_and_json_is_strict(tmp_path, capsys):
             main(argv)
         err = capsys.readouterr().err
         assert e.value.code == 2 and msg in err and err.count("\n") == 1, err
-    out = _json_safe({"a": float("nan"), "b": [1.5, float("inf")], "c": (2, None)})
+    out = to_jsonable({"a": float("nan"), "b": [1.5, float("inf")], "c": (2, None)}, strict=True)
     assert out == {"a": None, "b": [1.5, None], "c": [2, None]}
     json.dumps(out, allow_nan=False)
 

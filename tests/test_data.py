@@ -285,7 +285,7 @@ def test_cli_fetch(server, tmp_path, monkeypatch, capsys):
 def test_failing_download_keeps_the_published_version(server, tmp_path, monkeypatch, capsys):
     """`bsdpipe build` for a registry city whose download fails: one clear error, exit 2, and
     the city's current version stays published and readable."""
-    from test_analytics import make_version
+    from warehouses import make_version
 
     from bsdpipe.analytics import run_sql
     from bsdpipe.store.warehouse import Warehouse

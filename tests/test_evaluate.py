@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 import pytest
-from test_localise import brute_search, grid_graph
+from graphs import brute_search, grid_graph
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError

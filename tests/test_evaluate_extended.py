@@ -9,7 +9,7 @@ import json
 import numpy as np
 import polars as pl
 import pytest
-from test_extended_methods import _unique
+from extended_helpers import unique_on_routes
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError
@@ -58,7 +58,7 @@ def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
     tr = pl.read_parquet(d / "test_routes.parquet").sort("route_id", "step")
     assert np.array_equal(tr["node_id"].to_numpy().reshape(16, LEN), routes.nodes)
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
-    uniq = _unique(ctx, routes)
+    uniq = unique_on_routes(ctx, routes)
     assert uniq.sum() >= 8, "the check has teeth"
     loc = pl.read_parquet(d / "localisation.parquet").filter(pl.col("criterion") == "paper")
     for m in ("ll+signed", "hmm+heading"):
@@ -135,7 +135,7 @@ def test_localise_cli_runs_an_extended_method(london_small, capsys):
 
     ctx = ExtendedContext.from_version(london_small, ObservationModel.symmetric(1.0))
     routes = draw_test_routes(load_graph_arrays(london_small), 16, LEN, seed=4)
-    r = int(np.flatnonzero(_unique(ctx, routes))[0])
+    r = int(np.flatnonzero(unique_on_routes(ctx, routes))[0])
     v = routes.nodes[r]
     bsd = ",".join(format(int(b), "04b") for b in ctx.ga.bsd[v])
     heads = ",".join(f"{h:.2f}" for h in route_heading_changes(ctx.ga, v))
@@ -202,7 +202,7 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
     wrong = (s.est != ctx.ga.bsd[inputs.routes.nodes]).any(1)
     assert wrong.sum() >= 8, "most routes carry a hard-wrong bit"
     res = run_inputs(inputs, show_progress=False)
-    uniq = _unique(ctx, inputs.routes)
+    uniq = unique_on_routes(ctx, inputs.routes)
     runs = {r.method: r for r in res.runs}
     for m in ("ll+signed", "hmm"):
         r = runs[m]

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from extended_helpers import unique_on_routes
 
 from bsdpipe.core.config import ExtendedConfig
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.methods import EXTENDED_METHODS
 from bsdpipe.evaluate.extended import choose_threshold, with_threshold
-from bsdpipe.localise.beyond.likelihood import signed_pattern
 from bsdpipe.localise.beyond.observation import ObservationModel, route_signs
 from bsdpipe.localise.beyond.runner import (
     ExtendedContext,
@@ -33,31 +33,13 @@ def setup(london_small):
     return ctx, routes
 
 
-def _unique(ctx, routes):
-    """Routes whose (descriptor, signed turns) occurs once among all routes of length LEN."""
-    tab = ctx.table(LEN)
-    rt = tab.signed.rt
-    keys = {}
-    for i in range(tab.start.size):
-        k = (int(tab.tp[i]), int(rt[i]), int(tab.words[0][i]), int(tab.words[1][i]))
-        keys[k] = keys.get(k, 0) + 1
-    out = []
-    for r in range(routes.n):
-        v = routes.nodes[r, :LEN]
-        big = 0
-        for i, x in enumerate(v):
-            big |= int(ctx.ga.bsd[x]) << (4 * i)
-        tp, rr = signed_pattern(route_signs(ctx.ga, v))
-        k = (tp, rr, big & (2**64 - 1), big >> 64)
-        out.append(keys.get(k, 0) == 1)
-    return np.array(out)
 
 
 @pytest.mark.parametrize("method", ["ll+signed", "hmm", "hmm+heading", "hmm+odometry",
                                     "hmm+viterbi"])
 def test_q1_unique_routes_localised_correctly(setup, method):
     ctx, routes = setup
-    uniq = _unique(ctx, routes)
+    uniq = unique_on_routes(ctx, routes)
     assert uniq.sum() >= 20  # the check has teeth
     nodes = routes.nodes[uniq, :LEN]
     lengths = np.full(nodes.shape[0], LEN)
@@ -154,7 +136,7 @@ def test_soft_probabilities_path(setup):
     from bsdpipe.localise.beyond.runner import run_method
 
     ctx, routes = setup
-    uniq = np.flatnonzero(_unique(ctx, routes))[:5]
+    uniq = np.flatnonzero(unique_on_routes(ctx, routes))[:5]
     rng = np.random.default_rng(3)
     for r in uniq:
         v = routes.nodes[r, :LEN]

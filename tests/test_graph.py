@@ -8,8 +8,9 @@ import polars as pl
 import pytest
 import shapely
 from conftest import extract
+from graphs import capture_tables
+from osm_maps import SMALL, box_building, t_junction_map, write_osm
 from pyproj import Geod
-from test_osm import SMALL, box_building, t_junction_map, write_osm
 
 from bsdpipe.core.config import Config, GraphConfig, MapConfig
 from bsdpipe.core.errors import ConfigError, SchemaError
@@ -306,18 +307,6 @@ def test_load_graph_missing(tmp_path):
 
 # -- capture graphs ---------------------------------------------------------------------------
 
-def capture_tables():
-    # three locations in a line, north-going and south-going nodes; ids not dense
-    nodes = pl.DataFrame({
-        "node_id": [100, 101, 102, 103, 104, 105],
-        "location_id": [7, 7, 8, 8, 9, 9],
-        "lon": [-0.1, -0.1, -0.1, -0.1, -0.0999, -0.0999],
-        "lat": [51.5, 51.5, 51.5001, 51.5001, 51.5001, 51.5001],
-        "heading_deg": [0.0, 180.0, 0.0, 180.0, 90.0, 270.0],
-        "bsd": [0, 15, 5, 10, 2, 3],
-    })
-    edges = pl.DataFrame({"src": [100, 102, 103, 105], "dst": [102, 104, 101, 103]})
-    return nodes, edges
 
 
 def test_import_capture_graph():

@@ -7,97 +7,13 @@ import math
 
 import numpy as np
 import pytest
+from graphs import brute_search, grid_graph
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.localise import Candidates, Criterion, Localiser, location_share, summarise
 from bsdpipe.store.graph_io import GraphArrays
 from bsdpipe.store.graph_io import from_tables as graph_from_tables
-
-
-# --------------------------------------------------------------------------------------------
-# a tiny graph and an obviously-correct search over all of its routes
-# --------------------------------------------------------------------------------------------
-def grid_graph(side: int = 4, seed: int = 0) -> GraphArrays:
-    """side x side grid of locations, one node each, edges both ways between neighbours,
-    random BSDs and random turn flags per edge."""
-    rng = np.random.default_rng(seed)
-    n = side * side
-    src, dst = [], []
-    for r in range(side):
-        for c in range(side):
-            u = r * side + c
-            for dr, dc in ((0, 1), (1, 0), (0, -1), (-1, 0)):
-                rr, cc = r + dr, c + dc
-                if 0 <= rr < side and 0 <= cc < side:
-                    src.append(u)
-                    dst.append(rr * side + cc)
-    turn = rng.random(len(src)) < 0.4
-    bsd = rng.integers(0, 16, n)
-    lon = np.arange(n, dtype=float) * 1e-4
-    return graph_from_tables(np.arange(n), np.arange(n), bsd, src, dst, turn, lon, lon)
-
-
-def all_routes(index: GraphArrays, max_len: int) -> list[dict]:
-    """Every route (no location twice) of 1..max_len nodes with its key, by recursion."""
-    out = []
-    ip, dst, turn, loc = index.indptr, index.dst, index.turn, index.node_location
-
-    def rec(nodes, path, radix, tps):
-        out.append({"nodes": list(nodes), "start": nodes[0], "path": path, "turns": list(tps)})
-        if len(nodes) == max_len:
-            return
-        v = nodes[-1]
-        deg = int(ip[v + 1] - ip[v])
-        seen = {int(loc[x]) for x in nodes}
-        for c in range(deg):
-            w = int(dst[ip[v] + c])
-            if int(loc[w]) in seen:
-                continue
-            rec(nodes + [w], path + c * radix, radix * deg, tps + [bool(turn[ip[v] + c])])
-
-    for s in range(index.n_nodes):
-        rec([s], 0, 1, [])
-    return out
-
-
-def brute_search(index: GraphArrays, max_len: int):
-    """Every route enumerated by recursion; a query scores all routes of its length (numpy
-    popcount of the per-step xor) and sorts by (hamming, start, path)."""
-    routes = all_routes(index, max_len)
-    by_len: dict[int, dict[str, np.ndarray]] = {}
-    for n in range(1, max_len + 1):
-        rs = [r for r in routes if len(r["nodes"]) == n]
-        if not rs:
-            continue
-        nodes = np.array([r["nodes"] for r in rs], np.int32)
-        by_len[n] = {"nodes": nodes, "bsd": index.bsd[nodes],
-                     "turns": np.array([r["turns"] for r in rs], bool).reshape(len(rs), n - 1),
-                     "start": np.array([r["start"] for r in rs], np.int64),
-                     "path": np.array([r["path"] for r in rs], np.uint64)}
-
-    def fn(desc, turns, n, k):
-        nq = (desc if desc is not None else turns).shape[0]
-        c = Candidates.empty(nq, k, n)
-        t = by_len.get(n)
-        if t is None:
-            return c
-        for i in range(nq):
-            keep = np.ones(len(t["start"]), bool)
-            if turns is not None:
-                keep &= (t["turns"] == turns[i][None, :]).all(1)
-            h = (np.zeros(len(keep), int) if desc is None else
-                 np.bitwise_count(t["bsd"] ^ desc[i][None, :]).sum(1).astype(int))
-            rows = np.flatnonzero(keep)
-            order = rows[np.lexsort((t["path"][rows], t["start"][rows], h[rows]))][:k]
-            j = len(order)
-            c.hamming[i, :j] = h[order]
-            c.start[i, :j], c.path[i, :j] = t["start"][order], t["path"][order]
-            c.nodes[i, :j] = t["nodes"][order]
-        return c
-
-    fn.routes = routes  # type: ignore[attr-defined]
-    return fn
 
 
 # --------------------------------------------------------------------------------------------

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import bz2
 import json
-from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -12,66 +11,13 @@ import pyarrow.parquet as pq
 import pytest
 import shapely
 from conftest import extract
+from osm_maps import CRS, PROJ, SMALL, X0, Y0, box_building, lonlat, t_junction_map, write_osm
 
 from bsdpipe.core.config import Config, MapConfig
 from bsdpipe.core.errors import ConfigError, InputError
-from bsdpipe.core.geo import LocalProjection, angle_diff_deg, utm_crs
+from bsdpipe.core.geo import angle_diff_deg, utm_crs
 from bsdpipe.ingest.mapdata import load_map
 from bsdpipe.ingest.osm import read_osm, write_map
-
-# All hand-made maps are drawn in metres on the UTM grid of zone 30 around a point in London.
-CRS = "EPSG:32630"
-PROJ = LocalProjection(CRS)
-X0, Y0 = (float(v[0]) for v in PROJ.to_metric([-0.1], [51.5]))
-
-
-def lonlat(x: float, y: float) -> tuple[float, float]:
-    lon, lat = PROJ.to_lonlat([X0 + x], [Y0 + y])
-    return float(lon[0]), float(lat[0])
-
-
-def write_osm(path: Path, nodes: dict[int, tuple[float, float]], ways=(), relations=(),
-              bounds: tuple[float, float, float, float] | None = (-500, -500, 500, 500)) -> Path:
-    """Write an .osm XML file. nodes: id -> (x, y) metres; ways: (id, [refs], {tags});
-    relations: (id, [(type, ref, role)], {tags}); bounds (x0, y0, x1, y1) metres or None."""
-    out = ["<?xml version='1.0' encoding='UTF-8'?>", '<osm version="0.6" generator="test">']
-    if bounds is not None:
-        w, s = lonlat(bounds[0], bounds[1])
-        e, n = lonlat(bounds[2], bounds[3])
-        out.append(f'<bounds minlat="{s:.9f}" minlon="{w:.9f}" maxlat="{n:.9f}" maxlon="{e:.9f}"/>')
-    for nid, (x, y) in nodes.items():
-        lon, lat = lonlat(x, y)
-        out.append(f'<node id="{nid}" version="1" lat="{lat:.9f}" lon="{lon:.9f}"/>')
-
-    def tags(t):
-        return "".join(f'<tag k="{k}" v="{v}"/>' for k, v in t.items())
-
-    for wid, refs, t in ways:
-        nds = "".join(f'<nd ref="{r}"/>' for r in refs)
-        out.append(f'<way id="{wid}" version="1">{nds}{tags(t)}</way>')
-    for rid, members, t in relations:
-        ms = "".join(f'<member type="{ty}" ref="{r}" role="{role}"/>' for ty, r, role in members)
-        out.append(f'<relation id="{rid}" version="1">{ms}{tags(t)}</relation>')
-    out.append("</osm>")
-    path.write_text("\n".join(out))
-    return path
-
-
-def box_building(nid0: int, wid: int, x0, y0, x1, y1, tags=None):
-    """Nodes + way of a rectangular building."""
-    nodes = {nid0: (x0, y0), nid0 + 1: (x1, y0), nid0 + 2: (x1, y1), nid0 + 3: (x0, y1)}
-    way = (wid, [nid0, nid0 + 1, nid0 + 2, nid0 + 3, nid0], {"building": "yes"} if tags is None else tags)
-    return nodes, way
-
-
-def t_junction_map(tmp_path: Path, extra_b_tags=None, name="t.osm") -> Path:
-    """Road A west->east 200 m through J (node 2, inside A); road B from J 100 m north."""
-    nodes = {1: (-100, 0), 2: (0, 0), 3: (100, 0), 4: (0, 100)}
-    bn, bw = box_building(100, 900, 20, 20, 60, 60)
-    ways = [(10, [1, 2, 3], {"highway": "residential"}),
-            (11, [2, 4], {"highway": "residential", **(extra_b_tags or {})}), bw]
-    return write_osm(tmp_path / name, {**nodes, **bn}, ways)
-
 
 # -- geo ------------------------------------------------------------------------------------
 
@@ -409,12 +355,6 @@ def test_ingest_stage_context_must_cover_radius(tmp_path):
 
 # -- real extracts ------------------------------------------------------------------------------
 
-SMALL = {  # about 500 m x 450 m inside each extract's header bbox
-    "london": (-0.1040, 51.5140, -0.0970, 51.5180),
-    "munich": (11.5700, 48.1350, 11.5770, 48.1390),
-    "monaco": (7.4180, 43.7300, 7.4250, 43.7340),
-    "nyc": (-74.0080, 40.7340, -74.0030, 40.7380),
-}
 
 
 @pytest.mark.parametrize("city", sorted(SMALL))
