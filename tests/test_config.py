@@ -36,3 +36,25 @@ def test_presets_and_digest():
     assert a.replace(graph={"spacing_m": 5}).graph.spacing_m == 5
     with pytest.raises(ConfigError, match="unknown config preset"):
         preset("nope")
+
+
+def test_every_section_loads_from_toml_and_enters_the_digest(tmp_path):
+    """The methods beyond the paper, off-location captures and vision are config sections:
+    set from a TOML file (sub-tables merged key by key), checked, and part of the digest."""
+    from bsdpipe.cli._common import load_config
+
+    f = tmp_path / "c.toml"
+    f.write_text("[extended]\nhmm_threshold = 0.9\n\n[offmap]\nposition_noise_m = 3.0\n\n"
+                 "[vision.render]\nwidth = 256\nheight = 128\n")
+    cfg = load_config(f)
+    assert cfg.extended.hmm_threshold == 0.9 and cfg.offmap.position_noise_m == 3.0
+    assert cfg.vision.render.width == 256
+    assert cfg.vision.render.camera_height_m == Config().vision.render.camera_height_m  # kept
+    for section in ("extended", "offmap", "vision"):
+        assert cfg.digest(section) != Config().digest(section)
+    f.write_text("[extended]\nhmm_threshold = 2.0\n")
+    with pytest.raises(ConfigError, match="hmm_threshold"):
+        load_config(f)
+    f.write_text("[extended]\nno_such_key = 1\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_config(f)

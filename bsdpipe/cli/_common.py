@@ -22,22 +22,37 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
                    help="accept an extract without buildings (every gap bit is then 0)")
 
 
+def load_config(path: Path | None, base: Config | None = None) -> Config:
+    """``base`` (the paper preset by default) with the sections of a TOML file merged in
+    (sub-tables, e.g. ``[vision.render]``, merged key by key; unknown sections or keys are
+    one ConfigError)."""
+    cfg = base or preset("paper")
+    if path is None:
+        return cfg
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(f"config file {path}: no such file.") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {path}: not valid TOML ({e}).") from None
+    merged = cfg.to_dict()
+    for k, v in data.items():
+        if k not in merged or not isinstance(v, dict):
+            raise ConfigError(f"config file {path}: unknown section [{k}]; "
+                              f"known: {sorted(merged)}.")
+    return Config.from_dict(_deep_merge(merged, data))
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) \
+            else v
+    return out
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
-    cfg = preset(args.preset)
-    if getattr(args, "config", None):
-        try:
-            data = tomllib.loads(Path(args.config).read_text())
-        except FileNotFoundError:
-            raise InputError(f"config file {args.config}: no such file.") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"config file {args.config}: not valid TOML ({e}).") from None
-        merged = cfg.to_dict()
-        for k, v in data.items():
-            if k not in merged or not isinstance(v, dict):
-                raise ConfigError(f"config file {args.config}: unknown section [{k}]; "
-                                  f"known: {sorted(merged)}.")
-            merged[k] = {**merged[k], **v}
-        cfg = Config.from_dict(merged)
+    cfg = load_config(getattr(args, "config", None), preset(args.preset))
     over: dict[str, dict] = {}
     if getattr(args, "service", False) and "service" not in cfg.map.road_classes:
         over.setdefault("map", {})["road_classes"] = [*cfg.map.road_classes, "service"]

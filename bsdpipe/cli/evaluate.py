@@ -18,10 +18,17 @@ CRITERION_HELP = ("consistency criterion: paper (the paper's rule, ties by the f
                   "confident:N (untied, and N bits at the step that declares localisation)")
 
 
+def _file_cfg(args):
+    """The ``--config`` file's sections over the paper preset."""
+    from bsdpipe.cli._common import load_config
+
+    return load_config(getattr(args, "config", None))
+
+
 def _localise_cfg(args, **extra: Any):
     from bsdpipe.core.config import Config
 
-    d: dict[str, Any] = {}
+    d: dict[str, Any] = dict(_file_cfg(args).to_dict()["localise"])
     for key, attr in (("q", "q"), ("q_junction", "q_junction"), ("q_gap", "q_gap"),
                       ("criterion", "criterion"), ("seed", "seed"), ("engine", "engine"),
                       ("k", "k"), ("route_len", "route_len"), ("n_routes", "routes"),
@@ -54,7 +61,7 @@ def _evaluate(args) -> dict[str, Any]:
     cfg = _localise_cfg(args)
     summary = evaluate_city(_version(args), cfg, test_routes=args.test_routes,
                             estimates=args.estimates, sweep=args.q_sweep, run=args.run,
-                            figures=not args.no_figures)
+                            figures=not args.no_figures, extended=_file_cfg(args).extended)
     # the JSON answer: per method (and q) the headline numbers, plus the rest of the summary
     out = {k: v for k, v in summary.items() if k != "results"}
     out["results"] = [
@@ -206,6 +213,8 @@ def register(sub) -> None:
                    help="successive consistent steps the criterion needs (default 5)")
     p.add_argument("--consistency-share", type=float,
                    help="overlap with the previous best route that counts (default 0.8)")
+    p.add_argument("--config", type=Path, help="TOML file with [localise] and [extended] sections "
+                   "(flags override it)")
     p.add_argument("--run", help="run name (default: derived from the settings)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-tracking", action="store_true", help="skip the tracking phase")

@@ -3,13 +3,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from bsdpipe.cli import command
 
 
 def _run(args) -> dict[str, Any]:
-    from bsdpipe.core.config import ExtendedConfig, OffMapConfig
+    from dataclasses import replace
+
+    from bsdpipe.cli._common import load_config
     from bsdpipe.core.errors import ConfigError
     from bsdpipe.core.methods import EXTENDED_METHODS
     from bsdpipe.evaluate.extended import compare
@@ -24,12 +27,18 @@ def _run(args) -> dict[str, Any]:
             raise ConfigError(f"{flag} must be an integer >= 1, got {val}.")
     if not 0.0 <= args.max_false <= 100.0:
         raise ConfigError(f"--max-false is a percentage in [0, 100], got {args.max_false}.")
-    cfg = ExtendedConfig(heading_noise_deg=args.heading_noise, heading_sigma_deg=args.heading_sigma)
+    file_cfg = load_config(args.config)
+    cfg = replace(file_cfg.extended,
+                  **{k: v for k, v in (("heading_noise_deg", args.heading_noise),
+                                       ("heading_sigma_deg", args.heading_sigma)) if v is not None})
     ocfg = None
     if args.off_location:
-        ocfg = OffMapConfig(spacing_min_m=args.spacing[0], spacing_max_m=args.spacing[1],
-                            position_noise_m=args.position_noise,
-                            heading_noise_deg=args.heading_noise)
+        o = file_cfg.offmap
+        spacing = args.spacing or (o.spacing_min_m, o.spacing_max_m)
+        ocfg = replace(o, spacing_min_m=spacing[0], spacing_max_m=spacing[1],
+                       position_noise_m=(o.position_noise_m if args.position_noise is None
+                                         else args.position_noise),
+                       heading_noise_deg=cfg.heading_noise_deg)
     v = Warehouse(args.warehouse).current(args.city)
     return compare(v, n_routes=args.routes, q=args.q, seed=args.seed, tune_seed=args.tune_seed,
                    n_tune=args.tune_routes, methods=methods, cfg=cfg,
@@ -59,10 +68,13 @@ def register(sub) -> None:
                    help="extended methods (bsd+turns is always run)")
     p.add_argument("--off-location", action="store_true",
                    help="captures off the map's locations (bsdpipe.localise.beyond.offmap)")
-    p.add_argument("--spacing", type=float, nargs=2, default=(6.0, 14.0), metavar=("MIN", "MAX"),
+    p.add_argument("--spacing", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="capture spacing range in metres (off-location)")
-    p.add_argument("--position-noise", type=float, default=1.5, help="metres per axis")
-    p.add_argument("--heading-noise", type=float, default=5.0,
+    p.add_argument("--position-noise", type=float, default=None,
+                   help="metres per axis (default [offmap] position_noise_m, 1.5)")
+    p.add_argument("--config", type=Path, help="TOML file with [extended] and [offmap] sections "
+                   "(flags override it)")
+    p.add_argument("--heading-noise", type=float, default=None,
                    help="noise of observed heading changes, degrees")
-    p.add_argument("--heading-sigma", type=float, default=10.0,
+    p.add_argument("--heading-sigma", type=float, default=None,
                    help="the motion model's heading-change sigma, degrees")

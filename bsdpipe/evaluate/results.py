@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from bsdpipe.core.config import LocaliseConfig
+from bsdpipe.core.config import ExtendedConfig, LocaliseConfig
 from bsdpipe.evaluate.inputs import Setting, TestRoutes
 from bsdpipe.localise import Criterion
 from bsdpipe.store.graph_io import GraphArrays
@@ -63,6 +63,8 @@ class EvalInputs:
     max_len: int
     sweep: bool = False
     estimates: str | None = None
+    #: settings of the methods beyond the paper (``Config.extended``)
+    extended: ExtendedConfig = field(default_factory=ExtendedConfig)
 
     @property
     def main_setting(self) -> Setting:

@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from bsdpipe.core.config import Config, LocaliseConfig
+from bsdpipe.core.config import Config, ExtendedConfig, LocaliseConfig
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.methods import (
     check_methods,
@@ -158,7 +158,8 @@ def evaluate_routes(index: GraphArrays, search: SearchFn, routes: TestRoutes,
 
 def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.DataFrame | None
             = None, estimates: str | None = None, sweep: bool = False,
-            criteria: Sequence[str] = COMPARE_CRITERIA) -> EvalInputs:
+            criteria: Sequence[str] = COMPARE_CRITERIA,
+            extended: ExtendedConfig | None = None) -> EvalInputs:
     """Load the graph, draw or validate the test routes, build the estimate settings."""
     from bsdpipe.search import routes_stage
 
@@ -194,7 +195,8 @@ def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.
         settings = simulated_settings(true.astype(np.uint8), cfg, sweep, u)
     crits = [Criterion.parse(c, cfg.consistency_steps, cfg.consistency_share)
              for c in dict.fromkeys([cfg.criterion, *criteria])]
-    return EvalInputs(version, index, routes, settings, cfg, crits, max_len, sweep, estimates)
+    return EvalInputs(version, index, routes, settings, cfg, crits, max_len, sweep, estimates,
+                      extended or ExtendedConfig())
 
 
 def run_inputs(inputs: EvalInputs, search: SearchFn | None = None,
@@ -204,7 +206,7 @@ def run_inputs(inputs: EvalInputs, search: SearchFn | None = None,
         search = version_search(inputs.version, inputs.index, inputs.cfg.engine)
     ext = None
     if any(is_extended(m) for m in inputs.cfg.methods):
-        ext = ExtendedRunner(inputs.version, seed=inputs.cfg.seed)
+        ext = ExtendedRunner(inputs.version, seed=inputs.cfg.seed, cfg=inputs.extended)
     res = evaluate_routes(inputs.index, search, inputs.routes, inputs.settings,
                           inputs.cfg.methods, inputs.criteria, k=inputs.cfg.k,
                           tracking=inputs.cfg.tracking, show_progress=show_progress,
@@ -223,7 +225,12 @@ def default_run_name(inputs: EvalInputs) -> str:
     blob = json.dumps({"cfg": {k: v for k, v in Config(localise=c).to_dict()["localise"].items()
                                if k != "engine"},
                        "routes": inputs.routes.digest(), "estimates": inputs.estimates,
-                       "sweep": inputs.sweep}, sort_keys=True)
+                       "sweep": inputs.sweep,
+                       # the extended methods' settings, when they run (one run name per setting)
+                       **({"extended": Config(extended=inputs.extended).to_dict()["extended"]}
+                          if any(is_extended(m) for m in c.methods)
+                          and inputs.extended != ExtendedConfig() else {})},
+                      sort_keys=True)
     digest = hashlib.sha256(blob.encode()).hexdigest()[:8]
     what = "sweep" if inputs.sweep else (f"est-{inputs.estimates}" if inputs.estimates
                                          else inputs.settings[0].label.replace("=", "")
@@ -261,8 +268,9 @@ def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
 
 def evaluate_city(version: Version, cfg: LocaliseConfig, test_routes: Any = None,
                   estimates: str | None = None, sweep: bool = False, run: str | None = None,
-                  figures: bool = True, show_progress: bool = True) -> dict[str, Any]:
+                  figures: bool = True, show_progress: bool = True,
+                  extended: ExtendedConfig | None = None) -> dict[str, Any]:
     """prepare -> run_inputs -> write_run (what the CLI and the flow call)."""
-    inputs = prepare(version, cfg, test_routes, estimates, sweep)
+    inputs = prepare(version, cfg, test_routes, estimates, sweep, extended=extended)
     res = run_inputs(inputs, show_progress=show_progress)
     return write_run(inputs, res, run, figures)
