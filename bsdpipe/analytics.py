@@ -374,6 +374,11 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     if j.is_file():
         stmts.append(f"CREATE OR REPLACE VIEW junctions AS SELECT * FROM read_parquet({_lit(j)});")
     r = version.stage_path("routes")
+    if r.is_dir():
+        from bsdpipe.store import integrity
+
+        integrity.check_routes(version.path, version.manifest(),
+                               version.manifest_path.stat().st_mtime_ns)
     if layout.has_route_files(r):
         pattern = layout.all_routes_glob(r)
         stmts.append(
@@ -385,6 +390,13 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
         if not p.exists():
             raise InputError(f"estimates table {k}={p}: no such file; pass NAME=FILE.parquet.")
         tables[k] = p
+    seen: dict[str, str] = {}
+    for name in sorted(tables):
+        other = seen.setdefault(_ident(name), name)
+        if other != name:
+            raise InputError(
+                f"estimates tables {other!r} and {name!r} would both be the SQL view "
+                f"estimates_{_ident(name)}; rename one (letters, digits and '_' only).")
     parts = []
     for name, p in sorted(tables.items()):
         src = _lit(p / "*.parquet") if p.is_dir() else _lit(p)

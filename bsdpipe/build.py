@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from bsdpipe.core.config import Config
-from bsdpipe.core.errors import BsdpipeError, InputError
+from bsdpipe.core.errors import BsdpipeError, InputError, WarehouseError
 from bsdpipe.store.warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,13 @@ def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
     sha = sha256_file(p)
     digest = build_digest(sha, cfg, bbox)
     published = c.find_published(digest)
-    current = c.current() if c.has_current() else None
+    try:
+        current = c.current() if c.has_current() else None
+    except WarehouseError as e:  # corrupt / other-schema current manifest
+        if not force:
+            raise WarehouseError(f"{e} (`bsdpipe build --force` rebuilds over it)") from None
+        log.warning("%s: current version unreadable (%s); --force rebuilds over it", city, e)
+        current = None
     skip = (not force and published is not None and current is not None
             and current.path == published.path)
     return BuildPlan(c, p.resolve(), sha, cfg, bbox, digest, skip, published if skip else None)
@@ -167,7 +173,7 @@ def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
     return routes.finalize_routes(plan.version, plan.cfg, shard_paths, workers=workers)
 
 
-def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
+def step_publish(plan: BuildPlan, keep: int = 3, checksums: bool = True) -> Version:
     from bsdpipe.stages import routes
 
     v = plan.version
@@ -176,7 +182,7 @@ def step_publish(plan: BuildPlan, keep: int = 3) -> Version:
     m = v.manifest()
     timings = {**(m.get("timings") or {}), **plan.timings}
     v.update_manifest(timings=timings, finished=now_iso())
-    return plan.city.publish(v, keep=keep)
+    return plan.city.publish(v, keep=keep, checksums=checksums)
 
 
 def _drop_empty_build(plan: BuildPlan, city_existed: bool) -> None:
@@ -193,21 +199,49 @@ def _drop_empty_build(plan: BuildPlan, city_existed: bool) -> None:
         return
     shutil.rmtree(v.path, ignore_errors=True)
     p = plan.city.path
-    if not city_existed and p.is_dir() and not any(p.iterdir()):
-        p.rmdir()
+    if not city_existed and p.is_dir() and not [q for q in p.iterdir() if q.name != ".lock"]:
+        shutil.rmtree(p, ignore_errors=True)  # the lock file goes with it (we hold the lock)
 
 
 def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
                bbox: tuple[float, float, float, float] | None = None, workers: int = 1,
-               keep: int = 3, force: bool = False) -> dict[str, Any]:
-    """Run the whole build in-process (the same steps the Prefect flow runs as tasks)."""
+               keep: int = 3, force: bool = False, wait: bool = True,
+               checksums: bool = True) -> dict[str, Any]:
+    """Run the whole build in-process (the same steps the Prefect flow runs as tasks),
+    holding the city's writer lock (``wait=False``: fail at once if another writer has it)."""
+    wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
+    c = wh.city(city)
+    city_existed = c.path.exists()
+    with c.lock("build", wait=wait):
+        return _build_locked(wh, city, osm_path, cfg, bbox, workers, keep, force, checksums,
+                             city_existed)
+
+
+def _build_locked(wh: Warehouse, city: str, osm_path: str | Path, cfg: Config, bbox: Any,
+                  workers: int, keep: int, force: bool, checksums: bool,
+                  city_existed: bool) -> dict[str, Any]:
     t0 = time.perf_counter()
-    plan = plan_build(warehouse, city, osm_path, cfg, bbox, force)
+    plan = plan_build(wh, city, osm_path, cfg, bbox, force)
+    if not plan.skip and not force:
+        orphan = plan.city.find_published(plan.digest)
+        vs = plan.city.versions()
+        cur = plan.city.path / "current"
+        if orphan is not None and vs and orphan.path == vs[-1].path and (
+                not cur.exists() or cur.resolve() != orphan.path):
+            # the newest version, renamed but never made current (killed before the flip)
+            from bsdpipe.store import integrity
+
+            rep = integrity.verify(orphan.path, orphan.manifest())
+            if rep["ok"]:
+                log.info("%s: %s holds these inputs but was never made current; "
+                         "flipping to it", city, orphan.name)
+                plan.city.flip(orphan.name)
+                return summary(orphan, skipped=True)
     if plan.skip:
         log.info("%s: inputs and config unchanged since %s; build skipped", city,
                  plan.published.name)
         return summary(plan.published, skipped=True)
-    city_existed = plan.city.path.exists()
+    plan.city.clean_stale_builds(keep_digest=plan.digest)
     try:
         start(plan)
         step_map(plan)
@@ -226,7 +260,7 @@ def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
         step_routes_finalize(plan, shards, workers)
         record_timing(plan, "routes", time.perf_counter() - t)
     record_timing(plan, "total", time.perf_counter() - t0)
-    v = step_publish(plan, keep)
+    v = step_publish(plan, keep, checksums=checksums)
     return summary(v, skipped=False)
 
 

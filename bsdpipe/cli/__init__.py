@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             print((args.render_build or _default_render)(result))
     except BrokenPipeError:
         sys.stderr.close()
-    return 0
+    return int(getattr(args, "_exit_code", 0))  # e.g. `verify` on a damaged version: 1
 
 
 if __name__ == "__main__":  # pragma: no cover

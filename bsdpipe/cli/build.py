@@ -6,6 +6,7 @@ from pathlib import Path
 
 from bsdpipe.cli import command
 from bsdpipe.cli._common import add_config_args, config_from_args, parse_bbox
+from bsdpipe.cli._locking import hold_city_lock
 
 
 def _run(args):
@@ -50,3 +51,4 @@ def register(sub) -> None:
     p.add_argument("--keep", type=int, default=3, help="published versions to keep")
     p.add_argument("--force", action="store_true", help="rebuild even if inputs are unchanged")
     add_config_args(p)
+    hold_city_lock(p, "build")

@@ -51,8 +51,9 @@ def _cleanup_failed(version, city, root: Path, root_existed: bool, city_existed:
         stages = {}
     if not stages:
         shutil.rmtree(version.path, ignore_errors=True)
-        if not city_existed and city.path.is_dir() and not any(city.path.iterdir()):
-            city.path.rmdir()
+        if not city_existed and city.path.is_dir() and \
+                not [q for q in city.path.iterdir() if q.name != ".lock"]:
+            shutil.rmtree(city.path, ignore_errors=True)  # with the lock file (we hold it)
         if not root_existed and root.is_dir() and not any(root.iterdir()):
             root.rmdir()
 
@@ -187,3 +188,6 @@ def register(sub) -> None:
     p.add_argument("--no-download", action="store_true",
                    help="never download the extract (only local files)")
     add_config_args(p)
+    from bsdpipe.cli._locking import hold_city_lock
+
+    hold_city_lock(p, "graph")

@@ -178,5 +178,8 @@ def register(sub) -> None:
     b.add_argument("--max-len", type=int, help="longest route M (default 40)")
     b.add_argument("--workers", type=int, default=1, help="route shard threads")
     b.set_defaults(preset="paper", config=None)
+    from bsdpipe.cli._locking import hold_city_lock
+
+    hold_city_lock(b, "routes build", create=False)
     s = command(rsub, "stats", _stats, "route counts, buckets and bytes per length", _render_stats)
     s.add_argument("--city", required=True, help="city name")

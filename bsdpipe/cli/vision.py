@@ -218,6 +218,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-distance", type=float, default=8.0, help="snap distance tolerance (m)")
     p.add_argument("--max-heading-diff", type=float, default=45.0, help="snap heading tolerance (deg)")
     p.add_argument("--workers", type=int, default=2)
+    from bsdpipe.cli._locking import hold_city_lock
+
+    hold_city_lock(p, "ingest-panoramas", create=False)
 
     p = command(sub, "train", _train, "train DETECT_JUNC and DETECT_BGAP on the panorama crops of "
                 "some cities and test on a held-out city -> models/<name>/ of the test city",

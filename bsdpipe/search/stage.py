@@ -111,6 +111,9 @@ def _routes_stage(v: Version) -> RoutesStage:
     except (KeyError, TypeError, ValueError) as e:
         raise WarehouseError(f"{v.manifest_path}: stages.routes.lengths is malformed ({e!r}); "
                              "rebuild the city.") from None
+    from bsdpipe.store import integrity
+
+    integrity.check_routes(v.path, m, v.manifest_path.stat().st_mtime_ns)
     return RoutesStage(v, root, max_len, lengths, str(info.get("written", "")))
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.store.lock import city_lock, may_clean, pid_alive
 
 log = logging.getLogger(__name__)
 
@@ -186,14 +187,21 @@ class Version:
         stages[stage] = info
         self.update_manifest(stages=stages)
 
-    def clean_tmp(self) -> None:
-        """Remove leftovers of interrupted stage writes (``.tmp-*``, ``.old-*``)."""
-        for p in self.path.rglob(".tmp-*"):
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-        for p in self.path.rglob(".old-*"):
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
+    def clean_tmp(self) -> list[str]:
+        """Remove leftovers of interrupted stage writes (``.tmp-*``, ``.old-*``) that are this
+        process's own or whose writer (the pid in the name) is dead; returns what went."""
+        removed = []
+        for pat in (".tmp-*", ".old-*", ".*.tmp-*"):
+            for p in self.path.rglob(pat):
+                if not may_clean(p.name):
+                    continue
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    with contextlib.suppress(OSError):
+                        p.unlink()
+                removed.append(str(p.relative_to(self.path)))
+        return removed
 
 
 class City:
@@ -238,8 +246,35 @@ class City:
         if not v.manifest_path.exists():
             v.update_manifest(schema_version=SCHEMA_VERSION, city=self.name, status="building",
                               created=now_iso(), build_digest=digest)
+        with contextlib.suppress(WarehouseError):
+            v.update_manifest(builder_pid=os.getpid())
         v.clean_tmp()
         return v
+
+    def lock(self, what: str = "write", wait: bool = True):
+        """The city's exclusive writer lock (:func:`bsdpipe.store.lock.city_lock`)."""
+        return city_lock(self.path, what=what, wait=wait)
+
+    def clean_stale_builds(self, keep_digest: str | None = None) -> list[str]:
+        """Remove ``.build-*`` folders no live process is writing (their recorded builder pid
+        is dead, or absent/unreadable). Called with the writer lock held."""
+        removed = []
+        if not self.path.is_dir():
+            return removed
+        for p in self.path.glob(".build-*"):
+            if keep_digest is not None and p.name == f".build-{keep_digest}":
+                continue
+            pid = None
+            try:
+                pid = int(json.loads((p / MANIFEST).read_text()).get("builder_pid") or 0)
+            except (OSError, ValueError, TypeError, AttributeError):
+                pid = None
+            if pid and pid != os.getpid() and pid_alive(pid):
+                continue
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p.name)
+            log.info("%s: removed stale build folder %s", self.name, p.name)
+        return removed
 
     def find_published(self, digest: str) -> Version | None:
         for v in reversed(self.versions()):
@@ -250,24 +285,46 @@ class City:
                 continue
         return None
 
-    def publish(self, build: Version, keep: int = 3) -> Version:
-        """Rename a finished build to the next ``vNNNN`` and point ``current`` at it."""
+    def publish(self, build: Version, keep: int = 3, checksums: bool = True) -> Version:
+        """Verify a finished build, record every file (size, rows, checksum) in its manifest,
+        rename it to the next ``vNNNN`` and point ``current`` at it (holding the city lock)."""
+        from bsdpipe.store import integrity
+
         if keep < 1:  # checked before anything is renamed: a failed publish publishes nothing
             raise InputError(f"keep must be >= 1, got {keep}.")
-        existing = self.versions()
-        n = int(_VERSION.match(existing[-1].name)[1]) + 1 if existing else 1
-        name = f"v{n:04d}"
-        build.update_manifest(status="published", version=name, published=now_iso())
-        target = self.path / name
-        os.rename(build.path, target)
+        with self.lock("publish"):
+            if not build.path.is_dir():
+                raise WarehouseError(f"{build.path}: the build folder is gone (published or "
+                                     "removed by another writer); rerun the build.")
+            m = build.manifest()
+            problems = integrity.routes_problems(build.path, m)
+            if problems:
+                raise WarehouseError(
+                    f"{build.path}: refusing to publish, the routes stage does not match its "
+                    f"manifest entry: {problems[0]} ({len(problems)} problem(s)); rerun the "
+                    "build with --force.")
+            build.clean_tmp()
+            files = integrity.file_records(build.path, checksums=checksums)
+            existing = self.versions()
+            n = int(_VERSION.match(existing[-1].name)[1]) + 1 if existing else 1
+            name = f"v{n:04d}"
+            build.update_manifest(status="published", version=name, published=now_iso(),
+                                  files=files, checksum=integrity.CHECKSUM if checksums else None)
+            target = self.path / name
+            os.rename(build.path, target)
+            self.flip(name)
+            self.prune(keep)
+            self.clean_stale_builds()
+        log.info("published %s/%s", self.name, name)
+        return Version(target)
+
+    def flip(self, name: str) -> None:
+        """Point ``current`` at version ``name`` (an atomic symlink replace)."""
         tmp_link = self.path / f".{CURRENT}.tmp-{os.getpid()}"
         if tmp_link.is_symlink() or tmp_link.exists():
             tmp_link.unlink()
         os.symlink(name, tmp_link)
         os.replace(tmp_link, self.path / CURRENT)
-        self.prune(keep)
-        log.info("published %s/%s", self.name, name)
-        return Version(target)
 
     def prune(self, keep: int) -> list[str]:
         """Delete all but the newest ``keep`` versions (never the current one)."""

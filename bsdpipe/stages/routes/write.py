@@ -133,8 +133,11 @@ def route_shard(version: Version, cfg: Config, shard_index: int, n_shards: int,
         log.debug("routes %s: done already, skipped", name)
         return final
     root.mkdir(parents=True, exist_ok=True)
-    for old in root.glob(f".inprogress-{name}-*"):  # left by an interrupted run
-        shutil.rmtree(old, ignore_errors=True)
+    from bsdpipe.store.lock import may_clean
+
+    for old in root.glob(f".inprogress-{name}-*"):  # left by an interrupted (dead) run
+        if may_clean(old.name):
+            shutil.rmtree(old, ignore_errors=True)
     tmp = root / f".inprogress-{name}-{os.getpid()}-{threading.get_ident()}"
     tmp.mkdir()
     t0 = time.perf_counter()

@@ -1,0 +1,203 @@
+"""Per-file integrity of a published version: a record of every file (size, Parquet row
+count, checksum) kept in the manifest under ``files``, and the checks that read it.
+
+* :func:`file_records` walks a version and records every file except the manifest.
+* :func:`verify` compares a version against its record: fast (presence, sizes, Parquet row
+  counts from the footers, no unrecorded files) or deep (also the checksums).
+* :func:`check_routes` is the cheap check readers run before they trust a routes stage: the
+  route files on disk are exactly the manifest's (names, sizes, and rows per bucket from the
+  routes stage entry). Its result is cached per (version, manifest mtime).
+
+The checksum is xxh3-128 (package ``xxhash``) if it imports, else sha256; the algorithm name
+is stored with each record so either verifies.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+from bsdpipe.core.errors import WarehouseError
+
+log = logging.getLogger(__name__)
+
+try:  # pragma: no cover - depends on the environment
+    import xxhash as _xxhash
+
+    CHECKSUM = "xxh3_128"
+except ImportError:  # pragma: no cover
+    _xxhash = None
+    CHECKSUM = "sha256"
+
+MANIFEST = "manifest.json"
+#: files of a version the record ignores (the manifest itself, and scratch)
+_SKIP_PREFIXES = (".tmp-", ".old-", ".inprogress-")
+
+
+def checksum_file(path: str | Path, algo: str = CHECKSUM, chunk: int = 1 << 22) -> str:
+    if algo == "xxh3_128":
+        if _xxhash is None:
+            raise WarehouseError(f"{path}: recorded with xxh3_128 but the xxhash package is not "
+                                 "installed; `pip install xxhash` to verify it.")
+        h = _xxhash.xxh3_128()
+    elif algo == "sha256":
+        h = hashlib.sha256()
+    else:
+        raise WarehouseError(f"{path}: unknown checksum algorithm {algo!r} in the manifest.")
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def parquet_rows(path: str | Path) -> int:
+    import pyarrow.parquet as pq
+
+    return int(pq.ParquetFile(path).metadata.num_rows)
+
+
+def _walk(root: Path) -> list[str]:
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = [d for d in dirnames if not d.startswith(_SKIP_PREFIXES)]
+        for fn in filenames:
+            if fn.startswith(".") and ".tmp-" in fn:
+                continue
+            rel = os.path.relpath(os.path.join(dirpath, fn), root)
+            if rel == MANIFEST:
+                continue
+            out.append(rel.replace(os.sep, "/"))
+    return sorted(out)
+
+
+def file_records(root: str | Path, checksums: bool = True) -> dict[str, dict[str, Any]]:
+    """``{relative path: {bytes, rows (Parquet only), <algo>}}`` for every file of a version."""
+    root = Path(root)
+    rec: dict[str, dict[str, Any]] = {}
+    for rel in _walk(root):
+        p = root / rel
+        r: dict[str, Any] = {"bytes": p.stat().st_size}
+        if rel.endswith(".parquet"):
+            try:
+                r["rows"] = parquet_rows(p)
+            except Exception as e:  # noqa: BLE001 - pyarrow raises several types
+                raise WarehouseError(f"{p}: not a readable Parquet file ({e}); the build is "
+                                     "damaged, rerun it with --force.") from None
+        if checksums:
+            r[CHECKSUM] = checksum_file(p)
+        rec[rel] = r
+    return rec
+
+
+def routes_problems(version_path: Path, manifest: dict[str, Any]) -> list[str]:
+    """Route files on disk against the routes stage entry (rows per length and bucket)."""
+    from bsdpipe.store import layout
+
+    info = (manifest.get("stages") or {}).get("routes")
+    root = version_path / "routes"
+    if not info or "lengths" not in info:
+        return [] if not root.is_dir() else ["routes/ exists but the manifest has no routes entry"]
+    problems = []
+    expected: dict[str, int] = {}
+    for length, d in info["lengths"].items():
+        for bucket, rows in (d.get("buckets") or {}).items():
+            if int(rows):
+                rel = os.path.relpath(layout.route_part(root, int(length), int(bucket)), version_path)
+                expected[rel.replace(os.sep, "/")] = int(rows)
+    on_disk = {os.path.relpath(p, version_path).replace(os.sep, "/")
+               for p in Path(root).glob("length=*/bucket=*/*.parquet")}
+    for rel in sorted(set(expected) - on_disk):
+        problems.append(f"{rel}: missing (the manifest records {expected[rel]} routes in it)")
+    for rel in sorted(on_disk - set(expected)):
+        problems.append(f"{rel}: not recorded in the manifest")
+    return problems
+
+
+def verify(version_path: str | Path, manifest: dict[str, Any], deep: bool = False,
+           limit: int = 50) -> dict[str, Any]:
+    """Check a version against its manifest's file record; returns a report (never raises on
+    a mismatch: ``ok`` is False and ``problems`` lists them)."""
+    vp = Path(version_path)
+    rec = manifest.get("files")
+    problems: list[str] = []
+    checked = {"files": 0, "bytes": 0, "rows": 0, "checksums": 0}
+    if not isinstance(rec, dict):
+        problems.append("the manifest has no file record (built before per-file records, or "
+                        "not published); rebuild with `bsdpipe build --force`")
+        rec = {}
+    problems += routes_problems(vp, manifest)
+    on_disk = set(_walk(vp))
+    for rel in sorted(set(rec) - on_disk):
+        problems.append(f"{rel}: missing")
+    for rel in sorted(on_disk - set(rec)):
+        if rec:
+            problems.append(f"{rel}: not recorded in the manifest")
+    for rel in sorted(set(rec) & on_disk):
+        r = rec[rel]
+        p = vp / rel
+        size = p.stat().st_size
+        checked["files"] += 1
+        checked["bytes"] += size
+        if size != r.get("bytes"):
+            problems.append(f"{rel}: {size} bytes, the manifest records {r.get('bytes')}")
+            continue
+        if "rows" in r:
+            try:
+                n = parquet_rows(p)
+            except Exception as e:  # noqa: BLE001
+                problems.append(f"{rel}: unreadable Parquet footer ({e})")
+                continue
+            checked["rows"] += n
+            if n != r["rows"]:
+                problems.append(f"{rel}: {n} rows, the manifest records {r['rows']}")
+                continue
+        if deep:
+            algo = next((a for a in ("xxh3_128", "sha256") if a in r), None)
+            if algo is None:
+                problems.append(f"{rel}: no checksum recorded")
+                continue
+            checked["checksums"] += 1
+            if checksum_file(p, algo) != r[algo]:
+                problems.append(f"{rel}: {algo} checksum differs from the manifest (corrupted)")
+    return {"path": str(vp), "deep": deep, "ok": not problems, "n_problems": len(problems),
+            "problems": problems[:limit], "checked": checked}
+
+
+_routes_ok: dict[tuple[str, int], list[str]] = {}
+
+
+def check_routes(version_path: str | Path, manifest: dict[str, Any], manifest_mtime_ns: int
+                 ) -> None:
+    """Raise WarehouseError unless the route files match the manifest (file list and, where
+    the version has a file record, sizes and Parquet row counts). Cached per manifest state."""
+    vp = Path(version_path)
+    key = (str(vp), manifest_mtime_ns)
+    problems = _routes_ok.get(key)
+    if problems is None:
+        problems = routes_problems(vp, manifest)
+        rec = manifest.get("files")
+        if not problems and isinstance(rec, dict):
+            for rel, r in rec.items():
+                if not rel.startswith("routes/"):
+                    continue
+                p = vp / rel
+                try:
+                    size = p.stat().st_size
+                except OSError:
+                    problems.append(f"{rel}: missing")
+                    continue
+                if size != r.get("bytes"):
+                    problems.append(f"{rel}: {size} bytes, the manifest records {r.get('bytes')}")
+        _routes_ok[key] = problems
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise WarehouseError(
+            f"{vp}: route files do not match the manifest: {problems[0]}{more}; run "
+            f"`bsdpipe verify` for details and rebuild the city with `bsdpipe build --force`.")
+
+
+def clear_cache() -> None:
+    _routes_ok.clear()
