@@ -358,6 +358,11 @@ def test_files_do_not_match_manifest(fixture_wh, tmp_path):
     f = min((v.stage_path("routes") / "length=03").glob("bucket=*/*.parquet"))
     t = pq.read_table(f)
     pq.write_table(t.set_column(0, "start", t.column("start").cast("int64")), f)
+    with pytest.raises(WarehouseError, match="bytes, the manifest records"):  # size changed
+        run_search(v, "0101,0101,0101")
+    m = json.loads(v.manifest_path.read_text())  # a consistent record of a wrong-typed file
+    m["files"][str(f.relative_to(v.path))]["bytes"] = f.stat().st_size
+    v.manifest_path.write_text(json.dumps(m))
     with pytest.raises(SchemaError, match="column types do not match"):
         run_search(v, "0101,0101,0101")
 

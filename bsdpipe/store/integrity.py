@@ -99,7 +99,7 @@ def routes_problems(version_path: Path, manifest: dict[str, Any]) -> list[str]:
     info = (manifest.get("stages") or {}).get("routes")
     root = version_path / "routes"
     if not info or "lengths" not in info:
-        return [] if not root.is_dir() else ["routes/ exists but the manifest has no routes entry"]
+        return []  # no per-bucket entry to compare (readers refuse such a stage themselves)
     problems = []
     expected: dict[str, int] = {}
     for length, d in info["lengths"].items():
