@@ -291,6 +291,10 @@ def test_path_overflow_is_a_clear_error():
     with pytest.raises(InputError, match="route key overflow"):
         list(R.enumerate_routes(ga, 30, starts=[0]))
     assert len(list(R.enumerate_routes(ga, 20, starts=[0]))) == 20  # 19! < 2^64: fine
+    # the route 0..21 (22 nodes) has path code 21! - 1 > 2^64: caught when it is the longest
+    with pytest.raises(InputError, match="route key overflow.*length 22"):
+        list(R.enumerate_routes(ga, 22, starts=[0]))
+    assert len(list(R.enumerate_routes(ga, 21, starts=[0]))) == 21  # 20! - 1 < 2^64
 
 
 def test_bucket_hash_is_splitmix64():

@@ -231,7 +231,17 @@ def load_estimates(version: Version, name: str, index: GraphArrays) -> np.ndarra
         have = sorted(x.stem for x in p.parent.glob("*.parquet")) if p.parent.is_dir() else []
         raise InputError(f"estimates {name!r}: no {p}; available: {have or 'none'} (create one "
                          "with the vision stage, or drop --estimates to simulate with --q).")
-    return estimates_from_frame(pl.read_parquet(p), index, name=str(p))
+    return estimates_from_frame(_read_estimates(p), index, name=str(p))
+
+
+def _read_estimates(p: Path) -> pl.DataFrame:
+    """An estimates Parquet file, or one clear error naming it."""
+    try:
+        return pl.read_parquet(p)
+    except Exception as e:  # noqa: BLE001 - polars raises ComputeError, OSError, ...
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise InputError(f"estimates table {p}: not a readable Parquet file ({first[:160]}); "
+                         "write it with `bsdpipe classify` or as Parquet (node_id, bsd).") from None
 
 
 def estimates_from_frame(frame: pl.DataFrame, index: GraphArrays, name: str = "estimates"
@@ -270,7 +280,7 @@ def estimates_from_frame(frame: pl.DataFrame, index: GraphArrays, name: str = "e
 def estimate_probs(version: Version, name: str, index: GraphArrays) -> np.ndarray | None:
     """``estimates/<name>.parquet``'s per-bit probabilities -> (n_nodes, 4) float64 FBLR
     (nan where a node has no estimate), or None when the table has no probability columns."""
-    frame = pl.read_parquet(estimates_path(version, name))
+    frame = _read_estimates(estimates_path(version, name))
     from bsdpipe.localise.beyond.observation import PROB_COLUMN_NAMES
 
     cols = next((c for c in PROB_COLUMN_NAMES if all(x in frame.columns for x in c)), None)

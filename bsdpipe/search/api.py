@@ -45,7 +45,13 @@ def _check_engine(engine: str) -> None:
 def _check_k(k: Any) -> int:
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or int(k) < 1:
         raise InputError(f"k = {k!r}: the number of routes to return must be an integer >= 1.")
+    if int(k) > MAX_K:
+        raise InputError(f"k = {k}: at most {MAX_K:,} routes can be returned; pass a smaller k.")
     return int(k)
+
+
+#: largest k (a DuckDB LIMIT and numpy index must hold it; no city has this many routes)
+MAX_K = 2**31 - 1
 
 
 def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k: int = 10,

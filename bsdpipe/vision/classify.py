@@ -36,7 +36,7 @@ import polars as pl
 
 from bsdpipe.core.errors import InputError, WarehouseError
 from bsdpipe.core.progress import Progress
-from bsdpipe.core.vision_config import VIEW_BIT, VIEWS, TrainConfig, to_dict
+from bsdpipe.core.vision_config import ARCHS, VIEW_BIT, VIEWS, TrainConfig, to_dict
 from bsdpipe.vision.panorama import decode_crops, read_crops, read_index, stage_name
 
 log = logging.getLogger(__name__)
@@ -245,12 +245,44 @@ def load_model(folder: str | Path, task: str):
     p = Path(folder) / f"{task}.pt"
     if not p.is_file():
         raise InputError(f"model file {p} not found; train one with `bsdpipe train`.")
-    ck = torch.load(p, map_location="cpu", weights_only=False)
-    meta = ck["meta"]
+    try:  # weights_only: tensors and plain containers only, never arbitrary objects / code
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"model file {p}: not a bsdpipe model (refused to load: {first[:200]}); "
+                         "retrain it with `bsdpipe train`.") from None
+    meta = _check_model_meta(p, ck)
     model = build_net(meta["arch"], meta["width"])
-    model.load_state_dict(ck["state_dict"])
+    try:
+        model.load_state_dict(ck["state_dict"])
+    except (RuntimeError, KeyError, TypeError) as e:
+        first = str(e).strip().splitlines()[0]
+        raise InputError(f"model file {p}: weights do not fit a {meta['arch']!r} net "
+                         f"({first[:200]}); retrain it with `bsdpipe train`.") from None
     model.eval()
     return model, meta
+
+
+#: the model file's ``meta`` schema: key -> accepted types
+MODEL_META = {"arch": (str,), "width": (int, float), "input_size": (int,),
+              "mean": (list, tuple), "std": (list, tuple)}
+
+
+def _check_model_meta(p: Path, ck: Any) -> dict[str, Any]:
+    if not isinstance(ck, dict) or not isinstance(ck.get("meta"), dict) or \
+            not isinstance(ck.get("state_dict"), dict):
+        raise InputError(f"model file {p}: not a bsdpipe model (want a dict with 'meta' and "
+                         "'state_dict'); retrain it with `bsdpipe train`.")
+    meta = ck["meta"]
+    bad = [k for k, t in MODEL_META.items()
+           if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
+    if not bad and meta["arch"] not in ARCHS:
+        bad.append(f"arch={meta['arch']!r} (known: {sorted(ARCHS)})")
+    if not bad and not (0 < float(meta["width"]) <= 8 and 8 <= meta["input_size"] <= 1024):
+        bad.append("width / input_size out of range")
+    if bad:
+        raise InputError(f"model file {p}: bad metadata {bad}; retrain it with `bsdpipe train`.")
+    return meta
 
 
 def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_city: str,

@@ -180,6 +180,10 @@ def _check_complete(buf: bytes, kind: str) -> None:
         raise BadImage("truncated PNG (no IEND chunk)")
 
 
+#: most pixels a panorama may decode to (after JPEG reduced decoding): 8192 x 4096 fits; a
+#: larger image is a reject, read from its header before any pixel is decoded
+MAX_DECODE_PIXELS = 40_000_000
+
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}
 
@@ -203,6 +207,9 @@ def decode_panorama(buf: bytes, crop: CropConfig, snap: SnapConfig) -> tuple[np.
     if kind == "jpeg" and crop.reduced_decode:
         while r < 8 and w / (2 * r) >= need:
             r *= 2
+    if (w // r) * (h // r) > MAX_DECODE_PIXELS:
+        raise BadImage(f"{w} x {h} pixels is over the limit of {MAX_DECODE_PIXELS:,} decoded "
+                       "pixels; downscale the panorama (e.g. to 8192 x 4096)")
     img = cv2.imdecode(np.frombuffer(buf, np.uint8), _REDUCED[r])
     if img is None:
         raise BadImage(f"{kind.upper()} data could not be decoded (corrupt)")

@@ -151,7 +151,18 @@ def expand(ctx: tuple, fr: Frontier, n: int) -> Frontier | None:
     hist[:, :-1] = hp[keep]
     hist[:, -1] = nloc[keep]
     r = fr.radix[parent]
-    path = fr.path[parent] + choice.astype(np.uint64) * r
+    ch = choice.astype(np.uint64)
+    with np.errstate(over="ignore"):
+        path = fr.path[parent] + ch * r
+    # this route's own key wrapped (checked here, not only when it is extended, so a route of
+    # exactly max_len nodes is caught too)
+    wrapped = (ch > U64_MAX // np.maximum(r, np.uint64(1))) | (path < fr.path[parent])
+    if wrapped.any():
+        i = int(np.flatnonzero(wrapped)[0])
+        raise InputError(
+            f"route key overflow: the product of out-degrees along a route from start node "
+            f"{int(fr.start[parent[i]])} exceeds 2^64 at length {n}, so its path code does not "
+            f"fit uint64. Lower routes.max_len (now {m}) or simplify the graph.")
     pdeg = deg[parent].astype(np.uint64)
     ovf = r > (U64_MAX // np.maximum(pdeg, np.uint64(1)))
     with np.errstate(over="ignore"):
