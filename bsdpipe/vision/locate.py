@@ -63,8 +63,8 @@ def _rot(pitch_deg: float, roll_deg: float) -> np.ndarray:
     """World-level -> camera rotation for a camera pitched up by ``pitch`` and rolled
     clockwise by ``roll`` (x right, y up, z forward)."""
     p, r = math.radians(pitch_deg), math.radians(roll_deg)
-    rx = np.array([[1, 0, 0], [0, math.cos(p), math.sin(p)], [0, -math.sin(p), math.cos(p)]])
-    rz = np.array([[math.cos(r), math.sin(r), 0], [-math.sin(r), math.cos(r), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
+    rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
     return rz @ rx
 
 

@@ -1,0 +1,216 @@
+"""Capture manifest conventions on small real-format samples (CSV tables, JPEGs with EXIF
+written by piexif and GPano XMP packets), bad rows included, and the view geometry."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import piexif
+import pytest
+
+from bsdpipe.core.errors import InputError
+from bsdpipe.vision.locate import (
+    LocateConfig,
+    capture_views,
+    panorama_view_maps,
+    perspective_view_maps,
+)
+from bsdpipe.vision.manifests import Capture, read_exif_folder, read_sequence, read_xmp_gpano
+from bsdpipe.vision.panorama import crop_maps
+
+
+def _jpeg(path, w=128, h=64, seed=0):
+    img = np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    cv2.imwrite(str(path), img)
+    return path
+
+
+def _rat(x, den=100):
+    return (int(round(x * den)), den)
+
+
+def _dms(v):
+    v = abs(v)
+    d = int(v)
+    m = int((v - d) * 60)
+    s = (v - d - m / 60) * 3600
+    return ((d, 1), (m, 1), _rat(s, 10000))
+
+
+def _exif_bytes(heading=None, lat=None, lon=None, time=None, f35=None):
+    gps, exif = {}, {}
+    if heading is not None:
+        gps[piexif.GPSIFD.GPSImgDirection] = _rat(heading)
+        gps[piexif.GPSIFD.GPSImgDirectionRef] = b"T"
+    if lat is not None:
+        gps[piexif.GPSIFD.GPSLatitudeRef] = b"N" if lat >= 0 else b"S"
+        gps[piexif.GPSIFD.GPSLatitude] = _dms(lat)
+        gps[piexif.GPSIFD.GPSLongitudeRef] = b"E" if lon >= 0 else b"W"
+        gps[piexif.GPSIFD.GPSLongitude] = _dms(lon)
+    if time:
+        exif[piexif.ExifIFD.DateTimeOriginal] = time.encode()
+    if f35:
+        exif[piexif.ExifIFD.FocalLengthIn35mmFilm] = int(f35)
+    return piexif.dump({"0th": {}, "Exif": exif, "GPS": gps, "1st": {}})
+
+
+def _add_xmp(path, props: dict[str, str]):
+    """Insert a GPano XMP packet as an APP1 segment after SOI (Adobe XMP spec, part 3)."""
+    attrs = " ".join(f'GPano:{k}="{v}"' for k, v in props.items())
+    pkt = ('<?xpacket begin="" id="W5M0MpCehiHzreSzNTczkc9d"?><x:xmpmeta xmlns:x="adobe:ns:meta/">'
+           '<rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#"><rdf:Description '
+           f'rdf:about="" xmlns:GPano="http://ns.google.com/photos/1.0/panorama/" {attrs}/>'
+           '</rdf:RDF></x:xmpmeta><?xpacket end="w"?>').encode()
+    payload = b"http://ns.adobe.com/xap/1.0/\x00" + pkt
+    buf = path.read_bytes()
+    seg = b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload
+    path.write_bytes(buf[:2] + seg + buf[2:])
+
+
+def _csv(path, header, rows):
+    path.write_text("\n".join([",".join(header)] + [",".join(map(str, r)) for r in rows]) + "\n")
+    return path
+
+
+def _reasons(seq):
+    return {r["capture_id"]: r["reason"] for r in seq.rejects}
+
+
+def test_streetlearn_manifest(tmp_path):
+    for i in (0, 1, 2, 5):
+        _jpeg(tmp_path / f"p{i}.jpg", seed=i)
+    (tmp_path / "p3.jpg").write_bytes(b"this is not an image")
+    _csv(tmp_path / "meta.csv", ["pano_id", "lat", "lng", "yaw", "pitch", "roll", "camera_height"],
+         [["p2", 40.7, -74.0, 10, 1.5, -0.5, 2.5], ["p0", 40.7, -74.0, 350, 0, 0, 2.5],
+          ["p1", 40.7, -74.0, 20, 0, 0, 2.5], ["p3", 40.7, -74.0, 0, 0, 0, 2.5],
+          ["p4", 40.7, -74.0, 0, 0, 0, 2.5], ["p5", 40.7, -74.0, "", 0, 0, 2.5]])
+    seq = read_sequence(tmp_path / "meta.csv")
+    assert seq.convention == "streetlearn"
+    assert [c.capture_id for c in seq.captures] == ["p0", "p1", "p2"]  # file-name order
+    c2 = seq.captures[2]
+    assert (c2.yaw_deg, c2.pitch_deg, c2.roll_deg, c2.lon) == (10.0, 1.5, -0.5, -74.0)
+    why = _reasons(seq)
+    assert why["p3"].startswith("not a JPEG or PNG")
+    assert why["p4"] == "file not found"
+    assert why["p5"].startswith("no heading")
+    assert any("camera_height" in n for n in seq.notes)
+
+
+def test_gsv_heading_is_image_yaw(tmp_path):
+    _jpeg(tmp_path / "a.jpg")
+    _jpeg(tmp_path / "b.jpg")
+    _csv(tmp_path / "gsv.csv", ["panoid", "lat", "lng", "heading", "date", "file"],
+         [["a", 51.5, -0.1, 91.5, "2019-06", "a.jpg"], ["b", 51.5, -0.1, "north", "2019-06",
+                                                          "b.jpg"]])
+    seq = read_sequence(tmp_path / "gsv.csv")
+    assert seq.convention == "gsv"
+    a = seq.captures[0]
+    assert a.yaw_deg == 91.5 and a.travel_deg is None and a.heading_deg == 91.5
+    assert _reasons(seq)["b"].startswith("bad value")
+    assert len(seq.captures) == 1
+
+
+def test_mapillary_geometry_camera_type_and_order(tmp_path):
+    for n in ("m1", "m2", "m3", "m4"):
+        _jpeg(tmp_path / f"{n}.jpg", 128 if n != "m3" else 96, 64 if n != "m3" else 72)
+    geom = json.dumps({"type": "Point", "coordinates": [11.57, 48.14]}).replace('"', '""')
+    rows = [["m2", 30, f'"{geom}"', "spherical", "1600000002000", ""],
+            ["m1", 20, f'"{geom}"', "spherical", "1600000001000", ""],
+            ["m3", 40, f'"{geom}"', "perspective", "1600000003000", 60],
+            ["m4", "", f'"{geom}"', "spherical", "1600000004000", ""]]
+    _csv(tmp_path / "mly.csv", ["id", "compass_angle", "computed_geometry", "camera_type",
+                                "captured_at", "hfov_deg"], rows)
+    seq = read_sequence(tmp_path / "mly.csv")
+    assert seq.convention == "mapillary"
+    assert [c.capture_id for c in seq.captures] == ["m1", "m2", "m3"]  # by captured_at
+    assert seq.captures[0].lon == 11.57 and seq.captures[0].lat == 48.14
+    assert seq.captures[2].projection == "perspective" and seq.captures[2].hfov_deg == 60
+    assert seq.captures[0].projection == "panorama"
+    assert _reasons(seq)["m4"].startswith("no heading")
+
+
+def test_mapillary_perspective_without_fov_is_rejected(tmp_path):
+    _jpeg(tmp_path / "x.jpg", 96, 72)
+    _csv(tmp_path / "m.csv", ["id", "compass_angle", "lat", "lon", "camera_type"],
+         [["x", 10, 48.1, 11.5, "perspective"]])
+    seq = read_sequence(tmp_path / "m.csv")
+    assert not seq.captures and "field of view" in seq.rejects[0]["reason"]
+    seq = read_sequence(tmp_path / "m.csv", default_hfov_deg=70.0)
+    assert seq.captures[0].hfov_deg == 70.0
+
+
+def test_exif_and_gpano_folder(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    # b: GPano equirectangular with pose; a: plain EXIF heading; c: perspective with 35 mm focal
+    for name, kw in (("b", {"time": "2024:05:01 10:00:02"}),
+                     ("a", {"heading": 123.4, "lat": 51.5, "lon": -0.1,
+                            "time": "2024:05:01 10:00:01"}),
+                     ("c", {"heading": 200.0, "time": "2024:05:01 10:00:03", "f35": 26})):
+        p = _jpeg(d / f"{name}.jpg", 128 if name != "c" else 96, 64 if name != "c" else 72)
+        piexif.insert(_exif_bytes(**kw), str(p))
+    _add_xmp(d / "b.jpg", {"ProjectionType": "equirectangular", "PoseHeadingDegrees": "271.5",
+                           "PosePitchDegrees": "2.0", "PoseRollDegrees": "-1.0"})
+    p = _jpeg(d / "d.jpg")  # no heading at all
+    piexif.insert(_exif_bytes(time="2024:05:01 10:00:04"), str(p))
+    (d / "e.jpg").write_bytes((d / "a.jpg").read_bytes()[:40])  # truncated: unreadable
+    seq = read_exif_folder(d)
+    assert seq.convention == "exif"
+    assert [c.capture_id for c in seq.captures] == ["a", "b", "c"]  # DateTimeOriginal order
+    a, b, c = seq.captures
+    assert a.yaw_deg == pytest.approx(123.4) and a.lat == pytest.approx(51.5, abs=1e-4)
+    assert a.lon == pytest.approx(-0.1, abs=1e-4)
+    assert (b.yaw_deg, b.pitch_deg, b.roll_deg, b.projection) == (271.5, 2.0, -1.0, "panorama")
+    assert c.projection == "perspective"
+    assert c.hfov_deg == pytest.approx(math.degrees(2 * math.atan(36 / 52)))
+    why = _reasons(seq)
+    assert why["d"].startswith("no heading")
+    assert why["e"].startswith("unreadable image")
+    assert read_xmp_gpano((d / "b.jpg").read_bytes())["PoseHeadingDegrees"] == "271.5"
+    # the folder form goes through read_sequence too (no manifest inside)
+    assert [c.capture_id for c in read_sequence(d).captures] == ["a", "b", "c"]
+
+
+def test_bsdpipe_render_manifest_with_seq_and_odometry(tmp_path):
+    for i in range(3):
+        _jpeg(tmp_path / f"c{i}.jpg")
+    _csv(tmp_path / "manifest.csv", ["seq", "pano_id", "file", "yaw_deg", "distance_m"],
+         [[2, "c2", "c2.jpg", 90, 10], [0, "c0", "c0.jpg", 0, ""], [1, "c1", "c1.jpg", 45, 5]])
+    seq = read_sequence(tmp_path)
+    assert seq.convention == "bsdpipe"
+    assert [c.capture_id for c in seq.captures] == ["c0", "c1", "c2"]
+    assert [c.distance_m for c in seq.captures] == [None, 5.0, 10.0]
+    assert seq.has_headings and not seq.rejects
+
+
+def test_unknown_convention_is_one_clear_error(tmp_path):
+    _csv(tmp_path / "x.csv", ["foo", "bar"], [[1, 2]])
+    with pytest.raises(InputError, match="match no known convention"):
+        read_sequence(tmp_path / "x.csv")
+    with pytest.raises(InputError, match="no such folder"):
+        read_sequence(tmp_path / "missing")
+
+
+def test_level_panorama_views_match_ingest_crops():
+    mx, my = panorama_view_maps(512, 256, 64, 90.0, 37.0)
+    ex, ey = crop_maps(512, 256, 64, 90.0, 37.0)
+    assert np.array_equal(mx, ex) and np.array_equal(my, ey)
+    # a pitched camera: the level view's horizon row moves by the pitch (rows per degree)
+    _, py = panorama_view_maps(512, 256, 64, 90.0, 0.0, pitch_deg=10.0)
+    centre = float(py[32, 32] - ey[32, 32])
+    assert centre == pytest.approx(10.0 * 256 / 180.0, abs=0.3)
+
+
+def test_perspective_coverage_forward_image_sees_only_front():
+    img = np.random.default_rng(0).integers(0, 255, (90, 90, 3), dtype=np.uint8)
+    cap = Capture("x", None, "perspective", yaw_deg=10.0, hfov_deg=90.0)
+    crops, seen = capture_views(img, cap, LocateConfig(crop_size=90))
+    assert seen.tolist() == [True, False, False, False]
+    # a 90 deg view of a 90 deg image of the same size is the image itself
+    assert np.abs(crops[0].astype(int) - img.astype(int)).mean() < 1.0
+    # a 170 deg image reaches 85 deg: under half of a side view (45..135 deg) is covered
+    _, _, cover = perspective_view_maps(400, 300, 170.0, 64, 90.0, 90.0)
+    assert 0.35 < cover < 0.55
