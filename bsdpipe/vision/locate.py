@@ -457,6 +457,7 @@ def locate(version: Any, images: str | Path, model_dir: str | Path,
     seq = read_sequence(images, convention, hfov_deg)
     loc = Locator(version, model_dir, method, cfg)
     res = loc.run(seq, read_truth(truth) if truth else None)
+    res["city"] = getattr(version, "city", None) or Path(version.path).parent.name
     if out is not None:
         res["outputs"] = write_outputs(res, loc.ga, out)
     return res

@@ -326,6 +326,7 @@ def read_manifest_sequence(path: str | Path, folder: str | Path | None = None,
                          "table or a folder of images.")
     folder = Path(folder) if folder is not None else path.parent
     df = _read_table(path)
+    df = df.rename({c: c.strip() for c in df.columns if c != c.strip()})
     conv = convention or detect_convention(df.columns)
     if conv not in CONVENTIONS:
         raise InputError(f"convention {conv!r}: choose from {list(CONVENTIONS)} or exif.")
@@ -456,7 +457,7 @@ def _finish(seq: CaptureSequence, rows: list[tuple[Any, Capture]]) -> None:
     carry = 0.0
     for _, c in rows:
         if with_h and c.heading_deg is None:
-            seq.rejects.append({"capture_id": c.capture_id, "file": str(c.file),
+            seq.rejects.append({"capture_id": c.capture_id, "file": c.file.name,
                                 "reason": "no heading (the other captures have one)"})
             carry += c.distance_m or 0.0
             continue
