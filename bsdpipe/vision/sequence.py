@@ -44,7 +44,7 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
     from bsdpipe.ingest.osm import load_map
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.store.graph_io import load_graph_arrays
-    from bsdpipe.vision.panorama import _cv_threads, extract_crops
+    from bsdpipe.vision.panorama import cv_threads, extract_crops
     from bsdpipe.vision.render import prepare_scene, render_panorama
 
     if n_routes < 1 or length < 2:
@@ -97,7 +97,7 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
     prog = Progress(len(jobs), "render routes")
     t1 = time.perf_counter()
     try:
-        with _cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+        with cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
             for _ in ex.map(one, jobs):
                 prog.update()
         for r in range(n_routes):
