@@ -92,7 +92,7 @@ def main() -> None:
     qj = float((bits_ok[:2].sum()) / max(bits_n[:2].sum(), 1))
     qg = float((bits_ok[2:].sum()) / max(bits_n[2:].sum(), 1)) if bits_n[2:].sum() else 0.5
     # simulated: same routes, same headings, flips at the measured per-bit accuracy
-    ctx = ExtendedContext.from_version(v, ObservationModel.symmetric(qj, max(qg, 0.5001)))
+    ctx = ExtendedContext.from_version(v, ObservationModel.symmetric(max(qj, 0.5001), max(qg, 0.5001)))
     ff = ctx.forward_filter(loc.ff.cfg.motion, odometry=a.method == "hmm+odometry")
     rng = np.random.default_rng(0)
     sim = []
