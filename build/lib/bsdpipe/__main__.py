@@ -1,5 +1,0 @@
-import sys
-
-from bsdpipe.cli import main
-
-sys.exit(main())
