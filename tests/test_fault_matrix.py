@@ -1,0 +1,110 @@
+"""kill -9 at five points of a city build (inside the map stage, inside the graph stage, in a
+route shard, in the route finalize, between the version's rename and the ``current`` flip):
+the published version stays current and whole, and the rerun publishes exactly what a clean
+build publishes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+from conftest import LONDON_SMALL_BBOX, extract
+
+from bsdpipe.build import build_city
+from bsdpipe.core.config import preset
+from bsdpipe.search import search
+from bsdpipe.stages import routes
+from bsdpipe.store import integrity
+from bsdpipe.store.warehouse import Warehouse
+
+CFG_B = {"graph": {"spacing_m": 12.0}, "routes": {"max_len": 12}}
+
+CHILD = textwrap.dedent("""
+    import json, os, signal, sys
+    from bsdpipe.build import build_city
+    from bsdpipe.core.config import Config
+    root, osm, bbox, cfg, point = sys.argv[1:6]
+    def die(*a, **k):
+        os.kill(os.getpid(), signal.SIGKILL)
+    def after(fn):
+        def run(*a, **k):
+            out = fn(*a, **k)
+            die()
+        return run
+    if point == "map":
+        import bsdpipe.ingest.osm as m
+        m.write_map = after(m.write_map)  # the stage's files written, not yet renamed
+    elif point == "graph":
+        import bsdpipe.stages.graph as g
+        g.write_graph = after(g.write_graph)
+    elif point == "shard":
+        import bsdpipe.stages.routes.write as w
+        orig = w.enumerate_routes
+        def enum(*a, **k):
+            for i, b in enumerate(orig(*a, **k)):
+                if i == 3:
+                    die()
+                yield b
+        w.enumerate_routes = enum
+    elif point == "finalize":
+        import bsdpipe.stages.routes.write as w
+        orig_len = w.write_length
+        def wl(tmp, length, tables, rc):
+            out = orig_len(tmp, length, tables, rc)
+            if length == 6:
+                die()
+            return out
+        w.write_length = wl
+    elif point == "flip":
+        from bsdpipe.store.warehouse import City
+        City.flip = die  # renamed to vNNNN, current not yet moved
+    build_city(root, "ldn", osm, Config.from_dict(json.loads(cfg)),
+               tuple(map(float, bbox.split(","))))
+    sys.exit(3)  # the kill point was never reached
+""")
+
+
+def cfg_b():
+    return preset("paper").replace(**CFG_B)
+
+
+@pytest.fixture(scope="module")
+def clean_b(tmp_path_factory):
+    """The content hash of a clean build with config B."""
+    root = tmp_path_factory.mktemp("clean")
+    build_city(root, "ldn", extract("london"), cfg_b(), LONDON_SMALL_BBOX)
+    return routes.content_hash(Warehouse(root).current("ldn"))
+
+
+@pytest.mark.parametrize("point", ["map", "graph", "shard", "finalize", "flip"])
+def test_kill9_leaves_current_whole_and_rerun_equals_clean_build(point, clean_b, tmp_path):
+    root = tmp_path / "wh"
+    build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)  # config A
+    city = Warehouse(root).city("ldn")
+    before = city.current()
+    r = subprocess.run([sys.executable, "-c", CHILD, str(root), str(extract("london")),
+                        ",".join(map(str, LONDON_SMALL_BBOX)), json.dumps(cfg_b().to_dict()),
+                        point], capture_output=True, text=True)
+    assert r.returncode == -signal.SIGKILL, (point, r.returncode, r.stderr[-1500:])
+
+    # readers still see the old version, whole
+    cur = city.current()
+    assert cur.path == before.path
+    rep = integrity.verify(cur.path, cur.manifest(), deep=True)
+    assert rep["ok"], rep
+    assert search(cur, [0, 0, 0], k=1)["hamming"].to_list() == [0]
+
+    # the rerun completes and publishes what a clean build publishes
+    build_city(root, "ldn", extract("london"), cfg_b(), LONDON_SMALL_BBOX)
+    cur = city.current()
+    assert cur.path != before.path
+    rep = integrity.verify(cur.path, cur.manifest(), deep=True)
+    assert rep["ok"], rep
+    assert routes.content_hash(cur) == clean_b
+    assert not list(cur.path.glob(".tmp-*")) and not list(cur.path.glob("_routes_work"))
+    assert not list(city.path.glob(".build-*")), sorted(p.name for p in city.path.iterdir())
+    assert before.path.is_dir() and integrity.verify(before.path, before.manifest())["ok"]
