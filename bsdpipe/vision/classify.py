@@ -263,9 +263,11 @@ def load_model(folder: str | Path, task: str):
     return model, meta
 
 
-#: the model file's ``meta`` schema: key -> accepted types
-MODEL_META = {"arch": (str,), "width": (int, float), "input_size": (int,),
-              "mean": (list, tuple), "std": (list, tuple)}
+#: the model file's ``meta`` schema: key -> accepted types (required keys)
+MODEL_META = {"arch": (str,), "width": (int, float), "input_size": (int,)}
+#: optional keys: key -> accepted types
+MODEL_META_OPTIONAL = {"mean": (int, float, list, tuple), "std": (int, float, list, tuple),
+                       "task": (str,), "views": (list, tuple, str)}
 
 
 def _check_model_meta(p: Path, ck: Any) -> dict[str, Any]:
@@ -276,6 +278,8 @@ def _check_model_meta(p: Path, ck: Any) -> dict[str, Any]:
     meta = ck["meta"]
     bad = [k for k, t in MODEL_META.items()
            if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
+    bad += [k for k, t in MODEL_META_OPTIONAL.items()
+            if k in meta and (not isinstance(meta[k], t) or isinstance(meta[k], bool))]
     if not bad and meta["arch"] not in ARCHS:
         bad.append(f"arch={meta['arch']!r} (known: {sorted(ARCHS)})")
     if not bad and not (0 < float(meta["width"]) <= 8 and 8 <= meta["input_size"] <= 1024):
