@@ -23,6 +23,7 @@ from bsdpipe.evaluate.inputs import (
 from bsdpipe.evaluate.metrics import summarise_result
 from bsdpipe.evaluate.run import evaluate_routes
 from bsdpipe.localise import Criterion, Localiser
+from bsdpipe.store.artifacts import Artifacts
 
 
 def test_drawn_routes_are_simple_paths_and_seeded():
@@ -303,7 +304,7 @@ def test_evaluate_cli_writes_the_run(london_small, tmp_path):
     rc = main(["evaluate", "--warehouse", str(root), "--city", "london-small", "--routes", "12",
                "--route-len", "20", "--seed", "5", "--run", "cli-test", "--json"])
     assert rc == 0
-    d = london_small.stage_path("eval/cli-test")
+    d = Artifacts.of(london_small).path("eval", "cli-test")
     for f in ("results.parquet", "localisation.parquet", "test_routes.parquet", "report.md",
               "localisation_vs_length.png", "hamming_histograms.png", "map_steps.png"):
         assert (d / f).is_file(), f
@@ -317,7 +318,7 @@ def test_evaluate_cli_writes_the_run(london_small, tmp_path):
                "--no-figures"])
     assert rc == 0
     a = pl.read_parquet(d / "localisation.parquet")
-    b = pl.read_parquet(london_small.stage_path("eval/cli-test-2") / "localisation.parquet")
+    b = pl.read_parquet(Artifacts.of(london_small).path("eval", "cli-test-2") / "localisation.parquet")
     assert a.equals(b)
     # bad inputs: one clear error, exit 2, nothing written
     assert main(["evaluate", "--warehouse", str(root), "--city", "london-small", "--q", "1.5",
@@ -328,7 +329,7 @@ def test_evaluate_cli_writes_the_run(london_small, tmp_path):
     bad.write_text("route_id,step,node_id\n0,0,0\n0,1,0\n")
     assert main(["evaluate", "--warehouse", str(root), "--city", "london-small",
                  "--test-routes", str(bad), "--run", "bad"]) == 2
-    assert not london_small.has_stage("eval/bad")
+    assert not Artifacts.of(london_small).exists("eval", "bad")
 
 
 def test_localise_cli_prints_steps(london_small, capsys):

@@ -13,6 +13,7 @@ from extended_helpers import unique_on_routes
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.store.artifacts import Artifacts
 from bsdpipe.store.graph_io import load_graph_arrays
 
 LEN = 20
@@ -36,7 +37,7 @@ def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
     from bsdpipe.localise.beyond.runner import ExtendedContext
 
     _, summary = q1_run
-    d = london_small.stage_path("eval/ext-q1")
+    d = Artifacts.of(london_small).path("eval", "ext-q1")
     res = pl.read_parquet(d / "results.parquet")
     assert res.height == len(METHODS) * 16 * LEN
     assert res.group_by("method").len().sort("method")["len"].to_list() == [16 * LEN] * 3
@@ -75,7 +76,7 @@ def test_paper_and_extended_methods_side_by_side(london_small, q1_run):
     alone = evaluate_city(london_small, LocaliseConfig(q=1.0, n_routes=16, route_len=LEN,
                                                        seed=4, methods=("bsd+turns",)),
                           run="ext-q1-paper", figures=False, show_progress=False)
-    a = pl.read_parquet(london_small.stage_path("eval/ext-q1-paper") / "localisation.parquet")
+    a = pl.read_parquet(Artifacts.of(london_small).path("eval", "ext-q1-paper") / "localisation.parquet")
     b = pl.read_parquet(d / "localisation.parquet").filter(pl.col("method") == "bsd+turns")
     assert a.equals(b)
     assert alone["results"][0]["criteria"] == items["bsd+turns"]["criteria"]
@@ -103,7 +104,7 @@ def test_unknown_method_is_a_clear_error(london_small, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "hmm+magic" in err and "hmm+heading" in err and "bsd+turns" in err
-    assert not london_small.has_stage("eval/bad-method")
+    assert not Artifacts.of(london_small).exists("eval", "bad-method")
 
 
 def test_q_sweep_covers_the_extended_methods(london_small):

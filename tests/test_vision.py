@@ -23,6 +23,7 @@ from bsdpipe.core.vision_config import (
     TrainConfig,
     render_preset,
 )
+from bsdpipe.store.artifacts import Artifacts
 from bsdpipe.store.warehouse import Warehouse
 from bsdpipe.vision import panorama as P
 from bsdpipe.vision import render as R
@@ -444,7 +445,7 @@ def test_end_to_end_on_real_london_clip(tmp_path, capsys):
         m = out["metrics"][task]
         assert m["test_all"]["n"] == 120  # 60 panoramas x 2 views
         assert 0.0 <= m["test_all"]["accuracy"] <= 1.0
-    assert (vb.stage_path("models/m") / "junc.pt").is_file()
+    assert (Artifacts.of(vb).path("models", "m") / "junc.pt").is_file()
     with pytest.raises(InputError, match="also a training city"):
         C.train_classifiers(root, ["lon-a", "lon-b"], "lon-b", set_name="t", cfg=tcfg)
     # classify through the CLI (--json prints the same result the library returns)

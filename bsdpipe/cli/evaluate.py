@@ -84,7 +84,8 @@ def _render_evaluate(r: dict[str, Any]) -> str:
 
     lines = [f"eval {r['run']} ({r['city']} {r['version']}): {r['routes']} routes x "
              f"{r['route_len']} nodes, criterion {r['criterion']}, engine {r['engine']}, "
-             f"{r['seconds']} s", f"  written to {r['path']}", ""]
+             f"{r['seconds']} s", f"  written to {r['path']}",
+             *[f"  warning: {w['warning']}" for w in r.get("artifact_warnings") or []], ""]
     sw = max([12] + [len(str(m["setting"])) for m in r["results"]])
     head = f"{'setting':<{sw}} {'method':<13} " + " ".join(f"{'0-' + str(L):>5}" for L in BOUNDS)
     head += f" {'false':>6} {'top1@20':>8} {'top1@40':>8}"
@@ -191,7 +192,8 @@ def _c(x) -> str:
 def register(sub) -> None:
     p = command(sub, "evaluate", _evaluate,
                 "evaluate the localiser on test routes (paper Figures 5, 6, 8, 9): writes "
-                "eval/<run>/ with results.parquet, report.md and figures", _render_evaluate)
+                "artifacts/eval/<run>/ of the city (kept across rebuilds) with results.parquet, report.md "
+                "and figures", _render_evaluate)
     p.add_argument("--city", required=True, help="city name in the warehouse")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--routes", type=int, help="number of random test routes (default 150)")

@@ -30,23 +30,32 @@ Map data (c) OpenStreetMap contributors, ODbL 1.0."""
 
 def _locate(args) -> dict[str, Any]:
     from bsdpipe.store.warehouse import Warehouse
-    from bsdpipe.vision.locate import LocateConfig, find_model, locate
+    from bsdpipe.vision.locate import LocateConfig, locate
+    from bsdpipe.vision.models import find_model
 
     wh = Warehouse(args.warehouse)
     v = wh.current(args.city)
     if args.hfov is not None and not 10 <= args.hfov <= 170:
         raise InputError(f"--hfov {args.hfov}: a perspective field of view is 10..170 deg.")
-    model_dir = args.model_dir or find_model(wh.current(args.model_city or args.city), args.model)
+    stale = None
+    if args.model_dir:
+        model_dir = args.model_dir
+    else:
+        model_dir, entry = find_model(wh.current(args.model_city or args.city), args.model)
+        stale = entry["stale"]
     res = locate(v, args.images, model_dir, method=args.method, truth=args.truth,
                  convention=args.convention, hfov_deg=args.hfov, out=args.out,
                  cfg=LocateConfig(threads=args.threads))
     res["city"] = args.city
+    res["artifact_warnings"] = [stale] if stale else []
     return res
 
 
 def _locate_text(r: dict[str, Any]) -> str:
     lines = [f"{r['city']}: {r['captures']} of {r['rows']} captures ({r['convention']}), method "
              f"{r['method']}, model {r['model']}; headings: {'yes' if r['headings'] else 'no'}"]
+    for w in r.get("artifact_warnings") or []:
+        lines.append(f"  warning: {w['warning']}")
     for n in r["notes"]:
         lines.append(f"  note: {n}")
     for j in r["rejects"]:
@@ -95,7 +104,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--city", required=True)
     p.add_argument("--images", type=Path, required=True,
                    help="a folder of images (with manifest.csv, else EXIF/XMP) or a manifest file")
-    p.add_argument("--model", help="model name in models/ of --model-city (default: the only one)")
+    p.add_argument("--model", help="model name of --model-city (`bsdpipe models list`), or `best` (highest "
+                   "held-out balanced accuracy); default: the only one")
     p.add_argument("--model-city", help="city whose current version holds the model (default --city)")
     p.add_argument("--model-dir", type=Path, help="a model folder anywhere")
     p.add_argument("--method", default="hmm+heading",

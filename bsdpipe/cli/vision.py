@@ -1,9 +1,10 @@
 """``bsdpipe render | ingest-panoramas | train | classify``: the vision side.
 
 render            panoramas rendered from a city's map at its graph nodes -> renders/<set>/
-ingest-panoramas  a folder of equirectangular JPEG/PNG + manifest -> panoramas[-<set>]/
+ingest-panoramas  a folder of equirectangular JPEG/PNG + manifest -> artifacts/panoramas/<set>/
 train             DETECT_JUNC + DETECT_BGAP CNNs on some cities, tested on a held-out one
-classify          every panorama of a city -> estimates/<model>.parquet
+                  -> artifacts/models/<name>/ of the test city
+classify          every panorama of a city -> artifacts/estimates/<name>/
 """
 
 from __future__ import annotations
@@ -93,7 +94,7 @@ def _ingest(args) -> dict[str, Any]:
     info = ingest_panoramas(v, folder, manifest=args.manifest, crop=crop, snap=snap,
                             set_name=set_name)
     secs = info["seconds"] or 1e-9
-    return {"city": args.city, "stage": info["stage"], "folder": info["folder"],
+    return {"city": args.city, "stage": info["stage"], "path": info["path"], "folder": info["folder"],
             "manifest_rows": info["manifest_rows"], "ingested": info["ingested"],
             "rejected": info["rejected"], "reject_reasons": info["reject_reasons"],
             "crops": info["crops"], "seconds": info["seconds"],
@@ -152,7 +153,8 @@ def _classify(args) -> dict[str, Any]:
 
 
 def _classify_text(r: dict[str, Any]) -> str:
-    return (f"{r['city']}: {r['panoramas']} panoramas classified with {r['model']} -> "
+    warn = "".join(f"warning: {w['warning']}\n" for w in r.get("artifact_warnings") or [])
+    return warn + (f"{r['city']}: {r['panoramas']} panoramas classified with {r['model']} -> "
             f"{r['path']} ({r['nodes']} nodes, {r['crops_per_s']} crops/s)\n"
             f"  bit accuracy vs ground truth: {r['bit_accuracy']}\n"
             f"  next: bsdpipe evaluate --city {r['city']} --estimates {r['name']}")
@@ -166,10 +168,9 @@ def _figure(args) -> dict[str, Any]:
     v = _version(args)
     est = None
     if args.estimates:
-        p = v.stage_path("estimates") / f"{args.estimates}.parquet"
-        if not p.is_file():
-            raise InputError(f"no estimates {args.estimates!r} ({p}); run `bsdpipe classify`.")
-        est = pl.read_parquet(p)
+        from bsdpipe.evaluate.inputs import estimates_path
+
+        est = pl.read_parquet(estimates_path(v, args.estimates))
     pats = [int(x, 2) for x in args.patterns.split(",")] if args.patterns else None
     kw = {"patterns": pats} if pats else {}
     shown = example_figure(v, args.out, set_name=args.set, pano_ids=args.pano, estimates=est,
@@ -223,7 +224,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     hold_city_lock(p, "ingest-panoramas", create=False)
 
     p = command(sub, "train", _train, "train DETECT_JUNC and DETECT_BGAP on the panorama crops of "
-                "some cities and test on a held-out city -> models/<name>/ of the test city",
+                "some cities and test on a held-out city -> the test city's model artifact <name> "
+                "(artifacts/models/<name>/, kept across rebuilds)",
                 _train_text)
     p.add_argument("--train-cities", required=True, help="comma-separated, e.g. munich,monaco,nyc")
     p.add_argument("--test-city", required=True)
@@ -241,11 +243,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--option", action="append", metavar="KEY=VALUE")
 
     p = command(sub, "classify", _classify, "classify every panorama of a city with a trained "
-                "model -> estimates/<name>.parquet (node_id, bsd, p_front..p_right)",
+                "model -> the city's estimates artifact <name> (node_id, bsd, p_front..p_right)",
                 _classify_text)
     p.add_argument("--city", required=True)
-    p.add_argument("--model", required=True, help="model name (models/<name>/)")
-    p.add_argument("--model-city", help="city whose version holds models/<name>/ (default --city)")
+    p.add_argument("--model", required=True, help="model name (`bsdpipe models list`) or `best`")
+    p.add_argument("--model-city", help="city whose artifacts hold the model (default --city)")
     p.add_argument("--model-dir", type=Path, help="a model folder anywhere (overrides --model-city)")
     p.add_argument("--set", help="panorama set (default: panoramas)")
     p.add_argument("--name", help="estimates name (default: the model name)")

@@ -12,6 +12,7 @@ import polars as pl
 
 from bsdpipe.core.config import LocaliseConfig
 from bsdpipe.core.errors import ConfigError, InputError, SchemaError, raise_all
+from bsdpipe.store import artifacts
 from bsdpipe.store.graph_io import GraphArrays
 from bsdpipe.store.warehouse import Version
 
@@ -221,16 +222,27 @@ def simulate_estimates(true_bsd: np.ndarray, q_junction: float, q_gap: float,
 
 
 def estimates_path(version: Version, name: str) -> Path:
-    return version.stage_path("estimates") / f"{name}.parquet"
+    """The city's estimates table ``name`` (its artifact area first, then the version)."""
+    p, _ = artifacts.resolve(version, "estimates", name)
+    if p is None or not p.is_file():
+        have = artifacts.available(version, "estimates")
+        raise InputError(f"estimates {name!r}: no such table for city "
+                         f"{artifacts.city_of(version).name!r}; available: {have or 'none'} "
+                         "(`bsdpipe classify`, `bsdpipe estimates import`, or drop --estimates "
+                         "to simulate with --q).")
+    return p
+
+
+def estimates_staleness(version: Version, name: str) -> dict | None:
+    """A warning record when estimates ``name`` was made on another version than ``version``'s
+    city's current one (logged), else None."""
+    _, meta = artifacts.resolve(version, "estimates", name)
+    return artifacts.warn_stale(version, "estimates", name, meta)
 
 
 def load_estimates(version: Version, name: str, index: GraphArrays) -> np.ndarray:
-    """``estimates/<name>.parquet`` -> (n_nodes,) int16 estimated BSD per node (-1: none)."""
+    """Estimates table ``name`` -> (n_nodes,) int16 estimated BSD per node (-1: none)."""
     p = estimates_path(version, name)
-    if not p.is_file():
-        have = sorted(x.stem for x in p.parent.glob("*.parquet")) if p.parent.is_dir() else []
-        raise InputError(f"estimates {name!r}: no {p}; available: {have or 'none'} (create one "
-                         "with the vision stage, or drop --estimates to simulate with --q).")
     return estimates_from_frame(_read_estimates(p), index, name=str(p))
 
 

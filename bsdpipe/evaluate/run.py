@@ -37,7 +37,8 @@ Metrics per method and q (and criterion)
   true last 5 nodes / on the true node (growing query, whatever the criterion says).
 - ``tracking``: % of tracking steps (after a localisation) with the true current location.
 
-Output ``eval/<run>/`` (written atomically by ``Version.write_stage``)
+Output ``<city>/artifacts/eval/<run>/`` (written atomically by ``Artifacts.write``; it
+survives rebuilds of the city)
 ---------------------------------------------------------------------
 - ``test_routes.parquet``: route_id, step (0-based), node_id.
 - ``results.parquet``: one row per route x method x setting (q) x step: route_id, method,
@@ -83,6 +84,7 @@ from bsdpipe.evaluate.inputs import (
     draw_test_routes,
     estimate_probs,
     estimates_for_routes,
+    estimates_staleness,
     flip_uniforms,
     load_estimates,
     read_test_routes,
@@ -95,6 +97,7 @@ from bsdpipe.evaluate.paper import run_method
 from bsdpipe.evaluate.report import report_markdown
 from bsdpipe.evaluate.results import EvalInputs, EvalResult, MethodRun
 from bsdpipe.localise import Criterion, SearchFn, version_search
+from bsdpipe.store import artifacts
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 from bsdpipe.store.warehouse import Version, now_iso
 
@@ -241,7 +244,8 @@ def default_run_name(inputs: EvalInputs) -> str:
 
 def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
               figures: bool = True) -> dict[str, Any]:
-    """Write ``eval/<run>/`` atomically; returns the summary (with ``path``)."""
+    """Write the run into the city's ``artifacts/eval/<run>/`` atomically; returns the summary
+    (with ``path`` and ``artifact_warnings``: inputs made on an older version)."""
 
     run = run or default_run_name(inputs)
     summary = summarise_result(res, inputs.index)
@@ -253,7 +257,13 @@ def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
                             "methods": list(inputs.cfg.methods),
                             "settings": [s.label for s in inputs.settings],
                             "criterion": inputs.cfg.criterion, "seconds": summary["seconds"]}
-    with inputs.version.write_stage(f"eval/{run}", info) as tmp:
+    stale = [w for w in [estimates_staleness(inputs.version, inputs.estimates)
+                         if inputs.estimates else None] if w is not None]
+    summary["artifact_warnings"] = stale
+    area = artifacts.Artifacts.of(inputs.version)
+    made = {"estimates": inputs.estimates, "test_routes": inputs.routes.source,
+            "routes_digest": inputs.routes.digest()}
+    with area.write("eval", run, inputs.version, inputs=made, info=info) as tmp:
         inputs.routes.table().write_parquet(tmp / "test_routes.parquet")
         results_frame(res, inputs.index).write_parquet(tmp / "results.parquet",
                                                        compression="zstd")
@@ -262,7 +272,7 @@ def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
         summary["figures"] = [p.name for p in pngs]
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
         (tmp / "report.md").write_text(report_markdown(inputs, summary))
-    summary["path"] = str(inputs.version.stage_path(f"eval/{run}"))
+    summary["path"] = str(area.path("eval", run))
     return summary
 
 

@@ -64,3 +64,31 @@ def partial_routes(version_path: Path) -> list[str]:
 def scratch_file(target: Path, pid: int | None = None) -> Path:
     """A hidden sibling of ``target`` to write first and rename onto it."""
     return target.with_name(f".{target.name}.tmp-{os.getpid() if pid is None else pid}")
+
+
+# -- artifacts: kept per city, outside its versions ---------------------------------------
+#: ``<city>/artifacts/<kind>/<name>/`` holds models, estimates, panorama sets, evaluation runs
+ARTIFACTS_DIR = "artifacts"
+#: each artifact folder's record of what it was made from
+ARTIFACT_META = "artifact.json"
+#: the estimates table inside an estimates artifact
+ESTIMATES_FILE = "estimates.parquet"
+ARTIFACT_KINDS = ("models", "estimates", "panoramas", "eval")
+
+
+def artifact_dir(city_path: Path, kind: str, name: str) -> Path:
+    return city_path / ARTIFACTS_DIR / kind / name
+
+
+def artifact_tmp(final: Path, n: int = 0) -> Path:
+    """A hidden sibling of an artifact folder to write first and rename into place."""
+    return final.with_name(f"{TMP_PREFIX}{final.name}-{os.getpid()}-{n}")
+
+
+def legacy_artifact(version_path: Path, kind: str, name: str) -> Path:
+    """Where older builds kept an artifact: inside the version it was made on."""
+    if kind == "estimates":
+        return version_path / "estimates" / f"{name}.parquet"
+    if kind == "panoramas":
+        return version_path / ("panoramas" if name == "default" else f"panoramas-{name}")
+    return version_path / kind / name

@@ -15,9 +15,10 @@ Two networks in plain torch (torchvision does not import beside this torch build
   connected layers) at half width, BatchNorm in place of LRN, no pre-training (Places205
   weights are not reachable here); default input 67 px (the paper: 227; CPU-sized here).
 
-Models: ``models/<name>/{junc,bgap}.pt`` (state_dict + meta) and ``metrics.json`` in the
-test city's version. Estimates: ``estimates/<name>.parquet`` (node_id, bsd, p_front, p_back,
-p_left, p_right, pano_id, source); the reverse-direction node of each snapped location gets
+Models: the test city's artifact ``artifacts/models/<name>/`` with ``{junc,bgap}.pt``
+(state_dict + meta) and ``metrics.json`` (:mod:`bsdpipe.vision.models`). Estimates: the
+city's artifact ``artifacts/estimates/<name>/estimates.parquet`` (node_id, bsd, p_front,
+p_back, p_left, p_right, pano_id, source); the reverse-direction node of each snapped location gets
 the swapped estimate (F<->B, L<->R) unless it has a panorama of its own.
 """
 
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,6 +37,7 @@ import polars as pl
 from bsdpipe.core.errors import InputError, WarehouseError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import ARCHS, VIEW_BIT, VIEWS, TrainConfig, to_dict
+from bsdpipe.store.layout import ESTIMATES_FILE
 from bsdpipe.vision.panorama import decode_crops, read_crops, read_index, stage_name
 
 log = logging.getLogger(__name__)
@@ -293,7 +294,8 @@ def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_c
                       set_name: str | None = None, cfg: TrainConfig | None = None,
                       name: str | None = None) -> dict[str, Any]:
     """Train JUNC + BGAP on ``train_cities``, test on ``test_city``; write
-    ``models/<name>/`` into the test city's current version. Returns the metrics."""
+    the test city's model artifact ``<name>`` (recording the versions it was made from).
+    Returns the metrics."""
     cfg = cfg or TrainConfig()
     from bsdpipe.store.warehouse import Warehouse
 
@@ -354,16 +356,23 @@ def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_c
         }
         result["metrics"][task] = m
         log.info("%s %s: balanced test accuracy %.3f", name, task, m["test_balanced"]["accuracy"])
+    from bsdpipe.store.artifacts import Artifacts
+    from bsdpipe.vision.models import training_record
+
+    inputs, info = training_record({c: wh.current(c) for c in train_cities}, tv, result)
     meta = {"arch": cfg.arch, "width": cfg.width, "input_size": S, "mean": MEAN, "std": STD,
-            "train_cities": list(train_cities), "test_city": test_city, "set": stage_name(set_name)}
-    info: dict[str, Any] = {"arch": cfg.arch, "train_cities": list(train_cities),
-                            "test_accuracy": {t: result["metrics"][t]["test_balanced"]["accuracy"]
-                                              for t in TASKS}}
-    with tv.write_stage(f"models/{name}", info) as tmp:
+            "train_cities": list(train_cities), "test_city": test_city, "set": stage_name(set_name),
+            "train_versions": inputs["train_cities"], "test_version": inputs["test_city"],
+            "held_out_balanced_accuracy": info["held_out_balanced_accuracy"],
+            "software": info["software"]}
+    result.update(held_out_balanced_accuracy=info["held_out_balanced_accuracy"],
+                  software=info["software"], train_versions=inputs["train_cities"])
+    area = Artifacts.of(tv)
+    with area.write("models", name, tv, inputs, info) as tmp:
         for task, model in models.items():
             _save_model(model, tmp / f"{task}.pt", {**meta, "task": task, "views": TASKS[task]})
         (tmp / "metrics.json").write_text(json.dumps(result, indent=2, default=float))
-    result["path"] = str(tv.stage_path(f"models/{name}"))
+    result["path"] = str(area.path("models", name))
     return result
 
 
@@ -379,20 +388,26 @@ def _reverse_bits(b: np.ndarray) -> np.ndarray:
 def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | None = None,
                   model_city: str | None = None, model_dir: str | Path | None = None,
                   name: str | None = None, threads: int = 1) -> dict[str, Any]:
-    """Classify every ingested panorama of ``city``: ``estimates/<name>.parquet``."""
+    """Classify every ingested panorama of ``city`` into its estimates artifact ``<name>``;
+    ``model`` is a model name of ``model_city`` (or ``best``)."""
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.store.warehouse import Warehouse
 
     torch = _torch()
     torch.set_num_threads(threads)
+    from bsdpipe.store.artifacts import Artifacts
+    from bsdpipe.vision.models import find_model
+    from bsdpipe.vision.panorama import panorama_staleness, set_key
+
     wh = Warehouse(warehouse)
     v = wh.current(city)
+    warnings = []
     if model_dir is None:
-        mv = wh.current(model_city or city)
-        model_dir = mv.stage_path(f"models/{model}")
-        if not Path(model_dir).is_dir():
-            raise InputError(f"no model {model!r} in {mv.path}/models; train one with "
-                             "`bsdpipe train` (or pass --model-city / --model-dir).")
+        model_dir, entry = find_model(wh.current(model_city or city), model)
+        model = entry["name"]  # "best" -> the model it resolved to
+        warnings.append(entry["stale"])
+    warnings.append(panorama_staleness(v, set_name))
+    warnings = [w for w in warnings if w is not None]
     name = name or model
     idx = read_index(v, set_name)
     tab = read_crops(v, set_name)
@@ -468,19 +483,17 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
     eb = truth["bsd"].to_numpy().astype(np.uint8)
     acc = {vname: round(float(np.mean(((tb >> VIEW_BIT[vname]) & 1) == ((eb >> VIEW_BIT[vname]) & 1))), 4)
            for vname in VIEWS}
-    d = v.stage_path("estimates")
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".tmp-{name}-{os.getpid()}.parquet"
-    est.write_parquet(tmp)
-    os.replace(tmp, d / f"{name}.parquet")
-    stages = dict(v.manifest().get("stages") or {})
-    stages[f"estimates/{name}"] = {"model": str(model_dir), "set": stage_name(set_name),
-                                   "nodes": est.height, "bit_accuracy": acc,
-                                   "test_balanced_accuracy": {
-                                       t: m["test_balanced"]["accuracy"]
+    area = Artifacts.of(v)
+    info = {"model": str(model_dir), "set": stage_name(set_name), "nodes": est.height,
+            "bit_accuracy": acc, "source": "classify",
+            "test_balanced_accuracy": {t: m["test_balanced"]["accuracy"]
                                        for t, m in crop_metrics.items()}}
-    v.update_manifest(stages=stages)
-    return {"city": city, "model": model, "name": name, "path": str(d / f"{name}.parquet"),
+    with area.write("estimates", name, v, {"model": model, "model_dir": str(model_dir),
+                                           "panoramas": set_key(set_name)}, info) as tmp:
+        est.write_parquet(tmp / ESTIMATES_FILE)
+    return {"city": city, "model": model, "name": name,
+            "path": str(area.path("estimates", name) / ESTIMATES_FILE),
+            "artifact_warnings": warnings,
             "panoramas": direct.height, "nodes": est.height,
             "nodes_in_graph": nodes.height, "reversed": rev.height,
             "crops": n_crops, "crops_per_s": round(n_crops / secs, 1) if secs > 0 else None,

@@ -179,19 +179,11 @@ class ViewClassifier:
 
 
 def find_model(version: Any, name: str | None) -> Path:
-    """``models/<name>`` of a city version; with no name, the only model there."""
-    root = version.stage_path("models")
-    have = sorted(p.name for p in root.iterdir() if (p / "junc.pt").is_file()) \
-        if root.is_dir() else []
-    if name is None:
-        if len(have) == 1:
-            return root / have[0]
-        raise InputError(f"{version.path}: {'no trained models' if not have else 'models ' + str(have)}"
-                         "; pass --model NAME (train one with `bsdpipe train`).")
-    if name not in have:
-        raise InputError(f"no model {name!r} in {root}; have {have or 'none'} (train one with "
-                         "`bsdpipe train`, or pass --model-dir).")
-    return root / name
+    """The folder of model ``name`` (or ``best``) of the city of ``version``; with no name,
+    the only model there (:func:`bsdpipe.vision.models.find_model`)."""
+    from bsdpipe.vision.models import find_model as find
+
+    return find(version, name)[0]
 
 
 # ---------------------------------------------------------------------------------------

@@ -20,8 +20,10 @@ heading; the crops are cut relative to that node's heading. A bad item (missing 
 truncated file, wrong aspect ratio, bad manifest values, no node within tolerance) goes to
 ``rejects.parquet`` with its reason; the rest go on.
 
-Stage ``panoramas/`` (or ``panoramas-<set>/``): ``index.parquet``, ``crops.parquet``
-(pano_id, node_id, view, image: encoded JPEG/PNG bytes), ``rejects.parquet``.
+A panorama set is a city artifact ``artifacts/panoramas/<set>/`` (``default`` for the unnamed
+set; it survives rebuilds and records the version whose graph it was snapped to; sets of older
+builds inside a version, ``panoramas[-<set>]/``, are still read): ``index.parquet``,
+``crops.parquet`` (pano_id, node_id, view, image: encoded JPEG/PNG bytes), ``rejects.parquet``.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ import shapely
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, SnapConfig
+from bsdpipe.store.artifacts import Artifacts, available, resolve, warn_stale
 
 log = logging.getLogger(__name__)
 
@@ -497,7 +500,10 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
     info: dict[str, Any] = {}
     n_crops = 0
     prog = Progress(len(work), "ingest panoramas")
-    with cv_threads(1), version.write_stage(stage, info) as tmp:
+    area = Artifacts.of(version)
+    made = {"folder": str(folder.resolve()),
+            "manifest": str(Path(manifest).resolve()) if manifest else None}
+    with cv_threads(1), area.write("panoramas", set_key(set_name), version, made, info) as tmp:
         writer = pq.ParquetWriter(tmp / "crops.parquet", CROPS_SCHEMA, compression="none")
         try:
             with ThreadPoolExecutor(max_workers=crop.workers) as ex:
@@ -555,6 +561,7 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
             "seconds": round(time.perf_counter() - t0, 3),
         })
     info["stage"] = stage
+    info["path"] = str(area.path("panoramas", set_key(set_name)))
     log.info("ingested %d of %d panoramas (%d rejected) into %s",
              info["ingested"], n, info["rejected"], stage)
     return dict(info)
@@ -564,24 +571,41 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
 # readers
 # ---------------------------------------------------------------------------------------
 
+def set_key(set_name: str | None) -> str:
+    """The artifact name of a panorama set (``default`` for the unnamed one)."""
+    stage_name(set_name)  # checks the name
+    return set_name or "default"
+
+
+def panorama_dir(version: Any, set_name: str | None = None) -> Path:
+    """The folder of a city's panorama set (its artifact area first, then the version)."""
+    p, _ = resolve(version, "panoramas", set_key(set_name))
+    if p is None:
+        have = available(version, "panoramas")
+        raise WarehouseError(f"city {version.path.parent.name!r}: no panorama set "
+                             f"{set_key(set_name)!r} (have {have or 'none'}); run "
+                             "`bsdpipe ingest-panoramas` for this city first.")
+    return p
+
+
+def panorama_staleness(version: Any, set_name: str | None = None) -> dict[str, Any] | None:
+    """A warning record (logged) when the set was snapped to another version's graph."""
+    _, meta = resolve(version, "panoramas", set_key(set_name))
+    return warn_stale(version, "panoramas", set_key(set_name), meta)
+
+
 def read_index(version: Any, set_name: str | None = None) -> pl.DataFrame:
-    stage = stage_name(set_name)
-    version.require(stage)
-    return pl.read_parquet(version.stage_path(stage) / "index.parquet")
+    return pl.read_parquet(panorama_dir(version, set_name) / "index.parquet")
 
 
 def read_rejects(version: Any, set_name: str | None = None) -> pl.DataFrame:
-    stage = stage_name(set_name)
-    version.require(stage)
-    return pl.read_parquet(version.stage_path(stage) / "rejects.parquet")
+    return pl.read_parquet(panorama_dir(version, set_name) / "rejects.parquet")
 
 
 def read_crops(version: Any, set_name: str | None = None,
                views: Iterable[int] | None = None) -> pa.Table:
     """Crops table (pano_id, node_id, view, image bytes), optionally only some views."""
-    stage = stage_name(set_name)
-    version.require(stage)
-    p = version.stage_path(stage) / "crops.parquet"
+    p = panorama_dir(version, set_name) / "crops.parquet"
     import pyarrow.dataset as ds
 
     filt = None
