@@ -177,7 +177,6 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
     """An estimates table with per-bit probabilities (the vision stage's p_front ...): bits
     the classifier cannot call (p = 0.5, hard decision 1) cost the soft extended methods
     nothing, while under q = 1 a hard wrong bit rules the true route out."""
-    from bsdpipe.evaluate.inputs import estimates_path
     from bsdpipe.evaluate.metrics import summarise_result
     from bsdpipe.evaluate.run import prepare, run_inputs
     from bsdpipe.localise.beyond.observation import ObservationModel
@@ -190,7 +189,7 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
     p = np.where(bits == 1, 0.95, 0.05)
     p[rng.random(p.shape) < 0.08] = 0.5
     hard = ((p >= 0.5).astype(np.uint8) << np.array([3, 2, 1, 0], np.uint8)).sum(1)
-    path = estimates_path(london_small, "soft-test")
+    path = london_small.path / "estimates" / "soft-test.parquet"  # where older builds kept it
     path.parent.mkdir(parents=True, exist_ok=True)
     pl.DataFrame({"node_id": np.arange(n, dtype=np.int32), "bsd": hard.astype(np.uint8),
                   "p_front": p[:, 0], "p_back": p[:, 1], "p_left": p[:, 2],

@@ -376,7 +376,8 @@ def test_short_training_lowers_loss_and_inference_shape(arch, tmp_path):
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
     p = C.predict_proba(model, x[:10])
     assert p.shape == (10,) and p.dtype == np.float32 and ((p >= 0) & (p <= 1)).all()
-    C._save_model(model, tmp_path / "junc.pt", {"arch": arch, "width": 0.5, "input_size": size})
+    C._save_model(model, tmp_path / "junc.pt", {"arch": arch, "width": 0.5, "input_size": size,
+                                                "mean": C.MEAN, "std": C.STD})
     m2, _meta = C.load_model(tmp_path, "junc")
     assert np.allclose(C.predict_proba(m2, x[:10]), p, atol=1e-6)
     if arch == "small":
