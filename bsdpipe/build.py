@@ -62,13 +62,22 @@ def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def resolve_extract(city: str, osm_path: str | Path | None = None) -> Path:
-    """The OSM extract for ``city``: an explicit path, else located/downloaded for the registry
-    city (``bsdpipe.ingest.data.locate_extract``). The city name is checked first (a slug)."""
+def resolve_extract(city: str, osm_path: str | Path | None = None, refresh: bool = False
+                    ) -> Path:
+    """The OSM extract for ``city``: an explicit path, else the registry city's extract under
+    its freshness policy (``bsdpipe.ingest.refresh``: local file, cached copy within
+    ``max_age``, or a conditional download; ``refresh`` asks the server regardless). The city
+    name is checked first (a slug)."""
     from bsdpipe.ingest.data import locate_extract
 
     check_city(city)
-    return Path(locate_extract(city, explicit=osm_path))
+    if osm_path is not None:
+        return Path(locate_extract(city, explicit=osm_path))
+    from bsdpipe.ingest.refresh import refresh_extract
+
+    ex, status = refresh_extract(city, refresh=refresh)
+    log.info("%s extract: %s", city, status["message"])
+    return Path(ex)
 
 
 def default_bbox(city: str, osm_path: str | Path) -> tuple[float, float, float, float] | None:

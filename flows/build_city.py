@@ -24,11 +24,12 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from bsdpipe import build
 from bsdpipe.core.config import Config, preset
+from bsdpipe.core.errors import BsdpipeError
 
 
 @task(retries=2, retry_delay_seconds=5)
-def fetch(city: str, osm_path: str | None) -> Path:
-    return build.resolve_extract(city, osm_path)
+def fetch(city: str, osm_path: str | None, refresh: bool = False) -> Path:
+    return build.resolve_extract(city, osm_path, refresh=refresh)
 
 
 @task
@@ -81,10 +82,11 @@ def publish(p, _routes_done, keep: int):
 @flow(name="build_city", task_runner=ThreadPoolTaskRunner(max_workers=2))
 def build_city(city: str, osm_path: str | None = None, config: dict | None = None,
                preset_name: str = "paper", bbox: list[float] | None = None,
-               warehouse: str = "warehouse", keep: int = 3, force: bool = False) -> dict:
+               warehouse: str = "warehouse", keep: int = 3, force: bool = False,
+               refresh: bool = False) -> dict:
     t0 = time.time()
     cfg = preset(preset_name) if config is None else Config.from_dict(config)
-    src = fetch(city, osm_path)
+    src = fetch(city, osm_path, refresh)
     p = plan(warehouse, city, src, cfg.to_dict(), bbox, force)
     if p.skip:
         return build.summary(p.published, skipped=True)
@@ -124,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
     ap.add_argument("--keep", type=int, default=3)
     ap.add_argument("--force", action="store_true")
+    ap.add_argument("--refresh", action="store_true",
+                    help="ask the server for a newer extract even within the registry's max_age")
     ap.add_argument("--dask", help="Dask scheduler address, or local:N for a local cluster")
     a = ap.parse_args(argv)
     bbox = [float(x) for x in a.bbox.split(",")] if a.bbox else None
@@ -131,8 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     r = runner_for(a.dask)
     if r is not None:
         fl = build_city.with_options(task_runner=r)
-    out = fl(city=a.city, osm_path=a.osm, preset_name=a.preset, bbox=bbox,
-             warehouse=a.warehouse, keep=a.keep, force=a.force)
+    try:
+        out = fl(city=a.city, osm_path=a.osm, preset_name=a.preset, bbox=bbox,
+                 warehouse=a.warehouse, keep=a.keep, force=a.force, refresh=a.refresh)
+    except BsdpipeError as e:  # bad input: one line, not the flow engine's traceback
+        print(f"build_city: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(out, indent=2, default=str))
     return 0
 

@@ -13,7 +13,7 @@ def _run(args):
     from bsdpipe.build import build_city, default_bbox, resolve_extract
 
     cfg = config_from_args(args)
-    osm_path = resolve_extract(args.city, args.osm)
+    osm_path = resolve_extract(args.city, args.osm, refresh=args.refresh)
     if args.keep < 1:
         from bsdpipe.core.errors import InputError
 
@@ -50,5 +50,7 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
     p.add_argument("--keep", type=int, default=3, help="published versions to keep")
     p.add_argument("--force", action="store_true", help="rebuild even if inputs are unchanged")
+    p.add_argument("--refresh", action="store_true", help="ask the server for a newer extract "
+                   "(conditional request) even within the registry's max_age")
     add_config_args(p)
     hold_city_lock(p, "build")

@@ -188,6 +188,19 @@ def _record_path(p: Path) -> Path:
     return p.with_name(p.name + ".json")
 
 
+def read_record(p: Path) -> tuple[Path, dict[str, Any]]:
+    """(path, content) of a cached extract's download record (content ``{}`` if unreadable)."""
+    rp = _record_path(Path(p))
+    try:
+        return rp, json.loads(rp.read_text())
+    except (OSError, ValueError):
+        return rp, {}
+
+
+def write_record(p: Path, rec: dict[str, Any]) -> None:
+    _write_record(p, rec)
+
+
 def download_spec(entry: CityEntry) -> dict[str, Any]:
     """What would be downloaded for ``entry``: url + method + body + cache file stem."""
     if entry.source.url:
@@ -260,8 +273,15 @@ def overpass_query(bbox: tuple[float, float, float, float], margin_m: float = 15
     )
 
 
-def fetch(entry: CityEntry, timeout_s: float = 120.0) -> Extract:
-    """Download ``entry``'s extract into the cache (verified, atomically) and return it."""
+class NotModified(Exception):
+    """The server answered 304 to a conditional request: the cached copy is current."""
+
+
+def fetch(entry: CityEntry, timeout_s: float = 120.0,
+          conditional: dict[str, str] | None = None) -> Extract:
+    """Download ``entry``'s extract into the cache (verified, atomically) and return it.
+    ``conditional``: request headers (If-None-Match / If-Modified-Since); a 304 answer raises
+    :class:`NotModified` and leaves the cache as it is."""
     spec = download_spec(entry)
     d = city_cache_dir(entry.name)
     d.mkdir(parents=True, exist_ok=True)
@@ -269,11 +289,15 @@ def fetch(entry: CityEntry, timeout_s: float = 120.0) -> Extract:
     log.info("downloading %s extract for %s from %s", spec["kind"], entry.name, spec["url"])
     if spec["kind"] == "overpass":  # the server may think for up to the query's [timeout:300]
         timeout_s = max(timeout_s, 330.0)
+    got: dict[str, str] = {}
     path, sha, nbytes = download(spec["url"], d, spec["stem"], body=body,
                                  expected_sha256=spec["sha256"], timeout_s=timeout_s,
-                                 what=f"city {entry.name!r} ({spec['kind']} download)")
+                                 what=f"city {entry.name!r} ({spec['kind']} download)",
+                                 headers=conditional, response_headers=got)
     rec = {"url": spec["url"], "kind": spec["kind"], "body_sha256": _body_sha(spec["body"]),
            "query": spec["body"], "sha256": sha, "bytes": nbytes, "fetched": now_iso(),
+           "checked": now_iso(), "etag": got.get("ETag"),
+           "last_modified": got.get("Last-Modified"),
            "city": entry.name, "bbox": list(entry.bbox),
            "license": "(c) OpenStreetMap contributors, ODbL 1.0"}
     _write_record(_record_path(path), rec)
@@ -289,7 +313,8 @@ def _write_record(p: Path, rec: dict[str, Any]) -> None:
 
 def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
              expected_sha256: str | None = None, timeout_s: float = 120.0,
-             what: str = "download") -> tuple[Path, str, int]:
+             what: str = "download", headers: dict[str, str] | None = None,
+             response_headers: dict[str, str] | None = None) -> tuple[Path, str, int]:
     """Download ``url`` (POST ``body`` if given) into ``folder/<stem><ext>``; the extension
     comes from the content (.osm.pbf / .osm / .osm.bz2). Returns (path, sha256, bytes).
 
@@ -300,7 +325,8 @@ def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
     global _counter
     _counter += 1
     tmp = folder / f".{stem}.part-{os.getpid()}-{_counter}"
-    req = urllib.request.Request(url, data=body, headers={"User-Agent": USER_AGENT})
+    req = urllib.request.Request(url, data=body,
+                                 headers={"User-Agent": USER_AGENT, **(headers or {})})
     h = hashlib.sha256()
     got = 0
     expected_len: int | None = None
@@ -308,6 +334,8 @@ def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
         try:
             resp = urllib.request.urlopen(req, timeout=timeout_s)
         except urllib.error.HTTPError as e:
+            if e.code == 304:
+                raise NotModified(url) from None
             raise InputError(f"{what}: {url} answered HTTP {e.code} {e.reason}; nothing was "
                              "cached. Retry later (Overpass rate-limits with 429/504), fix the "
                              "registry's source, or pass --osm FILE.") from None
@@ -317,6 +345,9 @@ def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
                              "machine may be offline: set $BSDPIPE_DATA to a folder holding the "
                              "extract, or pass --osm FILE.") from None
         with resp:
+            if response_headers is not None:
+                response_headers.update({k: v for k in ("ETag", "Last-Modified")
+                                         if (v := resp.headers.get(k))})
             cl = resp.headers.get("Content-Length")
             expected_len = int(cl) if cl and cl.isdigit() else None
             prog = Progress(expected_len // 1024 if expected_len else None,

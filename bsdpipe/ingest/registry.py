@@ -24,7 +24,7 @@ DEFAULT_REGISTRY = Path(__file__).with_name("cities.toml")
 DEFAULT_OVERPASS = "https://overpass-api.de/api/interpreter"
 DEFAULT_SCHEDULE = "0 3 * * 0"  # weekly, Sunday 03:00 UTC
 
-_CITY_KEYS = {"title", "bbox", "preset", "config", "schedule", "keep", "source"}
+_CITY_KEYS = {"title", "bbox", "preset", "config", "schedule", "keep", "source", "max_age"}
 _SOURCE_KEYS = {"file", "url", "sha256", "overpass"}
 _DEFAULT_KEYS = {"preset", "schedule", "keep", "overpass_url"}
 _SHA = re.compile(r"^[0-9a-f]{64}$")
@@ -67,6 +67,8 @@ class CityEntry:
     schedule: str = DEFAULT_SCHEDULE
     keep: int = 3
     overrides: dict[str, Any] = field(default_factory=dict)
+    #: a downloaded extract older than this (seconds) is checked with the server again
+    max_age_s: float | None = None
 
     def config(self) -> Config:
         """The build config: the preset with this city's overrides applied."""
@@ -77,7 +79,7 @@ class CityEntry:
         return {
             "name": self.name, "title": self.title, "bbox": list(self.bbox),
             "preset": self.preset, "config": self.overrides, "schedule": self.schedule,
-            "keep": self.keep,
+            "keep": self.keep, "max_age_s": self.max_age_s,
             "source": {k: v for k, v in vars(self.source).items() if v is not None},
         }
 
@@ -186,10 +188,16 @@ def _parse_city(name: str, raw: Any, defaults: dict[str, Any], problems: list[st
     if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
         problems.append(f"{where}: keep must be an integer >= 1, got {keep!r}")
     title = raw.get("title", "")
+    max_age = None
+    if "max_age" in raw or "max_age" in defaults:
+        try:
+            max_age = parse_max_age(raw.get("max_age", defaults.get("max_age")))
+        except ValueError as e:
+            problems.append(f"{where}: {e}")
     if len(problems) > n0:
         return None
     entry = CityEntry(name=name, bbox=bbox, source=source, preset=preset_name, title=str(title),
-                      schedule=schedule, keep=keep, overrides=overrides)
+                      schedule=schedule, keep=keep, overrides=overrides, max_age_s=max_age)
     try:
         entry.config()
     except BsdpipeError as e:
@@ -259,6 +267,21 @@ def _parse_source(value: Any, where: str, defaults: dict[str, Any], problems: li
         problems.append(f"{where}: source names no file, url or overpass endpoint; give at least one")
         return None
     return Source(file=file, url=url, sha256=sha.lower() if sha else None, overpass=op)
+
+
+_AGE_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 604800}
+
+
+def parse_max_age(value: Any) -> float:
+    """``max_age``: seconds (a number) or text like ``"12h"``, ``"7d"``, ``"2w"``."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0:
+        return float(value)
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([smhdw])\s*", str(value)) if isinstance(value, str) \
+        else None
+    if m is None:
+        raise ValueError(f"max_age {value!r}: give seconds or a number with a unit s/m/h/d/w "
+                         "(e.g. \"7d\")")
+    return float(m[1]) * _AGE_UNITS[m[2]]
 
 
 def check_cron(expr: Any) -> str | None:
