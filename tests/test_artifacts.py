@@ -180,3 +180,19 @@ def test_artifact_write_is_atomic_and_names_are_checked(tmp_path):
         raise RuntimeError("killed half-way")
     assert (area.path("eval", "a") / "f.txt").read_text() == "one"
     assert [p.name for p in area.path("eval", "a").parent.iterdir()] == ["a"]
+
+
+def test_cities_list_reports_an_unknown_schema_per_city(tmp_path, capsys):
+    from bsdpipe.store.warehouse import Warehouse as W
+
+    wh = W(tmp_path / "wh")
+    v = wh.city("london").build_dir("x")
+    wh.city("london").publish(v)
+    m = json.loads(v.path.parent.joinpath("current", "manifest.json").read_text())
+    m["schema_version"] = 99
+    (v.path.parent / "current" / "manifest.json").write_text(json.dumps(m))
+    rc, out, err = _cli(capsys, "cities", "list", "--warehouse", str(tmp_path / "wh"), "--json")
+    assert rc == 0, err
+    rows = {c["name"]: c for c in json.loads(out)["cities"]}
+    assert rows["london"]["current"] is None and "schema_version 99" in rows["london"]["problem"]
+    assert all(c["problem"] is None for n, c in rows.items() if n != "london")

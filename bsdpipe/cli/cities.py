@@ -6,7 +6,7 @@ import argparse
 from typing import Any
 
 from bsdpipe.cli import command, common
-from bsdpipe.core.errors import InputError
+from bsdpipe.core.errors import InputError, WarehouseError
 
 
 def _no_action(args: argparse.Namespace) -> Any:
@@ -34,8 +34,12 @@ def list_handler(args: argparse.Namespace) -> Any:
             else:
                 extract = {"how": "missing", "path": None, "searched": searched}
         c = wh.city(e.name)
-        current = c.current().name if c.has_current() else None
-        out.append({**e.to_dict(), "extract": extract, "current": current,
+        problem = None
+        try:
+            current = c.current().name if c.has_current() else None
+        except WarehouseError as err:  # e.g. another schema_version: reported for this city
+            current, problem = None, str(err)
+        out.append({**e.to_dict(), "extract": extract, "current": current, "problem": problem,
                     "versions": [v.name for v in c.versions()]})
     return {"registry": str(reg.path), "warehouse": str(wh.root), "cities": out}
 
@@ -50,6 +54,8 @@ def list_render(result: dict[str, Any]) -> str:
         where = ex["path"] or ex.get("cache") or "not found"
         lines.append(f"{c['name']:<8} {bbox:<38} {c['preset']:<14} {c['schedule']:<11} "
                      f"{c['current'] or '-':<8} {ex['how']}: {where}")
+        if c.get("problem"):
+            lines.append(f"         warehouse problem: {c['problem']}")
     lines.append("map data (c) OpenStreetMap contributors, ODbL 1.0")
     return "\n".join(lines)
 
