@@ -41,7 +41,7 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
                   seed: int = 0, front_hfov_deg: float | None = None, front_size: int = 227,
                   workers: int = 2) -> dict[str, Any]:
     from bsdpipe.evaluate.inputs import draw_test_routes
-    from bsdpipe.ingest.osm import load_map
+    from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.store.graph_io import load_graph_arrays
     from bsdpipe.vision.panorama import cv_threads, extract_crops
