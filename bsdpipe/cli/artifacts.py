@@ -74,6 +74,12 @@ def models_render(r: dict[str, Any]) -> str:
                      f"{','.join(m['train_cities'] or [])}"
                      + (" (legacy, in version)" if m["legacy"] else "")
                      + (" (older version)" if m["stale"] else ""))
+        sw = m.get("software") or {}
+        data = ", ".join(f"{c} {o.get('version')} (build {o.get('build_digest')})"
+                         for c, o in (m.get("train_versions") or {}).items())
+        if sw or data:
+            lines.append(f"    torch {sw.get('torch', '?')}, bsdpipe {sw.get('bsdpipe', '?')}"
+                         + (f"; trained on {data}" if data else ""))
     lines.append(f"  {r['best_rule']}")
     return "\n".join(lines)
 
