@@ -571,7 +571,10 @@ def plot_result(res: QueryResult, path: str | Path) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix or '.png'}")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, out)
+    finally:  # a failed save (unknown format, a folder in the way) leaves no scratch file
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
     return out

@@ -103,6 +103,10 @@ def sql_handler(args: argparse.Namespace) -> Any:
         raise InputError("bsdpipe sql: give a query NAME or FILE.sql (see `bsdpipe sql --list`).")
     if args.format == "parquet" and not args.out:
         raise InputError("bsdpipe sql: --format parquet needs --out FILE.parquet.")
+    for flag, path, eg in (("--out", args.out, "result.csv"), ("--plot", args.plot, "figure.png")):
+        if path and Path(path).is_dir():
+            raise InputError(f"bsdpipe sql: {flag} {path} is a folder; give a file path, "
+                             f"e.g. {flag} {Path(path) / eg}.")
     params = _kv(args.param, "--param")
     extra = _kv(args.estimates, "--estimates")
     v = _version(args)
@@ -122,15 +126,18 @@ def sql_handler(args: argparse.Namespace) -> Any:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = layout.scratch_file(out)
-        if args.format == "parquet":
-            import pyarrow.parquet as pq
+        try:
+            if args.format == "parquet":
+                import pyarrow.parquet as pq
 
-            pq.write_table(res.table, tmp)
-        elif args.format == "csv":
-            tmp.write_text(_csv(res.columns, rows) + "\n")
-        else:
-            tmp.write_text(text_table(res.columns, rows) + "\n")
-        os.replace(tmp, out)
+                pq.write_table(res.table, tmp)
+            elif args.format == "csv":
+                tmp.write_text(_csv(res.columns, rows) + "\n")
+            else:
+                tmp.write_text(text_table(res.columns, rows) + "\n")
+            os.replace(tmp, out)
+        finally:  # a failed write (or rename) leaves no scratch file beside the output
+            tmp.unlink(missing_ok=True)
         result["out"] = str(out)
     else:
         result["rows"] = rows
