@@ -7,6 +7,10 @@ A build is keyed by a digest of the input file's sha256, the bbox and the config
 city's published versions already hold that digest the build is skipped; otherwise it runs in
 ``<city>/.build-<digest>/`` where completed stages survive an interruption (``kill -9``) and
 are reused by the next run, and is published atomically as a new version at the end.
+
+What a city is built from (extract, bbox, config) is its identity
+(:mod:`bsdpipe.ingest.identity`): :func:`resolve_identity` is the one place the CLI, the flows
+and the deployments get it from, and every publish records it in ``<city>/identity.json``.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Any
 
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import BsdpipeError, InputError, WarehouseError
+from bsdpipe.ingest.identity import BUILD_SECTIONS, Identity, record_for_build, resolve
 from bsdpipe.store.warehouse import City, Version, Warehouse, check_city, now_iso, sha256_file
 
 log = logging.getLogger(__name__)
@@ -41,6 +46,8 @@ class BuildPlan:
     skip: bool
     published: Version | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    #: the identity record written to ``<city>/identity.json`` at publish (None: from the inputs)
+    identity: dict[str, Any] | None = None
 
     _version: Version | None = field(default=None, repr=False)
 
@@ -52,7 +59,6 @@ class BuildPlan:
         return self._version
 
 
-BUILD_SECTIONS = ("map", "graph", "descriptors", "routes")  # what a warehouse version depends on
 
 
 def build_digest(osm_sha256: str, cfg: Config, bbox: Any) -> str:
@@ -80,6 +86,27 @@ def resolve_extract(city: str, osm_path: str | Path | None = None, refresh: bool
     return Path(ex)
 
 
+def resolve_identity(warehouse: str | Path | Warehouse, city: str,
+                     osm: str | Path | None = None,
+                     bbox: tuple[float, float, float, float] | None = None,
+                     preset: str | None = None, cfg: Config | None = None,
+                     new_identity: bool = False, refresh: bool = False,
+                     locate: bool = True) -> Identity:
+    """The city's build identity (extract, bbox, config) given this build's options (None:
+    not given): the registry entry for a registry city, else the identity recorded by the
+    city's last published build, else these options (:mod:`bsdpipe.ingest.identity`). A given
+    option that differs from the identity is an ``IdentityError`` unless ``new_identity``
+    (recorded identities only). ``locate``: also locate / refresh the extract
+    (``Identity.osm_path``); without it nothing is downloaded."""
+    check_city(city)
+    wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
+    ident = resolve(wh.city(city), osm=osm, bbox=bbox, cfg=cfg, preset_name=preset,
+                    new_identity=new_identity)
+    if not locate:
+        return ident
+    return ident.located(resolve_extract(city, ident.osm, refresh=refresh))
+
+
 def default_bbox(city: str, osm_path: str | Path) -> tuple[float, float, float, float] | None:
     """The clip box when none is given: the extract's header bbox, else (for a download with no
     header box, e.g. Overpass XML) the registry city's bbox."""
@@ -97,7 +124,7 @@ def default_bbox(city: str, osm_path: str | Path) -> tuple[float, float, float, 
 
 def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
                bbox: tuple[float, float, float, float] | None = None,
-               force: bool = False) -> BuildPlan:
+               force: bool = False, identity: dict[str, Any] | None = None) -> BuildPlan:
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
     c = wh.city(city)
     p = Path(osm_path)
@@ -115,7 +142,8 @@ def plan_build(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
         current = None
     skip = (not force and published is not None and current is not None
             and current.path == published.path)
-    return BuildPlan(c, p.resolve(), sha, cfg, bbox, digest, skip, published if skip else None)
+    return BuildPlan(c, p.resolve(), sha, cfg, bbox, digest, skip, published if skip else None,
+                     identity=identity)
 
 
 def start(plan: BuildPlan) -> Version:
@@ -191,12 +219,29 @@ def step_publish(plan: BuildPlan, keep: int = 3, checksums: bool = True) -> Vers
     m = v.manifest()
     timings = {**(m.get("timings") or {}), **plan.timings}
     v.update_manifest(timings=timings, finished=now_iso())
-    return plan.city.publish(v, keep=keep, checksums=checksums)
+    with plan.city.lock("publish"):
+        out = plan.city.publish(v, keep=keep, checksums=checksums)
+        record_identity(plan, out)
+    return out
 
 
-def _drop_empty_build(plan: BuildPlan, city_existed: bool) -> None:
+def record_identity(plan: BuildPlan, version: Version) -> Path:
+    """Write the plan's identity (with the version it made) to ``<city>/identity.json``,
+    atomically, holding the city's writer lock."""
+    from bsdpipe.store.identity import write_identity
+
+    rec = dict(plan.identity) if plan.identity is not None else \
+        record_for_build(plan.city.name, plan.osm_path, plan.cfg, plan.bbox)
+    rec.update(osm=str(plan.osm_path), bbox=list(plan.bbox) if plan.bbox else None,
+               version=version.name, build_digest=plan.digest, recorded=now_iso())
+    with plan.city.lock("publish"):
+        return write_identity(plan.city.path, rec)
+
+
+def drop_empty_build(plan: BuildPlan, city_existed: bool = False) -> None:
     """Remove the build folder of a failed build if no stage of it completed (and the city
-    folder, if this build created it and nothing else is in it)."""
+    folder, if this build created it, or ``city_existed`` is False, and nothing but the lock
+    file is in it)."""
     import shutil
 
     v = plan.version
@@ -215,22 +260,24 @@ def _drop_empty_build(plan: BuildPlan, city_existed: bool) -> None:
 def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Path, cfg: Config,
                bbox: tuple[float, float, float, float] | None = None, workers: int = 1,
                keep: int = 3, force: bool = False, wait: bool = True,
-               checksums: bool = True) -> dict[str, Any]:
+               checksums: bool = True, identity: Identity | None = None) -> dict[str, Any]:
     """Run the whole build in-process (the same steps the Prefect flow runs as tasks),
-    holding the city's writer lock (``wait=False``: fail at once if another writer has it)."""
+    holding the city's writer lock (``wait=False``: fail at once if another writer has it).
+    ``identity`` (from :func:`resolve_identity`) is what the publish records; without it the
+    inputs given are recorded."""
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
     c = wh.city(city)
     city_existed = c.path.exists()
     with c.lock("build", wait=wait):
         return _build_locked(wh, city, osm_path, cfg, bbox, workers, keep, force, checksums,
-                             city_existed)
+                             city_existed, identity.record(osm_path) if identity else None)
 
 
 def _build_locked(wh: Warehouse, city: str, osm_path: str | Path, cfg: Config, bbox: Any,
                   workers: int, keep: int, force: bool, checksums: bool,
-                  city_existed: bool) -> dict[str, Any]:
+                  city_existed: bool, identity: dict[str, Any] | None) -> dict[str, Any]:
     t0 = time.perf_counter()
-    plan = plan_build(wh, city, osm_path, cfg, bbox, force)
+    plan = plan_build(wh, city, osm_path, cfg, bbox, force, identity)
     if not plan.skip and not force:
         orphan = plan.city.find_published(plan.digest)
         vs = plan.city.versions()
@@ -245,17 +292,22 @@ def _build_locked(wh: Warehouse, city: str, osm_path: str | Path, cfg: Config, b
                 log.info("%s: %s holds these inputs but was never made current; "
                          "flipping to it", city, orphan.name)
                 plan.city.flip(orphan.name)
+                record_identity(plan, orphan)
                 return summary(orphan, skipped=True)
     if plan.skip:
         log.info("%s: inputs and config unchanged since %s; build skipped", city,
                  plan.published.name)
+        from bsdpipe.store.identity import identity_path
+
+        if not identity_path(plan.city.path).is_file():  # published before identities existed
+            record_identity(plan, plan.published)
         return summary(plan.published, skipped=True)
     plan.city.clean_stale_builds(keep_digest=plan.digest)
     try:
         start(plan)
         step_map(plan)
     except BsdpipeError:  # bad input (corrupt extract, bbox outside it): leave no empty build
-        _drop_empty_build(plan, city_existed)
+        drop_empty_build(plan, city_existed)
         raise
     step_graph(plan)
     if not plan.version.has_stage("routes"):

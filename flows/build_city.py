@@ -6,6 +6,11 @@
 
 Runs offline with no Prefect server configured (Prefect starts a temporary local one).
 Route enumeration runs as parallel shards through the flow's task runner.
+
+The city's extract, bbox and config are its build identity, resolved by
+``bsdpipe.build.resolve_identity`` exactly as ``bsdpipe build`` resolves them (the registry
+entry, else what the city was last built with); an option that differs from it is refused
+unless ``--new-identity``. Bad input is reported in one line (exit 2) before the flow starts.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from bsdpipe import build
 from bsdpipe.core.config import Config, preset
 from bsdpipe.core.errors import BsdpipeError
+from bsdpipe.core.logfilter import one_line_input_errors
 
 
 @task(retries=2, retry_delay_seconds=5)
@@ -33,9 +39,10 @@ def fetch(city: str, osm_path: str | None, refresh: bool = False) -> Path:
 
 
 @task
-def plan(warehouse: str, city: str, osm_path: Path, config: dict, bbox, force: bool):
+def plan(warehouse: str, city: str, osm_path: Path, config: dict, bbox, force: bool,
+         identity: dict | None = None):
     return build.plan_build(warehouse, city, osm_path, Config.from_dict(config),
-                            tuple(bbox) if bbox else None, force)
+                            tuple(bbox) if bbox else None, force, identity)
 
 
 @task
@@ -46,7 +53,11 @@ def start(p):
 
 @task
 def ingest(p):
-    return build.step_map(p)
+    try:
+        return build.step_map(p)
+    except BsdpipeError:  # bad input (corrupt extract, bbox outside it): no empty build left
+        build.drop_empty_build(p)
+        raise
 
 
 @task
@@ -81,13 +92,13 @@ def publish(p, _routes_done, keep: int):
 
 @flow(name="build_city", task_runner=ThreadPoolTaskRunner(max_workers=2))
 def build_city(city: str, osm_path: str | None = None, config: dict | None = None,
-               preset_name: str = "paper", bbox: list[float] | None = None,
+               preset_name: str | None = None, bbox: list[float] | None = None,
                warehouse: str = "warehouse", keep: int = 3, force: bool = False,
-               refresh: bool = False) -> dict:
+               refresh: bool = False, new_identity: bool = False) -> dict:
     t0 = time.time()
-    cfg = preset(preset_name) if config is None else Config.from_dict(config)
-    src = fetch(city, osm_path, refresh)
-    p = plan(warehouse, city, src, cfg.to_dict(), bbox, force)
+    ident = identity(warehouse, city, osm_path, config, preset_name, bbox, new_identity)
+    src = fetch(city, str(ident.osm) if ident.osm else None, refresh)
+    p = plan(warehouse, city, src, ident.cfg.to_dict(), ident.bbox, force, ident.record())
     if p.skip:
         return build.summary(p.published, skipped=True)
     p = start(p)
@@ -102,6 +113,41 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
         timing(p, "routes", t_routes, done)
     timing(p, "total", t0, done)
     return publish(p, done, keep)
+
+
+def identity(warehouse: str, city: str, osm_path: str | None, config: dict | None,
+             preset_name: str | None, bbox, new_identity: bool) -> build.Identity:
+    """The city's build identity from the flow's parameters (None: not given); nothing is
+    downloaded here (``fetch`` locates the extract)."""
+    return build.resolve_identity(
+        warehouse, city, osm=osm_path, bbox=tuple(bbox) if bbox else None, preset=preset_name,
+        cfg=Config.from_dict(config) if config is not None else None,
+        new_identity=new_identity, locate=False)
+
+
+def check_inputs(a: argparse.Namespace) -> list[float] | None:
+    """Everything about the command line that can be checked before the flow starts (so that a
+    bad city, file, bbox or option is one line, with no flow run and no build folder)."""
+    from bsdpipe.cli._common import parse_bbox
+    from bsdpipe.core.errors import InputError
+
+    if a.keep < 1:
+        raise InputError(f"--keep {a.keep}: keep at least 1 published version.")
+    if a.preset is not None:
+        preset(a.preset)
+    bbox = parse_bbox(a.bbox)
+    ident = identity(a.warehouse, a.city, a.osm, None, a.preset, bbox, a.new_identity)
+    if ident.origin != "registry":  # a path (checked) or, for a city without one, the error
+        src = build.resolve_extract(a.city, ident.osm)
+        if ident.bbox is not None:
+            from bsdpipe.ingest.osm import header_bbox
+
+            hdr = header_bbox(src)  # also reports an unreadable extract
+            w, s, e, n = ident.bbox
+            if hdr is not None and (e < hdr[0] or w > hdr[2] or n < hdr[1] or s > hdr[3]):
+                raise InputError(f"bbox {ident.bbox} lies outside the header box {hdr} of "
+                                 f"{src}; pass a bbox inside the extract.")
+    return list(bbox) if bbox else None
 
 
 def runner_for(dask: str | None):
@@ -121,8 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--city", required=True)
     ap.add_argument("--osm")
-    ap.add_argument("--preset", default="paper")
-    ap.add_argument("--bbox", help="W,S,E,N")
+    ap.add_argument("--preset", help="config preset (default: the city's registry entry or its "
+                    "recorded one; paper for a first build)")
+    ap.add_argument("--bbox", help="W,S,E,N (default: the city's registry or recorded bbox)")
+    ap.add_argument("--new-identity", action="store_true",
+                    help="build a non-registry city with an --osm / --bbox / --preset other "
+                    "than the one it was built with")
     ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
     ap.add_argument("--keep", type=int, default=3)
     ap.add_argument("--force", action="store_true")
@@ -130,15 +180,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="ask the server for a newer extract even within the registry's max_age")
     ap.add_argument("--dask", help="Dask scheduler address, or local:N for a local cluster")
     a = ap.parse_args(argv)
-    bbox = [float(x) for x in a.bbox.split(",")] if a.bbox else None
+    one_line_input_errors("prefect.task_runs", "prefect.flow_runs")
+    try:
+        bbox = check_inputs(a)
+    except BsdpipeError as e:
+        print(f"build_city: error: {e}", file=sys.stderr)
+        return 2
     fl = build_city
     r = runner_for(a.dask)
     if r is not None:
         fl = build_city.with_options(task_runner=r)
     try:
         out = fl(city=a.city, osm_path=a.osm, preset_name=a.preset, bbox=bbox,
-                 warehouse=a.warehouse, keep=a.keep, force=a.force, refresh=a.refresh)
-    except BsdpipeError as e:  # bad input: one line, not the flow engine's traceback
+                 warehouse=a.warehouse, keep=a.keep, force=a.force, refresh=a.refresh,
+                 new_identity=a.new_identity)
+    except BsdpipeError as e:  # failed inside the flow: one line here as well
         print(f"build_city: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(out, indent=2, default=str))

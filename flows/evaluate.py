@@ -14,6 +14,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
@@ -22,6 +23,9 @@ from prefect.cache_policies import NO_CACHE  # noqa: E402
 
 from bsdpipe import evaluate  # noqa: E402
 from bsdpipe.core.config import Config  # noqa: E402
+from bsdpipe.core.errors import BsdpipeError, InputError  # noqa: E402
+from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
+from bsdpipe.evaluate.inputs import estimates_path  # noqa: E402
 from bsdpipe.store.warehouse import Warehouse  # noqa: E402
 
 
@@ -56,6 +60,20 @@ def evaluate_flow(city: str, warehouse: str = "warehouse", cfg: dict | None = No
     return write(inputs, result, run_name, figures)
 
 
+def check_inputs(warehouse: str, city: str, cfg: dict, test_routes: str | None,
+                 estimates: str | None) -> None:
+    """What can be checked before the flow starts: the city's published version and its
+    stages, the localise options, the test-routes file and the estimates table."""
+    version = Warehouse(warehouse).current(city)
+    version.require("graph", "routes")
+    Config.from_dict({"localise": cfg})
+    if test_routes is not None and not Path(test_routes).is_file():
+        raise InputError(f"--test-routes {test_routes}: no such file; pass a Parquet file of "
+                         "test routes, or leave it out to draw them.")
+    if estimates is not None:
+        estimates_path(version, estimates)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -73,12 +91,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run")
     ap.add_argument("--no-figures", action="store_true")
     a = ap.parse_args(argv)
+    one_line_input_errors("prefect.task_runs", "prefect.flow_runs")
     cfg = {k: v for k, v in (("n_routes", a.routes), ("q", a.q), ("criterion", a.criterion),
                              ("seed", a.seed), ("engine", a.engine)) if v is not None}
     if a.methods:
         cfg["methods"] = [m for m in a.methods.split(",") if m]
-    summary = evaluate_flow(a.city, a.warehouse, cfg, a.test_routes, a.estimates, a.q_sweep,
-                            a.run, not a.no_figures)
+    try:
+        check_inputs(a.warehouse, a.city, cfg, a.test_routes, a.estimates)
+        summary = evaluate_flow(a.city, a.warehouse, cfg, a.test_routes, a.estimates, a.q_sweep,
+                                a.run, not a.no_figures)
+    except BsdpipeError as e:  # bad input: one line, not the flow engine's traceback
+        print(f"evaluate: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps({k: summary[k] for k in ("run", "path", "seconds", "criterion")}, indent=2))
     return 0
 

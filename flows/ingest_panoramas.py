@@ -15,11 +15,14 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 from prefect import flow, task  # noqa: E402
 
+from bsdpipe.core.errors import BsdpipeError, InputError  # noqa: E402
+from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
 from bsdpipe.core.vision_config import CropConfig, SnapConfig, render_preset  # noqa: E402
 from bsdpipe.store.warehouse import Warehouse  # noqa: E402
 from bsdpipe.vision.panorama import ingest_panoramas  # noqa: E402
@@ -47,12 +50,31 @@ def ingest_panoramas_flow(city: str, folder: str | None = None, manifest: str | 
                           warehouse: str = "warehouse", crop: dict | None = None,
                           snap: dict | None = None) -> dict:
     if (folder is None) == (render_preset_name is None):
-        raise ValueError("pass exactly one of folder or render_preset_name")
+        raise InputError("pass exactly one of --folder (real panoramas) or "
+                         "--render PRESET (rendered from the city's map).")
     if render_preset_name is not None:
         name = set_name or render_preset_name  # renders/<name>/ -> panoramas-render-<name>
         folder = render(warehouse, city, render_preset_name, name, n, seed)
         set_name = f"render-{name}"
     return ingest(warehouse, city, folder, manifest, set_name, crop or {}, snap or {})
+
+
+def check_inputs(a: argparse.Namespace) -> None:
+    """What can be checked before the flow starts: one source, the city's published version,
+    the folder / manifest, the render preset and --n."""
+    if (a.folder is None) == (a.render is None):
+        raise InputError("pass exactly one of --folder (real panoramas) or "
+                         "--render PRESET (rendered from the city's map).")
+    Warehouse(a.warehouse).current(a.city)
+    if a.folder is not None and not Path(a.folder).is_dir():
+        raise InputError(f"--folder {a.folder}: no such folder; pass the folder holding the "
+                         "panorama images.")
+    if a.manifest is not None and not Path(a.manifest).is_file():
+        raise InputError(f"--manifest {a.manifest}: no such file.")
+    if a.render is not None:
+        render_preset(a.render, seed=a.seed)
+    if a.n is not None and a.n < 1:
+        raise InputError(f"--n {a.n}: render at least 1 panorama.")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,9 +88,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set")
     ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
     a = ap.parse_args(argv)
-    out = ingest_panoramas_flow(city=a.city, folder=a.folder, manifest=a.manifest,
-                                render_preset_name=a.render, n=a.n, seed=a.seed, set_name=a.set,
-                                warehouse=a.warehouse)
+    one_line_input_errors("prefect.task_runs", "prefect.flow_runs")
+    try:
+        check_inputs(a)
+        out = ingest_panoramas_flow(city=a.city, folder=a.folder, manifest=a.manifest,
+                                    render_preset_name=a.render, n=a.n, seed=a.seed,
+                                    set_name=a.set, warehouse=a.warehouse)
+    except BsdpipeError as e:  # bad input: one line, not the flow engine's traceback
+        print(f"ingest_panoramas: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(out, indent=2, default=str))
     return 0
 

@@ -20,7 +20,10 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 from prefect import flow, task  # noqa: E402
 
+from bsdpipe.core.errors import BsdpipeError, InputError  # noqa: E402
+from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
 from bsdpipe.core.vision_config import TrainConfig, from_dict  # noqa: E402
+from bsdpipe.store.warehouse import Warehouse  # noqa: E402
 from bsdpipe.vision.classify import classify_city, train_classifiers  # noqa: E402
 
 
@@ -52,6 +55,17 @@ def train_classifiers_flow(train_cities: list[str], test_city: str, set_name: st
     return out
 
 
+def check_inputs(warehouse: str, train_cities: list[str], test_city: str, config: dict) -> None:
+    """What can be checked before the flow starts: every city has a published version and the
+    training options are valid."""
+    if not train_cities:
+        raise InputError("--train: name at least one training city (comma-separated).")
+    wh = Warehouse(warehouse)
+    for c in [*train_cities, test_city]:
+        wh.current(c)
+    from_dict(TrainConfig, config, "train")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--train", required=True, help="comma-separated training cities")
@@ -61,9 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int)
     ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
     a = ap.parse_args(argv)
-    config = {"epochs": a.epochs} if a.epochs else {}
-    out = train_classifiers_flow(train_cities=[c for c in a.train.split(",") if c], test_city=a.test,
-                                 set_name=a.set, archs=a.arch, config=config, warehouse=a.warehouse)
+    one_line_input_errors("prefect.task_runs", "prefect.flow_runs")
+    config = {"epochs": a.epochs} if a.epochs is not None else {}
+    train_cities = [c for c in a.train.split(",") if c]
+    try:
+        check_inputs(a.warehouse, train_cities, a.test, config)
+        out = train_classifiers_flow(train_cities=train_cities, test_city=a.test,
+                                     set_name=a.set, archs=a.arch, config=config,
+                                     warehouse=a.warehouse)
+    except BsdpipeError as e:  # bad input: one line, not the flow engine's traceback
+        print(f"train_classifiers: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(out, indent=2, default=str))
     return 0
 

@@ -11,7 +11,7 @@ from bsdpipe.core.errors import ConfigError, InputError
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", help="config preset: paper | paper-service")
+    p.add_argument("--preset", help="config preset: paper | paper-service (default paper)")
     p.add_argument("--config", type=Path, help="TOML file of config sections overriding the preset")
     p.add_argument("--service", action="store_true", help="include highway=service roads")
     p.add_argument("--spacing", type=float, help="location spacing in metres (default 10)")
@@ -51,8 +51,19 @@ def _deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
+#: the config options of add_config_args with their "not given" values
+_CONFIG_FLAGS = {"preset": None, "config": None, "service": False, "spacing": None,
+                 "turn_threshold": None, "max_len": None, "respect_oneway": False,
+                 "allow_no_buildings": False}
+
+
+def config_given(args: argparse.Namespace) -> bool:
+    """True if any config option (preset, file or flag) was given on the command line."""
+    return any(getattr(args, k, v) != v for k, v in _CONFIG_FLAGS.items())
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
-    cfg = load_config(getattr(args, "config", None), preset(args.preset))
+    cfg = load_config(getattr(args, "config", None), preset(args.preset or "paper"))
     over: dict[str, dict] = {}
     if getattr(args, "service", False) and "service" not in cfg.map.road_classes:
         over.setdefault("map", {})["road_classes"] = [*cfg.map.road_classes, "service"]

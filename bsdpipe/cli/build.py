@@ -5,22 +5,32 @@ from __future__ import annotations
 from pathlib import Path
 
 from bsdpipe.cli import command
-from bsdpipe.cli._common import add_config_args, config_from_args, parse_bbox
+from bsdpipe.cli._common import add_config_args, config_from_args, config_given, parse_bbox
 from bsdpipe.cli._locking import hold_city_lock
 
 
-def _run(args):
-    from bsdpipe.build import build_city, default_bbox, resolve_extract
+def identity_from_args(args):
+    """The city's build identity for ``build`` / ``run`` (one rule for both: see
+    :func:`bsdpipe.build.resolve_identity`)."""
+    from bsdpipe.build import resolve_identity
 
-    cfg = config_from_args(args)
-    osm_path = resolve_extract(args.city, args.osm, refresh=args.refresh)
+    return resolve_identity(args.warehouse, args.city, osm=args.osm, bbox=parse_bbox(args.bbox),
+                            preset=args.preset,
+                            cfg=config_from_args(args) if config_given(args) else None,
+                            new_identity=args.new_identity,
+                            refresh=getattr(args, "refresh", False))
+
+
+def _run(args):
+    from bsdpipe.build import build_city
+
     if args.keep < 1:
         from bsdpipe.core.errors import InputError
 
         raise InputError(f"--keep {args.keep}: keep at least 1 published version.")
-    bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)
-    return build_city(args.warehouse, args.city, osm_path, cfg, bbox,
-                      workers=args.workers, keep=args.keep, force=args.force)
+    ident = identity_from_args(args)
+    return build_city(args.warehouse, args.city, ident.osm_path, ident.cfg, ident.bbox,
+                      workers=args.workers, keep=args.keep, force=args.force, identity=ident)
 
 
 def render_build(r) -> str:
@@ -40,13 +50,22 @@ def render_build(r) -> str:
     return "\n".join(lines)
 
 
+def add_identity_args(p) -> None:
+    """--osm / --bbox / --new-identity (the config options come from add_config_args)."""
+    p.add_argument("--osm", type=Path, help="OSM extract (.osm/.osm.pbf/.osm.bz2); default: the "
+                   "registry city's extract, else the one the city was built from")
+    p.add_argument("--bbox", help="clip box W,S,E,N; default: the registry city's bbox, else "
+                   "the one the city was built with (first build: the extract's header bbox)")
+    p.add_argument("--new-identity", action="store_true",
+                   help="build (and record) a city not in the registry with an --osm / --bbox / "
+                   "config other than the one it was built with")
+
+
 def register(sub) -> None:
     p = command(sub, "build", _run, "build a city's warehouse: OSM -> graph + BSDs -> routes -> publish",
                 render_build)
     p.add_argument("--city", required=True, help="city name (a slug, e.g. london)")
-    p.add_argument("--osm", type=Path, help="OSM extract (.osm/.osm.pbf/.osm.bz2); default: located "
-                   "via $BSDPIPE_DATA, ../shared/data/osm, or downloaded for the registry city")
-    p.add_argument("--bbox", help="clip box W,S,E,N (default: the extract's header bbox)")
+    add_identity_args(p)
     p.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
     p.add_argument("--keep", type=int, default=3, help="published versions to keep")
     p.add_argument("--force", action="store_true", help="rebuild even if inputs are unchanged")

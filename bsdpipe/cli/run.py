@@ -7,20 +7,22 @@ import dataclasses
 from pathlib import Path
 
 from bsdpipe.cli import command
-from bsdpipe.cli._common import add_config_args, config_from_args, parse_bbox
+from bsdpipe.cli._common import add_config_args, config_from_args
 
 
 def _run(args):
-    from bsdpipe.build import build_city, default_bbox, resolve_extract
+    from bsdpipe.build import build_city
+    from bsdpipe.cli.build import identity_from_args
     from bsdpipe.evaluate.run import evaluate_city
     from bsdpipe.store.warehouse import Warehouse
 
     cfg = config_from_args(args)
     # checked before the build, so that a bad --q / --routes does not wait for one
-    lc = dataclasses.replace(cfg.localise, n_routes=args.routes, q=args.q, seed=args.seed)
-    osm_path = resolve_extract(args.city, args.osm)
-    bbox = parse_bbox(args.bbox) or default_bbox(args.city, osm_path)
-    built = build_city(args.warehouse, args.city, osm_path, cfg, bbox, workers=args.workers)
+    dataclasses.replace(cfg.localise, n_routes=args.routes, q=args.q, seed=args.seed)
+    ident = identity_from_args(args)
+    lc = dataclasses.replace(ident.cfg.localise, n_routes=args.routes, q=args.q, seed=args.seed)
+    built = build_city(args.warehouse, args.city, ident.osm_path, ident.cfg, ident.bbox,
+                       workers=args.workers, identity=ident)
     version = Warehouse(args.warehouse).current(args.city)
     ev = evaluate_city(version, lc, sweep=False)
     return {"build": built, "evaluation": ev}
@@ -38,11 +40,12 @@ def render_build(r) -> str:
 
 
 def register(sub) -> None:
+    from bsdpipe.cli.build import add_identity_args
+
     p = command(sub, "run", _run, "the main job: build the city (if changed) and evaluate "
                 "localisation on test routes", render_build)
     p.add_argument("--city", default="london", help="registry city (default london)")
-    p.add_argument("--osm", type=Path, help="OSM extract (default: located for the city)")
-    p.add_argument("--bbox", help="clip box W,S,E,N")
+    add_identity_args(p)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
     p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")
