@@ -45,3 +45,42 @@ def test_build_flow_bad_city_fails_cleanly(harness, tmp_path):
     with pytest.raises(Exception, match="not a plain slug"):
         flow_build(city="../x", osm_path=str(extract("london")), warehouse=str(tmp_path))
     assert not any(Path(tmp_path).iterdir())
+
+
+def test_registry_city_flow_builds_the_cli_digest(harness, tmp_path, monkeypatch, capsys):
+    """`bsdpipe build --city C` and the scheduled deployment's flow run (its parameters) build
+    one digest: the flow run after the CLI build is skipped, at the same version."""
+    import json
+
+    from bsdpipe.cli import main
+    from bsdpipe.ingest.registry import load_registry
+    from bsdpipe.store.warehouse import Warehouse
+    from flows.build_city import build_city as flow_build
+    from flows.deployments import deployment_specs
+
+    reg = tmp_path / "cities.toml"
+    reg.write_text(f"""
+[cities.ldn-reg]
+bbox = [{", ".join(str(x) for x in LONDON_SMALL_BBOX)}]
+source = {{ file = "{extract("london")}" }}
+""")
+    monkeypatch.setenv("BSDPIPE_CITIES", str(reg))
+    wh = tmp_path / "wh"
+    assert main(["build", "--city", "ldn-reg", "--warehouse", str(wh), "--json"]) == 0
+    cli = json.loads(capsys.readouterr().out)
+    (spec,) = deployment_specs(load_registry(reg), ["ldn-reg"], warehouse=wh)
+    out = flow_build(**spec["parameters"])
+    assert out["skipped"] is True and out["version"] == cli["version"] == "v0001"
+    bare = flow_build(city="ldn-reg", warehouse=str(wh))  # no parameters but the city
+    assert bare["skipped"] is True and bare["version"] == "v0001"
+    assert [x.name for x in Warehouse(wh).city("ldn-reg").versions()] == ["v0001"]
+
+
+def test_build_flow_failed_ingest_leaves_no_build_folder(harness, tmp_path):
+    from bsdpipe.core.errors import InputError
+    from flows.build_city import build_city as flow_build
+
+    with pytest.raises(InputError, match="lies outside the data"):
+        flow_build(city="c", osm_path=str(extract("nyc")), bbox=[10, 10, 10.1, 10.1],
+                   warehouse=str(tmp_path))
+    assert not any(Path(tmp_path).iterdir())
