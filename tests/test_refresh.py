@@ -43,9 +43,9 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
         if inm and os.path.isfile(p):
             st = os.stat(p)
             if inm == f'"{st.st_size}-{st.st_mtime_ns}"':
+                _Handler.hits.append((self.path, 304))  # before answering: the client reads it
                 self.send_response(304)
                 self.end_headers()
-                _Handler.hits.append((self.path, 304))
                 return None
         _Handler.hits.append((self.path, 200))
         return super().send_head()
