@@ -5,11 +5,19 @@ connection keeps reading the version it opened even while a rebuild publishes a 
 
     locations, nodes, edges         graph/*.parquet
     junctions                       map/junctions.parquet
-    routes                          routes/length=NN/bucket=BB/part-*.parquet, hive columns
+    roads, buildings                map/roads.parquet, map/buildings.parquet (GeoParquet:
+                                    ``geometry`` is GEOMETRY in the map's metric CRS)
+    routes                          routes/length=N/bucket=B/part-*.parquet, hive columns
                                     length INTEGER, bucket INTEGER
     estimates                       every estimates table, with a `name` column
                                     (columns name, node_id, bsd); empty if there are none
     estimates_<name>                one estimates table with all its columns
+    route_lengths                   length, n_buckets, rows (from the manifest)
+
+Macros (``sql/macros/*.sql``, created after the views; see each file's header):
+``bsd_code('0101')``, ``bsd_str(5)``, ``bsd_pack('0000,0101,...')`` -> {d0, d1, d2, n},
+``turns_pack('0100')`` -> tp, ``route_hamming(d0, d1, d2, q)``, ``splitmix64(x)``,
+``route_bucket(tp, n)`` and the table macro ``route_nodes(start, path, n)``.
 
 Query files: ``sql/analytics/<name>.sql``, one query each. Line 1 is ``-- <description>``;
 parameters are declared in the header as ``-- param NAME: TYPE [= DEFAULT] -- help`` and used
@@ -370,9 +378,10 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     for name in ("locations", "nodes", "edges"):
         if (g / f"{name}.parquet").is_file():
             stmts.append(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM read_parquet({_lit(g / f'{name}.parquet')});")
-    j = version.stage_path("map") / "junctions.parquet"
-    if j.is_file():
-        stmts.append(f"CREATE OR REPLACE VIEW junctions AS SELECT * FROM read_parquet({_lit(j)});")
+    for name in ("junctions", "roads", "buildings"):
+        f = version.stage_path("map") / f"{name}.parquet"
+        if f.is_file():
+            stmts.append(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM read_parquet({_lit(f)});")
     r = version.stage_path("routes")
     if r.is_dir():
         from bsdpipe.store import integrity
@@ -407,6 +416,23 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     if not parts:
         parts = ["SELECT NULL::VARCHAR AS name, NULL::INTEGER AS node_id, NULL::UTINYINT AS bsd WHERE false"]
     stmts.append("CREATE OR REPLACE VIEW estimates AS " + " UNION ALL ".join(parts) + ";")
+    return stmts + macro_statements(version)
+
+
+def macro_statements(version: Version) -> list[str]:
+    """``route_lengths`` (length, n_buckets, rows: integers from the manifest) and the macros
+    of ``sql/macros/`` (``route_nodes`` only when the version has a graph)."""
+    info = (version.stage_info("routes") or {}).get("lengths") or {}
+    rows = [(int(k), int(e["n_buckets"]), int(e["rows"])) for k, e in sorted(
+        info.items(), key=lambda kv: int(kv[0]))]
+    values = ", ".join(f"({a}, {b}, {c})" for a, b, c in rows) or "(NULL, NULL, NULL)"
+    stmts = [f"CREATE OR REPLACE VIEW route_lengths AS SELECT * FROM (VALUES {values}) "
+             f"AS t(length, n_buckets, rows){'' if rows else ' WHERE false'};"]
+    has_graph = (version.stage_path("graph") / "edges.parquet").is_file()
+    for f in sorted(sql_dir("macros").glob("*.sql")):
+        if f.stem.endswith("route_nodes") and not has_graph:
+            continue
+        stmts.extend(s.query.strip() for s in duckdb.extract_statements(f.read_text()))
     return stmts
 
 

@@ -26,10 +26,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _prefect_env  # noqa: E402,I001  (settings before Prefect is imported)
 
-from build_city import build_city, runner_for
+from build_city import build_city, runner_for  # noqa: E402
 
 from bsdpipe.ingest.registry import Registry, load_registry
 
@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    _prefect_env.use_prefect_cron()  # schedules are checked by Prefect's own cron parser
     reg = load_registry(a.registry)
     if a.action == "list":
         specs = deployment_specs(reg, a.city, a.warehouse)

@@ -16,7 +16,8 @@ import json
 import os
 import sys
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _prefect_env  # noqa: E402,F401,I001  (settings before Prefect is imported)
 
 from prefect import flow, task  # noqa: E402
 

@@ -20,7 +20,8 @@ LAYERS = [
     ("localise",),
     ("evaluate",),
     ("vision",),
-    ("analytics", "build"),
+    ("analytics", "build", "summaries", "export"),
+    ("view",),
     ("cli", "benchmarks", "__main__"),
 ]
 RANK = {room: i for i, rooms in enumerate(LAYERS) for room in rooms}

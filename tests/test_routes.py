@@ -338,8 +338,8 @@ def test_write_routes_stage(tmp_path):
         for b, rows in e["buckets"].items():
             files = R.route_files(v, int(k), int(b))
             assert len(files) == 1
-            assert files[0].parent.name == f"bucket={int(b):02d}"
-            assert files[0].parent.parent.name == f"length={int(k):02d}"
+            assert files[0].parent.name == f"bucket={int(b)}"
+            assert files[0].parent.parent.name == f"length={int(k)}"
             t = pq.read_table(files[0])
             assert t.schema == R.SCHEMA and t.num_rows == rows
             tp = t.column("tp").to_numpy()

@@ -350,12 +350,12 @@ def test_missing_and_half_written(fixture_wh, tmp_path, engine):
 
 def test_files_do_not_match_manifest(fixture_wh, tmp_path):
     v = _copy_version(fixture_wh, tmp_path / "c")
-    files = sorted((v.stage_path("routes") / "length=06").glob("bucket=*/*.parquet"))
+    files = sorted((v.stage_path("routes") / "length=6").glob("bucket=*/*.parquet"))
     files[0].unlink()
     with pytest.raises(WarehouseError, match="the manifest records"):
         run_search(v, "0101,0101,0101,0101,0101,0101")
     v = _copy_version(fixture_wh, tmp_path / "d")
-    f = min((v.stage_path("routes") / "length=03").glob("bucket=*/*.parquet"))
+    f = min((v.stage_path("routes") / "length=3").glob("bucket=*/*.parquet"))
     t = pq.read_table(f)
     pq.write_table(t.set_column(0, "start", t.column("start").cast("int64")), f)
     with pytest.raises(WarehouseError, match="bytes, the manifest records"):  # size changed

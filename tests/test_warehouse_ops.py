@@ -168,7 +168,7 @@ def test_deleted_bucket_file_caught_by_verify_engines_and_sql(built, tmp_path, c
     assert ok.height >= 1 and int(ok["hamming"][0]) == 0
     n_b = v.manifest()["stages"]["routes"]["lengths"]["6"]["n_buckets"]
     b = int(routes.bucket_of(np.array([row["tp"]], dtype=np.uint64), n_b)[0]) if n_b > 1 else 0
-    part = v.path / "routes" / "length=06" / f"bucket={b:02d}" / "part-0.parquet"
+    part = v.path / "routes" / "length=6" / f"bucket={b}" / "part-0.parquet"
     assert part.is_file()
     part.unlink()
     clear_cache()
@@ -177,7 +177,7 @@ def test_deleted_bucket_file_caught_by_verify_engines_and_sql(built, tmp_path, c
         run_search(v, bsd, turns, k=3, engine=engine)
     capsys.readouterr()
     assert cli_main(["verify", "--city", "ldn", "--warehouse", str(root)]) == 1
-    assert "length=06" in capsys.readouterr().out
+    assert "length=6/" in capsys.readouterr().out
     assert cli_main(["sql", "route_counts", "--city", "ldn", "--warehouse", str(root)]) == 2
     assert "do not match the manifest" in capsys.readouterr().err
 

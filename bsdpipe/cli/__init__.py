@@ -33,6 +33,10 @@ def common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="warehouse root folder (default: $BSDPIPE_WAREHOUSE or ./warehouse)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress at debug level")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="only warnings and errors on stderr, no progress display")
+    parser.add_argument("--log-format", choices=("text", "json"), default="text",
+                        help="stderr log lines as text (default) or one JSON object per line")
     return parser
 
 
@@ -63,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Localise a camera in a city by reading the map: binary semantic descriptors "
                     "over OpenStreetMap (map data (c) OpenStreetMap contributors, ODbL 1.0).",
     )
+    from bsdpipe.store.parquet_meta import package_version
+
+    parser.add_argument("--version", action="version",
+                        version=f"bsdpipe {package_version()} (Python {sys.version.split()[0]})")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     pkg = importlib.import_module(__name__)
     for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
@@ -80,15 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_handler", None):
         parser.print_help()
         return 1
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S",
-        stream=sys.stderr,
-    )
+    from bsdpipe.cli._output import configure
+
+    configure(args.verbose, args.quiet, args.log_format)
     try:
         result = args._handler(args)
     except BsdpipeError as e:
-        print(f"bsdpipe {args.command}: error: {e}", file=sys.stderr)
+        if args.log_format == "json":
+            log.error("bsdpipe %s: error: %s", args.command, e)
+        else:
+            print(f"bsdpipe {args.command}: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `bsdpipe sql ... | head`
         sys.stderr.close()
@@ -104,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"bsdpipe {args.command}: interrupted; published data is unchanged.", file=sys.stderr)
         return 130
+    if result is None:  # the command wrote its own output (e.g. piped SQL)
+        return 0
     try:
         if args.json:
             print(json.dumps(to_jsonable(result, strict=True), indent=2, default=str, allow_nan=False))

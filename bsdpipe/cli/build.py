@@ -46,7 +46,8 @@ def register(sub) -> None:
     p.add_argument("--city", required=True, help="city name (a slug, e.g. london)")
     p.add_argument("--osm", type=Path, help="OSM extract (.osm/.osm.pbf/.osm.bz2); default: located "
                    "via $BSDPIPE_DATA, ../shared/data/osm, or downloaded for the registry city")
-    p.add_argument("--bbox", help="clip box W,S,E,N (default: the extract's header bbox)")
+    p.add_argument("--bbox", help="clip box W,S,E,N in degrees (default: the extract's header bbox); a "
+                   "negative west edge needs the = form: --bbox=-0.1144,51.5106,-0.0885,51.5223")
     p.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
     p.add_argument("--keep", type=int, default=3, help="published versions to keep")
     p.add_argument("--force", action="store_true", help="rebuild even if inputs are unchanged")

@@ -178,8 +178,8 @@ def register(sub) -> None:
     p.add_argument("--city", required=True, help="city name (a plain slug, e.g. london)")
     p.add_argument("--osm", type=Path, help="OSM extract (.osm/.osm.pbf/.osm.bz2); default: the "
                    "registry city's extract ($BSDPIPE_DATA, ../shared/data/osm, cache)")
-    p.add_argument("--bbox", help="clip box W,S,E,N in degrees (default: the file header's bbox); write "
-                   "--bbox=W,S,E,N when W is negative")
+    p.add_argument("--bbox", help="clip box W,S,E,N in degrees (default: the file header's bbox); a "
+                   "negative west edge needs the = form: --bbox=-0.1144,51.5106,-0.0885,51.5223")
     p.add_argument("--nodes", type=Path, help="capture graph node table (.parquet/.csv): node_id, "
                    "location_id, lon, lat, heading_deg, bsd")
     p.add_argument("--edges", type=Path, help="capture graph edge table (.parquet/.csv): src, dst")

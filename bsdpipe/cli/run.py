@@ -42,7 +42,8 @@ def register(sub) -> None:
                 "localisation on test routes", render_build)
     p.add_argument("--city", default="london", help="registry city (default london)")
     p.add_argument("--osm", type=Path, help="OSM extract (default: located for the city)")
-    p.add_argument("--bbox", help="clip box W,S,E,N")
+    p.add_argument("--bbox", help="clip box W,S,E,N in degrees (default: the registry's bbox); a negative "
+                   "west edge needs the = form: --bbox=-0.1144,51.5106,-0.0885,51.5223")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
     p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")

@@ -123,9 +123,10 @@ def sql_handler(args: argparse.Namespace) -> Any:
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = layout.scratch_file(out)
         if args.format == "parquet":
-            import pyarrow.parquet as pq
+            from bsdpipe.store import parquet_meta
 
-            pq.write_table(res.table, tmp)
+            parquet_meta.write_table(res.table, tmp, "sql", manifest=v.manifest(),
+                                     extra={"query": res.query.name, "params": res.params})
         elif args.format == "csv":
             tmp.write_text(_csv(res.columns, rows) + "\n")
         else:
@@ -160,15 +161,31 @@ def sql_render(result: dict[str, Any]) -> str:
 
 
 def shell_handler(args: argparse.Namespace) -> Any:
+    import sys
+
     from bsdpipe.analytics import connect, view_statements
+    from bsdpipe.cli._sqlshell import repl, run_script
 
     v = _version(args)
     extra = _kv(args.estimates, "--estimates")
     stmts = view_statements(v, extra)
     if args.print_init:
         return {"city": args.city, "version": v.name, "init_sql": stmts}
+    piped = args.sql_command is not None or not sys.stdin.isatty()
+    if piped and not args.python:
+        # SQL from -c or standard input, run in-process by the installed duckdb package
+        text = args.sql_command if args.sql_command is not None else sys.stdin.read()
+        con = connect(v, extra)
+        try:
+            errors = run_script(con, text, sys.stdout, sys.stderr, args.mode)
+        finally:
+            con.close()
+        if errors:
+            raise InputError(f"{errors} statement(s) failed (the 'Error:' lines above); the "
+                             "views and macros are listed by `bsdpipe shell --print-init`.")
+        return None
     exe = shutil.which("duckdb")
-    if exe and not args.python:
+    if exe and not args.python and not args.builtin:
         with tempfile.NamedTemporaryFile("w", suffix=".sql", delete=False) as f:
             f.write("\n".join(stmts) + "\n")
             init = f.name
@@ -180,6 +197,13 @@ def shell_handler(args: argparse.Namespace) -> Any:
     con = connect(v, extra)
     views = [r[0] for r in con.execute(
         "select view_name from duckdb_views() where not internal order by 1").fetchall()]
+    if not args.python:
+        banner = (f"bsdpipe shell (DuckDB {duckdb_version()}): {args.city}/{v.name}\n"
+                  f"views: {', '.join(views)}\nmacros: bsd_pack, turns_pack, route_bucket, "
+                  "route_hamming, route_nodes, bsd_code, bsd_str; end statements with ';', "
+                  ".quit leaves.\nmap data (c) OpenStreetMap contributors, ODbL 1.0")
+        errors = repl(con, banner, sys.stdout, sys.stderr, args.mode)
+        return {"city": args.city, "version": v.name, "shell": "builtin", "errors": errors}
     banner = (f"bsdpipe shell: {args.city}/{v.name} ({v.path})\n"
               f"views: {', '.join(views)}\n"
               "con = DuckDB connection; q('select ...') prints a query; "
@@ -197,6 +221,12 @@ def shell_handler(args: argparse.Namespace) -> Any:
     code.interact(banner=banner, local={"con": con, "q": q, "run": run, "version": v},
                   exitmsg="")
     return {"city": args.city, "version": v.name, "shell": "python"}
+
+
+def duckdb_version() -> str:
+    import duckdb
+
+    return duckdb.__version__
 
 
 def shell_render(result: dict[str, Any]) -> str:
@@ -222,12 +252,22 @@ def register(sub) -> None:
                    help="also draw the result (bsd_histogram: Figure 4, hamming_histogram: Figure 8)")
 
     s = command(sub, "shell", shell_handler,
-                "open the duckdb CLI (or a Python REPL) with a city's warehouse views defined",
+                "SQL over a city's warehouse: views (nodes, edges, routes, roads, buildings, "
+                "...) and macros (bsd_pack, turns_pack, route_bucket, route_nodes, ...). SQL "
+                "piped on stdin or given with -c runs in-process and prints its results; on a "
+                "terminal the duckdb CLI opens if installed, else a built-in SQL prompt",
                 shell_render)
     s.add_argument("--city", required=True, help="city name")
     s.add_argument("--version", help="published version (vNNNN) instead of current")
     s.add_argument("--estimates", action="append", metavar="NAME=FILE",
                    help="add an estimates table from a Parquet file")
-    s.add_argument("--python", action="store_true", help="Python REPL even if duckdb is on PATH")
+    s.add_argument("-c", "--command", dest="sql_command", metavar="SQL",
+                   help="run these statements and exit")
+    s.add_argument("--mode", choices=("table", "csv", "json", "line"), default="table",
+                   help="output of piped / -c / built-in SQL (default table)")
+    s.add_argument("--builtin", action="store_true",
+                   help="built-in SQL prompt even if a duckdb executable is on PATH")
+    s.add_argument("--python", action="store_true",
+                   help="Python REPL with `con` (a DuckDB connection with the views)")
     s.add_argument("--print-init", action="store_true",
                    help="print the CREATE VIEW statements instead of opening a shell")

@@ -19,6 +19,7 @@ import numpy as np
 import polars as pl
 
 from bsdpipe.core.errors import InputError
+from bsdpipe.store import parquet_meta
 from bsdpipe.store.artifacts import Artifacts, check_name
 from bsdpipe.store.layout import ESTIMATES_FILE
 from bsdpipe.store.warehouse import Version, sha256_file
@@ -123,7 +124,8 @@ def import_estimates(version: Version, file: str | Path, name: str | None = None
     info = {"source": "import", "nodes": out.height, "nodes_in_graph": len(dense),
             "probabilities": bool(probs)}
     with area.write("estimates", name, version, inputs, info) as tmp:
-        out.write_parquet(tmp / ESTIMATES_FILE)
+        parquet_meta.write_polars(out, tmp / ESTIMATES_FILE, "estimates",
+                                  manifest=version.manifest(), extra={"imported_from": str(path)})
     return {"city": city, "version": version.name, "name": name,
             "path": str(area.path("estimates", name) / ESTIMATES_FILE), "rows": out.height,
             "nodes_in_graph": len(dense), "id_column": id_col, "probabilities": bool(probs)}

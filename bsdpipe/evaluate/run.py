@@ -97,7 +97,7 @@ from bsdpipe.evaluate.paper import run_method
 from bsdpipe.evaluate.report import report_markdown
 from bsdpipe.evaluate.results import EvalInputs, EvalResult, MethodRun
 from bsdpipe.localise import Criterion, SearchFn, version_search
-from bsdpipe.store import artifacts
+from bsdpipe.store import artifacts, parquet_meta
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 from bsdpipe.store.warehouse import Version, now_iso
 
@@ -264,10 +264,13 @@ def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
     made = {"estimates": inputs.estimates, "test_routes": inputs.routes.source,
             "routes_digest": inputs.routes.digest()}
     with area.write("eval", run, inputs.version, inputs=made, info=info) as tmp:
-        inputs.routes.table().write_parquet(tmp / "test_routes.parquet")
-        results_frame(res, inputs.index).write_parquet(tmp / "results.parquet",
-                                                       compression="zstd")
-        localisation_frame(res, inputs.index).write_parquet(tmp / "localisation.parquet")
+        m = inputs.version.manifest()  # the run lives outside the version: name its build
+        parquet_meta.write_polars(inputs.routes.table(), tmp / "test_routes.parquet",
+                                  "eval/test_routes", manifest=m)
+        parquet_meta.write_polars(results_frame(res, inputs.index), tmp / "results.parquet",
+                                  "eval/results", manifest=m)
+        parquet_meta.write_polars(localisation_frame(res, inputs.index),
+                                  tmp / "localisation.parquet", "eval/localisation", manifest=m)
         pngs = figs.write_figures(inputs, res, summary, tmp) if figures else []
         summary["figures"] = [p.name for p in pngs]
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

@@ -16,6 +16,7 @@ import shapely
 
 from bsdpipe.core.errors import SchemaError
 from bsdpipe.core.geo import LocalProjection
+from bsdpipe.store import parquet_meta
 
 ATTRIBUTION = "(c) OpenStreetMap contributors, ODbL 1.0"
 
@@ -100,7 +101,7 @@ def write_geoparquet(df: pl.DataFrame, path: Path, crs: str, extra: dict | None 
     md[b"geo"] = _geo_metadata(crs, geoms)
     if extra:
         md[b"bsdpipe"] = json.dumps(extra).encode()
-    pq.write_table(table.replace_schema_metadata(md), path, compression="zstd")
+    parquet_meta.write_table(table.replace_schema_metadata(md), path, f"map/{Path(path).stem}")
 
 
 def read_geoparquet(path: Path) -> tuple[pl.DataFrame, dict, dict]:
@@ -129,7 +130,7 @@ def write_map(md: MapData, folder: str | Path) -> None:
     extra = {"crs": md.crs, "bbox": list(md.bbox), "attribution": ATTRIBUTION}
     write_geoparquet(md.roads, folder / "roads.parquet", md.crs, extra)
     write_geoparquet(md.buildings, folder / "buildings.parquet", md.crs, extra)
-    pq.write_table(md.junctions.to_arrow(), folder / "junctions.parquet", compression="zstd")
+    parquet_meta.write_table(md.junctions.to_arrow(), folder / "junctions.parquet", "map/junctions")
     with open(folder / "map.json", "w") as f:
         json.dump({**extra, "info": md.info, "counts": md.counts()}, f, indent=2, default=str)
 

@@ -284,23 +284,53 @@ def parse_max_age(value: Any) -> float:
     return float(m[1]) * _AGE_UNITS[m[2]]
 
 
+_cron_parser = None
+_CRON_ALIASES = {"@yearly": "0 0 1 1 *", "@annually": "0 0 1 1 *", "@monthly": "0 0 1 * *",
+                 "@weekly": "0 0 * * 0", "@daily": "0 0 * * *", "@midnight": "0 0 * * *",
+                 "@hourly": "0 * * * *"}
+_CRON_WORDS = ({}, {}, {}, {m: str(i) for i, m in enumerate(
+    ("jan", "feb", "mar", "apr", "may", "jun", "jul", "aug", "sep", "oct", "nov", "dec"), 1)},
+    {d: str(i) for i, d in enumerate(("sun", "mon", "tue", "wed", "thu", "fri", "sat"))})
+
+
+def set_cron_parser(parse) -> None:
+    """Delegate schedule checks to ``parse(expr)`` (raises ValueError when invalid), e.g. the
+    scheduler's own cron parser; None restores the built-in check."""
+    global _cron_parser
+    _cron_parser = parse
+
+
 def check_cron(expr: Any) -> str | None:
-    """None if ``expr`` is a valid 5-field numeric cron expression, else what is wrong."""
+    """None if ``expr`` is a valid cron expression, else what is wrong.
+
+    With a parser installed by ``set_cron_parser`` that parser decides. The built-in check
+    takes 5 fields (minute hour day month weekday) of '*', N, N-M, lists and /STEP, month and
+    weekday names (JAN, SUN, ...) and the aliases @yearly @monthly @weekly @daily @hourly."""
     if not isinstance(expr, str):
         return "must be a string of 5 cron fields"
+    if _cron_parser is not None:
+        try:
+            _cron_parser(expr)
+        except ValueError as e:
+            return str(e).splitlines()[0] if str(e) else "not a valid cron expression"
+        return None
+    expr = _CRON_ALIASES.get(expr.strip().lower(), expr)
     fields_ = expr.split()
     if len(fields_) != 5:
         return f"has {len(fields_)} fields; a cron expression has 5 (minute hour day month weekday)"
-    for text, (lo, hi), what in zip(fields_, _CRON_RANGES, _CRON_NAMES):
+    for text, (lo, hi), what, words in zip(fields_, _CRON_RANGES, _CRON_NAMES, _CRON_WORDS):
+        shown = text
+        for w, num in words.items():
+            text = re.sub(rf"(?i)\b{w}\b", num, text)
         for part in text.split(","):
             m = re.fullmatch(r"(\*|(\d+)(?:-(\d+))?)(?:/(\d+))?", part)
             if not m:
-                return f"{what} field {text!r} is not '*', N, N-M or a list of these (with /STEP)"
+                return f"{what} field {shown!r} is not '*', N, N-M or a list of these (with /STEP)"
             nums = [int(g) for g in (m.group(2), m.group(3)) if g is not None]
             if any(not lo <= x <= hi for x in nums):
-                return f"{what} field {text!r} is outside {lo}-{hi}"
+                return f"{what} field {shown!r} is outside {lo}-{hi}"
             if len(nums) == 2 and nums[0] > nums[1]:
-                return f"{what} field {text!r}: range start after end"
+                return f"{what} field {shown!r}: range start after end"
             if m.group(4) is not None and int(m.group(4)) == 0:
-                return f"{what} field {text!r}: step 0"
+                return f"{what} field {shown!r}: step 0"
     return None

@@ -4,7 +4,7 @@ route").
 
 Two engines give identical answers (same rows, same order, ties included):
 
-- ``numpy``: per length, the Parquet files of ``routes/length=NN/`` are loaded once per
+- ``numpy``: per length, the Parquet files of ``routes/length=N/`` are loaded once per
   process into arrays held in (start, path) order, with a permutation sorted by turn pattern
   so a turn-filtered query is a ``searchsorted`` slice; distances are ``np.bitwise_count`` of
   ``xor`` over only the descriptor words a route of that length can use (d0 for n <= 16,

@@ -29,14 +29,13 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-import pyarrow.parquet as pq
 import shapely
 
 from bsdpipe.core.config import Config, GraphConfig
 from bsdpipe.core.errors import InputError, SchemaError, raise_all
 from bsdpipe.core.geo import LocalProjection, angle_diff_deg, grid_bearing, utm_crs, wrap_deg
 from bsdpipe.core.progress import Progress
-from bsdpipe.store import layout
+from bsdpipe.store import layout, parquet_meta
 
 log = logging.getLogger(__name__)
 
@@ -514,9 +513,9 @@ def write_graph(graph: Graph, folder: str | Path) -> None:
     graph.validate()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    pq.write_table(graph.locations.to_arrow(), layout.graph_file(folder, "locations"), compression="zstd")
-    pq.write_table(graph.nodes.to_arrow(), layout.graph_file(folder, "nodes"), compression="zstd")
-    pq.write_table(graph.edges.to_arrow(), layout.graph_file(folder, "edges"), compression="zstd")
+    for name in layout.GRAPH_FILES:
+        parquet_meta.write_table(getattr(graph, name).to_arrow(), layout.graph_file(folder, name),
+                                 f"graph/{name}", source=graph.meta)
     with open(layout.graph_file(folder, layout.GRAPH_META), "w") as f:
         doc = {"crs": graph.crs, "meta": graph.meta, "counts": graph.counts(),
                "bsd_histogram": graph.bsd_histogram()}

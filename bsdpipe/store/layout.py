@@ -25,11 +25,21 @@ def graph_file(folder: Path, name: str) -> Path:
 
 
 def length_dir(routes_root: Path, length: int) -> Path:
-    return routes_root / f"length={int(length):02d}"
+    """``length=N`` (a plain integer, so that hive partitioning in DuckDB, polars and pyarrow
+    types it as an integer). Versions written before used zero-padded ``length=NN``: when
+    only that folder exists it is returned, so they are still read."""
+    plain = routes_root / f"length={int(length)}"
+    padded = routes_root / f"length={int(length):02d}"
+    return padded if not plain.is_dir() and padded.is_dir() else plain
 
 
 def bucket_dir(routes_root: Path, length: int, bucket: int) -> Path:
-    return length_dir(routes_root, length) / f"bucket={int(bucket):02d}"
+    """``length=N/bucket=B`` (plain integers; the zero-padded ``bucket=BB`` of older versions
+    when only that exists)."""
+    base = length_dir(routes_root, length)
+    plain = base / f"bucket={int(bucket)}"
+    padded = base / f"bucket={int(bucket):02d}"
+    return padded if not plain.is_dir() and padded.is_dir() else plain
 
 
 def route_part(routes_root: Path, length: int, bucket: int) -> Path:

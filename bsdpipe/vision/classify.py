@@ -37,6 +37,7 @@ import polars as pl
 from bsdpipe.core.errors import InputError, WarehouseError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import ARCHS, VIEW_BIT, VIEWS, TrainConfig, to_dict
+from bsdpipe.store import parquet_meta
 from bsdpipe.store.layout import ESTIMATES_FILE
 from bsdpipe.vision.panorama import decode_crops, read_crops, read_index, stage_name
 
@@ -490,7 +491,8 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
                                        for t, m in crop_metrics.items()}}
     with area.write("estimates", name, v, {"model": model, "model_dir": str(model_dir),
                                            "panoramas": set_key(set_name)}, info) as tmp:
-        est.write_parquet(tmp / ESTIMATES_FILE)
+        parquet_meta.write_polars(est, tmp / ESTIMATES_FILE, "estimates", manifest=v.manifest(),
+                                  extra={"model": model})
     return {"city": city, "model": model, "name": name,
             "path": str(area.path("estimates", name) / ESTIMATES_FILE),
             "artifact_warnings": warnings,

@@ -49,6 +49,7 @@ import shapely
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, SnapConfig
+from bsdpipe.store import parquet_meta
 from bsdpipe.store.artifacts import Artifacts, available, resolve, warn_stale
 
 log = logging.getLogger(__name__)
@@ -504,7 +505,10 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
     made = {"folder": str(folder.resolve()),
             "manifest": str(Path(manifest).resolve()) if manifest else None}
     with cv_threads(1), area.write("panoramas", set_key(set_name), version, made, info) as tmp:
-        writer = pq.ParquetWriter(tmp / "crops.parquet", CROPS_SCHEMA, compression="none")
+        images = {"source": "images", "name": str(folder)}
+        m = version.manifest()
+        writer = pq.ParquetWriter(tmp / "crops.parquet", parquet_meta.with_file_metadata(
+            CROPS_SCHEMA, tmp, "panoramas/crops", source=images, manifest=m), compression="none")
         try:
             with ThreadPoolExecutor(max_workers=crop.workers) as ex:
                 for b0 in range(0, len(work), batch):
@@ -541,12 +545,16 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
         finally:
             writer.close()
             prog.close()
-        pq.write_table(pa.table({k: pa.array(v, INDEX_SCHEMA.field(k).type)
-                                 for k, v in idx_rows.items()}, schema=INDEX_SCHEMA),
-                       tmp / "index.parquet")
-        pq.write_table(pa.table([pa.array(rej_id, pa.string()), pa.array(rej_file, pa.string()),
-                                 pa.array(rej_reason, pa.string())], schema=REJECTS_SCHEMA),
-                       tmp / "rejects.parquet")
+        parquet_meta.write_table(pa.table({k: pa.array(v, INDEX_SCHEMA.field(k).type)
+                                           for k, v in idx_rows.items()}, schema=INDEX_SCHEMA),
+                                 tmp / "index.parquet", "panoramas/index", source=images,
+                                 manifest=m, compression="snappy")
+        parquet_meta.write_table(pa.table([pa.array(rej_id, pa.string()),
+                                           pa.array(rej_file, pa.string()),
+                                           pa.array(rej_reason, pa.string())],
+                                          schema=REJECTS_SCHEMA),
+                                 tmp / "rejects.parquet", "panoramas/rejects", source=images,
+                                 manifest=m, compression="snappy")
         reasons: dict[str, int] = {}
         for r in rej_reason:
             key = r.split(" (")[0]

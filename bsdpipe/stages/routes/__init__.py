@@ -21,7 +21,7 @@ of a route come out in choice order, so each length comes out in lexicographic o
 (start, c_0, c_1, ...), i.e. depth-first order. No Python loop runs per route: the loops
 are over lengths and pieces.
 
-Warehouse layout: ``routes/length=NN/bucket=BB/part-0.parquet``; ``bucket = bucket_of(tp,
+Warehouse layout: ``routes/length=N/bucket=B/part-0.parquet``; ``bucket = bucket_of(tp,
 n_buckets(n))`` with ``bucket_of`` = splitmix64(tp) mod n_buckets, n_buckets a power of two
 <= 64 chosen per length from its row count (recorded in the manifest; an empty bucket has no
 folder). Inside a file, rows are sorted by (tp, start, path): exact-tp queries read one file

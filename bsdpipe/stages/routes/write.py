@@ -1,5 +1,5 @@
 """The routes stage of a warehouse version: shards of start nodes enumerated into scratch
-folders, then finalized into ``routes/length=NN/bucket=BB/part-0.parquet`` (atomic), with the
+folders, then finalized into ``routes/length=N/bucket=B/part-0.parquet`` (atomic), with the
 manifest entry."""
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from bsdpipe.stages.routes.pack import (
     check_max_len,
     n_buckets_for,
 )
-from bsdpipe.store import layout
+from bsdpipe.store import layout, parquet_meta
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
     GraphArrays,
     decode,
@@ -234,6 +234,7 @@ def write_length(tmp: Path, length: int, tables: list[pa.Table], rc: RouteConfig
     pth = t.column("path").to_numpy()
     b = bucket_of(tp, nb).astype(np.uint8) if nb > 1 else None
     kw = writer_kwargs(rc)
+    schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes", extra={"length": length})
     for bucket in range(nb):
         idx = np.flatnonzero(b == bucket) if b is not None else None
         if idx is not None and idx.size == 0:
@@ -243,7 +244,7 @@ def write_length(tmp: Path, length: int, tables: list[pa.Table], rc: RouteConfig
         folder = layout.bucket_dir(tmp, length, bucket)
         folder.mkdir(parents=True)
         path = layout.route_part(tmp, length, bucket)
-        with pq.ParquetWriter(path, SCHEMA, **kw) as w:
+        with pq.ParquetWriter(path, schema, **kw) as w:
             w.write_table(sub, row_group_size=rc.row_group_rows)
         entry["buckets"][str(bucket)] = int(order.size)
         entry["bytes"] += path.stat().st_size
