@@ -112,6 +112,6 @@ def prefect_cron(expr: str) -> None:
 
 
 def use_prefect_cron() -> None:
-    from bsdpipe.registry import set_cron_parser
+    from bsdpipe.ingest.registry import set_cron_parser
 
     set_cron_parser(prefect_cron)

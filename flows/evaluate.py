@@ -1,5 +1,5 @@
 """Prefect flow: evaluate the localiser on a city's test routes. Thin: every task calls one
-bsdpipe function (``bsdpipe.evaluate``, ``bsdpipe.evaluate_split``); the logic lives in the
+bsdpipe function (``bsdpipe.evaluate``, ``bsdpipe.evaluate.split``); the logic lives in the
 library.
 
     python flows/evaluate.py --city london                      # 150 routes, q = 0.75

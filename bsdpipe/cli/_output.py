@@ -29,7 +29,7 @@ class JsonFormatter(logging.Formatter):
 
 
 class RichProgress:
-    """``bsdpipe.progress`` renderer: one rich progress bar per running step."""
+    """``bsdpipe.core.progress`` renderer: one rich progress bar per running step."""
 
     def __init__(self) -> None:
         from rich.console import Console
