@@ -82,6 +82,7 @@ def configure(verbose: bool = False, quiet: bool = False, log_format: str = "tex
             root.removeHandler(h)
     root.addHandler(handler)
     root.setLevel(level)
+    logging.getLogger("bsdpipe").setLevel(level)  # the options win over $BSDPIPE_LOG_LEVEL
     progress.set_enabled(not quiet)
     progress.set_renderer(RichProgress() if (not quiet and sys.stderr.isatty()
                                               and log_format == "text") else None)
