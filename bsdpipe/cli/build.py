@@ -54,8 +54,10 @@ def add_identity_args(p) -> None:
     """--osm / --bbox / --new-identity (the config options come from add_config_args)."""
     p.add_argument("--osm", type=Path, help="OSM extract (.osm/.osm.pbf/.osm.bz2); default: the "
                    "registry city's extract, else the one the city was built from")
-    p.add_argument("--bbox", help="clip box W,S,E,N; default: the registry city's bbox, else "
-                   "the one the city was built with (first build: the extract's header bbox)")
+    p.add_argument("--bbox", help="clip box W,S,E,N in degrees; default: the registry city's bbox, "
+                   "else the one the city was built with (first build: the extract's header "
+                   "bbox); a negative west edge needs the = form: "
+                   "--bbox=-0.1144,51.5106,-0.0885,51.5223")
     p.add_argument("--new-identity", action="store_true",
                    help="build (and record) a city not in the registry with an --osm / --bbox / "
                    "config other than the one it was built with")
