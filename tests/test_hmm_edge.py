@@ -168,8 +168,9 @@ def test_q1_exact_odometry_unique_routes_localised_correctly(london_small):
     alpha = ff.initial(obs[0])
     for o in obs[1:]:
         alpha, lz = ff.step(alpha, o)
-        assert np.isfinite(lz) and alpha.min() >= 0
-        assert alpha.sum() == pytest.approx(1.0, abs=1e-12)
+        a = ff.dense(alpha) if hasattr(ff, "dense") else alpha  # fast engine: sparse Belief
+        assert np.isfinite(lz) and a.min() >= 0
+        assert a.sum() == pytest.approx(1.0, abs=1e-12)
 
 
 def test_bad_input_and_config():

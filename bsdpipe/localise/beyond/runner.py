@@ -49,6 +49,8 @@ from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.methods import EXTENDED_METHODS, method_spec
 from bsdpipe.core.progress import Progress
 from bsdpipe.localise.beyond.edge import EdgeFilter, EdgeFilterConfig
+from bsdpipe.localise.beyond.fastedge import FastEdgeFilter
+from bsdpipe.localise.beyond.fastfilter import fast_filter_for
 from bsdpipe.localise.beyond.hmm import (
     FilterConfig,
     ForwardFilter,
@@ -122,17 +124,27 @@ class ExtendedContext:
         """``hmm+edge``'s filter (cached): sub-node positions along directed edges."""
         if "edge" not in self._filters:
             c = self.cfg
-            self._filters["edge"] = EdgeFilter(self.ga, self.model, EdgeFilterConfig(
+            ecfg = EdgeFilterConfig(
                 bin_m=c.edge_bin_m, distance_sigma_m=c.edge_sigma_m,
                 heading_sigma_deg=c.heading_sigma_deg, motion_floor=c.motion_floor,
-                localise_threshold=c.hmm_threshold, localise_radius_m=c.localise_radius_m))
+                localise_threshold=c.hmm_threshold, localise_radius_m=c.localise_radius_m)
+            if c.filter_engine == "fast":
+                self._filters["edge"] = FastEdgeFilter(self.ga, self.model, ecfg, c.prune_mass,
+                                                       c.viterbi_beam_nats)
+            else:
+                self._filters["edge"] = EdgeFilter(self.ga, self.model, ecfg)
         return self._filters["edge"]
 
     def forward_filter(self, motion: str, odometry: bool = False) -> ForwardFilter:
         key = f"{motion}+odometry" if odometry else motion
         if key not in self._filters:
-            self._filters[key] = ForwardFilter(self.ga, self.model,
-                                               filter_config(self.cfg, motion, odometry))
+            fc = filter_config(self.cfg, motion, odometry)
+            if self.cfg.filter_engine == "fast":
+                self._filters[key] = fast_filter_for(self.ga, self.model, fc,
+                                                     self.cfg.prune_mass,
+                                                     self.cfg.viterbi_beam_nats)
+            else:
+                self._filters[key] = ForwardFilter(self.ga, self.model, fc)
         return self._filters[key]
 
 
