@@ -1,0 +1,192 @@
+"""``bsdpipe cityscale``: localisation over long routes on a whole city with the fast filter.
+
+- ``bsdpipe cityscale run --city C [--routes 150 --length 200 --configs ...]``: test and
+  tuning routes, every configuration and the paper's method; writes the evaluation artifact
+  ``<city>/artifacts/eval/cityscale-<name>/`` (results.json, report.md,
+  localised_vs_length.png).
+- ``bsdpipe cityscale report --cities a,b,c --name RUN --out DIR``: one report and one figure
+  over the runs of several cities, with the per-feature information table.
+- ``bsdpipe cityscale prune --city C --config NAME``: the pruning rule's tuning table.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from bsdpipe.cli import command
+
+
+def _configs(text: str) -> list[str]:
+    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.evaluate.cityscale import CONFIGS
+
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in CONFIGS]
+    if bad or not names:
+        raise ConfigError(f"--configs: unknown {bad or text!r}; choose from {list(CONFIGS)}.")
+    return names
+
+
+def _check_counts(args) -> None:
+    from bsdpipe.core.errors import ConfigError
+
+    for flag, val, lo in (("--routes", args.routes, 1), ("--length", args.length, 2),
+                          ("--tune-routes", args.tune_routes, 1)):
+        if val < lo:
+            raise ConfigError(f"{flag} must be an integer >= {lo}, got {val}.")
+    if not 0.5 <= args.q <= 1:
+        raise ConfigError(f"--q must be a classifier accuracy in [0.5, 1], got {args.q}.")
+    if not 0 <= args.prune_mass < 1:
+        raise ConfigError(f"--prune-mass must be in [0, 1), got {args.prune_mass}.")
+
+
+def run_name(args) -> str:
+    return args.name or f"s{args.seed}-n{args.routes}-L{args.length}-q{args.q:g}"
+
+
+def _run(args) -> dict[str, Any]:
+    from bsdpipe.evaluate import cityscale_report as report
+    from bsdpipe.evaluate.cityscale import Assumptions, Simulation, evaluate_city
+    from bsdpipe.store.artifacts import Artifacts
+    from bsdpipe.store.warehouse import Warehouse
+
+    configs = _configs(args.configs)
+    _check_counts(args)
+    version = Warehouse(args.warehouse).current(args.city)
+    res = evaluate_city(version, configs, n_routes=args.routes, length=args.length,
+                        seed=args.seed, tune_seed=args.tune_seed, n_tune=args.tune_routes,
+                        sim=Simulation(q=args.q, q_layer=args.q),
+                        ass=Assumptions(prune_mass=args.prune_mass),
+                        max_false_tune_pct=args.max_false, paper=not args.no_paper,
+                        show_progress=True)
+    name = f"cityscale-{run_name(args)}"
+    info = {"configs": configs, "routes": args.routes, "length": args.length,
+            "seconds": res["seconds"]}
+    area = Artifacts.of(version)
+    made = {"seed": args.seed, "tune_seed": res["tune_seed"], "q": args.q}
+    with area.write("eval", name, version, inputs=made, info=info) as tmp:
+        (tmp / "results.json").write_text(json.dumps(res, indent=1, default=str))
+        city = version.manifest().get("city") or args.city
+        (tmp / "report.md").write_text(report.markdown({city: res}))
+        report.plot_localised({city: res}, tmp / "localised_vs_length.png")
+    res["path"] = str(area.path("eval", name))
+    return res
+
+
+def _render(r: dict[str, Any]) -> str:
+    from bsdpipe.evaluate import cityscale_report as report
+
+    city = r.get("city") or "city"
+    lines = [f"{city} {r['version']}: {r['routes']} routes x {r['length']} captures, "
+             f"{r['seconds']} s", *report.city_table(r)]
+    if "path" in r:
+        lines.append(f"written: {r['path']}")
+    lines.append(report.OSM_CREDIT)
+    return "\n".join(lines)
+
+
+def feature_rows(version: Any, q: float, n_walks: int = 200_000) -> list[dict[str, Any]]:
+    """The per-feature information rows of a city (BSD, road class, BSD x turn class)."""
+    import numpy as np
+
+    from bsdpipe.evaluate import information as inf
+    from bsdpipe.localise.beyond.observation import ObservationModel
+    from bsdpipe.stages.layers import bit_table, oneway, road_class
+    from bsdpipe.store.graph_io import load_graph_arrays
+
+    ga = load_graph_arrays(version)
+    bsd_t = ObservationModel.symmetric(q).likelihood_table()
+    rc, ow = road_class(version, ga), oneway(version, ga)
+    rows = inf.feature_table(ga, {
+        "bsd": (ga.bsd, 16, bsd_t), "road": (rc, 4, bit_table(2, q)),
+        "oneway": (ow, 2, bit_table(1, q)),
+        "bsd+road+oneway": (ga.bsd.astype(int) | rc.astype(int) << 4 | ow.astype(int) << 6, 128,
+                            np.kron(bit_table(1, q), np.kron(bit_table(2, q), bsd_t)))},
+        n_walks=n_walks)
+    er = inf.entropy_rate(ga, ga.bsd, 16, 4, n_walks, with_turns=True)
+    rows.append({"feature": "bsd x signed turn", "values": 48, "entropy_bits": er["h_bits"][0],
+                 "top_share": float("nan"), "channel_bits_per_capture": float("nan"),
+                 "h_k_bits": er["h_bits"], "new_bits_per_step_est": float("nan"),
+                 "walks": er["samples"]})
+    return rows
+
+
+def _report(args) -> dict[str, Any]:
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.evaluate import cityscale_report as report
+    from bsdpipe.store.artifacts import resolve
+    from bsdpipe.store.warehouse import Warehouse
+
+    wh = Warehouse(args.warehouse)
+    results, features = {}, {}
+    for c in [x.strip() for x in args.cities.split(",") if x.strip()]:
+        v = wh.current(c)
+        folder, _ = resolve(v, "eval", f"cityscale-{args.name}")
+        f = (folder or v.path / "missing") / "results.json"
+        if not f.is_file():
+            raise InputError(f"{f}: no such run; run `bsdpipe cityscale run --city {c} "
+                             f"--name {args.name}` first.")
+        results[c] = json.loads(f.read_text())
+        if not args.no_features:
+            features[c] = feature_rows(v, float(results[c]["simulation"]["q"]))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp_md, tmp_png = out / ".report.md.tmp", out / ".localised_vs_length.png.tmp.png"
+    tmp_md.write_text(report.markdown(results, features or None))
+    report.plot_localised(results, tmp_png)
+    tmp_md.replace(out / "report.md")
+    tmp_png.replace(out / "localised_vs_length.png")
+    (out / "features.json").write_text(json.dumps(features, indent=1, default=str))
+    return {"report": str(out / "report.md"), "figure": str(out / "localised_vs_length.png"),
+            "cities": list(results), "features": features}
+
+
+def _prune(args) -> dict[str, Any]:
+    from bsdpipe.evaluate.cityscale import tune_pruning
+    from bsdpipe.store.warehouse import Warehouse
+
+    _configs(args.config)
+    v = Warehouse(args.warehouse).current(args.city)
+    return tune_pruning(v, args.config, n_routes=args.routes, length=args.length,
+                        seed=args.seed, threshold=args.threshold)
+
+
+def register(sub) -> None:
+    from bsdpipe.evaluate.cityscale import CONFIGS
+
+    p = sub.add_parser("cityscale", help="long-route localisation on a whole city (fast filter)",
+                       description="Long-route localisation on a whole city with the fast "
+                                   "forward filter, the paper's method beside.")
+    s = p.add_subparsers(dest="cityscale", metavar="ACTION")
+    r = command(s, "run", _run, "test + tuning routes, every configuration, paper beside",
+                _render)
+    r.add_argument("--city", required=True, help="city in the warehouse")
+    r.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
+    r.add_argument("--length", type=int, default=200, help="captures per route (default 200)")
+    r.add_argument("--seed", type=int, default=1, help="seed of the test routes (default 1)")
+    r.add_argument("--tune-seed", type=int, default=None,
+                   help="seed of the tuning routes (default seed + 1000)")
+    r.add_argument("--tune-routes", type=int, default=300, help="tuning routes (default 300)")
+    r.add_argument("--q", type=float, default=0.75, help="simulated accuracy of every bit")
+    r.add_argument("--configs", default="bsd+heading,bsd+heading+compass,"
+                   "bsd+road+heading+compass", help=f"comma-separated, from {list(CONFIGS)}")
+    r.add_argument("--prune-mass", type=float, default=1e-6,
+                   help="posterior mass pruning may drop per step (default 1e-6)")
+    r.add_argument("--max-false", type=float, default=0.5,
+                   help="threshold rule: %% false allowed on the tuning routes (default 0.5)")
+    r.add_argument("--no-paper", action="store_true", help="skip the paper's bsd+turns")
+    r.add_argument("--name", default=None, help="run name (default from seed/routes/length/q)")
+    rp = command(s, "report", _report, "one report + figure over several cities' runs")
+    rp.add_argument("--cities", required=True, help="comma-separated cities")
+    rp.add_argument("--name", required=True, help="run name (as given to `run --name`)")
+    rp.add_argument("--out", required=True, help="output folder")
+    rp.add_argument("--no-features", action="store_true", help="skip the per-feature table")
+    pr = command(s, "prune", _prune, "pruning rule: agreement with the smallest eps per eps")
+    pr.add_argument("--city", required=True)
+    pr.add_argument("--config", default="bsd+road+heading+compass")
+    pr.add_argument("--routes", type=int, default=40)
+    pr.add_argument("--length", type=int, default=100)
+    pr.add_argument("--seed", type=int, default=2, help="tuning seed (default 2)")
+    pr.add_argument("--threshold", type=float, default=0.99)

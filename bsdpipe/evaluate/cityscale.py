@@ -1,0 +1,516 @@
+"""Localisation over long routes at city scale with the fast filter, the paper's method beside.
+
+One run (:func:`evaluate_city`): ``n_routes`` test routes of ``length`` nodes
+(:func:`bsdpipe.evaluate.longroutes.draw_long_routes`, seed ``seed``) and ``n_tune`` tuning
+routes (seed ``tune_seed``); simulated captures on the routes' nodes; each *configuration*
+(a descriptor and a set of motion models, ``CONFIGS``) runs the fast filter over both sets.
+
+The world and the filter disagree on purpose (``Simulation`` vs ``Assumptions``): the
+simulator flips each BSD / layer bit with probability 1 - q, adds Gaussian noise of
+``heading_noise_deg`` to heading changes (gyro), ``compass_noise_deg`` per capture plus a
+per-route bias of ``compass_bias_deg`` (a constant offset, which the filter does not model)
+to absolute headings and ``odometry_noise_m`` to travelled distances; the filter assumes
+other spreads
+(``heading_sigma_deg`` 10 vs 5, ``compass_sigma_deg`` 20 vs 15, ``distance_sigma_m`` 4 vs 0.5)
+and the observation model is calibrated from simulated estimates of nodes that are on no test
+route (as ``bsdpipe.evaluate.extended.compare`` does).
+
+Localisation rule: localised at the first step where the posterior mass within
+``localise_radius_m`` of the best location reaches the threshold; correct when that location is
+the true node's location. Threshold rule (fixed before any test route is run): on the tuning
+routes, the lowest threshold of ``THRESHOLDS`` whose false-localisation rate is
+<= ``max_false_tune_pct`` (0.5 %, half the 1 % target: margin for the sampling error of the
+reported routes). Percentages carry Wilson 95 % intervals.
+
+The paper's ``bsd+turns`` runs on the same routes and estimates (its query grows to the
+warehouse's M and then slides at M, as the paper's tracking does; `paper` consistency rule).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.core.progress import Progress
+from bsdpipe.evaluate.inputs import flip_uniforms, simulate_estimates
+from bsdpipe.evaluate.longroutes import draw_long_routes
+from bsdpipe.localise.beyond.fastfilter import (
+    Capture,
+    CodeEmission,
+    CompassModel,
+    FastFilter,
+    FastFilterConfig,
+    HeadingChangeModel,
+    OdometryModel,
+    TurnClassModel,
+    disc_prior,
+)
+from bsdpipe.localise.beyond.observation import (
+    ObservationModel,
+    calibrate,
+    route_heading_changes,
+    route_signs,
+)
+from bsdpipe.stages.layers import layer_codes, layer_table, load_layers, simulate_layer
+from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
+
+log = logging.getLogger(__name__)
+
+#: name -> (descriptor layers beside the BSD, motion models)
+CONFIGS: dict[str, dict[str, Any]] = {
+    "bsd": {"layers": [], "motion": []},
+    "bsd+signed": {"layers": [], "motion": ["signed"]},  # = method hmm
+    "bsd+heading": {"layers": [], "motion": ["heading"]},  # = method hmm+heading
+    "bsd+heading+odometry": {"layers": [], "motion": ["heading", "odometry"]},  # hmm+odometry
+    "bsd+heading+compass": {"layers": [], "motion": ["heading", "compass"]},
+    "bsd+road+heading": {"layers": ["road"], "motion": ["heading"]},
+    "bsd+road+heading+compass": {"layers": ["road"], "motion": ["heading", "compass"]},
+    "bsd+road+oneway+heading+compass": {"layers": ["road", "oneway"],
+                                        "motion": ["heading", "compass"]},
+    # with a coarse prior: the user knows the district (DISTRICT_RULE)
+    "bsd+road+oneway+heading+compass+district": {"layers": ["road", "oneway"],
+                                                 "motion": ["heading", "compass"],
+                                                 "prior": "district"},
+}
+#: the district prior: uniform over the nodes within DISTRICT_RADIUS_M of a centre drawn
+#: uniformly within DISTRICT_OFFSET_M of the route's true start (so the start is inside)
+DISTRICT_RADIUS_M = 2000.0
+DISTRICT_OFFSET_M = 1000.0
+THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999, 0.9999, 0.99999)
+BOUNDS = (10, 20, 40, 60, 100, 150, 200)
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """The simulated world (captures and sensors)."""
+
+    q: float = 0.75
+    q_layer: float = 0.75
+    heading_noise_deg: float = 5.0
+    compass_noise_deg: float = 15.0  # per capture
+    compass_bias_deg: float = 5.0  # per route (a constant offset drawn once per route)
+    odometry_noise_m: float = 0.5
+
+
+@dataclass(frozen=True)
+class Assumptions:
+    """What the filter assumes (deliberately not the simulator's values)."""
+
+    heading_sigma_deg: float = 10.0
+    compass_sigma_deg: float = 20.0
+    distance_sigma_m: float = 4.0
+    prune_mass: float = 1e-6
+    localise_radius_m: float = 5.0
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of k successes in n trials, in percent."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (round(100 * max(0.0, c - h), 1), round(100 * min(1.0, c + h), 1))
+
+
+def pct_ci(mask: np.ndarray) -> dict[str, Any]:
+    k, n = int(np.sum(mask)), int(np.size(mask))
+    return {"pct": round(100.0 * k / n, 1) if n else float("nan"), "ci95": list(wilson(k, n)),
+            "k": k, "n": n}
+
+
+# ---------------------------------------------------------------------------------------
+# simulated captures
+# ---------------------------------------------------------------------------------------
+@dataclass
+class RouteSet:
+    nodes: np.ndarray  # (R, W) int32
+    est: np.ndarray  # (R, W) uint8 estimated BSD
+    layer_est: dict[str, np.ndarray]  # name -> (R, W) estimated layer values
+    signs: np.ndarray  # (R, W-1) int8
+    heads: np.ndarray  # (R, W-1) observed heading changes
+    compass: np.ndarray  # (R, W) observed absolute headings
+    dists: np.ndarray  # (R, W-1) observed travelled distance
+    seed: int
+    info: dict[str, Any]
+
+
+def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
+             layers: list[tuple[str, np.ndarray, int]], info: dict[str, Any]) -> RouteSet:
+    """Captures on the routes' nodes (every route is full length)."""
+    R, W = nodes.shape
+    est = simulate_estimates(ga.bsd[nodes], sim.q, sim.q, flip_uniforms(nodes.shape, seed))
+    rng = np.random.default_rng([int(seed), 0x5E45])
+    layer_est = {name: simulate_layer(v[nodes], bits, sim.q_layer, rng)
+                 for name, v, bits in layers}
+    signs = np.zeros((R, W - 1), np.int8)
+    heads = np.zeros((R, W - 1))
+    for r in range(R):
+        signs[r] = route_signs(ga, nodes[r])
+        heads[r] = route_heading_changes(ga, nodes[r])
+    heads = wrap_signed_deg(heads + rng.normal(0, sim.heading_noise_deg, heads.shape))
+    bias = rng.normal(0, sim.compass_bias_deg, (R, 1))
+    compass = wrap_signed_deg(ga.heading[nodes] + bias
+                       + rng.normal(0, sim.compass_noise_deg, nodes.shape)) % 360
+    xy = ga.loc_xy[ga.node_location[nodes]]
+    dists = np.hypot(*(xy[:, 1:] - xy[:, :-1]).transpose(2, 0, 1))
+    dists = dists + rng.normal(0, sim.odometry_noise_m, dists.shape)
+    return RouteSet(nodes, est, layer_est, signs, heads, compass, dists, seed, info)
+
+
+def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]],
+                 motion: list[str]) -> list[Capture]:
+    """Captures of route r for a configuration (only the sensors it uses)."""
+    code = rs.est[r].astype(np.int64)
+    shift = 4
+    for name, _, bits in layers:
+        code = code | (rs.layer_est[name][r].astype(np.int64) << shift)
+        shift += bits
+    use_h, use_c, use_d = "heading" in motion, "compass" in motion, "odometry" in motion
+    use_s = "signed" in motion
+    out = [Capture(bsd=int(code[0]), compass_deg=float(rs.compass[r, 0]) if use_c else None)]
+    for i in range(1, code.size):
+        s = int(rs.signs[r, i - 1])
+        out.append(Capture(bsd=int(code[i]), sign=s if use_s else None,
+                           turn=(s != 0) if use_s else None,
+                           heading_change=float(rs.heads[r, i - 1]) if use_h else None,
+                           distance_m=float(rs.dists[r, i - 1]) if use_d else None,
+                           compass_deg=float(rs.compass[r, i]) if use_c else None))
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# filters per configuration
+# ---------------------------------------------------------------------------------------
+def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assumptions,
+                layers: list[tuple[str, np.ndarray, int]], q_layer: float) -> FastFilter:
+    if config not in CONFIGS:
+        raise ConfigError(f"configuration {config!r} unknown; choose from {list(CONFIGS)}.")
+    spec = CONFIGS[config]
+    use = [x for x in layers if x[0] in spec["layers"]]
+    if len(use) != len(spec["layers"]):
+        raise ConfigError(f"configuration {config!r} needs layers {spec['layers']}.")
+    motion = spec["motion"]
+    cfg = FastFilterConfig(
+        turn=TurnClassModel("signed") if "signed" in motion else None,
+        heading=HeadingChangeModel(ass.heading_sigma_deg) if "heading" in motion else None,
+        odometry=OdometryModel(ass.distance_sigma_m) if "odometry" in motion else None,
+        compass=CompassModel(ass.compass_sigma_deg) if "compass" in motion else None,
+        prune_mass=ass.prune_mass, localise_radius_m=ass.localise_radius_m)
+    em = CodeEmission(layer_codes(ga.bsd, use), layer_table(model.likelihood_table(), use,
+                                                            q_layer), name=config)
+    return FastFilter(ga, model, cfg, emission=em)
+
+
+@dataclass
+class RunArrays:
+    """(R, W) per-step outputs of one configuration over one route set."""
+
+    config: str
+    confidence: np.ndarray
+    location: np.ndarray
+    correct: np.ndarray  # best location == true location
+    states: np.ndarray
+    seconds: np.ndarray  # filter time per step (step + best)
+    entropy_bits: np.ndarray | None  # location-posterior entropy (nan when not recorded)
+    truth_bits: np.ndarray | None  # -log2 posterior mass of the true location
+    resets: int
+
+    def first(self, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+        """(R,) first localised step (1-based, 0 = never) and whether it was correct."""
+        loc = self.confidence >= threshold
+        first = np.where(loc.any(1), loc.argmax(1) + 1, 0)
+        rows = np.arange(first.size)
+        ok = (first > 0) & self.correct[rows, np.clip(first - 1, 0, None)]
+        return first, ok
+
+
+def run_config(ff: FastFilter, rs: RouteSet, config: str,
+               layers: list[tuple[str, np.ndarray, int]], information: bool = False,
+               show_progress: bool = False) -> RunArrays:
+    spec = CONFIGS[config]
+    R, W = rs.nodes.shape
+    conf = np.zeros((R, W))
+    loc = np.full((R, W), -1, np.int64)
+    states = np.zeros((R, W), np.int64)
+    secs = np.zeros((R, W))
+    ent = np.full((R, W), np.nan) if information else None
+    tb = np.full((R, W), np.nan) if information else None
+    true_loc = ga_loc = ff.ga.node_location[rs.nodes]
+    resets = 0
+    prog = Progress(R, f"{config} ({R} routes x {W})") if show_progress else None
+    use = [x for x in layers if x[0] in spec["layers"]]
+    centres = district_centres(ff.ga, rs) if spec.get("prior") == "district" else None
+    for r in range(R):
+        obs = observations(rs, r, use, spec["motion"])
+        prior = None
+        if centres is not None:
+            prior = disc_prior(ff.ga, centres[r], DISTRICT_RADIUS_M)
+        t0 = time.perf_counter()
+        b = ff.initial(obs[0], prior)
+        for i in range(W):
+            if i:
+                t0 = time.perf_counter()
+                nb_, lz = ff.step(b, obs[i])
+                if not np.isfinite(lz):
+                    resets += 1
+                    nb_ = ff.initial(obs[i])
+                b = nb_
+            _, loc[r, i], conf[r, i] = ff.best(b)
+            secs[r, i] = time.perf_counter() - t0
+            states[r, i] = b.n_states
+            if information:
+                pl = np.bincount(ff.loc_of_state[b.idx], weights=b.mass)
+                p = pl[pl > 0]
+                ent[r, i] = float(-(p * np.log2(p)).sum())
+                m = pl[true_loc[r, i]] if true_loc[r, i] < pl.size else 0.0
+                tb[r, i] = -math.log2(m) if m > 0 else np.inf
+        if prog is not None:
+            prog.update()
+    if prog is not None:
+        prog.close()
+    correct = loc == ga_loc
+    return RunArrays(config, conf, loc, correct, states, secs, ent, tb, resets)
+
+
+def district_centres(ga: GraphArrays, rs: RouteSet) -> np.ndarray:
+    """(R, 2) centres of the district priors (seeded by the route set's seed)."""
+    rng = np.random.default_rng([int(rs.seed), 0xD157])
+    start = ga.loc_xy[ga.node_location[rs.nodes[:, 0]]]
+    r = DISTRICT_OFFSET_M * np.sqrt(rng.random(start.shape[0]))
+    a = rng.random(start.shape[0]) * 2 * np.pi
+    return start + np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+
+
+def choose_threshold(run: RunArrays, max_false_pct: float) -> dict[str, Any]:
+    """The lowest threshold of THRESHOLDS with <= max_false_pct false on these (tuning)
+    routes; the highest when none qualifies."""
+    table = []
+    for t in THRESHOLDS:
+        f, ok = run.first(t)
+        table.append({"threshold": t, "false_pct": round(100 * float(np.mean((f > 0) & ~ok)), 2),
+                      "within100_pct": round(100 * float(np.mean(ok & (f <= 100))), 2)})
+    good = [x for x in table if x["false_pct"] <= max_false_pct]
+    pick = good[0] if good else table[-1]
+    return {"threshold": pick["threshold"], "qualified": bool(good), "table": table}
+
+
+def summarise(run: RunArrays, threshold: float, bounds=BOUNDS) -> dict[str, Any]:
+    f, ok = run.first(threshold)
+    W = run.confidence.shape[1]
+    out: dict[str, Any] = {"threshold": threshold,
+                           "within": {str(L): pct_ci(ok & (f <= L)) for L in bounds if L <= W},
+                           "false": pct_ci((f > 0) & ~ok), "never": pct_ci(f == 0),
+                           "resets": run.resets}
+    n = np.arange(1, W + 1)
+    out["curve_localised_pct"] = [round(100 * float(np.mean(ok & (f <= k))), 2) for k in n]
+    out["curve_false_pct"] = [round(100 * float(np.mean((f > 0) & ~ok & (f <= k))), 2)
+                              for k in n]
+    out["top1_pct"] = {str(L): round(100 * float(np.mean(run.correct[:, L - 1])), 1)
+                       for L in bounds if L <= W}
+    s = run.seconds
+    out["cost"] = {"mean_ms_per_step": round(1e3 * float(s.mean()), 3),
+                   "median_ms_per_step": round(1e3 * float(np.median(s)), 3),
+                   "ms_per_route": round(1e3 * float(s.sum(1).mean()), 1),
+                   "median_states": {str(L): int(np.median(run.states[:, L - 1]))
+                                     for L in (1, 10, 20, 40, 100, 200) if L <= W}}
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# the paper's method on the same routes (query grows to M, then slides)
+# ---------------------------------------------------------------------------------------
+def paper_run(version: Any, nodes: np.ndarray, est: np.ndarray, signs: np.ndarray, q: float,
+              criterion: str = "paper", k: int = 10, show_progress: bool = False
+              ) -> dict[str, Any]:
+    """``bsd+turns`` with the paper's consistency rule over routes longer than M: at step t
+    the query is the last min(t, M) estimates and turns. Per-length arrays are loaded one
+    length at a time (the city's whole route set need not fit in memory)."""
+    from bsdpipe.localise.candidates import summarise as summarise_step
+    from bsdpipe.localise.criterion import Criterion, location_share
+    from bsdpipe.localise.localiser import version_search
+    from bsdpipe.search.api import clear_cache
+
+    index = load_graph_arrays(version)
+    m = int(((version.manifest().get("stages") or {}).get("routes") or {}).get("max_len", 40))
+    fn = version_search(version, index)
+    crit = Criterion.parse(criterion)
+    R, W = nodes.shape
+    turns = signs != 0
+    true_loc = index.node_location[nodes]
+    found = np.zeros((R, W), bool)
+    share = np.full((R, W), np.nan)
+    margin = np.zeros((R, W), np.int32)
+    correct = np.zeros((R, W), bool)
+    prev = np.full((R, 0), -1, np.int32)
+    t0 = time.perf_counter()
+    loaded = None
+    prog = Progress(W, f"bsd+turns ({R} routes x {W})") if show_progress else None
+    for t in range(1, W + 1):
+        w = min(t, m)
+        if loaded is not None and loaded != w:
+            clear_cache()  # one length's arrays in memory at a time
+        loaded = w
+        c = fn(est[:, t - w:t], turns[:, t - w:t - 1], w, k)
+        s = summarise_step(c, index, est[:, t - w:t], q, q)
+        share[:, t - 1] = location_share(prev, s.best_nodes, index.node_location)
+        prev = np.where(s.found[:, None], s.best_nodes, -1)
+        found[:, t - 1] = s.found
+        margin[:, t - 1] = s.margin
+        correct[:, t - 1] = s.found & (s.end_loc == true_loc[:, t - 1])
+        if prog is not None:
+            prog.update()
+    if prog is not None:
+        prog.close()
+    clear_cache()
+    good = crit.good(share, found, margin)
+    first = crit.first_localised(good, margin)
+    rows = np.arange(R)
+    ok = (first > 0) & correct[rows, np.clip(first - 1, 0, None)]
+    return {"first": first, "ok": ok, "correct": correct, "M": m,
+            "seconds": time.perf_counter() - t0, "criterion": crit.describe}
+
+
+def summarise_paper(p: dict[str, Any], bounds=BOUNDS) -> dict[str, Any]:
+    f, ok = p["first"], p["ok"]
+    W = p["correct"].shape[1]
+    n = np.arange(1, W + 1)
+    return {"within": {str(L): pct_ci(ok & (f <= L)) for L in bounds if L <= W},
+            "false": pct_ci((f > 0) & ~ok), "never": pct_ci(f == 0),
+            "false_within_M": pct_ci((f > 0) & ~ok & (f <= p["M"])),
+            "curve_localised_pct": [round(100 * float(np.mean(ok & (f <= k))), 2) for k in n],
+            "curve_false_pct": [round(100 * float(np.mean((f > 0) & ~ok & (f <= k))), 2)
+                                for k in n],
+            "seconds": round(p["seconds"], 1), "M": p["M"], "rule": p["criterion"]}
+
+
+# ---------------------------------------------------------------------------------------
+# the whole evaluation
+# ---------------------------------------------------------------------------------------
+def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length: int = 200,
+                  seed: int = 1, tune_seed: int | None = None, n_tune: int = 300,
+                  sim: Simulation | None = None, ass: Assumptions | None = None,
+                  max_false_tune_pct: float = 0.5, paper: bool = True,
+                  information: bool = True, show_progress: bool = True) -> dict[str, Any]:
+    """Every configuration (and the paper's method) on the same test routes; thresholds on
+    the tuning routes. Returns a JSON-able dict (curves included)."""
+    sim = sim or Simulation()
+    ass = ass or Assumptions()
+    for c in configs:
+        if c not in CONFIGS:
+            raise ConfigError(f"configuration {c!r} unknown; choose from {list(CONFIGS)}.")
+    tune_seed = seed + 1000 if tune_seed is None else tune_seed
+    t_all = time.perf_counter()
+    ga = load_graph_arrays(version)
+    names = sorted({x for c in configs for x in CONFIGS[c]["layers"]})
+    layers = load_layers(version, ga, names)
+    test, tinfo = draw_long_routes(ga, n_routes, length, seed)
+    tune, uinfo = draw_long_routes(ga, n_tune, length, tune_seed)
+    # observation model: calibrated on simulated estimates of nodes on no test route
+    on_test = np.zeros(ga.n_nodes, bool)
+    on_test[test.nodes] = True
+    cal = np.flatnonzero(~on_test)
+    u = np.random.default_rng([tune_seed, 0xCA1]).random((cal.size, 1, 4))
+    cal_est = simulate_estimates(ga.bsd[cal][:, None], sim.q, sim.q, u)[:, 0]
+    model = calibrate(ga.bsd[cal], cal_est, source=f"simulated q={sim.q} on {cal.size} "
+                      "non-test nodes")
+    rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
+    rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
+    results: dict[str, Any] = {}
+    for c in configs:
+        ff = make_filter(ga, model, c, ass, layers, sim.q_layer)
+        tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
+        ch = choose_threshold(tr, max_false_tune_pct)
+        t0 = time.perf_counter()
+        run = run_config(ff, rs_test, c, layers, information=information,
+                         show_progress=show_progress)
+        wall = time.perf_counter() - t0
+        res = summarise(run, ch["threshold"])
+        res["tuning"] = ch
+        res["test_wall_s"] = round(wall, 1)
+        if information:
+            res["information"] = information_curve(run, ga)
+        results[c] = res
+    out: dict[str, Any] = {
+        "city": version.manifest().get("city"), "version": version.name,
+        "nodes": ga.n_nodes, "locations": int(ga.loc_xy.shape[0]), "edges": ga.n_edges,
+        "routes": n_routes, "length": length, "seed": seed, "tune_seed": tune_seed,
+        "tune_routes": n_tune, "simulation": asdict(sim), "assumptions": asdict(ass),
+        "threshold_rule": (f"lowest of {list(THRESHOLDS)} with <= {max_false_tune_pct} % false "
+                           f"on the {n_tune} tuning routes (seed {tune_seed})"),
+        "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
+        "model": model.to_dict(), "configs": results,
+        "attribution": "Map data (c) OpenStreetMap contributors, ODbL 1.0"}
+    if paper:
+        p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, sim.q,
+                      show_progress=show_progress)
+        out["paper"] = summarise_paper(p)
+    out["seconds"] = round(time.perf_counter() - t_all, 1)
+    return out
+
+
+def information_curve(run: RunArrays, ga: GraphArrays) -> dict[str, Any]:
+    """Information about the location gained after n captures (bits): log2(L) minus the
+    mean location-posterior entropy, and the mean surprisal of the true location."""
+    L = int(ga.loc_xy.shape[0])
+    h0 = math.log2(L)
+    ent = run.entropy_bits
+    tb = np.where(np.isfinite(run.truth_bits), run.truth_bits, np.nan)
+    gained = h0 - ent.mean(0)
+    below1 = ent < 1.0
+    first = np.where(below1.any(1), below1.argmax(1) + 1, 0)
+    return {"prior_bits": round(h0, 3),
+            "gained_bits": [round(float(x), 3) for x in gained],
+            "truth_surprisal_bits": [round(float(x), 3) for x in np.nanmean(tb, 0)],
+            "median_steps_entropy_below_1bit": (int(np.median(first[first > 0]))
+                                                if (first > 0).any() else None),
+            "share_entropy_below_1bit": round(float(np.mean(first > 0)), 3)}
+
+
+def with_assumptions(ass: Assumptions, **kw: Any) -> Assumptions:
+    return replace(ass, **kw)
+
+
+PRUNE_GRID = (1e-9, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)
+
+
+def tune_pruning(version: Any, config: str, n_routes: int = 40, length: int = 100,
+                 seed: int = 2, threshold: float = 0.99, grid=PRUNE_GRID,
+                 sim: Simulation | None = None, ass: Assumptions | None = None
+                 ) -> dict[str, Any]:
+    """Pruning rule: run ``config`` on tuning routes (seed ``seed``) with every eps of
+    ``grid``; the chosen eps is the largest whose first-localised step and correctness (at
+    ``threshold``) equal those of the smallest eps on every route. Returns the table."""
+    sim = sim or Simulation()
+    ass = ass or Assumptions()
+    ga = load_graph_arrays(version)
+    layers = load_layers(version, ga, sorted(CONFIGS[config]["layers"]))
+    routes, info = draw_long_routes(ga, n_routes, length, seed)
+    u = np.random.default_rng([seed, 0xCA1]).random((ga.n_nodes, 1, 4))
+    model = calibrate(ga.bsd, simulate_estimates(ga.bsd[:, None], sim.q, sim.q, u)[:, 0])
+    rs = simulate(ga, routes.nodes, sim, seed, layers, info)
+    rows, ref = [], None
+    for eps in sorted(grid):
+        ff = make_filter(ga, model, config, replace(ass, prune_mass=eps), layers, sim.q_layer)
+        run = run_config(ff, rs, config, layers)
+        f, ok = run.first(threshold)
+        if ref is None:
+            ref = (f, ok)
+        same = int(np.sum((f == ref[0]) & (ok == ref[1])))
+        rows.append({"prune_mass": eps, "same_routes": same, "routes": n_routes,
+                     "mean_ms_per_step": round(1e3 * float(run.seconds.mean()), 3),
+                     "median_states_10": int(np.median(run.states[:, min(9, length - 1)])),
+                     "localised_pct": round(100 * float(np.mean(f > 0)), 1),
+                     "false_pct": round(100 * float(np.mean((f > 0) & ~ok)), 1)})
+    agree = [r["prune_mass"] for r in rows if r["same_routes"] == n_routes]
+    return {"config": config, "threshold": threshold, "seed": seed, "rows": rows,
+            "chosen": max(agree), "rule": "largest eps with every tuning route's first "
+            "localised step and correctness equal to the smallest eps's"}
