@@ -40,6 +40,8 @@ def _check_counts(args) -> None:
         raise ConfigError(f"--q must be a classifier accuracy in [0.5, 1], got {args.q}.")
     if not 0 <= args.prune_mass < 1:
         raise ConfigError(f"--prune-mass must be in [0, 1), got {args.prune_mass}.")
+    if not args.radius >= 0:
+        raise ConfigError(f"--radius must be >= 0 metres, got {args.radius}.")
 
 
 def run_name(args) -> str:
@@ -58,7 +60,8 @@ def _run(args) -> dict[str, Any]:
     res = evaluate_city(version, configs, n_routes=args.routes, length=args.length,
                         seed=args.seed, tune_seed=args.tune_seed, n_tune=args.tune_routes,
                         sim=Simulation(q=args.q, q_layer=args.q),
-                        ass=Assumptions(prune_mass=args.prune_mass),
+                        ass=Assumptions(prune_mass=args.prune_mass,
+                                        localise_radius_m=args.radius),
                         max_false_tune_pct=args.max_false, paper=not args.no_paper,
                         show_progress=True)
     name = f"cityscale-{run_name(args)}"
@@ -176,6 +179,9 @@ def register(sub) -> None:
                    help="posterior mass pruning may drop per step (default 1e-6)")
     r.add_argument("--max-false", type=float, default=0.5,
                    help="threshold rule: %% false allowed on the tuning routes (default 0.5)")
+    r.add_argument("--radius", type=float, default=5.0,
+                   help="localisation radius: the confidence is the posterior mass within this "
+                        "many metres of the best location (default 5; 0: that location only)")
     r.add_argument("--no-paper", action="store_true", help="skip the paper's bsd+turns")
     r.add_argument("--name", default=None, help="run name (default from seed/routes/length/q)")
     rp = command(s, "report", _report, "one report + figure over several cities' runs")
