@@ -80,13 +80,18 @@ def half_rate(gained: list[float], prior_bits: float) -> float:
 def feature_table(rows_by_city: dict[str, list[dict[str, Any]]]) -> list[str]:
     lines = ["| city | feature | values | entropy H (bits) | most common share | "
              "I(est; true) per capture at q (bits) | h_k along routes, k=1..4 (bits) | "
-             "new bits per noisy step (est.) |", "|---|---|---|---|---|---|---|---|"]
+             "new bits per noisy step (rough: I x h_4 / H) |", "|---|---|---|---|---|---|---|---|"]
+    def num(x: Any, fmt: str) -> str:
+        return "-" if x is None or x != x else format(x, fmt)
+
     for city, rows in rows_by_city.items():
         for r in rows:
+            share = r["top_share"]
             lines.append(f"| {city} | {r['feature']} | {r['values']} | {r['entropy_bits']:.2f} | "
-                         f"{100 * r['top_share']:.0f} % | {r['channel_bits_per_capture']:.3f} | "
+                         + ("-" if share is None or share != share else f"{100 * share:.0f} %")
+                         + f" | {num(r['channel_bits_per_capture'], '.3f')} | "
                          + ", ".join(f"{x:.2f}" for x in r["h_k_bits"])
-                         + f" | {r['new_bits_per_step_est']:.3f} |")
+                         + f" | {num(r['new_bits_per_step_est'], '.3f')} |")
     return lines
 
 
@@ -138,6 +143,6 @@ def plot_localised(results: dict[str, dict[str, Any]], path: Path) -> Path:
                      fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="center right", fontsize=7)
-    fig.text(0.99, 0.005, OSM_CREDIT, ha="right", va="bottom", fontsize=7, color="0.4")
+    fig.suptitle(OSM_CREDIT, x=0.99, ha="right", fontsize=7, color="0.4")
     fig.savefig(path)
     return Path(path)
