@@ -81,9 +81,8 @@ def test_unpruned_posterior_equals_dense(case, seed):
     md, mf = [], []
     pd, pf = dense.viterbi_paths(obs, md), fast.viterbi_paths(obs, mf)
     np.testing.assert_allclose(mf, md, atol=1e-9)
-    if motion == "heading":  # continuous weights: no tied best paths, the paths are equal
-        assert all(np.array_equal(x, y) for x, y in zip(pd, pf))
-    assert [p.size for p in pf] == [p.size for p in pd]
+    # the same paths, exactly tied ones (hard turn filters) included: same sums, same ties
+    assert all(np.array_equal(x, y) for x, y in zip(pd, pf))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -532,13 +532,15 @@ class FastFilter:
             used = need
             return base
 
-        def trim(idx, delta, bp):
+        def trim(idx, delta, bp, shift=True):
+            # the best path is kept at 0 after every step, as the dense filter does (not at
+            # the start: the same rounding keeps exactly tied paths tied the same way)
             mx = float(delta.max()) if delta.size else -np.inf
             keep = delta >= mx - beam if np.isfinite(beam) else np.isfinite(delta)
             keep &= np.isfinite(delta)
-            return idx[keep], delta[keep] - mx, bp[keep]
+            return idx[keep], delta[keep] - (mx if shift else 0.0), bp[keep]
 
-        idx, delta, _ = trim(idx, delta, np.zeros(idx.size, np.int64))
+        idx, delta, _ = trim(idx, delta, np.zeros(idx.size, np.int64), shift=False)
         base = push(idx, delta, np.full(idx.size, -1, np.int64))
         paths = []
 
