@@ -4,10 +4,12 @@ Queries are true route descriptors drawn from the warehouse with each descriptor
 at rate ``--flip`` (0.25), with the route's true turn pattern (turn-filtered mode) or none.
 For every query the engines run back to back (interleaved, so the noise of a shared machine
 hits them alike) and their answers are compared. Reported per length and mode: median and
-p95 latency of ``search()`` end to end (numpy, duckdb), of the numpy scan alone (``core``:
-``search_batch`` of one query, no decoding), and of the BK-tree (the paper's structure; on
-the first ``--bk-queries`` queries, trees prebuilt), plus queries/s for a batch of
-``--batch`` queries. The floor is the bytes a query must touch (the descriptor words of
+p95 latency of ``search()`` end to end (numpy, duckdb: decoded route nodes in a polars frame),
+of the numpy engine's scan alone (``core``: ``search_batch`` of one query, no decoding), and,
+on the first ``--bk-queries`` queries, the peers of ``benchmarks.peers`` on the same rows and
+queries (the compiled index alone, faiss IndexBinaryFlat / IndexBinaryHash /
+IndexBinaryMultiHash, a BK-tree per turn pattern), plus queries/s for a batch of ``--batch``
+queries on both engines and of ``--index-batch`` queries on the numpy engine. The floor is the bytes a query must touch (the descriptor words of
 every candidate row: all rows of the length, or the rows of its turn pattern) divided by the
 memory bandwidth measured in the same run (numpy sum of a 256 MB array, single thread).
 """
@@ -23,7 +25,8 @@ import numpy as np
 from bsdpipe.cli import command
 
 TARGETS = {"duckdb_turns_p50_ms_at_40": 10.0, "numpy_turns_p50_ms_at_40": 1.0,
-           "numpy_any_vs_floor": 3.0, "speedup_vs_bktree": 100.0}
+           "index_turns_p50_ms_at_40": 0.1, "index_batch_turns_qps_at_40": 100_000.0,
+           "numpy_any_vs_floor": 2.0}
 
 
 def memory_bandwidth(mbytes: int = 256, reps: int = 5) -> dict[str, float]:
@@ -88,11 +91,12 @@ def _explain_summary(text: str) -> dict[str, Any]:
 
 def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: int = 20,
                   batch: int = 1000, k: int = 10, flip: float = 0.25, seed: int = 0,
-                  bktree: bool = True, bk_per_length: bool = True,
-                  bandwidth_mb: int = 256) -> dict[str, Any]:
+                  peers: bool = True, bandwidth_mb: int = 256,
+                  index_batch: int = 100_000) -> dict[str, Any]:
     from bsdpipe import search as S
+    from bsdpipe.benchmarks import peers as PEERS
     from bsdpipe.core.progress import Progress
-    from bsdpipe.search.reference import BKTreeSearch
+    from bsdpipe.search import index as X
 
     stage = S.routes_stage(version)
     for n in lengths:
@@ -102,18 +106,23 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
     out: dict[str, Any] = {"version": str(stage.version.path), "k": k, "flip": flip,
                            "seed": seed, "queries": queries, "bk_queries": bk_queries,
                            "batch": batch, "lengths": {}}
-    bk_tp = BKTreeSearch(stage.version, per_tp=True) if bktree else None
-    bk_len = BKTreeSearch(stage.version, per_tp=False) if bktree and bk_per_length else None
+    threads = X.set_threads(None)
+    out["threads"] = threads
     bws = [bw0["read_GBps_median"]]
     for n in lengths:
         t0 = time.perf_counter()
         arr = S.load_length(stage, n)
         load_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ix = X.load_index(stage, n)
+        index_load_s = time.perf_counter() - t0
         bsd, turns = draw_queries(arr, queries, flip, rng)
         w = arr.words.shape[0]
         res_n: dict[str, Any] = {"rows": arr.rows, "descriptor_words": w,
                                  "numpy_load_s": round(load_s, 3),
-                                 "numpy_resident_MB": round(arr.nbytes / 1e6, 1)}
+                                 "numpy_resident_MB": round(arr.nbytes / 1e6, 1),
+                                 "index_load_s": round(index_load_s, 3),
+                                 "index_resident_MB": round(ix.nbytes / 1e6, 1)}
         for mode in ("turns", "any"):
             lat: dict[str, list[float]] = {"numpy": [], "numpy_core": [], "duckdb": []}
             mism = 0
@@ -148,34 +157,15 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
             prog.close()
             m: dict[str, Any] = {e: _stats(v) for e, v in lat.items()}
             m["engine_mismatches"] = mism
-            # BK-trees on the first bk_queries queries (trees prebuilt, build time reported)
+            # peers on the first bk_queries queries, the same rows and queries
             nbk = min(bk_queries, queries)
-            for label, bk in (("bktree_per_tp", bk_tp), ("bktree_per_length", bk_len)):
-                if bk is None or nbk == 0:
-                    continue
-                if label == "bktree_per_tp" and mode == "any":
-                    continue  # without a turn filter both variants are the same per-length tree
-                tb = time.perf_counter()
-                keys = {(n, None if (mode == "any" or not bk.per_tp)
-                         else int(S.pack_turns(turns[i][None, :])[0])) for i in range(nbk)}
-                for key in keys:
-                    bk.tree(*key)
-                build_s = time.perf_counter() - tb
-                ts, bad = [], 0
-                for i in range(nbk):
-                    t = None if mode == "any" else turns[i]
-                    t1 = time.perf_counter()
-                    got = bk.search(bsd[i], t, k=k)
-                    ts.append(time.perf_counter() - t1)
-                    ref = S.search_batch(stage.version, bsd[i:i + 1],
-                                         None if t is None else t[None, :], k=k)
-                    c = int(ref.count[0])
-                    bad += got != list(zip(ref.start[0, :c].tolist(), ref.path[0, :c].tolist(),
-                                           ref.hamming[0, :c].tolist()))
-                name = "bktree" if mode == "any" else label
-                m[name] = {**_stats(ts), "build_s": round(build_s, 2), "mismatches": bad}
-                sub = {e: float(np.median(lat[e][:nbk])) for e in ("numpy", "duckdb", "numpy_core")}
-                m[name]["speedup"] = {e: float(f"{float(np.median(ts)) / v:.3g}") for e, v in sub.items()}
+            if peers and nbk:
+                pe, pbuild = PEERS.build_peers(ix, mode)
+                qw = S.pack_descriptors(bsd[:nbk])
+                tps = None if mode == "any" else S.pack_turns(turns[:nbk])
+                m["peers"] = PEERS.measure(ix, qw, tps, k, nbk, pe, threads)
+                m["peers_build_s"] = pbuild
+                del pe
             bw = memory_bandwidth(bandwidth_mb, reps=3)["read_GBps_median"]
             bws.append(bw)
             touched = (float(np.median(slice_rows)) if mode == "turns" else arr.rows) * 8 * w
@@ -186,6 +176,11 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
                 m["median_rows_with_pattern"] = float(np.median(slice_rows))
             if m["floor_ms"] > 0:
                 m["numpy_core_vs_floor"] = round(m["numpy_core"]["p50_ms"] / m["floor_ms"], 2)
+                if "peers" in m:
+                    for name in ("index", "index 1 thread"):
+                        if name in m["peers"]:
+                            m["peers"][name]["vs_floor"] = round(
+                                m["peers"][name]["p50_ms"] / m["floor_ms"], 2)
             # EXPLAIN ANALYZE of the first queries: files, row groups, rows (typical = median)
             plans = [_explain_summary(S.explain(stage.version, bsd[i],
                                                 None if mode == "any" else turns[i], k=k))
@@ -213,6 +208,20 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
                 same = all(np.array_equal(getattr(results["numpy"], f), getattr(results["duckdb"], f))
                            for f in ("start", "path", "hamming", "count"))
                 thr["identical"] = bool(same)
+                if index_batch:
+                    ib, it = draw_queries(arr, index_batch, flip, rng)
+                    ibq = S.pack_descriptors(ib)
+                    itp = None if mode == "any" else S.pack_turns(it)
+                    if mode == "any":  # a full scan per query: a smaller batch
+                        ibq = ibq[: max(1, min(index_batch, batch))]
+                    ts = []
+                    for _ in range(3):
+                        t1 = time.perf_counter()
+                        ix.query_batch(ibq, itp, k)
+                        ts.append(time.perf_counter() - t1)
+                    dt = float(np.median(ts))
+                    thr["index"] = {"queries": len(ibq), "seconds": round(dt, 4),
+                                    "queries_per_s": round(len(ibq) / dt, 1)}
                 m["batch"] = thr
             res_n[mode] = m
         out["lengths"][str(n)] = res_n
@@ -231,23 +240,22 @@ def _targets(out: dict[str, Any]) -> dict[str, Any]:
         t["numpy_turns_p50_ms_at_40"] = {"value": L["turns"]["numpy"]["p50_ms"],
                                          "core": L["turns"]["numpy_core"]["p50_ms"],
                                          "target": TARGETS["numpy_turns_p50_ms_at_40"]}
+        if "peers" in L["turns"]:
+            t["index_turns_p50_ms_at_40"] = {"value": L["turns"]["peers"]["index"]["p50_ms"],
+                                             "target": TARGETS["index_turns_p50_ms_at_40"]}
+        ib = (L["turns"].get("batch") or {}).get("index")
+        if ib:
+            t["index_batch_turns_qps_at_40"] = {"value": ib["queries_per_s"], "at_least": True,
+                                                "target": TARGETS["index_batch_turns_qps_at_40"]}
     for n, L in out["lengths"].items():
         if "numpy_core_vs_floor" in L["any"]:
-            t[f"numpy_any_vs_floor_at_{n}"] = {"value": L["any"]["numpy_core_vs_floor"],
+            v = L["any"].get("peers", {}).get("index", {}).get("vs_floor",
+                                                                L["any"]["numpy_core_vs_floor"])
+            t[f"numpy_any_vs_floor_at_{n}"] = {"value": v, "rows": L["rows"],
                                                "target": TARGETS["numpy_any_vs_floor"]}
-        for mode in ("turns", "any"):
-            for name in ("bktree", "bktree_per_tp", "bktree_per_length"):
-                if name in L[mode]:
-                    sp = L[mode][name]["speedup"]
-                    t[f"speedup_{name}_{mode}_at_{n}"] = {
-                        "numpy": sp["numpy"], "duckdb": sp["duckdb"],
-                        "target": TARGETS["speedup_vs_bktree"]}
     for v in t.values():
-        val = v.get("value")
-        if val is not None:
-            v["met"] = bool(val <= v["target"])
-        else:
-            v["met"] = bool(min(v["numpy"], v["duckdb"]) >= v["target"])
+        v["met"] = bool(v["value"] >= v["target"] if v.get("at_least") else
+                        v["value"] <= v["target"])
     return t
 
 
@@ -264,6 +272,7 @@ def _handler(args) -> dict[str, Any]:
         raise InputError(f"--lengths {args.lengths!r}: route lengths must be integers >= 1.")
     for flag, val, lo in (("--queries", args.queries, 1), ("--bk-queries", args.bk_queries, 0),
                           ("--batch", args.batch, 0), ("-k", args.k, 1),
+                          ("--index-batch", args.index_batch, 0),
                           ("--bandwidth-mb", args.bandwidth_mb, 1)):
         if val < lo:
             raise InputError(f"{flag} must be an integer >= {lo}, got {val}.")
@@ -271,8 +280,8 @@ def _handler(args) -> dict[str, Any]:
         raise InputError(f"--flip must be a bit flip rate in [0, 1], got {args.flip}.")
     v = Warehouse(args.warehouse).current(args.city)
     res = run_benchmark(v, lengths, args.queries, args.bk_queries, args.batch, args.k,
-                        args.flip, args.seed, bktree=not args.no_bktree,
-                        bk_per_length=not args.no_bk_per_length, bandwidth_mb=args.bandwidth_mb)
+                        args.flip, args.seed, peers=not args.no_peers,
+                        bandwidth_mb=args.bandwidth_mb, index_batch=args.index_batch)
     res["city"] = args.city
     return res
 
@@ -284,8 +293,8 @@ def _fmt(s: dict[str, Any]) -> str:
 def _render(out: dict[str, Any]) -> str:
     bw = out["bandwidth"]
     lines = [(f"search benchmark: {out.get('city')} ({out['version']}), k={out['k']}, "
-              f"{out['queries']} queries per cell (BK-tree {out['bk_queries']}), flip rate "
-              f"{out['flip']}, seed {out['seed']}"),
+              f"{out['queries']} queries per cell (peers {out['bk_queries']}), flip rate "
+              f"{out['flip']}, seed {out['seed']}, {out.get('threads')} search threads"),
              (f"memory bandwidth (1 thread): read {bw['read_GBps_median']} GB/s (median over "
               f"run {bw['read_GBps_median_over_run']}), copy {bw['copy_GBps_median']} GB/s"),
              "",
@@ -302,19 +311,26 @@ def _render(out: dict[str, Any]) -> str:
                       f"{m['duckdb_explain']['row_groups']} (most common), rows scanned median "
                       f"{m['duckdb_explain']['rows_scanned']:.0f} max "
                       f"{m['duckdb_explain']['rows_scanned_max']}"))]
-            for name in ("bktree", "bktree_per_tp", "bktree_per_length"):
-                if name in m:
-                    b = m[name]
-                    note = (f"build {b['build_s']} s, speedup numpy x{b['speedup']['numpy']}"
-                            f" duckdb x{b['speedup']['duckdb']}, mismatches {b['mismatches']}")
-                    rows.append((name.replace("_", " "), b, note))
+            for name, b in (m.get("peers") or {}).items():
+                note = f"agree {b['agree']}"
+                if "recall_at_k" in b:
+                    note += f", recall@k {b['recall_at_k']}"
+                if "vs_floor" in b:
+                    note += f", /floor {b['vs_floor']}"
+                if "visited_share_median" in b:
+                    note += f", visits {b['visited_share_median']:.0%} of the pattern's rows"
+                if name in (m.get("peers_build_s") or {}):
+                    note += f", build {m['peers_build_s'][name]} s"
+                rows.append((name, b, note))
             for eng, s, note in rows:
                 lines.append(f"{n:>3} {mode:<6} {eng:<18} {_fmt(s)}  {note}")
             if "batch" in m:
                 b = m["batch"]
                 lines.append(f"{'':>3} {'':<6} {'batch ' + str(out['batch']):<18} numpy "
                              f"{b['numpy']['queries_per_s']:.0f} q/s, duckdb "
-                             f"{b['duckdb']['queries_per_s']:.0f} q/s, identical {b['identical']}")
+                             f"{b['duckdb']['queries_per_s']:.0f} q/s, identical {b['identical']}"
+                             + (f"; index {b['index']['queries_per_s']:.0f} q/s over "
+                                f"{b['index']['queries']} queries" if "index" in b else ""))
             lines.append(f"{'':>3} {'':<6} engines disagree on {m['engine_mismatches']} queries")
     lines += ["", "targets:"]
     for name, t in out["targets"].items():
@@ -324,18 +340,22 @@ def _render(out: dict[str, Any]) -> str:
 
 def register(sub) -> None:
     p = command(sub, "search", _handler,
-                "candidate search latency: duckdb vs numpy vs BK-tree, with and without the "
-                "turn filter, plus batch throughput and the memory-bandwidth floor", _render)
+                "candidate search latency: duckdb vs numpy, and the peers (faiss flat / hash / "
+                "multihash, BK-tree per turn pattern) on the same rows and queries, with and "
+                "without the turn filter, plus batch throughput and the memory-bandwidth floor",
+                _render)
     p.add_argument("--city", required=True)
     p.add_argument("--lengths", default="10,20,40", help="route lengths (default 10,20,40)")
     p.add_argument("--queries", type=int, default=200, help="queries per length and mode")
-    p.add_argument("--bk-queries", type=int, default=20, help="of which run on the BK-tree")
+    p.add_argument("--bk-queries", type=int, default=20,
+                   help="of which run on the peers (faiss, BK-tree per pattern)")
+    p.add_argument("--index-batch", type=int, default=100_000,
+                   help="turn-filtered batch for the numpy engine's queries/s (0: skip)")
     p.add_argument("--batch", type=int, default=1000, help="batch size for queries/s (0: skip)")
     p.add_argument("-k", type=int, default=10)
     p.add_argument("--flip", type=float, default=0.25, help="bit flip rate of the queries")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-bktree", action="store_true", help="skip the BK-tree baseline")
+    p.add_argument("--no-peers", action="store_true", help="skip faiss and the BK-tree")
     p.add_argument("--bandwidth-mb", type=int, default=256,
                    help="array size for the memory-bandwidth measurement (default 256 MB)")
-    p.add_argument("--no-bk-per-length", action="store_true",
-                   help="skip the per-length BK-tree with the turn filter (slowest)")
+

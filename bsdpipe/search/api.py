@@ -11,10 +11,10 @@ import polars as pl
 
 from bsdpipe.core.errors import InputError
 from bsdpipe.search.duckdb_engine import close_connection, duckdb_batch, duckdb_one
-from bsdpipe.search.numpy_engine import ARRAYS_CACHE, load_length, numpy_any, numpy_turns
+from bsdpipe.search.index import clear_cache as clear_index
+from bsdpipe.search.index import load_index
+from bsdpipe.search.numpy_engine import ARRAYS_CACHE
 from bsdpipe.search.query import (
-    MASK32,
-    U64,
     pack_descriptors,
     pack_turns,
     parse_descriptor,
@@ -29,6 +29,7 @@ ENGINES = ("numpy", "duckdb")
 
 def clear_cache() -> None:
     """Drop the per-process caches (arrays, graph, DuckDB connection)."""
+    clear_index()
     with CACHE_LOCK:
         ARRAYS_CACHE.clear()
         graph_io.clear_cache()
@@ -69,12 +70,8 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
     tp = None if t is None else int(pack_turns(t[None, :])[0])
     if engine == "duckdb":
         start, path, ham = duckdb_one(stage, n, qw[0], tp, k)
-    else:
-        arr = load_length(stage, n)
-        keys = (numpy_any(arr, qw, k, block=1) if tp is None
-                else numpy_turns(arr, qw, np.array([tp], dtype=U64), k))[0]
-        rows = (keys & MASK32).astype(np.int64)
-        start, path, ham = arr.start[rows], arr.path[rows], (keys >> U64(32)).astype(np.int32)
+    else:  # compiled kernels over the same rows (bsdpipe.search.index)
+        start, path, ham = load_index(stage, n).query(qw[0], tp, k)
     return result_frame(stage, n, start, path, ham)
 
 
@@ -152,12 +149,5 @@ def search_batch(version: Version | str | Path, descriptors: Any, turns: Any = N
         start[qid, rank], path[qid, rank], ham[qid, rank] = s, p, h
         count[:] = np.bincount(qid, minlength=nq)
     else:
-        arr = load_length(stage, n)
-        keys = numpy_any(arr, qw, k) if tps is None else numpy_turns(arr, qw, tps, k)
-        for i, kk in enumerate(keys):
-            c = len(kk)
-            rows = (kk & MASK32).astype(np.int64)
-            start[i, :c], path[i, :c] = arr.start[rows], arr.path[rows]
-            ham[i, :c] = (kk >> U64(32)).astype(np.int32)
-            count[i] = c
+        start, path, ham, count = load_index(stage, n).query_batch(qw, tps, k)
     return BatchResult(n, start, path, ham, count)

@@ -1,0 +1,460 @@
+"""Compiled route index for the numpy engine: turn-filtered and full-scan top-k in one call.
+
+Per length the routes are held as flat arrays in the files' own order (each bucket file is
+sorted by (tp, start, path), so the rows of one turn pattern are one contiguous run of a
+bucket): ``words`` (rows, w) uint64 with w = the descriptor words a route of that length can
+use, ``start`` uint32, ``path`` uint64, and per bucket the sorted distinct turn patterns with
+the offsets of their runs. A query is one call of a numba kernel:
+
+- turn-filtered: ``bucket = splitmix64(tp) % n_buckets`` (as the writer), a binary search for
+  ``tp`` among that bucket's patterns, then a top-k insertion over the run;
+- no turn filter: the rows are split into blocks scanned by numba threads (``prange``), each
+  keeping its own top-k; the block results are merged. Threads start only for scans of at
+  least ``PARALLEL_MIN_ROWS`` rows (below that, one thread: see the note at the kernels). The hot loop reads only ``words``
+  (w x 8 bytes per row); ``start``/``path`` are read for rows that tie or beat the k-th best.
+- batches: turn-filtered queries run in parallel over queries; unfiltered ones in parallel
+  over row blocks, every query of the batch scanning a cache-sized chunk before the next.
+
+The order is the project's total order (hamming, start, path) ascending, compared as a whole
+key, so row order inside the arrays does not matter and no sort is needed at load time.
+Results equal ``search.reference.python_search`` exactly (tests check it).
+
+Per-call cost (measured with ``bsdpipe bench search``): the kernel call and the Python around
+it are a few microseconds, independent of the number of rows; the run of a pattern is what
+grows with the area.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from bsdpipe.core.errors import SchemaError, WarehouseError
+
+log = logging.getLogger(__name__)
+
+_U64 = np.uint64
+#: rows per block of the parallel unfiltered scan (per thread: a run of blocks)
+SCAN_BLOCK = 1 << 16
+#: rows per chunk that every query of an unfiltered batch scans before the next chunk
+BATCH_CHUNK = 4096
+
+
+# -- kernels ---------------------------------------------------------------------------------
+@njit(inline="always")
+def _popcount(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@njit(inline="always")
+def _splitmix64(x):
+    z = x + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(inline="always")
+def _hamming(words, r, q, w):
+    h = _popcount(words[r, 0] ^ q[0])
+    if w > 1:
+        h += _popcount(words[r, 1] ^ q[1])
+    if w > 2:
+        h += _popcount(words[r, 2] ^ q[2])
+    return h
+
+
+@njit(inline="always")
+def _less(h, s, p, bh, bs, bp):
+    """(h, s, p) < (bh, bs, bp) lexicographically."""
+    if h != bh:
+        return h < bh
+    if s != bs:
+        return s < bs
+    return p < bp
+
+
+@njit(inline="always")
+def _insert(h, r, start, path, bh, br, cnt, k):
+    """Insert row r with distance h into the sorted top-k (bh, br)[:cnt]; returns new count."""
+    s = start[r]
+    p = path[r]
+    if cnt == k:
+        last = br[k - 1]
+        if not _less(h, s, p, bh[k - 1], start[last], path[last]):
+            return cnt
+        j = k - 1
+    else:
+        j = cnt
+        cnt += 1
+    while j > 0:
+        o = br[j - 1]
+        if _less(h, s, p, bh[j - 1], start[o], path[o]):
+            bh[j] = bh[j - 1]
+            br[j] = o
+            j -= 1
+        else:
+            break
+    bh[j] = h
+    br[j] = r
+    return cnt
+
+
+@njit(inline="always")
+def _topk_range(words, start, path, lo, hi, q, w, k, bh, br):
+    cnt = 0
+    thr = np.int64(1 << 30)  # distances above the k-th best cannot enter
+    for r in range(lo, hi):
+        h = _hamming(words, r, q, w)
+        if h > thr:
+            continue
+        cnt = _insert(h, r, start, path, bh, br, cnt, k)
+        if cnt == k:
+            thr = bh[k - 1]
+    return cnt
+
+
+@njit(inline="always")
+def _find_run(keys, key_lo, run_lo, nb, tp):
+    """(lo, hi) rows of pattern tp (lo == hi when absent)."""
+    b = np.int64(_splitmix64(tp) % np.uint64(nb)) if nb > 1 else 0
+    a = key_lo[b]
+    e = key_lo[b + 1]
+    while a < e:  # first key >= tp
+        m = (a + e) >> 1
+        if keys[m] < tp:
+            a = m + 1
+        else:
+            e = m
+    if a < key_lo[b + 1] and keys[a] == tp:
+        return run_lo[a], run_lo[a + 1]
+    return np.int64(0), np.int64(0)
+
+
+@njit(cache=True, nogil=True)
+def _query_turns(words, start, path, keys, key_lo, run_lo, nb, q, tp, k, bh, br):
+    lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
+    return _topk_range(words, start, path, lo, hi, q, words.shape[1], k, bh, br), hi - lo
+
+
+def _batch_turns_py(words, start, path, keys, key_lo, run_lo, nb, qs, tps, k, out_h, out_r,
+                    counts):
+    w = words.shape[1]
+    for i in prange(qs.shape[0]):
+        lo, hi = _find_run(keys, key_lo, run_lo, nb, tps[i])
+        counts[i] = _topk_range(words, start, path, lo, hi, qs[i], w, k, out_h[i], out_r[i])
+
+
+def _scan_blocks_py(words, start, path, q, k, block, out_h, out_r, counts):
+    n = words.shape[0]
+    w = words.shape[1]
+    nblocks = out_h.shape[0]
+    for b in prange(nblocks):
+        lo = b * block
+        hi = min(n, lo + block)
+        counts[b] = _topk_range(words, start, path, lo, hi, q, w, k, out_h[b], out_r[b])
+
+
+def _batch_scan_py(words, start, path, qs, k, nblocks, chunk, out_h, out_r, counts):
+    """out_* (nblocks, Q, k): per row block, every query's top-k over that block."""
+    n = words.shape[0]
+    w = words.shape[1]
+    nq = qs.shape[0]
+    per = (n + nblocks - 1) // nblocks
+    for b in prange(nblocks):
+        lo = b * per
+        hi = min(n, lo + per)
+        thr = np.full(nq, np.int64(1 << 30))
+        for c0 in range(lo, hi, chunk):
+            c1 = min(hi, c0 + chunk)
+            for i in range(nq):
+                q = qs[i]
+                bh = out_h[b, i]
+                br = out_r[b, i]
+                cnt = counts[b, i]
+                t = thr[i]
+                for r in range(c0, c1):
+                    h = _hamming(words, r, q, w)
+                    if h > t:
+                        continue
+                    cnt = _insert(h, r, start, path, bh, br, cnt, k)
+                    if cnt == k:
+                        t = bh[k - 1]
+                counts[b, i] = cnt
+                thr[i] = t
+
+
+# Each kernel in a serial and a threaded build: launching numba's threads costs ~0.1 ms
+# on an idle machine and milliseconds when the cores are shared with other work, so the
+# threaded builds are used only for work of at least PARALLEL_MIN_ROWS row visits.
+# (Only the serial builds are cached on disk: numba keys its cache by the Python function, so
+# two cached builds of one function would load each other's machine code.)
+_batch_turns = njit(cache=True, nogil=True)(_batch_turns_py)
+_batch_turns_par = njit(nogil=True, parallel=True)(_batch_turns_py)
+_scan_blocks_par = njit(nogil=True, parallel=True)(_scan_blocks_py)
+_batch_scan_par = njit(nogil=True, parallel=True)(_batch_scan_py)
+
+#: row visits (rows x queries) from which a call runs on numba's threads
+PARALLEL_MIN_ROWS = 1 << 22
+_PAR_TURNS_MIN_QUERIES = 1 << 14
+
+
+def _par(work: int) -> bool:
+    return numba.get_num_threads() > 1 and work >= PARALLEL_MIN_ROWS
+
+
+@contextlib.contextmanager
+def _threads(parallel: bool):
+    """Run the threaded build on one thread unless ``parallel`` (measured: numba's serial
+    build of the scan loop ran 40x slower than the threaded build on one thread)."""
+    prev = numba.get_num_threads()
+    if not parallel and prev > 1:
+        numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if numba.get_num_threads() != prev:
+            numba.set_num_threads(prev)
+
+
+def _merge(start: np.ndarray, path: np.ndarray, h: np.ndarray, r: np.ndarray, k: int
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k of candidate rows (any order) by (hamming, start, path): (hamming, rows)."""
+    if r.size == 0:
+        return h.astype(np.int32), r
+    o = np.lexsort((path[r], start[r], h))[:k]
+    return h[o].astype(np.int32), r[o]
+
+
+# -- index -----------------------------------------------------------------------------------
+@dataclass
+class LengthIndex:
+    """Routes of one length as kernel inputs (see the module docstring)."""
+
+    n: int
+    words: np.ndarray   # (rows, w) uint64, C-contiguous
+    start: np.ndarray   # uint32
+    path: np.ndarray    # uint64
+    keys: np.ndarray    # uint64: distinct tps, sorted within each bucket, buckets in order
+    key_lo: np.ndarray  # int64[nb + 1]: bucket b's keys are keys[key_lo[b]:key_lo[b+1]]
+    run_lo: np.ndarray  # int64[len(keys) + 1]: rows of keys[j] are run_lo[j]:run_lo[j+1]
+    n_buckets: int
+
+    @property
+    def rows(self) -> int:
+        return int(self.start.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.words, self.start, self.path, self.keys,
+                                      self.key_lo, self.run_lo))
+
+    def run(self, tp: int) -> tuple[int, int]:
+        """Rows [lo, hi) of turn pattern ``tp``."""
+        lo, hi = _find_run_py(self, int(tp))
+        return lo, hi
+
+    # -- queries ---------------------------------------------------------------------------
+    def query(self, q: np.ndarray, tp: int | None, k: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Top-k (start, path, hamming) of one query (q: 3 uint64 words, tp or None)."""
+        qq = np.ascontiguousarray(q, dtype=_U64)
+        if tp is None:
+            h, r = self.scan(qq, k)
+        else:
+            bh = np.empty(k, np.int64)
+            br = np.empty(k, np.int64)
+            c, _ = _query_turns(self.words, self.start, self.path, self.keys, self.key_lo,
+                                self.run_lo, self.n_buckets, qq, _U64(tp), k, bh, br)
+            h, r = bh[:c].astype(np.int32), br[:c]
+        return self.start[r], self.path[r], h
+
+    def scan(self, q: np.ndarray, k: int, block: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Unfiltered top-k: (hamming int32, rows) by the total order."""
+        block = block or SCAN_BLOCK
+        nblocks = max(1, -(-self.rows // block))
+        oh = np.empty((nblocks, k), np.int64)
+        orr = np.empty((nblocks, k), np.int64)
+        cnt = np.zeros(nblocks, np.int64)
+        if self.rows:
+            with _threads(_par(self.rows)):
+                _scan_blocks_par(self.words, self.start, self.path, q, k, block, oh, orr, cnt)
+        mask = np.arange(k)[None, :] < cnt[:, None]
+        return _merge(self.start, self.path, oh[mask], orr[mask], k)
+
+    def query_batch(self, qs: np.ndarray, tps: np.ndarray | None, k: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(start (Q, k), path (Q, k), hamming (Q, k) with -1 padding, count (Q,))."""
+        qs = np.ascontiguousarray(qs, dtype=_U64)
+        nq = qs.shape[0]
+        start = np.zeros((nq, k), np.uint32)
+        path = np.zeros((nq, k), np.uint64)
+        ham = np.full((nq, k), -1, np.int32)
+        if nq == 0 or self.rows == 0:
+            return start, path, ham, np.zeros(nq, np.int32)
+        if tps is not None:
+            oh = np.empty((nq, k), np.int64)
+            orr = np.zeros((nq, k), np.int64)
+            cnt = np.zeros(nq, np.int64)
+            par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
+            (_batch_turns_par if par else _batch_turns)(self.words, self.start, self.path, self.keys, self.key_lo,
+                         self.run_lo, self.n_buckets, qs, np.ascontiguousarray(tps, _U64), k,
+                         oh, orr, cnt)
+            valid = np.arange(k)[None, :] < cnt[:, None]
+            start[valid] = self.start[orr[valid]]
+            path[valid] = self.path[orr[valid]]
+            ham[valid] = oh[valid]
+            return start, path, ham, cnt.astype(np.int32)
+        nblocks = max(1, min(numba.get_num_threads() * 4, -(-self.rows // BATCH_CHUNK)))
+        if not _par(self.rows * nq):
+            nblocks = 1
+        oh = np.empty((nblocks, nq, k), np.int64)
+        orr = np.empty((nblocks, nq, k), np.int64)
+        cnt = np.zeros((nblocks, nq), np.int64)
+        with _threads(_par(self.rows * nq)):
+            _batch_scan_par(self.words, self.start, self.path, qs, k, nblocks, BATCH_CHUNK, oh,
+                            orr, cnt)
+        counts = np.zeros(nq, np.int32)
+        for i in range(nq):
+            m = np.arange(k)[None, :] < cnt[:, i, None]
+            h, r = _merge(self.start, self.path, oh[:, i][m], orr[:, i][m], k)
+            c = len(r)
+            start[i, :c], path[i, :c], ham[i, :c], counts[i] = self.start[r], self.path[r], h, c
+        return start, path, ham, counts
+
+
+def _find_run_py(ix: LengthIndex, tp: int) -> tuple[int, int]:
+    from bsdpipe.stages.routes import bucket_of
+
+    b = bucket_of(tp, ix.n_buckets) if ix.n_buckets > 1 else 0
+    a, e = int(ix.key_lo[b]), int(ix.key_lo[b + 1])
+    j = a + int(np.searchsorted(ix.keys[a:e], np.uint64(tp)))
+    if j < e and int(ix.keys[j]) == tp:
+        return int(ix.run_lo[j]), int(ix.run_lo[j + 1])
+    return 0, 0
+
+
+def build_index(n: int, n_buckets: int, bucket_tables: list[tuple[int, Any]]) -> LengthIndex:
+    """A LengthIndex from (bucket, pyarrow table) pairs (columns start, path, tp, d0..d2).
+
+    Rows of a bucket are made contiguous per turn pattern (a stable sort by tp when a bucket
+    is not already in tp order, e.g. several files per bucket)."""
+    from bsdpipe.stages.routes import bucket_of
+
+    w = (4 * n + 63) // 64
+    by_bucket: dict[int, list[Any]] = {}
+    for b, t in bucket_tables:
+        by_bucket.setdefault(int(b), []).append(t)
+    total = sum(t.num_rows for _, t in bucket_tables)
+    words = np.empty((total, w), np.uint64)
+    start = np.empty(total, np.uint32)
+    path = np.empty(total, np.uint64)
+    keys_parts, run_parts = [], []
+    key_lo = np.zeros(n_buckets + 1, np.int64)
+    pos = 0
+    for b in range(n_buckets):
+        tabs = by_bucket.get(b, [])
+        m = sum(t.num_rows for t in tabs)
+        if m:
+            cols = {c: np.concatenate([t.column(c).to_numpy() for t in tabs])
+                    for c in ("start", "path", "tp", "d0", "d1", "d2")[: 3 + w]}
+            tp = cols["tp"]
+            if tp.size > 1 and (tp[1:] < tp[:-1]).any():
+                o = np.argsort(tp, kind="stable")
+                cols = {c: a[o] for c, a in cols.items()}
+                tp = cols["tp"]
+            if n_buckets > 1:
+                got = bucket_of(tp[:: max(1, m // 64)], n_buckets)
+                if (got != b).any():
+                    raise SchemaError(f"routes of length {n}: rows in bucket {b} whose turn "
+                                      "pattern hashes to another bucket; rebuild the routes.")
+            sl = slice(pos, pos + m)
+            start[sl], path[sl] = cols["start"], cols["path"]
+            for j in range(w):
+                words[sl, j] = cols[f"d{j}"]
+            cut = np.flatnonzero(tp[1:] != tp[:-1]) + 1
+            heads = np.r_[0, cut]
+            keys_parts.append(tp[heads])
+            run_parts.append(heads + pos)
+            pos += m
+        key_lo[b + 1] = key_lo[b] + (len(keys_parts[-1]) if m else 0)
+    keys = np.concatenate(keys_parts) if keys_parts else np.empty(0, np.uint64)
+    run_lo = np.r_[np.concatenate(run_parts) if run_parts else np.empty(0, np.int64),
+                   pos].astype(np.int64)
+    return LengthIndex(n, words, start, path, keys.astype(np.uint64), key_lo, run_lo,
+                       int(n_buckets))
+
+
+# -- loading from a routes stage ----------------------------------------------------------------
+_cache: dict[tuple[str, str, int], LengthIndex] = {}
+_lock = threading.Lock()
+
+
+def _bucket_of_file(f: Path) -> int:
+    name = f.parent.name
+    if not name.startswith("bucket="):
+        raise WarehouseError(f"{f}: route file outside a bucket=BB folder; rebuild the routes.")
+    return int(name.split("=", 1)[1])
+
+
+def load_index(stage: Any, n: int) -> LengthIndex:
+    """The LengthIndex of length n of a ``search.RoutesStage``, loaded once per process."""
+    import pyarrow.parquet as pq
+
+    key = (str(stage.version.path), stage.written, int(n))
+    with _lock:
+        hit = _cache.get(key)
+    if hit is not None:
+        return hit
+    from bsdpipe.search.numpy_engine import length_files
+    from bsdpipe.search.stage import ROUTE_COLUMNS
+    from bsdpipe.search.stage import ROUTE_TYPES as _ROUTE_TYPES
+
+    files = length_files(stage, n)
+    w = (4 * n + 63) // 64
+    cols = list(ROUTE_COLUMNS[: 3 + w])
+    tables = []
+    for f in files:
+        try:
+            t = pq.read_table(f, columns=cols)
+        except (OSError, ValueError) as e:
+            raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the city.") from None
+        bad = [f"{c}: {t.schema.field(c).type} (want {_ROUTE_TYPES[c]})" for c in cols
+               if str(t.schema.field(c).type) != _ROUTE_TYPES[c]]
+        if bad:
+            raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
+        tables.append((_bucket_of_file(f), t))
+    rows = sum(t.num_rows for _, t in tables)
+    if rows != stage.rows(n):
+        raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files but the "
+                             f"manifest records {stage.rows(n)}; rebuild the city.")
+    ix = build_index(n, stage.n_buckets(n), tables)
+    log.debug("index of length %d: %d routes, %.1f MB", n, ix.rows, ix.nbytes / 1e6)
+    with _lock:
+        _cache[key] = ix
+    return ix
+
+
+def clear_cache() -> None:
+    with _lock:
+        _cache.clear()
+
+
+def set_threads(n: int | None) -> int:
+    """Threads of the parallel kernels (default: all cores numba sees); returns the number."""
+    n = n or int(os.environ.get("BSDPIPE_SEARCH_THREADS", numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+    return numba.get_num_threads()
