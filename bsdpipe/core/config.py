@@ -41,7 +41,10 @@ class MapConfig:
     """OSM ingest: which ways are roads, which are buildings."""
 
     road_classes: tuple[str, ...] = ("car",)  # keys of HIGHWAY_CLASSES
-    exclude_tunnels: bool = True  # tunnel=* other than "no", covered=yes: no street-level view
+    exclude_tunnels: bool = True  # tunnel=* other than "no", covered=* (below): no street-level view
+    # covered=* other than "no" (arcade, colonnade, yes, ...) hides a way like a tunnel;
+    # False: only covered=yes does (the earlier rule)
+    covered_any: bool = True
     building_roof: bool = False  # building=roof (canopies) counts as a building
     building_parts: bool = False  # building:part ways count as buildings
     allow_no_buildings: bool = False  # an extract with no buildings is an error unless True
@@ -85,6 +88,10 @@ class DescriptorConfig:
     gap_ray_step_deg: float = 5.0
     gap_min_open_rays: int = 3
     touch_tolerance_m: float = 0.05  # buildings this close count as touching (no gap between)
+    # a junction sets the F/B bits only of roads on the layer of one of its ways (a viaduct
+    # does not see the crossing below it, nor the street a junction on the viaduct);
+    # False: every junction in range counts, whatever its layer (the earlier rule)
+    same_layer_junctions: bool = True
 
     def __post_init__(self) -> None:
         _check(self.touch_tolerance_m >= 0,
@@ -106,15 +113,18 @@ class DescriptorConfig:
 @dataclass(frozen=True)
 class RouteConfig:
     max_len: int = 40  # M
-    shard_start_nodes: int = 2000  # start nodes per enumeration shard (bounds memory)
+    shard_start_nodes: int = 65536  # at most this many start nodes per route shard
     zstd_level: int = 6  # London+service: 8.6 B/route at 6; level 9 saves ~3% for 2x the time
     # target rows per (length, bucket) file, which picks n_buckets per length: ~one row group
     # per bucket, so an exact-tp query reads one file of <= ~2 row groups. Fewer, bigger
     # buckets compress better (London+service n=40: 1 bucket 7.5 B/route, 8 buckets 10.0).
     bucket_rows: int = 131072
-    max_buckets: int = 64  # n_buckets is a power of two <= this
+    max_buckets: int = 4096  # n_buckets is a power of two <= this (files ~bucket_rows at any size)
     row_group_rows: int = 131072  # Parquet row group size (tp statistics prune row groups)
     max_frontier: int = 262144  # partial routes expanded at once (bounds enumeration memory)
+    # peak memory the route stage may use (MB): bounds the route keys a shard holds
+    # (bsdpipe.stages.shards); finalize holds one (length, bucket) per worker
+    memory_mb: int = 4096
 
     def __post_init__(self) -> None:
         _check(1 <= self.max_len <= 64,
@@ -128,8 +138,9 @@ class RouteConfig:
         _check(1 <= self.zstd_level <= 22,
                f"routes.zstd_level must be in 1..22, got {self.zstd_level}.")
         _check(self.bucket_rows >= 1, f"routes.bucket_rows must be >= 1, got {self.bucket_rows}.")
-        _check(1 <= self.max_buckets <= 64 and self.max_buckets & (self.max_buckets - 1) == 0,
-               f"routes.max_buckets must be a power of two in 1..64, got {self.max_buckets}.")
+        _check(1 <= self.max_buckets <= 4096 and self.max_buckets & (self.max_buckets - 1) == 0,
+               f"routes.max_buckets must be a power of two in 1..4096, got {self.max_buckets}.")
+        _check(self.memory_mb >= 256, f"routes.memory_mb must be >= 256, got {self.memory_mb}.")
         _check(self.max_frontier >= 1,
                f"routes.max_frontier must be >= 1, got {self.max_frontier}.")
         _check(self.row_group_rows >= 1024,

@@ -27,7 +27,7 @@ ROAD_SCHEMA = {
 }
 JUNCTION_SCHEMA = {
     "osm_node_id": pl.Int64, "layer": pl.Int8, "x_m": pl.Float64, "y_m": pl.Float64,
-    "lon": pl.Float64, "lat": pl.Float64, "degree": pl.Int16,
+    "lon": pl.Float64, "lat": pl.Float64, "degree": pl.Int16, "layers": pl.List(pl.Int8),
 }
 BUILDING_SCHEMA = {
     "building_id": pl.Int64, "osm_id": pl.Int64, "osm_type": pl.Utf8, "building": pl.Utf8,

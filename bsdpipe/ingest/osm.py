@@ -8,7 +8,9 @@ numpy / shapely 2:
 Roads
     A way is a road if its ``highway`` is in the selected classes and it is not an area
     (``area=yes``). Ways with no street-level view (``tunnel`` other than ``no``,
-    ``covered=yes``) produce no road segments when ``map.exclude_tunnels`` (the default), but
+    ``covered`` other than ``no``: arcades and colonnades under buildings, ``covered=yes``;
+    with ``map.covered_any = false`` only ``covered=yes``) produce no road segments when
+    ``map.exclude_tunnels`` (the default), but
     they still count as part of the physical network for junction detection (a tunnel mouth
     where a side road joins is a visible junction).
     ``oneway``: ``yes``/``1``/``true`` one-way along the geometry, ``-1``/``reverse`` one-way
@@ -26,7 +28,9 @@ Junctions (computed on the WHOLE file's network, before clipping)
     has that layer, else to the vertex of the nearest layer that has an inside incidence
     (ties: the lower layer), else (all incidences are ends) to one shared vertex. A vertex is a
     junction if >= 3 segment ends meet there and at least one incident way is visible (not a
-    tunnel / covered), so a junction inside a tunnel does not count.
+    tunnel / covered), so a junction inside a tunnel does not count. ``layers`` lists the
+    ``layer`` tags of the ways that meet at the junction (all of them, visible or not): the
+    descriptors let a junction set the F/B bits only of roads on one of those layers.
 
 Segments
     Visible road ways are split at junction vertices; a segment therefore runs between
@@ -244,7 +248,9 @@ class _Collector:
             lons.reverse()
             lats.reverse()
         tunnel = tags.get("tunnel")
-        hidden = (tunnel is not None and tunnel != "no") or tags.get("covered") == "yes"
+        covered = tags.get("covered")
+        hidden = (tunnel is not None and tunnel != "no") or (
+            covered == "yes" if not self.cfg.covered_any else covered not in (None, "no"))
         self.n_tunnel += hidden
         self.w_id.append(w.id)
         self.w_hw.append(hw)
@@ -405,10 +411,12 @@ def _build_roads(col: _Collector, box, proj: LocalProjection):
 
     # vertex degree = number of segment ends (1 at a way end, 2 inside a way)
     vdf = pl.DataFrame({"ref": refs, "vl": vlayer, "ends": np.where(is_end, 1, 2),
-                        "vis": w_visible[way_of], "lon": lon, "lat": lat})
+                        "vis": w_visible[way_of], "lon": lon, "lat": lat,
+                        "wl": inc_layer.astype(np.int8)})
     verts = vdf.group_by(["ref", "vl"]).agg(
         pl.col("ends").sum().alias("degree"), pl.col("vis").any().alias("vis"),
-        pl.col("lon").first(), pl.col("lat").first())
+        pl.col("lon").first(), pl.col("lat").first(),
+        pl.col("wl").unique().sort().alias("layers"))
     junc = verts.filter((pl.col("degree") >= 3) & pl.col("vis"))
     jkeys = vdf.join(junc.select("ref", "vl").with_columns(pl.lit(True).alias("j")),
                      on=["ref", "vl"], how="left", maintain_order="left")["j"].fill_null(False)
@@ -591,6 +599,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
         "osm_node_id": junc["ref"].to_numpy(), "layer": junc["vl"].to_numpy().astype(np.int8),
         "x_m": jx, "y_m": jy, "lon": junc["lon"].to_numpy(), "lat": junc["lat"].to_numpy(),
         "degree": junc["degree"].to_numpy().astype(np.int16),
+        "layers": junc["layers"],
     }, schema=JUNCTION_SCHEMA).filter(pl.Series(jin)).sort("osm_node_id", "layer")
     buildings = _build_buildings(col, proj, context)
     if buildings.height == 0 and not cfg.allow_no_buildings:

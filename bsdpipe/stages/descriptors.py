@@ -11,7 +11,11 @@ Definitions as implemented (choices that DESIGN.md leaves open are marked *choic
 JUNC(direction)
     Some junction point ``j`` with ``min_junction_m <= |j - p| <= radius_m`` (both ends
     inclusive) whose bearing from the location ``p`` is within ``junction_sector_deg / 2``
-    of the direction (inclusive), and whose line of sight is not blocked.
+    of the direction (inclusive), and whose line of sight is not blocked. Layers: with
+    ``same_layer_junctions`` (default) a junction counts only for a road on the ``layer`` of
+    one of the ways that meet there, so a viaduct (layer 1) does not see the crossing it
+    passes over and the street below does not see a junction on the viaduct; a bridge's
+    landing, where its own way meets the street, counts for both.
     *choice* -- blocked means the closed segment ``p -> j`` meets the **interior** of a
     building (DE-9IM ``T********``). A segment that only touches a building (grazes a corner,
     runs along a wall, or ends on a wall) is *not* blocked; a segment that starts or ends
@@ -179,10 +183,22 @@ def _unique_locations(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 # -- JUNC ----------------------------------------------------------------------------------
+def layer_keys(junction_layers: Any) -> np.ndarray:
+    """Sorted keys ``junction * 512 + layer + 256`` of the layers each junction's ways are on
+    (``junction_layers``: one sequence of ints per junction)."""
+    lens = np.fromiter((len(x) for x in junction_layers), np.int64, count=len(junction_layers))
+    flat = (np.concatenate([np.asarray(x, np.int64) for x in junction_layers])
+            if lens.sum() else np.zeros(0, np.int64))
+    return np.unique(np.repeat(np.arange(len(lens), dtype=np.int64), lens) * 512 + flat + 256)
+
+
 def visible_junctions(loc_xy: np.ndarray, junctions_xy: np.ndarray, buildings: np.ndarray,
                       cfg: DescriptorConfig,
-                      btree: STRtree | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(location index, bearing deg) pairs: junctions in [min, radius] with a clear sight line."""
+                      btree: STRtree | None = None, loc_layer: np.ndarray | None = None,
+                      junction_keys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(location index, bearing deg) pairs: junctions in [min, radius] with a clear sight line
+    (and, given ``loc_layer`` per location and ``junction_keys`` from :func:`layer_keys`,
+    on the location's layer)."""
     if len(junctions_xy) == 0 or len(loc_xy) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
     jtree = STRtree(shapely.points(junctions_xy))
@@ -192,6 +208,10 @@ def visible_junctions(loc_xy: np.ndarray, junctions_xy: np.ndarray, buildings: n
     dy = junctions_xy[ji, 1] - loc_xy[li, 1]
     d = np.hypot(dx, dy)
     keep = (d >= cfg.min_junction_m) & (d <= cfg.radius_m)
+    if loc_layer is not None and junction_keys is not None:
+        want = ji.astype(np.int64) * 512 + np.asarray(loc_layer, np.int64)[li] + 256
+        pos = np.minimum(np.searchsorted(junction_keys, want), max(len(junction_keys) - 1, 0))
+        keep &= (junction_keys[pos] == want) if len(junction_keys) else False
     li, ji, dx, dy = li[keep], ji[keep], dx[keep], dy[keep]
     if len(buildings) and len(li):
         seg = shapely.linestrings(np.stack([loc_xy[li], junctions_xy[ji]], axis=1))
@@ -207,20 +227,40 @@ def visible_junctions(loc_xy: np.ndarray, junctions_xy: np.ndarray, buildings: n
 
 
 def junc_bits(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildings: Any,
-              cfg: DescriptorConfig | None = None) -> np.ndarray:
+              cfg: DescriptorConfig | None = None, node_layer: Any = None,
+              junction_layers: Any = None) -> np.ndarray:
     """(N, 2) bool: [:, 0] junction front, [:, 1] junction back."""
     cfg = cfg or DescriptorConfig()
     x, y, h = _nodes(x, y, grid_heading_deg)
-    return _junc_bits(x, y, h, _junctions(junctions_xy), _buildings(buildings), cfg)
+    return _junc_bits(x, y, h, _junctions(junctions_xy), _buildings(buildings), cfg,
+                      layers=_layers(node_layer, junction_layers, len(x), len(junctions_xy),
+                                     cfg))
 
 
-def _junc_bits(x, y, h, jxy, bld, cfg, loc=None, btree=None) -> np.ndarray:
+def _layers(node_layer: Any, junction_layers: Any, n: int, j: int, cfg: DescriptorConfig):
+    """(node layer array, junction keys) when the layer rule applies, else None."""
+    if not cfg.same_layer_junctions or node_layer is None or junction_layers is None:
+        return None
+    nl = np.asarray(node_layer, dtype=np.int64).ravel()
+    if nl.shape != (n,) or len(junction_layers) != j:
+        raise InputError(f"compute_bsd: node_layer needs one value per node ({n}) and "
+                         f"junction_layers one list per junction ({j}), got {nl.shape[0]} "
+                         f"and {len(junction_layers)}.")
+    return nl, layer_keys(junction_layers)
+
+
+def _junc_bits(x, y, h, jxy, bld, cfg, loc=None, btree=None, layers=None) -> np.ndarray:
     n = len(x)
     out = np.zeros((n, 2), bool)
     if n == 0 or len(jxy) == 0:
         return out
     uxy, inv = loc if loc is not None else _unique_locations(x, y)
-    li, bearing = visible_junctions(uxy, jxy, bld, cfg, btree)
+    loc_layer = keys = None
+    if layers is not None:
+        loc_layer = np.zeros(len(uxy), np.int64)
+        loc_layer[inv] = layers[0]
+        keys = layers[1]
+    li, bearing = visible_junctions(uxy, jxy, bld, cfg, btree, loc_layer, keys)
     if len(li) == 0:
         return out
     # Expand (location, bearing) pairs to (node, bearing) pairs via a CSR of nodes by location.
@@ -428,10 +468,13 @@ def _gap_bits(x, y, h, bld, cfg, loc=None, btree=None) -> np.ndarray:
 
 # -- BSD -----------------------------------------------------------------------------------
 def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildings: Any,
-                cfg: DescriptorConfig | None = None) -> np.ndarray:
+                cfg: DescriptorConfig | None = None, node_layer: Any = None,
+                junction_layers: Any = None) -> np.ndarray:
     """Ground-truth BSD (uint8, ``FBLR``) of each node at metric ``(x, y)`` travelling at grid
     bearing ``grid_heading_deg``; ``junctions_xy`` (J, 2) metric, ``buildings`` an array of
-    metric shapely polygons."""
+    metric shapely polygons. With ``node_layer`` (the ``layer`` of each node's road) and
+    ``junction_layers`` (per junction, the layers of its ways) and
+    ``cfg.same_layer_junctions``, a junction sets F/B only for nodes on one of its layers."""
     cfg = cfg or DescriptorConfig()
     x, y, h = _nodes(x, y, grid_heading_deg)
     jxy = _junctions(junctions_xy)
@@ -439,7 +482,8 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
     t0 = time.perf_counter()
     loc = _unique_locations(x, y)
     btree = STRtree(bld) if len(bld) else None
-    junc = _junc_bits(x, y, h, jxy, bld, cfg, loc, btree)
+    junc = _junc_bits(x, y, h, jxy, bld, cfg, loc, btree,
+                      _layers(node_layer, junction_layers, len(x), len(jxy), cfg))
     t1 = time.perf_counter()
     gap = _gap_bits(x, y, h, bld, cfg, loc, btree)
     t2 = time.perf_counter()

@@ -552,8 +552,12 @@ def graph_stage(version, cfg: Config) -> Path:
     g = build_graph(md, cfg.graph)
     prog.update()
     x, y = g.node_xy()
+    # layer of each node's road (segment_id is the row of map/roads) for the junction rule
+    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()]
+    node_layer = md.roads["layer"].to_numpy()[seg]
     bsd = descriptors.compute_bsd(x, y, g.nodes["grid_heading_deg"].to_numpy(), md.junctions_xy(),
-                                  md.building_geoms(), cfg.descriptors)
+                                  md.building_geoms(), cfg.descriptors, node_layer=node_layer,
+                                  junction_layers=md.junctions["layers"].to_list())
     g = g.with_bsd(np.asarray(bsd))
     prog.update()
     info = {**g.counts(), "bsd_histogram": g.bsd_histogram(),
