@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -191,23 +192,25 @@ def step_graph(plan: BuildPlan) -> Path:
     return _timed(plan, "graph", lambda: graph.graph_stage(v, plan.cfg))
 
 
-def route_shard_count(plan: BuildPlan) -> int:
-    from bsdpipe.stages import routes
+def route_shard_count(plan: BuildPlan, workers: int = 1) -> int:
+    """Shards of the bounded-memory route build (``bsdpipe.stages.shards``; planned once)."""
+    from bsdpipe.stages import shards
 
-    return routes.shard_count(plan.version, plan.cfg)
+    return shards.shard_count(plan.version, plan.cfg, workers)
 
 
 def step_route_shard(plan: BuildPlan, index: int, n_shards: int) -> Path:
-    from bsdpipe.stages import routes
+    from bsdpipe.stages import shards
 
-    return routes.route_shard(plan.version, plan.cfg, index, n_shards)
+    return shards.build_shard(plan.version, plan.cfg, index)
 
 
 def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
                          workers: int | None = None) -> Path:
-    from bsdpipe.stages import routes
+    from bsdpipe.stages import shards
 
-    return routes.finalize_routes(plan.version, plan.cfg, shard_paths, workers=workers)
+    return shards.finalize(plan.version, plan.cfg, shard_paths,
+                           workers=workers or min(2, os.cpu_count() or 1))
 
 
 def step_publish(plan: BuildPlan, keep: int = 3, checksums: bool = True) -> Version:
@@ -312,7 +315,7 @@ def _build_locked(wh: Warehouse, city: str, osm_path: str | Path, cfg: Config, b
     step_graph(plan)
     if not plan.version.has_stage("routes"):
         t = time.perf_counter()
-        n = route_shard_count(plan)
+        n = route_shard_count(plan, workers)
         if workers > 1:
             with ThreadPoolExecutor(workers) as ex:
                 shards = list(ex.map(lambda i: step_route_shard(plan, i, n), range(n)))

@@ -41,24 +41,24 @@ CHILD = textwrap.dedent("""
     elif point == "graph":
         import bsdpipe.stages.graph as g
         g.write_graph = after(g.write_graph)
-    elif point == "shard":
-        import bsdpipe.stages.routes.write as w
-        orig = w.enumerate_routes
-        def enum(*a, **k):
-            for i, b in enumerate(orig(*a, **k)):
-                if i == 3:
-                    die()
-                yield b
-        w.enumerate_routes = enum
-    elif point == "finalize":
-        import bsdpipe.stages.routes.write as w
-        orig_len = w.write_length
-        def wl(tmp, length, tables, rc):
-            out = orig_len(tmp, length, tables, rc)
-            if length == 6:
+    elif point == "shard":  # inside the route-key pass of a shard (bsdpipe.stages.shards)
+        import bsdpipe.stages.shards as sh
+        orig = sh._shard_pass
+        def shard_pass(*a, **k):
+            if a[9] == 2:  # the writing pass: rows are being placed
                 die()
-            return out
-        w.write_length = wl
+            return orig(*a, **k)
+        sh._shard_pass = shard_pass
+    elif point == "finalize":  # some buckets written into the stage's temporary folder
+        import bsdpipe.stages.shards as sh
+        orig_t = sh.bucket_table
+        seen = []
+        def table(*a, **k):
+            seen.append(1)
+            if len(seen) == 6:
+                die()
+            return orig_t(*a, **k)
+        sh.bucket_table = table
     elif point == "flip":
         from bsdpipe.store.warehouse import City
         City.flip = die  # renamed to vNNNN, current not yet moved

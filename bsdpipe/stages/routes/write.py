@@ -232,7 +232,7 @@ def write_length(tmp: Path, length: int, tables: list[pa.Table], rc: RouteConfig
     tp = t.column("tp").to_numpy()
     st = t.column("start").to_numpy()
     pth = t.column("path").to_numpy()
-    b = bucket_of(tp, nb).astype(np.uint8) if nb > 1 else None
+    b = bucket_of(tp, nb).astype(np.uint16) if nb > 1 else None
     kw = writer_kwargs(rc)
     schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes", extra={"length": length})
     for bucket in range(nb):
@@ -348,7 +348,16 @@ def drop_work(version: Version) -> None:
 
 
 def write_routes(version: Version, cfg: Config, graph: Any = None, workers: int = 1) -> Path:
-    """Whole routes stage in one call: every shard (skipping finished ones), then finalize."""
+    """Whole routes stage in one call, in bounded memory (``bsdpipe.stages.shards``: compiled
+    enumeration, scratch rows, one bucket at a time; same rows and files as below)."""
+    from bsdpipe.stages.shards import build_routes
+
+    return build_routes(version, cfg, graph=graph, workers=workers)
+
+
+def write_routes_frontier(version: Version, cfg: Config, graph: Any = None,
+                          workers: int = 1) -> Path:
+    """Whole routes stage with the numpy frontier enumerator: every shard, then finalize."""
     ga = graph_for(version, graph)
     check_max_len(cfg.routes.max_len)
     info0 = version.stage_info("routes") if version.manifest_path.exists() else None
