@@ -417,7 +417,7 @@ _KILL_SCRIPT = textwrap.dedent("""
                 yield b
         W.enumerate_routes = enum
     cfg = Config().replace(routes={"max_len": m, "shard_start_nodes": 20, "bucket_rows": 100})
-    R.write_routes_frontier(v, cfg)
+    R.write_routes(v, cfg)
 """)
 
 
@@ -426,11 +426,11 @@ def test_kill_9_then_rerun_equals_clean_build(tmp_path, kill_at):
     ga = grid_graph(3, 2, 3, seed=6)
     clean = new_version(tmp_path / "clean", ga)
     cfg = cfg_m(10, shard_start_nodes=20, bucket_rows=100)
-    R.write_routes_frontier(clean, cfg)
+    R.write_routes(clean, cfg)
     clean_hash, clean_total = R.content_hash(clean), R.routes_info(clean)["total"]
 
     v = new_version(tmp_path / "killed", ga)
-    R.write_routes_frontier(v, cfg_m(6))  # a previous routes stage that must stay readable
+    R.write_routes(v, cfg_m(6))  # a previous routes stage that must stay readable
     old_hash = R.content_hash(v)
     script = tmp_path / "kill.py"
     script.write_text(_KILL_SCRIPT)
@@ -446,7 +446,7 @@ def test_kill_9_then_rerun_equals_clean_build(tmp_path, kill_at):
         assert len(list(work.glob("*/shard-*"))) == R.shard_count(v, cfg)
         assert list(v.path.glob(".tmp-routes-*"))
     v = Warehouse(tmp_path / "killed" / "wh").city("toy").build_dir("test")  # cleans .tmp-*
-    R.write_routes_frontier(v, cfg)
+    R.write_routes(v, cfg)
     assert R.content_hash(v) == clean_hash and R.routes_info(v)["total"] == clean_total
     assert not list(v.path.glob(".tmp-*")) and not work.exists()
 
@@ -454,7 +454,7 @@ def test_kill_9_then_rerun_equals_clean_build(tmp_path, kill_at):
 def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
     ga = grid_graph(3, 2, 3, seed=8)
     v = new_version(tmp_path, ga)
-    R.write_routes_frontier(v, cfg_m(5))
+    R.write_routes(v, cfg_m(5))
     old = R.content_hash(v)
     orig = W.write_length
     calls = []
@@ -467,7 +467,7 @@ def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
 
     monkeypatch.setattr(W, "write_length", failing)
     with pytest.raises(OSError, match="disk full"):
-        R.write_routes_frontier(v, cfg_m(9))
+        R.write_routes(v, cfg_m(9))
     assert R.content_hash(v) == old and R.routes_info(v)["max_len"] == 5
     assert not list(v.path.glob(".tmp-routes-*"))  # write_stage removed its temporary folder
     shards = list(v.stage_path(R.WORK_DIR).glob("*/shard-*"))
@@ -478,7 +478,7 @@ def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
         raise AssertionError("finished shards must not be enumerated again")
 
     monkeypatch.setattr(W, "enumerate_routes", no_enumeration)
-    R.write_routes_frontier(v, cfg_m(9))  # every shard was done: only finalize runs
+    R.write_routes(v, cfg_m(9))  # every shard was done: only finalize runs
     assert stored_rows(v) == R.brute_force_routes(ga, 9)
 
 

@@ -52,7 +52,7 @@ def test_same_rows_and_files_as_frontier_builder(tmp_path):
     b = new_version(tmp_path / "b", ga)
     cfg = cfg_m(10, bucket_rows=300, shard_start_nodes=17)
     SH.build_routes(a, cfg, workers=2)
-    R.write_routes_frontier(b, cfg)
+    R.write_routes(b, cfg)
     assert R.content_hash(a) == R.content_hash(b)
     assert _file_digests(a) == _file_digests(b)  # same bytes: same sort, same writer
 

@@ -6,7 +6,7 @@ the maximum over runs).
   published version: map, graph + BSDs, route shards, finalize, publish). Wall time includes
   interpreter start and imports; peak RSS is the child's ``ru_maxrss`` (``os.wait4``).
 - ``routes``: ``python -m bsdpipe.benchmarks.build`` on a copy of the graph stage that the
-  first build wrote: ``routes.write_routes`` only (shards + finalize), reporting its own
+  first build wrote: ``stages.shards.build_routes`` only (plan, shards, finalize), reporting its own
   enumerate / write split.
 
 Targets (2-core machine): whole build <= 60 s, peak RSS <= 2 GB, <= 16 B/route.
@@ -62,7 +62,9 @@ def _child_routes(version_path: str, cfg_json: str, workers: int) -> dict[str, A
     v = Version(Path(version_path))
     cfg = Config.from_dict(json.loads(cfg_json))
     t0 = time.perf_counter()
-    R.write_routes(v, cfg, workers=workers)
+    from bsdpipe.stages.shards import build_routes
+
+    build_routes(v, cfg, workers=workers)
     wall = time.perf_counter() - t0
     info = R.routes_info(v)
     du = R.disk_usage(v)

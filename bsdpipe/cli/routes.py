@@ -149,7 +149,9 @@ def _build(args) -> dict[str, Any]:
     v = Warehouse(args.warehouse).current(args.city)
     v.require("graph")
     cfg = config_from_args(args)
-    R.write_routes(v, cfg, workers=args.workers)  # atomic stage; skipped if already built
+    from bsdpipe.stages.shards import build_routes
+
+    build_routes(v, cfg, workers=args.workers)  # atomic stage; skipped if already built
     info = R.routes_info(v)
     return {"city": args.city, "version": v.name, "max_len": info.get("max_len"),
             "total": info.get("total"),

@@ -67,7 +67,7 @@ def _splitmix64(x):
 
 
 @njit(inline="always")
-def _hamming(words, r, q, w):
+def hamming_row(words, r, q, w):
     h = _popcount(words[r, 0] ^ q[0])
     if w > 1:
         h += _popcount(words[r, 1] ^ q[1])
@@ -87,7 +87,7 @@ def _less(h, s, p, bh, bs, bp):
 
 
 @njit(inline="always")
-def _insert(h, r, start, path, bh, br, cnt, k):
+def topk_insert(h, r, start, path, bh, br, cnt, k):
     """Insert row r with distance h into the sorted top-k (bh, br)[:cnt]; returns new count."""
     s = start[r]
     p = path[r]
@@ -117,10 +117,10 @@ def _topk_range(words, start, path, lo, hi, q, w, k, bh, br):
     cnt = 0
     thr = np.int64(1 << 30)  # distances above the k-th best cannot enter
     for r in range(lo, hi):
-        h = _hamming(words, r, q, w)
+        h = hamming_row(words, r, q, w)
         if h > thr:
             continue
-        cnt = _insert(h, r, start, path, bh, br, cnt, k)
+        cnt = topk_insert(h, r, start, path, bh, br, cnt, k)
         if cnt == k:
             thr = bh[k - 1]
     return cnt
@@ -186,10 +186,10 @@ def _batch_scan_py(words, start, path, qs, k, nblocks, chunk, out_h, out_r, coun
                 cnt = counts[b, i]
                 t = thr[i]
                 for r in range(c0, c1):
-                    h = _hamming(words, r, q, w)
+                    h = hamming_row(words, r, q, w)
                     if h > t:
                         continue
-                    cnt = _insert(h, r, start, path, bh, br, cnt, k)
+                    cnt = topk_insert(h, r, start, path, bh, br, cnt, k)
                     if cnt == k:
                         t = bh[k - 1]
                 counts[b, i] = cnt
@@ -229,7 +229,7 @@ def _threads(parallel: bool):
             numba.set_num_threads(prev)
 
 
-def _merge(start: np.ndarray, path: np.ndarray, h: np.ndarray, r: np.ndarray, k: int
+def merge_topk(start: np.ndarray, path: np.ndarray, h: np.ndarray, r: np.ndarray, k: int
            ) -> tuple[np.ndarray, np.ndarray]:
     """Top-k of candidate rows (any order) by (hamming, start, path): (hamming, rows)."""
     if r.size == 0:
@@ -293,7 +293,7 @@ class LengthIndex:
             with _threads(_par(self.rows)):
                 _scan_blocks_par(self.words, self.start, self.path, q, k, block, oh, orr, cnt)
         mask = np.arange(k)[None, :] < cnt[:, None]
-        return _merge(self.start, self.path, oh[mask], orr[mask], k)
+        return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
     def query_batch(self, qs: np.ndarray, tps: np.ndarray | None, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -330,7 +330,7 @@ class LengthIndex:
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]
-            h, r = _merge(self.start, self.path, oh[:, i][m], orr[:, i][m], k)
+            h, r = merge_topk(self.start, self.path, oh[:, i][m], orr[:, i][m], k)
             c = len(r)
             start[i, :c], path[i, :c], ham[i, :c], counts[i] = self.start[r], self.path[r], h, c
         return start, path, ham, counts

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from bsdpipe.search.index import LengthIndex, _hamming, _insert, _merge
+from bsdpipe.search.index import LengthIndex, hamming_row, merge_topk, topk_insert
 
 _U64 = np.uint64
 
@@ -107,7 +107,7 @@ def _bk_build(words, run_lo, first, sibling, edge):
             cur = root
             q = words[r]
             while True:
-                d = _hamming(words, cur, q, w)
+                d = hamming_row(words, cur, q, w)
                 c = first[cur]
                 found = -1
                 while c >= 0:
@@ -135,9 +135,9 @@ def _bk_query(words, start, path, first, sibling, edge, root, q, k, bh, br, stac
     while top > 0:
         top -= 1
         x = stack[top]
-        d = _hamming(words, x, q, w)
+        d = hamming_row(words, x, q, w)
         visited += 1
-        cnt = _insert(d, x, start, path, bh, br, cnt, k)
+        cnt = topk_insert(d, x, start, path, bh, br, cnt, k)
         r = bh[k - 1] if cnt == k else np.int64(1 << 30)
         c = first[x]
         while c >= 0:
@@ -175,5 +175,5 @@ class BKTreeForest:
         c, self.visited = _bk_query(ix.words, ix.start, ix.path, self.first, self.sibling,
                                     self.edge, lo, np.ascontiguousarray(q, _U64), k, bh, br,
                                     self._stack)
-        h, r = _merge(ix.start, ix.path, bh[:c], br[:c], k)
+        h, r = merge_topk(ix.start, ix.path, bh[:c], br[:c], k)
         return ix.start[r], ix.path[r], h

@@ -91,7 +91,6 @@ from bsdpipe.stages.routes.write import (  # noqa: F401
     work_root,
     write_length,
     write_routes,
-    write_routes_frontier,
     writer_kwargs,
 )
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)

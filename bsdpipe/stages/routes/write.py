@@ -348,16 +348,9 @@ def drop_work(version: Version) -> None:
 
 
 def write_routes(version: Version, cfg: Config, graph: Any = None, workers: int = 1) -> Path:
-    """Whole routes stage in one call, in bounded memory (``bsdpipe.stages.shards``: compiled
-    enumeration, scratch rows, one bucket at a time; same rows and files as below)."""
-    from bsdpipe.stages.shards import build_routes
-
-    return build_routes(version, cfg, graph=graph, workers=workers)
-
-
-def write_routes_frontier(version: Version, cfg: Config, graph: Any = None,
-                          workers: int = 1) -> Path:
-    """Whole routes stage with the numpy frontier enumerator: every shard, then finalize."""
+    """Whole routes stage in one call with the numpy frontier enumerator: every shard
+    (skipping finished ones), then finalize. Builds use ``bsdpipe.stages.shards.build_routes``
+    (bounded memory; the same rows and files)."""
     ga = graph_for(version, graph)
     check_max_len(cfg.routes.max_len)
     info0 = version.stage_info("routes") if version.manifest_path.exists() else None
