@@ -143,12 +143,6 @@ def _find_run(keys, key_lo, run_lo, nb, tp):
     return np.int64(0), np.int64(0)
 
 
-@njit(cache=True, nogil=True)
-def _query_turns(words, start, path, keys, key_lo, run_lo, nb, q, tp, k, bh, br):
-    lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
-    return _topk_range(words, start, path, lo, hi, q, words.shape[1], k, bh, br), hi - lo
-
-
 def _batch_turns_py(words, start, path, keys, key_lo, run_lo, nb, qs, tps, k, out_h, out_r,
                     counts):
     w = words.shape[1]
@@ -196,15 +190,13 @@ def _batch_scan_py(words, start, path, qs, k, nblocks, chunk, out_h, out_r, coun
                 thr[i] = t
 
 
-# Each kernel in a serial and a threaded build: launching numba's threads costs ~0.1 ms
-# on an idle machine and milliseconds when the cores are shared with other work, so the
-# threaded builds are used only for work of at least PARALLEL_MIN_ROWS row visits.
-# (Only the serial builds are cached on disk: numba keys its cache by the Python function, so
-# two cached builds of one function would load each other's machine code.)
-_batch_turns = njit(cache=True, nogil=True)(_batch_turns_py)
-_batch_turns_par = njit(nogil=True, parallel=True)(_batch_turns_py)
-_scan_blocks_par = njit(nogil=True, parallel=True)(_scan_blocks_py)
-_batch_scan_par = njit(nogil=True, parallel=True)(_batch_scan_py)
+# The kernels are numba's threaded (parallel=True) builds, run on one thread unless the work
+# is at least PARALLEL_MIN_ROWS row visits: launching threads costs ~0.1 ms on an idle machine
+# and milliseconds when the cores are shared, and numba's serial builds of these loops
+# measured 6-40x slower than the threaded build on one thread (Vancouver and London, n = 40).
+_batch_turns_par = njit(cache=True, nogil=True, parallel=True)(_batch_turns_py)
+_scan_blocks_par = njit(cache=True, nogil=True, parallel=True)(_scan_blocks_py)
+_batch_scan_par = njit(cache=True, nogil=True, parallel=True)(_batch_scan_py)
 
 #: row visits (rows x queries) from which a call runs on numba's threads
 PARALLEL_MIN_ROWS = 1 << 22
@@ -274,11 +266,15 @@ class LengthIndex:
         if tp is None:
             h, r = self.scan(qq, k)
         else:
-            bh = np.empty(k, np.int64)
-            br = np.empty(k, np.int64)
-            c, _ = _query_turns(self.words, self.start, self.path, self.keys, self.key_lo,
-                                self.run_lo, self.n_buckets, qq, _U64(tp), k, bh, br)
-            h, r = bh[:c].astype(np.int32), br[:c]
+            bh = np.empty((1, k), np.int64)
+            br = np.zeros((1, k), np.int64)
+            cnt = np.zeros(1, np.int64)
+            with _threads(False):
+                _batch_turns_par(self.words, self.start, self.path, self.keys, self.key_lo,
+                                 self.run_lo, self.n_buckets, qq[None, :],
+                                 np.array([tp], dtype=_U64), k, bh, br, cnt)
+            c = int(cnt[0])
+            h, r = bh[0, :c].astype(np.int32), br[0, :c]
         return self.start[r], self.path[r], h
 
     def scan(self, q: np.ndarray, k: int, block: int | None = None
@@ -310,9 +306,10 @@ class LengthIndex:
             orr = np.zeros((nq, k), np.int64)
             cnt = np.zeros(nq, np.int64)
             par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
-            (_batch_turns_par if par else _batch_turns)(self.words, self.start, self.path, self.keys, self.key_lo,
-                         self.run_lo, self.n_buckets, qs, np.ascontiguousarray(tps, _U64), k,
-                         oh, orr, cnt)
+            with _threads(par):
+                _batch_turns_par(self.words, self.start, self.path, self.keys, self.key_lo,
+                                 self.run_lo, self.n_buckets, qs, np.ascontiguousarray(tps, _U64),
+                                 k, oh, orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
