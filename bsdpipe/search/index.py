@@ -143,6 +143,19 @@ def _find_run(keys, key_lo, run_lo, nb, tp):
     return np.int64(0), np.int64(0)
 
 
+@njit(cache=True, nogil=True)
+def _run_len(keys, key_lo, run_lo, nb, tp):
+    lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
+    return hi - lo
+
+
+@njit(cache=True, nogil=True)
+def _query_turns(words, start, path, keys, key_lo, run_lo, nb, q, tp, k, bh, br):
+    """One turn-filtered query (serial build: fastest for short runs; see SERIAL_MAX_RUN)."""
+    lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
+    return _topk_range(words, start, path, lo, hi, q, words.shape[1], k, bh, br), hi - lo
+
+
 def _batch_turns_py(words, start, path, keys, key_lo, run_lo, nb, qs, tps, k, out_h, out_r,
                     counts):
     w = words.shape[1]
@@ -198,6 +211,9 @@ _batch_turns_par = njit(cache=True, nogil=True, parallel=True)(_batch_turns_py)
 _scan_blocks_par = njit(cache=True, nogil=True, parallel=True)(_scan_blocks_py)
 _batch_scan_par = njit(cache=True, nogil=True, parallel=True)(_batch_scan_py)
 
+#: a single turn-filtered query whose pattern has at most this many rows runs the serial
+#: kernel (its call costs ~2.5 us; the threaded build's ~8 us, but it scans long runs faster)
+SERIAL_MAX_RUN = 512
 #: row visits (rows x queries) from which a call runs on numba's threads
 PARALLEL_MIN_ROWS = 1 << 22
 _PAR_TURNS_MIN_QUERIES = 1 << 14
@@ -266,15 +282,23 @@ class LengthIndex:
         if tp is None:
             h, r = self.scan(qq, k)
         else:
-            bh = np.empty((1, k), np.int64)
-            br = np.zeros((1, k), np.int64)
-            cnt = np.zeros(1, np.int64)
-            with _threads(False):
-                _batch_turns_par(self.words, self.start, self.path, self.keys, self.key_lo,
-                                 self.run_lo, self.n_buckets, qq[None, :],
-                                 np.array([tp], dtype=_U64), k, bh, br, cnt)
-            c = int(cnt[0])
-            h, r = bh[0, :c].astype(np.int32), br[0, :c]
+            t = _U64(tp)
+            if _run_len(self.keys, self.key_lo, self.run_lo, self.n_buckets, t) <= SERIAL_MAX_RUN:
+                bh1 = np.empty(k, np.int64)
+                br1 = np.empty(k, np.int64)
+                c, _ = _query_turns(self.words, self.start, self.path, self.keys, self.key_lo,
+                                    self.run_lo, self.n_buckets, qq, t, k, bh1, br1)
+                h, r = bh1[:c].astype(np.int32), br1[:c]
+            else:
+                bh = np.empty((1, k), np.int64)
+                br = np.zeros((1, k), np.int64)
+                cnt = np.zeros(1, np.int64)
+                with _threads(False):
+                    _batch_turns_par(self.words, self.start, self.path, self.keys, self.key_lo,
+                                     self.run_lo, self.n_buckets, qq[None, :],
+                                     np.array([tp], dtype=_U64), k, bh, br, cnt)
+                c = int(cnt[0])
+                h, r = bh[0, :c].astype(np.int32), br[0, :c]
         return self.start[r], self.path[r], h
 
     def scan(self, q: np.ndarray, k: int, block: int | None = None
