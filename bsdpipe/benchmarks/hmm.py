@@ -41,7 +41,7 @@ def tile(ga, times: int):
         node_location=(ga.node_location[None, :] + (k * L)[:, None]).ravel().astype(np.int32),
         bsd=np.tile(ga.bsd, times), indptr=indptr.astype(np.int64), dst=dst,
         turn=np.tile(ga.turn, times), heading=np.tile(ga.heading, times), loc_xy=xy,
-        turn_threshold_deg=ga.turn_threshold_deg)
+        turn_threshold_deg=ga.turn_threshold_deg, turn_strict=ga.turn_strict)
 
 
 def run_benchmark(version, tiles=(1, 10, 50), steps: int = 40, repeats: int = 3,

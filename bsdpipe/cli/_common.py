@@ -16,6 +16,9 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--service", action="store_true", help="include highway=service roads")
     p.add_argument("--spacing", type=float, help="location spacing in metres (default 10)")
     p.add_argument("--turn-threshold", type=float, help="turn threshold tau in degrees (default 60)")
+    p.add_argument("--turn-rule", choices=(">=", ">", "ge", "gt"),
+                   help="a turn is a heading change >= tau (default, 'ge') or strictly > tau "
+                        "('gt'; the StreetLearn authors' test); recorded in the graph manifest")
     p.add_argument("--max-len", type=int, help="longest route M (default 40)")
     p.add_argument("--respect-oneway", action="store_true", help="one-way roads get one node per location")
     p.add_argument("--allow-no-buildings", action="store_true",
@@ -53,7 +56,8 @@ def _deep_merge(a: dict, b: dict) -> dict:
 
 #: the config options of add_config_args with their "not given" values
 _CONFIG_FLAGS = {"preset": None, "config": None, "service": False, "spacing": None,
-                 "turn_threshold": None, "max_len": None, "respect_oneway": False,
+                 "turn_threshold": None, "turn_rule": None, "max_len": None,
+                 "respect_oneway": False,
                  "allow_no_buildings": False}
 
 
@@ -73,6 +77,9 @@ def config_from_args(args: argparse.Namespace) -> Config:
         over.setdefault("graph", {})["spacing_m"] = args.spacing
     if getattr(args, "turn_threshold", None) is not None:
         over.setdefault("graph", {})["turn_threshold_deg"] = args.turn_threshold
+    if getattr(args, "turn_rule", None) is not None:
+        over.setdefault("graph", {})["turn_rule"] = {"ge": ">=", "gt": ">"}.get(args.turn_rule,
+                                                                              args.turn_rule)
     if getattr(args, "respect_oneway", False):
         over.setdefault("graph", {})["respect_oneway"] = True
     if getattr(args, "max_len", None) is not None:

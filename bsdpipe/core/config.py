@@ -69,11 +69,14 @@ class GraphConfig:
     spacing_m: float = 10.0
     respect_oneway: bool = False  # the paper's adjacency matrix A is symmetric
     turn_threshold_deg: float = 60.0  # tau
+    turn_rule: str = ">="  # a turn: heading change >= tau (DESIGN.md) or > tau (strictly)
 
     def __post_init__(self) -> None:
         _check(self.spacing_m > 0, f"graph.spacing_m must be > 0, got {self.spacing_m}.")
         _check(0 < self.turn_threshold_deg <= 180,
                f"graph.turn_threshold_deg must be in (0, 180], got {self.turn_threshold_deg}.")
+        _check(self.turn_rule in (">=", ">"),
+               f"graph.turn_rule must be '>=' or '>' (strictly greater), got {self.turn_rule!r}.")
 
 
 @dataclass(frozen=True)

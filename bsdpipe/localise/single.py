@@ -96,7 +96,8 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
     signs = None
     if n > 1:
         if heads is not None:
-            signs = turn_class(heads, ctx.ga.turn_threshold_deg).astype(np.int8)
+            signs = turn_class(heads, ctx.ga.turn_threshold_deg,
+                               ctx.ga.turn_strict).astype(np.int8)
             if tr is not None and not np.array_equal(signs != 0, tr):
                 bad = np.flatnonzero((signs != 0) != tr) + 1
                 raise InputError(f"--turns and --headings disagree at move(s) {bad[:5].tolist()} "

@@ -16,7 +16,8 @@ Edges
     layer, see ``bsdpipe.ingest.osm``): from the node that arrives at the vertex (the last location
     of a segment travelled towards it) to every node that leaves it through another segment
     end; never through the same end (no U-turns) and never back onto the same location.
-    ``turn`` = smallest absolute angle between the two nodes' headings >= turn_threshold_deg.
+    ``turn`` = smallest absolute angle between the two nodes' headings >= turn_threshold_deg
+    (or > it with ``graph.turn_rule = ">"``, recorded in the graph's meta and manifest).
 """
 
 from __future__ import annotations
@@ -187,8 +188,9 @@ def validate_tables(locations: pl.DataFrame, nodes: pl.DataFrame, edges: pl.Data
 # building from a map
 # ---------------------------------------------------------------------------------------
 
-def _turns(h_src: np.ndarray, h_dst: np.ndarray, tau: float) -> np.ndarray:
-    return angle_diff_deg(h_src, h_dst) >= tau - 1e-9
+def _turns(h_src: np.ndarray, h_dst: np.ndarray, tau: float, rule: str = ">=") -> np.ndarray:
+    d = angle_diff_deg(h_src, h_dst)
+    return d > tau + 1e-9 if rule == ">" else d >= tau - 1e-9
 
 
 def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
@@ -298,7 +300,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     dst_a = np.concatenate(dst).astype(np.int64)
     key = np.unique(src_a * (n_node + 1) + dst_a)
     src_a, dst_a = key // (n_node + 1), key % (n_node + 1)
-    turn = _turns(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg)
+    turn = _turns(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg, cfg.turn_rule)
 
     nodes = pl.DataFrame({
         "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
@@ -309,7 +311,8 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
                           "turn": turn}, schema=EDGE_SCHEMA)
     g = Graph(locations, nodes, edges, crs=mapdata.crs,
               meta={"source": "osm", "spacing_m": s, "respect_oneway": cfg.respect_oneway,
-                    "turn_threshold_deg": cfg.turn_threshold_deg, "bbox": list(mapdata.bbox)})
+                    "turn_threshold_deg": cfg.turn_threshold_deg, "turn_rule": cfg.turn_rule,
+                    "bbox": list(mapdata.bbox)})
     g.validate(require_bsd=False)
     log.info("graph: %d locations, %d nodes, %d edges (%d turns)", n_loc, n_node,
              edges.height, int(turn.sum()))
@@ -481,11 +484,11 @@ def import_capture_graph(nodes: pl.DataFrame, edges: pl.DataFrame,
     }, schema={**NODE_SCHEMA, "source_node_id": pl.Int64})
     edges_out = pl.DataFrame({
         "src": s_new.astype(np.int32), "dst": d_new.astype(np.int32),
-        "turn": _turns(heading[s_new], heading[d_new], cfg.turn_threshold_deg),
+        "turn": _turns(heading[s_new], heading[d_new], cfg.turn_threshold_deg, cfg.turn_rule),
     }, schema=EDGE_SCHEMA)
     g = Graph(locations, nodes_out, edges_out, crs=crs,
               meta={"source": "capture", "name": name,
-                    "turn_threshold_deg": cfg.turn_threshold_deg})
+                    "turn_threshold_deg": cfg.turn_threshold_deg, "turn_rule": cfg.turn_rule})
     g.validate()
     return g
 
@@ -558,6 +561,7 @@ def graph_stage(version, cfg: Config) -> Path:
     prog.update()
     info = {**g.counts(), "bsd_histogram": g.bsd_histogram(),
             "config_digest": cfg.digest("graph", "descriptors"), "crs": g.crs,
+            "turn_threshold_deg": cfg.graph.turn_threshold_deg, "turn_rule": cfg.graph.turn_rule,
             "attribution": "(c) OpenStreetMap contributors, ODbL 1.0"}
     with version.write_stage("graph", info) as tmp:
         write_graph(g, tmp)
@@ -578,7 +582,8 @@ def import_stage(version, nodes_path: str | Path, edges_path: str | Path, cfg: C
                                  "sha256": sha256_file(nodes_path)},
                        "edges": {"path": str(Path(edges_path).resolve()),
                                  "sha256": sha256_file(edges_path)}},
-            "config_digest": cfg.digest("graph"), "crs": g.crs}
+            "config_digest": cfg.digest("graph"), "crs": g.crs,
+            "turn_threshold_deg": cfg.graph.turn_threshold_deg, "turn_rule": cfg.graph.turn_rule}
     with version.write_stage("graph", info) as tmp:
         write_graph(g, tmp)
     return version.stage_path("graph")

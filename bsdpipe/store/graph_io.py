@@ -53,6 +53,7 @@ class GraphArrays:
     loc_lat: np.ndarray | None = None
     loc_xy: np.ndarray | None = None
     turn_threshold_deg: float = 60.0
+    turn_strict: bool = False  # the graph's turn rule: change > tau (True) or >= tau
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -165,7 +166,7 @@ class GraphArrays:
         """The same graph with other per-node BSDs."""
         return GraphArrays(self.node_location, np.asarray(bsd, np.uint8), self.indptr, self.dst,
                            self.turn, self.heading, self.loc_lon, self.loc_lat, self.loc_xy,
-                           self.turn_threshold_deg)
+                           self.turn_threshold_deg, self.turn_strict)
 
 
 # -- construction --------------------------------------------------------------------------
@@ -276,7 +277,8 @@ def require_columns(frame: Any, cols: Sequence[str], what: str) -> None:
 
 def with_positions(ga: GraphArrays, heading: Any = None, loc_lon: Any = None,
                    loc_lat: Any = None, loc_xy: Any = None,
-                   turn_threshold_deg: float | None = None) -> GraphArrays:
+                   turn_threshold_deg: float | None = None,
+                   turn_strict: bool | None = None) -> GraphArrays:
     """``ga`` with the optional per-node / per-location arrays set."""
     def f64(x: Any) -> np.ndarray | None:
         return None if x is None else np.asarray(x, np.float64)
@@ -284,7 +286,8 @@ def with_positions(ga: GraphArrays, heading: Any = None, loc_lon: Any = None,
     return GraphArrays(ga.node_location, ga.bsd, ga.indptr, ga.dst, ga.turn, f64(heading),
                        f64(loc_lon), f64(loc_lat), f64(loc_xy),
                        float(ga.turn_threshold_deg if turn_threshold_deg is None
-                             else turn_threshold_deg))
+                             else turn_threshold_deg),
+                       bool(ga.turn_strict if turn_strict is None else turn_strict))
 
 
 def from_tables(node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any, turn: Any,
@@ -313,15 +316,17 @@ def from_graph(graph: Any, name: str = "graph") -> GraphArrays:
     ga = graph_arrays(nodes["node_id"], nodes["location_id"], nodes["bsd"],
                       edges["src"], edges["dst"], edges["turn"], name=name)
     locs = getattr(graph, "locations", None)
-    tau = float((getattr(graph, "meta", None) or {}).get("turn_threshold_deg") or 60.0)
+    meta = getattr(graph, "meta", None) or {}
+    tau = float(meta.get("turn_threshold_deg") or 60.0)
+    strict = meta.get("turn_rule") == ">"
     heading = (nodes.sort("node_id")["heading_deg"].to_numpy()
                if "heading_deg" in nodes.columns else None)
     if locs is None:
-        return with_positions(ga, heading, turn_threshold_deg=tau)
+        return with_positions(ga, heading, turn_threshold_deg=tau, turn_strict=strict)
     locs = locs.sort("location_id")
     return with_positions(ga, heading, *_location_arrays(
         locs["location_id"].to_numpy(), {c: locs[c].to_numpy() for c in ("lon", "lat", "x_m", "y_m")
-                                         if c in locs.columns}, ga.n_locations), tau)
+                                         if c in locs.columns}, ga.n_locations), tau, strict)
 
 
 def _location_arrays(lid: np.ndarray, cols: dict[str, np.ndarray], n_loc: int
@@ -382,10 +387,12 @@ def load_graph_arrays(version: Any) -> GraphArrays:
     if "heading_deg" in nd.column_names:
         order = np.argsort(nd.column("node_id").to_numpy(), kind="stable")
         heading = nd.column("heading_deg").to_numpy()[order]
-    tau = _graph_meta(folder).get("turn_threshold_deg")
+    meta = _graph_meta(folder)
+    tau = meta.get("turn_threshold_deg")
     tau = float(tau) if tau is not None else 60.0
+    strict = meta.get("turn_rule") == ">"
     if "locations" not in tabs:
-        out = with_positions(ga, heading, turn_threshold_deg=tau)
+        out = with_positions(ga, heading, turn_threshold_deg=tau, turn_strict=strict)
         with _lock:
             if key is not None:
                 _cache[key] = out
@@ -398,7 +405,7 @@ def load_graph_arrays(version: Any) -> GraphArrays:
                           "every node's location; rebuild the graph stage.")
     cols = {c: lt.column(c).to_numpy(zero_copy_only=False) for c in ("lon", "lat", "x_m", "y_m")
             if c in lt.column_names}
-    out = with_positions(ga, heading, *_location_arrays(lid, cols, ga.n_locations), tau)
+    out = with_positions(ga, heading, *_location_arrays(lid, cols, ga.n_locations), tau, strict)
     with _lock:
         if key is not None:
             _cache[key] = out

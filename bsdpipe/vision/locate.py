@@ -278,7 +278,7 @@ class Locator:
             hc = None
             if i and cap.heading_deg is not None and caps[i - 1].heading_deg is not None:
                 hc = float(wrap_signed_deg(cap.heading_deg - caps[i - 1].heading_deg))
-            sign = None if hc is None else int(turn_class(hc, tau))
+            sign = None if hc is None else int(turn_class(hc, tau, ga.turn_strict))
             obs = Observation(bsd=None, likelihood=lik[i], sign=sign,
                               turn=None if sign is None else sign != 0, heading_change=hc,
                               distance_m=cap.distance_m if i else None)

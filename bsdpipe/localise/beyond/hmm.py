@@ -188,7 +188,7 @@ def build_moves(ga: GraphArrays, cfg: FilterConfig) -> tuple[Moves, np.ndarray]:
         off2 = np.arange(m1.size, dtype=np.int64) - np.repeat(np.cumsum(c2) - c2, c2)
         e2 = ee_t[eptr[one_t[m1]] + off2]
         ch2 = echange[one_t[m1]] + echange[e2]
-        parts.append((one_f[m1], e2, ch2, turn_class(ch2, ga.turn_threshold_deg), 2,
+        parts.append((one_f[m1], e2, ch2, turn_class(ch2, ga.turn_threshold_deg, ga.turn_strict), 2,
                       elen[one_t[m1]] + elen[e2]))
     frm, to, logw, change, sign, adv, length = [], [], [], [], [], [], []
     S = E + N
@@ -316,7 +316,8 @@ class ForwardFilter:
         if m == "signed":
             s = obs.sign
             if s is None and obs.heading_change is not None:
-                s = int(turn_class(obs.heading_change, self.ga.turn_threshold_deg))
+                s = int(turn_class(obs.heading_change, self.ga.turn_threshold_deg,
+                                     self.ga.turn_strict))
             if s is None:
                 raise InputError("motion 'signed' needs each observation's sign (or heading change).")
             return self._sets[int(s)], None
@@ -325,7 +326,8 @@ class ForwardFilter:
             if t is None and obs.sign is not None:
                 t = obs.sign != 0
             if t is None and obs.heading_change is not None:
-                t = bool(turn_class(obs.heading_change, self.ga.turn_threshold_deg) != 0)
+                t = bool(turn_class(obs.heading_change, self.ga.turn_threshold_deg,
+                                     self.ga.turn_strict) != 0)
             if t is None:
                 raise InputError("motion 'turn' needs each observation's turn flag.")
             return self._sets[int(bool(t))], None

@@ -105,6 +105,11 @@ class ObservationModel:
         return cls(BitConfusion(1 - qj, 1 - qj), BitConfusion(1 - qg, 1 - qg),
                    source=f"symmetric q={qj:g}" + ("" if q_gap is None else f", q_gap={qg:g}"))
 
+    def accuracy(self, bit_type: str) -> float:
+        """Mean per-bit accuracy of a bit type: 1 - (p_fp + p_fn) / 2."""
+        c = self.confusion(bit_type)
+        return 1.0 - (c.p_fp + c.p_fn) / 2
+
     def confusion(self, bit_type: str) -> BitConfusion:
         if bit_type not in BIT_TYPES:
             raise InputError(f"bit type {bit_type!r} unknown; use one of {BIT_TYPES}.")
@@ -336,10 +341,12 @@ def soft_terms(probs: np.ndarray, levels: int = N_TERMS, floor: float = 1e-3
 # ---------------------------------------------------------------------------------------
 # graph arrays + motion model
 # ---------------------------------------------------------------------------------------
-def turn_class(change_deg: np.ndarray, tau: float) -> np.ndarray:
-    """Signed turn class of heading changes: -1 left, 0 straight, +1 right (int8)."""
+def turn_class(change_deg: np.ndarray, tau: float, strict: bool = False) -> np.ndarray:
+    """Signed turn class of heading changes: -1 left, 0 straight, +1 right (int8); a turn
+    is ``|change| >= tau`` (``strict``: ``> tau``, the graph's ``turn_strict``)."""
     c = wrap_signed_deg(change_deg)
-    return np.where(np.abs(c) >= tau, np.sign(c), 0).astype(np.int8)
+    big = np.abs(c) > tau if strict else np.abs(c) >= tau
+    return np.where(big, np.sign(c), 0).astype(np.int8)
 
 
 def route_heading_changes(ga: GraphArrays, node_ids: np.ndarray) -> np.ndarray:

@@ -121,7 +121,8 @@ def simulate_captures(ga: GraphArrays, grid_heading: np.ndarray, nodes: np.ndarr
         ch = wrap_signed_deg(ch + rng.normal(0.0, cfg.heading_noise_deg, ch.shape))
     pair = valid[:, 1:] & valid[:, :-1]
     ch = np.where(pair, ch, np.nan)
-    signs = np.where(pair, turn_class(np.nan_to_num(ch), ga.turn_threshold_deg), 0).astype(np.int8)
+    signs = np.where(pair, turn_class(np.nan_to_num(ch), ga.turn_threshold_deg,
+                                          ga.turn_strict), 0).astype(np.int8)
     adv = np.where(pair, k_of[:, 1:] - k_of[:, :-1], 0).astype(np.int32)
     dist = arc[:, 1:] - arc[:, :-1]
     if cfg.odometry_noise_m > 0:
@@ -145,16 +146,6 @@ def advance_probabilities(caps: Captures, floor: float = 0.01) -> tuple[float, f
 
 def load_map_inputs(version: Any) -> tuple[np.ndarray, Any, np.ndarray, Any]:
     """(junctions_xy, buildings, node grid headings, descriptor config) of a version."""
-    from bsdpipe.core.config import Config
-    from bsdpipe.ingest.mapdata import load_map
-    from bsdpipe.stages.graph import load_graph
+    from bsdpipe.stages.bsdfield import map_inputs
 
-    md = load_map(version.stage_path("map"))
-    g = load_graph(version.stage_path("graph"))
-    gh = g.nodes.sort("node_id")["grid_heading_deg"].to_numpy().astype(np.float64)
-    cfg_d = (version.manifest().get("config") or {})
-    try:
-        dcfg = Config.from_dict({"descriptors": cfg_d.get("descriptors", {})}).descriptors
-    except Exception:  # noqa: BLE001 - an older manifest: the defaults are the paper's
-        dcfg = None
-    return md.junctions_xy(), md.building_geoms(), gh, dcfg
+    return map_inputs(version)
