@@ -70,6 +70,7 @@ def _evaluate(args) -> dict[str, Any]:
          "localised_within": m["criteria"][summary["criterion"]]["within"],
          "false_localisation": m["criteria"][summary["criterion"]]["false"],
          "never_localised": m["criteria"][summary["criterion"]]["never"],
+         "ci95": m["criteria"][summary["criterion"]].get("ci95"),
          "top1_last5": m["top1_last5"], "top1_end": m["top1_end"],
          "tracking_correct": m["tracking_correct"],
          "criteria": m["criteria"], "seconds": m["seconds"],
@@ -98,6 +99,12 @@ def _render_evaluate(r: dict[str, Any]) -> str:
         lines.append(f"{m['setting']:<{sw}} {m['method']:<13} "
                      + " ".join(f"{w[str(L)]:5.1f}" for L in BOUNDS)
                      + f" {m['false_localisation']:6.1f} {_f(t20):>8} {_f(t40):>8}")
+    lines += ["", "95 % Wilson intervals: within 20 / within 40 / false"]
+    for m in r["results"]:
+        ci = m.get("ci95") or {}
+        lines.append(f"{m['setting']:<{sw}} {m['method']:<13} " + "  ".join(
+            f"[{ci[k][0]:.1f}, {ci[k][1]:.1f}]" if ci.get(k) and ci[k][0] is not None else "-"
+            for k in ("within_20", "within_40", "false")))
     rules = [m for m in r["results"] if m.get("rule")]
     if rules:
         lines += ["", "extended methods use their own localisation rule:"]

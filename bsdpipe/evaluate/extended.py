@@ -70,11 +70,19 @@ class ExtendedRunner:
 
     def context(self, setting: Setting) -> Any:
 
-        key = (float(setting.q_junction), float(setting.q_gap))
+        key = (float(setting.q_junction), float(setting.q_gap), id(setting.model))
         if key not in self._ctx:
-            model = ObservationModel.symmetric(key[0], key[1])
+            model = setting.model or ObservationModel.symmetric(key[0], key[1])
             self._ctx[key] = self.base.with_model(model)
         return self._ctx[key]
+
+    def check_inputs(self, methods: Sequence[str]) -> None:
+        """A method whose inputs the graph cannot give (odometry without positions) is one
+        clear InputError, before any work."""
+        from bsdpipe.localise.beyond.runner import check_method_inputs
+
+        for m in methods:
+            check_method_inputs(m, self.base.ga)
 
     def motion(self, routes: TestRoutes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(signs, heading changes, distances) of the routes' moves, cached per routes."""
@@ -109,7 +117,11 @@ class ExtendedRunner:
 
 
         return {"methods": EXTENDED_METHODS, "config": to_jsonable(asdict(self.cfg)),
-                "observation_model": "symmetric(q_junction, q_gap) of each setting",
+                "observation_model": ("symmetric(q_junction, q_gap) of each setting; an "
+                                      "estimates table without explicit --q-junction/--q-gap: "
+                                      "confusion calibrated on the nodes off the test routes"),
+                "models": {f"qj={k[0]:.4g},qg={k[1]:.4g}": c.model.to_dict()
+                           for k, c in self._ctx.items()},
                 "seed": self.seed}
 
 
@@ -287,6 +299,15 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
             test_obs[5].true_bsd[test_obs[0] >= 0] == ga.bsd[test_obs[0][test_obs[0] >= 0]])), 4)
     ctx = ExtendedContext(ga, model, ecfg, version=version)
     ctx_on = ctx.with_model(model, replace(ecfg, advance=(0.0, 1.0, 0.0)))
+    ctx_field = ctx
+    if off_location and any(method_spec(m).get("field") == "yes" for m in methods):
+        # the field predicts the capture's own BSD: calibrate the classifier against that
+        tc, te_ = tune_obs[5], tune_obs[2]
+        okc = tc.nearest_node >= 0
+        fmodel = calibrate(tc.true_bsd[okc], te_[okc], source="off-location tuning captures "
+                           f"(estimate vs the capture's own map BSD, q={q})")
+        info["field_model"] = fmodel.to_dict()
+        ctx_field = ctx.with_model(fmodel)
     results = []
     nodes, lengths, est, signs, heads, caps, dists = test_obs
     turns = signs != 0
@@ -311,7 +332,8 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
     thresholds = {}
     for m in methods:
         spec = method_spec(m)
-        c = ctx if spec["kind"] == "hmm" else ctx_on
+        c = (ctx_field if spec.get("field") == "yes" else ctx) if spec["kind"] == "hmm" \
+            else ctx_on
         run = run_routes(m, c, nodes, lengths, est, signs, heads, xy_of(caps), rad,
                          show_progress=show_progress, dists=dists)
         entry: dict[str, Any] = {}
@@ -341,7 +363,8 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
                        off_radius_m)
         r["method"] = "ON-LOC bsd+turns (paper)"
         results.append(r)
-        for m in [x for x in methods if x in ("hmm", "hmm+heading", "hmm+odometry", "hmm+edge")]:
+        for m in [x for x in methods if x in ("hmm", "hmm+heading", "hmm+odometry", "hmm+edge",
+                                              "hmm+field")]:
             run = run_routes(m, on_ctx, nodes, lengths, est, signs, heads, xy, off_radius_m,
                              show_progress=show_progress, dists=dists)
             trun = run_routes(m, on_ctx, *on_u[:5], txy, off_radius_m,
@@ -353,7 +376,20 @@ def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
             results.append(mm)
     info["thresholds"] = thresholds
     info["seconds"] = round(time.perf_counter() - t0, 1)
+    for r in results:  # 95 % Wilson intervals over the test routes
+        r["ci95"] = ci95(r, n_routes)
     return {"info": info, "results": results}
+
+
+def ci95(r: dict[str, Any], n: int) -> dict[str, list[float]]:
+    """95 % Wilson intervals (percent) of a result's within-L and false percentages."""
+    from bsdpipe.core.stats import wilson
+
+    def ci(pct: float) -> list[float]:
+        lo, hi = wilson(int(round(pct * n / 100)), n)
+        return [round(100 * lo, 1), round(100 * hi, 1)]
+
+    return {**{f"within_{L}": ci(r["within"][str(L)]) for L in BOUNDS}, "false": ci(r["false"])}
 
 
 MAP_CACHE: dict[str, Any] = {}
@@ -363,7 +399,7 @@ def map_inputs(version: Any) -> Any:
 
     key = str(version.path)
     if key not in MAP_CACHE:
-        MAP_CACHE[key] = offmap.loadmap_inputs(version)
+        MAP_CACHE[key] = offmap.load_map_inputs(version)
     return MAP_CACHE[key]
 
 
@@ -382,5 +418,11 @@ def render_compare(res: dict[str, Any]) -> str:
                      + f"  {r['false']:5.1f}  {r['never']:5.1f}  "
                      + " ".join(f"{t.get(str(n), float('nan')):6.1f}" for n in (10, 20, 40))
                      + f"  {r.get('threshold', '')}")
+    lines.append("95 % Wilson intervals: within 20 / within 40 / false")
+    for r in res["results"]:
+        c = r.get("ci95") or {}
+        lines.append(f"{r['method']:<22} " + "  ".join(
+            f"[{c[k][0]:.1f}, {c[k][1]:.1f}]" if k in c else "-"
+            for k in ("within_20", "within_40", "false")))
     lines.append("Map data (c) OpenStreetMap contributors, ODbL 1.0")
     return "\n".join(lines)

@@ -29,6 +29,14 @@ def pct(x: np.ndarray) -> float:
     return round(100.0 * float(np.mean(x)), 2) if x.size else float("nan")
 
 
+def ci(x: np.ndarray) -> list[float | None]:
+    """95 % Wilson interval of a per-route boolean, in percent."""
+    from bsdpipe.core.stats import pct_ci
+
+    c = pct_ci(x)
+    return [c["lo"], c["hi"]]
+
+
 def localisation_pcts(first: np.ndarray, correct: np.ndarray) -> dict[str, Any]:
     """% correctly localised within each L of BOUNDS, % false, % never localised, from the
     first localised step of each route (1-based, 0 = never) and whether it was correct."""
@@ -54,6 +62,9 @@ def run_metrics(run: MethodRun, routes: TestRoutes, criteria: Sequence[Criterion
             **localisation_pcts(f, ok),
             "median_steps_correct": float(np.median(f[ok])) if ok.any() else None,
             "false_with_tied_best": pct(loc & ~ok & tied),
+            # 95 % Wilson intervals over the routes, in percent: [lo, hi]
+            "ci95": {**{f"within_{L}": ci(loc & (f <= L) & ok) for L in BOUNDS},
+                     "false": ci(loc & ~ok), "never": ci(~loc)},
         }
         out["criteria"][crit.name] = m
     # ceilings: the best route is right at some step n <= L (any criterion that fires only

@@ -31,6 +31,21 @@ def within_table(items: list[dict], criterion: str) -> str:
     return "\n".join(lines)
 
 
+def ci_table(items: list[dict], criterion: str) -> str:
+    """% within 10 / 20 / 30 / 40 and false with their 95 % Wilson intervals."""
+    def cell(c: dict, key: str, pct: Any) -> str:
+        lo, hi = (c.get("ci95") or {}).get(key, (None, None))
+        return "-" if lo is None else f"{_fmt(pct)} [{lo:.1f}, {hi:.1f}]"
+
+    lines = ["| method | 0-10 | 0-20 | 0-30 | 0-40 | false |", "|" + "---|" * 6]
+    for m in items:
+        c = m["criteria"][criterion]
+        lines.append(f"| {m['method']} | " + " | ".join(
+            cell(c, f"within_{L}", c["within"][str(L)]) for L in (10, 20, 30, 40))
+            + f" | {cell(c, 'false', c['false'])} |")
+    return "\n".join(lines)
+
+
 def criteria_table(items: list[dict], criteria: Sequence[str]) -> str:
     lines = ["| method | criterion | 0-10 | 0-20 | 0-30 | 0-40 | false | false, tied best | "
              "median n (correct) |", "|" + "---|" * 9]
@@ -130,6 +145,10 @@ def report_markdown(inputs: EvalInputs, summary: dict[str, Any]) -> str:
         "% of steps after localisation (fixed window) with the true current location.",
         "",
         within_table(items, crit),
+        "",
+        f"95 % Wilson intervals over the {inputs.routes.n} routes (criterion `{crit}`):",
+        "",
+        ci_table(items, crit),
         "",
         *_extended_section(items, summary),
         f"## Criteria side by side ({main})",
