@@ -194,7 +194,8 @@ def test_estimates_table_probabilities_feed_the_extended_methods(london_small):
     pl.DataFrame({"node_id": np.arange(n, dtype=np.int32), "bsd": hard.astype(np.uint8),
                   "p_front": p[:, 0], "p_back": p[:, 1], "p_left": p[:, 2],
                   "p_right": p[:, 3]}).write_parquet(path)
-    cfg = LocaliseConfig(q=1.0, n_routes=16, route_len=LEN, seed=4,
+    # explicit per-type accuracies: assumed (q = 1), not calibrated from the table
+    cfg = LocaliseConfig(q=1.0, q_junction=1.0, q_gap=1.0, n_routes=16, route_len=LEN, seed=4,
                          methods=("bsd+turns", "ll+signed", "hmm"))
     inputs = prepare(london_small, cfg, estimates="soft-test", criteria=("paper",))
     s = inputs.settings[0]

@@ -7,8 +7,9 @@ forward filter over the graph (``hmm*``). Each extended method's spec says how i
 ``kind`` (``db`` | ``hmm``), ``motion`` (what the motion model observes: ``signed`` turn
 classes, ``turn`` flags, ``heading`` changes), ``rule`` (``posterior``: posterior mass near the
 best location; ``consistency``: the paper's consistency criterion on the filter's best
-paths), ``odometry`` (travelled distance observed) and ``state`` (``edge``: positions along
-edges rather than nodes).
+paths), ``odometry`` (travelled distance observed), ``state`` (``edge``: positions along
+edges rather than nodes) and ``field`` (positions scored against the map's BSD at the
+position itself, ``bsdpipe.stages.bsdfield``, instead of the nearest node's).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ EXTENDED_METHODS: dict[str, dict[str, str]] = {
     "hmm+odometry": {"kind": "hmm", "motion": "heading", "rule": "posterior", "odometry": "yes"},
     "hmm+edge": {"kind": "hmm", "motion": "heading", "rule": "posterior", "odometry": "yes",
                  "state": "edge"},
+    "hmm+field": {"kind": "hmm", "motion": "heading", "rule": "posterior", "odometry": "yes",
+                  "state": "edge", "field": "yes"},
 }
 
 

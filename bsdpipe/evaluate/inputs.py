@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -336,6 +337,9 @@ class Setting:
     #: (p_front, p_back, p_left, p_right); the extended methods use them (soft likelihoods),
     #: the paper's methods use ``est``
     probs: np.ndarray | None = None
+    #: the observation model the extended methods use (an estimates table: calibrated on the
+    #: nodes off the test routes); None: symmetric (q_junction, q_gap)
+    model: Any = None
 
 
 def simulated_settings(true_bsd: np.ndarray, cfg: LocaliseConfig, sweep: bool,

@@ -129,6 +129,7 @@ def evaluate_routes(index: GraphArrays, search: SearchFn, routes: TestRoutes,
     if ext:
         for s in settings:  # every setting's observation model, before any work (clear error)
             extended.context(s)
+        extended.check_inputs(ext)
     t0 = time.perf_counter()
     turns = route_turns(index, routes)
     # "turns" ignores the descriptors: one run serves every setting
@@ -184,15 +185,21 @@ def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.
         if sweep:
             raise ConfigError("--q-sweep simulates estimates; it cannot be combined with "
                               "--estimates (a table has one accuracy).")
-        est = estimates_for_routes(load_estimates(version, estimates, index), routes,
-                                   name=f"estimates {estimates!r}")
+        est_by_node = load_estimates(version, estimates, index)
+        est = estimates_for_routes(est_by_node, routes, name=f"estimates {estimates!r}")
         qj, qg = cfg.bit_accuracy()
+        model = None
+        if cfg.q_junction is None and cfg.q_gap is None:  # calibrate instead of assuming q
+            from bsdpipe.localise.beyond.calibration import calibrate_off_routes
+
+            model = calibrate_off_routes(index.bsd, est_by_node, routes.nodes, estimates)
+            qj, qg = model.accuracy("junction"), model.accuracy("gap")
         probs = estimate_probs(version, estimates, index)
         if probs is not None:  # per route; 0.5 (no information) past a route's end
             probs = np.where((routes.nodes >= 0)[..., None],
                              probs[np.clip(routes.nodes, 0, None)], 0.5)
         settings = [Setting(f"estimates={estimates}", est, None, qj, qg, source="table",
-                            probs=probs)]
+                            probs=probs, model=model)]
     else:
         u = flip_uniforms(routes.nodes.shape, cfg.seed)
         settings = simulated_settings(true.astype(np.uint8), cfg, sweep, u)

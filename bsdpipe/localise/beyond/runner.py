@@ -20,6 +20,9 @@ Methods (``EXTENDED_METHODS``):
   sub-node resolution (``bsdpipe.localise.beyond.hmm.EdgeFilter``: bins of ``edge_bin_m``), moved by each
   capture's odometry distance (Gaussian, ``edge_sigma_m``), soft heading-change likelihood,
   descriptor scored against the node nearest to the sub-position; same posterior rule.
+- ``hmm+field``: ``hmm+edge`` scoring each sub-position against the map's BSD computed at
+  that position (``bsdpipe.stages.bsdfield``, stored once per version) instead of the nearest
+  node's.
 - ``hmm+viterbi``: the forward filter's Viterbi path with the paper's consistency criterion
   (5 successive best paths overlapping >= 80%), a step counting only when the best path beats
   every path ending at another location by ``viterbi_margin`` nats (a tied best never counts:
@@ -70,6 +73,15 @@ from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
 
+def check_method_inputs(name: str, ga: GraphArrays) -> None:
+    """InputError when the graph cannot give what method ``name`` needs (odometry: location
+    positions), instead of a run that localises nothing."""
+    if method_spec(name).get("odometry") == "yes":
+        from bsdpipe.localise.beyond.motion import check_odometry
+
+        check_odometry(ga, name)
+
+
 def filter_config(cfg: ExtendedConfig, motion: str, odometry: bool = False) -> FilterConfig:
     """The forward filter's settings for one motion model."""
     return FilterConfig(advance=tuple(cfg.advance), motion=motion,
@@ -85,8 +97,11 @@ class ExtendedContext:
     model, route tables (from a warehouse version, or given), forward filters (cached)."""
 
     def __init__(self, ga: GraphArrays, model: ObservationModel, cfg: ExtendedConfig | None = None,
-                 version: Any = None, tables: dict[int, RouteTable] | None = None):
+                 version: Any = None, tables: dict[int, RouteTable] | None = None,
+                 edge_bsd: np.ndarray | None = None):
         self.ga = ga
+        #: hmm+field's BSD per sub-position (default: the version's bsdpipe.stages.bsdfield)
+        self.edge_bsd = edge_bsd
         self.model = model
         self.cfg = cfg or ExtendedConfig()
         self.version = version
@@ -118,15 +133,33 @@ class ExtendedContext:
             self._tables[n] = warehouse_table(self.version, n, self.ga)
         return self._tables[n]
 
-    def edge_filter(self) -> EdgeFilter:
-        """``hmm+edge``'s filter (cached): sub-node positions along directed edges."""
-        if "edge" not in self._filters:
+    def edge_filter(self, field: bool = False) -> EdgeFilter:
+        """``hmm+edge``'s filter (cached): sub-node positions along directed edges; with
+        ``field`` (``hmm+field``) a capture is scored against the map's BSD at the
+        sub-position itself (``bsdpipe.stages.bsdfield``) instead of the nearest node's."""
+        key = "edge+field" if field else "edge"
+        if key not in self._filters:
             c = self.cfg
-            self._filters["edge"] = EdgeFilter(self.ga, self.model, EdgeFilterConfig(
+            ef = EdgeFilter(self.ga, self.model, EdgeFilterConfig(
                 bin_m=c.edge_bin_m, distance_sigma_m=c.edge_sigma_m,
                 heading_sigma_deg=c.heading_sigma_deg, motion_floor=c.motion_floor,
                 localise_threshold=c.hmm_threshold, localise_radius_m=c.localise_radius_m))
-        return self._filters["edge"]
+            if field:
+                bsd = self.edge_bsd
+                if bsd is None:
+                    if self.version is None:
+                        raise InputError("hmm+field needs the map's BSD field: a warehouse "
+                                         "version with a map stage (an OSM build).")
+                    from bsdpipe.stages.bsdfield import load_field
+
+                    bsd = load_field(self.version, self.ga, c.edge_bin_m)
+                if bsd.shape != ef.bsd_of_state.shape:
+                    raise InputError(f"BSD field: {bsd.shape[0]} values for "
+                                     f"{ef.bsd_of_state.shape[0]} sub-positions (another bin "
+                                     "size or graph?).")
+                ef.bsd_of_state = np.asarray(bsd, dtype=np.intp)
+            self._filters[key] = ef
+        return self._filters[key]
 
     def forward_filter(self, motion: str, odometry: bool = False) -> ForwardFilter:
         key = f"{motion}+odometry" if odometry else motion
@@ -177,12 +210,12 @@ def run_method(name: str, ctx: ExtendedContext, est: np.ndarray, signs: np.ndarr
     if probs is not None:
         est = hard_decisions(probs)
     if signs is None and heading_changes is not None:
-        signs = turn_class(heading_changes, ctx.ga.turn_threshold_deg)
+        signs = turn_class(heading_changes, ctx.ga.turn_threshold_deg, ctx.ga.turn_strict)
     if spec["kind"] == "db":
         return _run_db(name, ctx, est, None if signs is None else np.asarray(signs),
                        spec["motion"], probs)
     if spec.get("state") == "edge":
-        ff = ctx.edge_filter()
+        ff = ctx.edge_filter(field=spec.get("field") == "yes")
     else:
         ff = ctx.forward_filter(spec["motion"], odometry=spec.get("odometry") == "yes")
     obs = make_observations(est, signs, heading_changes, probs, distances)
@@ -334,7 +367,7 @@ def run_routes(name: str, ctx: ExtendedContext, nodes: np.ndarray, lengths: np.n
     node's location (on-location), or, given ``true_xy`` (N, W, 2) capture positions, lies
     within ``correct_radius_m`` of the capture (off-location). ``probs`` (N, W, 4): per-bit
     classifier probabilities (FBLR) instead of the hard ``est`` (see ``run_method``)."""
-    method_spec(name)
+    check_method_inputs(name, ctx.ga)
     t0 = time.perf_counter()
     n_r, width = nodes.shape
     out = {k: np.full((n_r, width), -1, np.int32) for k in ("node", "location")}
