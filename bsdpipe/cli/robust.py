@@ -1,0 +1,101 @@
+"""``bsdpipe robust``: calibrated forward filters beside the paper's bsd+turns, with the
+simulator's motion apart from the filter's, thresholds chosen on other routes and 95 %
+intervals (``bsdpipe.evaluate.robust``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from bsdpipe.cli import command
+
+
+def _run(args) -> dict[str, Any]:
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.evaluate.robust import RobustConfig, evaluate_area
+    from bsdpipe.evaluate.robust_report import default_run, write_report
+    from bsdpipe.store.warehouse import Warehouse
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    try:
+        temps = tuple(float(x) for x in args.temperatures.split(","))
+    except ValueError:
+        raise InputError(f"--temperatures {args.temperatures!r}: comma-separated numbers "
+                         "(e.g. 1,1.5,2,3).") from None
+    cfg = RobustConfig(motion=args.motion, q=args.q, max_false_pct=args.max_false,
+                       false_z=args.false_z,
+                       at=args.at, temperatures=temps, radius_m=args.radius, width=args.captures,
+                       n_routes=args.routes, n_tune=args.tune_routes, seed=args.seed,
+                       folds=args.folds, methods=methods, models=models,
+                       calibration=args.calibration, capture=args.capture, tune=args.tune,
+                       n_temp=args.n_temp)
+    v = Warehouse(args.warehouse).current(args.city)
+    names = [n.strip() for n in args.estimates.split(",")] if args.estimates else [None]
+    out = []
+    for name in names:
+        s = evaluate_area(v, cfg, estimates=name, test_routes=args.test_routes)
+        out.append(write_report(v, s, args.run or default_run(cfg, name)
+                                if len(names) == 1 else default_run(cfg, name)))
+    return out[0] if len(out) == 1 else {"runs": out}
+
+
+def _render(r: dict[str, Any]) -> str:
+    from bsdpipe.evaluate.robust_report import render_text
+
+    runs = r["runs"] if "runs" in r else [r]
+    return "\n\n".join(render_text(x) for x in runs)
+
+
+def register(sub) -> None:
+    p = command(sub, "robust", _run,
+                "calibrated forward filters (confusion / Markov errors / temperature) beside the "
+                "paper's bsd+turns, motion simulated apart from the filter's assumptions, "
+                "thresholds chosen on tuning routes, 95 %% intervals", _render)
+    p.add_argument("--city", required=True, help="city in the warehouse")
+    p.add_argument("--estimates", help="estimates table(s) in the version's estimates/ "
+                   "(comma-separated: one evaluation each); needs --test-routes")
+    p.add_argument("--test-routes", help="published test routes (route_id, step, node_id), split "
+                   "into --folds for cross-fitting")
+    p.add_argument("--routes", type=int, default=150, help="drawn test routes (simulated "
+                   "estimates; default 150)")
+    p.add_argument("--tune-routes", type=int, default=300,
+                   help="drawn tuning routes, seed + 1000 (default 300)")
+    p.add_argument("--q", type=float, default=0.75,
+                   help="simulated per-bit accuracy, and the 'assumed' model's (default 0.75)")
+    p.add_argument("--seed", type=int, default=0, help="seed (routes, flips, motion noise)")
+    p.add_argument("--motion", default="standard", choices=("standard", "exact"),
+                   help="standard: simulator and filter motion deliberately different; exact: "
+                        "one node per capture, known to the filter")
+    p.add_argument("--methods", default="hmm+heading,hmm+odometry",
+                   help="forward filters: hmm+heading, hmm+odometry, hmm+edge, hmm+field "
+                        "(positions along the edges; hmm+field scores them against the map's "
+                        "BSD field)")
+    p.add_argument("--models", default="assumed,confusion,markov",
+                   help="observation models: assumed (symmetric --q), confusion, markov")
+    p.add_argument("--max-false", type=float, default=1.0,
+                   help="threshold rule: largest %% false on the tuning routes (default 1)")
+    p.add_argument("--false-z", type=float, default=1.0,
+                   help="threshold rule: the tuning false rate must meet --max-false with "
+                        "one-sided confidence, Wilson upper bound at this z (default 1 = 84 %%; "
+                        "0: the rate itself)")
+    p.add_argument("--at", type=int, default=20,
+                   help="threshold rule: most correct within this many captures (default 20)")
+    p.add_argument("--temperatures", default="0.7,1,1.4,2",
+                   help="temperatures tried on the tuning routes (default 0.7,1,1.4,2)")
+    p.add_argument("--n-temp", type=int, default=300,
+                   help="tuning routes the temperature is chosen on (the first N; default 300)")
+    p.add_argument("--calibration", default="tuning-routes", choices=("tuning-routes", "off-routes"),
+                   help="what the observation model is fitted on: the tuning routes' captures "
+                        "(default) or the locations off the reported routes")
+    p.add_argument("--radius", type=float, default=None,
+                   help="correctness (= confidence) radius in metres (default: 0, the location "
+                        "itself, on the map's locations; 15 off them)")
+    p.add_argument("--capture", default="on", choices=("on", "off"),
+                   help="captures on the map's locations (default) or between them "
+                        "(spacing 6-14 m, position noise 1.5 m; methods hmm+edge, hmm+field)")
+    p.add_argument("--tune", default="drawn", choices=("drawn", "folds"),
+                   help="with --test-routes: tune on routes drawn on the same graph (default) "
+                        "or cross-fit over --folds of the published routes")
+    p.add_argument("--captures", type=int, default=40, help="captures per route (default 40)")
+    p.add_argument("--folds", type=int, default=2, help="cross-fitting folds of --test-routes")
+    p.add_argument("--run", help="run name (default: derived from the settings)")

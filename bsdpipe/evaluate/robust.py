@@ -1,0 +1,626 @@
+"""Localisation that holds up on real classifier errors: calibrated observation models,
+motion assumptions apart from the simulator's, a threshold chosen on other routes, error bars.
+
+One evaluation (``evaluate_area``) runs, on the same test captures:
+
+- the paper's ``bsd+turns`` (its consistency criterion, observed turn flags);
+- forward filters over directed nodes (``bsdpipe.localise.beyond.hmm.ForwardFilter``, driven
+  by ``bsdpipe.localise.beyond.calibrated.LikelihoodFilter``): ``hmm+heading`` (heading-change likelihood) and, where the graph
+  has positions, ``hmm+odometry`` (plus travelled distance), each with three observation
+  models:
+
+  ``assumed``    every bit right with probability ``--q``, independent (no calibration);
+  ``confusion``  per-bit-type confusion fitted on calibration data, tempered;
+  ``markov``     the confusion plus a 2-state Markov chain of errors per bit type, tempered
+                 (``bsdpipe.localise.beyond.calibration``).
+
+Data use (nothing is fitted on the reported routes):
+
+1. calibration data (``RobustConfig.calibration``): ``tuning-routes`` (default): the tuning
+   routes' captures, (true, estimated) BSDs for the confusion and consecutive captures for the
+   Markov chain: the same kind of locations the reported routes visit. ``off-routes``: the
+   nodes NOT on the reported routes and the graph's edges between them (an estimates table:
+   one estimate per node; with simulated estimates, their own independent flips);
+2. tuning routes: other routes (drawn with another seed; for a published route set, drawn on
+   the same graph, or the other folds). On them, in order: the temperature (grid
+   ``RobustConfig.temperatures``, on the first ``n_temp`` tuning routes: the value whose
+   confidence localises the most routes correctly within ``at`` under the threshold rule,
+   ties by the binary log loss), the confidence recalibration (a logistic map of the posterior
+   mass, fitted over every tuning step) and the localisation threshold
+   (``bsdpipe.localise.beyond.confidence.choose_threshold``);
+3. reported routes: everything is measured once, with 95 % Wilson intervals.
+
+For a published route set (``test_routes``) the routes are split into ``folds`` by position
+(route i in fold i mod folds); each fold is reported with everything fitted on the other
+folds' routes (whose nodes may also lie on the reported fold's routes: the per-node
+estimates of a table are shared; only a few rates, one temperature and one threshold are
+fitted) and the folds' routes are pooled (every route reported exactly once).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.core.stats import pct_ci
+from bsdpipe.localise.beyond import calibration as cal
+from bsdpipe.localise.beyond import confidence as conf_mod
+from bsdpipe.localise.beyond import motion as mot
+from bsdpipe.localise.beyond.calibrated import (
+    EdgeLikelihoodFilter,
+    LikelihoodFilter,
+    correct_locations,
+    run_filter,
+)
+from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
+
+log = logging.getLogger(__name__)
+
+FILTER_METHODS = {
+    "hmm+heading": {"motion": "heading", "odometry": False, "state": "node"},
+    "hmm+odometry": {"motion": "heading", "odometry": True, "state": "node"},
+    # sub-node positions along the edges (bsdpipe.hmm.EdgeFilter), scored against the
+    # nearest node's BSD, or against the map's BSD field at the position (bsdpipe.bsdfield)
+    "hmm+edge": {"motion": "heading", "odometry": True, "state": "edge", "field": False},
+    "hmm+field": {"motion": "heading", "odometry": True, "state": "edge", "field": True},
+}
+MODELS = ("assumed", "confusion", "markov")
+CALIBRATIONS = ("tuning-routes", "off-routes")
+BOUNDS = conf_mod.BOUNDS
+OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+OFF_RADIUS_M = 15.0  # off-location: a capture's position along the road is uncertain by ~1 node
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    motion: str = "standard"  # bsdpipe.motion preset pair
+    q: float = 0.75  # simulated accuracy (no estimates table); the "assumed" model's q
+    max_false_pct: float = 1.0  # threshold rule bound on the tuning routes
+    false_z: float = 1.0  # ... met with one-sided confidence (Wilson upper bound at z)
+    at: int = 20  # threshold rule: most correct within this many captures
+    temperatures: tuple[float, ...] = (0.7, 1.0, 1.4, 2.0)
+    calibration: str = "tuning-routes"  # or "off-routes" (see the module docstring)
+    radius_m: float | None = None  # correctness = confidence radius (None: 0 on the map's
+    # locations (the location itself), OFF_RADIUS_M for off-location captures)
+    capture: str = "on"  # "on" the map's locations, or "off" them (bsdpipe.offmap)
+    width: int = 40  # captures per route
+    n_routes: int = 150
+    n_tune: int = 300
+    seed: int = 0
+    folds: int = 2  # published route sets: cross-fitting folds
+    methods: tuple[str, ...] = ("hmm+heading", "hmm+odometry")
+    models: tuple[str, ...] = MODELS
+    smoothing: float = 1.0
+    n_temp: int = 300  # tuning routes the temperature is fitted on (the first n)
+    tune: str = "drawn"  # published route sets: "drawn" tuning routes, or "folds"
+
+    def __post_init__(self) -> None:
+        mot.preset_pair(self.motion)
+        bad = [m for m in self.methods if m not in FILTER_METHODS]
+        if bad:
+            raise ConfigError(f"robust: unknown filter method(s) {bad}; choose from "
+                              f"{list(FILTER_METHODS)}.")
+        badm = [m for m in self.models if m not in MODELS]
+        if badm:
+            raise ConfigError(f"robust: unknown observation model(s) {badm}; choose from "
+                              f"{list(MODELS)}.")
+        if not 0.5 <= self.q <= 1:
+            raise ConfigError(f"robust: q must be a per-bit accuracy in [0.5, 1], got {self.q}.")
+        if not 0 <= self.max_false_pct <= 100:
+            raise ConfigError(f"robust: max_false_pct is a percentage, got {self.max_false_pct}.")
+        if self.n_routes < 1 or self.n_tune < 1 or self.width < 2 or self.folds < 2:
+            raise ConfigError("robust: need n_routes >= 1, n_tune >= 1, width >= 2, folds >= 2.")
+        if self.tune not in ("drawn", "folds"):
+            raise ConfigError(f"robust: tune {self.tune!r} unknown; choose 'drawn' (tuning "
+                              "routes drawn on the graph) or 'folds' (cross-fitting).")
+        if self.calibration not in CALIBRATIONS:
+            raise ConfigError(f"robust: calibration {self.calibration!r} unknown; choose from "
+                              f"{list(CALIBRATIONS)}.")
+        if self.capture not in ("on", "off"):
+            raise ConfigError(f"robust: capture {self.capture!r} unknown; choose 'on' (the "
+                              "map's locations) or 'off' (between them).")
+        if self.radius_m is not None and self.radius_m < 0:
+            raise ConfigError(f"robust: radius_m must be >= 0, got {self.radius_m}.")
+        if not self.temperatures or min(self.temperatures) <= 0:
+            raise ConfigError(f"robust: temperatures must be > 0, got {self.temperatures}.")
+
+
+# ---------------------------------------------------------------------------------------
+# one split: reported captures, tuning captures, calibration data
+# ---------------------------------------------------------------------------------------
+@dataclass
+class Split:
+    """Captures to report on and to tune on, with their estimates, and the calibration data."""
+
+    name: str
+    test: mot.Captures
+    test_est: np.ndarray
+    tune: mot.Captures
+    tune_est: np.ndarray
+    off_true: np.ndarray  # locations off the reported routes: true / estimated BSDs
+    off_est: np.ndarray
+    off_pairs: cal.Pairs  # consecutive pairs between such locations
+    info: dict[str, Any] = field(default_factory=dict)
+    tune_true: np.ndarray | None = None  # true BSDs of the tuning captures
+
+    def calibration_data(self, how: str, truth: str = "node"
+                         ) -> tuple[np.ndarray, np.ndarray, cal.Pairs, str]:
+        """(true, est, pairs, description) the observation model is fitted on. ``truth``:
+        what a capture's estimate is compared with: its (nearest) node's BSD, or (off the
+        map's locations) the BSD at the capture itself."""
+        if how == "off-routes":
+            return (self.off_true, self.off_est, self.off_pairs,
+                    f"{self.off_true.size} locations off the reported routes; "
+                    f"{self.off_pairs.source}")
+        valid = self.tune.nodes >= 0
+        true = self.tune_true
+        what = "nearest node's BSD" if self.tune.xy is not None else "node's BSD"
+        if truth == "capture" and self.tune.true_bsd is not None:
+            true, what = self.tune.true_bsd, "the capture's own BSD"
+        pairs = cal.pairs_from_routes(true, self.tune_est, self.tune.length, "tuning captures")
+        return (true[valid], self.tune_est[valid], pairs,
+                f"{int(valid.sum())} tuning captures (estimate vs {what}); {pairs.source}")
+
+
+def fit_models(split: Split, cfg: RobustConfig, q: float, truth: str = "node"
+               ) -> dict[str, cal.ErrorModel]:
+    out: dict[str, cal.ErrorModel] = {}
+    if "assumed" in cfg.models:
+        out["assumed"] = cal.symmetric_model(q)
+    if "confusion" in cfg.models or "markov" in cfg.models:
+        t, e, pairs, desc = split.calibration_data(cfg.calibration, truth)
+        conf = cal.fit_confusion(t, e, cfg.smoothing, desc)
+        if "confusion" in cfg.models:
+            out["confusion"] = cal.ErrorModel(conf, source=desc)
+        if "markov" in cfg.models:
+            out["markov"] = cal.ErrorModel(conf, cal.fit_markov(pairs, cfg.smoothing),
+                                           source=desc)
+    return out
+
+
+def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterMotion,
+               q: float, show_progress: bool, field_bsd: np.ndarray | None = None
+               ) -> dict[str, Any]:
+    """Every (method, model) on one split: temperature + threshold on tuning, then test."""
+    out: dict[str, Any] = {"models": {}, "runs": {}}
+    for meth in cfg.methods:
+        spec = FILTER_METHODS[meth]
+        if spec["odometry"]:
+            mot.check_odometry(ga, meth)
+        if spec["state"] == "edge":
+            ff = EdgeLikelihoodFilter(ga, fm.edge_config(cfg.radius_m),
+                                      field_bsd if spec["field"] else None)
+        else:
+            ff = LikelihoodFilter(ga, fm.filter_config(spec["motion"], spec["odometry"],
+                                                       cfg.radius_m))
+        models = fit_models(split, cfg, q, "capture" if spec.get("field") else "node")
+        for mname, model in models.items():
+            key = f"{meth}/{mname}"
+            temps = (1.0,) if mname == "assumed" else cfg.temperatures
+            tries = []
+            best_t, best_key = temps[0], None
+            sub = _subset(split.tune, np.arange(min(cfg.n_temp, split.tune.nodes.shape[0])))
+            sub_est = split.tune_est[:sub.nodes.shape[0]]
+            for t in temps if len(temps) > 1 else ():
+                tr = run_filter(ff, model.tempered(t), sub, sub_est, spec["odometry"],
+                                f"{key} T={t:g} tune ({split.name})", show_progress)
+                ok = correct_locations(ga, tr.location, sub, cfg.radius_m)
+                ab = conf_mod.fit_recalibration(tr.conf, ok, sub.length)
+                rc = conf_mod.recalibrate(tr.conf, ab)
+                ll = conf_mod.log_loss(rc, ok, sub.length)
+                ch = conf_mod.choose_threshold(rc, ok, sub.length, cfg.max_false_pct, cfg.at,
+                                           z=cfg.false_z)
+                w = next(r["within"] for r in ch["table"] if r["threshold"] == ch["threshold"])
+                tries.append({"temperature": t, "within": w, "met": ch["met"],
+                              "log_loss": round(ll, 5)})
+                rank = (ch["met"], w, -ll)
+                if best_key is None or rank > best_key:
+                    best_t, best_key = t, rank
+            m = model.tempered(best_t)
+            tr = run_filter(ff, m, split.tune, split.tune_est, spec["odometry"],
+                            f"{key} tune ({split.name})", show_progress)
+            tok = correct_locations(ga, tr.location, split.tune, cfg.radius_m)
+            ab = conf_mod.fit_recalibration(tr.conf, tok, split.tune.length)
+            ch = conf_mod.choose_threshold(conf_mod.recalibrate(tr.conf, ab), tok,
+                                           split.tune.length, cfg.max_false_pct, cfg.at,
+                                           z=cfg.false_z)
+            te = run_filter(ff, m, split.test, split.test_est, spec["odometry"],
+                            f"{key} test ({split.name})", show_progress)
+            ok = correct_locations(ga, te.location, split.test, cfg.radius_m)
+            out["models"][key] = m.to_dict()
+            out["runs"][key] = {"method": meth, "model": mname, "temperature": best_t,
+                                "temperature_fit": tries, "threshold": ch["threshold"],
+                                "recalibration": [round(ab[0], 4), round(ab[1], 4)],
+                                "threshold_met_on_tuning": ch["met"],
+                                "tuning_at_threshold": next(r for r in ch["table"]
+                                                            if r["threshold"] == ch["threshold"]),
+                                "raw_conf": te.conf,
+                                "conf": conf_mod.recalibrate(te.conf, ab),
+                                "correct_loc": ok, "resets": te.resets,
+                                "seconds": round(te.seconds, 2)}
+    return out
+
+
+def outcome(first: np.ndarray, correct: np.ndarray, bounds: Sequence[int] = BOUNDS
+            ) -> dict[str, Any]:
+    """% within L / false / never with 95 % Wilson intervals (per route)."""
+    f = np.asarray(first)
+    ok = np.asarray(correct, dtype=bool)
+    loc = f > 0
+    return {"within": {str(L): pct_ci(loc & (f <= L) & ok) for L in bounds},
+            "false": pct_ci(loc & ~ok), "never": pct_ci(~loc), "routes": int(f.size)}
+
+
+# ---------------------------------------------------------------------------------------
+# the paper's method on the same captures
+# ---------------------------------------------------------------------------------------
+def paper_method(version: Any, caps: mot.Captures, est: np.ndarray, q: float,
+                 criterion: str = "paper", radius_m: float = 0.0,
+                 ga: GraphArrays | None = None) -> dict[str, np.ndarray]:
+    """``bsd+turns`` (the paper's method, its criterion) on the captures: (R,) first and
+    correct (its best route ends at the capture's location, or within ``radius_m`` of the
+    capture)."""
+    from bsdpipe.evaluate.inputs import Setting, TestRoutes
+    from bsdpipe.evaluate.paper import run_method
+    from bsdpipe.localise import Criterion, version_search
+
+    index = load_graph_arrays(version)
+    routes = TestRoutes(np.arange(caps.nodes.shape[0], dtype=np.int64),
+                        caps.nodes.astype(np.int32), caps.length.astype(np.int32),
+                        source="robust")
+    setting = Setting(f"q={q:.2f}", est, q, q, q)
+    crit = Criterion.parse(criterion)
+    run = run_method(index, version_search(version, index), routes, caps.turns, setting,
+                     "bsd+turns", [crit], 10, False, None)
+    first, correct = run.first[crit.name], run.correct[crit.name]
+    if radius_m > 0:
+        ok = correct_locations(ga, run.steps["end_loc"], caps, radius_m)
+        correct = (first > 0) & ok[np.arange(first.size), np.clip(first - 1, 0, None)]
+    return {"first": first, "correct": correct, "seconds": run.seconds}
+
+
+# ---------------------------------------------------------------------------------------
+# areas: simulated estimates on drawn routes, or an estimates table on published routes
+# ---------------------------------------------------------------------------------------
+def _graph(version: Any) -> GraphArrays:
+    return load_graph_arrays(version)
+
+
+def _route_true(ga: GraphArrays, caps: mot.Captures) -> np.ndarray:
+    return np.where(caps.nodes >= 0, ga.bsd[np.clip(caps.nodes, 0, None)], 0).astype(np.uint8)
+
+
+def simulated_splits(version: Any, ga: GraphArrays, cfg: RobustConfig) -> list[Split]:
+    """Drawn test routes (seed) and tuning routes (seed + 1000); estimates flipped
+    independently with probability 1 - q (the off-route calibration locations: their own
+    flips)."""
+    from bsdpipe.evaluate.inputs import draw_test_routes, flip_uniforms, simulate_estimates
+
+    sim, _ = mot.preset_pair(cfg.motion)
+    index = ga
+    draw = int(np.ceil(cfg.width * 1.6))  # long enough for 40 captures 6-14 m apart
+    tseed = cfg.seed + 1000
+    tr = draw_test_routes(index, cfg.n_routes, draw, cfg.seed)
+    tu = draw_test_routes(index, cfg.n_tune, draw, tseed)
+    if cfg.capture == "off":
+        from bsdpipe.core.config import OffMapConfig
+        from bsdpipe.localise.beyond.offmap import load_map_inputs, simulate_captures
+
+        jxy, bld, gh, dcfg = load_map_inputs(version)
+        ocfg = OffMapConfig(heading_noise_deg=sim.heading_noise_deg,
+                            odometry_noise_m=sim.odometry_noise_m, captures=cfg.width)
+        test = mot.from_offmap(simulate_captures(ga, gh, tr.nodes, tr.length, ocfg, cfg.seed,
+                                                 jxy, bld, dcfg))
+        tune = mot.from_offmap(simulate_captures(ga, gh, tu.nodes, tu.length, ocfg, tseed,
+                                                 jxy, bld, dcfg))
+    else:
+        test = mot.simulate(ga, tr.nodes, tr.length, sim, cfg.width, cfg.seed)
+        tune = mot.simulate(ga, tu.nodes, tu.length, sim, cfg.width, tseed)
+
+    def est_of(caps, s):
+        true = caps.true_bsd if caps.true_bsd is not None else _route_true(ga, caps)
+        e = simulate_estimates(true, cfg.q, cfg.q, flip_uniforms(caps.nodes.shape, s))
+        valid = caps.nodes >= 0
+        return np.where(valid, e, 0).astype(np.uint8)
+
+    test_est, tune_est = est_of(test, cfg.seed), est_of(tune, tseed)
+    on_test = np.zeros(ga.n_nodes, bool)
+    on_test[tr.nodes[tr.nodes >= 0]] = True
+    cal_nodes = np.flatnonzero(~on_test)
+    u = np.random.default_rng([tseed, 0xCA1]).random((cal_nodes.size, 1, 4))
+    cal_est = simulate_estimates(ga.bsd[cal_nodes][:, None], cfg.q, cfg.q, u)[:, 0]
+    off_pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd,
+                                     _per_node(ga.n_nodes, cal_nodes, cal_est),
+                                     np.flatnonzero(on_test), "edges off the test routes")
+    info = {"test_routes": f"{cfg.n_routes} drawn, seed {cfg.seed}",
+            "tune_routes": f"{cfg.n_tune} drawn, seed {tseed}",
+            "captures": ("on the map's locations (bsdpipe.motion)" if cfg.capture == "on" else
+                         "off the map's locations (bsdpipe.offmap: spacing 6-14 m, position "
+                         "noise 1.5 m)"),
+            "calibration": _cal_desc(cfg.calibration),
+            "estimates": f"simulated, independent flips, q={cfg.q}"}
+    return [Split("all", test, test_est, tune, tune_est, ga.bsd[cal_nodes], cal_est, off_pairs,
+                  info, _route_true(ga, tune))]
+
+
+def _per_node(n: int, nodes: np.ndarray, est: np.ndarray) -> np.ndarray:
+    out = np.full(n, -1, np.int64)
+    out[nodes] = est
+    return out
+
+
+def _cal_desc(how: str) -> str:
+    if how == "off-routes":
+        return ("locations off the reported routes (confusion) and the graph's edges between "
+                "them (Markov chain)")
+    return ("the tuning routes' captures: (true, estimated) BSDs (confusion) and consecutive "
+            "captures (Markov chain)")
+
+
+def table_splits(version: Any, ga: GraphArrays, cfg: RobustConfig, est_by_node: np.ndarray,
+                 routes: Any, name: str) -> list[Split]:
+    """Published routes (``routes``: TestRoutes) with a per-node estimates table: every
+    route reported, tuning routes drawn on the graph (``cfg.tune = "drawn"``), or one split
+    per fold (``"folds"``; see the module docstring)."""
+    sim, _ = mot.preset_pair(cfg.motion)
+    if cfg.tune == "drawn":
+        return [_drawn_split(version, ga, cfg, est_by_node, routes, name, sim)]
+    n = routes.n
+    if n < cfg.folds:
+        raise InputError(f"test routes: {n} route(s) cannot be split into {cfg.folds} folds.")
+    fold = np.arange(n) % cfg.folds
+    caps_all = mot.simulate(ga, routes.nodes, routes.length, sim, routes.width, cfg.seed,
+                            follow_routes=True)
+    est_all = np.where(caps_all.nodes >= 0, est_by_node[np.clip(caps_all.nodes, 0, None)], 0)
+    if (est_all < 0).any():
+        bad = np.unique(caps_all.nodes[est_all < 0])
+        raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on the test "
+                         f"routes (e.g. {bad[:5].tolist()}).")
+    est_all = est_all.astype(np.uint8)
+    out = []
+    for k in range(cfg.folds):
+        te, tu = np.flatnonzero(fold == k), np.flatnonzero(fold != k)
+        test = _subset(caps_all, te)
+        tune = _subset(caps_all, tu)
+        rep_nodes = np.unique(routes.nodes[te][routes.nodes[te] >= 0])
+        keep = np.ones(ga.n_nodes, bool)
+        keep[rep_nodes] = False
+        keep &= est_by_node >= 0
+        cal_nodes = np.flatnonzero(keep)
+        if cal_nodes.size < 100:
+            raise InputError(f"estimates {name!r}: only {cal_nodes.size} estimated nodes lie off "
+                             f"fold {k}'s routes; calibration needs at least 100 (use fewer "
+                             "folds or a larger area).")
+        pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd, est_by_node, rep_nodes,
+                                     f"edges off fold {k}'s routes")
+        info = {"test_routes": f"fold {k} of {cfg.folds}: {te.size} routes (route index mod "
+                               f"{cfg.folds} = {k})",
+                "tune_routes": f"the other fold(s): {tu.size} routes",
+                "calibration": _cal_desc(cfg.calibration) + (
+                    " (their nodes may also lie on reported routes)"
+                    if cfg.calibration == "tuning-routes" else
+                    f": {cal_nodes.size} nodes, {pairs.n} edges"),
+                "estimates": f"table {name!r}"}
+        out.append(Split(f"fold{k}", test, est_all[te], tune, est_all[tu], ga.bsd[cal_nodes],
+                         est_by_node[cal_nodes].astype(np.uint8), pairs, info,
+                         _route_true(ga, tune)))
+        out[-1].info["route_index"] = te
+    return out
+
+
+def _drawn_split(version: Any, ga: GraphArrays, cfg: RobustConfig, est_by_node: np.ndarray,
+                 routes: Any, name: str, sim: mot.SimMotion) -> Split:
+    """All published routes reported; ``cfg.n_tune`` tuning routes drawn on the same graph
+    (seed + 1000, the published routes' length), captured like them."""
+    from bsdpipe.evaluate.inputs import draw_test_routes
+
+    tseed = cfg.seed + 1000
+    drawn = draw_test_routes(ga, cfg.n_tune, routes.width, tseed)
+    test = mot.simulate(ga, routes.nodes, routes.length, sim, routes.width, cfg.seed,
+                        follow_routes=True)
+    tune = mot.simulate(ga, drawn.nodes, drawn.length, sim, routes.width, tseed,
+                        follow_routes=True)
+
+    def est_of(caps):
+        e = np.where(caps.nodes >= 0, est_by_node[np.clip(caps.nodes, 0, None)], 0)
+        if (e < 0).any():
+            bad = np.unique(caps.nodes[e < 0])
+            raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on the "
+                             f"test or tuning routes (e.g. {bad[:5].tolist()}); estimate every "
+                             "node of the graph.")
+        return e.astype(np.uint8)
+
+    rep_nodes = np.unique(routes.nodes[routes.nodes >= 0])
+    keep = est_by_node >= 0
+    keep[rep_nodes] = False
+    off = np.flatnonzero(keep)
+    pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd, est_by_node, rep_nodes,
+                                 "edges off the reported routes")
+    info = {"test_routes": f"all {routes.n} published routes",
+            "tune_routes": (f"{cfg.n_tune} routes of {routes.width} nodes drawn on the same "
+                            f"graph (seed {tseed}; they share locations, and so per-location "
+                            "estimates, with the published routes)"),
+            "calibration": _cal_desc(cfg.calibration) + (
+                f": {off.size} nodes, {pairs.n} edges" if cfg.calibration == "off-routes"
+                else ""),
+            "estimates": f"table {name!r}"}
+    return Split("drawn", test, est_of(test), tune, est_of(tune), ga.bsd[off],
+                 est_by_node[off].astype(np.uint8), pairs, info, _route_true(ga, tune))
+
+
+def _subset(c: mot.Captures, rows: np.ndarray) -> mot.Captures:
+    return c.rows(rows)
+
+
+# ---------------------------------------------------------------------------------------
+# the whole evaluation
+# ---------------------------------------------------------------------------------------
+def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str | None = None,
+                  test_routes: Any = None, show_progress: bool = True) -> dict[str, Any]:
+    """See the module docstring. ``estimates``: a table name in the version's estimates/
+    (then ``test_routes``, a route table or file, is required); otherwise estimates are
+    simulated at ``cfg.q`` on drawn routes."""
+    from bsdpipe.evaluate.inputs import load_estimates, read_test_routes, validate_test_routes
+
+    cfg = cfg or RobustConfig()
+    t0 = time.perf_counter()
+    ga = _graph(version)
+    sim, fm = mot.preset_pair(cfg.motion)
+    methods = [m for m in cfg.methods if not FILTER_METHODS[m]["odometry"]
+               or (ga.loc_xy is not None and np.isfinite(ga.loc_xy).all())]
+    if len(methods) < len(cfg.methods):
+        log.warning("graph has no location positions: odometry methods skipped")
+    radius = cfg.radius_m if cfg.radius_m is not None else (
+        OFF_RADIUS_M if cfg.capture == "off" else 0.0)
+    cfg = _replace(cfg, methods=tuple(methods), radius_m=float(radius))
+    field_bsd = None
+    if any(FILTER_METHODS[m].get("field") for m in cfg.methods):
+        from bsdpipe.stages.bsdfield import load_field
+
+        field_bsd = load_field(version, ga, fm.edge_config().bin_m)
+    if estimates is not None:
+        if cfg.capture == "off":
+            raise InputError("--capture off simulates captures between the map's locations; "
+                             "an estimates table belongs to its published routes' nodes.")
+        # published routes of a capture graph: every capture IS a node and consecutive
+        # captures are joined by an edge (that is what the edge table says), so the filter
+        # advances exactly one node per capture; its noise assumptions stay its own
+        fm = replace(fm, advance=(0.0, 1.0, 0.0), name=f"{fm.name}, one node per capture")
+        sim = replace(sim, advance=(0.0, 1.0, 0.0), name=f"{sim.name}, the published routes")
+        if test_routes is None:
+            raise InputError("--estimates: pass the published test routes (--test-routes FILE) "
+                             "the estimates are to be evaluated on.")
+        index = ga
+        routes = (validate_test_routes(test_routes, index, cfg.width)
+                  if hasattr(test_routes, "columns") else
+                  read_test_routes(test_routes, index, cfg.width))
+        est_by_node = load_estimates(version, estimates, index).astype(np.int64)
+        splits = table_splits(version, ga, cfg, est_by_node, routes, estimates)
+        q_assumed = cfg.q
+    else:
+        if test_routes is not None:
+            raise InputError("--test-routes needs --estimates (a table of real estimates); "
+                             "without one, routes are drawn and estimates simulated at --q.")
+        splits = simulated_splits(version, ga, cfg)
+        q_assumed = cfg.q
+    results = [_run_split(ga, s, cfg, fm, q_assumed, show_progress, field_bsd)
+               for s in splits]
+    # pool the reported routes of every split
+    n_total = sum(s.test.nodes.shape[0] for s in splits)
+    width = splits[0].test.nodes.shape[1]
+    order = (np.concatenate([s.info["route_index"] for s in splits]) if "route_index" in
+             splits[0].info else np.arange(n_total))
+    caps = _pool([s.test for s in splits], order)
+    est = np.zeros((n_total, width), np.uint8)
+    est[order] = np.concatenate([s.test_est for s in splits])
+    methods_out = []
+    curves: dict[str, Any] = {}
+    per_route: dict[str, Any] = {}
+    for key in results[0]["runs"]:
+        conf = np.zeros((n_total, width))
+        ok = np.zeros((n_total, width), bool)
+        first = np.zeros(n_total, np.int32)
+        corr = np.zeros(n_total, bool)
+        fold_info = []
+        start = 0
+        for s, res in zip(splits, results):
+            rr = res["runs"][key]
+            rows = order[start:start + s.test.nodes.shape[0]]
+            start += rows.size
+            conf[rows], ok[rows] = rr["conf"], rr["correct_loc"]
+            f, c = conf_mod.first_localised(rr["conf"], rr["correct_loc"], s.test.length,
+                                            rr["threshold"])
+            first[rows], corr[rows] = f, c
+            fold_info.append({k: rr[k] for k in ("temperature", "threshold", "recalibration",
+                                                 "threshold_met_on_tuning",
+                                                 "tuning_at_threshold", "temperature_fit",
+                                                 "resets", "seconds")})
+        raw = np.zeros((n_total, width))
+        start = 0
+        for s, res in zip(splits, results):
+            rows = order[start:start + s.test.nodes.shape[0]]
+            start += rows.size
+            raw[rows] = res["runs"][key]["raw_conf"]
+        rel = conf_mod.reliability(conf, ok, caps.length)
+        rel_raw = conf_mod.reliability(raw, ok, caps.length)
+        oc = outcome(first, corr)
+        rr0 = results[0]["runs"][key]
+        methods_out.append({"method": rr0["method"], "model": rr0["model"], "label": key,
+                            **oc, "ece": rel["ece"], "log_loss": rel["log_loss"],
+                            "ece_raw": rel_raw["ece"], "reliability": rel,
+                            "reliability_raw": rel_raw, "folds": fold_info})
+        curves[key] = rel
+        curves[key + " (raw)"] = rel_raw
+        per_route[key] = {"first": first, "correct": corr}
+    pm = paper_method(version, caps, est, q_assumed, radius_m=cfg.radius_m, ga=ga)
+    paper = {"method": "bsd+turns", "model": "paper criterion", "label": "bsd+turns (paper)",
+             **outcome(pm["first"], pm["correct"]), "seconds": round(pm["seconds"], 2)}
+    per_route["bsd+turns (paper)"] = {"first": pm["first"], "correct": pm["correct"]}
+    man = version.manifest()
+    summary = {
+        "city": man.get("city") or version.path.parent.name, "version": version.name,
+        "estimates": estimates, "routes": int(n_total), "captures_per_route": int(width),
+        "config": jsonable(asdict(cfg)),
+        "motion": {"simulator": sim.to_dict(), "filter": fm.to_dict()},
+        "graph": {"nodes": ga.n_nodes, "edges": ga.n_edges,
+                  "turn_threshold_deg": ga.turn_threshold_deg,
+                  "turn_rule": (man.get("stages", {}).get("graph") or {}).get("turn_rule")},
+        "splits": [s.info | {"route_index": None} for s in splits],
+        "models": {s.name: r["models"] for s, r in zip(splits, results)},
+        "threshold_rule": (f"on the tuning routes: the threshold on a grid (0.5 .. 0.9999) "
+                           f"with the most routes correctly localised within {cfg.at} among "
+                           f"those whose false rate is <= {cfg.max_false_pct:g} % with one-sided"
+                           f" confidence (Wilson upper bound, z = {cfg.false_z:g}; ties: the "
+                           "higher)"),
+        "temperature_rule": ("on the first "
+                             f"{cfg.n_temp} tuning routes: the temperature in "
+                             f"{list(cfg.temperatures)} whose (recalibrated) confidence, under "
+                             "the threshold rule, localises the most routes correctly within "
+                             f"{cfg.at} (ties: the lower binary log loss of the confidence)"),
+        "correct": ("the best location is the capture's location" if cfg.radius_m <= 0 else
+                    f"the best location lies within {cfg.radius_m:g} m of the capture"),
+        "confidence": (f"posterior mass within {cfg.radius_m:g} m of the best location"
+                       + (" (the best location itself)" if cfg.radius_m <= 0 else "")
+                       + ", recalibrated on the tuning routes: P(correct) = sigmoid(a logit(mass)"
+                         " + b), (a, b) by maximum likelihood over every tuning step (a "
+                         "monotone map; raw-mass ECE reported beside)"),
+        "results": [paper] + methods_out,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "attribution": OSM_CREDIT if (man.get("kind") != "capture-graph") else None,
+    }
+    summary["_per_route"] = per_route
+    summary["_curves"] = curves
+    return summary
+
+
+def _pool(caps: list[mot.Captures], order: np.ndarray) -> mot.Captures:
+    def cat(name):
+        a = np.concatenate([getattr(c, name) for c in caps])
+        out = np.empty_like(a)
+        out[order] = a
+        return out
+
+    return mot.Captures(*(None if getattr(caps[0], n) is None else cat(n)
+                          for n in mot.Captures.FIELDS))
+
+
+def _replace(cfg: RobustConfig, **kw: Any) -> RobustConfig:
+    from dataclasses import replace
+
+    return replace(cfg, **kw)
+
+
+def jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
