@@ -17,8 +17,9 @@ from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 def test_field_layout_and_values_at_the_nodes(london_small):
     ga = load_graph_arrays(london_small)
     f = bsdfield.load_field(london_small, ga, 2.5)
-    ctx = ExtendedContext(ga, ObservationModel.symmetric(0.8), ExtendedConfig(),
-                          version=london_small)
+    # the field scores the dense edge filter's sub-positions: compare with that engine's layout
+    ctx = ExtendedContext(ga, ObservationModel.symmetric(0.8),
+                          ExtendedConfig(filter_engine="dense"), version=london_small)
     plain = ctx.edge_filter()
     ef = ctx.edge_filter(field=True)
     assert ef is not plain and f.shape == plain.bsd_of_state.shape
