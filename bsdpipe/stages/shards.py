@@ -65,7 +65,7 @@ from bsdpipe.stages.routes import (
     sort_rows,
     writer_kwargs,
 )
-from bsdpipe.store import layout
+from bsdpipe.store import layout, parquet_meta
 from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger(__name__)
@@ -523,7 +523,9 @@ def finalize(version: Version, cfg: Config, shard_folders: list[Path] | None = N
             layout.bucket_dir(tmp, length, b).mkdir(parents=True, exist_ok=True)
             path = layout.route_part(tmp, length, b)
             t0w = time.perf_counter()
-            with pq.ParquetWriter(path, SCHEMA, **kw) as w:
+            schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes",
+                                                     extra={"length": length})
+            with pq.ParquetWriter(path, schema, **kw) as w:
                 w.write_table(t, row_group_size=rc.row_group_rows)
             tm["write"] = time.perf_counter() - t0w
             with lock:
