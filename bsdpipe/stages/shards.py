@@ -68,7 +68,7 @@ from bsdpipe.stages.routes import (
 from bsdpipe.store import layout, parquet_meta
 from bsdpipe.store.warehouse import Version
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("bsdpipe.stages.routes.shards")  # a child of the routes stage's logger
 
 FINE_BITS = 12
 FINE = 1 << FINE_BITS  # fine buckets per length in a shard run; n_buckets must divide it
@@ -388,7 +388,7 @@ def build_shard(version: Version, cfg: Config, index: int, graph: Any = None,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    log.debug("routes shard %d/%d: nodes %d..%d, %d routes, %.2fs", index + 1, len(ranges), lo,
+    log.info("routes shard %d/%d: nodes %d..%d, %d routes, %.2fs", index + 1, len(ranges), lo,
               hi, info["total"], info["seconds"])
     return final
 
