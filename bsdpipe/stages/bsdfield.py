@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.store import parquet_meta
 from bsdpipe.core.errors import InputError, WarehouseError
 from bsdpipe.store.graph_io import GraphArrays
 
@@ -100,10 +101,12 @@ def field_stage(version: Any, bin_m: float = 2.5) -> Any:
             "equals_nearest_node": round(same, 4),
             "attribution": "(c) OpenStreetMap contributors, ODbL 1.0"}
     with version.write_stage(name, info) as tmp:
-        pl.DataFrame({"edge": f["edge"].astype(np.int32), "src": f["src"].astype(np.int32),
-                      "dst": f["dst"].astype(np.int32), "k": f["k"].astype(np.int32),
-                      "x_m": f["x"], "y_m": f["y"], "grid_heading_deg": f["grid_heading"],
-                      "bsd": f["bsd"]}).write_parquet(tmp / "field.parquet", compression="zstd")
+        frame = pl.DataFrame({"edge": f["edge"].astype(np.int32), "src": f["src"].astype(np.int32),
+                              "dst": f["dst"].astype(np.int32), "k": f["k"].astype(np.int32),
+                              "x_m": f["x"], "y_m": f["y"], "grid_heading_deg": f["grid_heading"],
+                              "bsd": f["bsd"]})
+        parquet_meta.write_polars(frame, tmp / "field.parquet", "bsdfield",
+                                  extra={"bin_m": bin_m})
         (tmp / "field.json").write_text(json.dumps(info, indent=2))
     log.info("BSD field: %d positions at %.1f m, %.1f%% equal to the nearest node's BSD",
              f["bsd"].size, bin_m, 100 * same)
