@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from bsdpipe.store import parquet_meta
 from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.store import parquet_meta
 from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
