@@ -105,7 +105,7 @@ def field_stage(version: Any, bin_m: float = 2.5) -> Any:
                               "dst": f["dst"].astype(np.int32), "k": f["k"].astype(np.int32),
                               "x_m": f["x"], "y_m": f["y"], "grid_heading_deg": f["grid_heading"],
                               "bsd": f["bsd"]})
-        parquet_meta.write_polars(frame, tmp / "field.parquet", "bsdfield",
+        parquet_meta.write_polars(frame, tmp / "field.parquet", "bsdfield/field",
                                   extra={"bin_m": bin_m})
         (tmp / "field.json").write_text(json.dumps(info, indent=2))
     log.info("BSD field: %d positions at %.1f m, %.1f%% equal to the nearest node's BSD",

@@ -13,7 +13,7 @@ import hashlib
 import json
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -54,9 +54,12 @@ class GraphArrays:
     loc_xy: np.ndarray | None = None
     turn_threshold_deg: float = 60.0
     turn_strict: bool = False  # the graph's turn rule: change > tau (True) or >= tau
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        # lazily computed lookups (src, edge keys, Python lists): an attribute, not a field,
+        # so that tools walking a dataclass's fields (Prefect's input collection, asdict)
+        # never iterate a dict another thread is filling
+        object.__setattr__(self, "_cache", {})
         n = self.node_location.shape[0]
         problems = []
         if self.indptr.shape != (n + 1,) or self.indptr[0] != 0 or self.indptr[-1] != self.dst.size:

@@ -58,7 +58,7 @@ DESCRIPTIONS: dict[str, str] = {
     "graph/edges": "directed edges src -> dst between node ids at adjacent locations; turn = "
                    "the heading changes by more than the turn threshold",
     "routes": _ROUTE,
-    "bsdfield": "the map's BSD along each directed edge every bin_m metres: edge (CSR index), "
+    "bsdfield/field": "the map's BSD along each directed edge every bin_m metres: edge (CSR index), "
                 "src, dst, k (position index from src), x_m/y_m metric, grid_heading_deg, " + _BSD,
     "eval/test_routes": "test routes of the evaluation: route_id, step (0-based), node_id",
     "eval/results": "one row per test route x method x setting x step (1-based) of the "
