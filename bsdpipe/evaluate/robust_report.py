@@ -21,13 +21,17 @@ def public_summary(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def write_report(version: Any, summary: dict[str, Any], run: str) -> dict[str, Any]:
-    """``eval/<run>/``: summary.json, report.md, reliability.png, per_route.parquet
-    (written atomically)."""
+    """The city's ``artifacts/eval/<run>/`` (beside ``bsdpipe evaluate``'s runs): summary.json,
+    report.md, reliability.png, per_route.parquet (written atomically)."""
     import polars as pl
 
+    from bsdpipe.store import artifacts, parquet_meta
+
     pub = public_summary(summary)
-    with version.write_stage(f"eval/{run}", {"run": run, "kind": "robust",
-                                             "routes": summary["routes"]}) as tmp:
+    area = artifacts.Artifacts.of(version)
+    info = {"run": run, "kind": "robust", "routes": summary["routes"]}
+    made = {"estimates": summary.get("estimates"), "config": pub["config"]}
+    with area.write("eval", run, version, inputs=made, info=info) as tmp:
         title = (f"{summary['city']} {summary.get('estimates') or 'simulated'}: confidence "
                  f"calibration on reported routes")
         conf_mod.plot_reliability(summary["_curves"], tmp / "reliability.png", title)
@@ -37,10 +41,11 @@ def write_report(version: Any, summary: dict[str, Any], run: str) -> dict[str, A
                                       "method": [label] * d["first"].size,
                                       "localised_at": d["first"].astype(np.int32),
                                       "correct": d["correct"].astype(bool)}))
-        pl.concat(rows).write_parquet(tmp / "per_route.parquet")
+        parquet_meta.write_polars(pl.concat(rows), tmp / "per_route.parquet", "eval/per_route",
+                                  manifest=version.manifest())
         (tmp / "summary.json").write_text(json.dumps(pub, indent=2, default=str))
         (tmp / "report.md").write_text(render_markdown(pub))
-    pub["path"] = str(version.stage_path(f"eval/{run}"))
+    pub["path"] = str(area.path("eval", run))
     return pub
 
 

@@ -65,6 +65,8 @@ DESCRIPTIONS: dict[str, str] = {
                     "evaluation; best_start/best_path are route keys (see the routes files)",
     "eval/localisation": "one row per test route x method x setting x criterion: localised_at "
                          "(step, null = never), correct, false",
+    "eval/per_route": "one row per reported route x method of a robust evaluation: route "
+                      "(index), method, localised_at (capture, 0 = never), correct",
     "estimates": "estimated BSD per node from images: node_id, " + _BSD +
                  "; p_front..p_right per-bit probabilities",
     "panoramas/index": "ingested panoramas snapped to graph nodes",

@@ -130,7 +130,7 @@ def plot_reliability(curves: dict[str, dict[str, Any]], path: Any, title: str) -
         centres = [(r["bin"][0] + r["bin"][1]) / 2 for r in rel["bins"]]
         w = 0.8 / max(len(curves), 1) / len(ns)
         ax2.bar(np.array(centres) + (i - (len(curves) - 1) / 2) * w, ns, w, label=name)
-    ax.set_xlabel("confidence (posterior mass at the best location)")
+    ax.set_xlabel("confidence (raw: posterior mass at the best location)")
     ax.set_ylabel("fraction of steps with the best location correct")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
