@@ -34,8 +34,8 @@ def version(london_small):
 
 def _kind(rel: str) -> str:
     parts = rel.split("/")
-    if parts[0] in ("routes", "bsdfield"):
-        return parts[0]
+    if parts[0] == "routes":
+        return "routes"
     if parts[0] == "eval":
         return f"eval/{parts[-1].removesuffix('.parquet')}"
     return f"{parts[0]}/{parts[-1].removesuffix('.parquet')}"

@@ -100,7 +100,6 @@ def field_stage(version: Any, bin_m: float = 2.5) -> Any:
     info = {"bin_m": bin_m, "positions": int(f["bsd"].size), "edges": ga.n_edges,
             "equals_nearest_node": round(same, 4),
             "attribution": "(c) OpenStreetMap contributors, ODbL 1.0"}
-    from bsdpipe.store import parquet_meta
 
     with version.write_stage(name, info) as tmp:
         frame = pl.DataFrame({"edge": f["edge"].astype(np.int32), "src": f["src"].astype(np.int32),
