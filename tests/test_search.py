@@ -18,10 +18,11 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 import pytest
+from scale_helpers import search_grid as grid_graph
+from scale_helpers import write_warehouse
 
 from bsdpipe import search
 from bsdpipe.cli import main as cli_main
-from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
 from bsdpipe.search import numpy_engine, search_batch
 from bsdpipe.search import search as run_search
@@ -30,56 +31,9 @@ from bsdpipe.stages import routes
 from bsdpipe.store.warehouse import Version, Warehouse
 
 FIXTURE_M = 10
-STEP = {0: (0, 1), 1: (1, 0), 2: (0, -1), 3: (-1, 0)}
 
 
 # -- fixture warehouse ----------------------------------------------------------------------
-def grid_graph(nx: int, ny: int, seed: int, bsd_choices=(0, 5, 10, 15, 3)):
-    """Grid of locations, 4 nodes (headings N, E, S, W) each; node (l, h) -> every node of the
-    neighbour in direction h except the U-turn; turn = heading changes."""
-    rng = np.random.default_rng(seed)
-    loc = {(i, j): n for n, (i, j) in enumerate((i, j) for i in range(nx) for j in range(ny))}
-    src, dst, turn = [], [], []
-    for (i, j), loc_id in loc.items():
-        for h in range(4):
-            nb = (i + STEP[h][0], j + STEP[h][1])
-            if nb in loc:
-                for h2 in range(4):
-                    if h2 != (h + 2) % 4:
-                        src.append(4 * loc_id + h)
-                        dst.append(4 * loc[nb] + h2)
-                        turn.append(h2 != h)
-    nl = len(loc)
-    ij = np.array(list(loc), dtype=float)
-    nodes = pl.DataFrame({
-        "node_id": np.arange(4 * nl, dtype=np.int32),
-        "location_id": np.repeat(np.arange(nl, dtype=np.int32), 4),
-        "heading_deg": np.tile([0.0, 90.0, 180.0, 270.0], nl),
-        "bsd": rng.choice(np.array(bsd_choices, dtype=np.uint8), 4 * nl),
-    })
-    locations = pl.DataFrame({"location_id": np.arange(nl, dtype=np.int32),
-                              "lon": -0.1 + ij[:, 0] * 1e-4, "lat": 51.5 + ij[:, 1] * 1e-4})
-    edges = pl.DataFrame({"src": np.array(src, np.int32), "dst": np.array(dst, np.int32),
-                          "turn": np.array(turn)}).sort(["src", "dst"])
-    return nodes, locations, edges
-
-
-def write_warehouse(root: Path, city: str, nodes: pl.DataFrame, locations: pl.DataFrame,
-                    edges: pl.DataFrame, max_len: int, **routes_cfg) -> Version:
-    """A published version with a graph stage (contract columns) and the real routes stage."""
-    c = Warehouse(root).city(city)
-    v = c.build_dir("fixture")
-    with v.write_stage("graph", {"nodes": nodes.height}) as tmp:
-        nodes.write_parquet(tmp / "nodes.parquet")
-        locations.write_parquet(tmp / "locations.parquet")
-        edges.write_parquet(tmp / "edges.parquet")
-    ga = routes.graph_arrays(nodes["node_id"], nodes["location_id"], nodes["bsd"],
-                             edges["src"], edges["dst"], edges["turn"])
-    cfg = Config().replace(routes={"max_len": max_len, **routes_cfg})
-    routes.write_routes(v, cfg, graph=ga)
-    return c.publish(v)
-
-
 @pytest.fixture(scope="module")
 def fixture_wh(tmp_path_factory) -> Version:
     root = tmp_path_factory.mktemp("search_wh")
