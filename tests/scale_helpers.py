@@ -1,5 +1,5 @@
-"""Hand-made graphs and warehouses for the city-scale tests (route builder, compiled search
-index, stitched cities): copies of the grid / toy graphs the route and search tests use."""
+"""Hand-made graphs and warehouses for the route, search and city-scale tests (route builder,
+compiled search index, stitched cities): toy / loop / grid / random graphs and a fixture warehouse."""
 
 from __future__ import annotations
 

@@ -325,6 +325,18 @@ FORWARD = {(0, False, False): forward_none, (1, False, False): forward_signed,
 VITERBI = {(0, True, False): viterbi_heading, (0, True, True): viterbi_heading_odo}
 
 
+@nb.njit(cache=True, inline="always")
+def _heaviest(ids, masses, n):
+    """(id, mass) of the heaviest of the first n entries; ties go to the lowest id."""
+    best = -1
+    bm = -1.0
+    for k in range(n):
+        if masses[k] > bm or (masses[k] == bm and ids[k] < best):
+            bm = masses[k]
+            best = ids[k]
+    return best, bm
+
+
 @nb.njit(cache=True)
 def best_kernel(idx, mass, loc_of_state, node_of_state, loc_xy, r2, slot, lbuf, lmass):
     """(best node, best location, mass within the radius): location masses over the stored
@@ -340,12 +352,7 @@ def best_kernel(idx, mass, loc_of_state, node_of_state, loc_xy, r2, slot, lbuf, 
             nl += 1
         else:
             lmass[p] += mass[j]
-    best = -1
-    bm = -1.0
-    for k in range(nl):
-        if lmass[k] > bm or (lmass[k] == bm and lbuf[k] < best):
-            bm = lmass[k]
-            best = lbuf[k]
+    best, bm = _heaviest(lbuf, lmass, nl)
     for k in range(nl):
         slot[lbuf[k]] = -1
     if best < 0:
@@ -382,12 +389,7 @@ def best_kernel(idx, mass, loc_of_state, node_of_state, loc_xy, r2, slot, lbuf, 
             nn += 1
         else:
             nmass[f] += mass[j]
-    bn = -1
-    bnm = -1.0
-    for k in range(nn):
-        if nmass[k] > bnm or (nmass[k] == bnm and nodes[k] < bn):
-            bnm = nmass[k]
-            bn = nodes[k]
+    bn, _ = _heaviest(nodes, nmass, nn)
     return bn, best, near
 
 
