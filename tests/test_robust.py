@@ -26,19 +26,11 @@ def _obs_seq(ga, route, rng):
     return ch, d + rng.normal(0, 0.3, d.size)
 
 
-@pytest.mark.parametrize("odometry", [False, True])
-def test_marginal_model_equals_forward_filter(odometry):
-    """With the marginal confusion, LikelihoodFilter.advance is ForwardFilter.step (the
-    heading / odometry tables are the filter's Gaussians, quantised)."""
-    ga = street_grid(3, 3, seed=4)
-    rng = np.random.default_rng(1)
-    model = ObservationModel(BitConfusion(0.2, 0.3), BitConfusion(0.1, 0.2))
+def _steps_like_reference(ga, model, ref, lf, n, rng, no_reset=True):
+    """Run ``lf`` (tables) and ``ref`` (the filter it mirrors) over one random walk of ``n``
+    captures with noisy headings and odometry; their posteriors agree at every step."""
     em = cal.ErrorModel(model)
-    cfg = FilterConfig(advance=(0.05, 0.9, 0.05), motion="heading", heading_sigma_deg=10,
-                       motion_floor=0.02, distance_sigma_m=2.0 if odometry else 0.0)
-    ref = ForwardFilter(ga, model, cfg)
-    lf = LikelihoodFilter(ga, cfg)
-    route = random_walk(ga, 8, rng)
+    route = random_walk(ga, n, rng)
     ch, d = _obs_seq(ga, route, rng)
     est = model.sample(ga.bsd[route], rng)
     a_ref = ref.initial(Observation(bsd=int(est[0])))
@@ -49,8 +41,22 @@ def test_marginal_model_equals_forward_filter(odometry):
                         distance_m=float(d[j - 1]))
         a_ref, _ = ref.step(a_ref, o)
         a, reset = lf.advance(a, o, em.node_loglik(est[j]))
-        assert not reset
+        assert not (no_reset and reset)
         np.testing.assert_allclose(a, a_ref, atol=2e-4)
+    return em
+
+
+@pytest.mark.parametrize("odometry", [False, True])
+def test_marginal_model_equals_forward_filter(odometry):
+    """With the marginal confusion, LikelihoodFilter.advance is ForwardFilter.step (the
+    heading / odometry tables are the filter's Gaussians, quantised)."""
+    ga = street_grid(3, 3, seed=4)
+    rng = np.random.default_rng(1)
+    model = ObservationModel(BitConfusion(0.2, 0.3), BitConfusion(0.1, 0.2))
+    cfg = FilterConfig(advance=(0.05, 0.9, 0.05), motion="heading", heading_sigma_deg=10,
+                       motion_floor=0.02, distance_sigma_m=2.0 if odometry else 0.0)
+    _steps_like_reference(ga, model, ForwardFilter(ga, model, cfg), LikelihoodFilter(ga, cfg),
+                          8, rng)
 
 
 def _brute_force_markov(ga: GraphArrays, em: cal.ErrorModel, est: np.ndarray) -> np.ndarray:
@@ -200,23 +206,11 @@ def test_edge_filter_marginal_model_equals_edge_filter():
     ga = street_grid(3, 3, seed=5)
     rng = np.random.default_rng(3)
     model = ObservationModel(BitConfusion(0.2, 0.25), BitConfusion(0.1, 0.2))
-    em = cal.ErrorModel(model)
     cfg = EdgeFilterConfig(bin_m=2.5, distance_sigma_m=1.2, heading_sigma_deg=10,
                            motion_floor=0.02)
-    ref = EdgeFilter(ga, model, cfg)
     lf = EdgeLikelihoodFilter(ga, cfg)
-    route = random_walk(ga, 6, rng)
-    ch, d = _obs_seq(ga, route, rng)
-    est = model.sample(ga.bsd[route], rng)
-    a_ref = ref.initial(Observation(bsd=int(est[0])))
-    a = lf.first(em.node_loglik(est[0]))
-    np.testing.assert_allclose(a, a_ref, atol=1e-12)
-    for j in range(1, route.size):
-        o = Observation(bsd=int(est[j]), heading_change=float(ch[j - 1]),
-                        distance_m=float(d[j - 1]))
-        a_ref, _ = ref.step(a_ref, o)
-        a, _ = lf.advance(a, o, em.node_loglik(est[j]))
-        np.testing.assert_allclose(a, a_ref, atol=2e-4)
+    em = _steps_like_reference(ga, model, EdgeFilter(ga, model, cfg), lf, 6, rng,
+                               no_reset=False)
     # position BSDs: with every position scored as BSD 0, an estimate of 0 is likeliest
     # everywhere: the first posterior is uniform
     flat = EdgeLikelihoodFilter(ga, cfg, np.zeros(lf.S, np.uint8))

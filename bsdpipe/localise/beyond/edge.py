@@ -11,7 +11,13 @@ import numpy as np
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.geo import wrap_signed_deg
-from bsdpipe.localise.beyond.hmm import ForwardFilter, Observation, backtrack
+from bsdpipe.localise.beyond.hmm import (
+    ForwardFilter,
+    Observation,
+    backtrack,
+    normalised_first,
+    propagate,
+)
 from bsdpipe.localise.beyond.observation import ObservationModel
 from bsdpipe.store.graph_io import GraphArrays
 
@@ -201,21 +207,12 @@ class EdgeFilter(ForwardFilter):
     def initial(self, obs: Observation, prior: np.ndarray | None = None) -> np.ndarray:
         alpha = (np.full(self.S, 1.0 / self.S) if prior is None
                  else np.asarray(prior, float)) * self._state_lik(obs)
-        z = alpha.sum()
-        if not z > 0:
-            raise InputError("edge filter: the first observation has zero likelihood at every "
-                             "position (q = 1 with a descriptor no node has?).")
-        return alpha / z
+        return normalised_first(alpha, "edge filter", "position")
 
     def step(self, alpha: np.ndarray, obs: Observation) -> tuple[np.ndarray, float]:
         sl, lw = self._window(obs)
-        new = np.bincount(self.mv_to[sl], weights=alpha[self.mv_frm[sl]] * np.exp(lw),
-                          minlength=self.S)
-        new *= self._state_lik(obs)
-        z = new.sum()
-        if not z > 0:
-            return new, -np.inf
-        return new / z, float(np.log(z))
+        return propagate(alpha, self.mv_frm[sl], self.mv_to[sl], np.exp(lw),
+                         self._state_lik(obs))
 
     def viterbi_paths(self, observations: Sequence[Observation], margins: list | None = None
                       ) -> list[np.ndarray]:

@@ -62,6 +62,28 @@ def backtrack(back: list[np.ndarray], delta: np.ndarray, node_of_state: np.ndarr
     return node_of_state[np.array(seq[::-1])].astype(np.int32)
 
 
+def normalised_first(alpha: np.ndarray, what: str, unit: str) -> np.ndarray:
+    """The first posterior ``alpha`` normalised; a clear error when it has no mass."""
+    z = alpha.sum()
+    if not z > 0:
+        raise InputError(f"{what}: the first observation has zero likelihood at every {unit} "
+                         "(q = 1 with a descriptor no node has?).")
+    return alpha / z
+
+
+def propagate(alpha: np.ndarray, frm: np.ndarray, to: np.ndarray, w: np.ndarray,
+              lik: np.ndarray) -> tuple[np.ndarray, float]:
+    """One forward step over a move list: mass moved along (frm -> to) with weights w, times
+    the state likelihoods; returns (normalised posterior, log normaliser), -inf when all mass
+    is lost."""
+    new = np.bincount(to, weights=alpha[frm] * w, minlength=lik.size)
+    new *= lik
+    z = new.sum()
+    if not z > 0:
+        return new, -np.inf
+    return new / z, float(np.log(z))
+
+
 @dataclass(frozen=True)
 class FilterConfig:
     advance: tuple[float, float, float] = (0.0, 1.0, 0.0)  # P(advance 0, 1, 2 nodes)
@@ -353,22 +375,13 @@ class ForwardFilter:
         alpha = np.zeros(self.S)
         p = np.full(self.N, 1.0 / self.N) if prior is None else np.asarray(prior, float)
         alpha[self.E:] = p * self._node_lik(obs)
-        z = alpha.sum()
-        if not z > 0:
-            raise InputError("forward filter: the first observation has zero likelihood at every "
-                             "node (q = 1 with a descriptor no node has?).")
-        return alpha / z
+        return normalised_first(alpha, "forward filter", "node")
 
     def step(self, alpha: np.ndarray, obs: Observation) -> tuple[np.ndarray, float]:
         """One capture: returns (normalised posterior over states, log normaliser)."""
         ms, lw = self._moveset(obs)
         w = ms.w if lw is None else np.exp(lw)
-        new = np.bincount(ms.to, weights=alpha[ms.frm] * w, minlength=self.S)
-        new *= self._state_lik(obs)
-        z = new.sum()
-        if not z > 0:
-            return new, -np.inf
-        return new / z, float(np.log(z))
+        return propagate(alpha, ms.frm, ms.to, w, self._state_lik(obs))
 
     def node_posterior(self, alpha: np.ndarray) -> np.ndarray:
         return np.bincount(self.node_of_state, weights=alpha, minlength=self.N)
