@@ -20,7 +20,7 @@ LAYERS = [
     ("localise",),
     ("evaluate",),
     ("vision",),
-    ("analytics", "build", "summaries", "export"),
+    ("analytics", "build", "update", "summaries", "export"),
     ("view",),
     ("cli", "benchmarks", "__main__"),
 ]

@@ -28,9 +28,54 @@ def _run(args):
         from bsdpipe.core.errors import InputError
 
         raise InputError(f"--keep {args.keep}: keep at least 1 published version.")
+    if args.osc or args.incremental:
+        return _incremental(args)
     ident = identity_from_args(args)
     return build_city(args.warehouse, args.city, ident.osm_path, ident.cfg, ident.bbox,
                       workers=args.workers, keep=args.keep, force=args.force, identity=ident)
+
+
+def _incremental(args):
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.update import update_city
+
+    if args.incremental and not args.osm and not args.osc:
+        raise InputError("--incremental needs --osm NEWER_EXTRACT (or give --osc FILE).")
+    if args.osc and args.osm:
+        raise InputError("--osc applies changes to the extract the current version was built "
+                         "from; give --osc or --osm NEWER_EXTRACT --incremental, not both "
+                         "(--osm-base FILE names another base extract).")
+    if args.bbox or config_given(args) or args.new_identity:
+        raise InputError("an incremental build keeps the city's bbox and config; drop --bbox / "
+                         "config options / --new-identity, or run a full build.")
+    return update_city(args.warehouse, args.city, osc=args.osc, osm=args.osm,
+                       osm_base=args.osm_base, workers=args.workers, keep=args.keep,
+                       wait=not args.no_wait, verify_full=args.verify_full)
+
+
+def render_change_set(cs) -> list[str]:
+    """The change set of an incremental build, a few lines."""
+    if not cs:
+        return []
+    out = [f"  incremental from {cs.get('base_version')}:"]
+    src = cs.get("source") or {}
+    if "nodes" in src:
+        out.append(f"    OSM changes: {src['nodes']} nodes, {src['ways']} ways, "
+                   f"{src['relations']} relations ({src['deleted']} deleted)")
+    rep = cs.get("replication")
+    if rep:
+        out.append(f"    replication {rep.get('server')}: sequence {rep.get('sequence')}"
+                   + (" (up to date)" if rep.get("up_to_date") else
+                      f" (from {rep.get('from_sequence')}, newest {rep.get('newest')})"))
+    if "shards" in cs:
+        sh, r = cs["shards"], cs["routes"]
+        out.append(f"    changed: {cs['changed_nodes']} nodes ({cs['changed_locations']} "
+                   f"locations); start nodes affected {cs['affected_start_nodes']} of "
+                   f"{cs['nodes']}")
+        out.append(f"    shards rebuilt {sh['rebuilt']} of {sh['total']}; routes enumerated "
+                   f"{r['enumerated']}, reused {r['reused']} of {r['total']}; wall "
+                   f"{cs.get('wall_seconds')} s")
+    return out
 
 
 def render_build(r) -> str:
@@ -46,6 +91,13 @@ def render_build(r) -> str:
                                       if int(k) in (1, 5, 10, 20, 30, 40)))
     if r.get("timings_s"):
         lines.append("  seconds: " + ", ".join(f"{k}={v}" for k, v in r["timings_s"].items()))
+    lines += render_change_set(r.get("change_set"))
+    v = r.get("verify")
+    if v:
+        lines.append(f"  full rebuild: content hash {'equal' if v['equal'] else 'DIFFERENT'} "
+                     f"({v['content_hash'][:16]}), route files "
+                     f"{'identical' if v['route_files_identical'] else 'differ'}; full build "
+                     f"{v['full_build_seconds']} s")
     lines.append("  map data (c) OpenStreetMap contributors, ODbL 1.0")
     return "\n".join(lines)
 
@@ -73,5 +125,14 @@ def register(sub) -> None:
     p.add_argument("--force", action="store_true", help="rebuild even if inputs are unchanged")
     p.add_argument("--refresh", action="store_true", help="ask the server for a newer extract "
                    "(conditional request) even within the registry's max_age")
+    p.add_argument("--osc", type=Path, action="append", help="incremental build: apply this OSM "
+                   "change file (.osc/.osc.gz; repeatable) to the current version's extract and "
+                   "rebuild only the route shards the changes can reach")
+    p.add_argument("--incremental", action="store_true", help="with --osm NEWER_EXTRACT: "
+                   "rebuild only the route shards whose routes differ from the current version")
+    p.add_argument("--osm-base", type=Path, help="with --osc: the extract to apply the changes "
+                   "to (default: the one the current version was built from)")
+    p.add_argument("--verify-full", action="store_true", help="incremental build: also build "
+                   "the same extract whole in a temporary warehouse and compare content hashes")
     add_config_args(p)
     hold_city_lock(p, "build")

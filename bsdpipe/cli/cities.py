@@ -77,6 +77,20 @@ def fetch_render(r: dict[str, Any]) -> str:
             f"origin: {r['origin']}\nmap data (c) OpenStreetMap contributors, ODbL 1.0")
 
 
+def update_handler(args: argparse.Namespace) -> Any:
+    from bsdpipe.update import update_city
+
+    return update_city(args.warehouse, args.city, server=args.server, sequence=args.sequence,
+                       workers=args.workers, keep=args.keep, wait=not args.no_wait,
+                       max_kb=args.max_kb)
+
+
+def update_render(result: dict[str, Any]) -> str:
+    from bsdpipe.cli.build import render_build
+
+    return render_build(result)
+
+
 def register(sub) -> None:
     p = sub.add_parser("cities", help="the city registry: list cities, fetch their OSM extracts",
                        description="The city registry (bsdpipe/ingest/cities.toml or $BSDPIPE_CITIES).")
@@ -94,3 +108,17 @@ def register(sub) -> None:
                     help="download again even if a cached copy exists (local files still win)")
     fp.add_argument("--no-download", action="store_true", help="fail instead of downloading")
     fp.add_argument("--timeout", type=float, default=120.0, help="network timeout, seconds")
+    up = command(csub, "update", update_handler, "apply the diffs a replication server has after "
+                 "the city's current version (pyosmium) and rebuild incrementally", update_render)
+    up.add_argument("--city", required=True, help="city name (a slug)")
+    up.add_argument("--server", required=True, help="replication base URL (the folder holding "
+                    "state.txt, e.g. https://planet.openstreetmap.org/replication/minute)")
+    up.add_argument("--sequence", type=int, help="the sequence the current version's extract is "
+                    "at (default: recorded by the last update, else the extract's header)")
+    up.add_argument("--max-kb", type=int, default=100 * 1024,
+                    help="at most this many kB of unpacked diffs per update")
+    up.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
+    up.add_argument("--keep", type=int, default=3, help="published versions to keep")
+    from bsdpipe.cli._locking import hold_city_lock
+
+    hold_city_lock(up, "build")

@@ -105,7 +105,7 @@ def _dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows, fi
 
     mode 0: counts[len-1] += 1 per route. mode 1: fine_counts[len-1, fine] += 1.
     mode 2: write the row (s, path, tp, d0, d1, d2) at position pos[len-1, fine] (then += 1)
-    of ``rows`` (R, 6) and keep the largest radix of a written route in stats[0].
+    of ``rows`` (R, 6). Every mode keeps the largest radix of a route in stats[0].
     Returns 0, or 1 when a route key would overflow uint64 (product of out-degrees)."""
     U1 = np.uint64(1)
     st_node = np.empty(m, np.int64)
@@ -194,16 +194,17 @@ def _dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows, fi
                 rows[p, 4] = st_d[nd, 1]
                 rows[p, 5] = st_d[nd, 2]
                 pos[nd, f] = p + 1
-                rr = umax if st_ovf[nd] else st_radix[nd]
-                if rr > stats[0]:
-                    stats[0] = rr
+        rr = umax if st_ovf[nd] else st_radix[nd]
+        if rr > stats[0]:
+            stats[0] = rr
     return 0
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per_start,
-                     per_len):
-    """Routes per start node (per_start) and per length, per chunk (per_len (nchunks, m))."""
+                     per_len, per_radix):
+    """Routes per start node (per_start), the largest radix of its routes (per_radix) and
+    routes per length, per chunk (per_len (nchunks, m))."""
     n = starts.shape[0]
     step = (n + nchunks - 1) // nchunks
     bad = np.zeros(nchunks, np.int64)
@@ -215,17 +216,32 @@ def _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per
         stats = np.ones(1, np.uint64)
         for i in range(ch * step, min(n, (ch + 1) * step)):
             before = counts.sum()
+            stats[0] = 1
             if _dfs(indptr, dst, turn, loc, bsd, visited, starts[i], m, 0, counts, dummy2, rows,
                     dummy2, stats):
                 bad[ch] = starts[i] + 1
                 break
             per_start[i] = counts.sum() - before
+            per_radix[i] = stats[0]
         for j in range(m):
             per_len[ch, j] = counts[j]
     for ch in range(nchunks):
         if bad[ch]:
             return bad[ch] - 1
     return -1
+
+
+@njit(cache=True, nogil=True)
+def _fine_all(tp, out):
+    for i in range(tp.shape[0]):
+        out[i] = _fine(tp[i])
+
+
+def fine_buckets(tp: np.ndarray) -> np.ndarray:
+    """The fine bucket (int64) of each turn pattern, as the shard runs order their rows."""
+    out = np.empty(tp.shape[0], np.int64)
+    _fine_all(np.ascontiguousarray(tp, dtype=np.uint64), out)
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -258,9 +274,11 @@ def _csr(ga: GraphArrays):
             ga.node_location.astype(loc_type), ga.bsd.astype(np.uint8), int(ga.n_locations))
 
 
-def count_routes(ga: GraphArrays, max_len: int, threads: int | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(routes per start node int64[N], routes per length int64[M]) without writing any."""
+def count_routes(ga: GraphArrays, max_len: int, threads: int | None = None,
+                 radix: bool = False) -> tuple[np.ndarray, ...]:
+    """(routes per start node int64[N], routes per length int64[M]) without writing any;
+    ``radix``: also the largest radix (product of out-degrees) of each start's routes
+    (uint64[N], the ``max_radix`` of a shard is the largest over its start nodes)."""
     import numba
 
     m = check_max_len(max_len)
@@ -268,14 +286,17 @@ def count_routes(ga: GraphArrays, max_len: int, threads: int | None = None
     starts = np.arange(ga.n_nodes, dtype=np.int64)
     nchunks = max(1, min(ga.n_nodes, 8 * (threads or numba.get_num_threads())))
     per_start = np.zeros(ga.n_nodes, np.int64)
+    per_radix = np.ones(ga.n_nodes, np.uint64)
     per_len = np.zeros((nchunks, m), np.int64)
     bad = _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per_start,
-                           per_len)
+                           per_len, per_radix)
     if bad >= 0:
         raise InputError(
             f"route key overflow: the product of out-degrees along a route from start node "
             f"{bad} exceeds 2^64, so its path code does not fit uint64. Lower routes.max_len "
             f"(now {m}) or simplify the graph.")
+    if radix:
+        return per_start, per_len.sum(axis=0), per_radix
     return per_start, per_len.sum(axis=0)
 
 
@@ -308,16 +329,30 @@ def plan(version: Version, cfg: Config, workers: int = 1, graph: Any = None) -> 
         return json.loads(p.read_text())
     t0 = time.perf_counter()
     per_start, per_len = count_routes(ga, cfg.routes.max_len)
-    # bounded by the memory setting; for balance, about 4 shards per worker (never fewer than
-    # 2^20 routes each: every shard adds one read per bucket to finalize)
-    total = int(per_len.sum())
-    max_rows = min(shard_rows_limit(cfg, workers),
-                   max(1 << 20, -(-total // (4 * max(1, workers)))))
+    max_rows = plan_rows_limit(cfg, int(per_len.sum()), workers)
     ranges = plan_shards(per_start, cfg.routes.shard_start_nodes, max_rows)
-    info = {"digest": digest, "ranges": ranges, "rows_per_length": per_len.tolist(),
+    return save_plan(version, cfg, ga, ranges, per_start, per_len, max_rows,
+                     time.perf_counter() - t0)
+
+
+def plan_rows_limit(cfg: Config, total: int, workers: int) -> int:
+    """Routes per shard: bounded by the memory setting; for balance, about 4 shards per worker
+    (never fewer than 2^20 routes each: every shard adds one read per bucket to finalize)."""
+    return min(shard_rows_limit(cfg, workers), max(1 << 20, -(-total // (4 * max(1, workers)))))
+
+
+def save_plan(version: Version, cfg: Config, ga: GraphArrays, ranges: list[tuple[int, int]],
+              per_start: np.ndarray, per_len: np.ndarray, max_rows: int,
+              seconds: float) -> dict[str, Any]:
+    """Record a shard plan (consecutive start-node ranges covering every node) in the scratch
+    folder, where :func:`build_shard` and :func:`finalize` read it."""
+    digest = shard_digest(ga, cfg)
+    p = _plan_path(version, digest)
+    info = {"digest": digest, "ranges": [list(map(int, r)) for r in ranges],
+            "rows_per_length": per_len.tolist(),
             "total": int(per_len.sum()), "shard_rows_limit": max_rows,
             "max_shard_rows": int(max(per_start[a:b].sum() for a, b in ranges)),
-            "count_seconds": round(time.perf_counter() - t0, 3)}
+            "count_seconds": round(seconds, 3)}
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".plan-{os.getpid()}-{threading.get_ident()}.json")
     tmp.write_text(json.dumps(info))
@@ -391,6 +426,53 @@ def build_shard(version: Version, cfg: Config, index: int, graph: Any = None,
     log.info("routes shard %d/%d: nodes %d..%d, %d routes, %.2fs", index + 1, len(ranges), lo,
               hi, info["total"], info["seconds"])
     return final
+
+
+class ShardRowsWriter:
+    """Write shard ``index`` of the plan from rows already known, one length at a time, in the
+    layout :func:`build_shard` writes (rows grouped by fine bucket, offsets, ``done.json``;
+    renamed into place by :meth:`close`). Used where the rows of a start-node range are taken
+    from an earlier version instead of being enumerated again."""
+
+    def __init__(self, version: Version, cfg: Config, index: int, graph: Any = None,
+                 workers: int = 1):
+        ga = graph_for(version, graph)
+        self.plan = plan(version, cfg, workers, ga)
+        ranges = self.plan["ranges"]
+        self.index, (self.lo, self.hi) = index, ranges[index]
+        root = version.stage_path(WORK_DIR) / self.plan["digest"]
+        self.final = root / f"shard-{index:05d}-of-{len(ranges):05d}"
+        self.tmp = root / f".inprogress-{self.final.name}-{os.getpid()}-{threading.get_ident()}"
+        self.tmp.mkdir(parents=True)
+        self.counts: dict[str, int] = {}
+
+    def add(self, length: int, rows: np.ndarray, offsets: np.ndarray | None = None) -> None:
+        """The rows (R, 6) uint64 start, path, tp, d0, d1, d2 of one length, in any order; or
+        already grouped by fine bucket, with ``offsets`` (FINE + 1) giving the groups."""
+        if rows.shape[0] == 0:
+            return
+        if offsets is None:
+            f = fine_buckets(rows[:, 2])
+            offsets = np.zeros(FINE + 1, np.int64)
+            np.cumsum(np.bincount(f, minlength=FINE), out=offsets[1:])
+            rows = rows[np.argsort(f, kind="stable")]
+        np.ascontiguousarray(rows).tofile(self.tmp / f"len-{length:02d}.keys")
+        np.save(self.tmp / f"len-{length:02d}.off.npy", offsets)
+        self.counts[str(length)] = int(rows.shape[0])
+
+    def close(self, max_radix: int, seconds: float) -> Path:
+        info = {"digest": self.plan["digest"], "shard": self.index,
+                "start_nodes": [self.lo, self.hi], "counts": self.counts,
+                "total": sum(self.counts.values()), "max_radix": str(max_radix),
+                "seconds": round(seconds, 3), "from": "reused"}
+        (self.tmp / "done.json").write_text(json.dumps(info))
+        if self.final.exists():
+            shutil.rmtree(self.final)
+        os.rename(self.tmp, self.final)
+        return self.final
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
 
 
 # -- finalize --------------------------------------------------------------------------------

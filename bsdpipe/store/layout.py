@@ -102,3 +102,10 @@ def legacy_artifact(version_path: Path, kind: str, name: str) -> Path:
     if kind == "panoramas":
         return version_path / ("panoramas" if name == "default" else f"panoramas-{name}")
     return version_path / kind / name
+
+#: extracts derived by applying OSM changes (``<city>/extracts/<sha256[:16]>.osm.pbf``)
+EXTRACTS_DIR = "extracts"
+
+
+def extracts_dir(city_path: Path) -> Path:
+    return Path(city_path) / EXTRACTS_DIR
