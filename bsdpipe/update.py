@@ -174,6 +174,7 @@ def verify_against_full(v: Version, new_pbf: Path, ident: Any, workers: int) -> 
     whether every route file is byte-identical."""
     from bsdpipe.build import build_city
     from bsdpipe.stages.routes import content_hash
+    from bsdpipe.store.integrity import CHECKSUM
 
     m = v.manifest()
     city = m["city"]
@@ -183,9 +184,9 @@ def verify_against_full(v: Version, new_pbf: Path, ident: Any, workers: int) -> 
         full_s = time.perf_counter() - t
         fv = Warehouse(tmp).current(city)
         a, b = content_hash(v), content_hash(fv)
-        fa = {k: r.get("sha256") for k, r in (m.get("files") or {}).items()
+        fa = {k: r.get(CHECKSUM) for k, r in (m.get("files") or {}).items()
               if k.startswith("routes/")}
-        fb = {k: r.get("sha256") for k, r in (fv.manifest().get("files") or {}).items()
+        fb = {k: r.get(CHECKSUM) for k, r in (fv.manifest().get("files") or {}).items()
               if k.startswith("routes/")}
     return {"content_hash": a, "full_content_hash": b, "equal": a == b,
             "route_files_identical": fa == fb and bool(fa), "full_build_seconds": round(full_s, 3),

@@ -70,3 +70,41 @@ SMALL = {  # about 500 m x 450 m inside each extract's header bbox
 
 
 X0, Y0 = (float(v[0]) for v in PROJ.to_metric([-0.1], [51.5]))
+
+
+def osm_way(path: Path, way_id: int) -> tuple[int, dict[str, str], list[int]]:
+    """(version, tags, node refs) of one way of an extract."""
+    import osmium
+
+    for w in osmium.FileProcessor(str(path), osmium.osm.WAY):
+        if w.id == way_id:
+            return w.version, dict(w.tags), [n.ref for n in w.nodes]
+    raise KeyError(way_id)
+
+
+def write_osc(path: Path, modify_ways=(), create_nodes=None, create_ways=()) -> Path:
+    """Write an osmChange file. modify_ways / create_ways: (id, version, [refs], {tags});
+    create_nodes: id -> (lon, lat)."""
+    from xml.sax.saxutils import quoteattr
+
+    def meta(i, v):
+        return (f'id="{i}" version="{v}" timestamp="2026-12-15T00:00:00Z" uid="1" user="test" '
+                'changeset="1"')
+
+    def way(i, v, refs, tags):
+        nds = "".join(f'<nd ref="{r}"/>' for r in refs)
+        tg = "".join(f"<tag k={quoteattr(k)} v={quoteattr(x)}/>" for k, x in tags.items())
+        return f"<way {meta(i, v)}>{nds}{tg}</way>"
+
+    out = ['<?xml version="1.0" encoding="UTF-8"?>', '<osmChange version="0.6" generator="test">']
+    if modify_ways:
+        out += ["<modify>", *(way(*w) for w in modify_ways), "</modify>"]
+    if create_nodes or create_ways:
+        out.append("<create>")
+        out += [f'<node {meta(i, 1)} lat="{lat:.7f}" lon="{lon:.7f}"/>'
+                for i, (lon, lat) in (create_nodes or {}).items()]
+        out += [way(*w) for w in create_ways]
+        out.append("</create>")
+    out.append("</osmChange>")
+    path.write_text("\n".join(out))
+    return path

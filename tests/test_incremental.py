@@ -1,0 +1,293 @@
+"""Incremental builds: OSM changes applied to a published version rebuild only the route shards
+a change can reach, and publish exactly what a full build of the changed extract publishes.
+
+Base: the London extract clipped to a ~500 m box (routes up to 15 nodes, shards of <= 64 start
+nodes so that a city this small still has many shards). Changes are hand-made osmChange files
+on real ways of it."""
+
+from __future__ import annotations
+
+import gzip
+import http.server
+import json
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from osm_maps import SMALL, osm_way, write_osc
+
+from bsdpipe.build import build_city, resolve_identity
+from bsdpipe.core.config import preset
+from bsdpipe.core.errors import InputError
+from bsdpipe.stages import incremental
+from bsdpipe.stages.routes import content_hash
+from bsdpipe.store.graph_io import load_graph_arrays
+from bsdpipe.store.integrity import CHECKSUM
+from bsdpipe.store.warehouse import Warehouse
+from bsdpipe.update import update_city
+
+LONDON = Path(__file__).resolve().parents[1] / "../shared/data/osm/london-farringdon-stpauls.osm.pbf"
+CITY = "lon-inc"
+CFG = preset("paper").replace(routes={"max_len": 15, "shard_start_nodes": 64})
+BBOX = SMALL["london"]
+LIMEBURNER = 3996551  # Limeburner Lane, highway=unclassified (car network)
+ROSE = 4084617  # Rose Street, highway=pedestrian (not in the car network)
+
+pytestmark = pytest.mark.skipif(not LONDON.is_file(), reason="London extract not available")
+
+
+def base_build(root: Path) -> Warehouse:
+    wh = Warehouse(root)
+    ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=CFG)
+    build_city(wh, CITY, LONDON, CFG, BBOX, identity=ident)
+    return wh
+
+
+def full_build(root: Path, extract: Path):
+    wh = Warehouse(root)
+    build_city(wh, CITY, extract, CFG, BBOX)
+    return wh.current(CITY)
+
+
+def reclass(tmp: Path, way_id: int, highway: str, name: str) -> Path:
+    ver, tags, refs = osm_way(LONDON, way_id)
+    return write_osc(tmp / name, modify_ways=[(way_id, ver + 1, refs, {**tags, "highway": highway})])
+
+
+def building(tmp: Path, lon: float, lat: float, name: str = "bld.osc") -> Path:
+    d_lat, d_lon = 3 / 111_320, 3 / (111_320 * np.cos(np.radians(lat)))  # 6 m x 6 m
+    pts = [(lon - d_lon, lat - d_lat), (lon + d_lon, lat - d_lat), (lon + d_lon, lat + d_lat),
+           (lon - d_lon, lat + d_lat)]
+    nodes = {99_000_000_001 + i: p for i, p in enumerate(pts)}
+    refs = [*nodes, 99_000_000_001]
+    return write_osc(tmp / name, create_nodes=nodes,
+                     create_ways=[(99_000_000_001, 1, refs, {"building": "yes"})])
+
+
+def beside_a_node(version) -> tuple[float, float]:
+    """lon/lat 15 m left of the node nearest the map's centre that has no gap on its left
+    (``L`` = 0) and open ground there, a place where a small building makes one."""
+    import polars as pl
+
+    from bsdpipe.core.geo import LocalProjection
+    from bsdpipe.store import layout
+
+    g = version.stage_path("graph")
+    nodes = pl.read_parquet(layout.graph_file(g, "nodes"))
+    locs = pl.read_parquet(layout.graph_file(g, "locations"))
+    cx, cy = locs["x_m"].mean(), locs["y_m"].mean()
+    cand = nodes.filter((pl.col("bsd") & 2) == 0).join(locs, on="location_id").with_columns(
+        ((pl.col("x_m") - cx) ** 2 + (pl.col("y_m") - cy) ** 2).alias("d2")).sort("d2")
+    import shapely
+
+    from bsdpipe.ingest.mapdata import load_map
+
+    tree = shapely.STRtree(load_map(version.stage_path("map")).building_geoms())
+    for n in cand.iter_rows(named=True):  # the first such place 8 m clear of every building
+        h = np.radians(n["grid_heading_deg"] - 90)
+        x, y = n["x_m"] + 15 * np.sin(h), n["y_m"] + 15 * np.cos(h)
+        if tree.query(shapely.Point(x, y), predicate="dwithin", distance=8.0).size == 0:
+            break
+    lon, lat = LocalProjection(version.stage_info("graph")["crs"]).to_lonlat([x], [y])
+    return float(lon[0]), float(lat[0])
+
+
+def check_equal_to_full(tmp: Path, wh: Warehouse, r: dict) -> None:
+    v = wh.current(CITY)
+    extract = Path(r["change_set"]["source"]["extract"]["path"] if "source" in r["change_set"]
+                   else r["change_set"]["replication"]["extract"]["path"])
+    fv = full_build(tmp / "full", extract)
+    assert content_hash(v) == content_hash(fv)
+    files = {k: x[CHECKSUM] for k, x in v.manifest()["files"].items() if k.startswith("routes/")}
+    ffiles = {k: x[CHECKSUM] for k, x in fv.manifest()["files"].items() if k.startswith("routes/")}
+    assert files == ffiles and files  # byte-identical route files
+    assert v.stage_info("routes")["total"] == fv.stage_info("routes")["total"]
+
+
+def test_street_leaves_car_network(tmp_path):
+    wh = base_build(tmp_path / "wh")
+    base = wh.current(CITY)
+    osc = reclass(tmp_path, LIMEBURNER, "footway", "limeburner.osc")
+    r = update_city(wh, CITY, osc=[osc])
+    cs = r["change_set"]
+    assert r["version"] == "v0002" and cs["base_version"] == base.name
+    assert cs["source"]["ways"] == 1 and cs["source"]["ids"]["ways"] == [LIMEBURNER]
+    assert cs["nodes"] < cs["base_nodes"]  # its locations left the graph: node ids shift
+    assert cs["changed_nodes"] > 0 and cs["base_nodes_gone"] > 0
+    sh = cs["shards"]
+    assert 0 < sh["rebuilt"] < sh["total"]
+    assert 0 < cs["routes"]["reused"] < cs["routes"]["total"]
+    assert wh.current(CITY).manifest()["change_set"]["shards"] == sh
+    check_equal_to_full(tmp_path, wh, r)
+
+
+def test_street_enters_car_network_and_building_added(tmp_path):
+    wh = base_build(tmp_path / "wh")
+    r = update_city(wh, CITY, osc=[reclass(tmp_path, ROSE, "residential", "rose.osc")])
+    cs = r["change_set"]
+    assert cs["nodes"] > cs["base_nodes"]
+    assert 0 < cs["shards"]["rebuilt"] < cs["shards"]["total"]
+    check_equal_to_full(tmp_path / "a", wh, r)
+    # then a building beside a road: no road changes, node ids stay, some BSDs change
+    r2 = update_city(wh, CITY, osc=[building(tmp_path, *beside_a_node(wh.current(CITY)))])
+    cs2 = r2["change_set"]
+    assert r2["version"] == "v0003" and cs2["base_version"] == "v0002"
+    assert cs2["nodes"] == cs2["base_nodes"] and cs2["base_nodes_gone"] == 0
+    assert cs2["changed_nodes"] > 0
+    assert 0 < cs2["shards"]["rebuilt"] < cs2["shards"]["total"]
+    check_equal_to_full(tmp_path / "b", wh, r2)
+
+
+def test_changed_nodes_hand_made():
+    """A route's rows depend on BSDs, out-edge order and turns: each difference marks the node,
+    and the start nodes within depth steps of it are affected."""
+    from bsdpipe.store.graph_io import graph_arrays
+
+    # a chain 0 -> 1 -> 2 -> 3 -> 4 (one location per node)
+    def chain(bsd, turn3=False):
+        return graph_arrays(np.arange(5), np.arange(5), np.array(bsd), np.arange(4),
+                            np.arange(1, 5), np.array([False, False, turn3, False]))
+
+    a = chain([0, 1, 2, 3, 4])
+    ident = np.arange(5)
+    assert not incremental.changed_nodes(a, chain([0, 1, 2, 3, 4]), ident, ident).any()
+    ch = incremental.changed_nodes(a, chain([0, 1, 2, 3, 5]), ident, ident)
+    assert ch.tolist() == [False, False, False, False, True]
+    ch = incremental.changed_nodes(a, chain([0, 1, 2, 3, 4], turn3=True), ident, ident)
+    assert ch.tolist() == [False, False, True, False, False]
+    aff = incremental.affected_starts(a, np.array([False] * 4 + [True]), depth=2)
+    assert aff.tolist() == [False, False, True, True, True]
+
+
+def test_no_change_reuses_everything(tmp_path):
+    """A change outside the clip box: every start node's rows are reused."""
+    wh = base_build(tmp_path / "wh")
+    r = update_city(wh, CITY, osc=[building(tmp_path, -0.1120, 51.5220, "far.osc")])
+    cs = r["change_set"]
+    assert cs["changed_nodes"] == 0 and cs["shards"]["rebuilt"] == 0
+    assert cs["routes"]["reused"] == cs["routes"]["total"]
+    assert content_hash(wh.current(CITY)) == content_hash(wh.city(CITY).versions()[0])
+
+
+def test_match_survives_id_shift(tmp_path):
+    wh = base_build(tmp_path / "wh")
+    update_city(wh, CITY, osc=[reclass(tmp_path, LIMEBURNER, "footway", "l.osc")])
+    old, new = wh.city(CITY).versions()
+    og, ng = load_graph_arrays(old), load_graph_arrays(new)
+    o_of_n, n_of_o = incremental.match_nodes(old, new, og, ng)
+    m = o_of_n >= 0
+    assert m.mean() > 0.95
+    assert (np.diff(o_of_n[m]) > 0).all()  # the match keeps the road order
+    assert (n_of_o[o_of_n[m]] == np.flatnonzero(m)).all()
+
+
+def run_cli(*args, root):
+    return subprocess.run([sys.executable, "-m", "bsdpipe", *args, "--warehouse", str(root)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_bad_osc_exits_2_and_publishes_nothing(tmp_path):
+    wh = base_build(tmp_path / "wh")
+    bad = tmp_path / "bad.osc"
+    bad.write_text("<osmChange version='0.6'><modify><way id='1' version='2'>")  # cut short
+    before = sorted(p.name for p in (tmp_path / "wh" / CITY).iterdir())
+    p = run_cli("build", "--city", CITY, "--osc", str(bad), root=tmp_path / "wh")
+    assert p.returncode == 2, p.stderr
+    lines = [x for x in p.stderr.strip().splitlines() if x.strip()]
+    assert len(lines) == 1 and "bad.osc" in lines[0] and "osmChange" in lines[0], p.stderr
+    assert sorted(p.name for p in (tmp_path / "wh" / CITY).iterdir()) == before
+    assert wh.current(CITY).name == "v0001"
+    with pytest.raises(InputError, match="no such file"):
+        update_city(wh, CITY, osc=[tmp_path / "missing.osc"])
+    empty = write_osc(tmp_path / "empty.osc")
+    with pytest.raises(InputError, match="holds no node, way or relation change"):
+        update_city(wh, CITY, osc=[empty])
+
+
+def test_cli_osc_json(tmp_path):
+    base_build(tmp_path / "wh")
+    osc = reclass(tmp_path, LIMEBURNER, "footway", "lime.osc")
+    p = run_cli("build", "--city", CITY, "--osc", str(osc), "--json", "-q", root=tmp_path / "wh")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["version"] == "v0002" and out["change_set"]["shards"]["rebuilt"] > 0
+    p = run_cli("build", "--city", CITY, "--osc", str(osc), root=tmp_path / "wh")
+    assert p.returncode == 0, p.stderr  # the same change again: the result is v0002's extract
+    assert "v0002" in p.stdout
+
+
+class _Quiet(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *a):
+        pass
+
+
+@pytest.fixture
+def replication_server(tmp_path, base_wh):
+    """A local replication server: state.txt + 000/000/00N.osc.gz + .state.txt (N = 1, 2)."""
+    root = tmp_path / "repl"
+    d = root / "000" / "000"
+    d.mkdir(parents=True)
+    files = [reclass(tmp_path, LIMEBURNER, "footway", "r1.osc"),
+             building(tmp_path, *beside_a_node(base_wh.current(CITY)), "r2.osc")]
+    for n, f in enumerate(files, 1):
+        with gzip.open(d / f"{n:03d}.osc.gz", "wb") as g:
+            g.write(f.read_bytes())
+        (d / f"{n:03d}.state.txt").write_text(
+            f"#test\nsequenceNumber={n}\ntimestamp=2026-12-15T0{n}\\:00\\:00Z\n")
+    shutil.copy(d / "002.state.txt", root / "state.txt")
+
+    def handler(*a, **kw):
+        return _Quiet(*a, directory=str(root), **kw)
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    yield f"http://127.0.0.1:{srv.server_address[1]}/", files
+    srv.shutdown()
+    srv.server_close()
+
+
+@pytest.fixture
+def base_wh(tmp_path):
+    return base_build(tmp_path / "wh")
+
+
+def test_replication_update(tmp_path, base_wh, replication_server):
+    url, files = replication_server
+    wh = base_wh
+    with pytest.raises(InputError, match="--sequence"):
+        update_city(wh, CITY, server=url)  # the London extract's header has no sequence
+    r = update_city(wh, CITY, server=url, sequence=0)
+    rep = r["change_set"]["replication"]
+    assert (rep["from_sequence"], rep["sequence"], rep["newest"]) == (1, 2, 2)
+    assert rep["timestamp"] == "2026-12-15T02:00:00Z"
+    assert 0 < r["change_set"]["shards"]["rebuilt"] < r["change_set"]["shards"]["total"]
+    assert wh.current(CITY).manifest()["change_set"]["replication"]["sequence"] == 2
+    # the same as both change files applied at once, and as a full build of that extract
+    r_files = update_city(base_build(tmp_path / "wh2"), CITY, osc=files)
+    assert content_hash(wh.current(CITY)) == content_hash(Warehouse(tmp_path / "wh2").current(CITY))
+    check_equal_to_full(tmp_path, wh, r)
+    assert r_files["version"] == "v0002"
+    # nothing newer: no new version; the recorded sequence is where the next update starts
+    p = run_cli("cities", "update", "--city", CITY, "--server", url, "--json",
+                root=tmp_path / "wh")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["skipped"] and out["change_set"]["replication"]["up_to_date"]
+    assert wh.current(CITY).name == "v0002"
+
+
+@pytest.mark.slow
+def test_london_whole_incremental_equals_full(tmp_path):
+    """The registry bbox, routes to 40 nodes: a street leaves the car network."""
+    wh = Warehouse(tmp_path / "wh")
+    ident = resolve_identity(wh, "london")
+    build_city(wh, "london", ident.osm_path, ident.cfg, ident.bbox, identity=ident)
+    r = update_city(wh, "london", osc=[reclass(tmp_path, LIMEBURNER, "footway", "l.osc")],
+                    workers=2, verify_full=True)
+    assert r["verify"]["equal"] and r["verify"]["route_files_identical"]
+    assert r["change_set"]["shards"]["rebuilt"] < r["change_set"]["shards"]["total"]
