@@ -17,7 +17,7 @@ flags. So, given the new version's graph and the published (base) version:
    M - 1 steps (a breadth-first search backwards). Every route of an unaffected start node is
    the base route with the start id mapped: same path code, turn pattern and descriptors.
 4. **Plan**: consecutive start-node ranges, split where affected and unaffected nodes meet
-   (short unaffected gaps are rebuilt too, to keep the shard count small), each range within
+   (the shortest unaffected gaps are rebuilt too, to keep the shard count small), each within
    the usual shard limits. Affected ranges are enumerated as in a full build
    (:func:`bsdpipe.stages.shards.build_shard`); unaffected ranges are filled from the base
    version's files, one length at a time (:class:`bsdpipe.stages.shards.ShardRowsWriter`);
@@ -33,6 +33,7 @@ equal those of a full build of the same extract (finalize sorts every bucket by
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -61,8 +62,8 @@ from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger(__name__)
 
-#: unaffected runs shorter than this (start nodes) between affected ones are rebuilt too
-GAP_NODES = 64
+#: at most this many runs of affected start nodes (shorter unaffected gaps are rebuilt too)
+MAX_RUNS = 16
 _KEY = ["way_id", "u", "v", "length_mm", "k", "i"]
 
 
@@ -158,21 +159,22 @@ def affected_starts(ga: GraphArrays, changed: np.ndarray, depth: int) -> np.ndar
     return seen
 
 
-def _runs(mask: np.ndarray, gap: int) -> list[tuple[int, int, bool]]:
-    """Consecutive (lo, hi, affected) runs; unaffected runs shorter than ``gap`` between (or
-    beside) affected ones count as affected."""
+def _runs(mask: np.ndarray, max_runs: int) -> list[tuple[int, int, bool]]:
+    """Consecutive (lo, hi, affected) runs of start nodes, at most ``max_runs`` affected ones:
+    the shortest unaffected gaps between affected runs are rebuilt too (each run is at least
+    one scratch shard, and every shard costs finalize one read per bucket)."""
     m = mask.copy()
     idx = np.flatnonzero(np.diff(np.r_[0, m.astype(np.int8), 0]))
     starts, ends = idx[::2], idx[1::2]  # affected runs [starts, ends)
-    for a, b in zip(ends[:-1], starts[1:], strict=True):
-        if b - a < gap:
-            m[a:b] = True
+    if starts.size > max_runs:
+        gaps = starts[1:] - ends[:-1]
+        for g in np.argsort(gaps, kind="stable")[:starts.size - max_runs]:
+            m[ends[g]:starts[g + 1]] = True
     out = []
     n = m.size
     lo = 0
     while lo < n:
         v = bool(m[lo])
-        hi = lo + 1
         nz = np.flatnonzero(m[lo:] != v)
         hi = lo + int(nz[0]) if nz.size else n
         out.append((lo, hi, v))
@@ -211,7 +213,7 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     per_start, per_len, per_radix = shards.count_routes(ga, m, radix=True)
     max_rows = shards.plan_rows_limit(cfg, int(per_len.sum()), workers)
     ranges, rebuilt = [], []
-    for lo, hi, aff in _runs(affected, GAP_NODES):
+    for lo, hi, aff in _runs(affected, MAX_RUNS):
         for a, b in shards.plan_shards(per_start[lo:hi], cfg.routes.shard_start_nodes, max_rows):
             ranges.append((lo + a, lo + b))
             rebuilt.append(aff)
@@ -243,7 +245,7 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     t2 = time.perf_counter()
     reused_idx = [i for i, r in enumerate(rebuilt) if not r]
     reused_rows = _fill_reused(version, cfg, base, ga, ranges, reused_idx, affected,
-                               new_of_old, per_start, per_radix, m, folders)
+                               new_of_old, per_start, per_radix, m, folders, workers)
     t_reuse = time.perf_counter() - t2
 
     t3 = time.perf_counter()
@@ -314,7 +316,7 @@ def _scatter(start, path, tp, d0, d1, d2, fine, new_of_old, slot, n_slots, fine_
 def _fill_reused(version: Version, cfg: Config, base: Version, ga: GraphArrays,
                  ranges: list[tuple[int, int]], reused_idx: list[int], affected: np.ndarray,
                  new_of_old: np.ndarray, per_start: np.ndarray, per_radix: np.ndarray, m: int,
-                 folders: dict[int, Path]) -> int:
+                 folders: dict[int, Path], workers: int = 1) -> int:
     """Write the reused shards from the base version's files, one length at a time."""
     if not reused_idx:
         return 0
@@ -329,27 +331,37 @@ def _fill_reused(version: Version, cfg: Config, base: Version, ga: GraphArrays,
     binfo = routes_info(base)
     prog = Progress(len(binfo["lengths"]), "routes: reused rows")
     cols = ("start", "path", "tp", "d0", "d1", "d2")
-    try:
-        for length in sorted(int(k) for k in binfo["lengths"]):
-            files = layout.length_files(base.stage_path("routes"), length)
-            if not files:
-                prog.update()
-                continue
+    lock = threading.Lock()
+
+    def one(length: int) -> None:
+        files = layout.length_files(base.stage_path("routes"), length)
+        if files:
             t = pa.concat_tables([pq.read_table(f, columns=list(cols)) for f in files])
             arr = [np.ascontiguousarray(t.column(c).to_numpy()) for c in cols]
             del t
-            start = arr[0].astype(np.int64)
             fine = shards.fine_buckets(arr[2])
-            rows, off, per = _scatter(start, arr[1], arr[2], arr[3], arr[4], arr[5], fine,
-                                      new_of_old, slot, len(reused_idx), fine_n)
-            del arr, start, fine
-            got += per
+            rows, off, per = _scatter(arr[0].astype(np.int64), arr[1], arr[2], arr[3], arr[4],
+                                      arr[5], fine, new_of_old, slot, len(reused_idx), fine_n)
+            del arr, fine
             for k, i in enumerate(reused_idx):
                 o = off[k * fine_n:(k + 1) * fine_n + 1]
                 if o[-1] > o[0]:
                     writers[i].add(length, rows[o[0]:o[-1]], o - o[0])
-            del rows
+            with lock:
+                got[:] += per
+        with lock:
             prog.update()
+
+    try:
+        lengths = sorted(int(k) for k in binfo["lengths"])
+        if workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(workers) as ex:
+                list(ex.map(one, lengths[::-1]))  # the longest (largest) lengths first
+        else:
+            for length in lengths:
+                one(length)
         prog.close()
         reused = 0
         for i in reused_idx:
