@@ -291,3 +291,21 @@ def test_london_whole_incremental_equals_full(tmp_path):
                     workers=2, verify_full=True)
     assert r["verify"]["equal"] and r["verify"]["route_files_identical"]
     assert r["change_set"]["shards"]["rebuilt"] < r["change_set"]["shards"]["total"]
+
+
+def test_base_rows_bucket_hash_matches_the_route_files():
+    """Reused rows follow the new bucket count: the hash in the gather kernel is the files'."""
+    from bsdpipe.stages.routes import bucket_of
+
+    rng = np.random.default_rng(0)
+    tp = rng.integers(0, 2**63, 5000, dtype=np.int64).astype(np.uint64)
+    z = np.zeros(tp.size, np.uint64)
+    start = np.arange(tp.size, dtype=np.int64)
+    keep_all = np.ones(tp.size, bool)
+    for nb in (2, 8, 64):
+        for b in (0, 1, nb - 1):
+            rows = incremental._gather(start, z, tp, z, z, z, start, keep_all, b, True, nb)
+            assert np.array_equal(rows[:, 2], tp[bucket_of(tp, nb) == b])
+    half = np.arange(tp.size) % 2 == 0
+    rows = incremental._gather(start, z, tp, z, z, z, start[::-1].copy(), half, 0, False, 1)
+    assert np.array_equal(rows[:, 0], start[::-1][half[start[::-1]]])

@@ -19,13 +19,14 @@ flags. So, given the new version's graph and the published (base) version:
 4. **Plan**: consecutive start-node ranges, split where affected and unaffected nodes meet
    (the shortest unaffected gaps are rebuilt too, to keep the shard count small), each within
    the usual shard limits. Affected ranges are enumerated as in a full build
-   (:func:`bsdpipe.stages.shards.build_shard`); unaffected ranges are filled from the base
-   version's files, one length at a time (:class:`bsdpipe.stages.shards.ShardRowsWriter`);
-   the usual finalize writes every (length, bucket) file.
+   (:func:`bsdpipe.stages.shards.build_shard`); unaffected ranges get shard folders without
+   rows, and the usual finalize, writing each (length, bucket) file, takes their rows from the
+   base version's file(s) of that bucket (:class:`BaseRows`: the bucket is a function of the
+   turn pattern, so the same bucket, or the old buckets feeding it if the count changed).
 
 A count pass over the whole new graph (one depth-first search per start node, no rows) gives
-each start's route count and largest radix; a reused range whose base rows do not add up to
-those counts is an error, never a published version. The rows, the files and the content hash
+each start's route count and largest radix; reused base rows that do not add up to those
+counts are an error (the routes stage is removed), never a published version. The rows, the files and the content hash
 equal those of a full build of the same extract (finalize sorts every bucket by
 (tp, start, path), whatever the shard plan).
 """
@@ -40,7 +41,6 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-import pyarrow as pa
 import pyarrow.parquet as pq
 from numba import njit
 
@@ -242,16 +242,34 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     prog.close()
     t_enum = time.perf_counter() - t1
 
+    # reused ranges: shard folders without rows; finalize takes their rows from the base
     t2 = time.perf_counter()
     reused_idx = [i for i, r in enumerate(rebuilt) if not r]
-    reused_rows = _fill_reused(version, cfg, base, ga, ranges, reused_idx, affected,
-                               new_of_old, per_start, per_radix, m, folders, workers)
-    t_reuse = time.perf_counter() - t2
-
+    reuse = np.zeros(ga.n_nodes, bool)
+    for i in reused_idx:
+        lo, hi = ranges[i]
+        reuse[lo:hi] = True
+        folders[i] = shards.ShardRowsWriter(version, cfg, i, graph=ga).close(
+            int(per_radix[lo:hi].max()) if hi > lo else 1, 0.0)
+    base_rows = BaseRows(base, reuse & ~affected, new_of_old)
+    if (reuse & affected).any():
+        raise WarehouseError("incremental plan: an affected start node in a reused range")
     t3 = time.perf_counter()
     shards.finalize(version, cfg, [folders[i] for i in range(len(ranges))], graph=ga,
-                    workers=workers)
+                    workers=workers, extra=base_rows if reused_idx else None)
     t_final = time.perf_counter() - t3
+    bad = np.flatnonzero(reuse & (base_rows.got != per_start))
+    if bad.size:
+        import shutil
+
+        shutil.rmtree(version.stage_path("routes"), ignore_errors=True)
+        b = int(bad[0])
+        raise WarehouseError(
+            f"{base.path}: start node {b} has {base_rows.got[b]} routes in the base version, "
+            f"the new graph counts {per_start[b]}; the base version does not match its "
+            "graph. Rebuild without --osc (a full build).")
+    reused_rows = base_rows.rows
+    t_reuse = base_rows.seconds + (t3 - t2)
     total = int(per_len.sum())
     changed_locs = np.unique(ga.node_location[changed]).size
     out = {
@@ -268,8 +286,8 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
                    "enumerated": total - int(reused_rows)},
         "depth": m - 1,
         "seconds": {"match": round(t_match, 3), "count": round(t_count, 3),
-                    "enumerate": round(t_enum, 3), "reuse": round(t_reuse, 3),
-                    "finalize": round(t_final, 3),
+                    "enumerate": round(t_enum, 3),
+                    "finalize": round(t_final, 3), "reuse_in_finalize": round(t_reuse, 3),
                     "total": round(time.perf_counter() - t0, 3)},
     }
     log.info("incremental routes: %d changed nodes, %d of %d start nodes affected; shards "
@@ -279,104 +297,77 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
 
 
 @njit(cache=True, nogil=True)
-def _scatter(start, path, tp, d0, d1, d2, fine, new_of_old, slot, n_slots, fine_n):
-    """Rows whose start maps to a reused shard (slot[new start] = k >= 0), grouped by
-    (k, fine bucket): (rows (R, 6), offsets (n_slots * fine_n + 1), routes per new start)."""
+def _gather(start, path, tp, d0, d1, d2, new_of_old, reuse, want, hashed, n_buckets):
+    """Rows (R, 6) whose start maps to a new start with reuse[new] set, the start mapped;
+    with ``hashed`` only rows whose bucket (splitmix64(tp) % n_buckets) is ``want``."""
     n = start.shape[0]
-    nk = n_slots * fine_n
-    cnt = np.zeros(nk + 1, np.int64)
-    key = np.full(n, -1, np.int64)
+    keep = np.zeros(n, np.bool_)
+    c = 0
     for i in range(n):
         s = new_of_old[start[i]]
-        if s >= 0 and slot[s] >= 0:
-            key[i] = slot[s] * fine_n + fine[i]
-            cnt[key[i] + 1] += 1
-    for j in range(nk):
-        cnt[j + 1] += cnt[j]
-    rows = np.empty((cnt[nk], 6), np.uint64)
-    pos = cnt[:nk].copy()
-    per = np.zeros(slot.shape[0], np.int64)
+        if s >= 0 and reuse[s]:
+            if hashed:
+                z = tp[i] + np.uint64(0x9E3779B97F4A7C15)
+                z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+                z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+                z = z ^ (z >> np.uint64(31))
+                if np.int64(z % np.uint64(n_buckets)) != want:
+                    continue
+            keep[i] = True
+            c += 1
+    rows = np.empty((c, 6), np.uint64)
+    p = 0
     for i in range(n):
-        k = key[i]
-        if k < 0:
-            continue
-        p = pos[k]
-        s = new_of_old[start[i]]
-        rows[p, 0] = s
-        rows[p, 1] = path[i]
-        rows[p, 2] = tp[i]
-        rows[p, 3] = d0[i]
-        rows[p, 4] = d1[i]
-        rows[p, 5] = d2[i]
-        pos[k] = p + 1
-        per[s] += 1
-    return rows, cnt, per
+        if keep[i]:
+            rows[p, 0] = new_of_old[start[i]]
+            rows[p, 1] = path[i]
+            rows[p, 2] = tp[i]
+            rows[p, 3] = d0[i]
+            rows[p, 4] = d1[i]
+            rows[p, 5] = d2[i]
+            p += 1
+    return rows
 
 
-def _fill_reused(version: Version, cfg: Config, base: Version, ga: GraphArrays,
-                 ranges: list[tuple[int, int]], reused_idx: list[int], affected: np.ndarray,
-                 new_of_old: np.ndarray, per_start: np.ndarray, per_radix: np.ndarray, m: int,
-                 folders: dict[int, Path], workers: int = 1) -> int:
-    """Write the reused shards from the base version's files, one length at a time."""
-    if not reused_idx:
-        return 0
-    writers = {i: shards.ShardRowsWriter(version, cfg, i, graph=ga) for i in reused_idx}
-    slot = np.full(ga.n_nodes, -1, np.int64)
-    for k, i in enumerate(reused_idx):
-        lo, hi = ranges[i]
-        slot[lo:hi] = np.where(affected[lo:hi], -1, k)
-    fine_n = shards.FINE
-    got = np.zeros(ga.n_nodes, np.int64)
-    t0 = time.perf_counter()
-    binfo = routes_info(base)
-    prog = Progress(len(binfo["lengths"]), "routes: reused rows")
-    cols = ("start", "path", "tp", "d0", "d1", "d2")
-    lock = threading.Lock()
+class BaseRows:
+    """The rows of reused start nodes for one new (length, bucket), read from the base
+    version's files of that length: the same bucket when the bucket count is unchanged (the
+    bucket is a function of the turn pattern), else the old buckets that feed it. Counts the
+    rows per new start node (:attr:`got`) for the check against the new graph's counts."""
 
-    def one(length: int) -> None:
-        files = layout.length_files(base.stage_path("routes"), length)
-        if files:
-            t = pa.concat_tables([pq.read_table(f, columns=list(cols)) for f in files])
-            arr = [np.ascontiguousarray(t.column(c).to_numpy()) for c in cols]
-            del t
-            fine = shards.fine_buckets(arr[2])
-            rows, off, per = _scatter(arr[0].astype(np.int64), arr[1], arr[2], arr[3], arr[4],
-                                      arr[5], fine, new_of_old, slot, len(reused_idx), fine_n)
-            del arr, fine
-            for k, i in enumerate(reused_idx):
-                o = off[k * fine_n:(k + 1) * fine_n + 1]
-                if o[-1] > o[0]:
-                    writers[i].add(length, rows[o[0]:o[-1]], o - o[0])
-            with lock:
-                got[:] += per
-        with lock:
-            prog.update()
+    COLS = ("start", "path", "tp", "d0", "d1", "d2")
 
-    try:
-        lengths = sorted(int(k) for k in binfo["lengths"])
-        if workers > 1:
-            from concurrent.futures import ThreadPoolExecutor
+    def __init__(self, base: Version, reuse: np.ndarray, new_of_old: np.ndarray):
+        self.root = base.stage_path("routes")
+        self.nb = {int(k): int(e["n_buckets"]) for k, e in routes_info(base)["lengths"].items()
+                   if e.get("rows")}
+        self.reuse, self.new_of_old = reuse, new_of_old
+        self.got = np.zeros(reuse.size, np.int64)
+        self.rows = 0
+        self.seconds = 0.0
+        self._lock = threading.Lock()
 
-            with ThreadPoolExecutor(workers) as ex:
-                list(ex.map(one, lengths[::-1]))  # the longest (largest) lengths first
-        else:
-            for length in lengths:
-                one(length)
-        prog.close()
-        reused = 0
-        for i in reused_idx:
-            lo, hi = ranges[i]
-            if not np.array_equal(got[lo:hi], per_start[lo:hi]):
-                bad = lo + int(np.flatnonzero(got[lo:hi] != per_start[lo:hi])[0])
-                raise WarehouseError(
-                    f"{base.path}: start node {bad} has {got[bad]} routes in the base version, "
-                    f"the new graph counts {per_start[bad]}; the base version does not match "
-                    "its graph. Rebuild without --osc (a full build).")
-            reused += int(got[lo:hi].sum())
-            folders[i] = writers[i].close(int(per_radix[lo:hi].max()) if hi > lo else 1,
-                                          (time.perf_counter() - t0) / len(reused_idx))
-        return reused
-    except BaseException:
-        for wr in writers.values():
-            wr.abort()
-        raise
+    def __call__(self, length: int, bucket: int, n_buckets: int) -> np.ndarray:
+        t0 = time.perf_counter()
+        nb_old = self.nb.get(length)
+        if nb_old is None:
+            return np.empty((0, 6), np.uint64)
+        if n_buckets <= nb_old:  # old buckets b' with b' % n_buckets == bucket, whole
+            olds, hashed = list(range(bucket, nb_old, n_buckets)), False
+        else:  # old bucket bucket % nb_old, only the rows now in this bucket
+            olds, hashed = [bucket % nb_old], True
+        parts = []
+        for b in olds:
+            for f in layout.length_files(self.root, length, b):
+                t = pq.read_table(f, columns=list(self.COLS))
+                arr = [np.ascontiguousarray(t.column(c).to_numpy()) for c in self.COLS]
+                del t
+                parts.append(_gather(arr[0].astype(np.int64), *arr[1:], self.new_of_old,
+                                     self.reuse, bucket, hashed, n_buckets))
+        rows = np.concatenate(parts) if parts else np.empty((0, 6), np.uint64)
+        per = np.bincount(rows[:, 0].astype(np.int64), minlength=self.got.size)
+        with self._lock:
+            self.got += per
+            self.rows += rows.shape[0]
+            self.seconds += time.perf_counter() - t0
+        return rows

@@ -513,13 +513,16 @@ def _read_range(folder: Path, length: int, a: int, b: int) -> np.ndarray:
 
 
 def bucket_table(ga: GraphArrays, folders: list[Path], length: int, bucket: int,
-                 n_buckets: int, timing: dict[str, float] | None = None
-                 ) -> pa.Table:
+                 n_buckets: int, timing: dict[str, float] | None = None,
+                 extra: Any = None) -> pa.Table:
     """The rows of one (length, bucket) from every shard, sorted by (tp, start, path).
-    ``folders``: the shard folders holding this length."""
+    ``folders``: the shard folders holding this length; ``extra(length, bucket, n_buckets)``:
+    more rows of that bucket ((R, 6) uint64, e.g. taken from an earlier version)."""
     a, b = fine_range(bucket, n_buckets)
     t0 = time.perf_counter()
     parts = [_read_range(f, length, a, b) for f in folders]
+    if extra is not None:
+        parts.append(extra(length, bucket, n_buckets))
     rows = np.concatenate(parts) if parts else np.empty((0, ROW_WORDS), np.uint64)
     del parts
     t1 = time.perf_counter()
@@ -538,8 +541,10 @@ def bucket_table(ga: GraphArrays, folders: list[Path], length: int, bucket: int,
 
 
 def finalize(version: Version, cfg: Config, shard_folders: list[Path] | None = None,
-             graph: Any = None, workers: int = 1) -> Path:
-    """Merge the shards into the published ``routes`` stage (atomic), one bucket at a time."""
+             graph: Any = None, workers: int = 1, extra: Any = None) -> Path:
+    """Merge the shards into the published ``routes`` stage (atomic), one bucket at a time.
+    ``extra``: rows of the start nodes of shards written without rows (see
+    :func:`bucket_table`); the plan's totals count them."""
     ga = graph_for(version, graph)
     digest = routes_digest(ga, cfg)
     info0 = version.stage_info("routes") if version.manifest_path.exists() else None
@@ -599,7 +604,7 @@ def finalize(version: Version, cfg: Config, shard_folders: list[Path] | None = N
         def one(task: tuple[int, int]) -> tuple[int, int, int, int, int, int]:
             length, b = task
             tm = {"read": 0.0, "columns": 0.0, "sort": 0.0}
-            t = bucket_table(ga, have[length], length, b, nbs[length], tm)
+            t = bucket_table(ga, have[length], length, b, nbs[length], tm, extra)
             if t.num_rows == 0:
                 return length, b, 0, 0, 0
             layout.bucket_dir(tmp, length, b).mkdir(parents=True, exist_ok=True)
