@@ -105,7 +105,9 @@ def check_equal_to_full(tmp: Path, wh: Warehouse, r: dict) -> None:
     files = {k: x[CHECKSUM] for k, x in v.manifest()["files"].items() if k.startswith("routes/")}
     ffiles = {k: x[CHECKSUM] for k, x in fv.manifest()["files"].items() if k.startswith("routes/")}
     assert files == ffiles and files  # byte-identical route files
-    assert v.stage_info("routes")["total"] == fv.stage_info("routes")["total"]
+    a, b = v.stage_info("routes"), fv.stage_info("routes")
+    for k in ("total", "lengths", "max_code_bits", "max_path_bits", "files", "bytes"):
+        assert a[k] == b[k], k
 
 
 def test_street_leaves_car_network(tmp_path):
