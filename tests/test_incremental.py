@@ -311,3 +311,23 @@ def test_base_rows_bucket_hash_matches_the_route_files():
     half = np.arange(tp.size) % 2 == 0
     rows = incremental._gather(start, z, tp, z, z, z, start[::-1].copy(), half, 0, False, 1)
     assert np.array_equal(rows[:, 0], start[::-1][half[start[::-1]]])
+
+
+def test_newer_extract_incremental(tmp_path):
+    """``--osm NEWER --incremental``: a newer extract given as is (here: the base with a
+    change file applied by hand)."""
+    from bsdpipe.ingest.changes import apply_changes
+
+    wh = base_build(tmp_path / "wh")
+    newer, _ = apply_changes(LONDON, [reclass(tmp_path, LIMEBURNER, "footway", "n.osc")],
+                             tmp_path / "newer")
+    p = run_cli("build", "--city", CITY, "--osm", str(newer), "--incremental", "--json", "-q",
+                root=tmp_path / "wh")
+    assert p.returncode == 0, p.stderr
+    cs = json.loads(p.stdout)["change_set"]
+    assert cs["source"] == {"extract": str(newer.resolve())}
+    assert 0 < cs["shards"]["rebuilt"] < cs["shards"]["total"]
+    fv = full_build(tmp_path / "full", newer)
+    assert content_hash(wh.current(CITY)) == content_hash(fv)
+    p = run_cli("build", "--city", CITY, "--incremental", root=tmp_path / "wh")
+    assert p.returncode == 2 and "--incremental needs --osm" in p.stderr
