@@ -20,7 +20,7 @@ flags. So, given the new version's graph and the published (base) version:
    (the shortest unaffected gaps are rebuilt too, to keep the shard count small), each within
    the usual shard limits. Affected ranges are enumerated as in a full build
    (:func:`bsdpipe.stages.shards.build_shard`); unaffected ranges get shard folders without
-   rows, and the usual finalize, writing each (length, bucket) file, takes their rows from the
+   rows (:func:`bsdpipe.stages.shards.write_empty_shard`), and the usual finalize, writing each (length, bucket) file, takes their rows from the
    base version's file(s) of that bucket (:class:`BaseRows`: the bucket is a function of the
    turn pattern, so the same bucket, or the old buckets feeding it if the count changed).
 
@@ -249,8 +249,8 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     for i in reused_idx:
         lo, hi = ranges[i]
         reuse[lo:hi] = True
-        folders[i] = shards.ShardRowsWriter(version, cfg, i, graph=ga).close(
-            int(per_radix[lo:hi].max()) if hi > lo else 1, 0.0)
+        folders[i] = shards.write_empty_shard(
+            version, cfg, i, int(per_radix[lo:hi].max()) if hi > lo else 1, graph=ga)
     base_rows = BaseRows(base, reuse & ~affected, new_of_old)
     if (reuse & affected).any():
         raise WarehouseError("incremental plan: an affected start node in a reused range")

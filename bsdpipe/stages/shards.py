@@ -232,19 +232,6 @@ def _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per
 
 
 @njit(cache=True, nogil=True)
-def _fine_all(tp, out):
-    for i in range(tp.shape[0]):
-        out[i] = _fine(tp[i])
-
-
-def fine_buckets(tp: np.ndarray) -> np.ndarray:
-    """The fine bucket (int64) of each turn pattern, as the shard runs order their rows."""
-    out = np.empty(tp.shape[0], np.int64)
-    _fine_all(np.ascontiguousarray(tp, dtype=np.uint64), out)
-    return out
-
-
-@njit(cache=True, nogil=True)
 def _shard_pass(indptr, dst, turn, loc, bsd, n_loc, lo, hi, m, mode, fine_counts, pos, rows,
                 stats):
     visited = np.zeros(n_loc, np.bool_)
@@ -428,51 +415,28 @@ def build_shard(version: Version, cfg: Config, index: int, graph: Any = None,
     return final
 
 
-class ShardRowsWriter:
-    """Write shard ``index`` of the plan from rows already known, one length at a time, in the
-    layout :func:`build_shard` writes (rows grouped by fine bucket, offsets, ``done.json``;
-    renamed into place by :meth:`close`). Used where the rows of a start-node range are taken
-    from an earlier version instead of being enumerated again."""
-
-    def __init__(self, version: Version, cfg: Config, index: int, graph: Any = None,
-                 workers: int = 1):
-        ga = graph_for(version, graph)
-        self.plan = plan(version, cfg, workers, ga)
-        ranges = self.plan["ranges"]
-        self.index, (self.lo, self.hi) = index, ranges[index]
-        root = version.stage_path(WORK_DIR) / self.plan["digest"]
-        self.final = root / f"shard-{index:05d}-of-{len(ranges):05d}"
-        self.tmp = root / f".inprogress-{self.final.name}-{os.getpid()}-{threading.get_ident()}"
-        self.tmp.mkdir(parents=True)
-        self.counts: dict[str, int] = {}
-
-    def add(self, length: int, rows: np.ndarray, offsets: np.ndarray | None = None) -> None:
-        """The rows (R, 6) uint64 start, path, tp, d0, d1, d2 of one length, in any order; or
-        already grouped by fine bucket, with ``offsets`` (FINE + 1) giving the groups."""
-        if rows.shape[0] == 0:
-            return
-        if offsets is None:
-            f = fine_buckets(rows[:, 2])
-            offsets = np.zeros(FINE + 1, np.int64)
-            np.cumsum(np.bincount(f, minlength=FINE), out=offsets[1:])
-            rows = rows[np.argsort(f, kind="stable")]
-        np.ascontiguousarray(rows).tofile(self.tmp / f"len-{length:02d}.keys")
-        np.save(self.tmp / f"len-{length:02d}.off.npy", offsets)
-        self.counts[str(length)] = int(rows.shape[0])
-
-    def close(self, max_radix: int, seconds: float) -> Path:
-        info = {"digest": self.plan["digest"], "shard": self.index,
-                "start_nodes": [self.lo, self.hi], "counts": self.counts,
-                "total": sum(self.counts.values()), "max_radix": str(max_radix),
-                "seconds": round(seconds, 3), "from": "reused"}
-        (self.tmp / "done.json").write_text(json.dumps(info))
-        if self.final.exists():
-            shutil.rmtree(self.final)
-        os.rename(self.tmp, self.final)
-        return self.final
-
-    def abort(self) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
+def write_empty_shard(version: Version, cfg: Config, index: int, max_radix: int,
+                      graph: Any = None, workers: int = 1) -> Path:
+    """Record shard ``index`` of the plan as done without rows (``done.json`` only, atomic):
+    for a start-node range whose rows :func:`finalize` takes from elsewhere (its ``extra``).
+    ``max_radix``: the largest radix of the range's routes (:func:`count_routes`)."""
+    ga = graph_for(version, graph)
+    pl_ = plan(version, cfg, workers, ga)
+    ranges = pl_["ranges"]
+    lo, hi = ranges[index]
+    root = version.stage_path(WORK_DIR) / pl_["digest"]
+    final = root / f"shard-{index:05d}-of-{len(ranges):05d}"
+    if (final / "done.json").is_file():
+        return final
+    tmp = root / f".inprogress-{final.name}-{os.getpid()}-{threading.get_ident()}"
+    tmp.mkdir(parents=True)
+    info = {"digest": pl_["digest"], "shard": index, "start_nodes": [lo, hi], "counts": {},
+            "total": 0, "max_radix": str(max_radix), "seconds": 0.0, "rows": "elsewhere"}
+    (tmp / "done.json").write_text(json.dumps(info))
+    if final.exists():
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    return final
 
 
 # -- finalize --------------------------------------------------------------------------------
