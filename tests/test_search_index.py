@@ -181,8 +181,7 @@ def test_threaded_kernels_equal_serial(grid_wh, monkeypatch):
     search_index.set_threads(2)
     monkeypatch.setattr(search_index, "PARALLEL_MIN_ROWS", 0)
     monkeypatch.setattr(search_index, "_PAR_TURNS_MIN_QUERIES", 0)
-    monkeypatch.setattr(search_index, "SERIAL_MAX_RUN", 0)
-    for i in range(len(qw)):  # single turn-filtered queries through the threaded kernel
+    for i in range(len(qw)):  # single turn-filtered queries (serial) == the threaded batch
         s, p, h = ix.query(qw[i], int(tps[i]), 6)
         c = int(want_tp[3][i])
         assert np.array_equal(s, want_tp[0][i, :c]) and np.array_equal(h, want_tp[2][i, :c])

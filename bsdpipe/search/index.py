@@ -7,13 +7,15 @@ use, ``start`` uint32, ``path`` uint64, and per bucket the sorted distinct turn 
 the offsets of their runs. A query is one call of a numba kernel:
 
 - turn-filtered: ``bucket = splitmix64(tp) % n_buckets`` (as the writer), a binary search for
-  ``tp`` among that bucket's patterns, then a top-k insertion over the run;
+  ``tp`` among that bucket's patterns, then the tiled top-k of ``search.fastscan`` over the
+  run (one serial kernel call, any run length);
 - no turn filter: the rows are split into blocks scanned by numba threads (``prange``), each
-  keeping its own top-k; the block results are merged. Threads start only for scans of at
-  least ``PARALLEL_MIN_ROWS`` rows (below that, one thread: see the note at the kernels). The hot loop reads only ``words``
-  (w x 8 bytes per row); ``start``/``path`` are read for rows that tie or beat the k-th best.
-- batches: turn-filtered queries run in parallel over queries; unfiltered ones in parallel
-  over row blocks, every query of the batch scanning a cache-sized chunk before the next.
+  keeping its own top-k (``fastscan.scan_blocks``); the block results are merged. Threads
+  start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one thread). The
+  distance pass reads only ``words`` (w x 8 bytes per row); ``start``/``path`` are read for
+  rows that tie or beat the k-th best.
+- batches: turn-filtered queries run in parallel over chunks of queries; unfiltered ones in
+  parallel over row blocks, every query of the batch scanning a block before the next.
 
 The order is the project's total order (hamming, start, path) ascending, compared as a whole
 key, so row order inside the arrays does not matter and no sort is needed at load time.
@@ -39,14 +41,14 @@ import numpy as np
 from numba import njit, prange
 
 from bsdpipe.core.errors import SchemaError, WarehouseError
+from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_range
 
 log = logging.getLogger(__name__)
 
 _U64 = np.uint64
-#: rows per block of the parallel unfiltered scan (per thread: a run of blocks)
+#: rows per block of the parallel unfiltered scan (per thread: a run of blocks; in a batch
+#: every query scans a block, 1.5 MB at three words a row, before the next block)
 SCAN_BLOCK = 1 << 16
-#: rows per chunk that every query of an unfiltered batch scans before the next chunk
-BATCH_CHUNK = 4096
 
 
 # -- kernels ---------------------------------------------------------------------------------
@@ -113,20 +115,6 @@ def topk_insert(h, r, start, path, bh, br, cnt, k):
 
 
 @njit(inline="always")
-def _topk_range(words, start, path, lo, hi, q, w, k, bh, br):
-    cnt = 0
-    thr = np.int64(1 << 30)  # distances above the k-th best cannot enter
-    for r in range(lo, hi):
-        h = hamming_row(words, r, q, w)
-        if h > thr:
-            continue
-        cnt = topk_insert(h, r, start, path, bh, br, cnt, k)
-        if cnt == k:
-            thr = bh[k - 1]
-    return cnt
-
-
-@njit(inline="always")
 def _find_run(keys, key_lo, run_lo, nb, tp):
     """(lo, hi) rows of pattern tp (lo == hi when absent)."""
     b = np.int64(_splitmix64(tp) % np.uint64(nb)) if nb > 1 else 0
@@ -144,76 +132,32 @@ def _find_run(keys, key_lo, run_lo, nb, tp):
 
 
 @njit(cache=True, nogil=True)
-def _run_len(keys, key_lo, run_lo, nb, tp):
+def _query_turns(words, start, path, keys, key_lo, run_lo, nb, q, tp, k, bh, br, buf):
+    """One turn-filtered query: the pattern's run found, then the tiled top-k over it."""
     lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
-    return hi - lo
+    return scan_range(words, start, path, lo, hi, q, k, bh, br, buf), hi - lo
 
 
-@njit(cache=True, nogil=True)
-def _query_turns(words, start, path, keys, key_lo, run_lo, nb, q, tp, k, bh, br):
-    """One turn-filtered query (serial build: fastest for short runs; see SERIAL_MAX_RUN)."""
-    lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
-    return _topk_range(words, start, path, lo, hi, q, words.shape[1], k, bh, br), hi - lo
+#: turn-filtered queries per work item of the threaded batch (one distance buffer each)
+TURNS_CHUNK = 256
 
 
 def _batch_turns_py(words, start, path, keys, key_lo, run_lo, nb, qs, tps, k, out_h, out_r,
                     counts):
-    w = words.shape[1]
-    for i in prange(qs.shape[0]):
-        lo, hi = _find_run(keys, key_lo, run_lo, nb, tps[i])
-        counts[i] = _topk_range(words, start, path, lo, hi, qs[i], w, k, out_h[i], out_r[i])
-
-
-def _scan_blocks_py(words, start, path, q, k, block, out_h, out_r, counts):
-    n = words.shape[0]
-    w = words.shape[1]
-    nblocks = out_h.shape[0]
-    for b in prange(nblocks):
-        lo = b * block
-        hi = min(n, lo + block)
-        counts[b] = _topk_range(words, start, path, lo, hi, q, w, k, out_h[b], out_r[b])
-
-
-def _batch_scan_py(words, start, path, qs, k, nblocks, chunk, out_h, out_r, counts):
-    """out_* (nblocks, Q, k): per row block, every query's top-k over that block."""
-    n = words.shape[0]
-    w = words.shape[1]
     nq = qs.shape[0]
-    per = (n + nblocks - 1) // nblocks
-    for b in prange(nblocks):
-        lo = b * per
-        hi = min(n, lo + per)
-        thr = np.full(nq, np.int64(1 << 30))
-        for c0 in range(lo, hi, chunk):
-            c1 = min(hi, c0 + chunk)
-            for i in range(nq):
-                q = qs[i]
-                bh = out_h[b, i]
-                br = out_r[b, i]
-                cnt = counts[b, i]
-                t = thr[i]
-                for r in range(c0, c1):
-                    h = hamming_row(words, r, q, w)
-                    if h > t:
-                        continue
-                    cnt = topk_insert(h, r, start, path, bh, br, cnt, k)
-                    if cnt == k:
-                        t = bh[k - 1]
-                counts[b, i] = cnt
-                thr[i] = t
+    for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
+        buf = np.empty(TILE, np.uint8)
+        for i in range(c * TURNS_CHUNK, min(nq, (c + 1) * TURNS_CHUNK)):
+            lo, hi = _find_run(keys, key_lo, run_lo, nb, tps[i])
+            counts[i] = scan_range(words, start, path, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
 
 
-# The kernels are numba's threaded (parallel=True) builds, run on one thread unless the work
-# is at least PARALLEL_MIN_ROWS row visits: launching threads costs ~0.1 ms on an idle machine
-# and milliseconds when the cores are shared, and numba's serial builds of these loops
-# measured 6-40x slower than the threaded build on one thread (Vancouver and London, n = 40).
+# The batch kernels are numba's threaded (parallel=True) builds, run on one thread unless the
+# work is at least PARALLEL_MIN_ROWS row visits: launching threads costs ~0.1 ms on an idle
+# machine and milliseconds when the cores are shared. The scan loops themselves live in
+# ``search.fastscan`` (tiles of branch-free vectorised distances, then the top-k insertion).
 _batch_turns_par = njit(cache=True, nogil=True, parallel=True)(_batch_turns_py)
-_scan_blocks_par = njit(cache=True, nogil=True, parallel=True)(_scan_blocks_py)
-_batch_scan_par = njit(cache=True, nogil=True, parallel=True)(_batch_scan_py)
 
-#: a single turn-filtered query whose pattern has at most this many rows runs the serial
-#: kernel (its call costs ~2.5 us; the threaded build's ~8 us, but it scans long runs faster)
-SERIAL_MAX_RUN = 512
 #: row visits (rows x queries) from which a call runs on numba's threads
 PARALLEL_MIN_ROWS = 1 << 22
 _PAR_TURNS_MIN_QUERIES = 1 << 14
@@ -225,8 +169,7 @@ def _par(work: int) -> bool:
 
 @contextlib.contextmanager
 def _threads(parallel: bool):
-    """Run the threaded build on one thread unless ``parallel`` (measured: numba's serial
-    build of the scan loop ran 40x slower than the threaded build on one thread)."""
+    """Run the threaded build on one thread unless ``parallel``."""
     prev = numba.get_num_threads()
     if not parallel and prev > 1:
         numba.set_num_threads(1)
@@ -282,23 +225,12 @@ class LengthIndex:
         if tp is None:
             h, r = self.scan(qq, k)
         else:
-            t = _U64(tp)
-            if _run_len(self.keys, self.key_lo, self.run_lo, self.n_buckets, t) <= SERIAL_MAX_RUN:
-                bh1 = np.empty(k, np.int64)
-                br1 = np.empty(k, np.int64)
-                c, _ = _query_turns(self.words, self.start, self.path, self.keys, self.key_lo,
-                                    self.run_lo, self.n_buckets, qq, t, k, bh1, br1)
-                h, r = bh1[:c].astype(np.int32), br1[:c]
-            else:
-                bh = np.empty((1, k), np.int64)
-                br = np.zeros((1, k), np.int64)
-                cnt = np.zeros(1, np.int64)
-                with _threads(False):
-                    _batch_turns_par(self.words, self.start, self.path, self.keys, self.key_lo,
-                                     self.run_lo, self.n_buckets, qq[None, :],
-                                     np.array([tp], dtype=_U64), k, bh, br, cnt)
-                c = int(cnt[0])
-                h, r = bh[0, :c].astype(np.int32), br[0, :c]
+            bh = np.empty(k, np.int64)
+            br = np.empty(k, np.int64)
+            c, _ = _query_turns(self.words, self.start, self.path, self.keys, self.key_lo,
+                                self.run_lo, self.n_buckets, qq, _U64(tp), k, bh, br,
+                                np.empty(TILE, np.uint8))
+            h, r = bh[:c].astype(np.int32), br[:c]
         return self.start[r], self.path[r], h
 
     def scan(self, q: np.ndarray, k: int, block: int | None = None
@@ -311,7 +243,7 @@ class LengthIndex:
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
             with _threads(_par(self.rows)):
-                _scan_blocks_par(self.words, self.start, self.path, q, k, block, oh, orr, cnt)
+                scan_blocks(self.words, self.start, self.path, q, k, block, oh, orr, cnt)
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -339,15 +271,12 @@ class LengthIndex:
             path[valid] = self.path[orr[valid]]
             ham[valid] = oh[valid]
             return start, path, ham, cnt.astype(np.int32)
-        nblocks = max(1, min(numba.get_num_threads() * 4, -(-self.rows // BATCH_CHUNK)))
-        if not _par(self.rows * nq):
-            nblocks = 1
+        nblocks = max(1, -(-self.rows // SCAN_BLOCK))
         oh = np.empty((nblocks, nq, k), np.int64)
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
         with _threads(_par(self.rows * nq)):
-            _batch_scan_par(self.words, self.start, self.path, qs, k, nblocks, BATCH_CHUNK, oh,
-                            orr, cnt)
+            scan_blocks_batch(self.words, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]

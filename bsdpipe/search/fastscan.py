@@ -1,0 +1,187 @@
+"""The unfiltered scan kernel: fused xor + popcount over tiles of packed rows, a running top-k.
+
+The rows of one length are ``words`` (rows, w) uint64, C-contiguous (w = 1..3 descriptor
+words). The scan splits the rows into blocks run on numba threads (``prange``); each block
+walks its rows in tiles of ``TILE`` rows:
+
+1. a branch-free pass computes the tile's distances into a small uint8 buffer
+   (``popcount(word ^ q)`` summed over the w words; LLVM turns the bit-count idiom into the
+   CPU's popcount instruction and vectorises the pass) and the tile's minimum;
+2. when that minimum exceeds the block's running threshold (the k-th best distance so far)
+   the tile holds no candidate and is done; otherwise the rows with distance <= threshold are
+   inserted into the block's sorted top-k by the total order (hamming, start, path), so a tie
+   with the k-th best is decided by (start, path), never by row order.
+
+The per-block lists are merged by the caller (``index.merge_topk``). Results equal the
+reference exactly: every row whose distance is <= the final k-th best of its block is offered
+to the insertion (the threshold only falls, and a row above it can never enter).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+#: rows per tile of the distance pass (the uint8 buffer and the tile's rows stay in L1)
+TILE = 512
+
+
+@njit(inline="always")
+def _pc(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@njit(inline="always")
+def _less(h, s, p, bh, bs, bp):
+    if h != bh:
+        return h < bh
+    if s != bs:
+        return s < bs
+    return p < bp
+
+
+@njit(inline="always")
+def _insert(h, r, start, path, bh, br, cnt, k):
+    """Insert row r (distance h) into the sorted top-k (bh, br)[:cnt]; returns the count."""
+    s = start[r]
+    p = path[r]
+    if cnt == k:
+        last = br[k - 1]
+        if not _less(h, s, p, bh[k - 1], start[last], path[last]):
+            return cnt
+        j = k - 1
+    else:
+        j = cnt
+        cnt += 1
+    while j > 0:
+        o = br[j - 1]
+        if _less(h, s, p, bh[j - 1], start[o], path[o]):
+            bh[j] = bh[j - 1]
+            br[j] = o
+            j -= 1
+        else:
+            break
+    bh[j] = h
+    br[j] = r
+    return cnt
+
+
+@njit(inline="always")
+def _tile_distances(flat, t0, m, q0, q1, q2, w, buf):
+    """Distances of rows t0..t0+m into buf[:m]; returns their minimum. ``flat`` is the
+    (rows * w) view of the words; each tile is sliced first, so the loop indices are provably
+    non-negative (no wraparound selects) and LLVM vectorises the loop with vector popcounts."""
+    mn = np.uint64(255)
+    seg = flat[t0 * w:(t0 + m) * w]
+    if w == 1:
+        for i in range(m):
+            h = _pc(seg[i] ^ q0)
+            buf[i] = h
+            mn = min(mn, h)
+    elif w == 2:
+        for i in range(m):
+            h = _pc(seg[2 * i] ^ q0) + _pc(seg[2 * i + 1] ^ q1)
+            buf[i] = h
+            mn = min(mn, h)
+    else:
+        for i in range(m):
+            h = _pc(seg[3 * i] ^ q0) + _pc(seg[3 * i + 1] ^ q1) + _pc(seg[3 * i + 2] ^ q2)
+            buf[i] = h
+            mn = min(mn, h)
+    return np.int64(mn)
+
+
+@njit(inline="always")
+def _kth_smallest(buf, m, k, mn):
+    """The k-th smallest of buf[:m] (m >= k), by a histogram of the uint8 distances."""
+    hist = np.zeros(256, np.int32)
+    for i in range(m):
+        hist[buf[i]] += 1
+    c = 0
+    d = mn
+    while True:
+        c += hist[d]
+        if c >= k:
+            return d
+        d += 1
+
+
+@njit(inline="always")
+def scan_range(words, start, path, lo, hi, q, k, bh, br, buf):
+    """Top-k of rows lo..hi into (bh, br); returns the count.
+
+    While fewer than k rows are held, a tile of at least k rows first bounds the threshold by
+    its own k-th smallest distance (no row above it can be among the k best), so the insertion
+    sees about k rows instead of every row that beats a still-unsettled running threshold."""
+    w = words.shape[1]
+    flat = words.reshape(-1)
+    q0 = q[0]
+    q1 = q[1] if w > 1 else np.uint64(0)
+    q2 = q[2] if w > 2 else np.uint64(0)
+    cnt = 0
+    thr = np.int64(1 << 30)
+    for t0 in range(lo, hi, TILE):
+        m = min(TILE, hi - t0)
+        mn = _tile_distances(flat, t0, m, q0, q1, q2, w, buf)
+        if mn > thr:
+            continue
+        if cnt < k and m >= k:
+            thr = min(thr, _kth_smallest(buf, m, k, mn))
+        for i in range(m):
+            h = np.int64(buf[i])
+            if h <= thr:
+                cnt = _insert(h, t0 + i, start, path, bh, br, cnt, k)
+                if cnt == k:
+                    thr = bh[k - 1]
+    return cnt
+
+
+def _scan_py(words, start, path, q, k, block, out_h, out_r, counts):
+    n = words.shape[0]
+    for b in prange(out_h.shape[0]):
+        buf = np.empty(TILE, np.uint8)
+        lo = b * block
+        hi = min(n, lo + block)
+        counts[b] = scan_range(words, start, path, lo, hi, q, k, out_h[b], out_r[b], buf)
+
+
+def _scan_batch_py(words, start, path, qs, k, block, out_h, out_r, counts):
+    """out_* (nblocks, Q, k): each row block's top-k for every query (queries inner, so a
+    block's rows are read from cache by all but the first query)."""
+    n = words.shape[0]
+    for b in prange(out_h.shape[0]):
+        buf = np.empty(TILE, np.uint8)
+        lo = b * block
+        hi = min(n, lo + block)
+        for i in range(qs.shape[0]):
+            counts[b, i] = scan_range(words, start, path, lo, hi, qs[i], k, out_h[b, i],
+                                       out_r[b, i], buf)
+
+
+#: threaded builds (run on one thread for small scans by the caller: see ``index._threads``)
+scan_blocks = njit(cache=True, nogil=True, parallel=True)(_scan_py)
+scan_blocks_batch = njit(cache=True, nogil=True, parallel=True)(_scan_batch_py)
+#: serial builds of the same loops
+scan_blocks_serial = njit(cache=True, nogil=True)(_scan_py)
+
+
+def scan(words: np.ndarray, start: np.ndarray, path: np.ndarray, q: np.ndarray, k: int,
+         block: int, kernel=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-block top-k of one query: (hamming (B, k), rows (B, k), counts (B,))."""
+    nblocks = max(1, -(-words.shape[0] // block))
+    oh = np.empty((nblocks, k), np.int64)
+    orr = np.empty((nblocks, k), np.int64)
+    cnt = np.zeros(nblocks, np.int64)
+    if words.shape[0]:
+        (kernel or scan_blocks)(words, start, path, q, k, block, oh, orr, cnt)
+    return oh, orr, cnt
+
+
+
+@njit(cache=True, nogil=True)
+def run_topk(words, start, path, lo, hi, q, k, bh, br, buf):
+    """Top-k of the contiguous rows lo..hi (one turn pattern's run); returns the count."""
+    return scan_range(words, start, path, lo, hi, q, k, bh, br, buf)

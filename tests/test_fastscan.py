@@ -1,0 +1,112 @@
+"""The tiled scan kernels (``search.fastscan``) against a brute-force top-k on hand-made rows.
+
+Rows are built so that ties are everywhere: few distinct descriptors, many rows at the k-th
+distance, (start, path) in an order unrelated to the row order, runs that cross tile and block
+boundaries, k above the row count, and every descriptor width (1, 2, 3 words).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bsdpipe.search import fastscan as F
+from bsdpipe.search import index as X
+from bsdpipe.search.numpy_engine import scan_words
+
+
+def brute(words, start, path, q, lo, hi, k):
+    """(hamming, rows) of the k best rows lo..hi by (hamming, start, path)."""
+    w = words.shape[1]
+    rows = np.arange(lo, hi)
+    h = np.zeros(rows.size, np.int64)
+    for j in range(w):
+        h += np.bitwise_count(words[lo:hi, j] ^ q[j]).astype(np.int64)
+    o = np.lexsort((path[rows], start[rows], h))[:k]
+    return h[o], rows[o]
+
+
+def rows_with_ties(n, w, distinct, seed):
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 2**63, (distinct, w), dtype=np.int64).view(np.uint64)
+    words = np.ascontiguousarray(base[rng.integers(0, distinct, n)])
+    start = rng.permutation(n).astype(np.uint32) // 3  # repeated starts: path decides
+    path = rng.integers(0, 2**40, n).astype(np.uint64)
+    return words, start, path, rng
+
+
+def merged(words, start, path, q, k, block, kernel=None):
+    oh, orr, cnt = F.scan(words, start, path, q, k, block, kernel)
+    m = np.arange(k)[None, :] < cnt[:, None]
+    return X.merge_topk(start, path, oh[m], orr[m], k)
+
+
+@pytest.mark.parametrize("w", [1, 2, 3])
+@pytest.mark.parametrize("n", [1, 9, F.TILE - 1, F.TILE + 1, 3 * F.TILE + 7])
+def test_scan_equals_brute_force(w, n):
+    words, start, path, rng = rows_with_ties(n, w, distinct=5, seed=n * 7 + w)
+    for _ in range(4):
+        q = np.zeros(3, np.uint64)
+        q[:w] = words[rng.integers(0, n)] ^ rng.integers(0, 2**63, w).astype(np.uint64) \
+            & np.uint64(0x0F0F)
+        for k in (1, 4, 25, n + 3):
+            want = brute(words, start, path, q, 0, n, k)
+            for block in (1, 5, F.TILE, 1 << 16):
+                for kernel in (F.scan_blocks, F.scan_blocks_serial):
+                    got = merged(words, start, path, q, k, block, kernel)
+                    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+def test_all_rows_identical_keep_start_path_order():
+    """Every row at the same distance: the top-k is the k smallest (start, path)."""
+    n, k = 2000, 10
+    words = np.zeros((n, 3), np.uint64)
+    words[:, 0] = 0xABCDEF
+    rng = np.random.default_rng(0)
+    start = rng.integers(0, 50, n).astype(np.uint32)
+    path = rng.permutation(n).astype(np.uint64)
+    q = np.array([0xABCDEE, 0, 0], np.uint64)
+    h, r = merged(words, start, path, q, k, 300)
+    assert (h == 1).all()
+    want = np.lexsort((path, start))[:k]
+    assert np.array_equal(r, want)
+
+
+def test_run_topk_ranges_and_batch():
+    """A run inside the rows (any lo, hi), and the batch kernel, equal brute force."""
+    words, start, path, rng = rows_with_ties(5000, 3, distinct=7, seed=4)
+    qs = np.ascontiguousarray(words[rng.integers(0, 5000, 6)] ^ np.uint64(0x11))
+    for lo, hi in ((0, 0), (10, 11), (100, 100 + F.TILE), (37, 4999), (0, 5000)):
+        for q in qs:
+            for k in (1, 10, 700):
+                bh = np.empty(k, np.int64)
+                br = np.empty(k, np.int64)
+                c = F.run_topk(words, start, path, lo, hi, q, k, bh, br,
+                               np.empty(F.TILE, np.uint8))
+                h, r = X.merge_topk(start, path, bh[:c], br[:c], k)
+                want = brute(words, start, path, q, lo, hi, k)
+                assert np.array_equal(h, want[0]) and np.array_equal(r, want[1])
+    k = 9
+    nb = -(-5000 // 700)
+    oh = np.empty((nb, len(qs), k), np.int64)
+    orr = np.empty((nb, len(qs), k), np.int64)
+    cnt = np.zeros((nb, len(qs)), np.int64)
+    F.scan_blocks_batch(words, start, path, qs, k, 700, oh, orr, cnt)
+    for i, q in enumerate(qs):
+        m = np.arange(k)[None, :] < cnt[:, i, None]
+        h, r = X.merge_topk(start, path, oh[:, i][m], orr[:, i][m], k)
+        want = brute(words, start, path, q, 0, 5000, k)
+        assert np.array_equal(h, want[0]) and np.array_equal(r, want[1])
+
+
+def test_equals_numpy_engine_scan():
+    """Rows in (start, path) order: the numpy engine's chunked scan gives the same keys."""
+    words, start, path, rng = rows_with_ties(20000, 3, distinct=11, seed=8)
+    o = np.lexsort((path, start))
+    words, start, path = np.ascontiguousarray(words[o]), start[o], path[o]
+    qs = np.ascontiguousarray(words[rng.integers(0, 20000, 5)] ^ np.uint64(0x101))
+    ref = scan_words(np.ascontiguousarray(words.T), qs, 10)
+    for q, keys in zip(qs, ref):
+        h, r = merged(words, start, path, q, 10, 4096)
+        assert np.array_equal(h, (keys >> np.uint64(32)).astype(np.int32))
+        assert np.array_equal(r, (keys & np.uint64(0xFFFFFFFF)).astype(np.int64))
