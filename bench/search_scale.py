@@ -1,16 +1,35 @@
 """Search cost across city sizes, one length, every structure on the same rows and queries.
 
     python bench/search_scale.py --warehouse DIR --cities london,vancouver,stitched-10x \
-        --length 40 --queries 200 --batch 100000 --json out.json
+        --length 40 --queries 200 --repeats 3 --batch 100000 --bktree --multihash-max 20000000 \
+        --json out.json
 
-Per city (loaded one at a time, freed before the next): the compiled index (turn-filtered
-single query p50, batch queries/s on 1 and on all threads, unfiltered p50 on 1 and on all
-threads), faiss IndexBinaryFlat (1 thread; turn filter as an IDSelectorRange), the BK-tree
-per turn pattern (``--bktree``), DuckDB (turn-filtered, and ``--duckdb-any`` unfiltered
-queries) with the files and row groups its plan read; the memory-bandwidth floor of the
-unfiltered scan (descriptor bytes / single-thread read bandwidth, measured in the run).
-Queries: true routes of the length with each bit flipped at rate 0.25 and their own turn
-pattern. Medians of the per-query times.
+Per city (loaded one at a time, freed before the next):
+
+- turn-filtered, ``--repeats`` passes of ``--queries`` queries each (every pass its own
+  queries, so none finds its pattern's rows in cache from an earlier pass), every structure
+  run back to back on each query: the compiled index (``index_turns``),
+  faiss IndexBinaryFlat with an IDSelectorRange of the pattern's run (1 thread), the BK-tree
+  per turn pattern (``--bktree``, with the share of the run it visits), DuckDB (30 queries);
+  p50 over all timings and the p50 of each pass;
+- why the cost follows the run (first ``--analyse`` queries): rows of the query's pattern, the
+  query's distance to its own route, the k-th best distance in the pattern, the pattern's
+  median distance, the share of the run an exact search must still compare at that distance,
+  and for multi-index hashing with m = 2, 4, 8 blocks (pigeonhole: a row within distance d of
+  the query is within floor(d / m) in some block) the share of the run that passes the block
+  filter and the Hamming-ball probes per table;
+- batch queries/s (turn-filtered) on 1 and on ``--threads`` threads;
+- unfiltered: the index on 1 and ``--threads`` threads, faiss flat (1 thread), faiss
+  IndexBinaryMultiHash (``nhash`` x 16 bits, nflip 1; approximate: recall@k and best-distance
+  agreement against the exact answer; only up to ``--multihash-max`` rows, its tables hold
+  8 bytes a row per table); DuckDB (``--duckdb-any`` queries);
+- the floor of the unfiltered scan: descriptor bytes / single-thread read bandwidth, the
+  bandwidth measured in the same run twice (numpy sum of 256 MB; a compiled xor over the very
+  words array the scan reads), each before and after the unfiltered timings; the floor uses the
+  higher (stricter) of the medians.
+
+Queries: true routes of the length with each bit flipped at rate ``--flip`` and their own turn
+pattern. Load average at start and end of each city.
 """
 
 from __future__ import annotations
@@ -18,6 +37,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import os
 import time
 
@@ -28,7 +48,7 @@ def _p50(ts):
     return round(float(np.median(ts)) * 1000, 4)
 
 
-def queries(ix, count, flip, rng):
+def queries(ix, count, flip, rng, with_rows=False):
     from bsdpipe.stages.routes import unpack
 
     rows = rng.integers(0, ix.rows, count)
@@ -39,101 +59,201 @@ def queries(ix, count, flip, rng):
     bits ^= (rng.random(bits.shape) < flip).astype(bits.dtype)
     bsd = (bits << np.arange(4)).sum(axis=2).astype(np.uint8)
     run = np.searchsorted(ix.run_lo, rows, side="right") - 1
+    if with_rows:
+        return bsd, ix.keys[run], rows
     return bsd, ix.keys[run]
 
 
-def one_city(version, n, nq, batch, flip, seed, bktree, duckdb_any, threads):
+def _block_masks(nbits: int, m: int) -> np.ndarray:
+    """(m, 3) uint64 masks of m disjoint contiguous blocks of the nbits descriptor bits."""
+    masks = np.zeros((m, 3), np.uint64)
+    edges = np.linspace(0, nbits, m + 1).round().astype(int)
+    for b in range(m):
+        for bit in range(edges[b], edges[b + 1]):
+            masks[b, bit // 64] |= np.uint64(1) << np.uint64(bit % 64)
+    return masks
+
+
+def analyse(ix, qw, tps, rows, k):
+    """Distance distribution inside each query's pattern (see the module docstring)."""
+    nbits = 4 * ix.n
+    w = ix.words.shape[1]
+    masks = {m: _block_masks(nbits, m) for m in (2, 4, 8)}
+    rec: dict[str, list] = {"run": [], "d_true": [], "d_k": [], "d_median": [],
+                            "share_le_dk": []}
+    for m in masks:
+        rec[f"mih{m}_share"] = []
+        rec[f"mih{m}_probes"] = []
+    for i in range(len(qw)):
+        lo, hi = ix.run(int(tps[i]))
+        x = ix.words[lo:hi] ^ qw[i, :w][None, :]
+        d = np.bitwise_count(x).sum(axis=1, dtype=np.int64)
+        dk = int(np.sort(d)[min(k, d.size) - 1])
+        rec["run"].append(hi - lo)
+        rec["d_true"].append(int(d[rows[i] - lo]))
+        rec["d_k"].append(dk)
+        rec["d_median"].append(float(np.median(d)))
+        rec["share_le_dk"].append(float((d <= dk).mean()))
+        for m, mk in masks.items():
+            r = dk // m
+            bd = np.stack([np.bitwise_count(x & mk[b, :w][None, :]).sum(axis=1) for b in range(m)])
+            rec[f"mih{m}_share"].append(float((bd.min(axis=0) <= r).mean()))
+            b = nbits // m
+            rec[f"mih{m}_probes"].append(sum(math.comb(b, j) for j in range(r + 1)))
+    out = {key: round(float(np.median(v)), 3) for key, v in rec.items()}
+    out["queries"] = len(qw)
+    out["d_k_p10_p90"] = [int(np.percentile(rec["d_k"], 10)), int(np.percentile(rec["d_k"], 90))]
+    return out
+
+
+def one_city(version, a):
     import faiss
 
     from bsdpipe import search as S
-    from bsdpipe.benchmarks.search import _explain_summary, memory_bandwidth
+    from bsdpipe.benchmarks.peers import _recall
+    from bsdpipe.benchmarks.search import _explain_summary, memory_bandwidth, words_read_bandwidth
     from bsdpipe.search import index as X
     from bsdpipe.search import peers as P
     from bsdpipe.search.duckdb_engine import explain
     from bsdpipe.search.query import pack_descriptors
     from bsdpipe.stages.routes import unpack_turns
 
+    n, nq, k = a.length, a.queries, 10
     stage = S.routes_stage(version)
     t = time.perf_counter()
     ix = X.load_index(stage, n)
-    out = {"rows": ix.rows, "index_load_s": round(time.perf_counter() - t, 2),
+    out = {"load_avg_start": round(os.getloadavg()[0], 2), "rows": ix.rows,
+           "index_load_s": round(time.perf_counter() - t, 2),
            "index_MB": round(ix.nbytes / 1e6, 1), "patterns": int(ix.keys.size)}
-    rng = np.random.default_rng(seed)
-    bsd, tps = queries(ix, nq, flip, rng)
+    rng = np.random.default_rng(a.seed)
+    # every pass draws its own queries (fresh rows, so a pass never finds the previous pass's
+    # runs in cache); all structures answer the same queries of a pass
+    sets = [queries(ix, nq, a.flip, rng, with_rows=True) for _ in range(a.repeats)]
+    bsd, tps, qrows = sets[0]
     qw = pack_descriptors(bsd)
-    runs = np.array([np.subtract(*ix.run(int(tp))[::-1]) for tp in tps])
+    runs = np.array([np.subtract(*ix.run(int(tp))[::-1]) for s_ in sets for tp in s_[1]])
     out["rows_with_pattern_median"] = float(np.median(runs))
     ff = P.FaissFlat(ix, threads=1)
-    bk = P.BKTreeForest(ix) if bktree else None
+    bk = P.BKTreeForest(ix) if a.bktree else None
     X.set_threads(1)
-    lat = {"index_turns": [], "faiss_turns": [], "bk_turns": [], "duckdb_turns": []}
-    agree = 0
-    for i in range(nq):
-        tp = int(tps[i])
-        t0 = time.perf_counter()
-        s, p, h = ix.query(qw[i], tp, 10)
-        t1 = time.perf_counter()
-        d = ff.query(qw[i], tp, 10)
-        t2 = time.perf_counter()
-        lat["index_turns"].append(t1 - t0)
-        lat["faiss_turns"].append(t2 - t1)
-        agree += np.array_equal(d, h)
-        if bk is not None:
-            t3 = time.perf_counter()
-            bk.query(qw[i], tp, 10)
-            lat["bk_turns"].append(time.perf_counter() - t3)
-        if i < 30:
-            t4 = time.perf_counter()
-            S.search(version, bsd[i], unpack_turns(tps[i:i + 1], n)[0], k=10, engine="duckdb")
-            lat["duckdb_turns"].append(time.perf_counter() - t4)
-    out.update({k: _p50(v) for k, v in lat.items() if v})
-    out["faiss_agree"] = f"{agree}/{nq}"
+    faiss.omp_set_num_threads(1)
+    names = ["index_turns", "faiss_turns"] + (["bk_turns"] if bk is not None else [])
+    lat = {nm: [] for nm in names}
+    passes = {nm: [] for nm in names}
+    agree = {"faiss": 0, "bk": 0}
+    visited = []
+    for rep in range(a.repeats):
+        pb, ptps, _ = sets[rep]
+        pqw = pack_descriptors(pb)
+        cur = {nm: [] for nm in names}
+        for i in range(nq):
+            tp = int(ptps[i])
+            t0 = time.perf_counter()
+            s, p, h = ix.query(pqw[i], tp, k)
+            t1 = time.perf_counter()
+            d = ff.query(pqw[i], tp, k)
+            t2 = time.perf_counter()
+            cur["index_turns"].append(t1 - t0)
+            cur["faiss_turns"].append(t2 - t1)
+            agree["faiss"] += np.array_equal(d, h)
+            if bk is not None:
+                t3 = time.perf_counter()
+                got = bk.query(pqw[i], tp, k)
+                cur["bk_turns"].append(time.perf_counter() - t3)
+                agree["bk"] += all(np.array_equal(x, y) for x, y in zip(got, (s, p, h)))
+                lo, hi = ix.run(tp)
+                visited.append(bk.visited / max(1, hi - lo))
+        for nm in names:
+            lat[nm] += cur[nm]
+            passes[nm].append(_p50(cur[nm]))
+    out.update({nm: _p50(v) for nm, v in lat.items()})
+    out["turns_pass_p50s"] = passes
+    out["faiss_agree"] = f"{agree['faiss']}/{nq * a.repeats}"
+    if bk is not None:
+        out["bk_agree"] = f"{agree['bk']}/{nq * a.repeats}"
+        out["bk_visited_share_median"] = round(float(np.median(visited)), 3)
+    ts = []
+    for i in range(min(30, nq)):
+        t4 = time.perf_counter()
+        S.search(version, bsd[i], unpack_turns(tps[i:i + 1], n)[0], k=k, engine="duckdb")
+        ts.append(time.perf_counter() - t4)
+    out["duckdb_turns"] = _p50(ts)
     plan = _explain_summary(explain(version, bsd[0], unpack_turns(tps[:1], n)[0]))
-    out["duckdb_turns_plan"] = {k: plan[k] for k in ("files", "row_groups", "rows_scanned")}
+    out["duckdb_turns_plan"] = {key: plan[key] for key in ("files", "row_groups", "rows_scanned")}
+    if a.analyse:
+        m = min(a.analyse, nq)
+        out["pattern_distances"] = analyse(ix, qw[:m], tps[:m], qrows[:m], k)
+    del bk
+    gc.collect()
     # batches
-    bb, btp = queries(ix, batch, flip, rng)
+    bb, btp = queries(ix, a.batch, a.flip, rng)
     bqw = pack_descriptors(bb)
-    for th in (1, threads):
+    for th in (1, a.threads):
         X.set_threads(th)
         ts = []
         for _ in range(3):
             t0 = time.perf_counter()
-            ix.query_batch(bqw, btp, 10)
+            ix.query_batch(bqw, btp, k)
             ts.append(time.perf_counter() - t0)
-        out[f"index_batch_qps_{th}t"] = round(batch / float(np.median(ts)))
-    # unfiltered
-    na = min(nq, 20)
-    for th in (1, threads):
-        X.set_threads(th)
-        old = X.PARALLEL_MIN_ROWS
-        X.PARALLEL_MIN_ROWS = 0 if th > 1 else old
-        ts = []
-        for i in range(na):
-            t0 = time.perf_counter()
-            ix.query(qw[i], None, 10)
-            ts.append(time.perf_counter() - t0)
-        X.PARALLEL_MIN_ROWS = old
-        out[f"index_any_{th}t"] = _p50(ts)
-    faiss.omp_set_num_threads(1)
-    ts = []
+        out[f"index_batch_qps_{th}t"] = round(a.batch / float(np.median(ts)))
+    # unfiltered, with the bandwidth measured before and after
+    bw_np = [memory_bandwidth(256, reps=3)["read_GBps_median"]]
+    bw_words = [words_read_bandwidth(ix.words)]
+    na = min(nq, a.any_queries)
+    lat = {f"index_any_{th}t": [] for th in (1, a.threads)}
+    lat["faiss_any_1t"] = []
     for i in range(na):
-        t0 = time.perf_counter()
-        ff.query(qw[i], None, 10)
-        ts.append(time.perf_counter() - t0)
-    out["faiss_any_1t"] = _p50(ts)
-    if duckdb_any:
-        ts = []
-        for i in range(duckdb_any):
+        for th in (1, a.threads):
+            X.set_threads(th)
+            old = X.PARALLEL_MIN_ROWS
+            X.PARALLEL_MIN_ROWS = 0 if th > 1 else old
             t0 = time.perf_counter()
-            S.search(version, bsd[i], None, k=10, engine="duckdb")
+            ix.query(qw[i], None, k)
+            lat[f"index_any_{th}t"].append(time.perf_counter() - t0)
+            X.PARALLEL_MIN_ROWS = old
+        t0 = time.perf_counter()
+        ff.query(qw[i], None, k)
+        lat["faiss_any_1t"].append(time.perf_counter() - t0)
+    out.update({nm: _p50(v) for nm, v in lat.items()})
+    bw_np.append(memory_bandwidth(256, reps=3)["read_GBps_median"])
+    bw_words.append(words_read_bandwidth(ix.words))
+    X.set_threads(1)
+    del ff
+    gc.collect()
+    if a.multihash_max and ix.rows <= a.multihash_max:
+        t0 = time.perf_counter()
+        mh = P.FaissHash(ix, b=16, nflip=1, nhash=a.nhash)
+        out["multihash_build_s"] = round(time.perf_counter() - t0, 1)
+        ts, rec, top1 = [], [], 0
+        for i in range(na):
+            exact = ix.query(qw[i], None, k)[2]
+            t0 = time.perf_counter()
+            d = mh.query(qw[i], None, k)
+            ts.append(time.perf_counter() - t0)
+            rec.append(_recall(d, exact))
+            top1 += bool(d.size) and int(d[0]) == int(exact[0])
+        out["multihash_any"] = _p50(ts)
+        out["multihash_recall_at_10"] = round(float(np.mean(rec)), 3)
+        out["multihash_best_found"] = f"{top1}/{na}"
+        del mh
+        gc.collect()
+    if a.duckdb_any:
+        ts = []
+        for i in range(a.duckdb_any):
+            t0 = time.perf_counter()
+            S.search(version, bsd[i], None, k=k, engine="duckdb")
             ts.append(time.perf_counter() - t0)
         out["duckdb_any"] = _p50(ts)
-    bw = memory_bandwidth(256, reps=3)["read_GBps_median"]
-    out["bandwidth_GBps"] = round(bw, 2)
+    bw = max(float(np.median(bw_np)), float(np.median(bw_words)))
+    out["bandwidth_GBps"] = {"numpy_sum_256MB": [round(x, 2) for x in bw_np],
+                             "xor_words": [round(x, 2) for x in bw_words], "used": round(bw, 2)}
+    out["scan_bytes"] = int(ix.words.nbytes)
     out["floor_any_ms"] = round(ix.words.nbytes / (bw * 1e9) * 1000, 3)
-    out["index_any_1t_vs_floor"] = round(out["index_any_1t"] / out["floor_any_ms"], 2)
-    out[f"index_any_{threads}t_vs_floor"] = round(out[f"index_any_{threads}t"] / out["floor_any_ms"], 2)
-    del ix, ff, bk
+    for th in (1, a.threads):
+        out[f"index_any_{th}t_vs_floor"] = round(out[f"index_any_{th}t"] / out["floor_any_ms"], 2)
+    out["faiss_any_1t_vs_floor"] = round(out["faiss_any_1t"] / out["floor_any_ms"], 2)
+    out["load_avg_end"] = round(os.getloadavg()[0], 2)
+    del ix
     S.clear_cache()
     gc.collect()
     return out
@@ -145,23 +265,32 @@ def main() -> None:
     ap.add_argument("--cities", required=True)
     ap.add_argument("--length", type=int, default=40)
     ap.add_argument("--queries", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=3, help="passes over the turn queries")
+    ap.add_argument("--any-queries", type=int, default=20, help="unfiltered queries")
+    ap.add_argument("--analyse", type=int, default=100,
+                    help="queries whose pattern distances are analysed (0: skip)")
     ap.add_argument("--batch", type=int, default=100_000)
     ap.add_argument("--flip", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bktree", action="store_true")
+    ap.add_argument("--multihash-max", type=int, default=20_000_000,
+                    help="largest row count for faiss IndexBinaryMultiHash (0: never)")
+    ap.add_argument("--nhash", type=int, default=4)
     ap.add_argument("--duckdb-any", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     from bsdpipe.store.warehouse import Warehouse
 
-    res = {"length": a.length, "queries": a.queries, "batch": a.batch, "flip": a.flip,
-           "load_avg_start": os.getloadavg()[0], "cities": {}}
+    res = {"length": a.length, "queries": a.queries, "repeats": a.repeats, "batch": a.batch,
+           "flip": a.flip, "load_avg_start": os.getloadavg()[0], "cities": {}}
     for c in a.cities.split(","):
         v = Warehouse(a.warehouse).current(c)
-        res["cities"][c] = one_city(v, a.length, a.queries, a.batch, a.flip, a.seed, a.bktree,
-                                    a.duckdb_any, a.threads)
+        res["cities"][c] = one_city(v, a)
         print(c, json.dumps(res["cities"][c]), flush=True)
+        if a.json:  # written after every city, so a long run keeps what it measured
+            with open(a.json, "w") as f:
+                json.dump(res, f, indent=1)
     res["load_avg_end"] = os.getloadavg()[0]
     if a.json:
         with open(a.json, "w") as f:

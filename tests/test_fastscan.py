@@ -73,19 +73,21 @@ def test_all_rows_identical_keep_start_path_order():
 
 
 def test_run_topk_ranges_and_batch():
-    """A run inside the rows (any lo, hi), and the batch kernel, equal brute force."""
+    """A run inside the rows (any lo, hi; rows in (start, path) order, as the index keeps each
+    pattern's run), and the batch kernel over unordered rows, equal brute force."""
     words, start, path, rng = rows_with_ties(5000, 3, distinct=7, seed=4)
+    o = np.lexsort((path, start))
+    words, start, path = np.ascontiguousarray(words[o]), start[o], path[o]
     qs = np.ascontiguousarray(words[rng.integers(0, 5000, 6)] ^ np.uint64(0x11))
     for lo, hi in ((0, 0), (10, 11), (100, 100 + F.TILE), (37, 4999), (0, 5000)):
         for q in qs:
             for k in (1, 10, 700):
                 bh = np.empty(k, np.int64)
                 br = np.empty(k, np.int64)
-                c = F.run_topk(words, start, path, lo, hi, q, k, bh, br,
-                               np.empty(F.TILE, np.uint8))
-                h, r = X.merge_topk(start, path, bh[:c], br[:c], k)
+                c = F.run_topk(words, lo, hi, q, k, bh, br, np.empty(F.TILE, np.uint8))
                 want = brute(words, start, path, q, lo, hi, k)
-                assert np.array_equal(h, want[0]) and np.array_equal(r, want[1])
+                assert np.array_equal(bh[:c], want[0]) and np.array_equal(br[:c], want[1])
+    words, start, path, rng = rows_with_ties(5000, 3, distinct=7, seed=5)
     k = 9
     nb = -(-5000 // 700)
     oh = np.empty((nb, len(qs), k), np.int64)
@@ -110,3 +112,16 @@ def test_equals_numpy_engine_scan():
         h, r = merged(words, start, path, q, 10, 4096)
         assert np.array_equal(h, (keys >> np.uint64(32)).astype(np.int32))
         assert np.array_equal(r, (keys & np.uint64(0xFFFFFFFF)).astype(np.int64))
+
+
+def test_pattern_table_finds_every_run():
+    rng = np.random.default_rng(3)
+    keys = np.unique(rng.integers(0, 2**39, 3000).astype(np.uint64))
+    keys = np.r_[np.uint64(0), keys]  # pattern 0 (no turn) is a real key
+    run_lo = np.r_[0, np.cumsum(rng.integers(1, 9, keys.size))].astype(np.int64)
+    table = X.pattern_table(keys, run_lo)
+    assert table.shape[0] & (table.shape[0] - 1) == 0 and table.shape[0] >= 1.5 * keys.size
+    for j in rng.permutation(keys.size)[:500]:
+        assert X.lookup_run(table, keys[j]) == (run_lo[j], run_lo[j + 1])
+    for tp in rng.integers(2**39, 2**40, 200).astype(np.uint64):
+        assert X.lookup_run(table, tp) == (0, 0)

@@ -21,6 +21,7 @@ import time
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from bsdpipe.cli import command
 
@@ -44,6 +45,27 @@ def memory_bandwidth(mbytes: int = 256, reps: int = 5) -> dict[str, float]:
     gb = a.nbytes / 1e9
     return {"read_GBps_median": gb / float(np.median(reads)), "read_GBps_best": gb / min(reads),
             "copy_GBps_median": 2 * gb / float(np.median(copies))}
+
+
+@njit(nogil=True, cache=True)
+def _xor_all(flat):
+    s = np.uint64(0)
+    for i in range(flat.size):
+        s ^= flat[i]
+    return s
+
+
+def words_read_bandwidth(words: np.ndarray, reps: int = 3) -> float:
+    """Single-thread read bandwidth (GB/s, median of ``reps``) of a compiled loop that xors
+    every uint64 of ``words`` (the very array a full scan reads; one xor a word)."""
+    flat = np.ascontiguousarray(words).reshape(-1)
+    _xor_all(flat[:8])
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        _xor_all(flat)
+        ts.append(time.perf_counter() - t)
+    return flat.nbytes / float(np.median(ts)) / 1e9
 
 
 def _stats(ts: list[float]) -> dict[str, float]:

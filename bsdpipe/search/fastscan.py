@@ -181,7 +181,59 @@ def scan(words: np.ndarray, start: np.ndarray, path: np.ndarray, q: np.ndarray, 
 
 
 
+
+@njit(inline="always")
+def _insert_rows(h, r, bh, br, cnt, k):
+    """Insert (h, r) into the sorted top-k by (hamming, row); returns the count."""
+    if cnt == k:
+        if h > bh[k - 1] or (h == bh[k - 1] and r > br[k - 1]):
+            return cnt
+        j = k - 1
+    else:
+        j = cnt
+        cnt += 1
+    while j > 0 and (bh[j - 1] > h or (bh[j - 1] == h and br[j - 1] > r)):
+        bh[j] = bh[j - 1]
+        br[j] = br[j - 1]
+        j -= 1
+    bh[j] = h
+    br[j] = r
+    return cnt
+
+
+@njit(inline="always")
+def scan_run(words, lo, hi, q, k, bh, br, buf):
+    """Top-k of rows lo..hi by (hamming, row) into (bh, br); returns the count.
+
+    For a run whose rows are in (start, path) order (``index.build_index`` guarantees it for
+    every turn pattern's run) this is the total order (hamming, start, path), decided without
+    reading ``start`` or ``path``: the scan touches only the run's descriptor words, and a tie
+    with the k-th best (a later row) never enters, so the threshold is strict."""
+    w = words.shape[1]
+    flat = words.reshape(-1)
+    q0 = q[0]
+    q1 = q[1] if w > 1 else np.uint64(0)
+    q2 = q[2] if w > 2 else np.uint64(0)
+    cnt = 0
+    thr = np.int64(1 << 30)  # rows need hamming < thr once k are held (ties lose to earlier rows)
+    for t0 in range(lo, hi, TILE):
+        m = min(TILE, hi - t0)
+        mn = _tile_distances(flat, t0, m, q0, q1, q2, w, buf)
+        if mn >= thr:
+            continue
+        if cnt < k and m >= k:
+            thr = min(thr, _kth_smallest(buf, m, k, mn) + 1)
+        for i in range(m):
+            h = np.int64(buf[i])
+            if h < thr:
+                cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
+                if cnt == k:
+                    thr = bh[k - 1]
+    return cnt
+
+
 @njit(cache=True, nogil=True)
-def run_topk(words, start, path, lo, hi, q, k, bh, br, buf):
-    """Top-k of the contiguous rows lo..hi (one turn pattern's run); returns the count."""
-    return scan_range(words, start, path, lo, hi, q, k, bh, br, buf)
+def run_topk(words, lo, hi, q, k, bh, br, buf):
+    """Top-k of the contiguous rows lo..hi (one turn pattern's run, rows in (start, path)
+    order) by the total order; returns the count."""
+    return scan_run(words, lo, hi, q, k, bh, br, buf)

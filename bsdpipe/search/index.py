@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit, prange
 
 from bsdpipe.core.errors import SchemaError, WarehouseError
-from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_range
+from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_run
 
 log = logging.getLogger(__name__)
 
@@ -115,41 +115,58 @@ def topk_insert(h, r, start, path, bh, br, cnt, k):
 
 
 @njit(inline="always")
-def _find_run(keys, key_lo, run_lo, nb, tp):
-    """(lo, hi) rows of pattern tp (lo == hi when absent)."""
-    b = np.int64(_splitmix64(tp) % np.uint64(nb)) if nb > 1 else 0
-    a = key_lo[b]
-    e = key_lo[b + 1]
-    while a < e:  # first key >= tp
-        m = (a + e) >> 1
-        if keys[m] < tp:
-            a = m + 1
-        else:
-            e = m
-    if a < key_lo[b + 1] and keys[a] == tp:
-        return run_lo[a], run_lo[a + 1]
+def lookup_run(table, tp):
+    """(lo, hi) rows of pattern tp from the open-addressing table (lo == hi when absent)."""
+    mask = np.uint64(table.shape[0] - 1)
+    j = np.int64(_splitmix64(tp) & mask)
+    while table[j, 2] != 0:
+        if table[j, 0] == tp:
+            return np.int64(table[j, 1]), np.int64(table[j, 2])
+        j = np.int64((np.uint64(j) + np.uint64(1)) & mask)
     return np.int64(0), np.int64(0)
 
 
 @njit(cache=True, nogil=True)
-def _query_turns(words, start, path, keys, key_lo, run_lo, nb, q, tp, k, bh, br, buf):
-    """One turn-filtered query: the pattern's run found, then the tiled top-k over it."""
-    lo, hi = _find_run(keys, key_lo, run_lo, nb, tp)
-    return scan_range(words, start, path, lo, hi, q, k, bh, br, buf), hi - lo
+def _fill_table(keys, run_lo, table):
+    mask = np.uint64(table.shape[0] - 1)
+    for g in range(keys.shape[0]):
+        j = np.int64(_splitmix64(keys[g]) & mask)
+        while table[j, 2] != 0:
+            j = np.int64((np.uint64(j) + np.uint64(1)) & mask)
+        table[j, 0] = keys[g]
+        table[j, 1] = np.uint64(run_lo[g])
+        table[j, 2] = np.uint64(run_lo[g + 1])
+
+
+def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
+    """(capacity, 3) uint64 slots (tp, lo, hi) of every pattern, linear probing from
+    ``splitmix64(tp)``; capacity a power of two >= 1.5x the patterns (hi == 0: empty slot, as
+    every run has hi >= 1). One slot is one lookup's first cache line."""
+    cap = 1 << max(4, int(np.ceil(np.log2(max(1, keys.size) * 1.5))))
+    table = np.zeros((cap, 3), np.uint64)
+    if keys.size:
+        _fill_table(keys, run_lo, table)
+    return table
+
+
+@njit(cache=True, nogil=True)
+def _query_turns(words, table, q, tp, k, bh, br, buf):
+    """One turn-filtered query: the pattern's run looked up, then the tiled top-k over it."""
+    lo, hi = lookup_run(table, tp)
+    return scan_run(words, lo, hi, q, k, bh, br, buf), hi - lo
 
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)
 TURNS_CHUNK = 256
 
 
-def _batch_turns_py(words, start, path, keys, key_lo, run_lo, nb, qs, tps, k, out_h, out_r,
-                    counts):
+def _batch_turns_py(words, table, qs, tps, k, out_h, out_r, counts):
     nq = qs.shape[0]
     for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
         buf = np.empty(TILE, np.uint8)
         for i in range(c * TURNS_CHUNK, min(nq, (c + 1) * TURNS_CHUNK)):
-            lo, hi = _find_run(keys, key_lo, run_lo, nb, tps[i])
-            counts[i] = scan_range(words, start, path, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
+            lo, hi = lookup_run(table, tps[i])
+            counts[i] = scan_run(words, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
 
 
 # The batch kernels are numba's threaded (parallel=True) builds, run on one thread unless the
@@ -202,6 +219,11 @@ class LengthIndex:
     key_lo: np.ndarray  # int64[nb + 1]: bucket b's keys are keys[key_lo[b]:key_lo[b+1]]
     run_lo: np.ndarray  # int64[len(keys) + 1]: rows of keys[j] are run_lo[j]:run_lo[j+1]
     n_buckets: int
+    table: np.ndarray | None = None  # pattern_table(keys, run_lo), built when None
+
+    def __post_init__(self):
+        if self.table is None:
+            self.table = pattern_table(self.keys, self.run_lo)
 
     @property
     def rows(self) -> int:
@@ -210,7 +232,7 @@ class LengthIndex:
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.words, self.start, self.path, self.keys,
-                                      self.key_lo, self.run_lo))
+                                      self.key_lo, self.run_lo, self.table))
 
     def run(self, tp: int) -> tuple[int, int]:
         """Rows [lo, hi) of turn pattern ``tp``."""
@@ -227,8 +249,7 @@ class LengthIndex:
         else:
             bh = np.empty(k, np.int64)
             br = np.empty(k, np.int64)
-            c, _ = _query_turns(self.words, self.start, self.path, self.keys, self.key_lo,
-                                self.run_lo, self.n_buckets, qq, _U64(tp), k, bh, br,
+            c, _ = _query_turns(self.words, self.table, qq, _U64(tp), k, bh, br,
                                 np.empty(TILE, np.uint8))
             h, r = bh[:c].astype(np.int32), br[:c]
         return self.start[r], self.path[r], h
@@ -263,9 +284,8 @@ class LengthIndex:
             cnt = np.zeros(nq, np.int64)
             par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
             with _threads(par):
-                _batch_turns_par(self.words, self.start, self.path, self.keys, self.key_lo,
-                                 self.run_lo, self.n_buckets, qs, np.ascontiguousarray(tps, _U64),
-                                 k, oh, orr, cnt)
+                _batch_turns_par(self.words, self.table, qs, np.ascontiguousarray(tps, _U64), k,
+                                 oh, orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
@@ -297,11 +317,22 @@ def _find_run_py(ix: LengthIndex, tp: int) -> tuple[int, int]:
     return 0, 0
 
 
+def _tp_start_path_sorted(tp: np.ndarray, start: np.ndarray, path: np.ndarray) -> bool:
+    if tp.size < 2:
+        return True
+    up = tp[1:] > tp[:-1]
+    same = tp[1:] == tp[:-1]
+    ok = up | (same & ((start[1:] > start[:-1])
+                       | ((start[1:] == start[:-1]) & (path[1:] > path[:-1]))))
+    return bool(ok.all())
+
+
 def build_index(n: int, n_buckets: int, bucket_tables: list[tuple[int, Any]]) -> LengthIndex:
     """A LengthIndex from (bucket, pyarrow table) pairs (columns start, path, tp, d0..d2).
 
-    Rows of a bucket are made contiguous per turn pattern (a stable sort by tp when a bucket
-    is not already in tp order, e.g. several files per bucket)."""
+    Rows of a bucket are put in (tp, start, path) order (the files' own order; sorted here when
+    a bucket is not, e.g. several files per bucket), so each pattern's rows are one run in
+    (start, path) order: the turn-filtered kernel breaks ties by row index."""
     from bsdpipe.stages.routes import bucket_of
 
     w = (4 * n + 63) // 64
@@ -322,8 +353,8 @@ def build_index(n: int, n_buckets: int, bucket_tables: list[tuple[int, Any]]) ->
             cols = {c: np.concatenate([t.column(c).to_numpy() for t in tabs])
                     for c in ("start", "path", "tp", "d0", "d1", "d2")[: 3 + w]}
             tp = cols["tp"]
-            if tp.size > 1 and (tp[1:] < tp[:-1]).any():
-                o = np.argsort(tp, kind="stable")
+            if not _tp_start_path_sorted(tp, cols["start"], cols["path"]):
+                o = np.lexsort((cols["path"], cols["start"], tp))
                 cols = {c: a[o] for c, a in cols.items()}
                 tp = cols["tp"]
             if n_buckets > 1:

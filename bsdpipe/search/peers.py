@@ -155,12 +155,13 @@ class BKTreeForest:
     def __init__(self, ix: LengthIndex):
         self.ix = ix
         n = ix.rows
-        self.first = np.full(n, -1, np.int64)
-        self.sibling = np.full(n, -1, np.int64)
-        self.edge = np.zeros(n, np.int64)
+        it = np.int32 if n < 2**31 else np.int64  # 10 bytes a row below 2^31 rows
+        self.first = np.full(n, -1, it)
+        self.sibling = np.full(n, -1, it)
+        self.edge = np.zeros(n, np.int16)
         if n:
             _bk_build(ix.words, ix.run_lo, self.first, self.sibling, self.edge)
-        self._stack = np.empty(max(n, 1), np.int64)
+        self._stack = np.empty(max(n, 1), it)
         self.visited = 0
 
     def query(self, q: np.ndarray, tp: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

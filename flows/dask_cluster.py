@@ -1,0 +1,107 @@
+"""An external Dask cluster on this machine: a ``dask scheduler`` and N ``dask worker``
+processes started as separate commands (what an operator runs on a cluster's hosts), for the
+build flow's ``--dask tcp://HOST:PORT`` path, its test and its benchmark.
+
+    with external_cluster(2, env={"PREFECT_API_URL": url}) as c:
+        python flows/build_city.py --city london --dask c.address
+
+Every process gets ``env`` on top of this one's environment, ``PYTHONPATH`` with the
+repository root and ``flows/`` (the workers import the flow's task functions by module), one
+thread per worker, no dashboard. On exit the workers, then the scheduler, are stopped by their
+own process ids (terminate, then kill after ``grace`` seconds).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _dask_cli() -> list[str]:
+    exe = Path(sys.executable).with_name("dask")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "dask"]
+
+
+@dataclass
+class ExternalCluster:
+    address: str
+    scheduler: subprocess.Popen
+    workers: list[subprocess.Popen] = field(default_factory=list)
+    startup_s: float = 0.0
+
+    @property
+    def pids(self) -> list[int]:
+        return [self.scheduler.pid, *(w.pid for w in self.workers)]
+
+
+def _stop(p: subprocess.Popen, grace: float) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(grace)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(grace)
+
+
+@contextlib.contextmanager
+def external_cluster(n_workers: int = 2, env: dict[str, str] | None = None,
+                     timeout: float = 120, grace: float = 10, log_dir: Path | None = None
+                     ) -> Iterator[ExternalCluster]:
+    """Start the scheduler and ``n_workers`` worker commands; yield once all are connected."""
+    from distributed import Client
+
+    t0 = time.perf_counter()
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    e = dict(os.environ)
+    e.update(env or {})
+    e["PYTHONPATH"] = os.pathsep.join([str(REPO), str(REPO / "flows"),
+                                       *filter(None, [e.get("PYTHONPATH")])])
+
+    def out(name: str):
+        if log_dir is None:
+            return subprocess.DEVNULL
+        return open(Path(log_dir) / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
+
+    sched = subprocess.Popen([*_dask_cli(), "scheduler", "--host", "127.0.0.1", "--port",
+                              str(port), "--no-dashboard"], env=e, cwd=REPO,
+                             stdout=out("scheduler"), stderr=subprocess.STDOUT)
+    cluster = ExternalCluster(address, sched)
+    try:
+        for i in range(n_workers):
+            cluster.workers.append(subprocess.Popen(
+                [*_dask_cli(), "worker", address, "--nthreads", "1", "--nworkers", "1",
+                 "--no-dashboard", "--name", f"bsdpipe-{i}"],
+                env=e, cwd=REPO, stdout=out(f"worker-{i}"), stderr=subprocess.STDOUT))
+        deadline = time.monotonic() + timeout
+        while True:  # the scheduler may not listen yet
+            try:
+                with Client(address, timeout=5) as c:
+                    c.wait_for_workers(n_workers, timeout=max(1.0, deadline - time.monotonic()))
+                break
+            except OSError:
+                if time.monotonic() > deadline or sched.poll() is not None:
+                    raise
+                time.sleep(0.5)
+        cluster.startup_s = time.perf_counter() - t0
+        yield cluster
+    finally:
+        for w in cluster.workers:
+            _stop(w, grace)
+        _stop(sched, grace)
