@@ -11,7 +11,10 @@ Per city (loaded one at a time, freed before the next):
   run back to back on each query: the compiled index (``index_turns``),
   faiss IndexBinaryFlat with an IDSelectorRange of the pattern's run (1 thread), the BK-tree
   per turn pattern (``--bktree``, with the share of the run it visits), DuckDB (30 queries);
-  p50 over all timings and the p50 of each pass;
+  p50 over all timings and the p50 of each pass. faiss's selector query scans every row of
+  the length, so it leaves the caches cold for the next structure: the index is also timed
+  alone over a stream of fresh queries per pass (``index_turns_stream``, how a localiser
+  calls it);
 - why the cost follows the run (first ``--analyse`` queries): rows of the query's pattern, the
   query's distance to its own route, the k-th best distance in the pattern, the pattern's
   median distance, the share of the run an exact search must still compare at that distance,
@@ -129,6 +132,7 @@ def one_city(version, a):
     # every pass draws its own queries (fresh rows, so a pass never finds the previous pass's
     # runs in cache); all structures answer the same queries of a pass
     sets = [queries(ix, nq, a.flip, rng, with_rows=True) for _ in range(a.repeats)]
+    streams = [queries(ix, nq, a.flip, rng, with_rows=True) for _ in range(a.repeats)]
     bsd, tps, qrows = sets[0]
     qw = pack_descriptors(bsd)
     runs = np.array([np.subtract(*ix.run(int(tp))[::-1]) for s_ in sets for tp in s_[1]])
@@ -166,6 +170,16 @@ def one_city(version, a):
         for nm in names:
             lat[nm] += cur[nm]
             passes[nm].append(_p50(cur[nm]))
+        # the index alone over a query stream (how a localiser calls it), fresh queries
+        sb, stps, _ = streams[rep]
+        sqw = pack_descriptors(sb)
+        cur = []
+        for i in range(nq):
+            t0 = time.perf_counter()
+            ix.query(sqw[i], int(stps[i]), k)
+            cur.append(time.perf_counter() - t0)
+        lat.setdefault("index_turns_stream", []).extend(cur)
+        passes.setdefault("index_turns_stream", []).append(_p50(cur))
     out.update({nm: _p50(v) for nm, v in lat.items()})
     out["turns_pass_p50s"] = passes
     out["faiss_agree"] = f"{agree['faiss']}/{nq * a.repeats}"

@@ -11,7 +11,8 @@ queries (the compiled index alone, faiss IndexBinaryFlat / IndexBinaryHash /
 IndexBinaryMultiHash, a BK-tree per turn pattern), plus queries/s for a batch of ``--batch``
 queries on both engines and of ``--index-batch`` queries on the numpy engine. The floor is the bytes a query must touch (the descriptor words of
 every candidate row: all rows of the length, or the rows of its turn pattern) divided by the
-memory bandwidth measured in the same run (numpy sum of a 256 MB array, single thread).
+memory bandwidth measured in the same run, single thread: the higher of a numpy sum of a
+256 MB array and a compiled xor over the very words array the scan reads.
 """
 
 from __future__ import annotations
@@ -188,8 +189,12 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
                 m["peers"] = PEERS.measure(ix, qw, tps, k, nbk, pe, threads)
                 m["peers_build_s"] = pbuild
                 del pe
-            bw = memory_bandwidth(bandwidth_mb, reps=3)["read_GBps_median"]
+            bw_np = memory_bandwidth(bandwidth_mb, reps=3)["read_GBps_median"]
+            bw_words = words_read_bandwidth(ix.words)
+            bw = max(bw_np, bw_words)  # the higher bandwidth: the stricter floor
             bws.append(bw)
+            m["bandwidth_numpy_sum_GBps"] = round(bw_np, 2)
+            m["bandwidth_xor_words_GBps"] = round(bw_words, 2)
             touched = (float(np.median(slice_rows)) if mode == "turns" else arr.rows) * 8 * w
             m["bytes_touched"] = int(touched)
             m["floor_ms"] = round(touched / (bw * 1e9) * 1000, 5)
