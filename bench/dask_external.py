@@ -16,8 +16,9 @@ Every build goes into a fresh warehouse folder (the workers write the shards the
 order rotated every repetition so that load drift hits all modes alike. One temporary Prefect
 server serves every flow run and the external workers (``PREFECT_API_URL``). Reported: the
 wall time of each build, medians per mode, the routes' content hash of each build (all must
-be equal), route shards, the 1-minute load average before each build. ``--shard-start-nodes``
-splits the route stage into more shards (not part of the routes content).
+be equal), route shards, the 1-minute load average before each build. The builds use the
+registry city's extract, bbox and config under the name ``CITY-bench``;
+``--shard-start-nodes`` splits the route stage into shards (not part of the routes content).
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--city", default="london")
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--shard-start-nodes", type=int, default=0,
-                    help="start nodes per route shard (0: the preset's)")
+    ap.add_argument("--shard-start-nodes", type=int, default=500,
+                    help="start nodes per route shard (default 500: London's 4,034 locations "
+                    "in 9 shards; 0: the preset's)")
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--tmp", default=None, help="folder for the throw-away warehouses")
     ap.add_argument("--json", default=None)
@@ -71,6 +73,8 @@ def main() -> None:
     if a.shard_start_nodes:
         cfg = cfg.replace(routes={"shard_start_nodes": a.shard_start_nodes})
     osm = build.resolve_extract(a.city, ident.osm)
+    name = f"{a.city}-bench"  # the registry city's extract, bbox and config, under a new name
+    bbox = list(ident.bbox) if ident.bbox else None
     res: dict = {"city": a.city, "repeats": a.repeats, "osm": str(osm), "builds": [],
                  "shard_start_nodes": a.shard_start_nodes or None}
     try:
@@ -87,18 +91,17 @@ def main() -> None:
                         load = round(os.getloadavg()[0], 2)
                         t0 = time.perf_counter()
                         if mode == "library":
-                            build.build_city(wh, a.city, osm, cfg, ident.bbox, workers=1)
+                            build.build_city(wh, name, osm, cfg, ident.bbox, workers=1)
                         else:
                             fl = flow_build
                             runner = {"flow local 2-worker": runner_for("local:2"),
                                       "flow external": runner_for(c.address)}.get(mode)
                             if runner is not None:
                                 fl = flow_build.with_options(task_runner=runner)
-                            fl(city=a.city, osm_path=str(osm),
-                               config=cfg.to_dict() if a.shard_start_nodes else None,
-                               bbox=list(ident.bbox) if ident.bbox else None, warehouse=str(wh))
+                            fl(city=name, osm_path=str(osm), config=cfg.to_dict(), bbox=bbox,
+                               warehouse=str(wh))
                         wall = time.perf_counter() - t0
-                        v = Warehouse(wh).current(a.city)
+                        v = Warehouse(wh).current(name)
                         info = routes.routes_info(v)
                         row = {"rep": rep, "mode": mode, "wall_s": round(wall, 2),
                                "content_hash": routes.content_hash(v),

@@ -31,6 +31,10 @@ Per city (loaded one at a time, freed before the next):
   words array the scan reads), each before and after the unfiltered timings; the floor uses the
   higher (stricter) of the medians.
 
+``--pair A,B`` runs only the flatness comparison: both cities' indexes loaded in one process,
+turn-filtered queries alternating between them (fresh queries every pass), p50 of each and
+their ratio per pass.
+
 Queries: true routes of the length with each bit flipped at rate ``--flip`` and their own turn
 pattern. Load average at start and end of each city.
 """
@@ -273,10 +277,51 @@ def one_city(version, a):
     return out
 
 
+def pair(versions, a):
+    """Turn-filtered p50 of two cities' indexes in one process, queries alternating between
+    them (A, B, then B, A, ...), fresh queries every pass: the cost ratio B / A measured under
+    the same machine load, memory traffic included (``--pair A,B``)."""
+    from bsdpipe import search as S
+    from bsdpipe.search import index as X
+    from bsdpipe.search.query import pack_descriptors
+
+    X.set_threads(1)
+    ixs = [X.load_index(S.routes_stage(v), a.length) for v in versions]
+    rng = np.random.default_rng(a.seed + 1)
+    out = {"load_avg_start": round(os.getloadavg()[0], 2), "rows": [ix.rows for ix in ixs],
+           "passes": []}
+    alls = ([], [])
+    for _ in range(a.repeats):
+        qs = []
+        for ix in ixs:
+            b, t = queries(ix, a.queries, a.flip, rng)
+            qs.append((pack_descriptors(b), t))
+        ts = ([], [])
+        for i in range(a.queries):
+            for j in ((0, 1) if i % 2 == 0 else (1, 0)):
+                qw, tps = qs[j]
+                t0 = time.perf_counter()
+                ixs[j].query(qw[i], int(tps[i]), 10)
+                ts[j].append(time.perf_counter() - t0)
+        p = [_p50(ts[0]), _p50(ts[1])]
+        out["passes"].append({"p50_ms": p, "ratio": round(p[1] / p[0], 2),
+                              "load_avg": round(os.getloadavg()[0], 2)})
+        alls[0].extend(ts[0])
+        alls[1].extend(ts[1])
+    out["p50_ms"] = [_p50(alls[0]), _p50(alls[1])]
+    out["ratio_of_p50s"] = round(out["p50_ms"][1] / out["p50_ms"][0], 2)
+    out["median_pass_ratio"] = round(float(np.median([p["ratio"] for p in out["passes"]])), 2)
+    out["load_avg_end"] = round(os.getloadavg()[0], 2)
+    del ixs
+    S.clear_cache()
+    gc.collect()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--warehouse", required=True)
-    ap.add_argument("--cities", required=True)
+    ap.add_argument("--cities", default=None)
     ap.add_argument("--length", type=int, default=40)
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=3, help="passes over the turn queries")
@@ -292,9 +337,24 @@ def main() -> None:
     ap.add_argument("--nhash", type=int, default=4)
     ap.add_argument("--duckdb-any", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--pair", default=None,
+                    help="A,B: only the alternating turn-filtered comparison of two cities")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     from bsdpipe.store.warehouse import Warehouse
+
+    if a.pair:
+        names = a.pair.split(",")
+        wh = Warehouse(a.warehouse)
+        res = {"pair": names, "length": a.length, "queries": a.queries, "repeats": a.repeats,
+               **pair([wh.current(c) for c in names], a)}
+        print(json.dumps(res), flush=True)
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(res, f, indent=1)
+        return
+    if not a.cities:
+        ap.error("--cities (or --pair) is required")
 
     res = {"length": a.length, "queries": a.queries, "repeats": a.repeats, "batch": a.batch,
            "flip": a.flip, "load_avg_start": os.getloadavg()[0], "cities": {}}

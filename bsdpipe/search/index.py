@@ -393,6 +393,7 @@ def _bucket_of_file(f: Path) -> int:
 
 def load_index(stage: Any, n: int) -> LengthIndex:
     """The LengthIndex of length n of a ``search.RoutesStage``, loaded once per process."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     key = (str(stage.version.path), stage.written, int(n))
@@ -423,6 +424,8 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files but the "
                              f"manifest records {stage.rows(n)}; rebuild the city.")
     ix = build_index(n, stage.n_buckets(n), tables)
+    del tables
+    pa.default_memory_pool().release_unused()  # the Parquet buffers: not held by the index
     log.debug("index of length %d: %d routes, %.1f MB", n, ix.rows, ix.nbytes / 1e6)
     with _lock:
         _cache[key] = ix
