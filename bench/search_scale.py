@@ -26,10 +26,11 @@ Per city (loaded one at a time, freed before the next):
   IndexBinaryMultiHash (``nhash`` x 16 bits, nflip 1; approximate: recall@k and best-distance
   agreement against the exact answer; only up to ``--multihash-max`` rows, its tables hold
   8 bytes a row per table); DuckDB (``--duckdb-any`` queries);
-- the floor of the unfiltered scan: descriptor bytes / single-thread read bandwidth, the
-  bandwidth measured in the same run twice (numpy sum of 256 MB; a compiled xor over the very
-  words array the scan reads), each before and after the unfiltered timings; the floor uses the
-  higher (stricter) of the medians.
+- the floor of the unfiltered scan: descriptor bytes / single-thread read bandwidth, measured
+  in the same run two ways: a compiled xor over the very words array the scan reads, timed
+  before every unfiltered query (so under the same load), and numpy's sum of 256 MB before and
+  after; the floor uses the higher (stricter) of the two medians. Also the median over queries
+  of scan time / the xor pass just before it.
 
 ``--pair A,B`` runs only the flatness comparison: both cities' indexes loaded in one process,
 turn-filtered queries alternating between them (fresh queries every pass), p50 of each and
@@ -118,7 +119,7 @@ def one_city(version, a):
 
     from bsdpipe import search as S
     from bsdpipe.benchmarks.peers import _recall
-    from bsdpipe.benchmarks.search import _explain_summary, memory_bandwidth, words_read_bandwidth
+    from bsdpipe.benchmarks.search import _explain_summary, memory_bandwidth
     from bsdpipe.search import index as X
     from bsdpipe.search import peers as P
     from bsdpipe.search.duckdb_engine import explain
@@ -214,13 +215,21 @@ def one_city(version, a):
             ix.query_batch(bqw, btp, k)
             ts.append(time.perf_counter() - t0)
         out[f"index_batch_qps_{th}t"] = round(a.batch / float(np.median(ts)))
-    # unfiltered, with the bandwidth measured before and after
+    # unfiltered; the words' read bandwidth sampled between the queries (same load), numpy's
+    # sum of 256 MB before and after
     bw_np = [memory_bandwidth(256, reps=3)["read_GBps_median"]]
-    bw_words = [words_read_bandwidth(ix.words)]
+    from bsdpipe.benchmarks.search import xor_all
+
+    flat = ix.words.reshape(-1)
+    xor_all(flat[:8])
     na = min(nq, a.any_queries)
     lat = {f"index_any_{th}t": [] for th in (1, a.threads)}
     lat["faiss_any_1t"] = []
+    xor_s = []
     for i in range(na):
+        t0 = time.perf_counter()
+        xor_all(flat)
+        xor_s.append(time.perf_counter() - t0)
         for th in (1, a.threads):
             X.set_threads(th)
             old = X.PARALLEL_MIN_ROWS
@@ -233,8 +242,11 @@ def one_city(version, a):
         ff.query(qw[i], None, k)
         lat["faiss_any_1t"].append(time.perf_counter() - t0)
     out.update({nm: _p50(v) for nm, v in lat.items()})
+    out["index_any_1t_over_xor_pairs_median"] = round(float(np.median(
+        np.array(lat["index_any_1t"]) / np.array(xor_s))), 2)
     bw_np.append(memory_bandwidth(256, reps=3)["read_GBps_median"])
-    bw_words.append(words_read_bandwidth(ix.words))
+    bw_words = [flat.nbytes / t / 1e9 for t in xor_s]
+    del flat
     X.set_threads(1)
     del ff
     gc.collect()
@@ -264,7 +276,9 @@ def one_city(version, a):
         out["duckdb_any"] = _p50(ts)
     bw = max(float(np.median(bw_np)), float(np.median(bw_words)))
     out["bandwidth_GBps"] = {"numpy_sum_256MB": [round(x, 2) for x in bw_np],
-                             "xor_words": [round(x, 2) for x in bw_words], "used": round(bw, 2)}
+                             "xor_words_median": round(float(np.median(bw_words)), 2),
+                             "xor_words_range": [round(min(bw_words), 2), round(max(bw_words), 2)],
+                             "used": round(bw, 2)}
     out["scan_bytes"] = int(ix.words.nbytes)
     out["floor_any_ms"] = round(ix.words.nbytes / (bw * 1e9) * 1000, 3)
     for th in (1, a.threads):
@@ -318,9 +332,58 @@ def pair(versions, a):
     return out
 
 
+def _ms(x):
+    return "-" if x is None else (f"{x:.4f} ms" if x < 0.1 else f"{x:.3g} ms" if x < 10
+                                  else f"{x:.0f} ms")
+
+
+def markdown(res) -> str:
+    """The README tables from a run's JSON (``--markdown``; ``--from-json`` renders a saved
+    run)."""
+    cities = res["cities"]
+    lon = cities.get("london")
+    rows = ["| city, n = 40 (routes; routes per pattern, median) | index turns: stream / "
+            "interleaved (x London) | BK-tree per pattern (visits) | faiss flat turns | DuckDB "
+            "turns (files, row groups) | index batch q/s, 1 / 2 threads | index unfiltered, 1 / "
+            "2 threads (x floor) | faiss flat unfiltered (x floor) | faiss multihash 4x16 "
+            "unfiltered (recall@10) | DuckDB unfiltered | load avg |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c, x in cities.items():
+        rel = ""
+        if lon:
+            rel = (f" ({x['index_turns_stream'] / lon['index_turns_stream']:.1f}x / "
+                   f"{x['index_turns'] / lon['index_turns']:.1f}x)")
+        plan = x["duckdb_turns_plan"]
+        mh = (f"{_ms(x['multihash_any'])} ({x['multihash_recall_at_10']})"
+              if "multihash_any" in x else "not run (memory)")
+        rows.append(
+            f"| {c} ({x['rows']:,}; {x['rows_with_pattern_median']:g}) | "
+            f"{_ms(x['index_turns_stream'])} / {_ms(x['index_turns'])}{rel} | "
+            f"{_ms(x.get('bk_turns'))} ({x.get('bk_visited_share_median', 0):.0%}) | "
+            f"{_ms(x['faiss_turns'])} | {_ms(x['duckdb_turns'])} ({plan['files']}, "
+            f"{plan['row_groups'].replace(' ', '')}) | {x['index_batch_qps_1t']:,} / "
+            f"{x['index_batch_qps_2t']:,} | {_ms(x['index_any_1t'])} / {_ms(x['index_any_2t'])} "
+            f"({x['index_any_1t_vs_floor']}x / {x['index_any_2t_vs_floor']}x of "
+            f"{x['floor_any_ms']:.3g} ms) | {_ms(x['faiss_any_1t'])} "
+            f"({x['faiss_any_1t_vs_floor']}x) | {mh} | {_ms(x.get('duckdb_any'))} | "
+            f"{x['load_avg_start']}-{x['load_avg_end']} |")
+    rows += ["", "| city | rows of the query's pattern | distance to its own route | k-th best "
+             "(p10-p90) | pattern median | run within the k-th best | MIH 2 / 4 / 8 blocks: "
+             "run to verify | probes per table, 4 / 8 blocks |", "|---|---|---|---|---|---|---|---|"]
+    for c, x in cities.items():
+        d = x.get("pattern_distances")
+        if not d:
+            continue
+        rows.append(f"| {c} | {d['run']:g} | {d['d_true']:g} | {d['d_k']:g} ({d['d_k_p10_p90'][0]}"
+                    f"-{d['d_k_p10_p90'][1]}) | {d['d_median']:g} | {d['share_le_dk']:.1%} | "
+                    f"{d['mih2_share']:.0%} / {d['mih4_share']:.0%} / {d['mih8_share']:.0%} | "
+                    f"{d['mih4_probes']:.2g} / {d['mih8_probes']:.2g} |")
+    return "\n".join(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--warehouse", required=True)
+    ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
     ap.add_argument("--cities", default=None)
     ap.add_argument("--length", type=int, default=40)
     ap.add_argument("--queries", type=int, default=200)
@@ -340,7 +403,13 @@ def main() -> None:
     ap.add_argument("--pair", default=None,
                     help="A,B: only the alternating turn-filtered comparison of two cities")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", action="store_true", help="print the README tables at the end")
+    ap.add_argument("--from-json", default=None, help="only render the tables of a saved run")
     a = ap.parse_args()
+    if a.from_json:
+        with open(a.from_json) as f:
+            print(markdown(json.load(f)))
+        return
     from bsdpipe.store.warehouse import Warehouse
 
     if a.pair:
@@ -369,6 +438,8 @@ def main() -> None:
     if a.json:
         with open(a.json, "w") as f:
             json.dump(res, f, indent=1)
+    if a.markdown:
+        print(markdown(res))
 
 
 if __name__ == "__main__":

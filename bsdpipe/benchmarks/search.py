@@ -49,7 +49,7 @@ def memory_bandwidth(mbytes: int = 256, reps: int = 5) -> dict[str, float]:
 
 
 @njit(nogil=True, cache=True)
-def _xor_all(flat):
+def xor_all(flat):
     s = np.uint64(0)
     for i in range(flat.size):
         s ^= flat[i]
@@ -60,11 +60,11 @@ def words_read_bandwidth(words: np.ndarray, reps: int = 3) -> float:
     """Single-thread read bandwidth (GB/s, median of ``reps``) of a compiled loop that xors
     every uint64 of ``words`` (the very array a full scan reads; one xor a word)."""
     flat = np.ascontiguousarray(words).reshape(-1)
-    _xor_all(flat[:8])
+    xor_all(flat[:8])
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
-        _xor_all(flat)
+        xor_all(flat)
         ts.append(time.perf_counter() - t)
     return flat.nbytes / float(np.median(ts)) / 1e9
 
