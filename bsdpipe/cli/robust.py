@@ -53,7 +53,10 @@ def register(sub) -> None:
                 "thresholds chosen on tuning routes, 95 %% intervals", _render)
     p.add_argument("--city", required=True, help="city in the warehouse")
     p.add_argument("--estimates", help="estimates table(s) in the version's estimates/ "
-                   "(comma-separated: one evaluation each); needs --test-routes")
+                   "(comma-separated: one evaluation each); a capture graph needs "
+                   "--test-routes; on a map's graph without them, routes are drawn and "
+                   "captured as for simulated estimates, and each capture gets the table's "
+                   "estimate of its node")
     p.add_argument("--test-routes", help="published test routes (route_id, step, node_id), split "
                    "into --folds for cross-fitting")
     p.add_argument("--routes", type=int, default=150, help="drawn test routes (simulated "

@@ -296,10 +296,15 @@ def _route_true(ga: GraphArrays, caps: mot.Captures) -> np.ndarray:
     return np.where(caps.nodes >= 0, ga.bsd[np.clip(caps.nodes, 0, None)], 0).astype(np.uint8)
 
 
-def simulated_splits(version: Any, ga: GraphArrays, cfg: RobustConfig) -> list[Split]:
-    """Drawn test routes (seed) and tuning routes (seed + 1000); estimates flipped
-    independently with probability 1 - q (the off-route calibration locations: their own
-    flips)."""
+def simulated_splits(version: Any, ga: GraphArrays, cfg: RobustConfig,
+                     est_by_node: np.ndarray | None = None, name: str | None = None
+                     ) -> list[Split]:
+    """Drawn test routes (seed) and tuning routes (seed + 1000), captured by the simulator's
+    motion; estimates flipped independently with probability 1 - q (the off-route calibration
+    locations: their own flips), or, with ``est_by_node`` (a per-node estimates table, e.g.
+    a classifier's on rendered views of every node), the table's estimate of each captured
+    node (the off-route calibration locations: the table's estimates of the nodes no test
+    route passes)."""
     from bsdpipe.evaluate.inputs import draw_test_routes, flip_uniforms, simulate_estimates
 
     sim, _ = mot.preset_pair(cfg.motion)
@@ -324,19 +329,33 @@ def simulated_splits(version: Any, ga: GraphArrays, cfg: RobustConfig) -> list[S
         tune = mot.simulate(ga, tu.nodes, tu.length, sim, cfg.width, tseed)
 
     def est_of(caps, s):
+        valid = caps.nodes >= 0
+        if est_by_node is not None:
+            e = np.where(valid, est_by_node[np.clip(caps.nodes, 0, None)], 0)
+            if (e < 0).any():
+                bad = np.unique(caps.nodes[e < 0])
+                raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on "
+                                 f"the drawn test or tuning routes (e.g. {bad[:5].tolist()}); "
+                                 "estimate every node of the graph (e.g. `bsdpipe render` "
+                                 "without --n, then `bsdpipe classify`).")
+            return e.astype(np.uint8)
         true = caps.true_bsd if caps.true_bsd is not None else _route_true(ga, caps)
         e = simulate_estimates(true, cfg.q, cfg.q, flip_uniforms(caps.nodes.shape, s))
-        valid = caps.nodes >= 0
         return np.where(valid, e, 0).astype(np.uint8)
 
     test_est, tune_est = est_of(test, cfg.seed), est_of(tune, tseed)
     on_test = np.zeros(ga.n_nodes, bool)
     on_test[tr.nodes[tr.nodes >= 0]] = True
-    cal_nodes = np.flatnonzero(~on_test)
-    u = np.random.default_rng([tseed, 0xCA1]).random((cal_nodes.size, 1, 4))
-    cal_est = simulate_estimates(ga.bsd[cal_nodes][:, None], cfg.q, cfg.q, u)[:, 0]
-    off_pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd,
-                                     _per_node(ga.n_nodes, cal_nodes, cal_est),
+    if est_by_node is not None:
+        cal_nodes = np.flatnonzero(~on_test & (est_by_node >= 0))
+        cal_est = est_by_node[cal_nodes].astype(np.uint8)
+        per_node = est_by_node
+    else:
+        cal_nodes = np.flatnonzero(~on_test)
+        u = np.random.default_rng([tseed, 0xCA1]).random((cal_nodes.size, 1, 4))
+        cal_est = simulate_estimates(ga.bsd[cal_nodes][:, None], cfg.q, cfg.q, u)[:, 0]
+        per_node = _per_node(ga.n_nodes, cal_nodes, cal_est)
+    off_pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd, per_node,
                                      np.flatnonzero(on_test), "edges off the test routes")
     info = {"test_routes": f"{cfg.n_routes} drawn, seed {cfg.seed}",
             "tune_routes": f"{cfg.n_tune} drawn, seed {tseed}",
@@ -344,7 +363,9 @@ def simulated_splits(version: Any, ga: GraphArrays, cfg: RobustConfig) -> list[S
                          "off the map's locations (bsdpipe.offmap: spacing 6-14 m, position "
                          "noise 1.5 m)"),
             "calibration": _cal_desc(cfg.calibration),
-            "estimates": f"simulated, independent flips, q={cfg.q}"}
+            "estimates": (f"simulated, independent flips, q={cfg.q}" if est_by_node is None
+                          else f"table {name!r}: its estimate of each captured node (tuning "
+                               "routes share nodes, and so estimates, with the test routes)")}
     return [Split("all", test, test_est, tune, tune_est, ga.bsd[cal_nodes], cal_est, off_pairs,
                   info, _route_true(ga, tune))]
 
@@ -484,7 +505,16 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
         from bsdpipe.stages.bsdfield import load_field
 
         field_bsd = load_field(version, ga, fm.edge_config().bin_m)
-    if estimates is not None:
+    if estimates is not None and test_routes is None and not _capture_graph(version):
+        # a map's graph with a per-node table (e.g. a classifier on rendered views of every
+        # node): routes drawn and captured as in the simulated case, the table's estimates
+        if cfg.capture == "off":
+            raise InputError("--capture off simulates captures between the map's locations; "
+                             "an estimates table holds one estimate per node.")
+        est_by_node = load_estimates(version, estimates, ga).astype(np.int64)
+        splits = simulated_splits(version, ga, cfg, est_by_node, estimates)
+        q_assumed = cfg.q
+    elif estimates is not None:
         if cfg.capture == "off":
             raise InputError("--capture off simulates captures between the map's locations; "
                              "an estimates table belongs to its published routes' nodes.")
@@ -597,6 +627,11 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
     summary["_per_route"] = per_route
     summary["_curves"] = curves
     return summary
+
+
+def _capture_graph(version: Any) -> bool:
+    """Whether the version is an imported capture graph (its nodes are the captures)."""
+    return version.manifest().get("kind") == "capture-graph"
 
 
 def _pool(caps: list[mot.Captures], order: np.ndarray) -> mot.Captures:

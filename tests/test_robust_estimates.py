@@ -1,0 +1,84 @@
+"""bsdpipe robust with a per-node estimates table on a map's graph (a classifier's estimates
+of every node): routes are drawn and captured as for simulated estimates, each capture gets
+the table's estimate of its node, and the observation model is calibrated on the nodes no
+reported route passes (small clip of real London)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from bsdpipe.cli import main
+from bsdpipe.core.errors import InputError
+from bsdpipe.localise.beyond.observation import BitConfusion, ObservationModel
+from bsdpipe.store.graph_io import load_graph_arrays
+
+
+def _table(version, tmp_path, name, drop=()):
+    from bsdpipe.evaluate.estimates_import import import_estimates
+
+    ga = load_graph_arrays(version)
+    truth = ObservationModel(BitConfusion(0.30, 0.10), BitConfusion(0.05, 0.20))
+    est = truth.sample(ga.bsd, np.random.default_rng(3)).astype(np.uint8)
+    keep = np.setdiff1d(np.arange(ga.n_nodes), np.asarray(drop, dtype=np.int64))
+    path = tmp_path / f"{name}.parquet"
+    pl.DataFrame({"node_id": keep.astype(np.int32), "bsd": est[keep]}).write_parquet(path)
+    import_estimates(version, path, name)
+    return ga, est
+
+
+def test_table_estimates_on_drawn_routes(london_small, tmp_path):
+    from bsdpipe.evaluate.robust import RobustConfig, fit_models, simulated_splits
+
+    ga, est = _table(london_small, tmp_path, "asym-robust")
+    cfg = RobustConfig(n_routes=10, n_tune=10, width=20, seed=2, calibration="off-routes",
+                       models=("confusion",), methods=("hmm+heading",))
+    sp = simulated_splits(london_small, ga, cfg, est.astype(np.int64), "asym-robust")[0]
+    for caps, e in ((sp.test, sp.test_est), (sp.tune, sp.tune_est)):
+        valid = caps.nodes >= 0
+        assert valid.sum() > 0
+        # every capture carries the table's estimate of its node, not a fresh flip
+        assert np.array_equal(e[valid], est[caps.nodes[valid]])
+    # the calibration nodes are estimated nodes no reported route passes
+    on_test = np.unique(sp.test.nodes[sp.test.nodes >= 0])
+    assert 0 < sp.off_true.size <= ga.n_nodes - on_test.size
+    assert "table 'asym-robust'" in sp.info["estimates"]
+    m = fit_models(sp, cfg, cfg.q)["confusion"].confusion
+    assert m.junction.p_fp == pytest.approx(0.30, abs=0.05)
+    assert m.junction.p_fn == pytest.approx(0.10, abs=0.05)
+    assert m.gap.p_fp == pytest.approx(0.05, abs=0.03)
+    assert m.gap.p_fn == pytest.approx(0.20, abs=0.05)
+
+
+def test_table_missing_a_route_node_is_a_clear_error(london_small, tmp_path):
+    from bsdpipe.evaluate.robust import RobustConfig, simulated_splits
+
+    ga = load_graph_arrays(london_small)
+    ga, est = _table(london_small, tmp_path, "holey", drop=np.arange(0, ga.n_nodes, 2))
+    cfg = RobustConfig(n_routes=5, n_tune=5, width=20, seed=0)
+    est_by_node = np.full(ga.n_nodes, -1, np.int64)
+    odd = np.arange(1, ga.n_nodes, 2)
+    est_by_node[odd] = est[odd]
+    with pytest.raises(InputError, match="no estimate for .* node"):
+        simulated_splits(london_small, ga, cfg, est_by_node, "holey")
+
+
+def test_robust_cli_table_without_test_routes(london_small, tmp_path, capsys):
+    _table(london_small, tmp_path, "asym-cli")
+    root = str(london_small.path.parent.parent)
+    capsys.readouterr()
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--estimates",
+               "asym-cli", "--routes", "10", "--tune-routes", "10", "--captures", "20",
+               "--methods", "hmm+heading", "--models", "confusion", "--temperatures", "1",
+               "--n-temp", "5", "--calibration", "off-routes", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    r = json.loads(cap.out)
+    assert r["estimates"] == "asym-cli" and r["routes"] == 10
+    assert "table 'asym-cli'" in r["splits"][0]["estimates"]
+    # drawn routes keep the simulator's motion apart from the filter's
+    assert r["motion"]["simulator"]["advance"] != r["motion"]["filter"]["advance"]
+    assert [x["label"] for x in r["results"]] == ["bsd+turns (paper)", "hmm+heading/confusion"]
