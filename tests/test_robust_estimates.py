@@ -82,3 +82,38 @@ def test_robust_cli_table_without_test_routes(london_small, tmp_path, capsys):
     # drawn routes keep the simulator's motion apart from the filter's
     assert r["motion"]["simulator"]["advance"] != r["motion"]["filter"]["advance"]
     assert [x["label"] for x in r["results"]] == ["bsd+turns (paper)", "hmm+heading/confusion"]
+
+
+def test_odometry_sigma_chosen_on_tuning_routes(london_small, capsys):
+    root = str(london_small.path.parent.parent)
+    capsys.readouterr()
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--routes", "10",
+               "--tune-routes", "12", "--captures", "20", "--methods",
+               "hmm+heading,hmm+odometry", "--models", "assumed", "--odometry-sigmas", "1,3",
+               "--n-temp", "12", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    r = json.loads(cap.out)
+    assert "odometry sigma" in r["odometry_sigma_rule"]
+    runs = {x["label"]: x for x in r["results"]}
+    head = runs["hmm+heading/assumed"]["folds"][0]
+    assert head["odometry_sigma_m"] is None and head["odometry_sigma_fit"] == []
+    odo = runs["hmm+odometry/assumed"]["folds"][0]
+    fit = odo["odometry_sigma_fit"]
+    assert [f["odometry_sigma_m"] for f in fit] == [3.0, 1.0]
+    # the chosen sigma ranks best (rule met, then within, then log loss; ties: the larger)
+    best = max(fit, key=lambda f: (f["met"], f["within"], -f["log_loss"], f["odometry_sigma_m"]))
+    assert odo["odometry_sigma_m"] == best["odometry_sigma_m"]
+    assert "--odometry-sigmas" not in cap.err
+
+
+def test_bad_odometry_sigmas_are_a_clear_error(london_small, capsys):
+    root = str(london_small.path.parent.parent)
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--odometry-sigmas",
+               "1,x"])
+    cap = capsys.readouterr()
+    assert rc == 2 and "--odometry-sigmas" in cap.err and cap.err.count("\n") == 1
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--odometry-sigmas",
+               "0,1"])
+    cap = capsys.readouterr()
+    assert rc == 2 and "odometry sigmas must be > 0" in cap.err

@@ -22,13 +22,19 @@ def _run(args) -> dict[str, Any]:
     except ValueError:
         raise InputError(f"--temperatures {args.temperatures!r}: comma-separated numbers "
                          "(e.g. 1,1.5,2,3).") from None
+    try:
+        sigmas = tuple(float(x) for x in args.odometry_sigmas.split(",")) \
+            if args.odometry_sigmas else ()
+    except ValueError:
+        raise InputError(f"--odometry-sigmas {args.odometry_sigmas!r}: comma-separated metres "
+                         "(e.g. 0.7,1,1.4,2).") from None
     cfg = RobustConfig(motion=args.motion, q=args.q, max_false_pct=args.max_false,
                        false_z=args.false_z,
                        at=args.at, temperatures=temps, radius_m=args.radius, width=args.captures,
                        n_routes=args.routes, n_tune=args.tune_routes, seed=args.seed,
                        folds=args.folds, methods=methods, models=models,
                        calibration=args.calibration, capture=args.capture, tune=args.tune,
-                       n_temp=args.n_temp)
+                       n_temp=args.n_temp, odometry_sigmas=sigmas)
     v = Warehouse(args.warehouse).current(args.city)
     names = [n.strip() for n in args.estimates.split(",")] if args.estimates else [None]
     out = []
@@ -85,6 +91,10 @@ def register(sub) -> None:
                    help="threshold rule: most correct within this many captures (default 20)")
     p.add_argument("--temperatures", default="0.7,1,1.4,2",
                    help="temperatures tried on the tuning routes (default 0.7,1,1.4,2)")
+    p.add_argument("--odometry-sigmas",
+                   help="odometry sigmas (metres) the filter may assume, chosen on the first "
+                        "--n-temp tuning routes before the temperature (e.g. 0.7,1,1.4,2; "
+                        "default: the motion preset's)")
     p.add_argument("--n-temp", type=int, default=300,
                    help="tuning routes the temperature is chosen on (the first N; default 300)")
     p.add_argument("--calibration", default="tuning-routes", choices=("tuning-routes", "off-routes"),

@@ -49,12 +49,11 @@ import numpy as np
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
+from bsdpipe.evaluate.robust_tuning import choose_sigma, make_filter, tune_score
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import confidence as conf_mod
 from bsdpipe.localise.beyond import motion as mot
 from bsdpipe.localise.beyond.calibrated import (
-    EdgeLikelihoodFilter,
-    LikelihoodFilter,
     correct_locations,
     run_filter,
 )
@@ -99,6 +98,9 @@ class RobustConfig:
     smoothing: float = 1.0
     n_temp: int = 300  # tuning routes the temperature is fitted on (the first n)
     tune: str = "drawn"  # published route sets: "drawn" tuning routes, or "folds"
+    # the odometry sigma the filter assumes (metres): () keeps the motion preset's; a grid is
+    # chosen on the first n_temp tuning routes (robust_tuning.choose_sigma), before the temperature
+    odometry_sigmas: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         mot.preset_pair(self.motion)
@@ -129,6 +131,9 @@ class RobustConfig:
             raise ConfigError(f"robust: radius_m must be >= 0, got {self.radius_m}.")
         if not self.temperatures or min(self.temperatures) <= 0:
             raise ConfigError(f"robust: temperatures must be > 0, got {self.temperatures}.")
+        if self.odometry_sigmas and min(self.odometry_sigmas) <= 0:
+            raise ConfigError(f"robust: odometry sigmas must be > 0 metres, got "
+                              f"{self.odometry_sigmas}.")
 
 
 # ---------------------------------------------------------------------------------------
@@ -189,37 +194,26 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
                ) -> dict[str, Any]:
     """Every (method, model) on one split: temperature + threshold on tuning, then test."""
     out: dict[str, Any] = {"models": {}, "runs": {}}
+    sub = _subset(split.tune, np.arange(min(cfg.n_temp, split.tune.nodes.shape[0])))
+    sub_est = split.tune_est[:sub.nodes.shape[0]]
     for meth in cfg.methods:
         spec = FILTER_METHODS[meth]
         if spec["odometry"]:
             mot.check_odometry(ga, meth)
-        if spec["state"] == "edge":
-            ff = EdgeLikelihoodFilter(ga, fm.edge_config(cfg.radius_m),
-                                      field_bsd if spec["field"] else None)
-        else:
-            ff = LikelihoodFilter(ga, fm.filter_config(spec["motion"], spec["odometry"],
-                                                       cfg.radius_m))
         models = fit_models(split, cfg, q, "capture" if spec.get("field") else "node")
         for mname, model in models.items():
             key = f"{meth}/{mname}"
+            sigma, sigma_tries = choose_sigma(ga, cfg, fm, spec, model, sub, sub_est, key,
+                                               split.name, show_progress, field_bsd)
+            ff = make_filter(ga, cfg, fm, spec, field_bsd, sigma)
             temps = (1.0,) if mname == "assumed" else cfg.temperatures
             tries = []
             best_t, best_key = temps[0], None
-            sub = _subset(split.tune, np.arange(min(cfg.n_temp, split.tune.nodes.shape[0])))
-            sub_est = split.tune_est[:sub.nodes.shape[0]]
             for t in temps if len(temps) > 1 else ():
-                tr = run_filter(ff, model.tempered(t), sub, sub_est, spec["odometry"],
-                                f"{key} T={t:g} tune ({split.name})", show_progress)
-                ok = correct_locations(ga, tr.location, sub, cfg.radius_m)
-                ab = conf_mod.fit_recalibration(tr.conf, ok, sub.length)
-                rc = conf_mod.recalibrate(tr.conf, ab)
-                ll = conf_mod.log_loss(rc, ok, sub.length)
-                ch = conf_mod.choose_threshold(rc, ok, sub.length, cfg.max_false_pct, cfg.at,
-                                           z=cfg.false_z)
-                w = next(r["within"] for r in ch["table"] if r["threshold"] == ch["threshold"])
-                tries.append({"temperature": t, "within": w, "met": ch["met"],
-                              "log_loss": round(ll, 5)})
-                rank = (ch["met"], w, -ll)
+                rank, row = tune_score(ga, cfg, ff, model.tempered(t), sub, sub_est,
+                                        spec["odometry"], f"{key} T={t:g} tune ({split.name})",
+                                        show_progress)
+                tries.append({"temperature": t, **row})
                 if best_key is None or rank > best_key:
                     best_t, best_key = t, rank
             m = model.tempered(best_t)
@@ -235,7 +229,8 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
             ok = correct_locations(ga, te.location, split.test, cfg.radius_m)
             out["models"][key] = m.to_dict()
             out["runs"][key] = {"method": meth, "model": mname, "temperature": best_t,
-                                "temperature_fit": tries, "threshold": ch["threshold"],
+                                "temperature_fit": tries, "odometry_sigma_m": sigma,
+                                "odometry_sigma_fit": sigma_tries, "threshold": ch["threshold"],
                                 "recalibration": [round(ab[0], 4), round(ab[1], 4)],
                                 "threshold_met_on_tuning": ch["met"],
                                 "tuning_at_threshold": next(r for r in ch["table"]
@@ -567,7 +562,8 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
             f, c = conf_mod.first_localised(rr["conf"], rr["correct_loc"], s.test.length,
                                             rr["threshold"])
             first[rows], corr[rows] = f, c
-            fold_info.append({k: rr[k] for k in ("temperature", "threshold", "recalibration",
+            fold_info.append({k: rr[k] for k in ("temperature", "odometry_sigma_m",
+                                                 "odometry_sigma_fit", "threshold", "recalibration",
                                                  "threshold_met_on_tuning",
                                                  "tuning_at_threshold", "temperature_fit",
                                                  "resets", "seconds")})
@@ -613,6 +609,12 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
                              f"{list(cfg.temperatures)} whose (recalibrated) confidence, under "
                              "the threshold rule, localises the most routes correctly within "
                              f"{cfg.at} (ties: the lower binary log loss of the confidence)"),
+        "odometry_sigma_rule": (None if not cfg.odometry_sigmas else
+                                f"before the temperature, on the same first {cfg.n_temp} tuning "
+                                f"routes with the untempered model: the filter's odometry "
+                                f"sigma in {sorted(cfg.odometry_sigmas)} m by the temperature's "
+                                "rule (ties: the lower log loss, then the larger sigma); "
+                                "methods with odometry only"),
         "correct": ("the best location is the capture's location" if cfg.radius_m <= 0 else
                     f"the best location lies within {cfg.radius_m:g} m of the capture"),
         "confidence": (f"posterior mass within {cfg.radius_m:g} m of the best location"

@@ -50,7 +50,8 @@ def write_report(version: Any, summary: dict[str, Any], run: str) -> dict[str, A
 
 
 def _joined(r: dict[str, Any], key: str, fmt: str) -> str:
-    return "/".join(format(f[key], fmt) for f in r.get("folds") or []) or "-"
+    return "/".join("-" if f.get(key) is None else format(f[key], fmt)
+                    for f in r.get("folds") or []) or "-"
 
 
 def _ece(r: dict[str, Any], key: str) -> str:
@@ -69,6 +70,10 @@ def render_text(s: dict[str, Any]) -> str:
                      f"{fmt_ci(r['within']['40']):>20} {fmt_ci(r['false']):>17} "
                      f"{_joined(r, 'temperature', 'g'):>4} {_joined(r, 'threshold', '.4g'):>7} "
                      f"{_ece(r, 'ece'):>6} {_ece(r, 'ece_raw'):>6}")
+    if s.get("odometry_sigma_rule"):
+        lines.append("odometry sigma (m, chosen on tuning routes): "
+                     + ", ".join(f"{r['label']} {_joined(r, 'odometry_sigma_m', 'g')}"
+                                 for r in s["results"] if r.get("folds")))
     lines.append("ECE: of the recalibrated confidence (raw: of the posterior mass itself), every "
                  "step of the reported routes")
     if s.get("attribution"):
@@ -87,6 +92,10 @@ def render_markdown(s: dict[str, Any]) -> str:
            f"- confidence: {s['confidence']}",
            f"- temperature rule: {s['temperature_rule']}",
            f"- threshold rule: {s['threshold_rule']}", ""]
+    if s.get("odometry_sigma_rule"):
+        out.insert(-1, f"- odometry sigma rule: {s['odometry_sigma_rule']}; chosen: "
+                       + ", ".join(f"{r['label']} {_joined(r, 'odometry_sigma_m', 'g')} m"
+                                   for r in s["results"] if r.get("folds")))
     for sp in s["splits"]:
         out.append(f"- split: reported {sp['test_routes']}; tuning {sp['tune_routes']}; "
                    f"calibration: {sp['calibration']}; estimates {sp['estimates']}")

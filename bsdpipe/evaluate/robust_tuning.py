@@ -1,0 +1,73 @@
+"""Choices made on tuning routes for ``bsdpipe.evaluate.robust``: the filter of a method
+under a filter motion (its odometry sigma possibly set), the score of one setting on tuning
+captures (the threshold rule met, % correct within ``at``, log loss), and the choice of the
+filter's odometry sigma from a grid."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.localise.beyond import calibration as cal
+from bsdpipe.localise.beyond import confidence as conf_mod
+from bsdpipe.localise.beyond import motion as mot
+from bsdpipe.localise.beyond.calibrated import (
+    EdgeLikelihoodFilter,
+    LikelihoodFilter,
+    correct_locations,
+    run_filter,
+)
+from bsdpipe.store.graph_io import GraphArrays
+
+
+def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str, Any],
+                 field_bsd: np.ndarray | None, sigma: float | None) -> Any:
+    """The method's filter under the filter motion ``fm``, its odometry sigma set to
+    ``sigma`` (None: the motion preset's)."""
+    if spec["state"] == "edge":
+        ec = fm.edge_config(cfg.radius_m)
+        if sigma is not None:
+            ec = replace(ec, distance_sigma_m=sigma)
+        return EdgeLikelihoodFilter(ga, ec, field_bsd if spec["field"] else None)
+    if sigma is not None:
+        fm = replace(fm, distance_sigma_m=sigma)
+    return LikelihoodFilter(ga, fm.filter_config(spec["motion"], spec["odometry"], cfg.radius_m))
+
+
+def tune_score(ga: GraphArrays, cfg: Any, ff: Any, model: cal.ErrorModel,
+                sub: mot.Captures, sub_est: np.ndarray, odometry: bool, label: str,
+                show_progress: bool) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    """Run ``ff`` on tuning captures: the rank (threshold rule met, % correct within ``at``
+    at the chosen threshold, - log loss of the recalibrated confidence) and its row."""
+    tr = run_filter(ff, model, sub, sub_est, odometry, label, show_progress)
+    ok = correct_locations(ga, tr.location, sub, cfg.radius_m)
+    ab = conf_mod.fit_recalibration(tr.conf, ok, sub.length)
+    rc = conf_mod.recalibrate(tr.conf, ab)
+    ll = conf_mod.log_loss(rc, ok, sub.length)
+    ch = conf_mod.choose_threshold(rc, ok, sub.length, cfg.max_false_pct, cfg.at, z=cfg.false_z)
+    w = next(r["within"] for r in ch["table"] if r["threshold"] == ch["threshold"])
+    return (ch["met"], w, -ll), {"within": w, "met": ch["met"], "log_loss": round(ll, 5)}
+
+
+def choose_sigma(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str, Any],
+                  model: cal.ErrorModel, sub: mot.Captures, sub_est: np.ndarray, key: str,
+                  split_name: str, show_progress: bool, field_bsd: np.ndarray | None
+                  ) -> tuple[float | None, list[dict[str, Any]]]:
+    """The filter's odometry sigma from ``cfg.odometry_sigmas``, chosen on the first
+    ``n_temp`` tuning routes with the untempered model by the temperature's rule (most
+    routes correct within ``at`` under the threshold rule; ties: the lower log loss, then
+    the larger sigma). None (the preset's) without a grid or for a method without odometry."""
+    if not cfg.odometry_sigmas or not spec["odometry"]:
+        return None, []
+    tries: list[dict[str, Any]] = []
+    best, best_rank = None, None
+    for sg in sorted(cfg.odometry_sigmas, reverse=True):
+        ff = make_filter(ga, cfg, fm, spec, field_bsd, sg)
+        rank, row = tune_score(ga, cfg, ff, model, sub, sub_est, spec["odometry"],
+                                f"{key} sigma={sg:g} m tune ({split_name})", show_progress)
+        tries.append({"odometry_sigma_m": sg, **row})
+        if best_rank is None or rank > best_rank:
+            best, best_rank = sg, rank
+    return best, tries
