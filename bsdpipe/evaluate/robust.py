@@ -28,7 +28,16 @@ Data use (nothing is fitted on the reported routes):
    ties by the binary log loss), the confidence recalibration (a logistic map of the posterior
    mass, fitted over every tuning step) and the localisation threshold
    (``bsdpipe.localise.beyond.confidence.choose_threshold``);
+   With ``RobustConfig.odometry_sigmas`` the filter's odometry sigma is chosen first, on the
+   same routes with the untempered model, by the temperature's rule
+   (``bsdpipe.evaluate.robust_tuning.choose_sigma``);
 3. reported routes: everything is measured once, with 95 % Wilson intervals.
+
+Estimates: simulated independent flips at ``q`` on drawn routes; a per-node table on a map's
+graph (e.g. a classifier's estimates of rendered views of every node) on drawn routes, each
+capture taking its node's estimate (the tuning routes share nodes, and so estimates, with the
+reported ones; ``off-routes`` calibrates on the nodes no reported route passes); or a table on
+a capture graph's published routes (below).
 
 For a published route set (``test_routes``) the routes are split into ``folds`` by position
 (route i in fold i mod folds); each fold is reported with everything fitted on the other
