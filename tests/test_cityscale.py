@@ -108,7 +108,7 @@ def test_layer_codes_and_table_agree():
     est = simulate_layer(v, 2, 0.9, rng)
     assert np.mean((est ^ v) & 1) == pytest.approx(0.1, abs=0.01)
     with pytest.raises(ConfigError):
-        load_layers(None, None, ["lanes"])
+        load_layers(None, None, ["width"])
 
 
 # -- information ----------------------------------------------------------------------------

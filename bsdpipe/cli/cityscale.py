@@ -20,13 +20,36 @@ from bsdpipe.cli import command
 
 def _configs(text: str) -> list[str]:
     from bsdpipe.core.errors import ConfigError
-    from bsdpipe.evaluate.cityscale import CONFIGS
+    from bsdpipe.evaluate.cityscale import CONFIGS, config_spec
 
     names = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in names if c not in CONFIGS]
-    if bad or not names:
-        raise ConfigError(f"--configs: unknown {bad or text!r}; choose from {list(CONFIGS)}.")
+    if not names:
+        raise ConfigError(f"--configs: none given; choose from {list(CONFIGS)}.")
+    for c in names:
+        try:
+            config_spec(c)
+        except ConfigError as e:
+            raise ConfigError(f"--configs: {e}") from None
     return names
+
+
+def _q_layers(text: str | None) -> dict[str, float]:
+    """``--q-layers name=q,...``: per-layer simulated accuracy."""
+    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.stages.layers import LAYERS
+
+    out: dict[str, float] = {}
+    for item in [x.strip() for x in (text or "").split(",") if x.strip()]:
+        name, _, val = item.partition("=")
+        try:
+            q = float(val)
+        except ValueError:
+            q = float("nan")
+        if name not in LAYERS or not 0.5 <= q <= 1:
+            raise ConfigError(f"--q-layers: {item!r} must be LAYER=Q with a layer of "
+                              f"{list(LAYERS)} and Q in [0.5, 1].")
+        out[name] = q
+    return out
 
 
 def _check_counts(args) -> None:
@@ -36,6 +59,8 @@ def _check_counts(args) -> None:
                           ("--tune-routes", args.tune_routes, 1)):
         if val < lo:
             raise ConfigError(f"{flag} must be an integer >= {lo}, got {val}.")
+    if args.q_layer is not None and not 0.5 <= args.q_layer <= 1:
+        raise ConfigError(f"--q-layer must be in [0.5, 1], got {args.q_layer}.")
     if not 0.5 <= args.q <= 1:
         raise ConfigError(f"--q must be a classifier accuracy in [0.5, 1], got {args.q}.")
     if not 0 <= args.prune_mass < 1:
@@ -59,7 +84,8 @@ def _run(args) -> dict[str, Any]:
     version = Warehouse(args.warehouse).current(args.city)
     res = evaluate_city(version, configs, n_routes=args.routes, length=args.length,
                         seed=args.seed, tune_seed=args.tune_seed, n_tune=args.tune_routes,
-                        sim=Simulation(q=args.q, q_layer=args.q),
+                        sim=Simulation(q=args.q, q_layer=args.q if args.q_layer is None
+                                       else args.q_layer, q_layers=_q_layers(args.q_layers)),
                         ass=Assumptions(prune_mass=args.prune_mass,
                                         localise_radius_m=args.radius),
                         max_false_tune_pct=args.max_false, paper=not args.no_paper,
@@ -173,6 +199,10 @@ def register(sub) -> None:
                    help="seed of the tuning routes (default seed + 1000)")
     r.add_argument("--tune-routes", type=int, default=300, help="tuning routes (default 300)")
     r.add_argument("--q", type=float, default=0.75, help="simulated accuracy of every bit")
+    r.add_argument("--q-layer", type=float, default=None,
+                   help="simulated accuracy of every map-layer bit (default: --q)")
+    r.add_argument("--q-layers", default=None,
+                   help="per-layer accuracy overrides, e.g. signals=0.9,shop=0.8")
     r.add_argument("--configs", default="bsd+heading,bsd+heading+compass,"
                    "bsd+road+heading+compass", help=f"comma-separated, from {list(CONFIGS)}")
     r.add_argument("--prune-mass", type=float, default=1e-6,

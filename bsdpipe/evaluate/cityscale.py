@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -43,8 +43,8 @@ from bsdpipe.evaluate.inputs import flip_uniforms, simulate_estimates
 from bsdpipe.evaluate.longroutes import draw_long_routes
 from bsdpipe.localise.beyond.fastfilter import (
     Capture,
-    CodeEmission,
     CompassModel,
+    FactorEmission,
     FastFilter,
     FastFilterConfig,
     HeadingChangeModel,
@@ -58,7 +58,7 @@ from bsdpipe.localise.beyond.observation import (
     route_heading_changes,
     route_signs,
 )
-from bsdpipe.stages.layers import layer_codes, layer_table, load_layers, simulate_layer
+from bsdpipe.stages.layers import LAYERS, bit_table, layer_codes, load_layers, simulate_layer
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
@@ -78,11 +78,46 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "bsd+road+oneway+heading+compass+district": {"layers": ["road", "oneway"],
                                                  "motion": ["heading", "compass"],
                                                  "prior": "district"},
+    # every map layer (stages/layers.py, stages/maplayers.py)
+    "bsd+road+oneway+lanes+signals+crossing+tree+shop+height+heading+compass": {
+        "layers": ["road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height"],
+        "motion": ["heading", "compass"]},
+    "bsd+road+oneway+lanes+signals+crossing+tree+shop+height+heading+compass+lastfix": {
+        "layers": ["road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height"],
+        "motion": ["heading", "compass"], "prior": "lastfix"},
 }
+MOTIONS = ("signed", "heading", "odometry", "compass")
+PRIORS = ("district", "lastfix")
 #: the district prior: uniform over the nodes within DISTRICT_RADIUS_M of a centre drawn
 #: uniformly within DISTRICT_OFFSET_M of the route's true start (so the start is inside)
 DISTRICT_RADIUS_M = 2000.0
 DISTRICT_OFFSET_M = 1000.0
+#: the last-known-position prior: the user's last fix was LASTFIX_ELAPSED_S before the first
+#: capture and they move at most LASTFIX_SPEED_MPS (walking), so the start lies within
+#: R = speed x elapsed (840 m) of the fix; the fix is simulated uniformly within R of the
+#: true start and the prior is uniform over the nodes within R of the fix
+LASTFIX_ELAPSED_S = 600.0
+LASTFIX_SPEED_MPS = 1.4
+
+
+def config_spec(name: str) -> dict[str, Any]:
+    """Layers, motion models and prior of a configuration: a name of ``CONFIGS`` or any
+    ``bsd+TOKEN+...`` whose tokens are layer names (``LAYERS``), motion models (``MOTIONS``)
+    and at most one prior (``PRIORS``)."""
+    if name in CONFIGS:
+        return CONFIGS[name]
+    toks = name.split("+")
+    bad = [t for t in toks[1:] if t not in LAYERS and t not in MOTIONS and t not in PRIORS]
+    priors = [t for t in toks[1:] if t in PRIORS]
+    if toks[0] != "bsd" or bad or len(priors) > 1 or len(set(toks)) != len(toks):
+        raise ConfigError(f"configuration {name!r} unknown: name one of {list(CONFIGS)} or "
+                          f"'bsd+' then layers {list(LAYERS)}, motion {list(MOTIONS)} and at "
+                          f"most one prior {list(PRIORS)}, each once.")
+    spec: dict[str, Any] = {"layers": [t for t in toks[1:] if t in LAYERS],
+                            "motion": [t for t in toks[1:] if t in MOTIONS]}
+    if priors:
+        spec["prior"] = priors[0]
+    return spec
 THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999, 0.9999, 0.99999)
 BOUNDS = (10, 20, 40, 60, 100, 150, 200)
 
@@ -93,6 +128,10 @@ class Simulation:
 
     q: float = 0.75
     q_layer: float = 0.75
+    q_layers: dict[str, float] = field(default_factory=dict)  # per-layer accuracy overrides
+
+    def layer_q(self, name: str) -> float:
+        return float(self.q_layers.get(name, self.q_layer))
     heading_noise_deg: float = 5.0
     compass_noise_deg: float = 15.0  # per capture
     compass_bias_deg: float = 5.0  # per route (a constant offset drawn once per route)
@@ -149,7 +188,7 @@ def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
     R, W = nodes.shape
     est = simulate_estimates(ga.bsd[nodes], sim.q, sim.q, flip_uniforms(nodes.shape, seed))
     rng = np.random.default_rng([int(seed), 0x5E45])
-    layer_est = {name: simulate_layer(v[nodes], bits, sim.q_layer, rng)
+    layer_est = {name: simulate_layer(v[nodes], bits, sim.layer_q(name), rng)
                  for name, v, bits in layers}
     signs = np.zeros((R, W - 1), np.int8)
     heads = np.zeros((R, W - 1))
@@ -191,10 +230,13 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
 # filters per configuration
 # ---------------------------------------------------------------------------------------
 def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assumptions,
-                layers: list[tuple[str, np.ndarray, int]], q_layer: float) -> FastFilter:
-    if config not in CONFIGS:
-        raise ConfigError(f"configuration {config!r} unknown; choose from {list(CONFIGS)}.")
-    spec = CONFIGS[config]
+                layers: list[tuple[str, np.ndarray, int]], sim: Simulation | float
+                ) -> FastFilter:
+    """The fast filter of a configuration; each layer's bits are assumed right with the
+    simulated probability of that layer (``sim.layer_q``; a number: every layer's)."""
+    if not isinstance(sim, Simulation):
+        sim = Simulation(q_layer=float(sim))
+    spec = config_spec(config)
     use = [x for x in layers if x[0] in spec["layers"]]
     if len(use) != len(spec["layers"]):
         raise ConfigError(f"configuration {config!r} needs layers {spec['layers']}.")
@@ -205,8 +247,9 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
         odometry=OdometryModel(ass.distance_sigma_m) if "odometry" in motion else None,
         compass=CompassModel(ass.compass_sigma_deg) if "compass" in motion else None,
         prune_mass=ass.prune_mass, localise_radius_m=ass.localise_radius_m)
-    em = CodeEmission(layer_codes(ga.bsd, use), layer_table(model.likelihood_table(), use,
-                                                            q_layer), name=config)
+    em = FactorEmission(layer_codes(ga.bsd, use),
+                        [model.likelihood_table()]
+                        + [bit_table(bits, sim.layer_q(n)) for n, _, bits in use], name=config)
     return FastFilter(ga, model, cfg, emission=em)
 
 
@@ -236,7 +279,7 @@ class RunArrays:
 def run_config(ff: FastFilter, rs: RouteSet, config: str,
                layers: list[tuple[str, np.ndarray, int]], information: bool = False,
                show_progress: bool = False) -> RunArrays:
-    spec = CONFIGS[config]
+    spec = config_spec(config)
     R, W = rs.nodes.shape
     conf = np.zeros((R, W))
     loc = np.full((R, W), -1, np.int64)
@@ -248,12 +291,12 @@ def run_config(ff: FastFilter, rs: RouteSet, config: str,
     resets = 0
     prog = Progress(R, f"{config} ({R} routes x {W})") if show_progress else None
     use = [x for x in layers if x[0] in spec["layers"]]
-    centres = district_centres(ff.ga, rs) if spec.get("prior") == "district" else None
+    centres, radius = prior_centres(ff.ga, rs, spec.get("prior"))
     for r in range(R):
         obs = observations(rs, r, use, spec["motion"])
         prior = None
         if centres is not None:
-            prior = disc_prior(ff.ga, centres[r], DISTRICT_RADIUS_M)
+            prior = disc_prior(ff.ga, centres[r], radius)
         t0 = time.perf_counter()
         b = ff.initial(obs[0], prior)
         for i in range(W):
@@ -281,11 +324,26 @@ def run_config(ff: FastFilter, rs: RouteSet, config: str,
     return RunArrays(config, conf, loc, correct, states, secs, ent, tb, resets)
 
 
-def district_centres(ga: GraphArrays, rs: RouteSet) -> np.ndarray:
-    """(R, 2) centres of the district priors (seeded by the route set's seed)."""
-    rng = np.random.default_rng([int(rs.seed), 0xD157])
+def prior_centres(ga: GraphArrays, rs: RouteSet, prior: str | None
+                  ) -> tuple[np.ndarray | None, float]:
+    """(R, 2) centres and the radius of a coarse prior's discs (None: no prior)."""
+    if prior is None:
+        return None, 0.0
+    if prior == "district":
+        return district_centres(ga, rs), DISTRICT_RADIUS_M
+    if prior == "lastfix":
+        r = LASTFIX_SPEED_MPS * LASTFIX_ELAPSED_S
+        return district_centres(ga, rs, offset_m=r, salt=0x1A57), r
+    raise ConfigError(f"prior {prior!r} unknown; choose from {list(PRIORS)}.")
+
+
+def district_centres(ga: GraphArrays, rs: RouteSet, offset_m: float = DISTRICT_OFFSET_M,
+                     salt: int = 0xD157) -> np.ndarray:
+    """(R, 2) centres of the district priors (seeded by the route set's seed): uniform
+    within ``offset_m`` of each route's true start."""
+    rng = np.random.default_rng([int(rs.seed), salt])
     start = ga.loc_xy[ga.node_location[rs.nodes[:, 0]]]
-    r = DISTRICT_OFFSET_M * np.sqrt(rng.random(start.shape[0]))
+    r = offset_m * np.sqrt(rng.random(start.shape[0]))
     a = rng.random(start.shape[0]) * 2 * np.pi
     return start + np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
 
@@ -405,12 +463,11 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     sim = sim or Simulation()
     ass = ass or Assumptions()
     for c in configs:
-        if c not in CONFIGS:
-            raise ConfigError(f"configuration {c!r} unknown; choose from {list(CONFIGS)}.")
+        config_spec(c)
     tune_seed = seed + 1000 if tune_seed is None else tune_seed
     t_all = time.perf_counter()
     ga = load_graph_arrays(version)
-    names = sorted({x for c in configs for x in CONFIGS[c]["layers"]})
+    names = sorted({x for c in configs for x in config_spec(c)["layers"]})
     layers = load_layers(version, ga, names)
     test, tinfo = draw_long_routes(ga, n_routes, length, seed)
     tune, uinfo = draw_long_routes(ga, n_tune, length, tune_seed)
@@ -426,7 +483,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
     results: dict[str, Any] = {}
     for c in configs:
-        ff = make_filter(ga, model, c, ass, layers, sim.q_layer)
+        ff = make_filter(ga, model, c, ass, layers, sim)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct)
         t0 = time.perf_counter()
@@ -492,14 +549,14 @@ def tune_pruning(version: Any, config: str, n_routes: int = 40, length: int = 10
     sim = sim or Simulation()
     ass = ass or Assumptions()
     ga = load_graph_arrays(version)
-    layers = load_layers(version, ga, sorted(CONFIGS[config]["layers"]))
+    layers = load_layers(version, ga, sorted(config_spec(config)["layers"]))
     routes, info = draw_long_routes(ga, n_routes, length, seed)
     u = np.random.default_rng([seed, 0xCA1]).random((ga.n_nodes, 1, 4))
     model = calibrate(ga.bsd, simulate_estimates(ga.bsd[:, None], sim.q, sim.q, u)[:, 0])
     rs = simulate(ga, routes.nodes, sim, seed, layers, info)
     rows, ref = [], None
     for eps in sorted(grid):
-        ff = make_filter(ga, model, config, replace(ass, prune_mass=eps), layers, sim.q_layer)
+        ff = make_filter(ga, model, config, replace(ass, prune_mass=eps), layers, sim)
         run = run_config(ff, rs, config, layers)
         f, ok = run.first(threshold)
         if ref is None:

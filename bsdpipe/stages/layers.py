@@ -15,6 +15,10 @@ Layers
   column: OSM ``oneway=yes/1/-1/true`` and the roads the ingest treats as one-way). A camera
   sees one-way signs, lane arrows, and traffic and parked cars all facing one way.
 
+- ``signals``, ``crossing``, ``tree``, ``shop`` (1 bit each), ``lanes`` and ``height``
+  (2 bits each): street furniture, lane count and building height near the location, rules
+  in :mod:`bsdpipe.stages.maplayers`.
+
 Estimates of a layer are simulated like the BSD bits: each bit flipped independently with
 probability ``1 - q`` (:func:`simulate_layer`), and the filter's emission is the product of
 the BSD's confusion and the layer bits' (:func:`layer_table`). No classifier on rendered views
@@ -29,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from bsdpipe.core.errors import ConfigError, InputError, WarehouseError
+from bsdpipe.stages.maplayers import MAP_LAYERS, map_layer
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import GraphArrays
 
@@ -40,7 +45,7 @@ ROAD_CLASS: dict[str, int] = {
     "primary": 3, "primary_link": 3, "trunk": 3, "trunk_link": 3,
     "motorway": 3, "motorway_link": 3,
 }  # every other highway value: 0
-LAYERS: dict[str, int] = {"road": 2, "oneway": 1}  # name -> bits
+LAYERS: dict[str, int] = {"road": 2, "oneway": 1, **MAP_LAYERS}  # name -> bits
 
 
 def road_class(version: Any, ga: GraphArrays) -> np.ndarray:
@@ -85,8 +90,13 @@ def load_layers(version: Any, ga: GraphArrays, names: list[str]) -> list[tuple[s
     for n in names:
         if n not in LAYERS:
             raise ConfigError(f"descriptor layer {n!r} unknown; choose from {list(LAYERS)}.")
-        fn = {"road": road_class, "oneway": oneway}[n]
-        out.append((n, fn(version, ga), LAYERS[n]))
+        if n == "road":
+            vals = road_class(version, ga)
+        elif n == "oneway":
+            vals = oneway(version, ga)
+        else:
+            vals = map_layer(version, ga, n)
+        out.append((n, vals, LAYERS[n]))
     return out
 
 

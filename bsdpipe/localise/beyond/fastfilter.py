@@ -195,6 +195,46 @@ class CodeEmission:
         return self.table[:, b]
 
 
+class FactorEmission(CodeEmission):
+    """A code made of independent factors (low bits first): ``tables[i]`` (2^b_i, 2^b_i)
+    ``P(estimate | true)`` of factor i; the likelihood of an estimated code is the product of
+    the factors' (their Kronecker product), computed per observation, so the (K, K) table of
+    a wide code is never formed."""
+
+    def __init__(self, codes: np.ndarray, tables: list[np.ndarray], name: str = "code"):
+        self.codes = np.asarray(codes, dtype=np.int64)
+        self.tables = [np.asarray(t, dtype=np.float64) for t in tables]
+        self.name = name
+        self.bits = []
+        for t in self.tables:
+            k = t.shape[0]
+            if t.ndim != 2 or t.shape != (k, k) or k & (k - 1):
+                raise InputError(f"{name} emission: each factor's table must be square with a "
+                                 f"power-of-two side, got {t.shape}.")
+            self.bits.append(k.bit_length() - 1)
+        k = 1 << sum(self.bits)
+        if self.codes.size and (self.codes.min() < 0 or self.codes.max() >= k):
+            raise InputError(f"{name} emission: node codes outside 0..{k - 1}.")
+        self._k = k
+
+    @property
+    def n_codes(self) -> int:
+        return self._k
+
+    def lik(self, obs: Observation) -> np.ndarray:
+        if obs.likelihood is not None or obs.bsd is None:
+            return super().lik(obs)
+        b = int(obs.bsd)
+        if not 0 <= b < self._k:
+            raise InputError(f"observed {self.name} {b} outside 0..{self._k - 1}.")
+        col = np.ones(1)
+        shift = 0
+        for t, nb in zip(self.tables, self.bits):
+            col = np.kron(t[:, (b >> shift) & ((1 << nb) - 1)], col)
+            shift += nb
+        return col
+
+
 class BsdEmission(CodeEmission):
     """The paper's 4-bit BSD with an :class:`ObservationModel`'s confusion."""
 
