@@ -19,20 +19,24 @@ def lonlat(x: float, y: float) -> tuple[float, float]:
 
 
 def write_osm(path: Path, nodes: dict[int, tuple[float, float]], ways=(), relations=(),
-              bounds: tuple[float, float, float, float] | None = (-500, -500, 500, 500)) -> Path:
+              bounds: tuple[float, float, float, float] | None = (-500, -500, 500, 500),
+              node_tags: dict[int, dict[str, str]] | None = None) -> Path:
     """Write an .osm XML file. nodes: id -> (x, y) metres; ways: (id, [refs], {tags});
-    relations: (id, [(type, ref, role)], {tags}); bounds (x0, y0, x1, y1) metres or None."""
+    relations: (id, [(type, ref, role)], {tags}); bounds (x0, y0, x1, y1) metres or None;
+    node_tags: id -> {tags} of tagged nodes."""
     out = ["<?xml version='1.0' encoding='UTF-8'?>", '<osm version="0.6" generator="test">']
     if bounds is not None:
         w, s = lonlat(bounds[0], bounds[1])
         e, n = lonlat(bounds[2], bounds[3])
         out.append(f'<bounds minlat="{s:.9f}" minlon="{w:.9f}" maxlat="{n:.9f}" maxlon="{e:.9f}"/>')
-    for nid, (x, y) in nodes.items():
-        lon, lat = lonlat(x, y)
-        out.append(f'<node id="{nid}" version="1" lat="{lat:.9f}" lon="{lon:.9f}"/>')
-
     def tags(t):
         return "".join(f'<tag k="{k}" v="{v}"/>' for k, v in t.items())
+
+    for nid, (x, y) in nodes.items():
+        lon, lat = lonlat(x, y)
+        t = (node_tags or {}).get(nid)
+        body = f'>{tags(t)}</node>' if t else "/>"
+        out.append(f'<node id="{nid}" version="1" lat="{lat:.9f}" lon="{lon:.9f}"{body}')
 
     for wid, refs, t in ways:
         nds = "".join(f'<nd ref="{r}"/>' for r in refs)

@@ -116,24 +116,45 @@ def _render(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def feature_rows(version: Any, q: float, n_walks: int = 200_000) -> list[dict[str, Any]]:
-    """The per-feature information rows of a city (BSD, road class, BSD x turn class)."""
-    import numpy as np
+SWEEP_Q = (0.65, 0.75, 0.85, 0.95)
+ALL_LAYERS = ("road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height")
 
+
+def feature_rows(version: Any, q: float, n_walks: int = 200_000) -> list[dict[str, Any]]:
+    """The per-feature information rows of a city: the BSD, every map layer, the BSD with
+    road class and one-way, the BSD with every layer, the BSD x turn class; each with the
+    channel information at the sweep's accuracies (``SWEEP_Q``, the BSD at q throughout)."""
     from bsdpipe.evaluate import information as inf
     from bsdpipe.localise.beyond.observation import ObservationModel
-    from bsdpipe.stages.layers import bit_table, oneway, road_class
+    from bsdpipe.stages.layers import bit_table, layer_codes, load_layers
     from bsdpipe.store.graph_io import load_graph_arrays
 
     ga = load_graph_arrays(version)
     bsd_t = ObservationModel.symmetric(q).likelihood_table()
-    rc, ow = road_class(version, ga), oneway(version, ga)
-    rows = inf.feature_table(ga, {
-        "bsd": (ga.bsd, 16, bsd_t), "road": (rc, 4, bit_table(2, q)),
-        "oneway": (ow, 2, bit_table(1, q)),
-        "bsd+road+oneway": (ga.bsd.astype(int) | rc.astype(int) << 4 | ow.astype(int) << 6, 128,
-                            np.kron(bit_table(1, q), np.kron(bit_table(2, q), bsd_t)))},
-        n_walks=n_walks)
+    layers = load_layers(version, ga, list(ALL_LAYERS))
+    feats: dict[str, Any] = {"bsd": (ga.bsd, 16, bsd_t)}
+    for name, vals, bits in layers:
+        feats[name] = (vals, 1 << bits, bit_table(bits, q))
+    combos = {"bsd+road+oneway": ["road", "oneway"], "bsd+all layers": list(ALL_LAYERS)}
+    for cname, names in combos.items():
+        use = [x for x in layers if x[0] in names]
+        feats[cname] = (layer_codes(ga.bsd, use), 1 << (4 + sum(b for _, _, b in use)),
+                        [bsd_t] + [bit_table(b, q) for _, _, b in use])
+    rows = inf.feature_table(ga, feats, n_walks=n_walks)
+    for r in rows:
+        vals, _, _ = feats[r["feature"]]
+        sweep = {}
+        for qq in SWEEP_Q:
+            if r["feature"] == "bsd":
+                sweep[str(qq)] = r["channel_bits_per_capture"]
+                continue
+            use = ([x for x in layers if x[0] in combos[r["feature"]]]
+                   if r["feature"] in combos else [x for x in layers if x[0] == r["feature"]])
+            tabs = [bit_table(b, qq) for _, _, b in use]
+            if r["feature"] in combos:
+                tabs = [bsd_t] + tabs
+            sweep[str(qq)] = round(inf.channel_bits_factored(vals, tabs), 4)
+        r["channel_bits_by_q"] = sweep
     er = inf.entropy_rate(ga, ga.bsd, 16, 4, n_walks, with_turns=True)
     rows.append({"feature": "bsd x signed turn", "values": 48, "entropy_bits": er["h_bits"][0],
                  "top_share": float("nan"), "channel_bits_per_capture": float("nan"),

@@ -69,6 +69,30 @@ def channel_bits(values: np.ndarray, table: np.ndarray) -> float:
     return float(h_e - h_cond)
 
 
+def channel_bits_factored(codes: np.ndarray, tables: list[np.ndarray]) -> float:
+    """``I(X_est; X)`` for a code of independent factors (low bits first, factor i with
+    confusion ``tables[i]`` ``[true, est]`` of side 2^b_i): ``H(X_est) - H(X_est | X)``
+    with the estimate's distribution pushed through each factor in turn, so the (K, K)
+    table of a wide code is never formed."""
+    ts = [np.asarray(t, dtype=np.float64) for t in tables]
+    sides = [t.shape[0] for t in ts]
+    k = int(np.prod(sides))
+    p = np.bincount(np.asarray(codes, np.int64), minlength=k).astype(float)
+    p /= p.sum()
+    # code = f0 + s0 * (f1 + s1 * (...)): C-order axes are (f_last, ..., f0)
+    pe = p.reshape(sides[::-1])
+    h_cond = 0.0
+    for i, t in enumerate(ts):
+        ax = len(ts) - 1 - i
+        pe = np.moveaxis(np.tensordot(pe, t, axes=([ax], [0])), -1, ax)
+        marg = p.reshape(sides[::-1]).sum(axis=tuple(a for a in range(len(ts)) if a != ax))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h_cond -= float(np.nansum(marg[:, None] * np.where(t > 0, t * np.log2(t), 0.0)))
+    q = pe.ravel()
+    q = q[q > 0]
+    return float(-(q * np.log2(q)).sum() - h_cond)
+
+
 def random_walks(ga: GraphArrays, n_walks: int, length: int, seed: int) -> np.ndarray:
     """(n, length) node ids of random walks with the filter's transition model (uniform
     successor, never straight back to the previous location); walks that hit a dead end
@@ -134,20 +158,23 @@ def entropy_rate(ga: GraphArrays, per_node: np.ndarray, n_symbols: int, k_max: i
                           f"{n_sym ** k_max} possible {k_max}-grams")}
 
 
-def feature_table(ga: GraphArrays, features: dict[str, tuple[np.ndarray, int, np.ndarray]],
+def feature_table(ga: GraphArrays, features: dict[str, tuple[np.ndarray, int, Any]],
                   k_max: int = 4, n_walks: int = 200_000, seed: int = 0) -> list[dict[str, Any]]:
-    """One row per feature ``name -> (per-node values, n_values, confusion table at q)``:
+    """One row per feature ``name -> (per-node values, n_values, confusion table at q)`` (a
+    list of tables: independent factors, :func:`channel_bits_factored`):
     entropy, channel information per capture, entropy rate h_k along routes (noise-free), and
     the channel information of the last step scaled by h_k / H (a rough per-step estimate of
     the new information a noisy capture brings)."""
     rows = []
     for name, (vals, n, table) in features.items():
         de = descriptor_entropy(vals, n)
-        ch = channel_bits(vals, table)
+        ch = (channel_bits_factored(vals, table) if isinstance(table, list)
+              else channel_bits(vals, table))
         er = entropy_rate(ga, vals, n, k_max, n_walks, seed)
         hk = er["h_bits"][-1]
         rows.append({"feature": name, "values": n, "entropy_bits": de["bits"],
-                     "top_share": de["top_share"], "channel_bits_per_capture": round(ch, 4),
+                     "top_share": de["top_share"], "nonzero_share": round(float(np.mean(
+                         np.asarray(vals) != 0)), 4), "channel_bits_per_capture": round(ch, 4),
                      "h_k_bits": er["h_bits"], "new_bits_per_step_est":
                      round(ch * hk / de["bits"], 4) if de["bits"] > 0 else 0.0,
                      "walks": er["samples"]})

@@ -1,0 +1,168 @@
+"""Map layers from street furniture, lanes and building heights (hand-made map with known
+answers and the real London clip), the factorised emission and the configuration names."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pytest
+from osm_maps import X0, Y0, box_building, write_osm
+
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.evaluate import information as inf
+from bsdpipe.evaluate.cityscale import (
+    LASTFIX_ELAPSED_S,
+    LASTFIX_SPEED_MPS,
+    Assumptions,
+    Simulation,
+    config_spec,
+    make_filter,
+    prior_centres,
+    run_config,
+    simulate,
+)
+from bsdpipe.evaluate.longroutes import draw_long_routes
+from bsdpipe.ingest.features import read_features
+from bsdpipe.localise.beyond.fastfilter import CodeEmission, FactorEmission
+from bsdpipe.localise.beyond.hmm import Observation
+from bsdpipe.localise.beyond.observation import ObservationModel
+from bsdpipe.stages import maplayers
+from bsdpipe.stages.layers import LAYERS, bit_table, layer_share, load_layers
+from bsdpipe.store.graph_io import load_graph_arrays
+from bsdpipe.store.layout import graph_file
+
+
+@pytest.fixture(scope="module")
+def furniture(tmp_path_factory):
+    """Road A (lanes=3) west-east 400 m through J; road B (untagged) from J 150 m north; a
+    signal at J, a tree 5 m off A at x = 100, a shop node 8 m off A at x = -120, a 30 m
+    building 20 m north of A between x = 40 and 80, a 6 m building south of A."""
+    from bsdpipe.build import build_city
+    from bsdpipe.core.config import preset
+
+    tmp = tmp_path_factory.mktemp("furn")
+    nodes = {1: (-200, 0), 2: (0, 0), 3: (200, 0), 4: (0, 150), 5: (100, 5), 6: (-120, 8)}
+    bn, bw = box_building(100, 900, 40, 20, 80, 50, {"building": "yes", "height": "30"})
+    bn2, bw2 = box_building(200, 901, -80, -40, -40, -20, {"building": "yes",
+                                                            "building:levels": "2"})
+    ways = [(10, [1, 2, 3], {"highway": "secondary", "lanes": "3"}),
+            (11, [2, 4], {"highway": "residential"}), bw, bw2]
+    tags = {2: {"highway": "traffic_signals"}, 5: {"natural": "tree"}, 6: {"shop": "bakery"}}
+    path = write_osm(tmp / "furniture.osm", {**nodes, **bn, **bn2}, ways, node_tags=tags)
+    root = tmp / "wh"
+    build_city(root, "furn", path, preset("paper"))
+    from bsdpipe.store.warehouse import Warehouse
+
+    return Warehouse(root).current("furn"), path
+
+
+def _loc_xy(version):
+    locs = pl.read_parquet(graph_file(version.stage_path("graph"), "locations")).sort(
+        "location_id")
+    return locs["x_m"].to_numpy(), locs["y_m"].to_numpy(), locs["way_id"].to_numpy()
+
+
+def test_features_read_from_the_osm_file(furniture):
+    _, path = furniture
+    f = read_features(path)
+    c = f.counts()
+    assert c["node:signals"] == 1 and c["node:tree"] == 1 and c["node:shop"] == 1
+    assert f.lanes == {10: 3}
+    with pytest.raises(InputError):
+        read_features(path.parent / "missing.osm")
+
+
+def test_layers_follow_their_stated_rules(furniture):
+    version, _ = furniture
+    ga = load_graph_arrays(version)
+    layers = {n: v for n, v, _ in load_layers(version, ga, list(maplayers.MAP_LAYERS))}
+    x, y, way = _loc_xy(version)
+    per_loc = {n: np.zeros(x.size, np.int64) for n in layers}
+    for n, v in layers.items():
+        per_loc[n][ga.node_location] = v
+        # both directed nodes of a location carry the same value
+        assert (per_loc[n][ga.node_location] == v).all()
+    # the map is drawn on the map stage's own grid (UTM 30, origin X0, Y0)
+    def agrees(layer, fx, fy, radius):
+        d = np.hypot(x - (X0 + fx), y - (Y0 + fy))
+        clear = np.abs(d - radius) > 0.01  # leave out locations exactly at the radius
+        assert (d <= radius).any()
+        return np.array_equal((per_loc[layer] == 1)[clear], (d <= radius)[clear])
+
+    on_a = way == 10
+    assert agrees("signals", 0, 0, maplayers.SIGNALS_M)
+    assert agrees("tree", 100, 5, maplayers.TREE_M)
+    assert agrees("shop", -120, 8, maplayers.SHOP_M)
+    assert per_loc["crossing"].sum() == 0
+    # lanes: A tagged 3 -> band 2; B untagged two-way -> 2 lanes -> band 1
+    assert (per_loc["lanes"][on_a] == 2).all() and (per_loc["lanes"][way == 11] == 1).all()
+    # height: the 30 m building (20 m north of A, x 40..80) -> band 2 within 25 m; the 6 m one
+    # (levels 2 x 3 m) -> band 0
+    dx = np.maximum(np.maximum((X0 + 40) - x, x - (X0 + 80)), 0)
+    dy = np.maximum(np.maximum((Y0 + 20) - y, y - (Y0 + 50)), 0)
+    d = np.hypot(dx, dy)
+    clear = np.abs(d - maplayers.HEIGHT_M) > 0.01
+    near = d <= maplayers.HEIGHT_M
+    assert np.array_equal((per_loc["height"] == 2)[clear], near[clear]) and near.sum() >= 5
+    assert set(np.unique(per_loc["height"])) <= {0, 2}
+    cov = maplayers.height_coverage(version)
+    assert cov["with_height"] == 2 and cov["buildings"] == 2
+
+
+def test_london_clip_layers_have_stated_shares(london_small):
+    ga = load_graph_arrays(london_small)
+    layers = load_layers(london_small, ga, list(maplayers.MAP_LAYERS))
+    for _name, v, bits in layers:
+        assert v.shape == (ga.n_nodes,) and v.max() < 1 << bits
+        share = layer_share(v, bits)
+        assert sum(share.values()) == pytest.approx(1.0, abs=1e-3)
+    # central London: traffic signals, shop fronts and tagged heights all present
+    got = {n: float(np.mean(v != 0)) for n, v, _ in layers}
+    assert got["signals"] > 0.02 and got["shop"] > 0.1 and got["height"] > 0.2
+
+
+def test_factor_emission_equals_the_kronecker_table():
+    rng = np.random.default_rng(3)
+    tb = ObservationModel.symmetric(0.75).likelihood_table()
+    tabs = [tb, bit_table(2, 0.8), bit_table(1, 0.95)]
+    full = np.kron(tabs[2], np.kron(tabs[1], tabs[0]))
+    codes = rng.integers(0, 128, 500)
+    fe, ce = FactorEmission(codes, tabs), CodeEmission(codes, full)
+    assert fe.n_codes == ce.n_codes == 128
+    for b in (0, 5, 77, 127):
+        np.testing.assert_allclose(fe.lik(Observation(bsd=b)), ce.lik(Observation(bsd=b)))
+    with pytest.raises(InputError):
+        fe.lik(Observation(bsd=128))
+    with pytest.raises(InputError):
+        FactorEmission(codes, [np.ones((3, 3))])
+    # the factorised channel information equals the dense one
+    assert inf.channel_bits_factored(codes, tabs) == pytest.approx(
+        inf.channel_bits(codes, full), abs=1e-9)
+
+
+def test_configuration_names_parse():
+    s = config_spec("bsd+signals+shop+heading+compass+lastfix")
+    assert s == {"layers": ["signals", "shop"], "motion": ["heading", "compass"],
+                 "prior": "lastfix"}
+    assert config_spec("bsd+heading") == {"layers": [], "motion": ["heading"]}
+    for bad in ("bsd+width", "hmm+heading", "bsd+district+lastfix", "bsd+road+road"):
+        with pytest.raises(ConfigError):
+            config_spec(bad)
+    assert set(maplayers.MAP_LAYERS) <= set(LAYERS)
+
+
+def test_lastfix_prior_contains_the_start_and_runs(london_small):
+    ga = load_graph_arrays(london_small)
+    routes, info = draw_long_routes(ga, 20, 30, seed=5)
+    layers = load_layers(london_small, ga, ["signals", "shop"])
+    sim = Simulation(q_layers={"signals": 0.9})
+    assert sim.layer_q("signals") == 0.9 and sim.layer_q("shop") == 0.75
+    rs = simulate(ga, routes.nodes, sim, 5, layers, info)
+    c, r = prior_centres(ga, rs, "lastfix")
+    assert r == pytest.approx(LASTFIX_ELAPSED_S * LASTFIX_SPEED_MPS)
+    start = ga.loc_xy[ga.node_location[routes.nodes[:, 0]]]
+    assert (np.hypot(*(c - start).T) <= r).all()
+    name = "bsd+signals+shop+heading+lastfix"
+    run = run_config(make_filter(ga, ObservationModel.symmetric(0.75), name, Assumptions(),
+                                 layers, sim), rs, name, layers)
+    assert run.confidence.shape == (20, 30) and run.correct[:, -1].mean() > 0.5
