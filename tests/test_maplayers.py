@@ -166,3 +166,15 @@ def test_lastfix_prior_contains_the_start_and_runs(london_small):
     run = run_config(make_filter(ga, ObservationModel.symmetric(0.75), name, Assumptions(),
                                  layers, sim), rs, name, layers)
     assert run.confidence.shape == (20, 30) and run.correct[:, -1].mean() > 0.5
+
+
+def test_captures_do_not_depend_on_the_other_layers_loaded(london_small):
+    ga = load_graph_arrays(london_small)
+    routes, info = draw_long_routes(ga, 5, 20, seed=8)
+    one = load_layers(london_small, ga, ["road"])
+    many = load_layers(london_small, ga, ["road", "shop", "tree"])
+    a = simulate(ga, routes.nodes, Simulation(), 8, one, info)
+    b = simulate(ga, routes.nodes, Simulation(), 8, many, info)
+    assert np.array_equal(a.layer_est["road"], b.layer_est["road"])
+    assert np.array_equal(a.heads, b.heads) and np.array_equal(a.compass, b.compass)
+    assert np.array_equal(a.est, b.est)

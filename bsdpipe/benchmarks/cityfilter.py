@@ -25,6 +25,10 @@ from bsdpipe.cli import command
 
 TARGETS_MS = {"city": 5.0, "edge_london": 2.0}
 FILTERS = ("hmm", "hmm+heading", "hmm+odometry", "hmm+edge", "bsd+road+heading+compass")
+#: every map layer with heading and compass (any ``bsd+...`` configuration without a prior of
+#: ``bsdpipe.evaluate.cityscale`` may be named as a filter)
+ALL_LAYERS_FILTER = ("bsd+road+oneway+lanes+signals+crossing+tree+shop+height+heading+"
+                     "compass")
 
 
 def _time_pass(ff, obs_list, steps: int) -> tuple[float, list[float], list[int]]:
@@ -66,8 +70,10 @@ def run_benchmark(versions: dict[str, Any], routes: int = 10, steps: int = 200, 
     for city, version in versions.items():
         ga = load_graph_arrays(version)
         rt, _ = draw_long_routes(ga, routes, steps, seed)
-        layers = load_layers(version, ga, ["road"])
-        rs = cs.simulate(ga, rt.nodes, cs.Simulation(q=q), seed, layers, {})
+        names = sorted({x for f in filters if f.startswith("bsd")
+                        for x in cs.config_spec(f)["layers"]})
+        layers = load_layers(version, ga, names)
+        rs = cs.simulate(ga, rt.nodes, cs.Simulation(q=q, q_layer=q), seed, layers, {})
         for name in filters:
             if name == "hmm+edge" and ga.n_nodes > 50_000:
                 continue  # its move table (every walk <= 31 m per 2.5 m position) is GBs here
@@ -75,10 +81,12 @@ def run_benchmark(versions: dict[str, Any], routes: int = 10, steps: int = 200, 
                     False), "hmm+odometry": (["heading", "odometry"], "heading", True),
                     "hmm+edge": (["heading", "odometry"], None, None)}.get(name)
             t0 = time.perf_counter()
-            if name == "bsd+road+heading+compass":
+            if name.startswith("bsd"):
                 fast = cs.make_filter(ga, model, name, cs.Assumptions(prune_mass=prune_mass),
                                       layers, q)
-                motion, lay, dense = cs.CONFIGS[name]["motion"], layers, None
+                sp = cs.config_spec(name)
+                motion, dense = sp["motion"], None
+                lay = [x for x in layers if x[0] in sp["layers"]]
             elif name == "hmm+edge":
                 ecfg = EdgeFilterConfig(distance_sigma_m=cfg.edge_sigma_m)
                 fast = FastEdgeFilter(ga, model, ecfg, prune_mass)
@@ -138,9 +146,21 @@ def _run(args) -> dict[str, Any]:
     wh = Warehouse(args.warehouse)
     versions = {c: wh.current(c) for c in cities}
     filters = tuple(f.strip() for f in args.filters.split(",") if f.strip())
-    bad = [f for f in filters if f not in FILTERS]
+    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.evaluate.cityscale import config_spec
+
+    bad = []
+    for f in filters:
+        if f in FILTERS:
+            continue
+        try:
+            if not f.startswith("bsd") or "prior" in config_spec(f):
+                bad.append(f)
+        except ConfigError:
+            bad.append(f)
     if bad:
-        raise InputError(f"--filters: unknown {bad}; choose from {list(FILTERS)}.")
+        raise InputError(f"--filters: unknown {bad}; choose from {list(FILTERS)} or a "
+                         "`bsd+...` configuration without a prior (bsdpipe cityscale).")
     return run_benchmark(versions, routes=args.routes, steps=args.steps, repeats=args.repeats,
                          q=args.q, seed=args.seed, filters=filters, prune_mass=args.prune_mass)
 

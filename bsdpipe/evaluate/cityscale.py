@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import zlib
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -187,9 +188,11 @@ def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
     """Captures on the routes' nodes (every route is full length)."""
     R, W = nodes.shape
     est = simulate_estimates(ga.bsd[nodes], sim.q, sim.q, flip_uniforms(nodes.shape, seed))
+    # one random stream per layer (keyed by its name) and one for the sensors, so a route
+    # set's captures do not depend on which other layers a run loads
+    layer_est = {name: simulate_layer(v[nodes], bits, sim.layer_q(name), np.random.default_rng(
+        [int(seed), 0x1A7E, zlib.crc32(name.encode())])) for name, v, bits in layers}
     rng = np.random.default_rng([int(seed), 0x5E45])
-    layer_est = {name: simulate_layer(v[nodes], bits, sim.layer_q(name), rng)
-                 for name, v, bits in layers}
     signs = np.zeros((R, W - 1), np.int8)
     heads = np.zeros((R, W - 1))
     for r in range(R):

@@ -78,20 +78,45 @@ def half_rate(gained: list[float], prior_bits: float) -> float:
 
 
 def feature_table(rows_by_city: dict[str, list[dict[str, Any]]]) -> list[str]:
-    lines = ["| city | feature | values | entropy H (bits) | most common share | "
-             "I(est; true) per capture at q (bits) | h_k along routes, k=1..4 (bits) | "
-             "new bits per noisy step (rough: I x h_4 / H) |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| city | feature | values | share of nodes != 0 | entropy H (bits) | most common "
+             "share | I(est; true) per capture at q (bits) | h_k along routes, k=1..4 (bits) | "
+             "new bits per noisy step (rough: I x h_4 / H) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
     def num(x: Any, fmt: str) -> str:
         return "-" if x is None or x != x else format(x, fmt)
 
+    def pct(x: Any) -> str:
+        return "-" if x is None or x != x else f"{100 * x:.1f} %"
+
     for city, rows in rows_by_city.items():
         for r in rows:
-            share = r["top_share"]
-            lines.append(f"| {city} | {r['feature']} | {r['values']} | {r['entropy_bits']:.2f} | "
-                         + ("-" if share is None or share != share else f"{100 * share:.0f} %")
-                         + f" | {num(r['channel_bits_per_capture'], '.3f')} | "
+            lines.append(f"| {city} | {r['feature']} | {r['values']} | "
+                         f"{pct(r.get('nonzero_share'))} | {r['entropy_bits']:.2f} | "
+                         f"{pct(r['top_share'])} | {num(r['channel_bits_per_capture'], '.3f')} | "
                          + ", ".join(f"{x:.2f}" for x in r["h_k_bits"])
                          + f" | {num(r['new_bits_per_step_est'], '.3f')} |")
+    return lines
+
+
+def q_sweep_table(rows_by_city: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """Channel information per capture of each layer at every swept accuracy."""
+    qs: list[str] = []
+    for rows in rows_by_city.values():
+        for r in rows:
+            for q in r.get("channel_bits_by_q") or {}:
+                if q not in qs:
+                    qs.append(q)
+    if not qs:
+        return []
+    lines = ["| city | feature | " + " | ".join(f"I at q = {q}" for q in qs) + " |",
+             "|" + "---|" * (len(qs) + 2)]
+    for city, rows in rows_by_city.items():
+        for r in rows:
+            sw = r.get("channel_bits_by_q")
+            if sw:
+                lines.append(f"| {city} | {r['feature']} | "
+                             + " | ".join(f"{sw[q]:.3f}" if q in sw else "-" for q in qs) + " |")
     return lines
 
 
@@ -111,6 +136,12 @@ def markdown(results: dict[str, dict[str, Any]],
     if features:
         out += ["", "Per feature (noise-free map statistics and the noisy channel):", ""]
         out += feature_table(features)
+        sweep = q_sweep_table(features)
+        if sweep:
+            out += ["", "Channel information per capture (bits) of each map layer at the layer "
+                    "accuracy q (the BSD at the run's q throughout; combined codes with the BSD):",
+                    ""]
+            out += sweep
     out += ["", OSM_CREDIT, ""]
     return "\n".join(out)
 
