@@ -89,7 +89,7 @@ def _run(args) -> dict[str, Any]:
                         ass=Assumptions(prune_mass=args.prune_mass,
                                         localise_radius_m=args.radius),
                         max_false_tune_pct=args.max_false, paper=not args.no_paper,
-                        show_progress=True)
+                        show_progress=True, rule=args.rule)
     name = f"cityscale-{run_name(args)}"
     info = {"configs": configs, "routes": args.routes, "length": args.length,
             "seconds": res["seconds"]}
@@ -204,7 +204,7 @@ def _prune(args) -> dict[str, Any]:
 
 
 def register(sub) -> None:
-    from bsdpipe.evaluate.cityscale import CONFIGS
+    from bsdpipe.evaluate.cityscale import CONFIGS, RULES
 
     p = sub.add_parser("cityscale", help="long-route localisation on a whole city (fast filter)",
                        description="Long-route localisation on a whole city with the fast "
@@ -230,6 +230,11 @@ def register(sub) -> None:
                    help="posterior mass pruning may drop per step (default 1e-6)")
     r.add_argument("--max-false", type=float, default=0.5,
                    help="threshold rule: %% false allowed on the tuning routes (default 0.5)")
+    r.add_argument("--rule", default="hold1", choices=list(RULES),
+                   help="threshold rule: hold1 = localised at the first capture at or above the "
+                        "threshold; hold2 = at the second of two consecutive ones; -wilson95: the "
+                        "threshold's 95 %% Wilson upper bound of tuning false <= 1 %% instead of "
+                        "--max-false (default hold1; every variant is reported beside)")
     r.add_argument("--radius", type=float, default=5.0,
                    help="localisation radius: the confidence is the posterior mass within this "
                         "many metres of the best location (default 5; 0: that location only)")

@@ -3,7 +3,11 @@
 One run (:func:`evaluate_city`): ``n_routes`` test routes of ``length`` nodes
 (:func:`bsdpipe.evaluate.longroutes.draw_long_routes`, seed ``seed``) and ``n_tune`` tuning
 routes (seed ``tune_seed``); simulated captures on the routes' nodes; each *configuration*
-(a descriptor and a set of motion models, ``CONFIGS``) runs the fast filter over both sets.
+(a descriptor, a set of motion models and optionally a coarse prior: a name of ``CONFIGS`` or
+any ``bsd+token+...`` of layer, motion and prior tokens, :func:`config_spec`) runs the fast
+filter over both sets. Each map layer's bits are flipped with probability 1 - q_layer (per
+layer where ``Simulation.q_layers`` says so), each layer from its own random stream, the
+sensors from another, so a route set's captures do not depend on the layers a run loads.
 
 The world and the filter disagree on purpose (``Simulation`` vs ``Assumptions``): the
 simulator flips each BSD / layer bit with probability 1 - q, adds Gaussian noise of
@@ -270,9 +274,16 @@ class RunArrays:
     truth_bits: np.ndarray | None  # -log2 posterior mass of the true location
     resets: int
 
-    def first(self, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-        """(R,) first localised step (1-based, 0 = never) and whether it was correct."""
+    def first(self, threshold: float, hold: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(R,) first localised step (1-based, 0 = never) and whether it was correct: the
+        first capture whose confidence, and that of the ``hold - 1`` captures before it,
+        reach the threshold (the location reported is that capture's best)."""
         loc = self.confidence >= threshold
+        held = loc.copy()
+        for h in range(1, max(1, int(hold))):
+            held[:, h:] &= loc[:, :-h]
+            held[:, :h] = False
+        loc = held
         first = np.where(loc.any(1), loc.argmax(1) + 1, 0)
         rows = np.arange(first.size)
         ok = (first > 0) & self.correct[rows, np.clip(first - 1, 0, None)]
@@ -351,21 +362,40 @@ def district_centres(ga: GraphArrays, rs: RouteSet, offset_m: float = DISTRICT_O
     return start + np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
 
 
-def choose_threshold(run: RunArrays, max_false_pct: float) -> dict[str, Any]:
-    """The lowest threshold of THRESHOLDS with <= max_false_pct false on these (tuning)
-    routes; the highest when none qualifies."""
+#: threshold-rule variants every run reports beside its own: name -> (hold, bound); bound
+#: "point": the tuning routes' false rate <= max_false_pct; "wilson95": its 95 % Wilson upper
+#: bound <= WILSON_TARGET_PCT (the 1 % target)
+RULES = {"hold1": (1, "point"), "hold2": (2, "point"), "hold1-wilson95": (1, "wilson95"),
+         "hold2-wilson95": (2, "wilson95")}
+WILSON_TARGET_PCT = 1.0
+
+
+def choose_threshold(run: RunArrays, max_false_pct: float, hold: int = 1,
+                     bound: str = "point") -> dict[str, Any]:
+    """The lowest threshold of THRESHOLDS whose false rate on these (tuning) routes is
+    <= max_false_pct (``bound="point"``) or whose 95 % Wilson upper bound is <=
+    WILSON_TARGET_PCT (``"wilson95"``), localising after ``hold`` captures at or above it;
+    the highest when none qualifies."""
+    if bound not in ("point", "wilson95"):
+        raise ConfigError(f"threshold bound {bound!r} unknown; choose point or wilson95.")
     table = []
     for t in THRESHOLDS:
-        f, ok = run.first(t)
-        table.append({"threshold": t, "false_pct": round(100 * float(np.mean((f > 0) & ~ok)), 2),
+        f, ok = run.first(t, hold)
+        bad = (f > 0) & ~ok
+        table.append({"threshold": t, "false_pct": round(100 * float(np.mean(bad)), 2),
+                      "false_upper95_pct": wilson(int(bad.sum()), bad.size)[1],
                       "within100_pct": round(100 * float(np.mean(ok & (f <= 100))), 2)})
-    good = [x for x in table if x["false_pct"] <= max_false_pct]
+    if bound == "point":
+        good = [x for x in table if x["false_pct"] <= max_false_pct]
+    else:
+        good = [x for x in table if x["false_upper95_pct"] <= WILSON_TARGET_PCT]
     pick = good[0] if good else table[-1]
-    return {"threshold": pick["threshold"], "qualified": bool(good), "table": table}
+    return {"threshold": pick["threshold"], "qualified": bool(good), "table": table,
+            "hold": hold, "bound": bound}
 
 
-def summarise(run: RunArrays, threshold: float, bounds=BOUNDS) -> dict[str, Any]:
-    f, ok = run.first(threshold)
+def summarise(run: RunArrays, threshold: float, bounds=BOUNDS, hold: int = 1) -> dict[str, Any]:
+    f, ok = run.first(threshold, hold)
     W = run.confidence.shape[1]
     out: dict[str, Any] = {"threshold": threshold,
                            "within": {str(L): pct_ci(ok & (f <= L)) for L in bounds if L <= W},
@@ -460,9 +490,13 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                   seed: int = 1, tune_seed: int | None = None, n_tune: int = 300,
                   sim: Simulation | None = None, ass: Assumptions | None = None,
                   max_false_tune_pct: float = 0.5, paper: bool = True,
-                  information: bool = True, show_progress: bool = True) -> dict[str, Any]:
+                  information: bool = True, show_progress: bool = True,
+                  rule: str = "hold1") -> dict[str, Any]:
     """Every configuration (and the paper's method) on the same test routes; thresholds on
-    the tuning routes. Returns a JSON-able dict (curves included)."""
+    the tuning routes by ``rule`` (a name of RULES; the other variants are reported beside,
+    under ``rules``). Returns a JSON-able dict (curves included)."""
+    if rule not in RULES:
+        raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
     sim = sim or Simulation()
     ass = ass or Assumptions()
     for c in configs:
@@ -488,13 +522,20 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     for c in configs:
         ff = make_filter(ga, model, c, ass, layers, sim)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
-        ch = choose_threshold(tr, max_false_tune_pct)
+        hold, bound = RULES[rule]
+        ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
         t0 = time.perf_counter()
         run = run_config(ff, rs_test, c, layers, information=information,
                          show_progress=show_progress)
         wall = time.perf_counter() - t0
-        res = summarise(run, ch["threshold"])
+        res = summarise(run, ch["threshold"], hold=hold)
         res["tuning"] = ch
+        res["rules"] = {}
+        for rn, (h, bd) in RULES.items():
+            cr = choose_threshold(tr, max_false_tune_pct, h, bd)
+            sr = summarise(run, cr["threshold"], hold=h)
+            res["rules"][rn] = {"threshold": cr["threshold"], "qualified": cr["qualified"],
+                                "within": sr["within"], "false": sr["false"]}
         res["test_wall_s"] = round(wall, 1)
         if information:
             res["information"] = information_curve(run, ga)
@@ -504,8 +545,13 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         "nodes": ga.n_nodes, "locations": int(ga.loc_xy.shape[0]), "edges": ga.n_edges,
         "routes": n_routes, "length": length, "seed": seed, "tune_seed": tune_seed,
         "tune_routes": n_tune, "simulation": asdict(sim), "assumptions": asdict(ass),
-        "threshold_rule": (f"lowest of {list(THRESHOLDS)} with <= {max_false_tune_pct} % false "
-                           f"on the {n_tune} tuning routes (seed {tune_seed})"),
+        "threshold_rule": (f"lowest of {list(THRESHOLDS)} with "
+                           + (f"<= {max_false_tune_pct} % false" if RULES[rule][1] == "point"
+                              else f"a 95 % Wilson upper bound of false <= {WILSON_TARGET_PCT} %")
+                           + f" on the {n_tune} tuning routes (seed {tune_seed})"
+                           + (f", localised after {RULES[rule][0]} consecutive captures at or "
+                              "above it" if RULES[rule][0] > 1 else "")),
+        "rule": rule,
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
         "model": model.to_dict(), "configs": results,
         "attribution": "Map data (c) OpenStreetMap contributors, ODbL 1.0"}
