@@ -178,3 +178,26 @@ def test_captures_do_not_depend_on_the_other_layers_loaded(london_small):
     assert np.array_equal(a.layer_est["road"], b.layer_est["road"])
     assert np.array_equal(a.heads, b.heads) and np.array_equal(a.compass, b.compass)
     assert np.array_equal(a.est, b.est)
+
+
+def test_hold_rule_and_wilson_bound_on_known_arrays():
+    from bsdpipe.evaluate.cityscale import RunArrays, choose_threshold
+
+    conf = np.array([[0.99, 0.2, 0.99, 0.99, 0.99],   # a lone spike, then held
+                     [0.2, 0.99, 0.99, 0.2, 0.2],
+                     [0.2, 0.2, 0.2, 0.2, 0.99]])    # never held twice
+    correct = np.array([[False, False, True, True, True],
+                        [True, True, True, True, True],
+                        [True, True, True, True, True]])
+    z = np.zeros(conf.shape)
+    run = RunArrays("x", conf, z.astype(int), correct, z.astype(int), z, None, None, 0)
+    f1, ok1 = run.first(0.98)
+    assert f1.tolist() == [1, 2, 5] and ok1.tolist() == [False, True, True]
+    f2, ok2 = run.first(0.98, hold=2)
+    assert f2.tolist() == [4, 3, 0] and ok2.tolist() == [True, True, False]
+    # 1 false of 3 routes: its Wilson upper bound is far above 1 %: nothing qualifies
+    ch = choose_threshold(run, 50.0, hold=1, bound="wilson95")
+    assert not ch["qualified"] and ch["table"][0]["false_upper95_pct"] > 50
+    assert choose_threshold(run, 50.0, hold=2)["qualified"]
+    with pytest.raises(ConfigError):
+        choose_threshold(run, 1.0, bound="nope")

@@ -43,6 +43,21 @@ def city_table(res: dict[str, Any]) -> list[str]:
     return lines
 
 
+def rules_table(res: dict[str, Any]) -> list[str]:
+    """Every threshold-rule variant on the same runs (threshold chosen on the tuning routes
+    by each rule)."""
+    if not any("rules" in r for r in res["configs"].values()):
+        return []
+    lines = ["| method | rule | thr | <= 40 | <= 100 | false |", "|---|---|---|---|---|---|"]
+    for name, r in res["configs"].items():
+        for rn, x in (r.get("rules") or {}).items():
+            w = x["within"]
+            lines.append(f"| {name} | {rn}{'' if x['qualified'] else ' (none qualified)'} | "
+                         f"{x['threshold']} | {_cell(w['40']) if '40' in w else '-'} | "
+                         f"{_cell(w['100']) if '100' in w else '-'} | {_cell(x['false'])} |")
+    return lines
+
+
 def info_table(results: dict[str, dict[str, Any]], steps=(10, 20, 40, 100)) -> list[str]:
     """Bits gained about the location (log2 L - posterior entropy) per city, configuration
     and number of captures; bits per step until half of log2 L is gained (the rate before
@@ -130,6 +145,13 @@ def markdown(results: dict[str, dict[str, Any]],
                 f"Threshold rule: {res['threshold_rule']}. Routes: {res['route_rule']}.", ""]
         out += city_table(res)
         out.append("")
+        rt = rules_table(res)
+        if rt:
+            out += ["Threshold-rule variants on the same runs (hold1: localised at the first "
+                    "capture at or above the threshold, hold2: at the second of two consecutive "
+                    "ones; point: <= the stated % false on the tuning routes; wilson95: the 95 % "
+                    "Wilson upper bound of the tuning routes' false rate <= 1 %):", ""]
+            out += rt + [""]
     out += ["## Information", "", "Bits gained about the location after n captures "
             "(log2 L minus the mean entropy of the filter's location posterior):", ""]
     out += info_table(results)
