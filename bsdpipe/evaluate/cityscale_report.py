@@ -168,12 +168,20 @@ def markdown(results: dict[str, dict[str, Any]],
     return "\n".join(out)
 
 
+ALL_LAYERS_TEXT = "road+oneway+lanes+signals+crossing+tree+shop+height"
+
+
+def short_name(name: str) -> str:
+    """A configuration's label in figures (every map layer: ``all layers``)."""
+    return name.replace(ALL_LAYERS_TEXT, "all layers")
+
+
 def plot_localised(results: dict[str, dict[str, Any]], path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     n = len(results)
-    fig = Figure(figsize=(5.2 * n, 4.4), dpi=110, layout="constrained")
+    fig = Figure(figsize=(5.2 * n, 5.2), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(1, n, i + 1) for i in range(n)]
     for ax, (city, res) in zip(axes, results.items()):
@@ -184,18 +192,21 @@ def plot_localised(results: dict[str, dict[str, Any]], path: Path) -> Path:
             col = "0.35" if name.startswith("bsd+turns") else COLOURS[i % len(COLOURS)]
             y = np.array(r["curve_localised_pct"])
             x = np.arange(1, y.size + 1)
-            ax.plot(x, y, color=col, lw=1.8, label=name)
+            ax.plot(x, y, color=col, lw=1.8, label=short_name(name))
             ax.plot(x, r["curve_false_pct"], color=col, lw=1.0, ls=":")
         for L in (40, 100):
             ax.axvline(L, color="0.8", lw=0.8, zorder=0)
         ax.set_xlim(1, res["length"])
         ax.set_ylim(0, 100)
         ax.set_xlabel("captures (route length)")
-        ax.set_ylabel("% of routes (solid: correctly localised, dotted: false)")
+        ax.set_ylabel("% of routes (solid: localised correctly, dotted: false)", fontsize=9)
         ax.set_title(f"{city}: {res['routes']} routes, q = {res['simulation']['q']}",
                      fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(loc="center right", fontsize=7)
+        if ax is axes[0]:
+            handles, labels = ax.get_legend_handles_labels()
+            fig.legend(handles, labels, loc="outside lower center", ncols=min(3, len(labels)),
+                       fontsize=8)
     fig.suptitle(OSM_CREDIT, x=0.99, ha="right", fontsize=7, color="0.4")
     fig.savefig(path)
     return Path(path)
