@@ -79,6 +79,7 @@ from shapely import STRtree
 from bsdpipe.core.config import DescriptorConfig
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.stages.raygrid import EdgeGrid
 
 log = logging.getLogger(__name__)
 
@@ -297,7 +298,7 @@ class _Edges:
         self.a = xy[:-1][same]
         self.b = xy[1:][same]
         self.bld = bidx[lidx[:-1][same]].astype(np.int64)
-        self.tree = STRtree(shapely.linestrings(np.stack([self.a, self.b], axis=1)))
+        self.grid = EdgeGrid(self.a, self.b)
 
 
 def first_hits(origin_xy: np.ndarray, angle_deg: np.ndarray, buildings: np.ndarray,
@@ -324,7 +325,11 @@ def first_hits(origin_xy: np.ndarray, angle_deg: np.ndarray, buildings: np.ndarr
     best = np.full(r, np.inf)
     bid = np.full(r, np.iinfo(np.int64).max, np.int64)
     # Origins in or on a building: the ray meets it at distance 0 (lowest index if several).
-    uo, inv = np.unique(origin_xy, axis=0, return_inverse=True)
+    # (unique of the first of each run of equal origins: rays come in runs per origin)
+    head = np.ones(r, bool)
+    head[1:] = (origin_xy[1:] != origin_xy[:-1]).any(axis=1)
+    uo, inv = np.unique(origin_xy[head], axis=0, return_inverse=True)
+    inv = inv.ravel()[np.cumsum(head) - 1]
     pi, pb = btree.query(shapely.points(uo), predicate="intersects")
     if len(pi):
         inside = np.full(len(uo), np.iinfo(np.int64).max, np.int64)
@@ -337,7 +342,7 @@ def first_hits(origin_xy: np.ndarray, angle_deg: np.ndarray, buildings: np.ndarr
     for lo in range(0, r, chunk_rays):  # chunks bound memory; each chunk is vectorised
         hi = min(r, lo + chunk_rays)
         o, dd = origin_xy[lo:hi], dxy[lo:hi]
-        ri, ei = edges.tree.query(shapely.linestrings(np.stack([o, o + dd], axis=1)))
+        ri, ei = edges.grid.query(o, dd)  # = STRtree(edges).query(rays): boxes intersect
         t = _ray_edge_t(o[ri], dd[ri], edges.a[ei], edges.b[ei])
         ok = np.isfinite(t)
         ri, t, eb = ri[ok] + lo, t[ok] * radius_m, edges.bld[ei[ok]]
