@@ -21,7 +21,6 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -213,6 +212,14 @@ def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
                            workers=workers or min(2, os.cpu_count() or 1))
 
 
+def step_routes(plan: BuildPlan, workers: int = 1) -> Path:
+    """The routes stage in one process, without scratch files (``bsdpipe.stages.passes``:
+    the same files as the shard tasks + finalize that distributed flows run)."""
+    from bsdpipe.stages import passes
+
+    return passes.build_routes(plan.version, plan.cfg, workers=workers)
+
+
 def step_publish(plan: BuildPlan, keep: int = 3, checksums: bool = True) -> Version:
     from bsdpipe.stages import routes
 
@@ -315,13 +322,7 @@ def _build_locked(wh: Warehouse, city: str, osm_path: str | Path, cfg: Config, b
     step_graph(plan)
     if not plan.version.has_stage("routes"):
         t = time.perf_counter()
-        n = route_shard_count(plan, workers)
-        if workers > 1:
-            with ThreadPoolExecutor(workers) as ex:
-                shards = list(ex.map(lambda i: step_route_shard(plan, i, n), range(n)))
-        else:
-            shards = [step_route_shard(plan, i, n) for i in range(n)]
-        step_routes_finalize(plan, shards, workers)
+        step_routes(plan, workers)
         record_timing(plan, "routes", time.perf_counter() - t)
     record_timing(plan, "total", time.perf_counter() - t0)
     v = step_publish(plan, keep, checksums=checksums)

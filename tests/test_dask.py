@@ -99,7 +99,7 @@ def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_pa
     v = Warehouse(tmp_path).current("london-small")
     info = routes.routes_info(v)
     assert info["n_shards"] == routes.shard_count(v, cfg) >= 3  # really sharded
-    assert routes.routes_info(london_small)["n_shards"] == 1
+    assert routes.routes_info(london_small)["n_passes"] == 1  # the one-process build
     assert info["total"] == routes.routes_info(london_small)["total"] > 0
     assert routes.content_hash(v) == routes.content_hash(london_small)
 

@@ -126,7 +126,8 @@ def _build_thread(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, Any
     write = float(info["write_seconds"])
     return {"map_s": tm.get("map"), "graph_s": tm.get("graph"),
             "enumerate_s": float(tm["routes"]) - write, "write_s": write,
-            "routes_s": float(tm["routes"]), "total_s": total, "shards": info["n_shards"],
+            "routes_s": float(tm["routes"]), "total_s": total,
+            "shards": info.get("n_shards", info.get("n_passes")),
             "version": v}
 
 

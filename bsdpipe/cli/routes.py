@@ -149,7 +149,7 @@ def _build(args) -> dict[str, Any]:
     v = Warehouse(args.warehouse).current(args.city)
     v.require("graph")
     cfg = config_from_args(args)
-    from bsdpipe.stages.shards import build_routes
+    from bsdpipe.stages.passes import build_routes
 
     build_routes(v, cfg, workers=args.workers)  # atomic stage; skipped if already built
     info = R.routes_info(v)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import resource
 import time
 from typing import Any
@@ -14,7 +15,7 @@ from bsdpipe.cli import command
 def _handler(args) -> dict[str, Any]:
     from bsdpipe.core.config import Config
     from bsdpipe.core.errors import InputError
-    from bsdpipe.stages import shards, stitch
+    from bsdpipe.stages import passes, stitch
     from bsdpipe.stages.routes import content_hash, routes_info
     from bsdpipe.store.warehouse import Warehouse, now_iso
 
@@ -43,7 +44,7 @@ def _handler(args) -> dict[str, Any]:
     else:
         info = v.manifest()["stages"]["graph"]
     t1 = time.perf_counter()
-    shards.build_routes(v, cfg, workers=args.workers)
+    passes.build_routes(v, cfg, workers=args.workers)
     timings["routes"] = round(time.perf_counter() - t1, 3)
     timings["total"] = round(time.perf_counter() - t0, 3)
     v.update_manifest(timings=timings, finished=now_iso(), config={"routes": cfg.to_dict()["routes"]})
@@ -56,9 +57,10 @@ def _handler(args) -> dict[str, Any]:
            "routes_per_length": {n: ri["lengths"][str(n)]["rows"] for n in (1, 5, 10, 20, 30, 40)
                                  if str(n) in ri["lengths"]},
            "bytes": ri["bytes"], "bytes_per_route": ri["bytes_per_route"], "files": ri["files"],
-           "rows_per_file_median": _median_rows(ri), "shards": ri["n_shards"],
-           "timings_s": timings, "write_split_s": ri.get("write_split_seconds"),
-           "count_s": ri.get("count_seconds"), "enumerate_s": ri.get("enumerate_seconds"),
+           "rows_per_file_median": _median_rows(ri), "passes": ri.get("n_passes"),
+           "timings_s": timings, "split_cpu_s": ri.get("split_cpu_seconds"),
+           "count_s": ri.get("count_seconds"), "max_pass_rows": ri.get("max_pass_rows"),
+           "cpu_s": round(sum(os.times()[:2]), 1),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "memory_mb_setting": args.memory_mb, "workers": args.workers}
     if args.hash:
@@ -81,7 +83,7 @@ def _render(r: dict[str, Any]) -> str:
         f"({r['border_links']} border links)",
         f"  graph: locations={r['locations']}, nodes={r['nodes']}, edges={r['edges']}",
         f"  routes: {r['routes']:,} in {r['files']} files (median {r['rows_per_file_median']:,} "
-        f"rows), {r['bytes_per_route']} B/route, {r['shards']} shards",
+        f"rows), {r['bytes_per_route']} B/route, {r['passes']} passes",
         "    " + "  ".join(f"n={k}:{v}" for k, v in r["routes_per_length"].items()),
         f"  wall: {r['timings_s']}  peak RSS {r['peak_rss_mb']:.0f} MB (setting "
         f"{r['memory_mb_setting']} MB)",

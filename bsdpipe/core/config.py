@@ -117,7 +117,11 @@ class DescriptorConfig:
 class RouteConfig:
     max_len: int = 40  # M
     shard_start_nodes: int = 65536  # at most this many start nodes per route shard
-    zstd_level: int = 6  # London+service: 8.6 B/route at 6; level 9 saves ~3% for 2x the time
+    zstd_level: int = 6  # path, d0..d2. London+service: 8.6 B/route at 6; 9 saves ~3% for 2x the time
+    # start and tp columns: level 2 is as small as 6 there (B/row at 2 vs 6, lengths 40 and
+    # 25-30: start 1.28/1.29 Vancouver, 1.38/1.36 London, 1.59/1.62 stitched 10x; tp
+    # 0.12/0.12, 0.42/0.42, 0.22/0.22) at under half the time
+    zstd_key_level: int = 2
     # target rows per (length, bucket) file, which picks n_buckets per length: ~one row group
     # per bucket, so an exact-tp query reads one file of <= ~2 row groups. Fewer, bigger
     # buckets compress better (London+service n=40: 1 bucket 7.5 B/route, 8 buckets 10.0).
@@ -140,6 +144,8 @@ class RouteConfig:
                f"routes.shard_start_nodes must be >= 1, got {self.shard_start_nodes}.")
         _check(1 <= self.zstd_level <= 22,
                f"routes.zstd_level must be in 1..22, got {self.zstd_level}.")
+        _check(1 <= self.zstd_key_level <= 22,
+               f"routes.zstd_key_level must be in 1..22, got {self.zstd_key_level}.")
         _check(self.bucket_rows >= 1, f"routes.bucket_rows must be >= 1, got {self.bucket_rows}.")
         _check(1 <= self.max_buckets <= 4096 and self.max_buckets & (self.max_buckets - 1) == 0,
                f"routes.max_buckets must be a power of two in 1..4096, got {self.max_buckets}.")

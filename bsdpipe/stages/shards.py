@@ -50,6 +50,16 @@ from numba import njit, prange
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, WarehouseError, raise_all
 from bsdpipe.core.progress import Progress
+from bsdpipe.stages.routedfs import (  # noqa: F401 (fine_range: part of this face)
+    FINE,
+    FINE_BITS,
+    ROW_BYTES,
+    ROW_WORDS,
+    dfs,
+    fine_range,
+    range_pass,
+    sorted_columns,
+)
 from bsdpipe.stages.routes import (
     BUCKET_HASH,
     COLUMNS,
@@ -62,7 +72,6 @@ from bsdpipe.stages.routes import (
     graph_for,
     n_buckets_for,
     routes_digest,
-    sort_rows,
     writer_kwargs,
 )
 from bsdpipe.store import layout, parquet_meta
@@ -70,134 +79,8 @@ from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger("bsdpipe.stages.routes.shards")  # a child of the routes stage's logger
 
-FINE_BITS = 12
-FINE = 1 << FINE_BITS  # fine buckets per length in a shard run; n_buckets must divide it
-ROW_WORDS = 6  # scratch row: start, path, tp, d0, d1, d2 as uint64 (48 bytes)
-ROW_BYTES = 8 * ROW_WORDS
 SHARD_FORMAT = "keys-v1"
 _U64 = np.uint64
-
-
-# -- kernels ---------------------------------------------------------------------------------
-@njit(inline="always")
-def _mix(x):
-    z = x + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-@njit(inline="always")
-def _fine(tp):
-    """Bit-reversed low FINE_BITS of splitmix64(tp)."""
-    h = _mix(tp) & np.uint64(FINE - 1)
-    r = np.uint64(0)
-    for _ in range(FINE_BITS):
-        r = (r << np.uint64(1)) | (h & np.uint64(1))
-        h >>= np.uint64(1)
-    return np.int64(r)
-
-
-@njit(cache=True, nogil=True)
-def _dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows, fine_counts,
-         stats):
-    """All routes of 1..m nodes from start node s, depth first.
-
-    mode 0: counts[len-1] += 1 per route. mode 1: fine_counts[len-1, fine] += 1.
-    mode 2: write the row (s, path, tp, d0, d1, d2) at position pos[len-1, fine] (then += 1)
-    of ``rows`` (R, 6). Every mode keeps the largest radix of a route in stats[0].
-    Returns 0, or 1 when a route key would overflow uint64 (product of out-degrees)."""
-    U1 = np.uint64(1)
-    st_node = np.empty(m, np.int64)
-    st_c = np.empty(m, np.int64)
-    st_path = np.empty(m, np.uint64)
-    st_radix = np.empty(m, np.uint64)
-    st_ovf = np.zeros(m, np.bool_)
-    st_tp = np.empty(m, np.uint64)
-    st_d = np.zeros((m, 3), np.uint64)
-    umax = np.uint64(0xFFFFFFFFFFFFFFFF)
-    st_node[0] = s
-    st_c[0] = 0
-    st_path[0] = 0
-    st_radix[0] = 1
-    st_ovf[0] = False
-    st_tp[0] = 0
-    st_d[0, 0] = np.uint64(bsd[s])
-    st_d[0, 1] = 0
-    st_d[0, 2] = 0
-    visited[loc[s]] = True
-    d = 0
-    # the route of length 1
-    if mode == 0:
-        counts[0] += 1
-    else:
-        f = _fine(np.uint64(0))
-        if mode == 1:
-            fine_counts[0, f] += 1
-        else:
-            p = pos[0, f]
-            rows[p, 0] = s
-            rows[p, 1] = 0
-            rows[p, 2] = 0
-            rows[p, 3] = st_d[0, 0]
-            rows[p, 4] = 0
-            rows[p, 5] = 0
-            pos[0, f] = p + 1
-    while d >= 0:
-        v = st_node[d]
-        lo = indptr[v]
-        deg = indptr[v + 1] - lo
-        c = st_c[d]
-        if d + 1 >= m or c >= deg:
-            visited[loc[v]] = False
-            d -= 1
-            continue
-        st_c[d] = c + 1
-        e = lo + c
-        w = dst[e]
-        if visited[loc[w]]:
-            continue
-        if st_ovf[d]:
-            for i in range(d + 1):
-                visited[loc[st_node[i]]] = False
-            return 1
-        r = st_radix[d]
-        ud = np.uint64(deg)
-        nd = d + 1
-        st_node[nd] = w
-        st_c[nd] = 0
-        st_path[nd] = st_path[d] + np.uint64(c) * r
-        st_ovf[nd] = r > umax // ud
-        st_radix[nd] = r * ud
-        tp = st_tp[d]
-        if turn[e]:
-            tp |= U1 << np.uint64(d)
-        st_tp[nd] = tp
-        st_d[nd, 0] = st_d[d, 0]
-        st_d[nd, 1] = st_d[d, 1]
-        st_d[nd, 2] = st_d[d, 2]
-        st_d[nd, nd // 16] |= np.uint64(bsd[w]) << np.uint64(4 * (nd % 16))
-        visited[loc[w]] = True
-        d = nd
-        if mode == 0:
-            counts[nd] += 1
-        else:
-            f = _fine(tp)
-            if mode == 1:
-                fine_counts[nd, f] += 1
-            else:
-                p = pos[nd, f]
-                rows[p, 0] = s
-                rows[p, 1] = st_path[nd]
-                rows[p, 2] = tp
-                rows[p, 3] = st_d[nd, 0]
-                rows[p, 4] = st_d[nd, 1]
-                rows[p, 5] = st_d[nd, 2]
-                pos[nd, f] = p + 1
-        rr = umax if st_ovf[nd] else st_radix[nd]
-        if rr > stats[0]:
-            stats[0] = rr
-    return 0
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -209,6 +92,7 @@ def _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per
     step = (n + nchunks - 1) // nchunks
     bad = np.zeros(nchunks, np.int64)
     dummy2 = np.zeros((1, 1), np.int64)
+    nolim = np.zeros((1, 1), np.int32)
     for ch in prange(nchunks):
         visited = np.zeros(n_loc, np.bool_)
         counts = np.zeros(m, np.int64)
@@ -217,8 +101,8 @@ def _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per
         for i in range(ch * step, min(n, (ch + 1) * step)):
             before = counts.sum()
             stats[0] = 1
-            if _dfs(indptr, dst, turn, loc, bsd, visited, starts[i], m, 0, counts, dummy2, rows,
-                    dummy2, stats):
+            if dfs(indptr, dst, turn, loc, bsd, visited, starts[i], m, 0, counts, dummy2, rows,
+                   dummy2, stats, nolim):
                 bad[ch] = starts[i] + 1
                 break
             per_start[i] = counts.sum() - before
@@ -231,16 +115,7 @@ def _count_per_start(indptr, dst, turn, loc, bsd, n_loc, starts, m, nchunks, per
     return -1
 
 
-@njit(cache=True, nogil=True)
-def _shard_pass(indptr, dst, turn, loc, bsd, n_loc, lo, hi, m, mode, fine_counts, pos, rows,
-                stats):
-    visited = np.zeros(n_loc, np.bool_)
-    counts = np.zeros(m, np.int64)
-    for s in range(lo, hi):
-        if _dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows,
-                fine_counts, stats):
-            return s
-    return -1
+_shard_pass = range_pass  # the shard's search, looked up at call time
 
 
 # -- plan ------------------------------------------------------------------------------------
@@ -374,9 +249,10 @@ def build_shard(version: Version, cfg: Config, index: int, graph: Any = None,
         indptr, dst, turn, loc, bsd, n_loc = _csr(ga)
         fine_counts = np.zeros((m, FINE), np.int64)
         dummy = np.zeros((1, 1), np.int64)
+        nolim = np.zeros((1, 1), np.int32)
         stats = np.ones(1, np.uint64)
         bad = _shard_pass(indptr, dst, turn, loc, bsd, n_loc, lo, hi, m, 1, fine_counts, dummy,
-                          np.empty((0, ROW_WORDS), np.uint64), stats)
+                         np.empty((0, ROW_WORDS), np.uint64), stats, nolim)
         if bad >= 0:
             raise InputError(
                 f"route key overflow: the product of out-degrees along a route from start node "
@@ -389,7 +265,7 @@ def build_shard(version: Version, cfg: Config, index: int, graph: Any = None,
         rows = np.empty((int(per_len.sum()), ROW_WORDS), np.uint64)
         pos = offsets[:, :-1] + base[:, None]
         _shard_pass(indptr, dst, turn, loc, bsd, n_loc, lo, hi, m, 2, fine_counts, pos, rows,
-                    stats)
+                   stats, nolim)
         counts = {}
         for j in range(m):
             if per_len[j] == 0:
@@ -440,18 +316,6 @@ def write_empty_shard(version: Version, cfg: Config, index: int, max_radix: int,
 
 
 # -- finalize --------------------------------------------------------------------------------
-def _bit_reverse(x: int, bits: int) -> int:
-    return int(format(x, f"0{bits}b")[::-1], 2) if bits else 0
-
-
-def fine_range(bucket: int, n_buckets: int) -> tuple[int, int]:
-    """Fine-bucket range [a, b) holding bucket ``bucket`` of ``n_buckets`` (a power of two)."""
-    j = n_buckets.bit_length() - 1
-    r = _bit_reverse(bucket, j)
-    width = 1 << (FINE_BITS - j)
-    return r * width, (r + 1) * width
-
-
 _OFFSETS: dict[tuple[str, int], np.ndarray] = {}
 _OFF_LOCK = threading.Lock()
 
@@ -490,18 +354,56 @@ def bucket_table(ga: GraphArrays, folders: list[Path], length: int, bucket: int,
     rows = np.concatenate(parts) if parts else np.empty((0, ROW_WORDS), np.uint64)
     del parts
     t1 = time.perf_counter()
-    start = rows[:, 0].astype(np.uint32)
-    path, tp = np.ascontiguousarray(rows[:, 1]), np.ascontiguousarray(rows[:, 2])
-    t2 = time.perf_counter()
-    order = sort_rows(tp, start, path, None, length)
-    t = pa.table([start[order], path[order], tp[order], rows[order, 3], rows[order, 4],
-                  rows[order, 5]], schema=SCHEMA)
+    t = pa.table(sorted_columns(rows, length), schema=SCHEMA)
     if timing is not None:
-        t3 = time.perf_counter()
+        t2 = time.perf_counter()
         timing["read"] += t1 - t0
-        timing["columns"] += t2 - t1
-        timing["sort"] += t3 - t2
+        timing["sort"] += t2 - t1
     return t
+
+
+def write_bucket(tmp: Path, length: int, b: int, t: pa.Table, rc: Any, kw: dict[str, Any],
+                 timing: dict[str, float] | None = None) -> tuple[int, int, int, int, int]:
+    """Write one sorted (length, bucket) table as its partition file of the stage folder
+    ``tmp``; returns (length, bucket, rows, bytes, largest path code)."""
+    if t.num_rows == 0:
+        return length, b, 0, 0, 0
+    layout.bucket_dir(tmp, length, b).mkdir(parents=True, exist_ok=True)
+    path = layout.route_part(tmp, length, b)
+    t0w = time.perf_counter()
+    # the same file metadata as the frontier builder's (bsdpipe.store.parquet_meta)
+    schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes", extra={"length": length})
+    with pq.ParquetWriter(path, schema, **kw) as w:
+        w.write_table(t, row_group_size=rc.row_group_rows)
+    if timing is not None:
+        timing["write"] = timing.get("write", 0.0) + time.perf_counter() - t0w
+    pmax = int(pa.compute.max(t.column("path")).as_py())
+    return length, b, t.num_rows, path.stat().st_size, pmax
+
+
+def record_results(info: dict[str, Any], results: list[tuple[int, int, int, int, int]],
+                   nbs: dict[int, int], rows_per_len: list[int], max_radix: int) -> None:
+    """Fill the stage's manifest entry from the written partitions (``write_bucket``'s
+    results); a length whose rows differ from the count is an error."""
+    U64_MAX = (1 << 64) - 1
+    info["max_path_bits"] = max(r[4] for r in results).bit_length() if results else 0
+    info["max_code_bits"] = (max_radix - 1).bit_length() if max_radix < U64_MAX else 65
+    for length, b, rows, nbytes, _ in sorted(results):
+        e = info["lengths"].setdefault(str(length), {"rows": 0, "n_buckets": nbs[length],
+                                                     "buckets": {}, "bytes": 0, "files": 0})
+        if rows:
+            e["rows"] += rows
+            e["buckets"][str(b)] = rows
+            e["bytes"] += nbytes
+            e["files"] += 1
+    for length, e in info["lengths"].items():
+        if e["rows"] != int(rows_per_len[int(length) - 1]):
+            raise WarehouseError(f"routes of length {length}: {e['rows']} written, the plan "
+                                 f"counted {rows_per_len[int(length) - 1]}; rebuild.")
+    info["total"] = sum(e["rows"] for e in info["lengths"].values())
+    info["bytes"] = sum(e["bytes"] for e in info["lengths"].values())
+    info["files"] = sum(e["files"] for e in info["lengths"].values())
+    info["bytes_per_route"] = round(info["bytes"] / info["total"], 3) if info["total"] else None
 
 
 def finalize(version: Version, cfg: Config, shard_folders: list[Path] | None = None,
@@ -565,27 +467,16 @@ def finalize(version: Version, cfg: Config, shard_folders: list[Path] | None = N
     split: dict[str, float] = {}
     have = {n: [f for f in folders if (f / f"len-{n:02d}.keys").is_file()] for n in nbs}
     with version.write_stage("routes", info) as tmp:
-        def one(task: tuple[int, int]) -> tuple[int, int, int, int, int, int]:
+        def one(task: tuple[int, int]) -> tuple[int, int, int, int, int]:
             length, b = task
-            tm = {"read": 0.0, "columns": 0.0, "sort": 0.0}
+            tm = {"read": 0.0, "sort": 0.0}
             t = bucket_table(ga, have[length], length, b, nbs[length], tm, extra)
-            if t.num_rows == 0:
-                return length, b, 0, 0, 0
-            layout.bucket_dir(tmp, length, b).mkdir(parents=True, exist_ok=True)
-            path = layout.route_part(tmp, length, b)
-            t0w = time.perf_counter()
-            # the same file metadata as the frontier builder's (bsdpipe.store.parquet_meta)
-            schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes",
-                                                     extra={"length": length})
-            with pq.ParquetWriter(path, schema, **kw) as w:
-                w.write_table(t, row_group_size=rc.row_group_rows)
-            tm["write"] = time.perf_counter() - t0w
+            out = write_bucket(tmp, length, b, t, rc, kw, tm)
             with lock:
                 prog.update()
                 for key, val in tm.items():
                     split[key] = split.get(key, 0.0) + val
-            pmax = int(pa.compute.max(t.column("path")).as_py())
-            return length, b, t.num_rows, path.stat().st_size, pmax
+            return out
 
         if workers > 1:
             with ThreadPoolExecutor(workers) as ex:
@@ -593,26 +484,8 @@ def finalize(version: Version, cfg: Config, shard_folders: list[Path] | None = N
         else:
             results = [one(t) for t in tasks]
         prog.close()
-        U64_MAX = (1 << 64) - 1
-        info["max_path_bits"] = max(r[4] for r in results).bit_length() if results else 0
         big = max((int(si.get("max_radix", 1)) for si in infos), default=1)
-        info["max_code_bits"] = (big - 1).bit_length() if big < U64_MAX else 65
-        for length, b, rows, nbytes, _ in sorted(results):
-            e = info["lengths"].setdefault(str(length), {"rows": 0, "n_buckets": nbs[length],
-                                                         "buckets": {}, "bytes": 0, "files": 0})
-            if rows:
-                e["rows"] += rows
-                e["buckets"][str(b)] = rows
-                e["bytes"] += nbytes
-                e["files"] += 1
-        for length, e in info["lengths"].items():
-            if e["rows"] != int(rows_per_len[int(length) - 1]):
-                raise WarehouseError(f"routes of length {length}: {e['rows']} written, the plan "
-                                     f"counted {rows_per_len[int(length) - 1]}; rebuild.")
-        info["total"] = sum(e["rows"] for e in info["lengths"].values())
-        info["bytes"] = sum(e["bytes"] for e in info["lengths"].values())
-        info["files"] = sum(e["files"] for e in info["lengths"].values())
-        info["bytes_per_route"] = round(info["bytes"] / info["total"], 3) if info["total"] else None
+        record_results(info, results, nbs, rows_per_len, big)
         info["write_seconds"] = round(time.perf_counter() - t0, 3)
         info["write_split_seconds"] = {k: round(v, 3) for k, v in split.items()}
     drop_work(version)

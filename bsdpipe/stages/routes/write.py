@@ -59,7 +59,8 @@ def route_params(cfg: Config) -> dict[str, Any]:
     rc = cfg.routes
     return {"format": FORMAT_VERSION, "max_len": rc.max_len, "bucket_rows": rc.bucket_rows,
             "max_buckets": rc.max_buckets, "row_group_rows": rc.row_group_rows,
-            "zstd_level": rc.zstd_level, "bucket_hash": BUCKET_HASH}
+            "zstd_level": rc.zstd_level, "zstd_key_level": rc.zstd_key_level,
+            "bucket_hash": BUCKET_HASH}
 
 
 def routes_digest(ga: GraphArrays, cfg: Config) -> str:
@@ -195,8 +196,14 @@ def writer_kwargs(rc: RouteConfig) -> dict[str, Any]:
     # zstd finds between rows sharing descriptor words). Rows in (tp, start, path) order beat
     # depth-first (tp, start, choice sequence) order: 7.3 vs 8.9 B/route. Page size and row
     # group size (128 K vs 1 M rows) change < 1%; splitting a length into more buckets costs
-    # (1 bucket 7.5, 2: 8.4, 4: 9.3, 8: 10.0 B/route at zstd 6).
-    return {"compression": "zstd", "compression_level": rc.zstd_level, "use_dictionary": False,
+    # (1 bucket 7.5, 2: 8.4, 4: 9.3, 8: 10.0 B/route at zstd 6). Levels per column, measured
+    # on Vancouver, London and stitched 10x (lengths 40 and 25-30, ns/row to write | B/row):
+    # start and tp are as small at level 2 as at 6 (10x: start 37 ns 1.59 B vs 53 ns 1.62 B)
+    # while path and d0..d2 gain 8-17 % at 6 (10x path 1.12 -> 0.92 B, d0 1.69 -> 1.57 B):
+    # ``zstd_key_level`` for start and tp, ``zstd_level`` for the others.
+    levels = {c: (rc.zstd_key_level if c in ("start", "tp") else rc.zstd_level)
+              for c in COLUMNS}
+    return {"compression": "zstd", "compression_level": levels, "use_dictionary": False,
             "write_statistics": ["tp", "start"]}
 
 
