@@ -44,7 +44,7 @@ def _less(h, s, p, bh, bs, bp):
 
 
 @njit(inline="always")
-def _insert(h, r, start, path, bh, br, cnt, k):
+def topk_insert(h, r, start, path, bh, br, cnt, k):
     """Insert row r (distance h) into the sorted top-k (bh, br)[:cnt]; returns the count."""
     s = start[r]
     p = path[r]
@@ -133,7 +133,7 @@ def scan_range(words, start, path, lo, hi, q, k, bh, br, buf):
         for i in range(m):
             h = np.int64(buf[i])
             if h <= thr:
-                cnt = _insert(h, t0 + i, start, path, bh, br, cnt, k)
+                cnt = topk_insert(h, t0 + i, start, path, bh, br, cnt, k)
                 if cnt == k:
                     thr = bh[k - 1]
     return cnt

@@ -79,42 +79,6 @@ def hamming_row(words, r, q, w):
 
 
 @njit(inline="always")
-def _less(h, s, p, bh, bs, bp):
-    """(h, s, p) < (bh, bs, bp) lexicographically."""
-    if h != bh:
-        return h < bh
-    if s != bs:
-        return s < bs
-    return p < bp
-
-
-@njit(inline="always")
-def topk_insert(h, r, start, path, bh, br, cnt, k):
-    """Insert row r with distance h into the sorted top-k (bh, br)[:cnt]; returns new count."""
-    s = start[r]
-    p = path[r]
-    if cnt == k:
-        last = br[k - 1]
-        if not _less(h, s, p, bh[k - 1], start[last], path[last]):
-            return cnt
-        j = k - 1
-    else:
-        j = cnt
-        cnt += 1
-    while j > 0:
-        o = br[j - 1]
-        if _less(h, s, p, bh[j - 1], start[o], path[o]):
-            bh[j] = bh[j - 1]
-            br[j] = o
-            j -= 1
-        else:
-            break
-    bh[j] = h
-    br[j] = r
-    return cnt
-
-
-@njit(inline="always")
 def lookup_run(table, tp):
     """(lo, hi) rows of pattern tp from the open-addressing table (lo == hi when absent)."""
     mask = np.uint64(table.shape[0] - 1)

@@ -22,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from bsdpipe.search.index import LengthIndex, hamming_row, merge_topk, topk_insert
+from bsdpipe.search.fastscan import topk_insert
+from bsdpipe.search.index import LengthIndex, hamming_row, merge_topk
 
 _U64 = np.uint64
 
