@@ -199,3 +199,17 @@ def write_warehouse(root: Path, city: str, nodes: pl.DataFrame, locations: pl.Da
     cfg = Config().replace(routes={"max_len": max_len, **routes_cfg})
     routes.write_routes(v, cfg, graph=ga)
     return c.publish(v)
+
+
+def file_digests(v) -> dict[str, str]:
+    """sha256 of every Parquet file of a version's routes stage, by relative path."""
+    import hashlib
+
+    root = v.stage_path("routes")
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*.parquet"))}
+
+
+#: (graph builder, M) pairs small enough for brute force
+SMALL_GRAPHS = [(toy_graph, 6), (lambda: loop_graph(5), 5),
+                (lambda: grid_graph(3, 2, 3, seed=1), 9), (lambda: random_graph(4), 7)]

@@ -5,18 +5,15 @@ leaves no stage; a key overflow is one clear error."""
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pytest
 from scale_helpers import (
+    SMALL_GRAPHS,
     cfg_m,
+    file_digests,
     grid_graph,
-    loop_graph,
     new_version,
-    random_graph,
     stored_rows,
-    toy_graph,
 )
 
 from bsdpipe.core.errors import InputError
@@ -25,15 +22,7 @@ from bsdpipe.stages import routes as R
 from bsdpipe.stages import shards as SH
 
 
-def _file_digests(v) -> dict[str, str]:
-    root = v.stage_path("routes")
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*.parquet"))}
-
-
-@pytest.mark.parametrize("make,m", [(toy_graph, 6), (lambda: loop_graph(5), 5),
-                                    (lambda: grid_graph(3, 2, 3, seed=1), 9),
-                                    (lambda: random_graph(4), 7)])
+@pytest.mark.parametrize("make,m", SMALL_GRAPHS)
 def test_equals_brute_force(tmp_path, make, m):
     ga = make()
     v = new_version(tmp_path, ga)
@@ -49,7 +38,7 @@ def test_same_hash_and_bytes_as_shard_builder_for_any_pass_count(tmp_path, monke
     cfg = cfg_m(11, bucket_rows=100)
     ref = new_version(tmp_path / "ref", ga)
     SH.build_routes(ref, cfg, workers=2)
-    want_hash, want_files = R.content_hash(ref), _file_digests(ref)
+    want_hash, want_files = R.content_hash(ref), file_digests(ref)
     assert len(want_files) > 8
     total = R.routes_info(ref)["total"]
     seen = []
@@ -61,7 +50,7 @@ def test_same_hash_and_bytes_as_shard_builder_for_any_pass_count(tmp_path, monke
         info = R.routes_info(v)
         seen.append(info["n_passes"])
         assert R.content_hash(v) == want_hash
-        assert _file_digests(v) == want_files
+        assert file_digests(v) == want_files
         assert info["max_code_bits"] == R.routes_info(ref)["max_code_bits"]
         assert info["max_path_bits"] == R.routes_info(ref)["max_path_bits"]
         assert not v.stage_path(R.WORK_DIR).exists()  # no scratch at any time (never made)

@@ -4,7 +4,6 @@ setting bounds a shard's rows; interrupted builds resume to the same result."""
 
 from __future__ import annotations
 
-import hashlib
 import signal
 import subprocess
 import sys
@@ -14,13 +13,12 @@ import numpy as np
 import pytest
 from scale_helpers import (
     REPO,
+    SMALL_GRAPHS,
     cfg_m,
+    file_digests,
     grid_graph,
-    loop_graph,
     new_version,
-    random_graph,
     stored_rows,
-    toy_graph,
 )
 
 from bsdpipe.core.errors import InputError, WarehouseError
@@ -28,15 +26,7 @@ from bsdpipe.stages import routes as R
 from bsdpipe.stages import shards as SH
 
 
-def _file_digests(v) -> dict[str, str]:
-    root = v.stage_path("routes")
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*.parquet"))}
-
-
-@pytest.mark.parametrize("make,m", [(toy_graph, 6), (lambda: loop_graph(5), 5),
-                                    (lambda: grid_graph(3, 2, 3, seed=1), 9),
-                                    (lambda: random_graph(4), 7)])
+@pytest.mark.parametrize("make,m", SMALL_GRAPHS)
 def test_equals_brute_force(tmp_path, make, m):
     ga = make()
     v = new_version(tmp_path, ga)
@@ -54,7 +44,7 @@ def test_same_rows_and_files_as_frontier_builder(tmp_path):
     SH.build_routes(a, cfg, workers=2)
     R.write_routes(b, cfg)
     assert R.content_hash(a) == R.content_hash(b)
-    assert _file_digests(a) == _file_digests(b)  # same bytes: same sort, same writer
+    assert file_digests(a) == file_digests(b)  # same bytes: same sort, same writer
 
 
 def test_content_hash_and_bytes_independent_of_shard_plan(tmp_path, monkeypatch):
@@ -62,7 +52,7 @@ def test_content_hash_and_bytes_independent_of_shard_plan(tmp_path, monkeypatch)
     cfg = cfg_m(11, bucket_rows=400)
     ref = new_version(tmp_path / "ref", ga)
     SH.build_routes(ref, cfg)
-    want_hash, want_files = R.content_hash(ref), _file_digests(ref)
+    want_hash, want_files = R.content_hash(ref), file_digests(ref)
     assert len(want_files) > 8  # several buckets per length
     plans = []
     for i, (nodes, rows, workers) in enumerate([(1, 10**9, 1), (7, 10**9, 2), (10**6, 250, 1),
@@ -75,7 +65,7 @@ def test_content_hash_and_bytes_independent_of_shard_plan(tmp_path, monkeypatch)
         assert p["max_shard_rows"] <= max(rows, int(SH.count_routes(ga, 11)[0].max()))
         SH.build_routes(v, c, workers=workers)
         assert R.content_hash(v) == want_hash
-        assert _file_digests(v) == want_files
+        assert file_digests(v) == want_files
     assert len(set(plans)) == len(plans) and max(plans) > 20  # really different plans
 
 
@@ -183,7 +173,7 @@ def test_kill_9_then_rerun_equals_clean_build(tmp_path, kill_at):
     assert not v.has_stage("routes")
     SH.build_routes(v, cfg)
     assert R.content_hash(v) == R.content_hash(clean)
-    assert _file_digests(v) == _file_digests(clean)
+    assert file_digests(v) == file_digests(clean)
 
 
 def test_overflow_is_a_clear_error(tmp_path):
