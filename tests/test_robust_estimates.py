@@ -117,3 +117,41 @@ def test_bad_odometry_sigmas_are_a_clear_error(london_small, capsys):
                "0,1"])
     cap = capsys.readouterr()
     assert rc == 2 and "odometry sigmas must be > 0" in cap.err
+
+
+def test_heading_sigma_and_advance_chosen_on_tuning_routes(london_small, capsys):
+    root = str(london_small.path.parent.parent)
+    capsys.readouterr()
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--routes", "10",
+               "--tune-routes", "12", "--captures", "20", "--methods", "hmm+odometry",
+               "--models", "assumed", "--heading-sigmas", "6,14", "--advances",
+               "0.05/0.90/0.05,0.05/0.85/0.10", "--n-temp", "12", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    r = json.loads(cap.out)
+    assert "heading sigma" in r["motion_rule"] and "advance" in r["motion_rule"]
+    odo = next(x for x in r["results"] if x["label"] == "hmm+odometry/assumed")["folds"][0]
+    assert odo["odometry_sigma_m"] is None  # no odometry grid: the preset's
+    hfit, afit = odo["heading_sigma_fit"], odo["advance_fit"]
+    assert [f["heading_sigma_deg"] for f in hfit] == [14.0, 6.0]
+    best_h = max(hfit, key=lambda f: (f["met"], f["within"], -f["log_loss"],
+                                      f["heading_sigma_deg"]))
+    assert odo["heading_sigma_deg"] == best_h["heading_sigma_deg"]
+    assert [f["advance"] for f in afit] == [[0.05, 0.9, 0.05], [0.05, 0.85, 0.1]]
+    ranks = [(f["met"], f["within"], -f["log_loss"]) for f in afit]
+    assert odo["advance"] == afit[ranks.index(max(ranks))]["advance"]
+    # a different advance assumption changes what the filter computes
+    assert afit[0]["log_loss"] != afit[1]["log_loss"]
+
+
+def test_bad_advances_are_a_clear_error(london_small, capsys):
+    root = str(london_small.path.parent.parent)
+    for bad, msg in (("0.1/0.9", "--advances"), ("0.5/0.6/0.1", "summing to 1"),
+                     ("a/b/c", "--advances")):
+        rc = main(["robust", "--city", "london-small", "--warehouse", root, "--advances", bad])
+        cap = capsys.readouterr()
+        assert rc == 2 and msg in cap.err and cap.err.count("\n") == 1, (bad, cap.err)
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--heading-sigmas",
+               "0,5"])
+    cap = capsys.readouterr()
+    assert rc == 2 and "heading sigmas must be > 0" in cap.err

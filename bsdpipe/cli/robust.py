@@ -28,13 +28,28 @@ def _run(args) -> dict[str, Any]:
     except ValueError:
         raise InputError(f"--odometry-sigmas {args.odometry_sigmas!r}: comma-separated metres "
                          "(e.g. 0.7,1,1.4,2).") from None
+    try:
+        headings = tuple(float(x) for x in args.heading_sigmas.split(",")) \
+            if args.heading_sigmas else ()
+    except ValueError:
+        raise InputError(f"--heading-sigmas {args.heading_sigmas!r}: comma-separated degrees "
+                         "(e.g. 6,8,10,14).") from None
+    try:
+        advances = tuple(tuple(float(p) for p in a.split("/")) for a in
+                         args.advances.split(",")) if args.advances else ()
+        if any(len(a) != 3 for a in advances):
+            raise ValueError
+    except ValueError:
+        raise InputError(f"--advances {args.advances!r}: comma-separated P0/P1/P2 triples "
+                         "(e.g. 0.05/0.90/0.05,0.05/0.85/0.10).") from None
     cfg = RobustConfig(motion=args.motion, q=args.q, max_false_pct=args.max_false,
                        false_z=args.false_z,
                        at=args.at, temperatures=temps, radius_m=args.radius, width=args.captures,
                        n_routes=args.routes, n_tune=args.tune_routes, seed=args.seed,
                        folds=args.folds, methods=methods, models=models,
                        calibration=args.calibration, capture=args.capture, tune=args.tune,
-                       n_temp=args.n_temp, odometry_sigmas=sigmas)
+                       n_temp=args.n_temp, odometry_sigmas=sigmas,
+                       heading_sigmas=headings, advances=advances)
     v = Warehouse(args.warehouse).current(args.city)
     names = [n.strip() for n in args.estimates.split(",")] if args.estimates else [None]
     out = []
@@ -95,6 +110,14 @@ def register(sub) -> None:
                    help="odometry sigmas (metres) the filter may assume, chosen on the first "
                         "--n-temp tuning routes before the temperature (e.g. 0.7,1,1.4,2; "
                         "default: the motion preset's)")
+    p.add_argument("--heading-sigmas",
+                   help="heading-change sigmas (degrees) the filter may assume, chosen after "
+                        "the odometry sigma on the same routes (e.g. 6,8,10,14; default: the "
+                        "motion preset's)")
+    p.add_argument("--advances",
+                   help="advance probabilities P0/P1/P2 (0, 1, 2 nodes per capture) the node "
+                        "filters may assume, chosen after the heading sigma (e.g. "
+                        "0.05/0.90/0.05,0.05/0.85/0.10; default: the motion preset's)")
     p.add_argument("--n-temp", type=int, default=300,
                    help="tuning routes the temperature is chosen on (the first N; default 300)")
     p.add_argument("--calibration", default="tuning-routes", choices=("tuning-routes", "off-routes"),

@@ -30,7 +30,8 @@ Data use (nothing is fitted on the reported routes):
    (``bsdpipe.localise.beyond.confidence.choose_threshold``);
    With ``RobustConfig.odometry_sigmas`` the filter's odometry sigma is chosen first, on the
    same routes with the untempered model, by the temperature's rule
-   (``bsdpipe.evaluate.robust_tuning.choose_sigma``);
+   (``bsdpipe.evaluate.robust_tuning.choose_sigma``), then, with ``heading_sigmas`` /
+   ``advances``, the heading sigma and the advance probabilities the same way (``choose_motion``);
 3. reported routes: everything is measured once, with 95 % Wilson intervals.
 
 Estimates: simulated independent flips at ``q`` on drawn routes; a per-node table on a map's
@@ -58,7 +59,7 @@ import numpy as np
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
-from bsdpipe.evaluate.robust_tuning import choose_sigma, make_filter, tune_score
+from bsdpipe.evaluate.robust_tuning import choose_motion, make_filter, motion_rule, tune_score
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import confidence as conf_mod
 from bsdpipe.localise.beyond import motion as mot
@@ -110,6 +111,9 @@ class RobustConfig:
     # the odometry sigma the filter assumes (metres): () keeps the motion preset's; a grid is
     # chosen on the first n_temp tuning routes (robust_tuning.choose_sigma), before the temperature
     odometry_sigmas: tuple[float, ...] = ()
+    # heading sigma (deg) / advance probabilities grids, chosen after it (choose_motion)
+    heading_sigmas: tuple[float, ...] = ()
+    advances: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         mot.preset_pair(self.motion)
@@ -143,6 +147,10 @@ class RobustConfig:
         if self.odometry_sigmas and min(self.odometry_sigmas) <= 0:
             raise ConfigError(f"robust: odometry sigmas must be > 0 metres, got "
                               f"{self.odometry_sigmas}.")
+        if self.heading_sigmas and min(self.heading_sigmas) <= 0:
+            raise ConfigError(f"robust: heading sigmas must be > 0 deg, got {self.heading_sigmas}.")
+        for a in self.advances:
+            mot.FilterMotion(advance=a)
 
 
 # ---------------------------------------------------------------------------------------
@@ -212,9 +220,10 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
         models = fit_models(split, cfg, q, "capture" if spec.get("field") else "node")
         for mname, model in models.items():
             key = f"{meth}/{mname}"
-            sigma, sigma_tries = choose_sigma(ga, cfg, fm, spec, model, sub, sub_est, key,
-                                               split.name, show_progress, field_bsd)
-            ff = make_filter(ga, cfg, fm, spec, field_bsd, sigma)
+            mc = choose_motion(ga, cfg, fm, spec, model, sub, sub_est, key, split.name,
+                               show_progress, field_bsd)
+            ff = make_filter(ga, cfg, fm, spec, field_bsd, mc["odometry_sigma_m"],
+                             mc["heading_sigma_deg"], mc["advance"])
             temps = (1.0,) if mname == "assumed" else cfg.temperatures
             tries = []
             best_t, best_key = temps[0], None
@@ -238,8 +247,7 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
             ok = correct_locations(ga, te.location, split.test, cfg.radius_m)
             out["models"][key] = m.to_dict()
             out["runs"][key] = {"method": meth, "model": mname, "temperature": best_t,
-                                "temperature_fit": tries, "odometry_sigma_m": sigma,
-                                "odometry_sigma_fit": sigma_tries, "threshold": ch["threshold"],
+                                "temperature_fit": tries, **mc, "threshold": ch["threshold"],
                                 "recalibration": [round(ab[0], 4), round(ab[1], 4)],
                                 "threshold_met_on_tuning": ch["met"],
                                 "tuning_at_threshold": next(r for r in ch["table"]
@@ -572,7 +580,9 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
                                             rr["threshold"])
             first[rows], corr[rows] = f, c
             fold_info.append({k: rr[k] for k in ("temperature", "odometry_sigma_m",
-                                                 "odometry_sigma_fit", "threshold", "recalibration",
+                                                 "odometry_sigma_fit", "heading_sigma_deg",
+                                                 "heading_sigma_fit", "advance", "advance_fit",
+                                                 "threshold", "recalibration",
                                                  "threshold_met_on_tuning",
                                                  "tuning_at_threshold", "temperature_fit",
                                                  "resets", "seconds")})
@@ -624,6 +634,7 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
                                 f"sigma in {sorted(cfg.odometry_sigmas)} m by the temperature's "
                                 "rule (ties: the lower log loss, then the larger sigma); "
                                 "methods with odometry only"),
+        "motion_rule": motion_rule(cfg),
         "correct": ("the best location is the capture's location" if cfg.radius_m <= 0 else
                     f"the best location lies within {cfg.radius_m:g} m of the capture"),
         "confidence": (f"posterior mass within {cfg.radius_m:g} m of the best location"

@@ -1,7 +1,8 @@
 """Choices made on tuning routes for ``bsdpipe.evaluate.robust``: the filter of a method
 under a filter motion (its odometry sigma possibly set), the score of one setting on tuning
 captures (the threshold rule met, % correct within ``at``, log loss), and the choice of the
-filter's odometry sigma from a grid."""
+filter's motion assumptions (odometry sigma, heading sigma, advance distribution) from
+grids, one after the other."""
 
 from __future__ import annotations
 
@@ -23,9 +24,16 @@ from bsdpipe.store.graph_io import GraphArrays
 
 
 def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str, Any],
-                 field_bsd: np.ndarray | None, sigma: float | None) -> Any:
+                 field_bsd: np.ndarray | None, sigma: float | None,
+                 heading: float | None = None,
+                 advance: tuple[float, float, float] | None = None) -> Any:
     """The method's filter under the filter motion ``fm``, its odometry sigma set to
-    ``sigma`` (None: the motion preset's)."""
+    ``sigma``, its heading sigma to ``heading`` and (node-state filters) its advance
+    probabilities to ``advance`` (None: the motion preset's)."""
+    if heading is not None:
+        fm = replace(fm, heading_sigma_deg=heading)
+    if advance is not None:
+        fm = replace(fm, advance=advance)
     if spec["state"] == "edge":
         ec = fm.edge_config(cfg.radius_m)
         if sigma is not None:
@@ -71,3 +79,57 @@ def choose_sigma(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str
         if best_rank is None or rank > best_rank:
             best, best_rank = sg, rank
     return best, tries
+
+
+def choose_motion(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str, Any],
+                  model: cal.ErrorModel, sub: mot.Captures, sub_est: np.ndarray, key: str,
+                  split_name: str, show_progress: bool, field_bsd: np.ndarray | None
+                  ) -> dict[str, Any]:
+    """The filter's motion assumptions, chosen one after the other on the first ``n_temp``
+    tuning routes with the untempered model, each by the temperature's rule (most routes
+    correct within ``at`` under the threshold rule; ties: the lower log loss) given the
+    earlier choices: the odometry sigma (``choose_sigma``), then the heading sigma from
+    ``cfg.heading_sigmas`` (ties: the larger), then (filters over nodes) the advance
+    probabilities from ``cfg.advances`` (ties: the first listed). An empty grid keeps the
+    preset's value (None)."""
+    sigma, sigma_tries = choose_sigma(ga, cfg, fm, spec, model, sub, sub_est, key,
+                                      split_name, show_progress, field_bsd)
+    out: dict[str, Any] = {"odometry_sigma_m": sigma, "odometry_sigma_fit": sigma_tries,
+                           "heading_sigma_deg": None, "heading_sigma_fit": [],
+                           "advance": None, "advance_fit": []}
+
+    def pick(name: str, fit: str, grid: list[Any], build: Any) -> None:
+        best, best_rank = None, None
+        for v in grid:
+            rank, row = tune_score(ga, cfg, build(v), model, sub, sub_est, spec["odometry"],
+                                   f"{key} {name}={v} tune ({split_name})", show_progress)
+            out[fit].append({name: v, **row})
+            if best_rank is None or rank > best_rank:
+                best, best_rank = v, rank
+        out[name] = best
+
+    hs = sorted(getattr(cfg, "heading_sigmas", ()), reverse=True)
+    if hs:
+        pick("heading_sigma_deg", "heading_sigma_fit", hs,
+             lambda h: make_filter(ga, cfg, fm, spec, field_bsd, sigma, heading=h))
+    adv = [tuple(a) for a in getattr(cfg, "advances", ())]
+    if adv and spec["state"] == "node":
+        pick("advance", "advance_fit", adv, lambda a: make_filter(ga, cfg, fm, spec, field_bsd, sigma,
+                                                   heading=out["heading_sigma_deg"], advance=a))
+    return out
+
+
+def motion_rule(cfg: Any) -> str | None:
+    """The rule of ``choose_motion`` for the heading sigma and advance grids, in words."""
+    parts = []
+    if getattr(cfg, "heading_sigmas", ()):
+        parts.append(f"the heading sigma in {sorted(cfg.heading_sigmas)} deg (ties: the larger)")
+    if getattr(cfg, "advances", ()):
+        parts.append(f"the advance probabilities (0 / 1 / 2 nodes) in "
+                     f"{[list(a) for a in cfg.advances]} (ties: the first listed; filters "
+                     "over nodes only)")
+    if not parts:
+        return None
+    return (f"after the odometry sigma, before the temperature, one after the other on the "
+            f"first {cfg.n_temp} tuning routes with the untempered model, each given the "
+            "earlier choices, by the temperature's rule: " + "; then ".join(parts))
