@@ -142,6 +142,9 @@ def test_heading_sigma_and_advance_chosen_on_tuning_routes(london_small, capsys)
     assert odo["advance"] == afit[ranks.index(max(ranks))]["advance"]
     # a different advance assumption changes what the filter computes
     assert afit[0]["log_loss"] != afit[1]["log_loss"]
+    from bsdpipe.evaluate.robust_report import render_text
+
+    assert f"hmm+odometry/assumed {odo['heading_sigma_deg']:g} / (" in render_text(r)
 
 
 def test_bad_advances_are_a_clear_error(london_small, capsys):

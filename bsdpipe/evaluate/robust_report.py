@@ -54,6 +54,13 @@ def _joined(r: dict[str, Any], key: str, fmt: str) -> str:
                     for f in r.get("folds") or []) or "-"
 
 
+def _motion(r: dict[str, Any]) -> str:
+    adv = "/".join("-" if f.get("advance") is None else
+                   "(" + ", ".join(f"{p:g}" for p in f["advance"]) + ")"
+                   for f in r.get("folds") or []) or "-"
+    return f"{_joined(r, 'heading_sigma_deg', 'g')} / {adv}"
+
+
 def _ece(r: dict[str, Any], key: str) -> str:
     return "-" if r.get(key) is None else f"{r[key]:.3f}"
 
@@ -74,6 +81,10 @@ def render_text(s: dict[str, Any]) -> str:
         lines.append("odometry sigma (m, chosen on tuning routes): "
                      + ", ".join(f"{r['label']} {_joined(r, 'odometry_sigma_m', 'g')}"
                                  for r in s["results"] if r.get("folds")))
+    if s.get("motion_rule"):
+        lines.append("heading sigma (deg) / advance (chosen on tuning routes): "
+                     + ", ".join(f"{r['label']} {_motion(r)}" for r in s["results"]
+                                 if r.get("folds")))
     lines.append("ECE: of the recalibrated confidence (raw: of the posterior mass itself), every "
                  "step of the reported routes")
     if s.get("attribution"):
@@ -96,6 +107,10 @@ def render_markdown(s: dict[str, Any]) -> str:
         out.insert(-1, f"- odometry sigma rule: {s['odometry_sigma_rule']}; chosen: "
                        + ", ".join(f"{r['label']} {_joined(r, 'odometry_sigma_m', 'g')} m"
                                    for r in s["results"] if r.get("folds")))
+    if s.get("motion_rule"):
+        out.insert(-1, f"- motion rule: {s['motion_rule']}; chosen heading sigma (deg) / "
+                       "advance: " + ", ".join(f"{r['label']} {_motion(r)}"
+                                              for r in s["results"] if r.get("folds")))
     for sp in s["splits"]:
         out.append(f"- split: reported {sp['test_routes']}; tuning {sp['tune_routes']}; "
                    f"calibration: {sp['calibration']}; estimates {sp['estimates']}")
