@@ -125,7 +125,8 @@ def test_heading_sigma_and_advance_chosen_on_tuning_routes(london_small, capsys)
     rc = main(["robust", "--city", "london-small", "--warehouse", root, "--routes", "10",
                "--tune-routes", "12", "--captures", "20", "--methods", "hmm+odometry",
                "--models", "assumed", "--heading-sigmas", "6,14", "--advances",
-               "0.05/0.90/0.05,0.05/0.85/0.10", "--n-temp", "12", "--json"])
+               "0.05/0.90/0.05,0.05/0.85/0.10", "--odometry-floors", "0,0.1", "--n-temp",
+               "12", "--json"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     r = json.loads(cap.out)
@@ -142,6 +143,11 @@ def test_heading_sigma_and_advance_chosen_on_tuning_routes(london_small, capsys)
     assert odo["advance"] == afit[ranks.index(max(ranks))]["advance"]
     # a different advance assumption changes what the filter computes
     assert afit[0]["log_loss"] != afit[1]["log_loss"]
+    ffit = odo["odometry_floor_fit"]
+    assert [f["odometry_floor"] for f in ffit] == [0.0, 0.1]
+    assert ffit[0]["log_loss"] != ffit[1]["log_loss"]  # the wider tail changes the filter
+    franks = [(f["met"], f["within"], -f["log_loss"]) for f in ffit]
+    assert odo["odometry_floor"] == ffit[franks.index(max(franks))]["odometry_floor"]
     from bsdpipe.evaluate.robust_report import render_text
 
     assert f"hmm+odometry/assumed {odo['heading_sigma_deg']:g} / (" in render_text(r)
@@ -158,3 +164,7 @@ def test_bad_advances_are_a_clear_error(london_small, capsys):
                "0,5"])
     cap = capsys.readouterr()
     assert rc == 2 and "heading sigmas must be > 0" in cap.err
+    rc = main(["robust", "--city", "london-small", "--warehouse", root, "--odometry-floors",
+               "0,1.5"])
+    cap = capsys.readouterr()
+    assert rc == 2 and "odometry floors must be in [0, 1)" in cap.err

@@ -35,6 +35,12 @@ def _run(args) -> dict[str, Any]:
         raise InputError(f"--heading-sigmas {args.heading_sigmas!r}: comma-separated degrees "
                          "(e.g. 6,8,10,14).") from None
     try:
+        floors = tuple(float(x) for x in args.odometry_floors.split(",")) \
+            if args.odometry_floors else ()
+    except ValueError:
+        raise InputError(f"--odometry-floors {args.odometry_floors!r}: comma-separated numbers "
+                         "in [0, 1) (e.g. 0,0.01,0.03,0.1).") from None
+    try:
         advances = tuple(tuple(float(p) for p in a.split("/")) for a in
                          args.advances.split(",")) if args.advances else ()
         if any(len(a) != 3 for a in advances):
@@ -49,7 +55,8 @@ def _run(args) -> dict[str, Any]:
                        folds=args.folds, methods=methods, models=models,
                        calibration=args.calibration, capture=args.capture, tune=args.tune,
                        n_temp=args.n_temp, odometry_sigmas=sigmas,
-                       heading_sigmas=headings, advances=advances)
+                       heading_sigmas=headings, advances=advances,
+                       odometry_floors=floors)
     v = Warehouse(args.warehouse).current(args.city)
     names = [n.strip() for n in args.estimates.split(",")] if args.estimates else [None]
     out = []
@@ -114,6 +121,10 @@ def register(sub) -> None:
                    help="heading-change sigmas (degrees) the filter may assume, chosen after "
                         "the odometry sigma on the same routes (e.g. 6,8,10,14; default: the "
                         "motion preset's)")
+    p.add_argument("--odometry-floors",
+                   help="floors added to the odometry Gaussian (a wider tail) the node filters "
+                        "may assume, chosen after the heading sigma (e.g. 0,0.01,0.03,0.1; "
+                        "default 0)")
     p.add_argument("--advances",
                    help="advance probabilities P0/P1/P2 (0, 1, 2 nodes per capture) the node "
                         "filters may assume, chosen after the heading sigma (e.g. "

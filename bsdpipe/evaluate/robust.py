@@ -114,6 +114,7 @@ class RobustConfig:
     # heading sigma (deg) / advance probabilities grids, chosen after it (choose_motion)
     heading_sigmas: tuple[float, ...] = ()
     advances: tuple[tuple[float, float, float], ...] = ()
+    odometry_floors: tuple[float, ...] = ()  # odometry likelihood floor grid (choose_motion)
 
     def __post_init__(self) -> None:
         mot.preset_pair(self.motion)
@@ -151,6 +152,9 @@ class RobustConfig:
             raise ConfigError(f"robust: heading sigmas must be > 0 deg, got {self.heading_sigmas}.")
         for a in self.advances:
             mot.FilterMotion(advance=a)
+        if self.odometry_floors and not all(0 <= f < 1 for f in self.odometry_floors):
+            raise ConfigError(f"robust: odometry floors must be in [0, 1), got "
+                              f"{self.odometry_floors}.")
 
 
 # ---------------------------------------------------------------------------------------
@@ -582,6 +586,7 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
             fold_info.append({k: rr[k] for k in ("temperature", "odometry_sigma_m",
                                                  "odometry_sigma_fit", "heading_sigma_deg",
                                                  "heading_sigma_fit", "advance", "advance_fit",
+                                                 "odometry_floor", "odometry_floor_fit",
                                                  "threshold", "recalibration",
                                                  "threshold_met_on_tuning",
                                                  "tuning_at_threshold", "temperature_fit",

@@ -58,7 +58,8 @@ def _motion(r: dict[str, Any]) -> str:
     adv = "/".join("-" if f.get("advance") is None else
                    "(" + ", ".join(f"{p:g}" for p in f["advance"]) + ")"
                    for f in r.get("folds") or []) or "-"
-    return f"{_joined(r, 'heading_sigma_deg', 'g')} / {adv}"
+    return f"{_joined(r, 'heading_sigma_deg', 'g')} / {adv} (odometry floor " \
+           f"{_joined(r, 'odometry_floor', 'g')})"
 
 
 def _ece(r: dict[str, Any], key: str) -> str:
@@ -82,7 +83,7 @@ def render_text(s: dict[str, Any]) -> str:
                      + ", ".join(f"{r['label']} {_joined(r, 'odometry_sigma_m', 'g')}"
                                  for r in s["results"] if r.get("folds")))
     if s.get("motion_rule"):
-        lines.append("heading sigma (deg) / advance (chosen on tuning routes): "
+        lines.append("heading sigma (deg) / advance (odometry floor), chosen on tuning routes: "
                      + ", ".join(f"{r['label']} {_motion(r)}" for r in s["results"]
                                  if r.get("folds")))
     lines.append("ECE: of the recalibrated confidence (raw: of the posterior mass itself), every "

@@ -26,7 +26,8 @@ from bsdpipe.store.graph_io import GraphArrays
 def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str, Any],
                  field_bsd: np.ndarray | None, sigma: float | None,
                  heading: float | None = None,
-                 advance: tuple[float, float, float] | None = None) -> Any:
+                 advance: tuple[float, float, float] | None = None,
+                 floor: float | None = None) -> Any:
     """The method's filter under the filter motion ``fm``, its odometry sigma set to
     ``sigma``, its heading sigma to ``heading`` and (node-state filters) its advance
     probabilities to ``advance`` (None: the motion preset's)."""
@@ -34,6 +35,8 @@ def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str,
         fm = replace(fm, heading_sigma_deg=heading)
     if advance is not None:
         fm = replace(fm, advance=advance)
+    if floor is not None:
+        fm = replace(fm, distance_floor=floor)
     if spec["state"] == "edge":
         ec = fm.edge_config(cfg.radius_m)
         if sigma is not None:
@@ -89,13 +92,16 @@ def choose_motion(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[st
     tuning routes with the untempered model, each by the temperature's rule (most routes
     correct within ``at`` under the threshold rule; ties: the lower log loss) given the
     earlier choices: the odometry sigma (``choose_sigma``), then the heading sigma from
-    ``cfg.heading_sigmas`` (ties: the larger), then (filters over nodes) the advance
+    ``cfg.heading_sigmas`` (ties: the larger), then (filters over nodes with odometry) the
+    odometry likelihood's floor from ``cfg.odometry_floors`` (ties: the first listed), then
+    (filters over nodes) the advance
     probabilities from ``cfg.advances`` (ties: the first listed). An empty grid keeps the
     preset's value (None)."""
     sigma, sigma_tries = choose_sigma(ga, cfg, fm, spec, model, sub, sub_est, key,
                                       split_name, show_progress, field_bsd)
     out: dict[str, Any] = {"odometry_sigma_m": sigma, "odometry_sigma_fit": sigma_tries,
                            "heading_sigma_deg": None, "heading_sigma_fit": [],
+                           "odometry_floor": None, "odometry_floor_fit": [],
                            "advance": None, "advance_fit": []}
 
     def pick(name: str, fit: str, grid: list[Any], build: Any) -> None:
@@ -112,10 +118,16 @@ def choose_motion(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[st
     if hs:
         pick("heading_sigma_deg", "heading_sigma_fit", hs,
              lambda h: make_filter(ga, cfg, fm, spec, field_bsd, sigma, heading=h))
+    fl = list(getattr(cfg, "odometry_floors", ()))
+    if fl and spec["state"] == "node" and spec["odometry"]:
+        pick("odometry_floor", "odometry_floor_fit", fl,
+             lambda f: make_filter(ga, cfg, fm, spec, field_bsd, sigma,
+                                   heading=out["heading_sigma_deg"], floor=f))
     adv = [tuple(a) for a in getattr(cfg, "advances", ())]
     if adv and spec["state"] == "node":
-        pick("advance", "advance_fit", adv, lambda a: make_filter(ga, cfg, fm, spec, field_bsd, sigma,
-                                                   heading=out["heading_sigma_deg"], advance=a))
+        pick("advance", "advance_fit", adv, lambda a: make_filter(
+            ga, cfg, fm, spec, field_bsd, sigma, heading=out["heading_sigma_deg"], advance=a,
+            floor=out["odometry_floor"]))
     return out
 
 
@@ -124,6 +136,10 @@ def motion_rule(cfg: Any) -> str | None:
     parts = []
     if getattr(cfg, "heading_sigmas", ()):
         parts.append(f"the heading sigma in {sorted(cfg.heading_sigmas)} deg (ties: the larger)")
+    if getattr(cfg, "odometry_floors", ()):
+        parts.append(f"the odometry floor (added to the Gaussian) in "
+                     f"{list(cfg.odometry_floors)} (ties: the first listed; filters over nodes "
+                     "with odometry only)")
     if getattr(cfg, "advances", ()):
         parts.append(f"the advance probabilities (0 / 1 / 2 nodes) in "
                      f"{[list(a) for a in cfg.advances]} (ties: the first listed; filters "

@@ -44,8 +44,8 @@ class LikelihoodFilter(ForwardFilter):
         self._dmax = int(np.ceil(6 * max(c.distance_sigma_m, 1e-9) * self._DQ))
         if c.distance_sigma_m > 0:
             x = np.arange(self._dmax + 1) / self._DQ
-            self._dw = np.exp(-0.5 * (x / c.distance_sigma_m) ** 2)
-            self._dw[-1] = 0.0
+            self._dw = np.exp(-0.5 * (x / c.distance_sigma_m) ** 2) + c.distance_floor
+            self._dw[-1] = c.distance_floor
 
     def _arrays(self, ms: Any) -> dict[str, np.ndarray]:
         key = id(ms)

@@ -287,6 +287,9 @@ class FastFilterConfig:
         elif fc.motion == "heading":
             heading = HeadingChangeModel(fc.heading_sigma_deg, fc.motion_floor)
         if fc.distance_sigma_m > 0:
+            if fc.distance_floor > 0:
+                raise ConfigError("fast filter: an odometry floor (distance_floor) is not "
+                                  "supported; use the calibrated LikelihoodFilter.")
             odo = OdometryModel(fc.distance_sigma_m)
         return cls(advance=fc.advance, transition=fc.transition, turn=turn, heading=heading,
                    odometry=odo, prune_mass=prune_mass, viterbi_beam_nats=viterbi_beam_nats,

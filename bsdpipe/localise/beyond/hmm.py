@@ -94,6 +94,7 @@ class FilterConfig:
     localise_threshold: float = 0.95
     localise_radius_m: float = 5.0
     distance_sigma_m: float = 0.0  # > 0: likelihood of an observed travelled distance (odometry)
+    distance_floor: float = 0.0  # odometry likelihood: Gaussian + this floor (a wider tail)
 
     def __post_init__(self) -> None:
         a = tuple(float(x) for x in self.advance)
@@ -117,6 +118,9 @@ class FilterConfig:
                               f"{self.localise_threshold}.")
         if not self.distance_sigma_m >= 0:
             raise ConfigError(f"filter.distance_sigma_m must be >= 0, got {self.distance_sigma_m}.")
+        if not 0 <= self.distance_floor < 1:
+            raise ConfigError(f"filter.distance_floor must be in [0, 1), got "
+                              f"{self.distance_floor}.")
         if not self.localise_radius_m >= 0:
             raise ConfigError(f"filter.localise_radius_m must be >= 0, got "
                               f"{self.localise_radius_m}.")
@@ -330,7 +334,10 @@ class ForwardFilter:
         sd = self.cfg.distance_sigma_m
         if sd > 0 and obs.distance_m is not None:
             d = (float(obs.distance_m) - ms.length) / sd
-            lw = (ms.logw if lw is None else lw) - 0.5 * d * d
+            ld = -0.5 * d * d
+            if self.cfg.distance_floor > 0:
+                ld = np.logaddexp(ld, np.log(self.cfg.distance_floor))
+            lw = (ms.logw if lw is None else lw) + ld
         return ms, lw
 
     def _motion_moveset(self, obs: Observation) -> tuple[MoveSet, np.ndarray | None]:

@@ -77,6 +77,7 @@ class FilterMotion:
     heading_sigma_deg: float = 10.0
     heading_floor: float = 0.0  # weight of a heading change the Gaussian finds impossible
     distance_sigma_m: float = 4.0  # odometry likelihood (methods that use odometry)
+    distance_floor: float = 0.0  # added to the odometry Gaussian (a wider tail; node filters)
     edge_sigma_m: float = 1.2  # odometry likelihood of the sub-node filters (+ bin quantisation)
     name: str = "custom"
 
@@ -94,6 +95,7 @@ class FilterMotion:
                             heading_sigma_deg=self.heading_sigma_deg,
                             motion_floor=self.heading_floor,
                             distance_sigma_m=self.distance_sigma_m if odometry else 0.0,
+                            distance_floor=self.distance_floor if odometry else 0.0,
                             localise_threshold=threshold, localise_radius_m=radius_m)
 
     def edge_config(self, radius_m: float = 0.0, bin_m: float = 2.5) -> Any:
