@@ -75,7 +75,8 @@ def brute_force(ga, model, cfg, obs):
                     else:
                         mw = 1.0
                     if cfg.distance_sigma_m > 0 and o.distance_m is not None:
-                        mw *= np.exp(-0.5 * ((o.distance_m - length) / cfg.distance_sigma_m) ** 2)
+                        mw *= (np.exp(-0.5 * ((o.distance_m - length) / cfg.distance_sigma_m) ** 2)
+                               + cfg.distance_floor)
                     ww = w * tw * mw * lik[ga.bsd[x], o.bsd]
                     if ww > 0:
                         new.append(((p2, x), path + [x], ww))
@@ -115,8 +116,10 @@ def _obs(ga, model, n, seed, noise=0.0):
     FilterConfig(motion="heading", advance=(0.1, 0.6, 0.3), transition="paths"),
     FilterConfig(motion="heading", advance=(0.1, 0.6, 0.3), distance_sigma_m=4.0),
     FilterConfig(motion="signed", advance=(0.2, 0.5, 0.3), distance_sigma_m=3.0),
+    FilterConfig(motion="heading", advance=(0.1, 0.6, 0.3), distance_sigma_m=0.5,
+                 distance_floor=0.05),
 ], ids=["signed", "none-paths", "heading", "signed-adv012", "heading-adv012-paths",
-        "heading-adv012-odometry", "signed-adv012-odometry"])
+        "heading-adv012-odometry", "signed-adv012-odometry", "heading-odometry-floor"])
 def test_posterior_equals_brute_force(cfg):
     ga = street_grid(3, 3, seed=1, drop_segments=2)
     model = ObservationModel.symmetric(0.8, q_gap=0.7)
