@@ -1,7 +1,8 @@
 """kill -9 at five points of a city build (inside the map stage, inside the graph stage, in a
-route shard, in the route finalize, between the version's rename and the ``current`` flip):
-the published version stays current and whole, and the rerun publishes exactly what a clean
-build publishes."""
+route search pass, while the route files are written, between the version's rename and the
+``current`` flip): the published version stays current and whole, and the rerun publishes
+exactly what a clean build publishes. (The shard builder's kills and resumes are in
+test_shards.py.)"""
 
 from __future__ import annotations
 
@@ -41,24 +42,24 @@ CHILD = textwrap.dedent("""
     elif point == "graph":
         import bsdpipe.stages.graph as g
         g.write_graph = after(g.write_graph)
-    elif point == "shard":  # inside the route-key pass of a shard (bsdpipe.stages.shards)
-        import bsdpipe.stages.shards as sh
-        orig = sh._shard_pass
-        def shard_pass(*a, **k):
-            if a[9] == 2:  # the writing pass: rows are being placed
+    elif point == "pass":  # inside a search pass of the route build (bsdpipe.stages.passes)
+        import bsdpipe.stages.passes as ps
+        orig = ps.range_pass
+        def range_pass(*a, **k):
+            if a[9] == 3:  # the writing pass: rows are being placed in the buffer
                 die()
             return orig(*a, **k)
-        sh._shard_pass = shard_pass
-    elif point == "finalize":  # some buckets written into the stage's temporary folder
-        import bsdpipe.stages.shards as sh
-        orig_t = sh.bucket_table
+        ps.range_pass = range_pass
+    elif point == "write":  # some (length, bucket) files written into the stage's temporary folder
+        import bsdpipe.stages.passes as ps
+        orig_w = ps.write_bucket
         seen = []
-        def table(*a, **k):
+        def write_bucket(*a, **k):
             seen.append(1)
             if len(seen) == 6:
                 die()
-            return orig_t(*a, **k)
-        sh.bucket_table = table
+            return orig_w(*a, **k)
+        ps.write_bucket = write_bucket
     elif point == "flip":
         from bsdpipe.store.warehouse import City
         City.flip = die  # renamed to vNNNN, current not yet moved
@@ -80,7 +81,7 @@ def clean_b(tmp_path_factory):
     return routes.content_hash(Warehouse(root).current("ldn"))
 
 
-@pytest.mark.parametrize("point", ["map", "graph", "shard", "finalize", "flip"])
+@pytest.mark.parametrize("point", ["map", "graph", "pass", "write", "flip"])
 def test_kill9_leaves_current_whole_and_rerun_equals_clean_build(point, clean_b, tmp_path):
     root = tmp_path / "wh"
     build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)  # config A
