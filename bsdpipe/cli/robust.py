@@ -17,29 +17,12 @@ def _run(args) -> dict[str, Any]:
 
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     models = tuple(m.strip() for m in args.models.split(",") if m.strip())
-    try:
-        temps = tuple(float(x) for x in args.temperatures.split(","))
-    except ValueError:
-        raise InputError(f"--temperatures {args.temperatures!r}: comma-separated numbers "
-                         "(e.g. 1,1.5,2,3).") from None
-    try:
-        sigmas = tuple(float(x) for x in args.odometry_sigmas.split(",")) \
-            if args.odometry_sigmas else ()
-    except ValueError:
-        raise InputError(f"--odometry-sigmas {args.odometry_sigmas!r}: comma-separated metres "
-                         "(e.g. 0.7,1,1.4,2).") from None
-    try:
-        headings = tuple(float(x) for x in args.heading_sigmas.split(",")) \
-            if args.heading_sigmas else ()
-    except ValueError:
-        raise InputError(f"--heading-sigmas {args.heading_sigmas!r}: comma-separated degrees "
-                         "(e.g. 6,8,10,14).") from None
-    try:
-        floors = tuple(float(x) for x in args.odometry_floors.split(",")) \
-            if args.odometry_floors else ()
-    except ValueError:
-        raise InputError(f"--odometry-floors {args.odometry_floors!r}: comma-separated numbers "
-                         "in [0, 1) (e.g. 0,0.01,0.03,0.1).") from None
+    temps = _numbers(args.temperatures, "--temperatures", "numbers (e.g. 1,1.5,2,3)",
+                     empty_ok=False)
+    sigmas = _numbers(args.odometry_sigmas, "--odometry-sigmas", "metres (e.g. 0.7,1,1.4,2)")
+    headings = _numbers(args.heading_sigmas, "--heading-sigmas", "degrees (e.g. 6,8,10,14)")
+    floors = _numbers(args.odometry_floors, "--odometry-floors",
+                      "numbers in [0, 1) (e.g. 0,0.01,0.03,0.1)")
     try:
         advances = tuple(tuple(float(p) for p in a.split("/")) for a in
                          args.advances.split(",")) if args.advances else ()
@@ -146,3 +129,17 @@ def register(sub) -> None:
     p.add_argument("--captures", type=int, default=40, help="captures per route (default 40)")
     p.add_argument("--folds", type=int, default=2, help="cross-fitting folds of --test-routes")
     p.add_argument("--run", help="run name (default: derived from the settings)")
+
+
+def _numbers(value: str | None, flag: str, what: str, empty_ok: bool = True
+             ) -> tuple[float, ...]:
+    """A comma-separated option as floats (() when not given and ``empty_ok``); one clear
+    error otherwise."""
+    from bsdpipe.core.errors import InputError
+
+    if not value and empty_ok:
+        return ()
+    try:
+        return tuple(float(x) for x in (value or "").split(","))
+    except ValueError:
+        raise InputError(f"{flag} {value!r}: comma-separated {what}.") from None
