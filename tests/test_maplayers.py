@@ -36,7 +36,9 @@ from bsdpipe.store.layout import graph_file
 def furniture(tmp_path_factory):
     """Road A (lanes=3) west-east 400 m through J; road B (untagged) from J 150 m north; a
     signal at J, a tree 5 m off A at x = 100, a shop node 8 m off A at x = -120, a 30 m
-    building 20 m north of A between x = 40 and 80, a 6 m building south of A."""
+    building 20 m north of A between x = 40 and 80, a 6 m building south of A, a park north
+    of A (x 120..180, y 5..60) and a pitch tagged as a building south of A (not open ground).
+    """
     from bsdpipe.build import build_city
     from bsdpipe.core.config import preset
 
@@ -45,10 +47,13 @@ def furniture(tmp_path_factory):
     bn, bw = box_building(100, 900, 40, 20, 80, 50, {"building": "yes", "height": "30"})
     bn2, bw2 = box_building(200, 901, -80, -40, -40, -20, {"building": "yes",
                                                             "building:levels": "2"})
+    pn, pw = box_building(300, 902, 120, 5, 180, 60, {"leisure": "park"})
+    sn, sw = box_building(400, 903, 120, -60, 180, -5, {"leisure": "pitch", "building": "yes"})
     ways = [(10, [1, 2, 3], {"highway": "secondary", "lanes": "3"}),
-            (11, [2, 4], {"highway": "residential"}), bw, bw2]
+            (11, [2, 4], {"highway": "residential"}), bw, bw2, pw, sw]
     tags = {2: {"highway": "traffic_signals"}, 5: {"natural": "tree"}, 6: {"shop": "bakery"}}
-    path = write_osm(tmp / "furniture.osm", {**nodes, **bn, **bn2}, ways, node_tags=tags)
+    path = write_osm(tmp / "furniture.osm", {**nodes, **bn, **bn2, **pn, **sn}, ways,
+                     node_tags=tags)
     root = tmp / "wh"
     build_city(root, "furn", path, preset("paper"))
     from bsdpipe.store.warehouse import Warehouse
@@ -68,6 +73,7 @@ def test_features_read_from_the_osm_file(furniture):
     c = f.counts()
     assert c["node:signals"] == 1 and c["node:tree"] == 1 and c["node:shop"] == 1
     assert f.lanes == {10: 3}
+    assert c["area:open"] == 1  # the park; the pitch is a building
     with pytest.raises(InputError):
         read_features(path.parent / "missing.osm")
 
@@ -75,7 +81,8 @@ def test_features_read_from_the_osm_file(furniture):
 def test_layers_follow_their_stated_rules(furniture):
     version, _ = furniture
     ga = load_graph_arrays(version)
-    layers = {n: v for n, v, _ in load_layers(version, ga, list(maplayers.MAP_LAYERS))}
+    layers = {n: v for n, v, _ in load_layers(version, ga, list(maplayers.MAP_LAYERS))
+              if n not in maplayers.DIRECTED_LAYERS}
     x, y, way = _loc_xy(version)
     per_loc = {n: np.zeros(x.size, np.int64) for n in layers}
     for n, v in layers.items():
@@ -106,7 +113,28 @@ def test_layers_follow_their_stated_rules(furniture):
     assert np.array_equal((per_loc["height"] == 2)[clear], near[clear]) and near.sum() >= 5
     assert set(np.unique(per_loc["height"])) <= {0, 2}
     cov = maplayers.height_coverage(version)
-    assert cov["with_height"] == 2 and cov["buildings"] == 2
+    assert cov["with_height"] == 2 and cov["buildings"] == 3  # the pitch has no height
+
+
+def test_open_ground_is_seen_left_or_right_of_travel(furniture):
+    version, _ = furniture
+    ga = load_graph_arrays(version)
+    (_, v, bits), = load_layers(version, ga, ["open"])
+    assert bits == 2
+    x, y, way = _loc_xy(version)
+    nx = x[ga.node_location] - X0
+    east = np.cos(np.radians(ga.heading - 90.0)) > 0.99  # bearing 90: travelling east
+    west = np.cos(np.radians(ga.heading - 270.0)) > 0.99
+    on_a = way[ga.node_location] == 10
+    beside = on_a & (nx > 120.01) & (nx < 179.99)  # the park lies 5..60 m north of A
+    assert beside.sum() >= 8
+    # travelling east the park is on the left (bit 0), travelling west on the right (bit 1);
+    # the building-tagged pitch south of A is not open ground
+    assert (v[beside & east] == 1).all() and (v[beside & west] == 2).all()
+    far = on_a & ((nx < 119.99) | (nx > 180.01))
+    assert (v[far] == 0).all()
+    # road B runs north from J at x = 0: 12 m either side is no park
+    assert (v[way[ga.node_location] == 11] == 0).all()
 
 
 def test_london_clip_layers_have_stated_shares(london_small):

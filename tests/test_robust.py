@@ -217,3 +217,56 @@ def test_edge_filter_marginal_model_equals_edge_filter():
     np.testing.assert_allclose(flat.first(em.node_loglik(0)), 1.0 / lf.S)
     with pytest.raises(InputError, match="position BSDs"):
         EdgeLikelihoodFilter(ga, cfg, np.zeros(3, np.uint8))
+
+
+def test_compass_readings_have_their_own_stream_and_stated_noise():
+    ga = street_grid(4, 4, seed=1)
+    rng = np.random.default_rng(2)
+    routes = np.stack([random_walk(ga, 30, rng) for _ in range(200)])
+    lens = np.full(200, 30)
+    quiet = mot.SimMotion(compass_noise_deg=0.0, compass_bias_deg=0.0)
+    noisy = mot.SimMotion(compass_noise_deg=15.0, compass_bias_deg=5.0)
+    a = mot.simulate(ga, routes, lens, quiet, 30, seed=4)
+    b = mot.simulate(ga, routes, lens, noisy, 30, seed=4)
+    # the other sensors do not depend on the compass settings
+    for f in ("nodes", "heading_change", "distance", "advanced", "signs"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    h = ga.heading[a.nodes]
+    np.testing.assert_allclose(a.compass, h % 360.0, atol=1e-9)
+    err = (b.compass - h + 180.0) % 360.0 - 180.0
+    bias = err.mean(1, keepdims=True)
+    # the per-route bias (sd 5) and the per-capture noise (sd 15), within sampling error
+    assert 4.0 < bias.std() < 6.0
+    assert 14.0 < (err - bias).std() < 16.0
+
+
+def test_compass_scores_states_by_their_heading():
+    ga = street_grid(3, 3, seed=0)
+    cfg = mot.FILTER_PRESETS["standard"].filter_config("heading", odometry=False)
+    lf = LikelihoodFilter(ga, cfg, compass_sigma_deg=10.0)
+    plain = LikelihoodFilter(ga, cfg)
+    ll = np.zeros(16)
+    reading = float(ga.heading[0])
+    a = lf.first(ll, reading)
+    d = np.abs((ga.heading[lf.node_of_state] - reading + 180.0) % 360.0 - 180.0)
+    fresh = np.arange(lf.S) >= lf.E
+    w = np.exp(-0.5 * (d / 10.0) ** 2) * fresh
+    np.testing.assert_allclose(a, w / w.sum(), atol=1e-12)
+    # no reading: the filter without a compass
+    np.testing.assert_allclose(lf.first(ll), plain.first(ll), atol=1e-15)
+    # a street grid's headings are multiples of 90 deg: opposite directions get no mass
+    assert a[fresh & (d > 150)].sum() < 1e-20
+    # advance: the compass multiplies the compass-free step
+    obs = Observation(heading_change=0.0)
+    b_plain, _ = plain.advance(a, obs, ll)
+    b, _ = lf.advance(a, obs, ll, None, reading)
+    wb = b_plain * np.exp(-0.5 * (d / 10.0) ** 2)
+    np.testing.assert_allclose(b, wb / wb.sum(), atol=1e-12)
+
+
+def test_compass_method_off_location_is_a_clear_error():
+    from bsdpipe.evaluate.robust import RobustConfig
+
+    with pytest.raises(ConfigError, match="compass"):
+        RobustConfig(capture="off", methods=("hmm+odometry+compass",))
+    RobustConfig(capture="on", methods=("hmm+odometry+compass",))

@@ -81,9 +81,9 @@ def register(sub) -> None:
                    help="standard: simulator and filter motion deliberately different; exact: "
                         "one node per capture, known to the filter")
     p.add_argument("--methods", default="hmm+heading,hmm+odometry",
-                   help="forward filters: hmm+heading, hmm+odometry, hmm+edge, hmm+field "
-                        "(positions along the edges; hmm+field scores them against the map's "
-                        "BSD field)")
+                   help="forward filters: hmm+heading, hmm+odometry, hmm+odometry+compass "
+                        "(a compass bearing per capture), hmm+edge, hmm+field (positions "
+                        "along the edges; hmm+field scores them against the map's BSD field)")
     p.add_argument("--models", default="assumed,confusion,markov",
                    help="observation models: assumed (symmetric --q), confusion, markov")
     p.add_argument("--max-false", type=float, default=1.0,

@@ -6,8 +6,8 @@ One evaluation (``evaluate_area``) runs, on the same test captures:
 - the paper's ``bsd+turns`` (its consistency criterion, observed turn flags);
 - forward filters over directed nodes (``bsdpipe.localise.beyond.hmm.ForwardFilter``, driven
   by ``bsdpipe.localise.beyond.calibrated.LikelihoodFilter``): ``hmm+heading`` (heading-change likelihood) and, where the graph
-  has positions, ``hmm+odometry`` (plus travelled distance), each with three observation
-  models:
+  has positions, ``hmm+odometry`` (plus travelled distance) and ``hmm+odometry+compass``
+  (plus a compass bearing per capture), each with three observation models:
 
   ``assumed``    every bit right with probability ``--q``, independent (no calibration);
   ``confusion``  per-bit-type confusion fitted on calibration data, tempered;
@@ -74,6 +74,9 @@ log = logging.getLogger(__name__)
 FILTER_METHODS = {
     "hmm+heading": {"motion": "heading", "odometry": False, "state": "node"},
     "hmm+odometry": {"motion": "heading", "odometry": True, "state": "node"},
+    # plus a phone's compass (bearing per capture; simulated with a per-route bias)
+    "hmm+odometry+compass": {"motion": "heading", "odometry": True, "state": "node",
+                             "compass": True},
     # sub-node positions along the edges (bsdpipe.hmm.EdgeFilter), scored against the
     # nearest node's BSD, or against the map's BSD field at the position (bsdpipe.bsdfield)
     "hmm+edge": {"motion": "heading", "odometry": True, "state": "edge", "field": False},
@@ -143,6 +146,9 @@ class RobustConfig:
                               "map's locations) or 'off' (between them).")
         if self.radius_m is not None and self.radius_m < 0:
             raise ConfigError(f"robust: radius_m must be >= 0, got {self.radius_m}.")
+        if self.capture == "off" and any(FILTER_METHODS[m].get("compass") for m in self.methods):
+            raise ConfigError("robust: off-location captures carry no compass readings; "
+                              "drop the compass method or use --capture on.")
         if not self.temperatures or min(self.temperatures) <= 0:
             raise ConfigError(f"robust: temperatures must be > 0, got {self.temperatures}.")
         if self.odometry_sigmas and min(self.odometry_sigmas) <= 0:

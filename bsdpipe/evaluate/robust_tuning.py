@@ -44,7 +44,8 @@ def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str,
         return EdgeLikelihoodFilter(ga, ec, field_bsd if spec["field"] else None)
     if sigma is not None:
         fm = replace(fm, distance_sigma_m=sigma)
-    return LikelihoodFilter(ga, fm.filter_config(spec["motion"], spec["odometry"], cfg.radius_m))
+    return LikelihoodFilter(ga, fm.filter_config(spec["motion"], spec["odometry"], cfg.radius_m),
+                            compass_sigma_deg=fm.compass_sigma_deg if spec.get("compass") else 0.0)
 
 
 def tune_score(ga: GraphArrays, cfg: Any, ff: Any, model: cal.ErrorModel,

@@ -13,7 +13,11 @@
 - ``areas`` (kind ``shop``, lon/lat rings): closed ways with ``shop=*`` or a retail building
   (``building=retail|commercial|supermarket|kiosk``): shop fronts on the ground floor;
 - ``lanes`` per way id: the ``lanes`` tag as an integer (the sum of ``lanes:forward`` and
-  ``lanes:backward`` when only those are given); ways without either are absent.
+  ``lanes:backward`` when only those are given); ways without either are absent;
+- ``open_areas``: open ground a camera sees beside the road instead of a frontage (WKB
+  multipolygons, lon/lat, from closed ways and multipolygon relations, assembled by pyosmium):
+  the tags of ``OPEN_SPACE`` (parks, pitches, playgrounds, gardens, golf courses, grass,
+  meadows, woods, cemeteries, allotments, water, beaches, wetland, surface car parks).
 
 The layer rules (which of these lies near a location) are in ``bsdpipe.stages.maplayers``.
 """
@@ -33,6 +37,15 @@ from bsdpipe.core.errors import InputError
 log = logging.getLogger(__name__)
 
 RETAIL_BUILDINGS = frozenset({"retail", "commercial", "supermarket", "kiosk"})
+#: key -> values of an area that is open ground (no frontage) seen from the street
+OPEN_SPACE: dict[str, frozenset[str]] = {
+    "leisure": frozenset({"park", "pitch", "playground", "garden", "golf_course", "common",
+                          "nature_reserve", "recreation_ground", "dog_park"}),
+    "landuse": frozenset({"grass", "meadow", "forest", "cemetery", "recreation_ground",
+                          "village_green", "allotments"}),
+    "natural": frozenset({"wood", "scrub", "water", "grassland", "heath", "beach", "wetland"}),
+    "amenity": frozenset({"parking", "grave_yard"}),
+}
 _INT = re.compile(r"^\s*(\d+)")
 
 
@@ -44,6 +57,7 @@ class Features:
     lines: list[tuple[str, np.ndarray]] = field(default_factory=list)  # kind, (n, 2) lon/lat
     areas: list[tuple[str, np.ndarray]] = field(default_factory=list)
     lanes: dict[int, int] = field(default_factory=dict)  # way id -> lanes
+    open_areas: list[bytes] = field(default_factory=list)  # WKB multipolygons, lon/lat
 
     def counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -54,6 +68,7 @@ class Features:
         for k, _ in self.areas:
             out[f"area:{k}"] = out.get(f"area:{k}", 0) + 1
         out["ways_with_lanes"] = len(self.lanes)
+        out["area:open"] = len(self.open_areas)
         return out
 
 
@@ -82,6 +97,13 @@ def _point_kind(tags) -> str | None:
     return None
 
 
+def is_open_space(tags) -> bool:
+    """Whether an area's tags are open ground (``OPEN_SPACE``); a building never is."""
+    if "building" in tags:
+        return False
+    return any(tags.get(k) in vals for k, vals in OPEN_SPACE.items())
+
+
 def _coords(w) -> np.ndarray | None:
     out = []
     for nd in w.nodes:
@@ -99,10 +121,17 @@ def read_features(path: str | Path) -> Features:
                          "(signals, crossing, tree, shop, lanes) read it again. Restore it or "
                          "rebuild the city from a file that exists.")
     f = Features()
+    wkb = osmium.geom.WKBFactory()
     try:
-        for obj in osmium.FileProcessor(str(p)).with_locations():
+        for obj in osmium.FileProcessor(str(p)).with_areas():
             tags = obj.tags
-            if obj.is_node():
+            if obj.is_area():
+                if is_open_space(tags):
+                    try:
+                        f.open_areas.append(bytes.fromhex(wkb.create_multipolygon(obj)))
+                    except RuntimeError:  # a broken ring: pyosmium cannot assemble it
+                        continue
+            elif obj.is_node():
                 k = _point_kind(tags)
                 if k is not None and obj.location.valid():
                     f.point_lon.append(obj.location.lon)

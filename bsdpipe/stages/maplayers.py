@@ -1,8 +1,8 @@
 """Map layers from street furniture, lanes and building heights (rules stated per layer).
 
-Every layer gives each location a small integer; both directed nodes of a location get its
-value (the layers do not depend on the direction of travel). Distances are metric, from the
-location's point on the road centre line to the feature's geometry.
+Every layer but ``open`` gives each location a small integer; both directed nodes of a
+location get its value (those layers do not depend on the direction of travel). Distances are
+metric, from the location's point on the road centre line to the feature's geometry.
 
 - ``signals`` (1 bit): a ``highway=traffic_signals`` node within ``SIGNALS_M`` (15 m).
 - ``crossing`` (1 bit): a pedestrian crossing within ``CROSSING_M`` (10 m): a
@@ -18,6 +18,13 @@ location's point on the road centre line to the feature's geometry.
   (``height`` tag, else ``building:levels`` x 3 m), banded 0 = none known or < 10 m,
   1 = 10-20 m, 2 = 20-40 m, 3 = >= 40 m. Where few buildings carry either tag the layer is
   mostly 0 (``height_coverage`` gives the share of buildings with a known height).
+- ``open`` (2 bits, per directed node, like the BSD's gap bits): open ground beside the road
+  instead of a frontage. Bit 0 (value 1) is set when the point ``OPEN_OFFSET_M`` (12 m: past a
+  two-lane carriageway and its footway) to the left of the location, perpendicular to the
+  node's heading, lies inside an open-space area (``bsdpipe.ingest.features.OPEN_SPACE``:
+  parks, pitches, gardens, grass, woods, water, cemeteries, surface car parks, ...); bit 1
+  (value 2) the same to the right. The two directed nodes of a location carry the bits
+  swapped.
 
 The features come from the OSM file the map was built from (``map.json`` ``info.source``;
 :func:`bsdpipe.ingest.features.read_features`).
@@ -47,8 +54,11 @@ SHOP_M = 20.0
 HEIGHT_M = 25.0
 LEVEL_M = 3.0
 HEIGHT_BANDS_M = (10.0, 20.0, 40.0)
+OPEN_OFFSET_M = 12.0
 MAP_LAYERS: dict[str, int] = {"signals": 1, "crossing": 1, "tree": 1, "shop": 1, "lanes": 2,
-                              "height": 2}
+                              "height": 2, "open": 2}
+#: layers whose value depends on the direction of travel (left / right)
+DIRECTED_LAYERS = frozenset({"open"})
 
 
 def _map_json(version: Any) -> dict[str, Any]:
@@ -178,6 +188,34 @@ def height_band(version: Any, ga: GraphArrays) -> np.ndarray:
     return band[ga.node_location]
 
 
+def open_sides(version: Any, ga: GraphArrays) -> np.ndarray:
+    """(N,) uint8 open-ground bits of every directed node (module docstring): 1 = left,
+    2 = right."""
+    import shapely
+
+    mj = _map_json(version)
+    f = _features(str((mj.get("info") or {}).get("source")))
+    ga.require("heading", what="the open-ground layer (left / right of travel)")
+    proj = LocalProjection(mj["crs"])
+    areas = []
+    for w in f.open_areas:
+        g = shapely.from_wkb(w)
+        areas.append(shapely.transform(g, lambda ll: np.column_stack(
+            proj.to_metric(ll[:, 0], ll[:, 1]))))
+    locs = _locations(version)
+    xy = np.column_stack([locs["x_m"].to_numpy(), locs["y_m"].to_numpy()])[ga.node_location]
+    th = np.radians(ga.heading)
+    left = np.column_stack([-np.cos(th), np.sin(th)])  # heading is a bearing (0 = north)
+    out = np.zeros(ga.n_nodes, np.uint8)
+    if not areas:
+        return out
+    tree = shapely.STRtree(areas)
+    for bit, side in ((1, 1.0), (2, -1.0)):
+        hit = tree.query(shapely.points(xy + side * OPEN_OFFSET_M * left), predicate="within")
+        out[np.unique(hit[0])] |= bit
+    return out
+
+
 RADII = {"signals": SIGNALS_M, "crossing": CROSSING_M, "tree": TREE_M, "shop": SHOP_M}
 
 
@@ -187,4 +225,6 @@ def map_layer(version: Any, ga: GraphArrays, name: str) -> np.ndarray:
         return lanes_band(version, ga)
     if name == "height":
         return height_band(version, ga)
+    if name == "open":
+        return open_sides(version, ga)
     return near_layer(version, ga, name, RADII[name])

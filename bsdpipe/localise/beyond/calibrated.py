@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from bsdpipe.core.errors import InputError
+from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.progress import Progress
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import motion as mot
@@ -30,13 +31,21 @@ class LikelihoodFilter(ForwardFilter):
 
     The heading-change and odometry likelihoods are the forward filter's (wrapped Gaussian
     with the floor, Gaussian in metres), evaluated from tables over the difference between
-    observed and move values quantised to 1/8 deg and 1 mm (far below the sigmas)."""
+    observed and move values quantised to 1/8 deg and 1 mm (far below the sigmas).
+
+    ``compass_sigma_deg`` > 0 adds a compass: each capture's bearing reading scores every
+    state by a wrapped Gaussian of the difference to its node's heading (independent per
+    capture; 0 = no compass)."""
 
     _HQ = 8  # heading bins per degree
     _DQ = 1000  # distance bins per metre
 
-    def __init__(self, ga: GraphArrays, cfg: Any):
+    def __init__(self, ga: GraphArrays, cfg: Any, compass_sigma_deg: float = 0.0):
         super().__init__(ga, None, cfg)
+        self.compass_sigma_deg = float(compass_sigma_deg)
+        if self.compass_sigma_deg:
+            ga.require("heading", what="a compass (bearing of each state)")
+            self._state_heading = ga.heading[self.node_of_state]
         self._cache: dict[int, dict[str, np.ndarray]] = {}
         c = self.cfg
         d = (np.arange(360 * self._HQ) / self._HQ + 180.0) % 360.0 - 180.0
@@ -79,14 +88,24 @@ class LikelihoodFilter(ForwardFilter):
             w = w * self._dw[np.minimum(k, self._dmax)]
         return ms, w, a
 
-    def first(self, ll16: np.ndarray) -> np.ndarray:
+    def compass_weight(self, reading_deg: float) -> np.ndarray:
+        """(S,) compass likelihood of every state for one bearing reading."""
+        d = wrap_signed_deg(self._state_heading - float(reading_deg))
+        return np.exp(-0.5 * (d / self.compass_sigma_deg) ** 2)
+
+    def first(self, ll16: np.ndarray, compass_deg: float | None = None) -> np.ndarray:
         alpha = np.zeros(self.S)
         ll = ll16[self.ga.bsd]
         alpha[self.E:] = np.exp(ll - ll.max())
+        if compass_deg is not None:
+            alpha *= self.compass_weight(compass_deg)
+            if not alpha.sum() > 0:  # the reading fits no heading at all: BSD alone
+                alpha[self.E:] = np.exp(ll - ll.max())
         return alpha / alpha.sum()
 
     def advance(self, alpha: np.ndarray, obs: Observation, ll16: np.ndarray,
-                llpair: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+                llpair: np.ndarray | None = None, compass_deg: float | None = None
+                ) -> tuple[np.ndarray, bool]:
         """One capture; returns (posterior, reset). ``ll16`` restarts the filter when every
         hypothesis is eliminated."""
         ms, w, a = self._weights(obs)
@@ -97,9 +116,11 @@ class LikelihoodFilter(ForwardFilter):
         else:
             new = np.bincount(ms.to, weights=alpha[ms.frm] * w, minlength=self.S)
             new *= np.exp(ll16 - ll16.max())[self.bsd_of_state]
+        if compass_deg is not None:
+            new *= self.compass_weight(compass_deg)
         z = new.sum()
         if not (np.isfinite(z) and z > 0):
-            return self.first(ll16), True
+            return self.first(ll16, compass_deg), True
         return new / z, False
 
 
@@ -189,20 +210,26 @@ def run_filter(ff: LikelihoodFilter, model: cal.ErrorModel, caps: mot.Captures,
     ll16 = np.stack([model.node_loglik(e) for e in range(16)])  # [est, true]
     pair = (cal.pair_table(model.markov) / model.temperature
             if model.markov is not None else None)
+    use_c = getattr(ff, "compass_sigma_deg", 0.0) > 0
+    if use_c and caps.compass is None:
+        raise InputError("compass: these captures carry no compass readings (off-location "
+                         "captures have none); choose a method without a compass.")
     resets = 0
     prog = Progress(n_r, desc or "filter (routes)") if show_progress else None
     for r in range(n_r):
         L = int(caps.length[r])
         e = est[r]
-        alpha = ff.first(ll16[e[0]])
+        cr = caps.compass[r] if use_c else None
+        alpha = (ff.first(ll16[e[0]], cr[0]) if use_c else ff.first(ll16[e[0]]))
         node[r, 0], loc[r, 0], conf[r, 0] = ff.best(alpha)
         for j in range(1, L):
             d = caps.distance[r, j - 1] if odometry else None
             obs = Observation(sign=int(caps.signs[r, j - 1]),
                               heading_change=float(caps.heading_change[r, j - 1]),
                               distance_m=None if d is None else float(d))
-            alpha, reset = ff.advance(alpha, obs, ll16[e[j]],
-                                      None if pair is None else pair[e[j - 1], e[j]])
+            pt = None if pair is None else pair[e[j - 1], e[j]]
+            alpha, reset = (ff.advance(alpha, obs, ll16[e[j]], pt, cr[j]) if use_c
+                            else ff.advance(alpha, obs, ll16[e[j]], pt))
             resets += reset
             node[r, j], loc[r, j], conf[r, j] = ff.best(alpha)
         if prog is not None:

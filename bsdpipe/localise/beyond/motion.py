@@ -10,9 +10,14 @@ headings plus Gaussian noise (``heading_noise_deg``), replaced with probability
 distance (odometry) is the route length between the two locations times a per-route scale
 error (``odometry_scale_sd``) plus Gaussian noise (``odometry_noise_m``), clipped at 0. The
 observed turn flag / signed turn is the class of the observed heading change (graph tau).
+The compass reading of each capture (a phone's magnetometer: used only by methods with a
+compass) is the node's bearing plus a per-route bias (``compass_bias_deg``, drawn once per
+route: a badly calibrated phone) and Gaussian noise per capture (``compass_noise_deg``), from a
+random stream of its own (the other sensors' draws do not depend on it).
 
 A filter's assumptions (``FilterMotion``) are separate: its advance probabilities, the sigma
-of its heading-change likelihood (plus a floor for outliers) and of its odometry likelihood.
+of its heading-change likelihood (plus a floor for outliers), of its odometry likelihood and
+of its compass likelihood (independent per capture: it knows nothing of the bias).
 ``SIM_PRESETS["standard"]`` and ``FILTER_PRESETS["standard"]`` differ in every parameter (the
 standard evaluation case); ``SIM_PRESETS["exact"]`` with ``FILTER_PRESETS["known"]`` is the
 older setting in which the filter knows that every capture advances exactly one node.
@@ -53,12 +58,14 @@ class SimMotion:
     heading_outlier_deg: float = 45.0
     odometry_noise_m: float = 0.5
     odometry_scale_sd: float = 0.0
+    compass_noise_deg: float = 15.0  # per capture
+    compass_bias_deg: float = 5.0  # per route (sd of a constant offset drawn once per route)
     name: str = "custom"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "advance", _check_advance(self.advance, "sim motion"))
         for k in ("heading_noise_deg", "heading_outlier_deg", "odometry_noise_m",
-                  "odometry_scale_sd"):
+                  "odometry_scale_sd", "compass_noise_deg", "compass_bias_deg"):
             if not getattr(self, k) >= 0:
                 raise ConfigError(f"sim motion: {k} must be >= 0, got {getattr(self, k)}.")
         if not 0 <= self.heading_outlier_p < 1:
@@ -79,12 +86,15 @@ class FilterMotion:
     distance_sigma_m: float = 4.0  # odometry likelihood (methods that use odometry)
     distance_floor: float = 0.0  # added to the odometry Gaussian (a wider tail; node filters)
     edge_sigma_m: float = 1.2  # odometry likelihood of the sub-node filters (+ bin quantisation)
+    compass_sigma_deg: float = 20.0  # compass likelihood (methods with a compass)
     name: str = "custom"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "advance", _check_advance(self.advance, "filter motion"))
-        if not self.heading_sigma_deg > 0 or not self.distance_sigma_m > 0:
-            raise ConfigError("filter motion: heading_sigma_deg and distance_sigma_m must be > 0.")
+        if not (self.heading_sigma_deg > 0 and self.distance_sigma_m > 0
+                and self.compass_sigma_deg > 0):
+            raise ConfigError("filter motion: heading_sigma_deg, distance_sigma_m and "
+                              "compass_sigma_deg must be > 0.")
         if not 0 <= self.heading_floor < 1:
             raise ConfigError(f"filter motion: heading_floor must be in [0, 1), got "
                               f"{self.heading_floor}.")
@@ -147,9 +157,10 @@ class Captures:
     advanced: np.ndarray  # int8 route nodes advanced
     xy: np.ndarray | None = None  # (R, W, 2) capture positions (off-location captures)
     true_bsd: np.ndarray | None = None  # (R, W) the capture's own BSD (off-location)
+    compass: np.ndarray | None = None  # (R, W) observed bearing, degrees (nan padding)
 
     FIELDS = ("nodes", "length", "heading_change", "signs", "distance", "advanced", "xy",
-              "true_bsd")
+              "true_bsd", "compass")
 
     def rows(self, idx: np.ndarray) -> Captures:
         return Captures(*(None if getattr(self, f) is None else getattr(self, f)[idx]
@@ -203,8 +214,13 @@ def simulate(ga: GraphArrays, routes: np.ndarray, route_len: np.ndarray, sim: Si
     if not np.isfinite(_loc_xy(ga)).all():
         d = np.full(d.shape, np.nan)
     d = np.where(pair, np.maximum(d, 0.0), np.nan)
+    # compass: its own stream, so the captures above are those of a run without it
+    crng = np.random.default_rng([int(seed), 0xC0A5])
+    bias = crng.normal(0.0, sim.compass_bias_deg, (n_r, 1)) if sim.compass_bias_deg else 0.0
+    cn = crng.normal(0.0, sim.compass_noise_deg, h.shape) if sim.compass_noise_deg else 0.0
+    compass = np.where(valid, (h + bias + cn) % 360.0, np.nan)
     return Captures(cap, length, obs_ch, signs.astype(np.int8), d,
-                    np.where(pair, adv, 0).astype(np.int8))
+                    np.where(pair, adv, 0).astype(np.int8), compass=compass)
 
 
 def from_offmap(c: Any) -> Captures:
