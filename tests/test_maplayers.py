@@ -208,6 +208,21 @@ def test_captures_do_not_depend_on_the_other_layers_loaded(london_small):
     assert np.array_equal(a.est, b.est)
 
 
+def test_bsd_junction_and_gap_accuracy_apart(london_small):
+    ga = load_graph_arrays(london_small)
+    routes, info = draw_long_routes(ga, 40, 30, seed=9)
+    true = ga.bsd[routes.nodes]
+    # junction bits (F = bit 3, B = bit 2) always right, gap bits (L, R) flipped at 1 - 0.6
+    rs = simulate(ga, routes.nodes, Simulation(q_junction=1.0, q_gap=0.6), 9, [], info)
+    assert ((rs.est ^ true) & 0b1100 == 0).all()
+    wrong_gap = ((rs.est ^ true) & 0b0011 != 0).mean()
+    assert 0.58 < wrong_gap < 0.70  # 1 - 0.6^2 = 0.64 of captures have a gap bit wrong
+    # unset: both at q, the same draws as before
+    plain = simulate(ga, routes.nodes, Simulation(), 9, [], info)
+    same = simulate(ga, routes.nodes, Simulation(q_junction=0.75, q_gap=0.75), 9, [], info)
+    assert np.array_equal(plain.est, same.est)
+
+
 def test_hold_rule_and_wilson_bound_on_known_arrays():
     from bsdpipe.evaluate.cityscale import RunArrays, choose_threshold
 

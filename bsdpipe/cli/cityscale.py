@@ -63,6 +63,9 @@ def _check_counts(args) -> None:
         raise ConfigError(f"--q-layer must be in [0.5, 1], got {args.q_layer}.")
     if not 0.5 <= args.q <= 1:
         raise ConfigError(f"--q must be a classifier accuracy in [0.5, 1], got {args.q}.")
+    for flag, val in (("--q-junction", args.q_junction), ("--q-gap", args.q_gap)):
+        if val is not None and not 0.5 <= val <= 1:
+            raise ConfigError(f"{flag} must be a classifier accuracy in [0.5, 1], got {val}.")
     if not 0 <= args.prune_mass < 1:
         raise ConfigError(f"--prune-mass must be in [0, 1), got {args.prune_mass}.")
     if not args.radius >= 0:
@@ -85,7 +88,8 @@ def _run(args) -> dict[str, Any]:
     res = evaluate_city(version, configs, n_routes=args.routes, length=args.length,
                         seed=args.seed, tune_seed=args.tune_seed, n_tune=args.tune_routes,
                         sim=Simulation(q=args.q, q_layer=args.q if args.q_layer is None
-                                       else args.q_layer, q_layers=_q_layers(args.q_layers)),
+                                       else args.q_layer, q_layers=_q_layers(args.q_layers),
+                                       q_junction=args.q_junction, q_gap=args.q_gap),
                         ass=Assumptions(prune_mass=args.prune_mass,
                                         localise_radius_m=args.radius),
                         max_false_tune_pct=args.max_false, paper=not args.no_paper,
@@ -118,11 +122,14 @@ def _render(r: dict[str, Any]) -> str:
 
 SWEEP_Q = (0.65, 0.75, 0.85, 0.95)
 ALL_LAYERS = ("road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height")
+#: layers reported beside "all layers" (left / right of travel)
+SIDE_LAYERS = ("open",)
 
 
 def feature_rows(version: Any, q: float, n_walks: int = 200_000) -> list[dict[str, Any]]:
     """The per-feature information rows of a city: the BSD, every map layer, the BSD with
-    road class and one-way, the BSD with every layer, the BSD x turn class; each with the
+    road class and one-way, the BSD with the eight layers of ``ALL_LAYERS`` and with those and
+    the open-ground layer, the BSD x turn class; each with the
     channel information at the sweep's accuracies (``SWEEP_Q``, the BSD at q throughout)."""
     from bsdpipe.evaluate import information as inf
     from bsdpipe.localise.beyond.observation import ObservationModel
@@ -131,11 +138,12 @@ def feature_rows(version: Any, q: float, n_walks: int = 200_000) -> list[dict[st
 
     ga = load_graph_arrays(version)
     bsd_t = ObservationModel.symmetric(q).likelihood_table()
-    layers = load_layers(version, ga, list(ALL_LAYERS))
+    layers = load_layers(version, ga, list(ALL_LAYERS) + list(SIDE_LAYERS))
     feats: dict[str, Any] = {"bsd": (ga.bsd, 16, bsd_t)}
     for name, vals, bits in layers:
         feats[name] = (vals, 1 << bits, bit_table(bits, q))
-    combos = {"bsd+road+oneway": ["road", "oneway"], "bsd+all layers": list(ALL_LAYERS)}
+    combos = {"bsd+road+oneway": ["road", "oneway"], "bsd+all layers": list(ALL_LAYERS),
+              "bsd+all layers+open": list(ALL_LAYERS) + list(SIDE_LAYERS)}
     for cname, names in combos.items():
         use = [x for x in layers if x[0] in names]
         feats[cname] = (layer_codes(ga.bsd, use), 1 << (4 + sum(b for _, _, b in use)),
@@ -220,6 +228,10 @@ def register(sub) -> None:
                    help="seed of the tuning routes (default seed + 1000)")
     r.add_argument("--tune-routes", type=int, default=300, help="tuning routes (default 300)")
     r.add_argument("--q", type=float, default=0.75, help="simulated accuracy of every bit")
+    r.add_argument("--q-junction", type=float, default=None,
+                   help="simulated accuracy of the BSD's junction bits F, B (default: --q)")
+    r.add_argument("--q-gap", type=float, default=None,
+                   help="simulated accuracy of the BSD's gap bits L, R (default: --q)")
     r.add_argument("--q-layer", type=float, default=None,
                    help="simulated accuracy of every map-layer bit (default: --q)")
     r.add_argument("--q-layers", default=None,

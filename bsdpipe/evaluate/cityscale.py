@@ -134,9 +134,18 @@ class Simulation:
     q: float = 0.75
     q_layer: float = 0.75
     q_layers: dict[str, float] = field(default_factory=dict)  # per-layer accuracy overrides
+    # the BSD's junction (F, B) and gap (L, R) bits apart (None: q), e.g. a classifier's
+    q_junction: float | None = None
+    q_gap: float | None = None
 
     def layer_q(self, name: str) -> float:
         return float(self.q_layers.get(name, self.q_layer))
+
+    @property
+    def bsd_q(self) -> tuple[float, float]:
+        """(junction, gap) accuracy of the simulated BSD bits."""
+        return (float(self.q if self.q_junction is None else self.q_junction),
+                float(self.q if self.q_gap is None else self.q_gap))
     heading_noise_deg: float = 5.0
     compass_noise_deg: float = 15.0  # per capture
     compass_bias_deg: float = 5.0  # per route (a constant offset drawn once per route)
@@ -191,7 +200,7 @@ def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
              layers: list[tuple[str, np.ndarray, int]], info: dict[str, Any]) -> RouteSet:
     """Captures on the routes' nodes (every route is full length)."""
     R, W = nodes.shape
-    est = simulate_estimates(ga.bsd[nodes], sim.q, sim.q, flip_uniforms(nodes.shape, seed))
+    est = simulate_estimates(ga.bsd[nodes], *sim.bsd_q, flip_uniforms(nodes.shape, seed))
     # one random stream per layer (keyed by its name) and one for the sensors, so a route
     # set's captures do not depend on which other layers a run loads
     layer_est = {name: simulate_layer(v[nodes], bits, sim.layer_q(name), np.random.default_rng(
@@ -419,12 +428,13 @@ def summarise(run: RunArrays, threshold: float, bounds=BOUNDS, hold: int = 1) ->
 # ---------------------------------------------------------------------------------------
 # the paper's method on the same routes (query grows to M, then slides)
 # ---------------------------------------------------------------------------------------
-def paper_run(version: Any, nodes: np.ndarray, est: np.ndarray, signs: np.ndarray, q: float,
-              criterion: str = "paper", k: int = 10, show_progress: bool = False
-              ) -> dict[str, Any]:
+def paper_run(version: Any, nodes: np.ndarray, est: np.ndarray, signs: np.ndarray,
+              q: float | tuple[float, float], criterion: str = "paper", k: int = 10,
+              show_progress: bool = False) -> dict[str, Any]:
     """``bsd+turns`` with the paper's consistency rule over routes longer than M: at step t
     the query is the last min(t, M) estimates and turns. Per-length arrays are loaded one
-    length at a time (the city's whole route set need not fit in memory)."""
+    length at a time (the city's whole route set need not fit in memory). ``q``: the bits'
+    accuracy, or (junction, gap)."""
     from bsdpipe.localise.candidates import summarise as summarise_step
     from bsdpipe.localise.criterion import Criterion, location_share
     from bsdpipe.localise.localiser import version_search
@@ -433,6 +443,7 @@ def paper_run(version: Any, nodes: np.ndarray, est: np.ndarray, signs: np.ndarra
     index = load_graph_arrays(version)
     m = int(((version.manifest().get("stages") or {}).get("routes") or {}).get("max_len", 40))
     fn = version_search(version, index)
+    qj, qg = (float(q), float(q)) if np.isscalar(q) else (float(q[0]), float(q[1]))
     crit = Criterion.parse(criterion)
     R, W = nodes.shape
     turns = signs != 0
@@ -451,7 +462,7 @@ def paper_run(version: Any, nodes: np.ndarray, est: np.ndarray, signs: np.ndarra
             clear_cache()  # one length's arrays in memory at a time
         loaded = w
         c = fn(est[:, t - w:t], turns[:, t - w:t - 1], w, k)
-        s = summarise_step(c, index, est[:, t - w:t], q, q)
+        s = summarise_step(c, index, est[:, t - w:t], qj, qg)
         share[:, t - 1] = location_share(prev, s.best_nodes, index.node_location)
         prev = np.where(s.found[:, None], s.best_nodes, -1)
         found[:, t - 1] = s.found
@@ -513,8 +524,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     on_test[test.nodes] = True
     cal = np.flatnonzero(~on_test)
     u = np.random.default_rng([tune_seed, 0xCA1]).random((cal.size, 1, 4))
-    cal_est = simulate_estimates(ga.bsd[cal][:, None], sim.q, sim.q, u)[:, 0]
-    model = calibrate(ga.bsd[cal], cal_est, source=f"simulated q={sim.q} on {cal.size} "
+    cal_est = simulate_estimates(ga.bsd[cal][:, None], *sim.bsd_q, u)[:, 0]
+    model = calibrate(ga.bsd[cal], cal_est, source=f"simulated q={sim.bsd_q} on {cal.size} "
                       "non-test nodes")
     rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
@@ -556,7 +567,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         "model": model.to_dict(), "configs": results,
         "attribution": "Map data (c) OpenStreetMap contributors, ODbL 1.0"}
     if paper:
-        p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, sim.q,
+        p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, sim.bsd_q,
                       show_progress=show_progress)
         out["paper"] = summarise_paper(p)
     out["seconds"] = round(time.perf_counter() - t_all, 1)
@@ -601,7 +612,7 @@ def tune_pruning(version: Any, config: str, n_routes: int = 40, length: int = 10
     layers = load_layers(version, ga, sorted(config_spec(config)["layers"]))
     routes, info = draw_long_routes(ga, n_routes, length, seed)
     u = np.random.default_rng([seed, 0xCA1]).random((ga.n_nodes, 1, 4))
-    model = calibrate(ga.bsd, simulate_estimates(ga.bsd[:, None], sim.q, sim.q, u)[:, 0])
+    model = calibrate(ga.bsd, simulate_estimates(ga.bsd[:, None], *sim.bsd_q, u)[:, 0])
     rs = simulate(ga, routes.nodes, sim, seed, layers, info)
     rows, ref = [], None
     for eps in sorted(grid):
