@@ -75,11 +75,15 @@ def replication_state(base: Version, extract: Path) -> dict[str, Any] | None:
 def update_city(warehouse: str | Path | Warehouse, city: str, *,
                 osc: Sequence[str | Path] | None = None, osm: str | Path | None = None,
                 server: str | None = None, sequence: int | None = None,
+                first_sequence: int | None = None,
                 osm_base: str | Path | None = None, workers: int = 1, keep: int = 3,
                 wait: bool = True, checksums: bool = True, verify_full: bool = False,
                 max_kb: int = 100 * 1024) -> dict[str, Any]:
     """Apply OSM changes to ``city``'s current version (module docstring). Exactly one of
-    ``osc`` (change files), ``osm`` (a newer extract) or ``server`` (replication URL)."""
+    ``osc`` (change files), ``osm`` (a newer extract) or ``server`` (replication URL).
+    Replication starts after ``sequence``, else after the sequence the version (or its
+    extract's header) records, else after ``first_sequence`` (a scheduled job's fallback for
+    the first update)."""
     given = [x for x in (osc, osm, server) if x]
     if len(given) != 1:
         raise InputError("give exactly one of --osc FILE(s), --osm NEWER_EXTRACT or --server "
@@ -114,6 +118,8 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
             else:
                 state = replication_state(base, src)
                 seq = sequence if sequence is not None else (state or {}).get("sequence")
+                if seq is None:
+                    seq = first_sequence
                 if seq is None:
                     raise InputError(f"{src}: no replication sequence recorded (no earlier "
                                      "update and none in the extract's header); pass "

@@ -1,12 +1,16 @@
-"""Prefect deployments: one scheduled rebuild of flows/build_city.py per registry city.
+"""Prefect deployments: one scheduled job per registry city: a rebuild (flows/build_city.py),
+or, for a city whose source names a replication server, an update from the server's diffs
+(flows/update_city.py).
 
     python flows/deployments.py list                      # what would be served (no server)
     python flows/deployments.py serve                     # every registry city, its own cron
     python flows/deployments.py serve --city london --dask tcp://scheduler:8786
 
-Schedules come from the registry (``schedule``, cron in UTC; weekly by default). A run
-rebuilds only when the extract (sha256) or the config changed: otherwise the build is skipped
-and the published version stays. Each city's deployment allows one run at a time.
+Schedules come from the registry (``schedule``, cron in UTC; weekly by default). A rebuild
+runs only when the extract (sha256) or the config changed: otherwise the build is skipped and
+the published version stays. An update applies the diffs after the sequence the published
+version records (``source.replication_sequence`` for the first one) and publishes nothing when
+the server has nothing newer. Each city's deployment allows one run at a time.
 
 Scheduled runs need a Prefect server (an ephemeral one cannot schedule)::
 
@@ -30,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _prefect_env  # noqa: E402,I001  (settings before Prefect is imported)
 
 from build_city import build_city, runner_for  # noqa: E402
+from update_city import update_city  # noqa: E402
 
 from bsdpipe.ingest.registry import Registry, load_registry
 
@@ -38,13 +43,26 @@ log = logging.getLogger("bsdpipe.deployments")
 
 def deployment_specs(registry: Registry, cities: list[str] | None = None,
                      warehouse: str | Path = "warehouse") -> list[dict[str, Any]]:
-    """Name, cron and flow parameters of each city's deployment (plain data, testable)."""
+    """Name, flow, cron and flow parameters of each city's deployment (plain data, testable)."""
     names = cities or registry.names()
     wh = str(Path(warehouse).resolve())
     out = []
     for name in names:
         e = registry.get(name)
+        if e.source.replication:
+            out.append({
+                "name": f"update-{e.name}", "flow": "update_city",
+                "cron": e.schedule, "timezone": "UTC",
+                "parameters": {"city": e.name, "server": e.source.replication,
+                               "first_sequence": e.source.replication_sequence, "warehouse": wh,
+                               "keep": e.keep},
+                "tags": ["bsdpipe", "update", e.name],
+                "description": f"Apply {e.name}'s ({e.title}) replication diffs from "
+                               f"{e.source.replication} to its published version.",
+            })
+            continue
         out.append({
+            "flow": "build_city",
             "name": f"rebuild-{e.name}",
             "cron": e.schedule,
             "timezone": "UTC",
@@ -61,14 +79,15 @@ def deployments(registry: Registry, cities: list[str] | None = None,
                 warehouse: str | Path = "warehouse", dask: str | None = None) -> list:
     from prefect.schedules import Cron
 
-    fl = build_city
+    flows = {"build_city": build_city, "update_city": update_city}
     runner = runner_for(dask)
     if runner is not None:
-        fl = build_city.with_options(task_runner=runner)
+        flows["build_city"] = build_city.with_options(task_runner=runner)
     return [
-        fl.to_deployment(name=s["name"], schedules=[Cron(s["cron"], timezone=s["timezone"])],
-                         parameters=s["parameters"], tags=s["tags"],
-                         description=s["description"], concurrency_limit=1)
+        flows[s["flow"]].to_deployment(name=s["name"],
+                                       schedules=[Cron(s["cron"], timezone=s["timezone"])],
+                                       parameters=s["parameters"], tags=s["tags"],
+                                       description=s["description"], concurrency_limit=1)
         for s in deployment_specs(registry, cities, warehouse)
     ]
 
@@ -93,8 +112,10 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(specs, indent=2))
         else:
             for s in specs:
-                print(f"build_city/{s['name']:<16} cron '{s['cron']}' {s['timezone']}  "
-                      f"bbox {s['parameters']['bbox']}  keep {s['parameters']['keep']}")
+                what = (f"bbox {s['parameters']['bbox']}" if s["flow"] == "build_city"
+                        else f"server {s['parameters']['server']}")
+                print(f"{s['flow']}/{s['name']:<16} cron '{s['cron']}' {s['timezone']}  "
+                      f"{what}  keep {s['parameters']['keep']}")
         return 0
     if not os.environ.get("PREFECT_API_URL"):
         log.warning("PREFECT_API_URL is not set: an ephemeral Prefect server cannot run schedules. "

@@ -84,3 +84,66 @@ def test_build_flow_failed_ingest_leaves_no_build_folder(harness, tmp_path):
         flow_build(city="c", osm_path=str(extract("nyc")), bbox=[10, 10, 10.1, 10.1],
                    warehouse=str(tmp_path))
     assert not any(Path(tmp_path).iterdir())
+
+
+def test_update_flow_applies_replication_diffs(harness, tmp_path):
+    """The scheduled update (a registry city with source.replication) applies the server's
+    diffs after the given sequence and publishes a new version; run again, it publishes
+    nothing (the recorded sequence is the newest)."""
+    import gzip
+    import http.server
+    import threading
+
+    from osm_maps import SMALL, osm_way, write_osc
+
+    from bsdpipe.build import build_city
+    from bsdpipe.core.config import preset
+    from bsdpipe.ingest.registry import load_registry
+    from bsdpipe.store.warehouse import Warehouse
+    from flows.deployments import deployment_specs
+    from flows.update_city import update_city as flow_update
+
+    london = extract("london")
+    cfg = preset("paper").replace(routes={"max_len": 8})
+    wh = Warehouse(tmp_path / "wh")
+    build_city(wh, "ldn-rep", london, cfg, SMALL["london"])
+    way = 3996551  # Limeburner Lane (unclassified) leaves the car network
+    ver, tags, refs = osm_way(london, way)
+    osc = write_osc(tmp_path / "r1.osc", modify_ways=[(way, ver + 1, refs,
+                                                        {**tags, "highway": "footway"})])
+    root = tmp_path / "repl"
+    (root / "000" / "000").mkdir(parents=True)
+    with gzip.open(root / "000" / "000" / "001.osc.gz", "wb") as g:
+        g.write(osc.read_bytes())
+    state = "#t\nsequenceNumber=1\ntimestamp=2026-12-20T00\\:00\\:00Z\n"
+    (root / "000" / "000" / "001.state.txt").write_text(state)
+    (root / "state.txt").write_text(state)
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *a):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(
+        ("127.0.0.1", 0), lambda *a, **kw: Quiet(*a, directory=str(root), **kw))
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{srv.server_address[1]}/"
+    try:
+        reg = tmp_path / "cities.toml"
+        reg.write_text(f"""
+[cities.ldn-rep]
+bbox = [{", ".join(str(x) for x in SMALL["london"])}]
+source = {{ file = "{london}", replication = "{url}", replication_sequence = 0 }}
+""")
+        (spec,) = deployment_specs(load_registry(reg), ["ldn-rep"], warehouse=tmp_path / "wh")
+        assert spec["flow"] == "update_city" and spec["name"] == "update-ldn-rep"
+        out = flow_update(**spec["parameters"])
+        assert out["skipped"] is False and out["version"] == "v0002"
+        rep = out["change_set"]["replication"]
+        assert (rep["from_sequence"], rep["sequence"]) == (1, 1)
+        assert out["change_set"]["changed_nodes"] > 0
+        again = flow_update(**spec["parameters"])
+        assert again["skipped"] is True and again["version"] == "v0002"
+        assert again["change_set"]["replication"]["up_to_date"] is True
+    finally:
+        srv.shutdown()
+        srv.server_close()

@@ -149,3 +149,46 @@ def test_deployments_one_per_registry_city():
     assert d.schedules[0].schedule.cron == "0 3 * * 3"
     assert d.schedules[0].schedule.timezone == "UTC"
     assert d.parameters["config"] == reg.get("nyc").config().to_dict()
+
+
+def test_replication_source(tmp_path):
+    box = "bbox = [2.33, 48.85, 2.36, 48.87]\n"
+    r = _reg("[cities.paris]\n" + box + 'source = { file = "p.osm.pbf", replication = '
+             '"https://planet.openstreetmap.org/replication/minute/", replication_sequence = 42 }\n',
+             tmp_path)
+    src = r.get("paris").source
+    assert src.replication.endswith("/minute/") and src.replication_sequence == 42
+    assert "replication https://planet" in src.describe()
+    for bad, msg in (('replication = "ftp://x"', "source.replication must be"),
+                     ('replication = "https://x/", replication_sequence = -1',
+                      "replication_sequence must be an integer"),
+                     ("replication_sequence = 3", "there is no source.replication")):
+        with pytest.raises(ConfigError, match=msg):
+            _reg("[cities.paris]\n" + box + f'source = {{ file = "p.osm.pbf", {bad} }}\n',
+                 tmp_path)
+
+
+def test_replicated_city_gets_an_update_deployment(tmp_path):
+    import inspect
+    import sys
+
+    from conftest import REPO
+
+    sys.path.insert(0, str(REPO / "flows"))
+    import deployments
+
+    reg = _reg('[cities.paris]\nbbox = [2.33, 48.85, 2.36, 48.87]\nschedule = "*/10 * * * *"\n'
+               'source = { file = "p.osm.pbf", replication = "https://r.example/minute/" }\n'
+               '[cities.rome]\nbbox = [12.4, 41.8, 12.5, 41.9]\nsource = { file = "r.osm.pbf" }\n',
+               tmp_path)
+    specs = {s["name"]: s for s in deployments.deployment_specs(reg, warehouse="wh")}
+    assert set(specs) == {"update-paris", "rebuild-rome"}
+    up = specs["update-paris"]
+    assert up["flow"] == "update_city" and up["cron"] == "*/10 * * * *"
+    assert up["parameters"]["server"] == "https://r.example/minute/"
+    assert up["parameters"]["first_sequence"] is None
+    assert set(up["parameters"]) <= set(inspect.signature(deployments.update_city.fn).parameters)
+    assert specs["rebuild-rome"]["flow"] == "build_city"
+    d = {x.name: x for x in deployments.deployments(reg, warehouse="wh")}
+    assert d["update-paris"].concurrency_limit == 1
+    assert d["update-paris"].schedules[0].schedule.cron == "*/10 * * * *"

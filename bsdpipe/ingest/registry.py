@@ -25,7 +25,7 @@ DEFAULT_OVERPASS = "https://overpass-api.de/api/interpreter"
 DEFAULT_SCHEDULE = "0 3 * * 0"  # weekly, Sunday 03:00 UTC
 
 _CITY_KEYS = {"title", "bbox", "preset", "config", "schedule", "keep", "source", "max_age"}
-_SOURCE_KEYS = {"file", "url", "sha256", "overpass"}
+_SOURCE_KEYS = {"file", "url", "sha256", "overpass", "replication", "replication_sequence"}
 _DEFAULT_KEYS = {"preset", "schedule", "keep", "overpass_url"}
 _SHA = re.compile(r"^[0-9a-f]{64}$")
 # minute, hour, day of month, month, day of week (0 or 7 = Sunday)
@@ -41,6 +41,11 @@ class Source:
     url: str | None = None
     sha256: str | None = None
     overpass: str | None = None  # endpoint URL, resolved from `true` to the default endpoint
+    # a replication server (its state.txt and change files): the scheduled job applies its
+    # diffs to the published version instead of rebuilding from a new extract
+    replication: str | None = None
+    # the server's sequence the extract is at, when its header records none (first update)
+    replication_sequence: int | None = None
 
     @property
     def downloadable(self) -> bool:
@@ -54,6 +59,8 @@ class Source:
             parts.append(f"url {self.url}")
         if self.overpass:
             parts.append(f"overpass {self.overpass}")
+        if self.replication:
+            parts.append(f"replication {self.replication}")
         return ", ".join(parts)
 
 
@@ -248,6 +255,16 @@ def _parse_source(value: Any, where: str, defaults: dict[str, Any], problems: li
             problems.append(f"{where}: source.{k} must be a non-empty string, got {v!r}")
     if url is not None and isinstance(url, str) and not re.match(r"^(https?|file)://", url):
         problems.append(f"{where}: source.url {url!r} must start with http://, https:// or file://")
+    rep, rseq = value.get("replication"), value.get("replication_sequence")
+    if rep is not None and (not isinstance(rep, str) or not re.match(r"^(https?|file)://", rep)):
+        problems.append(f"{where}: source.replication must be a replication server URL starting "
+                        f"with http://, https:// or file://, got {rep!r}")
+    if rseq is not None and (isinstance(rseq, bool) or not isinstance(rseq, int) or rseq < 0):
+        problems.append(f"{where}: source.replication_sequence must be an integer >= 0 (the "
+                        f"server's sequence the extract is at), got {rseq!r}")
+    elif rseq is not None and rep is None:
+        problems.append(f"{where}: source.replication_sequence belongs to a replication server; "
+                        "there is no source.replication")
     if sha is not None:
         if not isinstance(sha, str) or not _SHA.match(sha.lower()):
             problems.append(f"{where}: source.sha256 must be 64 hex digits, got {sha!r}")
@@ -266,7 +283,8 @@ def _parse_source(value: Any, where: str, defaults: dict[str, Any], problems: li
     if not (file or url or op):
         problems.append(f"{where}: source names no file, url or overpass endpoint; give at least one")
         return None
-    return Source(file=file, url=url, sha256=sha.lower() if sha else None, overpass=op)
+    return Source(file=file, url=url, sha256=sha.lower() if sha else None, overpass=op,
+                  replication=rep, replication_sequence=rseq)
 
 
 _AGE_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 604800}
