@@ -177,6 +177,17 @@ def test_configuration_names_parse():
         with pytest.raises(ConfigError):
             config_spec(bad)
     assert set(maplayers.MAP_LAYERS) <= set(LAYERS)
+    # every named configuration is what its name spells
+    from bsdpipe.evaluate.cityscale import CONFIGS
+
+    for name, spec in CONFIGS.items():
+        toks = name.split("+")[1:]
+        assert spec["layers"] == [t for t in toks if t in LAYERS], name
+        assert spec["motion"] == [t for t in toks if t not in LAYERS and t not in
+                                  ("district", "lastfix")], name
+        assert spec.get("prior") == next((t for t in toks if t in ("district", "lastfix")),
+                                         None), name
+        assert config_spec(name) == spec
 
 
 def test_lastfix_prior_contains_the_start_and_runs(london_small):

@@ -90,6 +90,15 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "bsd+road+oneway+lanes+signals+crossing+tree+shop+height+heading+compass+lastfix": {
         "layers": ["road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height"],
         "motion": ["heading", "compass"], "prior": "lastfix"},
+    # and open ground left / right of travel
+    "bsd+road+oneway+lanes+signals+crossing+tree+shop+height+open+heading+compass": {
+        "layers": ["road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height",
+                   "open"],
+        "motion": ["heading", "compass"]},
+    "bsd+road+oneway+lanes+signals+crossing+tree+shop+height+open+heading+compass+lastfix": {
+        "layers": ["road", "oneway", "lanes", "signals", "crossing", "tree", "shop", "height",
+                   "open"],
+        "motion": ["heading", "compass"], "prior": "lastfix"},
 }
 MOTIONS = ("signed", "heading", "odometry", "compass")
 PRIORS = ("district", "lastfix")
