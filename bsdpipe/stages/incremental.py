@@ -34,6 +34,7 @@ equal those of a full build of the same extract (finalize sorts every bucket by
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -41,21 +42,29 @@ from typing import Any
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 from numba import njit
 
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import WarehouseError
 from bsdpipe.core.progress import Progress
-from bsdpipe.stages import shards
+from bsdpipe.stages import passes, shards
+from bsdpipe.stages.routedfs import FINE, ROW_WORDS, _mix, list_pass, sorted_columns
 from bsdpipe.stages.routes import (
     BUCKET_HASH,
     FORMAT_VERSION,
+    SCHEMA,
     GraphArrays,
     check_max_len,
     graph_for,
+    n_buckets_for,
+    routes_digest,
     routes_info,
+    writer_kwargs,
 )
+from bsdpipe.stages.routes import drop_work as _drop_work
+from bsdpipe.stages.shards import record_results, write_bucket
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import load_graph_arrays
 from bsdpipe.store.warehouse import Version
@@ -195,10 +204,11 @@ def compatible(base: Version, cfg: Config) -> str | None:
     return None
 
 
-def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
-                 graph: Any = None) -> dict[str, Any]:
-    """The routes stage of ``version`` (map and graph done), reusing ``base``'s rows for every
-    start node no change can reach; returns the change set and its cost."""
+def build_routes_shards(version: Version, cfg: Config, base: Version, workers: int = 1,
+                        graph: Any = None) -> dict[str, Any]:
+    """The routes stage of ``version`` (map and graph done) through the shard builder
+    (scratch shard folders, then :func:`bsdpipe.stages.shards.finalize`), reusing ``base``'s
+    rows for every start node no change can reach; returns the change set and its cost."""
     t0 = time.perf_counter()
     m = check_max_len(cfg.routes.max_len)
     ga = graph_for(version, graph)
@@ -371,3 +381,308 @@ class BaseRows:
             self.rows += rows.shape[0]
             self.seconds += time.perf_counter() - t0
         return rows
+
+
+# -- the pass builder with the base version's rows ---------------------------------------------
+class Change:
+    """The change between a base version's graph and a new one: node match, changed nodes,
+    affected start nodes (module docstring, steps 1-3)."""
+
+    def __init__(self, version: Version, cfg: Config, base: Version, ga: GraphArrays):
+        t0 = time.perf_counter()
+        self.m = check_max_len(cfg.routes.max_len)
+        self.ga = ga
+        self.bga = load_graph_arrays(base)
+        self.old_of_new, self.new_of_old = match_nodes(base, version, self.bga, ga)
+        self.changed = changed_nodes(self.bga, ga, self.old_of_new, self.new_of_old)
+        self.affected = affected_starts(ga, self.changed, self.m - 1)
+        self.seconds = time.perf_counter() - t0
+
+    def record(self, base: Version) -> dict[str, Any]:
+        """The change set's description of the change (no costs)."""
+        ga = self.ga
+        return {
+            "base_version": base.name,
+            "changed_nodes": int(self.changed.sum()),
+            "changed_locations": int(np.unique(ga.node_location[self.changed]).size),
+            # base nodes gone or changed (their routes vanish with them)
+            "base_nodes_gone": int((self.new_of_old < 0).sum()),
+            "nodes": int(ga.n_nodes), "base_nodes": int(self.bga.n_nodes),
+            "affected_start_nodes": int(self.affected.sum()),
+            "depth": self.m - 1,
+        }
+
+
+@njit(cache=True, nogil=True)
+def _merge_base(bs, bp, bt, b0, b1, b2, keep_map, want, hashed, n_buckets,
+                a_s, a_p, a_t, a0, a1, a2, o_s, o_p, o_t, o0, o1, o2):
+    """Merge the base rows (b*, sorted by (tp, start, path)) whose start maps to a new start
+    (``keep_map[start] >= 0``; with ``hashed`` only those whose bucket splitmix64(tp) %
+    n_buckets is ``want``), their start mapped, with the enumerated rows (a*, sorted by
+    (tp, start, path); their starts are never a mapped one) into o* in (tp, start, path)
+    order. The map must keep the order of the starts. Returns the rows written, or -1 - i when base row i names a start outside
+    ``keep_map``."""
+    nbase = bs.shape[0]
+    na = a_s.shape[0]
+    nmap = keep_map.shape[0]
+    i = 0
+    j = 0
+    k = 0
+    while True:
+        s = -1
+        while i < nbase:
+            if bs[i] >= nmap:
+                return -1 - i
+            s = keep_map[bs[i]]
+            if s >= 0:
+                if not hashed:
+                    break
+                if np.int64(_mix(bt[i]) % np.uint64(n_buckets)) == want:
+                    break
+            s = -1
+            i += 1
+        if s < 0:
+            break
+        t = bt[i]
+        us = np.uint32(s)
+        while j < na and (a_t[j] < t or (a_t[j] == t and a_s[j] < us)):
+            o_s[k] = a_s[j]
+            o_p[k] = a_p[j]
+            o_t[k] = a_t[j]
+            o0[k] = a0[j]
+            o1[k] = a1[j]
+            o2[k] = a2[j]
+            j += 1
+            k += 1
+        o_s[k] = us
+        o_p[k] = bp[i]
+        o_t[k] = t
+        o0[k] = b0[i]
+        o1[k] = b1[i]
+        o2[k] = b2[i]
+        k += 1
+        i += 1
+    while j < na:
+        o_s[k] = a_s[j]
+        o_p[k] = a_p[j]
+        o_t[k] = a_t[j]
+        o0[k] = a0[j]
+        o1[k] = a1[j]
+        o2[k] = a2[j]
+        j += 1
+        k += 1
+    return k
+
+
+def _read_columns(files: list[Path]) -> list[list[np.ndarray]]:
+    out = []
+    for f in files:
+        t = pq.read_table(f, columns=list(BaseRows.COLS), use_threads=False)
+        out.append([np.ascontiguousarray(t.column(c).to_numpy()) for c in BaseRows.COLS])
+    return out
+
+
+def _code_bits(radix: int) -> int:
+    """``max_code_bits`` of a largest radix (as :func:`bsdpipe.stages.shards.record_results`)."""
+    return (radix - 1).bit_length() if radix < (1 << 64) - 1 else 65
+
+
+def _cells(ga: GraphArrays, m: int, starts: np.ndarray, workers: int
+           ) -> tuple[np.ndarray, np.ndarray, int]:
+    """(routes per (chunk, length, fine) of the start nodes ``starts`` in chunks, the chunk
+    bounds into ``starts``, the largest radix of their routes)."""
+    nch = max(1, min(starts.size, passes.CHUNKS_PER_WORKER * workers))
+    bounds = np.arange(nch + 1, dtype=np.int64) * starts.size // nch
+    radix = np.ones(nch, np.uint64)
+    cells = passes.count_cells(ga, m, bounds, workers, starts=starts, radix=radix)
+    return cells, bounds, int(radix.max())
+
+
+class _Buffers(threading.local):
+    """One thread's output columns, grown as needed (no fresh pages per partition)."""
+
+    def get(self, n: int) -> list[np.ndarray]:
+        cols = getattr(self, "cols", None)
+        if cols is None or cols[0].size < n:
+            size = max(n, int(1.25 * (cols[0].size if cols else 0)))
+            cols = self.cols = [np.empty(size, np.uint32)] + [np.empty(size, np.uint64)
+                                                               for _ in range(5)]
+        return cols
+
+
+def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
+                 graph: Any = None, change: Change | None = None) -> dict[str, Any]:
+    """The routes stage of ``version`` (map and graph done) in passes
+    (:mod:`bsdpipe.stages.passes`) with ``base``'s rows for every start node no change can
+    reach (see the module docstring, "Pass builder"). Returns the change set and its cost."""
+    t0 = time.perf_counter()
+    cpu0 = sum(os.times()[:2])
+    ga = graph_for(version, graph)
+    ch = change or Change(version, cfg, base, ga)
+    m, rc = ch.m, cfg.routes
+    workers = max(1, workers)
+    binfo = routes_info(base)
+    if binfo.get("graph_digest") != ch.bga.digest():
+        raise WarehouseError(
+            f"{base.path}: its routes were built from another graph (graph digest "
+            f"{binfo.get('graph_digest')}, its graph's is {ch.bga.digest()}), so they cannot be "
+            "reused. Rebuild without --osc (a full build).")
+    t_match = time.perf_counter() - t0
+
+    keep = ~ch.affected  # every unaffected start node has a base node (unmatched = changed)
+    if (ch.old_of_new[keep] < 0).any():
+        raise WarehouseError("incremental plan: an unaffected start node without a base node")
+    keep_map = np.full(ch.bga.n_nodes, -1, np.int64)  # base start -> new start, kept rows only
+    keep_map[ch.old_of_new[keep]] = np.flatnonzero(keep)
+    ordered = bool(np.all(np.diff(ch.old_of_new[keep]) > 0))
+    aff = np.flatnonzero(ch.affected).astype(np.int64)
+    dropped = np.flatnonzero(keep_map < 0).astype(np.int64)
+    # counts: the base's per length, less its dropped start nodes' (on the base graph), plus
+    # the affected start nodes' (on the new graph, per fine bucket: the passes' layout)
+    cells, bounds, aff_radix = _cells(ga, m, aff, workers)
+    nch = bounds.size - 1
+    totals = cells.sum(axis=0, dtype=np.int64)
+    dcells, _, drop_radix = _cells(ch.bga, m, dropped, workers)
+    drop_len = dcells.sum(axis=(0, 2), dtype=np.int64)
+    base_len = np.zeros(m, np.int64)
+    for k, e in binfo["lengths"].items():
+        base_len[int(k) - 1] = int(e.get("rows") or 0)
+    kept_len = base_len - drop_len
+    if (kept_len < 0).any():
+        raise WarehouseError(f"{base.path}: its manifest counts fewer routes than its graph "
+                             "has; rebuild without --osc (a full build).")
+    per_len = kept_len + totals.sum(axis=1)
+    nbs: dict[int, int] = {}
+    for length in range(1, m + 1):
+        if per_len[length - 1]:
+            nbs[length] = n_buckets_for(length, int(per_len[length - 1]), rc)
+    # max_code_bits: the kept start nodes' routes are the base's; the base's largest radix is
+    # a kept start node's unless a dropped one reaches its bits (then count the new graph)
+    base_bits = int(binfo.get("max_code_bits", 65))
+    if _code_bits(drop_radix) < base_bits:
+        code_bits = max(base_bits, _code_bits(aff_radix))
+    else:
+        code_bits = _code_bits(int(shards.count_routes(ga, m, radix=True)[2].max()))
+    limit = passes.pass_rows_limit(cfg)
+    plan = passes.plan_passes(totals, nbs, limit, keep_empty=True)
+    t_count = time.perf_counter() - t0 - t_match
+
+    base_nb = {int(k): int(e["n_buckets"]) for k, e in binfo["lengths"].items() if e.get("rows")}
+    broot = base.stage_path("routes")
+    indptr, dst, turn, loc, bsd, n_loc = passes._csr(ga)
+    kw = writer_kwargs(rc)
+    info: dict[str, Any] = {
+        "max_len": m, "bucket_hash": BUCKET_HASH, "digest": routes_digest(ga, cfg),
+        "graph_digest": ga.digest(), "format": FORMAT_VERSION, "row_order": "tp, start, path",
+        "columns": list(BaseRows.COLS), "builder": "stages.incremental",
+        "base_version": base.name, "n_passes": len(plan), "pass_rows_limit": limit,
+        "chunks": nch, "count_seconds": round(t_count, 3), "lengths": {},
+    }
+    lock = threading.Lock()
+    split = {"search": 0.0, "sort": 0.0, "read": 0.0, "merge": 0.0, "write": 0.0}
+    bufs = _Buffers()
+    results: list[tuple[int, int, int, int, int]] = []
+    resorted = [0]
+    max_rows = max((sum(u[4] for u in units) for units in plan), default=0)
+    buf = np.empty((max(max_rows, 1), ROW_WORDS), np.uint64)
+    dummy = np.zeros((1, 1), np.int64)
+    prog = Progress(sum(len(u) for u in plan), "routes: write")
+
+    def base_files(length: int, bucket: int, nb: int) -> tuple[list[Path], bool]:
+        """The base files holding this partition's rows; True: filter them by bucket."""
+        nb_old = base_nb.get(length)
+        if nb_old is None:
+            return [], False
+        if nb <= nb_old:  # old buckets b' with b' % nb == bucket, whole
+            return [f for b in range(bucket, nb_old, nb)
+                    for f in layout.length_files(broot, length, b)], False
+        return layout.length_files(broot, length, bucket % nb_old), True
+
+    def one(task: tuple[int, int, int, int]) -> tuple[int, int, int, int, int]:
+        length, bucket, lo, hi = task
+        nb = nbs[length]
+        c0 = time.thread_time()
+        a = sorted_columns(buf[lo:hi], length)
+        c1 = time.thread_time()
+        files, hashed = base_files(length, bucket, nb)
+        src = _read_columns(files)
+        c2 = time.thread_time()
+        if len(src) <= 1 and ordered:  # both sorted by (tp, start, path): merge
+            b = src[0] if src else [np.empty(0, np.uint32)] + [np.empty(0, np.uint64)] * 5
+            out = bufs.get(b[0].size + a[0].size)
+            k = _merge_base(*b, keep_map, bucket, hashed, nb, *a, *out)
+            if k < 0:
+                raise WarehouseError(
+                    f"{files[0]}: row {-1 - k} names a start node outside the base graph "
+                    f"({ch.bga.n_nodes} nodes); the base version does not match its graph. "
+                    "Rebuild without --osc (a full build).")
+            cols = [c[:k] for c in out]
+        else:  # several base files, or a node match that reorders start nodes: sort
+            with lock:
+                resorted[0] += 1
+            everyone = np.ones(ga.n_nodes, np.bool_)
+            parts = [_gather(c[0].astype(np.int64), *c[1:], keep_map, everyone, bucket,
+                             hashed, nb) for c in src]
+            cols = sorted_columns(np.concatenate([*parts, buf[lo:hi]]), length)
+        c3 = time.thread_time()
+        res = write_bucket(tmp, length, bucket, pa.table(cols, schema=SCHEMA), rc, kw)
+        c4 = time.thread_time()
+        with lock:
+            prog.update()
+            split["sort"] += c1 - c0
+            split["read"] += c2 - c1
+            split["merge"] += c3 - c2
+            split["write"] += c4 - c3
+        return res
+
+    t_search = 0.0
+    with version.write_stage("routes", info) as tmp:
+        for units in plan:
+            ts = time.perf_counter()
+            pos, starts = passes._layout(cells, units)
+            if sum(u[4] for u in units):
+                sel = np.full((m, FINE), -1, np.int32)
+                for i, (length, _, a_, b_, _) in enumerate(units):
+                    sel[length - 1, a_:b_] = i
+                depth = max(u[0] for u in units if u[4])
+
+                def search(c: int, pos=pos, sel=sel, depth=depth) -> None:
+                    c0 = time.thread_time()
+                    list_pass(indptr, dst, turn, loc, bsd, n_loc, aff, int(bounds[c]),
+                              int(bounds[c + 1]), depth, 3, dummy, pos[c], buf,
+                              np.ones(1, np.uint64), sel)
+                    with lock:
+                        split["search"] += time.thread_time() - c0
+
+                passes._map(search, list(range(nch)), workers)
+            t_search += time.perf_counter() - ts
+            results += passes._map(one, [(u[0], u[1], lo, lo + u[4])
+                                         for u, lo in zip(units, starts, strict=True)], workers)
+        buf = None
+        prog.close()
+        # every length must hold the rows counted (base less dropped plus affected)
+        record_results(info, results, nbs, per_len.tolist(), 1)
+        info["max_code_bits"] = code_bits
+        info["max_pass_rows"] = max_rows
+        info["write_seconds"] = round(time.perf_counter() - t0 - t_count - t_match, 3)
+        info["cpu_seconds"] = round(sum(os.times()[:2]) - cpu0, 3)
+        info["split_cpu_seconds"] = {k: round(v, 3) for k, v in split.items()}
+    _drop_work(version)
+    total = int(per_len.sum())
+    enumerated = int(totals.sum())
+    out = ch.record(base)
+    out.update({
+        "builder": "passes",
+        "rebuilt_start_nodes": int(aff.size),
+        "passes": {"total": len(plan), "partitions": sum(len(u) for u in plan),
+                   "sorted_whole": int(resorted[0])},
+        "routes": {"total": total, "reused": total - enumerated, "enumerated": enumerated},
+        "seconds": {"match": round(ch.seconds, 3), "count": round(t_count, 3),
+                    "enumerate": round(t_search, 3), "write": info["write_seconds"],
+                    "split_cpu": info["split_cpu_seconds"],
+                    "total": round(time.perf_counter() - t0, 3)},
+    })
+    log.info("incremental routes: %d changed nodes, %d of %d start nodes affected; %d of %d "
+             "routes reused", out["changed_nodes"], out["affected_start_nodes"], ga.n_nodes,
+             total - enumerated, total)
+    return out

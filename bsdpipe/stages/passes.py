@@ -47,7 +47,14 @@ import pyarrow as pa
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, WarehouseError
 from bsdpipe.core.progress import Progress
-from bsdpipe.stages.routedfs import FINE, ROW_BYTES, ROW_WORDS, range_pass, sorted_columns
+from bsdpipe.stages.routedfs import (
+    FINE,
+    ROW_BYTES,
+    ROW_WORDS,
+    list_pass,
+    range_pass,
+    sorted_columns,
+)
 from bsdpipe.stages.routes import (
     BUCKET_HASH,
     COLUMNS,
@@ -86,9 +93,13 @@ def _map(fn, items, workers: int) -> list:
     return [fn(i) for i in items]
 
 
-def count_cells(ga: GraphArrays, m: int, bounds: np.ndarray, workers: int = 1) -> np.ndarray:
+def count_cells(ga: GraphArrays, m: int, bounds: np.ndarray, workers: int = 1,
+                starts: np.ndarray | None = None,
+                radix: np.ndarray | None = None) -> np.ndarray:
     """Routes per (chunk, length, fine bucket), int32 (chunks, m, FINE); chunk c holds the
-    start nodes [bounds[c], bounds[c + 1])."""
+    start nodes [bounds[c], bounds[c + 1]), or ``starts[bounds[c]:bounds[c + 1]]`` when a
+    list of start nodes is given. ``radix`` (uint64[chunks], optional): set to the largest
+    radix (product of out-degrees) of each chunk's routes."""
     indptr, dst, turn, loc, bsd, n_loc = _csr(ga)
     nch = len(bounds) - 1
     cells = np.zeros((nch, m, FINE), np.int32)
@@ -97,10 +108,17 @@ def count_cells(ga: GraphArrays, m: int, bounds: np.ndarray, workers: int = 1) -
 
     def one(c: int) -> int:
         fc = np.zeros((m, FINE), np.int64)
-        bad = range_pass(indptr, dst, turn, loc, bsd, n_loc, int(bounds[c]), int(bounds[c + 1]),
-                         m, 1, fc, dummy, np.empty((0, ROW_WORDS), np.uint64),
-                         np.ones(1, np.uint64), nolim)
+        st = np.ones(1, np.uint64)
+        args = (m, 1, fc, dummy, np.empty((0, ROW_WORDS), np.uint64), st, nolim)
+        if starts is None:
+            bad = range_pass(indptr, dst, turn, loc, bsd, n_loc, int(bounds[c]),
+                             int(bounds[c + 1]), *args)
+        else:
+            bad = list_pass(indptr, dst, turn, loc, bsd, n_loc, starts, int(bounds[c]),
+                            int(bounds[c + 1]), *args)
         cells[c] = fc
+        if radix is not None:
+            radix[c] = st[0]
         return bad
 
     bad = [b for b in _map(one, list(range(nch)), workers) if b >= 0]
@@ -115,12 +133,14 @@ def count_cells(ga: GraphArrays, m: int, bounds: np.ndarray, workers: int = 1) -
 Unit = tuple[int, int, int, int, int]  # (length, bucket, fine a, fine b, rows)
 
 
-def plan_passes(totals: np.ndarray, nbs: dict[int, int], limit: int) -> list[list[Unit]]:
+def plan_passes(totals: np.ndarray, nbs: dict[int, int], limit: int,
+                keep_empty: bool = False) -> list[list[Unit]]:
     """The (length, bucket) partitions of each pass: in order of length (longest first),
     then bucket, each pass filled up to ``limit`` rows (a partition over the limit alone
     gets a pass of its own). Length order lets a pass's search stop at its longest length:
     routes of n nodes grow geometrically with n, so the passes of short routes cost little.
-    ``totals``: routes per (length, fine), (m, FINE)."""
+    ``totals``: routes per (length, fine), (m, FINE); ``keep_empty``: also the partitions
+    without rows in ``totals`` (of the lengths in ``nbs``)."""
     units: list[Unit] = []
     for j in range(totals.shape[0] - 1, -1, -1):
         nb = nbs.get(j + 1)
@@ -129,7 +149,7 @@ def plan_passes(totals: np.ndarray, nbs: dict[int, int], limit: int) -> list[lis
         w = FINE // nb
         per = totals[j].reshape(nb, w).sum(axis=1)  # by fine order
         units += sorted((j + 1, _bucket_at(r * w, nb), r * w, (r + 1) * w, int(per[r]))
-                        for r in range(nb) if per[r])
+                        for r in range(nb) if per[r] or keep_empty)
     out: list[list[Unit]] = []
     cur: list[Unit] = []
     rows = 0

@@ -230,6 +230,21 @@ def range_pass(indptr, dst, turn, loc, bsd, n_loc, lo, hi, m, mode, fine_counts,
     return -1
 
 
+@njit(cache=True, nogil=True)
+def list_pass(indptr, dst, turn, loc, bsd, n_loc, starts, lo, hi, m, mode, fine_counts, pos,
+              rows, stats, sel):
+    """``dfs`` from the start nodes ``starts[lo:hi]`` (any ids, in that order); returns the
+    first start node whose route key overflows, or -1."""
+    visited = np.zeros(n_loc, np.bool_)
+    counts = np.zeros(m, np.int64)
+    for i in range(lo, hi):
+        s = starts[i]
+        if dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows,
+               fine_counts, stats, sel):
+            return s
+    return -1
+
+
 def _bit_reverse(x: int, bits: int) -> int:
     return int(format(x, f"0{bits}b")[::-1], 2) if bits else 0
 
