@@ -1,5 +1,6 @@
 """Incremental city builds: OSM changes (a change file, a newer extract, or a replication
-server) applied to a published version, rebuilding only the route shards a change can reach.
+server) applied to a published version, searching again only the start nodes whose routes a
+change can reach.
 
 :func:`update_city` takes the city's current version as the base:
 
@@ -9,11 +10,13 @@ server) applied to a published version, rebuilding only the route shards a chang
    extracts are kept under ``<city>/extracts/`` (named by content);
 2. the usual build folder for that extract (:func:`bsdpipe.build.plan_build`: same digest as a
    full build of it, so an unchanged result is skipped), map and graph + BSDs built whole;
-3. the routes stage by :func:`bsdpipe.stages.incremental.build_routes` (only start nodes within
-   M - 1 steps of a changed node are enumerated again, the other rows come from the base);
-4. the change set (OSM objects, changed nodes and locations, shards rebuilt of total, routes
-   reused, seconds per step, the replication state) in the manifest's ``change_set``, and the
-   usual atomic publish.
+3. the routes stage by :func:`bsdpipe.stages.incremental.build_routes` (the pass builder;
+   only start nodes within M - 1 steps of a changed node are searched again, the other rows
+   come from the base), or as ``routes`` names (``full``: every start node searched;
+   ``shards``: the shard builder with the base's rows);
+4. the change set (OSM objects, changed nodes and locations, affected start nodes, routes
+   enumerated / reused, seconds per step, the replication state) in the manifest's
+   ``change_set``, and the usual atomic publish.
 
 ``verify_full`` also builds the same extract whole in a temporary warehouse and records both
 content hashes and wall times (the equality is also checked by the tests).
@@ -77,13 +80,21 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
                 server: str | None = None, sequence: int | None = None,
                 osm_base: str | Path | None = None, workers: int = 1, keep: int = 3,
                 wait: bool = True, checksums: bool = True, verify_full: bool = False,
-                max_kb: int = 100 * 1024) -> dict[str, Any]:
+                max_kb: int = 100 * 1024, routes: str = "reuse") -> dict[str, Any]:
     """Apply OSM changes to ``city``'s current version (module docstring). Exactly one of
-    ``osc`` (change files), ``osm`` (a newer extract) or ``server`` (replication URL)."""
+    ``osc`` (change files), ``osm`` (a newer extract) or ``server`` (replication URL).
+    ``routes``: how the routes stage is built (:data:`bsdpipe.stages.incremental.BUILDERS`):
+    ``reuse`` (the pass builder, base rows for the start nodes no change reaches), ``full``
+    (the pass builder over every start node) or ``shards`` (the shard builder, base rows)."""
+    from bsdpipe.stages.incremental import BUILDERS
+
     given = [x for x in (osc, osm, server) if x]
     if len(given) != 1:
         raise InputError("give exactly one of --osc FILE(s), --osm NEWER_EXTRACT or --server "
                          "URL: the changes to apply.")
+    if routes not in BUILDERS:
+        raise InputError(f"routes builder {routes!r}: not one of {', '.join(BUILDERS)}; pass "
+                         "one of those.")
     if keep < 1:
         raise InputError(f"--keep {keep}: keep at least 1 published version.")
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
@@ -127,12 +138,12 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
                 new_pbf, change["replication"] = got
         change["apply_seconds"] = round(time.perf_counter() - t0, 3)
         return _build(wh, city, base, Path(new_pbf), ident, change, workers, keep, checksums,
-                      verify_full, t0)
+                      verify_full, t0, routes)
 
 
 def _build(wh: Warehouse, city: str, base: Version, new_pbf: Path, ident: Any,
            change: dict[str, Any], workers: int, keep: int, checksums: bool, verify_full: bool,
-           t0: float) -> dict[str, Any]:
+           t0: float, routes: str = "reuse") -> dict[str, Any]:
     from bsdpipe.stages import incremental
 
     plan = plan_build(wh, city, new_pbf, ident.cfg, ident.bbox, identity=ident.record(new_pbf))
@@ -155,7 +166,8 @@ def _build(wh: Warehouse, city: str, base: Version, new_pbf: Path, ident: Any,
                              f"`bsdpipe build --city {city} --osm {new_pbf} --force`.")
     if not plan.version.has_stage("routes"):
         t = time.perf_counter()
-        change.update(incremental.build_routes(plan.version, plan.cfg, base, workers=workers))
+        change.update(incremental.BUILDERS[routes](plan.version, plan.cfg, base,
+                                                   workers=workers))
         record_timing(plan, "routes", time.perf_counter() - t)
     record_timing(plan, "total", time.perf_counter() - t0)
     change["wall_seconds"] = round(time.perf_counter() - t0, 3)

@@ -50,7 +50,8 @@ def _incremental(args):
                          "config options / --new-identity, or run a full build.")
     return update_city(args.warehouse, args.city, osc=args.osc, osm=args.osm,
                        osm_base=args.osm_base, workers=args.workers, keep=args.keep,
-                       wait=not args.no_wait, verify_full=args.verify_full)
+                       wait=not args.no_wait, verify_full=args.verify_full,
+                       routes=args.routes_builder)
 
 
 def render_change_set(cs) -> list[str]:
@@ -67,15 +68,25 @@ def render_change_set(cs) -> list[str]:
         out.append(f"    replication {rep.get('server')}: sequence {rep.get('sequence')}"
                    + (" (up to date)" if rep.get("up_to_date") else
                       f" (from {rep.get('from_sequence')}, newest {rep.get('newest')})"))
-    if "shards" in cs:
-        sh, r = cs["shards"], cs["routes"]
+    if "routes" in cs:
+        r = cs["routes"]
         out.append(f"    changed: {cs['changed_nodes']} nodes ({cs['changed_locations']} "
                    f"locations); start nodes affected {cs['affected_start_nodes']} of "
                    f"{cs['nodes']}")
-        out.append(f"    shards rebuilt {sh['rebuilt']} of {sh['total']}; routes enumerated "
-                   f"{r['enumerated']}, reused {r['reused']} of {r['total']}; wall "
-                   f"{cs.get('wall_seconds')} s")
+        how = (f"shards rebuilt {cs['shards']['rebuilt']} of {cs['shards']['total']}"
+               if "shards" in cs else f"routes builder {cs.get('builder')}")
+        out.append(f"    {how}; routes enumerated {r['enumerated']}, reused {r['reused']} of "
+                   f"{r['total']}; wall {cs.get('wall_seconds')} s")
     return out
+
+
+def add_routes_builder_arg(p) -> None:
+    """``--routes-builder`` of the incremental builds (``build --osc``, ``cities update``)."""
+    p.add_argument("--routes-builder", choices=("reuse", "full", "shards"), default="reuse",
+                   help="incremental build: reuse = search only the start nodes a change can "
+                   "reach and take the other rows from the current version (pass builder, the "
+                   "default); full = search every start node (pass builder), keeping the change "
+                   "set; shards = reuse through the shard builder (scratch shards + finalize)")
 
 
 def render_build(r) -> str:
@@ -127,12 +138,14 @@ def register(sub) -> None:
                    "(conditional request) even within the registry's max_age")
     p.add_argument("--osc", type=Path, action="append", help="incremental build: apply this OSM "
                    "change file (.osc/.osc.gz; repeatable) to the current version's extract and "
-                   "rebuild only the route shards the changes can reach")
+                   "search again only the start nodes whose routes the changes can reach")
     p.add_argument("--incremental", action="store_true", help="with --osm NEWER_EXTRACT: "
-                   "rebuild only the route shards whose routes differ from the current version")
+                   "search again only the start nodes whose routes can differ from the current "
+                   "version's")
     p.add_argument("--osm-base", type=Path, help="with --osc: the extract to apply the changes "
                    "to (default: the one the current version was built from)")
     p.add_argument("--verify-full", action="store_true", help="incremental build: also build "
                    "the same extract whole in a temporary warehouse and compare content hashes")
+    add_routes_builder_arg(p)
     add_config_args(p)
     hold_city_lock(p, "build")

@@ -82,7 +82,7 @@ def update_handler(args: argparse.Namespace) -> Any:
 
     return update_city(args.warehouse, args.city, server=args.server, sequence=args.sequence,
                        workers=args.workers, keep=args.keep, wait=not args.no_wait,
-                       max_kb=args.max_kb)
+                       max_kb=args.max_kb, routes=args.routes_builder)
 
 
 def update_render(result: dict[str, Any]) -> str:
@@ -119,6 +119,9 @@ def register(sub) -> None:
                     help="at most this many kB of unpacked diffs per update")
     up.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
     up.add_argument("--keep", type=int, default=3, help="published versions to keep")
+    from bsdpipe.cli.build import add_routes_builder_arg
+
+    add_routes_builder_arg(up)
     from bsdpipe.cli._locking import hold_city_lock
 
     hold_city_lock(up, "build")

@@ -283,6 +283,7 @@ def build_routes_shards(version: Version, cfg: Config, base: Version, workers: i
     total = int(per_len.sum())
     changed_locs = np.unique(ga.node_location[changed]).size
     out = {
+        "builder": "shards",
         "base_version": base.name,
         "changed_nodes": int(changed.sum()), "changed_locations": int(changed_locs),
         "base_nodes_gone": base_gone,
@@ -475,9 +476,12 @@ def _merge_base(bs, bp, bt, b0, b1, b2, keep_map, want, hashed, n_buckets,
 
 
 def _read_columns(files: list[Path]) -> list[list[np.ndarray]]:
+    """The six columns of each file, decoded in this thread (``pq.read_table`` would decode
+    in the dataset scanner's own threads: ~20 % more CPU, most of it not in this thread's
+    time)."""
     out = []
     for f in files:
-        t = pq.read_table(f, columns=list(BaseRows.COLS), use_threads=False)
+        t = pq.ParquetFile(f).read(columns=list(BaseRows.COLS), use_threads=False)
         out.append([np.ascontiguousarray(t.column(c).to_numpy()) for c in BaseRows.COLS])
     return out
 
@@ -672,7 +676,7 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     enumerated = int(totals.sum())
     out = ch.record(base)
     out.update({
-        "builder": "passes",
+        "builder": "reuse",
         "rebuilt_start_nodes": int(aff.size),
         "passes": {"total": len(plan), "partitions": sum(len(u) for u in plan),
                    "sorted_whole": int(resorted[0])},
@@ -686,3 +690,30 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
              "routes reused", out["changed_nodes"], out["affected_start_nodes"], ga.n_nodes,
              total - enumerated, total)
     return out
+
+
+def build_routes_full(version: Version, cfg: Config, base: Version, workers: int = 1,
+                      graph: Any = None) -> dict[str, Any]:
+    """The routes stage of ``version`` built whole by the pass builder
+    (:func:`bsdpipe.stages.passes.build_routes`), with the change set (changed and affected
+    nodes) of the change from ``base`` recorded as for the builders that reuse rows."""
+    t0 = time.perf_counter()
+    ga = graph_for(version, graph)
+    ch = Change(version, cfg, base, ga)
+    t1 = time.perf_counter()
+    passes.build_routes(version, cfg, graph=ga, workers=workers)
+    t_routes = time.perf_counter() - t1
+    total = int(version.stage_info("routes")["total"])
+    out = ch.record(base)
+    out.update({
+        "builder": "full",
+        "rebuilt_start_nodes": int(ga.n_nodes),
+        "routes": {"total": total, "reused": 0, "enumerated": total},
+        "seconds": {"match": round(ch.seconds, 3), "routes": round(t_routes, 3),
+                    "total": round(time.perf_counter() - t0, 3)},
+    })
+    return out
+
+
+#: how :func:`bsdpipe.update.update_city` builds the routes stage of an incremental build
+BUILDERS = {"reuse": build_routes, "full": build_routes_full, "shards": build_routes_shards}
