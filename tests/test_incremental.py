@@ -1,5 +1,7 @@
-"""Incremental builds: OSM changes applied to a published version rebuild only the route shards
-a change can reach, and publish exactly what a full build of the changed extract publishes.
+"""Incremental builds: OSM changes applied to a published version search again only the start
+nodes a change can reach, and publish exactly what a full build of the changed extract
+publishes, whichever routes builder (``reuse``: the pass builder with the base's rows, the
+default; ``full``; ``shards``: the shard builder with the base's rows).
 
 Base: the London extract clipped to a ~500 m box (routes up to 15 nodes, shards of <= 64 start
 nodes so that a city this small still has many shards). Changes are hand-made osmChange files
@@ -110,21 +112,36 @@ def check_equal_to_full(tmp: Path, wh: Warehouse, r: dict) -> None:
         assert a[k] == b[k], k
 
 
-def test_street_leaves_car_network(tmp_path):
+@pytest.mark.parametrize("builder", ["reuse", "shards", "full"])
+def test_street_leaves_car_network(tmp_path, builder):
     wh = base_build(tmp_path / "wh")
     base = wh.current(CITY)
     osc = reclass(tmp_path, LIMEBURNER, "footway", "limeburner.osc")
-    r = update_city(wh, CITY, osc=[osc])
+    r = update_city(wh, CITY, osc=[osc], routes=builder)
     cs = r["change_set"]
     assert r["version"] == "v0002" and cs["base_version"] == base.name
+    assert cs["builder"] == builder
     assert cs["source"]["ways"] == 1 and cs["source"]["ids"]["ways"] == [LIMEBURNER]
     assert cs["nodes"] < cs["base_nodes"]  # its locations left the graph: node ids shift
     assert cs["changed_nodes"] > 0 and cs["base_nodes_gone"] > 0
-    sh = cs["shards"]
-    assert 0 < sh["rebuilt"] < sh["total"]
-    assert 0 < cs["routes"]["reused"] < cs["routes"]["total"]
-    assert wh.current(CITY).manifest()["change_set"]["shards"] == sh
+    assert 0 < cs["affected_start_nodes"] < cs["nodes"]
+    ro = cs["routes"]
+    assert ro["reused"] + ro["enumerated"] == ro["total"] == base_total(wh)
+    if builder == "full":
+        assert ro["reused"] == 0
+    else:
+        assert 0 < ro["reused"] < ro["total"]
+    if builder == "shards":
+        assert 0 < cs["shards"]["rebuilt"] < cs["shards"]["total"]
+    if builder == "reuse":  # only the affected start nodes are searched
+        assert cs["rebuilt_start_nodes"] == cs["affected_start_nodes"]
+        assert wh.current(CITY).stage_info("routes")["builder"] == "stages.incremental"
+    assert wh.current(CITY).manifest()["change_set"]["routes"] == ro
     check_equal_to_full(tmp_path, wh, r)
+
+
+def base_total(wh: Warehouse) -> int:
+    return int(wh.current(CITY).stage_info("routes")["total"])
 
 
 def test_street_enters_car_network_and_building_added(tmp_path):
@@ -132,7 +149,7 @@ def test_street_enters_car_network_and_building_added(tmp_path):
     r = update_city(wh, CITY, osc=[reclass(tmp_path, ROSE, "residential", "rose.osc")])
     cs = r["change_set"]
     assert cs["nodes"] > cs["base_nodes"]
-    assert 0 < cs["shards"]["rebuilt"] < cs["shards"]["total"]
+    assert 0 < cs["routes"]["reused"] < cs["routes"]["total"]
     check_equal_to_full(tmp_path / "a", wh, r)
     # then a building beside a road: no road changes, node ids stay, some BSDs change
     r2 = update_city(wh, CITY, osc=[building(tmp_path, *beside_a_node(wh.current(CITY)))])
@@ -140,7 +157,7 @@ def test_street_enters_car_network_and_building_added(tmp_path):
     assert r2["version"] == "v0003" and cs2["base_version"] == "v0002"
     assert cs2["nodes"] == cs2["base_nodes"] and cs2["base_nodes_gone"] == 0
     assert cs2["changed_nodes"] > 0
-    assert 0 < cs2["shards"]["rebuilt"] < cs2["shards"]["total"]
+    assert 0 < cs2["routes"]["enumerated"] < cs2["routes"]["total"]
     check_equal_to_full(tmp_path / "b", wh, r2)
 
 
@@ -170,7 +187,8 @@ def test_no_change_reuses_everything(tmp_path):
     wh = base_build(tmp_path / "wh")
     r = update_city(wh, CITY, osc=[building(tmp_path, -0.1120, 51.5220, "far.osc")])
     cs = r["change_set"]
-    assert cs["changed_nodes"] == 0 and cs["shards"]["rebuilt"] == 0
+    assert cs["changed_nodes"] == 0 and cs["affected_start_nodes"] == 0
+    assert cs["routes"]["enumerated"] == 0
     assert cs["routes"]["reused"] == cs["routes"]["total"]
     assert content_hash(wh.current(CITY)) == content_hash(wh.city(CITY).versions()[0])
 
@@ -216,7 +234,8 @@ def test_cli_osc_json(tmp_path):
     p = run_cli("build", "--city", CITY, "--osc", str(osc), "--json", "-q", root=tmp_path / "wh")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert out["version"] == "v0002" and out["change_set"]["shards"]["rebuilt"] > 0
+    assert out["version"] == "v0002" and out["change_set"]["routes"]["enumerated"] > 0
+    assert out["change_set"]["builder"] == "reuse"
     p = run_cli("build", "--city", CITY, "--osc", str(osc), root=tmp_path / "wh")
     assert p.returncode == 0, p.stderr  # the same change again: the result is v0002's extract
     assert "v0002" in p.stdout
@@ -267,7 +286,7 @@ def test_replication_update(tmp_path, base_wh, replication_server):
     rep = r["change_set"]["replication"]
     assert (rep["from_sequence"], rep["sequence"], rep["newest"]) == (1, 2, 2)
     assert rep["timestamp"] == "2026-12-15T02:00:00Z"
-    assert 0 < r["change_set"]["shards"]["rebuilt"] < r["change_set"]["shards"]["total"]
+    assert 0 < r["change_set"]["routes"]["reused"] < r["change_set"]["routes"]["total"]
     assert wh.current(CITY).manifest()["change_set"]["replication"]["sequence"] == 2
     # the same as both change files applied at once, and as a full build of that extract
     r_files = update_city(base_build(tmp_path / "wh2"), CITY, osc=files)
@@ -292,7 +311,7 @@ def test_london_whole_incremental_equals_full(tmp_path):
     r = update_city(wh, "london", osc=[reclass(tmp_path, LIMEBURNER, "footway", "l.osc")],
                     workers=2, verify_full=True)
     assert r["verify"]["equal"] and r["verify"]["route_files_identical"]
-    assert r["change_set"]["shards"]["rebuilt"] < r["change_set"]["shards"]["total"]
+    assert 0 < r["change_set"]["routes"]["reused"] < r["change_set"]["routes"]["total"]
 
 
 def test_base_rows_bucket_hash_matches_the_route_files():
@@ -326,8 +345,97 @@ def test_newer_extract_incremental(tmp_path):
     assert p.returncode == 0, p.stderr
     cs = json.loads(p.stdout)["change_set"]
     assert cs["source"] == {"extract": str(newer.resolve())}
-    assert 0 < cs["shards"]["rebuilt"] < cs["shards"]["total"]
+    assert 0 < cs["routes"]["reused"] < cs["routes"]["total"]
     fv = full_build(tmp_path / "full", newer)
     assert content_hash(wh.current(CITY)) == content_hash(fv)
     p = run_cli("build", "--city", CITY, "--incremental", root=tmp_path / "wh")
     assert p.returncode == 2 and "--incremental needs --osm" in p.stderr
+
+
+@pytest.mark.parametrize(("way", "highway"), [(LIMEBURNER, "footway"), (ROSE, "residential")])
+def test_bucket_count_changes(tmp_path, way, highway):
+    """~100 rows a bucket: removing a street halves some length's bucket count (the new bucket
+    is two old files, sorted whole), adding one doubles another's (the rows of one old file
+    taken by bucket); the files still equal a full build's."""
+    cfg = CFG.replace(routes={"bucket_rows": 100})
+    wh = Warehouse(tmp_path / "wh")
+    ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=cfg)
+    build_city(wh, CITY, LONDON, cfg, BBOX, identity=ident)
+    base = wh.current(CITY)
+    r = update_city(wh, CITY, osc=[reclass(tmp_path, way, highway, "c.osc")])
+    nb = {k: e["n_buckets"] for k, e in base.stage_info("routes")["lengths"].items()}
+    nb2 = {k: e["n_buckets"] for k, e in wh.current(CITY).stage_info("routes")["lengths"].items()}
+    fewer = [k for k in nb if nb2[k] < nb[k]]
+    more = [k for k in nb if nb2[k] > nb[k]]
+    assert (fewer and not more) if highway == "footway" else (more and not fewer), (nb, nb2)
+    cs = r["change_set"]
+    assert (cs["passes"]["sorted_whole"] > 0) == bool(fewer)
+    v = wh.current(CITY)
+    fv = Warehouse(tmp_path / "full")
+    build_city(fv, CITY, Path(cs["source"]["extract"]["path"]), cfg, BBOX)
+    fv = fv.current(CITY)
+    assert content_hash(v) == content_hash(fv)
+    files = {k: x[CHECKSUM] for k, x in v.manifest()["files"].items() if k.startswith("routes/")}
+    ffiles = {k: x[CHECKSUM] for k, x in fv.manifest()["files"].items() if k.startswith("routes/")}
+    assert files == ffiles and files
+
+
+def test_merge_base_hand_made():
+    """The merge of mapped base rows and enumerated rows is the (tp, start, path) order of
+    their union, as a full sort gives it; unmapped base starts are left out, and with a
+    bucket count only that bucket's base rows are kept."""
+    from bsdpipe.stages.routedfs import sorted_columns
+    from bsdpipe.stages.routes import bucket_of
+
+    rng = np.random.default_rng(1)
+    n_old = 50
+    keep_map = np.full(n_old, -1, np.int64)
+    kept = np.sort(rng.choice(n_old, 30, replace=False))
+    new_ids = np.sort(rng.choice(60, 30, replace=False))  # order-keeping, ids shift
+    keep_map[kept] = new_ids
+    others = np.setdiff1d(np.arange(60), new_ids)  # the enumerated (affected) start nodes
+
+    def rows(starts, k):
+        r = np.zeros((k, 6), np.uint64)
+        r[:, 0] = rng.choice(starts, k)
+        r[:, 1] = rng.integers(0, 40, k)
+        r[:, 2] = rng.integers(0, 6, k)  # few turn patterns: many (tp, start) ties
+        r[:, 3:] = rng.integers(0, 2**63, (k, 3))
+        _, u = np.unique(r[:, :2], axis=0, return_index=True)  # (start, path) unique
+        return r[u]
+
+    base = rows(np.arange(n_old), 400)
+    bcols = sorted_columns(base, 10)
+    aff = rows(others, 300)
+    acols = sorted_columns(aff, 10)
+    for hashed, nb, want in ((False, 1, 0), (True, 4, 1), (True, 4, 3)):
+        out = [np.empty(len(base) + len(aff), np.uint32)] + [
+            np.empty(len(base) + len(aff), np.uint64) for _ in range(5)]
+        k = incremental._merge_base(*bcols, keep_map, want, hashed, nb, *acols, *out)
+        keep = keep_map[base[:, 0].astype(np.int64)] >= 0
+        if hashed:
+            keep &= bucket_of(base[:, 2], nb) == want
+        mapped = base[keep].copy()
+        mapped[:, 0] = keep_map[mapped[:, 0].astype(np.int64)].astype(np.uint64)
+        want_cols = sorted_columns(np.concatenate([mapped, aff]), 10)
+        assert k == len(mapped) + len(aff)
+        for got, exp in zip(out, want_cols, strict=True):
+            assert np.array_equal(got[:k], exp)
+    bad = keep_map[:10].copy()  # a base start outside the map: an error, not a row
+    assert incremental._merge_base(*bcols, bad, 0, False, 1, *acols, *out) < 0
+
+
+def test_base_routes_of_another_graph_refused(tmp_path):
+    """A base whose routes stage records another graph digest is not reused: one error, and
+    nothing is published."""
+    from bsdpipe.core.errors import WarehouseError
+
+    wh = base_build(tmp_path / "wh")
+    base = wh.current(CITY)
+    m = json.loads(base.manifest_path.read_text())
+    m["stages"]["routes"]["graph_digest"] = "0" * 16
+    base.manifest_path.write_text(json.dumps(m))
+    with pytest.raises(WarehouseError, match="built from another graph"):
+        update_city(wh, CITY, osc=[reclass(tmp_path, LIMEBURNER, "footway", "l.osc")],
+                    checksums=False)
+    assert wh.current(CITY).name == "v0001"

@@ -1,4 +1,4 @@
-"""Incremental route stage: rebuild only the start nodes whose routes can touch a change.
+"""Incremental route stage: search again only the start nodes whose routes a change can reach.
 
 The routes of a start node ``s`` (every non-looping route of 1..M nodes) are a function of the
 part of the graph within M - 1 steps of ``s``: the nodes reached, their locations (a route
@@ -16,19 +16,43 @@ flags. So, given the new version's graph and the published (base) version:
 3. **Affected start nodes**: every node from which a changed node is reachable in at most
    M - 1 steps (a breadth-first search backwards). Every route of an unaffected start node is
    the base route with the start id mapped: same path code, turn pattern and descriptors.
-4. **Plan**: consecutive start-node ranges, split where affected and unaffected nodes meet
-   (the shortest unaffected gaps are rebuilt too, to keep the shard count small), each within
-   the usual shard limits. Affected ranges are enumerated as in a full build
-   (:func:`bsdpipe.stages.shards.build_shard`); unaffected ranges get shard folders without
-   rows (:func:`bsdpipe.stages.shards.write_empty_shard`), and the usual finalize, writing each (length, bucket) file, takes their rows from the
-   base version's file(s) of that bucket (:class:`BaseRows`: the bucket is a function of the
-   turn pattern, so the same bucket, or the old buckets feeding it if the count changed).
 
-A count pass over the whole new graph (one depth-first search per start node, no rows) gives
-each start's route count and largest radix; reused base rows that do not add up to those
-counts are an error (the routes stage is removed), never a published version. The rows, the files and the content hash
-equal those of a full build of the same extract (finalize sorts every bucket by
-(tp, start, path), whatever the shard plan).
+Pass builder (:func:`build_routes`, the default). The base's routes stage must record the
+base graph's digest (its rows are that graph's routes). Counts: per length, the base's rows,
+less those of the dropped base start nodes (not mapped to an unaffected new one; counted on
+the base graph), plus those of the affected start nodes (counted on the new graph per fine
+bucket); they give each length's ``n_buckets`` as in a full build, and every length must
+hold exactly that many rows when written. Then, in passes as in
+:mod:`bsdpipe.stages.passes` (the pass's rows: the affected start nodes' only), the affected
+start nodes are searched, and per (length, bucket) partition (threads): its rows of the
+affected start nodes sorted by (tp, start, path); the base rows of that partition decoded
+(the same bucket, or the old buckets feeding it if the count changed) with the rows of
+dropped start nodes left out and the start ids mapped; both merged (the base file is sorted
+by (tp, start, path) and the map keeps the order of start nodes, so the mapped rows stay
+sorted; several source files or a map that reorders starts are sorted whole instead); the
+file written by the full build's writer. So the rows, the files and the content hash equal a
+full build's.
+
+What it saves, and what it cannot: every (length, bucket) file is written again (a start
+node's routes fall in every turn-pattern bucket; removed locations shift the dense node ids,
+and every file records its version's build digest, so no base file is ever byte-identical to
+the new one and none can be linked), and writing (zstd) is ~70 % of a full pass build's CPU
+(Vancouver, 115.7 M routes: search ~11-15, sort ~8-9, write ~53-58 CPU s). Decoding and
+merging the reused rows (~70 + ~25 ns a row) replaces searching and sorting them (~200 ns
+a row), so the route stage costs ~15 % less CPU than a full pass build (README, "Incremental
+rebuilds"), whatever the share of affected start nodes.
+
+:func:`build_routes_full` builds the stage whole with the pass builder and records the same
+change set; :func:`build_routes_shards` is the older reuse through the shard builder:
+consecutive start-node ranges, split where affected and unaffected nodes meet (the shortest
+unaffected gaps are rebuilt too, to keep the shard count small); affected ranges are
+enumerated into scratch shards (:func:`bsdpipe.stages.shards.build_shard`), unaffected ones
+get shard folders without rows (:func:`bsdpipe.stages.shards.write_empty_shard`), and the
+shard finalize takes their rows from the base files (:class:`BaseRows`). A count pass over
+the whole new graph gives each start's route count; reused base rows that do not add up to
+those counts are an error (the routes stage is removed), never a published version. It
+costs more than a full pass build (scratch written and read back, a finalize that reads every
+shard per bucket).
 """
 
 from __future__ import annotations
