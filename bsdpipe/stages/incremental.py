@@ -37,10 +37,11 @@ What it saves, and what it cannot: every (length, bucket) file is written again 
 node's routes fall in every turn-pattern bucket; removed locations shift the dense node ids,
 and every file records its version's build digest, so no base file is ever byte-identical to
 the new one and none can be linked), and writing (zstd) is ~70 % of a full pass build's CPU
-(Vancouver, 115.7 M routes: search ~11-15, sort ~8-9, write ~53-58 CPU s). Decoding and
-merging the reused rows (~70 + ~25 ns a row) replaces searching and sorting them (~200 ns
-a row), so the route stage costs ~15 % less CPU than a full pass build (README, "Incremental
-rebuilds"), whatever the share of affected start nodes.
+(Vancouver, 115.7 M routes: search ~11-15, sort ~8-9, write ~53-63 CPU s). Decoding and
+merging the reused rows (~70-90 + ~25 ns a row) replaces searching and sorting them
+(~165-205 ns a row), so the saving grows with the unaffected share and is never a loss
+(Vancouver, a street and a building changed: 0.82 of a full pass build's wall and CPU;
+London: the same within noise; README, "Incremental rebuilds").
 
 :func:`build_routes_full` builds the stage whole with the pass builder and records the same
 change set; :func:`build_routes_shards` is the older reuse through the shard builder:
