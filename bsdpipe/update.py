@@ -48,6 +48,20 @@ from bsdpipe.store.warehouse import Version, Warehouse, sha256_file
 
 log = logging.getLogger(__name__)
 
+#: how :func:`update_city` may build the routes stage of an incremental build
+BUILDERS = ("reuse", "full", "shards")
+
+
+def routes_builder(name: str) -> Any:
+    """The routes-stage function of builder ``name`` (one of :data:`BUILDERS`): ``reuse``
+    :func:`bsdpipe.stages.incremental.build_routes`, ``full``
+    :func:`bsdpipe.stages.incremental.build_routes_full`, ``shards``
+    :func:`bsdpipe.stages.incremental_shards.build_routes_shards`."""
+    from bsdpipe.stages import incremental, incremental_shards
+
+    return {"reuse": incremental.build_routes, "full": incremental.build_routes_full,
+            "shards": incremental_shards.build_routes_shards}[name]
+
 
 def base_extract(base: Version) -> Path:
     """The extract the base version was built from (checked against its recorded sha256)."""
@@ -83,11 +97,9 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
                 max_kb: int = 100 * 1024, routes: str = "reuse") -> dict[str, Any]:
     """Apply OSM changes to ``city``'s current version (module docstring). Exactly one of
     ``osc`` (change files), ``osm`` (a newer extract) or ``server`` (replication URL).
-    ``routes``: how the routes stage is built (:data:`bsdpipe.stages.incremental.BUILDERS`):
+    ``routes``: how the routes stage is built (:data:`BUILDERS`):
     ``reuse`` (the pass builder, base rows for the start nodes no change reaches), ``full``
     (the pass builder over every start node) or ``shards`` (the shard builder, base rows)."""
-    from bsdpipe.stages.incremental import BUILDERS
-
     given = [x for x in (osc, osm, server) if x]
     if len(given) != 1:
         raise InputError("give exactly one of --osc FILE(s), --osm NEWER_EXTRACT or --server "
@@ -166,8 +178,7 @@ def _build(wh: Warehouse, city: str, base: Version, new_pbf: Path, ident: Any,
                              f"`bsdpipe build --city {city} --osm {new_pbf} --force`.")
     if not plan.version.has_stage("routes"):
         t = time.perf_counter()
-        change.update(incremental.BUILDERS[routes](plan.version, plan.cfg, base,
-                                                   workers=workers))
+        change.update(routes_builder(routes)(plan.version, plan.cfg, base, workers=workers))
         record_timing(plan, "routes", time.perf_counter() - t)
     record_timing(plan, "total", time.perf_counter() - t0)
     change["wall_seconds"] = round(time.perf_counter() - t0, 3)

@@ -325,10 +325,10 @@ def test_base_rows_bucket_hash_matches_the_route_files():
     keep_all = np.ones(tp.size, bool)
     for nb in (2, 8, 64):
         for b in (0, 1, nb - 1):
-            rows = incremental._gather(start, z, tp, z, z, z, start, keep_all, b, True, nb)
+            rows = incremental.gather_rows(start, z, tp, z, z, z, start, keep_all, b, True, nb)
             assert np.array_equal(rows[:, 2], tp[bucket_of(tp, nb) == b])
     half = np.arange(tp.size) % 2 == 0
-    rows = incremental._gather(start, z, tp, z, z, z, start[::-1].copy(), half, 0, False, 1)
+    rows = incremental.gather_rows(start, z, tp, z, z, z, start[::-1].copy(), half, 0, False, 1)
     assert np.array_equal(rows[:, 0], start[::-1][half[start[::-1]]])
 
 

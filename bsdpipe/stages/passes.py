@@ -81,12 +81,12 @@ def pass_rows_limit(cfg: Config) -> int:
     return max(1 << 16, int(cfg.routes.memory_mb * (1 << 20) / 2 / ROW_BYTES))
 
 
-def _csr(ga: GraphArrays):
+def csr_arrays(ga: GraphArrays):
     return (ga.indptr.astype(np.int64), ga.dst.astype(np.int64), ga.turn.astype(np.bool_),
             ga.node_location.astype(np.int32), ga.bsd.astype(np.uint8), int(ga.n_locations))
 
 
-def _map(fn, items, workers: int) -> list:
+def map_threads(fn, items, workers: int) -> list:
     if workers > 1 and len(items) > 1:
         with ThreadPoolExecutor(workers) as ex:
             return list(ex.map(fn, items))
@@ -100,7 +100,7 @@ def count_cells(ga: GraphArrays, m: int, bounds: np.ndarray, workers: int = 1,
     start nodes [bounds[c], bounds[c + 1]), or ``starts[bounds[c]:bounds[c + 1]]`` when a
     list of start nodes is given. ``radix`` (uint64[chunks], optional): set to the largest
     radix (product of out-degrees) of each chunk's routes."""
-    indptr, dst, turn, loc, bsd, n_loc = _csr(ga)
+    indptr, dst, turn, loc, bsd, n_loc = csr_arrays(ga)
     nch = len(bounds) - 1
     cells = np.zeros((nch, m, FINE), np.int32)
     dummy = np.zeros((1, 1), np.int64)
@@ -121,7 +121,7 @@ def count_cells(ga: GraphArrays, m: int, bounds: np.ndarray, workers: int = 1,
             radix[c] = st[0]
         return bad
 
-    bad = [b for b in _map(one, list(range(nch)), workers) if b >= 0]
+    bad = [b for b in map_threads(one, list(range(nch)), workers) if b >= 0]
     if bad:
         raise InputError(
             f"route key overflow: the product of out-degrees along a route from start node "
@@ -164,7 +164,7 @@ def plan_passes(totals: np.ndarray, nbs: dict[int, int], limit: int,
     return out
 
 
-def _layout(cells: np.ndarray, units: list[Unit]) -> tuple[np.ndarray, list[int]]:
+def pass_layout(cells: np.ndarray, units: list[Unit]) -> tuple[np.ndarray, list[int]]:
     """Buffer places of one pass: pos int64 (chunks, 1, units), where chunk c writes its next
     row of unit u (one write cursor per partition and chunk, not per fine bucket: a few
     hundred hot places instead of ~10^5), and the first row of each unit. Order: unit,
@@ -212,7 +212,7 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
     cpu_count = sum(os.times()[:2]) - cpu0
     log.info("routes: %d routes, %d passes (<= %d rows each), counted in %.1fs",
              sum(rows_per_len), len(passes), limit, t_count)
-    indptr, dst, turn, loc, bsd, n_loc = _csr(ga)
+    indptr, dst, turn, loc, bsd, n_loc = csr_arrays(ga)
     kw = writer_kwargs(rc)
     info: dict[str, Any] = {
         "max_len": m, "bucket_hash": BUCKET_HASH, "digest": digest, "graph_digest": ga.digest(),
@@ -246,7 +246,7 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
 
     with version.write_stage("routes", info) as tmp:
         for units in passes:
-            pos, starts = _layout(cells, units)
+            pos, starts = pass_layout(cells, units)
             sel = np.full((m, FINE), -1, np.int32)
             for i, (length, _, a, b, _) in enumerate(units):
                 sel[length - 1, a:b] = i  # the unit's write cursor
@@ -262,8 +262,8 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
                     stats[c] = max(stats[c], st[0])
                     split["search"] += time.thread_time() - c0
 
-            _map(search, list(range(nch)), workers)
-            results += _map(one, [(u[0], u[1], lo, lo + u[4]) for u, lo in zip(units, starts)],
+            map_threads(search, list(range(nch)), workers)
+            results += map_threads(one, [(u[0], u[1], lo, lo + u[4]) for u, lo in zip(units, starts)],
                             workers)
         buf = None
         prog.close()

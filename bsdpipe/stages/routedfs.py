@@ -20,7 +20,8 @@ _REV = np.array([int(format(i, f"0{FINE_BITS}b")[::-1], 2) for i in range(FINE)]
 
 
 @njit(inline="always")
-def _mix(x):
+def mix64(x):
+    """splitmix64's finaliser of a uint64 (the bucket hash)."""
     z = x + np.uint64(0x9E3779B97F4A7C15)
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
@@ -30,7 +31,7 @@ def _mix(x):
 @njit(inline="always")
 def fine_of(tp):
     """Bit-reversed low FINE_BITS of splitmix64(tp)."""
-    return _REV[_mix(tp) & np.uint64(FINE - 1)]
+    return _REV[mix64(tp) & np.uint64(FINE - 1)]
 
 
 @njit(cache=True, nogil=True)
