@@ -1,4 +1,4 @@
-"""Incremental route stage: rebuild only the start nodes whose routes can touch a change.
+"""Incremental route stage: search again only the start nodes whose routes a change can reach.
 
 The routes of a start node ``s`` (every non-looping route of 1..M nodes) are a function of the
 part of the graph within M - 1 steps of ``s``: the nodes reached, their locations (a route
@@ -16,24 +16,52 @@ flags. So, given the new version's graph and the published (base) version:
 3. **Affected start nodes**: every node from which a changed node is reachable in at most
    M - 1 steps (a breadth-first search backwards). Every route of an unaffected start node is
    the base route with the start id mapped: same path code, turn pattern and descriptors.
-4. **Plan**: consecutive start-node ranges, split where affected and unaffected nodes meet
-   (the shortest unaffected gaps are rebuilt too, to keep the shard count small), each within
-   the usual shard limits. Affected ranges are enumerated as in a full build
-   (:func:`bsdpipe.stages.shards.build_shard`); unaffected ranges get shard folders without
-   rows (:func:`bsdpipe.stages.shards.write_empty_shard`), and the usual finalize, writing each (length, bucket) file, takes their rows from the
-   base version's file(s) of that bucket (:class:`BaseRows`: the bucket is a function of the
-   turn pattern, so the same bucket, or the old buckets feeding it if the count changed).
 
-A count pass over the whole new graph (one depth-first search per start node, no rows) gives
-each start's route count and largest radix; reused base rows that do not add up to those
-counts are an error (the routes stage is removed), never a published version. The rows, the files and the content hash
-equal those of a full build of the same extract (finalize sorts every bucket by
-(tp, start, path), whatever the shard plan).
+Pass builder (:func:`build_routes`, the default). The base's routes stage must record the
+base graph's digest (its rows are that graph's routes). Counts: per length, the base's rows,
+less those of the dropped base start nodes (not mapped to an unaffected new one; counted on
+the base graph), plus those of the affected start nodes (counted on the new graph per fine
+bucket); they give each length's ``n_buckets`` as in a full build, and every length must
+hold exactly that many rows when written. Then, in passes as in
+:mod:`bsdpipe.stages.passes` (the pass's rows: the affected start nodes' only), the affected
+start nodes are searched, and per (length, bucket) partition (threads): its rows of the
+affected start nodes sorted by (tp, start, path); the base rows of that partition decoded
+(the same bucket, or the old buckets feeding it if the count changed) with the rows of
+dropped start nodes left out and the start ids mapped; both merged (the base file is sorted
+by (tp, start, path) and the map keeps the order of start nodes, so the mapped rows stay
+sorted; several source files or a map that reorders starts are sorted whole instead); the
+file written by the full build's writer. So the rows, the files and the content hash equal a
+full build's.
+
+What it saves, and what it cannot: every (length, bucket) file is written again (a start
+node's routes fall in every turn-pattern bucket; removed locations shift the dense node ids,
+and every file records its version's build digest, so no base file is ever byte-identical to
+the new one and none can be linked), and writing (zstd) is ~70 % of a full pass build's CPU
+(Vancouver, 115.7 M routes: search ~11-15, sort ~8-9, write ~53-63 CPU s). Decoding and
+merging the reused rows (~70-90 + ~25 ns a row) replaces searching and sorting them
+(~165-205 ns a row), so the saving grows with the unaffected share and is never a loss
+(Vancouver, a street and a building changed: 0.82 of a full pass build's wall and CPU;
+London: the same within noise; README, "Incremental rebuilds").
+
+:func:`build_routes_full` builds the stage whole with the pass builder and records the same
+change set; :func:`bsdpipe.stages.incremental_shards.build_routes_shards` is the older reuse
+through the shard builder:
+consecutive start-node ranges, split where affected and unaffected nodes meet (the shortest
+unaffected gaps are rebuilt too, to keep the shard count small); affected ranges are
+enumerated into scratch shards (:func:`bsdpipe.stages.shards.build_shard`), unaffected ones
+get shard folders without rows (:func:`bsdpipe.stages.shards.write_empty_shard`), and the
+shard finalize takes their rows from the base files
+(:class:`bsdpipe.stages.incremental_shards.BaseRows`). A count pass over
+the whole new graph gives each start's route count; reused base rows that do not add up to
+those counts are an error (the routes stage is removed), never a published version. It
+costs more than a full pass build (scratch written and read back, a finalize that reads every
+shard per bucket).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -41,29 +69,36 @@ from typing import Any
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 from numba import njit
 
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import WarehouseError
 from bsdpipe.core.progress import Progress
-from bsdpipe.stages import shards
+from bsdpipe.stages import passes, shards
+from bsdpipe.stages.routedfs import FINE, ROW_WORDS, list_pass, mix64, sorted_columns
 from bsdpipe.stages.routes import (
     BUCKET_HASH,
     FORMAT_VERSION,
+    SCHEMA,
     GraphArrays,
     check_max_len,
     graph_for,
+    n_buckets_for,
+    routes_digest,
     routes_info,
+    writer_kwargs,
 )
+from bsdpipe.stages.routes import drop_work as _drop_work
+from bsdpipe.stages.shards import record_results, write_bucket
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import load_graph_arrays
 from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger(__name__)
 
-#: at most this many runs of affected start nodes (shorter unaffected gaps are rebuilt too)
-MAX_RUNS = 16
+COLS = ("start", "path", "tp", "d0", "d1", "d2")  # the route columns, in kernel order
 _KEY = ["way_id", "u", "v", "length_mm", "k", "i"]
 
 
@@ -159,29 +194,6 @@ def affected_starts(ga: GraphArrays, changed: np.ndarray, depth: int) -> np.ndar
     return seen
 
 
-def _runs(mask: np.ndarray, max_runs: int) -> list[tuple[int, int, bool]]:
-    """Consecutive (lo, hi, affected) runs of start nodes, at most ``max_runs`` affected ones:
-    the shortest unaffected gaps between affected runs are rebuilt too (each run is at least
-    one scratch shard, and every shard costs finalize one read per bucket)."""
-    m = mask.copy()
-    idx = np.flatnonzero(np.diff(np.r_[0, m.astype(np.int8), 0]))
-    starts, ends = idx[::2], idx[1::2]  # affected runs [starts, ends)
-    if starts.size > max_runs:
-        gaps = starts[1:] - ends[:-1]
-        for g in np.argsort(gaps, kind="stable")[:starts.size - max_runs]:
-            m[ends[g]:starts[g + 1]] = True
-    out = []
-    n = m.size
-    lo = 0
-    while lo < n:
-        v = bool(m[lo])
-        nz = np.flatnonzero(m[lo:] != v)
-        hi = lo + int(nz[0]) if nz.size else n
-        out.append((lo, hi, v))
-        lo = hi
-    return out
-
-
 def compatible(base: Version, cfg: Config) -> str | None:
     """None if ``base``'s routes can be reused under ``cfg``; else why not."""
     try:
@@ -195,109 +207,8 @@ def compatible(base: Version, cfg: Config) -> str | None:
     return None
 
 
-def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
-                 graph: Any = None) -> dict[str, Any]:
-    """The routes stage of ``version`` (map and graph done), reusing ``base``'s rows for every
-    start node no change can reach; returns the change set and its cost."""
-    t0 = time.perf_counter()
-    m = check_max_len(cfg.routes.max_len)
-    ga = graph_for(version, graph)
-    bga = load_graph_arrays(base)
-    old_of_new, new_of_old = match_nodes(base, version, bga, ga)
-    changed = changed_nodes(bga, ga, old_of_new, new_of_old)
-    # base nodes gone or changed (their routes vanish with them); reported, not needed for
-    # correctness: a changed base node's predecessors are changed new nodes (their lists differ)
-    base_gone = int((new_of_old < 0).sum())
-    affected = affected_starts(ga, changed, m - 1)
-    t_match = time.perf_counter() - t0
-    per_start, per_len, per_radix = shards.count_routes(ga, m, radix=True)
-    max_rows = shards.plan_rows_limit(cfg, int(per_len.sum()), workers)
-    ranges, rebuilt = [], []
-    for lo, hi, aff in _runs(affected, MAX_RUNS):
-        for a, b in shards.plan_shards(per_start[lo:hi], cfg.routes.shard_start_nodes, max_rows):
-            ranges.append((lo + a, lo + b))
-            rebuilt.append(aff)
-    shards.save_plan(version, cfg, ga, ranges, per_start, per_len, max_rows,
-                     time.perf_counter() - t0 - t_match)
-    t_count = time.perf_counter() - t0 - t_match
-    full_plan = shards.plan_shards(per_start, cfg.routes.shard_start_nodes, max_rows)
-    touched = sum(bool(affected[a:b].any()) for a, b in full_plan)
-
-    t1 = time.perf_counter()
-    todo = [i for i, r in enumerate(rebuilt) if r]
-    prog = Progress(len(todo), "routes: rebuilt shards")
-    folders: dict[int, Path] = {}
-    if workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(workers) as ex:
-            for i, f in zip(todo, ex.map(lambda i: shards.build_shard(
-                    version, cfg, i, graph=ga, workers=workers), todo), strict=True):
-                folders[i] = f
-                prog.update()
-    else:
-        for i in todo:
-            folders[i] = shards.build_shard(version, cfg, i, graph=ga, workers=workers)
-            prog.update()
-    prog.close()
-    t_enum = time.perf_counter() - t1
-
-    # reused ranges: shard folders without rows; finalize takes their rows from the base
-    t2 = time.perf_counter()
-    reused_idx = [i for i, r in enumerate(rebuilt) if not r]
-    reuse = np.zeros(ga.n_nodes, bool)
-    for i in reused_idx:
-        lo, hi = ranges[i]
-        reuse[lo:hi] = True
-        folders[i] = shards.write_empty_shard(
-            version, cfg, i, int(per_radix[lo:hi].max()) if hi > lo else 1, graph=ga)
-    base_rows = BaseRows(base, reuse & ~affected, new_of_old)
-    if (reuse & affected).any():
-        raise WarehouseError("incremental plan: an affected start node in a reused range")
-    t3 = time.perf_counter()
-    shards.finalize(version, cfg, [folders[i] for i in range(len(ranges))], graph=ga,
-                    workers=workers, extra=base_rows if reused_idx else None)
-    t_final = time.perf_counter() - t3
-    bad = np.flatnonzero(reuse & (base_rows.got != per_start))
-    if bad.size:
-        import shutil
-
-        shutil.rmtree(version.stage_path("routes"), ignore_errors=True)
-        b = int(bad[0])
-        raise WarehouseError(
-            f"{base.path}: start node {b} has {base_rows.got[b]} routes in the base version, "
-            f"the new graph counts {per_start[b]}; the base version does not match its "
-            "graph. Rebuild without --osc (a full build).")
-    reused_rows = base_rows.rows
-    t_reuse = base_rows.seconds + (t3 - t2)
-    total = int(per_len.sum())
-    changed_locs = np.unique(ga.node_location[changed]).size
-    out = {
-        "base_version": base.name,
-        "changed_nodes": int(changed.sum()), "changed_locations": int(changed_locs),
-        "base_nodes_gone": base_gone,
-        "nodes": int(ga.n_nodes), "base_nodes": int(bga.n_nodes),
-        "affected_start_nodes": int(affected.sum()),
-        "rebuilt_start_nodes": int(sum(b - a for (a, b), r in zip(ranges, rebuilt, strict=True)
-                                       if r)),
-        "shards": {"rebuilt": len(todo), "reused": len(reused_idx), "total": len(ranges)},
-        "full_plan_shards": {"touched": int(touched), "total": len(full_plan)},
-        "routes": {"total": total, "reused": int(reused_rows),
-                   "enumerated": total - int(reused_rows)},
-        "depth": m - 1,
-        "seconds": {"match": round(t_match, 3), "count": round(t_count, 3),
-                    "enumerate": round(t_enum, 3),
-                    "finalize": round(t_final, 3), "reuse_in_finalize": round(t_reuse, 3),
-                    "total": round(time.perf_counter() - t0, 3)},
-    }
-    log.info("incremental routes: %d changed nodes, %d of %d start nodes affected; shards "
-             "rebuilt %d of %d, %d of %d routes reused", out["changed_nodes"],
-             out["affected_start_nodes"], ga.n_nodes, len(todo), len(ranges), reused_rows, total)
-    return out
-
-
 @njit(cache=True, nogil=True)
-def _gather(start, path, tp, d0, d1, d2, new_of_old, reuse, want, hashed, n_buckets):
+def gather_rows(start, path, tp, d0, d1, d2, new_of_old, reuse, want, hashed, n_buckets):
     """Rows (R, 6) whose start maps to a new start with reuse[new] set, the start mapped;
     with ``hashed`` only rows whose bucket (splitmix64(tp) % n_buckets) is ``want``."""
     n = start.shape[0]
@@ -329,45 +240,332 @@ def _gather(start, path, tp, d0, d1, d2, new_of_old, reuse, want, hashed, n_buck
     return rows
 
 
-class BaseRows:
-    """The rows of reused start nodes for one new (length, bucket), read from the base
-    version's files of that length: the same bucket when the bucket count is unchanged (the
-    bucket is a function of the turn pattern), else the old buckets that feed it. Counts the
-    rows per new start node (:attr:`got`) for the check against the new graph's counts."""
+# -- the pass builder with the base version's rows ---------------------------------------------
+class Change:
+    """The change between a base version's graph and a new one: node match, changed nodes,
+    affected start nodes (module docstring, steps 1-3)."""
 
-    COLS = ("start", "path", "tp", "d0", "d1", "d2")
-
-    def __init__(self, base: Version, reuse: np.ndarray, new_of_old: np.ndarray):
-        self.root = base.stage_path("routes")
-        self.nb = {int(k): int(e["n_buckets"]) for k, e in routes_info(base)["lengths"].items()
-                   if e.get("rows")}
-        self.reuse, self.new_of_old = reuse, new_of_old
-        self.got = np.zeros(reuse.size, np.int64)
-        self.rows = 0
-        self.seconds = 0.0
-        self._lock = threading.Lock()
-
-    def __call__(self, length: int, bucket: int, n_buckets: int) -> np.ndarray:
+    def __init__(self, version: Version, cfg: Config, base: Version, ga: GraphArrays):
         t0 = time.perf_counter()
-        nb_old = self.nb.get(length)
+        self.m = check_max_len(cfg.routes.max_len)
+        self.ga = ga
+        self.bga = load_graph_arrays(base)
+        self.old_of_new, self.new_of_old = match_nodes(base, version, self.bga, ga)
+        self.changed = changed_nodes(self.bga, ga, self.old_of_new, self.new_of_old)
+        self.affected = affected_starts(ga, self.changed, self.m - 1)
+        self.seconds = time.perf_counter() - t0
+
+    def record(self, base: Version) -> dict[str, Any]:
+        """The change set's description of the change (no costs)."""
+        ga = self.ga
+        return {
+            "base_version": base.name,
+            "changed_nodes": int(self.changed.sum()),
+            "changed_locations": int(np.unique(ga.node_location[self.changed]).size),
+            # base nodes gone or changed (their routes vanish with them)
+            "base_nodes_gone": int((self.new_of_old < 0).sum()),
+            "nodes": int(ga.n_nodes), "base_nodes": int(self.bga.n_nodes),
+            "affected_start_nodes": int(self.affected.sum()),
+            "depth": self.m - 1,
+        }
+
+
+@njit(cache=True, nogil=True)
+def _merge_base(bs, bp, bt, b0, b1, b2, keep_map, want, hashed, n_buckets,
+                a_s, a_p, a_t, a0, a1, a2, o_s, o_p, o_t, o0, o1, o2):
+    """Merge the base rows (b*, sorted by (tp, start, path)) whose start maps to a new start
+    (``keep_map[start] >= 0``; with ``hashed`` only those whose bucket splitmix64(tp) %
+    n_buckets is ``want``), their start mapped, with the enumerated rows (a*, sorted by
+    (tp, start, path); their starts are never a mapped one) into o* in (tp, start, path)
+    order. The map must keep the order of the starts. Returns the rows written, or -1 - i when base row i names a start outside
+    ``keep_map``."""
+    nbase = bs.shape[0]
+    na = a_s.shape[0]
+    nmap = keep_map.shape[0]
+    i = 0
+    j = 0
+    k = 0
+    while True:
+        s = -1
+        while i < nbase:
+            if bs[i] >= nmap:
+                return -1 - i
+            s = keep_map[bs[i]]
+            if s >= 0:
+                if not hashed:
+                    break
+                if np.int64(mix64(bt[i]) % np.uint64(n_buckets)) == want:
+                    break
+            s = -1
+            i += 1
+        if s < 0:
+            break
+        t = bt[i]
+        us = np.uint32(s)
+        while j < na and (a_t[j] < t or (a_t[j] == t and a_s[j] < us)):
+            o_s[k] = a_s[j]
+            o_p[k] = a_p[j]
+            o_t[k] = a_t[j]
+            o0[k] = a0[j]
+            o1[k] = a1[j]
+            o2[k] = a2[j]
+            j += 1
+            k += 1
+        o_s[k] = us
+        o_p[k] = bp[i]
+        o_t[k] = t
+        o0[k] = b0[i]
+        o1[k] = b1[i]
+        o2[k] = b2[i]
+        k += 1
+        i += 1
+    while j < na:
+        o_s[k] = a_s[j]
+        o_p[k] = a_p[j]
+        o_t[k] = a_t[j]
+        o0[k] = a0[j]
+        o1[k] = a1[j]
+        o2[k] = a2[j]
+        j += 1
+        k += 1
+    return k
+
+
+def _read_columns(files: list[Path]) -> list[list[np.ndarray]]:
+    """The six columns of each file, decoded in this thread (``pq.read_table`` would decode
+    in the dataset scanner's own threads: ~20 % more CPU, most of it not in this thread's
+    time)."""
+    out = []
+    for f in files:
+        t = pq.ParquetFile(f).read(columns=list(COLS), use_threads=False)
+        out.append([np.ascontiguousarray(t.column(c).to_numpy()) for c in COLS])
+    return out
+
+
+def _code_bits(radix: int) -> int:
+    """``max_code_bits`` of a largest radix (as :func:`bsdpipe.stages.shards.record_results`)."""
+    return (radix - 1).bit_length() if radix < (1 << 64) - 1 else 65
+
+
+def _cells(ga: GraphArrays, m: int, starts: np.ndarray, workers: int
+           ) -> tuple[np.ndarray, np.ndarray, int]:
+    """(routes per (chunk, length, fine) of the start nodes ``starts`` in chunks, the chunk
+    bounds into ``starts``, the largest radix of their routes)."""
+    nch = max(1, min(starts.size, passes.CHUNKS_PER_WORKER * workers))
+    bounds = np.arange(nch + 1, dtype=np.int64) * starts.size // nch
+    radix = np.ones(nch, np.uint64)
+    cells = passes.count_cells(ga, m, bounds, workers, starts=starts, radix=radix)
+    return cells, bounds, int(radix.max())
+
+
+class _Buffers(threading.local):
+    """One thread's output columns, grown as needed (no fresh pages per partition)."""
+
+    def get(self, n: int) -> list[np.ndarray]:
+        cols = getattr(self, "cols", None)
+        if cols is None or cols[0].size < n:
+            size = max(n, int(1.25 * (cols[0].size if cols else 0)))
+            cols = self.cols = [np.empty(size, np.uint32)] + [np.empty(size, np.uint64)
+                                                               for _ in range(5)]
+        return cols
+
+
+def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
+                 graph: Any = None, change: Change | None = None) -> dict[str, Any]:
+    """The routes stage of ``version`` (map and graph done) in passes
+    (:mod:`bsdpipe.stages.passes`) with ``base``'s rows for every start node no change can
+    reach (see the module docstring, "Pass builder"). Returns the change set and its cost."""
+    t0 = time.perf_counter()
+    cpu0 = sum(os.times()[:2])
+    ga = graph_for(version, graph)
+    ch = change or Change(version, cfg, base, ga)
+    m, rc = ch.m, cfg.routes
+    workers = max(1, workers)
+    binfo = routes_info(base)
+    if binfo.get("graph_digest") != ch.bga.digest():
+        raise WarehouseError(
+            f"{base.path}: its routes were built from another graph (graph digest "
+            f"{binfo.get('graph_digest')}, its graph's is {ch.bga.digest()}), so they cannot be "
+            "reused. Rebuild without --osc (a full build).")
+    t_match = time.perf_counter() - t0
+
+    keep = ~ch.affected  # every unaffected start node has a base node (unmatched = changed)
+    if (ch.old_of_new[keep] < 0).any():
+        raise WarehouseError("incremental plan: an unaffected start node without a base node")
+    keep_map = np.full(ch.bga.n_nodes, -1, np.int64)  # base start -> new start, kept rows only
+    keep_map[ch.old_of_new[keep]] = np.flatnonzero(keep)
+    ordered = bool(np.all(np.diff(ch.old_of_new[keep]) > 0))
+    aff = np.flatnonzero(ch.affected).astype(np.int64)
+    dropped = np.flatnonzero(keep_map < 0).astype(np.int64)
+    # counts: the base's per length, less its dropped start nodes' (on the base graph), plus
+    # the affected start nodes' (on the new graph, per fine bucket: the passes' layout)
+    cells, bounds, aff_radix = _cells(ga, m, aff, workers)
+    nch = bounds.size - 1
+    totals = cells.sum(axis=0, dtype=np.int64)
+    dcells, _, drop_radix = _cells(ch.bga, m, dropped, workers)
+    drop_len = dcells.sum(axis=(0, 2), dtype=np.int64)
+    base_len = np.zeros(m, np.int64)
+    for k, e in binfo["lengths"].items():
+        base_len[int(k) - 1] = int(e.get("rows") or 0)
+    kept_len = base_len - drop_len
+    if (kept_len < 0).any():
+        raise WarehouseError(f"{base.path}: its manifest counts fewer routes than its graph "
+                             "has; rebuild without --osc (a full build).")
+    per_len = kept_len + totals.sum(axis=1)
+    nbs: dict[int, int] = {}
+    for length in range(1, m + 1):
+        if per_len[length - 1]:
+            nbs[length] = n_buckets_for(length, int(per_len[length - 1]), rc)
+    # max_code_bits: the kept start nodes' routes are the base's; the base's largest radix is
+    # a kept start node's unless a dropped one reaches its bits (then count the new graph)
+    base_bits = int(binfo.get("max_code_bits", 65))
+    if _code_bits(drop_radix) < base_bits:
+        code_bits = max(base_bits, _code_bits(aff_radix))
+    else:
+        code_bits = _code_bits(int(shards.count_routes(ga, m, radix=True)[2].max()))
+    limit = passes.pass_rows_limit(cfg)
+    plan = passes.plan_passes(totals, nbs, limit, keep_empty=True)
+    t_count = time.perf_counter() - t0 - t_match
+
+    base_nb = {int(k): int(e["n_buckets"]) for k, e in binfo["lengths"].items() if e.get("rows")}
+    broot = base.stage_path("routes")
+    indptr, dst, turn, loc, bsd, n_loc = passes.csr_arrays(ga)
+    kw = writer_kwargs(rc)
+    info: dict[str, Any] = {
+        "max_len": m, "bucket_hash": BUCKET_HASH, "digest": routes_digest(ga, cfg),
+        "graph_digest": ga.digest(), "format": FORMAT_VERSION, "row_order": "tp, start, path",
+        "columns": list(COLS), "builder": "stages.incremental",
+        "base_version": base.name, "n_passes": len(plan), "pass_rows_limit": limit,
+        "chunks": nch, "count_seconds": round(t_count, 3), "lengths": {},
+    }
+    lock = threading.Lock()
+    split = {"search": 0.0, "sort": 0.0, "read": 0.0, "merge": 0.0, "write": 0.0}
+    bufs = _Buffers()
+    results: list[tuple[int, int, int, int, int]] = []
+    resorted = [0]
+    max_rows = max((sum(u[4] for u in units) for units in plan), default=0)
+    buf = np.empty((max(max_rows, 1), ROW_WORDS), np.uint64)
+    dummy = np.zeros((1, 1), np.int64)
+    prog = Progress(sum(len(u) for u in plan), "routes: write")
+
+    def base_files(length: int, bucket: int, nb: int) -> tuple[list[Path], bool]:
+        """The base files holding this partition's rows; True: filter them by bucket."""
+        nb_old = base_nb.get(length)
         if nb_old is None:
-            return np.empty((0, 6), np.uint64)
-        if n_buckets <= nb_old:  # old buckets b' with b' % n_buckets == bucket, whole
-            olds, hashed = list(range(bucket, nb_old, n_buckets)), False
-        else:  # old bucket bucket % nb_old, only the rows now in this bucket
-            olds, hashed = [bucket % nb_old], True
-        parts = []
-        for b in olds:
-            for f in layout.length_files(self.root, length, b):
-                t = pq.read_table(f, columns=list(self.COLS))
-                arr = [np.ascontiguousarray(t.column(c).to_numpy()) for c in self.COLS]
-                del t
-                parts.append(_gather(arr[0].astype(np.int64), *arr[1:], self.new_of_old,
-                                     self.reuse, bucket, hashed, n_buckets))
-        rows = np.concatenate(parts) if parts else np.empty((0, 6), np.uint64)
-        per = np.bincount(rows[:, 0].astype(np.int64), minlength=self.got.size)
-        with self._lock:
-            self.got += per
-            self.rows += rows.shape[0]
-            self.seconds += time.perf_counter() - t0
-        return rows
+            return [], False
+        if nb <= nb_old:  # old buckets b' with b' % nb == bucket, whole
+            return [f for b in range(bucket, nb_old, nb)
+                    for f in layout.length_files(broot, length, b)], False
+        return layout.length_files(broot, length, bucket % nb_old), True
+
+    def one(task: tuple[int, int, int, int]) -> tuple[int, int, int, int, int]:
+        length, bucket, lo, hi = task
+        nb = nbs[length]
+        c0 = time.thread_time()
+        a = sorted_columns(buf[lo:hi], length)
+        c1 = time.thread_time()
+        files, hashed = base_files(length, bucket, nb)
+        src = _read_columns(files)
+        c2 = time.thread_time()
+        if len(src) <= 1 and ordered:  # both sorted by (tp, start, path): merge
+            b = src[0] if src else [np.empty(0, np.uint32)] + [np.empty(0, np.uint64)] * 5
+            out = bufs.get(b[0].size + a[0].size)
+            k = _merge_base(*b, keep_map, bucket, hashed, nb, *a, *out)
+            if k < 0:
+                raise WarehouseError(
+                    f"{files[0]}: row {-1 - k} names a start node outside the base graph "
+                    f"({ch.bga.n_nodes} nodes); the base version does not match its graph. "
+                    "Rebuild without --osc (a full build).")
+            cols = [c[:k] for c in out]
+        else:  # several base files, or a node match that reorders start nodes: sort
+            with lock:
+                resorted[0] += 1
+            everyone = np.ones(ga.n_nodes, np.bool_)
+            parts = [gather_rows(c[0].astype(np.int64), *c[1:], keep_map, everyone, bucket,
+                             hashed, nb) for c in src]
+            cols = sorted_columns(np.concatenate([*parts, buf[lo:hi]]), length)
+        c3 = time.thread_time()
+        res = write_bucket(tmp, length, bucket, pa.table(cols, schema=SCHEMA), rc, kw)
+        c4 = time.thread_time()
+        with lock:
+            prog.update()
+            split["sort"] += c1 - c0
+            split["read"] += c2 - c1
+            split["merge"] += c3 - c2
+            split["write"] += c4 - c3
+        return res
+
+    t_search = 0.0
+    with version.write_stage("routes", info) as tmp:
+        for units in plan:
+            ts = time.perf_counter()
+            pos, starts = passes.pass_layout(cells, units)
+            if sum(u[4] for u in units):
+                sel = np.full((m, FINE), -1, np.int32)
+                for i, (length, _, a_, b_, _) in enumerate(units):
+                    sel[length - 1, a_:b_] = i
+                depth = max(u[0] for u in units if u[4])
+
+                def search(c: int, pos=pos, sel=sel, depth=depth) -> None:
+                    c0 = time.thread_time()
+                    list_pass(indptr, dst, turn, loc, bsd, n_loc, aff, int(bounds[c]),
+                              int(bounds[c + 1]), depth, 3, dummy, pos[c], buf,
+                              np.ones(1, np.uint64), sel)
+                    with lock:
+                        split["search"] += time.thread_time() - c0
+
+                passes.map_threads(search, list(range(nch)), workers)
+            t_search += time.perf_counter() - ts
+            results += passes.map_threads(one, [(u[0], u[1], lo, lo + u[4])
+                                         for u, lo in zip(units, starts, strict=True)], workers)
+        buf = None
+        prog.close()
+        # every length must hold the rows counted (base less dropped plus affected)
+        record_results(info, results, nbs, per_len.tolist(), 1)
+        info["max_code_bits"] = code_bits
+        info["max_pass_rows"] = max_rows
+        info["write_seconds"] = round(time.perf_counter() - t0 - t_count - t_match, 3)
+        info["cpu_seconds"] = round(sum(os.times()[:2]) - cpu0, 3)
+        info["split_cpu_seconds"] = {k: round(v, 3) for k, v in split.items()}
+    _drop_work(version)
+    total = int(per_len.sum())
+    enumerated = int(totals.sum())
+    out = ch.record(base)
+    out.update({
+        "builder": "reuse",
+        "rebuilt_start_nodes": int(aff.size),
+        "passes": {"total": len(plan), "partitions": sum(len(u) for u in plan),
+                   "sorted_whole": int(resorted[0])},
+        "routes": {"total": total, "reused": total - enumerated, "enumerated": enumerated},
+        "seconds": {"match": round(ch.seconds, 3), "count": round(t_count, 3),
+                    "enumerate": round(t_search, 3), "write": info["write_seconds"],
+                    "split_cpu": info["split_cpu_seconds"],
+                    "total": round(time.perf_counter() - t0, 3)},
+    })
+    log.info("incremental routes: %d changed nodes, %d of %d start nodes affected; %d of %d "
+             "routes reused", out["changed_nodes"], out["affected_start_nodes"], ga.n_nodes,
+             total - enumerated, total)
+    return out
+
+
+def build_routes_full(version: Version, cfg: Config, base: Version, workers: int = 1,
+                      graph: Any = None) -> dict[str, Any]:
+    """The routes stage of ``version`` built whole by the pass builder
+    (:func:`bsdpipe.stages.passes.build_routes`), with the change set (changed and affected
+    nodes) of the change from ``base`` recorded as for the builders that reuse rows."""
+    t0 = time.perf_counter()
+    ga = graph_for(version, graph)
+    ch = Change(version, cfg, base, ga)
+    t1 = time.perf_counter()
+    passes.build_routes(version, cfg, graph=ga, workers=workers)
+    t_routes = time.perf_counter() - t1
+    total = int(version.stage_info("routes")["total"])
+    out = ch.record(base)
+    out.update({
+        "builder": "full",
+        "rebuilt_start_nodes": int(ga.n_nodes),
+        "routes": {"total": total, "reused": 0, "enumerated": total},
+        "seconds": {"match": round(ch.seconds, 3), "routes": round(t_routes, 3),
+                    "total": round(time.perf_counter() - t0, 3)},
+    })
+    return out

@@ -20,7 +20,8 @@ _REV = np.array([int(format(i, f"0{FINE_BITS}b")[::-1], 2) for i in range(FINE)]
 
 
 @njit(inline="always")
-def _mix(x):
+def mix64(x):
+    """splitmix64's finaliser of a uint64 (the bucket hash)."""
     z = x + np.uint64(0x9E3779B97F4A7C15)
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
@@ -30,7 +31,7 @@ def _mix(x):
 @njit(inline="always")
 def fine_of(tp):
     """Bit-reversed low FINE_BITS of splitmix64(tp)."""
-    return _REV[_mix(tp) & np.uint64(FINE - 1)]
+    return _REV[mix64(tp) & np.uint64(FINE - 1)]
 
 
 @njit(cache=True, nogil=True)
@@ -224,6 +225,21 @@ def range_pass(indptr, dst, turn, loc, bsd, n_loc, lo, hi, m, mode, fine_counts,
     visited = np.zeros(n_loc, np.bool_)
     counts = np.zeros(m, np.int64)
     for s in range(lo, hi):
+        if dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows,
+               fine_counts, stats, sel):
+            return s
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def list_pass(indptr, dst, turn, loc, bsd, n_loc, starts, lo, hi, m, mode, fine_counts, pos,
+              rows, stats, sel):
+    """``dfs`` from the start nodes ``starts[lo:hi]`` (any ids, in that order); returns the
+    first start node whose route key overflows, or -1."""
+    visited = np.zeros(n_loc, np.bool_)
+    counts = np.zeros(m, np.int64)
+    for i in range(lo, hi):
+        s = starts[i]
         if dfs(indptr, dst, turn, loc, bsd, visited, s, m, mode, counts, pos, rows,
                fine_counts, stats, sel):
             return s
