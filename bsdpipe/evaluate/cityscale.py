@@ -147,6 +147,11 @@ class Simulation:
     q_junction: float | None = None
     q_gap: float | None = None
 
+    heading_noise_deg: float = 5.0
+    compass_noise_deg: float = 15.0  # per capture
+    compass_bias_deg: float = 5.0  # per route (a constant offset drawn once per route)
+    odometry_noise_m: float = 0.5
+
     def layer_q(self, name: str) -> float:
         return float(self.q_layers.get(name, self.q_layer))
 
@@ -155,10 +160,6 @@ class Simulation:
         """(junction, gap) accuracy of the simulated BSD bits."""
         return (float(self.q if self.q_junction is None else self.q_junction),
                 float(self.q if self.q_gap is None else self.q_gap))
-    heading_noise_deg: float = 5.0
-    compass_noise_deg: float = 15.0  # per capture
-    compass_bias_deg: float = 5.0  # per route (a constant offset drawn once per route)
-    odometry_noise_m: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -98,17 +98,22 @@ def _near(loc_xy: np.ndarray, geoms: list, radius: float) -> np.ndarray:
     return out
 
 
-def _geoms(version: Any, kind: str) -> list:
-    """Metric geometries of one feature kind (points, lines, areas)."""
-    import shapely
-
+def _source_features(version: Any) -> tuple[Features, LocalProjection]:
+    """The features of the OSM file the version's map was built from, and the map's metric
+    projection."""
     mj = _map_json(version)
     src = (mj.get("info") or {}).get("source")
     if not src:
         raise WarehouseError(f"{version.stage_path('map') / 'map.json'}: no info.source; the "
                              "map layers cannot find the OSM file. Rebuild the city.")
-    f = _features(str(src))
-    proj = LocalProjection(mj["crs"])
+    return _features(str(src)), LocalProjection(mj["crs"])
+
+
+def _geoms(version: Any, kind: str) -> list:
+    """Metric geometries of one feature kind (points, lines, areas)."""
+    import shapely
+
+    f, proj = _source_features(version)
     kinds = np.asarray(f.point_kind)
     sel = np.flatnonzero(kinds == kind) if kinds.size else np.zeros(0, int)
     out = []
@@ -136,8 +141,7 @@ def lanes_band(version: Any, ga: GraphArrays) -> np.ndarray:
     """(N,) uint8 lane band of every node (module docstring)."""
     import polars as pl
 
-    mj = _map_json(version)
-    f = _features(str((mj.get("info") or {}).get("source")))
+    f, _ = _source_features(version)
     locs = _locations(version)
     roads = pl.read_parquet(version.stage_path("map") / "roads.parquet",
                             columns=["segment_id", "oneway"])
@@ -193,10 +197,8 @@ def open_sides(version: Any, ga: GraphArrays) -> np.ndarray:
     2 = right."""
     import shapely
 
-    mj = _map_json(version)
-    f = _features(str((mj.get("info") or {}).get("source")))
     ga.require("heading", what="the open-ground layer (left / right of travel)")
-    proj = LocalProjection(mj["crs"])
+    f, proj = _source_features(version)
     areas = []
     for w in f.open_areas:
         g = shapely.from_wkb(w)
