@@ -142,11 +142,12 @@ def one_city(version, a):
     qw = pack_descriptors(bsd)
     runs = np.array([np.subtract(*ix.run(int(tp))[::-1]) for s_ in sets for tp in s_[1]])
     out["rows_with_pattern_median"] = float(np.median(runs))
-    ff = P.FaissFlat(ix, threads=1)
     bk = P.BKTreeForest(ix) if a.bktree else None
+    ff = None if a.no_faiss else P.FaissFlat(ix, threads=1)
     X.set_threads(1)
     faiss.omp_set_num_threads(1)
-    names = ["index_turns", "faiss_turns"] + (["bk_turns"] if bk is not None else [])
+    names = (["index_turns"] + (["faiss_turns"] if ff is not None else [])
+             + (["bk_turns"] if bk is not None else []))
     lat = {nm: [] for nm in names}
     passes = {nm: [] for nm in names}
     agree = {"faiss": 0, "bk": 0}
@@ -160,11 +161,11 @@ def one_city(version, a):
             t0 = time.perf_counter()
             s, p, h = ix.query(pqw[i], tp, k)
             t1 = time.perf_counter()
-            d = ff.query(pqw[i], tp, k)
-            t2 = time.perf_counter()
             cur["index_turns"].append(t1 - t0)
-            cur["faiss_turns"].append(t2 - t1)
-            agree["faiss"] += np.array_equal(d, h)
+            if ff is not None:
+                d = ff.query(pqw[i], tp, k)
+                cur["faiss_turns"].append(time.perf_counter() - t1)
+                agree["faiss"] += np.array_equal(d, h)
             if bk is not None:
                 t3 = time.perf_counter()
                 got = bk.query(pqw[i], tp, k)
@@ -187,7 +188,8 @@ def one_city(version, a):
         passes.setdefault("index_turns_stream", []).append(_p50(cur))
     out.update({nm: _p50(v) for nm, v in lat.items()})
     out["turns_pass_p50s"] = passes
-    out["faiss_agree"] = f"{agree['faiss']}/{nq * a.repeats}"
+    if ff is not None:
+        out["faiss_agree"] = f"{agree['faiss']}/{nq * a.repeats}"
     if bk is not None:
         out["bk_agree"] = f"{agree['bk']}/{nq * a.repeats}"
         out["bk_visited_share_median"] = round(float(np.median(visited)), 3)
@@ -224,7 +226,8 @@ def one_city(version, a):
     xor_all(flat[:8])
     na = min(nq, a.any_queries)
     lat = {f"index_any_{th}t": [] for th in (1, a.threads)}
-    lat["faiss_any_1t"] = []
+    if ff is not None:
+        lat["faiss_any_1t"] = []
     xor_s = []
     for i in range(na):
         t0 = time.perf_counter()
@@ -238,9 +241,10 @@ def one_city(version, a):
             ix.query(qw[i], None, k)
             lat[f"index_any_{th}t"].append(time.perf_counter() - t0)
             X.PARALLEL_MIN_ROWS = old
-        t0 = time.perf_counter()
-        ff.query(qw[i], None, k)
-        lat["faiss_any_1t"].append(time.perf_counter() - t0)
+        if ff is not None:
+            t0 = time.perf_counter()
+            ff.query(qw[i], None, k)
+            lat["faiss_any_1t"].append(time.perf_counter() - t0)
     out.update({nm: _p50(v) for nm, v in lat.items()})
     out["index_any_1t_over_xor_pairs_median"] = round(float(np.median(
         np.array(lat["index_any_1t"]) / np.array(xor_s))), 2)
@@ -283,7 +287,8 @@ def one_city(version, a):
     out["floor_any_ms"] = round(ix.words.nbytes / (bw * 1e9) * 1000, 3)
     for th in (1, a.threads):
         out[f"index_any_{th}t_vs_floor"] = round(out[f"index_any_{th}t"] / out["floor_any_ms"], 2)
-    out["faiss_any_1t_vs_floor"] = round(out["faiss_any_1t"] / out["floor_any_ms"], 2)
+    if "faiss_any_1t" in out:
+        out["faiss_any_1t_vs_floor"] = round(out["faiss_any_1t"] / out["floor_any_ms"], 2)
     out["load_avg_end"] = round(os.getloadavg()[0], 2)
     del ix
     S.clear_cache()
@@ -360,12 +365,12 @@ def markdown(res) -> str:
             f"| {c} ({x['rows']:,}; {x['rows_with_pattern_median']:g}) | "
             f"{_ms(x['index_turns_stream'])} / {_ms(x['index_turns'])}{rel} | "
             f"{_ms(x.get('bk_turns'))} ({x.get('bk_visited_share_median', 0):.0%}) | "
-            f"{_ms(x['faiss_turns'])} | {_ms(x['duckdb_turns'])} ({plan['files']}, "
+            f"{_ms(x.get('faiss_turns'))} | {_ms(x['duckdb_turns'])} ({plan['files']}, "
             f"{plan['row_groups'].replace(' ', '')}) | {x['index_batch_qps_1t']:,} / "
             f"{x['index_batch_qps_2t']:,} | {_ms(x['index_any_1t'])} / {_ms(x['index_any_2t'])} "
             f"({x['index_any_1t_vs_floor']}x / {x['index_any_2t_vs_floor']}x of "
-            f"{x['floor_any_ms']:.3g} ms) | {_ms(x['faiss_any_1t'])} "
-            f"({x['faiss_any_1t_vs_floor']}x) | {mh} | {_ms(x.get('duckdb_any'))} | "
+            f"{x['floor_any_ms']:.3g} ms) | {_ms(x.get('faiss_any_1t'))} "
+            f"({x.get('faiss_any_1t_vs_floor', '-')}x) | {mh} | {_ms(x.get('duckdb_any'))} | "
             f"{x['load_avg_start']}-{x['load_avg_end']} |")
     rows += ["", "| city | rows of the query's pattern | distance to its own route | k-th best "
              "(p10-p90) | pattern median | run within the k-th best | MIH 2 / 4 / 8 blocks: "
@@ -395,6 +400,9 @@ def main() -> None:
     ap.add_argument("--flip", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bktree", action="store_true")
+    ap.add_argument("--no-faiss", action="store_true",
+                    help="leave faiss flat out (its codes add 20 B a row at n = 40: at 500x "
+                    "London run it apart from the BK-tree)")
     ap.add_argument("--multihash-max", type=int, default=20_000_000,
                     help="largest row count for faiss IndexBinaryMultiHash (0: never)")
     ap.add_argument("--nhash", type=int, default=4)

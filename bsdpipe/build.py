@@ -212,6 +212,26 @@ def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
                            workers=workers or min(2, os.cpu_count() or 1))
 
 
+def route_pass_count(plan: BuildPlan, workers: int = 1) -> int:
+    """Passes of the task-cut pass builder (``bsdpipe.stages.passtasks``; planned once, the
+    counts searched with ``workers`` threads)."""
+    from bsdpipe.stages import passtasks
+
+    return passtasks.pass_count(plan.version, plan.cfg, workers=workers)
+
+
+def step_route_pass(plan: BuildPlan, index: int, workers: int = 1) -> Path:
+    from bsdpipe.stages import passtasks
+
+    return passtasks.build_pass(plan.version, plan.cfg, index, workers=workers)
+
+
+def step_routes_finalize_passes(plan: BuildPlan, pass_paths: list[Path]) -> Path:
+    from bsdpipe.stages import passtasks
+
+    return passtasks.finalize(plan.version, plan.cfg, pass_paths)
+
+
 def step_routes(plan: BuildPlan, workers: int = 1) -> Path:
     """The routes stage in one process, without scratch files (``bsdpipe.stages.passes``:
     the same files as the shard tasks + finalize that distributed flows run)."""

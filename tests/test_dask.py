@@ -93,7 +93,7 @@ def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_pa
     with _Sampler() as s:
         out = flow_build.with_options(task_runner=runner)(
             city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
-            bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path))
+            bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path), routes_builder="shards")
     assert out["skipped"] is False and out["version"] == "v0001"
 
     v = Warehouse(tmp_path).current("london-small")
@@ -110,3 +110,47 @@ def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_pa
     assert len(workers) >= 2, f"expected 2 Dask worker processes, saw {s.seen}"
     left = _wait_gone(set(workers))
     assert not left, f"processes left after the Dask flow: {[workers[p] for p in left]}"
+
+
+def test_stitch_flow_runs_its_passes_on_dask_with_the_one_process_files(harness, tmp_path,
+                                                                        london_small,
+                                                                        monkeypatch):
+    """``flows/stitch_city.py --dask local:2``: the pass tasks (a plan of several passes, made
+    beforehand with a small row limit and read from disk by the workers) give the files,
+    content hash and partition hash of ``bsdpipe stitch`` in one process (one pass)."""
+    import shutil
+
+    from scale_helpers import file_digests
+
+    from bsdpipe import stitching
+    from bsdpipe.stages import passtasks
+    from bsdpipe.stages import routes as R
+    from bsdpipe.store.warehouse import Version
+    from flows.build_city import runner_for
+    from flows.stitch_city import stitch_city
+
+    wh = {k: tmp_path / k for k in ("one", "dask")}  # one city name: the files name it
+    for w in wh.values():
+        shutil.copytree(london_small.path.parent, w / "london-small", symlinks=True)
+    one = stitching.plan_stitch(wh["one"], "st", ["london-small"], 4)
+    stitching.step_graph(one)
+    stitching.step_routes(one, workers=2)
+    ref = stitching.publish(one)
+    assert ref["passes"] == 1 and ref["routes"] > 4 * R.routes_info(london_small)["total"]
+
+    p = stitching.plan_stitch(wh["dask"], "st", ["london-small"], 4)
+    stitching.step_graph(p)
+    monkeypatch.setattr(passtasks, "pass_rows_limit", lambda cfg: ref["routes"] // 5)
+    n = len(passtasks.plan(p.version, p.cfg)["passes"])
+    assert n >= 5
+    with _Sampler() as s:
+        out = stitch_city.with_options(task_runner=runner_for("local:2"))(
+            city="st", sources=["london-small"], tiles=4, warehouse=str(wh["dask"]))
+    assert out["passes"] == n and out["builder"] == "stages.passtasks"
+    assert out["routes"] == ref["routes"] and out["files"] == ref["files"]
+    a, b = Version(out["path"]), Version(ref["path"])
+    assert file_digests(a) == file_digests(b)
+    assert R.content_hash(a) == R.content_hash(b)
+    assert R.partition_hash(a, workers=2) == R.partition_hash(b)
+    workers = {q: c for q, c in s.seen.items() if "multiprocessing.spawn" in c}
+    assert len(workers) >= 2, f"expected 2 Dask worker processes, saw {s.seen}"

@@ -55,7 +55,7 @@ def test_build_city_on_external_dask_cluster(harness, tmp_path, london_small):
             with get_task_stream(client=cl) as stream:
                 out = flow_build.with_options(task_runner=runner_for(c.address))(
                     city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
-                    bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path))
+                    bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path), routes_builder="shards")
         # the flow's tasks ran on the cluster's two worker processes
         ran_on = {t["worker"] for t in stream.data}
         assert len(ran_on) == 2, ran_on

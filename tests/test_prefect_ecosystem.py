@@ -80,7 +80,8 @@ def test_dask_build_reports_to_one_api_with_logs_and_artifacts(api, tmp_path, lo
     cmd = [sys.executable, str(REPO / "flows" / "build_city.py"), "--city", "eco-dask",
            "--osm", str(extract("london")),
            "--bbox=" + ",".join(str(x) for x in LONDON_SMALL_BBOX), "--config", str(cfg),
-           "--warehouse", str(tmp_path / "wh"), "--dask", "local:2"]
+           "--warehouse", str(tmp_path / "wh"), "--dask", "local:2",
+           "--routes-builder", "shards"]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)

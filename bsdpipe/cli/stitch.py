@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import resource
 import time
@@ -13,68 +11,31 @@ from bsdpipe.cli import command
 
 
 def _handler(args) -> dict[str, Any]:
-    from bsdpipe.core.config import Config
+    from bsdpipe import stitching
     from bsdpipe.core.errors import InputError
-    from bsdpipe.stages import passes, stitch
-    from bsdpipe.stages.routes import content_hash, routes_info
-    from bsdpipe.store.warehouse import Warehouse, now_iso
+    from bsdpipe.stages.routes import content_hash, partition_hash
 
-    names = [s for s in args.sources.split(",") if s]
-    if not names:
-        raise InputError("--sources: name at least one city of the warehouse, e.g. "
-                         "london,munich,monaco,nyc.")
-    if args.tiles < 1:
-        raise InputError(f"--tiles must be an integer >= 1, got {args.tiles}.")
     if args.workers < 1:
         raise InputError(f"--workers must be an integer >= 1, got {args.workers}.")
-    wh = Warehouse(args.warehouse)
-    srcs = [(n, wh.current(n)) for n in names]
-    cfg = Config().replace(routes={"memory_mb": args.memory_mb})
-    digest = hashlib.sha256(json.dumps({
-        "sources": [(n, v.manifest().get("build_digest"), v.name) for n, v in srcs],
-        "tiles": args.tiles, "cols": args.cols, "routes": cfg.to_dict()["routes"]},
-        sort_keys=True).encode()).hexdigest()[:16]
-    city = wh.city(args.city)
-    v = city.build_dir(digest)
+    names = [s for s in args.sources.split(",") if s]
+    plan = stitching.plan_stitch(args.warehouse, args.city, names, args.tiles, args.cols,
+                                 args.memory_mb)
     t0 = time.perf_counter()
-    timings = {}
-    if not v.has_stage("graph"):
-        info = stitch.stitch_stage(v, srcs, args.tiles, args.cols)
-        timings["graph"] = round(time.perf_counter() - t0, 3)
-    else:
-        info = v.manifest()["stages"]["graph"]
-    t1 = time.perf_counter()
-    passes.build_routes(v, cfg, workers=args.workers)
-    timings["routes"] = round(time.perf_counter() - t1, 3)
-    timings["total"] = round(time.perf_counter() - t0, 3)
-    v.update_manifest(timings=timings, finished=now_iso(), config={"routes": cfg.to_dict()["routes"]})
-    pub = city.publish(v, keep=1)
-    ri = routes_info(pub)
-    out = {"city": args.city, "version": pub.name, "path": str(pub.path),
-           "tiles": args.tiles, "sources": names, "locations": info["locations"],
-           "nodes": info["nodes"], "edges": info["edges"],
-           "border_links": info["stitched"]["border_links"], "routes": ri["total"],
-           "routes_per_length": {n: ri["lengths"][str(n)]["rows"] for n in (1, 5, 10, 20, 30, 40)
-                                 if str(n) in ri["lengths"]},
-           "bytes": ri["bytes"], "bytes_per_route": ri["bytes_per_route"], "files": ri["files"],
-           "rows_per_file_median": _median_rows(ri), "passes": ri.get("n_passes"),
-           "timings_s": timings, "split_cpu_s": ri.get("split_cpu_seconds"),
-           "count_s": ri.get("count_seconds"), "max_pass_rows": ri.get("max_pass_rows"),
-           "cpu_s": round(sum(os.times()[:2]), 1),
-           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-           "memory_mb_setting": args.memory_mb, "workers": args.workers}
+    stitching.step_graph(plan)
+    stitching.step_routes(plan, workers=args.workers)
+    out = stitching.publish(plan, {"total": round(time.perf_counter() - t0, 3)})
+    out.update(cpu_s=round(sum(os.times()[:2]), 1), workers=args.workers,
+               peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1))
+    pub = plan.city.current()
     if args.hash:
         t = time.perf_counter()
         out["content_hash"] = content_hash(pub)
         out["hash_s"] = round(time.perf_counter() - t, 2)
+    if args.partition_hash:
+        t = time.perf_counter()
+        out["partition_hash"] = partition_hash(pub, workers=args.workers)
+        out["partition_hash_s"] = round(time.perf_counter() - t, 2)
     return out
-
-
-def _median_rows(ri: dict[str, Any]) -> int:
-    import statistics
-
-    rows = [r for e in ri["lengths"].values() for r in e["buckets"].values()]
-    return int(statistics.median(rows)) if rows else 0
 
 
 def _render(r: dict[str, Any]) -> str:
@@ -101,4 +62,7 @@ def register(sub) -> None:
     p.add_argument("--cols", type=int, default=None, help="grid columns (default: square)")
     p.add_argument("--workers", type=int, default=2, help="route shard / finalize threads")
     p.add_argument("--memory-mb", type=int, default=4096, help="routes.memory_mb setting")
-    p.add_argument("--hash", action="store_true", help="also compute the content hash")
+    p.add_argument("--hash", action="store_true", help="also compute the content hash (holds "
+                   "the largest length's rows in memory: up to 10^8 routes of a length)")
+    p.add_argument("--partition-hash", action="store_true",
+                   help="also compute the partition hash (streams one file at a time: any size)")

@@ -297,13 +297,21 @@ def build_index(n: int, n_buckets: int, bucket_tables: list[tuple[int, Any]]) ->
     Rows of a bucket are put in (tp, start, path) order (the files' own order; sorted here when
     a bucket is not, e.g. several files per bucket), so each pattern's rows are one run in
     (start, path) order: the turn-filtered kernel breaks ties by row index."""
-    from bsdpipe.stages.routes import bucket_of
-
-    w = (4 * n + 63) // 64
     by_bucket: dict[int, list[Any]] = {}
     for b, t in bucket_tables:
         by_bucket.setdefault(int(b), []).append(t)
-    total = sum(t.num_rows for _, t in bucket_tables)
+    counts = {b: sum(t.num_rows for t in tabs) for b, tabs in by_bucket.items()}
+    return fill_index(n, n_buckets, counts, lambda b: by_bucket.get(b, []))
+
+
+def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIndex:
+    """A LengthIndex whose arrays are allocated once from the rows per bucket (``counts``) and
+    filled one bucket at a time: ``read(b)`` returns bucket b's tables, which are dropped
+    before the next bucket is read (loading holds the index plus one bucket)."""
+    from bsdpipe.stages.routes import bucket_of
+
+    w = (4 * n + 63) // 64
+    total = int(sum(counts.values()))
     words = np.empty((total, w), np.uint64)
     start = np.empty(total, np.uint32)
     path = np.empty(total, np.uint64)
@@ -311,11 +319,16 @@ def build_index(n: int, n_buckets: int, bucket_tables: list[tuple[int, Any]]) ->
     key_lo = np.zeros(n_buckets + 1, np.int64)
     pos = 0
     for b in range(n_buckets):
-        tabs = by_bucket.get(b, [])
-        m = sum(t.num_rows for t in tabs)
+        m = int(counts.get(b, 0))
         if m:
+            tabs = read(b)
+            got_rows = sum(t.num_rows for t in tabs)
+            if got_rows != m:
+                raise SchemaError(f"routes of length {n}, bucket {b}: {got_rows} rows read, "
+                                  f"{m} expected; rebuild the routes.")
             cols = {c: np.concatenate([t.column(c).to_numpy() for t in tabs])
                     for c in ("start", "path", "tp", "d0", "d1", "d2")[: 3 + w]}
+            del tabs
             tp = cols["tp"]
             if not _tp_start_path_sorted(tp, cols["start"], cols["path"]):
                 o = np.lexsort((cols["path"], cols["start"], tp))
@@ -335,6 +348,7 @@ def build_index(n: int, n_buckets: int, bucket_tables: list[tuple[int, Any]]) ->
             keys_parts.append(tp[heads])
             run_parts.append(heads + pos)
             pos += m
+            del cols, tp
         key_lo[b + 1] = key_lo[b] + (len(keys_parts[-1]) if m else 0)
     keys = np.concatenate(keys_parts) if keys_parts else np.empty(0, np.uint64)
     run_lo = np.r_[np.concatenate(run_parts) if run_parts else np.empty(0, np.int64),
@@ -372,23 +386,37 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     files = length_files(stage, n)
     w = (4 * n + 63) // 64
     cols = list(ROUTE_COLUMNS[: 3 + w])
-    tables = []
-    for f in files:
+    by_bucket: dict[int, list[Path]] = {}
+    counts: dict[int, int] = {}
+    for f in files:  # row counts from the footers; the rows are read one bucket at a time
         try:
-            t = pq.read_table(f, columns=cols)
+            meta = pq.ParquetFile(f)
+            schema = meta.schema_arrow
         except (OSError, ValueError) as e:
             raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the city.") from None
-        bad = [f"{c}: {t.schema.field(c).type} (want {_ROUTE_TYPES[c]})" for c in cols
-               if str(t.schema.field(c).type) != _ROUTE_TYPES[c]]
+        bad = [f"{c}: {schema.field(c).type} (want {_ROUTE_TYPES[c]})" for c in cols
+               if schema.get_field_index(c) < 0 or str(schema.field(c).type) != _ROUTE_TYPES[c]]
         if bad:
             raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
-        tables.append((_bucket_of_file(f), t))
-    rows = sum(t.num_rows for _, t in tables)
+        b = _bucket_of_file(f)
+        by_bucket.setdefault(b, []).append(f)
+        counts[b] = counts.get(b, 0) + meta.metadata.num_rows
+    rows = sum(counts.values())
     if rows != stage.rows(n):
         raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files but the "
                              f"manifest records {stage.rows(n)}; rebuild the city.")
-    ix = build_index(n, stage.n_buckets(n), tables)
-    del tables
+
+    def read(b: int) -> list[Any]:
+        out = []
+        for f in by_bucket[b]:
+            try:
+                out.append(pq.read_table(f, columns=cols))
+            except (OSError, ValueError) as e:
+                raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the "
+                                     f"city.") from None
+        return out
+
+    ix = fill_index(n, stage.n_buckets(n), counts, read)
     pa.default_memory_pool().release_unused()  # the Parquet buffers: not held by the index
     log.debug("index of length %d: %d routes, %.1f MB", n, ix.rows, ix.nbytes / 1e6)
     with _lock:

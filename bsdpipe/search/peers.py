@@ -28,11 +28,16 @@ from bsdpipe.search.index import LengthIndex, hamming_row, merge_topk
 _U64 = np.uint64
 
 
-def descriptor_bytes(ix: LengthIndex) -> np.ndarray:
-    """(rows, ceil(4n / 8)) uint8: the packed descriptor bits in faiss's byte layout."""
+def descriptor_bytes(ix: LengthIndex, lo: int = 0, hi: int | None = None) -> np.ndarray:
+    """(rows, ceil(4n / 8)) uint8: the packed descriptor bits of rows [lo, hi) in faiss's
+    byte layout."""
     nbytes = (4 * ix.n + 7) // 8
-    b = np.ascontiguousarray(ix.words).view(np.uint8).reshape(ix.rows, -1)
+    w = np.ascontiguousarray(ix.words[lo:hi])
+    b = w.view(np.uint8).reshape(w.shape[0], -1)
     return np.ascontiguousarray(b[:, :nbytes])
+
+
+ADD_CHUNK_ROWS = 1 << 22  # rows handed to faiss per add: a bounded copy beside its codes
 
 
 def query_bytes(q: np.ndarray, n: int) -> np.ndarray:
@@ -57,7 +62,8 @@ class FaissFlat:
         self.ix = ix
         self.d = 8 * ((4 * ix.n + 7) // 8)
         self.index = faiss.IndexBinaryFlat(self.d)
-        self.index.add(descriptor_bytes(ix))
+        for lo in range(0, ix.rows, ADD_CHUNK_ROWS):
+            self.index.add(descriptor_bytes(ix, lo, lo + ADD_CHUNK_ROWS))
         self._faiss = faiss
 
     def query(self, q: np.ndarray, tp: int | None, k: int) -> np.ndarray:

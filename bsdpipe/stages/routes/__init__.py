@@ -69,6 +69,7 @@ from bsdpipe.stages.routes.pack import (  # noqa: F401
 from bsdpipe.stages.routes.read import (  # noqa: F401
     content_hash,
     disk_usage,
+    partition_hash,
     route_files,
     routes_info,
     routes_table,

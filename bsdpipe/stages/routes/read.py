@@ -68,6 +68,46 @@ def content_hash(version: Version) -> str:
     return h.hexdigest()
 
 
+def partition_hash(version: Version, workers: int = 1) -> str:
+    """sha256 over every (length, bucket) partition's rows in file order (sorted by tp, start,
+    path), one file in memory at a time: independent of how the build was cut (shards,
+    passes, tasks, processes) and of the files' compression, but not of the bucket layout,
+    which ``content_hash`` ignores. For stages too large for ``content_hash`` (which holds
+    a whole length's rows)."""
+    info = routes_info(version)
+    parts = [(int(n), int(b), int(rows)) for n, e in info["lengths"].items()
+             for b, rows in e["buckets"].items()]
+    parts.sort()
+
+    def one(part: tuple[int, int, int]) -> str:
+        length, b, rows = part
+        files = route_files(version, length, b)
+        h = hashlib.sha256()
+        got = 0
+        for f in files:
+            t = pq.read_table(f, columns=list(COLUMNS))
+            got += t.num_rows
+            for c in COLUMNS:
+                a = t.column(c).to_numpy()
+                h.update(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes())
+        if got != rows:
+            raise WarehouseError(f"{version.path}: routes of length {length}, bucket {b}: "
+                                 f"{got} rows in the files, the manifest records {rows}.")
+        return h.hexdigest()
+
+    if workers > 1 and len(parts) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as ex:
+            digests = list(ex.map(one, parts))
+    else:
+        digests = [one(p) for p in parts]
+    h = hashlib.sha256()
+    for (length, b, rows), d in zip(parts, digests):
+        h.update(f"length={length};bucket={b};rows={rows};{d}\n".encode())
+    return h.hexdigest()
+
+
 def disk_usage(version: Version) -> dict[str, Any]:
     """Bytes of the routes stage on disk (all files) and per route."""
     root = version.stage_path("routes")

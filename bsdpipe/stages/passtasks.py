@@ -1,0 +1,304 @@
+"""The pass builder (``bsdpipe.stages.passes``) cut into tasks for a cluster: one plan, one
+task per pass, one finalize.
+
+A pass needs only the graph and the counts: it searches every start node, keeps the rows of
+its (length, bucket) partitions and writes them. So passes are independent, and each can run
+in its own process on any machine that sees the warehouse folder:
+
+1. :func:`plan` counts the routes per (start-node chunk, length, fine bucket) and fixes
+   ``n_buckets`` per length and the partitions of every pass, exactly as the one-process
+   builder does; the counts (``cells.npy``) and the plan (``plan.json``) are kept in the
+   version's scratch folder, written once (atomically), read by every task.
+2. :func:`build_pass` runs pass ``index``: the search into a buffer of the pass's rows, then
+   the sort and the writer of the one-process builder, into
+   ``<scratch>/passes-<digest>/pass-IIIII-of-NNNNN/length=NN/bucket=BB/part-0.parquet``. The
+   folder appears atomically with a ``done.json`` (its partitions, rows, bytes, largest
+   radix, CPU seconds); a finished pass is skipped on a rerun, so a killed flow resumes.
+3. :func:`finalize` checks that every pass of the plan is done for this graph and config,
+   moves the partition files into the routes stage (a rename each: nothing is rewritten) and
+   records the stage, atomically.
+
+The files are the one-process builder's byte for byte (same rows, sort, writer and file
+metadata; the pass plan decides only which partitions share a search), so the content hash
+is the same too (tests). Memory per task: its pass buffer (at most ``pass_rows_limit`` rows
+of 48 bytes, half of ``routes.memory_mb``), the graph arrays (cached per process) and one
+partition being written; a cluster of W workers holds W passes at once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import resource
+import shutil
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from bsdpipe.core.config import Config
+from bsdpipe.core.errors import InputError, WarehouseError, raise_all
+from bsdpipe.stages.passes import (
+    CHUNKS_PER_WORKER,
+    Unit,
+    count_cells,
+    csr_arrays,
+    map_threads,
+    pass_layout,
+    pass_rows_limit,
+    plan_passes,
+)
+from bsdpipe.stages.routedfs import FINE, ROW_WORDS, range_pass, sorted_columns
+from bsdpipe.stages.routes import (
+    BUCKET_HASH,
+    COLUMNS,
+    FORMAT_VERSION,
+    SCHEMA,
+    WORK_DIR,
+    check_max_len,
+    drop_work,
+    graph_for,
+    n_buckets_for,
+    routes_digest,
+    writer_kwargs,
+)
+from bsdpipe.stages.shards import record_results, write_bucket
+from bsdpipe.store import layout
+from bsdpipe.store.warehouse import Version
+
+log = logging.getLogger("bsdpipe.stages.routes.passtasks")
+
+
+def _root(version: Version, digest: str) -> Path:
+    return version.stage_path(WORK_DIR) / f"passes-{digest}"
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}-{os.getpid()}-{threading.get_ident()}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def plan(version: Version, cfg: Config, graph: Any = None, workers: int = 1) -> dict[str, Any]:
+    """The pass plan of a version: computed once (``workers`` threads count), kept in the
+    scratch folder with its counts. Keys: ``digest``, ``chunks``, ``n_buckets``,
+    ``rows_per_length``, ``passes`` (lists of [length, bucket, fine a, fine b, rows]),
+    ``pass_rows_limit``, ``count_seconds``, ``count_cpu_seconds``."""
+    ga = graph_for(version, graph)
+    m = check_max_len(cfg.routes.max_len)
+    digest = routes_digest(ga, cfg)
+    root = _root(version, digest)
+    p = root / "plan.json"
+    if p.is_file():
+        return json.loads(p.read_text())
+    t0 = time.perf_counter()
+    cpu0 = sum(os.times()[:2])
+    nch = max(1, min(ga.n_nodes, CHUNKS_PER_WORKER * max(1, workers)))
+    bounds = np.arange(nch + 1, dtype=np.int64) * ga.n_nodes // nch
+    cells = count_cells(ga, m, bounds, max(1, workers))
+    totals = cells.sum(axis=0, dtype=np.int64)
+    rows_per_len = totals.sum(axis=1).tolist()
+    nbs: dict[int, int] = {}
+    for length in range(1, m + 1):
+        if rows_per_len[length - 1]:
+            nb = n_buckets_for(length, int(rows_per_len[length - 1]), cfg.routes)
+            if FINE % nb:
+                raise WarehouseError(f"n_buckets {nb} does not divide the {FINE} fine buckets.")
+            nbs[length] = nb
+    limit = pass_rows_limit(cfg)
+    passes = plan_passes(totals, nbs, limit)
+    info = {"digest": digest, "chunks": nch, "n_nodes": int(ga.n_nodes),
+            "n_buckets": {str(k): v for k, v in nbs.items()},
+            "rows_per_length": [int(x) for x in rows_per_len],
+            "passes": [[list(map(int, u)) for u in units] for units in passes],
+            "pass_rows_limit": limit,
+            "count_seconds": round(time.perf_counter() - t0, 3),
+            "count_cpu_seconds": round(sum(os.times()[:2]) - cpu0, 3)}
+    root.mkdir(parents=True, exist_ok=True)
+    _write_atomic(root / "cells.npy", lambda t: np.save(open(t, "wb"), cells))
+    _write_atomic(p, lambda t: t.write_text(json.dumps(info)))
+    log.info("routes plan: %d routes, %d passes (<= %d rows each), counted in %.1fs",
+             sum(rows_per_len), len(passes), limit, info["count_seconds"])
+    return info
+
+
+def pass_count(version: Version, cfg: Config, graph: Any = None, workers: int = 1) -> int:
+    return len(plan(version, cfg, graph, workers)["passes"])
+
+
+def _name(index: int, n: int) -> str:
+    return f"pass-{index:05d}-of-{n:05d}"
+
+
+def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
+               workers: int = 1) -> Path:
+    """Run pass ``index`` of the plan into its scratch folder (atomic; skipped when done);
+    ``workers`` threads search and write."""
+    ga = graph_for(version, graph)
+    pl_ = plan(version, cfg, ga, workers)
+    n = len(pl_["passes"])
+    if not 0 <= index < n:
+        raise InputError(f"pass index {index} outside 0..{n - 1}.")
+    root = _root(version, pl_["digest"])
+    final = root / _name(index, n)
+    if (final / "done.json").is_file():
+        return final
+    for old in root.glob(f".inprogress-{final.name}-*"):
+        shutil.rmtree(old, ignore_errors=True)
+    tmp = root / f".inprogress-{final.name}-{os.getpid()}-{threading.get_ident()}"
+    tmp.mkdir(parents=True)
+    t0 = time.perf_counter()
+    try:
+        info = _run_pass(version, cfg, ga, pl_, index, tmp, max(1, workers))
+        info["seconds"] = round(time.perf_counter() - t0, 3)
+        info["process_peak_rss_mb"] = round(
+            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        (tmp / "done.json").write_text(json.dumps(info))
+        if final.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("routes pass %d/%d: %d partitions, %d rows, %.1fs", index + 1, n,
+             len(info["results"]), sum(r[2] for r in info["results"]), info["seconds"])
+    return final
+
+
+def _run_pass(version: Version, cfg: Config, ga: Any, pl_: dict[str, Any], index: int,
+              out: Path, workers: int) -> dict[str, Any]:
+    m = check_max_len(cfg.routes.max_len)
+    cells = np.load(_root(version, pl_["digest"]) / "cells.npy")
+    nch = int(pl_["chunks"])
+    if cells.shape != (nch, m, FINE):
+        raise WarehouseError(f"{version.path}: the route counts of the pass plan have shape "
+                             f"{cells.shape}, expected {(nch, m, FINE)}; remove the scratch "
+                             f"folder {version.stage_path(WORK_DIR)} and rebuild.")
+    bounds = np.arange(nch + 1, dtype=np.int64) * ga.n_nodes // nch
+    units: list[Unit] = [tuple(u) for u in pl_["passes"][index]]  # type: ignore[misc]
+    pos, starts = pass_layout(cells, units)
+    sel = np.full((m, FINE), -1, np.int32)
+    for i, (length, _, a, b, _) in enumerate(units):
+        sel[length - 1, a:b] = i
+    depth = max(u[0] for u in units)
+    rows = sum(u[4] for u in units)
+    buf = np.empty((max(rows, 1), ROW_WORDS), np.uint64)
+    indptr, dst, turn, loc, bsd, n_loc = csr_arrays(ga)
+    dummy = np.zeros((1, 1), np.int64)
+    stats = np.ones(nch, np.uint64)
+    lock = threading.Lock()
+    split = {"search": 0.0, "sort": 0.0, "write": 0.0}
+
+    def search(c: int) -> None:
+        c0 = time.thread_time()
+        st = np.ones(1, np.uint64)
+        range_pass(indptr, dst, turn, loc, bsd, n_loc, int(bounds[c]), int(bounds[c + 1]),
+                   depth, 3, dummy, pos[c], buf, st, sel)
+        with lock:
+            stats[c] = st[0]
+            split["search"] += time.thread_time() - c0
+
+    rc = cfg.routes
+    kw = writer_kwargs(rc)
+
+    def write(task: tuple[int, int, int, int]) -> tuple[int, int, int, int, int]:
+        length, bucket, lo, hi = task
+        c0 = time.thread_time()
+        t = pa.table(sorted_columns(buf[lo:hi], length), schema=SCHEMA)
+        c1 = time.thread_time()
+        r = write_bucket(out, length, bucket, t, rc, kw)
+        with lock:
+            split["sort"] += c1 - c0
+            split["write"] += time.thread_time() - c1
+        return r
+
+    map_threads(search, list(range(nch)), workers)
+    results = map_threads(write, [(u[0], u[1], lo, lo + u[4]) for u, lo in zip(units, starts)],
+                          workers)
+    return {"digest": pl_["digest"], "pass": index, "results": [list(r) for r in results],
+            "rows": rows, "max_radix": str(int(stats.max())),
+            "split_cpu_seconds": {k: round(v, 3) for k, v in split.items()}}
+
+
+def finalize(version: Version, cfg: Config, pass_folders: list[Path] | None = None,
+             graph: Any = None) -> Path:
+    """Move every pass's partitions into the routes stage (atomic) and record it; refuses
+    unless every pass of the plan is done for this graph and config."""
+    ga = graph_for(version, graph)
+    digest = routes_digest(ga, cfg)
+    info0 = version.stage_info("routes") if version.manifest_path.exists() else None
+    if info0 and info0.get("digest") == digest:
+        drop_work(version)
+        return version.stage_path("routes")
+    root = _root(version, digest)
+    if not (root / "plan.json").is_file():
+        raise WarehouseError(f"{version.path}: no route pass plan for this graph and config; "
+                             f"run the plan and every pass first.")
+    pl_ = plan(version, cfg, ga)
+    n = len(pl_["passes"])
+    folders = ([Path(f) for f in pass_folders] if pass_folders is not None
+               else sorted(root.glob("pass-*")))
+    problems, infos = [], []
+    for f in folders:
+        try:
+            pi = json.loads((f / "done.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            problems.append(f"{f}: not a completed route pass (no done.json)")
+            continue
+        if pi.get("digest") != digest:
+            problems.append(f"{f}: built for another graph/config (digest {pi.get('digest')})")
+        infos.append(pi)
+    if not problems and sorted(pi["pass"] for pi in infos) != list(range(n)):
+        problems.append(f"passes done: {len(infos)} of the plan's {n}: run the missing passes "
+                        f"first")
+    if problems:
+        raise_all(problems, WarehouseError, f"{version.path}: finalize routes")
+    m = check_max_len(cfg.routes.max_len)
+    nbs = {int(k): int(v) for k, v in pl_["n_buckets"].items()}
+    t0 = time.perf_counter()
+    split = {k: round(sum(pi["split_cpu_seconds"][k] for pi in infos), 3)
+             for k in ("search", "sort", "write")}
+    info: dict[str, Any] = {
+        "max_len": m, "bucket_hash": BUCKET_HASH, "digest": digest, "graph_digest": ga.digest(),
+        "format": FORMAT_VERSION, "row_order": "tp, start, path", "columns": list(COLUMNS),
+        "builder": "stages.passtasks", "n_passes": n, "pass_rows_limit": pl_["pass_rows_limit"],
+        "chunks": pl_["chunks"], "count_seconds": pl_["count_seconds"],
+        "count_cpu_seconds": pl_["count_cpu_seconds"],
+        "pass_seconds": round(sum(pi["seconds"] for pi in infos), 3),
+        "max_pass_rows": max((pi["rows"] for pi in infos), default=0),
+        "task_peak_rss_mb": max((pi.get("process_peak_rss_mb", 0) for pi in infos), default=0),
+        "cpu_seconds": round(pl_["count_cpu_seconds"] + sum(split.values()), 3),
+        "split_cpu_seconds": split, "lengths": {},
+    }
+    results = []
+    with version.write_stage("routes", info) as tmp:
+        for f, pi in zip(folders, infos):
+            for length, b, rows, _, _ in pi["results"]:
+                if rows:
+                    layout.bucket_dir(tmp, length, b).mkdir(parents=True, exist_ok=True)
+                    os.rename(layout.route_part(f, length, b), layout.route_part(tmp, length, b))
+            results += [tuple(r) for r in pi["results"]]
+        big = max((int(pi["max_radix"]) for pi in infos), default=1)
+        record_results(info, results, nbs, pl_["rows_per_length"], big)
+        info["finalize_seconds"] = round(time.perf_counter() - t0, 3)
+    drop_work(version)
+    log.info("routes: %d routes of 1..%d nodes from %d passes, %.2f bytes/route, %d files",
+             info["total"], m, n, info["bytes_per_route"] or 0, info["files"])
+    return version.stage_path("routes")
+
+
+def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int = 1) -> Path:
+    """Plan, every pass in turn (finished ones skipped), finalize: the task path in one
+    process (tests and resumes)."""
+    ga = graph_for(version, graph)
+    info0 = version.stage_info("routes") if version.manifest_path.exists() else None
+    if info0 and info0.get("digest") == routes_digest(ga, cfg):
+        return version.stage_path("routes")
+    n = pass_count(version, cfg, ga, workers)
+    folders = [build_pass(version, cfg, i, ga, workers) for i in range(n)]
+    return finalize(version, cfg, folders, ga)

@@ -1,0 +1,92 @@
+"""The pass builder as tasks (``bsdpipe.stages.passtasks``): plan once, any pass in any
+order or process, finalize; the files and content hash of the one-process pass builder;
+a missing pass is one clear error; a finished pass is skipped on a rerun."""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+from scale_helpers import cfg_m, file_digests, grid_graph, new_version
+
+from bsdpipe.core.errors import WarehouseError
+from bsdpipe.stages import passes as P
+from bsdpipe.stages import passtasks as PT
+from bsdpipe.stages import routes as R
+
+
+def _pass_in_process(path: str, m: int, index: int) -> str:
+    """A pass in a fresh process: the plan (made with a smaller row limit) is read from disk."""
+    from bsdpipe.stages import passtasks as PT2
+    from bsdpipe.store.warehouse import Version
+
+    return str(PT2.build_pass(Version(path), cfg_m(m, bucket_rows=100), index))
+
+
+def test_tasks_give_the_one_process_files_in_any_order(tmp_path, monkeypatch):
+    ga = grid_graph(4, 3, 3, seed=2)
+    cfg = cfg_m(11, bucket_rows=100)
+    ref = new_version(tmp_path / "ref", ga)
+    P.build_routes(ref, cfg, workers=2)
+    total = R.routes_info(ref)["total"]
+    limit = total // 6
+    monkeypatch.setattr(PT, "pass_rows_limit", lambda cfg: limit)
+    v = new_version(tmp_path / "v", ga)
+    pl = PT.plan(v, cfg, workers=2)
+    n = len(pl["passes"])
+    assert n >= 6 and sum(pl["rows_per_length"]) == total
+    # passes in reverse order, half of them in other processes (the plan read from disk)
+    with ProcessPoolExecutor(2) as ex:
+        far = [ex.submit(_pass_in_process, str(v.path), 11, i) for i in range(0, n, 2)]
+        near = [PT.build_pass(v, cfg, i) for i in range(n - 1 if n % 2 == 0 else n - 2, 0, -2)]
+        folders = sorted([f.result() for f in far] + [str(p) for p in near])
+    PT.finalize(v, cfg, folders)
+    info = R.routes_info(v)
+    assert info["builder"] == "stages.passtasks" and info["n_passes"] == n
+    assert info["total"] == total
+    assert file_digests(v) == file_digests(ref)
+    assert R.content_hash(v) == R.content_hash(ref)
+    assert info["max_code_bits"] == R.routes_info(ref)["max_code_bits"]
+    assert not v.stage_path(R.WORK_DIR).exists()  # scratch gone after finalize
+
+
+def test_missing_pass_is_one_clear_error_and_done_passes_are_kept(tmp_path, monkeypatch):
+    ga = grid_graph(4, 3, 3, seed=5)
+    cfg = cfg_m(9, bucket_rows=100)
+    v = new_version(tmp_path / "v", ga)
+    monkeypatch.setattr(PT, "pass_rows_limit", lambda cfg: 400)
+    n = PT.pass_count(v, cfg)
+    assert n >= 3
+    done = [PT.build_pass(v, cfg, i) for i in range(n - 1)]
+    with pytest.raises(WarehouseError, match=f"passes done: {n - 1} of the plan's {n}"):
+        PT.finalize(v, cfg, done)
+    assert not v.has_stage("routes")
+    stamp = (done[0] / "done.json").stat().st_mtime_ns
+    assert PT.build_pass(v, cfg, 0) == done[0]  # finished: skipped, not rebuilt
+    assert (done[0] / "done.json").stat().st_mtime_ns == stamp
+    with pytest.raises(Exception, match="pass index"):
+        PT.build_pass(v, cfg, n)
+    PT.build_routes(v, cfg)  # resumes: only the last pass runs
+    ref = new_version(tmp_path / "ref", ga)
+    P.build_routes(ref, cfg)
+    assert file_digests(v) == file_digests(ref)
+
+
+def test_partition_hash_follows_the_rows_not_the_build(tmp_path):
+    ga = grid_graph(4, 3, 3, seed=2)
+    cfg = cfg_m(9, bucket_rows=100)
+    a, b = new_version(tmp_path / "a", ga), new_version(tmp_path / "b", ga)
+    P.build_routes(a, cfg, workers=2)
+    PT.build_routes(b, cfg)
+    assert R.partition_hash(a) == R.partition_hash(b, workers=2)
+    c = new_version(tmp_path / "c", grid_graph(4, 3, 3, seed=3))
+    P.build_routes(c, cfg)
+    assert R.partition_hash(c) != R.partition_hash(a)
+    # a file that lost a row no longer matches the manifest: one clear error
+    import pyarrow.parquet as pq
+
+    f = R.route_files(a, 9)[0]
+    t = pq.read_table(f)
+    pq.write_table(t.slice(1), f)
+    with pytest.raises(WarehouseError, match=f"{t.num_rows - 1} rows in the files"):
+        R.partition_hash(a)
