@@ -50,6 +50,9 @@ def main() -> None:
                     help="start nodes per route shard (default 500: London's 4,034 locations "
                     "in 9 shards; 0: the preset's)")
     ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--routes-builder", choices=("shards", "passes"), default="shards",
+                    help="the flows' route tasks (default shards: London's routes are one "
+                    "pass, so only shards spread it over the workers)")
     ap.add_argument("--tmp", default=None, help="folder for the throw-away warehouses")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
@@ -99,13 +102,14 @@ def main() -> None:
                             if runner is not None:
                                 fl = flow_build.with_options(task_runner=runner)
                             fl(city=name, osm_path=str(osm), config=cfg.to_dict(), bbox=bbox,
-                               warehouse=str(wh))
+                               warehouse=str(wh), routes_builder=a.routes_builder)
                         wall = time.perf_counter() - t0
                         v = Warehouse(wh).current(name)
                         info = routes.routes_info(v)
                         row = {"rep": rep, "mode": mode, "wall_s": round(wall, 2),
                                "content_hash": routes.content_hash(v),
-                               "routes": info["total"], "shards": info["n_shards"],
+                               "routes": info["total"], "builder": info["builder"],
+                               "tasks": info.get("n_shards") or info.get("n_passes"),
                                "load_avg": load}
                         res["builds"].append(row)
                         print(json.dumps(row), flush=True)
