@@ -170,6 +170,26 @@ def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
     return final
 
 
+_LOCAL = threading.local()  # one pass buffer per thread, reused by that thread's next pass
+
+
+def _buffer(rows: int) -> np.ndarray:
+    """A (rows, 6) uint64 view of this thread's pass buffer, grown when too small. Reused
+    across pass tasks: a fresh 2 GB buffer per task costs ~0.5 M page faults (minutes of
+    system time over a large city's passes). Per thread, so that pass tasks run side by side
+    in one process (a thread-pool task runner) never share one."""
+    buf = getattr(_LOCAL, "buf", None)
+    if buf is None or buf.shape[0] < max(rows, 1):
+        _LOCAL.buf = None
+        _LOCAL.buf = buf = np.empty((max(rows, 1), ROW_WORDS), np.uint64)
+    return buf[:max(rows, 1)]
+
+
+def release_buffer() -> None:
+    """Drop this thread's pass buffer (finalize calls it)."""
+    _LOCAL.buf = None
+
+
 def _run_pass(version: Version, cfg: Config, ga: Any, pl_: dict[str, Any], index: int,
               out: Path, workers: int) -> dict[str, Any]:
     m = check_max_len(cfg.routes.max_len)
@@ -187,7 +207,7 @@ def _run_pass(version: Version, cfg: Config, ga: Any, pl_: dict[str, Any], index
         sel[length - 1, a:b] = i
     depth = max(u[0] for u in units)
     rows = sum(u[4] for u in units)
-    buf = np.empty((max(rows, 1), ROW_WORDS), np.uint64)
+    buf = _buffer(rows)
     indptr, dst, turn, loc, bsd, n_loc = csr_arrays(ga)
     dummy = np.zeros((1, 1), np.int64)
     stats = np.ones(nch, np.uint64)
@@ -275,6 +295,7 @@ def finalize(version: Version, cfg: Config, pass_folders: list[Path] | None = No
         "cpu_seconds": round(pl_["count_cpu_seconds"] + sum(split.values()), 3),
         "split_cpu_seconds": split, "lengths": {},
     }
+    release_buffer()
     results = []
     with version.write_stage("routes", info) as tmp:
         for f, pi in zip(folders, infos):
