@@ -175,8 +175,8 @@ _LOCAL = threading.local()  # one pass buffer per thread, reused by that thread'
 
 def _buffer(rows: int) -> np.ndarray:
     """A (rows, 6) uint64 view of this thread's pass buffer, grown when too small. Reused
-    across pass tasks: a fresh 2 GB buffer per task costs ~0.5 M page faults (minutes of
-    system time over a large city's passes). Per thread, so that pass tasks run side by side
+    across pass tasks: a fresh 2 GB buffer per task is ~0.5 M first-touch page faults. Per
+    thread, so that pass tasks run side by side
     in one process (a thread-pool task runner) never share one."""
     buf = getattr(_LOCAL, "buf", None)
     if buf is None or buf.shape[0] < max(rows, 1):
