@@ -29,30 +29,15 @@ from prefect import flow, task  # noqa: E402
 from prefect.artifacts import create_markdown_artifact  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
-from bsdpipe import build, stitching  # noqa: E402
+from bsdpipe import stitching  # noqa: E402
 from bsdpipe.core.errors import BsdpipeError  # noqa: E402
 from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
-from build_city import RETRY, runner_for  # noqa: E402
+from build_city import finalize_passes, pass_count, route_pass, runner_for  # noqa: E402
 
 
 @task
 def graph(p):
     return stitching.step_graph(p)
-
-
-@task
-def pass_count(p, _graph_done) -> int:
-    return build.route_pass_count(p, workers=min(2, os.cpu_count() or 1))
-
-
-@task(**RETRY)
-def route_pass(p, index: int):
-    return build.step_route_pass(p, index)
-
-
-@task
-def finalize(p, folders):
-    return build.step_routes_finalize_passes(p, folders)
 
 
 @task
@@ -86,7 +71,7 @@ def stitch_city(city: str, sources: list[str], tiles: int, cols: int | None = No
     t1 = time.time()
     n = pass_count(p, g)
     futures = [route_pass.submit(p, i) for i in range(n)]
-    done = finalize(p, [f.result() for f in futures])
+    done = finalize_passes(p, [f.result() for f in futures])
     t2 = time.time()
     return report(publish(p, done, {"graph": round(t1 - t0, 3), "routes": round(t2 - t1, 3),
                                     "total": round(t2 - t0, 3)}))
