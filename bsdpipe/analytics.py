@@ -540,7 +540,7 @@ def run_sql(name_or_file: str | Path, version: Version | str | Path,
 
 # -- figures ---------------------------------------------------------------------------------
 PLOTS = ("bsd_histogram", "hamming_histogram")
-CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+from bsdpipe.core.credit import OSM_CREDIT as CREDIT  # noqa: E402
 
 
 def plot_result(res: QueryResult, path: str | Path) -> Path:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
 
 
 def build_table(summary: dict[str, Any]) -> list[dict[str, Any]]:

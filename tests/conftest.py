@@ -26,6 +26,18 @@ def extract(name: str) -> Path:
 
 
 @pytest.fixture(scope="session")
+def prefect_api():
+    """One Prefect test harness (a temporary local API server, ~10-15 s to start) for the whole
+    test run, started when a test first needs it; yields the API URL."""
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield PREFECT_API_URL.value()
+
+
+@pytest.fixture(scope="session")
 def data_dir() -> Path:
     return DATA
 

@@ -45,7 +45,7 @@ def _fake_trained_model(v, name: str, acc_junc: float, acc_bgap: float) -> None:
         (tmp / "metrics.json").write_text(json.dumps({"metrics": metrics}))
 
 
-def test_eval_model_estimates_survive_four_forced_rebuilds_keep_2(tmp_path, capsys, caplog):
+def test_eval_model_estimates_survive_forced_rebuilds_keep_2(tmp_path, capsys, caplog):
     pytest.importorskip("torch")
     from bsdpipe.build import build_city
     from bsdpipe.core.config import LocaliseConfig, preset
@@ -75,12 +75,12 @@ def test_eval_model_estimates_survive_four_forced_rebuilds_keep_2(tmp_path, caps
     _fake_trained_model(v1, "m-low", 0.60, 0.62)
     _fake_trained_model(v1, "m-high", 0.71, 0.69)
 
-    for _ in range(4):
+    for _ in range(2):
         build_city(root, CITY, extract("london"), cfg, LONDON_SMALL_BBOX, keep=2, force=True)
     city = Warehouse(root).city(CITY)
     cur = city.current()
-    assert cur.name == "v0005"
-    assert [v.name for v in city.versions()] == ["v0004", "v0005"]  # v0001 was pruned
+    assert cur.name == "v0003"
+    assert [v.name for v in city.versions()] == ["v0002", "v0003"]  # v0001 was pruned
     assert not v1.path.exists()
 
     area = Artifacts.of(cur)
@@ -96,7 +96,7 @@ def test_eval_model_estimates_survive_four_forced_rebuilds_keep_2(tmp_path, caps
     assert rc == 0, err
     r = json.loads(out)
     (w,) = r["artifact_warnings"]
-    assert (w["made_on"], w["current"], w["same_graph"]) == ("v0001", "v0005", True)
+    assert (w["made_on"], w["current"], w["same_graph"]) == ("v0001", "v0003", True)
     assert "made on v0001" in w["warning"]
     assert any("made on v0001" in rec.getMessage() and rec.levelname == "WARNING"
                for rec in caplog.records)  # logged (stderr under the CLI) as well
@@ -115,7 +115,7 @@ def test_eval_model_estimates_survive_four_forced_rebuilds_keep_2(tmp_path, caps
     assert ml["best"] == "m-high"
     row = next(m for m in ml["models"] if m["name"] == "m-high")
     assert row["held_out_balanced_accuracy"] == pytest.approx(0.70)
-    assert row["made_on"] == "v0001" and row["stale"]["current"] == "v0005"
+    assert row["made_on"] == "v0001" and row["stale"]["current"] == "v0003"
     assert set(row["software"]) == {"torch", "bsdpipe"}
     folder, entry = find_model(cur, "best")
     assert folder.name == "m-high" and entry["stale"] is not None

@@ -3,6 +3,8 @@ nodes, and hmm+field uses it."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -33,8 +35,21 @@ def test_field_layout_and_values_at_the_nodes(london_small):
     # positions really see), but mostly agrees
     same = np.mean(f[~at_node] == ga.bsd[p["node"][~at_node]])
     assert 0.5 < same < 1.0
-    info = london_small.manifest()["stages"]["bsdfield/bin-2.5"]
+    # the field is a derived artifact of the city, never a stage of the published version
+    assert "bsdfield/bin-2.5" not in london_small.manifest()["stages"]
+    assert not (london_small.path / "bsdfield").exists()
+    folder = bsdfield.field_stage(london_small, 2.5)
+    info = json.loads((folder / "field.json").read_text())
     assert info["positions"] == f.size
+    assert folder.parent.name == "derived" and folder.parent.parent.name == "artifacts"
+
+
+def test_field_leaves_the_published_version_verifiable(london_small):
+    from bsdpipe.store.integrity import verify
+
+    bsdfield.field_stage(london_small, 2.5)
+    rep = verify(london_small.path, london_small.manifest(), deep=True)
+    assert rep["ok"], rep["problems"]
 
 
 def test_field_layout_mismatch_is_an_error(london_small):
@@ -42,8 +57,6 @@ def test_field_layout_mismatch_is_an_error(london_small):
     bsdfield.field_stage(london_small, 2.5)
     with pytest.raises(WarehouseError, match="does not match"):
         # the same stored field read for another resolution's layout
-        stored = bsdfield.stage_name(2.5)
-        assert london_small.has_stage(stored)
         ga2 = GraphArrays(node_location=ga.node_location, bsd=ga.bsd, indptr=ga.indptr,
                           dst=ga.dst, turn=ga.turn, heading=ga.heading, loc_xy=ga.loc_xy * 1.5)
         bsdfield.load_field(london_small, ga2, 2.5)

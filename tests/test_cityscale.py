@@ -20,9 +20,9 @@ from bsdpipe.evaluate.cityscale import (
     choose_threshold,
     evaluate_city,
     make_filter,
+    pct_ci,
     run_config,
     simulate,
-    wilson,
 )
 from bsdpipe.evaluate.longroutes import check_simple, draw_long_routes
 from bsdpipe.localise.beyond.observation import ObservationModel
@@ -143,11 +143,12 @@ def test_entropy_rate_of_constant_and_iid_features():
 
 
 # -- the runner ------------------------------------------------------------------------------
-def test_wilson_interval():
-    lo, hi = wilson(0, 150)
-    assert lo == 0.0 and hi == pytest.approx(2.5, abs=0.1)
-    lo, hi = wilson(75, 150)
-    assert lo == pytest.approx(42.1, abs=0.2) and hi == pytest.approx(57.9, abs=0.2)
+def test_wilson_interval_in_percent():
+    c = pct_ci(np.zeros(150, bool))
+    assert c["pct"] == 0.0 and c["ci95"][0] == 0.0 and c["ci95"][1] == pytest.approx(2.5, abs=0.1)
+    c = pct_ci(np.arange(150) < 75)
+    assert c["ci95"][0] == pytest.approx(42.1, abs=0.2) and c["ci95"][1] == pytest.approx(57.9, abs=0.2)
+    assert (c["k"], c["n"], c["pct"]) == (75, 150, 50.0)
 
 
 def test_threshold_rule_on_a_known_run():

@@ -20,12 +20,10 @@ sys.path.insert(0, str(REPO))
 SHARD_START_NODES = 60
 
 
-@pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
+@pytest.fixture
+def harness(prefect_api):
+    """The session's Prefect test harness (conftest)."""
+    return prefect_api
 
 
 def _children() -> dict[int, str]:
@@ -79,6 +77,7 @@ def _wait_gone(pids: set[int], timeout: float = 15.0) -> set[int]:
     return alive
 
 
+@pytest.mark.slow
 def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_path, london_small):
     from bsdpipe.core.config import preset
     from bsdpipe.stages import routes
@@ -112,6 +111,7 @@ def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_pa
     assert not left, f"processes left after the Dask flow: {[workers[p] for p in left]}"
 
 
+@pytest.mark.slow
 def test_stitch_flow_runs_its_passes_on_dask_with_the_one_process_files(harness, tmp_path,
                                                                         london_small,
                                                                         monkeypatch):

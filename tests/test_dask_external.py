@@ -20,12 +20,10 @@ sys.path.insert(0, str(REPO))
 SHARD_START_NODES = 60  # several route shards, spread over both workers
 
 
-@pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
+@pytest.fixture
+def harness(prefect_api):
+    """The session's Prefect test harness (conftest)."""
+    return prefect_api
 
 
 @pytest.mark.slow

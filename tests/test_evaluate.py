@@ -66,15 +66,18 @@ def test_simulated_flips_hit_rate_one_minus_q():
     assert ((hi & ~lo) == 0).all()
 
 
-def test_q_outside_unit_interval_is_an_error():
+def test_q_outside_the_accuracy_range_is_an_error():
+    """One range for every per-bit accuracy (bsdpipe.core.defaults.Q_RANGE): [0.5, 1]."""
     true = np.zeros((2, 3), np.uint8)
     u = flip_uniforms(true.shape, 0)
-    with pytest.raises(ConfigError, match=r"probability in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"accuracy is in \[0.5, 1\]"):
         simulate_estimates(true, 1.2, 0.5, u)
     with pytest.raises(ConfigError, match=r"q_gap"):
         simulate_estimates(true, 0.7, -0.1, u)
-    with pytest.raises(ConfigError, match=r"localise.q must be a probability"):
+    with pytest.raises(ConfigError, match=r"localise.q = 1.5: a per-bit"):
         LocaliseConfig(q=1.5)
+    with pytest.raises(ConfigError, match=r"localise.q = 0.3"):
+        LocaliseConfig(q=0.3)
     with pytest.raises(ConfigError, match=r"q_sweep"):
         LocaliseConfig(q_sweep=(0.5, 1.1))
 
@@ -356,7 +359,7 @@ def test_localise_cli_prints_steps(london_small, capsys):
                  "--bsd", "0000,0101,0000", "--method", "bsd"]) == 0
 
 
-def test_evaluate_flow_matches_the_library(london_small):
+def test_evaluate_flow_matches_the_library(london_small, prefect_api):
     """The Prefect flow (thin: tasks call bsdpipe.evaluate) writes the same localisation
     table as the library call with the same settings."""
     import os
@@ -366,15 +369,12 @@ def test_evaluate_flow_matches_the_library(london_small):
 
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     sys.path.insert(0, str(REPO))
-    from prefect.testing.utilities import prefect_test_harness
-
     from bsdpipe.evaluate.run import evaluate_city
     from flows.evaluate import evaluate_flow
 
     cfg = {"n_routes": 6, "route_len": 15, "seed": 8}
     root = str(london_small.path.parent.parent)
-    with prefect_test_harness(server_startup_timeout=120):
-        out = evaluate_flow("london-small", root, cfg, run_name="flow-test", figures=False)
+    out = evaluate_flow("london-small", root, cfg, run_name="flow-test", figures=False)
     lib = evaluate_city(london_small, LocaliseConfig(**cfg), run="lib-test", figures=False,
                         show_progress=False)
     a = pl.read_parquet(f"{out['path']}/localisation.parquet")

@@ -14,12 +14,10 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 sys.path.insert(0, str(REPO))
 
 
-@pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
+@pytest.fixture
+def harness(prefect_api):
+    """The session's Prefect test harness (conftest)."""
+    return prefect_api
 
 
 def test_build_city_flow_matches_library_and_skips_rerun(harness, tmp_path, london_small):

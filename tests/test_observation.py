@@ -90,7 +90,7 @@ def test_bad_models():
     np.testing.assert_allclose(flat.likelihood_table(), 1 / 16)
     with pytest.raises(ConfigError, match="probability"):
         BitConfusion(-0.1, 0.2)
-    with pytest.raises(ConfigError, match=r"accuracy in \[0.5, 1\]"):
+    with pytest.raises(ConfigError, match=r"accuracy is in \[0.5, 1\]"):
         ObservationModel.symmetric(0.4)
     with pytest.raises(InputError, match="equal length"):
         calibrate(np.zeros(3), np.zeros(4))

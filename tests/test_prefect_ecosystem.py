@@ -19,13 +19,10 @@ sys.path.insert(0, str(REPO / "flows"))
 import _prefect_env  # noqa: E402,I001  (the flows' settings, before Prefect is imported)
 
 
-@pytest.fixture(scope="module")
-def api():
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield PREFECT_API_URL.value()
+@pytest.fixture
+def api(prefect_api):
+    """The session's Prefect test harness (conftest)."""
+    return prefect_api
 
 
 def _client():
@@ -34,11 +31,14 @@ def _client():
     return get_client(sync_client=True)
 
 
-def _flow_run(c, flow_name: str, city: str):
+def _flow_run(c, flow_name: str, city: str, **params):
+    """The one run of ``flow_name`` for ``city`` (and ``params``) on the session's API (other
+    test modules run flows on the same API)."""
     from prefect.client.schemas.filters import FlowFilter, FlowFilterName
 
     runs = [r for r in c.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(
-        any_=[flow_name]))) if r.parameters.get("city") == city]
+        any_=[flow_name]))) if r.parameters.get("city") == city
+        and all(r.parameters.get(k) == v for k, v in params.items())]
     assert len(runs) == 1, runs
     return runs[0]
 
@@ -48,7 +48,7 @@ def _artifact(c, key: str):
 
     arts = c.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[key])))
     assert arts, f"no artifact {key!r}"
-    return arts[0]
+    return max(arts, key=lambda a: a.created)  # the newest: other tests share the API
 
 
 def test_settings_applied_inside_the_flows():
@@ -62,6 +62,7 @@ def test_settings_applied_inside_the_flows():
         assert t.retry_jitter_factor == 0.5
 
 
+@pytest.mark.slow
 def test_dask_build_reports_to_one_api_with_logs_and_artifacts(api, tmp_path, london_small):
     """`python flows/build_city.py --dask local:2` against one server: the shard task runs of
     both workers, bsdpipe's log lines and the artifacts are all on it."""
@@ -132,7 +133,7 @@ def test_evaluation_runs_a_task_per_method_with_artifacts(api, london_small):
         b = pl.read_parquet(f"{lib['path']}/{f}")
         assert a.equals(b), f
     with _client() as c:
-        fr = _flow_run(c, "evaluate-localisation", "london-small")
+        fr = _flow_run(c, "evaluate-localisation", "london-small", run_name="eco-flow")
         names: list[str] = []
         for _ in range(60):  # task runs are recorded from events, a moment after the run
             trs = c.read_task_runs(flow_run_filter=FlowRunFilter(

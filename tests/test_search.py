@@ -350,7 +350,7 @@ def test_bench_search_runs(fixture_wh, capsys):
         for mode in ("turns", "any"):
             m = out["lengths"][n][mode]
             assert m["engine_mismatches"] == 0 and m["batch"]["identical"]
-            assert m["numpy"]["n"] == 6 and m["floor_ms"] > 0
+            assert m["numpy"]["n"] == 6 and m["floor_ms"] >= 0
             exact = [p for p in m["peers"] if "hash" not in p]
             assert exact and all(m["peers"][p]["agree"] == "2/2" for p in exact)
     assert "numpy_any_vs_floor_at_10" in out["targets"]

@@ -12,9 +12,10 @@ from typing import Any
 
 from bsdpipe.cli import command
 from bsdpipe.cli._common import add_config_args, config_from_args
+from bsdpipe.core.credit import OSM_ATTRIBUTION
 
 log = logging.getLogger(__name__)
-ATTRIBUTION = "map data (c) OpenStreetMap contributors, ODbL 1.0"
+ATTRIBUTION = f"map data {OSM_ATTRIBUTION}"
 
 
 def graph_digest(input_sha256: list[str], cfg, bbox, kind: str) -> str:

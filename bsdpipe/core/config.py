@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
+from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.jsonio import to_jsonable
 from bsdpipe.core.methods import PAPER_METHODS, known_methods
@@ -175,7 +176,7 @@ class LocaliseConfig:
     consistency_steps: int = 5  # successive steps whose best route overlaps the previous one
     consistency_share: float = 0.8  # overlap, as a share of the previous best route's locations
     k: int = 10  # candidates per query (second best, ties, margin)
-    q: float = 0.75  # per-bit classifier accuracy: simulated flips and the likelihood ratio
+    q: float = Q  # per-bit classifier accuracy: simulated flips and the likelihood ratio
     q_junction: float | None = None  # overrides q for the F/B junction bits
     q_gap: float | None = None  # overrides q for the L/R gap bits
     q_sweep: tuple[float, ...] = (0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0)
@@ -204,14 +205,10 @@ class LocaliseConfig:
                f"localise.consistency_share must be in (0, 1], got {self.consistency_share}.")
         _check(self.k >= 2, f"localise.k must be >= 2 (best and second best), got {self.k}.")
         for name in ("q", "q_junction", "q_gap"):
-            v = getattr(self, name)
-            if v is None and name != "q":
-                continue
-            _check(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0,
-                   f"localise.{name} must be a probability in [0, 1], got {v!r}.")
-        bad_q = [v for v in self.q_sweep if not 0.0 <= v <= 1.0]
-        _check(not bad_q and len(self.q_sweep) > 0,
-               f"localise.q_sweep must be probabilities in [0, 1], got {list(self.q_sweep)}.")
+            check_accuracy(getattr(self, name), f"localise.{name}", optional=name != "q")
+        _check(len(self.q_sweep) > 0, "localise.q_sweep: no accuracies given.")
+        for v in self.q_sweep:
+            check_accuracy(v, f"localise.q_sweep ({list(self.q_sweep)})")
         _check(self.n_routes >= 1, f"localise.n_routes must be >= 1, got {self.n_routes}.")
         _check(self.n_routes <= MAX_TEST_ROUTES,
                f"localise.n_routes = {self.n_routes} (--routes) is more than {MAX_TEST_ROUTES} "

@@ -8,6 +8,7 @@ warehouse version, written to ``eval/<run>/``). This face re-exports their publi
 
 from __future__ import annotations
 
+from bsdpipe.core.credit import OSM_CREDIT  # noqa: F401
 from bsdpipe.evaluate.extended import (  # noqa: F401
     MAP_CACHE,
     THRESHOLDS,
@@ -40,7 +41,6 @@ from bsdpipe.evaluate.inputs import (  # noqa: F401
 )
 from bsdpipe.evaluate.metrics import (  # noqa: F401
     BOUNDS,
-    OSM_CREDIT,
     asdict_cfg,
     first_and_correct,
     localisation_frame,

@@ -41,6 +41,9 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core import stats, thresholds
+from bsdpipe.core.credit import OSM_CREDIT
+from bsdpipe.core.defaults import LONG_BOUNDS, Q
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.progress import Progress
@@ -133,15 +136,15 @@ def config_spec(name: str) -> dict[str, Any]:
         spec["prior"] = priors[0]
     return spec
 THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999, 0.9999, 0.99999)
-BOUNDS = (10, 20, 40, 60, 100, 150, 200)
+BOUNDS = LONG_BOUNDS
 
 
 @dataclass(frozen=True)
 class Simulation:
     """The simulated world (captures and sensors)."""
 
-    q: float = 0.75
-    q_layer: float = 0.75
+    q: float = Q
+    q_layer: float = Q
     q_layers: dict[str, float] = field(default_factory=dict)  # per-layer accuracy overrides
     # the BSD's junction (F, B) and gap (L, R) bits apart (None: q), e.g. a classifier's
     q_junction: float | None = None
@@ -173,21 +176,13 @@ class Assumptions:
     localise_radius_m: float = 5.0
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of k successes in n trials, in percent."""
-    if n == 0:
-        return (float("nan"), float("nan"))
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (round(100 * max(0.0, c - h), 1), round(100 * min(1.0, c + h), 1))
-
-
 def pct_ci(mask: np.ndarray) -> dict[str, Any]:
-    k, n = int(np.sum(mask)), int(np.size(mask))
-    return {"pct": round(100.0 * k / n, 1) if n else float("nan"), "ci95": list(wilson(k, n)),
-            "k": k, "n": n}
+    """The percentage true and its 95 % Wilson interval (``bsdpipe.core.stats.pct_ci``) in
+    this report's shape: ``{"pct", "ci95": [lo, hi], "k", "n"}``."""
+    c = stats.pct_ci(mask)
+    return {"pct": float("nan") if c["pct"] is None else c["pct"],
+            "ci95": [float("nan") if c["lo"] is None else c["lo"],
+                     float("nan") if c["hi"] is None else c["hi"]], "k": c["k"], "n": c["n"]}
 
 
 # ---------------------------------------------------------------------------------------
@@ -391,25 +386,26 @@ WILSON_TARGET_PCT = 1.0
 
 def choose_threshold(run: RunArrays, max_false_pct: float, hold: int = 1,
                      bound: str = "point") -> dict[str, Any]:
-    """The lowest threshold of THRESHOLDS whose false rate on these (tuning) routes is
-    <= max_false_pct (``bound="point"``) or whose 95 % Wilson upper bound is <=
-    WILSON_TARGET_PCT (``"wilson95"``), localising after ``hold`` captures at or above it;
-    the highest when none qualifies."""
+    """The lowest threshold of THRESHOLDS whose false count on these (tuning) routes meets
+    ``max_false_pct`` (``bound="point"``) or whose 95 % Wilson upper bound is <=
+    WILSON_TARGET_PCT (``"wilson95"``), on exact counts (``bsdpipe.core.thresholds``),
+    localising after ``hold`` captures at or above it; the highest when none qualifies."""
     if bound not in ("point", "wilson95"):
         raise ConfigError(f"threshold bound {bound!r} unknown; choose point or wilson95.")
-    table = []
+    table, ok = [], []
     for t in THRESHOLDS:
-        f, ok = run.first(t, hold)
-        bad = (f > 0) & ~ok
+        f, good = run.first(t, hold)
+        bad = (f > 0) & ~good
+        k, n = int(bad.sum()), int(bad.size)
         table.append({"threshold": t, "false_pct": round(100 * float(np.mean(bad)), 2),
-                      "false_upper95_pct": wilson(int(bad.sum()), bad.size)[1],
-                      "within100_pct": round(100 * float(np.mean(ok & (f <= 100))), 2)})
-    if bound == "point":
-        good = [x for x in table if x["false_pct"] <= max_false_pct]
-    else:
-        good = [x for x in table if x["false_upper95_pct"] <= WILSON_TARGET_PCT]
-    pick = good[0] if good else table[-1]
-    return {"threshold": pick["threshold"], "qualified": bool(good), "table": table,
+                      "false_upper95_pct": round(thresholds.false_upper_pct(
+                          k, n, "wilson", stats.Z95), 1),
+                      "false_k": k, "n": n,
+                      "within100_pct": round(100 * float(np.mean(good & (f <= 100))), 2)})
+        ok.append(thresholds.qualifies(k, n, max_false_pct) if bound == "point" else
+                  thresholds.qualifies(k, n, WILSON_TARGET_PCT, "wilson", stats.Z95))
+    i, met = thresholds.pick(table, ok, "lowest")
+    return {"threshold": table[i]["threshold"], "qualified": met, "table": table,
             "hold": hold, "bound": bound}
 
 
@@ -575,7 +571,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         "rule": rule,
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
         "model": model.to_dict(), "configs": results,
-        "attribution": "Map data (c) OpenStreetMap contributors, ODbL 1.0"}
+        "attribution": OSM_CREDIT}
     if paper:
         p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, sim.bsd_q,
                       show_progress=show_progress)

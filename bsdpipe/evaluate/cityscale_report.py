@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
+
 COLOURS = ["#1f5fbf", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf",
            "#bcbd22"]
 

@@ -11,7 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core import thresholds
 from bsdpipe.core.config import ExtendedConfig
+from bsdpipe.core.credit import OSM_CREDIT
+from bsdpipe.core.defaults import Q
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.jsonio import to_jsonable
 from bsdpipe.core.methods import (
@@ -142,17 +145,21 @@ THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995
 def choose_threshold(run: RoutesRun, lengths: np.ndarray, max_false_pct: float = 1.0,
                      at: int = 20, grid: Sequence[float] = THRESHOLDS) -> dict[str, Any]:
     """On a TUNING run (routes drawn with another seed): the threshold with the most routes
-    correctly localised within ``at`` among those with <= ``max_false_pct`` false; ties go to
-    the higher (safer) threshold."""
-    table = []
+    correctly localised within ``at`` among those whose false count meets ``max_false_pct``
+    exactly (``bsdpipe.core.thresholds``, point bound); ties go to the higher (safer)
+    threshold; the highest when none qualifies."""
+    table, ok = [], []
     for t in grid:
-        m = routes_metrics(*first_and_correct(with_threshold(run, t)), run.top1_last5, lengths)
+        first, correct = first_and_correct(with_threshold(run, t))
+        m = routes_metrics(first, correct, run.top1_last5, lengths)
+        k_false = int(np.sum((first > 0) & ~correct))
         table.append({"threshold": t, "within": m["within"][str(at)], "false": m["false"],
-                      "within40": m["within"]["40"]})
-    ok = [r for r in table if r["false"] <= max_false_pct]
-    best = max(ok, key=lambda r: (r["within"], r["threshold"])) if ok else max(
-        table, key=lambda r: r["threshold"])
-    return {"threshold": best["threshold"], "table": table, "max_false_pct": max_false_pct}
+                      "within40": m["within"]["40"], "false_k": k_false,
+                      "n": int(first.size)})
+        ok.append(thresholds.qualifies(k_false, first.size, max_false_pct))
+    i, met = thresholds.pick(table, ok, "most_within")
+    return {"threshold": table[i]["threshold"], "table": table, "max_false_pct": max_false_pct,
+            "met": met}
 
 
 def routes_run_metrics(run: RoutesRun, lengths: np.ndarray) -> dict[str, Any]:
@@ -217,7 +224,7 @@ def paper_run(version: Any, index: Any, nodes: np.ndarray, lengths: np.ndarray,
             "never": c["never"], "top1_last5": m["top1_last5"], "seconds": round(run.seconds, 2)}
 
 
-def compare(version: Any, n_routes: int = 150, q: float = 0.75, seed: int = 0,
+def compare(version: Any, n_routes: int = 150, q: float = Q, seed: int = 0,
             tune_seed: int | None = None, n_tune: int = 300,
             methods: Sequence[str] = ("ll+signed", "hmm", "hmm+heading", "hmm+odometry",
                                       "hmm+viterbi"),
@@ -424,5 +431,5 @@ def render_compare(res: dict[str, Any]) -> str:
         lines.append(f"{r['method']:<22} " + "  ".join(
             f"[{c[k][0]:.1f}, {c[k][1]:.1f}]" if k in c else "-"
             for k in ("within_20", "within_40", "false")))
-    lines.append("Map data (c) OpenStreetMap contributors, ODbL 1.0")
+    lines.append(OSM_CREDIT)
     return "\n".join(lines)

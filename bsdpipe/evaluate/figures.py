@@ -25,7 +25,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
+
 COLOURS = {"turns": "0.6", "bsd": "#e0b000", "bsd+turns": "#1f5fbf",
            "ll+signed": "#2ca02c", "ll+turns": "#98df8a", "hmm": "#d62728",
            "hmm+heading": "#9467bd", "hmm+odometry": "#8c564b", "hmm+viterbi": "#e377c2"}

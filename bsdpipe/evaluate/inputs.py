@@ -12,6 +12,7 @@ import numpy as np
 import polars as pl
 
 from bsdpipe.core.config import LocaliseConfig
+from bsdpipe.core.defaults import check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError, SchemaError, raise_all
 from bsdpipe.store import artifacts
 from bsdpipe.store.graph_io import GraphArrays
@@ -202,10 +203,7 @@ def route_turns(index: GraphArrays, routes: TestRoutes) -> np.ndarray:
 # estimated BSDs
 # --------------------------------------------------------------------------------------------
 def check_q(q: float, what: str = "q") -> float:
-    if isinstance(q, bool) or not isinstance(q, (int, float, np.floating)) or not (0.0 <= q <= 1.0):
-        raise ConfigError(f"{what} = {q!r}: a classifier accuracy is a probability in [0, 1] "
-                          "(e.g. 0.75).")
-    return float(q)
+    return check_accuracy(q, what)
 
 
 def flip_uniforms(shape: tuple[int, int], seed: int) -> np.ndarray:

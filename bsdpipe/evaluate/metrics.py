@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from bsdpipe.core import defaults
 from bsdpipe.core.methods import (
     is_extended,
 )
@@ -18,8 +19,7 @@ from bsdpipe.localise import Criterion
 from bsdpipe.localise.beyond.runner import RoutesRun, method_rule
 from bsdpipe.store.graph_io import GraphArrays
 
-BOUNDS = (5, 10, 15, 20, 25, 30, 35, 40)
-OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+BOUNDS = defaults.BOUNDS
 
 
 # --------------------------------------------------------------------------------------------

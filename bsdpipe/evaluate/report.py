@@ -6,7 +6,8 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from bsdpipe.evaluate.metrics import BOUNDS, OSM_CREDIT
+from bsdpipe.core.credit import OSM_CREDIT
+from bsdpipe.evaluate.metrics import BOUNDS
 from bsdpipe.evaluate.results import EvalInputs
 
 

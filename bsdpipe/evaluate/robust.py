@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
 from bsdpipe.evaluate.robust_tuning import choose_motion, make_filter, motion_rule, tune_score
@@ -85,14 +86,15 @@ FILTER_METHODS = {
 MODELS = ("assumed", "confusion", "markov")
 CALIBRATIONS = ("tuning-routes", "off-routes")
 BOUNDS = conf_mod.BOUNDS
-OSM_CREDIT = "Map data (c) OpenStreetMap contributors, ODbL 1.0"
+from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
+
 OFF_RADIUS_M = 15.0  # off-location: a capture's position along the road is uncertain by ~1 node
 
 
 @dataclass(frozen=True)
 class RobustConfig:
     motion: str = "standard"  # bsdpipe.motion preset pair
-    q: float = 0.75  # simulated accuracy (no estimates table); the "assumed" model's q
+    q: float = Q  # simulated accuracy (no estimates table); the "assumed" model's q
     max_false_pct: float = 1.0  # threshold rule bound on the tuning routes
     false_z: float = 1.0  # ... met with one-sided confidence (Wilson upper bound at z)
     at: int = 20  # threshold rule: most correct within this many captures
@@ -129,8 +131,7 @@ class RobustConfig:
         if badm:
             raise ConfigError(f"robust: unknown observation model(s) {badm}; choose from "
                               f"{list(MODELS)}.")
-        if not 0.5 <= self.q <= 1:
-            raise ConfigError(f"robust: q must be a per-bit accuracy in [0.5, 1], got {self.q}.")
+        check_accuracy(self.q, "robust: q")
         if not 0 <= self.max_false_pct <= 100:
             raise ConfigError(f"robust: max_false_pct is a percentage, got {self.max_false_pct}.")
         if self.n_routes < 1 or self.n_tune < 1 or self.width < 2 or self.folds < 2:

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.resources import repo_root
@@ -299,7 +300,7 @@ def fetch(entry: CityEntry, timeout_s: float = 120.0,
            "checked": now_iso(), "etag": got.get("ETag"),
            "last_modified": got.get("Last-Modified"),
            "city": entry.name, "bbox": list(entry.bbox),
-           "license": "(c) OpenStreetMap contributors, ODbL 1.0"}
+           "license": OSM_ATTRIBUTION}
     _write_record(_record_path(path), rec)
     return Extract(path=path.resolve(), how="download", sha256=sha, bytes=nbytes, city=entry.name,
                    bbox=entry.bbox, origin=f"{spec['kind']} {spec['url']}")

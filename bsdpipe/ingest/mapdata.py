@@ -14,11 +14,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
+from bsdpipe.core.credit import OSM_ATTRIBUTION as ATTRIBUTION  # noqa: E402
 from bsdpipe.core.errors import SchemaError
 from bsdpipe.core.geo import LocalProjection
 from bsdpipe.store import parquet_meta
-
-ATTRIBUTION = "(c) OpenStreetMap contributors, ODbL 1.0"
 
 ROAD_SCHEMA = {
     "segment_id": pl.Int64, "way_id": pl.Int64, "highway": pl.Utf8, "name": pl.Utf8,

@@ -8,9 +8,12 @@ BSD at every sub-position of :class:`bsdpipe.localise.beyond.edge.EdgeFilter`'s 
 of the nearest of the two nodes (its grid heading, as an off-location capture does), with
 the build's own junctions, buildings and descriptor config (``bsdpipe.stages.descriptors``).
 
-Stored once per version and resolution as ``bsdfield/bin-<bin_m>/field.parquet`` (edge index,
-src, dst, k, x_m, y_m, grid_heading_deg, bsd) + ``field.json``, written atomically;
-``load_field`` checks that the stored layout is the filter's.
+Published versions are immutable, so the field is not written into the version: it is a
+derived artifact of the city, ``artifacts/derived/bsdfield-bin-<bin_m>-<build digest>/``
+(``field.parquet``: edge index, src, dst, k, x_m, y_m, grid_heading_deg, bsd; ``field.json``),
+computed once per build and resolution and written atomically (``bsdpipe.store.artifacts``).
+A ``bsdfield/bin-<bin_m>`` stage inside a version (older builds) is still read. ``load_field``
+checks that the stored layout is the filter's.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, WarehouseError
 from bsdpipe.store import parquet_meta
 from bsdpipe.store.graph_io import GraphArrays
@@ -80,28 +84,39 @@ def map_inputs(version: Any) -> tuple[np.ndarray, Any, np.ndarray, Any]:
 
 
 def stage_name(bin_m: float) -> str:
+    """The stage name of the field inside a version (older builds)."""
     return f"bsdfield/bin-{bin_m:g}"
 
 
+def artifact_name(version: Any, bin_m: float) -> str:
+    """The derived artifact's name: one per build digest and resolution."""
+    digest = (version.manifest().get("build_digest") or version.name)[:16]
+    return f"bsdfield-bin-{bin_m:g}-{digest}"
+
+
 def field_stage(version: Any, bin_m: float = 2.5) -> Any:
-    """Compute and store the field of ``version`` (skipped when present)."""
+    """The folder holding ``field.parquet`` of ``version`` at ``bin_m``: a stage of an older
+    build, or the derived artifact (computed and written when absent; the version itself is
+    never written)."""
     import polars as pl
 
+    from bsdpipe.store.artifacts import Artifacts
     from bsdpipe.store.graph_io import load_graph_arrays
 
-    name = stage_name(bin_m)
-    if version.has_stage(name):
-        return version.stage_path(name)
+    if version.has_stage(stage_name(bin_m)):
+        return version.stage_path(stage_name(bin_m))
+    area, name = Artifacts.of(version), artifact_name(version, bin_m)
+    if area.exists("derived", name):
+        return area.path("derived", name)
     version.require("graph", "map")
     ga = load_graph_arrays(version)
     jxy, bld, gh, dcfg = map_inputs(version)
     f = compute_field(ga, gh, jxy, bld, dcfg, bin_m)
     same = float(np.mean(f["bsd"] == ga.bsd[f["node"]]))
     info = {"bin_m": bin_m, "positions": int(f["bsd"].size), "edges": ga.n_edges,
-            "equals_nearest_node": round(same, 4),
-            "attribution": "(c) OpenStreetMap contributors, ODbL 1.0"}
+            "equals_nearest_node": round(same, 4), "attribution": OSM_ATTRIBUTION}
 
-    with version.write_stage(name, info) as tmp:
+    with area.write("derived", name, version, inputs={"bin_m": bin_m}, info=info) as tmp:
         frame = pl.DataFrame({"edge": f["edge"].astype(np.int32), "src": f["src"].astype(np.int32),
                               "dst": f["dst"].astype(np.int32), "k": f["k"].astype(np.int32),
                               "x_m": f["x"], "y_m": f["y"], "grid_heading_deg": f["grid_heading"],
@@ -111,7 +126,7 @@ def field_stage(version: Any, bin_m: float = 2.5) -> Any:
         (tmp / "field.json").write_text(json.dumps(info, indent=2))
     log.info("BSD field: %d positions at %.1f m, %.1f%% equal to the nearest node's BSD",
              f["bsd"].size, bin_m, 100 * same)
-    return version.stage_path(name)
+    return area.path("derived", name)
 
 
 def load_field(version: Any, ga: GraphArrays, bin_m: float = 2.5) -> np.ndarray:
@@ -124,5 +139,6 @@ def load_field(version: Any, ga: GraphArrays, bin_m: float = 2.5) -> np.ndarray:
     if t.height != p["edge"].size or not (np.array_equal(t["edge"].to_numpy(), p["edge"])
                                           and np.array_equal(t["k"].to_numpy(), p["k"])):
         raise WarehouseError(f"{path}: the stored BSD field does not match the graph's edge "
-                             "layout; remove the bsdfield stage and recompute it.")
+                             "layout; remove it (bsdpipe artifacts) and evaluate again to "
+                             "recompute it.")
     return t["bsd"].to_numpy().astype(np.uint8)

@@ -33,6 +33,7 @@ import polars as pl
 import shapely
 
 from bsdpipe.core.config import Config, GraphConfig
+from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError, raise_all
 from bsdpipe.core.geo import LocalProjection, angle_diff_deg, grid_bearing, utm_crs, wrap_deg
 from bsdpipe.core.progress import Progress
@@ -523,7 +524,7 @@ def write_graph(graph: Graph, folder: str | Path) -> None:
         doc = {"crs": graph.crs, "meta": graph.meta, "counts": graph.counts(),
                "bsd_histogram": graph.bsd_histogram()}
         if graph.meta.get("source") == "osm":
-            doc["attribution"] = "(c) OpenStreetMap contributors, ODbL 1.0"
+            doc["attribution"] = OSM_ATTRIBUTION
         json.dump(doc, f, indent=2, default=str)
 
 
@@ -566,7 +567,7 @@ def graph_stage(version, cfg: Config) -> Path:
     info = {**g.counts(), "bsd_histogram": g.bsd_histogram(),
             "config_digest": cfg.digest("graph", "descriptors"), "crs": g.crs,
             "turn_threshold_deg": cfg.graph.turn_threshold_deg, "turn_rule": cfg.graph.turn_rule,
-            "attribution": "(c) OpenStreetMap contributors, ODbL 1.0"}
+            "attribution": OSM_ATTRIBUTION}
     with version.write_stage("graph", info) as tmp:
         write_graph(g, tmp)
     prog.update()

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core.defaults import check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError, WarehouseError
 from bsdpipe.stages.maplayers import MAP_LAYERS, map_layer
 from bsdpipe.store import layout
@@ -117,8 +118,7 @@ def layer_codes(bsd: np.ndarray, layers: list[tuple[str, np.ndarray, int]]) -> n
 
 def bit_table(bits: int, q: float) -> np.ndarray:
     """(2^bits, 2^bits) P(estimate | true) with every bit right with probability q."""
-    if not 0.5 <= q <= 1:
-        raise ConfigError(f"layer accuracy q must be in [0.5, 1], got {q}.")
+    check_accuracy(q, "layer accuracy q")
     k = 1 << bits
     t = np.arange(k)[:, None]
     e = np.arange(k)[None, :]

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import LocalProjection
 from bsdpipe.stages.graph import EDGE_SCHEMA, LOCATION_SCHEMA, NODE_SCHEMA, Graph, load_graph
@@ -238,7 +239,7 @@ def stitch_stage(version: Version, sources: list[tuple[str, Version]], count: in
     info = {**g.counts(), "bsd_histogram": g.bsd_histogram(), "stitched": {
         k: v for k, v in meta.items() if k != "tile_list"},
         "sources": [name for name, _ in sources],
-        "attribution": "(c) OpenStreetMap contributors, ODbL 1.0"}
+        "attribution": OSM_ATTRIBUTION}
     with version.write_stage("graph", info) as tmp:
         write_graph(g, tmp)
     log.info("stitched %d tiles: %d locations, %d nodes, %d edges, %d border links", count,

@@ -1,5 +1,6 @@
 """Artifacts of a city kept outside its versions: models, estimates, panorama sets and
-evaluation runs, in ``<city>/artifacts/<kind>/<name>/`` (names in :mod:`bsdpipe.store.layout`).
+evaluation runs and tables derived from a version (``derived``: e.g. the BSD field), in
+``<city>/artifacts/<kind>/<name>/`` (names in :mod:`bsdpipe.store.layout`).
 
 A rebuild publishes a new version and pruning (``keep``) deletes old ones; artifacts stay.
 Each artifact folder holds ``artifact.json``: its kind and name, the city, the version it was
@@ -37,7 +38,7 @@ log = logging.getLogger(__name__)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,127}$")
 _counter = 0
 WHAT = {"models": "model", "estimates": "estimates table", "panoramas": "panorama set",
-        "eval": "evaluation run"}
+        "eval": "evaluation run", "derived": "derived table"}
 
 
 def check_name(kind: str, name: str) -> str:

@@ -83,7 +83,7 @@ ARTIFACTS_DIR = "artifacts"
 ARTIFACT_META = "artifact.json"
 #: the estimates table inside an estimates artifact
 ESTIMATES_FILE = "estimates.parquet"
-ARTIFACT_KINDS = ("models", "estimates", "panoramas", "eval")
+ARTIFACT_KINDS = ("models", "estimates", "panoramas", "eval", "derived")
 
 
 def artifact_dir(city_path: Path, kind: str, name: str) -> Path:

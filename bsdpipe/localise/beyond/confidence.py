@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core import thresholds
+from bsdpipe.core.defaults import BOUNDS  # noqa: F401  (re-exported)
 from bsdpipe.core.errors import InputError
-from bsdpipe.core.stats import wilson
 
-BOUNDS = (5, 10, 15, 20, 25, 30, 35, 40)
 #: 0.5 .. 0.9999: the steps near 1 matter (1 - 10^(-k/4))
 GRID = tuple(sorted({0.5, 0.6, 0.7, 0.8, 0.9, 0.95} |
                     {round(1 - 10 ** (-k / 4), 6) for k in range(5, 17)}))
@@ -54,23 +54,23 @@ def choose_threshold(conf: np.ndarray, correct_loc: np.ndarray, lengths: np.ndar
     """The module docstring's rule, on tuning routes; returns the threshold and the table."""
     if not 0 <= max_false_pct <= 100:
         raise InputError(f"max false % must be in [0, 100], got {max_false_pct}.")
-    table = []
+    table, ok = [], []
     n = int(np.asarray(conf).shape[0])
+    bound = "wilson" if z > 0 else "point"
     for t in grid:
-        f, ok = first_localised(conf, correct_loc, lengths, t)
+        f, good = first_localised(conf, correct_loc, lengths, t)
         loc = f > 0
-        k = int(np.sum(loc & ~ok))
-        upper = 100 * wilson(k, n, z)[1] if z > 0 else 100 * k / max(n, 1)
+        k = int(np.sum(loc & ~good))
         table.append({"threshold": float(t),
-                      "within": round(100 * float(np.mean(loc & (f <= at) & ok)), 2),
-                      "within40": round(100 * float(np.mean(loc & ok)), 2),
-                      "false": round(100 * float(np.mean(loc & ~ok)), 2),
-                      "false_upper": round(upper, 3)})
-    good = [r for r in table if r["false_upper"] <= max_false_pct + 1e-9]
-    best = (max(good, key=lambda r: (r["within"], r["threshold"])) if good
-            else max(table, key=lambda r: r["threshold"]))
-    return {"threshold": best["threshold"], "max_false_pct": max_false_pct, "at": at, "z": z,
-            "met": bool(good), "table": table}
+                      "within": round(100 * float(np.mean(loc & (f <= at) & good)), 2),
+                      "within40": round(100 * float(np.mean(loc & good)), 2),
+                      "false": round(100 * float(np.mean(loc & ~good)), 2),
+                      "false_upper": round(thresholds.false_upper_pct(k, n, bound, z), 3),
+                      "false_k": k, "n": n})
+        ok.append(thresholds.qualifies(k, n, max_false_pct, bound, z))
+    i, met = thresholds.pick(table, ok, "most_within")
+    return {"threshold": table[i]["threshold"], "max_false_pct": max_false_pct, "at": at, "z": z,
+            "met": met, "table": table}
 
 
 def reliability(conf: np.ndarray, correct_loc: np.ndarray, lengths: np.ndarray,

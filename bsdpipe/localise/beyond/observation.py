@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core.defaults import check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError, SchemaError
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.store.graph_io import GraphArrays
@@ -165,10 +166,7 @@ class ObservationModel:
 
 
 def _check_q(q: float, name: str) -> float:
-    if isinstance(q, bool) or not isinstance(q, (int, float, np.floating)) or not 0.5 <= q <= 1:
-        raise ConfigError(f"observation model: {name} must be a classifier accuracy in [0.5, 1] "
-                          f"(0.5: the descriptors carry no information), got {q!r}.")
-    return float(q)
+    return check_accuracy(q, f"observation model: {name}")
 
 
 @dataclass(frozen=True)
