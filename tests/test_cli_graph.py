@@ -247,7 +247,7 @@ def test_usage_errors_are_one_line_and_json_is_strict(tmp_path, capsys):
     (["bench", "hmm", "--city", "x", "--tiles", "a"], "--tiles 'a': expected comma separated"),
     (["render", "--city", "x", "--n", "0"], "--n 0: render at least 1"),
     (["extended", "--city", "x", "--tune-routes", "0"], "--tune-routes must be an integer >= 1"),
-    (["extended", "--city", "x", "--max-false", "200"], "--max-false is a percentage"),
+    (["extended", "--city", "x", "--max-false", "200"], "--max-false must be a percentage"),
 ])
 def test_bad_numeric_options_exit_2(tmp_path, capsys, argv, msg):
     rc, _, err = run(capsys, *argv, "--warehouse", str(tmp_path / "wh"))

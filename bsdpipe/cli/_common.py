@@ -39,6 +39,7 @@ def load_config(path: Path | None, base: Config | None = None) -> Config:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {path}: not valid TOML ({e}).") from None
     merged = cfg.to_dict()
+    data.pop("experiment", None)  # an evaluation's protocol (bsdpipe.evaluate.experiment)
     for k, v in data.items():
         if k not in merged or not isinstance(v, dict):
             raise ConfigError(f"config file {path}: unknown section [{k}]; "

@@ -18,28 +18,13 @@ from typing import Any
 from bsdpipe.cli import command
 
 
-def _configs(text: str) -> list[str]:
-    from bsdpipe.core.errors import ConfigError
-    from bsdpipe.evaluate.cityscale import CONFIGS, config_spec
-
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    if not names:
-        raise ConfigError(f"--configs: none given; choose from {list(CONFIGS)}.")
-    for c in names:
-        try:
-            config_spec(c)
-        except ConfigError as e:
-            raise ConfigError(f"--configs: {e}") from None
-    return names
-
-
-def _q_layers(text: str | None) -> dict[str, float]:
+def _q_layers(text: str) -> dict[str, float]:
     """``--q-layers name=q,...``: per-layer simulated accuracy."""
     from bsdpipe.core.errors import ConfigError
     from bsdpipe.stages.layers import LAYERS
 
     out: dict[str, float] = {}
-    for item in [x.strip() for x in (text or "").split(",") if x.strip()]:
+    for item in [x.strip() for x in text.split(",") if x.strip()]:
         name, _, val = item.partition("=")
         try:
             q = float(val)
@@ -52,60 +37,50 @@ def _q_layers(text: str | None) -> dict[str, float]:
     return out
 
 
-def _check_counts(args) -> None:
-    from bsdpipe.core.errors import ConfigError
+def _rule(name: str) -> tuple[int, str]:
+    from bsdpipe.evaluate.cityscale import RULES
 
-    for flag, val, lo in (("--routes", args.routes, 1), ("--length", args.length, 2),
-                          ("--tune-routes", args.tune_routes, 1)):
-        if val < lo:
-            raise ConfigError(f"{flag} must be an integer >= {lo}, got {val}.")
-    if args.q_layer is not None and not 0.5 <= args.q_layer <= 1:
-        raise ConfigError(f"--q-layer must be in [0.5, 1], got {args.q_layer}.")
-    if not 0.5 <= args.q <= 1:
-        raise ConfigError(f"--q must be a classifier accuracy in [0.5, 1], got {args.q}.")
-    for flag, val in (("--q-junction", args.q_junction), ("--q-gap", args.q_gap)):
-        if val is not None and not 0.5 <= val <= 1:
-            raise ConfigError(f"{flag} must be a classifier accuracy in [0.5, 1], got {val}.")
-    if not 0 <= args.prune_mass < 1:
-        raise ConfigError(f"--prune-mass must be in [0, 1), got {args.prune_mass}.")
-    if not args.radius >= 0:
-        raise ConfigError(f"--radius must be >= 0 metres, got {args.radius}.")
+    hold, bound = RULES[name]
+    return hold, "wilson" if bound == "wilson95" else "point"
 
 
-def run_name(args) -> str:
-    return args.name or f"s{args.seed}-n{args.routes}-L{args.length}-q{args.q:g}"
+def flags() -> list:
+    from bsdpipe.cli._experiment import names
+
+    return [
+        ("--routes", "routes", "routes.count", None),
+        ("--length", "length", "routes.length", None),
+        ("--seed", "seed", "routes.seed", None),
+        ("--tune-seed", "tune_seed", "routes.tuning_seed", None),
+        ("--tune-routes", "tune_routes", "routes.tuning_count", None),
+        ("--q", "q", "world.q", None),
+        ("--q-junction", "q_junction", "world.q_junction", None),
+        ("--q-gap", "q_gap", "world.q_gap", None),
+        ("--q-layer", "q_layer", "world.q_layer", None),
+        ("--q-layers", "q_layers", "world.q_layers", _q_layers),
+        ("--configs", "configs", "methods", names),
+        ("--prune-mass", "prune_mass", "assumptions.prune_mass", None),
+        ("--radius", "radius", "assumptions.localise_radius_m", None),
+        ("--max-false", "max_false", "threshold.max_false_pct", None),
+        ("--name", "name", "run", lambda n: f"cityscale-{n}"),
+    ]
 
 
 def _run(args) -> dict[str, Any]:
-    from bsdpipe.evaluate import cityscale_report as report
-    from bsdpipe.evaluate.cityscale import Assumptions, Simulation, evaluate_city
-    from bsdpipe.store.artifacts import Artifacts
+    """``bsdpipe cityscale run`` is ``bsdpipe evaluate --preset cityscale`` with these flags."""
+    from bsdpipe.cli._experiment import flags_in_errors, resolve
+    from bsdpipe.evaluate import experiment
     from bsdpipe.store.warehouse import Warehouse
 
-    configs = _configs(args.configs)
-    _check_counts(args)
+    extra: dict[str, Any] = {}
+    if args.rule is not None:
+        extra["threshold.hold"], extra["threshold.bound"] = _rule(args.rule)
+    if args.no_paper:
+        extra["paper_baseline"] = False
+    exp = resolve(args, flags(), extra)
     version = Warehouse(args.warehouse).current(args.city)
-    res = evaluate_city(version, configs, n_routes=args.routes, length=args.length,
-                        seed=args.seed, tune_seed=args.tune_seed, n_tune=args.tune_routes,
-                        sim=Simulation(q=args.q, q_layer=args.q if args.q_layer is None
-                                       else args.q_layer, q_layers=_q_layers(args.q_layers),
-                                       q_junction=args.q_junction, q_gap=args.q_gap),
-                        ass=Assumptions(prune_mass=args.prune_mass,
-                                        localise_radius_m=args.radius),
-                        max_false_tune_pct=args.max_false, paper=not args.no_paper,
-                        show_progress=True, rule=args.rule)
-    name = f"cityscale-{run_name(args)}"
-    info = {"configs": configs, "routes": args.routes, "length": args.length,
-            "seconds": res["seconds"]}
-    area = Artifacts.of(version)
-    made = {"seed": args.seed, "tune_seed": res["tune_seed"], "q": args.q}
-    with area.write("eval", name, version, inputs=made, info=info) as tmp:
-        (tmp / "results.json").write_text(json.dumps(res, indent=1, default=str))
-        city = version.manifest().get("city") or args.city
-        (tmp / "report.md").write_text(report.markdown({city: res}))
-        report.plot_localised({city: res}, tmp / "localised_vs_length.png")
-    res["path"] = str(area.path("eval", name))
-    return res
+    with flags_in_errors(flags()):
+        return experiment.run(version, exp)
 
 
 def _render(r: dict[str, Any]) -> str:
@@ -202,32 +177,34 @@ def _report(args) -> dict[str, Any]:
 
 
 def _prune(args) -> dict[str, Any]:
-    from bsdpipe.evaluate.cityscale import tune_pruning
+    from bsdpipe.evaluate.cityscale import config_spec, tune_pruning
     from bsdpipe.store.warehouse import Warehouse
 
-    _configs(args.config)
+    config_spec(args.config)
     v = Warehouse(args.warehouse).current(args.city)
     return tune_pruning(v, args.config, n_routes=args.routes, length=args.length,
                         seed=args.seed, threshold=args.threshold)
 
 
 def register(sub) -> None:
+    from bsdpipe.cli._experiment import add_experiment_args
     from bsdpipe.evaluate.cityscale import CONFIGS, RULES
 
     p = sub.add_parser("cityscale", help="long-route localisation on a whole city (fast filter)",
                        description="Long-route localisation on a whole city with the fast "
                                    "forward filter, the paper's method beside.")
     s = p.add_subparsers(dest="cityscale", metavar="ACTION")
-    r = command(s, "run", _run, "test + tuning routes, every configuration, paper beside",
+    r = command(s, "run", _run, "test + tuning routes, every configuration, paper beside "
+                "(bsdpipe evaluate --preset cityscale; every flag overrides one experiment key)",
                 _render)
     r.add_argument("--city", required=True, help="city in the warehouse")
-    r.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
-    r.add_argument("--length", type=int, default=200, help="captures per route (default 200)")
-    r.add_argument("--seed", type=int, default=1, help="seed of the test routes (default 1)")
+    r.add_argument("--routes", type=int, help="test routes (preset: 150)")
+    r.add_argument("--length", type=int, help="captures per route (preset: 200)")
+    r.add_argument("--seed", type=int, help="seed of the test routes (preset: 3)")
     r.add_argument("--tune-seed", type=int, default=None,
                    help="seed of the tuning routes (default seed + 1000)")
-    r.add_argument("--tune-routes", type=int, default=300, help="tuning routes (default 300)")
-    r.add_argument("--q", type=float, default=0.75, help="simulated accuracy of every bit")
+    r.add_argument("--tune-routes", type=int, help="tuning routes (preset: 600)")
+    r.add_argument("--q", type=float, help="simulated accuracy of every bit (preset: 0.75)")
     r.add_argument("--q-junction", type=float, default=None,
                    help="simulated accuracy of the BSD's junction bits F, B (default: --q)")
     r.add_argument("--q-gap", type=float, default=None,
@@ -236,22 +213,24 @@ def register(sub) -> None:
                    help="simulated accuracy of every map-layer bit (default: --q)")
     r.add_argument("--q-layers", default=None,
                    help="per-layer accuracy overrides, e.g. signals=0.9,shop=0.8")
-    r.add_argument("--configs", default="bsd+heading,bsd+heading+compass,"
-                   "bsd+road+heading+compass", help=f"comma-separated, from {list(CONFIGS)}")
-    r.add_argument("--prune-mass", type=float, default=1e-6,
-                   help="posterior mass pruning may drop per step (default 1e-6)")
-    r.add_argument("--max-false", type=float, default=0.5,
-                   help="threshold rule: %% false allowed on the tuning routes (default 0.5)")
-    r.add_argument("--rule", default="hold1", choices=list(RULES),
+    r.add_argument("--configs", help=f"comma-separated, from {list(CONFIGS)} (preset: the "
+                   "eight layers with and without the open ground and the last-fix prior)")
+    r.add_argument("--prune-mass", type=float,
+                   help="posterior mass pruning may drop per step (preset: 1e-7)")
+    r.add_argument("--max-false", type=float,
+                   help="threshold rule: %% false allowed on the tuning routes, exact counts "
+                        "(preset: 0.33)")
+    r.add_argument("--rule", choices=list(RULES),
                    help="threshold rule: hold1 = localised at the first capture at or above the "
                         "threshold; hold2 = at the second of two consecutive ones; -wilson95: the "
                         "threshold's 95 %% Wilson upper bound of tuning false <= 1 %% instead of "
-                        "--max-false (default hold1; every variant is reported beside)")
-    r.add_argument("--radius", type=float, default=5.0,
+                        "--max-false (preset: hold2; every variant is reported beside)")
+    r.add_argument("--radius", type=float,
                    help="localisation radius: the confidence is the posterior mass within this "
-                        "many metres of the best location (default 5; 0: that location only)")
+                        "many metres of the best location (preset: 0, that location only)")
     r.add_argument("--no-paper", action="store_true", help="skip the paper's bsd+turns")
     r.add_argument("--name", default=None, help="run name (default from seed/routes/length/q)")
+    add_experiment_args(r, "cityscale")
     rp = command(s, "report", _report, "one report + figure over several cities' runs")
     rp.add_argument("--cities", required=True, help="comma-separated cities")
     rp.add_argument("--name", required=True, help="run name (as given to `run --name`)")

@@ -55,15 +55,66 @@ def _version(args):
 
 
 # -- evaluate ----------------------------------------------------------------------------------
-def _evaluate(args) -> dict[str, Any]:
-    from bsdpipe.evaluate.run import evaluate_city
+def flags() -> list:
+    from bsdpipe.cli._experiment import names
 
-    cfg = _localise_cfg(args)
-    summary = evaluate_city(_version(args), cfg, test_routes=args.test_routes,
-                            estimates=args.estimates, sweep=args.q_sweep, run=args.run,
-                            figures=not args.no_figures, extended=_file_cfg(args).extended)
+    return [
+        ("--routes", "routes", "routes.count", None),
+        ("--route-len", "route_len", "routes.length", None),
+        ("--seed", "seed", "routes.seed", None),
+        ("--test-routes", "test_routes", "routes.published", str),
+        ("--q", "q", "world.q", None),
+        ("--q-junction", "q_junction", "world.q_junction", None),
+        ("--q-gap", "q_gap", "world.q_gap", None),
+        ("--q-sweep", "q_sweep", "world.sweep", lambda v: True if v else None),
+        ("--estimates", "estimates", "world.estimates", names),
+        ("--methods", "methods", "methods", names),
+        ("--criterion", "criterion", "criterion", None),
+        ("--engine", "engine", "engine", None),
+        ("--run", "run", "run", None),
+    ]
+
+
+#: [localise] keys of a --config file that are experiment keys of the paper driver
+_LOCALISE_KEYS = {"n_routes": "routes.count", "route_len": "routes.length", "seed": "routes.seed",
+                  "q": "world.q", "q_junction": "world.q_junction", "q_gap": "world.q_gap",
+                  "methods": "methods", "criterion": "criterion", "engine": "engine"}
+
+
+def _evaluate(args) -> dict[str, Any]:
+    from bsdpipe.cli._experiment import flags_in_errors, resolve
+    from bsdpipe.core.config import LocaliseConfig
+    from bsdpipe.evaluate import experiment
+
+    file_cfg = _file_cfg(args)
+    extra: dict[str, Any] = {}
+    if args.estimates:
+        extra["world.observations"] = "estimated"
+    if args.q_sweep:
+        extra["world.sweep"] = True
+    if args.config is not None and (args.preset or "paper") == "paper":
+        # the file's [localise] settings over the preset's, below the flags
+        loc, dflt = file_cfg.localise, LocaliseConfig()
+        for k, key in _LOCALISE_KEYS.items():
+            if getattr(loc, k) != getattr(dflt, k):
+                v = getattr(loc, k)
+                extra[key] = list(v) if isinstance(v, tuple) else v
+    if args.experiment is None and args.config is not None:
+        from bsdpipe.evaluate.experiment import file_table
+
+        try:
+            file_table(args.config)
+            args.experiment = args.config  # the --config file's [experiment] table
+        except Exception:  # noqa: BLE001 - a config file without [experiment]
+            pass
+    exp = resolve(args, flags(), extra)
+    base = _localise_base(args, file_cfg)
+    with flags_in_errors(flags()):
+        summary = experiment.run(_version(args), exp, base=base, figures=not args.no_figures)
+    if exp.driver != "paper":
+        return {"driver": exp.driver, **summary}
     # the JSON answer: per method (and q) the headline numbers, plus the rest of the summary
-    out = {k: v for k, v in summary.items() if k != "results"}
+    out = {"driver": "paper", **{k: v for k, v in summary.items() if k != "results"}}
     out["results"] = [
         {"method": m["method"], "setting": m["setting"], "q": m["q"],
          "q_junction": m["q_junction"], "q_gap": m["q_gap"],
@@ -79,7 +130,36 @@ def _evaluate(args) -> dict[str, Any]:
     return out
 
 
+def _localise_base(args, file_cfg):
+    """The --config file's sections with the localiser-only flags (k, consistency, tracking)."""
+    d: dict[str, Any] = dict(file_cfg.to_dict()["localise"])
+    for key, attr in (("k", "k"), ("consistency_steps", "consistency_steps"),
+                      ("consistency_share", "consistency_share")):
+        v = getattr(args, attr, None)
+        if v is not None:
+            d[key] = v
+    if getattr(args, "no_tracking", False):
+        d["tracking"] = False
+    return file_cfg.replace(localise=d)
+
+
+def _render_driver(r: dict[str, Any]) -> str:
+    if r["driver"] == "robust":
+        from bsdpipe.cli.robust import _render
+
+        return _render(r)
+    if r["driver"] == "cityscale":
+        from bsdpipe.cli.cityscale import _render
+
+        return _render(r)
+    from bsdpipe.cli.extended import render_build
+
+    return render_build(r)
+
+
 def _render_evaluate(r: dict[str, Any]) -> str:
+    if r.get("driver", "paper") != "paper":
+        return _render_driver(r)
     from bsdpipe.evaluate import OSM_CREDIT
     from bsdpipe.evaluate.metrics import BOUNDS
 
@@ -197,6 +277,8 @@ def _c(x) -> str:
 
 
 def register(sub) -> None:
+    from bsdpipe.cli._experiment import add_experiment_args
+
     p = command(sub, "evaluate", _evaluate,
                 "evaluate the localiser on test routes (paper Figures 5, 6, 8, 9): writes "
                 "artifacts/eval/<run>/ of the city (kept across rebuilds) with results.parquet, report.md "
@@ -227,6 +309,7 @@ def register(sub) -> None:
     p.add_argument("--run", help="run name (default: derived from the settings)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-tracking", action="store_true", help="skip the tracking phase")
+    add_experiment_args(p, "paper")
 
     p = command(sub, "localise", _localise,
                 "run the localiser over one observed sequence of BSDs (and turns), step by step",

@@ -9,41 +9,45 @@ from typing import Any
 from bsdpipe.cli import command
 
 
-def _run(args) -> dict[str, Any]:
-    from dataclasses import replace
+def flags() -> list:
+    from bsdpipe.cli._experiment import names
 
+    return [
+        ("--routes", "routes", "routes.count", None),
+        ("--tune-routes", "tune_routes", "routes.tuning_count", None),
+        ("--seed", "seed", "routes.seed", None),
+        ("--tune-seed", "tune_seed", "routes.tuning_seed", None),
+        ("--q", "q", "world.q", None),
+        ("--spacing", "spacing", "world.spacing_m", list),
+        ("--position-noise", "position_noise", "world.position_noise_m", None),
+        ("--heading-noise", "heading_noise", "world.heading_noise_deg", None),
+        ("--heading-sigma", "heading_sigma", "assumptions.heading_sigma_deg", None),
+        ("--max-false", "max_false", "threshold.max_false_pct", None),
+        ("--methods", "methods", "methods", names),
+    ]
+
+
+def _run(args) -> dict[str, Any]:
+    """``bsdpipe extended`` is ``bsdpipe evaluate --preset extended`` with these flags; the
+    ``--config`` file's [extended] and [offmap] sections are the filters' other settings."""
     from bsdpipe.cli._common import load_config
-    from bsdpipe.core.errors import ConfigError
-    from bsdpipe.core.methods import EXTENDED_METHODS
-    from bsdpipe.evaluate.extended import compare
+    from bsdpipe.cli._experiment import flags_in_errors, resolve
+    from bsdpipe.evaluate import experiment
     from bsdpipe.store.warehouse import Warehouse
 
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in EXTENDED_METHODS]
-    if bad:
-        raise ConfigError(f"--methods: unknown {bad}; choose from {list(EXTENDED_METHODS)}.")
-    for flag, val in (("--routes", args.routes), ("--tune-routes", args.tune_routes)):
-        if val < 1:
-            raise ConfigError(f"{flag} must be an integer >= 1, got {val}.")
-    if not 0.0 <= args.max_false <= 100.0:
-        raise ConfigError(f"--max-false is a percentage in [0, 100], got {args.max_false}.")
     file_cfg = load_config(args.config)
-    cfg = replace(file_cfg.extended,
-                  **{k: v for k, v in (("heading_noise_deg", args.heading_noise),
-                                       ("heading_sigma_deg", args.heading_sigma)) if v is not None})
-    ocfg = None
+    extra: dict[str, Any] = {}
     if args.off_location:
-        o = file_cfg.offmap
-        spacing = args.spacing or (o.spacing_min_m, o.spacing_max_m)
-        ocfg = replace(o, spacing_min_m=spacing[0], spacing_max_m=spacing[1],
-                       position_noise_m=(o.position_noise_m if args.position_noise is None
-                                         else args.position_noise),
-                       heading_noise_deg=cfg.heading_noise_deg)
+        extra["world.captures"] = "off"
+    if args.config is not None:  # the file's noise settings unless a flag sets them
+        extra["world.heading_noise_deg"] = file_cfg.extended.heading_noise_deg
+        extra["assumptions.heading_sigma_deg"] = file_cfg.extended.heading_sigma_deg
+        extra["world.position_noise_m"] = file_cfg.offmap.position_noise_m
+        extra["world.spacing_m"] = [file_cfg.offmap.spacing_min_m, file_cfg.offmap.spacing_max_m]
+    exp = resolve(args, flags(), extra)
     v = Warehouse(args.warehouse).current(args.city)
-    return compare(v, n_routes=args.routes, q=args.q, seed=args.seed, tune_seed=args.tune_seed,
-                   n_tune=args.tune_routes, methods=methods, cfg=cfg,
-                   off_location=args.off_location, offmap_cfg=ocfg,
-                   max_false_pct=args.max_false)
+    with flags_in_errors(flags()):
+        return experiment.run(v, exp, base=file_cfg)
 
 
 def render_build(r: dict[str, Any]) -> str:
@@ -53,19 +57,23 @@ def render_build(r: dict[str, Any]) -> str:
 
 
 def register(sub) -> None:
+    from bsdpipe.cli._experiment import add_experiment_args
+
     p = command(sub, "extended", _run,
-                "compare the paper's bsd+turns with the extended methods", render_build)
+                "compare the paper's bsd+turns with the extended methods (bsdpipe evaluate "
+                "--preset extended; every flag overrides one experiment key)", render_build)
     p.add_argument("--city", required=True, help="city in the warehouse")
-    p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
-    p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")
-    p.add_argument("--seed", type=int, default=0, help="seed of the test routes")
+    p.add_argument("--routes", type=int, help="test routes (preset: 150)")
+    p.add_argument("--q", type=float, help="simulated classifier accuracy (preset: 0.75)")
+    p.add_argument("--seed", type=int, help="seed of the test routes (preset: 0)")
     p.add_argument("--tune-seed", type=int, default=None,
                    help="seed of the routes the thresholds are chosen on (default seed + 1000)")
-    p.add_argument("--tune-routes", type=int, default=300, help="tuning routes (default 300)")
-    p.add_argument("--max-false", type=float, default=1.0,
+    p.add_argument("--tune-routes", type=int, help="tuning routes (preset: 300)")
+    p.add_argument("--max-false", type=float,
                    help="largest %% false localisations allowed on the tuning routes")
-    p.add_argument("--methods", default="ll+signed,hmm,hmm+heading,hmm+odometry,hmm+viterbi",
-                   help="extended methods (bsd+turns is always run)")
+    p.add_argument("--methods",
+                   help="extended methods (bsd+turns is always run; preset: ll+signed,hmm,hmm+heading,"
+                        "hmm+odometry,hmm+viterbi)")
     p.add_argument("--off-location", action="store_true",
                    help="captures off the map's locations (bsdpipe.localise.beyond.offmap)")
     p.add_argument("--spacing", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
@@ -78,3 +86,4 @@ def register(sub) -> None:
                    help="noise of observed heading changes, degrees")
     p.add_argument("--heading-sigma", type=float, default=None,
                    help="the motion model's heading-change sigma, degrees")
+    add_experiment_args(p, "extended")

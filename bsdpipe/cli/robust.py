@@ -9,45 +9,56 @@ from typing import Any
 from bsdpipe.cli import command
 
 
+def flags() -> list:
+    from bsdpipe.cli._experiment import names, numbers
+
+    def nums(flag: str, what: str):
+        return lambda v: numbers(v, flag, what)
+
+    return [
+        ("--routes", "routes", "routes.count", None),
+        ("--tune-routes", "tune_routes", "routes.tuning_count", None),
+        ("--captures", "captures", "routes.length", None),
+        ("--seed", "seed", "routes.seed", None),
+        ("--test-routes", "test_routes", "routes.published", None),
+        ("--folds", "folds", "routes.folds", None),
+        ("--tune", "tune", "routes.tune", None),
+        ("--q", "q", "world.q", None),
+        ("--motion", "motion", "world.motion", None),
+        ("--capture", "capture", "world.captures", None),
+        ("--estimates", "estimates", "world.estimates", names),
+        ("--methods", "methods", "methods", names),
+        ("--models", "models", "assumptions.models", names),
+        ("--temperatures", "temperatures", "assumptions.temperatures",
+         nums("--temperatures", "numbers (e.g. 1,1.5,2,3)")),
+        ("--n-temp", "n_temp", "assumptions.n_temp", None),
+        ("--calibration", "calibration", "assumptions.calibration", None),
+        ("--radius", "radius", "assumptions.localise_radius_m", None),
+        ("--odometry-sigmas", "odometry_sigmas", "assumptions.odometry_sigmas",
+         nums("--odometry-sigmas", "metres (e.g. 0.7,1,1.4,2)")),
+        ("--heading-sigmas", "heading_sigmas", "assumptions.heading_sigmas",
+         nums("--heading-sigmas", "degrees (e.g. 6,8,10,14)")),
+        ("--odometry-floors", "odometry_floors", "assumptions.odometry_floors",
+         nums("--odometry-floors", "numbers in [0, 1) (e.g. 0,0.01,0.03,0.1)")),
+        ("--advances", "advances", "assumptions.advances", names),
+        ("--max-false", "max_false", "threshold.max_false_pct", None),
+        ("--false-z", "false_z", "threshold.z", None),
+        ("--at", "at", "threshold.at", None),
+        ("--run", "run", "run", None),
+    ]
+
+
 def _run(args) -> dict[str, Any]:
-    from bsdpipe.core.errors import InputError
-    from bsdpipe.evaluate.robust import RobustConfig, evaluate_area
-    from bsdpipe.evaluate.robust_report import default_run, write_report
+    """``bsdpipe robust`` is ``bsdpipe evaluate --preset robust`` with these flags."""
+    from bsdpipe.cli._experiment import flags_in_errors, resolve
+    from bsdpipe.evaluate import experiment
     from bsdpipe.store.warehouse import Warehouse
 
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
-    temps = _numbers(args.temperatures, "--temperatures", "numbers (e.g. 1,1.5,2,3)",
-                     empty_ok=False)
-    sigmas = _numbers(args.odometry_sigmas, "--odometry-sigmas", "metres (e.g. 0.7,1,1.4,2)")
-    headings = _numbers(args.heading_sigmas, "--heading-sigmas", "degrees (e.g. 6,8,10,14)")
-    floors = _numbers(args.odometry_floors, "--odometry-floors",
-                      "numbers in [0, 1) (e.g. 0,0.01,0.03,0.1)")
-    try:
-        advances = tuple(tuple(float(p) for p in a.split("/")) for a in
-                         args.advances.split(",")) if args.advances else ()
-        if any(len(a) != 3 for a in advances):
-            raise ValueError
-    except ValueError:
-        raise InputError(f"--advances {args.advances!r}: comma-separated P0/P1/P2 triples "
-                         "(e.g. 0.05/0.90/0.05,0.05/0.85/0.10).") from None
-    cfg = RobustConfig(motion=args.motion, q=args.q, max_false_pct=args.max_false,
-                       false_z=args.false_z,
-                       at=args.at, temperatures=temps, radius_m=args.radius, width=args.captures,
-                       n_routes=args.routes, n_tune=args.tune_routes, seed=args.seed,
-                       folds=args.folds, methods=methods, models=models,
-                       calibration=args.calibration, capture=args.capture, tune=args.tune,
-                       n_temp=args.n_temp, odometry_sigmas=sigmas,
-                       heading_sigmas=headings, advances=advances,
-                       odometry_floors=floors)
+    extra = {"world.observations": "estimated"} if args.estimates else {}
+    exp = resolve(args, flags(), extra)
     v = Warehouse(args.warehouse).current(args.city)
-    names = [n.strip() for n in args.estimates.split(",")] if args.estimates else [None]
-    out = []
-    for name in names:
-        s = evaluate_area(v, cfg, estimates=name, test_routes=args.test_routes)
-        out.append(write_report(v, s, args.run or default_run(cfg, name)
-                                if len(names) == 1 else default_run(cfg, name)))
-    return out[0] if len(out) == 1 else {"runs": out}
+    with flags_in_errors(flags()):
+        return experiment.run(v, exp)
 
 
 def _render(r: dict[str, Any]) -> str:
@@ -58,10 +69,14 @@ def _render(r: dict[str, Any]) -> str:
 
 
 def register(sub) -> None:
+    from bsdpipe.cli._experiment import add_experiment_args
+
     p = command(sub, "robust", _run,
                 "calibrated forward filters (confusion / Markov errors / temperature) beside the "
                 "paper's bsd+turns, motion simulated apart from the filter's assumptions, "
-                "thresholds chosen on tuning routes, 95 %% intervals", _render)
+                "thresholds chosen on tuning routes, 95 %% intervals (bsdpipe evaluate --preset "
+                "robust; every flag overrides one experiment key, defaults from the preset)",
+                _render)
     p.add_argument("--city", required=True, help="city in the warehouse")
     p.add_argument("--estimates", help="estimates table(s) in the version's estimates/ "
                    "(comma-separated: one evaluation each); a capture graph needs "
@@ -70,31 +85,31 @@ def register(sub) -> None:
                    "estimate of its node")
     p.add_argument("--test-routes", help="published test routes (route_id, step, node_id), split "
                    "into --folds for cross-fitting")
-    p.add_argument("--routes", type=int, default=150, help="drawn test routes (simulated "
+    p.add_argument("--routes", type=int, help="drawn test routes (simulated "
                    "estimates; default 150)")
-    p.add_argument("--tune-routes", type=int, default=300,
+    p.add_argument("--tune-routes", type=int,
                    help="drawn tuning routes, seed + 1000 (default 300)")
-    p.add_argument("--q", type=float, default=0.75,
+    p.add_argument("--q", type=float,
                    help="simulated per-bit accuracy, and the 'assumed' model's (default 0.75)")
-    p.add_argument("--seed", type=int, default=0, help="seed (routes, flips, motion noise)")
-    p.add_argument("--motion", default="standard", choices=("standard", "exact"),
+    p.add_argument("--seed", type=int, help="seed (routes, flips, motion noise)")
+    p.add_argument("--motion", choices=("standard", "exact"),
                    help="standard: simulator and filter motion deliberately different; exact: "
                         "one node per capture, known to the filter")
-    p.add_argument("--methods", default="hmm+heading,hmm+odometry",
+    p.add_argument("--methods",
                    help="forward filters: hmm+heading, hmm+odometry, hmm+odometry+compass "
                         "(a compass bearing per capture), hmm+edge, hmm+field (positions "
                         "along the edges; hmm+field scores them against the map's BSD field)")
-    p.add_argument("--models", default="assumed,confusion,markov",
+    p.add_argument("--models",
                    help="observation models: assumed (symmetric --q), confusion, markov")
-    p.add_argument("--max-false", type=float, default=1.0,
+    p.add_argument("--max-false", type=float,
                    help="threshold rule: largest %% false on the tuning routes (default 1)")
-    p.add_argument("--false-z", type=float, default=1.0,
+    p.add_argument("--false-z", type=float,
                    help="threshold rule: the tuning false rate must meet --max-false with "
                         "one-sided confidence, Wilson upper bound at this z (default 1 = 84 %%; "
                         "0: the rate itself)")
-    p.add_argument("--at", type=int, default=20,
+    p.add_argument("--at", type=int,
                    help="threshold rule: most correct within this many captures (default 20)")
-    p.add_argument("--temperatures", default="0.7,1,1.4,2",
+    p.add_argument("--temperatures",
                    help="temperatures tried on the tuning routes (default 0.7,1,1.4,2)")
     p.add_argument("--odometry-sigmas",
                    help="odometry sigmas (metres) the filter may assume, chosen on the first "
@@ -112,34 +127,21 @@ def register(sub) -> None:
                    help="advance probabilities P0/P1/P2 (0, 1, 2 nodes per capture) the node "
                         "filters may assume, chosen after the heading sigma (e.g. "
                         "0.05/0.90/0.05,0.05/0.85/0.10; default: the motion preset's)")
-    p.add_argument("--n-temp", type=int, default=300,
+    p.add_argument("--n-temp", type=int,
                    help="tuning routes the temperature is chosen on (the first N; default 300)")
-    p.add_argument("--calibration", default="tuning-routes", choices=("tuning-routes", "off-routes"),
+    p.add_argument("--calibration", choices=("tuning-routes", "off-routes"),
                    help="what the observation model is fitted on: the tuning routes' captures "
                         "(default) or the locations off the reported routes")
     p.add_argument("--radius", type=float, default=None,
                    help="correctness (= confidence) radius in metres (default: 0, the location "
                         "itself, on the map's locations; 15 off them)")
-    p.add_argument("--capture", default="on", choices=("on", "off"),
+    p.add_argument("--capture", choices=("on", "off"),
                    help="captures on the map's locations (default) or between them "
                         "(spacing 6-14 m, position noise 1.5 m; methods hmm+edge, hmm+field)")
-    p.add_argument("--tune", default="drawn", choices=("drawn", "folds"),
+    p.add_argument("--tune", choices=("drawn", "folds"),
                    help="with --test-routes: tune on routes drawn on the same graph (default) "
                         "or cross-fit over --folds of the published routes")
-    p.add_argument("--captures", type=int, default=40, help="captures per route (default 40)")
-    p.add_argument("--folds", type=int, default=2, help="cross-fitting folds of --test-routes")
+    p.add_argument("--captures", type=int, help="captures per route (default 40)")
+    p.add_argument("--folds", type=int, help="cross-fitting folds of --test-routes")
     p.add_argument("--run", help="run name (default: derived from the settings)")
-
-
-def _numbers(value: str | None, flag: str, what: str, empty_ok: bool = True
-             ) -> tuple[float, ...]:
-    """A comma-separated option as floats (() when not given and ``empty_ok``); one clear
-    error otherwise."""
-    from bsdpipe.core.errors import InputError
-
-    if not value and empty_ok:
-        return ()
-    try:
-        return tuple(float(x) for x in (value or "").split(","))
-    except ValueError:
-        raise InputError(f"{flag} {value!r}: comma-separated {what}.") from None
+    add_experiment_args(p, "robust")

@@ -357,6 +357,12 @@ def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
     return cls(**kwargs)
 
 
+def dataclass_from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
+    """A frozen config dataclass from nested dicts, with the checks of :meth:`Config.from_dict`
+    (unknown keys, types); ``where`` names the table in errors."""
+    return _from_dict(cls, data, where)
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's settings: 30 m radius, quadrant sectors, tau 60 deg, M 40, car roads.
     "paper": {},

@@ -20,18 +20,14 @@ def public_summary(summary: dict[str, Any]) -> dict[str, Any]:
     return jsonable({k: v for k, v in summary.items() if not k.startswith("_")})
 
 
-def write_report(version: Any, summary: dict[str, Any], run: str) -> dict[str, Any]:
-    """The city's ``artifacts/eval/<run>/`` (beside ``bsdpipe evaluate``'s runs): summary.json,
-    report.md, reliability.png, per_route.parquet (written atomically)."""
-    import polars as pl
+def write_files(summary: dict[str, Any], version: Any) -> Any:
+    """The run's own files beside the experiment writer's (``bsdpipe.evaluate.experiment.write``):
+    reliability.png and per_route.parquet; returns ``extra(tmp) -> figure names``."""
+    def extra(tmp: Any) -> list[str]:
+        import polars as pl
 
-    from bsdpipe.store import artifacts, parquet_meta
+        from bsdpipe.store import parquet_meta
 
-    pub = public_summary(summary)
-    area = artifacts.Artifacts.of(version)
-    info = {"run": run, "kind": "robust", "routes": summary["routes"]}
-    made = {"estimates": summary.get("estimates"), "config": pub["config"]}
-    with area.write("eval", run, version, inputs=made, info=info) as tmp:
         title = (f"{summary['city']} {summary.get('estimates') or 'simulated'}: confidence "
                  f"calibration on reported routes")
         conf_mod.plot_reliability(summary["_curves"], tmp / "reliability.png", title)
@@ -43,10 +39,9 @@ def write_report(version: Any, summary: dict[str, Any], run: str) -> dict[str, A
                                       "correct": d["correct"].astype(bool)}))
         parquet_meta.write_polars(pl.concat(rows), tmp / "per_route.parquet", "eval/per_route",
                                   manifest=version.manifest())
-        (tmp / "summary.json").write_text(json.dumps(pub, indent=2, default=str))
-        (tmp / "report.md").write_text(render_markdown(pub))
-    pub["path"] = str(area.path("eval", run))
-    return pub
+        return ["reliability.png"]
+
+    return extra
 
 
 def _joined(r: dict[str, Any], key: str, fmt: str) -> str:

@@ -250,7 +250,7 @@ def default_run_name(inputs: EvalInputs) -> str:
 
 
 def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
-              figures: bool = True) -> dict[str, Any]:
+              figures: bool = True, files: dict[str, str] | None = None) -> dict[str, Any]:
     """Write the run into the city's ``artifacts/eval/<run>/`` atomically; returns the summary
     (with ``path`` and ``artifact_warnings``: inputs made on an older version)."""
 
@@ -282,6 +282,8 @@ def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
         summary["figures"] = [p.name for p in pngs]
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
         (tmp / "report.md").write_text(report_markdown(inputs, summary))
+        for name, text in (files or {}).items():  # e.g. the experiment's experiment.toml
+            (tmp / name).write_text(text)
     summary["path"] = str(area.path("eval", run))
     return summary
 
@@ -289,8 +291,9 @@ def write_run(inputs: EvalInputs, res: EvalResult, run: str | None = None,
 def evaluate_city(version: Version, cfg: LocaliseConfig, test_routes: Any = None,
                   estimates: str | None = None, sweep: bool = False, run: str | None = None,
                   figures: bool = True, show_progress: bool = True,
-                  extended: ExtendedConfig | None = None) -> dict[str, Any]:
+                  extended: ExtendedConfig | None = None,
+                  files: dict[str, str] | None = None) -> dict[str, Any]:
     """prepare -> run_inputs -> write_run (what the CLI and the flow call)."""
     inputs = prepare(version, cfg, test_routes, estimates, sweep, extended=extended)
     res = run_inputs(inputs, show_progress=show_progress)
-    return write_run(inputs, res, run, figures)
+    return write_run(inputs, res, run, figures, files)
