@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from bsdpipe.core import stats, thresholds
+from bsdpipe.core import methods, stats, thresholds
 from bsdpipe.core.credit import OSM_CREDIT
 from bsdpipe.core.defaults import LONG_BOUNDS, Q
 from bsdpipe.core.errors import ConfigError
@@ -66,7 +66,7 @@ from bsdpipe.localise.beyond.observation import (
     route_heading_changes,
     route_signs,
 )
-from bsdpipe.stages.layers import LAYERS, bit_table, layer_codes, load_layers, simulate_layer
+from bsdpipe.stages.layers import bit_table, layer_codes, load_layers, simulate_layer
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
@@ -119,22 +119,24 @@ LASTFIX_SPEED_MPS = 1.4
 
 def config_spec(name: str) -> dict[str, Any]:
     """Layers, motion models and prior of a configuration: a name of ``CONFIGS`` or any
-    ``bsd+TOKEN+...`` whose tokens are layer names (``LAYERS``), motion models (``MOTIONS``)
-    and at most one prior (``PRIORS``)."""
+    forward filter of the method grammar (``bsdpipe.core.methods.parse``: ``bsd+road+heading``
+    or ``hmm+heading``, one method) on node states with the posterior rule."""
     if name in CONFIGS:
         return CONFIGS[name]
-    toks = name.split("+")
-    bad = [t for t in toks[1:] if t not in LAYERS and t not in MOTIONS and t not in PRIORS]
-    priors = [t for t in toks[1:] if t in PRIORS]
-    if toks[0] != "bsd" or bad or len(priors) > 1 or len(set(toks)) != len(toks):
-        raise ConfigError(f"configuration {name!r} unknown: name one of {list(CONFIGS)} or "
-                          f"'bsd+' then layers {list(LAYERS)}, motion {list(MOTIONS)} and at "
-                          f"most one prior {list(PRIORS)}, each once.")
-    spec: dict[str, Any] = {"layers": [t for t in toks[1:] if t in LAYERS],
-                            "motion": [t for t in toks[1:] if t in MOTIONS]}
-    if priors:
-        spec["prior"] = priors[0]
+    try:
+        p = methods.parse(name)
+    except ConfigError as e:
+        raise ConfigError(f"configuration {name!r} unknown: name one of {list(CONFIGS)} or a "
+                          f"filter of the method grammar ({e})") from None
+    if p["state"] != "node" or p["rule"] != "posterior":
+        raise ConfigError(f"configuration {name!r}: the city-scale filter runs on node states "
+                          "with the posterior rule (no edge, field or viterbi).")
+    spec: dict[str, Any] = {"layers": p["layers"], "motion": p["motion"]}
+    if p["prior"]:
+        spec["prior"] = p["prior"]
     return spec
+
+
 THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999, 0.9999, 0.99999)
 BOUNDS = LONG_BOUNDS
 

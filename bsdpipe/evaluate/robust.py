@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core import methods
 from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
@@ -84,6 +85,23 @@ FILTER_METHODS = {
     "hmm+field": {"motion": "heading", "odometry": True, "state": "edge", "field": True},
 }
 MODELS = ("assumed", "confusion", "markov")
+
+
+def filter_spec(name: str) -> dict[str, Any]:
+    """The spec of a filter this evaluation runs, by name in either spelling of the method
+    grammar (``bsd+heading+odometry`` is ``hmm+odometry``); one ConfigError otherwise."""
+    if name in FILTER_METHODS:
+        return FILTER_METHODS[name]
+    try:
+        c = methods.canonical(name)
+    except ConfigError:
+        c = None
+    for known, spec in FILTER_METHODS.items():
+        if methods.canonical(known) == c:
+            return spec
+    raise ConfigError(f"robust: unknown filter method {name!r}; choose from "
+                      f"{list(FILTER_METHODS)} (or the same filters as bsd+heading, "
+                      "bsd+heading+odometry, ...).")
 CALIBRATIONS = ("tuning-routes", "off-routes")
 BOUNDS = conf_mod.BOUNDS
 from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
@@ -123,10 +141,8 @@ class RobustConfig:
 
     def __post_init__(self) -> None:
         mot.preset_pair(self.motion)
-        bad = [m for m in self.methods if m not in FILTER_METHODS]
-        if bad:
-            raise ConfigError(f"robust: unknown filter method(s) {bad}; choose from "
-                              f"{list(FILTER_METHODS)}.")
+        for m in self.methods:
+            filter_spec(m)
         badm = [m for m in self.models if m not in MODELS]
         if badm:
             raise ConfigError(f"robust: unknown observation model(s) {badm}; choose from "
@@ -147,7 +163,7 @@ class RobustConfig:
                               "map's locations) or 'off' (between them).")
         if self.radius_m is not None and self.radius_m < 0:
             raise ConfigError(f"robust: radius_m must be >= 0, got {self.radius_m}.")
-        if self.capture == "off" and any(FILTER_METHODS[m].get("compass") for m in self.methods):
+        if self.capture == "off" and any(filter_spec(m).get("compass") for m in self.methods):
             raise ConfigError("robust: off-location captures carry no compass readings; "
                               "drop the compass method or use --capture on.")
         if not self.temperatures or min(self.temperatures) <= 0:
@@ -225,7 +241,7 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
     sub = _subset(split.tune, np.arange(min(cfg.n_temp, split.tune.nodes.shape[0])))
     sub_est = split.tune_est[:sub.nodes.shape[0]]
     for meth in cfg.methods:
-        spec = FILTER_METHODS[meth]
+        spec = filter_spec(meth)
         if spec["odometry"]:
             mot.check_odometry(ga, meth)
         models = fit_models(split, cfg, q, "capture" if spec.get("field") else "node")
@@ -516,15 +532,15 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
     t0 = time.perf_counter()
     ga = _graph(version)
     sim, fm = mot.preset_pair(cfg.motion)
-    methods = [m for m in cfg.methods if not FILTER_METHODS[m]["odometry"]
+    names = [m for m in cfg.methods if not filter_spec(m)["odometry"]
                or (ga.loc_xy is not None and np.isfinite(ga.loc_xy).all())]
-    if len(methods) < len(cfg.methods):
+    if len(names) < len(cfg.methods):
         log.warning("graph has no location positions: odometry methods skipped")
     radius = cfg.radius_m if cfg.radius_m is not None else (
         OFF_RADIUS_M if cfg.capture == "off" else 0.0)
-    cfg = _replace(cfg, methods=tuple(methods), radius_m=float(radius))
+    cfg = _replace(cfg, methods=tuple(names), radius_m=float(radius))
     field_bsd = None
-    if any(FILTER_METHODS[m].get("field") for m in cfg.methods):
+    if any(filter_spec(m).get("field") for m in cfg.methods):
         from bsdpipe.stages.bsdfield import load_field
 
         field_bsd = load_field(version, ga, fm.edge_config().bin_m)
