@@ -152,6 +152,10 @@ def _render_driver(r: dict[str, Any]) -> str:
         from bsdpipe.cli.cityscale import _render
 
         return _render(r)
+    if r["driver"] == "inmap":
+        from bsdpipe.evaluate.knowing import markdown
+
+        return markdown(r) + f"written: {r['path']}"
     from bsdpipe.cli.extended import render_build
 
     return render_build(r)

@@ -21,7 +21,9 @@ paper's 40-node routes, with the paper's consistency criterion; ``bsdpipe.evalua
 ``extended`` (the paper's ``bsd+turns`` beside the extended methods, thresholds tuned;
 ``bsdpipe.evaluate.extended``), ``robust`` (calibrated filters under real classifier errors;
 ``bsdpipe.evaluate.robust``), ``cityscale`` (long routes on a whole city with the fast filter
-and the map layers; ``bsdpipe.evaluate.cityscale``). Each reads only the keys it uses; setting
+and the map layers; ``bsdpipe.evaluate.cityscale``), ``inmap`` (the "not in this map" model:
+sequences of this city, of ``world.other_cities`` located in this map, and with a jump at
+``world.jump_at``; ``bsdpipe.evaluate.knowing``). Each reads only the keys it uses; setting
 another is one error naming the key, so a setting is never silently ignored.
 
 Presets (``bsdpipe/evaluate/presets/<name>.toml``): ``paper``, ``extended``, ``robust``,
@@ -52,7 +54,7 @@ from bsdpipe.core.credit import OSM_CREDIT
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.jsonio import to_jsonable
 
-DRIVERS = ("paper", "extended", "robust", "cityscale")
+DRIVERS = ("paper", "extended", "robust", "cityscale", "inmap")
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,8 @@ class World:
     odometry_noise_m: float = 0.5
     compass_noise_deg: float = 15.0
     compass_bias_deg: float = 5.0
+    other_cities: tuple[str, ...] = ()  # inmap: cities whose sequences are located here
+    jump_at: int = 0  # inmap: captures from this index on come from another route (0: none)
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,7 @@ class Assumptions:
     heading_sigmas: tuple[float, ...] = ()
     odometry_floors: tuple[float, ...] = ()
     advances: tuple[str, ...] = ()  # "P0/P1/P2" triples
+    evidence_nats: float = 12.0  # inmap: the in-map model's lambda (localise.beyond.inmap)
 
 
 @dataclass(frozen=True)
@@ -216,6 +221,15 @@ USED: dict[str, set[str]] = {
                             "assumptions.distance_sigma_m", "assumptions.prune_mass",
                             "assumptions.localise_radius_m", "threshold.max_false_pct",
                             "threshold.bound", "threshold.hold"},
+    "inmap": _COMMON | {"routes.length", "routes.tuning_count", "routes.tuning_seed",
+                        "world.q_junction", "world.q_gap", "world.q_layer",
+                        "world.heading_noise_deg", "world.odometry_noise_m",
+                        "world.compass_noise_deg", "world.compass_bias_deg",
+                        "world.other_cities", "world.jump_at",
+                        "assumptions.heading_sigma_deg", "assumptions.compass_sigma_deg",
+                        "assumptions.distance_sigma_m", "assumptions.prune_mass",
+                        "assumptions.localise_radius_m", "assumptions.evidence_nats",
+                        "threshold.max_false_pct", "threshold.hold"},
 }
 
 
@@ -312,7 +326,7 @@ def resolve(preset: str | None = "paper", file: str | Path | None = None,
     if "world.estimates" in table and isinstance(table["world.estimates"], str):
         table["world.estimates"] = [x.strip() for x in table["world.estimates"].split(",")
                                     if x.strip()]
-    for k in ("methods", "assumptions.models", "assumptions.advances"):
+    for k in ("methods", "assumptions.models", "assumptions.advances", "world.other_cities"):
         if isinstance(table.get(k), str):
             table[k] = [x.strip() for x in table[k].split(",") if x.strip()]
     data = _nest({k: v for k, v in table.items() if v is not None})
@@ -484,6 +498,32 @@ def _extended(version: Any, exp: Experiment, base: Config | None, show_progress:
     return res
 
 
+def _inmap(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]:
+    from bsdpipe.evaluate import knowing
+    from bsdpipe.localise.beyond.inmap import InMapConfig
+    from bsdpipe.store.artifacts import city_of
+    from bsdpipe.store.warehouse import Warehouse
+
+    kw = cityscale_args(dataclasses.replace(exp, driver="cityscale"))
+    configs = kw["configs"]
+    if len(configs) != 1:
+        raise ConfigError(f"experiment.methods: driver 'inmap' evaluates one filter, got "
+                          f"{configs}.")
+    wh = Warehouse(city_of(version).root)
+    others = [wh.current(c) for c in exp.world.other_cities]
+    res = knowing.evaluate(version, configs[0], others, n_routes=exp.routes.count,
+                           length=exp.routes.length, seed=exp.routes.seed,
+                           tune_seed=exp.tuning_seed, n_tune=exp.routes.tuning_count,
+                           sim=kw["sim"], ass=kw["ass"],
+                           inmap=InMapConfig(evidence_nats=exp.assumptions.evidence_nats),
+                           max_false_tune_pct=exp.threshold.max_false_pct,
+                           hold=exp.threshold.hold, jump_at=exp.world.jump_at,
+                           show_progress=show_progress)
+    run = exp.run or f"inmap-s{exp.routes.seed}-n{exp.routes.count}-{exp.digest()}"
+    res["path"] = str(write(version, exp, run, res, knowing.markdown(res)))
+    return res
+
+
 def run(version: Any, exp: Experiment, base: Config | None = None,
         show_progress: bool = True, figures: bool = True) -> dict[str, Any]:
     """Run an experiment on a published version and write it (:func:`write`); returns the
@@ -495,6 +535,8 @@ def run(version: Any, exp: Experiment, base: Config | None = None,
         return _extended(version, exp, base, show_progress)
     if exp.driver == "robust":
         return _robust(version, exp, show_progress)
+    if exp.driver == "inmap":
+        return _inmap(version, exp, show_progress)
     return _cityscale(version, exp, show_progress)
 
 

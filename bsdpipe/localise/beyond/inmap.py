@@ -1,0 +1,271 @@
+"""Knowing when the traveller is not in this map: a background model, a per-capture probability
+of being in the map, and a fresh track after the observations stop fitting (a jump).
+
+A forward filter normalises over the map's states only, so a sequence from another city still
+ends with its mass on one place. This module scores each capture twice:
+
+- under the **map**: the filter's own predictive probability ``z_t = P(obs_t | obs_<t, map)``
+  (the normaliser of its step, ``FastFilter.step``);
+- under a **background** (:class:`Background`): a first-order Markov model of the captures
+  from the city's own statistics: the filter's one-step predictive from the previous capture
+  alone (started afresh on it, stepped once), so the background knows what any street of
+  this city looks like from one capture to the next (consecutive descriptors are correlated)
+  but not where it is. The same likelihoods score both, so constants cancel in the ratio.
+  (``markov=False``: every capture independent: a node's code, a move and a heading drawn
+  from the city's histograms. Measured on London sequences in Munich's map it lets foreign
+  sequences gain too much evidence early, since any street explains correlated descriptors
+  better than independent draws.)
+
+``log BF_t = log z_t - log z_bg_t`` is the evidence of capture t for "on a track of this map"
+against "anywhere, nothing consistent". The probability of being in the map follows a
+two-state chain (:class:`InMapConfig`): in / not in, switching with ``hazard`` per capture
+(leaving the map, or a jump: a ferry, a tunnel, a taxi, a kidnapped robot), so the evidence of
+long-past captures is forgotten at that rate and the log-odds stay within about
+``log(1 / hazard)``:
+
+    P- = P (1 - h) + (1 - P) h,    P = P- z / (P- z + (1 - P-) z_bg),
+
+starting from P = h (nothing known: the traveller must show the map holds them).
+
+The first capture carries no evidence (under a uniform prior its map likelihood is the
+background's). When P falls below ``restart_below`` from above, the observations have stopped
+fitting the track: the filter restarts from the prior at that capture (a fresh track; at most
+once per ``min_track`` captures, so that a fresh track gets the time to localise), and P
+climbs again as the fresh track localises (re-localisation), or stays low (not in this map).
+
+A jump inside the map need not lower P: the track's neighbourhood explains new captures about
+as well as the background does, and it would re-localise near its old place. So while P is
+high and the last ``window`` captures' evidence is negative, a **challenger** track starts
+afresh and runs beside the track; when its evidence since it started beats the track's over
+the same captures by ``switch_nats``, it replaces the track (a jump at the challenger's start);
+a challenger that has not won after ``challenger_captures`` captures is dropped.
+
+A localisation is declared on ``confidence x P(in map)`` (the mass near the best location and
+the probability that the map holds the traveller at all), thresholded as any confidence.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.fastfilter import FastFilter
+from bsdpipe.localise.beyond.hmm import Observation
+
+#: the states of a capture reported by :meth:`InMapFilter.run`
+SEARCHING, LOCALISED, NOT_IN_MAP, RELOCALISING = 0, 1, 2, 3
+STATE_NAMES = ("searching", "localised", "not in this map", "re-localising")
+
+
+@dataclass(frozen=True)
+class InMapConfig:
+    """``evidence_nats`` (lambda): the prior log-odds of being in the map and the hazard are
+    both ``-lambda`` (prior_in = hazard = 1 / (1 + e^lambda)), so the log-odds stay within
+    [-lambda, lambda] + one capture's evidence: a track must gather about lambda nats more
+    than the background before P(in map) passes 0.5, and a lost track is dropped after about
+    lambda nats against it."""
+
+    evidence_nats: float = 12.0
+    restart_below: float = 0.5  # a downward crossing of P restarts the track ...
+    min_track: int = 20  # ... once the track has run this many captures
+    lost_below: float = 0.01  # "not in this map" once P is below this
+    window: int = 5  # a challenger starts when the last captures' evidence is negative ...
+    switch_nats: float = 4.0  # ... and replaces the track once it explains them this much better
+    challenger_captures: int = 60  # ... or is dropped after this many captures
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
+            raise ConfigError(f"in-map model: evidence_nats must be in (0, 700), got "
+                              f"{self.evidence_nats!r}.")
+        if not (isinstance(self.min_track, int) and self.min_track >= 1):
+            raise ConfigError(f"in-map model: min_track must be an integer >= 1, got "
+                              f"{self.min_track!r}.")
+        if not (isinstance(self.window, int) and self.window >= 1
+                and isinstance(self.challenger_captures, int) and self.challenger_captures >= 1
+                and self.switch_nats > 0):
+            raise ConfigError("in-map model: window and challenger_captures must be integers "
+                              f">= 1 and switch_nats > 0, got {self.window!r}, "
+                              f"{self.challenger_captures!r}, {self.switch_nats!r}.")
+        for name in ("restart_below", "lost_below"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < 1):
+                raise ConfigError(f"in-map model: {name} must be in (0, 1), got {v!r}.")
+
+    @property
+    def hazard(self) -> float:
+        return 1.0 / (1.0 + math.exp(self.evidence_nats))
+
+    @property
+    def prior_in(self) -> float:
+        return self.hazard
+
+
+def _logsumexp(x: np.ndarray) -> float:
+    if x.size == 0:
+        return -math.inf
+    m = float(np.max(x))
+    if not math.isfinite(m):
+        return m
+    return m + math.log(float(np.sum(np.exp(x - m))))
+
+
+class Background:
+    """The i.i.d. capture model of a city, from a :class:`FastFilter`'s own tables."""
+
+    def __init__(self, ff: FastFilter, change_step_deg: float = 0.5, length_step_m: float = 0.25,
+                 markov: bool = True):
+        self.ff = ff
+        self.markov = markov
+        em = ff.emission
+        self.code_p = np.bincount(em.codes, minlength=em.n_codes).astype(np.float64)
+        self.code_p /= self.code_p.sum()
+        # moves out of the edge states (where the belief is after the first capture), each
+        # source weighted 1 / E: binned by (turn class, heading change, length)
+        src_end = int(ff.ptr[ff.E])
+        w = np.exp(ff.logw[:src_end]) / max(ff.E, 1)
+        ch = np.rint(wrap_signed_deg(ff.change[:src_end]) / change_step_deg).astype(np.int64)
+        ln = np.rint(np.nan_to_num(ff.length[:src_end]) / length_step_m).astype(np.int64)
+        sg = ff.sign[:src_end].astype(np.int64) + 1
+        key = (sg * 1_000_003 + (ch + 100_000)) * 10_000_019 + ln
+        uk, inv = np.unique(key, return_inverse=True)
+        self.weight = np.bincount(inv, weights=w)
+        first = np.zeros(uk.size, np.int64)
+        first[inv] = np.arange(inv.size)
+        self.sign = ff.sign[:src_end][first].astype(np.int64)
+        self.change = ch[first] * change_step_deg
+        self.length = ln[first] * length_step_m
+        self.log_weight = np.log(np.maximum(self.weight, 1e-300))
+        hd = np.rint(np.asarray(ff.ga.heading, dtype=np.float64) % 360).astype(np.int64) % 360
+        self.heading_p = np.bincount(hd, minlength=360) / max(hd.size, 1)
+        self.heading_deg = np.arange(360, dtype=np.float64)
+
+    def log_motion(self, obs: Observation) -> float:
+        """log of the filter's motion weight averaged over the city's moves."""
+        mp = self.ff._motion_params(obs)  # noqa: SLF001 - the filter's own parameters
+        mode, osign, lfloor = int(mp[0]), int(mp[1]), mp[2]
+        hon, oh, ish, fh = mp[3] != 0.0, mp[4], mp[5], mp[6]
+        odo, od, isd, wz = mp[7] != 0.0, mp[8], mp[9], mp[10]
+        lw = self.log_weight.copy()
+        if odo:
+            z = (self.length - od) * isd
+            lw -= 0.5 * z * z
+            if wz > 0:
+                lw[(z < -wz) | (z >= wz)] = -np.inf
+        if mode == 1:
+            lw[self.sign != osign] += lfloor
+        elif mode == 2:
+            lw[(self.sign != 0) != (osign != 0)] += lfloor
+        if hon:
+            z = wrap_signed_deg(oh - self.change) * ish
+            g = -0.5 * z * z
+            lw += np.log(np.exp(g) + fh) if fh > 0 else g
+        return _logsumexp(lw)
+
+    def log_code(self, obs: Observation) -> float:
+        lik = np.asarray(self.ff.emission.lik(obs), dtype=np.float64)
+        return math.log(max(float(np.dot(self.code_p, lik)), 1e-300))
+
+    def log_compass(self, obs: Observation) -> float:
+        cm = self.ff.cfg.compass
+        r = getattr(obs, "compass_deg", None)
+        if cm is None or r is None or not np.isfinite(r):
+            return 0.0
+        return math.log(max(float(np.dot(self.heading_p, cm.lik(self.heading_deg, r))),
+                            1e-300))
+
+    def log_z(self, obs: Observation, prev: Observation | None = None) -> float:
+        """log P(capture | background) on the filter's scale (a capture after the first):
+        i.i.d., or with ``prev`` and ``markov`` the one-step predictive from the previous
+        capture alone (the filter started afresh on ``prev`` and stepped once)."""
+        if self.markov and prev is not None:
+            nb_, lz = self.ff.step(self.ff.initial(prev), obs)
+            return lz
+        return self.log_motion(obs) + self.log_code(obs) + self.log_compass(obs)
+
+
+@dataclass
+class InMapRun:
+    """Per capture of one sequence."""
+
+    confidence: np.ndarray  # mass near the best location x P(in map)
+    location: np.ndarray  # best location (-1 when the track is empty)
+    node: np.ndarray
+    p_in: np.ndarray  # P(in this map)
+    log_bf: np.ndarray  # evidence of the capture: map track against background
+    state: np.ndarray  # SEARCHING, LOCALISED, NOT_IN_MAP, RELOCALISING (int8)
+    restarts: np.ndarray  # captures at which the track restarted
+
+
+class InMapFilter:
+    """A :class:`FastFilter` with the in-map probability and restarts of the module docstring."""
+
+    def __init__(self, ff: FastFilter, cfg: InMapConfig | None = None,
+                 background: Background | None = None):
+        self.ff = ff
+        self.cfg = cfg or InMapConfig()
+        self.bg = background or Background(ff)
+
+    def run(self, observations: Sequence[Observation], prior: np.ndarray | None = None,
+            threshold: float = 1.0) -> InMapRun:
+        """Filter a sequence; ``threshold`` (on the returned confidence) only labels the
+        per-capture states."""
+        c, ff = self.cfg, self.ff
+        W = len(observations)
+        conf, p_in, bf = np.zeros(W), np.zeros(W), np.zeros(W)
+        loc = np.full(W, -1, np.int64)
+        node = np.full(W, -1, np.int64)
+        state = np.zeros(W, np.int8)
+        restarts: list[int] = []
+        h = c.hazard
+        P = c.prior_in
+        b = ff.initial(observations[0], prior)
+        ever_fixed = False
+        started = 0
+        ch = None  # challenger: [belief, started, its evidence, the track's evidence]
+        for i in range(W):
+            if i:
+                obs = observations[i]
+                nb_, lz = ff.step(b, obs)
+                lbg = self.bg.log_z(obs, observations[i - 1])
+                if not np.isfinite(lz):  # every hypothesis eliminated: the track ends
+                    lz = -math.inf
+                if ch is not None:
+                    cb, c0, lc, li = ch
+                    cnb, clz = ff.step(cb, obs)
+                    ch = [cnb, c0, lc + clz, li + lz] if np.isfinite(clz) else None
+                    if ch is not None and ch[2] - ch[3] > c.switch_nats:
+                        # the observations since c0 fit a fresh track better: a jump
+                        nb_, lz, started = ch[0], clz, c0
+                        restarts.append(c0)
+                        ch = None
+                    elif ch is not None and i - c0 >= c.challenger_captures:
+                        ch = None
+                bf[i] = lz - lbg
+                pm = P * (1 - h) + (1 - P) * h
+                P = 1.0 / (1.0 + (1 - pm) / pm * math.exp(-max(min(bf[i], 700.0), -700.0)))
+                crossed = p_in[i - 1] >= c.restart_below > P and i - started >= c.min_track
+                if not np.isfinite(lz) or crossed:
+                    b = ff.initial(obs, prior)
+                    restarts.append(i)
+                    started, ch = i, None
+                else:
+                    b = nb_
+                if (ch is None and P >= c.restart_below and i - started >= c.min_track
+                        and bf[max(1, i - c.window + 1):i + 1].sum() < 0):
+                    ch = [ff.initial(obs, prior), i, 0.0, 0.0]
+            p_in[i] = P
+            node[i], loc[i], m = ff.best(b)
+            conf[i] = m * P
+            if conf[i] >= threshold:
+                state[i] = LOCALISED
+                ever_fixed = True
+            elif P < c.lost_below:
+                state[i] = NOT_IN_MAP
+            else:
+                state[i] = RELOCALISING if ever_fixed else SEARCHING
+        return InMapRun(conf, loc, node, p_in, bf, state, np.asarray(restarts, np.int64))
