@@ -144,3 +144,21 @@ def test_every_method_leaves_the_published_version_intact(london_small, capsys):
     assert json.loads(london_small.manifest_path.read_text()) == before
     assert main(["verify", "--city", "london-small", "--warehouse", root, "--deep",
                  "--json"]) == 0, capsys.readouterr().err
+
+
+def test_inmap_driver_runs_through_the_one_entry(london_small, capsys):
+    root = str(london_small.path.parent.parent)
+    assert main(["evaluate", "--preset", "", "--city", "london-small", "--warehouse", root,
+                 "--set", "driver=inmap", "--set", "methods=bsd+heading+odometry",
+                 "--routes", "6", "--set", "routes.length=60", "--set",
+                 "routes.tuning_count=6", "--set", "world.jump_at=30", "--set",
+                 "assumptions.evidence_nats=8", "--run", "inmap-t", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["driver"] == "inmap" and r["jump"]["at"] == 30
+    assert r["in_map"]["with_model"]["within"]["40"]["n"] == 6
+    d = Path(r["path"])
+    assert "Knowing when it knows" in (d / "report.md").read_text()
+    assert ex.resolve(None, d / "experiment.toml").world.jump_at == 30
+    with pytest.raises(ConfigError, match="one filter"):
+        ex.run(london_small, ex.resolve(None, overrides={
+            "driver": "inmap", "methods": ["bsd+heading", "hmm+odometry"]}))

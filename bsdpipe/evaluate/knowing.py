@@ -7,9 +7,9 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
 - test and tuning routes are drawn as for the city-scale evaluation (``longroutes``), and
   simulated there (``cityscale.simulate``: bits flipped at q, heading changes, odometry, compass);
 - **threshold**: chosen on tuning sequences with the in-map model on, by the city-scale rule
-  (``cityscale.choose_threshold``: exact counts): this city's tuning routes and the other
+  (``cityscale.choose_threshold``: exact counts): this city's tuning routes, the other
   cities' tuning routes (drawn with the tuning seed) located in this map, where every declared
-  localisation is false; the in-map model's ``evidence_nats`` is fixed beforehand
+  localisation is false, and with a jump the tuning routes jumped the same way; the in-map model's ``evidence_nats`` is fixed beforehand
   (``InMapConfig``; not tuned on any reported sequence);
 - **in map**: this city's test routes, with the in-map model and without it (the filter as the
   city-scale evaluation runs it) at that threshold: % within L, false;
@@ -101,6 +101,9 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
         oroutes, oinfo = draw_long_routes(og, n_tune, length, tune_seed)
         ors = cs.simulate(og, oroutes.nodes, sim, tune_seed, ol, oinfo)
         off_tune.append(_run(im, ff, ors, ol, spec["motion"], None))
+    if jump_at:  # and this city's tuning routes with the jump
+        jr = _jumped(rs_tune, jump_at, tune_seed)
+        off_tune.append(_run(im, ff, jr, use, spec["motion"], loc_of[jr.nodes]))
     both = {k: np.concatenate([tr[k], *[o[k] for o in off_tune]]) for k in ("conf", "loc",
                                                                           "correct", "state")}
     ch = cs.choose_threshold(_arrays(config, both), max_false_tune_pct, hold, "point")
@@ -148,13 +151,12 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
     return out
 
 
-def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str],
-          thr: float, at: int, seed: int) -> dict[str, Any]:
-    """Routes whose captures from ``at`` on are another route's first captures."""
+def _jumped(rs: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
+    """The routes with their captures from ``at`` on taken from another route's first ones
+    (a teleport; the jump's own heading change and distance are random)."""
     R, W = rs.nodes.shape
     perm = np.random.default_rng([int(seed), 0x7E1E]).permutation(R)
     perm = np.where(perm == np.arange(R), (perm + 1) % R, perm)
-    nodes = np.concatenate([rs.nodes[:, :at], rs.nodes[perm, :W - at]], axis=1)
 
     def cat(a: np.ndarray) -> np.ndarray:  # per capture
         return np.concatenate([a[:, :at], a[perm, :W - at]], axis=1)
@@ -163,12 +165,19 @@ def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str
         return np.concatenate([a[:, :at - 1], jump[:, None], a[perm, :W - at - 1]], axis=1)
 
     rng = np.random.default_rng([int(seed), 0x7E1F])
-    jh = rng.uniform(-180.0, 180.0, R)  # the jump's observed heading change and distance
+    jh = rng.uniform(-180.0, 180.0, R)
     jd = rng.uniform(0.0, 20.0, R)
-    j = cs.RouteSet(nodes, cat(rs.est), {k: cat(v) for k, v in rs.layer_est.items()},
-                    move(rs.signs, np.zeros(R, rs.signs.dtype)), move(rs.heads, jh),
-                    cat(rs.compass), move(rs.dists, jd), rs.seed, rs.info)
-    d = _run(im, im.ff, j, use, motion, ga.node_location[nodes], thr)
+    return cs.RouteSet(cat(rs.nodes), cat(rs.est), {k: cat(v) for k, v in rs.layer_est.items()},
+                       move(rs.signs, np.zeros(R, rs.signs.dtype)), move(rs.heads, jh),
+                       cat(rs.compass), move(rs.dists, jd), rs.seed, rs.info)
+
+
+def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str],
+          thr: float, at: int, seed: int) -> dict[str, Any]:
+    """The test routes with a jump at ``at`` (:func:`_jumped`)."""
+    j = _jumped(rs, at, seed)
+    R, W = j.nodes.shape
+    d = _run(im, im.ff, j, use, motion, ga.node_location[j.nodes], thr)
     hit = d["conf"] >= thr
     after = hit[:, at:at + 40] & d["correct"][:, at:at + 40]
     # a false localisation: a fix (a capture at or above the threshold after one below it, or
@@ -180,8 +189,7 @@ def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str
     return {"at": at, "relocalised_within_40": cs.pct_ci(after.any(1)),
             "false": cs.pct_ci(bad),
             "held_old_fix": cs.pct_ci((hit[:, at] & ~d["correct"][:, at])),
-            "median_captures_to_leave_the_old_fix":
-            float(np.median(detect))}
+            "median_captures_to_leave_the_old_fix": float(np.median(detect))}
 
 
 def _cell(c: dict[str, Any]) -> str:

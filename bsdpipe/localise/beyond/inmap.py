@@ -115,42 +115,65 @@ def _logsumexp(x: np.ndarray) -> float:
 
 
 class Background:
-    """The i.i.d. capture model of a city, from a :class:`FastFilter`'s own tables."""
+    """The background capture model of a city, from a :class:`FastFilter`'s own tables.
 
-    def __init__(self, ff: FastFilter, change_step_deg: float = 0.5, length_step_m: float = 0.25,
+    Markov (default): ``P(capture_t | capture_t-1)`` with the node (and so its descriptor)
+    unknown: the BSD of the move's source and destination nodes and the move's motion (turn
+    class, heading change, length) histogrammed over every move out of the fresh states
+    (weighted as the filter weights them; heading changes in ``change_step_deg`` bins,
+    lengths in ``length_step_m`` bins), so a step costs one pass over the occupied bins, not
+    over the graph. Map layers beyond the BSD and the compass enter as independent factors
+    (their city-wide marginals). ``markov=False``: every capture independent."""
+
+    def __init__(self, ff: FastFilter, change_step_deg: float = 2.0, length_step_m: float = 1.0,
                  markov: bool = True):
         self.ff = ff
         self.markov = markov
         em = ff.emission
         self.code_p = np.bincount(em.codes, minlength=em.n_codes).astype(np.float64)
         self.code_p /= self.code_p.sum()
-        # moves out of the edge states (where the belief is after the first capture), each
-        # source weighted 1 / E: binned by (turn class, heading change, length)
-        src_end = int(ff.ptr[ff.E])
-        w = np.exp(ff.logw[:src_end]) / max(ff.E, 1)
-        ch = np.rint(wrap_signed_deg(ff.change[:src_end]) / change_step_deg).astype(np.int64)
-        ln = np.rint(np.nan_to_num(ff.length[:src_end]) / length_step_m).astype(np.int64)
-        sg = ff.sign[:src_end].astype(np.int64) + 1
-        key = (sg * 1_000_003 + (ch + 100_000)) * 10_000_019 + ln
-        uk, inv = np.unique(key, return_inverse=True)
-        self.weight = np.bincount(inv, weights=w)
-        first = np.zeros(uk.size, np.int64)
-        first[inv] = np.arange(inv.size)
-        self.sign = ff.sign[:src_end][first].astype(np.int64)
+        bsd = np.asarray(ff.ga.bsd, dtype=np.int64) & 15
+        self.bsd_n = np.bincount(bsd, minlength=16).astype(np.float64)
+        self.bsd_p = self.bsd_n / self.bsd_n.sum()
+        # iid: moves out of the edge states (where the belief is after the first capture);
+        # markov: moves out of the fresh states (a belief started afresh on the previous capture)
+        lo, hi = (ff.E, ff.S) if markov else (0, ff.E)
+        m0, m1 = int(ff.ptr[lo]), int(ff.ptr[hi])
+        frm = np.repeat(np.arange(lo, hi), np.diff(ff.ptr[lo:hi + 1]))
+        w = np.exp(ff.logw[m0:m1])
+        if not markov:
+            w = w / max(hi - lo, 1)
+        ch = np.rint(wrap_signed_deg(ff.change[m0:m1]) / change_step_deg).astype(np.int64)
+        ln = np.rint(np.nan_to_num(ff.length[m0:m1]) / length_step_m).astype(np.int64)
+        sg = ff.sign[m0:m1].astype(np.int64) + 1
+        mkey = (sg * 4096 + (ch + 2048)) * 65536 + ln
+        umk, minv = np.unique(mkey, return_inverse=True)
+        first = np.zeros(umk.size, np.int64)
+        first[minv] = np.arange(minv.size)
+        self.sign = ff.sign[m0:m1][first].astype(np.int64)
         self.change = ch[first] * change_step_deg
         self.length = ln[first] * length_step_m
-        self.log_weight = np.log(np.maximum(self.weight, 1e-300))
+        if markov:
+            a = bsd[ff.node_of_state[frm]]
+            c = bsd[ff.node_of_state[ff.to[m0:m1]]]
+            key = (a * 16 + c) * umk.size + minv
+            uk, inv = np.unique(key, return_inverse=True)
+            self.h = np.bincount(inv, weights=w)
+            self.h_pair = uk // umk.size
+            self.h_motion = uk % umk.size
+        else:
+            self.log_weight = np.log(np.maximum(np.bincount(minv, weights=w), 1e-300))
         hd = np.rint(np.asarray(ff.ga.heading, dtype=np.float64) % 360).astype(np.int64) % 360
         self.heading_p = np.bincount(hd, minlength=360) / max(hd.size, 1)
         self.heading_deg = np.arange(360, dtype=np.float64)
 
-    def log_motion(self, obs: Observation) -> float:
-        """log of the filter's motion weight averaged over the city's moves."""
-        mp = self.ff._motion_params(obs)  # noqa: SLF001 - the filter's own parameters
+    def _motion_logk(self, obs: Observation) -> np.ndarray:
+        """log of the filter's motion kernel at every motion bin (transition weight apart)."""
+        mp = self.ff._motion_params(obs)  # the filter's own parameters
         mode, osign, lfloor = int(mp[0]), int(mp[1]), mp[2]
         hon, oh, ish, fh = mp[3] != 0.0, mp[4], mp[5], mp[6]
         odo, od, isd, wz = mp[7] != 0.0, mp[8], mp[9], mp[10]
-        lw = self.log_weight.copy()
+        lw = np.zeros(self.change.size)
         if odo:
             z = (self.length - od) * isd
             lw -= 0.5 * z * z
@@ -164,7 +187,15 @@ class Background:
             z = wrap_signed_deg(oh - self.change) * ish
             g = -0.5 * z * z
             lw += np.log(np.exp(g) + fh) if fh > 0 else g
-        return _logsumexp(lw)
+        return lw
+
+    def _bsd_lik(self, obs: Observation) -> np.ndarray | None:
+        """(16,) likelihood of the observation's BSD part (None: not separable)."""
+        em = self.ff.emission
+        if obs.likelihood is None and obs.bsd is not None and hasattr(em, "tables"):
+            return em.tables[0][:, int(obs.bsd) & 15]
+        lik = np.asarray(em.lik(obs), dtype=np.float64)
+        return lik if lik.size == 16 else None
 
     def log_code(self, obs: Observation) -> float:
         lik = np.asarray(self.ff.emission.lik(obs), dtype=np.float64)
@@ -179,13 +210,21 @@ class Background:
                             1e-300))
 
     def log_z(self, obs: Observation, prev: Observation | None = None) -> float:
-        """log P(capture | background) on the filter's scale (a capture after the first):
-        i.i.d., or with ``prev`` and ``markov`` the one-step predictive from the previous
-        capture alone (the filter started afresh on ``prev`` and stepped once)."""
-        if self.markov and prev is not None:
-            nb_, lz = self.ff.step(self.ff.initial(prev), obs)
+        """log P(capture | background) on the filter's scale (a capture after the first)."""
+        if not self.markov or prev is None:
+            return _logsumexp(self.log_weight + self._motion_logk(obs)) if not self.markov \
+                else self.log_code(obs) + self.log_compass(obs)
+        lp, lc = self._bsd_lik(prev), self._bsd_lik(obs)
+        if lp is None or lc is None:  # a soft likelihood over a wide code: the exact step
+            _, lz = self.ff.step(self.ff.initial(prev), obs)
             return lz
-        return self.log_motion(obs) + self.log_code(obs) + self.log_compass(obs)
+        k = np.exp(self._motion_logk(obs))
+        pair = np.outer(lp, lc).ravel()
+        z = float(np.dot(self.h, pair[self.h_pair] * k[self.h_motion]))
+        z /= max(float(np.dot(self.bsd_n, lp)), 1e-300)
+        # the layers' part of the code, independent (its city-wide marginal)
+        rest = self.log_code(obs) - math.log(max(float(np.dot(self.bsd_p, lc)), 1e-300))
+        return math.log(max(z, 1e-300)) + rest + self.log_compass(obs)
 
 
 @dataclass

@@ -1,0 +1,121 @@
+"""The "not in this map" model (bsdpipe.localise.beyond.inmap) on real clipped maps: the
+background's histogram equals the exact one-step predictive, sequences of the map localise,
+sequences of another city are declared neither localised nor in the map, and a teleport half
+way is followed by a fresh fix at the new place."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import extract
+from osm_maps import SMALL
+
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.evaluate import cityscale as cs
+from bsdpipe.evaluate.longroutes import draw_long_routes
+from bsdpipe.localise.beyond.inmap import (
+    LOCALISED,
+    NOT_IN_MAP,
+    Background,
+    InMapConfig,
+    InMapFilter,
+)
+from bsdpipe.localise.beyond.observation import ObservationModel
+from bsdpipe.store.graph_io import load_graph_arrays
+
+SIM = cs.Simulation()
+ASS = cs.Assumptions(prune_mass=1e-7, localise_radius_m=0.0)
+
+
+@pytest.fixture(scope="module")
+def munich_small(tmp_path_factory):
+    from bsdpipe.build import build_city
+    from bsdpipe.core.config import preset
+    from bsdpipe.store.warehouse import Warehouse
+
+    root = tmp_path_factory.mktemp("wh-munich")
+    build_city(root, "munich-small", extract("munich"), preset("paper"), SMALL["munich"])
+    return Warehouse(root).current("munich-small")
+
+
+def _setup(version, config="bsd+heading+odometry"):
+    ga = load_graph_arrays(version)
+    ff = cs.make_filter(ga, ObservationModel.symmetric(0.75), config, ASS, [], SIM)
+    return ga, ff
+
+
+def _routes(ga, n, length, seed):
+    routes, info = draw_long_routes(ga, n, length, seed)
+    return cs.simulate(ga, routes.nodes, SIM, seed, [], info)
+
+
+def test_background_histogram_equals_the_exact_one_step_predictive(london_small):
+    ga, ff = _setup(london_small)
+    bg = Background(ff)
+    rs = _routes(ga, 2, 25, 5)
+    for r in range(2):
+        obs = cs.observations(rs, r, [], ["heading", "odometry"])
+        for i in range(1, 25):
+            exact = ff.step(ff.initial(obs[i - 1]), obs[i])[1]
+            # heading changes in 2 deg and lengths in 1 m bins: within a few hundredths of a nat
+            assert bg.log_z(obs[i], obs[i - 1]) == pytest.approx(exact, abs=0.05)
+
+
+def test_in_map_wrong_map_and_a_jump(london_small, munich_small):
+    ga, ff = _setup(london_small)
+    im = InMapFilter(ff, InMapConfig(evidence_nats=8.0))
+    thr = 0.9
+    rs = _routes(ga, 12, 80, 11)
+    fixed, correct = 0, 0
+    for r in range(12):
+        run = im.run(cs.observations(rs, r, [], ["heading", "odometry"]), threshold=thr)
+        assert run.p_in[0] < 0.01  # nothing known before the evidence
+        hit = np.flatnonzero(run.state == LOCALISED)
+        if hit.size:
+            fixed += 1
+            correct += int(run.location[hit[0]] == ga.node_location[rs.nodes[r, hit[0]]])
+    assert fixed >= 9 and correct == fixed, (fixed, correct)
+
+    gm = load_graph_arrays(munich_small)
+    foreign = _routes(gm, 12, 80, 11)
+    declared = lost = 0
+    for r in range(12):
+        run = im.run(cs.observations(foreign, r, [], ["heading", "odometry"]), threshold=thr)
+        declared += int((run.state == LOCALISED).any())
+        lost += int(run.state[-1] == NOT_IN_MAP)
+    assert declared == 0 and lost >= 10, (declared, lost)
+    # without the model the same filter fixes most of them somewhere in London
+    plain = 0
+    for r in range(12):
+        obs = cs.observations(foreign, r, [], ["heading", "odometry"])
+        b = ff.initial(obs[0])
+        for o in obs[1:]:
+            nb_, lz = ff.step(b, o)
+            b = nb_ if np.isfinite(lz) else ff.initial(o)
+            if ff.best(b)[2] >= thr:
+                plain += 1
+                break
+    assert plain >= 6, plain
+
+
+def test_a_teleport_is_followed_by_a_fix_at_the_new_place(london_small):
+    from bsdpipe.evaluate.knowing import _jumped
+
+    ga, ff = _setup(london_small)
+    im = InMapFilter(ff, InMapConfig(evidence_nats=8.0))
+    rs = _jumped(_routes(ga, 10, 100, 12), 50, 12)
+    relocalised = 0
+    for r in range(10):
+        run = im.run(cs.observations(rs, r, [], ["heading", "odometry"]), threshold=0.9)
+        truth = ga.node_location[rs.nodes[r]]
+        after = (run.state[50:] == LOCALISED) & (run.location[50:] == truth[50:])
+        relocalised += int(after[:40].any())
+        assert run.restarts.size >= 1 or not after.any()
+    assert relocalised >= 7, relocalised
+
+
+def test_bad_in_map_settings_are_one_error():
+    with pytest.raises(ConfigError, match="evidence_nats"):
+        InMapConfig(evidence_nats=0)
+    with pytest.raises(ConfigError, match="min_track"):
+        InMapConfig(min_track=0)
