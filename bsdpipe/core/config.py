@@ -247,8 +247,16 @@ class ExtendedConfig:
     filter_engine: str = "fast"
     prune_mass: float = 1e-9  # fast engine: posterior mass pruning may drop per step
     viterbi_beam_nats: float = 30.0  # fast engine: Viterbi beam
+    # evaluate: the posterior rules' thresholds chosen on tuning routes (drawn with seed + 1000,
+    # as many as the test routes, simulated the same way; the most correct within 20 among
+    # those with <= tune_max_false_pct false, exact counts); false: the fixed thresholds above
+    tune_thresholds: bool = True
+    tune_max_false_pct: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.tune_max_false_pct <= 100:
+            raise ConfigError(f"extended.tune_max_false_pct must be a percentage, got "
+                              f"{self.tune_max_false_pct}.")
         for name in ("db_threshold", "hmm_threshold"):
             v = getattr(self, name)
             if not 0 < v <= 1:

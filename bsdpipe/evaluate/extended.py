@@ -66,6 +66,9 @@ class ExtendedRunner:
         self.base = ExtendedContext.from_version(version, ObservationModel.symmetric(1.0), cfg)
         self._ctx: dict[tuple[float, float], Any] = {}
         self._motion: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._tune_routes: dict[tuple[int, int, int], Any] = {}
+        #: "setting/method" -> the threshold chosen on tuning routes (tuned_threshold)
+        self.tuned: dict[str, dict[str, Any]] = {}
 
     @property
     def cfg(self) -> Any:
@@ -107,6 +110,10 @@ class ExtendedRunner:
         rr = run_routes(method, self.context(setting), routes.nodes, routes.length,
                         setting.est, signs, heads, dists=dists, show_progress=show_progress,
                         probs=setting.probs)
+        tuned = self.tuned_threshold(method, routes, setting)
+        if tuned is not None:
+            rr = with_threshold(rr, tuned["threshold"])
+            self.tuned[f"{setting.label}/{method}"] = tuned
         mr = method_run(rr, setting, criteria)
         # tracking: the method's own estimate at every step after its localisation step
         after = (np.arange(routes.width)[None, :] >= rr.first[:, None]) & (rr.first[:, None] > 0)
@@ -114,6 +121,34 @@ class ExtendedRunner:
         mr.track_node = np.where(after, rr.node, -1).astype(np.int32)
         mr.track_loc = np.where(after, rr.location, -1).astype(np.int32)
         return mr
+
+    def tuned_threshold(self, method: str, routes: TestRoutes, setting: Setting
+                        ) -> dict[str, Any] | None:
+        """The threshold of ``method``'s posterior rule on tuning routes (``ExtendedConfig
+        .tune_thresholds``): as many routes as the test routes, of their width, drawn with
+        seed + 1000, the setting's accuracy simulated on them with their own flips and motion
+        noise. None: fixed thresholds, the consistency rule, or an estimates table (its
+        estimates exist only at its nodes; its threshold stays the configured one)."""
+        if (not self.cfg.tune_thresholds or method_spec(method).get("rule") == "consistency"
+                or setting.source != "simulated"):
+            return None
+        seed = self.seed + 1000
+        key = (routes.n, routes.width, seed)
+        if key not in self._tune_routes:
+            self._tune_routes[key] = draw_test_routes(self.base.ga, routes.n, routes.width, seed)
+        tune = self._tune_routes[key]
+        true = self.base.ga.bsd[np.clip(tune.nodes, 0, None)]
+        est = simulate_estimates(true, setting.q_junction, setting.q_gap,
+                                 flip_uniforms(tune.nodes.shape, seed))
+        ga = self.base.ga
+        signs, heads = route_motion(ga, tune.nodes, tune.length, self.cfg.heading_noise_deg,
+                                    seed)
+        dists = route_distances(ga, tune.nodes, tune.length, self.cfg.odometry_noise_m, seed)
+        tr = run_routes(method, self.context(setting), tune.nodes, tune.length, est, signs,
+                        heads, dists=dists)
+        ch = choose_threshold(tr, tune.length, max_false_pct=self.cfg.tune_max_false_pct)
+        return {"threshold": ch["threshold"], "met": ch["met"], "routes": tune.n,
+                "seed": seed, "max_false_pct": self.cfg.tune_max_false_pct}
 
     def describe(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -125,6 +160,7 @@ class ExtendedRunner:
                                       "confusion calibrated on the nodes off the test routes"),
                 "models": {f"qj={k[0]:.4g},qg={k[1]:.4g}": c.model.to_dict()
                            for k, c in self._ctx.items()},
+                "tuned_thresholds": dict(self.tuned),
                 "seed": self.seed}
 
 

@@ -107,6 +107,13 @@ def summarise_result(res: EvalResult, index: GraphArrays) -> dict[str, Any]:
         m["kind"] = "extended" if is_extended(run.method) else "paper"
         if is_extended(run.method):
             m["rule"] = method_rule(run.method, res.info.get("extended"))
+            tuned = ((res.info.get("extended") or {}).get("tuned_thresholds") or {}).get(
+                f"{run.setting.label}/{run.method}")
+            if tuned is not None:
+                m["threshold"] = tuned
+                m["rule"] = (m["rule"].rsplit(">=", 1)[0] + f">= {tuned['threshold']:g} "
+                             f"(chosen on {tuned['routes']} tuning routes, seed "
+                             f"{tuned['seed']}: <= {tuned['max_false_pct']:g} % false)")
         items.append(m)
     out = {"criterion": res.primary.name, "criteria": [c.name for c in res.criteria],
            "routes": res.routes.n, "route_len": res.routes.width,
