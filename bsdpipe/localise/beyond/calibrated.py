@@ -242,13 +242,12 @@ def run_filter(ff: LikelihoodFilter, model: cal.ErrorModel, caps: mot.Captures,
 def correct_locations(ga: GraphArrays, location: np.ndarray, caps: mot.Captures,
                       radius_m: float) -> np.ndarray:
     """(R, W) the best location is the capture's location (radius 0) or within radius_m of
-    it (of the capture's own position, off-location)."""
+    it (of the capture's own position, off-location): ``runner.correct_locations`` of the
+    captures."""
+    from bsdpipe.localise.beyond.runner import correct_locations as at_positions
+
     nodes = caps.nodes
-    true_loc = np.where(nodes >= 0, ga.node_location[np.clip(nodes, 0, None)], -1)
     if radius_m <= 0:
-        return (location >= 0) & (location == true_loc)
-    a = ga.loc_xy[np.clip(location, 0, None)]
-    b = caps.xy if caps.xy is not None else ga.loc_xy[np.clip(true_loc, 0, None)]
-    with np.errstate(invalid="ignore"):
-        d = np.hypot(*(a - b).transpose(2, 0, 1))
-    return (location >= 0) & (true_loc >= 0) & (d <= radius_m)
+        return at_positions(ga, location, nodes, None, 0.0)
+    xy = caps.xy if caps.xy is not None else ga.loc_xy[ga.node_location[np.clip(nodes, 0, None)]]
+    return at_positions(ga, location, nodes, xy, radius_m)

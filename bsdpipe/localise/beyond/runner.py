@@ -427,7 +427,7 @@ def correct_locations(ga: GraphArrays, location: np.ndarray, nodes: np.ndarray,
     est = ga.loc_xy[np.clip(location, 0, None)]
     with np.errstate(invalid="ignore"):
         d = np.hypot(est[..., 0] - true_xy[..., 0], est[..., 1] - true_xy[..., 1])
-        return (location >= 0) & (d <= radius_m)
+        return (location >= 0) & (nodes >= 0) & (d <= radius_m)
 
 
 def first_correct(loc_ok: np.ndarray, correct_loc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
