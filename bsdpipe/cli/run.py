@@ -1,5 +1,6 @@
 """``bsdpipe run``: the main job. Build the city's warehouse (skipped when unchanged) and run
-the batch evaluation (150 test routes, q = 0.75, methods turns / bsd / bsd+turns)."""
+the batch evaluation (the ``paper`` experiment preset: 150 test routes, q = 0.75, methods
+turns / bsd / bsd+turns)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from bsdpipe.cli._common import add_config_args, config_from_args
 def _run(args):
     from bsdpipe.build import build_city
     from bsdpipe.cli.build import identity_from_args
-    from bsdpipe.evaluate.run import evaluate_city
+    from bsdpipe.evaluate import experiment
     from bsdpipe.store.warehouse import Warehouse
 
     cfg = config_from_args(args)
@@ -24,7 +25,9 @@ def _run(args):
     built = build_city(args.warehouse, args.city, ident.osm_path, ident.cfg, ident.bbox,
                        workers=args.workers, identity=ident)
     version = Warehouse(args.warehouse).current(args.city)
-    ev = evaluate_city(version, lc, sweep=False)
+    exp = experiment.resolve("paper", overrides={"routes.count": lc.n_routes, "world.q": lc.q,
+                                                 "routes.seed": lc.seed})
+    ev = experiment.run(version, exp, base=ident.cfg)
     return {"build": built, "evaluation": ev}
 
 
