@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from bsdpipe.cli import command
+from bsdpipe.core.defaults import Q
 
 TARGETS_MS = {"city": 5.0, "edge_london": 2.0}
 FILTERS = ("hmm", "hmm+heading", "hmm+odometry", "hmm+edge", "bsd+road+heading+compass")
@@ -50,7 +51,7 @@ def _time_pass(ff, obs_list, steps: int) -> tuple[float, list[float], list[int]]
 
 
 def run_benchmark(versions: dict[str, Any], routes: int = 10, steps: int = 200, repeats: int = 3,
-                  q: float = 0.75, seed: int = 3, dense_steps: int = 20,
+                  q: float = Q, seed: int = 3, dense_steps: int = 20,
                   filters=FILTERS, prune_mass: float = 1e-6) -> dict[str, Any]:
     from bsdpipe.core.config import ExtendedConfig
     from bsdpipe.evaluate import cityscale as cs
@@ -193,7 +194,7 @@ def register(sub) -> None:
     p.add_argument("--routes", type=int, default=10, help="routes per city (default 10)")
     p.add_argument("--steps", type=int, default=200, help="captures per route (default 200)")
     p.add_argument("--repeats", type=int, default=3, help="passes (default 3)")
-    p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")
+    p.add_argument("--q", type=float, default=Q, help=f"simulated classifier accuracy (default {Q})")
     p.add_argument("--seed", type=int, default=3)
     p.add_argument("--prune-mass", type=float, default=1e-6,
                    help="mass the pruning may drop per step (default 1e-6)")

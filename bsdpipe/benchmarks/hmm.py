@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from bsdpipe.cli import command
+from bsdpipe.core.defaults import Q
 
 TARGET_MS = 1.0
 
@@ -45,7 +46,7 @@ def tile(ga, times: int):
 
 
 def run_benchmark(version, tiles=(1, 10, 50), steps: int = 40, repeats: int = 3,
-                  q: float = 0.75, seed: int = 0, motions=("signed", "heading")) -> dict[str, Any]:
+                  q: float = Q, seed: int = 0, motions=("signed", "heading")) -> dict[str, Any]:
     from bsdpipe.core.config import ExtendedConfig
     from bsdpipe.localise.beyond.hmm import ForwardFilter
     from bsdpipe.localise.beyond.observation import (
@@ -163,5 +164,5 @@ def register(sub) -> None:
     p.add_argument("--tiles", default="1,10,50", help="comma-separated tile counts (default 1,10,50)")
     p.add_argument("--steps", type=int, default=40, help="observations per pass (default 40)")
     p.add_argument("--repeats", type=int, default=3, help="passes per size (default 3)")
-    p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")
+    p.add_argument("--q", type=float, default=Q, help=f"simulated classifier accuracy (default {Q})")
     p.add_argument("--seed", type=int, default=0)

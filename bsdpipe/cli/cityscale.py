@@ -20,6 +20,7 @@ from bsdpipe.cli import command
 
 def _q_layers(text: str) -> dict[str, float]:
     """``--q-layers name=q,...``: per-layer simulated accuracy."""
+    from bsdpipe.core.defaults import Q_RANGE
     from bsdpipe.core.errors import ConfigError
     from bsdpipe.stages.layers import LAYERS
 
@@ -30,7 +31,7 @@ def _q_layers(text: str) -> dict[str, float]:
             q = float(val)
         except ValueError:
             q = float("nan")
-        if name not in LAYERS or not 0.5 <= q <= 1:
+        if name not in LAYERS or not Q_RANGE[0] <= q <= Q_RANGE[1]:
             raise ConfigError(f"--q-layers: {item!r} must be LAYER=Q with a layer of "
                               f"{list(LAYERS)} and Q in [0.5, 1].")
         out[name] = q

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from bsdpipe.cli import command
 from bsdpipe.cli._common import add_config_args, config_from_args
+from bsdpipe.core.defaults import Q
 
 
 def _run(args):
@@ -51,6 +52,6 @@ def register(sub) -> None:
     add_identity_args(p)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
-    p.add_argument("--q", type=float, default=0.75, help="simulated classifier accuracy")
+    p.add_argument("--q", type=float, default=Q, help=f"simulated classifier accuracy (default {Q})")
     p.add_argument("--seed", type=int, default=0)
     add_config_args(p)
