@@ -7,9 +7,11 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
 - test and tuning routes are drawn as for the city-scale evaluation (``longroutes``), and
   simulated there (``cityscale.simulate``: bits flipped at q, heading changes, odometry, compass);
 - **threshold**: chosen on tuning sequences with the in-map model on, by the city-scale rule
-  (``cityscale.choose_threshold``: exact counts): this city's tuning routes, the other
-  cities' tuning routes (drawn with the tuning seed) located in this map, where every declared
-  localisation is false, and with a jump the tuning routes jumped the same way; the in-map model's ``evidence_nats`` is fixed beforehand
+  (``cityscale.choose_threshold``: exact counts, the lowest threshold whose false count meets
+  the bound) on each kind of tuning sequence apart, and the highest of those: this city's
+  tuning routes, each other city's tuning routes (drawn with the tuning seed) located in this
+  map, where every declared localisation is false, and with a jump the tuning routes jumped
+  the same way; the in-map model's ``evidence_nats`` is fixed beforehand
   (``InMapConfig``; not tuned on any reported sequence);
 - **in map**: this city's test routes, with the in-map model and without it (the filter as the
   city-scale evaluation runs it) at that threshold: % within L, false;
@@ -104,9 +106,14 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
     if jump_at:  # and this city's tuning routes with the jump
         jr = _jumped(rs_tune, jump_at, tune_seed)
         off_tune.append(_run(im, ff, jr, use, spec["motion"], loc_of[jr.nodes]))
-    both = {k: np.concatenate([tr[k], *[o[k] for o in off_tune]]) for k in ("conf", "loc",
-                                                                          "correct", "state")}
-    ch = cs.choose_threshold(_arrays(config, both), max_false_tune_pct, hold, "point")
+    # the bound holds on each kind of tuning sequence apart (a rare kind is not diluted by
+    # the others): the lowest threshold that every kind's rule accepts
+    kinds = [tr, *off_tune]
+    chs = [cs.choose_threshold(_arrays(config, d), max_false_tune_pct, hold, "point")
+           for d in kinds]
+    ch = max(chs, key=lambda c: c["threshold"])
+    ch = {**ch, "per_kind": [{"threshold": c["threshold"], "qualified": c["qualified"]}
+                             for c in chs]}
     thr = ch["threshold"]
     out: dict[str, Any] = {"city": version.manifest().get("city"), "version": version.name,
                            "config": config, "routes": n_routes, "length": length,
