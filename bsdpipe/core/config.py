@@ -248,12 +248,19 @@ class ExtendedConfig:
     prune_mass: float = 1e-9  # fast engine: posterior mass pruning may drop per step
     viterbi_beam_nats: float = 30.0  # fast engine: Viterbi beam
     # evaluate: the posterior rules' thresholds chosen on tuning routes (drawn with seed + 1000,
-    # as many as the test routes, simulated the same way; the most correct within 20 among
-    # those with <= tune_max_false_pct false, exact counts); false: the fixed thresholds above
+    # as many as the test routes and at least tune_routes, simulated the same way; the most
+    # correct within 20 among those whose false rate meets tune_max_false_pct with one-sided
+    # confidence: Wilson upper bound at tune_z, 0 = the rate itself; exact counts); false:
+    # the fixed thresholds above
     tune_thresholds: bool = True
     tune_max_false_pct: float = 1.0
+    tune_z: float = 1.0
+    tune_routes: int = 150
 
     def __post_init__(self) -> None:
+        if self.tune_z < 0 or self.tune_routes < 1:
+            raise ConfigError(f"extended.tune_z must be >= 0 and tune_routes >= 1, got "
+                              f"{self.tune_z}, {self.tune_routes}.")
         if not 0 <= self.tune_max_false_pct <= 100:
             raise ConfigError(f"extended.tune_max_false_pct must be a percentage, got "
                               f"{self.tune_max_false_pct}.")

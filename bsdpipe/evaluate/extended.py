@@ -125,17 +125,18 @@ class ExtendedRunner:
     def tuned_threshold(self, method: str, routes: TestRoutes, setting: Setting
                         ) -> dict[str, Any] | None:
         """The threshold of ``method``'s posterior rule on tuning routes (``ExtendedConfig
-        .tune_thresholds``): as many routes as the test routes, of their width, drawn with
-        seed + 1000, the setting's accuracy simulated on them with their own flips and motion
+        .tune_thresholds``): as many routes as the test routes (at least ``tune_routes``), of
+        their width, drawn with seed + 1000, the setting's accuracy simulated on them with their own flips and motion
         noise. None: fixed thresholds, the consistency rule, or an estimates table (its
         estimates exist only at its nodes; its threshold stays the configured one)."""
         if (not self.cfg.tune_thresholds or method_spec(method).get("rule") == "consistency"
                 or setting.source != "simulated"):
             return None
         seed = self.seed + 1000
-        key = (routes.n, routes.width, seed)
+        n = max(routes.n, self.cfg.tune_routes)
+        key = (n, routes.width, seed)
         if key not in self._tune_routes:
-            self._tune_routes[key] = draw_test_routes(self.base.ga, routes.n, routes.width, seed)
+            self._tune_routes[key] = draw_test_routes(self.base.ga, n, routes.width, seed)
         tune = self._tune_routes[key]
         true = self.base.ga.bsd[np.clip(tune.nodes, 0, None)]
         est = simulate_estimates(true, setting.q_junction, setting.q_gap,
@@ -146,9 +147,12 @@ class ExtendedRunner:
         dists = route_distances(ga, tune.nodes, tune.length, self.cfg.odometry_noise_m, seed)
         tr = run_routes(method, self.context(setting), tune.nodes, tune.length, est, signs,
                         heads, dists=dists)
-        ch = choose_threshold(tr, tune.length, max_false_pct=self.cfg.tune_max_false_pct)
+        ch = choose_threshold(tr, tune.length, max_false_pct=self.cfg.tune_max_false_pct,
+                              bound="wilson" if self.cfg.tune_z > 0 else "point",
+                              z=self.cfg.tune_z)
         return {"threshold": ch["threshold"], "met": ch["met"], "routes": tune.n,
-                "seed": seed, "max_false_pct": self.cfg.tune_max_false_pct}
+                "seed": seed, "max_false_pct": self.cfg.tune_max_false_pct,
+                "z": self.cfg.tune_z}
 
     def describe(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -179,11 +183,12 @@ THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995
 
 
 def choose_threshold(run: RoutesRun, lengths: np.ndarray, max_false_pct: float = 1.0,
-                     at: int = 20, grid: Sequence[float] = THRESHOLDS) -> dict[str, Any]:
+                     at: int = 20, grid: Sequence[float] = THRESHOLDS, bound: str = "point",
+                     z: float = 0.0) -> dict[str, Any]:
     """On a TUNING run (routes drawn with another seed): the threshold with the most routes
     correctly localised within ``at`` among those whose false count meets ``max_false_pct``
-    exactly (``bsdpipe.core.thresholds``, point bound); ties go to the higher (safer)
-    threshold; the highest when none qualifies."""
+    exactly (``bsdpipe.core.thresholds``: the ``point`` rate, or its ``wilson`` upper bound at
+    ``z``); ties go to the higher (safer) threshold; the highest when none qualifies."""
     table, ok = [], []
     for t in grid:
         first, correct = first_and_correct(with_threshold(run, t))
@@ -192,7 +197,7 @@ def choose_threshold(run: RoutesRun, lengths: np.ndarray, max_false_pct: float =
         table.append({"threshold": t, "within": m["within"][str(at)], "false": m["false"],
                       "within40": m["within"]["40"], "false_k": k_false,
                       "n": int(first.size)})
-        ok.append(thresholds.qualifies(k_false, first.size, max_false_pct))
+        ok.append(thresholds.qualifies(k_false, first.size, max_false_pct, bound, z))
     i, met = thresholds.pick(table, ok, "most_within")
     return {"threshold": table[i]["threshold"], "table": table, "max_false_pct": max_false_pct,
             "met": met}

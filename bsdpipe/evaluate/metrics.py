@@ -113,7 +113,8 @@ def summarise_result(res: EvalResult, index: GraphArrays) -> dict[str, Any]:
                 m["threshold"] = tuned
                 m["rule"] = (m["rule"].rsplit(">=", 1)[0] + f">= {tuned['threshold']:g} "
                              f"(chosen on {tuned['routes']} tuning routes, seed "
-                             f"{tuned['seed']}: <= {tuned['max_false_pct']:g} % false)")
+                             f"{tuned['seed']}: <= {tuned['max_false_pct']:g} % false, Wilson "
+                             f"z = {tuned.get('z', 0):g})")
         items.append(m)
     out = {"criterion": res.primary.name, "criteria": [c.name for c in res.criteria],
            "routes": res.routes.n, "route_len": res.routes.width,
