@@ -11,7 +11,7 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
   the bound) on each kind of tuning sequence apart, and the highest of those: this city's
   tuning routes, each other city's tuning routes (drawn with the tuning seed) located in this
   map, where every declared localisation is false, and with a jump the tuning routes jumped
-  the same way; the in-map model's ``evidence_nats`` is fixed beforehand
+  the same way, where any fix at a wrong location (before or after the jump) is false; the in-map model's ``evidence_nats`` is fixed beforehand
   (``InMapConfig``; not tuned on any reported sequence);
 - **in map**: this city's test routes, with the in-map model and without it (the filter as the
   city-scale evaluation runs it) at that threshold: % within L, false;
@@ -103,14 +103,15 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
         oroutes, oinfo = draw_long_routes(og, n_tune, length, tune_seed)
         ors = cs.simulate(og, oroutes.nodes, sim, tune_seed, ol, oinfo)
         off_tune.append(_run(im, ff, ors, ol, spec["motion"], None))
-    if jump_at:  # and this city's tuning routes with the jump
-        jr = _jumped(rs_tune, jump_at, tune_seed)
-        off_tune.append(_run(im, ff, jr, use, spec["motion"], loc_of[jr.nodes]))
     # the bound holds on each kind of tuning sequence apart (a rare kind is not diluted by
     # the others): the lowest threshold that every kind's rule accepts
     kinds = [tr, *off_tune]
     chs = [cs.choose_threshold(_arrays(config, d), max_false_tune_pct, hold, "point")
            for d in kinds]
+    if jump_at:  # and this city's tuning routes with the jump: any wrong fix counts
+        jr = _jumped(rs_tune, jump_at, tune_seed)
+        chs.append(_lowest_without_wrong_fixes(
+            _run(im, ff, jr, use, spec["motion"], loc_of[jr.nodes]), max_false_tune_pct))
     ch = max(chs, key=lambda c: c["threshold"])
     ch = {**ch, "per_kind": [{"threshold": c["threshold"], "qualified": c["qualified"]}
                              for c in chs]}
@@ -158,6 +159,27 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
     return out
 
 
+def _wrong_fixes(d: dict[str, np.ndarray], thr: float) -> np.ndarray:
+    """(R,) whether a fix (a capture at or above ``thr`` after one below it, or the first) was
+    at a wrong location anywhere in the sequence."""
+    hit = d["conf"] >= thr
+    new = hit & ~np.concatenate([np.zeros((hit.shape[0], 1), bool), hit[:, :-1]], axis=1)
+    return (new & ~d["correct"]).any(1)
+
+
+def _lowest_without_wrong_fixes(d: dict[str, np.ndarray], max_false_pct: float
+                                ) -> dict[str, Any]:
+    """The lowest threshold of the city-scale grid whose count of sequences with a wrong fix
+    meets the bound (exact counts)."""
+    from bsdpipe.core import thresholds
+
+    n = d["conf"].shape[0]
+    for t in cs.THRESHOLDS:
+        if thresholds.qualifies(int(_wrong_fixes(d, t).sum()), n, max_false_pct):
+            return {"threshold": t, "qualified": True}
+    return {"threshold": cs.THRESHOLDS[-1], "qualified": False}
+
+
 def _jumped(rs: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
     """The routes with their captures from ``at`` on taken from another route's first ones
     (a teleport; the jump's own heading change and distance are random)."""
@@ -187,10 +209,9 @@ def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str
     d = _run(im, im.ff, j, use, motion, ga.node_location[j.nodes], thr)
     hit = d["conf"] >= thr
     after = hit[:, at:at + 40] & d["correct"][:, at:at + 40]
-    # a false localisation: a fix (a capture at or above the threshold after one below it, or
-    # the first) at a wrong location; the old fix held on after the jump is counted apart
-    new = hit & ~np.concatenate([np.zeros((R, 1), bool), hit[:, :-1]], axis=1)
-    bad = (new & ~d["correct"]).any(1)
+    # a false localisation: a fix at a wrong location; the old fix held on after the jump is
+    # counted apart
+    bad = _wrong_fixes(d, thr)
     detect = np.array([np.argmax(d["state"][r, at:] != 1) if (d["state"][r, at:] != 1).any()
                        else W - at for r in range(R)])
     return {"at": at, "relocalised_within_40": cs.pct_ci(after.any(1)),
