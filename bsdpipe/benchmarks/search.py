@@ -197,7 +197,7 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
             m["bandwidth_xor_words_GBps"] = round(bw_words, 2)
             touched = (float(np.median(slice_rows)) if mode == "turns" else arr.rows) * 8 * w
             m["bytes_touched"] = int(touched)
-            m["floor_ms"] = round(touched / (bw * 1e9) * 1000, 5)
+            m["floor_ms"] = float(f"{touched / (bw * 1e9) * 1000:.4g}")  # 4 significant digits
             m["bandwidth_GBps"] = round(bw, 2)
             if mode == "turns":
                 m["median_rows_with_pattern"] = float(np.median(slice_rows))

@@ -25,12 +25,16 @@ pass over 16K-row chunks (``SCAN_QUERIES = 1``); passes of several queries per c
 (``SCAN_QUERIES > 1``, kept and tested) were slower with numpy's per-call costs. Result rows are decoded from route keys with a small Python-int loop (k
 rows), 3.5x faster than numpy calls on arrays of k elements.
 
-Total order for ties: ``(hamming, start, path)`` ascending. A result is a polars frame
-with columns rank, start, path, length, hamming, node_ids (list[int32]), end_node, lon, lat
-(the end location of the route, where the camera is now).
+Total order for ties: ``(hamming, start, path)`` ascending. A result is a
+:class:`SearchResult` (``search.result``): the columns rank, start, path, length, hamming,
+node_ids (k, n), end_node, lon, lat (the end location of the route, where the camera is now)
+as numpy arrays, decoded by one compiled call; its polars frame (node_ids as list[int32]) is
+built on first use and answers every DataFrame method (``res["hamming"]``, ``res.filter``).
+One turn-filtered query through ``search()`` costs a few times the kernel call: the frame
+alone cost ~50x the kernel (measured in ``bench/search_percall.py``).
 
-Rooms: ``query`` (parsing, packing), ``stage`` (the routes stage as search sees it, result
-frames), ``numpy_engine``, ``duckdb_engine``, ``api`` (``search``, ``search_batch``);
+Rooms: ``query`` (parsing, packing), ``stage`` (the routes stage as search sees it),
+``result`` (the result object and its decoder), ``numpy_engine``, ``duckdb_engine``, ``api`` (``search``, ``search_batch``);
 ``reference`` holds the slow references for tests and benchmarks. This face re-exports their
 public names.
 """

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import polars as pl
 
 from bsdpipe.core.errors import InputError
 from bsdpipe.search.duckdb_engine import close_connection, duckdb_batch, duckdb_one
@@ -19,8 +18,16 @@ from bsdpipe.search.query import (
     pack_turns,
     parse_descriptor,
     parse_turns,
+    quick_query,
 )
-from bsdpipe.search.stage import CACHE_LOCK, STAGE_CACHE, SearchResult, result_frame, routes_stage
+from bsdpipe.search.stage import (
+    CACHE_LOCK,
+    RESOLVED,
+    STAGE_CACHE,
+    SearchResult,
+    result_frame,
+    routes_stage,
+)
 from bsdpipe.store import graph_io
 from bsdpipe.store.warehouse import Version
 
@@ -34,6 +41,7 @@ def clear_cache() -> None:
         ARRAYS_CACHE.clear()
         graph_io.clear_cache()
         STAGE_CACHE.clear()
+        RESOLVED.clear()
         close_connection()
 
 
@@ -58,20 +66,27 @@ MAX_K = 2**31 - 1
 def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k: int = 10,
            engine: str = "numpy") -> SearchResult:
     """Top-k routes whose length equals the query's, by Hamming distance; with ``turns`` only
-    routes with the identical turn pattern. Ties: (hamming, start, path) ascending."""
+    routes with the identical turn pattern. Ties: (hamming, start, path) ascending.
+
+    Returns a :class:`SearchResult` (numpy columns; its polars frame is built when asked
+    for, see ``search.result``)."""
     _check_engine(engine)
     k = _check_k(k)
-    bsd = parse_descriptor(descriptor)
-    n = len(bsd)
-    t = parse_turns(turns, n)
+    quick = quick_query(descriptor, turns)
+    if quick is not None:  # arrays / lists of ints: packed without the token parser
+        n, q, tp = quick
+    else:
+        bsd = parse_descriptor(descriptor)
+        n = len(bsd)
+        t = parse_turns(turns, n)
+        q = pack_descriptors(bsd[None, :])[0]
+        tp = None if t is None else int(pack_turns(t[None, :])[0])
     stage = routes_stage(version)
     stage.check_length(n)
-    qw = pack_descriptors(bsd[None, :])
-    tp = None if t is None else int(pack_turns(t[None, :])[0])
     if engine == "duckdb":
-        start, path, ham = duckdb_one(stage, n, qw[0], tp, k)
+        start, path, ham = duckdb_one(stage, n, q, tp, k)
     else:  # compiled kernels over the same rows (bsdpipe.search.index)
-        start, path, ham = load_index(stage, n).query(qw[0], tp, k)
+        start, path, ham = load_index(stage, n).query(q, tp, k)
     return result_frame(stage, n, start, path, ham)
 
 
@@ -89,8 +104,10 @@ class BatchResult:
     def __len__(self) -> int:
         return len(self.count)
 
-    def to_polars(self) -> pl.DataFrame:
+    def to_polars(self) -> Any:
         """Long frame: query, rank, start, path, length, hamming (valid rows only)."""
+        import polars as pl
+
         q, r = np.nonzero(self.hamming >= 0)
         return pl.DataFrame({
             "query": pl.Series(q.astype(np.int32)), "rank": pl.Series((r + 1).astype(np.int32)),

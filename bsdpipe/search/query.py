@@ -91,6 +91,70 @@ def parse_turns(turns: Any, n: int) -> np.ndarray | None:
     return np.asarray(vals, dtype=bool)
 
 
+_TURN_DIGITS = bytes.maketrans(b"\x00\x01", b"01")
+_M64 = (1 << 64) - 1
+
+
+def _bsd_bytes(descriptor: Any) -> bytes | None:
+    """The BSDs of a 1-D integer array or a list/tuple of Python ints as bytes, when every one
+    is in 0..15 and there are 1..48; None for anything else (the full parser decides)."""
+    if isinstance(descriptor, np.ndarray):
+        if descriptor.ndim != 1 or descriptor.dtype.kind not in "ui":
+            return None
+        if descriptor.dtype != np.uint8:
+            descriptor = descriptor.tolist()
+        else:
+            b = descriptor.tobytes()
+            return b if 0 < len(b) <= 48 and max(b) <= 15 else None
+    elif not isinstance(descriptor, (list, tuple)):
+        return None
+    try:
+        b = bytes(descriptor)
+    except (TypeError, ValueError):
+        return None
+    if not 0 < len(b) <= 48 or max(b) > 15 or any(type(x) is bool for x in descriptor):
+        return None
+    return b
+
+
+def _turn_bytes(turns: Any, steps: int) -> bytes | None:
+    """A bool array or a list/tuple of bools / 0 / 1 of ``steps`` entries as bytes of 0/1;
+    None for anything else."""
+    if isinstance(turns, np.ndarray):
+        if turns.ndim != 1 or turns.dtype != np.bool_:
+            return None
+        b = turns.tobytes()
+    elif isinstance(turns, (list, tuple)):
+        try:
+            b = bytes(turns)
+        except (TypeError, ValueError):
+            return None
+        if b and max(b) > 1:
+            return None
+    else:
+        return None
+    return b if len(b) == steps else None
+
+
+def quick_query(descriptor: Any, turns: Any) -> tuple[int, np.ndarray, int | None] | None:
+    """(n, packed words (3,) uint64, tp or None) of one query given as arrays or lists of ints
+    and bools (the common programmatic form), without the per-token checks of
+    :func:`parse_descriptor`; None when the input is of another form or not plainly valid, so
+    that the full parser handles it (and words its error)."""
+    b = _bsd_bytes(descriptor)
+    if b is None:
+        return None
+    n = len(b)
+    tp = None
+    if turns is not None:
+        t = _turn_bytes(turns, n - 1)
+        if t is None:
+            return None
+        tp = int(t.translate(_TURN_DIGITS)[::-1], 2) if t else 0
+    v = int(b.hex()[1::2][::-1], 16)
+    return n, np.array((v & _M64, (v >> 64) & _M64, v >> 128), dtype=U64), tp
+
+
 def n_words(n: int) -> int:
     """Descriptor words (uint64) a route of n steps can use: 4 bits per step."""
     return (4 * n + 63) // 64

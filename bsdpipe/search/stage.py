@@ -1,26 +1,32 @@
-"""What search needs to know of a version's routes stage (validated, cached), and result frames."""
+"""What search needs to know of a version's routes stage (validated, cached), and results.
+
+A version given as a path is resolved (``Path.resolve``: one ``lstat`` per path component)
+once per process; each later call costs one ``stat`` of the manifest through the path as given
+(device, inode and mtime: a rewritten manifest or a ``current`` link moved to another version
+shows as a change) and one of the routes folder. The graph a result is decoded with is loaded
+once per stage (per manifest state).
+"""
 
 from __future__ import annotations
 
+import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import polars as pl
 
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
+from bsdpipe.search.result import SearchResult, decode_ends
 from bsdpipe.stages import routes
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import GraphArrays, decode_batch, load_graph_arrays
-from bsdpipe.store.warehouse import Version
+from bsdpipe.store.warehouse import MANIFEST, Version
 
 ROUTE_COLUMNS = ("start", "path", "tp", "d0", "d1", "d2")
 ROUTE_TYPES = {"start": "uint32", "path": "uint64", "tp": "uint64",
                 "d0": "uint64", "d1": "uint64", "d2": "uint64"}
-
-SearchResult = pl.DataFrame  # rank, start, path, length, hamming, node_ids, end_node, lon, lat
 
 
 # -- the routes stage of a version ----------------------------------------------------------
@@ -37,6 +43,17 @@ class RoutesStage:
     max_len: int
     lengths: dict[int, dict[str, Any]]
     written: str
+    #: the version's graph, loaded on first use (see :meth:`graph`)
+    _graph: list[GraphArrays] = field(default_factory=list, compare=False, repr=False)
+
+    def graph(self) -> GraphArrays:
+        """The version's graph arrays (``graph_io.load_graph_arrays``), kept with the stage."""
+        if not self._graph:
+            ga = load_graph_arrays(self.version)
+            with CACHE_LOCK:
+                if not self._graph:
+                    self._graph.append(ga)
+        return self._graph[0]
 
     def glob(self, n: int) -> str:
         """The files of one length (hive columns length and bucket come from the path; the
@@ -66,9 +83,52 @@ class RoutesStage:
 STAGE_CACHE: dict[tuple[str, int], RoutesStage] = {}
 
 
+@dataclass(frozen=True)
+class _Resolved:
+    """A version argument's stage, valid while ``stat(manifest)`` gives ``sig``."""
+
+    sig: tuple[int, int, int]
+    manifest: str
+    routes: str
+    stage: RoutesStage
+
+
+#: version argument (absolute path as given) -> its resolved stage; cleared with STAGE_CACHE
+RESOLVED: dict[str, _Resolved] = {}
+
+
+def _arg_key(version: Version | str | Path) -> str:
+    if isinstance(version, Version):
+        return str(version.path)
+    p = os.fspath(version)
+    return p if os.path.isabs(p) else os.path.join(os.getcwd(), p)
+
+
+def _sig(path: str) -> tuple[int, int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns
+
+
 def routes_stage(version: Version | str | Path) -> RoutesStage:
     """Validate that ``version`` has a complete routes stage; raise WarehouseError if not.
-    Cached per process while the manifest file is unchanged (one stat per call)."""
+    Cached per process while the manifest file is unchanged (two stats per call: the
+    manifest, the routes folder)."""
+    key = _arg_key(version)
+    hit = RESOLVED.get(key)
+    if hit is not None and _sig(hit.manifest) == hit.sig and os.path.isdir(hit.routes):
+        return hit.stage
+    manifest = os.path.join(key, MANIFEST)
+    sig = _sig(manifest)
+    stage = _resolve(version)
+    if sig is not None:
+        RESOLVED[key] = _Resolved(sig, manifest, os.path.join(key, "routes"), stage)
+    return stage
+
+
+def _resolve(version: Version | str | Path) -> RoutesStage:
     v = as_version(version)
     try:
         key = (str(v.path), v.manifest_path.stat().st_mtime_ns)
@@ -132,26 +192,18 @@ def decode_keys(ga: GraphArrays, start: np.ndarray, path: np.ndarray, n: int) ->
 
 
 def result_frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
-           hamming: np.ndarray) -> SearchResult:
-    ga = load_graph_arrays(stage.version)
+                 hamming: np.ndarray) -> SearchResult:
+    """The SearchResult of route keys (start, path) of n nodes with their distances: node
+    sequences decoded, end node and location; SchemaError when a key does not decode."""
+    ga = stage.graph()
     if ga.loc_lon is None:
         raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
                              "(search reports each route's end location); rebuild the city.")
-    node_ids = decode_keys(ga, start, path, n)
-    end = node_ids[:, -1].astype(np.int64)
-    loc = ga.node_location[end]
-    return pl.DataFrame({
-        "rank": pl.Series(np.arange(1, len(start) + 1, dtype=np.int32)),
-        "start": pl.Series(np.asarray(start, dtype=np.uint32)),
-        "path": pl.Series(np.asarray(path, dtype=np.uint64)),
-        "length": pl.Series(np.full(len(start), n, dtype=np.int32)),
-        "hamming": pl.Series(np.asarray(hamming, dtype=np.int32)),
-        "node_ids": (pl.Series(node_ids).cast(pl.List(pl.Int32)) if len(node_ids)
-                     else pl.Series([], dtype=pl.List(pl.Int32))),
-        "end_node": pl.Series(end.astype(np.int32)),
-        "lon": pl.Series(ga.loc_lon[loc]),
-        "lat": pl.Series(ga.loc_lat[loc]),
-    })
+    start = np.asarray(start, dtype=np.uint32)
+    path = np.asarray(path, dtype=np.uint64)
+    node_ids, end, lon, lat = decode_ends(ga, start, path, int(n))
+    return SearchResult(n, start, path, np.asarray(hamming, dtype=np.int32), node_ids, end,
+                        lon, lat)
 
 
 CACHE_LOCK = threading.RLock()

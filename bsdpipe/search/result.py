@@ -1,0 +1,222 @@
+"""The result of one search: the top-k routes as arrays, their polars frame built on demand.
+
+A :class:`SearchResult` holds the columns of the result contract as numpy arrays: ``start``
+uint32, ``path`` uint64, ``hamming`` int32, ``node_ids`` (k, n) int32, ``end_node`` int32,
+``lon``/``lat`` float64 (the end location), plus ``length`` n; ``rank`` is 1..k. The node
+sequences are decoded from the route keys by one compiled call (:func:`decode_ends`) when the
+result is made, so a key that does not decode is reported by ``search`` itself.
+
+The polars frame (columns rank, start, path, length, hamming, node_ids (list[int32]),
+end_node, lon, lat) is built the first time it is asked for (``.frame``, ``res["col"]``, or
+any DataFrame method, which the result passes on to its frame): building it costs ~50x the
+turn-filtered query itself, so a caller that reads the arrays or the rows
+(``iter_rows``, ``rows``, ``to_dicts``, which are answered from the arrays with the same Python
+values polars gives) never pays for it, and a process that never builds a frame never imports
+polars.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from bsdpipe.core.errors import SchemaError
+
+#: the result contract's columns, in order
+COLUMNS = ("rank", "start", "path", "length", "hamming", "node_ids", "end_node", "lon", "lat")
+
+_BAD_KEYS = ("route key(s) do not decode to routes of this graph (the routes and graph stages "
+             "do not belong together); rebuild the city.")
+
+
+@njit(cache=True, nogil=True)
+def _decode_ends(indptr, dst, node_location, loc_lon, loc_lat, start, path, n, node_ids, end,
+                 lon, lat, code):
+    """Decode route keys (start, path) of n nodes into node_ids (B, n), their end node and its
+    location's lon/lat. Returns -1, or the first row whose key is not a route of this graph
+    (start outside 0..N-1, a dead end before n nodes, or a path code not used up).
+
+    The routes advance one step at a time together (steps outer, routes inner): each route is
+    a chain of dependent loads (indptr, then dst) through a graph that need not be in cache, so
+    the B chains' loads overlap instead of running one after another."""
+    n_nodes = indptr.shape[0] - 1
+    b = start.shape[0]
+    bad = b
+    for r in range(b):
+        node = np.int64(start[r])
+        if node < 0 or node >= n_nodes:
+            bad = min(bad, r)
+            node = 0
+        node_ids[r, 0] = node
+        code[r] = path[r]
+    for i in range(1, n):
+        for r in range(b):
+            node = np.int64(node_ids[r, i - 1])
+            lo = indptr[node]
+            deg = indptr[node + 1] - lo
+            if deg <= 0:
+                bad = min(bad, r)
+                node_ids[r, i] = node
+                continue
+            d = np.uint64(deg)
+            c = code[r] % d
+            code[r] = code[r] // d
+            node_ids[r, i] = dst[lo + np.int64(c)]
+    for r in range(b):
+        if code[r] != 0:
+            bad = min(bad, r)
+        node = node_ids[r, n - 1]
+        end[r] = node
+        loc = node_location[node]
+        lon[r] = loc_lon[loc]
+        lat[r] = loc_lat[loc]
+    return bad if bad < b else -1
+
+
+def decode_ends(ga: Any, start: np.ndarray, path: np.ndarray, n: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(node_ids (B, n) int32, end_node int32, lon, lat) of route keys of n nodes of the graph
+    ``ga`` (a ``GraphArrays`` with locations); SchemaError when a key does not decode."""
+    b = int(start.shape[0])
+    node_ids = np.empty((b, n), np.int32)
+    end = np.empty(b, np.int32)
+    lon = np.empty(b, np.float64)
+    lat = np.empty(b, np.float64)
+    if b:
+        bad = _decode_ends(ga.indptr, ga.dst, ga.node_location, ga.loc_lon, ga.loc_lat,
+                           start, path, n, node_ids, end, lon, lat, np.empty(b, np.uint64))
+        if bad >= 0:
+            raise SchemaError(_BAD_KEYS)
+    return node_ids, end, lon, lat
+
+
+class SearchResult:
+    """Top-k routes of one query (see the module docstring): numpy columns, a lazy polars
+    frame; DataFrame attributes and methods not defined here are answered by the frame."""
+
+    __slots__ = ("length", "start", "path", "hamming", "node_ids", "end_node", "lon", "lat",
+                 "_frame")
+
+    def __init__(self, length: int, start: np.ndarray, path: np.ndarray, hamming: np.ndarray,
+                 node_ids: np.ndarray, end_node: np.ndarray, lon: np.ndarray, lat: np.ndarray):
+        self.length = int(length)
+        self.start = start
+        self.path = path
+        self.hamming = hamming
+        self.node_ids = node_ids
+        self.end_node = end_node
+        self.lon = lon
+        self.lat = lat
+        self._frame = None
+
+    # -- cheap answers from the arrays --------------------------------------------------------
+    @property
+    def rank(self) -> np.ndarray:
+        return np.arange(1, self.height + 1, dtype=np.int32)
+
+    @property
+    def height(self) -> int:
+        return int(self.start.shape[0])
+
+    def __len__(self) -> int:
+        return self.height
+
+    @property
+    def width(self) -> int:
+        return len(COLUMNS)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, len(COLUMNS)
+
+    @property
+    def columns(self) -> list[str]:
+        return list(COLUMNS)
+
+    def is_empty(self) -> bool:
+        return self.height == 0
+
+    def __contains__(self, name: object) -> bool:
+        return name in COLUMNS
+
+    def _columns_py(self) -> list[list[Any]]:
+        h = self.height
+        return [list(range(1, h + 1)), self.start.tolist(), self.path.tolist(),
+                [self.length] * h, self.hamming.tolist(), self.node_ids.tolist(),
+                self.end_node.tolist(), self.lon.tolist(), self.lat.tolist()]
+
+    def iter_rows(self, *, named: bool = False, buffer_size: int = 512) -> Any:
+        """Rows as tuples (or dicts with ``named``) of Python values, as polars gives them."""
+        rows = zip(*self._columns_py())
+        if named:
+            return (dict(zip(COLUMNS, r)) for r in rows)
+        return iter(rows)
+
+    def rows(self, *, named: bool = False) -> list[Any]:
+        return list(self.iter_rows(named=named))
+
+    def to_dicts(self) -> list[dict[str, Any]]:
+        return self.rows(named=True)
+
+    def to_dict(self, *, as_series: bool = True) -> dict[str, Any]:
+        if as_series:
+            return self.frame.to_dict(as_series=True)
+        return dict(zip(COLUMNS, self._columns_py()))
+
+    # -- the polars frame ---------------------------------------------------------------------
+    @property
+    def frame(self) -> Any:
+        """The result as a polars DataFrame (built once)."""
+        if self._frame is None:
+            import polars as pl
+
+            h = self.height
+            self._frame = pl.DataFrame({
+                "rank": pl.Series(self.rank),
+                "start": pl.Series(np.asarray(self.start, dtype=np.uint32)),
+                "path": pl.Series(np.asarray(self.path, dtype=np.uint64)),
+                "length": pl.Series(np.full(h, self.length, dtype=np.int32)),
+                "hamming": pl.Series(np.asarray(self.hamming, dtype=np.int32)),
+                "node_ids": (pl.Series(self.node_ids).cast(pl.List(pl.Int32)) if h
+                             else pl.Series([], dtype=pl.List(pl.Int32))),
+                "end_node": pl.Series(self.end_node),
+                "lon": pl.Series(self.lon),
+                "lat": pl.Series(self.lat),
+            })
+        return self._frame
+
+    def to_polars(self) -> Any:
+        return self.frame
+
+    def __getitem__(self, item: Any) -> Any:
+        return self.frame[item]
+
+    def __iter__(self) -> Any:
+        return iter(self.frame)
+
+    def equals(self, other: Any, *args: Any, **kwargs: Any) -> bool:
+        if isinstance(other, SearchResult):
+            other = other.frame
+        return self.frame.equals(other, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.frame, name)
+
+    def __repr__(self) -> str:
+        return repr(self.frame)
+
+    def _repr_html_(self) -> str:
+        return self.frame._repr_html_()
+
+    def __getstate__(self) -> tuple[Any, ...]:
+        return (self.length, self.start, self.path, self.hamming, self.node_ids, self.end_node,
+                self.lon, self.lat)
+
+    def __setstate__(self, state: tuple[Any, ...]) -> None:
+        (self.length, self.start, self.path, self.hamming, self.node_ids, self.end_node,
+         self.lon, self.lat) = state
+        self._frame = None
