@@ -32,6 +32,49 @@ def test_help_shows_the_bbox_form(cmd):
     assert "--bbox=-0.1144,51.5106,-0.0885,51.5223" in text and "negative west" in text
 
 
+def test_command_table_matches_the_modules():
+    """``bsdpipe CMD`` imports only the module of COMMANDS[CMD]: the table must name, for
+    every command any cli module registers, the module that registers it."""
+    import argparse
+    import importlib
+
+    from bsdpipe import cli
+
+    found = {}
+    for name in cli.command_modules():
+        sub = argparse.ArgumentParser().add_subparsers()
+        module = importlib.import_module(f"bsdpipe.cli.{name}")
+        if hasattr(module, "register"):
+            module.register(sub)
+        found.update({c: name for c in sub.choices})
+    assert found == cli.COMMANDS
+    for cmd in cli.COMMANDS:  # a one-command parser has that command
+        assert cmd in build_parser([cmd])._subparsers._group_actions[0].choices
+
+
+def test_one_search_imports_no_frame_sql_or_orchestration_library(fixture_search_wh):
+    """A one-shot ``bsdpipe search`` runs without polars, DuckDB, pandas, Prefect or torch."""
+    root, city = fixture_search_wh
+    code = ("import sys; from bsdpipe.cli import main; "
+            f"rc = main(['search', '--warehouse', {root!r}, '--city', {city!r}, '--bsd', "
+            "'0000,0101', '--turns', '0', '--json']); "
+            "heavy = sorted(m for m in ('polars', 'duckdb', 'pandas', 'prefect', 'torch') "
+            "if m in sys.modules); print('HEAVY', heavy); sys.exit(rc)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "HEAVY []" in r.stdout and '"results"' in r.stdout
+
+
+@pytest.fixture(scope="module")
+def fixture_search_wh(tmp_path_factory):
+    from scale_helpers import search_grid, write_warehouse
+
+    root = tmp_path_factory.mktemp("cli_search_wh")
+    nodes, locations, edges = search_grid(4, 3, seed=2)
+    write_warehouse(root, "grid", nodes, locations, edges, 4)
+    return str(root), "grid"
+
+
 def test_json_logs_and_quiet(tmp_path):
     osm = str(extract("london"))
     r = subprocess.run([*BSDPIPE, "build", "--city", "a", "--osm", osm, BBOX, "--warehouse",

@@ -61,29 +61,65 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _VersionAction(argparse.Action):
+    """``--version``: the installed package's version, looked up only when asked for."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the program's version and exit"):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0,
+                         help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from bsdpipe.store.parquet_meta import package_version
+
+        sys.stdout.write(f"bsdpipe {package_version()} (Python {sys.version.split()[0]})\n")
+        parser.exit()
+
+
+#: the module under ``bsdpipe/cli/`` that registers each command: ``bsdpipe CMD ...`` imports
+#: only that module (a test checks the table against every module's registrations); any other
+#: first word (``--help``, no command, a typo) builds the parser of every module
+COMMANDS = {
+    "artifacts": "artifacts", "estimates": "artifacts", "models": "artifacts",
+    "bench": "bench", "build": "build", "cities": "cities", "cityscale": "cityscale",
+    "evaluate": "evaluate", "localise": "evaluate", "export": "export", "extended": "extended",
+    "graph": "graph", "locate": "locate", "render-routes": "locate", "robust": "robust",
+    "routes": "routes", "run": "run", "search": "search", "shell": "sql", "sql": "sql",
+    "stitch": "stitch", "verify": "verify", "view": "view", "classify": "vision",
+    "ingest-panoramas": "vision", "render": "vision", "train": "vision",
+    "vision-figure": "vision",
+}
+
+
+def command_modules() -> list[str]:
+    """Every module of ``bsdpipe/cli/`` that can register commands."""
+    pkg = importlib.import_module(__name__)
+    return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_"))
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The command line parser: with ``argv`` whose first word is a command of
+    :data:`COMMANDS`, only that command's module is registered (a one-shot command does not
+    import the others); otherwise every module."""
     parser = _Parser(
         prog="bsdpipe",
         description="Localise a camera in a city by reading the map: binary semantic descriptors "
                     "over OpenStreetMap (map data (c) OpenStreetMap contributors, ODbL 1.0).",
     )
-    from bsdpipe.store.parquet_meta import package_version
-
-    parser.add_argument("--version", action="version",
-                        version=f"bsdpipe {package_version()} (Python {sys.version.split()[0]})")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    pkg = importlib.import_module(__name__)
-    for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
-        if mod.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{__name__}.{mod.name}")
+    first = argv[0] if argv else None
+    names = [COMMANDS[first]] if first in COMMANDS else command_modules()
+    for name in names:
+        module = importlib.import_module(f"{__name__}.{name}")
         if hasattr(module, "register"):
             module.register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_handler", None):
         parser.print_help()

@@ -17,7 +17,6 @@ import math
 from collections.abc import Iterable
 
 import numpy as np
-import pyproj
 
 from bsdpipe.core.errors import InputError
 
@@ -70,6 +69,8 @@ class LocalProjection:
     """lon/lat (WGS84) <-> metric CRS, with bearing conversion. Vectorised over numpy arrays."""
 
     def __init__(self, crs: str):
+        import pyproj  # here, not at import: the angle helpers above need numpy only
+
         try:
             self.crs = pyproj.CRS.from_user_input(crs)
         except pyproj.exceptions.CRSError as e:

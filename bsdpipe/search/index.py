@@ -40,6 +40,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import SchemaError, WarehouseError
 from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_run
 
@@ -326,7 +327,7 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
             if got_rows != m:
                 raise SchemaError(f"routes of length {n}, bucket {b}: {got_rows} rows read, "
                                   f"{m} expected; rebuild the routes.")
-            cols = {c: np.concatenate([t.column(c).to_numpy() for t in tabs])
+            cols = {c: np.concatenate([column_numpy(t.column(c)) for t in tabs])
                     for c in ("start", "path", "tp", "d0", "d1", "d2")[: 3 + w]}
             del tabs
             tp = cols["tp"]
@@ -410,7 +411,7 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         out = []
         for f in by_bucket[b]:
             try:
-                out.append(pq.read_table(f, columns=cols))
+                out.append(pq.ParquetFile(f).read(columns=cols))  # not read_table: no pyarrow.dataset import
             except (OSError, ValueError) as e:
                 raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the "
                                      f"city.") from None

@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError, raise_all
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.store import layout
@@ -379,17 +380,19 @@ def load_graph_arrays(version: Any) -> GraphArrays:
             schema = pq.read_schema(files[k])
             require_columns(schema, cols, str(files[k]))
             have = [c for c in (*cols, *optional) if c in schema.names]
-            tabs[k] = pq.read_table(files[k], columns=have)
+            tabs[k] = pq.ParquetFile(files[k]).read(columns=have)  # no pyarrow.dataset import
         except (OSError, pa.ArrowException) as e:
             raise WarehouseError(f"{files[k]}: cannot read ({e}); rebuild the city's graph "
                                  "stage.") from None
     nd, ed = tabs["nodes"], tabs["edges"]
-    ga = graph_arrays(nd["node_id"], nd["location_id"], nd["bsd"], ed["src"], ed["dst"],
-                      ed["turn"], name=str(folder))
+    nd_np = {c: column_numpy(nd.column(c)) for c in nd.column_names}
+    ed_np = {c: column_numpy(ed.column(c)) for c in ("src", "dst", "turn")}
+    ga = graph_arrays(nd_np["node_id"], nd_np["location_id"], nd_np["bsd"], ed_np["src"],
+                      ed_np["dst"], ed_np["turn"], name=str(folder))
     heading = None
     if "heading_deg" in nd.column_names:
-        order = np.argsort(nd.column("node_id").to_numpy(), kind="stable")
-        heading = nd.column("heading_deg").to_numpy()[order]
+        order = np.argsort(nd_np["node_id"], kind="stable")
+        heading = nd_np["heading_deg"][order]
     meta = _graph_meta(folder)
     tau = meta.get("turn_threshold_deg")
     tau = float(tau) if tau is not None else 60.0
@@ -401,12 +404,12 @@ def load_graph_arrays(version: Any) -> GraphArrays:
                 _cache[key] = out
         return out
     lt = tabs["locations"]
-    lid = lt.column("location_id").to_numpy()
+    lid = column_numpy(lt.column("location_id"))
     if lid.size != len(set(lid.tolist())) or (lid.size and (lid.min() < 0)) or \
             (ga.n_nodes and ga.node_location.max() >= (lid.max() + 1 if lid.size else 0)):
         raise SchemaError(f"{files['locations']}: location_id must be unique, >= 0 and cover "
                           "every node's location; rebuild the graph stage.")
-    cols = {c: lt.column(c).to_numpy(zero_copy_only=False) for c in ("lon", "lat", "x_m", "y_m")
+    cols = {c: column_numpy(lt.column(c)) for c in ("lon", "lat", "x_m", "y_m")
             if c in lt.column_names}
     out = with_positions(ga, heading, *_location_arrays(lid, cols, ga.n_locations), tau, strict)
     with _lock:
