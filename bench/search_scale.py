@@ -26,10 +26,10 @@ Per city (loaded one at a time, freed before the next):
   IndexBinaryMultiHash (``nhash`` x 16 bits, nflip 1; approximate: recall@k and best-distance
   agreement against the exact answer; only up to ``--multihash-max`` rows, its tables hold
   8 bytes a row per table); DuckDB (``--duckdb-any`` queries);
-- the floor of the unfiltered scan: descriptor bytes / single-thread read bandwidth, measured
-  in the same run two ways: a compiled xor over the very words array the scan reads, timed
-  before every unfiltered query (so under the same load), and numpy's sum of 256 MB before and
-  after; the floor uses the higher (stricter) of the two medians. Also the median over queries
+- the floor of the unfiltered scan: the bytes the scan reads (the index's descriptor columns,
+  20 B a row at n = 40) / single-thread read bandwidth, measured in the same run two ways: a
+  compiled xor over the very columns the scan reads, timed before every unfiltered query (so
+  under the same load), and numpy's sum of 256 MB before and after; the floor uses the higher (stricter) of the two medians. Also the median over queries
   of scan time / the xor pass just before it.
 
 ``--pair A,B`` runs only the flatness comparison: both cities' indexes loaded in one process,
@@ -60,8 +60,9 @@ def queries(ix, count, flip, rng, with_rows=False):
     from bsdpipe.stages.routes import unpack
 
     rows = rng.integers(0, ix.rows, count)
-    w = ix.words.shape[1]
-    words = [ix.words[rows, j] if j < w else np.zeros(count, np.uint64) for j in range(3)]
+    w = ix.n_words
+    words = [ix.cols[j][rows].astype(np.uint64) if j < w else np.zeros(count, np.uint64)
+             for j in range(3)]
     bsd = unpack(*words, ix.n)
     bits = (bsd[:, :, None] >> np.arange(4)) & 1
     bits ^= (rng.random(bits.shape) < flip).astype(bits.dtype)
@@ -85,7 +86,7 @@ def _block_masks(nbits: int, m: int) -> np.ndarray:
 def analyse(ix, qw, tps, rows, k):
     """Distance distribution inside each query's pattern (see the module docstring)."""
     nbits = 4 * ix.n
-    w = ix.words.shape[1]
+    w = ix.n_words
     masks = {m: _block_masks(nbits, m) for m in (2, 4, 8)}
     rec: dict[str, list] = {"run": [], "d_true": [], "d_k": [], "d_median": [],
                             "share_le_dk": []}
@@ -94,7 +95,7 @@ def analyse(ix, qw, tps, rows, k):
         rec[f"mih{m}_probes"] = []
     for i in range(len(qw)):
         lo, hi = ix.run(int(tps[i]))
-        x = ix.words[lo:hi] ^ qw[i, :w][None, :]
+        x = ix.row_words(lo, hi) ^ qw[i, :w][None, :]
         d = np.bitwise_count(x).sum(axis=1, dtype=np.int64)
         dk = int(np.sort(d)[min(k, d.size) - 1])
         rec["run"].append(hi - lo)
@@ -222,8 +223,9 @@ def one_city(version, a):
     bw_np = [memory_bandwidth(256, reps=3)["read_GBps_median"]]
     from bsdpipe.benchmarks.search import xor_all
 
-    flat = ix.words.reshape(-1)
-    xor_all(flat[:8])
+    cols = [c for c in ix.cols if c.size]  # the descriptor columns the scan reads
+    for c in cols:
+        xor_all(c[:8])
     na = min(nq, a.any_queries)
     lat = {f"index_any_{th}t": [] for th in (1, a.threads)}
     if ff is not None:
@@ -231,7 +233,8 @@ def one_city(version, a):
     xor_s = []
     for i in range(na):
         t0 = time.perf_counter()
-        xor_all(flat)
+        for c in cols:
+            xor_all(c)
         xor_s.append(time.perf_counter() - t0)
         for th in (1, a.threads):
             X.set_threads(th)
@@ -249,8 +252,8 @@ def one_city(version, a):
     out["index_any_1t_over_xor_pairs_median"] = round(float(np.median(
         np.array(lat["index_any_1t"]) / np.array(xor_s))), 2)
     bw_np.append(memory_bandwidth(256, reps=3)["read_GBps_median"])
-    bw_words = [flat.nbytes / t / 1e9 for t in xor_s]
-    del flat
+    bw_words = [ix.scan_bytes / t / 1e9 for t in xor_s]
+    del cols
     X.set_threads(1)
     del ff
     gc.collect()
@@ -283,8 +286,8 @@ def one_city(version, a):
                              "xor_words_median": round(float(np.median(bw_words)), 2),
                              "xor_words_range": [round(min(bw_words), 2), round(max(bw_words), 2)],
                              "used": round(bw, 2)}
-    out["scan_bytes"] = int(ix.words.nbytes)
-    out["floor_any_ms"] = round(ix.words.nbytes / (bw * 1e9) * 1000, 3)
+    out["scan_bytes"] = ix.scan_bytes
+    out["floor_any_ms"] = round(ix.scan_bytes / (bw * 1e9) * 1000, 3)
     for th in (1, a.threads):
         out[f"index_any_{th}t_vs_floor"] = round(out[f"index_any_{th}t"] / out["floor_any_ms"], 2)
     if "faiss_any_1t" in out:

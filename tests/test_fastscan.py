@@ -36,7 +36,7 @@ def rows_with_ties(n, w, distinct, seed):
 
 
 def merged(words, start, path, q, k, block, kernel=None):
-    oh, orr, cnt = F.scan(words, start, path, q, k, block, kernel)
+    oh, orr, cnt = F.scan(F.columns(words), start, path, q, k, block, kernel)
     m = np.arange(k)[None, :] < cnt[:, None]
     return X.merge_topk(start, path, oh[m], orr[m], k)
 
@@ -55,6 +55,24 @@ def test_scan_equals_brute_force(w, n):
                 for kernel in (F.scan_blocks, F.scan_blocks_serial):
                     got = merged(words, start, path, q, k, block, kernel)
                     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+@pytest.mark.parametrize("n", [33, 40, 41])
+def test_word_two_as_uint32_up_to_forty_steps(n):
+    """Rows of a length n: d2 holds 4(n - 32) bits, kept as uint32 for n <= 40 (20 bytes a
+    row); the scans equal brute force either way, ties included."""
+    words, start, path, rng = rows_with_ties(3 * F.TILE + 5, 3, distinct=6, seed=n)
+    words[:, 2] &= np.uint64((1 << (4 * (n - 32))) - 1)
+    cols = F.columns(words, n)
+    assert cols[2].dtype == (np.uint32 if n <= 40 else np.uint64)
+    for _ in range(3):
+        q = words[rng.integers(0, len(words))] ^ np.uint64(0x0101)
+        for k in (1, 7, 40):
+            want = brute(words, start, path, q, 0, len(words), k)
+            oh, orr, cnt = F.scan(cols, start, path, q, k, 1000)
+            m = np.arange(k)[None, :] < cnt[:, None]
+            got = X.merge_topk(start, path, oh[m], orr[m], k)
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
 def test_all_rows_identical_keep_start_path_order():
@@ -84,7 +102,8 @@ def test_run_topk_ranges_and_batch():
             for k in (1, 10, 700):
                 bh = np.empty(k, np.int64)
                 br = np.empty(k, np.int64)
-                c = F.run_topk(words, lo, hi, q, k, bh, br, np.empty(F.TILE, np.uint8))
+                c = F.run_topk(*F.columns(words), lo, hi, q, k, bh, br,
+                               np.empty(F.TILE, np.uint8))
                 want = brute(words, start, path, q, lo, hi, k)
                 assert np.array_equal(bh[:c], want[0]) and np.array_equal(br[:c], want[1])
     words, start, path, rng = rows_with_ties(5000, 3, distinct=7, seed=5)
@@ -93,7 +112,7 @@ def test_run_topk_ranges_and_batch():
     oh = np.empty((nb, len(qs), k), np.int64)
     orr = np.empty((nb, len(qs), k), np.int64)
     cnt = np.zeros((nb, len(qs)), np.int64)
-    F.scan_blocks_batch(words, start, path, qs, k, 700, oh, orr, cnt)
+    F.scan_blocks_batch(*F.columns(words), start, path, qs, k, 700, oh, orr, cnt)
     for i, q in enumerate(qs):
         m = np.arange(k)[None, :] < cnt[:, i, None]
         h, r = X.merge_topk(start, path, oh[:, i][m], orr[:, i][m], k)

@@ -12,7 +12,7 @@ IndexBinaryMultiHash, a BK-tree per turn pattern), plus queries/s for a batch of
 queries on both engines and of ``--index-batch`` queries on the numpy engine. The floor is the bytes a query must touch (the descriptor words of
 every candidate row: all rows of the length, or the rows of its turn pattern) divided by the
 memory bandwidth measured in the same run, single thread: the higher of a numpy sum of a
-256 MB array and a compiled xor over the very words array the scan reads.
+256 MB array and a compiled xor over the very descriptor columns the scan reads.
 """
 
 from __future__ import annotations
@@ -56,17 +56,21 @@ def xor_all(flat):
     return s
 
 
-def words_read_bandwidth(words: np.ndarray, reps: int = 3) -> float:
+def words_read_bandwidth(words: Any, reps: int = 3) -> float:
     """Single-thread read bandwidth (GB/s, median of ``reps``) of a compiled loop that xors
-    every uint64 of ``words`` (the very array a full scan reads; one xor a word)."""
-    flat = np.ascontiguousarray(words).reshape(-1)
-    xor_all(flat[:8])
+    every word of ``words``: one array, or the index's descriptor columns (a tuple: the very
+    arrays a full scan reads; one xor a word)."""
+    parts = [np.ascontiguousarray(a).reshape(-1) for a in
+             (words if isinstance(words, tuple) else (words,)) if np.size(a)]
+    for f in parts:
+        xor_all(f[:8])
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
-        xor_all(flat)
+        for f in parts:
+            xor_all(f)
         ts.append(time.perf_counter() - t)
-    return flat.nbytes / float(np.median(ts)) / 1e9
+    return sum(f.nbytes for f in parts) / float(np.median(ts)) / 1e9
 
 
 def _stats(ts: list[float]) -> dict[str, float]:
@@ -190,12 +194,13 @@ def run_benchmark(version, lengths: list[int], queries: int = 200, bk_queries: i
                 m["peers_build_s"] = pbuild
                 del pe
             bw_np = memory_bandwidth(bandwidth_mb, reps=3)["read_GBps_median"]
-            bw_words = words_read_bandwidth(ix.words)
+            bw_words = words_read_bandwidth(ix.cols)
             bw = max(bw_np, bw_words)  # the higher bandwidth: the stricter floor
             bws.append(bw)
             m["bandwidth_numpy_sum_GBps"] = round(bw_np, 2)
             m["bandwidth_xor_words_GBps"] = round(bw_words, 2)
-            touched = (float(np.median(slice_rows)) if mode == "turns" else arr.rows) * 8 * w
+            row_bytes = ix.scan_bytes / max(1, ix.rows)  # the index's descriptor columns
+            touched = (float(np.median(slice_rows)) if mode == "turns" else arr.rows) * row_bytes
             m["bytes_touched"] = int(touched)
             m["floor_ms"] = float(f"{touched / (bw * 1e9) * 1000:.4g}")  # 4 significant digits
             m["bandwidth_GBps"] = round(bw, 2)

@@ -1,18 +1,23 @@
-"""The unfiltered scan kernel: fused xor + popcount over tiles of packed rows, a running top-k.
+"""The scan kernels: fused xor + popcount over tiles of packed rows, a running top-k.
 
-The rows of one length are ``words`` (rows, w) uint64, C-contiguous (w = 1..3 descriptor
-words). The scan splits the rows into blocks run on numba threads (``prange``); each block
-walks its rows in tiles of ``TILE`` rows:
+The rows of one length are held as descriptor columns ``d0``, ``d1``, ``d2`` (one array per
+word, the layout of :func:`columns`): ``d0`` and ``d1`` uint64, ``d2`` uint32 when the length's
+descriptor ends within bit 160 (n <= 40: 20 bytes a row instead of 24) and uint64 otherwise;
+a column a length does not use is empty (w = 1..3 words). Each scan walks its rows in tiles of
+``TILE`` rows:
 
 1. a branch-free pass computes the tile's distances into a small uint8 buffer
-   (``popcount(word ^ q)`` summed over the w words; LLVM turns the bit-count idiom into the
-   CPU's popcount instruction and vectorises the pass) and the tile's minimum;
-2. when that minimum exceeds the block's running threshold (the k-th best distance so far)
-   the tile holds no candidate and is done; otherwise the rows with distance <= threshold are
-   inserted into the block's sorted top-k by the total order (hamming, start, path), so a tie
-   with the k-th best is decided by (start, path), never by row order.
+   (``popcount(word ^ q)`` summed over the w words, one contiguous stream per column, so
+   LLVM turns the bit-count idiom into the CPU's vector popcount and vectorises the pass) and
+   the tile's minimum;
+2. when that minimum exceeds the running threshold (the k-th best distance so far) the tile
+   holds no candidate and is done; otherwise the rows with distance <= threshold are inserted
+   into the sorted top-k by the total order (hamming, start, path), so a tie with the k-th
+   best is decided by (start, path), never by row order.
 
-The per-block lists are merged by the caller (``index.merge_topk``). Results equal the
+The unfiltered scan splits the rows into one block per thread (``prange``); each block keeps
+one running top-k over all its rows (a threshold learned once per block, not once per small
+block). The per-block lists are merged by the caller (``index.merge_topk``). Results equal the
 reference exactly: every row whose distance is <= the final k-th best of its block is offered
 to the insertion (the threshold only falls, and a row above it can never enter).
 """
@@ -69,26 +74,55 @@ def topk_insert(h, r, start, path, bh, br, cnt, k):
     return cnt
 
 
+def columns(words: np.ndarray, n: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(d0, d1, d2) columns of (rows, w) uint64 words (w = 1..3): ``d2`` as uint32 when the
+    descriptor of a length n <= 40 ends within its low 32 bits (``n`` given), else uint64;
+    unused columns empty."""
+    words = np.asarray(words, dtype=np.uint64)
+    rows, w = words.shape
+    d0 = np.ascontiguousarray(words[:, 0])
+    d1 = np.ascontiguousarray(words[:, 1]) if w > 1 else np.empty(0, np.uint64)
+    if w > 2:
+        d2 = words[:, 2]
+        d2 = d2.astype(np.uint32) if n is not None and 4 * n <= 160 else np.ascontiguousarray(d2)
+    else:
+        d2 = np.empty(0, np.uint32 if n is not None and 4 * n <= 160 else np.uint64)
+    return d0, d1, d2
+
+
 @njit(inline="always")
-def _tile_distances(flat, t0, m, q0, q1, q2, w, buf):
-    """Distances of rows t0..t0+m into buf[:m]; returns their minimum. ``flat`` is the
-    (rows * w) view of the words; each tile is sliced first, so the loop indices are provably
-    non-negative (no wraparound selects) and LLVM vectorises the loop with vector popcounts."""
+def n_cols(d0, d1, d2):
+    """Descriptor words w of the columns (1..3; 1 for no rows)."""
+    if d2.shape[0] > 0:
+        return 3
+    if d1.shape[0] > 0:
+        return 2
+    return 1
+
+
+@njit(inline="always")
+def _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf):
+    """Distances of rows t0..t0+m into buf[:m]; returns their minimum. Each column's tile is
+    sliced first, so the loop indices are provably non-negative (no wraparound selects) and
+    LLVM vectorises the loop with vector popcounts."""
     mn = np.uint64(255)
-    seg = flat[t0 * w:(t0 + m) * w]
+    a0 = d0[t0:t0 + m]
     if w == 1:
         for i in range(m):
-            h = _pc(seg[i] ^ q0)
+            h = _pc(a0[i] ^ q0)
             buf[i] = h
             mn = min(mn, h)
     elif w == 2:
+        a1 = d1[t0:t0 + m]
         for i in range(m):
-            h = _pc(seg[2 * i] ^ q0) + _pc(seg[2 * i + 1] ^ q1)
+            h = _pc(a0[i] ^ q0) + _pc(a1[i] ^ q1)
             buf[i] = h
             mn = min(mn, h)
     else:
+        a1 = d1[t0:t0 + m]
+        a2 = d2[t0:t0 + m]
         for i in range(m):
-            h = _pc(seg[3 * i] ^ q0) + _pc(seg[3 * i + 1] ^ q1) + _pc(seg[3 * i + 2] ^ q2)
+            h = _pc(a0[i] ^ q0) + _pc(a1[i] ^ q1) + _pc(np.uint64(a2[i]) ^ q2)
             buf[i] = h
             mn = min(mn, h)
     return np.int64(mn)
@@ -110,14 +144,13 @@ def _kth_smallest(buf, m, k, mn):
 
 
 @njit(inline="always")
-def scan_range(words, start, path, lo, hi, q, k, bh, br, buf):
+def scan_range(d0, d1, d2, start, path, lo, hi, q, k, bh, br, buf):
     """Top-k of rows lo..hi into (bh, br); returns the count.
 
     While fewer than k rows are held, a tile of at least k rows first bounds the threshold by
     its own k-th smallest distance (no row above it can be among the k best), so the insertion
     sees about k rows instead of every row that beats a still-unsettled running threshold."""
-    w = words.shape[1]
-    flat = words.reshape(-1)
+    w = n_cols(d0, d1, d2)
     q0 = q[0]
     q1 = q[1] if w > 1 else np.uint64(0)
     q2 = q[2] if w > 2 else np.uint64(0)
@@ -125,7 +158,7 @@ def scan_range(words, start, path, lo, hi, q, k, bh, br, buf):
     thr = np.int64(1 << 30)
     for t0 in range(lo, hi, TILE):
         m = min(TILE, hi - t0)
-        mn = _tile_distances(flat, t0, m, q0, q1, q2, w, buf)
+        mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
         if mn > thr:
             continue
         if cnt < k and m >= k:
@@ -139,25 +172,25 @@ def scan_range(words, start, path, lo, hi, q, k, bh, br, buf):
     return cnt
 
 
-def _scan_py(words, start, path, q, k, block, out_h, out_r, counts):
-    n = words.shape[0]
+def _scan_py(d0, d1, d2, start, path, q, k, block, out_h, out_r, counts):
+    n = start.shape[0]
     for b in prange(out_h.shape[0]):
         buf = np.empty(TILE, np.uint8)
         lo = b * block
         hi = min(n, lo + block)
-        counts[b] = scan_range(words, start, path, lo, hi, q, k, out_h[b], out_r[b], buf)
+        counts[b] = scan_range(d0, d1, d2, start, path, lo, hi, q, k, out_h[b], out_r[b], buf)
 
 
-def _scan_batch_py(words, start, path, qs, k, block, out_h, out_r, counts):
+def _scan_batch_py(d0, d1, d2, start, path, qs, k, block, out_h, out_r, counts):
     """out_* (nblocks, Q, k): each row block's top-k for every query (queries inner, so a
     block's rows are read from cache by all but the first query)."""
-    n = words.shape[0]
+    n = start.shape[0]
     for b in prange(out_h.shape[0]):
         buf = np.empty(TILE, np.uint8)
         lo = b * block
         hi = min(n, lo + block)
         for i in range(qs.shape[0]):
-            counts[b, i] = scan_range(words, start, path, lo, hi, qs[i], k, out_h[b, i],
+            counts[b, i] = scan_range(d0, d1, d2, start, path, lo, hi, qs[i], k, out_h[b, i],
                                        out_r[b, i], buf)
 
 
@@ -168,18 +201,19 @@ scan_blocks_batch = njit(cache=True, nogil=True, parallel=True)(_scan_batch_py)
 scan_blocks_serial = njit(cache=True, nogil=True)(_scan_py)
 
 
-def scan(words: np.ndarray, start: np.ndarray, path: np.ndarray, q: np.ndarray, k: int,
-         block: int, kernel=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-block top-k of one query: (hamming (B, k), rows (B, k), counts (B,))."""
-    nblocks = max(1, -(-words.shape[0] // block))
+def scan(cols: tuple[np.ndarray, np.ndarray, np.ndarray], start: np.ndarray, path: np.ndarray,
+         q: np.ndarray, k: int, block: int, kernel=None
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-block top-k of one query over the columns ``cols`` = (d0, d1, d2):
+    (hamming (B, k), rows (B, k), counts (B,))."""
+    rows = start.shape[0]
+    nblocks = max(1, -(-rows // block))
     oh = np.empty((nblocks, k), np.int64)
     orr = np.empty((nblocks, k), np.int64)
     cnt = np.zeros(nblocks, np.int64)
-    if words.shape[0]:
-        (kernel or scan_blocks)(words, start, path, q, k, block, oh, orr, cnt)
+    if rows:
+        (kernel or scan_blocks)(*cols, start, path, q, k, block, oh, orr, cnt)
     return oh, orr, cnt
-
-
 
 
 @njit(inline="always")
@@ -202,15 +236,14 @@ def _insert_rows(h, r, bh, br, cnt, k):
 
 
 @njit(inline="always")
-def scan_run(words, lo, hi, q, k, bh, br, buf):
+def scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf):
     """Top-k of rows lo..hi by (hamming, row) into (bh, br); returns the count.
 
     For a run whose rows are in (start, path) order (``index.build_index`` guarantees it for
     every turn pattern's run) this is the total order (hamming, start, path), decided without
     reading ``start`` or ``path``: the scan touches only the run's descriptor words, and a tie
     with the k-th best (a later row) never enters, so the threshold is strict."""
-    w = words.shape[1]
-    flat = words.reshape(-1)
+    w = n_cols(d0, d1, d2)
     q0 = q[0]
     q1 = q[1] if w > 1 else np.uint64(0)
     q2 = q[2] if w > 2 else np.uint64(0)
@@ -218,7 +251,7 @@ def scan_run(words, lo, hi, q, k, bh, br, buf):
     thr = np.int64(1 << 30)  # rows need hamming < thr once k are held (ties lose to earlier rows)
     for t0 in range(lo, hi, TILE):
         m = min(TILE, hi - t0)
-        mn = _tile_distances(flat, t0, m, q0, q1, q2, w, buf)
+        mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
         if mn >= thr:
             continue
         if cnt < k and m >= k:
@@ -233,7 +266,7 @@ def scan_run(words, lo, hi, q, k, bh, br, buf):
 
 
 @njit(cache=True, nogil=True)
-def run_topk(words, lo, hi, q, k, bh, br, buf):
+def run_topk(d0, d1, d2, lo, hi, q, k, bh, br, buf):
     """Top-k of the contiguous rows lo..hi (one turn pattern's run, rows in (start, path)
     order) by the total order; returns the count."""
-    return scan_run(words, lo, hi, q, k, bh, br, buf)
+    return scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf)

@@ -2,18 +2,19 @@
 
 Per length the routes are held as flat arrays in the files' own order (each bucket file is
 sorted by (tp, start, path), so the rows of one turn pattern are one contiguous run of a
-bucket): ``words`` (rows, w) uint64 with w = the descriptor words a route of that length can
-use, ``start`` uint32, ``path`` uint64, and per bucket the sorted distinct turn patterns with
-the offsets of their runs. A query is one call of a numba kernel:
+bucket): the descriptor columns ``d0``, ``d1``, ``d2`` (``fastscan.columns``: one array per
+word a route of that length can use, ``d2`` uint32 up to n = 40, so 20 bytes a row at n = 40),
+``start`` uint32, ``path`` uint64, and per bucket the sorted distinct turn patterns with the
+offsets of their runs. A query is one call of a numba kernel:
 
 - turn-filtered: ``bucket = splitmix64(tp) % n_buckets`` (as the writer), a binary search for
   ``tp`` among that bucket's patterns, then the tiled top-k of ``search.fastscan`` over the
   run (one serial kernel call, any run length);
-- no turn filter: the rows are split into blocks scanned by numba threads (``prange``), each
-  keeping its own top-k (``fastscan.scan_blocks``); the block results are merged. Threads
-  start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one thread). The
-  distance pass reads only ``words`` (w x 8 bytes per row); ``start``/``path`` are read for
-  rows that tie or beat the k-th best.
+- no turn filter: the rows are split into one block per thread (``prange``; one block on one
+  thread), each keeping its own top-k (``fastscan.scan_blocks``); the block results are
+  merged. Threads start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one
+  thread). The distance pass reads only the descriptor columns; ``start``/``path`` are read
+  for rows that tie or beat the k-th best.
 - batches: turn-filtered queries run in parallel over chunks of queries; unfiltered ones in
   parallel over row blocks, every query of the batch scanning a block before the next.
 
@@ -47,8 +48,8 @@ from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_r
 log = logging.getLogger(__name__)
 
 _U64 = np.uint64
-#: rows per block of the parallel unfiltered scan (per thread: a run of blocks; in a batch
-#: every query scans a block, 1.5 MB at three words a row, before the next block)
+#: rows per block of an unfiltered batch (every query of the batch scans a block, 1.3 MB at
+#: n = 40, before the next block); a single query's scan runs one block per thread
 SCAN_BLOCK = 1 << 16
 
 
@@ -71,6 +72,7 @@ def _splitmix64(x):
 
 @njit(inline="always")
 def hamming_row(words, r, q, w):
+    """Distance of row r of (rows, w) words to q."""
     h = _popcount(words[r, 0] ^ q[0])
     if w > 1:
         h += _popcount(words[r, 1] ^ q[1])
@@ -115,23 +117,26 @@ def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _query_turns(words, table, q, tp, k, bh, br, buf):
+def _query_turns(d0, d1, d2, table, q, tp, k, bh, br, buf):
     """One turn-filtered query: the pattern's run looked up, then the tiled top-k over it."""
     lo, hi = lookup_run(table, tp)
-    return scan_run(words, lo, hi, q, k, bh, br, buf), hi - lo
+    return scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf), hi - lo
 
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)
 TURNS_CHUNK = 256
 
 
-def _batch_turns_py(words, table, qs, tps, k, out_h, out_r, counts):
+def _batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
+    """Queries in ``order`` (sorted by turn pattern: a run read from memory once serves every
+    query of its pattern from cache), results in the queries' own rows."""
     nq = qs.shape[0]
     for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
         buf = np.empty(TILE, np.uint8)
-        for i in range(c * TURNS_CHUNK, min(nq, (c + 1) * TURNS_CHUNK)):
+        for j in range(c * TURNS_CHUNK, min(nq, (c + 1) * TURNS_CHUNK)):
+            i = order[j]
             lo, hi = lookup_run(table, tps[i])
-            counts[i] = scan_run(words, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
+            counts[i] = scan_run(d0, d1, d2, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
 
 
 # The batch kernels are numba's threaded (parallel=True) builds, run on one thread unless the
@@ -177,7 +182,9 @@ class LengthIndex:
     """Routes of one length as kernel inputs (see the module docstring)."""
 
     n: int
-    words: np.ndarray   # (rows, w) uint64, C-contiguous
+    d0: np.ndarray      # uint64 descriptor word 0 of each row
+    d1: np.ndarray      # uint64 word 1 (empty when n <= 16)
+    d2: np.ndarray      # word 2: uint32 for n <= 40, uint64 above (empty when n <= 32)
     start: np.ndarray   # uint32
     path: np.ndarray    # uint64
     keys: np.ndarray    # uint64: distinct tps, sorted within each bucket, buckets in order
@@ -195,9 +202,35 @@ class LengthIndex:
         return int(self.start.shape[0])
 
     @property
+    def cols(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.d0, self.d1, self.d2
+
+    @property
+    def n_words(self) -> int:
+        """Descriptor words a route of this length uses (1..3)."""
+        return (4 * self.n + 63) // 64
+
+    @property
+    def scan_bytes(self) -> int:
+        """Bytes an unfiltered scan reads: the descriptor columns."""
+        return int(self.d0.nbytes + self.d1.nbytes + self.d2.nbytes)
+
+    def row_words(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """(hi - lo, w) uint64 descriptor words of rows lo..hi (a copy, for peers and tools
+        that take rows of words)."""
+        hi = self.rows if hi is None else min(hi, self.rows)
+        lo = min(lo, hi)
+        return np.stack([c[lo:hi].astype(np.uint64) for c in self.cols[: self.n_words]], axis=1)
+
+    @property
+    def words(self) -> np.ndarray:
+        """(rows, w) uint64 descriptor words (built on each access: see :meth:`row_words`)."""
+        return self.row_words()
+
+    @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.words, self.start, self.path, self.keys,
-                                      self.key_lo, self.run_lo, self.table))
+        return sum(a.nbytes for a in (self.d0, self.d1, self.d2, self.start, self.path,
+                                      self.keys, self.key_lo, self.run_lo, self.table))
 
     def run(self, tp: int) -> tuple[int, int]:
         """Rows [lo, hi) of turn pattern ``tp``."""
@@ -214,22 +247,26 @@ class LengthIndex:
         else:
             bh = np.empty(k, np.int64)
             br = np.empty(k, np.int64)
-            c, _ = _query_turns(self.words, self.table, qq, _U64(tp), k, bh, br,
+            c, _ = _query_turns(self.d0, self.d1, self.d2, self.table, qq, _U64(tp), k, bh, br,
                                 np.empty(TILE, np.uint8))
             h, r = bh[:c].astype(np.int32), br[:c]
         return self.start[r], self.path[r], h
 
     def scan(self, q: np.ndarray, k: int, block: int | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
-        """Unfiltered top-k: (hamming int32, rows) by the total order."""
-        block = block or SCAN_BLOCK
+        """Unfiltered top-k: (hamming int32, rows) by the total order. Without ``block``, one
+        block of rows per thread the scan runs on (one running threshold per thread)."""
+        par = _par(self.rows)
+        if not block:
+            block = -(-max(1, self.rows) // (numba.get_num_threads() if par else 1))
         nblocks = max(1, -(-self.rows // block))
         oh = np.empty((nblocks, k), np.int64)
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
-            with _threads(_par(self.rows)):
-                scan_blocks(self.words, self.start, self.path, q, k, block, oh, orr, cnt)
+            with _threads(par):
+                scan_blocks(self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh,
+                            orr, cnt)
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -248,9 +285,11 @@ class LengthIndex:
             orr = np.zeros((nq, k), np.int64)
             cnt = np.zeros(nq, np.int64)
             par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
+            tps = np.ascontiguousarray(tps, _U64)
+            order = np.argsort(tps, kind="stable")
             with _threads(par):
-                _batch_turns_par(self.words, self.table, qs, np.ascontiguousarray(tps, _U64), k,
-                                 oh, orr, cnt)
+                _batch_turns_par(self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh,
+                                 orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
@@ -261,7 +300,8 @@ class LengthIndex:
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
         with _threads(_par(self.rows * nq)):
-            scan_blocks_batch(self.words, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
+            scan_blocks_batch(self.d0, self.d1, self.d2, self.start, self.path, qs, k,
+                              SCAN_BLOCK, oh, orr, cnt)
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]
@@ -313,7 +353,9 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
 
     w = (4 * n + 63) // 64
     total = int(sum(counts.values()))
-    words = np.empty((total, w), np.uint64)
+    d2_type = np.uint32 if 4 * n <= 160 else np.uint64  # n <= 40: word 2 holds <= 32 bits
+    dcols = [np.empty(total if j < w else 0, d2_type if j == 2 else np.uint64)
+             for j in range(3)]
     start = np.empty(total, np.uint32)
     path = np.empty(total, np.uint64)
     keys_parts, run_parts = [], []
@@ -342,8 +384,11 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
                                       "pattern hashes to another bucket; rebuild the routes.")
             sl = slice(pos, pos + m)
             start[sl], path[sl] = cols["start"], cols["path"]
+            if w > 2 and d2_type == np.uint32 and (cols["d2"] >> np.uint64(32)).any():
+                raise SchemaError(f"routes of length {n}, bucket {b}: descriptor bits beyond "
+                                  f"step {n} (d2 >= 2^32); rebuild the routes.")
             for j in range(w):
-                words[sl, j] = cols[f"d{j}"]
+                dcols[j][sl] = cols[f"d{j}"]
             cut = np.flatnonzero(tp[1:] != tp[:-1]) + 1
             heads = np.r_[0, cut]
             keys_parts.append(tp[heads])
@@ -354,7 +399,7 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
     keys = np.concatenate(keys_parts) if keys_parts else np.empty(0, np.uint64)
     run_lo = np.r_[np.concatenate(run_parts) if run_parts else np.empty(0, np.int64),
                    pos].astype(np.int64)
-    return LengthIndex(n, words, start, path, keys.astype(np.uint64), key_lo, run_lo,
+    return LengthIndex(n, *dcols, start, path, keys.astype(np.uint64), key_lo, run_lo,
                        int(n_buckets))
 
 

@@ -32,7 +32,7 @@ def descriptor_bytes(ix: LengthIndex, lo: int = 0, hi: int | None = None) -> np.
     """(rows, ceil(4n / 8)) uint8: the packed descriptor bits of rows [lo, hi) in faiss's
     byte layout."""
     nbytes = (4 * ix.n + 7) // 8
-    w = np.ascontiguousarray(ix.words[lo:hi])
+    w = np.ascontiguousarray(ix.row_words(lo, hi))
     b = w.view(np.uint8).reshape(w.shape[0], -1)
     return np.ascontiguousarray(b[:, :nbytes])
 
@@ -166,8 +166,9 @@ class BKTreeForest:
         self.first = np.full(n, -1, it)
         self.sibling = np.full(n, -1, it)
         self.edge = np.zeros(n, np.int16)
+        self.words = ix.words  # (rows, w): the tree walks rows one at a time
         if n:
-            _bk_build(ix.words, ix.run_lo, self.first, self.sibling, self.edge)
+            _bk_build(self.words, ix.run_lo, self.first, self.sibling, self.edge)
         self._stack = np.empty(max(n, 1), it)
         self.visited = 0
 
@@ -180,7 +181,7 @@ class BKTreeForest:
             return ix.start[e], ix.path[e], e.astype(np.int32)
         bh = np.empty(k, np.int64)
         br = np.empty(k, np.int64)
-        c, self.visited = _bk_query(ix.words, ix.start, ix.path, self.first, self.sibling,
+        c, self.visited = _bk_query(self.words, ix.start, ix.path, self.first, self.sibling,
                                     self.edge, lo, np.ascontiguousarray(q, _U64), k, bh, br,
                                     self._stack)
         h, r = merge_topk(ix.start, ix.path, bh[:c], br[:c], k)
