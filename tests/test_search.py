@@ -162,6 +162,38 @@ def test_result_frame(fixture_wh):
         assert (row["lon"], row["lat"]) == (locs["lon"][loc], locs["lat"][loc])
 
 
+def test_search_result_answers_like_its_frame(fixture_wh):
+    """The result's own answers (rows, dicts, sizes, arrays) equal its polars frame's; frame
+    methods pass through; it pickles; a key of another graph fails when decoded."""
+    import pickle
+
+    from bsdpipe.search.result import SearchResult
+    from bsdpipe.store import graph_io
+
+    for turns in ("0100", None):
+        res = run_search(fixture_wh, "0101,0000,1111,0011,1010", turns, k=6)
+        f = res.frame
+        assert isinstance(f, pl.DataFrame) and res.to_polars() is f
+        assert list(res.iter_rows(named=True)) == list(f.iter_rows(named=True))
+        assert res.rows() == f.rows() and res.to_dicts() == f.to_dicts()
+        assert (len(res), res.height, res.shape, res.columns) == (f.height, f.height, f.shape,
+                                                                  f.columns)
+        assert res.to_dict(as_series=False) == f.to_dict(as_series=False)
+        for c in ("rank", "start", "path", "hamming", "end_node", "lon", "lat"):
+            assert np.array_equal(getattr(res, c), f[c].to_numpy())
+        assert res.node_ids.tolist() == f["node_ids"].to_list()
+        assert f["length"].to_list() == [res.length] * f.height
+        assert res.filter(pl.col("hamming") <= 99).equals(f) and res.equals(f)
+        back = pickle.loads(pickle.dumps(res))
+        assert back.equals(res) and back.node_ids.tolist() == res.node_ids.tolist()
+    ga = graph_io.load_graph_arrays(fixture_wh)
+    bad = SearchResult(3, np.array([0], np.uint32), np.array([10**12], np.uint64),
+                       np.array([0], np.int32), ga)
+    assert bad.hamming.tolist() == [0]
+    with pytest.raises(SchemaError, match="do not decode"):
+        _ = bad.node_ids
+
+
 def test_decode_small_and_large_paths_agree(fixture_wh):
     """The one decoder (Python ints for a few keys, numpy for many) gives the same node
     sequences both ways, and search reports keys of another graph as a broken warehouse."""

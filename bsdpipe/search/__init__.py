@@ -28,8 +28,9 @@ rows), 3.5x faster than numpy calls on arrays of k elements.
 Total order for ties: ``(hamming, start, path)`` ascending. A result is a
 :class:`SearchResult` (``search.result``): the columns rank, start, path, length, hamming,
 node_ids (k, n), end_node, lon, lat (the end location of the route, where the camera is now)
-as numpy arrays, decoded by one compiled call; its polars frame (node_ids as list[int32]) is
-built on first use and answers every DataFrame method (``res["hamming"]``, ``res.filter``).
+as numpy arrays, the last four decoded from the route keys by one compiled call on first use;
+its polars frame (node_ids as list[int32]) is built on first use too and answers every
+DataFrame method (``res["hamming"]``, ``res.filter``).
 One turn-filtered query through ``search()`` costs a few times the kernel call: the frame
 alone cost ~50x the kernel (measured in ``bench/search_percall.py``).
 

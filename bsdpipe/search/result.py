@@ -1,10 +1,13 @@
-"""The result of one search: the top-k routes as arrays, their polars frame built on demand.
+"""The result of one search: the top-k routes as arrays, their paths and polars frame on demand.
 
 A :class:`SearchResult` holds the columns of the result contract as numpy arrays: ``start``
 uint32, ``path`` uint64, ``hamming`` int32, ``node_ids`` (k, n) int32, ``end_node`` int32,
 ``lon``/``lat`` float64 (the end location), plus ``length`` n; ``rank`` is 1..k. The node
-sequences are decoded from the route keys by one compiled call (:func:`decode_ends`) when the
-result is made, so a key that does not decode is reported by ``search`` itself.
+sequences are decoded from the route keys by one compiled call (:func:`decode_ends`) the first
+time one of the last four is read: a decode walks each route's n steps through the graph, a
+chain of dependent loads that costs about as much as the turn-filtered query itself when the
+graph is not in cache, and a caller that needs only the keys and distances (a localiser's
+consistency test, a count) never pays it. A key that does not decode raises SchemaError there.
 
 The polars frame (columns rank, start, path, length, hamming, node_ids (list[int32]),
 end_node, lon, lat) is built the first time it is asked for (``.frame``, ``res["col"]``, or
@@ -93,23 +96,45 @@ def decode_ends(ga: Any, start: np.ndarray, path: np.ndarray, n: int
 
 
 class SearchResult:
-    """Top-k routes of one query (see the module docstring): numpy columns, a lazy polars
-    frame; DataFrame attributes and methods not defined here are answered by the frame."""
+    """Top-k routes of one query (see the module docstring): numpy columns, the node
+    sequences decoded and the polars frame built on first use; DataFrame attributes and
+    methods not defined here are answered by the frame."""
 
-    __slots__ = ("length", "start", "path", "hamming", "node_ids", "end_node", "lon", "lat",
-                 "_frame")
+    __slots__ = ("length", "start", "path", "hamming", "_graph", "_decoded", "_frame")
 
     def __init__(self, length: int, start: np.ndarray, path: np.ndarray, hamming: np.ndarray,
-                 node_ids: np.ndarray, end_node: np.ndarray, lon: np.ndarray, lat: np.ndarray):
+                 graph: Any):
         self.length = int(length)
         self.start = start
         self.path = path
         self.hamming = hamming
-        self.node_ids = node_ids
-        self.end_node = end_node
-        self.lon = lon
-        self.lat = lat
+        self._graph = graph  # the GraphArrays the keys are decoded with
+        self._decoded = None
         self._frame = None
+
+    def _decode(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if self._decoded is None:
+            self._decoded = decode_ends(self._graph, self.start, self.path, self.length)
+            self._graph = None
+        return self._decoded
+
+    @property
+    def node_ids(self) -> np.ndarray:
+        """(k, n) int32 node ids of each route (SchemaError if a key does not decode)."""
+        return self._decode()[0]
+
+    @property
+    def end_node(self) -> np.ndarray:
+        return self._decode()[1]
+
+    @property
+    def lon(self) -> np.ndarray:
+        """Longitude of each route's end location (where the camera is now)."""
+        return self._decode()[2]
+
+    @property
+    def lat(self) -> np.ndarray:
+        return self._decode()[3]
 
     # -- cheap answers from the arrays --------------------------------------------------------
     @property
@@ -213,10 +238,9 @@ class SearchResult:
         return self.frame._repr_html_()
 
     def __getstate__(self) -> tuple[Any, ...]:
-        return (self.length, self.start, self.path, self.hamming, self.node_ids, self.end_node,
-                self.lon, self.lat)
+        return self.length, self.start, self.path, self.hamming, self._decode()
 
     def __setstate__(self, state: tuple[Any, ...]) -> None:
-        (self.length, self.start, self.path, self.hamming, self.node_ids, self.end_node,
-         self.lon, self.lat) = state
+        self.length, self.start, self.path, self.hamming, self._decoded = state
+        self._graph = None
         self._frame = None

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
-from bsdpipe.search.result import SearchResult, decode_ends
+from bsdpipe.search.result import SearchResult
 from bsdpipe.stages import routes
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import GraphArrays, decode_batch, load_graph_arrays
@@ -193,17 +193,14 @@ def decode_keys(ga: GraphArrays, start: np.ndarray, path: np.ndarray, n: int) ->
 
 def result_frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
                  hamming: np.ndarray) -> SearchResult:
-    """The SearchResult of route keys (start, path) of n nodes with their distances: node
-    sequences decoded, end node and location; SchemaError when a key does not decode."""
+    """The SearchResult of route keys (start, path) of n nodes with their distances (node
+    sequences, end node and location decoded on first use)."""
     ga = stage.graph()
     if ga.loc_lon is None:
         raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
                              "(search reports each route's end location); rebuild the city.")
-    start = np.asarray(start, dtype=np.uint32)
-    path = np.asarray(path, dtype=np.uint64)
-    node_ids, end, lon, lat = decode_ends(ga, start, path, int(n))
-    return SearchResult(n, start, path, np.asarray(hamming, dtype=np.int32), node_ids, end,
-                        lon, lat)
+    return SearchResult(n, np.asarray(start, dtype=np.uint32), np.asarray(path, dtype=np.uint64),
+                        np.asarray(hamming, dtype=np.int32), ga)
 
 
 CACHE_LOCK = threading.RLock()
