@@ -120,6 +120,29 @@ def test_run_topk_ranges_and_batch():
         assert np.array_equal(h, want[0]) and np.array_equal(r, want[1])
 
 
+def test_group_scan_equals_one_query_at_a_time():
+    """Queries of one run scanned together tile by tile (more than GROUP of them, ties
+    everywhere) give each query's own answer."""
+    words, start, path, rng = rows_with_ties(4 * F.TILE + 9, 3, distinct=5, seed=9)
+    cols = F.columns(words)
+    nq, k = F.GROUP + 7, 12
+    qs = np.ascontiguousarray(words[rng.integers(0, len(words), nq)] ^ np.uint64(0x30))
+    order = rng.permutation(nq).astype(np.int64)
+    for lo, hi in ((0, len(words)), (5, 5 + F.TILE), (17, 18)):
+        oh = np.empty((nq, k), np.int64)
+        orr = np.empty((nq, k), np.int64)
+        cnt = np.zeros(nq, np.int64)
+        buf = np.empty(F.TILE, np.uint8)
+        for g0 in range(0, nq, F.GROUP):
+            F.scan_run_group(*cols, lo, hi, qs, order, g0, min(nq, g0 + F.GROUP), k, oh, orr,
+                             cnt, buf, np.zeros(F.GROUP, np.int64), np.zeros(F.GROUP, np.int64))
+        for i in range(nq):
+            bh, br = np.empty(k, np.int64), np.empty(k, np.int64)
+            c = F.run_topk(*cols, lo, hi, qs[i], k, bh, br, buf)
+            assert cnt[i] == c and np.array_equal(oh[i, :c], bh[:c]) \
+                and np.array_equal(orr[i, :c], br[:c])
+
+
 def test_equals_numpy_engine_scan():
     """Rows in (start, path) order: the numpy engine's chunked scan gives the same keys."""
     words, start, path, rng = rows_with_ties(20000, 3, distinct=11, seed=8)

@@ -236,6 +236,23 @@ def _insert_rows(h, r, bh, br, cnt, k):
 
 
 @njit(inline="always")
+def _run_tile(d0, d1, d2, w, t0, m, q0, q1, q2, k, bh, br, buf, cnt, thr):
+    """One tile of a run's scan by (hamming, row): (count, threshold) after it."""
+    mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
+    if mn >= thr:
+        return cnt, thr
+    if cnt < k and m >= k:
+        thr = min(thr, _kth_smallest(buf, m, k, mn) + 1)
+    for i in range(m):
+        h = np.int64(buf[i])
+        if h < thr:
+            cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
+            if cnt == k:
+                thr = bh[k - 1]
+    return cnt, thr
+
+
+@njit(inline="always")
 def scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf):
     """Top-k of rows lo..hi by (hamming, row) into (bh, br); returns the count.
 
@@ -250,19 +267,37 @@ def scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf):
     cnt = 0
     thr = np.int64(1 << 30)  # rows need hamming < thr once k are held (ties lose to earlier rows)
     for t0 in range(lo, hi, TILE):
-        m = min(TILE, hi - t0)
-        mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
-        if mn >= thr:
-            continue
-        if cnt < k and m >= k:
-            thr = min(thr, _kth_smallest(buf, m, k, mn) + 1)
-        for i in range(m):
-            h = np.int64(buf[i])
-            if h < thr:
-                cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
-                if cnt == k:
-                    thr = bh[k - 1]
+        cnt, thr = _run_tile(d0, d1, d2, w, t0, min(TILE, hi - t0), q0, q1, q2, k, bh, br, buf,
+                             cnt, thr)
     return cnt
+
+
+#: queries of one turn pattern that a batch scans together, tile by tile
+GROUP = 32
+
+
+@njit(inline="always")
+def scan_run_group(d0, d1, d2, lo, hi, qs, members, g0, g1, k, out_h, out_r, counts, buf,
+                   gcnt, gthr):
+    """:func:`scan_run` of the queries ``members[g0:g1]`` (all of one run lo..hi), tile by
+    tile: each tile's rows are read from memory once and from L1 by the other queries. Each
+    query sees the same tiles in the same order as alone, so its answer is the same."""
+    w = n_cols(d0, d1, d2)
+    ng = g1 - g0
+    for g in range(ng):
+        gcnt[g] = 0
+        gthr[g] = 1 << 30
+    for t0 in range(lo, hi, TILE):
+        m = min(TILE, hi - t0)
+        for g in range(ng):
+            i = members[g0 + g]
+            q = qs[i]
+            q1 = q[1] if w > 1 else np.uint64(0)
+            q2 = q[2] if w > 2 else np.uint64(0)
+            gcnt[g], gthr[g] = _run_tile(d0, d1, d2, w, t0, m, q[0], q1, q2, k, out_h[i],
+                                         out_r[i], buf, gcnt[g], gthr[g])
+    for g in range(ng):
+        counts[members[g0 + g]] = gcnt[g]
 
 
 @njit(cache=True, nogil=True)

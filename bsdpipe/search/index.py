@@ -43,7 +43,14 @@ from numba import njit, prange
 
 from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import SchemaError, WarehouseError
-from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_run
+from bsdpipe.search.fastscan import (
+    GROUP,
+    TILE,
+    scan_blocks,
+    scan_blocks_batch,
+    scan_run,
+    scan_run_group,
+)
 
 log = logging.getLogger(__name__)
 
@@ -128,15 +135,25 @@ TURNS_CHUNK = 256
 
 
 def _batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
-    """Queries in ``order`` (sorted by turn pattern: a run read from memory once serves every
-    query of its pattern from cache), results in the queries' own rows."""
+    """Queries in ``order`` (sorted by turn pattern), results in the queries' own rows; the
+    queries of one pattern (up to ``GROUP`` at a time) scan its run together, tile by tile
+    (``fastscan.scan_run_group``), so a tile is read once for all of them."""
     nq = qs.shape[0]
     for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
         buf = np.empty(TILE, np.uint8)
-        for j in range(c * TURNS_CHUNK, min(nq, (c + 1) * TURNS_CHUNK)):
-            i = order[j]
-            lo, hi = lookup_run(table, tps[i])
-            counts[i] = scan_run(d0, d1, d2, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
+        gcnt = np.zeros(GROUP, np.int64)
+        gthr = np.zeros(GROUP, np.int64)
+        j = c * TURNS_CHUNK
+        end = min(nq, (c + 1) * TURNS_CHUNK)
+        while j < end:
+            tp = tps[order[j]]
+            g1 = j + 1
+            while g1 < end and g1 - j < GROUP and tps[order[g1]] == tp:
+                g1 += 1
+            lo, hi = lookup_run(table, tp)
+            scan_run_group(d0, d1, d2, lo, hi, qs, order, j, g1, k, out_h, out_r, counts, buf,
+                           gcnt, gthr)
+            j = g1
 
 
 # The batch kernels are numba's threaded (parallel=True) builds, run on one thread unless the
