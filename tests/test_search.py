@@ -109,6 +109,19 @@ def test_engines_agree_with_reference(fixture_wh, monkeypatch, chunk):
     assert ties > len(queries) // 4  # the fixture really exercises tie ordering
 
 
+def test_interpreted_answers_equal_compiled(fixture_wh):
+    """``answer_interpreted``: the next call answers by numpy calls (query and decode), with
+    the compiled kernels' rows, order, node sequences and end locations; later calls compile."""
+    for bsd, turns in random_queries(fixture_wh, 120, seed=13, max_len=FIXTURE_M):
+        for k in (1, 7, 500):
+            want = run_search(fixture_wh, bsd, turns, k=k)
+            search.answer_interpreted(1)
+            got = run_search(fixture_wh, bsd, turns, k=k)
+            assert not got._compiled and want._compiled
+            assert got.rows() == want.rows(), (bsd, turns, k)
+    search.answer_interpreted(0)
+
+
 @pytest.mark.parametrize("per_tp", [True, False])
 def test_bktree_agrees(fixture_wh, per_tp):
     bk = BKTreeSearch(fixture_wh, per_tp=per_tp)

@@ -9,12 +9,13 @@ from bsdpipe.cli import command
 
 
 def _handler(args) -> dict[str, Any]:
-    from bsdpipe.search import parse_descriptor, parse_turns, search
+    from bsdpipe.search import answer_interpreted, parse_descriptor, parse_turns, search
     from bsdpipe.store.warehouse import Warehouse
 
     bsd = parse_descriptor(args.bsd)  # errors before touching the warehouse
     turns = parse_turns(args.turns, len(bsd))
     version = Warehouse(args.warehouse).current(args.city)
+    answer_interpreted(1)  # one query in this process: numpy calls, no JIT start-up
     t0 = time.perf_counter()
     res = search(version, bsd, turns, k=args.k, engine=args.engine)
     seconds = time.perf_counter() - t0

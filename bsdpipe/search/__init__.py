@@ -46,6 +46,7 @@ from bsdpipe.core.resources import load_sql, sql_path  # noqa: F401,E402
 from bsdpipe.search.api import (  # noqa: F401
     ENGINES,
     BatchResult,
+    answer_interpreted,
     clear_cache,
     search,
     search_batch,

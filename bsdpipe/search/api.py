@@ -62,6 +62,16 @@ def _check_k(k: Any) -> int:
 #: largest k (a DuckDB LIMIT and numpy index must hold it; no city has this many routes)
 MAX_K = 2**31 - 1
 
+_interpreted = [0]
+
+
+def answer_interpreted(calls: int) -> None:
+    """The next ``calls`` numpy-engine calls of :func:`search` answer by numpy calls instead
+    of the compiled kernels (same answers): for a process that asks one question, such as
+    ``bsdpipe search``, which then never starts numba's compiler (~0.2 s in a fresh process,
+    against microseconds to milliseconds for the query itself)."""
+    _interpreted[0] = max(0, int(calls))
+
 
 def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k: int = 10,
            engine: str = "numpy") -> SearchResult:
@@ -83,11 +93,15 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
         tp = None if t is None else int(pack_turns(t[None, :])[0])
     stage = routes_stage(version)
     stage.check_length(n)
+    compiled = True
     if engine == "duckdb":
         start, path, ham = duckdb_one(stage, n, q, tp, k)
     else:  # compiled kernels over the same rows (bsdpipe.search.index)
-        start, path, ham = load_index(stage, n).query(q, tp, k)
-    return result_frame(stage, n, start, path, ham)
+        if _interpreted[0]:
+            _interpreted[0] -= 1
+            compiled = False
+        start, path, ham = load_index(stage, n).query(q, tp, k, compiled)
+    return result_frame(stage, n, start, path, ham, compiled)
 
 
 @dataclass

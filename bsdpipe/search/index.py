@@ -100,26 +100,36 @@ def lookup_run(table, tp):
     return np.int64(0), np.int64(0)
 
 
-@njit(cache=True, nogil=True)
-def _fill_table(keys, run_lo, table):
-    mask = np.uint64(table.shape[0] - 1)
-    for g in range(keys.shape[0]):
-        j = np.int64(_splitmix64(keys[g]) & mask)
-        while table[j, 2] != 0:
-            j = np.int64((np.uint64(j) + np.uint64(1)) & mask)
-        table[j, 0] = keys[g]
-        table[j, 1] = np.uint64(run_lo[g])
-        table[j, 2] = np.uint64(run_lo[g + 1])
-
-
 def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
     """(capacity, 3) uint64 slots (tp, lo, hi) of every pattern, linear probing from
     ``splitmix64(tp)``; capacity a power of two >= 1.5x the patterns (hi == 0: empty slot, as
-    every run has hi >= 1). One slot is one lookup's first cache line."""
+    every run has hi >= 1). One slot is one lookup's first cache line.
+
+    Filled with numpy in rounds (no compiled code at load): in round r every key not yet
+    placed tries slot home + r; of the keys that find a slot free, the first per slot takes
+    it. A key placed at home + r found home .. home + r - 1 taken, so a probe from home
+    reaches it before any empty slot (keys are distinct patterns)."""
+    from bsdpipe.stages.routes import splitmix64
+
     cap = 1 << max(4, int(np.ceil(np.log2(max(1, keys.size) * 1.5))))
     table = np.zeros((cap, 3), np.uint64)
     if keys.size:
-        _fill_table(keys, run_lo, table)
+        home = (splitmix64(keys) & np.uint64(cap - 1)).astype(np.int64)
+        used = np.zeros(cap, bool)
+        todo = np.arange(keys.size)
+        r = 0
+        while todo.size:
+            slot = (home[todo] + r) & (cap - 1)
+            free = ~used[slot]
+            cand, cs = todo[free], slot[free]
+            _, first = np.unique(cs, return_index=True)
+            win, ws = cand[first], cs[first]
+            table[ws, 0] = keys[win]
+            table[ws, 1] = run_lo[win]
+            table[ws, 2] = run_lo[win + 1]
+            used[ws] = True
+            todo = np.setdiff1d(todo, win, assume_unique=True)
+            r += 1
     return table
 
 
@@ -255,9 +265,12 @@ class LengthIndex:
         return lo, hi
 
     # -- queries ---------------------------------------------------------------------------
-    def query(self, q: np.ndarray, tp: int | None, k: int
+    def query(self, q: np.ndarray, tp: int | None, k: int, compiled: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Top-k (start, path, hamming) of one query (q: 3 uint64 words, tp or None)."""
+        """Top-k (start, path, hamming) of one query (q: 3 uint64 words, tp or None). With
+        ``compiled=False`` the same answer from numpy calls (:meth:`query_numpy`)."""
+        if not compiled:
+            return self.query_numpy(q, tp, k)
         qq = np.ascontiguousarray(q, dtype=_U64)
         if tp is None:
             h, r = self.scan(qq, k)
@@ -268,6 +281,26 @@ class LengthIndex:
                                 np.empty(TILE, np.uint8))
             h, r = bh[:c].astype(np.int32), br[:c]
         return self.start[r], self.path[r], h
+
+    def query_numpy(self, q: np.ndarray, tp: int | None, k: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`query` by numpy calls, no compiled kernel: for a process that answers one
+        query (starting numba's compiler costs ~0.2 s, the query microseconds to
+        milliseconds). Same rows, same order: (hamming, start, path)."""
+        qq = np.asarray(q, dtype=_U64)
+        lo, hi = (0, self.rows) if tp is None else self.run(int(tp))
+        h = np.zeros(hi - lo, np.uint8)  # at most 4 * 48 = 192 bits: uint8 holds it
+        for j, c in enumerate(self.cols[: self.n_words]):
+            h += np.bitwise_count(c[lo:hi] ^ qq[j].astype(c.dtype))
+        if tp is not None:  # a run is in (start, path) order: (hamming, row) is the order
+            o = np.argsort(h, kind="stable")[:k]
+            rows = lo + o
+        else:
+            kth = np.partition(h, min(k, h.size) - 1)[min(k, h.size) - 1] if h.size else 0
+            c = np.flatnonzero(h <= kth)
+            rows = c[np.lexsort((self.path[c], self.start[c], h[c]))][:k]
+            o = rows
+        return self.start[rows], self.path[rows], h[o].astype(np.int32)
 
     def scan(self, q: np.ndarray, k: int, block: int | None = None
              ) -> tuple[np.ndarray, np.ndarray]:

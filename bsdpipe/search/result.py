@@ -95,26 +95,47 @@ def decode_ends(ga: Any, start: np.ndarray, path: np.ndarray, n: int
     return node_ids, end, lon, lat
 
 
+def decode_ends_numpy(ga: Any, start: np.ndarray, path: np.ndarray, n: int
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`decode_ends` without compiled code (``graph_io.decode_batch``: Python ints for a
+    few keys), for a process that decodes one result."""
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.store.graph_io import decode_batch
+
+    if start.shape[0] == 0:
+        return (np.empty((0, n), np.int32), np.empty(0, np.int32), np.empty(0), np.empty(0))
+    try:
+        node_ids = decode_batch(start, path, n, ga).astype(np.int32)
+    except InputError:
+        raise SchemaError(_BAD_KEYS) from None
+    end = node_ids[:, -1]
+    loc = ga.node_location[end]
+    return node_ids, end.copy(), ga.loc_lon[loc], ga.loc_lat[loc]
+
+
 class SearchResult:
     """Top-k routes of one query (see the module docstring): numpy columns, the node
     sequences decoded and the polars frame built on first use; DataFrame attributes and
     methods not defined here are answered by the frame."""
 
-    __slots__ = ("length", "start", "path", "hamming", "_graph", "_decoded", "_frame")
+    __slots__ = ("length", "start", "path", "hamming", "_graph", "_compiled", "_decoded",
+                 "_frame")
 
     def __init__(self, length: int, start: np.ndarray, path: np.ndarray, hamming: np.ndarray,
-                 graph: Any):
+                 graph: Any, compiled: bool = True):
         self.length = int(length)
         self.start = start
         self.path = path
         self.hamming = hamming
         self._graph = graph  # the GraphArrays the keys are decoded with
+        self._compiled = compiled  # decode with the compiled kernel (else numpy / Python)
         self._decoded = None
         self._frame = None
 
     def _decode(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if self._decoded is None:
-            self._decoded = decode_ends(self._graph, self.start, self.path, self.length)
+            f = decode_ends if self._compiled else decode_ends_numpy
+            self._decoded = f(self._graph, self.start, self.path, self.length)
             self._graph = None
         return self._decoded
 
@@ -243,4 +264,5 @@ class SearchResult:
     def __setstate__(self, state: tuple[Any, ...]) -> None:
         self.length, self.start, self.path, self.hamming, self._decoded = state
         self._graph = None
+        self._compiled = True
         self._frame = None

@@ -192,15 +192,15 @@ def decode_keys(ga: GraphArrays, start: np.ndarray, path: np.ndarray, n: int) ->
 
 
 def result_frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
-                 hamming: np.ndarray) -> SearchResult:
+                 hamming: np.ndarray, compiled: bool = True) -> SearchResult:
     """The SearchResult of route keys (start, path) of n nodes with their distances (node
-    sequences, end node and location decoded on first use)."""
+    sequences, end node and location decoded on first use; by numpy with ``compiled=False``)."""
     ga = stage.graph()
     if ga.loc_lon is None:
         raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
                              "(search reports each route's end location); rebuild the city.")
     return SearchResult(n, np.asarray(start, dtype=np.uint32), np.asarray(path, dtype=np.uint64),
-                        np.asarray(hamming, dtype=np.int32), ga)
+                        np.asarray(hamming, dtype=np.int32), ga, compiled)
 
 
 CACHE_LOCK = threading.RLock()
