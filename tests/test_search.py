@@ -120,6 +120,24 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
             assert not got._compiled and want._compiled
             assert got.rows() == want.rows(), (bsd, turns, k)
     search.answer_interpreted(0)
+    # a one-bucket index (what an interpreted turn-filtered call reads) answers every pattern
+    # of its bucket as the whole index does
+    from bsdpipe.search import index as X
+
+    stage = search.routes_stage(fixture_wh)
+    n = FIXTURE_M
+    whole = X.load_index(stage, n)
+    assert stage.n_buckets(n) > 1
+    for b in range(stage.n_buckets(n)):
+        X.clear_cache()  # (with the whole index cached, load_index returns it)
+        part = X.load_index(stage, n, bucket=b)
+        mine = [tp for tp in whole.keys.tolist() if search.bucket_for(tp, stage.n_buckets(n)) == b]
+        assert part.rows < whole.rows and sorted(part.keys.tolist()) == sorted(mine)
+        for tp in mine[:20]:
+            q = whole.row_words(*whole.run(tp))[0]
+            q = np.r_[q, np.zeros(3 - q.size, np.uint64)]
+            for a, c in zip(part.query(q, tp, 5), whole.query(q, tp, 5)):
+                assert np.array_equal(a, c)
 
 
 @pytest.mark.parametrize("per_tp", [True, False])

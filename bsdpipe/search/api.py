@@ -25,6 +25,7 @@ from bsdpipe.search.stage import (
     RESOLVED,
     STAGE_CACHE,
     SearchResult,
+    bucket_for,
     result_frame,
     routes_stage,
 )
@@ -67,9 +68,11 @@ _interpreted = [0]
 
 def answer_interpreted(calls: int) -> None:
     """The next ``calls`` numpy-engine calls of :func:`search` answer by numpy calls instead
-    of the compiled kernels (same answers): for a process that asks one question, such as
-    ``bsdpipe search``, which then never starts numba's compiler (~0.2 s in a fresh process,
-    against microseconds to milliseconds for the query itself)."""
+    of the compiled kernels (same answers), a turn-filtered one from its pattern's bucket
+    alone (``index.load_index(..., bucket)``, not cached): for a process that asks one
+    question, such as ``bsdpipe search``, which then never starts numba's compiler (~0.2 s in
+    a fresh process) nor reads the other buckets of the length (seconds at city scale),
+    against microseconds to milliseconds for the query itself."""
     _interpreted[0] = max(0, int(calls))
 
 
@@ -97,10 +100,13 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
     if engine == "duckdb":
         start, path, ham = duckdb_one(stage, n, q, tp, k)
     else:  # compiled kernels over the same rows (bsdpipe.search.index)
-        if _interpreted[0]:
+        bucket = None
+        if _interpreted[0]:  # one query: of a turn-filtered one, read only its bucket
             _interpreted[0] -= 1
             compiled = False
-        start, path, ham = load_index(stage, n).query(q, tp, k, compiled)
+            if tp is not None and stage.n_buckets(n) > 1:
+                bucket = bucket_for(tp, stage.n_buckets(n))
+        start, path, ham = load_index(stage, n, bucket).query(q, tp, k, compiled)
     return result_frame(stage, n, start, path, ham, compiled)
 
 

@@ -465,8 +465,12 @@ def _bucket_of_file(f: Path) -> int:
     return int(name.split("=", 1)[1])
 
 
-def load_index(stage: Any, n: int) -> LengthIndex:
-    """The LengthIndex of length n of a ``search.RoutesStage``, loaded once per process."""
+def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
+    """The LengthIndex of length n of a ``search.RoutesStage``, loaded once per process.
+
+    With ``bucket``, an index of that turn-pattern bucket's rows only (1 of the length's
+    ``n_buckets`` buckets: every pattern of the bucket answers as in the whole index), not
+    cached: for the one turn-filtered query of a one-shot process."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -480,6 +484,8 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     from bsdpipe.search.stage import ROUTE_TYPES as _ROUTE_TYPES
 
     files = length_files(stage, n)
+    if bucket is not None:
+        files = [f for f in files if _bucket_of_file(f) == bucket]
     w = (4 * n + 63) // 64
     cols = list(ROUTE_COLUMNS[: 3 + w])
     by_bucket: dict[int, list[Path]] = {}
@@ -498,7 +504,7 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         by_bucket.setdefault(b, []).append(f)
         counts[b] = counts.get(b, 0) + meta.metadata.num_rows
     rows = sum(counts.values())
-    if rows != stage.rows(n):
+    if bucket is None and rows != stage.rows(n):
         raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files but the "
                              f"manifest records {stage.rows(n)}; rebuild the city.")
 
@@ -515,8 +521,9 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     ix = fill_index(n, stage.n_buckets(n), counts, read)
     pa.default_memory_pool().release_unused()  # the Parquet buffers: not held by the index
     log.debug("index of length %d: %d routes, %.1f MB", n, ix.rows, ix.nbytes / 1e6)
-    with _lock:
-        _cache[key] = ix
+    if bucket is None:
+        with _lock:
+            _cache[key] = ix
     return ix
 
 
