@@ -17,7 +17,9 @@ Per city (one at a time; numba and faiss on one thread):
   scan must read: the floor, timed under the same load), the index scan, faiss flat; p50 of
   each, the median of the per-query ratios index / faiss and index / floor; answers compared.
 
-Load average at the start and end of each city.
+Load average at the start and end of each city. The script also runs against an older
+checkout whose index holds its descriptor words as one (rows, w) array (PYTHONPATH pointing at
+it), for before/after figures from the same code.
 """
 
 from __future__ import annotations
@@ -30,13 +32,21 @@ import time
 import numpy as np
 
 
+def _cols(ix):
+    """The index's descriptor columns (an older index holds words (rows, w): its columns)."""
+    if hasattr(ix, "cols"):
+        return [c for c in ix.cols if c.size]
+    return [np.ascontiguousarray(ix.words[:, j]) for j in range(ix.words.shape[1])]
+
+
 def draw(ix, count, flip, rng):
     """(Q, n) BSDs of random rows with bits flipped, their turn patterns, packed words."""
     from bsdpipe.search.query import pack_descriptors
     from bsdpipe.stages.routes import unpack, unpack_turns
 
     rows = rng.integers(0, ix.rows, count)
-    words = [ix.cols[j][rows].astype(np.uint64) if j < ix.n_words else np.zeros(count, np.uint64)
+    cols = _cols(ix)
+    words = [cols[j][rows].astype(np.uint64) if j < len(cols) else np.zeros(count, np.uint64)
              for j in range(3)]
     bsd = unpack(*words, ix.n)
     bits = (bsd[:, :, None] >> np.arange(4)) & 1
@@ -108,7 +118,9 @@ def one_city(version, a):
 
         faiss.omp_set_num_threads(1)
         ff = FaissFlat(ix, threads=1)
-        cols = [c for c in ix.cols if c.size]
+        cols = _cols(ix)  # what the scan reads (an older index: its words, timed column-wise)
+        if not hasattr(ix, "cols"):
+            cols = [np.ascontiguousarray(ix.words).reshape(-1)]
         for c in cols:
             xor_all(c[:8])
         _, _, _, aqw = draw(ix, a.any_queries + 1, a.flip, rng)
@@ -129,7 +141,7 @@ def one_city(version, a):
             t_f.append(t3 - t2)
             agree += bool(np.array_equal(h, d))
         ti, tf, tx = np.array(t_i), np.array(t_f), np.array(t_x)
-        out.update({"scan_bytes": ix.scan_bytes, "floor_xor_p50_ms": ms(tx),
+        out.update({"scan_bytes": int(sum(c.nbytes for c in cols)), "floor_xor_p50_ms": ms(tx),
                     "index_any_1t_p50_ms": ms(ti), "faiss_flat_any_1t_p50_ms": ms(tf),
                     "index_over_faiss": round(float(np.median(ti / tf)), 3),
                     "index_over_floor": round(float(np.median(ti / tx)), 3),
