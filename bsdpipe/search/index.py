@@ -142,6 +142,8 @@ def _query_turns(d0, d1, d2, table, q, tp, k, bh, br, buf):
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)
 TURNS_CHUNK = 256
+#: a batch runs its queries in turn-pattern order from this size-biased mean run (rows)
+SORT_MIN_RUN = TILE
 
 
 def _batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
@@ -223,6 +225,10 @@ class LengthIndex:
     def __post_init__(self):
         if self.table is None:
             self.table = pattern_table(self.keys, self.run_lo)
+        runs = np.diff(self.run_lo).astype(np.float64)
+        #: rows of its pattern that a query for a random route's pattern scans, on average
+        #: (the size-biased mean run): London 147, Vancouver 17,052 at n = 40
+        self.query_run_rows = float(runs @ runs / runs.sum()) if runs.size else 0.0
 
     @property
     def rows(self) -> int:
@@ -336,7 +342,11 @@ class LengthIndex:
             cnt = np.zeros(nq, np.int64)
             par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
             tps = np.ascontiguousarray(tps, _U64)
-            order = np.argsort(tps, kind="stable")
+            # in pattern order when a query's run spans tiles (its reuse from cache pays for
+            # the sort: Vancouver 2.3x the queries/s); else as given (London: the sort cost
+            # ~15% of the batch)
+            order = (np.argsort(tps, kind="stable") if self.query_run_rows >= SORT_MIN_RUN
+                     else np.arange(nq, dtype=np.int64))
             with _threads(par):
                 _batch_turns_par(self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh,
                                  orr, cnt)
