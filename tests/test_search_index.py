@@ -37,10 +37,14 @@ def _queries(v, n, count, seed):
 
 @pytest.mark.parametrize("n", [1, 2, 5, 8])
 @pytest.mark.parametrize("k", [1, 3, 25])
-def test_index_equals_reference(grid_wh, n, k):
+@pytest.mark.parametrize("by_pattern", [False, True])
+def test_index_equals_reference(grid_wh, n, k, by_pattern, monkeypatch):
+    if by_pattern:  # batches in turn-pattern order, same-pattern queries scanned together
+        monkeypatch.setattr(search_index, "SORT_MIN_RUN", 0)
     stage = search.routes_stage(grid_wh)
     ix = search_index.load_index(stage, n)
     bsd, turns = _queries(grid_wh, n, 12, seed=n * 31 + k)
+    bsd, turns = np.r_[bsd, bsd[:6]], np.r_[turns, turns[:6]]  # repeated patterns: groups
     qw = search.pack_descriptors(bsd)
     tps = search.pack_turns(turns)
     bs, bp, bh, bc = ix.query_batch(qw, tps, k)
