@@ -223,14 +223,18 @@ def graph_arrays(node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any, t
     if n == 0:
         raise InputError(f"{name}: the graph has no nodes; there are no routes to enumerate "
                          "(check the bbox and road classes of the build).")
-    uniq, counts = np.unique(node_id, return_counts=True)
-    dup = uniq[counts > 1]
-    if dup.size:
-        problems.append(f"duplicate node ids ({dup.size}, e.g. {dup[:5].tolist()}): node_id "
-                        "must be unique")
-    if uniq.size and (uniq[0] != 0 or uniq[-1] != uniq.size - 1) and not dup.size:
-        problems.append(f"node ids must be dense 0..N-1 (N={n}); got range "
-                        f"{int(uniq[0])}..{int(uniq[-1])}")
+    # ids exactly 0..N-1 (the normal case) by one count, no sort; else the full checks
+    dense = bool(node_id.min() >= 0 and node_id.max() < n
+                 and (np.bincount(node_id, minlength=n) == 1).all())
+    if not dense:
+        uniq, counts = np.unique(node_id, return_counts=True)
+        dup = uniq[counts > 1]
+        if dup.size:
+            problems.append(f"duplicate node ids ({dup.size}, e.g. {dup[:5].tolist()}): "
+                            "node_id must be unique")
+        if uniq.size and (uniq[0] != 0 or uniq[-1] != uniq.size - 1) and not dup.size:
+            problems.append(f"node ids must be dense 0..N-1 (N={n}); got range "
+                            f"{int(uniq[0])}..{int(uniq[-1])}")
     bad_bsd = (bsd_i < 0) | (bsd_i > 15)
     if bad_bsd.any():
         problems.append(f"{int(bad_bsd.sum())} BSD value(s) outside 0..15 (e.g. "
@@ -239,7 +243,10 @@ def graph_arrays(node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any, t
         problems.append("negative location ids")
     elif location_id.size and location_id.max() > np.iinfo(np.int32).max:
         problems.append("location ids exceed int32")
-    dangling = ~np.isin(src, node_id) | ~np.isin(dst, node_id)
+    if dense:  # a node id is an id of the graph iff it is in 0..N-1
+        dangling = (src < 0) | (src >= n) | (dst < 0) | (dst >= n)
+    else:
+        dangling = ~np.isin(src, node_id) | ~np.isin(dst, node_id)
     if dangling.any():
         k = np.flatnonzero(dangling)[:5]
         problems.append(f"{int(dangling.sum())} dangling edge(s) referring to missing nodes "
@@ -247,7 +254,8 @@ def graph_arrays(node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any, t
     if problems:
         raise_all(problems, SchemaError, name)
 
-    order = np.argsort(node_id, kind="stable")
+    order = (np.arange(n) if (node_id[1:] > node_id[:-1]).all()  # ids 0..N-1, in order
+             else np.argsort(node_id, kind="stable"))
     loc = location_id[order].astype(np.int32)
     bsd_u8 = bsd_i[order].astype(np.uint8)
     same = loc[src] == loc[dst]
@@ -256,7 +264,9 @@ def graph_arrays(node_id: Any, location_id: Any, bsd: Any, src: Any, dst: Any, t
         problems.append(f"{int(same.sum())} edge(s) join two nodes of the same location "
                         f"(e.g. {[(int(src[i]), int(dst[i])) for i in k]}); edges must move "
                         "to another location")
-    eorder = np.lexsort((dst, src))
+    ekey = src * np.int64(n) + dst  # (src, dst) order; ids are 0..N-1 here
+    eorder = (np.arange(ekey.size) if (ekey[1:] >= ekey[:-1]).all()  # written in CSR order
+              else np.argsort(ekey, kind="stable"))
     s_sorted, d_sorted = src[eorder], dst[eorder]
     dupe = (s_sorted[1:] == s_sorted[:-1]) & (d_sorted[1:] == d_sorted[:-1])
     if dupe.any():
@@ -405,7 +415,10 @@ def load_graph_arrays(version: Any) -> GraphArrays:
         return out
     lt = tabs["locations"]
     lid = column_numpy(lt.column("location_id"))
-    if lid.size != len(set(lid.tolist())) or (lid.size and (lid.min() < 0)) or \
+    lid_ok = not lid.size or (lid.min() >= 0 and (np.bincount(lid) <= 1).all()
+                              if lid.max() < 4 * lid.size + 1024 else
+                              np.unique(lid).size == lid.size and lid.min() >= 0)
+    if not lid_ok or \
             (ga.n_nodes and ga.node_location.max() >= (lid.max() + 1 if lid.size else 0)):
         raise SchemaError(f"{files['locations']}: location_id must be unique, >= 0 and cover "
                           "every node's location; rebuild the graph stage.")
