@@ -22,8 +22,7 @@ Two engines give identical answers (same rows, same order, ties included):
 
 Measured choices (London, see ``bsdpipe bench search``): the full scan runs one query per
 pass over 16K-row chunks (``SCAN_QUERIES = 1``); passes of several queries per chunk
-(``SCAN_QUERIES > 1``, kept and tested) were slower with numpy's per-call costs. Result rows are decoded from route keys with a small Python-int loop (k
-rows), 3.5x faster than numpy calls on arrays of k elements.
+(``SCAN_QUERIES > 1``, kept and tested) were slower with numpy's per-call costs.
 
 Total order for ties: ``(hamming, start, path)`` ascending. A result is a
 :class:`SearchResult` (``search.result``): the columns rank, start, path, length, hamming,
@@ -31,8 +30,9 @@ node_ids (k, n), end_node, lon, lat (the end location of the route, where the ca
 as numpy arrays, the last four decoded from the route keys by one compiled call on first use;
 its polars frame (node_ids as list[int32]) is built on first use too and answers every
 DataFrame method (``res["hamming"]``, ``res.filter``).
-One turn-filtered query through ``search()`` costs a few times the kernel call: the frame
-alone cost ~50x the kernel (measured in ``bench/search_percall.py``).
+One turn-filtered query through ``search()`` costs 2-4x the kernel call at n = 40 (London,
+Vancouver, a 51 M-route stitched city; ``bench/search_percall.py``); building the frame and
+decoding every path in each call had made it 24-42x.
 
 Rooms: ``query`` (parsing, packing), ``stage`` (the routes stage as search sees it),
 ``result`` (the result object and its decoder), ``numpy_engine``, ``duckdb_engine``, ``api`` (``search``, ``search_batch``);

@@ -11,8 +11,8 @@ consistency test, a count) never pays it. A key that does not decode raises Sche
 
 The polars frame (columns rank, start, path, length, hamming, node_ids (list[int32]),
 end_node, lon, lat) is built the first time it is asked for (``.frame``, ``res["col"]``, or
-any DataFrame method, which the result passes on to its frame): building it costs ~50x the
-turn-filtered query itself, so a caller that reads the arrays or the rows
+any DataFrame method, which the result passes on to its frame): building it costs ~0.1 ms,
+15-30x the turn-filtered query itself at n = 40, so a caller that reads the arrays or the rows
 (``iter_rows``, ``rows``, ``to_dicts``, which are answered from the arrays with the same Python
 values polars gives) never pays for it, and a process that never builds a frame never imports
 polars.
