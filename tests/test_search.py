@@ -109,6 +109,37 @@ def test_engines_agree_with_reference(fixture_wh, monkeypatch, chunk):
     assert ties > len(queries) // 4  # the fixture really exercises tie ordering
 
 
+def test_interpreted_answers_equal_compiled(fixture_wh):
+    """``answer_interpreted``: the next call answers by numpy calls (query and decode), with
+    the compiled kernels' rows, order, node sequences and end locations; later calls compile."""
+    for bsd, turns in random_queries(fixture_wh, 120, seed=13, max_len=FIXTURE_M):
+        for k in (1, 7, 500):
+            want = run_search(fixture_wh, bsd, turns, k=k)
+            search.answer_interpreted(1)
+            got = run_search(fixture_wh, bsd, turns, k=k)
+            assert not got._compiled and want._compiled
+            assert got.rows() == want.rows(), (bsd, turns, k)
+    search.answer_interpreted(0)
+    # a one-bucket index (what an interpreted turn-filtered call reads) answers every pattern
+    # of its bucket as the whole index does
+    from bsdpipe.search import index as X
+
+    stage = search.routes_stage(fixture_wh)
+    n = FIXTURE_M
+    whole = X.load_index(stage, n)
+    assert stage.n_buckets(n) > 1
+    for b in range(stage.n_buckets(n)):
+        X.clear_cache()  # (with the whole index cached, load_index returns it)
+        part = X.load_index(stage, n, bucket=b)
+        mine = [tp for tp in whole.keys.tolist() if search.bucket_for(tp, stage.n_buckets(n)) == b]
+        assert part.rows < whole.rows and sorted(part.keys.tolist()) == sorted(mine)
+        for tp in mine[:20]:
+            q = whole.row_words(*whole.run(tp))[0]
+            q = np.r_[q, np.zeros(3 - q.size, np.uint64)]
+            for a, c in zip(part.query(q, tp, 5), whole.query(q, tp, 5)):
+                assert np.array_equal(a, c)
+
+
 @pytest.mark.parametrize("per_tp", [True, False])
 def test_bktree_agrees(fixture_wh, per_tp):
     bk = BKTreeSearch(fixture_wh, per_tp=per_tp)
@@ -160,6 +191,38 @@ def test_result_frame(fixture_wh):
         assert [turn_of[pair] for pair in itertools.pairwise(ids)] == [False, True, False, False]
         loc = nodes["location_id"][ids[-1]]
         assert (row["lon"], row["lat"]) == (locs["lon"][loc], locs["lat"][loc])
+
+
+def test_search_result_answers_like_its_frame(fixture_wh):
+    """The result's own answers (rows, dicts, sizes, arrays) equal its polars frame's; frame
+    methods pass through; it pickles; a key of another graph fails when decoded."""
+    import pickle
+
+    from bsdpipe.search.result import SearchResult
+    from bsdpipe.store import graph_io
+
+    for turns in ("0100", None):
+        res = run_search(fixture_wh, "0101,0000,1111,0011,1010", turns, k=6)
+        f = res.frame
+        assert isinstance(f, pl.DataFrame) and res.to_polars() is f
+        assert list(res.iter_rows(named=True)) == list(f.iter_rows(named=True))
+        assert res.rows() == f.rows() and res.to_dicts() == f.to_dicts()
+        assert (len(res), res.height, res.shape, res.columns) == (f.height, f.height, f.shape,
+                                                                  f.columns)
+        assert res.to_dict(as_series=False) == f.to_dict(as_series=False)
+        for c in ("rank", "start", "path", "hamming", "end_node", "lon", "lat"):
+            assert np.array_equal(getattr(res, c), f[c].to_numpy())
+        assert res.node_ids.tolist() == f["node_ids"].to_list()
+        assert f["length"].to_list() == [res.length] * f.height
+        assert res.filter(pl.col("hamming") <= 99).equals(f) and res.equals(f)
+        back = pickle.loads(pickle.dumps(res))
+        assert back.equals(res) and back.node_ids.tolist() == res.node_ids.tolist()
+    ga = graph_io.load_graph_arrays(fixture_wh)
+    bad = SearchResult(3, np.array([0], np.uint32), np.array([10**12], np.uint64),
+                       np.array([0], np.int32), ga)
+    assert bad.hamming.tolist() == [0]
+    with pytest.raises(SchemaError, match="do not decode"):
+        _ = bad.node_ids
 
 
 def test_decode_small_and_large_paths_agree(fixture_wh):

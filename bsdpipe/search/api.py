@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import polars as pl
 
 from bsdpipe.core.errors import InputError
 from bsdpipe.search.duckdb_engine import close_connection, duckdb_batch, duckdb_one
@@ -19,8 +18,17 @@ from bsdpipe.search.query import (
     pack_turns,
     parse_descriptor,
     parse_turns,
+    quick_query,
 )
-from bsdpipe.search.stage import CACHE_LOCK, STAGE_CACHE, SearchResult, result_frame, routes_stage
+from bsdpipe.search.stage import (
+    CACHE_LOCK,
+    RESOLVED,
+    STAGE_CACHE,
+    SearchResult,
+    bucket_for,
+    result_frame,
+    routes_stage,
+)
 from bsdpipe.store import graph_io
 from bsdpipe.store.warehouse import Version
 
@@ -34,6 +42,7 @@ def clear_cache() -> None:
         ARRAYS_CACHE.clear()
         graph_io.clear_cache()
         STAGE_CACHE.clear()
+        RESOLVED.clear()
         close_connection()
 
 
@@ -54,25 +63,51 @@ def _check_k(k: Any) -> int:
 #: largest k (a DuckDB LIMIT and numpy index must hold it; no city has this many routes)
 MAX_K = 2**31 - 1
 
+_interpreted = [0]
+
+
+def answer_interpreted(calls: int) -> None:
+    """The next ``calls`` numpy-engine calls of :func:`search` answer by numpy calls instead
+    of the compiled kernels (same answers), a turn-filtered one from its pattern's bucket
+    alone (``index.load_index(..., bucket)``, not cached): for a process that asks one
+    question, such as ``bsdpipe search``, which then never starts numba's compiler (~0.2 s in
+    a fresh process) nor reads the other buckets of the length (seconds at city scale),
+    against microseconds to milliseconds for the query itself."""
+    _interpreted[0] = max(0, int(calls))
+
 
 def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k: int = 10,
            engine: str = "numpy") -> SearchResult:
     """Top-k routes whose length equals the query's, by Hamming distance; with ``turns`` only
-    routes with the identical turn pattern. Ties: (hamming, start, path) ascending."""
+    routes with the identical turn pattern. Ties: (hamming, start, path) ascending.
+
+    Returns a :class:`SearchResult` (numpy columns; its polars frame is built when asked
+    for, see ``search.result``)."""
     _check_engine(engine)
     k = _check_k(k)
-    bsd = parse_descriptor(descriptor)
-    n = len(bsd)
-    t = parse_turns(turns, n)
+    quick = quick_query(descriptor, turns)
+    if quick is not None:  # arrays / lists of ints: packed without the token parser
+        n, q, tp = quick
+    else:
+        bsd = parse_descriptor(descriptor)
+        n = len(bsd)
+        t = parse_turns(turns, n)
+        q = pack_descriptors(bsd[None, :])[0]
+        tp = None if t is None else int(pack_turns(t[None, :])[0])
     stage = routes_stage(version)
     stage.check_length(n)
-    qw = pack_descriptors(bsd[None, :])
-    tp = None if t is None else int(pack_turns(t[None, :])[0])
+    compiled = True
     if engine == "duckdb":
-        start, path, ham = duckdb_one(stage, n, qw[0], tp, k)
+        start, path, ham = duckdb_one(stage, n, q, tp, k)
     else:  # compiled kernels over the same rows (bsdpipe.search.index)
-        start, path, ham = load_index(stage, n).query(qw[0], tp, k)
-    return result_frame(stage, n, start, path, ham)
+        bucket = None
+        if _interpreted[0]:  # one query: of a turn-filtered one, read only its bucket
+            _interpreted[0] -= 1
+            compiled = False
+            if tp is not None and stage.n_buckets(n) > 1:
+                bucket = bucket_for(tp, stage.n_buckets(n))
+        start, path, ham = load_index(stage, n, bucket).query(q, tp, k, compiled)
+    return result_frame(stage, n, start, path, ham, compiled)
 
 
 @dataclass
@@ -89,8 +124,10 @@ class BatchResult:
     def __len__(self) -> int:
         return len(self.count)
 
-    def to_polars(self) -> pl.DataFrame:
+    def to_polars(self) -> Any:
         """Long frame: query, rank, start, path, length, hamming (valid rows only)."""
+        import polars as pl
+
         q, r = np.nonzero(self.hamming >= 0)
         return pl.DataFrame({
             "query": pl.Series(q.astype(np.int32)), "rank": pl.Series((r + 1).astype(np.int32)),

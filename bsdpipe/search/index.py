@@ -2,18 +2,19 @@
 
 Per length the routes are held as flat arrays in the files' own order (each bucket file is
 sorted by (tp, start, path), so the rows of one turn pattern are one contiguous run of a
-bucket): ``words`` (rows, w) uint64 with w = the descriptor words a route of that length can
-use, ``start`` uint32, ``path`` uint64, and per bucket the sorted distinct turn patterns with
-the offsets of their runs. A query is one call of a numba kernel:
+bucket): the descriptor columns ``d0``, ``d1``, ``d2`` (``fastscan.columns``: one array per
+word a route of that length can use, ``d2`` uint32 up to n = 40, so 20 bytes a row at n = 40),
+``start`` uint32, ``path`` uint64, and per bucket the sorted distinct turn patterns with the
+offsets of their runs. A query is one call of a numba kernel:
 
 - turn-filtered: ``bucket = splitmix64(tp) % n_buckets`` (as the writer), a binary search for
   ``tp`` among that bucket's patterns, then the tiled top-k of ``search.fastscan`` over the
   run (one serial kernel call, any run length);
-- no turn filter: the rows are split into blocks scanned by numba threads (``prange``), each
-  keeping its own top-k (``fastscan.scan_blocks``); the block results are merged. Threads
-  start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one thread). The
-  distance pass reads only ``words`` (w x 8 bytes per row); ``start``/``path`` are read for
-  rows that tie or beat the k-th best.
+- no turn filter: the rows are split into one block per thread (``prange``; one block on one
+  thread), each keeping its own top-k (``fastscan.scan_blocks``); the block results are
+  merged. Threads start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one
+  thread). The distance pass reads only the descriptor columns; ``start``/``path`` are read
+  for rows that tie or beat the k-th best.
 - batches: turn-filtered queries run in parallel over chunks of queries; unfiltered ones in
   parallel over row blocks, every query of the batch scanning a block before the next.
 
@@ -40,14 +41,22 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import SchemaError, WarehouseError
-from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_run
+from bsdpipe.search.fastscan import (
+    GROUP,
+    TILE,
+    scan_blocks,
+    scan_blocks_batch,
+    scan_run,
+    scan_run_group,
+)
 
 log = logging.getLogger(__name__)
 
 _U64 = np.uint64
-#: rows per block of the parallel unfiltered scan (per thread: a run of blocks; in a batch
-#: every query scans a block, 1.5 MB at three words a row, before the next block)
+#: rows per block of an unfiltered batch (every query of the batch scans a block, 1.3 MB at
+#: n = 40, before the next block); a single query's scan runs one block per thread
 SCAN_BLOCK = 1 << 16
 
 
@@ -70,6 +79,7 @@ def _splitmix64(x):
 
 @njit(inline="always")
 def hamming_row(words, r, q, w):
+    """Distance of row r of (rows, w) words to q."""
     h = _popcount(words[r, 0] ^ q[0])
     if w > 1:
         h += _popcount(words[r, 1] ^ q[1])
@@ -90,47 +100,72 @@ def lookup_run(table, tp):
     return np.int64(0), np.int64(0)
 
 
-@njit(cache=True, nogil=True)
-def _fill_table(keys, run_lo, table):
-    mask = np.uint64(table.shape[0] - 1)
-    for g in range(keys.shape[0]):
-        j = np.int64(_splitmix64(keys[g]) & mask)
-        while table[j, 2] != 0:
-            j = np.int64((np.uint64(j) + np.uint64(1)) & mask)
-        table[j, 0] = keys[g]
-        table[j, 1] = np.uint64(run_lo[g])
-        table[j, 2] = np.uint64(run_lo[g + 1])
-
-
 def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
     """(capacity, 3) uint64 slots (tp, lo, hi) of every pattern, linear probing from
     ``splitmix64(tp)``; capacity a power of two >= 1.5x the patterns (hi == 0: empty slot, as
-    every run has hi >= 1). One slot is one lookup's first cache line."""
+    every run has hi >= 1). One slot is one lookup's first cache line.
+
+    Filled with numpy in rounds (no compiled code at load): in round r every key not yet
+    placed tries slot home + r; of the keys that find a slot free, the first per slot takes
+    it. A key placed at home + r found home .. home + r - 1 taken, so a probe from home
+    reaches it before any empty slot (keys are distinct patterns)."""
+    from bsdpipe.stages.routes import splitmix64
+
     cap = 1 << max(4, int(np.ceil(np.log2(max(1, keys.size) * 1.5))))
     table = np.zeros((cap, 3), np.uint64)
     if keys.size:
-        _fill_table(keys, run_lo, table)
+        home = (splitmix64(keys) & np.uint64(cap - 1)).astype(np.int64)
+        used = np.zeros(cap, bool)
+        todo = np.arange(keys.size)
+        r = 0
+        while todo.size:
+            slot = (home[todo] + r) & (cap - 1)
+            free = ~used[slot]
+            cand, cs = todo[free], slot[free]
+            _, first = np.unique(cs, return_index=True)
+            win, ws = cand[first], cs[first]
+            table[ws, 0] = keys[win]
+            table[ws, 1] = run_lo[win]
+            table[ws, 2] = run_lo[win + 1]
+            used[ws] = True
+            todo = np.setdiff1d(todo, win, assume_unique=True)
+            r += 1
     return table
 
 
 @njit(cache=True, nogil=True)
-def _query_turns(words, table, q, tp, k, bh, br, buf):
+def _query_turns(d0, d1, d2, table, q, tp, k, bh, br, buf):
     """One turn-filtered query: the pattern's run looked up, then the tiled top-k over it."""
     lo, hi = lookup_run(table, tp)
-    return scan_run(words, lo, hi, q, k, bh, br, buf), hi - lo
+    return scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf), hi - lo
 
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)
 TURNS_CHUNK = 256
+#: a batch runs its queries in turn-pattern order from this size-biased mean run (rows)
+SORT_MIN_RUN = TILE
 
 
-def _batch_turns_py(words, table, qs, tps, k, out_h, out_r, counts):
+def _batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
+    """Queries in ``order`` (sorted by turn pattern), results in the queries' own rows; the
+    queries of one pattern (up to ``GROUP`` at a time) scan its run together, tile by tile
+    (``fastscan.scan_run_group``), so a tile is read once for all of them."""
     nq = qs.shape[0]
     for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
         buf = np.empty(TILE, np.uint8)
-        for i in range(c * TURNS_CHUNK, min(nq, (c + 1) * TURNS_CHUNK)):
-            lo, hi = lookup_run(table, tps[i])
-            counts[i] = scan_run(words, lo, hi, qs[i], k, out_h[i], out_r[i], buf)
+        gcnt = np.zeros(GROUP, np.int64)
+        gthr = np.zeros(GROUP, np.int64)
+        j = c * TURNS_CHUNK
+        end = min(nq, (c + 1) * TURNS_CHUNK)
+        while j < end:
+            tp = tps[order[j]]
+            g1 = j + 1
+            while g1 < end and g1 - j < GROUP and tps[order[g1]] == tp:
+                g1 += 1
+            lo, hi = lookup_run(table, tp)
+            scan_run_group(d0, d1, d2, lo, hi, qs, order, j, g1, k, out_h, out_r, counts, buf,
+                           gcnt, gthr)
+            j = g1
 
 
 # The batch kernels are numba's threaded (parallel=True) builds, run on one thread unless the
@@ -176,7 +211,9 @@ class LengthIndex:
     """Routes of one length as kernel inputs (see the module docstring)."""
 
     n: int
-    words: np.ndarray   # (rows, w) uint64, C-contiguous
+    d0: np.ndarray      # uint64 descriptor word 0 of each row
+    d1: np.ndarray      # uint64 word 1 (empty when n <= 16)
+    d2: np.ndarray      # word 2: uint32 for n <= 40, uint64 above (empty when n <= 32)
     start: np.ndarray   # uint32
     path: np.ndarray    # uint64
     keys: np.ndarray    # uint64: distinct tps, sorted within each bucket, buckets in order
@@ -188,15 +225,45 @@ class LengthIndex:
     def __post_init__(self):
         if self.table is None:
             self.table = pattern_table(self.keys, self.run_lo)
+        runs = np.diff(self.run_lo).astype(np.float64)
+        #: rows of its pattern that a query for a random route's pattern scans, on average
+        #: (the size-biased mean run): London 147, Vancouver 17,052 at n = 40
+        self.query_run_rows = float(runs @ runs / runs.sum()) if runs.size else 0.0
 
     @property
     def rows(self) -> int:
         return int(self.start.shape[0])
 
     @property
+    def cols(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.d0, self.d1, self.d2
+
+    @property
+    def n_words(self) -> int:
+        """Descriptor words a route of this length uses (1..3)."""
+        return (4 * self.n + 63) // 64
+
+    @property
+    def scan_bytes(self) -> int:
+        """Bytes an unfiltered scan reads: the descriptor columns."""
+        return int(self.d0.nbytes + self.d1.nbytes + self.d2.nbytes)
+
+    def row_words(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """(hi - lo, w) uint64 descriptor words of rows lo..hi (a copy, for peers and tools
+        that take rows of words)."""
+        hi = self.rows if hi is None else min(hi, self.rows)
+        lo = min(lo, hi)
+        return np.stack([c[lo:hi].astype(np.uint64) for c in self.cols[: self.n_words]], axis=1)
+
+    @property
+    def words(self) -> np.ndarray:
+        """(rows, w) uint64 descriptor words (built on each access: see :meth:`row_words`)."""
+        return self.row_words()
+
+    @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.words, self.start, self.path, self.keys,
-                                      self.key_lo, self.run_lo, self.table))
+        return sum(a.nbytes for a in (self.d0, self.d1, self.d2, self.start, self.path,
+                                      self.keys, self.key_lo, self.run_lo, self.table))
 
     def run(self, tp: int) -> tuple[int, int]:
         """Rows [lo, hi) of turn pattern ``tp``."""
@@ -204,31 +271,58 @@ class LengthIndex:
         return lo, hi
 
     # -- queries ---------------------------------------------------------------------------
-    def query(self, q: np.ndarray, tp: int | None, k: int
+    def query(self, q: np.ndarray, tp: int | None, k: int, compiled: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Top-k (start, path, hamming) of one query (q: 3 uint64 words, tp or None)."""
+        """Top-k (start, path, hamming) of one query (q: 3 uint64 words, tp or None). With
+        ``compiled=False`` the same answer from numpy calls (:meth:`query_numpy`)."""
+        if not compiled:
+            return self.query_numpy(q, tp, k)
         qq = np.ascontiguousarray(q, dtype=_U64)
         if tp is None:
             h, r = self.scan(qq, k)
         else:
             bh = np.empty(k, np.int64)
             br = np.empty(k, np.int64)
-            c, _ = _query_turns(self.words, self.table, qq, _U64(tp), k, bh, br,
+            c, _ = _query_turns(self.d0, self.d1, self.d2, self.table, qq, _U64(tp), k, bh, br,
                                 np.empty(TILE, np.uint8))
             h, r = bh[:c].astype(np.int32), br[:c]
         return self.start[r], self.path[r], h
 
+    def query_numpy(self, q: np.ndarray, tp: int | None, k: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`query` by numpy calls, no compiled kernel: for a process that answers one
+        query (starting numba's compiler costs ~0.2 s, the query microseconds to
+        milliseconds). Same rows, same order: (hamming, start, path)."""
+        qq = np.asarray(q, dtype=_U64)
+        lo, hi = (0, self.rows) if tp is None else self.run(int(tp))
+        h = np.zeros(hi - lo, np.uint8)  # at most 4 * 48 = 192 bits: uint8 holds it
+        for j, c in enumerate(self.cols[: self.n_words]):
+            h += np.bitwise_count(c[lo:hi] ^ qq[j].astype(c.dtype))
+        if tp is not None:  # a run is in (start, path) order: (hamming, row) is the order
+            o = np.argsort(h, kind="stable")[:k]
+            rows = lo + o
+        else:
+            kth = np.partition(h, min(k, h.size) - 1)[min(k, h.size) - 1] if h.size else 0
+            c = np.flatnonzero(h <= kth)
+            rows = c[np.lexsort((self.path[c], self.start[c], h[c]))][:k]
+            o = rows
+        return self.start[rows], self.path[rows], h[o].astype(np.int32)
+
     def scan(self, q: np.ndarray, k: int, block: int | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
-        """Unfiltered top-k: (hamming int32, rows) by the total order."""
-        block = block or SCAN_BLOCK
+        """Unfiltered top-k: (hamming int32, rows) by the total order. Without ``block``, one
+        block of rows per thread the scan runs on (one running threshold per thread)."""
+        par = _par(self.rows)
+        if not block:
+            block = -(-max(1, self.rows) // (numba.get_num_threads() if par else 1))
         nblocks = max(1, -(-self.rows // block))
         oh = np.empty((nblocks, k), np.int64)
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
-            with _threads(_par(self.rows)):
-                scan_blocks(self.words, self.start, self.path, q, k, block, oh, orr, cnt)
+            with _threads(par):
+                scan_blocks(self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh,
+                            orr, cnt)
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -247,9 +341,15 @@ class LengthIndex:
             orr = np.zeros((nq, k), np.int64)
             cnt = np.zeros(nq, np.int64)
             par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
+            tps = np.ascontiguousarray(tps, _U64)
+            # in pattern order when a query's run spans tiles (its reuse from cache pays for
+            # the sort: Vancouver 2.3x the queries/s); else as given (London: the sort cost
+            # ~15% of the batch)
+            order = (np.argsort(tps, kind="stable") if self.query_run_rows >= SORT_MIN_RUN
+                     else np.arange(nq, dtype=np.int64))
             with _threads(par):
-                _batch_turns_par(self.words, self.table, qs, np.ascontiguousarray(tps, _U64), k,
-                                 oh, orr, cnt)
+                _batch_turns_par(self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh,
+                                 orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
@@ -260,7 +360,8 @@ class LengthIndex:
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
         with _threads(_par(self.rows * nq)):
-            scan_blocks_batch(self.words, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
+            scan_blocks_batch(self.d0, self.d1, self.d2, self.start, self.path, qs, k,
+                              SCAN_BLOCK, oh, orr, cnt)
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]
@@ -312,7 +413,9 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
 
     w = (4 * n + 63) // 64
     total = int(sum(counts.values()))
-    words = np.empty((total, w), np.uint64)
+    d2_type = np.uint32 if 4 * n <= 160 else np.uint64  # n <= 40: word 2 holds <= 32 bits
+    dcols = [np.empty(total if j < w else 0, d2_type if j == 2 else np.uint64)
+             for j in range(3)]
     start = np.empty(total, np.uint32)
     path = np.empty(total, np.uint64)
     keys_parts, run_parts = [], []
@@ -326,7 +429,7 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
             if got_rows != m:
                 raise SchemaError(f"routes of length {n}, bucket {b}: {got_rows} rows read, "
                                   f"{m} expected; rebuild the routes.")
-            cols = {c: np.concatenate([t.column(c).to_numpy() for t in tabs])
+            cols = {c: np.concatenate([column_numpy(t.column(c)) for t in tabs])
                     for c in ("start", "path", "tp", "d0", "d1", "d2")[: 3 + w]}
             del tabs
             tp = cols["tp"]
@@ -341,8 +444,11 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
                                       "pattern hashes to another bucket; rebuild the routes.")
             sl = slice(pos, pos + m)
             start[sl], path[sl] = cols["start"], cols["path"]
+            if w > 2 and d2_type == np.uint32 and (cols["d2"] >> np.uint64(32)).any():
+                raise SchemaError(f"routes of length {n}, bucket {b}: descriptor bits beyond "
+                                  f"step {n} (d2 >= 2^32); rebuild the routes.")
             for j in range(w):
-                words[sl, j] = cols[f"d{j}"]
+                dcols[j][sl] = cols[f"d{j}"]
             cut = np.flatnonzero(tp[1:] != tp[:-1]) + 1
             heads = np.r_[0, cut]
             keys_parts.append(tp[heads])
@@ -353,7 +459,7 @@ def fill_index(n: int, n_buckets: int, counts: dict[int, int], read) -> LengthIn
     keys = np.concatenate(keys_parts) if keys_parts else np.empty(0, np.uint64)
     run_lo = np.r_[np.concatenate(run_parts) if run_parts else np.empty(0, np.int64),
                    pos].astype(np.int64)
-    return LengthIndex(n, words, start, path, keys.astype(np.uint64), key_lo, run_lo,
+    return LengthIndex(n, *dcols, start, path, keys.astype(np.uint64), key_lo, run_lo,
                        int(n_buckets))
 
 
@@ -369,8 +475,12 @@ def _bucket_of_file(f: Path) -> int:
     return int(name.split("=", 1)[1])
 
 
-def load_index(stage: Any, n: int) -> LengthIndex:
-    """The LengthIndex of length n of a ``search.RoutesStage``, loaded once per process."""
+def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
+    """The LengthIndex of length n of a ``search.RoutesStage``, loaded once per process.
+
+    With ``bucket``, an index of that turn-pattern bucket's rows only (1 of the length's
+    ``n_buckets`` buckets: every pattern of the bucket answers as in the whole index), not
+    cached: for the one turn-filtered query of a one-shot process."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -384,6 +494,8 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     from bsdpipe.search.stage import ROUTE_TYPES as _ROUTE_TYPES
 
     files = length_files(stage, n)
+    if bucket is not None:
+        files = [f for f in files if _bucket_of_file(f) == bucket]
     w = (4 * n + 63) // 64
     cols = list(ROUTE_COLUMNS[: 3 + w])
     by_bucket: dict[int, list[Path]] = {}
@@ -402,7 +514,7 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         by_bucket.setdefault(b, []).append(f)
         counts[b] = counts.get(b, 0) + meta.metadata.num_rows
     rows = sum(counts.values())
-    if rows != stage.rows(n):
+    if bucket is None and rows != stage.rows(n):
         raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files but the "
                              f"manifest records {stage.rows(n)}; rebuild the city.")
 
@@ -410,7 +522,7 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         out = []
         for f in by_bucket[b]:
             try:
-                out.append(pq.read_table(f, columns=cols))
+                out.append(pq.ParquetFile(f).read(columns=cols))  # not read_table: no pyarrow.dataset import
             except (OSError, ValueError) as e:
                 raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the "
                                      f"city.") from None
@@ -419,8 +531,9 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     ix = fill_index(n, stage.n_buckets(n), counts, read)
     pa.default_memory_pool().release_unused()  # the Parquet buffers: not held by the index
     log.debug("index of length %d: %d routes, %.1f MB", n, ix.rows, ix.nbytes / 1e6)
-    with _lock:
-        _cache[key] = ix
+    if bucket is None:
+        with _lock:
+            _cache[key] = ix
     return ix
 
 
