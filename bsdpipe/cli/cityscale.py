@@ -84,7 +84,7 @@ def _run(args) -> dict[str, Any]:
         return experiment.run(version, exp)
 
 
-def _render(r: dict[str, Any]) -> str:
+def render(r: dict[str, Any]) -> str:
     from bsdpipe.evaluate import cityscale_report as report
 
     city = r.get("city") or "city"
@@ -197,7 +197,7 @@ def register(sub) -> None:
     s = p.add_subparsers(dest="cityscale", metavar="ACTION")
     r = command(s, "run", _run, "test + tuning routes, every configuration, paper beside "
                 "(bsdpipe evaluate --preset cityscale; every flag overrides one experiment key)",
-                _render)
+                render)
     r.add_argument("--city", required=True, help="city in the warehouse")
     r.add_argument("--routes", type=int, help="test routes (preset: 150)")
     r.add_argument("--length", type=int, help="captures per route (preset: 200)")

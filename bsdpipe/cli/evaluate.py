@@ -145,13 +145,13 @@ def _localise_base(args, file_cfg):
 
 def _render_driver(r: dict[str, Any]) -> str:
     if r["driver"] == "robust":
-        from bsdpipe.cli.robust import _render
+        from bsdpipe.cli.robust import render
 
-        return _render(r)
+        return render(r)
     if r["driver"] == "cityscale":
-        from bsdpipe.cli.cityscale import _render
+        from bsdpipe.cli.cityscale import render
 
-        return _render(r)
+        return render(r)
     if r["driver"] == "inmap":
         from bsdpipe.evaluate.knowing import markdown
 

@@ -61,7 +61,7 @@ def _run(args) -> dict[str, Any]:
         return experiment.run(v, exp)
 
 
-def _render(r: dict[str, Any]) -> str:
+def render(r: dict[str, Any]) -> str:
     from bsdpipe.evaluate.robust_report import render_text
 
     runs = r["runs"] if "runs" in r else [r]
@@ -76,7 +76,7 @@ def register(sub) -> None:
                 "paper's bsd+turns, motion simulated apart from the filter's assumptions, "
                 "thresholds chosen on tuning routes, 95 %% intervals (bsdpipe evaluate --preset "
                 "robust; every flag overrides one experiment key, defaults from the preset)",
-                _render)
+                render)
     p.add_argument("--city", required=True, help="city in the warehouse")
     p.add_argument("--estimates", help="estimates table(s) in the version's estimates/ "
                    "(comma-separated: one evaluation each); a capture graph needs "

@@ -57,7 +57,6 @@ from typing import Any
 
 import numpy as np
 
-from bsdpipe.core import methods
 from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
@@ -73,35 +72,7 @@ from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
 
-FILTER_METHODS = {
-    "hmm+heading": {"motion": "heading", "odometry": False, "state": "node"},
-    "hmm+odometry": {"motion": "heading", "odometry": True, "state": "node"},
-    # plus a phone's compass (bearing per capture; simulated with a per-route bias)
-    "hmm+odometry+compass": {"motion": "heading", "odometry": True, "state": "node",
-                             "compass": True},
-    # sub-node positions along the edges (bsdpipe.hmm.EdgeFilter), scored against the
-    # nearest node's BSD, or against the map's BSD field at the position (bsdpipe.bsdfield)
-    "hmm+edge": {"motion": "heading", "odometry": True, "state": "edge", "field": False},
-    "hmm+field": {"motion": "heading", "odometry": True, "state": "edge", "field": True},
-}
-MODELS = ("assumed", "confusion", "markov")
-
-
-def filter_spec(name: str) -> dict[str, Any]:
-    """The spec of a filter this evaluation runs, by name in either spelling of the method
-    grammar (``bsd+heading+odometry`` is ``hmm+odometry``); one ConfigError otherwise."""
-    if name in FILTER_METHODS:
-        return FILTER_METHODS[name]
-    try:
-        c = methods.canonical(name)
-    except ConfigError:
-        c = None
-    for known, spec in FILTER_METHODS.items():
-        if methods.canonical(known) == c:
-            return spec
-    raise ConfigError(f"robust: unknown filter method {name!r}; choose from "
-                      f"{list(FILTER_METHODS)} (or the same filters as bsd+heading, "
-                      "bsd+heading+odometry, ...).")
+from bsdpipe.evaluate.robust_methods import FILTER_METHODS, MODELS, filter_spec  # noqa: E402,F401,I001
 CALIBRATIONS = ("tuning-routes", "off-routes")
 BOUNDS = conf_mod.BOUNDS
 from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
