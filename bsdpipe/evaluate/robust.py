@@ -60,6 +60,7 @@ import numpy as np
 from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
+from bsdpipe.evaluate.robust_methods import FILTER_METHODS, MODELS, filter_spec  # noqa: F401
 from bsdpipe.evaluate.robust_tuning import choose_motion, make_filter, motion_rule, tune_score
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import confidence as conf_mod
@@ -72,7 +73,6 @@ from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
 
-from bsdpipe.evaluate.robust_methods import FILTER_METHODS, MODELS, filter_spec  # noqa: E402,F401,I001
 CALIBRATIONS = ("tuning-routes", "off-routes")
 BOUNDS = conf_mod.BOUNDS
 from bsdpipe.core.credit import OSM_CREDIT  # noqa: E402,F401
