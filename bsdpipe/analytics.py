@@ -356,25 +356,43 @@ def _ident(name: str) -> str:
 
 
 def estimates_tables(version: Version) -> dict[str, Path]:
-    """``estimates/<name>.parquet`` files (or ``estimates/<name>/`` folders of Parquet)."""
-    d = version.stage_path("estimates")
+    """The city's estimates artifacts (``artifacts/estimates/<name>/estimates.parquet``, as
+    ``bsdpipe classify`` and ``bsdpipe estimates import`` write them) and, from older builds,
+    ``estimates/<name>.parquet`` files (or ``estimates/<name>/`` folders of Parquet) inside
+    the version; a name in both is the artifact."""
+    from bsdpipe.store import artifacts
+
     out: dict[str, Path] = {}
+    try:
+        area = artifacts.Artifacts.of(version)
+        names = area.names("estimates")
+    except InputError:  # a version folder outside a city's folder: no artifact area
+        names = []
+    for name in names:
+        f = area.path("estimates", name) / layout.ESTIMATES_FILE
+        if f.is_file():
+            out[name] = f
+    d = version.stage_path("estimates")
     if not d.is_dir():
         return out
     for p in sorted(d.iterdir()):
         if p.name.startswith("."):
             continue
         if p.is_file() and p.suffix == ".parquet":
-            out[p.stem] = p
+            out.setdefault(p.stem, p)
         elif p.is_dir() and any(p.glob("*.parquet")):
-            out[p.name.removesuffix(".parquet")] = p
+            out.setdefault(p.name.removesuffix(".parquet"), p)
     return out
 
 
 def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] | None = None) -> list[str]:
     """``CREATE VIEW`` statements for the stages present in ``version`` (for the shell too)."""
+    from bsdpipe.store import integrity
+
     stmts: list[str] = []
     g = version.stage_path("graph")
+    # DuckDB reads the files without checking them: each is compared with the manifest first
+    integrity.check_read(g, version.stage_path("map"), version.stage_path("routes"))
     for name in ("locations", "nodes", "edges"):
         if (g / f"{name}.parquet").is_file():
             stmts.append(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM read_parquet({_lit(g / f'{name}.parquet')});")
@@ -384,8 +402,6 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
             stmts.append(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM read_parquet({_lit(f)});")
     r = version.stage_path("routes")
     if r.is_dir():
-        from bsdpipe.store import integrity
-
         integrity.check_routes(version.path, version.manifest(),
                                version.manifest_path.stat().st_mtime_ns)
     if layout.has_route_files(r):

@@ -294,11 +294,18 @@ def build_city(warehouse: str | Path | Warehouse, city: str, osm_path: str | Pat
     """Run the whole build in-process (the same steps the Prefect flow runs as tasks),
     holding the city's writer lock (``wait=False``: fail at once if another writer has it).
     ``identity`` (from :func:`resolve_identity`) is what the publish records; without it the
-    inputs given are recorded."""
+    inputs given are recorded. Versions beyond the newest ``keep`` (left by a build killed
+    between publishing and pruning) are removed first."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InputError(f"workers = {workers!r}: the route build needs at least 1 worker "
+                         "thread.")
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
     c = wh.city(city)
     city_existed = c.path.exists()
     with c.lock("build", wait=wait):
+        removed = c.prune(keep)
+        if removed:
+            log.info("%s: removed versions beyond keep=%d: %s", city, keep, ", ".join(removed))
         return _build_locked(wh, city, osm_path, cfg, bbox, workers, keep, force, checksums,
                              city_existed, identity.record(osm_path) if identity else None)
 

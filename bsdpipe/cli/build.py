@@ -28,6 +28,11 @@ def _run(args):
         from bsdpipe.core.errors import InputError
 
         raise InputError(f"--keep {args.keep}: keep at least 1 published version.")
+    if args.workers is not None and args.workers < 1:
+        from bsdpipe.core.errors import InputError
+
+        raise InputError(f"--workers {args.workers}: the route build needs at least 1 worker "
+                         "thread (default 2).")
     if args.osc or args.incremental:
         return _incremental(args)
     ident = identity_from_args(args)

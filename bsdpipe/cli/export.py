@@ -17,6 +17,9 @@ def export_handler(args: argparse.Namespace) -> Any:
     v = resolve_version(warehouse=args.warehouse, city=args.city, name=args.version)
     opts = {}
     if args.layer == "routes-sample":
+        if not 0 <= args.seed < 2**63:
+            raise InputError(f"--seed {args.seed}: the sampling seed must be an integer in "
+                             "0..2^63-1.")
         opts = {"length": args.length, "n": args.n, "seed": args.seed}
     elif (args.length, args.n, args.seed) != (10, 100, 0):
         raise InputError("--length/--n/--seed apply to --layer routes-sample only.")

@@ -10,18 +10,31 @@ from bsdpipe.cli import command
 def _run(args) -> dict[str, Any]:
     from bsdpipe.core.errors import WarehouseError
     from bsdpipe.store import integrity
-    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.store.warehouse import Version, Warehouse
 
     city = Warehouse(args.warehouse).city(args.city)
     if args.version is None:
-        v = city.current()
+        try:
+            v = city.current()
+        except WarehouseError:
+            link = city.path / "current"
+            if not link.exists():
+                raise
+            v = Version(link.resolve())  # its manifest is what is damaged: reported below
     else:
         v = next((x for x in city.versions() if x.name == args.version), None)
         if v is None:
             have = ", ".join(x.name for x in city.versions()) or "none"
             raise WarehouseError(f"city {args.city!r} has no version {args.version!r} under "
                                  f"{city.root} (published: {have}).")
-    rep = integrity.verify(v.path, v.manifest(), deep=args.deep)
+    try:
+        m = v.manifest()
+    except WarehouseError as e:
+        rep = {"path": str(v.path), "deep": args.deep, "ok": False, "n_problems": 1,
+               "problems": [f"{integrity.MANIFEST}: {e}"],
+               "checked": {"files": 0, "bytes": 0, "rows": 0, "checksums": 0}}
+    else:
+        rep = integrity.verify(v.path, m, deep=args.deep)
     rep.update(city=args.city, version=v.name)
     if not rep["ok"]:
         args._exit_code = 1

@@ -218,6 +218,9 @@ class LocaliseConfig:
                "test routes (their node table alone would not fit in memory, and 150 routes "
                "take seconds); evaluate fewer, or several runs with different --seed.")
         _check(self.route_len >= 2, f"localise.route_len must be >= 2, got {self.route_len}.")
+        _check(isinstance(self.seed, int) and not isinstance(self.seed, bool)
+               and 0 <= self.seed < 2**63,
+               f"localise.seed (--seed) must be an integer in 0..2^63-1, got {self.seed!r}.")
         _check(self.engine in ("numpy", "duckdb"),
                f"localise.engine must be numpy or duckdb, got {self.engine!r}.")
 

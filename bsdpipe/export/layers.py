@@ -48,7 +48,13 @@ def _read(version: Version, stage: str, name: str) -> pa.Table:
     if not f.is_file():
         raise WarehouseError(f"{version.path}: no {stage}/{name}.parquet; build the city first "
                              "(`bsdpipe build --city ...`).")
-    t = pq.read_table(f)
+    from bsdpipe.store import integrity
+
+    integrity.check_read(f)
+    try:
+        t = pq.read_table(f, page_checksum_verification=True)
+    except (OSError, pa.ArrowException) as e:
+        raise integrity.damaged(f, f"cannot read it: {e}", version.path) from None
     return t.replace_schema_metadata(None)
 
 

@@ -141,6 +141,9 @@ def load_map(folder: str | Path) -> MapData:
         if not (folder / name).exists():
             raise SchemaError(f"{folder}: map stage incomplete ({name} missing); rebuild it "
                               "with `bsdpipe graph --osm FILE --city NAME`.")
+    from bsdpipe.store import integrity
+
+    integrity.check_read(folder)  # a published map stage: every file against its record
     with open(folder / "map.json") as f:
         meta = json.load(f)
     roads, _, _ = read_geoparquet(folder / "roads.parquet")

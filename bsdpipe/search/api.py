@@ -70,8 +70,9 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
     tp = None if t is None else int(pack_turns(t[None, :])[0])
     if engine == "duckdb":
         start, path, ham = duckdb_one(stage, n, qw[0], tp, k)
-    else:  # compiled kernels over the same rows (bsdpipe.search.index)
-        start, path, ham = load_index(stage, n).query(qw[0], tp, k)
+    else:  # compiled kernels over the same rows (bsdpipe.search.index); the kernels hold k
+        # results, so k is capped by the routes there are (a huge k must not allocate them)
+        start, path, ham = load_index(stage, n).query(qw[0], tp, min(k, max(1, stage.rows(n))))
     return result_frame(stage, n, start, path, ham)
 
 

@@ -10,6 +10,7 @@ import numpy as np
 from bsdpipe.core.resources import load_sql
 from bsdpipe.search.query import pack_descriptors, pack_turns, parse_descriptor, parse_turns
 from bsdpipe.search.stage import CACHE_LOCK, RoutesStage, bucket_for, routes_stage
+from bsdpipe.store import integrity, layout
 from bsdpipe.store.warehouse import Version
 
 # -- duckdb engine --------------------------------------------------------------------------
@@ -39,6 +40,18 @@ def close_connection() -> None:
         _con = None
 
 
+def _execute(con, sql: str, params: dict[str, Any], stage: RoutesStage, n: int):
+    """``con.execute`` of a search over the route files of length n; a file DuckDB cannot
+    read becomes the one damaged-file error."""
+    import duckdb
+
+    try:
+        return con.execute(sql, params).fetchnumpy()
+    except duckdb.Error as e:
+        raise integrity.damaged(stage.length_dir(n), f"DuckDB cannot read it: "
+                                f"{str(e).splitlines()[0]}", stage.version.path) from None
+
+
 def duckdb_one(stage: RoutesStage, n: int, q: np.ndarray, tp: int | None, k: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if stage.rows(n) == 0:
@@ -50,15 +63,21 @@ def duckdb_one(stage: RoutesStage, n: int, q: np.ndarray, tp: int | None, k: int
     else:
         sql = load_sql("search/candidates.sql")
         params.update(bucket=bucket_for(tp, stage.n_buckets(n)), tp=int(tp))
+    # DuckDB does not verify Parquet page checksums: the files are compared with the
+    # manifest's record instead (the one bucket a turn-filtered query reads)
+    integrity.check_read(stage.length_dir(n) if tp is None else
+                         layout.bucket_dir(stage.root, n, params["bucket"]))
     con = connection()
     with CACHE_LOCK:
-        res = con.execute(sql, params).fetchnumpy()
+        res = _execute(con, sql, params, stage, n)
     return (res["start"].astype(np.uint32), res["path"].astype(np.uint64),
             res["hamming"].astype(np.int32))
 
 
 def explain(version: Version | str | Path, descriptor: Any, turns: Any = None, k: int = 10) -> str:
     """EXPLAIN ANALYZE of the DuckDB query for one search (files and row groups scanned)."""
+    import duckdb
+
     stage = routes_stage(version)
     bsd = parse_descriptor(descriptor)
     n = len(bsd)
@@ -75,9 +94,14 @@ def explain(version: Version | str | Path, descriptor: Any, turns: Any = None, k
         tp = int(pack_turns(t[None, :])[0])
         sql = load_sql("search/candidates.sql")
         params.update(bucket=bucket_for(tp, stage.n_buckets(n)), tp=tp)
+    integrity.check_read(stage.length_dir(n))
     con = connection()
     with CACHE_LOCK:
-        rows = con.execute("EXPLAIN ANALYZE " + sql, params).fetchall()
+        try:
+            rows = con.execute("EXPLAIN ANALYZE " + sql, params).fetchall()
+        except duckdb.Error as e:
+            raise integrity.damaged(stage.length_dir(n), f"DuckDB cannot read it: "
+                                    f"{str(e).splitlines()[0]}", stage.version.path) from None
     return "\n".join(str(r[1]) for r in rows)
 
 
@@ -95,11 +119,13 @@ def duckdb_batch(stage: RoutesStage, n: int, qw: np.ndarray, tps: np.ndarray | N
         sql = load_sql("search/candidates_batch.sql")
     else:
         sql = load_sql("search/candidates_any_batch.sql")
+    integrity.check_read(stage.length_dir(n))
     con = connection()
     with CACHE_LOCK:
         con.register("search_queries", pa.table(cols))
         try:
-            res = con.execute(sql, {"glob": stage.glob(n), "length": int(n), "k": int(k)}).fetchnumpy()
+            res = _execute(con, sql, {"glob": stage.glob(n), "length": int(n), "k": int(k)},
+                           stage, n)
         finally:
             con.unregister("search_queries")
     qid = res["qid"].astype(np.int64)

@@ -42,6 +42,7 @@ from numba import njit, prange
 
 from bsdpipe.core.errors import SchemaError, WarehouseError
 from bsdpipe.search.fastscan import TILE, scan_blocks, scan_blocks_batch, scan_run
+from bsdpipe.store import integrity
 
 log = logging.getLogger(__name__)
 
@@ -390,10 +391,10 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     counts: dict[int, int] = {}
     for f in files:  # row counts from the footers; the rows are read one bucket at a time
         try:
-            meta = pq.ParquetFile(f)
+            meta = pq.ParquetFile(f, page_checksum_verification=True)
             schema = meta.schema_arrow
         except (OSError, ValueError) as e:
-            raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the city.") from None
+            raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
         bad = [f"{c}: {schema.field(c).type} (want {_ROUTE_TYPES[c]})" for c in cols
                if schema.get_field_index(c) < 0 or str(schema.field(c).type) != _ROUTE_TYPES[c]]
         if bad:
@@ -410,10 +411,11 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         out = []
         for f in by_bucket[b]:
             try:
-                out.append(pq.read_table(f, columns=cols))
+                out.append(pq.read_table(f, columns=cols,
+                                         page_checksum_verification=True))
             except (OSError, ValueError) as e:
-                raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the "
-                                     f"city.") from None
+                raise integrity.damaged(f, f"unreadable route file: {e}",
+                                        stage.version.path) from None
         return out
 
     ix = fill_index(n, stage.n_buckets(n), counts, read)

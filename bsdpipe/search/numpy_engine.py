@@ -12,7 +12,7 @@ import numpy as np
 from bsdpipe.core.errors import SchemaError, WarehouseError
 from bsdpipe.search.query import MASK32, U64, n_words
 from bsdpipe.search.stage import CACHE_LOCK, ROUTE_COLUMNS, ROUTE_TYPES, RoutesStage
-from bsdpipe.store import layout
+from bsdpipe.store import integrity, layout
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,9 @@ ARRAYS_CACHE: dict[tuple[str, str, int], LengthArrays] = {}
 
 
 def length_files(stage: RoutesStage, n: int) -> list[Path]:
+    """The route files of one length, compared with the manifest's record first."""
     d = stage.length_dir(n)
+    integrity.check_read(d)
     files = layout.length_files(stage.root, n)
     if stage.rows(n) > 0 and not files:
         raise WarehouseError(f"{d}: no Parquet files, but the manifest records "
@@ -70,9 +72,9 @@ def read_length_table(stage: RoutesStage, n: int):
     tables = []
     for f in files:
         try:
-            t = pq.read_table(f, columns=list(ROUTE_COLUMNS))
+            t = pq.read_table(f, columns=list(ROUTE_COLUMNS), page_checksum_verification=True)
         except Exception as e:  # noqa: BLE001
-            raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the city.") from None
+            raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
         bad = [f"{c}: {t.schema.field(c).type} (want {ROUTE_TYPES[c]})" for c in ROUTE_COLUMNS
                if str(t.schema.field(c).type) != ROUTE_TYPES[c]]
         if bad:

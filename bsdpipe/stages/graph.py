@@ -534,6 +534,9 @@ def load_graph(folder: str | Path) -> Graph:
     if missing:
         raise SchemaError(f"{folder}: graph stage incomplete ({missing} missing); rebuild it "
                           "with `bsdpipe graph`.")
+    from bsdpipe.store import integrity
+
+    integrity.check_read(folder)  # a published graph stage: every file against its record
     meta = {}
     if (layout.graph_file(folder, layout.GRAPH_META)).exists():
         with open(layout.graph_file(folder, layout.GRAPH_META)) as f:

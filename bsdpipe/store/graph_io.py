@@ -368,6 +368,9 @@ def load_graph_arrays(version: Any) -> GraphArrays:
     if missing:
         raise WarehouseError(f"{version.path}: graph stage incomplete, missing {missing}; run "
                              "`bsdpipe build` (or `bsdpipe graph`) for this city first.")
+    from bsdpipe.store import integrity
+
+    integrity.check_read(folder)  # every file of a published graph stage, against its record
     wanted = {"nodes": (("node_id", "location_id", "bsd"), ("heading_deg",)),
               "edges": (("src", "dst", "turn"), ()),
               "locations": (("location_id", "lon", "lat"), ("x_m", "y_m"))}
@@ -379,10 +382,9 @@ def load_graph_arrays(version: Any) -> GraphArrays:
             schema = pq.read_schema(files[k])
             require_columns(schema, cols, str(files[k]))
             have = [c for c in (*cols, *optional) if c in schema.names]
-            tabs[k] = pq.read_table(files[k], columns=have)
+            tabs[k] = pq.read_table(files[k], columns=have, page_checksum_verification=True)
         except (OSError, pa.ArrowException) as e:
-            raise WarehouseError(f"{files[k]}: cannot read ({e}); rebuild the city's graph "
-                                 "stage.") from None
+            raise integrity.damaged(files[k], f"cannot read it: {e}", version.path) from None
     nd, ed = tabs["nodes"], tabs["edges"]
     ga = graph_arrays(nd["node_id"], nd["location_id"], nd["bsd"], ed["src"], ed["dst"],
                       ed["turn"], name=str(folder))

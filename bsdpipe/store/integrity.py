@@ -15,8 +15,10 @@ is stored with each record so either verifies.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -201,3 +203,165 @@ def check_routes(version_path: str | Path, manifest: dict[str, Any], manifest_mt
 
 def clear_cache() -> None:
     _routes_ok.clear()
+    clear_read_cache()
+
+
+# -- checked reads ---------------------------------------------------------------------------
+#: set to ``0`` to read published files without comparing them to the manifest's checksums
+#: (for measuring what the checks cost; never in production)
+READ_CHECKS_ENV = "BSDPIPE_READ_CHECKS"
+MANIFEST_CHECKSUM = "manifest_checksum"
+#: levels above a file that may hold its version's manifest (routes/length=N/bucket=B/part)
+_VERSION_DEPTH = 5
+
+_verified: dict[str, tuple[int, int]] = {}
+_records: dict[tuple[str, int, int], dict[str, Any] | None] = {}
+_vlock = threading.Lock()
+
+
+def read_checks() -> bool:
+    """Whether reads of published files are checked (default yes)."""
+    return os.environ.get(READ_CHECKS_ENV, "1") != "0"
+
+
+def _city_hint(version_path: Path) -> str:
+    return f"`bsdpipe verify --city {version_path.parent.name} --deep`"
+
+
+def damaged(path: str | Path, what: str, version_path: str | Path | None = None
+            ) -> WarehouseError:
+    """The one error every checked read raises on a damaged file."""
+    vp = Path(version_path) if version_path is not None else Path(path).parent
+    return WarehouseError(
+        f"{path}: damaged ({what}); run {_city_hint(vp)} to list the damaged files, then "
+        f"rebuild the city with `bsdpipe build --city {vp.parent.name} --force`.")
+
+
+def manifest_digest(m: dict[str, Any]) -> str:
+    """Checksum of a manifest's content (every key but the checksum itself), canonical JSON."""
+    return _manifest_digest(m, "xxh3_128" if _xxhash is not None else "sha256")
+
+
+def _manifest_digest(m: dict[str, Any], algo: str) -> str:
+    body = {k: v for k, v in m.items() if k != MANIFEST_CHECKSUM}
+    # as read back: JSON turns keys into strings, tuples into lists, paths into strings
+    body = json.loads(json.dumps(body, default=str))
+    blob = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+    if algo == "xxh3_128":
+        return "xxh3_128:" + _xxhash.xxh3_128_hexdigest(blob)
+    return "sha256:" + hashlib.sha256(blob).hexdigest()
+
+
+_manifests_ok: set[tuple[str, int, int]] = set()
+
+
+def check_manifest(path: Path, m: dict[str, Any], state: tuple[int, int] | None = None
+                   ) -> None:
+    """WarehouseError unless the manifest's own checksum (when it has one) matches; a match
+    is remembered per (path, size, mtime) ``state`` of the file it was read from."""
+    want = m.get(MANIFEST_CHECKSUM)
+    if want is None or not read_checks():
+        return  # written before manifests carried a checksum
+    key = (str(path), *state) if state is not None else None
+    if key is not None and key in _manifests_ok:
+        return
+    algo = want.split(":")[0] if isinstance(want, str) else None
+    if algo not in ("xxh3_128", "sha256"):
+        raise damaged(path, f"{MANIFEST_CHECKSUM} {want!r} is not a checksum", path.parent)
+    if algo == "xxh3_128" and _xxhash is None:
+        return
+    if _manifest_digest(m, algo) != want:
+        raise damaged(path, "its content does not match its own checksum", path.parent)
+    if key is not None:
+        with _vlock:
+            _manifests_ok.add(key)
+
+
+def _record(version_path: Path) -> dict[str, Any] | None:
+    """The manifest's file record of a version (None when it has none), cached per manifest
+    state; the manifest itself is checked (:meth:`Version.manifest`)."""
+    from bsdpipe.store.warehouse import Version
+
+    mp = version_path / MANIFEST
+    st = mp.stat()
+    key = (str(mp), st.st_size, st.st_mtime_ns)
+    with _vlock:
+        if key in _records:
+            return _records[key]
+    rec = Version(version_path).manifest().get("files")
+    rec = rec if isinstance(rec, dict) else None
+    with _vlock:
+        _records[key] = rec
+    return rec
+
+
+def _version_root(p: Path) -> Path | None:
+    for d in list(p.parents)[:_VERSION_DEPTH]:
+        if (d / MANIFEST).is_file():
+            return d
+    return None
+
+
+def check_file(version_path: Path, rel: str, rec: dict[str, Any]) -> None:
+    """Compare one recorded file with its record (size, then checksum); cached per process
+    by (path, size, mtime), so a file is hashed once however often it is opened."""
+    r = rec.get(rel)
+    p = version_path / rel
+    if not isinstance(r, dict):
+        raise damaged(p, "its record in the manifest is malformed", version_path)
+    try:
+        st = p.stat()
+    except OSError:
+        raise damaged(p, "missing; the manifest records it", version_path) from None
+    if st.st_size != r.get("bytes"):
+        raise damaged(p, f"{st.st_size} bytes, the manifest records {r.get('bytes')}",
+                      version_path)
+    key = str(p)
+    state = (st.st_size, st.st_mtime_ns)
+    with _vlock:
+        if _verified.get(key) == state:
+            return
+    algo = next((a for a in ("xxh3_128", "sha256") if a in r), None)
+    if algo is None:
+        return  # published without checksums (``checksums=False``): sizes only
+    if checksum_file(p, algo) != r[algo]:
+        raise damaged(p, f"its {algo} checksum differs from the manifest's", version_path)
+    with _vlock:
+        _verified[key] = state
+
+
+def check_read(*paths: str | Path) -> None:
+    """Before reading files of a published version: each file (or every recorded file below
+    each folder) is compared with the manifest's record. Paths outside a version, versions
+    without a record and unrecorded files (stages added after publishing) are not checked."""
+    if not read_checks():
+        return
+    for path in paths:
+        p = Path(path).absolute()
+        is_dir = p.is_dir()
+        root = p if is_dir and (p / MANIFEST).is_file() else _version_root(p)
+        if root is None:
+            continue
+        rec = _record(root)
+        if not rec:
+            continue
+        rel = os.path.relpath(p, root).replace(os.sep, "/")
+        if is_dir or not p.exists():
+            prefix = "" if rel == "." else rel.rstrip("/") + "/"
+            rels = [r for r in rec if r.startswith(prefix)]
+            if not is_dir and rel not in rec:
+                continue  # an unrecorded path that does not exist: the reader reports it
+            rels = rels if is_dir else [rel]
+        else:
+            if rel not in rec:
+                continue
+            rels = [rel]
+        for r in sorted(rels):
+            check_file(root, r, rec)
+
+
+def clear_read_cache() -> None:
+    with _vlock:
+        _verified.clear()
+        _records.clear()
+        _manifests_ok.clear()

@@ -172,8 +172,10 @@ def with_file_metadata(obj: pa.Table | pa.Schema, path: str | Path, kind: str, *
 def write_table(table: pa.Table, path: str | Path, kind: str, *, source: dict[str, Any] | None = None,
                 extra: dict[str, Any] | None = None, manifest: dict[str, Any] | None = None,
                 **write_kwargs: Any) -> None:
-    """``pyarrow.parquet.write_table`` with the file metadata (default compression zstd)."""
+    """``pyarrow.parquet.write_table`` with the file metadata (default compression zstd, page
+    checksums on: readers verify them with ``page_checksum_verification=True``)."""
     write_kwargs.setdefault("compression", "zstd")
+    write_kwargs.setdefault("write_page_checksum", True)
     pq.write_table(with_file_metadata(table, path, kind, source=source, extra=extra,
                                       manifest=manifest), path, **write_kwargs)
 

@@ -94,16 +94,23 @@ class Version:
         return self.path / MANIFEST
 
     def manifest(self) -> dict[str, Any]:
+        from bsdpipe.store import integrity
+
         try:
-            with open(self.manifest_path) as f:
+            with open(self.manifest_path, encoding="utf-8") as f:
+                st = os.fstat(f.fileno())
                 m = json.load(f)
         except FileNotFoundError:
             raise WarehouseError(
                 f"{self.path}: no {MANIFEST}; this is not a warehouse version (or it is "
                 "half-written). Rebuild it with `bsdpipe build`."
             ) from None
-        except json.JSONDecodeError as e:
-            raise WarehouseError(f"{self.manifest_path}: corrupt JSON ({e}); rebuild the city.") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise integrity.damaged(self.manifest_path, f"not valid UTF-8 JSON: {e}",
+                                    self.path) from None
+        if not isinstance(m, dict):
+            raise integrity.damaged(self.manifest_path, "not a JSON object", self.path)
+        integrity.check_manifest(self.manifest_path, m, (st.st_size, st.st_mtime_ns))
         if m.get("schema_version") != SCHEMA_VERSION:
             raise WarehouseError(
                 f"{self.manifest_path}: schema_version {m.get('schema_version')!r}, this bsdpipe "
@@ -120,6 +127,9 @@ class Version:
             else:
                 m[k] = v
         m["updated"] = now_iso()
+        from bsdpipe.store import integrity
+
+        m[integrity.MANIFEST_CHECKSUM] = integrity.manifest_digest(m)
         _write_json_atomic(self.manifest_path, m)
         return m
 

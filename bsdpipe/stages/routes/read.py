@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 
 from bsdpipe.core.errors import WarehouseError
 from bsdpipe.stages.routes.pack import COLUMNS, SCHEMA
-from bsdpipe.store import layout
+from bsdpipe.store import integrity, layout
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
     GraphArrays,
     decode,
@@ -38,8 +38,12 @@ def routes_info(version: Version) -> dict[str, Any]:
 
 
 def route_files(version: Version, length: int, bucket: int | None = None) -> list[Path]:
-    """Parquet files of one length (one bucket, if given). Empty buckets have no file."""
-    return layout.length_files(version.stage_path("routes"), length, bucket)
+    """Parquet files of one length (one bucket, if given). Empty buckets have no file. In a
+    published version they are compared with the manifest's record first."""
+    root = version.stage_path("routes")
+    integrity.check_read(layout.length_dir(root, length) if bucket is None
+                         else layout.bucket_dir(root, length, bucket))
+    return layout.length_files(root, length, bucket)
 
 
 def routes_table(version: Version, length: int, bucket: int | None = None,

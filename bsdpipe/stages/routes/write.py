@@ -203,8 +203,9 @@ def writer_kwargs(rc: RouteConfig) -> dict[str, Any]:
     # ``zstd_key_level`` for start and tp, ``zstd_level`` for the others.
     levels = {c: (rc.zstd_key_level if c in ("start", "tp") else rc.zstd_level)
               for c in COLUMNS}
+    # page CRCs: every pyarrow reader verifies them (page_checksum_verification=True)
     return {"compression": "zstd", "compression_level": levels, "use_dictionary": False,
-            "write_statistics": ["tp", "start"]}
+            "write_statistics": ["tp", "start"], "write_page_checksum": True}
 
 
 def sort_rows(tp: np.ndarray, st: np.ndarray, pth: np.ndarray, idx: np.ndarray | None,
