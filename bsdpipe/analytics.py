@@ -392,7 +392,7 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     stmts: list[str] = []
     g = version.stage_path("graph")
     # DuckDB reads the files without checking them: each is compared with the manifest first
-    integrity.check_read(g, version.stage_path("map"), version.stage_path("routes"))
+    integrity.check_read(g, version.stage_path("map"))
     for name in ("locations", "nodes", "edges"):
         if (g / f"{name}.parquet").is_file():
             stmts.append(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM read_parquet({_lit(g / f'{name}.parquet')});")
@@ -404,6 +404,7 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     if r.is_dir():
         integrity.check_routes(version.path, version.manifest(),
                                version.manifest_path.stat().st_mtime_ns)
+        integrity.check_read(r)
     if layout.has_route_files(r):
         pattern = layout.all_routes_glob(r)
         stmts.append(

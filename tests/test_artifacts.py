@@ -12,6 +12,7 @@ from conftest import LONDON_SMALL_BBOX, extract
 from graphs import capture_tables
 
 from bsdpipe.cli import main
+from bsdpipe.store import integrity
 from bsdpipe.store.artifacts import Artifacts
 from bsdpipe.store.warehouse import Warehouse
 
@@ -190,7 +191,7 @@ def test_cities_list_reports_an_unknown_schema_per_city(tmp_path, capsys):
     wh.city("london").publish(v)
     m = json.loads(v.path.parent.joinpath("current", "manifest.json").read_text())
     m["schema_version"] = 99
-    (v.path.parent / "current" / "manifest.json").write_text(json.dumps(m))
+    (v.path.parent / "current" / "manifest.json").write_text(json.dumps(integrity.seal(m)))
     rc, out, err = _cli(capsys, "cities", "list", "--warehouse", str(tmp_path / "wh"), "--json")
     assert rc == 0, err
     rows = {c["name"]: c for c in json.loads(out)["cities"]}

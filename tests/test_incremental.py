@@ -27,6 +27,7 @@ from bsdpipe.core.config import preset
 from bsdpipe.core.errors import InputError
 from bsdpipe.stages import incremental
 from bsdpipe.stages.routes import content_hash
+from bsdpipe.store import integrity
 from bsdpipe.store.graph_io import load_graph_arrays
 from bsdpipe.store.integrity import CHECKSUM
 from bsdpipe.store.warehouse import Warehouse
@@ -434,7 +435,7 @@ def test_base_routes_of_another_graph_refused(tmp_path):
     base = wh.current(CITY)
     m = json.loads(base.manifest_path.read_text())
     m["stages"]["routes"]["graph_digest"] = "0" * 16
-    base.manifest_path.write_text(json.dumps(m))
+    base.manifest_path.write_text(json.dumps(integrity.seal(m)))
     with pytest.raises(WarehouseError, match="built from another graph"):
         update_city(wh, CITY, osc=[reclass(tmp_path, LIMEBURNER, "footway", "l.osc")],
                     checksums=False)

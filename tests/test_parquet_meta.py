@@ -150,6 +150,7 @@ def test_zero_padded_versions_are_still_read(version, tmp_path):
                            lambda g: f"length={int(g[1]):02d}/bucket={int(g[2]):02d}", k)
     if isinstance(m.get("files"), dict):
         m["files"] = {pad(k): v for k, v in m["files"].items()}
+    m.pop("manifest_checksum", None)  # nor did its manifest carry a checksum of its own
     mpath.write_text(json.dumps(m))
     old = Version(copy)
     assert (copy / "routes" / "length=05").is_dir()

@@ -28,6 +28,7 @@ from bsdpipe.search import numpy_engine, search_batch
 from bsdpipe.search import search as run_search
 from bsdpipe.search.reference import BKTreeSearch, python_search
 from bsdpipe.stages import routes
+from bsdpipe.store import integrity
 from bsdpipe.store.warehouse import Version, Warehouse
 
 FIXTURE_M = 10
@@ -297,7 +298,7 @@ def test_missing_and_half_written(fixture_wh, tmp_path, engine):
     v = _copy_version(fixture_wh, tmp_path / "b")
     m = json.loads(v.manifest_path.read_text())
     del m["stages"]["routes"]
-    v.manifest_path.write_text(json.dumps(m))
+    v.manifest_path.write_text(json.dumps(integrity.seal(m)))
     with pytest.raises(WarehouseError, match="records no completed routes stage"):
         run_search(v, "0101", engine=engine)
 
@@ -315,8 +316,9 @@ def test_files_do_not_match_manifest(fixture_wh, tmp_path):
     with pytest.raises(WarehouseError, match="bytes, the manifest records"):  # size changed
         run_search(v, "0101,0101,0101")
     m = json.loads(v.manifest_path.read_text())  # a consistent record of a wrong-typed file
-    m["files"][str(f.relative_to(v.path))]["bytes"] = f.stat().st_size
-    v.manifest_path.write_text(json.dumps(m))
+    m["files"][str(f.relative_to(v.path))].update(
+        bytes=f.stat().st_size, **{integrity.CHECKSUM: integrity.checksum_file(f)})
+    v.manifest_path.write_text(json.dumps(integrity.seal(m)))
     with pytest.raises(SchemaError, match="column types do not match"):
         run_search(v, "0101,0101,0101")
 

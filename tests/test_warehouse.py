@@ -4,6 +4,7 @@ import os
 import pytest
 
 from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.store import integrity
 from bsdpipe.store.warehouse import SCHEMA_VERSION, Warehouse, check_city
 
 
@@ -68,7 +69,7 @@ def test_missing_and_bad_manifest(tmp_path):
     v = city.publish(b)
     m = json.loads(v.manifest_path.read_text())
     m["schema_version"] = SCHEMA_VERSION + 99
-    v.manifest_path.write_text(json.dumps(m))
+    v.manifest_path.write_text(json.dumps(integrity.seal(m)))
     with pytest.raises(WarehouseError, match="schema_version"):
         city.current()
 

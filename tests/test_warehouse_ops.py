@@ -192,7 +192,7 @@ def test_publish_refuses_routes_that_do_not_match(built, tmp_path):
     m = json.loads(b.manifest_path.read_text())
     m.update(status="building", build_digest="x")
     m.pop("files")
-    b.manifest_path.write_text(json.dumps(m))
+    b.manifest_path.write_text(json.dumps(integrity.seal(m)))
     next(b.path.glob("routes/length=10/bucket=*/*.parquet")).unlink()
     with pytest.raises(WarehouseError, match="refusing to publish"):
         city.publish(b)

@@ -252,6 +252,12 @@ def _manifest_digest(m: dict[str, Any], algo: str) -> str:
     return "sha256:" + hashlib.sha256(blob).hexdigest()
 
 
+def seal(m: dict[str, Any]) -> dict[str, Any]:
+    """``m`` with its checksum (re)computed: a manifest edited on purpose stays readable."""
+    m[MANIFEST_CHECKSUM] = manifest_digest(m)
+    return m
+
+
 _manifests_ok: set[tuple[str, int, int]] = set()
 
 

@@ -129,8 +129,7 @@ class Version:
         m["updated"] = now_iso()
         from bsdpipe.store import integrity
 
-        m[integrity.MANIFEST_CHECKSUM] = integrity.manifest_digest(m)
-        _write_json_atomic(self.manifest_path, m)
+        _write_json_atomic(self.manifest_path, integrity.seal(m))
         return m
 
     # -- stages -------------------------------------------------------------------------
