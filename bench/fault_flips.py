@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import random
+import re
 import shutil
 import signal
 import sys
@@ -150,7 +151,8 @@ def _normal(text: str) -> str:
 
     def strip(x):
         if isinstance(x, dict):
-            return {k: strip(v) for k, v in x.items() if k not in _VOLATILE}
+            return {k: strip(v) for k, v in x.items() if k not in _VOLATILE
+                    and not (isinstance(v, str) and re.match(r"^\d{4}-\d\d-\d\dT\d\d:", v))}
         if isinstance(x, list):
             return [strip(v) for v in x]
         return x

@@ -44,13 +44,13 @@ EARTH_RADIUS_M = 6_371_008.8
 
 
 def _read(version: Version, stage: str, name: str) -> pa.Table:
+    from bsdpipe.store import integrity
+
     f = version.stage_path(stage) / f"{name}.parquet"
+    integrity.check_read(f)
     if not f.is_file():
         raise WarehouseError(f"{version.path}: no {stage}/{name}.parquet; build the city first "
                              "(`bsdpipe build --city ...`).")
-    from bsdpipe.store import integrity
-
-    integrity.check_read(f)
     try:
         t = pq.read_table(f, page_checksum_verification=True)
     except (OSError, pa.ArrowException) as e:

@@ -136,14 +136,14 @@ def write_map(md: MapData, folder: str | Path) -> None:
 
 
 def load_map(folder: str | Path) -> MapData:
+    from bsdpipe.store import integrity
+
     folder = Path(folder)
+    integrity.check_read(folder)  # a published map stage: every file against its record
     for name in ("roads.parquet", "buildings.parquet", "junctions.parquet", "map.json"):
         if not (folder / name).exists():
             raise SchemaError(f"{folder}: map stage incomplete ({name} missing); rebuild it "
                               "with `bsdpipe graph --osm FILE --city NAME`.")
-    from bsdpipe.store import integrity
-
-    integrity.check_read(folder)  # a published map stage: every file against its record
     with open(folder / "map.json") as f:
         meta = json.load(f)
     roads, _, _ = read_geoparquet(folder / "roads.parquet")

@@ -528,15 +528,15 @@ def write_graph(graph: Graph, folder: str | Path) -> None:
 
 
 def load_graph(folder: str | Path) -> Graph:
+    from bsdpipe.store import integrity
+
     folder = Path(folder)
+    integrity.check_read(folder)  # a published graph stage: every file against its record
     files = tuple(layout.graph_file(folder, n).name for n in layout.GRAPH_FILES)
     missing = [f for f in files if not (folder / f).exists()]
     if missing:
         raise SchemaError(f"{folder}: graph stage incomplete ({missing} missing); rebuild it "
                           "with `bsdpipe graph`.")
-    from bsdpipe.store import integrity
-
-    integrity.check_read(folder)  # a published graph stage: every file against its record
     meta = {}
     if (layout.graph_file(folder, layout.GRAPH_META)).exists():
         with open(layout.graph_file(folder, layout.GRAPH_META)) as f:

@@ -364,13 +364,13 @@ def load_graph_arrays(version: Any) -> GraphArrays:
     with _lock:
         if key is not None and key in _cache:
             return _cache[key]
+    from bsdpipe.store import integrity
+
+    integrity.check_read(folder)  # every file of a published graph stage, against its record
     missing = [str(p) for k, p in files.items() if k != "locations" and not p.is_file()]
     if missing:
         raise WarehouseError(f"{version.path}: graph stage incomplete, missing {missing}; run "
                              "`bsdpipe build` (or `bsdpipe graph`) for this city first.")
-    from bsdpipe.store import integrity
-
-    integrity.check_read(folder)  # every file of a published graph stage, against its record
     wanted = {"nodes": (("node_id", "location_id", "bsd"), ("heading_deg",)),
               "edges": (("src", "dst", "turn"), ()),
               "locations": (("location_id", "lon", "lat"), ("x_m", "y_m"))}
