@@ -306,3 +306,39 @@ def test_models_list_records_software_and_data_versions(case, capsys):
     rc, text, _ = _cli(capsys, "models", "list", "--warehouse", str(root), "--city",
                        "london-small")
     assert rc == 0 and "tiny" in text and f"torch {torch.__version__}" in text
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "delete", "manifest"])
+def test_damaged_published_file_is_one_clear_error(case, capsys, damage):
+    """A flipped byte, a truncated or deleted graph file, or a damaged manifest of the city
+    searched: one line naming the file and `bsdpipe verify`, exit 2, never an answer."""
+    import os
+
+    from bsdpipe.search import clear_cache
+    from bsdpipe.store import integrity
+    from bsdpipe.store.warehouse import Warehouse
+
+    root, images = case
+    vp = Warehouse(root).current("london-small").path
+    f = vp / ("manifest.json" if damage == "manifest" else "graph/edges.parquet")
+    data, st = f.read_bytes(), f.stat()
+    try:
+        if damage == "delete":
+            f.unlink()
+        elif damage == "truncate":
+            f.write_bytes(data[: len(data) // 2])
+        else:
+            i = len(data) // 3
+            f.write_bytes(data[:i] + bytes([data[i] ^ 0x5A]) + data[i + 1:])
+        clear_cache()
+        integrity.clear_cache()
+        rc, out, err = _cli(capsys, "locate", "--warehouse", str(root), "--city",
+                            "london-small", "--images", str(images), "--model", "tiny", "-q")
+        lines = err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+        assert f.name in lines[0] and "bsdpipe verify" in lines[0], err
+    finally:
+        f.write_bytes(data)
+        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+        clear_cache()
+        integrity.clear_cache()
