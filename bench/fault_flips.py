@@ -254,10 +254,19 @@ def main() -> None:
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--timeout", type=float, default=120.0)
     ap.add_argument("--json", type=Path, help="also write the report here")
+    ap.add_argument("--setup-only", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     a.work.mkdir(parents=True, exist_ok=True)
     (a.work / "out").mkdir(exist_ok=True)
+    if a.setup_only:
+        setup(a.work)
+        return
+    if not (a.work / "setup.json").is_file():  # in its own process: training uses OpenMP,
+        import subprocess  # and a process that used it must not fork
+
+        subprocess.run([sys.executable, __file__, "--work", str(a.work), "--setup-only"],
+                       check=True)
     info = setup(a.work)
     (a.work / "flip.sql").write_text(SQL)
     rd = readers(info, a.work)

@@ -209,8 +209,9 @@ def test_damaged_manifest_every_reader(wh, capsys, damage):
 
 
 def test_checks_can_be_measured_off(wh, capsys, monkeypatch):
-    """BSDPIPE_READ_CHECKS=0 (for the A/B cost benchmark only) skips the checksum compare:
-    a flipped byte inside a page is then caught by the page CRC of the pyarrow reader."""
+    """BSDPIPE_READ_CHECKS=0 (for the A/B cost benchmark only) turns the checks off: the
+    damaged file is read without its checksum being compared (whatever the reader makes of
+    it), and the checks come back when the variable goes."""
     vp, readers = wh[1], wh[2]
     f = _route_file(vp)
     data, st = f.read_bytes(), f.stat()
@@ -218,7 +219,10 @@ def test_checks_can_be_measured_off(wh, capsys, monkeypatch):
     try:
         f.write_bytes(_flip(data))
         rc, _, err = _run(readers["search-numpy"], capsys)
-        assert rc == 2 and "checksum differs" not in err and f.name in err, err
+        assert "checksum differs" not in err, err
+        monkeypatch.delenv(integrity.READ_CHECKS_ENV)
+        rc, _, err = _run(readers["search-numpy"], capsys)
+        assert rc == 2 and "checksum differs" in err and f.name in err, err
     finally:
         f.write_bytes(data)
         os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))

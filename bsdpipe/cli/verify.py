@@ -31,7 +31,7 @@ def _run(args) -> dict[str, Any]:
         m = v.manifest()
     except WarehouseError as e:
         rep = {"path": str(v.path), "deep": args.deep, "ok": False, "n_problems": 1,
-               "problems": [f"{integrity.MANIFEST}: {e}"],
+               "problems": [f"{integrity.MANIFEST}: {getattr(e, 'what', e)}"],
                "checked": {"files": 0, "bytes": 0, "rows": 0, "checksums": 0}}
     else:
         rep = integrity.verify(v.path, m, deep=args.deep)

@@ -52,7 +52,7 @@ def _read(version: Version, stage: str, name: str) -> pa.Table:
         raise WarehouseError(f"{version.path}: no {stage}/{name}.parquet; build the city first "
                              "(`bsdpipe build --city ...`).")
     try:
-        t = pq.read_table(f, page_checksum_verification=True)
+        t = pq.read_table(f, page_checksum_verification=integrity.read_checks())
     except (OSError, pa.ArrowException) as e:
         raise integrity.damaged(f, f"cannot read it: {e}", version.path) from None
     return t.replace_schema_metadata(None)

@@ -391,7 +391,7 @@ def load_index(stage: Any, n: int) -> LengthIndex:
     counts: dict[int, int] = {}
     for f in files:  # row counts from the footers; the rows are read one bucket at a time
         try:
-            meta = pq.ParquetFile(f, page_checksum_verification=True)
+            meta = pq.ParquetFile(f, page_checksum_verification=integrity.read_checks())
             schema = meta.schema_arrow
         except (OSError, ValueError) as e:
             raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
@@ -412,7 +412,7 @@ def load_index(stage: Any, n: int) -> LengthIndex:
         for f in by_bucket[b]:
             try:
                 out.append(pq.read_table(f, columns=cols,
-                                         page_checksum_verification=True))
+                                         page_checksum_verification=integrity.read_checks()))
             except (OSError, ValueError) as e:
                 raise integrity.damaged(f, f"unreadable route file: {e}",
                                         stage.version.path) from None

@@ -72,7 +72,7 @@ def read_length_table(stage: RoutesStage, n: int):
     tables = []
     for f in files:
         try:
-            t = pq.read_table(f, columns=list(ROUTE_COLUMNS), page_checksum_verification=True)
+            t = pq.read_table(f, columns=list(ROUTE_COLUMNS), page_checksum_verification=integrity.read_checks())
         except Exception as e:  # noqa: BLE001
             raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
         bad = [f"{c}: {t.schema.field(c).type} (want {ROUTE_TYPES[c]})" for c in ROUTE_COLUMNS

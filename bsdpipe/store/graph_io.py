@@ -382,7 +382,7 @@ def load_graph_arrays(version: Any) -> GraphArrays:
             schema = pq.read_schema(files[k])
             require_columns(schema, cols, str(files[k]))
             have = [c for c in (*cols, *optional) if c in schema.names]
-            tabs[k] = pq.read_table(files[k], columns=have, page_checksum_verification=True)
+            tabs[k] = pq.read_table(files[k], columns=have, page_checksum_verification=integrity.read_checks())
         except (OSError, pa.ArrowException) as e:
             raise integrity.damaged(files[k], f"cannot read it: {e}", version.path) from None
     nd, ed = tabs["nodes"], tabs["edges"]

@@ -207,8 +207,9 @@ def clear_cache() -> None:
 
 
 # -- checked reads ---------------------------------------------------------------------------
-#: set to ``0`` to read published files without comparing them to the manifest's checksums
-#: (for measuring what the checks cost; never in production)
+#: set to ``0`` to turn the checks off: published files read without comparing them to the
+#: manifest's checksums, Parquet pages written and read without CRCs (only for measuring what
+#: the checks cost; never in production)
 READ_CHECKS_ENV = "BSDPIPE_READ_CHECKS"
 MANIFEST_CHECKSUM = "manifest_checksum"
 #: levels above a file that may hold its version's manifest (routes/length=N/bucket=B/part)
@@ -220,7 +221,7 @@ _vlock = threading.Lock()
 
 
 def read_checks() -> bool:
-    """Whether reads of published files are checked (default yes)."""
+    """Whether the checks are on (default yes; see ``READ_CHECKS_ENV``)."""
     return os.environ.get(READ_CHECKS_ENV, "1") != "0"
 
 
@@ -232,9 +233,11 @@ def damaged(path: str | Path, what: str, version_path: str | Path | None = None
             ) -> WarehouseError:
     """The one error every checked read raises on a damaged file."""
     vp = Path(version_path) if version_path is not None else Path(path).parent
-    return WarehouseError(
+    e = WarehouseError(
         f"{path}: damaged ({what}); run {_city_hint(vp)} to list the damaged files, then "
         f"rebuild the city with `bsdpipe build --city {vp.parent.name} --force`.")
+    e.what = what
+    return e
 
 
 def manifest_digest(m: dict[str, Any]) -> str:

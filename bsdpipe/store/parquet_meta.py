@@ -174,8 +174,10 @@ def write_table(table: pa.Table, path: str | Path, kind: str, *, source: dict[st
                 **write_kwargs: Any) -> None:
     """``pyarrow.parquet.write_table`` with the file metadata (default compression zstd, page
     checksums on: readers verify them with ``page_checksum_verification=True``)."""
+    from bsdpipe.store import integrity
+
     write_kwargs.setdefault("compression", "zstd")
-    write_kwargs.setdefault("write_page_checksum", True)
+    write_kwargs.setdefault("write_page_checksum", integrity.read_checks())
     pq.write_table(with_file_metadata(table, path, kind, source=source, extra=extra,
                                       manifest=manifest), path, **write_kwargs)
 

@@ -34,7 +34,7 @@ from bsdpipe.stages.routes.pack import (
     check_max_len,
     n_buckets_for,
 )
-from bsdpipe.store import layout, parquet_meta
+from bsdpipe.store import integrity, layout, parquet_meta
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
     GraphArrays,
     decode,
@@ -205,7 +205,8 @@ def writer_kwargs(rc: RouteConfig) -> dict[str, Any]:
               for c in COLUMNS}
     # page CRCs: every pyarrow reader verifies them (page_checksum_verification=True)
     return {"compression": "zstd", "compression_level": levels, "use_dictionary": False,
-            "write_statistics": ["tp", "start"], "write_page_checksum": True}
+            "write_statistics": ["tp", "start"],
+            "write_page_checksum": integrity.read_checks()}
 
 
 def sort_rows(tp: np.ndarray, st: np.ndarray, pth: np.ndarray, idx: np.ndarray | None,
