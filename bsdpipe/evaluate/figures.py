@@ -18,7 +18,7 @@ import numpy as np
 
 from bsdpipe.evaluate.inputs import route_turns
 from bsdpipe.evaluate.metrics import BOUNDS
-from bsdpipe.store import layout
+from bsdpipe.store import integrity, layout
 
 if TYPE_CHECKING:  # pragma: no cover
     from bsdpipe.evaluate.results import EvalInputs, EvalResult
@@ -153,6 +153,7 @@ def _map_layers(version: Any):
     out = []
     for name in ("roads", "buildings"):
         p = version.stage_path("map") / f"{name}.parquet"
+        integrity.check_read(p)
         if not p.is_file():
             out.append(None)
             continue

@@ -104,6 +104,10 @@ _KEY = ["way_id", "u", "v", "length_mm", "k", "i"]
 
 def location_keys(version: Version) -> pl.DataFrame:
     """location_id and its structural key (module docstring) for a version's graph."""
+    from bsdpipe.store import integrity
+
+    integrity.check_read(layout.graph_file(version.stage_path("graph"), "locations"),
+                         version.stage_path("map") / "roads.parquet")
     locs = pl.read_parquet(layout.graph_file(version.stage_path("graph"), "locations"),
                            columns=["location_id", "segment_id", "way_id"])
     roads = pl.from_arrow(pq.read_table(version.stage_path("map") / "roads.parquet",
@@ -335,6 +339,9 @@ def _read_columns(files: list[Path]) -> list[list[np.ndarray]]:
     """The six columns of each file, decoded in this thread (``pq.read_table`` would decode
     in the dataset scanner's own threads: ~20 % more CPU, most of it not in this thread's
     time)."""
+    from bsdpipe.store import integrity
+
+    integrity.check_read(*files)
     out = []
     for f in files:
         t = pq.ParquetFile(f).read(columns=list(COLS), use_threads=False)

@@ -26,7 +26,7 @@ from bsdpipe.stages.incremental import (
     match_nodes,
 )
 from bsdpipe.stages.routes import check_max_len, graph_for, routes_info
-from bsdpipe.store import layout
+from bsdpipe.store import integrity, layout
 from bsdpipe.store.graph_io import load_graph_arrays
 from bsdpipe.store.warehouse import Version
 
@@ -192,6 +192,7 @@ class BaseRows:
         parts = []
         for b in olds:
             for f in layout.length_files(self.root, length, b):
+                integrity.check_read(f)  # the base version's file, against its record
                 t = pq.read_table(f, columns=list(self.COLS))
                 arr = [np.ascontiguousarray(t.column(c).to_numpy()) for c in self.COLS]
                 del t

@@ -71,6 +71,9 @@ def _segment_layer(version: Any, ga: GraphArrays, rule, columns: list[str]) -> n
 
     lf = layout.graph_file(version.stage_path("graph"), "locations")
     rf = version.stage_path("map") / "roads.parquet"
+    from bsdpipe.store import integrity
+
+    integrity.check_read(lf, rf)
     for f in (lf, rf):
         if not f.is_file():
             raise WarehouseError(f"{f}: missing; the road layer needs a full build (map and "

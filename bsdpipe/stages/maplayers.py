@@ -77,7 +77,10 @@ def _features(source: str) -> Features:
 def _locations(version: Any):
     import polars as pl
 
+    from bsdpipe.store import integrity
+
     lf = layout.graph_file(version.stage_path("graph"), "locations")
+    integrity.check_read(lf)
     if not lf.is_file():
         raise WarehouseError(f"{lf}: missing; the map layers need the graph stage.")
     return pl.read_parquet(lf, columns=["location_id", "x_m", "y_m", "segment_id", "way_id"]
@@ -143,6 +146,9 @@ def lanes_band(version: Any, ga: GraphArrays) -> np.ndarray:
 
     f, _ = _source_features(version)
     locs = _locations(version)
+    from bsdpipe.store import integrity
+
+    integrity.check_read(version.stage_path("map") / "roads.parquet")
     roads = pl.read_parquet(version.stage_path("map") / "roads.parquet",
                             columns=["segment_id", "oneway"])
     j = locs.join(roads, on="segment_id", how="left")
@@ -159,6 +165,9 @@ def building_heights(version: Any) -> tuple[np.ndarray, list]:
     import polars as pl
     import shapely
 
+    from bsdpipe.store import integrity
+
+    integrity.check_read(version.stage_path("map") / "buildings.parquet")
     b = pl.read_parquet(version.stage_path("map") / "buildings.parquet",
                         columns=["height_m", "levels", "geometry"])
     h = b["height_m"].to_numpy().astype(float)

@@ -286,18 +286,32 @@ def check_manifest(path: Path, m: dict[str, Any], state: tuple[int, int] | None 
             _manifests_ok.add(key)
 
 
+def load_manifest(path: Path) -> dict[str, Any]:
+    """A version's manifest, parsed and checked against its own checksum; a manifest that is
+    not UTF-8 JSON or does not match is the one damaged-file error (FileNotFoundError when
+    there is none)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            st = os.fstat(f.fileno())
+            m = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise damaged(path, f"not valid UTF-8 JSON: {e}", path.parent) from None
+    if not isinstance(m, dict):
+        raise damaged(path, "not a JSON object", path.parent)
+    check_manifest(path, m, (st.st_size, st.st_mtime_ns))
+    return m
+
+
 def _record(version_path: Path) -> dict[str, Any] | None:
     """The manifest's file record of a version (None when it has none), cached per manifest
-    state; the manifest itself is checked (:meth:`Version.manifest`)."""
-    from bsdpipe.store.warehouse import Version
-
+    state; the manifest itself is checked (:func:`load_manifest`)."""
     mp = version_path / MANIFEST
     st = mp.stat()
     key = (str(mp), st.st_size, st.st_mtime_ns)
     with _vlock:
         if key in _records:
             return _records[key]
-    rec = Version(version_path).manifest().get("files")
+    rec = load_manifest(mp).get("files")
     rec = rec if isinstance(rec, dict) else None
     with _vlock:
         _records[key] = rec

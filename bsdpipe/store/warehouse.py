@@ -97,20 +97,12 @@ class Version:
         from bsdpipe.store import integrity
 
         try:
-            with open(self.manifest_path, encoding="utf-8") as f:
-                st = os.fstat(f.fileno())
-                m = json.load(f)
+            m = integrity.load_manifest(self.manifest_path)
         except FileNotFoundError:
             raise WarehouseError(
                 f"{self.path}: no {MANIFEST}; this is not a warehouse version (or it is "
                 "half-written). Rebuild it with `bsdpipe build`."
             ) from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise integrity.damaged(self.manifest_path, f"not valid UTF-8 JSON: {e}",
-                                    self.path) from None
-        if not isinstance(m, dict):
-            raise integrity.damaged(self.manifest_path, "not a JSON object", self.path)
-        integrity.check_manifest(self.manifest_path, m, (st.st_size, st.st_mtime_ns))
         if m.get("schema_version") != SCHEMA_VERSION:
             raise WarehouseError(
                 f"{self.manifest_path}: schema_version {m.get('schema_version')!r}, this bsdpipe "
