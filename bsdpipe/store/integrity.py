@@ -216,6 +216,7 @@ MANIFEST_CHECKSUM = "manifest_checksum"
 _VERSION_DEPTH = 5
 
 _verified: dict[str, tuple[int, int]] = {}
+_paths_ok: dict[str, tuple[Path, tuple[int, int]]] = {}
 _records: dict[tuple[str, int, int], dict[str, Any] | None] = {}
 _vlock = threading.Lock()
 
@@ -353,38 +354,52 @@ def check_file(version_path: Path, rel: str, rec: dict[str, Any]) -> None:
         _verified[key] = state
 
 
+def _manifest_state(mp: Path) -> tuple[int, int] | None:
+    try:
+        st = mp.stat()
+    except OSError:
+        return None
+    return st.st_size, st.st_mtime_ns
+
+
 def check_read(*paths: str | Path) -> None:
     """Before reading files of a published version: each file (or every recorded file below
     each folder) is compared with the manifest's record. Paths outside a version, versions
-    without a record and unrecorded files (stages added after publishing) are not checked."""
+    without a record and unrecorded files (stages added after publishing) are not checked.
+    A path checked once is not checked again in this process while its manifest is
+    unchanged (one stat)."""
     if not read_checks():
         return
     for path in paths:
         p = Path(path).absolute()
+        key = str(p)
+        with _vlock:
+            seen = _paths_ok.get(key)
+        if seen is not None and _manifest_state(seen[0]) == seen[1]:
+            continue
         is_dir = p.is_dir()
         root = p if is_dir and (p / MANIFEST).is_file() else _version_root(p)
         if root is None:
             continue
+        state = _manifest_state(root / MANIFEST)
         rec = _record(root)
-        if not rec:
-            continue
-        rel = os.path.relpath(p, root).replace(os.sep, "/")
-        if is_dir or not p.exists():
-            prefix = "" if rel == "." else rel.rstrip("/") + "/"
-            rels = [r for r in rec if r.startswith(prefix)]
-            if not is_dir and rel not in rec:
-                continue  # an unrecorded path that does not exist: the reader reports it
-            rels = rels if is_dir else [rel]
-        else:
-            if rel not in rec:
-                continue
-            rels = [rel]
-        for r in sorted(rels):
-            check_file(root, r, rec)
+        if rec:
+            rel = os.path.relpath(p, root).replace(os.sep, "/")
+            if is_dir:
+                prefix = "" if rel == "." else rel.rstrip("/") + "/"
+                rels = [r for r in rec if r.startswith(prefix)]
+            else:  # a file (or a recorded file that is gone: reported missing)
+                rels = [rel] if rel in rec else []
+            for r in sorted(rels):
+                check_file(root, r, rec)
+        if state is not None and (is_dir or p.exists()):
+            with _vlock:
+                _paths_ok[key] = (root / MANIFEST, state)
 
 
 def clear_read_cache() -> None:
     with _vlock:
         _verified.clear()
+        _paths_ok.clear()
         _records.clear()
         _manifests_ok.clear()
