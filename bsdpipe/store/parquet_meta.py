@@ -103,7 +103,7 @@ def find_manifest(path: str | Path, levels: int = 4) -> dict[str, Any] | None:
         if f.is_file():
             try:
                 m = json.loads(f.read_text())
-            except (OSError, json.JSONDecodeError):
+            except (OSError, ValueError):  # unreadable, not JSON, not UTF-8
                 return None
             return m if isinstance(m, dict) and "schema_version" in m else None
     return None
