@@ -115,6 +115,7 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
     c = wh.city(city)
     with c.lock("build", wait=wait):
+        c.prune(keep)  # versions beyond keep left by a kill between publishing and pruning
         if not c.has_current():
             raise WarehouseError(f"city {city!r} has no published version under {wh.root}: an "
                                  f"incremental build starts from one; run `bsdpipe build "
