@@ -385,14 +385,28 @@ def estimates_tables(version: Version) -> dict[str, Path]:
     return out
 
 
-def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] | None = None) -> list[str]:
-    """``CREATE VIEW`` statements for the stages present in ``version`` (for the shell too)."""
+#: the views (and table macros) over each stage's files
+STAGE_VIEWS = {"graph": ("locations", "nodes", "edges", "route_csr", "route_nodes"),
+               "map": ("junctions", "roads", "buildings"), "routes": ("routes",)}
+
+
+def stages_named(sql: str) -> set[str]:
+    """The stages whose views a SQL text names (what :func:`connect` checks for it)."""
+    words = set(re.findall(r"[a-z_][a-z0-9_]*", sql.lower()))
+    return {s for s, views in STAGE_VIEWS.items() if words & set(views)}
+
+
+def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] | None = None,
+                    check: set[str] | None = None) -> list[str]:
+    """``CREATE VIEW`` statements for the stages present in ``version`` (for the shell too).
+    DuckDB reads the files without verifying them, so the files of the stages in ``check``
+    (default: graph, map and routes) are compared with the manifest first."""
     from bsdpipe.store import integrity
 
+    check = set(STAGE_VIEWS) if check is None else check
     stmts: list[str] = []
     g = version.stage_path("graph")
-    # DuckDB reads the files without checking them: each is compared with the manifest first
-    integrity.check_read(g, version.stage_path("map"))
+    integrity.check_read(*(version.stage_path(s) for s in ("graph", "map") if s in check))
     for name in ("locations", "nodes", "edges"):
         if (g / f"{name}.parquet").is_file():
             stmts.append(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM read_parquet({_lit(g / f'{name}.parquet')});")
@@ -404,7 +418,8 @@ def view_statements(version: Version, extra_estimates: Mapping[str, str | Path] 
     if r.is_dir():
         integrity.check_routes(version.path, version.manifest(),
                                version.manifest_path.stat().st_mtime_ns)
-        integrity.check_read(r)
+        if "routes" in check:
+            integrity.check_read(r)
     if layout.has_route_files(r):
         pattern = layout.all_routes_glob(r)
         stmts.append(
@@ -477,16 +492,22 @@ def resolve_version(version: Version | str | Path | None = None, *, warehouse: s
 
 
 def connect(version: Version, extra_estimates: Mapping[str, str | Path] | None = None,
-            threads: int | None = None) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with the version's views defined."""
+            threads: int | None = None, check: set[str] | None = None
+            ) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with the version's views defined; the files of the
+    stages in ``check`` (default all: see :func:`view_statements`) are checked first."""
+    from bsdpipe.store import integrity
+
     con = duckdb.connect(":memory:")
     if threads:
         con.execute(f"SET threads = {int(threads)}")
-    for s in view_statements(version, extra_estimates):
+    for s in view_statements(version, extra_estimates, check):
         try:
             con.execute(s)
         except duckdb.Error as e:
             con.close()
+            # a view reads its files' footers: an unchecked damaged file is reported as such
+            integrity.check_read(*(version.stage_path(st) for st in STAGE_VIEWS))
             raise SchemaError(f"{version.path}: cannot define a view ({e}); the stage's Parquet "
                               "does not have the columns of docs/CONTRACTS.md. Rebuild the stage "
                               "or fix the estimates table (node_id, bsd).") from None
@@ -544,7 +565,7 @@ def run_sql(name_or_file: str | Path, version: Version | str | Path,
     v = resolve_version(version)
     shown, bound = bind_params(q, params)
     own = con is None
-    con = connect(v, extra_estimates) if own else con
+    con = connect(v, extra_estimates, check=stages_named(q.sql)) if own else con
     try:
         _check_estimates(q, shown, con, v)
         table = _execute(q, con, bound, v)

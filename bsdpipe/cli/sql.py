@@ -170,19 +170,19 @@ def sql_render(result: dict[str, Any]) -> str:
 def shell_handler(args: argparse.Namespace) -> Any:
     import sys
 
-    from bsdpipe.analytics import connect, view_statements
+    from bsdpipe.analytics import connect, stages_named, view_statements
     from bsdpipe.cli._sqlshell import repl, run_script
 
     v = _version(args)
     extra = _kv(args.estimates, "--estimates")
-    stmts = view_statements(v, extra)
     if args.print_init:
-        return {"city": args.city, "version": v.name, "init_sql": stmts}
+        return {"city": args.city, "version": v.name, "init_sql": view_statements(v, extra)}
     piped = args.sql_command is not None or not sys.stdin.isatty()
     if piped and not args.python:
-        # SQL from -c or standard input, run in-process by the installed duckdb package
+        # SQL from -c or standard input, run in-process by the installed duckdb package;
+        # the files of the stages it names are checked first
         text = args.sql_command if args.sql_command is not None else sys.stdin.read()
-        con = connect(v, extra)
+        con = connect(v, extra, check=stages_named(text))
         try:
             errors = run_script(con, text, sys.stdout, sys.stderr, args.mode)
         finally:
@@ -193,6 +193,7 @@ def shell_handler(args: argparse.Namespace) -> Any:
         return None
     exe = shutil.which("duckdb")
     if exe and not args.python and not args.builtin:
+        stmts = view_statements(v, extra)
         with tempfile.NamedTemporaryFile("w", suffix=".sql", delete=False) as f:
             f.write("\n".join(stmts) + "\n")
             init = f.name
