@@ -44,11 +44,17 @@ EARTH_RADIUS_M = 6_371_008.8
 
 
 def _read(version: Version, stage: str, name: str) -> pa.Table:
+    from bsdpipe.store import integrity
+
     f = version.stage_path(stage) / f"{name}.parquet"
+    integrity.check_read(f)
     if not f.is_file():
         raise WarehouseError(f"{version.path}: no {stage}/{name}.parquet; build the city first "
                              "(`bsdpipe build --city ...`).")
-    t = pq.read_table(f)
+    try:
+        t = pq.read_table(f, page_checksum_verification=integrity.read_checks())
+    except (OSError, pa.ArrowException) as e:
+        raise integrity.damaged(f, f"cannot read it: {e}", version.path) from None
     return t.replace_schema_metadata(None)
 
 

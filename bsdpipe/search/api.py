@@ -106,7 +106,10 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
             compiled = False
             if tp is not None and stage.n_buckets(n) > 1:
                 bucket = bucket_for(tp, stage.n_buckets(n))
-        start, path, ham = load_index(stage, n, bucket).query(q, tp, k, compiled)
+        # the kernels hold k results: k is capped by the routes there are (a huge k must
+        # not allocate them)
+        start, path, ham = load_index(stage, n, bucket).query(
+            q, tp, min(k, max(1, stage.rows(n))), compiled)
     return result_frame(stage, n, start, path, ham, compiled)
 
 

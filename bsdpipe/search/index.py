@@ -51,6 +51,7 @@ from bsdpipe.search.fastscan import (
     scan_run,
     scan_run_group,
 )
+from bsdpipe.store import integrity
 
 log = logging.getLogger(__name__)
 
@@ -502,10 +503,10 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     counts: dict[int, int] = {}
     for f in files:  # row counts from the footers; the rows are read one bucket at a time
         try:
-            meta = pq.ParquetFile(f)
+            meta = pq.ParquetFile(f, page_checksum_verification=integrity.read_checks())
             schema = meta.schema_arrow
         except (OSError, ValueError) as e:
-            raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the city.") from None
+            raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
         bad = [f"{c}: {schema.field(c).type} (want {_ROUTE_TYPES[c]})" for c in cols
                if schema.get_field_index(c) < 0 or str(schema.field(c).type) != _ROUTE_TYPES[c]]
         if bad:
@@ -522,10 +523,11 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
         out = []
         for f in by_bucket[b]:
             try:
-                out.append(pq.ParquetFile(f).read(columns=cols))  # not read_table: no pyarrow.dataset import
+                out.append(pq.ParquetFile(  # not read_table: no pyarrow.dataset import
+                    f, page_checksum_verification=integrity.read_checks()).read(columns=cols))
             except (OSError, ValueError) as e:
-                raise WarehouseError(f"{f}: unreadable route file ({e}); rebuild the "
-                                     f"city.") from None
+                raise integrity.damaged(f, f"unreadable route file: {e}",
+                                        stage.version.path) from None
         return out
 
     ix = fill_index(n, stage.n_buckets(n), counts, read)

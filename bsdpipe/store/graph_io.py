@@ -375,6 +375,9 @@ def load_graph_arrays(version: Any) -> GraphArrays:
     with _lock:
         if key is not None and key in _cache:
             return _cache[key]
+    from bsdpipe.store import integrity
+
+    integrity.check_read(folder)  # every file of a published graph stage, against its record
     missing = [str(p) for k, p in files.items() if k != "locations" and not p.is_file()]
     if missing:
         raise WarehouseError(f"{version.path}: graph stage incomplete, missing {missing}; run "
@@ -390,10 +393,10 @@ def load_graph_arrays(version: Any) -> GraphArrays:
             schema = pq.read_schema(files[k])
             require_columns(schema, cols, str(files[k]))
             have = [c for c in (*cols, *optional) if c in schema.names]
-            tabs[k] = pq.ParquetFile(files[k]).read(columns=have)  # no pyarrow.dataset import
+            tabs[k] = pq.ParquetFile(  # no pyarrow.dataset import
+                files[k], page_checksum_verification=integrity.read_checks()).read(columns=have)
         except (OSError, pa.ArrowException) as e:
-            raise WarehouseError(f"{files[k]}: cannot read ({e}); rebuild the city's graph "
-                                 "stage.") from None
+            raise integrity.damaged(files[k], f"cannot read it: {e}", version.path) from None
     nd, ed = tabs["nodes"], tabs["edges"]
     nd_np = {c: column_numpy(nd.column(c)) for c in nd.column_names}
     ed_np = {c: column_numpy(ed.column(c)) for c in ("src", "dst", "turn")}

@@ -103,7 +103,7 @@ def find_manifest(path: str | Path, levels: int = 4) -> dict[str, Any] | None:
         if f.is_file():
             try:
                 m = json.loads(f.read_text())
-            except (OSError, json.JSONDecodeError):
+            except (OSError, ValueError):  # unreadable, not JSON, not UTF-8
                 return None
             return m if isinstance(m, dict) and "schema_version" in m else None
     return None
@@ -172,8 +172,12 @@ def with_file_metadata(obj: pa.Table | pa.Schema, path: str | Path, kind: str, *
 def write_table(table: pa.Table, path: str | Path, kind: str, *, source: dict[str, Any] | None = None,
                 extra: dict[str, Any] | None = None, manifest: dict[str, Any] | None = None,
                 **write_kwargs: Any) -> None:
-    """``pyarrow.parquet.write_table`` with the file metadata (default compression zstd)."""
+    """``pyarrow.parquet.write_table`` with the file metadata (default compression zstd, page
+    checksums on: readers verify them with ``page_checksum_verification=True``)."""
+    from bsdpipe.store import integrity
+
     write_kwargs.setdefault("compression", "zstd")
+    write_kwargs.setdefault("write_page_checksum", integrity.read_checks())
     pq.write_table(with_file_metadata(table, path, kind, source=source, extra=extra,
                                       manifest=manifest), path, **write_kwargs)
 

@@ -94,16 +94,15 @@ class Version:
         return self.path / MANIFEST
 
     def manifest(self) -> dict[str, Any]:
+        from bsdpipe.store import integrity
+
         try:
-            with open(self.manifest_path) as f:
-                m = json.load(f)
+            m = integrity.load_manifest(self.manifest_path)
         except FileNotFoundError:
             raise WarehouseError(
                 f"{self.path}: no {MANIFEST}; this is not a warehouse version (or it is "
                 "half-written). Rebuild it with `bsdpipe build`."
             ) from None
-        except json.JSONDecodeError as e:
-            raise WarehouseError(f"{self.manifest_path}: corrupt JSON ({e}); rebuild the city.") from None
         if m.get("schema_version") != SCHEMA_VERSION:
             raise WarehouseError(
                 f"{self.manifest_path}: schema_version {m.get('schema_version')!r}, this bsdpipe "
@@ -120,7 +119,9 @@ class Version:
             else:
                 m[k] = v
         m["updated"] = now_iso()
-        _write_json_atomic(self.manifest_path, m)
+        from bsdpipe.store import integrity
+
+        _write_json_atomic(self.manifest_path, integrity.seal(m))
         return m
 
     # -- stages -------------------------------------------------------------------------
