@@ -56,7 +56,7 @@ def test_huge_k_is_capped_by_the_routes_there_are(root, capsys):
     every = search(v, bsd, k=10**9)
     rows = v.manifest()["stages"]["routes"]["lengths"]["5"]["rows"]
     assert every.height == rows
-    assert every.head(7).equals(search(v, bsd, k=7))
+    assert every.head(7).equals(search(v, bsd, k=7).frame)
     assert search(v, bsd, k=10**9, engine="duckdb")["hamming"].to_list() == \
         every["hamming"].to_list()
 
