@@ -34,7 +34,8 @@ def common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress at debug level")
     parser.add_argument("-q", "--quiet", action="store_true",
-                        help="only warnings and errors on stderr, no progress display")
+                        help="only warnings and errors on stderr, no progress display; on "
+                        "stdout a one-line summary (commands that have one) instead of tables")
     parser.add_argument("--log-format", choices=("text", "json"), default="text",
                         help="stderr log lines as text (default) or one JSON object per line")
     return parser
@@ -54,6 +55,14 @@ def _default_render(result: Any) -> str:
     return json.dumps(result, indent=2, default=str)
 
 
+def _quiet_text(render: Callable[..., str] | None, result: Any) -> str | None:
+    import inspect
+
+    if render is not None and "quiet" in inspect.signature(render).parameters:
+        return render(result, quiet=True)
+    return None
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a one-line usage error (exit status 2), like the library's errors."""
 
@@ -71,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version",
                         version=f"bsdpipe {package_version()} (Python {sys.version.split()[0]})")
+    parser.add_argument("-q", "--quiet", dest="quiet_top", action="store_true",
+                        help="as -q after the command: warnings and errors only, no tables")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     pkg = importlib.import_module(__name__)
     for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
@@ -90,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     from bsdpipe.cli._output import configure
 
+    args.quiet = args.quiet or args.quiet_top
     configure(args.verbose, args.quiet, args.log_format)
     try:
         result = args._handler(args)
@@ -118,6 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.json:
             print(json.dumps(to_jsonable(result, strict=True), indent=2, default=str, allow_nan=False))
+        elif args.quiet:  # a command's one-line summary if it has one, else nothing
+            line = _quiet_text(args.render_build, result)
+            if line:
+                print(line)
         else:
             print((args.render_build or _default_render)(result))
     except BrokenPipeError:

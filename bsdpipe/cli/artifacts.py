@@ -31,16 +31,21 @@ def _group(sub, name: str, help: str, actions: str):
 # -- models --------------------------------------------------------------------------------
 def models_list(args) -> dict[str, Any]:
     from bsdpipe.store.artifacts import staleness
-    from bsdpipe.vision.models import BEST, best_model, list_models
+    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.vision.models import BEST, best_model, list_models, warehouse_models
 
-    v = _version(args)
-    models = list_models(v)
+    if args.city is None:  # every city of the warehouse
+        found = [(c, v, {**m, "_city": c}) for c, v, m in warehouse_models(Warehouse(args.warehouse))]
+    else:
+        v = _version(args)
+        found = [(args.city, v, {**m, "_city": args.city}) for m in list_models(v)]
+    models = [m for _, _, m in found]
     best = best_model(models)
     rows = []
-    for m in models:
+    for (city, v, m) in found:
         info = m.get("info") or {}
         stale = None if m.get("legacy") else staleness(m, v, f"model {m['name']!r}")
-        rows.append({"name": m["name"], "path": m["path"], "legacy": bool(m.get("legacy")),
+        rows.append({"city": city, "name": m["name"], "path": m["path"], "legacy": bool(m.get("legacy")),
                      "made_on": (m.get("origin") or {}).get("version"),
                      "created": m.get("created"), "arch": info.get("arch"),
                      "input_size": info.get("input_size"),
@@ -50,9 +55,10 @@ def models_list(args) -> dict[str, Any]:
                      "held_out_balanced_accuracy": info.get("held_out_balanced_accuracy"),
                      "test_balanced_accuracy": info.get("test_balanced_accuracy"),
                      "software": info.get("software"), "stale": stale,
-                     "best": best is not None and m["name"] == best["name"]})
-    return {"city": args.city, "version": v.name, "models": rows,
+                     "best": best is not None and m is best})
+    return {"city": args.city, "version": v.name if args.city else None, "models": rows,
             "best": best["name"] if best else None,
+            "best_city": best["_city"] if best else None,
             "best_rule": f"`--model {BEST}`: highest held-out balanced accuracy (mean of the "
                          "JUNC and BGAP balanced test accuracies on the held-out test city); "
                          "ties: newest, then name"}
@@ -63,13 +69,16 @@ def _acc(x) -> str:
 
 
 def models_render(r: dict[str, Any]) -> str:
+    where = r["city"] or "warehouse"
     if not r["models"]:
-        return f"{r['city']}: no trained models (train one with `bsdpipe train`)."
-    lines = [f"{r['city']} ({r['version']}): {len(r['models'])} model(s); best = {r['best']}",
-             f"  {'name':<24} {'arch':<8} {'px':>4} {'held-out':>8}  {'made on':<8} train cities"]
+        return f"{where}: no trained models (train one with `bsdpipe train`)."
+    head = f"{r['city']} ({r['version']})" if r["city"] else "warehouse (every city)"
+    lines = [f"{head}: {len(r['models'])} model(s); best = {r['best_city']}/{r['best']}",
+             f"  {'city/name':<32} {'arch':<8} {'px':>4} {'held-out':>8}  {'made on':<8} "
+             "train cities"]
     for m in r["models"]:
         mark = "*" if m["best"] else " "
-        lines.append(f"{mark} {m['name']:<24} {str(m['arch']):<8} {str(m['input_size']):>4} "
+        lines.append(f"{mark} {m['city'] + '/' + m['name']:<32} {str(m['arch']):<8} {str(m['input_size']):>4} "
                      f"{_acc(m['held_out_balanced_accuracy']):>8}  {str(m['made_on']):<8} "
                      f"{','.join(m['train_cities'] or [])}"
                      + (" (legacy, in version)" if m["legacy"] else "")
@@ -133,7 +142,8 @@ def register(sub) -> None:
     p = command(msub, "list", models_list, "list a city's trained models with their metadata "
                 "(architecture, input size, training cities and versions, held-out accuracy, "
                 "torch / bsdpipe versions) and which one `--model best` picks", models_render)
-    p.add_argument("--city", required=True)
+    p.add_argument("--city", help="only this city's models (default: every city of the "
+                   "warehouse; `--model NAME` finds a model in any of them)")
 
     esub = _group(sub, "estimates", "a city's estimates tables (named artifacts)",
                   "`import FILE` or `list`")

@@ -24,8 +24,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,8 +109,10 @@ def perspective_view_maps(width: int, height: int, img_hfov_deg: float, size: in
 
 
 def capture_views(img: np.ndarray, cap: Capture, cfg: LocateConfig,
-                  crop_hfov_deg: float = 90.0) -> tuple[np.ndarray, np.ndarray]:
-    """(4, S, S, 3) BGR crops in VIEWS order and (4,) bool: the view is seen."""
+                  crop_hfov_deg: float = 90.0, cache: dict | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(4, S, S, 3) BGR crops in VIEWS order and (4,) bool: the view is seen. ``cache``
+    (a dict kept by the caller) holds the remap maps of the geometries already seen."""
     h, w = img.shape[:2]
     s = cfg.crop_size
     head = cap.heading_deg if cap.heading_deg is not None else 0.0
@@ -121,28 +121,69 @@ def capture_views(img: np.ndarray, cap: Capture, cfg: LocateConfig,
     seen = np.zeros(4, bool)
     for k, off in enumerate(VIEW_OFFSETS_DEG):
         rel = float(wrap_signed_deg(head + off - yaw))
+        key = (cap.projection, w, h, s, crop_hfov_deg, rel, cap.pitch_deg, cap.roll_deg,
+               cap.hfov_deg)
+        maps = None if cache is None else cache.get(key)
+        if maps is None:
+            if cap.projection == "panorama":
+                maps = (*panorama_view_maps(w, h, s, crop_hfov_deg, rel, cap.pitch_deg,
+                                            cap.roll_deg), 1.0)
+            else:
+                maps = perspective_view_maps(w, h, float(cap.hfov_deg), s, crop_hfov_deg, rel)
+            if cache is not None:
+                if len(cache) > 512:
+                    cache.clear()
+                cache[key] = maps
+        mx, my, cover = maps
         if cap.projection == "panorama":
-            mx, my = panorama_view_maps(w, h, s, crop_hfov_deg, rel, cap.pitch_deg, cap.roll_deg)
             out[k] = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
             seen[k] = True
-        else:
-            mx, my, cover = perspective_view_maps(w, h, float(cap.hfov_deg), s, crop_hfov_deg, rel)
-            if cover >= cfg.min_coverage:
-                out[k] = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-                seen[k] = True
+        elif cover >= cfg.min_coverage:
+            out[k] = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            seen[k] = True
     return out, seen
 
 
-def decode_image(path: Path, cap: Capture) -> np.ndarray:
+def decode_image(path: Path, cap: Capture, crop_size: int = 227,
+                 crop_hfov_deg: float = 90.0) -> np.ndarray:
+    """Decode one capture (BGR), checked as ingest checks panoramas: signature, the size from
+    the header against the decode limit before any pixel is decoded, completeness, 2:1 for a
+    panorama. A JPEG panorama is decoded at a reduced scale while that keeps the crops' pixel
+    density. Raises ``ValueError`` with the reason (a reject)."""
+    from bsdpipe.vision.panorama import (
+        _REDUCED,
+        MAX_DECODE_PIXELS,
+        BadImage,
+        _check_complete,
+        _header_size,
+        _sniff,
+    )
+
     buf = path.read_bytes()
-    img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+    try:
+        if not buf:
+            raise BadImage("empty file")
+        kind = _sniff(buf)
+        w, h = _header_size(buf, kind)
+        if w <= 0 or h <= 0:
+            raise BadImage(f"bad image size {w} x {h}")
+        if cap.projection == "panorama" and abs(w / h - 2.0) > 0.02:
+            raise BadImage(f"aspect ratio {w}x{h} is not 2:1 (not an equirectangular panorama; "
+                           "give projection=perspective and hfov_deg)")
+        _check_complete(buf, kind)
+        r = 1
+        if kind == "jpeg" and cap.projection == "panorama":
+            need = 360.0 / crop_hfov_deg * crop_size
+            while r < 8 and w / (2 * r) >= need:
+                r *= 2
+        if (w // r) * (h // r) > MAX_DECODE_PIXELS:
+            raise BadImage(f"{w} x {h} pixels is over the limit of {MAX_DECODE_PIXELS:,} "
+                           "decoded pixels; downscale the image (e.g. to 8192 x 4096)")
+    except BadImage as e:
+        raise ValueError(str(e)) from None
+    img = cv2.imdecode(np.frombuffer(buf, np.uint8), _REDUCED[r])
     if img is None:
         raise ValueError("image data could not be decoded (corrupt)")
-    if cap.projection == "panorama":
-        h, w = img.shape[:2]
-        if abs(w / h - 2.0) > 0.02:
-            raise ValueError(f"aspect ratio {w}x{h} is not 2:1 (not an equirectangular panorama; "
-                             "give projection=perspective and hfov_deg)")
     return img
 
 
@@ -165,17 +206,28 @@ class ViewClassifier:
         self.size = int(mj["input_size"])
         self.meta = {"junc": mj, "bgap": mb}
 
-    def probs(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    def probs_batch(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
+        """(n, 4) P(bit) of n captures' crops (n, 4, S, S, 3) with their (n, 4) seen flags;
+        every capture's crops go through the nets one capture at a time (4 crops), so a
+        capture's probabilities never depend on the others in the batch."""
         from bsdpipe.vision.classify import predict_proba
 
-        x = np.stack([cv2.resize(c, (self.size, self.size), interpolation=cv2.INTER_AREA)[..., ::-1]
-                      for c in crops_bgr])
-        p = np.full(4, 0.5)
-        if seen[:2].any():
-            p[:2] = predict_proba(self.junc, x[:2])
-        if seen[2:].any():
-            p[2:] = predict_proba(self.bgap, x[2:])
+        n = len(crops_bgr)
+        p = np.full((n, 4), 0.5)
+        for i in range(n):
+            if not seen[i].any():
+                continue
+            x = np.stack([cv2.resize(c, (self.size, self.size),
+                                     interpolation=cv2.INTER_AREA)[..., ::-1]
+                          for c in crops_bgr[i]])
+            if seen[i, :2].any():
+                p[i, :2] = predict_proba(self.junc, x[:2])
+            if seen[i, 2:].any():
+                p[i, 2:] = predict_proba(self.bgap, x[2:])
         return np.where(seen, p, 0.5)
+
+    def probs(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
+        return self.probs_batch(crops_bgr[None], np.asarray(seen)[None])[0]
 
 
 def find_model(version: Any, name: str | None) -> Path:
@@ -190,11 +242,27 @@ def find_model(version: Any, name: str | None) -> Path:
 # filter step by step
 # ---------------------------------------------------------------------------------------
 
-def _filter_step(ff: Any, alpha: np.ndarray, obs: Any) -> tuple[np.ndarray, float]:
-    """``ForwardFilter.step``; a move whose heading change is unknown (a capture without a
-    compass heading) uses every move of the model, unweighted by heading."""
+def _no_heading_filter(ff: Any) -> Any:
+    """The filter of a move whose heading change is unknown (a capture without a compass
+    heading): every move of the model, unweighted by heading or turn; odometry kept. Same
+    states as ``ff``, so its beliefs carry over."""
+    from dataclasses import replace
+
+    from bsdpipe.localise.beyond.fastfilter import FastFilter
+
+    if isinstance(ff, FastFilter):
+        return FastFilter(ff.ga, ff.model, replace(ff.cfg, turn=None, heading=None),
+                          emission=ff.emission)
+    return None
+
+
+def _filter_step(ff: Any, alpha: Any, obs: Any, nohead: Any = None) -> tuple[Any, float]:
+    """``ff.step``; a move whose heading change is unknown uses every move of the model,
+    unweighted by heading (``nohead``: the fast filter's twin from :func:`_no_heading_filter`)."""
     if obs.heading_change is None and obs.sign is None and obs.turn is None:
-        ms, lw = ff._sets["all"], None
+        if nohead is not None:
+            return nohead.step(alpha, obs)
+        ms, lw = ff._sets["all"], None  # the dense ForwardFilter
         sd = ff.cfg.distance_sigma_m
         if sd > 0 and obs.distance_m is not None:
             d = (float(obs.distance_m) - ms.length) / sd
@@ -214,11 +282,208 @@ def _haversine(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
     return 2 * EARTH_R * math.asin(math.sqrt(min(1.0, a)))
 
 
+# ---------------------------------------------------------------------------------------
+# states and the uncertainty radius
+# ---------------------------------------------------------------------------------------
+
+#: per-step states: searching (never localised yet), localised, re-localising (was
+#: localised, the evidence no longer singles out one place: a jump, a wrong fix dropped),
+#: not in this map (the filter ruled out every place of the map twice within RESET_WINDOW
+#: steps: the captures do not fit this city's graph)
+STATES = ("searching", "localised", "re-localising", "not in this map")
+RESET_WINDOW = 10
+RADIUS_LEVEL = 0.95
+RADIUS_FLOOR_M = 5.0
+
+
+def mass_radius(ga: Any, lp: np.ndarray, loc: int, level: float = RADIUS_LEVEL) -> float:
+    """Smallest radius (m) around location ``loc`` that holds ``level`` of the location
+    posterior ``lp`` (the filter's own spread, before calibration)."""
+    nz = np.flatnonzero(lp > 0)
+    if nz.size == 0:
+        return 0.0
+    d = np.hypot(*(ga.loc_xy[nz] - ga.loc_xy[loc]).T)
+    o = np.argsort(d, kind="stable")
+    cum = np.cumsum(lp[nz][o]) / lp[nz].sum()
+    k = int(np.searchsorted(cum, level - 1e-12))
+    return float(d[o][min(k, o.size - 1)])
+
+
+@dataclass(frozen=True)
+class RadiusCalibration:
+    """radius = scale[state] * max(mass radius, floor_m): the scales make the radius hold the
+    truth ``level`` of the time on tuning sequences (a split-conformal quantile per state;
+    states with fewer than ``min_samples`` tuning steps use the pooled scale)."""
+
+    level: float = RADIUS_LEVEL
+    floor_m: float = RADIUS_FLOOR_M
+    scale: dict[str, float] | None = None
+    pooled: float = 1.0
+    samples: dict[str, int] | None = None
+    source: str | None = None
+
+    def radius(self, state: str, mass_r: float) -> float:
+        k = (self.scale or {}).get(state, self.pooled)
+        return float(k * max(mass_r, self.floor_m))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"level": self.level, "floor_m": self.floor_m, "scale": self.scale,
+                "pooled": self.pooled, "samples": self.samples, "source": self.source}
+
+    @classmethod
+    def load(cls, path: str | Path) -> RadiusCalibration:
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+            cal = cls(float(d["level"]), float(d["floor_m"]),
+                      {str(k): float(v) for k, v in (d.get("scale") or {}).items()},
+                      float(d["pooled"]), d.get("samples"), d.get("source"))
+        except FileNotFoundError:
+            raise InputError(f"--radius-calibration {p}: file not found (write one with "
+                             "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(f"--radius-calibration {p}: not a radius calibration "
+                             f"({type(e).__name__}: {e}); write one with `bsdpipe locate "
+                             "--calibrate-radius`.") from None
+        if not (0 < cal.level < 1 and cal.floor_m >= 0 and cal.pooled > 0):
+            raise InputError(f"--radius-calibration {p}: level / floor_m / pooled out of range.")
+        return cal
+
+
+def _conformal_scale(scores: np.ndarray, level: float) -> float:
+    n = scores.size
+    k = min(n, int(math.ceil((n + 1) * level)))
+    return float(np.sort(scores)[k - 1])
+
+
+def fit_radius(results: list[dict[str, Any]], level: float = RADIUS_LEVEL,
+               floor_m: float = RADIUS_FLOOR_M, min_samples: int = 30,
+               source: str | None = None) -> RadiusCalibration:
+    """Scales of :class:`RadiusCalibration` from located tuning sequences with truth."""
+    by: dict[str, list[float]] = {}
+    for r in results:
+        for s in r["steps"]:
+            if s.get("error_m") is None:
+                continue
+            by.setdefault(s["state"], []).append(s["error_m"] / max(s["mass_radius_m"], floor_m))
+    allv = np.array([v for vs in by.values() for v in vs])
+    if allv.size < min_samples:
+        raise InputError(f"radius calibration: {allv.size} steps with truth; need at least "
+                         f"{min_samples} (give --truth for the tuning sequences).")
+    pooled = max(_conformal_scale(allv, level), 1e-6)
+    scale = {st: max(_conformal_scale(np.array(v), level), 1e-6) for st, v in by.items()
+             if len(v) >= min_samples}
+    return RadiusCalibration(level, floor_m, scale, pooled,
+                             {st: len(v) for st, v in by.items()}, source)
+
+
+def radius_coverage(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Share of steps (with truth) whose radius holds the truth, overall and per state."""
+    by: dict[str, list[bool]] = {}
+    for r in results:
+        for s in r["steps"]:
+            if s.get("error_m") is not None:
+                by.setdefault(s["state"], []).append(s["error_m"] <= s["radius_m"])
+    allv = [v for vs in by.values() for v in vs]
+    return {"steps": len(allv), "coverage": round(float(np.mean(allv)), 4) if allv else None,
+            "per_state": {st: {"steps": len(v), "coverage": round(float(np.mean(v)), 4)}
+                          for st, v in sorted(by.items())}}
+
+
+# ---------------------------------------------------------------------------------------
+# one sequence, capture by capture
+# ---------------------------------------------------------------------------------------
+
+class Track:
+    """The filter's state over one sequence: ``push`` one classified capture -> its step."""
+
+    def __init__(self, loc: Locator, truth: list[dict] | None = None):
+        self.loc = loc
+        self.truth = None if truth is None else {str(t.get("capture_id")): t for t in truth}
+        self.alpha: Any = None
+        self.prev: Capture | None = None
+        self.i = 0
+        self.first: int | None = None
+        self.since: int | None = None  # first step of the current localised run
+        self.resets: list[int] = []
+        self.was_localised = False
+
+    def push(self, cap: Capture, p: np.ndarray, seen: str) -> dict[str, Any]:
+        from bsdpipe.localise.beyond.hmm import Observation
+        from bsdpipe.localise.beyond.observation import soft_likelihood, turn_class
+
+        loc = self.loc
+        ga, ff = loc.ga, loc.ff
+        lik = soft_likelihood(np.asarray(p, float)[None])[0]
+        hc = None
+        if self.prev is not None and cap.heading_deg is not None \
+                and self.prev.heading_deg is not None:
+            hc = float(wrap_signed_deg(cap.heading_deg - self.prev.heading_deg))
+        sign = None if hc is None else int(turn_class(hc, ga.turn_threshold_deg, ga.turn_strict))
+        obs = Observation(bsd=None, likelihood=lik, sign=sign,
+                          turn=None if sign is None else sign != 0, heading_change=hc,
+                          distance_m=cap.distance_m if self.i else None)
+        if self.alpha is None:
+            self.alpha = ff.initial(obs)
+        else:
+            new, lz = _filter_step(ff, self.alpha, obs, loc.nohead_filter(obs))
+            if not np.isfinite(lz):
+                self.resets.append(self.i + 1)
+                new = ff.initial(obs)
+            self.alpha = new
+        self.i += 1
+        step = self.i
+        node, lid, conf = ff.best(self.alpha)
+        lp = ff.location_posterior(self.alpha)
+        cands = int((lp >= loc.cfg.candidate_ratio * lp.max()).sum())
+        localised = bool(conf >= ff.cfg.localise_threshold)
+        recent = [s for s in self.resets if s > step - RESET_WINDOW]
+        if localised:
+            state = "localised"
+            if self.since is None:
+                self.since = step
+            if self.first is None:
+                self.first = step
+            self.was_localised = True
+        else:
+            self.since = None
+            if len(recent) >= 2:
+                state = "not in this map"
+            elif self.was_localised:
+                state = "re-localising"
+            else:
+                state = "searching"
+        mr = mass_radius(ga, lp, lid)
+        cal = loc.calibration
+        radius = cal.radius(state, mr) if cal is not None else max(mr, RADIUS_FLOOR_M)
+        heading = None if ga.heading is None else round(float(ga.heading[node]) % 360.0, 1)
+        rec = {"step": step, "capture_id": cap.capture_id, "file": cap.file.name,
+               "node_id": int(node), "location_id": int(lid),
+               "lon": float(ga.loc_lon[lid]), "lat": float(ga.loc_lat[lid]),
+               "heading_deg": heading, "radius_m": round(radius, 1),
+               "mass_radius_m": round(mr, 1),
+               "confidence": round(conf, 4), "localised": localised, "state": state,
+               "localised_once": self.first is not None, "candidates": cands,
+               "heading_change_deg": None if hc is None else round(hc, 1),
+               "views_seen": seen,
+               "p": [round(float(x), 3) for x in p],
+               "bsd": format(int(sum((p[k] >= 0.5) << b for k, b in enumerate((3, 2, 1, 0)))),
+                             "04b")}
+        tr = _truth_for(cap, self.truth)
+        if tr is not None:
+            rec["truth_lon"], rec["truth_lat"] = tr
+            rec["error_m"] = round(_haversine(rec["lon"], rec["lat"], tr[0], tr[1]), 1)
+        self.prev = cap
+        return rec
+
+
 class Locator:
-    """A city's graph + filter + a model: ``run(sequence)`` -> per-step estimates."""
+    """A city's graph + filter + a model: ``run(sequence)`` -> per-step estimates. One
+    locator serves any number of sequences (the model and the map are loaded once)."""
 
     def __init__(self, version: Any, model_dir: str | Path, method: str = DEFAULT_METHOD,
-                 cfg: LocateConfig | None = None, ext_config: Any = None):
+                 cfg: LocateConfig | None = None, ext_config: Any = None,
+                 calibration: RadiusCalibration | None = None):
         from bsdpipe.localise.beyond.observation import ObservationModel
         from bsdpipe.localise.beyond.runner import ExtendedContext
 
@@ -228,113 +493,114 @@ class Locator:
         self.cfg = cfg or LocateConfig()
         self.method = method
         self.version = version
+        self.calibration = calibration
         self.classifier = ViewClassifier(model_dir, self.cfg.threads)
         self.ctx = ExtendedContext.from_version(version, ObservationModel.symmetric(0.75),
                                                 ext_config)
         motion = {"hmm": "signed", "hmm+heading": "heading", "hmm+odometry": "heading"}[method]
         self.ff = self.ctx.forward_filter(motion, odometry=method == "hmm+odometry")
         self.ga = self.ctx.ga
+        self._nohead: Any = None
+        self._maps: dict = {}
 
-    def classify(self, seq: CaptureSequence) -> tuple[list[Capture], np.ndarray, list[dict],
-                                                       list[float]]:
+    def base_map(self) -> Any:
+        """Roads and buildings for ``map.png`` (loaded on first use, then kept)."""
+        if getattr(self, "_base", None) is None:
+            from bsdpipe.vision.locate_outputs import BaseMap
+
+            self._base = BaseMap(self.version)
+        return self._base
+
+    def nohead_filter(self, obs: Any) -> Any:
+        if obs.heading_change is not None or obs.sign is not None or obs.turn is not None:
+            return None
+        if self._nohead is None:
+            self._nohead = _no_heading_filter(self.ff)
+        return self._nohead
+
+    def views(self, cap: Capture) -> tuple[np.ndarray, np.ndarray]:
+        """Decode one capture and cut its views (ValueError / OSError: a reject)."""
+        img = decode_image(cap.file, cap, self.cfg.crop_size)
+        return capture_views(img, cap, self.cfg, cache=self._maps)
+
+    def classify(self, seq: CaptureSequence) -> tuple[list[Capture], np.ndarray, list[str],
+                                                       list[dict], list[float]]:
         """Per-capture probabilities (n, 4); unreadable images become rejects."""
-        caps, probs, rejects, secs = [], [], [], []
-        self.seen: list[str] = []
+        caps, crops, seen, rejects, secs = [], [], [], [], []
         for cap in seq.captures:
             t0 = time.perf_counter()
             try:
-                img = decode_image(cap.file, cap)
-            except (OSError, ValueError) as e:
+                c, s = self.views(cap)
+            except (OSError, ValueError, cv2.error) as e:
                 rejects.append({"capture_id": cap.capture_id, "file": str(cap.file),
                                 "reason": f"unreadable image ({e})"})
                 continue
-            crops, seen = capture_views(img, cap, self.cfg)
-            probs.append(self.classifier.probs(crops, seen))
-            self.seen.append("".join(v for v, ok in zip(VIEWS, seen) if ok))
+            crops.append(c)
+            seen.append(s)
             caps.append(cap)
             secs.append(time.perf_counter() - t0)
-        return caps, np.array(probs).reshape(-1, 4), rejects, secs
+        if not caps:
+            return caps, np.zeros((0, 4)), [], rejects, secs
+        t0 = time.perf_counter()
+        probs = self.classifier.probs_batch(np.stack(crops), np.stack(seen))
+        per = (time.perf_counter() - t0) / len(caps)
+        secs = [s + per for s in secs]
+        seen_s = ["".join(v for v, ok in zip(VIEWS, s) if ok) for s in seen]
+        return caps, probs, seen_s, rejects, secs
 
     def run(self, seq: CaptureSequence, truth: list[dict] | None = None) -> dict[str, Any]:
-        from bsdpipe.localise.beyond.hmm import Observation
-        from bsdpipe.localise.beyond.observation import soft_likelihood, turn_class
-
         t_all = time.perf_counter()
-        caps, probs, rejects, cls_secs = self.classify(seq)
+        caps, probs, seen, rejects, cls_secs = self.classify(seq)
         if not caps:
             raise InputError(f"{seq.source}: no usable capture (all {seq.rows} rejected: "
                              + "; ".join(sorted({r['reason'] for r in seq.rejects + rejects}))
                              + ").")
-        lik = soft_likelihood(probs)
-        ga, ff = self.ga, self.ff
-        tau = ga.turn_threshold_deg
-        steps: list[dict[str, Any]] = []
-        first = None
-        alpha = None
-        resets = 0
-        t_loc = []
+        track = Track(self, truth)
+        steps, t_loc = [], []
         for i, cap in enumerate(caps):
             t0 = time.perf_counter()
-            hc = None
-            if i and cap.heading_deg is not None and caps[i - 1].heading_deg is not None:
-                hc = float(wrap_signed_deg(cap.heading_deg - caps[i - 1].heading_deg))
-            sign = None if hc is None else int(turn_class(hc, tau, ga.turn_strict))
-            obs = Observation(bsd=None, likelihood=lik[i], sign=sign,
-                              turn=None if sign is None else sign != 0, heading_change=hc,
-                              distance_m=cap.distance_m if i else None)
-            if alpha is None:
-                alpha = ff.initial(obs)
-            else:
-                new, lz = _filter_step(ff, alpha, obs)
-                if not np.isfinite(lz):
-                    resets += 1
-                    new = ff.initial(obs)
-                alpha = new
-            node, loc, conf = ff.best(alpha)
-            lp = ff.location_posterior(alpha)
-            cands = int((lp >= self.cfg.candidate_ratio * lp.max()).sum())
-            localised = bool(conf >= ff.cfg.localise_threshold)
-            if localised and first is None:
-                first = i + 1
+            steps.append(track.push(cap, probs[i], seen[i]))
             t_loc.append(time.perf_counter() - t0)
-            rec = {"step": i + 1, "capture_id": cap.capture_id, "file": cap.file.name,
-                   "node_id": node, "location_id": loc,
-                   "lon": float(ga.loc_lon[loc]), "lat": float(ga.loc_lat[loc]),
-                   "confidence": round(conf, 4), "localised": localised,
-                   "localised_once": first is not None, "candidates": cands,
-                   "heading_change_deg": None if hc is None else round(hc, 1),
-                   "views_seen": self.seen[i],
-                   "p": [round(float(x), 3) for x in probs[i]],
-                   "bsd": format(int(sum((probs[i][k] >= 0.5) << b
-                                         for k, b in enumerate((3, 2, 1, 0)))), "04b")}
-            tr = _truth_for(cap, truth, i)
-            if tr is not None:
-                rec["truth_lon"], rec["truth_lat"] = tr
-                rec["error_m"] = round(_haversine(rec["lon"], rec["lat"], tr[0], tr[1]), 1)
-            steps.append(rec)
-        final = steps[-1]
         per_capture = [a + b for a, b in zip(cls_secs, t_loc)]
-        return {
-            "city": self.version.city if hasattr(self.version, "city") else None,
-            "version": getattr(self.version, "name", None) or str(self.version.path.name),
-            "method": self.method, "model": self.classifier.dir.name,
-            "convention": seq.convention, "source": seq.source,
-            "captures": len(caps), "rows": seq.rows,
-            "rejected": len(seq.rejects) + len(rejects), "rejects": seq.rejects + rejects,
-            "notes": seq.notes, "headings": seq.has_headings,
-            "localised_at": first, "final": {k: final.get(k) for k in (
-                "lon", "lat", "confidence", "localised", "candidates", "error_m")},
-            "steps": steps, "filter_resets": resets,
+        res = self.header(seq)
+        res.update({
+            "captures": len(caps), "rejected": len(seq.rejects) + len(rejects),
+            "rejects": seq.rejects + rejects, "headings": seq.has_headings,
+            **summarise(steps, track), "steps": steps,
             "seconds": round(time.perf_counter() - t_all, 3),
-            "seconds_per_capture": round(float(np.median(per_capture)), 4),
-            "credit": CREDIT,
-        }
+            "seconds_per_capture": round(float(np.median(per_capture)), 4)})
+        return res
+
+    def header(self, seq: CaptureSequence) -> dict[str, Any]:
+        v = self.version
+        return {"city": getattr(v, "city", None) or Path(v.path).parent.name,
+                "version": getattr(v, "name", None) or str(v.path.name),
+                "method": self.method, "model": self.classifier.dir.name,
+                "convention": seq.convention, "source": seq.source, "rows": seq.rows,
+                "notes": seq.notes,
+                "radius": ({"calibrated": True, **self.calibration.to_dict()}
+                           if self.calibration is not None else
+                           {"calibrated": False, "level": RADIUS_LEVEL,
+                            "floor_m": RADIUS_FLOOR_M,
+                            "rule": "uncalibrated: the radius holding 95 % of the posterior"}),
+                "credit": CREDIT}
 
 
-def _truth_for(cap: Capture, truth: list[dict] | None, i: int) -> tuple[float, float] | None:
+def summarise(steps: list[dict[str, Any]], track: Track) -> dict[str, Any]:
+    """The end of a sequence: final estimate, state, localised since (the current run of
+    localised steps), localised steps overall, filter resets."""
+    final = steps[-1]
+    loc_steps = [s["step"] for s in steps if s["localised"]]
+    return {"localised_at": track.since, "first_localised": track.first,
+            "localised_steps": len(loc_steps), "filter_resets": len(track.resets),
+            "final": {k: final.get(k) for k in (
+                "lon", "lat", "heading_deg", "radius_m", "confidence", "localised", "state",
+                "candidates", "error_m")}}
+
+
+def _truth_for(cap: Capture, truth: dict[str, dict] | None) -> tuple[float, float] | None:
     if truth is not None:
-        by_id = {str(t.get("capture_id")): t for t in truth}
-        t = by_id.get(cap.capture_id)
+        t = truth.get(cap.capture_id)
         if t is not None:
             return float(t["lon"]), float(t["lat"])
         return None
@@ -344,112 +610,48 @@ def _truth_for(cap: Capture, truth: list[dict] | None, i: int) -> tuple[float, f
 
 
 def read_truth(path: str | Path) -> list[dict]:
+    """A truth table (CSV: capture_id, lon, lat); one clear error for anything else."""
     import polars as pl
 
     p = Path(path)
     if not p.is_file():
         raise InputError(f"--truth {p}: file not found (a CSV of capture_id, lon, lat).")
-    df = pl.read_csv(p)
+    try:
+        df = pl.read_csv(p, infer_schema_length=0)
+    except Exception as e:  # noqa: BLE001 - any parse failure is one input error
+        raise InputError(f"--truth {p}: not a CSV table ({type(e).__name__}); pass a CSV of "
+                         "capture_id, lon, lat.") from None
     need = {"capture_id", "lon", "lat"}
     if not need <= set(df.columns):
-        raise InputError(f"--truth {p}: need columns {sorted(need)}, found {df.columns}.")
-    return df.with_columns(pl.col("capture_id").cast(pl.Utf8)).to_dicts()
-
-
-# ---------------------------------------------------------------------------------------
-# outputs
-# ---------------------------------------------------------------------------------------
-
-def track_geojson(result: dict[str, Any]) -> dict[str, Any]:
-    feats = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": [
-        [s["lon"], s["lat"]] for s in result["steps"]]},
-        "properties": {"kind": "estimated track", "method": result["method"],
-                       "model": result["model"], "credit": CREDIT}}]
-    for s in result["steps"]:
-        props = {k: s.get(k) for k in ("step", "capture_id", "confidence", "localised",
-                                       "candidates", "error_m", "bsd")}
-        feats.append({"type": "Feature", "geometry": {"type": "Point",
-                                                      "coordinates": [s["lon"], s["lat"]]},
-                      "properties": props})
-    return {"type": "FeatureCollection", "features": feats,
-            "properties": {"credit": CREDIT}}
-
-
-def map_figure(result: dict[str, Any], ga: Any, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    lon, lat = ga.loc_lon, ga.loc_lat
-    src = np.repeat(np.arange(len(ga.node_location)), np.diff(ga.indptr))
-    a, b = ga.node_location[src], ga.node_location[ga.dst]
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
-    segs = np.stack([np.c_[lon[a], lat[a]], np.c_[lon[b], lat[b]]], 1)
-    from matplotlib.collections import LineCollection
-
-    ax.add_collection(LineCollection(segs, colors="0.75", linewidths=0.8, zorder=1))
-    st = result["steps"]
-    ex = np.array([[s["lon"], s["lat"]] for s in st])
-    if "truth_lon" in st[-1]:
-        tr = np.array([[s.get("truth_lon", np.nan), s.get("truth_lat", np.nan)] for s in st])
-        ax.plot(tr[:, 0], tr[:, 1], "-", color="tab:green", lw=2.5, label="true track", zorder=2)
-    conf = np.array([s["confidence"] for s in st])
-    sc = ax.scatter(ex[:, 0], ex[:, 1], c=conf, cmap="viridis", vmin=0, vmax=1, s=18, zorder=3,
-                    label="estimate per step")
-    f = result["final"]
-    ax.scatter([f["lon"]], [f["lat"]], marker="*", s=320, c="tab:red", edgecolors="k", zorder=4,
-               label=f"final estimate ({'localised' if f['localised'] else 'not localised'}, "
-                     f"conf {f['confidence']:.2f})")
-    ax.set_aspect(1 / math.cos(math.radians(float(np.nanmean(lat)))))
-    ax.set_xlim(np.nanmin(lon), np.nanmax(lon))
-    ax.set_ylim(np.nanmin(lat), np.nanmax(lat))
-    ax.set_xlabel("longitude")
-    ax.set_ylabel("latitude")
-    err = f.get("error_m")
-    ax.set_title(f"bsdpipe locate: {result.get('city') or ''} {result['captures']} captures, "
-                 f"{result['method']}" + (f", final error {err:.0f} m" if err is not None else ""))
-    fig.colorbar(sc, ax=ax, shrink=0.6, label="confidence")
-    ax.legend(loc="lower left", fontsize=8)
-    ax.text(0.99, 0.01, CREDIT, transform=ax.transAxes, ha="right", va="bottom", fontsize=8,
-            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none"})
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def write_outputs(result: dict[str, Any], ga: Any, out: str | Path) -> dict[str, str]:
-    """track.geojson, map.png, locate.json into ``out`` (written to a temp folder, renamed)."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".tmp-{out.name}-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
-        (tmp / "track.geojson").write_text(json.dumps(track_geojson(result)))
-        map_figure(result, ga, tmp / "map.png")
-        (tmp / "locate.json").write_text(json.dumps(result, indent=1, default=str))
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    os.rename(tmp, out)
-    return {k: str(out / k) for k in ("track.geojson", "map.png", "locate.json")}
+        raise InputError(f"--truth {p}: need columns {sorted(need)}, found {df.columns[:8]} "
+                         "(a CSV of capture_id, lon, lat).")
+    rows = df.select(sorted(need)).to_dicts()
+    for i, r in enumerate(rows):
+        try:
+            lon, lat = float(r["lon"]), float(r["lat"])
+        except (TypeError, ValueError):
+            raise InputError(f"--truth {p}: row {i + 1}: lon / lat {r['lon']!r}, {r['lat']!r} "
+                             "are not numbers.") from None
+        if not (-180 <= lon <= 180 and -90 <= lat <= 90):
+            raise InputError(f"--truth {p}: row {i + 1}: ({lon}, {lat}) is not a lon / lat "
+                             "position.")
+    return rows
 
 
 def locate(version: Any, images: str | Path, model_dir: str | Path,
            method: str = DEFAULT_METHOD, truth: str | Path | None = None,
            convention: str | None = None, hfov_deg: float | None = None,
-           out: str | Path | None = None, cfg: LocateConfig | None = None) -> dict[str, Any]:
+           out: str | Path | None = None, cfg: LocateConfig | None = None,
+           allow_outside: bool = False,
+           calibration: RadiusCalibration | None = None) -> dict[str, Any]:
     """Read a capture sequence, localise it step by step, optionally write outputs."""
+    from bsdpipe.vision.locate_outputs import write_outputs
     from bsdpipe.vision.manifests import read_sequence
 
-    seq = read_sequence(images, convention, hfov_deg)
-    loc = Locator(version, model_dir, method, cfg)
-    res = loc.run(seq, read_truth(truth) if truth else None)
-    res["city"] = getattr(version, "city", None) or Path(version.path).parent.name
+    seq = read_sequence(images, convention, hfov_deg, allow_outside=allow_outside)
+    tr = read_truth(truth) if truth else None
+    loc = Locator(version, model_dir, method, cfg, calibration=calibration)
+    res = loc.run(seq, tr)
     if out is not None:
-        res["outputs"] = write_outputs(res, loc.ga, out)
+        res["outputs"] = write_outputs(res, loc, out)
     return res

@@ -315,18 +315,73 @@ def _find_file(folder: Path, cid: str) -> Path:
     return folder / f"{cid}.jpg"
 
 
-def read_manifest_sequence(path: str | Path, folder: str | Path | None = None,
-                           convention: str | None = None,
-                           default_hfov_deg: float | None = None,
-                           check_files: bool = True) -> CaptureSequence:
-    """Read a manifest table of one of ``CONVENTIONS`` into an ordered capture sequence."""
+#: columns naming the sequence a row belongs to (a dataset of sequences in one manifest)
+SEQUENCE_COLUMNS = ("sequence", "sequence_id", "sequence_key", "route", "route_id")
+
+
+def outside_folder(folder: Path, fname: str) -> bool:
+    """True if manifest path ``fname`` (absolute, or with ``..``) leads outside ``folder``;
+    decided from the text and the folder's real path, before anything is opened."""
+    p = Path(fname)
+    if p.is_absolute():
+        return True
+    root = Path(folder).resolve()
+    target = (root / p).resolve(strict=False)
+    return not (target == root or root in target.parents)
+
+
+def read_manifest_table(path: str | Path) -> pl.DataFrame:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"capture manifest {path} not found; pass a CSV / Parquet / JSON "
                          "table or a folder of images.")
-    folder = Path(folder) if folder is not None else path.parent
     df = _read_table(path)
-    df = df.rename({c: c.strip() for c in df.columns if c != c.strip()})
+    return df.rename({c: c.strip() for c in df.columns if c != c.strip()})
+
+
+def sequence_column(columns: list[str]) -> str | None:
+    return next((c for c in SEQUENCE_COLUMNS if c in columns), None)
+
+
+def read_manifest_sequences(path: str | Path, folder: str | Path | None = None,
+                            convention: str | None = None,
+                            default_hfov_deg: float | None = None,
+                            allow_outside: bool = False) -> dict[str, CaptureSequence]:
+    """A manifest with a sequence column (``SEQUENCE_COLUMNS``) -> one ordered capture
+    sequence per value, in order of first appearance."""
+    path = Path(path)
+    df = read_manifest_table(path)
+    col = sequence_column(df.columns)
+    if col is None:
+        raise InputError(f"capture manifest {path}: no sequence column (one of "
+                         f"{list(SEQUENCE_COLUMNS)}) to split it into sequences.")
+    df = df.with_columns(pl.col(col).fill_null("").str.strip_chars())
+    names = list(dict.fromkeys(df[col].to_list()))
+    out = {}
+    for name in names:
+        if not name or not all(c.isalnum() or c in "-_." for c in name) or name in (".", ".."):
+            raise InputError(f"capture manifest {path}: sequence name {name!r} in column "
+                             f"{col!r}: use letters, digits, '-', '_' or '.' (it names an "
+                             "output folder).")
+        out[name] = read_manifest_sequence(path, folder, convention, default_hfov_deg,
+                                           allow_outside=allow_outside,
+                                           table=df.filter(pl.col(col) == name).drop(col),
+                                           source=f"{path}#{name}")
+    return out
+
+
+def read_manifest_sequence(path: str | Path, folder: str | Path | None = None,
+                           convention: str | None = None,
+                           default_hfov_deg: float | None = None,
+                           check_files: bool = True, allow_outside: bool = False,
+                           table: pl.DataFrame | None = None,
+                           source: str | None = None) -> CaptureSequence:
+    """Read a manifest table of one of ``CONVENTIONS`` into an ordered capture sequence.
+    Image paths must stay inside ``folder`` (default: the manifest's) unless
+    ``allow_outside``; a path outside is a reject, decided before the file is opened."""
+    path = Path(path)
+    folder = Path(folder) if folder is not None else path.parent
+    df = read_manifest_table(path) if table is None else table
     conv = convention or detect_convention(df.columns)
     if conv not in CONVENTIONS:
         raise InputError(f"convention {conv!r}: choose from {list(CONVENTIONS)} or exif.")
@@ -339,7 +394,7 @@ def read_manifest_sequence(path: str | Path, folder: str | Path | None = None,
     if lat_lon_given:
         notes.append("positions in the manifest are used only to report the error, never by "
                      "the localiser")
-    seq = CaptureSequence(conv, str(path), [], rows=df.height, notes=notes)
+    seq = CaptureSequence(conv, source or str(path), [], rows=df.height, notes=notes)
     rows: list[tuple[Any, Capture]] = []
     seen: set[str] = set()
     for r_i, row in enumerate(df.iter_rows(named=True)):
@@ -363,6 +418,10 @@ def read_manifest_sequence(path: str | Path, folder: str | Path | None = None,
             reject("duplicate id (first row kept)")
             continue
         seen.add(cid)
+        if not allow_outside and outside_folder(folder, fname or cid):
+            reject(f"path {fname or cid!r} leads outside the images folder {folder} (not opened; "
+                   "pass --allow-outside-paths to allow it)")
+            continue
         file = (folder / fname) if fname else _find_file(folder, cid)
         try:
             yaw = _num(f.get("yaw"))
@@ -472,17 +531,47 @@ def _finish(seq: CaptureSequence, rows: list[tuple[Any, Capture]]) -> None:
 
 
 def read_sequence(images: str | Path, convention: str | None = None,
-                  default_hfov_deg: float | None = None) -> CaptureSequence:
-    """``images``: a manifest file, or a folder (with a manifest file in it, else EXIF)."""
+                  default_hfov_deg: float | None = None, allow_outside: bool = False,
+                  manifest: str | None = None) -> CaptureSequence:
+    """``images``: a manifest file, or a folder (with a manifest file in it, else EXIF);
+    ``manifest``: the manifest's file name in the folder (default: ``MANIFEST_NAMES``)."""
     p = Path(images)
     if p.is_file():
         return read_manifest_sequence(p, convention=convention,
-                                      default_hfov_deg=default_hfov_deg)
+                                      default_hfov_deg=default_hfov_deg,
+                                      allow_outside=allow_outside)
     if not p.is_dir():
         raise InputError(f"--images {p}: no such folder or manifest file.")
     if convention == "exif":
         return read_exif_folder(p, default_hfov_deg)
+    if manifest is not None:
+        if not (p / manifest).is_file():
+            raise InputError(f"--images {p}: no manifest {manifest!r} in it.")
+        return read_manifest_sequence(p / manifest, p, convention, default_hfov_deg,
+                                      allow_outside=allow_outside)
     for name in MANIFEST_NAMES:
         if (p / name).is_file():
-            return read_manifest_sequence(p / name, p, convention, default_hfov_deg)
+            return read_manifest_sequence(p / name, p, convention, default_hfov_deg,
+                                          allow_outside=allow_outside)
     return read_exif_folder(p, default_hfov_deg)
+
+
+def _has_images(p: Path) -> bool:
+    return any(q.suffix.lower() in IMAGE_SUFFIXES for q in p.iterdir() if q.is_file())
+
+
+def find_dataset(images: str | Path, manifest: str | None = None) -> list[tuple[str, Path]] | None:
+    """``images`` as a dataset: a folder (without a manifest or images of its own) of sequence
+    folders, each with a manifest (``manifest`` or ``MANIFEST_NAMES``) or images ->
+    [(name, folder)] in natural name order; None when ``images`` is one sequence."""
+    p = Path(images)
+    if not p.is_dir():
+        return None
+    names = (manifest,) if manifest else MANIFEST_NAMES
+    if any((p / n).is_file() for n in MANIFEST_NAMES) or _has_images(p):
+        return None
+    subs = [q for q in p.iterdir() if q.is_dir() and not q.name.startswith(".")]
+    seqs = [q for q in subs if any((q / n).is_file() for n in names) or _has_images(q)]
+    if not seqs:
+        return None
+    return [(q.name, q) for q in sorted(seqs, key=lambda q: _natural_key(q.name))]

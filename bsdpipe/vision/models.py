@@ -132,3 +132,53 @@ def find_model(version: Any, name: str | None) -> tuple[Path, dict[str, Any]]:
     entry["stale"] = None if entry.get("legacy") else \
         warn_stale(version, "models", entry["name"], entry)
     return Path(entry["path"]), entry
+
+
+def warehouse_models(warehouse: Any) -> list[tuple[str, Any, dict[str, Any]]]:
+    """Every model of every city of ``warehouse``: [(city, current version, entry)]."""
+    out = []
+    for c in warehouse.cities():
+        try:
+            v = warehouse.current(c)
+        except Exception:  # noqa: BLE001 - a city without a usable version holds no models
+            continue
+        out += [(c, v, m) for m in list_models(v)]
+    return out
+
+
+def resolve_model(warehouse: Any, name: str | None, city: str | None = None,
+                  model_city: str | None = None) -> tuple[Path, dict[str, Any]]:
+    """(folder, entry) of model ``name`` anywhere in ``warehouse``: under ``model_city``
+    when given; else the city ``city``'s model of that name if it has one, else the one
+    city holding it (several: an error naming them). ``best``: the best model of the
+    warehouse (of ``model_city`` when given). No name: the only model of the warehouse."""
+    if model_city:
+        return find_model(warehouse.current(model_city), name)
+    found = warehouse_models(warehouse)
+    if city is not None and name not in (None, BEST):
+        mine = [(c, v, m) for c, v, m in found if c == city and m["name"] == name]
+        if mine:
+            return find_model(mine[0][1], name)
+    listing = sorted(f"{c}/{m['name']}" for c, _, m in found)
+    if name is None:
+        if len(found) != 1:
+            raise InputError(("no trained models in the warehouse" if not found else
+                              f"models {listing}") + "; pass --model NAME (or --model best; "
+                             "`bsdpipe models list`; train one with `bsdpipe train`).")
+        return find_model(found[0][1], found[0][2]["name"])
+    if name == BEST:
+        b = best_model([{**m, "_city": c} for c, _, m in found])
+        if b is None:
+            raise InputError(f"no model with a recorded held-out accuracy in the warehouse "
+                             f"(have {listing or 'none'}); train one with `bsdpipe train`.")
+        v = next(v for c, v, m in found if c == b["_city"] and m["name"] == b["name"])
+        return find_model(v, b["name"])
+    hits = [(c, v) for c, v, m in found if m["name"] == name]
+    if not hits:
+        raise InputError(f"no model {name!r} in the warehouse; have {listing or 'none'} "
+                         "(`bsdpipe models list`; train one with `bsdpipe train`, or pass "
+                         "--model-dir).")
+    if len(hits) > 1:
+        raise InputError(f"model {name!r} is in several cities ({[c for c, _ in hits]}); pass "
+                         "--model-city C.")
+    return find_model(hits[0][1], name)
