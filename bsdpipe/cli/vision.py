@@ -53,8 +53,15 @@ def render_build(args) -> dict[str, Any]:
         w = int(args.size)
         over.update(width=w, height=w // 2)
     cfg = render_preset(args.preset, **over)
+    name = args.set or f"render-{args.preset}"
+    if name == "default":
+        raise InputError("render --set default: 'default' is the name of the unnamed panorama set "
+                         "(ingest-panoramas without --set); choose another name, e.g. "
+                         f"render-{args.preset} (the default).")
+    from bsdpipe.vision.panorama import stage_name
+
+    stage_name(name)  # the same name is the panorama set's: check it before rendering
     v = _version(args)
-    name = args.set or args.preset
     info = render_stage(v, cfg, name=name, n=args.n, workers=args.workers)
     return {"city": args.city, "set": name, "preset": args.preset, "folder": info["folder"],
             "panoramas": info["panoramas"], "size": info["size"],
@@ -84,9 +91,15 @@ def _ingest(args) -> dict[str, Any]:
     if args.rendered is not None:
         folder = v.stage_path(f"renders/{args.rendered}")
         if not folder.is_dir():
-            raise InputError(f"no rendered set {args.rendered!r} in {v.path}; run "
-                             f"`bsdpipe render --city {args.city} --set {args.rendered}` first.")
-        set_name = set_name or f"render-{args.rendered}"
+            have = sorted(p.name for p in v.stage_path("renders").glob("*") if p.is_dir()) \
+                if v.stage_path("renders").is_dir() else []
+            raise InputError(f"no rendered set {args.rendered!r} in {v.path} (have "
+                             f"{have or 'none'}); run `bsdpipe render --city {args.city} --set "
+                             f"{args.rendered}` first.")
+        # one name from render to train; a set rendered as `default` (the unnamed panorama
+        # set's name) is stored as render-default
+        set_name = set_name or (args.rendered if args.rendered != "default" else
+                                "render-default")
     else:
         folder = args.folder
     crop = CropConfig(size=args.crop_size, hfov_deg=args.hfov, workers=args.workers)
@@ -197,7 +210,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                 _render_text)
     p.add_argument("--city", required=True)
     p.add_argument("--preset", default="default", help="difficulty preset: default | hard")
-    p.add_argument("--set", help="name of the rendered set (default: the preset name)")
+    p.add_argument("--set", help="name of the rendered set, kept by ingest-panoramas --rendered "
+                   "and used by train --set (default: render-<preset>, e.g. render-default)")
     p.add_argument("--n", type=int, help="render this many locations (seeded sample; default all)")
     p.add_argument("--seed", type=int, help="render seed (default 0)")
     p.add_argument("--size", type=int, help="panorama width in px (height = width / 2; default 1024)")
@@ -212,8 +226,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--folder", type=Path, help="folder of panoramas (+ manifest.csv)")
     p.add_argument("--rendered", help="ingest the rendered set renders/<SET> of the city")
     p.add_argument("--manifest", type=Path, help="manifest CSV/Parquet (default FOLDER/manifest.csv)")
-    p.add_argument("--set", help="panorama set name: stage panoramas-<set> (default: panoramas; "
-                   "render-<SET> with --rendered)")
+    p.add_argument("--set", help="panorama set name (default: the unnamed set `default`; with "
+                   "--rendered SET: SET, the name render gave it)")
     p.add_argument("--crop-size", type=int, default=227)
     p.add_argument("--hfov", type=float, default=90.0)
     p.add_argument("--max-distance", type=float, default=8.0, help="snap distance tolerance (m)")
@@ -229,7 +243,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                 _train_text)
     p.add_argument("--train-cities", required=True, help="comma-separated, e.g. munich,monaco,nyc")
     p.add_argument("--test-city", required=True)
-    p.add_argument("--set", help="panorama set (e.g. render-default); default: panoramas")
+    p.add_argument("--set", help="panorama set: the name given to render / ingest-panoramas "
+                   "(e.g. render-default); default: the unnamed set `default`")
     p.add_argument("--name", help="model name (default <arch>-<set>)")
     p.add_argument("--arch", choices=["small", "alexnet"])
     p.add_argument("--epochs", type=int)

@@ -17,7 +17,7 @@ from bsdpipe.store.warehouse import Version
 from bsdpipe.view.data import view_data
 from bsdpipe.view.page import render_page
 
-__all__ = ["default_out", "render_page", "view_data", "write_view"]
+__all__ = ["default_out", "render_page", "view_data", "write_locate_view", "write_view"]
 
 
 def default_out(city: str, run: str, route: int) -> Path:
@@ -28,8 +28,20 @@ def write_view(version: Version, run: str, out: str | Path | None = None,
                route: int | None = None, **opts: Any) -> dict[str, Any]:
     """Write the page; returns {out, bytes, route, method, setting, steps, localised_at, ...}."""
     data = view_data(version, run, route, **opts)
-    page = render_page(data)
     out = Path(out) if out is not None else default_out(str(data["city"]), run, data["route"])
+    return _write(data, out, run)
+
+
+def write_locate_view(version: Version, result: dict[str, Any], out: str | Path
+                      ) -> dict[str, Any]:
+    """The page of a ``bsdpipe locate`` run (its ``locate.json`` content)."""
+    from bsdpipe.view.locate import locate_view_data
+
+    return _write(locate_view_data(version, result), Path(out), "locate")
+
+
+def _write(data: dict[str, Any], out: Path, run: str) -> dict[str, Any]:
+    page = render_page(data)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:

@@ -199,7 +199,10 @@ def view_data(version: Version, run: str, route: int | None = None, method: str 
     for row in r.iter_rows(named=True):
         n = int(row["step"])
         best = None
-        if row["best_start"] is not None and row["best_path"] is not None:
+        # the extended methods (forward filters) keep no route key (best_start -1): their
+        # best location is shown without a route line
+        if row["best_start"] is not None and row["best_start"] >= 0 \
+                and row["best_path"] is not None:
             nodes = decode_batch(np.array([row["best_start"]]),
                                  np.array([row["best_path"]], dtype=np.uint64), n, ga.csr)[0]
             best = ga.node_location[nodes].tolist()

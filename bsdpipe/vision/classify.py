@@ -39,7 +39,13 @@ from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import ARCHS, VIEW_BIT, VIEWS, TrainConfig, to_dict
 from bsdpipe.store import parquet_meta
 from bsdpipe.store.layout import ESTIMATES_FILE
-from bsdpipe.vision.panorama import decode_crops, read_crops, read_index, stage_name
+from bsdpipe.vision.panorama import (
+    decode_crops,
+    panorama_dir,
+    read_crops,
+    read_index,
+    stage_name,
+)
 
 log = logging.getLogger(__name__)
 
@@ -308,7 +314,13 @@ def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_c
         raise InputError("train: name at least one training city.")
     wh = Warehouse(warehouse)
     name = name or f"{cfg.arch}-{(set_name or 'panoramas')}"
+    from bsdpipe.store.artifacts import check_name
+
+    check_name("models", name)
     tv = wh.current(test_city)
+    # every check that can fail, before any training: each city's panorama set is there
+    for c in [*train_cities, test_city]:
+        panorama_dir(wh.current(c), set_name)
     rng = np.random.default_rng(cfg.seed)
     S = cfg.size
     result: dict[str, Any] = {"name": name, "arch": cfg.arch, "input_size": S,

@@ -294,6 +294,9 @@ STATES = ("searching", "localised", "re-localising", "not in this map")
 RESET_WINDOW = 10
 RADIUS_LEVEL = 0.95
 RADIUS_FLOOR_M = 5.0
+#: candidate locations kept per step (location id, posterior relative to the best), for the
+#: viewer
+MAX_CANDIDATES_KEPT = 50
 
 
 def mass_radius(ga: Any, lp: np.ndarray, loc: int, level: float = RADIUS_LEVEL) -> float:
@@ -311,9 +314,11 @@ def mass_radius(ga: Any, lp: np.ndarray, loc: int, level: float = RADIUS_LEVEL) 
 
 @dataclass(frozen=True)
 class RadiusCalibration:
-    """radius = scale[state] * max(mass radius, floor_m): the scales make the radius hold the
-    truth ``level`` of the time on tuning sequences (a split-conformal quantile per state;
-    states with fewer than ``min_samples`` tuning steps use the pooled scale)."""
+    """radius = max(floor_m, scale[state] * max(mass radius, floor_m)): the scales make the
+    radius hold the truth ``level`` of the time on tuning sequences (a split-conformal
+    quantile of error / max(mass radius, floor_m) per state; states with fewer than
+    ``min_samples`` tuning steps use the pooled scale). ``floor_m`` is the least radius
+    reported (the filter's localisation radius: closer than that is the same place)."""
 
     level: float = RADIUS_LEVEL
     floor_m: float = RADIUS_FLOOR_M
@@ -324,7 +329,7 @@ class RadiusCalibration:
 
     def radius(self, state: str, mass_r: float) -> float:
         k = (self.scale or {}).get(state, self.pooled)
-        return float(k * max(mass_r, self.floor_m))
+        return float(max(self.floor_m, k * max(mass_r, self.floor_m)))
 
     def to_dict(self) -> dict[str, Any]:
         return {"level": self.level, "floor_m": self.floor_m, "scale": self.scale,
@@ -435,7 +440,9 @@ class Track:
         step = self.i
         node, lid, conf = ff.best(self.alpha)
         lp = ff.location_posterior(self.alpha)
-        cands = int((lp >= loc.cfg.candidate_ratio * lp.max()).sum())
+        keep = np.flatnonzero(lp >= loc.cfg.candidate_ratio * lp.max())
+        cands = int(keep.size)
+        top = keep[np.argsort(-lp[keep], kind="stable")[:MAX_CANDIDATES_KEPT]]
         localised = bool(conf >= ff.cfg.localise_threshold)
         recent = [s for s in self.resets if s > step - RESET_WINDOW]
         if localised:
@@ -465,6 +472,8 @@ class Track:
                "confidence": round(conf, 4), "localised": localised, "state": state,
                "localised_once": self.first is not None, "candidates": cands,
                "heading_change_deg": None if hc is None else round(hc, 1),
+               "candidate_locations": [[int(c), round(float(lp[c] / lp.max()), 3)]
+                                       for c in top],
                "views_seen": seen,
                "p": [round(float(x), 3) for x in p],
                "bsd": format(int(sum((p[k] >= 0.5) << b for k, b in enumerate((3, 2, 1, 0)))),
