@@ -29,7 +29,9 @@ from bsdpipe.cli import main
 TRAIN_BBOX = (-0.1040, 51.5170, -0.1000, 51.5195)
 STEPS = 12
 EST_KEYS = ("lon", "lat", "confidence", "localised", "candidates", "node_id", "p", "bsd",
-            "views_seen", "heading_change_deg")
+            "views_seen", "heading_change_deg", "heading_deg", "radius_m", "state",
+            "candidate_locations")
+STATES = {"searching", "localised", "re-localising", "not in this map"}
 
 
 def _cli(capsys, *argv: str) -> tuple[int, str, str]:
@@ -65,7 +67,7 @@ def case(tmp_path_factory):
                  "--input-size", "32", "--width", "0.5", "--threads", "1"]) == 0
     seq = root / "seq"
     assert main(["render-routes", *wh, "--city", "london-small", "--out", str(seq),
-                 "--routes", "1", "--length", str(STEPS), "--size", "256", "--front-hfov", "90",
+                 "--routes", "3", "--length", str(STEPS), "--size", "256", "--front-hfov", "90",
                  "--seed", "3", "--workers", "1"]) == 0
     return root, seq / "route-000"
 
@@ -133,31 +135,48 @@ def test_locate_json_steps_and_out_files(case, capsys, tmp_path):
         assert s["bsd"] == "".join("1" if p >= 0.5 else "0" for p in s["p"])
         assert (s["heading_change_deg"] is None) == (i == 0)
         assert "error_m" not in s  # no position anywhere: nothing to report
+        assert s["state"] in STATES and (s["state"] == "localised") == s["localised"]
+        assert 0.0 <= s["heading_deg"] < 360.0
+        assert s["radius_m"] >= 5.0 and s["radius_m"] >= s["mass_radius_m"]
+        assert s["candidates"] >= len(s["candidate_locations"]) >= 1
     assert r["final"] == {k: steps[-1].get(k) for k in r["final"]}
     first = next((s["step"] for s in steps if s["localised"]), None)
-    assert r["localised_at"] == first
+    assert r["first_localised"] == first
+    if steps[-1]["localised"]:  # the current run of localised steps
+        since = max(s["step"] for s in steps if not s["localised"]) + 1 \
+            if not all(s["localised"] for s in steps) else 1
+        assert r["localised_at"] == since
+    else:
+        assert r["localised_at"] is None
     assert "OpenStreetMap" in r["credit"]
 
-    # --out: locate.json holds the same steps, a valid GeoJSON track, a readable PNG
-    assert sorted(p.name for p in out.iterdir()) == ["locate.json", "map.png", "track.geojson"]
+    # --out: locate.json holds the same steps; points and lines in separate layers / files
+    assert sorted(p.name for p in out.iterdir()) == [
+        "locate.gpkg", "locate.json", "map.png", "steps.geojson", "track.geojson"]
     assert not list(tmp_path.glob(".tmp-*"))
     saved = json.loads((out / "locate.json").read_text())
     assert saved["steps"] == steps and saved["final"] == r["final"]
-    gj = json.loads((out / "track.geojson").read_text())
     from shapely.geometry import shape
 
-    assert gj["type"] == "FeatureCollection" and "OpenStreetMap" in gj["properties"]["credit"]
-    line, *points = gj["features"]
-    track = shape(line["geometry"])
-    assert track.geom_type == "LineString" and track.is_valid
-    assert np.allclose(np.asarray(track.coords), [[s["lon"], s["lat"]] for s in steps])
-    assert "OpenStreetMap" in line["properties"]["credit"]
-    assert len(points) == STEPS
-    for f, s in zip(points, steps):
+    pts = json.loads((out / "steps.geojson").read_text())
+    assert pts["type"] == "FeatureCollection" and "OpenStreetMap" in pts["properties"]["credit"]
+    assert len(pts["features"]) == STEPS
+    for f, s in zip(pts["features"], steps):
         assert shape(f["geometry"]).geom_type == "Point"
         assert f["geometry"]["coordinates"] == [s["lon"], s["lat"]]
         assert f["properties"]["confidence"] == s["confidence"]
         assert f["properties"]["localised"] == s["localised"]
+        assert f["properties"]["radius_m"] == s["radius_m"]
+    lines = json.loads((out / "track.geojson").read_text())["features"]
+    assert {shape(f["geometry"]).geom_type for f in lines} <= {"LineString"}
+    est = [f for f in lines if f["properties"]["kind"] == "estimated track"]
+    if r["first_localised"] is not None and r["first_localised"] < STEPS:
+        (line,) = est  # the track from the first fix on, never the search before it
+        assert line["properties"]["from_step"] == r["first_localised"]
+        assert np.allclose(shape(line["geometry"]).coords,
+                           [[s["lon"], s["lat"]] for s in steps[r["first_localised"] - 1:]])
+    else:
+        assert est == []
     png = cv2.imread(str(out / "map.png"))
     assert png is not None and png.shape[0] > 400 and png.shape[1] > 400
     assert png.std() > 10  # drawn, not blank
@@ -306,3 +325,307 @@ def test_models_list_records_software_and_data_versions(case, capsys):
     rc, text, _ = _cli(capsys, "models", "list", "--warehouse", str(root), "--city",
                        "london-small")
     assert rc == 0 and "tiny" in text and f"torch {torch.__version__}" in text
+
+
+# ---------------------------------------------------------------------------------------
+# sequences without headings, bad images, bad options
+# ---------------------------------------------------------------------------------------
+
+def _copy_route(route: Path, d: Path, rows: list[dict] | None = None) -> Path:
+    d.mkdir()
+    for f in route.glob("c*.jpg"):
+        shutil.copy(f, d / f.name)
+    if rows is not None:
+        _write(d / "manifest.csv", rows, list(rows[0]))
+    return d
+
+
+def test_sequences_without_headings_are_located(case, capsys, tmp_path):
+    """An empty yaw column, the gsv convention forced on a bsdpipe manifest, and a folder
+    of JPEGs without EXIF direction: the same images without headings, the same answer."""
+    root, route = case
+    man = _rows(route / "manifest.csv")
+    empty = _locate(capsys, root, _copy_route(route, tmp_path / "empty",
+                                               [{**r, "yaw_deg": ""} for r in man]))
+    gsv = _locate(capsys, root, route / "manifest.csv", "--convention", "gsv")
+    exif = _locate(capsys, root, _copy_route(route, tmp_path / "exif"))
+    for r in (empty, gsv, exif):
+        assert r["captures"] == STEPS and r["rejected"] == 0 and not r["headings"]
+        assert all(s["heading_change_deg"] is None for s in r["steps"])
+        assert any("no capture has a heading" in n for n in r["notes"])
+    assert _estimates(empty) == _estimates(gsv) == _estimates(exif)
+    with_h = _locate(capsys, root, route)
+    assert _estimates(with_h) != _estimates(empty)  # the headings do reach the filter
+
+
+def _png_header(w: int, h: int) -> bytes:
+    import struct
+    import zlib
+
+    def chunk(t: bytes, d: bytes) -> bytes:
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b""))
+
+
+def test_images_over_the_pixel_limit_are_rejected_from_the_header(case, capsys, tmp_path):
+    root, route = case
+    man = _rows(route / "manifest.csv")
+    d = _copy_route(route, tmp_path / "big")
+    (d / "huge.png").write_bytes(_png_header(20000, 10000))  # 2:1, 200 Mpx claimed, 100 bytes
+    (d / "liar.png").write_bytes(_png_header(100000, 100000))
+    rows = [{**r, "seq": 10 * int(r["seq"])} for r in man]
+    extra = [{"seq": 15, "pano_id": "huge", "file": "huge.png", "yaw_deg": "10",
+              "distance_m": "5"},
+             {"seq": 35, "pano_id": "liar", "file": "liar.png", "yaw_deg": "10",
+              "distance_m": "5"}]
+    r = _locate(capsys, root, _write(d / "manifest.csv", rows + extra, list(man[0])))
+    reasons = {j["capture_id"]: j["reason"] for j in r["rejects"]}
+    assert set(reasons) == {"huge", "liar"}
+    assert "20000 x 10000 pixels is over the limit" in reasons["huge"]
+    assert "100000x100000" in reasons["liar"]  # not 2:1: rejected before any decoding
+    assert r["captures"] == STEPS
+    assert _estimates(r) == _estimates(_locate(capsys, root, route))
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["--threads", "0"], "--threads 0: give at least 1"),
+    (["--threads", "-1"], "--threads -1: give at least 1"),
+    (["--workers", "0"], "--workers 0: give at least 1"),
+    (["--idle-timeout", "0", "--follow"], "--idle-timeout 0"),
+])
+def test_bad_numbers_are_one_clear_error(case, capsys, args, expect):
+    root, route = case
+    rc, out, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                        "--images", str(route), "--model", "tiny", *args)
+    assert rc == 2 and out == "" and expect in err and len(err.strip().splitlines()) == 1
+
+
+def test_truth_that_is_not_a_csv_is_one_clear_error(case, capsys, tmp_path):
+    root, route = case
+    png = tmp_path / "truth.png"
+    shutil.copy(route / "c000.jpg", png)
+    for bad, expect in ((png, "not a CSV table"), (route / "manifest.csv", "need columns"),
+                        (tmp_path / "nope.csv", "file not found")):
+        rc, out, err = _cli(capsys, "locate", "--warehouse", str(root), "--city",
+                            "london-small", "--images", str(route), "--model", "tiny",
+                            "--truth", str(bad))
+        assert rc == 2 and expect in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1
+
+
+def test_manifest_paths_stay_inside_the_images_folder(case, capsys, tmp_path):
+    root, route = case
+    man = _rows(route / "manifest.csv")
+    d = _copy_route(route, tmp_path / "imgs")
+    shutil.copy(route / "c000.jpg", tmp_path / "outside.jpg")
+    (tmp_path / "a-folder").mkdir()
+    rows = [{**r, "seq": 10 * int(r["seq"])} for r in man]
+    extra = [{"seq": 15, "pano_id": "up", "file": "../outside.jpg", "yaw_deg": "10",
+              "distance_m": "5"},
+             # a folder outside: had it been opened, the reason would be "file is a folder"
+             {"seq": 25, "pano_id": "abs", "file": str(tmp_path / "a-folder"), "yaw_deg": "10",
+              "distance_m": "5"},
+             {"seq": 35, "pano_id": "../outside", "file": "", "yaw_deg": "10",
+              "distance_m": "5"}]
+    m = _write(d / "manifest.csv", rows + extra, list(man[0]))
+    r = _locate(capsys, root, m)
+    reasons = {j["capture_id"]: j["reason"] for j in r["rejects"]}
+    assert set(reasons) == {"up", "abs", "../outside"}
+    assert all("leads outside the images folder" in v and "not opened" in v
+               for v in reasons.values())
+    assert r["captures"] == STEPS
+    allowed = _locate(capsys, root, m, "--allow-outside-paths")
+    reasons = {j["capture_id"]: j["reason"] for j in allowed["rejects"]}
+    assert set(reasons) == {"abs"} and reasons["abs"] == "file is a folder"
+    assert allowed["captures"] == STEPS + 2
+
+
+# ---------------------------------------------------------------------------------------
+# models and image sets by one name
+# ---------------------------------------------------------------------------------------
+
+def test_a_model_is_found_anywhere_in_the_warehouse(case, capsys):
+    root, route = case
+    # the model lives under its test city (london-small); locating in lon-train finds it
+    r = _json(capsys, "locate", "--warehouse", str(root), "--city", "lon-train", "--images",
+              str(route), "--model", "tiny")
+    assert r["model"] == "tiny" and r["city"] == "lon-train"
+    ml = _json(capsys, "models", "list", "--warehouse", str(root))
+    assert [(m["city"], m["name"]) for m in ml["models"]] == [("london-small", "tiny")]
+    assert ml["best"] == "tiny" and ml["best_city"] == "london-small"
+    rc, _, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "lon-train",
+                      "--images", str(route), "--model", "nope")
+    assert rc == 2 and "no model 'nope' in the warehouse" in err and "london-small/tiny" in err
+    rc, _, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "lon-train",
+                      "--images", str(route), "--model", "tiny", "--model-city", "lon-train")
+    assert rc == 2 and "no model 'tiny' in city 'lon-train'" in err
+
+
+def test_one_set_name_from_render_to_train_and_checks_before_training(case, capsys):
+    root, _ = case
+    wh = ["--warehouse", str(root)]
+    r = _json(capsys, "render", *wh, "--city", "lon-train", "--n", "4", "--size", "128",
+              "--workers", "1")
+    assert r["set"] == "render-default"
+    assert r["next"] == "bsdpipe ingest-panoramas --city lon-train --rendered render-default"
+    i = _json(capsys, "ingest-panoramas", *wh, "--city", "lon-train", "--rendered",
+              "render-default", "--crop-size", "48", "--workers", "1")
+    assert i["stage"].endswith("render-default")
+    rc, _, err = _cli(capsys, "render", *wh, "--city", "lon-train", "--set", "default")
+    assert rc == 2 and "'default' is the name of the unnamed panorama set" in err
+    # london-small has no render-default set: refused before any training
+    rc, _, err = _cli(capsys, "train", *wh, "--train-cities", "lon-train", "--test-city",
+                      "london-small", "--set", "render-default", "--name", "never",
+                      "--epochs", "1", "--input-size", "32")
+    assert rc == 2 and "london-small" in err and "render-default" in err
+    assert "train junc" not in err
+    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.vision.models import list_models
+
+    assert [m["name"] for m in list_models(Warehouse(root).current("london-small"))] == ["tiny"]
+
+
+# ---------------------------------------------------------------------------------------
+# datasets, streams, quiet output, GIS outputs, the viewer
+# ---------------------------------------------------------------------------------------
+
+def _same_steps(a: dict, b: dict) -> None:
+    assert _estimates(a) == _estimates(b)
+    assert [s["capture_id"] for s in a["steps"]] == [s["capture_id"] for s in b["steps"]]
+    assert a["final"] == b["final"] and a["localised_at"] == b["localised_at"]
+
+
+def test_a_dataset_in_one_command_equals_one_sequence_at_a_time(case, capsys, tmp_path):
+    root, route = case
+    data = route.parent
+    out = tmp_path / "out"
+    r = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
+              str(data), "--model", "tiny", "--workers", "2", "--truth", "truth.csv",
+              "--out", str(out), "--keep-steps")
+    names = ["route-000", "route-001", "route-002"]
+    assert r["sequences"] == 3 and r["located"] == 3 and r["failed"] == 0
+    assert [x["sequence"] for x in r["rows"]] == names and r["captures"] == 3 * STEPS
+    assert sorted(p.name for p in out.iterdir()) == names + ["summary.csv", "summary.json"]
+    assert not list(tmp_path.glob(".tmp-*"))
+    for name, res in zip(names, r["results"]):
+        alone = _locate(capsys, root, data / name, "--truth", str(data / name / "truth.csv"))
+        _same_steps(res, alone)
+        assert json.loads((out / name / "locate.json").read_text())["steps"] == res["steps"]
+    summ = _rows(out / "summary.csv")
+    assert [x["sequence"] for x in summ] == names
+    assert [float(x["error_m"]) for x in summ] == [x["error_m"] for x in r["rows"]]
+    assert r["radius_coverage"]["steps"] == 3 * STEPS
+
+    # one worker gives the same; a manifest with a sequence column is the same dataset
+    one = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                "--images", str(data), "--model", "tiny", "--workers", "1", "--keep-steps")
+    rows = []
+    for name in names:
+        for m in _rows(data / name / "manifest.csv"):
+            rows.append({"sequence": name, **m, "file": f"{name}/{m['file']}"})
+    big = _write(data / "all.csv", rows, list(rows[0]))
+    try:
+        by_col = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                       "--images", str(big), "--model", "tiny", "--keep-steps")
+    finally:
+        big.unlink()
+    assert [x["sequence"] for x in by_col["rows"]] == names
+    for a, b, c in zip(r["results"], one["results"], by_col["results"]):
+        assert _estimates(a) == _estimates(b) == _estimates(c)
+
+    # a sequence that cannot be located is a row with its reason; the others are located
+    bad = tmp_path / "mixed"
+    bad.mkdir()
+    (bad / "a").symlink_to(data / "route-000")
+    (bad / "b").mkdir()
+    _write(bad / "b" / "manifest.csv", [{"pano_id": "x", "file": "x.jpg", "yaw_deg": "1"}],
+           ["pano_id", "file", "yaw_deg"])
+    rc, text, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                         "--images", str(bad), "--model", "tiny")
+    assert rc == 1 and "no usable capture" in text and re.search(r"^  a +12 ", text, re.M)
+
+
+def test_a_stream_equals_the_sequence(case, capsys, tmp_path, monkeypatch):
+    import io
+
+    root, route = case
+    batch = _locate(capsys, root, route)
+    lines = []
+    for m in _rows(route / "manifest.csv"):
+        lines.append(json.dumps({**m, "file": str(Path(route.name) / m["file"])}))
+    lines.insert(3, "this is not json")
+    monkeypatch.chdir(route.parent)
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
+    rc, out, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                        "--images", "-", "--model", "tiny", "-q")
+    assert rc == 0, err
+    recs = [json.loads(x) for x in out.strip().splitlines()[:-1]]
+    assert out.strip().splitlines()[-1].startswith("final:")
+    assert recs[3] == {"capture_id": "line 4", "rejected": recs[3]["rejected"]}
+    steps = [x for x in recs if "step" in x]
+    assert [tuple(json.dumps(s[k]) for k in EST_KEYS) for s in steps] == _estimates(batch)
+
+    # a folder followed until it is idle: the same steps
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                        "--images", str(route), "--model", "tiny", "--follow",
+                        "--idle-timeout", "0.3", "-q")
+    assert rc == 0, err
+    steps = [json.loads(x) for x in out.strip().splitlines()[:-1]]
+    assert [tuple(json.dumps(s[k]) for k in EST_KEYS) for s in steps] == _estimates(batch)
+
+
+def test_quiet_before_or_after_the_command(case, capsys):
+    root, route = case
+    args = ["locate", "--warehouse", str(root), "--city", "london-small", "--images",
+            str(route), "--model", "tiny"]
+    rc, loud, _ = _cli(capsys, *args)
+    assert rc == 0 and len(loud.strip().splitlines()) > STEPS
+    for argv in (["-q", *args], [*args, "-q"], ["--quiet", *args]):
+        rc, out, err = _cli(capsys, *argv)
+        assert rc == 0 and len(out.strip().splitlines()) == 1 and out.startswith("final:")
+        assert out.strip() in loud
+
+
+def test_geopackage_layers_keep_their_types(case, capsys, tmp_path):
+    import pyogrio
+
+    root, route = case
+    out = tmp_path / "o"
+    r = _locate(capsys, root, route, "--truth", str(route / "truth.csv"), "--out", str(out))
+    g = out / "locate.gpkg"
+    layers = {name: kind for name, kind in pyogrio.list_layers(g)}
+    assert layers == {"steps": "Point", "track": "LineString", "true_track": "LineString"}
+    pts = pyogrio.read_dataframe(g, layer="steps")
+    for c in ("step", "node_id", "location_id", "candidates"):
+        assert str(pts[c].dtype) == "int64", c
+    assert str(pts["localised"].dtype) == "bool" and str(pts["radius_m"].dtype) == "float64"
+    assert pts["step"].tolist() == list(range(1, STEPS + 1))
+    assert pts["capture_id"].tolist() == [s["capture_id"] for s in r["steps"]]
+    assert pts.crs.to_epsg() == 4326
+    track = pyogrio.read_dataframe(g, layer="track")
+    if r["first_localised"] is not None and r["first_localised"] < STEPS:
+        assert track["from_step"].tolist() == [r["first_localised"]]
+        assert str(track["from_step"].dtype) == "int64"
+        assert len(track.geometry[0].coords) == STEPS - r["first_localised"] + 1
+    else:
+        assert len(track) == 0
+    true = pyogrio.read_dataframe(g, layer="true_track")
+    truth = _rows(route / "truth.csv")
+    assert np.allclose(true.geometry[0].coords, [[float(t["lon"]), float(t["lat"])]
+                                                 for t in truth])
+
+
+def test_view_a_locate_run(case, capsys, tmp_path):
+    root, route = case
+    out = tmp_path / "o"
+    _locate(capsys, root, route, "--truth", str(route / "truth.csv"), "--out", str(out))
+    v = _json(capsys, "view", "--warehouse", str(root), "--locate", str(out))
+    page = Path(v["out"])
+    assert page == out / "view.html" and v["steps"] == STEPS and v["method"] == "hmm+heading"
+    html = page.read_text()
+    assert "OpenStreetMap" in html and '"run":"locate"' in html
+    rc, _, err = _cli(capsys, "view", "--warehouse", str(root), "--locate", str(tmp_path))
+    assert rc == 2 and "no locate.json" in err

@@ -244,7 +244,7 @@ def _caps_of_rows(rows: list[dict[str, Any]], folder: Path, convention: str | No
                                   allow_outside=allow_outside, table=df, source="stream")
 
 
-def stream(loc: Any, source: str | Path, emit: TextIO = sys.stdout,
+def stream(loc: Any, source: str | Path, emit: TextIO | None = None,
            convention: str | None = None, hfov_deg: float | None = None,
            allow_outside: bool = False, idle_timeout_s: float = 30.0, poll_s: float = 0.2,
            truth: list[dict] | None = None, max_captures: int | None = None,
@@ -253,9 +253,11 @@ def stream(loc: Any, source: str | Path, emit: TextIO = sys.stdout,
     ``{"capture_id", "rejected": reason}``). ``source`` ``-``: JSON lines on ``stdin``
     (paths relative to the current folder); else a folder watched until ``idle_timeout_s``
     passes without a new capture. Returns the whole run (as ``Locator.run``)."""
+    from bsdpipe.core.vision_config import VIEWS
     from bsdpipe.vision.locate import Track, summarise
     from bsdpipe.vision.manifests import MANIFEST_NAMES, read_exif_folder
 
+    emit = emit or sys.stdout
     track = Track(loc, truth)
     steps: list[dict[str, Any]] = []
     rejects: list[dict[str, Any]] = []
@@ -277,8 +279,6 @@ def stream(loc: Any, source: str | Path, emit: TextIO = sys.stdout,
                                        "rejected": j["reason"]}) + "\n")
                 continue
             p = loc.classifier.probs(crops, seen)
-            from bsdpipe.core.vision_config import VIEWS
-
             rec = track.push(cap, p, "".join(v for v, ok in zip(VIEWS, seen) if ok))
             steps.append(rec)
             emit.write(json.dumps(rec) + "\n")

@@ -43,6 +43,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -320,14 +321,13 @@ SEQUENCE_COLUMNS = ("sequence", "sequence_id", "sequence_key", "route", "route_i
 
 
 def outside_folder(folder: Path, fname: str) -> bool:
-    """True if manifest path ``fname`` (absolute, or with ``..``) leads outside ``folder``;
-    decided from the text and the folder's real path, before anything is opened."""
-    p = Path(fname)
-    if p.is_absolute():
+    """True if manifest path ``fname`` is absolute or climbs out of ``folder`` with ``..``;
+    decided from the text alone, before anything is opened (links the user placed inside
+    the folder are followed as usual)."""
+    if Path(fname).is_absolute() or (len(fname) > 1 and fname[1] == ":"):
         return True
-    root = Path(folder).resolve()
-    target = (root / p).resolve(strict=False)
-    return not (target == root or root in target.parents)
+    norm = os.path.normpath(fname.replace("\\", "/"))
+    return norm == ".." or norm.startswith("../")
 
 
 def read_manifest_table(path: str | Path) -> pl.DataFrame:
