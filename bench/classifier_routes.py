@@ -38,7 +38,7 @@ def main() -> None:
     dirs = sorted(p for p in a.routes.iterdir() if p.name.startswith("route-"))[:a.limit]
     probs, truth = [], []
     for d in dirs:
-        caps, p, _rej, _ = loc.classify(read_sequence(d / a.manifest))
+        caps, p, _seen, _rej, _ = loc.classify(read_sequence(d / a.manifest))
         tt = pl.read_csv(d / "truth.csv", schema_overrides={"true_bsd": pl.Utf8,
                                                              "capture_id": pl.Utf8})
         bits = {c: [int(ch) for ch in b] for c, b in zip(tt["capture_id"], tt["true_bsd"])}

@@ -79,7 +79,7 @@ def main() -> None:
     for d in dirs:
         seq = read_sequence(d / a.manifest)
         res = loc.run(seq, read_truth(d / "truth.csv"))
-        real.append(judge(res["final"], res["localised_at"]))
+        real.append(judge(res["final"], res["first_localised"]))
         per_cap.append(res["seconds_per_capture"])
         tt = pl.read_csv(d / "truth.csv", schema_overrides={"true_bsd": pl.Utf8})
         truth_bits = np.array([[int(ch) for ch in b] for b in tt["true_bsd"]])  # FBLR

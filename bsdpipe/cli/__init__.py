@@ -35,7 +35,7 @@ def common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress at debug level")
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="only warnings and errors on stderr, no progress display; on "
-                        "stdout a one-line summary (commands that have one) instead of tables")
+                        "stdout a summary line instead of the tables")
     parser.add_argument("--log-format", choices=("text", "json"), default="text",
                         help="stderr log lines as text (default) or one JSON object per line")
     return parser
@@ -56,11 +56,14 @@ def _default_render(result: Any) -> str:
 
 
 def _quiet_text(render: Callable[..., str] | None, result: Any) -> str | None:
+    """With -q: the command's own short form (a renderer taking ``quiet``), else the first
+    line of its text (the headline, without the tables under it)."""
     import inspect
 
     if render is not None and "quiet" in inspect.signature(render).parameters:
         return render(result, quiet=True)
-    return None
+    text = (render or _default_render)(result)
+    return text.splitlines()[0] if text else None
 
 
 class _Parser(argparse.ArgumentParser):
@@ -130,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.json:
             print(json.dumps(to_jsonable(result, strict=True), indent=2, default=str, allow_nan=False))
-        elif args.quiet:  # a command's one-line summary if it has one, else nothing
+        elif args.quiet:  # a summary line instead of the tables
             line = _quiet_text(args.render_build, result)
             if line:
                 print(line)
