@@ -168,7 +168,12 @@ def locate_dataset(loc: Any, items: list, truths: dict[str, list[dict] | None],
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
-        loc.base_map()  # loaded once, before the workers fork
+        loc.base_map()  # loaded once, before the workers fork, as are the writers' libraries
+        import geopandas  # noqa: F401
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
     jobs = [(n, s, truths.get(n), None if tmp is None else str(tmp))
             for n, s, err, _ in items if s is not None]
     failed = [{"sequence": n, "error": err, "seconds": 0.0} for n, s, err, _ in items
