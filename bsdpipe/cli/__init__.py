@@ -62,7 +62,9 @@ def _quiet_text(render: Callable[..., str] | None, result: Any) -> str | None:
 
     if render is not None and "quiet" in inspect.signature(render).parameters:
         return render(result, quiet=True)
-    text = (render or _default_render)(result)
+    if render is None:  # a JSON dump has no headline
+        return None
+    text = render(result)
     return text.splitlines()[0] if text else None
 
 

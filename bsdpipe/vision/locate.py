@@ -289,11 +289,14 @@ def _haversine(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
 #: per-step states: searching (never localised yet), localised, re-localising (was
 #: localised, the evidence no longer singles out one place: a jump, a wrong fix dropped),
 #: not in this map (the filter ruled out every place of the map twice within RESET_WINDOW
-#: steps: the captures do not fit this city's graph)
+#: steps, or, with a calibration, the recent log evidence is below what the tuning
+#: sequences ever showed: the captures do not fit this city's graph)
 STATES = ("searching", "localised", "re-localising", "not in this map")
 RESET_WINDOW = 10
 RADIUS_LEVEL = 0.95
 RADIUS_FLOOR_M = 5.0
+EVIDENCE_WINDOW = 10
+EVIDENCE_QUANTILE = 0.01
 #: candidate locations kept per step (location id, posterior relative to the best), for the
 #: viewer
 MAX_CANDIDATES_KEPT = 50
@@ -318,7 +321,12 @@ class RadiusCalibration:
     radius hold the truth ``level`` of the time on tuning sequences (a split-conformal
     quantile of error / max(mass radius, floor_m) per state; states with fewer than
     ``min_samples`` tuning steps use the pooled scale). ``floor_m`` is the least radius
-    reported (the filter's localisation radius: closer than that is the same place)."""
+    reported (the filter's localisation radius: closer than that is the same place).
+
+    ``evidence_threshold``: the state is "not in this map" while the mean log evidence of
+    the last ``EVIDENCE_WINDOW`` steps (log of the filter's normaliser: how well the
+    captures fit any path of the map) is below it; fitted as the ``EVIDENCE_QUANTILE``
+    quantile of those means on the tuning sequences (in the map)."""
 
     level: float = RADIUS_LEVEL
     floor_m: float = RADIUS_FLOOR_M
@@ -326,6 +334,7 @@ class RadiusCalibration:
     pooled: float = 1.0
     samples: dict[str, int] | None = None
     source: str | None = None
+    evidence_threshold: float | None = None
 
     def radius(self, state: str, mass_r: float) -> float:
         k = (self.scale or {}).get(state, self.pooled)
@@ -333,7 +342,9 @@ class RadiusCalibration:
 
     def to_dict(self) -> dict[str, Any]:
         return {"level": self.level, "floor_m": self.floor_m, "scale": self.scale,
-                "pooled": self.pooled, "samples": self.samples, "source": self.source}
+                "pooled": self.pooled, "samples": self.samples, "source": self.source,
+                "evidence_window": EVIDENCE_WINDOW,
+                "evidence_threshold": self.evidence_threshold}
 
     @classmethod
     def load(cls, path: str | Path) -> RadiusCalibration:
@@ -342,7 +353,9 @@ class RadiusCalibration:
             d = json.loads(p.read_text())
             cal = cls(float(d["level"]), float(d["floor_m"]),
                       {str(k): float(v) for k, v in (d.get("scale") or {}).items()},
-                      float(d["pooled"]), d.get("samples"), d.get("source"))
+                      float(d["pooled"]), d.get("samples"), d.get("source"),
+                      None if d.get("evidence_threshold") is None
+                      else float(d["evidence_threshold"]))
         except FileNotFoundError:
             raise InputError(f"--radius-calibration {p}: file not found (write one with "
                              "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
@@ -378,8 +391,20 @@ def fit_radius(results: list[dict[str, Any]], level: float = RADIUS_LEVEL,
     pooled = max(_conformal_scale(allv, level), 1e-6)
     scale = {st: max(_conformal_scale(np.array(v), level), 1e-6) for st, v in by.items()
              if len(v) >= min_samples}
+    ev = [m for r in results for m in evidence_means(r["steps"])]
+    thr = float(np.quantile(ev, EVIDENCE_QUANTILE)) if len(ev) >= min_samples else None
     return RadiusCalibration(level, floor_m, scale, pooled,
-                             {st: len(v) for st, v in by.items()}, source)
+                             {st: len(v) for st, v in by.items()}, source,
+                             None if thr is None else round(thr, 4))
+
+
+def evidence_means(steps: list[dict[str, Any]]) -> list[float]:
+    """Mean log evidence of every ``EVIDENCE_WINDOW`` consecutive filter steps."""
+    lz = np.array([s["log_evidence"] for s in steps if s.get("log_evidence") is not None])
+    if lz.size < EVIDENCE_WINDOW:
+        return []
+    c = np.r_[0.0, np.cumsum(lz)]
+    return list((c[EVIDENCE_WINDOW:] - c[:-EVIDENCE_WINDOW]) / EVIDENCE_WINDOW)
 
 
 def radius_coverage(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -412,6 +437,7 @@ class Track:
         self.since: int | None = None  # first step of the current localised run
         self.resets: list[int] = []
         self.was_localised = False
+        self.evidence: list[float] = []
 
     def push(self, cap: Capture, p: np.ndarray, seen: str) -> dict[str, Any]:
         from bsdpipe.localise.beyond.hmm import Observation
@@ -428,6 +454,7 @@ class Track:
         obs = Observation(bsd=None, likelihood=lik, sign=sign,
                           turn=None if sign is None else sign != 0, heading_change=hc,
                           distance_m=cap.distance_m if self.i else None)
+        lz = None
         if self.alpha is None:
             self.alpha = ff.initial(obs)
         else:
@@ -435,6 +462,7 @@ class Track:
             if not np.isfinite(lz):
                 self.resets.append(self.i + 1)
                 new = ff.initial(obs)
+                lz = None
             self.alpha = new
         self.i += 1
         step = self.i
@@ -443,9 +471,20 @@ class Track:
         keep = np.flatnonzero(lp >= loc.cfg.candidate_ratio * lp.max())
         cands = int(keep.size)
         top = keep[np.argsort(-lp[keep], kind="stable")[:MAX_CANDIDATES_KEPT]]
-        localised = bool(conf >= ff.cfg.localise_threshold)
+        if lz is not None:
+            self.evidence.append(float(lz))
+        cal = loc.calibration
+        ev_mean = None
+        if len(self.evidence) >= EVIDENCE_WINDOW:
+            ev_mean = float(np.mean(self.evidence[-EVIDENCE_WINDOW:]))
+        misfit = (cal is not None and cal.evidence_threshold is not None and ev_mean is not None
+                  and ev_mean < cal.evidence_threshold)
+        localised = bool(conf >= ff.cfg.localise_threshold) and not misfit
         recent = [s for s in self.resets if s > step - RESET_WINDOW]
-        if localised:
+        if misfit:
+            state = "not in this map"
+            self.since = None
+        elif localised:
             state = "localised"
             if self.since is None:
                 self.since = step
@@ -461,7 +500,6 @@ class Track:
             else:
                 state = "searching"
         mr = mass_radius(ga, lp, lid)
-        cal = loc.calibration
         radius = cal.radius(state, mr) if cal is not None else max(mr, RADIUS_FLOOR_M)
         heading = None if ga.heading is None else round(float(ga.heading[node]) % 360.0, 1)
         rec = {"step": step, "capture_id": cap.capture_id, "file": cap.file.name,
@@ -470,6 +508,7 @@ class Track:
                "heading_deg": heading, "radius_m": round(radius, 1),
                "mass_radius_m": round(mr, 1),
                "confidence": round(conf, 4), "localised": localised, "state": state,
+               "log_evidence": None if lz is None else round(float(lz), 4),
                "localised_once": self.first is not None, "candidates": cands,
                "heading_change_deg": None if hc is None else round(hc, 1),
                "candidate_locations": [[int(c), round(float(lp[c] / lp.max()), 3)]
