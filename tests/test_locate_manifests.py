@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -214,3 +215,50 @@ def test_perspective_coverage_forward_image_sees_only_front():
     # a 170 deg image reaches 85 deg: under half of a side view (45..135 deg) is covered
     _, _, cover = perspective_view_maps(400, 300, 170.0, 64, 90.0, 90.0)
     assert 0.35 < cover < 0.55
+
+
+def test_radius_calibration_hand_made():
+    """Scales from a known set of errors: 100 localised steps with error i m (i = 0..99) and
+    mass radius 10 m need scale >= 9.5 to hold 95 % of them (conformal rank 96 of 100)."""
+    from bsdpipe.vision.locate import RadiusCalibration, fit_radius, radius_coverage
+
+    steps = [{"state": "localised", "error_m": float(i), "mass_radius_m": 10.0,
+              "log_evidence": -1.0} for i in range(100)]
+    steps += [{"state": "searching", "error_m": 50.0, "mass_radius_m": 100.0,
+               "log_evidence": -2.0} for _ in range(10)]  # too few: the pooled scale
+    cal = fit_radius([{"steps": steps}], min_samples=30)
+    assert cal.scale["localised"] == pytest.approx(9.5)
+    assert "searching" not in cal.scale and cal.samples == {"localised": 100, "searching": 10}
+    assert cal.radius("localised", 10.0) == pytest.approx(95.0)
+    assert cal.radius("localised", 0.0) == pytest.approx(47.5)  # floor 5 m x 9.5
+    assert cal.radius("searching", 100.0) == pytest.approx(cal.pooled * 100.0)
+    assert RadiusCalibration(scale={"localised": 1e-6}).radius("localised", 0.0) == 5.0
+    for s in steps:
+        s["radius_m"] = cal.radius(s["state"], s["mass_radius_m"])
+    cov = radius_coverage([{"steps": steps}])
+    assert cov["per_state"]["localised"] == {"steps": 100, "coverage": 0.96}
+    # evidence: 110 steps -> 101 windows of 10; the 1 % quantile of their means
+    assert cal.evidence_threshold is not None and -2.0 <= cal.evidence_threshold <= -1.0
+
+
+def test_radius_calibration_file_is_checked(tmp_path):
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.vision.locate import RadiusCalibration
+
+    p = tmp_path / "cal.json"
+    p.write_text(json.dumps(RadiusCalibration(scale={"localised": 2.0}, pooled=1.5).to_dict()))
+    assert RadiusCalibration.load(p).radius("searching", 10.0) == 15.0
+    p.write_text("[1, 2]")
+    with pytest.raises(InputError, match="not a radius calibration"):
+        RadiusCalibration.load(p)
+    with pytest.raises(InputError, match="file not found"):
+        RadiusCalibration.load(tmp_path / "none.json")
+
+
+def test_manifest_paths_outside_the_folder_are_decided_from_the_text():
+    from bsdpipe.vision.manifests import outside_folder
+
+    inside = ["a.jpg", "sub/a.jpg", "sub/../a.jpg", "./a.jpg"]
+    outside = ["../a.jpg", "sub/../../a.jpg", "/etc/shadow", "..", "C:/x.jpg"]
+    assert not any(outside_folder(Path("imgs"), f) for f in inside)
+    assert all(outside_folder(Path("imgs"), f) for f in outside)
