@@ -629,3 +629,37 @@ def test_view_a_locate_run(case, capsys, tmp_path):
     assert "OpenStreetMap" in html and '"run":"locate"' in html
     rc, _, err = _cli(capsys, "view", "--warehouse", str(root), "--locate", str(tmp_path))
     assert rc == 2 and "no locate.json" in err
+
+
+def test_radius_calibrated_on_tuning_sequences(case, capsys, tmp_path):
+    root, route = case
+    data = route.parent
+    cal = tmp_path / "radius.json"
+    r = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
+              str(data), "--model", "tiny", "--truth", "truth.csv", "--calibrate-radius",
+              str(cal), "--keep-steps")
+    saved = json.loads(cal.read_text())
+    assert r["calibration"]["path"] == str(cal) and saved["level"] == 0.95
+    assert sum(saved["samples"].values()) == 3 * STEPS
+    c = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
+              str(data), "--model", "tiny", "--truth", "truth.csv", "--radius-calibration",
+              str(cal), "--keep-steps")
+    assert c["radius"]["calibrated"] and c["radius"]["scale"] == saved["scale"]
+    from bsdpipe.vision.locate import RadiusCalibration
+
+    k = RadiusCalibration.load(cal)
+    for res in c["results"]:
+        for s in res["steps"]:
+            assert s["radius_m"] == pytest.approx(k.radius(s["state"], s["mass_radius_m"]),
+                                                  abs=0.06)
+    # on its own tuning steps the conformal radius holds the truth >= 95 % of the time
+    # (per state with its own scale; "not in this map" steps use the pooled one)
+    cov = c["radius_coverage"]
+    assert cov["steps"] == 3 * STEPS
+    for st, v in cov["per_state"].items():
+        if st in saved["scale"] and st != "not in this map":
+            assert v["coverage"] >= 0.95, (st, v)
+    rc, _, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                      "--images", str(data), "--model", "tiny", "--calibrate-radius",
+                      str(tmp_path / "x.json"))
+    assert rc == 2 and "--calibrate-radius needs --truth" in err
