@@ -178,3 +178,24 @@ def test_view_cli(evaluated, tmp_path, capsys):
     assert main(["view", "--warehouse", root, "--city", "london-small", "--run", RUN,
                  "--route", "99", "--out", str(tmp_path / "w.html")]) == 2
     assert "--route 99" in capsys.readouterr().err and not (tmp_path / "w.html").exists()
+
+
+def test_view_every_method_of_a_run(evaluated, tmp_path):
+    """The forward filters keep no route key (best_start -1): the page shows their best
+    location per step, with no route line."""
+    root = evaluated.path.parent.parent
+    assert main(["evaluate", "--warehouse", str(root), "--city", "london-small", "--routes", "3",
+                 "--route-len", "10", "--seed", "4", "--run", "ext", "--no-figures",
+                 "--methods", "bsd+turns,hmm,hmm+heading,hmm+odometry,hmm+viterbi,hmm+edge",
+                 "-q"]) == 0
+    from bsdpipe.store import artifacts
+
+    res = pl.read_parquet(artifacts.resolve(evaluated, "eval", "ext")[0] / "results.parquet")
+    for m in sorted(res["method"].unique().to_list()):
+        d = view_data(evaluated, "ext", route=0, method=m)
+        rows = res.filter((pl.col("route_id") == 0) & (pl.col("method") == m)).sort("step")
+        assert [s["best_location"] for s in d["steps"]] == rows["best_location"].to_list()
+        if m != "bsd+turns":
+            assert all(s["best"] is None for s in d["steps"])
+        r = write_view(evaluated, "ext", tmp_path / f"{m}.html", route=0, method=m)
+        assert r["method"] == m and r["steps"] == 10
