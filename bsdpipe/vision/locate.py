@@ -210,7 +210,15 @@ class ViewClassifier:
         """(n, 4) P(bit) of n captures' crops (n, 4, S, S, 3) with their (n, 4) seen flags;
         every capture's crops go through the nets one capture at a time (4 crops), so a
         capture's probabilities never depend on the others in the batch."""
-        from bsdpipe.vision.classify import predict_proba
+        import torch
+
+        from bsdpipe.vision.classify import to_tensor
+
+        def predict_proba(net: Any, x: np.ndarray) -> np.ndarray:
+            # classify.predict_proba without its per-call net.eval() (the nets are loaded in
+            # eval mode): the same operations, so the same numbers
+            with torch.inference_mode():
+                return torch.sigmoid(net(to_tensor(x))[:, 0]).numpy()
 
         n = len(crops_bgr)
         p = np.full((n, 4), 0.5)
