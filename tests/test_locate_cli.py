@@ -663,3 +663,26 @@ def test_radius_calibrated_on_tuning_sequences(case, capsys, tmp_path):
                       "--images", str(data), "--model", "tiny", "--calibrate-radius",
                       str(tmp_path / "x.json"))
     assert rc == 2 and "--calibrate-radius needs --truth" in err
+
+
+def test_phone_images_narrower_than_a_view_give_the_front_bit(case, capsys, tmp_path):
+    """60 deg images cut from the centre of the 90 deg forward images: with the default
+    (zoom) the front view comes from the sector they show; off: no view at all."""
+    root, route = case
+    d = tmp_path / "phone"
+    (d / "front").mkdir(parents=True)
+    man = _rows(route / "manifest-front.csv")
+    for m in man:
+        im = cv2.imread(str(route / m["file"]))
+        w = im.shape[1]
+        k = int(round(w * math.tan(math.radians(30)) / math.tan(math.radians(45))))
+        a = (w - k) // 2
+        cv2.imwrite(str(d / m["file"]), im[a:a + k, a:a + k], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    rows = [{**m, "hfov_deg": "60"} for m in man]
+    mf = _write(d / "manifest.csv", rows, list(man[0]))
+    zoom = _locate(capsys, root, mf)
+    off = _locate(capsys, root, mf, "--narrow-views", "off")
+    assert zoom["captures"] == off["captures"] == STEPS
+    assert all(s["views_seen"] == "F" and s["p"][1:] == [0.5, 0.5, 0.5] for s in zoom["steps"])
+    assert all(s["views_seen"] == "" and s["p"] == [0.5] * 4 for s in off["steps"])
+    assert any(s["p"][0] != 0.5 for s in zoom["steps"])

@@ -69,7 +69,8 @@ def _locator(args):
         model_dir, entry = resolve_model(wh, args.model, args.city, args.model_city)
         stale = entry["stale"]
     cal = RadiusCalibration.load(args.radius_calibration) if args.radius_calibration else None
-    loc = Locator(v, model_dir, args.method, LocateConfig(threads=args.threads),
+    loc = Locator(v, model_dir, args.method,
+                  LocateConfig(threads=args.threads, narrow_views=args.narrow_views),
                   calibration=cal)
     return loc, [stale] if stale else []
 
@@ -275,6 +276,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                             "mapillary", "exif"])
     p.add_argument("--hfov", type=float, help="horizontal field of view of perspective images "
                    "that do not give one (deg)")
+    p.add_argument("--narrow-views", choices=["zoom", "pad", "off"], default="zoom",
+                   help="a perspective image narrower than the 90 deg view (a phone photo): "
+                   "the front bit from the sector it shows (zoom, default), from the 90 deg "
+                   "view with black outside the image (pad), or none (off)")
     p.add_argument("--truth", help="CSV capture_id, lon, lat: only to report errors (a dataset: "
                    "a CSV with a sequence column, or a file name in each sequence folder, e.g. "
                    "truth.csv)")

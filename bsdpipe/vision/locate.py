@@ -8,10 +8,11 @@ captures (manifest columns, EXIF GPS, a truth table) are used only to report the
 
 Views. A panorama gives all four views, cut relative to the travel direction (the image
 yaw unless the manifest gives a travel heading), corrected for the camera's pitch and roll.
-A perspective image with horizontal field of view ``hfov`` gives a view only when it covers
-at least ``min_coverage`` of that view's centre row (a forward 90 deg phone image: the F view
-only); the bits of unseen views are unknown to the observation model (p = 0.5, a factor that
-is the same for every node).
+A perspective image with horizontal field of view ``hfov`` gives a view when it covers
+at least ``min_coverage`` of that view's centre row (a forward 90 deg image: the F view
+only); an image narrower than the view (a 55-65 deg phone photo) gives it from the central
+sector it does show (``narrow_views``); the bits of unseen views are unknown to the
+observation model (p = 0.5, a factor that is the same for every node).
 
 Per step: best location (lon / lat), confidence (posterior mass within
 ``localise_radius_m`` of it), localised (confidence >= ``hmm_threshold``, the extended
@@ -49,6 +50,13 @@ EARTH_R = 6371008.8
 class LocateConfig:
     crop_size: int = 227  # crops are cut as ingest cuts them, then resized to the model input
     min_coverage: float = 0.9  # share of a view's centre row a perspective image must cover
+    #: a perspective image narrower than a view (a 55-65 deg phone image covers 0.6-0.7 of
+    #: the 90 deg front view's centre row) covering at least min_narrow_coverage of it
+    #: still gives that view: "zoom" cuts it at the image's own field of view (the central
+    #: sector the image shows, resized to the crop), "pad" cuts the 90 deg view with black
+    #: outside the image, "off" leaves the view unseen
+    narrow_views: str = "zoom"
+    min_narrow_coverage: float = 0.4
     candidate_ratio: float = 0.01  # a location is a candidate while its posterior >= this x best
     threads: int = 1
 
@@ -122,14 +130,19 @@ def capture_views(img: np.ndarray, cap: Capture, cfg: LocateConfig,
     for k, off in enumerate(VIEW_OFFSETS_DEG):
         rel = float(wrap_signed_deg(head + off - yaw))
         key = (cap.projection, w, h, s, crop_hfov_deg, rel, cap.pitch_deg, cap.roll_deg,
-               cap.hfov_deg)
+               cap.hfov_deg, cfg.narrow_views, cfg.min_coverage, cfg.min_narrow_coverage)
         maps = None if cache is None else cache.get(key)
         if maps is None:
             if cap.projection == "panorama":
                 maps = (*panorama_view_maps(w, h, s, crop_hfov_deg, rel, cap.pitch_deg,
                                             cap.roll_deg), 1.0)
             else:
-                maps = perspective_view_maps(w, h, float(cap.hfov_deg), s, crop_hfov_deg, rel)
+                ih = float(cap.hfov_deg)
+                maps = perspective_view_maps(w, h, ih, s, crop_hfov_deg, rel)
+                if (cfg.narrow_views == "zoom" and cfg.min_narrow_coverage <= maps[2]
+                        < cfg.min_coverage and ih < crop_hfov_deg):
+                    mx, my, _ = perspective_view_maps(w, h, ih, s, ih, rel)
+                    maps = (mx, my, maps[2])
             if cache is not None:
                 if len(cache) > 512:
                     cache.clear()
@@ -138,7 +151,9 @@ def capture_views(img: np.ndarray, cap: Capture, cfg: LocateConfig,
         if cap.projection == "panorama":
             out[k] = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
             seen[k] = True
-        elif cover >= cfg.min_coverage:
+        elif cover >= cfg.min_coverage or (
+                cfg.narrow_views != "off" and cover >= cfg.min_narrow_coverage
+                and float(cap.hfov_deg) < crop_hfov_deg):
             out[k] = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             seen[k] = True
     return out, seen
