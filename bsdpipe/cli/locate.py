@@ -290,7 +290,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="a dataset: sequences located in this "
                    "many processes at once (default 2)")
     p.add_argument("--follow", action="store_true", help="stream: watch the --images folder and "
-                   "locate captures as they are added (one JSON line per capture)")
+                   "locate captures as they are added (one JSON line per capture); write each "
+                   "image before its manifest row (or under a temporary name, then rename)")
     p.add_argument("--idle-timeout", type=float, default=30.0, help="--follow: stop after this "
                    "many seconds without a new capture (default 30)")
     p.add_argument("--allow-outside-paths", action="store_true", help="let manifest paths lead "
