@@ -25,6 +25,11 @@ common optional columns: file | path | filename, seq | order | sequence_index | 
 Order: seq column, else capture time, else file name. Positions (lat/lon, EXIF GPS, --truth)
 only report the error; the localiser never sees them. Bad rows (missing file, no heading,
 unreadable image, bad numbers) are rejected with a reason; the rest is localised.
+Datasets: --images a folder of sequence folders, or a manifest with a sequence column
+  (sequence | sequence_id | sequence_key | route | route_id): one summary table, --out DIR gets
+  DIR/<sequence>/ per sequence and summary.csv; --truth truth.csv names a file in each folder.
+Streams: --images - reads one capture per line as JSON (manifest columns; paths relative to
+  the current folder); --follow watches a folder. One JSON line per capture as it is located.
 Map data (c) OpenStreetMap contributors, ODbL 1.0."""
 
 
