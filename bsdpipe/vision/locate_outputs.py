@@ -68,6 +68,20 @@ def track_geojson(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def write_gpkg(result: dict[str, Any], path: Path) -> None:
+    """The GeoPackage, written without SQLite's per-commit syncs (it goes to a temp folder
+    that is renamed into place once complete, so a crash leaves no half file behind)."""
+    import pyogrio
+
+    key = "OGR_SQLITE_SYNCHRONOUS"
+    before = pyogrio.get_gdal_config_option(key)
+    pyogrio.set_gdal_config_options({key: "OFF"})
+    try:
+        _write_gpkg(result, path)
+    finally:
+        pyogrio.set_gdal_config_options({key: before})
+
+
+def _write_gpkg(result: dict[str, Any], path: Path) -> None:
     import geopandas as gpd
     import pandas as pd
     from shapely.geometry import LineString, Point
@@ -147,7 +161,7 @@ def map_figure(result: dict[str, Any], base: BaseMap, path: Path) -> None:
     box = shapely.box(x0, y0, x1, y1)
 
     fig = plt.figure(figsize=(7.5, 8.4), dpi=100)
-    ax = fig.add_axes((0.13, 0.2, 0.75, 0.72))
+    ax = fig.add_axes((0.06, 0.2, 0.8, 0.72))
     if base.building_tree is not None:
         polys = []
         for g in base.buildings[base.building_tree.query(box)]:
@@ -177,10 +191,13 @@ def map_figure(result: dict[str, Any], base: BaseMap, path: Path) -> None:
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
-    ax.set_xlabel("easting (m)")
-    ax.set_ylabel("northing (m)")
-    ax.ticklabel_format(useOffset=False, style="plain")
-    ax.tick_params(labelsize=7)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    bar = 100.0 if half < 600 else 500.0  # scale bar, bottom left
+    bx, by = x0 + 0.04 * (x1 - x0), y0 + 0.04 * (y1 - y0)
+    ax.plot([bx, bx + bar], [by, by], "-", color="k", lw=3, zorder=7)
+    ax.text(bx + bar / 2, by + 0.015 * (y1 - y0), f"{bar:.0f} m", ha="center", va="bottom",
+            fontsize=8, zorder=7)
     err = f.get("error_m")
     ax.set_title(f"bsdpipe locate: {result.get('city') or ''}, {result['captures']} captures, "
                  f"{result['method']}" + (f", final error {err:.0f} m" if err is not None else ""),
