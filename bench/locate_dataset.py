@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -25,13 +27,17 @@ DROP = ("seconds", "seconds_per_capture", "outputs", "sequence", "source",
         "artifact_warnings")
 
 
-def _run(argv: list[str]) -> tuple[float, str]:
+def _run(argv: list[str]) -> tuple[float, str, float]:
+    """(wall s, stdout, CPU s of the child: user + system, its forked workers included)."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run(argv, capture_output=True, text=True)
     dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     if r.returncode not in (0, 1):
         sys.exit(f"{' '.join(argv)}: exit {r.returncode}: {r.stderr.strip()[-500:]}")
-    return dt, r.stdout
+    return dt, r.stdout, cpu
 
 
 def main() -> None:
@@ -51,10 +57,11 @@ def main() -> None:
                   str(a.workers), "--json", "--keep-steps", "-q"]
     if a.out:
         cmd += ["--out", str(a.out)]
-    walls, res = [], None
+    walls, cpus, res = [], [], None
     for _ in range(a.runs):
-        dt, out = _run(cmd)
+        dt, out, cpu = _run(cmd)
         walls.append(dt)
+        cpus.append(cpu)
         res = json.loads(out)
     n = res["captures"]
     med = statistics.median(walls)
@@ -63,13 +70,15 @@ def main() -> None:
               "wall_s": {"median": round(med, 2), "min": round(min(walls), 2),
                          "max": round(max(walls), 2)},
               "captures_per_s_end_to_end": round(n / med, 1),
+              "cpu_s_median": round(statistics.median(cpus), 2),
+              "load_average_1min_at_end": round(os.getloadavg()[0], 2),
               "in_process_captures_per_s": res["captures_per_s"]}
     if a.singles:
         same, t_single = 0, 0.0
         with tempfile.TemporaryDirectory():
             for r in res["results"][:a.singles]:
                 d = a.images / r["sequence"]
-                dt, out = _run(base + ["--images", str(d), "--truth", str(d / "truth.csv"),
+                dt, out, _ = _run(base + ["--images", str(d), "--truth", str(d / "truth.csv"),
                                        "--json", "-q"])
                 t_single += dt
                 s = json.loads(out)
