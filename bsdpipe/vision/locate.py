@@ -14,10 +14,17 @@ only); an image narrower than the view (a 55-65 deg phone photo) gives it from t
 sector it does show (``narrow_views``); the bits of unseen views are unknown to the
 observation model (p = 0.5, a factor that is the same for every node).
 
-Per step: best location (lon / lat), confidence (posterior mass within
-``localise_radius_m`` of it), localised (confidence >= ``hmm_threshold``, the extended
-methods' rule), candidates left (locations whose posterior is at least ``candidate_ratio``
-of the best one's).
+A capture without a compass heading (or the whole sequence) moves the filter along every
+move of the graph, unweighted by heading (a twin of the fast filter without the heading
+model, same states).
+
+Per step: best location (lon / lat), ``heading_deg`` (travel direction of the best graph
+node), confidence (posterior mass within ``localise_radius_m`` of it), localised
+(confidence >= ``hmm_threshold``, the extended methods' rule, unless the captures do not
+fit the map), ``state`` (``STATES``), ``radius_m`` (:class:`RadiusCalibration`; without
+one, the radius holding 95 % of the posterior, at least 5 m), candidates left (locations
+whose posterior is at least ``candidate_ratio`` of the best one's), the filter's log
+evidence. Decoding checks each image from its header first (``decode_image``).
 """
 
 from __future__ import annotations
