@@ -258,6 +258,8 @@ def stream(loc: Any, source: str | Path, emit: TextIO | None = None,
     ``{"capture_id", "rejected": reason}``). ``source`` ``-``: JSON lines on ``stdin``
     (paths relative to the current folder); else a folder watched until ``idle_timeout_s``
     passes without a new capture. Returns the whole run (as ``Locator.run``)."""
+    import cv2
+
     from bsdpipe.core.vision_config import VIEWS
     from bsdpipe.vision.locate import Track, summarise
     from bsdpipe.vision.manifests import MANIFEST_NAMES, read_exif_folder
@@ -276,7 +278,7 @@ def stream(loc: Any, source: str | Path, emit: TextIO | None = None,
         for cap in seq.captures:
             try:
                 crops, seen = loc.views(cap)
-            except (OSError, ValueError) as e:
+            except (OSError, ValueError, cv2.error) as e:
                 j = {"capture_id": cap.capture_id, "file": str(cap.file),
                      "reason": f"unreadable image ({e})"}
                 rejects.append(j)
