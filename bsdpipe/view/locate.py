@@ -77,11 +77,14 @@ def locate_view_data(version: Any, r: dict[str, Any]) -> dict[str, Any]:
             "localised": bool(s["localised"]), "phase": s["state"],
             "track_location": int(s["location_id"]), "candidates": cands,
             "candidate_routes": s["candidates"], "candidate_best": None,
-            "best_routes": s["candidates"],
+            "best_routes": s["candidates"], "confidence": s["confidence"],
+            "radius_m": s["radius_m"], "error_m": s.get("error_m"),
         })
     lines, polys = _map_lines(version)
     credit, _ = attribution_of(version.manifest())
     used = np.c_[ga.loc_lon, ga.loc_lat][true_route]
+    fixed = [s["location_id"] for s in st if first is not None and s["step"] >= first]
+    frame_locs = sorted(set(true_route) | set(fixed or [s["location_id"] for s in st[-10:]]))
     at_first = next((s for s in st if s["step"] == first), None)
     return {
         "city": r.get("city"), "version": version.name, "run": "locate",
@@ -94,5 +97,5 @@ def locate_view_data(version: Any, r: dict[str, Any]) -> dict[str, Any]:
         "routes_in_run": 1, "steps": steps, "true_route": true_route,
         "true_turns": "", "locations": _r(np.c_[ga.loc_lon, ga.loc_lat]), "roads": lines,
         "buildings": polys, "center": _r(used.mean(axis=0)), "attribution": credit,
-        "truth_given": truth,
+        "truth_given": truth, "frame": [int(x) for x in frame_locs],
     }

@@ -83,7 +83,12 @@ SCRIPT = r"""
     weight: 3, fill: false});
   const all = D.locations.length ? L.latLngBounds(D.true_route.map(P)) : null;
   const roadsB = roads.getBounds();
-  map.fitBounds(roadsB.isValid() ? roadsB : all, {padding: [10, 10]});
+  const frame = D.frame ? L.latLngBounds(D.frame.map(P)) : null;  // a locate run: its track
+  if (frame) {  // clear of the title (top left) and the legend (top right)
+    map.fitBounds(frame, {paddingTopLeft: [20, 60], paddingBottomRight: [300, 20], maxZoom: 18});
+  } else {
+    map.fitBounds(roadsB.isValid() ? roadsB : all, {padding: [10, 10]});
+  }
 
   const slider = document.getElementById('bsd-step');
   slider.max = String(W);
@@ -120,12 +125,19 @@ SCRIPT = r"""
     here.bringToFront();
     label.textContent = 'step ' + n + ' / ' + W;
     const ham = s.hamming === null ? '-' : s.hamming;
-    info.textContent = 'observed BSD ' + s.est_bsd + ' (true ' + s.true_bsd + ')  ·  best route: '
-      + 'Hamming ' + ham + ', ' + s.best_routes + (s.best_routes === 1 ? ' route' : ' routes')
-      + ' at that distance, ends '
-      + (s.correct ? 'at the true location' : 'elsewhere') + '  ·  ' + s.candidate_routes
-      + (s.candidate_routes === 1 ? ' route' : ' routes') + ' within +' + D.delta + ' bits end at '
-      + s.candidates.length + (s.candidates.length === 1 ? ' location' : ' locations');
+    if (s.confidence !== undefined) {  // a locate run: the filter's own step
+      info.textContent = 'observed BSD ' + s.est_bsd + '  ·  ' + s.phase + ', confidence '
+        + s.confidence.toFixed(3) + ', within ' + Math.round(s.radius_m) + ' m  ·  '
+        + s.candidate_routes + (s.candidate_routes === 1 ? ' candidate location' : ' candidate locations')
+        + (s.error_m !== null && s.error_m !== undefined ? '  ·  error ' + s.error_m.toFixed(1) + ' m' : '');
+    } else {
+      info.textContent = 'observed BSD ' + s.est_bsd + ' (true ' + s.true_bsd + ')  ·  best route: '
+        + 'Hamming ' + ham + ', ' + s.best_routes + (s.best_routes === 1 ? ' route' : ' routes')
+        + ' at that distance, ends '
+        + (s.correct ? 'at the true location' : 'elsewhere') + '  ·  ' + s.candidate_routes
+        + (s.candidate_routes === 1 ? ' route' : ' routes') + ' within +' + D.delta + ' bits end at '
+        + s.candidates.length + (s.candidates.length === 1 ? ' location' : ' locations');
+    }
     if (D.localised_at === null) {
       status.innerHTML = 'criterion <b>' + D.criterion + '</b>: never localised on this route';
     } else if (locked) {
