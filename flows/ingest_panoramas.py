@@ -5,8 +5,9 @@ bsdpipe function.
     python flows/ingest_panoramas.py --city london --render default --n 500       # rendered
 
 With ``--render PRESET`` the panoramas are first rendered from the city's own map
-(``renders/<PRESET>/``, JPEG + manifest) and then ingested exactly like real ones (stage
-``panoramas-render-<PRESET>``). Runs offline with no Prefect server configured.
+(``renders/render-<PRESET>/``, JPEG + manifest) and then ingested exactly like real ones
+(panorama set ``render-<PRESET>``, as ``bsdpipe render`` + ``ingest-panoramas --rendered``
+name it; ``train --set render-<PRESET>``). Runs offline with no Prefect server configured.
 """
 
 from __future__ import annotations
@@ -54,9 +55,10 @@ def ingest_panoramas_flow(city: str, folder: str | None = None, manifest: str | 
         raise InputError("pass exactly one of --folder (real panoramas) or "
                          "--render PRESET (rendered from the city's map).")
     if render_preset_name is not None:
-        name = set_name or render_preset_name  # renders/<name>/ -> panoramas-render-<name>
+        # one name from render to train: renders/<name>/ -> panorama set <name>
+        name = set_name or f"render-{render_preset_name}"
         folder = render(warehouse, city, render_preset_name, name, n, seed)
-        set_name = f"render-{name}"
+        set_name = name
     return ingest(warehouse, city, folder, manifest, set_name, crop or {}, snap or {})
 
 
