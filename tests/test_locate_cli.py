@@ -686,3 +686,20 @@ def test_phone_images_narrower_than_a_view_give_the_front_bit(case, capsys, tmp_
     assert all(s["views_seen"] == "F" and s["p"][1:] == [0.5, 0.5, 0.5] for s in zoom["steps"])
     assert all(s["views_seen"] == "" and s["p"] == [0.5] * 4 for s in off["steps"])
     assert any(s["p"][0] != 0.5 for s in zoom["steps"])
+
+
+def test_captures_that_do_not_fit_the_map_are_not_in_this_map(case, capsys, tmp_path):
+    """With an evidence threshold above any log evidence, every step once the 10-step window
+    is full is "not in this map" (never localised); below any, none is."""
+    from bsdpipe.vision.locate import EVIDENCE_WINDOW, RadiusCalibration
+
+    root, route = case
+    for thr, expect in ((1e9, True), (-1e9, False)):
+        cal = tmp_path / f"cal{thr:g}.json"
+        cal.write_text(json.dumps(RadiusCalibration(evidence_threshold=thr).to_dict()))
+        r = _locate(capsys, root, route, "--radius-calibration", str(cal))
+        for s in r["steps"]:
+            full = s["step"] > EVIDENCE_WINDOW  # step 1 has no evidence (the first capture)
+            assert (s["state"] == "not in this map") == (expect and full), s["step"]
+            if expect and full:
+                assert not s["localised"]
