@@ -34,7 +34,8 @@ def common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress at debug level")
     parser.add_argument("-q", "--quiet", action="store_true",
-                        help="only warnings and errors on stderr, no progress display")
+                        help="only warnings and errors on stderr, no progress display; on "
+                        "stdout a summary line instead of the tables")
     parser.add_argument("--log-format", choices=("text", "json"), default="text",
                         help="stderr log lines as text (default) or one JSON object per line")
     return parser
@@ -52,6 +53,19 @@ def _default_render(result: Any) -> str:
     if isinstance(result, str):
         return result
     return json.dumps(result, indent=2, default=str)
+
+
+def _quiet_text(render: Callable[..., str] | None, result: Any) -> str | None:
+    """With -q: the command's own short form (a renderer taking ``quiet``), else the first
+    line of its text (the headline, without the tables under it)."""
+    import inspect
+
+    if render is not None and "quiet" in inspect.signature(render).parameters:
+        return render(result, quiet=True)
+    if render is None:  # a JSON dump has no headline
+        return None
+    text = render(result)
+    return text.splitlines()[0] if text else None
 
 
 class _Parser(argparse.ArgumentParser):
@@ -107,6 +121,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                     "over OpenStreetMap (map data (c) OpenStreetMap contributors, ODbL 1.0).",
     )
     parser.add_argument("--version", action=_VersionAction)
+    parser.add_argument("-q", "--quiet", dest="quiet_top", action="store_true",
+                        help="as -q after the command: warnings and errors only, no tables")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     first = argv[0] if argv else None
     names = [COMMANDS[first]] if first in COMMANDS else command_modules()
@@ -126,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     from bsdpipe.cli._output import configure
 
+    args.quiet = args.quiet or args.quiet_top
     configure(args.verbose, args.quiet, args.log_format)
     try:
         result = args._handler(args)
@@ -154,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.json:
             print(json.dumps(to_jsonable(result, strict=True), indent=2, default=str, allow_nan=False))
+        elif args.quiet:  # a summary line instead of the tables
+            line = _quiet_text(args.render_build, result)
+            if line:
+                print(line)
         else:
             print((args.render_build or _default_render)(result))
     except BrokenPipeError:
