@@ -40,11 +40,11 @@ log = logging.getLogger(__name__)
 PAPER_METHODS = ("turns", "bsd", "bsd+turns")
 
 
-def _r(a: np.ndarray) -> list:
+def rounded(a: np.ndarray) -> list:
     return np.round(np.asarray(a, dtype=np.float64), 6).tolist()
 
 
-def _map_lines(version: Version) -> tuple[list, list]:
+def map_lines(version: Version) -> tuple[list, list]:
     """(roads, buildings) as nested [lon, lat] lists in WGS84 (empty without a map stage)."""
     from bsdpipe.export.layers import buildings_layer, roads_layer
 
@@ -54,12 +54,12 @@ def _map_lines(version: Version) -> tuple[list, list]:
     lines = []
     for g in roads:
         for part in getattr(g, "geoms", [g]):
-            lines.append(_r(shapely.get_coordinates(part)))
+            lines.append(rounded(shapely.get_coordinates(part)))
     bl = shapely.from_wkb(buildings_layer(version).column("geometry").to_numpy(zero_copy_only=False))
     polys = []
     for g in bl:
         for part in getattr(g, "geoms", [g]):
-            polys.append(_r(shapely.get_coordinates(part.exterior)))
+            polys.append(rounded(shapely.get_coordinates(part.exterior)))
     return lines, polys
 
 
@@ -222,7 +222,7 @@ def view_data(version: Version, run: str, route: int | None = None, method: str 
             "candidates": cands, "candidate_routes": within, "candidate_best": hbest,
             "best_routes": at_best,
         })
-    lines, polys = _map_lines(version)
+    lines, polys = map_lines(version)
     m = version.manifest()
     from bsdpipe.store.parquet_meta import attribution_of
 
@@ -237,6 +237,6 @@ def view_data(version: Version, run: str, route: int | None = None, method: str 
         "correct": bool(lrow["correct"][0]) if lrow.height and at is not None else None,
         "routes_in_run": len(rid), "steps": steps, "true_route": true_locs,
         "true_turns": "".join("1" if x else "0" for x in true_turns),
-        "locations": _r(lonlat), "roads": lines, "buildings": polys,
-        "center": _r(used.mean(axis=0)), "attribution": credit,
+        "locations": rounded(lonlat), "roads": lines, "buildings": polys,
+        "center": rounded(used.mean(axis=0)), "attribution": credit,
     }

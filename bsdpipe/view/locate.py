@@ -44,7 +44,7 @@ def _nearest(ga: Any, lonlat: np.ndarray) -> np.ndarray:
 def locate_view_data(version: Any, r: dict[str, Any]) -> dict[str, Any]:
     from bsdpipe.store.graph_io import load_graph_arrays
     from bsdpipe.store.parquet_meta import attribution_of
-    from bsdpipe.view.data import _map_lines, _r
+    from bsdpipe.view.data import map_lines, rounded
 
     ga = load_graph_arrays(version)
     n_loc = int(ga.loc_lon.shape[0])
@@ -80,7 +80,7 @@ def locate_view_data(version: Any, r: dict[str, Any]) -> dict[str, Any]:
             "best_routes": s["candidates"], "confidence": s["confidence"],
             "radius_m": s["radius_m"], "error_m": s.get("error_m"),
         })
-    lines, polys = _map_lines(version)
+    lines, polys = map_lines(version)
     credit, _ = attribution_of(version.manifest())
     used = np.c_[ga.loc_lon, ga.loc_lat][true_route]
     fixed = [s["location_id"] for s in st if first is not None and s["step"] >= first]
@@ -95,7 +95,7 @@ def locate_view_data(version: Any, r: dict[str, Any]) -> dict[str, Any]:
         "correct": None if at_first is None or not truth
         else bool(at_first.get("error_m", 1e9) <= 15.0),
         "routes_in_run": 1, "steps": steps, "true_route": true_route,
-        "true_turns": "", "locations": _r(np.c_[ga.loc_lon, ga.loc_lat]), "roads": lines,
-        "buildings": polys, "center": _r(used.mean(axis=0)), "attribution": credit,
+        "true_turns": "", "locations": rounded(np.c_[ga.loc_lon, ga.loc_lat]), "roads": lines,
+        "buildings": polys, "center": rounded(used.mean(axis=0)), "attribution": credit,
         "truth_given": truth, "frame": [int(x) for x in frame_locs],
     }

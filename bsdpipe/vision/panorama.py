@@ -153,7 +153,7 @@ class BadImage(Exception):
     """An item-level problem: recorded as a reject, never raised to the caller."""
 
 
-def _sniff(buf: bytes) -> str:
+def sniff(buf: bytes) -> str:
     if buf[:3] == b"\xff\xd8\xff":
         return "jpeg"
     if buf[:8] == b"\x89PNG\r\n\x1a\n":
@@ -161,7 +161,7 @@ def _sniff(buf: bytes) -> str:
     raise BadImage("not a JPEG or PNG file (bad signature)")
 
 
-def _header_size(buf: bytes, kind: str) -> tuple[int, int]:
+def header_size(buf: bytes, kind: str) -> tuple[int, int]:
     """(width, height) from the file header, without decoding the pixels."""
     if kind == "png":
         if len(buf) < 24 or buf[12:16] != b"IHDR":
@@ -176,7 +176,7 @@ def _header_size(buf: bytes, kind: str) -> tuple[int, int]:
         raise BadImage(f"corrupt JPEG header ({type(e).__name__})") from None
 
 
-def _check_complete(buf: bytes, kind: str) -> None:
+def check_complete(buf: bytes, kind: str) -> None:
     if kind == "jpeg":
         if not buf.rstrip(b"\x00").endswith(b"\xff\xd9"):
             raise BadImage("truncated JPEG (no end-of-image marker)")
@@ -188,7 +188,7 @@ def _check_complete(buf: bytes, kind: str) -> None:
 #: larger image is a reject, read from its header before any pixel is decoded
 MAX_DECODE_PIXELS = 40_000_000
 
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+REDUCED_DECODE = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
@@ -199,13 +199,13 @@ def decode_panorama(buf: bytes, crop: CropConfig, snap: SnapConfig) -> tuple[np.
     when that keeps at least the crops' pixel density."""
     if len(buf) == 0:
         raise BadImage("empty file")
-    kind = _sniff(buf)
-    w, h = _header_size(buf, kind)
+    kind = sniff(buf)
+    w, h = header_size(buf, kind)
     if w <= 0 or h <= 0:
         raise BadImage(f"bad image size {w} x {h}")
     if abs(w / h - 2.0) / 2.0 > snap.aspect_tolerance:
         raise BadImage(f"aspect ratio {w}x{h} is not 2:1 (not an equirectangular panorama)")
-    _check_complete(buf, kind)
+    check_complete(buf, kind)
     need = 360.0 / crop.hfov_deg * crop.size  # panorama width giving crop pixel density
     r = 1
     if kind == "jpeg" and crop.reduced_decode:
@@ -214,7 +214,7 @@ def decode_panorama(buf: bytes, crop: CropConfig, snap: SnapConfig) -> tuple[np.
     if (w // r) * (h // r) > MAX_DECODE_PIXELS:
         raise BadImage(f"{w} x {h} pixels is over the limit of {MAX_DECODE_PIXELS:,} decoded "
                        "pixels; downscale the panorama (e.g. to 8192 x 4096)")
-    img = cv2.imdecode(np.frombuffer(buf, np.uint8), _REDUCED[r])
+    img = cv2.imdecode(np.frombuffer(buf, np.uint8), REDUCED_DECODE[r])
     if img is None:
         raise BadImage(f"{kind.upper()} data could not be decoded (corrupt)")
     return img, w, h

@@ -1,0 +1,148 @@
+"""The states of a located capture and its uncertainty radius (``bsdpipe.vision.locate``):
+the filter's posterior radius, its split-conformal calibration on tuning sequences, and the
+coverage of the calibrated radius."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.core.errors import InputError
+
+#: per-step states: searching (never localised yet), localised, re-localising (was
+#: localised, the evidence no longer singles out one place: a jump, a wrong fix dropped),
+#: not in this map (the filter ruled out every place of the map twice within RESET_WINDOW
+#: steps, or, with a calibration, the recent log evidence is below what the tuning
+#: sequences ever showed: the captures do not fit this city's graph)
+STATES = ("searching", "localised", "re-localising", "not in this map")
+RESET_WINDOW = 10
+RADIUS_LEVEL = 0.95
+RADIUS_FLOOR_M = 5.0
+EVIDENCE_WINDOW = 10
+EVIDENCE_QUANTILE = 0.01
+#: candidate locations kept per step (location id, posterior relative to the best), for the
+#: viewer
+MAX_CANDIDATES_KEPT = 50
+
+
+def mass_radius(ga: Any, lp: np.ndarray, loc: int, level: float = RADIUS_LEVEL) -> float:
+    """Smallest radius (m) around location ``loc`` that holds ``level`` of the location
+    posterior ``lp`` (the filter's own spread, before calibration)."""
+    nz = np.flatnonzero(lp > 0)
+    if nz.size == 0:
+        return 0.0
+    d = np.hypot(*(ga.loc_xy[nz] - ga.loc_xy[loc]).T)
+    o = np.argsort(d, kind="stable")
+    cum = np.cumsum(lp[nz][o]) / lp[nz].sum()
+    k = int(np.searchsorted(cum, level - 1e-12))
+    return float(d[o][min(k, o.size - 1)])
+
+
+@dataclass(frozen=True)
+class RadiusCalibration:
+    """radius = max(floor_m, scale[state] * max(mass radius, floor_m)): the scales make the
+    radius hold the truth ``level`` of the time on tuning sequences (a split-conformal
+    quantile of error / max(mass radius, floor_m) per state; states with fewer than
+    ``min_samples`` tuning steps use the pooled scale). ``floor_m`` is the least radius
+    reported (the filter's localisation radius: closer than that is the same place).
+
+    ``evidence_threshold``: the state is "not in this map" while the mean log evidence of
+    the last ``EVIDENCE_WINDOW`` steps (log of the filter's normaliser: how well the
+    captures fit any path of the map) is below it; fitted as the ``EVIDENCE_QUANTILE``
+    quantile of those means on the tuning sequences (in the map)."""
+
+    level: float = RADIUS_LEVEL
+    floor_m: float = RADIUS_FLOOR_M
+    scale: dict[str, float] | None = None
+    pooled: float = 1.0
+    samples: dict[str, int] | None = None
+    source: str | None = None
+    evidence_threshold: float | None = None
+
+    def radius(self, state: str, mass_r: float) -> float:
+        k = (self.scale or {}).get(state, self.pooled)
+        return float(max(self.floor_m, k * max(mass_r, self.floor_m)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"level": self.level, "floor_m": self.floor_m, "scale": self.scale,
+                "pooled": self.pooled, "samples": self.samples, "source": self.source,
+                "evidence_window": EVIDENCE_WINDOW,
+                "evidence_threshold": self.evidence_threshold}
+
+    @classmethod
+    def load(cls, path: str | Path) -> RadiusCalibration:
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+            cal = cls(float(d["level"]), float(d["floor_m"]),
+                      {str(k): float(v) for k, v in (d.get("scale") or {}).items()},
+                      float(d["pooled"]), d.get("samples"), d.get("source"),
+                      None if d.get("evidence_threshold") is None
+                      else float(d["evidence_threshold"]))
+        except FileNotFoundError:
+            raise InputError(f"--radius-calibration {p}: file not found (write one with "
+                             "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(f"--radius-calibration {p}: not a radius calibration "
+                             f"({type(e).__name__}: {e}); write one with `bsdpipe locate "
+                             "--calibrate-radius`.") from None
+        if not (0 < cal.level < 1 and cal.floor_m >= 0 and cal.pooled > 0):
+            raise InputError(f"--radius-calibration {p}: level / floor_m / pooled out of range.")
+        return cal
+
+
+def _conformal_scale(scores: np.ndarray, level: float) -> float:
+    n = scores.size
+    k = min(n, int(math.ceil((n + 1) * level)))
+    return float(np.sort(scores)[k - 1])
+
+
+def fit_radius(results: list[dict[str, Any]], level: float = RADIUS_LEVEL,
+               floor_m: float = RADIUS_FLOOR_M, min_samples: int = 30,
+               source: str | None = None) -> RadiusCalibration:
+    """Scales of :class:`RadiusCalibration` from located tuning sequences with truth."""
+    by: dict[str, list[float]] = {}
+    for r in results:
+        for s in r["steps"]:
+            if s.get("error_m") is None:
+                continue
+            by.setdefault(s["state"], []).append(s["error_m"] / max(s["mass_radius_m"], floor_m))
+    allv = np.array([v for vs in by.values() for v in vs])
+    if allv.size < min_samples:
+        raise InputError(f"radius calibration: {allv.size} steps with truth; need at least "
+                         f"{min_samples} (give --truth for the tuning sequences).")
+    pooled = max(_conformal_scale(allv, level), 1e-6)
+    scale = {st: max(_conformal_scale(np.array(v), level), 1e-6) for st, v in by.items()
+             if len(v) >= min_samples}
+    ev = [m for r in results for m in evidence_means(r["steps"])]
+    thr = float(np.quantile(ev, EVIDENCE_QUANTILE)) if len(ev) >= min_samples else None
+    return RadiusCalibration(level, floor_m, scale, pooled,
+                             {st: len(v) for st, v in by.items()}, source,
+                             None if thr is None else round(thr, 4))
+
+
+def evidence_means(steps: list[dict[str, Any]]) -> list[float]:
+    """Mean log evidence of every ``EVIDENCE_WINDOW`` consecutive filter steps."""
+    lz = np.array([s["log_evidence"] for s in steps if s.get("log_evidence") is not None])
+    if lz.size < EVIDENCE_WINDOW:
+        return []
+    c = np.r_[0.0, np.cumsum(lz)]
+    return list((c[EVIDENCE_WINDOW:] - c[:-EVIDENCE_WINDOW]) / EVIDENCE_WINDOW)
+
+
+def radius_coverage(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Share of steps (with truth) whose radius holds the truth, overall and per state."""
+    by: dict[str, list[bool]] = {}
+    for r in results:
+        for s in r["steps"]:
+            if s.get("error_m") is not None:
+                by.setdefault(s["state"], []).append(s["error_m"] <= s["radius_m"])
+    allv = [v for vs in by.values() for v in vs]
+    return {"steps": len(allv), "coverage": round(float(np.mean(allv)), 4) if allv else None,
+            "per_state": {st: {"steps": len(v), "coverage": round(float(np.mean(v)), 4)}
+                          for st, v in sorted(by.items())}}
