@@ -82,7 +82,8 @@ def test_in_map_wrong_map_and_a_jump(london_small, munich_small):
     for r in range(12):
         run = im.run(cs.observations(foreign, r, [], ["heading", "odometry"]), threshold=thr)
         declared += int((run.state == LOCALISED).any())
-        lost += int(run.state[-1] == NOT_IN_MAP)
+        lost += int((run.state[40:] == NOT_IN_MAP).any())
+        assert not (run.state[:20] == NOT_IN_MAP).any()  # a sequence just begun is searching
     assert declared == 0 and lost >= 10, (declared, lost)
     # without the model the same filter fixes most of them somewhere in London
     plain = 0

@@ -38,6 +38,8 @@ def _check_args(args) -> None:
         raise InputError(f"--hfov {args.hfov}: a perspective field of view is 10..170 deg.")
     if args.threads < 1:
         raise InputError(f"--threads {args.threads}: give at least 1 torch thread.")
+    if not 0 <= args.in_map_evidence < 700:
+        raise InputError(f"--in-map-evidence {args.in_map_evidence}: nats in [0, 700) (0: off).")
     if args.workers < 1:
         raise InputError(f"--workers {args.workers}: give at least 1 worker process.")
     if args.idle_timeout <= 0:
@@ -75,7 +77,8 @@ def _locator(args):
         stale = entry["stale"]
     cal = RadiusCalibration.load(args.radius_calibration) if args.radius_calibration else None
     loc = Locator(v, model_dir, args.method,
-                  LocateConfig(threads=args.threads, narrow_views=args.narrow_views),
+                  LocateConfig(threads=args.threads, narrow_views=args.narrow_views,
+                               evidence_nats=args.in_map_evidence),
                   calibration=cal)
     return loc, [stale] if stale else []
 
@@ -292,6 +295,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "track.geojson, map.png here (a dataset: one folder per sequence + "
                    "summary.csv)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--in-map-evidence", type=float, default=12.0, metavar="NATS",
+                   help="the in-map model: a fix needs this much more evidence for a track of "
+                        "this map than for the city's background, and a sequence that fits no "
+                        "track is 'not in this map' (bsdpipe.localise.beyond.inmap; default 12; "
+                        "0: off, every sequence is assumed to be in the map)")
     p.add_argument("--workers", type=int, default=2, help="a dataset: sequences located in this "
                    "many processes at once (default 2)")
     p.add_argument("--follow", action="store_true", help="stream: watch the --images folder and "

@@ -79,6 +79,10 @@ class LocateConfig:
     min_narrow_coverage: float = 0.4
     candidate_ratio: float = 0.01  # a location is a candidate while its posterior >= this x best
     threads: int = 1
+    #: the in-map model (bsdpipe.localise.beyond.inmap): P(in this map) per capture, a fix
+    #: declared on confidence x P, "not in this map" below lost_below, a fresh track after a
+    #: jump; 0 turns it off (the fast filter only)
+    evidence_nats: float = 12.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -343,6 +347,7 @@ class Track:
         self.resets: list[int] = []
         self.was_localised = False
         self.evidence: list[float] = []
+        self.tracker = loc.in_map_tracker()
 
     def push(self, cap: Capture, p: np.ndarray, seen: str) -> dict[str, Any]:
         from bsdpipe.localise.beyond.hmm import Observation
@@ -360,7 +365,16 @@ class Track:
                           turn=None if sign is None else sign != 0, heading_change=hc,
                           distance_m=cap.distance_m if self.i else None)
         lz = None
-        if self.alpha is None:
+        p_in = bf = None
+        if self.tracker is not None:
+            first = self.alpha is None
+            bf, restarted = self.tracker.push(obs)
+            self.alpha, p_in = self.tracker.belief, self.tracker.P
+            if restarted:
+                self.resets.append(self.i + 1)
+            if not first:
+                lz = bf
+        elif self.alpha is None:
             self.alpha = ff.initial(obs)
         else:
             new, lz = _filter_step(ff, self.alpha, obs, loc.nohead_filter(obs))
@@ -384,9 +398,12 @@ class Track:
             ev_mean = float(np.mean(self.evidence[-EVIDENCE_WINDOW:]))
         misfit = (cal is not None and cal.evidence_threshold is not None and ev_mean is not None
                   and ev_mean < cal.evidence_threshold)
+        if p_in is not None:
+            conf = conf * p_in  # the mass near the best location and P(in this map)
         localised = bool(conf >= ff.cfg.localise_threshold) and not misfit
         recent = [s for s in self.resets if s > step - RESET_WINDOW]
-        if misfit:
+        lost = p_in is not None and self.tracker.lost
+        if misfit or (lost and not localised):
             state = "not in this map"
             self.since = None
         elif localised:
@@ -398,7 +415,7 @@ class Track:
             self.was_localised = True
         else:
             self.since = None
-            if len(recent) >= 2:
+            if len(recent) >= 2 and p_in is None:
                 state = "not in this map"
             elif self.was_localised:
                 state = "re-localising"
@@ -414,6 +431,7 @@ class Track:
                "mass_radius_m": round(mr, 1),
                "confidence": round(conf, 4), "localised": localised, "state": state,
                "log_evidence": None if lz is None else round(float(lz), 4),
+               "p_in_map": None if p_in is None else round(float(p_in), 4),
                "localised_once": self.first is not None, "candidates": cands,
                "heading_change_deg": None if hc is None else round(hc, 1),
                "candidate_locations": [[int(c), round(float(lp[c] / lp.max()), 3)]
@@ -463,6 +481,32 @@ class Locator:
 
             self._base = BaseMap(self.version)
         return self._base
+
+    def in_map_tracker(self) -> Any:
+        """A fresh in-map tracker for one sequence (None: the model is off, or the filter is
+        not the fast one)."""
+        from bsdpipe.localise.beyond.fastfilter import FastFilter
+        from bsdpipe.localise.beyond.inmap import Background, InMapConfig, InMapTracker
+
+        if not self.cfg.evidence_nats or not isinstance(self.ff, FastFilter):
+            return None
+        if getattr(self, "_bg", None) is None:
+            self._bg = Background(self.ff)
+        bg = self._bg
+
+        def step(b: Any, obs: Any) -> tuple[Any, float]:
+            return _filter_step(self.ff, b, obs, self.nohead_filter(obs))
+
+        def log_bg(obs: Any, prev: Any) -> float:
+            nh = self.nohead_filter(obs)
+            if nh is None:
+                return bg.log_z(obs, prev)
+            if getattr(self, "_bg_nohead", None) is None:
+                self._bg_nohead = Background(nh)
+            return self._bg_nohead.log_z(obs, prev)
+
+        return InMapTracker(self.ff, InMapConfig(evidence_nats=self.cfg.evidence_nats), bg,
+                            step=step, log_bg=log_bg)
 
     def nohead_filter(self, obs: Any) -> Any:
         if obs.heading_change is not None or obs.sign is not None or obs.turn is not None:

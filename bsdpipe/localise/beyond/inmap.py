@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -73,7 +74,7 @@ class InMapConfig:
     evidence_nats: float = 12.0
     restart_below: float = 0.5  # a downward crossing of P restarts the track ...
     min_track: int = 20  # ... once the track has run this many captures
-    lost_below: float = 0.01  # "not in this map" once P is below this
+    lost_below: float = 0.01  # "not in this map" once P is below this (InMapTracker.lost)
     window: int = 5  # a challenger starts when the last captures' evidence is negative ...
     switch_nats: float = 4.0  # ... and replaces the track once it explains them this much better
     challenger_captures: int = 60  # ... or is dropped after this many captures
@@ -240,6 +241,81 @@ class InMapRun:
     restarts: np.ndarray  # captures at which the track restarted
 
 
+class InMapTracker:
+    """The in-map model over one sequence, capture by capture (:meth:`push`): the track's
+    belief, P(in this map), the capture's evidence, restarts and the challenger track of the
+    module docstring. ``step(belief, obs) -> (belief, log z)`` is the filter's step (default
+    ``ff.step``) and ``log_bg(obs, prev)`` the background's (default ``bg.log_z``): a caller
+    may route captures without a heading change to filters without a heading model."""
+
+    def __init__(self, ff: FastFilter, cfg: InMapConfig, bg: Background,
+                 prior: np.ndarray | None = None, step: Any = None, log_bg: Any = None):
+        self.ff, self.cfg, self.bg, self.prior = ff, cfg, bg, prior
+        self.step_fn = step or ff.step
+        self.log_bg = log_bg or bg.log_z
+        self.P = cfg.prior_in
+        self.belief: Any = None
+        self.prev: Observation | None = None
+        self.i = -1
+        self.started = 0
+        self.challenger: list | None = None  # [belief, started, its evidence, the track's]
+        self.recent: list[float] = []
+        self.restarts: list[int] = []
+        self.track_evidence = 0.0  # summed evidence since the track (re)started
+
+    @property
+    def lost(self) -> bool:
+        """Not in this map: P below ``lost_below`` after the track has run ``min_track``
+        captures and gathered less evidence than the background (a sequence just begun is
+        searching, not lost)."""
+        c = self.cfg
+        return (self.P < c.lost_below and self.i - self.started >= c.min_track
+                and self.track_evidence < 0)
+
+    def push(self, obs: Observation) -> tuple[float, bool]:
+        """One capture: (its evidence log BF, whether the track restarted here)."""
+        c, ff = self.cfg, self.ff
+        self.i += 1
+        i = self.i
+        if self.belief is None:
+            self.belief, self.prev = ff.initial(obs, self.prior), obs
+            return 0.0, False
+        nb_, lz = self.step_fn(self.belief, obs)
+        lbg = self.log_bg(obs, self.prev)
+        if not np.isfinite(lz):  # every hypothesis eliminated: the track ends
+            lz = -math.inf
+        restarted = False
+        ch = self.challenger
+        if ch is not None:
+            cnb, clz = self.step_fn(ch[0], obs)
+            ch = [cnb, ch[1], ch[2] + clz, ch[3] + lz] if np.isfinite(clz) else None
+            if ch is not None and ch[2] - ch[3] > c.switch_nats:
+                # the observations since the challenger started fit a fresh track better
+                nb_, lz, self.started = ch[0], clz, ch[1]
+                self.restarts.append(ch[1])
+                restarted, ch = True, None
+            elif ch is not None and i - ch[1] >= c.challenger_captures:
+                ch = None
+        bf = lz - lbg
+        h, before = c.hazard, self.P
+        pm = before * (1 - h) + (1 - before) * h
+        self.P = 1.0 / (1.0 + (1 - pm) / pm * math.exp(-max(min(bf, 700.0), -700.0)))
+        crossed = before >= c.restart_below > self.P and i - self.started >= c.min_track
+        if not np.isfinite(lz) or crossed:
+            nb_ = ff.initial(obs, self.prior)
+            self.restarts.append(i)
+            self.started, ch, restarted = i, None, True
+        self.track_evidence = 0.0 if restarted else self.track_evidence + bf
+        self.belief = nb_
+        self.recent = (self.recent + [bf])[-c.window:]
+        if (ch is None and self.P >= c.restart_below and i - self.started >= c.min_track
+                and sum(self.recent) < 0):
+            ch = [ff.initial(obs, self.prior), i, 0.0, 0.0]
+        self.challenger = ch
+        self.prev = obs
+        return bf, restarted
+
+
 class InMapFilter:
     """A :class:`FastFilter` with the in-map probability and restarts of the module docstring."""
 
@@ -259,52 +335,18 @@ class InMapFilter:
         loc = np.full(W, -1, np.int64)
         node = np.full(W, -1, np.int64)
         state = np.zeros(W, np.int8)
-        restarts: list[int] = []
-        h = c.hazard
-        P = c.prior_in
-        b = ff.initial(observations[0], prior)
+        tr = InMapTracker(ff, c, self.bg, prior)
         ever_fixed = False
-        started = 0
-        ch = None  # challenger: [belief, started, its evidence, the track's evidence]
         for i in range(W):
-            if i:
-                obs = observations[i]
-                nb_, lz = ff.step(b, obs)
-                lbg = self.bg.log_z(obs, observations[i - 1])
-                if not np.isfinite(lz):  # every hypothesis eliminated: the track ends
-                    lz = -math.inf
-                if ch is not None:
-                    cb, c0, lc, li = ch
-                    cnb, clz = ff.step(cb, obs)
-                    ch = [cnb, c0, lc + clz, li + lz] if np.isfinite(clz) else None
-                    if ch is not None and ch[2] - ch[3] > c.switch_nats:
-                        # the observations since c0 fit a fresh track better: a jump
-                        nb_, lz, started = ch[0], clz, c0
-                        restarts.append(c0)
-                        ch = None
-                    elif ch is not None and i - c0 >= c.challenger_captures:
-                        ch = None
-                bf[i] = lz - lbg
-                pm = P * (1 - h) + (1 - P) * h
-                P = 1.0 / (1.0 + (1 - pm) / pm * math.exp(-max(min(bf[i], 700.0), -700.0)))
-                crossed = p_in[i - 1] >= c.restart_below > P and i - started >= c.min_track
-                if not np.isfinite(lz) or crossed:
-                    b = ff.initial(obs, prior)
-                    restarts.append(i)
-                    started, ch = i, None
-                else:
-                    b = nb_
-                if (ch is None and P >= c.restart_below and i - started >= c.min_track
-                        and bf[max(1, i - c.window + 1):i + 1].sum() < 0):
-                    ch = [ff.initial(obs, prior), i, 0.0, 0.0]
-            p_in[i] = P
-            node[i], loc[i], m = ff.best(b)
-            conf[i] = m * P
+            bf[i], _ = tr.push(observations[i])
+            p_in[i] = tr.P
+            node[i], loc[i], m = ff.best(tr.belief)
+            conf[i] = m * tr.P
             if conf[i] >= threshold:
                 state[i] = LOCALISED
                 ever_fixed = True
-            elif P < c.lost_below:
+            elif tr.lost:
                 state[i] = NOT_IN_MAP
             else:
                 state[i] = RELOCALISING if ever_fixed else SEARCHING
-        return InMapRun(conf, loc, node, p_in, bf, state, np.asarray(restarts, np.int64))
+        return InMapRun(conf, loc, node, p_in, bf, state, np.asarray(tr.restarts, np.int64))
