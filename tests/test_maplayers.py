@@ -173,7 +173,9 @@ def test_configuration_names_parse():
     assert s == {"layers": ["signals", "shop"], "motion": ["heading", "compass"],
                  "prior": "lastfix"}
     assert config_spec("bsd+heading") == {"layers": [], "motion": ["heading"]}
-    for bad in ("bsd+width", "hmm+heading", "bsd+district+lastfix", "bsd+road+road"):
+    # one method grammar: the extended methods' spelling of a filter names the same one
+    assert config_spec("hmm+heading") == config_spec("bsd+heading")
+    for bad in ("bsd+width", "hmm+edge", "bsd+district+lastfix", "bsd+road+road"):
         with pytest.raises(ConfigError):
             config_spec(bad)
     assert set(maplayers.MAP_LAYERS) <= set(LAYERS)
