@@ -398,8 +398,8 @@ class Track:
             ev_mean = float(np.mean(self.evidence[-EVIDENCE_WINDOW:]))
         misfit = (cal is not None and cal.evidence_threshold is not None and ev_mean is not None
                   and ev_mean < cal.evidence_threshold)
-        if p_in is not None:
-            conf = conf * p_in  # the mass near the best location and P(in this map)
+        if p_in is not None:  # the mass near the best location and P(in this map); no fix
+            conf = 0.0 if self.tracker.in_doubt else conf * p_in  # while a challenger runs
         localised = bool(conf >= ff.cfg.localise_threshold) and not misfit
         recent = [s for s in self.resets if s > step - RESET_WINDOW]
         lost = p_in is not None and self.tracker.lost

@@ -38,9 +38,10 @@ as well as the background does, and it would re-localise near its old place. So 
 high and the last ``window`` captures' evidence is negative, a **challenger** track starts
 afresh and runs beside the track; when its evidence since it started beats the track's over
 the same captures by ``switch_nats``, it replaces the track (a jump at the challenger's start);
-a challenger that has not won after ``challenger_captures`` captures is dropped.
+when the track beats it by as much, or after ``challenger_captures`` captures, it is dropped.
+While a challenger runs the track's fix is in doubt and not declared (confidence 0).
 
-A localisation is declared on ``confidence x P(in map)`` (the mass near the best location and
+A localisation is declared on ``confidence x P(in map)`` (0 while the track is in doubt) (the mass near the best location and
 the probability that the map holds the traveller at all), thresholded as any confidence.
 """
 
@@ -264,6 +265,13 @@ class InMapTracker:
         self.track_evidence = 0.0  # summed evidence since the track (re)started
 
     @property
+    def in_doubt(self) -> bool:
+        """A challenger runs: the track's last captures fit worse than the background, and
+        until the track beats the fresh one (or the fresh one replaces it) its fix is not
+        declared."""
+        return self.challenger is not None
+
+    @property
     def lost(self) -> bool:
         """Not in this map: P below ``lost_below`` after the track has run ``min_track``
         captures and gathered less evidence than the background (a sequence just begun is
@@ -294,8 +302,9 @@ class InMapTracker:
                 nb_, lz, self.started = ch[0], clz, ch[1]
                 self.restarts.append(ch[1])
                 restarted, ch = True, None
-            elif ch is not None and i - ch[1] >= c.challenger_captures:
-                ch = None
+            elif ch is not None and (i - ch[1] >= c.challenger_captures
+                                     or ch[3] - ch[2] > c.switch_nats):
+                ch = None  # the track holds: it explains the captures better
         bf = lz - lbg
         h, before = c.hazard, self.P
         pm = before * (1 - h) + (1 - before) * h
@@ -341,7 +350,7 @@ class InMapFilter:
             bf[i], _ = tr.push(observations[i])
             p_in[i] = tr.P
             node[i], loc[i], m = ff.best(tr.belief)
-            conf[i] = m * tr.P
+            conf[i] = 0.0 if tr.in_doubt else m * tr.P
             if conf[i] >= threshold:
                 state[i] = LOCALISED
                 ever_fixed = True
