@@ -5,7 +5,7 @@ bsdpipe function.
     python flows/ingest_panoramas.py --city london --render default --n 500       # rendered
 
 With ``--render PRESET`` the panoramas are first rendered from the city's own map
-(``renders/render-<PRESET>/``, JPEG + manifest) and then ingested exactly like real ones
+(``<city>/renders/<version>/render-<PRESET>/``, JPEG + manifest) and then ingested exactly like real ones
 (panorama set ``render-<PRESET>``, as ``bsdpipe render`` + ``ingest-panoramas --rendered``
 name it; ``train --set render-<PRESET>``). Runs offline with no Prefect server configured.
 """
@@ -55,7 +55,7 @@ def ingest_panoramas_flow(city: str, folder: str | None = None, manifest: str | 
         raise InputError("pass exactly one of --folder (real panoramas) or "
                          "--render PRESET (rendered from the city's map).")
     if render_preset_name is not None:
-        # one name from render to train: renders/<name>/ -> panorama set <name>
+        # one name from render to train: the render set <name> -> panorama set <name>
         name = set_name or f"render-{render_preset_name}"
         folder = render(warehouse, city, render_preset_name, name, n, seed)
         set_name = name

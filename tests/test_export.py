@@ -201,7 +201,10 @@ def test_export_cli_and_bad_input(london_small, tmp_path, capsys):
     assert main([*base, "--layer", "edges", "--format", "geojson", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["rows"] == expected_rows(london_small, "edges")
-    assert r["out"] == str(london_small.stage_path("export") / "edges.geojson")
+    # beside the city's versions, never inside the published one
+    assert r["out"] == str(london_small.path.parent / "exports" / london_small.name /
+                           "edges.geojson")
+    assert not (london_small.path / "export").exists()
     # graphml of a map layer, options on the wrong layer, a folder as --out: exit 2, one line
     assert main([*base, "--layer", "roads", "--format", "graphml"]) == 2
     assert "directed node graph" in capsys.readouterr().err

@@ -437,8 +437,8 @@ def test_end_to_end_on_real_london_clip(tmp_path, capsys):
     for v in (va, vb):
         info = render_stage(v, cfg, name="t", n=60)
         assert info["panoramas"] == 60
-        res = P.ingest_panoramas(v, v.stage_path("renders/t"), crop=CropConfig(size=48),
-                                 set_name="t")
+        assert not (v.path / "renders").exists()  # never inside the published version
+        res = P.ingest_panoramas(v, info["folder"], crop=CropConfig(size=48), set_name="t")
         assert res["ingested"] == 60 and res["rejected"] == 0
     tcfg = TrainConfig(arch="small", input_size=32, epochs=1, batch_size=16, threads=1, width=0.5)
     out = C.train_classifiers(root, ["lon-a"], "lon-b", set_name="t", cfg=tcfg, name="m")

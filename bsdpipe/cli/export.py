@@ -44,7 +44,8 @@ def register(sub) -> None:
     p.add_argument("--format", default="geoparquet", choices=FORMATS,
                    help="file format (default geoparquet); graphml needs --layer nodes|edges")
     p.add_argument("--out", type=Path,
-                   help="output file (default <version>/export/<layer>.<suffix>)")
+                   help="output file (default <city>/exports/<version>/<layer>.<suffix>, beside the "
+                        "versions: a published version is never written)")
     p.add_argument("--length", type=int, default=10, help="routes-sample: route length (nodes)")
     p.add_argument("--n", type=int, default=100, help="routes-sample: number of routes")
     p.add_argument("--seed", type=int, default=0, help="routes-sample: sampling seed")

@@ -1,6 +1,6 @@
 """``bsdpipe render | ingest-panoramas | train | classify``: the vision side.
 
-render            panoramas rendered from a city's map at its graph nodes -> renders/<set>/
+render            panoramas rendered from a city's map at its graph nodes -> <city>/renders/<version>/<set>/
 ingest-panoramas  a folder of equirectangular JPEG/PNG + manifest -> artifacts/panoramas/<set>/
 train             DETECT_JUNC + DETECT_BGAP CNNs on some cities, tested on a held-out one
                   -> artifacts/models/<name>/ of the test city
@@ -89,11 +89,13 @@ def _ingest(args) -> dict[str, Any]:
         raise InputError("ingest-panoramas: pass exactly one of --folder DIR or --rendered SET.")
     set_name = args.set
     if args.rendered is not None:
-        folder = v.stage_path(f"renders/{args.rendered}")
+        from bsdpipe.vision.render import render_folder
+
+        folder = render_folder(v, args.rendered)
         if not folder.is_dir():
-            have = sorted(p.name for p in v.stage_path("renders").glob("*") if p.is_dir()) \
-                if v.stage_path("renders").is_dir() else []
-            raise InputError(f"no rendered set {args.rendered!r} in {v.path} (have "
+            have = sorted({p.name for d in (folder.parent, v.stage_path("renders")) if d.is_dir()
+                           for p in d.glob("*") if p.is_dir() and not p.name.startswith(".")})
+            raise InputError(f"no rendered set {args.rendered!r} of {v.path} (have "
                              f"{have or 'none'}); run `bsdpipe render --city {args.city} --set "
                              f"{args.rendered}` first.")
         # one name from render to train; a set rendered as `default` (the unnamed panorama
@@ -206,7 +208,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
 
     p = command(sub, "render", render_build, "render street-view panoramas of a city from its map "
-                "(buildings, roads, occluders; seeded difficulty preset) into renders/<set>/",
+                "(buildings, roads, occluders; seeded difficulty preset) into <city>/renders/<version>/<set>/",
                 _render_text)
     p.add_argument("--city", required=True)
     p.add_argument("--preset", default="default", help="difficulty preset: default | hard")
@@ -224,7 +226,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                 "go to rejects", _ingest_text)
     p.add_argument("--city", required=True)
     p.add_argument("--folder", type=Path, help="folder of panoramas (+ manifest.csv)")
-    p.add_argument("--rendered", help="ingest the rendered set renders/<SET> of the city")
+    p.add_argument("--rendered", help="ingest the rendered set <SET> of the city's current version")
     p.add_argument("--manifest", type=Path, help="manifest CSV/Parquet (default FOLDER/manifest.csv)")
     p.add_argument("--set", help="panorama set name (default: the unnamed set `default`; with "
                    "--rendered SET: SET, the name render gave it)")

@@ -30,8 +30,10 @@ __all__ = ["FORMATS", "LAYERS", "default_out", "export_layer", "layer_table"]
 
 
 def default_out(version: Version, layer: str, fmt: str) -> Path:
+    """``<city>/exports/<version>/<layer><suffix>``: beside the city's versions, never inside
+    a published one (only a build writes into a version)."""
     name = "graph" if fmt == "graphml" else layer
-    return version.stage_path("export") / f"{name}{SUFFIX[fmt]}"
+    return Path(version.path).parent / "exports" / version.name / f"{name}{SUFFIX[fmt]}"
 
 
 def export_layer(version: Version, layer: str, fmt: str, out: str | Path | None = None,

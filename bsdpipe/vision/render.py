@@ -359,9 +359,19 @@ def render_city(mapdata: Any, graph: Any, out_dir: str | Path, cfg: RenderConfig
     return info
 
 
+def render_folder(version: Any, name: str) -> Path:
+    """Where the render set ``name`` of ``version`` is: ``<city>/renders/<version>/<name>/``
+    beside the versions (a published version is never written after publishing), or the
+    ``renders/<name>`` stage inside the version (older renders)."""
+    beside = Path(version.path).parent / "renders" / version.name / name
+    inside = Path(version.path) / "renders" / name
+    return inside if inside.is_dir() and not beside.is_dir() else beside
+
+
 def render_stage(version: Any, cfg: RenderConfig, name: str = "default", n: int | None = None,
                  workers: int = 2) -> dict[str, Any]:
-    """Render panoramas of a city version into its stage ``renders/<name>`` (atomic)."""
+    """Render panoramas of a city version into ``<city>/renders/<version>/<name>/`` (atomic:
+    written beside and renamed into place; a set of that name is replaced)."""
     from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
 
@@ -370,11 +380,10 @@ def render_stage(version: Any, cfg: RenderConfig, name: str = "default", n: int 
     version.require("map", "graph")
     mapdata = load_map(version.stage_path("map"))
     graph = load_graph(version.stage_path("graph"))
-    info: dict[str, Any] = {}
-    with version.write_stage(f"renders/{name}", info) as tmp:
-        res = render_city(mapdata, graph, tmp, cfg, n=n, workers=workers, atomic=False)
-        info.update({k: v for k, v in res.items() if k not in ("out_dir", "config")})
-        info["config"] = res["config"]
-    out = dict(info)
-    out["folder"] = str(version.stage_path(f"renders/{name}"))
+    folder = Path(version.path).parent / "renders" / version.name / name
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    res = render_city(mapdata, graph, folder, cfg, n=n, workers=workers, atomic=True)
+    out = {k: v for k, v in res.items() if k not in ("out_dir", "config")}
+    out["config"] = res["config"]
+    out["folder"] = str(folder)
     return out
