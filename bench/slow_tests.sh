@@ -10,4 +10,4 @@ export PREFECT_HOME="${PREFECT_HOME:-$(mktemp -d)}"
 export PREFECT_SERVER_ANALYTICS_ENABLED=false
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=90
 export MPLBACKEND=Agg
-exec "$PY" -m pytest -q -m slow tests "$@"
+exec "$PY" -m pytest -q -n 0 -m slow tests "$@"  # one process: the Dask tests start clusters
