@@ -79,11 +79,16 @@ def flags() -> list:
 _LOCALISE_KEYS = {"n_routes": "routes.count", "route_len": "routes.length", "seed": "routes.seed",
                   "q": "world.q", "q_junction": "world.q_junction", "q_gap": "world.q_gap",
                   "methods": "methods", "criterion": "criterion", "engine": "engine"}
+#: [extended] keys of a --config file that the paper driver takes from experiment keys
+_EXTENDED_KEYS = {"heading_noise_deg": "world.heading_noise_deg",
+                  "odometry_noise_m": "world.odometry_noise_m",
+                  "heading_sigma_deg": "assumptions.heading_sigma_deg",
+                  "distance_sigma_m": "assumptions.distance_sigma_m"}
 
 
 def _evaluate(args) -> dict[str, Any]:
     from bsdpipe.cli._experiment import flags_in_errors, resolve
-    from bsdpipe.core.config import LocaliseConfig
+    from bsdpipe.core.config import ExtendedConfig, LocaliseConfig
     from bsdpipe.evaluate import experiment
 
     file_cfg = _file_cfg(args)
@@ -94,11 +99,12 @@ def _evaluate(args) -> dict[str, Any]:
         extra["world.sweep"] = True
     if args.config is not None and (args.preset or "paper") == "paper":
         # the file's [localise] settings over the preset's, below the flags
-        loc, dflt = file_cfg.localise, LocaliseConfig()
-        for k, key in _LOCALISE_KEYS.items():
-            if getattr(loc, k) != getattr(dflt, k):
-                v = getattr(loc, k)
-                extra[key] = list(v) if isinstance(v, tuple) else v
+        for sec, dflt, keys in ((file_cfg.localise, LocaliseConfig(), _LOCALISE_KEYS),
+                                (file_cfg.extended, ExtendedConfig(), _EXTENDED_KEYS)):
+            for k, key in keys.items():
+                if getattr(sec, k) != getattr(dflt, k):
+                    v = getattr(sec, k)
+                    extra[key] = list(v) if isinstance(v, tuple) else v
     if args.experiment is None and args.config is not None:
         from bsdpipe.evaluate.experiment import file_table
 

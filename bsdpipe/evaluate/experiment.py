@@ -504,7 +504,7 @@ def _inmap(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]
     from bsdpipe.store.artifacts import city_of
     from bsdpipe.store.warehouse import Warehouse
 
-    kw = cityscale_args(dataclasses.replace(exp, driver="cityscale"))
+    kw = cityscale_args(exp)  # the same simulation, assumptions and filter names
     configs = kw["configs"]
     if len(configs) != 1:
         raise ConfigError(f"experiment.methods: driver 'inmap' evaluates one filter, got "

@@ -66,7 +66,7 @@ class ExtendedRunner:
         self.base = ExtendedContext.from_version(version, ObservationModel.symmetric(1.0), cfg)
         self._ctx: dict[tuple[float, float], Any] = {}
         self._motion: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._tune_routes: dict[tuple[int, int, int], Any] = {}
+        self._tune_inputs: dict[tuple, tuple] = {}  # tuning routes + their observations
         #: "setting/method" -> the threshold chosen on tuning routes (tuned_threshold)
         self.tuned: dict[str, dict[str, Any]] = {}
 
@@ -134,17 +134,18 @@ class ExtendedRunner:
             return None
         seed = self.seed + 1000
         n = max(routes.n, self.cfg.tune_routes)
-        key = (n, routes.width, seed)
-        if key not in self._tune_routes:
-            self._tune_routes[key] = draw_test_routes(self.base.ga, n, routes.width, seed)
-        tune = self._tune_routes[key]
-        true = self.base.ga.bsd[np.clip(tune.nodes, 0, None)]
-        est = simulate_estimates(true, setting.q_junction, setting.q_gap,
-                                 flip_uniforms(tune.nodes.shape, seed))
-        ga = self.base.ga
-        signs, heads = route_motion(ga, tune.nodes, tune.length, self.cfg.heading_noise_deg,
-                                    seed)
-        dists = route_distances(ga, tune.nodes, tune.length, self.cfg.odometry_noise_m, seed)
+        key = (n, routes.width, seed, float(setting.q_junction), float(setting.q_gap))
+        if key not in self._tune_inputs:  # one draw and simulation serves every method
+            ga = self.base.ga
+            tune = draw_test_routes(ga, n, routes.width, seed)
+            true = ga.bsd[np.clip(tune.nodes, 0, None)]
+            est = simulate_estimates(true, setting.q_junction, setting.q_gap,
+                                     flip_uniforms(tune.nodes.shape, seed))
+            signs, heads = route_motion(ga, tune.nodes, tune.length,
+                                        self.cfg.heading_noise_deg, seed)
+            dists = route_distances(ga, tune.nodes, tune.length, self.cfg.odometry_noise_m, seed)
+            self._tune_inputs[key] = (tune, est, signs, heads, dists)
+        tune, est, signs, heads, dists = self._tune_inputs[key]
         tr = run_routes(method, self.context(setting), tune.nodes, tune.length, est, signs,
                         heads, dists=dists)
         ch = choose_threshold(tr, tune.length, max_false_pct=self.cfg.tune_max_false_pct,

@@ -97,9 +97,9 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
     tr = _run(im, ff, rs_tune, use, spec["motion"], loc_of[rs_tune.nodes])
     # other cities' tuning sequences in this map: every declared localisation is false
     off_tune = []
-    for ov in others:
-        og = load_graph_arrays(ov)
-        ol = [x for x in load_layers(ov, og, spec["layers"]) if x[0] in spec["layers"]]
+    other = [(ov, og, [x for x in load_layers(ov, og, spec["layers"]) if x[0] in spec["layers"]])
+             for ov, og in ((ov, load_graph_arrays(ov)) for ov in others)]  # loaded once
+    for _ov, og, ol in other:
         oroutes, oinfo = draw_long_routes(og, n_tune, length, tune_seed)
         ors = cs.simulate(og, oroutes.nodes, sim, tune_seed, ol, oinfo)
         off_tune.append(_run(im, ff, ors, ol, spec["motion"], None))
@@ -133,15 +133,11 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
         out["in_map"]["with_model"].pop(k, None)
         out["in_map"]["without_model"].pop(k, None)
     wrong: dict[str, Any] = {}
-    for ov in others:
-        og = load_graph_arrays(ov)
-        ol = load_layers(ov, og, spec["layers"])
+    for ov, og, ol in other:
         oroutes, oinfo = draw_long_routes(og, n_routes, length, seed)
         ors = cs.simulate(og, oroutes.nodes, sim, seed, ol, oinfo)
-        d = _run(im, ff, ors, [x for x in ol if x[0] in spec["layers"]], spec["motion"], None,
-                 thr)
-        dp = _run(None, ff, ors, [x for x in ol if x[0] in spec["layers"]], spec["motion"],
-                  None)
+        d = _run(im, ff, ors, ol, spec["motion"], None, thr)
+        dp = _run(None, ff, ors, ol, spec["motion"], None)
         name = ov.manifest().get("city") or ov.path.parent.name
         wrong[name] = {"declared": cs.pct_ci((d["conf"] >= thr).any(1)),
                        "declared_without_model": cs.pct_ci((dp["conf"] >= tp["threshold"])

@@ -373,7 +373,7 @@ class Track:
             if restarted:
                 self.resets.append(self.i + 1)
             if not first:
-                lz = bf
+                lz = self.tracker.log_z  # the filter's log normaliser, as without the model
         elif self.alpha is None:
             self.alpha = ff.initial(obs)
         else:

@@ -263,6 +263,7 @@ class InMapTracker:
         self.recent: list[float] = []
         self.restarts: list[int] = []
         self.track_evidence = 0.0  # summed evidence since the track (re)started
+        self.log_z = None  # the last capture's log predictive under the track (None: first)
 
     @property
     def in_doubt(self) -> bool:
@@ -306,6 +307,7 @@ class InMapTracker:
                                      or ch[3] - ch[2] > c.switch_nats):
                 ch = None  # the track holds: it explains the captures better
         bf = lz - lbg
+        self.log_z = lz if np.isfinite(lz) else None
         h, before = c.hazard, self.P
         pm = before * (1 - h) + (1 - before) * h
         self.P = 1.0 / (1.0 + (1 - pm) / pm * math.exp(-max(min(bf, 700.0), -700.0)))
