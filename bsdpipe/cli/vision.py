@@ -133,18 +133,34 @@ def _train(args) -> dict[str, Any]:
 
     over = _overrides(args.option)
     for k in ("arch", "epochs", "input_size", "max_per_class", "seed", "threads", "lr",
-              "batch_size", "width"):
+              "batch_size", "width", "finetune_blocks", "hidden"):
         val = getattr(args, k, None)
         if val is not None:
             over[k] = val
-    cfg = from_dict(TrainConfig, over, "train")
+    if args.layers:
+        over["layers"] = tuple(x.strip() for x in args.layers.split(",") if x.strip())
     train = [c.strip() for c in args.train_cities.split(",") if c.strip()]
+    if over.get("arch") == "effnet-lite0":
+        from bsdpipe.vision.eyes import train_eyes
+
+        if not args.val_city:
+            raise InputError("train --arch effnet-lite0: pass --val-city C (a city held out "
+                             "from training that calibrates the heads).")
+        cfg = from_dict(TrainConfig, over, "train")
+        return train_eyes(args.warehouse, train, args.val_city, args.test_city,
+                          set_name=args.set, cfg=cfg, name=args.name)
+    if args.val_city or args.layers or args.finetune_blocks is not None:
+        raise InputError("train: --val-city, --layers and --finetune-blocks are for "
+                         "--arch effnet-lite0.")
+    cfg = from_dict(TrainConfig, over, "train")
     res = train_classifiers(args.warehouse, train, args.test_city, set_name=args.set,
                             cfg=cfg, name=args.name)
     return res
 
 
 def _train_text(r: dict[str, Any]) -> str:
+    if r["arch"] == "effnet-lite0":
+        return _eyes_text(r)
     lines = [f"model {r['name']} ({r['arch']}, input {r['input_size']}px) trained on "
              f"{', '.join(r['train_cities'])}, tested on {r['test_city']} -> {r['path']}"]
     for task in ("junc", "bgap"):
@@ -156,6 +172,24 @@ def _train_text(r: dict[str, Any]) -> str:
                 f"P1={t['precision_1']:.3f} R1={t['recall_1']:.3f} "
                 f"P0={t['precision_0']:.3f} R0={t['recall_0']:.3f}")
         lines.append(f"  {task.upper():4s} train n={m['train']['n']} ({m['train_seconds']:.0f} s)")
+    return "\n".join(lines)
+
+
+def _eyes_text(r: dict[str, Any]) -> str:
+    lines = [f"model {r['name']} ({r['arch']}, input {r['input_size']}px, "
+             f"{r['config']['finetune_blocks']} backbone blocks trained) trained on "
+             f"{', '.join(r['train_cities'])} ({r['train_captures']} captures), calibrated on "
+             f"{r['val_city']}, tested on {r['test_city']} -> {r['path']}",
+             f"  backbone {r['backbone']['name']} from {r['backbone']['package']} "
+             f"{r['backbone']['package_version']} ({r['backbone']['licence']}); "
+             f"{r['seconds']['total']:.0f} s; model file {r['model_bytes']:,} bytes",
+             "  head        val bal.acc  val ECE   test bal.acc  test ECE"]
+    for k, t in r["test"].items():
+        v = r["validation"][k]
+        lines.append(f"  {k:10s}  {v['balanced_accuracy']:11.3f}  {v['ece']:7.3f}   "
+                     f"{t['balanced_accuracy']:12.3f}  {t['ece']:8.3f}")
+    lines.append("  (observations estimated from rendered images; ECE after temperature scaling "
+                 "fitted on the validation city)")
     return "\n".join(lines)
 
 
@@ -248,7 +282,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", help="panorama set: the name given to render / ingest-panoramas "
                    "(e.g. render-default); default: the unnamed set `default`")
     p.add_argument("--name", help="model name (default <arch>-<set>)")
-    p.add_argument("--arch", choices=["small", "alexnet"])
+    p.add_argument("--arch", choices=["small", "alexnet", "effnet-lite0"],
+                   help="small / alexnet: two CNNs from scratch; effnet-lite0: the pretrained "
+                   "backbone (from its wheel) with multi-task heads")
+    p.add_argument("--val-city", help="effnet-lite0: the city that calibrates the heads "
+                   "(held out from training and test)")
+    p.add_argument("--layers", help="effnet-lite0: map layers the heads learn beside the BSD, "
+                   "comma-separated (road, oneway, lanes, signals, crossing, tree, shop, height, open)")
+    p.add_argument("--finetune-blocks", dest="finetune_blocks", type=int,
+                   help="effnet-lite0: the backbone's last blocks trained (0: frozen; default 5)")
+    p.add_argument("--hidden", type=int, help="effnet-lite0: crop embedding width (default 256)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--input-size", dest="input_size", type=int)
     p.add_argument("--max-per-class", dest="max_per_class", type=int)

@@ -164,15 +164,17 @@ def render_preset(name: str, **overrides: Any) -> RenderConfig:
     return from_dict(RenderConfig, {**RENDER_PRESETS[name], **overrides}, "render")
 
 
-ARCHS = ("small", "alexnet")
+ARCHS = ("small", "alexnet", "effnet-lite0")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """CNN training for DETECT_JUNC (front/back crops) and DETECT_BGAP (left/right crops)."""
 
-    arch: str = "small"  # "small" (fast) or "alexnet" (AlexNet-style, as in the paper)
-    input_size: int = 0  # 0: the arch's default (small 48, alexnet 67: CPU-sized, see classify)
+    # "small" (fast), "alexnet" (AlexNet-style, as in the paper), or "effnet-lite0" (the
+    # pretrained backbone with multi-task heads: bsdpipe.vision.multitask)
+    arch: str = "small"
+    input_size: int = 0  # 0: the arch's default (small 48, alexnet 67, effnet-lite0 128)
     width: float = 1.0  # channel multiplier
     epochs: int = 5
     batch_size: int = 64
@@ -185,8 +187,18 @@ class TrainConfig:
     # torch.set_num_threads. 1 by default: on this shared 2-core machine a 2-thread step was
     # 7x slower than a 1-thread one under load (threads wait for each other at every op)
     threads: int = 1
+    # effnet-lite0 only: the backbone's last blocks trained with the heads (0: frozen
+    # backbone, heads only; at most 16), the map layers the heads learn beside the BSD
+    # bits, and the width of the crop embedding
+    finetune_blocks: int = 5
+    layers: tuple[str, ...] = ()
+    hidden: int = 256
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "layers", tuple(self.layers))
+        _check(0 <= self.finetune_blocks <= 16,
+               f"train.finetune_blocks must be in 0..16, got {self.finetune_blocks}.")
+        _check(8 <= self.hidden <= 4096, f"train.hidden must be in 8..4096, got {self.hidden}.")
         _check(self.arch in ARCHS, f"train.arch must be one of {ARCHS}, got {self.arch!r}.")
         _check(self.input_size == 0 or 32 <= self.input_size <= 512,
                f"train.input_size must be 0 (arch default) or in 32..512, got {self.input_size}.")
@@ -203,7 +215,7 @@ class TrainConfig:
     def size(self) -> int:
         if self.input_size:
             return self.input_size
-        return 48 if self.arch == "small" else 67
+        return {"small": 48, "alexnet": 67}.get(self.arch, 128)
 
 
 @dataclass(frozen=True)

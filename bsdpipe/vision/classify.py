@@ -398,6 +398,35 @@ def _reverse_bits(b: np.ndarray) -> np.ndarray:
     return (((b >> 3) & 1) << 2 | ((b >> 2) & 1) << 3 | ((b >> 1) & 1) | (b & 1) << 1).astype(np.uint8)
 
 
+def _with_layers(est: pl.DataFrame, layer_est: dict[str, Any]) -> pl.DataFrame:
+    """The layer heads' estimates joined to each node's panorama: ``<layer>`` the value with
+    the highest calibrated probability and ``<layer>_p`` that probability; side layers as
+    ``<layer>`` bits (left bit 0, right bit 1) from P(L), P(R) >= 0.5 (swapped on reversed
+    nodes) and ``<layer>_p_left`` / ``<layer>_p_right``."""
+    cols: dict[str, Any] = {"pano_id": layer_est["pano_id"]}
+    side = []
+    for n, v in layer_est.items():
+        if n == "pano_id":
+            continue
+        v = np.asarray(v)
+        if v.ndim == 2 and n == "open":
+            cols[f"{n}_p_left"] = v[:, 0].astype(np.float32)
+            cols[f"{n}_p_right"] = v[:, 1].astype(np.float32)
+            side.append(n)
+        else:
+            cols[n] = v.argmax(1).astype(np.uint8)
+            cols[f"{n}_p"] = v.max(1).astype(np.float32)
+    out = est.join(pl.DataFrame(cols), on="pano_id", how="left")
+    rev = pl.col("source") == "reversed"
+    for n in side:
+        left = pl.when(rev).then(pl.col(f"{n}_p_right")).otherwise(pl.col(f"{n}_p_left"))
+        right = pl.when(rev).then(pl.col(f"{n}_p_left")).otherwise(pl.col(f"{n}_p_right"))
+        out = out.with_columns(left.alias(f"{n}_p_left"), right.alias(f"{n}_p_right"))
+        out = out.with_columns(((pl.col(f"{n}_p_left") >= 0.5).cast(pl.UInt8)
+                                | ((pl.col(f"{n}_p_right") >= 0.5).cast(pl.UInt8) * 2)).alias(n))
+    return out
+
+
 def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | None = None,
                   model_city: str | None = None, model_dir: str | Path | None = None,
                   name: str | None = None, threads: int = 1) -> dict[str, Any]:
@@ -429,7 +458,13 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
     probs = np.full(len(view), np.nan, np.float32)
     t0 = time.perf_counter()
     n_crops = 0
-    for task, views in TASKS.items():
+    from bsdpipe.vision.eyes import EyesClassifier, classify_table, is_multitask
+
+    layer_est: dict[str, Any] = {}
+    if is_multitask(model_dir):
+        probs, layer_est = classify_table(EyesClassifier(model_dir, threads), tab)
+        n_crops = int(np.isfinite(probs).sum())
+    for task, views in ({} if layer_est else TASKS).items():
         net, meta = load_model(model_dir, task)
         sel = np.flatnonzero(np.isin(view, views))
         blobs = tab.column("image").take(sel).to_pylist()
@@ -490,6 +525,8 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
     est = pl.concat([est, rev.cast(est.schema)]).sort("node_id")
     for c in ("p_front", "p_back", "p_left", "p_right"):
         est = est.with_columns(pl.col(c).cast(pl.Float32))
+    if layer_est:
+        est = _with_layers(est, layer_est)
     # bit accuracy against the ground truth
     truth = est.join(nodes.select("node_id", pl.col("bsd").alias("true")), on="node_id")
     tb = truth["true"].to_numpy().astype(np.uint8)

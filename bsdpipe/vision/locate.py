@@ -240,6 +240,13 @@ class ViewClassifier:
 
         torch.set_num_threads(threads)
         self.dir = Path(model_dir)
+        from bsdpipe.vision.eyes import EyesClassifier, is_multitask
+
+        self.eyes = EyesClassifier(self.dir, threads) if is_multitask(self.dir) else None
+        if self.eyes is not None:
+            self.size = self.eyes.size
+            self.meta = {"multitask": self.eyes.meta}
+            return
         self.junc, mj = load_model(self.dir, "junc")
         self.bgap, mb = load_model(self.dir, "bgap")
         self.size = int(mj["input_size"])
@@ -259,6 +266,8 @@ class ViewClassifier:
             with torch.inference_mode():
                 return torch.sigmoid(net(to_tensor(x))[:, 0]).numpy()
 
+        if self.eyes is not None:
+            return self.eyes.probs_batch(crops_bgr, seen)
         n = len(crops_bgr)
         p = np.full((n, 4), 0.5)
         for i in range(n):

@@ -25,6 +25,12 @@ from bsdpipe.store.artifacts import Artifacts, city_of, origin, warn_stale
 
 BEST = "best"
 TASK_FILES = ("junc.pt", "bgap.pt")
+MULTITASK_FILE = "multitask.pt"
+
+
+def is_model_folder(p: Path) -> bool:
+    """A folder holding a model: both task files, or a multi-task model file."""
+    return all((p / f).is_file() for f in TASK_FILES) or (p / MULTITASK_FILE).is_file()
 
 
 def software_versions() -> dict[str, str]:
@@ -86,10 +92,10 @@ def list_models(version: Any) -> list[dict[str, Any]]:
     root = Path(version.path) / "models"
     if root.is_dir():
         for p in sorted(root.iterdir()):
-            if not p.name.startswith(".") and all((p / f).is_file() for f in TASK_FILES):
+            if not p.name.startswith(".") and is_model_folder(p):
                 out[p.name] = _legacy_entry(p, version)
     for m in Artifacts.of(version).list("models"):
-        if all((Path(m["path"]) / f).is_file() for f in TASK_FILES):
+        if is_model_folder(Path(m["path"])):
             out[m["name"]] = {**m, "legacy": False}
     return [out[k] for k in sorted(out)]
 

@@ -1,0 +1,331 @@
+"""Training, calibrating and running the multi-task model over the pretrained backbone.
+
+Three roles of cities: training cities (the heads and the backbone's tail are fitted on
+their captures), a validation city (the epochs are not chosen on it; it fits the heads'
+temperatures and gives the confusion saved with the model) and a held-out test city (metrics
+only). A capture is a panorama's four crops (FBLR); labels come from the map: the BSD bits
+of the node the panorama was snapped to and the map layers' values there
+(:func:`bsdpipe.stages.layers.load_layers`).
+
+The model folder (``artifacts/models/<name>/`` of the test city) holds ``multitask.pt``
+(``weights_only``-loadable: the heads' and tail's tensors, and a ``meta`` of plain values:
+head spec, input size, temperatures, validation confusion, backbone provenance) and
+``metrics.json`` (per head on the validation and the test city). The frozen part of the
+backbone is never copied: it is the installed wheel's (its SHA-256 is recorded and checked).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.vision_config import TrainConfig, to_dict
+from bsdpipe.vision import backbone as bb
+from bsdpipe.vision import multitask as mt
+from bsdpipe.vision.panorama import decode_crops, panorama_dir, read_crops, stage_name
+
+log = logging.getLogger(__name__)
+
+MODEL_FILE = "multitask.pt"
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+def capture_crops(version: Any, set_name: str | None, size: int
+                  ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(crops (n, 4, S, S, 3) uint8 RGB in FBLR order, node ids (n,), pano ids) of every
+    panorama of the set with its four crops."""
+    tab = read_crops(version, set_name)
+    if tab.num_rows == 0:
+        raise InputError(f"{version.path}: no crops in stage {stage_name(set_name)}; "
+                         "ingest panoramas first.")
+    pano = np.asarray(tab.column("pano_id").to_pylist(), dtype=object)
+    view = tab.column("view").to_numpy().astype(np.int64)
+    node = tab.column("node_id").to_numpy().astype(np.int64)
+    order = np.lexsort((view, pano))
+    pano, view, node = pano[order], view[order], node[order]
+    # keep panoramas with exactly the four views 0..3
+    keys, start, count = np.unique(pano, return_index=True, return_counts=True)
+    ok = count == 4
+    rows = np.concatenate([np.arange(s, s + 4) for s in start[ok]]) if ok.any() else \
+        np.zeros(0, np.int64)
+    if len(rows) and not np.array_equal(view[rows].reshape(-1, 4), np.tile(np.arange(4), (ok.sum(), 1))):
+        raise InputError(f"{version.path}: stage {stage_name(set_name)} has panoramas whose "
+                         "crops are not the four views F, B, L, R; re-run ingest-panoramas.")
+    col = tab.column("image")
+    blobs = [col[int(order[r])].as_py() for r in rows]
+    x = decode_crops(blobs, size).reshape(-1, 4, size, size, 3) if blobs else \
+        np.zeros((0, 4, size, size, 3), np.uint8)
+    return x, node[rows][::4].copy(), [str(k) for k in keys[ok]]
+
+
+def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Targets:
+    """Labels of the captures snapped to ``nodes``: BSD bits (FBLR) and the spec's layers."""
+    from bsdpipe.stages.layers import load_layers
+    from bsdpipe.store.graph_io import load_graph_arrays
+
+    ga = load_graph_arrays(version)
+    if len(nodes) and nodes.max() >= len(ga.bsd):
+        raise InputError(f"{version.path}: panoramas snapped to node ids not in the graph; the "
+                         "graph was rebuilt after ingest: re-run ingest-panoramas.")
+    bsd = ga.bsd[nodes].astype(np.int64)
+    y = mt.Targets(np.stack([(bsd >> b) & 1 for b in (3, 2, 1, 0)], 1))
+    for name, vals, _ in load_layers(version, ga, list(spec.layers)):
+        v = np.asarray(vals, np.int64)[nodes]
+        if name in mt.SIDE_LAYERS:
+            y.side[name] = np.stack([v & 1, (v >> 1) & 1], 1)  # bit 0 left, bit 1 right
+        else:
+            y.capture[name] = v
+    return y
+
+
+def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
+    spec = mt.HeadSpec(layers=tuple(cfg.layers), start=bb.N_BLOCKS - cfg.finetune_blocks,
+                       hidden=cfg.hidden)
+    spec.check()
+    return spec
+
+
+def _city_data(wh: Any, city: str, set_name: str | None, cfg: TrainConfig, spec: mt.HeadSpec,
+               net: Any, limit: int | None = None, seed: int = 0) -> dict[str, Any]:
+    v = wh.current(city)
+    x, nodes, panos = capture_crops(v, set_name, cfg.size)
+    if limit is not None and len(x) > limit:
+        keep = np.sort(np.random.default_rng(seed).choice(len(x), limit, replace=False))
+        x, nodes, panos = x[keep], nodes[keep], [panos[i] for i in keep]
+    y = capture_targets(v, nodes, spec)
+    prog = Progress(len(x) * 4, f"backbone {city}")
+    acts = mt.trunk_activations(net, x.reshape(-1, *x.shape[2:]), spec.start, progress=prog)
+    prog.close()
+    return {"version": v, "acts": acts, "y": y, "nodes": nodes, "panos": panos}
+
+
+def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str,
+               test_city: str, set_name: str | None = None, cfg: TrainConfig | None = None,
+               name: str | None = None) -> dict[str, Any]:
+    """Train the multi-task model on ``train_cities``, calibrate on ``val_city``, test on
+    ``test_city``; write the test city's model artifact ``<name>``."""
+    from bsdpipe.store.artifacts import Artifacts, check_name
+    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.vision.models import software_versions
+
+    cfg = cfg or TrainConfig(arch=mt.ARCH)
+    torch = _torch()
+    torch.set_num_threads(cfg.threads)
+    roles = [*train_cities, val_city, test_city]
+    if len(set(roles)) != len(roles):
+        raise InputError(f"train: training cities {list(train_cities)}, validation city "
+                         f"{val_city!r} and test city {test_city!r} must all differ.")
+    if not train_cities:
+        raise InputError("train: name at least one training city.")
+    spec = spec_of(cfg)
+    wh = Warehouse(warehouse)
+    name = name or f"{mt.ARCH}-{(set_name or 'panoramas')}"
+    check_name("models", name)
+    for c in roles:  # every check that can fail, before any work
+        panorama_dir(wh.current(c), set_name)
+    t0 = time.perf_counter()
+    net = bb.load_backbone()
+    prov = bb.provenance()
+    train = [_city_data(wh, c, set_name, cfg, spec, net, cfg.max_per_class, cfg.seed)
+             for c in train_cities]
+    acts = np.concatenate([d["acts"] for d in train])
+    y = _concat_targets([d["y"] for d in train])
+    t_feat = time.perf_counter() - t0
+    prog = Progress(len(y.bsd) * cfg.epochs, "train heads")
+    model, hist = mt.train_heads(acts, y, spec, net, epochs=cfg.epochs,
+                                 batch_captures=cfg.batch_size, lr=cfg.lr,
+                                 weight_decay=cfg.weight_decay, seed=cfg.seed, progress=prog)
+    prog.close()
+    del acts
+    t_train = time.perf_counter() - t0
+    val = _city_data(wh, val_city, set_name, cfg, spec, net)
+    z_val = mt.predict_logits(model, val["acts"])
+    temps = mt.fit_temperatures(z_val, val["y"])
+    rep_val = mt.head_report(z_val, val["y"], temps)
+    test = _city_data(wh, test_city, set_name, cfg, spec, net)
+    t1 = time.perf_counter()
+    z_te = mt.predict_logits(model, test["acts"])
+    rep_te = mt.head_report(z_te, test["y"], temps)
+    secs = time.perf_counter() - t0
+    result: dict[str, Any] = {
+        "name": name, "arch": mt.ARCH, "input_size": cfg.size, "set": stage_name(set_name),
+        "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
+        "config": to_dict(cfg), "spec": spec.to_meta(), "backbone": prov,
+        "train_captures": int(len(y.bsd)), "loss_history": [round(h, 5) for h in hist],
+        "temperatures": temps, "validation": rep_val, "test": rep_te,
+        "seconds": {"features": round(t_feat, 1), "train": round(t_train - t_feat, 1),
+                    "total": round(secs, 1), "test_heads": round(time.perf_counter() - t1, 2)},
+        # the two tasks' held-out balanced accuracies in the shape the ``best`` rule reads
+        "metrics": {"junc": {"test_balanced": {"accuracy": rep_te["junc"]["balanced_accuracy"]}},
+                    "bgap": {"test_balanced": {"accuracy": rep_te["gap"]["balanced_accuracy"]}}},
+    }
+    held = round(0.5 * (rep_te["junc"]["balanced_accuracy"] + rep_te["gap"]["balanced_accuracy"]), 6)
+    meta = {"arch": mt.ARCH, "width": 1.0, "input_size": cfg.size, "spec": spec.to_meta(),
+            "temperatures": temps, "confusion": _confusion_meta(rep_val),
+            "backbone_sha256": prov["sha256"], "train_cities": list(train_cities),
+            "val_city": val_city, "test_city": test_city, "set": stage_name(set_name),
+            "held_out_balanced_accuracy": held, "software": software_versions()}
+    trainable = {k: v for k, v in model.state_dict().items()}
+    tv = wh.current(test_city)
+    from bsdpipe.store.artifacts import origin
+
+    inputs = {"train_cities": {c: origin(wh.current(c)) for c in train_cities},
+              "val_city": {val_city: origin(wh.current(val_city))},
+              "test_city": {test_city: origin(tv)}, "set": stage_name(set_name),
+              "backbone": {k: prov[k] for k in ("package", "package_version", "sha256")}}
+    info = {"arch": mt.ARCH, "input_size": cfg.size, "set": stage_name(set_name),
+            "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
+            "held_out_balanced_accuracy": held, "layers": list(spec.layers),
+            "test_balanced_accuracy": {"junc": rep_te["junc"]["balanced_accuracy"],
+                                       "bgap": rep_te["gap"]["balanced_accuracy"]},
+            "software": software_versions()}
+    result["held_out_balanced_accuracy"] = held
+    area = Artifacts.of(tv)
+    with area.write("models", name, tv, inputs, info) as tmp:
+        torch.save({"state_dict": trainable, "meta": meta}, tmp / MODEL_FILE)
+        (tmp / "metrics.json").write_text(json.dumps(result, indent=2, default=float))
+    result["path"] = str(area.path("models", name))
+    result["model_bytes"] = (Path(result["path"]) / MODEL_FILE).stat().st_size
+    return result
+
+
+def _concat_targets(ts: list[mt.Targets]) -> mt.Targets:
+    return mt.Targets(np.concatenate([t.bsd for t in ts]),
+                      {k: np.concatenate([t.side[k] for t in ts]) for k in ts[0].side},
+                      {k: np.concatenate([t.capture[k] for t in ts]) for k in ts[0].capture})
+
+
+def _confusion_meta(rep: dict[str, Any]) -> dict[str, Any]:
+    """Per BSD bit and side layer: P(est 1 | true 0), P(est 0 | true 1) on validation."""
+    out = {}
+    for k, r in rep.items():
+        if "p_est1_true0" in r:
+            out[k] = {"p_est1_true0": r["p_est1_true0"], "p_est0_true1": r["p_est0_true1"],
+                      "n": r["n"]}
+        elif "confusion" in r:
+            out[k] = {"confusion": r["confusion"]}
+    return out
+
+
+class EyesClassifier:
+    """A trained multi-task model, ready to classify captures: ``probs_batch`` gives the
+    calibrated P(bit) of each capture's four crops (FBLR), ``layers_batch`` the layer
+    heads' calibrated probabilities."""
+
+    def __init__(self, model_dir: str | Path, threads: int = 1):
+        torch = _torch()
+        torch.set_num_threads(threads)
+        p = Path(model_dir) / MODEL_FILE
+        if not p.is_file():
+            raise InputError(f"model file {p} not found; train one with `bsdpipe train`.")
+        try:
+            ck = torch.load(p, map_location="cpu", weights_only=True)
+            meta = ck["meta"]
+            spec = mt.HeadSpec(layers=tuple(meta["spec"]["layers"]), start=int(meta["spec"]["start"]),
+                               hidden=int(meta["spec"]["hidden"]),
+                               dropout=float(meta["spec"]["dropout"]))
+        except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(f"model file {p}: not a bsdpipe multi-task model ({first[:200]}); "
+                             "retrain it with `bsdpipe train`.") from None
+        net = bb.load_backbone()
+        if meta.get("backbone_sha256") != bb.WEIGHTS_SHA256:
+            raise InputError(f"model file {p} was trained on another backbone file "
+                             f"({str(meta.get('backbone_sha256'))[:16]}...); retrain it.")
+        self.heads = mt.build_heads(spec, net)
+        try:
+            self.heads.load_state_dict(ck["state_dict"])
+        except (RuntimeError, KeyError, TypeError) as e:
+            raise InputError(f"model file {p}: weights do not fit its head spec "
+                             f"({str(e).splitlines()[0][:200]}); retrain it.") from None
+        self.heads.eval()
+        self.trunk = net
+        self.spec = spec
+        self.meta = meta
+        self.size = int(meta["input_size"])
+        self.temps = {k: float(v) for k, v in meta["temperatures"].items()}
+        self.dir = Path(model_dir)
+
+    def logits(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:
+        """Every head's logits of n captures' crops (n, 4, S, S, 3) uint8 RGB."""
+        n = len(crops_rgb)
+        flat = crops_rgb.reshape(n * 4, *crops_rgb.shape[2:])
+        acts = mt.trunk_activations(self.trunk, flat, self.spec.start)
+        return mt.predict_logits(self.heads, acts)
+
+    def calibrated(self, z: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = {}
+        for k, v in z.items():
+            t = self.temps.get(k, 1.0)
+            out[k] = mt.softmax(v / t) if k in mt.CAPTURE_LAYERS else mt.sigmoid(v / t)
+        return out
+
+    def probs_batch(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
+        """(n, 4) calibrated P(bit) in FBLR order of n captures' crops (n, 4, s, s, 3) BGR
+        of any size, with their (n, 4) seen flags (an unseen view: 0.5). Captures are
+        classified one at a time, so a capture's numbers never depend on the batch."""
+        import cv2
+
+        n = len(crops_bgr)
+        p = np.full((n, 4), 0.5)
+        for i in range(n):
+            if not np.asarray(seen[i]).any():
+                continue
+            x = np.stack([cv2.resize(c, (self.size, self.size), interpolation=cv2.INTER_AREA)
+                          [..., ::-1] for c in crops_bgr[i]])[None]
+            p[i] = self.calibrated(self.logits(np.ascontiguousarray(x)))["bsd"][0]
+        return np.where(seen, p, 0.5)
+
+    def probs(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
+        return self.probs_batch(crops_bgr[None], np.asarray(seen)[None])[0]
+
+
+def is_multitask(model_dir: str | Path) -> bool:
+    return (Path(model_dir) / MODEL_FILE).is_file()
+
+
+def classify_table(model: EyesClassifier, tab: Any, batch: int = 64
+                   ) -> tuple[np.ndarray, dict[str, Any]]:
+    """Calibrated P(bit) of every crop row of a crops table (NaN where the panorama lacks a
+    view), and per panorama (``pano_id`` key) the layer heads' estimates: {layer: (value,
+    probability of that value)} for capture layers, {side layer: (n, 2) P(L), P(R)}."""
+    pano = np.asarray(tab.column("pano_id").to_pylist(), dtype=object)
+    view = tab.column("view").to_numpy().astype(np.int64)
+    order = np.lexsort((view, pano))
+    keys, start, count = np.unique(pano[order], return_index=True, return_counts=True)
+    probs = np.full(len(view), np.nan, np.float32)
+    layers: dict[str, Any] = {"pano_id": []}
+    col = tab.column("image")
+    full = [(k, s) for k, s, c in zip(keys, start, count, strict=True) if c == 4
+            and np.array_equal(view[order[s:s + 4]], np.arange(4))]
+    prog = Progress(len(full), "classify captures")
+    for i in range(0, len(full), batch):
+        part = full[i:i + batch]
+        rows = np.concatenate([order[s:s + 4] for _, s in part])
+        x = decode_crops([col[int(r)].as_py() for r in rows], model.size)
+        z = model.logits(x.reshape(-1, 4, *x.shape[1:]))
+        cal = model.calibrated(z)
+        probs[rows] = cal["bsd"].ravel()
+        layers["pano_id"] += [str(k) for k, _ in part]
+        for n in model.spec.capture_layers:
+            layers.setdefault(n, []).append(cal[n])
+        for n in model.spec.side_layers:
+            layers.setdefault(n, []).append(cal[n])
+        prog.update(len(part))
+    prog.close()
+    for n in [*model.spec.capture_layers, *model.spec.side_layers]:
+        layers[n] = np.concatenate(layers[n]) if layers.get(n) else np.zeros((0, 2))
+    return probs, layers

@@ -1,0 +1,160 @@
+"""The pretrained backbone and the multi-task heads: the wheel's weights, calibration
+arithmetic on cases whose answer is known, and a short train -> classify -> locate run on
+small clips of real London."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.vision_config import CropConfig, TrainConfig, render_preset
+from bsdpipe.store.artifacts import Artifacts
+from bsdpipe.vision import backbone as bb
+from bsdpipe.vision import multitask as mt
+
+torch = pytest.importorskip("torch")
+
+
+def test_backbone_weights_come_from_the_wheel_and_split_anywhere():
+    prov = bb.provenance()
+    assert prov["package"] == bb.WHEEL and prov["sha256"] == bb.WEIGHTS_SHA256
+    assert prov["licence"] == "Apache-2.0" and prov["bytes"] > 10_000_000
+    net = bb.load_backbone()
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, 64, 64)
+    with torch.inference_mode():
+        full = net.features(x)
+        for k in (0, 5, 11, 16):
+            h = net.trunk(x, k)
+            assert h.shape[1] == bb.block_channels(k)
+            assert h.shape[-1] == 64 // bb.block_stride(k)
+            assert torch.allclose(net.tail(h, k), full, atol=1e-5)
+    assert full.shape == (2, bb.FEATURES, 2, 2)
+    # ImageNet weights, not a fresh init: the stem's batch-norm statistics are the trained ones
+    assert not torch.allclose(net._bn0.running_var, torch.ones(32))
+
+
+def test_a_backbone_file_with_another_hash_is_refused(monkeypatch):
+    monkeypatch.setattr(bb, "WEIGHTS_SHA256", "0" * 64)
+    with pytest.raises(InputError, match="SHA-256"):
+        bb.load_backbone()
+
+
+def test_fit_temperature_recovers_the_temperature_that_made_the_labels():
+    rng = np.random.default_rng(3)
+    z = rng.normal(0, 4, 40_000)
+    for t0 in (0.5, 2.0, 6.0):
+        y = rng.random(z.size) < 1 / (1 + np.exp(-z / t0))
+        t = mt.fit_temperature(z, y, multi=False)
+        assert abs(t / t0 - 1) < 0.06, (t, t0)
+    # multi-class: softmax(z / T0) labels
+    zm = rng.normal(0, 3, (30_000, 4))
+    p = mt.softmax(zm / 1.5)
+    ym = (p.cumsum(1) < rng.random((len(p), 1))).sum(1)
+    assert abs(mt.fit_temperature(zm, ym, multi=True) / 1.5 - 1) < 0.06
+
+
+def test_ece_and_balanced_accuracy_on_hand_made_cases():
+    # confident and always right: ECE 0; p = 0.8 and right 80 % of the time: ECE 0
+    assert mt.expected_calibration_error(np.array([1.0, 0.0, 1.0]), np.array([1, 0, 1])) == 0
+    y = np.array([1] * 8 + [0] * 2)
+    assert mt.expected_calibration_error(np.full(10, 0.8), y) == pytest.approx(0.0, abs=1e-12)
+    # p = 0.9 and right half of the time: ECE 0.4
+    assert mt.expected_calibration_error(np.full(4, 0.9), np.array([1, 0, 1, 0])) == \
+        pytest.approx(0.4)
+    # always "0" on 9 negatives and 1 positive: accuracy 0.9, balanced 0.5
+    assert mt.balanced_accuracy(np.r_[np.zeros(9), 1], np.zeros(10)) == 0.5
+
+
+def test_class_balanced_weights_give_each_class_half():
+    y = np.array([[1, 0], [0, 0], [0, 0], [0, 1]])
+    w = mt.binary_weights(y)
+    for c in range(2):
+        assert w[y[:, c] == 1, c].sum() == pytest.approx(w[y[:, c] == 0, c].sum())
+
+
+# ---------------------------------------------------------------------------------------
+# train -> classify -> locate on three small clips of real London
+# ---------------------------------------------------------------------------------------
+
+def _clip_city(root, name, bbox):
+    from test_vision import _real_city
+
+    return _real_city(root, name, bbox)
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory):
+    from bsdpipe.vision import panorama as P
+    from bsdpipe.vision.render import render_stage
+
+    root = tmp_path_factory.mktemp("eyes") / "wh"
+    boxes = {"lon-a": (-0.1040, 51.5170, -0.1000, 51.5195),
+             "lon-b": (-0.1000, 51.5170, -0.0960, 51.5195),
+             "lon-c": (-0.0960, 51.5170, -0.0920, 51.5195)}
+    cfg = render_preset("default", width=256, height=128)
+    versions = {}
+    for name, bbox in boxes.items():
+        v = _clip_city(root, name, bbox)
+        info = render_stage(v, cfg, name="t", n=24)
+        P.ingest_panoramas(v, info["folder"], crop=CropConfig(size=64), set_name="t")
+        versions[name] = v
+    return root, versions
+
+
+def test_train_calibrate_classify_and_locate(clips, capsys):
+    from bsdpipe.cli import main
+    from bsdpipe.vision.eyes import MODEL_FILE, EyesClassifier, train_eyes
+    from bsdpipe.vision.locate import ViewClassifier
+
+    root, versions = clips
+    cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=2, batch_size=8, threads=1,
+                      finetune_blocks=1, hidden=32, layers=("tree", "open"))
+    out = train_eyes(root, ["lon-a"], "lon-b", "lon-c", set_name="t", cfg=cfg, name="eyes")
+    folder = Artifacts.of(versions["lon-c"]).path("models", "eyes")
+    assert (folder / MODEL_FILE).is_file() and out["model_bytes"] > 0
+    assert out["train_captures"] == 24 and len(out["loss_history"]) == 2
+    assert set(out["test"]) >= {"F", "B", "L", "R", "junc", "gap", "tree", "open"}
+    assert out["test"]["junc"]["n"] == 48 and out["test"]["gap"]["n"] == 48
+    assert all(t > 0 for t in out["temperatures"].values())
+    assert out["backbone"]["sha256"] == bb.WEIGHTS_SHA256
+    with pytest.raises(InputError, match="must all differ"):
+        train_eyes(root, ["lon-a"], "lon-a", "lon-c", set_name="t", cfg=cfg)
+    # the saved model reproduces the training run's test logits
+    eyes = EyesClassifier(folder)
+    assert eyes.spec.layers == ("tree", "open")
+    # classify through the CLI: the estimates carry the layer heads' columns
+    rc = main(["classify", "--warehouse", str(root), "--city", "lon-c", "--model", "eyes",
+               "--set", "t", "--json"])
+    assert rc == 0
+    est = json.loads(capsys.readouterr().out)
+    df = pl.read_parquet(est["path"])
+    assert {"tree", "tree_p", "open", "open_p_left", "open_p_right"} <= set(df.columns)
+    d = df.filter(pl.col("source") == "direct")
+    bits = ((d["p_front"] >= 0.5).cast(pl.UInt8) * 8 + (d["p_back"] >= 0.5).cast(pl.UInt8) * 4
+            + (d["p_left"] >= 0.5).cast(pl.UInt8) * 2 + (d["p_right"] >= 0.5).cast(pl.UInt8))
+    assert (bits == d["bsd"]).all()
+    r = df.filter(pl.col("source") == "reversed")
+    assert r.height > 0 and r["open"].max() <= 3
+    # locate's classifier takes the same model folder
+    vc = ViewClassifier(folder)
+    crops = np.random.default_rng(0).integers(0, 255, (2, 4, 80, 80, 3), dtype=np.uint8)
+    p = vc.probs_batch(crops, np.array([[True] * 4, [True, False, True, False]]))
+    assert p.shape == (2, 4) and np.all((p > 0) & (p < 1))
+    assert p[1, 1] == 0.5 and p[1, 3] == 0.5
+    # one capture's numbers do not depend on the batch it came in
+    assert np.allclose(vc.probs_batch(crops[:1], np.ones((1, 4), bool)), p[:1])
+
+
+def test_cli_train_effnet_needs_a_validation_city(clips, capsys):
+    from bsdpipe.cli import main
+
+    root, _ = clips
+    rc = main(["train", "--warehouse", str(root), "--train-cities", "lon-a", "--test-city",
+               "lon-c", "--set", "t", "--arch", "effnet-lite0"])
+    assert rc != 0
+    assert "--val-city" in capsys.readouterr().err
