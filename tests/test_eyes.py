@@ -106,15 +106,24 @@ def clips(tmp_path_factory):
     return root, versions
 
 
-def test_train_calibrate_classify_and_locate(clips, capsys):
-    from bsdpipe.cli import main
-    from bsdpipe.vision.eyes import MODEL_FILE, EyesClassifier, train_eyes
-    from bsdpipe.vision.locate import ViewClassifier
+@pytest.fixture(scope="module")
+def trained(clips):
+    from bsdpipe.vision.eyes import train_eyes
 
     root, versions = clips
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=2, batch_size=8, threads=1,
                       finetune_blocks=1, hidden=32, layers=("tree", "open"))
     out = train_eyes(root, ["lon-a"], "lon-b", "lon-c", set_name="t", cfg=cfg, name="eyes")
+    return out, cfg
+
+
+def test_train_calibrate_classify_and_locate(clips, trained, capsys):
+    from bsdpipe.cli import main
+    from bsdpipe.vision.eyes import MODEL_FILE, EyesClassifier, train_eyes
+    from bsdpipe.vision.locate import ViewClassifier
+
+    root, versions = clips
+    out, cfg = trained
     folder = Artifacts.of(versions["lon-c"]).path("models", "eyes")
     assert (folder / MODEL_FILE).is_file() and out["model_bytes"] > 0
     assert out["train_captures"] == 24 and len(out["loss_history"]) == 2
@@ -158,3 +167,36 @@ def test_cli_train_effnet_needs_a_validation_city(clips, capsys):
                "lon-c", "--set", "t", "--arch", "effnet-lite0"])
     assert rc != 0
     assert "--val-city" in capsys.readouterr().err
+
+
+def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
+    from bsdpipe.cli import main
+    from bsdpipe.evaluate import experiment as X
+
+    root, versions = clips
+    rc = main(["estimate-routes", "--warehouse", str(root), "--city", "lon-c", "--model",
+               "eyes", "--routes", "3", "--tuning-routes", "4", "--length", "12", "--seed", "5",
+               "--size", "256", "--name", "re", "--json"])
+    assert rc == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["captures"] == (3 + 4) * 12 and set(info["bit_accuracy"]) == set("FBLR")
+    df = pl.read_parquet(info["path"])
+    assert df.height == 84 and {"tree", "open", "p_front"} <= set(df.columns)
+    over = {"world.observations": "estimated", "world.estimates": "re", "routes.count": 3,
+            "routes.length": 12, "routes.seed": 5, "routes.tuning_count": 4,
+            "routes.tuning_seed": 1005, "methods": "bsd+tree+open+heading",
+            "information": False, "paper_baseline": False, "run": "est"}
+    exp = X.resolve("cityscale", None, over)
+    res = X.run(versions["lon-c"], exp, show_progress=False, figures=False)
+    assert res["observations"].startswith("estimated")
+    m = res["measured_accuracy"]
+    assert 0 <= m["q_junction"] <= 1 and set(m["q_layers"]) == {"tree", "open"}
+    assert "bsd+tree+open+heading" in res["configs"]
+    # estimates made for other routes are refused, naming the artifact
+    bad = X.resolve("cityscale", None, {**over, "routes.seed": 6, "run": "est2"})
+    with pytest.raises(InputError, match="route estimates 're'"):
+        X.run(versions["lon-c"], bad, show_progress=False, figures=False)
+    # a layer the model did not learn
+    bad = X.resolve("cityscale", None, {**over, "methods": "bsd+shop+heading", "run": "est3"})
+    with pytest.raises(InputError, match="shop"):
+        X.run(versions["lon-c"], bad, show_progress=False, figures=False)

@@ -193,6 +193,46 @@ def _eyes_text(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _estimate_routes(args) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import render_preset
+    from bsdpipe.store.warehouse import Warehouse
+    from bsdpipe.vision.models import resolve_model
+    from bsdpipe.vision.route_estimates import estimate_routes
+
+    over = _overrides(args.option)
+    if args.size:
+        over.update(width=int(args.size), height=int(args.size) // 2)
+    cfg = render_preset(args.preset, **over)
+    wh = Warehouse(args.warehouse)
+    model_dir = args.model_dir
+    if model_dir is None:
+        model_dir, _ = resolve_model(wh, args.model, city=args.city, model_city=args.model_city)
+    seed = args.seed
+    tune_seed = seed + 1000 if args.tuning_seed is None else args.tuning_seed
+    name = args.name or f"{Path(model_dir).name}-{args.preset}-s{seed}-n{args.routes}-" \
+                        f"t{args.tuning_routes}-L{args.length}"
+    res = estimate_routes(wh.current(args.city), model_dir, name, args.routes, args.length, seed,
+                          args.tuning_routes, tune_seed, cfg, workers=args.workers,
+                          threads=args.threads)
+    res["city"] = args.city
+    res["next"] = (f"bsdpipe evaluate --city {args.city} --preset cityscale --set "
+                   f"world.observations=estimated --set world.estimates={name} --set "
+                   f"routes.count={args.routes} --set routes.length={args.length} --set "
+                   f"routes.seed={seed} --set routes.tuning_count={args.tuning_routes} --set "
+                   f"routes.tuning_seed={tune_seed}")
+    return res
+
+
+def _estimate_routes_text(r: dict[str, Any]) -> str:
+    s = r["seconds"]
+    return (f"{r['city']}: {r['captures']} captures of {r['routes']} test + {r['tuning_routes']} "
+            f"tuning routes x {r['length']} rendered and classified -> {r['path']}\n"
+            f"  {r['captures_per_s']} captures/s (render {s['render']} s, classify "
+            f"{s['classify']} s, scene {s['scene']} s)\n"
+            f"  bit accuracy (estimated from rendered images): {r['bit_accuracy']}\n"
+            f"  next: {r['next']}\n  {r['credit']}")
+
+
 def _classify(args) -> dict[str, Any]:
     from bsdpipe.vision.classify import classify_city
 
@@ -312,3 +352,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", help="panorama set (default: panoramas)")
     p.add_argument("--name", help="estimates name (default: the model name)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+
+    p = command(sub, "estimate-routes", _estimate_routes, "render and classify every capture of "
+                "the city-scale evaluation's test and tuning routes -> the city's route-estimates "
+                "artifact (read by `evaluate --preset cityscale --set world.observations=estimated`)",
+                _estimate_routes_text)
+    p.add_argument("--city", required=True)
+    p.add_argument("--model", help="a multi-task model name (`bsdpipe models list`) or `best`")
+    p.add_argument("--model-city", help="city whose artifacts hold the model")
+    p.add_argument("--model-dir", type=Path, help="a model folder anywhere")
+    p.add_argument("--routes", type=int, default=150, help="test routes (default 150)")
+    p.add_argument("--tuning-routes", dest="tuning_routes", type=int, default=100,
+                   help="tuning routes (default 100)")
+    p.add_argument("--length", type=int, default=200, help="captures per route (default 200)")
+    p.add_argument("--seed", type=int, default=3, help="test routes' seed (default 3)")
+    p.add_argument("--tuning-seed", dest="tuning_seed", type=int,
+                   help="tuning routes' seed (default seed + 1000)")
+    p.add_argument("--preset", default="default", help="render appearance preset")
+    p.add_argument("--size", type=int, help="panorama width in px (default the preset's)")
+    p.add_argument("--name", help="artifact name (default from the model, preset and routes)")
+    p.add_argument("--workers", type=int, default=2, help="render threads (default 2)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE", help="render option")

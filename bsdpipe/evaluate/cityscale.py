@@ -253,10 +253,11 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
 # filters per configuration
 # ---------------------------------------------------------------------------------------
 def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assumptions,
-                layers: list[tuple[str, np.ndarray, int]], sim: Simulation | float
-                ) -> FastFilter:
+                layers: list[tuple[str, np.ndarray, int]], sim: Simulation | float,
+                tables: dict[str, np.ndarray] | None = None) -> FastFilter:
     """The fast filter of a configuration; each layer's bits are assumed right with the
-    simulated probability of that layer (``sim.layer_q``; a number: every layer's)."""
+    simulated probability of that layer (``sim.layer_q``; a number: every layer's), or the
+    layer's (K, K) confusion in ``tables`` when given."""
     if not isinstance(sim, Simulation):
         sim = Simulation(q_layer=float(sim))
     spec = config_spec(config)
@@ -272,7 +273,8 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
         prune_mass=ass.prune_mass, localise_radius_m=ass.localise_radius_m)
     em = FactorEmission(layer_codes(ga.bsd, use),
                         [model.likelihood_table()]
-                        + [bit_table(bits, sim.layer_q(n)) for n, _, bits in use], name=config)
+                        + [tables[n] if tables and n in tables else bit_table(bits, sim.layer_q(n))
+                           for n, _, bits in use], name=config)
     return FastFilter(ga, model, cfg, emission=em)
 
 
@@ -510,10 +512,12 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                   sim: Simulation | None = None, ass: Assumptions | None = None,
                   max_false_tune_pct: float = 0.5, paper: bool = True,
                   information: bool = True, show_progress: bool = True,
-                  rule: str = "hold1") -> dict[str, Any]:
+                  rule: str = "hold1", estimates: str | None = None) -> dict[str, Any]:
     """Every configuration (and the paper's method) on the same test routes; thresholds on
     the tuning routes by ``rule`` (a name of RULES; the other variants are reported beside,
-    under ``rules``). Returns a JSON-able dict (curves included)."""
+    under ``rules``). ``estimates``: the route-estimates artifact whose BSD and layer bits
+    replace the simulated ones (``bsdpipe.evaluate.estimated_routes``). Returns a JSON-able
+    dict (curves included)."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
     sim = sim or Simulation()
@@ -537,9 +541,18 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                       "non-test nodes")
     rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
+    world, tables, bsd_q = None, None, sim.bsd_q
+    if estimates is not None:
+        from bsdpipe.evaluate.estimated_routes import estimated_world
+
+        world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers)
+        rs_test.est, rs_test.layer_est = world["test"]
+        rs_tune.est, rs_tune.layer_est = world["tune"]
+        model, tables = world["model"], world["tables"]
+        bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
     results: dict[str, Any] = {}
     for c in configs:
-        ff = make_filter(ga, model, c, ass, layers, sim)
+        ff = make_filter(ga, model, c, ass, layers, sim, tables)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         hold, bound = RULES[rule]
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
@@ -573,9 +586,13 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         "rule": rule,
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
         "model": model.to_dict(), "configs": results,
+        "observations": ("simulated" if world is None else
+                         f"estimated from rendered images (route estimates {estimates!r})"),
+        **({} if world is None else {"estimates": world["artifact"],
+                                     "measured_accuracy": world["measured"]}),
         "attribution": OSM_CREDIT}
     if paper:
-        p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, sim.bsd_q,
+        p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, bsd_q,
                       show_progress=show_progress)
         out["paper"] = summarise_paper(p)
     out["seconds"] = round(time.perf_counter() - t_all, 1)

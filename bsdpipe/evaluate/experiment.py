@@ -213,7 +213,8 @@ USED: dict[str, set[str]] = {
                          "assumptions.advances", "threshold.max_false_pct", "threshold.z",
                          "threshold.at"},
     "cityscale": _COMMON | {"paper_baseline", "information", "routes.length",
-                            "routes.tuning_count", "routes.tuning_seed", "world.q_junction",
+                            "routes.tuning_count", "routes.tuning_seed", "world.estimates",
+                            "world.q_junction",
                             "world.q_gap", "world.q_layer", "world.q_layers",
                             "world.heading_noise_deg", "world.odometry_noise_m",
                             "world.compass_noise_deg", "world.compass_bias_deg",
@@ -461,7 +462,13 @@ def cityscale_args(exp: Experiment) -> dict[str, Any]:
         raise ConfigError(f"experiment.threshold.hold must be 1 or 2 for driver 'cityscale', "
                           f"got {t.hold}.")
     rule = f"hold{t.hold}" + ("-wilson95" if t.bound == "wilson" else "")
-    return dict(configs=configs, n_routes=r.count, length=r.length, seed=r.seed,
+    est = None
+    if w.observations == "estimated":
+        if len(w.estimates) != 1:
+            raise ConfigError("experiment.world.estimates: the cityscale driver reads one "
+                              f"route-estimates artifact, got {list(w.estimates)}.")
+        est = w.estimates[0]
+    return dict(configs=configs, n_routes=r.count, length=r.length, seed=r.seed, estimates=est,
                 tune_seed=exp.tuning_seed, n_tune=r.tuning_count, sim=sim, ass=ass,
                 max_false_tune_pct=t.max_false_pct, paper=exp.paper_baseline,
                 information=exp.information, rule=rule)

@@ -83,7 +83,10 @@ ARTIFACTS_DIR = "artifacts"
 ARTIFACT_META = "artifact.json"
 #: the estimates table inside an estimates artifact
 ESTIMATES_FILE = "estimates.parquet"
-ARTIFACT_KINDS = ("models", "estimates", "panoramas", "eval", "derived")
+ARTIFACT_KINDS = ("models", "estimates", "panoramas", "eval", "derived", "route-estimates")
+#: classified captures of the city-scale evaluation's routes (one table per artifact)
+ROUTE_ESTIMATES = "route-estimates"
+ROUTE_ESTIMATES_FILE = "estimates.parquet"
 
 
 def artifact_dir(city_path: Path, kind: str, name: str) -> Path:

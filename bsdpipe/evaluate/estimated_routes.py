@@ -1,0 +1,135 @@
+"""Estimated observations at city scale: the route-estimates artifact read into route sets.
+
+The artifact (written by ``bsdpipe.vision.route_estimates.estimate_routes``; one row per
+route set, route and step: node, estimated BSD, probabilities, layer estimates) holds the
+classified captures of the city-scale evaluation's test and tuning routes. Here it becomes the
+driver's route sets: the BSD and layer bits are the images' estimates; the motion sensors
+(heading changes, compass, odometry) stay simulated as in the simulated world (no image gives
+them). The routes must be the ones the driver draws (same count, length and seed: checked
+node for node).
+
+The filters' observation model is calibrated on the tuning routes' captures alone (per bit
+type, ``calibrate``), and each layer's table is its confusion on the same captures (additive
+smoothing 1); the test routes never inform either. ``measured_accuracies`` gives the
+per-bit-type and per-layer accuracies on the tuning routes, for the simulated world run beside
+it (independent flips at those accuracies: the cost of correlated errors).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from bsdpipe.core.errors import InputError
+from bsdpipe.store import layout
+
+ROUTE_SETS = ("test", "tune")
+
+
+def read(version: Any, name: str) -> tuple[pl.DataFrame, dict[str, Any]]:
+    """(rows, artifact meta) of the city's route-estimates artifact ``name``."""
+    from bsdpipe.store.artifacts import Artifacts
+
+    arts = Artifacts.of(version)
+    if not arts.exists(layout.ROUTE_ESTIMATES, name):
+        have = [m["name"] for m in arts.list(layout.ROUTE_ESTIMATES)]
+        raise InputError(f"no route estimates {name!r} for this city (have {have or 'none'}); "
+                         "make them with `bsdpipe estimate-routes`.")
+    f = arts.path(layout.ROUTE_ESTIMATES, name) / layout.ROUTE_ESTIMATES_FILE
+    meta = arts.meta(layout.ROUTE_ESTIMATES, name) or {}
+    want = (meta.get("info") or {}).get("checksum")
+    from bsdpipe.store.integrity import checksum_file
+
+    if not f.is_file() or (want and checksum_file(f) != want):
+        raise InputError(f"{f}: the route estimates are damaged (missing, or not the file "
+                         "recorded in artifact.json); make them again with "
+                         "`bsdpipe estimate-routes`.")
+    try:
+        return pl.read_parquet(f), meta
+    except Exception as e:  # noqa: BLE001 - polars raises ComputeError, OSError, ...
+        raise InputError(f"{f}: not a readable route-estimates table ({str(e)[:160]}); make "
+                         "them again with `bsdpipe estimate-routes`.") from None
+
+
+def route_arrays(df: pl.DataFrame, route_set: str, nodes: np.ndarray, layers: list[str],
+                 name: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(est (R, W) uint8, {layer: (R, W)}) of one route set, checked against the driver's
+    routes ``nodes`` (R, W)."""
+    R, W = nodes.shape
+    part = df.filter(pl.col("route_set") == route_set).sort("route", "step")
+    if part.height != R * W:
+        raise InputError(f"route estimates {name!r}: {part.height} {route_set} captures, the "
+                         f"experiment's {route_set} routes have {R} x {W}; make the estimates "
+                         "with the same routes.count / tuning_count / length / seeds.")
+    got = part["node_id"].to_numpy().reshape(R, W)
+    if not np.array_equal(got, nodes):
+        raise InputError(f"route estimates {name!r}: made for other {route_set} routes than "
+                         "the experiment draws (a different seed, length or graph); make them "
+                         "again for this experiment.")
+    missing = [n for n in layers if n not in part.columns]
+    if missing:
+        raise InputError(f"route estimates {name!r}: no estimates of layer(s) {missing} (the "
+                         "model's heads learn "
+                         f"{[c for c in part.columns if c + '_p' in part.columns or c == 'open']}); "
+                         "train a model with those layers or drop them from the methods.")
+    est = part["bsd"].to_numpy().astype(np.uint8).reshape(R, W)
+    return est, {n: part[n].to_numpy().astype(np.int64).reshape(R, W) for n in layers}
+
+
+def layer_confusion(true: np.ndarray, est: np.ndarray, bits: int, smoothing: float = 1.0
+                    ) -> np.ndarray:
+    """(K, K) P(estimate | true) of a layer from (true, estimated) pairs, smoothed."""
+    k = 1 << bits
+    c = np.full((k, k), float(smoothing))
+    np.add.at(c, (np.asarray(true, np.int64).ravel(), np.asarray(est, np.int64).ravel()), 1.0)
+    return c / c.sum(1, keepdims=True)
+
+
+def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
+                        layer_est: dict[str, np.ndarray],
+                        layers: list[tuple[str, np.ndarray, int]]) -> dict[str, Any]:
+    """Bit accuracies on the tuning routes: junction (F, B), gap (L, R), and each layer's
+    per-bit accuracy (the share of its bits right)."""
+    t = ga.bsd[tune_nodes].astype(np.int64)
+    e = est.astype(np.int64)
+    right = [((t >> b) & 1) == ((e >> b) & 1) for b in (3, 2, 1, 0)]
+    out: dict[str, Any] = {"q_junction": round(float(np.mean(right[0]) * 0.5
+                                                     + np.mean(right[1]) * 0.5), 4),
+                           "q_gap": round(float(np.mean(right[2]) * 0.5 + np.mean(right[3]) * 0.5), 4),
+                           "per_bit": {v: round(float(np.mean(r)), 4)
+                                       for v, r in zip("FBLR", right, strict=True)},
+                           "q_layers": {}}
+    for n, vals, bits in layers:
+        if n not in layer_est:
+            continue
+        tv = np.asarray(vals, np.int64)[tune_nodes]
+        ev = layer_est[n]
+        ok = [((tv >> b) & 1) == ((ev >> b) & 1) for b in range(bits)]
+        out["q_layers"][n] = round(float(np.mean(ok)), 4)
+    return out
+
+
+def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
+                    tune_nodes: np.ndarray, layers: list[tuple[str, np.ndarray, int]]
+                    ) -> dict[str, Any]:
+    """Everything the driver needs of an estimated world: the two route sets' BSD and layer
+    estimates, the observation model and the layer tables calibrated on the tuning routes,
+    and the measured accuracies."""
+    from bsdpipe.localise.beyond.observation import calibrate
+
+    df, meta = read(version, name)
+    names = [n for n, _, _ in layers]
+    est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
+    est_u, lay_u = route_arrays(df, "tune", tune_nodes, names, name)
+    model = calibrate(ga.bsd[tune_nodes].ravel(), est_u.ravel(),
+                      source=f"route estimates {name!r}: {tune_nodes.size} tuning-route captures")
+    tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
+              for n, v, bits in layers}
+    return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
+            "measured": measured_accuracies(ga, tune_nodes, est_u, lay_u, layers),
+            "artifact": {"name": name, "created": meta.get("created"),
+                         "info": {k: v for k, v in (meta.get("info") or {}).items()
+                                  if k in ("model", "layers", "captures", "bit_accuracy",
+                                           "captures_per_s", "observations")}}}

@@ -1,0 +1,166 @@
+"""Estimated observations along a city's evaluation routes: render every capture, classify it.
+
+``estimate_routes`` draws the city-scale evaluation's routes (``bsdpipe.evaluate.longroutes.
+draw_long_routes``: the test routes with their seed and the tuning routes with theirs, exactly
+as the driver draws them), renders one panorama per route node from the noisy pose
+(``RenderConfig.position_noise_m`` / ``heading_noise_deg``; seeded per route set, route and
+step), cuts the four crops relative to the panorama's centre column (the travel heading as
+the capture system records it), and classifies them with a multi-task model
+(:mod:`bsdpipe.vision.eyes`). Nothing is written per image: the artifact
+``artifacts/route-estimates/<name>/estimates.parquet`` of the city keeps, per route set
+(``test`` / ``tune``), route and step: the node, the estimated BSD (``bsd``: calibrated
+P(bit) >= 0.5), the four probabilities, and each layer head's estimate. The city-scale driver
+reads it with ``[experiment.world] observations = "estimated"`` (``bsdpipe.evaluate.
+cityscale``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import polars as pl
+
+from bsdpipe.core.errors import InputError
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.vision_config import CropConfig, RenderConfig, to_dict
+from bsdpipe.store import layout
+
+log = logging.getLogger(__name__)
+
+KIND = layout.ROUTE_ESTIMATES
+FILE = layout.ROUTE_ESTIMATES_FILE
+
+
+def _poses(version: Any):
+    from bsdpipe.stages.graph import load_graph
+
+    g = load_graph(version.stage_path("graph"))
+    nodes = g.nodes.sort("node_id")
+    locs = g.locations.sort("location_id")
+    lx = np.full(int(locs["location_id"].max()) + 1, np.nan)
+    ly = lx.copy()
+    lid = locs["location_id"].to_numpy()
+    lx[lid], ly[lid] = locs["x_m"].to_numpy(), locs["y_m"].to_numpy()
+    return nodes["grid_heading_deg"].to_numpy().astype(np.float64), lx, ly
+
+
+def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: int, length: int,
+                    seed: int, n_tune: int, tune_seed: int, cfg: RenderConfig,
+                    workers: int = 2, threads: int = 1, batch: int = 32) -> dict[str, Any]:
+    """Render and classify every capture of the test and tuning routes; write the city's
+    ``route-estimates`` artifact ``name``."""
+    from bsdpipe.evaluate.longroutes import draw_long_routes
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.store.artifacts import Artifacts, check_name
+    from bsdpipe.store.graph_io import load_graph_arrays
+    from bsdpipe.vision.eyes import EyesClassifier, is_multitask
+    from bsdpipe.vision.panorama import cv_threads, extract_crops
+    from bsdpipe.vision.render import prepare_scene, render_panorama
+
+    check_name(KIND, name)
+    if not is_multitask(model_dir):
+        raise InputError(f"{model_dir}: not a multi-task model folder (no multitask.pt); "
+                         "estimated route observations need a model trained with "
+                         "`bsdpipe train --arch effnet-lite0`.")
+    if n_routes < 1 or n_tune < 1 or length < 2:
+        raise InputError(f"route estimates: need at least 1 test and 1 tuning route of >= 2 "
+                         f"captures, got {n_routes}, {n_tune}, length {length}.")
+    version.require("map", "graph")
+    t0 = time.perf_counter()
+    model = EyesClassifier(model_dir, threads)
+    ga = load_graph_arrays(version)
+    test, _ = draw_long_routes(ga, n_routes, length, seed)
+    tune, _ = draw_long_routes(ga, n_tune, length, tune_seed)
+    scene = prepare_scene(load_map(version.stage_path("map")), cfg)
+    ghead, lx, ly = _poses(version)
+    nloc = ga.node_location
+    crop = CropConfig(size=max(model.size, 64))
+    t_scene = time.perf_counter() - t0
+
+    def capture(job: tuple[int, int, int, int]) -> np.ndarray:
+        k, r, s, nid = job
+        rr = np.random.default_rng([cfg.seed, k, seed if k == 0 else tune_seed, r, s, 23])
+        loc = nloc[nid]
+        img = render_panorama(scene, lx[loc] + rr.normal(0, cfg.position_noise_m),
+                              ly[loc] + rr.normal(0, cfg.position_noise_m),
+                              ghead[nid] + rr.normal(0, cfg.heading_noise_deg), cfg,
+                              seed=int(nid) * 1000 + s)
+        if cfg.jpeg_quality < 100:  # the capture system's compression, as rendered sets get
+            ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY,
+                                                            cfg.jpeg_quality])
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+        c = extract_crops(np.ascontiguousarray(img), 0.0, 0.0, crop)
+        if c.shape[1] != model.size:
+            c = np.stack([cv2.resize(x, (model.size, model.size), interpolation=cv2.INTER_AREA)
+                          for x in c])
+        return c
+
+    frames = []
+    t_render = t_class = 0.0
+    total = (n_routes + n_tune) * length
+    prog = Progress(total, "render + classify route captures")
+    with cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+        for k, (set_name, routes) in enumerate((("test", test), ("tune", tune))):
+            jobs = [(k, r, s, int(routes.nodes[r, s])) for r in range(routes.nodes.shape[0])
+                    for s in range(length)]
+            for i in range(0, len(jobs), batch):
+                part = jobs[i:i + batch]
+                ta = time.perf_counter()
+                x = np.stack(list(ex.map(capture, part)))
+                tb = time.perf_counter()
+                cal = model.calibrated(model.logits(x))
+                t_render += tb - ta
+                t_class += time.perf_counter() - tb
+                frames.append(_frame(set_name, part, cal, model))
+                prog.update(len(part))
+    prog.close()
+    df = pl.concat(frames)
+    secs = time.perf_counter() - t0
+    truth = ga.bsd[df["node_id"].to_numpy()]
+    est = df["bsd"].to_numpy()
+    acc = {v: round(float(np.mean(((truth >> b) & 1) == ((est >> b) & 1))), 4)
+           for v, b in zip("FBLR", (3, 2, 1, 0), strict=True)}
+    info = {"routes": n_routes, "tuning_routes": n_tune, "length": length, "seed": seed,
+            "tune_seed": tune_seed, "captures": total, "model": str(model_dir),
+            "layers": list(model.spec.layers), "render": to_dict(cfg),
+            "bit_accuracy": acc, "observations": "estimated from rendered images",
+            "seconds": {"scene": round(t_scene, 1), "render": round(t_render, 1),
+                        "classify": round(t_class, 1), "total": round(secs, 1)},
+            "captures_per_s": round(total / secs, 1) if secs > 0 else None,
+            "credit": "map data (c) OpenStreetMap contributors, ODbL 1.0"}
+    area = Artifacts.of(version)
+    with area.write(KIND, name, version, {"model": str(model_dir)}, info) as tmp:
+        df.write_parquet(tmp / FILE, compression="zstd")
+        from bsdpipe.store.integrity import checksum_file
+
+        info["checksum"] = checksum_file(tmp / FILE)
+    info["path"] = str(area.path(KIND, name) / FILE)
+    info["name"] = name
+    return info
+
+
+def _frame(set_name: str, jobs: list[tuple[int, int, int, int]], cal: dict[str, np.ndarray],
+           model: Any) -> pl.DataFrame:
+    p = cal["bsd"]
+    bits = (p >= 0.5).astype(np.uint8)
+    cols: dict[str, Any] = {
+        "route_set": [set_name] * len(jobs),
+        "route": np.array([j[1] for j in jobs], np.int32),
+        "step": np.array([j[2] for j in jobs], np.int32),
+        "node_id": np.array([j[3] for j in jobs], np.int32),
+        "bsd": (bits[:, 0] << 3 | bits[:, 1] << 2 | bits[:, 2] << 1 | bits[:, 3]).astype(np.uint8),
+        "p_front": p[:, 0].astype(np.float32), "p_back": p[:, 1].astype(np.float32),
+        "p_left": p[:, 2].astype(np.float32), "p_right": p[:, 3].astype(np.float32)}
+    for n in model.spec.capture_layers:
+        cols[n] = cal[n].argmax(1).astype(np.uint8)
+        cols[f"{n}_p"] = cal[n].max(1).astype(np.float32)
+    for n in model.spec.side_layers:
+        q = cal[n]
+        cols[n] = ((q[:, 0] >= 0.5).astype(np.uint8) | ((q[:, 1] >= 0.5).astype(np.uint8) << 1))
+    return pl.DataFrame(cols)
