@@ -114,9 +114,11 @@ def _city_data(wh: Any, city: str, set_name: str | None, cfg: TrainConfig, spec:
 
 def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str,
                test_city: str, set_name: str | None = None, cfg: TrainConfig | None = None,
-               name: str | None = None) -> dict[str, Any]:
-    """Train the multi-task model on ``train_cities``, calibrate on ``val_city``, test on
-    ``test_city``; write the test city's model artifact ``<name>``."""
+               name: str | None = None, test_set: str | None = None) -> dict[str, Any]:
+    """Train the multi-task model on ``train_cities``, calibrate on ``val_city`` (panorama
+    set ``set_name`` for both), test on ``test_city`` (set ``test_set``, default the same:
+    e.g. a set rendered with an appearance kept out of training); write the test city's model
+    artifact ``<name>``."""
     from bsdpipe.store.artifacts import Artifacts, check_name
     from bsdpipe.store.warehouse import Warehouse
     from bsdpipe.vision.models import software_versions
@@ -134,8 +136,9 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     wh = Warehouse(warehouse)
     name = name or f"{mt.ARCH}-{(set_name or 'panoramas')}"
     check_name("models", name)
+    test_set = set_name if test_set is None else test_set
     for c in roles:  # every check that can fail, before any work
-        panorama_dir(wh.current(c), set_name)
+        panorama_dir(wh.current(c), test_set if c == test_city else set_name)
     t0 = time.perf_counter()
     net = bb.load_backbone()
     prov = bb.provenance()
@@ -155,13 +158,14 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     z_val = mt.predict_logits(model, val["acts"])
     temps = mt.fit_temperatures(z_val, val["y"])
     rep_val = mt.head_report(z_val, val["y"], temps)
-    test = _city_data(wh, test_city, set_name, cfg, spec, net)
+    test = _city_data(wh, test_city, test_set, cfg, spec, net)
     t1 = time.perf_counter()
     z_te = mt.predict_logits(model, test["acts"])
     rep_te = mt.head_report(z_te, test["y"], temps)
     secs = time.perf_counter() - t0
     result: dict[str, Any] = {
         "name": name, "arch": mt.ARCH, "input_size": cfg.size, "set": stage_name(set_name),
+        "test_set": stage_name(test_set),
         "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
         "config": to_dict(cfg), "spec": spec.to_meta(), "backbone": prov,
         "train_captures": int(len(y.bsd)), "loss_history": [round(h, 5) for h in hist],
