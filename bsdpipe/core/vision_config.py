@@ -16,6 +16,8 @@ from bsdpipe.core.errors import ConfigError
 VIEWS = ("F", "B", "L", "R")  # crop order everywhere: front, back, left, right
 VIEW_OFFSETS_DEG = (0.0, 180.0, -90.0, 90.0)  # relative to the node's travel heading
 VIEW_BIT = {"F": 3, "B": 2, "L": 1, "R": 0}  # BSD bit of each view (FBLR, bit 3 = F)
+#: appearance families of the renderer (palettes and light: bsdpipe.vision.look.FAMILIES)
+APPEARANCES = ("standard", "heldout")
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -45,6 +47,14 @@ class CropConfig:
 
     size: int = 227
     hfov_deg: float = 90.0
+    # vertical field of view of the square crop (0: the same as hfov_deg, square pixels).
+    # Narrower than hfov_deg magnifies the band about the horizon where the 30 m label line
+    # meets the ground (the pixels are then taller than wide).
+    vfov_deg: float = 0.0
+    # the elevation the crop's centre row looks at (deg, + above the horizon): the image plane
+    # stays vertical (a shifted lens), so vertical edges stay vertical and every column keeps
+    # one azimuth
+    centre_el_deg: float = 0.0
     encoding: str = "jpeg"  # crop bytes in the store: "jpeg" or "png"
     jpeg_quality: int = 92
     # Decode JPEGs at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling) when the reduced panorama
@@ -61,11 +71,34 @@ class CropConfig:
         _check(1 <= self.jpeg_quality <= 100,
                f"crops.jpeg_quality must be in 1..100, got {self.jpeg_quality}.")
         _check(self.workers >= 1, f"crops.workers must be >= 1, got {self.workers}.")
+        _check(self.vfov_deg == 0 or 10.0 <= self.vfov_deg <= 150.0,
+               f"crops.vfov_deg must be 0 (= hfov_deg) or in [10, 150], got {self.vfov_deg}.")
+        _check(-45.0 <= self.centre_el_deg <= 45.0,
+               f"crops.centre_el_deg must be in [-45, 45], got {self.centre_el_deg}.")
 
     @property
     def focal_px(self) -> float:
         import math
         return (self.size / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def vfov(self) -> float:
+        """The vertical field of view in force (``vfov_deg``, else ``hfov_deg``)."""
+        return self.vfov_deg or self.hfov_deg
+
+    @property
+    def focal_y_px(self) -> float:
+        import math
+        return (self.size / 2.0) / math.tan(math.radians(self.vfov) / 2.0)
+
+
+#: crop geometries by name: ``square`` (the paper's 90 x 90 deg pinhole) and ``horizon``
+#: (90 deg wide, 40 deg tall, centred 2 deg below the horizon: 2.6 x the rows per degree
+#: where the ground 20-60 m ahead and the building openings meet the horizon)
+CROP_GEOMETRIES: dict[str, dict[str, float]] = {
+    "square": {"hfov_deg": 90.0, "vfov_deg": 0.0, "centre_el_deg": 0.0},
+    "horizon": {"hfov_deg": 90.0, "vfov_deg": 40.0, "centre_el_deg": -2.0},
+}
 
 
 @dataclass(frozen=True)
@@ -116,7 +149,33 @@ class RenderConfig:
     # map errors: share of map buildings not drawn, extra (unmapped) buildings per map building
     missing_building_share: float = 0.02
     extra_building_share: float = 0.02
-    raster_res_m: float = 0.5  # road-surface raster cell size
+    raster_res_m: float = 0.25  # ground raster cell size (tiles of 256 cells)
+    ground_range_m: float = 150.0  # ground farther than this shows as plain ground in the haze
+    # the ground from the map: road width by lanes tag, markings (centre / lane lines, give-way
+    # and stop lines, zebra crossings), open ground (parks, grass) from the OSM features
+    lanes_from_tags: bool = True
+    markings: bool = True
+    open_ground: bool = True
+    centre_line: str = "auto"  # "white", "yellow" or "auto" (yellow in the Americas)
+    # appearance family (bsdpipe.vision.look.FAMILIES: "standard"; "heldout", kept out of
+    # training) and per-capture randomisation (0: off)
+    appearance: str = "standard"
+    haze_m: float = 220.0  # distance at which the ground fades fully into the horizon haze
+    haze_jitter: float = 0.0  # lognormal sigma of the haze distance
+    sky_jitter: float = 0.0  # relative jitter of the sky and ground colours
+    camera_height_jitter_m: float = 0.0  # uniform +- around camera_height_m
+    pitch_jitter_deg: float = 0.0  # direct views: camera pitch, uniform +-
+    roll_jitter_deg: float = 0.0  # direct views: camera roll, uniform +-
+    fov_jitter: float = 0.0  # direct views: relative field-of-view jitter, uniform +-
+    noise_jitter: float = 0.0  # extra noise std, uniform 0..this (fraction of 255)
+    blur_jitter_px: float = 0.0  # extra blur, uniform 0..this
+    jpeg_quality_min: int = 0  # 0: jpeg_quality; else a quality drawn in [min, jpeg_quality]
+    window_variation: float = 0.0  # 0: one window pattern; 1: sizes, ribbons, glass fronts
+    vans_share: float = 0.0  # share of parked vehicles that are vans
+    pedestrians_per_100m: float = 0.0  # on the pavements, per 100 m of road side
+    map_trees: bool = True  # trees at the map's natural=tree nodes
+    signals: bool = True  # signal poles at the map's traffic signals
+    shop_fronts: bool = True  # glazed ground floors at the map's shops
 
     def __post_init__(self) -> None:
         _check(self.width >= 64 and self.width == 2 * self.height,
@@ -140,11 +199,38 @@ class RenderConfig:
         _check(self.median_levels >= 1, f"render.median_levels must be >= 1, got {self.median_levels}.")
         _check(0.1 <= self.raster_res_m <= 2,
                f"render.raster_res_m must be in [0.1, 2], got {self.raster_res_m}.")
+        _check(20 <= self.ground_range_m <= 400,
+               f"render.ground_range_m must be in [20, 400], got {self.ground_range_m}.")
+        _check(self.appearance in APPEARANCES,
+               f"render.appearance must be one of {APPEARANCES}, got {self.appearance!r}.")
+        for name in ("haze_jitter", "sky_jitter", "camera_height_jitter_m", "pitch_jitter_deg",
+                     "roll_jitter_deg", "fov_jitter", "noise_jitter", "blur_jitter_px",
+                     "vans_share", "pedestrians_per_100m", "window_variation"):
+            v = getattr(self, name)
+            _check(v >= 0, f"render.{name} must be >= 0, got {v}.")
+        _check(self.haze_m >= 20, f"render.haze_m must be >= 20, got {self.haze_m}.")
+        _check(self.fov_jitter < 0.5 and self.vans_share <= 1 and self.window_variation <= 1,
+               "render.fov_jitter must be < 0.5, vans_share and window_variation <= 1.")
+        _check(self.jpeg_quality_min == 0 or 1 <= self.jpeg_quality_min <= self.jpeg_quality,
+               f"render.jpeg_quality_min must be 0 or in 1..jpeg_quality, got "
+               f"{self.jpeg_quality_min}.")
+        _check(self.centre_line in ("auto", "white", "yellow"),
+               f"render.centre_line must be 'auto', 'white' or 'yellow', got {self.centre_line!r}.")
 
 
 # Difficulty presets. "default": a clean-ish street with moderate variation; "hard": stronger
 # appearance changes, more occluders, more pose noise and more map errors. Fixed by eye from
 # what real street views show, not tuned to any classifier accuracy.
+_RANDOMISED: dict[str, Any] = {
+    "facade_variation": 1.0, "texture": 0.7, "lighting_variation": 0.7, "image_noise": 0.01,
+    "noise_jitter": 0.03, "blur_px": 0.0, "blur_jitter_px": 1.2, "haze_m": 220.0,
+    "haze_jitter": 0.5, "sky_jitter": 0.15, "camera_height_jitter_m": 0.6,
+    "pitch_jitter_deg": 3.0, "roll_jitter_deg": 2.0, "fov_jitter": 0.05, "jpeg_quality": 92,
+    "jpeg_quality_min": 55, "window_variation": 1.0, "vans_share": 0.2,
+    "pedestrians_per_100m": 4.0, "cars_per_100m": 8.0, "trees_per_100m": 3.0,
+    "position_noise_m": 1.0, "heading_noise_deg": 4.0, "missing_building_share": 0.04,
+    "extra_building_share": 0.04,
+}
 RENDER_PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "hard": {
@@ -155,6 +241,13 @@ RENDER_PRESETS: dict[str, dict[str, Any]] = {
         "missing_building_share": 0.08, "extra_building_share": 0.08,
         "jpeg_quality": 75,
     },
+    # domain randomisation for training: per-capture light, sky, haze, camera height, pitch,
+    # roll and field of view (direct views), blur, noise and JPEG quality; varied facades and
+    # window patterns, vans and pedestrians among the occluders; the standard family
+    "train": {**_RANDOMISED, "appearance": "standard"},
+    # the same randomisation in the held-out family (palettes, light, ground): never train
+    # on it; it tests transfer to an unseen look
+    "heldout": {**_RANDOMISED, "appearance": "heldout"},
 }
 
 

@@ -87,35 +87,42 @@ def stage_name(set_name: str | None = None) -> str:
 # geometry: equirectangular <-> pinhole
 # ---------------------------------------------------------------------------------------
 
-def pinhole_rays(size: int, hfov_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """(azimuth offset, elevation) in degrees of every crop pixel, shape (size, size)."""
-    f = (size / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+def pinhole_rays(size: int, hfov_deg: float, vfov_deg: float = 0.0,
+                 centre_el_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth offset, elevation) in degrees of every crop pixel, shape (size, size).
+
+    ``vfov_deg`` 0: square pixels (vertical field of view = ``hfov_deg``). ``centre_el_deg``:
+    the elevation of the centre row on the centre column, by shifting the image plane up or
+    down (it stays vertical: a column keeps one azimuth, verticals stay vertical)."""
+    fx = (size / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    fy = (size / 2.0) / math.tan(math.radians(vfov_deg or hfov_deg) / 2.0)
     c = np.arange(size, dtype=np.float64) + 0.5 - size / 2.0
-    x, y = np.meshgrid(c, c)  # x: column (right), y: row (down)
-    az = np.degrees(np.arctan2(x, f))
-    el = np.degrees(np.arctan2(-y, np.hypot(x, f)))
-    return az, el
+    x, y = np.meshgrid(c / fx, c / fy)  # x: column (right), y: row (down); z = 1 forward
+    up = math.tan(math.radians(centre_el_deg)) - y
+    return np.degrees(np.arctan2(x, 1.0)), np.degrees(np.arctan2(up, np.hypot(x, 1.0)))
 
 
-_BASE_CACHE: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
+_BASE_CACHE: dict[tuple[int, float, float, float], tuple[np.ndarray, np.ndarray]] = {}
 _MAP_CACHE: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 _MAP_CACHE_MAX = 256
 
 
 def crop_maps(width: int, height: int, size: int, hfov_deg: float,
-              offset_deg: float) -> tuple[np.ndarray, np.ndarray]:
+              offset_deg: float, vfov_deg: float = 0.0,
+              centre_el_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV remap maps (map_x, map_y float32, (size, size)) for a view whose centre is
     ``offset_deg`` clockwise from the panorama's centre column. Cached per geometry
-    (pano size, crop size, hfov, offset rounded to 0.001 deg)."""
+    (pano size, crop size, hfov, vfov, centre elevation, offset rounded to 0.001 deg)."""
     off = float(np.mod(offset_deg, 360.0))
-    key = (int(width), int(height), int(size), float(hfov_deg), round(off, 3))
+    key = (int(width), int(height), int(size), float(hfov_deg), float(vfov_deg),
+           float(centre_el_deg), round(off, 3))
     hit = _MAP_CACHE.get(key)
     if hit is not None:
         _MAP_CACHE.move_to_end(key)
         return hit
-    bkey = (int(size), float(hfov_deg))
+    bkey = (int(size), float(hfov_deg), float(vfov_deg), float(centre_el_deg))
     if bkey not in _BASE_CACHE:
-        _BASE_CACHE[bkey] = pinhole_rays(size, hfov_deg)
+        _BASE_CACHE[bkey] = pinhole_rays(size, hfov_deg, vfov_deg, centre_el_deg)
     az, el = _BASE_CACHE[bkey]
     rel = np.mod(az + off + 180.0, 360.0)  # azimuth from the panorama's left edge
     map_x = (rel / 360.0 * width - 0.5).astype(np.float32)
@@ -139,7 +146,8 @@ def extract_crops(pano: np.ndarray, yaw_deg: float, heading_deg: float,
     h, w = pano.shape[:2]
     out = []
     for off in VIEW_OFFSETS_DEG:
-        mx, my = crop_maps(w, h, cfg.size, cfg.hfov_deg, heading_deg + off - yaw_deg)
+        mx, my = crop_maps(w, h, cfg.size, cfg.hfov_deg, heading_deg + off - yaw_deg,
+                           cfg.vfov_deg, cfg.centre_el_deg)
         out.append(cv2.remap(pano, mx, my, interpolation=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_WRAP))
     return np.stack(out)
@@ -206,7 +214,7 @@ def decode_panorama(buf: bytes, crop: CropConfig, snap: SnapConfig) -> tuple[np.
     if abs(w / h - 2.0) / 2.0 > snap.aspect_tolerance:
         raise BadImage(f"aspect ratio {w}x{h} is not 2:1 (not an equirectangular panorama)")
     check_complete(buf, kind)
-    need = 360.0 / crop.hfov_deg * crop.size  # panorama width giving crop pixel density
+    need = 360.0 / min(crop.hfov_deg, crop.vfov) * crop.size  # width giving crop pixel density
     r = 1
     if kind == "jpeg" and crop.reduced_decode:
         while r < 8 and w / (2 * r) >= need:
@@ -563,7 +571,8 @@ def ingest_panoramas(version: Any, folder: str | Path, manifest: str | Path | No
             "folder": str(folder.resolve()), "manifest_rows": n,
             "ingested": len(idx_rows["pano_id"]), "rejected": len(rej_id),
             "reject_reasons": reasons, "crops": n_crops, "views": list(VIEWS),
-            "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg, "encoding": crop.encoding},
+            "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg, "vfov_deg": crop.vfov,
+                     "centre_el_deg": crop.centre_el_deg, "encoding": crop.encoding},
             "snap": {"max_distance_m": snap.max_distance_m,
                      "max_heading_diff_deg": snap.max_heading_diff_deg},
             "seconds": round(time.perf_counter() - t0, 3),

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -36,199 +35,13 @@ import polars as pl
 from bsdpipe.core.errors import InputError, SchemaError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import RenderConfig, to_dict
+from bsdpipe.vision.look import jpeg_quality
 from bsdpipe.vision.panorama import cv_threads
-from bsdpipe.vision.scene import (
-    KIND_BUILDING,
-    KIND_CAR,
-    KIND_CROWN,
-    Scene,
-    ground_lut,
-    hash_noise,
-    noise_texture,
-    prepare_scene,
-)
+from bsdpipe.vision.scene import Scene, map_features, prepare_scene
+from bsdpipe.vision.shade import cast_columns, render_panorama, render_views
 
-
-def cast_columns(scene: Scene, cx: float, cy: float, az_rad: np.ndarray, max_d: float,
-                 layers: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Nearest ``layers`` wall hits per column ray: (t (C, K) metres, inf if none;
-    segment index (C, K), -1 if none; s (C, K) position along the segment in [0, 1])."""
-    C = len(az_rad)
-    wx_all = scene.seg_a[:, 0] - cx
-    wy_all = scene.seg_a[:, 1] - cy
-    near = np.hypot(scene.seg_mid[:, 0] - cx, scene.seg_mid[:, 1] - cy) - 0.5 * scene.seg_len < max_d
-    e = scene.seg_b - scene.seg_a
-    front = (wx_all * e[:, 1] - wy_all * e[:, 0]) < 0  # camera on the outward side of a CCW edge
-    sel = np.flatnonzero(near & front)
-    t_out = np.full((C, layers), np.inf, np.float32)
-    i_out = np.full((C, layers), -1, np.int64)
-    s_out = np.zeros((C, layers), np.float32)
-    if len(sel) == 0:
-        return t_out, i_out, s_out
-    ex = e[sel, 0].astype(np.float32)[None, :]
-    ey = e[sel, 1].astype(np.float32)[None, :]
-    wx = wx_all[sel].astype(np.float32)[None, :]
-    wy = wy_all[sel].astype(np.float32)[None, :]
-    dx = np.sin(az_rad).astype(np.float32)[:, None]
-    dy = np.cos(az_rad).astype(np.float32)[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        den = dx * ey - dy * ex
-        inv = 1.0 / den
-        t = (wx * ey - wy * ex) * inv
-        s = (wx * dy - wy * dx) * inv
-    ok = (t > 0.2) & (t < max_d) & (s >= 0) & (s <= 1)
-    t = np.where(ok, t, np.inf)
-    k = min(layers, t.shape[1])
-    if t.shape[1] > k:
-        part = np.argpartition(t, k - 1, axis=1)[:, :k]
-    else:
-        part = np.broadcast_to(np.arange(t.shape[1]), (C, t.shape[1]))
-    tk = np.take_along_axis(t, part, 1)
-    order = np.argsort(tk, axis=1)
-    part = np.take_along_axis(part, order, 1)
-    tk = np.take_along_axis(tk, order, 1)
-    sk = np.take_along_axis(s, part, 1)
-    hit = np.isfinite(tk)
-    t_out[:, :k] = tk
-    i_out[:, :k] = np.where(hit, sel[part], -1)
-    s_out[:, :k] = np.where(hit, sk, 0)
-    return t_out, i_out, s_out
-
-
-def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
-                    cfg: RenderConfig | None = None, seed: int = 0) -> np.ndarray:
-    """An equirectangular RGB panorama (H, W, 3) uint8 from camera position (cx, cy) whose
-    centre column looks along grid bearing ``grid_yaw_deg``."""
-    cfg = cfg or RenderConfig()
-    rng = np.random.default_rng([cfg.seed, seed, 31])
-    W, H = cfg.width, cfg.height
-    hc = cfg.camera_height_m
-    lv = cfg.lighting_variation
-    az = np.radians(grid_yaw_deg + (np.arange(W) + 0.5) / W * 360.0 - 180.0)
-    el = np.radians(90.0 - (np.arange(H) + 0.5) / H * 180.0)
-    tan_el = np.tan(el).astype(np.float32)
-    sun_az = rng.uniform(0, 360)
-    rng.uniform(20, 60)  # sun elevation: drawn to keep the seeded stream (shade uses azimuth)
-    exposure = float(np.exp(rng.normal(0, 0.18 * lv)))
-    cast = (1.0 + rng.normal(0, 0.06 * lv, 3)).astype(np.float32)
-    overcast = float(np.clip(rng.beta(2, 3) * (0.4 + lv), 0, 1))
-    ambient = 0.55 + 0.25 * overcast
-    diffuse = (1.0 - ambient)
-
-    img = np.empty((H, W, 3), np.float32)
-    # --- sky: gradient + low-frequency clouds
-    hz = H // 2
-    sky_rows = np.clip(el[:hz] / (math.pi / 2), 0, 1).astype(np.float32)[:, None, None]
-    zenith = (1 - overcast) * np.array([0.35, 0.55, 0.85], np.float32) + overcast * np.array(
-        [0.70, 0.72, 0.75], np.float32)
-    horizon = (1 - overcast) * np.array([0.78, 0.85, 0.93], np.float32) + overcast * np.array(
-        [0.85, 0.86, 0.87], np.float32)
-    sky = horizon + (zenith - horizon) * np.sqrt(sky_rows)
-    clouds = cv2.resize(rng.random((6, 24)).astype(np.float32), (W, hz), interpolation=cv2.INTER_CUBIC)
-    img[:hz] = sky + (0.25 * overcast + 0.08) * np.clip(clouds - 0.5, 0, 1)[..., None]
-
-    # --- ground: road raster lookup; colour + grain from a tiled lookup table
-    tg = -tan_el[hz:]  # > 0 below the horizon
-    g = np.minimum(hc / np.maximum(tg, 1e-4), 400.0).astype(np.float32)[:, None]
-    x0, y1 = scene.raster_origin
-    res = scene.raster_res
-    ny, nx = scene.raster.shape
-    ix = (np.float32((cx - x0) / res) + g * (np.sin(az) / res).astype(np.float32)[None, :]).astype(np.int32)
-    iy = (np.float32((y1 - cy) / res) - g * (np.cos(az) / res).astype(np.float32)[None, :]).astype(np.int32)
-    np.clip(ix, 0, nx - 1, out=ix)
-    np.clip(iy, 0, ny - 1, out=iy)
-    cls = scene.raster[iy, ix].astype(np.int32)
-    lut = ground_lut(cfg.texture)
-    gcol = lut[(cls << 16) | ((iy >> 1 & 255) << 8) | (ix >> 1 & 255)]
-    fog = np.clip(g / 250.0, 0, 1)[..., None]
-    img[hz:] = gcol * (1 - fog) + (horizon * 0.9) * fog
-
-    # --- walls, far to near, painted as ids into a per-panorama colour table
-    t, si, sp = cast_columns(scene, cx, cy, az, cfg.max_distance_m, cfg.layers)
-    rows = tan_el[:, None]
-    id_buf = np.full((H, W), -1, np.int32)
-    tables = []
-    n_tab = 0
-    glass = np.array([0.16, 0.19, 0.24], np.float32) + 0.25 * overcast
-    a_win = 0.35 + 0.55 * cfg.texture
-    for k in range(cfg.layers - 1, -1, -1):
-        seg = si[:, k]
-        cols = np.flatnonzero(seg >= 0)
-        if len(cols) == 0:
-            continue
-        sg = seg[cols]
-        ob = scene.seg_obj[sg]
-        tk = t[cols, k]
-        z0 = scene.obj_z0[ob]
-        z1 = scene.obj_z1[ob]
-        lo = (z0 - hc) / tk
-        hi = (z1 - hc) / tk
-        r0 = max(int(np.searchsorted(-tan_el, -hi.max(), "left")) - 1, 0)
-        r1 = min(int(np.searchsorted(-tan_el, -lo.min(), "right")) + 1, H)
-        sub = rows[r0:r1]
-        mask = (sub >= lo[None, :]) & (sub <= hi[None, :])
-        kind = scene.obj_kind[ob]
-        isb = kind == KIND_BUILDING
-        z = hc + tk[None, :] * sub  # height of each pixel on the wall
-        mat = np.zeros(mask.shape, np.int32)
-        if isb.any():
-            s_m = scene.seg_s0[sg] + sp[cols, k] * scene.seg_len[sg]
-            flo = scene.obj_floor_m[ob]
-            fs = np.mod(s_m / scene.obj_bay_m[ob], 1.0)
-            fz = np.mod(z / flo[None, :], 1.0)
-            win = ((fs > 0.28) & (fs < 0.72) & isb)[None, :] & (fz > 0.30) & (fz < 0.78) \
-                & (z > flo[None, :]) & (z < z1[None, :] - 0.6)
-            mat[win] = 1
-            mat[(z < flo[None, :] * 0.95) & isb[None, :]] = 2
-            mat[(z > z1[None, :] - 0.35) & isb[None, :]] = 3
-        ca = np.flatnonzero(kind == KIND_CAR)
-        if len(ca):
-            sub_m = mat[:, ca]
-            sub_m[z[:, ca] > (z1[ca] - 0.55)[None, :]] = 4
-            mat[:, ca] = sub_m
-        cr = np.flatnonzero(kind == KIND_CROWN)
-        if len(cr):
-            leaf = hash_noise(np.arange(r0, r1)[:, None] // 3, cols[cr][None, :] // 3, seed + 1)
-            mat[:, cr] = 5 + (leaf * 3).astype(np.int32)
-            # ragged crown edge: drop some crown pixels at the rim
-            lc, hcr = lo[cr], hi[cr]
-            rim = (np.abs(sub - 0.5 * (lc + hcr)[None, :]) > 0.38 * (hcr - lc)[None, :]) & (leaf < 0.5)
-            mask[:, cr] &= ~rim
-        base = scene.obj_colour[ob]  # (c, 3)
-        nb = scene.seg_normal_bearing[sg]
-        shade = ambient + diffuse * np.maximum(0.0, np.cos(np.radians(nb - sun_az)))
-        shade = np.where(isb, shade, 0.75 + 0.25 * shade).astype(np.float32)
-        wall = base * shade[:, None]
-        tab = np.empty((len(cols), 8, 3), np.float32)
-        tab[:, 0] = wall
-        tab[:, 1] = wall * (1 - a_win) + glass * a_win
-        tab[:, 2] = wall * 0.72
-        tab[:, 3] = wall * 0.6
-        tab[:, 4] = np.array([0.12, 0.14, 0.17], np.float32)
-        for j, f in enumerate((0.65, 0.95, 1.25)):
-            tab[:, 5 + j] = wall * f
-        fogw = np.clip(tk / 300.0, 0, 0.5)[:, None, None]
-        tab = tab * (1 - fogw) + horizon * fogw
-        ids = n_tab + np.arange(len(cols), dtype=np.int32)[None, :] * 8 + mat
-        region = id_buf[r0:r1, cols]
-        id_buf[r0:r1, cols] = np.where(mask, ids, region)
-        tables.append(tab.reshape(-1, 3))
-        n_tab += len(cols) * 8
-    if tables:
-        table = np.concatenate(tables)
-        painted = id_buf >= 0
-        img = np.where(painted[..., None], table[id_buf], img)
-
-    img *= (exposure * 255.0) * cast  # in place: this image is 1.5 M floats
-    if cfg.image_noise > 0:
-        nz = noise_texture(H, W, cfg.image_noise * 255.0)
-        off = int(rng.integers(0, W))
-        img += nz[:, off:off + W]
-    np.clip(img, 0, 255, out=img)
-    out = img.astype(np.uint8)
-    if cfg.blur_px > 0:
-        out = cv2.GaussianBlur(out, (0, 0), cfg.blur_px)
-    return out
+__all__ = ["cast_columns", "choose_nodes", "prepare_scene", "render_city", "render_folder",
+           "render_panorama", "render_stage", "render_views"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -259,7 +72,8 @@ def choose_nodes(graph: Any, n: int | None, seed: int, per_location: bool = True
 
 def render_city(mapdata: Any, graph: Any, out_dir: str | Path, cfg: RenderConfig | None = None,
                 node_ids: Sequence[int] | None = None, n: int | None = None,
-                workers: int = 2, scene: Scene | None = None, atomic: bool = True) -> dict[str, Any]:
+                workers: int = 2, scene: Scene | None = None, atomic: bool = True,
+                features: Any = None) -> dict[str, Any]:
     """Render panoramas at graph nodes into ``out_dir`` (JPEGs + manifest.csv + render.json).
 
     Returns counts and timing (panoramas/s of render + encode). With ``atomic`` the folder is
@@ -272,7 +86,7 @@ def render_city(mapdata: Any, graph: Any, out_dir: str | Path, cfg: RenderConfig
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
     if scene is None:
-        scene = prepare_scene(mapdata, cfg)
+        scene = prepare_scene(mapdata, cfg, features)
     t_scene = time.perf_counter() - t0
     nodes = graph.nodes
     locs = graph.locations
@@ -312,7 +126,8 @@ def render_city(mapdata: Any, graph: Any, out_dir: str | Path, cfg: RenderConfig
         yaw_noise = r.normal(0, cfg.heading_noise_deg)
         img = render_panorama(scene, px, py, ghead[i] + yaw_noise, cfg, seed=int(nid[i]))
         name = f"n{int(nid[i]):07d}.jpg"
-        _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+        q = jpeg_quality(cfg, int(nid[i]))
+        _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
         (tmp / name).write_bytes(buf.tobytes())
         return name
 
@@ -382,7 +197,8 @@ def render_stage(version: Any, cfg: RenderConfig, name: str = "default", n: int 
     graph = load_graph(version.stage_path("graph"))
     folder = Path(version.path).parent / "renders" / version.name / name
     folder.parent.mkdir(parents=True, exist_ok=True)
-    res = render_city(mapdata, graph, folder, cfg, n=n, workers=workers, atomic=True)
+    res = render_city(mapdata, graph, folder, cfg, n=n, workers=workers, atomic=True,
+                      features=map_features(mapdata))
     out = {k: v for k, v in res.items() if k not in ("out_dir", "config")}
     out["config"] = res["config"]
     out["folder"] = str(folder)

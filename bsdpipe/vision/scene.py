@@ -4,33 +4,34 @@ pavements and occluders rasterised from the map, ground and facade textures."""
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
-import cv2
 import numpy as np
 import polars as pl
 import shapely
 
 from bsdpipe.core.errors import InputError, SchemaError
 from bsdpipe.core.vision_config import RenderConfig
+from bsdpipe.vision import roads as rd
+from bsdpipe.vision.ground import Ground
+from bsdpipe.vision.props import (
+    KIND_BUILDING,
+    KIND_CAR,
+    KIND_CROWN,
+    KIND_PERSON,
+    KIND_POLE,
+    rect,
+    sample_along,
+    street_props,
+)
 
 log = logging.getLogger(__name__)
 
 
-# Road half-widths (m) by highway class; pavement width beyond the kerb.
-ROAD_HALF_WIDTH = {
-    "motorway": 9.0, "trunk": 8.0, "primary": 7.0, "secondary": 6.0, "tertiary": 5.0,
-    "motorway_link": 4.0, "trunk_link": 4.0, "primary_link": 4.0, "secondary_link": 4.0,
-    "tertiary_link": 4.0, "residential": 4.0, "unclassified": 4.0, "living_street": 3.0,
-    "service": 2.5, "pedestrian": 3.0,
-}
-DEFAULT_HALF_WIDTH = 4.0
-PAVEMENT_M = 2.5
 
-KIND_BUILDING, KIND_CAR, KIND_CROWN, KIND_TRUNK = 0, 1, 2, 3
 # facade palette (RGB 0..1): stone, brick, cream, grey concrete, white render, sandstone,
 # dark brick, ochre, pale blue, glass grey
 FACADE_PALETTE = np.array([
@@ -38,14 +39,24 @@ FACADE_PALETTE = np.array([
     [0.90, 0.90, 0.88], [0.78, 0.66, 0.48], [0.42, 0.25, 0.20], [0.80, 0.62, 0.35],
     [0.66, 0.73, 0.80], [0.45, 0.50, 0.55],
 ], np.float32)
-CAR_PALETTE = np.array([
-    [0.1, 0.1, 0.1], [0.85, 0.85, 0.85], [0.55, 0.55, 0.58], [0.6, 0.1, 0.1],
-    [0.1, 0.2, 0.5], [0.15, 0.3, 0.2], [0.8, 0.7, 0.2],
+#: the held-out appearance family's facades: saturated and dark tones absent from the above
+#: (teal, plum, ink blue, mustard, charcoal, mint, terracotta, lilac)
+HELDOUT_PALETTE = np.array([
+    [0.20, 0.52, 0.52], [0.45, 0.22, 0.40], [0.15, 0.20, 0.38], [0.80, 0.64, 0.12],
+    [0.22, 0.22, 0.24], [0.62, 0.86, 0.72], [0.72, 0.38, 0.26], [0.70, 0.62, 0.86],
 ], np.float32)
-GROUND_COLOUR = np.array([
+# window patterns (fractions of the bay / floor): punched, ribbon, glass front
+WINDOW_STYLES = np.array([[0.28, 0.72, 0.30, 0.78], [0.0, 1.01, 0.35, 0.72],
+                          [0.04, 0.96, 0.08, 0.94]], np.float32)
+GRID_M = 32.0  # cell of the wall segments' spatial index
+GROUND_COLOUR = np.array([  # by ground class (roads.G_*)
     [0.50, 0.49, 0.46],  # 0: other ground (plaza / yard)
     [0.64, 0.62, 0.58],  # 1: pavement
     [0.30, 0.30, 0.32],  # 2: road surface
+    [0.74, 0.73, 0.70],  # 3: kerb stones
+    [0.86, 0.86, 0.84],  # 4: white marking
+    [0.86, 0.70, 0.22],  # 5: yellow marking
+    [0.30, 0.42, 0.20],  # 6: grass / open ground
 ], np.float32)
 
 
@@ -63,10 +74,11 @@ class Scene:
     obj_colour: np.ndarray  # (O, 3) float32
     obj_floor_m: np.ndarray  # (O,) float32 floor height (windows)
     obj_bay_m: np.ndarray  # (O,) float32 window bay width
-    raster: np.ndarray  # (ny, nx) uint8 ground class (row 0 = north edge)
-    raster_origin: tuple[float, float]  # (x_min, y_max) of the raster
-    raster_res: float
+    obj_win: np.ndarray  # (O, 4) float32 window span: bay fraction lo, hi; floor fraction lo, hi
+    obj_shop: np.ndarray  # (O,) bool: a shop front (glazed ground floor)
+    ground: Ground  # ground classes (tiled raster)
     counts: dict[str, int]
+    lanes: dict[int, int] | None = None  # way id -> lanes tag (when the features were read)
 
     def __post_init__(self) -> None:
         e = self.seg_b - self.seg_a
@@ -74,6 +86,35 @@ class Scene:
         self.seg_mid = 0.5 * (self.seg_a + self.seg_b)
         # outward normal of a CCW ring edge (ex, ey) is (ey, -ex): bearing of that vector
         self.seg_normal_bearing = np.degrees(np.arctan2(e[:, 1], -e[:, 0])).astype(np.float32)
+        # spatial index: every grid cell a segment's bounding box touches -> the segment
+        lo = np.floor(np.minimum(self.seg_a, self.seg_b) / GRID_M).astype(np.int64)
+        hi = np.floor(np.maximum(self.seg_a, self.seg_b) / GRID_M).astype(np.int64)
+        self.grid_lo = lo.min(axis=0) if len(lo) else np.zeros(2, np.int64)
+        lo -= self.grid_lo
+        hi -= self.grid_lo
+        self.grid_n = (hi.max(axis=0) + 1) if len(hi) else np.ones(2, np.int64)
+        nx_, ny_ = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+        cnt = nx_ * ny_
+        sid = np.repeat(np.arange(len(lo)), cnt)
+        k = np.arange(len(sid)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        cell = (lo[sid, 1] + k // nx_[sid]) * self.grid_n[0] + lo[sid, 0] + k % nx_[sid]
+        order = np.lexsort((sid, cell))
+        self.grid_seg = sid[order].astype(np.int64)
+        self.grid_ptr = np.searchsorted(cell[order], np.arange(int(self.grid_n.prod()) + 1))
+
+    def segments_near(self, cx: float, cy: float, max_d: float) -> np.ndarray:
+        """Indices (sorted, unique) of the segments in the grid cells within ``max_d`` of
+        (cx, cy): a superset of the segments that come that near."""
+        c0 = np.floor((np.array([cx, cy]) - max_d) / GRID_M).astype(np.int64) - self.grid_lo
+        c1 = np.floor((np.array([cx, cy]) + max_d) / GRID_M).astype(np.int64) - self.grid_lo
+        c0 = np.maximum(c0, 0)
+        c1 = np.minimum(c1, self.grid_n - 1)
+        if (c1 < c0).any():
+            return np.zeros(0, np.int64)
+        parts = [self.grid_seg[self.grid_ptr[row * self.grid_n[0] + c0[0]]:
+                               self.grid_ptr[row * self.grid_n[0] + c1[0] + 1]]
+                 for row in range(c0[1], c1[1] + 1)]
+        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
 
 
 # ---------------------------------------------------------------------------------------
@@ -94,17 +135,6 @@ def heights_of(b: pl.DataFrame, cfg: RenderConfig, rng: np.random.Generator) -> 
     return np.clip(out, 2.5, 250.0)
 
 
-def _rect(cx: np.ndarray, cy: np.ndarray, ux: np.ndarray, uy: np.ndarray,
-          half_len: np.ndarray, half_wid: np.ndarray) -> np.ndarray:
-    """Counter-clockwise rectangles (N, 4, 2) centred at (cx, cy), long axis (ux, uy)."""
-    vx, vy = -uy, ux  # left normal
-    corners = []
-    for sl, sw in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-        corners.append(np.stack([cx + sl * half_len * ux + sw * half_wid * vx,
-                                 cy + sl * half_len * uy + sw * half_wid * vy], axis=-1))
-    return np.stack(corners, axis=1)
-
-
 def _ring_segments(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Closed rings -> segments (a, b, ring index, facade coordinate at a)."""
     coords, idx = shapely.get_coordinates(rings, return_index=True)
@@ -118,50 +148,6 @@ def _ring_segments(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return a[keep], b[keep], ri[keep], s0[keep]
 
 
-def sample_along(lines: np.ndarray, per_100m: float, margin_m: float,
-                  rng: np.random.Generator, min_gap_m: float = 0.0) -> tuple[np.ndarray, ...]:
-    """Random points along lines (Poisson per line): index, point xy, unit tangent, side."""
-    ln = shapely.length(lines)
-    usable = np.maximum(ln - 2 * margin_m, 0.0)
-    k = rng.poisson(usable / 100.0 * per_100m * 2.0)  # both sides
-    li = np.repeat(np.arange(len(lines)), k)
-    if len(li) == 0:
-        z = np.zeros(0)
-        return li, np.zeros((0, 2)), np.zeros((0, 2)), z
-    d = margin_m + rng.random(len(li)) * usable[li]
-    side = np.where(rng.random(len(li)) < 0.5, -1.0, 1.0)
-    if min_gap_m > 0:  # no two objects on the same kerb closer than min_gap_m
-        o = np.lexsort((d, side, li))
-        li, d, side = li[o], d[o], side[o]
-        keep = np.ones(len(li), bool)
-        same = (li[1:] == li[:-1]) & (side[1:] == side[:-1])
-        keep[1:] = ~same | (np.diff(d) >= min_gap_m)
-        li, d, side = li[keep], d[keep], side[keep]
-    g = lines[li]
-    p0 = shapely.get_coordinates(shapely.line_interpolate_point(g, d))
-    p1 = shapely.get_coordinates(shapely.line_interpolate_point(g, np.minimum(d + 0.5, ln[li])))
-    p_1 = shapely.get_coordinates(shapely.line_interpolate_point(g, np.maximum(d - 0.5, 0)))
-    t = p1 - p_1
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
-    return li, p0, t, side
-
-
-def rasterise(polys: np.ndarray, value: int, raster: np.ndarray, x0: float, y1: float,
-               res: float) -> None:
-    shift = 2
-    scale = (1 << shift) / res
-    for poly in shapely.get_parts(polys):
-        if poly.is_empty:
-            continue
-        rings = [poly.exterior, *poly.interiors]
-        pts = []
-        for r in rings:
-            c = np.asarray(r.coords)
-            pts.append(np.stack([(c[:, 0] - x0) * scale, (y1 - c[:, 1]) * scale], -1)
-                       .round().astype(np.int32))
-        cv2.fillPoly(raster, pts, int(value), lineType=cv2.LINE_8, shift=shift)
-
-
 def _wkb_geoms(df: pl.DataFrame, what: str) -> np.ndarray:
     if "geometry" not in df.columns:
         raise SchemaError(f"{what}: no 'geometry' column (WKB) in the map table.")
@@ -169,8 +155,123 @@ def _wkb_geoms(df: pl.DataFrame, what: str) -> np.ndarray:
     return g
 
 
-def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
-    """Build the renderable world of a city from ``MapData`` (roads, buildings)."""
+@lru_cache(maxsize=4)
+def _read_features(path: str) -> Any:
+    from bsdpipe.ingest.features import read_features
+
+    return read_features(path)
+
+
+def map_features(mapdata: Any) -> Any:
+    """The ``Features`` (lanes, signals, crossings, trees, shops, open ground) of the OSM
+    file the map was built from (``map.json`` ``info.source``), or None when that file is
+    gone (the scene then draws class widths, no map trees, signals, crossings or parks)."""
+    from pathlib import Path
+
+    src = (getattr(mapdata, "info", None) or {}).get("source")
+    if not src or not Path(src).is_file():
+        log.warning("render: the map's OSM file %s is not there; rendering without its "
+                    "features (lanes, signals, crossings, trees, shops, open ground)", src)
+        return None
+    return _read_features(str(src))
+
+
+def _metric_features(features: Any, mapdata: Any) -> dict[str, Any]:
+    """Signals, crossings, trees, shops, open ground and lanes of ``features`` (an
+    ``ingest.features.Features`` or None) in the map's metric CRS."""
+    out: dict[str, Any] = {k: np.zeros((0, 2)) for k in ("signals", "crossing", "tree", "shop")}
+    out["open"] = np.zeros(0, object)
+    out["lanes"] = {}
+    if features is None:
+        return out
+    from bsdpipe.core.geo import LocalProjection
+
+    proj = LocalProjection(mapdata.crs)
+    kinds = np.asarray(features.point_kind)
+    if kinds.size:
+        x, y = proj.to_metric(np.asarray(features.point_lon), np.asarray(features.point_lat))
+        for k in ("signals", "crossing", "tree", "shop"):
+            m = kinds == k
+            out[k] = np.column_stack([x[m], y[m]])
+    if features.open_areas:
+        g = shapely.from_wkb(np.asarray(features.open_areas, dtype=object))
+        out["open"] = shapely.transform(g, lambda c: np.column_stack(proj.to_metric(c[:, 0], c[:, 1])))
+    out["lanes"] = dict(features.lanes)
+    return out
+
+
+def road_layout(mapdata: Any, cfg: RenderConfig, feats: dict[str, Any]) -> dict[str, Any]:
+    """Road geometry, widths and lanes of the map (what the ground and occluders use)."""
+    roads = mapdata.roads
+    road_g = _wkb_geoms(roads, "roads")
+    n = roads.height
+    hw = roads["highway"].to_list() if "highway" in roads.columns else [None] * n
+    wid = roads["way_id"].to_numpy() if "way_id" in roads.columns else None
+    ow = roads["oneway"].to_numpy().astype(np.int8) if "oneway" in roads.columns else np.zeros(n, np.int8)
+    lanes = feats["lanes"] if cfg.lanes_from_tags else {}
+    return {"geom": road_g, "highway": hw, "half": rd.half_widths(hw, wid, lanes),
+            "pave": rd.pavement_widths(hw), "oneway": ow,
+            "lanes": rd.lane_counts(hw, ow, wid, lanes),
+            "u": roads["u"].to_numpy().astype(np.int64) if "u" in roads.columns else np.full(n, -1),
+            "v": roads["v"].to_numpy().astype(np.int64) if "v" in roads.columns else np.full(n, -1)}
+
+
+def build_ground(mapdata: Any, cfg: RenderConfig, lay: dict[str, Any], feats: dict[str, Any]) -> Ground:
+    """The ground raster (tiled) of the map's roads, pavements, markings and open ground."""
+    road_g = lay["geom"]
+    minx, miny, maxx, maxy = shapely.total_bounds(road_g)
+    margin = cfg.max_distance_m
+    bounds = (minx - margin, miny - margin, maxx + margin, maxy + margin)
+    j = getattr(mapdata, "junctions", None)
+    if j is not None and j.height:
+        jid = j["osm_node_id"].to_numpy().astype(np.int64)
+        jxy = np.column_stack([j["x_m"].to_numpy(), j["y_m"].to_numpy()])
+    else:
+        jid, jxy = np.zeros(0, np.int64), np.zeros((0, 2))
+    lon, lat = (0.5 * (mapdata.bbox[0] + mapdata.bbox[2]), 0.5 * (mapdata.bbox[1] + mapdata.bbox[3])) \
+        if getattr(mapdata, "bbox", None) else (0.0, 0.0)
+    colour = {"white": rd.G_WHITE, "yellow": rd.G_YELLOW}.get(cfg.centre_line)
+    if colour is None:  # auto: yellow centre lines in the Americas
+        colour = rd.G_YELLOW if lon < -30 else rd.G_WHITE
+    op = feats["open"]
+    if len(op):
+        box = shapely.box(*bounds)
+        op = op[shapely.intersects(op, box)]
+    layers = rd.ground_shapes(
+        road_g, lay["highway"], lay["half"], lay["pave"], lay["oneway"], lay["lanes"],
+        lay["u"], lay["v"], jid, jxy, feats["signals"], feats["crossing"] if cfg.markings else np.zeros((0, 2)),
+        op if cfg.open_ground else np.zeros(0, object), rd.drives_left(lon, lat), colour, cfg.markings, 1.5 * cfg.raster_res_m)
+    return Ground(layers, cfg.raster_res_m, bounds)
+
+
+def _facades(all_b: np.ndarray, n_bobj: int, blds: pl.DataFrame, nb: int, drop: np.ndarray,
+             feats: dict[str, Any], cfg: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Window pattern per building (``window_variation``) and shop fronts: a building with a
+    map shop inside or within 3 m of it, or tagged retail / commercial / supermarket / kiosk."""
+    r = np.random.default_rng([cfg.seed, 7933])
+    v = cfg.window_variation
+    style = r.choice(3, size=n_bobj, p=[1 - 0.5 * v, 0.3 * v, 0.2 * v])
+    win = WINDOW_STYLES[style].copy()
+    win[:, :2] += (v * 0.08 * r.uniform(-1, 1, (n_bobj, 1))) * np.array([1, -1], np.float32)
+    win[:, 2:] += (v * 0.06 * r.uniform(-1, 1, (n_bobj, 1))) * np.array([1, -1], np.float32)
+    shop = np.zeros(n_bobj, bool)
+    if not cfg.shop_fronts or n_bobj == 0:
+        return win.astype(np.float32), shop
+    if "building" in blds.columns and nb:
+        kept = np.flatnonzero(~drop)
+        tag = np.isin(np.asarray(blds["building"].fill_null("").to_list(), object)[kept],
+                      ["retail", "commercial", "supermarket", "kiosk"])
+        shop[:len(kept)] |= tag
+    if len(feats["shop"]):
+        hit = shapely.STRtree(all_b).query(shapely.points(feats["shop"]), predicate="dwithin",
+                                           distance=3.0)[1]
+        shop[np.unique(hit)] = True
+    return win.astype(np.float32), shop
+
+
+def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any = None) -> Scene:
+    """Build the renderable world of a city from ``MapData`` (roads, buildings) and, when
+    given, the map's ``Features`` (lanes, signals, crossings, trees, open ground)."""
     cfg = cfg or RenderConfig()
     t0 = time.perf_counter()
     rng = np.random.default_rng([cfg.seed, 7919])
@@ -178,27 +279,12 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
     blds = mapdata.buildings
     if roads.height == 0:
         raise InputError("render: the map has no roads; nothing to render along.")
-    road_g = _wkb_geoms(roads, "roads")
-    hw_cls = roads["highway"].to_list() if "highway" in roads.columns else [None] * roads.height
-    half_w = np.array([ROAD_HALF_WIDTH.get(h, DEFAULT_HALF_WIDTH) for h in hw_cls], np.float64)
-
-    # --- road raster
-    road_poly = shapely.buffer(road_g, half_w, quad_segs=4)
-    pave_poly = shapely.buffer(road_g, half_w + PAVEMENT_M, quad_segs=4)
-    road_u = shapely.union_all(road_poly)
-    pave_u = shapely.union_all(pave_poly)
-    minx, miny, maxx, maxy = shapely.bounds(pave_u)
-    margin = cfg.max_distance_m
-    x0, y1 = minx - margin, maxy + margin
-    res = cfg.raster_res_m
-    nx = math.ceil((maxx + margin - x0) / res)
-    ny = math.ceil((y1 - (miny - margin)) / res)
-    if nx * ny > 400_000_000:
-        raise InputError(f"render: the road network spans {nx * res:.0f} x {ny * res:.0f} m; "
-                         "too large for one raster at raster_res_m={res}: clip the city smaller.")
-    raster = np.zeros((ny, nx), np.uint8)
-    rasterise(np.asarray([pave_u]), 1, raster, x0, y1, res)
-    rasterise(np.asarray([road_u]), 2, raster, x0, y1, res)
+    feats = _metric_features(features, mapdata)
+    lay = road_layout(mapdata, cfg, feats)
+    road_g = lay["geom"]
+    half_w = lay["half"]
+    pave_w = lay["pave"]
+    ground = build_ground(mapdata, cfg, lay, feats)
 
     # --- buildings (+ map errors)
     bg = _wkb_geoms(blds, "buildings") if blds.height else np.zeros(0, object)
@@ -215,12 +301,12 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
             li, p, t, side = li[pick], p[pick], t[pick], side[pick]
             hl = rng.uniform(4, 10, len(li))
             hd = rng.uniform(4, 7, len(li))
-            off = side * (half_w[li] + PAVEMENT_M + 0.5 + hd)
+            off = side * (half_w[li] + pave_w[li] + 0.5 + hd)
             cx = p[:, 0] + off * -t[:, 1]
             cy = p[:, 1] + off * t[:, 0]
-            rect = _rect(cx, cy, t[:, 0], t[:, 1], hl, hd)
-            cand = shapely.polygons(rect)
-            tree = shapely.STRtree(np.concatenate([bg, np.asarray([pave_u])]))
+            cand = shapely.polygons(rect(cx, cy, t[:, 0], t[:, 1], hl, hd))
+            pave_poly = shapely.buffer(road_g, half_w + pave_w, quad_segs=2)
+            tree = shapely.STRtree(np.concatenate([bg, pave_poly]))
             hit = tree.query(cand, predicate="intersects")
             bad = np.zeros(len(cand), bool)
             bad[hit[0]] = True
@@ -257,49 +343,24 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
     a, b, ri, s0 = _ring_segments(rings)
     b_obj = pidx[ri]  # building (object) index of each segment
     n_bobj = len(all_b)
-    pal = FACADE_PALETTE[rng.integers(0, len(FACADE_PALETTE), n_bobj)]
+    palette = HELDOUT_PALETTE if cfg.appearance == "heldout" else FACADE_PALETTE
+    pal = palette[rng.integers(0, len(palette), n_bobj)]
     if cfg.facade_variation == 0:
-        pal = np.repeat(FACADE_PALETTE[:1], n_bobj, 0)
+        pal = np.repeat(palette[:1], n_bobj, 0)
     jitter = 1.0 + cfg.facade_variation * 0.25 * rng.standard_normal((n_bobj, 3)).astype(np.float32)
     b_col = np.clip(pal * jitter, 0.05, 1.0)
     b_floor = rng.uniform(2.9, 3.8, n_bobj).astype(np.float32)
     b_bay = rng.uniform(2.2, 4.0, n_bobj).astype(np.float32)
+    b_win, b_shop = _facades(all_b, n_bobj, blds, nb, drop, feats, cfg)
 
-    # --- occluders: parked cars (on the road at the kerb), trees (on the pavement)
+    # --- street props: parked cars and vans, trees, signal poles, pedestrians
     btree = shapely.STRtree(all_b) if len(all_b) else None
-    objs_rect, kinds, z0s, z1s, cols = [], [], [], [], []
-    li, p, t, side = sample_along(road_g, cfg.cars_per_100m, 8.0, rng, min_gap_m=5.2)
-    if len(li):
-        off = side * (half_w[li] - 1.1)
-        cx, cy = p[:, 0] + off * -t[:, 1], p[:, 1] + off * t[:, 0]
-        objs_rect.append(_rect(cx, cy, t[:, 0], t[:, 1], np.full(len(li), 2.2), np.full(len(li), 0.9)))
-        kinds.append(np.full(len(li), KIND_CAR))
-        z0s.append(np.full(len(li), 0.15))
-        z1s.append(rng.uniform(1.4, 1.9, len(li)))
-        cols.append(CAR_PALETTE[rng.integers(0, len(CAR_PALETTE), len(li))])
-    li, p, t, side = sample_along(road_g, cfg.trees_per_100m, 6.0, rng, min_gap_m=4.5)
-    if len(li):
-        off = side * (half_w[li] + 1.3)
-        cx, cy = p[:, 0] + off * -t[:, 1], p[:, 1] + off * t[:, 0]
-        if btree is not None:
-            inside = btree.query(shapely.points(cx, cy), predicate="within")[0]
-            keep = np.ones(len(li), bool)
-            keep[inside] = False
-            cx, cy, t = cx[keep], cy[keep], t[keep]
-        m = len(cx)
-        crown = rng.uniform(1.5, 2.6, m)
-        z_c0 = rng.uniform(2.5, 3.5, m)
-        objs_rect.append(_rect(cx, cy, t[:, 0], t[:, 1], crown, crown))
-        kinds.append(np.full(m, KIND_CROWN))
-        z0s.append(z_c0)
-        z1s.append(z_c0 + rng.uniform(3.0, 6.0, m))
-        g = rng.uniform(0.6, 1.0, (m, 1)).astype(np.float32)
-        cols.append(np.clip(np.array([[0.22, 0.38, 0.16]], np.float32) * g * 1.2, 0, 1))
-        objs_rect.append(_rect(cx, cy, t[:, 0], t[:, 1], np.full(m, 0.18), np.full(m, 0.18)))
-        kinds.append(np.full(m, KIND_TRUNK))
-        z0s.append(np.zeros(m))
-        z1s.append(z_c0 + 0.3)
-        cols.append(np.repeat(np.array([[0.30, 0.22, 0.14]], np.float32), m, 0))
+    groups = street_props(road_g, half_w, pave_w, btree, feats, cfg, rng)
+    objs_rect = [g[0] for g in groups]
+    kinds = [g[1] for g in groups]
+    z0s = [g[2] for g in groups]
+    z1s = [g[3] for g in groups]
+    cols = [g[4] for g in groups]
 
     seg_a, seg_b, seg_obj, seg_s0 = [a], [b], [b_obj.astype(np.int32)], [s0]
     obj_kind = [np.full(n_bobj, KIND_BUILDING, np.int8)]
@@ -307,13 +368,14 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
     obj_z1 = [all_h.astype(np.float32)]
     obj_col = [b_col.astype(np.float32)]
     obj_floor, obj_bay = [b_floor], [b_bay]
+    obj_win, obj_shop = [b_win], [b_shop]
     n_obj = n_bobj
-    for rect, kind, z0, z1, col in zip(objs_rect, kinds, z0s, z1s, cols):
-        m = len(rect)
+    for rc, kind, z0, z1, col in zip(objs_rect, kinds, z0s, z1s, cols):
+        m = len(rc)
         if m == 0:
             continue
-        ra = rect.reshape(-1, 2)
-        rb = np.roll(rect, -1, axis=1).reshape(-1, 2)
+        ra = rc.reshape(-1, 2)
+        rb = np.roll(rc, -1, axis=1).reshape(-1, 2)
         seg_a.append(ra)
         seg_b.append(rb)
         seg_obj.append((n_obj + np.repeat(np.arange(m), 4)).astype(np.int32))
@@ -325,12 +387,17 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
         obj_col.append(np.asarray(col, np.float32))
         obj_floor.append(np.full(m, 3.0, np.float32))
         obj_bay.append(np.full(m, 3.0, np.float32))
+        obj_win.append(np.repeat(WINDOW_STYLES[:1], m, 0))
+        obj_shop.append(np.zeros(m, bool))
         n_obj += m
+    def n_kind(kind: int) -> int:
+        return int(sum(len(r) for r, k in zip(objs_rect, kinds) if len(k) and k[0] == kind))
+
     counts = {
         "map_buildings": nb, "buildings_left_out": int(drop.sum()), "extra_buildings": len(extra),
-        "cars": int(sum(len(r) for r, k in zip(objs_rect, kinds) if len(k) and k[0] == KIND_CAR)),
-        "trees": int(sum(len(r) for r, k in zip(objs_rect, kinds) if len(k) and k[0] == KIND_CROWN)),
-        "segments": int(sum(len(s) for s in seg_a)),
+        "shop_fronts": int(b_shop.sum()), "cars": n_kind(KIND_CAR), "trees": n_kind(KIND_CROWN),
+        "signal_poles": n_kind(KIND_POLE) // 2, "pedestrians": n_kind(KIND_PERSON),
+        "segments": int(sum(len(s) for s in seg_a)), "ground_shapes": len(ground.cls),
     }
     scene = Scene(
         seg_a=np.concatenate(seg_a), seg_b=np.concatenate(seg_b),
@@ -338,7 +405,8 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None) -> Scene:
         obj_kind=np.concatenate(obj_kind), obj_z0=np.concatenate(obj_z0),
         obj_z1=np.concatenate(obj_z1), obj_colour=np.concatenate(obj_col),
         obj_floor_m=np.concatenate(obj_floor), obj_bay_m=np.concatenate(obj_bay),
-        raster=raster, raster_origin=(x0, y1), raster_res=res, counts=counts,
+        obj_win=np.concatenate(obj_win).astype(np.float32), obj_shop=np.concatenate(obj_shop),
+        ground=ground, counts=counts, lanes=feats["lanes"] or None,
     )
     log.info("scene prepared in %.1fs: %s", time.perf_counter() - t0, counts)
     return scene
@@ -358,30 +426,17 @@ def hash_noise(a: np.ndarray, b: np.ndarray, seed: int) -> np.ndarray:
     return (h & np.uint32(0xFFFF)).astype(np.float32) / 65536.0
 
 
-NOISE: dict[tuple[int, int, float], np.ndarray] = {}
 GROUND: dict[float, np.ndarray] = {}
 
 
 def ground_lut(texture: float) -> np.ndarray:
-    """(3 * 65536, 3) ground colours: class x a 256 x 256 tile of 1 m grain (2 raster cells)."""
+    """(classes * 65536, 3) ground colours: class x a 256 x 256 tile of grain (one raster
+    cell fine, plus a 4-cell octave)."""
     key = round(float(texture), 3)
     if key not in GROUND:
         a, b = np.meshgrid(np.arange(256), np.arange(256))
-        grain = hash_noise(a, b, 99) - 0.5  # [b, a] = [row, col]
+        grain = 0.6 * (hash_noise(a, b, 99) - 0.5) + 0.4 * (hash_noise(a >> 2, b >> 2, 98) - 0.5)
         amp = 0.08 + 0.12 * texture
         lut = GROUND_COLOUR[:, None, None, :] * (1.0 + amp * grain[None, ..., None])
         GROUND[key] = lut.reshape(-1, 3).astype(np.float32)
     return GROUND[key]
-
-
-def noise_texture(h: int, w: int, scale: float) -> np.ndarray:
-    """A fixed (h, 2w, 3) normal texture of std ``scale``; panoramas take a random w-wide
-    window (cached per size and scale: drawing 3 M normals per panorama costs more than
-    rendering it)."""
-    key = (h, w, round(float(scale), 6))
-    if key not in NOISE:
-        if len(NOISE) > 4:
-            NOISE.clear()
-        NOISE[key] = (np.random.default_rng(12345).standard_normal((h, 2 * w, 3))
-                       * scale).astype(np.float32)
-    return NOISE[key]

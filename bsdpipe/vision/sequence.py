@@ -44,8 +44,10 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
     from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.store.graph_io import load_graph_arrays
+    from bsdpipe.vision.look import jpeg_quality
     from bsdpipe.vision.panorama import cv_threads, extract_crops
     from bsdpipe.vision.render import prepare_scene, render_panorama
+    from bsdpipe.vision.scene import map_features
 
     if n_routes < 1 or length < 2:
         raise InputError(f"render-routes: need --routes >= 1 and --length >= 2, got {n_routes}, "
@@ -56,7 +58,8 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
     ga = load_graph_arrays(version)
     g = load_graph(version.stage_path("graph"))
     routes = draw_test_routes(ga, n_routes, length, seed)
-    scene = prepare_scene(load_map(version.stage_path("map")), cfg)
+    mapdata = load_map(version.stage_path("map"))
+    scene = prepare_scene(mapdata, cfg, map_features(mapdata))
     nodes = g.nodes.sort("node_id")
     ghead = nodes["grid_heading_deg"].to_numpy().astype(np.float64)
     head = nodes["heading_deg"].to_numpy().astype(np.float64)
@@ -85,7 +88,8 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
                               cfg, seed=int(nid) * 1000 + s)
         d = tmp / f"route-{r:03d}"
         bgr = img[..., ::-1]
-        cv2.imwrite(str(d / f"c{s:03d}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+        q = jpeg_quality(cfg, int(nid) * 1000 + s)
+        cv2.imwrite(str(d / f"c{s:03d}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, q])
         if front_hfov_deg:
             f = extract_crops(np.ascontiguousarray(bgr), 0.0, 0.0, fcrop)[0]
             cv2.imwrite(str(d / "front" / f"c{s:03d}.jpg"), f, [cv2.IMWRITE_JPEG_QUALITY, 92])

@@ -1,0 +1,156 @@
+"""The ground raster: road classes painted from shapes, in tiles built on demand.
+
+The ground a panorama shows is a class per raster cell (``bsdpipe.vision.roads`` ``G_*``:
+other, pavement, carriageway, kerb, white / yellow marking, grass) painted from the shapes
+of ``roads.ground_shapes`` in their order (a later shape covers an earlier one).
+
+A city does not fit one raster (Vancouver's road network spans 17.7 x 14.1 km: 5 G cells at
+0.25 m), so the raster is cut into square tiles of ``TILE`` cells on one global grid and a
+tile is painted only when a camera within ``range_m`` needs it. Each thread keeps its own
+least-recently-used pool of ``capacity`` tiles (``TILE``^2 bytes each), so memory is bounded
+whatever the city's size. Shapes are converted once to fixed-point cell coordinates on the
+global grid (``SHIFT`` fractional bits) and a tile paints them shifted by a whole number of
+cells, so a cell has the same class whichever tile, or single whole-map raster
+(``full_raster``), paints it: a tiled render equals the untiled one bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+
+SHIFT = 2
+TILE = 256  # cells per tile side (64 m at 0.25 m)
+
+
+class Ground:
+    """Ground classes of a city on a global cell grid (origin ``x0, y1``: the north-west
+    corner; row 0 is the north edge)."""
+
+    def __init__(self, layers: list[tuple[int, list[list[np.ndarray]]]], res: float,
+                 bounds: tuple[float, float, float, float], capacity: int = 96):
+        self.res = float(res)
+        minx, miny, maxx, maxy = bounds
+        span = TILE * self.res
+        self.x0 = math.floor(minx / span) * span
+        self.y1 = math.ceil(maxy / span) * span
+        self.ntx = max(1, math.ceil((maxx - self.x0) / span))
+        self.nty = max(1, math.ceil((self.y1 - miny) / span))
+        self.nx, self.ny = self.ntx * TILE, self.nty * TILE
+        self.capacity = int(capacity)
+        scale = (1 << SHIFT) / self.res
+        cls, rings, boxes = [], [], []
+        for c, shapes in layers:
+            for shp in shapes:
+                pts = [np.stack([(r[:, 0] - self.x0) * scale, (self.y1 - r[:, 1]) * scale], -1)
+                       .round().astype(np.int64) for r in shp if len(r) >= 3]
+                if not pts:
+                    continue
+                allp = np.concatenate(pts)
+                lo = allp.min(0) >> SHIFT
+                hi = allp.max(0) >> SHIFT
+                if hi[0] < 0 or hi[1] < 0 or lo[0] >= self.nx or lo[1] >= self.ny:
+                    continue
+                cls.append(c)
+                rings.append(pts)
+                boxes.append((lo[0], lo[1], hi[0], hi[1]))
+        self.cls = np.asarray(cls, np.uint8)
+        self.rings = rings
+        b = np.asarray(boxes, np.int64).reshape(-1, 4)
+        # CSR tile -> shapes (in paint order)
+        t0 = np.clip(b[:, :2] // TILE, 0, [self.ntx - 1, self.nty - 1])
+        t1 = np.clip(b[:, 2:] // TILE, 0, [self.ntx - 1, self.nty - 1])
+        nxs, nys = t1[:, 0] - t0[:, 0] + 1, t1[:, 1] - t0[:, 1] + 1
+        cnt = nxs * nys
+        sid = np.repeat(np.arange(len(b)), cnt)
+        k = np.arange(len(sid)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        tx = t0[sid, 0] + k % nxs[sid]
+        ty = t0[sid, 1] + k // nxs[sid]
+        tile = ty * self.ntx + tx
+        order = np.lexsort((sid, tile))
+        self.tile_shapes = sid[order]
+        self.tile_ptr = np.searchsorted(tile[order], np.arange(self.ntx * self.nty + 1))
+        self.occupied = np.diff(self.tile_ptr) > 0
+        self.local = threading.local()
+
+    # -- painting --------------------------------------------------------------------------
+    def paint(self, out: np.ndarray, cx0: int, cy0: int, shapes: np.ndarray) -> None:
+        """Paint ``shapes`` into ``out`` whose top-left cell is (cx0, cy0) of the grid."""
+        off = np.array([cx0, cy0], np.int64) << SHIFT
+        for i in shapes:
+            pts = [(p - off).astype(np.int32) for p in self.rings[i]]
+            cv2.fillPoly(out, pts, int(self.cls[i]), lineType=cv2.LINE_8, shift=SHIFT)
+
+    def tile(self, t: int) -> np.ndarray:
+        arr = np.zeros((TILE, TILE), np.uint8)
+        ty, tx = divmod(int(t), self.ntx)
+        self.paint(arr, tx * TILE, ty * TILE, self.tile_shapes[self.tile_ptr[t]:self.tile_ptr[t + 1]])
+        return arr
+
+    def full_raster(self) -> np.ndarray:
+        """The whole grid painted as one raster (small maps, and the tiles' reference)."""
+        arr = np.zeros((self.ny, self.nx), np.uint8)
+        self.paint(arr, 0, 0, np.arange(len(self.cls)))
+        return arr
+
+    # -- lookup ----------------------------------------------------------------------------
+    def _state(self):
+        st = self.local
+        if not hasattr(st, "slot"):
+            st.slot = np.zeros((self.nty, self.ntx), np.int32)  # 0: the empty tile
+            st.pool = np.zeros((self.capacity + 1, TILE, TILE), np.uint8)
+            st.lru = OrderedDict()
+            st.free = list(range(self.capacity, 0, -1))
+        return st
+
+    def ensure(self, cx: float, cy: float, range_m: float) -> None:
+        """Make the tiles within ``range_m`` of (cx, cy) resident in this thread's pool."""
+        st = self._state()
+        span = TILE * self.res
+        tx0 = max(0, math.floor((cx - range_m - self.x0) / span))
+        tx1 = min(self.ntx - 1, math.floor((cx + range_m - self.x0) / span))
+        ty0 = max(0, math.floor((self.y1 - cy - range_m) / span))
+        ty1 = min(self.nty - 1, math.floor((self.y1 - cy + range_m) / span))
+        need = [ty * self.ntx + tx for ty in range(ty0, ty1 + 1) for tx in range(tx0, tx1 + 1)
+                if self.occupied[ty * self.ntx + tx]]
+        if len(need) > self.capacity:
+            raise RuntimeError(f"ground: {len(need)} tiles needed, pool holds {self.capacity}")
+        keep = set(need)
+        for t in need:
+            if t in st.lru:
+                st.lru.move_to_end(t)
+                continue
+            if not st.free:
+                old = next(o for o in st.lru if o not in keep)
+                slot = st.lru.pop(old)
+                st.slot[divmod(old, self.ntx)] = 0
+                st.free.append(slot)
+            slot = st.free.pop()
+            st.pool[slot] = self.tile(t)
+            st.lru[t] = slot
+            st.slot[divmod(t, self.ntx)] = slot
+
+    def lookup(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        """Classes at global cells (ix, iy) (int32 arrays; outside the grid: 0). The tiles
+        must have been made resident with ``ensure``."""
+        st = self._state()
+        inside = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
+        ixc = np.clip(ix, 0, self.nx - 1)
+        iyc = np.clip(iy, 0, self.ny - 1)
+        slot = st.slot[iyc // TILE, ixc // TILE]
+        out = st.pool[slot, iyc % TILE, ixc % TILE]
+        out[~inside] = 0
+        return out
+
+    def lookup_full(self, raster: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        inside = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
+        out = raster[np.clip(iy, 0, self.ny - 1), np.clip(ix, 0, self.nx - 1)]
+        out[~inside] = 0
+        return out
+
+    def tiles_in_use(self) -> int:
+        return len(self._state().lru)

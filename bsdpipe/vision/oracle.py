@@ -1,0 +1,389 @@
+"""How much of each BSD label a rendered view can show: an oracle reading the render's own
+geometry.
+
+For a node and its four crops (``CropConfig``: field of view, vertical field of view, pitch)
+the oracle asks what a perfect observer of the crop's pixels could see of the label:
+
+- **Junction front / back** (the label: a junction point in the 90 deg sector, 1-30 m, line of
+  sight clear of the map's buildings). For each junction in the view's sector up to
+  ``NEAR_MISS_M`` (45 m) ahead: its ground point's crop pixel (inside the crop or not), whether
+  the render's own objects (buildings, parked cars, trees) hide it, how many crop pixels show
+  the *opening* (the other arms' carriageway and pavements within ``ARM_M`` of the junction,
+  less the camera's own road: the road mouth that makes a junction visible) unhidden, and how
+  many rows separate the junction's ground point from the 30 m label line at its azimuth. A
+  positive label is *visible* when its nearest labelled junction shows at least one opening
+  pixel at the model's input size. Junctions 30-45 m ahead of a negative view are the near
+  misses: a view that shows them looks like a positive one but for those rows.
+- **Gap left / right** (the label: the ray test of ``bsdpipe.stages.descriptors``). Fine rays
+  (``GAP_STEP_DEG``) across the crop's width against the render's building walls: a
+  *see-through* run is a run of rays whose first wall lies ``GAP_DEPTH_M`` beyond the nearer
+  of its two flanking walls (or that meet no wall within ``GAP_FAR_M``), flanked by a wall
+  within the label's 30 m on at least one side. Its width in pixels at the model's input size
+  (centre-of-crop density ``size / hfov``) decides visibility: >= 1 px. A negative view with
+  a see-through run is a confuser.
+- **The 30 m line**: the row where the ground 30 m ahead meets the crop's centre column, and
+  the rows per metre of distance there (``dv/dd``), at the crop size and the model sizes.
+
+Counts are per labelled bit over a seeded sample of nodes; ``visibility_report`` runs it on a
+city version.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import polars as pl
+import shapely
+
+from bsdpipe.core.config import DescriptorConfig
+from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, RenderConfig
+from bsdpipe.vision.panorama import pinhole_rays
+from bsdpipe.vision.props import KIND_BUILDING
+from bsdpipe.vision.roads import G_KERB, G_WHITE, G_YELLOW
+from bsdpipe.vision.scene import Scene
+
+NEAR_MISS_M = 45.0
+ARM_M = 15.0
+GAP_STEP_DEG = 0.25
+GAP_DEPTH_M = 3.0
+GAP_FAR_M = 60.0
+CUE_CLASSES = (G_KERB, G_WHITE, G_YELLOW)
+
+
+def crop_pixel(az_off_deg: np.ndarray, el_deg: np.ndarray, crop: CropConfig
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crop pixel coordinates (u column, v row; pixel centres at k + 0.5) of directions at
+    azimuth offset / elevation from the crop's centre direction, and whether in front."""
+    a, e = np.radians(az_off_deg), np.radians(el_deg)
+    x, y, z = np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    s = crop.size / 2.0
+    u = s + crop.focal_px * x / zs
+    v = s - crop.focal_y_px * (y / zs - math.tan(math.radians(crop.centre_el_deg)))
+    return u, v, front
+
+
+def line_30m(crop: CropConfig, camera_height_m: float, model_sizes: tuple[int, ...],
+             radius_m: float = 30.0) -> dict[str, Any]:
+    """Row of the 30 m ground line on the crop's centre column and rows per metre there."""
+    el = -math.degrees(math.atan2(camera_height_m, radius_m))
+    el2 = -math.degrees(math.atan2(camera_height_m, radius_m + 1.0))
+    _, v, _ = crop_pixel(np.zeros(1), np.array([el]), crop)
+    _, v2, _ = crop_pixel(np.zeros(1), np.array([el2]), crop)
+    dvdd = float(v[0] - v2[0])
+    out = {"row": round(float(v[0]), 2), "rows_below_centre": round(float(v[0]) - crop.size / 2, 2),
+           "rows_per_m": {str(crop.size): round(dvdd, 3)}}
+    for s in model_sizes:
+        out["rows_per_m"][str(s)] = round(dvdd * s / crop.size, 3)
+    return out
+
+
+def _hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
+          kinds: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All wall hits per ray (dense): t (R, E') metres (inf: none), z0, z1 of the object."""
+    near = (np.hypot(scene.seg_mid[:, 0] - cx, scene.seg_mid[:, 1] - cy)
+            - 0.5 * scene.seg_len < max_d)
+    if kinds is not None:
+        near &= np.isin(scene.obj_kind[scene.seg_obj], kinds)
+    sel = np.flatnonzero(near)
+    if len(sel) == 0:
+        z = np.zeros((len(az), 0))
+        return z, z, z
+    e = scene.seg_b[sel] - scene.seg_a[sel]
+    w = scene.seg_a[sel] - np.array([cx, cy])
+    dx, dy = np.sin(az)[:, None], np.cos(az)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = dx * e[None, :, 1] - dy * e[None, :, 0]
+        t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / den
+        s = (w[None, :, 0] * dy - w[None, :, 1] * dx) / den
+    t = np.where((t > 0.05) & (t < max_d) & (s >= 0) & (s <= 1), t, np.inf)
+    ob = scene.seg_obj[sel]
+    return t, scene.obj_z0[ob][None, :], scene.obj_z1[ob][None, :]
+
+
+@dataclass
+class OracleInputs:
+    """What the oracle reads of a city: the scene, the map's roads and junctions, the
+    map's buildings (the label's line of sight), the descriptor config."""
+
+    scene: Scene
+    road_geom: np.ndarray  # (S,) shapely LineStrings (metric)
+    road_u: np.ndarray  # (S,) int64 OSM node at the start
+    road_v: np.ndarray
+    road_half: np.ndarray  # (S,) carriageway half-width (m)
+    road_pave: np.ndarray  # (S,) pavement width (m)
+    junction_xy: np.ndarray  # (J, 2)
+    junction_id: np.ndarray  # (J,) OSM node ids
+    buildings: np.ndarray  # (B,) shapely polygons (the map's, for the label's sight line)
+    dcfg: DescriptorConfig
+
+    def __post_init__(self) -> None:
+        self.btree = shapely.STRtree(self.buildings) if len(self.buildings) else None
+        self.jtree = shapely.STRtree(shapely.points(self.junction_xy))
+        self.rtree = shapely.STRtree(self.road_geom)
+
+
+def _sight_clear(inp: OracleInputs, p: np.ndarray, jxy: np.ndarray) -> np.ndarray:
+    if inp.btree is None or len(jxy) == 0:
+        return np.ones(len(jxy), bool)
+    seg = shapely.linestrings(np.stack([np.broadcast_to(p, jxy.shape), jxy], axis=1))
+    si, bi = inp.btree.query(seg, predicate="intersects")
+    blocked = np.zeros(len(seg), bool)
+    if len(si):
+        inner = shapely.relate_pattern(seg[si], inp.buildings[bi], "T********")
+        blocked[si[inner]] = True
+    return ~blocked
+
+
+def _opening(inp: OracleInputs, j: int, cam: np.ndarray, own_seg: int) -> Any:
+    """The road mouth of junction ``j`` seen from ``cam``: the arms other than the camera's
+    road and its straight continuation, carriageway + pavements within ARM_M, less the
+    camera's own carriageway."""
+    jx, jy = inp.junction_xy[j]
+    jid = inp.junction_id[j]
+    arms = np.flatnonzero((inp.road_u == jid) | (inp.road_v == jid))
+    ahead = math.atan2(jx - cam[0], jy - cam[1])
+    disc = shapely.Point(jx, jy).buffer(ARM_M, quad_segs=4)
+    parts, own = [], []
+    for s in arms:
+        g = inp.road_geom[s]
+        c = shapely.get_coordinates(g)
+        tail = c[1] if inp.road_u[s] == jid else c[-2]
+        leave = math.atan2(tail[0] - jx, tail[1] - jy)
+        straight = abs(wrap_signed_deg(math.degrees(leave - ahead))) < 35.0
+        poly = shapely.buffer(g, inp.road_half[s] + inp.road_pave[s], quad_segs=2)
+        if s == own_seg or straight:
+            own.append(shapely.buffer(g, inp.road_half[s], quad_segs=2))
+        else:
+            parts.append(poly)
+    if not parts:
+        return None
+    region = shapely.intersection(shapely.union_all(parts), disc)
+    if own:
+        region = shapely.difference(region, shapely.union_all(own))
+    return None if region.is_empty else region
+
+
+def _view_pixels(size: int, crop: CropConfig) -> tuple[np.ndarray, np.ndarray]:
+    return pinhole_rays(size, crop.hfov_deg, crop.vfov_deg, crop.centre_el_deg)
+
+
+def node_views(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig, x: float, y: float,
+               grid_heading: float, bsd: int, own_seg: int, model_sizes: tuple[int, ...]
+               ) -> list[dict[str, Any]]:
+    """One record per view (F, B, L, R) of a node: its label and what the crop shows of it."""
+    hc = rcfg.camera_height_m
+    p = np.array([x, y])
+    out = []
+    ji = inp.jtree.query(shapely.Point(x, y), predicate="dwithin", distance=NEAR_MISS_M)
+    jxy = inp.junction_xy[ji]
+    d = np.hypot(jxy[:, 0] - x, jxy[:, 1] - y)
+    keep = d >= inp.dcfg.min_junction_m
+    ji, jxy, d = ji[keep], jxy[keep], d[keep]
+    clear = _sight_clear(inp, p, jxy)
+    ji, jxy, d = ji[clear], jxy[clear], d[clear]
+    bearing = np.degrees(np.arctan2(jxy[:, 0] - x, jxy[:, 1] - y))
+    half = inp.dcfg.junction_sector_deg / 2.0 + 1e-9
+    pix = {s: _view_pixels(s, crop) for s in model_sizes}
+    for k, view in enumerate(VIEWS):
+        bit = 3 - k
+        label = bool((bsd >> bit) & 1)
+        centre = grid_heading + VIEW_OFFSETS_DEG[k]
+        rec: dict[str, Any] = {"view": view, "label": label}
+        if view in ("F", "B"):
+            a = wrap_signed_deg(bearing - centre)
+            insec = np.abs(a) <= half
+            rec["junctions"] = []
+            for jj in np.flatnonzero(insec)[np.argsort(d[insec])]:
+                el = -math.degrees(math.atan2(hc, d[jj]))
+                el30 = -math.degrees(math.atan2(hc, inp.dcfg.radius_m))
+                u, v, _ = crop_pixel(np.array([a[jj]]), np.array([el]), crop)
+                _, v30, _ = crop_pixel(np.array([a[jj]]), np.array([el30]), crop)
+                az = np.radians(np.array([bearing[jj]]))
+                t, z0, z1 = _hits(inp.scene, x, y, az, float(d[jj]), None)
+                zline = hc * (1.0 - t / d[jj])
+                hidden = bool(np.any(np.isfinite(t) & (zline >= z0) & (zline <= z1)))
+                inside = bool(0 <= u[0] < crop.size and 0 <= v[0] < crop.size)
+                region = _opening(inp, int(ji[jj]), p, own_seg)
+                cnt = {s: _opening_pixels(inp.scene, hc, x, y, centre, pix[s], region,
+                                          inp.junction_xy[ji[jj]]) for s in model_sizes}
+                px = {s: c[0] for s, c in cnt.items()}
+                cue = {s: c[1] for s, c in cnt.items()}
+                rec["junctions"].append({
+                    "distance_m": round(float(d[jj]), 2), "labelled": bool(d[jj] <= inp.dcfg.radius_m),
+                    "inside": inside, "hidden": hidden,
+                    "rows_from_30m": round(float(v[0] - v30[0]), 2),
+                    "opening_px": px, "cue_px": cue})
+        else:
+            rec["see_through_deg"] = _see_through(inp.scene, x, y, centre, crop, inp.dcfg.radius_m)
+        out.append(rec)
+    return out
+
+
+def _opening_pixels(scene: Scene, hc: float, x: float, y: float, centre_deg: float,
+                    rays: tuple[np.ndarray, np.ndarray], region: Any, jxy: np.ndarray
+                    ) -> tuple[int, int]:
+    """Crop pixels (at the rays' size) showing, unhidden, the opening region's ground, and
+    the junction's cues: kerb or marking pixels within ARM_M of the junction point."""
+    az_off, el = rays
+    below = el < -0.05
+    if not below.any():
+        return 0, 0
+    a = np.radians(centre_deg + az_off[below])
+    g = hc / np.tan(np.radians(-el[below]))
+    gx, gy = x + g * np.sin(a), y + g * np.cos(a)
+    inr = (shapely.contains_xy(region, gx, gy) if region is not None
+           else np.zeros(len(gx), bool))
+    near = np.hypot(gx - jxy[0], gy - jxy[1]) <= ARM_M
+    if near.any():
+        gd = scene.ground
+        gd.ensure(x, y, NEAR_MISS_M + ARM_M)
+        cls = gd.lookup(np.floor((gx - gd.x0) / gd.res).astype(np.int32),
+                        np.floor((gd.y1 - gy) / gd.res).astype(np.int32))
+        near &= np.isin(cls, CUE_CLASSES)
+    want = inr | near
+    if not want.any():
+        return 0, 0
+    a, g, e = a[want], g[want], np.radians(el[below][want])
+    t, z0, z1 = _hits(scene, x, y, a, float(g.max()) + 1.0, None)
+    zray = hc + t * np.tan(e)[:, None]
+    seen = ~np.any(np.isfinite(t) & (t < g[:, None]) & (zray >= z0) & (zray <= z1), axis=1)
+    return int((seen & inr[want]).sum()), int((seen & near[want]).sum())
+
+
+def _see_through(scene: Scene, x: float, y: float, centre_deg: float, crop: CropConfig,
+                 radius_m: float) -> float:
+    """Widest see-through run (deg) across the crop's width against building walls.
+
+    The fine rays' first-wall depths split into runs at jumps of more than GAP_DEPTH_M (a
+    ray meeting no wall within GAP_FAR_M has depth GAP_FAR_M); a run deeper than each
+    neighbouring run by GAP_DEPTH_M, with a neighbour within ``radius_m``, is see-through."""
+    n = int(round(crop.hfov_deg / GAP_STEP_DEG)) + 1
+    off = np.linspace(-crop.hfov_deg / 2, crop.hfov_deg / 2, n)
+    t, _, _ = _hits(scene, x, y, np.radians(centre_deg + off), GAP_FAR_M, (KIND_BUILDING,))
+    first = np.minimum(t.min(axis=1) if t.shape[1] else np.full(n, np.inf), GAP_FAR_M)
+    cut = np.flatnonzero(np.abs(np.diff(first)) > GAP_DEPTH_M) + 1
+    bounds = np.r_[0, cut, n]
+    depth = [float(first[a:b].min()) for a, b in zip(bounds[:-1], bounds[1:])]
+    best = 0.0
+    for r in range(len(depth)):
+        nb = [depth[q] for q in (r - 1, r + 1) if 0 <= q < len(depth)]
+        if nb and all(depth[r] > d + GAP_DEPTH_M for d in nb) and min(nb) <= radius_m:
+            best = max(best, (bounds[r + 1] - bounds[r]) * GAP_STEP_DEG)
+    return round(best, 2)
+
+
+def oracle_inputs(mapdata: Any, scene: Scene, rcfg: RenderConfig, dcfg: DescriptorConfig,
+                  lanes: dict[int, int] | None = None) -> OracleInputs:
+    from bsdpipe.vision import roads as rd
+
+    roads = mapdata.roads
+    hw = roads["highway"].to_list()
+    wid = roads["way_id"].to_numpy() if "way_id" in roads.columns else None
+    g = shapely.from_wkb(np.asarray(roads["geometry"].to_list(), dtype=object))
+    j = mapdata.junctions
+    b = (shapely.from_wkb(np.asarray(mapdata.buildings["geometry"].to_list(), dtype=object))
+         if mapdata.buildings.height else np.zeros(0, object))
+    return OracleInputs(
+        scene=scene, road_geom=g, road_u=roads["u"].to_numpy().astype(np.int64),
+        road_v=roads["v"].to_numpy().astype(np.int64),
+        road_half=rd.half_widths(hw, wid, lanes), road_pave=rd.pavement_widths(hw),
+        junction_xy=np.column_stack([j["x_m"].to_numpy(), j["y_m"].to_numpy()]),
+        junction_id=j["osm_node_id"].to_numpy().astype(np.int64), buildings=b, dcfg=dcfg)
+
+
+def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
+              crop: CropConfig) -> dict[str, Any]:
+    """Per-bit shares of visible labels (and near misses / confusers) over node records."""
+    out: dict[str, Any] = {}
+    for k, view in enumerate(VIEWS):
+        recs = [r[k] for r in records]
+        pos = [r for r in recs if r["label"]]
+        neg = [r for r in recs if not r["label"]]
+        row: dict[str, Any] = {"labels": len(recs), "positive": len(pos)}
+        if view in ("F", "B"):
+            for s in model_sizes:
+                vis = [any(j["labelled"] and not j["hidden"] and j["opening_px"][s] >= 1
+                           for j in r["junctions"]) for r in pos]
+                pt = [any(j["labelled"] and j["inside"] and not j["hidden"] for j in r["junctions"])
+                      for r in pos]
+                near = [any((not j["labelled"]) and j["opening_px"][s] >= 1 for j in r["junctions"])
+                        for r in neg]
+                opx = [max([j["opening_px"][s] for j in r["junctions"] if j["labelled"]] or [0])
+                       for r in pos]
+                k = s / crop.size
+                # visible and on its side of the 30 m line by >= 1 row at the model's size
+                res = [any(j["labelled"] and not j["hidden"] and j["opening_px"][s] >= 1
+                           and abs(j["rows_from_30m"]) * k >= 1 for j in r["junctions"])
+                       for r in pos]
+                amb = [any((not j["labelled"]) and j["opening_px"][s] >= 1
+                           and abs(j["rows_from_30m"]) * k < 1 for j in r["junctions"])
+                       for r in neg]
+                cue = [any(j["labelled"] and j["cue_px"][s] >= 1 for j in r["junctions"])
+                       for r in pos]
+                row[str(s)] = {
+                    "visible_pct": _pct(vis), "resolved_pct": _pct(res),
+                    "kerb_or_marking_cue_pct": _pct(cue),
+                    "negatives_within_1_row_of_the_line_pct": _pct(amb),
+                    "junction_point_seen_pct": _pct(pt),
+                    "median_opening_px": float(np.median(opx)) if opx else None,
+                    "negatives_with_visible_junction_30_45m_pct": _pct(near)}
+            sep = [abs(j["rows_from_30m"]) for r in recs for j in r["junctions"]]
+            row["median_rows_from_30m_line_at_crop_size"] = (float(np.median(sep)) if sep else None)
+        else:
+            for s in model_sizes:
+                ppd = s / crop.hfov_deg
+                vis = [r["see_through_deg"] * ppd >= 1 for r in pos]
+                conf = [r["see_through_deg"] * ppd >= 1 for r in neg]
+                row[str(s)] = {"visible_pct": _pct(vis), "negatives_with_see_through_pct": _pct(conf)}
+            st = [r["see_through_deg"] for r in pos]
+            row["median_see_through_deg"] = float(np.median(st)) if st else None
+        out[view] = row
+    return out
+
+
+def _pct(flags: list[bool]) -> float | None:
+    return round(100.0 * float(np.mean(flags)), 1) if flags else None
+
+
+def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int = 300,
+                      seed: int = 0, model_sizes: tuple[int, ...] = (48, 224),
+                      scene: Scene | None = None) -> dict[str, Any]:
+    """The oracle over a seeded sample of ``n`` nodes of a city version."""
+    from bsdpipe.core.config import Config
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.stages.graph import load_graph
+    from bsdpipe.vision.render import choose_nodes
+    from bsdpipe.vision.scene import prepare_scene
+
+    version.require("map", "graph")
+    mapdata = load_map(version.stage_path("map"))
+    graph = load_graph(version.stage_path("graph"))
+    scene = scene if scene is not None else prepare_scene(mapdata, rcfg)
+    try:
+        dcfg = Config.from_dict(version.manifest().get("config") or {}).descriptors
+    except Exception:  # noqa: BLE001 - an older manifest: the default descriptor rule
+        dcfg = DescriptorConfig()
+    inp = oracle_inputs(mapdata, scene, rcfg, dcfg, getattr(scene, "lanes", None))
+    nid = choose_nodes(graph, n, seed)
+    nd = (graph.nodes.filter(pl.col("node_id").is_in(nid.tolist()))
+          .join(graph.locations.select("location_id", "x_m", "y_m", "segment_id"),
+                on="location_id").sort("node_id"))
+    seg_ids = mapdata.roads["segment_id"].to_numpy()
+    seg_row = {int(s): i for i, s in enumerate(seg_ids)}
+    recs = []
+    for r in nd.iter_rows(named=True):
+        recs.append(node_views(inp, rcfg, crop, r["x_m"], r["y_m"], r["grid_heading_deg"],
+                               int(r["bsd"]), seg_row.get(int(r["segment_id"] or -1), -1),
+                               model_sizes))
+    return {"nodes": len(recs), "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg,
+                                          "vfov_deg": crop.vfov,
+                                          "centre_el_deg": crop.centre_el_deg},
+            "camera_height_m": rcfg.camera_height_m,
+            "line_30m": line_30m(crop, rcfg.camera_height_m, model_sizes, dcfg.radius_m),
+            "bits": summarise(recs, model_sizes, crop)}

@@ -1,0 +1,175 @@
+"""Renderer: seeded bytes, tiled ground = one raster, direct views = crops of a panorama,
+road markings from the map, the label-visibility oracle on a hand-made junction with known
+answers."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import polars as pl
+import pytest
+import shapely
+from test_vision import CRS, E0, N0, _flat_cfg, synth_city
+
+from bsdpipe.core.config import DescriptorConfig
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.core.vision_config import CROP_GEOMETRIES, CropConfig, render_preset
+from bsdpipe.vision import oracle as O
+from bsdpipe.vision import render as R
+from bsdpipe.vision import roads as rd
+from bsdpipe.vision.ground import TILE
+from bsdpipe.vision.panorama import extract_crops, pinhole_rays
+
+
+def synth_map():
+    """The + junction of ``synth_city`` with OSM-like vertex ids (junction id 100) and a
+    junction table, as the map stage writes them."""
+    m, g = synth_city()
+    roads = m.roads.with_columns(
+        pl.Series("u", [1, 100, 100, 4], dtype=pl.Int64),
+        pl.Series("v", [100, 2, 3, 100], dtype=pl.Int64),
+        pl.Series("way_id", [11, 11, 12, 12], dtype=pl.Int64),
+        pl.Series("oneway", [0, 0, 0, 0], dtype=pl.Int8))
+    junctions = pl.DataFrame({"osm_node_id": [100], "x_m": [E0], "y_m": [N0], "degree": [4]})
+    m = SimpleNamespace(roads=roads, buildings=m.buildings, junctions=junctions, crs=CRS,
+                        bbox=(-3.0, 51.5, -2.99, 51.51), info={})
+    return m, g
+
+
+def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
+    m, g = synth_map()
+    cfg = render_preset("train", width=256, height=128, seed=4)
+    nid = [3, 40, 77]
+    a = R.render_city(m, g, tmp_path / "a", cfg, node_ids=nid, workers=2)
+    R.render_city(m, g, tmp_path / "b", cfg, node_ids=nid, workers=1)
+    R.render_city(m, g, tmp_path / "c", render_preset("train", width=256, height=128, seed=5),
+                      node_ids=nid)
+    assert a["panoramas"] == 3
+    for f in ("n0000003.jpg", "n0000040.jpg", "n0000077.jpg"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes()
+        assert (tmp_path / "a" / f).read_bytes() != (tmp_path / "c" / f).read_bytes()
+    scene = R.prepare_scene(m, cfg)
+    crop = CropConfig(size=64)
+    v1 = R.render_views(scene, E0 - 30, N0, 90.0, cfg, crop, seed=9)
+    v2 = R.render_views(R.prepare_scene(m, cfg), E0 - 30, N0, 90.0, cfg, crop, seed=9)
+    assert v1.shape == (4, 64, 64, 3) and np.array_equal(v1, v2)
+    assert not np.array_equal(v1, R.render_views(scene, E0 - 30, N0, 90.0, cfg, crop, seed=10))
+
+
+def test_tiled_ground_equals_one_raster():
+    m, _ = synth_map()
+    cfg = _flat_cfg(width=512, height=256)
+    scene = R.prepare_scene(m, cfg)
+    gd = scene.ground
+    full = gd.full_raster()
+    assert full.shape == (gd.nty * TILE, gd.ntx * TILE) and gd.ntx * gd.nty > 4
+    for t in np.flatnonzero(gd.occupied):
+        ty, tx = divmod(int(t), gd.ntx)
+        assert np.array_equal(gd.tile(t), full[ty * TILE:(ty + 1) * TILE, tx * TILE:(tx + 1) * TILE])
+    classes = set(np.unique(full).tolist())
+    assert {rd.G_PAVE, rd.G_ROAD, rd.G_KERB, rd.G_WHITE} <= classes
+    gd.capacity = 40  # a small pool: tiles are evicted and painted again between cameras
+    for x, y, h in ((E0 - 25, N0, 90.0), (E0 + 60, N0, 270.0), (E0, N0 - 120, 0.0), (E0 - 25, N0, 45.0)):
+        a = R.render_panorama(scene, x, y, h, cfg, seed=2)
+        b = R.render_panorama(scene, x, y, h, cfg, seed=2, full_ground=full)
+        assert np.array_equal(a, b)
+
+
+def test_direct_views_match_crops_of_the_panorama():
+    m, _ = synth_map()
+    cfg = _flat_cfg(width=2048, height=1024, markings=False)
+    scene = R.prepare_scene(m, cfg)
+    for geom in ("square", "horizon"):
+        crop = CropConfig(size=96, **CROP_GEOMETRIES[geom])
+        pano = R.render_panorama(scene, E0 - 25, N0, 90.0, cfg, seed=3)
+        cut = extract_crops(pano, 90.0, 90.0, crop).astype(float)
+        direct = R.render_views(scene, E0 - 25, N0, 90.0, cfg, crop, seed=3).astype(float)
+        assert np.abs(cut - direct).mean() < 6.0, geom
+
+
+def test_crop_geometry_round_trip_and_checks():
+    crop = CropConfig(size=101, **CROP_GEOMETRIES["horizon"])
+    az, el = pinhole_rays(crop.size, crop.hfov_deg, crop.vfov_deg, crop.centre_el_deg)
+    u, v, front = O.crop_pixel(az, el, crop)
+    cols, rows = np.meshgrid(np.arange(101) + 0.5, np.arange(101) + 0.5)
+    assert front.all() and np.allclose(u, cols, atol=1e-6) and np.allclose(v, rows, atol=1e-6)
+    assert el[50, 50] == pytest.approx(-2.0, abs=1e-9)
+    assert el[0, 50] == pytest.approx(-2 + 20, abs=1.2) and el[-1, 50] == pytest.approx(-2 - 20, abs=1.2)
+    with pytest.raises(ConfigError, match="vfov_deg"):
+        CropConfig(vfov_deg=5.0)
+    with pytest.raises(ConfigError, match="appearance"):
+        render_preset("default", appearance="sepia")
+    assert render_preset("heldout").appearance == "heldout"
+    assert render_preset("train").appearance == "standard"
+
+
+def test_markings_from_the_map():
+    m, _ = synth_map()
+    road_g = shapely.from_wkb(np.asarray(m.roads["geometry"].to_list(), dtype=object))
+    hw = m.roads["highway"].to_list()
+    half = rd.half_widths(hw, [11, 11, 12, 12], {12: 4})
+    assert half[0] == 4.0 and half[2] == pytest.approx(4 * rd.DEFAULT_LANE_M / 2)
+    jid, jxy = np.array([100]), np.array([[E0, N0]])
+    layers = rd.ground_shapes(road_g, hw, half, rd.pavement_widths(hw), np.zeros(4, np.int8),
+                              np.array([2, 2, 4, 4]), np.array([1, 100, 100, 4]),
+                              np.array([100, 2, 3, 100]), jid, jxy, np.zeros((0, 2)),
+                              np.array([[E0 - 60.0, N0]]), np.zeros(0, object), False)
+    assert [c for c, _ in layers] == [rd.G_PAVE, rd.G_KERB, rd.G_ROAD, rd.G_WHITE, rd.G_WHITE]
+    white = shapely.union_all([shapely.Polygon(s[0]) for c, shp in layers if c == rd.G_WHITE
+                               for s in shp])
+    # centre dashes stop short of the junction box (the crossing road's half-width + 1 m)
+    assert not white.intersects(shapely.Point(E0 - 3, N0).buffer(0.5))
+    assert white.intersects(shapely.LineString([(E0 - 100, N0), (E0 - 70, N0)]))
+    # the zebra at the crossing node spans the carriageway
+    assert white.intersects(shapely.Point(E0 - 60, N0 + 3.0).buffer(0.3))
+    # the 4-lane arms get lane lines (two-way: one per direction at half the half-width)
+    assert white.intersects(shapely.LineString([(E0 - half[2] / 2, N0 + 30),
+                                                 (E0 - half[2] / 2, N0 + 60)]))
+
+
+def _oracle_inputs():
+    m, _ = synth_map()
+    cfg = _flat_cfg()
+    scene = R.prepare_scene(m, cfg)
+    return O.oracle_inputs(m, scene, cfg, DescriptorConfig()), cfg
+
+
+def test_oracle_junction_ahead_known_answers():
+    inp, cfg = _oracle_inputs()
+    crop = CropConfig()
+    near = O.node_views(inp, cfg, crop, E0 - 20, N0, 90.0, 0b1000, 0, (48, 224))
+    f = near[0]
+    assert f["view"] == "F" and f["label"]
+    (j,) = f["junctions"]
+    assert j["distance_m"] == pytest.approx(20.0) and j["labelled"] and j["inside"]
+    assert not j["hidden"] and j["opening_px"][224] > j["opening_px"][48] > 0
+    # 20 m ahead: its ground point lies below the 30 m line, by hc / d differences
+    f_y = crop.focal_y_px
+    want = f_y * (2.5 / 20 - 2.5 / 30)
+    assert j["rows_from_30m"] == pytest.approx(want, rel=0.02)
+    far = O.node_views(inp, cfg, crop, E0 - 40, N0, 90.0, 0, 0, (48, 224))
+    (j,) = far[0]["junctions"]
+    assert not j["labelled"] and j["rows_from_30m"] < 0
+    # the back view of the near camera sees no junction
+    assert near[1]["junctions"] == []
+    s = O.summarise([near, far], (48, 224), crop)
+    assert s["F"]["48"]["visible_pct"] == 100.0
+    assert s["F"]["48"]["negatives_with_visible_junction_30_45m_pct"] == 100.0
+    line = O.line_30m(crop, 2.5, (48,))
+    assert line["rows_below_centre"] == pytest.approx(crop.focal_y_px * 2.5 / 30, rel=1e-3)
+    tall = O.line_30m(CropConfig(**CROP_GEOMETRIES["horizon"]), 2.5, (48,))
+    assert tall["rows_per_m"]["48"] > 2.5 * line["rows_per_m"]["48"]
+
+
+def test_oracle_gap_known_answers():
+    inp, cfg = _oracle_inputs()
+    crop = CropConfig()
+    # north of (E0 - 45, N0): the 10 m gap between the blocks x in [-50, -40], 8 m away
+    gap = O.node_views(inp, cfg, crop, E0 - 45, N0, 90.0, 0b0010, 0, (48,))[2]
+    assert gap["view"] == "L" and gap["label"]
+    # rays leave the 22 m deep gap (blocks y in [8, 30]) where it is 10 m wide at 30 m
+    assert gap["see_through_deg"] == pytest.approx(2 * math.degrees(math.atan(5 / 30)), abs=0.5)
+    wall = O.node_views(inp, cfg, crop, E0 - 100, N0, 90.0, 0, 0, (48,))[2]
+    assert wall["see_through_deg"] == 0.0
