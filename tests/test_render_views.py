@@ -173,3 +173,25 @@ def test_oracle_gap_known_answers():
     assert gap["see_through_deg"] == pytest.approx(2 * math.degrees(math.atan(5 / 30)), abs=0.5)
     wall = O.node_views(inp, cfg, crop, E0 - 100, N0, 90.0, 0, 0, (48,))[2]
     assert wall["see_through_deg"] == 0.0
+
+
+def test_view_set_is_a_panorama_set(tmp_path):
+    from test_vision import _real_city
+
+    from bsdpipe.vision.panorama import decode_crops, read_crops, read_index
+    from bsdpipe.vision.viewsets import render_view_set
+
+    v = _real_city(tmp_path / "wh", "lon-v", (-0.1040, 51.5170, -0.1000, 51.5195))
+    cfg = render_preset("train", seed=2)
+    crop = CropConfig(size=48, **CROP_GEOMETRIES["horizon"])
+    info = render_view_set(v, cfg, crop, "tv", n=6)
+    assert info["ingested"] == 6 and info["crops"] == 24 and info["crop"]["vfov_deg"] == 40.0
+    idx = read_index(v, "tv")
+    crops = read_crops(v, "tv")
+    assert idx.height == 6 and crops.num_rows == 24
+    assert sorted(set(crops["view"].to_pylist())) == [0, 1, 2, 3]
+    x = decode_crops(crops["image"].to_pylist())
+    assert x.shape == (24, 48, 48, 3) and x.std() > 5
+    again = render_view_set(v, cfg, crop, "tv2", n=6)
+    assert again["crops"] == 24
+    assert read_crops(v, "tv2")["image"].to_pylist() == crops["image"].to_pylist()

@@ -101,7 +101,7 @@ COMMANDS = {
     "routes": "routes", "run": "run", "search": "search", "shell": "sql", "sql": "sql",
     "stitch": "stitch", "verify": "verify", "view": "view", "classify": "vision",
     "ingest-panoramas": "vision", "render": "vision", "train": "vision",
-    "vision-figure": "vision",
+    "vision-figure": "vision", "render-oracle": "vision",
 }
 
 

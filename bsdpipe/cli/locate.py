@@ -325,7 +325,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--length", type=int, default=40)
     p.add_argument("--seed", type=int, default=0, help="route sampling seed")
     p.add_argument("--render-seed", type=int, help="render seed (default: the preset's)")
-    p.add_argument("--preset", default="default", help="default | hard")
+    p.add_argument("--preset", default="default", help="default | hard | train | heldout")
     p.add_argument("--size", type=int, help="panorama width (default 1024)")
     p.add_argument("--front-hfov", type=float, help="also write forward perspective images of "
                    "this field of view (front/, manifest-front.csv)")

@@ -1,6 +1,8 @@
 """``bsdpipe render | ingest-panoramas | train | classify``: the vision side.
 
 render            panoramas rendered from a city's map at its graph nodes -> <city>/renders/<version>/<set>/
+                  (--views: the four crops rendered directly -> artifacts/panoramas/<set>/)
+render-oracle     how much of each BSD label the rendered views can show (the render's geometry)
 ingest-panoramas  a folder of equirectangular JPEG/PNG + manifest -> artifacts/panoramas/<set>/
 train             DETECT_JUNC + DETECT_BGAP CNNs on some cities, tested on a held-out one
                   -> artifacts/models/<name>/ of the test city
@@ -62,6 +64,16 @@ def render_build(args) -> dict[str, Any]:
 
     stage_name(name)  # the same name is the panorama set's: check it before rendering
     v = _version(args)
+    if args.views:
+        from bsdpipe.vision.viewsets import render_view_set
+
+        info = render_view_set(v, cfg, _crop(args), name=name, n=args.n, workers=args.workers)
+        return {"city": args.city, "set": name, "preset": args.preset, "folder": info["path"],
+                "panoramas": info["ingested"], "size": [info["crop"]["size"]] * 2,
+                "crop": info["crop"], "panoramas_per_s": info["captures_per_s"],
+                "render_seconds": info["render_seconds"], "scene_seconds": info["scene_seconds"],
+                "scene": info["scene"], "next": f"bsdpipe train --set {name} ...",
+                "credit": info["credit"]}
     info = render_stage(v, cfg, name=name, n=args.n, workers=args.workers)
     return {"city": args.city, "set": name, "preset": args.preset, "folder": info["folder"],
             "panoramas": info["panoramas"], "size": info["size"],
@@ -71,10 +83,48 @@ def render_build(args) -> dict[str, Any]:
             "credit": info["credit"]}
 
 
+def _crop(args) -> Any:
+    from bsdpipe.core.vision_config import CROP_GEOMETRIES, CropConfig
+
+    if args.crop_geometry not in CROP_GEOMETRIES:
+        raise InputError(f"--crop-geometry {args.crop_geometry!r}: choose from "
+                         f"{sorted(CROP_GEOMETRIES)}.")
+    return CropConfig(size=args.crop_size, **CROP_GEOMETRIES[args.crop_geometry])
+
+
+def _oracle(args) -> dict[str, Any]:
+    from bsdpipe.core.vision_config import render_preset
+    from bsdpipe.vision.oracle import visibility_report
+
+    cfg = render_preset(args.preset, **_overrides(args.option))
+    sizes = tuple(int(s) for s in args.model_sizes.split(","))
+    out = visibility_report(_version(args), cfg, _crop(args), n=args.n, seed=args.seed,
+                            model_sizes=sizes)
+    out.update({"city": args.city, "preset": args.preset,
+                "credit": "map data (c) OpenStreetMap contributors, ODbL 1.0"})
+    return out
+
+
+def _oracle_text(r: dict[str, Any]) -> str:
+    c = r["crop"]
+    lines = [f"{r['city']}: {r['nodes']} nodes, crop {c['size']} px {c['hfov_deg']:g} x "
+             f"{c['vfov_deg']:g} deg (centre {c['centre_el_deg']:+g} deg), camera "
+             f"{r['camera_height_m']} m; 30 m line {r['line_30m']['rows_below_centre']} rows "
+             f"below centre, rows per m {r['line_30m']['rows_per_m']}"]
+    for view, row in r["bits"].items():
+        for s, v in row.items():
+            if isinstance(v, dict):
+                lines.append(f"  {view} @{s}px (positive {row['positive']} of {row['labels']}): "
+                             + ", ".join(f"{k} {x}" for k, x in v.items()))
+    lines.append(f"  {r['credit']}")
+    return "\n".join(lines)
+
+
 def _render_text(r: dict[str, Any]) -> str:
-    return (f"rendered {r['panoramas']} panoramas ({r['size'][0]}x{r['size'][1]}, preset "
+    what = "captures (4 views each)" if r.get("crop") else "panoramas"
+    return (f"rendered {r['panoramas']} {what} ({r['size'][0]}x{r['size'][1]}, preset "
             f"{r['preset']}) of {r['city']} into {r['folder']}\n"
-            f"  {r['panoramas_per_s']} panoramas/s (scene {r['scene_seconds']} s); scene: "
+            f"  {r['panoramas_per_s']} {what.split()[0]}/s (scene {r['scene_seconds']} s); scene: "
             f"{r['scene']}\n  next: {r['next']}\n  {r['credit']}")
 
 
@@ -104,7 +154,15 @@ def _ingest(args) -> dict[str, Any]:
                                 "render-default")
     else:
         folder = args.folder
-    crop = CropConfig(size=args.crop_size, hfov_deg=args.hfov, workers=args.workers)
+    from bsdpipe.core.vision_config import CROP_GEOMETRIES
+
+    geom = dict(CROP_GEOMETRIES.get(args.crop_geometry or "square", {}))
+    if args.crop_geometry and args.crop_geometry not in CROP_GEOMETRIES:
+        raise InputError(f"--crop-geometry {args.crop_geometry!r}: choose from "
+                         f"{sorted(CROP_GEOMETRIES)}.")
+    if args.hfov is not None:
+        geom["hfov_deg"] = args.hfov
+    crop = CropConfig(size=args.crop_size, workers=args.workers, **geom)
     snap = SnapConfig(max_distance_m=args.max_distance, max_heading_diff_deg=args.max_heading_diff)
     info = ingest_panoramas(v, folder, manifest=args.manifest, crop=crop, snap=snap,
                             set_name=set_name)
@@ -211,7 +269,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                 "(buildings, roads, occluders; seeded difficulty preset) into <city>/renders/<version>/<set>/",
                 _render_text)
     p.add_argument("--city", required=True)
-    p.add_argument("--preset", default="default", help="difficulty preset: default | hard")
+    p.add_argument("--preset", default="default", help="preset: default | hard | train "
+                   "(domain randomised) | heldout (randomised, the held-out appearance family)")
+    p.add_argument("--views", action="store_true", help="render the four crops of each capture "
+                   "directly into the panorama set artifacts/panoramas/<set>/ (no panorama JPEGs, "
+                   "no ingest); their geometry from --crop-geometry / --crop-size")
+    p.add_argument("--crop-geometry", default="square", help="--views: square (90 x 90 deg) | "
+                   "horizon (90 x 40 deg, centred 2 deg below the horizon)")
+    p.add_argument("--crop-size", type=int, default=227, help="--views: crop size in px")
     p.add_argument("--set", help="name of the rendered set, kept by ingest-panoramas --rendered "
                    "and used by train --set (default: render-<preset>, e.g. render-default)")
     p.add_argument("--n", type=int, help="render this many locations (seeded sample; default all)")
@@ -220,6 +285,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="render threads (default 2)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE",
                    help="override one render config key (repeatable), e.g. cars_per_100m=10")
+
+    p = command(sub, "render-oracle", _oracle, "how much of each BSD label a rendered view can "
+                "show: junction openings, their rows from the 30 m line, see-through gaps, per "
+                "bit at the model input sizes (reads the render's own geometry)", _oracle_text)
+    p.add_argument("--city", required=True)
+    p.add_argument("--preset", default="default")
+    p.add_argument("--n", type=int, default=300, help="nodes (seeded sample; default 300)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--crop-geometry", default="square", help="square | horizon")
+    p.add_argument("--crop-size", type=int, default=227)
+    p.add_argument("--model-sizes", default="48,224", help="input sizes the counts are made at")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="override one render config key (repeatable), e.g. markings=false")
 
     p = command(sub, "ingest-panoramas", _ingest, "ingest equirectangular panoramas (folder + "
                 "manifest) into panoramas[-<set>]/: snap to graph nodes, cut 4 crops; bad items "
@@ -231,7 +309,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", help="panorama set name (default: the unnamed set `default`; with "
                    "--rendered SET: SET, the name render gave it)")
     p.add_argument("--crop-size", type=int, default=227)
-    p.add_argument("--hfov", type=float, default=90.0)
+    p.add_argument("--hfov", type=float, help="crop field of view (default 90)")
+    p.add_argument("--crop-geometry", help="square (default: 90 x 90 deg) | horizon (90 x 40 "
+                   "deg, centred 2 deg below the horizon)")
     p.add_argument("--max-distance", type=float, default=8.0, help="snap distance tolerance (m)")
     p.add_argument("--max-heading-diff", type=float, default=45.0, help="snap heading tolerance (deg)")
     p.add_argument("--workers", type=int, default=2)
