@@ -195,3 +195,15 @@ def test_view_set_is_a_panorama_set(tmp_path):
     again = render_view_set(v, cfg, crop, "tv2", n=6)
     assert again["crops"] == 24
     assert read_crops(v, "tv2")["image"].to_pylist() == crops["image"].to_pylist()
+
+
+def test_lines_interpolate_as_shapely():
+    rng = np.random.default_rng(0)
+    geoms = np.array([shapely.LineString(rng.uniform(0, 100, (int(k), 2))) for k in
+                      rng.integers(2, 9, 40)] + [shapely.LineString([(0, 0), (0, 0), (3, 4)])])
+    lines = rd.Lines(geoms)
+    li = rng.integers(0, len(geoms), 500)
+    d = rng.uniform(-5, 1.1, 500) * shapely.length(geoms)[li]
+    want = shapely.get_coordinates(shapely.line_interpolate_point(
+        geoms[li], np.clip(d, 0, shapely.length(geoms)[li])))
+    assert np.allclose(lines.point(li, d), want, atol=1e-9)

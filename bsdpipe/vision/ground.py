@@ -43,28 +43,42 @@ class Ground:
         self.nx, self.ny = self.ntx * TILE, self.nty * TILE
         self.capacity = int(capacity)
         scale = (1 << SHIFT) / self.res
-        cls, rings, boxes = [], [], []
+        # every ring's fixed-point points in one int32 array: shape -> rings -> points (CSR)
+        ring_pts, ring_of_shape, cls = [], [0], []
         for c, shapes in layers:
             for shp in shapes:
-                pts = [np.stack([(r[:, 0] - self.x0) * scale, (self.y1 - r[:, 1]) * scale], -1)
-                       .round().astype(np.int64) for r in shp if len(r) >= 3]
-                if not pts:
-                    continue
-                allp = np.concatenate(pts)
-                lo = allp.min(0) >> SHIFT
-                hi = allp.max(0) >> SHIFT
-                if hi[0] < 0 or hi[1] < 0 or lo[0] >= self.nx or lo[1] >= self.ny:
-                    continue
+                rs = [r for r in shp if len(r) >= 3]
+                ring_pts += rs
+                ring_of_shape.append(ring_of_shape[-1] + len(rs))
                 cls.append(c)
-                rings.append(pts)
-                boxes.append((lo[0], lo[1], hi[0], hi[1]))
+        sizes = np.array([len(r) for r in ring_pts], np.int64)
+        allp = np.concatenate(ring_pts) if ring_pts else np.zeros((0, 2))
+        fx = np.stack([(allp[:, 0] - self.x0) * scale, (self.y1 - allp[:, 1]) * scale], -1)
+        self.pts = fx.round().astype(np.int32) if len(fx) else np.zeros((0, 2), np.int32)
+        self.ring_ptr = np.r_[0, np.cumsum(sizes)]
+        self.shape_ptr = np.asarray(ring_of_shape, np.int64)
         self.cls = np.asarray(cls, np.uint8)
-        self.rings = rings
-        b = np.asarray(boxes, np.int64).reshape(-1, 4)
+        n_shapes = len(self.cls)
+        if len(self.pts):
+            ring_id = np.repeat(np.arange(len(sizes)), sizes)
+            shape_of_ring = np.repeat(np.arange(n_shapes), np.diff(self.shape_ptr))
+            sid_pt = shape_of_ring[ring_id]
+            lo = np.full((n_shapes, 2), np.iinfo(np.int64).max, np.int64)
+            hi = np.full((n_shapes, 2), np.iinfo(np.int64).min, np.int64)
+            np.minimum.at(lo, sid_pt, self.pts.astype(np.int64))
+            np.maximum.at(hi, sid_pt, self.pts.astype(np.int64))
+        else:
+            lo = hi = np.zeros((n_shapes, 2), np.int64)
+        b = np.concatenate([lo >> SHIFT, hi >> SHIFT], axis=1).reshape(-1, 4)
+        b[np.diff(self.shape_ptr) == 0] = [1, 1, 0, 0]  # a shape without rings: no tiles
+        b[:, :2] = np.maximum(b[:, :2], 0)
+        b[:, 2] = np.minimum(b[:, 2], self.nx - 1)
+        b[:, 3] = np.minimum(b[:, 3], self.ny - 1)
+        b[(b[:, 2] < b[:, 0]) | (b[:, 3] < b[:, 1])] = [1, 1, 0, 0]
         # CSR tile -> shapes (in paint order)
-        t0 = np.clip(b[:, :2] // TILE, 0, [self.ntx - 1, self.nty - 1])
-        t1 = np.clip(b[:, 2:] // TILE, 0, [self.ntx - 1, self.nty - 1])
-        nxs, nys = t1[:, 0] - t0[:, 0] + 1, t1[:, 1] - t0[:, 1] + 1
+        t0 = b[:, :2] // TILE
+        t1 = b[:, 2:] // TILE
+        nxs, nys = np.maximum(t1[:, 0] - t0[:, 0] + 1, 0), np.maximum(t1[:, 1] - t0[:, 1] + 1, 0)
         cnt = nxs * nys
         sid = np.repeat(np.arange(len(b)), cnt)
         k = np.arange(len(sid)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
@@ -80,9 +94,10 @@ class Ground:
     # -- painting --------------------------------------------------------------------------
     def paint(self, out: np.ndarray, cx0: int, cy0: int, shapes: np.ndarray) -> None:
         """Paint ``shapes`` into ``out`` whose top-left cell is (cx0, cy0) of the grid."""
-        off = np.array([cx0, cy0], np.int64) << SHIFT
+        off = np.array([cx0, cy0], np.int32) << SHIFT
         for i in shapes:
-            pts = [(p - off).astype(np.int32) for p in self.rings[i]]
+            r0, r1 = self.shape_ptr[i], self.shape_ptr[i + 1]
+            pts = [self.pts[self.ring_ptr[r]:self.ring_ptr[r + 1]] - off for r in range(r0, r1)]
             cv2.fillPoly(out, pts, int(self.cls[i]), lineType=cv2.LINE_8, shift=SHIFT)
 
     def tile(self, t: int) -> np.ndarray:

@@ -74,8 +74,10 @@ def draw_look(cfg: RenderConfig, seed: int) -> Look:
     exposure = float(np.exp(rng.normal(0, 0.18 * lv)))
     cast = (1.0 + rng.normal(0, 0.06 * lv, 3)).astype(np.float32)
     overcast = float(np.clip(rng.beta(2, 3) * (0.4 + lv), 0, 1))
-    clouds = cv2.resize(rng.random((6, 24)).astype(np.float32), (512, 64),
-                        interpolation=cv2.INTER_CUBIC)
+    # periodic in azimuth: the 6 x 24 field tiled three times, resized, the middle kept
+    cl = cv2.resize(np.tile(rng.random((6, 24)).astype(np.float32), (1, 3)), (1536, 64),
+                    interpolation=cv2.INTER_CUBIC)
+    clouds = np.ascontiguousarray(cl[:, 512:1024])
     noise_off = int(rng.integers(0, 1 << 20))
     # the jitters: a second stream, so configs without them keep the looks above
     j = np.random.default_rng([cfg.seed, seed, 37])

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import shapely
 
+from bsdpipe.vision.roads import Lines
+
 KIND_BUILDING, KIND_CAR, KIND_CROWN, KIND_TRUNK, KIND_POLE, KIND_PERSON = 0, 1, 2, 3, 4, 5
 
 CAR_PALETTE = np.array([
@@ -41,13 +43,13 @@ def rect(cx: np.ndarray, cy: np.ndarray, ux: np.ndarray, uy: np.ndarray,
     return np.stack(corners, axis=1)
 
 
-def sample_along(lines: np.ndarray, per_100m: float, margin_m: float,
+def sample_along(lines: Lines, per_100m: float, margin_m: float,
                  rng: np.random.Generator, min_gap_m: float = 0.0) -> tuple[np.ndarray, ...]:
     """Random points along lines (Poisson per line): index, point xy, unit tangent, side."""
-    ln = shapely.length(lines)
+    ln = lines.length
     usable = np.maximum(ln - 2 * margin_m, 0.0)
     k = rng.poisson(usable / 100.0 * per_100m * 2.0)  # both sides
-    li = np.repeat(np.arange(len(lines)), k)
+    li = np.repeat(np.arange(lines.n), k)
     if len(li) == 0:
         z = np.zeros(0)
         return li, np.zeros((0, 2)), np.zeros((0, 2)), z
@@ -60,12 +62,7 @@ def sample_along(lines: np.ndarray, per_100m: float, margin_m: float,
         same = (li[1:] == li[:-1]) & (side[1:] == side[:-1])
         keep[1:] = ~same | (np.diff(d) >= min_gap_m)
         li, d, side = li[keep], d[keep], side[keep]
-    g = lines[li]
-    p0 = shapely.get_coordinates(shapely.line_interpolate_point(g, d))
-    p1 = shapely.get_coordinates(shapely.line_interpolate_point(g, np.minimum(d + 0.5, ln[li])))
-    p_1 = shapely.get_coordinates(shapely.line_interpolate_point(g, np.maximum(d - 0.5, 0)))
-    t = p1 - p_1
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    p0, t = lines.frame(li, d)
     return li, p0, t, side
 
 
@@ -89,11 +86,11 @@ def _trees(x: np.ndarray, y: np.ndarray, t: np.ndarray, rng: np.random.Generator
              np.repeat(np.array([[0.30, 0.22, 0.14]], np.float32), m, 0))]
 
 
-def street_props(road_g: np.ndarray, half_w: np.ndarray, pave_w: np.ndarray, btree: Any,
+def street_props(road: Lines, road_g: np.ndarray, half_w: np.ndarray, pave_w: np.ndarray, btree: Any,
                  feats: dict[str, Any], cfg: Any, rng: np.random.Generator) -> list[Group]:
     """Every prop group of the module docstring (``cfg``: a ``RenderConfig``)."""
     out: list[Group] = []
-    li, p, t, side = sample_along(road_g, cfg.cars_per_100m, 8.0, rng, min_gap_m=5.2)
+    li, p, t, side = sample_along(road, cfg.cars_per_100m, 8.0, rng, min_gap_m=5.2)
     r2 = np.random.default_rng([cfg.seed, 7927])
     van = r2.random(len(li)) < cfg.vans_share
     if len(li):
@@ -106,7 +103,7 @@ def street_props(road_g: np.ndarray, half_w: np.ndarray, pave_w: np.ndarray, btr
                     CAR_PALETTE[rng.integers(0, len(CAR_PALETTE), len(li))]))
         z1 = out[-1][3]
         z1[van] = r2.uniform(2.2, 2.7, int(van.sum()))
-    li, p, t, side = sample_along(road_g, cfg.trees_per_100m, 6.0, rng, min_gap_m=4.5)
+    li, p, t, side = sample_along(road, cfg.trees_per_100m, 6.0, rng, min_gap_m=4.5)
     if len(li):
         off = side * (half_w[li] + 1.3)
         cx, cy = p[:, 0] + off * -t[:, 1], p[:, 1] + off * t[:, 0]
@@ -125,10 +122,7 @@ def street_props(road_g: np.ndarray, half_w: np.ndarray, pave_w: np.ndarray, btr
         ci, si = rt.query_nearest(pts, max_distance=8.0, all_matches=False)
         if len(ci):
             d = shapely.line_locate_point(road_g[si], pts[ci])
-            q0 = shapely.get_coordinates(shapely.line_interpolate_point(road_g[si], d))
-            q1 = shapely.get_coordinates(shapely.line_interpolate_point(road_g[si], d + 0.5))
-            tt = q1 - q0
-            tt /= np.maximum(np.hypot(tt[:, 0], tt[:, 1]), 1e-9)[:, None]
+            q0, tt = road.frame(si, d)
             for sd in (-1.0, 1.0):
                 off = sd * (half_w[si] + 0.4)
                 x, y = q0[:, 0] + off * -tt[:, 1], q0[:, 1] + off * tt[:, 0]
@@ -141,7 +135,7 @@ def street_props(road_g: np.ndarray, half_w: np.ndarray, pave_w: np.ndarray, btr
                             np.full(m, KIND_POLE), np.full(m, 2.4), np.full(m, 3.3),
                             np.repeat(np.array([[0.08, 0.08, 0.09]], np.float32), m, 0)))
     if cfg.pedestrians_per_100m > 0:
-        li, p, t, side = sample_along(road_g, cfg.pedestrians_per_100m, 2.0, r2, min_gap_m=1.0)
+        li, p, t, side = sample_along(road, cfg.pedestrians_per_100m, 2.0, r2, min_gap_m=1.0)
         ok = pave_w[li] > 0
         li, p, t, side = li[ok], p[ok], t[ok], side[ok]
         off = side * (half_w[li] + pave_w[li] * r2.uniform(0.3, 0.9, len(li)))

@@ -101,39 +101,68 @@ def rects(p: np.ndarray, q: np.ndarray, width: float | np.ndarray) -> np.ndarray
     return np.stack([p - nrm, q - nrm, q + nrm, p + nrm], axis=1)
 
 
-def _along(g: np.ndarray, d: np.ndarray) -> np.ndarray:
-    import shapely
+class Lines:
+    """Polylines (metric LineStrings) indexed for vectorised interpolation: the point at
+    distance ``d`` along line ``i`` for many (i, d) at once by one binary search over the
+    lines' cumulative vertex distances (shapely's ``line_interpolate_point`` walks each line
+    per query: 27 us a point on Vancouver's roads)."""
 
-    return shapely.get_coordinates(shapely.line_interpolate_point(g, d))
+    def __init__(self, geoms: np.ndarray):
+        import shapely
+
+        xy, idx = shapely.get_coordinates(geoms, return_index=True)
+        n = len(geoms)
+        self.n = n
+        self.xy = xy
+        step = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
+        same = idx[1:] == idx[:-1]
+        step = np.where(same, step, 0.0)
+        cum = np.r_[0.0, np.cumsum(step)]
+        self.start = np.searchsorted(idx, np.arange(n + 1))  # first vertex of each line
+        base = cum[np.minimum(self.start[:-1], max(len(cum) - 1, 0))] if len(cum) else np.zeros(n)
+        self.cum = cum - np.repeat(base, np.diff(self.start))  # distance from the line's start
+        self.length = shapely.length(geoms)
+        self.span = float(self.length.max() + 1.0) if n else 1.0
+        self.key = idx * self.span + self.cum
+
+    def point(self, li: np.ndarray, d: np.ndarray) -> np.ndarray:
+        li = np.asarray(li, np.int64)
+        d = np.clip(np.asarray(d, np.float64), 0.0, self.length[li])
+        k = np.searchsorted(self.key, li * self.span + d, "right") - 1
+        k = np.clip(k, self.start[li], np.maximum(self.start[li + 1] - 2, self.start[li]))
+        k1 = np.minimum(k + 1, self.start[li + 1] - 1)
+        seg = self.cum[k1] - self.cum[k]
+        f = np.where(seg > 0, (d - self.cum[k]) / np.where(seg > 0, seg, 1.0), 0.0)
+        return self.xy[k] + f[:, None] * (self.xy[k1] - self.xy[k])
+
+    def frame(self, li: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points and unit tangents (from the points 0.5 m either side) at (li, d)."""
+        ln = self.length[li]
+        t = self.point(li, np.minimum(d + 0.5, ln)) - self.point(li, np.maximum(d - 0.5, 0))
+        t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+        return self.point(li, d), t
+
+    def offset(self, li: np.ndarray, d: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Points at distance ``d`` along lines ``li`` shifted ``off`` m to the left."""
+        p, t = self.frame(np.asarray(li, np.int64), np.asarray(d, np.float64))
+        return p + np.asarray(off, np.float64)[:, None] * np.column_stack([-t[:, 1], t[:, 0]])
 
 
-def _offset_pts(g: np.ndarray, d: np.ndarray, off: np.ndarray) -> np.ndarray:
-    """Points at distance ``d`` along lines ``g`` shifted ``off`` m to the left."""
-    import shapely
-
-    ln = shapely.length(g)
-    a = _along(g, np.clip(d - 0.5, 0, ln))
-    b = _along(g, np.clip(d + 0.5, 0, ln))
-    p = _along(g, d)
-    t = b - a
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
-    return p + off[:, None] * np.column_stack([-t[:, 1], t[:, 0]])
-
-
-def dashes(g: np.ndarray, s0: np.ndarray, s1: np.ndarray, off: np.ndarray, dash: np.ndarray,
-           gap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Dash end points (p, q) along lines ``g`` from s0 to s1 (m), ``off`` m left of the
-    centre line; a gap of 0 gives one continuous line made of dash-long pieces."""
+def dashes(lines: Lines, li: np.ndarray, s0: np.ndarray, s1: np.ndarray, off: np.ndarray,
+           dash: np.ndarray, gap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Dash end points (p, q) along lines ``li`` from s0 to s1 (m), ``off`` m left of the
+    centre line (one entry per line of ``li``)."""
     period = dash + gap
     n = np.maximum(np.floor((s1 - s0 + gap) / np.maximum(period, 1e-6)), 0).astype(np.int64)
-    li = np.repeat(np.arange(len(g)), n)
-    if len(li) == 0:
+    row = np.repeat(np.arange(len(li)), n)
+    if len(row) == 0:
         z = np.zeros((0, 2))
         return z, z
-    k = np.arange(len(li)) - np.repeat(np.cumsum(n) - n, n)
-    a = s0[li] + k * period[li]
-    b = np.minimum(a + dash[li], s1[li])
-    return _offset_pts(g[li], a, off[li]), _offset_pts(g[li], b, off[li])
+    k = np.arange(len(row)) - np.repeat(np.cumsum(n) - n, n)
+    a = s0[row] + k * period[row]
+    b = np.minimum(a + dash[row], s1[row])
+    line = np.asarray(li, np.int64)[row]
+    return lines.offset(line, a, off[row]), lines.offset(line, b, off[row])
 
 
 def _incidence(u: np.ndarray, v: np.ndarray, jid: np.ndarray) -> dict[int, list[tuple[int, bool]]]:
@@ -185,7 +214,8 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
     if not markings or n == 0:
         return out
 
-    ln = shapely.length(road_g)
+    lines = Lines(road_g)
+    ln = lines.length
     rank = np.array([RANK.get(h, 3) for h in highway])
     inc = _incidence(u, v, junction_id)
     jrow = {int(j): i for i, j in enumerate(junction_id)}
@@ -217,11 +247,9 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
                 lo, hi = 0.0, half[s]
             else:
                 lo, hi = -half[s], 0.0
-            g1 = road_g[s:s + 1]
-            a = _offset_pts(g1, np.array([d]), np.array([lo + 0.2]))[0]
-            b = _offset_pts(g1, np.array([d]), np.array([hi - 0.2]))[0]
-            stop_p.append(a)
-            stop_q.append(b)
+            ab = lines.offset(np.array([s, s]), np.array([d, d]), np.array([lo + 0.2, hi - 0.2]))
+            stop_p.append(ab[0])
+            stop_q.append(ab[1])
             stop_kind.append(1 if signals else 0)
     white: list[list[np.ndarray]] = []
     centre: list[list[np.ndarray]] = []
@@ -231,11 +259,11 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
     s0, s1 = trim[:, 0], ln - trim[:, 1]
     if two.any():
         i = np.flatnonzero(two)
-        p, q = dashes(road_g[i], s0[i], s1[i], np.zeros(len(i)),
+        p, q = dashes(lines, i, s0[i], s1[i], np.zeros(len(i)),
                       np.where(major[i], 4.0, 2.0), np.where(major[i], 5.0, 4.0))
         centre += [[r] for r in rects(p, q, line_w)]
     # lane lines: two-way roads with 3+ lanes (per direction), one-way roads with 2+
-    lp, lq = [], []
+    l_i, l_off = [], []
     for s in np.flatnonzero(marked & (lanes >= 2)):
         if oneway[s]:
             lw = 2 * half[s] / lanes[s]
@@ -244,15 +272,14 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
             per = max(int(lanes[s]) // 2, 1)
             lw = half[s] / per
             offs = [sg * k * lw for k in range(1, per) for sg in (-1, 1)]
-        if not offs:
-            continue
-        m = len(offs)
-        p, q = dashes(np.repeat(road_g[s:s + 1], m), np.full(m, s0[s]), np.full(m, s1[s]),
-                      np.asarray(offs), np.full(m, 3.0), np.full(m, 6.0))
-        lp.append(p)
-        lq.append(q)
-    if lp:
-        white += [[r] for r in rects(np.concatenate(lp), np.concatenate(lq), line_w)]
+        l_i += [s] * len(offs)
+        l_off += offs
+    if l_i:
+        li = np.asarray(l_i, np.int64)
+        m = len(li)
+        p, q = dashes(lines, li, s0[li], s1[li], np.asarray(l_off, np.float64), np.full(m, 3.0),
+                      np.full(m, 6.0))
+        white += [[r] for r in rects(p, q, line_w)]
     for a, b, kind in zip(stop_p, stop_q, stop_kind):
         if kind == 1:
             white.append([rects(a[None], b[None], max(STOP_M, line_w))[0]])
@@ -277,9 +304,8 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
                 continue
             offs = np.arange(-half[s] + 0.5, half[s] - 0.2, 1.0)
             m = len(offs)
-            g1 = np.repeat(road_g[s:s + 1], m)
-            p = _offset_pts(g1, np.full(m, d - 1.5), offs)
-            q = _offset_pts(g1, np.full(m, d + 1.5), offs)
+            p = lines.offset(np.full(m, s), np.full(m, d - 1.5), offs)
+            q = lines.offset(np.full(m, s), np.full(m, d + 1.5), offs)
             white += [[r] for r in rects(p, q, 0.5)]
     if centre:
         out.append((centre_colour, centre))

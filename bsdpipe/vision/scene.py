@@ -4,6 +4,7 @@ pavements and occluders rasterised from the map, ground and facade textures."""
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -16,7 +17,7 @@ import shapely
 from bsdpipe.core.errors import InputError, SchemaError
 from bsdpipe.core.vision_config import RenderConfig
 from bsdpipe.vision import roads as rd
-from bsdpipe.vision.ground import Ground
+from bsdpipe.vision.ground import TILE, Ground
 from bsdpipe.vision.props import (
     KIND_BUILDING,
     KIND_CAR,
@@ -241,7 +242,9 @@ def build_ground(mapdata: Any, cfg: RenderConfig, lay: dict[str, Any], feats: di
         road_g, lay["highway"], lay["half"], lay["pave"], lay["oneway"], lay["lanes"],
         lay["u"], lay["v"], jid, jxy, feats["signals"], feats["crossing"] if cfg.markings else np.zeros((0, 2)),
         op if cfg.open_ground else np.zeros(0, object), rd.drives_left(lon, lat), colour, cfg.markings, 1.5 * cfg.raster_res_m)
-    return Ground(layers, cfg.raster_res_m, bounds)
+    span = TILE * cfg.raster_res_m
+    need = (math.ceil(2 * (cfg.ground_range_m + 1.0) / span) + 2) ** 2  # tiles one camera needs
+    return Ground(layers, cfg.raster_res_m, bounds, capacity=max(64, need + 16))
 
 
 def _facades(all_b: np.ndarray, n_bobj: int, blds: pl.DataFrame, nb: int, drop: np.ndarray,
@@ -285,6 +288,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     half_w = lay["half"]
     pave_w = lay["pave"]
     ground = build_ground(mapdata, cfg, lay, feats)
+    road = rd.Lines(road_g)
 
     # --- buildings (+ map errors)
     bg = _wkb_geoms(blds, "buildings") if blds.height else np.zeros(0, object)
@@ -295,7 +299,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     n_extra = round(cfg.extra_building_share * nb)
     extra = np.zeros(0, object)
     if n_extra:
-        li, p, t, side = sample_along(road_g, 200.0, 5.0, rng)
+        li, p, t, side = sample_along(road, 200.0, 5.0, rng)
         if len(li):
             pick = rng.choice(len(li), size=min(len(li), n_extra * 20), replace=False)
             li, p, t, side = li[pick], p[pick], t[pick], side[pick]
@@ -355,7 +359,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
 
     # --- street props: parked cars and vans, trees, signal poles, pedestrians
     btree = shapely.STRtree(all_b) if len(all_b) else None
-    groups = street_props(road_g, half_w, pave_w, btree, feats, cfg, rng)
+    groups = street_props(road, road_g, half_w, pave_w, btree, feats, cfg, rng)
     objs_rect = [g[0] for g in groups]
     kinds = [g[1] for g in groups]
     z0s = [g[2] for g in groups]
