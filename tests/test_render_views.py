@@ -207,3 +207,22 @@ def test_lines_interpolate_as_shapely():
     want = shapely.get_coordinates(shapely.line_interpolate_point(
         geoms[li], np.clip(d, 0, shapely.length(geoms)[li])))
     assert np.allclose(lines.point(li, d), want, atol=1e-9)
+
+
+def test_compiled_kernel_matches_the_numpy_reference():
+    from bsdpipe.vision import shade as S
+    from bsdpipe.vision.look import draw_look
+
+    m, _ = synth_map()
+    cfg = render_preset("default", width=512, height=256, trees_per_100m=6.0, cars_per_100m=8.0)
+    scene = R.prepare_scene(m, cfg)
+    look = draw_look(cfg, 4)
+    az = np.radians(90.0 + (np.arange(512) + 0.5) / 512 * 360.0 - 180.0)
+    row = np.tan(np.radians(90.0 - (np.arange(256) + 0.5) / 256 * 180.0))
+    ref = S.shade_rays(scene, E0 - 25, N0 + 1, az, row.astype(np.float32)[:, None], look, cfg, 4)
+    fast = S.shade_fast(scene, E0 - 25, N0 + 1, az, row, np.ones(512), look, cfg, 4)
+    diff = np.abs(ref - fast).max(axis=-1)
+    # float32 (reference) and float64 (kernel) ground lookups round to another cell at a few
+    # pixels (the grain, or a class edge: measured 0.8 % of pixels > 0.1 here)
+    assert (diff > 0.1).mean() < 0.02 and np.abs(ref - fast).mean() < 0.01
+    assert (diff[:128] > 0.02).mean() < 0.005  # above the horizon: walls and sky agree

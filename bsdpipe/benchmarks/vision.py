@@ -2,6 +2,8 @@
 
 - render: ``render_panorama`` at the given size on a city's map (one thread; the scene is
   built once and timed separately), and ``render_city`` with 2 threads (+ JPEG encode).
+- views: captures rendered as their four crops (``render_views`` of the crop geometry, JPEG
+  encoded as ``render --views`` stores them), 1 thread and 2 threads.
 - ingest: 2048 x 1024 JPEG panoramas (rendered at that size) through ``ingest_panoramas``
   end to end: read + decode + snap + 4 crops + encode + write, into a scratch warehouse.
 - inference: crops/s of the small net (48 px) and the AlexNet-style net (67 px), batch 256,
@@ -50,6 +52,51 @@ def bench_render(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
             "segments": scene.counts["segments"], "panoramas_per_run": n,
             "render_panoramas_per_s_1thread": _median_rate(n, secs),
             "render_city_panoramas_per_s_2threads_with_jpeg": round(info["panoramas"] / t_city, 2)}
+
+
+def bench_views(mapdata, graph, cfg, crop, n: int, runs: int) -> dict[str, Any]:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from bsdpipe.vision import render as R
+    from bsdpipe.vision.panorama import cv_threads
+    from bsdpipe.vision.scene import map_features
+    from bsdpipe.vision.viewsets import encode_views, spatial_order
+
+    t0 = time.perf_counter()
+    scene = R.prepare_scene(mapdata, cfg, map_features(mapdata))
+    t_scene = time.perf_counter() - t0
+    ids = R.choose_nodes(graph, n * runs, seed=1)
+    nd = graph.nodes.join(graph.locations.select("location_id", "x_m", "y_m"), on="location_id")
+    nd = nd.filter(nd["node_id"].is_in(ids.tolist())).sort("node_id")
+    xs, ys, hs = (nd[c].to_numpy() for c in ("x_m", "y_m", "grid_heading_deg"))
+    o = spatial_order(xs, ys)  # as render --views orders them
+    xs, ys, hs = xs[o], ys[o], hs[o]
+
+    def one(i: int) -> int:
+        v = R.render_views(scene, xs[i], ys[i], hs[i], cfg, crop, seed=i)
+        return len(encode_views(v, 90))
+
+    t = time.perf_counter()
+    one(0)  # compiles the kernel (cached on disk after the first process)
+    t_first = time.perf_counter() - t
+    out: dict[str, Any] = {"crop": [crop.size, crop.size, crop.hfov_deg, crop.vfov],
+                           "scene_seconds": round(t_scene, 2), "first_capture_seconds":
+                           round(t_first, 2), "captures_per_run": n}
+    with cv_threads(1):
+        for threads in (1, 2):
+            secs, cpu = [], []
+            for r in range(runs):
+                idx = range(r * n, min((r + 1) * n, len(xs)))
+                t, c = time.perf_counter(), time.process_time()
+                with ThreadPoolExecutor(max_workers=threads) as ex:
+                    list(ex.map(one, idx))
+                secs.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
+            out[f"captures_per_s_{threads}thread"] = _median_rate(n, secs)
+            # CPU time per capture (both threads counted): what a core spends on one, less
+            # sensitive to other load than the wall-clock rate
+            out[f"cpu_ms_per_capture_{threads}thread"] = round(1000 * statistics.median(cpu) / n, 2)
+    return out
 
 
 def bench_ingest(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
@@ -118,8 +165,8 @@ def _run(args) -> dict[str, Any]:
     from bsdpipe.store.warehouse import Warehouse
 
     res: dict[str, Any] = {"runs": args.runs, "note": "medians of runs; shared machine, noisy"}
-    parts = set(args.only.split(",")) if args.only else {"render", "ingest", "inference"}
-    if parts & {"render", "ingest"}:
+    parts = set(args.only.split(",")) if args.only else {"render", "views", "ingest", "inference"}
+    if parts & {"render", "ingest", "views"}:
         v = Warehouse(args.warehouse).current(args.city)
         md = load_map(v.stage_path("map"))
         g = load_graph(v.stage_path("graph"))
@@ -128,6 +175,11 @@ def _run(args) -> dict[str, Any]:
         res["preset"] = args.preset
         if "render" in parts:
             res["render"] = bench_render(md, g, cfg, args.n, args.runs)
+        if "views" in parts:
+            from bsdpipe.core.vision_config import CROP_GEOMETRIES, CropConfig
+
+            crop = CropConfig(size=args.crop_size, **CROP_GEOMETRIES[args.crop_geometry])
+            res["views"] = bench_views(md, g, cfg, crop, args.n, args.runs)
         if "ingest" in parts:
             res["ingest"] = bench_ingest(md, g, cfg, args.n_ingest, args.runs)
     if "inference" in parts:
@@ -137,7 +189,7 @@ def _run(args) -> dict[str, Any]:
 
 def _text(r: dict[str, Any]) -> str:
     lines = [f"vision benchmark ({r['note']}; {r['runs']} runs)"]
-    for part in ("render", "ingest", "inference"):
+    for part in ("render", "views", "ingest", "inference"):
         if part in r:
             lines.append(f"  {part}:")
             for k, v in r[part].items():
@@ -153,4 +205,6 @@ def register(sub) -> None:
     p.add_argument("--n-ingest", type=int, default=80, help="2048 x 1024 panoramas per ingest run")
     p.add_argument("--crops", type=int, default=1024, help="crops per inference run")
     p.add_argument("--runs", type=int, default=3)
-    p.add_argument("--only", help="comma-separated subset of render,ingest,inference")
+    p.add_argument("--only", help="comma-separated subset of render,views,ingest,inference")
+    p.add_argument("--crop-geometry", default="horizon", help="views: square | horizon")
+    p.add_argument("--crop-size", type=int, default=227, help="views: crop size (px)")

@@ -161,6 +161,23 @@ class Ground:
         out[~inside] = 0
         return out
 
+    def resident(self) -> tuple[np.ndarray, np.ndarray]:
+        """This thread's (slot (nty, ntx) int32, pool (capacity + 1, TILE, TILE) uint8)."""
+        st = self._state()
+        return st.slot, st.pool
+
+    def as_pool(self, raster: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The whole-map ``raster`` as a (slot, pool) pair: every tile resident."""
+        key = id(raster)
+        if getattr(self, "_full_key", None) != key:
+            t = raster.reshape(self.nty, TILE, self.ntx, TILE).transpose(0, 2, 1, 3)
+            pool = np.concatenate([np.zeros((1, TILE, TILE), np.uint8),
+                                   t.reshape(-1, TILE, TILE)])
+            slot = np.arange(1, self.nty * self.ntx + 1, dtype=np.int32).reshape(self.nty, self.ntx)
+            self._full = (slot, pool)
+            self._full_key = key
+        return self._full
+
     def lookup_full(self, raster: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
         inside = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
         out = raster[np.clip(iy, 0, self.ny - 1), np.clip(ix, 0, self.nx - 1)]

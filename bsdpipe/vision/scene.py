@@ -84,6 +84,9 @@ class Scene:
     def __post_init__(self) -> None:
         e = self.seg_b - self.seg_a
         self.seg_len = np.hypot(e[:, 0], e[:, 1]).astype(np.float32)
+        # contiguous coordinate columns (what the compiled kernel reads)
+        self.ax, self.ay = self.seg_a[:, 0].copy(), self.seg_a[:, 1].copy()
+        self.bx, self.by = self.seg_b[:, 0].copy(), self.seg_b[:, 1].copy()
         self.seg_mid = 0.5 * (self.seg_a + self.seg_b)
         # outward normal of a CCW ring edge (ex, ey) is (ey, -ex): bearing of that vector
         self.seg_normal_bearing = np.degrees(np.arctan2(e[:, 1], -e[:, 0])).astype(np.float32)

@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, CropConfig, RenderConfig
+from bsdpipe.vision.ground import TILE
 from bsdpipe.vision.look import Look, draw_look, finish
 from bsdpipe.vision.props import KIND_BUILDING, KIND_CAR, KIND_CROWN
 from bsdpipe.vision.scene import Scene, ground_lut, hash_noise
@@ -237,6 +238,40 @@ def shade_rays(scene: Scene, cx: float, cy: float, az: np.ndarray, tan_el: np.nd
     return img
 
 
+def shade_fast(scene: Scene, cx: float, cy: float, az: np.ndarray, row_t: np.ndarray,
+               col_f: np.ndarray, look: Look, cfg: RenderConfig, seed: int,
+               full_ground: np.ndarray | None = None) -> np.ndarray:
+    """``shade_rays`` by the compiled kernel (``bsdpipe.vision.kernels``): pixel (r, c) has
+    elevation tangent ``row_t[r] * col_f[c]``."""
+    from bsdpipe.vision.kernels import shade_kernel
+
+    R, C = len(row_t), len(az)
+    gd = scene.ground
+    if full_ground is None:
+        gd.ensure(cx, cy, cfg.ground_range_m + 2 * gd.res)
+        slot, pool = gd.resident()
+    else:
+        slot, pool = gd.as_pool(full_ground)
+    jx, jy = dither(R, C)
+    a, b = np.meshgrid(np.arange(C // 3 + 1), np.arange(R // 3 + 1))
+    leaf = hash_noise(b, a, seed + 1)
+    out = np.empty((R, C, 3), np.float32)
+    sc = scene
+    shade_kernel(np.ascontiguousarray(az, np.float64), np.ascontiguousarray(col_f, np.float64),
+                 np.ascontiguousarray(row_t, np.float64), float(cx), float(cy),
+                 float(look.camera_height_m), sc.ax, sc.ay, sc.bx, sc.by, sc.seg_obj, sc.seg_s0, sc.seg_len,
+                 sc.seg_normal_bearing, sc.segments_near(cx, cy, cfg.max_distance_m),
+                 float(cfg.max_distance_m), int(cfg.layers), sc.obj_kind, sc.obj_z0, sc.obj_z1,
+                 sc.obj_colour, sc.obj_floor_m, sc.obj_bay_m, sc.obj_win, sc.obj_shop,
+                 float(look.sun_az), float(look.ambient), float(look.diffuse),
+                 look.glass.astype(np.float64), float(look.window_alpha), float(look.haze_m),
+                 look.horizon.astype(np.float64), look.zenith.astype(np.float64), look.clouds,
+                 float(look.cloud_amp), look.ground_tint.astype(np.float64), slot, pool, TILE,
+                 float(gd.x0), float(gd.y1), float(gd.res), int(gd.nx), int(gd.ny),
+                 float(cfg.ground_range_m), ground_lut(cfg.texture), jx, jy, leaf, out)
+    return out
+
+
 def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
                     cfg: RenderConfig | None = None, seed: int = 0,
                     full_ground: np.ndarray | None = None) -> np.ndarray:
@@ -249,15 +284,15 @@ def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
     W, H = cfg.width, cfg.height
     az = np.radians(grid_yaw_deg + (np.arange(W) + 0.5) / W * 360.0 - 180.0)
     el = np.radians(90.0 - (np.arange(H) + 0.5) / H * 180.0)
-    tan_el = np.tan(el).astype(np.float32)[:, None]
-    img = shade_rays(scene, cx, cy, az, tan_el, look, cfg, seed, full_ground)
+    img = shade_fast(scene, cx, cy, az, np.tan(el), np.ones(W), look, cfg, seed, full_ground)
     return finish(img, look, [(0, W)])
 
 
 def view_rays(crop: CropConfig, fov_scale: float = 1.0, centre_el_deg: float | None = None
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """Column azimuth offsets (S,) (deg) and per-pixel elevation tangents (S, S) of a view
-    of ``crop``'s geometry (a shifted pinhole: the image plane stays vertical)."""
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column azimuth offsets (S,) (deg) of a view of ``crop``'s geometry (a shifted
+    pinhole: the image plane stays vertical) and its elevation tangents as a row factor (S,)
+    times a column factor (S,)."""
     s = crop.size
     fx = crop.focal_px / fov_scale
     fy = crop.focal_y_px / fov_scale
@@ -265,8 +300,7 @@ def view_rays(crop: CropConfig, fov_scale: float = 1.0, centre_el_deg: float | N
     ce = crop.centre_el_deg if centre_el_deg is None else centre_el_deg
     xn = c / fx
     yn = math.tan(math.radians(ce)) - c / fy
-    tan_el = (yn[:, None] / np.hypot(xn, 1.0)[None, :]).astype(np.float32)
-    return np.degrees(np.arctan(xn)), tan_el
+    return np.degrees(np.arctan(xn)), yn, 1.0 / np.hypot(xn, 1.0)
 
 
 def render_views(scene: Scene, cx: float, cy: float, grid_heading_deg: float,
@@ -276,8 +310,8 @@ def render_views(scene: Scene, cx: float, cy: float, grid_heading_deg: float,
     ``grid_heading_deg``, rendered directly: (4, S, S, 3) uint8 RGB."""
     look = draw_look(cfg, seed)
     s = crop.size
-    off, tan_el = view_rays(crop, look.fov_scale, crop.centre_el_deg + look.pitch_deg)
+    off, row_t, col_f = view_rays(crop, look.fov_scale, crop.centre_el_deg + look.pitch_deg)
     az = np.concatenate([np.radians(grid_heading_deg + v + off) for v in VIEW_OFFSETS_DEG])
-    img = shade_rays(scene, cx, cy, az, np.tile(tan_el, (1, 4)), look, cfg, seed, full_ground)
+    img = shade_fast(scene, cx, cy, az, row_t, np.tile(col_f, 4), look, cfg, seed, full_ground)
     out = finish(img, look, [(k * s, (k + 1) * s) for k in range(4)])
     return np.stack([out[:, k * s:(k + 1) * s] for k in range(4)])

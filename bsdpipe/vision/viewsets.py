@@ -43,6 +43,20 @@ from bsdpipe.vision.scene import map_features, prepare_scene
 from bsdpipe.vision.shade import render_views
 
 
+def spatial_order(x: np.ndarray, y: np.ndarray, cell_m: float = 32.0) -> np.ndarray:
+    """An order of the points along a Morton (Z) curve of ``cell_m`` cells: neighbouring
+    captures come one after the other, so the ground tiles one paints serve the next."""
+    if len(x) == 0:
+        return np.zeros(0, np.int64)
+    ix = ((x - x.min()) / cell_m).astype(np.uint64)
+    iy = ((y - y.min()) / cell_m).astype(np.uint64)
+    code = np.zeros(len(x), np.uint64)
+    for b in range(16):
+        code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+        code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+    return np.argsort(code, kind="stable")
+
+
 def encode_views(views: np.ndarray, quality: int, encoding: str = "jpeg") -> list[bytes]:
     out = []
     for v in views:
@@ -85,6 +99,10 @@ def render_view_set(version: Any, cfg: RenderConfig, crop: CropConfig, name: str
     ghead = nd["grid_heading_deg"].to_numpy().astype(np.float64)
     x, y = nd["x_m"].to_numpy(), nd["y_m"].to_numpy()
     lon, lat = nd["lon"].to_numpy(), nd["lat"].to_numpy()
+    # rendered (and stored) in spatial order: the ground tiles of one capture serve the next
+    order = spatial_order(x, y)
+    nid, loc, head, ghead = nid[order], loc[order], head[order], ghead[order]
+    x, y, lon, lat = x[order], y[order], lon[order], lat[order]
 
     def one(i: int) -> list[bytes]:
         r = np.random.default_rng([cfg.seed, int(nid[i]), 17])

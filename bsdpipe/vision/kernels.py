@@ -1,0 +1,178 @@
+"""Compiled (numba) pixel kernel of the renderer: one column at a time, the wall cast and
+every pixel's colour (wall, sky or ground) in one pass, the nearest ``layers`` hits kept.
+
+It computes what ``shade.shade_rays`` describes (and what the numpy version computed,
+measured 45 ms a capture of four 227 px views on this machine) without the (columns x
+segments) and (rows x columns) temporaries. ``cache=True`` keeps the compiled code on disk
+between processes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+KIND_BUILDING, KIND_CAR, KIND_CROWN = 0, 1, 2
+
+
+@nb.njit(cache=True, nogil=True)
+def _cast(c_sin, c_cos, cx, cy, ax, ay, bx, by, cand, max_d, K, t_k, i_k, s_k):
+    """K nearest front-facing wall hits of the ray (c_sin, c_cos) from (cx, cy)."""
+    n = 0
+    for q in range(cand.shape[0]):
+        e = cand[q]
+        wx = ax[e] - cx
+        wy = ay[e] - cy
+        ex = bx[e] - ax[e]
+        ey = by[e] - ay[e]
+        if wx * ey - wy * ex >= 0.0:  # the camera is not on the outward side of a CCW edge
+            continue
+        den = c_sin * ey - c_cos * ex
+        if den == 0.0:
+            continue
+        t = (wx * ey - wy * ex) / den
+        if t <= 0.2 or t >= max_d:
+            continue
+        s = (wx * c_cos - wy * c_sin) / den
+        if s < 0.0 or s > 1.0:
+            continue
+        if n == K and t >= t_k[K - 1]:
+            continue
+        j = n if n < K else K - 1
+        while j > 0 and t_k[j - 1] > t:
+            t_k[j] = t_k[j - 1]
+            i_k[j] = i_k[j - 1]
+            s_k[j] = s_k[j - 1]
+            j -= 1
+        t_k[j] = t
+        i_k[j] = e
+        s_k[j] = s
+        if n < K:
+            n += 1
+    return n
+
+
+@nb.njit(cache=True, nogil=True)
+def shade_kernel(az, col_f, row_t, cx, cy, hc,
+                 ax, ay, bx, by, seg_obj, seg_s0, seg_len, seg_nb, cand, max_d, K,
+                 obj_kind, obj_z0, obj_z1, obj_col, obj_floor, obj_bay, obj_win, obj_shop,
+                 sun_az, ambient, diffuse, glass, a_win, haze, horizon, zenith, clouds,
+                 cloud_amp, tint, slot, pool, tile, gx0, gy1, res, gnx, gny, grange, lut,
+                 jx, jy, leaf, out):
+    """Fill ``out`` (R, C, 3) float32: column c looks along grid bearing az[c] (radians);
+    pixel (r, c) has elevation tangent row_t[r] * col_f[c]."""
+    R = row_t.shape[0]
+    C = az.shape[0]
+    t_k = np.empty(K)
+    i_k = np.empty(K, np.int64)
+    s_k = np.empty(K)
+    lo = np.empty(K)
+    hi = np.empty(K)
+    wall = np.empty((K, 3))
+    half_pi = math.pi / 2
+    two_pi = 2 * math.pi
+    ch, cw = clouds.shape
+    for c in range(C):
+        sa = math.sin(az[c])
+        ca = math.cos(az[c])
+        nk = _cast(sa, ca, cx, cy, ax, ay, bx, by, cand, max_d, K, t_k, i_k, s_k)
+        for k in range(nk):
+            ob = seg_obj[i_k[k]]
+            lo[k] = (obj_z0[ob] - hc) / t_k[k]
+            hi[k] = (obj_z1[ob] - hc) / t_k[k]
+            sh = ambient + diffuse * max(0.0, math.cos(math.radians(seg_nb[i_k[k]] - sun_az)))
+            if obj_kind[ob] != KIND_BUILDING:
+                sh = 0.75 + 0.25 * sh
+            for ch3 in range(3):
+                wall[k, ch3] = obj_col[ob, ch3] * sh
+        cj = int((az[c] % two_pi) / two_pi * cw)
+        if cj >= cw:
+            cj = cw - 1
+        px0 = (cx - gx0) / res
+        py0 = (gy1 - cy) / res
+        for r in range(R):
+            te = row_t[r] * col_f[c]
+            done = False
+            for k in range(nk):
+                if te < lo[k] or te > hi[k]:
+                    continue
+                seg = i_k[k]
+                ob = seg_obj[seg]
+                kind = obj_kind[ob]
+                tk = t_k[k]
+                z = hc + tk * te
+                z1 = obj_z1[ob]
+                mat = 0
+                if kind == KIND_BUILDING:
+                    flo = obj_floor[ob]
+                    s_m = seg_s0[seg] + s_k[k] * seg_len[seg]
+                    fs = (s_m / obj_bay[ob]) % 1.0
+                    fz = (z / flo) % 1.0
+                    if (obj_win[ob, 0] < fs < obj_win[ob, 1] and obj_win[ob, 2] < fz < obj_win[ob, 3]
+                            and flo < z < z1 - 0.6):
+                        mat = 1
+                    if z < flo * 0.95:
+                        mat = 2
+                        if obj_shop[ob]:
+                            if 0.25 < z < flo * 0.78 and 0.06 < fs < 0.94:
+                                mat = 1
+                            elif z >= flo * 0.78:
+                                mat = 3
+                    if z > z1 - 0.35:
+                        mat = 3
+                elif kind == KIND_CAR:
+                    if z > z1 - 0.55:
+                        mat = 4
+                elif kind == KIND_CROWN:
+                    lf = leaf[r // 3, c // 3]
+                    if abs(te - 0.5 * (lo[k] + hi[k])) > 0.38 * (hi[k] - lo[k]) and lf < 0.5:
+                        continue  # a ragged crown rim: the ray goes on
+                    mat = 5 + int(lf * 3)
+                fogw = min(tk / (1.3 * haze), 0.5)
+                for ch3 in range(3):
+                    w = wall[k, ch3]
+                    if mat == 1:
+                        v = w * (1 - a_win) + glass[ch3] * a_win
+                    elif mat == 2:
+                        v = w * 0.72
+                    elif mat == 3:
+                        v = w * 0.6
+                    elif mat == 4:
+                        v = (0.12, 0.14, 0.17)[ch3]
+                    elif mat == 5:
+                        v = w * 0.65
+                    elif mat == 6:
+                        v = w * 0.95
+                    elif mat == 7:
+                        v = w * 1.25
+                    else:
+                        v = w
+                    out[r, c, ch3] = v * (1 - fogw) + horizon[ch3] * fogw
+                done = True
+                break
+            if done:
+                continue
+            if te >= 0.0:
+                el = math.atan(te)
+                sk = math.sqrt(el / half_pi)
+                ci = int(el / half_pi * ch)
+                if ci >= ch:
+                    ci = ch - 1
+                cl = clouds[ci, cj] - 0.5
+                cl = min(max(cl, 0.0), 1.0) * cloud_amp
+                for ch3 in range(3):
+                    out[r, c, ch3] = horizon[ch3] + (zenith[ch3] - horizon[ch3]) * sk + cl
+                continue
+            g = hc / max(-te, 1e-4)
+            gc = min(g, grange)
+            ix = int(math.floor(px0 + gc * sa / res + jx[r, c]))
+            iy = int(math.floor(py0 - gc * ca / res + jy[r, c]))
+            cls = 0
+            if g <= grange and 0 <= ix < gnx and 0 <= iy < gny:
+                cls = pool[slot[iy // tile, ix // tile], iy % tile, ix % tile]
+            li = (cls << 16) | ((iy & 255) << 8) | (ix & 255)
+            fog = min(g / haze, 1.0)
+            for ch3 in range(3):
+                out[r, c, ch3] = (lut[li, ch3] * tint[ch3]) * (1 - fog) + horizon[ch3] * 0.9 * fog
