@@ -226,3 +226,23 @@ def test_compiled_kernel_matches_the_numpy_reference():
     # pixels (the grain, or a class edge: measured 0.8 % of pixels > 0.1 here)
     assert (diff > 0.1).mean() < 0.02 and np.abs(ref - fast).mean() < 0.01
     assert (diff[:128] > 0.02).mean() < 0.005  # above the horizon: walls and sky agree
+
+
+def test_locate_cuts_the_geometry_the_model_was_trained_on():
+    from pathlib import Path
+
+    from bsdpipe.vision.locate import LocateConfig, capture_views
+    from bsdpipe.vision.manifests import Capture
+
+    m, _ = synth_map()
+    cfg = _flat_cfg(width=1024, height=512)
+    pano = R.render_panorama(R.prepare_scene(m, cfg), E0 - 25, N0, 90.0, cfg, seed=3)
+    geom = CROP_GEOMETRIES["horizon"]
+    lc = LocateConfig(crop_size=64, crop_vfov_deg=geom["vfov_deg"],
+                      crop_centre_el_deg=geom["centre_el_deg"])
+    cap = Capture("c0", Path("x.jpg"), yaw_deg=30.0, travel_deg=30.0)
+    got, seen = capture_views(pano, cap, lc)
+    want = extract_crops(pano, 30.0, 30.0, CropConfig(size=64, **geom))
+    assert seen.all() and np.array_equal(got, want)
+    square, _ = capture_views(pano, cap, LocateConfig(crop_size=64))
+    assert not np.array_equal(square, want)

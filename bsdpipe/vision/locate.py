@@ -69,6 +69,10 @@ EARTH_R = 6371008.8
 @dataclass(frozen=True)
 class LocateConfig:
     crop_size: int = 227  # crops are cut as ingest cuts them, then resized to the model input
+    #: the crops' vertical field of view (0: square, = 90) and centre elevation (deg): the
+    #: geometry the model was trained on (core.vision_config.CROP_GEOMETRIES)
+    crop_vfov_deg: float = 0.0
+    crop_centre_el_deg: float = 0.0
     min_coverage: float = 0.9  # share of a view's centre row a perspective image must cover
     #: a perspective image narrower than a view (a 55-65 deg phone image covers 0.6-0.7 of
     #: the 90 deg front view's centre row) covering at least min_narrow_coverage of it
@@ -99,15 +103,15 @@ def _rot(pitch_deg: float, roll_deg: float) -> np.ndarray:
 
 
 def panorama_view_maps(width: int, height: int, size: int, hfov_deg: float, offset_deg: float,
-                       pitch_deg: float = 0.0, roll_deg: float = 0.0
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       pitch_deg: float = 0.0, roll_deg: float = 0.0, vfov_deg: float = 0.0,
+                       centre_el_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Remap maps of a level view ``offset_deg`` clockwise of the panorama centre, for a
     panorama taken with the given pitch / roll (both 0: ``panorama.crop_maps``)."""
     from bsdpipe.vision.panorama import crop_maps, pinhole_rays
 
     if pitch_deg == 0 and roll_deg == 0:
-        return crop_maps(width, height, size, hfov_deg, offset_deg)
-    az, el = pinhole_rays(size, hfov_deg)
+        return crop_maps(width, height, size, hfov_deg, offset_deg, vfov_deg, centre_el_deg)
+    az, el = pinhole_rays(size, hfov_deg, vfov_deg, centre_el_deg)
     a, e = np.radians(az + offset_deg), np.radians(el)
     d = np.stack([np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)], -1)
     c = d @ _rot(pitch_deg, roll_deg).T
@@ -120,14 +124,17 @@ def panorama_view_maps(width: int, height: int, size: int, hfov_deg: float, offs
 
 
 def perspective_view_maps(width: int, height: int, img_hfov_deg: float, size: int,
-                          hfov_deg: float, offset_deg: float
-                          ) -> tuple[np.ndarray, np.ndarray, float]:
+                          hfov_deg: float, offset_deg: float, vfov_deg: float = 0.0,
+                          centre_el_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
     """Remap maps of a view ``offset_deg`` clockwise of a pinhole image's axis, and the share
     of the view's centre row the image covers."""
     fc = (size / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
     fi = (width / 2.0) / math.tan(math.radians(img_hfov_deg) / 2.0)
     c = np.arange(size, dtype=np.float64) + 0.5 - size / 2.0
     x, y = np.meshgrid(c, c)
+    if vfov_deg or centre_el_deg:  # the view's rows at its own vertical scale and shift
+        fy = (size / 2.0) / math.tan(math.radians(vfov_deg or hfov_deg) / 2.0)
+        y = (y / fy - math.tan(math.radians(centre_el_deg))) * fc
     d = math.radians(offset_deg)
     rx = x * math.cos(d) + fc * math.sin(d)
     rz = -x * math.sin(d) + fc * math.cos(d)
@@ -154,15 +161,17 @@ def capture_views(img: np.ndarray, cap: Capture, cfg: LocateConfig,
     for k, off in enumerate(VIEW_OFFSETS_DEG):
         rel = float(wrap_signed_deg(head + off - yaw))
         key = (cap.projection, w, h, s, crop_hfov_deg, rel, cap.pitch_deg, cap.roll_deg,
-               cap.hfov_deg, cfg.narrow_views, cfg.min_coverage, cfg.min_narrow_coverage)
+               cap.hfov_deg, cfg.narrow_views, cfg.min_coverage, cfg.min_narrow_coverage,
+               cfg.crop_vfov_deg, cfg.crop_centre_el_deg)
+        vf, ce = cfg.crop_vfov_deg, cfg.crop_centre_el_deg
         maps = None if cache is None else cache.get(key)
         if maps is None:
             if cap.projection == "panorama":
                 maps = (*panorama_view_maps(w, h, s, crop_hfov_deg, rel, cap.pitch_deg,
-                                            cap.roll_deg), 1.0)
+                                            cap.roll_deg, vf, ce), 1.0)
             else:
                 ih = float(cap.hfov_deg)
-                maps = perspective_view_maps(w, h, ih, s, crop_hfov_deg, rel)
+                maps = perspective_view_maps(w, h, ih, s, crop_hfov_deg, rel, vf, ce)
                 if (cfg.narrow_views == "zoom" and cfg.min_narrow_coverage <= maps[2]
                         < cfg.min_coverage and ih < crop_hfov_deg):
                     mx, my, _ = perspective_view_maps(w, h, ih, s, ih, rel)
@@ -184,7 +193,7 @@ def capture_views(img: np.ndarray, cap: Capture, cfg: LocateConfig,
 
 
 def decode_image(path: Path, cap: Capture, crop_size: int = 227,
-                 crop_hfov_deg: float = 90.0) -> np.ndarray:
+                 crop_hfov_deg: float = 90.0, crop_vfov_deg: float = 0.0) -> np.ndarray:
     """Decode one capture (BGR), checked as ingest checks panoramas: signature, the size from
     the header against the decode limit before any pixel is decoded, completeness, 2:1 for a
     panorama. A JPEG panorama is decoded at a reduced scale while that keeps the crops' pixel
@@ -212,7 +221,7 @@ def decode_image(path: Path, cap: Capture, crop_size: int = 227,
         check_complete(buf, kind)
         r = 1
         if kind == "jpeg" and cap.projection == "panorama":
-            need = 360.0 / crop_hfov_deg * crop_size
+            need = 360.0 / min(crop_hfov_deg, crop_vfov_deg or crop_hfov_deg) * crop_size
             while r < 8 and w / (2 * r) >= need:
                 r *= 2
         if (w // r) * (h // r) > MAX_DECODE_PIXELS:
@@ -517,7 +526,7 @@ class Locator:
 
     def views(self, cap: Capture) -> tuple[np.ndarray, np.ndarray]:
         """Decode one capture and cut its views (ValueError / OSError: a reject)."""
-        img = decode_image(cap.file, cap, self.cfg.crop_size)
+        img = decode_image(cap.file, cap, self.cfg.crop_size, crop_vfov_deg=self.cfg.crop_vfov_deg)
         return capture_views(img, cap, self.cfg, cache=self._maps)
 
     def classify(self, seq: CaptureSequence) -> tuple[list[Capture], np.ndarray, list[str],
