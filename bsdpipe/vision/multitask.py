@@ -289,7 +289,8 @@ def _nll_multi(z: np.ndarray, y: np.ndarray, t: float) -> float:
 def fit_temperature(z: np.ndarray, y: np.ndarray, multi: bool) -> float:
     """The temperature minimising the NLL of ``softmax(z / T)`` (or ``sigmoid``) on labels
     ``y``: golden-section search over ``log T`` in [-5, 5] (T from 0.007 to 148; the NLL is
-    unimodal in T), widened while the minimum sits at an edge."""
+    unimodal in T), widened while the minimum sits at an edge, and held within log T in
+    [-12, 12] (separable labels drive T to 0, labels unrelated to the logits to infinity)."""
     z = np.asarray(z, np.float64)
     y = np.asarray(y)
     f = (lambda t: _nll_multi(z, y.astype(np.int64), t)) if multi else \
@@ -310,13 +311,15 @@ def fit_temperature(z: np.ndarray, y: np.ndarray, multi: bool) -> float:
                 d = a + g * (b - a)
                 fd = f(math.exp(d))
         x = 0.5 * (a + b)
+        if x < -12 or x > 12:  # separable labels (T -> 0) or no signal (T -> inf): stop
+            break
         if x - lo < 0.01:
             lo, hi = lo - 10, lo + 0.5
         elif hi - x < 0.01:
             lo, hi = hi - 0.5, hi + 10
         else:
             return float(math.exp(x))
-    return float(math.exp(x))
+    return float(math.exp(min(max(x, -12.0), 12.0)))
 
 
 def expected_calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 15) -> float:
@@ -415,4 +418,4 @@ def fit_temperatures(logits: dict[str, np.ndarray], y: Targets) -> dict[str, flo
         temps[n] = fit_temperature(logits[n], yy, multi=False)
     for n, yy in y.capture.items():
         temps[n] = fit_temperature(logits[n], yy, multi=True)
-    return {k: round(v, 4) for k, v in temps.items()}
+    return {k: float(f"{v:.5g}") for k, v in temps.items()}
