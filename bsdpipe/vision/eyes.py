@@ -91,6 +91,20 @@ def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Ta
     return y
 
 
+def crop_geometry(version: Any, set_name: str | None) -> dict[str, float]:
+    """The crops' field of view of a panorama set: hfov, vfov (0: square) and centre
+    elevation in degrees, from its ``artifact.json`` (90 x 90 deg square when unrecorded)."""
+    from bsdpipe.store.artifacts import resolve
+    from bsdpipe.vision.panorama import set_key
+
+    _, meta = resolve(version, "panoramas", set_key(set_name))
+    crop = ((meta or {}).get("info") or {}).get("crop") or {}
+    hf = float(crop.get("hfov_deg") or 90.0)
+    vf = float(crop.get("vfov_deg") or 0.0)
+    return {"hfov_deg": hf, "vfov_deg": 0.0 if vf in (0.0, hf) else vf,
+            "centre_el_deg": float(crop.get("centre_el_deg") or 0.0)}
+
+
 def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
     spec = mt.HeadSpec(layers=tuple(cfg.layers), start=bb.N_BLOCKS - cfg.finetune_blocks,
                        hidden=cfg.hidden)
@@ -137,8 +151,15 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     name = name or f"{mt.ARCH}-{(set_name or 'panoramas')}"
     check_name("models", name)
     test_set = set_name if test_set is None else test_set
+    geos = {}
     for c in roles:  # every check that can fail, before any work
-        panorama_dir(wh.current(c), test_set if c == test_city else set_name)
+        s = test_set if c == test_city else set_name
+        panorama_dir(wh.current(c), s)
+        geos[c] = crop_geometry(wh.current(c), s)
+    if len({json.dumps(g, sort_keys=True) for g in geos.values()}) > 1:
+        raise InputError(f"train: the cities' panorama sets were cut at different crop "
+                         f"geometries {geos}; render or ingest them with one geometry.")
+    geo = geos[test_city]
     t0 = time.perf_counter()
     net = bb.load_backbone()
     prov = bb.provenance()
@@ -165,7 +186,7 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     secs = time.perf_counter() - t0
     result: dict[str, Any] = {
         "name": name, "arch": mt.ARCH, "input_size": cfg.size, "set": stage_name(set_name),
-        "test_set": stage_name(test_set),
+        "test_set": stage_name(test_set), "crop": geo,
         "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
         "config": to_dict(cfg), "spec": spec.to_meta(), "backbone": prov,
         "train_captures": int(len(y.bsd)), "loss_history": [round(h, 5) for h in hist],
@@ -178,6 +199,7 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     }
     held = round(0.5 * (rep_te["junc"]["balanced_accuracy"] + rep_te["gap"]["balanced_accuracy"]), 6)
     meta = {"arch": mt.ARCH, "width": 1.0, "input_size": cfg.size, "spec": spec.to_meta(),
+            "crop": geo,
             "temperatures": temps, "confusion": _confusion_meta(rep_val),
             "backbone_sha256": prov["sha256"], "train_cities": list(train_cities),
             "val_city": val_city, "test_city": test_city, "set": stage_name(set_name),
@@ -261,6 +283,8 @@ class EyesClassifier:
         self.meta = meta
         self.size = int(meta["input_size"])
         self.temps = {k: float(v) for k, v in meta["temperatures"].items()}
+        self.crop = dict(meta.get("crop") or {"hfov_deg": 90.0, "vfov_deg": 0.0,
+                                               "centre_el_deg": 0.0})
         self.dir = Path(model_dir)
 
     def logits(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:

@@ -484,6 +484,13 @@ class Locator:
         self.version = version
         self.calibration = calibration
         self.classifier = ViewClassifier(model_dir, self.cfg.threads)
+        geo = (self.classifier.meta.get("multitask") or {}).get("crop")
+        if geo and (self.cfg.crop_vfov_deg, self.cfg.crop_centre_el_deg) == (0.0, 0.0):
+            from dataclasses import replace
+
+            # the views are cut at the geometry the model was trained on
+            self.cfg = replace(self.cfg, crop_vfov_deg=float(geo.get("vfov_deg") or 0.0),
+                               crop_centre_el_deg=float(geo.get("centre_el_deg") or 0.0))
         self.ctx = ExtendedContext.from_version(version, ObservationModel.symmetric(0.75),
                                                 ext_config)
         motion = {"hmm": "signed", "hmm+heading": "heading", "hmm+odometry": "heading"}[method]

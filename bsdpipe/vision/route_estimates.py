@@ -2,10 +2,10 @@
 
 ``estimate_routes`` draws the city-scale evaluation's routes (``bsdpipe.evaluate.longroutes.
 draw_long_routes``: the test routes with their seed and the tuning routes with theirs, exactly
-as the driver draws them), renders one panorama per route node from the noisy pose
+as the driver draws them), renders the four views of every route node directly (``shade.render_views``, at the model's
+input size and crop geometry, JPEG-compressed as rendered view sets are) from the noisy pose
 (``RenderConfig.position_noise_m`` / ``heading_noise_deg``; seeded per route set, route and
-step), cuts the four crops relative to the panorama's centre column (the travel heading as
-the capture system records it), and classifies them with a multi-task model
+step), relative to the travel heading, and classifies them with a multi-task model
 (:mod:`bsdpipe.vision.eyes`). Nothing is written per image: the artifact
 ``artifacts/route-estimates/<name>/estimates.parquet`` of the city keeps, per route set
 (``test`` / ``tune``), route and step: the node, the estimated BSD (``bsd``: calibrated
@@ -22,7 +22,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import polars as pl
 
@@ -60,8 +59,11 @@ def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: in
     from bsdpipe.store.artifacts import Artifacts, check_name
     from bsdpipe.store.graph_io import load_graph_arrays
     from bsdpipe.vision.eyes import EyesClassifier, is_multitask
-    from bsdpipe.vision.panorama import cv_threads, extract_crops
-    from bsdpipe.vision.render import prepare_scene, render_panorama
+    from bsdpipe.vision.look import jpeg_quality
+    from bsdpipe.vision.panorama import cv_threads, decode_crops
+    from bsdpipe.vision.scene import map_features, prepare_scene
+    from bsdpipe.vision.shade import render_views
+    from bsdpipe.vision.viewsets import encode_views
 
     check_name(KIND, name)
     if not is_multitask(model_dir):
@@ -77,29 +79,28 @@ def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: in
     ga = load_graph_arrays(version)
     test, _ = draw_long_routes(ga, n_routes, length, seed)
     tune, _ = draw_long_routes(ga, n_tune, length, tune_seed)
-    scene = prepare_scene(load_map(version.stage_path("map")), cfg)
+    mapdata = load_map(version.stage_path("map"))
+    scene = prepare_scene(mapdata, cfg, map_features(mapdata))
     ghead, lx, ly = _poses(version)
     nloc = ga.node_location
-    crop = CropConfig(size=max(model.size, 64))
+    # the views the model was trained on: its crop geometry, at its input size
+    g = model.crop
+    crop = CropConfig(size=model.size, hfov_deg=g["hfov_deg"], vfov_deg=g["vfov_deg"],
+                      centre_el_deg=g["centre_el_deg"])
     t_scene = time.perf_counter() - t0
 
     def capture(job: tuple[int, int, int, int]) -> np.ndarray:
         k, r, s, nid = job
         rr = np.random.default_rng([cfg.seed, k, seed if k == 0 else tune_seed, r, s, 23])
         loc = nloc[nid]
-        img = render_panorama(scene, lx[loc] + rr.normal(0, cfg.position_noise_m),
-                              ly[loc] + rr.normal(0, cfg.position_noise_m),
-                              ghead[nid] + rr.normal(0, cfg.heading_noise_deg), cfg,
-                              seed=int(nid) * 1000 + s)
-        if cfg.jpeg_quality < 100:  # the capture system's compression, as rendered sets get
-            ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY,
-                                                            cfg.jpeg_quality])
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
-        c = extract_crops(np.ascontiguousarray(img), 0.0, 0.0, crop)
-        if c.shape[1] != model.size:
-            c = np.stack([cv2.resize(x, (model.size, model.size), interpolation=cv2.INTER_AREA)
-                          for x in c])
-        return c
+        cseed = (int(nid) * 1000 + s) * 2 + k
+        views = render_views(scene, lx[loc] + rr.normal(0, cfg.position_noise_m),
+                             ly[loc] + rr.normal(0, cfg.position_noise_m),
+                             ghead[nid] + rr.normal(0, cfg.heading_noise_deg), cfg, crop,
+                             seed=cseed)
+        # the capture system's compression, as the rendered training sets get it
+        return decode_crops(encode_views(views, min(jpeg_quality(cfg, cseed), crop.jpeg_quality),
+                                         crop.encoding))
 
     frames = []
     t_render = t_class = 0.0
