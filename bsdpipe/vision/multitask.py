@@ -107,6 +107,7 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
             self.side = nn.ModuleDict({n: nn.Linear(spec.hidden, 1) for n in spec.side_layers})
             self.capture = nn.ModuleDict({n: nn.Linear(4 * spec.hidden, CAPTURE_LAYERS[n])
                                           for n in spec.capture_layers})
+            self.to(memory_format=torch.channels_last)
             self.frozen = spec.start >= bb.N_BLOCKS
             if self.frozen:  # heads only: the head convolution stays the pretrained one
                 for p in self.tail.parameters():
@@ -239,7 +240,7 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
             if len(idx) < 2:
                 continue
             h = torch.from_numpy(a4[idx].reshape(-1, *acts.shape[1:]).astype(np.float32))
-            out = model(h)
+            out = model(h.contiguous(memory_format=torch.channels_last))
             t = _tensors(y, idx, spec)
             w = {k: (v[idx] if v.ndim == 2 and len(v) == n else v) for k, v in wts.items()}
             loss = loss_terms(out, t, w)
@@ -265,7 +266,7 @@ def predict_logits(model: Any, acts: np.ndarray, batch_captures: int = 64) -> di
         for i in range(0, n, batch_captures):
             h = torch.from_numpy(a4[i:i + batch_captures].reshape(-1, *acts.shape[1:])
                                  .astype(np.float32))
-            for k, v in model(h).items():
+            for k, v in model(h.contiguous(memory_format=torch.channels_last)).items():
                 parts.setdefault(k, []).append(v.numpy())
     return {k: np.concatenate(v) for k, v in parts.items()}
 
