@@ -133,6 +133,13 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     assert out["backbone"]["sha256"] == bb.WEIGHTS_SHA256
     with pytest.raises(InputError, match="must all differ"):
         train_eyes(root, ["lon-a"], "lon-a", "lon-c", set_name="t", cfg=cfg)
+    # the frozen trunk's activations are kept per set, and a retraining reads them back
+    from bsdpipe.vision.eyes import cached_activations
+
+    names = [n for n in Artifacts.of(versions["lon-a"]).names("derived") if n.startswith("trunk-")]
+    assert len(names) == 1
+    acts, nodes, _ = cached_activations(versions["lon-a"], "t", 64, 15, bb.load_backbone())
+    assert acts.shape[0] == 4 * len(nodes) == 96 and acts.dtype == np.float16
     # the saved model reproduces the training run's test logits
     eyes = EyesClassifier(folder)
     assert eyes.spec.layers == ("tree", "open")

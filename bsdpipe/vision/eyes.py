@@ -115,15 +115,51 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
 def _city_data(wh: Any, city: str, set_name: str | None, cfg: TrainConfig, spec: mt.HeadSpec,
                net: Any, limit: int | None = None, seed: int = 0) -> dict[str, Any]:
     v = wh.current(city)
-    x, nodes, panos = capture_crops(v, set_name, cfg.size)
-    if limit is not None and len(x) > limit:
-        keep = np.sort(np.random.default_rng(seed).choice(len(x), limit, replace=False))
-        x, nodes, panos = x[keep], nodes[keep], [panos[i] for i in keep]
+    acts, nodes, panos = cached_activations(v, set_name, cfg.size, spec.start, net)
+    if limit is not None and len(nodes) > limit:
+        keep = np.sort(np.random.default_rng(seed).choice(len(nodes), limit, replace=False))
+        a4 = acts.reshape(len(nodes), 4, *acts.shape[1:])
+        acts = np.ascontiguousarray(a4[keep]).reshape(-1, *acts.shape[1:])
+        nodes, panos = nodes[keep], [panos[i] for i in keep]
     y = capture_targets(v, nodes, spec)
-    prog = Progress(len(x) * 4, f"backbone {city}")
-    acts = mt.trunk_activations(net, x.reshape(-1, *x.shape[2:]), spec.start, progress=prog)
-    prog.close()
     return {"version": v, "acts": acts, "y": y, "nodes": nodes, "panos": panos}
+
+
+def cached_activations(version: Any, set_name: str | None, size: int, start: int, net: Any
+                       ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The frozen trunk's activations of every capture of a panorama set (4n, C, h, w)
+    float16, with the captures' nodes and pano ids: computed once per (set as written, input
+    size, start block, backbone file) and kept as the city's derived artifact
+    ``trunk-<digest>`` (what a retraining of the heads reuses)."""
+    import hashlib
+
+    from bsdpipe.store.artifacts import Artifacts, resolve
+    from bsdpipe.vision.panorama import set_key
+
+    _, meta = resolve(version, "panoramas", set_key(set_name))
+    key = json.dumps({"set": set_key(set_name), "created": (meta or {}).get("created"),
+                      "size": size, "start": start, "backbone": bb.WEIGHTS_SHA256,
+                      "version": version.name}, sort_keys=True)
+    name = f"trunk-{set_key(set_name)}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
+    area = Artifacts.of(version)
+    folder = area.path("derived", name)
+    if (folder / "acts.npy").is_file() and (folder / "panos.json").is_file():
+        try:
+            return (np.load(folder / "acts.npy"), np.load(folder / "nodes.npy"),
+                    json.loads((folder / "panos.json").read_text()))
+        except (OSError, ValueError):  # a damaged cache is recomputed
+            log.warning("%s: unreadable, recomputing it", folder)
+    x, nodes, panos = capture_crops(version, set_name, size)
+    prog = Progress(len(x) * 4, f"backbone {set_key(set_name)}")
+    acts = mt.trunk_activations(net, x.reshape(-1, *x.shape[2:]), start, progress=prog)
+    prog.close()
+    with area.write("derived", name, version, {"panoramas": set_key(set_name)},
+                    {"what": "backbone trunk activations", "size": size, "start": start,
+                     "captures": int(len(nodes))}) as tmp:
+        np.save(tmp / "acts.npy", acts)
+        np.save(tmp / "nodes.npy", nodes)
+        (tmp / "panos.json").write_text(json.dumps(panos))
+    return acts, nodes, panos
 
 
 def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str,
