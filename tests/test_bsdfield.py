@@ -19,13 +19,14 @@ from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 def test_field_layout_and_values_at_the_nodes(london_small):
     ga = load_graph_arrays(london_small)
     f = bsdfield.load_field(london_small, ga, 2.5)
-    # the field scores the dense edge filter's sub-positions: compare with that engine's layout
-    ctx = ExtendedContext(ga, ObservationModel.symmetric(0.8),
-                          ExtendedConfig(filter_engine="dense"), version=london_small)
+    # the field scores the edge filter's sub-positions (the fast engine's states)
+    ctx = ExtendedContext(ga, ObservationModel.symmetric(0.8), ExtendedConfig(),
+                          version=london_small)
     plain = ctx.edge_filter()
     ef = ctx.edge_filter(field=True)
-    assert ef is not plain and f.shape == plain.bsd_of_state.shape
-    assert np.array_equal(ef.bsd_of_state, f)
+    assert ef is not plain and f.shape == (plain.S,)
+    assert np.array_equal(ef.code_of_state, f)
+    assert np.array_equal(plain.code_of_state, ga.bsd[plain.node_of_state])
     p = bsdfield.positions(ga, 2.5)
     # at k = 0 the position is the source node's location, looking along its road: the
     # field there is the node's own ground-truth BSD (the graph stage's computation)

@@ -32,10 +32,10 @@ def same(a, b) -> bool:
 
 
 def test_presets_resolve_and_roundtrip_through_toml(tmp_path):
-    assert set(ex.presets()) >= {"paper", "extended", "robust", "cityscale"}
+    assert set(ex.presets()) >= {"paper", "extended", "robust", "cityscale", "loao"}
     for name in ex.presets():
         e = ex.resolve(name)
-        assert e.driver == name
+        assert e.driver == {"loao": "robust"}.get(name, name)
         f = tmp_path / f"{name}.toml"
         f.write_text(ex.to_toml(e))
         assert ex.resolve(None, f) == e  # the written experiment.toml reproduces the run

@@ -175,10 +175,12 @@ def test_odometry_sigma_and_bad_config():
     b = ff.initial(Observation(bsd=0))
     with pytest.raises(InputError, match="heading change"):
         ff.step(b, Observation(bsd=0))
-    # an odometry floor is the dense / calibrated filters' only: a clear error, never ignored
-    with pytest.raises(ConfigError, match="odometry floor"):
-        FastFilterConfig.from_filter_config(FilterConfig(distance_sigma_m=1.0,
-                                                         distance_floor=0.01))
+    # the odometry floor reaches the fast engine's odometry model (never ignored)
+    fc = FastFilterConfig.from_filter_config(FilterConfig(distance_sigma_m=1.0,
+                                                          distance_floor=0.01))
+    assert fc.odometry.floor == 0.01
+    with pytest.raises(ConfigError, match="odometry model: floor"):
+        OdometryModel(1.0, floor=1.0)
     with pytest.raises(ConfigError, match="distance_floor"):
         FilterConfig(distance_sigma_m=1.0, distance_floor=1.0)
 

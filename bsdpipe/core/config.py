@@ -245,8 +245,10 @@ class ExtendedConfig:
     off_motion_floor: float = 0.02  # the same for off-location captures (noisy turn classes)
     edge_bin_m: float = 2.5  # hmm+edge: sub-position spacing along an edge
     edge_sigma_m: float = 1.2  # hmm+edge: odometry vs move length (noise + bin quantisation)
-    # forward filters (hmm, hmm+heading, hmm+odometry, hmm+viterbi, hmm+edge): "fast" (sparse
-    # posterior, numba: localise/beyond/fastfilter) or "dense" (localise/beyond/hmm, edge)
+    # the engine of every forward filter (hmm, hmm+heading, hmm+odometry, hmm+viterbi,
+    # hmm+edge, hmm+field, and the calibrated ones): "fast" (sparse posterior, numba:
+    # localise/beyond/fastfilter), the one engine; the dense filters (localise/beyond/hmm,
+    # edge, calibrated) are its test reference, run by no driver
     filter_engine: str = "fast"
     prune_mass: float = 1e-9  # fast engine: posterior mass pruning may drop per step
     viterbi_beam_nats: float = 30.0  # fast engine: Viterbi beam
@@ -276,8 +278,12 @@ class ExtendedConfig:
                               f"{self.heading_noise_deg}.")
         if self.max_len < 1:
             raise ConfigError(f"extended.max_len must be >= 1, got {self.max_len}.")
-        if self.filter_engine not in ("fast", "dense"):
-            raise ConfigError(f"extended.filter_engine must be 'fast' or 'dense', got "
+        if self.filter_engine == "dense":
+            raise ConfigError("extended.filter_engine 'dense': the dense filters are the fast "
+                              "engine's test reference (tests compare the two), not an engine "
+                              "the drivers run; use 'fast' (or leave the key out).")
+        if self.filter_engine != "fast":
+            raise ConfigError(f"extended.filter_engine must be 'fast', got "
                               f"{self.filter_engine!r}.")
         if not 0 <= self.prune_mass < 1 or not self.viterbi_beam_nats > 0:
             raise ConfigError(f"extended.prune_mass must be in [0, 1) and viterbi_beam_nats "

@@ -66,7 +66,8 @@ class Routes:
     tuning_seed: int | None = None  # None: seed + 1000
     published: str | None = None  # a table of test routes (route_id, step, node_id)
     folds: int = 2  # published routes: cross-fitting folds (robust)
-    tune: str = "drawn"  # published routes: tune on "drawn" routes or on the "folds"
+    tune: str = "drawn"  # published routes: tune on "drawn" routes, the "folds", or "area"
+    tune_city: str | None = None  # tune = "area": the other area's city (leave one area out)
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ class Assumptions:
     models: tuple[str, ...] = ("assumed", "confusion", "markov")
     temperatures: tuple[float, ...] = (0.7, 1.0, 1.4, 2.0)
     n_temp: int = 300
+    widen_temperatures: bool = False  # robust: widen the grid while its best is at an edge
     calibration: str = "tuning-routes"
     heading_sigma_deg: float = 10.0
     compass_sigma_deg: float = 20.0
@@ -154,7 +156,7 @@ class Experiment:
             defaults.check_accuracy(v, f"experiment.world.q_layers.{name}")
         choices = {"world.observations": (w.observations, ("simulated", "estimated")),
                    "world.captures": (w.captures, ("on", "off")),
-                   "routes.tune": (r.tune, ("drawn", "folds")),
+                   "routes.tune": (r.tune, ("drawn", "folds", "area")),
                    "threshold.bound": (t.bound, ("point", "wilson")),
                    "engine": (self.engine, ("numpy", "duckdb"))}
         for what, (v, ok) in choices.items():
@@ -205,13 +207,14 @@ USED: dict[str, set[str]] = {
                            "world.heading_noise_deg", "assumptions.heading_sigma_deg",
                            "threshold.max_false_pct"},
     "robust": _COMMON | {"routes.length", "routes.tuning_count", "routes.published",
-                         "routes.folds", "routes.tune", "world.estimates", "world.captures",
+                         "routes.folds", "routes.tune", "routes.tune_city",
+                         "world.estimates", "world.captures", "assumptions.widen_temperatures",
                          "world.motion", "assumptions.models", "assumptions.temperatures",
                          "assumptions.n_temp", "assumptions.calibration",
                          "assumptions.localise_radius_m", "assumptions.odometry_sigmas",
                          "assumptions.heading_sigmas", "assumptions.odometry_floors",
-                         "assumptions.advances", "threshold.max_false_pct", "threshold.z",
-                         "threshold.at"},
+                         "assumptions.advances", "assumptions.prune_mass",
+                         "threshold.max_false_pct", "threshold.z", "threshold.at"},
     "cityscale": _COMMON | {"paper_baseline", "information", "routes.length",
                             "routes.tuning_count", "routes.tuning_seed", "world.q_junction",
                             "world.q_gap", "world.q_layer", "world.q_layers",
@@ -319,7 +322,8 @@ def resolve(preset: str | None = "paper", file: str | Path | None = None,
             continue
         table[k] = v
         user_keys.add(k)
-    for k in ("routes.tuning_seed", "routes.published", "world.q_junction", "world.q_gap",
+    for k in ("routes.tuning_seed", "routes.published", "routes.tune_city", "world.q_junction",
+              "world.q_gap",
               "world.q_layer", "assumptions.localise_radius_m", "run"):
         if table.get(k) in ("", "none", "None"):
             table[k] = None
@@ -412,7 +416,8 @@ def robust_config(exp: Experiment) -> Any:
         models=tuple(a.models), calibration=a.calibration, capture=w.captures, tune=r.tune,
         n_temp=a.n_temp, odometry_sigmas=tuple(a.odometry_sigmas),
         heading_sigmas=tuple(a.heading_sigmas), advances=advances,
-        odometry_floors=tuple(a.odometry_floors))
+        odometry_floors=tuple(a.odometry_floors), prune_mass=a.prune_mass,
+        widen_temperatures=a.widen_temperatures, tune_city=r.tune_city)
     if exp.methods:
         kw["methods"] = tuple(exp.methods)
     return RobustConfig(**kw)
@@ -424,10 +429,16 @@ def _robust(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any
 
     cfg = robust_config(exp)
     names = list(exp.world.estimates) or [None]
+    tune_version = None
+    if cfg.tune_city:
+        from bsdpipe.store.artifacts import city_of
+        from bsdpipe.store.warehouse import Warehouse
+
+        tune_version = Warehouse(city_of(version).root).current(cfg.tune_city)
     out = []
     for name in names:
         s = evaluate_area(version, cfg, estimates=name, test_routes=exp.routes.published,
-                          show_progress=show_progress)
+                          show_progress=show_progress, tune_version=tune_version)
         run = exp.run if exp.run and len(names) == 1 else rr.default_run(cfg, name)
         one = dataclasses.replace(exp, world=dataclasses.replace(
             exp.world, estimates=(name,) if name else ()))

@@ -4,8 +4,11 @@ motion assumptions apart from the simulator's, a threshold chosen on other route
 One evaluation (``evaluate_area``) runs, on the same test captures:
 
 - the paper's ``bsd+turns`` (its consistency criterion, observed turn flags);
-- forward filters over directed nodes (``bsdpipe.localise.beyond.hmm.ForwardFilter``, driven
-  by ``bsdpipe.localise.beyond.calibrated.LikelihoodFilter``): ``hmm+heading`` (heading-change likelihood) and, where the graph
+- forward filters over directed nodes on the fast engine
+  (``bsdpipe.localise.beyond.fastcalibrated``: ``fastfilter.FastFilter`` with the error
+  model's emission, pruning ``RobustConfig.prune_mass`` per step; the dense
+  ``bsdpipe.localise.beyond.calibrated`` filters are its test reference): ``hmm+heading``
+  (heading-change likelihood) and, where the graph
   has positions, ``hmm+odometry`` (plus travelled distance) and ``hmm+odometry+compass``
   (plus a compass bearing per capture), each with three observation models:
 
@@ -52,7 +55,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -61,14 +64,25 @@ from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
 from bsdpipe.evaluate.robust_methods import FILTER_METHODS, MODELS, filter_spec  # noqa: F401
-from bsdpipe.evaluate.robust_tuning import choose_motion, make_filter, motion_rule, tune_score
+from bsdpipe.evaluate.robust_splits import (  # noqa: F401
+    Split,
+    area_split,
+    simulated_splits,
+    subset,
+    table_splits,
+)
+from bsdpipe.evaluate.robust_tuning import (
+    choose_motion,
+    choose_temperature,
+    make_filter,
+    motion_rule,
+    tune_score,
+)
+from bsdpipe.evaluate.robust_tuning import run as run_tuned
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import confidence as conf_mod
 from bsdpipe.localise.beyond import motion as mot
-from bsdpipe.localise.beyond.calibrated import (
-    correct_locations,
-    run_filter,
-)
+from bsdpipe.localise.beyond.fastcalibrated import PRUNE_MASS, correct_locations
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 
 log = logging.getLogger(__name__)
@@ -109,6 +123,10 @@ class RobustConfig:
     heading_sigmas: tuple[float, ...] = ()
     advances: tuple[tuple[float, float, float], ...] = ()
     odometry_floors: tuple[float, ...] = ()  # odometry likelihood floor grid (choose_motion)
+    prune_mass: float = PRUNE_MASS  # the fast engine: posterior mass pruning may drop per step
+    # the temperature grid widened by factors of sqrt 2 while its best value lies at an edge
+    widen_temperatures: bool = False
+    tune_city: str | None = None  # tune = "area": the other area (a capture graph's city)
 
     def __post_init__(self) -> None:
         mot.preset_pair(self.motion)
@@ -123,9 +141,14 @@ class RobustConfig:
             raise ConfigError(f"robust: max_false_pct is a percentage, got {self.max_false_pct}.")
         if self.n_routes < 1 or self.n_tune < 1 or self.width < 2 or self.folds < 2:
             raise ConfigError("robust: need n_routes >= 1, n_tune >= 1, width >= 2, folds >= 2.")
-        if self.tune not in ("drawn", "folds"):
+        if self.tune not in ("drawn", "folds", "area"):
             raise ConfigError(f"robust: tune {self.tune!r} unknown; choose 'drawn' (tuning "
-                              "routes drawn on the graph) or 'folds' (cross-fitting).")
+                              "routes drawn on the graph), 'folds' (cross-fitting) or 'area' "
+                              "(routes drawn on another area's graph).")
+        if (self.tune == "area") != bool(self.tune_city):
+            raise ConfigError("robust: tuning on another area needs both tune = 'area' and "
+                              "tune_city (the area whose drawn routes everything is fitted "
+                              "on).")
         if self.calibration not in CALIBRATIONS:
             raise ConfigError(f"robust: calibration {self.calibration!r} unknown; choose from "
                               f"{list(CALIBRATIONS)}.")
@@ -146,46 +169,11 @@ class RobustConfig:
             raise ConfigError(f"robust: heading sigmas must be > 0 deg, got {self.heading_sigmas}.")
         for a in self.advances:
             mot.FilterMotion(advance=a)
+        if not 0 <= self.prune_mass < 1:
+            raise ConfigError(f"robust: prune_mass must be in [0, 1), got {self.prune_mass}.")
         if self.odometry_floors and not all(0 <= f < 1 for f in self.odometry_floors):
             raise ConfigError(f"robust: odometry floors must be in [0, 1), got "
                               f"{self.odometry_floors}.")
-
-
-# ---------------------------------------------------------------------------------------
-# one split: reported captures, tuning captures, calibration data
-# ---------------------------------------------------------------------------------------
-@dataclass
-class Split:
-    """Captures to report on and to tune on, with their estimates, and the calibration data."""
-
-    name: str
-    test: mot.Captures
-    test_est: np.ndarray
-    tune: mot.Captures
-    tune_est: np.ndarray
-    off_true: np.ndarray  # locations off the reported routes: true / estimated BSDs
-    off_est: np.ndarray
-    off_pairs: cal.Pairs  # consecutive pairs between such locations
-    info: dict[str, Any] = field(default_factory=dict)
-    tune_true: np.ndarray | None = None  # true BSDs of the tuning captures
-
-    def calibration_data(self, how: str, truth: str = "node"
-                         ) -> tuple[np.ndarray, np.ndarray, cal.Pairs, str]:
-        """(true, est, pairs, description) the observation model is fitted on. ``truth``:
-        what a capture's estimate is compared with: its (nearest) node's BSD, or (off the
-        map's locations) the BSD at the capture itself."""
-        if how == "off-routes":
-            return (self.off_true, self.off_est, self.off_pairs,
-                    f"{self.off_true.size} locations off the reported routes; "
-                    f"{self.off_pairs.source}")
-        valid = self.tune.nodes >= 0
-        true = self.tune_true
-        what = "nearest node's BSD" if self.tune.xy is not None else "node's BSD"
-        if truth == "capture" and self.tune.true_bsd is not None:
-            true, what = self.tune.true_bsd, "the capture's own BSD"
-        pairs = cal.pairs_from_routes(true, self.tune_est, self.tune.length, "tuning captures")
-        return (true[valid], self.tune_est[valid], pairs,
-                f"{int(valid.sum())} tuning captures (estimate vs {what}); {pairs.source}")
 
 
 def fit_models(split: Split, cfg: RobustConfig, q: float, truth: str = "node"
@@ -209,7 +197,8 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
                ) -> dict[str, Any]:
     """Every (method, model) on one split: temperature + threshold on tuning, then test."""
     out: dict[str, Any] = {"models": {}, "runs": {}}
-    sub = _subset(split.tune, np.arange(min(cfg.n_temp, split.tune.nodes.shape[0])))
+    gt = split.tune_ga if split.tune_ga is not None else ga  # the tuning routes' graph
+    sub = subset(split.tune, np.arange(min(cfg.n_temp, split.tune.nodes.shape[0])))
     sub_est = split.tune_est[:sub.nodes.shape[0]]
     for meth in cfg.methods:
         spec = filter_spec(meth)
@@ -218,29 +207,29 @@ def _run_split(ga: GraphArrays, split: Split, cfg: RobustConfig, fm: mot.FilterM
         models = fit_models(split, cfg, q, "capture" if spec.get("field") else "node")
         for mname, model in models.items():
             key = f"{meth}/{mname}"
-            mc = choose_motion(ga, cfg, fm, spec, model, sub, sub_est, key, split.name,
+            mc = choose_motion(gt, cfg, fm, spec, model, sub, sub_est, key, split.name,
                                show_progress, field_bsd)
-            ff = make_filter(ga, cfg, fm, spec, field_bsd, mc["odometry_sigma_m"],
-                             mc["heading_sigma_deg"], mc["advance"])
+            motion = (mc["odometry_sigma_m"], mc["heading_sigma_deg"], mc["advance"],
+                      mc["odometry_floor"])
+            ft = make_filter(gt, cfg, fm, spec, model, field_bsd, *motion)
+            ff = ft if gt is ga else make_filter(ga, cfg, fm, spec, model, field_bsd, *motion)
             temps = (1.0,) if mname == "assumed" else cfg.temperatures
-            tries = []
-            best_t, best_key = temps[0], None
-            for t in temps if len(temps) > 1 else ():
-                rank, row = tune_score(ga, cfg, ff, model.tempered(t), sub, sub_est,
-                                        spec["odometry"], f"{key} T={t:g} tune ({split.name})",
-                                        show_progress)
-                tries.append({"temperature": t, **row})
-                if best_key is None or rank > best_key:
-                    best_t, best_key = t, rank
+
+            def score(t, key=key, ft=ft, model=model, spec=spec):
+                return tune_score(gt, cfg, ft, model.tempered(t), sub, sub_est,
+                                  spec["odometry"], f"{key} T={t:g} tune ({split.name})",
+                                  show_progress)
+
+            best_t, tries = choose_temperature(score, temps, cfg.widen_temperatures)
             m = model.tempered(best_t)
-            tr = run_filter(ff, m, split.tune, split.tune_est, spec["odometry"],
+            tr = run_tuned(ft, m, split.tune, split.tune_est, spec["odometry"],
                             f"{key} tune ({split.name})", show_progress)
-            tok = correct_locations(ga, tr.location, split.tune, cfg.radius_m)
+            tok = correct_locations(gt, tr.location, split.tune, cfg.radius_m)
             ab = conf_mod.fit_recalibration(tr.conf, tok, split.tune.length)
             ch = conf_mod.choose_threshold(conf_mod.recalibrate(tr.conf, ab), tok,
                                            split.tune.length, cfg.max_false_pct, cfg.at,
                                            z=cfg.false_z)
-            te = run_filter(ff, m, split.test, split.test_est, spec["odometry"],
+            te = run_tuned(ff, m, split.test, split.test_est, spec["odometry"],
                             f"{key} test ({split.name})", show_progress)
             ok = correct_locations(ga, te.location, split.test, cfg.radius_m)
             out["models"][key] = m.to_dict()
@@ -302,201 +291,17 @@ def _graph(version: Any) -> GraphArrays:
     return load_graph_arrays(version)
 
 
-def _route_true(ga: GraphArrays, caps: mot.Captures) -> np.ndarray:
-    return np.where(caps.nodes >= 0, ga.bsd[np.clip(caps.nodes, 0, None)], 0).astype(np.uint8)
-
-
-def simulated_splits(version: Any, ga: GraphArrays, cfg: RobustConfig,
-                     est_by_node: np.ndarray | None = None, name: str | None = None
-                     ) -> list[Split]:
-    """Drawn test routes (seed) and tuning routes (seed + 1000), captured by the simulator's
-    motion; estimates flipped independently with probability 1 - q (the off-route calibration
-    locations: their own flips), or, with ``est_by_node`` (a per-node estimates table, e.g.
-    a classifier's on rendered views of every node), the table's estimate of each captured
-    node (the off-route calibration locations: the table's estimates of the nodes no test
-    route passes)."""
-    from bsdpipe.evaluate.inputs import draw_test_routes, flip_uniforms, simulate_estimates
-
-    sim, _ = mot.preset_pair(cfg.motion)
-    index = ga
-    draw = int(np.ceil(cfg.width * 1.6))  # long enough for 40 captures 6-14 m apart
-    tseed = cfg.seed + 1000
-    tr = draw_test_routes(index, cfg.n_routes, draw, cfg.seed)
-    tu = draw_test_routes(index, cfg.n_tune, draw, tseed)
-    if cfg.capture == "off":
-        from bsdpipe.core.config import OffMapConfig
-        from bsdpipe.localise.beyond.offmap import load_map_inputs, simulate_captures
-
-        jxy, bld, gh, dcfg = load_map_inputs(version)
-        ocfg = OffMapConfig(heading_noise_deg=sim.heading_noise_deg,
-                            odometry_noise_m=sim.odometry_noise_m, captures=cfg.width)
-        test = mot.from_offmap(simulate_captures(ga, gh, tr.nodes, tr.length, ocfg, cfg.seed,
-                                                 jxy, bld, dcfg))
-        tune = mot.from_offmap(simulate_captures(ga, gh, tu.nodes, tu.length, ocfg, tseed,
-                                                 jxy, bld, dcfg))
-    else:
-        test = mot.simulate(ga, tr.nodes, tr.length, sim, cfg.width, cfg.seed)
-        tune = mot.simulate(ga, tu.nodes, tu.length, sim, cfg.width, tseed)
-
-    def est_of(caps, s):
-        valid = caps.nodes >= 0
-        if est_by_node is not None:
-            e = np.where(valid, est_by_node[np.clip(caps.nodes, 0, None)], 0)
-            if (e < 0).any():
-                bad = np.unique(caps.nodes[e < 0])
-                raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on "
-                                 f"the drawn test or tuning routes (e.g. {bad[:5].tolist()}); "
-                                 "estimate every node of the graph (e.g. `bsdpipe render` "
-                                 "without --n, then `bsdpipe classify`).")
-            return e.astype(np.uint8)
-        true = caps.true_bsd if caps.true_bsd is not None else _route_true(ga, caps)
-        e = simulate_estimates(true, cfg.q, cfg.q, flip_uniforms(caps.nodes.shape, s))
-        return np.where(valid, e, 0).astype(np.uint8)
-
-    test_est, tune_est = est_of(test, cfg.seed), est_of(tune, tseed)
-    on_test = np.zeros(ga.n_nodes, bool)
-    on_test[tr.nodes[tr.nodes >= 0]] = True
-    if est_by_node is not None:
-        cal_nodes = np.flatnonzero(~on_test & (est_by_node >= 0))
-        cal_est = est_by_node[cal_nodes].astype(np.uint8)
-        per_node = est_by_node
-    else:
-        cal_nodes = np.flatnonzero(~on_test)
-        u = np.random.default_rng([tseed, 0xCA1]).random((cal_nodes.size, 1, 4))
-        cal_est = simulate_estimates(ga.bsd[cal_nodes][:, None], cfg.q, cfg.q, u)[:, 0]
-        per_node = _per_node(ga.n_nodes, cal_nodes, cal_est)
-    off_pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd, per_node,
-                                     np.flatnonzero(on_test), "edges off the test routes")
-    info = {"test_routes": f"{cfg.n_routes} drawn, seed {cfg.seed}",
-            "tune_routes": f"{cfg.n_tune} drawn, seed {tseed}",
-            "captures": ("on the map's locations (bsdpipe.motion)" if cfg.capture == "on" else
-                         "off the map's locations (bsdpipe.offmap: spacing 6-14 m, position "
-                         "noise 1.5 m)"),
-            "calibration": _cal_desc(cfg.calibration),
-            "estimates": (f"simulated, independent flips, q={cfg.q}" if est_by_node is None
-                          else f"table {name!r}: its estimate of each captured node (tuning "
-                               "routes share nodes, and so estimates, with the test routes)")}
-    return [Split("all", test, test_est, tune, tune_est, ga.bsd[cal_nodes], cal_est, off_pairs,
-                  info, _route_true(ga, tune))]
-
-
-def _per_node(n: int, nodes: np.ndarray, est: np.ndarray) -> np.ndarray:
-    out = np.full(n, -1, np.int64)
-    out[nodes] = est
-    return out
-
-
-def _cal_desc(how: str) -> str:
-    if how == "off-routes":
-        return ("locations off the reported routes (confusion) and the graph's edges between "
-                "them (Markov chain)")
-    return ("the tuning routes' captures: (true, estimated) BSDs (confusion) and consecutive "
-            "captures (Markov chain)")
-
-
-def table_splits(version: Any, ga: GraphArrays, cfg: RobustConfig, est_by_node: np.ndarray,
-                 routes: Any, name: str) -> list[Split]:
-    """Published routes (``routes``: TestRoutes) with a per-node estimates table: every
-    route reported, tuning routes drawn on the graph (``cfg.tune = "drawn"``), or one split
-    per fold (``"folds"``; see the module docstring)."""
-    sim, _ = mot.preset_pair(cfg.motion)
-    if cfg.tune == "drawn":
-        return [_drawn_split(version, ga, cfg, est_by_node, routes, name, sim)]
-    n = routes.n
-    if n < cfg.folds:
-        raise InputError(f"test routes: {n} route(s) cannot be split into {cfg.folds} folds.")
-    fold = np.arange(n) % cfg.folds
-    caps_all = mot.simulate(ga, routes.nodes, routes.length, sim, routes.width, cfg.seed,
-                            follow_routes=True)
-    est_all = np.where(caps_all.nodes >= 0, est_by_node[np.clip(caps_all.nodes, 0, None)], 0)
-    if (est_all < 0).any():
-        bad = np.unique(caps_all.nodes[est_all < 0])
-        raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on the test "
-                         f"routes (e.g. {bad[:5].tolist()}).")
-    est_all = est_all.astype(np.uint8)
-    out = []
-    for k in range(cfg.folds):
-        te, tu = np.flatnonzero(fold == k), np.flatnonzero(fold != k)
-        test = _subset(caps_all, te)
-        tune = _subset(caps_all, tu)
-        rep_nodes = np.unique(routes.nodes[te][routes.nodes[te] >= 0])
-        keep = np.ones(ga.n_nodes, bool)
-        keep[rep_nodes] = False
-        keep &= est_by_node >= 0
-        cal_nodes = np.flatnonzero(keep)
-        if cal_nodes.size < 100:
-            raise InputError(f"estimates {name!r}: only {cal_nodes.size} estimated nodes lie off "
-                             f"fold {k}'s routes; calibration needs at least 100 (use fewer "
-                             "folds or a larger area).")
-        pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd, est_by_node, rep_nodes,
-                                     f"edges off fold {k}'s routes")
-        info = {"test_routes": f"fold {k} of {cfg.folds}: {te.size} routes (route index mod "
-                               f"{cfg.folds} = {k})",
-                "tune_routes": f"the other fold(s): {tu.size} routes",
-                "calibration": _cal_desc(cfg.calibration) + (
-                    " (their nodes may also lie on reported routes)"
-                    if cfg.calibration == "tuning-routes" else
-                    f": {cal_nodes.size} nodes, {pairs.n} edges"),
-                "estimates": f"table {name!r}"}
-        out.append(Split(f"fold{k}", test, est_all[te], tune, est_all[tu], ga.bsd[cal_nodes],
-                         est_by_node[cal_nodes].astype(np.uint8), pairs, info,
-                         _route_true(ga, tune)))
-        out[-1].info["route_index"] = te
-    return out
-
-
-def _drawn_split(version: Any, ga: GraphArrays, cfg: RobustConfig, est_by_node: np.ndarray,
-                 routes: Any, name: str, sim: mot.SimMotion) -> Split:
-    """All published routes reported; ``cfg.n_tune`` tuning routes drawn on the same graph
-    (seed + 1000, the published routes' length), captured like them."""
-    from bsdpipe.evaluate.inputs import draw_test_routes
-
-    tseed = cfg.seed + 1000
-    drawn = draw_test_routes(ga, cfg.n_tune, routes.width, tseed)
-    test = mot.simulate(ga, routes.nodes, routes.length, sim, routes.width, cfg.seed,
-                        follow_routes=True)
-    tune = mot.simulate(ga, drawn.nodes, drawn.length, sim, routes.width, tseed,
-                        follow_routes=True)
-
-    def est_of(caps):
-        e = np.where(caps.nodes >= 0, est_by_node[np.clip(caps.nodes, 0, None)], 0)
-        if (e < 0).any():
-            bad = np.unique(caps.nodes[e < 0])
-            raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on the "
-                             f"test or tuning routes (e.g. {bad[:5].tolist()}); estimate every "
-                             "node of the graph.")
-        return e.astype(np.uint8)
-
-    rep_nodes = np.unique(routes.nodes[routes.nodes >= 0])
-    keep = est_by_node >= 0
-    keep[rep_nodes] = False
-    off = np.flatnonzero(keep)
-    pairs = cal.pairs_from_edges(ga.src, ga.dst, ga.bsd, est_by_node, rep_nodes,
-                                 "edges off the reported routes")
-    info = {"test_routes": f"all {routes.n} published routes",
-            "tune_routes": (f"{cfg.n_tune} routes of {routes.width} nodes drawn on the same "
-                            f"graph (seed {tseed}; they share locations, and so per-location "
-                            "estimates, with the published routes)"),
-            "calibration": _cal_desc(cfg.calibration) + (
-                f": {off.size} nodes, {pairs.n} edges" if cfg.calibration == "off-routes"
-                else ""),
-            "estimates": f"table {name!r}"}
-    return Split("drawn", test, est_of(test), tune, est_of(tune), ga.bsd[off],
-                 est_by_node[off].astype(np.uint8), pairs, info, _route_true(ga, tune))
-
-
-def _subset(c: mot.Captures, rows: np.ndarray) -> mot.Captures:
-    return c.rows(rows)
-
-
 # ---------------------------------------------------------------------------------------
 # the whole evaluation
 # ---------------------------------------------------------------------------------------
 def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str | None = None,
-                  test_routes: Any = None, show_progress: bool = True) -> dict[str, Any]:
+                  test_routes: Any = None, show_progress: bool = True,
+                  tune_version: Any = None) -> dict[str, Any]:
     """See the module docstring. ``estimates``: a table name in the version's estimates/
     (then ``test_routes``, a route table or file, is required); otherwise estimates are
-    simulated at ``cfg.q`` on drawn routes."""
+    simulated at ``cfg.q`` on drawn routes. ``tune_version`` (with ``cfg.tune = "area"``):
+    another area's capture graph with an estimates table of the same name, on whose drawn
+    routes everything is fitted (leave one area out)."""
     from bsdpipe.evaluate.inputs import load_estimates, read_test_routes, validate_test_routes
 
     cfg = cfg or RobustConfig()
@@ -541,7 +346,17 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
                   if hasattr(test_routes, "columns") else
                   read_test_routes(test_routes, index, cfg.width))
         est_by_node = load_estimates(version, estimates, index).astype(np.int64)
-        splits = table_splits(version, ga, cfg, est_by_node, routes, estimates)
+        if cfg.tune == "area":
+            if tune_version is None or not _capture_graph(tune_version):
+                raise InputError("tuning on another area: give that area's capture graph "
+                                 "(routes.tune_city) with an estimates table of the same "
+                                 "name.")
+            tga = _graph(tune_version)
+            splits = [area_split(ga, cfg, est_by_node, routes, estimates, tga,
+                                 load_estimates(tune_version, estimates, tga).astype(np.int64),
+                                 tune_version.path.parent.name)]
+        else:
+            splits = table_splits(version, ga, cfg, est_by_node, routes, estimates)
         q_assumed = cfg.q
     else:
         if test_routes is not None:

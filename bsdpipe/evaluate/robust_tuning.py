@@ -13,24 +13,22 @@ import numpy as np
 
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import confidence as conf_mod
+from bsdpipe.localise.beyond import fastcalibrated as fc
 from bsdpipe.localise.beyond import motion as mot
-from bsdpipe.localise.beyond.calibrated import (
-    EdgeLikelihoodFilter,
-    LikelihoodFilter,
-    correct_locations,
-    run_filter,
-)
+from bsdpipe.localise.beyond.fastcalibrated import correct_locations
 from bsdpipe.store.graph_io import GraphArrays
 
 
 def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str, Any],
-                 field_bsd: np.ndarray | None, sigma: float | None,
+                 model: cal.ErrorModel, field_bsd: np.ndarray | None, sigma: float | None,
                  heading: float | None = None,
                  advance: tuple[float, float, float] | None = None,
                  floor: float | None = None) -> Any:
-    """The method's filter under the filter motion ``fm``, its odometry sigma set to
-    ``sigma``, its heading sigma to ``heading`` and (node-state filters) its advance
-    probabilities to ``advance`` (None: the motion preset's)."""
+    """The method's filter (the fast engine, ``bsdpipe.localise.beyond.fastcalibrated``,
+    pruning ``cfg.prune_mass`` per step) scoring with ``model`` under the filter motion
+    ``fm``, its odometry sigma set to ``sigma``, its heading sigma to ``heading`` and
+    (node-state filters) its advance probabilities to ``advance`` (None: the motion
+    preset's). ``run`` scores with another model (a temperature) on the same moves."""
     if heading is not None:
         fm = replace(fm, heading_sigma_deg=heading)
     if advance is not None:
@@ -41,11 +39,19 @@ def make_filter(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str,
         ec = fm.edge_config(cfg.radius_m)
         if sigma is not None:
             ec = replace(ec, distance_sigma_m=sigma)
-        return EdgeLikelihoodFilter(ga, ec, field_bsd if spec["field"] else None)
+        return fc.edge_likelihood_filter(ga, model, ec, field_bsd if spec["field"] else None,
+                                         cfg.prune_mass)
     if sigma is not None:
         fm = replace(fm, distance_sigma_m=sigma)
-    return LikelihoodFilter(ga, fm.filter_config(spec["motion"], spec["odometry"], cfg.radius_m),
-                            compass_sigma_deg=fm.compass_sigma_deg if spec.get("compass") else 0.0)
+    return fc.likelihood_filter(
+        ga, model, fm.filter_config(spec["motion"], spec["odometry"], cfg.radius_m),
+        fm.compass_sigma_deg if spec.get("compass") else 0.0, cfg.prune_mass)
+
+
+def run(ff: Any, model: cal.ErrorModel, caps: mot.Captures, est: np.ndarray, odometry: bool,
+        label: str, show_progress: bool) -> fc.FilterRun:
+    """``ff`` (from :func:`make_filter`) scoring with ``model`` over the captures."""
+    return fc.run_filter(fc.with_model(ff, model), caps, est, odometry, label, show_progress)
 
 
 def tune_score(ga: GraphArrays, cfg: Any, ff: Any, model: cal.ErrorModel,
@@ -53,7 +59,7 @@ def tune_score(ga: GraphArrays, cfg: Any, ff: Any, model: cal.ErrorModel,
                 show_progress: bool) -> tuple[tuple[Any, ...], dict[str, Any]]:
     """Run ``ff`` on tuning captures: the rank (threshold rule met, % correct within ``at``
     at the chosen threshold, - log loss of the recalibrated confidence) and its row."""
-    tr = run_filter(ff, model, sub, sub_est, odometry, label, show_progress)
+    tr = run(ff, model, sub, sub_est, odometry, label, show_progress)
     ok = correct_locations(ga, tr.location, sub, cfg.radius_m)
     ab = conf_mod.fit_recalibration(tr.conf, ok, sub.length)
     rc = conf_mod.recalibrate(tr.conf, ab)
@@ -76,7 +82,7 @@ def choose_sigma(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[str
     tries: list[dict[str, Any]] = []
     best, best_rank = None, None
     for sg in sorted(cfg.odometry_sigmas, reverse=True):
-        ff = make_filter(ga, cfg, fm, spec, field_bsd, sg)
+        ff = make_filter(ga, cfg, fm, spec, model, field_bsd, sg)
         rank, row = tune_score(ga, cfg, ff, model, sub, sub_est, spec["odometry"],
                                 f"{key} sigma={sg:g} m tune ({split_name})", show_progress)
         tries.append({"odometry_sigma_m": sg, **row})
@@ -118,16 +124,16 @@ def choose_motion(ga: GraphArrays, cfg: Any, fm: mot.FilterMotion, spec: dict[st
     hs = sorted(getattr(cfg, "heading_sigmas", ()), reverse=True)
     if hs:
         pick("heading_sigma_deg", "heading_sigma_fit", hs,
-             lambda h: make_filter(ga, cfg, fm, spec, field_bsd, sigma, heading=h))
+             lambda h: make_filter(ga, cfg, fm, spec, model, field_bsd, sigma, heading=h))
     fl = list(getattr(cfg, "odometry_floors", ()))
     if fl and spec["state"] == "node" and spec["odometry"]:
         pick("odometry_floor", "odometry_floor_fit", fl,
-             lambda f: make_filter(ga, cfg, fm, spec, field_bsd, sigma,
+             lambda f: make_filter(ga, cfg, fm, spec, model, field_bsd, sigma,
                                    heading=out["heading_sigma_deg"], floor=f))
     adv = [tuple(a) for a in getattr(cfg, "advances", ())]
     if adv and spec["state"] == "node":
         pick("advance", "advance_fit", adv, lambda a: make_filter(
-            ga, cfg, fm, spec, field_bsd, sigma, heading=out["heading_sigma_deg"], advance=a,
+            ga, cfg, fm, spec, model, field_bsd, sigma, heading=out["heading_sigma_deg"], advance=a,
             floor=out["odometry_floor"]))
     return out
 
@@ -150,3 +156,44 @@ def motion_rule(cfg: Any) -> str | None:
     return (f"after the odometry sigma, before the temperature, one after the other on the "
             f"first {cfg.n_temp} tuning routes with the untempered model, each given the "
             "earlier choices, by the temperature's rule: " + "; then ".join(parts))
+
+
+def choose_temperature(score: Any, temps: tuple[float, ...], widen: bool = False,
+                       max_widen: int = 8) -> tuple[float, list[dict[str, Any]]]:
+    """The temperature of best rank ``score(t) -> (rank, row)`` over the grid ``temps``
+    (ties: the first listed), and every try. One temperature: it, untried. ``widen``: while
+    the best lies at the grid's top (bottom) edge, the next value out (x sqrt 2, / sqrt 2) is
+    tried too, at most ``max_widen`` each way, so that the choice is never an edge the grid
+    imposed (a best at the last widened value is reported as such: ``edge`` in its row)."""
+    if len(temps) <= 1:
+        return float(temps[0]), []
+    tries: list[dict[str, Any]] = []
+    best_t, best_rank = None, None
+    tried: dict[float, Any] = {}
+
+    def attempt(t: float) -> None:
+        nonlocal best_t, best_rank
+        rank, row = score(t)
+        tried[t] = rank
+        tries.append({"temperature": t, **row})
+        if best_rank is None or rank > best_rank:
+            best_t, best_rank = t, rank
+
+    for t in temps:
+        attempt(float(t))
+    if widen:
+        step = 2 ** 0.5
+        for _ in range(max_widen):
+            lo, hi = min(tried), max(tried)
+            if best_t == hi:
+                attempt(round(hi * step, 4))
+            elif best_t == lo:
+                attempt(round(lo / step, 4))
+            else:
+                break
+        lo, hi = min(tried), max(tried)
+        if best_t in (lo, hi):
+            for r in tries:
+                if r["temperature"] == best_t:
+                    r["edge"] = True
+    return float(best_t), tries

@@ -1,14 +1,16 @@
-"""Forward filters whose observation term comes from a learned error model
+"""Dense forward filters whose observation term comes from a learned error model
 (``bsdpipe.localise.beyond.calibration``): per-node log-likelihoods, or the Markov error
 chain's per-move pair table. They reuse the forward filter's states and moves
 (``ForwardFilter``: directed nodes; ``EdgeFilter``: positions along the edges) and replace only
 the per-step weighting; ``run_filter`` runs one over many routes' captures.
+
+The test reference of the fast engine's calibrated filters
+(``bsdpipe.localise.beyond.fastcalibrated``), which the drivers run: the tests compare the two.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,6 +21,7 @@ from bsdpipe.core.progress import Progress
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import motion as mot
 from bsdpipe.localise.beyond.edge import EdgeFilter
+from bsdpipe.localise.beyond.fastcalibrated import FilterRun, correct_locations  # noqa: F401
 from bsdpipe.localise.beyond.hmm import ForwardFilter, Observation
 from bsdpipe.store.graph_io import GraphArrays
 
@@ -188,15 +191,6 @@ class EdgeLikelihoodFilter(EdgeFilter):
         return new / z, False
 
 
-@dataclass
-class FilterRun:
-    conf: np.ndarray  # (R, W)
-    location: np.ndarray
-    node: np.ndarray
-    resets: int
-    seconds: float
-
-
 def run_filter(ff: LikelihoodFilter, model: cal.ErrorModel, caps: mot.Captures,
                est: np.ndarray, odometry: bool, desc: str = "",
                show_progress: bool = False) -> FilterRun:
@@ -237,17 +231,3 @@ def run_filter(ff: LikelihoodFilter, model: cal.ErrorModel, caps: mot.Captures,
     if prog is not None:
         prog.close()
     return FilterRun(conf, loc, node, resets, time.perf_counter() - t0)
-
-
-def correct_locations(ga: GraphArrays, location: np.ndarray, caps: mot.Captures,
-                      radius_m: float) -> np.ndarray:
-    """(R, W) the best location is the capture's location (radius 0) or within radius_m of
-    it (of the capture's own position, off-location): ``runner.correct_locations`` of the
-    captures."""
-    from bsdpipe.localise.beyond.runner import correct_locations as at_positions
-
-    nodes = caps.nodes
-    if radius_m <= 0:
-        return at_positions(ga, location, nodes, None, 0.0)
-    xy = caps.xy if caps.xy is not None else ga.loc_xy[ga.node_location[np.clip(nodes, 0, None)]]
-    return at_positions(ga, location, nodes, xy, radius_m)

@@ -29,14 +29,16 @@ class FastEdgeFilter(FastFilter):
     5 sigma, with its log weight, length and heading change). A step touches only the moves
     of the stored states within 5 sigma of the observed distance (the dense filter's window);
     the first capture is uniform over all positions. Needs every capture's travelled distance
-    and heading change, as the dense one does."""
+    and heading change, as the dense one does. ``state_codes`` (S,): the code each position is
+    scored against (default: its nearest node's; the map's BSD field for ``hmm+field``)."""
 
     WINDOW_SIGMAS = 5.0
 
     def __init__(self, ga: GraphArrays, model: ObservationModel | None = None,
                  ecfg=None, prune_mass: float = 1e-6, viterbi_beam_nats: float = 30.0,
-                 emission: CodeEmission | None = None):
+                 emission: CodeEmission | None = None, state_codes: np.ndarray | None = None):
         self.ecfg = ecfg or EdgeFilterConfig()
+        self._state_codes = state_codes
         super().__init__(ga, model, FastFilterConfig(
             heading=HeadingChangeModel(self.ecfg.heading_sigma_deg, self.ecfg.motion_floor),
             odometry=OdometryModel(self.ecfg.distance_sigma_m), prune_mass=prune_mass,
@@ -69,6 +71,12 @@ class FastEdgeFilter(FastFilter):
         self.node_of_state = d.node_of_state.astype(np.int64)
         self.loc_of_state = d.loc_of_state.astype(np.int64)
         self.code_of_state = self.emission.codes[self.node_of_state]
+        if self._state_codes is not None:
+            sc = np.asarray(self._state_codes, dtype=np.int64)
+            if sc.shape != (self.S,):
+                raise InputError(f"edge filter: {sc.size} position codes for {self.S} "
+                                 "positions (another bin size or graph?).")
+            self.code_of_state = sc
         self._built_to = d._built_to
         for name, fill, dt in (("_acc", 0.0, np.float64), ("_vacc", -np.inf, np.float64),
                                ("_vbp", 0, np.int64), ("_vmid", 1 << 62, np.int64),

@@ -20,7 +20,11 @@ advancing 0, 1 or 2 nodes with probabilities ``advance``, transitions ``uniform`
   change with noise ``sqrt(2) sigma``.
 - :class:`OdometryModel`: the travelled distance (step counter x step length, or wheel
   odometry) against the move's length, Gaussian with ``sqrt(sigma_m^2 + (rel d)^2)``
-  (absolute and step-length, i.e. proportional, noise).
+  (absolute and step-length, i.e. proportional, noise), plus ``floor`` (a wider tail).
+- An emission with a ``pair`` table (:class:`bsdpipe.localise.beyond.fastcalibrated.ErrorEmission`:
+  the Markov chain of classifier errors) scores capture t by the codes of the move's two
+  states, ``P(est_t | true_t, est_(t-1) XOR true_(t-1))``, in place of the per-node term;
+  the first capture (and a restart) by the per-node term.
 
 The posterior after a step is ``alpha'(t) = lik(obs | t) sum_s alpha(s) w(s -> t | obs)``,
 normalised; ``log z`` (the normaliser) is returned as the dense filter does.
@@ -76,6 +80,7 @@ from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
 
+_NO_PAIR = np.ones((1, 1))  # the kernels' placeholder when there is no pair emission
 
 
 # ---------------------------------------------------------------------------------------
@@ -123,11 +128,14 @@ class OdometryModel:
 
     sigma_m: float = 4.0
     rel: float = 0.0
+    floor: float = 0.0  # added to the Gaussian (a wider tail)
 
     def __post_init__(self) -> None:
         if not self.sigma_m > 0 or self.rel < 0:
             raise ConfigError(f"odometry model: need sigma_m > 0 and rel >= 0, got "
                               f"{self.sigma_m}, {self.rel}.")
+        if not 0 <= self.floor < 1:
+            raise ConfigError(f"odometry model: floor must be in [0, 1), got {self.floor}.")
 
     def sigma(self, d: float) -> float:
         return math.sqrt(self.sigma_m ** 2 + (self.rel * d) ** 2)
@@ -178,6 +186,12 @@ class CodeEmission:
     @property
     def n_codes(self) -> int:
         return int(self.table.shape[0])
+
+    def pair(self, prev: Observation, obs: Observation) -> np.ndarray | None:
+        """(K, K) likelihood of ``obs`` over (code of the previous capture's state, code of
+        this one's) given the previous observation ``prev``; None: the per-code term alone
+        (independent captures)."""
+        return None
 
     def lik(self, obs: Observation) -> np.ndarray:
         """(K,) P(obs | true code)."""
@@ -287,10 +301,7 @@ class FastFilterConfig:
         elif fc.motion == "heading":
             heading = HeadingChangeModel(fc.heading_sigma_deg, fc.motion_floor)
         if fc.distance_sigma_m > 0:
-            if fc.distance_floor > 0:
-                raise ConfigError("fast filter: an odometry floor (distance_floor) is not "
-                                  "supported; use the calibrated LikelihoodFilter.")
-            odo = OdometryModel(fc.distance_sigma_m)
+            odo = OdometryModel(fc.distance_sigma_m, floor=fc.distance_floor)
         return cls(advance=fc.advance, transition=fc.transition, turn=turn, heading=heading,
                    odometry=odo, prune_mass=prune_mass, viterbi_beam_nats=viterbi_beam_nats,
                    localise_threshold=fc.localise_threshold,
@@ -384,15 +395,12 @@ class FastFilter:
     def _flags(mp: np.ndarray) -> tuple[int, bool, bool]:
         return int(mp[0]), bool(mp[3] != 0.0), bool(mp[7] != 0.0)
 
-    def _fwd_kernel(self, mp: np.ndarray):
-        return forward_kernel_for(self._flags(mp))
-
     def _vit_kernel(self, mp: np.ndarray):
         return viterbi_kernel_for(self._flags(mp))
 
     def _motion_params(self, obs: Observation) -> np.ndarray:
         c = self.cfg
-        mp = np.zeros(11)
+        mp = np.zeros(12)
         if c.turn is not None:
             log_floor = math.log(c.turn.floor) if c.turn.floor > 0 else -np.inf
             if c.turn.kind == "signed":
@@ -421,6 +429,7 @@ class FastFilter:
             d = float(obs.distance_m)
             if np.isfinite(d):
                 mp[7:10] = (1.0, d, 1.0 / c.odometry.sigma(d))
+                mp[11] = c.odometry.floor
         return mp
 
     # -- forward filter ----------------------------------------------------------------
@@ -464,14 +473,23 @@ class FastFilter:
             return Belief(idx[:0], mass[:0], 1.0)
         return Belief(idx[:k], mass[:k] / kept, pruned=(total - kept) / total if total else 0.0)
 
-    def step(self, b: Belief, obs: Observation) -> tuple[Belief, float]:
+    def step(self, b: Belief, obs: Observation, prev: Observation | None = None
+             ) -> tuple[Belief, float]:
         """One capture: (normalised sparse posterior, log normaliser); -inf when every
-        hypothesis is eliminated (the Belief is then empty)."""
+        hypothesis is eliminated (the Belief is then empty). ``prev``: the previous capture's
+        observation, which an emission with a pair table (the Markov error chain) needs."""
         mp = self._motion_params(obs)
-        lik = np.ascontiguousarray(self.emission.lik(obs), dtype=np.float64)
-        n, z = self._fwd_kernel(mp)(b.idx, b.mass, self.ptr, self.to, self.logw, self.change,
-                               self.sign, self.length, self.code_of_state, lik, mp, self._acc,
-                               self._seen, self._out_idx, self._out_val)
+        pair = None if prev is None else self.emission.pair(prev, obs)
+        if pair is None:
+            lik = np.ascontiguousarray(self.emission.lik(obs), dtype=np.float64)
+            pt = _NO_PAIR
+        else:
+            lik = np.ones(self.emission.n_codes)
+            pt = np.ascontiguousarray(pair, dtype=np.float64)
+        n, z = forward_kernel_for(self._flags(mp), pair is not None)(
+            b.idx, b.mass, self.ptr, self.to, self.logw, self.change, self.sign, self.length,
+            self.code_of_state, lik, mp, self._acc, self._seen, self._out_idx, self._out_val,
+            pt)
         idx = self._out_idx[:n].copy()
         val = self._out_val[:n].copy()
         c = self._compass(obs, self.node_of_state[idx])
@@ -519,7 +537,7 @@ class FastFilter:
         for i in range(n):
             if i:
                 t0 = time.perf_counter()
-                nb_, lz = self.step(b, observations[i])
+                nb_, lz = self.step(b, observations[i], observations[i - 1])
                 if not np.isfinite(lz):  # every hypothesis eliminated: start again
                     resets += 1
                     nb_ = self.initial(observations[i])
@@ -555,6 +573,9 @@ class FastFilter:
         n = len(observations)
         if n == 0:
             return []
+        if n > 1 and self.emission.pair(observations[0], observations[1]) is not None:
+            raise InputError("Viterbi paths: the Markov error-pair emission scores moves, not "
+                             "states; the max-product paths take a per-node emission.")
         beam = self.cfg.viterbi_beam_nats
         idx, delta = self._viterbi_start(observations[0])
         cap = max(4 * idx.size, 1024)

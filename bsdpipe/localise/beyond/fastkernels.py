@@ -23,19 +23,26 @@ N_BANDS = 512
 # motion parameter vector (float64, FastFilter._motion_params): [0] turn mode (0 none,
 # 1 signed, 2 binary), [1] observed class, [2] log floor, [3] heading on, [4] observed change,
 # [5] 1 / sigma, [6] floor, [7] odometry on, [8] observed distance, [9] 1 / sigma,
-# [10] odometry window in sigmas (0: none)
+# [10] odometry window in sigmas (0: none), [11] odometry floor (added to the Gaussian)
+#
+# The Markov error-pair emission (``pair`` (K, K), indexed [code of the source state, code of
+# the destination state]) weights each move by the pair of codes it joins; without it the
+# kernels take a (1, 1) placeholder and the per-code likelihood alone.
 
 
 @nb.njit(cache=True, inline="always")
 def _move_logw(m, logw, change, sign, length, mode, osign, lfloor, hon, oh, ish, fh, odo, od,
-               isd, wz):
+               isd, wz, fo):
     """Log weight of move m under the motion models (-inf: impossible)."""
     lw = logw[m]
     if odo:  # first: a move outside the odometry window costs nothing more
         z = (length[m] - od) * isd
         if wz > 0.0 and (z < -wz or z >= wz):
             return -np.inf
-        lw -= 0.5 * z * z
+        if fo > 0.0:
+            lw += math.log(math.exp(-0.5 * z * z) + fo)
+        else:
+            lw -= 0.5 * z * z
     if mode != 0:
         s = sign[m]
         if mode == 1:
@@ -92,34 +99,39 @@ def _move_range(ptr, length, s, odo, od, isd, wz):
 def _unpack(mp):
     """Motion parameters as scalars (kept out of the arrays the kernels write)."""
     return (int(mp[0]), int(mp[1]), mp[2], mp[3] != 0.0, mp[4], mp[5], mp[6], mp[7] != 0.0,
-            mp[8], mp[9], mp[10])
+            mp[8], mp[9], mp[10], mp[11])
 
 
 @nb.njit(cache=True, inline="always")
 def _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                  mp, acc, seen, out_idx, out_mass, mode, hon, odo):
-    """Sum-product step over the stored states (``act`` ascending).
+                  mp, acc, seen, out_idx, out_mass, pair, mode, hon, odo, pon):
+    """Sum-product step over the stored states (``act`` ascending); with ``pon`` each move
+    also weighted by ``pair[code of its source, code of its destination]``.
 
     ``acc`` (S,) zeros and ``seen`` (S,) False on entry and on return. With many stored
     states the destinations are read back by one scan of ``acc`` (dense mode), else from the
     list of touched states, sorted. Returns (n_out, z); out_idx ascending."""
     S = acc.size
     dense = act.size * 64 > S
-    _m, osign, lfloor, _h, oh, ish, fh, _o, od, isd, wz = _unpack(mp)
+    _m, osign, lfloor, _h, oh, ish, fh, _o, od, isd, wz, fo = _unpack(mp)
     n_out = 0
     for i in range(act.size):
         a = mass[i]
         if a == 0.0:
             continue
         s = act[i]
+        cs = code_of_state[s]
         m0, m1 = _move_range(ptr, length, s, odo, od, isd, wz)
         for m in range(m0, m1):
             lw = _move_logw(m, logw, change, sign, length, mode, osign, lfloor, hon, oh, ish,
-                            fh, odo, od, isd, wz)
+                            fh, odo, od, isd, wz, fo)
             if lw == -np.inf:
                 continue
             t = to[m]
-            acc[t] += a * math.exp(lw)
+            if pon:
+                acc[t] += a * math.exp(lw) * pair[cs, code_of_state[t]]
+            else:
+                acc[t] += a * math.exp(lw)
             if not dense and not seen[t]:
                 seen[t] = True
                 out_idx[n_out] = t
@@ -217,7 +229,7 @@ def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code
     out_bp: the slot (index into act) of the best predecessor. Returns n_out (ascending)."""
     S = acc.size
     dense = act.size * 64 > S
-    _m, osign, lfloor, _h, oh, ish, fh, _o, od, isd, wz = _unpack(mp)
+    _m, osign, lfloor, _h, oh, ish, fh, _o, od, isd, wz, fo = _unpack(mp)
     n_out = 0
     for i in range(act.size):
         d = delta[i]
@@ -225,7 +237,7 @@ def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code
         m0, m1 = _move_range(ptr, length, s, odo, od, isd, wz)
         for m in range(m0, m1):
             lw = _move_logw(m, logw, change, sign, length, mode, osign, lfloor, hon, oh, ish,
-                            fh, odo, od, isd, wz)
+                            fh, odo, od, isd, wz, fo)
             if lw == -np.inf:
                 continue
             c = d + lw
@@ -259,38 +271,59 @@ def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code
 # away: ~3x faster per move); ``_generic`` takes them at run time.
 @nb.njit(cache=True)
 def forward_generic(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                     mp, acc, seen, out_idx, out_mass):
+                     mp, acc, seen, out_idx, out_mass, pair):
     u = _unpack(mp)
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, u[0], u[3], u[7])
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, u[0], u[3], u[7],
+                         pair.shape[0] > 1)
 
 
 @nb.njit(cache=True)
 def forward_none(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                  mp, acc, seen, out_idx, out_mass):
+                 mp, acc, seen, out_idx, out_mass, pair):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, 0, False, False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, False, False,
+                         False)
 
 
 @nb.njit(cache=True)
 def forward_signed(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                    mp, acc, seen, out_idx, out_mass):
+                   mp, acc, seen, out_idx, out_mass, pair):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, 1, False, False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 1, False, False,
+                         False)
 
 
 @nb.njit(cache=True)
 def forward_heading(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                     mp, acc, seen, out_idx, out_mass):
+                    mp, acc, seen, out_idx, out_mass, pair):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, 0, True, False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, False,
+                         False)
 
 
 @nb.njit(cache=True)
-def forward_heading_odo(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass):
+def forward_heading_odo(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+                        mp, acc, seen, out_idx, out_mass, pair):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, 0, True, True)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, True,
+                         False)
+
+
+@nb.njit(cache=True)
+def forward_heading_pair(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+                         mp, acc, seen, out_idx, out_mass, pair):
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, False,
+                         True)
+
+
+@nb.njit(cache=True)
+def forward_heading_odo_pair(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+                             mp, acc, seen, out_idx, out_mass, pair):
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, True,
+                         True)
 
 
 @nb.njit(cache=True)
@@ -319,9 +352,12 @@ def viterbi_heading_odo(act, delta, ptr, to, logw, change, sign, length, move_id
                          out_delta, out_bp, 0, True, True)
 
 
-# (turn mode, heading on, odometry on) -> specialised kernels; others use the generic ones
-FORWARD = {(0, False, False): forward_none, (1, False, False): forward_signed,
-            (0, True, False): forward_heading, (0, True, True): forward_heading_odo}
+# (turn mode, heading on, odometry on, pair emission on) -> specialised kernels; others use
+# the generic one
+FORWARD = {(0, False, False, False): forward_none, (1, False, False, False): forward_signed,
+           (0, True, False, False): forward_heading, (0, True, True, False): forward_heading_odo,
+           (0, True, False, True): forward_heading_pair,
+           (0, True, True, True): forward_heading_odo_pair}
 VITERBI = {(0, True, False): viterbi_heading, (0, True, True): viterbi_heading_odo}
 
 
@@ -435,9 +471,9 @@ def margin_kernel(idx, delta, b, loc_of_state):
 
 
 
-def forward_kernel_for(flags: tuple[int, bool, bool]):
-    """The sum-product kernel for (turn mode, heading on, odometry on)."""
-    return FORWARD.get(flags, forward_generic)
+def forward_kernel_for(flags: tuple[int, bool, bool], pair: bool = False):
+    """The sum-product kernel for (turn mode, heading on, odometry on) and the pair emission."""
+    return FORWARD.get((*flags, bool(pair)), forward_generic)
 
 
 def viterbi_kernel_for(flags: tuple[int, bool, bool]):

@@ -174,11 +174,11 @@ class Background:
         mp = self.ff._motion_params(obs)  # the filter's own parameters
         mode, osign, lfloor = int(mp[0]), int(mp[1]), mp[2]
         hon, oh, ish, fh = mp[3] != 0.0, mp[4], mp[5], mp[6]
-        odo, od, isd, wz = mp[7] != 0.0, mp[8], mp[9], mp[10]
+        odo, od, isd, wz, fo = mp[7] != 0.0, mp[8], mp[9], mp[10], mp[11]
         lw = np.zeros(self.change.size)
         if odo:
             z = (self.length - od) * isd
-            lw -= 0.5 * z * z
+            lw += np.log(np.exp(-0.5 * z * z) + fo) if fo > 0 else -0.5 * z * z
             if wz > 0:
                 lw[(z < -wz) | (z >= wz)] = -np.inf
         if mode == 1:

@@ -51,12 +51,11 @@ from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.methods import EXTENDED_METHODS, method_spec
 from bsdpipe.core.progress import Progress
-from bsdpipe.localise.beyond.edge import EdgeFilter, EdgeFilterConfig
+from bsdpipe.localise.beyond.edge import EdgeFilterConfig
 from bsdpipe.localise.beyond.fastedge import FastEdgeFilter
-from bsdpipe.localise.beyond.fastfilter import fast_filter_for
+from bsdpipe.localise.beyond.fastfilter import FastFilter, fast_filter_for
 from bsdpipe.localise.beyond.hmm import (
     FilterConfig,
-    ForwardFilter,
     Observation,
     Trace,
 )
@@ -108,7 +107,7 @@ class ExtendedContext:
         self.cfg = cfg or ExtendedConfig()
         self.version = version
         self._tables = dict(tables or {})
-        self._filters: dict[str, ForwardFilter] = {}
+        self._filters: dict[str, Any] = {}
         self.terms = model.terms()
 
     def with_model(self, model: ObservationModel, cfg: ExtendedConfig | None = None
@@ -135,7 +134,7 @@ class ExtendedContext:
             self._tables[n] = warehouse_table(self.version, n, self.ga)
         return self._tables[n]
 
-    def edge_filter(self, field: bool = False) -> EdgeFilter:
+    def edge_filter(self, field: bool = False) -> FastEdgeFilter:
         """``hmm+edge``'s filter (cached): sub-node positions along directed edges; with
         ``field`` (``hmm+field``) a capture is scored against the map's BSD at the
         sub-position itself (``bsdpipe.stages.bsdfield``) instead of the nearest node's."""
@@ -146,10 +145,7 @@ class ExtendedContext:
                 bin_m=c.edge_bin_m, distance_sigma_m=c.edge_sigma_m,
                 heading_sigma_deg=c.heading_sigma_deg, motion_floor=c.motion_floor,
                 localise_threshold=c.hmm_threshold, localise_radius_m=c.localise_radius_m)
-            if c.filter_engine == "fast" and not field:
-                ef = FastEdgeFilter(self.ga, self.model, ecfg, c.prune_mass, c.viterbi_beam_nats)
-            else:  # the BSD field scores sub-positions on the dense edge filter's states
-                ef = EdgeFilter(self.ga, self.model, ecfg)
+            bsd = None
             if field:
                 bsd = self.edge_bsd
                 if bsd is None:
@@ -159,24 +155,17 @@ class ExtendedContext:
                     from bsdpipe.stages.bsdfield import load_field
 
                     bsd = load_field(self.version, self.ga, c.edge_bin_m)
-                if bsd.shape != ef.bsd_of_state.shape:
-                    raise InputError(f"BSD field: {bsd.shape[0]} values for "
-                                     f"{ef.bsd_of_state.shape[0]} sub-positions (another bin "
-                                     "size or graph?).")
-                ef.bsd_of_state = np.asarray(bsd, dtype=np.intp)
+            ef = FastEdgeFilter(self.ga, self.model, ecfg, c.prune_mass, c.viterbi_beam_nats,
+                                state_codes=bsd)
             self._filters[key] = ef
         return self._filters[key]
 
-    def forward_filter(self, motion: str, odometry: bool = False) -> ForwardFilter:
+    def forward_filter(self, motion: str, odometry: bool = False) -> FastFilter:
         key = f"{motion}+odometry" if odometry else motion
         if key not in self._filters:
             fc = filter_config(self.cfg, motion, odometry)
-            if self.cfg.filter_engine == "fast":
-                self._filters[key] = fast_filter_for(self.ga, self.model, fc,
-                                                     self.cfg.prune_mass,
-                                                     self.cfg.viterbi_beam_nats)
-            else:
-                self._filters[key] = ForwardFilter(self.ga, self.model, fc)
+            self._filters[key] = fast_filter_for(self.ga, self.model, fc, self.cfg.prune_mass,
+                                                 self.cfg.viterbi_beam_nats)
         return self._filters[key]
 
 

@@ -1,0 +1,78 @@
+"""Leave one area out (the ``loao`` preset of the one evaluation driver): everything fitted
+on routes drawn on another area's capture graph, reported on this area's published routes;
+on the two real StreetLearn areas, cut to a few routes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import polars as pl
+import pytest
+
+from bsdpipe.cli import main
+from bsdpipe.core.errors import ConfigError
+from bsdpipe.evaluate import experiment as ex
+
+SL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "streetlearn"
+AREAS = ("wallstreet", "unionsquare")
+
+
+@pytest.fixture(scope="module")
+def two_areas(tmp_path_factory):
+    if not all((SL / f"{a}5k" / "nodes.parquet").is_file() for a in AREAS):
+        pytest.fail(f"{SL} missing: the StreetLearn areas are needed (../shared/data)")
+    root = tmp_path_factory.mktemp("loao")
+    wh = str(root / "wh")
+    for a in AREAS:
+        d = SL / f"{a}5k"
+        assert main(["-q", "graph", "--city", a, "--nodes", str(d / "nodes.parquet"), "--edges",
+                     str(d / "edges.parquet"), "--turn-threshold", "30", "--turn-rule", "gt",
+                     "--warehouse", wh]) == 0
+        assert main(["-q", "routes", "build", "--city", a, "--warehouse", wh]) == 0
+        assert main(["-q", "estimates", "import", "--city", a,
+                     str(d / "estimates" / "resnet18.parquet"), "--name", "resnet18",
+                     "--warehouse", wh]) == 0
+        routes = pl.read_parquet(d / "test_routes.parquet").filter(pl.col("route_id") < 24)
+        routes.write_parquet(root / f"{a}-r24.parquet")
+    return root, wh
+
+
+def test_loao_preset_fits_on_the_other_area(two_areas, capsys):
+    root, wh = two_areas
+    for test, tune in (AREAS, AREAS[::-1]):
+        capsys.readouterr()
+        rc = main(["evaluate", "--preset", "loao", "--city", test, "--warehouse", wh,
+                   "--estimates", "resnet18", "--test-routes", str(root / f"{test}-r24.parquet"),
+                   "--set", f"routes.tune_city={tune}", "--set", "routes.tuning_count=40",
+                   "--set", "assumptions.n_temp=20", "--set", "assumptions.models=markov",
+                   "--json"])
+        out, err = capsys.readouterr()
+        assert rc == 0, err
+        r = json.loads(out)
+        assert r["routes"] == 24 and r["config"]["tune"] == "area"
+        assert r["config"]["tune_city"] == tune and r["config"]["widen_temperatures"]
+        (split,) = r["splits"]
+        assert split["tune_area"] == tune and tune in split["tune_routes"]
+        # the error model's calibration data: the other area's tuning captures
+        assert "40 tuning captures" not in r["models"]["area"]["hmm+heading/markov"]["source"]
+        assert r["models"]["area"]["hmm+heading/markov"]["source"].startswith("1600 tuning")
+        markov = r["results"][1]
+        assert markov["label"] == "hmm+heading/markov"
+        assert markov["within"]["40"]["n"] == 24
+        temps = [t["temperature"] for t in markov["folds"][0]["temperature_fit"]]
+        assert temps[:6] == [0.7, 1.0, 1.4, 2.0, 2.8, 4.0]
+        best = markov["folds"][0]["temperature"]
+        # the chosen temperature is inside the tried range unless widening ran out
+        assert best in temps and (min(temps) < best < max(temps) or len(temps) == 6 + 8 or
+                                  any(t.get("edge") for t in
+                                      markov["folds"][0]["temperature_fit"]))
+
+
+def test_loao_needs_the_other_area():
+    with pytest.raises(ConfigError, match="tune_city"):
+        ex.robust_config(ex.resolve("loao", overrides={
+            "world.estimates": ["resnet18"]}))
+    e = ex.resolve("robust", overrides={"routes.tune_city": "x"})
+    with pytest.raises(ConfigError, match="tune = 'area'"):
+        ex.robust_config(e)
