@@ -319,7 +319,7 @@ def bind_params(query: Query, params: Mapping[str, Any] | None) -> tuple[dict[st
             values[p.name] = _convert(p.name, p.type, given, query.name)
         elif p.required:
             raise InputError(f"analytics query {query.name}: parameter {p.name!r} is required "
-                             f"({p.describe()}); pass --param {p.name}=VALUE.")
+                             f"({p.describe()}); pass `param` {p.name}=VALUE.")
         else:
             values[p.name] = p.default
     seqs = [p for p in query.params if p.type == "bsdseq" and values[p.name] is not None]
@@ -478,7 +478,7 @@ def resolve_version(version: Version | str | Path | None = None, *, warehouse: s
         v.manifest()
         return v
     if city is None:
-        raise InputError("no warehouse version given: pass --city NAME (and --warehouse DIR).")
+        raise InputError("no warehouse version given: pass `city` NAME (and `warehouse` DIR).")
     c = Warehouse(warehouse).city(city)
     if name is None:
         return c.current()
@@ -528,7 +528,7 @@ def _check_estimates(q: Query, shown: dict[str, Any], con: duckdb.DuckDBPyConnec
                 raise InputError(
                     f"analytics query {q.name}: estimates table {shown[p.name]!r} not found in "
                     f"{v.path}/estimates (available: {', '.join(have) or 'none'}); pass one of "
-                    "them, or add a file with --estimates NAME=FILE.parquet.")
+                    "them, or add a file with `estimates` NAME=FILE.parquet.")
 
 
 def _execute(q: Query, con: duckdb.DuckDBPyConnection, bound: dict[str, Any], v: Version) -> pa.Table:

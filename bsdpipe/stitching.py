@@ -48,12 +48,12 @@ def plan_stitch(warehouse: str | Path | Warehouse, city: str, sources: list[str]
                 cols: int | None = None, memory_mb: int = 4096) -> StitchPlan:
     """The build folder of a stitched city (bad input: one ``InputError``, nothing made)."""
     if not sources:
-        raise InputError("--sources: name at least one city of the warehouse, e.g. "
+        raise InputError("`sources`: name at least one city of the warehouse, e.g. "
                          "london,munich,monaco,nyc.")
     if tiles < 1:
-        raise InputError(f"--tiles must be an integer >= 1, got {tiles}.")
+        raise InputError(f"`tiles` must be an integer >= 1, got {tiles}.")
     if cols is not None and cols < 1:
-        raise InputError(f"--cols must be an integer >= 1, got {cols}.")
+        raise InputError(f"`cols` must be an integer >= 1, got {cols}.")
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
     srcs = [(n, wh.current(n)) for n in sources]
     cfg = Config().replace(routes={"memory_mb": memory_mb})

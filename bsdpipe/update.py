@@ -69,12 +69,12 @@ def base_extract(base: Version) -> Path:
     p = Path(rec.get("path") or "")
     if not rec.get("path") or not p.is_file():
         raise InputError(f"{base.path}: its extract {rec.get('path')!r} is gone, so changes "
-                         "cannot be applied to it; pass the extract with --osm-base FILE or "
+                         "cannot be applied to it; pass the extract with `osm_base` FILE or "
                          "run a full build.")
     if rec.get("sha256") and sha256_file(p) != rec["sha256"]:
         raise InputError(f"{p}: changed since {base.name} was built from it (sha256 differs); "
                          "changes apply to the extract a version was built from: pass "
-                         "--osm-base FILE or run a full build.")
+                         "`osm_base` FILE or run a full build.")
     return p
 
 
@@ -105,13 +105,13 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
     (the pass builder over every start node) or ``shards`` (the shard builder, base rows)."""
     given = [x for x in (osc, osm, server) if x]
     if len(given) != 1:
-        raise InputError("give exactly one of --osc FILE(s), --osm NEWER_EXTRACT or --server "
+        raise InputError("give exactly one of `osc` FILE(s), `osm` NEWER_EXTRACT or `server` "
                          "URL: the changes to apply.")
     if routes not in BUILDERS:
         raise InputError(f"routes builder {routes!r}: not one of {', '.join(BUILDERS)}; pass "
                          "one of those.")
     if keep < 1:
-        raise InputError(f"--keep {keep}: keep at least 1 published version.")
+        raise InputError(f"`keep` {keep}: keep at least 1 published version.")
     wh = warehouse if isinstance(warehouse, Warehouse) else Warehouse(warehouse)
     c = wh.city(city)
     with c.lock("build", wait=wait):
@@ -146,7 +146,7 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
                 if seq is None:
                     raise InputError(f"{src}: no replication sequence recorded (no earlier "
                                      "update and none in the extract's header); pass "
-                                     "--sequence N, the server's sequence the extract is at.")
+                                     "`sequence` N, the server's sequence the extract is at.")
                 got = fetch_update(server, int(seq), src, out_dir, max_kb=max_kb)
                 if got is None:
                     out = summary(base, skipped=True)

@@ -158,7 +158,7 @@ def test_localise_cli_runs_an_extended_method(london_small, capsys):
     assert "LOCALISED" in capsys.readouterr().out
     # inputs a method needs but the command lacks: one clear error
     turns = "0" * (LEN - 1)
-    with pytest.raises(InputError, match="needs signed turns.*--headings.*left or right"):
+    with pytest.raises(InputError, match="needs signed turns.*`headings`.*left or right"):
         localise_extended(london_small, "ll+signed", bsd, turns=turns)
     with pytest.raises(InputError, match="needs the travelled distances"):
         localise_extended(london_small, "hmm+odometry", bsd, headings=heads)

@@ -281,7 +281,7 @@ def base_wh(tmp_path):
 def test_replication_update(tmp_path, base_wh, replication_server):
     url, files = replication_server
     wh = base_wh
-    with pytest.raises(InputError, match="--sequence"):
+    with pytest.raises(InputError, match="`sequence`"):
         update_city(wh, CITY, server=url)  # the London extract's header has no sequence
     r = update_city(wh, CITY, server=url, sequence=0)
     rep = r["change_set"]["replication"]

@@ -73,7 +73,7 @@ def test_view_data_follows_the_run(evaluated):
     assert "OpenStreetMap" in d["attribution"]
     with pytest.raises(InputError, match="no evaluation run"):
         view_data(v, "nope")
-    with pytest.raises(InputError, match="--method 'xyz'"):
+    with pytest.raises(InputError, match="`method` 'xyz'"):
         view_data(v, RUN, method="xyz")
 
 

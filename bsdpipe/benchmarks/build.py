@@ -100,7 +100,7 @@ def run_benchmark(city: str, osm: str | Path | None = None, cfg_args: list[str] 
     add_config_args(p)
     cfg = config_from_args(p.parse_args(cfg_args))
     if runs < 1:
-        raise InputError(f"--runs must be >= 1, got {runs}.")
+        raise InputError(f"`runs` must be >= 1, got {runs}.")
     tmp = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="bsdpipe-bench-build-"))
     tmp.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONHASHSEED": "0"}

@@ -139,7 +139,7 @@ def _run(args) -> dict[str, Any]:
 
     cities = [c.strip() for c in args.cities.split(",") if c.strip()]
     if not cities:
-        raise InputError("--cities: give at least one city, e.g. london,vancouver.")
+        raise InputError("`cities`: give at least one city, e.g. london,vancouver.")
     for flag, val, lo in (("--routes", args.routes, 1), ("--steps", args.steps, 2),
                           ("--repeats", args.repeats, 1)):
         if val < lo:
@@ -160,7 +160,7 @@ def _run(args) -> dict[str, Any]:
         except ConfigError:
             bad.append(f)
     if bad:
-        raise InputError(f"--filters: unknown {bad}; choose from {list(FILTERS)} or a "
+        raise InputError(f"`filters`: unknown {bad}; choose from {list(FILTERS)} or a "
                          "`bsd+...` configuration without a prior (bsdpipe cityscale).")
     return run_benchmark(versions, routes=args.routes, steps=args.steps, repeats=args.repeats,
                          q=args.q, seed=args.seed, filters=filters, prune_mass=args.prune_mass)

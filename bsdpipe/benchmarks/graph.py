@@ -58,7 +58,7 @@ def run_benchmark(osm_path: str | Path, service: bool = True, runs: int = 3) -> 
     if runs < 1:
         from bsdpipe.core.errors import InputError
 
-        raise InputError(f"--runs must be >= 1, got {runs}.")
+        raise InputError(f"`runs` must be >= 1, got {runs}.")
     reps = []
     for i in range(runs):
         with tempfile.TemporaryDirectory(prefix="bsdpipe-bench-") as tmp:

@@ -128,10 +128,10 @@ def _run(args) -> dict[str, Any]:
     try:
         tiles = tuple(int(x) for x in args.tiles.split(",") if x.strip())
     except ValueError:
-        raise InputError(f"--tiles {args.tiles!r}: expected comma separated integers, "
+        raise InputError(f"`tiles` {args.tiles!r}: expected comma separated integers, "
                          "e.g. 1,10,50.") from None
     if not tiles or min(tiles) < 1:
-        raise InputError(f"--tiles {args.tiles!r}: tile counts must be integers >= 1.")
+        raise InputError(f"`tiles` {args.tiles!r}: tile counts must be integers >= 1.")
     for flag, val, lo in (("--steps", args.steps, 2), ("--repeats", args.repeats, 1)):
         if val < lo:
             raise InputError(f"{flag} must be an integer >= {lo}, got {val}.")

@@ -154,7 +154,7 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
     from bsdpipe.stages import routes
 
     if runs < 1:
-        raise InputError(f"bench scaleout: --runs must be >= 1, got {runs}.")
+        raise InputError(f"bench scaleout: `runs` must be >= 1, got {runs}.")
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise InputError(f"bench scaleout: unknown mode(s) {bad}; choose from {list(MODES)}.")
@@ -172,7 +172,7 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
     if over:
         cfg = cfg.replace(routes=over)
     if tmp_dir is not None and not Path(tmp_dir).is_dir():
-        raise InputError(f"bench scaleout: --tmp-dir {tmp_dir}: no such folder; pass an existing "
+        raise InputError(f"bench scaleout: `tmp_dir` {tmp_dir}: no such folder; pass an existing "
                          "folder (e.g. /dev/shm to keep disk I/O out of the timings).")
     tmp = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="bsdpipe-bench-scaleout-",
                                                         dir=tmp_dir))

@@ -298,10 +298,10 @@ def _handler(args) -> dict[str, Any]:
     try:
         lengths = [int(x) for x in args.lengths.split(",") if x]
     except ValueError:
-        raise InputError(f"--lengths {args.lengths!r}: expected comma separated integers, "
+        raise InputError(f"`lengths` {args.lengths!r}: expected comma separated integers, "
                          "e.g. 10,20,40.") from None
     if not lengths or min(lengths) < 1:
-        raise InputError(f"--lengths {args.lengths!r}: route lengths must be integers >= 1.")
+        raise InputError(f"`lengths` {args.lengths!r}: route lengths must be integers >= 1.")
     for flag, val, lo in (("--queries", args.queries, 1), ("--bk-queries", args.bk_queries, 0),
                           ("--batch", args.batch, 0), ("-k", args.k, 1),
                           ("--index-batch", args.index_batch, 0),
@@ -309,7 +309,7 @@ def _handler(args) -> dict[str, Any]:
         if val < lo:
             raise InputError(f"{flag} must be an integer >= {lo}, got {val}.")
     if not 0.0 <= args.flip <= 1.0:
-        raise InputError(f"--flip must be a bit flip rate in [0, 1], got {args.flip}.")
+        raise InputError(f"`flip` must be a bit flip rate in [0, 1], got {args.flip}.")
     v = Warehouse(args.warehouse).current(args.city)
     res = run_benchmark(v, lengths, args.queries, args.bk_queries, args.batch, args.k,
                         args.flip, args.seed, peers=not args.no_peers,

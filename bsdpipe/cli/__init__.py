@@ -133,6 +133,29 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def input_flags(msg: str, parser: argparse.ArgumentParser, argv: list[str]) -> str:
+    """A library error names its inputs by key, in backquotes (`` `osm` ``, `` `truth` ``);
+    each key that is an option of the command typed becomes the flag (``--osm``)."""
+    import re
+
+    p = parser
+    words = iter(argv)
+    while True:
+        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            break
+        nxt = next((w for w in words if w in subs[0].choices), None)
+        if nxt is None:
+            break
+        p = subs[0].choices[nxt]
+    flags = {}
+    for a in p._actions:
+        longs = [o for o in a.option_strings if o.startswith("--")]
+        if longs:
+            flags.setdefault(a.dest, longs[0])
+    return re.sub(r"`([a-z][a-z0-9_]*)`", lambda m: flags.get(m.group(1), m.group(0)), msg)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
@@ -147,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = args._handler(args)
     except BsdpipeError as e:
+        e = input_flags(str(e), parser, argv)
         if args.log_format == "json":
             log.error("bsdpipe %s: error: %s", args.command, e)
         else:

@@ -68,17 +68,18 @@ def resolve(args: argparse.Namespace, flags: Sequence[Flag],
 @contextlib.contextmanager
 def flags_in_errors(flags: Sequence[Flag]) -> Iterator[None]:
     """Library errors raised inside name the flags (:func:`flag_names`)."""
-    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.core.errors import BsdpipeError
 
     try:
         yield
-    except ConfigError as e:
-        raise ConfigError(flag_names(str(e), flags)) from None
+    except BsdpipeError as e:
+        raise type(e)(flag_names(str(e), flags)) from None
 
 
 def flag_names(msg: str, flags: Sequence[Flag]) -> str:
     """``experiment.routes.tuning_count must be ...`` -> ``--tune-routes must be ...``."""
+    import re
+
     for flag, _dest, key, _conv in sorted(flags, key=lambda f: -len(f[2])):
-        msg = msg.replace(f"experiment.{key} ", f"{flag} ").replace(f"experiment.{key}:",
-                                                                     f"{flag}:")
+        msg = re.sub(rf"experiment\.{re.escape(key)}(?![\w.])", flag, msg)
     return msg

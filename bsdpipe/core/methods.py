@@ -65,7 +65,7 @@ def check_methods(methods: Sequence[str], what: str = "methods") -> list[str]:
     if bad or not methods:
         raise ConfigError(f"{what}: unknown method(s) {bad or '(none given)'}; known methods: "
                           f"paper {list(PAPER_METHODS)}, extended {list(EXTENDED_METHODS)} "
-                          "(e.g. --methods bsd+turns,ll+signed,hmm+heading).")
+                          "(e.g. `methods` bsd+turns,ll+signed,hmm+heading).")
     return methods
 
 

@@ -103,7 +103,8 @@ def draw_test_routes(index: GraphArrays, n_routes: int, length: int, seed: int,
     else:
         raise InputError(f"test routes: after {max_rounds} rounds {todo.size} of {n_routes} "
                          f"random walks still dead-ended before {length} nodes; the graph has "
-                         "too few long routes (use a shorter --route-len or a larger area).")
+                         "too few long routes (use shorter routes, experiment.routes.length, or a "
+                         "larger area).")
     return TestRoutes(np.arange(n_routes, dtype=np.int64), out,
                       np.full(n_routes, length, np.int32), source=f"drawn(seed={seed})")
 
@@ -227,8 +228,8 @@ def estimates_path(version: Version, name: str) -> Path:
         have = artifacts.available(version, "estimates")
         raise InputError(f"estimates {name!r}: no such table for city "
                          f"{artifacts.city_of(version).name!r}; available: {have or 'none'} "
-                         "(`bsdpipe classify`, `bsdpipe estimates import`, or drop --estimates "
-                         "to simulate with --q).")
+                         "(`bsdpipe classify`, `bsdpipe estimates import`, or drop "
+                         "experiment.world.estimates to simulate at experiment.world.q).")
     return p
 
 
@@ -346,7 +347,8 @@ def simulated_settings(true_bsd: np.ndarray, cfg: LocaliseConfig, sweep: bool,
         pairs = [(q, q, q) for q in cfg.q_sweep]
         if cfg.q_junction is not None or cfg.q_gap is not None:
             raise ConfigError("a q sweep uses the same q for junction and gap bits; drop "
-                              "--q-junction / --q-gap or the sweep.")
+                              "experiment.world.q_junction / experiment.world.q_gap or the "
+                              "sweep (experiment.world.sweep).")
     else:
         qj, qg = cfg.bit_accuracy()
         pairs = [(cfg.q, qj, qg)]

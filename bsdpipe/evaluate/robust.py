@@ -159,7 +159,7 @@ class RobustConfig:
             raise ConfigError(f"robust: radius_m must be >= 0, got {self.radius_m}.")
         if self.capture == "off" and any(filter_spec(m).get("compass") for m in self.methods):
             raise ConfigError("robust: off-location captures carry no compass readings; "
-                              "drop the compass method or use --capture on.")
+                              "drop the compass method or capture on them (experiment.world.captures: on).")
         if not self.temperatures or min(self.temperatures) <= 0:
             raise ConfigError(f"robust: temperatures must be > 0, got {self.temperatures}.")
         if self.odometry_sigmas and min(self.odometry_sigmas) <= 0:
@@ -324,23 +324,25 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
         # a map's graph with a per-node table (e.g. a classifier on rendered views of every
         # node): routes drawn and captured as in the simulated case, the table's estimates
         if cfg.capture == "off":
-            raise InputError("--capture off simulates captures between the map's locations; "
-                             "an estimates table holds one estimate per node.")
+            raise InputError("experiment.world.captures: off simulates captures between the map's "
+                             "locations; an estimates table holds one estimate per node.")
         est_by_node = load_estimates(version, estimates, ga).astype(np.int64)
         splits = simulated_splits(version, ga, cfg, est_by_node, estimates)
         q_assumed = cfg.q
     elif estimates is not None:
         if cfg.capture == "off":
-            raise InputError("--capture off simulates captures between the map's locations; "
-                             "an estimates table belongs to its published routes' nodes.")
+            raise InputError("experiment.world.captures: off simulates captures between the map's "
+                             "locations; an estimates table belongs to its published routes' "
+                             "nodes.")
         # published routes of a capture graph: every capture IS a node and consecutive
         # captures are joined by an edge (that is what the edge table says), so the filter
         # advances exactly one node per capture; its noise assumptions stay its own
         fm = replace(fm, advance=(0.0, 1.0, 0.0), name=f"{fm.name}, one node per capture")
         sim = replace(sim, advance=(0.0, 1.0, 0.0), name=f"{sim.name}, the published routes")
         if test_routes is None:
-            raise InputError("--estimates: pass the published test routes (--test-routes FILE) "
-                             "the estimates are to be evaluated on.")
+            raise InputError("experiment.world.estimates: give the published test routes "
+                             "(experiment.routes.published) the estimates are to be evaluated "
+                             "on.")
         index = ga
         routes = (validate_test_routes(test_routes, index, cfg.width)
                   if hasattr(test_routes, "columns") else
@@ -360,8 +362,9 @@ def evaluate_area(version: Any, cfg: RobustConfig | None = None, estimates: str 
         q_assumed = cfg.q
     else:
         if test_routes is not None:
-            raise InputError("--test-routes needs --estimates (a table of real estimates); "
-                             "without one, routes are drawn and estimates simulated at --q.")
+            raise InputError("experiment.routes.published needs experiment.world.estimates (a "
+                             "table of real estimates); without one, routes are drawn and "
+                             "estimates simulated at experiment.world.q.")
         splits = simulated_splits(version, ga, cfg)
         q_assumed = cfg.q
     results = [_run_split(ga, s, cfg, fm, q_assumed, show_progress, field_bsd)

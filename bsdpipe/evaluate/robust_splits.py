@@ -102,7 +102,7 @@ def simulated_splits(version: Any, ga: GraphArrays, cfg: Any,
                 raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on "
                                  f"the drawn test or tuning routes (e.g. {bad[:5].tolist()}); "
                                  "estimate every node of the graph (e.g. `bsdpipe render` "
-                                 "without --n, then `bsdpipe classify`).")
+                                 "of every node, then `bsdpipe classify`).")
             return e.astype(np.uint8)
         true = caps.true_bsd if caps.true_bsd is not None else route_true(ga, caps)
         e = simulate_estimates(true, cfg.q, cfg.q, flip_uniforms(caps.nodes.shape, s))

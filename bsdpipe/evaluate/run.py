@@ -173,7 +173,7 @@ def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.
     if test_routes is None:
         if cfg.route_len > max_len:
             raise ConfigError(f"localise.route_len = {cfg.route_len} exceeds the warehouse's "
-                              f"longest routes (M = {max_len}); rebuild with --max-len "
+                              f"longest routes (M = {max_len}); rebuild with [routes] max_len = "
                               f"{cfg.route_len} or evaluate shorter routes.")
         routes = draw_test_routes(index, cfg.n_routes, cfg.route_len, cfg.seed)
     elif isinstance(test_routes, pl.DataFrame):
@@ -183,8 +183,8 @@ def prepare(version: Version, cfg: LocaliseConfig, test_routes: str | Path | pl.
     true = np.where(routes.nodes >= 0, index.bsd[np.clip(routes.nodes, 0, None)], 0)
     if estimates is not None:
         if sweep:
-            raise ConfigError("--q-sweep simulates estimates; it cannot be combined with "
-                              "--estimates (a table has one accuracy).")
+            raise ConfigError("experiment.world.sweep simulates estimates; it cannot be combined "
+                              "with experiment.world.estimates (a table has one accuracy).")
         est_by_node = load_estimates(version, estimates, index)
         est = estimates_for_routes(est_by_node, routes, name=f"estimates {estimates!r}")
         qj, qg = cfg.bit_accuracy()

@@ -41,11 +41,11 @@ def export_layer(version: Version, layer: str, fmt: str, out: str | Path | None 
     """Write one layer; returns {layer, format, out, rows (or nodes/edges), bytes, attribution}."""
     problems = []
     if layer not in LAYERS:
-        problems.append(f"--layer {layer!r}: unknown; use one of {', '.join(LAYERS)}")
+        problems.append(f"`layer` {layer!r}: unknown; use one of {', '.join(LAYERS)}")
     if fmt not in FORMATS:
-        problems.append(f"--format {fmt!r}: unknown; use one of {', '.join(FORMATS)}")
+        problems.append(f"`format` {fmt!r}: unknown; use one of {', '.join(FORMATS)}")
     if fmt == "graphml" and layer not in ("nodes", "edges"):
-        problems.append(f"--format graphml writes the directed node graph: use --layer nodes "
+        problems.append(f"`format` graphml writes the directed node graph: use `layer` nodes "
                         f"(or edges), not {layer!r}")
     if problems:
         raise InputError("; ".join(problems) + ".")
@@ -53,7 +53,7 @@ def export_layer(version: Version, layer: str, fmt: str, out: str | Path | None 
     credit, lic = parquet_meta.attribution_of(manifest)
     out = Path(out) if out is not None else default_out(version, layer, fmt)
     if out.is_dir():
-        raise InputError(f"--out {out}: is a folder; give a file name "
+        raise InputError(f"`out` {out}: is a folder; give a file name "
                          f"(e.g. {out / (layer + SUFFIX[fmt])}).")
     out.parent.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {"layer": layer, "format": fmt, "out": str(out),

@@ -138,7 +138,7 @@ def write_gpkg(table: pa.Table, out: Path, name: str, meta: dict[str, str]) -> N
     try:
         import pyogrio
     except ImportError:  # pragma: no cover - a dependency of the package
-        raise InputError("--format gpkg needs pyogrio: `pip install pyogrio`.") from None
+        raise InputError("`format` gpkg needs pyogrio: `pip install pyogrio`.") from None
     t = _plain_columns(table)
     types = geometry_types(_geoms(t))
     gtype = types[0] if len(types) == 1 else ("MultiPolygon" if set(types) <= {

@@ -183,11 +183,11 @@ def routes_sample_layer(version: Version, length: int = 10, n: int = 100, seed: 
     info = routes_info(version)
     have = sorted(int(k) for k in info["lengths"])
     if length not in have:
-        raise InputError(f"--length {length}: {version.path} has routes of lengths "
+        raise InputError(f"`length` {length}: {version.path} has routes of lengths "
                          f"{have[0]}..{have[-1]}; pick one of those." if have else
                          f"{version.path}: the routes stage has no routes.")
     if n < 1:
-        raise InputError(f"--n {n}: the sample needs at least one route.")
+        raise InputError(f"`n` {n}: the sample needs at least one route.")
     t = routes_table(version, length)
     rng = np.random.default_rng(seed)
     k = min(n, t.num_rows)
@@ -230,7 +230,7 @@ def layer_table(version: Version, layer: str, **opts: Any) -> pa.Table:
            "roads": roads_layer, "buildings": buildings_layer,
            "routes-sample": routes_sample_layer}
     if layer not in fns:
-        raise InputError(f"--layer {layer!r}: unknown layer; use one of {', '.join(LAYERS)}.")
+        raise InputError(f"`layer` {layer!r}: unknown layer; use one of {', '.join(LAYERS)}.")
     if layer != "routes-sample" and opts:
-        raise InputError(f"--layer {layer}: options {sorted(opts)} apply to routes-sample only.")
+        raise InputError(f"`layer` {layer}: options {sorted(opts)} apply to routes-sample only.")
     return fns[layer](version, **opts)

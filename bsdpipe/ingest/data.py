@@ -117,7 +117,7 @@ def locate_extract(city_or_path: str | Path | None = None, *, osm: str | Path | 
         return ex if entry is not None or city is None else Extract(**{**vars(ex), "city": city})
     if city is None:
         raise InputError("no city and no extract path given; pass a registry city name "
-                         "(`bsdpipe cities list`) or --osm FILE.")
+                         "(`bsdpipe cities list`) or `osm` FILE.")
     entry = (registry or load_registry()).get(city)
 
     local, searched = find_local(entry)
@@ -129,7 +129,7 @@ def locate_extract(city_or_path: str | Path | None = None, *, osm: str | Path | 
         raise InputError(
             f"city {entry.name!r}: extract {entry.source.file!r} not found (searched "
             f"{', '.join(searched)}) and the registry gives no url or overpass source to download "
-            "it from; set $BSDPIPE_DATA to the folder holding it, or pass --osm FILE."
+            "it from; set $BSDPIPE_DATA to the folder holding it, or pass `osm` FILE."
         )
     if not refresh:
         cached = cached_extract(entry)
@@ -139,7 +139,7 @@ def locate_extract(city_or_path: str | Path | None = None, *, osm: str | Path | 
         raise InputError(
             f"city {entry.name!r}: no local extract (searched {', '.join(searched) or 'nothing'}) "
             f"and no cached download in {city_cache_dir(entry.name)}; run "
-            f"`bsdpipe cities fetch {entry.name}` (needs the network) or pass --osm FILE."
+            f"`bsdpipe cities fetch {entry.name}` (needs the network) or pass `osm` FILE."
         )
     return fetch(entry, timeout_s=timeout_s)
 
@@ -339,12 +339,12 @@ def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
                 raise NotModified(url) from None
             raise InputError(f"{what}: {url} answered HTTP {e.code} {e.reason}; nothing was "
                              "cached. Retry later (Overpass rate-limits with 429/504), fix the "
-                             "registry's source, or pass --osm FILE.") from None
+                             "registry's source, or pass `osm` FILE.") from None
         except (urllib.error.URLError, OSError) as e:
             reason = getattr(e, "reason", e)
             raise InputError(f"{what}: cannot reach {url} ({reason}); nothing was cached. This "
                              "machine may be offline: set $BSDPIPE_DATA to a folder holding the "
-                             "extract, or pass --osm FILE.") from None
+                             "extract, or pass `osm` FILE.") from None
         with resp:
             if response_headers is not None:
                 response_headers.update({k: v for k in ("ETag", "Last-Modified")
@@ -361,7 +361,7 @@ def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
                         raise InputError(
                             f"{what}: {url} failed after {got} bytes ({type(e).__name__}: {e}); "
                             "the partial file was removed and nothing was cached. Retry, or pass "
-                            "--osm FILE.") from None
+                            "`osm` FILE.") from None
                     if not block:
                         break
                     f.write(block)
@@ -374,7 +374,7 @@ def download(url: str, folder: Path, stem: str, *, body: bytes | None = None,
         if expected_len is not None and got != expected_len:
             raise InputError(
                 f"{what}: {url} closed the connection after {got} of {expected_len} bytes; the "
-                "partial file was removed and nothing was cached. Retry, or pass --osm FILE.")
+                "partial file was removed and nothing was cached. Retry, or pass `osm` FILE.")
         if got == 0:
             raise InputError(f"{what}: {url} sent an empty body; nothing was cached.")
         sha = h.hexdigest()

@@ -175,13 +175,13 @@ def resolve(city: City, osm: str | Path | None = None, bbox: Bbox | None = None,
     from bsdpipe.ingest.registry import load_registry
 
     if preset_name is not None and preset_name not in PRESETS:
-        raise InputError(f"--preset {preset_name!r}: unknown config preset; choose from "
+        raise InputError(f"`preset` {preset_name!r}: unknown config preset; choose from "
                          f"{sorted(PRESETS)}.")
     given_cfg = cfg if cfg is not None else (preset(preset_name) if preset_name else None)
     osm_p = Path(osm).expanduser() if osm is not None else None
     if osm_p is not None and not osm_p.is_file():
-        raise InputError(f"--osm {osm_p}: no such file; pass an existing .osm / .osm.pbf / "
-                         ".osm.bz2 path, or leave --osm out to use the city's recorded or "
+        raise InputError(f"`osm` {osm_p}: no such file; pass an existing .osm / .osm.pbf / "
+                         ".osm.bz2 path, or leave `osm` out to use the city's recorded or "
                          "registry extract.")
     bbox = tuple(float(x) for x in bbox) if bbox is not None else None
     reg = registry if registry is not None else load_registry()
@@ -199,7 +199,7 @@ def resolve(city: City, osm: str | Path | None = None, bbox: Bbox | None = None,
                 f" -- its identity is the registry entry {where}. Leave "
                 f"{'these options' if len(conflicts) > 1 else 'this option'} out to build the "
                 f"registry's identity, or edit {where} (the scheduled rebuild reads it too) "
-                "or build under another city name; --new-identity does not apply to a "
+                "or build under another city name; `new_identity` does not apply to a "
                 "registry city.")
         return want if osm_p is None else Identity(
             want.city, want.origin, osm_p, want.bbox, want.preset, want.overrides, want.cfg,
@@ -222,7 +222,7 @@ def resolve(city: City, osm: str | Path | None = None, bbox: Bbox | None = None,
         raise IdentityError(
             f"city {city.name!r}: {'; '.join(conflicts)} -- the identity recorded in "
             f"{want.where}. Rerun without {'these options' if len(conflicts) > 1 else 'it'} "
-            "to rebuild the recorded identity, or add --new-identity to build (and record) "
+            "to rebuild the recorded identity, or add `new_identity` to build (and record) "
             "the new one.")
     if given_cfg is not None:  # same build sections; keep the given reader sections
         want = Identity(want.city, want.origin, want.osm, want.bbox, want.preset,
@@ -237,15 +237,15 @@ def _conflicts(want: Identity, osm: Path | None, bbox: Bbox | None, cfg: Config 
     if osm is not None:
         ref = registry_file if want.origin == "registry" else want.osm
         if ref is None and want.origin == "registry":
-            out.append(f"--osm {osm} (registry: its extract, not downloaded yet; run "
+            out.append(f"`osm` {osm} (registry: its extract, not downloaded yet; run "
                        f"`bsdpipe cities fetch {want.city}` to compare, or leave --osm out)")
         elif ref is not None and not _same_file(osm, ref):
-            out.append(f"--osm {osm} ({label} {ref})")
+            out.append(f"`osm` {osm} ({label} {ref})")
     if bbox is not None and bbox != want.bbox:
-        out.append(f"--bbox {_fmt_bbox(bbox)} ({label} {_fmt_bbox(want.bbox)})")
+        out.append(f"`bbox` {_fmt_bbox(bbox)} ({label} {_fmt_bbox(want.bbox)})")
     if cfg is not None:
         if preset_name is not None and preset_name != want.preset:
-            out.append(f"--preset {preset_name} ({label} {want.preset})")
+            out.append(f"`preset` {preset_name} ({label} {want.preset})")
         else:
             diff = config_diff(cfg, want.cfg)
             if diff:

@@ -564,7 +564,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
         raise InputError(
             f"OSM file {str(p)!r} has no roads of the selected classes {list(cfg.road_classes)} "
             f"(highway={sorted(cfg.highways)}); pick another extract or add classes "
-            "(e.g. --service).")
+            "(e.g. `service`).")
     data_box = None
     if col.lons:
         data_box = (min(col.lons), min(col.lats), max(col.lons), max(col.lats))
@@ -589,7 +589,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
         raise InputError(
             f"OSM file {str(p)!r}: no roads of the selected classes {list(cfg.road_classes)} "
             f"inside the bbox {tuple(box)} (tunnels excluded); pass a bbox that contains roads, "
-            "or add road classes (e.g. --service).")
+            "or add road classes (e.g. `service`).")
     clip_poly = bbox_polygon_metric(proj, box)
     context = shapely.buffer(clip_poly, cfg.context_m, join_style="mitre")
     # junctions within the context area
@@ -606,7 +606,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
         raise InputError(
             f"OSM file {str(p)!r} has no buildings within {cfg.context_m} m of the bbox "
             f"{tuple(box)}: every gap bit would be 0. Use an extract with building footprints, "
-            "or pass --allow-no-buildings (map.allow_no_buildings) to accept this.")
+            "or pass `allow_no_buildings` (map.allow_no_buildings) to accept this.")
     info = {
         "source": str(p), "header_bbox": list(hdr) if hdr else None,
         "road_ways": len(col.w_id), "hidden_ways": col.n_tunnel,

@@ -104,7 +104,7 @@ class Registry:
             hint = f"known cities: {', '.join(self.names())}" if self.cities else "it is empty"
             raise InputError(
                 f"city {name!r} is not in the registry {self.path} ({hint}); add a "
-                f"[cities.{name}] table with bbox and source, or pass --osm FILE."
+                f"[cities.{name}] table with bbox and source, or pass `osm` FILE."
             )
         return self.cities[name]
 

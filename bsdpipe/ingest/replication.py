@@ -71,10 +71,10 @@ def fetch_update(server: str, sequence: int, base: str | Path, out_dir: str | Pa
             diffs = svr.collect_diffs(sequence + 1, max_size=max_kb)
         except Exception as e:  # requests' HTTPError for a missing first diff
             raise InputError(f"replication server {server}: diff {sequence + 1} could not be "
-                             f"downloaded ({e}); check the URL and --sequence.") from None
+                             f"downloaded ({e}); check the URL and `sequence`.") from None
         if diffs is None:
             raise InputError(f"replication server {server}: no diff after sequence {sequence} "
-                             "could be downloaded; check the URL and --sequence.")
+                             "could be downloaded; check the URL and `sequence`.")
         state = svr.get_state_info(diffs.id)
     ts = state.timestamp.strftime("%Y-%m-%dT%H:%M:%SZ") if state is not None else None
     headers = {HEADER_URL: server, HEADER_SEQ: str(diffs.id)}

@@ -121,7 +121,7 @@ class Localiser:
                 raise ConfigError(f"Localiser runs the paper's methods {list(LOCALISE_METHODS)}; "
                                   f"{self.method!r} is an extended method: use "
                                   "bsdpipe.localise.localise_extended (CLI: bsdpipe localise "
-                                  f"--method {self.method} --headings ...).")
+                                  f"`method` {self.method} `headings` ...).")
         method_query(self.method, np.zeros((1, 1), np.uint8), np.zeros((1, 0), bool))  # validate
         self.criterion = Criterion.parse(self.cfg.criterion, self.cfg.consistency_steps,
                                          self.cfg.consistency_share)

@@ -16,9 +16,9 @@ from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
 # the extended methods over one observed sequence
 # --------------------------------------------------------------------------------------------
 #: what each extended method's motion model needs besides the BSDs
-EXTENDED_NEEDS = {"turn": "turn flags (--turns) or heading changes (--headings)",
-              "signed": "signed turns, i.e. heading changes (--headings, degrees, + = right)",
-              "heading": "heading changes (--headings, degrees, + = right)"}
+EXTENDED_NEEDS = {"turn": "turn flags (`turns`) or heading changes (`headings`)",
+              "signed": "signed turns, i.e. heading changes (`headings`, degrees, + = right)",
+              "heading": "heading changes (`headings`, degrees, + = right)"}
 
 
 def float_list(values: Any, n: int, what: str, flag: str) -> np.ndarray | None:
@@ -74,12 +74,12 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
     seq = parse_descriptor(bsds)
     n = len(seq)
     if n == 0:
-        raise InputError("observed BSDs: the sequence is empty (--bsd 0000,0101,...).")
+        raise InputError("observed BSDs: the sequence is empty (`bsd` 0000,0101,...).")
     tr = parse_turns(turns, n)
-    heads = float_list(headings, n, "heading changes", "--headings")
-    dists = float_list(distances, n, "travelled distances", "--distances")
+    heads = float_list(headings, n, "heading changes", "`headings`")
+    dists = float_list(distances, n, "travelled distances", "`distances`")
     if dists is not None and (dists < 0).any():
-        raise InputError("travelled distances: must be >= 0 metres (--distances).")
+        raise InputError("travelled distances: must be >= 0 metres (`distances`).")
     motion = spec["motion"]
     if n > 1:
         if motion == "turn" and tr is None and heads is None:
@@ -89,7 +89,7 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
             raise InputError(f"method {method} needs {EXTENDED_NEEDS[motion]}{extra}.")
         if spec.get("odometry") == "yes" and dists is None:
             raise InputError(f"method {method} needs the travelled distances between captures "
-                             "(--distances, metres).")
+                             "(`distances`, metres).")
     qj, qg = cfg.bit_accuracy()
     ctx = ExtendedContext.from_version(version, ObservationModel.symmetric(qj, qg), ext_config)
     index = index or load_graph_arrays(version)
@@ -100,7 +100,7 @@ def localise_extended(version: Any, method: str, bsds: Sequence[int | str] | str
                                ctx.ga.turn_strict).astype(np.int8)
             if tr is not None and not np.array_equal(signs != 0, tr):
                 bad = np.flatnonzero((signs != 0) != tr) + 1
-                raise InputError(f"--turns and --headings disagree at move(s) {bad[:5].tolist()} "
+                raise InputError(f"`turns` and `headings` disagree at move(s) {bad[:5].tolist()} "
                                  f"(a heading change of at least tau = "
                                  f"{ctx.ga.turn_threshold_deg:g} deg is a turn); pass one of them.")
         else:

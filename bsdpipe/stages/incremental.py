@@ -393,7 +393,7 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
         raise WarehouseError(
             f"{base.path}: its routes were built from another graph (graph digest "
             f"{binfo.get('graph_digest')}, its graph's is {ch.bga.digest()}), so they cannot be "
-            "reused. Rebuild without --osc (a full build).")
+            "reused. Rebuild without `osc` (a full build).")
     t_match = time.perf_counter() - t0
 
     keep = ~ch.affected  # every unaffected start node has a base node (unmatched = changed)
@@ -417,7 +417,7 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     kept_len = base_len - drop_len
     if (kept_len < 0).any():
         raise WarehouseError(f"{base.path}: its manifest counts fewer routes than its graph "
-                             "has; rebuild without --osc (a full build).")
+                             "has; rebuild without `osc` (a full build).")
     per_len = kept_len + totals.sum(axis=1)
     nbs: dict[int, int] = {}
     for length in range(1, m + 1):
@@ -482,7 +482,7 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
                 raise WarehouseError(
                     f"{files[0]}: row {-1 - k} names a start node outside the base graph "
                     f"({ch.bga.n_nodes} nodes); the base version does not match its graph. "
-                    "Rebuild without --osc (a full build).")
+                    "Rebuild without `osc` (a full build).")
             cols = [c[:k] for c in out]
         else:  # several base files, or a node match that reorders start nodes: sort
             with lock:

@@ -132,7 +132,7 @@ def build_routes_shards(version: Version, cfg: Config, base: Version, workers: i
         raise WarehouseError(
             f"{base.path}: start node {b} has {base_rows.got[b]} routes in the base version, "
             f"the new graph counts {per_start[b]}; the base version does not match its "
-            "graph. Rebuild without --osc (a full build).")
+            "graph. Rebuild without `osc` (a full build).")
     reused_rows = base_rows.rows
     t_reuse = base_rows.seconds + (t3 - t2)
     total = int(per_len.sum())

@@ -35,10 +35,10 @@ def read_identity(city_path: str | Path) -> dict[str, Any] | None:
         data = json.loads(p.read_text())
     except (OSError, ValueError) as e:
         raise WarehouseError(f"{p}: unreadable build identity ({e}); delete it and rebuild "
-                             "with --osm/--bbox/--preset as wanted.") from None
+                             "with `osm`/`bbox`/`preset` as wanted.") from None
     if not isinstance(data, dict) or data.get("schema") != IDENTITY_SCHEMA:
         raise WarehouseError(f"{p}: not a build identity of schema {IDENTITY_SCHEMA}; delete it "
-                             "and rebuild with --osm/--bbox/--preset as wanted.")
+                             "and rebuild with `osm`/`bbox`/`preset` as wanted.")
     data["recorded_in"] = str(p)
     return data
 

@@ -87,7 +87,7 @@ def file_records(root: str | Path, checksums: bool = True) -> dict[str, dict[str
                 r["rows"] = parquet_rows(p)
             except Exception as e:  # noqa: BLE001 - pyarrow raises several types
                 raise WarehouseError(f"{p}: not a readable Parquet file ({e}); the build is "
-                                     "damaged, rerun it with --force.") from None
+                                     "damaged, rerun it with `force`.") from None
         if checksums:
             r[CHECKSUM] = checksum_file(p)
         rec[rel] = r

@@ -121,7 +121,7 @@ def city_lock(city_path: str | Path, what: str = "write", wait: bool = True,
                 os.close(fd)
                 raise LockBusy(
                     f"{p.parent}: the city is being written by {who}; wait for it to finish "
-                    "or rerun without --no-wait to queue behind it.") from None
+                    "or rerun without `no_wait` to queue behind it.") from None
             if timeout_s is not None and time.monotonic() - t0 > timeout_s:
                 os.close(fd)
                 raise LockBusy(f"{p.parent}: still locked by {who} after {timeout_s:.0f}s; "

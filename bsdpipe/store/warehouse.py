@@ -226,7 +226,7 @@ class City:
             if not self.path.exists():
                 raise WarehouseError(
                     f"city {self.name!r} has no warehouse under {self.root}: build it with "
-                    f"`bsdpipe build --city {self.name} --osm FILE` (or pass --warehouse DIR)."
+                    f"`bsdpipe build --city {self.name} --osm FILE` (or pass `warehouse` DIR)."
                 )
             raise WarehouseError(
                 f"{self.path}: no published version ('{CURRENT}' missing; a build may have been "
@@ -303,7 +303,7 @@ class City:
                 raise WarehouseError(
                     f"{build.path}: refusing to publish, the routes stage does not match its "
                     f"manifest entry: {problems[0]} ({len(problems)} problem(s)); rerun the "
-                    "build with --force.")
+                    "build with `force`.")
             build.clean_tmp()
             files = integrity.file_records(build.path, checksums=checksums)
             existing = self.versions()

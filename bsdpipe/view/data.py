@@ -71,7 +71,7 @@ def run_folder(version: Version, run: str) -> tuple[Path, Version]:
     d, meta = artifacts.resolve(version, "eval", run)
     if d is None or not (d / "results.parquet").is_file():
         have = artifacts.available(version, "eval")
-        raise InputError(f"--run {run!r}: no evaluation run of that name for this city "
+        raise InputError(f"`run` {run!r}: no evaluation run of that name for this city "
                          f"(runs: {', '.join(have) or 'none'}; make one with `bsdpipe evaluate`).")
     made_on = ((meta or {}).get("origin") or {}).get("version")
     if made_on and made_on != version.name:
@@ -88,7 +88,7 @@ def run_folder(version: Version, run: str) -> tuple[Path, Version]:
 def _pick(values: list[str], want: str | None, what: str, prefer: str | None = None) -> str:
     if want is not None:
         if want not in values:
-            raise InputError(f"--{what} {want!r}: not in this run (it has {', '.join(values)}).")
+            raise InputError(f"`{what}` {want!r}: not in this run (it has {', '.join(values)}).")
         return want
     return prefer if prefer in values else values[0]
 
@@ -162,7 +162,7 @@ def view_data(version: Version, run: str, route: int | None = None, method: str 
     from bsdpipe.store.graph_io import decode_batch, load_graph_arrays
 
     if delta < 0 or max_candidates < 1:
-        raise InputError(f"--delta {delta} / --max-candidates {max_candidates}: need delta >= 0 "
+        raise InputError(f"`delta` {delta} / `max_candidates` {max_candidates}: need delta >= 0 "
                          "and max-candidates >= 1.")
     d, version = run_folder(version, run)
     summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else {}
@@ -180,7 +180,7 @@ def view_data(version: Version, run: str, route: int | None = None, method: str 
                             (pl.col("criterion") == criterion) & pl.col("correct"))
         route = int(ok["route_id"].min()) if ok.height else int(rid[0])
     if route not in rid:
-        raise InputError(f"--route {route}: run {run!r} has test routes {rid[0]}..{rid[-1]}.")
+        raise InputError(f"`route` {route}: run {run!r} has test routes {rid[0]}..{rid[-1]}.")
     r = res.filter((pl.col("route_id") == route) & (pl.col("method") == method) &
                    (pl.col("setting") == setting)).sort("step")
     lrow = loc_tab.filter((pl.col("route_id") == route) & (pl.col("method") == method) &

@@ -19,13 +19,13 @@ def read_locate_run(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     f = p / "locate.json" if p.is_dir() else p
     if not f.is_file():
-        raise InputError(f"--locate {p}: no locate.json there (the --out folder of `bsdpipe "
-                         "locate`).")
+        raise InputError(f"`locate` {p}: no locate.json there (the folder `bsdpipe locate "
+                         "--out` writes).")
     try:
         r = json.loads(f.read_text())
         r["steps"][0]["location_id"]
     except (ValueError, KeyError, IndexError, TypeError):
-        raise InputError(f"--locate {f}: not a locate.json of `bsdpipe locate --out` (re-run "
+        raise InputError(f"`locate` {f}: not a locate.json of `bsdpipe locate --out` (re-run "
                          "locate with this version of bsdpipe).") from None
     return r
 
@@ -52,7 +52,7 @@ def locate_view_data(version: Any, r: dict[str, Any]) -> dict[str, Any]:
     if max(s["location_id"] for s in st) >= n_loc:
         raise InputError(f"locate run of {r.get('city')} {r.get('version')}: location ids "
                          f"beyond this version's {n_loc} locations (another graph?); view it "
-                         "with the version it was located on (--version).")
+                         "with the version it was located on (`version`).")
     truth = "truth_lon" in st[-1]
     if truth:
         tl = _nearest(ga, np.array([[s.get("truth_lon", np.nan), s.get("truth_lat", np.nan)]

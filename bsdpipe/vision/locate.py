@@ -459,7 +459,7 @@ class Locator:
         from bsdpipe.localise.beyond.runner import ExtendedContext
 
         if method not in FILTER_METHODS:
-            raise InputError(f"locate --method {method!r}: choose from {list(FILTER_METHODS)} "
+            raise InputError(f"locate `method` {method!r}: choose from {list(FILTER_METHODS)} "
                              "(forward filters, step by step).")
         self.cfg = cfg or LocateConfig()
         self.method = method
@@ -612,25 +612,25 @@ def read_truth(path: str | Path) -> list[dict]:
 
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"--truth {p}: file not found (a CSV of capture_id, lon, lat).")
+        raise InputError(f"`truth` {p}: file not found (a CSV of capture_id, lon, lat).")
     try:
         df = pl.read_csv(p, infer_schema_length=0)
     except Exception as e:  # noqa: BLE001 - any parse failure is one input error
-        raise InputError(f"--truth {p}: not a CSV table ({type(e).__name__}); pass a CSV of "
+        raise InputError(f"`truth` {p}: not a CSV table ({type(e).__name__}); pass a CSV of "
                          "capture_id, lon, lat.") from None
     need = {"capture_id", "lon", "lat"}
     if not need <= set(df.columns):
-        raise InputError(f"--truth {p}: need columns {sorted(need)}, found {df.columns[:8]} "
+        raise InputError(f"`truth` {p}: need columns {sorted(need)}, found {df.columns[:8]} "
                          "(a CSV of capture_id, lon, lat).")
     rows = df.select(sorted(need)).to_dicts()
     for i, r in enumerate(rows):
         try:
             lon, lat = float(r["lon"]), float(r["lat"])
         except (TypeError, ValueError):
-            raise InputError(f"--truth {p}: row {i + 1}: lon / lat {r['lon']!r}, {r['lat']!r} "
+            raise InputError(f"`truth` {p}: row {i + 1}: lon / lat {r['lon']!r}, {r['lat']!r} "
                              "are not numbers.") from None
         if not (-180 <= lon <= 180 and -90 <= lat <= 90):
-            raise InputError(f"--truth {p}: row {i + 1}: ({lon}, {lat}) is not a lon / lat "
+            raise InputError(f"`truth` {p}: row {i + 1}: ({lon}, {lat}) is not a lon / lat "
                              "position.")
     return rows
 

@@ -94,9 +94,9 @@ def dataset_truth(truth: str | Path | None, items: list) -> dict[str, list[dict]
             cols = []
         col = next((c for c in SEQUENCE_COLUMNS if c in cols), None)
         if col is None:
-            raise InputError(f"--truth {t}: a dataset needs a sequence column (one of "
+            raise InputError(f"`truth` {t}: a dataset needs a sequence column (one of "
                              f"{list(SEQUENCE_COLUMNS)}) in the truth CSV, or a file name found "
-                             "in each sequence folder (e.g. --truth truth.csv).")
+                             "in each sequence folder (e.g. `truth` truth.csv).")
         rows = pl.read_csv(t, infer_schema_length=0)
         read_truth(t)  # the same checks as for one sequence
         by: dict[str, list[dict]] = {}
@@ -104,7 +104,7 @@ def dataset_truth(truth: str | Path | None, items: list) -> dict[str, list[dict]
             by.setdefault(str(r[col]), []).append(r)
         return {n: by.get(n) for n in names}
     if len(t.parts) != 1:
-        raise InputError(f"--truth {t}: file not found (for a dataset: a CSV with a sequence "
+        raise InputError(f"`truth` {t}: file not found (for a dataset: a CSV with a sequence "
                          "column, or a file name found in each sequence folder).")
     out = {}
     for name, _, _, folder in items:
@@ -314,7 +314,7 @@ def stream(loc: Any, source: str | Path, emit: TextIO | None = None,
     else:
         folder = Path(source)
         if not folder.is_dir():
-            raise InputError(f"--images {folder}: --follow watches a folder; no such folder.")
+            raise InputError(f"`images` {folder}: `follow` watches a folder; no such folder.")
         done: set[str] = set()
         last = time.monotonic()
         while True:
@@ -356,7 +356,7 @@ def stream(loc: Any, source: str | Path, emit: TextIO | None = None,
                 break
             time.sleep(poll_s)
     if not steps:
-        raise InputError(f"--images {source}: no usable capture arrived"
+        raise InputError(f"`images` {source}: no usable capture arrived"
                          + (f" ({len(rejects)} rejected)" if rejects else "") + ".")
     seq = CaptureSequence(state["conv"] or "stream", str(source), [], rows=len(steps) +
                           len(rejects))

@@ -85,14 +85,14 @@ class RadiusCalibration:
                       None if d.get("evidence_threshold") is None
                       else float(d["evidence_threshold"]))
         except FileNotFoundError:
-            raise InputError(f"--radius-calibration {p}: file not found (write one with "
+            raise InputError(f"`radius_calibration` {p}: file not found (write one with "
                              "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise InputError(f"--radius-calibration {p}: not a radius calibration "
+            raise InputError(f"`radius_calibration` {p}: not a radius calibration "
                              f"({type(e).__name__}: {e}); write one with `bsdpipe locate "
                              "--calibrate-radius`.") from None
         if not (0 < cal.level < 1 and cal.floor_m >= 0 and cal.pooled > 0):
-            raise InputError(f"--radius-calibration {p}: level / floor_m / pooled out of range.")
+            raise InputError(f"`radius_calibration` {p}: level / floor_m / pooled out of range.")
         return cal
 
 
@@ -115,7 +115,7 @@ def fit_radius(results: list[dict[str, Any]], level: float = RADIUS_LEVEL,
     allv = np.array([v for vs in by.values() for v in vs])
     if allv.size < min_samples:
         raise InputError(f"radius calibration: {allv.size} steps with truth; need at least "
-                         f"{min_samples} (give --truth for the tuning sequences).")
+                         f"{min_samples} (give `truth` for the tuning sequences).")
     pooled = max(_conformal_scale(allv, level), 1e-6)
     scale = {st: max(_conformal_scale(np.array(v), level), 1e-6) for st, v in by.items()
              if len(v) >= min_samples}

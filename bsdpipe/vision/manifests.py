@@ -541,12 +541,12 @@ def read_sequence(images: str | Path, convention: str | None = None,
                                       default_hfov_deg=default_hfov_deg,
                                       allow_outside=allow_outside)
     if not p.is_dir():
-        raise InputError(f"--images {p}: no such folder or manifest file.")
+        raise InputError(f"`images` {p}: no such folder or manifest file.")
     if convention == "exif":
         return read_exif_folder(p, default_hfov_deg)
     if manifest is not None:
         if not (p / manifest).is_file():
-            raise InputError(f"--images {p}: no manifest {manifest!r} in it.")
+            raise InputError(f"`images` {p}: no manifest {manifest!r} in it.")
         return read_manifest_sequence(p / manifest, p, convention, default_hfov_deg,
                                       allow_outside=allow_outside)
     for name in MANIFEST_NAMES:

@@ -116,7 +116,7 @@ def find_model(version: Any, name: str | None) -> tuple[Path, dict[str, Any]]:
     if name is None:
         if len(models) != 1:
             raise InputError(f"city {city!r}: {'no trained models' if not models else 'models ' + str(have)}"
-                             "; pass --model NAME (or --model best; train one with `bsdpipe train`).")
+                             "; pass `model` NAME (or `model` best; train one with `bsdpipe train`).")
         entry = models[0]
     elif name == BEST:
         entry = best_model(models)
@@ -127,7 +127,7 @@ def find_model(version: Any, name: str | None) -> tuple[Path, dict[str, Any]]:
         entry = next((m for m in models if m["name"] == name), None)
         if entry is None:
             raise InputError(f"no model {name!r} in city {city!r}; have {have or 'none'} (train "
-                             "one with `bsdpipe train`, or pass --model-dir).")
+                             "one with `bsdpipe train`, or pass `model_dir`).")
     entry = dict(entry)
     entry["stale"] = None if entry.get("legacy") else \
         warn_stale(version, "models", entry["name"], entry)
@@ -163,7 +163,7 @@ def resolve_model(warehouse: Any, name: str | None, city: str | None = None,
     if name is None:
         if len(found) != 1:
             raise InputError(("no trained models in the warehouse" if not found else
-                              f"models {listing}") + "; pass --model NAME (or --model best; "
+                              f"models {listing}") + "; pass `model` NAME (or `model` best; "
                              "`bsdpipe models list`; train one with `bsdpipe train`).")
         return find_model(found[0][1], found[0][2]["name"])
     if name == BEST:
@@ -177,8 +177,8 @@ def resolve_model(warehouse: Any, name: str | None, city: str | None = None,
     if not hits:
         raise InputError(f"no model {name!r} in the warehouse; have {listing or 'none'} "
                          "(`bsdpipe models list`; train one with `bsdpipe train`, or pass "
-                         "--model-dir).")
+                         "`model_dir`).")
     if len(hits) > 1:
         raise InputError(f"model {name!r} is in several cities ({[c for c, _ in hits]}); pass "
-                         "--model-city C.")
+                         "`model_city` C.")
     return find_model(hits[0][1], name)

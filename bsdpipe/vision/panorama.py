@@ -257,7 +257,7 @@ def read_manifest(path: str | Path) -> pl.DataFrame:
     [, heading_deg]; aliases yaw / heading / travel_heading_deg are accepted."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"panorama manifest {path} not found; pass --manifest FILE or put "
+        raise InputError(f"panorama manifest {path} not found; pass `manifest` FILE or put "
                          "manifest.csv in the panorama folder.")
     try:
         if path.suffix.lower() == ".parquet":

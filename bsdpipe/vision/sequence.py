@@ -48,7 +48,7 @@ def render_routes(version: Any, out: str | Path, n_routes: int, length: int, cfg
     from bsdpipe.vision.render import prepare_scene, render_panorama
 
     if n_routes < 1 or length < 2:
-        raise InputError(f"render-routes: need --routes >= 1 and --length >= 2, got {n_routes}, "
+        raise InputError(f"render-routes: need `routes` >= 1 and `length` >= 2, got {n_routes}, "
                          f"{length}.")
     out = Path(out)
     version.require("map", "graph")

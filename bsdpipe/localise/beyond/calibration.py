@@ -361,6 +361,7 @@ def calibrate_off_routes(true_bsd: np.ndarray, est_by_node: np.ndarray, route_no
         raise InputError(f"estimates {name!r}: only {int(keep.sum())} estimated node(s) lie off "
                          f"the test routes; the observation model is calibrated on those and "
                          f"needs at least {min_pairs} (estimate more nodes, use fewer test "
-                         "routes, or pass --q-junction and --q-gap to assume accuracies).")
+                         "routes, or give experiment.world.q_junction and experiment.world.q_gap "
+                         "to assume accuracies).")
     return fit_confusion(np.asarray(true_bsd)[keep], e[keep].astype(np.uint8), 1.0,
                          f"estimates {name!r} on {int(keep.sum())} nodes off the test routes")
