@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The published results through the one evaluation driver and its presets (docs/RESULTS.md):
 # London paper methods and the ten side by side, Wall Street's six CNNs (robust), London's
-# compass rows (robust, one seed), Vancouver's city-scale table (cityscale preset). Each run
-# prints its table and writes artifacts/eval/<run>/ in the warehouse.
-# Usage: bash bench/reproduce.sh WAREHOUSE [london|wallstreet|compass|vancouver ...]
+# compass rows (robust, one seed), Vancouver's city-scale table (cityscale preset), StreetLearn
+# leave one area out (loao preset). Each run prints its table and writes artifacts/eval/<run>/
+# in the warehouse.
+# Usage: bash bench/reproduce.sh WAREHOUSE [london|wallstreet|compass|vancouver|loao ...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WH=${1:?usage: bash bench/reproduce.sh WAREHOUSE [parts...]}
@@ -33,6 +34,21 @@ for part in $parts; do
         --estimates alexnet,resnet18,resnet50,vgg,densenet161,googlenet \
         --test-routes "$SL/wallstreet5k/test_routes.parquet" --methods hmm+heading \
         --set routes.tuning_count=1000 ;;
+    loao)
+      # leave one area out: each StreetLearn area reported with everything fitted on the other
+      for c in wallstreet unionsquare; do
+        $B graph --city $c --nodes "$SL/${c}5k/nodes.parquet" --edges "$SL/${c}5k/edges.parquet" \
+          --turn-threshold 30 --turn-rule gt --warehouse "$WH" -q
+        $B routes build --city $c --warehouse "$WH" -q
+        for n in alexnet resnet18 resnet50 vgg densenet161 googlenet; do
+          $B estimates import --city $c "$SL/${c}5k/estimates/$n.parquet" --name "$n" \
+            --warehouse "$WH" -q
+        done
+      done
+      $B evaluate --preset loao --city unionsquare --warehouse "$WH" \
+        --test-routes "$SL/unionsquare5k/test_routes.parquet" --set routes.tune_city=wallstreet
+      $B evaluate --preset loao --city wallstreet --warehouse "$WH" \
+        --test-routes "$SL/wallstreet5k/test_routes.parquet" --set routes.tune_city=unionsquare ;;
     compass)
       $B build --city london --warehouse "$WH" -q
       $B evaluate --preset robust --city london --warehouse "$WH" --seed 0 \
@@ -42,6 +58,7 @@ for part in $parts; do
     vancouver)
       $B build --city vancouver --osm "$OSM/vancouver-2015.osm.pbf" --warehouse "$WH" -q
       $B evaluate --preset cityscale --city vancouver --warehouse "$WH" --run cityscale-v5 ;;
-    *) echo "reproduce: unknown part $part (london, wallstreet, compass, vancouver)" >&2; exit 2 ;;
+    *) echo "reproduce: unknown part $part (london, wallstreet, compass, vancouver, loao)" >&2
+       exit 2 ;;
   esac
 done

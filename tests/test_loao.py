@@ -76,3 +76,21 @@ def test_loao_needs_the_other_area():
     e = ex.resolve("robust", overrides={"routes.tune_city": "x"})
     with pytest.raises(ConfigError, match="tune = 'area'"):
         ex.robust_config(e)
+
+
+def test_temperature_grid_is_widened_until_its_best_is_inside():
+    from bsdpipe.evaluate.robust_tuning import choose_temperature
+
+    def peak(at):
+        return lambda t: ((-abs(t - at),), {"score": -abs(t - at)})
+
+    best, tries = choose_temperature(peak(6.0), (1.0, 2.0, 4.0), widen=True)
+    assert best == 5.6569 and [r["temperature"] for r in tries] == [1.0, 2.0, 4.0, 5.6569, 8.0]
+    assert not any(r.get("edge") for r in tries)
+    best, tries = choose_temperature(peak(0.3), (1.0, 2.0), widen=True)
+    assert best == 0.25 and [r["temperature"] for r in tries][-1] == 0.1768
+    # without widening the grid's edge is the answer, as before
+    assert choose_temperature(peak(6.0), (1.0, 2.0, 4.0))[0] == 4.0
+    # widening that runs out marks the edge it stopped at
+    best, tries = choose_temperature(peak(1e6), (1.0, 2.0), widen=True, max_widen=2)
+    assert best == 4.0 and tries[-1]["edge"]

@@ -163,7 +163,8 @@ def choose_temperature(score: Any, temps: tuple[float, ...], widen: bool = False
     """The temperature of best rank ``score(t) -> (rank, row)`` over the grid ``temps``
     (ties: the first listed), and every try. One temperature: it, untried. ``widen``: while
     the best lies at the grid's top (bottom) edge, the next value out (x sqrt 2, / sqrt 2) is
-    tried too, at most ``max_widen`` each way, so that the choice is never an edge the grid
+    tried too (the edge times sqrt 2 ** k, rounded to 4 digits), at most ``max_widen`` in all,
+    so that the choice is never an edge the grid
     imposed (a best at the last widened value is reported as such: ``edge`` in its row)."""
     if len(temps) <= 1:
         return float(temps[0]), []
@@ -182,13 +183,16 @@ def choose_temperature(score: Any, temps: tuple[float, ...], widen: bool = False
     for t in temps:
         attempt(float(t))
     if widen:
-        step = 2 ** 0.5
+        top, bottom = max(tried), min(tried)
+        up = down = 0
         for _ in range(max_widen):
             lo, hi = min(tried), max(tried)
             if best_t == hi:
-                attempt(round(hi * step, 4))
+                up += 1
+                attempt(round(top * 2 ** (up / 2), 4))
             elif best_t == lo:
-                attempt(round(lo / step, 4))
+                down += 1
+                attempt(round(bottom / 2 ** (down / 2), 4))
             else:
                 break
         lo, hi = min(tried), max(tried)
