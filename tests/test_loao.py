@@ -94,3 +94,39 @@ def test_temperature_grid_is_widened_until_its_best_is_inside():
     # widening that runs out marks the edge it stopped at
     best, tries = choose_temperature(peak(1e6), (1.0, 2.0), widen=True, max_widen=2)
     assert best == 4.0 and tries[-1]["edge"]
+
+
+def test_fast_engine_equals_dense_reference_on_real_cnn_estimates(two_areas):
+    """Real capture graph (Wall Street), real resnet18 estimates on its published routes, the
+    Markov error model fitted on Union Square's: the fast engine and the dense reference
+    (quantised heading table) pick the same location at >= 99 % of the steps."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from bsdpipe.evaluate.inputs import load_estimates, read_test_routes
+    from bsdpipe.localise.beyond import calibrated as ref
+    from bsdpipe.localise.beyond import calibration as cal
+    from bsdpipe.localise.beyond import fastcalibrated as fc
+    from bsdpipe.localise.beyond import motion as mot
+    from bsdpipe.store.graph_io import load_graph_arrays
+    from bsdpipe.store.warehouse import Warehouse
+
+    root, wh = two_areas
+    ws, us = (Warehouse(wh).current(a) for a in AREAS)
+    ga, gu = load_graph_arrays(ws), load_graph_arrays(us)
+    eu = load_estimates(us, "resnet18", gu)
+    em = cal.ErrorModel(cal.fit_confusion(gu.bsd, eu.astype(np.uint8)),
+                        cal.fit_markov(cal.pairs_from_edges(gu.src, gu.dst, gu.bsd, eu)), 2.0)
+    routes = read_test_routes(str(root / "wallstreet-r24.parquet"), ga, 40)
+    sim, fm = mot.preset_pair("standard")
+    sim = replace(sim, advance=(0.0, 1.0, 0.0))
+    caps = mot.simulate(ga, routes.nodes, routes.length, sim, routes.width, 0, follow_routes=True)
+    e = load_estimates(ws, "resnet18", ga)
+    est = np.where(caps.nodes >= 0, e[np.clip(caps.nodes, 0, None)], 0).astype(np.uint8)
+    fcfg = replace(fm, advance=(0.0, 1.0, 0.0)).filter_config()
+    dense = ref.run_filter(ref.LikelihoodFilter(ga, fcfg), em, caps, est, False)
+    fast = fc.run_filter(fc.likelihood_filter(ga, em, fcfg), caps, est, False)
+    valid = caps.nodes >= 0
+    assert (fast.location[valid] == dense.location[valid]).mean() >= 0.99
+    assert np.abs(fast.conf[valid] - dense.conf[valid]).max() < 0.05

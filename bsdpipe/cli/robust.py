@@ -23,6 +23,7 @@ def flags() -> list:
         ("--test-routes", "test_routes", "routes.published", None),
         ("--folds", "folds", "routes.folds", None),
         ("--tune", "tune", "routes.tune", None),
+        ("--tune-city", "tune_city", "routes.tune_city", None),
         ("--q", "q", "world.q", None),
         ("--motion", "motion", "world.motion", None),
         ("--capture", "capture", "world.captures", None),
@@ -138,9 +139,12 @@ def register(sub) -> None:
     p.add_argument("--capture", choices=("on", "off"),
                    help="captures on the map's locations (default) or between them "
                         "(spacing 6-14 m, position noise 1.5 m; methods hmm+edge, hmm+field)")
-    p.add_argument("--tune", choices=("drawn", "folds"),
-                   help="with --test-routes: tune on routes drawn on the same graph (default) "
-                        "or cross-fit over --folds of the published routes")
+    p.add_argument("--tune", choices=("drawn", "folds", "area"),
+                   help="with --test-routes: tune on routes drawn on the same graph (default), "
+                        "cross-fit over --folds of the published routes, or fit everything on "
+                        "routes drawn on another area's graph (--tune-city; leave one area out)")
+    p.add_argument("--tune-city", help="--tune area: the other area (a capture graph with "
+                                       "estimates tables of the same names)")
     p.add_argument("--captures", type=int, help="captures per route (default 40)")
     p.add_argument("--folds", type=int, help="cross-fitting folds of --test-routes")
     p.add_argument("--run", help="run name (default: derived from the settings)")
