@@ -51,6 +51,13 @@ def test_robust_cli_errors(london_small, capsys):
     rc, _, err = _run(capsys, "robust", "--city", "london-small", "--warehouse", root,
                       "--test-routes", "x.parquet")
     assert rc == 2 and "--test-routes needs --estimates" in err and err.count("\n") == 1
+    assert "simulated at --q." in err  # the library names keys; the CLI the flags typed
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.evaluate.robust import evaluate_area
+
+    with pytest.raises(InputError, match="experiment.routes.published needs "
+                                         "experiment.world.estimates"):
+        evaluate_area(london_small, test_routes="x.parquet", show_progress=False)
     rc, _, err = _run(capsys, "robust", "--city", "london-small", "--warehouse", root,
                       "--methods", "hmm+nope")
     assert rc == 2 and "unknown filter method" in err
@@ -87,3 +94,12 @@ def test_robust_wallstreet_real_cnn(tmp_path, capsys):
     assert paper["label"] == "bsd+turns (paper)"
     assert markov["within"]["40"]["pct"] >= paper["within"]["40"]["pct"]
     assert np.isfinite(markov["ece"])
+
+
+def test_input_keys_become_the_flags_typed():
+    from bsdpipe.cli import build_parser, input_flags
+
+    argv = ["locate", "--city", "x", "--images", "d"]
+    msg = "`truth` t.csv: file not found; `images` d; `nope` stays; `bsdpipe locate --out` too"
+    assert input_flags(msg, build_parser(argv), argv) == (
+        "--truth t.csv: file not found; --images d; `nope` stays; `bsdpipe locate --out` too")

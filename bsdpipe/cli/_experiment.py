@@ -81,5 +81,5 @@ def flag_names(msg: str, flags: Sequence[Flag]) -> str:
     import re
 
     for flag, _dest, key, _conv in sorted(flags, key=lambda f: -len(f[2])):
-        msg = re.sub(rf"experiment\.{re.escape(key)}(?![\w.])", flag, msg)
+        msg = re.sub(rf"experiment\.{re.escape(key)}(?!\w|\.\w)", flag, msg)
     return msg

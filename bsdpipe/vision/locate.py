@@ -292,33 +292,20 @@ def find_model(version: Any, name: str | None) -> Path:
 def _no_heading_filter(ff: Any) -> Any:
     """The filter of a move whose heading change is unknown (a capture without a compass
     heading): every move of the model, unweighted by heading or turn; odometry kept. Same
-    states as ``ff``, so its beliefs carry over."""
+    states as ``ff`` (the fast engine), so its beliefs carry over."""
     from dataclasses import replace
 
     from bsdpipe.localise.beyond.fastfilter import FastFilter
 
-    if isinstance(ff, FastFilter):
-        return FastFilter(ff.ga, ff.model, replace(ff.cfg, turn=None, heading=None),
-                          emission=ff.emission)
-    return None
+    return FastFilter(ff.ga, ff.model, replace(ff.cfg, turn=None, heading=None),
+                      emission=ff.emission)
 
 
 def _filter_step(ff: Any, alpha: Any, obs: Any, nohead: Any = None) -> tuple[Any, float]:
     """``ff.step``; a move whose heading change is unknown uses every move of the model,
-    unweighted by heading (``nohead``: the fast filter's twin from :func:`_no_heading_filter`)."""
-    if obs.heading_change is None and obs.sign is None and obs.turn is None:
-        if nohead is not None:
-            return nohead.step(alpha, obs)
-        ms, lw = ff._sets["all"], None  # the dense ForwardFilter
-        sd = ff.cfg.distance_sigma_m
-        if sd > 0 and obs.distance_m is not None:
-            d = (float(obs.distance_m) - ms.length) / sd
-            lw = ms.logw - 0.5 * d * d
-        w = ms.w if lw is None else np.exp(lw)
-        new = np.bincount(ms.to, weights=alpha[ms.frm] * w, minlength=ff.S)
-        new *= ff._state_lik(obs)
-        z = new.sum()
-        return (new / z, float(np.log(z))) if z > 0 else (new, -np.inf)
+    unweighted by heading (``nohead``: the filter's twin from :func:`_no_heading_filter`)."""
+    if nohead is not None and obs.heading_change is None and obs.sign is None and obs.turn is None:
+        return nohead.step(alpha, obs)
     return ff.step(alpha, obs)
 
 
@@ -483,12 +470,10 @@ class Locator:
         return self._base
 
     def in_map_tracker(self) -> Any:
-        """A fresh in-map tracker for one sequence (None: the model is off, or the filter is
-        not the fast one)."""
-        from bsdpipe.localise.beyond.fastfilter import FastFilter
+        """A fresh in-map tracker for one sequence (None: the model is off)."""
         from bsdpipe.localise.beyond.inmap import Background, InMapConfig, InMapTracker
 
-        if not self.cfg.evidence_nats or not isinstance(self.ff, FastFilter):
+        if not self.cfg.evidence_nats:
             return None
         if getattr(self, "_bg", None) is None:
             self._bg = Background(self.ff)
