@@ -47,7 +47,10 @@ For a published route set (``test_routes``) the routes are split into ``folds`` 
 (route i in fold i mod folds); each fold is reported with everything fitted on the other
 folds' routes (whose nodes may also lie on the reported fold's routes: the per-node
 estimates of a table are shared; only a few rates, one temperature and one threshold are
-fitted) and the folds' routes are pooled (every route reported exactly once).
+fitted) and the folds' routes are pooled (every route reported exactly once). With ``tune = "area"`` (leave
+one area out) the tuning routes are drawn on ANOTHER area's capture graph (``tune_city``) with
+its estimates table of the same name, and everything above (calibration data, temperature,
+recalibration, threshold) is fitted there (``robust_splits.area_split``).
 """
 
 from __future__ import annotations
