@@ -318,7 +318,7 @@ def test_no_roads_in_bbox(tmp_path):
 def test_no_buildings(tmp_path):
     p = write_osm(tmp_path / "nb.osm", {1: (0, 0), 2: (50, 0)},
                   [(10, [1, 2], {"highway": "residential"})])
-    with pytest.raises(InputError, match="no buildings .*allow-no-buildings"):
+    with pytest.raises(InputError, match="no buildings .*`allow_no_buildings`"):
         read_osm(p)
     md = read_osm(p, MapConfig(allow_no_buildings=True))
     assert md.buildings.height == 0 and md.roads.height == 1
