@@ -310,33 +310,20 @@ def find_model(version: Any, name: str | None) -> Path:
 def _no_heading_filter(ff: Any) -> Any:
     """The filter of a move whose heading change is unknown (a capture without a compass
     heading): every move of the model, unweighted by heading or turn; odometry kept. Same
-    states as ``ff``, so its beliefs carry over."""
+    states as ``ff`` (the fast engine), so its beliefs carry over."""
     from dataclasses import replace
 
     from bsdpipe.localise.beyond.fastfilter import FastFilter
 
-    if isinstance(ff, FastFilter):
-        return FastFilter(ff.ga, ff.model, replace(ff.cfg, turn=None, heading=None),
-                          emission=ff.emission)
-    return None
+    return FastFilter(ff.ga, ff.model, replace(ff.cfg, turn=None, heading=None),
+                      emission=ff.emission)
 
 
 def _filter_step(ff: Any, alpha: Any, obs: Any, nohead: Any = None) -> tuple[Any, float]:
     """``ff.step``; a move whose heading change is unknown uses every move of the model,
-    unweighted by heading (``nohead``: the fast filter's twin from :func:`_no_heading_filter`)."""
-    if obs.heading_change is None and obs.sign is None and obs.turn is None:
-        if nohead is not None:
-            return nohead.step(alpha, obs)
-        ms, lw = ff._sets["all"], None  # the dense ForwardFilter
-        sd = ff.cfg.distance_sigma_m
-        if sd > 0 and obs.distance_m is not None:
-            d = (float(obs.distance_m) - ms.length) / sd
-            lw = ms.logw - 0.5 * d * d
-        w = ms.w if lw is None else np.exp(lw)
-        new = np.bincount(ms.to, weights=alpha[ms.frm] * w, minlength=ff.S)
-        new *= ff._state_lik(obs)
-        z = new.sum()
-        return (new / z, float(np.log(z))) if z > 0 else (new, -np.inf)
+    unweighted by heading (``nohead``: the filter's twin from :func:`_no_heading_filter`)."""
+    if nohead is not None and obs.heading_change is None and obs.sign is None and obs.turn is None:
+        return nohead.step(alpha, obs)
     return ff.step(alpha, obs)
 
 
@@ -477,7 +464,7 @@ class Locator:
         from bsdpipe.localise.beyond.runner import ExtendedContext
 
         if method not in FILTER_METHODS:
-            raise InputError(f"locate --method {method!r}: choose from {list(FILTER_METHODS)} "
+            raise InputError(f"locate `method` {method!r}: choose from {list(FILTER_METHODS)} "
                              "(forward filters, step by step).")
         self.cfg = cfg or LocateConfig()
         self.method = method
@@ -508,12 +495,10 @@ class Locator:
         return self._base
 
     def in_map_tracker(self) -> Any:
-        """A fresh in-map tracker for one sequence (None: the model is off, or the filter is
-        not the fast one)."""
-        from bsdpipe.localise.beyond.fastfilter import FastFilter
+        """A fresh in-map tracker for one sequence (None: the model is off)."""
         from bsdpipe.localise.beyond.inmap import Background, InMapConfig, InMapTracker
 
-        if not self.cfg.evidence_nats or not isinstance(self.ff, FastFilter):
+        if not self.cfg.evidence_nats:
             return None
         if getattr(self, "_bg", None) is None:
             self._bg = Background(self.ff)
@@ -637,25 +622,25 @@ def read_truth(path: str | Path) -> list[dict]:
 
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"--truth {p}: file not found (a CSV of capture_id, lon, lat).")
+        raise InputError(f"`truth` {p}: file not found (a CSV of capture_id, lon, lat).")
     try:
         df = pl.read_csv(p, infer_schema_length=0)
     except Exception as e:  # noqa: BLE001 - any parse failure is one input error
-        raise InputError(f"--truth {p}: not a CSV table ({type(e).__name__}); pass a CSV of "
+        raise InputError(f"`truth` {p}: not a CSV table ({type(e).__name__}); pass a CSV of "
                          "capture_id, lon, lat.") from None
     need = {"capture_id", "lon", "lat"}
     if not need <= set(df.columns):
-        raise InputError(f"--truth {p}: need columns {sorted(need)}, found {df.columns[:8]} "
+        raise InputError(f"`truth` {p}: need columns {sorted(need)}, found {df.columns[:8]} "
                          "(a CSV of capture_id, lon, lat).")
     rows = df.select(sorted(need)).to_dicts()
     for i, r in enumerate(rows):
         try:
             lon, lat = float(r["lon"]), float(r["lat"])
         except (TypeError, ValueError):
-            raise InputError(f"--truth {p}: row {i + 1}: lon / lat {r['lon']!r}, {r['lat']!r} "
+            raise InputError(f"`truth` {p}: row {i + 1}: lon / lat {r['lon']!r}, {r['lat']!r} "
                              "are not numbers.") from None
         if not (-180 <= lon <= 180 and -90 <= lat <= 90):
-            raise InputError(f"--truth {p}: row {i + 1}: ({lon}, {lat}) is not a lon / lat "
+            raise InputError(f"`truth` {p}: row {i + 1}: ({lon}, {lat}) is not a lon / lat "
                              "position.")
     return rows
 
