@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
-COMMAND = re.compile(r"`bsdpipe [^`]*`")
+COMMAND = re.compile(r"`(?:bsdpipe|pip) [^`]*`")  # a command to run, not a flag of this one
 
 
 def hits(root: Path, commands: bool) -> list[tuple[str, int, list[str]]]:
