@@ -126,6 +126,7 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     out, cfg = trained
     folder = Artifacts.of(versions["lon-c"]).path("models", "eyes")
     assert (folder / MODEL_FILE).is_file() and out["model_bytes"] > 0
+    assert (folder / "reliability.png").stat().st_size > 10_000
     assert out["train_captures"] == 24 and len(out["loss_history"]) == 2
     assert set(out["test"]) >= {"F", "B", "L", "R", "junc", "gap", "tree", "open"}
     assert out["test"]["junc"]["n"] == 48 and out["test"]["gap"]["n"] == 48

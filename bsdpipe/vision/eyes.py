@@ -259,6 +259,16 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     with area.write("models", name, tv, inputs, info) as tmp:
         torch.save({"state_dict": trainable, "meta": meta}, tmp / MODEL_FILE)
         (tmp / "metrics.json").write_text(json.dumps(result, indent=2, default=float))
+        from bsdpipe.vision.figures import reliability_figure
+
+        pb = mt.sigmoid(z_te["bsd"] / temps["bsd"])
+        curves = {k: {"p": pb[:, sl], "y": test["y"].bsd[:, sl], **rep_te[k]}
+                  for k, sl in (("junc", slice(0, 2)), ("gap", slice(2, 4)))}
+        for n in spec.side_layers:
+            curves[n] = {"p": mt.sigmoid(z_te[n] / temps[n]), "y": test["y"].side[n], **rep_te[n]}
+        reliability_figure(tmp / "reliability.png", curves,
+                           f"{name}: held-out {test_city} ({stage_name(test_set)}), "
+                           f"temperatures fitted on {val_city}")
     result["path"] = str(area.path("models", name))
     result["model_bytes"] = (Path(result["path"]) / MODEL_FILE).stat().st_size
     return result

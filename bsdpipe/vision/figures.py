@@ -116,3 +116,36 @@ def example_figure(version: Any, out_path: str | Path, set_name: str | None = No
     fig.savefig(out_path, dpi=80, bbox_inches="tight")
     plt.close(fig)
     return shown
+
+
+def reliability_figure(path: str | Path, curves: dict[str, dict[str, Any]], title: str) -> None:
+    """Reliability diagrams of binary heads: per head, the share of positives against the mean
+    calibrated probability in 10 equal-width bins (the diagonal is perfect calibration), with
+    the head's ECE and balanced accuracy in the legend. ``curves``: head -> {"p", "y",
+    "ece", "balanced_accuracy"}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=110)
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="perfectly calibrated")
+    edges = np.linspace(0, 1, 11)
+    for name, c in curves.items():
+        p, y = np.asarray(c["p"], float).ravel(), np.asarray(c["y"], float).ravel()
+        idx = np.clip(np.digitize(p, edges) - 1, 0, 9)
+        xs = [p[idx == b].mean() for b in range(10) if (idx == b).sum() >= 5]
+        ys = [y[idx == b].mean() for b in range(10) if (idx == b).sum() >= 5]
+        ax.plot(xs, ys, marker="o", lw=1.5,
+                label=f"{name}: ECE {c['ece']:.3f}, bal. acc. {c['balanced_accuracy']:.3f}")
+    ax.set_xlabel("calibrated P(bit set)")
+    ax.set_ylabel("share of views with the bit set")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.text(0.99, 0.01, "estimated from rendered images; " + CREDIT, fontsize=6,
+            ha="right", va="bottom", transform=ax.transAxes, color="0.4")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
