@@ -208,3 +208,25 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     bad = X.resolve("cityscale", None, {**over, "methods": "bsd+shop+heading", "run": "est3"})
     with pytest.raises(InputError, match="shop"):
         X.run(versions["lon-c"], bad, show_progress=False, figures=False)
+
+
+def test_a_frozen_backbone_trains_the_heads_only(clips):
+    from bsdpipe.vision.eyes import cached_activations, spec_of
+    from bsdpipe.vision.multitask import Targets, train_heads
+
+    root, versions = clips
+    cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=1, batch_size=8,
+                      finetune_blocks=0, hidden=16)
+    spec = spec_of(cfg)
+    assert spec.start == 14 and spec.n_trainable == 0  # shares the two-block cache
+    net = bb.load_backbone()
+    acts, nodes, _ = cached_activations(versions["lon-a"], "t", 64, spec.start, net)
+    y = Targets(np.random.default_rng(0).integers(0, 2, (len(nodes), 4)))
+    model, hist = train_heads(acts, y, spec, net, epochs=1, batch_captures=8, lr=1e-2,
+                              weight_decay=0.0, seed=0)
+    assert np.isfinite(hist).all()
+    sd, ref = model.state_dict(), net.state_dict()
+    for k in ("_conv_head.weight", "_bn1.running_mean", "_blocks.0._project_conv.weight"):
+        rk = k if not k.startswith("_blocks.0") else "_blocks.14._project_conv.weight"
+        assert torch.equal(sd[f"tail.{k}"], ref[rk]), k
+    assert not torch.equal(sd["junc.weight"], torch.zeros_like(sd["junc.weight"]))

@@ -35,6 +35,7 @@ from bsdpipe.vision.panorama import decode_crops, panorama_dir, read_crops, stag
 log = logging.getLogger(__name__)
 
 MODEL_FILE = "multitask.pt"
+CACHE_BLOCKS = 2
 
 
 def _torch():
@@ -106,8 +107,11 @@ def crop_geometry(version: Any, set_name: str | None) -> dict[str, float]:
 
 
 def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
-    spec = mt.HeadSpec(layers=tuple(cfg.layers), start=bb.N_BLOCKS - cfg.finetune_blocks,
-                       hidden=cfg.hidden)
+    # the cache is taken two blocks before the end at least, so that frozen and fine-tuned
+    # runs of up to two blocks share one cache
+    spec = mt.HeadSpec(layers=tuple(cfg.layers),
+                       start=bb.N_BLOCKS - max(cfg.finetune_blocks, CACHE_BLOCKS),
+                       hidden=cfg.hidden, trainable=cfg.finetune_blocks)
     spec.check()
     return spec
 
@@ -308,7 +312,8 @@ class EyesClassifier:
             meta = ck["meta"]
             spec = mt.HeadSpec(layers=tuple(meta["spec"]["layers"]), start=int(meta["spec"]["start"]),
                                hidden=int(meta["spec"]["hidden"]),
-                               dropout=float(meta["spec"]["dropout"]))
+                               dropout=float(meta["spec"]["dropout"]),
+                               trainable=meta["spec"].get("trainable"))
         except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(f"model file {p}: not a bsdpipe multi-task model ({first[:200]}); "

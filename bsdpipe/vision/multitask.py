@@ -1,9 +1,10 @@
 """Multi-task heads over a pretrained backbone: the 4 BSD bits and the map layers a view shows.
 
 A capture is its four crops in FBLR order. Each crop goes through the EfficientNet-Lite0
-backbone (:mod:`bsdpipe.vision.backbone`): the blocks before ``start`` are frozen and run
-once per crop (their activations are cached for the whole training), the blocks from
-``start`` on and the heads are trained (``start = 16``: a frozen backbone, heads only). The
+backbone (:mod:`bsdpipe.vision.backbone`): the blocks before ``start`` run once per crop
+(their activations are cached), the blocks from ``start`` on run in every step, and of
+those the last ``trainable`` blocks (and the head convolution, unless ``trainable = 0``: a
+frozen backbone, heads only) are trained with the heads. The
 head convolution's (1280, h, w) map is pooled to its mean and a 2 x 2 grid (6,400 values) and
 projected to a ``hidden``-wide crop embedding (ReLU, dropout) shared by every head:
 
@@ -56,6 +57,12 @@ class HeadSpec:
     start: int = bb.N_BLOCKS
     hidden: int = 256
     dropout: float = 0.3
+    #: the last blocks trained (at most ``16 - start``); None: every block from ``start``
+    trainable: int | None = None
+
+    @property
+    def n_trainable(self) -> int:
+        return bb.N_BLOCKS - self.start if self.trainable is None else self.trainable
 
     def check(self) -> None:
         from bsdpipe.core.errors import ConfigError
@@ -64,9 +71,11 @@ class HeadSpec:
         if bad:
             raise ConfigError(f"train.layers: unknown layer(s) {bad}; a head can learn "
                               f"{sorted([*CAPTURE_LAYERS, *SIDE_LAYERS])}.")
-        if not 0 <= self.start <= bb.N_BLOCKS:
-            raise ConfigError(f"train.finetune_blocks must leave a start block in 0.."
-                              f"{bb.N_BLOCKS}, got start {self.start}.")
+        if not 0 <= self.start <= bb.N_BLOCKS or not 0 <= self.n_trainable <= bb.N_BLOCKS - \
+                self.start:
+            raise ConfigError(f"train.finetune_blocks: {self.n_trainable} trained blocks "
+                              f"after start block {self.start} do not fit the "
+                              f"{bb.N_BLOCKS} blocks.")
 
     @property
     def capture_layers(self) -> tuple[str, ...]:
@@ -78,7 +87,7 @@ class HeadSpec:
 
     def to_meta(self) -> dict[str, Any]:
         return {"layers": list(self.layers), "start": self.start, "hidden": self.hidden,
-                "dropout": self.dropout}
+                "dropout": self.dropout, "trainable": self.n_trainable}
 
 
 def build_heads(spec: HeadSpec, backbone: Any | None = None):
@@ -108,15 +117,18 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
             self.capture = nn.ModuleDict({n: nn.Linear(4 * spec.hidden, CAPTURE_LAYERS[n])
                                           for n in spec.capture_layers})
             self.to(memory_format=torch.channels_last)
-            self.frozen = spec.start >= bb.N_BLOCKS
-            if self.frozen:  # heads only: the head convolution stays the pretrained one
-                for p in self.tail.parameters():
+            n_fixed = len(self.tail._blocks) - spec.n_trainable
+            self.fixed = list(self.tail._blocks)[:n_fixed]
+            if spec.n_trainable == 0:  # heads only: the head convolution stays pretrained
+                self.fixed += [self.tail._conv_head, self.tail._bn1]
+            for m in self.fixed:
+                for p in m.parameters():
                     p.requires_grad_(False)
 
         def train(self, mode: bool = True):
             super().train(mode)
-            if self.frozen:
-                self.tail.eval()  # frozen batch-norm statistics
+            for m in self.fixed:
+                m.eval()  # frozen batch-norm statistics
             return self
 
         def pooled(self, h):
