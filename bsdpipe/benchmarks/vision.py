@@ -7,7 +7,8 @@
 - ingest: 2048 x 1024 JPEG panoramas (rendered at that size) through ``ingest_panoramas``
   end to end: read + decode + snap + 4 crops + encode + write, into a scratch warehouse.
 - inference: crops/s of the small net (48 px) and the AlexNet-style net (67 px), batch 256,
-  1 and 2 torch threads, random weights (speed does not depend on them).
+  1 and 2 torch threads, random weights (speed does not depend on them); captures/s of the
+  pretrained EfficientNet-Lite0 with multi-task heads at 128 px (four crops a capture).
 """
 
 from __future__ import annotations
@@ -155,6 +156,40 @@ def bench_inference(n: int, runs: int) -> dict[str, Any]:
                 secs.append(time.perf_counter() - t)
             out[f"{arch}_{size}px_crops_per_s_{threads}thread"] = _median_rate(n, secs)
         out[f"{arch}_params"] = int(sum(p.numel() for p in net.parameters()))
+    out.update(bench_eyes(max(n // 4, 8), runs))
+    return out
+
+
+def bench_eyes(captures: int, runs: int, size: int = 128) -> dict[str, Any]:
+    """Captures/s of the pretrained backbone with multi-task heads (four crops a capture,
+    every head: the BSD bits and nine layers; trunk + tail, the work of a trained model),
+    batches of 32 captures, 1 and 2 threads."""
+    import torch
+
+    from bsdpipe.vision import backbone as bb
+    from bsdpipe.vision import multitask as mt
+
+    net = bb.load_backbone()
+    spec = mt.HeadSpec(layers=tuple(mt.CAPTURE_LAYERS) + mt.SIDE_LAYERS, start=14, trainable=2)
+    heads = mt.build_heads(spec, net).eval()
+    x = np.random.default_rng(1).integers(0, 255, (captures * 4, size, size, 3), dtype=np.uint8)
+
+    def once() -> None:
+        for i in range(0, len(x), 128):
+            mt.predict_logits(heads, mt.trunk_activations(net, x[i:i + 128], spec.start))
+
+    out: dict[str, Any] = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        once()  # warm up
+        secs = []
+        for _ in range(runs):
+            t = time.perf_counter()
+            once()
+            secs.append(time.perf_counter() - t)
+        out[f"effnet-lite0_{size}px_multitask_captures_per_s_{threads}thread"] = \
+            _median_rate(captures, secs)
+    out["effnet-lite0_params"] = int(sum(p.numel() for p in net.parameters()))
     return out
 
 
