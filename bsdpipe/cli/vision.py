@@ -207,12 +207,12 @@ def _train(args) -> dict[str, Any]:
         cfg = from_dict(TrainConfig, over, "train")
         return train_eyes(args.warehouse, train, args.val_city, args.test_city,
                           set_name=args.set, cfg=cfg, name=args.name, test_set=args.test_set)
-    if args.val_city or args.layers or args.finetune_blocks is not None or args.test_set:
-        raise InputError("train: --val-city, --test-set, --layers and --finetune-blocks are "
-                         "for --arch effnet-lite0.")
+    if args.val_city or args.layers or args.finetune_blocks is not None:
+        raise InputError("train: --val-city, --layers and --finetune-blocks are for "
+                         "--arch effnet-lite0.")
     cfg = from_dict(TrainConfig, over, "train")
     res = train_classifiers(args.warehouse, train, args.test_city, set_name=args.set,
-                            cfg=cfg, name=args.name)
+                            cfg=cfg, name=args.name, test_set=args.test_set)
     return res
 
 
@@ -407,8 +407,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "backbone (from its wheel) with multi-task heads")
     p.add_argument("--val-city", help="effnet-lite0: the city that calibrates the heads "
                    "(held out from training and test)")
-    p.add_argument("--test-set", dest="test_set", help="effnet-lite0: the test city's panorama "
-                   "set (default --set; e.g. one rendered with an appearance kept out of training)")
+    p.add_argument("--test-set", dest="test_set", help="the test city's panorama set (default "
+                   "--set; e.g. one rendered with an appearance kept out of training)")
     p.add_argument("--layers", help="effnet-lite0: map layers the heads learn beside the BSD, "
                    "comma-separated (road, oneway, lanes, signals, crossing, tree, shop, height, open)")
     p.add_argument("--finetune-blocks", dest="finetune_blocks", type=int,

@@ -299,10 +299,10 @@ def _check_model_meta(p: Path, ck: Any) -> dict[str, Any]:
 
 def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_city: str,
                       set_name: str | None = None, cfg: TrainConfig | None = None,
-                      name: str | None = None) -> dict[str, Any]:
-    """Train JUNC + BGAP on ``train_cities``, test on ``test_city``; write
-    the test city's model artifact ``<name>`` (recording the versions it was made from).
-    Returns the metrics."""
+                      name: str | None = None, test_set: str | None = None) -> dict[str, Any]:
+    """Train JUNC + BGAP on ``train_cities``, test on ``test_city`` (panorama set
+    ``test_set``, default ``set_name``); write the test city's model artifact ``<name>``
+    (recording the versions it was made from). Returns the metrics."""
     cfg = cfg or TrainConfig()
     from bsdpipe.store.warehouse import Warehouse
 
@@ -319,8 +319,9 @@ def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_c
     check_name("models", name)
     tv = wh.current(test_city)
     # every check that can fail, before any training: each city's panorama set is there
+    test_set = set_name if test_set is None else test_set
     for c in [*train_cities, test_city]:
-        panorama_dir(wh.current(c), set_name)
+        panorama_dir(wh.current(c), test_set if c == test_city else set_name)
     rng = np.random.default_rng(cfg.seed)
     S = cfg.size
     result: dict[str, Any] = {"name": name, "arch": cfg.arch, "input_size": S,
@@ -355,7 +356,7 @@ def train_classifiers(warehouse: str | Path, train_cities: Sequence[str], test_c
             "history": hist, "train_seconds": round(time.perf_counter() - t0, 1),
         }
     for task, model in models.items():  # held-out city
-        d = labelled_crops(tv, set_name, task)
+        d = labelled_crops(tv, test_set, task)
         x_te = decode_crops(d["blobs"], S)
         t1 = time.perf_counter()
         p_te = predict_proba(model, x_te)
