@@ -412,7 +412,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--layers", help="effnet-lite0: map layers the heads learn beside the BSD, "
                    "comma-separated (road, oneway, lanes, signals, crossing, tree, shop, height, open)")
     p.add_argument("--finetune-blocks", dest="finetune_blocks", type=int,
-                   help="effnet-lite0: the backbone's last blocks trained (0: frozen; default 5)")
+                   help="effnet-lite0: the backbone's last blocks trained (0: frozen; default 2)")
     p.add_argument("--hidden", type=int, help="effnet-lite0: crop embedding width (default 256)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--input-size", dest="input_size", type=int)

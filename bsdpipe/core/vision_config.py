@@ -283,7 +283,7 @@ class TrainConfig:
     # effnet-lite0 only: the backbone's last blocks trained with the heads (0: frozen
     # backbone, heads only; at most 16), the map layers the heads learn beside the BSD
     # bits, and the width of the crop embedding
-    finetune_blocks: int = 5
+    finetune_blocks: int = 2
     layers: tuple[str, ...] = ()
     hidden: int = 256
 
