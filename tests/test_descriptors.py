@@ -419,3 +419,31 @@ def test_real_london_clip_matches_reference():
         near = np.array([b for b in bld if p.distance(b) <= CFG.radius_m + 1], dtype=object)
         want = ref_bsd([x[i]], [y[i]], [h[i]], junc, near, CFG)[0]
         assert got[i] == want, (int(i), bsd_str(got[i]), bsd_str(want))
+
+
+@pytest.mark.parametrize(("tile_m", "min_tiles"), [(60.0, 30), (250.0, 4)])
+def test_tiled_equals_untiled_on_real_london(tile_m, min_tiles):
+    """Tiles whose seams cut through every block (60 m: a tile holds a few locations) give
+    the BSDs of one tile, bit for bit, with the layer rule on (junction subsets re-keyed)."""
+    from conftest import LONDON_SMALL_BBOX, extract
+
+    from bsdpipe.core.config import GraphConfig, MapConfig
+    from bsdpipe.ingest import osm
+    from bsdpipe.stages.descriptors import node_tiles
+    from bsdpipe.stages.graph import build_graph
+
+    md = osm.read_osm(extract("london"), MapConfig(), bbox=LONDON_SMALL_BBOX)
+    g = build_graph(md, GraphConfig())
+    x, y = g.node_xy()
+    h = g.nodes["grid_heading_deg"].to_numpy()
+    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()]
+    layer = md.roads["layer"].to_numpy()[seg]
+    args = (x, y, h, md.junctions_xy(), md.building_geoms(), CFG)
+    kw = {"node_layer": layer, "junction_layers": md.junctions["layers"].to_list()}
+    one = compute_bsd(*args, **kw, tile_m=None)
+    tiled = compute_bsd(*args, **kw, tile_m=tile_m)
+    assert len(node_tiles(x, y, tile_m)) >= min_tiles
+    assert np.array_equal(one, tiled)
+    assert (one & 8).any() and (one & 2).any()  # junction and gap bits both occur
+    with pytest.raises(InputError, match="tile_m must be > 0"):
+        compute_bsd(*args, tile_m=0.0)

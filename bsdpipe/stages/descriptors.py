@@ -472,23 +472,76 @@ def _gap_bits(x, y, h, bld, cfg, loc=None, btree=None) -> np.ndarray:
 
 
 # -- BSD -----------------------------------------------------------------------------------
+#: side (m) of the square tiles the descriptors are computed in: a tile's rays, candidate
+#: pairs and trees are all its working set holds, so the stage's peak does not grow with the
+#: city's area (Vancouver: 1.2 GB in one tile, see docs/RESULTS.md)
+TILE_M = 1000.0
+
+
 def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildings: Any,
                 cfg: DescriptorConfig | None = None, node_layer: Any = None,
-                junction_layers: Any = None) -> np.ndarray:
+                junction_layers: Any = None, tile_m: float | None = TILE_M) -> np.ndarray:
     """Ground-truth BSD (uint8, ``FBLR``) of each node at metric ``(x, y)`` travelling at grid
     bearing ``grid_heading_deg``; ``junctions_xy`` (J, 2) metric, ``buildings`` an array of
     metric shapely polygons. With ``node_layer`` (the ``layer`` of each node's road) and
     ``junction_layers`` (per junction, the layers of its ways) and
-    ``cfg.same_layer_junctions``, a junction sets F/B only for nodes on one of its layers."""
+    ``cfg.same_layer_junctions``, a junction sets F/B only for nodes on one of its layers.
+
+    Computed in square tiles of ``tile_m`` metres (None: all nodes at once): each tile takes
+    its nodes and the buildings and junctions whose boxes come within ``radius_m`` (+ 1 m)
+    of them, in their input order. Every building a ray or sight line of a node can meet and
+    every junction in its range is in its tile's set, and the tie rules read only the
+    order of the buildings, so the BSDs equal the untiled ones bit for bit (tested)."""
     cfg = cfg or DescriptorConfig()
     x, y, h = _nodes(x, y, grid_heading_deg)
     jxy = _junctions(junctions_xy)
     bld = _buildings(buildings)
+    layers = _layers(node_layer, junction_layers, len(x), len(jxy), cfg)
+    tiles = node_tiles(x, y, tile_m) if tile_m is not None and len(x) else None
+    if tiles is None or len(tiles) == 1:
+        return _bsd(x, y, h, jxy, bld, cfg, layers)
+    t0 = time.perf_counter()
+    out = np.zeros(len(x), np.uint8)
+    btree = STRtree(bld) if len(bld) else None
+    jtree = STRtree(shapely.points(jxy)) if len(jxy) else None
+    halo = cfg.radius_m + 1.0
+    for idx in tiles:
+        tx, ty = x[idx], y[idx]
+        box = shapely.box(tx.min() - halo, ty.min() - halo, tx.max() + halo, ty.max() + halo)
+        bi = np.sort(btree.query(box)) if btree is not None else np.zeros(0, np.int64)
+        ji = np.sort(jtree.query(box)) if jtree is not None else np.zeros(0, np.int64)
+        sub = None
+        if layers is not None:
+            keys = layers[1]
+            j_of = keys // 512
+            pos = np.minimum(np.searchsorted(ji, j_of), max(len(ji) - 1, 0))
+            mine = (ji[pos] == j_of) if len(ji) else np.zeros(len(keys), bool)
+            sub = (layers[0][idx], pos[mine] * 512 + keys[mine] % 512)
+        out[idx] = _bsd(tx, ty, h[idx], jxy[ji], bld[bi], cfg, sub)
+    log.debug("compute_bsd: %d nodes in %d tiles of %.0f m, %d junctions, %d buildings: "
+              "%.2fs", len(x), len(tiles), tile_m, len(jxy), len(bld), time.perf_counter() - t0)
+    return out
+
+
+def node_tiles(x: np.ndarray, y: np.ndarray, tile_m: float) -> list[np.ndarray]:
+    """Node indices grouped by the ``tile_m`` square they lie in (ascending within a tile;
+    tiles in column-major order of the grid from the nodes' lower-left corner)."""
+    if not tile_m > 0:
+        raise InputError(f"compute_bsd: tile_m must be > 0 metres (or None for one tile), "
+                         f"got {tile_m!r}.")
+    cx = np.floor((x - x.min()) / tile_m).astype(np.int64)
+    cy = np.floor((y - y.min()) / tile_m).astype(np.int64)
+    key = cx * (int(cy.max()) + 1) + cy
+    order = np.argsort(key, kind="stable")
+    cuts = np.flatnonzero(np.diff(key[order])) + 1
+    return np.split(order, cuts)
+
+
+def _bsd(x, y, h, jxy, bld, cfg, layers) -> np.ndarray:
     t0 = time.perf_counter()
     loc = _unique_locations(x, y)
     btree = STRtree(bld) if len(bld) else None
-    junc = _junc_bits(x, y, h, jxy, bld, cfg, loc, btree,
-                      _layers(node_layer, junction_layers, len(x), len(jxy), cfg))
+    junc = _junc_bits(x, y, h, jxy, bld, cfg, loc, btree, layers)
     t1 = time.perf_counter()
     gap = _gap_bits(x, y, h, bld, cfg, loc, btree)
     t2 = time.perf_counter()
