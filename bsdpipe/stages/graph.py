@@ -194,6 +194,59 @@ def _turns(h_src: np.ndarray, h_dst: np.ndarray, tau: float, rule: str = ">=") -
     return d > tau + 1e-9 if rule == ">" else d >= tau - 1e-9
 
 
+#: locations placed at once by ``build_graph`` (its working set per block; the graph's own
+#: arrays are all that grows with the city)
+LOCATION_BLOCK = 65536
+
+
+def _place_locations(geoms, seg_len, k, loc_first, n_loc, proj):
+    """(x, y, grid heading, lon, lat, true heading) of every location, placed in blocks of
+    whole segments of about :data:`LOCATION_BLOCK` locations. The running length over the
+    vertices is taken over all segments first, so each location's arithmetic is the one of
+    a single block, whatever the block size."""
+    n_seg = seg_len.size
+    coords, cidx = shapely.get_coordinates(geoms, return_index=True)
+    dxy = np.diff(coords, axis=0)
+    elen = np.hypot(dxy[:, 0], dxy[:, 1])
+    valid_e = cidx[1:] == cidx[:-1]  # edges inside one geometry
+    elen = np.where(valid_e, elen, 0.0)
+    del valid_e
+    cum = np.concatenate([[0.0], np.cumsum(elen)])  # running length over all vertices
+    vstart = np.searchsorted(cidx, np.arange(n_seg))  # first vertex of each segment
+    del cidx
+    vlast = np.concatenate([vstart[1:], [coords.shape[0]]]) - 1
+    nz = np.flatnonzero(elen > 0)
+    step = seg_len / k
+    out = [np.empty(n_loc) for _ in range(6)]
+    ends = np.searchsorted(loc_first, np.arange(LOCATION_BLOCK, n_loc, LOCATION_BLOCK))
+    bounds = np.unique(np.concatenate([[0], ends, [n_seg]]))
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        lo = int(loc_first[a])
+        hi = int(loc_first[b]) if b < n_seg else n_loc
+        ls = np.repeat(np.arange(a, b), k[a:b])
+        dist = (np.arange(lo, hi) - loc_first[ls] + 0.5) * step[ls]
+        # position and tangent: find the polyline edge each location lies on
+        target = cum[vstart[ls]] + dist
+        e = np.searchsorted(cum, target, side="right") - 1
+        e = np.clip(e, vstart[ls], vlast[ls] - 1)
+        # skip zero-length edges (repeated points) for the tangent: move to the next real edge
+        zero = elen[e] <= 0
+        if zero.any():
+            j = np.minimum(np.searchsorted(nz, e[zero]), nz.size - 1)
+            past = nz[j] > vlast[ls[zero]] - 1  # no real edge after it in this segment
+            j = np.where(past, np.maximum(j - 1, 0), j)
+            e[zero] = nz[j]
+        t = np.clip((target - cum[e]) / np.where(elen[e] > 0, elen[e], 1.0), 0.0, 1.0)
+        bx = coords[e, 0] + t * dxy[e, 0]
+        by = coords[e, 1] + t * dxy[e, 1]
+        bgh = grid_bearing(dxy[e, 0], dxy[e, 1])
+        blon, blat = proj.to_lonlat(bx, by)
+        gamma = proj.grid_convergence_deg(blon, blat)
+        for arr, val in zip(out, (bx, by, bgh, blon, blat, wrap_deg(bgh + gamma))):
+            arr[lo:hi] = val
+    return tuple(out)
+
+
 def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     """Locations, nodes and edges of the roads in ``mapdata`` (a ``bsdpipe.ingest.osm.MapData``).
 
@@ -212,37 +265,8 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     n_loc = int(k.sum())
     loc_seg = np.repeat(np.arange(n_seg), k)
     loc_first = np.concatenate([[0], np.cumsum(k)[:-1]])
-    loc_i = np.arange(n_loc) - loc_first[loc_seg]
-    step = seg_len / k
-    dist = (loc_i + 0.5) * step[loc_seg]
-
-    # position and tangent: find the polyline edge each location lies on
-    coords, cidx = shapely.get_coordinates(geoms, return_index=True)
-    dxy = np.diff(coords, axis=0)
-    elen = np.hypot(dxy[:, 0], dxy[:, 1])
-    valid_e = cidx[1:] == cidx[:-1]  # edges inside one geometry
-    elen = np.where(valid_e, elen, 0.0)
-    cum = np.concatenate([[0.0], np.cumsum(elen)])  # running length over all vertices
-    vstart = np.searchsorted(cidx, np.arange(n_seg))  # first vertex of each segment
-    target = cum[vstart[loc_seg]] + dist
-    e = np.searchsorted(cum, target, side="right") - 1
-    vlast = np.concatenate([vstart[1:], [coords.shape[0]]]) - 1
-    e = np.clip(e, vstart[loc_seg], vlast[loc_seg] - 1)
-    # skip zero-length edges (repeated points) for the tangent: move to the next real edge
-    zero = elen[e] <= 0
-    if zero.any():
-        nz = np.flatnonzero(elen > 0)
-        j = np.minimum(np.searchsorted(nz, e[zero]), nz.size - 1)
-        past = nz[j] > vlast[loc_seg[zero]] - 1  # no real edge after it in this segment
-        j = np.where(past, np.maximum(j - 1, 0), j)
-        e[zero] = nz[j]
-    t = np.clip((target - cum[e]) / np.where(elen[e] > 0, elen[e], 1.0), 0.0, 1.0)
-    x = coords[e, 0] + t * dxy[e, 0]
-    y = coords[e, 1] + t * dxy[e, 1]
-    gh = grid_bearing(dxy[e, 0], dxy[e, 1])
-    lon, lat = proj.to_lonlat(x, y)
-    gamma = proj.grid_convergence_deg(lon, lat)
-    th = wrap_deg(gh + gamma)
+    x, y, gh, lon, lat, th = _place_locations(geoms, seg_len, k, loc_first, n_loc, proj)
+    del geoms
 
     seg_id = roads["segment_id"].to_numpy()
     way_id = roads["way_id"].to_numpy()
