@@ -429,7 +429,7 @@ def test_tiled_equals_untiled_on_real_london(tile_m, min_tiles):
 
     from bsdpipe.core.config import GraphConfig, MapConfig
     from bsdpipe.ingest import osm
-    from bsdpipe.stages.descriptors import node_tiles
+    from bsdpipe.stages.descriptors import WkbBuildings, node_tiles
     from bsdpipe.stages.graph import build_graph
 
     md = osm.read_osm(extract("london"), MapConfig(), bbox=LONDON_SMALL_BBOX)
@@ -444,6 +444,14 @@ def test_tiled_equals_untiled_on_real_london(tile_m, min_tiles):
     tiled = compute_bsd(*args, **kw, tile_m=tile_m)
     assert len(node_tiles(x, y, tile_m)) >= min_tiles
     assert np.array_equal(one, tiled)
+    wkb = WkbBuildings(shapely.to_wkb(md.building_geoms()), block=100)  # decoded per tile
+    assert np.array_equal(one, compute_bsd(x, y, h, md.junctions_xy(), wkb, CFG, **kw,
+                                           tile_m=tile_m))
+    assert np.array_equal(one, compute_bsd(x, y, h, md.junctions_xy(), wkb, CFG, **kw,
+                                           tile_m=None))
+    with pytest.raises(InputError, match=r"buildings\[150\] is a LineString"):
+        WkbBuildings(shapely.to_wkb(np.r_[md.building_geoms()[:150],
+                                          [LineString([(0, 0), (1, 1)])]]), block=100)
     assert (one & 8).any() and (one & 2).any()  # junction and gap bits both occur
     with pytest.raises(InputError, match="tile_m must be > 0"):
         compute_bsd(*args, tile_m=0.0)

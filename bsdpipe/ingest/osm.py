@@ -53,6 +53,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -205,10 +206,11 @@ class _Collector:
         self.w_oneway: list[int] = []
         self.w_layer: list[int] = []
         self.w_visible: list[bool] = []
-        self.w_n: list[int] = []
-        self.refs: list[int] = []
-        self.lons: list[float] = []
-        self.lats: list[float] = []
+        # vertices in typed arrays (8 bytes a value; a list holds a 32-byte object per value)
+        self.w_n = array("q")
+        self.refs = array("q")
+        self.lons = array("d")
+        self.lats = array("d")
         self.n_tunnel = 0
         self.n_bad_ways = 0
         # buildings: one record per ring
@@ -217,11 +219,11 @@ class _Collector:
         self.b_building: list[str] = []
         self.b_height: list[float | None] = []
         self.b_levels: list[float | None] = []
-        self.r_area: list[int] = []  # building index of each ring
-        self.r_poly: list[int] = []  # polygon index (global) of each ring
-        self.r_n: list[int] = []
-        self.r_lon: list[float] = []
-        self.r_lat: list[float] = []
+        self.r_area = array("q")  # building index of each ring
+        self.r_poly = array("q")  # polygon index (global) of each ring
+        self.r_n = array("q")
+        self.r_lon = array("d")
+        self.r_lat = array("d")
         self.n_poly = 0
         self.n_bad_areas = 0
 
@@ -287,9 +289,8 @@ class _Collector:
                     self.r_area.append(k)
                     self.r_poly.append(self.n_poly)
                     self.r_n.append(len(pts))
-                    for lon, lat in pts:
-                        self.r_lon.append(lon)
-                        self.r_lat.append(lat)
+                    self.r_lon.extend(p[0] for p in pts)
+                    self.r_lat.extend(p[1] for p in pts)
                     nrings += 1
                 self.n_poly += 1
         except (osmium.InvalidLocationError, RuntimeError):  # a node missing from the file
@@ -511,30 +512,52 @@ def _build_roads(col: _Collector, box, proj: LocalProjection):
     return junc, roads
 
 
+#: buildings assembled at once (the map stage's working set for buildings per block)
+BUILDING_BLOCK = 65536
+
+
 def _build_buildings(col: _Collector, proj: LocalProjection, keep_area) -> pl.DataFrame:
-    if not col.b_osm_id:
+    """Building footprints (metric), repaired where invalid, kept if they meet ``keep_area``;
+    assembled in blocks of :data:`BUILDING_BLOCK` buildings (each building's geometry is its
+    own, so the blocks change nothing but the working set)."""
+    n_b = len(col.b_osm_id)
+    if not n_b:
         return pl.DataFrame(schema=BUILDING_SCHEMA)
     r_n = np.asarray(col.r_n, np.int64)
-    x, y = proj.to_metric(np.asarray(col.r_lon), np.asarray(col.r_lat))
-    rings = shapely.linearrings(np.column_stack([x, y]), indices=np.repeat(np.arange(r_n.size), r_n))
+    r_area = np.asarray(col.r_area, np.int64)
     r_poly = np.asarray(col.r_poly, np.int64)
-    _, poly_idx = np.unique(r_poly, return_inverse=True)
-    polys = shapely.polygons(rings, indices=poly_idx)
-    poly_area = np.zeros(polys.size, np.int64)
-    poly_area[poly_idx] = np.asarray(col.r_area, np.int64)
-    single = np.bincount(poly_area, minlength=len(col.b_osm_id)) == 1
-    multi = shapely.multipolygons(polys, indices=poly_area)
-    # a building with one polygon is stored as a Polygon, else a MultiPolygon
-    first_poly = np.full(len(col.b_osm_id), -1)
-    first_poly[poly_area[::-1]] = np.arange(polys.size)[::-1]
-    geoms = np.where(single, polys[np.maximum(first_poly, 0)], multi)
-    bad = ~shapely.is_valid(geoms)
-    if bad.any():
-        geoms[bad] = shapely.make_valid(geoms[bad])
-        log.info("repaired %d invalid building polygons", int(bad.sum()))
-    keep = shapely.intersects(geoms, keep_area) & ~shapely.is_empty(geoms)
-    keep &= np.isin(shapely.get_type_id(geoms), (3, 6))  # Polygon / MultiPolygon
-    idx = np.flatnonzero(keep)
+    r_lon, r_lat = np.asarray(col.r_lon), np.asarray(col.r_lat)
+    roff = np.concatenate([[0], np.cumsum(r_n)])
+    kept, wkb, n_bad = [], [], 0
+    for b0 in range(0, n_b, BUILDING_BLOCK):
+        b1 = min(n_b, b0 + BUILDING_BLOCK)
+        q0, q1 = np.searchsorted(r_area, [b0, b1])  # rings of buildings b0..b1-1
+        x, y = proj.to_metric(r_lon[roff[q0]:roff[q1]], r_lat[roff[q0]:roff[q1]])
+        rings = shapely.linearrings(np.column_stack([x, y]),
+                                    indices=np.repeat(np.arange(q1 - q0), r_n[q0:q1]))
+        _, poly_idx = np.unique(r_poly[q0:q1], return_inverse=True)
+        polys = shapely.polygons(rings, indices=poly_idx)
+        poly_area = np.zeros(polys.size, np.int64)
+        poly_area[poly_idx] = r_area[q0:q1] - b0
+        single = np.bincount(poly_area, minlength=b1 - b0) == 1
+        multi = shapely.multipolygons(polys, indices=poly_area)
+        # a building with one polygon is stored as a Polygon, else a MultiPolygon
+        first_poly = np.full(b1 - b0, -1)
+        first_poly[poly_area[::-1]] = np.arange(polys.size)[::-1]
+        geoms = np.where(single, polys[np.maximum(first_poly, 0)], multi)
+        del rings, polys, multi
+        bad = ~shapely.is_valid(geoms)
+        if bad.any():
+            geoms[bad] = shapely.make_valid(geoms[bad])
+            n_bad += int(bad.sum())
+        keep = shapely.intersects(geoms, keep_area) & ~shapely.is_empty(geoms)
+        keep &= np.isin(shapely.get_type_id(geoms), (3, 6))  # Polygon / MultiPolygon
+        kept.append(np.flatnonzero(keep) + b0)
+        wkb.append(shapely.to_wkb(geoms[keep]))
+        del geoms
+    if n_bad:
+        log.info("repaired %d invalid building polygons", n_bad)
+    idx = np.concatenate(kept)
     return pl.DataFrame({
         "building_id": np.arange(idx.size, dtype=np.int64),
         "osm_id": np.asarray(col.b_osm_id, np.int64)[idx],
@@ -542,7 +565,7 @@ def _build_buildings(col: _Collector, proj: LocalProjection, keep_area) -> pl.Da
         "building": [col.b_building[i] for i in idx],
         "height_m": [col.b_height[i] for i in idx],
         "levels": [col.b_levels[i] for i in idx],
-        "geometry": shapely.to_wkb(geoms[idx]),
+        "geometry": np.concatenate(wkb),
     }, schema=BUILDING_SCHEMA)
 
 
@@ -567,7 +590,8 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
             "(e.g. --service).")
     data_box = None
     if col.lons:
-        data_box = (min(col.lons), min(col.lats), max(col.lons), max(col.lats))
+        lo, la = np.asarray(col.lons), np.asarray(col.lats)
+        data_box = (float(lo.min()), float(la.min()), float(lo.max()), float(la.max()))
     if user_box is not None:
         ref = hdr or data_box
         if ref is not None and not _boxes_overlap(user_box, ref):
@@ -585,6 +609,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
     cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
     proj = LocalProjection(utm_crs(cx, cy))
     junc, roads = _build_roads(col, box, proj)
+    col.refs, col.lons, col.lats = array("q"), array("d"), array("d")  # done with
     if roads is None or roads.height == 0:
         raise InputError(
             f"OSM file {str(p)!r}: no roads of the selected classes {list(cfg.road_classes)} "
@@ -602,6 +627,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
         "layers": junc["layers"],
     }, schema=JUNCTION_SCHEMA).filter(pl.Series(jin)).sort("osm_node_id", "layer")
     buildings = _build_buildings(col, proj, context)
+    col.r_lon, col.r_lat = array("d"), array("d")
     if buildings.height == 0 and not cfg.allow_no_buildings:
         raise InputError(
             f"OSM file {str(p)!r} has no buildings within {cfg.context_m} m of the bbox "

@@ -158,20 +158,20 @@ def _junctions(junctions_xy: Any) -> np.ndarray:
     return j
 
 
-def _buildings(buildings: Any) -> np.ndarray:
+def _buildings(buildings: Any, offset: int = 0) -> np.ndarray:
     b = np.asarray(buildings, dtype=object).ravel()
     if len(b) == 0:
         return b
     ok = shapely.is_geometry(b)
     if not ok.all():
-        i = int(np.flatnonzero(~ok)[0])
+        i = int(np.flatnonzero(~ok)[0]) + offset
         raise InputError(f"compute_bsd: buildings[{i}] is {type(b[i]).__name__}, not a shapely "
                          "geometry; pass an array of metric shapely polygons.")
     tid = shapely.get_type_id(b)
     poly = (tid == 3) | (tid == 6)  # Polygon, MultiPolygon
     if not poly.all():
         i = int(np.flatnonzero(~poly)[0])
-        raise InputError(f"compute_bsd: buildings[{i}] is a {b[i].geom_type}, not a "
+        raise InputError(f"compute_bsd: buildings[{i + offset}] is a {b[i].geom_type}, not a "
                          "Polygon/MultiPolygon; pass building footprints in the metric CRS.")
     return b
 
@@ -495,20 +495,26 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
     cfg = cfg or DescriptorConfig()
     x, y, h = _nodes(x, y, grid_heading_deg)
     jxy = _junctions(junctions_xy)
-    bld = _buildings(buildings)
+    wkb = buildings if isinstance(buildings, WkbBuildings) else None
+    bld = _buildings(buildings) if wkb is None else None
     layers = _layers(node_layer, junction_layers, len(x), len(jxy), cfg)
     tiles = node_tiles(x, y, tile_m) if tile_m is not None and len(x) else None
     if tiles is None or len(tiles) == 1:
+        if wkb is not None:
+            bld = wkb.geoms(np.arange(len(wkb)))
         return _bsd(x, y, h, jxy, bld, cfg, layers)
     t0 = time.perf_counter()
     out = np.zeros(len(x), np.uint8)
-    btree = STRtree(bld) if len(bld) else None
+    btree = STRtree(bld) if wkb is None and len(bld) else None
     jtree = STRtree(shapely.points(jxy)) if len(jxy) else None
     halo = cfg.radius_m + 1.0
     for idx in tiles:
         tx, ty = x[idx], y[idx]
         box = shapely.box(tx.min() - halo, ty.min() - halo, tx.max() + halo, ty.max() + halo)
-        bi = np.sort(btree.query(box)) if btree is not None else np.zeros(0, np.int64)
+        if wkb is not None:
+            bi = wkb.near(box.bounds)
+        else:
+            bi = np.sort(btree.query(box)) if btree is not None else np.zeros(0, np.int64)
         ji = np.sort(jtree.query(box)) if jtree is not None else np.zeros(0, np.int64)
         sub = None
         if layers is not None:
@@ -517,10 +523,37 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
             pos = np.minimum(np.searchsorted(ji, j_of), max(len(ji) - 1, 0))
             mine = (ji[pos] == j_of) if len(ji) else np.zeros(len(keys), bool)
             sub = (layers[0][idx], pos[mine] * 512 + keys[mine] % 512)
-        out[idx] = _bsd(tx, ty, h[idx], jxy[ji], bld[bi], cfg, sub)
+        out[idx] = _bsd(tx, ty, h[idx], jxy[ji], bld[bi] if wkb is None else wkb.geoms(bi),
+                        cfg, sub)
     log.debug("compute_bsd: %d nodes in %d tiles of %.0f m, %d junctions, %d buildings: "
-              "%.2fs", len(x), len(tiles), tile_m, len(jxy), len(bld), time.perf_counter() - t0)
+              "%.2fs", len(x), len(tiles), tile_m, len(jxy), len(wkb if bld is None else bld),
+              time.perf_counter() - t0)
     return out
+
+
+class WkbBuildings:
+    """Building footprints kept as WKB with their boxes, for :func:`compute_bsd`: a tile
+    decodes only the buildings near it (a city's decoded polygons are several times their
+    WKB). Checked like decoded ones (in blocks) when made."""
+
+    def __init__(self, wkb: Any, block: int = 65536):
+        self.wkb = np.asarray(wkb, dtype=object).ravel()
+        self.bounds = np.empty((len(self.wkb), 4))
+        for lo in range(0, len(self.wkb), block):
+            g = _buildings(shapely.from_wkb(self.wkb[lo:lo + block]), offset=lo)
+            self.bounds[lo:lo + len(g)] = shapely.bounds(g)
+
+    def __len__(self) -> int:
+        return len(self.wkb)
+
+    def near(self, box: tuple[float, float, float, float]) -> np.ndarray:
+        """Indices (ascending) of the buildings whose boxes meet ``box`` (x0, y0, x1, y1)."""
+        b = self.bounds
+        return np.flatnonzero((b[:, 0] <= box[2]) & (b[:, 2] >= box[0])
+                              & (b[:, 1] <= box[3]) & (b[:, 3] >= box[1]))
+
+    def geoms(self, idx: np.ndarray) -> np.ndarray:
+        return shapely.from_wkb(self.wkb[idx])
 
 
 def node_tiles(x: np.ndarray, y: np.ndarray, tile_m: float) -> list[np.ndarray]:

@@ -275,6 +275,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
         "x_m": x, "y_m": y, "heading_deg": th,
         "segment_id": seg_id[loc_seg], "way_id": way_id[loc_seg],
     }, schema=LOCATION_SCHEMA)
+    del lon, lat, x, y  # in the frame now (the graph's arrays are its peak: freed as used)
 
     # nodes: forward always, backward unless one-way is respected
     oneway = roads["oneway"].to_numpy().astype(bool)
@@ -289,6 +290,13 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     is_bwd[bwd[has_bwd]] = True
     node_h = wrap_deg(th[node_location] + np.where(is_bwd, 180.0, 0.0))
     node_gh = wrap_deg(gh[node_location] + np.where(is_bwd, 180.0, 0.0))
+    del th, gh, is_bwd
+    nodes = pl.DataFrame({
+        "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
+        "heading_deg": node_h, "grid_heading_deg": node_gh,
+        "bsd": pl.repeat(None, n_node, dtype=pl.UInt8, eager=True),
+    }, schema=NODE_SCHEMA)
+    del node_h, node_gh
 
     # edges along segments
     nxt = np.flatnonzero(loc_seg[1:] == loc_seg[:-1])  # location pairs (i, i+1)
@@ -321,19 +329,18 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     ok = node_location[ja] != node_location[jd]
     src.append(ja[ok])
     dst.append(jd[ok])
-    src_a = np.concatenate(src).astype(np.int64)
-    dst_a = np.concatenate(dst).astype(np.int64)
-    key = np.unique(src_a * (n_node + 1) + dst_a)
+    del pairs, ends, ja, jd, ok, node_location, fwd, bwd, has_bwd, nxt, a, b, bb
+    key = np.concatenate(src).astype(np.int64) * (n_node + 1)
+    key += np.concatenate(dst)
+    del src, dst
+    key = np.unique(key)
     src_a, dst_a = key // (n_node + 1), key % (n_node + 1)
+    del key
+    node_h = nodes["heading_deg"].to_numpy()
     turn = _turns(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg, cfg.turn_rule)
-
-    nodes = pl.DataFrame({
-        "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
-        "heading_deg": node_h, "grid_heading_deg": node_gh,
-        "bsd": pl.Series("bsd", [None] * n_node, dtype=pl.UInt8),
-    }, schema=NODE_SCHEMA)
     edges = pl.DataFrame({"src": src_a.astype(np.int32), "dst": dst_a.astype(np.int32),
                           "turn": turn}, schema=EDGE_SCHEMA)
+    del src_a, dst_a
     g = Graph(locations, nodes, edges, crs=mapdata.crs,
               meta={"source": "osm", "spacing_m": s, "respect_oneway": cfg.respect_oneway,
                     "turn_threshold_deg": cfg.turn_threshold_deg, "turn_rule": cfg.turn_rule,
@@ -573,12 +580,17 @@ def load_graph(folder: str | Path) -> Graph:
 
 def graph_stage(version, cfg: Config) -> Path:
     """Load ``map/``, build the graph, compute ground-truth BSDs, write ``graph/``."""
+    import pyarrow as pa
+
     from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages import descriptors
 
     version.require("map")
     prog = Progress(4, "graph")
     md = load_map(version.stage_path("map"))
+    # the Parquet reader's pool keeps its decode buffers (about twice the tables at 9x
+    # Vancouver); hand them back before the graph's own arrays are made
+    pa.default_memory_pool().release_unused()
     prog.update()
     g = build_graph(md, cfg.graph)
     prog.update()
@@ -586,9 +598,12 @@ def graph_stage(version, cfg: Config) -> Path:
     # layer of each node's road (segment_id is the row of map/roads) for the junction rule
     seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()]
     node_layer = md.roads["layer"].to_numpy()[seg]
+    # buildings decoded per descriptor tile (WkbBuildings): the city's polygons never all at once
     bsd = descriptors.compute_bsd(x, y, g.nodes["grid_heading_deg"].to_numpy(), md.junctions_xy(),
-                                  md.building_geoms(), cfg.descriptors, node_layer=node_layer,
+                                  descriptors.WkbBuildings(md.buildings["geometry"].to_numpy()),
+                                  cfg.descriptors, node_layer=node_layer,
                                   junction_layers=md.junctions["layers"].to_list())
+    del md, x, y, seg, node_layer
     g = g.with_bsd(np.asarray(bsd))
     prog.update()
     info = {**g.counts(), "bsd_histogram": g.bsd_histogram(),
