@@ -12,13 +12,13 @@
   scheduler`` and 2 ``dask worker`` commands started once for the whole run
   (``flows.dask_cluster``; their start-up is reported apart).
 
-Every build goes into a fresh warehouse folder (the workers write the shards there), in an
+Every build goes into a fresh warehouse folder (the workers write the passes there), in an
 order rotated every repetition so that load drift hits all modes alike. One temporary Prefect
 server serves every flow run and the external workers (``PREFECT_API_URL``). Reported: the
 wall time of each build, medians per mode, the routes' content hash of each build (all must
-be equal), route shards, the 1-minute load average before each build. The builds use the
-registry city's extract, bbox and config under the name ``CITY-bench``;
-``--shard-start-nodes`` splits the route stage into shards (not part of the routes content).
+be equal), route pass tasks, the 1-minute load average before each build. The builds use the
+registry city's extract, bbox and config under the name ``CITY-bench``; ``--memory-mb``
+(``routes.memory_mb``: a pass holds half of it) splits the route stage into more passes.
 """
 
 from __future__ import annotations
@@ -46,13 +46,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--city", default="london")
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--shard-start-nodes", type=int, default=500,
-                    help="start nodes per route shard (default 500: London's 4,034 locations "
-                    "in 9 shards; 0: the preset's)")
+    ap.add_argument("--memory-mb", type=int, default=0,
+                    help="routes.memory_mb of the builds (0: the preset's; 256: London's 4.36 M "
+                    "routes in 2 passes)")
     ap.add_argument("--modes", default=",".join(MODES))
-    ap.add_argument("--routes-builder", choices=("shards", "passes"), default="shards",
-                    help="the flows' route tasks (default shards: London's routes are one "
-                    "pass, so only shards spread it over the workers)")
     ap.add_argument("--tmp", default=None, help="folder for the throw-away warehouses")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
@@ -73,13 +70,13 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench-dask-", dir=a.tmp))
     ident = build.resolve_identity(tmp / "probe", a.city, locate=False)
     cfg = ident.cfg
-    if a.shard_start_nodes:
-        cfg = cfg.replace(routes={"shard_start_nodes": a.shard_start_nodes})
+    if a.memory_mb:
+        cfg = cfg.replace(routes={"memory_mb": a.memory_mb})
     osm = build.resolve_extract(a.city, ident.osm)
     name = f"{a.city}-bench"  # the registry city's extract, bbox and config, under a new name
     bbox = list(ident.bbox) if ident.bbox else None
     res: dict = {"city": a.city, "repeats": a.repeats, "osm": str(osm), "builds": [],
-                 "shard_start_nodes": a.shard_start_nodes or None}
+                 "memory_mb": a.memory_mb or None}
     try:
         with _prefect_env.shared_api() as url:
             with external_cluster(2, env={"PREFECT_API_URL": url}, log_dir=tmp) as c:
@@ -102,14 +99,14 @@ def main() -> None:
                             if runner is not None:
                                 fl = flow_build.with_options(task_runner=runner)
                             fl(city=name, osm_path=str(osm), config=cfg.to_dict(), bbox=bbox,
-                               warehouse=str(wh), routes_builder=a.routes_builder)
+                               warehouse=str(wh))
                         wall = time.perf_counter() - t0
                         v = Warehouse(wh).current(name)
                         info = routes.routes_info(v)
                         row = {"rep": rep, "mode": mode, "wall_s": round(wall, 2),
                                "content_hash": routes.content_hash(v),
                                "routes": info["total"], "builder": info["builder"],
-                               "tasks": info.get("n_shards") or info.get("n_passes"),
+                               "tasks": info.get("n_passes"),
                                "load_avg": load}
                         res["builds"].append(row)
                         print(json.dumps(row), flush=True)

@@ -1,12 +1,9 @@
-"""Route stage cost by phase on a published version's graph: plan (count), shards, finalize;
-wall and process CPU seconds (user + sys, all threads: what a loaded machine does not
-inflate), peak scratch bytes per route and the published bytes per route.
+"""Route stage cost by phase on a published version's graph (the pass builder): wall and
+process CPU seconds (user + sys, all threads: what a loaded machine does not inflate), the
+manifest's split of count / search / sort / write thread-CPU seconds and the published bytes
+per route.
 
-    python bench/routes_phases.py VERSION_DIR [--builder passes|shards] [--workers 2]
-        [--out DIR] [--set KEY=VALUE ...]
-
-``shards``: plan, shards (scratch), finalize, each timed; ``passes``: the whole stage (no
-scratch; its manifest entry splits count / search / sort / write seconds).
+    python bench/routes_phases.py VERSION_DIR [--workers 2] [--out DIR] [--set KEY=VALUE ...]
 
 The graph and map stages are copied into ``--out`` (default: a ``phases`` folder beside the
 version's city folder); the routes stage is built there from scratch.
@@ -20,7 +17,6 @@ import os
 import resource
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 
@@ -36,15 +32,13 @@ def _du(p: Path) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("version", type=Path)
-    ap.add_argument("--builder", choices=("passes", "shards"), default="passes")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--set", action="append", default=[], help="routes.KEY=VALUE")
     a = ap.parse_args()
     from bsdpipe.core.config import Config
     from bsdpipe.stages import passes as PS
-    from bsdpipe.stages import shards as SH
-    from bsdpipe.stages.routes import WORK_DIR, graph_for
+    from bsdpipe.stages.routes import graph_for
     from bsdpipe.store.warehouse import Version
 
     src = a.version.resolve()
@@ -69,36 +63,15 @@ def main() -> None:
     ga = graph_for(v, None)
     res: dict = {"version": str(src), "workers": a.workers, "load_before": os.getloadavg()}
     w0, c0 = time.perf_counter(), _cpu()
-    if a.builder == "passes":
-        PS.build_routes(v, cfg, graph=ga, workers=a.workers)
-        w3, c3 = time.perf_counter(), _cpu()
-        info = v.stage_info("routes")
-        res.update({
-            "builder": "passes", "routes": info["total"], "passes": info["n_passes"],
-            "max_pass_rows": info["max_pass_rows"], "files": info["files"],
-            "bytes_per_route": info["bytes_per_route"], "scratch_bytes": 0,
-            "wall_s": {"count": info["count_seconds"], "total": round(w3 - w0, 2)},
-            "thread_cpu_s": info["split_cpu_seconds"], "cpu_s": {"total": round(c3 - c0, 2)}})
-    else:
-        pl = SH.plan(v, cfg, a.workers, ga)
-        w1, c1 = time.perf_counter(), _cpu()
-        n = len(pl["ranges"])
-        with ThreadPoolExecutor(a.workers) as ex:
-            shards = list(ex.map(lambda i: SH.build_shard(v, cfg, i, graph=ga,
-                                                          workers=a.workers), range(n)))
-        w2, c2 = time.perf_counter(), _cpu()
-        scratch = _du(v.stage_path(WORK_DIR))
-        SH.finalize(v, cfg, shards, graph=ga, workers=a.workers)
-        w3, c3 = time.perf_counter(), _cpu()
-        info = v.stage_info("routes")
-        res.update({
-            "builder": "shards", "routes": info["total"], "shards": n, "files": info["files"],
-            "bytes_per_route": info["bytes_per_route"], "scratch_bytes": scratch,
-            "scratch_bytes_per_route": round(scratch / info["total"], 3),
-            "wall_s": {"plan": round(w1 - w0, 2), "shards": round(w2 - w1, 2),
-                       "finalize": round(w3 - w2, 2), "total": round(w3 - w0, 2)},
-            "cpu_s": {"plan": round(c1 - c0, 2), "shards": round(c2 - c1, 2),
-                      "finalize": round(c3 - c2, 2), "total": round(c3 - c0, 2)}})
+    PS.build_routes(v, cfg, graph=ga, workers=a.workers)
+    w3, c3 = time.perf_counter(), _cpu()
+    info = v.stage_info("routes")
+    res.update({
+        "builder": "passes", "routes": info["total"], "passes": info["n_passes"],
+        "max_pass_rows": info["max_pass_rows"], "files": info["files"],
+        "bytes_per_route": info["bytes_per_route"], "scratch_bytes": 0,
+        "wall_s": {"count": info["count_seconds"], "total": round(w3 - w0, 2)},
+        "thread_cpu_s": info["split_cpu_seconds"], "cpu_s": {"total": round(c3 - c0, 2)}})
     res["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     res["load_after"] = os.getloadavg()
     print(json.dumps(res, indent=1))

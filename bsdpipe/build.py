@@ -1,7 +1,7 @@
 """Whole-city build: OSM extract -> map -> graph (+ ground-truth BSDs) -> routes -> published
-version. The same step functions are called by ``bsdpipe build`` (sequentially, or with a
-thread pool for the route shards) and by the Prefect flow ``flows/build_city.py`` (one task
-per step, route shards through Prefect's task runner).
+version. The same step functions are called by ``bsdpipe build`` (sequentially; the route
+passes search with a thread pool) and by the Prefect flow ``flows/build_city.py`` (one task
+per step, the route passes through Prefect's task runner).
 
 A build is keyed by a digest of the input file's sha256, the bbox and the config. If the
 city's published versions already hold that digest the build is skipped; otherwise it runs in
@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -191,27 +190,6 @@ def step_graph(plan: BuildPlan) -> Path:
     return _timed(plan, "graph", lambda: graph.graph_stage(v, plan.cfg))
 
 
-def route_shard_count(plan: BuildPlan, workers: int = 1) -> int:
-    """Shards of the bounded-memory route build (``bsdpipe.stages.shards``; planned once)."""
-    from bsdpipe.stages import shards
-
-    return shards.shard_count(plan.version, plan.cfg, workers)
-
-
-def step_route_shard(plan: BuildPlan, index: int, n_shards: int) -> Path:
-    from bsdpipe.stages import shards
-
-    return shards.build_shard(plan.version, plan.cfg, index)
-
-
-def step_routes_finalize(plan: BuildPlan, shard_paths: list[Path],
-                         workers: int | None = None) -> Path:
-    from bsdpipe.stages import shards
-
-    return shards.finalize(plan.version, plan.cfg, shard_paths,
-                           workers=workers or min(2, os.cpu_count() or 1))
-
-
 def route_pass_count(plan: BuildPlan, workers: int = 1) -> int:
     """Passes of the task-cut pass builder (``bsdpipe.stages.passtasks``; planned once, the
     counts searched with ``workers`` threads)."""
@@ -234,7 +212,7 @@ def step_routes_finalize_passes(plan: BuildPlan, pass_paths: list[Path]) -> Path
 
 def step_routes(plan: BuildPlan, workers: int = 1) -> Path:
     """The routes stage in one process, without scratch files (``bsdpipe.stages.passes``:
-    the same files as the shard tasks + finalize that distributed flows run)."""
+    the same files as the pass tasks + finalize that distributed flows run)."""
     from bsdpipe.stages import passes
 
     return passes.build_routes(plan.version, plan.cfg, workers=workers)

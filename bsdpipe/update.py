@@ -12,8 +12,7 @@ change can reach.
    full build of it, so an unchanged result is skipped), map and graph + BSDs built whole;
 3. the routes stage by :func:`bsdpipe.stages.incremental.build_routes` (the pass builder;
    only start nodes within M - 1 steps of a changed node are searched again, the other rows
-   come from the base), or as ``routes`` names (``full``: every start node searched;
-   ``shards``: the shard builder with the base's rows);
+   come from the base), or as ``routes`` names (``full``: every start node searched);
 4. the change set (OSM objects, changed nodes and locations, affected start nodes, routes
    enumerated / reused, seconds per step, the replication state) in the manifest's
    ``change_set``, and the usual atomic publish.
@@ -49,18 +48,16 @@ from bsdpipe.store.warehouse import Version, Warehouse, sha256_file
 log = logging.getLogger(__name__)
 
 #: how :func:`update_city` may build the routes stage of an incremental build
-BUILDERS = ("reuse", "full", "shards")
+BUILDERS = ("reuse", "full")
 
 
 def routes_builder(name: str) -> Any:
     """The routes-stage function of builder ``name`` (one of :data:`BUILDERS`): ``reuse``
     :func:`bsdpipe.stages.incremental.build_routes`, ``full``
-    :func:`bsdpipe.stages.incremental.build_routes_full`, ``shards``
-    :func:`bsdpipe.stages.incremental_shards.build_routes_shards`."""
-    from bsdpipe.stages import incremental, incremental_shards
+    :func:`bsdpipe.stages.incremental.build_routes_full`."""
+    from bsdpipe.stages import incremental
 
-    return {"reuse": incremental.build_routes, "full": incremental.build_routes_full,
-            "shards": incremental_shards.build_routes_shards}[name]
+    return {"reuse": incremental.build_routes, "full": incremental.build_routes_full}[name]
 
 
 def base_extract(base: Version) -> Path:
@@ -101,8 +98,8 @@ def update_city(warehouse: str | Path | Warehouse, city: str, *,
     Replication starts after ``sequence``, else after the sequence the version (or its
     extract's header) records, else after ``first_sequence`` (a scheduled job's fallback for
     the first update). ``routes``: how the routes stage is built (:data:`BUILDERS`):
-    ``reuse`` (the pass builder, base rows for the start nodes no change reaches), ``full``
-    (the pass builder over every start node) or ``shards`` (the shard builder, base rows)."""
+    ``reuse`` (the pass builder, base rows for the start nodes no change reaches) or ``full``
+    (the pass builder over every start node)."""
     given = [x for x in (osc, osm, server) if x]
     if len(given) != 1:
         raise InputError("give exactly one of --osc FILE(s), --osm NEWER_EXTRACT or --server "

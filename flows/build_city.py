@@ -9,9 +9,8 @@ and, with ``--dask local:N``, every Dask worker (they inherit its PREFECT_API_UR
 external Dask cluster needs a Prefect server that its workers reach: ``prefect server
 start``, then the same ``PREFECT_API_URL`` exported here and on every worker (checked before
 the flow starts). The route stage runs as parallel tasks through the flow's task runner: one
-per pass of ``bsdpipe.stages.passtasks`` (default; no scratch rows) or, with
-``--routes-builder shards``, one per start-node shard (``bsdpipe.stages.shards``; ~48 B/route
-of scratch); the fetch, pass and shard tasks retry with exponential backoff. The flow publishes a markdown
+per pass of ``bsdpipe.stages.passtasks`` (no scratch rows); the fetch and pass tasks retry with
+exponential backoff. The flow publishes a markdown
 artifact (``build-<city>``) and a table artifact of route counts (``build-<city>-routes``);
 bsdpipe's log lines appear in the task run logs.
 
@@ -43,9 +42,6 @@ from bsdpipe.core.config import Config, preset  # noqa: E402
 from bsdpipe.core.errors import BsdpipeError  # noqa: E402
 from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
 
-#: the routes stage as tasks: "passes" (``bsdpipe.stages.passtasks``: no scratch rows) or
-#: "shards" (``bsdpipe.stages.shards``: start-node shards written as ~48 B/route of scratch)
-ROUTE_BUILDERS = ("passes", "shards")
 RETRY = {"retries": 3, "retry_delay_seconds": exponential_backoff(backoff_factor=5),
          "retry_jitter_factor": 0.5}
 
@@ -80,21 +76,6 @@ def ingest(p):
 @task
 def graph(p, _map_done):
     return build.step_graph(p)
-
-
-@task
-def shard_count(p, _graph_done) -> int:
-    return build.route_shard_count(p)
-
-
-@task(**RETRY)
-def route_shard(p, index: int, n_shards: int):
-    return build.step_route_shard(p, index, n_shards)
-
-
-@task
-def finalize_routes(p, shards):
-    return build.step_routes_finalize(p, shards)
 
 
 @task
@@ -136,11 +117,8 @@ def report(summary: dict) -> dict:
 def build_city(city: str, osm_path: str | None = None, config: dict | None = None,
                preset_name: str | None = None, bbox: list[float] | None = None,
                warehouse: str = "warehouse", keep: int = 3, force: bool = False,
-               refresh: bool = False, new_identity: bool = False,
-               routes_builder: str = "passes") -> dict:
+               refresh: bool = False, new_identity: bool = False) -> dict:
     t0 = time.time()
-    if routes_builder not in ROUTE_BUILDERS:
-        raise ValueError(f"routes_builder {routes_builder!r}: choose one of {ROUTE_BUILDERS}")
     ident = identity(warehouse, city, osm_path, config, preset_name, bbox, new_identity)
     src = fetch(city, str(ident.osm) if ident.osm else None, refresh)
     p = plan(warehouse, city, src, ident.cfg.to_dict(), ident.bbox, force, ident.record())
@@ -152,14 +130,9 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
         done = p.version.stage_path("routes")
     else:
         t_routes = time.time()
-        if routes_builder == "passes":
-            n = pass_count(p, g)
-            futures = [route_pass.submit(p, i) for i in range(n)]
-            done = finalize_passes(p, [f.result() for f in futures])
-        else:
-            n = shard_count(p, g)
-            futures = [route_shard.submit(p, i, n) for i in range(n)]
-            done = finalize_routes(p, [f.result() for f in futures])
+        n = pass_count(p, g)
+        futures = [route_pass.submit(p, i) for i in range(n)]
+        done = finalize_passes(p, [f.result() for f in futures])
         timing(p, "routes", t_routes, done)
     timing(p, "total", t0, done)
     return report(publish(p, done, keep))
@@ -235,7 +208,7 @@ def run(a: argparse.Namespace, bbox: list[float] | None) -> dict:
             fl = build_city.with_options(task_runner=r)
         return fl(city=a.city, osm_path=a.osm, config=cfg, preset_name=a.preset, bbox=bbox,
                   warehouse=a.warehouse, keep=a.keep, force=a.force, refresh=a.refresh,
-                  new_identity=a.new_identity, routes_builder=a.routes_builder)
+                  new_identity=a.new_identity)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -256,9 +229,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--refresh", action="store_true",
                     help="ask the server for a newer extract even within the registry's max_age")
     ap.add_argument("--dask", help="Dask scheduler address, or local:N for a local cluster")
-    ap.add_argument("--routes-builder", choices=ROUTE_BUILDERS, default="passes",
-                    help="route tasks: one per pass, no scratch (passes, default) or one per "
-                    "start-node shard with ~48 B/route of scratch (shards)")
     a = ap.parse_args(argv)
     one_line_input_errors("prefect.task_runs", "prefect.flow_runs")
     try:

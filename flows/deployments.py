@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--city", action="append", help="only this registry city (repeatable)")
     ap.add_argument("--registry", help="registry file (default: $BSDPIPE_CITIES or the shipped one)")
     ap.add_argument("--warehouse", default=os.environ.get("BSDPIPE_WAREHOUSE", "warehouse"))
-    ap.add_argument("--dask", help="run the route shards on a Dask cluster: a scheduler address "
+    ap.add_argument("--dask", help="run the route pass tasks on a Dask cluster: a scheduler address "
                     "(tcp://host:8786) or local:N")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)

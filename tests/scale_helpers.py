@@ -213,3 +213,25 @@ def file_digests(v) -> dict[str, str]:
 #: (graph builder, M) pairs small enough for brute force
 SMALL_GRAPHS = [(toy_graph, 6), (lambda: loop_graph(5), 5),
                 (lambda: grid_graph(3, 2, 3, seed=1), 9), (lambda: random_graph(4), 7)]
+
+
+def preplan_passes(warehouse: Path, city: str, osm: Path, cfg: Config, bbox, parts: int
+                   ) -> int:
+    """Map, graph and the pass plan (split into ``parts`` passes or more) of the build folder
+    that a build of these inputs uses, so that a flow run with the same inputs (its tasks in
+    other processes) finds them and runs several pass tasks; returns the pass count. The
+    plan does not change the files (tested in test_passtasks)."""
+    from unittest import mock
+
+    from bsdpipe import build
+    from bsdpipe.stages import passes, passtasks
+
+    plan = build.plan_build(warehouse, city, osm, cfg, tuple(bbox) if bbox else None)
+    build.start(plan)
+    build.step_map(plan)
+    build.step_graph(plan)
+    ga = R.load_graph_arrays(plan.version)
+    total = int(passes.count_cells(ga, cfg.routes.max_len,
+                                   np.array([0, ga.n_nodes], np.int64)).sum())
+    with mock.patch.object(passtasks, "pass_rows_limit", lambda c: max(1, total // parts)):
+        return passtasks.pass_count(plan.version, cfg)

@@ -14,10 +14,10 @@ from conftest import LONDON_SMALL_BBOX, REPO, extract
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 sys.path.insert(0, str(REPO))
 
-# Few start nodes per shard, so that the small clip's route stage runs as several shards spread
-# over both Dask workers. shard_start_nodes is not part of the routes content (nor of its
-# digest): the rows must be identical to the one-shard library build.
-SHARD_START_NODES = 60
+# The small clip's route stage planned in several passes beforehand (scale_helpers.preplan_passes),
+# so that its pass tasks spread over both Dask workers; the plan is not part of the routes
+# content: the rows must be identical to the one-pass library build.
+PASSES = 5
 
 
 @pytest.fixture
@@ -79,6 +79,8 @@ def _wait_gone(pids: set[int], timeout: float = 15.0) -> set[int]:
 
 @pytest.mark.slow
 def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_path, london_small):
+    from scale_helpers import preplan_passes
+
     from bsdpipe.core.config import preset
     from bsdpipe.stages import routes
     from bsdpipe.store.warehouse import Warehouse
@@ -86,18 +88,19 @@ def test_build_city_on_local_dask_cluster_matches_default_runner(harness, tmp_pa
     from flows.build_city import runner_for
 
     cfg = preset("paper")
-    cfg = cfg.replace(routes={"shard_start_nodes": SHARD_START_NODES})
+    n = preplan_passes(tmp_path, "london-small", extract("london"), cfg, LONDON_SMALL_BBOX,
+                       PASSES)
     runner = runner_for("local:2")
     assert type(runner).__name__ == "DaskTaskRunner"
     with _Sampler() as s:
         out = flow_build.with_options(task_runner=runner)(
             city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
-            bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path), routes_builder="shards")
+            bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path))
     assert out["skipped"] is False and out["version"] == "v0001"
 
     v = Warehouse(tmp_path).current("london-small")
     info = routes.routes_info(v)
-    assert info["n_shards"] == routes.shard_count(v, cfg) >= 3  # really sharded
+    assert info["n_passes"] == n >= PASSES  # really cut into pass tasks
     assert routes.routes_info(london_small)["n_passes"] == 1  # the one-process build
     assert info["total"] == routes.routes_info(london_small)["total"] > 0
     assert routes.content_hash(v) == routes.content_hash(london_small)

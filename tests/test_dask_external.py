@@ -17,7 +17,7 @@ from conftest import LONDON_SMALL_BBOX, REPO, extract
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 sys.path.insert(0, str(REPO))
 
-SHARD_START_NODES = 60  # several route shards, spread over both workers
+PASSES = 5  # route pass tasks planned beforehand, spread over both workers
 
 
 @pytest.fixture
@@ -31,6 +31,7 @@ def test_build_city_on_external_dask_cluster(harness, tmp_path, london_small):
     import psutil
     from distributed import Client, get_task_stream
     from prefect.settings import PREFECT_API_URL
+    from scale_helpers import preplan_passes
 
     from bsdpipe.core.config import preset
     from bsdpipe.stages import routes
@@ -41,7 +42,9 @@ def test_build_city_on_external_dask_cluster(harness, tmp_path, london_small):
 
     url = PREFECT_API_URL.value()
     assert url
-    cfg = preset("paper").replace(routes={"shard_start_nodes": SHARD_START_NODES})
+    cfg = preset("paper")
+    n = preplan_passes(tmp_path, "london-small", extract("london"), cfg, LONDON_SMALL_BBOX,
+                       PASSES)
     with external_cluster(2, env={"PREFECT_API_URL": url}) as c:
         pids = c.pids
         assert all(psutil.pid_exists(p) for p in pids)
@@ -53,14 +56,14 @@ def test_build_city_on_external_dask_cluster(harness, tmp_path, london_small):
             with get_task_stream(client=cl) as stream:
                 out = flow_build.with_options(task_runner=runner_for(c.address))(
                     city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
-                    bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path), routes_builder="shards")
+                    bbox=list(LONDON_SMALL_BBOX), warehouse=str(tmp_path))
         # the flow's tasks ran on the cluster's two worker processes
         ran_on = {t["worker"] for t in stream.data}
         assert len(ran_on) == 2, ran_on
     assert out["skipped"] is False and out["version"] == "v0001"
     v = Warehouse(tmp_path).current("london-small")
     info = routes.routes_info(v)
-    assert info["n_shards"] == routes.shard_count(v, cfg) >= 3
+    assert info["n_passes"] == n >= PASSES
     assert info["total"] == routes.routes_info(london_small)["total"] > 0
     assert routes.content_hash(v) == routes.content_hash(london_small)
     t = time.monotonic() + 15

@@ -1,8 +1,7 @@
 """kill -9 at five points of a city build (inside the map stage, inside the graph stage, in a
 route search pass, while the route files are written, between the version's rename and the
 ``current`` flip): the published version stays current and whole, and the rerun publishes
-exactly what a clean build publishes. (The shard builder's kills and resumes are in
-test_shards.py.)"""
+exactly what a clean build publishes."""
 
 from __future__ import annotations
 

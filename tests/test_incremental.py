@@ -1,10 +1,10 @@
 """Incremental builds: OSM changes applied to a published version search again only the start
 nodes a change can reach, and publish exactly what a full build of the changed extract
 publishes, whichever routes builder (``reuse``: the pass builder with the base's rows, the
-default; ``full``; ``shards``: the shard builder with the base's rows).
+default; ``full``: the pass builder over every start node).
 
-Base: the London extract clipped to a ~500 m box (routes up to 15 nodes, shards of <= 64 start
-nodes so that a city this small still has many shards). Changes are hand-made osmChange files
+Base: the London extract clipped to a ~500 m box (routes up to 15 nodes). Changes are
+hand-made osmChange files
 on real ways of it."""
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from bsdpipe.update import update_city
 
 LONDON = Path(__file__).resolve().parents[1] / "../shared/data/osm/london-farringdon-stpauls.osm.pbf"
 CITY = "lon-inc"
-CFG = preset("paper").replace(routes={"max_len": 15, "shard_start_nodes": 64})
+CFG = preset("paper").replace(routes={"max_len": 15})
 BBOX = SMALL["london"]
 LIMEBURNER = 3996551  # Limeburner Lane, highway=unclassified (car network)
 ROSE = 4084617  # Rose Street, highway=pedestrian (not in the car network)
@@ -113,7 +113,7 @@ def check_equal_to_full(tmp: Path, wh: Warehouse, r: dict) -> None:
         assert a[k] == b[k], k
 
 
-@pytest.mark.parametrize("builder", ["reuse", "shards", "full"])
+@pytest.mark.parametrize("builder", ["reuse", "full"])
 def test_street_leaves_car_network(tmp_path, builder):
     wh = base_build(tmp_path / "wh")
     base = wh.current(CITY)
@@ -132,8 +132,6 @@ def test_street_leaves_car_network(tmp_path, builder):
         assert ro["reused"] == 0
     else:
         assert 0 < ro["reused"] < ro["total"]
-    if builder == "shards":
-        assert 0 < cs["shards"]["rebuilt"] < cs["shards"]["total"]
     if builder == "reuse":  # only the affected start nodes are searched
         assert cs["rebuilt_start_nodes"] == cs["affected_start_nodes"]
         assert wh.current(CITY).stage_info("routes")["builder"] == "stages.incremental"

@@ -1,5 +1,6 @@
 """Route build without scratch (``bsdpipe.stages.passes``): equal to brute force; the same
-content hash AND file bytes as the shard builder whatever the number of passes; every
+content hash AND file bytes as the frontier reference builder (``stages.routes.reference``)
+whatever the number of passes; the fine ranges of a bucket hold exactly its rows; every
 (length, bucket) in exactly one pass within the row limit; no scratch written; a failure
 leaves no stage; a key overflow is one clear error."""
 
@@ -19,7 +20,7 @@ from scale_helpers import (
 from bsdpipe.core.errors import InputError
 from bsdpipe.stages import passes as P
 from bsdpipe.stages import routes as R
-from bsdpipe.stages import shards as SH
+from bsdpipe.stages.routedfs import FINE, FINE_BITS, fine_range
 
 
 @pytest.mark.parametrize("make,m", SMALL_GRAPHS)
@@ -33,11 +34,11 @@ def test_equals_brute_force(tmp_path, make, m):
     assert info["builder"] == "stages.passes" and info["total"] == len(want)
 
 
-def test_same_hash_and_bytes_as_shard_builder_for_any_pass_count(tmp_path, monkeypatch):
+def test_same_hash_and_bytes_as_reference_builder_for_any_pass_count(tmp_path, monkeypatch):
     ga = grid_graph(4, 3, 3, seed=2)
     cfg = cfg_m(11, bucket_rows=100)
     ref = new_version(tmp_path / "ref", ga)
-    SH.build_routes(ref, cfg, workers=2)
+    R.write_routes(ref, cfg)  # the frontier reference: other code, other search order
     want_hash, want_files = R.content_hash(ref), file_digests(ref)
     assert len(want_files) > 8
     total = R.routes_info(ref)["total"]
@@ -60,7 +61,7 @@ def test_same_hash_and_bytes_as_shard_builder_for_any_pass_count(tmp_path, monke
 def test_pass_plan_covers_every_bucket_once_within_the_limit():
     rng = np.random.default_rng(3)
     m = 9
-    totals = rng.integers(0, 40, (m, SH.FINE)).astype(np.int64)
+    totals = rng.integers(0, 40, (m, FINE)).astype(np.int64)
     nbs = {j + 1: 1 << int(rng.integers(6, 10)) for j in range(m)}  # small partitions
     for limit in (totals.sum() + 1, totals.sum() // 5, totals.sum() // 37):
         passes = P.plan_passes(totals, nbs, int(limit))
@@ -74,7 +75,7 @@ def test_pass_plan_covers_every_bucket_once_within_the_limit():
         assert sorted(seen) == sorted(want)  # every (length, bucket) once
         for units in passes:
             for length, b, a, z, rows in units:
-                assert (a, z) == SH.fine_range(b, nbs[length])
+                assert (a, z) == fine_range(b, nbs[length])
                 assert rows == int(totals[length - 1, a:z].sum())
             assert sum(u[4] for u in units) <= limit
     # a partition over the limit gets a pass of its own
@@ -84,6 +85,18 @@ def test_pass_plan_covers_every_bucket_once_within_the_limit():
     alone = [units for units in passes if (1, 0) in [(u[0], u[1]) for u in units]]
     assert len(alone) == 1 and len(alone[0]) == 1
     assert all(sum(u[4] for u in units) <= big // 2 for units in passes if units != alone[0])
+
+
+def test_fine_ranges_hold_exactly_the_bucket():
+    rng = np.random.default_rng(0)
+    tp = rng.integers(0, 2**63, 5000, dtype=np.uint64)
+    h = R.splitmix64(tp) & np.uint64(FINE - 1)
+    fine = np.array([int(format(int(x), f"0{FINE_BITS}b")[::-1], 2) for x in h])
+    for nb in (1, 2, 8, 64, 1024, 4096):
+        b = R.bucket_of(tp, nb)
+        for bucket in sorted({0, min(1, nb - 1), nb // 2, nb - 1}):
+            lo, hi = fine_range(bucket, nb)
+            assert np.array_equal((fine >= lo) & (fine < hi), b == bucket)
 
 
 def test_failure_while_writing_leaves_no_stage(tmp_path, monkeypatch):

@@ -55,16 +55,16 @@ def test_settings_applied_inside_the_flows():
     assert os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] == "false"
     assert int(os.environ["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"]) >= 60
     assert "bsdpipe" in os.environ["PREFECT_LOGGING_EXTRA_LOGGERS"].split(",")
-    from flows.build_city import fetch, route_shard
+    from flows.build_city import fetch, route_pass
 
-    for t in (fetch, route_shard):  # retries with exponential backoff on I/O and shard tasks
+    for t in (fetch, route_pass):  # retries with exponential backoff on I/O and pass tasks
         assert t.retries == 3 and list(t.retry_delay_seconds) == [5, 10, 20]
         assert t.retry_jitter_factor == 0.5
 
 
 @pytest.mark.slow
 def test_dask_build_reports_to_one_api_with_logs_and_artifacts(api, tmp_path, london_small):
-    """`python flows/build_city.py --dask local:2` against one server: the shard task runs of
+    """`python flows/build_city.py --dask local:2` against one server: the pass task runs of
     both workers, bsdpipe's log lines and the artifacts are all on it."""
     from prefect.client.schemas.filters import (
         FlowRunFilter,
@@ -72,17 +72,23 @@ def test_dask_build_reports_to_one_api_with_logs_and_artifacts(api, tmp_path, lo
         LogFilter,
         LogFilterFlowRunId,
     )
+    from scale_helpers import preplan_passes
 
+    from bsdpipe.core.config import Config
     from bsdpipe.stages import routes
+    from flows.build_city import config_for
 
-    cfg = tmp_path / "shards.toml"  # several shards, so both workers get some
-    cfg.write_text("[routes]\nshard_start_nodes = 60\n")
+    cfg = tmp_path / "routes.toml"
+    cfg.write_text("[routes]\nmax_len = 40\n")
+    # several passes planned beforehand (what the flow's config resolves to), so both workers
+    # get pass tasks
+    preplan_passes(tmp_path / "wh", "eco-dask", extract("london"),
+                   Config.from_dict(config_for("paper", str(cfg))), LONDON_SMALL_BBOX, 5)
     env = {**os.environ, "PREFECT_API_URL": api}
     cmd = [sys.executable, str(REPO / "flows" / "build_city.py"), "--city", "eco-dask",
            "--osm", str(extract("london")),
            "--bbox=" + ",".join(str(x) for x in LONDON_SMALL_BBOX), "--config", str(cfg),
-           "--warehouse", str(tmp_path / "wh"), "--dask", "local:2",
-           "--routes-builder", "shards"]
+           "--warehouse", str(tmp_path / "wh"), "--dask", "local:2"]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)
@@ -94,18 +100,19 @@ def test_dask_build_reports_to_one_api_with_logs_and_artifacts(api, tmp_path, lo
         fr = _flow_run(c, "build_city", "eco-dask")
         assert fr.state.is_completed()
         trs = c.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[fr.id])))
-        shards = [t for t in trs if t.name.startswith("route_shard")]
+        tasks = [t for t in trs if t.name.startswith("route_pass")]
         from bsdpipe.store.warehouse import Warehouse
 
-        n = routes.routes_info(Warehouse(tmp_path / "wh").current("eco-dask"))["n_shards"]
-        assert len(shards) == n >= 3 and all(t.state.is_completed() for t in shards)
+        n = routes.routes_info(Warehouse(tmp_path / "wh").current("eco-dask"))["n_passes"]
+        assert len(tasks) == n >= 5 and all(t.state.is_completed() for t in tasks)
         logs = c.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[fr.id])))
         names = {lg.name for lg in logs}
-        for room in ("bsdpipe.ingest", "bsdpipe.stages.graph", "bsdpipe.stages.routes"):
+        # map and graph were built with the plan (their tasks log "done already" from build)
+        for room in ("bsdpipe.build", "bsdpipe.stages.routes"):
             assert any(n.startswith(room) for n in names), (room, names)
-        shard_logs = [lg for lg in logs if lg.name.startswith("bsdpipe.stages.routes")
-                      and "shard" in lg.message]
-        assert len(shard_logs) >= n  # logged inside the Dask workers, forwarded to the API
+        pass_logs = [lg for lg in logs if lg.name.startswith("bsdpipe.stages.routes")
+                     and "routes pass " in lg.message]
+        assert len(pass_logs) >= n  # logged inside the Dask workers, forwarded to the API
         md = _artifact(c, "build-eco-dask")
         assert md.type == "markdown" and "# eco-dask v0001" in md.data
         assert "OpenStreetMap contributors" in md.data

@@ -29,6 +29,7 @@ from scale_helpers import (
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import ConfigError, InputError, SchemaError, WarehouseError
 from bsdpipe.stages import routes as R
+from bsdpipe.stages.routes import reference as RF
 from bsdpipe.stages.routes import write as W
 from bsdpipe.store.warehouse import Warehouse
 
@@ -267,7 +268,7 @@ def test_shards_skip_and_finalize_checks(tmp_path):
 _KILL_SCRIPT = textwrap.dedent("""
     import os, signal, sys
     from bsdpipe.stages import routes as R
-    from bsdpipe.stages.routes import write as W
+    from bsdpipe.stages.routes import reference as W
     from bsdpipe.core.config import Config
     from bsdpipe.store.warehouse import Warehouse
     root, city, m, kill_at = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
@@ -328,7 +329,7 @@ def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
     v = new_version(tmp_path, ga)
     R.write_routes(v, cfg_m(5))
     old = R.content_hash(v)
-    orig = W.write_length
+    orig = RF.write_length
     calls = []
 
     def failing(tmp, length, tables, rc):
@@ -337,19 +338,19 @@ def test_exception_mid_finalize_keeps_old_stage(tmp_path, monkeypatch):
             raise OSError("disk full (simulated)")
         return orig(tmp, length, tables, rc)
 
-    monkeypatch.setattr(W, "write_length", failing)
+    monkeypatch.setattr(RF, "write_length", failing)
     with pytest.raises(OSError, match="disk full"):
         R.write_routes(v, cfg_m(9))
     assert R.content_hash(v) == old and R.routes_info(v)["max_len"] == 5
     assert not list(v.path.glob(".tmp-routes-*"))  # write_stage removed its temporary folder
     shards = list(v.stage_path(R.WORK_DIR).glob("*/shard-*"))
     assert shards  # enumeration results kept for the rerun
-    monkeypatch.setattr(W, "write_length", orig)
+    monkeypatch.setattr(RF, "write_length", orig)
 
     def no_enumeration(*a, **k):
         raise AssertionError("finished shards must not be enumerated again")
 
-    monkeypatch.setattr(W, "enumerate_routes", no_enumeration)
+    monkeypatch.setattr(RF, "enumerate_routes", no_enumeration)
     R.write_routes(v, cfg_m(9))  # every shard was done: only finalize runs
     assert stored_rows(v) == R.brute_force_routes(ga, 9)
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bsdpipe.stages import passes, stitch
 from bsdpipe.stages import routes as R
-from bsdpipe.stages import shards, stitch
 
 
 @pytest.fixture(scope="module")
@@ -62,12 +62,12 @@ def test_stitched_graph_counts_and_routes(tile, tmp_path):
     with v.write_stage("graph", {}) as t:
         write_graph(g, t)
     cfg = Config().replace(routes={"max_len": 12})
-    shards.build_routes(v, cfg)
+    passes.build_routes(v, cfg)
     one = Warehouse(tmp_path).city("one").build_dir("y")
     g1, _ = stitch.stitch([tile], 1)
     with one.write_stage("graph", {}) as t:
         write_graph(g1, t)
-    shards.build_routes(one, cfg)
+    passes.build_routes(one, cfg)
     assert R.routes_info(v)["total"] > 4 * R.routes_info(one)["total"]
     # every stored route decodes to adjacent, simple node sequences of the stitched graph
     ga = R.load_graph_arrays(v)

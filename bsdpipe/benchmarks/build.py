@@ -3,11 +3,11 @@ processes: wall time, peak RSS, bytes on disk per route. Medians over the runs (
 the maximum over runs).
 
 - ``build``: ``python -m bsdpipe build --force`` into a throw-away warehouse (OSM ->
-  published version: map, graph + BSDs, route shards, finalize, publish). Wall time includes
+  published version: map, graph + BSDs, route passes, publish). Wall time includes
   interpreter start and imports; peak RSS is the child's ``ru_maxrss`` (``os.wait4``).
 - ``routes``: ``python -m bsdpipe.benchmarks.build`` on a copy of the graph stage that the
-  first build wrote: ``stages.shards.build_routes`` only (plan, shards, finalize), reporting its own
-  enumerate / write split.
+  first build wrote: ``stages.passes.build_routes`` only (count, passes), reporting its own
+  count / search-sort-write split.
 
 Targets (2-core machine): whole build <= 60 s, peak RSS <= 2 GB, <= 16 B/route.
 ``--city london-service`` means the registry city ``london`` with service roads.
@@ -62,13 +62,13 @@ def _child_routes(version_path: str, cfg_json: str, workers: int) -> dict[str, A
     v = Version(Path(version_path))
     cfg = Config.from_dict(json.loads(cfg_json))
     t0 = time.perf_counter()
-    from bsdpipe.stages.shards import build_routes
+    from bsdpipe.stages.passes import build_routes
 
     build_routes(v, cfg, workers=workers)
     wall = time.perf_counter() - t0
     info = R.routes_info(v)
     du = R.disk_usage(v)
-    return {"imports_s": imports_s, "stage_s": wall, "enumerate_s": info["enumerate_seconds"],
+    return {"imports_s": imports_s, "stage_s": wall, "enumerate_s": info["count_seconds"],
             "write_s": info["write_seconds"], "routes": info["total"], "bytes": du["bytes"],
             "bytes_per_route": du["bytes_per_route"], "max_path_bits": info["max_path_bits"],
             "files": info["files"],
@@ -205,8 +205,8 @@ def _render(r: dict[str, Any]) -> str:
         lines.append(f"               {b['routes']:,} routes, {b['bytes_per_route']:.2f} B/route")
     if "routes" in r:
         s = r["routes"]
-        lines.append(f"  route stage  {s['stage_s']:8.2f} s (enumerate {s['enumerate_s']:.2f} "
-                     "summed over shard threads, write "
+        lines.append(f"  route stage  {s['stage_s']:8.2f} s (count {s['enumerate_s']:.2f}, "
+                     "passes: search, sort, write "
                      f"{s['write_s']:.2f}; process {s['process_wall_s']:.2f})  peak RSS "
                      f"{s['peak_rss_mb']:7.0f} MB")
         lines.append(f"  routes       {s['routes']:,} in {s['files']} files, {s['bytes']:,} B = "

@@ -1,20 +1,21 @@
-"""``bsdpipe bench scaleout``: the shard-parallel speed-up of a city build with 1 vs 2 workers,
+"""``bsdpipe bench scaleout``: the task-parallel speed-up of a city build with 1 vs 2 workers,
 measured side by side in one run.
 
 Every repetition builds the city from scratch (into a throw-away warehouse) four times, in
 alternating order (1, 2 workers; then 2, 1 on the next repetition) so that machine-load drift
 hits both sides alike:
 
-- ``process``: map and graph in this process, then the route shards
-  (``routes.route_shard``, one task per shard of start nodes) on a
+- ``process``: map and graph in this process, the pass plan (``passtasks.plan``), then the
+  pass tasks (``passtasks.build_pass``: search, sort and write of a pass's partitions) on a
   ``ProcessPoolExecutor(N)`` (spawned workers: true parallelism, no shared GIL, the way a Dask
-  cluster runs them), ``routes.finalize_routes(workers=N)``, publish. The pool is started and
-  warmed (every worker imported ``bsdpipe.stages.routes``) before the route stage clock starts;
-  its start-up time is reported on its own and counted in the whole build.
+  cluster runs them), ``passtasks.finalize``, publish. The pool is started and warmed (every
+  worker imported ``bsdpipe.stages.passtasks``) before the route stage clock starts; its
+  start-up time is reported on its own and counted in the whole build.
 - ``thread``: ``build.build_city(workers=N)``, exactly what ``bsdpipe build --workers N`` runs
-  (shards on a thread pool; finalize always with its default of up to 2 threads).
+  (one pass plan, each pass searched by N threads).
 
-Reported per mode and N: medians of the route stage (enumerate = shards, write = finalize) and
+Reported per mode and N: medians of the route stage (enumerate = the pass tasks or the
+passes' count and search, write = finalize or the passes' sort and write) and
 the whole build, and its CPU time (this process + reaped pool workers; ``cores`` = CPU / wall:
 how many cores the build actually got); ratios 1-worker / 2-worker (of the medians, and the median of the per-repetition
 pair ratios); the 1-minute load average before every build (the machine is shared: a speed-up
@@ -42,21 +43,20 @@ MODES = ("process", "thread")
 def _warm(_: int) -> int:
     """Pool warm-up job: import the route module in the worker."""
     from bsdpipe.core.progress import set_enabled
-    from bsdpipe.stages import routes  # noqa: F401
+    from bsdpipe.stages import passtasks  # noqa: F401
 
     set_enabled(False)
     time.sleep(0.2)  # keep this worker busy so the next warm-up job starts another one
     return os.getpid()
 
 
-def _shard_job(version_path: str, cfg_dict: dict, index: int, n_shards: int) -> tuple[str, int]:
-    """One route shard in a pool worker; returns (shard folder, worker pid)."""
+def _pass_job(version_path: str, cfg_dict: dict, index: int) -> tuple[str, int]:
+    """One pass task in a pool worker; returns (pass folder, worker pid)."""
     from bsdpipe.core.config import Config
-    from bsdpipe.stages import routes
+    from bsdpipe.stages import passtasks
     from bsdpipe.store.warehouse import Version
 
-    out = routes.route_shard(Version(Path(version_path)), Config.from_dict(cfg_dict), index,
-                             n_shards)
+    out = passtasks.build_pass(Version(Path(version_path)), Config.from_dict(cfg_dict), index)
     return str(out), os.getpid()
 
 
@@ -77,7 +77,7 @@ def _load1() -> float | None:
 
 def _build_process(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, Any]:
     from bsdpipe import build
-    from bsdpipe.stages import routes
+    from bsdpipe.stages import passtasks
 
     t0 = time.perf_counter()
     plan = build.plan_build(wh, "bench", osm, cfg, bbox, force=True)
@@ -89,26 +89,28 @@ def _build_process(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, An
     build.step_graph(plan)
     t_graph = time.perf_counter() - t
     v = plan.version
-    n = build.route_shard_count(plan)
+    t = time.perf_counter()
+    n = passtasks.pass_count(v, cfg, workers=workers)
+    t_count = time.perf_counter() - t
     cfg_dict = cfg.to_dict()
     t = time.perf_counter()
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
         warm_pids = set(ex.map(_warm, range(workers)))
         t_pool = time.perf_counter() - t
         t = time.perf_counter()
-        res = list(ex.map(_shard_job, [str(v.path)] * n, [cfg_dict] * n, range(n), [n] * n))
-        t_enum = time.perf_counter() - t
-    shard_pids = {pid for _, pid in res}
+        res = list(ex.map(_pass_job, [str(v.path)] * n, [cfg_dict] * n, range(n)))
+        t_enum = time.perf_counter() - t + t_count
+    task_pids = {pid for _, pid in res}
     t = time.perf_counter()
-    routes.finalize_routes(v, cfg, [Path(f) for f, _ in res], workers=workers)
+    passtasks.finalize(v, cfg, [Path(f) for f, _ in res])
     t_write = time.perf_counter() - t
     build.record_timing(plan, "routes", t_enum + t_write)
     build.record_timing(plan, "total", time.perf_counter() - t0)
     pub = build.step_publish(plan)
     total = time.perf_counter() - t0
     return {"map_s": t_map, "graph_s": t_graph, "pool_start_s": t_pool, "enumerate_s": t_enum,
-            "write_s": t_write, "routes_s": t_enum + t_write, "total_s": total, "shards": n,
-            "pool_processes": len(warm_pids), "shard_processes": len(shard_pids),
+            "write_s": t_write, "routes_s": t_enum + t_write, "total_s": total, "tasks": n,
+            "pool_processes": len(warm_pids), "task_processes": len(task_pids),
             "version": pub}
 
 
@@ -127,7 +129,7 @@ def _build_thread(wh: Path, osm: Path, cfg, bbox, workers: int) -> dict[str, Any
     return {"map_s": tm.get("map"), "graph_s": tm.get("graph"),
             "enumerate_s": float(tm["routes"]) - write, "write_s": write,
             "routes_s": float(tm["routes"]), "total_s": total,
-            "shards": info.get("n_shards", info.get("n_passes")),
+            "tasks": info.get("n_passes"),
             "version": v}
 
 
@@ -143,7 +145,7 @@ def _summary(reps: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run_benchmark(city: str = "london", osm: str | Path | None = None, service: bool = False,
                   runs: int = 3, max_len: int | None = None,
-                  shard_start_nodes: int | None = None, modes: tuple[str, ...] = MODES,
+                  memory_mb: int | None = None, modes: tuple[str, ...] = MODES,
                   keep: str | Path | None = None,
                   tmp_dir: str | Path | None = None) -> dict[str, Any]:
     from bsdpipe.build import default_bbox
@@ -167,8 +169,8 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
     over: dict[str, Any] = {}
     if max_len is not None:
         over["max_len"] = max_len
-    if shard_start_nodes is not None:
-        over["shard_start_nodes"] = shard_start_nodes
+    if memory_mb is not None:
+        over["memory_mb"] = memory_mb
     if over:
         cfg = cfg.replace(routes=over)
     if tmp_dir is not None and not Path(tmp_dir).is_dir():
@@ -218,7 +220,7 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
         "city": city, "osm": str(osm_path), "service": service, "runs": runs,
         "cpu_count": os.cpu_count(), "build_folder": str(tmp.parent if not keep else tmp),
         "max_len": cfg.routes.max_len,
-        "shard_start_nodes": cfg.routes.shard_start_nodes, "shards": first["shards"],
+        "tasks": first["tasks"],
         "routes": first.get("routes"),
         "same_content": len(set(hashes.values())) == 1, "content_hashes": hashes,
         "load_avg_1m": {"min": min(loads), "median": _median(loads), "max": max(loads)}
@@ -234,12 +236,12 @@ def run_benchmark(city: str = "london", osm: str | Path | None = None, service: 
                 "ratio_of_medians": round(s1[k] / s2[k], 3) if s2[k] > 0 else None,
                 "median_pair_ratio": _median(pair) if pair else None}
         if mode == "process":
-            out["pool_processes"] = {w: sorted({r["shard_processes"] for r in reps[mode][w]})
+            out["pool_processes"] = {w: sorted({r["task_processes"] for r in reps[mode][w]})
                                      for w in (1, 2)}
         out["runs"] = {"workers_1": one, "workers_2": two}
         result[mode] = out
-    # with n shards over 2 workers the route enumeration can at best gain n / ceil(n / 2)
-    n = result["shards"]
+    # with n tasks over 2 workers the route enumeration can at best gain n / ceil(n / 2)
+    n = result["tasks"]
     result["ideal_enumerate_speedup"] = round(n / -(-n // 2), 3)
     return result
 
@@ -248,7 +250,7 @@ def _render(r: dict[str, Any]) -> str:
     la = r.get("load_avg_1m") or {}
     head = (f"bench scaleout: {r['city']}{' +service' if r['service'] else ''} ({r['osm']}), "
             f"{r['runs']} run(s) per side, {r['routes']:,} routes of <= {r['max_len']} nodes, "
-            f"{r['shards']} shards ({r['shard_start_nodes']} start nodes each), "
+            f"{r['tasks']} pass task(s), "
             f"{r['cpu_count']} CPUs, builds in {r['build_folder']}")
     load = (f"  load average (1 min) before each build: min {la.get('min')}, median "
             f"{la.get('median')}, max {la.get('max')}")
@@ -270,7 +272,7 @@ def _render(r: dict[str, Any]) -> str:
             (("enumerate", 9), ("write", 7), ("routes", 7))) + f" {'':6s} "
             f"{sp['total']['ratio_of_medians']:7.2f}x   (median pair ratio: routes "
             f"{sp['routes']['median_pair_ratio']:.2f}x, build {sp['total']['median_pair_ratio']:.2f}x)")
-    lines.append(f"  ideal enumerate speed-up with {r['shards']} shards on 2 workers: "
+    lines.append(f"  ideal enumerate speed-up with {r['tasks']} task(s) on 2 workers: "
                  f"{r['ideal_enumerate_speedup']:.2f}x")
     lines.append(f"  same routes content in every mode: {'yes' if r['same_content'] else 'NO'}")
     lines.append("  map data (c) OpenStreetMap contributors, ODbL 1.0")
@@ -280,12 +282,12 @@ def _render(r: dict[str, Any]) -> str:
 def _handler(args) -> dict[str, Any]:
     modes = MODES if args.mode == "both" else (args.mode,)
     return run_benchmark(args.city, args.osm, service=args.service, runs=args.runs,
-                         max_len=args.max_len, shard_start_nodes=args.shard_start_nodes,
+                         max_len=args.max_len, memory_mb=args.memory_mb,
                          modes=modes, keep=args.keep_dir, tmp_dir=args.tmp_dir)
 
 
 def register(sub) -> None:
-    p = command(sub, "scaleout", _handler, "shard-parallel build speed-up, 1 vs 2 workers side "
+    p = command(sub, "scaleout", _handler, "task-parallel build speed-up, 1 vs 2 workers side "
                 "by side (process pool and the default thread pool)", _render)
     p.add_argument("--city", default="london", help="registry city (default london)")
     p.add_argument("--osm", type=Path, help="OSM extract (default: the registry city's file)")
@@ -294,8 +296,8 @@ def register(sub) -> None:
     p.add_argument("--mode", choices=("both", *MODES), default="both",
                    help="process pool, thread pool (bsdpipe build --workers), or both")
     p.add_argument("--max-len", type=int, default=None, help="longest route M (default 40)")
-    p.add_argument("--shard-start-nodes", type=int, default=None,
-                   help="start nodes per route shard (default: the config's, 2000)")
+    p.add_argument("--memory-mb", type=int, default=None,
+                   help="routes.memory_mb: a pass holds half of it (less: more pass tasks)")
     p.add_argument("--tmp-dir", type=Path, default=None,
                    help="where the throw-away warehouses go (default: the system temp folder; "
                         "/dev/shm keeps disk I/O out of the timings)")

@@ -78,20 +78,18 @@ def render_change_set(cs) -> list[str]:
         out.append(f"    changed: {cs['changed_nodes']} nodes ({cs['changed_locations']} "
                    f"locations); start nodes affected {cs['affected_start_nodes']} of "
                    f"{cs['nodes']}")
-        how = (f"shards rebuilt {cs['shards']['rebuilt']} of {cs['shards']['total']}"
-               if "shards" in cs else f"routes builder {cs.get('builder')}")
-        out.append(f"    {how}; routes enumerated {r['enumerated']}, reused {r['reused']} of "
+        out.append(f"    routes builder {cs.get('builder')}; routes enumerated {r['enumerated']}, reused {r['reused']} of "
                    f"{r['total']}; wall {cs.get('wall_seconds')} s")
     return out
 
 
 def add_routes_builder_arg(p) -> None:
     """``--routes-builder`` of the incremental builds (``build --osc``, ``cities update``)."""
-    p.add_argument("--routes-builder", choices=("reuse", "full", "shards"), default="reuse",
+    p.add_argument("--routes-builder", choices=("reuse", "full"), default="reuse",
                    help="incremental build: reuse = search only the start nodes a change can "
                    "reach and take the other rows from the current version (pass builder, the "
                    "default); full = search every start node (pass builder), keeping the change "
-                   "set; shards = reuse through the shard builder (scratch shards + finalize)")
+                   "set")
 
 
 def render_build(r) -> str:
@@ -136,7 +134,7 @@ def register(sub) -> None:
                 render_build)
     p.add_argument("--city", required=True, help="city name (a slug, e.g. london)")
     add_identity_args(p)
-    p.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
+    p.add_argument("--workers", type=int, default=2, help="threads of the route search")
     p.add_argument("--keep", type=int, default=3, help="published versions to keep")
     p.add_argument("--force", action="store_true", help="rebuild even if inputs are unchanged")
     p.add_argument("--refresh", action="store_true", help="ask the server for a newer extract "

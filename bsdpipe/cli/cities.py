@@ -117,7 +117,7 @@ def register(sub) -> None:
                     "at (default: recorded by the last update, else the extract's header)")
     up.add_argument("--max-kb", type=int, default=100 * 1024,
                     help="at most this many kB of unpacked diffs per update")
-    up.add_argument("--workers", type=int, default=2, help="parallel route shards (threads)")
+    up.add_argument("--workers", type=int, default=2, help="threads of the route search")
     up.add_argument("--keep", type=int, default=3, help="published versions to keep")
     from bsdpipe.cli.build import add_routes_builder_arg
 

@@ -117,7 +117,7 @@ class DescriptorConfig:
 @dataclass(frozen=True)
 class RouteConfig:
     max_len: int = 40  # M
-    shard_start_nodes: int = 65536  # at most this many start nodes per route shard
+    shard_start_nodes: int = 65536  # start nodes per shard of the frontier reference builder
     zstd_level: int = 6  # path, d0..d2. London+service: 8.6 B/route at 6; 9 saves ~3% for 2x the time
     # start and tp columns: level 2 is as small as 6 there (B/row at 2 vs 6, lengths 40 and
     # 25-30: start 1.28/1.29 Vancouver, 1.38/1.36 London, 1.59/1.62 stitched 10x; tp
@@ -130,8 +130,8 @@ class RouteConfig:
     max_buckets: int = 4096  # n_buckets is a power of two <= this (files ~bucket_rows at any size)
     row_group_rows: int = 131072  # Parquet row group size (tp statistics prune row groups)
     max_frontier: int = 262144  # partial routes expanded at once (bounds enumeration memory)
-    # peak memory the route stage may use (MB): bounds the route keys a shard holds
-    # (bsdpipe.stages.shards); finalize holds one (length, bucket) per worker
+    # peak memory the route stage may use (MB): a pass holds half of it in 48-byte rows
+    # (bsdpipe.stages.passes)
     memory_mb: int = 4096
 
     def __post_init__(self) -> None:

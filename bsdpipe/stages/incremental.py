@@ -44,18 +44,7 @@ merging the reused rows (~70-90 + ~25 ns a row) replaces searching and sorting t
 London: the same within noise; README, "Incremental rebuilds").
 
 :func:`build_routes_full` builds the stage whole with the pass builder and records the same
-change set; :func:`bsdpipe.stages.incremental_shards.build_routes_shards` is the older reuse
-through the shard builder:
-consecutive start-node ranges, split where affected and unaffected nodes meet (the shortest
-unaffected gaps are rebuilt too, to keep the shard count small); affected ranges are
-enumerated into scratch shards (:func:`bsdpipe.stages.shards.build_shard`), unaffected ones
-get shard folders without rows (:func:`bsdpipe.stages.shards.write_empty_shard`), and the
-shard finalize takes their rows from the base files
-(:class:`bsdpipe.stages.incremental_shards.BaseRows`). A count pass over
-the whole new graph gives each start's route count; reused base rows that do not add up to
-those counts are an error (the routes stage is removed), never a published version. It
-costs more than a full pass build (scratch written and read back, a finalize that reads every
-shard per bucket).
+change set.
 """
 
 from __future__ import annotations
@@ -76,7 +65,7 @@ from numba import njit
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import WarehouseError
 from bsdpipe.core.progress import Progress
-from bsdpipe.stages import passes, shards
+from bsdpipe.stages import passes
 from bsdpipe.stages.routedfs import FINE, ROW_WORDS, list_pass, mix64, sorted_columns
 from bsdpipe.stages.routes import (
     BUCKET_HASH,
@@ -86,12 +75,13 @@ from bsdpipe.stages.routes import (
     check_max_len,
     graph_for,
     n_buckets_for,
+    record_results,
     routes_digest,
     routes_info,
+    write_bucket,
     writer_kwargs,
 )
 from bsdpipe.stages.routes import drop_work as _drop_work
-from bsdpipe.stages.shards import record_results, write_bucket
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import load_graph_arrays
 from bsdpipe.store.warehouse import Version
@@ -350,7 +340,7 @@ def _read_columns(files: list[Path]) -> list[list[np.ndarray]]:
 
 
 def _code_bits(radix: int) -> int:
-    """``max_code_bits`` of a largest radix (as :func:`bsdpipe.stages.shards.record_results`)."""
+    """``max_code_bits`` of a largest radix (as :func:`bsdpipe.stages.routes.record_results`)."""
     return (radix - 1).bit_length() if radix < (1 << 64) - 1 else 65
 
 
@@ -429,7 +419,8 @@ def build_routes(version: Version, cfg: Config, base: Version, workers: int = 1,
     if _code_bits(drop_radix) < base_bits:
         code_bits = max(base_bits, _code_bits(aff_radix))
     else:
-        code_bits = _code_bits(int(shards.count_routes(ga, m, radix=True)[2].max()))
+        code_bits = _code_bits(_cells(ga, m, np.arange(ga.n_nodes, dtype=np.int64),
+                                      workers)[2])
     limit = passes.pass_rows_limit(cfg)
     plan = passes.plan_passes(totals, nbs, limit, keep_empty=True)
     t_count = time.perf_counter() - t0 - t_match

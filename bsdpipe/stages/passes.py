@@ -2,11 +2,12 @@
 start nodes, each pass keeping only the rows of a set of whole (length, bucket) partitions in
 one memory buffer, which are then sorted and written straight into the stage.
 
-Same rows, same files (byte for byte) and the same ``routes.content_hash`` as
-``bsdpipe.stages.shards`` (the search, the fine buckets, the sort and the writer are
-shared: ``bsdpipe.stages.routedfs``, ``shards.write_bucket``), but nothing is written
-twice: the shard builder writes every route as a 48-byte scratch row and reads it back,
-which needs ~48 bytes of free disk per route before finalize; this one needs none. The
+Same rows, same files (byte for byte) and the same ``routes.content_hash`` as the frontier
+reference builder (``bsdpipe.stages.routes.reference``; the search, the fine buckets and the
+sort are ``bsdpipe.stages.routedfs``, the writer ``routes.write_bucket``), and nothing is
+written twice: a shard builder with scratch would write every route
+as a 48-byte row and read it back, which needs ~48 bytes of free disk per route before
+finalize (Vancouver 5.57 GB, stitched 500x London ~150 GB); this one needs none. The
 route search is cheap next to sorting and compressing (Vancouver: one search over all
 115.7 M routes ~1.5 CPU s, against ~40 CPU s to sort and write them), so searching once per
 pass costs less than writing and reading scratch.
@@ -65,10 +66,11 @@ from bsdpipe.stages.routes import (
     drop_work,
     graph_for,
     n_buckets_for,
+    record_results,
     routes_digest,
+    write_bucket,
     writer_kwargs,
 )
-from bsdpipe.stages.shards import record_results, write_bucket
 from bsdpipe.store.warehouse import Version
 
 log = logging.getLogger("bsdpipe.stages.routes.passes")  # a child of the routes stage's logger

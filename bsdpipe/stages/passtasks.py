@@ -63,10 +63,11 @@ from bsdpipe.stages.routes import (
     drop_work,
     graph_for,
     n_buckets_for,
+    record_results,
     routes_digest,
+    write_bucket,
     writer_kwargs,
 )
-from bsdpipe.stages.shards import record_results, write_bucket
 from bsdpipe.store import layout
 from bsdpipe.store.warehouse import Version
 

@@ -1,5 +1,5 @@
-"""Compiled kernels of the route builders (``bsdpipe.stages.shards``,
-``bsdpipe.stages.passes``): the depth-first route search that counts or writes route rows
+"""Compiled kernels of the route builders (``bsdpipe.stages.passes``, ``passtasks``,
+``incremental``): the depth-first route search that counts or writes route rows
 (start, path, tp, d0, d1, d2 as six uint64) by (length, fine bucket), and the sort of one
 partition's rows by (tp, start, path).
 

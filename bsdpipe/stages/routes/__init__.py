@@ -28,13 +28,15 @@ folder). Inside a file, rows are sorted by (tp, start, path): exact-tp queries r
 and prune row groups by the min/max statistics of ``tp``. Columns are PLAIN-encoded (no
 dictionary) and zstd-compressed, which measured smallest (see ``writer_kwargs``).
 
-Builds are sharded: ``route_shard(version, cfg, i, n)`` writes one shard's routes into a
-scratch folder (atomic rename, skipped when already done with the same digest), and
-``finalize_routes`` merges the shards into the published ``routes`` stage atomically via
-``Version.write_stage``. ``content_hash(version)`` hashes the rows independent of layout.
+The stage is built by ``bsdpipe.stages.passes`` (one process) or ``passtasks`` (the same as
+tasks); the frontier enumeration above is the test reference (``reference``:
+``route_shard(version, cfg, i, n)`` writes one shard's routes into a scratch folder,
+``finalize_routes`` merges the shards into the stage atomically, ``write_routes`` does both).
+``content_hash(version)`` hashes the rows independent of layout.
 
-Rooms: ``pack`` (bit packing, buckets), ``enumeration`` (route enumeration), ``write`` (the
-sharded build of the stage), ``read`` (reading it back). The route-key view of the graph
+Rooms: ``pack`` (bit packing, buckets), ``enumeration`` (route enumeration), ``write`` (what
+the builders share: digest, graph arrays, writer, partition files, manifest entry),
+``reference`` (the frontier builder), ``read`` (reading it back). The route-key view of the graph
 (``GraphArrays``, ``decode``) lives in :mod:`bsdpipe.store.graph_io`. This face re-exports
 their public names.
 """
@@ -74,24 +76,28 @@ from bsdpipe.stages.routes.read import (  # noqa: F401
     routes_info,
     routes_table,
 )
-from bsdpipe.stages.routes.write import (  # noqa: F401
-    GRAPH_CACHE,
-    GRAPH_CACHE_LOCK,
-    WORK_DIR,
-    drop_work,
+from bsdpipe.stages.routes.reference import (  # noqa: F401 (the test reference builder)
     finalize_routes,
-    graph_for,
-    graph_nodes,
     read_shard_length,
-    route_params,
     route_shard,
-    routes_digest,
     shard_count,
     shard_range,
     sort_rows,
     work_root,
     write_length,
     write_routes,
+)
+from bsdpipe.stages.routes.write import (  # noqa: F401
+    GRAPH_CACHE,
+    GRAPH_CACHE_LOCK,
+    WORK_DIR,
+    drop_work,
+    graph_for,
+    graph_nodes,
+    record_results,
+    route_params,
+    routes_digest,
+    write_bucket,
     writer_kwargs,
 )
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)

@@ -1,38 +1,32 @@
-"""The routes stage of a warehouse version: shards of start nodes enumerated into scratch
-folders, then finalized into ``routes/length=N/bucket=B/part-0.parquet`` (atomic), with the
-manifest entry."""
+"""What the route builders share: the stage's digest and parameters, the graph arrays of a
+version (cached per process), the Parquet writer settings, one partition file written
+(``write_bucket``) and the stage's manifest entry from the written partitions
+(``record_results``). The builders: ``bsdpipe.stages.passes`` (one process),
+``bsdpipe.stages.passtasks`` (the same as tasks), ``bsdpipe.stages.incremental`` (the
+unaffected start nodes' rows reused); ``bsdpipe.stages.routes.reference`` is the frontier
+builder the tests compare them with."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import logging
-import math
-import os
 import shutil
 import threading
 import time
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bsdpipe.core.config import Config, RouteConfig
-from bsdpipe.core.errors import InputError, WarehouseError, raise_all
-from bsdpipe.core.progress import Progress
-from bsdpipe.stages.routes.enumeration import enumerate_routes
+from bsdpipe.core.errors import WarehouseError
 from bsdpipe.stages.routes.pack import (
     BUCKET_HASH,
     COLUMNS,
     FORMAT_VERSION,
     SCHEMA,
-    U64_MAX,
-    bucket_of,
-    check_max_len,
-    n_buckets_for,
 )
 from bsdpipe.store import integrity, layout, parquet_meta
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
@@ -52,9 +46,7 @@ log = logging.getLogger(__name__)
 WORK_DIR = layout.ROUTES_WORK_DIR
 
 
-# --------------------------------------------------------------------------------------
-# build: shards + finalize
-# --------------------------------------------------------------------------------------
+
 def route_params(cfg: Config) -> dict[str, Any]:
     rc = cfg.routes
     return {"format": FORMAT_VERSION, "max_len": rc.max_len, "bucket_rows": rc.bucket_rows,
@@ -75,23 +67,9 @@ def graph_nodes(version: Version) -> int:
     return int(pq.ParquetFile(p).metadata.num_rows)
 
 
-def shard_count(version: Version, cfg: Config) -> int:
-    """Number of enumeration shards: ceil(N / routes.shard_start_nodes) (at least 1)."""
-    check_max_len(cfg.routes.max_len)
-    return max(1, math.ceil(graph_nodes(version) / cfg.routes.shard_start_nodes))
-
-
-def shard_range(n_nodes: int, index: int, n_shards: int) -> tuple[int, int]:
-    if not (0 <= index < n_shards):
-        raise InputError(f"shard index {index} outside 0..{n_shards - 1}.")
-    return index * n_nodes // n_shards, (index + 1) * n_nodes // n_shards
-
-
-def work_root(version: Version, digest: str) -> Path:
-    return version.stage_path(WORK_DIR) / digest
-
-
 GRAPH_CACHE: dict[tuple, GraphArrays] = {}
+
+
 GRAPH_CACHE_LOCK = threading.Lock()
 
 
@@ -111,82 +89,6 @@ def graph_for(version: Version, graph: Any) -> GraphArrays:
             GRAPH_CACHE.clear()
             GRAPH_CACHE[key] = ga
     return ga
-
-
-def route_shard(version: Version, cfg: Config, shard_index: int, n_shards: int,
-                graph: Any = None) -> Path:
-    """Enumerate the routes of one shard of start nodes into a scratch folder; returns it.
-
-    The folder appears atomically (written as ``.inprogress-*``, then renamed) with a
-    ``done.json`` recording the digest of graph + config + shard; a rerun with the same
-    digest returns at once. Files: ``len-NN.arrow`` (Arrow IPC, uncompressed: lz4 cost 5x the
-    write time; scratch is ~44 B/route and is removed by finalize), rows in
-    (start, choice sequence) order.
-    """
-    m = check_max_len(cfg.routes.max_len)
-    ga = graph_for(version, graph)
-    digest = routes_digest(ga, cfg)
-    lo, hi = shard_range(ga.n_nodes, shard_index, n_shards)
-    root = work_root(version, digest)
-    name = f"shard-{shard_index:04d}-of-{n_shards:04d}"
-    final = root / name
-    if (final / "done.json").is_file():
-        log.debug("routes %s: done already, skipped", name)
-        return final
-    root.mkdir(parents=True, exist_ok=True)
-    from bsdpipe.store.lock import may_clean
-
-    for old in root.glob(f".inprogress-{name}-*"):  # left by an interrupted (dead) run
-        if may_clean(old.name):
-            shutil.rmtree(old, ignore_errors=True)
-    tmp = root / f".inprogress-{name}-{os.getpid()}-{threading.get_ident()}"
-    tmp.mkdir()
-    t0 = time.perf_counter()
-    counts: dict[str, int] = {}
-    max_radix = 1
-    max_path = 0
-    try:
-        opts = pa.ipc.IpcWriteOptions(compression=None)
-        writers: dict[int, Any] = {}
-        try:
-            for batch in enumerate_routes(ga, m, np.arange(lo, hi), cfg.routes.max_frontier):
-                key = str(batch.length)
-                counts[key] = counts.get(key, 0) + len(batch)
-                max_radix = max(max_radix, int(batch.radix.max()))
-                max_path = max(max_path, int(batch.path.max()))
-                w = writers.get(batch.length)
-                if w is None:
-                    sink = pa.OSFile(str(tmp / f"len-{batch.length:02d}.arrow"), "wb")
-                    w = writers[batch.length] = (sink, pa.ipc.new_file(sink, SCHEMA, options=opts))
-                w[1].write_table(batch.table())
-        finally:
-            for sink, w in writers.values():
-                w.close()
-                sink.close()
-        info = {"digest": digest, "shard": shard_index, "n_shards": n_shards,
-                "start_nodes": [lo, hi], "counts": counts, "total": sum(counts.values()),
-                "max_path_bits": max_path.bit_length(),
-                "max_code_bits": (max_radix - 1).bit_length() if max_radix < int(U64_MAX) else 65,
-                "seconds": round(time.perf_counter() - t0, 3)}
-        (tmp / "done.json").write_text(json.dumps(info, indent=1))
-        if final.exists():  # a concurrent run finished the same shard first
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    log.info("routes shard %d/%d: nodes %d..%d, %d routes, %.1fs", shard_index + 1, n_shards,
-             lo, hi, info["total"], info["seconds"])
-    return final
-
-
-def read_shard_length(folder: Path, length: int) -> pa.Table | None:
-    p = folder / f"len-{length:02d}.arrow"
-    if not p.is_file():
-        return None
-    with pa.memory_map(str(p)) as src:
-        return pa.ipc.open_file(src).read_all()
 
 
 def writer_kwargs(rc: RouteConfig) -> dict[str, Any]:
@@ -209,168 +111,51 @@ def writer_kwargs(rc: RouteConfig) -> dict[str, Any]:
             "write_page_checksum": integrity.read_checks()}
 
 
-def sort_rows(tp: np.ndarray, st: np.ndarray, pth: np.ndarray, idx: np.ndarray | None,
-               length: int) -> np.ndarray:
-    """Row order by (tp, start, path) (of rows ``idx``, or all). (start, path) is unique, so:
-    any sort by path, then a stable sort by the composite key tp << bits(start) | start
-    (when it fits 64 bits; twice as fast as a 3-key lexsort)."""
-    if idx is not None:
-        tp, st, pth = tp[idx], st[idx], pth[idx]
-    sb = max(1, int(st.max()).bit_length()) if st.size else 1
-    if length - 1 + sb <= 64:
-        o1 = np.argsort(pth)
-        key = (tp[o1] << np.uint64(sb)) | st[o1].astype(np.uint64)
-        order = o1[np.argsort(key, kind="stable")]
-    else:
-        order = np.lexsort((pth, st, tp))
-    return order if idx is None else idx[order]
-
-
-def write_length(tmp: Path, length: int, tables: list[pa.Table], rc: RouteConfig
-                  ) -> dict[str, Any]:
-    """Bucket one length's shard tables, sort each bucket by (tp, start, path) and write it;
-    returns the manifest entry. The shard tables are memory-mapped; besides them this holds
-    21 bytes per row of the length (tp, start, path, bucket) plus one bucket's rows."""
-    tabs = [t for t in tables if t is not None and t.num_rows]
-    rows = sum(t.num_rows for t in tabs)
-    nb = n_buckets_for(length, rows, rc)
-    entry: dict[str, Any] = {"rows": rows, "n_buckets": nb, "buckets": {}, "bytes": 0, "files": 0}
-    if rows == 0:
-        return entry
-    t = pa.concat_tables(tabs)  # zero-copy: chunks over the shard files
-    tp = t.column("tp").to_numpy()
-    st = t.column("start").to_numpy()
-    pth = t.column("path").to_numpy()
-    b = bucket_of(tp, nb).astype(np.uint16) if nb > 1 else None
-    kw = writer_kwargs(rc)
-    schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes", extra={"length": length})
-    for bucket in range(nb):
-        idx = np.flatnonzero(b == bucket) if b is not None else None
-        if idx is not None and idx.size == 0:
-            continue
-        order = sort_rows(tp, st, pth, idx, length)
-        sub = t.take(order)
-        folder = layout.bucket_dir(tmp, length, bucket)
-        folder.mkdir(parents=True)
-        path = layout.route_part(tmp, length, bucket)
-        with pq.ParquetWriter(path, schema, **kw) as w:
-            w.write_table(sub, row_group_size=rc.row_group_rows)
-        entry["buckets"][str(bucket)] = int(order.size)
-        entry["bytes"] += path.stat().st_size
-        entry["files"] += 1
-    return entry
-
-
-def finalize_routes(version: Version, cfg: Config, shard_folders: Iterable[Path],
-                    graph: Any = None, workers: int | None = None) -> Path:
-    """Merge shard folders into the ``routes`` stage (atomic) and record it in the manifest.
-
-    Lengths are written by ``workers`` threads (default: up to 2; zstd releases the GIL)."""
-    if workers is None:
-        workers = min(2, os.cpu_count() or 1)
-    m = check_max_len(cfg.routes.max_len)
-    ga = graph_for(version, graph)
-    digest = routes_digest(ga, cfg)
-    info0 = version.stage_info("routes") if version.manifest_path.exists() else None
-    if info0 and info0.get("digest") == digest:
-        drop_work(version)
-        return version.stage_path("routes")
-    folders = [Path(f) for f in shard_folders]
-    problems = []
-    covered = 0
-    shard_infos = []
-    for f in folders:
-        try:
-            si = json.loads((f / "done.json").read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            problems.append(f"{f}: not a completed route shard (no done.json)")
-            continue
-        if si.get("digest") != digest:
-            problems.append(f"{f}: built for another graph/config (digest {si.get('digest')}, "
-                            f"expected {digest})")
-        shard_infos.append(si)
-    if not problems:
-        ranges = sorted(tuple(si["start_nodes"]) for si in shard_infos)
-        pos = 0
-        for lo, hi in ranges:
-            if lo != pos:
-                problems.append(f"shards do not cover start nodes {pos}..{lo - 1} exactly")
-            pos = hi
-            covered += hi - lo
-        if pos != ga.n_nodes:
-            problems.append(f"shards cover start nodes up to {pos}, the graph has {ga.n_nodes}")
-    if problems:
-        raise_all(problems, WarehouseError, f"{version.path}: finalize routes")
-    # shards in start order (the rows are re-sorted per length anyway)
-    order = sorted(range(len(folders)), key=lambda i: shard_infos[i]["start_nodes"][0])
-    folders = [folders[i] for i in order]
-    rc = cfg.routes
-    t0 = time.perf_counter()
-    info: dict[str, Any] = {
-        "max_len": m, "bucket_hash": BUCKET_HASH, "digest": digest, "graph_digest": ga.digest(),
-        "format": FORMAT_VERSION, "row_order": "tp, start, path",
-        "columns": list(COLUMNS), "n_shards": len(folders),
-        "max_path_bits": max(si["max_path_bits"] for si in shard_infos),
-        "max_code_bits": max(si["max_code_bits"] for si in shard_infos),
-        "enumerate_seconds": round(sum(si["seconds"] for si in shard_infos), 3),
-        "lengths": {},
-    }
-    prog = Progress(m, "routes: write")
-    with version.write_stage("routes", info) as tmp:
-        def one(length: int) -> tuple[int, dict[str, Any]]:
-            tabs = [read_shard_length(f, length) for f in folders]
-            return length, write_length(tmp, length, tabs, rc)
-
-        lengths = list(range(m, 0, -1))  # biggest first: better packing across workers
-        if workers > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(workers) as ex:
-                results = []
-                for r in ex.map(one, lengths):
-                    results.append(r)
-                    prog.update()
-        else:
-            results = []
-            for length in lengths:
-                results.append(one(length))
-                prog.update()
-        prog.close()
-        for length, entry in sorted(results):
-            if entry["rows"]:
-                info["lengths"][str(length)] = entry
-        info["total"] = sum(e["rows"] for e in info["lengths"].values())
-        info["bytes"] = sum(e["bytes"] for e in info["lengths"].values())
-        info["files"] = sum(e["files"] for e in info["lengths"].values())
-        info["bytes_per_route"] = round(info["bytes"] / info["total"], 3) if info["total"] else None
-        info["write_seconds"] = round(time.perf_counter() - t0, 3)
-    drop_work(version)
-    log.info("routes: %d routes of 1..%d nodes, %.2f bytes/route, %d files", info["total"], m,
-             info["bytes_per_route"] or 0, info["files"])
-    return version.stage_path("routes")
-
-
 def drop_work(version: Version) -> None:
     w = version.stage_path(WORK_DIR)
     if w.exists():
         shutil.rmtree(w, ignore_errors=True)
 
 
-def write_routes(version: Version, cfg: Config, graph: Any = None, workers: int = 1) -> Path:
-    """Whole routes stage in one call with the numpy frontier enumerator: every shard
-    (skipping finished ones), then finalize. Builds use ``bsdpipe.stages.shards.build_routes``
-    (bounded memory; the same rows and files)."""
-    ga = graph_for(version, graph)
-    check_max_len(cfg.routes.max_len)
-    info0 = version.stage_info("routes") if version.manifest_path.exists() else None
-    if info0 and info0.get("digest") == routes_digest(ga, cfg):
-        return version.stage_path("routes")
-    n = max(1, math.ceil(ga.n_nodes / cfg.routes.shard_start_nodes))
-    if workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
+def write_bucket(tmp: Path, length: int, b: int, t: pa.Table, rc: Any, kw: dict[str, Any],
+                 timing: dict[str, float] | None = None) -> tuple[int, int, int, int, int]:
+    """Write one sorted (length, bucket) table as its partition file of the stage folder
+    ``tmp``; returns (length, bucket, rows, bytes, largest path code)."""
+    if t.num_rows == 0:
+        return length, b, 0, 0, 0
+    layout.bucket_dir(tmp, length, b).mkdir(parents=True, exist_ok=True)
+    path = layout.route_part(tmp, length, b)
+    t0w = time.perf_counter()
+    # the same file metadata as the frontier builder's (bsdpipe.store.parquet_meta)
+    schema = parquet_meta.with_file_metadata(SCHEMA, tmp, "routes", extra={"length": length})
+    with pq.ParquetWriter(path, schema, **kw) as w:
+        w.write_table(t, row_group_size=rc.row_group_rows)
+    if timing is not None:
+        timing["write"] = timing.get("write", 0.0) + time.perf_counter() - t0w
+    pmax = int(pa.compute.max(t.column("path")).as_py())
+    return length, b, t.num_rows, path.stat().st_size, pmax
 
-        with ThreadPoolExecutor(workers) as ex:
-            shards = list(ex.map(lambda i: route_shard(version, cfg, i, n, graph=ga), range(n)))
-    else:
-        shards = [route_shard(version, cfg, i, n, graph=ga) for i in range(n)]
-    return finalize_routes(version, cfg, shards, graph=ga, workers=workers)
+
+def record_results(info: dict[str, Any], results: list[tuple[int, int, int, int, int]],
+                   nbs: dict[int, int], rows_per_len: list[int], max_radix: int) -> None:
+    """Fill the stage's manifest entry from the written partitions (``write_bucket``'s
+    results); a length whose rows differ from the count is an error."""
+    U64_MAX = (1 << 64) - 1
+    info["max_path_bits"] = max(r[4] for r in results).bit_length() if results else 0
+    info["max_code_bits"] = (max_radix - 1).bit_length() if max_radix < U64_MAX else 65
+    for length, b, rows, nbytes, _ in sorted(results):
+        e = info["lengths"].setdefault(str(length), {"rows": 0, "n_buckets": nbs[length],
+                                                     "buckets": {}, "bytes": 0, "files": 0})
+        if rows:
+            e["rows"] += rows
+            e["buckets"][str(b)] = rows
+            e["bytes"] += nbytes
+            e["files"] += 1
+    for length, e in info["lengths"].items():
+        if e["rows"] != int(rows_per_len[int(length) - 1]):
+            raise WarehouseError(f"routes of length {length}: {e['rows']} written, the plan "
+                                 f"counted {rows_per_len[int(length) - 1]}; rebuild.")
+    info["total"] = sum(e["rows"] for e in info["lengths"].values())
+    info["bytes"] = sum(e["bytes"] for e in info["lengths"].values())
+    info["files"] = sum(e["files"] for e in info["lengths"].values())
+    info["bytes_per_route"] = round(info["bytes"] / info["total"], 3) if info["total"] else None
