@@ -5,9 +5,9 @@ build flow's ``--dask tcp://HOST:PORT`` path, its test and its benchmark.
     with external_cluster(2, env={"PREFECT_API_URL": url}) as c:
         python flows/build_city.py --city london --dask c.address
 
-Every process gets ``env`` on top of this one's environment, ``PYTHONPATH`` with the
-repository root and ``flows/`` (the workers import the flow's task functions by module), one
-thread per worker, no dashboard. On exit the workers, then the scheduler, are stopped by their
+Every process gets ``env`` on top of this one's environment and :data:`WORKER_MALLOC_ENV`,
+``PYTHONPATH`` with the repository root and ``flows/`` (the workers import the flow's task
+functions by module), one thread per worker, no dashboard. On exit the workers, then the scheduler, are stopped by their
 own process ids (terminate, then kill after ``grace`` seconds).
 """
 
@@ -24,6 +24,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+
+#: glibc malloc settings of every Dask worker process of the flows. Dask's nanny starts its
+#: workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``),
+#: and setting any malloc threshold turns off glibc's sliding mmap threshold: every block over
+#: 128 KB is then mapped, faulted in page by page and unmapped when freed, for each partition
+#: a pass task sorts and writes (stitched 20x London, 3 passes in one process: 17.5 M page
+#: faults and 28.1 s of system time with it, 0.11 M and 2.2-4.8 s without, 0.05 M and 5.5 s
+#: with these values: docs/RESULTS.md). These are the sliding threshold's own ceilings (mmap
+#: 32 MB, trim twice that), fixed; an operator's ``dask worker`` needs them in its
+#: environment too (a nanny takes a variable set there over its config).
+WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "67108864"}
+
+
+def use_worker_malloc_env() -> None:
+    """Make the workers that nannies of this process spawn (a local cluster's) start with
+    :data:`WORKER_MALLOC_ENV` (Dask config ``distributed.nanny.pre-spawn-environ``)."""
+    import dask
+
+    dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v
+                     for k, v in WORKER_MALLOC_ENV.items()})
 
 
 def free_port() -> int:
@@ -70,6 +90,7 @@ def external_cluster(n_workers: int = 2, env: dict[str, str] | None = None,
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     e = dict(os.environ)
+    e.update(WORKER_MALLOC_ENV)
     e.update(env or {})
     e["PYTHONPATH"] = os.pathsep.join([str(REPO), str(REPO / "flows"),
                                        *filter(None, [e.get("PYTHONPATH")])])
