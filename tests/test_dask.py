@@ -157,3 +157,21 @@ def test_stitch_flow_runs_its_passes_on_dask_with_the_one_process_files(harness,
     assert R.partition_hash(a, workers=2) == R.partition_hash(b)
     workers = {q: c for q, c in s.seen.items() if "multiprocessing.spawn" in c}
     assert len(workers) >= 2, f"expected 2 Dask worker processes, saw {s.seen}"
+
+
+def test_local_cluster_workers_start_with_the_malloc_thresholds_fixed():
+    """A nanny's default MALLOC_TRIM_THRESHOLD_=65536 turns glibc's sliding mmap threshold off
+    (every pass-task temporary over 128 KB mapped and unmapped): the flows' local clusters
+    spawn their workers with WORKER_MALLOC_ENV instead, and the external helper's workers
+    get it in their environment (checked on the workers in test_dask_external)."""
+    import dask
+    from distributed.nanny import _get_env_variables  # what the nanny spawns workers with
+
+    from flows.build_city import runner_for
+    from flows.dask_cluster import WORKER_MALLOC_ENV
+
+    runner_for("local:2")
+    env = _get_env_variables("distributed.nanny.pre-spawn-environ")
+    assert {k: env.get(k) for k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
+    assert int(WORKER_MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"]) > 65536
+    assert dask.config.get("distributed.nanny.pre-spawn-environ")["OMP_NUM_THREADS"] == 1

@@ -53,6 +53,10 @@ def test_build_city_on_external_dask_cluster(harness, tmp_path, london_small):
         assert _prefect_env.check_dask_workers(c.address, url + "x") != []
         with Client(c.address) as cl:
             assert len(cl.scheduler_info()["workers"]) == 2
+            from flows.dask_cluster import WORKER_MALLOC_ENV
+
+            seen = cl.run(lambda: {k: os.environ.get(k) for k in WORKER_MALLOC_ENV})
+            assert list(seen.values()) == [WORKER_MALLOC_ENV] * 2  # not the nanny's 65536
             with get_task_stream(client=cl) as stream:
                 out = flow_build.with_options(task_runner=runner_for(c.address))(
                     city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
