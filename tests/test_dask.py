@@ -165,13 +165,12 @@ def test_local_cluster_workers_start_with_the_malloc_thresholds_fixed():
     spawn their workers with WORKER_MALLOC_ENV instead, and the external helper's workers
     get it in their environment (checked on the workers in test_dask_external)."""
     import dask
-    from distributed.nanny import _get_env_variables  # what the nanny spawns workers with
 
     from flows.build_city import runner_for
     from flows.dask_cluster import WORKER_MALLOC_ENV
 
     runner_for("local:2")
-    env = _get_env_variables("distributed.nanny.pre-spawn-environ")
-    assert {k: env.get(k) for k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
+    env = dask.config.get("distributed.nanny.pre-spawn-environ")  # set in spawned workers
+    assert {k: str(env.get(k)) for k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
     assert int(WORKER_MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"]) > 65536
-    assert dask.config.get("distributed.nanny.pre-spawn-environ")["OMP_NUM_THREADS"] == 1
+    assert env["OMP_NUM_THREADS"] == 1  # Dask's other settings kept
