@@ -178,7 +178,7 @@ def register(sub) -> None:
                 "(e.g. an imported capture graph); skipped if it has one", _render_build)
     b.add_argument("--city", required=True, help="city name")
     b.add_argument("--max-len", type=int, help="longest route M (default 40)")
-    b.add_argument("--workers", type=int, default=1, help="route shard threads")
+    b.add_argument("--workers", type=int, default=1, help="threads of the route search and writer")
     b.set_defaults(preset="paper", config=None)
     from bsdpipe.cli._locking import hold_city_lock
 

@@ -60,7 +60,7 @@ def register(sub) -> None:
                    help="warehouse cities whose graphs are the tiles (need map + graph stages)")
     p.add_argument("--tiles", type=int, required=True, help="number of tiles")
     p.add_argument("--cols", type=int, default=None, help="grid columns (default: square)")
-    p.add_argument("--workers", type=int, default=2, help="route shard / finalize threads")
+    p.add_argument("--workers", type=int, default=2, help="threads of the route search and writer")
     p.add_argument("--memory-mb", type=int, default=4096, help="routes.memory_mb setting")
     p.add_argument("--hash", action="store_true", help="also compute the content hash (holds "
                    "the largest length's rows in memory: up to 10^8 routes of a length)")
