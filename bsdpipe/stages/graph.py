@@ -194,6 +194,59 @@ def _turns(h_src: np.ndarray, h_dst: np.ndarray, tau: float, rule: str = ">=") -
     return d > tau + 1e-9 if rule == ">" else d >= tau - 1e-9
 
 
+#: locations placed at once by ``build_graph`` (its working set per block; the graph's own
+#: arrays are all that grows with the city)
+LOCATION_BLOCK = 65536
+
+
+def _place_locations(geoms, seg_len, k, loc_first, n_loc, proj):
+    """(x, y, grid heading, lon, lat, true heading) of every location, placed in blocks of
+    whole segments of about :data:`LOCATION_BLOCK` locations. The running length over the
+    vertices is taken over all segments first, so each location's arithmetic is the one of
+    a single block, whatever the block size."""
+    n_seg = seg_len.size
+    coords, cidx = shapely.get_coordinates(geoms, return_index=True)
+    dxy = np.diff(coords, axis=0)
+    elen = np.hypot(dxy[:, 0], dxy[:, 1])
+    valid_e = cidx[1:] == cidx[:-1]  # edges inside one geometry
+    elen = np.where(valid_e, elen, 0.0)
+    del valid_e
+    cum = np.concatenate([[0.0], np.cumsum(elen)])  # running length over all vertices
+    vstart = np.searchsorted(cidx, np.arange(n_seg))  # first vertex of each segment
+    del cidx
+    vlast = np.concatenate([vstart[1:], [coords.shape[0]]]) - 1
+    nz = np.flatnonzero(elen > 0)
+    step = seg_len / k
+    out = [np.empty(n_loc) for _ in range(6)]
+    ends = np.searchsorted(loc_first, np.arange(LOCATION_BLOCK, n_loc, LOCATION_BLOCK))
+    bounds = np.unique(np.concatenate([[0], ends, [n_seg]]))
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        lo = int(loc_first[a])
+        hi = int(loc_first[b]) if b < n_seg else n_loc
+        ls = np.repeat(np.arange(a, b), k[a:b])
+        dist = (np.arange(lo, hi) - loc_first[ls] + 0.5) * step[ls]
+        # position and tangent: find the polyline edge each location lies on
+        target = cum[vstart[ls]] + dist
+        e = np.searchsorted(cum, target, side="right") - 1
+        e = np.clip(e, vstart[ls], vlast[ls] - 1)
+        # skip zero-length edges (repeated points) for the tangent: move to the next real edge
+        zero = elen[e] <= 0
+        if zero.any():
+            j = np.minimum(np.searchsorted(nz, e[zero]), nz.size - 1)
+            past = nz[j] > vlast[ls[zero]] - 1  # no real edge after it in this segment
+            j = np.where(past, np.maximum(j - 1, 0), j)
+            e[zero] = nz[j]
+        t = np.clip((target - cum[e]) / np.where(elen[e] > 0, elen[e], 1.0), 0.0, 1.0)
+        bx = coords[e, 0] + t * dxy[e, 0]
+        by = coords[e, 1] + t * dxy[e, 1]
+        bgh = grid_bearing(dxy[e, 0], dxy[e, 1])
+        blon, blat = proj.to_lonlat(bx, by)
+        gamma = proj.grid_convergence_deg(blon, blat)
+        for arr, val in zip(out, (bx, by, bgh, blon, blat, wrap_deg(bgh + gamma))):
+            arr[lo:hi] = val
+    return tuple(out)
+
+
 def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     """Locations, nodes and edges of the roads in ``mapdata`` (a ``bsdpipe.ingest.osm.MapData``).
 
@@ -212,37 +265,8 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     n_loc = int(k.sum())
     loc_seg = np.repeat(np.arange(n_seg), k)
     loc_first = np.concatenate([[0], np.cumsum(k)[:-1]])
-    loc_i = np.arange(n_loc) - loc_first[loc_seg]
-    step = seg_len / k
-    dist = (loc_i + 0.5) * step[loc_seg]
-
-    # position and tangent: find the polyline edge each location lies on
-    coords, cidx = shapely.get_coordinates(geoms, return_index=True)
-    dxy = np.diff(coords, axis=0)
-    elen = np.hypot(dxy[:, 0], dxy[:, 1])
-    valid_e = cidx[1:] == cidx[:-1]  # edges inside one geometry
-    elen = np.where(valid_e, elen, 0.0)
-    cum = np.concatenate([[0.0], np.cumsum(elen)])  # running length over all vertices
-    vstart = np.searchsorted(cidx, np.arange(n_seg))  # first vertex of each segment
-    target = cum[vstart[loc_seg]] + dist
-    e = np.searchsorted(cum, target, side="right") - 1
-    vlast = np.concatenate([vstart[1:], [coords.shape[0]]]) - 1
-    e = np.clip(e, vstart[loc_seg], vlast[loc_seg] - 1)
-    # skip zero-length edges (repeated points) for the tangent: move to the next real edge
-    zero = elen[e] <= 0
-    if zero.any():
-        nz = np.flatnonzero(elen > 0)
-        j = np.minimum(np.searchsorted(nz, e[zero]), nz.size - 1)
-        past = nz[j] > vlast[loc_seg[zero]] - 1  # no real edge after it in this segment
-        j = np.where(past, np.maximum(j - 1, 0), j)
-        e[zero] = nz[j]
-    t = np.clip((target - cum[e]) / np.where(elen[e] > 0, elen[e], 1.0), 0.0, 1.0)
-    x = coords[e, 0] + t * dxy[e, 0]
-    y = coords[e, 1] + t * dxy[e, 1]
-    gh = grid_bearing(dxy[e, 0], dxy[e, 1])
-    lon, lat = proj.to_lonlat(x, y)
-    gamma = proj.grid_convergence_deg(lon, lat)
-    th = wrap_deg(gh + gamma)
+    x, y, gh, lon, lat, th = _place_locations(geoms, seg_len, k, loc_first, n_loc, proj)
+    del geoms
 
     seg_id = roads["segment_id"].to_numpy()
     way_id = roads["way_id"].to_numpy()
@@ -251,6 +275,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
         "x_m": x, "y_m": y, "heading_deg": th,
         "segment_id": seg_id[loc_seg], "way_id": way_id[loc_seg],
     }, schema=LOCATION_SCHEMA)
+    del lon, lat, x, y  # in the frame now (the graph's arrays are its peak: freed as used)
 
     # nodes: forward always, backward unless one-way is respected
     oneway = roads["oneway"].to_numpy().astype(bool)
@@ -265,6 +290,13 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     is_bwd[bwd[has_bwd]] = True
     node_h = wrap_deg(th[node_location] + np.where(is_bwd, 180.0, 0.0))
     node_gh = wrap_deg(gh[node_location] + np.where(is_bwd, 180.0, 0.0))
+    del th, gh, is_bwd
+    nodes = pl.DataFrame({
+        "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
+        "heading_deg": node_h, "grid_heading_deg": node_gh,
+        "bsd": pl.repeat(None, n_node, dtype=pl.UInt8, eager=True),
+    }, schema=NODE_SCHEMA)
+    del node_h, node_gh
 
     # edges along segments
     nxt = np.flatnonzero(loc_seg[1:] == loc_seg[:-1])  # location pairs (i, i+1)
@@ -297,19 +329,18 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     ok = node_location[ja] != node_location[jd]
     src.append(ja[ok])
     dst.append(jd[ok])
-    src_a = np.concatenate(src).astype(np.int64)
-    dst_a = np.concatenate(dst).astype(np.int64)
-    key = np.unique(src_a * (n_node + 1) + dst_a)
+    del pairs, ends, ja, jd, ok, node_location, fwd, bwd, has_bwd, nxt, a, b, bb
+    key = np.concatenate(src).astype(np.int64) * (n_node + 1)
+    key += np.concatenate(dst)
+    del src, dst
+    key = np.unique(key)
     src_a, dst_a = key // (n_node + 1), key % (n_node + 1)
+    del key
+    node_h = nodes["heading_deg"].to_numpy()
     turn = _turns(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg, cfg.turn_rule)
-
-    nodes = pl.DataFrame({
-        "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
-        "heading_deg": node_h, "grid_heading_deg": node_gh,
-        "bsd": pl.Series("bsd", [None] * n_node, dtype=pl.UInt8),
-    }, schema=NODE_SCHEMA)
     edges = pl.DataFrame({"src": src_a.astype(np.int32), "dst": dst_a.astype(np.int32),
                           "turn": turn}, schema=EDGE_SCHEMA)
+    del src_a, dst_a
     g = Graph(locations, nodes, edges, crs=mapdata.crs,
               meta={"source": "osm", "spacing_m": s, "respect_oneway": cfg.respect_oneway,
                     "turn_threshold_deg": cfg.turn_threshold_deg, "turn_rule": cfg.turn_rule,
@@ -549,12 +580,17 @@ def load_graph(folder: str | Path) -> Graph:
 
 def graph_stage(version, cfg: Config) -> Path:
     """Load ``map/``, build the graph, compute ground-truth BSDs, write ``graph/``."""
+    import pyarrow as pa
+
     from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages import descriptors
 
     version.require("map")
     prog = Progress(4, "graph")
     md = load_map(version.stage_path("map"))
+    # the Parquet reader's pool keeps its decode buffers (about twice the tables at 9x
+    # Vancouver); hand them back before the graph's own arrays are made
+    pa.default_memory_pool().release_unused()
     prog.update()
     g = build_graph(md, cfg.graph)
     prog.update()
@@ -562,9 +598,12 @@ def graph_stage(version, cfg: Config) -> Path:
     # layer of each node's road (segment_id is the row of map/roads) for the junction rule
     seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()]
     node_layer = md.roads["layer"].to_numpy()[seg]
+    # buildings decoded per descriptor tile (WkbBuildings): the city's polygons never all at once
     bsd = descriptors.compute_bsd(x, y, g.nodes["grid_heading_deg"].to_numpy(), md.junctions_xy(),
-                                  md.building_geoms(), cfg.descriptors, node_layer=node_layer,
+                                  descriptors.WkbBuildings(md.buildings["geometry"].to_numpy()),
+                                  cfg.descriptors, node_layer=node_layer,
                                   junction_layers=md.junctions["layers"].to_list())
+    del md, x, y, seg, node_layer
     g = g.with_bsd(np.asarray(bsd))
     prog.update()
     info = {**g.counts(), "bsd_histogram": g.bsd_histogram(),
