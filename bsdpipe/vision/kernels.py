@@ -176,3 +176,20 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
             fog = min(g / haze, 1.0)
             for ch3 in range(3):
                 out[r, c, ch3] = (lut[li, ch3] * tint[ch3]) * (1 - fog) + horizon[ch3] * 0.9 * fog
+
+
+@nb.njit(cache=True, nogil=True)
+def tone_kernel(img, gain, noise, off, scale, out):
+    """uint8 ``out`` = clip(img x gain + noise[:, off:off + C] x scale, 0, 255), truncated."""
+    R, C = img.shape[0], img.shape[1]
+    for r in range(R):
+        for c in range(C):
+            for ch in range(3):
+                v = img[r, c, ch] * gain[ch]
+                if scale != 0.0:
+                    v += noise[r, off + c, ch] * scale
+                if v < 0.0:
+                    v = 0.0
+                elif v > 255.0:
+                    v = 255.0
+                out[r, c, ch] = np.uint8(int(v))

@@ -127,14 +127,13 @@ def finish(img: np.ndarray, look: Look, parts: list[tuple[int, int]]) -> np.ndar
     """Exposure, colour cast, noise, clipping, blur and roll of a shaded image (linear
     float32) -> uint8. ``parts``: column ranges blurred and rolled separately (the views of
     a strip)."""
+    from bsdpipe.vision.kernels import tone_kernel
+
     h, w = img.shape[:2]
-    img *= (look.exposure * 255.0) * look.cast
-    if look.noise > 0:
-        nz = noise_field(h, w)
-        off = look.noise_off % w
-        img += nz[:, off:off + w] * np.float32(look.noise * 255.0)
-    np.clip(img, 0, 255, out=img)
-    out = img.astype(np.uint8)
+    out = np.empty((h, w, 3), np.uint8)
+    gain = ((look.exposure * 255.0) * look.cast).astype(np.float32)
+    tone_kernel(img, gain, noise_field(h, w), look.noise_off % w,
+                np.float32(look.noise * 255.0 if look.noise > 0 else 0.0), out)
     for a, b in parts:
         part = out[:, a:b]
         if look.roll_deg and len(parts) > 1:

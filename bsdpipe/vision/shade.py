@@ -257,10 +257,18 @@ def shade_fast(scene: Scene, cx: float, cy: float, az: np.ndarray, row_t: np.nda
     leaf = hash_noise(b, a, seed + 1)
     out = np.empty((R, C, 3), np.float32)
     sc = scene
+    cand = sc.segments_near(cx, cy, cfg.max_distance_m)
+    # the per-camera tests of every column's cast, once: front-facing and within range
+    wx, wy = sc.ax[cand] - cx, sc.ay[cand] - cy
+    ex, ey = sc.bx[cand] - sc.ax[cand], sc.by[cand] - sc.ay[cand]
+    mid = sc.seg_mid[cand]
+    keep = ((wx * ey - wy * ex) < 0) & (
+        np.hypot(mid[:, 0] - cx, mid[:, 1] - cy) - 0.5 * sc.seg_len[cand] < cfg.max_distance_m)
+    cand = cand[keep]
     shade_kernel(np.ascontiguousarray(az, np.float64), np.ascontiguousarray(col_f, np.float64),
                  np.ascontiguousarray(row_t, np.float64), float(cx), float(cy),
                  float(look.camera_height_m), sc.ax, sc.ay, sc.bx, sc.by, sc.seg_obj, sc.seg_s0, sc.seg_len,
-                 sc.seg_normal_bearing, sc.segments_near(cx, cy, cfg.max_distance_m),
+                 sc.seg_normal_bearing, cand,
                  float(cfg.max_distance_m), int(cfg.layers), sc.obj_kind, sc.obj_z0, sc.obj_z1,
                  sc.obj_colour, sc.obj_floor_m, sc.obj_bay_m, sc.obj_win, sc.obj_shop,
                  float(look.sun_az), float(look.ambient), float(look.diffuse),
