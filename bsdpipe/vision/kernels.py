@@ -58,6 +58,7 @@ def _cast(c_sin, c_cos, cx, cy, ax, ay, bx, by, cand, max_d, K, t_k, i_k, s_k):
 def shade_kernel(az, col_f, row_t, cx, cy, hc,
                  ax, ay, bx, by, seg_obj, seg_s0, seg_len, seg_nb, cand, max_d, K,
                  obj_kind, obj_z0, obj_z1, obj_col, obj_floor, obj_bay, obj_win, obj_shop,
+                 obj_roof, obj_roof_col,
                  sun_az, ambient, diffuse, glass, a_win, haze, horizon, zenith, clouds,
                  cloud_amp, tint, slot, pool, tile, gx0, gy1, res, gnx, gny, grange, lut,
                  jx, jy, leaf, out):
@@ -81,7 +82,7 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
         for k in range(nk):
             ob = seg_obj[i_k[k]]
             lo[k] = (obj_z0[ob] - hc) / t_k[k]
-            hi[k] = (obj_z1[ob] - hc) / t_k[k]
+            hi[k] = (obj_z1[ob] + obj_roof[ob] - hc) / t_k[k]
             sh = ambient + diffuse * max(0.0, math.cos(math.radians(seg_nb[i_k[k]] - sun_az)))
             if obj_kind[ob] != KIND_BUILDING:
                 sh = 0.75 + 0.25 * sh
@@ -105,7 +106,14 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                 z = hc + tk * te
                 z1 = obj_z1[ob]
                 mat = 0
-                if kind == KIND_BUILDING:
+                if kind == KIND_BUILDING and z > z1:  # the pitched roof above the eaves
+                    rise = obj_roof[ob]
+                    if seg_len[seg] < 12.0:  # a short wall: a gable end
+                        rise *= 1.0 - abs(2.0 * s_k[k] - 1.0)
+                    if z > z1 + rise:
+                        continue  # above this roof: the ray goes on
+                    mat = 8
+                elif kind == KIND_BUILDING:
                     flo = obj_floor[ob]
                     s_m = seg_s0[seg] + s_k[k] * seg_len[seg]
                     fs = (s_m / obj_bay[ob]) % 1.0
@@ -133,7 +141,9 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                 fogw = min(tk / (1.3 * haze), 0.5)
                 for ch3 in range(3):
                     w = wall[k, ch3]
-                    if mat == 1:
+                    if mat == 8:
+                        v = obj_roof_col[ob, ch3] * (0.6 + 0.4 * (w / max(obj_col[ob, ch3], 1e-3)))
+                    elif mat == 1:
                         v = w * (1 - a_win) + glass[ch3] * a_win
                     elif mat == 2:
                         v = w * 0.72

@@ -49,6 +49,8 @@ HELDOUT_PALETTE = np.array([
 # window patterns (fractions of the bay / floor): punched, ribbon, glass front
 WINDOW_STYLES = np.array([[0.28, 0.72, 0.30, 0.78], [0.0, 1.01, 0.35, 0.72],
                           [0.04, 0.96, 0.08, 0.94]], np.float32)
+ROOF_PALETTE = np.array([[0.30, 0.31, 0.34], [0.55, 0.27, 0.18], [0.36, 0.26, 0.20],
+                         [0.22, 0.30, 0.28]], np.float32)  # slate, terracotta, brown, copper
 GRID_M = 32.0  # cell of the wall segments' spatial index
 GROUND_COLOUR = np.array([  # by ground class (roads.G_*)
     [0.50, 0.49, 0.46],  # 0: other ground (plaza / yard)
@@ -77,6 +79,8 @@ class Scene:
     obj_bay_m: np.ndarray  # (O,) float32 window bay width
     obj_win: np.ndarray  # (O, 4) float32 window span: bay fraction lo, hi; floor fraction lo, hi
     obj_shop: np.ndarray  # (O,) bool: a shop front (glazed ground floor)
+    obj_roof: np.ndarray  # (O,) float32 rise of a pitched roof above the eaves (0: flat)
+    obj_roof_col: np.ndarray  # (O, 3) float32 roof colour
     ground: Ground  # ground classes (tiled raster)
     counts: dict[str, int]
     lanes: dict[int, int] | None = None  # way id -> lanes tag (when the features were read)
@@ -359,6 +363,10 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     b_floor = rng.uniform(2.9, 3.8, n_bobj).astype(np.float32)
     b_bay = rng.uniform(2.2, 4.0, n_bobj).astype(np.float32)
     b_win, b_shop = _facades(all_b, n_bobj, blds, nb, drop, feats, cfg)
+    r3 = np.random.default_rng([cfg.seed, 7937])
+    pitched = r3.random(n_bobj) < cfg.roof_variation
+    b_roof = np.where(pitched, r3.uniform(1.5, 4.5, n_bobj), 0.0).astype(np.float32)
+    b_roof_col = ROOF_PALETTE[r3.integers(0, len(ROOF_PALETTE), n_bobj)]
 
     # --- street props: parked cars and vans, trees, signal poles, pedestrians
     btree = shapely.STRtree(all_b) if len(all_b) else None
@@ -376,6 +384,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     obj_col = [b_col.astype(np.float32)]
     obj_floor, obj_bay = [b_floor], [b_bay]
     obj_win, obj_shop = [b_win], [b_shop]
+    obj_roof, obj_roof_col = [b_roof], [b_roof_col]
     n_obj = n_bobj
     for rc, kind, z0, z1, col in zip(objs_rect, kinds, z0s, z1s, cols):
         m = len(rc)
@@ -395,6 +404,8 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_floor.append(np.full(m, 3.0, np.float32))
         obj_bay.append(np.full(m, 3.0, np.float32))
         obj_win.append(np.repeat(WINDOW_STYLES[:1], m, 0))
+        obj_roof.append(np.zeros(m, np.float32))
+        obj_roof_col.append(np.repeat(ROOF_PALETTE[:1], m, 0))
         obj_shop.append(np.zeros(m, bool))
         n_obj += m
     def n_kind(kind: int) -> int:
@@ -413,6 +424,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_z1=np.concatenate(obj_z1), obj_colour=np.concatenate(obj_col),
         obj_floor_m=np.concatenate(obj_floor), obj_bay_m=np.concatenate(obj_bay),
         obj_win=np.concatenate(obj_win).astype(np.float32), obj_shop=np.concatenate(obj_shop),
+        obj_roof=np.concatenate(obj_roof), obj_roof_col=np.concatenate(obj_roof_col),
         ground=ground, counts=counts, lanes=feats["lanes"] or None,
     )
     log.info("scene prepared in %.1fs: %s", time.perf_counter() - t0, counts)
