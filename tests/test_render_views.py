@@ -192,6 +192,21 @@ def test_view_set_is_a_panorama_set(tmp_path):
     assert sorted(set(crops["view"].to_pylist())) == [0, 1, 2, 3]
     x = decode_crops(crops["image"].to_pylist())
     assert x.shape == (24, 48, 48, 3) and x.std() > 5
+    # the real clip's ground: tiles (a small pool, evicting) = one raster
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.vision.scene import map_features
+
+    md = load_map(v.stage_path("map"))
+    small = render_preset("default", width=256, height=128)
+    scene = R.prepare_scene(md, small, map_features(md))
+    scene.ground.capacity = max(scene.ground.capacity // 2, 40)
+    full = scene.ground.full_raster()
+    xy = idx.select("lon", "lat").to_numpy()
+    for lon, lat in xy[:4]:
+        x, y = md.projection.to_metric(np.array([lon]), np.array([lat]))
+        a = R.render_panorama(scene, float(x[0]), float(y[0]), 30.0, small, seed=1)
+        b = R.render_panorama(scene, float(x[0]), float(y[0]), 30.0, small, seed=1, full_ground=full)
+        assert np.array_equal(a, b)
     again = render_view_set(v, cfg, crop, "tv2", n=6)
     assert again["crops"] == 24
     assert read_crops(v, "tv2")["image"].to_pylist() == crops["image"].to_pylist()

@@ -2,16 +2,19 @@
 
 The ground a panorama shows is a class per raster cell (``bsdpipe.vision.roads`` ``G_*``:
 other, pavement, carriageway, kerb, white / yellow marking, grass) painted from the shapes
-of ``roads.ground_shapes`` in their order (a later shape covers an earlier one).
+of ``roads.ground_shapes`` in their order (a later shape covers an earlier one): a cell takes
+a shape's class when its centre lies inside the shape (``kernels.fill_shapes``).
 
 A city does not fit one raster (Vancouver's road network spans 17.7 x 14.1 km: 5 G cells at
 0.25 m), so the raster is cut into square tiles of ``TILE`` cells on one global grid and a
 tile is painted only when a camera within ``range_m`` needs it. Each thread keeps its own
 least-recently-used pool of ``capacity`` tiles (``TILE``^2 bytes each), so memory is bounded
-whatever the city's size. Shapes are converted once to fixed-point cell coordinates on the
-global grid (``SHIFT`` fractional bits) and a tile paints them shifted by a whole number of
-cells, so a cell has the same class whichever tile, or single whole-map raster
-(``full_raster``), paints it: a tiled render equals the untiled one bit for bit.
+whatever the city's size. Shapes are converted once to cell coordinates on the global grid
+and every crossing of a cell row with a shape's edges is computed from those alone, so a
+cell has the same class whichever tile, or single whole-map raster (``full_raster``), paints
+it: a tiled render equals the untiled one bit for bit. (OpenCV's ``fillPoly`` clips edges at
+the image border with rounding that depends on where the border is: tiles painted with it
+differed from one raster in ~1 % of the cells of a London clip.)
 """
 
 from __future__ import annotations
@@ -20,10 +23,8 @@ import math
 import threading
 from collections import OrderedDict
 
-import cv2
 import numpy as np
 
-SHIFT = 2
 TILE = 256  # cells per tile side (64 m at 0.25 m)
 
 
@@ -42,8 +43,7 @@ class Ground:
         self.nty = max(1, math.ceil((self.y1 - miny) / span))
         self.nx, self.ny = self.ntx * TILE, self.nty * TILE
         self.capacity = int(capacity)
-        scale = (1 << SHIFT) / self.res
-        # every ring's fixed-point points in one int32 array: shape -> rings -> points (CSR)
+        # every ring's points in cell units in one array: shape -> rings -> points (CSR)
         ring_pts, ring_of_shape, cls = [], [0], []
         for c, shapes in layers:
             for shp in shapes:
@@ -53,23 +53,24 @@ class Ground:
                 cls.append(c)
         sizes = np.array([len(r) for r in ring_pts], np.int64)
         allp = np.concatenate(ring_pts) if ring_pts else np.zeros((0, 2))
-        fx = np.stack([(allp[:, 0] - self.x0) * scale, (self.y1 - allp[:, 1]) * scale], -1)
-        self.pts = fx.round().astype(np.int32) if len(fx) else np.zeros((0, 2), np.int32)
+        self.px = np.ascontiguousarray((allp[:, 0] - self.x0) / self.res)
+        self.py = np.ascontiguousarray((self.y1 - allp[:, 1]) / self.res)
         self.ring_ptr = np.r_[0, np.cumsum(sizes)]
         self.shape_ptr = np.asarray(ring_of_shape, np.int64)
         self.cls = np.asarray(cls, np.uint8)
         n_shapes = len(self.cls)
-        if len(self.pts):
-            ring_id = np.repeat(np.arange(len(sizes)), sizes)
-            shape_of_ring = np.repeat(np.arange(n_shapes), np.diff(self.shape_ptr))
-            sid_pt = shape_of_ring[ring_id]
-            lo = np.full((n_shapes, 2), np.iinfo(np.int64).max, np.int64)
-            hi = np.full((n_shapes, 2), np.iinfo(np.int64).min, np.int64)
-            np.minimum.at(lo, sid_pt, self.pts.astype(np.int64))
-            np.maximum.at(hi, sid_pt, self.pts.astype(np.int64))
+        if len(self.px):
+            pts = np.column_stack([np.floor(self.px), np.floor(self.py)])
+            first = self.ring_ptr[self.shape_ptr[:-1]]  # a shape's points are contiguous
+            has = np.diff(self.shape_ptr) > 0
+            lo = np.ones((n_shapes, 2), np.int64)
+            hi = np.zeros((n_shapes, 2), np.int64)
+            starts = first[has]
+            lo[has] = np.minimum.reduceat(pts, starts, axis=0).astype(np.int64)
+            hi[has] = np.maximum.reduceat(pts, starts, axis=0).astype(np.int64)
         else:
             lo = hi = np.zeros((n_shapes, 2), np.int64)
-        b = np.concatenate([lo >> SHIFT, hi >> SHIFT], axis=1).reshape(-1, 4)
+        b = np.concatenate([lo, hi], axis=1).reshape(-1, 4)
         b[np.diff(self.shape_ptr) == 0] = [1, 1, 0, 0]  # a shape without rings: no tiles
         b[:, :2] = np.maximum(b[:, :2], 0)
         b[:, 2] = np.minimum(b[:, 2], self.nx - 1)
@@ -94,11 +95,10 @@ class Ground:
     # -- painting --------------------------------------------------------------------------
     def paint(self, out: np.ndarray, cx0: int, cy0: int, shapes: np.ndarray) -> None:
         """Paint ``shapes`` into ``out`` whose top-left cell is (cx0, cy0) of the grid."""
-        off = np.array([cx0, cy0], np.int32) << SHIFT
-        for i in shapes:
-            r0, r1 = self.shape_ptr[i], self.shape_ptr[i + 1]
-            pts = [self.pts[self.ring_ptr[r]:self.ring_ptr[r + 1]] - off for r in range(r0, r1)]
-            cv2.fillPoly(out, pts, int(self.cls[i]), lineType=cv2.LINE_8, shift=SHIFT)
+        from bsdpipe.vision.kernels import fill_shapes
+
+        fill_shapes(out, int(cx0), int(cy0), np.ascontiguousarray(shapes, np.int64), self.cls,
+                    self.shape_ptr, self.ring_ptr, self.px, self.py)
 
     def tile(self, t: int) -> np.ndarray:
         arr = np.zeros((TILE, TILE), np.uint8)

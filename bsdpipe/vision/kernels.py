@@ -203,3 +203,72 @@ def tone_kernel(img, gain, noise, off, scale, out):
                 elif v > 255.0:
                     v = 255.0
                 out[r, c, ch] = np.uint8(int(v))
+
+
+@nb.njit(cache=True, nogil=True)
+def fill_shapes(out, cx0, cy0, shapes, cls, shape_ptr, ring_ptr, px, py):
+    """Paint ``shapes`` (in order) into ``out`` whose top-left cell is (cx0, cy0) of the global
+    grid: a cell takes a shape's class when its centre lies inside the shape (even-odd over
+    the shape's rings). Ring points (px, py) are in global cell units; every crossing is
+    computed from them alone, so a cell gets the same class whichever tile paints it."""
+    h, w = out.shape
+    ex1 = np.empty(64)
+    ey1 = np.empty(64)
+    ex2 = np.empty(64)
+    ey2 = np.empty(64)
+    xs = np.empty(64)
+    ylo, yhi = cy0 + 0.5, cy0 + h - 0.5  # the tile's row centres
+    for q in range(shapes.shape[0]):
+        i = shapes[q]
+        r0, r1 = shape_ptr[i], shape_ptr[i + 1]
+        if r1 <= r0:
+            continue
+        npts = ring_ptr[r1] - ring_ptr[r0]
+        if npts > ex1.shape[0]:
+            ex1 = np.empty(npts)
+            ey1 = np.empty(npts)
+            ex2 = np.empty(npts)
+            ey2 = np.empty(npts)
+            xs = np.empty(npts)
+        # the shape's edges that reach the tile's rows
+        ne = 0
+        emin, emax = 1e300, -1e300
+        for rr in range(r0, r1):
+            a, b = ring_ptr[rr], ring_ptr[rr + 1]
+            m = b - a
+            for k in range(m):
+                j = a + (k + 1) % m
+                y1, y2 = py[a + k], py[j]
+                lo_y, hi_y = min(y1, y2), max(y1, y2)
+                if hi_y < ylo or lo_y > yhi or y1 == y2:
+                    continue
+                ex1[ne] = px[a + k]
+                ey1[ne] = y1
+                ex2[ne] = px[j]
+                ey2[ne] = y2
+                ne += 1
+                emin = min(emin, lo_y)
+                emax = max(emax, hi_y)
+        if ne < 2:
+            continue
+        ra = max(int(math.floor(emin - 0.5)), cy0)
+        rb = min(int(math.ceil(emax - 0.5)) + 1, cy0 + h)
+        v = cls[i]
+        for row in range(ra, rb):
+            yc = row + 0.5
+            n = 0
+            for e in range(ne):
+                y1, y2 = ey1[e], ey2[e]
+                if (y1 <= yc < y2) or (y2 <= yc < y1):
+                    x = ex1[e] + (yc - y1) * (ex2[e] - ex1[e]) / (y2 - y1)
+                    j = n  # insertion sort: a row crosses a shape a few times
+                    while j > 0 and xs[j - 1] > x:
+                        xs[j] = xs[j - 1]
+                        j -= 1
+                    xs[j] = x
+                    n += 1
+            for k in range(0, n - 1, 2):
+                c0 = max(int(math.ceil(xs[k] - 0.5)), cx0)
+                c1 = min(int(math.ceil(xs[k + 1] - 0.5)), cx0 + w)
+                for col in range(c0, c1):
+                    out[row - cy0, col - cx0] = v
