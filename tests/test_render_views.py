@@ -261,3 +261,19 @@ def test_locate_cuts_the_geometry_the_model_was_trained_on():
     assert seen.all() and np.array_equal(got, want)
     square, _ = capture_views(pano, cap, LocateConfig(crop_size=64))
     assert not np.array_equal(square, want)
+
+
+def test_render_captures_same_pixels_any_workers():
+    from bsdpipe.vision.viewsets import render_captures
+
+    m, _ = synth_map()
+    cfg = render_preset("train", seed=1)
+    scene = R.prepare_scene(m, cfg)
+    crop = CropConfig(size=32)
+    x = E0 + np.array([-60.0, -20.0, 30.0, -5.0])
+    y = N0 + np.array([0.0, 0.0, 0.0, 40.0])
+    h = np.array([90.0, 90.0, 270.0, 0.0])
+    a = render_captures(scene, x, y, h, cfg, crop, np.arange(4), workers=2)
+    b = render_captures(scene, x, y, h, cfg, crop, np.arange(4), workers=1)
+    assert a.shape == (4, 4, 32, 32, 3) and np.array_equal(a, b)
+    assert np.array_equal(a[1], R.render_views(scene, x[1], y[1], h[1], cfg, crop, seed=1))

@@ -71,6 +71,35 @@ def encode_views(views: np.ndarray, quality: int, encoding: str = "jpeg") -> lis
     return out
 
 
+def version_scene(version: Any, cfg: RenderConfig) -> Any:
+    """The renderable scene of a city version (its map and the map's OSM features)."""
+    from bsdpipe.ingest.mapdata import load_map
+
+    version.require("map")
+    mapdata = load_map(version.stage_path("map"))
+    return prepare_scene(mapdata, cfg, map_features(mapdata))
+
+
+def render_captures(scene: Any, x: np.ndarray, y: np.ndarray, grid_heading_deg: np.ndarray,
+                    cfg: RenderConfig, crop: CropConfig, seeds: np.ndarray,
+                    workers: int = 2) -> np.ndarray:
+    """The four views of many captures: (N, 4, S, S, 3) uint8 RGB (F, B, L, R), capture i
+    at (x[i], y[i]) looking along grid heading ``grid_heading_deg[i]`` with look seed
+    ``seeds[i]`` (the same inputs give the same pixels, whatever ``workers``). Captures are
+    rendered in spatial order (tile reuse); the result keeps the input order."""
+    n = len(x)
+    out = np.empty((n, 4, crop.size, crop.size, 3), np.uint8)
+    order = spatial_order(np.asarray(x, np.float64), np.asarray(y, np.float64))
+
+    def one(i: int) -> None:
+        out[i] = render_views(scene, float(x[i]), float(y[i]), float(grid_heading_deg[i]),
+                              cfg, crop, seed=int(seeds[i]))
+
+    with cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+        list(ex.map(one, order))
+    return out
+
+
 def render_view_set(version: Any, cfg: RenderConfig, crop: CropConfig, name: str,
                     n: int | None = None, workers: int = 2, batch: int = 128) -> dict[str, Any]:
     """Render the views of ``n`` seeded locations (all when None) of a city version into the
