@@ -29,9 +29,10 @@ def _median_rate(n: int, secs: list[float]) -> float:
 
 def bench_render(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
     from bsdpipe.vision import render as R
+    from bsdpipe.vision.scene import map_features
 
     t0 = time.perf_counter()
-    scene = R.prepare_scene(mapdata, cfg)
+    scene = R.prepare_scene(mapdata, cfg, map_features(mapdata))
     t_scene = time.perf_counter() - t0
     ids = R.choose_nodes(graph, n * runs, seed=1)
     nd = graph.nodes.join(graph.locations.select("location_id", "x_m", "y_m"), on="location_id")
