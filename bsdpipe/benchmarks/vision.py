@@ -59,9 +59,10 @@ def bench_views(mapdata, graph, cfg, crop, n: int, runs: int) -> dict[str, Any]:
     from concurrent.futures import ThreadPoolExecutor
 
     from bsdpipe.vision import render as R
+    from bsdpipe.vision.ground import spatial_order
     from bsdpipe.vision.panorama import cv_threads
     from bsdpipe.vision.scene import map_features
-    from bsdpipe.vision.viewsets import encode_views, spatial_order
+    from bsdpipe.vision.viewsets import encode_views
 
     t0 = time.perf_counter()
     scene = R.prepare_scene(mapdata, cfg, map_features(mapdata))

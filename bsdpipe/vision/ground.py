@@ -186,3 +186,17 @@ class Ground:
 
     def tiles_in_use(self) -> int:
         return len(self._state().lru)
+
+
+def spatial_order(x: np.ndarray, y: np.ndarray, cell_m: float = 32.0) -> np.ndarray:
+    """An order of the points along a Morton (Z) curve of ``cell_m`` cells: neighbouring
+    captures come one after the other, so the ground tiles one paints serve the next."""
+    if len(x) == 0:
+        return np.zeros(0, np.int64)
+    ix = ((x - x.min()) / cell_m).astype(np.uint64)
+    iy = ((y - y.min()) / cell_m).astype(np.uint64)
+    code = np.zeros(len(x), np.uint64)
+    for b in range(16):
+        code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+        code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+    return np.argsort(code, kind="stable")

@@ -35,6 +35,7 @@ import polars as pl
 from bsdpipe.core.errors import InputError, SchemaError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import RenderConfig, to_dict
+from bsdpipe.vision.ground import spatial_order
 from bsdpipe.vision.look import jpeg_quality
 from bsdpipe.vision.panorama import cv_threads
 from bsdpipe.vision.scene import Scene, map_features, prepare_scene
@@ -135,9 +136,12 @@ def render_city(mapdata: Any, graph: Any, out_dir: str | Path, cfg: RenderConfig
     t1 = time.perf_counter()
     try:
         with cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
-            names = []
-            for name in ex.map(one, range(len(nid))):
-                names.append(name)
+            names = [""] * len(nid)
+            # rendered in spatial order (the ground tiles of one serve the next); the
+            # manifest keeps node order
+            order = spatial_order(x, y)
+            for i, name in zip(order, ex.map(one, order)):
+                names[i] = name
                 prog.update()
     except BaseException:
         if atomic:

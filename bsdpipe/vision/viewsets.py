@@ -30,6 +30,7 @@ from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import VIEWS, CropConfig, RenderConfig, to_dict
 from bsdpipe.store import parquet_meta
 from bsdpipe.store.artifacts import Artifacts
+from bsdpipe.vision.ground import spatial_order
 from bsdpipe.vision.look import jpeg_quality
 from bsdpipe.vision.panorama import (
     CROPS_SCHEMA,
@@ -41,20 +42,6 @@ from bsdpipe.vision.panorama import (
 from bsdpipe.vision.render import choose_nodes
 from bsdpipe.vision.scene import map_features, prepare_scene
 from bsdpipe.vision.shade import render_views
-
-
-def spatial_order(x: np.ndarray, y: np.ndarray, cell_m: float = 32.0) -> np.ndarray:
-    """An order of the points along a Morton (Z) curve of ``cell_m`` cells: neighbouring
-    captures come one after the other, so the ground tiles one paints serve the next."""
-    if len(x) == 0:
-        return np.zeros(0, np.int64)
-    ix = ((x - x.min()) / cell_m).astype(np.uint64)
-    iy = ((y - y.min()) / cell_m).astype(np.uint64)
-    code = np.zeros(len(x), np.uint64)
-    for b in range(16):
-        code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
-        code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
-    return np.argsort(code, kind="stable")
 
 
 def encode_views(views: np.ndarray, quality: int, encoding: str = "jpeg") -> list[bytes]:
