@@ -58,7 +58,7 @@ def _cast(c_sin, c_cos, cx, cy, ax, ay, bx, by, cand, max_d, K, t_k, i_k, s_k):
 def shade_kernel(az, col_f, row_t, cx, cy, hc,
                  ax, ay, bx, by, seg_obj, seg_s0, seg_len, seg_nb, cand, max_d, K,
                  obj_kind, obj_z0, obj_z1, obj_col, obj_floor, obj_bay, obj_win, obj_shop,
-                 obj_roof, obj_roof_col,
+                 obj_roof, obj_roof_col, obj_mat, obj_block,
                  sun_az, ambient, diffuse, glass, a_win, haze, horizon, zenith, clouds,
                  cloud_amp, tint, slot, pool, tile, gx0, gy1, res, gnx, gny, grange, lut,
                  jx, jy, leaf, out):
@@ -106,6 +106,7 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                 z = hc + tk * te
                 z1 = obj_z1[ob]
                 mat = 0
+                tex = 1.0  # facade material: a brightness factor from its block pattern
                 if kind == KIND_BUILDING and z > z1:  # the pitched roof above the eaves
                     rise = obj_roof[ob]
                     if seg_len[seg] < 12.0:  # a short wall: a gable end
@@ -130,6 +131,21 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                                 mat = 3
                     if z > z1 - 0.35:
                         mat = 3
+                    if obj_mat[ob] > 0 and (mat == 0 or mat == 2) and tk < 30.0:
+                        # joints of blocks (brick courses, stone, panels) every bw x bh m,
+                        # alternate rows offset by half a block; fading out by 30 m (beyond,
+                        # a pixel is wider than a joint)
+                        bw, bh = obj_block[ob, 0], obj_block[ob, 1]
+                        row = math.floor(z / bh)
+                        u = (s_m + 0.5 * bw * (row % 2)) / bw
+                        jz = (z / bh) % 1.0
+                        ju = u % 1.0
+                        fade = 1.0 - tk / 30.0
+                        if jz < 0.08 or ju < 0.04:
+                            tex = 1.0 - 0.22 * fade
+                        elif obj_mat[ob] == 2:  # rough stone: a per-block shade
+                            hsh = ((int(u) * 73856093) ^ (int(row) * 19349663)) & 1023
+                            tex = 1.0 + 0.12 * fade * (hsh / 1023.0 - 0.5)
                 elif kind == KIND_CAR:
                     if z > z1 - 0.55:
                         mat = 4
@@ -159,7 +175,7 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                         v = w * 1.25
                     else:
                         v = w
-                    out[r, c, ch3] = v * (1 - fogw) + horizon[ch3] * fogw
+                    out[r, c, ch3] = v * tex * (1 - fogw) + horizon[ch3] * fogw
                 done = True
                 break
             if done:

@@ -81,6 +81,8 @@ class Scene:
     obj_shop: np.ndarray  # (O,) bool: a shop front (glazed ground floor)
     obj_roof: np.ndarray  # (O,) float32 rise of a pitched roof above the eaves (0: flat)
     obj_roof_col: np.ndarray  # (O, 3) float32 roof colour
+    obj_mat: np.ndarray  # (O,) int8 facade material: 0 plain, 1 brick / panels, 2 stone
+    obj_block: np.ndarray  # (O, 2) float32 block width, height (m) of the material
     ground: Ground  # ground classes (tiled raster)
     counts: dict[str, int]
     lanes: dict[int, int] | None = None  # way id -> lanes tag (when the features were read)
@@ -254,6 +256,25 @@ def build_ground(mapdata: Any, cfg: RenderConfig, lay: dict[str, Any], feats: di
     return Ground(layers, cfg.raster_res_m, bounds, capacity=max(64, need + 16))
 
 
+def _materials(n: int, cfg: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Facade material per building (``material_variation``: the share with a block
+    pattern): brick courses (0.9 x 0.3 m: a pixel of 227 px / 90 deg is 0.1 m at 15 m),
+    panels (1.5-3 m) or rough stone blocks (0.8-1.4 x 0.4-0.7 m); the held-out family
+    leans to panels and stone."""
+    r = np.random.default_rng([cfg.seed, 7949])
+    mat = np.zeros(n, np.int8)
+    block = np.ones((n, 2), np.float32)
+    has = r.random(n) < cfg.material_variation
+    p_stone = 0.6 if cfg.appearance == "heldout" else 0.3
+    stone = r.random(n) < p_stone
+    panel = ~stone & (r.random(n) < (0.6 if cfg.appearance == "heldout" else 0.3))
+    mat[has] = np.where(stone[has], 2, 1)
+    bw = np.where(stone, r.uniform(0.8, 1.4, n), np.where(panel, r.uniform(1.5, 3.0, n), 0.9))
+    bh = np.where(stone, r.uniform(0.4, 0.7, n), np.where(panel, r.uniform(1.0, 3.0, n), 0.3))
+    block[:, 0], block[:, 1] = bw, bh
+    return mat, block
+
+
 def _facades(all_b: np.ndarray, n_bobj: int, blds: pl.DataFrame, nb: int, drop: np.ndarray,
              feats: dict[str, Any], cfg: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
     """Window pattern per building (``window_variation``) and shop fronts: a building with a
@@ -367,6 +388,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     pitched = r3.random(n_bobj) < cfg.roof_variation
     b_roof = np.where(pitched, r3.uniform(1.5, 4.5, n_bobj), 0.0).astype(np.float32)
     b_roof_col = ROOF_PALETTE[r3.integers(0, len(ROOF_PALETTE), n_bobj)]
+    b_mat, b_block = _materials(n_bobj, cfg)
 
     # --- street props: parked cars and vans, trees, signal poles, pedestrians
     btree = shapely.STRtree(all_b) if len(all_b) else None
@@ -385,6 +407,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     obj_floor, obj_bay = [b_floor], [b_bay]
     obj_win, obj_shop = [b_win], [b_shop]
     obj_roof, obj_roof_col = [b_roof], [b_roof_col]
+    obj_mat, obj_block = [b_mat], [b_block]
     n_obj = n_bobj
     for rc, kind, z0, z1, col in zip(objs_rect, kinds, z0s, z1s, cols):
         m = len(rc)
@@ -406,6 +429,8 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_win.append(np.repeat(WINDOW_STYLES[:1], m, 0))
         obj_roof.append(np.zeros(m, np.float32))
         obj_roof_col.append(np.repeat(ROOF_PALETTE[:1], m, 0))
+        obj_mat.append(np.zeros(m, np.int8))
+        obj_block.append(np.ones((m, 2), np.float32))
         obj_shop.append(np.zeros(m, bool))
         n_obj += m
     def n_kind(kind: int) -> int:
@@ -425,6 +450,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_floor_m=np.concatenate(obj_floor), obj_bay_m=np.concatenate(obj_bay),
         obj_win=np.concatenate(obj_win).astype(np.float32), obj_shop=np.concatenate(obj_shop),
         obj_roof=np.concatenate(obj_roof), obj_roof_col=np.concatenate(obj_roof_col),
+        obj_mat=np.concatenate(obj_mat), obj_block=np.concatenate(obj_block),
         ground=ground, counts=counts, lanes=feats["lanes"] or None,
     )
     log.info("scene prepared in %.1fs: %s", time.perf_counter() - t0, counts)

@@ -271,7 +271,7 @@ def shade_fast(scene: Scene, cx: float, cy: float, az: np.ndarray, row_t: np.nda
                  sc.seg_normal_bearing, cand,
                  float(cfg.max_distance_m), int(cfg.layers), sc.obj_kind, sc.obj_z0, sc.obj_z1,
                  sc.obj_colour, sc.obj_floor_m, sc.obj_bay_m, sc.obj_win, sc.obj_shop,
-                 sc.obj_roof, sc.obj_roof_col,
+                 sc.obj_roof, sc.obj_roof_col, sc.obj_mat, sc.obj_block,
                  float(look.sun_az), float(look.ambient), float(look.diffuse),
                  look.glass.astype(np.float64), float(look.window_alpha), float(look.haze_m),
                  look.horizon.astype(np.float64), look.zenith.astype(np.float64), look.clouds,
