@@ -277,3 +277,28 @@ def test_render_captures_same_pixels_any_workers():
     b = render_captures(scene, x, y, h, cfg, crop, np.arange(4), workers=1)
     assert a.shape == (4, 4, 32, 32, 3) and np.array_equal(a, b)
     assert np.array_equal(a[1], R.render_views(scene, x[1], y[1], h[1], cfg, crop, seed=1))
+
+
+def test_tilted_panorama_is_undone_by_locate_pitch_and_roll():
+    import cv2
+
+    from bsdpipe.vision.locate import panorama_view_maps
+    from bsdpipe.vision.look import tilt_maps
+    from bsdpipe.vision.panorama import crop_maps
+
+    rng = np.random.default_rng(0)
+    level = cv2.resize(rng.integers(0, 255, (32, 64, 3)).astype(np.uint8), (1024, 512),
+                       interpolation=cv2.INTER_CUBIC)
+    mx, my = tilt_maps(1024, 512, 0.0, 0.0)
+    assert np.abs(mx - (np.arange(1024) + 0.0)[None, :]).max() < 1e-3
+    pitch, roll = 5.0, -3.0
+    mx, my = tilt_maps(1024, 512, pitch, roll)
+    tilted = cv2.remap(level, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    for off in (0.0, 90.0, 180.0, -90.0):
+        want = cv2.remap(level, *crop_maps(1024, 512, 64, 90.0, off), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_WRAP).astype(float)
+        got = cv2.remap(tilted, *panorama_view_maps(1024, 512, 64, 90.0, off, pitch, roll),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).astype(float)
+        level_view = cv2.remap(tilted, *crop_maps(1024, 512, 64, 90.0, off), cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_WRAP).astype(float)
+        assert np.abs(got - want).mean() < 2.0 < np.abs(level_view - want).mean()

@@ -164,8 +164,8 @@ class RenderConfig:
     haze_jitter: float = 0.0  # lognormal sigma of the haze distance
     sky_jitter: float = 0.0  # relative jitter of the sky and ground colours
     camera_height_jitter_m: float = 0.0  # uniform +- around camera_height_m
-    pitch_jitter_deg: float = 0.0  # direct views: camera pitch, uniform +-
-    roll_jitter_deg: float = 0.0  # direct views: camera roll, uniform +-
+    pitch_jitter_deg: float = 0.0  # camera pitch, uniform +- (a panorama's sphere turned)
+    roll_jitter_deg: float = 0.0  # camera roll, uniform +-
     fov_jitter: float = 0.0  # direct views: relative field-of-view jitter, uniform +-
     noise_jitter: float = 0.0  # extra noise std, uniform 0..this (fraction of 255)
     blur_jitter_px: float = 0.0  # extra blur, uniform 0..this

@@ -288,3 +288,28 @@ def fill_shapes(out, cx0, cy0, shapes, cls, shape_ptr, ring_ptr, px, py):
                 c1 = min(int(math.ceil(xs[k + 1] - 0.5)), cx0 + w)
                 for col in range(c0, c1):
                     out[row - cy0, col - cx0] = v
+
+
+@nb.njit(cache=True, nogil=True)
+def tilt_kernel(pitch_deg, roll_deg, mx, my):
+    """Remap maps (h, w) from a level equirectangular image to a camera pitched up by
+    ``pitch_deg`` and rolled clockwise by ``roll_deg``."""
+    h, w = mx.shape
+    p, r = math.radians(pitch_deg), math.radians(roll_deg)
+    cp, sp, cr, sr = math.cos(p), math.sin(p), math.cos(r), math.sin(r)
+    for i in range(h):
+        e = math.radians(90.0 - (i + 0.5) / h * 180.0)
+        ce, se = math.cos(e), math.sin(e)
+        for j in range(w):
+            a = math.radians((j + 0.5) / w * 360.0 - 180.0)
+            x, y, z = math.sin(a) * ce, se, math.cos(a) * ce
+            # the camera ray in the level frame: Rx(p)^T Rz(r)^T d (the inverse of the
+            # world -> camera rotation of bsdpipe.vision.locate)
+            x1 = cr * x + sr * y
+            y1 = -sr * x + cr * y
+            y2 = cp * y1 + sp * z
+            z2 = -sp * y1 + cp * z
+            wa = math.degrees(math.atan2(x1, z2))
+            we = math.degrees(math.asin(min(max(y2, -1.0), 1.0)))
+            mx[i, j] = ((wa + 180.0) % 360.0) / 360.0 * w - 0.5
+            my[i, j] = (90.0 - we) / 180.0 * h - 0.5

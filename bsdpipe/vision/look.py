@@ -151,3 +151,14 @@ def jpeg_quality(cfg: RenderConfig, seed: int) -> int:
     ``jpeg_quality`` when the first is set)."""
     return draw_look(cfg, seed).jpeg_quality
 
+
+
+def tilt_maps(w: int, h: int, pitch_deg: float, roll_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Remap maps taking a level equirectangular image to one from a camera pitched up by
+    ``pitch_deg`` and rolled clockwise by ``roll_deg``."""
+    from bsdpipe.vision.kernels import tilt_kernel
+
+    mx = np.empty((h, w), np.float32)
+    my = np.empty((h, w), np.float32)
+    tilt_kernel(float(pitch_deg), float(roll_deg), mx, my)
+    return mx, my

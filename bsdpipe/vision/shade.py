@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, CropConfig, RenderConfig
 from bsdpipe.vision.ground import TILE
-from bsdpipe.vision.look import Look, draw_look, finish
+from bsdpipe.vision.look import Look, draw_look, finish, tilt_maps
 from bsdpipe.vision.props import KIND_BUILDING, KIND_CAR, KIND_CROWN
 from bsdpipe.vision.scene import Scene, ground_lut, hash_noise
 
@@ -294,7 +295,11 @@ def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
     az = np.radians(grid_yaw_deg + (np.arange(W) + 0.5) / W * 360.0 - 180.0)
     el = np.radians(90.0 - (np.arange(H) + 0.5) / H * 180.0)
     img = shade_fast(scene, cx, cy, az, np.tan(el), np.ones(W), look, cfg, seed, full_ground)
-    return finish(img, look, [(0, W)])
+    out = finish(img, look, [(0, W)])
+    if look.pitch_deg or look.roll_deg:  # a camera not quite level: the sphere turned
+        mx, my = tilt_maps(W, H, look.pitch_deg, look.roll_deg)
+        out = cv2.remap(out, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out
 
 
 def view_rays(crop: CropConfig, fov_scale: float = 1.0, centre_el_deg: float | None = None
