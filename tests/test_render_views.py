@@ -302,3 +302,23 @@ def test_tilted_panorama_is_undone_by_locate_pitch_and_roll():
         level_view = cv2.remap(tilted, *crop_maps(1024, 512, 64, 90.0, off), cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_WRAP).astype(float)
         assert np.abs(got - want).mean() < 2.0 < np.abs(level_view - want).mean()
+
+
+def test_give_way_line_on_the_minor_approach_right_hand_traffic():
+    m, _ = synth_map()
+    road_g = shapely.from_wkb(np.asarray(m.roads["geometry"].to_list(), dtype=object))
+    hw = ["residential", "residential", "residential", "service"]
+    half = rd.half_widths(hw)
+    layers = rd.ground_shapes(road_g, hw, half, rd.pavement_widths(hw), np.zeros(4, np.int8),
+                              np.array([2, 2, 2, 1]), np.array([1, 100, 100, 4]),
+                              np.array([100, 2, 3, 100]), np.array([100]), np.array([[E0, N0]]),
+                              np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, object), False)
+    stop = [shapely.Polygon(s[0]) for c, shp in layers if c == rd.G_STOP for s in shp]
+    assert stop
+    u = shapely.union_all(stop)
+    # the service road (south arm, northbound into the junction): across its right half,
+    # the wider road's half-width + 1 m short of the junction
+    y = N0 - (half[0] + 1.0)
+    assert u.intersects(shapely.Point(E0 + 1.2, y).buffer(0.4))
+    assert not u.intersects(shapely.Point(E0 - 1.2, y).buffer(0.4))
+    assert u.bounds[3] < N0 - half[0]  # nothing inside the junction box

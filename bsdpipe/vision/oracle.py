@@ -43,7 +43,7 @@ from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, RenderConfig
 from bsdpipe.vision.panorama import pinhole_rays
 from bsdpipe.vision.props import KIND_BUILDING
-from bsdpipe.vision.roads import G_KERB, G_WHITE, G_YELLOW
+from bsdpipe.vision.roads import G_KERB, G_STOP, G_WHITE, G_YELLOW
 from bsdpipe.vision.scene import Scene
 
 NEAR_MISS_M = 45.0
@@ -51,7 +51,7 @@ ARM_M = 15.0
 GAP_STEP_DEG = 0.25
 GAP_DEPTH_M = 3.0
 GAP_FAR_M = 60.0
-CUE_CLASSES = (G_KERB, G_WHITE, G_YELLOW)
+CUE_CLASSES = (G_KERB, G_WHITE, G_YELLOW, G_STOP)
 
 
 def crop_pixel(az_off_deg: np.ndarray, el_deg: np.ndarray, crop: CropConfig
@@ -214,11 +214,12 @@ def node_views(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig, x: float
                                           inp.junction_xy[ji[jj]]) for s in model_sizes}
                 px = {s: c[0] for s, c in cnt.items()}
                 cue = {s: c[1] for s, c in cnt.items()}
+                stp = {s: c[2] for s, c in cnt.items()}
                 rec["junctions"].append({
                     "distance_m": round(float(d[jj]), 2), "labelled": bool(d[jj] <= inp.dcfg.radius_m),
                     "inside": inside, "hidden": hidden,
                     "rows_from_30m": round(float(v[0] - v30[0]), 2),
-                    "opening_px": px, "cue_px": cue})
+                    "opening_px": px, "cue_px": cue, "stop_px": stp})
         else:
             rec["see_through_deg"] = _see_through(inp.scene, x, y, centre, crop, inp.dcfg.radius_m)
         out.append(rec)
@@ -227,33 +228,37 @@ def node_views(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig, x: float
 
 def _opening_pixels(scene: Scene, hc: float, x: float, y: float, centre_deg: float,
                     rays: tuple[np.ndarray, np.ndarray], region: Any, jxy: np.ndarray
-                    ) -> tuple[int, int]:
-    """Crop pixels (at the rays' size) showing, unhidden, the opening region's ground, and
-    the junction's cues: kerb or marking pixels within ARM_M of the junction point."""
+                    ) -> tuple[int, int, int]:
+    """Crop pixels (at the rays' size) showing, unhidden, the opening region's ground, the
+    kerb or marking pixels within ARM_M of the junction point, and of those the give-way /
+    stop line pixels."""
     az_off, el = rays
     below = el < -0.05
     if not below.any():
-        return 0, 0
+        return 0, 0, 0
     a = np.radians(centre_deg + az_off[below])
     g = hc / np.tan(np.radians(-el[below]))
     gx, gy = x + g * np.sin(a), y + g * np.cos(a)
     inr = (shapely.contains_xy(region, gx, gy) if region is not None
            else np.zeros(len(gx), bool))
     near = np.hypot(gx - jxy[0], gy - jxy[1]) <= ARM_M
+    stop = np.zeros(len(gx), bool)
     if near.any():
         gd = scene.ground
         gd.ensure(x, y, NEAR_MISS_M + ARM_M)
         cls = gd.lookup(np.floor((gx - gd.x0) / gd.res).astype(np.int32),
                         np.floor((gd.y1 - gy) / gd.res).astype(np.int32))
+        stop = near & (cls == G_STOP)
         near &= np.isin(cls, CUE_CLASSES)
     want = inr | near
     if not want.any():
-        return 0, 0
+        return 0, 0, 0
     a, g, e = a[want], g[want], np.radians(el[below][want])
     t, z0, z1 = _hits(scene, x, y, a, float(g.max()) + 1.0, None)
     zray = hc + t * np.tan(e)[:, None]
     seen = ~np.any(np.isfinite(t) & (t < g[:, None]) & (zray >= z0) & (zray <= z1), axis=1)
-    return int((seen & inr[want]).sum()), int((seen & near[want]).sum())
+    return (int((seen & inr[want]).sum()), int((seen & near[want]).sum()),
+            int((seen & stop[want]).sum()))
 
 
 def _see_through(scene: Scene, x: float, y: float, centre_deg: float, crop: CropConfig,
@@ -326,9 +331,11 @@ def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
                        for r in neg]
                 cue = [any(j["labelled"] and j["cue_px"][s] >= 1 for j in r["junctions"])
                        for r in pos]
+                stp = [any(j["labelled"] and j["stop_px"][s] >= 1 for j in r["junctions"])
+                       for r in pos]
                 row[str(s)] = {
                     "visible_pct": _pct(vis), "resolved_pct": _pct(res),
-                    "kerb_or_marking_cue_pct": _pct(cue),
+                    "kerb_or_marking_cue_pct": _pct(cue), "stop_line_cue_pct": _pct(stp),
                     "negatives_within_1_row_of_the_line_pct": _pct(amb),
                     "junction_point_seen_pct": _pct(pt),
                     "median_opening_px": float(np.median(opx)) if opx else None,

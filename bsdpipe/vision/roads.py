@@ -77,8 +77,8 @@ def pavement_widths(highway: Sequence[str | None]) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 # ground classes (the raster's values; colours in bsdpipe.vision.ground)
-G_OTHER, G_PAVE, G_ROAD, G_KERB, G_WHITE, G_YELLOW, G_GRASS = 0, 1, 2, 3, 4, 5, 6
-N_GROUND = 7
+G_OTHER, G_PAVE, G_ROAD, G_KERB, G_WHITE, G_YELLOW, G_GRASS, G_STOP = 0, 1, 2, 3, 4, 5, 6, 7
+N_GROUND = 8  # G_STOP: give-way / stop lines (white; a class of their own for the oracle)
 KERB_M = 0.3  # kerb stone band at the carriageway's edge
 LINE_M = 0.15  # marking width (painted at least one raster cell wide)
 STOP_M = 0.35  # stop line width
@@ -253,6 +253,7 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
             stop_kind.append(1 if signals else 0)
     white: list[list[np.ndarray]] = []
     centre: list[list[np.ndarray]] = []
+    stop: list[list[np.ndarray]] = []
     marked = np.array([h in MARKED for h in highway])
     major = np.array([RANK.get(h, 0) >= 5 for h in highway])
     two = marked & (oneway == 0) & (lanes >= 2)
@@ -282,7 +283,7 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         white += [[r] for r in rects(p, q, line_w)]
     for a, b, kind in zip(stop_p, stop_q, stop_kind):
         if kind == 1:
-            white.append([rects(a[None], b[None], max(STOP_M, line_w))[0]])
+            stop.append([rects(a[None], b[None], max(STOP_M, line_w))[0]])
             continue
         t = b - a
         w = np.hypot(*t)
@@ -293,7 +294,7 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         for row in (0.0, 0.45):  # a double broken line
             p = a + nrm * row + np.outer(k, t / w)
             q = a + nrm * row + np.outer(np.minimum(k + 0.6, w), t / w)
-            white += [[r] for r in rects(p, q, line_w * 1.5)]
+            stop += [[r] for r in rects(p, q, line_w * 1.5)]
     if len(crossings_xy):
         rt = shapely.STRtree(road_g)
         pts = shapely.points(crossings_xy)
@@ -311,4 +312,6 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         out.append((centre_colour, centre))
     if white:
         out.append((G_WHITE, white))
+    if stop:
+        out.append((G_STOP, stop))
     return out

@@ -60,6 +60,7 @@ GROUND_COLOUR = np.array([  # by ground class (roads.G_*)
     [0.86, 0.86, 0.84],  # 4: white marking
     [0.86, 0.70, 0.22],  # 5: yellow marking
     [0.30, 0.42, 0.20],  # 6: grass / open ground
+    [0.86, 0.86, 0.84],  # 7: give-way / stop line (white)
 ], np.float32)
 
 
