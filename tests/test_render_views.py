@@ -322,3 +322,20 @@ def test_give_way_line_on_the_minor_approach_right_hand_traffic():
     assert u.intersects(shapely.Point(E0 + 1.2, y).buffer(0.4))
     assert not u.intersects(shapely.Point(E0 - 1.2, y).buffer(0.4))
     assert u.bounds[3] < N0 - half[0]  # nothing inside the junction box
+
+
+def test_give_way_on_the_stem_of_a_t_of_equal_roads():
+    road_g = np.array([shapely.LineString([(E0 - 100, N0), (E0, N0)]),
+                       shapely.LineString([(E0, N0), (E0 + 100, N0)]),
+                       shapely.LineString([(E0, N0), (E0, N0 - 100)])])
+    hw = ["residential"] * 3
+    half = rd.half_widths(hw)
+    layers = rd.ground_shapes(road_g, hw, half, rd.pavement_widths(hw), np.zeros(3, np.int8),
+                              np.array([2, 2, 2]), np.array([1, 100, 100]), np.array([100, 2, 3]),
+                              np.array([100]), np.array([[E0, N0]]), np.zeros((0, 2)),
+                              np.zeros((0, 2)), np.zeros(0, object), False)
+    stop = shapely.union_all([shapely.Polygon(s[0]) for c, shp in layers if c == rd.G_STOP
+                              for s in shp])
+    assert not stop.is_empty
+    # on the stem (the south arm) only
+    assert stop.bounds[3] < N0 - half[0] and stop.bounds[1] > N0 - 10

@@ -8,6 +8,7 @@ the lane width depends on the class (``LANE_M``). The pavement (footway) beyond 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -176,6 +177,26 @@ def _incidence(u: np.ndarray, v: np.ndarray, jid: np.ndarray) -> dict[int, list[
     return inc
 
 
+def _t_stem(lines: Lines, ends: list[tuple[int, bool]]) -> int:
+    """The stem of a T: the end whose two others leave the junction within 30 deg of a
+    straight line (the through road), else -1."""
+    dirs = []
+    for s, at_v in ends:
+        d = lines.length[s]
+        step = min(5.0, 0.5 * d)
+        a = lines.point(np.array([s]), np.array([d if at_v else 0.0]))[0]
+        b = lines.point(np.array([s]), np.array([d - step if at_v else step]))[0]
+        dirs.append(math.atan2(b[0] - a[0], b[1] - a[1]))
+    best, stem = 30.0, -1
+    for k in range(3):
+        i, j = [q for q in range(3) if q != k]
+        turn = abs((math.degrees(dirs[i] - dirs[j]) + 180.0) % 360.0 - 180.0)  # 0..180
+        dev = 180.0 - turn  # 0: the two leave in opposite directions (a straight road)
+        if dev < best:
+            best, stem = dev, k
+    return stem
+
+
 def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.ndarray,
                   oneway: np.ndarray, lanes: np.ndarray, u: np.ndarray, v: np.ndarray,
                   junction_id: np.ndarray, junction_xy: np.ndarray, signals_xy: np.ndarray,
@@ -230,11 +251,14 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         if len(ends) < 3:
             continue
         segs = [s for s, _ in ends]
-        for s, at_v in ends:
+        stem = _t_stem(lines, ends) if len(ends) == 3 else -1
+        for e_i, (s, at_v) in enumerate(ends):
             others = [q for q in segs if q != s]
             back = max(half[q] for q in others) + 1.0
             trim[s, int(at_v)] = min(back, 0.45 * ln[s])
-            minor = rank[s] < max(rank[q] for q in others)
+            # give way: a smaller road meeting a bigger one, or the stem of a T of equals
+            minor = rank[s] < max(rank[q] for q in others) or (
+                e_i == stem and rank[s] <= min(rank[q] for q in others))
             signals = sig[jrow[node]]
             if not (minor or signals) or ln[s] < back + 2:
                 continue
