@@ -86,11 +86,12 @@ def line_30m(crop: CropConfig, camera_height_m: float, model_sizes: tuple[int, .
 def _hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
           kinds: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All wall hits per ray (dense): t (R, E') metres (inf: none), z0, z1 of the object."""
-    near = (np.hypot(scene.seg_mid[:, 0] - cx, scene.seg_mid[:, 1] - cy)
-            - 0.5 * scene.seg_len < max_d)
+    cand = scene.segments_near(cx, cy, max_d)
+    near = (np.hypot(scene.seg_mid[cand, 0] - cx, scene.seg_mid[cand, 1] - cy)
+            - 0.5 * scene.seg_len[cand] < max_d)
     if kinds is not None:
-        near &= np.isin(scene.obj_kind[scene.seg_obj], kinds)
-    sel = np.flatnonzero(near)
+        near &= np.isin(scene.obj_kind[scene.seg_obj[cand]], kinds)
+    sel = cand[near]
     if len(sel) == 0:
         z = np.zeros((len(az), 0))
         return z, z, z
