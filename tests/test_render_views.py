@@ -339,3 +339,33 @@ def test_give_way_on_the_stem_of_a_t_of_equal_roads():
     assert not stop.is_empty
     # on the stem (the south arm) only
     assert stop.bounds[3] < N0 - half[0] and stop.bounds[1] > N0 - 10
+
+
+def test_the_maps_trees_signals_shops_and_open_ground_enter_the_scene():
+    from bsdpipe.ingest.features import Features
+
+    m, _ = synth_map()
+    to_ll = __import__("pyproj").Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+    pts = {"tree": (E0 - 70, N0 + 5.5), "signals": (E0, N0 + 0.5), "shop": (E0 - 60, N0 + 9.0)}
+    f = Features()
+    for kind, (x, y) in pts.items():
+        lon, lat = to_ll.transform(x, y)
+        f.point_lon.append(lon)
+        f.point_lat.append(lat)
+        f.point_kind.append(kind)
+    park = shapely.box(E0 + 60, N0 - 60, E0 + 120, N0 - 10)
+    f.open_areas.append(shapely.to_wkb(shapely.transform(
+        park, lambda c: np.column_stack(to_ll.transform(c[:, 0], c[:, 1])))))
+    cfg = render_preset("default", trees_per_100m=0.0, cars_per_100m=0.0,
+                        missing_building_share=0.0, extra_building_share=0.0)
+    bare = R.prepare_scene(m, cfg)
+    full = R.prepare_scene(m, cfg, f)
+    assert bare.counts["trees"] == 0 and full.counts["trees"] == 1
+    # a signal node: a pole (with its head) at each kerb
+    assert bare.counts["signal_poles"] == 0 and full.counts["signal_poles"] == 2
+    assert bare.counts["shop_fronts"] == 0 and full.counts["shop_fronts"] == 1
+    grass = [c for c in full.ground.cls if c == rd.G_GRASS]
+    assert len(grass) == 1 and rd.G_GRASS not in set(bare.ground.cls.tolist())
+    off = R.prepare_scene(m, render_preset("default", map_trees=False, signals=False,
+                                           shop_fronts=False, open_ground=False), f)
+    assert off.counts["signal_poles"] == 0 and off.counts["shop_fronts"] == 0
