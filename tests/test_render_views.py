@@ -369,3 +369,26 @@ def test_the_maps_trees_signals_shops_and_open_ground_enter_the_scene():
     off = R.prepare_scene(m, render_preset("default", map_trees=False, signals=False,
                                            shop_fronts=False, open_ground=False), f)
     assert off.counts["signal_poles"] == 0 and off.counts["shop_fronts"] == 0
+
+
+def test_shadows_fall_away_from_the_sun():
+    from bsdpipe.vision import shade as S
+    from bsdpipe.vision.look import draw_look
+
+    m, _ = synth_map()
+    cfg = _flat_cfg(shadows=0.5)
+    scene = R.prepare_scene(m, cfg)
+    look = draw_look(cfg, 1)
+    look.sun_az, look.sun_el = 180.0, 45.0  # sun in the south: shadows to the north
+    sh, sx0, sy0 = S.shadow_raster(scene, E0 - 25, N0, look, cfg)
+    cell = S.SHADOW_CELLS * scene.ground.res
+
+    def at(x, y):
+        return sh[int((scene.ground.y1 - y) // cell) - sy0, int((x - scene.ground.x0) // cell) - sx0]
+    # the block x in [-40, -8], y in [-30, -8] (12 m tall): its shadow reaches 12 m north of
+    # its north wall (y = -8): over the road at y = -4, not at y = +5 (the far kerb)
+    assert at(E0 - 25, N0 - 4) == 1 and at(E0 - 25, N0 + 5) == 0
+    # the north blocks shade their own back yards (north), not the road
+    assert at(E0 - 25, N0 + 36) == 1 and at(E0 - 25, N0 + 6) == 0
+    off = S.shadow_raster(scene, E0 - 25, N0, look, _flat_cfg())[0]
+    assert off.shape == (1, 1)

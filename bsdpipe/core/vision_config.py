@@ -173,6 +173,7 @@ class RenderConfig:
     window_variation: float = 0.0  # 0: one window pattern; 1: sizes, ribbons, glass fronts
     roof_variation: float = 0.0  # share of buildings with a pitched roof (gables on short walls)
     material_variation: float = 0.0  # share of facades with brick / panel / stone joints
+    shadows: float = 0.0  # darkness of the buildings' cast shadows on the ground (0: none)
     vans_share: float = 0.0  # share of parked vehicles that are vans
     pedestrians_per_100m: float = 0.0  # on the pavements, per 100 m of road side
     map_trees: bool = True  # trees at the map's natural=tree nodes
@@ -208,7 +209,7 @@ class RenderConfig:
         for name in ("haze_jitter", "sky_jitter", "camera_height_jitter_m", "pitch_jitter_deg",
                      "roll_jitter_deg", "fov_jitter", "noise_jitter", "blur_jitter_px",
                      "vans_share", "pedestrians_per_100m", "window_variation", "roof_variation",
-                     "material_variation"):
+                     "material_variation", "shadows"):
             v = getattr(self, name)
             _check(v >= 0, f"render.{name} must be >= 0, got {v}.")
         _check(self.haze_m >= 20, f"render.haze_m must be >= 20, got {self.haze_m}.")
@@ -232,7 +233,7 @@ _RANDOMISED: dict[str, Any] = {
     "haze_jitter": 0.5, "sky_jitter": 0.15, "camera_height_jitter_m": 0.6,
     "pitch_jitter_deg": 3.0, "roll_jitter_deg": 2.0, "fov_jitter": 0.05, "jpeg_quality": 92,
     "jpeg_quality_min": 55, "window_variation": 1.0, "roof_variation": 0.5,
-    "material_variation": 0.7, "vans_share": 0.2,
+    "material_variation": 0.7, "shadows": 0.45, "vans_share": 0.2,
     "pedestrians_per_100m": 4.0, "cars_per_100m": 8.0, "trees_per_100m": 3.0,
     "position_noise_m": 1.0, "heading_noise_deg": 4.0, "missing_building_share": 0.04,
     "extra_building_share": 0.04,

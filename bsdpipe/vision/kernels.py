@@ -61,7 +61,7 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                  obj_roof, obj_roof_col, obj_mat, obj_block,
                  sun_az, ambient, diffuse, glass, a_win, haze, horizon, zenith, clouds,
                  cloud_amp, tint, slot, pool, tile, gx0, gy1, res, gnx, gny, grange, lut,
-                 jx, jy, leaf, out):
+                 jx, jy, leaf, shadow, sx0, sy0, shadow_shift, shadow_dark, out):
     """Fill ``out`` (R, C, 3) float32: column c looks along grid bearing az[c] (radians);
     pixel (r, c) has elevation tangent row_t[r] * col_f[c]."""
     R = row_t.shape[0]
@@ -200,8 +200,14 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
                 cls = pool[slot[iy // tile, ix // tile], iy % tile, ix % tile]
             li = (cls << 16) | ((iy & 255) << 8) | (ix & 255)
             fog = min(g / haze, 1.0)
+            lit = 1.0
+            if shadow_dark > 0.0:  # the buildings' shadows (cells of 2^shift ground cells)
+                sxi = (ix >> shadow_shift) - sx0
+                syi = (iy >> shadow_shift) - sy0
+                if 0 <= sxi < shadow.shape[1] and 0 <= syi < shadow.shape[0] and shadow[syi, sxi]:
+                    lit = 1.0 - shadow_dark
             for ch3 in range(3):
-                out[r, c, ch3] = (lut[li, ch3] * tint[ch3]) * (1 - fog) + horizon[ch3] * 0.9 * fog
+                out[r, c, ch3] = (lut[li, ch3] * tint[ch3] * lit) * (1 - fog) + horizon[ch3] * 0.9 * fog
 
 
 @nb.njit(cache=True, nogil=True)

@@ -42,6 +42,7 @@ assert set(FAMILIES) == set(APPEARANCES)
 @dataclass
 class Look:
     sun_az: float
+    sun_el: float
     exposure: float
     cast: np.ndarray  # (3,) colour cast
     overcast: float
@@ -70,7 +71,7 @@ def draw_look(cfg: RenderConfig, seed: int) -> Look:
     fam = FAMILIES[cfg.appearance]
     lv = cfg.lighting_variation
     sun_az = float(rng.uniform(0, 360))
-    rng.uniform(20, 60)  # sun elevation: drawn to keep the seeded stream (shade uses azimuth)
+    sun_el = float(rng.uniform(20, 60))  # casts the ground shadows (RenderConfig.shadows)
     exposure = float(np.exp(rng.normal(0, 0.18 * lv)))
     cast = (1.0 + rng.normal(0, 0.06 * lv, 3)).astype(np.float32)
     overcast = float(np.clip(rng.beta(2, 3) * (0.4 + lv), 0, 1))
@@ -91,7 +92,7 @@ def draw_look(cfg: RenderConfig, seed: int) -> Look:
     sky_j = (1.0 + cfg.sky_jitter * j.uniform(-1, 1, 3)).astype(np.float32)
     ambient = 0.55 + 0.25 * overcast
     return Look(
-        sun_az=sun_az, exposure=exposure, cast=cast, overcast=overcast,
+        sun_az=sun_az, sun_el=sun_el, exposure=exposure, cast=cast, overcast=overcast,
         ambient=ambient, diffuse=1.0 - ambient, zenith=np.clip(zen * sky_j, 0, 1),
         horizon=np.clip(hor * sky_j, 0, 1), clouds=clouds, cloud_amp=0.25 * overcast + 0.08,
         glass=np.array(fam.glass, np.float32) + 0.25 * overcast,

@@ -87,12 +87,16 @@ class Scene:
     ground: Ground  # ground classes (tiled raster)
     counts: dict[str, int]
     lanes: dict[int, int] | None = None  # way id -> lanes tag (when the features were read)
+    footprints: np.ndarray | None = None  # (B,) the drawn buildings' polygons (shadows)
+    footprint_h: np.ndarray | None = None  # (B,) their heights (m)
 
     def __post_init__(self) -> None:
         e = self.seg_b - self.seg_a
         self.seg_len = np.hypot(e[:, 0], e[:, 1]).astype(np.float32)
         # contiguous coordinate columns (what the compiled kernel reads)
         self.ax, self.ay = self.seg_a[:, 0].copy(), self.seg_a[:, 1].copy()
+        self.footprint_tree = (shapely.STRtree(self.footprints)
+                               if self.footprints is not None and len(self.footprints) else None)
         self.bx, self.by = self.seg_b[:, 0].copy(), self.seg_b[:, 1].copy()
         self.seg_mid = 0.5 * (self.seg_a + self.seg_b)
         # outward normal of a CCW ring edge (ex, ey) is (ey, -ex): bearing of that vector
@@ -453,6 +457,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_roof=np.concatenate(obj_roof), obj_roof_col=np.concatenate(obj_roof_col),
         obj_mat=np.concatenate(obj_mat), obj_block=np.concatenate(obj_block),
         ground=ground, counts=counts, lanes=feats["lanes"] or None,
+        footprints=all_b, footprint_h=all_h.astype(np.float64),
     )
     log.info("scene prepared in %.1fs: %s", time.perf_counter() - t0, counts)
     return scene

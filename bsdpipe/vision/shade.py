@@ -20,6 +20,7 @@ import math
 
 import cv2
 import numpy as np
+import shapely
 
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, CropConfig, RenderConfig
 from bsdpipe.vision.ground import TILE
@@ -254,6 +255,7 @@ def shade_fast(scene: Scene, cx: float, cy: float, az: np.ndarray, row_t: np.nda
     else:
         slot, pool = gd.as_pool(full_ground)
     jx, jy = dither(R, C)
+    shadow, sx0, sy0 = shadow_raster(scene, cx, cy, look, cfg)
     a, b = np.meshgrid(np.arange(C // 3 + 1), np.arange(R // 3 + 1))
     leaf = hash_noise(b, a, seed + 1)
     out = np.empty((R, C, 3), np.float32)
@@ -278,8 +280,62 @@ def shade_fast(scene: Scene, cx: float, cy: float, az: np.ndarray, row_t: np.nda
                  look.horizon.astype(np.float64), look.zenith.astype(np.float64), look.clouds,
                  float(look.cloud_amp), look.ground_tint.astype(np.float64), slot, pool, TILE,
                  float(gd.x0), float(gd.y1), float(gd.res), int(gd.nx), int(gd.ny),
-                 float(cfg.ground_range_m), ground_lut(cfg.texture), jx, jy, leaf, out)
+                 float(cfg.ground_range_m), ground_lut(cfg.texture), jx, jy, leaf, shadow,
+                 int(sx0), int(sy0), SHADOW_SHIFT, float(cfg.shadows if len(shadow) > 1 else 0.0),
+                 out)
     return out
+
+
+SHADOW_MAX_M = 60.0  # the longest shadow drawn (a tower at a low sun)
+SHADOW_RANGE_M = 60.0  # shadows drawn this far from the camera (beyond: few, hazy pixels)
+SHADOW_SHIFT = 2  # a shadow cell is 2^2 x 2^2 = 4 x 4 ground cells (1 m at 0.25 m)
+SHADOW_CELLS = 1 << SHADOW_SHIFT
+
+
+def shadow_raster(scene: Scene, cx: float, cy: float, look: Look, cfg: RenderConfig
+                  ) -> tuple[np.ndarray, int, int]:
+    """The ground the buildings shade within SHADOW_RANGE_M of (cx, cy): (uint8 raster on
+    cells of SHADOW_CELLS x SHADOW_CELLS ground cells, its top-left cell). A building's
+    shadow on flat ground is the convex hull of its footprint and the footprint moved away
+    from the sun by height / tan(elevation) (at most SHADOW_MAX_M). No shadows: a (1, 1)
+    raster."""
+    from bsdpipe.vision.kernels import fill_shapes
+
+    none = (np.zeros((1, 1), np.uint8), 0, 0)
+    if cfg.shadows <= 0 or scene.footprint_tree is None:
+        return none
+    gd = scene.ground
+    reach = min(SHADOW_RANGE_M, cfg.ground_range_m)
+    box = shapely.box(cx - reach - SHADOW_MAX_M, cy - reach - SHADOW_MAX_M,
+                      cx + reach + SHADOW_MAX_M, cy + reach + SHADOW_MAX_M)
+    near = scene.footprint_tree.query(box)
+    if len(near) == 0:
+        return none
+    length = np.minimum(scene.footprint_h[near] / math.tan(math.radians(look.sun_el)),
+                        SHADOW_MAX_M)
+    sa = math.radians(look.sun_az)
+    away = -np.array([math.sin(sa), math.cos(sa)])
+    xy, idx = shapely.get_coordinates(scene.footprints[near], return_index=True)
+    moved = xy + away[None, :] * length[idx, None]
+    both_idx = np.concatenate([idx, idx])
+    order = np.argsort(both_idx, kind="stable")
+    hull = shapely.convex_hull(shapely.multipoints(np.concatenate([xy, moved])[order],
+                                                   indices=both_idx[order]))
+    hull = hull[shapely.get_type_id(hull) == 3]  # polygons (not degenerate hulls)
+    if len(hull) == 0:
+        return none
+    hxy, hidx = shapely.get_coordinates(shapely.get_exterior_ring(hull), return_index=True)
+    cell = SHADOW_CELLS * gd.res
+    px = np.ascontiguousarray((hxy[:, 0] - gd.x0) / cell)
+    py = np.ascontiguousarray((gd.y1 - hxy[:, 1]) / cell)
+    n = int(math.ceil(2 * reach / cell)) + 2
+    sx0 = int(math.floor((cx - reach - gd.x0) / cell))
+    sy0 = int(math.floor((gd.y1 - cy - reach) / cell))
+    ring_ptr = np.r_[0, np.cumsum(np.bincount(hidx, minlength=len(hull)))].astype(np.int64)
+    out = np.zeros((n, n), np.uint8)
+    fill_shapes(out, sx0, sy0, np.arange(len(hull), dtype=np.int64), np.ones(len(hull), np.uint8),
+                np.arange(len(hull) + 1, dtype=np.int64), ring_ptr, px, py)
+    return out, sx0, sy0
 
 
 def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
