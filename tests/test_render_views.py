@@ -157,6 +157,7 @@ def test_oracle_junction_ahead_known_answers():
     s = O.summarise([near, far], (48, 224), crop)
     assert s["F"]["48"]["visible_pct"] == 100.0
     assert s["F"]["48"]["negatives_with_visible_junction_30_45m_pct"] == 100.0
+    assert s["F"]["48"]["observer_balanced_accuracy"] == 1.0
     line = O.line_30m(crop, 2.5, (48,))
     assert line["rows_below_centre"] == pytest.approx(crop.focal_y_px * 2.5 / 30, rel=1e-3)
     tall = O.line_30m(CropConfig(**CROP_GEOMETRIES["horizon"]), 2.5, (48,))

@@ -23,6 +23,11 @@ the oracle asks what a perfect observer of the crop's pixels could see of the la
   a see-through run is a confuser.
 - **The 30 m line**: the row where the ground 30 m ahead meets the crop's centre column, and
   the rows per metre of distance there (``dv/dd``), at the crop size and the model sizes.
+- **An observer of the pixels**: per bit the balanced accuracy of deciding from what the crop
+  shows at the model size alone — F/B: "junction" when some unhidden opening's ground point
+  lies at least half a row below the 30 m line; L/R: "gap" when a see-through run is >= 1 px
+  wide. What the views let a perfect reader reach (map errors, occluders and the label rules
+  bound it, not the network).
 
 Counts are per labelled bit over a seeded sample of nodes; ``visibility_report`` runs it on a
 city version.
@@ -334,7 +339,13 @@ def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
                        for r in pos]
                 stp = [any(j["labelled"] and j["stop_px"][s] >= 1 for j in r["junctions"])
                        for r in pos]
+                # an observer of the crop's pixels at this size: "junction within 30 m" when
+                # some opening shows with its ground point at least half a row below the line
+                pred = [any(j["opening_px"][s] >= 1 and not j["hidden"]
+                            and j["rows_from_30m"] * k >= 0.5 for j in r["junctions"])
+                        for r in recs]
                 row[str(s)] = {
+                    "observer_balanced_accuracy": _bacc(pred, [r["label"] for r in recs]),
                     "visible_pct": _pct(vis), "resolved_pct": _pct(res),
                     "kerb_or_marking_cue_pct": _pct(cue), "stop_line_cue_pct": _pct(stp),
                     "negatives_within_1_row_of_the_line_pct": _pct(amb),
@@ -348,11 +359,22 @@ def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
                 ppd = s / crop.hfov_deg
                 vis = [r["see_through_deg"] * ppd >= 1 for r in pos]
                 conf = [r["see_through_deg"] * ppd >= 1 for r in neg]
-                row[str(s)] = {"visible_pct": _pct(vis), "negatives_with_see_through_pct": _pct(conf)}
+                pred = [r["see_through_deg"] * ppd >= 1 for r in recs]
+                row[str(s)] = {
+                    "observer_balanced_accuracy": _bacc(pred, [r["label"] for r in recs]),
+                    "visible_pct": _pct(vis), "negatives_with_see_through_pct": _pct(conf)}
             st = [r["see_through_deg"] for r in pos]
             row["median_see_through_deg"] = float(np.median(st)) if st else None
         out[view] = row
     return out
+
+
+def _bacc(pred: list[bool], label: list[bool]) -> float | None:
+    """Balanced accuracy of ``pred`` against ``label`` (None without both classes)."""
+    p, y = np.asarray(pred, bool), np.asarray(label, bool)
+    if not y.any() or y.all():
+        return None
+    return round(0.5 * (float(p[y].mean()) + float((~p[~y]).mean())), 3)
 
 
 def _pct(flags: list[bool]) -> float | None:
