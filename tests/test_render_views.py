@@ -393,3 +393,22 @@ def test_shadows_fall_away_from_the_sun():
     assert at(E0 - 25, N0 + 36) == 1 and at(E0 - 25, N0 + 6) == 0
     off = S.shadow_raster(scene, E0 - 25, N0, look, _flat_cfg())[0]
     assert off.shape == (1, 1)
+
+
+def test_layer_visibility_of_a_signal_pole_and_a_zebra():
+    m, _ = synth_map()
+    cfg = _flat_cfg()
+    feats = {"signals": np.array([[E0 - 20.0, N0 - 5.0]]), "crossing": np.array([[E0 - 70.0, N0]]),
+             "tree": np.zeros((0, 2)), "shop": np.zeros((0, 2))}
+    inp = O.oracle_inputs(m, R.prepare_scene(m, cfg), cfg, DescriptorConfig())
+    xs, ys, hs = np.array([E0 - 30.0, E0 - 130.0]), np.array([N0, N0]), np.array([90.0, 90.0])
+    sq = O.layer_visibility(inp, cfg, CropConfig(), feats, xs, ys, hs)
+    assert sq["signals"] == {"set": 1, "shown_pct": 100.0}
+    assert sq["crossing"]["set"] == 0
+    near = O.layer_visibility(inp, cfg, CropConfig(), feats, np.array([E0 - 74.0]),
+                              np.array([N0]), np.array([90.0]))
+    # a zebra 4 m ahead lies 32 deg below the horizon: in the 90 x 90 crop, not the 90 x 40 one
+    assert near["crossing"]["shown_pct"] == 100.0
+    tall = O.layer_visibility(inp, cfg, CropConfig(**CROP_GEOMETRIES["horizon"]), feats,
+                              np.array([E0 - 74.0]), np.array([N0]), np.array([90.0]))
+    assert tall["crossing"]["shown_pct"] == 0.0

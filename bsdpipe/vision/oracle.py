@@ -389,12 +389,13 @@ def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int
     from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.vision.render import choose_nodes
-    from bsdpipe.vision.scene import prepare_scene
+    from bsdpipe.vision.scene import map_features, metric_features, prepare_scene
 
     version.require("map", "graph")
     mapdata = load_map(version.stage_path("map"))
     graph = load_graph(version.stage_path("graph"))
-    scene = scene if scene is not None else prepare_scene(mapdata, rcfg)
+    feats = map_features(mapdata)
+    scene = scene if scene is not None else prepare_scene(mapdata, rcfg, feats)
     try:
         dcfg = Config.from_dict(version.manifest().get("config") or {}).descriptors
     except Exception:  # noqa: BLE001 - an older manifest: the default descriptor rule
@@ -411,9 +412,78 @@ def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int
         recs.append(node_views(inp, rcfg, crop, r["x_m"], r["y_m"], r["grid_heading_deg"],
                                int(r["bsd"]), seg_row.get(int(r["segment_id"] or -1), -1),
                                model_sizes))
-    return {"nodes": len(recs), "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg,
+    layers = layer_visibility(inp, rcfg, crop, metric_features(feats, mapdata),
+                              nd["x_m"].to_numpy(), nd["y_m"].to_numpy(),
+                              nd["grid_heading_deg"].to_numpy())
+    return {"nodes": len(recs), "layers": layers,
+            "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg,
                                           "vfov_deg": crop.vfov,
                                           "centre_el_deg": crop.centre_el_deg},
             "camera_height_m": rcfg.camera_height_m,
             "line_30m": line_30m(crop, rcfg.camera_height_m, model_sizes, dcfg.radius_m),
             "bits": summarise(recs, model_sizes, crop)}
+
+
+# ---------------------------------------------------------------------------------------
+# map layers: is the feature that sets a location's layer bit in some view?
+# ---------------------------------------------------------------------------------------
+
+#: feature kind -> (layer radius m, bottom m, top m): what the renderer draws for it (a signal
+#: pole with its head, a zebra on the ground, a street tree's trunk and crown, a shop front's
+#: glazed ground floor)
+LAYER_FEATURES = {"signals": (None, 0.0, 3.4), "crossing": (None, 0.0, 0.0),
+                  "tree": (None, 0.0, 7.0), "shop": (None, 0.0, 3.0)}
+
+
+def layer_visibility(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig,
+                     feats: dict[str, Any], xs: np.ndarray, ys: np.ndarray,
+                     headings: np.ndarray) -> dict[str, Any]:
+    """Per point layer (signals, crossing, tree, shop; radii of bsdpipe.stages.maplayers):
+    of the locations whose layer bit is set (a feature within the radius), the share where
+    some such feature shows in one of the four views: inside the crop (its base or top) and
+    not behind a nearer wall at its mid height (a shop: the first wall on its bearing is a
+    drawn shop front)."""
+    from bsdpipe.stages import maplayers as ml
+    from bsdpipe.vision.shade import cast_columns
+
+    radius = {"signals": ml.SIGNALS_M, "crossing": ml.CROSSING_M, "tree": ml.TREE_M,
+              "shop": ml.SHOP_M}
+    hc = rcfg.camera_height_m
+    out: dict[str, Any] = {}
+    for kind, (_, z0, z1) in LAYER_FEATURES.items():
+        pts = feats.get(kind, np.zeros((0, 2)))
+        if len(pts) == 0:
+            out[kind] = {"set": 0, "shown_pct": None}
+            continue
+        tree = shapely.STRtree(shapely.points(pts))
+        n_set = n_shown = 0
+        for x, y, h in zip(xs, ys, headings):
+            near = tree.query(shapely.Point(x, y), predicate="dwithin", distance=radius[kind])
+            if len(near) == 0:
+                continue
+            n_set += 1
+            p = pts[near]
+            d = np.maximum(np.hypot(p[:, 0] - x, p[:, 1] - y), 0.3)
+            bearing = np.degrees(np.arctan2(p[:, 0] - x, p[:, 1] - y))
+            t, w0, w1 = _hits(inp.scene, x, y, np.radians(bearing), float(d.max()), None)
+            zm = 0.5 * (z0 + z1)
+            zray = hc + (zm - hc) * (t / d[:, None])
+            hidden = np.any(np.isfinite(t) & (t < d[:, None] - 0.3) & (zray >= w0) & (zray <= w1),
+                            axis=1)
+            if kind == "shop":  # shop nodes lie inside their building: its front is what shows
+                _, seg, _ = cast_columns(inp.scene, x, y, np.radians(bearing), float(d.max()) + 5, 1)
+                first = seg[:, 0]
+                hidden = ~((first >= 0) & inp.scene.obj_shop[inp.scene.seg_obj[np.maximum(first, 0)]])
+            shown = False
+            for k in range(4):
+                a = wrap_signed_deg(bearing - (h + VIEW_OFFSETS_DEG[k]))
+                ok = np.abs(a) < crop.hfov_deg / 2
+                if not ok.any():
+                    continue
+                for z in (z0, z1):
+                    el = np.degrees(np.arctan2(z - hc, d))
+                    _, v, front = crop_pixel(a, el, crop)
+                    shown |= bool(np.any(ok & front & (v >= 0) & (v < crop.size) & ~hidden))
+            n_shown += shown
+        out[kind] = {"set": n_set, "shown_pct": round(100.0 * n_shown / n_set, 1) if n_set else None}
+    return out

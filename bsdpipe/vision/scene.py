@@ -191,7 +191,7 @@ def map_features(mapdata: Any) -> Any:
     return _read_features(str(src))
 
 
-def _metric_features(features: Any, mapdata: Any) -> dict[str, Any]:
+def metric_features(features: Any, mapdata: Any) -> dict[str, Any]:
     """Signals, crossings, trees, shops, open ground and lanes of ``features`` (an
     ``ingest.features.Features`` or None) in the map's metric CRS."""
     out: dict[str, Any] = {k: np.zeros((0, 2)) for k in ("signals", "crossing", "tree", "shop")}
@@ -315,7 +315,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     blds = mapdata.buildings
     if roads.height == 0:
         raise InputError("render: the map has no roads; nothing to render along.")
-    feats = _metric_features(features, mapdata)
+    feats = metric_features(features, mapdata)
     lay = road_layout(mapdata, cfg, feats)
     road_g = lay["geom"]
     half_w = lay["half"]
