@@ -299,15 +299,23 @@ def fill_shapes(out, cx0, cy0, shapes, cls, shape_ptr, ring_ptr, px, py):
 @nb.njit(cache=True, nogil=True)
 def tilt_kernel(pitch_deg, roll_deg, mx, my):
     """Remap maps (h, w) from a level equirectangular image to a camera pitched up by
-    ``pitch_deg`` and rolled clockwise by ``roll_deg``."""
+    ``pitch_deg`` and rolled clockwise by ``roll_deg``: exact on a grid of every 4th pixel,
+    bilinear between (the maps are smooth; the azimuth is unwrapped before interpolating)."""
     h, w = mx.shape
     p, r = math.radians(pitch_deg), math.radians(roll_deg)
     cp, sp, cr, sr = math.cos(p), math.sin(p), math.cos(r), math.sin(r)
-    for i in range(h):
+    step = 4
+    gh, gw = (h - 1) // step + 2, (w - 1) // step + 2
+    ga = np.empty((gh, gw))
+    ge = np.empty((gh, gw))
+    for gi in range(gh):
+        i = min(gi * step, h - 1)
         e = math.radians(90.0 - (i + 0.5) / h * 180.0)
         ce, se = math.cos(e), math.sin(e)
-        for j in range(w):
-            a = math.radians((j + 0.5) / w * 360.0 - 180.0)
+        for gj in range(gw):
+            j = gj * step  # may run past the last column: the azimuth just continues
+            a_deg = (j + 0.5) / w * 360.0 - 180.0
+            a = math.radians(a_deg)
             x, y, z = math.sin(a) * ce, se, math.cos(a) * ce
             # the camera ray in the level frame: Rx(p)^T Rz(r)^T d (the inverse of the
             # world -> camera rotation of bsdpipe.vision.locate)
@@ -316,6 +324,24 @@ def tilt_kernel(pitch_deg, roll_deg, mx, my):
             y2 = cp * y1 + sp * z
             z2 = -sp * y1 + cp * z
             wa = math.degrees(math.atan2(x1, z2))
-            we = math.degrees(math.asin(min(max(y2, -1.0), 1.0)))
-            mx[i, j] = ((wa + 180.0) % 360.0) / 360.0 * w - 0.5
+            ga[gi, gj] = a_deg + ((wa - a_deg + 180.0) % 360.0 - 180.0)  # unwrapped
+            ge[gi, gj] = math.degrees(math.asin(min(max(y2, -1.0), 1.0)))
+    for i in range(h):
+        gi = min(i // step, gh - 2)
+        i0 = min(gi * step, h - 1)
+        i1 = min((gi + 1) * step, h - 1)
+        fi = (i - i0) / (i1 - i0) if i1 > i0 else 0.0
+        for j in range(w):
+            gj = j // step
+            fj = (j - gj * step) / step
+            wa = ((ga[gi, gj] * (1 - fj) + ga[gi, gj + 1] * fj) * (1 - fi)
+                  + (ga[gi + 1, gj] * (1 - fj) + ga[gi + 1, gj + 1] * fj) * fi)
+            we = ((ge[gi, gj] * (1 - fj) + ge[gi, gj + 1] * fj) * (1 - fi)
+                  + (ge[gi + 1, gj] * (1 - fj) + ge[gi + 1, gj + 1] * fj) * fi)
+            u = wa + 180.0  # within (-360, 720): fold without a float modulo
+            if u >= 360.0:
+                u -= 360.0
+            elif u < 0.0:
+                u += 360.0
+            mx[i, j] = u / 360.0 * w - 0.5
             my[i, j] = (90.0 - we) / 180.0 * h - 0.5
