@@ -1,18 +1,17 @@
 """Street-view panoramas rendered from the map (no street-view service is reachable here).
 
-The world is built once per city (``prepare_scene``): building footprints extruded to their
-height (``height``, else ``building:levels`` x level height + 1 m, else a seeded lognormal
-number of levels), the road surface and pavements rasterised from the road centrelines
-(half-width by highway class), parked cars and street trees along the kerbs, and a small
-share of map errors (map buildings left out of the world, unmapped buildings added).
+The world is built once per city (``scene.prepare_scene``): building footprints extruded to
+their height (``height``, else ``building:levels`` x level height + 1 m, else a seeded
+lognormal number of levels) with facade colours, windows, materials and roofs, the ground
+(``ground`` tiles painted from ``roads.ground_shapes``: carriageways by class and ``lanes``,
+kerbs, footways, markings, open ground), street props (``props``: parked cars and vans,
+street and map trees, signal poles, pedestrians) and a small share of map errors (map
+buildings left out of the world, unmapped buildings added).
 
-A panorama (``render_panorama``) is ray cast per image column: one horizontal ray per column
-against every front-facing wall segment within range (a (columns x segments) numpy
-intersection), the nearest ``layers`` hits kept and painted far to near; per pixel row the
-elevation decides wall (between the hit's bottom and top elevation), ground (intersected
-with the road raster) or sky. Facades get a per-building colour, window grid and a sun-
-dependent shade; the panorama gets exposure / colour cast, noise and blur. Everything is
-seeded: ``(render.seed, node_id)`` fixes one panorama.
+A panorama (``render_panorama``) or the four views of a capture (``render_views``) are cast
+per image column by the compiled kernel of ``shade`` / ``kernels``; a capture's light, sky,
+haze, camera jitter and image degradations are its ``look.Look``. Everything is seeded:
+``(render.seed, node_id)`` fixes one panorama, bytes included.
 
 ``render_city`` writes JPEGs + ``manifest.csv`` (the ingest format), so rendered panoramas go
 through exactly the same ingest as real ones. The manifest reports the node's position and

@@ -1,5 +1,7 @@
-"""The scene a street-view renderer draws: building footprints extruded to heights, roads,
-pavements and occluders rasterised from the map, ground and facade textures."""
+"""The scene a street-view renderer draws: building footprints extruded to their heights
+(facade colour, windows, shop fronts, materials, roofs), the ground raster (``ground``,
+``roads``) and the street props (``props``), from the map and its OSM features; wall
+segments indexed on a ``GRID_M`` grid."""
 
 from __future__ import annotations
 

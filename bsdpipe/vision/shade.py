@@ -3,11 +3,13 @@
 ``shade_rays`` draws any image whose columns each look along one azimuth (an
 equirectangular panorama, or a strip of shifted-pinhole views whose image planes stay
 vertical): per column one horizontal ray against every front-facing wall segment within
-range (a (columns x segments) numpy intersection), the nearest ``layers`` hits kept and
-painted far to near; per pixel the elevation decides wall (between the hit's bottom and top
-elevation), ground (looked up in the tiled ground raster) or sky. Facades get a per-building
+range, the nearest ``layers`` hits kept and painted far to near; per pixel the elevation
+decides wall (between the hit's bottom and top elevation), ground (looked up in the tiled
+ground raster, darkened in the buildings' shadows) or sky. Facades get a per-building
 colour, window grid and a sun-dependent shade; the image gets exposure / colour cast, haze,
-noise and blur from the capture's ``Look`` (``bsdpipe.vision.look``).
+noise and blur from the capture's ``Look`` (``bsdpipe.vision.look``). ``shade_rays`` is the
+numpy version (a (columns x segments) intersection; the reference in tests); ``shade_fast``
+runs the same in the compiled kernel (``bsdpipe.vision.kernels``), which the renderer uses.
 
 ``render_panorama`` (an equirectangular image) and ``render_views`` (the four F/B/L/R crops
 of ``CropConfig`` rendered directly, at full resolution whatever their field of view) are
