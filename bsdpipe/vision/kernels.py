@@ -75,6 +75,20 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
     half_pi = math.pi / 2
     two_pi = 2 * math.pi
     ch, cw = clouds.shape
+    # one elevation per row when every column has the same (a panorama): the sky's
+    # gradient and cloud row once per row instead of per pixel
+    uniform = True
+    for c in range(C):
+        if col_f[c] != 1.0:
+            uniform = False
+            break
+    row_sk = np.empty(R)
+    row_ci = np.empty(R, np.int64)
+    if uniform:
+        for r in range(R):
+            el = math.atan(max(row_t[r], 0.0))
+            row_sk[r] = math.sqrt(el / half_pi)
+            row_ci[r] = min(int(el / half_pi * ch), ch - 1)
     for c in range(C):
         sa = math.sin(az[c])
         ca = math.cos(az[c])
@@ -181,11 +195,13 @@ def shade_kernel(az, col_f, row_t, cx, cy, hc,
             if done:
                 continue
             if te >= 0.0:
-                el = math.atan(te)
-                sk = math.sqrt(el / half_pi)
-                ci = int(el / half_pi * ch)
-                if ci >= ch:
-                    ci = ch - 1
+                if uniform:
+                    sk = row_sk[r]
+                    ci = row_ci[r]
+                else:
+                    el = math.atan(te)
+                    sk = math.sqrt(el / half_pi)
+                    ci = min(int(el / half_pi * ch), ch - 1)
                 cl = clouds[ci, cj] - 0.5
                 cl = min(max(cl, 0.0), 1.0) * cloud_amp
                 for ch3 in range(3):
