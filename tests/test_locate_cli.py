@@ -686,11 +686,11 @@ def test_radius_calibrated_on_tuning_sequences(case, capsys, tmp_path):
     k = RadiusCalibration.load(cal)
     for res in c["results"]:
         for s in res["steps"]:
-            # both printed values are rounded to 0.1 m: the radius recomputed from the rounded
-            # mass radius differs by up to 0.05 + 0.05 x the state's scale
+            # both numbers are printed to 0.1 m: the radius's own rounding plus its scale
+            # times the mass radius's
             scale = (k.scale or {}).get(s["state"], k.pooled)
             assert s["radius_m"] == pytest.approx(k.radius(s["state"], s["mass_radius_m"]),
-                                                  abs=0.05 + 0.05 * scale + 1e-6)
+                                                  abs=0.05 * (1 + scale) + 1e-9)
     # on its own tuning steps the conformal radius holds the truth >= 95 % of the time
     # (per state with its own scale; "not in this map" steps use the pooled one)
     cov = c["radius_coverage"]
