@@ -75,6 +75,7 @@ def test_tiled_ground_equals_one_raster():
         a = R.render_panorama(scene, x, y, h, cfg, seed=2)
         b = R.render_panorama(scene, x, y, h, cfg, seed=2, full_ground=full)
         assert np.array_equal(a, b)
+    assert 0 < gd.tiles_in_use() <= gd.capacity  # the pool stays bounded
 
 
 def test_direct_views_match_crops_of_the_panorama():

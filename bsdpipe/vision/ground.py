@@ -185,6 +185,7 @@ class Ground:
         return out
 
     def tiles_in_use(self) -> int:
+        """Tiles resident in this thread's pool (at most ``capacity``)."""
         return len(self._state().lru)
 
 

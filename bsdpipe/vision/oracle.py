@@ -428,11 +428,11 @@ def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int
 # map layers: is the feature that sets a location's layer bit in some view?
 # ---------------------------------------------------------------------------------------
 
-#: feature kind -> (layer radius m, bottom m, top m): what the renderer draws for it (a signal
-#: pole with its head, a zebra on the ground, a street tree's trunk and crown, a shop front's
-#: glazed ground floor)
-LAYER_FEATURES = {"signals": (None, 0.0, 3.4), "crossing": (None, 0.0, 0.0),
-                  "tree": (None, 0.0, 7.0), "shop": (None, 0.0, 3.0)}
+#: feature kind -> (bottom m, top m) of what the renderer draws for it (a signal pole with its
+#: head, a zebra on the ground, a street tree's trunk and crown, a shop front's glazed ground
+#: floor)
+LAYER_FEATURES = {"signals": (0.0, 3.4), "crossing": (0.0, 0.0), "tree": (0.0, 7.0),
+                  "shop": (0.0, 3.0)}
 
 
 def layer_visibility(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig,
@@ -450,7 +450,7 @@ def layer_visibility(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig,
               "shop": ml.SHOP_M}
     hc = rcfg.camera_height_m
     out: dict[str, Any] = {}
-    for kind, (_, z0, z1) in LAYER_FEATURES.items():
+    for kind, (z0, z1) in LAYER_FEATURES.items():
         pts = feats.get(kind, np.zeros((0, 2)))
         if len(pts) == 0:
             out[kind] = {"set": 0, "shown_pct": None}
