@@ -75,6 +75,7 @@ def test_tiled_ground_equals_one_raster():
         a = R.render_panorama(scene, x, y, h, cfg, seed=2)
         b = R.render_panorama(scene, x, y, h, cfg, seed=2, full_ground=full)
         assert np.array_equal(a, b)
+    assert 0 < gd.tiles_in_use() <= gd.capacity  # the pool stays bounded
 
 
 def test_direct_views_match_crops_of_the_panorama():
@@ -157,6 +158,7 @@ def test_oracle_junction_ahead_known_answers():
     s = O.summarise([near, far], (48, 224), crop)
     assert s["F"]["48"]["visible_pct"] == 100.0
     assert s["F"]["48"]["negatives_with_visible_junction_30_45m_pct"] == 100.0
+    assert s["F"]["48"]["observer_balanced_accuracy"] == 1.0
     line = O.line_30m(crop, 2.5, (48,))
     assert line["rows_below_centre"] == pytest.approx(crop.focal_y_px * 2.5 / 30, rel=1e-3)
     tall = O.line_30m(CropConfig(**CROP_GEOMETRIES["horizon"]), 2.5, (48,))
@@ -192,6 +194,21 @@ def test_view_set_is_a_panorama_set(tmp_path):
     assert sorted(set(crops["view"].to_pylist())) == [0, 1, 2, 3]
     x = decode_crops(crops["image"].to_pylist())
     assert x.shape == (24, 48, 48, 3) and x.std() > 5
+    # the real clip's ground: tiles (a small pool, evicting) = one raster
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.vision.scene import map_features
+
+    md = load_map(v.stage_path("map"))
+    small = render_preset("default", width=256, height=128)
+    scene = R.prepare_scene(md, small, map_features(md))
+    scene.ground.capacity = max(scene.ground.capacity // 2, 40)
+    full = scene.ground.full_raster()
+    xy = idx.select("lon", "lat").to_numpy()
+    for lon, lat in xy[:4]:
+        x, y = md.projection.to_metric(np.array([lon]), np.array([lat]))
+        a = R.render_panorama(scene, float(x[0]), float(y[0]), 30.0, small, seed=1)
+        b = R.render_panorama(scene, float(x[0]), float(y[0]), 30.0, small, seed=1, full_ground=full)
+        assert np.array_equal(a, b)
     again = render_view_set(v, cfg, crop, "tv2", n=6)
     assert again["crops"] == 24
     assert read_crops(v, "tv2")["image"].to_pylist() == crops["image"].to_pylist()
@@ -246,3 +263,153 @@ def test_locate_cuts_the_geometry_the_model_was_trained_on():
     assert seen.all() and np.array_equal(got, want)
     square, _ = capture_views(pano, cap, LocateConfig(crop_size=64))
     assert not np.array_equal(square, want)
+
+
+def test_render_captures_same_pixels_any_workers():
+    from bsdpipe.vision.viewsets import render_captures
+
+    m, _ = synth_map()
+    cfg = render_preset("train", seed=1)
+    scene = R.prepare_scene(m, cfg)
+    crop = CropConfig(size=32)
+    x = E0 + np.array([-60.0, -20.0, 30.0, -5.0])
+    y = N0 + np.array([0.0, 0.0, 0.0, 40.0])
+    h = np.array([90.0, 90.0, 270.0, 0.0])
+    a = render_captures(scene, x, y, h, cfg, crop, np.arange(4), workers=2)
+    b = render_captures(scene, x, y, h, cfg, crop, np.arange(4), workers=1)
+    assert a.shape == (4, 4, 32, 32, 3) and np.array_equal(a, b)
+    assert np.array_equal(a[1], R.render_views(scene, x[1], y[1], h[1], cfg, crop, seed=1))
+
+
+def test_tilted_panorama_is_undone_by_locate_pitch_and_roll():
+    import cv2
+
+    from bsdpipe.vision.locate import panorama_view_maps
+    from bsdpipe.vision.look import tilt_maps
+    from bsdpipe.vision.panorama import crop_maps
+
+    rng = np.random.default_rng(0)
+    level = cv2.resize(rng.integers(0, 255, (32, 64, 3)).astype(np.uint8), (1024, 512),
+                       interpolation=cv2.INTER_CUBIC)
+    mx, my = tilt_maps(1024, 512, 0.0, 0.0)
+    assert np.abs(mx - (np.arange(1024) + 0.0)[None, :]).max() < 1e-3
+    pitch, roll = 5.0, -3.0
+    mx, my = tilt_maps(1024, 512, pitch, roll)
+    tilted = cv2.remap(level, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    for off in (0.0, 90.0, 180.0, -90.0):
+        want = cv2.remap(level, *crop_maps(1024, 512, 64, 90.0, off), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_WRAP).astype(float)
+        got = cv2.remap(tilted, *panorama_view_maps(1024, 512, 64, 90.0, off, pitch, roll),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).astype(float)
+        level_view = cv2.remap(tilted, *crop_maps(1024, 512, 64, 90.0, off), cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_WRAP).astype(float)
+        assert np.abs(got - want).mean() < 2.0 < np.abs(level_view - want).mean()
+
+
+def test_give_way_line_on_the_minor_approach_right_hand_traffic():
+    m, _ = synth_map()
+    road_g = shapely.from_wkb(np.asarray(m.roads["geometry"].to_list(), dtype=object))
+    hw = ["residential", "residential", "residential", "service"]
+    half = rd.half_widths(hw)
+    layers = rd.ground_shapes(road_g, hw, half, rd.pavement_widths(hw), np.zeros(4, np.int8),
+                              np.array([2, 2, 2, 1]), np.array([1, 100, 100, 4]),
+                              np.array([100, 2, 3, 100]), np.array([100]), np.array([[E0, N0]]),
+                              np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, object), False)
+    stop = [shapely.Polygon(s[0]) for c, shp in layers if c == rd.G_STOP for s in shp]
+    assert stop
+    u = shapely.union_all(stop)
+    # the service road (south arm, northbound into the junction): across its right half,
+    # the wider road's half-width + 1 m short of the junction
+    y = N0 - (half[0] + 1.0)
+    assert u.intersects(shapely.Point(E0 + 1.2, y).buffer(0.4))
+    assert not u.intersects(shapely.Point(E0 - 1.2, y).buffer(0.4))
+    assert u.bounds[3] < N0 - half[0]  # nothing inside the junction box
+
+
+def test_give_way_on_the_stem_of_a_t_of_equal_roads():
+    road_g = np.array([shapely.LineString([(E0 - 100, N0), (E0, N0)]),
+                       shapely.LineString([(E0, N0), (E0 + 100, N0)]),
+                       shapely.LineString([(E0, N0), (E0, N0 - 100)])])
+    hw = ["residential"] * 3
+    half = rd.half_widths(hw)
+    layers = rd.ground_shapes(road_g, hw, half, rd.pavement_widths(hw), np.zeros(3, np.int8),
+                              np.array([2, 2, 2]), np.array([1, 100, 100]), np.array([100, 2, 3]),
+                              np.array([100]), np.array([[E0, N0]]), np.zeros((0, 2)),
+                              np.zeros((0, 2)), np.zeros(0, object), False)
+    stop = shapely.union_all([shapely.Polygon(s[0]) for c, shp in layers if c == rd.G_STOP
+                              for s in shp])
+    assert not stop.is_empty
+    # on the stem (the south arm) only
+    assert stop.bounds[3] < N0 - half[0] and stop.bounds[1] > N0 - 10
+
+
+def test_the_maps_trees_signals_shops_and_open_ground_enter_the_scene():
+    from bsdpipe.ingest.features import Features
+
+    m, _ = synth_map()
+    to_ll = __import__("pyproj").Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+    pts = {"tree": (E0 - 70, N0 + 5.5), "signals": (E0, N0 + 0.5), "shop": (E0 - 60, N0 + 9.0)}
+    f = Features()
+    for kind, (x, y) in pts.items():
+        lon, lat = to_ll.transform(x, y)
+        f.point_lon.append(lon)
+        f.point_lat.append(lat)
+        f.point_kind.append(kind)
+    park = shapely.box(E0 + 60, N0 - 60, E0 + 120, N0 - 10)
+    f.open_areas.append(shapely.to_wkb(shapely.transform(
+        park, lambda c: np.column_stack(to_ll.transform(c[:, 0], c[:, 1])))))
+    cfg = render_preset("default", trees_per_100m=0.0, cars_per_100m=0.0,
+                        missing_building_share=0.0, extra_building_share=0.0)
+    bare = R.prepare_scene(m, cfg)
+    full = R.prepare_scene(m, cfg, f)
+    assert bare.counts["trees"] == 0 and full.counts["trees"] == 1
+    # a signal node: a pole (with its head) at each kerb
+    assert bare.counts["signal_poles"] == 0 and full.counts["signal_poles"] == 2
+    assert bare.counts["shop_fronts"] == 0 and full.counts["shop_fronts"] == 1
+    grass = [c for c in full.ground.cls if c == rd.G_GRASS]
+    assert len(grass) == 1 and rd.G_GRASS not in set(bare.ground.cls.tolist())
+    off = R.prepare_scene(m, render_preset("default", map_trees=False, signals=False,
+                                           shop_fronts=False, open_ground=False), f)
+    assert off.counts["signal_poles"] == 0 and off.counts["shop_fronts"] == 0
+
+
+def test_shadows_fall_away_from_the_sun():
+    from bsdpipe.vision import shade as S
+    from bsdpipe.vision.look import draw_look
+
+    m, _ = synth_map()
+    cfg = _flat_cfg(shadows=0.5)
+    scene = R.prepare_scene(m, cfg)
+    look = draw_look(cfg, 1)
+    look.sun_az, look.sun_el = 180.0, 45.0  # sun in the south: shadows to the north
+    sh, sx0, sy0 = S.shadow_raster(scene, E0 - 25, N0, look, cfg)
+    cell = S.SHADOW_CELLS * scene.ground.res
+
+    def at(x, y):
+        return sh[int((scene.ground.y1 - y) // cell) - sy0, int((x - scene.ground.x0) // cell) - sx0]
+    # the block x in [-40, -8], y in [-30, -8] (12 m tall): its shadow reaches 12 m north of
+    # its north wall (y = -8): over the road at y = -4, not at y = +5 (the far kerb)
+    assert at(E0 - 25, N0 - 4) == 1 and at(E0 - 25, N0 + 5) == 0
+    # the north blocks shade their own back yards (north), not the road
+    assert at(E0 - 25, N0 + 36) == 1 and at(E0 - 25, N0 + 6) == 0
+    off = S.shadow_raster(scene, E0 - 25, N0, look, _flat_cfg())[0]
+    assert off.shape == (1, 1)
+
+
+def test_layer_visibility_of_a_signal_pole_and_a_zebra():
+    m, _ = synth_map()
+    cfg = _flat_cfg()
+    feats = {"signals": np.array([[E0 - 20.0, N0 - 5.0]]), "crossing": np.array([[E0 - 70.0, N0]]),
+             "tree": np.zeros((0, 2)), "shop": np.zeros((0, 2))}
+    inp = O.oracle_inputs(m, R.prepare_scene(m, cfg), cfg, DescriptorConfig())
+    xs, ys, hs = np.array([E0 - 30.0, E0 - 130.0]), np.array([N0, N0]), np.array([90.0, 90.0])
+    sq = O.layer_visibility(inp, cfg, CropConfig(), feats, xs, ys, hs)
+    assert sq["signals"] == {"set": 1, "shown_pct": 100.0}
+    assert sq["crossing"]["set"] == 0
+    near = O.layer_visibility(inp, cfg, CropConfig(), feats, np.array([E0 - 74.0]),
+                              np.array([N0]), np.array([90.0]))
+    # a zebra 4 m ahead lies 32 deg below the horizon: in the 90 x 90 crop, not the 90 x 40 one
+    assert near["crossing"]["shown_pct"] == 100.0
+    tall = O.layer_visibility(inp, cfg, CropConfig(**CROP_GEOMETRIES["horizon"]), feats,
+                              np.array([E0 - 74.0]), np.array([N0]), np.array([90.0]))
+    assert tall["crossing"]["shown_pct"] == 0.0

@@ -42,6 +42,7 @@ assert set(FAMILIES) == set(APPEARANCES)
 @dataclass
 class Look:
     sun_az: float
+    sun_el: float
     exposure: float
     cast: np.ndarray  # (3,) colour cast
     overcast: float
@@ -70,7 +71,7 @@ def draw_look(cfg: RenderConfig, seed: int) -> Look:
     fam = FAMILIES[cfg.appearance]
     lv = cfg.lighting_variation
     sun_az = float(rng.uniform(0, 360))
-    rng.uniform(20, 60)  # sun elevation: drawn to keep the seeded stream (shade uses azimuth)
+    sun_el = float(rng.uniform(20, 60))  # casts the ground shadows (RenderConfig.shadows)
     exposure = float(np.exp(rng.normal(0, 0.18 * lv)))
     cast = (1.0 + rng.normal(0, 0.06 * lv, 3)).astype(np.float32)
     overcast = float(np.clip(rng.beta(2, 3) * (0.4 + lv), 0, 1))
@@ -91,7 +92,7 @@ def draw_look(cfg: RenderConfig, seed: int) -> Look:
     sky_j = (1.0 + cfg.sky_jitter * j.uniform(-1, 1, 3)).astype(np.float32)
     ambient = 0.55 + 0.25 * overcast
     return Look(
-        sun_az=sun_az, exposure=exposure, cast=cast, overcast=overcast,
+        sun_az=sun_az, sun_el=sun_el, exposure=exposure, cast=cast, overcast=overcast,
         ambient=ambient, diffuse=1.0 - ambient, zenith=np.clip(zen * sky_j, 0, 1),
         horizon=np.clip(hor * sky_j, 0, 1), clouds=clouds, cloud_amp=0.25 * overcast + 0.08,
         glass=np.array(fam.glass, np.float32) + 0.25 * overcast,
@@ -127,14 +128,13 @@ def finish(img: np.ndarray, look: Look, parts: list[tuple[int, int]]) -> np.ndar
     """Exposure, colour cast, noise, clipping, blur and roll of a shaded image (linear
     float32) -> uint8. ``parts``: column ranges blurred and rolled separately (the views of
     a strip)."""
+    from bsdpipe.vision.kernels import tone_kernel
+
     h, w = img.shape[:2]
-    img *= (look.exposure * 255.0) * look.cast
-    if look.noise > 0:
-        nz = noise_field(h, w)
-        off = look.noise_off % w
-        img += nz[:, off:off + w] * np.float32(look.noise * 255.0)
-    np.clip(img, 0, 255, out=img)
-    out = img.astype(np.uint8)
+    out = np.empty((h, w, 3), np.uint8)
+    gain = ((look.exposure * 255.0) * look.cast).astype(np.float32)
+    tone_kernel(img, gain, noise_field(h, w), look.noise_off % w,
+                np.float32(look.noise * 255.0 if look.noise > 0 else 0.0), out)
     for a, b in parts:
         part = out[:, a:b]
         if look.roll_deg and len(parts) > 1:
@@ -152,3 +152,14 @@ def jpeg_quality(cfg: RenderConfig, seed: int) -> int:
     ``jpeg_quality`` when the first is set)."""
     return draw_look(cfg, seed).jpeg_quality
 
+
+
+def tilt_maps(w: int, h: int, pitch_deg: float, roll_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Remap maps taking a level equirectangular image to one from a camera pitched up by
+    ``pitch_deg`` and rolled clockwise by ``roll_deg``."""
+    from bsdpipe.vision.kernels import tilt_kernel
+
+    mx = np.empty((h, w), np.float32)
+    my = np.empty((h, w), np.float32)
+    tilt_kernel(float(pitch_deg), float(roll_deg), mx, my)
+    return mx, my

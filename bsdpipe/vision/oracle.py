@@ -23,6 +23,11 @@ the oracle asks what a perfect observer of the crop's pixels could see of the la
   a see-through run is a confuser.
 - **The 30 m line**: the row where the ground 30 m ahead meets the crop's centre column, and
   the rows per metre of distance there (``dv/dd``), at the crop size and the model sizes.
+- **An observer of the pixels**: per bit the balanced accuracy of deciding from what the crop
+  shows at the model size alone — F/B: "junction" when some unhidden opening's ground point
+  lies at least half a row below the 30 m line; L/R: "gap" when a see-through run is >= 1 px
+  wide. What the views let a perfect reader reach (map errors, occluders and the label rules
+  bound it, not the network).
 
 Counts are per labelled bit over a seeded sample of nodes; ``visibility_report`` runs it on a
 city version.
@@ -43,7 +48,7 @@ from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, RenderConfig
 from bsdpipe.vision.panorama import pinhole_rays
 from bsdpipe.vision.props import KIND_BUILDING
-from bsdpipe.vision.roads import G_KERB, G_WHITE, G_YELLOW
+from bsdpipe.vision.roads import G_KERB, G_STOP, G_WHITE, G_YELLOW
 from bsdpipe.vision.scene import Scene
 
 NEAR_MISS_M = 45.0
@@ -51,7 +56,7 @@ ARM_M = 15.0
 GAP_STEP_DEG = 0.25
 GAP_DEPTH_M = 3.0
 GAP_FAR_M = 60.0
-CUE_CLASSES = (G_KERB, G_WHITE, G_YELLOW)
+CUE_CLASSES = (G_KERB, G_WHITE, G_YELLOW, G_STOP)
 
 
 def crop_pixel(az_off_deg: np.ndarray, el_deg: np.ndarray, crop: CropConfig
@@ -86,11 +91,12 @@ def line_30m(crop: CropConfig, camera_height_m: float, model_sizes: tuple[int, .
 def _hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
           kinds: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All wall hits per ray (dense): t (R, E') metres (inf: none), z0, z1 of the object."""
-    near = (np.hypot(scene.seg_mid[:, 0] - cx, scene.seg_mid[:, 1] - cy)
-            - 0.5 * scene.seg_len < max_d)
+    cand = scene.segments_near(cx, cy, max_d)
+    near = (np.hypot(scene.seg_mid[cand, 0] - cx, scene.seg_mid[cand, 1] - cy)
+            - 0.5 * scene.seg_len[cand] < max_d)
     if kinds is not None:
-        near &= np.isin(scene.obj_kind[scene.seg_obj], kinds)
-    sel = np.flatnonzero(near)
+        near &= np.isin(scene.obj_kind[scene.seg_obj[cand]], kinds)
+    sel = cand[near]
     if len(sel) == 0:
         z = np.zeros((len(az), 0))
         return z, z, z
@@ -214,11 +220,12 @@ def node_views(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig, x: float
                                           inp.junction_xy[ji[jj]]) for s in model_sizes}
                 px = {s: c[0] for s, c in cnt.items()}
                 cue = {s: c[1] for s, c in cnt.items()}
+                stp = {s: c[2] for s, c in cnt.items()}
                 rec["junctions"].append({
                     "distance_m": round(float(d[jj]), 2), "labelled": bool(d[jj] <= inp.dcfg.radius_m),
                     "inside": inside, "hidden": hidden,
                     "rows_from_30m": round(float(v[0] - v30[0]), 2),
-                    "opening_px": px, "cue_px": cue})
+                    "opening_px": px, "cue_px": cue, "stop_px": stp})
         else:
             rec["see_through_deg"] = _see_through(inp.scene, x, y, centre, crop, inp.dcfg.radius_m)
         out.append(rec)
@@ -227,33 +234,37 @@ def node_views(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig, x: float
 
 def _opening_pixels(scene: Scene, hc: float, x: float, y: float, centre_deg: float,
                     rays: tuple[np.ndarray, np.ndarray], region: Any, jxy: np.ndarray
-                    ) -> tuple[int, int]:
-    """Crop pixels (at the rays' size) showing, unhidden, the opening region's ground, and
-    the junction's cues: kerb or marking pixels within ARM_M of the junction point."""
+                    ) -> tuple[int, int, int]:
+    """Crop pixels (at the rays' size) showing, unhidden, the opening region's ground, the
+    kerb or marking pixels within ARM_M of the junction point, and of those the give-way /
+    stop line pixels."""
     az_off, el = rays
     below = el < -0.05
     if not below.any():
-        return 0, 0
+        return 0, 0, 0
     a = np.radians(centre_deg + az_off[below])
     g = hc / np.tan(np.radians(-el[below]))
     gx, gy = x + g * np.sin(a), y + g * np.cos(a)
     inr = (shapely.contains_xy(region, gx, gy) if region is not None
            else np.zeros(len(gx), bool))
     near = np.hypot(gx - jxy[0], gy - jxy[1]) <= ARM_M
+    stop = np.zeros(len(gx), bool)
     if near.any():
         gd = scene.ground
         gd.ensure(x, y, NEAR_MISS_M + ARM_M)
         cls = gd.lookup(np.floor((gx - gd.x0) / gd.res).astype(np.int32),
                         np.floor((gd.y1 - gy) / gd.res).astype(np.int32))
+        stop = near & (cls == G_STOP)
         near &= np.isin(cls, CUE_CLASSES)
     want = inr | near
     if not want.any():
-        return 0, 0
+        return 0, 0, 0
     a, g, e = a[want], g[want], np.radians(el[below][want])
     t, z0, z1 = _hits(scene, x, y, a, float(g.max()) + 1.0, None)
     zray = hc + t * np.tan(e)[:, None]
     seen = ~np.any(np.isfinite(t) & (t < g[:, None]) & (zray >= z0) & (zray <= z1), axis=1)
-    return int((seen & inr[want]).sum()), int((seen & near[want]).sum())
+    return (int((seen & inr[want]).sum()), int((seen & near[want]).sum()),
+            int((seen & stop[want]).sum()))
 
 
 def _see_through(scene: Scene, x: float, y: float, centre_deg: float, crop: CropConfig,
@@ -326,9 +337,17 @@ def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
                        for r in neg]
                 cue = [any(j["labelled"] and j["cue_px"][s] >= 1 for j in r["junctions"])
                        for r in pos]
+                stp = [any(j["labelled"] and j["stop_px"][s] >= 1 for j in r["junctions"])
+                       for r in pos]
+                # an observer of the crop's pixels at this size: "junction within 30 m" when
+                # some opening shows with its ground point at least half a row below the line
+                pred = [any(j["opening_px"][s] >= 1 and not j["hidden"]
+                            and j["rows_from_30m"] * k >= 0.5 for j in r["junctions"])
+                        for r in recs]
                 row[str(s)] = {
+                    "observer_balanced_accuracy": _bacc(pred, [r["label"] for r in recs]),
                     "visible_pct": _pct(vis), "resolved_pct": _pct(res),
-                    "kerb_or_marking_cue_pct": _pct(cue),
+                    "kerb_or_marking_cue_pct": _pct(cue), "stop_line_cue_pct": _pct(stp),
                     "negatives_within_1_row_of_the_line_pct": _pct(amb),
                     "junction_point_seen_pct": _pct(pt),
                     "median_opening_px": float(np.median(opx)) if opx else None,
@@ -340,11 +359,22 @@ def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
                 ppd = s / crop.hfov_deg
                 vis = [r["see_through_deg"] * ppd >= 1 for r in pos]
                 conf = [r["see_through_deg"] * ppd >= 1 for r in neg]
-                row[str(s)] = {"visible_pct": _pct(vis), "negatives_with_see_through_pct": _pct(conf)}
+                pred = [r["see_through_deg"] * ppd >= 1 for r in recs]
+                row[str(s)] = {
+                    "observer_balanced_accuracy": _bacc(pred, [r["label"] for r in recs]),
+                    "visible_pct": _pct(vis), "negatives_with_see_through_pct": _pct(conf)}
             st = [r["see_through_deg"] for r in pos]
             row["median_see_through_deg"] = float(np.median(st)) if st else None
         out[view] = row
     return out
+
+
+def _bacc(pred: list[bool], label: list[bool]) -> float | None:
+    """Balanced accuracy of ``pred`` against ``label`` (None without both classes)."""
+    p, y = np.asarray(pred, bool), np.asarray(label, bool)
+    if not y.any() or y.all():
+        return None
+    return round(0.5 * (float(p[y].mean()) + float((~p[~y]).mean())), 3)
 
 
 def _pct(flags: list[bool]) -> float | None:
@@ -359,12 +389,13 @@ def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int
     from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.vision.render import choose_nodes
-    from bsdpipe.vision.scene import prepare_scene
+    from bsdpipe.vision.scene import map_features, metric_features, prepare_scene
 
     version.require("map", "graph")
     mapdata = load_map(version.stage_path("map"))
     graph = load_graph(version.stage_path("graph"))
-    scene = scene if scene is not None else prepare_scene(mapdata, rcfg)
+    feats = map_features(mapdata)
+    scene = scene if scene is not None else prepare_scene(mapdata, rcfg, feats)
     try:
         dcfg = Config.from_dict(version.manifest().get("config") or {}).descriptors
     except Exception:  # noqa: BLE001 - an older manifest: the default descriptor rule
@@ -381,9 +412,78 @@ def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int
         recs.append(node_views(inp, rcfg, crop, r["x_m"], r["y_m"], r["grid_heading_deg"],
                                int(r["bsd"]), seg_row.get(int(r["segment_id"] or -1), -1),
                                model_sizes))
-    return {"nodes": len(recs), "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg,
+    layers = layer_visibility(inp, rcfg, crop, metric_features(feats, mapdata),
+                              nd["x_m"].to_numpy(), nd["y_m"].to_numpy(),
+                              nd["grid_heading_deg"].to_numpy())
+    return {"nodes": len(recs), "layers": layers,
+            "crop": {"size": crop.size, "hfov_deg": crop.hfov_deg,
                                           "vfov_deg": crop.vfov,
                                           "centre_el_deg": crop.centre_el_deg},
             "camera_height_m": rcfg.camera_height_m,
             "line_30m": line_30m(crop, rcfg.camera_height_m, model_sizes, dcfg.radius_m),
             "bits": summarise(recs, model_sizes, crop)}
+
+
+# ---------------------------------------------------------------------------------------
+# map layers: is the feature that sets a location's layer bit in some view?
+# ---------------------------------------------------------------------------------------
+
+#: feature kind -> (bottom m, top m) of what the renderer draws for it (a signal pole with its
+#: head, a zebra on the ground, a street tree's trunk and crown, a shop front's glazed ground
+#: floor)
+LAYER_FEATURES = {"signals": (0.0, 3.4), "crossing": (0.0, 0.0), "tree": (0.0, 7.0),
+                  "shop": (0.0, 3.0)}
+
+
+def layer_visibility(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig,
+                     feats: dict[str, Any], xs: np.ndarray, ys: np.ndarray,
+                     headings: np.ndarray) -> dict[str, Any]:
+    """Per point layer (signals, crossing, tree, shop; radii of bsdpipe.stages.maplayers):
+    of the locations whose layer bit is set (a feature within the radius), the share where
+    some such feature shows in one of the four views: inside the crop (its base or top) and
+    not behind a nearer wall at its mid height (a shop: the first wall on its bearing is a
+    drawn shop front)."""
+    from bsdpipe.stages import maplayers as ml
+    from bsdpipe.vision.shade import cast_columns
+
+    radius = {"signals": ml.SIGNALS_M, "crossing": ml.CROSSING_M, "tree": ml.TREE_M,
+              "shop": ml.SHOP_M}
+    hc = rcfg.camera_height_m
+    out: dict[str, Any] = {}
+    for kind, (z0, z1) in LAYER_FEATURES.items():
+        pts = feats.get(kind, np.zeros((0, 2)))
+        if len(pts) == 0:
+            out[kind] = {"set": 0, "shown_pct": None}
+            continue
+        tree = shapely.STRtree(shapely.points(pts))
+        n_set = n_shown = 0
+        for x, y, h in zip(xs, ys, headings):
+            near = tree.query(shapely.Point(x, y), predicate="dwithin", distance=radius[kind])
+            if len(near) == 0:
+                continue
+            n_set += 1
+            p = pts[near]
+            d = np.maximum(np.hypot(p[:, 0] - x, p[:, 1] - y), 0.3)
+            bearing = np.degrees(np.arctan2(p[:, 0] - x, p[:, 1] - y))
+            t, w0, w1 = _hits(inp.scene, x, y, np.radians(bearing), float(d.max()), None)
+            zm = 0.5 * (z0 + z1)
+            zray = hc + (zm - hc) * (t / d[:, None])
+            hidden = np.any(np.isfinite(t) & (t < d[:, None] - 0.3) & (zray >= w0) & (zray <= w1),
+                            axis=1)
+            if kind == "shop":  # shop nodes lie inside their building: its front is what shows
+                _, seg, _ = cast_columns(inp.scene, x, y, np.radians(bearing), float(d.max()) + 5, 1)
+                first = seg[:, 0]
+                hidden = ~((first >= 0) & inp.scene.obj_shop[inp.scene.seg_obj[np.maximum(first, 0)]])
+            shown = False
+            for k in range(4):
+                a = wrap_signed_deg(bearing - (h + VIEW_OFFSETS_DEG[k]))
+                ok = np.abs(a) < crop.hfov_deg / 2
+                if not ok.any():
+                    continue
+                for z in (z0, z1):
+                    el = np.degrees(np.arctan2(z - hc, d))
+                    _, v, front = crop_pixel(a, el, crop)
+                    shown |= bool(np.any(ok & front & (v >= 0) & (v < crop.size) & ~hidden))
+            n_shown += shown
+        out[kind] = {"set": n_set, "shown_pct": round(100.0 * n_shown / n_set, 1) if n_set else None}
+    return out

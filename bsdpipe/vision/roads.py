@@ -8,6 +8,7 @@ the lane width depends on the class (``LANE_M``). The pavement (footway) beyond 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -77,8 +78,8 @@ def pavement_widths(highway: Sequence[str | None]) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 # ground classes (the raster's values; colours in bsdpipe.vision.ground)
-G_OTHER, G_PAVE, G_ROAD, G_KERB, G_WHITE, G_YELLOW, G_GRASS = 0, 1, 2, 3, 4, 5, 6
-N_GROUND = 7
+G_OTHER, G_PAVE, G_ROAD, G_KERB, G_WHITE, G_YELLOW, G_GRASS, G_STOP = 0, 1, 2, 3, 4, 5, 6, 7
+N_GROUND = 8  # G_STOP: give-way / stop lines (white; a class of their own for the oracle)
 KERB_M = 0.3  # kerb stone band at the carriageway's edge
 LINE_M = 0.15  # marking width (painted at least one raster cell wide)
 STOP_M = 0.35  # stop line width
@@ -176,6 +177,26 @@ def _incidence(u: np.ndarray, v: np.ndarray, jid: np.ndarray) -> dict[int, list[
     return inc
 
 
+def _t_stem(lines: Lines, ends: list[tuple[int, bool]]) -> int:
+    """The stem of a T: the end whose two others leave the junction within 30 deg of a
+    straight line (the through road), else -1."""
+    dirs = []
+    for s, at_v in ends:
+        d = lines.length[s]
+        step = min(5.0, 0.5 * d)
+        a = lines.point(np.array([s]), np.array([d if at_v else 0.0]))[0]
+        b = lines.point(np.array([s]), np.array([d - step if at_v else step]))[0]
+        dirs.append(math.atan2(b[0] - a[0], b[1] - a[1]))
+    best, stem = 30.0, -1
+    for k in range(3):
+        i, j = [q for q in range(3) if q != k]
+        turn = abs((math.degrees(dirs[i] - dirs[j]) + 180.0) % 360.0 - 180.0)  # 0..180
+        dev = 180.0 - turn  # 0: the two leave in opposite directions (a straight road)
+        if dev < best:
+            best, stem = dev, k
+    return stem
+
+
 def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.ndarray,
                   oneway: np.ndarray, lanes: np.ndarray, u: np.ndarray, v: np.ndarray,
                   junction_id: np.ndarray, junction_xy: np.ndarray, signals_xy: np.ndarray,
@@ -230,11 +251,14 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         if len(ends) < 3:
             continue
         segs = [s for s, _ in ends]
-        for s, at_v in ends:
+        stem = _t_stem(lines, ends) if len(ends) == 3 else -1
+        for e_i, (s, at_v) in enumerate(ends):
             others = [q for q in segs if q != s]
             back = max(half[q] for q in others) + 1.0
             trim[s, int(at_v)] = min(back, 0.45 * ln[s])
-            minor = rank[s] < max(rank[q] for q in others)
+            # give way: a smaller road meeting a bigger one, or the stem of a T of equals
+            minor = rank[s] < max(rank[q] for q in others) or (
+                e_i == stem and rank[s] <= min(rank[q] for q in others))
             signals = sig[jrow[node]]
             if not (minor or signals) or ln[s] < back + 2:
                 continue
@@ -253,6 +277,7 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
             stop_kind.append(1 if signals else 0)
     white: list[list[np.ndarray]] = []
     centre: list[list[np.ndarray]] = []
+    stop: list[list[np.ndarray]] = []
     marked = np.array([h in MARKED for h in highway])
     major = np.array([RANK.get(h, 0) >= 5 for h in highway])
     two = marked & (oneway == 0) & (lanes >= 2)
@@ -282,7 +307,7 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         white += [[r] for r in rects(p, q, line_w)]
     for a, b, kind in zip(stop_p, stop_q, stop_kind):
         if kind == 1:
-            white.append([rects(a[None], b[None], max(STOP_M, line_w))[0]])
+            stop.append([rects(a[None], b[None], max(STOP_M, line_w))[0]])
             continue
         t = b - a
         w = np.hypot(*t)
@@ -293,7 +318,7 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         for row in (0.0, 0.45):  # a double broken line
             p = a + nrm * row + np.outer(k, t / w)
             q = a + nrm * row + np.outer(np.minimum(k + 0.6, w), t / w)
-            white += [[r] for r in rects(p, q, line_w * 1.5)]
+            stop += [[r] for r in rects(p, q, line_w * 1.5)]
     if len(crossings_xy):
         rt = shapely.STRtree(road_g)
         pts = shapely.points(crossings_xy)
@@ -311,4 +336,6 @@ def ground_shapes(road_g: np.ndarray, highway: list, half: np.ndarray, pave: np.
         out.append((centre_colour, centre))
     if white:
         out.append((G_WHITE, white))
+    if stop:
+        out.append((G_STOP, stop))
     return out

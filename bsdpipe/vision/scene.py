@@ -1,5 +1,7 @@
-"""The scene a street-view renderer draws: building footprints extruded to heights, roads,
-pavements and occluders rasterised from the map, ground and facade textures."""
+"""The scene a street-view renderer draws: building footprints extruded to their heights
+(facade colour, windows, shop fronts, materials, roofs), the ground raster (``ground``,
+``roads``) and the street props (``props``), from the map and its OSM features; wall
+segments indexed on a ``GRID_M`` grid."""
 
 from __future__ import annotations
 
@@ -49,6 +51,8 @@ HELDOUT_PALETTE = np.array([
 # window patterns (fractions of the bay / floor): punched, ribbon, glass front
 WINDOW_STYLES = np.array([[0.28, 0.72, 0.30, 0.78], [0.0, 1.01, 0.35, 0.72],
                           [0.04, 0.96, 0.08, 0.94]], np.float32)
+ROOF_PALETTE = np.array([[0.30, 0.31, 0.34], [0.55, 0.27, 0.18], [0.36, 0.26, 0.20],
+                         [0.22, 0.30, 0.28]], np.float32)  # slate, terracotta, brown, copper
 GRID_M = 32.0  # cell of the wall segments' spatial index
 GROUND_COLOUR = np.array([  # by ground class (roads.G_*)
     [0.50, 0.49, 0.46],  # 0: other ground (plaza / yard)
@@ -58,6 +62,7 @@ GROUND_COLOUR = np.array([  # by ground class (roads.G_*)
     [0.86, 0.86, 0.84],  # 4: white marking
     [0.86, 0.70, 0.22],  # 5: yellow marking
     [0.30, 0.42, 0.20],  # 6: grass / open ground
+    [0.86, 0.86, 0.84],  # 7: give-way / stop line (white)
 ], np.float32)
 
 
@@ -77,15 +82,23 @@ class Scene:
     obj_bay_m: np.ndarray  # (O,) float32 window bay width
     obj_win: np.ndarray  # (O, 4) float32 window span: bay fraction lo, hi; floor fraction lo, hi
     obj_shop: np.ndarray  # (O,) bool: a shop front (glazed ground floor)
+    obj_roof: np.ndarray  # (O,) float32 rise of a pitched roof above the eaves (0: flat)
+    obj_roof_col: np.ndarray  # (O, 3) float32 roof colour
+    obj_mat: np.ndarray  # (O,) int8 facade material: 0 plain, 1 brick / panels, 2 stone
+    obj_block: np.ndarray  # (O, 2) float32 block width, height (m) of the material
     ground: Ground  # ground classes (tiled raster)
     counts: dict[str, int]
     lanes: dict[int, int] | None = None  # way id -> lanes tag (when the features were read)
+    footprints: np.ndarray | None = None  # (B,) the drawn buildings' polygons (shadows)
+    footprint_h: np.ndarray | None = None  # (B,) their heights (m)
 
     def __post_init__(self) -> None:
         e = self.seg_b - self.seg_a
         self.seg_len = np.hypot(e[:, 0], e[:, 1]).astype(np.float32)
         # contiguous coordinate columns (what the compiled kernel reads)
         self.ax, self.ay = self.seg_a[:, 0].copy(), self.seg_a[:, 1].copy()
+        self.footprint_tree = (shapely.STRtree(self.footprints)
+                               if self.footprints is not None and len(self.footprints) else None)
         self.bx, self.by = self.seg_b[:, 0].copy(), self.seg_b[:, 1].copy()
         self.seg_mid = 0.5 * (self.seg_a + self.seg_b)
         # outward normal of a CCW ring edge (ex, ey) is (ey, -ex): bearing of that vector
@@ -180,7 +193,7 @@ def map_features(mapdata: Any) -> Any:
     return _read_features(str(src))
 
 
-def _metric_features(features: Any, mapdata: Any) -> dict[str, Any]:
+def metric_features(features: Any, mapdata: Any) -> dict[str, Any]:
     """Signals, crossings, trees, shops, open ground and lanes of ``features`` (an
     ``ingest.features.Features`` or None) in the map's metric CRS."""
     out: dict[str, Any] = {k: np.zeros((0, 2)) for k in ("signals", "crossing", "tree", "shop")}
@@ -250,6 +263,25 @@ def build_ground(mapdata: Any, cfg: RenderConfig, lay: dict[str, Any], feats: di
     return Ground(layers, cfg.raster_res_m, bounds, capacity=max(64, need + 16))
 
 
+def _materials(n: int, cfg: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Facade material per building (``material_variation``: the share with a block
+    pattern): brick courses (0.9 x 0.3 m: a pixel of 227 px / 90 deg is 0.1 m at 15 m),
+    panels (1.5-3 m) or rough stone blocks (0.8-1.4 x 0.4-0.7 m); the held-out family
+    leans to panels and stone."""
+    r = np.random.default_rng([cfg.seed, 7949])
+    mat = np.zeros(n, np.int8)
+    block = np.ones((n, 2), np.float32)
+    has = r.random(n) < cfg.material_variation
+    p_stone = 0.6 if cfg.appearance == "heldout" else 0.3
+    stone = r.random(n) < p_stone
+    panel = ~stone & (r.random(n) < (0.6 if cfg.appearance == "heldout" else 0.3))
+    mat[has] = np.where(stone[has], 2, 1)
+    bw = np.where(stone, r.uniform(0.8, 1.4, n), np.where(panel, r.uniform(1.5, 3.0, n), 0.9))
+    bh = np.where(stone, r.uniform(0.4, 0.7, n), np.where(panel, r.uniform(1.0, 3.0, n), 0.3))
+    block[:, 0], block[:, 1] = bw, bh
+    return mat, block
+
+
 def _facades(all_b: np.ndarray, n_bobj: int, blds: pl.DataFrame, nb: int, drop: np.ndarray,
              feats: dict[str, Any], cfg: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
     """Window pattern per building (``window_variation``) and shop fronts: a building with a
@@ -285,7 +317,7 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     blds = mapdata.buildings
     if roads.height == 0:
         raise InputError("render: the map has no roads; nothing to render along.")
-    feats = _metric_features(features, mapdata)
+    feats = metric_features(features, mapdata)
     lay = road_layout(mapdata, cfg, feats)
     road_g = lay["geom"]
     half_w = lay["half"]
@@ -359,6 +391,11 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     b_floor = rng.uniform(2.9, 3.8, n_bobj).astype(np.float32)
     b_bay = rng.uniform(2.2, 4.0, n_bobj).astype(np.float32)
     b_win, b_shop = _facades(all_b, n_bobj, blds, nb, drop, feats, cfg)
+    r3 = np.random.default_rng([cfg.seed, 7937])
+    pitched = r3.random(n_bobj) < cfg.roof_variation
+    b_roof = np.where(pitched, r3.uniform(1.5, 4.5, n_bobj), 0.0).astype(np.float32)
+    b_roof_col = ROOF_PALETTE[r3.integers(0, len(ROOF_PALETTE), n_bobj)]
+    b_mat, b_block = _materials(n_bobj, cfg)
 
     # --- street props: parked cars and vans, trees, signal poles, pedestrians
     btree = shapely.STRtree(all_b) if len(all_b) else None
@@ -376,6 +413,8 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
     obj_col = [b_col.astype(np.float32)]
     obj_floor, obj_bay = [b_floor], [b_bay]
     obj_win, obj_shop = [b_win], [b_shop]
+    obj_roof, obj_roof_col = [b_roof], [b_roof_col]
+    obj_mat, obj_block = [b_mat], [b_block]
     n_obj = n_bobj
     for rc, kind, z0, z1, col in zip(objs_rect, kinds, z0s, z1s, cols):
         m = len(rc)
@@ -395,6 +434,10 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_floor.append(np.full(m, 3.0, np.float32))
         obj_bay.append(np.full(m, 3.0, np.float32))
         obj_win.append(np.repeat(WINDOW_STYLES[:1], m, 0))
+        obj_roof.append(np.zeros(m, np.float32))
+        obj_roof_col.append(np.repeat(ROOF_PALETTE[:1], m, 0))
+        obj_mat.append(np.zeros(m, np.int8))
+        obj_block.append(np.ones((m, 2), np.float32))
         obj_shop.append(np.zeros(m, bool))
         n_obj += m
     def n_kind(kind: int) -> int:
@@ -413,7 +456,10 @@ def prepare_scene(mapdata: Any, cfg: RenderConfig | None = None, features: Any =
         obj_z1=np.concatenate(obj_z1), obj_colour=np.concatenate(obj_col),
         obj_floor_m=np.concatenate(obj_floor), obj_bay_m=np.concatenate(obj_bay),
         obj_win=np.concatenate(obj_win).astype(np.float32), obj_shop=np.concatenate(obj_shop),
+        obj_roof=np.concatenate(obj_roof), obj_roof_col=np.concatenate(obj_roof_col),
+        obj_mat=np.concatenate(obj_mat), obj_block=np.concatenate(obj_block),
         ground=ground, counts=counts, lanes=feats["lanes"] or None,
+        footprints=all_b, footprint_h=all_h.astype(np.float64),
     )
     log.info("scene prepared in %.1fs: %s", time.perf_counter() - t0, counts)
     return scene

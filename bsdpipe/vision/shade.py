@@ -3,11 +3,13 @@
 ``shade_rays`` draws any image whose columns each look along one azimuth (an
 equirectangular panorama, or a strip of shifted-pinhole views whose image planes stay
 vertical): per column one horizontal ray against every front-facing wall segment within
-range (a (columns x segments) numpy intersection), the nearest ``layers`` hits kept and
-painted far to near; per pixel the elevation decides wall (between the hit's bottom and top
-elevation), ground (looked up in the tiled ground raster) or sky. Facades get a per-building
+range, the nearest ``layers`` hits kept and painted far to near; per pixel the elevation
+decides wall (between the hit's bottom and top elevation), ground (looked up in the tiled
+ground raster, darkened in the buildings' shadows) or sky. Facades get a per-building
 colour, window grid and a sun-dependent shade; the image gets exposure / colour cast, haze,
-noise and blur from the capture's ``Look`` (``bsdpipe.vision.look``).
+noise and blur from the capture's ``Look`` (``bsdpipe.vision.look``). ``shade_rays`` is the
+numpy version (a (columns x segments) intersection; the reference in tests); ``shade_fast``
+runs the same in the compiled kernel (``bsdpipe.vision.kernels``), which the renderer uses.
 
 ``render_panorama`` (an equirectangular image) and ``render_views`` (the four F/B/L/R crops
 of ``CropConfig`` rendered directly, at full resolution whatever their field of view) are
@@ -18,11 +20,13 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
+import shapely
 
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, CropConfig, RenderConfig
 from bsdpipe.vision.ground import TILE
-from bsdpipe.vision.look import Look, draw_look, finish
+from bsdpipe.vision.look import Look, draw_look, finish, tilt_maps
 from bsdpipe.vision.props import KIND_BUILDING, KIND_CAR, KIND_CROWN
 from bsdpipe.vision.scene import Scene, ground_lut, hash_noise
 
@@ -253,23 +257,87 @@ def shade_fast(scene: Scene, cx: float, cy: float, az: np.ndarray, row_t: np.nda
     else:
         slot, pool = gd.as_pool(full_ground)
     jx, jy = dither(R, C)
+    shadow, sx0, sy0 = shadow_raster(scene, cx, cy, look, cfg)
     a, b = np.meshgrid(np.arange(C // 3 + 1), np.arange(R // 3 + 1))
     leaf = hash_noise(b, a, seed + 1)
     out = np.empty((R, C, 3), np.float32)
     sc = scene
+    cand = sc.segments_near(cx, cy, cfg.max_distance_m)
+    # the per-camera tests of every column's cast, once: front-facing and within range
+    wx, wy = sc.ax[cand] - cx, sc.ay[cand] - cy
+    ex, ey = sc.bx[cand] - sc.ax[cand], sc.by[cand] - sc.ay[cand]
+    mid = sc.seg_mid[cand]
+    keep = ((wx * ey - wy * ex) < 0) & (
+        np.hypot(mid[:, 0] - cx, mid[:, 1] - cy) - 0.5 * sc.seg_len[cand] < cfg.max_distance_m)
+    cand = cand[keep]
     shade_kernel(np.ascontiguousarray(az, np.float64), np.ascontiguousarray(col_f, np.float64),
                  np.ascontiguousarray(row_t, np.float64), float(cx), float(cy),
                  float(look.camera_height_m), sc.ax, sc.ay, sc.bx, sc.by, sc.seg_obj, sc.seg_s0, sc.seg_len,
-                 sc.seg_normal_bearing, sc.segments_near(cx, cy, cfg.max_distance_m),
+                 sc.seg_normal_bearing, cand,
                  float(cfg.max_distance_m), int(cfg.layers), sc.obj_kind, sc.obj_z0, sc.obj_z1,
                  sc.obj_colour, sc.obj_floor_m, sc.obj_bay_m, sc.obj_win, sc.obj_shop,
+                 sc.obj_roof, sc.obj_roof_col, sc.obj_mat, sc.obj_block,
                  float(look.sun_az), float(look.ambient), float(look.diffuse),
                  look.glass.astype(np.float64), float(look.window_alpha), float(look.haze_m),
                  look.horizon.astype(np.float64), look.zenith.astype(np.float64), look.clouds,
                  float(look.cloud_amp), look.ground_tint.astype(np.float64), slot, pool, TILE,
                  float(gd.x0), float(gd.y1), float(gd.res), int(gd.nx), int(gd.ny),
-                 float(cfg.ground_range_m), ground_lut(cfg.texture), jx, jy, leaf, out)
+                 float(cfg.ground_range_m), ground_lut(cfg.texture), jx, jy, leaf, shadow,
+                 int(sx0), int(sy0), SHADOW_SHIFT, float(cfg.shadows if len(shadow) > 1 else 0.0),
+                 out)
     return out
+
+
+SHADOW_MAX_M = 60.0  # the longest shadow drawn (a tower at a low sun)
+SHADOW_RANGE_M = 60.0  # shadows drawn this far from the camera (beyond: few, hazy pixels)
+SHADOW_SHIFT = 2  # a shadow cell is 2^2 x 2^2 = 4 x 4 ground cells (1 m at 0.25 m)
+SHADOW_CELLS = 1 << SHADOW_SHIFT
+
+
+def shadow_raster(scene: Scene, cx: float, cy: float, look: Look, cfg: RenderConfig
+                  ) -> tuple[np.ndarray, int, int]:
+    """The ground the buildings shade within SHADOW_RANGE_M of (cx, cy): (uint8 raster on
+    cells of SHADOW_CELLS x SHADOW_CELLS ground cells, its top-left cell). A building's
+    shadow on flat ground is the convex hull of its footprint and the footprint moved away
+    from the sun by height / tan(elevation) (at most SHADOW_MAX_M). No shadows: a (1, 1)
+    raster."""
+    from bsdpipe.vision.kernels import fill_shapes
+
+    none = (np.zeros((1, 1), np.uint8), 0, 0)
+    if cfg.shadows <= 0 or scene.footprint_tree is None:
+        return none
+    gd = scene.ground
+    reach = min(SHADOW_RANGE_M, cfg.ground_range_m)
+    box = shapely.box(cx - reach - SHADOW_MAX_M, cy - reach - SHADOW_MAX_M,
+                      cx + reach + SHADOW_MAX_M, cy + reach + SHADOW_MAX_M)
+    near = scene.footprint_tree.query(box)
+    if len(near) == 0:
+        return none
+    length = np.minimum(scene.footprint_h[near] / math.tan(math.radians(look.sun_el)),
+                        SHADOW_MAX_M)
+    sa = math.radians(look.sun_az)
+    away = -np.array([math.sin(sa), math.cos(sa)])
+    xy, idx = shapely.get_coordinates(scene.footprints[near], return_index=True)
+    moved = xy + away[None, :] * length[idx, None]
+    both_idx = np.concatenate([idx, idx])
+    order = np.argsort(both_idx, kind="stable")
+    hull = shapely.convex_hull(shapely.multipoints(np.concatenate([xy, moved])[order],
+                                                   indices=both_idx[order]))
+    hull = hull[shapely.get_type_id(hull) == 3]  # polygons (not degenerate hulls)
+    if len(hull) == 0:
+        return none
+    hxy, hidx = shapely.get_coordinates(shapely.get_exterior_ring(hull), return_index=True)
+    cell = SHADOW_CELLS * gd.res
+    px = np.ascontiguousarray((hxy[:, 0] - gd.x0) / cell)
+    py = np.ascontiguousarray((gd.y1 - hxy[:, 1]) / cell)
+    n = int(math.ceil(2 * reach / cell)) + 2
+    sx0 = int(math.floor((cx - reach - gd.x0) / cell))
+    sy0 = int(math.floor((gd.y1 - cy - reach) / cell))
+    ring_ptr = np.r_[0, np.cumsum(np.bincount(hidx, minlength=len(hull)))].astype(np.int64)
+    out = np.zeros((n, n), np.uint8)
+    fill_shapes(out, sx0, sy0, np.arange(len(hull), dtype=np.int64), np.ones(len(hull), np.uint8),
+                np.arange(len(hull) + 1, dtype=np.int64), ring_ptr, px, py)
+    return out, sx0, sy0
 
 
 def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
@@ -285,7 +353,11 @@ def render_panorama(scene: Scene, cx: float, cy: float, grid_yaw_deg: float,
     az = np.radians(grid_yaw_deg + (np.arange(W) + 0.5) / W * 360.0 - 180.0)
     el = np.radians(90.0 - (np.arange(H) + 0.5) / H * 180.0)
     img = shade_fast(scene, cx, cy, az, np.tan(el), np.ones(W), look, cfg, seed, full_ground)
-    return finish(img, look, [(0, W)])
+    out = finish(img, look, [(0, W)])
+    if look.pitch_deg or look.roll_deg:  # a camera not quite level: the sphere turned
+        mx, my = tilt_maps(W, H, look.pitch_deg, look.roll_deg)
+        out = cv2.remap(out, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out
 
 
 def view_rays(crop: CropConfig, fov_scale: float = 1.0, centre_el_deg: float | None = None

@@ -30,6 +30,7 @@ from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import VIEWS, CropConfig, RenderConfig, to_dict
 from bsdpipe.store import parquet_meta
 from bsdpipe.store.artifacts import Artifacts
+from bsdpipe.vision.ground import spatial_order
 from bsdpipe.vision.look import jpeg_quality
 from bsdpipe.vision.panorama import (
     CROPS_SCHEMA,
@@ -43,20 +44,6 @@ from bsdpipe.vision.scene import map_features, prepare_scene
 from bsdpipe.vision.shade import render_views
 
 
-def spatial_order(x: np.ndarray, y: np.ndarray, cell_m: float = 32.0) -> np.ndarray:
-    """An order of the points along a Morton (Z) curve of ``cell_m`` cells: neighbouring
-    captures come one after the other, so the ground tiles one paints serve the next."""
-    if len(x) == 0:
-        return np.zeros(0, np.int64)
-    ix = ((x - x.min()) / cell_m).astype(np.uint64)
-    iy = ((y - y.min()) / cell_m).astype(np.uint64)
-    code = np.zeros(len(x), np.uint64)
-    for b in range(16):
-        code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
-        code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
-    return np.argsort(code, kind="stable")
-
-
 def encode_views(views: np.ndarray, quality: int, encoding: str = "jpeg") -> list[bytes]:
     out = []
     for v in views:
@@ -68,6 +55,35 @@ def encode_views(views: np.ndarray, quality: int, encoding: str = "jpeg") -> lis
         if not ok:  # pragma: no cover - OpenCV failure on a valid array
             raise RuntimeError("OpenCV failed to encode a view")
         out.append(b.tobytes())
+    return out
+
+
+def version_scene(version: Any, cfg: RenderConfig) -> Any:
+    """The renderable scene of a city version (its map and the map's OSM features)."""
+    from bsdpipe.ingest.mapdata import load_map
+
+    version.require("map")
+    mapdata = load_map(version.stage_path("map"))
+    return prepare_scene(mapdata, cfg, map_features(mapdata))
+
+
+def render_captures(scene: Any, x: np.ndarray, y: np.ndarray, grid_heading_deg: np.ndarray,
+                    cfg: RenderConfig, crop: CropConfig, seeds: np.ndarray,
+                    workers: int = 2) -> np.ndarray:
+    """The four views of many captures: (N, 4, S, S, 3) uint8 RGB (F, B, L, R), capture i
+    at (x[i], y[i]) looking along grid heading ``grid_heading_deg[i]`` with look seed
+    ``seeds[i]`` (the same inputs give the same pixels, whatever ``workers``). Captures are
+    rendered in spatial order (tile reuse); the result keeps the input order."""
+    n = len(x)
+    out = np.empty((n, 4, crop.size, crop.size, 3), np.uint8)
+    order = spatial_order(np.asarray(x, np.float64), np.asarray(y, np.float64))
+
+    def one(i: int) -> None:
+        out[i] = render_views(scene, float(x[i]), float(y[i]), float(grid_heading_deg[i]),
+                              cfg, crop, seed=int(seeds[i]))
+
+    with cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+        list(ex.map(one, order))
     return out
 
 
