@@ -230,3 +230,16 @@ def test_a_frozen_backbone_trains_the_heads_only(clips):
         rk = k if not k.startswith("_blocks.0") else "_blocks.14._project_conv.weight"
         assert torch.equal(sd[f"tail.{k}"], ref[rk]), k
     assert not torch.equal(sd["junc.weight"], torch.zeros_like(sd["junc.weight"]))
+
+
+def test_bits_at_chance_on_the_tuning_routes_carry_almost_no_evidence():
+    from bsdpipe.evaluate.estimated_routes import calibrate_capped
+
+    rng = np.random.default_rng(0)
+    t = rng.integers(0, 16, 4000)
+    e = t.copy()
+    e ^= 0b1100  # junction bits always wrong, gap bits always right
+    m = calibrate_capped(t, e, "test")
+    assert m.junction.p_fp + m.junction.p_fn == pytest.approx(0.999)
+    assert m.counts["junction"]["at_chance"] and not m.counts["gap"]["at_chance"]
+    assert m.gap.p_fp < 0.01 and m.gap.p_fn < 0.01

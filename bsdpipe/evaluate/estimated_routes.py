@@ -117,14 +117,12 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
     """Everything the driver needs of an estimated world: the two route sets' BSD and layer
     estimates, the observation model and the layer tables calibrated on the tuning routes,
     and the measured accuracies."""
-    from bsdpipe.localise.beyond.observation import calibrate
-
     df, meta = read(version, name)
     names = [n for n, _, _ in layers]
     est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
     est_u, lay_u = route_arrays(df, "tune", tune_nodes, names, name)
-    model = calibrate(ga.bsd[tune_nodes].ravel(), est_u.ravel(),
-                      source=f"route estimates {name!r}: {tune_nodes.size} tuning-route captures")
+    model = calibrate_capped(ga.bsd[tune_nodes].ravel(), est_u.ravel(),
+                             f"route estimates {name!r}: {tune_nodes.size} tuning-route captures")
     tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
               for n, v, bits in layers}
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
@@ -133,3 +131,28 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                          "info": {k: v for k, v in (meta.get("info") or {}).items()
                                   if k in ("model", "layers", "captures", "bit_accuracy",
                                            "captures_per_s", "observations")}}}
+
+
+def calibrate_capped(true_bsd: np.ndarray, est_bsd: np.ndarray, source: str) -> Any:
+    """The per-bit-type confusion of ``calibrate`` (additive smoothing 1), with a bit type
+    whose errors reach chance (p_fp + p_fn >= 1: the bits say nothing, or the opposite, on
+    the tuning routes) held just below it (p_fp + p_fn = 0.999, in proportion): such bits
+    then carry almost no evidence instead of evidence read backwards."""
+    from bsdpipe.localise.beyond.observation import BitConfusion, ObservationModel
+
+    t = np.asarray(true_bsd).astype(np.uint8)
+    e = np.asarray(est_bsd).astype(np.uint8)
+    confs, counts = {}, {"pairs": int(t.size)}
+    for bt, bits in (("junction", (3, 2)), ("gap", (1, 0))):
+        tb = np.concatenate([(t >> b) & 1 for b in bits])
+        eb = np.concatenate([(e >> b) & 1 for b in bits])
+        n0, n1 = int(np.sum(tb == 0)), int(np.sum(tb == 1))
+        fp, fn = int(np.sum((tb == 0) & (eb == 1))), int(np.sum((tb == 1) & (eb == 0)))
+        p_fp, p_fn = (fp + 1.0) / (n0 + 2.0), (fn + 1.0) / (n1 + 2.0)
+        capped = p_fp + p_fn >= 0.999
+        if capped:
+            k = 0.999 / (p_fp + p_fn)
+            p_fp, p_fn = p_fp * k, p_fn * k
+        confs[bt] = BitConfusion(p_fp, p_fn)
+        counts[bt] = {"true0": n0, "true1": n1, "fp": fp, "fn": fn, "at_chance": capped}
+    return ObservationModel(confs["junction"], confs["gap"], source=source, counts=counts)
