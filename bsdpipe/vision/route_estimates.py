@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -36,17 +35,12 @@ KIND = layout.ROUTE_ESTIMATES
 FILE = layout.ROUTE_ESTIMATES_FILE
 
 
-def _poses(version: Any):
+def _grid_headings(version: Any) -> np.ndarray:
+    """(N,) grid heading of every node (the renderer's frame), indexed by node id."""
     from bsdpipe.stages.graph import load_graph
 
-    g = load_graph(version.stage_path("graph"))
-    nodes = g.nodes.sort("node_id")
-    locs = g.locations.sort("location_id")
-    lx = np.full(int(locs["location_id"].max()) + 1, np.nan)
-    ly = lx.copy()
-    lid = locs["location_id"].to_numpy()
-    lx[lid], ly[lid] = locs["x_m"].to_numpy(), locs["y_m"].to_numpy()
-    return nodes["grid_heading_deg"].to_numpy().astype(np.float64), lx, ly
+    nodes = load_graph(version.stage_path("graph")).nodes.sort("node_id")
+    return nodes["grid_heading_deg"].to_numpy().astype(np.float64)
 
 
 def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: int, length: int,
@@ -55,15 +49,12 @@ def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: in
     """Render and classify every capture of the test and tuning routes; write the city's
     ``route-estimates`` artifact ``name``."""
     from bsdpipe.evaluate.longroutes import draw_long_routes
-    from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.store.artifacts import Artifacts, check_name
     from bsdpipe.store.graph_io import load_graph_arrays
     from bsdpipe.vision.eyes import EyesClassifier, is_multitask
     from bsdpipe.vision.look import jpeg_quality
-    from bsdpipe.vision.panorama import cv_threads, decode_crops
-    from bsdpipe.vision.scene import map_features, prepare_scene
-    from bsdpipe.vision.shade import render_views
-    from bsdpipe.vision.viewsets import encode_views
+    from bsdpipe.vision.panorama import decode_crops
+    from bsdpipe.vision.viewsets import encode_views, render_captures, version_scene
 
     check_name(KIND, name)
     if not is_multitask(model_dir):
@@ -79,47 +70,47 @@ def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: in
     ga = load_graph_arrays(version)
     test, _ = draw_long_routes(ga, n_routes, length, seed)
     tune, _ = draw_long_routes(ga, n_tune, length, tune_seed)
-    mapdata = load_map(version.stage_path("map"))
-    scene = prepare_scene(mapdata, cfg, map_features(mapdata))
-    ghead, lx, ly = _poses(version)
-    nloc = ga.node_location
+    scene = version_scene(version, cfg)
+    ghead = _grid_headings(version)
+    ga.require("loc_xy")
+    xy = ga.loc_xy[ga.node_location]
     # the views the model was trained on: its crop geometry, at its input size
     g = model.crop
     crop = CropConfig(size=model.size, hfov_deg=g["hfov_deg"], vfov_deg=g["vfov_deg"],
                       centre_el_deg=g["centre_el_deg"])
     t_scene = time.perf_counter() - t0
 
-    def capture(job: tuple[int, int, int, int]) -> np.ndarray:
+    def pose(job: tuple[int, int, int, int]) -> tuple[float, float, float, int]:
+        """The noisy pose and look seed of a capture (seeded per route set, route, step)."""
         k, r, s, nid = job
         rr = np.random.default_rng([cfg.seed, k, seed if k == 0 else tune_seed, r, s, 23])
-        loc = nloc[nid]
-        cseed = (int(nid) * 1000 + s) * 2 + k
-        views = render_views(scene, lx[loc] + rr.normal(0, cfg.position_noise_m),
-                             ly[loc] + rr.normal(0, cfg.position_noise_m),
-                             ghead[nid] + rr.normal(0, cfg.heading_noise_deg), cfg, crop,
-                             seed=cseed)
-        # the capture system's compression, as the rendered training sets get it
-        return decode_crops(encode_views(views, min(jpeg_quality(cfg, cseed), crop.jpeg_quality),
-                                         crop.encoding))
+        px = xy[nid, 0] + rr.normal(0, cfg.position_noise_m)
+        py = xy[nid, 1] + rr.normal(0, cfg.position_noise_m)
+        return px, py, ghead[nid] + rr.normal(0, cfg.heading_noise_deg), \
+            (int(nid) * 1000 + s) * 2 + k
 
     frames = []
     t_render = t_class = 0.0
     total = (n_routes + n_tune) * length
     prog = Progress(total, "render + classify route captures")
-    with cv_threads(1), ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
-        for k, (set_name, routes) in enumerate((("test", test), ("tune", tune))):
-            jobs = [(k, r, s, int(routes.nodes[r, s])) for r in range(routes.nodes.shape[0])
-                    for s in range(length)]
-            for i in range(0, len(jobs), batch):
-                part = jobs[i:i + batch]
-                ta = time.perf_counter()
-                x = np.stack(list(ex.map(capture, part)))
-                tb = time.perf_counter()
-                cal = model.calibrated(model.logits(x))
-                t_render += tb - ta
-                t_class += time.perf_counter() - tb
-                frames.append(_frame(set_name, part, cal, model))
-                prog.update(len(part))
+    for k, (set_name, routes) in enumerate((("test", test), ("tune", tune))):
+        jobs = [(k, r, s, int(routes.nodes[r, s])) for r in range(routes.nodes.shape[0])
+                for s in range(length)]
+        for i in range(0, len(jobs), batch):
+            part = jobs[i:i + batch]
+            ta = time.perf_counter()
+            px, py, ph, seeds = (np.array(c) for c in zip(*map(pose, part), strict=True))
+            views = render_captures(scene, px, py, ph, cfg, crop, seeds, workers)
+            # the capture system's compression, as the rendered training sets get it
+            x = np.stack([decode_crops(encode_views(v, min(jpeg_quality(cfg, int(cs)),
+                                                           crop.jpeg_quality), crop.encoding))
+                          for v, cs in zip(views, seeds, strict=True)])
+            tb = time.perf_counter()
+            cal = model.calibrated(model.logits(x))
+            t_render += tb - ta
+            t_class += time.perf_counter() - tb
+            frames.append(_frame(set_name, part, cal, model))
+            prog.update(len(part))
     prog.close()
     df = pl.concat(frames)
     secs = time.perf_counter() - t0
