@@ -52,24 +52,31 @@ def capture_crops(version: Any, set_name: str | None, size: int
     if tab.num_rows == 0:
         raise InputError(f"{version.path}: no crops in stage {stage_name(set_name)}; "
                          "ingest panoramas first.")
-    pano = np.asarray(tab.column("pano_id").to_pylist(), dtype=object)
-    view = tab.column("view").to_numpy().astype(np.int64)
-    node = tab.column("node_id").to_numpy().astype(np.int64)
-    order = np.lexsort((view, pano))
-    pano, view, node = pano[order], view[order], node[order]
-    # keep panoramas with exactly the four views 0..3
-    keys, start, count = np.unique(pano, return_index=True, return_counts=True)
-    ok = count == 4
-    rows = np.concatenate([np.arange(s, s + 4) for s in start[ok]]) if ok.any() else \
-        np.zeros(0, np.int64)
-    if len(rows) and not np.array_equal(view[rows].reshape(-1, 4), np.tile(np.arange(4), (ok.sum(), 1))):
+    keys, rows, odd = four_view_rows(tab)
+    if odd:
         raise InputError(f"{version.path}: stage {stage_name(set_name)} has panoramas whose "
                          "crops are not the four views F, B, L, R; re-run ingest-panoramas.")
     col = tab.column("image")
-    blobs = [col[int(order[r])].as_py() for r in rows]
+    blobs = [col[int(r)].as_py() for r in rows.ravel()]
     x = decode_crops(blobs, size).reshape(-1, 4, size, size, 3) if blobs else \
         np.zeros((0, 4, size, size, 3), np.uint8)
-    return x, node[rows][::4].copy(), [str(k) for k in keys[ok]]
+    node = tab.column("node_id").to_numpy().astype(np.int64)
+    return x, node[rows[:, 0]].copy(), keys
+
+
+def four_view_rows(tab: Any) -> tuple[list[str], np.ndarray, bool]:
+    """(pano ids, (n, 4) row indices of their F, B, L, R crops, whether some panorama has
+    four crops that are not the four views) of every panorama of a crops table with exactly
+    the four views; panoramas missing a view are left out."""
+    pano = np.asarray(tab.column("pano_id").to_pylist(), dtype=object)
+    view = tab.column("view").to_numpy().astype(np.int64)
+    order = np.lexsort((view, pano))
+    keys, start, count = np.unique(pano[order], return_index=True, return_counts=True)
+    four = count == 4
+    rows = order[start[four][:, None] + np.arange(4)] if four.any() else \
+        np.zeros((0, 4), np.int64)
+    ok = (view[rows] == np.arange(4)).all(1)
+    return [str(k) for k in keys[four][ok]], rows[ok], bool((~ok).any())
 
 
 def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Targets:
@@ -381,19 +388,15 @@ def classify_table(model: EyesClassifier, tab: Any, batch: int = 64
     """Calibrated P(bit) of every crop row of a crops table (NaN where the panorama lacks a
     view), and per panorama (``pano_id`` key) the layer heads' estimates: {layer: (value,
     probability of that value)} for capture layers, {side layer: (n, 2) P(L), P(R)}."""
-    pano = np.asarray(tab.column("pano_id").to_pylist(), dtype=object)
-    view = tab.column("view").to_numpy().astype(np.int64)
-    order = np.lexsort((view, pano))
-    keys, start, count = np.unique(pano[order], return_index=True, return_counts=True)
-    probs = np.full(len(view), np.nan, np.float32)
+    keys, rows4, _ = four_view_rows(tab)
+    probs = np.full(tab.num_rows, np.nan, np.float32)
     layers: dict[str, Any] = {"pano_id": []}
     col = tab.column("image")
-    full = [(k, s) for k, s, c in zip(keys, start, count, strict=True) if c == 4
-            and np.array_equal(view[order[s:s + 4]], np.arange(4))]
+    full = list(zip(keys, rows4, strict=True))
     prog = Progress(len(full), "classify captures")
     for i in range(0, len(full), batch):
         part = full[i:i + batch]
-        rows = np.concatenate([order[s:s + 4] for _, s in part])
+        rows = np.concatenate([r for _, r in part])
         x = decode_crops([col[int(r)].as_py() for r in rows], model.size)
         z = model.logits(x.reshape(-1, 4, *x.shape[1:]))
         cal = model.calibrated(z)
