@@ -213,15 +213,6 @@ def _drawn_split(version: Any, ga: GraphArrays, cfg: Any, est_by_node: np.ndarra
     tune = mot.simulate(ga, drawn.nodes, drawn.length, sim, routes.width, tseed,
                         follow_routes=True)
 
-    def est_of(caps):
-        e = np.where(caps.nodes >= 0, est_by_node[np.clip(caps.nodes, 0, None)], 0)
-        if (e < 0).any():
-            bad = np.unique(caps.nodes[e < 0])
-            raise InputError(f"estimates {name!r}: no estimate for {bad.size} node(s) on the "
-                             f"test or tuning routes (e.g. {bad[:5].tolist()}); estimate every "
-                             "node of the graph.")
-        return e.astype(np.uint8)
-
     rep_nodes = np.unique(routes.nodes[routes.nodes >= 0])
     keep = est_by_node >= 0
     keep[rep_nodes] = False
@@ -236,6 +227,9 @@ def _drawn_split(version: Any, ga: GraphArrays, cfg: Any, est_by_node: np.ndarra
                 f": {off.size} nodes, {pairs.n} edges" if cfg.calibration == "off-routes"
                 else ""),
             "estimates": f"table {name!r}"}
+    def est_of(caps):
+        return estimates_on(caps, est_by_node, repr(name), "the test or tuning routes")
+
     return Split("drawn", test, est_of(test), tune, est_of(tune), ga.bsd[off],
                  est_by_node[off].astype(np.uint8), pairs, info, route_true(ga, tune))
 
@@ -263,13 +257,7 @@ def area_split(ga: GraphArrays, cfg: Any, est_by_node: np.ndarray, routes: Any, 
                         follow_routes=True)
 
     def est_of(caps, per_node, area):
-        e = np.where(caps.nodes >= 0, per_node[np.clip(caps.nodes, 0, None)], 0)
-        if (e < 0).any():
-            bad = np.unique(caps.nodes[e < 0])
-            raise InputError(f"estimates {name!r} of {area}: no estimate for {bad.size} "
-                             f"node(s) on its routes (e.g. {bad[:5].tolist()}); estimate "
-                             "every node of the graph.")
-        return e.astype(np.uint8)
+        return estimates_on(caps, per_node, f"{name!r} of {area}", "its routes")
 
     off = np.flatnonzero(tune_est_by_node >= 0)
     pairs = cal.pairs_from_edges(tune_ga.src, tune_ga.dst, tune_ga.bsd, tune_est_by_node, (),
@@ -287,3 +275,14 @@ def area_split(ga: GraphArrays, cfg: Any, est_by_node: np.ndarray, routes: Any, 
                  est_of(tune, tune_est_by_node, tune_area), tune_ga.bsd[off],
                  tune_est_by_node[off].astype(np.uint8), pairs, info,
                  route_true(tune_ga, tune), tune_ga)
+
+
+def estimates_on(caps: Any, per_node: np.ndarray, label: str, where: str) -> np.ndarray:
+    """(R, W) uint8 estimated BSD of the captures' nodes from a per-node table (-1: none;
+    an InputError naming the estimates if a captured node has none)."""
+    e = np.where(caps.nodes >= 0, per_node[np.clip(caps.nodes, 0, None)], 0)
+    if (e < 0).any():
+        bad = np.unique(caps.nodes[e < 0])
+        raise InputError(f"estimates {label}: no estimate for {bad.size} node(s) on {where} "
+                         f"(e.g. {bad[:5].tolist()}); estimate every node of the graph.")
+    return e.astype(np.uint8)

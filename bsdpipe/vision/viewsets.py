@@ -91,16 +91,14 @@ def render_view_set(version: Any, cfg: RenderConfig, crop: CropConfig, name: str
                     n: int | None = None, workers: int = 2, batch: int = 128) -> dict[str, Any]:
     """Render the views of ``n`` seeded locations (all when None) of a city version into the
     panorama set ``name`` (an artifact of the city). Returns counts and timing."""
-    from bsdpipe.ingest.mapdata import load_map
     from bsdpipe.stages.graph import load_graph
 
     if not name or not all(c.isalnum() or c in "-_" for c in name):
         raise InputError(f"view set name {name!r}: use letters, digits, '-' or '_'.")
     version.require("map", "graph")
     t0 = time.perf_counter()
-    mapdata = load_map(version.stage_path("map"))
+    scene = version_scene(version, cfg)
     graph = load_graph(version.stage_path("graph"))
-    scene = prepare_scene(mapdata, cfg, map_features(mapdata))
     t_scene = time.perf_counter() - t0
     node_ids = choose_nodes(graph, n, cfg.seed)
     nd = (graph.nodes.filter(pl.col("node_id").is_in(node_ids.tolist()))
