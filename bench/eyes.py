@@ -42,6 +42,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--test", required=True)
     ap.add_argument("--set", required=True)
     ap.add_argument("--test-set")
+    ap.add_argument("--train-sets", help="the training cities' sets, comma-separated (default --set)")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--name", default="eyes")
     ap.add_argument("--json")
@@ -52,13 +53,15 @@ def main(argv: list[str]) -> int:
     over: dict = {"arch": "effnet-lite0"}
     for kv in extra:
         k, v = kv.split("=", 1)
-        over[k] = tuple(x for x in v.split(",") if x) if k == "layers" else json.loads(v)
+        over[k] = tuple(x for x in v.split(",") if x) if k == "layers" else \
+            tuple(float(x) for x in v.split(",") if x) if k == "junction_bands" else json.loads(v)
     runs = []
     for s in [int(x) for x in a.seeds.split(",")]:
         cfg = from_dict(TrainConfig, {**over, "seed": s}, "train")
         t0 = time.perf_counter()
         r = train_eyes(a.warehouse, a.train.split(","), a.val, a.test, a.set, cfg,
-                       name=f"{a.name}-s{s}", test_set=a.test_set)
+                       name=f"{a.name}-s{s}", test_set=a.test_set,
+                       train_sets=a.train_sets.split(",") if a.train_sets else None)
         runs.append({"seed": s, "wall_s": round(time.perf_counter() - t0, 1),
                      "seconds": r["seconds"], "model_bytes": r["model_bytes"],
                      "train_captures": r["train_captures"], "temperatures": r["temperatures"],
@@ -72,7 +75,7 @@ def main(argv: list[str]) -> int:
     summary = {k: {"balanced_accuracy": interval([r["test"][k]["balanced_accuracy"] for r in runs]),
                    "ece": interval([r["test"][k]["ece"] for r in runs])} for k in heads}
     out = {"observations": "estimated from rendered images", "train": a.train, "val": a.val,
-           "test": a.test, "set": a.set, "test_set": a.test_set or a.set, "config": over,
+           "test": a.test, "set": a.set, "train_sets": a.train_sets or a.set, "test_set": a.test_set or a.set, "config": over,
            "summary": summary, "runs": runs,
            "train_minutes": interval([r["wall_s"] / 60 for r in runs])}
     print(f"{'head':10s} {'bal.acc mean [95% t]':28s} {'ECE mean [95% t]':26s}")

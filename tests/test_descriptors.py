@@ -455,3 +455,40 @@ def test_tiled_equals_untiled_on_real_london(tile_m, min_tiles):
     assert (one & 8).any() and (one & 2).any()  # junction and gap bits both occur
     with pytest.raises(InputError, match="tile_m must be > 0"):
         compute_bsd(*args, tile_m=0.0)
+
+
+def test_junction_distances_grade_the_bits():
+    """A junction 25 m ahead is at 25 m (bit F), one 35 m ahead at 35 m (no bit), one hidden
+    behind a wall or beyond max_m is at inf; on the real London clip ``distance <= 30`` is the
+    F / B bit of every node, with the layer rule on."""
+    from conftest import LONDON_SMALL_BBOX, extract
+
+    from bsdpipe.core.config import GraphConfig, MapConfig
+    from bsdpipe.ingest import osm
+    from bsdpipe.stages.descriptors import junction_distances
+    from bsdpipe.stages.graph import build_graph
+
+    d = junction_distances([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 180.0, 90.0],
+                           [(0.0, 25.0), (0.0, -35.0)], arr(), CFG)
+    assert d[0].tolist() == [25.0, 35.0] and d[1].tolist() == [35.0, 25.0]
+    assert np.isinf(d[2]).all()  # heading east: both junctions outside the sectors
+    wall = arr(Polygon([(-5, 10), (5, 10), (5, 12), (-5, 12)]))
+    assert np.isinf(junction_distances([0.0], [0.0], [0.0], [(0.0, 25.0)], wall, CFG)[0, 0])
+    assert np.isinf(junction_distances([0.0], [0.0], [0.0], [(0.0, 45.0)], arr(), CFG,
+                                       max_m=40.0)[0, 0])
+    with pytest.raises(InputError, match="max_m"):
+        junction_distances([0.0], [0.0], [0.0], [(0.0, 25.0)], arr(), CFG, max_m=20.0)
+
+    md = osm.read_osm(extract("london"), MapConfig(), bbox=LONDON_SMALL_BBOX)
+    g = build_graph(md, GraphConfig())
+    x, y = g.node_xy()
+    h = g.nodes["grid_heading_deg"].to_numpy()
+    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()]
+    kw = {"node_layer": md.roads["layer"].to_numpy()[seg],
+          "junction_layers": md.junctions["layers"].to_list()}
+    bsd = compute_bsd(x, y, h, md.junctions_xy(), md.building_geoms(), CFG, **kw)
+    dist = junction_distances(x, y, h, md.junctions_xy(), md.building_geoms(), CFG, **kw)
+    assert np.array_equal(dist[:, 0] <= CFG.radius_m, (bsd & 8) > 0)
+    assert np.array_equal(dist[:, 1] <= CFG.radius_m, (bsd & 4) > 0)
+    near_miss = (dist > CFG.radius_m) & np.isfinite(dist)
+    assert near_miss.any() and (dist[np.isfinite(dist)] >= CFG.min_junction_m).all()

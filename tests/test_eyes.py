@@ -112,7 +112,8 @@ def trained(clips):
 
     root, versions = clips
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=2, batch_size=8, threads=1,
-                      finetune_blocks=1, hidden=32, layers=("tree", "open"))
+                      finetune_blocks=1, hidden=32, layers=("tree", "open"),
+                      junction_bands=(20.0, 30.0, 45.0))
     out = train_eyes(root, ["lon-a"], "lon-b", "lon-c", set_name="t", cfg=cfg, name="eyes")
     return out, cfg
 
@@ -144,6 +145,11 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     # the saved model reproduces the training run's test logits
     eyes = EyesClassifier(folder)
     assert eyes.spec.layers == ("tree", "open")
+    # the junction-distance head is trained and saved, and not part of what is classified
+    assert eyes.spec.junction_bands == (20.0, 30.0, 45.0)
+    assert tuple(eyes.heads.jband.weight.shape) == (3, 32)
+    z = eyes.logits(np.zeros((1, 4, 64, 64, 3), np.uint8))
+    assert "jband" not in z and z["bsd"].shape == (1, 4)
     # classify through the CLI: the estimates carry the layer heads' columns
     rc = main(["classify", "--warehouse", str(root), "--city", "lon-c", "--model", "eyes",
                "--set", "t", "--json"])
@@ -243,3 +249,18 @@ def test_bits_at_chance_on_the_tuning_routes_carry_almost_no_evidence():
     assert m.junction.p_fp + m.junction.p_fn == pytest.approx(0.999)
     assert m.counts["junction"]["at_chance"] and not m.counts["gap"]["at_chance"]
     assert m.gap.p_fp < 0.01 and m.gap.p_fn < 0.01
+
+
+def test_junction_bands_grade_the_labels_and_are_checked():
+    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.vision.multitask import HeadSpec, Targets
+
+    y = Targets(np.array([[1, 0, 0, 0], [0, 0, 1, 1]]),
+                junction_m=np.array([[25.0, np.inf], [35.0, 50.0]]))
+    b = y.bands((20.0, 30.0, 45.0))
+    assert b.shape == (2, 2, 3)
+    assert b[0, 0].tolist() == [0, 1, 1] and b[0, 1].tolist() == [0, 0, 0]
+    assert b[1, 0].tolist() == [0, 0, 1] and b[1, 1].tolist() == [0, 0, 0]
+    assert y.take(np.array([1])).junction_m.tolist() == [[35.0, 50.0]]
+    with pytest.raises(ConfigError, match="junction_bands"):
+        HeadSpec(junction_bands=(30.0, 20.0)).check()

@@ -197,6 +197,13 @@ def _train(args) -> dict[str, Any]:
             over[k] = val
     if args.layers:
         over["layers"] = tuple(x.strip() for x in args.layers.split(",") if x.strip())
+    if args.junction_bands:
+        try:
+            over["junction_bands"] = tuple(float(x) for x in args.junction_bands.split(",")
+                                           if x.strip())
+        except ValueError:
+            raise InputError(f"train --junction-bands: {args.junction_bands!r} is not a "
+                             "comma-separated list of metres, e.g. 10,20,30,45,60.") from None
     train = [c.strip() for c in args.train_cities.split(",") if c.strip()]
     if over.get("arch") == "effnet-lite0":
         from bsdpipe.vision.eyes import train_eyes
@@ -205,11 +212,14 @@ def _train(args) -> dict[str, Any]:
             raise InputError("train --arch effnet-lite0: pass --val-city C (a city held out "
                              "from training that calibrates the heads).")
         cfg = from_dict(TrainConfig, over, "train")
+        sets = [x.strip() for x in (args.train_sets or "").split(",") if x.strip()]
         return train_eyes(args.warehouse, train, args.val_city, args.test_city,
-                          set_name=args.set, cfg=cfg, name=args.name, test_set=args.test_set)
-    if args.val_city or args.layers or args.finetune_blocks is not None:
-        raise InputError("train: --val-city, --layers and --finetune-blocks are for "
-                         "--arch effnet-lite0.")
+                          set_name=args.set, cfg=cfg, name=args.name, test_set=args.test_set,
+                          train_sets=sets or None)
+    if args.val_city or args.layers or args.finetune_blocks is not None or args.train_sets \
+            or args.junction_bands:
+        raise InputError("train: --val-city, --layers, --finetune-blocks, --train-sets and "
+                         "--junction-bands are for --arch effnet-lite0.")
     cfg = from_dict(TrainConfig, over, "train")
     res = train_classifiers(args.warehouse, train, args.test_city, set_name=args.set,
                             cfg=cfg, name=args.name, test_set=args.test_set)
@@ -413,6 +423,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "comma-separated (road, oneway, lanes, signals, crossing, tree, shop, height, open)")
     p.add_argument("--finetune-blocks", dest="finetune_blocks", type=int,
                    help="effnet-lite0: the backbone's last blocks trained (0: frozen; default 2)")
+    p.add_argument("--train-sets", dest="train_sets", help="effnet-lite0: the training "
+                   "cities' panorama sets, comma-separated and pooled (default --set)")
+    p.add_argument("--junction-bands", dest="junction_bands", help="effnet-lite0: band "
+                   "edges in metres of the auxiliary junction-distance head, comma-separated "
+                   "(e.g. 10,20,30,45,60; default: the train config's)")
     p.add_argument("--hidden", type=int, help="effnet-lite0: crop embedding width (default 256)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--input-size", dest="input_size", type=int)

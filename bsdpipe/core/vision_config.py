@@ -293,9 +293,14 @@ class TrainConfig:
     finetune_blocks: int = 2
     layers: tuple[str, ...] = ()
     hidden: int = 256
+    # effnet-lite0 only: band edges (m) of the auxiliary junction-distance head trained
+    # beside the F / B bits (the nearest junction by the F / B rule within each edge); ()
+    # trains none
+    junction_bands: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(self.layers))
+        object.__setattr__(self, "junction_bands", tuple(float(b) for b in self.junction_bands))
         _check(0 <= self.finetune_blocks <= 16,
                f"train.finetune_blocks must be in 0..16, got {self.finetune_blocks}.")
         _check(8 <= self.hidden <= 4096, f"train.hidden must be in 8..4096, got {self.hidden}.")

@@ -68,6 +68,7 @@ run ~230 MB.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import Any
@@ -196,12 +197,13 @@ def layer_keys(junction_layers: Any) -> np.ndarray:
 def visible_junctions(loc_xy: np.ndarray, junctions_xy: np.ndarray, buildings: np.ndarray,
                       cfg: DescriptorConfig,
                       btree: STRtree | None = None, loc_layer: np.ndarray | None = None,
-                      junction_keys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      junction_keys: np.ndarray | None = None, with_distance: bool = False
+                      ) -> tuple[np.ndarray, ...]:
     """(location index, bearing deg) pairs: junctions in [min, radius] with a clear sight line
     (and, given ``loc_layer`` per location and ``junction_keys`` from :func:`layer_keys`,
-    on the location's layer)."""
+    on the location's layer); ``with_distance``: and each pair's distance in metres."""
     if len(junctions_xy) == 0 or len(loc_xy) == 0:
-        return np.zeros(0, np.int64), np.zeros(0)
+        return (np.zeros(0, np.int64), np.zeros(0)) + ((np.zeros(0),) if with_distance else ())
     jtree = STRtree(shapely.points(junctions_xy))
     pts = shapely.points(loc_xy)
     li, ji = jtree.query(pts, predicate="dwithin", distance=cfg.radius_m)
@@ -224,7 +226,7 @@ def visible_junctions(loc_xy: np.ndarray, junctions_xy: np.ndarray, buildings: n
             blocked[si[inner]] = True
             li, dx, dy = li[~blocked], dx[~blocked], dy[~blocked]
     bearing = np.mod(np.degrees(np.arctan2(dx, dy)), 360.0)
-    return li, bearing
+    return (li, bearing, np.hypot(dx, dy)) if with_distance else (li, bearing)
 
 
 def junc_bits(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildings: Any,
@@ -264,9 +266,18 @@ def _junc_bits(x, y, h, jxy, bld, cfg, loc=None, btree=None, layers=None) -> np.
     li, bearing = visible_junctions(uxy, jxy, bld, cfg, btree, loc_layer, keys)
     if len(li) == 0:
         return out
-    # Expand (location, bearing) pairs to (node, bearing) pairs via a CSR of nodes by location.
+    pair, node, front, back = _node_sectors(inv, len(uxy), li, bearing, h, cfg)
+    out[:, 0] = np.bincount(node[front], minlength=n) > 0
+    out[:, 1] = np.bincount(node[back], minlength=n) > 0
+    return out
+
+
+def _node_sectors(inv: np.ndarray, n_loc: int, li: np.ndarray, bearing: np.ndarray,
+                  h: np.ndarray, cfg: DescriptorConfig):
+    """(pair index, node, in front, behind) of every (location, junction) pair expanded to
+    the nodes at that location (a CSR of nodes by location), against each node's heading."""
     order = np.argsort(inv, kind="stable")
-    counts = np.bincount(inv, minlength=len(uxy))
+    counts = np.bincount(inv, minlength=n_loc)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     rep = counts[li]
     pair = np.repeat(np.arange(len(li)), rep)
@@ -274,10 +285,42 @@ def _junc_bits(x, y, h, jxy, bld, cfg, loc=None, btree=None, layers=None) -> np.
     node = order[starts[li][pair] + offs]
     diff = wrap_signed_deg(bearing[pair] - h[node])
     half = cfg.junction_sector_deg / 2.0 + 1e-9
-    front = np.abs(diff) <= half
-    back = np.abs(wrap_signed_deg(diff + 180.0)) <= half
-    out[:, 0] = np.bincount(node[front], minlength=n) > 0
-    out[:, 1] = np.bincount(node[back], minlength=n) > 0
+    return pair, node, np.abs(diff) <= half, np.abs(wrap_signed_deg(diff + 180.0)) <= half
+
+
+def junction_distances(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any,
+                       buildings: Any, cfg: DescriptorConfig | None = None,
+                       max_m: float = 60.0, node_layer: Any = None,
+                       junction_layers: Any = None) -> np.ndarray:
+    """(N, 2) float64: metres to the nearest junction ahead ([:, 0]) and behind ([:, 1]) of
+    each node by the F / B rule (sector, clear sight, layer) with the radius widened to
+    ``max_m``; ``inf`` where none lies within it. ``distance <= cfg.radius_m`` is the F / B
+    bit: the distance grades a label (a junction 32 m ahead is a near miss, one 80 m ahead is
+    not) without changing it."""
+    cfg = cfg or DescriptorConfig()
+    if max_m < cfg.radius_m:
+        raise InputError(f"junction_distances: max_m ({max_m}) must be >= "
+                         f"descriptors.radius_m ({cfg.radius_m}).")
+    x, y, h = _nodes(x, y, grid_heading_deg)
+    jxy = _junctions(junctions_xy)
+    layers = _layers(node_layer, junction_layers, len(x), len(jxy), cfg)
+    out = np.full((len(x), 2), np.inf)
+    if len(x) == 0 or len(jxy) == 0:
+        return out
+    uxy, inv = _unique_locations(x, y)
+    loc_layer = keys = None
+    if layers is not None:
+        loc_layer = np.zeros(len(uxy), np.int64)
+        loc_layer[inv] = layers[0]
+        keys = layers[1]
+    wide = dataclasses.replace(cfg, radius_m=float(max_m))
+    li, bearing, dist = visible_junctions(uxy, jxy, _buildings(buildings), wide, None,
+                                          loc_layer, keys, with_distance=True)
+    if len(li) == 0:
+        return out
+    pair, node, front, back = _node_sectors(inv, len(uxy), li, bearing, h, cfg)
+    for k, sel in enumerate((front, back)):
+        np.minimum.at(out[:, k], node[sel], dist[pair][sel])
     return out
 
 

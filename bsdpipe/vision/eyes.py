@@ -90,6 +90,9 @@ def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Ta
                          "graph was rebuilt after ingest: re-run ingest-panoramas.")
     bsd = ga.bsd[nodes].astype(np.int64)
     y = mt.Targets(np.stack([(bsd >> b) & 1 for b in (3, 2, 1, 0)], 1))
+    if spec.junction_bands:
+        y.junction_m = capture_junction_m(version, nodes, max(spec.junction_bands),
+                                          y.bsd[:, :2].astype(bool))
     for name, vals, _ in load_layers(version, ga, list(spec.layers)):
         v = np.asarray(vals, np.int64)[nodes]
         if name in mt.SIDE_LAYERS:
@@ -97,6 +100,37 @@ def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Ta
         else:
             y.capture[name] = v
     return y
+
+
+def capture_junction_m(version: Any, nodes: np.ndarray, max_m: float,
+                       fb: np.ndarray | None = None) -> np.ndarray:
+    """(n, 2) metres to the nearest junction ahead / behind of the graph nodes ``nodes`` by
+    the F / B rule widened to ``max_m`` (:func:`bsdpipe.stages.descriptors.junction_distances`),
+    with the version's descriptor config and layer rule; checked against the nodes' F / B
+    bits ``fb`` (n, 2) when given."""
+    from bsdpipe.core.config import Config
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.stages.descriptors import junction_distances
+    from bsdpipe.stages.graph import load_graph
+
+    md = load_map(version.stage_path("map"))
+    g = load_graph(version.stage_path("graph"))
+    order = np.argsort(g.nodes["node_id"].to_numpy())
+    x, y = (a[order] for a in g.node_xy())
+    h = g.nodes["grid_heading_deg"].to_numpy()[order]
+    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()[order]]
+    cfg_d = (version.manifest().get("config") or {}).get("descriptors", {})
+    dcfg = Config.from_dict({"descriptors": cfg_d}).descriptors
+    d = junction_distances(x[nodes], y[nodes], h[nodes], md.junctions_xy(),
+                           md.building_geoms(), dcfg, max_m=max_m,
+                           node_layer=md.roads["layer"].to_numpy()[seg][nodes],
+                           junction_layers=md.junctions["layers"].to_list())
+    if fb is not None and not np.array_equal(d <= dcfg.radius_m, fb):
+        bad = int((~((d <= dcfg.radius_m) == fb)).any(1).sum())
+        raise InputError(f"{version.path}: the map's junction distances disagree with the "
+                         f"graph's F / B bits at {bad} capture node(s); the map or graph "
+                         "was rebuilt apart: rebuild the city.")
+    return d
 
 
 def crop_geometry(version: Any, set_name: str | None) -> dict[str, float]:
@@ -118,7 +152,8 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
     # runs of up to two blocks share one cache
     spec = mt.HeadSpec(layers=tuple(cfg.layers),
                        start=bb.N_BLOCKS - max(cfg.finetune_blocks, CACHE_BLOCKS),
-                       hidden=cfg.hidden, trainable=cfg.finetune_blocks)
+                       hidden=cfg.hidden, trainable=cfg.finetune_blocks,
+                       junction_bands=tuple(cfg.junction_bands))
     spec.check()
     return spec
 
@@ -175,11 +210,13 @@ def cached_activations(version: Any, set_name: str | None, size: int, start: int
 
 def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str,
                test_city: str, set_name: str | None = None, cfg: TrainConfig | None = None,
-               name: str | None = None, test_set: str | None = None) -> dict[str, Any]:
+               name: str | None = None, test_set: str | None = None,
+               train_sets: Sequence[str] | None = None) -> dict[str, Any]:
     """Train the multi-task model on ``train_cities``, calibrate on ``val_city`` (panorama
     set ``set_name`` for both), test on ``test_city`` (set ``test_set``, default the same:
     e.g. a set rendered with an appearance kept out of training); write the test city's model
-    artifact ``<name>``."""
+    artifact ``<name>``. ``train_sets``: the training cities' panorama sets, pooled (default
+    ``[set_name]``; e.g. the same locations rendered again with other appearance seeds)."""
     from bsdpipe.store.artifacts import Artifacts, check_name
     from bsdpipe.store.warehouse import Warehouse
     from bsdpipe.vision.models import software_versions
@@ -198,20 +235,22 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     name = name or f"{mt.ARCH}-{(set_name or 'panoramas')}"
     check_name("models", name)
     test_set = set_name if test_set is None else test_set
+    train_sets = list(train_sets) if train_sets else [set_name]
     geos = {}
     for c in roles:  # every check that can fail, before any work
-        s = test_set if c == test_city else set_name
-        panorama_dir(wh.current(c), s)
-        geos[c] = crop_geometry(wh.current(c), s)
+        for s in (train_sets if c in train_cities else
+                  [test_set if c == test_city else set_name]):
+            panorama_dir(wh.current(c), s)
+            geos[f"{c}/{stage_name(s)}"] = crop_geometry(wh.current(c), s)
     if len({json.dumps(g, sort_keys=True) for g in geos.values()}) > 1:
         raise InputError(f"train: the cities' panorama sets were cut at different crop "
                          f"geometries {geos}; render or ingest them with one geometry.")
-    geo = geos[test_city]
+    geo = geos[f"{test_city}/{stage_name(test_set)}"]
     t0 = time.perf_counter()
     net = bb.load_backbone()
     prov = bb.provenance()
-    train = [_city_data(wh, c, set_name, cfg, spec, net, cfg.max_per_class, cfg.seed)
-             for c in train_cities]
+    train = [_city_data(wh, c, s, cfg, spec, net, cfg.max_per_class, cfg.seed)
+             for c in train_cities for s in train_sets]
     acts = np.concatenate([d["acts"] for d in train])
     y = _concat_targets([d["y"] for d in train])
     t_feat = time.perf_counter() - t0
@@ -233,6 +272,7 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     secs = time.perf_counter() - t0
     result: dict[str, Any] = {
         "name": name, "arch": mt.ARCH, "input_size": cfg.size, "set": stage_name(set_name),
+        "train_sets": [stage_name(s) for s in train_sets],
         "test_set": stage_name(test_set), "crop": geo,
         "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
         "config": to_dict(cfg), "spec": spec.to_meta(), "backbone": prov,
@@ -258,6 +298,7 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     inputs = {"train_cities": {c: origin(wh.current(c)) for c in train_cities},
               "val_city": {val_city: origin(wh.current(val_city))},
               "test_city": {test_city: origin(tv)}, "set": stage_name(set_name),
+              "train_sets": [stage_name(s) for s in train_sets],
               "backbone": {k: prov[k] for k in ("package", "package_version", "sha256")}}
     info = {"arch": mt.ARCH, "input_size": cfg.size, "set": stage_name(set_name),
             "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
@@ -286,9 +327,11 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
 
 
 def _concat_targets(ts: list[mt.Targets]) -> mt.Targets:
+    jm = [t.junction_m for t in ts]
     return mt.Targets(np.concatenate([t.bsd for t in ts]),
                       {k: np.concatenate([t.side[k] for t in ts]) for k in ts[0].side},
-                      {k: np.concatenate([t.capture[k] for t in ts]) for k in ts[0].capture})
+                      {k: np.concatenate([t.capture[k] for t in ts]) for k in ts[0].capture},
+                      None if any(m is None for m in jm) else np.concatenate(jm))
 
 
 def _confusion_meta(rep: dict[str, Any]) -> dict[str, Any]:
@@ -320,7 +363,8 @@ class EyesClassifier:
             spec = mt.HeadSpec(layers=tuple(meta["spec"]["layers"]), start=int(meta["spec"]["start"]),
                                hidden=int(meta["spec"]["hidden"]),
                                dropout=float(meta["spec"]["dropout"]),
-                               trainable=meta["spec"].get("trainable"))
+                               trainable=meta["spec"].get("trainable"),
+                               junction_bands=tuple(meta["spec"].get("junction_bands") or ()))
         except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(f"model file {p}: not a bsdpipe multi-task model ({first[:200]}); "

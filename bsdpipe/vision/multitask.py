@@ -13,7 +13,12 @@ projected to a ``hidden``-wide crop embedding (ReLU, dropout) shared by every he
 - ``open`` (optional): one logit per left / right crop (the ``open`` layer's sides);
 - capture layers (optional: ``road``, ``oneway``, ``lanes``, ``signals``, ``crossing``,
   ``tree``, ``shop``, ``height``): one softmax over the layer's values from the four crop
-  embeddings side by side.
+  embeddings side by side;
+- ``jband`` (optional, training only: ``junction_bands``): per front / back crop one logit per
+  band edge ``t`` of "the nearest junction by the F / B rule lies within ``t`` m"
+  (:func:`bsdpipe.stages.descriptors.junction_distances`): graded targets around the
+  label's own 30 m edge (a junction 32 m ahead is a near miss, one 80 m ahead is not), so
+  the embedding learns how far a junction is, not only which side of the line.
 
 Losses are class-balanced (each class weighs as much in total), so the decision ``logit >= 0``
 (``argmax``) targets balanced accuracy. Probabilities are calibrated after training by one
@@ -59,6 +64,8 @@ class HeadSpec:
     dropout: float = 0.3
     #: the last blocks trained (at most ``16 - start``); None: every block from ``start``
     trainable: int | None = None
+    #: band edges (m) of the auxiliary junction-distance head; () : no such head
+    junction_bands: tuple[float, ...] = ()
 
     @property
     def n_trainable(self) -> int:
@@ -71,6 +78,10 @@ class HeadSpec:
         if bad:
             raise ConfigError(f"train.layers: unknown layer(s) {bad}; a head can learn "
                               f"{sorted([*CAPTURE_LAYERS, *SIDE_LAYERS])}.")
+        if any(b <= 0 for b in self.junction_bands) or \
+                list(self.junction_bands) != sorted(set(self.junction_bands)):
+            raise ConfigError(f"train.junction_bands: band edges must be increasing and > 0 "
+                              f"metres, got {list(self.junction_bands)}.")
         if not 0 <= self.start <= bb.N_BLOCKS or not 0 <= self.n_trainable <= bb.N_BLOCKS - \
                 self.start:
             raise ConfigError(f"train.finetune_blocks: {self.n_trainable} trained blocks "
@@ -87,7 +98,8 @@ class HeadSpec:
 
     def to_meta(self) -> dict[str, Any]:
         return {"layers": list(self.layers), "start": self.start, "hidden": self.hidden,
-                "dropout": self.dropout, "trainable": self.n_trainable}
+                "dropout": self.dropout, "trainable": self.n_trainable,
+                "junction_bands": list(self.junction_bands)}
 
 
 def build_heads(spec: HeadSpec, backbone: Any | None = None):
@@ -116,6 +128,8 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
             self.side = nn.ModuleDict({n: nn.Linear(spec.hidden, 1) for n in spec.side_layers})
             self.capture = nn.ModuleDict({n: nn.Linear(4 * spec.hidden, CAPTURE_LAYERS[n])
                                           for n in spec.capture_layers})
+            self.jband = (nn.Linear(spec.hidden, len(spec.junction_bands))
+                          if spec.junction_bands else None)
             self.to(memory_format=torch.channels_last)
             n_fixed = len(self.tail._blocks) - spec.n_trainable
             self.fixed = list(self.tail._blocks)[:n_fixed]
@@ -146,6 +160,8 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
             flat = e.reshape(len(e), -1)
             for n, lin in self.capture.items():
                 out[n] = lin(flat)
+            if self.jband is not None and self.training:
+                out["jband"] = self.jband(e[:, :2])  # (n, 2, bands)
             return out
 
     return Heads()
@@ -178,10 +194,21 @@ class Targets:
     bsd: np.ndarray
     side: dict[str, np.ndarray] = field(default_factory=dict)
     capture: dict[str, np.ndarray] = field(default_factory=dict)
+    #: (n, 2) metres to the nearest junction ahead / behind (inf: none within range); what
+    #: the ``jband`` head learns
+    junction_m: np.ndarray | None = None
 
     def take(self, idx: np.ndarray) -> Targets:
         return Targets(self.bsd[idx], {k: v[idx] for k, v in self.side.items()},
-                       {k: v[idx] for k, v in self.capture.items()})
+                       {k: v[idx] for k, v in self.capture.items()},
+                       None if self.junction_m is None else self.junction_m[idx])
+
+    def bands(self, edges: tuple[float, ...]) -> np.ndarray:
+        """(n, 2, len(edges)) 0/1: the nearest junction ahead / behind within each edge."""
+        if self.junction_m is None:
+            raise ValueError("Targets.bands: no junction distances")
+        return (self.junction_m[:, :, None] <= np.asarray(edges)[None, None, :]).astype(
+            np.float32)
 
 
 def binary_weights(y: np.ndarray) -> np.ndarray:
@@ -205,7 +232,9 @@ def loss_terms(out: dict[str, Any], t: dict[str, Any], w: dict[str, Any]):
     for k in t:
         if k == "bsd":
             continue
-        if out[k].ndim == 2 and out[k].shape[1] == 2 and k in SIDE_LAYERS:
+        if k == "jband":
+            total = total + F.binary_cross_entropy_with_logits(out[k], t[k], weight=w[k])
+        elif out[k].ndim == 2 and out[k].shape[1] == 2 and k in SIDE_LAYERS:
             total = total + F.binary_cross_entropy_with_logits(out[k], t[k], weight=w[k])
         else:
             total = total + F.cross_entropy(out[k], t[k], weight=w[k])
@@ -219,6 +248,8 @@ def _tensors(y: Targets, idx: np.ndarray, spec: HeadSpec):
         t[n] = torch.from_numpy(y.side[n][idx].astype(np.float32))
     for n in spec.capture_layers:
         t[n] = torch.from_numpy(y.capture[n][idx].astype(np.int64))
+    if spec.junction_bands:
+        t["jband"] = torch.from_numpy(y.take(idx).bands(spec.junction_bands))
     return t
 
 
@@ -237,6 +268,9 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
         wts[k] = torch.from_numpy(binary_weights(y.side[k]))
     for k in spec.capture_layers:
         wts[k] = torch.from_numpy(_class_weights(y.capture[k], CAPTURE_LAYERS[k]))
+    if spec.junction_bands:  # each band edge balanced on its own
+        b = y.bands(spec.junction_bands)
+        wts["jband"] = torch.from_numpy(binary_weights(b.reshape(n, -1)).reshape(b.shape))
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     steps = max(epochs * math.ceil(n / batch_captures), 1)
@@ -254,7 +288,7 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
             h = torch.from_numpy(a4[idx].reshape(-1, *acts.shape[1:]).astype(np.float32))
             out = model(h.contiguous(memory_format=torch.channels_last))
             t = _tensors(y, idx, spec)
-            w = {k: (v[idx] if v.ndim == 2 and len(v) == n else v) for k, v in wts.items()}
+            w = {k: (v[idx] if v.ndim >= 2 and len(v) == n else v) for k, v in wts.items()}
             loss = loss_terms(out, t, w)
             opt.zero_grad()
             loss.backward()
