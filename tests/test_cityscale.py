@@ -260,3 +260,23 @@ def test_district_prior_contains_the_start(london_small):
     run = run_config(make_filter(ga, ObservationModel.symmetric(0.75), name, Assumptions(),
                                  layers, 0.75), rs, name, layers)
     assert run.confidence.shape == (30, 20)
+
+
+def test_a_tempered_emission_divides_the_image_evidence(london_small):
+    """T = 2 takes each image factor's likelihood to the power 1/2 (the motion sensors
+    untouched): the posterior after the same captures is flatter, never sharper."""
+    ga = _ga(london_small)
+    layers = load_layers(london_small, ga, ["road"])
+    routes, info = draw_long_routes(ga, 12, 30, seed=4)
+    rs = simulate(ga, routes.nodes, Simulation(), 4, layers, info)
+    c = "bsd+road+heading"
+    model = ObservationModel.symmetric(0.75)
+    plain = make_filter(ga, model, c, Assumptions(), layers, 0.75)
+    hot = make_filter(ga, model, c, Assumptions(), layers, 0.75, temperature=2.0)
+    for a, b in zip(plain.emission.tables, hot.emission.tables, strict=True):
+        assert np.allclose(b, a ** 0.5)
+    r1, r2 = (run_config(f, rs, c, layers) for f in (plain, hot))
+    assert (r2.confidence <= r1.confidence + 1e-9).mean() >= 0.9
+    assert r2.confidence.mean() < r1.confidence.mean() - 0.01
+    with pytest.raises(ConfigError, match="temperature"):
+        make_filter(ga, model, c, Assumptions(), layers, 0.75, temperature=0.0)

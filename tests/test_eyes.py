@@ -206,6 +206,12 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     m = res["measured_accuracy"]
     assert 0 <= m["q_junction"] <= 1 and set(m["q_layers"]) == {"tree", "open"}
     assert "bsd+tree+open+heading" in res["configs"]
+    # the emission temperature is chosen on the tuning routes by the stated rank
+    fit = res["configs"]["bsd+tree+open+heading"]["temperature"]
+    tried = {r["temperature"]: r for r in fit["tries"]}
+    assert {1.0, 1.4, 2.0, 2.8, 4.0} <= set(tried) and fit["temperature"] in tried
+    rank = {t: (r["qualified"], r["correct_area"]) for t, r in tried.items()}
+    assert rank[fit["temperature"]] == max(rank.values())
     # estimates made for other routes are refused, naming the artifact
     bad = X.resolve("cityscale", None, {**over, "routes.seed": 6, "run": "est2"})
     with pytest.raises(InputError, match="route estimates 're'"):

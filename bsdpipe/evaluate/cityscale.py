@@ -254,10 +254,13 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
 # ---------------------------------------------------------------------------------------
 def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assumptions,
                 layers: list[tuple[str, np.ndarray, int]], sim: Simulation | float,
-                tables: dict[str, np.ndarray] | None = None) -> FastFilter:
+                tables: dict[str, np.ndarray] | None = None,
+                temperature: float = 1.0) -> FastFilter:
     """The fast filter of a configuration; each layer's bits are assumed right with the
     simulated probability of that layer (``sim.layer_q``; a number: every layer's), or the
-    layer's (K, K) confusion in ``tables`` when given."""
+    layer's (K, K) confusion in ``tables`` when given. ``temperature`` T tempers what the
+    images give (the BSD and layer factors, not the motion sensors): each factor's
+    likelihood to the power 1 / T, i.e. its log-likelihood divided by T."""
     if not isinstance(sim, Simulation):
         sim = Simulation(q_layer=float(sim))
     spec = config_spec(config)
@@ -271,10 +274,14 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
         odometry=OdometryModel(ass.distance_sigma_m) if "odometry" in motion else None,
         compass=CompassModel(ass.compass_sigma_deg) if "compass" in motion else None,
         prune_mass=ass.prune_mass, localise_radius_m=ass.localise_radius_m)
-    em = FactorEmission(layer_codes(ga.bsd, use),
-                        [model.likelihood_table()]
-                        + [tables[n] if tables and n in tables else bit_table(bits, sim.layer_q(n))
-                           for n, _, bits in use], name=config)
+    factors = [model.likelihood_table()] + [
+        tables[n] if tables and n in tables else bit_table(bits, sim.layer_q(n))
+        for n, _, bits in use]
+    if temperature != 1.0:
+        if not (math.isfinite(temperature) and temperature > 0):
+            raise ConfigError(f"emission temperature must be > 0, got {temperature}.")
+        factors = [np.asarray(f, np.float64) ** (1.0 / temperature) for f in factors]
+    em = FactorEmission(layer_codes(ga.bsd, use), factors, name=config)
     return FastFilter(ga, model, cfg, emission=em)
 
 
@@ -512,12 +519,16 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                   sim: Simulation | None = None, ass: Assumptions | None = None,
                   max_false_tune_pct: float = 0.5, paper: bool = True,
                   information: bool = True, show_progress: bool = True,
-                  rule: str = "hold1", estimates: str | None = None) -> dict[str, Any]:
+                  rule: str = "hold1", estimates: str | None = None,
+                  temperatures: tuple[float, ...] = (1.0,),
+                  widen_temperatures: bool = False) -> dict[str, Any]:
     """Every configuration (and the paper's method) on the same test routes; thresholds on
     the tuning routes by ``rule`` (a name of RULES; the other variants are reported beside,
     under ``rules``). ``estimates``: the route-estimates artifact whose BSD and layer bits
-    replace the simulated ones (``bsdpipe.evaluate.estimated_routes``). Returns a JSON-able
-    dict (curves included)."""
+    replace the simulated ones (``bsdpipe.evaluate.estimated_routes``), and the emission
+    temperature of each configuration is then chosen on the tuning routes from
+    ``temperatures`` (``estimated_routes.fit_temperature``; one value: that one). Returns a
+    JSON-able dict (curves included)."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
     sim = sim or Simulation()
@@ -552,9 +563,16 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
     results: dict[str, Any] = {}
     for c in configs:
-        ff = make_filter(ga, model, c, ass, layers, sim, tables)
-        tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         hold, bound = RULES[rule]
+        fit = None
+        if world is not None and len(temperatures) > 1:
+            from bsdpipe.evaluate.estimated_routes import fit_temperature
+
+            fit = fit_temperature(ga, model, c, ass, layers, sim, tables, rs_tune,
+                                  temperatures, widen_temperatures, max_false_tune_pct, rule)
+        temp = 1.0 if fit is None else fit["temperature"]
+        ff = make_filter(ga, model, c, ass, layers, sim, tables, temp)
+        tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
         t0 = time.perf_counter()
         run = run_config(ff, rs_test, c, layers, information=information,
@@ -562,6 +580,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         wall = time.perf_counter() - t0
         res = summarise(run, ch["threshold"], hold=hold)
         res["tuning"] = ch
+        if fit is not None:
+            res["temperature"] = fit
         res["rules"] = {}
         for rn, (h, bd) in RULES.items():
             cr = choose_threshold(tr, max_false_tune_pct, h, bd)

@@ -224,7 +224,8 @@ USED: dict[str, set[str]] = {
                             "assumptions.heading_sigma_deg", "assumptions.compass_sigma_deg",
                             "assumptions.distance_sigma_m", "assumptions.prune_mass",
                             "assumptions.localise_radius_m", "threshold.max_false_pct",
-                            "threshold.bound", "threshold.hold"},
+                            "threshold.bound", "threshold.hold", "assumptions.temperatures",
+                            "assumptions.widen_temperatures"},
     "inmap": _COMMON | {"routes.length", "routes.tuning_count", "routes.tuning_seed",
                         "world.q_junction", "world.q_gap", "world.q_layer",
                         "world.heading_noise_deg", "world.odometry_noise_m",
@@ -482,7 +483,9 @@ def cityscale_args(exp: Experiment) -> dict[str, Any]:
     return dict(configs=configs, n_routes=r.count, length=r.length, seed=r.seed, estimates=est,
                 tune_seed=exp.tuning_seed, n_tune=r.tuning_count, sim=sim, ass=ass,
                 max_false_tune_pct=t.max_false_pct, paper=exp.paper_baseline,
-                information=exp.information, rule=rule)
+                information=exp.information, rule=rule,
+                temperatures=tuple(a.temperatures) if est is not None else (1.0,),
+                widen_temperatures=a.widen_temperatures)
 
 
 def _cityscale(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]:
