@@ -155,3 +155,50 @@ def load_map(folder: str | Path) -> MapData:
         buildings=_check_columns(buildings, BUILDING_SCHEMA, f"{folder}/buildings.parquet"),
         info=meta.get("info", {}),
     )
+
+
+# ---------------------------------------------------------------------------------------
+# reading a block at a time (the graph stage's bounded-memory path)
+# ---------------------------------------------------------------------------------------
+
+MAP_TABLES = {"roads": ROAD_SCHEMA, "junctions": JUNCTION_SCHEMA, "buildings": BUILDING_SCHEMA}
+
+
+def map_meta(folder: str | Path) -> dict:
+    """``map.json`` of a map stage (crs, bbox, counts), its files checked first (as
+    :func:`load_map` does)."""
+    from bsdpipe.store import integrity
+
+    folder = Path(folder)
+    integrity.check_read(folder)
+    for name in (*(f"{t}.parquet" for t in MAP_TABLES), "map.json"):
+        if not (folder / name).exists():
+            raise SchemaError(f"{folder}: map stage incomplete ({name} missing); rebuild it "
+                              "with `bsdpipe graph --osm FILE --city NAME`.")
+    with open(folder / "map.json") as f:
+        return json.load(f)
+
+
+def map_rows(folder: str | Path, table: str) -> int:
+    """Rows of one map table (from its footer)."""
+    return pq.ParquetFile(Path(folder) / f"{table}.parquet").metadata.num_rows
+
+
+def iter_map_table(folder: str | Path, table: str, columns: list[str],
+                   batch_size: int = 65536):
+    """The ``columns`` of one map table (``roads``, ``junctions``, ``buildings``) as polars
+    frames of up to ``batch_size`` rows in file order, cast to the table's schema; page
+    checksums verified (``integrity.read_checks``)."""
+    from bsdpipe.store import integrity
+
+    path = Path(folder) / f"{table}.parquet"
+    schema = MAP_TABLES[table]
+    try:
+        pf = pq.ParquetFile(path, page_checksum_verification=integrity.read_checks())
+    except (OSError, pa.ArrowInvalid) as e:
+        raise SchemaError(f"{path}: not a readable Parquet file ({e}); rebuild the map stage.") from None
+    missing = [c for c in columns if c not in pf.schema_arrow.names]
+    if missing:
+        raise SchemaError(f"{path}: missing column(s) {missing}; rebuild the map stage.")
+    for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+        yield pl.from_arrow(batch.select(columns)).cast({c: schema[c] for c in columns})

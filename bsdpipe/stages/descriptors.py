@@ -515,20 +515,40 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
             bi = wkb.near(box.bounds)
         else:
             bi = np.sort(btree.query(box)) if btree is not None else np.zeros(0, np.int64)
-        ji = np.sort(jtree.query(box)) if jtree is not None else np.zeros(0, np.int64)
-        sub = None
-        if layers is not None:
-            keys = layers[1]
-            j_of = keys // 512
-            pos = np.minimum(np.searchsorted(ji, j_of), max(len(ji) - 1, 0))
-            mine = (ji[pos] == j_of) if len(ji) else np.zeros(len(keys), bool)
-            sub = (layers[0][idx], pos[mine] * 512 + keys[mine] % 512)
-        out[idx] = _bsd(tx, ty, h[idx], jxy[ji], bld[bi] if wkb is None else wkb.geoms(bi),
-                        cfg, sub)
+        out[idx] = tile_bsd(tx, ty, h[idx], None if layers is None else layers[0][idx], jxy,
+                            jtree, None if layers is None else layers[1],
+                            bld[bi] if wkb is None else wkb.geoms(bi), box.bounds, cfg)
     log.debug("compute_bsd: %d nodes in %d tiles of %.0f m, %d junctions, %d buildings: "
               "%.2fs", len(x), len(tiles), tile_m, len(jxy), len(wkb if bld is None else bld),
               time.perf_counter() - t0)
     return out
+
+
+def tile_bsd(x: np.ndarray, y: np.ndarray, h: np.ndarray, node_layer: np.ndarray | None,
+             jxy: np.ndarray, jtree: STRtree | None, junction_keys: np.ndarray | None,
+             buildings: np.ndarray, box: tuple[float, float, float, float],
+             cfg: DescriptorConfig) -> np.ndarray:
+    """BSDs of one tile's nodes (metric x, y, grid heading ``h`` in [0, 360)): ``box`` (x0,
+    y0, x1, y1) holds the tile's nodes grown by ``radius_m`` + 1 m; the junctions of
+    ``jxy`` (all of them, ``jtree`` their STRtree) whose points lie in it are the tile's,
+    ``buildings`` (in input order) at least every building whose box meets it.
+    ``junction_keys`` (:func:`layer_keys` of all junctions) with ``node_layer`` apply the
+    layer rule; None: any layer."""
+    ji = (np.sort(jtree.query(shapely.box(*box))) if jtree is not None
+          else np.zeros(0, np.int64))
+    sub = None
+    if junction_keys is not None:
+        j_of = junction_keys // 512
+        pos = np.minimum(np.searchsorted(ji, j_of), max(len(ji) - 1, 0))
+        mine = (ji[pos] == j_of) if len(ji) else np.zeros(len(junction_keys), bool)
+        sub = (node_layer, pos[mine] * 512 + junction_keys[mine] % 512)
+    return _bsd(x, y, h, jxy[ji], buildings, cfg, sub)
+
+
+def checked_buildings(buildings: Any, offset: int = 0) -> np.ndarray:
+    """``buildings`` as an object array of shapely polygons, or one InputError naming the
+    first one (at index + ``offset``) that is not a Polygon / MultiPolygon."""
+    return _buildings(buildings, offset)
 
 
 class WkbBuildings:

@@ -35,23 +35,19 @@ import shapely
 from bsdpipe.core.config import Config, GraphConfig
 from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError, raise_all
-from bsdpipe.core.geo import LocalProjection, angle_diff_deg, grid_bearing, utm_crs, wrap_deg
-from bsdpipe.core.progress import Progress
+from bsdpipe.core.geo import LocalProjection, utm_crs, wrap_deg
+from bsdpipe.stages.placement import (  # noqa: F401  (the graph's schemas, re-exported)
+    BSD_PATTERNS,
+    EDGE_SCHEMA,
+    LOCATION_BLOCK,
+    LOCATION_SCHEMA,
+    NODE_SCHEMA,
+    place_locations,
+    turn_flags,
+)
 from bsdpipe.store import layout, parquet_meta
 
 log = logging.getLogger(__name__)
-
-LOCATION_SCHEMA = {
-    "location_id": pl.Int32, "lon": pl.Float64, "lat": pl.Float64, "x_m": pl.Float64,
-    "y_m": pl.Float64, "heading_deg": pl.Float64, "segment_id": pl.Int64, "way_id": pl.Int64,
-}
-NODE_SCHEMA = {
-    "node_id": pl.Int32, "location_id": pl.Int32, "heading_deg": pl.Float64,
-    "grid_heading_deg": pl.Float64, "bsd": pl.UInt8,
-}
-EDGE_SCHEMA = {"src": pl.Int32, "dst": pl.Int32, "turn": pl.Boolean}
-BSD_PATTERNS = [format(i, "04b") for i in range(16)]
-
 
 @dataclass
 class Graph:
@@ -189,64 +185,6 @@ def validate_tables(locations: pl.DataFrame, nodes: pl.DataFrame, edges: pl.Data
 # building from a map
 # ---------------------------------------------------------------------------------------
 
-def _turns(h_src: np.ndarray, h_dst: np.ndarray, tau: float, rule: str = ">=") -> np.ndarray:
-    d = angle_diff_deg(h_src, h_dst)
-    return d > tau + 1e-9 if rule == ">" else d >= tau - 1e-9
-
-
-#: locations placed at once by ``build_graph`` (its working set per block; the graph's own
-#: arrays are all that grows with the city)
-LOCATION_BLOCK = 65536
-
-
-def _place_locations(geoms, seg_len, k, loc_first, n_loc, proj):
-    """(x, y, grid heading, lon, lat, true heading) of every location, placed in blocks of
-    whole segments of about :data:`LOCATION_BLOCK` locations. The running length over the
-    vertices is taken over all segments first, so each location's arithmetic is the one of
-    a single block, whatever the block size."""
-    n_seg = seg_len.size
-    coords, cidx = shapely.get_coordinates(geoms, return_index=True)
-    dxy = np.diff(coords, axis=0)
-    elen = np.hypot(dxy[:, 0], dxy[:, 1])
-    valid_e = cidx[1:] == cidx[:-1]  # edges inside one geometry
-    elen = np.where(valid_e, elen, 0.0)
-    del valid_e
-    cum = np.concatenate([[0.0], np.cumsum(elen)])  # running length over all vertices
-    vstart = np.searchsorted(cidx, np.arange(n_seg))  # first vertex of each segment
-    del cidx
-    vlast = np.concatenate([vstart[1:], [coords.shape[0]]]) - 1
-    nz = np.flatnonzero(elen > 0)
-    step = seg_len / k
-    out = [np.empty(n_loc) for _ in range(6)]
-    ends = np.searchsorted(loc_first, np.arange(LOCATION_BLOCK, n_loc, LOCATION_BLOCK))
-    bounds = np.unique(np.concatenate([[0], ends, [n_seg]]))
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        lo = int(loc_first[a])
-        hi = int(loc_first[b]) if b < n_seg else n_loc
-        ls = np.repeat(np.arange(a, b), k[a:b])
-        dist = (np.arange(lo, hi) - loc_first[ls] + 0.5) * step[ls]
-        # position and tangent: find the polyline edge each location lies on
-        target = cum[vstart[ls]] + dist
-        e = np.searchsorted(cum, target, side="right") - 1
-        e = np.clip(e, vstart[ls], vlast[ls] - 1)
-        # skip zero-length edges (repeated points) for the tangent: move to the next real edge
-        zero = elen[e] <= 0
-        if zero.any():
-            j = np.minimum(np.searchsorted(nz, e[zero]), nz.size - 1)
-            past = nz[j] > vlast[ls[zero]] - 1  # no real edge after it in this segment
-            j = np.where(past, np.maximum(j - 1, 0), j)
-            e[zero] = nz[j]
-        t = np.clip((target - cum[e]) / np.where(elen[e] > 0, elen[e], 1.0), 0.0, 1.0)
-        bx = coords[e, 0] + t * dxy[e, 0]
-        by = coords[e, 1] + t * dxy[e, 1]
-        bgh = grid_bearing(dxy[e, 0], dxy[e, 1])
-        blon, blat = proj.to_lonlat(bx, by)
-        gamma = proj.grid_convergence_deg(blon, blat)
-        for arr, val in zip(out, (bx, by, bgh, blon, blat, wrap_deg(bgh + gamma))):
-            arr[lo:hi] = val
-    return tuple(out)
-
-
 def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     """Locations, nodes and edges of the roads in ``mapdata`` (a ``bsdpipe.ingest.osm.MapData``).
 
@@ -265,7 +203,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     n_loc = int(k.sum())
     loc_seg = np.repeat(np.arange(n_seg), k)
     loc_first = np.concatenate([[0], np.cumsum(k)[:-1]])
-    x, y, gh, lon, lat, th = _place_locations(geoms, seg_len, k, loc_first, n_loc, proj)
+    (x, y, gh, lon, lat, th), _ = place_locations(geoms, seg_len, k, loc_first, n_loc, proj)
     del geoms
 
     seg_id = roads["segment_id"].to_numpy()
@@ -337,7 +275,7 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     src_a, dst_a = key // (n_node + 1), key % (n_node + 1)
     del key
     node_h = nodes["heading_deg"].to_numpy()
-    turn = _turns(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg, cfg.turn_rule)
+    turn = turn_flags(node_h[src_a], node_h[dst_a], cfg.turn_threshold_deg, cfg.turn_rule)
     edges = pl.DataFrame({"src": src_a.astype(np.int32), "dst": dst_a.astype(np.int32),
                           "turn": turn}, schema=EDGE_SCHEMA)
     del src_a, dst_a
@@ -516,7 +454,7 @@ def import_capture_graph(nodes: pl.DataFrame, edges: pl.DataFrame,
     }, schema={**NODE_SCHEMA, "source_node_id": pl.Int64})
     edges_out = pl.DataFrame({
         "src": s_new.astype(np.int32), "dst": d_new.astype(np.int32),
-        "turn": _turns(heading[s_new], heading[d_new], cfg.turn_threshold_deg, cfg.turn_rule),
+        "turn": turn_flags(heading[s_new], heading[d_new], cfg.turn_threshold_deg, cfg.turn_rule),
     }, schema=EDGE_SCHEMA)
     g = Graph(locations, nodes_out, edges_out, crs=crs,
               meta={"source": "capture", "name": name,
@@ -579,42 +517,12 @@ def load_graph(folder: str | Path) -> Graph:
 
 
 def graph_stage(version, cfg: Config) -> Path:
-    """Load ``map/``, build the graph, compute ground-truth BSDs, write ``graph/``."""
-    import pyarrow as pa
+    """Build ``graph/`` (with ground-truth BSDs) from ``map/``, in bounded memory: see
+    ``bsdpipe.stages.graphstream`` (the same tables as :func:`build_graph` +
+    ``descriptors.compute_bsd`` + :func:`write_graph`)."""
+    from bsdpipe.stages import graphstream
 
-    from bsdpipe.ingest.mapdata import load_map
-    from bsdpipe.stages import descriptors
-
-    version.require("map")
-    prog = Progress(4, "graph")
-    md = load_map(version.stage_path("map"))
-    # the Parquet reader's pool keeps its decode buffers (about twice the tables at 9x
-    # Vancouver); hand them back before the graph's own arrays are made
-    pa.default_memory_pool().release_unused()
-    prog.update()
-    g = build_graph(md, cfg.graph)
-    prog.update()
-    x, y = g.node_xy()
-    # layer of each node's road (segment_id is the row of map/roads) for the junction rule
-    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()]
-    node_layer = md.roads["layer"].to_numpy()[seg]
-    # buildings decoded per descriptor tile (WkbBuildings): the city's polygons never all at once
-    bsd = descriptors.compute_bsd(x, y, g.nodes["grid_heading_deg"].to_numpy(), md.junctions_xy(),
-                                  descriptors.WkbBuildings(md.buildings["geometry"].to_numpy()),
-                                  cfg.descriptors, node_layer=node_layer,
-                                  junction_layers=md.junctions["layers"].to_list())
-    del md, x, y, seg, node_layer
-    g = g.with_bsd(np.asarray(bsd))
-    prog.update()
-    info = {**g.counts(), "bsd_histogram": g.bsd_histogram(),
-            "config_digest": cfg.digest("graph", "descriptors"), "crs": g.crs,
-            "turn_threshold_deg": cfg.graph.turn_threshold_deg, "turn_rule": cfg.graph.turn_rule,
-            "attribution": OSM_ATTRIBUTION}
-    with version.write_stage("graph", info) as tmp:
-        write_graph(g, tmp)
-    prog.update()
-    prog.close()
-    return version.stage_path("graph")
+    return graphstream.graph_stage(version, cfg)
 
 
 def import_stage(version, nodes_path: str | Path, edges_path: str | Path, cfg: Config) -> Path:

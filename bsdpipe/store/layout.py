@@ -14,6 +14,9 @@ GRAPH_FILES = ("locations", "nodes", "edges")
 GRAPH_META = "graph.json"
 #: scratch folder (inside a version) for route shards being built
 ROUTES_WORK_DIR = "_routes_work"
+#: scratch folder inside a graph stage being written (spilled blocks; removed before the
+#: stage is renamed into place)
+GRAPH_WORK_DIR = "_work"
 #: prefix of a stage folder being written (renamed into place when complete)
 TMP_PREFIX = ".tmp-"
 ROUTE_PART = "part-0.parquet"
@@ -22,6 +25,11 @@ ROUTE_PART = "part-0.parquet"
 def graph_file(folder: Path, name: str) -> Path:
     """``graph/<name>.parquet`` (name in GRAPH_FILES) or ``graph/graph.json``."""
     return folder / (name if name.endswith(".json") else f"{name}.parquet")
+
+
+def graph_work(folder: Path, name: str) -> Path:
+    """``<graph stage being written>/_work/<name>.parquet``: the graph stage's scratch."""
+    return folder / GRAPH_WORK_DIR / f"{name}.parquet"
 
 
 def length_dir(routes_root: Path, length: int) -> Path:

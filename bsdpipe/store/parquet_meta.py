@@ -182,6 +182,18 @@ def write_table(table: pa.Table, path: str | Path, kind: str, *, source: dict[st
                                       manifest=manifest), path, **write_kwargs)
 
 
+def writer(path: str | Path, schema: pa.Schema, kind: str, *,
+           source: dict[str, Any] | None = None, **write_kwargs: Any) -> pq.ParquetWriter:
+    """A ``pyarrow.parquet.ParquetWriter`` for a file written a row group at a time, with the
+    file metadata and the defaults of :func:`write_table` (zstd, page checksums)."""
+    from bsdpipe.store import integrity
+
+    write_kwargs.setdefault("compression", "zstd")
+    write_kwargs.setdefault("write_page_checksum", integrity.read_checks())
+    return pq.ParquetWriter(path, with_file_metadata(schema, path, kind, source=source),
+                            **write_kwargs)
+
+
 def write_polars(df: Any, path: str | Path, kind: str, *, compression: str = "zstd",
                  **kw: Any) -> None:
     """A polars DataFrame written like ``DataFrame.write_parquet``, with the file metadata."""

@@ -1,0 +1,410 @@
+"""The graph stage in bounded memory (what ``graph.graph_stage`` runs): the three tables of
+``graph.build_graph`` + ``descriptors.compute_bsd`` + ``graph.write_graph``, row for row and value for
+value, with a peak set by a block of roads and a descriptor tile, not by the extract's area.
+
+Pass 1, the roads :data:`ROAD_BLOCK` segments at a time in file order: each block's
+    locations (``graph.place_locations``, the running length along the vertices carried
+    from block to block, so each location's arithmetic is the whole-city one), nodes and
+    along-road edges. Locations go straight to ``locations.parquet`` (a row group per
+    block); nodes and along-road edges to scratch files; each node's position, grid heading
+    and road layer to a spill keyed by its descriptor tile (a fixed grid of
+    ``descriptors.TILE_M`` squares). Kept: one record per segment end (vertex, layer, the
+    nodes that arrive and leave there, their location and headings).
+Pass 2, the edges across vertices: the segment ends joined on (vertex, layer) as in
+    ``build_graph`` (never through the same end, never back onto the same location).
+Pass 3, descriptors: the buildings spilled under every tile their box grown by
+    ``radius_m`` + 1 m meets; both spills sorted by (tile, id) out of core (DuckDB with a
+    memory limit, ``sql/graph/by_tile.sql``) and read back together a tile at a time. Each
+    tile's BSDs come from ``descriptors.tile_bsd`` with its nodes, the buildings near them
+    in input order and the junctions in range, so they equal the untiled ones bit for bit
+    (the argument of ``compute_bsd``). Kept: the junctions (position, layers) and one byte
+    per node (its BSD).
+Pass 4: ``nodes.parquet`` and ``edges.parquet`` a block at a time (a block's along-road
+    edges with the edges across vertices that leave its nodes, sorted by (src, dst),
+    duplicates dropped).
+
+What grows with the area is therefore the segment ends (~60 B a segment), the edges across
+vertices (~17 B each), the junctions and the BSD byte per node: ~2.5 MB per Vancouver-sized
+area (docs/RESULTS.md), against the whole tables and per-node arrays (~70 MB) of the
+in-memory path.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+import shapely
+from shapely import STRtree
+
+from bsdpipe.core.config import Config
+from bsdpipe.core.credit import OSM_ATTRIBUTION
+from bsdpipe.core.errors import InputError, SchemaError
+from bsdpipe.core.geo import LocalProjection, wrap_deg
+from bsdpipe.core.progress import Progress
+from bsdpipe.core.resources import load_sql
+from bsdpipe.ingest import mapdata
+from bsdpipe.stages import descriptors
+from bsdpipe.stages.placement import (
+    BSD_PATTERNS,
+    EDGE_SCHEMA,
+    LOCATION_SCHEMA,
+    NODE_SCHEMA,
+    place_locations,
+    turn_flags,
+)
+from bsdpipe.store import layout, parquet_meta
+
+log = logging.getLogger(__name__)
+
+#: road segments per block of pass 1 (and row group of the graph's files)
+ROAD_BLOCK = 8192
+#: buildings read at once when they are spilled
+BUILDING_BATCH = 16384
+#: DuckDB's memory limit for sorting the spills (it writes sorted runs to the scratch
+#: folder beyond it)
+SPILL_MEMORY_MB = 64
+_ROAD_COLUMNS = ["segment_id", "way_id", "oneway", "layer", "u", "v", "u_layer", "v_layer",
+                 "geometry"]
+_NODE0 = pa.schema([("node_id", pa.int32()), ("location_id", pa.int32()),
+                    ("heading_deg", pa.float64()), ("grid_heading_deg", pa.float64())])
+_ALONG = pa.schema([("src", pa.int32()), ("dst", pa.int32()), ("turn", pa.bool_())])
+_XY = pa.schema([("tile", pa.int64()), ("id", pa.int32()), ("x", pa.float64()),
+                 ("y", pa.float64()), ("h", pa.float64()), ("layer", pa.int8())])
+_BLD = pa.schema([("tile", pa.int64()), ("id", pa.int64()), ("wkb", pa.binary())])
+
+
+def _arrow(schema: dict) -> pa.Schema:
+    return pl.DataFrame(schema=schema).to_arrow().schema
+
+
+def tile_key(cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+    """One int64 per (column, row) of the descriptor grid (column-major order)."""
+    return cx.astype(np.int64) * (1 << 32) + (cy.astype(np.int64) + (1 << 31))
+
+
+def _cells(v: np.ndarray, tile_m: float) -> np.ndarray:
+    return np.floor(v / tile_m).astype(np.int64)
+
+
+class _Scratch:
+    """Scratch Parquet files of one stage being written, and the writers open on them."""
+
+    def __init__(self, tmp: Path):
+        self.dir = layout.graph_work(tmp, "x").parent
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.tmp = tmp
+        self.writers: dict[str, pq.ParquetWriter] = {}
+
+    def path(self, name: str) -> Path:
+        return layout.graph_work(self.tmp, name)
+
+    def open(self, name: str, schema: pa.Schema) -> pq.ParquetWriter:
+        self.writers[name] = pq.ParquetWriter(self.path(name), schema, compression="lz4")
+        return self.writers[name]
+
+    def close(self) -> None:
+        for w in self.writers.values():
+            w.close()
+        self.writers.clear()
+
+    def remove(self) -> None:
+        self.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _road_blocks(map_dir: Path, cfg: Config, proj: LocalProjection, loc_w, scratch: _Scratch
+                 ) -> tuple[list[np.ndarray], list[tuple[int, int, int]], int, int]:
+    """Pass 1: (segment ends, node range per block, locations, nodes)."""
+    g = cfg.graph
+    s = float(g.spacing_m)
+    nodes_w = scratch.open("nodes", _NODE0)
+    along_w = scratch.open("along", _ALONG)
+    xy_w = scratch.open("xy", _XY)
+    ends, blocks = [], []
+    loc0 = node0 = seg0 = 0
+    cum = 0.0
+    for roads in mapdata.iter_map_table(map_dir, "roads", _ROAD_COLUMNS, ROAD_BLOCK):
+        n_seg = roads.height
+        geoms = shapely.from_wkb(roads["geometry"].to_numpy())
+        seg_len = shapely.length(geoms)
+        k = np.maximum(1, np.round(seg_len / s)).astype(np.int64)
+        n_loc = int(k.sum())
+        loc_seg = np.repeat(np.arange(n_seg), k)
+        loc_first = np.concatenate([[0], np.cumsum(k)[:-1]])
+        (x, y, gh, lon, lat, th), cum = place_locations(geoms, seg_len, k, loc_first, n_loc,
+                                                        proj, cum)
+        del geoms
+        loc_w.write_table(pl.DataFrame({
+            "location_id": np.arange(loc0, loc0 + n_loc, dtype=np.int32), "lon": lon,
+            "lat": lat, "x_m": x, "y_m": y, "heading_deg": th,
+            "segment_id": roads["segment_id"].to_numpy()[loc_seg],
+            "way_id": roads["way_id"].to_numpy()[loc_seg]}, schema=LOCATION_SCHEMA).to_arrow())
+        del lon, lat
+
+        oneway = roads["oneway"].to_numpy().astype(bool)
+        has_bwd = (~(oneway & g.respect_oneway))[loc_seg]
+        per_loc = 1 + has_bwd.astype(np.int64)
+        fwd = np.concatenate([[0], np.cumsum(per_loc)[:-1]]).astype(np.int64)  # local ids
+        bwd = np.where(has_bwd, fwd + 1, -1)
+        n_node = int(per_loc.sum())
+        node_loc = np.repeat(np.arange(n_loc), per_loc)
+        is_bwd = np.zeros(n_node, bool)
+        is_bwd[bwd[has_bwd]] = True
+        node_h = wrap_deg(th[node_loc] + np.where(is_bwd, 180.0, 0.0))
+        node_gh = wrap_deg(gh[node_loc] + np.where(is_bwd, 180.0, 0.0))
+        nodes_w.write_table(pa.table({
+            "node_id": np.arange(node0, node0 + n_node, dtype=np.int32),
+            "location_id": (node_loc + loc0).astype(np.int32),
+            "heading_deg": node_h, "grid_heading_deg": node_gh}, schema=_NODE0))
+        nx, ny = x[node_loc], y[node_loc]
+        xy_w.write_table(pa.table({
+            "tile": tile_key(_cells(nx, descriptors.TILE_M), _cells(ny, descriptors.TILE_M)),
+            "id": np.arange(node0, node0 + n_node, dtype=np.int32), "x": nx, "y": ny,
+            "h": node_gh, "layer": roads["layer"].to_numpy()[loc_seg][node_loc]}, schema=_XY))
+        del x, y, gh, th, nx, ny, node_gh, is_bwd
+
+        # along the segments: forward i -> i+1, backward i+1 -> i
+        a = np.flatnonzero(loc_seg[1:] == loc_seg[:-1])
+        b = a + 1
+        bb = has_bwd[a]
+        src = np.concatenate([fwd[a], bwd[b][bb]])
+        dst = np.concatenate([fwd[b], bwd[a][bb]])
+        along_w.write_table(pa.table({
+            "src": (src + node0).astype(np.int32), "dst": (dst + node0).astype(np.int32),
+            "turn": turn_flags(node_h[src], node_h[dst], g.turn_threshold_deg, g.turn_rule)},
+            schema=_ALONG))
+
+        # segment ends: u end (arrive backward on the first location, leave forward), v end
+        first, last = loc_first, loc_first + k - 1
+        arrive = np.concatenate([bwd[first], fwd[last]])
+        depart = np.concatenate([fwd[first], bwd[last]])
+        node = np.concatenate([roads["u"].to_numpy(), roads["v"].to_numpy()])
+        at = node >= 0  # a clip point joins nothing
+        ends.append((node[at],
+                     np.concatenate([roads["u_layer"].to_numpy(), roads["v_layer"].to_numpy()])[at],
+                     np.where(arrive >= 0, arrive + node0, -1)[at].astype(np.int32),
+                     np.where(depart >= 0, depart + node0, -1)[at].astype(np.int32),
+                     (np.concatenate([first, last]) + loc0)[at].astype(np.int32),
+                     np.where(arrive >= 0, node_h[np.maximum(arrive, 0)], np.nan)[at],
+                     np.where(depart >= 0, node_h[np.maximum(depart, 0)], np.nan)[at]))
+        blocks.append((node0, node0 + n_node, len(src)))
+        loc0, node0, seg0 = loc0 + n_loc, node0 + n_node, seg0 + n_seg
+    if seg0 == 0:
+        raise InputError("map has no road segments; nothing to build a graph on.")
+    scratch.close()
+    return [np.concatenate(c) for c in zip(*ends)], blocks, loc0, node0
+
+
+def _cross_edges(ends: list[np.ndarray], cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Pass 2: (sorted unique keys src << 32 | dst, their turn flags) of the edges across
+    vertices: every pair of distinct segment ends at one (vertex, layer), from the node
+    arriving at the first to the node leaving through the second, unless either is missing
+    (one-way) or both are at one location."""
+    node, layer, arrive, depart, loc, ha, hd = ends
+    order = np.lexsort((layer, node))
+    node, layer = node[order], layer[order]
+    new = np.ones(len(order), bool)
+    new[1:] = (node[1:] != node[:-1]) | (layer[1:] != layer[:-1])
+    del node, layer
+    start = np.flatnonzero(new)
+    size = np.diff(np.append(start, len(order)))
+    gid = np.cumsum(new) - 1
+    del new
+    reps = size[gid]  # each end pairs with every end of its vertex
+    a = np.repeat(np.arange(len(order), dtype=np.int64), reps)
+    b = start[gid[a]] + (np.arange(len(a)) - np.repeat(np.cumsum(reps) - reps, reps))
+    del gid, reps
+    a, b = order[a], order[b]
+    keep = (a != b) & (arrive[a] >= 0) & (depart[b] >= 0) & (loc[a] != loc[b])
+    a, b = a[keep], b[keep]
+    key = (arrive[a].astype(np.int64) << 32) + depart[b]
+    turn = turn_flags(ha[a], hd[b], cfg.graph.turn_threshold_deg, cfg.graph.turn_rule)
+    key, first = np.unique(key, return_index=True)
+    return key, turn[first]
+
+
+def _spill_buildings(map_dir: Path, scratch: _Scratch, halo: float) -> int:
+    """Every building under each tile its box grown by ``halo`` meets (checked as
+    ``WkbBuildings`` checks them); returns the count."""
+    w = scratch.open("buildings", _BLD)
+    off = 0
+    t = descriptors.TILE_M
+    for batch in mapdata.iter_map_table(map_dir, "buildings", ["geometry"], BUILDING_BATCH):
+        wkb = batch["geometry"].to_numpy()
+        bd = shapely.bounds(descriptors.checked_buildings(shapely.from_wkb(wkb), offset=off))
+        cx0, cx1 = _cells(bd[:, 0] - halo, t), _cells(bd[:, 2] + halo, t)
+        cy0, cy1 = _cells(bd[:, 1] - halo, t), _cells(bd[:, 3] + halo, t)
+        ny = cy1 - cy0 + 1
+        n = (cx1 - cx0 + 1) * ny
+        rep = np.repeat(np.arange(len(wkb)), n)
+        within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        w.write_table(pa.table({
+            "tile": tile_key(cx0[rep] + within // ny[rep], cy0[rep] + within % ny[rep]),
+            "id": rep + off, "wkb": pa.array(wkb[rep], pa.binary())}, schema=_BLD))
+        off += len(wkb)
+    scratch.close()
+    return off
+
+
+def _groups(reader: pa.RecordBatchReader) -> Iterator[tuple[int, pa.Table]]:
+    """(tile, rows) of a stream sorted by tile, one tile at a time."""
+    pending = None
+    for batch in reader:
+        t = pa.Table.from_batches([batch])
+        if pending is not None:
+            t = pa.concat_tables([pending, t])
+        keys = t.column("tile").to_numpy()
+        cuts = np.concatenate([[0], np.flatnonzero(np.diff(keys)) + 1])
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            yield int(keys[a]), t.slice(a, b - a)
+        pending = t.slice(cuts[-1])
+    if pending is not None and pending.num_rows:
+        yield int(pending.column("tile")[0].as_py()), pending
+
+
+def _descriptors(map_dir: Path, scratch: _Scratch, n_node: int, cfg: Config) -> np.ndarray:
+    """Pass 3: the BSD of every node (uint8), a tile at a time."""
+    import duckdb
+
+    dcfg = cfg.descriptors
+    halo = dcfg.radius_m + 1.0
+    _spill_buildings(map_dir, scratch, halo)
+    junc = pl.concat(list(mapdata.iter_map_table(map_dir, "junctions", ["x_m", "y_m", "layers"])))
+    jxy = np.column_stack([junc["x_m"].to_numpy(), junc["y_m"].to_numpy()])
+    jtree = STRtree(shapely.points(jxy)) if len(jxy) else None
+    keys = descriptors.layer_keys(junc["layers"].to_list()) if dcfg.same_layer_junctions else None
+    del junc
+    bsd = np.zeros(n_node, np.uint8)
+    con = duckdb.connect(config={"memory_limit": f"{SPILL_MEMORY_MB}MB", "threads": 1,
+                                 "temp_directory": str(scratch.dir),
+                                 "preserve_insertion_order": False})
+    try:
+        sql = load_sql("graph/by_tile.sql")
+        nodes = _groups(con.sql(sql, params={"path": str(scratch.path("xy"))})
+                        .to_arrow_reader(65536))
+        con_b = con.cursor()
+        blds = _groups(con_b.sql(sql, params={"path": str(scratch.path("buildings"))})
+                       .to_arrow_reader(16384))
+        bt, bg = next(blds, (None, None))
+        t = descriptors.TILE_M
+        for tile, nd in nodes:
+            while bt is not None and bt < tile:
+                bt, bg = next(blds, (None, None))
+            wkb = (bg.column("wkb").to_numpy(zero_copy_only=False) if bt == tile
+                   else np.zeros(0, object))
+            cx, cy = tile >> 32, (tile & 0xFFFFFFFF) - (1 << 31)
+            box = (cx * t - halo, cy * t - halo, (cx + 1) * t + halo, (cy + 1) * t + halo)
+            ids = nd.column("id").to_numpy()
+            bsd[ids] = descriptors.tile_bsd(
+                nd.column("x").to_numpy(), nd.column("y").to_numpy(),
+                np.mod(nd.column("h").to_numpy(), 360.0), nd.column("layer").to_numpy(), jxy,
+                jtree, keys, shapely.from_wkb(wkb), box, dcfg)
+    finally:
+        con.close()
+    return bsd
+
+
+def _write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cross,
+                       meta: dict) -> tuple[int, int]:
+    """Pass 4: ``nodes.parquet`` and ``edges.parquet``; returns (edges, turn edges)."""
+    ckey, cturn = cross
+    nodes_w = parquet_meta.writer(layout.graph_file(tmp, "nodes"), _arrow(NODE_SCHEMA),
+                                  "graph/nodes", source=meta)
+    edges_w = parquet_meta.writer(layout.graph_file(tmp, "edges"), _arrow(EDGE_SCHEMA),
+                                  "graph/edges", source=meta)
+    nodes_r = pq.ParquetFile(scratch.path("nodes"))
+    along_r = pq.ParquetFile(scratch.path("along"))
+    n_edges = n_turn = 0
+    last = rg = -1
+    try:
+        for i, (lo, hi, n_along) in enumerate(blocks):
+            nd = pl.from_arrow(nodes_r.read_row_group(i))
+            h = nd["heading_deg"]
+            if h.is_nan().any() or bool(((h < 0) | (h >= 360)).any()):
+                raise SchemaError(f"graph: nodes {lo}..{hi - 1}: heading(s) outside [0, 360)")
+            nodes_w.write_table(nd.with_columns(pl.Series("bsd", bsd[lo:hi], dtype=pl.UInt8))
+                                .select(list(NODE_SCHEMA)).to_arrow())
+            if n_along:  # a block without along-road edges wrote no row group
+                rg += 1
+                al = along_r.read_row_group(rg)
+            else:
+                al = pa.table({"src": [], "dst": [], "turn": []}, schema=_ALONG)
+            if al.num_rows != n_along or nd.height != hi - lo:
+                raise SchemaError(f"graph: scratch of nodes {lo}..{hi - 1} does not match")
+            c0, c1 = np.searchsorted(ckey, [lo << 32, hi << 32])
+            key = np.concatenate([(al.column("src").to_numpy().astype(np.int64) << 32)
+                                  + al.column("dst").to_numpy(), ckey[c0:c1]])
+            turn = np.concatenate([al.column("turn").to_numpy(zero_copy_only=False),
+                                   cturn[c0:c1]])
+            key, first = np.unique(key, return_index=True)
+            turn = turn[first]
+            src, dst = key >> 32, key & 0xFFFFFFFF
+            if len(key) and (key[0] <= last or (src == dst).any()):
+                raise SchemaError(f"graph: edges of nodes {lo}..{hi - 1}: self loops or not "
+                                  "sorted by (src, dst)")
+            last = int(key[-1]) if len(key) else last
+            edges_w.write_table(pa.table({"src": src.astype(np.int32),
+                                          "dst": dst.astype(np.int32), "turn": turn},
+                                         schema=_arrow(EDGE_SCHEMA)))
+            n_edges += len(key)
+            n_turn += int(turn.sum())
+    finally:
+        nodes_w.close()
+        edges_w.close()
+    return n_edges, n_turn
+
+
+def graph_stage(version, cfg: Config) -> Path:
+    """Read ``map/`` a block at a time, build the graph with ground-truth BSDs, write
+    ``graph/`` (the tables ``build_graph`` + ``compute_bsd`` + ``write_graph`` give)."""
+    version.require("map")
+    map_dir = version.stage_path("map")
+    mm = mapdata.map_meta(map_dir)
+    g = cfg.graph
+    meta = {"source": "osm", "spacing_m": float(g.spacing_m), "respect_oneway": g.respect_oneway,
+            "turn_threshold_deg": g.turn_threshold_deg, "turn_rule": g.turn_rule,
+            "bbox": list(mm["bbox"])}
+    prog = Progress(4, "graph")
+    info = {"config_digest": cfg.digest("graph", "descriptors"), "crs": mm["crs"],
+            "turn_threshold_deg": g.turn_threshold_deg, "turn_rule": g.turn_rule,
+            "attribution": OSM_ATTRIBUTION}
+    with version.write_stage("graph", info) as tmp:
+        scratch = _Scratch(tmp)
+        try:
+            loc_w = parquet_meta.writer(layout.graph_file(tmp, "locations"),
+                                        _arrow(LOCATION_SCHEMA), "graph/locations", source=meta)
+            try:
+                ends, blocks, n_loc, n_node = _road_blocks(map_dir, cfg, LocalProjection(mm["crs"]),
+                                                           loc_w, scratch)
+            finally:
+                loc_w.close()
+            prog.update()
+            cross = _cross_edges(ends, cfg)
+            del ends
+            prog.update()
+            bsd = _descriptors(map_dir, scratch, n_node, cfg)
+            prog.update()
+            n_edges, n_turn = _write_nodes_edges(tmp, scratch, blocks, bsd, cross, meta)
+        finally:
+            scratch.remove()
+        hist = np.bincount(bsd, minlength=16)
+        counts = {"locations": n_loc, "nodes": n_node, "edges": n_edges, "turn_edges": n_turn}
+        bsd_hist = {BSD_PATTERNS[i]: int(hist[i]) for i in range(16)}
+        with open(layout.graph_file(tmp, layout.GRAPH_META), "w") as f:
+            json.dump({"crs": mm["crs"], "meta": meta, "counts": counts,
+                       "bsd_histogram": bsd_hist, "attribution": OSM_ATTRIBUTION}, f, indent=2,
+                      default=str)
+        info.update({**counts, "bsd_histogram": bsd_hist})
+        log.info("graph: %d locations, %d nodes, %d edges (%d turns)", n_loc, n_node, n_edges,
+                 n_turn)
+    prog.update()
+    prog.close()
+    return version.stage_path("graph")
