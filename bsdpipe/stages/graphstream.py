@@ -23,10 +23,11 @@ Pass 4: ``nodes.parquet`` and ``edges.parquet`` a block at a time (a block's alo
     edges with the edges across vertices that leave its nodes, sorted by (src, dst),
     duplicates dropped).
 
-What grows with the area is therefore the segment ends (~60 B a segment), the edges across
-vertices (~17 B each), the junctions and the BSD byte per node: ~2.5 MB per Vancouver-sized
-area (docs/RESULTS.md), against the whole tables and per-node arrays (~70 MB) of the
-in-memory path.
+What grows with the area is therefore the segment ends (37 B each), the edges across
+vertices (9 B each), the junctions and the BSD byte per node: peak RSS 495 MB at Vancouver,
+588 MB at 9x and 614 MB at 16x its area (3.7 MB per Vancouver-sized area beyond 9x, where
+the sort has filled its memory limit), against 446 / 997 MB for the whole tables and
+per-node arrays of the in-memory path (docs/RESULTS.md).
 """
 
 from __future__ import annotations
