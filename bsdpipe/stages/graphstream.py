@@ -278,7 +278,9 @@ def _descriptors(map_dir: Path, scratch: _Scratch, n_node: int, cfg: Config) -> 
     dcfg = cfg.descriptors
     halo = dcfg.radius_m + 1.0
     _spill_buildings(map_dir, scratch, halo)
-    junc = pl.concat(list(mapdata.iter_map_table(map_dir, "junctions", ["x_m", "y_m", "layers"])))
+    cols = ["x_m", "y_m", "layers"]
+    junc = pl.concat([pl.DataFrame(schema={c: mapdata.JUNCTION_SCHEMA[c] for c in cols}),
+                      *mapdata.iter_map_table(map_dir, "junctions", cols)])
     jxy = np.column_stack([junc["x_m"].to_numpy(), junc["y_m"].to_numpy()])
     jtree = STRtree(shapely.points(jxy)) if len(jxy) else None
     keys = descriptors.layer_keys(junc["layers"].to_list()) if dcfg.same_layer_junctions else None
