@@ -44,6 +44,7 @@ def test_streamed_stage_equals_in_memory_untiled(tmp_path, monkeypatch, city, bb
     ingest_stage(v, extract(city), cfg, bbox=bbox)
     monkeypatch.setattr(graphstream, "ROAD_BLOCK", block)
     monkeypatch.setattr(graphstream, "BUILDING_BATCH", 97)
+    monkeypatch.setattr(graphstream, "PAIR_CHUNK", 40)
     monkeypatch.setattr(descriptors, "TILE_M", tile_m)
     graph_stage(v, cfg)
     ref = in_memory(v, cfg)

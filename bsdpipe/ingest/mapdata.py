@@ -76,10 +76,30 @@ class MapData:
 # GeoParquet I/O
 # ---------------------------------------------------------------------------------------
 
-def _geo_metadata(crs: str, geoms: np.ndarray) -> bytes:
-    types = sorted({str(t) for t in shapely.get_type_id(geoms)}) if geoms.size else []
+#: geometries decoded at once for the GeoParquet metadata, and rows per row group of the map's
+#: GeoParquet files (the graph stage reads them a block at a time)
+GEO_BLOCK = 65536
+
+
+def _geo_summary(wkb: np.ndarray) -> tuple[list[str], list[float]]:
+    """(sorted geometry type ids, total bounds) of WKB geometries, decoded a block at a time
+    (min / max of the blocks' bounds: the bounds of the whole)."""
+    types: set[str] = set()
+    blocks = []
+    for a in range(0, len(wkb), GEO_BLOCK):
+        g = shapely.from_wkb(wkb[a:a + GEO_BLOCK])
+        types |= {str(t) for t in shapely.get_type_id(g)}
+        blocks.append(shapely.total_bounds(g))
+    if not blocks:
+        return [], []
+    b = np.array(blocks)
+    return sorted(types), [float(np.fmin.reduce(b[:, 0])), float(np.fmin.reduce(b[:, 1])),
+                           float(np.fmax.reduce(b[:, 2])), float(np.fmax.reduce(b[:, 3]))]
+
+
+def _geo_metadata(crs: str, wkb: np.ndarray) -> bytes:
+    types, bounds = _geo_summary(wkb)
     names = {"1": "LineString", "3": "Polygon", "5": "MultiLineString", "6": "MultiPolygon"}
-    bounds = list(shapely.total_bounds(geoms)) if geoms.size else []
     meta = {
         "version": "1.1.0",
         "primary_column": "geometry",
@@ -95,12 +115,13 @@ def _geo_metadata(crs: str, geoms: np.ndarray) -> bytes:
 
 def write_geoparquet(df: pl.DataFrame, path: Path, crs: str, extra: dict | None = None) -> None:
     table = df.to_arrow()
-    geoms = shapely.from_wkb(df["geometry"].to_numpy()) if df.height else np.zeros(0, object)
     md = dict(table.schema.metadata or {})
-    md[b"geo"] = _geo_metadata(crs, geoms)
+    md[b"geo"] = _geo_metadata(crs, df["geometry"].to_numpy() if df.height
+                               else np.zeros(0, object))
     if extra:
         md[b"bsdpipe"] = json.dumps(extra).encode()
-    parquet_meta.write_table(table.replace_schema_metadata(md), path, f"map/{Path(path).stem}")
+    parquet_meta.write_table(table.replace_schema_metadata(md), path, f"map/{Path(path).stem}",
+                             row_group_size=GEO_BLOCK)
 
 
 def read_geoparquet(path: Path) -> tuple[pl.DataFrame, dict, dict]:

@@ -72,6 +72,8 @@ BUILDING_BATCH = 16384
 #: DuckDB's memory limit for sorting the spills (it writes sorted runs to the scratch
 #: folder beyond it)
 SPILL_MEMORY_MB = 64
+#: segment-end pairs made at once when the edges across vertices are found
+PAIR_CHUNK = 1 << 20
 _ROAD_COLUMNS = ["segment_id", "way_id", "oneway", "layer", "u", "v", "u_layer", "v_layer",
                  "geometry"]
 _NODE0 = pa.schema([("node_id", pa.int32()), ("location_id", pa.int32()),
@@ -208,7 +210,8 @@ def _cross_edges(ends: list[np.ndarray], cfg: Config) -> tuple[np.ndarray, np.nd
     """Pass 2: (sorted unique keys src << 32 | dst, their turn flags) of the edges across
     vertices: every pair of distinct segment ends at one (vertex, layer), from the node
     arriving at the first to the node leaving through the second, unless either is missing
-    (one-way) or both are at one location."""
+    (one-way) or both are at one location. Vertices are paired about :data:`PAIR_CHUNK`
+    pairs at a time."""
     node, layer, arrive, depart, loc, ha, hd = ends
     order = np.lexsort((layer, node))
     node, layer = node[order], layer[order]
@@ -217,19 +220,30 @@ def _cross_edges(ends: list[np.ndarray], cfg: Config) -> tuple[np.ndarray, np.nd
     del node, layer
     start = np.flatnonzero(new)
     size = np.diff(np.append(start, len(order)))
-    gid = np.cumsum(new) - 1
     del new
-    reps = size[gid]  # each end pairs with every end of its vertex
-    a = np.repeat(np.arange(len(order), dtype=np.int64), reps)
-    b = start[gid[a]] + (np.arange(len(a)) - np.repeat(np.cumsum(reps) - reps, reps))
-    del gid, reps
-    a, b = order[a], order[b]
-    keep = (a != b) & (arrive[a] >= 0) & (depart[b] >= 0) & (loc[a] != loc[b])
-    a, b = a[keep], b[keep]
-    key = (arrive[a].astype(np.int64) << 32) + depart[b]
-    turn = turn_flags(ha[a], hd[b], cfg.graph.turn_threshold_deg, cfg.graph.turn_rule)
-    key, first = np.unique(key, return_index=True)
-    return key, turn[first]
+    # chunks of whole vertices, ~PAIR_CHUNK pairs each
+    cum = np.cumsum(size * size)
+    cuts = np.unique(np.searchsorted(cum, np.arange(PAIR_CHUNK, cum[-1] if len(cum) else 0,
+                                                     PAIR_CHUNK), side="right"))
+    keys, turns = [], []
+    for g0, g1 in zip(np.r_[0, cuts], np.r_[cuts, len(start)]):
+        if g1 <= g0:
+            continue
+        st, sz = start[g0:g1], size[g0:g1]
+        pos = np.repeat(st, sz) + (np.arange(int(sz.sum())) - np.repeat(np.cumsum(sz) - sz, sz))
+        reps = np.repeat(sz, sz)  # each end pairs with every end of its vertex
+        a = np.repeat(pos, reps)
+        b = np.repeat(np.repeat(st, sz), reps) + (
+            np.arange(len(a)) - np.repeat(np.cumsum(reps) - reps, reps))
+        a, b = order[a], order[b]
+        keep = (a != b) & (arrive[a] >= 0) & (depart[b] >= 0) & (loc[a] != loc[b])
+        a, b = a[keep], b[keep]
+        keys.append((arrive[a].astype(np.int64) << 32) + depart[b])
+        turns.append(turn_flags(ha[a], hd[b], cfg.graph.turn_threshold_deg, cfg.graph.turn_rule))
+    if not keys:
+        return np.zeros(0, np.int64), np.zeros(0, bool)
+    key, first = np.unique(np.concatenate(keys), return_index=True)
+    return key, np.concatenate(turns)[first]
 
 
 def _spill_buildings(map_dir: Path, scratch: _Scratch, halo: float) -> int:
