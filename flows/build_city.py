@@ -176,15 +176,17 @@ def check_inputs(a: argparse.Namespace) -> list[float] | None:
 
 def runner_for(dask: str | None):
     """``None``: threads; ``local:N``: a local N-worker Dask cluster (its workers started with
-    ``dask_cluster.WORKER_MALLOC_ENV``); else a scheduler address."""
+    ``dask_cluster.WORKER_MALLOC_ENV``, the cluster with ``dask_cluster.BATCH_DASK_CONFIG``);
+    else a scheduler address."""
     if not dask:
         return None
     from prefect_dask import DaskTaskRunner
 
     if dask.startswith("local"):
-        from dask_cluster import use_worker_malloc_env
+        from dask_cluster import use_batch_dask_config, use_worker_malloc_env
 
         use_worker_malloc_env()  # the workers' malloc settings (see dask_cluster)
+        use_batch_dask_config()  # no profiler, slower admin loops (see dask_cluster)
         n = int(dask.split(":")[1]) if ":" in dask else 2
         return DaskTaskRunner(cluster_kwargs={"n_workers": n, "threads_per_worker": 1,
                                               "dashboard_address": None})

@@ -5,7 +5,8 @@ build flow's ``--dask tcp://HOST:PORT`` path, its test and its benchmark.
     with external_cluster(2, env={"PREFECT_API_URL": url}) as c:
         python flows/build_city.py --city london --dask c.address
 
-Every process gets ``env`` on top of this one's environment and :data:`WORKER_MALLOC_ENV`,
+Every process gets ``env`` on top of this one's environment, :data:`WORKER_MALLOC_ENV` and
+:data:`BATCH_DASK_CONFIG` (as ``DASK_*`` variables),
 ``PYTHONPATH`` with the repository root and ``flows/`` (the workers import the flow's task
 functions by module), one thread per worker, no dashboard. On exit the workers, then the scheduler, are stopped by their
 own process ids (terminate, then kill after ``grace`` seconds).
@@ -35,6 +36,37 @@ REPO = Path(__file__).resolve().parents[1]
 #: 32 MB, trim twice that), fixed; an operator's ``dask worker`` needs them in its
 #: environment too (a nanny takes a variable set there over its config).
 WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "67108864"}
+
+
+#: Dask settings of the flows' clusters, for batch builds without a dashboard: the workers'
+#: statistical profiler off (it samples every worker thread's stack every 10 ms for the
+#: dashboard's profile page) and the admin loops slowed (event-loop tick 20 ms -> 1 s: it
+#: only warns of a blocked loop; system monitor 500 ms -> 5 s; memory monitor 100 ms -> 1 s:
+#: a nanny reacts to a worker over its memory limit within 1 s). Measured on an idle local
+#: 2-worker cluster over 30 s (docs/RESULTS.md): the flow's process 1.1 s user + 0.24 s sys
+#: -> 0.2 + 0.04, each worker ~1.0 + 0.1 -> 0.08 + 0.02, i.e. ~5 % of a core less for the
+#: whole build.
+BATCH_DASK_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
+def batch_dask_env() -> dict[str, str]:
+    """:data:`BATCH_DASK_CONFIG` as ``DASK_*`` environment variables (what a ``dask
+    scheduler`` / ``dask worker`` command reads)."""
+    return {"DASK_" + k.upper().replace(".", "__").replace("-", "_"): str(v)
+            for k, v in BATCH_DASK_CONFIG.items()}
+
+
+def use_batch_dask_config() -> None:
+    """Set :data:`BATCH_DASK_CONFIG` in this process (a local cluster's scheduler and
+    nannies run here; the nannies hand their config to the workers they spawn)."""
+    import dask
+
+    dask.config.set(BATCH_DASK_CONFIG)
 
 
 def use_worker_malloc_env() -> None:
@@ -91,6 +123,7 @@ def external_cluster(n_workers: int = 2, env: dict[str, str] | None = None,
     address = f"tcp://127.0.0.1:{port}"
     e = dict(os.environ)
     e.update(WORKER_MALLOC_ENV)
+    e.update(batch_dask_env())
     e.update(env or {})
     e["PYTHONPATH"] = os.pathsep.join([str(REPO), str(REPO / "flows"),
                                        *filter(None, [e.get("PYTHONPATH")])])

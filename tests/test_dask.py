@@ -174,3 +174,19 @@ def test_local_cluster_workers_start_with_the_malloc_thresholds_fixed():
     assert {k: str(env.get(k)) for k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
     assert int(WORKER_MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"]) > 65536
     assert env["OMP_NUM_THREADS"] == 1  # Dask's other settings kept
+
+
+def test_local_cluster_runs_without_the_profiler_and_with_slow_admin_loops():
+    """The flows' local clusters set BATCH_DASK_CONFIG (profiler off, admin loops slowed)
+    where their nannies read it; the external helper passes the same as DASK_* variables,
+    which Dask reads back as the same config."""
+    import dask
+
+    from flows.build_city import runner_for
+    from flows.dask_cluster import BATCH_DASK_CONFIG, batch_dask_env
+
+    runner_for("local:2")
+    assert {k: dask.config.get(k) for k in BATCH_DASK_CONFIG} == BATCH_DASK_CONFIG
+    assert dask.config.get("distributed.worker.profile.enabled") is False
+    back = dask.config.collect_env(batch_dask_env())
+    assert {k: dask.config.get(k, config=back) for k in BATCH_DASK_CONFIG} == BATCH_DASK_CONFIG

@@ -57,6 +57,14 @@ def test_build_city_on_external_dask_cluster(harness, tmp_path, london_small):
 
             seen = cl.run(lambda: {k: os.environ.get(k) for k in WORKER_MALLOC_ENV})
             assert list(seen.values()) == [WORKER_MALLOC_ENV] * 2  # not the nanny's 65536
+            from flows.dask_cluster import BATCH_DASK_CONFIG
+
+            def batch_config():
+                import dask
+
+                return {k: dask.config.get(k) for k in BATCH_DASK_CONFIG}
+
+            assert list(cl.run(batch_config).values()) == [BATCH_DASK_CONFIG] * 2
             with get_task_stream(client=cl) as stream:
                 out = flow_build.with_options(task_runner=runner_for(c.address))(
                     city="london-small", osm_path=str(extract("london")), config=cfg.to_dict(),
