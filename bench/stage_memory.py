@@ -29,7 +29,12 @@ TABLES = {"map": ("roads", "buildings", "junctions"), "graph": ("locations", "no
 
 
 def table_digest(path: Path) -> dict:
-    """sha256 over every column's values in row order, and the row count."""
+    """sha256 over every column's values in row order, and the row count. A column with
+    nulls is hashed as its validity bits and its values with the nulls filled (the bytes
+    under a null slot, and so the raw buffers, differ with the file's row groups); a column
+    without nulls by its buffers, as before."""
+    import numpy as np
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     t = pq.read_table(path)
@@ -37,6 +42,12 @@ def table_digest(path: Path) -> dict:
     for name in t.column_names:
         h.update(name.encode())
         col = t.column(name).combine_chunks()
+        if col.null_count:
+            h.update(np.packbits(col.is_valid().to_numpy(zero_copy_only=False)).tobytes())
+            fill = ("" if pa.types.is_string(col.type) or pa.types.is_large_string(col.type)
+                    else b"" if pa.types.is_binary(col.type) or pa.types.is_large_binary(col.type)
+                    else 0)
+            col = col.fill_null(pa.scalar(fill, col.type))
         for buf in col.buffers():
             if buf is not None:
                 h.update(memoryview(buf))
