@@ -25,9 +25,9 @@ Pass 4: ``nodes.parquet`` and ``edges.parquet`` a block at a time (a block's alo
 
 What grows with the area is therefore the segment ends (37 B each), the edges across
 vertices (9 B each), the junctions and the BSD byte per node: peak RSS 495 MB at Vancouver,
-588 MB at 9x and 614 MB at 16x its area (3.7 MB per Vancouver-sized area beyond 9x, where
-the sort has filled its memory limit), against 446 / 997 MB for the whole tables and
-per-node arrays of the in-memory path (docs/RESULTS.md).
+614 MB at 16x and 679 MB at 25x its area (7.7 MB per Vancouver-sized area), against 446 /
+997 MB at 1x / 9x for the whole tables and per-node arrays of the in-memory path
+(docs/RESULTS.md).
 """
 
 from __future__ import annotations
