@@ -200,11 +200,6 @@ def map_meta(folder: str | Path) -> dict:
         return json.load(f)
 
 
-def map_rows(folder: str | Path, table: str) -> int:
-    """Rows of one map table (from its footer)."""
-    return pq.ParquetFile(Path(folder) / f"{table}.parquet").metadata.num_rows
-
-
 def iter_map_table(folder: str | Path, table: str, columns: list[str],
                    batch_size: int = 65536):
     """The ``columns`` of one map table (``roads``, ``junctions``, ``buildings``) as polars
