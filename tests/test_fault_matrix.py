@@ -39,8 +39,8 @@ CHILD = textwrap.dedent("""
         import bsdpipe.ingest.osm as m
         m.write_map = after(m.write_map)  # the stage's files written, not yet renamed
     elif point == "graph":
-        import bsdpipe.stages.graph as g
-        g.write_graph = after(g.write_graph)
+        import bsdpipe.stages.graphstream as g  # the graph stage's last files written
+        g.write_nodes_edges = after(g.write_nodes_edges)
     elif point == "pass":  # inside a search pass of the route build (bsdpipe.stages.passes)
         import bsdpipe.stages.passes as ps
         orig = ps.range_pass

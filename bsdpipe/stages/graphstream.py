@@ -329,7 +329,7 @@ def _descriptors(map_dir: Path, scratch: _Scratch, n_node: int, cfg: Config) -> 
     return bsd
 
 
-def _write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cross,
+def write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cross,
                        meta: dict) -> tuple[int, int]:
     """Pass 4: ``nodes.parquet`` and ``edges.parquet``; returns (edges, turn edges)."""
     ckey, cturn = cross
@@ -409,7 +409,7 @@ def graph_stage(version, cfg: Config) -> Path:
             prog.update()
             bsd = _descriptors(map_dir, scratch, n_node, cfg)
             prog.update()
-            n_edges, n_turn = _write_nodes_edges(tmp, scratch, blocks, bsd, cross, meta)
+            n_edges, n_turn = write_nodes_edges(tmp, scratch, blocks, bsd, cross, meta)
         finally:
             scratch.remove()
         hist = np.bincount(bsd, minlength=16)
