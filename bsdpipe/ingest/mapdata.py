@@ -76,10 +76,30 @@ class MapData:
 # GeoParquet I/O
 # ---------------------------------------------------------------------------------------
 
-def _geo_metadata(crs: str, geoms: np.ndarray) -> bytes:
-    types = sorted({str(t) for t in shapely.get_type_id(geoms)}) if geoms.size else []
+#: geometries decoded at once for the GeoParquet metadata, and rows per row group of the map's
+#: GeoParquet files (the graph stage reads them a block at a time)
+GEO_BLOCK = 65536
+
+
+def _geo_summary(wkb: np.ndarray) -> tuple[list[str], list[float]]:
+    """(sorted geometry type ids, total bounds) of WKB geometries, decoded a block at a time
+    (min / max of the blocks' bounds: the bounds of the whole)."""
+    types: set[str] = set()
+    blocks = []
+    for a in range(0, len(wkb), GEO_BLOCK):
+        g = shapely.from_wkb(wkb[a:a + GEO_BLOCK])
+        types |= {str(t) for t in shapely.get_type_id(g)}
+        blocks.append(shapely.total_bounds(g))
+    if not blocks:
+        return [], []
+    b = np.array(blocks)
+    return sorted(types), [float(np.fmin.reduce(b[:, 0])), float(np.fmin.reduce(b[:, 1])),
+                           float(np.fmax.reduce(b[:, 2])), float(np.fmax.reduce(b[:, 3]))]
+
+
+def _geo_metadata(crs: str, wkb: np.ndarray) -> bytes:
+    types, bounds = _geo_summary(wkb)
     names = {"1": "LineString", "3": "Polygon", "5": "MultiLineString", "6": "MultiPolygon"}
-    bounds = list(shapely.total_bounds(geoms)) if geoms.size else []
     meta = {
         "version": "1.1.0",
         "primary_column": "geometry",
@@ -95,12 +115,13 @@ def _geo_metadata(crs: str, geoms: np.ndarray) -> bytes:
 
 def write_geoparquet(df: pl.DataFrame, path: Path, crs: str, extra: dict | None = None) -> None:
     table = df.to_arrow()
-    geoms = shapely.from_wkb(df["geometry"].to_numpy()) if df.height else np.zeros(0, object)
     md = dict(table.schema.metadata or {})
-    md[b"geo"] = _geo_metadata(crs, geoms)
+    md[b"geo"] = _geo_metadata(crs, df["geometry"].to_numpy() if df.height
+                               else np.zeros(0, object))
     if extra:
         md[b"bsdpipe"] = json.dumps(extra).encode()
-    parquet_meta.write_table(table.replace_schema_metadata(md), path, f"map/{Path(path).stem}")
+    parquet_meta.write_table(table.replace_schema_metadata(md), path, f"map/{Path(path).stem}",
+                             row_group_size=GEO_BLOCK)
 
 
 def read_geoparquet(path: Path) -> tuple[pl.DataFrame, dict, dict]:
@@ -155,3 +176,45 @@ def load_map(folder: str | Path) -> MapData:
         buildings=_check_columns(buildings, BUILDING_SCHEMA, f"{folder}/buildings.parquet"),
         info=meta.get("info", {}),
     )
+
+
+# ---------------------------------------------------------------------------------------
+# reading a block at a time (the graph stage's bounded-memory path)
+# ---------------------------------------------------------------------------------------
+
+MAP_TABLES = {"roads": ROAD_SCHEMA, "junctions": JUNCTION_SCHEMA, "buildings": BUILDING_SCHEMA}
+
+
+def map_meta(folder: str | Path) -> dict:
+    """``map.json`` of a map stage (crs, bbox, counts), its files checked first (as
+    :func:`load_map` does)."""
+    from bsdpipe.store import integrity
+
+    folder = Path(folder)
+    integrity.check_read(folder)
+    for name in (*(f"{t}.parquet" for t in MAP_TABLES), "map.json"):
+        if not (folder / name).exists():
+            raise SchemaError(f"{folder}: map stage incomplete ({name} missing); rebuild it "
+                              "with `bsdpipe graph --osm FILE --city NAME`.")
+    with open(folder / "map.json") as f:
+        return json.load(f)
+
+
+def iter_map_table(folder: str | Path, table: str, columns: list[str],
+                   batch_size: int = 65536):
+    """The ``columns`` of one map table (``roads``, ``junctions``, ``buildings``) as polars
+    frames of up to ``batch_size`` rows in file order, cast to the table's schema; page
+    checksums verified (``integrity.read_checks``)."""
+    from bsdpipe.store import integrity
+
+    path = Path(folder) / f"{table}.parquet"
+    schema = MAP_TABLES[table]
+    try:
+        pf = pq.ParquetFile(path, page_checksum_verification=integrity.read_checks())
+    except (OSError, pa.ArrowInvalid) as e:
+        raise SchemaError(f"{path}: not a readable Parquet file ({e}); rebuild the map stage.") from None
+    missing = [c for c in columns if c not in pf.schema_arrow.names]
+    if missing:
+        raise SchemaError(f"{path}: missing column(s) {missing}; rebuild the map stage.")
+    for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+        yield pl.from_arrow(batch.select(columns)).cast({c: schema[c] for c in columns})
