@@ -228,7 +228,7 @@ def test_a_frozen_backbone_trains_the_heads_only(clips):
 
     root, versions = clips
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=1, batch_size=8,
-                      finetune_blocks=0, hidden=16)
+                      finetune_blocks=0, hidden=16, junction_bands=())
     spec = spec_of(cfg)
     assert spec.start == 14 and spec.n_trainable == 0  # shares the two-block cache
     net = bb.load_backbone()

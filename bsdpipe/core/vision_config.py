@@ -294,9 +294,9 @@ class TrainConfig:
     layers: tuple[str, ...] = ()
     hidden: int = 256
     # effnet-lite0 only: band edges (m) of the auxiliary junction-distance head trained
-    # beside the F / B bits (the nearest junction by the F / B rule within each edge); ()
-    # trains none
-    junction_bands: tuple[float, ...] = ()
+    # beside the F / B bits (the nearest junction by the F / B rule within each edge,
+    # around the label's 30 m line); () trains none
+    junction_bands: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 35.0, 40.0, 45.0, 60.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(self.layers))
