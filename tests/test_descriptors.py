@@ -12,6 +12,7 @@ import shapely
 from shapely.affinity import rotate
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box
 
+from bsdpipe.benchmarks.descriptors import synthetic_city
 from bsdpipe.core.config import DescriptorConfig
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.stages.descriptors import (
@@ -22,7 +23,6 @@ from bsdpipe.stages.descriptors import (
     junc_bits,
     parse_bsd,
     reverse_bsd,
-    synthetic_city,
 )
 
 CFG = DescriptorConfig()

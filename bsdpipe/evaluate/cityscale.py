@@ -568,8 +568,13 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         if world is not None and len(temperatures) > 1:
             from bsdpipe.evaluate.estimated_routes import fit_temperature
 
-            fit = fit_temperature(ga, model, c, ass, layers, sim, tables, rs_tune,
-                                  temperatures, widen_temperatures, max_false_tune_pct, rule)
+            def run_at(t: float, c: str = c, hold: int = hold, bound: str = bound
+                       ) -> tuple[RunArrays, dict[str, Any]]:
+                tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t),
+                                rs_tune, c, layers)
+                return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
+
+            fit = fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
         temp = 1.0 if fit is None else fit["temperature"]
         ff = make_filter(ga, model, c, ass, layers, sim, tables, temp)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)

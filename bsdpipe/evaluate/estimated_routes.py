@@ -158,31 +158,24 @@ def calibrate_capped(true_bsd: np.ndarray, est_bsd: np.ndarray, source: str) -> 
     return ObservationModel(confs["junction"], confs["gap"], source=source, counts=counts)
 
 
-def fit_temperature(ga: Any, model: Any, config: str, ass: Any,
-                    layers: list[tuple[str, np.ndarray, int]], sim: Any,
-                    tables: dict[str, np.ndarray] | None, rs_tune: Any,
-                    temperatures: tuple[float, ...], widen: bool, max_false_pct: float,
-                    rule: str) -> dict[str, Any]:
-    """The emission temperature of ``config`` chosen on the tuning routes alone.
+def fit_temperature(run_at: Any, length: int, hold: int, temperatures: tuple[float, ...],
+                    widen: bool) -> dict[str, Any]:
+    """The emission temperature of one method chosen on the tuning routes alone.
 
     Images of nearby captures err together (the same street seen 10 m on), so an emission
     that multiplies per-capture likelihoods as if independent overstates the evidence; its
-    log-likelihood divided by T counts n correlated captures as n / T independent ones. Each
-    T of ``temperatures`` (widened by sqrt 2 while the best lies at an edge, with ``widen``)
-    runs the filter on the tuning routes, picks its threshold by the driver's rule, and is
+    log-likelihood divided by T counts n correlated captures as n / T independent ones.
+    ``run_at(T) -> (run, choice)`` runs the filter tempered at T on the tuning routes (routes
+    of ``length`` captures) and picks its threshold by the driver's rule (``choice``:
+    threshold, qualified; localised after ``hold`` captures at or above it). Each T of
+    ``temperatures`` (widened by sqrt 2 while the best lies at an edge, with ``widen``) is
     ranked by: the rule met (a qualifying threshold), then the mean share of each route spent
     correctly localised from its first fix on (the area under the within-n curve), then the
     lower T (ties go to the value listed first)."""
-    from bsdpipe.evaluate import cityscale as cs
     from bsdpipe.evaluate.robust_tuning import choose_temperature
 
-    hold, bound = cs.RULES[rule]
-    length = rs_tune.nodes.shape[1]
-
     def score(t: float) -> tuple[Any, dict[str, Any]]:
-        ff = cs.make_filter(ga, model, config, ass, layers, sim, tables, t)
-        tr = cs.run_config(ff, rs_tune, config, layers)
-        ch = cs.choose_threshold(tr, max_false_pct, hold, bound)
+        tr, ch = run_at(t)
         first, ok = tr.first(ch["threshold"], hold)
         area = float(np.mean(np.where(ok, (length - first + 1) / length, 0.0)))
         wrong = int(((first > 0) & ~ok).sum())
