@@ -144,6 +144,15 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     # the saved model reproduces the training run's test logits
     eyes = EyesClassifier(folder)
     assert eyes.spec.layers == ("tree", "open")
+    # the fused inference path decides as the training code's path, on the real crops
+    from bsdpipe.vision.eyes import capture_crops
+
+    x, _, _ = capture_crops(versions["lon-c"], "t", 64)
+    ref, got = (eyes.calibrated(z) for z in (eyes.logits_reference(x), eyes.logits(x)))
+    for k in ("bsd", "open"):
+        assert np.abs(ref[k] - got[k]).max() < 1e-3
+        assert np.array_equal(ref[k] >= 0.5, got[k] >= 0.5)
+    assert np.array_equal(ref["tree"].argmax(1), got["tree"].argmax(1))
     # classify through the CLI: the estimates carry the layer heads' columns
     rc = main(["classify", "--warehouse", str(root), "--city", "lon-c", "--model", "eyes",
                "--set", "t", "--json"])
@@ -164,7 +173,7 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     assert p.shape == (2, 4) and np.all((p > 0) & (p < 1))
     assert p[1, 1] == 0.5 and p[1, 3] == 0.5
     # one capture's numbers do not depend on the batch it came in
-    assert np.allclose(vc.probs_batch(crops[:1], np.ones((1, 4), bool)), p[:1])
+    assert np.array_equal(vc.probs_batch(crops[:1], np.ones((1, 4), bool)), p[:1])
 
 
 def test_cli_train_effnet_needs_a_validation_city(clips, capsys):

@@ -8,7 +8,10 @@
   end to end: read + decode + snap + 4 crops + encode + write, into a scratch warehouse.
 - inference: crops/s of the small net (48 px) and the AlexNet-style net (67 px), batch 256,
   1 and 2 torch threads, random weights (speed does not depend on them); captures/s of the
-  pretrained EfficientNet-Lite0 with multi-task heads at 128 px (four crops a capture).
+  pretrained EfficientNet-Lite0 with multi-task heads at 128 px (four crops a capture), the
+  training code's path beside the fused inference path, on random heads and pixels or on a
+  trained model (``--eyes-model``) and a set of real crops (``--eyes-set``: the two paths'
+  probabilities and decisions compared on every capture of it).
 """
 
 from __future__ import annotations
@@ -134,7 +137,7 @@ def bench_ingest(mapdata, graph, cfg, n: int, runs: int) -> dict[str, Any]:
     return out
 
 
-def bench_inference(n: int, runs: int) -> dict[str, Any]:
+def bench_inference(n: int, runs: int, eyes: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from bsdpipe.vision.classify import build_net, predict_proba
@@ -144,6 +147,7 @@ def bench_inference(n: int, runs: int) -> dict[str, Any]:
     from bsdpipe.core.vision_config import TrainConfig
 
     for arch in ("small", "alexnet"):
+        torch.set_num_threads(1)
         size = TrainConfig(arch=arch).size  # the input size the trained models use
         net = build_net(arch)
         net.eval()
@@ -158,40 +162,145 @@ def bench_inference(n: int, runs: int) -> dict[str, Any]:
                 secs.append(time.perf_counter() - t)
             out[f"{arch}_{size}px_crops_per_s_{threads}thread"] = _median_rate(n, secs)
         out[f"{arch}_params"] = int(sum(p.numel() for p in net.parameters()))
-    out.update(bench_eyes(max(n // 4, 8), runs))
+    torch.set_num_threads(1)
+    return {**out, **eyes}
+
+
+def _eyes_model(model: str | None, version: Any | None, size: int):
+    """(classifier, what) for the inference benchmark: a trained multi-task model of the
+    city, or the pretrained backbone with every head at random weights (speed does not
+    depend on them)."""
+    from bsdpipe.vision import backbone as bb
+    from bsdpipe.vision import fused
+    from bsdpipe.vision import multitask as mt
+
+    if model is not None:
+        from bsdpipe.vision.eyes import EyesClassifier
+        from bsdpipe.vision.models import find_model
+
+        folder, entry = find_model(version, model)
+        return EyesClassifier(folder, 1), f"model {entry['name']}"
+
+    class Random:
+        """The backbone with random heads, as a classifier with both paths."""
+
+        def __init__(self) -> None:
+            import torch
+
+            torch.manual_seed(0)
+            self.trunk = bb.load_backbone()
+            self.spec = mt.HeadSpec(layers=tuple(mt.CAPTURE_LAYERS) + mt.SIDE_LAYERS, start=14,
+                                    trainable=2)
+            self.heads = mt.build_heads(self.spec, self.trunk).eval()
+            self.size, self.workers = size, 1
+            self.fused = fused.build(self.trunk, self.heads, self.spec.start, size)
+
+        def logits(self, x):
+            return fused.run(self.fused, len(x), lambda i, j: x[i:j], self.size, self.workers)
+
+        def logits_reference(self, x):
+            acts = mt.trunk_activations(self.trunk, x.reshape(-1, *x.shape[2:]), self.spec.start)
+            return mt.predict_logits(self.heads, acts)
+
+    return Random(), "random heads over the pretrained backbone"
+
+
+def _agreement(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], temps: dict[str, float]
+               ) -> dict[str, Any]:
+    """Per head: max |difference| of the calibrated probabilities, and whether every decision
+    (bits at p >= 0.5, layer values at the arg max) is the same."""
+    from bsdpipe.vision import multitask as mt
+
+    out: dict[str, Any] = {}
+    for k in ref:
+        t = temps.get(k, 1.0)
+        multi = k in mt.CAPTURE_LAYERS
+        pr, pg = ((mt.softmax(z / t) if multi else mt.sigmoid(z / t)) for z in (ref[k], got[k]))
+        dr, dg = (p.argmax(1) if multi else p >= 0.5 for p in (pr, pg))
+        out[k] = {"max_abs_prob_diff": float(f"{float(np.abs(pr - pg).max()):.3g}"),
+                  "decisions": int(dr.size), "decisions_differing": int((dr != dg).sum())}
     return out
 
 
-def bench_eyes(captures: int, runs: int, size: int = 128) -> dict[str, Any]:
-    """Captures/s of the pretrained backbone with multi-task heads (four crops a capture,
-    every head: the BSD bits and nine layers; trunk + tail, the work of a trained model),
-    batches of 32 captures, 1 and 2 threads."""
+def bench_eyes(captures: int, runs: int, size: int = 128, model: str | None = None,
+               version: Any | None = None, crops_set: str | None = None) -> dict[str, Any]:
+    """Captures/s of the multi-task model (four crops a capture, every head), the training
+    code's path (trunk float16 activations in batches of 128 crops, then the heads; 1 and 2
+    torch threads) beside the fused inference path (:mod:`bsdpipe.vision.fused`; 1 and 2
+    worker threads of one torch thread), runs interleaved; wall-clock rate, CPU time per
+    capture (user + system, all threads) and system time per capture, and the load average.
+    With a set of real crops, the two paths' outputs are compared on all of its captures."""
+    import os
+    import resource
+
     import torch
 
-    from bsdpipe.vision import backbone as bb
-    from bsdpipe.vision import multitask as mt
+    from bsdpipe.vision.panorama import decode_crops, read_crops
 
-    net = bb.load_backbone()
-    spec = mt.HeadSpec(layers=tuple(mt.CAPTURE_LAYERS) + mt.SIDE_LAYERS, start=14, trainable=2)
-    heads = mt.build_heads(spec, net).eval()
-    x = np.random.default_rng(1).integers(0, 255, (captures * 4, size, size, 3), dtype=np.uint8)
+    clf, what = _eyes_model(model, version, size)
+    size = clf.size
+    out: dict[str, Any] = {"eyes_model": what, "eyes_input_px": size, "eyes_captures": captures}
+    if crops_set is not None:
+        from bsdpipe.vision.eyes import four_view_rows
 
-    def once() -> None:
-        for i in range(0, len(x), 128):
-            mt.predict_logits(heads, mt.trunk_activations(net, x[i:i + 128], spec.start))
+        tab = read_crops(version, crops_set)
+        _, rows, _ = four_view_rows(tab)
+        col = tab.column("image")
+        x_all = decode_crops([col[int(r)].as_py() for r in rows.ravel()], size)
+        x_all = x_all.reshape(-1, 4, size, size, 3)
+        out["eyes_crops"] = f"set {crops_set} ({len(x_all)} captures)"
+        x = x_all[:captures]
+    else:
+        x_all = None
+        x = np.random.default_rng(1).integers(0, 255, (captures, 4, size, size, 3),
+                                              dtype=np.uint8)
+        out["eyes_crops"] = "random pixels"
 
-    out: dict[str, Any] = {}
-    for threads in (1, 2):
+    def reference(threads: int):
         torch.set_num_threads(threads)
-        once()  # warm up
-        secs = []
-        for _ in range(runs):
+        try:
+            return clf.logits_reference(x)
+        finally:
+            torch.set_num_threads(1)
+
+    def fast(workers: int):
+        clf.workers = workers
+        return clf.logits(x)
+
+    paths = {"reference_1thread": lambda: reference(1), "reference_2threads": lambda: reference(2),
+             "fused_1thread": lambda: fast(1), "fused_2threads": lambda: fast(2)}
+    torch.set_num_threads(1)
+    stats: dict[str, dict[str, list[float]]] = {k: {"wall": [], "cpu": [], "sys": []}
+                                                for k in paths}
+    out["load_before"] = round(os.getloadavg()[0], 2)
+    for f in paths.values():
+        f()  # warm up
+    for _ in range(runs):
+        for k, f in paths.items():
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
             t = time.perf_counter()
-            once()
-            secs.append(time.perf_counter() - t)
-        out[f"effnet-lite0_{size}px_multitask_captures_per_s_{threads}thread"] = \
-            _median_rate(captures, secs)
-    out["effnet-lite0_params"] = int(sum(p.numel() for p in net.parameters()))
+            f()
+            stats[k]["wall"].append(time.perf_counter() - t)
+            r1 = resource.getrusage(resource.RUSAGE_SELF)
+            stats[k]["cpu"].append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+            stats[k]["sys"].append(r1.ru_stime - r0.ru_stime)
+    out["load_after"] = round(os.getloadavg()[0], 2)
+    for k, st in stats.items():
+        out[f"eyes_{size}px_{k}_captures_per_s"] = _median_rate(captures, st["wall"])
+        out[f"eyes_{size}px_{k}_cpu_ms_per_capture"] = \
+            round(1000 * statistics.median(st["cpu"]) / captures, 2)
+        out[f"eyes_{size}px_{k}_sys_ms_per_capture"] = \
+            round(1000 * statistics.median(st["sys"]) / captures, 2)
+    out["eyes_fused_speedup_2threads"] = round(statistics.median(stats["reference_2threads"]["wall"])
+                                               / statistics.median(stats["fused_2threads"]["wall"]), 2)
+    out["eyes_fused_cpu_ratio_1thread"] = round(statistics.median(stats["reference_1thread"]["cpu"])
+                                                / statistics.median(stats["fused_1thread"]["cpu"]), 2)
+    if x_all is not None:
+        x = x_all
+        clf.workers = 2
+        temps = getattr(clf, "temps", {})
+        out["eyes_agreement"] = _agreement(reference(1), clf.logits(x), temps)
+    out["effnet-lite0_params"] = int(sum(p.numel() for p in clf.trunk.parameters()))
     return out
 
 
@@ -220,7 +329,13 @@ def _run(args) -> dict[str, Any]:
         if "ingest" in parts:
             res["ingest"] = bench_ingest(md, g, cfg, args.n_ingest, args.runs)
     if "inference" in parts:
-        res["inference"] = bench_inference(args.crops, args.runs)
+        version = None
+        if args.eyes_model or args.eyes_set:
+            version = Warehouse(args.warehouse).current(args.city)
+        eyes = bench_eyes(max(args.crops // 4, 8), args.runs, model=args.eyes_model,
+                          version=version, crops_set=args.eyes_set)
+        res["inference"] = eyes if args.eyes_only else bench_inference(args.crops, args.runs,
+                                                                       eyes)
     return res
 
 
@@ -245,3 +360,9 @@ def register(sub) -> None:
     p.add_argument("--only", help="comma-separated subset of render,views,ingest,inference")
     p.add_argument("--crop-geometry", default="horizon", help="views: square | horizon")
     p.add_argument("--crop-size", type=int, default=227, help="views: crop size (px)")
+    p.add_argument("--eyes-model", help="inference: a multi-task model of --city (default: "
+                   "random heads over the pretrained backbone)")
+    p.add_argument("--eyes-set", help="inference: classify this panorama set's crops of "
+                   "--city (default random pixels) and compare the two paths on all of it")
+    p.add_argument("--eyes-only", action="store_true",
+                   help="inference: only the multi-task model (not the small nets)")

@@ -29,6 +29,7 @@ from bsdpipe.core.errors import InputError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import TrainConfig, to_dict
 from bsdpipe.vision import backbone as bb
+from bsdpipe.vision import fused
 from bsdpipe.vision import multitask as mt
 from bsdpipe.vision.panorama import decode_crops, panorama_dir, read_crops, stage_name
 
@@ -304,13 +305,18 @@ def _confusion_meta(rep: dict[str, Any]) -> dict[str, Any]:
 
 
 class EyesClassifier:
-    """A trained multi-task model, ready to classify captures: ``probs_batch`` gives the
-    calibrated P(bit) of each capture's four crops (FBLR), ``layers_batch`` the layer
-    heads' calibrated probabilities."""
+    """A trained multi-task model, ready to classify captures: ``logits`` gives every
+    head's logits of captures' crops, ``calibrated`` their calibrated probabilities,
+    ``probs_batch`` the calibrated P(bit) of each capture's four crops (FBLR).
+
+    Classification runs the model fused for inference (:mod:`bsdpipe.vision.fused`) on
+    ``threads`` worker threads, each running torch on one thread; ``logits_reference`` is
+    the training code's path (trunk activations, then the heads), kept as its reference."""
 
     def __init__(self, model_dir: str | Path, threads: int = 1):
         torch = _torch()
-        torch.set_num_threads(threads)
+        torch.set_num_threads(1)
+        self.workers = max(int(threads), 1)
         p = Path(model_dir) / MODEL_FILE
         if not p.is_file():
             raise InputError(f"model file {p} not found; train one with `bsdpipe train`.")
@@ -344,9 +350,32 @@ class EyesClassifier:
         self.crop = dict(meta.get("crop") or {"hfov_deg": 90.0, "vfov_deg": 0.0,
                                                "centre_el_deg": 0.0})
         self.dir = Path(model_dir)
+        self.fused = fused.build(net, self.heads, spec.start, self.size)
 
     def logits(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:
-        """Every head's logits of n captures' crops (n, 4, S, S, 3) uint8 RGB."""
+        """Every head's logits of n captures' crops (n, 4, S, S, 3) uint8 RGB (S the
+        model's input size); a capture's numbers do not depend on the others."""
+        x = np.asarray(crops_rgb)
+        if x.shape[1:] != (4, self.size, self.size, 3):
+            raise InputError(f"classify: captures of shape {x.shape[1:]}, the model takes "
+                             f"(4, {self.size}, {self.size}, 3) crops; resize them first.")
+        return fused.run(self.fused, len(x), lambda i, j: x[i:j], self.size, self.workers)
+
+    def logits_encoded(self, blobs: list[bytes]) -> dict[str, np.ndarray]:
+        """``logits`` of the captures whose encoded crops are ``blobs`` (4 per capture, FBLR
+        order), decoded in the worker threads."""
+        if len(blobs) % 4:
+            raise InputError(f"classify: {len(blobs)} crops are not whole captures of 4.")
+
+        def load(i: int, j: int) -> np.ndarray:
+            return decode_crops(blobs[4 * i:4 * j], self.size).reshape(j - i, 4, self.size,
+                                                                         self.size, 3)
+
+        return fused.run(self.fused, len(blobs) // 4, load, self.size, self.workers)
+
+    def logits_reference(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:
+        """``logits`` the training code's way: the trunk's float16 activations in batches
+        of 128 crops, then the heads (the reference of the fused path; slower)."""
         n = len(crops_rgb)
         flat = crops_rgb.reshape(n * 4, *crops_rgb.shape[2:])
         acts = mt.trunk_activations(self.trunk, flat, self.spec.start)
@@ -361,18 +390,17 @@ class EyesClassifier:
 
     def probs_batch(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
         """(n, 4) calibrated P(bit) in FBLR order of n captures' crops (n, 4, s, s, 3) BGR
-        of any size, with their (n, 4) seen flags (an unseen view: 0.5). Captures are
-        classified one at a time, so a capture's numbers never depend on the batch."""
+        of any size, with their (n, 4) seen flags (an unseen view: 0.5). A capture's
+        numbers never depend on the batch (``logits``)."""
         import cv2
 
-        n = len(crops_bgr)
-        p = np.full((n, 4), 0.5)
-        for i in range(n):
-            if not np.asarray(seen[i]).any():
-                continue
-            x = np.stack([cv2.resize(c, (self.size, self.size), interpolation=cv2.INTER_AREA)
-                          [..., ::-1] for c in crops_bgr[i]])[None]
-            p[i] = self.calibrated(self.logits(np.ascontiguousarray(x)))["bsd"][0]
+        seen = np.asarray(seen, bool)
+        p = np.full((len(crops_bgr), 4), 0.5)
+        idx = np.flatnonzero(seen.any(1))
+        if len(idx):
+            x = np.stack([[cv2.resize(c, (self.size, self.size), interpolation=cv2.INTER_AREA)
+                           [..., ::-1] for c in crops_bgr[i]] for i in idx])
+            p[idx] = self.calibrated(self.logits(x))["bsd"]
         return np.where(seen, p, 0.5)
 
     def probs(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -397,8 +425,7 @@ def classify_table(model: EyesClassifier, tab: Any, batch: int = 64
     for i in range(0, len(full), batch):
         part = full[i:i + batch]
         rows = np.concatenate([r for _, r in part])
-        x = decode_crops([col[int(r)].as_py() for r in rows], model.size)
-        z = model.logits(x.reshape(-1, 4, *x.shape[1:]))
+        z = model.logits_encoded([col[int(r)].as_py() for r in rows])
         cal = model.calibrated(z)
         probs[rows] = cal["bsd"].ravel()
         layers["pano_id"] += [str(k) for k, _ in part]

@@ -131,15 +131,22 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
                 m.eval()  # frozen batch-norm statistics
             return self
 
-        def pooled(self, h):
-            f = self.tail.tail(h, 0)
+        @staticmethod
+        def pool(f):
+            """The head convolution's map pooled to its mean and a 2 x 2 grid."""
             g = torch.nn.functional.adaptive_avg_pool2d(f, POOL_GRID).flatten(1)
             return torch.cat([f.mean((2, 3)), g], 1)
 
+        def pooled(self, h):
+            return self.pool(self.tail.tail(h, 0))
+
         def forward(self, h):
+            return self.from_pooled(self.pooled(h))
+
+        def from_pooled(self, pooled):
             """{head: logits}: ``bsd`` (n, 4) in FBLR order, side layers (n, 2) in LR order,
-            capture layers (n, values)."""
-            e = self.embed(self.pooled(h)).reshape(-1, 4, spec.hidden)
+            capture layers (n, values), from the (4n, 6400) pooled crop features."""
+            e = self.embed(pooled).reshape(-1, 4, spec.hidden)
             out = {"bsd": torch.cat([self.junc(e[:, :2])[..., 0], self.gap(e[:, 2:])[..., 0]], 1)}
             for n, lin in self.side.items():
                 out[n] = lin(e[:, 2:])[..., 0]
