@@ -286,7 +286,8 @@ def _estimate_routes_text(r: dict[str, Any]) -> str:
     return (f"{r['city']}: {r['captures']} captures of {r['routes']} test + {r['tuning_routes']} "
             f"tuning routes x {r['length']} rendered and classified -> {r['path']}\n"
             f"  {r['captures_per_s']} captures/s (render {s['render']} s, classify "
-            f"{s['classify']} s, scene {s['scene']} s)\n"
+            f"{s['classify']} s = {r.get('classify_captures_per_s')} captures/s, scene "
+            f"{s['scene']} s)\n"
             f"  bit accuracy (estimated from rendered images): {r['bit_accuracy']}\n"
             f"  next: {r['next']}\n  {r['credit']}")
 
@@ -302,7 +303,8 @@ def _classify(args) -> dict[str, Any]:
 def _classify_text(r: dict[str, Any]) -> str:
     warn = "".join(f"warning: {w['warning']}\n" for w in r.get("artifact_warnings") or [])
     return warn + (f"{r['city']}: {r['panoramas']} panoramas classified with {r['model']} -> "
-            f"{r['path']} ({r['nodes']} nodes, {r['crops_per_s']} crops/s)\n"
+            f"{r['path']} ({r['nodes']} nodes, {r['crops_per_s']} crops/s"
+            + (f", {r['captures_per_s']} captures/s" if r.get("captures_per_s") else "") + ")\n"
             f"  bit accuracy vs ground truth: {r['bit_accuracy']}\n"
             f"  next: bsdpipe evaluate --city {r['city']} --estimates {r['name']}")
 
@@ -433,7 +435,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model-dir", type=Path, help="a model folder anywhere (overrides --model-city)")
     p.add_argument("--set", help="panorama set (default: panoramas)")
     p.add_argument("--name", help="estimates name (default: the model name)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="classification threads (a "
+                   "multi-task model: worker threads of one torch thread each; default 1)")
 
     p = command(sub, "estimate-routes", _estimate_routes, "render and classify every capture of "
                 "the city-scale evaluation's test and tuning routes -> the city's route-estimates "
@@ -454,5 +457,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=int, help="panorama width in px (default the preset's)")
     p.add_argument("--name", help="artifact name (default from the model, preset and routes)")
     p.add_argument("--workers", type=int, default=2, help="render threads (default 2)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="classification threads (worker "
+                   "threads of one torch thread each; default 1)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help="render option")

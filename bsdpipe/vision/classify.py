@@ -549,4 +549,5 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
             "panoramas": direct.height, "nodes": est.height,
             "nodes_in_graph": nodes.height, "reversed": rev.height,
             "crops": n_crops, "crops_per_s": round(n_crops / secs, 1) if secs > 0 else None,
+            "captures_per_s": round(n_crops / 4 / secs, 1) if secs > 0 and layer_est else None,
             "bit_accuracy": acc, "crop_metrics": crop_metrics}

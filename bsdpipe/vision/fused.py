@@ -22,6 +22,12 @@ largest activation (16 x 96 x 64 x 64 float32 at 128 px, 25 MB) stays under glib
 afresh on every pass (at 128 crops a pass that system time exceeded the compute). Chunks
 go to ``workers`` threads, each running torch on one thread: on a 2-core machine shared
 with other work, two threads inside each operation spin and wait on each other.
+
+Two workers each hold a chunk's buffers, and glibc then trims and re-maps the heap between
+chunks (measured 1,400-3,000 minor page faults and 3.3 ms of system time a capture beside
+12-15 ms of user time, 2 workers, load 10): :func:`keep_heap` fixes the mmap threshold at
+32 MB and the trim threshold at 256 MB for the process (0-600 faults, 0.1-1.1 ms), unless
+the environment already sets glibc's malloc thresholds.
 """
 
 from __future__ import annotations
@@ -36,6 +42,35 @@ from bsdpipe.vision import backbone as bb
 
 #: captures (of 4 crops) per forward pass
 CHUNK_CAPTURES = 4
+#: glibc ``mallopt`` parameters and the values :func:`keep_heap` sets
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD = 32 << 20
+TRIM_THRESHOLD = 256 << 20
+_HEAP_KEPT: list[bool] = []
+
+
+def keep_heap() -> bool:
+    """Set glibc's mmap and trim thresholds for this process (once; not where the
+    environment sets ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or outside
+    glibc); whether they are set."""
+    import ctypes
+    import os
+    import sys
+
+    if _HEAP_KEPT:
+        return _HEAP_KEPT[0]
+    ok = False
+    env = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+    if sys.platform.startswith("linux") and not any(k in os.environ for k in env):
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):  # not glibc
+            mallopt = None
+        if mallopt is not None:
+            ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and \
+                bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+    _HEAP_KEPT.append(ok)
+    return ok
 
 
 def _torch():
@@ -135,6 +170,7 @@ def run(net: Any, n: int, load: Callable[[int, int], np.ndarray], size: int,
     (j - i, 4, S, S, 3) uint8 RGB (called in the worker threads: decoding runs in parallel
     too). Chunks of ``CHUNK_CAPTURES`` captures, the last one padded."""
     torch = _torch()
+    keep_heap()
     c = CHUNK_CAPTURES
     spans = [(i, min(i + c, n)) for i in range(0, n, c)]
 

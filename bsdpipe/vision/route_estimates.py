@@ -125,6 +125,7 @@ def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: in
             "seconds": {"scene": round(t_scene, 1), "render": round(t_render, 1),
                         "classify": round(t_class, 1), "total": round(secs, 1)},
             "captures_per_s": round(total / secs, 1) if secs > 0 else None,
+            "classify_captures_per_s": round(total / t_class, 1) if t_class > 0 else None,
             "credit": "map data (c) OpenStreetMap contributors, ODbL 1.0"}
     area = Artifacts.of(version)
     with area.write(KIND, name, version, {"model": str(model_dir)}, info) as tmp:
