@@ -16,7 +16,7 @@ network from a trained model:
 :func:`run` classifies captures in chunks of ``CHUNK_CAPTURES`` captures (16 crops),
 the last chunk padded with blank captures: every forward pass has the same shape, so a
 capture's numbers never depend on the others classified with it (oneDNN picks its
-convolution kernels by batch size; 4, 8 and 12 crops give other last bits than 16), and the
+convolution kernels by batch size: 4 and 12 crops gave other last bits than 16 and 32), and the
 largest activation (16 x 96 x 64 x 64 float32 at 128 px, 25 MB) stays under glibc's
 32 MB mmap threshold, so the buffers are reused instead of being mapped and page-faulted
 afresh on every pass (at 128 crops a pass that system time exceeded the compute). Chunks
@@ -26,14 +26,18 @@ with other work, two threads inside each operation spin and wait on each other.
 Two workers each hold a chunk's buffers, and glibc then trims and re-maps the heap between
 chunks (measured 1,400-3,000 minor page faults and 3.3 ms of system time a capture beside
 12-15 ms of user time, 2 workers, load 10): :func:`keep_heap` fixes the mmap threshold at
-32 MB and the trim threshold at 256 MB for the process (0-600 faults, 0.1-1.1 ms), unless
-the environment already sets glibc's malloc thresholds.
+32 MB and the trim threshold at 256 MB for the process, unless the environment already
+sets glibc's malloc thresholds, and the worker threads are kept for the process (one pool
+per worker count), so their malloc arenas are too. ``bsdpipe classify --threads 2`` on 1,500
+captures: 5.0 s of system time before, 1.6 s after (peak RSS 0.81 GB; a trim threshold of
+64 MB: 4.6 s, 0.76 GB; threads made per call: 2.8 s, 1.65 GB), at load 10-14.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -164,6 +168,11 @@ def build(backbone: Any, heads: Any, start: int, size: int) -> Any:
     return Fused().eval().to(memory_format=torch.channels_last)
 
 
+@lru_cache(maxsize=4)
+def _pool(workers: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="fused")
+
+
 def run(net: Any, n: int, load: Callable[[int, int], np.ndarray], size: int,
         workers: int = 1) -> dict[str, np.ndarray]:
     """Every head's logits of ``n`` captures; ``load(i, j)`` gives captures ``i .. j-1`` as
@@ -184,8 +193,7 @@ def run(net: Any, n: int, load: Callable[[int, int], np.ndarray], size: int,
         return {k: v[:j - i].numpy().copy() for k, v in out.items()}
 
     if workers > 1 and len(spans) > 1:
-        with ThreadPoolExecutor(max_workers=workers) as ex:
-            parts = list(ex.map(one, spans))
+        parts = list(_pool(workers).map(one, spans))
     else:
         parts = [one(s) for s in spans]
     if not parts:
