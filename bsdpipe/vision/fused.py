@@ -13,6 +13,11 @@ network from a trained model:
   training cache stored it, so the heads see the numbers they were trained on;
 - the heads are the trained model's own modules (:meth:`multitask.Heads.from_pooled`).
 
+Measured (``bsdpipe bench vision --only inference --eyes-model n-ft2 --eyes-set v-heldout``,
+128 px, every head, load 12-18): 16-17 ms of CPU a capture on one thread against 60-68 ms
+for the training code's path, and on all 1,500 captures of the set the calibrated
+probabilities within 5.3e-5 of it with every decision the same.
+
 :func:`run` classifies captures in chunks of ``CHUNK_CAPTURES`` captures (16 crops),
 the last chunk padded with blank captures: every forward pass has the same shape, so a
 capture's numbers never depend on the others classified with it (oneDNN picks its
