@@ -14,7 +14,7 @@ network from a trained model:
 - the heads are the trained model's own modules (:meth:`multitask.Heads.from_pooled`).
 
 Measured (``bsdpipe bench vision --only inference --eyes-model n-ft2 --eyes-set v-heldout``,
-128 px, every head, load 12-18): 16-17 ms of CPU a capture on one thread against 60-68 ms
+128 px, every head, load 7-15): 16-18 ms of CPU a capture on one thread against 49-68 ms
 for the training code's path, and on all 1,500 captures of the set the calibrated
 probabilities within 5.3e-5 of it with every decision the same.
 
