@@ -11,13 +11,14 @@ from extended_helpers import unique_on_routes
 from bsdpipe.core.config import ExtendedConfig
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.methods import EXTENDED_METHODS
-from bsdpipe.evaluate.extended import choose_threshold, with_threshold
+from bsdpipe.evaluate.extended import MARGINS, choose_threshold, with_margin, with_threshold
 from bsdpipe.localise.beyond.observation import ObservationModel, route_signs
 from bsdpipe.localise.beyond.runner import (
     ExtendedContext,
     route_distances,
     route_motion,
     run_routes,
+    streak_margin,
 )
 from bsdpipe.store.graph_io import load_graph_arrays
 
@@ -77,6 +78,33 @@ def test_threshold_choice_and_noise(setup):
     with pytest.raises(ConfigError, match="unknown"):
         run_routes("hmm+magic", ctx, nodes, lengths, est, signs, heads)
     assert set(EXTENDED_METHODS) >= {"ll+signed", "hmm"}
+
+
+def test_streak_margin_is_the_consistency_rule_at_every_margin(setup):
+    # hand-made: 3 good steps with margins 2, 5, 1, then a bad step, then good ones
+    good = np.array([1, 1, 1, 0, 1, 1, 1, 1, 1, 1], bool)
+    m = np.array([2, 5, 1, 9, 3, 4, 6, 2, 8, 7], float)
+    sm = streak_margin(good, m, 5)
+    assert np.isneginf(sm[:8]).all() and sm[8] == 2 and sm[9] == 2
+    # on real routes: the run at the configured margin is the tuned rule at that margin
+    ctx0, routes = setup
+    ctx = ExtendedContext(ctx0.ga, ObservationModel.symmetric(0.75), ExtendedConfig(),
+                          version=ctx0.version)
+    nodes = routes.nodes[:12, :LEN]
+    lengths = np.full(nodes.shape[0], LEN)
+    est = ObservationModel.symmetric(0.75).sample(ctx.ga.bsd[nodes], np.random.default_rng(3))
+    signs, heads = route_motion(ctx.ga, nodes, lengths, 5.0, 3)
+    run = run_routes("hmm+viterbi", ctx, nodes, lengths, est, signs, heads,
+                     show_progress=False)
+    same = with_margin(run, ExtendedConfig().viterbi_margin)
+    assert (same.localised == run.localised).all() and (same.first == run.first).all()
+    lo, hi = with_margin(run, 0.0), with_margin(run, 20.0)
+    assert (np.where(lo.first > 0, lo.first, 99) <= np.where(hi.first > 0, hi.first, 99)).all()
+    ch = choose_threshold(run, lengths, max_false_pct=100.0, grid=MARGINS, apply=with_margin)
+    assert ch["threshold"] in MARGINS
+    with pytest.raises(ConfigError, match="no Viterbi margins"):
+        with_margin(run_routes("hmm", ctx, nodes[:1], lengths[:1], est[:1], signs[:1],
+                               heads[:1], show_progress=False), 1.0)
 
 
 def test_offmap_captures_match_graph_on_locations(london_small, setup):

@@ -120,3 +120,59 @@ def test_bad_in_map_settings_are_one_error():
         InMapConfig(evidence_nats=0)
     with pytest.raises(ConfigError, match="min_track"):
         InMapConfig(min_track=0)
+    with pytest.raises(ConfigError, match="challenger_min"):
+        InMapConfig(challenger_min=-1)
+    with pytest.raises(ConfigError, match="prior_nats"):
+        InMapConfig(prior_nats=float("nan"))
+    assert InMapConfig(prior_nats=6.0).prior_in == pytest.approx(1 / (1 + np.exp(6.0)))
+    assert InMapConfig().prior_in == InMapConfig().hazard
+
+
+def test_two_thresholds_are_fitted_on_each_kind_apart():
+    from bsdpipe.evaluate.knowing import choose_rule
+
+    R, W = 100, 50
+    # this city's routes: mass 0.999 from capture 10 at the true place, P(in map) rising
+    # above 0.5 at capture 10 and 0.9 at capture 30 -> P >= 0.9 misses "within 40" on none,
+    # but fixes later; a foreign kind whose P reaches 0.6 (not 0.9) on 5 of 100 with mass 1
+    own = {"mass": np.where(np.arange(W) >= 10, 0.999, 0.1)[None].repeat(R, 0),
+           "p_in": np.where(np.arange(W) >= 30, 0.95, np.where(np.arange(W) >= 10, 0.6,
+                                                              0.001))[None].repeat(R, 0),
+           "correct": np.ones((R, W), bool)}
+    p = np.full((R, W), 0.001)
+    p[:5, 20:] = 0.6
+    foreign = {"mass": np.ones((R, W)), "p_in": p, "correct": np.zeros((R, W), bool)}
+    ch = choose_rule([("own", "in_map", own), ("other", "foreign", foreign)], 1.0)
+    # 5 of 100 foreign sequences exceed 1 %: P(in map) must pass 0.6, so the pair is
+    # (0.7 <= p <= 0.95); the objective ties within 40 and prefers within 20 -> none at 20,
+    # the highest pair among the ties
+    assert ch["qualified"] and 0.6 < ch["p_in_min"] <= 0.95
+    assert ch["per_kind"][1]["false_k"] == 0 and ch["per_kind"][0]["within40_k"] == R
+    # without the foreign kind the lower P(in map) threshold localises within 20
+    ch2 = choose_rule([("own", "in_map", own)], 1.0)
+    assert ch2["p_in_min"] <= 0.6 and ch2["per_kind"][0]["within20_k"] == R
+    # a bound that nothing meets: the highest pair, not qualified
+    bad = {**foreign, "p_in": np.ones((R, W))}
+    ch3 = choose_rule([("own", "in_map", own), ("other", "foreign", bad)], 1.0)
+    assert not ch3["qualified"]
+
+
+def test_a_challenger_started_before_a_jump_hands_over_at_the_jump(london_small):
+    """The track's fresh successor starts at the change point (the jump), not where the
+    challenger began: its first capture is at or after the jump."""
+    from bsdpipe.evaluate.knowing import _jumped
+    from bsdpipe.localise.beyond.inmap import InMapTracker
+
+    ga, ff = _setup(london_small)
+    rs = _jumped(_routes(ga, 10, 100, 12), 50, 12)
+    bg = Background(ff)
+    starts = []
+    for r in range(10):
+        obs = cs.observations(rs, r, [], ["heading", "odometry"])
+        tr = InMapTracker(ff, InMapConfig(evidence_nats=8.0, min_track=10, window=3), bg)
+        for i, o in enumerate(obs):
+            tr.push(o)
+            if i == 47 and tr.challenger is None:  # a challenger runs from before the jump
+                tr.challenger = [ff.initial(o), i, 0.0, 0.0, [o], []]
+        starts += [s for s in tr.restarts if s >= 45]
+    assert starts and all(s >= 50 for s in starts), starts

@@ -109,6 +109,7 @@ class Assumptions:
     odometry_floors: tuple[float, ...] = ()
     advances: tuple[str, ...] = ()  # "P0/P1/P2" triples
     evidence_nats: float = 12.0  # inmap: the in-map model's lambda (localise.beyond.inmap)
+    prior_nats: tuple[float, ...] = ()  # inmap: prior log-odds grid (-x) fitted on tuning
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,9 @@ USED: dict[str, set[str]] = {
                         "assumptions.heading_sigma_deg", "assumptions.compass_sigma_deg",
                         "assumptions.distance_sigma_m", "assumptions.prune_mass",
                         "assumptions.localise_radius_m", "assumptions.evidence_nats",
-                        "threshold.max_false_pct", "threshold.hold"},
+                        "assumptions.prior_nats",
+                        "threshold.max_false_pct", "threshold.hold", "threshold.bound",
+                        "threshold.z"},
 }
 
 
@@ -534,9 +537,11 @@ def _inmap(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]
                            tune_seed=exp.tuning_seed, n_tune=exp.routes.tuning_count,
                            sim=kw["sim"], ass=kw["ass"],
                            inmap=InMapConfig(evidence_nats=exp.assumptions.evidence_nats),
+                           prior_nats=tuple(exp.assumptions.prior_nats),
                            max_false_tune_pct=exp.threshold.max_false_pct,
                            hold=exp.threshold.hold, jump_at=exp.world.jump_at,
-                           show_progress=show_progress)
+                           show_progress=show_progress, bound=exp.threshold.bound,
+                           z=exp.threshold.z)
     run = exp.run or f"inmap-s{exp.routes.seed}-n{exp.routes.count}-{exp.digest()}"
     res["path"] = str(write(version, exp, run, res, knowing.markdown(res)))
     return res

@@ -112,7 +112,8 @@ class ExtendedRunner:
                         probs=setting.probs)
         tuned = self.tuned_threshold(method, routes, setting)
         if tuned is not None:
-            rr = with_threshold(rr, tuned["threshold"])
+            rr = (with_margin(rr, tuned["margin"]) if "margin" in tuned
+                  else with_threshold(rr, tuned["threshold"]))
             self.tuned[f"{setting.label}/{method}"] = tuned
         mr = method_run(rr, setting, criteria)
         # tracking: the method's own estimate at every step after its localisation step
@@ -127,10 +128,15 @@ class ExtendedRunner:
         """The threshold of ``method``'s posterior rule on tuning routes (``ExtendedConfig
         .tune_thresholds``): as many routes as the test routes (at least ``tune_routes``), of
         their width, drawn with seed + 1000, the setting's accuracy simulated on them with their own flips and motion
-        noise. None: fixed thresholds, the consistency rule, or an estimates table (its
-        estimates exist only at its nodes; its threshold stays the configured one)."""
-        if (not self.cfg.tune_thresholds or method_spec(method).get("rule") == "consistency"
-                or setting.source != "simulated"):
+        noise. The consistency rule on Viterbi paths (``hmm+viterbi``) gets its margin (nats
+        the best path must beat every path ending elsewhere by, on each of the streak's steps)
+        chosen the same way on ``MARGINS`` (``{"margin": ...}``). None: fixed thresholds, a
+        rule with neither, or an estimates table (its estimates exist only at its nodes; its
+        threshold stays the configured one)."""
+        if not self.cfg.tune_thresholds or setting.source != "simulated":
+            return None
+        consistency = method_spec(method).get("rule") == "consistency"
+        if consistency and method_spec(method).get("kind") != "hmm":
             return None
         seed = self.seed + 1000
         n = max(routes.n, self.cfg.tune_routes)
@@ -148,10 +154,17 @@ class ExtendedRunner:
         tune, est, signs, heads, dists = self._tune_inputs[key]
         tr = run_routes(method, self.context(setting), tune.nodes, tune.length, est, signs,
                         heads, dists=dists)
-        ch = choose_threshold(tr, tune.length, max_false_pct=self.cfg.tune_max_false_pct,
-                              bound="wilson" if self.cfg.tune_z > 0 else "point",
-                              z=self.cfg.tune_z)
-        return {"threshold": ch["threshold"], "met": ch["met"], "routes": tune.n,
+        rule = dict(max_false_pct=self.cfg.tune_max_false_pct,
+                    bound="wilson" if self.cfg.tune_z > 0 else "point", z=self.cfg.tune_z)
+        if consistency:
+            if "rule_score" not in tr.info:
+                return None
+            ch = choose_threshold(tr, tune.length, grid=MARGINS, apply=with_margin, **rule)
+            key = "margin"
+        else:
+            ch = choose_threshold(tr, tune.length, **rule)
+            key = "threshold"
+        return {key: ch["threshold"], "met": ch["met"], "routes": tune.n,
                 "seed": seed, "max_false_pct": self.cfg.tune_max_false_pct,
                 "z": self.cfg.tune_z}
 
@@ -180,19 +193,37 @@ def with_threshold(run: RoutesRun, threshold: float) -> RoutesRun:
                    info={**run.info, "threshold": threshold})
 
 
+def with_margin(run: RoutesRun, margin: float) -> RoutesRun:
+    """The same consistency-rule run (``hmm+viterbi``) under another Viterbi margin (nats):
+    localised where every step of the streak ending there beats each path ending elsewhere
+    by ``margin`` (``runner.streak_margin``, kept in ``run.info["rule_score"]``)."""
+    if "rule_score" not in run.info:
+        raise ConfigError(f"method {run.method}: its run has no Viterbi margins to threshold.")
+    loc_ok = (run.info["rule_score"] >= margin) & ~run.blocked & (run.node >= 0)
+    first, correct = first_correct(loc_ok, run.correct_loc)
+    return replace(run, localised=loc_ok, first=first, correct=correct,
+                   info={**run.info, "viterbi_margin": margin})
+
+
 THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995, 0.999)
+#: the Viterbi margins (nats) tried for the consistency rule (log 3, the fixed default, among
+#: them); 0: the consistency of the paths alone
+MARGINS = (0.0, 0.5, 1.0986, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0)
 
 
 def choose_threshold(run: RoutesRun, lengths: np.ndarray, max_false_pct: float = 1.0,
                      at: int = 20, grid: Sequence[float] = THRESHOLDS, bound: str = "point",
-                     z: float = 0.0) -> dict[str, Any]:
+                     z: float = 0.0, apply: Any = None) -> dict[str, Any]:
     """On a TUNING run (routes drawn with another seed): the threshold with the most routes
     correctly localised within ``at`` among those whose false count meets ``max_false_pct``
     exactly (``bsdpipe.core.thresholds``: the ``point`` rate, or its ``wilson`` upper bound at
-    ``z``); ties go to the higher (safer) threshold; the highest when none qualifies."""
+    ``z``); ties go to the higher (safer) threshold; the highest when none qualifies.
+    ``apply(run, t)``: the run at threshold t (default :func:`with_threshold`; the
+    consistency rule's margins: :func:`with_margin`)."""
+    apply = apply or with_threshold
     table, ok = [], []
     for t in grid:
-        first, correct = first_and_correct(with_threshold(run, t))
+        first, correct = first_and_correct(apply(run, t))
         m = routes_metrics(first, correct, run.top1_last5, lengths)
         k_false = int(np.sum((first > 0) & ~correct))
         table.append({"threshold": t, "within": m["within"][str(at)], "false": m["false"],
@@ -206,7 +237,8 @@ def choose_threshold(run: RoutesRun, lengths: np.ndarray, max_false_pct: float =
 
 def routes_run_metrics(run: RoutesRun, lengths: np.ndarray) -> dict[str, Any]:
     m = routes_metrics(run.first, run.correct, run.top1_last5, lengths)
-    m.update(method=run.method, seconds=round(run.seconds, 2), **run.info)
+    m.update(method=run.method, seconds=round(run.seconds, 2),
+             **{k: v for k, v in run.info.items() if k != "rule_score"})
     return m
 
 

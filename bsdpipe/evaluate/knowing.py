@@ -6,12 +6,17 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
 
 - test and tuning routes are drawn as for the city-scale evaluation (``longroutes``), and
   simulated there (``cityscale.simulate``: bits flipped at q, heading changes, odometry, compass);
-- **threshold**: chosen on tuning sequences with the in-map model on, by the city-scale rule
-  (``cityscale.choose_threshold``: exact counts, the lowest threshold whose false count meets
-  the bound) on each kind of tuning sequence apart, and the highest of those: this city's
-  tuning routes, each other city's tuning routes (drawn with the tuning seed) located in this
-  map, where every declared localisation is false, and with a jump the tuning routes jumped
-  the same way, where any fix at a wrong location (before or after the jump) is false; the in-map model's ``evidence_nats`` is fixed beforehand
+- **thresholds** (:func:`choose_rule`): a localisation is declared where the mass near the
+  best location reaches ``t`` and P(in this map) reaches ``p_in`` (two thresholds: the mass
+  says where, P(in map) whether the map holds the traveller at all). Both are fitted on
+  tuning sequences with the in-map model on: among the pairs of the grids
+  (``cityscale.THRESHOLDS`` x ``P_IN_GRID``) whose false count meets the bound on EACH kind of
+  tuning sequence apart (exact counts) - this city's tuning routes (the first fix wrong), each
+  other city's tuning routes (drawn with the tuning seed) located in this map, where every
+  declared localisation is false, and with a jump this city's tuning routes jumped the same
+  way, where any fix at a wrong location (before or after the jump) is false - the pair that
+  localises most of this city's tuning routes correctly within 40 captures (then within 20;
+  ties to the higher pair). The in-map model's ``evidence_nats`` is fixed beforehand
   (``InMapConfig``; not tuned on any reported sequence);
 - **in map**: this city's test routes, with the in-map model and without it (the filter as the
   city-scale evaluation runs it) at that threshold: % within L, false;
@@ -26,6 +31,8 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from typing import Any
 
@@ -39,12 +46,16 @@ from bsdpipe.localise.beyond.observation import ObservationModel
 from bsdpipe.stages.layers import load_layers
 from bsdpipe.store.graph_io import load_graph_arrays
 
+#: the P(in map) thresholds tried beside the mass thresholds (``choose_rule``; 0: none)
+P_IN_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99, 0.999)
+
 
 def _run(im: InMapFilter | None, ff: Any, rs: cs.RouteSet, use: list, motion: list[str],
-         truth_loc: np.ndarray | None, thr: float = 1.0) -> dict[str, np.ndarray]:
-    """(R, W) confidence, correct, state over a route set (``im`` None: the plain filter)."""
+         truth_loc: np.ndarray | None) -> dict[str, np.ndarray]:
+    """(R, W) mass near the best location, P(in map), best location, correct over a route set
+    (``im`` None: the plain filter, P(in map) = 1)."""
     R, W = rs.nodes.shape
-    conf = np.zeros((R, W))
+    mass, p_in = np.zeros((R, W)), np.ones((R, W))
     loc = np.full((R, W), -1, np.int64)
     state = np.zeros((R, W), np.int8)
     for r in range(R):
@@ -55,12 +66,91 @@ def _run(im: InMapFilter | None, ff: Any, rs: cs.RouteSet, use: list, motion: li
                 if i:
                     nb_, lz = ff.step(b, obs[i])
                     b = nb_ if np.isfinite(lz) else ff.initial(obs[i])
-                _, loc[r, i], conf[r, i] = ff.best(b)
+                _, loc[r, i], mass[r, i] = ff.best(b)
         else:
-            run = im.run(obs, threshold=thr)
-            conf[r], loc[r], state[r] = run.confidence, run.location, run.state
+            run = im.run(obs)
+            mass[r], p_in[r], loc[r] = run.mass, run.p_in, run.location
+            lost = run.state == NOT_IN_MAP
+            state[r] = np.where(lost, NOT_IN_MAP, 0)
     correct = (loc == truth_loc) if truth_loc is not None else np.zeros((R, W), bool)
-    return {"conf": conf, "loc": loc, "correct": correct, "state": state}
+    return {"mass": mass, "p_in": p_in, "loc": loc, "correct": correct, "state": state}
+
+
+def rule_confidence(d: dict[str, np.ndarray], p_in_min: float) -> np.ndarray:
+    """(R, W) the mass where P(in map) reaches ``p_in_min``, else 0: the two-threshold rule
+    (mass >= t and P(in map) >= p_in_min) as one confidence thresholded at t."""
+    return np.where(d["p_in"] >= p_in_min, d["mass"], 0.0)
+
+
+def _with_conf(d: dict[str, np.ndarray], p_in_min: float) -> dict[str, np.ndarray]:
+    return {**d, "conf": rule_confidence(d, p_in_min)}
+
+
+def _held(hit: np.ndarray, hold: int) -> np.ndarray:
+    out = hit.copy()
+    for h in range(1, max(1, int(hold))):
+        out[:, h:] &= hit[:, :-h]
+        out[:, :h] = False
+    return out
+
+
+def _false_and_within(kind: str, d: dict[str, np.ndarray], conf: np.ndarray, t: float,
+                      hold: int) -> tuple[int, int, int]:
+    """(false count, correct within 40, correct within 20) of one kind of tuning sequence at
+    threshold ``t`` on ``conf``: this city's routes (the first fix wrong), another city's
+    (any fix), or this city's with a jump (any fix at a wrong location)."""
+    hit = _held(conf >= t, hold)
+    if kind == "foreign":
+        return int(hit.any(1).sum()), 0, 0
+    if kind == "jump":
+        return int(_wrong_fixes({**d, "conf": conf}, t, hold).sum()), 0, 0
+    first = np.where(hit.any(1), hit.argmax(1), -1)
+    ok = (first >= 0) & d["correct"][np.arange(first.size), np.clip(first, 0, None)]
+    return (int(((first >= 0) & ~ok).sum()), int((ok & (first < 40)).sum()),
+            int((ok & (first < 20)).sum()))
+
+
+def choose_rule(kinds: list[tuple[str, str, dict[str, np.ndarray]]], max_false_pct: float,
+                hold: int = 1, bound: str = "point", z: float = 0.0) -> dict[str, Any]:
+    """The two thresholds (mass ``t`` of ``cs.THRESHOLDS``, P(in map) ``p_in`` of
+    ``P_IN_GRID``) fitted on tuning sequences: among the pairs whose false count meets
+    ``max_false_pct`` on EACH kind apart (exact counts, ``core.thresholds.qualifies``: on
+    other cities' sequences with ``bound`` and ``z`` (the point rate or its one-sided Wilson
+    upper bound: a wrong map's answer is judged by its upper bound), on this city's own and
+    jumped sequences the point rate; a rare
+    kind is not diluted by the others), the one that localises most of this city's tuning
+    routes correctly within 40 captures (then within 20; ties go to the higher, safer pair).
+    ``kinds``: (name, "in_map" | "foreign" | "jump", run arrays); the first "in_map" kind is
+    the objective's. When no pair qualifies, the highest pair with ``qualified`` False."""
+    from bsdpipe.core import thresholds
+
+    best: tuple | None = None
+    n_ok = 0
+    for p in P_IN_GRID:
+        confs = [rule_confidence(d, p) for _, _, d in kinds]
+        for t in cs.THRESHOLDS:
+            rows = [_false_and_within(k, d, c, t, hold) for (_, k, d), c in zip(kinds, confs)]
+            if not all(thresholds.qualifies(f, d["mass"].shape[0], max_false_pct,
+                                            *((bound, z) if k == "foreign" else ("point", 0.0)))
+                       for (f, _, _), (_, k, d) in zip(rows, kinds)):
+                continue
+            n_ok += 1
+            obj = next(((w40, w20) for (_, w40, w20), (_, k, _) in zip(rows, kinds)
+                        if k == "in_map"), (0, 0))
+            key = (obj, p, t)
+            if best is None or key >= best[0]:
+                best = (key, p, t, rows)
+    if best is None:
+        p, t = P_IN_GRID[-1], cs.THRESHOLDS[-1]
+        rows = [_false_and_within(k, d, rule_confidence(d, p), t, hold) for _, k, d in kinds]
+        qualified = False
+    else:
+        _, p, t, rows = best
+        qualified = True
+    return {"threshold": t, "p_in_min": p, "qualified": qualified, "qualifying_pairs": n_ok,
+            "per_kind": [{"kind": name, "false_k": f, "n": int(d["mass"].shape[0]),
+                          **({"within40_k": w40, "within20_k": w20} if k == "in_map" else {})}
+                         for (name, k, d), (f, w40, w20) in zip(kinds, rows)]}
 
 
 def _arrays(name: str, d: dict[str, np.ndarray]) -> cs.RunArrays:
@@ -75,8 +165,10 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
              n_tune: int = 300, sim: cs.Simulation | None = None,
              ass: cs.Assumptions | None = None, inmap: InMapConfig | None = None,
              max_false_tune_pct: float = 1.0, hold: int = 1, jump_at: int = 0,
-             show_progress: bool = True) -> dict[str, Any]:
-    """See the module docstring; ``others``: published versions of the other cities."""
+             show_progress: bool = True, bound: str = "point", z: float = 0.0,
+             prior_nats: tuple[float, ...] = ()) -> dict[str, Any]:
+    """See the module docstring; ``others``: published versions of the other cities;
+    ``prior_nats``: the prior log-odds grid fitted beside the thresholds (() : the model's)."""
     if jump_at and not 1 <= jump_at < length:
         raise ConfigError(f"jump_at must be a capture index in 1..{length - 1}, got {jump_at}.")
     sim, ass, inmap = sim or cs.Simulation(), ass or cs.Assumptions(), inmap or InMapConfig()
@@ -88,43 +180,50 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
     use = [x for x in layers if x[0] in spec["layers"]]
     model = ObservationModel.symmetric(sim.bsd_q[0], sim.bsd_q[1])
     ff = cs.make_filter(ga, model, config, ass, layers, sim)
-    im = InMapFilter(ff, inmap, Background(ff))
+    bg = Background(ff)
     test, tinfo = draw_long_routes(ga, n_routes, length, seed)
     tune, uinfo = draw_long_routes(ga, n_tune, length, tune_seed)
     rs_test = cs.simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = cs.simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
     loc_of = ga.node_location
-    tr = _run(im, ff, rs_tune, use, spec["motion"], loc_of[rs_tune.nodes])
-    # other cities' tuning sequences in this map: every declared localisation is false
-    off_tune = []
     other = [(ov, og, [x for x in load_layers(ov, og, spec["layers"]) if x[0] in spec["layers"]])
              for ov, og in ((ov, load_graph_arrays(ov)) for ov in others)]  # loaded once
-    for _ov, og, ol in other:
+    foreign_tune = []
+    for ov, og, ol in other:
         oroutes, oinfo = draw_long_routes(og, n_tune, length, tune_seed)
-        ors = cs.simulate(og, oroutes.nodes, sim, tune_seed, ol, oinfo)
-        off_tune.append(_run(im, ff, ors, ol, spec["motion"], None))
-    # the bound holds on each kind of tuning sequence apart (a rare kind is not diluted by
-    # the others): the lowest threshold that every kind's rule accepts
-    kinds = [tr, *off_tune]
-    chs = [cs.choose_threshold(_arrays(config, d), max_false_tune_pct, hold, "point")
-           for d in kinds]
-    if jump_at:  # and this city's tuning routes with the jump: any wrong fix counts
-        jr = _jumped(rs_tune, jump_at, tune_seed)
-        chs.append(_lowest_without_wrong_fixes(
-            _run(im, ff, jr, use, spec["motion"], loc_of[jr.nodes]), max_false_tune_pct))
-    ch = max(chs, key=lambda c: c["threshold"])
-    ch = {**ch, "per_kind": [{"threshold": c["threshold"], "qualified": c["qualified"]}
-                             for c in chs]}
-    thr = ch["threshold"]
+        foreign_tune.append((_name(ov), ol, cs.simulate(og, oroutes.nodes, sim, tune_seed, ol,
+                                                        oinfo)))
+    jr = _jumped(rs_tune, jump_at, tune_seed) if jump_at else None
+    fits = []
+    for prior in prior_nats or (inmap.prior_nats,):
+        cfg = dataclasses.replace(inmap, prior_nats=prior)
+        im = InMapFilter(ff, cfg, bg)
+        kinds: list[tuple[str, str, dict[str, np.ndarray]]] = [
+            ("this city", "in_map", _run(im, ff, rs_tune, use, spec["motion"],
+                                         loc_of[rs_tune.nodes]))]
+        # other cities' tuning sequences in this map: every declared localisation is false
+        for name, ol, ors in foreign_tune:
+            kinds.append((name, "foreign", _run(im, ff, ors, ol, spec["motion"], None)))
+        if jr is not None:  # this city's tuning routes with the jump: any wrong fix counts
+            kinds.append(("this city, jumped", "jump",
+                          _run(im, ff, jr, use, spec["motion"], loc_of[jr.nodes])))
+        fits.append((im, {**choose_rule(kinds, max_false_tune_pct, hold, bound, z),
+                          "prior_nats": cfg.prior_nats, "bound": bound, "z": z}))
+    im, ch = max(fits, key=lambda f: _fit_key(f[1]))
+    if len(fits) > 1:
+        ch = {**ch, "per_prior": [{k: f[k] for k in ("prior_nats", "threshold", "p_in_min",
+                                                      "qualified")} | _objective(f)
+                                  for _, f in fits]}
+    thr, pmin = ch["threshold"], ch["p_in_min"]
     out: dict[str, Any] = {"city": version.manifest().get("city"), "version": version.name,
                            "config": config, "routes": n_routes, "length": length,
                            "seed": seed, "tune_seed": tune_seed, "tuning": ch,
                            "evidence_nats": inmap.evidence_nats, "q": list(sim.bsd_q)}
-    with_m = _run(im, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes], thr)
-    plain = _run(None, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes])
-    tp = cs.choose_threshold(_arrays(config, _run(None, ff, rs_tune, use, spec["motion"],
-                                                  loc_of[rs_tune.nodes])),
-                             max_false_tune_pct, hold, "point")
+    with_m = _with_conf(_run(im, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes]), pmin)
+    plain = _with_conf(_run(None, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes]), 0.0)
+    tp = cs.choose_threshold(_arrays(config, _with_conf(_run(
+        None, ff, rs_tune, use, spec["motion"], loc_of[rs_tune.nodes]), 0.0)),
+        max_false_tune_pct, hold, "point")
     out["in_map"] = {"with_model": cs.summarise(_arrays(config, with_m), thr, hold=hold),
                      "without_model": cs.summarise(_arrays(config, plain), tp["threshold"],
                                                    hold=hold),
@@ -133,47 +232,52 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
         out["in_map"]["with_model"].pop(k, None)
         out["in_map"]["without_model"].pop(k, None)
     wrong: dict[str, Any] = {}
-    for ov, og, ol in other:
+    for ov, og, ol in other:  # the test routes of the other cities
         oroutes, oinfo = draw_long_routes(og, n_routes, length, seed)
         ors = cs.simulate(og, oroutes.nodes, sim, seed, ol, oinfo)
-        d = _run(im, ff, ors, ol, spec["motion"], None, thr)
-        dp = _run(None, ff, ors, ol, spec["motion"], None)
-        name = ov.manifest().get("city") or ov.path.parent.name
-        wrong[name] = {"declared": cs.pct_ci((d["conf"] >= thr).any(1)),
-                       "declared_without_model": cs.pct_ci((dp["conf"] >= tp["threshold"])
-                                                           .any(1)),
-                       "not_in_map_at_end": cs.pct_ci(d["state"][:, -1] == NOT_IN_MAP)}
+        d = _with_conf(_run(im, ff, ors, ol, spec["motion"], None), pmin)
+        dp = _with_conf(_run(None, ff, ors, ol, spec["motion"], None), 0.0)
+        wrong[_name(ov)] = {
+            "declared": cs.pct_ci(_held(d["conf"] >= thr, hold).any(1)),
+            "declared_without_model": cs.pct_ci(_held(dp["conf"] >= tp["threshold"], hold)
+                                                .any(1)),
+            "not_in_map_at_end": cs.pct_ci(d["state"][:, -1] == NOT_IN_MAP)}
     if wrong:
         pooled = np.concatenate([np.repeat([True, False], [w["declared"]["k"],
                                                            w["declared"]["n"] - w["declared"]["k"]])
                                  for w in wrong.values()])
         out["wrong_map"] = {"cities": wrong, "pooled_declared": cs.pct_ci(pooled)}
     if jump_at:
-        out["jump"] = _jump(im, ga, rs_test, use, spec["motion"], thr, jump_at, seed)
+        out["jump"] = _jump(im, ga, rs_test, use, spec["motion"], thr, pmin, jump_at, seed, hold)
     out["seconds"] = round(time.perf_counter() - t0, 1)
     out["threshold"] = thr
+    out["p_in_min"] = pmin
     return out
 
 
-def _wrong_fixes(d: dict[str, np.ndarray], thr: float) -> np.ndarray:
+def _objective(fit: dict[str, Any]) -> dict[str, int]:
+    k = next(x for x in fit["per_kind"] if "within40_k" in x)
+    return {"within40_k": k["within40_k"], "within20_k": k["within20_k"]}
+
+
+def _fit_key(fit: dict[str, Any]) -> tuple:
+    """A qualified fit first, then most of this city's tuning routes correct within 40 (then
+    20), then the larger prior_nats (the more sceptical prior)."""
+    o = _objective(fit)
+    prior = fit["prior_nats"] if fit["prior_nats"] is not None else math.inf
+    return (fit["qualified"], o["within40_k"], o["within20_k"], prior)
+
+
+def _name(version: Any) -> str:
+    return version.manifest().get("city") or version.path.parent.name
+
+
+def _wrong_fixes(d: dict[str, np.ndarray], thr: float, hold: int = 1) -> np.ndarray:
     """(R,) whether a fix (a capture at or above ``thr`` after one below it, or the first) was
     at a wrong location anywhere in the sequence."""
-    hit = d["conf"] >= thr
+    hit = _held(d["conf"] >= thr, hold)
     new = hit & ~np.concatenate([np.zeros((hit.shape[0], 1), bool), hit[:, :-1]], axis=1)
     return (new & ~d["correct"]).any(1)
-
-
-def _lowest_without_wrong_fixes(d: dict[str, np.ndarray], max_false_pct: float
-                                ) -> dict[str, Any]:
-    """The lowest threshold of the city-scale grid whose count of sequences with a wrong fix
-    meets the bound (exact counts)."""
-    from bsdpipe.core import thresholds
-
-    n = d["conf"].shape[0]
-    for t in cs.THRESHOLDS:
-        if thresholds.qualifies(int(_wrong_fixes(d, t).sum()), n, max_false_pct):
-            return {"threshold": t, "qualified": True}
-    return {"threshold": cs.THRESHOLDS[-1], "qualified": False}
 
 
 def _jumped(rs: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
@@ -198,18 +302,18 @@ def _jumped(rs: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
 
 
 def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str],
-          thr: float, at: int, seed: int) -> dict[str, Any]:
+          thr: float, p_in_min: float, at: int, seed: int, hold: int = 1) -> dict[str, Any]:
     """The test routes with a jump at ``at`` (:func:`_jumped`)."""
     j = _jumped(rs, at, seed)
     R, W = j.nodes.shape
-    d = _run(im, im.ff, j, use, motion, ga.node_location[j.nodes], thr)
-    hit = d["conf"] >= thr
+    d = _with_conf(_run(im, im.ff, j, use, motion, ga.node_location[j.nodes]), p_in_min)
+    hit = _held(d["conf"] >= thr, hold)
     after = hit[:, at:at + 40] & d["correct"][:, at:at + 40]
     # a false localisation: a fix at a wrong location; the old fix held on after the jump is
     # counted apart
-    bad = _wrong_fixes(d, thr)
-    detect = np.array([np.argmax(d["state"][r, at:] != 1) if (d["state"][r, at:] != 1).any()
-                       else W - at for r in range(R)])
+    bad = _wrong_fixes(d, thr, hold)
+    detect = np.array([np.argmax(~hit[r, at:]) if (~hit[r, at:]).any() else W - at
+                       for r in range(R)])
     return {"at": at, "relocalised_within_40": cs.pct_ci(after.any(1)),
             "false": cs.pct_ci(bad),
             "held_old_fix": cs.pct_ci((hit[:, at] & ~d["correct"][:, at])),
@@ -226,8 +330,9 @@ def markdown(r: dict[str, Any]) -> str:
     w, wo = r["in_map"]["with_model"], r["in_map"]["without_model"]
     lines = [f"# Knowing when it knows: {r['city']} {r['version']}, `{r['config']}`", "",
              f"{r['routes']} routes x {r['length']} captures (seed {r['seed']}), q = {r['q']}, "
-             f"in-map evidence {r['evidence_nats']} nats; threshold {r['threshold']} chosen on "
-             f"the tuning routes (seed {r['tune_seed']}) with the model on.", "",
+             f"in-map evidence {r['evidence_nats']} nats; declared where the mass near the best "
+             f"location reaches {r['threshold']} and P(in this map) reaches {r['p_in_min']}, "
+             f"both chosen on the tuning routes (seed {r['tune_seed']}) with the model on.", "",
              "| in this city's map | within 40 | within 100 | false |", "|---|---|---|---|"]
     for name, m in (("with the in-map model", w), ("without it (today's filter)", wo)):
         lines.append(f"| {name} | {_cell(m['within']['40'])} | "

@@ -111,10 +111,14 @@ def summarise_result(res: EvalResult, index: GraphArrays) -> dict[str, Any]:
                 f"{run.setting.label}/{run.method}")
             if tuned is not None:
                 m["threshold"] = tuned
-                m["rule"] = (m["rule"].rsplit(">=", 1)[0] + f">= {tuned['threshold']:g} "
-                             f"(chosen on {tuned['routes']} tuning routes, seed "
-                             f"{tuned['seed']}: <= {tuned['max_false_pct']:g} % false, Wilson "
-                             f"z = {tuned.get('z', 0):g})")
+                how = (f"(chosen on {tuned['routes']} tuning routes, seed {tuned['seed']}: <= "
+                       f"{tuned['max_false_pct']:g} % false, Wilson z = {tuned.get('z', 0):g})")
+                if "margin" in tuned:
+                    m["rule"] = (m["rule"].rsplit(" by ", 1)[0] + f" by {tuned['margin']:g} "
+                                 f"nats {how}")
+                else:
+                    m["rule"] = (m["rule"].rsplit(">=", 1)[0] + f">= {tuned['threshold']:g} "
+                                 f"{how}")
         items.append(m)
     out = {"criterion": res.primary.name, "criteria": [c.name for c in res.criteria],
            "routes": res.routes.n, "route_len": res.routes.width,

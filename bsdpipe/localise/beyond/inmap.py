@@ -25,11 +25,12 @@ long-past captures is forgotten at that rate and the log-odds stay within about
 
     P- = P (1 - h) + (1 - P) h,    P = P- z / (P- z + (1 - P-) z_bg),
 
-starting from P = h (nothing known: the traveller must show the map holds them).
+starting from P = h (nothing known: the traveller must show the map holds them), or from a
+prior of its own (``InMapConfig.prior_nats``).
 
 The first capture carries no evidence (under a uniform prior its map likelihood is the
-background's). When P falls below ``restart_below`` from above, the observations have stopped
-fitting the track: the filter restarts from the prior at that capture (a fresh track; at most
+background's). When P falls below ``restart_below`` after holding above it for ``min_track``
+captures, the observations have stopped fitting the track: the filter restarts from the prior at that capture (a fresh track; at most
 once per ``min_track`` captures, so that a fresh track gets the time to localise), and P
 climbs again as the fresh track localises (re-localisation), or stays low (not in this map).
 
@@ -38,11 +39,20 @@ as well as the background does, and it would re-localise near its old place. So 
 high and the last ``window`` captures' evidence is negative, a **challenger** track starts
 afresh and runs beside the track; when its evidence since it started beats the track's over
 the same captures by ``switch_nats``, it replaces the track (a jump at the challenger's start);
-when the track beats it by as much, or after ``challenger_captures`` captures, it is dropped.
+when the track beats it by as much (once the challenger has run ``challenger_min`` captures:
+a fresh track needs captures to localise, and until it has, a wrong track that happens to
+explain the captures after a jump beats it), or after ``challenger_captures`` captures, it is
+dropped.
 While a challenger runs the track's fix is in doubt and not declared (confidence 0).
 
-A localisation is declared on ``confidence x P(in map)`` (0 while the track is in doubt) (the mass near the best location and
-the probability that the map holds the traveller at all), thresholded as any confidence.
+A localisation is declared on two numbers, each with its own threshold: the mass near the
+best location (0 while the track is in doubt) and the probability that the map holds the
+traveller at all (``InMapFilter.run(threshold=, p_in_min=)``; ``bsdpipe.evaluate.knowing``
+fits both on tuning sequences), or on their product (``confidence``) with one threshold.
+
+When a challenger replaces the track, the fresh track starts at the change point of the
+evidence (``InMapTracker._from_change_point``), not where the challenger started: a challenger
+that began before the jump would carry captures of the old place into its fix.
 """
 
 from __future__ import annotations
@@ -61,6 +71,9 @@ from bsdpipe.localise.beyond.hmm import Observation
 
 #: the states of a capture reported by :meth:`InMapFilter.run`
 SEARCHING, LOCALISED, NOT_IN_MAP, RELOCALISING = 0, 1, 2, 3
+#: the change point's likelihood interval (nats; chi-square(1) 95 % / 2): a fresh track after a
+#: jump starts at its late end (InMapTracker._from_change_point)
+CHANGE_POINT_NATS = 1.92
 STATE_NAMES = ("searching", "localised", "not in this map", "re-localising")
 
 
@@ -70,23 +83,35 @@ class InMapConfig:
     both ``-lambda`` (prior_in = hazard = 1 / (1 + e^lambda)), so the log-odds stay within
     [-lambda, lambda] + one capture's evidence: a track must gather about lambda nats more
     than the background before P(in map) passes 0.5, and a lost track is dropped after about
-    lambda nats against it."""
+    lambda nats against it. ``prior_nats`` (None: lambda) sets the prior log-odds apart
+    (``-prior_nats``): a smaller one lets a sequence of the map show it sooner from a standing
+    start, while the hazard still bounds how far a foreign sequence's log-odds sink (and so
+    how much evidence it must gather to rise again)."""
 
     evidence_nats: float = 12.0
+    prior_nats: float | None = None
     restart_below: float = 0.5  # a downward crossing of P restarts the track ...
     min_track: int = 20  # ... once the track has run this many captures
     lost_below: float = 0.01  # "not in this map" once P is below this (InMapTracker.lost)
     window: int = 5  # a challenger starts when the last captures' evidence is negative ...
     switch_nats: float = 4.0  # ... and replaces the track once it explains them this much better
     challenger_captures: int = 60  # ... or is dropped after this many captures
+    challenger_min: int = 20  # the track beats a challenger only once it has run this many
 
     def __post_init__(self) -> None:
         if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
             raise ConfigError(f"in-map model: evidence_nats must be in (0, 700), got "
                               f"{self.evidence_nats!r}.")
+        if self.prior_nats is not None and not (isinstance(self.prior_nats, (int, float))
+                                                and -700 < self.prior_nats < 700):
+            raise ConfigError(f"in-map model: prior_nats must be None or in (-700, 700), got "
+                              f"{self.prior_nats!r}.")
         if not (isinstance(self.min_track, int) and self.min_track >= 1):
             raise ConfigError(f"in-map model: min_track must be an integer >= 1, got "
                               f"{self.min_track!r}.")
+        if not (isinstance(self.challenger_min, int) and self.challenger_min >= 0):
+            raise ConfigError(f"in-map model: challenger_min must be an integer >= 0, got "
+                              f"{self.challenger_min!r}.")
         if not (isinstance(self.window, int) and self.window >= 1
                 and isinstance(self.challenger_captures, int) and self.challenger_captures >= 1
                 and self.switch_nats > 0):
@@ -104,7 +129,8 @@ class InMapConfig:
 
     @property
     def prior_in(self) -> float:
-        return self.hazard
+        lam = self.evidence_nats if self.prior_nats is None else self.prior_nats
+        return 1.0 / (1.0 + math.exp(lam))
 
 
 def _logsumexp(x: np.ndarray) -> float:
@@ -234,6 +260,7 @@ class InMapRun:
     """Per capture of one sequence."""
 
     confidence: np.ndarray  # mass near the best location x P(in map)
+    mass: np.ndarray  # mass near the best location (0 while the track is in doubt)
     location: np.ndarray  # best location (-1 when the track is empty)
     node: np.ndarray
     p_in: np.ndarray  # P(in this map)
@@ -259,18 +286,23 @@ class InMapTracker:
         self.prev: Observation | None = None
         self.i = -1
         self.started = 0
-        self.challenger: list | None = None  # [belief, started, its evidence, the track's]
+        self.challenger: list | None = None  # [belief, started, its evidence, the track's,
+        #   its captures, per-capture lead]
         self.recent: list[float] = []
+        self.above = 0  # captures P has been at or above restart_below in a row
+        self.probation = 0  # captures left in doubt after the track beat a challenger
         self.restarts: list[int] = []
         self.track_evidence = 0.0  # summed evidence since the track (re)started
         self.log_z = None  # the last capture's log predictive under the track (None: first)
 
     @property
     def in_doubt(self) -> bool:
-        """A challenger runs: the track's last captures fit worse than the background, and
-        until the track beats the fresh one (or the fresh one replaces it) its fix is not
-        declared."""
-        return self.challenger is not None
+        """A challenger runs (the track's last captures fit worse than the background, and
+        until the track beats the fresh one or the fresh one replaces it its fix is not
+        declared), or the track has just beaten one and is on probation for ``window``
+        captures (a challenger started before a jump is beaten by the old track; the captures
+        after it must show the track still fits, else a fresh challenger starts)."""
+        return self.challenger is not None or self.probation > 0
 
     @property
     def lost(self) -> bool:
@@ -280,6 +312,29 @@ class InMapTracker:
         c = self.cfg
         return (self.P < c.lost_below and self.i - self.started >= c.min_track
                 and self.track_evidence < 0)
+
+    def _from_change_point(self, ch: list, clz: float) -> tuple[Any, float, int]:
+        """(belief, log z of this capture, start) of the track that replaces the current one.
+
+        The challenger's lead over the track is the running sum of the per-capture
+        differences of their log predictives since it started; the captures after that sum's
+        minimum are the ones the track stopped explaining (a jump between them and the capture
+        before: the change point's maximum likelihood). The fresh track is started after the
+        latest capture whose lead is within ``CHANGE_POINT_NATS`` of that minimum (the late
+        end of the change point's likelihood interval, so that with about 95 % confidence it
+        holds no capture of the old place) and filtered up to this capture. A challenger
+        started before the jump would otherwise carry the captures of the old place into its
+        fix."""
+        d = np.asarray(ch[5], dtype=np.float64)
+        lead = np.concatenate([[0.0], np.cumsum(d)])
+        # the latest change point within CHANGE_POINT_NATS of the most likely one
+        k = int(np.flatnonzero(lead <= lead.min() + CHANGE_POINT_NATS)[-1]) + 1
+        obs = ch[4][k:]  # (the last one is this capture; the lead there is above its minimum)
+        b, lz = self.ff.initial(obs[0], self.prior), clz
+        for o in obs[1:]:
+            nb, lz2 = self.step_fn(b, o)
+            b, lz = (nb, lz2) if np.isfinite(lz2) else (self.ff.initial(o, self.prior), clz)
+        return b, lz, ch[1] + k
 
     def push(self, obs: Observation) -> tuple[float, bool]:
         """One capture: (its evidence log BF, whether the track restarted here)."""
@@ -294,24 +349,38 @@ class InMapTracker:
         if not np.isfinite(lz):  # every hypothesis eliminated: the track ends
             lz = -math.inf
         restarted = False
+        self.probation = max(self.probation - 1, 0)
         ch = self.challenger
         if ch is not None:
             cnb, clz = self.step_fn(ch[0], obs)
-            ch = [cnb, ch[1], ch[2] + clz, ch[3] + lz] if np.isfinite(clz) else None
+            if np.isfinite(clz):
+                ch[4].append(obs)
+                ch[5].append(clz - lz if np.isfinite(lz) else math.inf)
+                ch = [cnb, ch[1], ch[2] + clz, ch[3] + lz, ch[4], ch[5]]
+            else:
+                ch = None
             if ch is not None and ch[2] - ch[3] > c.switch_nats:
-                # the observations since the challenger started fit a fresh track better
-                nb_, lz, self.started = ch[0], clz, ch[1]
-                self.restarts.append(ch[1])
+                # the observations since the challenger started fit a fresh track better: the
+                # fresh track starts where its lead began to grow (the change point)
+                nb_, lz, self.started = self._from_change_point(ch, clz)
+                self.restarts.append(self.started)
                 restarted, ch = True, None
             elif ch is not None and (i - ch[1] >= c.challenger_captures
-                                     or ch[3] - ch[2] > c.switch_nats):
-                ch = None  # the track holds: it explains the captures better
+                                     or (ch[3] - ch[2] > c.switch_nats
+                                         and i - ch[1] >= c.challenger_min)):
+                ch = None  # the track holds: it explains the captures better ...
+                self.probation = c.window  # ... but its next captures must show it still fits
         bf = lz - lbg
         self.log_z = lz if np.isfinite(lz) else None
         h, before = c.hazard, self.P
         pm = before * (1 - h) + (1 - before) * h
         self.P = 1.0 / (1.0 + (1 - pm) / pm * math.exp(-max(min(bf, 700.0), -700.0)))
-        crossed = before >= c.restart_below > self.P and i - self.started >= c.min_track
+        # a downward crossing restarts a track that had held P above restart_below for
+        # min_track captures (one that has just begun to show the map holds the traveller, and
+        # dips, keeps its belief)
+        crossed = (before >= c.restart_below > self.P and i - self.started >= c.min_track
+                   and self.above >= c.min_track)
+        self.above = self.above + 1 if self.P >= c.restart_below else 0
         if not np.isfinite(lz) or crossed:
             nb_ = ff.initial(obs, self.prior)
             self.restarts.append(i)
@@ -321,7 +390,7 @@ class InMapTracker:
         self.recent = (self.recent + [bf])[-c.window:]
         if (ch is None and self.P >= c.restart_below and i - self.started >= c.min_track
                 and sum(self.recent) < 0):
-            ch = [ff.initial(obs, self.prior), i, 0.0, 0.0]
+            ch = [ff.initial(obs, self.prior), i, 0.0, 0.0, [obs], []]
         self.challenger = ch
         self.prev = obs
         return bf, restarted
@@ -337,12 +406,14 @@ class InMapFilter:
         self.bg = background or Background(ff)
 
     def run(self, observations: Sequence[Observation], prior: np.ndarray | None = None,
-            threshold: float = 1.0) -> InMapRun:
-        """Filter a sequence; ``threshold`` (on the returned confidence) only labels the
-        per-capture states."""
+            threshold: float = 1.0, p_in_min: float | None = None) -> InMapRun:
+        """Filter a sequence; ``threshold`` and ``p_in_min`` only label the per-capture
+        states: localised where the mass reaches ``threshold`` and P(in map) reaches
+        ``p_in_min`` (the two-threshold rule), or, with ``p_in_min`` None, where the
+        confidence (their product) reaches ``threshold``."""
         c, ff = self.cfg, self.ff
         W = len(observations)
-        conf, p_in, bf = np.zeros(W), np.zeros(W), np.zeros(W)
+        conf, mass, p_in, bf = np.zeros(W), np.zeros(W), np.zeros(W), np.zeros(W)
         loc = np.full(W, -1, np.int64)
         node = np.full(W, -1, np.int64)
         state = np.zeros(W, np.int8)
@@ -352,12 +423,16 @@ class InMapFilter:
             bf[i], _ = tr.push(observations[i])
             p_in[i] = tr.P
             node[i], loc[i], m = ff.best(tr.belief)
-            conf[i] = 0.0 if tr.in_doubt else m * tr.P
-            if conf[i] >= threshold:
+            mass[i] = 0.0 if tr.in_doubt else m
+            conf[i] = mass[i] * tr.P
+            fixed = (conf[i] >= threshold if p_in_min is None
+                     else mass[i] >= threshold and tr.P >= p_in_min)
+            if fixed:
                 state[i] = LOCALISED
                 ever_fixed = True
             elif tr.lost:
                 state[i] = NOT_IN_MAP
             else:
                 state[i] = RELOCALISING if ever_fixed else SEARCHING
-        return InMapRun(conf, loc, node, p_in, bf, state, np.asarray(tr.restarts, np.int64))
+        return InMapRun(conf, mass, loc, node, p_in, bf, state,
+                        np.asarray(tr.restarts, np.int64))

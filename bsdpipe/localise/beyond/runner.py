@@ -229,11 +229,25 @@ def run_method(name: str, ctx: ExtendedContext, est: np.ndarray, signs: np.ndarr
         share = path_shares(tr.paths, ctx.ga.node_location)
         good = crit.good(share, np.ones(share.size, bool), np.full(share.size, NO_COMPETITOR))
         tr.localised = crit.holds(good & (np.array(margins) >= ctx.cfg.viterbi_margin))
+        tr.info["rule_score"] = streak_margin(good, np.asarray(margins, float), crit.steps)
         # the Viterbi path's end is the estimate the criterion speaks for
         ends = np.array([p[-1] for p in tr.paths], dtype=np.int32)
         tr.node = ends
         tr.location = ctx.ga.node_location[ends].astype(np.int32)
     return tr
+
+
+def streak_margin(good: np.ndarray, margins: np.ndarray, steps: int) -> np.ndarray:
+    """(T,) the margin a step's consistency rule can take: the smallest Viterbi margin over
+    the ``steps`` steps ending there when all of them are good, -inf otherwise. The rule
+    localises at a step with margin m exactly where this is >= m (``streak >= steps`` of good
+    steps each beating every other ending by m nats), so one array serves every margin."""
+    m = np.where(np.asarray(good, bool), np.asarray(margins, float), -np.inf)
+    out = np.full(m.size, -np.inf)
+    k = max(int(steps), 1)
+    for j in range(k - 1, m.size):
+        out[j] = m[j - k + 1:j + 1].min()
+    return out
 
 
 def _run_db(name: str, ctx: ExtendedContext, est: np.ndarray, signs: np.ndarray | None,
@@ -374,6 +388,7 @@ def run_routes(name: str, ctx: ExtendedContext, nodes: np.ndarray, lengths: np.n
     conf = np.zeros((n_r, width))
     loc_ok = np.zeros((n_r, width), bool)
     blocked = np.zeros((n_r, width), bool)
+    score = None  # the consistency rule's streak margin (streak_margin), when it has one
     t5 = np.zeros((n_r, width), bool)
     tend = np.zeros((n_r, width), bool)
     prog = Progress(n_r, f"{name} (routes)") if show_progress else None
@@ -391,6 +406,10 @@ def run_routes(name: str, ctx: ExtendedContext, nodes: np.ndarray, lengths: np.n
         if "blocked" in tr.info:
             blocked[r, :L] = tr.info["blocked"]
         resets += int(tr.info.get("resets", 0))
+        if "rule_score" in tr.info:
+            if score is None:
+                score = np.full((n_r, width), -np.inf)
+            score[r, :L] = tr.info["rule_score"]
         for j, p in enumerate(tr.paths or []):
             if p.size == 0:
                 continue
@@ -403,8 +422,11 @@ def run_routes(name: str, ctx: ExtendedContext, nodes: np.ndarray, lengths: np.n
         prog.close()
     correct_loc = correct_locations(ctx.ga, out["location"], nodes, true_xy, correct_radius_m)
     first, correct = first_correct(loc_ok, correct_loc)
+    info: dict[str, Any] = {"resets": resets}
+    if score is not None:
+        info["rule_score"] = score
     return RoutesRun(name, out["node"], out["location"], conf, loc_ok, blocked, t5, tend,
-                     correct_loc, first, correct, time.perf_counter() - t0, {"resets": resets})
+                     correct_loc, first, correct, time.perf_counter() - t0, info)
 
 
 def correct_locations(ga: GraphArrays, location: np.ndarray, nodes: np.ndarray,
