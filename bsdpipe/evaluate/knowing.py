@@ -16,8 +16,11 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
   declared localisation is false, and with a jump this city's tuning routes jumped the same
   way, where any fix at a wrong location (before or after the jump) is false - the pair that
   localises most of this city's tuning routes correctly within 40 captures (then within 20;
-  ties to the higher pair). The in-map model's ``evidence_nats`` is fixed beforehand
-  (``InMapConfig``; not tuned on any reported sequence);
+  ties to the higher pair). With a ``prior_nats`` grid the prior log-odds of being in the
+  map is fitted too: the tuning sequences are filtered once per prior, each gets its pair,
+  and the prior whose pair qualifies and localises most tuning routes within 40 (then 20;
+  ties to the more sceptical prior) is used. The in-map model's ``evidence_nats`` (the
+  hazard) is fixed beforehand (``InMapConfig``; not tuned on any reported sequence);
 - **in map**: this city's test routes, with the in-map model and without it (the filter as the
   city-scale evaluation runs it) at that threshold: % within L, false;
 - **wrong map**: each other city's test routes (drawn there with the same seed, simulated at the
