@@ -35,13 +35,14 @@ import shapely
 from bsdpipe.core.config import Config, GraphConfig
 from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError, raise_all
-from bsdpipe.core.geo import LocalProjection, utm_crs, wrap_deg
+from bsdpipe.core.geo import LocalProjection, utm_crs
 from bsdpipe.stages.placement import (  # noqa: F401  (the graph's schemas, re-exported)
     BSD_PATTERNS,
     EDGE_SCHEMA,
     LOCATION_BLOCK,
     LOCATION_SCHEMA,
     NODE_SCHEMA,
+    number_nodes,
     place_locations,
     turn_flags,
 )
@@ -219,16 +220,8 @@ def build_graph(mapdata, cfg: GraphConfig | None = None) -> Graph:
     oneway = roads["oneway"].to_numpy().astype(bool)
     has_bwd_seg = ~(oneway & cfg.respect_oneway)
     has_bwd = has_bwd_seg[loc_seg]
-    per_loc = 1 + has_bwd.astype(np.int64)
-    fwd = np.concatenate([[0], np.cumsum(per_loc)[:-1]]).astype(np.int64)  # node id of fwd
-    bwd = np.where(has_bwd, fwd + 1, -1)
-    n_node = int(per_loc.sum())
-    node_location = np.repeat(np.arange(n_loc), per_loc)
-    is_bwd = np.zeros(n_node, bool)
-    is_bwd[bwd[has_bwd]] = True
-    node_h = wrap_deg(th[node_location] + np.where(is_bwd, 180.0, 0.0))
-    node_gh = wrap_deg(gh[node_location] + np.where(is_bwd, 180.0, 0.0))
-    del th, gh, is_bwd
+    fwd, bwd, n_node, node_location, node_h, node_gh = number_nodes(has_bwd, th, gh)
+    del th, gh
     nodes = pl.DataFrame({
         "node_id": np.arange(n_node, dtype=np.int32), "location_id": node_location.astype(np.int32),
         "heading_deg": node_h, "grid_heading_deg": node_gh,

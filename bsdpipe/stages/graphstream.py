@@ -48,7 +48,7 @@ from shapely import STRtree
 from bsdpipe.core.config import Config
 from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError
-from bsdpipe.core.geo import LocalProjection, wrap_deg
+from bsdpipe.core.geo import LocalProjection
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.resources import load_sql
 from bsdpipe.ingest import mapdata
@@ -58,6 +58,7 @@ from bsdpipe.stages.placement import (
     EDGE_SCHEMA,
     LOCATION_SCHEMA,
     NODE_SCHEMA,
+    number_nodes,
     place_locations,
     turn_flags,
 )
@@ -154,15 +155,7 @@ def _road_blocks(map_dir: Path, cfg: Config, proj: LocalProjection, loc_w, scrat
 
         oneway = roads["oneway"].to_numpy().astype(bool)
         has_bwd = (~(oneway & g.respect_oneway))[loc_seg]
-        per_loc = 1 + has_bwd.astype(np.int64)
-        fwd = np.concatenate([[0], np.cumsum(per_loc)[:-1]]).astype(np.int64)  # local ids
-        bwd = np.where(has_bwd, fwd + 1, -1)
-        n_node = int(per_loc.sum())
-        node_loc = np.repeat(np.arange(n_loc), per_loc)
-        is_bwd = np.zeros(n_node, bool)
-        is_bwd[bwd[has_bwd]] = True
-        node_h = wrap_deg(th[node_loc] + np.where(is_bwd, 180.0, 0.0))
-        node_gh = wrap_deg(gh[node_loc] + np.where(is_bwd, 180.0, 0.0))
+        fwd, bwd, n_node, node_loc, node_h, node_gh = number_nodes(has_bwd, th, gh)  # local ids
         nodes_w.write_table(pa.table({
             "node_id": np.arange(node0, node0 + n_node, dtype=np.int32),
             "location_id": (node_loc + loc0).astype(np.int32),
@@ -172,7 +165,7 @@ def _road_blocks(map_dir: Path, cfg: Config, proj: LocalProjection, loc_w, scrat
             "tile": tile_key(_cells(nx, descriptors.TILE_M), _cells(ny, descriptors.TILE_M)),
             "id": np.arange(node0, node0 + n_node, dtype=np.int32), "x": nx, "y": ny,
             "h": node_gh, "layer": roads["layer"].to_numpy()[loc_seg][node_loc]}, schema=_XY))
-        del x, y, gh, th, nx, ny, node_gh, is_bwd
+        del x, y, gh, th, nx, ny, node_gh
 
         # along the segments: forward i -> i+1, backward i+1 -> i
         a = np.flatnonzero(loc_seg[1:] == loc_seg[:-1])

@@ -80,3 +80,20 @@ def place_locations(geoms, seg_len, k, loc_first, n_loc, proj, cum0: float = 0.0
         for arr, val in zip(out, (bx, by, bgh, blon, blat, wrap_deg(bgh + gamma))):
             arr[lo:hi] = val
     return tuple(out), float(cum[-1])
+
+
+def number_nodes(has_bwd: np.ndarray, th: np.ndarray, gh: np.ndarray):
+    """Nodes of locations in order: one forward node per location and a backward one where
+    ``has_bwd`` (a two-way road), numbered from 0. Returns (forward node id per location,
+    backward node id per location or -1, node count, location of each node, true and grid
+    heading of each node: the location's, reversed for a backward node)."""
+    per_loc = 1 + has_bwd.astype(np.int64)
+    fwd = np.concatenate([[0], np.cumsum(per_loc)[:-1]]).astype(np.int64)
+    bwd = np.where(has_bwd, fwd + 1, -1)
+    n_node = int(per_loc.sum())
+    node_loc = np.repeat(np.arange(len(has_bwd)), per_loc)
+    is_bwd = np.zeros(n_node, bool)
+    is_bwd[bwd[has_bwd]] = True
+    turn = np.where(is_bwd, 180.0, 0.0)
+    return (fwd, bwd, n_node, node_loc, wrap_deg(th[node_loc] + turn),
+            wrap_deg(gh[node_loc] + turn))
