@@ -25,16 +25,129 @@ def extract(name: str) -> Path:
     return p
 
 
+# The Prefect API server of a run with xdist workers: started by the controller in the
+# background before the workers collect (its ~10-15 s start overlaps their imports), one for
+# the whole run; tests that use it are kept on one worker (group "prefect").
+PREFECT_URL_ENV = "BSDPIPE_TEST_PREFECT_API"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        return
+    if os.environ.get(PREFECT_URL_ENV):
+        return
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
+
+    spec = importlib.util.find_spec("prefect")
+    if spec is None or spec.origin is None:
+        return
+    home = Path(tempfile.mkdtemp(prefix="bsdpipe-prefect-"))
+    port = _free_port()
+    env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_UI_ENABLED": "0",
+           "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+           "PREFECT_SERVER_DATABASE_CONNECTION_URL": f"sqlite+aiosqlite:///{home / 'prefect-test.db'}"}
+    log = open(home / "server.log", "wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "--app-dir", str(Path(spec.origin).parent.parent),
+         "--factory", "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port",
+         str(port), "--log-level", "error", "--lifespan", "on"],
+        env=env, stdout=log, stderr=subprocess.STDOUT)
+    config._bsdpipe_prefect = (proc, log)
+    os.environ[PREFECT_URL_ENV] = f"http://127.0.0.1:{port}/api"
+
+
+def pytest_unconfigure(config):
+    started = getattr(config, "_bsdpipe_prefect", None)
+    if started is None:
+        return
+    proc, log = started
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except Exception:
+        proc.kill()
+    log.close()
+    os.environ.pop(PREFECT_URL_ENV, None)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "prefect_api" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("prefect"))
+
+
+def _wait_healthy(url: str, timeout_s: float) -> None:
+    import time
+    import urllib.request
+
+    t0 = time.monotonic()
+    while True:
+        try:
+            with urllib.request.urlopen(f"{url}/health", timeout=5) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            pass
+        if time.monotonic() - t0 > timeout_s:
+            pytest.fail(f"the test Prefect API server at {url} did not answer /health in {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
 @pytest.fixture(scope="session")
 def prefect_api():
-    """One Prefect test harness (a temporary local API server, ~10-15 s to start) for the whole
-    test run, started when a test first needs it; yields the API URL."""
+    """A Prefect API server for the whole test run; yields the API URL. Under xdist the
+    controller's background server (see ``pytest_configure``); in one process a Prefect test
+    harness (a temporary local API server, ~10-15 s to start) started when a test first needs it."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
+    url = os.environ.get(PREFECT_URL_ENV)
+    if not url:
+        from prefect.settings import PREFECT_API_URL
+        from prefect.testing.utilities import prefect_test_harness
 
-    with prefect_test_harness(server_startup_timeout=120):
-        yield PREFECT_API_URL.value()
+        with prefect_test_harness(server_startup_timeout=120):
+            yield PREFECT_API_URL.value()
+        return
+    import inspect
+
+    import prefect.context
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+    from prefect.utilities.asyncutils import run_coro_as_sync
+
+    async def drain() -> None:  # as the harness does before its server stops
+        try:
+            result = APILogWorker.instance().drain()
+            if inspect.isawaitable(result):
+                await result
+        except RuntimeError:
+            pass
+        result = EventsWorker.drain_all()
+        if inspect.isawaitable(result):
+            await result
+
+    from prefect.server.api.server import SubprocessASGIServer
+
+    _wait_healthy(url, 120)
+    # as the harness does: code that asks for the default temporary server gets this one
+    server = SubprocessASGIServer(port=int(url.rsplit(":", 1)[1].split("/")[0]))
+    server.running = True
+    SubprocessASGIServer._instances[None] = server
+    with temporary_settings(updates={PREFECT_API_URL: url}):
+        with prefect.context._temporary_global_settings_context(prefect.context.get_settings_context()):
+            yield url
+            run_coro_as_sync(drain())
 
 
 @pytest.fixture(scope="session")

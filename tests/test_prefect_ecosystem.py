@@ -160,9 +160,9 @@ def test_evaluation_runs_a_task_per_method_with_artifacts(api, london_small):
         assert {r["method"]: r["within_10"] for r in rows} == want
 
 
-def test_shared_api_is_inherited_by_child_processes(monkeypatch):
-    """With no API configured, one temporary server; child processes (what a local Dask
-    cluster starts) see its URL."""
+def test_shared_api_is_inherited_by_child_processes(monkeypatch, api):
+    """With no API configured, one temporary server (the session's, registered as Prefect's
+    default temporary server); child processes (what a local Dask cluster starts) see its URL."""
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     import httpx
     from prefect.settings import PREFECT_API_URL, temporary_settings
