@@ -16,9 +16,12 @@ def _handler(args) -> dict[str, Any]:
     turns = parse_turns(args.turns, len(bsd))
     version = Warehouse(args.warehouse).current(args.city)
     answer_interpreted(1)  # one query in this process: numpy calls, no JIT start-up
-    t0 = time.perf_counter()
-    res = search(version, bsd, turns, k=args.k, engine=args.engine)
-    seconds = time.perf_counter() - t0
+    try:
+        t0 = time.perf_counter()
+        res = search(version, bsd, turns, k=args.k, engine=args.engine)
+        seconds = time.perf_counter() - t0
+    finally:
+        answer_interpreted(0)  # (a duckdb-engine call leaves it unspent; a caller's later calls compile)
     rows = []
     for r in res.iter_rows(named=True):
         rows.append({"rank": r["rank"], "route_key": f"{r['start']}:{r['path']}",
