@@ -6,6 +6,7 @@ exactly what a clean build publishes."""
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -80,10 +81,19 @@ def clean_b(tmp_path_factory):
     return routes.content_hash(Warehouse(root).current("ldn"))
 
 
+@pytest.fixture(scope="module")
+def built_a(tmp_path_factory):
+    """A warehouse with one build of config A (copied per test: its files name each other by
+    relative paths only)."""
+    root = tmp_path_factory.mktemp("a") / "wh"
+    build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)
+    return root
+
+
 @pytest.mark.parametrize("point", ["map", "graph", "pass", "write", "flip"])
-def test_kill9_leaves_current_whole_and_rerun_equals_clean_build(point, clean_b, tmp_path):
+def test_kill9_leaves_current_whole_and_rerun_equals_clean_build(point, clean_b, built_a, tmp_path):
     root = tmp_path / "wh"
-    build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)  # config A
+    shutil.copytree(built_a, root, symlinks=True)  # config A, published
     city = Warehouse(root).city("ldn")
     before = city.current()
     r = subprocess.run([sys.executable, "-c", CHILD, str(root), str(extract("london")),

@@ -43,11 +43,25 @@ ROSE = 4084617  # Rose Street, highway=pedestrian (not in the car network)
 pytestmark = pytest.mark.skipif(not LONDON.is_file(), reason="London extract not available")
 
 
+_BASE: list[Path] = []  # the base warehouse, built once per process and copied per test
+
+
 def base_build(root: Path) -> Warehouse:
-    wh = Warehouse(root)
-    ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=CFG)
-    build_city(wh, CITY, LONDON, CFG, BBOX, identity=ident)
-    return wh
+    """A warehouse at ``root`` holding the base build (a copy of one built once: a
+    warehouse's files name each other by relative paths only)."""
+    if not _BASE:
+        import atexit
+        import tempfile
+
+        scratch = tempfile.mkdtemp(prefix="bsdpipe-inc-base-")
+        atexit.register(shutil.rmtree, scratch, True)
+        first = Path(scratch) / "wh"
+        wh = Warehouse(first)
+        ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=CFG)
+        build_city(wh, CITY, LONDON, CFG, BBOX, identity=ident)
+        _BASE.append(first)
+    shutil.copytree(_BASE[0], root, symlinks=True)
+    return Warehouse(root)
 
 
 def full_build(root: Path, extract: Path):
