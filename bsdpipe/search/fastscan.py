@@ -194,11 +194,13 @@ def _scan_batch_py(d0, d1, d2, start, path, qs, k, block, out_h, out_r, counts):
                                        out_r[b, i], buf)
 
 
-#: threaded builds (run on one thread for small scans by the caller: see ``index._threads``)
+#: threaded builds (for scans large enough to pay for the threads: see ``index._par``)
 scan_blocks = njit(cache=True, nogil=True, parallel=True)(_scan_py)
 scan_blocks_batch = njit(cache=True, nogil=True, parallel=True)(_scan_batch_py)
-#: serial builds of the same loops
+#: serial builds of the same loops (small scans; a process that never scans a large index
+#: never compiles the threaded builds, several seconds each)
 scan_blocks_serial = njit(cache=True, nogil=True)(_scan_py)
+scan_blocks_batch_serial = njit(cache=True, nogil=True)(_scan_batch_py)
 
 
 def scan(cols: tuple[np.ndarray, np.ndarray, np.ndarray], start: np.ndarray, path: np.ndarray,

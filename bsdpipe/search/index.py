@@ -48,6 +48,8 @@ from bsdpipe.search.fastscan import (
     TILE,
     scan_blocks,
     scan_blocks_batch,
+    scan_blocks_batch_serial,
+    scan_blocks_serial,
     scan_run,
     scan_run_group,
 )
@@ -169,11 +171,13 @@ def _batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
             j = g1
 
 
-# The batch kernels are numba's threaded (parallel=True) builds, run on one thread unless the
-# work is at least PARALLEL_MIN_ROWS row visits: launching threads costs ~0.1 ms on an idle
-# machine and milliseconds when the cores are shared. The scan loops themselves live in
-# ``search.fastscan`` (tiles of branch-free vectorised distances, then the top-k insertion).
+# The batch kernels run numba's threaded (parallel=True) builds when the work is at least
+# PARALLEL_MIN_ROWS row visits, else serial builds of the same loops: launching threads costs
+# ~0.1 ms on an idle machine and milliseconds when the cores are shared, and a threaded build
+# takes seconds to compile. The scan loops themselves live in ``search.fastscan`` (tiles of
+# branch-free vectorised distances, then the top-k insertion).
 _batch_turns_par = njit(cache=True, nogil=True, parallel=True)(_batch_turns_py)
+_batch_turns_serial = njit(cache=True, nogil=True)(_batch_turns_py)
 
 #: row visits (rows x queries) from which a call runs on numba's threads
 PARALLEL_MIN_ROWS = 1 << 22
@@ -322,8 +326,8 @@ class LengthIndex:
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
             with _threads(par):
-                scan_blocks(self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh,
-                            orr, cnt)
+                (scan_blocks if par else scan_blocks_serial)(
+                    self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh, orr, cnt)
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -349,8 +353,8 @@ class LengthIndex:
             order = (np.argsort(tps, kind="stable") if self.query_run_rows >= SORT_MIN_RUN
                      else np.arange(nq, dtype=np.int64))
             with _threads(par):
-                _batch_turns_par(self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh,
-                                 orr, cnt)
+                (_batch_turns_par if par else _batch_turns_serial)(
+                    self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh, orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
@@ -360,9 +364,10 @@ class LengthIndex:
         oh = np.empty((nblocks, nq, k), np.int64)
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
-        with _threads(_par(self.rows * nq)):
-            scan_blocks_batch(self.d0, self.d1, self.d2, self.start, self.path, qs, k,
-                              SCAN_BLOCK, oh, orr, cnt)
+        par = _par(self.rows * nq)
+        with _threads(par):
+            (scan_blocks_batch if par else scan_blocks_batch_serial)(
+                self.d0, self.d1, self.d2, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]
