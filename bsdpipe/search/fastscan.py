@@ -27,8 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-#: rows per tile of the distance pass (the uint8 buffer and the tile's rows stay in L1)
-TILE = 512
+from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distance pass)
 
 
 @njit(inline="always")
@@ -274,8 +273,6 @@ def scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf):
     return cnt
 
 
-#: queries of one turn pattern that a batch scans together, tile by tile
-GROUP = 32
 
 
 @njit(inline="always")

@@ -37,23 +37,31 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numba
 import numpy as np
-from numba import njit, prange
 
 from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import SchemaError, WarehouseError
-from bsdpipe.search.fastscan import (
-    GROUP,
-    TILE,
-    scan_blocks,
-    scan_blocks_batch,
-    scan_blocks_batch_serial,
-    scan_blocks_serial,
-    scan_run,
-    scan_run_group,
-)
+from bsdpipe.search.tiles import TILE
 from bsdpipe.store import integrity
+
+# numba (and the kernels: ``search.indexkernels``, ``search.fastscan``) is imported on first
+# compiled use, so a process that answers by numpy calls (``search.answer_interpreted``, what
+# ``bsdpipe search`` does) never imports it (~0.5 s)
+_KERNELS = ("hamming_row", "lookup_run")
+
+
+def __getattr__(name: str):
+    if name in _KERNELS:
+        from bsdpipe.search import indexkernels
+
+        return getattr(indexkernels, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _numba():
+    import numba
+
+    return numba
 
 log = logging.getLogger(__name__)
 
@@ -61,46 +69,6 @@ _U64 = np.uint64
 #: rows per block of an unfiltered batch (every query of the batch scans a block, 1.3 MB at
 #: n = 40, before the next block); a single query's scan runs one block per thread
 SCAN_BLOCK = 1 << 16
-
-
-# -- kernels ---------------------------------------------------------------------------------
-@njit(inline="always")
-def _popcount(x):
-    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
-    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
-    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
-    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
-
-
-@njit(inline="always")
-def _splitmix64(x):
-    z = x + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-@njit(inline="always")
-def hamming_row(words, r, q, w):
-    """Distance of row r of (rows, w) words to q."""
-    h = _popcount(words[r, 0] ^ q[0])
-    if w > 1:
-        h += _popcount(words[r, 1] ^ q[1])
-    if w > 2:
-        h += _popcount(words[r, 2] ^ q[2])
-    return h
-
-
-@njit(inline="always")
-def lookup_run(table, tp):
-    """(lo, hi) rows of pattern tp from the open-addressing table (lo == hi when absent)."""
-    mask = np.uint64(table.shape[0] - 1)
-    j = np.int64(_splitmix64(tp) & mask)
-    while table[j, 2] != 0:
-        if table[j, 0] == tp:
-            return np.int64(table[j, 1]), np.int64(table[j, 2])
-        j = np.int64((np.uint64(j) + np.uint64(1)) & mask)
-    return np.int64(0), np.int64(0)
 
 
 def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
@@ -136,48 +104,9 @@ def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
     return table
 
 
-@njit(cache=True, nogil=True)
-def _query_turns(d0, d1, d2, table, q, tp, k, bh, br, buf):
-    """One turn-filtered query: the pattern's run looked up, then the tiled top-k over it."""
-    lo, hi = lookup_run(table, tp)
-    return scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf), hi - lo
-
-
-#: turn-filtered queries per work item of the threaded batch (one distance buffer each)
-TURNS_CHUNK = 256
 #: a batch runs its queries in turn-pattern order from this size-biased mean run (rows)
 SORT_MIN_RUN = TILE
 
-
-def _batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
-    """Queries in ``order`` (sorted by turn pattern), results in the queries' own rows; the
-    queries of one pattern (up to ``GROUP`` at a time) scan its run together, tile by tile
-    (``fastscan.scan_run_group``), so a tile is read once for all of them."""
-    nq = qs.shape[0]
-    for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
-        buf = np.empty(TILE, np.uint8)
-        gcnt = np.zeros(GROUP, np.int64)
-        gthr = np.zeros(GROUP, np.int64)
-        j = c * TURNS_CHUNK
-        end = min(nq, (c + 1) * TURNS_CHUNK)
-        while j < end:
-            tp = tps[order[j]]
-            g1 = j + 1
-            while g1 < end and g1 - j < GROUP and tps[order[g1]] == tp:
-                g1 += 1
-            lo, hi = lookup_run(table, tp)
-            scan_run_group(d0, d1, d2, lo, hi, qs, order, j, g1, k, out_h, out_r, counts, buf,
-                           gcnt, gthr)
-            j = g1
-
-
-# The batch kernels run numba's threaded (parallel=True) builds when the work is at least
-# PARALLEL_MIN_ROWS row visits, else serial builds of the same loops: launching threads costs
-# ~0.1 ms on an idle machine and milliseconds when the cores are shared, and a threaded build
-# takes seconds to compile. The scan loops themselves live in ``search.fastscan`` (tiles of
-# branch-free vectorised distances, then the top-k insertion).
-_batch_turns_par = njit(cache=True, nogil=True, parallel=True)(_batch_turns_py)
-_batch_turns_serial = njit(cache=True, nogil=True)(_batch_turns_py)
 
 #: row visits (rows x queries) from which a call runs on numba's threads
 PARALLEL_MIN_ROWS = 1 << 22
@@ -185,12 +114,13 @@ _PAR_TURNS_MIN_QUERIES = 1 << 14
 
 
 def _par(work: int) -> bool:
-    return numba.get_num_threads() > 1 and work >= PARALLEL_MIN_ROWS
+    return _numba().get_num_threads() > 1 and work >= PARALLEL_MIN_ROWS
 
 
 @contextlib.contextmanager
 def _threads(parallel: bool):
     """Run the threaded build on one thread unless ``parallel``."""
+    numba = _numba()
     prev = numba.get_num_threads()
     if not parallel and prev > 1:
         numba.set_num_threads(1)
@@ -288,8 +218,10 @@ class LengthIndex:
         else:
             bh = np.empty(k, np.int64)
             br = np.empty(k, np.int64)
-            c, _ = _query_turns(self.d0, self.d1, self.d2, self.table, qq, _U64(tp), k, bh, br,
-                                np.empty(TILE, np.uint8))
+            from bsdpipe.search.indexkernels import query_turns
+
+            c, _ = query_turns(self.d0, self.d1, self.d2, self.table, qq, _U64(tp), k, bh, br,
+                               np.empty(TILE, np.uint8))
             h, r = bh[:c].astype(np.int32), br[:c]
         return self.start[r], self.path[r], h
 
@@ -319,12 +251,14 @@ class LengthIndex:
         block of rows per thread the scan runs on (one running threshold per thread)."""
         par = _par(self.rows)
         if not block:
-            block = -(-max(1, self.rows) // (numba.get_num_threads() if par else 1))
+            block = -(-max(1, self.rows) // (_numba().get_num_threads() if par else 1))
         nblocks = max(1, -(-self.rows // block))
         oh = np.empty((nblocks, k), np.int64)
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
+            from bsdpipe.search.fastscan import scan_blocks, scan_blocks_serial
+
             with _threads(par):
                 (scan_blocks if par else scan_blocks_serial)(
                     self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh, orr, cnt)
@@ -345,7 +279,9 @@ class LengthIndex:
             oh = np.empty((nq, k), np.int64)
             orr = np.zeros((nq, k), np.int64)
             cnt = np.zeros(nq, np.int64)
-            par = numba.get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
+            from bsdpipe.search.indexkernels import batch_turns_par, batch_turns_serial
+
+            par = _numba().get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
             tps = np.ascontiguousarray(tps, _U64)
             # in pattern order when a query's run spans tiles (its reuse from cache pays for
             # the sort: Vancouver 2.3x the queries/s); else as given (London: the sort cost
@@ -353,7 +289,7 @@ class LengthIndex:
             order = (np.argsort(tps, kind="stable") if self.query_run_rows >= SORT_MIN_RUN
                      else np.arange(nq, dtype=np.int64))
             with _threads(par):
-                (_batch_turns_par if par else _batch_turns_serial)(
+                (batch_turns_par if par else batch_turns_serial)(
                     self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh, orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
@@ -364,6 +300,8 @@ class LengthIndex:
         oh = np.empty((nblocks, nq, k), np.int64)
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
+        from bsdpipe.search.fastscan import scan_blocks_batch, scan_blocks_batch_serial
+
         par = _par(self.rows * nq)
         with _threads(par):
             (scan_blocks_batch if par else scan_blocks_batch_serial)(
@@ -551,6 +489,7 @@ def clear_cache() -> None:
 
 def set_threads(n: int | None) -> int:
     """Threads of the parallel kernels (default: all cores numba sees); returns the number."""
+    numba = _numba()
     n = n or int(os.environ.get("BSDPIPE_SEARCH_THREADS", numba.config.NUMBA_NUM_THREADS))
     numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     return numba.get_num_threads()

@@ -23,7 +23,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from bsdpipe.core.errors import SchemaError
 
@@ -32,50 +31,6 @@ COLUMNS = ("rank", "start", "path", "length", "hamming", "node_ids", "end_node",
 
 _BAD_KEYS = ("route key(s) do not decode to routes of this graph (the routes and graph stages "
              "do not belong together); rebuild the city.")
-
-
-@njit(cache=True, nogil=True)
-def _decode_ends(indptr, dst, node_location, loc_lon, loc_lat, start, path, n, node_ids, end,
-                 lon, lat, code):
-    """Decode route keys (start, path) of n nodes into node_ids (B, n), their end node and its
-    location's lon/lat. Returns -1, or the first row whose key is not a route of this graph
-    (start outside 0..N-1, a dead end before n nodes, or a path code not used up).
-
-    The routes advance one step at a time together (steps outer, routes inner): each route is
-    a chain of dependent loads (indptr, then dst) through a graph that need not be in cache, so
-    the B chains' loads overlap instead of running one after another."""
-    n_nodes = indptr.shape[0] - 1
-    b = start.shape[0]
-    bad = b
-    for r in range(b):
-        node = np.int64(start[r])
-        if node < 0 or node >= n_nodes:
-            bad = min(bad, r)
-            node = 0
-        node_ids[r, 0] = node
-        code[r] = path[r]
-    for i in range(1, n):
-        for r in range(b):
-            node = np.int64(node_ids[r, i - 1])
-            lo = indptr[node]
-            deg = indptr[node + 1] - lo
-            if deg <= 0:
-                bad = min(bad, r)
-                node_ids[r, i] = node
-                continue
-            d = np.uint64(deg)
-            c = code[r] % d
-            code[r] = code[r] // d
-            node_ids[r, i] = dst[lo + np.int64(c)]
-    for r in range(b):
-        if code[r] != 0:
-            bad = min(bad, r)
-        node = node_ids[r, n - 1]
-        end[r] = node
-        loc = node_location[node]
-        lon[r] = loc_lon[loc]
-        lat[r] = loc_lat[loc]
-    return bad if bad < b else -1
 
 
 def decode_ends(ga: Any, start: np.ndarray, path: np.ndarray, n: int
@@ -88,7 +43,9 @@ def decode_ends(ga: Any, start: np.ndarray, path: np.ndarray, n: int
     lon = np.empty(b, np.float64)
     lat = np.empty(b, np.float64)
     if b:
-        bad = _decode_ends(ga.indptr, ga.dst, ga.node_location, ga.loc_lon, ga.loc_lat,
+        from bsdpipe.search.decodekernel import decode_ends_kernel  # numba, on first use
+
+        bad = decode_ends_kernel(ga.indptr, ga.dst, ga.node_location, ga.loc_lon, ga.loc_lat,
                            start, path, n, node_ids, end, lon, lat, np.empty(b, np.uint64))
         if bad >= 0:
             raise SchemaError(_BAD_KEYS)

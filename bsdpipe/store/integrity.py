@@ -94,23 +94,51 @@ def file_records(root: str | Path, checksums: bool = True) -> dict[str, dict[str
     return rec
 
 
+def _route_tree(root: Path) -> tuple[set[str], set[str]]:
+    """(folders, Parquet files) under ``routes/length=*/bucket=*``, as paths relative to the
+    version ("routes/length=40/bucket=3/part-0.parquet"): one directory listing per folder,
+    no per-file stat (a city has thousands of bucket files)."""
+    dirs: set[str] = set()
+    files: set[str] = set()
+    try:
+        lengths = [e for e in os.scandir(root) if e.name.startswith("length=") and e.is_dir()]
+    except FileNotFoundError:
+        return dirs, files
+    for le in lengths:
+        dirs.add(f"routes/{le.name}")
+        for be in os.scandir(le.path):
+            if not (be.name.startswith("bucket=") and be.is_dir()):
+                continue
+            dirs.add(f"routes/{le.name}/{be.name}")
+            for fe in os.scandir(be.path):
+                if fe.name.endswith(".parquet"):
+                    files.add(f"routes/{le.name}/{be.name}/{fe.name}")
+    return dirs, files
+
+
+def _pick(dirs: set[str], plain: str, padded: str) -> str:
+    """``layout``'s folder rule on a listing: the plain name unless only the padded one exists."""
+    return padded if plain not in dirs and padded in dirs else plain
+
+
 def routes_problems(version_path: Path, manifest: dict[str, Any]) -> list[str]:
     """Route files on disk against the routes stage entry (rows per length and bucket)."""
-    from bsdpipe.store import layout
+    from bsdpipe.store.layout import ROUTE_PART
 
     info = (manifest.get("stages") or {}).get("routes")
-    root = version_path / "routes"
     if not info or "lengths" not in info:
         return []  # no per-bucket entry to compare (readers refuse such a stage themselves)
-    problems = []
+    dirs, on_disk = _route_tree(Path(version_path) / "routes")
     expected: dict[str, int] = {}
     for length, d in info["lengths"].items():
+        n = int(length)
+        ldir = _pick(dirs, f"routes/length={n}", f"routes/length={n:02d}")
         for bucket, rows in (d.get("buckets") or {}).items():
             if int(rows):
-                rel = os.path.relpath(layout.route_part(root, int(length), int(bucket)), version_path)
-                expected[rel.replace(os.sep, "/")] = int(rows)
-    on_disk = {os.path.relpath(p, version_path).replace(os.sep, "/")
-               for p in Path(root).glob("length=*/bucket=*/*.parquet")}
+                b = int(bucket)
+                bdir = _pick(dirs, f"{ldir}/bucket={b}", f"{ldir}/bucket={b:02d}")
+                expected[f"{bdir}/{ROUTE_PART}"] = int(rows)
+    problems = []
     for rel in sorted(set(expected) - on_disk):
         problems.append(f"{rel}: missing (the manifest records {expected[rel]} routes in it)")
     for rel in sorted(on_disk - set(expected)):

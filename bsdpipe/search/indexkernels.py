@@ -1,0 +1,92 @@
+"""Compiled kernels of the route index (``search.index``): the pattern table's lookup, one
+turn-filtered query, and the batch of turn-filtered queries (threaded and serial builds of one
+loop). Imported by the index on first compiled use only (numba's import alone costs ~0.5 s)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from bsdpipe.search.fastscan import scan_run, scan_run_group
+from bsdpipe.search.tiles import GROUP, TILE
+
+
+@njit(inline="always")
+def _popcount(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@njit(inline="always")
+def _splitmix64(x):
+    z = x + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(inline="always")
+def hamming_row(words, r, q, w):
+    """Distance of row r of (rows, w) words to q."""
+    h = _popcount(words[r, 0] ^ q[0])
+    if w > 1:
+        h += _popcount(words[r, 1] ^ q[1])
+    if w > 2:
+        h += _popcount(words[r, 2] ^ q[2])
+    return h
+
+
+@njit(inline="always")
+def lookup_run(table, tp):
+    """(lo, hi) rows of pattern tp from the open-addressing table (lo == hi when absent)."""
+    mask = np.uint64(table.shape[0] - 1)
+    j = np.int64(_splitmix64(tp) & mask)
+    while table[j, 2] != 0:
+        if table[j, 0] == tp:
+            return np.int64(table[j, 1]), np.int64(table[j, 2])
+        j = np.int64((np.uint64(j) + np.uint64(1)) & mask)
+    return np.int64(0), np.int64(0)
+
+
+@njit(cache=True, nogil=True)
+def query_turns(d0, d1, d2, table, q, tp, k, bh, br, buf):
+    """One turn-filtered query: the pattern's run looked up, then the tiled top-k over it."""
+    lo, hi = lookup_run(table, tp)
+    return scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf), hi - lo
+
+
+#: turn-filtered queries per work item of the threaded batch (one distance buffer each)
+TURNS_CHUNK = 256
+
+
+def batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
+    """Queries in ``order`` (sorted by turn pattern), results in the queries' own rows; the
+    queries of one pattern (up to ``GROUP`` at a time) scan its run together, tile by tile
+    (``fastscan.scan_run_group``), so a tile is read once for all of them."""
+    nq = qs.shape[0]
+    for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
+        buf = np.empty(TILE, np.uint8)
+        gcnt = np.zeros(GROUP, np.int64)
+        gthr = np.zeros(GROUP, np.int64)
+        j = c * TURNS_CHUNK
+        end = min(nq, (c + 1) * TURNS_CHUNK)
+        while j < end:
+            tp = tps[order[j]]
+            g1 = j + 1
+            while g1 < end and g1 - j < GROUP and tps[order[g1]] == tp:
+                g1 += 1
+            lo, hi = lookup_run(table, tp)
+            scan_run_group(d0, d1, d2, lo, hi, qs, order, j, g1, k, out_h, out_r, counts, buf,
+                           gcnt, gthr)
+            j = g1
+
+
+# The batch kernels run numba's threaded (parallel=True) builds when the work is at least
+# PARALLEL_MIN_ROWS row visits, else serial builds of the same loops: launching threads costs
+# ~0.1 ms on an idle machine and milliseconds when the cores are shared, and a threaded build
+# takes seconds to compile. The scan loops themselves live in ``search.fastscan`` (tiles of
+# branch-free vectorised distances, then the top-k insertion).
+batch_turns_par = njit(cache=True, nogil=True, parallel=True)(batch_turns_py)
+batch_turns_serial = njit(cache=True, nogil=True)(batch_turns_py)
