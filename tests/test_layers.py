@@ -5,6 +5,7 @@ lines, and the SQL files shipped inside the package."""
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import bsdpipe
@@ -36,10 +37,16 @@ def modules() -> dict[str, Path]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def nodes_of(path: Path) -> tuple[ast.AST, ...]:
+    """Every node of a module's syntax tree (parsed once per test process)."""
+    return tuple(ast.walk(ast.parse(path.read_text())))
+
+
 def imports_of(path: Path, mod: str, mods: dict[str, Path]) -> list[tuple[str, list[str], int]]:
     """(imported bsdpipe module, names taken, line) for every import, lazy ones included."""
     out = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in nodes_of(path):
         if isinstance(node, ast.Import):
             out += [(a.name, [], node.lineno) for a in node.names if a.name.startswith("bsdpipe")]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
@@ -59,10 +66,9 @@ def room(mod: str) -> str:
 
 def test_no_relative_imports_and_no_prefect():
     for p in modules().values():
-        tree = ast.parse(p.read_text())
-        rel = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level]
+        rel = [n.lineno for n in nodes_of(p) if isinstance(n, ast.ImportFrom) and n.level]
         assert not rel, f"{p}: relative imports at lines {rel}; import bsdpipe.<room>.<module>"
-        for n in ast.walk(tree):
+        for n in nodes_of(p):
             names = ([a.name for a in n.names] if isinstance(n, ast.Import) else
                      [n.module or ""] if isinstance(n, ast.ImportFrom) else [])
             assert not any(x.split(".")[0] == "prefect" for x in names), \
