@@ -171,13 +171,13 @@ def _timed(plan: BuildPlan, name: str, fn: Callable[[], Any]) -> Any:
 
 
 def step_map(plan: BuildPlan) -> Path:
-    from bsdpipe.ingest import osm
+    from bsdpipe.ingest import mapstream
 
     v = plan.version
     if v.has_stage("map"):
         log.info("map: done already, skipped")
         return v.stage_path("map")
-    return _timed(plan, "map", lambda: osm.ingest_stage(v, plan.osm_path, plan.cfg, plan.bbox))
+    return _timed(plan, "map", lambda: mapstream.ingest_stage(v, plan.osm_path, plan.cfg, plan.bbox))
 
 
 def step_graph(plan: BuildPlan) -> Path:

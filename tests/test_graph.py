@@ -15,7 +15,8 @@ from pyproj import Geod
 from bsdpipe.core.config import Config, GraphConfig, MapConfig
 from bsdpipe.core.errors import ConfigError, SchemaError
 from bsdpipe.core.geo import angle_diff_deg
-from bsdpipe.ingest.osm import ingest_stage, read_osm
+from bsdpipe.ingest.mapstream import ingest_stage
+from bsdpipe.ingest.osm import read_osm
 from bsdpipe.stages.graph import (
     Graph,
     build_graph,

@@ -14,7 +14,7 @@ from osm_maps import t_junction_map
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError
 from bsdpipe.ingest.mapdata import load_map
-from bsdpipe.ingest.osm import ingest_stage
+from bsdpipe.ingest.mapstream import ingest_stage
 from bsdpipe.stages import descriptors, graphstream
 from bsdpipe.stages.graph import build_graph, graph_stage, load_graph
 from bsdpipe.store.warehouse import Warehouse

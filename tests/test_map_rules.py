@@ -10,7 +10,8 @@ import pytest
 from osm_maps import X0, box_building, write_osm
 
 from bsdpipe.core.config import Config
-from bsdpipe.ingest.osm import ingest_stage, read_osm
+from bsdpipe.ingest.mapstream import ingest_stage
+from bsdpipe.ingest.osm import read_osm
 from bsdpipe.stages.graph import graph_stage, load_graph
 from bsdpipe.store.warehouse import Warehouse
 

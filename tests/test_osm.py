@@ -16,8 +16,8 @@ from osm_maps import CRS, PROJ, SMALL, X0, Y0, box_building, lonlat, t_junction_
 from bsdpipe.core.config import Config, MapConfig
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.geo import angle_diff_deg, utm_crs
-from bsdpipe.ingest.mapdata import load_map
-from bsdpipe.ingest.osm import read_osm, write_map
+from bsdpipe.ingest.mapdata import load_map, write_map
+from bsdpipe.ingest.osm import read_osm
 
 # -- geo ------------------------------------------------------------------------------------
 
@@ -347,7 +347,7 @@ def test_ingest_stage_context_must_cover_radius(tmp_path):
     cfg = Config.from_dict({"map": {"context_m": 10.0}})
     v = Warehouse(tmp_path / "wh").city("t").build_dir("d")
     with pytest.raises(ConfigError, match=r"context_m.*radius_m"):
-        from bsdpipe.ingest.osm import ingest_stage
+        from bsdpipe.ingest.mapstream import ingest_stage
 
         ingest_stage(v, t_junction_map(tmp_path), cfg)
     assert not v.has_stage("map")

@@ -412,7 +412,7 @@ def _real_city(wh_root, name, bbox):
     from conftest import extract
 
     from bsdpipe.core.config import preset
-    from bsdpipe.ingest.osm import ingest_stage
+    from bsdpipe.ingest.mapstream import ingest_stage
     from bsdpipe.stages.graph import graph_stage
 
     cfg = preset("paper")

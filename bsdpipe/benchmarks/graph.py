@@ -31,7 +31,7 @@ def _child(osm_path: str, service: bool, out_dir: str) -> dict[str, Any]:
     t_imp = time.perf_counter()
     from bsdpipe.core.config import preset
     from bsdpipe.core.progress import set_enabled
-    from bsdpipe.ingest.osm import ingest_stage
+    from bsdpipe.ingest.mapstream import ingest_stage
     from bsdpipe.stages.graph import graph_stage
     from bsdpipe.store.warehouse import Warehouse
 

@@ -121,7 +121,7 @@ def _run(args) -> dict[str, Any]:
             if not v.has_stage("graph"):
                 import_stage(v, args.nodes, args.edges, cfg)
         else:
-            from bsdpipe.ingest.osm import ingest_stage
+            from bsdpipe.ingest.mapstream import ingest_stage
             from bsdpipe.stages.graph import graph_stage
 
             if not v.has_stage("map"):

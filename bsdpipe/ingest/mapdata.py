@@ -81,7 +81,7 @@ class MapData:
 GEO_BLOCK = 65536
 
 
-def _geo_summary(wkb: np.ndarray) -> tuple[list[str], list[float]]:
+def geo_summary(wkb: np.ndarray) -> tuple[list[str], list[float]]:
     """(sorted geometry type ids, total bounds) of WKB geometries, decoded a block at a time
     (min / max of the blocks' bounds: the bounds of the whole)."""
     types: set[str] = set()
@@ -90,15 +90,22 @@ def _geo_summary(wkb: np.ndarray) -> tuple[list[str], list[float]]:
         g = shapely.from_wkb(wkb[a:a + GEO_BLOCK])
         types |= {str(t) for t in shapely.get_type_id(g)}
         blocks.append(shapely.total_bounds(g))
-    if not blocks:
+    return merge_geo_summaries(sorted(types), blocks)
+
+
+def merge_geo_summaries(types, bounds: list) -> tuple[list[str], list[float]]:
+    """One summary from the type ids and the bounds (a list of [minx, miny, maxx, maxy]) of
+    several parts of a geometry column."""
+    if not bounds:
         return [], []
-    b = np.array(blocks)
-    return sorted(types), [float(np.fmin.reduce(b[:, 0])), float(np.fmin.reduce(b[:, 1])),
-                           float(np.fmax.reduce(b[:, 2])), float(np.fmax.reduce(b[:, 3]))]
+    b = np.array(bounds)
+    return sorted(set(types)), [float(np.fmin.reduce(b[:, 0])), float(np.fmin.reduce(b[:, 1])),
+                                float(np.fmax.reduce(b[:, 2])), float(np.fmax.reduce(b[:, 3]))]
 
 
-def _geo_metadata(crs: str, wkb: np.ndarray) -> bytes:
-    types, bounds = _geo_summary(wkb)
+def geo_metadata(crs: str, summary: tuple[list[str], list[float]]) -> bytes:
+    """The GeoParquet ``geo`` metadata of a geometry column with this :func:`geo_summary`."""
+    types, bounds = summary
     names = {"1": "LineString", "3": "Polygon", "5": "MultiLineString", "6": "MultiPolygon"}
     meta = {
         "version": "1.1.0",
@@ -116,8 +123,8 @@ def _geo_metadata(crs: str, wkb: np.ndarray) -> bytes:
 def write_geoparquet(df: pl.DataFrame, path: Path, crs: str, extra: dict | None = None) -> None:
     table = df.to_arrow()
     md = dict(table.schema.metadata or {})
-    md[b"geo"] = _geo_metadata(crs, df["geometry"].to_numpy() if df.height
-                               else np.zeros(0, object))
+    md[b"geo"] = geo_metadata(crs, geo_summary(df["geometry"].to_numpy() if df.height
+                                               else np.zeros(0, object)))
     if extra:
         md[b"bsdpipe"] = json.dumps(extra).encode()
     parquet_meta.write_table(table.replace_schema_metadata(md), path, f"map/{Path(path).stem}",

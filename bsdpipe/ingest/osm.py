@@ -62,18 +62,11 @@ import osmium
 import polars as pl
 import shapely
 
-from bsdpipe.core.config import Config, MapConfig
+from bsdpipe.core.config import MapConfig
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import LocalProjection, bbox_polygon_metric, utm_crs
-from bsdpipe.core.progress import Progress
-from bsdpipe.ingest.mapdata import (
-    ATTRIBUTION,
-    BUILDING_SCHEMA,
-    JUNCTION_SCHEMA,
-    ROAD_SCHEMA,
-    MapData,
-    write_map,
-)
+from bsdpipe.ingest import osmgeom
+from bsdpipe.ingest.mapdata import ATTRIBUTION, JUNCTION_SCHEMA, MapData
 
 log = logging.getLogger(__name__)
 
@@ -193,13 +186,29 @@ def _oneway(tags) -> int:
     return 0
 
 
-class _Collector:
-    """Python-side accumulation of the few things pyosmium must hand over per object."""
+class Collector:
+    """Python-side accumulation of the few things pyosmium must hand over per object.
 
-    def __init__(self, cfg: MapConfig):
+    With a ``sink`` (``sink.roads(col)`` / ``sink.buildings(col)``, ``sink.way_block`` /
+    ``sink.building_block``) the road lists are handed over and emptied whenever they hold
+    ``way_block`` incidences or more, and the building lists whenever they hold
+    ``building_block`` buildings (at way and building boundaries); without one everything
+    stays here."""
+
+    def __init__(self, cfg: MapConfig, sink: Any = None):
         self.cfg = cfg
         self.highways = cfg.highways
-        # roads
+        self.sink = sink
+        self.n_ways = 0
+        self.n_tunnel = 0
+        self.n_bad_ways = 0
+        self.extent: tuple[float, float, float, float] | None = None  # of roads handed over
+        self.n_poly = 0
+        self.n_bad_areas = 0
+        self.clear_roads()
+        self.clear_buildings()
+
+    def clear_roads(self) -> None:
         self.w_id: list[int] = []
         self.w_hw: list[str] = []
         self.w_name: list[str | None] = []
@@ -211,21 +220,41 @@ class _Collector:
         self.refs = array("q")
         self.lons = array("d")
         self.lats = array("d")
-        self.n_tunnel = 0
-        self.n_bad_ways = 0
+
+    def clear_buildings(self) -> None:
         # buildings: one record per ring
         self.b_osm_id: list[int] = []
         self.b_type: list[str] = []
         self.b_building: list[str] = []
         self.b_height: list[float | None] = []
         self.b_levels: list[float | None] = []
-        self.r_area = array("q")  # building index of each ring
+        self.r_area = array("q")  # building index (in these lists) of each ring
         self.r_poly = array("q")  # polygon index (global) of each ring
         self.r_n = array("q")
         self.r_lon = array("d")
         self.r_lat = array("d")
-        self.n_poly = 0
-        self.n_bad_areas = 0
+
+    def road_extent(self) -> tuple[float, float, float, float] | None:
+        """(W, S, E, N) of every road vertex collected (handed over or not), or None."""
+        boxes = [self.extent] if self.extent else []
+        if self.lons:
+            lo, la = np.asarray(self.lons), np.asarray(self.lats)
+            boxes.append((float(lo.min()), float(la.min()), float(lo.max()), float(la.max())))
+        if not boxes:
+            return None
+        return (min(b[0] for b in boxes), min(b[1] for b in boxes),
+                max(b[2] for b in boxes), max(b[3] for b in boxes))
+
+    def flush_roads(self) -> None:
+        if self.sink is not None and self.w_id:
+            self.extent = self.road_extent()
+            self.sink.roads(self)
+            self.clear_roads()
+
+    def flush_buildings(self) -> None:
+        if self.sink is not None and self.b_osm_id:
+            self.sink.buildings(self)
+            self.clear_buildings()
 
     def way(self, w) -> None:
         tags = w.tags
@@ -264,6 +293,9 @@ class _Collector:
         self.refs.extend(refs)
         self.lons.extend(lons)
         self.lats.extend(lats)
+        self.n_ways += 1
+        if self.sink is not None and len(self.refs) >= self.sink.way_block:
+            self.flush_roads()
 
     def area(self, a) -> None:
         tags = a.tags
@@ -314,12 +346,16 @@ class _Collector:
         self.b_building.append(b)
         self.b_height.append(height)
         self.b_levels.append(levels)
+        if self.sink is not None and len(self.b_osm_id) >= self.sink.building_block:
+            self.flush_buildings()
 
 
-def _read_file(p: Path, cfg: MapConfig) -> _Collector:
+def read_file(p: Path, cfg: MapConfig, sink: Any = None) -> Collector:
+    """One pass of pyosmium over the file: its road ways and building areas, collected (or
+    handed to ``sink`` a block at a time, the last block included: :class:`Collector`)."""
     from osmium.filter import EntityFilter, KeyFilter
 
-    col = _Collector(cfg)
+    col = Collector(cfg, sink)
     keys = ["building"] + (["building:part"] if cfg.building_parts else [])
     way_or_area = osmium.osm.WAY | osmium.osm.AREA
     try:
@@ -337,6 +373,8 @@ def _read_file(p: Path, cfg: MapConfig) -> _Collector:
                 col.way(obj)
     except RuntimeError as e:
         raise _osm_error(p, e) from None
+    col.flush_roads()
+    col.flush_buildings()
     if col.n_bad_ways or col.n_bad_areas:
         log.warning("%s: skipped %d road ways and %d building areas that refer to nodes missing "
                     "from the file", p, col.n_bad_ways, col.n_bad_areas)
@@ -347,7 +385,7 @@ def _read_file(p: Path, cfg: MapConfig) -> _Collector:
 # junctions (whole network) and segments
 # ---------------------------------------------------------------------------------------
 
-def _vertex_layers(refs: np.ndarray, inc_layer: np.ndarray, is_end: np.ndarray) -> np.ndarray:
+def vertex_layers(refs: np.ndarray, inc_layer: np.ndarray, is_end: np.ndarray) -> np.ndarray:
     """Layer of the vertex each incidence belongs to (see module docstring for the rule)."""
     vlayer = inc_layer.copy()
     df = pl.DataFrame({"ref": refs, "layer": inc_layer})
@@ -374,45 +412,19 @@ def _vertex_layers(refs: np.ndarray, inc_layer: np.ndarray, is_end: np.ndarray) 
     return vlayer
 
 
-def _liang_barsky(x0, y0, x1, y1, box):
-    """Parameter interval [t0, t1] of each edge p0->p1 inside the box (t0 >= t1: outside)."""
-    w, s, e, n = box
-    dx, dy = x1 - x0, y1 - y0
-    t0 = np.zeros_like(x0)
-    t1 = np.ones_like(x0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for p, q in ((-dx, x0 - w), (dx, e - x0), (-dy, y0 - s), (dy, n - y0)):
-            r = q / p
-            par = p == 0
-            out = par & (q < 0)
-            t0 = np.where(out, 1.0, t0)
-            t1 = np.where(out, 0.0, t1)
-            enter = (p < 0) & ~par
-            leave = (p > 0) & ~par
-            t0 = np.where(enter, np.maximum(t0, r), t0)
-            t1 = np.where(leave, np.minimum(t1, r), t1)
-    return t0, t1
-
-
-def _build_roads(col: _Collector, box, proj: LocalProjection):
-    """Junctions on the whole network + clipped, projected segments."""
-    n_ways = len(col.w_id)
+def _network(col: Collector) -> tuple[pl.DataFrame, np.ndarray, np.ndarray]:
+    """Junction vertices of the whole network (``ref``, ``vl``, ``degree``, ``vis``, ``lon``,
+    ``lat``, ``layers``), and the vertex layer and junction flag of every incidence."""
     w_n = np.asarray(col.w_n, np.int64)
     refs = np.asarray(col.refs, np.int64)
-    lon = np.asarray(col.lons, np.float64)
-    lat = np.asarray(col.lats, np.float64)
-    way_of = np.repeat(np.arange(n_ways), w_n)
-    start = np.concatenate([[0], np.cumsum(w_n)[:-1]]) if n_ways else np.zeros(0, np.int64)
-    pos = np.arange(refs.size) - np.repeat(start, w_n)
-    is_end = (pos == 0) | (pos == np.repeat(w_n, w_n) - 1)
-    w_layer = np.asarray(col.w_layer, np.int64)
-    w_visible = np.asarray(col.w_visible, bool)
-    inc_layer = w_layer[way_of]
-    vlayer = _vertex_layers(refs, inc_layer, is_end)
-
+    way_of, _, is_end = osmgeom.incidences(w_n)
+    inc_layer = np.asarray(col.w_layer, np.int64)[way_of]
+    vlayer = vertex_layers(refs, inc_layer, is_end)
     # vertex degree = number of segment ends (1 at a way end, 2 inside a way)
     vdf = pl.DataFrame({"ref": refs, "vl": vlayer, "ends": np.where(is_end, 1, 2),
-                        "vis": w_visible[way_of], "lon": lon, "lat": lat,
+                        "vis": np.asarray(col.w_visible, bool)[way_of],
+                        "lon": np.asarray(col.lons, np.float64),
+                        "lat": np.asarray(col.lats, np.float64),
                         "wl": inc_layer.astype(np.int8)})
     verts = vdf.group_by(["ref", "vl"]).agg(
         pl.col("ends").sum().alias("degree"), pl.col("vis").any().alias("vis"),
@@ -421,180 +433,21 @@ def _build_roads(col: _Collector, box, proj: LocalProjection):
     junc = verts.filter((pl.col("degree") >= 3) & pl.col("vis"))
     jkeys = vdf.join(junc.select("ref", "vl").with_columns(pl.lit(True).alias("j")),
                      on=["ref", "vl"], how="left", maintain_order="left")["j"].fill_null(False)
-    is_junc = jkeys.to_numpy()
-
-    # split visible ways at inside junction incidences: a split incidence is duplicated
-    vis_inc = w_visible[way_of]
-    split = is_junc & ~is_end & vis_inc
-    keep = np.flatnonzero(vis_inc)
-    rep = 1 + split[keep].astype(np.int64)
-    exp = np.repeat(keep, rep)
-    second = np.zeros(exp.size, bool)
-    second[np.cumsum(rep)[rep == 2] - 1] = True  # the second copy starts the next segment
-    # segment number within its way = splits strictly before this incidence (+1 for 2nd copy)
-    csplit = np.cumsum(split)  # inclusive, over all incidences
-    way_base = np.concatenate([[0], csplit])[start]  # splits before each way's first incidence
-    before = csplit[exp] - split[exp] - way_base[way_of[exp]]
-    seg_local = before + second
-    seg_key = way_of[exp] * (refs.size + 1) + seg_local
-    _, seg_of = np.unique(seg_key, return_inverse=True)  # seg_key is non-decreasing along exp
-    n_seg = int(seg_of.max()) + 1 if seg_of.size else 0
-    seg_way = np.zeros(n_seg, np.int64)
-    seg_way[seg_of] = way_of[exp]
-
-    # edges of each segment, clipped to the box (lon/lat, direction kept)
-    same = seg_of[1:] == seg_of[:-1]
-    e_idx = np.flatnonzero(same)  # edge from exp[e] to exp[e+1]
-    a, b = exp[e_idx], exp[e_idx + 1]
-    t0, t1 = _liang_barsky(lon[a], lat[a], lon[b], lat[b], box)
-    inside = t1 > t0
-    e_seg = seg_of[e_idx]
-    first_edge = np.zeros(e_idx.size, bool)
-    last_edge = np.zeros(e_idx.size, bool)
-    if e_idx.size:
-        first_edge[0] = True
-        first_edge[1:] = e_seg[1:] != e_seg[:-1]
-        last_edge[-1] = True
-        last_edge[:-1] = e_seg[1:] != e_seg[:-1]
-    # keep inside edges; a piece starts where t0 > 0 or the previous edge was not continued
-    ki = np.flatnonzero(inside)
-    if ki.size == 0:
-        return junc, None
-    kt0, kt1, kseg = t0[ki], t1[ki], e_seg[ki]
-    cont = np.zeros(ki.size, bool)  # continues the previous kept edge
-    cont[1:] = (ki[1:] == ki[:-1] + 1) & (kseg[1:] == kseg[:-1]) & (t1[ki[:-1]] >= 1.0) & (kt0[1:] <= 0.0)
-    piece_start = ~cont
-    piece_of = np.cumsum(piece_start) - 1
-    ax, ay = lon[a[ki]], lat[a[ki]]
-    bx, by = lon[b[ki]], lat[b[ki]]
-    p0x, p0y = ax + kt0 * (bx - ax), ay + kt0 * (by - ay)
-    p1x, p1y = ax + kt1 * (bx - ax), ay + kt1 * (by - ay)
-    # emitted coordinates: start point for piece starts, then the end point of every edge
-    nrep = 1 + piece_start.astype(np.int64)
-    cx = np.empty(int(nrep.sum()))
-    cy = np.empty_like(cx)
-    end_pos = np.cumsum(nrep) - 1
-    cx[end_pos], cy[end_pos] = p1x, p1y
-    sp = end_pos[piece_start] - 1
-    cx[sp], cy[sp] = p0x[piece_start], p0y[piece_start]
-    c_piece = np.repeat(piece_of, nrep)
-
-    n_piece = int(piece_of[-1]) + 1
-    pstart_edge = ki[piece_start]
-    pend_edge = ki[np.r_[piece_start[1:], True]]
-    p_seg = e_seg[pstart_edge]
-    p_way = seg_way[p_seg]
-    u_is_node = first_edge[pstart_edge] & (t0[pstart_edge] <= 0.0)
-    v_is_node = last_edge[pend_edge] & (t1[pend_edge] >= 1.0)
-    u = np.where(u_is_node, refs[a[pstart_edge]], -1)
-    v = np.where(v_is_node, refs[b[pend_edge]], -1)
-    u_layer = np.where(u_is_node, vlayer[a[pstart_edge]], 0)
-    v_layer = np.where(v_is_node, vlayer[b[pend_edge]], 0)
-
-    mx, my = proj.to_metric(cx, cy)
-    geoms = shapely.linestrings(np.column_stack([mx, my]), indices=c_piece)
-    length = shapely.length(geoms)
-    ok = length > 0
-    w_id = np.asarray(col.w_id, np.int64)
-    roads = pl.DataFrame({
-        "segment_id": np.arange(n_piece, dtype=np.int64),
-        "way_id": w_id[p_way],
-        "highway": np.asarray(col.w_hw, dtype=object)[p_way].tolist(),
-        "name": [col.w_name[i] for i in p_way],
-        "oneway": np.asarray(col.w_oneway, np.int8)[p_way],
-        "layer": w_layer[p_way].astype(np.int8),
-        "u": u, "v": v,
-        "u_layer": u_layer.astype(np.int8), "v_layer": v_layer.astype(np.int8),
-        "length_m": length,
-        "geometry": shapely.to_wkb(geoms),
-    }, schema=ROAD_SCHEMA).filter(pl.Series(ok))
-    roads = roads.with_columns(pl.int_range(pl.len(), dtype=pl.Int64).alias("segment_id"))
-    return junc, roads
+    return junc, vlayer, jkeys.to_numpy()
 
 
-#: buildings assembled at once (the map stage's working set for buildings per block)
-BUILDING_BLOCK = 65536
-
-
-def _build_buildings(col: _Collector, proj: LocalProjection, keep_area) -> pl.DataFrame:
-    """Building footprints (metric), repaired where invalid, kept if they meet ``keep_area``;
-    assembled in blocks of :data:`BUILDING_BLOCK` buildings (each building's geometry is its
-    own, so the blocks change nothing but the working set)."""
-    n_b = len(col.b_osm_id)
-    if not n_b:
-        return pl.DataFrame(schema=BUILDING_SCHEMA)
-    r_n = np.asarray(col.r_n, np.int64)
-    r_area = np.asarray(col.r_area, np.int64)
-    r_poly = np.asarray(col.r_poly, np.int64)
-    r_lon, r_lat = np.asarray(col.r_lon), np.asarray(col.r_lat)
-    roff = np.concatenate([[0], np.cumsum(r_n)])
-    kept, wkb, n_bad = [], [], 0
-    for b0 in range(0, n_b, BUILDING_BLOCK):
-        b1 = min(n_b, b0 + BUILDING_BLOCK)
-        q0, q1 = np.searchsorted(r_area, [b0, b1])  # rings of buildings b0..b1-1
-        x, y = proj.to_metric(r_lon[roff[q0]:roff[q1]], r_lat[roff[q0]:roff[q1]])
-        rings = shapely.linearrings(np.column_stack([x, y]),
-                                    indices=np.repeat(np.arange(q1 - q0), r_n[q0:q1]))
-        _, poly_idx = np.unique(r_poly[q0:q1], return_inverse=True)
-        polys = shapely.polygons(rings, indices=poly_idx)
-        poly_area = np.zeros(polys.size, np.int64)
-        poly_area[poly_idx] = r_area[q0:q1] - b0
-        single = np.bincount(poly_area, minlength=b1 - b0) == 1
-        multi = shapely.multipolygons(polys, indices=poly_area)
-        # a building with one polygon is stored as a Polygon, else a MultiPolygon
-        first_poly = np.full(b1 - b0, -1)
-        first_poly[poly_area[::-1]] = np.arange(polys.size)[::-1]
-        geoms = np.where(single, polys[np.maximum(first_poly, 0)], multi)
-        del rings, polys, multi
-        bad = ~shapely.is_valid(geoms)
-        if bad.any():
-            geoms[bad] = shapely.make_valid(geoms[bad])
-            n_bad += int(bad.sum())
-        keep = shapely.intersects(geoms, keep_area) & ~shapely.is_empty(geoms)
-        keep &= np.isin(shapely.get_type_id(geoms), (3, 6))  # Polygon / MultiPolygon
-        kept.append(np.flatnonzero(keep) + b0)
-        wkb.append(shapely.to_wkb(geoms[keep]))
-        del geoms
-    if n_bad:
-        log.info("repaired %d invalid building polygons", n_bad)
-    idx = np.concatenate(kept)
-    return pl.DataFrame({
-        "building_id": np.arange(idx.size, dtype=np.int64),
-        "osm_id": np.asarray(col.b_osm_id, np.int64)[idx],
-        "osm_type": [col.b_type[i] for i in idx],
-        "building": [col.b_building[i] for i in idx],
-        "height_m": [col.b_height[i] for i in idx],
-        "levels": [col.b_levels[i] for i in idx],
-        "geometry": np.concatenate(wkb),
-    }, schema=BUILDING_SCHEMA)
-
-
-def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -> MapData:
-    """Roads, junctions and buildings of an OSM extract, clipped to ``bbox`` (or the header's).
-
-    A user ``bbox`` ('W,S,E,N' or a 4-sequence of lon/lat) is intersected with the header's
-    (the extract holds no complete data outside it); with neither, the extent of the roads is
-    used. Raises ``InputError`` for a missing, truncated or corrupt file, a bbox outside the data,
-    an extract with no roads of the selected classes in the box, or one with no buildings
-    (unless ``cfg.allow_no_buildings``).
-    """
-    cfg = cfg or MapConfig()
-    p = check_osm_path(path)
-    hdr = header_bbox(p)
-    user_box = check_bbox(bbox) if bbox is not None else None
-    col = _read_file(p, cfg)
-    if not col.w_id:
+def map_box(p: Path, cfg: MapConfig, col: Collector, hdr, user_box):
+    """The clip box of the map (module docstring of :func:`read_osm`); raises ``InputError``
+    when the file has no roads of the selected classes or ``user_box`` misses its data."""
+    if not col.n_ways:
         raise InputError(
             f"OSM file {str(p)!r} has no roads of the selected classes {list(cfg.road_classes)} "
             f"(highway={sorted(cfg.highways)}); pick another extract or add classes "
             "(e.g. `service`).")
-    data_box = None
-    if col.lons:
-        lo, la = np.asarray(col.lons), np.asarray(col.lats)
-        data_box = (float(lo.min()), float(la.min()), float(lo.max()), float(la.max()))
+    data_box = col.road_extent()
     if user_box is not None:
         ref = hdr or data_box
-        if ref is not None and not _boxes_overlap(user_box, ref):
+        if ref is not None and not boxes_overlap(user_box, ref):
             raise InputError(
                 f"bbox {user_box} lies outside the data of {str(p)!r} (extent {tuple(round(v, 5) for v in ref)}); "
                 "pass a bbox inside the extract.")
@@ -606,77 +459,86 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
     else:
         log.warning("%s has no bbox in its header; clipping to the extent of its roads", p)
         box = data_box
-    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
-    proj = LocalProjection(utm_crs(cx, cy))
-    junc, roads = _build_roads(col, box, proj)
-    col.refs, col.lons, col.lats = array("q"), array("d"), array("d")  # done with
-    if roads is None or roads.height == 0:
-        raise InputError(
-            f"OSM file {str(p)!r}: no roads of the selected classes {list(cfg.road_classes)} "
-            f"inside the bbox {tuple(box)} (tunnels excluded); pass a bbox that contains roads, "
-            "or add road classes (e.g. `service`).")
-    clip_poly = bbox_polygon_metric(proj, box)
-    context = shapely.buffer(clip_poly, cfg.context_m, join_style="mitre")
-    # junctions within the context area
+    return box
+
+
+def no_roads_error(p: Path, cfg: MapConfig, box) -> InputError:
+    return InputError(
+        f"OSM file {str(p)!r}: no roads of the selected classes {list(cfg.road_classes)} "
+        f"inside the bbox {tuple(box)} (tunnels excluded); pass a bbox that contains roads, "
+        "or add road classes (e.g. `service`).")
+
+
+def no_buildings_error(p: Path, cfg: MapConfig, box) -> InputError:
+    return InputError(
+        f"OSM file {str(p)!r} has no buildings within {cfg.context_m} m of the bbox "
+        f"{tuple(box)}: every gap bit would be 0. Use an extract with building footprints, "
+        "or pass `allow_no_buildings` (map.allow_no_buildings) to accept this.")
+
+
+def context_area(proj: LocalProjection, box, cfg: MapConfig):
+    """The box grown by ``cfg.context_m`` (metric): junctions and buildings kept within it."""
+    return shapely.buffer(bbox_polygon_metric(proj, box), cfg.context_m, join_style="mitre")
+
+
+def junction_frame(junc: pl.DataFrame, proj: LocalProjection, context) -> pl.DataFrame:
+    """The junctions table from junction vertices (``ref``, ``vl``, ``degree``, ``lon``,
+    ``lat``, ``layers``): projected, those within ``context``, sorted by (node, layer)."""
     jx, jy = proj.to_metric(junc["lon"].to_numpy(), junc["lat"].to_numpy())
     jin = shapely.contains_xy(context, jx, jy)
-    junctions = pl.DataFrame({
+    return pl.DataFrame({
         "osm_node_id": junc["ref"].to_numpy(), "layer": junc["vl"].to_numpy().astype(np.int8),
         "x_m": jx, "y_m": jy, "lon": junc["lon"].to_numpy(), "lat": junc["lat"].to_numpy(),
         "degree": junc["degree"].to_numpy().astype(np.int16),
         "layers": junc["layers"],
     }, schema=JUNCTION_SCHEMA).filter(pl.Series(jin)).sort("osm_node_id", "layer")
-    buildings = _build_buildings(col, proj, context)
-    col.r_lon, col.r_lat = array("d"), array("d")
-    if buildings.height == 0 and not cfg.allow_no_buildings:
-        raise InputError(
-            f"OSM file {str(p)!r} has no buildings within {cfg.context_m} m of the bbox "
-            f"{tuple(box)}: every gap bit would be 0. Use an extract with building footprints, "
-            "or pass `allow_no_buildings` (map.allow_no_buildings) to accept this.")
-    info = {
+
+
+def map_info(p: Path, hdr, col: Collector) -> dict[str, Any]:
+    return {
         "source": str(p), "header_bbox": list(hdr) if hdr else None,
-        "road_ways": len(col.w_id), "hidden_ways": col.n_tunnel,
+        "road_ways": col.n_ways, "hidden_ways": col.n_tunnel,
         "skipped_ways": col.n_bad_ways, "skipped_areas": col.n_bad_areas,
         "attribution": ATTRIBUTION,
     }
+
+
+def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -> MapData:
+    """Roads, junctions and buildings of an OSM extract, clipped to ``bbox`` (or the header's),
+    all in memory (the map stage, ``mapstream.ingest_stage``, writes the same tables with a
+    bounded working set).
+
+    A user ``bbox`` ('W,S,E,N' or a 4-sequence of lon/lat) is intersected with the header's
+    (the extract holds no complete data outside it); with neither, the extent of the roads is
+    used. Raises ``InputError`` for a missing, truncated or corrupt file, a bbox outside the data,
+    an extract with no roads of the selected classes in the box, or one with no buildings
+    (unless ``cfg.allow_no_buildings``).
+    """
+    cfg = cfg or MapConfig()
+    p = check_osm_path(path)
+    hdr = header_bbox(p)
+    user_box = check_bbox(bbox) if bbox is not None else None
+    col = read_file(p, cfg)
+    box = map_box(p, cfg, col, hdr, user_box)
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    proj = LocalProjection(utm_crs(cx, cy))
+    junc, vlayer, is_junc = _network(col)
+    roads = osmgeom.road_segments(col, vlayer, is_junc, box, proj)
+    col.refs, col.lons, col.lats = array("q"), array("d"), array("d")  # done with
+    if roads is None or roads.height == 0:
+        raise no_roads_error(p, cfg, box)
+    context = context_area(proj, box, cfg)
+    junctions = junction_frame(junc, proj, context)
+    buildings = osmgeom.building_frame(col, proj, context)
+    col.r_lon, col.r_lat = array("d"), array("d")
+    if buildings.height == 0 and not cfg.allow_no_buildings:
+        raise no_buildings_error(p, cfg, box)
     md = MapData(crs=proj.name, bbox=tuple(float(v) for v in box), roads=roads,
-                 junctions=junctions, buildings=buildings, info=info)
+                 junctions=junctions, buildings=buildings, info=map_info(p, hdr, col))
     log.info("read %s: %.2f km road in %d segments, %d junctions, %d buildings", p.name,
              md.road_km, roads.height, junctions.height, buildings.height)
     return md
 
 
-def _boxes_overlap(a, b) -> bool:
+def boxes_overlap(a, b) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
-
-
-# ---------------------------------------------------------------------------------------
-# stage
-# ---------------------------------------------------------------------------------------
-
-def ingest_stage(version, osm_path: str | Path, cfg: Config, bbox: Any = None) -> Path:
-    """Read the extract and write ``map/`` of ``version`` atomically; returns the stage path."""
-    from bsdpipe.store.warehouse import sha256_file
-
-    if cfg.map.context_m < cfg.descriptors.radius_m:
-        from bsdpipe.core.errors import ConfigError
-
-        raise ConfigError(
-            f"map.context_m ({cfg.map.context_m}) must be >= descriptors.radius_m "
-            f"({cfg.descriptors.radius_m}) so that locations near the bbox edge see every "
-            "building and junction in range.")
-    p = check_osm_path(osm_path)
-    prog = Progress(3, f"ingest {p.name}")
-    sha = sha256_file(p)
-    prog.update()
-    md = read_osm(p, cfg.map, bbox)
-    prog.update()
-    info = {**md.counts(), "input": str(p.resolve()), "input_sha256": sha,
-            "config_digest": cfg.digest("map"), "attribution": ATTRIBUTION}
-    with version.write_stage("map", info) as tmp:
-        md.info["input_sha256"] = sha
-        write_map(md, tmp)
-    prog.update()
-    prog.close()
-    version.update_manifest(crs=md.crs, bbox=list(md.bbox))
-    return version.stage_path("map")

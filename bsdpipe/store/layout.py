@@ -32,6 +32,11 @@ def graph_work(folder: Path, name: str) -> Path:
     return folder / GRAPH_WORK_DIR / f"{name}.parquet"
 
 
+def map_work(folder: Path, name: str) -> Path:
+    """``<map stage being written>/_work/<name>``: the map stage's scratch."""
+    return folder / GRAPH_WORK_DIR / name
+
+
 def length_dir(routes_root: Path, length: int) -> Path:
     """``length=N`` (a plain integer, so that hive partitioning in DuckDB, polars and pyarrow
     types it as an integer). Versions written before used zero-padded ``length=NN``: when
