@@ -25,13 +25,14 @@ Pass 4, the buildings a block at a time (``osmgeom.building_frame``), ``building
 Roads and buildings go to a scratch file first: their GeoParquet ``geo`` metadata (geometry
 types and bounds, summarised block by block) belongs in the schema written before the first
 row group, so the final files are copied from the scratch files in row groups of
-``mapdata.GEO_BLOCK`` once the summary is known.
+:data:`ROW_GROUP` once the summary is known.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import pickle
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -46,21 +47,20 @@ from bsdpipe.core.config import Config, MapConfig
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.geo import LocalProjection, utm_crs
 from bsdpipe.core.progress import Progress
-from bsdpipe.core.resources import load_sql
 from bsdpipe.ingest import mapdata, osm, osmgeom
 from bsdpipe.store import layout, parquet_meta
 
 log = logging.getLogger(__name__)
 
 #: road incidences (way nodes) per block of ways handed over by the reader
-WAY_BLOCK = 1 << 17
+WAY_BLOCK = 1 << 16
 #: buildings per block handed over by the reader
-BUILDING_BLOCK = 32768
-#: DuckDB's memory limit for the junction detection (beyond it, it spills to the scratch
-#: folder)
-SPILL_MEMORY_MB = 64
-#: junction rows read back from DuckDB at once
-JUNCTION_BATCH = 65536
+BUILDING_BLOCK = 16384
+#: rows per row group of the roads and buildings files (and per batch copied into them)
+ROW_GROUP = 16384
+#: road incidences grouped at once when the junctions are found (the incidences are split
+#: into parts of about this many by node id)
+JUNCTION_PART = 1 << 19
 
 
 def _arrow(schema: dict) -> pa.Schema:
@@ -68,8 +68,13 @@ def _arrow(schema: dict) -> pa.Schema:
 
 
 class _Spill:
-    """The reader's sink: each block of ways or buildings to its own scratch Parquet files
-    (``ways-K``, ``inc-K``; ``bld-K``, ``rings-K``, ``coords-K``)."""
+    """The reader's sink: each block of ways or buildings pickled to its own scratch file
+    (``roads-K``, ``buildings-K``: the collector's lists and typed arrays as they were)."""
+
+    ROADS = ("w_id", "w_hw", "w_name", "w_oneway", "w_layer", "w_visible", "w_n", "refs",
+             "lons", "lats")
+    BUILDINGS = ("b_osm_id", "b_type", "b_building", "b_height", "b_levels", "r_area",
+                 "r_poly", "r_n", "r_lon", "r_lat")
 
     def __init__(self, folder: Path):
         self.dir = folder
@@ -77,87 +82,53 @@ class _Spill:
         self.way_block = WAY_BLOCK
         self.building_block = BUILDING_BLOCK
         self.n_inc = 0
-        self.road_blocks = 0
+        self.road_blocks: list[int] = []  # running index of each block's first incidence
         self.building_blocks = 0
 
-    def path(self, kind: str, k: int | str) -> Path:
-        return self.dir / f"{kind}-{k}.parquet"
+    def path(self, kind: str, k: int) -> Path:
+        return self.dir / f"{kind}-{k}.pickle"
 
-    def _write(self, kind: str, k: int, cols: dict) -> None:
-        pq.write_table(pa.table(cols), self.path(kind, k), compression="lz4")
+    def _dump(self, kind: str, k: int, col: osm.Collector, names: tuple[str, ...]) -> None:
+        with open(self.path(kind, k), "wb") as f:
+            pickle.dump({n: getattr(col, n) for n in names}, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def _load(self, kind: str, k: int) -> SimpleNamespace:
+        with open(self.path(kind, k), "rb") as f:
+            return SimpleNamespace(**pickle.load(f))
 
     def roads(self, col: osm.Collector) -> None:
-        w_n = np.asarray(col.w_n, np.int64)
-        way_of, _, is_end = osmgeom.incidences(w_n)
-        layer = np.asarray(col.w_layer, np.int8)
-        vis = np.asarray(col.w_visible, bool)
-        k = self.road_blocks
-        self._write("ways", k, {
-            "id": np.asarray(col.w_id, np.int64), "hw": pa.array(col.w_hw, pa.string()),
-            "name": pa.array(col.w_name, pa.string()),
-            "oneway": np.asarray(col.w_oneway, np.int8), "layer": layer, "visible": vis,
-            "n": w_n})
-        self._write("inc", k, {
-            "idx": np.arange(self.n_inc, self.n_inc + way_of.size, dtype=np.int64),
-            "ref": np.asarray(col.refs, np.int64), "lon": np.asarray(col.lons, np.float64),
-            "lat": np.asarray(col.lats, np.float64), "layer": layer[way_of],
-            "is_end": is_end, "vis": vis[way_of]})
-        self.n_inc += way_of.size
-        self.road_blocks += 1
+        self._dump("roads", len(self.road_blocks), col, self.ROADS)
+        self.road_blocks.append(self.n_inc)
+        self.n_inc += len(col.refs)
 
     def buildings(self, col: osm.Collector) -> None:
-        k = self.building_blocks
-        self._write("bld", k, {
-            "osm_id": np.asarray(col.b_osm_id, np.int64),
-            "type": pa.array(col.b_type, pa.string()),
-            "building": pa.array(col.b_building, pa.string()),
-            "height": pa.array(col.b_height, pa.float64()),
-            "levels": pa.array(col.b_levels, pa.float64())})
-        self._write("rings", k, {"area": np.asarray(col.r_area, np.int64),
-                                 "poly": np.asarray(col.r_poly, np.int64),
-                                 "n": np.asarray(col.r_n, np.int64)})
-        self._write("coords", k, {"lon": np.asarray(col.r_lon, np.float64),
-                                  "lat": np.asarray(col.r_lat, np.float64)})
+        self._dump("buildings", self.building_blocks, col, self.BUILDINGS)
         self.building_blocks += 1
 
-    def read_roads(self, k: int) -> tuple[SimpleNamespace, np.ndarray, np.ndarray]:
-        """Block ``k`` of ways as the collector held it, its incidences' running index and
-        their ways' layers."""
-        w = pq.read_table(self.path("ways", k))
-        inc = pq.read_table(self.path("inc", k), columns=["idx", "ref", "lon", "lat", "layer"])
-        blk = SimpleNamespace(
-            w_id=w["id"].to_numpy(), w_hw=w["hw"].to_pylist(), w_name=w["name"].to_pylist(),
-            w_oneway=w["oneway"].to_numpy(), w_layer=w["layer"].to_numpy(),
-            w_visible=w["visible"].to_numpy(), w_n=w["n"].to_numpy(),
-            refs=inc["ref"].to_numpy(), lons=inc["lon"].to_numpy(), lats=inc["lat"].to_numpy())
-        return blk, inc["idx"].to_numpy(), inc["layer"].to_numpy().astype(np.int64)
+    def read_roads(self, k: int) -> SimpleNamespace:
+        return self._load("roads", k)
 
     def read_buildings(self, k: int) -> SimpleNamespace:
-        b = pq.read_table(self.path("bld", k))
-        r = pq.read_table(self.path("rings", k))
-        c = pq.read_table(self.path("coords", k))
-        return SimpleNamespace(
-            b_osm_id=b["osm_id"].to_numpy(), b_type=b["type"].to_pylist(),
-            b_building=b["building"].to_pylist(), b_height=b["height"].to_pylist(),
-            b_levels=b["levels"].to_pylist(), r_area=r["area"].to_numpy(),
-            r_poly=r["poly"].to_numpy(), r_n=r["n"].to_numpy(), r_lon=c["lon"].to_numpy(),
-            r_lat=c["lat"].to_numpy())
+        return self._load("buildings", k)
 
 
 class _Junctions:
-    """The (node, layer) keys of the junctions, sorted, and the vertex layers that differ
-    from the way's layer; answers "is this incidence a junction"."""
+    """The (node, vertex layer) keys of the junctions, sorted, and the incidences whose
+    vertex layer is not their way's (by running index); answers "is this incidence at a
+    junction"."""
 
     def __init__(self, ref: np.ndarray, vl: np.ndarray, fix_idx: np.ndarray,
                  fix_vl: np.ndarray):
-        self.ref, self.vl = ref, vl
-        self.fix_idx, self.fix_vl = fix_idx, fix_vl
+        order = np.lexsort((vl, ref))
+        self.ref, self.vl = ref[order], vl[order]
+        order = np.argsort(fix_idx, kind="stable")
+        self.fix_idx, self.fix_vl = fix_idx[order], fix_vl[order]
 
-    def vertex_layers(self, idx: np.ndarray, layer: np.ndarray) -> np.ndarray:
+    def vertex_layers(self, idx0: int, layer: np.ndarray) -> np.ndarray:
+        """Vertex layers of the incidences ``idx0 ..`` whose ways' layers are ``layer``."""
         out = layer.copy()
-        if idx.size and self.fix_idx.size:
-            a, b = np.searchsorted(self.fix_idx, [idx[0], idx[-1] + 1])
-            out[self.fix_idx[a:b] - idx[0]] = self.fix_vl[a:b]
+        a, b = np.searchsorted(self.fix_idx, [idx0, idx0 + layer.size])
+        out[self.fix_idx[a:b] - idx0] = self.fix_vl[a:b]
         return out
 
     def flags(self, ref: np.ndarray, vl: np.ndarray) -> np.ndarray:
@@ -171,45 +142,63 @@ class _Junctions:
         return out
 
 
-def _junctions(spill: _Spill, proj: LocalProjection, context, path: Path) -> tuple[_Junctions, int]:
-    """Pass 2: ``junctions.parquet`` at ``path``, and the junction keys; returns them and
-    the number of junction rows written."""
-    import duckdb
+def _parts(spill: _Spill, n_part: int):
+    """The incidences (node, way layer, end flag, visible, lon, lat, running index) in
+    ``n_part`` parts by node id modulo ``n_part``: the spill read once, each block's rows of
+    part ``i`` appended to the scratch file ``part-i``, the parts then read back one by
+    one (with one part, the blocks concatenated)."""
+    def block(k: int, idx0: int) -> tuple[np.ndarray, ...]:
+        arrays = osm.incidence_arrays(spill.read_roads(k))
+        return (*arrays, np.arange(idx0, idx0 + arrays[0].size, dtype=np.int64))
 
-    glob = str(spill.dir / "inc-*.parquet")
-    con = duckdb.connect(config={"memory_limit": f"{SPILL_MEMORY_MB}MB", "threads": 1,
-                                 "temp_directory": str(spill.dir / "duckdb"),
-                                 "preserve_insertion_order": False})
-    writer = None
+    if n_part == 1:
+        blocks = [block(k, i0) for k, i0 in enumerate(spill.road_blocks)]
+        yield tuple(np.concatenate(c) for c in zip(*blocks))
+        return
+    paths = [spill.dir / f"part-{i}.pickle" for i in range(n_part)]
+    files = [open(q, "wb") for q in paths]
     try:
-        multi = con.sql(load_sql("map/multi_layer_nodes.sql"), params={"path": glob}).fetchnumpy()
-        m_idx = np.asarray(multi["idx"], np.int64)
-        m_layer = np.asarray(multi["layer"], np.int64)
-        vl = osm.vertex_layers(np.asarray(multi["ref"], np.int64), m_layer,
-                               np.asarray(multi["is_end"], bool))
-        moved = vl != m_layer
-        fix = pa.table({"idx": m_idx[moved], "vl": vl[moved].astype(np.int8)})
-        con.register("vl_fix", fix)
-        reader = con.sql(load_sql("map/junctions.sql"), params={"path": glob}
-                         ).to_arrow_reader(JUNCTION_BATCH)
-        writer = parquet_meta.writer(path, _arrow(mapdata.JUNCTION_SCHEMA), "map/junctions")
-        refs, vls, n = [], [], 0
-        for batch in reader:
-            junc = pl.from_arrow(batch)
-            refs.append(junc["ref"].to_numpy().astype(np.int64))
-            vls.append(junc["vl"].to_numpy().astype(np.int64))
-            jf = osm.junction_frame(junc, proj, context)
-            if jf.height:
-                writer.write_table(jf.to_arrow())
-            n += jf.height
-        if not n:
-            writer.write_table(pl.DataFrame(schema=mapdata.JUNCTION_SCHEMA).to_arrow())
+        for k, idx0 in enumerate(spill.road_blocks):
+            cols = block(k, idx0)
+            part = np.mod(cols[0], n_part)
+            order = np.argsort(part, kind="stable")
+            cuts = np.searchsorted(part[order], np.arange(n_part + 1))
+            for i, f in enumerate(files):
+                sel = order[cuts[i]:cuts[i + 1]]
+                pickle.dump(tuple(x[sel] for x in cols), f, protocol=pickle.HIGHEST_PROTOCOL)
     finally:
-        if writer is not None:
-            writer.close()
-        con.close()
-    keys = _Junctions(_cat(refs), _cat(vls), m_idx[moved], vl[moved])
-    return keys, n
+        for f in files:
+            f.close()
+    for q in paths:
+        recs = []
+        with open(q, "rb") as f:
+            while True:
+                try:
+                    recs.append(pickle.load(f))
+                except EOFError:
+                    break
+        q.unlink()
+        yield tuple(np.concatenate(c) for c in zip(*recs))
+
+
+def _junctions(spill: _Spill, proj: LocalProjection, context) -> tuple[_Junctions, pl.DataFrame]:
+    """Pass 2: the junction keys and the junctions table. The incidences are grouped in
+    ``ceil(incidences / JUNCTION_PART)`` parts by node id (:func:`_parts`), each given to
+    ``osm.junction_vertices`` (a part holds every incidence of its nodes, which is all the
+    rule looks at)."""
+    n_part = max(1, -(-spill.n_inc // JUNCTION_PART))
+    refs, vls, fix_idx, fix_vl, tables = [], [], [], [], []
+    for ref, layer, is_end, vis, lon, lat, idx in _parts(spill, n_part):
+        junc, vlayer, _ = osm.junction_vertices(ref, layer, is_end, vis, lon, lat, flags=False)
+        moved = vlayer != layer
+        fix_idx.append(idx[moved])
+        fix_vl.append(vlayer[moved])
+        refs.append(junc["ref"].to_numpy())
+        vls.append(junc["vl"].to_numpy().astype(np.int64))
+        tables.append(osm.junction_frame(junc, proj, context))
+        del ref, layer, is_end, vis, lon, lat, idx, junc, vlayer
+    keys = _Junctions(*(_cat(x) for x in (refs, vls, fix_idx, fix_vl)))
+    return keys, pl.concat(tables).sort("osm_node_id", "layer")
 
 
 def _cat(xs: list[np.ndarray]) -> np.ndarray:
@@ -246,9 +235,8 @@ class _GeoFile:
         try:
             if not self.rows:
                 out.write_table(self.schema.empty_table())
-            for batch in pq.ParquetFile(self.scratch).iter_batches(batch_size=mapdata.GEO_BLOCK):
-                out.write_table(pa.Table.from_batches([batch]),
-                                row_group_size=mapdata.GEO_BLOCK)
+            for batch in pq.ParquetFile(self.scratch).iter_batches(batch_size=ROW_GROUP):
+                out.write_table(pa.Table.from_batches([batch]), row_group_size=ROW_GROUP)
         finally:
             out.close()
         self.scratch.unlink()
@@ -265,15 +253,19 @@ def _write_map(tmp: Path, p: Path, cfg: MapConfig, bbox: Any, sha: str, prog: Pr
     box = osm.map_box(p, cfg, col, hdr, user_box)
     proj = LocalProjection(utm_crs((box[0] + box[2]) / 2, (box[1] + box[3]) / 2))
     context = osm.context_area(proj, box, cfg)
-    keys, n_junc = _junctions(spill, proj, context, tmp / "junctions.parquet")
+    keys, junctions = _junctions(spill, proj, context)
+    parquet_meta.write_table(junctions.to_arrow(), tmp / "junctions.parquet", "map/junctions")
+    n_junc = junctions.height
+    del junctions
     prog.update()
     extra = {"crs": proj.name, "bbox": [float(v) for v in box],
              "attribution": mapdata.ATTRIBUTION}
     roads = _GeoFile(layout.map_work(tmp, "roads.parquet"), mapdata.ROAD_SCHEMA)
-    for k in range(spill.road_blocks):
-        blk, idx, layer = spill.read_roads(k)
-        vlayer = keys.vertex_layers(idx, layer)
-        seg = osmgeom.road_segments(blk, vlayer, keys.flags(blk.refs, vlayer), box, proj)
+    for k, idx0 in enumerate(spill.road_blocks):
+        blk = spill.read_roads(k)
+        layer = osm.incidence_arrays(blk)[1]
+        vlayer = keys.vertex_layers(idx0, layer)
+        seg = osmgeom.road_segments(blk, vlayer, keys.flags(np.asarray(blk.refs, np.int64), vlayer), box, proj)
         if seg is not None:
             roads.write(seg.with_columns(pl.col("segment_id") + roads.rows))
     if not roads.rows:

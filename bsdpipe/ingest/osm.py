@@ -412,28 +412,33 @@ def vertex_layers(refs: np.ndarray, inc_layer: np.ndarray, is_end: np.ndarray) -
     return vlayer
 
 
-def _network(col: Collector) -> tuple[pl.DataFrame, np.ndarray, np.ndarray]:
-    """Junction vertices of the whole network (``ref``, ``vl``, ``degree``, ``vis``, ``lon``,
-    ``lat``, ``layers``), and the vertex layer and junction flag of every incidence."""
-    w_n = np.asarray(col.w_n, np.int64)
-    refs = np.asarray(col.refs, np.int64)
-    way_of, _, is_end = osmgeom.incidences(w_n)
-    inc_layer = np.asarray(col.w_layer, np.int64)[way_of]
+def junction_vertices(refs: np.ndarray, inc_layer: np.ndarray, is_end: np.ndarray,
+                      vis: np.ndarray, lon: np.ndarray, lat: np.ndarray, flags: bool = True):
+    """Junction vertices (``ref``, ``vl``, ``degree``, ``vis``, ``lon``, ``lat``, ``layers``)
+    among (node, way) incidences that hold every incidence of each of their nodes; the
+    vertex layer of every incidence and (with ``flags``) whether it is at a junction."""
     vlayer = vertex_layers(refs, inc_layer, is_end)
     # vertex degree = number of segment ends (1 at a way end, 2 inside a way)
     vdf = pl.DataFrame({"ref": refs, "vl": vlayer, "ends": np.where(is_end, 1, 2),
-                        "vis": np.asarray(col.w_visible, bool)[way_of],
-                        "lon": np.asarray(col.lons, np.float64),
-                        "lat": np.asarray(col.lats, np.float64),
-                        "wl": inc_layer.astype(np.int8)})
+                        "vis": vis, "lon": lon, "lat": lat, "wl": inc_layer.astype(np.int8)})
     verts = vdf.group_by(["ref", "vl"]).agg(
         pl.col("ends").sum().alias("degree"), pl.col("vis").any().alias("vis"),
         pl.col("lon").first(), pl.col("lat").first(),
         pl.col("wl").unique().sort().alias("layers"))
     junc = verts.filter((pl.col("degree") >= 3) & pl.col("vis"))
+    if not flags:
+        return junc, vlayer, None
     jkeys = vdf.join(junc.select("ref", "vl").with_columns(pl.lit(True).alias("j")),
                      on=["ref", "vl"], how="left", maintain_order="left")["j"].fill_null(False)
     return junc, vlayer, jkeys.to_numpy()
+
+
+def incidence_arrays(col) -> tuple[np.ndarray, ...]:
+    """(node, way layer, end flag, way visible, lon, lat) of every incidence of ``col``."""
+    way_of, _, is_end = osmgeom.incidences(np.asarray(col.w_n, np.int64))
+    return (np.asarray(col.refs, np.int64), np.asarray(col.w_layer, np.int64)[way_of], is_end,
+            np.asarray(col.w_visible, bool)[way_of], np.asarray(col.lons, np.float64),
+            np.asarray(col.lats, np.float64))
 
 
 def map_box(p: Path, cfg: MapConfig, col: Collector, hdr, user_box):
@@ -522,7 +527,7 @@ def read_osm(path: str | Path, cfg: MapConfig | None = None, bbox: Any = None) -
     box = map_box(p, cfg, col, hdr, user_box)
     cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
     proj = LocalProjection(utm_crs(cx, cy))
-    junc, vlayer, is_junc = _network(col)
+    junc, vlayer, is_junc = junction_vertices(*incidence_arrays(col))
     roads = osmgeom.road_segments(col, vlayer, is_junc, box, proj)
     col.refs, col.lons, col.lats = array("q"), array("d"), array("d")  # done with
     if roads is None or roads.height == 0:
