@@ -279,7 +279,7 @@ def _write_map(tmp: Path, p: Path, cfg: MapConfig, bbox: Any, sha: str, prog: Pr
         raise osm.no_buildings_error(p, cfg, box)
     blds.publish(tmp / "buildings.parquet", proj.name, extra)
     shutil.rmtree(layout.map_work(tmp, "spill").parent)
-    length = pq.read_table(tmp / "roads.parquet", columns=["length_m"])["length_m"]
+    length = pq.ParquetFile(tmp / "roads.parquet").read(columns=["length_m"])["length_m"]
     road_km = float(pl.from_arrow(length).sum()) / 1000.0
     counts = {"road_km": round(road_km, 3), "segments": roads.rows, "junctions": n_junc,
               "buildings": blds.rows, "crs": proj.name, "bbox": extra["bbox"]}

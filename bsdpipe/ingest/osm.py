@@ -3,7 +3,9 @@
 One pass of pyosmium (``FileProcessor`` with node locations and the area assembler for
 building multipolygons) collects the road ways of the selected highway classes
 (``config.HIGHWAY_CLASSES``) and the building areas. Everything after that is vectorised
-numpy / shapely 2:
+numpy / shapely 2 (segments and footprints in ``osmgeom``). :func:`read_osm` holds it all in
+memory; the map stage (``mapstream.ingest_stage``) makes the same tables from blocks of the
+same collector, with the junction rule applied a part of the nodes at a time:
 
 Roads
     A way is a road if its ``highway`` is in the selected classes and it is not an area
