@@ -63,6 +63,12 @@ ROW_GROUP = 16384
 JUNCTION_PART = 1 << 19
 
 
+def _release() -> None:
+    """Hand Arrow's freed memory back to the system (its allocator keeps it otherwise: ~60 MB
+    more peak RSS at 16x Vancouver's area)."""
+    pa.default_memory_pool().release_unused()
+
+
 def _arrow(schema: dict) -> pa.Schema:
     return pl.DataFrame(schema=schema).to_arrow().schema
 
@@ -225,6 +231,7 @@ class _GeoFile:
         self.bounds += [b] if b else []
         self.w.write_table(df.to_arrow())
         self.rows += df.height
+        _release()
 
     def publish(self, path: Path, crs: str, extra: dict) -> None:
         self.w.close()
@@ -237,6 +244,8 @@ class _GeoFile:
                 out.write_table(self.schema.empty_table())
             for batch in pq.ParquetFile(self.scratch).iter_batches(batch_size=ROW_GROUP):
                 out.write_table(pa.Table.from_batches([batch]), row_group_size=ROW_GROUP)
+                del batch
+                _release()
         finally:
             out.close()
         self.scratch.unlink()
@@ -257,6 +266,7 @@ def _write_map(tmp: Path, p: Path, cfg: MapConfig, bbox: Any, sha: str, prog: Pr
     parquet_meta.write_table(junctions.to_arrow(), tmp / "junctions.parquet", "map/junctions")
     n_junc = junctions.height
     del junctions
+    _release()
     prog.update()
     extra = {"crs": proj.name, "bbox": [float(v) for v in box],
              "attribution": mapdata.ATTRIBUTION}
