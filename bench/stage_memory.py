@@ -11,7 +11,8 @@ reports as "Maximum resident set size"). The build folder is the one ``bsdpipe b
 would use for these inputs with the default config (``build.plan_build``); a stage already
 there is removed first so that it runs. The digest of a stage is a sha256 per table over its
 columns' values in row order (the Parquet bytes also hold writer metadata, so files are not
-compared byte for byte)."""
+compared byte for byte). ``--one STAGE`` alone runs the stage in this process and prints the
+same figures for itself (``self_peak_rss_mb``: its ``ru_maxrss``)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import argparse
 import hashlib
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -74,8 +76,11 @@ def _one(args) -> int:
         step_map(plan)
     else:
         step_graph(plan)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"stage": args.one, "path": str(v.path),
-                      "seconds": round(time.perf_counter() - t, 2)}))
+                      "seconds": round(time.perf_counter() - t, 2),
+                      "self_peak_rss_mb": round(ru.ru_maxrss / 1024, 1),
+                      "self_user_s": round(ru.ru_utime, 2), "self_sys_s": round(ru.ru_stime, 2)}))
     return 0
 
 

@@ -1,31 +1,34 @@
 """The map stage in bounded memory (``ingest_stage``): the tables of ``osm.read_osm`` +
 ``mapdata.write_map``, row for row and value for value, with a working set set by a block of
-ways, a block of buildings and DuckDB's memory limit rather than by the extract's area.
+ways, a block of buildings and a part of the junction search rather than by the extract's
+area.
 
-Pass 1, the file (``osm.read_file`` with a sink): the road ways handed over every
-    :data:`WAY_BLOCK` incidences and the buildings every :data:`BUILDING_BLOCK` buildings,
-    each block spilled to its own Parquet files in the stage's scratch folder (per way: id,
-    tags, layer, visibility, node count; per (node, way) incidence: its running index, node,
-    location, layer, end flag and visibility; per building its tags and rings). What pyosmium
-    itself holds while it reads - its node-location index, 16 bytes per OSM node, and the
-    ways of multipolygons not yet assembled - is not bounded here.
-Pass 2, the junctions (DuckDB over the incidence spill, ``memory_limit``
-    :data:`SPILL_MEMORY_MB`, sorted runs and hash partitions spilled to the scratch folder):
-    the incidences at nodes where several layers meet are fetched and their vertex layers
-    resolved by ``osm.vertex_layers`` (the rule needs all of a node's incidences, which this
-    gives); the vertices of nodes with two or more incidences grouped by (node, vertex
-    layer) into the junctions (``sql/map/junctions.sql``), in (node, layer) order, projected,
-    kept within the context area and written as they come. Kept: the (node, layer) key of
-    every junction (9 bytes each) and the incidences whose vertex layer is not their way's.
+Pass 1, the file (``osm.read_file`` with a sink): the collector's road lists handed over
+    every :data:`WAY_BLOCK` incidences and its building lists every :data:`BUILDING_BLOCK`
+    buildings, each block pickled to its own file in the stage's scratch folder
+    (``layout.map_work``). What pyosmium itself holds while it reads - its node-location
+    index, 16 bytes per OSM node, and the ways of multipolygons not yet assembled - is not
+    bounded here: it is most of what still grows with the area.
+Pass 2, the junctions: the (node, way) incidences split into ``ceil(incidences /
+    JUNCTION_PART)`` parts by node id modulo the number of parts (each block read once and
+    appended to the parts' scratch files), each part given to ``osm.junction_vertices``, the
+    rule ``read_osm`` applies to the whole network: it looks only at the incidences of one
+    node at a time, and a part holds all of them. Kept: the (node, vertex layer) key of every
+    junction, the junctions table (in the context area, sorted by node and layer) and the
+    incidences whose vertex layer is not their way's layer (nodes where layers meet).
 Pass 3, the roads a block of ways at a time: each incidence's vertex layer and junction flag
     (a binary search in the junction keys), then ``osmgeom.road_segments`` (a way's segments
     depend only on its own vertices and their flags), ``segment_id`` running across blocks.
 Pass 4, the buildings a block at a time (``osmgeom.building_frame``), ``building_id``
     running across blocks.
-Roads and buildings go to a scratch file first: their GeoParquet ``geo`` metadata (geometry
-types and bounds, summarised block by block) belongs in the schema written before the first
-row group, so the final files are copied from the scratch files in row groups of
+Roads and buildings go to a scratch Parquet file first: their GeoParquet ``geo`` metadata
+(geometry types and bounds, summarised block by block) belongs in the schema written before
+the first row group, so the final files are copied from the scratch files in row groups of
 :data:`ROW_GROUP` once the summary is known.
+
+Peak RSS (docs/RESULTS.md, "The map stage streamed"): 246 MB at Vancouver, 331 MB at 16x and
+389 MB at 25x its area (6 MB per Vancouver-sized area), against 1,161 MB at 25x for
+``read_osm`` + ``write_map``.
 """
 
 from __future__ import annotations
