@@ -36,8 +36,8 @@ CHILD = textwrap.dedent("""
             die()
         return run
     if point == "map":
-        import bsdpipe.ingest.osm as m
-        m.write_map = after(m.write_map)  # the stage's files written, not yet renamed
+        import bsdpipe.ingest.mapstream as m
+        m._write_map = after(m._write_map)  # the stage's files written, not yet renamed
     elif point == "graph":
         import bsdpipe.stages.graphstream as g  # the graph stage's last files written
         g.write_nodes_edges = after(g.write_nodes_edges)
