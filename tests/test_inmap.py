@@ -124,6 +124,8 @@ def test_bad_in_map_settings_are_one_error():
         InMapConfig(challenger_min=-1)
     with pytest.raises(ConfigError, match="prior_nats"):
         InMapConfig(prior_nats=float("nan"))
+    with pytest.raises(ConfigError, match="challenge_below"):
+        InMapConfig(challenge_below=float("-inf"))
     assert InMapConfig(prior_nats=6.0).prior_in == pytest.approx(1 / (1 + np.exp(6.0)))
     assert InMapConfig().prior_in == InMapConfig().hazard
 

@@ -241,13 +241,42 @@ def test_radius_calibration_hand_made():
     assert cal.evidence_threshold is not None and -2.0 <= cal.evidence_threshold <= -1.0
 
 
+def test_challenge_threshold_is_the_quantile_of_right_windows():
+    """The challenger threshold: the 1 % quantile of the in-map evidence summed over every 5
+    consecutive steps whose estimate is right and P(in map) >= 0.5; windows with a wrong
+    step, or P below 0.5, are left out; never above 0."""
+    from bsdpipe.vision.locate_radius import challenge_sums, challenge_threshold
+
+    def step(e, err=0.0, p=0.99):
+        return {"state": "localised", "error_m": err, "mass_radius_m": 5.0,
+                "in_map_evidence": e, "p_in_map": p, "log_evidence": -1.0}
+
+    # 0 .. 104 nats a step: window sums 10, 15, ...; one wrong step (20 m > 5 m) and one at
+    # P = 0.3 each remove the five windows they are in
+    steps = [step(float(i)) for i in range(105)]
+    steps[50] = step(50.0, err=20.0)
+    steps[80] = step(80.0, p=0.3)
+    sums = challenge_sums(steps)
+    assert len(sums) == 101 - 10 and sums[0] == 10.0
+    assert 5 * 46 + 10 not in sums and 5 * 45 + 10 in sums and 5 * 51 + 10 in sums
+    assert challenge_threshold([{"steps": steps}]) == 0.0  # all positive: at most 0
+    neg = [step(-float(i) / 5.0) for i in range(105)]  # sums -(i + 2) for window i
+    thr = challenge_threshold([{"steps": neg}])
+    assert thr == pytest.approx(float(np.quantile([-(i + 2.0) for i in range(101)], 0.01)))
+    assert challenge_threshold([{"steps": neg[:20]}]) is None  # 16 windows: too few
+    assert challenge_threshold([{"steps": [dict(s, in_map_evidence=None) for s in neg]}]) \
+        is None  # no in-map model
+
+
 def test_radius_calibration_file_is_checked(tmp_path):
     from bsdpipe.core.errors import InputError
     from bsdpipe.vision.locate import RadiusCalibration
 
     p = tmp_path / "cal.json"
-    p.write_text(json.dumps(RadiusCalibration(scale={"localised": 2.0}, pooled=1.5).to_dict()))
+    p.write_text(json.dumps(RadiusCalibration(scale={"localised": 2.0}, pooled=1.5,
+                                              challenge_below=-2.5).to_dict()))
     assert RadiusCalibration.load(p).radius("searching", 10.0) == 15.0
+    assert RadiusCalibration.load(p).challenge_below == -2.5
     p.write_text("[1, 2]")
     with pytest.raises(InputError, match="not a radius calibration"):
         RadiusCalibration.load(p)

@@ -437,6 +437,7 @@ class Track:
                "confidence": round(conf, 4), "localised": localised, "state": state,
                "log_evidence": None if lz is None else round(float(lz), 4),
                "p_in_map": None if p_in is None else round(float(p_in), 4),
+               "in_map_evidence": None if bf is None else round(float(bf), 4),
                "localised_once": self.first is not None, "candidates": cands,
                "heading_change_deg": None if hc is None else round(hc, 1),
                "candidate_locations": [[int(c), round(float(lp[c] / lp.max()), 3)]
@@ -515,7 +516,10 @@ class Locator:
                 self._bg_nohead = Background(nh)
             return self._bg_nohead.log_z(obs, prev)
 
-        return InMapTracker(self.ff, InMapConfig(evidence_nats=self.cfg.evidence_nats), bg,
+        cal = self.calibration
+        below = 0.0 if cal is None or cal.challenge_below is None else cal.challenge_below
+        return InMapTracker(self.ff, InMapConfig(evidence_nats=self.cfg.evidence_nats,
+                                                 challenge_below=below), bg,
                             step=step, log_bg=log_bg)
 
     def nohead_filter(self, obs: Any) -> Any:

@@ -25,6 +25,12 @@ RADIUS_LEVEL = 0.95
 RADIUS_FLOOR_M = 5.0
 EVIDENCE_WINDOW = 10
 EVIDENCE_QUANTILE = 0.01
+#: the in-map model's challenger (``bsdpipe.localise.beyond.inmap``) starts when the in-map
+#: evidence of the last CHALLENGE_WINDOW captures sums below the CHALLENGE_QUANTILE quantile
+#: of those sums on the tuning sequences while their estimate was right (a right track is
+#: challenged at about that rate per capture, whatever the correlation of the image errors)
+CHALLENGE_WINDOW = 5
+CHALLENGE_QUANTILE = 0.01
 #: candidate locations kept per step (location id, posterior relative to the best), for the
 #: viewer
 MAX_CANDIDATES_KEPT = 50
@@ -54,7 +60,10 @@ class RadiusCalibration:
     ``evidence_threshold``: the state is "not in this map" while the mean log evidence of
     the last ``EVIDENCE_WINDOW`` steps (log of the filter's normaliser: how well the
     captures fit any path of the map) is below it; fitted as the ``EVIDENCE_QUANTILE``
-    quantile of those means on the tuning sequences (in the map)."""
+    quantile of those means on the tuning sequences (in the map).
+
+    ``challenge_below``: the in-map model's challenger threshold (nats; None: the model's
+    default, 0), fitted by :func:`challenge_threshold`."""
 
     level: float = RADIUS_LEVEL
     floor_m: float = RADIUS_FLOOR_M
@@ -63,6 +72,7 @@ class RadiusCalibration:
     samples: dict[str, int] | None = None
     source: str | None = None
     evidence_threshold: float | None = None
+    challenge_below: float | None = None
 
     def radius(self, state: str, mass_r: float) -> float:
         k = (self.scale or {}).get(state, self.pooled)
@@ -72,7 +82,8 @@ class RadiusCalibration:
         return {"level": self.level, "floor_m": self.floor_m, "scale": self.scale,
                 "pooled": self.pooled, "samples": self.samples, "source": self.source,
                 "evidence_window": EVIDENCE_WINDOW,
-                "evidence_threshold": self.evidence_threshold}
+                "evidence_threshold": self.evidence_threshold,
+                "challenge_window": CHALLENGE_WINDOW, "challenge_below": self.challenge_below}
 
     @classmethod
     def load(cls, path: str | Path) -> RadiusCalibration:
@@ -83,7 +94,9 @@ class RadiusCalibration:
                       {str(k): float(v) for k, v in (d.get("scale") or {}).items()},
                       float(d["pooled"]), d.get("samples"), d.get("source"),
                       None if d.get("evidence_threshold") is None
-                      else float(d["evidence_threshold"]))
+                      else float(d["evidence_threshold"]),
+                      None if d.get("challenge_below") is None
+                      else float(d["challenge_below"]))
         except FileNotFoundError:
             raise InputError(f"`radius_calibration` {p}: file not found (write one with "
                              "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
@@ -91,7 +104,8 @@ class RadiusCalibration:
             raise InputError(f"`radius_calibration` {p}: not a radius calibration "
                              f"({type(e).__name__}: {e}); write one with `bsdpipe locate "
                              "--calibrate-radius`.") from None
-        if not (0 < cal.level < 1 and cal.floor_m >= 0 and cal.pooled > 0):
+        if not (0 < cal.level < 1 and cal.floor_m >= 0 and cal.pooled > 0
+                and (cal.challenge_below is None or math.isfinite(cal.challenge_below))):
             raise InputError(f"`radius_calibration` {p}: level / floor_m / pooled out of range.")
         return cal
 
@@ -123,7 +137,36 @@ def fit_radius(results: list[dict[str, Any]], level: float = RADIUS_LEVEL,
     thr = float(np.quantile(ev, EVIDENCE_QUANTILE)) if len(ev) >= min_samples else None
     return RadiusCalibration(level, floor_m, scale, pooled,
                              {st: len(v) for st, v in by.items()}, source,
-                             None if thr is None else round(thr, 4))
+                             None if thr is None else round(thr, 4),
+                             challenge_threshold(results, floor_m, min_samples))
+
+
+def challenge_sums(steps: list[dict[str, Any]], floor_m: float = RADIUS_FLOOR_M) -> list[float]:
+    """In-map evidence summed over every CHALLENGE_WINDOW consecutive steps whose estimate
+    holds the truth within its mass radius (at least ``floor_m``) and whose P(in this map)
+    is at least 0.5 (where the model would start a challenger)."""
+    ok, ev = [], []
+    for s in steps:
+        e, p = s.get("in_map_evidence"), s.get("p_in_map")
+        ok.append(e is not None and p is not None and p >= 0.5 and s.get("error_m") is not None
+                  and s["error_m"] <= max(s.get("mass_radius_m") or 0.0, floor_m))
+        ev.append(0.0 if e is None else float(e))
+    w = CHALLENGE_WINDOW
+    good = np.convolve(np.asarray(ok, float), np.ones(w), "valid") >= w - 0.5
+    sums = np.convolve(np.asarray(ev), np.ones(w), "valid")
+    return [float(x) for x in sums[good]] if len(steps) >= w else []
+
+
+def challenge_threshold(results: list[dict[str, Any]], floor_m: float = RADIUS_FLOOR_M,
+                        min_samples: int = 30) -> float | None:
+    """The CHALLENGE_QUANTILE quantile of :func:`challenge_sums` over the tuning sequences
+    (None: fewer than ``min_samples`` windows, or no in-map model), at most 0 (the model's
+    default: a right track that explains its captures better than the background is never
+    challenged)."""
+    v = [x for r in results for x in challenge_sums(r["steps"], floor_m)]
+    if len(v) < min_samples:
+        return None
+    return round(min(float(np.quantile(v, CHALLENGE_QUANTILE)), 0.0), 4)
 
 
 def evidence_means(steps: list[dict[str, Any]]) -> list[float]:

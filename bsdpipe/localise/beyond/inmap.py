@@ -36,7 +36,10 @@ climbs again as the fresh track localises (re-localisation), or stays low (not i
 
 A jump inside the map need not lower P: the track's neighbourhood explains new captures about
 as well as the background does, and it would re-localise near its old place. So while P is
-high and the last ``window`` captures' evidence is negative, a **challenger** track starts
+high and the last ``window`` captures' evidence sums below ``challenge_below`` (0 by default;
+``bsdpipe locate`` fits it on tuning sequences as a low quantile of those sums while the track
+was right, since correlated image errors make a right track's sums dip below 0 far more often
+than independent errors do), a **challenger** track starts
 afresh and runs beside the track; when its evidence since it started beats the track's over
 the same captures by ``switch_nats``, it replaces the track (a jump at the challenger's start);
 when the track beats it by as much (once the challenger has run ``challenger_min`` captures:
@@ -97,6 +100,7 @@ class InMapConfig:
     switch_nats: float = 4.0  # ... and replaces the track once it explains them this much better
     challenger_captures: int = 60  # ... or is dropped after this many captures
     challenger_min: int = 20  # the track beats a challenger only once it has run this many
+    challenge_below: float = 0.0  # a challenger starts when the window's evidence is below this
 
     def __post_init__(self) -> None:
         if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
@@ -114,10 +118,12 @@ class InMapConfig:
                               f"{self.challenger_min!r}.")
         if not (isinstance(self.window, int) and self.window >= 1
                 and isinstance(self.challenger_captures, int) and self.challenger_captures >= 1
-                and self.switch_nats > 0):
+                and self.switch_nats > 0 and isinstance(self.challenge_below, (int, float))
+                and math.isfinite(self.challenge_below)):
             raise ConfigError("in-map model: window and challenger_captures must be integers "
-                              f">= 1 and switch_nats > 0, got {self.window!r}, "
-                              f"{self.challenger_captures!r}, {self.switch_nats!r}.")
+                              ">= 1, switch_nats > 0 and challenge_below a finite number, got "
+                              f"{self.window!r}, {self.challenger_captures!r}, "
+                              f"{self.switch_nats!r}, {self.challenge_below!r}.")
         for name in ("restart_below", "lost_below"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < 1):
@@ -389,7 +395,7 @@ class InMapTracker:
         self.belief = nb_
         self.recent = (self.recent + [bf])[-c.window:]
         if (ch is None and self.P >= c.restart_below and i - self.started >= c.min_track
-                and sum(self.recent) < 0):
+                and sum(self.recent) < c.challenge_below):
             ch = [ff.initial(obs, self.prior), i, 0.0, 0.0, [obs], []]
         self.challenger = ch
         self.prev = obs
