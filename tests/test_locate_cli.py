@@ -677,6 +677,11 @@ def test_radius_calibrated_on_tuning_sequences(case, capsys, tmp_path):
     saved = json.loads(cal.read_text())
     assert r["calibration"]["path"] == str(cal) and saved["level"] == 0.95
     assert sum(saved["samples"].values()) == 3 * STEPS
+    from bsdpipe.vision.locate_radius import challenge_threshold
+
+    # the in-map challenger's threshold, from the same tuning steps (each with its evidence)
+    assert all(s["in_map_evidence"] is not None for res in r["results"] for s in res["steps"][1:])
+    assert saved["challenge_below"] == challenge_threshold(r["results"])
     c = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
               str(data), "--model", "tiny", "--truth", "truth.csv", "--radius-calibration",
               str(cal), "--keep-steps")
