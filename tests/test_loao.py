@@ -69,6 +69,30 @@ def test_loao_preset_fits_on_the_other_area(two_areas, capsys):
                                       markov["folds"][0]["temperature_fit"]))
 
 
+def test_loao_runs_the_error_chains(two_areas, capsys):
+    """The per-bit error chain and the mixture of chains, fitted on the other area's tuning
+    routes, reported beside each other on this area's published routes."""
+    root, wh = two_areas
+    rc = main(["evaluate", "--preset", "loao", "--city", "unionsquare", "--warehouse", wh,
+               "--estimates", "resnet18", "--test-routes", str(root / "unionsquare-r24.parquet"),
+               "--set", "routes.tune_city=wallstreet", "--set", "routes.tuning_count=40",
+               "--set", "assumptions.n_temp=20", "--set", 'assumptions.models=["chain", "mixture"]',
+               "--set", "assumptions.mixture_classes=2", "--set",
+               "assumptions.temperatures=[1.0, 2.0]", "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    r = json.loads(out)
+    models = r["models"]["area"]
+    chain = models["hmm+heading/chain"]
+    assert chain["markov"]["index"].startswith("[bit name]") and set(chain["markov"]["bits"]) \
+        == {"F", "B", "L", "R"}
+    mix = models["hmm+heading/mixture"]
+    assert len(mix["classes"]) == 2 and sum(mix["weights"]) == pytest.approx(1, abs=1e-3)
+    assert mix["source"].startswith("tuning routes: 40 routes")
+    assert [x["label"] for x in r["results"][1:]] == ["hmm+heading/chain", "hmm+heading/mixture"]
+    assert all(x["within"]["40"]["n"] == 24 for x in r["results"])
+
+
 def test_loao_needs_the_other_area():
     with pytest.raises(ConfigError, match="tune_city"):
         ex.robust_config(ex.resolve("loao", overrides={

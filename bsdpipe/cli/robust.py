@@ -101,7 +101,7 @@ def register(sub) -> None:
                         "(a compass bearing per capture), hmm+edge, hmm+field (positions "
                         "along the edges; hmm+field scores them against the map's BSD field)")
     p.add_argument("--models",
-                   help="observation models: assumed (symmetric --q), confusion, markov")
+                   help="observation models: assumed (symmetric --q), confusion, markov, chain")
     p.add_argument("--max-false", type=float,
                    help="threshold rule: largest %% false on the tuning routes (default 1)")
     p.add_argument("--false-z", type=float,

@@ -110,6 +110,7 @@ class Assumptions:
     advances: tuple[str, ...] = ()  # "P0/P1/P2" triples
     evidence_nats: float = 12.0  # inmap: the in-map model's lambda (localise.beyond.inmap)
     prior_nats: tuple[float, ...] = ()  # inmap: prior log-odds grid (-x) fitted on tuning
+    mixture_classes: int = 3  # robust: classes of routes of the "mixture" error model
 
 
 @dataclass(frozen=True)
@@ -215,6 +216,7 @@ USED: dict[str, set[str]] = {
                          "assumptions.localise_radius_m", "assumptions.odometry_sigmas",
                          "assumptions.heading_sigmas", "assumptions.odometry_floors",
                          "assumptions.advances", "assumptions.prune_mass",
+                         "assumptions.mixture_classes",
                          "threshold.max_false_pct", "threshold.z", "threshold.at"},
     "cityscale": _COMMON | {"paper_baseline", "information", "routes.length",
                             "routes.tuning_count", "routes.tuning_seed", "world.estimates",
@@ -422,7 +424,8 @@ def robust_config(exp: Experiment) -> Any:
         n_temp=a.n_temp, odometry_sigmas=tuple(a.odometry_sigmas),
         heading_sigmas=tuple(a.heading_sigmas), advances=advances,
         odometry_floors=tuple(a.odometry_floors), prune_mass=a.prune_mass,
-        widen_temperatures=a.widen_temperatures, tune_city=r.tune_city)
+        widen_temperatures=a.widen_temperatures, tune_city=r.tune_city,
+        mixture_classes=a.mixture_classes)
     if exp.methods:
         kw["methods"] = tuple(exp.methods)
     return RobustConfig(**kw)

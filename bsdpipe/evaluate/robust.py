@@ -15,7 +15,11 @@ One evaluation (``evaluate_area``) runs, on the same test captures:
   ``assumed``    every bit right with probability ``--q``, independent (no calibration);
   ``confusion``  per-bit-type confusion fitted on calibration data, tempered;
   ``markov``     the confusion plus a 2-state Markov chain of errors per bit type, tempered
-                 (``bsdpipe.localise.beyond.calibration``).
+                 (``bsdpipe.localise.beyond.calibration``);
+  ``chain``      the confusion (first capture) plus a 2-state Markov chain of errors per bit
+                 (F, B, L, R) given the true bit at this capture and the previous one and the
+                 previous error (``calibration.BitChainErrors``: a hypothesis's previous
+                 location gives its previous true bits, so its previous error is known), tempered.
 
 Data use (nothing is fitted on the reported routes):
 
@@ -84,6 +88,7 @@ from bsdpipe.evaluate.robust_tuning import (
 from bsdpipe.evaluate.robust_tuning import run as run_tuned
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import confidence as conf_mod
+from bsdpipe.localise.beyond import errormix
 from bsdpipe.localise.beyond import motion as mot
 from bsdpipe.localise.beyond.fastcalibrated import PRUNE_MASS, correct_locations
 from bsdpipe.store.graph_io import GraphArrays, load_graph_arrays
@@ -130,6 +135,7 @@ class RobustConfig:
     # the temperature grid widened by factors of sqrt 2 while its best value lies at an edge
     widen_temperatures: bool = False
     tune_city: str | None = None  # tune = "area": the other area (a capture graph's city)
+    mixture_classes: int = 3  # the "mixture" model: classes of routes (errormix.fit_mixture)
 
     def __post_init__(self) -> None:
         mot.preset_pair(self.motion)
@@ -174,17 +180,26 @@ class RobustConfig:
             mot.FilterMotion(advance=a)
         if not 0 <= self.prune_mass < 1:
             raise ConfigError(f"robust: prune_mass must be in [0, 1), got {self.prune_mass}.")
+        if not (isinstance(self.mixture_classes, int) and self.mixture_classes >= 1):
+            raise ConfigError(f"robust: mixture_classes must be an integer >= 1, got "
+                              f"{self.mixture_classes!r}.")
+        if "mixture" in self.models and any(filter_spec(m)["state"] == "edge"
+                                            for m in self.methods):
+            raise ConfigError("robust: the mixture error model runs on the filters over "
+                              "nodes; drop hmm+edge / hmm+field or the mixture model.")
         if self.odometry_floors and not all(0 <= f < 1 for f in self.odometry_floors):
             raise ConfigError(f"robust: odometry floors must be in [0, 1), got "
                               f"{self.odometry_floors}.")
 
 
 def fit_models(split: Split, cfg: RobustConfig, q: float, truth: str = "node"
-               ) -> dict[str, cal.ErrorModel]:
-    out: dict[str, cal.ErrorModel] = {}
+               ) -> dict[str, Any]:
+    """The observation models ``cfg.models`` fitted on the split's calibration data (an
+    ``ErrorModel`` each; the mixture an ``errormix.ErrorMixture``)."""
+    out: dict[str, Any] = {}
     if "assumed" in cfg.models:
         out["assumed"] = cal.symmetric_model(q)
-    if "confusion" in cfg.models or "markov" in cfg.models:
+    if {"confusion", "markov", "chain"} & set(cfg.models):
         t, e, pairs, desc = split.calibration_data(cfg.calibration, truth)
         conf = cal.fit_confusion(t, e, cfg.smoothing, desc)
         if "confusion" in cfg.models:
@@ -192,6 +207,19 @@ def fit_models(split: Split, cfg: RobustConfig, q: float, truth: str = "node"
         if "markov" in cfg.models:
             out["markov"] = cal.ErrorModel(conf, cal.fit_markov(pairs, cfg.smoothing),
                                            source=desc)
+        if "chain" in cfg.models:
+            out["chain"] = cal.ErrorModel(conf, cal.fit_bit_chain(pairs, cfg.smoothing),
+                                          source=desc)
+    if "mixture" in cfg.models:
+        if cfg.calibration != "tuning-routes":
+            raise ConfigError("robust: the mixture error model is fitted on whole tuning "
+                              "routes; use assumptions.calibration = 'tuning-routes'.")
+        true = split.tune_true
+        if truth == "capture" and split.tune.true_bsd is not None:
+            true = split.tune.true_bsd
+        out["mixture"] = errormix.fit_mixture(true, split.tune_est, split.tune.length,
+                                              cfg.mixture_classes, cfg.smoothing,
+                                              "tuning routes")
     return out
 
 

@@ -19,7 +19,7 @@ FILTER_METHODS = {
     "hmm+edge": {"motion": "heading", "odometry": True, "state": "edge", "field": False},
     "hmm+field": {"motion": "heading", "odometry": True, "state": "edge", "field": True},
 }
-MODELS = ("assumed", "confusion", "markov")
+MODELS = ("assumed", "confusion", "markov", "chain", "mixture")
 
 
 def filter_spec(name: str) -> dict[str, Any]:

@@ -15,7 +15,12 @@ Three layers, each fitted on data that is not reported on:
    for capture t-1 too: ``P(est_t | true_t, est_(t-1) XOR true_(t-1))``, a (16 x 16) table over
    (previous node's BSD, this node's BSD) for the observed (est_(t-1), est_t)
    (``ErrorModel.pair_loglik``). A forward filter applies it per move (the move knows the node
-   of the previous capture and of this one), exactly, for every advance.
+   of the previous capture and of this one), exactly, for every advance. The finer chain
+   ``BitChainErrors`` (``fit_bit_chain``) has one table per bit (F, B, L, R) and also
+   conditions on the true bit at t-1: ``P(e_t = 1 | true_t, true_(t-1), e_(t-1))``, the same
+   (16 x 16) pair table; it carries an estimate that lags a change of the true bit (the
+   previous estimate repeated where the truth changed) as well as a repeated error where the
+   truth stays, which the per-type chain averages together.
 3. **Temperature** ``T >= 1``: every log-likelihood divided by T, for the correlation the
    first-order chain does not capture. ``T`` is fitted on held-out tuning routes by the binary
    log loss of the localisation confidence (see ``bsdpipe.evaluate.robust``).
@@ -131,6 +136,15 @@ class MarkovErrors:
     def table(self, bit_type: str) -> np.ndarray:
         return np.asarray(getattr(self, bit_type), dtype=np.float64)
 
+    def bit_table(self, bit: int) -> np.ndarray:
+        """(2, 2, 2) ``P(e_t = 1)`` of bit 0..3 indexed [true_t, true_(t-1), e_(t-1)] (this
+        chain does not depend on the previous true bit)."""
+        p = self.table(_TYPE_OF_BIT[bit])
+        return np.broadcast_to(p[:, None, :], (2, 2, 2))
+
+    def key(self) -> tuple:
+        return ("type", self.junction, self.gap)
+
     def persistence(self) -> dict[str, float]:
         """Per bit type, P(e_t | e_(t-1)) - P(e_t | no e_(t-1)) averaged over the true bit
         (0: independent errors)."""
@@ -163,6 +177,67 @@ def fit_markov(pairs: Pairs, smoothing: float = 1.0) -> MarkovErrors:
         tabs[bt] = tuple(tuple(float(np.clip(x, _EPS, 1 - _EPS)) for x in row) for row in p)
         counts[bt] = n.astype(int).tolist()
     return MarkovErrors(tabs["junction"], tabs["gap"], counts)
+
+
+BIT_NAMES = ("R", "L", "B", "F")  # bit 0..3
+
+
+@dataclass(frozen=True)
+class BitChainErrors:
+    """A 2-state Markov chain of errors per bit (F, B, L, R apart) that also knows the true bit
+    at the previous capture: ``p[bit][true_t][true_(t-1)][e_(t-1)] = P(e_t = 1 | ...)``, bits
+    indexed 0..3 (R, L, B, F). Equivalently ``P(est bit_t | true bit_t, true bit_(t-1), est
+    bit_(t-1))``: a classifier whose estimate lags a change of the true bit, or repeats its
+    estimate while the scene stays the same, is carried by the table."""
+
+    p: tuple  # 4 bits x (2 x 2 x 2) probabilities, nested tuples
+    counts: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.p, dtype=float)
+        if a.shape != (4, 2, 2, 2) or not np.all((a > 0) & (a < 1)):
+            raise ConfigError("bit-chain errors: need a 4 x 2 x 2 x 2 table of probabilities in "
+                              f"(0, 1) indexed [bit][true][previous true][previous error], got "
+                              f"shape {a.shape}.")
+
+    def bit_table(self, bit: int) -> np.ndarray:
+        return np.asarray(self.p[bit], dtype=np.float64)
+
+    def key(self) -> tuple:
+        return ("bit", self.p)
+
+    def persistence(self) -> dict[str, float]:
+        """Per bit, P(e_t | e_(t-1)) - P(e_t | no e_(t-1)) averaged over the true bits at t and
+        t-1 (0: independent errors)."""
+        return {BIT_NAMES[b]: float(np.mean(self.bit_table(b)[..., 1] - self.bit_table(b)[..., 0]))
+                for b in range(4)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"bits": {BIT_NAMES[b]: np.round(self.bit_table(b), 4).tolist() for b in range(4)},
+                "index": "[bit name][true bit][previous true bit][previous error] -> P(error)",
+                "persistence": {k: round(v, 4) for k, v in self.persistence().items()},
+                "counts": self.counts}
+
+
+def fit_bit_chain(pairs: Pairs, smoothing: float = 1.0) -> BitChainErrors:
+    """Count ``e_t`` given (true bit at t, true bit at t-1, e_(t-1)) for each bit apart."""
+    if pairs.n == 0:
+        raise InputError(f"bit-chain errors: no consecutive pairs ({pairs.source}); the "
+                         "calibration data has no edges between estimated locations.")
+    s = float(smoothing)
+    tabs = []
+    counts: dict[str, Any] = {"pairs": pairs.n, "source": pairs.source}
+    for b in range(4):
+        n = np.zeros((2, 2, 2, 2))
+        tt = (pairs.true >> b) & 1
+        tp = (pairs.true_prev >> b) & 1
+        ep = ((pairs.est_prev ^ pairs.true_prev) >> b) & 1
+        et = ((pairs.est ^ pairs.true) >> b) & 1
+        np.add.at(n, (tt, tp, ep, et), 1)
+        p = np.clip((n[..., 1] + s) / (n.sum(-1) + 2 * s), _EPS, 1 - _EPS)
+        tabs.append(tuple(tuple(tuple(float(x) for x in r) for r in m) for m in p))
+        counts[BIT_NAMES[b]] = n.astype(int).tolist()
+    return BitChainErrors(tuple(tabs), counts)
 
 
 # ---------------------------------------------------------------------------------------
@@ -229,7 +304,7 @@ class ErrorModel:
     error chain, temperature; or recalibrated per-bit probabilities (``platt``)."""
 
     confusion: ObservationModel
-    markov: MarkovErrors | None = None
+    markov: MarkovErrors | BitChainErrors | None = None
     temperature: float = 1.0
     platt: Platt | None = None
     source: str = ""
@@ -240,7 +315,9 @@ class ErrorModel:
 
     @property
     def kind(self) -> str:
-        base = "platt" if self.platt is not None else ("markov" if self.markov else "confusion")
+        base = "platt" if self.platt is not None else (
+            "confusion" if self.markov is None else
+            "chain" if isinstance(self.markov, BitChainErrors) else "markov")
         return base if self.temperature == 1.0 else f"{base}/T={self.temperature:g}"
 
     def tempered(self, temperature: float) -> ErrorModel:
@@ -277,9 +354,9 @@ class ErrorModel:
 _PAIR_CACHE: dict[tuple, np.ndarray] = {}
 
 
-def pair_table(mk: MarkovErrors) -> np.ndarray:
-    """(16 est_prev, 16 est, 16 true_prev, 16 true) log-likelihoods of the Markov chain."""
-    key = (mk.junction, mk.gap)
+def pair_table(mk: MarkovErrors | BitChainErrors) -> np.ndarray:
+    """(16 est_prev, 16 est, 16 true_prev, 16 true) log-likelihoods of the error chain."""
+    key = mk.key()
     if key not in _PAIR_CACHE:
         v = np.arange(16)
         ep = v[:, None, None, None]
@@ -288,11 +365,12 @@ def pair_table(mk: MarkovErrors) -> np.ndarray:
         tt = v[None, None, None, :]
         out = np.zeros((16, 16, 16, 16))
         for bit in range(4):
-            p = mk.table(_TYPE_OF_BIT[bit])
+            p = mk.bit_table(bit)
             prev_err = ((ep ^ tp) >> bit) & 1
             tb = (tt >> bit) & 1
+            tpb = (tp >> bit) & 1
             err = ((es ^ tt) >> bit) & 1
-            pe = p[tb, prev_err]
+            pe = p[tb, tpb, prev_err]
             out = out + np.log(np.where(err == 1, pe, 1 - pe))
         _PAIR_CACHE[key] = out
     return _PAIR_CACHE[key]
@@ -325,7 +403,7 @@ def fit_error_model(true_bsd: np.ndarray, est_bsd: np.ndarray, pairs: Pairs | No
 
 
 def simulate_markov(true_bsd: np.ndarray, lengths: np.ndarray, conf: ObservationModel,
-                    mk: MarkovErrors, seed: int) -> np.ndarray:
+                    mk: MarkovErrors | BitChainErrors, seed: int) -> np.ndarray:
     """Estimates (R, W) uint8 for routes of true BSDs (R, W) with errors drawn from the Markov
     chain (first capture from the marginal confusion): correlated errors in simulation."""
     t = np.asarray(true_bsd).astype(np.uint8)
@@ -341,7 +419,8 @@ def simulate_markov(true_bsd: np.ndarray, lengths: np.ndarray, conf: Observation
             if j == 0:
                 p = np.where(tb == 1, confs[bit].p_fn, confs[bit].p_fp)
             else:
-                p = mk.table(_TYPE_OF_BIT[bit])[tb, err_prev[:, bit]]
+                tpb = (t[:, j - 1] >> bit) & 1
+                p = mk.bit_table(bit)[tb, tpb, err_prev[:, bit]]
             e[:, bit] = u[:, j, bit] < p
         out[:, j] = t[:, j] ^ (e << np.arange(4, dtype=np.uint8)).sum(1).astype(np.uint8)
         err_prev = e

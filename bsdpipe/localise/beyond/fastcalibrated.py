@@ -10,6 +10,7 @@ heading and distance weights quantised to 1/8 deg and 1 mm) and are the test ref
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -20,15 +21,17 @@ from bsdpipe.core.errors import InputError
 from bsdpipe.core.progress import Progress
 from bsdpipe.localise.beyond import calibration as cal
 from bsdpipe.localise.beyond import motion as mot
+from bsdpipe.localise.beyond.errormix import ErrorMixture
 from bsdpipe.localise.beyond.fastedge import FastEdgeFilter
 from bsdpipe.localise.beyond.fastfilter import (
+    Belief,
     Capture,
     CodeEmission,
     CompassModel,
     FastFilter,
     FastFilterConfig,
 )
-from bsdpipe.localise.beyond.hmm import FilterConfig
+from bsdpipe.localise.beyond.hmm import FilterConfig, Trace
 from bsdpipe.store.graph_io import GraphArrays
 
 #: pruning of the calibrated filters: mass that may be dropped per step
@@ -43,14 +46,21 @@ class ErrorEmission(CodeEmission):
     posterior is normalised per step)."""
 
     def __init__(self, codes: np.ndarray, model: cal.ErrorModel):
+        if isinstance(model, ErrorMixture):
+            raise InputError("an error mixture is scored by MixtureFilter (with_model), not "
+                             "by one emission.")
         ll = np.stack([model.node_loglik(e) for e in range(16)])  # [est, true]
-        table = np.exp(ll - ll.max(axis=1, keepdims=True)).T  # [true, est]
+        #: log of the scale each table was divided by (the exact likelihood is table * e^scale)
+        self.node_scale = ll.max(axis=1)  # [est]
+        table = np.exp(ll - self.node_scale[:, None]).T  # [true, est]
         super().__init__(codes, table, name="BSD")
         self.model = model
         self._pairs = None
+        self.pair_scale = None
         if model.markov is not None:
             p = cal.pair_table(model.markov) / model.temperature  # [ep, e, true_p, true]
-            self._pairs = np.exp(p - p.max(axis=(2, 3), keepdims=True))
+            self.pair_scale = p.max(axis=(2, 3))  # [ep, e]
+            self._pairs = np.exp(p - self.pair_scale[:, :, None, None])
 
     def pair(self, prev: Any, obs: Any) -> np.ndarray | None:
         if self._pairs is None:
@@ -65,11 +75,16 @@ def likelihood_filter(ga: GraphArrays, model: cal.ErrorModel, fc: FilterConfig,
                       ) -> FastFilter:
     """The filter over directed nodes with the settings of ``fc`` (motion, sigmas, floors,
     advance, radius) and the error model's emission; ``compass_sigma_deg`` > 0 adds a compass
-    (each capture's bearing against its state's node heading, wrapped Gaussian, no floor)."""
+    (each capture's bearing against its state's node heading, wrapped Gaussian, no floor).
+    An :class:`~bsdpipe.localise.beyond.errormix.ErrorMixture` gives a :class:`MixtureFilter`."""
     cfg = FastFilterConfig.from_filter_config(fc, prune_mass)
     if compass_sigma_deg:
         ga.require("heading", what="a compass (bearing of each state)")
         cfg = replace(cfg, compass=CompassModel(float(compass_sigma_deg)))
+    if isinstance(model, ErrorMixture):
+        base = FastFilter(ga, None, cfg,
+                          emission=ErrorEmission(ga.bsd.astype(np.int64), model.models[0]))
+        return MixtureFilter(base, model)
     return FastFilter(ga, None, cfg, emission=ErrorEmission(ga.bsd.astype(np.int64), model))
 
 
@@ -79,19 +94,89 @@ def edge_likelihood_filter(ga: GraphArrays, model: cal.ErrorModel, ecfg: Any,
     """The filter over positions along directed edges (``EdgeFilterConfig`` ``ecfg``) with the
     error model's emission; ``state_bsd`` (S,): the BSD each position is scored against
     (default: its nearest node's; the map's BSD field for ``hmm+field``)."""
+    if isinstance(model, ErrorMixture):
+        raise InputError("an error mixture runs on the filters over nodes (hmm+heading, "
+                         "hmm+odometry, ...), not over positions along edges.")
     return FastEdgeFilter(ga, None, ecfg, prune_mass,
                           emission=ErrorEmission(ga.bsd.astype(np.int64), model),
                           state_codes=state_bsd)
 
 
-def with_model(ff: FastFilter, model: cal.ErrorModel) -> FastFilter:
+def with_model(ff: Any, model: Any) -> Any:
     """``ff`` scoring with another error model (a temperature, say): the same states and
-    moves, shared, a new emission."""
+    moves, shared, a new emission; an ``ErrorMixture`` gives a :class:`MixtureFilter`."""
+    if isinstance(ff, MixtureFilter):
+        ff = ff.parts[0]
+    if isinstance(model, ErrorMixture):
+        return MixtureFilter(ff, model)
     twin = object.__new__(type(ff))
     twin.__dict__.update(ff.__dict__)
     twin.emission = ErrorEmission(ff.emission.codes, model)
     twin.model = None
     return twin
+
+
+class MixtureFilter:
+    """K filters over the same states and moves, one per class of an ``ErrorMixture``, run
+    side by side; the location posterior is their posteriors weighted by each class's
+    evidence ``log pi_c + sum_t log Z_c,t`` (exact likelihoods: each emission's scale added
+    back), which sums the class out per hypothesis (``bsdpipe.localise.beyond.errormix``).
+    A class every hypothesis of which is eliminated drops out; when all do, every class starts
+    again from the capture. ``run`` gives the same ``Trace`` as ``FastFilter.run``."""
+
+    def __init__(self, base: FastFilter, mixture: ErrorMixture):
+        self.mixture = mixture
+        self.parts = [with_model(base, m) for m in mixture.models]
+        self.cfg = base.cfg
+        self.log_prior = np.log(np.asarray(mixture.weights, dtype=np.float64))
+
+    def _initial(self, part: FastFilter, obs: Capture) -> tuple[Belief, float]:
+        em = part.emission
+        a = em.lik(obs)[em.codes] / part.N
+        cm, r = part.cfg.compass, getattr(obs, "compass_deg", None)
+        if cm is not None and r is not None and np.isfinite(r):
+            a = a * cm.lik(part.ga.heading[np.arange(part.N)], r)
+        z = float(a.sum())
+        lz = math.log(z) + float(em.node_scale[int(obs.bsd)]) if z > 0 else -math.inf
+        return part.initial(obs), lz
+
+    def _start(self, obs: Capture) -> tuple[list[Belief], np.ndarray]:
+        got = [self._initial(p, obs) for p in self.parts]
+        return [g[0] for g in got], self.log_prior + np.array([g[1] for g in got])
+
+    def best(self, beliefs: list[Belief], log_ev: np.ndarray) -> tuple[int, int, float]:
+        w = np.exp(log_ev - log_ev.max())
+        w /= w.sum()
+        keep = [k for k in range(len(beliefs)) if w[k] > 0 and beliefs[k].mass.size]
+        idx = np.concatenate([beliefs[k].idx for k in keep])
+        mass = np.concatenate([beliefs[k].mass * w[k] for k in keep])
+        return self.parts[0].best(Belief(idx, mass))
+
+    def run(self, observations: Any) -> Trace:
+        n = len(observations)
+        if n == 0:
+            raise InputError("mixture filter: no observations.")
+        nodes = np.zeros(n, np.int32)
+        locs = np.zeros(n, np.int32)
+        conf = np.zeros(n)
+        resets = 0
+        beliefs, log_ev = self._start(observations[0])
+        for i in range(n):
+            if i:
+                prev, obs = observations[i - 1], observations[i]
+                for k, p in enumerate(self.parts):
+                    if not np.isfinite(log_ev[k]):
+                        continue
+                    b, lz = p.step(beliefs[k], obs, prev)
+                    beliefs[k] = b
+                    log_ev[k] += lz + float(p.emission.pair_scale[int(prev.bsd), int(obs.bsd)])
+                if not np.isfinite(log_ev).any():
+                    resets += 1
+                    beliefs, log_ev = self._start(observations[i])
+                log_ev = log_ev - log_ev.max()
+            nodes[i], locs[i], conf[i] = self.best(beliefs, log_ev)
+        return Trace("hmm", nodes, locs, conf, conf >= self.cfg.localise_threshold,
+                     info={"resets": resets})
 
 
 @dataclass

@@ -1,0 +1,166 @@
+"""Error models for classifier errors correlated along a route: the per-bit error chain that
+knows the previous true bit (``calibration.BitChainErrors``) and the mixture of such chains
+over classes of routes (``errormix``), on hand-made street grids whose answers are enumerated."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from extended_helpers import random_walk, street_grid
+
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.localise.beyond import calibration as cal
+from bsdpipe.localise.beyond import errormix
+from bsdpipe.localise.beyond import fastcalibrated as fc
+from bsdpipe.localise.beyond import motion as mot
+from bsdpipe.localise.beyond.fastfilter import Capture
+from bsdpipe.localise.beyond.hmm import FilterConfig
+from bsdpipe.localise.beyond.observation import BitConfusion, ObservationModel
+
+CONF = ObservationModel(BitConfusion(0.15, 0.25), BitConfusion(0.1, 0.2))
+
+
+def _chain(seed: int, lo: float = 0.05, hi: float = 0.7) -> cal.BitChainErrors:
+    p = np.random.default_rng(seed).uniform(lo, hi, (4, 2, 2, 2))
+    return cal.BitChainErrors(tuple(tuple(tuple(tuple(float(x) for x in r) for r in m)
+                                          for m in b) for b in p))
+
+
+def _walks(ga, n_routes, n, seed):
+    rng = np.random.default_rng(seed)
+    return np.stack([ga.bsd[random_walk(ga, n, rng, simple=False)] for _ in range(n_routes)])
+
+
+def _brute_force(ga, em, est):
+    """Unnormalised P(estimates, last node) by enumerating every walk (advance 1, no
+    immediate reversal, uniform choice among the allowed successors, uniform start)."""
+    post = np.zeros(ga.n_nodes)
+    conf = em.confusion.likelihood_table()  # [true, est]
+    mk = em.markov
+
+    def p_est(e, t, e_prev, t_prev):
+        p = 1.0
+        for bit in range(4):
+            pe = mk.bit_table(bit)[(t >> bit) & 1, (t_prev >> bit) & 1,
+                                   ((e_prev ^ t_prev) >> bit) & 1]
+            p *= pe if ((e ^ t) >> bit) & 1 else 1 - pe
+        return p
+
+    def rec(pred, v, w, k):
+        if k == est.size:
+            post[v] += w
+            return
+        nb = ga.dst[ga.indptr[v]:ga.indptr[v + 1]]
+        if pred is not None:
+            nb = nb[ga.node_location[nb] != ga.node_location[pred]]
+        for x in nb:
+            rec(v, int(x), w / nb.size * p_est(int(est[k]), int(ga.bsd[x]), int(est[k - 1]),
+                                               int(ga.bsd[v])), k + 1)
+
+    for v in range(ga.n_nodes):
+        rec(None, v, conf[ga.bsd[v], est[0]] / ga.n_nodes, 1)
+    return post
+
+
+FC = FilterConfig(advance=(0.0, 1.0, 0.0), motion="none")
+
+
+def test_bit_chain_filter_equals_brute_force():
+    """The pair table of the per-bit chain (previous true bit included) scores every move
+    exactly: the node posterior after the walk is the enumerated one."""
+    ga = street_grid(2, 3, seed=7)
+    em = cal.ErrorModel(CONF, _chain(1))
+    ff = fc.likelihood_filter(ga, em, FC, prune_mass=0.0)
+    route = random_walk(ga, 5, np.random.default_rng(2))
+    est = cal.simulate_markov(ga.bsd[route][None, :], np.array([5]), CONF, em.markov, 3)[0]
+    b = ff.initial(Capture(bsd=int(est[0])))
+    for j in range(1, est.size):
+        b, _ = ff.step(b, Capture(bsd=int(est[j])), Capture(bsd=int(est[j - 1])))
+    bf = _brute_force(ga, em, est)
+    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+
+
+def test_type_chain_is_the_bit_chain_that_ignores_the_previous_truth():
+    mk = cal.MarkovErrors(junction=((0.15, 0.5), (0.25, 0.6)), gap=((0.1, 0.45), (0.2, 0.5)))
+    same = cal.BitChainErrors(tuple(tuple(tuple(tuple(float(x) for x in r) for r in m)
+                                          for m in mk.bit_table(b)) for b in range(4)))
+    np.testing.assert_array_equal(cal.pair_table(mk), cal.pair_table(same))
+    assert cal.ErrorModel(CONF, same).kind == "chain"
+    assert cal.ErrorModel(CONF, mk).kind == "markov"
+
+
+def test_bit_chain_is_recovered_from_its_own_errors():
+    """Errors drawn from a known chain along walks of a street grid: the counts give the
+    chain back (every cell seen often)."""
+    ga = street_grid(3, 3, seed=4)
+    true = _walks(ga, 1500, 30, seed=5)
+    mk = _chain(2, 0.1, 0.6)
+    lengths = np.full(true.shape[0], true.shape[1])
+    est = cal.simulate_markov(true, lengths, CONF, mk, 6)
+    fit = cal.fit_bit_chain(cal.pairs_from_routes(true, est, lengths))
+    np.testing.assert_allclose(np.asarray(fit.p), np.asarray(mk.p), atol=0.04)
+    assert fit.to_dict()["index"].startswith("[bit name]")
+    with pytest.raises(InputError, match="no consecutive pairs"):
+        cal.fit_bit_chain(cal.pairs_from_routes(true[:, :1], est[:, :1], np.ones(1500, int)))
+    with pytest.raises(ConfigError, match="4 x 2 x 2 x 2"):
+        cal.BitChainErrors(((0.1, 0.2),))
+
+
+def _captures(ga, true_routes):
+    return mot.Captures(nodes=true_routes, length=np.full(true_routes.shape[0],
+                                                          true_routes.shape[1]),
+                        heading_change=np.zeros((true_routes.shape[0], true_routes.shape[1] - 1)),
+                        signs=np.zeros((true_routes.shape[0], true_routes.shape[1] - 1), np.int8),
+                        distance=None, advanced=None, xy=None, true_bsd=None, compass=None)
+
+
+def test_mixture_filter_sums_the_class_out_exactly():
+    """Two classes: the confidence and best location after every capture are those of
+    sum_c pi_c P(captures, node | c), enumerated; one class is the plain filter."""
+    ga = street_grid(2, 3, seed=7)
+    rng = np.random.default_rng(3)
+    a, b = cal.ErrorModel(CONF, _chain(1)), cal.ErrorModel(CONF, _chain(8, 0.2, 0.8))
+    mix = errormix.ErrorMixture((a, b), (0.7, 0.3))
+    ff = fc.likelihood_filter(ga, mix, FC, prune_mass=0.0)
+    assert isinstance(ff, fc.MixtureFilter)
+    route = random_walk(ga, 5, rng)
+    est = cal.simulate_markov(ga.bsd[route][None, :], np.array([5]), CONF, b.markov, 4)[0]
+    for n in range(1, 6):
+        tr = ff.run([Capture(bsd=int(e)) for e in est[:n]])
+        post = 0.7 * _brute_force(ga, a, est[:n]) + 0.3 * _brute_force(ga, b, est[:n])
+        loc = np.bincount(ga.node_location, weights=post / post.sum())
+        assert tr.location[-1] == int(np.argmax(loc))
+        assert tr.confidence[-1] == pytest.approx(loc.max(), abs=1e-9)
+    # one class, or two equal ones: the plain filter, step for step
+    nodes = np.stack([random_walk(ga, 6, rng) for _ in range(5)])
+    caps = _captures(ga, nodes)
+    est = cal.simulate_markov(ga.bsd[nodes], caps.length, CONF, a.markov, 9)
+    plain = fc.run_filter(fc.likelihood_filter(ga, a.tempered(1.4), FC), caps, est, False)
+    for m in (errormix.ErrorMixture((a,), (1.0,)), errormix.ErrorMixture((a, a), (0.4, 0.6))):
+        run = fc.run_filter(fc.with_model(ff, m.tempered(1.4)), caps, est, False)
+        np.testing.assert_array_equal(run.location, plain.location)
+        np.testing.assert_allclose(run.conf, plain.conf, atol=1e-12)
+
+
+def test_em_finds_two_classes_of_routes():
+    """Routes whose errors come from one of two chains (2 : 1): EM over whole routes finds
+    the two weights and tells the rarer, error-prone class apart."""
+    ga = street_grid(3, 3, seed=4)
+    good, bad = _chain(3, 0.03, 0.15), _chain(4, 0.35, 0.7)
+    t1, t2 = _walks(ga, 400, 30, seed=1), _walks(ga, 200, 30, seed=2)
+    n = np.full(400, 30)
+    e1 = cal.simulate_markov(t1, n, CONF, good, 1)
+    e2 = cal.simulate_markov(t2, n[:200], CONF, bad, 2)
+    mix = errormix.fit_mixture(np.concatenate([t1, t2]), np.concatenate([e1, e2]),
+                               np.full(600, 30), 2)
+    w = sorted(mix.weights)
+    assert w == pytest.approx([1 / 3, 2 / 3], abs=0.03)
+    low = int(np.argmax(mix.weights))
+    np.testing.assert_allclose(np.asarray(mix.models[low].markov.p), np.asarray(good.p),
+                               atol=0.05)
+    assert mix.to_dict()["kind"] == "mixture of 2 chains"
+    assert mix.tempered(2.0).models[1].temperature == 2.0
+    with pytest.raises(InputError, match="at least 6 tuning routes"):
+        errormix.fit_mixture(t1[:5], e1[:5], n[:5], 3)
+    with pytest.raises(ConfigError, match="one positive weight per class"):
+        errormix.ErrorMixture((mix.models[0],), (0.5,))
