@@ -70,7 +70,12 @@ import numpy as np
 from bsdpipe.core.defaults import Q, check_accuracy
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.stats import pct_ci
-from bsdpipe.evaluate.robust_methods import FILTER_METHODS, MODELS, filter_spec  # noqa: F401
+from bsdpipe.evaluate.robust_methods import (  # noqa: F401
+    DEFAULT_MODELS,
+    FILTER_METHODS,
+    MODELS,
+    filter_spec,
+)
 from bsdpipe.evaluate.robust_splits import (  # noqa: F401
     Split,
     area_split,
@@ -120,7 +125,7 @@ class RobustConfig:
     seed: int = 0
     folds: int = 2  # published route sets: cross-fitting folds
     methods: tuple[str, ...] = ("hmm+heading", "hmm+odometry")
-    models: tuple[str, ...] = MODELS
+    models: tuple[str, ...] = DEFAULT_MODELS
     smoothing: float = 1.0
     n_temp: int = 300  # tuning routes the temperature is fitted on (the first n)
     tune: str = "drawn"  # published route sets: "drawn" tuning routes, or "folds"

@@ -20,6 +20,7 @@ FILTER_METHODS = {
     "hmm+field": {"motion": "heading", "odometry": True, "state": "edge", "field": True},
 }
 MODELS = ("assumed", "confusion", "markov", "chain", "mixture")
+DEFAULT_MODELS = ("assumed", "confusion", "markov")  # a RobustConfig's unless told
 
 
 def filter_spec(name: str) -> dict[str, Any]:
