@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from extended_helpers import random_walk, street_grid
+from extended_helpers import random_walk, street_grid, walk_likelihood
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.localise.beyond import calibration as cal
@@ -34,7 +34,6 @@ def _walks(ga, n_routes, n, seed):
 def _brute_force(ga, em, est):
     """Unnormalised P(estimates, last node) by enumerating every walk (advance 1, no
     immediate reversal, uniform choice among the allowed successors, uniform start)."""
-    post = np.zeros(ga.n_nodes)
     conf = em.confusion.likelihood_table()  # [true, est]
     mk = em.markov
 
@@ -46,20 +45,7 @@ def _brute_force(ga, em, est):
             p *= pe if ((e ^ t) >> bit) & 1 else 1 - pe
         return p
 
-    def rec(pred, v, w, k):
-        if k == est.size:
-            post[v] += w
-            return
-        nb = ga.dst[ga.indptr[v]:ga.indptr[v + 1]]
-        if pred is not None:
-            nb = nb[ga.node_location[nb] != ga.node_location[pred]]
-        for x in nb:
-            rec(v, int(x), w / nb.size * p_est(int(est[k]), int(ga.bsd[x]), int(est[k - 1]),
-                                               int(ga.bsd[v])), k + 1)
-
-    for v in range(ga.n_nodes):
-        rec(None, v, conf[ga.bsd[v], est[0]] / ga.n_nodes, 1)
-    return post
+    return walk_likelihood(ga, est, lambda t, e: conf[t, e], p_est)
 
 
 FC = FilterConfig(advance=(0.0, 1.0, 0.0), motion="none")

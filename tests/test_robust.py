@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from extended_helpers import random_walk, street_grid
+from extended_helpers import random_walk, street_grid, walk_likelihood
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.evaluate.robust import outcome
@@ -62,7 +62,6 @@ def test_marginal_model_equals_forward_filter(odometry):
 def _brute_force_markov(ga: GraphArrays, em: cal.ErrorModel, est: np.ndarray) -> np.ndarray:
     """Node posterior after the last capture by enumerating every walk (advance 1, no
     immediate reversal, uniform choice among the allowed successors, uniform start)."""
-    post = np.zeros(ga.n_nodes)
     conf = em.confusion.likelihood_table()  # [true, est]
     mk = em.markov
 
@@ -76,19 +75,7 @@ def _brute_force_markov(ga: GraphArrays, em: cal.ErrorModel, est: np.ndarray) ->
             p *= pe if ((e ^ t) >> bit) & 1 else 1 - pe
         return p
 
-    def rec(pred, v, w, k):
-        if k == est.size:
-            post[v] += w
-            return
-        nb = ga.dst[ga.indptr[v]:ga.indptr[v + 1]]
-        if pred is not None:
-            nb = nb[ga.node_location[nb] != ga.node_location[pred]]
-        for x in nb:
-            rec(v, int(x), w / nb.size * p_est(int(est[k]), int(ga.bsd[x]), int(est[k - 1]),
-                                               int(ga.bsd[v])), k + 1)
-
-    for v in range(ga.n_nodes):
-        rec(None, v, conf[ga.bsd[v], est[0]] / ga.n_nodes, 1)
+    post = walk_likelihood(ga, est, lambda t, e: conf[t, e], p_est)
     return post / post.sum()
 
 

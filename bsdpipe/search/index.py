@@ -29,7 +29,6 @@ grows with the area.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import threading
@@ -115,20 +114,6 @@ _PAR_TURNS_MIN_QUERIES = 1 << 14
 
 def _par(work: int) -> bool:
     return _numba().get_num_threads() > 1 and work >= PARALLEL_MIN_ROWS
-
-
-@contextlib.contextmanager
-def _threads(parallel: bool):
-    """Run the threaded build on one thread unless ``parallel``."""
-    numba = _numba()
-    prev = numba.get_num_threads()
-    if not parallel and prev > 1:
-        numba.set_num_threads(1)
-    try:
-        yield
-    finally:
-        if numba.get_num_threads() != prev:
-            numba.set_num_threads(prev)
 
 
 def merge_topk(start: np.ndarray, path: np.ndarray, h: np.ndarray, r: np.ndarray, k: int
@@ -259,9 +244,8 @@ class LengthIndex:
         if self.rows:
             from bsdpipe.search.fastscan import scan_blocks, scan_blocks_serial
 
-            with _threads(par):
-                (scan_blocks if par else scan_blocks_serial)(
-                    self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh, orr, cnt)
+            (scan_blocks if par else scan_blocks_serial)(
+                self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh, orr, cnt)
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -288,9 +272,8 @@ class LengthIndex:
             # ~15% of the batch)
             order = (np.argsort(tps, kind="stable") if self.query_run_rows >= SORT_MIN_RUN
                      else np.arange(nq, dtype=np.int64))
-            with _threads(par):
-                (batch_turns_par if par else batch_turns_serial)(
-                    self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh, orr, cnt)
+            (batch_turns_par if par else batch_turns_serial)(
+                self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh, orr, cnt)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
@@ -303,9 +286,8 @@ class LengthIndex:
         from bsdpipe.search.fastscan import scan_blocks_batch, scan_blocks_batch_serial
 
         par = _par(self.rows * nq)
-        with _threads(par):
-            (scan_blocks_batch if par else scan_blocks_batch_serial)(
-                self.d0, self.d1, self.d2, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
+        (scan_blocks_batch if par else scan_blocks_batch_serial)(
+            self.d0, self.d1, self.d2, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]

@@ -9,6 +9,7 @@ from numba import njit, prange
 
 from bsdpipe.search.fastscan import scan_run, scan_run_group
 from bsdpipe.search.tiles import GROUP, TILE
+from bsdpipe.stages.routedfs import mix64  # splitmix64's finaliser, as the bucket writer
 
 
 @njit(inline="always")
@@ -17,14 +18,6 @@ def _popcount(x):
     x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
     x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
     return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
-
-
-@njit(inline="always")
-def _splitmix64(x):
-    z = x + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
 
 
 @njit(inline="always")
@@ -42,7 +35,7 @@ def hamming_row(words, r, q, w):
 def lookup_run(table, tp):
     """(lo, hi) rows of pattern tp from the open-addressing table (lo == hi when absent)."""
     mask = np.uint64(table.shape[0] - 1)
-    j = np.int64(_splitmix64(tp) & mask)
+    j = np.int64(mix64(tp) & mask)
     while table[j, 2] != 0:
         if table[j, 0] == tp:
             return np.int64(table[j, 1]), np.int64(table[j, 2])
