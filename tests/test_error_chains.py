@@ -66,6 +66,71 @@ def test_bit_chain_filter_equals_brute_force():
     np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
 
 
+@pytest.mark.parametrize("layer_chained", [False, True])
+def test_factor_chain_emission_equals_brute_force(layer_chained):
+    """A code of the BSD and a 1-bit map layer (the city-scale filter's): the BSD's error
+    chain scores it per move from the codes' low 4 bits; the layer by its own chain or its
+    per-capture table; every factor tempered (T = 1.6). The node posterior after the walk is
+    the enumerated one."""
+    import copy
+
+    from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
+    from bsdpipe.localise.beyond.fastfilter import FastFilter, FastFilterConfig
+
+    ga = street_grid(2, 3, seed=7)
+    rng = np.random.default_rng(4)
+    layer = rng.integers(0, 2, ga.n_nodes)
+    lt = np.array([[0.8, 0.2], [0.3, 0.7]])
+    bc, T = _chain(5), 1.6
+    lc = FactorChain(1, ((((0.1, 0.6), (0.3, 0.5)), ((0.2, 0.7), (0.15, 0.4))),))
+    codes = ga.bsd.astype(np.int64) | (layer << 4)
+    chains = [FactorChain(4, bc.p), lc if layer_chained else None]
+    em = ChainFactorEmission(codes, [CONF.likelihood_table(), lt], chains, T)
+    ff = FastFilter(ga, None, FastFilterConfig.from_filter_config(FC, 0.0), emission=em)
+    route = random_walk(ga, 5, np.random.default_rng(2))
+    est = cal.simulate_markov(ga.bsd[route][None, :], np.array([5]), CONF, bc, 3)[0]
+    est = est.astype(np.int64) | (rng.integers(0, 2, est.size) << 4)
+    b = ff.initial(Capture(bsd=int(est[0])))
+    for j in range(1, est.size):
+        b, _ = ff.step(b, Capture(bsd=int(est[j])), Capture(bsd=int(est[j - 1])))
+    conf = CONF.likelihood_table()
+
+    def p_est(e, t, e_prev, t_prev):
+        p = 1.0
+        for bit in range(5):
+            tab = bc.bit_table(bit) if bit < 4 else np.asarray(lc.p[0])
+            pe = tab[(t >> bit) & 1, (t_prev >> bit) & 1, ((e_prev ^ t_prev) >> bit) & 1]
+            p *= pe if ((e ^ t) >> bit) & 1 else 1 - pe
+        if not layer_chained:
+            p = p / (pe if ((e ^ t) >> 4) & 1 else 1 - pe) * lt[t >> 4, e >> 4]
+        return p ** (1 / T)
+
+    wide = copy.copy(ga)
+    object.__setattr__(wide, "bsd", codes)
+    bf = walk_likelihood(wide, est, lambda t, e: (conf[t & 15, e & 15] * lt[t >> 4, e >> 4])
+                         ** (1 / T), p_est)
+    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+
+
+def test_factor_chain_is_counted_per_bit():
+    """A 2-bit factor's chain: each bit's error counted given (true, previous true, previous
+    error); the 4-bit factor chain's pair table equals the BSD bit chain's."""
+    from bsdpipe.localise.beyond.factorchain import FactorChain, fit_factor_chain
+
+    true = np.array([[0, 0, 1, 1, 1]])
+    est = np.array([[1, 1, 0, 1, 3]])  # bit 0 errors 1 1 1 0 0; bit 1 errors 0 0 0 0 1
+    ch = fit_factor_chain(true, est, 2, smoothing=0.5)
+    # bit 0: (true 0, prev true 0, prev err 1) -> err 1 once: (1 + .5) / (1 + 1)
+    assert ch.p[0][0][0][1] == pytest.approx(0.75)
+    # bit 0: (true 1, prev true 0, prev err 1) -> err 1 once; (1, 1, 1) -> err 0 once
+    assert ch.p[0][1][0][1] == pytest.approx(0.75)
+    assert ch.p[0][1][1][1] == pytest.approx(0.25)
+    # bit 1: true 0 then 1 with no error before; (1, 0, 0) once err 0, then (1, 1, 0): 0, 1
+    assert ch.p[1][1][1][0] == pytest.approx(0.5)
+    bc = _chain(3)
+    np.testing.assert_allclose(FactorChain(4, bc.p).log_pair_table(), cal.pair_table(bc))
+
+
 def test_type_chain_is_the_bit_chain_that_ignores_the_previous_truth():
     mk = cal.MarkovErrors(junction=((0.15, 0.5), (0.25, 0.6)), gap=((0.1, 0.45), (0.2, 0.5)))
     same = cal.BitChainErrors(tuple(tuple(tuple(tuple(float(x) for x in r) for r in m)

@@ -10,7 +10,7 @@ import numpy as np
 import polars as pl
 import pytest
 
-from bsdpipe.core.errors import InputError
+from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.vision_config import CropConfig, TrainConfig, render_preset
 from bsdpipe.store.artifacts import Artifacts
 from bsdpipe.vision import backbone as bb
@@ -221,6 +221,17 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert {1.0, 1.4, 2.0, 2.8, 4.0} <= set(tried) and fit["temperature"] in tried
     rank = {t: (r["qualified"], r["correct_area"]) for t, r in tried.items()}
     assert rank[fit["temperature"]] == max(rank.values())
+    # errors as chains along the route: BSD and every layer, counted on the tuning routes'
+    # consecutive captures alone (4 routes x 11 pairs; the test routes would give 3 x 11)
+    ch = X.run(versions["lon-c"], X.resolve("cityscale", None, {
+        **over, "assumptions.error_model": "chain", "assumptions.temperatures": [1.0],
+        "run": "est-chain"}), show_progress=False, figures=False)
+    chains = ch["error_model"]["chains"]
+    assert ch["error_model"]["kind"] == "chain" and set(chains) == {"bsd", "tree", "open"}
+    assert {c["counts"]["pairs"] for c in chains.values()} == {4 * 11}
+    assert "bsd+tree+open+heading" in ch["configs"]
+    with pytest.raises(ConfigError, match="error_model"):
+        X.resolve("cityscale", None, {**over, "assumptions.error_model": "markov"})
     # estimates made for other routes are refused, naming the artifact
     bad = X.resolve("cityscale", None, {**over, "routes.seed": 6, "run": "est2"})
     with pytest.raises(InputError, match="route estimates 're'"):

@@ -255,12 +255,16 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
 def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assumptions,
                 layers: list[tuple[str, np.ndarray, int]], sim: Simulation | float,
                 tables: dict[str, np.ndarray] | None = None,
-                temperature: float = 1.0) -> FastFilter:
+                temperature: float = 1.0, chains: dict[str, Any] | None = None
+                ) -> FastFilter:
     """The fast filter of a configuration; each layer's bits are assumed right with the
     simulated probability of that layer (``sim.layer_q``; a number: every layer's), or the
     layer's (K, K) confusion in ``tables`` when given. ``temperature`` T tempers what the
     images give (the BSD and layer factors, not the motion sensors): each factor's
-    likelihood to the power 1 / T, i.e. its log-likelihood divided by T."""
+    likelihood to the power 1 / T, i.e. its log-likelihood divided by T. ``chains``: the
+    errors' chains along a route of the BSD (key ``bsd``) and of layers (their names;
+    ``factorchain.FactorChain``): those factors of every capture after the first are then
+    scored per move (``factorchain.ChainFactorEmission``)."""
     if not isinstance(sim, Simulation):
         sim = Simulation(q_layer=float(sim))
     spec = config_spec(config)
@@ -277,6 +281,12 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
     factors = [model.likelihood_table()] + [
         tables[n] if tables and n in tables else bit_table(bits, sim.layer_q(n))
         for n, _, bits in use]
+    if chains:
+        from bsdpipe.localise.beyond.factorchain import ChainFactorEmission
+
+        em = ChainFactorEmission(layer_codes(ga.bsd, use), factors, [
+            chains.get(n) for n in ["bsd"] + [u[0] for u in use]], temperature, name=config)
+        return FastFilter(ga, model, cfg, emission=em)
     if temperature != 1.0:
         if not (math.isfinite(temperature) and temperature > 0):
             raise ConfigError(f"emission temperature must be > 0, got {temperature}.")
@@ -341,7 +351,7 @@ def run_config(ff: FastFilter, rs: RouteSet, config: str,
         for i in range(W):
             if i:
                 t0 = time.perf_counter()
-                nb_, lz = ff.step(b, obs[i])
+                nb_, lz = ff.step(b, obs[i], obs[i - 1])
                 if not np.isfinite(lz):
                     resets += 1
                     nb_ = ff.initial(obs[i])
@@ -521,14 +531,18 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                   information: bool = True, show_progress: bool = True,
                   rule: str = "hold1", estimates: str | None = None,
                   temperatures: tuple[float, ...] = (1.0,),
-                  widen_temperatures: bool = False) -> dict[str, Any]:
+                  widen_temperatures: bool = False, error_model: str = "confusion"
+                  ) -> dict[str, Any]:
     """Every configuration (and the paper's method) on the same test routes; thresholds on
     the tuning routes by ``rule`` (a name of RULES; the other variants are reported beside,
     under ``rules``). ``estimates``: the route-estimates artifact whose BSD and layer bits
     replace the simulated ones (``bsdpipe.evaluate.estimated_routes``), and the emission
     temperature of each configuration is then chosen on the tuning routes from
-    ``temperatures`` (``estimated_routes.fit_temperature``; one value: that one). Returns a
-    JSON-able dict (curves included)."""
+    ``temperatures`` (``estimated_routes.fit_temperature``; one value: that one).
+    ``error_model``: ``confusion`` (each capture's errors independent), ``chain-bsd`` (the BSD's
+    errors a chain along the route) or ``chain`` (the BSD's and every layer's), the chains
+    fitted on the tuning routes' estimates alone (``estimated_routes.fit_route_chains``).
+    Returns a JSON-able dict (curves included)."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
     sim = sim or Simulation()
@@ -561,6 +575,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         rs_tune.est, rs_tune.layer_est = world["tune"]
         model, tables = world["model"], world["tables"]
         bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
+    from bsdpipe.evaluate.estimated_routes import fit_route_chains
+
+    chain = fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model)
     results: dict[str, Any] = {}
     for c in configs:
         hold, bound = RULES[rule]
@@ -570,13 +587,13 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
 
             def run_at(t: float, c: str = c, hold: int = hold, bound: str = bound
                        ) -> tuple[RunArrays, dict[str, Any]]:
-                tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t),
+                tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t, chain),
                                 rs_tune, c, layers)
                 return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
 
             fit = fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
         temp = 1.0 if fit is None else fit["temperature"]
-        ff = make_filter(ga, model, c, ass, layers, sim, tables, temp)
+        ff = make_filter(ga, model, c, ass, layers, sim, tables, temp, chain)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
         t0 = time.perf_counter()
@@ -610,7 +627,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                               "above it" if RULES[rule][0] > 1 else "")),
         "rule": rule,
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
-        "model": model.to_dict(), "configs": results,
+        "model": model.to_dict(), "configs": results, "error_model": {
+            "kind": error_model, "chains": {k: v.to_dict() for k, v in (chain or {}).items()}},
         "observations": ("simulated" if world is None else
                          f"estimated from rendered images (route estimates {estimates!r})"),
         **({} if world is None else {"estimates": world["artifact"],
@@ -640,10 +658,6 @@ def information_curve(run: RunArrays, ga: GraphArrays) -> dict[str, Any]:
             "median_steps_entropy_below_1bit": (int(np.median(first[first > 0]))
                                                 if (first > 0).any() else None),
             "share_entropy_below_1bit": round(float(np.mean(first > 0)), 3)}
-
-
-def with_assumptions(ass: Assumptions, **kw: Any) -> Assumptions:
-    return replace(ass, **kw)
 
 
 PRUNE_GRID = (1e-9, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)

@@ -12,7 +12,10 @@ The filters' observation model is calibrated on the tuning routes' captures alon
 type, ``calibrate``), and each layer's table is its confusion on the same captures (additive
 smoothing 1); the test routes never inform either. ``measured_accuracies`` gives the
 per-bit-type and per-layer accuracies on the tuning routes, for the simulated world run beside
-it (independent flips at those accuracies: the cost of correlated errors).
+it (independent flips at those accuracies: the cost of correlated errors). With the
+error models ``chain-bsd`` / ``chain`` (``fit_route_chains``) the errors' chains along a route
+(the BSD's; the BSD's and each layer's) are counted over the same tuning routes' consecutive
+captures, and no test capture informs them either.
 """
 
 from __future__ import annotations
@@ -156,6 +159,32 @@ def calibrate_capped(true_bsd: np.ndarray, est_bsd: np.ndarray, source: str) -> 
         confs[bt] = BitConfusion(p_fp, p_fn)
         counts[bt] = {"true0": n0, "true1": n1, "fp": fp, "fn": fn, "at_chance": capped}
     return ObservationModel(confs["junction"], confs["gap"], source=source, counts=counts)
+
+
+ERROR_MODELS = ("confusion", "chain-bsd", "chain")
+
+
+def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np.ndarray, int]],
+                     kind: str = "chain") -> dict[str, Any] | None:
+    """The errors' chains along a route (``factorchain.FactorChain``: per bit, P(error at t |
+    true bit at t, true bit at t-1, error at t-1), additive smoothing 1), counted over the
+    consecutive captures of the tuning routes ``tune`` (a ``cityscale.RouteSet``; their true
+    BSDs ``true_bsd`` (R, W)): key ``bsd`` and, for ``kind`` ``chain``, every layer of
+    ``layers`` by name; None for ``confusion`` (errors independent)."""
+    from bsdpipe.core.errors import ConfigError
+    from bsdpipe.localise.beyond.factorchain import fit_factor_chain
+
+    if kind not in ERROR_MODELS:
+        raise ConfigError(f"error model {kind!r} unknown; choose from {list(ERROR_MODELS)}.")
+    if kind == "confusion":
+        return None
+    src = f"{tune.nodes.shape[0]} tuning routes"
+    out = {"bsd": fit_factor_chain(true_bsd, tune.est, 4, source=src)}
+    if kind == "chain":
+        for n, v, bits in layers:
+            out[n] = fit_factor_chain(np.asarray(v, np.int64)[tune.nodes], tune.layer_est[n],
+                                      bits, source=src)
+    return out
 
 
 def fit_temperature(run_at: Any, length: int, hold: int, temperatures: tuple[float, ...],

@@ -111,6 +111,7 @@ class Assumptions:
     evidence_nats: float = 12.0  # inmap: the in-map model's lambda (localise.beyond.inmap)
     prior_nats: tuple[float, ...] = ()  # inmap: prior log-odds grid (-x) fitted on tuning
     mixture_classes: int = 3  # robust: classes of routes of the "mixture" error model
+    error_model: str = "confusion"  # cityscale: confusion | chain-bsd | chain (along a route)
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,8 @@ class Experiment:
                    "world.captures": (w.captures, ("on", "off")),
                    "routes.tune": (r.tune, ("drawn", "folds", "area")),
                    "threshold.bound": (t.bound, ("point", "wilson")),
+                   "assumptions.error_model": (self.assumptions.error_model,
+                                               ("confusion", "chain-bsd", "chain")),
                    "engine": (self.engine, ("numpy", "duckdb"))}
         for what, (v, ok) in choices.items():
             if v not in ok:
@@ -228,7 +231,7 @@ USED: dict[str, set[str]] = {
                             "assumptions.distance_sigma_m", "assumptions.prune_mass",
                             "assumptions.localise_radius_m", "threshold.max_false_pct",
                             "threshold.bound", "threshold.hold", "assumptions.temperatures",
-                            "assumptions.widen_temperatures"},
+                            "assumptions.widen_temperatures", "assumptions.error_model"},
     "inmap": _COMMON | {"routes.length", "routes.tuning_count", "routes.tuning_seed",
                         "world.q_junction", "world.q_gap", "world.q_layer",
                         "world.heading_noise_deg", "world.odometry_noise_m",
@@ -491,7 +494,7 @@ def cityscale_args(exp: Experiment) -> dict[str, Any]:
                 max_false_tune_pct=t.max_false_pct, paper=exp.paper_baseline,
                 information=exp.information, rule=rule,
                 temperatures=tuple(a.temperatures) if est is not None else (1.0,),
-                widen_temperatures=a.widen_temperatures)
+                widen_temperatures=a.widen_temperatures, error_model=a.error_model)
 
 
 def _cityscale(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]:

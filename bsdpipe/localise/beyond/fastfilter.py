@@ -80,7 +80,9 @@ from bsdpipe.store.graph_io import GraphArrays
 
 log = logging.getLogger(__name__)
 
-_NO_PAIR = np.ones((1, 1))  # the kernels' placeholder when there is no pair emission
+# the kernels' placeholders when there is no pair emission: tables, shifts, masks
+_NO_PAIR = (np.ones((1, 1, 1)), np.zeros(1, np.int64), np.zeros(1, np.int64))
+_WHOLE_CODE = (np.zeros(1, np.int64), np.full(1, -1, np.int64))  # one table, every bit
 
 
 # ---------------------------------------------------------------------------------------
@@ -189,9 +191,16 @@ class CodeEmission:
 
     def pair(self, prev: Observation, obs: Observation) -> np.ndarray | None:
         """(K, K) likelihood of ``obs`` over (code of the previous capture's state, code of
-        this one's) given the previous observation ``prev``; None: the per-code term alone
-        (independent captures)."""
+        this one's) given the previous observation ``prev``; or, per factor f of the code,
+        (tables (F, P, P), shifts (F,), masks (F,)) int64: the move's likelihood the product of
+        ``tables[f]`` at the two codes' bits ``(code >> shifts[f]) & masks[f]``; None: the
+        per-code term alone (independent captures)."""
         return None
+
+    def pair_rest(self, obs: Observation) -> np.ndarray:
+        """(K,) the per-code likelihood of what ``pair`` does not score (the factors of the
+        code without an error chain); all ones here."""
+        return np.ones(self.n_codes)
 
     def lik(self, obs: Observation) -> np.ndarray:
         """(K,) P(obs | true code)."""
@@ -482,14 +491,15 @@ class FastFilter:
         pair = None if prev is None else self.emission.pair(prev, obs)
         if pair is None:
             lik = np.ascontiguousarray(self.emission.lik(obs), dtype=np.float64)
-            pt = _NO_PAIR
+            pt, ps, pm = _NO_PAIR
         else:
-            lik = np.ones(self.emission.n_codes)
-            pt = np.ascontiguousarray(pair, dtype=np.float64)
+            lik = np.ascontiguousarray(self.emission.pair_rest(obs), dtype=np.float64)
+            pt, ps, pm = pair if isinstance(pair, tuple) else (pair[None], *_WHOLE_CODE)
+            pt = np.ascontiguousarray(pt, dtype=np.float64)
         n, z = forward_kernel_for(self._flags(mp), pair is not None)(
             b.idx, b.mass, self.ptr, self.to, self.logw, self.change, self.sign, self.length,
             self.code_of_state, lik, mp, self._acc, self._seen, self._out_idx, self._out_val,
-            pt)
+            pt, ps, pm)
         idx = self._out_idx[:n].copy()
         val = self._out_val[:n].copy()
         c = self._compass(obs, self.node_of_state[idx])

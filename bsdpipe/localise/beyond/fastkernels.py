@@ -25,9 +25,12 @@ N_BANDS = 512
 # [5] 1 / sigma, [6] floor, [7] odometry on, [8] observed distance, [9] 1 / sigma,
 # [10] odometry window in sigmas (0: none), [11] odometry floor (added to the Gaussian)
 #
-# The Markov error-pair emission (``pair`` (K, K), indexed [code of the source state, code of
-# the destination state]) weights each move by the pair of codes it joins; without it the
-# kernels take a (1, 1) placeholder and the per-code likelihood alone.
+# The Markov error-pair emission weights each move by the pair of codes it joins: ``pair``
+# (F, P, P), one table per factor f of the code, indexed [(code of the source state >>
+# pshift[f]) & pmask[f], (code of the destination state >> pshift[f]) & pmask[f]], the move's
+# weight the product over the factors (F = 1, pshift 0, pmask K - 1: one (K, K) table over
+# the whole code); without it the kernels take a (1, 1, 1) placeholder and the per-code
+# likelihood alone.
 
 
 @nb.njit(cache=True, inline="always")
@@ -104,9 +107,11 @@ def _unpack(mp):
 
 @nb.njit(cache=True, inline="always")
 def _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                  mp, acc, seen, out_idx, out_mass, pair, mode, hon, odo, pon):
+                  mp, acc, seen, out_idx, out_mass, pair, pshift, pmask, mode, hon, odo,
+                  pon):
     """Sum-product step over the stored states (``act`` ascending); with ``pon`` each move
-    also weighted by ``pair[code of its source, code of its destination]``.
+    also weighted by the product over the factors f of ``pair[f, source's code bits of f,
+    destination's code bits of f]`` (the bits ``(code >> pshift[f]) & pmask[f]``).
 
     ``acc`` (S,) zeros and ``seen`` (S,) False on entry and on return. With many stored
     states the destinations are read back by one scan of ``acc`` (dense mode), else from the
@@ -129,7 +134,11 @@ def _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
                 continue
             t = to[m]
             if pon:
-                acc[t] += a * math.exp(lw) * pair[cs, code_of_state[t]]
+                ct = code_of_state[t]
+                w = 1.0
+                for f in range(pshift.size):
+                    w *= pair[f, (cs >> pshift[f]) & pmask[f], (ct >> pshift[f]) & pmask[f]]
+                acc[t] += a * math.exp(lw) * w
             else:
                 acc[t] += a * math.exp(lw)
             if not dense and not seen[t]:
@@ -271,59 +280,59 @@ def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code
 # away: ~3x faster per move); ``_generic`` takes them at run time.
 @nb.njit(cache=True)
 def forward_generic(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                     mp, acc, seen, out_idx, out_mass, pair):
+                     mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     u = _unpack(mp)
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, u[0], u[3], u[7],
-                         pair.shape[0] > 1)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask, u[0],
+                         u[3], u[7], pair.shape[1] > 1)
 
 
 @nb.njit(cache=True)
 def forward_none(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                 mp, acc, seen, out_idx, out_mass, pair):
+                 mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, False, False,
-                         False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
+                         0, False, False, False)
 
 
 @nb.njit(cache=True)
 def forward_signed(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                   mp, acc, seen, out_idx, out_mass, pair):
+                   mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 1, False, False,
-                         False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
+                         1, False, False, False)
 
 
 @nb.njit(cache=True)
 def forward_heading(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                    mp, acc, seen, out_idx, out_mass, pair):
+                    mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, False,
-                         False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
+                         0, True, False, False)
 
 
 @nb.njit(cache=True)
 def forward_heading_odo(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                        mp, acc, seen, out_idx, out_mass, pair):
+                        mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, True,
-                         False)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
+                         0, True, True, False)
 
 
 @nb.njit(cache=True)
 def forward_heading_pair(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                         mp, acc, seen, out_idx, out_mass, pair):
+                         mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, False,
-                         True)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
+                         0, True, False, True)
 
 
 @nb.njit(cache=True)
 def forward_heading_odo_pair(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
-                             mp, acc, seen, out_idx, out_mass, pair):
+                             mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
-                         lik_code, mp, acc, seen, out_idx, out_mass, pair, 0, True, True,
-                         True)
+                         lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
+                         0, True, True, True)
 
 
 @nb.njit(cache=True)

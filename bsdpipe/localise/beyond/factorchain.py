@@ -1,0 +1,160 @@
+"""Errors that follow a chain along a route, for every factor of a wide descriptor code.
+
+A code of factors (low bits first: the BSD's 4 bits, then each map layer's bits, as
+``bsdpipe.stages.layers.layer_codes`` builds it) is estimated capture by capture from
+images. Neighbouring captures see the same street the same way, so an estimate's error
+repeats while the scene stays, and lags where the scene changes. Per bit of a factor a
+2-state chain of errors that also knows the true bit at the previous capture
+(:class:`FactorChain`, the ``calibration.BitChainErrors`` of the BSD for any number of bits):
+``P(e_t = 1 | true bit_t, true bit_(t-1), e_(t-1))``, counted over the consecutive captures of
+tuning routes (:func:`fit_factor_chain`, additive smoothing).
+
+Under it the likelihood of capture t depends on the hypothesis for capture t-1: per factor a
+(2^b, 2^b) table over (true value at the previous state, true value at this state) for the
+observed (previous estimate, estimate). :class:`ChainFactorEmission` gives the fast filter
+(``fastfilter.FastFilter``) those tables for every chained factor, which its kernels multiply
+per move (exact in the filter over directed nodes, for every advance); a factor without a
+chain keeps its per-capture confusion. The first capture is scored by each factor's
+confusion alone. Every factor is tempered: its log-likelihood divided by T.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bsdpipe.core.errors import ConfigError, InputError
+from bsdpipe.localise.beyond.fastfilter import FactorEmission
+
+_EPS = 1e-4
+
+
+@dataclass(frozen=True)
+class FactorChain:
+    """``p[bit][true_t][true_(t-1)][e_(t-1)] = P(e_t = 1 | ...)`` for each of ``bits`` bits
+    (bit 0 the lowest of the factor)."""
+
+    bits: int
+    p: tuple  # bits x (2 x 2 x 2) probabilities, nested tuples
+    counts: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.p, dtype=float)
+        if not (isinstance(self.bits, int) and 1 <= self.bits <= 8) or a.shape != (
+                self.bits, 2, 2, 2) or not np.all((a > 0) & (a < 1)):
+            raise ConfigError(f"factor error chain: need bits in 1..8 and a bits x 2 x 2 x 2 "
+                              f"table of probabilities in (0, 1), got bits {self.bits!r}, "
+                              f"shape {a.shape}.")
+
+    def log_pair_table(self) -> np.ndarray:
+        """(K est_prev, K est, K true_prev, K true) log-likelihoods, K = 2^bits."""
+        v = np.arange(1 << self.bits)
+        ep, es = v[:, None, None, None], v[None, :, None, None]
+        tp, tt = v[None, None, :, None], v[None, None, None, :]
+        out = np.zeros((v.size,) * 4)
+        a = np.asarray(self.p, dtype=np.float64)
+        for bit in range(self.bits):
+            pe = a[bit][(tt >> bit) & 1, (tp >> bit) & 1, ((ep ^ tp) >> bit) & 1]
+            out = out + np.log(np.where(((es ^ tt) >> bit) & 1, pe, 1 - pe))
+        return out
+
+    def persistence(self) -> list[float]:
+        """Per bit, P(e_t | e_(t-1)) - P(e_t | no e_(t-1)), averaged over the true bits at t
+        and t-1 (0: independent errors)."""
+        a = np.asarray(self.p, dtype=np.float64)
+        return [round(float(np.mean(a[b][..., 1] - a[b][..., 0])), 4) for b in range(self.bits)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"bits": self.bits, "p": np.round(np.asarray(self.p), 4).tolist(),
+                "index": "[bit][true bit][previous true bit][previous error] -> P(error)",
+                "persistence": self.persistence(), "counts": self.counts}
+
+
+def fit_factor_chain(true: np.ndarray, est: np.ndarray, bits: int, smoothing: float = 1.0,
+                     source: str = "") -> FactorChain:
+    """Count ``e_t`` given (true bit at t, true bit at t-1, e_(t-1)) for each bit of a factor
+    over the consecutive captures of routes: ``true``, ``est`` (R, W) integer values."""
+    t = np.asarray(true, dtype=np.int64)
+    e = np.asarray(est, dtype=np.int64)
+    if t.shape != e.shape or t.ndim != 2 or t.shape[1] < 2:
+        raise InputError(f"factor error chain ({source}): true and estimated values must be "
+                         f"(routes, steps >= 2) arrays of equal shape, got {t.shape} and "
+                         f"{e.shape}.")
+    s = float(smoothing)
+    err = t ^ e
+    tabs, counts = [], {"pairs": int(t.shape[0] * (t.shape[1] - 1)), "source": source}
+    for b in range(bits):
+        n = np.zeros((2, 2, 2, 2))
+        np.add.at(n, (((t[:, 1:] >> b) & 1).ravel(), ((t[:, :-1] >> b) & 1).ravel(),
+                      ((err[:, :-1] >> b) & 1).ravel(), ((err[:, 1:] >> b) & 1).ravel()), 1)
+        p = np.clip((n[..., 1] + s) / (n.sum(-1) + 2 * s), _EPS, 1 - _EPS)
+        tabs.append(tuple(tuple(tuple(float(x) for x in r) for r in m) for m in p))
+        counts[str(b)] = n.astype(int).tolist()
+    return FactorChain(int(bits), tuple(tabs), counts)
+
+
+class ChainFactorEmission(FactorEmission):
+    """A code of factors (``FactorEmission``: ``tables[i]`` the per-capture confusion
+    ``P(estimate | true)`` of factor i, low bits first) whose factors with a chain
+    (``chains[i]`` a :class:`FactorChain`; None: errors independent) are scored per move
+    after the first capture. Every factor's log-likelihood is divided by ``temperature``; each
+    pair table is scaled by its largest entry (the posterior is normalised per step)."""
+
+    def __init__(self, codes: np.ndarray, tables: list[np.ndarray], chains: list,
+                 temperature: float = 1.0, name: str = "code"):
+        t = float(temperature)
+        if not (math.isfinite(t) and t > 0):
+            raise InputError(f"{name} emission: temperature must be > 0, got {temperature}.")
+        if len(chains) != len(tables):
+            raise InputError(f"{name} emission: {len(chains)} chains for {len(tables)} "
+                             "factors (None for a factor without one).")
+        super().__init__(codes, [np.asarray(x, np.float64) ** (1.0 / t) for x in tables], name)
+        self.chains, self.temperature = list(chains), t
+        self._shift = np.concatenate([[0], np.cumsum(self.bits)[:-1]]).astype(np.int64)
+        self._pairs, use = [], []
+        for f, ch in enumerate(self.chains):
+            if ch is None:
+                continue
+            if ch.bits != self.bits[f]:
+                raise InputError(f"{name} emission: factor {f} has {self.bits[f]} bits, its "
+                                 f"chain {ch.bits}.")
+            p = ch.log_pair_table() / t
+            self._pairs.append(np.exp(p - p.max(axis=(2, 3), keepdims=True)))
+            use.append(f)
+        if not use:
+            raise InputError(f"{name} emission: no factor has an error chain (use "
+                             "FactorEmission).")
+        self._use = use
+        side = max(1 << self.bits[f] for f in use)
+        self._buf = np.ones((len(use), side, side))
+        self.pair_shifts = self._shift[use]
+        self.pair_masks = np.array([(1 << self.bits[f]) - 1 for f in use], np.int64)
+
+    def _factor_values(self, code: int) -> list[int]:
+        return [(code >> int(s)) & ((1 << nb) - 1) for s, nb in zip(self._shift, self.bits,
+                                                                    strict=True)]
+
+    def pair(self, prev: Any, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if prev.bsd is None or obs.bsd is None:
+            raise InputError(f"{self.name} emission with error chains: every capture needs "
+                             "its estimated code.")
+        vp, vo = self._factor_values(int(prev.bsd)), self._factor_values(int(obs.bsd))
+        buf = self._buf.copy()
+        for j, f in enumerate(self._use):
+            k = 1 << self.bits[f]
+            buf[j, :k, :k] = self._pairs[j][vp[f], vo[f]]
+        return buf, self.pair_shifts, self.pair_masks
+
+    def pair_rest(self, obs: Any) -> np.ndarray:
+        b = int(obs.bsd)
+        if not 0 <= b < self.n_codes:
+            raise InputError(f"observed {self.name} {b} outside 0..{self.n_codes - 1}.")
+        col = np.ones(1)
+        for f, (t, nb) in enumerate(zip(self.tables, self.bits, strict=True)):
+            v = np.ones(1 << nb) if self.chains[f] is not None else t[:, (b >> int(
+                self._shift[f])) & ((1 << nb) - 1)]
+            col = np.kron(v, col)
+        return col
