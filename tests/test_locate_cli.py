@@ -707,6 +707,21 @@ def test_radius_calibrated_on_tuning_sequences(case, capsys, tmp_path):
                       "--images", str(data), "--model", "tiny", "--calibrate-radius",
                       str(tmp_path / "x.json"))
     assert rc == 2 and "--calibrate-radius needs --truth" in err
+    # the tracker fitted beside it, the tuning sequences themselves given as "foreign": a
+    # rule qualifies only if it never declares them, so none is declared at the end
+    f = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
+              str(data), "--model", "tiny", "--truth", "truth.csv", "--calibrate-radius",
+              str(tmp_path / "t.json"), "--calibrate-foreign", str(data))["calibration"]
+    from bsdpipe.vision import locate_rule
+
+    fit = f["tracker_fit"]
+    assert fit["tried"] == 32 * len(locate_rule.DECLARE) and fit["rule"] == locate_rule.RULE
+    if f["tracker"] is not None:
+        assert fit["chosen"]["foreign_ever"] == 0 and fit["chosen"]["right_at_end"] == 0
+    rc, _, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                      "--images", str(data), "--model", "tiny", "--calibrate-foreign",
+                      str(data))
+    assert rc == 2 and "--calibrate-foreign fits the tracker beside the radius" in err
 
 
 def test_phone_images_narrower_than_a_view_give_the_front_bit(case, capsys, tmp_path):

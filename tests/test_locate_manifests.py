@@ -268,6 +268,40 @@ def test_challenge_threshold_is_the_quantile_of_right_windows():
         is None  # no in-map model
 
 
+def test_tracker_rule_counts_and_choice():
+    """The tracker fit's counts on hand-made replays (mass, P(in map), misfit, error) and its
+    choice: the most right at the end among the qualifying rows, ties to the cautious."""
+    from bsdpipe.vision.locate_rule import choose, score
+
+    right = [(0.2, 0.1, False, 0.0), (0.999, 0.96, False, 0.0)]
+    late = [(0.999, 0.85, False, 0.0), (0.999, 0.85, False, 0.0)]
+    once_wrong = [(0.995, 0.92, False, 80.0), (0.999, 0.99, False, 0.0)]
+    misfit = [(0.999, 0.99, True, 0.0)]
+    foreign = [[(0.999, 0.6, False, None)]]
+    s = score([right, late, misfit], foreign, None, None, 0.95)  # the product rule
+    assert s == {"right_at_end": 1, "wrong_ever": 0, "foreign_ever": 0, "qualified": True}
+    s = score([right, late], foreign, 0.99, 0.8, 0.95)
+    assert s["right_at_end"] == 2 and s["qualified"]
+    assert score([right, late], foreign, 0.99, 0.5, 0.95)["foreign_ever"] == 1
+    assert score([once_wrong], [], 0.99, 0.9, 0.95)["wrong_ever"] == 1
+    assert score([once_wrong], [], 0.999, 0.95, 0.95)["qualified"]
+    base = {"prior_nats": 12.0, "challenge_below": None, "challenger_min": 20,
+            "mass_min": None, "p_in_min": None, "wrong_ever": 0, "foreign_ever": 0}
+    rows = [dict(base, right_at_end=40, qualified=True),
+            dict(base, prior_nats=6.0, right_at_end=45, qualified=True, mass_min=0.99,
+                 p_in_min=0.8),
+            dict(base, prior_nats=9.0, right_at_end=45, qualified=True, mass_min=0.99,
+                 p_in_min=0.8, challenge_below=-6.0),
+            dict(base, prior_nats=9.0, right_at_end=45, qualified=True, mass_min=0.99,
+                 p_in_min=0.8),
+            dict(base, prior_nats=3.0, right_at_end=48, qualified=False)]
+    # 45 right: the larger prior (9), then the higher challenger threshold (the fitted -2.5)
+    assert choose(rows, -2.5) == {"prior_nats": 9.0, "challenger_min": 20, "mass_min": 0.99,
+                                  "p_in_min": 0.8}
+    assert choose(rows, -7.0)["challenge_below"] == -6.0
+    assert choose([dict(r, qualified=False) for r in rows], -2.5) is None
+
+
 def test_radius_calibration_file_is_checked(tmp_path):
     from bsdpipe.core.errors import InputError
     from bsdpipe.vision.locate import RadiusCalibration
@@ -277,6 +311,14 @@ def test_radius_calibration_file_is_checked(tmp_path):
                                               challenge_below=-2.5).to_dict()))
     assert RadiusCalibration.load(p).radius("searching", 10.0) == 15.0
     assert RadiusCalibration.load(p).challenge_below == -2.5
+    assert RadiusCalibration.load(p).tracker is None  # files without one: unchanged
+    t = {"prior_nats": 6.0, "challenger_min": 10, "mass_min": 0.99, "p_in_min": 0.9}
+    p.write_text(json.dumps(RadiusCalibration(tracker=t).to_dict()))
+    assert RadiusCalibration.load(p).tracker == t
+    for bad in ({"prior": 6.0}, {"mass_min": 0.99}, {"mass_min": 2.0, "p_in_min": 0.9}):
+        p.write_text(json.dumps({**RadiusCalibration().to_dict(), "tracker": bad}))
+        with pytest.raises(InputError, match="not a radius calibration"):
+            RadiusCalibration.load(p)
     p.write_text("[1, 2]")
     with pytest.raises(InputError, match="not a radius calibration"):
         RadiusCalibration.load(p)

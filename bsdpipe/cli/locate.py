@@ -53,6 +53,12 @@ def _check_args(args) -> None:
                          "(JSON lines on stdin).")
     if args.calibrate_radius and not args.truth:
         raise InputError("--calibrate-radius needs --truth (the tuning sequences' positions).")
+    if args.calibrate_foreign and not args.calibrate_radius:
+        raise InputError("--calibrate-foreign fits the tracker beside the radius: give "
+                         "--calibrate-radius FILE (and --truth) too.")
+    if args.calibrate_foreign and not Path(args.calibrate_foreign).exists():
+        raise InputError(f"--calibrate-foreign {args.calibrate_foreign}: no such folder or "
+                         "manifest file (sequences from another place than this map).")
     if args.calibrate_radius and args.radius_calibration:
         raise InputError("--calibrate-radius writes a calibration; leave --radius-calibration "
                          "out.")
@@ -110,7 +116,7 @@ def _locate(args) -> dict[str, Any]:
         res = locate_dataset(loc, items, truths, args.out, args.workers)
         res["artifact_warnings"] = warns
         if args.calibrate_radius:
-            res["calibration"] = _calibrate(args, res["results"])
+            res["calibration"] = _calibrate(args, res["results"], (loc, items, truths))
         if not args.keep_steps:
             for r in res["results"]:
                 r.pop("steps", None)
@@ -124,6 +130,10 @@ def _locate(args) -> dict[str, Any]:
     loc, warns = _locator(args)
     res = loc.run(seq, truth)
     if args.calibrate_radius:
+        if args.calibrate_foreign:
+            raise InputError("--calibrate-foreign needs a dataset of tuning sequences as "
+                             "--images (a folder of sequence folders, or a manifest with a "
+                             "sequence column).")
         res["calibration"] = _calibrate(args, [res])
     if args.out is not None:
         res["outputs"] = write_outputs(res, loc, args.out)
@@ -131,19 +141,43 @@ def _locate(args) -> dict[str, Any]:
     return res
 
 
-def _calibrate(args, results: list[dict[str, Any]]) -> dict[str, Any]:
+def _calibrate(args, results: list[dict[str, Any]], dataset: tuple | None = None
+               ) -> dict[str, Any]:
     import json
     import os
 
     from bsdpipe.vision.locate import fit_radius
 
     cal = fit_radius(results, source=str(args.images))
+    fitted = None
+    if args.calibrate_foreign and dataset is not None:
+        from dataclasses import replace
+
+        from bsdpipe.vision import locate_rule
+        from bsdpipe.vision.locate_batch import read_dataset
+
+        loc, items, truths = dataset
+        fitems = read_dataset(args.calibrate_foreign, args.convention, args.hfov, None,
+                              args.allow_outside_paths)
+        if not fitems:
+            raise InputError(f"--calibrate-foreign {args.calibrate_foreign}: a dataset (a "
+                             "folder of sequence folders) is needed.")
+        loc.calibration = cal
+        chosen, rows = locate_rule.fit(loc, locate_rule.classify(loc, items), truths,
+                                       locate_rule.classify(loc, fitems))
+        loc.calibration = None
+        cal = replace(cal, tracker=chosen)
+        fitted = {"foreign": str(args.calibrate_foreign), "tried": len(rows),
+                  "qualified": sum(r["qualified"] for r in rows), "rule": locate_rule.RULE,
+                  "chosen": next((r for r in rows if chosen and all(
+                      r.get(k) == chosen.get(k) for k in (*locate_rule.GRID, "mass_min",
+                                                          "p_in_min"))), None)}
     p = Path(args.calibrate_radius)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".tmp-{p.name}-{os.getpid()}")
     tmp.write_text(json.dumps(cal.to_dict(), indent=1))
     os.replace(tmp, p)
-    return {"path": str(p), **cal.to_dict()}
+    return {"path": str(p), **cal.to_dict(), **({"tracker_fit": fitted} if fitted else {})}
 
 
 def _step_line(s: dict[str, Any], err: bool) -> str:
@@ -313,6 +347,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "--calibrate-radius): per-step radius_m holding the truth 95 %% of the time")
     p.add_argument("--calibrate-radius", type=Path, metavar="FILE", help="fit the radius "
                    "calibration on these (tuning) sequences with --truth and write it to FILE")
+    p.add_argument("--calibrate-foreign", metavar="DIR", help="with --calibrate-radius: "
+                   "sequences from another place (in no place of this map); the in-map "
+                   "tracker's prior, challenger and declaration rule are fitted on the tuning "
+                   "sequences and these (none declared wrongly or at all) and written to the "
+                   "calibration")
     p.add_argument("--keep-steps", action="store_true", help="a dataset: keep every sequence's "
                    "steps in the --json result (default: summary rows; steps are in "
                    "<out>/<sequence>/locate.json)")

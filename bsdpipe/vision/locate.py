@@ -352,6 +352,8 @@ class Track:
         self.resets: list[int] = []
         self.was_localised = False
         self.evidence: list[float] = []
+        self.mass = 0.0  # the last capture's mass near the best location (0 while in doubt)
+        self.misfit = False  # the last capture's evidence below the calibrated threshold
         self.tracker = loc.in_map_tracker()
 
     def push(self, cap: Capture, p: np.ndarray, seen: str) -> dict[str, Any]:
@@ -403,9 +405,16 @@ class Track:
             ev_mean = float(np.mean(self.evidence[-EVIDENCE_WINDOW:]))
         misfit = (cal is not None and cal.evidence_threshold is not None and ev_mean is not None
                   and ev_mean < cal.evidence_threshold)
+        self.misfit = bool(misfit)
+        rule = (cal.tracker if cal is not None else None) or {}
         if p_in is not None:  # the mass near the best location and P(in this map); no fix
-            conf = 0.0 if self.tracker.in_doubt else conf * p_in  # while a challenger runs
-        localised = bool(conf >= ff.cfg.localise_threshold) and not misfit
+            self.mass = 0.0 if self.tracker.in_doubt else float(conf)  # while a challenger
+            conf = self.mass * p_in  # runs
+        if p_in is not None and "mass_min" in rule:
+            localised = (self.mass >= rule["mass_min"] and p_in >= rule["p_in_min"]
+                         and not misfit)
+        else:
+            localised = bool(conf >= ff.cfg.localise_threshold) and not misfit
         recent = [s for s in self.resets if s > step - RESET_WINDOW]
         lost = p_in is not None and self.tracker.lost
         if misfit or (lost and not localised):
@@ -518,9 +527,12 @@ class Locator:
 
         cal = self.calibration
         below = 0.0 if cal is None or cal.challenge_below is None else cal.challenge_below
-        return InMapTracker(self.ff, InMapConfig(evidence_nats=self.cfg.evidence_nats,
-                                                 challenge_below=below), bg,
-                            step=step, log_bg=log_bg)
+        t = (cal.tracker if cal is not None else None) or {}
+        cfg = InMapConfig(evidence_nats=self.cfg.evidence_nats,
+                          prior_nats=t.get("prior_nats"),
+                          challenge_below=t.get("challenge_below", below),
+                          challenger_min=int(t.get("challenger_min", InMapConfig.challenger_min)))
+        return InMapTracker(self.ff, cfg, bg, step=step, log_bg=log_bg)
 
     def nohead_filter(self, obs: Any) -> Any:
         if obs.heading_change is not None or obs.sign is not None or obs.turn is not None:

@@ -63,7 +63,13 @@ class RadiusCalibration:
     quantile of those means on the tuning sequences (in the map).
 
     ``challenge_below``: the in-map model's challenger threshold (nats; None: the model's
-    default, 0), fitted by :func:`challenge_threshold`."""
+    default, 0), fitted by :func:`challenge_threshold`.
+
+    ``tracker`` (None: unchanged): in-map settings and the declaration rule fitted on tuning
+    sequences of this map and of another by ``locate_rule.fit``: ``prior_nats``,
+    ``challenge_below`` (over the one above), ``challenger_min``, and ``mass_min`` with
+    ``p_in_min`` (a fix when the mass near the best location and P(in this map) reach them,
+    instead of their product reaching the filter's threshold)."""
 
     level: float = RADIUS_LEVEL
     floor_m: float = RADIUS_FLOOR_M
@@ -73,6 +79,7 @@ class RadiusCalibration:
     source: str | None = None
     evidence_threshold: float | None = None
     challenge_below: float | None = None
+    tracker: dict[str, float] | None = None
 
     def radius(self, state: str, mass_r: float) -> float:
         k = (self.scale or {}).get(state, self.pooled)
@@ -83,7 +90,8 @@ class RadiusCalibration:
                 "pooled": self.pooled, "samples": self.samples, "source": self.source,
                 "evidence_window": EVIDENCE_WINDOW,
                 "evidence_threshold": self.evidence_threshold,
-                "challenge_window": CHALLENGE_WINDOW, "challenge_below": self.challenge_below}
+                "challenge_window": CHALLENGE_WINDOW, "challenge_below": self.challenge_below,
+                "tracker": self.tracker}
 
     @classmethod
     def load(cls, path: str | Path) -> RadiusCalibration:
@@ -96,7 +104,8 @@ class RadiusCalibration:
                       None if d.get("evidence_threshold") is None
                       else float(d["evidence_threshold"]),
                       None if d.get("challenge_below") is None
-                      else float(d["challenge_below"]))
+                      else float(d["challenge_below"]),
+                      _tracker(d.get("tracker")))
         except FileNotFoundError:
             raise InputError(f"`radius_calibration` {p}: file not found (write one with "
                              "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
@@ -108,6 +117,25 @@ class RadiusCalibration:
                 and (cal.challenge_below is None or math.isfinite(cal.challenge_below))):
             raise InputError(f"`radius_calibration` {p}: level / floor_m / pooled out of range.")
         return cal
+
+
+TRACKER_KEYS = {"prior_nats": float, "challenge_below": float, "challenger_min": int,
+                "mass_min": float, "p_in_min": float}
+
+
+def _tracker(d: Any) -> dict[str, float] | None:
+    """A calibration file's ``tracker`` (ValueError / TypeError when malformed)."""
+    if d is None:
+        return None
+    if not isinstance(d, dict) or set(d) - set(TRACKER_KEYS):
+        raise ValueError(f"tracker: a table of {sorted(TRACKER_KEYS)}, got {d!r}")
+    out = {k: TRACKER_KEYS[k](v) for k, v in d.items()}
+    if ("mass_min" in out) != ("p_in_min" in out) or not all(
+            0 < out.get(k, 0.5) <= 1 for k in ("mass_min", "p_in_min")):
+        raise ValueError(f"tracker: mass_min and p_in_min together, each in (0, 1], got {d!r}")
+    if not all(math.isfinite(v) for v in out.values()):
+        raise ValueError(f"tracker: finite numbers, got {d!r}")
+    return out
 
 
 def _conformal_scale(scores: np.ndarray, level: float) -> float:
