@@ -302,6 +302,31 @@ def test_tracker_rule_counts_and_choice():
     assert choose([dict(r, qualified=False) for r in rows], -2.5) is None
 
 
+def test_tracker_rule_jumps_are_spliced_tuning_sequences():
+    """A jump: sequence i's first captures, then sequence i+1's from the jump on, with the
+    truth of each capture; a fix held wrongly after the jump is counted."""
+    from types import SimpleNamespace
+
+    from bsdpipe.vision.locate_rule import jump_wrong, splice
+
+    def seq(tag):
+        caps = [SimpleNamespace(capture_id=f"c{i}") for i in range(4)]
+        return caps, [f"{tag}p{i}" for i in range(4)], [f"{tag}s{i}" for i in range(4)]
+
+    home = {"a": seq("a"), "b": seq("b"), "short": ([], [], [])}
+    truths = {n: [{"capture_id": f"c{i}", "lon": i, "tag": n} for i in range(4)]
+              for n in ("a", "b")}
+    jumps, jt = splice(home, truths, at=2)
+    assert sorted(jumps) == ["a+b", "b+a"]
+    caps, probs, seen = jumps["a+b"]
+    assert probs == ["ap0", "ap1", "bp2", "bp3"] and seen[2] == "bs2"
+    assert [t["tag"] for t in jt["a+b"]] == ["a", "a", "b", "b"]
+    held = [(0.999, 0.99, False, 0.0)] * 2 + [(0.999, 0.99, False, 300.0)] * 2
+    doubt = [(0.999, 0.99, False, 0.0)] * 2 + [(0.0, 0.99, False, 300.0)] * 2
+    assert jump_wrong([held, doubt], None, None, 0.95, at=2) == 1
+    assert jump_wrong([held], 0.999, 0.995, 0.95, at=2) == 0
+
+
 def test_radius_calibration_file_is_checked(tmp_path):
     from bsdpipe.core.errors import InputError
     from bsdpipe.vision.locate import RadiusCalibration

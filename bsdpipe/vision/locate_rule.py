@@ -12,8 +12,12 @@ reaches ``p_in_min``, or, ``mass_min`` None, when their product reaches the filt
 localisation threshold, the rule without a fit) is scored:
 
 - it qualifies when no tuning sequence of this map is declared at a place more than
-  :data:`WRONG_M` from the truth at any capture and no foreign sequence is declared at any
-  capture;
+  :data:`WRONG_M` from the truth at any capture, no foreign sequence is declared at any
+  capture, and on the tuning sequences spliced into jumps (:func:`splice`: one sequence's
+  first :data:`JUMP_AT` captures, then the next one's) no more are declared wrongly after
+  the jump than with the tracker as the radius calibration leaves it (the prior of
+  ``evidence_nats``, the fitted challenger threshold, ``challenger_min`` 20, the product
+  rule): the fit may not buy fixes with jumps held wrongly;
 - among those that qualify, the most tuning sequences of this map declared correctly at
   their last capture wins; ties go to the more cautious setting, in the order of
   :data:`CAUTION` (a larger prior, a higher challenger threshold, a longer challenger
@@ -38,8 +42,12 @@ DECLARE = ((None, None),) + tuple(itertools.product((0.9, 0.95, 0.99, 0.999),
                                                     (0.5, 0.8, 0.9, 0.95)))
 #: a declared fix farther than this from the truth is wrong
 WRONG_M = 20.0
+#: the spliced tuning sequences jump after this many captures
+JUMP_AT = 20
 RULE = ("qualifies: no tuning sequence of this map declared more than 20 m from the truth at "
-        "any capture, no foreign sequence declared at any capture; then the most tuning "
+        "any capture, no foreign sequence declared at any capture, and no more tuning "
+        "sequences spliced into jumps (20 captures of one, then the next one's) declared "
+        "wrongly after the jump than with the unfitted tracker; then the most tuning "
         "sequences declared correctly at their last capture; ties: the larger prior, the "
         "higher challenger threshold, the longer challenger minimum, the higher P(in map) "
         "and mass thresholds")
@@ -76,6 +84,35 @@ def replay(loc: Any, classified: dict[str, tuple], truths: dict[str, Any]
     return out
 
 
+def splice(home: dict[str, tuple], truths: dict[str, Any], at: int = JUMP_AT
+           ) -> tuple[dict[str, tuple], dict[str, list]]:
+    """(classified, truths) of jumps made of tuning sequences: sequence i's first ``at``
+    captures, then sequence i+1's (cyclically) from capture ``at`` on; sequences without
+    truth or with no more than ``at`` captures are left out."""
+    names = [n for n, v in home.items() if len(v[0]) > at and truths.get(n)]
+    out, tru = {}, {}
+    for i, a in enumerate(names if len(names) > 1 else []):
+        b = names[(i + 1) % len(names)]
+        (ca, pa, sa), (cb, pb, sb) = home[a], home[b]
+        ta = {str(t.get("capture_id")): t for t in truths[a]}
+        tb = {str(t.get("capture_id")): t for t in truths[b]}
+        caps = list(ca[:at]) + list(cb[at:])
+        if len({c.capture_id for c in caps}) != len(caps):
+            continue  # the truth is looked up by capture id
+        name = f"{a}+{b}"
+        out[name] = (caps, list(pa[:at]) + list(pb[at:]), list(sa[:at]) + list(sb[at:]))
+        tru[name] = ([ta[str(c.capture_id)] for c in ca[:at] if str(c.capture_id) in ta]
+                     + [tb[str(c.capture_id)] for c in cb[at:] if str(c.capture_id) in tb])
+    return out, tru
+
+
+def jump_wrong(jumped: list[list[tuple]], mass_min: float | None, p_in_min: float | None,
+               threshold: float, at: int = JUMP_AT) -> int:
+    """Spliced sequences declared more than WRONG_M from the truth after the jump."""
+    return sum(any(declared(s, mass_min, p_in_min, threshold) and (s[3] or 0.0) > WRONG_M
+                   for s in q[at:]) for q in jumped)
+
+
 def declared(step: tuple, mass_min: float | None, p_in_min: float | None,
              threshold: float) -> bool:
     m, p, misfit, _ = step
@@ -109,15 +146,22 @@ def fit(loc: Any, home: dict[str, tuple], truths: dict[str, Any], foreign: dict[
     thr = float(loc.ff.cfg.localise_threshold)
     rows = []
     keys = list(grid)
+    jumps, jtruth = splice(home, truths)
     try:
+        loc.calibration = replace(cal0, tracker=None)
+        ref = jump_wrong(replay(loc, jumps, jtruth), None, None, thr)
         for combo in itertools.product(*(grid[k] for k in keys)):
             t = {k: v for k, v in zip(keys, combo, strict=True) if v is not None}
             loc.calibration = replace(cal0, tracker=t or None)
             h = replay(loc, home, truths)
             f = replay(loc, foreign, {})
+            j = replay(loc, jumps, jtruth)
             for mm, pm in DECLARE:
+                sc = score(h, f, mm, pm, thr)
+                jw = jump_wrong(j, mm, pm, thr)
                 rows.append({**dict(zip(keys, combo, strict=True)), "mass_min": mm,
-                             "p_in_min": pm, **score(h, f, mm, pm, thr)})
+                             "p_in_min": pm, **sc, "jump_wrong": jw, "jump_wrong_ref": ref,
+                             "jumps": len(j), "qualified": sc["qualified"] and jw <= ref})
     finally:
         loc.calibration = cal0
     return choose(rows, 0.0 if cal0.challenge_below is None else cal0.challenge_below), rows
