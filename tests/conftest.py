@@ -81,10 +81,23 @@ def pytest_unconfigure(config):
     os.environ.pop(PREFECT_URL_ENV, None)
 
 
+# Under xdist (--dist loadgroup) a group's tests run on one worker. Besides the Prefect
+# tests: the tests of a module that share a module-scoped fixture (built once, not once per
+# worker), and the modules that mark themselves (those compiling a family of numba kernels:
+# one worker compiles them while the other runs other tests, instead of both compiling the
+# same kernels at once). Groups go out largest first; ungrouped tests fill in after them.
+def _module_scoped(item) -> bool:
+    info = getattr(item, "_fixtureinfo", None)
+    defs = info.name2fixturedefs.values() if info is not None else ()
+    return any(d.scope in ("module", "class") for fd in defs for d in fd)
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if "prefect_api" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("prefect"))
+        elif item.get_closest_marker("xdist_group") is None and _module_scoped(item):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
 
 
 def _wait_healthy(url: str, timeout_s: float) -> None:

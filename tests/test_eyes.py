@@ -16,6 +16,9 @@ from bsdpipe.store.artifacts import Artifacts
 from bsdpipe.vision import backbone as bb
 from bsdpipe.vision import multitask as mt
 
+# one worker compiles the render kernels (conftest: groups under xdist)
+pytestmark = pytest.mark.xdist_group("kernels-vision")
+
 torch = pytest.importorskip("torch")
 
 

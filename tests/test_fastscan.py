@@ -14,6 +14,9 @@ from bsdpipe.search import fastscan as F
 from bsdpipe.search import index as X
 from bsdpipe.search.numpy_engine import scan_words
 
+# one worker compiles the scan kernels (conftest: groups under xdist)
+pytestmark = pytest.mark.xdist_group("kernels-scan")
+
 
 def brute(words, start, path, q, lo, hi, k):
     """(hamming, rows) of the k best rows lo..hi by (hamming, start, path)."""

@@ -22,6 +22,9 @@ from bsdpipe.vision import roads as rd
 from bsdpipe.vision.ground import TILE
 from bsdpipe.vision.panorama import extract_crops, pinhole_rays
 
+# one worker compiles the render kernels (conftest: groups under xdist)
+pytestmark = pytest.mark.xdist_group("kernels-vision")
+
 
 def synth_map():
     """The + junction of ``synth_city`` with OSM-like vertex ids (junction id 100) and a

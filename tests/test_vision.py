@@ -28,6 +28,9 @@ from bsdpipe.store.warehouse import Warehouse
 from bsdpipe.vision import panorama as P
 from bsdpipe.vision import render as R
 
+# one worker compiles the render kernels (conftest: groups under xdist)
+pytestmark = pytest.mark.xdist_group("kernels-vision")
+
 CRS = "EPSG:32630"
 E0, N0 = 699000.0, 5710000.0
 
