@@ -121,6 +121,18 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
             assert not got._compiled and want._compiled
             assert got.rows() == want.rows(), (bsd, turns, k)
     search.answer_interpreted(0)
+    # in a fresh process the interpreted call decodes from the key view (the CSR and end
+    # locations alone, not the whole graph): the same rows
+    from bsdpipe.store.keyview import KeyView
+
+    for bsd, turns in random_queries(fixture_wh, 12, seed=17, max_len=FIXTURE_M):
+        want = run_search(fixture_wh, bsd, turns, k=7).rows()
+        search.clear_cache()
+        search.answer_interpreted(1)
+        got = run_search(fixture_wh, bsd, turns, k=7)
+        assert isinstance(search.routes_stage(fixture_wh).key_view(), KeyView)
+        assert got.rows() == want, (bsd, turns)
+    search.clear_cache()
     # a one-bucket index (what an interpreted turn-filtered call reads) answers every pattern
     # of its bucket as the whole index does
     from bsdpipe.search import index as X
@@ -139,6 +151,32 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
             q = np.r_[q, np.zeros(3 - q.size, np.uint64)]
             for a, c in zip(part.query(q, tp, 5), whole.query(q, tp, 5)):
                 assert np.array_equal(a, c)
+
+
+def test_key_view_is_the_loaders_csr_or_declines(tmp_path):
+    """``keyview.read_key_view``: a graph written in CSR order gives the full loader's CSR,
+    node locations and lon / lat; edges in another order (which the full loader sorts) or
+    nodes out of id order are left to the full loader (None)."""
+    from bsdpipe.store.graph_io import load_graph_arrays
+    from bsdpipe.store.keyview import read_key_view
+
+    nodes, locations, edges = grid_graph(3, 2, seed=4)
+    v = Version(tmp_path)
+    (tmp_path / "graph").mkdir()
+
+    def write(nd, ed):
+        nd.write_parquet(tmp_path / "graph" / "nodes.parquet")
+        locations.write_parquet(tmp_path / "graph" / "locations.parquet")
+        ed.write_parquet(tmp_path / "graph" / "edges.parquet")
+
+    write(nodes, edges)
+    kv, ga = read_key_view(v), load_graph_arrays(v)
+    for a in ("indptr", "dst", "node_location", "loc_lon", "loc_lat"):
+        assert np.array_equal(getattr(kv, a), getattr(ga, a)), a
+    write(nodes, edges.reverse())
+    assert read_key_view(v) is None
+    write(nodes.reverse(), edges)
+    assert read_key_view(v) is None
 
 
 @pytest.mark.parametrize("per_tp", [True, False])

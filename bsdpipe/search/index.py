@@ -419,9 +419,7 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     from bsdpipe.search.stage import ROUTE_COLUMNS
     from bsdpipe.search.stage import ROUTE_TYPES as _ROUTE_TYPES
 
-    files = length_files(stage, n)
-    if bucket is not None:
-        files = [f for f in files if _bucket_of_file(f) == bucket]
+    files = length_files(stage, n, bucket)
     w = (4 * n + 63) // 64
     cols = list(ROUTE_COLUMNS[: 3 + w])
     by_bucket: dict[int, list[Path]] = {}
@@ -440,9 +438,11 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
         by_bucket.setdefault(b, []).append(f)
         counts[b] = counts.get(b, 0) + meta.metadata.num_rows
     rows = sum(counts.values())
-    if bucket is None and rows != stage.rows(n):
-        raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files but the "
-                             f"manifest records {stage.rows(n)}; rebuild the city.")
+    want = stage.rows(n) if bucket is None else stage.bucket_rows(n, bucket)
+    if want is not None and rows != want:
+        where = "" if bucket is None else f" of bucket {bucket}"
+        raise WarehouseError(f"{stage.length_dir(n)}: {rows} routes in the files{where} but "
+                             f"the manifest records {want}; rebuild the city.")
 
     def read(b: int) -> list[Any]:
         out = []

@@ -52,14 +52,23 @@ class LengthArrays:
 ARRAYS_CACHE: dict[tuple[str, str, int], LengthArrays] = {}
 
 
-def length_files(stage: RoutesStage, n: int) -> list[Path]:
-    """The route files of one length, compared with the manifest's record first."""
+def length_files(stage: RoutesStage, n: int, bucket: int | None = None) -> list[Path]:
+    """The route files of one length (of its turn-pattern ``bucket`` only, if given), compared
+    with the manifest's record first (those files only: the routes check at the stage's
+    first open compared every route file's name and size)."""
     d = stage.length_dir(n)
-    integrity.check_read(d)
-    files = layout.length_files(stage.root, n)
-    if stage.rows(n) > 0 and not files:
-        raise WarehouseError(f"{d}: no Parquet files, but the manifest records "
-                             f"{stage.rows(n)} routes of length {n}; rebuild the city.")
+    if bucket is None:
+        integrity.check_read(d)
+        files = layout.length_files(stage.root, n)
+        want = stage.rows(n)
+    else:
+        files = layout.length_files(stage.root, n, bucket)
+        integrity.check_read(*files)
+        want = stage.bucket_rows(n, bucket)
+    if want and not files:
+        where = "" if bucket is None else f" in bucket {bucket}"
+        raise WarehouseError(f"{d}: no Parquet files{where}, but the manifest records "
+                             f"{want} routes of length {n}{where}; rebuild the city.")
     return files
 
 

@@ -22,6 +22,7 @@ from bsdpipe.search.result import SearchResult
 from bsdpipe.stages import routes
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import GraphArrays, decode_batch, load_graph_arrays
+from bsdpipe.store.keyview import read_key_view
 from bsdpipe.store.warehouse import MANIFEST, Version
 
 ROUTE_COLUMNS = ("start", "path", "tp", "d0", "d1", "d2")
@@ -45,6 +46,8 @@ class RoutesStage:
     written: str
     #: the version's graph, loaded on first use (see :meth:`graph`)
     _graph: list[GraphArrays] = field(default_factory=list, compare=False, repr=False)
+    #: the columns a few keys' decode reads (see :meth:`key_view`)
+    _view: list[Any] = field(default_factory=list, compare=False, repr=False)
 
     def graph(self) -> GraphArrays:
         """The version's graph arrays (``graph_io.load_graph_arrays``), kept with the stage."""
@@ -54,6 +57,20 @@ class RoutesStage:
                 if not self._graph:
                     self._graph.append(ga)
         return self._graph[0]
+
+    def key_view(self) -> Any:
+        """What decoding a few route keys needs: the graph arrays when they are loaded, else
+        the CSR and end locations alone (``keyview.read_key_view``; the full graph where it
+        declines), kept with the stage."""
+        if self._graph:
+            return self._graph[0]
+        if not self._view:
+            kv = read_key_view(self.version)
+            kv = self.graph() if kv is None else kv
+            with CACHE_LOCK:
+                if not self._view:
+                    self._view.append(kv)
+        return self._view[0]
 
     def glob(self, n: int) -> str:
         """The files of one length (hive columns length and bucket come from the path; the
@@ -69,6 +86,14 @@ class RoutesStage:
     def rows(self, n: int) -> int:
         """Routes of length n (0 for a length <= M that has none, e.g. in a tiny graph)."""
         return int(self.lengths[n]["rows"]) if n in self.lengths else 0
+
+    def bucket_rows(self, n: int, bucket: int) -> int | None:
+        """Routes of length n in one turn-pattern bucket (the manifest's per-bucket count;
+        None where the manifest has no per-bucket record)."""
+        if n not in self.lengths:
+            return 0
+        buckets = self.lengths[n].get("buckets")
+        return None if not isinstance(buckets, dict) else int(buckets.get(str(int(bucket)), 0))
 
     def check_length(self, n: int) -> None:
         if not 1 <= n <= self.max_len:
@@ -194,8 +219,9 @@ def decode_keys(ga: GraphArrays, start: np.ndarray, path: np.ndarray, n: int) ->
 def result_frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
                  hamming: np.ndarray, compiled: bool = True) -> SearchResult:
     """The SearchResult of route keys (start, path) of n nodes with their distances (node
-    sequences, end node and location decoded on first use; by numpy with ``compiled=False``)."""
-    ga = stage.graph()
+    sequences, end node and location decoded on first use; by numpy with ``compiled=False``,
+    from :meth:`RoutesStage.key_view` unless the graph is loaded)."""
+    ga = stage.graph() if compiled else stage.key_view()
     if ga.loc_lon is None:
         raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
                              "(search reports each route's end location); rebuild the city.")

@@ -457,9 +457,10 @@ def decode(start: int, path: int, n: int, csr: Any) -> np.ndarray:
 
 def decode_batch(start: Any, path: Any, n: Any, csr: Any, check: bool = True) -> np.ndarray:
     """Vectorised :func:`decode`: (B, max n) int32 node ids, padded with -1 after each route's
-    length. ``n`` is one length or one per route. With ``check``, a key whose path code is not
-    used up exactly (or whose start is not a node) raises InputError."""
-    indptr, dst = (csr.indptr, csr.dst) if isinstance(csr, GraphArrays) else (csr[0], csr[1])
+    length. ``n`` is one length or one per route. ``csr`` = (indptr, dst, ...) or an object
+    with ``indptr`` and ``dst`` (a GraphArrays, a ``keyview.KeyView``). With ``check``, a key
+    whose path code is not used up exactly (or whose start is not a node) raises InputError."""
+    indptr, dst = (csr.indptr, csr.dst) if hasattr(csr, "indptr") else (csr[0], csr[1])
     if isinstance(csr, GraphArrays) and np.ndim(n) == 0 and np.size(start) * int(n) <= DECODE_PY_MAX:
         return _decode_small(csr, start, path, int(n), check)
     start = np.atleast_1d(np.asarray(start)).astype(np.int64)

@@ -39,7 +39,9 @@ MANIFEST = "manifest.json"
 _SKIP_PREFIXES = (".tmp-", ".old-", ".inprogress-")
 
 
-def checksum_file(path: str | Path, algo: str = CHECKSUM, chunk: int = 1 << 22) -> str:
+def checksum_file(path: str | Path, algo: str = CHECKSUM, chunk: int = 1 << 20) -> str:
+    """Hex digest of a file's bytes, read ``chunk`` bytes at a time into one buffer (no
+    fresh allocation, hence no page faults, per block)."""
     if algo == "xxh3_128":
         if _xxhash is None:
             raise WarehouseError(f"{path}: recorded with xxh3_128 but the xxhash package is not "
@@ -49,9 +51,11 @@ def checksum_file(path: str | Path, algo: str = CHECKSUM, chunk: int = 1 << 22) 
         h = hashlib.sha256()
     else:
         raise WarehouseError(f"{path}: unknown checksum algorithm {algo!r} in the manifest.")
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
+    buf = bytearray(chunk)
+    view = memoryview(buf)
+    with open(path, "rb", buffering=0) as f:
+        while got := f.readinto(buf):
+            h.update(view[:got])
     return h.hexdigest()
 
 
@@ -210,12 +214,12 @@ def check_routes(version_path: str | Path, manifest: dict[str, Any], manifest_mt
         problems = routes_problems(vp, manifest)
         rec = manifest.get("files")
         if not problems and isinstance(rec, dict):
+            base = os.path.join(str(vp), "")  # str paths: a city has thousands of route files
             for rel, r in rec.items():
                 if not rel.startswith("routes/"):
                     continue
-                p = vp / rel
                 try:
-                    size = p.stat().st_size
+                    size = os.stat(base + rel).st_size
                 except OSError:
                     problems.append(f"{rel}: missing")
                     continue

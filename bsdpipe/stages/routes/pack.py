@@ -6,12 +6,11 @@ the turn pattern tp has bit i = turn between steps i and i+1 (docs/DESIGN.md).""
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 
-from bsdpipe.core.config import RouteConfig
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
     GraphArrays,
@@ -22,6 +21,9 @@ from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the gr
     load_graph_arrays,
     require_columns,
 )
+
+if TYPE_CHECKING:  # (a one-shot search imports no configuration)
+    from bsdpipe.core.config import RouteConfig
 
 FORMAT_VERSION = 1  # bump when the on-disk route format or enumeration semantics change
 MAX_DESCRIPTOR_STEPS = 48  # 3 x 64 bits / 4 bits per step
