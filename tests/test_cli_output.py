@@ -54,13 +54,16 @@ def test_command_table_matches_the_modules():
 
 def test_one_search_imports_no_frame_sql_or_orchestration_library(fixture_search_wh):
     """A one-shot ``bsdpipe search`` runs without polars, DuckDB, pandas, Prefect, torch or
-    numba (the answer by numpy calls: no compiler, and not even its import)."""
+    numba (the answer by numpy calls: no compiler, and not even its import), nor the build
+    configuration and the route builders."""
     root, city = fixture_search_wh
     code = ("import sys; from bsdpipe.cli import main; "
             f"rc = main(['search', '--warehouse', {root!r}, '--city', {city!r}, '--bsd', "
             "'0000,0101', '--turns', '0', '--json']); "
-            "heavy = sorted(m for m in ('polars', 'duckdb', 'pandas', 'prefect', 'torch', 'numba') "
-            "if m in sys.modules); print('HEAVY', heavy); sys.exit(rc)")
+            "heavy = sorted(m for m in ('polars', 'duckdb', 'pandas', 'prefect', 'torch', 'numba', "
+            "'bsdpipe.core.config', 'bsdpipe.stages.routes.write', "
+            "'bsdpipe.stages.routes.reference') if m in sys.modules); print('HEAVY', heavy); "
+            "sys.exit(rc)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "HEAVY []" in r.stdout and '"results"' in r.stdout

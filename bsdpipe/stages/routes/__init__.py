@@ -38,10 +38,13 @@ Rooms: ``pack`` (bit packing, buckets), ``enumeration`` (route enumeration), ``w
 the builders share: digest, graph arrays, writer, partition files, manifest entry),
 ``reference`` (the frontier builder), ``read`` (reading it back). The route-key view of the graph
 (``GraphArrays``, ``decode``) lives in :mod:`bsdpipe.store.graph_io`. This face re-exports
-their public names.
+their public names (those of ``reference`` and ``write`` on first use).
 """
 
 from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from bsdpipe.stages.routes.enumeration import (  # noqa: F401
     Frontier,
@@ -76,30 +79,6 @@ from bsdpipe.stages.routes.read import (  # noqa: F401
     routes_info,
     routes_table,
 )
-from bsdpipe.stages.routes.reference import (  # noqa: F401 (the test reference builder)
-    finalize_routes,
-    read_shard_length,
-    route_shard,
-    shard_count,
-    shard_range,
-    sort_rows,
-    work_root,
-    write_length,
-    write_routes,
-)
-from bsdpipe.stages.routes.write import (  # noqa: F401
-    GRAPH_CACHE,
-    GRAPH_CACHE_LOCK,
-    WORK_DIR,
-    drop_work,
-    graph_for,
-    graph_nodes,
-    record_results,
-    route_params,
-    routes_digest,
-    write_bucket,
-    writer_kwargs,
-)
 from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the graph)
     GraphArrays,
     decode,
@@ -108,3 +87,29 @@ from bsdpipe.store.graph_io import (  # noqa: F401 (the route-key view of the gr
     graph_arrays,
     load_graph_arrays,
 )
+
+#: the builders' names (``reference``, ``write``), imported on first use: a reader of the
+#: stage (a one-shot search) then imports neither them nor the build configuration
+_LAZY = {
+    **dict.fromkeys(("finalize_routes", "read_shard_length", "route_shard", "shard_count",
+                     "shard_range", "sort_rows", "work_root", "write_length", "write_routes"),
+                    "reference"),
+    **dict.fromkeys(("GRAPH_CACHE", "GRAPH_CACHE_LOCK", "WORK_DIR", "drop_work", "graph_for",
+                     "graph_nodes", "record_results", "route_params", "routes_digest",
+                     "write_bucket", "writer_kwargs"), "write"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("reference", "write"):
+        return importlib.import_module(f"{__name__}.{name}")
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
