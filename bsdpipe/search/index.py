@@ -62,6 +62,19 @@ def _numba():
 
     return numba
 
+
+_turns_kernel: list[Any] = []
+
+
+def _query_turns() -> Any:
+    """``indexkernels.query_turns``, imported once (an import statement per query costs
+    about as much as a tenth of the query)."""
+    if not _turns_kernel:
+        from bsdpipe.search.indexkernels import query_turns
+
+        _turns_kernel.append(query_turns)
+    return _turns_kernel[0]
+
 log = logging.getLogger(__name__)
 
 _U64 = np.uint64
@@ -198,16 +211,10 @@ class LengthIndex:
         if not compiled:
             return self.query_numpy(q, tp, k)
         qq = np.ascontiguousarray(q, dtype=_U64)
-        if tp is None:
-            h, r = self.scan(qq, k)
-        else:
-            bh = np.empty(k, np.int64)
-            br = np.empty(k, np.int64)
-            from bsdpipe.search.indexkernels import query_turns
-
-            c, _ = query_turns(self.d0, self.d1, self.d2, self.table, qq, _U64(tp), k, bh, br,
-                               np.empty(TILE, np.uint8))
-            h, r = bh[:c].astype(np.int32), br[:c]
+        if tp is not None:
+            return _query_turns()(self.d0, self.d1, self.d2, self.table, self.start, self.path,
+                                  qq, _U64(tp), k)
+        h, r = self.scan(qq, k)
         return self.start[r], self.path[r], h
 
     def query_numpy(self, q: np.ndarray, tp: int | None, k: int
@@ -407,14 +414,13 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     With ``bucket``, an index of that turn-pattern bucket's rows only (1 of the length's
     ``n_buckets`` buckets: every pattern of the bucket answers as in the whole index), not
     cached: for the one turn-filtered query of a one-shot process."""
+    key = (str(stage.version.path), stage.written, int(n))
+    hit = _cache.get(key)  # (a dict read needs no lock; the imports below are not free)
+    if hit is not None:
+        return hit
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    key = (str(stage.version.path), stage.written, int(n))
-    with _lock:
-        hit = _cache.get(key)
-    if hit is not None:
-        return hit
     from bsdpipe.search.numpy_engine import length_files
     from bsdpipe.search.stage import ROUTE_COLUMNS
     from bsdpipe.search.stage import ROUTE_TYPES as _ROUTE_TYPES

@@ -44,10 +44,22 @@ def lookup_run(table, tp):
 
 
 @njit(cache=True, nogil=True)
-def query_turns(d0, d1, d2, table, q, tp, k, bh, br, buf):
-    """One turn-filtered query: the pattern's run looked up, then the tiled top-k over it."""
+def query_turns(d0, d1, d2, table, start, path, q, tp, k):
+    """One turn-filtered query: the pattern's run looked up, the tiled top-k over it, and the
+    result's (start uint32, path uint64, hamming int32) gathered here (in Python the buffers,
+    conversion and two gathers cost about a quarter of the query)."""
+    bh = np.empty(k, np.int64)
+    br = np.empty(k, np.int64)
     lo, hi = lookup_run(table, tp)
-    return scan_run(d0, d1, d2, lo, hi, q, k, bh, br, buf), hi - lo
+    c = scan_run(d0, d1, d2, lo, hi, q, k, bh, br, np.empty(TILE, np.uint8))
+    s = np.empty(c, np.uint32)
+    p = np.empty(c, np.uint64)
+    h = np.empty(c, np.int32)
+    for i in range(c):
+        s[i] = start[br[i]]
+        p[i] = path[br[i]]
+        h[i] = bh[i]
+    return s, p, h
 
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)

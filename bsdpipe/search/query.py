@@ -92,6 +92,7 @@ def parse_turns(turns: Any, n: int) -> np.ndarray | None:
 
 
 _TURN_DIGITS = bytes.maketrans(b"\x00\x01", b"01")
+_BSD_VALUES = bytes(range(16))  # b.translate(None, _BSD_VALUES) is empty iff all are 0..15
 _M64 = (1 << 64) - 1
 
 
@@ -105,14 +106,15 @@ def _bsd_bytes(descriptor: Any) -> bytes | None:
             descriptor = descriptor.tolist()
         else:
             b = descriptor.tobytes()
-            return b if 0 < len(b) <= 48 and max(b) <= 15 else None
+            return b if 0 < len(b) <= 48 and not b.translate(None, _BSD_VALUES) else None
     elif not isinstance(descriptor, (list, tuple)):
         return None
     try:
         b = bytes(descriptor)
     except (TypeError, ValueError):
         return None
-    if not 0 < len(b) <= 48 or max(b) > 15 or any(type(x) is bool for x in descriptor):
+    if not 0 < len(b) <= 48 or b.translate(None, _BSD_VALUES) \
+            or any(type(x) is bool for x in descriptor):
         return None
     return b
 
@@ -151,7 +153,7 @@ def quick_query(descriptor: Any, turns: Any) -> tuple[int, np.ndarray, int | Non
         if t is None:
             return None
         tp = int(t.translate(_TURN_DIGITS)[::-1], 2) if t else 0
-    v = int(b.hex()[1::2][::-1], 16)
+    v = int(b.hex()[1::2][::-1], 16)  # step i's BSD at bits [4i, 4i + 4)
     return n, np.array((v & _M64, (v >> 64) & _M64, v >> 128), dtype=U64), tp
 
 

@@ -2,9 +2,11 @@
 
 A version given as a path is resolved (``Path.resolve``: one ``lstat`` per path component)
 once per process; each later call costs one ``stat`` of the manifest through the path as given
-(device, inode and mtime: a rewritten manifest or a ``current`` link moved to another version
-shows as a change) and one of the routes folder. The graph a result is decoded with is loaded
-once per stage (per manifest state).
+(device, inode and mtime: a rewritten manifest, a stage written again or a ``current`` link
+moved to another version shows as a change; a system call is ~2-3 us here, a tenth of a
+turn-filtered query, so there is no second one for the routes folder: a published stage is
+never changed without its manifest). The graph a result is decoded with is loaded once per
+stage (per manifest state).
 """
 
 from __future__ import annotations
@@ -114,7 +116,6 @@ class _Resolved:
 
     sig: tuple[int, int, int]
     manifest: str
-    routes: str
     stage: RoutesStage
 
 
@@ -139,17 +140,16 @@ def _sig(path: str) -> tuple[int, int, int] | None:
 
 def routes_stage(version: Version | str | Path) -> RoutesStage:
     """Validate that ``version`` has a complete routes stage; raise WarehouseError if not.
-    Cached per process while the manifest file is unchanged (two stats per call: the
-    manifest, the routes folder)."""
+    Cached per process while the manifest file is unchanged (one stat per call)."""
     key = _arg_key(version)
     hit = RESOLVED.get(key)
-    if hit is not None and _sig(hit.manifest) == hit.sig and os.path.isdir(hit.routes):
+    if hit is not None and _sig(hit.manifest) == hit.sig:
         return hit.stage
     manifest = os.path.join(key, MANIFEST)
     sig = _sig(manifest)
     stage = _resolve(version)
     if sig is not None:
-        RESOLVED[key] = _Resolved(sig, manifest, os.path.join(key, "routes"), stage)
+        RESOLVED[key] = _Resolved(sig, manifest, stage)
     return stage
 
 

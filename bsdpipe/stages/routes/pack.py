@@ -73,11 +73,12 @@ def pack(bsd_seq: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise InputError(f"pack: {a.shape[1]} steps exceed {MAX_DESCRIPTOR_STEPS} (192 bits).")
     if a.size and (a.min() < 0 or a.max() > 15):
         raise InputError("pack: BSD values must be in 0..15.")
-    # a fixed number of numpy calls whatever n: pad to 48 steps, shift each 16-step word
-    padded = np.zeros((a.shape[0], MAX_DESCRIPTOR_STEPS), dtype=np.uint64)
+    # a fixed number of numpy calls whatever n, on bytes: pad to 48 steps, two steps per byte
+    # (step 2j in the low nibble), the 24 bytes read as three little-endian uint64 words
+    padded = np.zeros((a.shape[0], MAX_DESCRIPTOR_STEPS), dtype=np.uint8)
     padded[:, : a.shape[1]] = a
-    shift = (np.arange(16, dtype=np.uint64) * np.uint64(4))[None, None, :]
-    words = (padded.reshape(a.shape[0], 3, 16) << shift).sum(axis=2, dtype=np.uint64)
+    nibbles = padded[:, 0::2] | (padded[:, 1::2] << np.uint8(4))
+    words = nibbles.view("<u8").astype(np.uint64, copy=False)
     return words[:, 0].copy(), words[:, 1].copy(), words[:, 2].copy()
 
 
