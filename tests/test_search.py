@@ -123,6 +123,8 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
     search.answer_interpreted(0)
     # in a fresh process the interpreted call decodes from the key view (the CSR and end
     # locations alone, not the whole graph): the same rows
+    from bsdpipe.search.onerun import run_query
+    from bsdpipe.search.query import quick_query
     from bsdpipe.store.keyview import KeyView
 
     for bsd, turns in random_queries(fixture_wh, 12, seed=17, max_len=FIXTURE_M):
@@ -132,6 +134,11 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
         got = run_search(fixture_wh, bsd, turns, k=7)
         assert isinstance(search.routes_stage(fixture_wh).key_view(), KeyView)
         assert got.rows() == want, (bsd, turns)
+        if turns is not None:  # answered from the pattern's run in the bucket file
+            n, q, tp = quick_query(np.asarray(bsd, np.uint8), np.asarray(turns, bool))
+            s, p, h = run_query(search.routes_stage(fixture_wh), n, q, tp, 7)
+            assert list(zip(s.tolist(), p.tolist(), h.tolist())) == \
+                [(r[1], r[2], r[4]) for r in want]
     search.clear_cache()
     # a one-bucket index (what an interpreted turn-filtered call reads) answers every pattern
     # of its bucket as the whole index does

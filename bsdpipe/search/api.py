@@ -13,6 +13,7 @@ from bsdpipe.search.duckdb_engine import close_connection, duckdb_batch, duckdb_
 from bsdpipe.search.index import clear_cache as clear_index
 from bsdpipe.search.index import load_index
 from bsdpipe.search.numpy_engine import ARRAYS_CACHE
+from bsdpipe.search.onerun import run_query
 from bsdpipe.search.query import (
     pack_descriptors,
     pack_turns,
@@ -72,7 +73,9 @@ def answer_interpreted(calls: int) -> None:
     alone (``index.load_index(..., bucket)``, not cached): for a process that asks one
     question, such as ``bsdpipe search``, which then never starts numba's compiler (~0.2 s in
     a fresh process) nor reads the other buckets of the length (seconds at city scale),
-    against microseconds to milliseconds for the query itself."""
+    against microseconds to milliseconds for the query itself; the pattern's rows are found
+    in the bucket file's (tp, start, path) order (``onerun.run_query``) without building the
+    bucket's index."""
     _interpreted[0] = max(0, int(calls))
 
 
@@ -101,15 +104,19 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
         start, path, ham = duckdb_one(stage, n, q, tp, k)
     else:  # compiled kernels over the same rows (bsdpipe.search.index)
         bucket = None
+        # the kernels hold k results: k is capped by the routes there are (a huge k must
+        # not allocate them)
+        kk = min(k, max(1, stage.rows(n)))
+        got = None
         if _interpreted[0]:  # one query: of a turn-filtered one, read only its bucket
             _interpreted[0] -= 1
             compiled = False
-            if tp is not None and stage.n_buckets(n) > 1:
-                bucket = bucket_for(tp, stage.n_buckets(n))
-        # the kernels hold k results: k is capped by the routes there are (a huge k must
-        # not allocate them)
-        start, path, ham = load_index(stage, n, bucket).query(
-            q, tp, min(k, max(1, stage.rows(n))), compiled)
+            if tp is not None:  # its pattern's run in the bucket file, else the bucket's index
+                got = run_query(stage, n, q, tp, kk)
+                if stage.n_buckets(n) > 1:
+                    bucket = bucket_for(tp, stage.n_buckets(n))
+        start, path, ham = got if got is not None else load_index(stage, n, bucket).query(
+            q, tp, kk, compiled)
     return result_frame(stage, n, start, path, ham, compiled)
 
 
