@@ -3,9 +3,9 @@
 A version given as a path is resolved (``Path.resolve``: one ``lstat`` per path component)
 once per process; each later call costs one ``stat`` of the manifest through the path as given
 (device, inode and mtime: a rewritten manifest, a stage written again or a ``current`` link
-moved to another version shows as a change; a system call is ~2-3 us here, a tenth of a
-turn-filtered query, so there is no second one for the routes folder: a published stage is
-never changed without its manifest). The graph a result is decoded with is loaded once per
+moved to another version shows as a change; a stat measured 2-3 us on the 2-core test
+machine, about a tenth of a turn-filtered query at city scale, so there is no second one for
+the routes folder: a published stage is never changed without its manifest). The graph a result is decoded with is loaded once per
 stage (per manifest state).
 """
 
