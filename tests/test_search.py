@@ -429,6 +429,22 @@ def test_files_do_not_match_manifest(fixture_wh, tmp_path):
     v.manifest_path.write_text(json.dumps(integrity.seal(m)))
     with pytest.raises(SchemaError, match="column types do not match"):
         run_search(v, "0101,0101,0101")
+    # a file without a column (consistent record): the same error, naming it, from the index
+    # and from the one-shot call's run in its bucket file
+    pq.write_table(pq.read_table(f).drop_columns(["d0"]), f)
+    m["files"][str(f.relative_to(v.path))].update(
+        bytes=f.stat().st_size, **{integrity.CHECKSUM: integrity.checksum_file(f)})
+    v.manifest_path.write_text(json.dumps(integrity.seal(m)))
+    stage = search.routes_stage(v)
+    b = int(f.parent.name.split("=")[1])
+    turns = next(t for t in ("00", "01", "10", "11") if search.bucket_for(
+        int(search.pack_turns(search.parse_turns(t, 3)[None, :])[0]), stage.n_buckets(3)) == b)
+    for interpreted in (0, 1):
+        search.clear_cache()
+        search.answer_interpreted(interpreted)
+        with pytest.raises(SchemaError, match="d0: missing"):
+            run_search(v, "0101,0101,0101", turns if interpreted else None)
+    search.answer_interpreted(0)
 
 
 # -- CLI ------------------------------------------------------------------------------------

@@ -422,8 +422,7 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     import pyarrow.parquet as pq
 
     from bsdpipe.search.numpy_engine import length_files
-    from bsdpipe.search.stage import ROUTE_COLUMNS
-    from bsdpipe.search.stage import ROUTE_TYPES as _ROUTE_TYPES
+    from bsdpipe.search.stage import ROUTE_COLUMNS, route_type_problems
 
     files = length_files(stage, n, bucket)
     w = (4 * n + 63) // 64
@@ -436,8 +435,7 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
             schema = meta.schema_arrow
         except (OSError, ValueError) as e:
             raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
-        bad = [f"{c}: {schema.field(c).type} (want {_ROUTE_TYPES[c]})" for c in cols
-               if schema.get_field_index(c) < 0 or str(schema.field(c).type) != _ROUTE_TYPES[c]]
+        bad = route_type_problems(schema, cols)
         if bad:
             raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
         b = _bucket_of_file(f)

@@ -21,7 +21,7 @@ from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import SchemaError, WarehouseError
 from bsdpipe.search.numpy_engine import length_files
 from bsdpipe.search.query import n_words
-from bsdpipe.search.stage import ROUTE_COLUMNS, ROUTE_TYPES, RoutesStage, bucket_for
+from bsdpipe.search.stage import ROUTE_COLUMNS, RoutesStage, bucket_for, route_type_problems
 from bsdpipe.store import integrity
 
 
@@ -51,9 +51,7 @@ def run_query(stage: RoutesStage, n: int, q: np.ndarray, tp: int, k: int
     cols = list(ROUTE_COLUMNS[: 3 + w])
     try:
         pf = pq.ParquetFile(f, page_checksum_verification=integrity.read_checks())
-        schema = pf.schema_arrow
-        bad = [f"{c}: {schema.field(c).type} (want {ROUTE_TYPES[c]})" for c in cols
-               if schema.get_field_index(c) < 0 or str(schema.field(c).type) != ROUTE_TYPES[c]]
+        bad = route_type_problems(pf.schema_arrow, cols)
         if bad:
             raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
         want = stage.bucket_rows(n, bucket)

@@ -32,6 +32,18 @@ ROUTE_TYPES = {"start": "uint32", "path": "uint64", "tp": "uint64",
                 "d0": "uint64", "d1": "uint64", "d2": "uint64"}
 
 
+def route_type_problems(schema: Any, cols: Any) -> list[str]:
+    """The columns ``cols`` of a route file's Arrow schema that are missing or not of the
+    routes contract's type, one line each (empty when all are right)."""
+    out = []
+    for c in cols:
+        if schema.get_field_index(c) < 0:
+            out.append(f"{c}: missing (want {ROUTE_TYPES[c]})")
+        elif str(schema.field(c).type) != ROUTE_TYPES[c]:
+            out.append(f"{c}: {schema.field(c).type} (want {ROUTE_TYPES[c]})")
+    return out
+
+
 # -- the routes stage of a version ----------------------------------------------------------
 def as_version(version: Version | str | Path) -> Version:
     return version if isinstance(version, Version) else Version(Path(version))
