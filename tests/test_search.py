@@ -121,6 +121,25 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
             assert not got._compiled and want._compiled
             assert got.rows() == want.rows(), (bsd, turns, k)
     search.answer_interpreted(0)
+    # in a fresh process the interpreted call decodes from the key view (the CSR and end
+    # locations alone, not the whole graph): the same rows
+    from bsdpipe.search.onerun import run_query
+    from bsdpipe.search.query import quick_query
+    from bsdpipe.store.keyview import KeyView
+
+    for bsd, turns in random_queries(fixture_wh, 12, seed=17, max_len=FIXTURE_M):
+        want = run_search(fixture_wh, bsd, turns, k=7).rows()
+        search.clear_cache()
+        search.answer_interpreted(1)
+        got = run_search(fixture_wh, bsd, turns, k=7)
+        assert isinstance(search.routes_stage(fixture_wh).key_view(), KeyView)
+        assert got.rows() == want, (bsd, turns)
+        if turns is not None:  # answered from the pattern's run in the bucket file
+            n, q, tp = quick_query(np.asarray(bsd, np.uint8), np.asarray(turns, bool))
+            s, p, h = run_query(search.routes_stage(fixture_wh), n, q, tp, 7)
+            assert list(zip(s.tolist(), p.tolist(), h.tolist())) == \
+                [(r[1], r[2], r[4]) for r in want]
+    search.clear_cache()
     # a one-bucket index (what an interpreted turn-filtered call reads) answers every pattern
     # of its bucket as the whole index does
     from bsdpipe.search import index as X
@@ -139,6 +158,32 @@ def test_interpreted_answers_equal_compiled(fixture_wh):
             q = np.r_[q, np.zeros(3 - q.size, np.uint64)]
             for a, c in zip(part.query(q, tp, 5), whole.query(q, tp, 5)):
                 assert np.array_equal(a, c)
+
+
+def test_key_view_is_the_loaders_csr_or_declines(tmp_path):
+    """``keyview.read_key_view``: a graph written in CSR order gives the full loader's CSR,
+    node locations and lon / lat; edges in another order (which the full loader sorts) or
+    nodes out of id order are left to the full loader (None)."""
+    from bsdpipe.store.graph_io import load_graph_arrays
+    from bsdpipe.store.keyview import read_key_view
+
+    nodes, locations, edges = grid_graph(3, 2, seed=4)
+    v = Version(tmp_path)
+    (tmp_path / "graph").mkdir()
+
+    def write(nd, ed):
+        nd.write_parquet(tmp_path / "graph" / "nodes.parquet")
+        locations.write_parquet(tmp_path / "graph" / "locations.parquet")
+        ed.write_parquet(tmp_path / "graph" / "edges.parquet")
+
+    write(nodes, edges)
+    kv, ga = read_key_view(v), load_graph_arrays(v)
+    for a in ("indptr", "dst", "node_location", "loc_lon", "loc_lat"):
+        assert np.array_equal(getattr(kv, a), getattr(ga, a)), a
+    write(nodes, edges.reverse())
+    assert read_key_view(v) is None
+    write(nodes.reverse(), edges)
+    assert read_key_view(v) is None
 
 
 @pytest.mark.parametrize("per_tp", [True, False])
@@ -384,6 +429,22 @@ def test_files_do_not_match_manifest(fixture_wh, tmp_path):
     v.manifest_path.write_text(json.dumps(integrity.seal(m)))
     with pytest.raises(SchemaError, match="column types do not match"):
         run_search(v, "0101,0101,0101")
+    # a file without a column (consistent record): the same error, naming it, from the index
+    # and from the one-shot call's run in its bucket file
+    pq.write_table(pq.read_table(f).drop_columns(["d0"]), f)
+    m["files"][str(f.relative_to(v.path))].update(
+        bytes=f.stat().st_size, **{integrity.CHECKSUM: integrity.checksum_file(f)})
+    v.manifest_path.write_text(json.dumps(integrity.seal(m)))
+    stage = search.routes_stage(v)
+    b = int(f.parent.name.split("=")[1])
+    turns = next(t for t in ("00", "01", "10", "11") if search.bucket_for(
+        int(search.pack_turns(search.parse_turns(t, 3)[None, :])[0]), stage.n_buckets(3)) == b)
+    for interpreted in (0, 1):
+        search.clear_cache()
+        search.answer_interpreted(interpreted)
+        with pytest.raises(SchemaError, match="d0: missing"):
+            run_search(v, "0101,0101,0101", turns if interpreted else None)
+    search.answer_interpreted(0)
 
 
 # -- CLI ------------------------------------------------------------------------------------

@@ -2,9 +2,11 @@
 
 A version given as a path is resolved (``Path.resolve``: one ``lstat`` per path component)
 once per process; each later call costs one ``stat`` of the manifest through the path as given
-(device, inode and mtime: a rewritten manifest or a ``current`` link moved to another version
-shows as a change) and one of the routes folder. The graph a result is decoded with is loaded
-once per stage (per manifest state).
+(device, inode and mtime: a rewritten manifest, a stage written again or a ``current`` link
+moved to another version shows as a change; a stat measured 2-3 us on the 2-core test
+machine, about a tenth of a turn-filtered query at city scale, so there is no second one for
+the routes folder: a published stage is never changed without its manifest). The graph a result is decoded with is loaded once per
+stage (per manifest state).
 """
 
 from __future__ import annotations
@@ -22,11 +24,24 @@ from bsdpipe.search.result import SearchResult
 from bsdpipe.stages import routes
 from bsdpipe.store import layout
 from bsdpipe.store.graph_io import GraphArrays, decode_batch, load_graph_arrays
+from bsdpipe.store.keyview import read_key_view
 from bsdpipe.store.warehouse import MANIFEST, Version
 
 ROUTE_COLUMNS = ("start", "path", "tp", "d0", "d1", "d2")
 ROUTE_TYPES = {"start": "uint32", "path": "uint64", "tp": "uint64",
                 "d0": "uint64", "d1": "uint64", "d2": "uint64"}
+
+
+def route_type_problems(schema: Any, cols: Any) -> list[str]:
+    """The columns ``cols`` of a route file's Arrow schema that are missing or not of the
+    routes contract's type, one line each (empty when all are right)."""
+    out = []
+    for c in cols:
+        if schema.get_field_index(c) < 0:
+            out.append(f"{c}: missing (want {ROUTE_TYPES[c]})")
+        elif str(schema.field(c).type) != ROUTE_TYPES[c]:
+            out.append(f"{c}: {schema.field(c).type} (want {ROUTE_TYPES[c]})")
+    return out
 
 
 # -- the routes stage of a version ----------------------------------------------------------
@@ -45,6 +60,8 @@ class RoutesStage:
     written: str
     #: the version's graph, loaded on first use (see :meth:`graph`)
     _graph: list[GraphArrays] = field(default_factory=list, compare=False, repr=False)
+    #: the columns a few keys' decode reads (see :meth:`key_view`)
+    _view: list[Any] = field(default_factory=list, compare=False, repr=False)
 
     def graph(self) -> GraphArrays:
         """The version's graph arrays (``graph_io.load_graph_arrays``), kept with the stage."""
@@ -54,6 +71,20 @@ class RoutesStage:
                 if not self._graph:
                     self._graph.append(ga)
         return self._graph[0]
+
+    def key_view(self) -> Any:
+        """What decoding a few route keys needs: the graph arrays when they are loaded, else
+        the CSR and end locations alone (``keyview.read_key_view``; the full graph where it
+        declines), kept with the stage."""
+        if self._graph:
+            return self._graph[0]
+        if not self._view:
+            kv = read_key_view(self.version)
+            kv = self.graph() if kv is None else kv
+            with CACHE_LOCK:
+                if not self._view:
+                    self._view.append(kv)
+        return self._view[0]
 
     def glob(self, n: int) -> str:
         """The files of one length (hive columns length and bucket come from the path; the
@@ -69,6 +100,14 @@ class RoutesStage:
     def rows(self, n: int) -> int:
         """Routes of length n (0 for a length <= M that has none, e.g. in a tiny graph)."""
         return int(self.lengths[n]["rows"]) if n in self.lengths else 0
+
+    def bucket_rows(self, n: int, bucket: int) -> int | None:
+        """Routes of length n in one turn-pattern bucket (the manifest's per-bucket count;
+        None where the manifest has no per-bucket record)."""
+        if n not in self.lengths:
+            return 0
+        buckets = self.lengths[n].get("buckets")
+        return None if not isinstance(buckets, dict) else int(buckets.get(str(int(bucket)), 0))
 
     def check_length(self, n: int) -> None:
         if not 1 <= n <= self.max_len:
@@ -89,7 +128,6 @@ class _Resolved:
 
     sig: tuple[int, int, int]
     manifest: str
-    routes: str
     stage: RoutesStage
 
 
@@ -114,17 +152,16 @@ def _sig(path: str) -> tuple[int, int, int] | None:
 
 def routes_stage(version: Version | str | Path) -> RoutesStage:
     """Validate that ``version`` has a complete routes stage; raise WarehouseError if not.
-    Cached per process while the manifest file is unchanged (two stats per call: the
-    manifest, the routes folder)."""
+    Cached per process while the manifest file is unchanged (one stat per call)."""
     key = _arg_key(version)
     hit = RESOLVED.get(key)
-    if hit is not None and _sig(hit.manifest) == hit.sig and os.path.isdir(hit.routes):
+    if hit is not None and _sig(hit.manifest) == hit.sig:
         return hit.stage
     manifest = os.path.join(key, MANIFEST)
     sig = _sig(manifest)
     stage = _resolve(version)
     if sig is not None:
-        RESOLVED[key] = _Resolved(sig, manifest, os.path.join(key, "routes"), stage)
+        RESOLVED[key] = _Resolved(sig, manifest, stage)
     return stage
 
 
@@ -194,8 +231,9 @@ def decode_keys(ga: GraphArrays, start: np.ndarray, path: np.ndarray, n: int) ->
 def result_frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
                  hamming: np.ndarray, compiled: bool = True) -> SearchResult:
     """The SearchResult of route keys (start, path) of n nodes with their distances (node
-    sequences, end node and location decoded on first use; by numpy with ``compiled=False``)."""
-    ga = stage.graph()
+    sequences, end node and location decoded on first use; by numpy with ``compiled=False``,
+    from :meth:`RoutesStage.key_view` unless the graph is loaded)."""
+    ga = stage.graph() if compiled else stage.key_view()
     if ga.loc_lon is None:
         raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
                              "(search reports each route's end location); rebuild the city.")
