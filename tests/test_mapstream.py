@@ -14,21 +14,29 @@ from osm_maps import t_junction_map
 
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError
-from bsdpipe.ingest import mapstream, osm
+from bsdpipe.ingest import mapstream, nodelocs, osm
 from bsdpipe.ingest.mapdata import load_map, write_map
 from bsdpipe.store.warehouse import Warehouse
 
 
-@pytest.mark.parametrize("city,bbox,way_block,building_block,part", [
-    ("london", LONDON_SMALL_BBOX, 700, 300, 4000),
-    ("munich", None, 2000, 500, 5000),
+@pytest.mark.parametrize("city,bbox,way_block,building_block,part,nodes_out_of_core", [
+    ("london", LONDON_SMALL_BBOX, 700, 300, 4000, True),
+    ("munich", None, 2000, 500, 5000, False),
 ])
 def test_streamed_map_stage_equals_read_osm(tmp_path, monkeypatch, city, bbox, way_block,
-                                            building_block, part):
+                                            building_block, part, nodes_out_of_core):
     monkeypatch.setattr(mapstream, "WAY_BLOCK", way_block)
     monkeypatch.setattr(mapstream, "BUILDING_BLOCK", building_block)
     monkeypatch.setattr(mapstream, "JUNCTION_PART", part)
     monkeypatch.setattr(mapstream, "ROW_GROUP", 29)
+    if nodes_out_of_core:  # node locations joined out of core: 5 parts, many blocks of ways
+        monkeypatch.setattr(mapstream, "LOCATIONS_IN_MEMORY", 0)
+        monkeypatch.setattr(nodelocs, "LOCATION_BLOCK", 3000)
+        monkeypatch.setattr(nodelocs, "NODE_PART", 10000)
+        monkeypatch.setattr(nodelocs, "TEXT_CHUNK", 5000)
+        seen = []
+        real = nodelocs.locate
+        monkeypatch.setattr(nodelocs, "locate", lambda *a: seen.append(a[2:]) or real(*a))
     cfg = Config()
     v = Warehouse(tmp_path / "wh").city(city).build_dir("d")
     mapstream.ingest_stage(v, extract(city), cfg, bbox=bbox)
@@ -49,6 +57,18 @@ def test_streamed_map_stage_equals_read_osm(tmp_path, monkeypatch, city, bbox, w
         ref_md = pq.read_schema(tmp_path / "ref" / f"{name}.parquet").metadata
         assert md[b"geo"] == ref_md[b"geo"] and md[b"bsdpipe"] == ref_md[b"bsdpipe"]
     assert not (folder / "_work").exists()
+    if nodes_out_of_core:
+        (n_nodes, n_blocks), = seen
+        assert n_nodes > 4 * 10000 and n_blocks > 10  # parts of the join, blocks of ways
+
+
+def test_opl_way_nodes_reads_node_lists():
+    text = (b"w1 Thighway=x,name=n1%20%n N\n"
+            b"w2 T Nn12,n-3,n45\n"
+            b"w3 Tbuilding=yes,note=n5 Nn7,n100000000001\n")
+    counts, ids = nodelocs.opl_way_nodes(text)
+    assert counts.tolist() == [0, 3, 2]
+    assert ids.tolist() == [12, -3, 45, 7, 100000000001]
 
 
 def test_vertex_layers_across_parts(tmp_path, monkeypatch):

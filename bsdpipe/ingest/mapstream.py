@@ -46,6 +46,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bsdpipe.core import heap
 from bsdpipe.core.config import Config, MapConfig
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.core.geo import LocalProjection, utm_crs
@@ -64,6 +65,10 @@ ROW_GROUP = 16384
 #: road incidences grouped at once when the junctions are found (the incidences are split
 #: into parts of about this many by node id)
 JUNCTION_PART = 1 << 19
+#: files up to this size (bytes) are read with pyosmium's index of every node location in
+#: memory (16 bytes a node: a .osm.pbf holds about 10 bytes a node, so ~13 MB here); larger
+#: ones with ``nodelocs`` (an index of one block of ways in memory, the rest in scratch files)
+LOCATIONS_IN_MEMORY = 8 << 20
 
 
 def _release() -> None:
@@ -260,7 +265,8 @@ def _write_map(tmp: Path, p: Path, cfg: MapConfig, bbox: Any, sha: str, prog: Pr
     hdr = osm.header_bbox(p)
     user_box = osm.check_bbox(bbox) if bbox is not None else None
     spill = _Spill(layout.map_work(tmp, "spill"))
-    col = osm.read_file(p, cfg, sink=spill)
+    work = layout.map_work(tmp, "locations") if p.stat().st_size > LOCATIONS_IN_MEMORY else None
+    col = osm.read_file(p, cfg, sink=spill, work=work)
     prog.update()
     box = osm.map_box(p, cfg, col, hdr, user_box)
     proj = LocalProjection(utm_crs((box[0] + box[2]) / 2, (box[1] + box[3]) / 2))
@@ -319,7 +325,7 @@ def ingest_stage(version, osm_path: str | Path, cfg: Config, bbox: Any = None) -
     sha = sha256_file(p)
     prog.update()
     info: dict[str, Any] = {}
-    with version.write_stage("map", info) as tmp:
+    with version.write_stage("map", info) as tmp, heap.bounded_heap():
         counts, crs, box = _write_map(tmp, p, cfg.map, bbox, sha, prog)
         info.update({**counts, "input": str(p.resolve()), "input_sha256": sha,
                      "config_digest": cfg.digest("map"), "attribution": mapdata.ATTRIBUTION})

@@ -67,7 +67,7 @@ import shapely
 from bsdpipe.core.config import MapConfig
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.geo import LocalProjection, bbox_polygon_metric, utm_crs
-from bsdpipe.ingest import osmgeom
+from bsdpipe.ingest import nodelocs, osmgeom
 from bsdpipe.ingest.mapdata import ATTRIBUTION, JUNCTION_SCHEMA, MapData
 
 log = logging.getLogger(__name__)
@@ -352,22 +352,27 @@ class Collector:
             self.flush_buildings()
 
 
-def read_file(p: Path, cfg: MapConfig, sink: Any = None) -> Collector:
+def read_file(p: Path, cfg: MapConfig, sink: Any = None, work: Path | None = None
+              ) -> Collector:
     """One pass of pyosmium over the file: its road ways and building areas, collected (or
-    handed to ``sink`` a block at a time, the last block included: :class:`Collector`)."""
+    handed to ``sink`` a block at a time, the last block included: :class:`Collector`).
+    The node locations come from pyosmium's index of every node in memory, or with
+    ``work`` (a scratch folder) from ``nodelocs.iterate``: the same objects with the same
+    locations, an index of one block of ways in memory."""
     from osmium.filter import EntityFilter, KeyFilter
 
     col = Collector(cfg, sink)
     keys = ["building"] + (["building:part"] if cfg.building_parts else [])
     way_or_area = osmium.osm.WAY | osmium.osm.AREA
     try:
-        fp = (
-            osmium.FileProcessor(str(p))
-            .with_locations()
-            .with_areas(KeyFilter(*keys))
-            .with_filter(EntityFilter(way_or_area))
-            .with_filter(KeyFilter("highway", *keys).enable_for(way_or_area))
-        )
+        filters = [EntityFilter(way_or_area),
+                   KeyFilter("highway", *keys).enable_for(way_or_area)]
+        if work is None:
+            fp = osmium.FileProcessor(str(p)).with_locations().with_areas(KeyFilter(*keys))
+            for f in filters:
+                fp = fp.with_filter(f)
+        else:
+            fp = nodelocs.iterate(p, work, [KeyFilter(*keys)], filters)
         for obj in fp:
             if obj.is_area():
                 col.area(obj)

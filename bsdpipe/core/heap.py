@@ -1,0 +1,56 @@
+"""Allocator settings under which the streamed stages' memory stays flat in the area.
+
+A stage that works a block at a time frees what it allocated for a block before the next, but
+two allocators kept the freed memory, so that peak RSS still rose with the number of
+blocks (measured on the map stage, 9x Vancouver's area: 348 MB with both as they come,
+287 MB with the first setting alone, 223 MB with both; docs/RESULTS.md):
+
+- glibc raises its mmap threshold each time a large block allocated by ``mmap`` is freed
+  (up to 32 MB), so that later blocks of that size come from the heap, which fragments and
+  is not handed back. :func:`fixed_mmap_threshold` sets the threshold (``mallopt``), which
+  also stops the raising: every allocation above 128 KiB is mapped and unmapped on free.
+- Arrow's default pool (mimalloc / jemalloc) keeps freed pages in per-thread caches.
+  :func:`bounded_heap` has Arrow allocate from the system allocator while the stage runs.
+
+Neither changes a result. Where the environment sets ``MALLOC_MMAP_THRESHOLD_`` or outside
+glibc, the threshold is left as it is."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+#: glibc ``mallopt`` parameter and the value :func:`fixed_mmap_threshold` sets
+_M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD = 128 << 10
+
+
+def fixed_mmap_threshold() -> bool:
+    """Set glibc's mmap threshold to :data:`MMAP_THRESHOLD` for this process (not where the
+    environment sets ``MALLOC_MMAP_THRESHOLD_`` or outside glibc); whether it is set."""
+    import ctypes
+
+    if not sys.platform.startswith("linux") or "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD))
+
+
+@contextmanager
+def bounded_heap() -> Iterator[None]:
+    """The fixed mmap threshold, and Arrow's system memory pool until the block exits (the
+    pool it had before is restored)."""
+    import pyarrow as pa
+
+    fixed_mmap_threshold()
+    before = pa.default_memory_pool()
+    pa.set_memory_pool(pa.system_memory_pool())
+    try:
+        yield
+    finally:
+        pa.set_memory_pool(before)
