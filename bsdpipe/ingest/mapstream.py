@@ -6,15 +6,19 @@ area.
 Pass 1, the file (``osm.read_file`` with a sink): the collector's road lists handed over
     every :data:`WAY_BLOCK` incidences and its building lists every :data:`BUILDING_BLOCK`
     buildings, each block pickled to its own file in the stage's scratch folder
-    (``layout.map_work``). What pyosmium itself holds while it reads - its node-location
-    index, 16 bytes per OSM node, and the ways of multipolygons not yet assembled - is not
-    bounded here: it is most of what still grows with the area.
-Pass 2, the junctions: the (node, way) incidences split into ``ceil(incidences /
-    JUNCTION_PART)`` parts by node id modulo the number of parts (each block read once and
-    appended to the parts' scratch files), each part given to ``osm.junction_vertices``, the
-    rule ``read_osm`` applies to the whole network: it looks only at the incidences of one
-    node at a time, and a part holds all of them. Kept: the (node, vertex layer) key of every
-    junction, the junctions table (in the context area, sorted by node and layer) and the
+    (``layout.map_work``). The node locations: for a file up to
+    :data:`LOCATIONS_IN_MEMORY` bytes pyosmium's index of every node in memory (16 bytes a
+    node); for a larger one ``nodelocs`` (the nodes in a scratch file, joined with the ways'
+    node ids in parts, the index in memory holding one block of ways' nodes at a time).
+    The ways of multipolygons not yet assembled stay with pyosmium.
+Pass 2, the junctions: the (node, way) incidences split into about ``ceil(incidences /
+    JUNCTION_PART)`` parts by ranges of node id, cut at quantiles of a sample of the
+    incidences' ids taken in pass 1 (each block read once and appended to the parts'
+    scratch files), each part given to ``osm.junction_vertices``, the rule ``read_osm``
+    applies to the whole network: it looks only at the incidences of one node at a time,
+    and a part holds all of them. Each part's junctions (in the context area, sorted by node
+    and layer) are written as they come, the parts in ascending order of node ids, so the
+    file is sorted as a whole. Kept: the (node, vertex layer) key of every junction and the
     incidences whose vertex layer is not their way's layer (nodes where layers meet).
 Pass 3, the roads a block of ways at a time: each incidence's vertex layer and junction flag
     (a binary search in the junction keys), then ``osmgeom.road_segments`` (a way's segments
@@ -26,9 +30,13 @@ Roads and buildings go to a scratch Parquet file first: their GeoParquet ``geo``
 the first row group, so the final files are copied from the scratch files in row groups of
 :data:`ROW_GROUP` once the summary is known.
 
-Peak RSS (docs/RESULTS.md, "The map stage streamed"): 246 MB at Vancouver, 331 MB at 16x and
-389 MB at 25x its area (6 MB per Vancouver-sized area), against 1,161 MB at 25x for
-``read_osm`` + ``write_map``.
+The stage runs under ``heap.bounded_heap`` (glibc's mmap threshold fixed, Arrow's system
+pool): with the allocators as they come, the memory freed between blocks was kept and peak
+RSS rose with the number of blocks.
+
+Peak RSS (docs/RESULTS.md, "The map stage streamed"): see the table there (25x Vancouver's
+area: 318 MB, against 389 MB with the node index in memory and 1,161 MB for ``read_osm`` +
+``write_map``).
 """
 
 from __future__ import annotations
@@ -62,6 +70,8 @@ WAY_BLOCK = 1 << 16
 BUILDING_BLOCK = 16384
 #: rows per row group of the roads and buildings files (and per batch copied into them)
 ROW_GROUP = 16384
+#: one road incidence in this many is sampled for the node ids at which the parts are cut
+SAMPLE = 64
 #: road incidences grouped at once when the junctions are found (the incidences are split
 #: into parts of about this many by node id)
 JUNCTION_PART = 1 << 19
@@ -98,6 +108,7 @@ class _Spill:
         self.n_inc = 0
         self.road_blocks: list[int] = []  # running index of each block's first incidence
         self.building_blocks = 0
+        self.sample: list[np.ndarray] = []  # every SAMPLE-th incidence's node id
 
     def path(self, kind: str, k: int) -> Path:
         return self.dir / f"{kind}-{k}.pickle"
@@ -114,6 +125,7 @@ class _Spill:
         self._dump("roads", len(self.road_blocks), col, self.ROADS)
         self.road_blocks.append(self.n_inc)
         self.n_inc += len(col.refs)
+        self.sample.append(np.asarray(col.refs, np.int64)[::SAMPLE])
 
     def buildings(self, col: osm.Collector) -> None:
         self._dump("buildings", self.building_blocks, col, self.BUILDINGS)
@@ -156,11 +168,14 @@ class _Junctions:
         return out
 
 
-def _parts(spill: _Spill, n_part: int):
+def _parts(spill: _Spill, bounds: np.ndarray):
     """The incidences (node, way layer, end flag, visible, lon, lat, running index) in
-    ``n_part`` parts by node id modulo ``n_part``: the spill read once, each block's rows of
-    part ``i`` appended to the scratch file ``part-i``, the parts then read back one by
-    one (with one part, the blocks concatenated)."""
+    ``bounds.size + 1`` parts by node id (part i: ids in ``[bounds[i-1], bounds[i])``), in
+    ascending order of ids: the spill read once, each block's rows of part ``i`` appended
+    to the scratch file ``part-i``, the parts then read back one by one (with one part,
+    the blocks concatenated)."""
+    n_part = bounds.size + 1
+
     def block(k: int, idx0: int) -> tuple[np.ndarray, ...]:
         arrays = osm.incidence_arrays(spill.read_roads(k))
         return (*arrays, np.arange(idx0, idx0 + arrays[0].size, dtype=np.int64))
@@ -174,7 +189,7 @@ def _parts(spill: _Spill, n_part: int):
     try:
         for k, idx0 in enumerate(spill.road_blocks):
             cols = block(k, idx0)
-            part = np.mod(cols[0], n_part)
+            part = np.searchsorted(bounds, cols[0], side="right")
             order = np.argsort(part, kind="stable")
             cuts = np.searchsorted(part[order], np.arange(n_part + 1))
             for i, f in enumerate(files):
@@ -195,24 +210,41 @@ def _parts(spill: _Spill, n_part: int):
         yield tuple(np.concatenate(c) for c in zip(*recs))
 
 
-def _junctions(spill: _Spill, proj: LocalProjection, context) -> tuple[_Junctions, pl.DataFrame]:
-    """Pass 2: the junction keys and the junctions table. The incidences are grouped in
-    ``ceil(incidences / JUNCTION_PART)`` parts by node id (:func:`_parts`), each given to
-    ``osm.junction_vertices`` (a part holds every incidence of its nodes, which is all the
-    rule looks at)."""
+def _junctions(spill: _Spill, proj: LocalProjection, context, path: Path
+               ) -> tuple[_Junctions, int]:
+    """Pass 2: the junction keys, and the junctions table written to ``path`` a part at a
+    time; returns (keys, number of junctions). The incidences are grouped in about
+    ``ceil(incidences / JUNCTION_PART)`` parts by ranges of node id cut at quantiles of a
+    sample (:func:`_parts`), each given to ``osm.junction_vertices`` (a part holds every
+    incidence of its nodes, which is all the rule looks at); each part's junctions, sorted
+    by (node, layer), follow those of the part of lower ids."""
     n_part = max(1, -(-spill.n_inc // JUNCTION_PART))
-    refs, vls, fix_idx, fix_vl, tables = [], [], [], [], []
-    for ref, layer, is_end, vis, lon, lat, idx in _parts(spill, n_part):
-        junc, vlayer, _ = osm.junction_vertices(ref, layer, is_end, vis, lon, lat, flags=False)
-        moved = vlayer != layer
-        fix_idx.append(idx[moved])
-        fix_vl.append(vlayer[moved])
-        refs.append(junc["ref"].to_numpy())
-        vls.append(junc["vl"].to_numpy().astype(np.int64))
-        tables.append(osm.junction_frame(junc, proj, context))
-        del ref, layer, is_end, vis, lon, lat, idx, junc, vlayer
-    keys = _Junctions(*(_cat(x) for x in (refs, vls, fix_idx, fix_vl)))
-    return keys, pl.concat(tables).sort("osm_node_id", "layer")
+    sample = np.sort(_cat(spill.sample))
+    bounds = np.unique(sample[(np.arange(1, n_part) * sample.size) // n_part]) \
+        if sample.size else np.zeros(0, np.int64)
+    refs, vls, fix_idx, fix_vl = [], [], [], []
+    out = parquet_meta.writer(path, _arrow(mapdata.JUNCTION_SCHEMA), "map/junctions")
+    n_junc = 0
+    try:
+        for ref, layer, is_end, vis, lon, lat, idx in _parts(spill, bounds):
+            junc, vlayer, _ = osm.junction_vertices(ref, layer, is_end, vis, lon, lat,
+                                                    flags=False)
+            moved = vlayer != layer
+            fix_idx.append(idx[moved])
+            fix_vl.append(vlayer[moved])
+            refs.append(junc["ref"].to_numpy())
+            vls.append(junc["vl"].to_numpy().astype(np.int64))
+            table = osm.junction_frame(junc, proj, context)
+            if table.height:
+                out.write_table(table.to_arrow())
+            n_junc += table.height
+            del ref, layer, is_end, vis, lon, lat, idx, junc, vlayer, table
+            _release()
+        if not n_junc:
+            out.write_table(_arrow(mapdata.JUNCTION_SCHEMA).empty_table())
+    finally:
+        out.close()
+    return _Junctions(*(_cat(x) for x in (refs, vls, fix_idx, fix_vl))), n_junc
 
 
 def _cat(xs: list[np.ndarray]) -> np.ndarray:
@@ -250,10 +282,20 @@ class _GeoFile:
         try:
             if not self.rows:
                 out.write_table(self.schema.empty_table())
-            for batch in pq.ParquetFile(self.scratch).iter_batches(batch_size=ROW_GROUP):
-                out.write_table(pa.Table.from_batches([batch]), row_group_size=ROW_GROUP)
-                del batch
+            # the scratch file's row groups (one per block) one at a time, cut into row
+            # groups of ROW_GROUP rows: ``iter_batches`` over the whole file held more and
+            # more (69 -> 257 MB over the 1.5 M buildings of 49x Vancouver's area)
+            src = pq.ParquetFile(self.scratch)
+            rest = self.schema.empty_table()
+            for i in range(src.num_row_groups):
+                rest = pa.concat_tables([rest, src.read_row_group(i)])
+                while rest.num_rows >= ROW_GROUP:
+                    out.write_table(rest.slice(0, ROW_GROUP), row_group_size=ROW_GROUP)
+                    rest = rest.slice(ROW_GROUP)
                 _release()
+            if rest.num_rows:
+                out.write_table(rest, row_group_size=ROW_GROUP)
+            del rest
         finally:
             out.close()
         self.scratch.unlink()
@@ -271,10 +313,7 @@ def _write_map(tmp: Path, p: Path, cfg: MapConfig, bbox: Any, sha: str, prog: Pr
     box = osm.map_box(p, cfg, col, hdr, user_box)
     proj = LocalProjection(utm_crs((box[0] + box[2]) / 2, (box[1] + box[3]) / 2))
     context = osm.context_area(proj, box, cfg)
-    keys, junctions = _junctions(spill, proj, context)
-    parquet_meta.write_table(junctions.to_arrow(), tmp / "junctions.parquet", "map/junctions")
-    n_junc = junctions.height
-    del junctions
+    keys, n_junc = _junctions(spill, proj, context, tmp / "junctions.parquet")
     _release()
     prog.update()
     extra = {"crs": proj.name, "bbox": [float(v) for v in box],
