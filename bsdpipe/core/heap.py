@@ -2,8 +2,9 @@
 
 A stage that works a block at a time frees what it allocated for a block before the next, but
 two allocators kept the freed memory, so that peak RSS still rose with the number of
-blocks (measured on the map stage, 9x Vancouver's area: 348 MB with both as they come,
-287 MB with the first setting alone, 223 MB with both; docs/RESULTS.md):
+blocks (the map stage at 9x Vancouver's area, in-process profile: 348 MB with both as they
+come, 266 MB with the settings below made at the stage's start; set by the environment at
+process start instead, 287 MB with the first alone and 223 MB with both; docs/RESULTS.md):
 
 - glibc raises its mmap threshold each time a large block allocated by ``mmap`` is freed
   (up to 32 MB), so that later blocks of that size come from the heap, which fragments and
