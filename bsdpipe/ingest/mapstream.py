@@ -34,9 +34,9 @@ The stage runs under ``heap.bounded_heap`` (glibc's mmap threshold fixed, Arrow'
 pool): with the allocators as they come, the memory freed between blocks was kept and peak
 RSS rose with the number of blocks.
 
-Peak RSS (docs/RESULTS.md, "The map stage streamed"): see the table there (25x Vancouver's
-area: 318 MB, against 389 MB with the node index in memory and 1,161 MB for ``read_osm`` +
-``write_map``).
+Peak RSS (docs/RESULTS.md, "The map stage flat in the area"): 291-308 MB from 4x to 25x
+Vancouver's area and 336 MB at 49x, against 389 MB at 25x with the node index in memory and
+the junctions whole, and 1,161 MB for ``read_osm`` + ``write_map``.
 """
 
 from __future__ import annotations
@@ -73,8 +73,8 @@ ROW_GROUP = 16384
 #: one road incidence in this many is sampled for the node ids at which the parts are cut
 SAMPLE = 64
 #: road incidences grouped at once when the junctions are found (the incidences are split
-#: into parts of about this many by node id)
-JUNCTION_PART = 1 << 19
+#: into parts of about this many by node id; 2^19 held 316 MB at 49x Vancouver, 2^18 289 MB)
+JUNCTION_PART = 1 << 18
 #: files up to this size (bytes) are read with pyosmium's index of every node location in
 #: memory (16 bytes a node: a .osm.pbf holds about 10 bytes a node, so ~13 MB here); larger
 #: ones with ``nodelocs`` (an index of one block of ways in memory, the rest in scratch files)
