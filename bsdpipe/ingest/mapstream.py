@@ -34,9 +34,9 @@ The stage runs under ``heap.bounded_heap`` (glibc's mmap threshold fixed, Arrow'
 pool): with the allocators as they come, the memory freed between blocks was kept and peak
 RSS rose with the number of blocks.
 
-Peak RSS (docs/RESULTS.md, "The map stage flat in the area"): 291-308 MB from 4x to 25x
-Vancouver's area and 336 MB at 49x, against 389 MB at 25x with the node index in memory and
-the junctions whole, and 1,161 MB for ``read_osm`` + ``write_map``.
+Peak RSS (docs/RESULTS.md, "The map stage flat in the area"): 267-312 MB from 4x to 49x
+Vancouver's area, against 389 MB at 25x with the node index in memory and the junctions
+whole, and 1,161 MB for ``read_osm`` + ``write_map``.
 """
 
 from __future__ import annotations
