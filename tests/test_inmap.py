@@ -178,3 +178,40 @@ def test_a_challenger_started_before_a_jump_hands_over_at_the_jump(london_small)
                 tr.challenger = [ff.initial(o), i, 0.0, 0.0, [o], []]
         starts += [s for s in tr.restarts if s >= 45]
     assert starts and all(s >= 50 for s in starts), starts
+
+
+def test_a_track_that_beat_a_challenger_is_declared_again_only_on_evidence(london_small):
+    """After beating a challenger the track leaves doubt only once its last window's evidence
+    reaches confirm_nats; with None it leaves after the fixed probation, whatever it is."""
+    from bsdpipe.evaluate.knowing import _jumped
+    from bsdpipe.localise.beyond.inmap import InMapTracker
+
+    ga, ff = _setup(london_small)
+    rs = _jumped(_routes(ga, 8, 100, 12), 50, 12)
+    bg = Background(ff)
+
+    def exits(confirm):
+        out = []
+        for r in range(8):
+            obs = cs.observations(rs, r, [], ["heading", "odometry"])
+            # challengers start often (a high challenge_below) and are beaten soon
+            tr = InMapTracker(ff, InMapConfig(evidence_nats=8.0, min_track=10, window=3,
+                                              challenger_min=3, challenge_below=3.0,
+                                              confirm_nats=confirm), bg)
+            was = False
+            for o in obs:
+                _, restarted = tr.push(o)
+                if was and not tr.in_doubt and not restarted:
+                    out.append(sum(tr.recent))
+                was = tr.in_doubt
+        return out
+
+    held = exits(4.0)
+    assert held and min(held) >= 4.0, held
+    assert min(exits(None)) < 4.0  # the fixed probation lets a weaker track out
+
+
+def test_confirm_nats_must_be_finite():
+    with pytest.raises(ConfigError, match="confirm_nats"):
+        InMapConfig(confirm_nats=float("nan"))
+    assert InMapConfig(confirm_nats=None).confirm_nats is None

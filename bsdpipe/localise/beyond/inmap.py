@@ -46,7 +46,13 @@ when the track beats it by as much (once the challenger has run ``challenger_min
 a fresh track needs captures to localise, and until it has, a wrong track that happens to
 explain the captures after a jump beats it), or after ``challenger_captures`` captures, it is
 dropped.
-While a challenger runs the track's fix is in doubt and not declared (confidence 0).
+While a challenger runs the track's fix is in doubt and not declared (confidence 0). A track
+that beats a challenger stays in doubt for ``window`` more captures and then until the last
+``window`` captures' evidence sums to at least ``confirm_nats`` (4 nats: the margin a challenger
+must show, here against the background, which is what a fresh track predicts before it has
+localised): beating a fresh track shows little when the fresh track has not localised yet, and
+after a jump the old track explains the new captures about as well as the background, so a
+fixed probation would let it be declared again at its old, wrong place.
 
 A localisation is declared on two numbers, each with its own threshold: the mass near the
 best location (0 while the track is in doubt) and the probability that the map holds the
@@ -101,6 +107,8 @@ class InMapConfig:
     challenger_captures: int = 60  # ... or is dropped after this many captures
     challenger_min: int = 20  # the track beats a challenger only once it has run this many
     challenge_below: float = 0.0  # a challenger starts when the window's evidence is below this
+    confirm_nats: float | None = 4.0  # a track that beat a challenger is declared again once
+    #   its last window's evidence reaches this (None: after window captures, whatever it is)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
@@ -124,6 +132,10 @@ class InMapConfig:
                               ">= 1, switch_nats > 0 and challenge_below a finite number, got "
                               f"{self.window!r}, {self.challenger_captures!r}, "
                               f"{self.switch_nats!r}, {self.challenge_below!r}.")
+        if self.confirm_nats is not None and not (isinstance(self.confirm_nats, (int, float))
+                                                  and math.isfinite(self.confirm_nats)):
+            raise ConfigError(f"in-map model: confirm_nats must be None or a finite number, "
+                              f"got {self.confirm_nats!r}.")
         for name in ("restart_below", "lost_below"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < 1):
@@ -297,6 +309,7 @@ class InMapTracker:
         self.recent: list[float] = []
         self.above = 0  # captures P has been at or above restart_below in a row
         self.probation = 0  # captures left in doubt after the track beat a challenger
+        self.confirming = False  # ... and in doubt until its evidence reaches confirm_nats
         self.restarts: list[int] = []
         self.track_evidence = 0.0  # summed evidence since the track (re)started
         self.log_z = None  # the last capture's log predictive under the track (None: first)
@@ -307,8 +320,9 @@ class InMapTracker:
         until the track beats the fresh one or the fresh one replaces it its fix is not
         declared), or the track has just beaten one and is on probation for ``window``
         captures (a challenger started before a jump is beaten by the old track; the captures
-        after it must show the track still fits, else a fresh challenger starts)."""
-        return self.challenger is not None or self.probation > 0
+        after it must show the track still fits, else a fresh challenger starts), and then
+        until its last ``window`` captures' evidence reaches ``confirm_nats``."""
+        return self.challenger is not None or self.probation > 0 or self.confirming
 
     @property
     def lost(self) -> bool:
@@ -376,6 +390,7 @@ class InMapTracker:
                                          and i - ch[1] >= c.challenger_min)):
                 ch = None  # the track holds: it explains the captures better ...
                 self.probation = c.window  # ... but its next captures must show it still fits
+                self.confirming = c.confirm_nats is not None
         bf = lz - lbg
         self.log_z = lz if np.isfinite(lz) else None
         h, before = c.hazard, self.P
@@ -394,6 +409,9 @@ class InMapTracker:
         self.track_evidence = 0.0 if restarted else self.track_evidence + bf
         self.belief = nb_
         self.recent = (self.recent + [bf])[-c.window:]
+        if restarted or (self.confirming and self.probation == 0
+                         and sum(self.recent) >= c.confirm_nats):
+            self.confirming = False  # a fresh track, or the held track has shown it fits
         if (ch is None and self.P >= c.restart_below and i - self.started >= c.min_track
                 and sum(self.recent) < c.challenge_below):
             ch = [ff.initial(obs, self.prior), i, 0.0, 0.0, [obs], []]
