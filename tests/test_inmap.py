@@ -180,9 +180,11 @@ def test_a_challenger_started_before_a_jump_hands_over_at_the_jump(london_small)
     assert starts and all(s >= 50 for s in starts), starts
 
 
-def test_a_track_that_beat_a_challenger_is_declared_again_only_on_evidence(london_small):
-    """After beating a challenger the track leaves doubt only once its last window's evidence
-    reaches confirm_nats; with None it leaves after the fixed probation, whatever it is."""
+def test_challengers_and_the_way_out_of_doubt(london_small):
+    """A challenger starts only against an established track (P held >= restart_below for
+    min_track captures), and after beating one the track leaves doubt only once its last
+    window's evidence reaches confirm_nats; with the old rules (any track of min_track
+    captures; None: a fixed probation) both happen earlier."""
     from bsdpipe.evaluate.knowing import _jumped
     from bsdpipe.localise.beyond.inmap import InMapTracker
 
@@ -190,25 +192,30 @@ def test_a_track_that_beat_a_challenger_is_declared_again_only_on_evidence(londo
     rs = _jumped(_routes(ga, 8, 100, 12), 50, 12)
     bg = Background(ff)
 
-    def exits(confirm):
-        out = []
+    def run(confirm, established):
+        exits, starts = [], []
         for r in range(8):
             obs = cs.observations(rs, r, [], ["heading", "odometry"])
             # challengers start often (a high challenge_below) and are beaten soon
             tr = InMapTracker(ff, InMapConfig(evidence_nats=8.0, min_track=10, window=3,
                                               challenger_min=3, challenge_below=3.0,
-                                              confirm_nats=confirm), bg)
-            was = False
-            for o in obs:
+                                              confirm_nats=confirm,
+                                              challenge_established=established), bg)
+            was, had = False, None
+            for i, o in enumerate(obs):
                 _, restarted = tr.push(o)
                 if was and not tr.in_doubt and not restarted:
-                    out.append(sum(tr.recent))
-                was = tr.in_doubt
-        return out
+                    exits.append(sum(tr.recent))
+                if tr.challenger is not None and tr.challenger[1] == i and had is None:
+                    starts.append(tr.above)
+                was, had = tr.in_doubt, tr.challenger
+        return exits, starts
 
-    held = exits(4.0)
+    held, starts = run(4.0, True)
     assert held and min(held) >= 4.0, held
-    assert min(exits(None)) < 4.0  # the fixed probation lets a weaker track out
+    assert starts and min(starts) >= 10, starts
+    old_exits, old_starts = run(None, False)
+    assert min(old_exits) < 4.0 and min(old_starts) < 10, (old_exits, old_starts)
 
 
 def test_confirm_nats_must_be_finite():

@@ -39,7 +39,10 @@ as well as the background does, and it would re-localise near its old place. So 
 high and the last ``window`` captures' evidence sums below ``challenge_below`` (0 by default;
 ``bsdpipe locate`` fits it on tuning sequences as a low quantile of those sums while the track
 was right, since correlated image errors make a right track's sums dip below 0 far more often
-than independent errors do), a **challenger** track starts
+than independent errors do), and the track is established (P has held at or above
+``restart_below`` for ``min_track`` captures, as for a downward crossing: a track that has just
+begun to show the map holds the traveller dips as its evidence builds, and a challenger then
+would only hold its first fix back for ``challenger_min`` captures), a **challenger** track starts
 afresh and runs beside the track; when its evidence since it started beats the track's over
 the same captures by ``switch_nats``, it replaces the track (a jump at the challenger's start);
 when the track beats it by as much (once the challenger has run ``challenger_min`` captures:
@@ -109,6 +112,8 @@ class InMapConfig:
     challenge_below: float = 0.0  # a challenger starts when the window's evidence is below this
     confirm_nats: float | None = 4.0  # a track that beat a challenger is declared again once
     #   its last window's evidence reaches this (None: after window captures, whatever it is)
+    challenge_established: bool = True  # a challenger starts only against a track that has
+    #   held P >= restart_below for min_track captures (as a downward crossing restarts one)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
@@ -413,6 +418,7 @@ class InMapTracker:
                          and sum(self.recent) >= c.confirm_nats):
             self.confirming = False  # a fresh track, or the held track has shown it fits
         if (ch is None and self.P >= c.restart_below and i - self.started >= c.min_track
+                and (not c.challenge_established or self.above >= c.min_track)
                 and sum(self.recent) < c.challenge_below):
             ch = [ff.initial(obs, self.prior), i, 0.0, 0.0, [obs], []]
         self.challenger = ch
