@@ -178,3 +178,47 @@ def test_a_challenger_started_before_a_jump_hands_over_at_the_jump(london_small)
                 tr.challenger = [ff.initial(o), i, 0.0, 0.0, [o], []]
         starts += [s for s in tr.restarts if s >= 45]
     assert starts and all(s >= 50 for s in starts), starts
+
+
+def test_challengers_and_the_way_out_of_doubt(london_small):
+    """A challenger starts only against an established track (P held >= restart_below for
+    min_track captures), and after beating one the track leaves doubt only once its last
+    window's evidence reaches confirm_nats; with the old rules (any track of min_track
+    captures; None: a fixed probation) both happen earlier."""
+    from bsdpipe.evaluate.knowing import _jumped
+    from bsdpipe.localise.beyond.inmap import InMapTracker
+
+    ga, ff = _setup(london_small)
+    rs = _jumped(_routes(ga, 8, 100, 12), 50, 12)
+    bg = Background(ff)
+
+    def run(confirm, established):
+        exits, starts = [], []
+        for r in range(8):
+            obs = cs.observations(rs, r, [], ["heading", "odometry"])
+            # challengers start often (a high challenge_below) and are beaten soon
+            tr = InMapTracker(ff, InMapConfig(evidence_nats=8.0, min_track=10, window=3,
+                                              challenger_min=3, challenge_below=3.0,
+                                              confirm_nats=confirm,
+                                              challenge_established=established), bg)
+            was, had = False, None
+            for i, o in enumerate(obs):
+                _, restarted = tr.push(o)
+                if was and not tr.in_doubt and not restarted:
+                    exits.append(sum(tr.recent))
+                if tr.challenger is not None and tr.challenger[1] == i and had is None:
+                    starts.append(tr.above)
+                was, had = tr.in_doubt, tr.challenger
+        return exits, starts
+
+    held, starts = run(4.0, True)
+    assert held and min(held) >= 4.0, held
+    assert starts and min(starts) >= 10, starts
+    old_exits, old_starts = run(None, False)
+    assert min(old_exits) < 4.0 and min(old_starts) < 10, (old_exits, old_starts)
+
+
+def test_confirm_nats_must_be_finite():
+    with pytest.raises(ConfigError, match="confirm_nats"):
+        InMapConfig(confirm_nats=float("nan"))
+    assert InMapConfig(confirm_nats=None).confirm_nats is None
