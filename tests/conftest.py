@@ -8,6 +8,11 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# Two test workers share the machine's cores, and the tests' OpenMP regions (numba's threaded
+# kernels, torch) are short: idle OpenMP threads sleep instead of spinning on a core the other
+# worker needs (~5 % of the wall time of the kernel-heavy files, 3 pairs). Set before numba or
+# torch load the OpenMP runtime; the workers inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 DATA = Path(os.environ.get("BSDPIPE_DATA", REPO.parent / "shared" / "data" / "osm"))
 
 EXTRACTS = {
