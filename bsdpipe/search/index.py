@@ -422,7 +422,7 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     import pyarrow.parquet as pq
 
     from bsdpipe.search.numpy_engine import length_files
-    from bsdpipe.search.stage import ROUTE_COLUMNS, route_type_problems
+    from bsdpipe.search.stage import ROUTE_COLUMNS, open_route_file
 
     files = length_files(stage, n, bucket)
     w = (4 * n + 63) // 64
@@ -430,14 +430,7 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     by_bucket: dict[int, list[Path]] = {}
     counts: dict[int, int] = {}
     for f in files:  # row counts from the footers; the rows are read one bucket at a time
-        try:
-            meta = pq.ParquetFile(f, page_checksum_verification=integrity.read_checks())
-            schema = meta.schema_arrow
-        except (OSError, ValueError) as e:
-            raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
-        bad = route_type_problems(schema, cols)
-        if bad:
-            raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
+        meta = open_route_file(stage, f, cols)
         b = _bucket_of_file(f)
         by_bucket.setdefault(b, []).append(f)
         counts[b] = counts.get(b, 0) + meta.metadata.num_rows

@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from bsdpipe.core.arrowcols import column_numpy
-from bsdpipe.core.errors import SchemaError, WarehouseError
+from bsdpipe.core.errors import WarehouseError
 from bsdpipe.search.numpy_engine import length_files
 from bsdpipe.search.query import n_words
-from bsdpipe.search.stage import ROUTE_COLUMNS, RoutesStage, bucket_for, route_type_problems
+from bsdpipe.search.stage import ROUTE_COLUMNS, RoutesStage, bucket_for, open_route_file
 from bsdpipe.store import integrity
 
 
@@ -39,7 +39,6 @@ def run_query(stage: RoutesStage, n: int, q: np.ndarray, tp: int, k: int
     pattern ``tp`` by (hamming, start, path); None when the bucket's file is not one file in
     (tp, start, path) order."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     bucket = bucket_for(tp, stage.n_buckets(n))
     files = length_files(stage, n, bucket)
@@ -49,16 +48,13 @@ def run_query(stage: RoutesStage, n: int, q: np.ndarray, tp: int, k: int
     f = files[0]
     w = n_words(n)
     cols = list(ROUTE_COLUMNS[: 3 + w])
+    pf = open_route_file(stage, f, cols)
+    want = stage.bucket_rows(n, bucket)
+    if want is not None and pf.metadata.num_rows != want:
+        raise WarehouseError(f"{stage.length_dir(n)}: {pf.metadata.num_rows} routes in the "
+                             f"files of bucket {bucket} but the manifest records {want}; "
+                             "rebuild the city.")
     try:
-        pf = pq.ParquetFile(f, page_checksum_verification=integrity.read_checks())
-        bad = route_type_problems(pf.schema_arrow, cols)
-        if bad:
-            raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
-        want = stage.bucket_rows(n, bucket)
-        if want is not None and pf.metadata.num_rows != want:
-            raise WarehouseError(f"{stage.length_dir(n)}: {pf.metadata.num_rows} routes in the "
-                                 f"files of bucket {bucket} but the manifest records {want}; "
-                                 "rebuild the city.")
         t = pf.read(columns=cols, use_threads=False)
     except (OSError, pa.ArrowException) as e:
         raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None

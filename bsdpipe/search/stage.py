@@ -22,7 +22,7 @@ import numpy as np
 from bsdpipe.core.errors import InputError, SchemaError, WarehouseError
 from bsdpipe.search.result import SearchResult
 from bsdpipe.stages import routes
-from bsdpipe.store import layout
+from bsdpipe.store import integrity, layout
 from bsdpipe.store.graph_io import GraphArrays, decode_batch, load_graph_arrays
 from bsdpipe.store.keyview import read_key_view
 from bsdpipe.store.warehouse import MANIFEST, Version
@@ -42,6 +42,22 @@ def route_type_problems(schema: Any, cols: Any) -> list[str]:
         elif str(schema.field(c).type) != ROUTE_TYPES[c]:
             out.append(f"{c}: {schema.field(c).type} (want {ROUTE_TYPES[c]})")
     return out
+
+
+def open_route_file(stage: Any, f: Path, cols: Any) -> Any:
+    """A route file as a ``pyarrow.parquet.ParquetFile`` read with page CRCs, its columns
+    ``cols`` checked against the routes contract (one clear error when damaged or wrong)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        pf = pq.ParquetFile(f, page_checksum_verification=integrity.read_checks())
+    except (OSError, ValueError, pa.ArrowException) as e:
+        raise integrity.damaged(f, f"unreadable route file: {e}", stage.version.path) from None
+    bad = route_type_problems(pf.schema_arrow, cols)
+    if bad:
+        raise SchemaError(f"{f}: column types do not match the routes contract: {bad}.")
+    return pf
 
 
 # -- the routes stage of a version ----------------------------------------------------------
