@@ -183,8 +183,8 @@ def test_a_challenger_started_before_a_jump_hands_over_at_the_jump(london_small)
 def test_challengers_and_the_way_out_of_doubt(london_small):
     """A challenger starts only against an established track (P held >= restart_below for
     min_track captures), and after beating one the track leaves doubt only once its last
-    window's evidence reaches confirm_nats; with the old rules (any track of min_track
-    captures; None: a fixed probation) both happen earlier."""
+    window's evidence reaches confirm_nats with no suffix of it below 0; with the old rules
+    (any track of min_track captures; None: a fixed probation) both happen earlier."""
     from bsdpipe.evaluate.knowing import _jumped
     from bsdpipe.localise.beyond.inmap import InMapTracker
 
@@ -192,7 +192,7 @@ def test_challengers_and_the_way_out_of_doubt(london_small):
     rs = _jumped(_routes(ga, 8, 100, 12), 50, 12)
     bg = Background(ff)
 
-    def run(confirm, established):
+    def run(confirm, established, suffixes=True):
         exits, starts = [], []
         for r in range(8):
             obs = cs.observations(rs, r, [], ["heading", "odometry"])
@@ -200,22 +200,52 @@ def test_challengers_and_the_way_out_of_doubt(london_small):
             tr = InMapTracker(ff, InMapConfig(evidence_nats=8.0, min_track=10, window=3,
                                               challenger_min=3, challenge_below=3.0,
                                               confirm_nats=confirm,
-                                              challenge_established=established), bg)
+                                              challenge_established=established,
+                                              confirm_suffixes=suffixes), bg)
             was, had = False, None
             for i, o in enumerate(obs):
                 _, restarted = tr.push(o)
                 if was and not tr.in_doubt and not restarted:
-                    exits.append(sum(tr.recent))
+                    exits.append((sum(tr.recent), min(np.cumsum(tr.recent[::-1]))))
                 if tr.challenger is not None and tr.challenger[1] == i and had is None:
                     starts.append(tr.above)
                 was, had = tr.in_doubt, tr.challenger
         return exits, starts
 
     held, starts = run(4.0, True)
-    assert held and min(held) >= 4.0, held
+    assert held and min(h[0] for h in held) >= 4.0 and min(h[1] for h in held) >= 0, held
     assert starts and min(starts) >= 10, starts
-    old_exits, old_starts = run(None, False)
-    assert min(old_exits) < 4.0 and min(old_starts) < 10, (old_exits, old_starts)
+    old_exits, old_starts = run(None, False, False)
+    assert min(h[0] for h in old_exits) < 4.0 and min(old_starts) < 10, (old_exits, old_starts)
+    assert min(h[1] for h in old_exits) < 0, old_exits
+
+
+def test_a_lost_fix_is_declared_again_only_where_the_recent_captures_fit(london_small):
+    """The recent captures fit where the window's evidence reaches confirm_nats and no suffix
+    of it is below 0. A track's first fix and a fix held on are declared where the thresholds
+    are met; a fix the same track lost is declared again only where its recent captures fit;
+    a fresh track (a restart) starts over."""
+    from bsdpipe.localise.beyond.inmap import InMapTracker, declared
+
+    _, ff = _setup(london_small)
+    bg = Background(ff)
+    for recent, whole, sums in (([3.0, 3.0, -0.5], False, True), ([-0.5, 3.0, 3.0], True, True),
+                                ([1.0, 1.0, 1.0], False, False)):
+        for suffixes, want_fit in ((True, whole and sums), (False, sums)):
+            tr = InMapTracker(ff, InMapConfig(window=3, confirm_suffixes=suffixes), bg)
+            tr.recent = recent
+            assert tr.recent_fits is want_fit, (recent, suffixes)
+
+    raw = np.array([0, 1, 1, 0, 1, 1, 0, 1], bool)
+    fits = np.array([0, 0, 0, 0, 0, 1, 0, 0], bool)
+    track = np.array([0, 0, 0, 0, 0, 0, 0, 1])
+    want = np.array([0, 1, 1, 0, 0, 1, 0, 1], bool)
+    assert (declared(raw, fits, track) == want).all()
+    assert (declared(np.stack([raw, raw]), np.stack([fits, fits]), np.stack([track, track]))
+            == want).all()
+    assert (declared(raw) == raw).all()  # without the tracker's fits: the thresholds alone
+    with pytest.raises(ConfigError, match="redeclare_on_evidence"):
+        InMapConfig(redeclare_on_evidence=1)
 
 
 def test_confirm_nats_must_be_finite():

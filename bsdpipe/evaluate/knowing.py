@@ -44,7 +44,13 @@ import numpy as np
 from bsdpipe.core.errors import ConfigError
 from bsdpipe.evaluate import cityscale as cs
 from bsdpipe.evaluate.longroutes import draw_long_routes
-from bsdpipe.localise.beyond.inmap import NOT_IN_MAP, Background, InMapConfig, InMapFilter
+from bsdpipe.localise.beyond.inmap import (
+    NOT_IN_MAP,
+    Background,
+    InMapConfig,
+    InMapFilter,
+    declared,
+)
 from bsdpipe.localise.beyond.observation import ObservationModel
 from bsdpipe.stages.layers import load_layers
 from bsdpipe.store.graph_io import load_graph_arrays
@@ -56,11 +62,14 @@ P_IN_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.9
 def _run(im: InMapFilter | None, ff: Any, rs: cs.RouteSet, use: list, motion: list[str],
          truth_loc: np.ndarray | None) -> dict[str, np.ndarray]:
     """(R, W) mass near the best location, P(in map), best location, correct over a route set
-    (``im`` None: the plain filter, P(in map) = 1)."""
+    (``im`` None: the plain filter, P(in map) = 1), and with the model's
+    ``redeclare_on_evidence`` whether the track's recent captures fit and which track holds
+    the belief (``inmap.declared``)."""
     R, W = rs.nodes.shape
     mass, p_in = np.zeros((R, W)), np.ones((R, W))
     loc = np.full((R, W), -1, np.int64)
     state = np.zeros((R, W), np.int8)
+    fits, track = np.zeros((R, W), bool), np.zeros((R, W), np.int64)
     for r in range(R):
         obs = cs.observations(rs, r, use, motion)
         if im is None:
@@ -75,18 +84,30 @@ def _run(im: InMapFilter | None, ff: Any, rs: cs.RouteSet, use: list, motion: li
             mass[r], p_in[r], loc[r] = run.mass, run.p_in, run.location
             lost = run.state == NOT_IN_MAP
             state[r] = np.where(lost, NOT_IN_MAP, 0)
+            fits[r], track[r] = run.fits, run.track
     correct = (loc == truth_loc) if truth_loc is not None else np.zeros((R, W), bool)
-    return {"mass": mass, "p_in": p_in, "loc": loc, "correct": correct, "state": state}
+    out = {"mass": mass, "p_in": p_in, "loc": loc, "correct": correct, "state": state}
+    if im is not None and im.cfg.redeclare_on_evidence:
+        out |= {"fits": fits, "track": track}
+    return out
 
 
-def rule_confidence(d: dict[str, np.ndarray], p_in_min: float) -> np.ndarray:
+def rule_confidence(d: dict[str, np.ndarray], p_in_min: float,
+                    threshold: float | None = None) -> np.ndarray:
     """(R, W) the mass where P(in map) reaches ``p_in_min``, else 0: the two-threshold rule
-    (mass >= t and P(in map) >= p_in_min) as one confidence thresholded at t."""
-    return np.where(d["p_in"] >= p_in_min, d["mass"], 0.0)
+    (mass >= t and P(in map) >= p_in_min) as one confidence thresholded at t. With the
+    threshold ``t`` and the tracker's ``fits`` / ``track`` in ``d``: 0 also where a track's
+    lost fix would be declared again while its recent captures do not fit
+    (``inmap.declared``)."""
+    conf = np.where(d["p_in"] >= p_in_min, d["mass"], 0.0)
+    if threshold is None or "fits" not in d:
+        return conf
+    return np.where(declared(conf >= threshold, d["fits"], d["track"]), conf, 0.0)
 
 
-def _with_conf(d: dict[str, np.ndarray], p_in_min: float) -> dict[str, np.ndarray]:
-    return {**d, "conf": rule_confidence(d, p_in_min)}
+def _with_conf(d: dict[str, np.ndarray], p_in_min: float,
+               threshold: float | None = None) -> dict[str, np.ndarray]:
+    return {**d, "conf": rule_confidence(d, p_in_min, threshold)}
 
 
 def _held(hit: np.ndarray, hold: int) -> np.ndarray:
@@ -130,9 +151,9 @@ def choose_rule(kinds: list[tuple[str, str, dict[str, np.ndarray]]], max_false_p
     best: tuple | None = None
     n_ok = 0
     for p in P_IN_GRID:
-        confs = [rule_confidence(d, p) for _, _, d in kinds]
         for t in cs.THRESHOLDS:
-            rows = [_false_and_within(k, d, c, t, hold) for (_, k, d), c in zip(kinds, confs)]
+            rows = [_false_and_within(k, d, rule_confidence(d, p, t), t, hold)
+                    for _, k, d in kinds]
             if not all(thresholds.qualifies(f, d["mass"].shape[0], max_false_pct,
                                             *((bound, z) if k == "foreign" else ("point", 0.0)))
                        for (f, _, _), (_, k, d) in zip(rows, kinds)):
@@ -145,7 +166,7 @@ def choose_rule(kinds: list[tuple[str, str, dict[str, np.ndarray]]], max_false_p
                 best = (key, p, t, rows)
     if best is None:
         p, t = P_IN_GRID[-1], cs.THRESHOLDS[-1]
-        rows = [_false_and_within(k, d, rule_confidence(d, p), t, hold) for _, k, d in kinds]
+        rows = [_false_and_within(k, d, rule_confidence(d, p, t), t, hold) for _, k, d in kinds]
         qualified = False
     else:
         _, p, t, rows = best
@@ -222,7 +243,8 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
                            "config": config, "routes": n_routes, "length": length,
                            "seed": seed, "tune_seed": tune_seed, "tuning": ch,
                            "evidence_nats": inmap.evidence_nats, "q": list(sim.bsd_q)}
-    with_m = _with_conf(_run(im, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes]), pmin)
+    with_m = _with_conf(_run(im, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes]), pmin,
+                        thr)
     plain = _with_conf(_run(None, ff, rs_test, use, spec["motion"], loc_of[rs_test.nodes]), 0.0)
     tp = cs.choose_threshold(_arrays(config, _with_conf(_run(
         None, ff, rs_tune, use, spec["motion"], loc_of[rs_tune.nodes]), 0.0)),
@@ -238,7 +260,7 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
     for ov, og, ol in other:  # the test routes of the other cities
         oroutes, oinfo = draw_long_routes(og, n_routes, length, seed)
         ors = cs.simulate(og, oroutes.nodes, sim, seed, ol, oinfo)
-        d = _with_conf(_run(im, ff, ors, ol, spec["motion"], None), pmin)
+        d = _with_conf(_run(im, ff, ors, ol, spec["motion"], None), pmin, thr)
         dp = _with_conf(_run(None, ff, ors, ol, spec["motion"], None), 0.0)
         wrong[_name(ov)] = {
             "declared": cs.pct_ci(_held(d["conf"] >= thr, hold).any(1)),
@@ -309,7 +331,7 @@ def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str
     """The test routes with a jump at ``at`` (:func:`_jumped`)."""
     j = _jumped(rs, at, seed)
     R, W = j.nodes.shape
-    d = _with_conf(_run(im, im.ff, j, use, motion, ga.node_location[j.nodes]), p_in_min)
+    d = _with_conf(_run(im, im.ff, j, use, motion, ga.node_location[j.nodes]), p_in_min, thr)
     hit = _held(d["conf"] >= thr, hold)
     after = hit[:, at:at + 40] & d["correct"][:, at:at + 40]
     # a false localisation: a fix at a wrong location; the old fix held on after the jump is

@@ -53,9 +53,14 @@ While a challenger runs the track's fix is in doubt and not declared (confidence
 that beats a challenger stays in doubt for ``window`` more captures and then until the last
 ``window`` captures' evidence sums to at least ``confirm_nats`` (4 nats: the margin a challenger
 must show, here against the background, which is what a fresh track predicts before it has
-localised): beating a fresh track shows little when the fresh track has not localised yet, and
-after a jump the old track explains the new captures about as well as the background, so a
-fixed probation would let it be declared again at its old, wrong place.
+localised) with no suffix of them below 0 (``confirm_suffixes``: a jump in the window's last
+captures is otherwise hidden by the strong evidence of the captures before it): beating a
+fresh track shows little when the fresh track has not localised yet, and after a jump the old
+track explains the new captures about as well as the background, so a fixed probation would
+let it be declared again at its old, wrong place. For the same reason a track whose declared
+fix was lost (its mass dipped below the threshold, or it was in doubt) is declared again only
+where its recent captures fit that way (:func:`declared`, ``redeclare_on_evidence``); a
+track's first fix needs no such test (P(in this map) is its evidence).
 
 A localisation is declared on two numbers, each with its own threshold: the mass near the
 best location (0 while the track is in doubt) and the probability that the map holds the
@@ -114,6 +119,10 @@ class InMapConfig:
     #   its last window's evidence reaches this (None: after window captures, whatever it is)
     challenge_established: bool = True  # a challenger starts only against a track that has
     #   held P >= restart_below for min_track captures (as a downward crossing restarts one)
+    confirm_suffixes: bool = True  # out of doubt (confirm_nats) also needs no suffix of the
+    #   window below 0 (InMapTracker.recent_fits; False: the window's sum alone)
+    redeclare_on_evidence: bool = True  # a track's fix, once declared and lost, is declared
+    #   again only where its recent captures fit (InMapTracker.recent_fits; False: at once)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
@@ -137,6 +146,10 @@ class InMapConfig:
                               ">= 1, switch_nats > 0 and challenge_below a finite number, got "
                               f"{self.window!r}, {self.challenger_captures!r}, "
                               f"{self.switch_nats!r}, {self.challenge_below!r}.")
+        for name in ("challenge_established", "confirm_suffixes", "redeclare_on_evidence"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"in-map model: {name} must be true or false, got "
+                                  f"{getattr(self, name)!r}.")
         if self.confirm_nats is not None and not (isinstance(self.confirm_nats, (int, float))
                                                   and math.isfinite(self.confirm_nats)):
             raise ConfigError(f"in-map model: confirm_nats must be None or a finite number, "
@@ -290,6 +303,37 @@ class InMapRun:
     log_bf: np.ndarray  # evidence of the capture: map track against background
     state: np.ndarray  # SEARCHING, LOCALISED, NOT_IN_MAP, RELOCALISING (int8)
     restarts: np.ndarray  # captures at which the track restarted
+    fits: np.ndarray | None = None  # the track's recent captures fit (InMapTracker.recent_fits)
+    track: np.ndarray | None = None  # which track (restarts so far) holds the belief
+
+
+def declared(raw: np.ndarray, fits: np.ndarray | None = None,
+             track: np.ndarray | None = None) -> np.ndarray:
+    """Where a fix is declared ((W,) or (R, W) bool), given where the thresholds are met
+    (``raw``: the mass near the best location and P(in this map) reach theirs): a track's first
+    fix at once, a fix that holds on from the capture before, and the fix of a track that was
+    declared before and lost it (its mass or P dipped below a threshold, or it was in doubt)
+    only where its recent captures fit (``fits``: :attr:`InMapTracker.recent_fits`; ``track``
+    the track per capture, a restart starts a fresh one). P(in this map) still carries the
+    evidence of the captures before a jump, so a track that dips and rises again just after
+    one would otherwise be declared on that evidence at its old, now wrong, place. ``fits``
+    None: ``raw``."""
+    raw = np.asarray(raw, dtype=bool)
+    if fits is None:
+        return raw
+    fits = np.asarray(fits, dtype=bool)
+    track = np.zeros(raw.shape, np.int64) if track is None else np.asarray(track)
+    out = np.zeros_like(raw)
+    was = np.zeros(raw.shape[:-1], bool)  # this track has been declared
+    prev = np.zeros(raw.shape[:-1], bool)
+    for i in range(raw.shape[-1]):
+        if i:
+            was &= track[..., i] == track[..., i - 1]
+        cur = raw[..., i] & (prev | ~was | fits[..., i])
+        out[..., i] = cur
+        was |= cur
+        prev = cur
+    return out
 
 
 class InMapTracker:
@@ -328,6 +372,21 @@ class InMapTracker:
         after it must show the track still fits, else a fresh challenger starts), and then
         until its last ``window`` captures' evidence reaches ``confirm_nats``."""
         return self.challenger is not None or self.probation > 0 or self.confirming
+
+    @property
+    def recent_fits(self) -> bool:
+        """The last ``window`` captures' evidence sums to at least ``confirm_nats`` (0 when
+        None) and (``confirm_suffixes``) no suffix of them sums below 0: the track explains the
+        recent captures clearly better than the background, and none of its latest captures
+        (which may follow a jump: a change point inside the window) against it on balance.
+        A window sum alone hides a jump in its last captures behind the strong evidence of the
+        captures before it."""
+        c = self.cfg
+        if sum(self.recent) < (c.confirm_nats if c.confirm_nats is not None else 0.0):
+            return False
+        if c.confirm_suffixes:
+            return bool(np.all(np.cumsum(self.recent[::-1]) >= 0.0))
+        return True
 
     @property
     def lost(self) -> bool:
@@ -414,8 +473,7 @@ class InMapTracker:
         self.track_evidence = 0.0 if restarted else self.track_evidence + bf
         self.belief = nb_
         self.recent = (self.recent + [bf])[-c.window:]
-        if restarted or (self.confirming and self.probation == 0
-                         and sum(self.recent) >= c.confirm_nats):
+        if restarted or (self.confirming and self.probation == 0 and self.recent_fits):
             self.confirming = False  # a fresh track, or the held track has shown it fits
         if (ch is None and self.P >= c.restart_below and i - self.started >= c.min_track
                 and (not c.challenge_established or self.above >= c.min_track)
@@ -440,29 +498,30 @@ class InMapFilter:
         """Filter a sequence; ``threshold`` and ``p_in_min`` only label the per-capture
         states: localised where the mass reaches ``threshold`` and P(in map) reaches
         ``p_in_min`` (the two-threshold rule), or, with ``p_in_min`` None, where the
-        confidence (their product) reaches ``threshold``."""
+        confidence (their product) reaches ``threshold``; a fix lost and found again by the
+        same track only where its recent captures fit (:func:`declared`,
+        ``redeclare_on_evidence``)."""
         c, ff = self.cfg, self.ff
         W = len(observations)
         conf, mass, p_in, bf = np.zeros(W), np.zeros(W), np.zeros(W), np.zeros(W)
         loc = np.full(W, -1, np.int64)
         node = np.full(W, -1, np.int64)
         state = np.zeros(W, np.int8)
+        fits, track = np.zeros(W, bool), np.zeros(W, np.int64)
+        raw, lost = np.zeros(W, bool), np.zeros(W, bool)
         tr = InMapTracker(ff, c, self.bg, prior)
-        ever_fixed = False
         for i in range(W):
             bf[i], _ = tr.push(observations[i])
             p_in[i] = tr.P
             node[i], loc[i], m = ff.best(tr.belief)
             mass[i] = 0.0 if tr.in_doubt else m
             conf[i] = mass[i] * tr.P
-            fixed = (conf[i] >= threshold if p_in_min is None
-                     else mass[i] >= threshold and tr.P >= p_in_min)
-            if fixed:
-                state[i] = LOCALISED
-                ever_fixed = True
-            elif tr.lost:
-                state[i] = NOT_IN_MAP
-            else:
-                state[i] = RELOCALISING if ever_fixed else SEARCHING
+            fits[i], track[i], lost[i] = tr.recent_fits, len(tr.restarts), tr.lost
+            raw[i] = (conf[i] >= threshold if p_in_min is None
+                      else mass[i] >= threshold and tr.P >= p_in_min)
+        fixed = declared(raw, fits if c.redeclare_on_evidence else None, track)
+        ever = np.cumsum(fixed) > 0
+        state[:] = np.where(fixed, LOCALISED, np.where(lost, NOT_IN_MAP,
+                                                       np.where(ever, RELOCALISING, SEARCHING)))
         return InMapRun(conf, mass, loc, node, p_in, bf, state,
-                        np.asarray(tr.restarts, np.int64))
+                        np.asarray(tr.restarts, np.int64), fits, track)
