@@ -377,8 +377,8 @@ class InMapTracker:
     def recent_fits(self) -> bool:
         """The last ``window`` captures' evidence sums to at least ``confirm_nats`` (0 when
         None) and (``confirm_suffixes``) no suffix of them sums below 0: the track explains the
-        recent captures clearly better than the background, and none of its latest captures
-        (which may follow a jump: a change point inside the window) against it on balance.
+        recent captures clearly better than the background, and no run of its latest captures
+        (which may follow a jump: a change point inside the window) is against it on balance.
         A window sum alone hides a jump in its last captures behind the strong evidence of the
         captures before it."""
         c = self.cfg
