@@ -24,18 +24,44 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pass_timeline import task_breakdown  # noqa: E402
+
+
+def _claim(claims: Path | None, n: int):
+    """Pass indexes in plan order; with a claims folder, only those this child claims first
+    (an exclusive create per pass: the children share the passes as a task queue does)."""
+    for i in range(n):
+        if claims is not None:
+            try:
+                os.close(os.open(claims / f"{i:05d}", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            except FileExistsError:
+                continue
+        yield i
+
 
 def _child(a) -> int:
     from bsdpipe import stitching
     from bsdpipe.stages import passtasks
 
-    p = stitching.plan_stitch(a.out, a.city, a.sources.split(","), a.tiles)
+    p = stitching.plan_stitch(a.out, a.city, a.sources.split(","), a.tiles,
+                              memory_mb=a.memory_mb)
     n = passtasks.pass_count(p.version, p.cfg)
     t = time.perf_counter()
-    for i in range(n):
-        shutil.rmtree(passtasks.build_pass(p.version, p.cfg, i))
-    print(json.dumps({"passes": n, "seconds": round(time.perf_counter() - t, 2)}))
+    tasks = []
+    for i in _claim(a.claims, n):
+        f = passtasks.build_pass(p.version, p.cfg, i, workers=a.threads)
+        d = json.loads((f / "done.json").read_text())
+        tasks.append({"pass": i, "rows": d["rows"], **d["task"]})
+        shutil.rmtree(f)
+    print(json.dumps({"passes": n, "seconds": round(time.perf_counter() - t, 2),
+                      "tasks": tasks}))
     return 0
+
+
+def _layout(spec: str) -> tuple[int, int]:
+    procs, threads = spec.split("x")
+    return int(procs), int(threads)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--env", action="append", default=[],
                     help="none, or NAME=VALUE[,NAME=VALUE...] (repeatable)")
+    ap.add_argument("--layout", action="append", default=[],
+                    help="PxT: P child processes at once, T pass threads each, sharing the "
+                         "passes in plan order (default 1x1; repeatable, alternated)")
+    ap.add_argument("--memory-mb", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--claims", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -60,32 +92,47 @@ def main(argv: list[str] | None = None) -> int:
     for name in a.sources.split(","):
         if not (a.out / name).exists():
             os.symlink((a.sources_warehouse / name).resolve(), a.out / name)
-    p = stitching.plan_stitch(a.out, a.city, a.sources.split(","), a.tiles)
+    p = stitching.plan_stitch(a.out, a.city, a.sources.split(","), a.tiles,
+                              memory_mb=a.memory_mb)
     stitching.step_graph(p)
     plan = passtasks.plan(p.version, p.cfg, workers=2)
     base = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
-    envs = a.env or ["none"]
+    runs = [(e, lay) for e in (a.env or ["none"]) for lay in (a.layout or ["1x1"])]
     rows = []
     for rnd in range(a.rounds):
-        for spec in envs:
+        for spec, lay in runs:
             env = dict(base)
             if spec != "none":
                 env.update(kv.split("=", 1) for kv in spec.split(","))
+            procs, threads = _layout(lay)
+            claims = a.out / f"claims-{rnd}-{spec}-{lay}".replace(",", "_").replace("=", "_")
+            shutil.rmtree(claims, ignore_errors=True)
+            claims.mkdir()
             cmd = [sys.executable, __file__, "--child", "--out", str(a.out), "--city", a.city,
-                   "--sources", a.sources, "--tiles", str(a.tiles)]
+                   "--sources", a.sources, "--tiles", str(a.tiles), "--memory-mb",
+                   str(a.memory_mb), "--threads", str(threads), "--claims", str(claims)]
             load = os.getloadavg()[0]
             t = time.perf_counter()
-            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE)
-            _, status, ru = os.wait4(proc.pid, 0)
-            out = proc.stdout.read().decode()
-            proc.stdout.close()
-            if os.waitstatus_to_exitcode(status) != 0:
-                raise SystemExit(f"env {spec}: the child failed")
-            row = {"round": rnd, "env": spec, "wall_s": round(time.perf_counter() - t, 2),
-                   "user_s": round(ru.ru_utime, 2), "sys_s": round(ru.ru_stime, 2),
-                   "minor_faults": ru.ru_minflt, "peak_rss_mb": round(ru.ru_maxrss / 1024, 1),
-                   "passes": json.loads(out.strip().splitlines()[-1])["passes"],
-                   "load_avg": round(load, 2)}
+            kids = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE)
+                    for _ in range(procs)]
+            per = []
+            for proc in kids:
+                _, status, ru = os.wait4(proc.pid, 0)
+                out = proc.stdout.read().decode()
+                proc.stdout.close()
+                if os.waitstatus_to_exitcode(status) != 0:
+                    raise SystemExit(f"env {spec} layout {lay}: a child failed")
+                per.append((ru, json.loads(out.strip().splitlines()[-1])))
+            shutil.rmtree(claims, ignore_errors=True)
+            tasks = [tk for _, o in per for tk in o["tasks"]]
+            row = {"round": rnd, "env": spec, "layout": lay,
+                   "wall_s": round(time.perf_counter() - t, 2),
+                   "user_s": round(sum(ru.ru_utime for ru, _ in per), 2),
+                   "sys_s": round(sum(ru.ru_stime for ru, _ in per), 2),
+                   "minor_faults": sum(ru.ru_minflt for ru, _ in per),
+                   "peak_rss_mb": round(max(ru.ru_maxrss for ru, _ in per) / 1024, 1),
+                   "passes": per[0][1]["passes"], "load_avg": round(load, 2),
+                   "tasks": task_breakdown(tasks)}
             rows.append(row)
             print(json.dumps(row), flush=True)
     res = {"city": a.city, "tiles": a.tiles, "routes": sum(plan["rows_per_length"]),

@@ -17,7 +17,10 @@ Reported per mode: the command's wall time, the build's own wall (``timings_s.to
 user + sys CPU of the command and its children, the largest process's peak RSS
 (``/usr/bin/time``), the largest pass task's peak RSS (manifest ``task_peak_rss_mb``), routes,
 files, passes, the partition hash (``bsdpipe.stages.routes.partition_hash``) and, with
-``--file-digests``, whether every file is byte-identical to the first mode's. ``--keep``
+``--file-digests``, whether every file is byte-identical to the first mode's. ``tasks``: the
+passes' timeline per process (``bench/pass_timeline.py``); ``process_cpu``: user, sys and
+minor faults of the command's own process and of its Dask workers, before, during and after
+the passes (``bench/proc_sampler.py``, sampled every second). ``--keep``
 keeps the built warehouses (default: each is removed once compared).
 """
 
@@ -39,6 +42,54 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "flows"))
 
 import _prefect_env  # noqa: E402,I001  (Prefect settings first)
+
+sys.path.insert(0, str(REPO / "bench"))
+from pass_timeline import task_breakdown  # noqa: E402
+from proc_sampler import ProcTreeSampler, at  # noqa: E402
+
+
+def _role(cmd: str) -> str:
+    if "resource_tracker" in cmd:
+        return "other"
+    if "uvicorn" in cmd or "prefect.server" in cmd or " server start" in cmd:
+        return "prefect_server"
+    if "stitch_dask.py" in cmd:
+        return "bench"
+    if "spawn_main" in cmd or "multiprocessing" in cmd:
+        return "worker"
+    if cmd.startswith("/usr/bin/time"):
+        return "time"
+    return "main"
+
+
+def process_split(procs: dict[int, dict], t_first: float | None,
+                  t_last: float | None) -> dict:
+    """user / sys / minor faults per process role (``main``: the command's own process;
+    ``worker``: Dask worker processes; ``prefect_server``: the temporary Prefect server this
+    script starts for the flows; ``bench``: this script), before the first pass, during the passes and after
+    the last one (sampled every second: the edges are +-1 s)."""
+    out: dict = {}
+    for p in procs.values():
+        role = _role(p["cmd"])
+        if role == "time" or not p["samples"]:
+            continue
+        base = p["samples"][0] if role in ("bench", "prefect_server") else [0, 0.0, 0.0, 0]
+        p["samples"] = [[s[0], *(s[k] - base[k] for k in (1, 2, 3))] for s in p["samples"]]
+        last = p["samples"][-1]
+        cuts = [at(p["samples"], t) for t in (t_first, t_last)] if t_first else []
+        r = out.setdefault(role, {"processes": 0, "total": [0.0, 0.0, 0], "before": [0.0, 0.0, 0],
+                                  "during": [0.0, 0.0, 0], "after": [0.0, 0.0, 0]})
+        r["processes"] += 1
+        for k in range(3):
+            r["total"][k] += last[k + 1]
+            if cuts:
+                r["before"][k] += cuts[0][k + 1]
+                r["during"][k] += cuts[1][k + 1] - cuts[0][k + 1]
+                r["after"][k] += last[k + 1] - cuts[1][k + 1]
+    for r in out.values():
+        for key in ("total", "before", "during", "after"):
+            r[key] = [round(r[key][0], 2), round(r[key][1], 2), int(r[key][2])]
+    return out
 
 MODES = ("library", "local", "external")
 
@@ -113,8 +164,11 @@ def main() -> None:
             load = round(os.getloadavg()[0], 2)
             t0 = time.perf_counter()
             try:
-                r = subprocess.run(["/usr/bin/time", "-v", *cmd], env=env, capture_output=True,
-                                   text=True)
+                proc = subprocess.Popen(["/usr/bin/time", "-v", *cmd], env=env, text=True,
+                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                with ProcTreeSampler(os.getpid()) as sampler:  # and the Prefect server
+                    stdout, stderr = proc.communicate()
+                r = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
             finally:
                 if cluster is not None:
                     cluster.__exit__(None, None, None)
@@ -137,7 +191,12 @@ def main() -> None:
                    "bytes_per_route": ri["bytes_per_route"],
                    "partition_hash": s["partition_hash"],
                    "partition_hash_s": s.get("partition_hash_s"), "load_avg_start": load,
-                   "load_avg_end": round(os.getloadavg()[0], 2)}
+                   "load_avg_end": round(os.getloadavg()[0], 2),
+                   "tasks": task_breakdown(ri.get("pass_tasks", []))}
+            pt = ri.get("pass_tasks") or []
+            row["process_cpu"] = process_split(
+                sampler.processes(), min((t["start"] for t in pt), default=None),
+                max((t["end"] for t in pt), default=None))
             if a.file_digests:
                 d = _digests(v)
                 if first_digests is None:

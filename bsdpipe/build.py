@@ -190,6 +190,18 @@ def step_graph(plan: BuildPlan) -> Path:
     return _timed(plan, "graph", lambda: graph.graph_stage(v, plan.cfg))
 
 
+def warm_route_worker() -> dict[str, Any]:
+    """Import what a route pass task runs (the pass builder and its compiled kernels' module),
+    so that a worker process pays for it while the map and graph are built, not on its first
+    pass. Returns this process's id and the seconds it took."""
+    import os
+
+    t0 = time.perf_counter()
+    from bsdpipe.stages import passtasks  # noqa: F401  (the import is the warm-up)
+
+    return {"pid": os.getpid(), "seconds": round(time.perf_counter() - t0, 3)}
+
+
 def route_pass_count(plan: BuildPlan, workers: int = 1) -> int:
     """Passes of the task-cut pass builder (``bsdpipe.stages.passtasks``; planned once, the
     counts searched with ``workers`` threads)."""

@@ -83,6 +83,22 @@ def pass_count(p, _graph_done) -> int:
     return build.route_pass_count(p, workers=min(2, os.cpu_count() or 1))
 
 
+@task
+def warm_worker() -> dict:
+    return build.warm_route_worker()
+
+
+#: warm-up tasks a flow submits before its map / graph stage: one per worker of a 2-worker
+#: cluster. Prefect's DaskTaskRunner starts a local cluster at the first submit; submitting
+#: these first lets the workers start and import the pass builder while the flow's own
+#: process builds the graph and counts the routes, instead of after.
+WARM_TASKS = 2
+
+
+def warm_workers() -> list:
+    return [warm_worker.submit() for _ in range(WARM_TASKS)]
+
+
 @task(**RETRY)
 def route_pass(p, index: int):
     return build.step_route_pass(p, index)
@@ -125,6 +141,7 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
     if p.skip:
         return report(build.summary(p.published, skipped=True))
     p = start(p)
+    warm = [] if p.version.has_stage("routes") else warm_workers()
     g = graph(p, ingest(p))
     if p.version.has_stage("routes"):
         done = p.version.stage_path("routes")
@@ -132,6 +149,8 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
         t_routes = time.time()
         n = pass_count(p, g)
         futures = [route_pass.submit(p, i) for i in range(n)]
+        for w in warm:
+            w.result()
         done = finalize_passes(p, [f.result() for f in futures])
         timing(p, "routes", t_routes, done)
     timing(p, "total", t0, done)

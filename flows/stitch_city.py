@@ -32,7 +32,13 @@ from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 from bsdpipe import stitching  # noqa: E402
 from bsdpipe.core.errors import BsdpipeError  # noqa: E402
 from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
-from build_city import finalize_passes, pass_count, route_pass, runner_for  # noqa: E402
+from build_city import (  # noqa: E402
+    finalize_passes,
+    pass_count,
+    route_pass,
+    runner_for,
+    warm_workers,
+)
 
 
 @task
@@ -67,10 +73,13 @@ def stitch_city(city: str, sources: list[str], tiles: int, cols: int | None = No
     p = stitching.plan_stitch(warehouse, city, sources, tiles, cols, memory_mb)
     if p.skip:  # the current version was built from the same inputs
         return report(publish(p, None, {}))
+    warm = warm_workers()  # the cluster starts and its workers import while the graph is made
     g = graph(p)
     t1 = time.time()
     n = pass_count(p, g)
     futures = [route_pass.submit(p, i) for i in range(n)]
+    for w in warm:
+        w.result()
     done = finalize_passes(p, [f.result() for f in futures])
     t2 = time.time()
     return report(publish(p, done, {"graph": round(t1 - t0, 3), "routes": round(t2 - t1, 3),

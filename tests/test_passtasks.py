@@ -48,6 +48,13 @@ def test_tasks_give_the_one_process_files_in_any_order(tmp_path, monkeypatch):
     assert R.content_hash(v) == R.content_hash(ref)
     assert info["max_code_bits"] == R.routes_info(ref)["max_code_bits"]
     assert not v.stage_path(R.WORK_DIR).exists()  # scratch gone after finalize
+    # the passes' timeline: every pass once, its process, wall and CPU (bench/pass_timeline.py)
+    for tl, passes, pids in ((info["pass_tasks"], n, {2, 3}), (R.routes_info(ref)["pass_tasks"],
+                                                               R.routes_info(ref)["n_passes"], {1})):
+        assert sorted(t["pass"] for t in tl) == list(range(passes))
+        assert sum(t["rows"] for t in tl) == total and len({t["pid"] for t in tl}) in pids
+        assert all(t["start"] <= t["end"] and t["usage_start"][0] <= t["usage_end"][0]
+                   for t in tl)
 
 
 def test_missing_pass_is_one_clear_error_and_done_passes_are_kept(tmp_path, monkeypatch):

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import os
+import resource
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -86,6 +87,13 @@ def pass_rows_limit(cfg: Config) -> int:
 def csr_arrays(ga: GraphArrays):
     return (ga.indptr.astype(np.int64), ga.dst.astype(np.int64), ga.turn.astype(np.bool_),
             ga.node_location.astype(np.int32), ga.bsd.astype(np.uint8), int(ga.n_locations))
+
+
+def pass_usage() -> list[float]:
+    """This process's [user s, system s, minor page faults] so far (all its threads): taken
+    before and after each pass (the manifest's ``pass_tasks``)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return [round(ru.ru_utime, 3), round(ru.ru_stime, 3), int(ru.ru_minflt)]
 
 
 def map_threads(fn, items, workers: int) -> list:
@@ -246,8 +254,10 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
             split["write"] += c2 - c1
         return out
 
+    timeline: list[dict[str, Any]] = []
     with version.write_stage("routes", info) as tmp:
-        for units in passes:
+        for index, units in enumerate(passes):
+            r0, p0 = pass_usage(), time.time()
             pos, starts = pass_layout(cells, units)
             sel = np.full((m, FINE), -1, np.int32)
             for i, (length, _, a, b, _) in enumerate(units):
@@ -267,6 +277,9 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
             map_threads(search, list(range(nch)), workers)
             results += map_threads(one, [(u[0], u[1], lo, lo + u[4]) for u, lo in zip(units, starts)],
                             workers)
+            timeline.append({"pass": index, "rows": sum(u[4] for u in units), "pid": os.getpid(),
+                             "start": round(p0, 3), "end": round(time.time(), 3),
+                             "threads": workers, "usage_start": r0, "usage_end": pass_usage()})
         buf = None
         prog.close()
         record_results(info, results, nbs, rows_per_len, int(stats.max()))
@@ -274,6 +287,7 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
         info["write_seconds"] = round(time.perf_counter() - t0 - t_count, 3)
         info["cpu_seconds"] = round(sum(os.times()[:2]) - cpu0, 3)
         info["split_cpu_seconds"] = {k: round(v, 3) for k, v in split.items()}
+        info["pass_tasks"] = timeline
     drop_work(version)
     log.info("routes: %d routes of 1..%d nodes in %d passes, %.2f bytes/route, %d files",
              info["total"], m, len(passes), info["bytes_per_route"] or 0, info["files"])

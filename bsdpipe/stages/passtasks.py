@@ -50,6 +50,7 @@ from bsdpipe.stages.passes import (
     map_threads,
     pass_layout,
     pass_rows_limit,
+    pass_usage,
     plan_passes,
 )
 from bsdpipe.stages.routedfs import FINE, ROW_WORDS, range_pass, sorted_columns
@@ -139,7 +140,9 @@ def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
                workers: int = 1) -> Path:
     """Run pass ``index`` of the plan into its scratch folder (atomic; skipped when done);
     ``workers`` threads search and write."""
+    r0, t_start = pass_usage(), time.time()
     ga = graph_for(version, graph)
+    graph_s = time.time() - t_start
     pl_ = plan(version, cfg, ga, workers)
     n = len(pl_["passes"])
     if not 0 <= index < n:
@@ -158,6 +161,10 @@ def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
         info["seconds"] = round(time.perf_counter() - t0, 3)
         info["process_peak_rss_mb"] = round(
             resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        info["task"] = {"pid": os.getpid(), "process_start": _process_start(),
+                        "start": round(t_start, 3), "end": round(time.time(), 3),
+                        "graph_s": round(graph_s, 3), "threads": max(1, workers),
+                        "usage_start": r0, "usage_end": pass_usage()}
         (tmp / "done.json").write_text(json.dumps(info))
         if final.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -171,19 +178,33 @@ def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
     return final
 
 
+def _process_start() -> float | None:
+    """This process's start (epoch seconds; ``/proc``, None where there is none)."""
+    try:
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        btime = next(int(x.split()[1]) for x in Path("/proc/stat").read_text().splitlines()
+                     if x.startswith("btime"))
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+    return round(btime + ticks / os.sysconf("SC_CLK_TCK"), 2)
+
+
 _LOCAL = threading.local()  # one pass buffer per thread, reused by that thread's next pass
 
 
-def _buffer(rows: int) -> np.ndarray:
-    """A (rows, 6) uint64 view of this thread's pass buffer, grown when too small. Reused
-    across pass tasks: a fresh 2 GB buffer per task is ~0.5 M first-touch page faults. Per
-    thread, so that pass tasks run side by side
-    in one process (a thread-pool task runner) never share one."""
+def _buffer(rows: int, reserve: int = 0) -> np.ndarray:
+    """A (rows, 6) uint64 view of this thread's pass buffer. Reused across pass tasks: a
+    fresh 2 GB buffer per task is ~0.5 M first-touch page faults. Made with room for
+    ``reserve`` rows (the plan's largest pass), so that a later, slightly larger pass does not
+    allocate and fault in a new buffer (the one-process builder's single buffer, likewise).
+    Per thread, so that pass tasks run side by side in one process (a thread-pool task
+    runner) never share one."""
+    need = max(rows, 1)
     buf = getattr(_LOCAL, "buf", None)
-    if buf is None or buf.shape[0] < max(rows, 1):
+    if buf is None or buf.shape[0] < need:
         _LOCAL.buf = None
-        _LOCAL.buf = buf = np.empty((max(rows, 1), ROW_WORDS), np.uint64)
-    return buf[:max(rows, 1)]
+        _LOCAL.buf = buf = np.empty((max(need, reserve), ROW_WORDS), np.uint64)
+    return buf[:need]
 
 
 def release_buffer() -> None:
@@ -208,7 +229,7 @@ def _run_pass(version: Version, cfg: Config, ga: Any, pl_: dict[str, Any], index
         sel[length - 1, a:b] = i
     depth = max(u[0] for u in units)
     rows = sum(u[4] for u in units)
-    buf = _buffer(rows)
+    buf = _buffer(rows, max(sum(u[4] for u in us) for us in pl_["passes"]))
     indptr, dst, turn, loc, bsd, n_loc = csr_arrays(ga)
     dummy = np.zeros((1, 1), np.int64)
     stats = np.ones(nch, np.uint64)
@@ -295,6 +316,8 @@ def finalize(version: Version, cfg: Config, pass_folders: list[Path] | None = No
         "task_peak_rss_mb": max((pi.get("process_peak_rss_mb", 0) for pi in infos), default=0),
         "cpu_seconds": round(pl_["count_cpu_seconds"] + sum(split.values()), 3),
         "split_cpu_seconds": split, "lengths": {},
+        "pass_tasks": [{"pass": pi["pass"], "rows": pi["rows"], **pi["task"]}
+                       for pi in sorted(infos, key=lambda pi: pi["pass"]) if "task" in pi],
     }
     release_buffer()
     results = []
