@@ -99,9 +99,16 @@ def warm_workers() -> list:
     return [warm_worker.submit() for _ in range(WARM_TASKS)]
 
 
+#: threads each route pass task searches, sorts and writes with (the search kernel, the sort
+#: and the Parquet writer release the GIL). Two: a pass running while the other worker of a
+#: 2-worker cluster is idle (the last pass, the gap while the next task is dispatched) uses
+#: both cores; while both run, four threads share the two cores.
+PASS_THREADS = 2
+
+
 @task(**RETRY)
 def route_pass(p, index: int):
-    return build.step_route_pass(p, index)
+    return build.step_route_pass(p, index, workers=PASS_THREADS)
 
 
 @task
