@@ -23,6 +23,7 @@ unless ``--new-identity``. Bad input is reported in one line (exit 2) before the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -219,6 +220,24 @@ def runner_for(dask: str | None):
     return DaskTaskRunner(address=dask)
 
 
+@contextlib.contextmanager
+def dask_runner(dask: str | None):
+    """The task runner of a flow run for ``--dask`` (as :func:`runner_for`), except that a
+    local cluster is started now, in the background (``dask_cluster.background_local_cluster``):
+    its workers start and import while the flow makes the graph, instead of at the first
+    route pass (Prefect's DaskTaskRunner starts its own cluster at the first submit). Closed
+    on exit."""
+    if not dask or not dask.startswith("local"):
+        yield runner_for(dask)
+        return
+    from dask_cluster import background_local_cluster
+    from prefect_dask import DaskTaskRunner
+
+    n = int(dask.split(":")[1]) if ":" in dask else 2
+    with background_local_cluster(n) as address:
+        yield DaskTaskRunner(address=address)
+
+
 def config_for(preset_name: str, config_file: str | None) -> dict:
     """The preset, with a TOML file's sections merged over it (as `bsdpipe build --config`)."""
     from bsdpipe.cli._common import config_from_args
@@ -235,12 +254,12 @@ def run(a: argparse.Namespace, bbox: list[float] | None) -> dict:
             problems = _prefect_env.check_dask_workers(a.dask, url)
             if problems:
                 raise SystemExit("build_city: " + "; ".join(problems))
-        r = runner_for(a.dask)
-        if r is not None:
-            fl = build_city.with_options(task_runner=r)
-        return fl(city=a.city, osm_path=a.osm, config=cfg, preset_name=a.preset, bbox=bbox,
-                  warehouse=a.warehouse, keep=a.keep, force=a.force, refresh=a.refresh,
-                  new_identity=a.new_identity)
+        with dask_runner(a.dask) as r:
+            if r is not None:
+                fl = build_city.with_options(task_runner=r)
+            return fl(city=a.city, osm_path=a.osm, config=cfg, preset_name=a.preset,
+                      bbox=bbox, warehouse=a.warehouse, keep=a.keep, force=a.force,
+                      refresh=a.refresh, new_identity=a.new_identity)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -78,6 +78,42 @@ def use_worker_malloc_env() -> None:
                      for k, v in WORKER_MALLOC_ENV.items()})
 
 
+@contextlib.contextmanager
+def background_local_cluster(n_workers: int = 2, timeout: float = 120) -> Iterator[str]:
+    """A local cluster of ``n_workers`` single-thread worker processes (nannies and scheduler
+    in this process, no dashboard, :data:`WORKER_MALLOC_ENV`, :data:`BATCH_DASK_CONFIG`)
+    started in a background thread: yields its scheduler address at once, so that what the
+    caller does next (a flow's graph stage) runs while the workers start, instead of waiting
+    for them; closed on exit. A failed start is raised on exit."""
+    import threading
+
+    from distributed import LocalCluster
+
+    use_worker_malloc_env()
+    use_batch_dask_config()
+    port = free_port()
+    box: dict = {}
+
+    def start() -> None:
+        try:
+            box["cluster"] = LocalCluster(n_workers=n_workers, threads_per_worker=1,
+                                          processes=True, host="127.0.0.1",
+                                          scheduler_port=port, dashboard_address=None)
+        except Exception as e:  # raised in the caller's thread on exit
+            box["error"] = e
+
+    t = threading.Thread(target=start, name="bsdpipe-local-cluster", daemon=True)
+    t.start()
+    try:
+        yield f"tcp://127.0.0.1:{port}"
+    finally:
+        t.join(timeout)
+        if box.get("cluster") is not None:
+            box["cluster"].close()
+    if "error" in box:
+        raise box["error"]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -33,10 +33,10 @@ from bsdpipe import stitching  # noqa: E402
 from bsdpipe.core.errors import BsdpipeError  # noqa: E402
 from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
 from build_city import (  # noqa: E402
+    dask_runner,
     finalize_passes,
     pass_count,
     route_pass,
-    runner_for,
     warm_workers,
 )
 
@@ -94,10 +94,10 @@ def run(a: argparse.Namespace) -> dict:
             problems = _prefect_env.check_dask_workers(a.dask, url)
             if problems:
                 raise SystemExit("stitch_city: " + "; ".join(problems))
-        r = runner_for(a.dask)
-        fl = stitch_city.with_options(task_runner=r) if r is not None else stitch_city
-        out = fl(city=a.city, sources=sources, tiles=a.tiles, cols=a.cols,
-                 memory_mb=a.memory_mb, warehouse=a.warehouse)
+        with dask_runner(a.dask) as r:
+            fl = stitch_city.with_options(task_runner=r) if r is not None else stitch_city
+            out = fl(city=a.city, sources=sources, tiles=a.tiles, cols=a.cols,
+                     memory_mb=a.memory_mb, warehouse=a.warehouse)
     if a.partition_hash:
         from bsdpipe.stages.routes import partition_hash
         from bsdpipe.store.warehouse import Version

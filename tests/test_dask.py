@@ -129,7 +129,7 @@ def test_stitch_flow_runs_its_passes_on_dask_with_the_one_process_files(harness,
     from bsdpipe.stages import passtasks
     from bsdpipe.stages import routes as R
     from bsdpipe.store.warehouse import Version
-    from flows.build_city import runner_for
+    from flows.build_city import dask_runner
     from flows.stitch_city import stitch_city
 
     wh = {k: tmp_path / k for k in ("one", "dask")}  # one city name: the files name it
@@ -146,10 +146,13 @@ def test_stitch_flow_runs_its_passes_on_dask_with_the_one_process_files(harness,
     monkeypatch.setattr(passtasks, "pass_rows_limit", lambda cfg: ref["routes"] // 5)
     n = len(passtasks.plan(p.version, p.cfg)["passes"])
     assert n >= 5
-    with _Sampler() as s:
-        out = stitch_city.with_options(task_runner=runner_for("local:2"))(
+    with _Sampler() as s, dask_runner("local:2") as runner:  # the cluster starts in the background
+        out = stitch_city.with_options(task_runner=runner)(
             city="st", sources=["london-small"], tiles=4, warehouse=str(wh["dask"]))
     assert out["passes"] == n and out["builder"] == "stages.passtasks"
+    tasks = R.routes_info(Version(out["path"]))["pass_tasks"]
+    assert sorted(t["pass"] for t in tasks) == list(range(n))
+    assert os.getpid() not in {t["pid"] for t in tasks}  # every pass ran on a worker
     assert out["routes"] == ref["routes"] and out["files"] == ref["files"]
     a, b = Version(out["path"]), Version(ref["path"])
     assert file_digests(a) == file_digests(b)
