@@ -23,6 +23,7 @@ unless ``--new-identity``. Bad input is reported in one line (exit 2) before the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -83,9 +84,32 @@ def pass_count(p, _graph_done) -> int:
     return build.route_pass_count(p, workers=min(2, os.cpu_count() or 1))
 
 
+@task
+def warm_worker() -> dict:
+    return build.warm_route_worker()
+
+
+#: warm-up tasks a flow submits before its map / graph stage: one per worker of a 2-worker
+#: cluster. Prefect's DaskTaskRunner starts a local cluster at the first submit; submitting
+#: these first lets the workers start and import the pass builder while the flow's own
+#: process builds the graph and counts the routes, instead of after.
+WARM_TASKS = 2
+
+
+def warm_workers() -> list:
+    return [warm_worker.submit() for _ in range(WARM_TASKS)]
+
+
+#: threads each route pass task searches, sorts and writes with (the search kernel, the sort
+#: and the Parquet writer release the GIL). Two: a pass running while the other worker of a
+#: 2-worker cluster is idle (the last pass, the gap while the next task is dispatched) uses
+#: both cores; while both run, four threads share the two cores.
+PASS_THREADS = 2
+
+
 @task(**RETRY)
 def route_pass(p, index: int):
-    return build.step_route_pass(p, index)
+    return build.step_route_pass(p, index, workers=PASS_THREADS)
 
 
 @task
@@ -125,6 +149,7 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
     if p.skip:
         return report(build.summary(p.published, skipped=True))
     p = start(p)
+    warm = [] if p.version.has_stage("routes") else warm_workers()
     g = graph(p, ingest(p))
     if p.version.has_stage("routes"):
         done = p.version.stage_path("routes")
@@ -132,6 +157,8 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
         t_routes = time.time()
         n = pass_count(p, g)
         futures = [route_pass.submit(p, i) for i in range(n)]
+        for w in warm:
+            w.result()
         done = finalize_passes(p, [f.result() for f in futures])
         timing(p, "routes", t_routes, done)
     timing(p, "total", t0, done)
@@ -193,6 +220,24 @@ def runner_for(dask: str | None):
     return DaskTaskRunner(address=dask)
 
 
+@contextlib.contextmanager
+def dask_runner(dask: str | None):
+    """The task runner of a flow run for ``--dask`` (as :func:`runner_for`), except that a
+    local cluster is started now, in the background (``dask_cluster.background_local_cluster``):
+    its workers start and import while the flow makes the graph, instead of at the first
+    route pass (Prefect's DaskTaskRunner starts its own cluster at the first submit). Closed
+    on exit."""
+    if not dask or not dask.startswith("local"):
+        yield runner_for(dask)
+        return
+    from dask_cluster import background_local_cluster
+    from prefect_dask import DaskTaskRunner
+
+    n = int(dask.split(":")[1]) if ":" in dask else 2
+    with background_local_cluster(n) as address:
+        yield DaskTaskRunner(address=address)
+
+
 def config_for(preset_name: str, config_file: str | None) -> dict:
     """The preset, with a TOML file's sections merged over it (as `bsdpipe build --config`)."""
     from bsdpipe.cli._common import config_from_args
@@ -209,12 +254,12 @@ def run(a: argparse.Namespace, bbox: list[float] | None) -> dict:
             problems = _prefect_env.check_dask_workers(a.dask, url)
             if problems:
                 raise SystemExit("build_city: " + "; ".join(problems))
-        r = runner_for(a.dask)
-        if r is not None:
-            fl = build_city.with_options(task_runner=r)
-        return fl(city=a.city, osm_path=a.osm, config=cfg, preset_name=a.preset, bbox=bbox,
-                  warehouse=a.warehouse, keep=a.keep, force=a.force, refresh=a.refresh,
-                  new_identity=a.new_identity)
+        with dask_runner(a.dask) as r:
+            if r is not None:
+                fl = build_city.with_options(task_runner=r)
+            return fl(city=a.city, osm_path=a.osm, config=cfg, preset_name=a.preset,
+                      bbox=bbox, warehouse=a.warehouse, keep=a.keep, force=a.force,
+                      refresh=a.refresh, new_identity=a.new_identity)
 
 
 def main(argv: list[str] | None = None) -> int:
