@@ -170,3 +170,32 @@ def test_pattern_table_finds_every_run():
         assert X.lookup_run(table, keys[j]) == (run_lo[j], run_lo[j + 1])
     for tp in rng.integers(2**39, 2**40, 200).astype(np.uint64):
         assert X.lookup_run(table, tp) == (0, 0)
+
+
+def test_threaded_and_serial_builds_are_cached_apart(tmp_path, monkeypatch):
+    """A serial build compiled (and cached) first does not become the threaded build: each
+    build of ``fastscan.builds`` has its own cache entries (a shared one would hand the
+    threaded dispatcher the serial machine code)."""
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one CPU: numba has no second thread")
+    (tmp_path / "twinloop.py").write_text(
+        "import numba\nfrom numba import prange\n\n\n"
+        "def thread_ids(out):\n"
+        "    for i in prange(out.shape[0]):\n"
+        "        out[i] = numba.get_thread_id()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import twinloop
+
+    threaded, serial = F.builds(twinloop.thread_ids)
+    out = np.full(256, -1, np.int64)
+    serial(out)  # compiled first, and written to the on-disk cache
+    assert (out == 0).all()
+    numba.set_num_threads(2)
+    try:
+        threaded(out)
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    assert set(np.unique(out)) == {0, 1}
+    assert len(list((tmp_path / "__pycache__").glob("twinloop.thread_ids_*.nbi"))) == 2

@@ -24,10 +24,33 @@ to the insertion (the threshold only falls, and a row above it can never enter).
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 from numba import njit, prange
 
 from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distance pass)
+
+
+def builds(fn):
+    """The threaded (``parallel=True``) and the serial numba build of one loop function,
+    cached apart.
+
+    numba's on-disk cache files a kernel under its module, qualified name and first line and
+    keys each entry by signature, machine and bytecode, not by the build's flags: two builds
+    of one function would load whichever of them was compiled first on the machine (the
+    threaded build running serial code, or the serial one launching threads). Each build is
+    therefore made from its own copy of the function, named ``<name>_threaded`` and
+    ``<name>_serial``."""
+    def copy(suffix):
+        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + suffix,
+                                  fn.__defaults__, fn.__closure__)
+        twin.__qualname__ = fn.__qualname__ + suffix
+        twin.__module__, twin.__doc__ = fn.__module__, fn.__doc__
+        return twin
+
+    return (njit(cache=True, nogil=True, parallel=True)(copy("_threaded")),
+            njit(cache=True, nogil=True)(copy("_serial")))
 
 
 @njit(inline="always")
@@ -193,13 +216,11 @@ def _scan_batch_py(d0, d1, d2, start, path, qs, k, block, out_h, out_r, counts):
                                        out_r[b, i], buf)
 
 
-#: threaded builds (for scans large enough to pay for the threads: see ``index._par``)
-scan_blocks = njit(cache=True, nogil=True, parallel=True)(_scan_py)
-scan_blocks_batch = njit(cache=True, nogil=True, parallel=True)(_scan_batch_py)
+#: threaded builds (for scans large enough to pay for the threads: see ``index._par``) and
 #: serial builds of the same loops (small scans; a process that never scans a large index
 #: never compiles the threaded builds, several seconds each)
-scan_blocks_serial = njit(cache=True, nogil=True)(_scan_py)
-scan_blocks_batch_serial = njit(cache=True, nogil=True)(_scan_batch_py)
+scan_blocks, scan_blocks_serial = builds(_scan_py)
+scan_blocks_batch, scan_blocks_batch_serial = builds(_scan_batch_py)
 
 
 def scan(cols: tuple[np.ndarray, np.ndarray, np.ndarray], start: np.ndarray, path: np.ndarray,

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from bsdpipe.search.fastscan import scan_run, scan_run_group
+from bsdpipe.search.fastscan import builds, scan_run, scan_run_group
 from bsdpipe.search.tiles import GROUP, TILE
 from bsdpipe.stages.routedfs import mix64  # splitmix64's finaliser, as the bucket writer
 
@@ -93,5 +93,4 @@ def batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
 # ~0.1 ms on an idle machine and milliseconds when the cores are shared, and a threaded build
 # takes seconds to compile. The scan loops themselves live in ``search.fastscan`` (tiles of
 # branch-free vectorised distances, then the top-k insertion).
-batch_turns_par = njit(cache=True, nogil=True, parallel=True)(batch_turns_py)
-batch_turns_serial = njit(cache=True, nogil=True)(batch_turns_py)
+batch_turns_par, batch_turns_serial = builds(batch_turns_py)
