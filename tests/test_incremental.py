@@ -40,34 +40,52 @@ BBOX = SMALL["london"]
 LIMEBURNER = 3996551  # Limeburner Lane, highway=unclassified (car network)
 ROSE = 4084617  # Rose Street, highway=pedestrian (not in the car network)
 
-pytestmark = pytest.mark.skipif(not LONDON.is_file(), reason="London extract not available")
+# under xdist one worker runs this module: the base warehouse and the full builds below are
+# built once, not once per worker
+pytestmark = [pytest.mark.skipif(not LONDON.is_file(), reason="London extract not available"),
+              pytest.mark.xdist_group("incremental")]
 
 
-_BASE: list[Path] = []  # the base warehouse, built once per process and copied per test
+def _scratch() -> Path:
+    import atexit
+    import tempfile
+
+    scratch = tempfile.mkdtemp(prefix="bsdpipe-inc-")
+    atexit.register(shutil.rmtree, scratch, True)
+    return Path(scratch)
 
 
-def base_build(root: Path) -> Warehouse:
-    """A warehouse at ``root`` holding the base build (a copy of one built once: a
+_BASE: dict[int, Path] = {}  # base warehouses by bucket_rows, built once per process
+
+
+def base_build(root: Path, cfg=CFG) -> Warehouse:
+    """A warehouse at ``root`` holding the base build of ``cfg`` (a copy of one built once: a
     warehouse's files name each other by relative paths only)."""
-    if not _BASE:
-        import atexit
-        import tempfile
-
-        scratch = tempfile.mkdtemp(prefix="bsdpipe-inc-base-")
-        atexit.register(shutil.rmtree, scratch, True)
-        first = Path(scratch) / "wh"
+    key = cfg.routes.bucket_rows
+    if key not in _BASE:
+        first = _scratch() / "wh"
         wh = Warehouse(first)
-        ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=CFG)
-        build_city(wh, CITY, LONDON, CFG, BBOX, identity=ident)
-        _BASE.append(first)
-    shutil.copytree(_BASE[0], root, symlinks=True)
+        ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=cfg)
+        build_city(wh, CITY, LONDON, cfg, BBOX, identity=ident)
+        _BASE[key] = first
+    shutil.copytree(_BASE[key], root, symlinks=True)
     return Warehouse(root)
 
 
-def full_build(root: Path, extract: Path):
-    wh = Warehouse(root)
-    build_city(wh, CITY, extract, CFG, BBOX)
-    return wh.current(CITY)
+_FULL: dict[tuple[str, int], object] = {}  # full builds by (extract sha256, bucket_rows)
+
+
+def full_build(extract: Path, cfg=CFG):
+    """The published version of a full build of ``extract`` with ``cfg`` (built once per
+    process for each extract content and bucket size; callers only read it)."""
+    import hashlib
+
+    key = (hashlib.sha256(Path(extract).read_bytes()).hexdigest(), cfg.routes.bucket_rows)
+    if key not in _FULL:
+        wh = Warehouse(_scratch() / "full")
+        build_city(wh, CITY, extract, cfg, BBOX)
+        _FULL[key] = wh.current(CITY)
+    return _FULL[key]
 
 
 def reclass(tmp: Path, way_id: int, highway: str, name: str) -> Path:
@@ -113,11 +131,11 @@ def beside_a_node(version) -> tuple[float, float]:
     return float(lon[0]), float(lat[0])
 
 
-def check_equal_to_full(tmp: Path, wh: Warehouse, r: dict) -> None:
+def check_equal_to_full(wh: Warehouse, r: dict) -> None:
     v = wh.current(CITY)
     extract = Path(r["change_set"]["source"]["extract"]["path"] if "source" in r["change_set"]
                    else r["change_set"]["replication"]["extract"]["path"])
-    fv = full_build(tmp / "full", extract)
+    fv = full_build(extract)
     assert content_hash(v) == content_hash(fv)
     files = {k: x[CHECKSUM] for k, x in v.manifest()["files"].items() if k.startswith("routes/")}
     ffiles = {k: x[CHECKSUM] for k, x in fv.manifest()["files"].items() if k.startswith("routes/")}
@@ -150,7 +168,7 @@ def test_street_leaves_car_network(tmp_path, builder):
         assert cs["rebuilt_start_nodes"] == cs["affected_start_nodes"]
         assert wh.current(CITY).stage_info("routes")["builder"] == "stages.incremental"
     assert wh.current(CITY).manifest()["change_set"]["routes"] == ro
-    check_equal_to_full(tmp_path, wh, r)
+    check_equal_to_full(wh, r)
 
 
 def base_total(wh: Warehouse) -> int:
@@ -163,7 +181,7 @@ def test_street_enters_car_network_and_building_added(tmp_path):
     cs = r["change_set"]
     assert cs["nodes"] > cs["base_nodes"]
     assert 0 < cs["routes"]["reused"] < cs["routes"]["total"]
-    check_equal_to_full(tmp_path / "a", wh, r)
+    check_equal_to_full(wh, r)
     # then a building beside a road: no road changes, node ids stay, some BSDs change
     r2 = update_city(wh, CITY, osc=[building(tmp_path, *beside_a_node(wh.current(CITY)))])
     cs2 = r2["change_set"]
@@ -171,7 +189,7 @@ def test_street_enters_car_network_and_building_added(tmp_path):
     assert cs2["nodes"] == cs2["base_nodes"] and cs2["base_nodes_gone"] == 0
     assert cs2["changed_nodes"] > 0
     assert 0 < cs2["routes"]["enumerated"] < cs2["routes"]["total"]
-    check_equal_to_full(tmp_path / "b", wh, r2)
+    check_equal_to_full(wh, r2)
 
 
 def test_changed_nodes_hand_made():
@@ -304,7 +322,7 @@ def test_replication_update(tmp_path, base_wh, replication_server):
     # the same as both change files applied at once, and as a full build of that extract
     r_files = update_city(base_build(tmp_path / "wh2"), CITY, osc=files)
     assert content_hash(wh.current(CITY)) == content_hash(Warehouse(tmp_path / "wh2").current(CITY))
-    check_equal_to_full(tmp_path, wh, r)
+    check_equal_to_full(wh, r)
     assert r_files["version"] == "v0002"
     # nothing newer: no new version; the recorded sequence is where the next update starts
     p = run_cli("cities", "update", "--city", CITY, "--server", url, "--json",
@@ -359,7 +377,7 @@ def test_newer_extract_incremental(tmp_path):
     cs = json.loads(p.stdout)["change_set"]
     assert cs["source"] == {"extract": str(newer.resolve())}
     assert 0 < cs["routes"]["reused"] < cs["routes"]["total"]
-    fv = full_build(tmp_path / "full", newer)
+    fv = full_build(newer)
     assert content_hash(wh.current(CITY)) == content_hash(fv)
     p = run_cli("build", "--city", CITY, "--incremental", root=tmp_path / "wh")
     assert p.returncode == 2 and "--incremental needs --osm" in p.stderr
@@ -371,9 +389,7 @@ def test_bucket_count_changes(tmp_path, way, highway):
     is two old files, sorted whole), adding one doubles another's (the rows of one old file
     taken by bucket); the files still equal a full build's."""
     cfg = CFG.replace(routes={"bucket_rows": 100})
-    wh = Warehouse(tmp_path / "wh")
-    ident = resolve_identity(wh, CITY, osm=LONDON, bbox=BBOX, cfg=cfg)
-    build_city(wh, CITY, LONDON, cfg, BBOX, identity=ident)
+    wh = base_build(tmp_path / "wh", cfg)
     base = wh.current(CITY)
     r = update_city(wh, CITY, osc=[reclass(tmp_path, way, highway, "c.osc")])
     nb = {k: e["n_buckets"] for k, e in base.stage_info("routes")["lengths"].items()}
@@ -384,9 +400,7 @@ def test_bucket_count_changes(tmp_path, way, highway):
     cs = r["change_set"]
     assert (cs["passes"]["sorted_whole"] > 0) == bool(fewer)
     v = wh.current(CITY)
-    fv = Warehouse(tmp_path / "full")
-    build_city(fv, CITY, Path(cs["source"]["extract"]["path"]), cfg, BBOX)
-    fv = fv.current(CITY)
+    fv = full_build(Path(cs["source"]["extract"]["path"]), cfg)
     assert content_hash(v) == content_hash(fv)
     files = {k: x[CHECKSUM] for k, x in v.manifest()["files"].items() if k.startswith("routes/")}
     ffiles = {k: x[CHECKSUM] for k, x in fv.manifest()["files"].items() if k.startswith("routes/")}

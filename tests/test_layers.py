@@ -8,7 +8,12 @@ import ast
 import functools
 from pathlib import Path
 
+import pytest
+
 import bsdpipe
+
+# under xdist one worker runs this module: every module is parsed once (``nodes_of``)
+pytestmark = pytest.mark.xdist_group("layers")
 
 PKG = Path(bsdpipe.__file__).resolve().parent
 #: rooms from the ground up; a room may import its own modules and those of lower rooms
