@@ -156,8 +156,7 @@ def test_viewer_in_headless_chromium(evaluated, tmp_path):
         assert "OpenStreetMap" in page.locator(".leaflet-control-attribution").inner_text()
         page.evaluate(f"window.bsdView.show({max(1, at - 2)})")
         page.wait_for_timeout(200)
-        png = REPO / "docs" / "view" / "viewer_test.png"
-        png.parent.mkdir(parents=True, exist_ok=True)
+        png = tmp_path / "viewer_test.png"
         page.screenshot(path=str(png))
         assert not requests, f"the page requested {requests}"
     head = png.read_bytes()[:24]
