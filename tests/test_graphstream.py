@@ -15,7 +15,7 @@ from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError
 from bsdpipe.ingest.mapdata import load_map
 from bsdpipe.ingest.mapstream import ingest_stage
-from bsdpipe.stages import descriptors, graphstream
+from bsdpipe.stages import descriptors, graphstream, spillsort
 from bsdpipe.stages.graph import build_graph, graph_stage, load_graph
 from bsdpipe.store.warehouse import Warehouse
 
@@ -45,6 +45,7 @@ def test_streamed_stage_equals_in_memory_untiled(tmp_path, monkeypatch, city, bb
     monkeypatch.setattr(graphstream, "ROAD_BLOCK", block)
     monkeypatch.setattr(graphstream, "BUILDING_BATCH", 97)
     monkeypatch.setattr(graphstream, "PAIR_CHUNK", 40)
+    monkeypatch.setattr(spillsort, "SORT_BATCH", 64)  # sorted spills read back in many batches
     monkeypatch.setattr(descriptors, "TILE_M", tile_m)
     graph_stage(v, cfg)
     ref = in_memory(v, cfg)

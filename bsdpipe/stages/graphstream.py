@@ -35,7 +35,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -45,14 +44,14 @@ import pyarrow.parquet as pq
 import shapely
 from shapely import STRtree
 
+from bsdpipe.core import heap
 from bsdpipe.core.config import Config
 from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError
 from bsdpipe.core.geo import LocalProjection
 from bsdpipe.core.progress import Progress
-from bsdpipe.core.resources import load_sql
 from bsdpipe.ingest import mapdata
-from bsdpipe.stages import descriptors
+from bsdpipe.stages import descriptors, spillsort
 from bsdpipe.stages.placement import (
     BSD_PATTERNS,
     EDGE_SCHEMA,
@@ -70,9 +69,6 @@ log = logging.getLogger(__name__)
 ROAD_BLOCK = 8192
 #: buildings read at once when they are spilled
 BUILDING_BATCH = 16384
-#: DuckDB's memory limit for sorting the spills (it writes sorted runs to the scratch
-#: folder beyond it)
-SPILL_MEMORY_MB = 64
 #: segment-end pairs made at once when the edges across vertices are found
 PAIR_CHUNK = 1 << 20
 _ROAD_COLUMNS = ["segment_id", "way_id", "oneway", "layer", "u", "v", "u_layer", "v_layer",
@@ -83,6 +79,17 @@ _ALONG = pa.schema([("src", pa.int32()), ("dst", pa.int32()), ("turn", pa.bool_(
 _XY = pa.schema([("tile", pa.int64()), ("id", pa.int32()), ("x", pa.float64()),
                  ("y", pa.float64()), ("h", pa.float64()), ("layer", pa.int8())])
 _BLD = pa.schema([("tile", pa.int64()), ("id", pa.int64()), ("wkb", pa.binary())])
+_JUNC = pa.schema([("tile", pa.int64()), ("id", pa.int64()), ("x", pa.float64()),
+                   ("y", pa.float64()), ("layers", pa.list_(pa.int8()))])
+#: a segment end: key = vertex << 8 | (layer + 128), the nodes arriving and leaving there,
+#: its location and their headings
+_ENDS = pa.schema([("key", pa.int64()), ("arrive", pa.int32()), ("depart", pa.int32()),
+                   ("loc", pa.int32()), ("ha", pa.float64()), ("hd", pa.float64())])
+#: an edge across a vertex: key = src << 32 | dst
+_CROSS = pa.schema([("key", pa.int64()), ("turn", pa.bool_())])
+_BSD = pa.schema([("key", pa.int64()), ("bsd", pa.uint8())])
+#: map vertex ids must stay below this to make an end's key
+_VERTEX_LIMIT = 1 << 55
 
 
 def _arrow(schema: dict) -> pa.Schema:
@@ -125,14 +132,16 @@ class _Scratch:
 
 
 def _road_blocks(map_dir: Path, cfg: Config, proj: LocalProjection, loc_w, scratch: _Scratch
-                 ) -> tuple[list[np.ndarray], list[tuple[int, int, int]], int, int]:
-    """Pass 1: (segment ends, node range per block, locations, nodes)."""
+                 ) -> tuple[list[tuple[int, int, int]], int, int]:
+    """Pass 1: (node range and along-road edges per block, locations, nodes); the segment
+    ends go to the ``ends`` spill."""
     g = cfg.graph
     s = float(g.spacing_m)
     nodes_w = scratch.open("nodes", _NODE0)
     along_w = scratch.open("along", _ALONG)
     xy_w = scratch.open("xy", _XY)
-    ends, blocks = [], []
+    ends_w = scratch.open("ends", _ENDS)
+    blocks = []
     loc0 = node0 = seg0 = 0
     cum = 0.0
     for roads in mapdata.iter_map_table(map_dir, "roads", _ROAD_COLUMNS, ROAD_BLOCK):
@@ -184,59 +193,70 @@ def _road_blocks(map_dir: Path, cfg: Config, proj: LocalProjection, loc_w, scrat
         depart = np.concatenate([fwd[first], bwd[last]])
         node = np.concatenate([roads["u"].to_numpy(), roads["v"].to_numpy()])
         at = node >= 0  # a clip point joins nothing
-        ends.append((node[at],
-                     np.concatenate([roads["u_layer"].to_numpy(), roads["v_layer"].to_numpy()])[at],
-                     np.where(arrive >= 0, arrive + node0, -1)[at].astype(np.int32),
-                     np.where(depart >= 0, depart + node0, -1)[at].astype(np.int32),
-                     (np.concatenate([first, last]) + loc0)[at].astype(np.int32),
-                     np.where(arrive >= 0, node_h[np.maximum(arrive, 0)], np.nan)[at],
-                     np.where(depart >= 0, node_h[np.maximum(depart, 0)], np.nan)[at]))
+        if at.any() and node[at].max() >= _VERTEX_LIMIT:
+            raise InputError(f"{map_dir / 'roads.parquet'}: vertex id {node[at].max()} is not "
+                             f"below 2^55; renumber the map's vertices.")
+        layer = np.concatenate([roads["u_layer"].to_numpy(), roads["v_layer"].to_numpy()])
+        ends_w.write_table(pa.table({
+            "key": (node[at] << 8) + (layer[at].astype(np.int64) + 128),
+            "arrive": np.where(arrive >= 0, arrive + node0, -1)[at].astype(np.int32),
+            "depart": np.where(depart >= 0, depart + node0, -1)[at].astype(np.int32),
+            "loc": (np.concatenate([first, last]) + loc0)[at].astype(np.int32),
+            "ha": np.where(arrive >= 0, node_h[np.maximum(arrive, 0)], np.nan)[at],
+            "hd": np.where(depart >= 0, node_h[np.maximum(depart, 0)], np.nan)[at]},
+            schema=_ENDS))
         blocks.append((node0, node0 + n_node, len(src)))
         loc0, node0, seg0 = loc0 + n_loc, node0 + n_node, seg0 + n_seg
     if seg0 == 0:
         raise InputError("map has no road segments; nothing to build a graph on.")
     scratch.close()
-    return [np.concatenate(c) for c in zip(*ends)], blocks, loc0, node0
+    return blocks, loc0, node0
 
 
-def _cross_edges(ends: list[np.ndarray], cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """Pass 2: (sorted unique keys src << 32 | dst, their turn flags) of the edges across
-    vertices: every pair of distinct segment ends at one (vertex, layer), from the node
-    arriving at the first to the node leaving through the second, unless either is missing
-    (one-way) or both are at one location. Vertices are paired about :data:`PAIR_CHUNK`
-    pairs at a time."""
-    node, layer, arrive, depart, loc, ha, hd = ends
-    order = np.lexsort((layer, node))
-    node, layer = node[order], layer[order]
-    new = np.ones(len(order), bool)
-    new[1:] = (node[1:] != node[:-1]) | (layer[1:] != layer[:-1])
-    del node, layer
+def _pairs(end: pa.Table, cfg: Config, out: pq.ParquetWriter) -> None:
+    """The edges across vertices of a run of segment ends sorted by key, every (vertex,
+    layer) whole: every pair of distinct ends at one (vertex, layer), from the node arriving
+    at the first to the node leaving through the second, unless either is missing (one-way)
+    or both are at one location; written to ``out``, about :data:`PAIR_CHUNK` pairs at a
+    time."""
+    key = end.column("key").to_numpy()
+    arrive, depart = end.column("arrive").to_numpy(), end.column("depart").to_numpy()
+    loc = end.column("loc").to_numpy()
+    ha, hd = end.column("ha").to_numpy(), end.column("hd").to_numpy()
+    new = np.ones(len(key), bool)
+    new[1:] = key[1:] != key[:-1]
     start = np.flatnonzero(new)
-    size = np.diff(np.append(start, len(order)))
-    del new
+    size = np.diff(np.append(start, len(key)))
     # chunks of whole vertices, ~PAIR_CHUNK pairs each
     cum = np.cumsum(size * size)
     cuts = np.unique(np.searchsorted(cum, np.arange(PAIR_CHUNK, cum[-1] if len(cum) else 0,
                                                      PAIR_CHUNK), side="right"))
-    keys, turns = [], []
     for g0, g1 in zip(np.r_[0, cuts], np.r_[cuts, len(start)]):
         if g1 <= g0:
             continue
         st, sz = start[g0:g1], size[g0:g1]
-        pos = np.repeat(st, sz) + (np.arange(int(sz.sum())) - np.repeat(np.cumsum(sz) - sz, sz))
+        a = np.repeat(st, sz) + (np.arange(int(sz.sum())) - np.repeat(np.cumsum(sz) - sz, sz))
         reps = np.repeat(sz, sz)  # each end pairs with every end of its vertex
-        a = np.repeat(pos, reps)
+        a = np.repeat(a, reps)
         b = np.repeat(np.repeat(st, sz), reps) + (
             np.arange(len(a)) - np.repeat(np.cumsum(reps) - reps, reps))
-        a, b = order[a], order[b]
         keep = (a != b) & (arrive[a] >= 0) & (depart[b] >= 0) & (loc[a] != loc[b])
         a, b = a[keep], b[keep]
-        keys.append((arrive[a].astype(np.int64) << 32) + depart[b])
-        turns.append(turn_flags(ha[a], hd[b], cfg.graph.turn_threshold_deg, cfg.graph.turn_rule))
-    if not keys:
-        return np.zeros(0, np.int64), np.zeros(0, bool)
-    key, first = np.unique(np.concatenate(keys), return_index=True)
-    return key, np.concatenate(turns)[first]
+        if len(a):
+            out.write_table(pa.table({
+                "key": (arrive[a].astype(np.int64) << 32) + depart[b],
+                "turn": turn_flags(ha[a], hd[b], cfg.graph.turn_threshold_deg,
+                                   cfg.graph.turn_rule)}, schema=_CROSS))
+
+
+def _cross_edges(sorter: spillsort.Sorter, scratch: _Scratch, cfg: Config) -> None:
+    """Pass 2: the ``cross`` spill, the edges across vertices (unsorted, a key may repeat;
+    an edge's turn flag is a function of its two nodes, so repeats agree), from the segment
+    ends sorted by (vertex, layer)."""
+    out = scratch.open("cross", _CROSS)
+    for run in spillsort.whole_keys(sorter.sorted(scratch.path("ends"), "by_key.sql", "key")):
+        _pairs(run, cfg, out)
+    scratch.close()
 
 
 def _spill_buildings(map_dir: Path, scratch: _Scratch, halo: float) -> int:
@@ -262,70 +282,91 @@ def _spill_buildings(map_dir: Path, scratch: _Scratch, halo: float) -> int:
     return off
 
 
-def _groups(reader: pa.RecordBatchReader) -> Iterator[tuple[int, pa.Table]]:
-    """(tile, rows) of a stream sorted by tile, one tile at a time."""
-    pending = None
-    for batch in reader:
-        t = pa.Table.from_batches([batch])
-        if pending is not None:
-            t = pa.concat_tables([pending, t])
-        keys = t.column("tile").to_numpy()
-        cuts = np.concatenate([[0], np.flatnonzero(np.diff(keys)) + 1])
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            yield int(keys[a]), t.slice(a, b - a)
-        pending = t.slice(cuts[-1])
-    if pending is not None and pending.num_rows:
-        yield int(pending.column("tile")[0].as_py()), pending
+def _spill_junctions(map_dir: Path, scratch: _Scratch, halo: float) -> None:
+    """Every junction under each tile whose square grown by ``halo`` may hold it (a metre
+    more each way; :func:`_tile_junctions` keeps those it holds)."""
+    w = scratch.open("junctions", _JUNC)
+    off = 0
+    t = descriptors.TILE_M
+    for junc in mapdata.iter_map_table(map_dir, "junctions", ["x_m", "y_m", "layers"],
+                                       BUILDING_BATCH):
+        x, y = junc["x_m"].to_numpy(), junc["y_m"].to_numpy()
+        cx0, cx1 = _cells(x - halo - 1.0, t), _cells(x + halo + 1.0, t)
+        cy0, cy1 = _cells(y - halo - 1.0, t), _cells(y + halo + 1.0, t)
+        ny = cy1 - cy0 + 1
+        n = (cx1 - cx0 + 1) * ny
+        rep = np.repeat(np.arange(len(x)), n)
+        within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        w.write_table(pa.table({
+            "tile": tile_key(cx0[rep] + within // ny[rep], cy0[rep] + within % ny[rep]),
+            "id": rep + off, "x": x[rep], "y": y[rep],
+            "layers": junc["layers"].to_arrow().cast(pa.list_(pa.int8())).take(pa.array(rep))},
+            schema=_JUNC))
+        off += len(x)
+    scratch.close()
 
 
-def _descriptors(map_dir: Path, scratch: _Scratch, n_node: int, cfg: Config) -> np.ndarray:
-    """Pass 3: the BSD of every node (uint8), a tile at a time."""
-    import duckdb
+def _tile_junctions(jn: pa.Table | None, box: tuple, same_layer: bool):
+    """(xy, STRtree, layer keys) of the junctions of one tile's spill rows (in id order)
+    whose points lie in ``box``: the junctions ``STRtree.query(box)`` finds among all, so
+    that ``descriptors.tile_bsd`` gives what it gives with all of them."""
+    if jn is None:
+        return np.zeros((0, 2)), None, (np.zeros(0, np.int64) if same_layer else None)
+    x, y = jn.column("x").to_numpy(), jn.column("y").to_numpy()
+    inside = np.flatnonzero((x >= box[0]) & (x <= box[2]) & (y >= box[1]) & (y <= box[3]))
+    jxy = np.column_stack([x[inside], y[inside]])
+    keys = (descriptors.layer_keys(jn.column("layers").take(pa.array(inside)).to_pylist())
+            if same_layer else None)
+    return jxy, (STRtree(shapely.points(jxy)) if len(jxy) else None), keys
 
+
+def _descriptors(map_dir: Path, sorter: spillsort.Sorter, scratch: _Scratch,
+                 cfg: Config) -> np.ndarray:
+    """Pass 3: the ``bsd`` spill (node id, BSD), a tile at a time; returns the histogram of
+    the BSDs."""
     dcfg = cfg.descriptors
     halo = dcfg.radius_m + 1.0
     _spill_buildings(map_dir, scratch, halo)
-    cols = ["x_m", "y_m", "layers"]
-    junc = pl.concat([pl.DataFrame(schema={c: mapdata.JUNCTION_SCHEMA[c] for c in cols}),
-                      *mapdata.iter_map_table(map_dir, "junctions", cols)])
-    jxy = np.column_stack([junc["x_m"].to_numpy(), junc["y_m"].to_numpy()])
-    jtree = STRtree(shapely.points(jxy)) if len(jxy) else None
-    keys = descriptors.layer_keys(junc["layers"].to_list()) if dcfg.same_layer_junctions else None
-    del junc
-    bsd = np.zeros(n_node, np.uint8)
-    con = duckdb.connect(config={"memory_limit": f"{SPILL_MEMORY_MB}MB", "threads": 1,
-                                 "temp_directory": str(scratch.dir),
-                                 "preserve_insertion_order": False})
-    try:
-        sql = load_sql("graph/by_tile.sql")
-        nodes = _groups(con.sql(sql, params={"path": str(scratch.path("xy"))})
-                        .to_arrow_reader(65536))
-        con_b = con.cursor()
-        blds = _groups(con_b.sql(sql, params={"path": str(scratch.path("buildings"))})
-                       .to_arrow_reader(16384))
-        bt, bg = next(blds, (None, None))
-        t = descriptors.TILE_M
-        for tile, nd in nodes:
-            while bt is not None and bt < tile:
-                bt, bg = next(blds, (None, None))
-            wkb = (bg.column("wkb").to_numpy(zero_copy_only=False) if bt == tile
-                   else np.zeros(0, object))
-            cx, cy = tile >> 32, (tile & 0xFFFFFFFF) - (1 << 31)
-            box = (cx * t - halo, cy * t - halo, (cx + 1) * t + halo, (cy + 1) * t + halo)
-            ids = nd.column("id").to_numpy()
-            bsd[ids] = descriptors.tile_bsd(
-                nd.column("x").to_numpy(), nd.column("y").to_numpy(),
-                np.mod(nd.column("h").to_numpy(), 360.0), nd.column("layer").to_numpy(), jxy,
-                jtree, keys, shapely.from_wkb(wkb), box, dcfg)
-    finally:
-        con.close()
-    return bsd
+    _spill_junctions(map_dir, scratch, halo)
+    out = scratch.open("bsd", _BSD)
+    hist = np.zeros(16, np.int64)
+    nodes = spillsort.groups(sorter.sorted(scratch.path("xy"), "by_tile.sql", "tile"))
+    blds = spillsort.groups(sorter.sorted(scratch.path("buildings"), "by_tile.sql", "tile",
+                                                     16384))
+    juncs = spillsort.groups(sorter.sorted(scratch.path("junctions"), "by_tile.sql", "tile",
+                                                      16384))
+    bt, bg = next(blds, (None, None))
+    jt, jg = next(juncs, (None, None))
+    t = descriptors.TILE_M
+    for tile, nd in nodes:
+        while bt is not None and bt < tile:
+            bt, bg = next(blds, (None, None))
+        while jt is not None and jt < tile:
+            jt, jg = next(juncs, (None, None))
+        wkb = (bg.column("wkb").to_numpy(zero_copy_only=False) if bt == tile
+               else np.zeros(0, object))
+        cx, cy = tile >> 32, (tile & 0xFFFFFFFF) - (1 << 31)
+        box = (cx * t - halo, cy * t - halo, (cx + 1) * t + halo, (cy + 1) * t + halo)
+        jxy, jtree, keys = _tile_junctions(jg if jt == tile else None, box,
+                                           dcfg.same_layer_junctions)
+        bsd = descriptors.tile_bsd(
+            nd.column("x").to_numpy(), nd.column("y").to_numpy(),
+            np.mod(nd.column("h").to_numpy(), 360.0), nd.column("layer").to_numpy(), jxy,
+            jtree, keys, shapely.from_wkb(wkb), box, dcfg)
+        out.write_table(pa.table({"key": nd.column("id").to_numpy().astype(np.int64),
+                                  "bsd": bsd}, schema=_BSD))
+        hist += np.bincount(bsd, minlength=16)
+    scratch.close()
+    return hist
 
 
-def write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cross,
-                       meta: dict) -> tuple[int, int]:
-    """Pass 4: ``nodes.parquet`` and ``edges.parquet``; returns (edges, turn edges)."""
-    ckey, cturn = cross
+def write_nodes_edges(tmp: Path, sorter: spillsort.Sorter, scratch: _Scratch, blocks,
+                      meta: dict) -> tuple[int, int]:
+    """Pass 4: ``nodes.parquet`` and ``edges.parquet`` (the BSDs and the edges across
+    vertices read back sorted by node, and by (src, dst)); returns (edges, turn edges)."""
+    bsds = spillsort.KeyCursor(sorter.sorted(scratch.path("bsd"), "by_key.sql", "key"), _BSD)
+    cross = spillsort.KeyCursor(sorter.sorted(scratch.path("cross"), "by_key.sql", "key"),
+                                _CROSS)
     nodes_w = parquet_meta.writer(layout.graph_file(tmp, "nodes"), _arrow(NODE_SCHEMA),
                                   "graph/nodes", source=meta)
     edges_w = parquet_meta.writer(layout.graph_file(tmp, "edges"), _arrow(EDGE_SCHEMA),
@@ -340,7 +381,11 @@ def write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cro
             h = nd["heading_deg"]
             if h.is_nan().any() or bool(((h < 0) | (h >= 360)).any()):
                 raise SchemaError(f"graph: nodes {lo}..{hi - 1}: heading(s) outside [0, 360)")
-            nodes_w.write_table(nd.with_columns(pl.Series("bsd", bsd[lo:hi], dtype=pl.UInt8))
+            bt = bsds.until(hi)
+            if not np.array_equal(bt.column("key").to_numpy(), np.arange(lo, hi)):
+                raise SchemaError(f"graph: BSDs of nodes {lo}..{hi - 1} do not match")
+            nodes_w.write_table(nd.with_columns(pl.Series("bsd", bt.column("bsd").to_numpy(),
+                                                          dtype=pl.UInt8))
                                 .select(list(NODE_SCHEMA)).to_arrow())
             if n_along:  # a block without along-road edges wrote no row group
                 rg += 1
@@ -349,11 +394,11 @@ def write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cro
                 al = pa.table({"src": [], "dst": [], "turn": []}, schema=_ALONG)
             if al.num_rows != n_along or nd.height != hi - lo:
                 raise SchemaError(f"graph: scratch of nodes {lo}..{hi - 1} does not match")
-            c0, c1 = np.searchsorted(ckey, [lo << 32, hi << 32])
+            cr = cross.until(hi << 32)
             key = np.concatenate([(al.column("src").to_numpy().astype(np.int64) << 32)
-                                  + al.column("dst").to_numpy(), ckey[c0:c1]])
+                                  + al.column("dst").to_numpy(), cr.column("key").to_numpy()])
             turn = np.concatenate([al.column("turn").to_numpy(zero_copy_only=False),
-                                   cturn[c0:c1]])
+                                   cr.column("turn").to_numpy(zero_copy_only=False)])
             key, first = np.unique(key, return_index=True)
             turn = turn[first]
             src, dst = key >> 32, key & 0xFFFFFFFF
@@ -366,6 +411,8 @@ def write_nodes_edges(tmp: Path, scratch: _Scratch, blocks, bsd: np.ndarray, cro
                                          schema=_arrow(EDGE_SCHEMA)))
             n_edges += len(key)
             n_turn += int(turn.sum())
+        if bsds.rest() or cross.rest():
+            raise SchemaError("graph: BSDs or edges of nodes beyond the last block")
     finally:
         nodes_w.close()
         edges_w.close()
@@ -386,26 +433,28 @@ def graph_stage(version, cfg: Config) -> Path:
     info = {"config_digest": cfg.digest("graph", "descriptors"), "crs": mm["crs"],
             "turn_threshold_deg": g.turn_threshold_deg, "turn_rule": g.turn_rule,
             "attribution": OSM_ATTRIBUTION}
-    with version.write_stage("graph", info) as tmp:
+    with version.write_stage("graph", info) as tmp, heap.bounded_heap():
         scratch = _Scratch(tmp)
+        sorter = None
         try:
             loc_w = parquet_meta.writer(layout.graph_file(tmp, "locations"),
                                         _arrow(LOCATION_SCHEMA), "graph/locations", source=meta)
             try:
-                ends, blocks, n_loc, n_node = _road_blocks(map_dir, cfg, LocalProjection(mm["crs"]),
-                                                           loc_w, scratch)
+                blocks, n_loc, n_node = _road_blocks(map_dir, cfg, LocalProjection(mm["crs"]),
+                                                     loc_w, scratch)
             finally:
                 loc_w.close()
             prog.update()
-            cross = _cross_edges(ends, cfg)
-            del ends
+            sorter = spillsort.Sorter(scratch.dir)
+            _cross_edges(sorter, scratch, cfg)
             prog.update()
-            bsd = _descriptors(map_dir, scratch, n_node, cfg)
+            hist = _descriptors(map_dir, sorter, scratch, cfg)
             prog.update()
-            n_edges, n_turn = write_nodes_edges(tmp, scratch, blocks, bsd, cross, meta)
+            n_edges, n_turn = write_nodes_edges(tmp, sorter, scratch, blocks, meta)
         finally:
+            if sorter is not None:
+                sorter.close()
             scratch.remove()
-        hist = np.bincount(bsd, minlength=16)
         counts = {"locations": n_loc, "nodes": n_node, "edges": n_edges, "turn_edges": n_turn}
         bsd_hist = {BSD_PATTERNS[i]: int(hist[i]) for i in range(16)}
         with open(layout.graph_file(tmp, layout.GRAPH_META), "w") as f:
