@@ -210,8 +210,8 @@ def map_meta(folder: str | Path) -> dict:
 def iter_map_table(folder: str | Path, table: str, columns: list[str],
                    batch_size: int = 65536):
     """The ``columns`` of one map table (``roads``, ``junctions``, ``buildings``) as polars
-    frames of up to ``batch_size`` rows in file order, cast to the table's schema; page
-    checksums verified (``integrity.read_checks``)."""
+    frames of up to ``batch_size`` rows in file order (never across a row group), cast to
+    the table's schema; page checksums verified (``integrity.read_checks``)."""
     from bsdpipe.store import integrity
 
     path = Path(folder) / f"{table}.parquet"
@@ -223,5 +223,8 @@ def iter_map_table(folder: str | Path, table: str, columns: list[str],
     missing = [c for c in columns if c not in pf.schema_arrow.names]
     if missing:
         raise SchemaError(f"{path}: missing column(s) {missing}; rebuild the map stage.")
-    for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
-        yield pl.from_arrow(batch.select(columns)).cast({c: schema[c] for c in columns})
+    # a row group at a time: ``iter_batches`` keeps memory that grows with the rows read
+    for i in range(pf.num_row_groups):
+        group = pf.read_row_group(i, columns=columns, use_threads=False).select(columns)
+        for lo in range(0, group.num_rows, batch_size):
+            yield pl.from_arrow(group.slice(lo, batch_size)).cast({c: schema[c] for c in columns})

@@ -39,7 +39,7 @@ class Sorter:
                                           "temp_directory": str(temp_dir)})
 
     def sorted(self, path: Path, sql: str, key: str,
-               batch: int | None = None) -> Iterator[pa.RecordBatch]:
+               batch: int | None = None) -> Iterator[pa.Table]:
         """The spill at ``path`` in the order of ``sql/graph/<sql>`` (written sorted next to
         it, the spill removed), in batches of :data:`SORT_BATCH` rows or of ``batch`` if
         fewer; a batch out of order by column ``key`` is a SchemaError."""
@@ -54,24 +54,29 @@ class Sorter:
         self.con.close()
 
 
-def _in_order(path: Path, key: str, rows: int) -> Iterator[pa.RecordBatch]:
+def _in_order(path: Path, key: str, rows: int) -> Iterator[pa.Table]:
     last = None
-    for batch in pq.ParquetFile(path).iter_batches(batch_size=rows):
-        k = batch.column(key).to_numpy()
+    pf = pq.ParquetFile(path)
+    # a row group (about ``rows`` rows, as written) at a time: ``iter_batches`` keeps memory
+    # that grows with the rows read
+    for i in range(pf.num_row_groups):
+        group = pf.read_row_group(i, use_threads=False)
+        k = group.column(key).to_numpy()
         if len(k) and ((last is not None and k[0] < last) or (np.diff(k) < 0).any()):
             raise SchemaError(f"{path}: rows not sorted by {key}")
         last = k[-1] if len(k) else last
-        yield batch
+        for lo in range(0, group.num_rows, rows):
+            yield group.slice(lo, rows)
 
 
 class KeyCursor:
     """The rows of a stream sorted by column ``key``, taken in ascending key ranges."""
 
-    def __init__(self, batches: Iterator[pa.RecordBatch], schema: pa.Schema, key: str = "key"):
+    def __init__(self, batches: Iterator[pa.Table], schema: pa.Schema, key: str = "key"):
         self._batches = iter(batches)
         self._schema = schema
         self._key = key
-        self._head: pa.RecordBatch | None = None
+        self._head: pa.Table | None = None
 
     def until(self, bound: int) -> pa.Table:
         """The next rows, those with key < ``bound``."""
@@ -89,7 +94,7 @@ class KeyCursor:
                 break
             parts.append(self._head)
             self._head = None
-        return pa.Table.from_batches(parts) if parts else self._schema.empty_table()
+        return pa.concat_tables(parts) if parts else self._schema.empty_table()
 
     def rest(self) -> int:
         """How many rows are left (read to the end)."""
@@ -98,14 +103,14 @@ class KeyCursor:
         return n + sum(b.num_rows for b in self._batches)
 
 
-def whole_keys(batches: Iterator[pa.RecordBatch], key: str = "key") -> Iterator[pa.Table]:
+def whole_keys(batches: Iterator[pa.Table], key: str = "key") -> Iterator[pa.Table]:
     """Consecutive runs of a stream sorted by ``key``, about a batch each, every key's rows
     in one run."""
     pending = None
     for batch in batches:
         if not batch.num_rows:
             continue
-        t = pa.Table.from_batches([batch])
+        t = batch
         if pending is not None:
             t = pa.concat_tables([pending, t])
         k = t.column(key).to_numpy()
@@ -117,11 +122,11 @@ def whole_keys(batches: Iterator[pa.RecordBatch], key: str = "key") -> Iterator[
         yield pending
 
 
-def groups(batches: Iterator[pa.RecordBatch], key: str = "tile") -> Iterator[tuple[int, pa.Table]]:
+def groups(batches: Iterator[pa.Table], key: str = "tile") -> Iterator[tuple[int, pa.Table]]:
     """(key, rows) of a stream sorted by ``key``, one key at a time."""
     pending = None
     for batch in batches:
-        t = pa.Table.from_batches([batch])
+        t = batch
         if pending is not None:
             t = pa.concat_tables([pending, t])
         keys = t.column(key).to_numpy()
