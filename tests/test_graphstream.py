@@ -84,3 +84,40 @@ def test_stage_on_a_hand_made_map_and_errors(tmp_path, monkeypatch):
         graph_stage(v, cfg)
     assert load_graph(v.stage_path("graph")).edges.equals(ref.edges)  # the old stage stays
     assert [p.name for p in v.path.iterdir() if p.name.startswith(".tmp-")] == []
+
+
+def test_sorted_spills_by_key_range_and_whole_keys(tmp_path, monkeypatch):
+    """A spill sorted by DuckDB and read back in small batches: whole keys per run, key
+    ranges per cursor call, every row once; rows out of order are one SchemaError."""
+    import numpy as np
+
+    from bsdpipe.core.errors import SchemaError
+
+    monkeypatch.setattr(spillsort, "SORT_BATCH", 7)
+    key = np.random.default_rng(1).integers(0, 40, 500)
+    schema = pa.schema([("key", pa.int64()), ("v", pa.int64())])
+    spill = tmp_path / "s.parquet"
+
+    def write():
+        pq.write_table(pa.table({"key": key, "v": np.arange(500)}, schema=schema), spill)
+
+    sorter = spillsort.Sorter(tmp_path)
+    try:
+        write()
+        runs = list(spillsort.whole_keys(sorter.sorted(spill, "by_key.sql", "key")))
+        assert len(runs) > 5 and not spill.exists()
+        ends = [r.column("key").to_numpy() for r in runs]
+        assert all(a[-1] < b[0] for a, b in zip(ends, ends[1:]))  # no key split
+        assert sorted(np.concatenate([r.column("v").to_numpy() for r in runs])) == list(range(500))
+        write()
+        cur = spillsort.KeyCursor(sorter.sorted(spill, "by_key.sql", "key"), schema)
+        got = [cur.until(b).column("key").to_numpy() for b in (0, 3, 3, 17, 40)]
+        assert [len(g) for g in got] == [0, (key < 3).sum(), 0, ((key >= 3) & (key < 17)).sum(),
+                                         (key >= 17).sum()]
+        assert all((np.diff(g) >= 0).all() for g in got) and cur.rest() == 0
+        out = tmp_path / "s-sorted.parquet"
+        pq.write_table(pa.table({"key": [3, 1], "v": [0, 1]}, schema=schema), out)
+        with pytest.raises(SchemaError, match="not sorted by key"):
+            list(spillsort.KeyCursor(spillsort.read_sorted(out, "key", 7), schema).until(9))
+    finally:
+        sorter.close()

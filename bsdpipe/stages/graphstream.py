@@ -1,6 +1,8 @@
 """The graph stage in bounded memory (what ``graph.graph_stage`` runs): the three tables of
 ``graph.build_graph`` + ``descriptors.compute_bsd`` + ``graph.write_graph``, row for row and value for
-value, with a peak set by a block of roads and a descriptor tile, not by the extract's area.
+value, with a peak set by a block of roads, a descriptor tile, a batch of each sorted spill and
+DuckDB's sort buffer, not by the extract's area: nothing is kept per node, edge, segment or
+junction between the passes but in scratch files (``graph/_work/``).
 
 Pass 1, the roads :data:`ROAD_BLOCK` segments at a time in file order: each block's
     locations (``graph.place_locations``, the running length along the vertices carried
@@ -8,26 +10,26 @@ Pass 1, the roads :data:`ROAD_BLOCK` segments at a time in file order: each bloc
     along-road edges. Locations go straight to ``locations.parquet`` (a row group per
     block); nodes and along-road edges to scratch files; each node's position, grid heading
     and road layer to a spill keyed by its descriptor tile (a fixed grid of
-    ``descriptors.TILE_M`` squares). Kept: one record per segment end (vertex, layer, the
-    nodes that arrive and leave there, their location and headings).
-Pass 2, the edges across vertices: the segment ends joined on (vertex, layer) as in
-    ``build_graph`` (never through the same end, never back onto the same location).
+    ``descriptors.TILE_M`` squares); each segment end (vertex and layer, the nodes that
+    arrive and leave there, their location and headings) to a spill keyed by (vertex, layer).
+Pass 2, the edges across vertices: the segment ends sorted by (vertex, layer) out of core
+    (``spillsort``) and paired a run of whole vertices at a time as in ``build_graph`` (never
+    through the same end, never back onto the same location), to a spill.
 Pass 3, descriptors: the buildings spilled under every tile their box grown by
-    ``radius_m`` + 1 m meets; both spills sorted by (tile, id) out of core (DuckDB with a
-    memory limit, ``sql/graph/by_tile.sql``) and read back together a tile at a time. Each
-    tile's BSDs come from ``descriptors.tile_bsd`` with its nodes, the buildings near them
-    in input order and the junctions in range, so they equal the untiled ones bit for bit
-    (the argument of ``compute_bsd``). Kept: the junctions (position, layers) and one byte
-    per node (its BSD).
-Pass 4: ``nodes.parquet`` and ``edges.parquet`` a block at a time (a block's along-road
-    edges with the edges across vertices that leave its nodes, sorted by (src, dst),
-    duplicates dropped).
+    ``radius_m`` + 1 m meets, the junctions under every tile whose grown square may hold
+    them; the three spills sorted by (tile, id) and read back together a tile at a time.
+    Each tile's BSDs come from ``descriptors.tile_bsd`` with its nodes, the buildings near
+    them in input order and the junctions in its grown square in input order (those the
+    whole city's STRtree gives), so they equal the untiled ones bit for bit (the argument
+    of ``compute_bsd``); they go to a spill keyed by node.
+Pass 4: ``nodes.parquet`` and ``edges.parquet`` a block at a time, with the BSDs and the
+    edges across vertices read back sorted by node and by (src, dst) (a block's along-road
+    edges with the edges across vertices that leave its nodes, sorted, duplicates dropped).
 
-What grows with the area is therefore the segment ends (37 B each), the edges across
-vertices (9 B each), the junctions and the BSD byte per node: peak RSS 495 MB at Vancouver,
-614 MB at 16x and 679 MB at 25x its area (7.7 MB per Vancouver-sized area), against 446 /
-997 MB at 1x / 9x for the whole tables and per-node arrays of the in-memory path
-(docs/RESULTS.md).
+Peak RSS (docs/RESULTS.md): 472 MB at Vancouver, 525 MB at 9x its area, within 560 MB to 49x
+(DuckDB's use grows to its limit by ~9x), against 495 / 588 / 679 MB at 1x / 9x / 25x when
+the segment ends, the edges across vertices, the junctions and a BSD byte per node were kept
+in memory.
 """
 
 from __future__ import annotations

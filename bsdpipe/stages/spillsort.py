@@ -48,13 +48,15 @@ class Sorter:
         (self.con.sql(load_sql(f"graph/{sql}"), params={"path": str(path)})
          .write_parquet(str(out), row_group_size=rows))
         path.unlink()
-        return _in_order(out, key, rows)
+        return read_sorted(out, key, rows)
 
     def close(self) -> None:
         self.con.close()
 
 
-def _in_order(path: Path, key: str, rows: int) -> Iterator[pa.Table]:
+def read_sorted(path: Path, key: str, rows: int) -> Iterator[pa.Table]:
+    """A Parquet file sorted by column ``key``, in tables of up to ``rows`` rows; rows out of
+    order by ``key`` are a SchemaError."""
     last = None
     pf = pq.ParquetFile(path)
     # a row group (about ``rows`` rows, as written) at a time: ``iter_batches`` keeps memory
