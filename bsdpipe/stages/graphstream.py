@@ -46,7 +46,6 @@ import pyarrow.parquet as pq
 import shapely
 from shapely import STRtree
 
-from bsdpipe.core import heap
 from bsdpipe.core.config import Config
 from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError
@@ -435,7 +434,7 @@ def graph_stage(version, cfg: Config) -> Path:
     info = {"config_digest": cfg.digest("graph", "descriptors"), "crs": mm["crs"],
             "turn_threshold_deg": g.turn_threshold_deg, "turn_rule": g.turn_rule,
             "attribution": OSM_ATTRIBUTION}
-    with version.write_stage("graph", info) as tmp, heap.bounded_heap():
+    with version.write_stage("graph", info) as tmp:
         scratch = _Scratch(tmp)
         sorter = None
         try:
