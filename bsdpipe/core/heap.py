@@ -55,3 +55,13 @@ def bounded_heap() -> Iterator[None]:
         yield
     finally:
         pa.set_memory_pool(before)
+
+
+def release_unused() -> None:
+    """Arrow's default pool hands the memory it keeps after frees back to the system (a
+    purge of mimalloc's / jemalloc's caches; Parquet reads and writes allocate from that
+    pool whatever :func:`bounded_heap` sets). For a stage that works a block at a time, called
+    between blocks, so that what one block freed does not stay resident beside the next."""
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()

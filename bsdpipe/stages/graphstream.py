@@ -46,6 +46,7 @@ import pyarrow.parquet as pq
 import shapely
 from shapely import STRtree
 
+from bsdpipe.core import heap
 from bsdpipe.core.config import Config
 from bsdpipe.core.credit import OSM_ATTRIBUTION
 from bsdpipe.core.errors import InputError, SchemaError
@@ -207,6 +208,7 @@ def _road_blocks(map_dir: Path, cfg: Config, proj: LocalProjection, loc_w, scrat
             "hd": np.where(depart >= 0, node_h[np.maximum(depart, 0)], np.nan)[at]},
             schema=_ENDS))
         blocks.append((node0, node0 + n_node, len(src)))
+        heap.release_unused()
         loc0, node0, seg0 = loc0 + n_loc, node0 + n_node, seg0 + n_seg
     if seg0 == 0:
         raise InputError("map has no road segments; nothing to build a graph on.")
@@ -257,6 +259,7 @@ def _cross_edges(sorter: spillsort.Sorter, scratch: _Scratch, cfg: Config) -> No
     out = scratch.open("cross", _CROSS)
     for run in spillsort.whole_keys(sorter.sorted(scratch.path("ends"), "by_key.sql", "key")):
         _pairs(run, cfg, out)
+        heap.release_unused()
     scratch.close()
 
 
@@ -357,6 +360,7 @@ def _descriptors(map_dir: Path, sorter: spillsort.Sorter, scratch: _Scratch,
         out.write_table(pa.table({"key": nd.column("id").to_numpy().astype(np.int64),
                                   "bsd": bsd}, schema=_BSD))
         hist += np.bincount(bsd, minlength=16)
+        heap.release_unused()
     scratch.close()
     return hist
 
@@ -372,28 +376,30 @@ def write_nodes_edges(tmp: Path, sorter: spillsort.Sorter, scratch: _Scratch, bl
                                   "graph/nodes", source=meta)
     edges_w = parquet_meta.writer(layout.graph_file(tmp, "edges"), _arrow(EDGE_SCHEMA),
                                   "graph/edges", source=meta)
+    node_schema = _arrow(NODE_SCHEMA)
+    if node_schema.names != [*_NODE0.names, "bsd"]:
+        raise SchemaError(f"graph: node columns {node_schema.names} are not the scratch's + bsd")
     nodes_r = pq.ParquetFile(scratch.path("nodes"))
     along_r = pq.ParquetFile(scratch.path("along"))
     n_edges = n_turn = 0
     last = rg = -1
     try:
         for i, (lo, hi, n_along) in enumerate(blocks):
-            nd = pl.from_arrow(nodes_r.read_row_group(i))
-            h = nd["heading_deg"]
-            if h.is_nan().any() or bool(((h < 0) | (h >= 360)).any()):
+            nd = nodes_r.read_row_group(i, use_threads=False)
+            h = nd.column("heading_deg").to_numpy()
+            if np.isnan(h).any() or bool(((h < 0) | (h >= 360)).any()):
                 raise SchemaError(f"graph: nodes {lo}..{hi - 1}: heading(s) outside [0, 360)")
             bt = bsds.until(hi)
             if not np.array_equal(bt.column("key").to_numpy(), np.arange(lo, hi)):
                 raise SchemaError(f"graph: BSDs of nodes {lo}..{hi - 1} do not match")
-            nodes_w.write_table(nd.with_columns(pl.Series("bsd", bt.column("bsd").to_numpy(),
-                                                          dtype=pl.UInt8))
-                                .select(list(NODE_SCHEMA)).to_arrow())
+            nodes_w.write_table(pa.table([*(nd.column(c) for c in _NODE0.names),
+                                          bt.column("bsd")], schema=node_schema))
             if n_along:  # a block without along-road edges wrote no row group
                 rg += 1
-                al = along_r.read_row_group(rg)
+                al = along_r.read_row_group(rg, use_threads=False)
             else:
                 al = pa.table({"src": [], "dst": [], "turn": []}, schema=_ALONG)
-            if al.num_rows != n_along or nd.height != hi - lo:
+            if al.num_rows != n_along or nd.num_rows != hi - lo:
                 raise SchemaError(f"graph: scratch of nodes {lo}..{hi - 1} does not match")
             cr = cross.until(hi << 32)
             key = np.concatenate([(al.column("src").to_numpy().astype(np.int64) << 32)
@@ -412,6 +418,7 @@ def write_nodes_edges(tmp: Path, sorter: spillsort.Sorter, scratch: _Scratch, bl
                                          schema=_arrow(EDGE_SCHEMA)))
             n_edges += len(key)
             n_turn += int(turn.sum())
+            heap.release_unused()
         if bsds.rest() or cross.rest():
             raise SchemaError("graph: BSDs or edges of nodes beyond the last block")
     finally:
