@@ -26,10 +26,9 @@ Pass 4: ``nodes.parquet`` and ``edges.parquet`` a block at a time, with the BSDs
     edges across vertices read back sorted by node and by (src, dst) (a block's along-road
     edges with the edges across vertices that leave its nodes, sorted, duplicates dropped).
 
-Peak RSS (docs/RESULTS.md): 472 MB at Vancouver, 525 MB at 9x its area, within 560 MB to 49x
-(DuckDB's use grows to its limit by ~9x), against 495 / 588 / 679 MB at 1x / 9x / 25x when
-the segment ends, the edges across vertices, the junctions and a BSD byte per node were kept
-in memory.
+The peak RSS this leaves is flat in the extract's area from Vancouver to 49x its area
+(docs/RESULTS.md, "The graph stage flat in the area"); the spills need scratch disk in the
+stage's temp folder instead.
 """
 
 from __future__ import annotations
