@@ -65,3 +65,24 @@ def release_unused() -> None:
     import pyarrow as pa
 
     pa.default_memory_pool().release_unused()
+
+
+def small_page_array(shape: tuple[int, ...], dtype):
+    """A zeroed array in its own anonymous mapping of ordinary (4 KiB) pages.
+
+    numpy asks the kernel for transparent huge pages on every large allocation
+    (``madvise(MADV_HUGEPAGE)``); where the kernel's THP ``defrag`` setting is ``madvise`` (a
+    common default), the first touch of such a buffer then waits on direct memory compaction
+    whenever the page cache has fragmented memory: 5.5 s of system time for a 2.1 GB buffer
+    on this machine in one trial, 0.8 s in another, against 1.0 s with ordinary pages every
+    time. The route passes' multi-GB buffers (filled once, reused for every pass) come from
+    here. The mapping is unmapped when the array is freed."""
+    import mmap
+
+    import numpy as np
+
+    dt = np.dtype(dtype)
+    n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if n == 0:
+        return np.zeros(shape, dt)
+    return np.frombuffer(mmap.mmap(-1, n), dtype=dt).reshape(shape)

@@ -48,6 +48,7 @@ import pyarrow as pa
 
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, WarehouseError
+from bsdpipe.core.heap import small_page_array
 from bsdpipe.core.progress import Progress
 from bsdpipe.stages.routedfs import (
     FINE,
@@ -238,7 +239,7 @@ def build_routes(version: Version, cfg: Config, graph: Any = None, workers: int 
     stats = np.ones(nch, np.uint64)
     results: list[tuple[int, int, int, int, int]] = []
     max_rows = max((sum(u[4] for u in units) for units in passes), default=0)
-    buf = np.empty((max(max_rows, 1), ROW_WORDS), np.uint64)  # one buffer for every pass
+    buf = small_page_array((max(max_rows, 1), ROW_WORDS), np.uint64)  # one buffer for every pass
     dummy = np.zeros((1, 1), np.int64)
 
     def one(task: tuple[int, int, int, int]) -> tuple[int, int, int, int, int]:

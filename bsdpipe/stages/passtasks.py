@@ -42,6 +42,7 @@ import pyarrow as pa
 
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, WarehouseError, raise_all
+from bsdpipe.core.heap import small_page_array
 from bsdpipe.stages.passes import (
     CHUNKS_PER_WORKER,
     Unit,
@@ -203,7 +204,7 @@ def _buffer(rows: int, reserve: int = 0) -> np.ndarray:
     buf = getattr(_LOCAL, "buf", None)
     if buf is None or buf.shape[0] < need:
         _LOCAL.buf = None
-        _LOCAL.buf = buf = np.empty((max(need, reserve), ROW_WORDS), np.uint64)
+        _LOCAL.buf = buf = small_page_array((max(need, reserve), ROW_WORDS), np.uint64)
     return buf[:need]
 
 
