@@ -262,6 +262,18 @@ def _cross_edges(sorter: spillsort.Sorter, scratch: _Scratch, cfg: Config) -> No
     scratch.close()
 
 
+def _tiles_under(x0, x1, y0, y1, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each box (x0..x1, y0..y1) once for every tile of side ``t`` it meets: (the box's row,
+    the tile's key) per pair, boxes in order."""
+    cx0, cx1 = _cells(x0, t), _cells(x1, t)
+    cy0, cy1 = _cells(y0, t), _cells(y1, t)
+    ny = cy1 - cy0 + 1
+    n = (cx1 - cx0 + 1) * ny
+    rep = np.repeat(np.arange(len(n)), n)
+    within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    return rep, tile_key(cx0[rep] + within // ny[rep], cy0[rep] + within % ny[rep])
+
+
 def _spill_buildings(map_dir: Path, scratch: _Scratch, halo: float) -> int:
     """Every building under each tile its box grown by ``halo`` meets (checked as
     ``WkbBuildings`` checks them); returns the count."""
@@ -271,15 +283,10 @@ def _spill_buildings(map_dir: Path, scratch: _Scratch, halo: float) -> int:
     for batch in mapdata.iter_map_table(map_dir, "buildings", ["geometry"], BUILDING_BATCH):
         wkb = batch["geometry"].to_numpy()
         bd = shapely.bounds(descriptors.checked_buildings(shapely.from_wkb(wkb), offset=off))
-        cx0, cx1 = _cells(bd[:, 0] - halo, t), _cells(bd[:, 2] + halo, t)
-        cy0, cy1 = _cells(bd[:, 1] - halo, t), _cells(bd[:, 3] + halo, t)
-        ny = cy1 - cy0 + 1
-        n = (cx1 - cx0 + 1) * ny
-        rep = np.repeat(np.arange(len(wkb)), n)
-        within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        rep, tile = _tiles_under(bd[:, 0] - halo, bd[:, 2] + halo, bd[:, 1] - halo,
+                                 bd[:, 3] + halo, t)
         w.write_table(pa.table({
-            "tile": tile_key(cx0[rep] + within // ny[rep], cy0[rep] + within % ny[rep]),
-            "id": rep + off, "wkb": pa.array(wkb[rep], pa.binary())}, schema=_BLD))
+            "tile": tile, "id": rep + off, "wkb": pa.array(wkb[rep], pa.binary())}, schema=_BLD))
         off += len(wkb)
     scratch.close()
     return off
@@ -294,15 +301,10 @@ def _spill_junctions(map_dir: Path, scratch: _Scratch, halo: float) -> None:
     for junc in mapdata.iter_map_table(map_dir, "junctions", ["x_m", "y_m", "layers"],
                                        BUILDING_BATCH):
         x, y = junc["x_m"].to_numpy(), junc["y_m"].to_numpy()
-        cx0, cx1 = _cells(x - halo - 1.0, t), _cells(x + halo + 1.0, t)
-        cy0, cy1 = _cells(y - halo - 1.0, t), _cells(y + halo + 1.0, t)
-        ny = cy1 - cy0 + 1
-        n = (cx1 - cx0 + 1) * ny
-        rep = np.repeat(np.arange(len(x)), n)
-        within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        rep, tile = _tiles_under(x - halo - 1.0, x + halo + 1.0, y - halo - 1.0,
+                                 y + halo + 1.0, t)
         w.write_table(pa.table({
-            "tile": tile_key(cx0[rep] + within // ny[rep], cy0[rep] + within % ny[rep]),
-            "id": rep + off, "x": x[rep], "y": y[rep],
+            "tile": tile, "id": rep + off, "x": x[rep], "y": y[rep],
             "layers": junc["layers"].to_arrow().cast(pa.list_(pa.int8())).take(pa.array(rep))},
             schema=_JUNC))
         off += len(x)
