@@ -38,8 +38,8 @@ def rows_with_ties(n, w, distinct, seed):
     return words, start, path, rng
 
 
-def merged(words, start, path, q, k, block, kernel=None):
-    oh, orr, cnt = F.scan(F.columns(words), start, path, q, k, block, kernel)
+def merged(words, start, path, q, k, block, threads=1):
+    oh, orr, cnt = F.scan(F.columns(words), start, path, q, k, block, threads)
     m = np.arange(k)[None, :] < cnt[:, None]
     return X.merge_topk(start, path, oh[m], orr[m], k)
 
@@ -55,8 +55,8 @@ def test_scan_equals_brute_force(w, n):
         for k in (1, 4, 25, n + 3):
             want = brute(words, start, path, q, 0, n, k)
             for block in (1, 5, F.TILE, 1 << 16):
-                for kernel in (F.scan_blocks, F.scan_blocks_serial):
-                    got = merged(words, start, path, q, k, block, kernel)
+                for threads in (1, 2):
+                    got = merged(words, start, path, q, k, block, threads)
                     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
@@ -115,7 +115,7 @@ def test_run_topk_ranges_and_batch():
     oh = np.empty((nb, len(qs), k), np.int64)
     orr = np.empty((nb, len(qs), k), np.int64)
     cnt = np.zeros((nb, len(qs)), np.int64)
-    F.scan_blocks_batch(*F.columns(words), start, path, qs, k, 700, oh, orr, cnt)
+    F.scan_blocks_batch(*F.columns(words), start, path, qs, k, 700, 0, nb, oh, orr, cnt)
     for i, q in enumerate(qs):
         m = np.arange(k)[None, :] < cnt[:, i, None]
         h, r = X.merge_topk(start, path, oh[:, i][m], orr[:, i][m], k)
@@ -172,30 +172,29 @@ def test_pattern_table_finds_every_run():
         assert X.lookup_run(table, tp) == (0, 0)
 
 
-def test_threaded_and_serial_builds_are_cached_apart(tmp_path, monkeypatch):
-    """A serial build compiled (and cached) first does not become the threaded build: each
-    build of ``fastscan.builds`` has its own cache entries (a shared one would hand the
-    threaded dispatcher the serial machine code)."""
-    import numba
+def test_over_ranges_cuts_the_range_over_threads_at_once():
+    """The ranges cover [0, n) exactly once, run on distinct threads at the same time (each
+    waits for the other), and an error in any range reaches the caller."""
+    import threading
 
-    if numba.config.NUMBA_NUM_THREADS < 2:
-        pytest.skip("one CPU: numba has no second thread")
-    (tmp_path / "twinloop.py").write_text(
-        "import numba\nfrom numba import prange\n\n\n"
-        "def thread_ids(out):\n"
-        "    for i in prange(out.shape[0]):\n"
-        "        out[i] = numba.get_thread_id()\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    import twinloop
+    seen, barrier = [], threading.Barrier(3, timeout=10)
 
-    threaded, serial = F.builds(twinloop.thread_ids)
-    out = np.full(256, -1, np.int64)
-    serial(out)  # compiled first, and written to the on-disk cache
-    assert (out == 0).all()
-    numba.set_num_threads(2)
-    try:
-        threaded(out)
-    finally:
-        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    assert set(np.unique(out)) == {0, 1}
-    assert len(list((tmp_path / "__pycache__").glob("twinloop.thread_ids_*.nbi"))) == 2
+    def fn(lo, hi):
+        seen.append((lo, hi, threading.get_ident()))
+        barrier.wait()  # returns only when all three ranges run at once
+
+    F.over_ranges(fn, 10, 3)
+    assert sorted(r[:2] for r in seen) == [(0, 3), (3, 6), (6, 10)]
+    assert len({r[2] for r in seen}) == 3
+    seen.clear()
+    F.over_ranges(lambda lo, hi: seen.append((lo, hi)), 2, 8)  # never more threads than items
+    assert sorted(seen) == [(0, 1), (1, 2)]
+    F.over_ranges(lambda lo, hi: seen.append((lo, hi)), 0, 2)
+    assert sorted(seen) == [(0, 1), (1, 2)]
+
+    def fails(lo, hi):
+        if lo:
+            raise ValueError("second range")
+
+    with pytest.raises(ValueError, match="second range"):
+        F.over_ranges(fails, 4, 2)

@@ -15,42 +15,65 @@ a column a length does not use is empty (w = 1..3 words). Each scan walks its ro
    into the sorted top-k by the total order (hamming, start, path), so a tie with the k-th
    best is decided by (start, path), never by row order.
 
-The unfiltered scan splits the rows into one block per thread (``prange``); each block keeps
-one running top-k over all its rows (a threshold learned once per block, not once per small
-block). The per-block lists are merged by the caller (``index.merge_topk``). Results equal the
+The unfiltered scan splits the rows into one block per thread (:func:`over_ranges`: Python
+threads over the ``nogil`` kernel); each block keeps one running top-k over all its rows (a
+threshold learned once per block, not once per small block). The per-block lists are merged by the caller (``index.merge_topk``). Results equal the
 reference exactly: every row whose distance is <= the final k-th best of its block is offered
 to the insertion (the threshold only falls, and a row above it can never enter).
 """
 
 from __future__ import annotations
 
-import types
+import itertools
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distance pass)
 
+_pool_lock = threading.Lock()
+_pool: ThreadPoolExecutor | None = None
 
-def builds(fn):
-    """The threaded (``parallel=True``) and the serial numba build of one loop function,
-    cached apart.
 
-    numba's on-disk cache files a kernel under its module, qualified name and first line and
-    keys each entry by signature, machine and bytecode, not by the build's flags: two builds
-    of one function would load whichever of them was compiled first on the machine (the
-    threaded build running serial code, or the serial one launching threads). Each build is
-    therefore made from its own copy of the function, named ``<name>_threaded`` and
-    ``<name>_serial``."""
-    def copy(suffix):
-        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + suffix,
-                                  fn.__defaults__, fn.__closure__)
-        twin.__qualname__ = fn.__qualname__ + suffix
-        twin.__module__, twin.__doc__ = fn.__module__, fn.__doc__
-        return twin
+def over_ranges(fn, n: int, threads: int, grain: int = 0) -> None:
+    """Run ``fn(lo, hi)`` over [0, n) on up to ``threads`` threads at once: the calling thread
+    and a shared pool's.
 
-    return (njit(cache=True, nogil=True, parallel=True)(copy("_threaded")),
-            njit(cache=True, nogil=True)(copy("_serial")))
+    ``grain`` 0 cuts [0, n) into one contiguous range per thread (a scan keeping one running
+    top-k per thread); otherwise each thread takes the next ``grain`` items until none are left,
+    so a thread slowed by uneven work or by another process on its core takes fewer. The
+    kernels are compiled ``nogil``, so the ranges run in parallel; one serial build of each
+    loop serves every thread count (a ``parallel=True`` build costs seconds more to compile,
+    and its thread launch the same ~0.1 ms per call). Exceptions propagate."""
+    threads = max(1, min(int(threads), -(-n // grain) if grain else n))
+    if threads == 1:
+        if n:
+            fn(0, n)
+        return
+    global _pool
+    with _pool_lock:
+        if _pool is None or _pool._max_workers < threads - 1:
+            _pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="bsdpipe-scan")
+        pool = _pool
+    if grain:
+        pieces = itertools.count()  # next() is atomic under the GIL
+
+        def work(_):
+            while (lo := next(pieces) * grain) < n:
+                fn(lo, min(n, lo + grain))
+    else:
+        cuts = [n * i // threads for i in range(threads + 1)]
+
+        def work(i):
+            fn(cuts[i], cuts[i + 1])
+    futures = [pool.submit(work, i) for i in range(1, threads)]
+    try:
+        work(0)
+    finally:
+        for f in futures:
+            f.result()
 
 
 @njit(inline="always")
@@ -194,21 +217,24 @@ def scan_range(d0, d1, d2, start, path, lo, hi, q, k, bh, br, buf):
     return cnt
 
 
-def _scan_py(d0, d1, d2, start, path, q, k, block, out_h, out_r, counts):
+@njit(cache=True, nogil=True)
+def scan_blocks(d0, d1, d2, start, path, q, k, block, b0, b1, out_h, out_r, counts):
+    """Blocks b0..b1 of ``block`` rows each: block b's top-k into out_*[b]."""
     n = start.shape[0]
-    for b in prange(out_h.shape[0]):
-        buf = np.empty(TILE, np.uint8)
+    buf = np.empty(TILE, np.uint8)
+    for b in range(b0, b1):
         lo = b * block
         hi = min(n, lo + block)
         counts[b] = scan_range(d0, d1, d2, start, path, lo, hi, q, k, out_h[b], out_r[b], buf)
 
 
-def _scan_batch_py(d0, d1, d2, start, path, qs, k, block, out_h, out_r, counts):
-    """out_* (nblocks, Q, k): each row block's top-k for every query (queries inner, so a
+@njit(cache=True, nogil=True)
+def scan_blocks_batch(d0, d1, d2, start, path, qs, k, block, b0, b1, out_h, out_r, counts):
+    """out_* (nblocks, Q, k): blocks b0..b1's top-k for every query (queries inner, so a
     block's rows are read from cache by all but the first query)."""
     n = start.shape[0]
-    for b in prange(out_h.shape[0]):
-        buf = np.empty(TILE, np.uint8)
+    buf = np.empty(TILE, np.uint8)
+    for b in range(b0, b1):
         lo = b * block
         hi = min(n, lo + block)
         for i in range(qs.shape[0]):
@@ -216,25 +242,19 @@ def _scan_batch_py(d0, d1, d2, start, path, qs, k, block, out_h, out_r, counts):
                                        out_r[b, i], buf)
 
 
-#: threaded builds (for scans large enough to pay for the threads: see ``index._par``) and
-#: serial builds of the same loops (small scans; a process that never scans a large index
-#: never compiles the threaded builds, several seconds each)
-scan_blocks, scan_blocks_serial = builds(_scan_py)
-scan_blocks_batch, scan_blocks_batch_serial = builds(_scan_batch_py)
-
-
 def scan(cols: tuple[np.ndarray, np.ndarray, np.ndarray], start: np.ndarray, path: np.ndarray,
-         q: np.ndarray, k: int, block: int, kernel=None
+         q: np.ndarray, k: int, block: int, threads: int = 1
          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-block top-k of one query over the columns ``cols`` = (d0, d1, d2):
-    (hamming (B, k), rows (B, k), counts (B,))."""
+    """Per-block top-k of one query over the columns ``cols`` = (d0, d1, d2), the blocks
+    shared out over ``threads``: (hamming (B, k), rows (B, k), counts (B,))."""
     rows = start.shape[0]
     nblocks = max(1, -(-rows // block))
     oh = np.empty((nblocks, k), np.int64)
     orr = np.empty((nblocks, k), np.int64)
     cnt = np.zeros(nblocks, np.int64)
     if rows:
-        (kernel or scan_blocks)(*cols, start, path, q, k, block, oh, orr, cnt)
+        over_ranges(lambda b0, b1: scan_blocks(*cols, start, path, q, k, block, b0, b1, oh, orr,
+                                               cnt), nblocks, threads)
     return oh, orr, cnt
 
 

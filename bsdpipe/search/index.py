@@ -10,9 +10,9 @@ offsets of their runs. A query is one call of a numba kernel:
 - turn-filtered: ``bucket = splitmix64(tp) % n_buckets`` (as the writer), a binary search for
   ``tp`` among that bucket's patterns, then the tiled top-k of ``search.fastscan`` over the
   run (one serial kernel call, any run length);
-- no turn filter: the rows are split into one block per thread (``prange``; one block on one
-  thread), each keeping its own top-k (``fastscan.scan_blocks``); the block results are
-  merged. Threads start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one
+- no turn filter: the rows are split into one block per thread (``fastscan.over_ranges``:
+  Python threads over the ``nogil`` kernel; one block on one thread), each keeping its own
+  top-k (``fastscan.scan_blocks``); the block results are merged. Threads start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one
   thread). The distance pass reads only the descriptor columns; ``start``/``path`` are read
   for rows that tie or beat the k-th best.
 - batches: turn-filtered queries run in parallel over chunks of queries; unfiltered ones in
@@ -120,7 +120,7 @@ def pattern_table(keys: np.ndarray, run_lo: np.ndarray) -> np.ndarray:
 SORT_MIN_RUN = TILE
 
 
-#: row visits (rows x queries) from which a call runs on numba's threads
+#: row visits (rows x queries) from which a call runs on ``numba.get_num_threads()`` threads
 PARALLEL_MIN_ROWS = 1 << 22
 _PAR_TURNS_MIN_QUERIES = 1 << 14
 
@@ -249,10 +249,11 @@ class LengthIndex:
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
-            from bsdpipe.search.fastscan import scan_blocks, scan_blocks_serial
+            from bsdpipe.search.fastscan import over_ranges, scan_blocks
 
-            (scan_blocks if par else scan_blocks_serial)(
-                self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh, orr, cnt)
+            over_ranges(lambda b0, b1: scan_blocks(
+                self.d0, self.d1, self.d2, self.start, self.path, q, k, block, b0, b1, oh, orr,
+                cnt), nblocks, _numba().get_num_threads() if par else 1)
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -270,7 +271,8 @@ class LengthIndex:
             oh = np.empty((nq, k), np.int64)
             orr = np.zeros((nq, k), np.int64)
             cnt = np.zeros(nq, np.int64)
-            from bsdpipe.search.indexkernels import batch_turns_par, batch_turns_serial
+            from bsdpipe.search.fastscan import over_ranges
+            from bsdpipe.search.indexkernels import TURNS_CHUNK, batch_turns
 
             par = _numba().get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
             tps = np.ascontiguousarray(tps, _U64)
@@ -279,8 +281,9 @@ class LengthIndex:
             # ~15% of the batch)
             order = (np.argsort(tps, kind="stable") if self.query_run_rows >= SORT_MIN_RUN
                      else np.arange(nq, dtype=np.int64))
-            (batch_turns_par if par else batch_turns_serial)(
-                self.d0, self.d1, self.d2, self.table, qs, tps, order, k, oh, orr, cnt)
+            over_ranges(lambda c0, c1: batch_turns(
+                self.d0, self.d1, self.d2, self.table, qs, tps, order, k, c0, c1, oh, orr, cnt),
+                -(-nq // TURNS_CHUNK), _numba().get_num_threads() if par else 1, grain=1)
             valid = np.arange(k)[None, :] < cnt[:, None]
             start[valid] = self.start[orr[valid]]
             path[valid] = self.path[orr[valid]]
@@ -290,11 +293,11 @@ class LengthIndex:
         oh = np.empty((nblocks, nq, k), np.int64)
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
-        from bsdpipe.search.fastscan import scan_blocks_batch, scan_blocks_batch_serial
+        from bsdpipe.search.fastscan import over_ranges, scan_blocks_batch
 
-        par = _par(self.rows * nq)
-        (scan_blocks_batch if par else scan_blocks_batch_serial)(
-            self.d0, self.d1, self.d2, self.start, self.path, qs, k, SCAN_BLOCK, oh, orr, cnt)
+        over_ranges(lambda b0, b1: scan_blocks_batch(
+            self.d0, self.d1, self.d2, self.start, self.path, qs, k, SCAN_BLOCK, b0, b1, oh, orr,
+            cnt), nblocks, _numba().get_num_threads() if _par(self.rows * nq) else 1, grain=1)
         counts = np.zeros(nq, np.int32)
         for i in range(nq):
             m = np.arange(k)[None, :] < cnt[:, i, None]

@@ -1,13 +1,13 @@
 """Compiled kernels of the route index (``search.index``): the pattern table's lookup, one
-turn-filtered query, and the batch of turn-filtered queries (threaded and serial builds of one
-loop). Imported by the index on first compiled use only (numba's import alone costs ~0.5 s)."""
+turn-filtered query, and the batch of turn-filtered queries (``nogil``: the index shares a
+batch's chunks out over threads). Imported by the index on first compiled use only (numba's import alone costs ~0.5 s)."""
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
-from bsdpipe.search.fastscan import builds, scan_run, scan_run_group
+from bsdpipe.search.fastscan import scan_run, scan_run_group
 from bsdpipe.search.tiles import GROUP, TILE
 from bsdpipe.stages.routedfs import mix64  # splitmix64's finaliser, as the bucket writer
 
@@ -62,35 +62,28 @@ def query_turns(d0, d1, d2, table, start, path, q, tp, k):
     return s, p, h
 
 
-#: turn-filtered queries per work item of the threaded batch (one distance buffer each)
+#: turn-filtered queries per work item of a threaded batch (one distance buffer each)
 TURNS_CHUNK = 256
 
 
-def batch_turns_py(d0, d1, d2, table, qs, tps, order, k, out_h, out_r, counts):
-    """Queries in ``order`` (sorted by turn pattern), results in the queries' own rows; the
-    queries of one pattern (up to ``GROUP`` at a time) scan its run together, tile by tile
-    (``fastscan.scan_run_group``), so a tile is read once for all of them."""
+@njit(cache=True, nogil=True)
+def batch_turns(d0, d1, d2, table, qs, tps, order, k, c0, c1, out_h, out_r, counts):
+    """Chunks c0..c1 of ``TURNS_CHUNK`` queries in ``order`` (sorted by turn pattern), results
+    in the queries' own rows; the queries of one pattern (up to ``GROUP`` at a time) scan its
+    run together, tile by tile (``fastscan.scan_run_group``), so a tile is read once for all
+    of them."""
     nq = qs.shape[0]
-    for c in prange((nq + TURNS_CHUNK - 1) // TURNS_CHUNK):
-        buf = np.empty(TILE, np.uint8)
-        gcnt = np.zeros(GROUP, np.int64)
-        gthr = np.zeros(GROUP, np.int64)
-        j = c * TURNS_CHUNK
-        end = min(nq, (c + 1) * TURNS_CHUNK)
-        while j < end:
-            tp = tps[order[j]]
-            g1 = j + 1
-            while g1 < end and g1 - j < GROUP and tps[order[g1]] == tp:
-                g1 += 1
-            lo, hi = lookup_run(table, tp)
-            scan_run_group(d0, d1, d2, lo, hi, qs, order, j, g1, k, out_h, out_r, counts, buf,
-                           gcnt, gthr)
-            j = g1
-
-
-# The batch kernels run numba's threaded (parallel=True) builds when the work is at least
-# PARALLEL_MIN_ROWS row visits, else serial builds of the same loops: launching threads costs
-# ~0.1 ms on an idle machine and milliseconds when the cores are shared, and a threaded build
-# takes seconds to compile. The scan loops themselves live in ``search.fastscan`` (tiles of
-# branch-free vectorised distances, then the top-k insertion).
-batch_turns_par, batch_turns_serial = builds(batch_turns_py)
+    buf = np.empty(TILE, np.uint8)
+    gcnt = np.zeros(GROUP, np.int64)
+    gthr = np.zeros(GROUP, np.int64)
+    j = c0 * TURNS_CHUNK
+    end = min(nq, c1 * TURNS_CHUNK)
+    while j < end:
+        tp = tps[order[j]]
+        g1 = j + 1
+        while g1 < end and g1 - j < GROUP and tps[order[g1]] == tp:
+            g1 += 1
+        lo, hi = lookup_run(table, tp)
+        scan_run_group(d0, d1, d2, lo, hi, qs, order, j, g1, k, out_h, out_r, counts, buf,
+                       gcnt, gthr)
+        j = g1
