@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The tests marked `slow` (local and external Dask clusters, whole-city and incremental
-# builds, the Wall Street real-CNN area, Vancouver when $BSDPIPE_VANCOUVER_WAREHOUSE is set):
+# builds, the Wall Street real-CNN area, Vancouver when $BSDPIPE_VANCOUVER_WAREHOUSE is set,
+# the `bsdpipe bench search` and `bench graph` commands end to end):
 # out of CI, which runs `python -m pytest -q tests` (pyproject's addopts deselect them).
 # Usage: bash bench/slow_tests.sh [pytest args...]
 set -euo pipefail

@@ -187,6 +187,7 @@ def test_warehouse_env_default(tmp_path, capsys, monkeypatch):
     assert os.path.isdir(tmp_path / "envwh" / "t" / "v0001")
 
 
+@pytest.mark.slow
 def test_bench_graph_smoke(capsys):
     """One repetition on the small NYC extract (not a timing assertion: the fields exist and
     the child process really ran the stages)."""

@@ -17,6 +17,9 @@ from bsdpipe.localise.beyond.fastfilter import Capture
 from bsdpipe.localise.beyond.hmm import FilterConfig
 from bsdpipe.localise.beyond.observation import BitConfusion, ObservationModel
 
+# one worker compiles the fast filter kernels both modules use (conftest: groups under xdist)
+pytestmark = pytest.mark.xdist_group("kernels-filter")
+
 CONF = ObservationModel(BitConfusion(0.15, 0.25), BitConfusion(0.1, 0.2))
 
 

@@ -21,6 +21,9 @@ from bsdpipe.localise.beyond.hmm import FilterConfig, Observation
 from bsdpipe.localise.beyond.observation import BitConfusion, ObservationModel
 from bsdpipe.store.graph_io import load_graph_arrays
 
+# one worker compiles the fast filter kernels both modules use (conftest: groups under xdist)
+pytestmark = pytest.mark.xdist_group("kernels-filter")
+
 MK = cal.MarkovErrors(junction=((0.15, 0.5), (0.25, 0.6)), gap=((0.1, 0.45), (0.2, 0.5)))
 CONF = ObservationModel(BitConfusion(0.15, 0.25), BitConfusion(0.1, 0.2))
 

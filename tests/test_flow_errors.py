@@ -24,14 +24,12 @@ def _wh_of(version):
     return str(version.path.parent.parent)
 
 
+# whole script processes (exit status, one line on stderr, no traceback) for two flows; the
+# other flows' checks run in process below, through the same main()
 @pytest.mark.parametrize("script,args,expect", [
     ("build_city.py", ["--city", "../x"], "not a plain slug"),
     ("evaluate.py", ["--city", "london-small", "--test-routes", "/nonexistent/r.parquet"],
      "--test-routes /nonexistent/r.parquet: no such file"),
-    ("ingest_panoramas.py", ["--city", "london-small", "--folder", "/nonexistent/panos"],
-     "--folder /nonexistent/panos: no such folder"),
-    ("train_classifiers.py", ["--train", "london-small", "--test", "nowhere"],
-     "city 'nowhere' has no warehouse"),
 ])
 def test_flow_script_bad_input_one_line(london_small, tmp_path, script, args, expect):
     wh = _wh_of(london_small)
@@ -79,6 +77,8 @@ def test_other_flows_check_before_the_flow(london_small, tmp_path, capsys):
         ("evaluate", ["--city", "london-small", "--estimates", "nope"], "estimates 'nope'"),
         ("evaluate", ["--city", "paris"], "city 'paris' has no warehouse"),
         ("ingest_panoramas", ["--city", "london-small"], "exactly one of --folder"),
+        ("ingest_panoramas", ["--city", "london-small", "--folder", "/nonexistent/panos"],
+         "--folder /nonexistent/panos: no such folder"),
         ("ingest_panoramas", ["--city", "london-small", "--render", "nope"],
          "unknown render preset 'nope'"),
         ("ingest_panoramas", ["--city", "london-small", "--render", "default", "--n", "0"],
@@ -86,6 +86,8 @@ def test_other_flows_check_before_the_flow(london_small, tmp_path, capsys):
         ("train_classifiers", ["--train", "london-small", "--test", "london-small",
                                "--epochs", "0"], "epochs must be >= 1"),
         ("train_classifiers", ["--train", ",", "--test", "london-small"], "--train"),
+        ("train_classifiers", ["--train", "london-small", "--test", "nowhere"],
+         "city 'nowhere' has no warehouse"),
     ]
     for module, argv, text in cases:
         rc, err = _main(module, [*argv, "--warehouse", wh], capsys)

@@ -465,6 +465,7 @@ def test_cli_search(fixture_wh, capsys):
     assert "BSD token 2 is '012'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_search_runs(fixture_wh, capsys):
     """The benchmark command runs end to end and its engines agree (no timing asserted)."""
     root = str(fixture_wh.path.parents[1])
