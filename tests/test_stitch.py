@@ -79,26 +79,27 @@ def test_stitched_graph_counts_and_routes(tile, tmp_path):
     assert np.array_equal(d["tp"], t.column("tp").to_numpy()[:500])
 
 
-def test_stitch_cli_builds_once_and_refuses_bad_input(london_small, tmp_path):
+def test_stitch_cli_builds_once_and_refuses_bad_input(london_small, tmp_path, capsys):
     import json
     import shutil
-    import subprocess
-    import sys
+
+    from bsdpipe.cli import main
 
     wh = tmp_path / "wh"
     shutil.copytree(london_small.path.parent, wh / "london-small", symlinks=True)
-    cmd = [sys.executable, "-m", "bsdpipe", "stitch", "--warehouse", str(wh), "--city", "st",
-           "--sources", "london-small", "--tiles", "2", "--json"]
-    r = subprocess.run([*cmd, "--partition-hash"], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    first = json.loads(r.stdout)
+    cmd = ["stitch", "--warehouse", str(wh), "--city", "st", "--sources", "london-small",
+           "--tiles", "2", "--json"]
+    capsys.readouterr()
+    assert main([*cmd, "--partition-hash"]) == 0
+    first = json.loads(capsys.readouterr().out)
     assert first["skipped"] is False and first["version"] == "v0001"
     assert first["routes"] > 2 * R.routes_info(london_small)["total"]
     assert len(first["partition_hash"]) == 64
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    again = json.loads(r.stdout)
+    assert main(cmd) == 0
+    again = json.loads(capsys.readouterr().out)
     assert again["skipped"] is True and again["version"] == "v0001"  # same inputs: nothing new
     for bad, msg in ((["--tiles", "0"], "--tiles must be an integer >= 1"),
                      (["--sources", "nowhere"], "city 'nowhere' has no warehouse")):
-        r = subprocess.run([*cmd[:-1], *bad], capture_output=True, text=True, timeout=600)
-        assert r.returncode == 2 and msg in r.stderr and r.stderr.count("error:") == 1
+        assert main([*cmd[:-1], *bad]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.count("error:") == 1, err
