@@ -198,3 +198,20 @@ def test_over_ranges_cuts_the_range_over_threads_at_once():
 
     with pytest.raises(ValueError, match="second range"):
         F.over_ranges(fails, 4, 2)
+
+
+def test_over_ranges_works_in_a_forked_child():
+    """A child forked after the pool started gets its own threads (the parent's are gone)."""
+    import multiprocessing as mp
+
+    F.over_ranges(lambda lo, hi: None, 4, 2)  # the pool exists in this process
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        got = pool.apply_async(_ranges_in_child, (6, 2)).get(timeout=60)
+    assert got == [(0, 3), (3, 6)]
+
+
+def _ranges_in_child(n, threads):
+    seen = []
+    F.over_ranges(lambda lo, hi: seen.append((lo, hi)), n, threads)
+    return sorted(seen)

@@ -25,6 +25,7 @@ to the insertion (the threshold only falls, and a row above it can never enter).
 from __future__ import annotations
 
 import itertools
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -35,6 +36,15 @@ from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distan
 
 _pool_lock = threading.Lock()
 _pool: ThreadPoolExecutor | None = None
+
+
+def _forget_pool() -> None:
+    """In a forked child the parent's pool threads do not exist: start a new pool there."""
+    global _pool, _pool_lock
+    _pool, _pool_lock = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 
 
 def over_ranges(fn, n: int, threads: int, grain: int = 0) -> None:
