@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bsdpipe.core import threads as T
 from bsdpipe.search import fastscan as F
 from bsdpipe.search import index as X
 from bsdpipe.search.numpy_engine import scan_words
@@ -183,13 +184,13 @@ def test_over_ranges_cuts_the_range_over_threads_at_once():
         seen.append((lo, hi, threading.get_ident()))
         barrier.wait()  # returns only when all three ranges run at once
 
-    F.over_ranges(fn, 10, 3)
+    T.over_ranges(fn, 10, 3)
     assert sorted(r[:2] for r in seen) == [(0, 3), (3, 6), (6, 10)]
     assert len({r[2] for r in seen}) == 3
     seen.clear()
-    F.over_ranges(lambda lo, hi: seen.append((lo, hi)), 2, 8)  # never more threads than items
+    T.over_ranges(lambda lo, hi: seen.append((lo, hi)), 2, 8)  # never more threads than items
     assert sorted(seen) == [(0, 1), (1, 2)]
-    F.over_ranges(lambda lo, hi: seen.append((lo, hi)), 0, 2)
+    T.over_ranges(lambda lo, hi: seen.append((lo, hi)), 0, 2)
     assert sorted(seen) == [(0, 1), (1, 2)]
 
     def fails(lo, hi):
@@ -197,14 +198,14 @@ def test_over_ranges_cuts_the_range_over_threads_at_once():
             raise ValueError("second range")
 
     with pytest.raises(ValueError, match="second range"):
-        F.over_ranges(fails, 4, 2)
+        T.over_ranges(fails, 4, 2)
 
 
 def test_over_ranges_works_in_a_forked_child():
     """A child forked after the pool started gets its own threads (the parent's are gone)."""
     import multiprocessing as mp
 
-    F.over_ranges(lambda lo, hi: None, 4, 2)  # the pool exists in this process
+    T.over_ranges(lambda lo, hi: None, 4, 2)  # the pool exists in this process
     ctx = mp.get_context("fork")
     with ctx.Pool(1) as pool:
         got = pool.apply_async(_ranges_in_child, (6, 2)).get(timeout=60)
@@ -213,5 +214,5 @@ def test_over_ranges_works_in_a_forked_child():
 
 def _ranges_in_child(n, threads):
     seen = []
-    F.over_ranges(lambda lo, hi: seen.append((lo, hi)), n, threads)
+    T.over_ranges(lambda lo, hi: seen.append((lo, hi)), n, threads)
     return sorted(seen)

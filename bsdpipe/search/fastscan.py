@@ -15,75 +15,21 @@ a column a length does not use is empty (w = 1..3 words). Each scan walks its ro
    into the sorted top-k by the total order (hamming, start, path), so a tie with the k-th
    best is decided by (start, path), never by row order.
 
-The unfiltered scan splits the rows into one block per thread (:func:`over_ranges`: Python
-threads over the ``nogil`` kernel); each block keeps one running top-k over all its rows (a
-threshold learned once per block, not once per small block). The per-block lists are merged by the caller (``index.merge_topk``). Results equal the
-reference exactly: every row whose distance is <= the final k-th best of its block is offered
-to the insertion (the threshold only falls, and a row above it can never enter).
+The unfiltered scan splits the rows into one block per thread (``core.threads.over_ranges``:
+Python threads over the ``nogil`` kernel); each block keeps one running top-k over all its
+rows (a threshold learned once per block, not once per small block). The per-block lists are
+merged by the caller (``index.merge_topk``). Results equal the reference exactly: every row
+whose distance is <= the final k-th best of its block is offered to the insertion (the
+threshold only falls, and a row above it can never enter).
 """
 
 from __future__ import annotations
 
-import itertools
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 from numba import njit
 
+from bsdpipe.core.threads import over_ranges
 from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distance pass)
-
-_pool_lock = threading.Lock()
-_pool: ThreadPoolExecutor | None = None
-
-
-def _forget_pool() -> None:
-    """In a forked child the parent's pool threads do not exist: start a new pool there."""
-    global _pool, _pool_lock
-    _pool, _pool_lock = None, threading.Lock()
-
-
-os.register_at_fork(after_in_child=_forget_pool)
-
-
-def over_ranges(fn, n: int, threads: int, grain: int = 0) -> None:
-    """Run ``fn(lo, hi)`` over [0, n) on up to ``threads`` threads at once: the calling thread
-    and a shared pool's.
-
-    ``grain`` 0 cuts [0, n) into one contiguous range per thread (a scan keeping one running
-    top-k per thread); otherwise each thread takes the next ``grain`` items until none are left,
-    so a thread slowed by uneven work or by another process on its core takes fewer. The
-    kernels are compiled ``nogil``, so the ranges run in parallel; one serial build of each
-    loop serves every thread count (a ``parallel=True`` build costs seconds more to compile,
-    and its thread launch the same ~0.1 ms per call). Exceptions propagate."""
-    threads = max(1, min(int(threads), -(-n // grain) if grain else n))
-    if threads == 1:
-        if n:
-            fn(0, n)
-        return
-    global _pool
-    with _pool_lock:
-        if _pool is None or _pool._max_workers < threads - 1:
-            _pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="bsdpipe-scan")
-        pool = _pool
-    if grain:
-        pieces = itertools.count()  # next() is atomic under the GIL
-
-        def work(_):
-            while (lo := next(pieces) * grain) < n:
-                fn(lo, min(n, lo + grain))
-    else:
-        cuts = [n * i // threads for i in range(threads + 1)]
-
-        def work(i):
-            fn(cuts[i], cuts[i + 1])
-    futures = [pool.submit(work, i) for i in range(1, threads)]
-    try:
-        work(0)
-    finally:
-        for f in futures:
-            f.result()
 
 
 @njit(inline="always")

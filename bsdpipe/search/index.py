@@ -10,7 +10,7 @@ offsets of their runs. A query is one call of a numba kernel:
 - turn-filtered: ``bucket = splitmix64(tp) % n_buckets`` (as the writer), a binary search for
   ``tp`` among that bucket's patterns, then the tiled top-k of ``search.fastscan`` over the
   run (one serial kernel call, any run length);
-- no turn filter: the rows are split into one block per thread (``fastscan.over_ranges``:
+- no turn filter: the rows are split into one block per thread (``core.threads.over_ranges``:
   Python threads over the ``nogil`` kernel; one block on one thread), each keeping its own
   top-k (``fastscan.scan_blocks``); the block results are merged. Threads start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one
   thread). The distance pass reads only the descriptor columns; ``start``/``path`` are read
@@ -40,6 +40,7 @@ import numpy as np
 
 from bsdpipe.core.arrowcols import column_numpy
 from bsdpipe.core.errors import SchemaError, WarehouseError
+from bsdpipe.core.threads import over_ranges
 from bsdpipe.search.tiles import TILE
 from bsdpipe.store import integrity
 
@@ -249,7 +250,7 @@ class LengthIndex:
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
         if self.rows:
-            from bsdpipe.search.fastscan import over_ranges, scan_blocks
+            from bsdpipe.search.fastscan import scan_blocks
 
             over_ranges(lambda b0, b1: scan_blocks(
                 self.d0, self.d1, self.d2, self.start, self.path, q, k, block, b0, b1, oh, orr,
@@ -271,7 +272,6 @@ class LengthIndex:
             oh = np.empty((nq, k), np.int64)
             orr = np.zeros((nq, k), np.int64)
             cnt = np.zeros(nq, np.int64)
-            from bsdpipe.search.fastscan import over_ranges
             from bsdpipe.search.indexkernels import TURNS_CHUNK, batch_turns
 
             par = _numba().get_num_threads() > 1 and nq >= _PAR_TURNS_MIN_QUERIES
@@ -293,7 +293,7 @@ class LengthIndex:
         oh = np.empty((nblocks, nq, k), np.int64)
         orr = np.empty((nblocks, nq, k), np.int64)
         cnt = np.zeros((nblocks, nq), np.int64)
-        from bsdpipe.search.fastscan import over_ranges, scan_blocks_batch
+        from bsdpipe.search.fastscan import scan_blocks_batch
 
         over_ranges(lambda b0, b1: scan_blocks_batch(
             self.d0, self.d1, self.d2, self.start, self.path, qs, k, SCAN_BLOCK, b0, b1, oh, orr,

@@ -20,8 +20,9 @@ lists (identical for an exact index).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
+from bsdpipe.core.threads import over_ranges
 from bsdpipe.search.fastscan import topk_insert
 from bsdpipe.search.index import LengthIndex, hamming_row, merge_topk
 
@@ -104,11 +105,12 @@ class FaissHash:
 
 
 # -- BK-trees per turn pattern ---------------------------------------------------------------
-@njit(cache=True, parallel=True, nogil=True)
-def _bk_build(words, run_lo, first, sibling, edge):
-    """Insert each run's rows (in order) into the run's tree, rooted at its first row."""
+@njit(cache=True, nogil=True)
+def _bk_build(words, run_lo, first, sibling, edge, g0, g1):
+    """Insert the rows of runs g0..g1 (in order) into each run's tree, rooted at its first
+    row."""
     w = words.shape[1]
-    for g in prange(run_lo.shape[0] - 1):
+    for g in range(g0, g1):
         root = run_lo[g]
         for r in range(run_lo[g] + 1, run_lo[g + 1]):
             cur = root
@@ -168,7 +170,11 @@ class BKTreeForest:
         self.edge = np.zeros(n, np.int16)
         self.words = ix.words  # (rows, w): the tree walks rows one at a time
         if n:
-            _bk_build(self.words, ix.run_lo, self.first, self.sibling, self.edge)
+            import numba
+
+            over_ranges(lambda g0, g1: _bk_build(self.words, ix.run_lo, self.first,
+                                                 self.sibling, self.edge, g0, g1),
+                        len(ix.run_lo) - 1, numba.get_num_threads(), grain=64)
         self._stack = np.empty(max(n, 1), it)
         self.visited = 0
 

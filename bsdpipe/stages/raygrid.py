@@ -9,7 +9,12 @@ the lower-left corner of the two boxes' overlap. Pairs come out ordered by ray."
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
+
+from bsdpipe.core.threads import over_ranges
+
+#: rays a thread takes at a time (their work differs with the buildings near them)
+RAY_GRAIN = 4096
 
 
 @njit(cache=True)
@@ -38,10 +43,11 @@ def _build(lo, hi, x0, y0, inv, nx, ny):
     return start, items
 
 
-@njit(cache=True, parallel=True)
-def _query(o, dd, lo, hi, start, items, x0, y0, inv, nx, ny, count_only, offs, ri, ei):
-    n = o.shape[0]
-    for i in prange(n):
+@njit(cache=True, nogil=True)
+def _query(o, dd, lo, hi, start, items, x0, y0, inv, nx, ny, count_only, offs, ri, ei, i0, i1):
+    """Rays i0..i1: with ``count_only`` their pair counts into offs[i + 1], else their pairs
+    into (ri, ei) from offs[i]."""
+    for i in range(i0, i1):
         ax, ay = o[i, 0], o[i, 1]
         bx, by = ax + dd[i, 0], ay + dd[i, 1]
         rx0, rx1 = min(ax, bx), max(ax, bx)
@@ -102,9 +108,20 @@ class EdgeGrid:
             return none, none
         args = (self.lo, self.hi, self.start, self.items, self.x0, self.y0, self.inv,
                 self.nx, self.ny)
-        _query(o, dd, *args, True, offs, none, none)
+        threads = _threads()
+        over_ranges(lambda i0, i1: _query(o, dd, *args, True, offs, none, none, i0, i1), n,
+                    threads, RAY_GRAIN)
         np.cumsum(offs, out=offs)
         ri = np.empty(offs[-1], np.int64)
         ei = np.empty(offs[-1], np.int64)
-        _query(o, dd, *args, False, offs, ri, ei)
+        over_ranges(lambda i0, i1: _query(o, dd, *args, False, offs, ri, ei, i0, i1), n,
+                    threads, RAY_GRAIN)
         return ri, ei
+
+
+def _threads() -> int:
+    """numba's thread count of the calling thread (``NUMBA_NUM_THREADS``, or what
+    ``numba.set_num_threads`` set), the threads a ray query runs on."""
+    import numba
+
+    return numba.get_num_threads()
