@@ -104,10 +104,12 @@ def summarise(c: Candidates, index: GraphArrays, query: np.ndarray | None,
         hj = np.bitwise_count(x & JUNCTION_BITS).sum(2).astype(np.int64)
         hg = np.bitwise_count(x & GAP_BITS).sum(2).astype(np.int64)
         dj, dg = hj[:, 1] - hj[:, 0], hg[:, 1] - hg[:, 0]
+        # q = 1 makes a bit type's log-odds infinite: types at +inf and -inf (certain bits
+        # that disagree) sum to nan, silently
         with np.errstate(invalid="ignore"):
             lj = np.where(dj == 0, 0.0, dj * qlogit(q_junction))
             lg = np.where(dg == 0, 0.0, dg * qlogit(q_gap))
-        log10_conf = lj + lg
+            log10_conf = lj + lg
     else:
         log10_conf = np.zeros(nq)
     has2 = found & (h2 >= 0)
