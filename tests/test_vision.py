@@ -6,6 +6,7 @@ real-map render (London, clipped)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -411,19 +412,37 @@ def test_reverse_bits_swaps_front_back_and_left_right():
 # end to end on a small clip of real London: render -> ingest -> train -> classify
 # ---------------------------------------------------------------------------------------
 
+_REAL_CITIES: dict[tuple[str, tuple[float, ...]], Path] = {}  # built once per process
+
+
 def _real_city(wh_root, name, bbox):
+    """A published city ``name`` (map and graph of the London clip ``bbox``) in the warehouse
+    at ``wh_root``: a copy of the city folder built once per process for each (name, bbox)
+    (a city's files name each other by relative paths only)."""
+    import atexit
+    import shutil
+    import tempfile
+
     from conftest import extract
 
     from bsdpipe.core.config import preset
     from bsdpipe.ingest.mapstream import ingest_stage
     from bsdpipe.stages.graph import graph_stage
 
-    cfg = preset("paper")
-    city = Warehouse(wh_root).city(name)
-    v = city.build_dir(name)
-    ingest_stage(v, extract("london"), cfg, bbox)
-    graph_stage(v, cfg)
-    return city.publish(v)
+    key = (name, tuple(bbox))
+    if key not in _REAL_CITIES:
+        scratch = tempfile.mkdtemp(prefix="bsdpipe-clip-")
+        atexit.register(shutil.rmtree, scratch, True)
+        first = Path(scratch) / "wh"
+        cfg = preset("paper")
+        city = Warehouse(first).city(name)
+        v = city.build_dir(name)
+        ingest_stage(v, extract("london"), cfg, bbox)
+        graph_stage(v, cfg)
+        city.publish(v)
+        _REAL_CITIES[key] = first / name
+    shutil.copytree(_REAL_CITIES[key], Path(wh_root) / name, symlinks=True)
+    return Warehouse(wh_root).current(name)
 
 
 def test_end_to_end_on_real_london_clip(tmp_path, capsys):
