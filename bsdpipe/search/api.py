@@ -8,10 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from bsdpipe.core.errors import InputError
+from bsdpipe.core.errors import BsdpipeError, InputError
 from bsdpipe.search.duckdb_engine import close_connection, duckdb_batch, duckdb_one
+from bsdpipe.search.index import INDEX_GENERATION, load_index
 from bsdpipe.search.index import clear_cache as clear_index
-from bsdpipe.search.index import load_index
 from bsdpipe.search.numpy_engine import ARRAYS_CACHE
 from bsdpipe.search.onerun import run_query
 from bsdpipe.search.query import (
@@ -25,8 +25,10 @@ from bsdpipe.search.stage import (
     CACHE_LOCK,
     RESOLVED,
     STAGE_CACHE,
+    RoutesStage,
     SearchResult,
     bucket_for,
+    kernel_result,
     result_frame,
     routes_stage,
 )
@@ -63,6 +65,27 @@ def _check_k(k: Any) -> int:
 
 #: largest k (a DuckDB LIMIT and numpy index must hold it; no city has this many routes)
 MAX_K = 2**31 - 1
+#: a k up to this is passed to the kernels as it is (their buffers hold k results)
+_SMALL_K = 1 << 12
+_U8, _BOOL = np.dtype(np.uint8), np.dtype(np.bool_)
+#: BSDs that fit the 192-bit descriptor
+_MAX_STEPS = 48
+
+
+def _length_index(stage: RoutesStage, n: int) -> Any:
+    """The index of length n of ``stage`` (``index.load_index``), kept in the stage's memo
+    while no ``index.clear_cache`` has run since it was loaded."""
+    memo = stage.memo.get(n)
+    if memo is None or memo[0] != INDEX_GENERATION[0]:
+        memo = stage.memo[n] = (INDEX_GENERATION[0], load_index(stage, n))
+    return memo[1]
+
+
+def _cap(k: int, ix: Any) -> int:
+    """k capped by the routes there are (the kernels hold k results: a huge k must not
+    allocate them)."""
+    return min(k, max(1, ix.rows))
+
 
 _interpreted = [0]
 
@@ -86,8 +109,27 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
 
     Returns a :class:`SearchResult` (numpy columns; its polars frame is built when asked
     for, see ``search.result``)."""
-    _check_engine(engine)
-    k = _check_k(k)
+    if engine != "numpy":
+        _check_engine(engine)
+    if type(k) is not int or not 1 <= k <= MAX_K:
+        k = _check_k(k)
+    fast = engine == "numpy" and not _interpreted[0]
+    if (fast and type(descriptor) is np.ndarray and type(turns) is np.ndarray
+            and descriptor.ndim == 1 and turns.ndim == 1 and descriptor.dtype == _U8
+            and turns.dtype == _BOOL and 1 < descriptor.shape[0] <= _MAX_STEPS
+            and turns.shape[0] == descriptor.shape[0] - 1):
+        # the common programmatic call (a uint8 array of BSDs, a bool array of turns): the
+        # kernel packs the query itself; a BSD above 15 falls through to the parser's error
+        n = descriptor.shape[0]
+        try:
+            stage = routes_stage(version)
+            if n <= stage.max_len:
+                ix = _length_index(stage, n)
+                got = ix.query_bsd(descriptor, turns, k if k <= _SMALL_K else _cap(k, ix))
+                if got is not None:
+                    return kernel_result(stage, n, *got)
+        except BsdpipeError:  # raised again below, after the query's own checks
+            pass
     quick = quick_query(descriptor, turns)
     if quick is not None:  # arrays / lists of ints: packed without the token parser
         n, q, tp = quick
@@ -98,7 +140,12 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
         q = pack_descriptors(bsd[None, :])[0]
         tp = None if t is None else int(pack_turns(t[None, :])[0])
     stage = routes_stage(version)
-    stage.check_length(n)
+    if not 1 <= n <= stage.max_len:
+        stage.check_length(n)
+    if fast and tp is not None:  # one compiled kernel over the length's cached index
+        ix = _length_index(stage, n)
+        return kernel_result(stage, n, *ix.query_packed(
+            q, np.uint64(tp), k if k <= _SMALL_K else _cap(k, ix)))
     compiled = True
     if engine == "duckdb":
         start, path, ham = duckdb_one(stage, n, q, tp, k)

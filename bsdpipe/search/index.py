@@ -32,7 +32,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +74,28 @@ def _query_turns() -> Any:
 
         _turns_kernel.append(query_turns)
     return _turns_kernel[0]
+
+
+def _turns_entry(ix: LengthIndex) -> Any:
+    """The compiled build of ``indexkernels.query_turns`` for this index's column types, a
+    query's words (3,) uint64 and ``tp`` uint64, its BSDs and turns as 1-D uint8 and bool
+    arrays of any strides, ``k`` int64; called without numba's type dispatch (which types
+    all eleven arguments on every call: ~0.4 us, measured on the 2-core test machine, of a
+    ~10 us query). ``Dispatcher.compile`` of the exact signature loads the build from numba's
+    cache as a call would. Only :meth:`LengthIndex.query_packed` and
+    :meth:`LengthIndex.query_bsd` call it, with arguments of those types."""
+    numba = _numba()
+    t = numba.types
+    sig = tuple(numba.typeof(a) for a in (ix.d0, ix.d1, ix.d2, ix.table, ix.start, ix.path)) \
+        + (t.Array(t.uint64, 1, "C"), t.uint64, t.Array(t.uint8, 1, "A"),
+           t.Array(t.boolean, 1, "A"), t.int64)
+    return _query_turns().compile(sig)
+
+
+#: the kernel's "no BSDs given" arguments (the query is its packed words)
+_NO_BSD = np.empty(0, np.uint8)
+_NO_TURNS = np.empty(0, np.bool_)
+_NO_WORDS = np.zeros(3, np.uint64)
 
 log = logging.getLogger(__name__)
 
@@ -154,6 +176,8 @@ class LengthIndex:
     run_lo: np.ndarray  # int64[len(keys) + 1]: rows of keys[j] are run_lo[j]:run_lo[j+1]
     n_buckets: int
     table: np.ndarray | None = None  # pattern_table(keys, run_lo), built when None
+    #: the turn-filtered kernel's compiled build for these columns (``_turns_entry``)
+    _entry: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.table is None:
@@ -212,10 +236,34 @@ class LengthIndex:
             return self.query_numpy(q, tp, k)
         qq = np.ascontiguousarray(q, dtype=_U64)
         if tp is not None:
-            return _query_turns()(self.d0, self.d1, self.d2, self.table, self.start, self.path,
-                                  qq, _U64(tp), k)
+            if qq.shape != (3,):  # (the compiled build reads q[0..2] unchecked)
+                qq = np.r_[qq.ravel(), np.zeros(3, _U64)][:3]
+            return self.query_packed(qq, _U64(tp), int(k))
         h, r = self.scan(qq, k)
         return self.start[r], self.path[r], h
+
+    def query_packed(self, q: np.ndarray, tp: np.uint64, k: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`query` of a turn-filtered query already in the kernel's types: ``q`` a
+        C-contiguous (3,) uint64 array, ``tp`` a ``np.uint64``, ``k`` an int >= 1 (what
+        ``search`` passes; nothing is converted or checked here)."""
+        call = self._entry
+        if call is None:
+            call = self._entry = _turns_entry(self)
+        return call(self.d0, self.d1, self.d2, self.table, self.start, self.path, q, tp,
+                    _NO_BSD, _NO_TURNS, k)[:3]
+
+    def query_bsd(self, bsd: np.ndarray, turns: np.ndarray, k: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`query_packed` of a query given as its BSDs (1-D uint8 array of n = this
+        index's length) and turn flags (1-D bool array of n - 1), packed by the kernel;
+        None when a BSD is above 15 (the caller's parser then says what is wrong)."""
+        call = self._entry
+        if call is None:
+            call = self._entry = _turns_entry(self)
+        s, p, h, ok = call(self.d0, self.d1, self.d2, self.table, self.start, self.path,
+                           _NO_WORDS, _U64(0), bsd, turns, k)
+        return (s, p, h) if ok else None
 
     def query_numpy(self, q: np.ndarray, tp: int | None, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -461,9 +509,15 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     return ix
 
 
+#: counts :func:`clear_cache` calls: an index kept elsewhere (``search`` keeps each in its
+#: ``RoutesStage.memo``) is used while the count it was loaded at is current
+INDEX_GENERATION = [0]
+
+
 def clear_cache() -> None:
     with _lock:
         _cache.clear()
+        INDEX_GENERATION[0] += 1
 
 
 def set_threads(n: int | None) -> int:

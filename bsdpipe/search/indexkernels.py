@@ -44,10 +44,32 @@ def lookup_run(table, tp):
 
 
 @njit(cache=True, nogil=True)
-def query_turns(d0, d1, d2, table, start, path, q, tp, k):
+def query_turns(d0, d1, d2, table, start, path, q, tp, bsd, turns, k):
     """One turn-filtered query: the pattern's run looked up, the tiled top-k over it, and the
-    result's (start uint32, path uint64, hamming int32) gathered here (in Python the buffers,
-    conversion and two gathers cost about a quarter of the query)."""
+    result's (start uint32, path uint64, hamming int32, ok) gathered here (in Python the
+    buffers, conversion and two gathers cost about a quarter of the query).
+
+    The query is ``q`` (3 uint64 words) and ``tp``, or, when ``bsd`` is not empty, packed
+    here from its BSDs (uint8, n <= 48) and ``turns`` (n - 1 flags) as ``routes.pack`` and
+    ``routes.turn_pattern`` pack them (the Python packing of one query costs about a third of
+    the query); a BSD above 15, or n above 48, answers nothing with ``ok`` False."""
+    n = bsd.shape[0]
+    if n:
+        if n > 48:
+            return (np.empty(0, np.uint32), np.empty(0, np.uint64), np.empty(0, np.int32),
+                    False)
+        w = np.zeros(3, np.uint64)
+        tp = np.uint64(0)
+        for i in range(n):
+            v = bsd[i]
+            if v > 15:
+                return (np.empty(0, np.uint32), np.empty(0, np.uint64),
+                        np.empty(0, np.int32), False)
+            w[i >> 4] |= np.uint64(v) << np.uint64(4 * (i & 15))
+        for i in range(n - 1):
+            if turns[i]:
+                tp |= np.uint64(1) << np.uint64(i)
+        q = w
     bh = np.empty(k, np.int64)
     br = np.empty(k, np.int64)
     lo, hi = lookup_run(table, tp)
@@ -59,7 +81,7 @@ def query_turns(d0, d1, d2, table, start, path, q, tp, k):
         s[i] = start[br[i]]
         p[i] = path[br[i]]
         h[i] = bh[i]
-    return s, p, h
+    return s, p, h, True
 
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)

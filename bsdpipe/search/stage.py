@@ -78,6 +78,9 @@ class RoutesStage:
     _graph: list[GraphArrays] = field(default_factory=list, compare=False, repr=False)
     #: the columns a few keys' decode reads (see :meth:`key_view`)
     _view: list[Any] = field(default_factory=list, compare=False, repr=False)
+    #: objects derived from this stage and kept with it (``search`` keeps each length's
+    #: index here, so that a call finds it by one dict read)
+    memo: dict[Any, Any] = field(default_factory=dict, compare=False, repr=False)
 
     def graph(self) -> GraphArrays:
         """The version's graph arrays (``graph_io.load_graph_arrays``), kept with the stage."""
@@ -140,7 +143,8 @@ STAGE_CACHE: dict[tuple[str, int], RoutesStage] = {}
 
 @dataclass(frozen=True)
 class _Resolved:
-    """A version argument's stage, valid while ``stat(manifest)`` gives ``sig``."""
+    """A version argument's stage, valid while ``stat(manifest)`` gives ``sig`` (mtime,
+    inode, device)."""
 
     sig: tuple[int, int, int]
     manifest: str
@@ -163,16 +167,21 @@ def _sig(path: str) -> tuple[int, int, int] | None:
         st = os.stat(path)
     except OSError:
         return None
-    return st.st_dev, st.st_ino, st.st_mtime_ns
+    return st.st_mtime_ns, st.st_ino, st.st_dev
 
 
 def routes_stage(version: Version | str | Path) -> RoutesStage:
     """Validate that ``version`` has a complete routes stage; raise WarehouseError if not.
     Cached per process while the manifest file is unchanged (one stat per call)."""
-    key = _arg_key(version)
+    key = str(version.path) if type(version) is Version else _arg_key(version)
     hit = RESOLVED.get(key)
-    if hit is not None and _sig(hit.manifest) == hit.sig:
-        return hit.stage
+    if hit is not None:
+        try:
+            st = os.stat(hit.manifest)
+        except OSError:
+            st = None
+        if st is not None and (st.st_mtime_ns, st.st_ino, st.st_dev) == hit.sig:
+            return hit.stage
     manifest = os.path.join(key, MANIFEST)
     sig = _sig(manifest)
     stage = _resolve(version)
@@ -255,6 +264,18 @@ def result_frame(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray
                              "(search reports each route's end location); rebuild the city.")
     return SearchResult(n, np.asarray(start, dtype=np.uint32), np.asarray(path, dtype=np.uint64),
                         np.asarray(hamming, dtype=np.int32), ga, compiled)
+
+
+def kernel_result(stage: RoutesStage, n: int, start: np.ndarray, path: np.ndarray,
+                  hamming: np.ndarray) -> SearchResult:
+    """:func:`result_frame` of a compiled kernel's answer, whose arrays are already uint32,
+    uint64 and int32 (not converted again: ~0.5 us a call)."""
+    g = stage._graph
+    ga = g[0] if g else stage.graph()
+    if ga.loc_lon is None:
+        raise WarehouseError(f"{stage.version.path}: graph stage has no locations.parquet "
+                             "(search reports each route's end location); rebuild the city.")
+    return SearchResult(n, start, path, hamming, ga, True)
 
 
 CACHE_LOCK = threading.RLock()
