@@ -103,6 +103,10 @@ def test_engines_agree_with_reference(fixture_wh, monkeypatch, chunk):
         got_db = _keys(run_search(fixture_wh, bsd.tolist(), turns, k=k, engine="duckdb"))
         assert got_np == ref, (bsd, turns)
         assert got_db == ref, (bsd, turns)
+        if turns is not None and chunk is None:  # arrays: packed by the kernel, any strides
+            assert _keys(run_search(fixture_wh, bsd, turns, k=k)) == ref, (bsd, turns)
+            wide = np.repeat(bsd, 2), np.repeat(turns, 2)  # views with a stride of 2
+            assert _keys(run_search(fixture_wh, wide[0][::2], wide[1][::2], k=k)) == ref
         nonempty += bool(ref)
         hs = [h for _, _, h in ref]
         ties += len(hs) != len(set(hs))
@@ -349,6 +353,18 @@ def test_bad_descriptor(fixture_wh, descriptor, match):
 def test_bad_turns(fixture_wh, turns, match):
     with pytest.raises(InputError, match=match):
         run_search(fixture_wh, "0000,0001,0010,0011", turns)
+
+
+def test_bad_descriptor_array(fixture_wh, tmp_path):
+    """A uint8 array with a BSD above 15 (packed by the kernel, which declines it) gets the
+    parser's error, before a missing warehouse's."""
+    bad = np.array([3, 16, 0], np.uint8), np.array([True, False])
+    with pytest.raises(InputError, match="BSD 2 is 16"):
+        run_search(fixture_wh, *bad)
+    with pytest.raises(InputError, match="BSD 2 is 16"):
+        run_search(tmp_path / "missing", *bad)
+    with pytest.raises(WarehouseError):
+        run_search(tmp_path / "missing", bad[0] % 16, bad[1])
 
 
 @pytest.mark.parametrize("engine", ["numpy", "duckdb"])

@@ -3,8 +3,8 @@
 The rows of one length are held as descriptor columns ``d0``, ``d1``, ``d2`` (one array per
 word, the layout of :func:`columns`): ``d0`` and ``d1`` uint64, ``d2`` uint32 when the length's
 descriptor ends within bit 160 (n <= 40: 20 bytes a row instead of 24) and uint64 otherwise;
-a column a length does not use is empty (w = 1..3 words). Each scan walks its rows in tiles of
-``TILE`` rows:
+a column a length does not use is empty (w = 1..3 words). Each scan walks its rows in tiles
+(``TILE`` rows over a turn pattern's run, ``SCAN_TILE`` in an unfiltered scan):
 
 1. a branch-free pass computes the tile's distances into a small uint8 buffer
    (``popcount(word ^ q)`` summed over the w words, one contiguous stream per column, so
@@ -29,7 +29,7 @@ import types
 import numpy as np
 from numba import njit, prange
 
-from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distance pass)
+from bsdpipe.search.tiles import GROUP, SCAN_TILE, TILE  # noqa: F401 (rows per pass)
 
 
 def builds(fn):
@@ -178,8 +178,8 @@ def scan_range(d0, d1, d2, start, path, lo, hi, q, k, bh, br, buf):
     q2 = q[2] if w > 2 else np.uint64(0)
     cnt = 0
     thr = np.int64(1 << 30)
-    for t0 in range(lo, hi, TILE):
-        m = min(TILE, hi - t0)
+    for t0 in range(lo, hi, SCAN_TILE):
+        m = min(SCAN_TILE, hi - t0)
         mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
         if mn > thr:
             continue
@@ -197,7 +197,7 @@ def scan_range(d0, d1, d2, start, path, lo, hi, q, k, bh, br, buf):
 def _scan_py(d0, d1, d2, start, path, q, k, block, out_h, out_r, counts):
     n = start.shape[0]
     for b in prange(out_h.shape[0]):
-        buf = np.empty(TILE, np.uint8)
+        buf = np.empty(SCAN_TILE, np.uint8)
         lo = b * block
         hi = min(n, lo + block)
         counts[b] = scan_range(d0, d1, d2, start, path, lo, hi, q, k, out_h[b], out_r[b], buf)
@@ -208,7 +208,7 @@ def _scan_batch_py(d0, d1, d2, start, path, qs, k, block, out_h, out_r, counts):
     block's rows are read from cache by all but the first query)."""
     n = start.shape[0]
     for b in prange(out_h.shape[0]):
-        buf = np.empty(TILE, np.uint8)
+        buf = np.empty(SCAN_TILE, np.uint8)
         lo = b * block
         hi = min(n, lo + block)
         for i in range(qs.shape[0]):

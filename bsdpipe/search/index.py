@@ -79,8 +79,8 @@ def _query_turns() -> Any:
 def _turns_entry(ix: LengthIndex) -> Any:
     """The compiled build of ``indexkernels.query_turns`` for this index's column types, a
     query's words (3,) uint64 and ``tp`` uint64, its BSDs and turns as 1-D uint8 and bool
-    arrays of any strides, ``k`` int64; called without numba's type dispatch (which types
-    all eleven arguments on every call: ~0.4 us, measured on the 2-core test machine, of a
+    arrays of any strides, ``k`` int64, the three output arrays; called without numba's type
+    dispatch (which types all fourteen arguments on every call: ~0.4 us, measured on the 2-core test machine, of a
     ~10 us query). ``Dispatcher.compile`` of the exact signature loads the build from numba's
     cache as a call would. Only :meth:`LengthIndex.query_packed` and
     :meth:`LengthIndex.query_bsd` call it, with arguments of those types."""
@@ -88,7 +88,8 @@ def _turns_entry(ix: LengthIndex) -> Any:
     t = numba.types
     sig = tuple(numba.typeof(a) for a in (ix.d0, ix.d1, ix.d2, ix.table, ix.start, ix.path)) \
         + (t.Array(t.uint64, 1, "C"), t.uint64, t.Array(t.uint8, 1, "A"),
-           t.Array(t.boolean, 1, "A"), t.int64)
+           t.Array(t.boolean, 1, "A"), t.int64, t.Array(t.uint32, 1, "C"),
+           t.Array(t.uint64, 1, "C"), t.Array(t.int32, 1, "C"))
     return _query_turns().compile(sig)
 
 
@@ -96,6 +97,8 @@ def _turns_entry(ix: LengthIndex) -> Any:
 _NO_BSD = np.empty(0, np.uint8)
 _NO_TURNS = np.empty(0, np.bool_)
 _NO_WORDS = np.zeros(3, np.uint64)
+_ZERO = np.uint64(0)
+_U32, _I32 = np.dtype(np.uint32), np.dtype(np.int32)
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +151,19 @@ _PAR_TURNS_MIN_QUERIES = 1 << 14
 
 
 def _par(work: int) -> bool:
-    return _numba().get_num_threads() > 1 and work >= PARALLEL_MIN_ROWS
+    return work >= PARALLEL_MIN_ROWS and _numba().get_num_threads() > 1
+
+
+_scan_kernels: list[Any] = []
+
+
+def _scans() -> Any:
+    """``fastscan``'s (threaded, serial) one-query scans, imported once."""
+    if not _scan_kernels:
+        from bsdpipe.search.fastscan import scan_blocks, scan_blocks_serial
+
+        _scan_kernels.append((scan_blocks, scan_blocks_serial))
+    return _scan_kernels[0]
 
 
 def merge_topk(start: np.ndarray, path: np.ndarray, h: np.ndarray, r: np.ndarray, k: int
@@ -250,8 +265,10 @@ class LengthIndex:
         call = self._entry
         if call is None:
             call = self._entry = _turns_entry(self)
-        return call(self.d0, self.d1, self.d2, self.table, self.start, self.path, q, tp,
-                    _NO_BSD, _NO_TURNS, k)[:3]
+        s, p, h = np.empty(k, _U32), np.empty(k, _U64), np.empty(k, _I32)
+        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, q, tp,
+                 _NO_BSD, _NO_TURNS, k, s, p, h)
+        return (s, p, h) if c == k else (s[:c], p[:c], h[:c])
 
     def query_bsd(self, bsd: np.ndarray, turns: np.ndarray, k: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -261,9 +278,12 @@ class LengthIndex:
         call = self._entry
         if call is None:
             call = self._entry = _turns_entry(self)
-        s, p, h, ok = call(self.d0, self.d1, self.d2, self.table, self.start, self.path,
-                           _NO_WORDS, _U64(0), bsd, turns, k)
-        return (s, p, h) if ok else None
+        s, p, h = np.empty(k, _U32), np.empty(k, _U64), np.empty(k, _I32)
+        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, _NO_WORDS,
+                 _ZERO, bsd, turns, k, s, p, h)
+        if c == k:
+            return s, p, h
+        return None if c < 0 else (s[:c], p[:c], h[:c])
 
     def query_numpy(self, q: np.ndarray, tp: int | None, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -289,18 +309,20 @@ class LengthIndex:
              ) -> tuple[np.ndarray, np.ndarray]:
         """Unfiltered top-k: (hamming int32, rows) by the total order. Without ``block``, one
         block of rows per thread the scan runs on (one running threshold per thread)."""
-        par = _par(self.rows)
+        rows = self.rows
+        par = _par(rows)
         if not block:
-            block = -(-max(1, self.rows) // (_numba().get_num_threads() if par else 1))
-        nblocks = max(1, -(-self.rows // block))
+            block = -(-max(1, rows) // (_numba().get_num_threads() if par else 1))
+        nblocks = max(1, -(-rows // block))
         oh = np.empty((nblocks, k), np.int64)
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
-        if self.rows:
-            from bsdpipe.search.fastscan import scan_blocks, scan_blocks_serial
-
-            (scan_blocks if par else scan_blocks_serial)(
+        if rows:
+            _scans()[0 if par else 1](
                 self.d0, self.d1, self.d2, self.start, self.path, q, k, block, oh, orr, cnt)
+        if nblocks == 1:  # one block's top-k is already in the total order: nothing to merge
+            c = int(cnt[0])
+            return oh[0, :c].astype(np.int32), orr[0, :c]
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 

@@ -44,27 +44,27 @@ def lookup_run(table, tp):
 
 
 @njit(cache=True, nogil=True)
-def query_turns(d0, d1, d2, table, start, path, q, tp, bsd, turns, k):
+def query_turns(d0, d1, d2, table, start, path, q, tp, bsd, turns, k, out_s, out_p, out_h):
     """One turn-filtered query: the pattern's run looked up, the tiled top-k over it, and the
-    result's (start uint32, path uint64, hamming int32, ok) gathered here (in Python the
-    buffers, conversion and two gathers cost about a quarter of the query).
+    result's start, path and hamming gathered into ``out_s`` (uint32), ``out_p`` (uint64)
+    and ``out_h`` (int32), each of k entries; returns how many it holds. (The caller's
+    arrays: arrays made here cost ~0.4 us each to hand back to Python, measured on the 2-core
+    test machine, against ~0.15 us for ``np.empty`` there.)
 
     The query is ``q`` (3 uint64 words) and ``tp``, or, when ``bsd`` is not empty, packed
     here from its BSDs (uint8, n <= 48) and ``turns`` (n - 1 flags) as ``routes.pack`` and
     ``routes.turn_pattern`` pack them (the Python packing of one query costs about a third of
-    the query); a BSD above 15, or n above 48, answers nothing with ``ok`` False."""
+    the query); a BSD above 15, or n above 48, returns -1 and answers nothing."""
     n = bsd.shape[0]
     if n:
         if n > 48:
-            return (np.empty(0, np.uint32), np.empty(0, np.uint64), np.empty(0, np.int32),
-                    False)
+            return -1
         w = np.zeros(3, np.uint64)
         tp = np.uint64(0)
         for i in range(n):
             v = bsd[i]
             if v > 15:
-                return (np.empty(0, np.uint32), np.empty(0, np.uint64),
-                        np.empty(0, np.int32), False)
+                return -1
             w[i >> 4] |= np.uint64(v) << np.uint64(4 * (i & 15))
         for i in range(n - 1):
             if turns[i]:
@@ -74,14 +74,11 @@ def query_turns(d0, d1, d2, table, start, path, q, tp, bsd, turns, k):
     br = np.empty(k, np.int64)
     lo, hi = lookup_run(table, tp)
     c = scan_run(d0, d1, d2, lo, hi, q, k, bh, br, np.empty(TILE, np.uint8))
-    s = np.empty(c, np.uint32)
-    p = np.empty(c, np.uint64)
-    h = np.empty(c, np.int32)
     for i in range(c):
-        s[i] = start[br[i]]
-        p[i] = path[br[i]]
-        h[i] = bh[i]
-    return s, p, h, True
+        out_s[i] = start[br[i]]
+        out_p[i] = path[br[i]]
+        out_h[i] = bh[i]
+    return c
 
 
 #: turn-filtered queries per work item of the threaded batch (one distance buffer each)
