@@ -109,8 +109,7 @@ def search(version: Version | str | Path, descriptor: Any, turns: Any = None, k:
 
     Returns a :class:`SearchResult` (numpy columns; its polars frame is built when asked
     for, see ``search.result``). A turn-filtered numpy-engine query given as a 1-D uint8
-    array of BSDs and a 1-D bool array of turns (the form the localisers and benchmarks
-    pass) is packed by the kernel itself and answered through the length's index kept in the
+    array of BSDs and a 1-D bool array of turns is packed by the kernel itself and answered through the length's index kept in the
     stage's memo: per call one ``stat``, two dict reads and one compiled call (the Python
     packing, argument conversion and numba's type dispatch cost about as much as the query
     did at city scale)."""
