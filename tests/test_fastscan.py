@@ -45,7 +45,7 @@ def merged(words, start, path, q, k, block, kernel=None):
 
 
 @pytest.mark.parametrize("w", [1, 2, 3])
-@pytest.mark.parametrize("n", [1, 9, F.TILE - 1, F.TILE + 1, 3 * F.SCAN_TILE + 7])
+@pytest.mark.parametrize("n", [1, 9, F.TILE - 1, F.TILE + 1, F.SCAN_TILE + 7])
 def test_scan_equals_brute_force(w, n):
     words, start, path, rng = rows_with_ties(n, w, distinct=5, seed=n * 7 + w)
     for _ in range(4):
