@@ -80,9 +80,9 @@ def _turns_entry(ix: LengthIndex) -> Any:
     """The compiled build of ``indexkernels.query_turns`` for this index's column types, a
     query's words (3,) uint64 and ``tp`` uint64, its BSDs and turns as 1-D uint8 and bool
     arrays of any strides, ``k`` int64, the three output arrays; called without numba's type
-    dispatch (which types all fourteen arguments on every call: ~0.4 us, measured on the 2-core test machine, of a
-    ~10 us query). ``Dispatcher.compile`` of the exact signature loads the build from numba's
-    cache as a call would. Only :meth:`LengthIndex.query_packed` and
+    dispatch (which types all fourteen arguments on every call: ~0.4 us of a ~10 us query,
+    measured on the 2-core test machine). ``Dispatcher.compile`` of the exact signature loads
+    the build from numba's cache as a call would. Only :meth:`LengthIndex.query_packed` and
     :meth:`LengthIndex.query_bsd` call it, with arguments of those types."""
     numba = _numba()
     t = numba.types
@@ -201,6 +201,11 @@ class LengthIndex:
         #: rows of its pattern that a query for a random route's pattern scans, on average
         #: (the size-biased mean run): London 147, Vancouver 17,052 at n = 40
         self.query_run_rows = float(runs @ runs / runs.sum()) if runs.size else 0.0
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_entry"] = None  # a compiled entry point does not pickle: looked up again
+        return state
 
     @property
     def rows(self) -> int:
