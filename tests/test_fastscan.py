@@ -123,6 +123,24 @@ def test_run_topk_ranges_and_batch():
         assert np.array_equal(h, want[0]) and np.array_equal(r, want[1])
 
 
+def test_run_topk_distances_near_and_above_128():
+    """A run whose distances straddle 128 (the eight-at-a-time candidate test holds for bytes
+    below 128 and a threshold <= 128 only; other words and thresholds go row by row)."""
+    rng = np.random.default_rng(11)
+    n = 3 * F.TILE + 5
+    for p_bit in (0.62, 0.66, 0.75):  # distances to q = 0 around 119, 127, 144 of 192 bits
+        bits = rng.random((n, 192)) < p_bit
+        words = np.packbits(bits, axis=1, bitorder="little").view("<u8").astype(np.uint64)
+        start = np.arange(n, dtype=np.uint32)
+        path = np.zeros(n, np.uint64)
+        q = np.zeros(3, np.uint64)
+        for k in (1, 10, 60):
+            bh, br = np.empty(k, np.int64), np.empty(k, np.int64)
+            c = F.run_topk(*F.columns(words), 0, n, q, k, bh, br, np.empty(F.TILE, np.uint8))
+            want = brute(words, start, path, q, 0, n, k)
+            assert np.array_equal(bh[:c], want[0]) and np.array_equal(br[:c], want[1])
+
+
 def test_group_scan_equals_one_query_at_a_time():
     """Queries of one run scanned together tile by tile (more than GROUP of them, ties
     everywhere) give each query's own answer."""

@@ -259,19 +259,46 @@ def _insert_rows(h, r, bh, br, cnt, k):
 
 @njit(inline="always")
 def _run_tile(d0, d1, d2, w, t0, m, q0, q1, q2, k, bh, br, buf, cnt, thr):
-    """One tile of a run's scan by (hamming, row): (count, threshold) after it."""
+    """One tile of a run's scan by (hamming, row): (count, threshold) after it.
+
+    The rows below the threshold are found eight distances at a time while it is <= 128: a
+    word of ``buf`` whose bytes are all < 128 and none below ``thr`` (the borrow test
+    ``(x - thr * 0x01..01) & ~x & 0x80..80 == 0``, exact for such bytes) is skipped whole,
+    so the insertion loop visits the few words that hold a candidate (one thread, a
+    15,606-row run read from cache: ~5 % of the query)."""
     mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
     if mn >= thr:
         return cnt, thr
     if cnt < k and m >= k:
         thr = min(thr, _kth_smallest(buf, m, k, mn) + 1)
-    for i in range(m):
+    i0 = 0
+    if thr <= 128:
+        nw = m >> 3
+        words = buf[: nw * 8].view(np.uint64)
+        b = _ONES * np.uint64(thr)
+        for j in range(nw):
+            x = words[j]
+            if (x & _HIGH) == 0 and ((x - b) & ~x & _HIGH) == 0:
+                continue
+            for i in range(8 * j, 8 * j + 8):
+                h = np.int64(buf[i])
+                if h < thr:
+                    cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
+                    if cnt == k:
+                        thr = bh[k - 1]
+                        b = _ONES * np.uint64(thr)
+        i0 = 8 * nw
+    for i in range(i0, m):
         h = np.int64(buf[i])
         if h < thr:
             cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
             if cnt == k:
                 thr = bh[k - 1]
     return cnt, thr
+
+
+_ONES = np.uint64(0x0101010101010101)
+_HIGH = np.uint64(0x8080808080808080)
 
 
 @njit(inline="always")
