@@ -3,8 +3,8 @@
 The rows of one length are held as descriptor columns ``d0``, ``d1``, ``d2`` (one array per
 word, the layout of :func:`columns`): ``d0`` and ``d1`` uint64, ``d2`` uint32 when the length's
 descriptor ends within bit 160 (n <= 40: 20 bytes a row instead of 24) and uint64 otherwise;
-a column a length does not use is empty (w = 1..3 words). Each scan walks its rows in tiles of
-``TILE`` rows:
+a column a length does not use is empty (w = 1..3 words). Each scan walks its rows in tiles
+(``TILE`` rows over a turn pattern's run, ``SCAN_TILE`` in an unfiltered scan):
 
 1. a branch-free pass computes the tile's distances into a small uint8 buffer
    (``popcount(word ^ q)`` summed over the w words, one contiguous stream per column, so
@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from bsdpipe.core.threads import over_ranges
-from bsdpipe.search.tiles import GROUP, TILE  # noqa: F401 (TILE rows per distance pass)
+from bsdpipe.search.tiles import GROUP, SCAN_TILE, TILE  # noqa: F401 (rows per pass)
 
 
 @njit(inline="always")
@@ -157,8 +157,8 @@ def scan_range(d0, d1, d2, start, path, lo, hi, q, k, bh, br, buf):
     q2 = q[2] if w > 2 else np.uint64(0)
     cnt = 0
     thr = np.int64(1 << 30)
-    for t0 in range(lo, hi, TILE):
-        m = min(TILE, hi - t0)
+    for t0 in range(lo, hi, SCAN_TILE):
+        m = min(SCAN_TILE, hi - t0)
         mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
         if mn > thr:
             continue
@@ -177,7 +177,7 @@ def scan_range(d0, d1, d2, start, path, lo, hi, q, k, bh, br, buf):
 def scan_blocks(d0, d1, d2, start, path, q, k, block, b0, b1, out_h, out_r, counts):
     """Blocks b0..b1 of ``block`` rows each: block b's top-k into out_*[b]."""
     n = start.shape[0]
-    buf = np.empty(TILE, np.uint8)
+    buf = np.empty(SCAN_TILE, np.uint8)
     for b in range(b0, b1):
         lo = b * block
         hi = min(n, lo + block)
@@ -189,7 +189,7 @@ def scan_blocks_batch(d0, d1, d2, start, path, qs, k, block, b0, b1, out_h, out_
     """out_* (nblocks, Q, k): blocks b0..b1's top-k for every query (queries inner, so a
     block's rows are read from cache by all but the first query)."""
     n = start.shape[0]
-    buf = np.empty(TILE, np.uint8)
+    buf = np.empty(SCAN_TILE, np.uint8)
     for b in range(b0, b1):
         lo = b * block
         hi = min(n, lo + block)
@@ -235,19 +235,46 @@ def _insert_rows(h, r, bh, br, cnt, k):
 
 @njit(inline="always")
 def _run_tile(d0, d1, d2, w, t0, m, q0, q1, q2, k, bh, br, buf, cnt, thr):
-    """One tile of a run's scan by (hamming, row): (count, threshold) after it."""
+    """One tile of a run's scan by (hamming, row): (count, threshold) after it.
+
+    The rows below the threshold are found eight distances at a time while it is <= 128: a
+    word of ``buf`` whose bytes are all < 128 and none below ``thr`` (the borrow test
+    ``(x - thr * 0x01..01) & ~x & 0x80..80 == 0``, exact for such bytes) is skipped whole,
+    so the insertion loop visits the few words that hold a candidate (one thread, a
+    15,606-row run read from cache: ~5 % of the query)."""
     mn = _tile_distances(d0, d1, d2, w, t0, m, q0, q1, q2, buf)
     if mn >= thr:
         return cnt, thr
     if cnt < k and m >= k:
         thr = min(thr, _kth_smallest(buf, m, k, mn) + 1)
-    for i in range(m):
+    i0 = 0
+    if thr <= 128:
+        nw = m >> 3
+        words = buf[: nw * 8].view(np.uint64)
+        b = _ONES * np.uint64(thr)
+        for j in range(nw):
+            x = words[j]
+            if (x & _HIGH) == 0 and ((x - b) & ~x & _HIGH) == 0:
+                continue
+            for i in range(8 * j, 8 * j + 8):
+                h = np.int64(buf[i])
+                if h < thr:
+                    cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
+                    if cnt == k:
+                        thr = bh[k - 1]
+                        b = _ONES * np.uint64(thr)
+        i0 = 8 * nw
+    for i in range(i0, m):
         h = np.int64(buf[i])
         if h < thr:
             cnt = _insert_rows(h, t0 + i, bh, br, cnt, k)
             if cnt == k:
                 thr = bh[k - 1]
     return cnt, thr
+
+
+_ONES = np.uint64(0x0101010101010101)
+_HIGH = np.uint64(0x8080808080808080)
 
 
 @njit(inline="always")

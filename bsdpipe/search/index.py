@@ -32,7 +32,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +75,31 @@ def _query_turns() -> Any:
 
         _turns_kernel.append(query_turns)
     return _turns_kernel[0]
+
+
+def _turns_entry(ix: LengthIndex) -> Any:
+    """The compiled build of ``indexkernels.query_turns`` for this index's column types, a
+    query's words (3,) uint64 and ``tp`` uint64, its BSDs and turns as 1-D uint8 and bool
+    arrays of any strides, ``k`` int64, the three output arrays; called without numba's type
+    dispatch (which types all fourteen arguments on every call: ~0.4 us of a ~10 us query,
+    measured on the 2-core test machine). ``Dispatcher.compile`` of the exact signature loads
+    the build from numba's cache as a call would. Only :meth:`LengthIndex.query_packed` and
+    :meth:`LengthIndex.query_bsd` call it, with arguments of those types."""
+    numba = _numba()
+    t = numba.types
+    sig = tuple(numba.typeof(a) for a in (ix.d0, ix.d1, ix.d2, ix.table, ix.start, ix.path)) \
+        + (t.Array(t.uint64, 1, "C"), t.uint64, t.Array(t.uint8, 1, "A"),
+           t.Array(t.boolean, 1, "A"), t.int64, t.Array(t.uint32, 1, "C"),
+           t.Array(t.uint64, 1, "C"), t.Array(t.int32, 1, "C"))
+    return _query_turns().compile(sig)
+
+
+#: the kernel's "no BSDs given" arguments (the query is its packed words)
+_NO_BSD = np.empty(0, np.uint8)
+_NO_TURNS = np.empty(0, np.bool_)
+_NO_WORDS = np.zeros(3, np.uint64)
+_ZERO = np.uint64(0)
+_U32, _I32 = np.dtype(np.uint32), np.dtype(np.int32)
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +152,20 @@ _PAR_TURNS_MIN_QUERIES = 1 << 14
 
 
 def _par(work: int) -> bool:
-    return _numba().get_num_threads() > 1 and work >= PARALLEL_MIN_ROWS
+    return work >= PARALLEL_MIN_ROWS and _numba().get_num_threads() > 1
+
+
+_scan_kernels: list[Any] = []
+
+
+def _scans() -> Any:
+    """``fastscan.scan_blocks`` (the one-query scan over a range of row blocks), imported
+    once."""
+    if not _scan_kernels:
+        from bsdpipe.search.fastscan import scan_blocks
+
+        _scan_kernels.append(scan_blocks)
+    return _scan_kernels[0]
 
 
 def merge_topk(start: np.ndarray, path: np.ndarray, h: np.ndarray, r: np.ndarray, k: int
@@ -155,6 +193,8 @@ class LengthIndex:
     run_lo: np.ndarray  # int64[len(keys) + 1]: rows of keys[j] are run_lo[j]:run_lo[j+1]
     n_buckets: int
     table: np.ndarray | None = None  # pattern_table(keys, run_lo), built when None
+    #: the turn-filtered kernel's compiled build for these columns (``_turns_entry``)
+    _entry: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.table is None:
@@ -163,6 +203,11 @@ class LengthIndex:
         #: rows of its pattern that a query for a random route's pattern scans, on average
         #: (the size-biased mean run): London 147, Vancouver 17,052 at n = 40
         self.query_run_rows = float(runs @ runs / runs.sum()) if runs.size else 0.0
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_entry"] = None  # a compiled entry point does not pickle: looked up again
+        return state
 
     @property
     def rows(self) -> int:
@@ -213,10 +258,39 @@ class LengthIndex:
             return self.query_numpy(q, tp, k)
         qq = np.ascontiguousarray(q, dtype=_U64)
         if tp is not None:
-            return _query_turns()(self.d0, self.d1, self.d2, self.table, self.start, self.path,
-                                  qq, _U64(tp), k)
+            if qq.shape != (3,):  # (the compiled build reads q[0..2] unchecked)
+                qq = np.r_[qq.ravel(), np.zeros(3, _U64)][:3]
+            return self.query_packed(qq, _U64(tp), int(k))
         h, r = self.scan(qq, k)
         return self.start[r], self.path[r], h
+
+    def query_packed(self, q: np.ndarray, tp: np.uint64, k: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`query` of a turn-filtered query already in the kernel's types: ``q`` a
+        C-contiguous (3,) uint64 array, ``tp`` a ``np.uint64``, ``k`` an int >= 1 (what
+        ``search`` passes; nothing is converted or checked here)."""
+        call = self._entry
+        if call is None:
+            call = self._entry = _turns_entry(self)
+        s, p, h = np.empty(k, _U32), np.empty(k, _U64), np.empty(k, _I32)
+        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, q, tp,
+                 _NO_BSD, _NO_TURNS, k, s, p, h)
+        return (s, p, h) if c == k else (s[:c], p[:c], h[:c])
+
+    def query_bsd(self, bsd: np.ndarray, turns: np.ndarray, k: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`query_packed` of a query given as its BSDs (1-D uint8 array of n = this
+        index's length) and turn flags (1-D bool array of n - 1), packed by the kernel;
+        None when a BSD is above 15 (the caller's parser then says what is wrong)."""
+        call = self._entry
+        if call is None:
+            call = self._entry = _turns_entry(self)
+        s, p, h = np.empty(k, _U32), np.empty(k, _U64), np.empty(k, _I32)
+        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, _NO_WORDS,
+                 _ZERO, bsd, turns, k, s, p, h)
+        if c == k:
+            return s, p, h
+        return None if c < 0 else (s[:c], p[:c], h[:c])
 
     def query_numpy(self, q: np.ndarray, tp: int | None, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -242,19 +316,26 @@ class LengthIndex:
              ) -> tuple[np.ndarray, np.ndarray]:
         """Unfiltered top-k: (hamming int32, rows) by the total order. Without ``block``, one
         block of rows per thread the scan runs on (one running threshold per thread)."""
-        par = _par(self.rows)
+        rows = self.rows
+        par = _par(rows)
         if not block:
-            block = -(-max(1, self.rows) // (_numba().get_num_threads() if par else 1))
-        nblocks = max(1, -(-self.rows // block))
+            block = -(-max(1, rows) // (_numba().get_num_threads() if par else 1))
+        nblocks = max(1, -(-rows // block))
         oh = np.empty((nblocks, k), np.int64)
         orr = np.empty((nblocks, k), np.int64)
         cnt = np.zeros(nblocks, np.int64)
-        if self.rows:
-            from bsdpipe.search.fastscan import scan_blocks
-
-            over_ranges(lambda b0, b1: scan_blocks(
-                self.d0, self.d1, self.d2, self.start, self.path, q, k, block, b0, b1, oh, orr,
-                cnt), nblocks, _numba().get_num_threads() if par else 1)
+        if rows:
+            scan = _scans()
+            if par:
+                over_ranges(lambda b0, b1: scan(
+                    self.d0, self.d1, self.d2, self.start, self.path, q, k, block, b0, b1, oh,
+                    orr, cnt), nblocks, _numba().get_num_threads())
+            else:
+                scan(self.d0, self.d1, self.d2, self.start, self.path, q, k, block, 0, nblocks,
+                     oh, orr, cnt)
+        if nblocks == 1:  # one block's top-k is already in the total order: nothing to merge
+            c = int(cnt[0])
+            return oh[0, :c].astype(np.int32), orr[0, :c]
         mask = np.arange(k)[None, :] < cnt[:, None]
         return merge_topk(self.start, self.path, oh[mask], orr[mask], k)
 
@@ -464,9 +545,15 @@ def load_index(stage: Any, n: int, bucket: int | None = None) -> LengthIndex:
     return ix
 
 
+#: counts :func:`clear_cache` calls: an index kept elsewhere (``search`` keeps each in its
+#: ``RoutesStage.memo``) is used while the count it was loaded at is current
+INDEX_GENERATION = [0]
+
+
 def clear_cache() -> None:
     with _lock:
         _cache.clear()
+        INDEX_GENERATION[0] += 1
 
 
 def set_threads(n: int | None) -> int:
