@@ -188,3 +188,23 @@ def london_small(tmp_path_factory):
     root = tmp_path_factory.mktemp("wh")
     build_city(root, "london-small", extract("london"), preset("paper"), LONDON_SMALL_BBOX)
     return Warehouse(root).current("london-small")
+
+
+@pytest.fixture(scope="session")
+def copy_london_small(london_small):
+    """``copy(root)``: the session's ``london-small`` city as built (its identity and its one
+    published version, v0001; none of the artifacts or scratch other tests left beside it) in
+    the warehouse at ``root``, for tests that write to it; a city's files name each other by
+    relative paths only. Returns ``root``."""
+    import shutil
+
+    keep = {"identity.json", "current", ".lock", london_small.name}
+    assert london_small.name == "v0001"
+
+    def copy(root: Path) -> Path:
+        shutil.copytree(london_small.path.parent, Path(root) / "london-small", symlinks=True,
+                        ignore=lambda d, names: [] if Path(d) != london_small.path.parent
+                        else [n for n in names if n not in keep])
+        return Path(root)
+
+    return copy

@@ -31,6 +31,7 @@ from bsdpipe.store.warehouse import Warehouse
 
 BBOX_ARG = ",".join(str(x) for x in LONDON_SMALL_BBOX)
 PY = str(Path(sys.executable))
+CITY = "london-small"  # the name of the session build (conftest.london_small)
 
 
 def _dead_pid() -> int:
@@ -49,13 +50,12 @@ def _hold_lock_proc(city_path: Path) -> subprocess.Popen:
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    root = tmp_path_factory.mktemp("whops")
-    build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)
-    return root
+def built(tmp_path_factory, copy_london_small):
+    """A warehouse holding a copy of the session's small London build (paper preset)."""
+    return copy_london_small(tmp_path_factory.mktemp("whops"))
 
 
-def _copy_city(src_root: Path, dst_root: Path, name: str = "ldn") -> Path:
+def _copy_city(src_root: Path, dst_root: Path, name: str = CITY) -> Path:
     shutil.copytree(src_root / name, dst_root / name, symlinks=True)
     return dst_root
 
@@ -127,7 +127,7 @@ def test_scratch_cleaning_spares_live_writers(tmp_path):
 
 # -- integrity ---------------------------------------------------------------------------
 def test_manifest_records_every_file(built):
-    v = Warehouse(built).current("ldn")
+    v = Warehouse(built).current(CITY)
     m = v.manifest()
     files = m["files"]
     on_disk = sorted(str(p.relative_to(v.path)) for p in v.path.rglob("*")
@@ -143,15 +143,15 @@ def test_manifest_records_every_file(built):
 
 def test_flipped_byte_caught_by_deep_verify(built, tmp_path, capsys):
     root = _copy_city(built, tmp_path)
-    v = Warehouse(root).current("ldn")
+    v = Warehouse(root).current(CITY)
     part = max(v.path.glob("routes/length=*/bucket=*/*.parquet"), key=lambda p: p.stat().st_size)
     b = bytearray(part.read_bytes())
     mid = len(b) // 2
     b[mid:mid + 64] = bytes(x ^ 0xFF for x in b[mid:mid + 64])
     part.write_bytes(bytes(b))
-    assert cli_main(["verify", "--city", "ldn", "--warehouse", str(root)]) == 0  # same size/rows
+    assert cli_main(["verify", "--city", CITY, "--warehouse", str(root)]) == 0  # same size/rows
     capsys.readouterr()
-    assert cli_main(["verify", "--city", "ldn", "--warehouse", str(root), "--deep", "--json"]) == 1
+    assert cli_main(["verify", "--city", CITY, "--warehouse", str(root), "--deep", "--json"]) == 1
     rep = json.loads(capsys.readouterr().out)
     rel = str(part.relative_to(v.path))
     assert not rep["ok"] and any(rel in p and "checksum" in p for p in rep["problems"])
@@ -160,7 +160,7 @@ def test_flipped_byte_caught_by_deep_verify(built, tmp_path, capsys):
 @pytest.mark.parametrize("engine", ["numpy", "duckdb"])
 def test_deleted_bucket_file_caught_by_verify_engines_and_sql(built, tmp_path, capsys, engine):
     root = _copy_city(built, tmp_path)
-    v = Warehouse(root).current("ldn")
+    v = Warehouse(root).current(CITY)
     bsd, turns, row = _a_query(v)
     clear_cache()
     integrity.clear_cache()
@@ -176,16 +176,16 @@ def test_deleted_bucket_file_caught_by_verify_engines_and_sql(built, tmp_path, c
     with pytest.raises(WarehouseError, match="do not match the manifest.*missing"):
         run_search(v, bsd, turns, k=3, engine=engine)
     capsys.readouterr()
-    assert cli_main(["verify", "--city", "ldn", "--warehouse", str(root)]) == 1
+    assert cli_main(["verify", "--city", CITY, "--warehouse", str(root)]) == 1
     assert "length=6/" in capsys.readouterr().out
-    assert cli_main(["sql", "route_counts", "--city", "ldn", "--warehouse", str(root)]) == 2
+    assert cli_main(["sql", "route_counts", "--city", CITY, "--warehouse", str(root)]) == 2
     assert "do not match the manifest" in capsys.readouterr().err
 
 
 def test_publish_refuses_routes_that_do_not_match(built, tmp_path):
     wh = Warehouse(tmp_path)
-    city = wh.city("ldn")
-    src = Warehouse(built).current("ldn")
+    city = wh.city(CITY)
+    src = Warehouse(built).current(CITY)
     b = city.build_dir("x")
     shutil.rmtree(b.path)
     shutil.copytree(src.path, b.path)
@@ -202,13 +202,13 @@ def test_publish_refuses_routes_that_do_not_match(built, tmp_path):
 # -- recovery ----------------------------------------------------------------------------
 def test_force_rebuild_over_corrupt_current_and_stale_build_removed(built, tmp_path, capsys):
     root = _copy_city(built, tmp_path)
-    city = Warehouse(root).city("ldn")
+    city = Warehouse(root).city(CITY)
     cur = city.current()
     cur.manifest_path.write_text("{ not json")
     stale = city.path / ".build-0123456789abcdef"
     stale.mkdir()
     (stale / "manifest.json").write_text(json.dumps({"builder_pid": _dead_pid()}))
-    args = ["build", "--city", "ldn", "--osm", str(extract("london")), f"--bbox={BBOX_ARG}",
+    args = ["build", "--city", CITY, "--osm", str(extract("london")), f"--bbox={BBOX_ARG}",
             "--warehouse", str(root)]
     assert cli_main(args) == 2
     assert "--force" in capsys.readouterr().err
@@ -219,26 +219,26 @@ def test_force_rebuild_over_corrupt_current_and_stale_build_removed(built, tmp_p
 
 def test_orphan_version_is_flipped_not_rebuilt(built, tmp_path):
     root = _copy_city(built, tmp_path)
-    city = Warehouse(root).city("ldn")
+    city = Warehouse(root).city(CITY)
     cur = city.current()
     shutil.copytree(cur.path, city.path / "v0002")  # renamed, then killed before the flip
-    r = build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)
+    r = build_city(root, CITY, extract("london"), preset("paper"), LONDON_SMALL_BBOX)
     assert r["skipped"] and r["version"] == "v0002" and city.current().name == "v0002"
 
 
 # -- the race ----------------------------------------------------------------------------
 def test_two_builds_race_with_reader(built, tmp_path):
     root = _copy_city(built, tmp_path)
-    v0 = Warehouse(root).current("ldn")
+    v0 = Warehouse(root).current(CITY)
     bsd, turns, _ = _a_query(v0)
-    cmd = [PY, "-m", "bsdpipe", "build", "--city", "ldn", "--osm", str(extract("london")),
+    cmd = [PY, "-m", "bsdpipe", "build", "--city", CITY, "--osm", str(extract("london")),
            f"--bbox={BBOX_ARG}", "--warehouse", str(root), "--force", "--keep", "2"]
     procs = [subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               text=True) for _ in range(2)]
     reads = fails = 0
     while any(p.poll() is None for p in procs):
         try:
-            v = Warehouse(root).current("ldn")
+            v = Warehouse(root).current(CITY)
             res = run_search(v, bsd, turns, k=1, engine="numpy")
             assert int(res["hamming"][0]) == 0
             reads += 1
@@ -249,7 +249,7 @@ def test_two_builds_race_with_reader(built, tmp_path):
     assert [p.returncode for p in procs] == [0, 0], errs
     assert any("waiting for the writer lock" in e for e in errs)
     assert reads > 0 and fails == 0
-    cur = Warehouse(root).current("ldn")
+    cur = Warehouse(root).current(CITY)
     assert cur.name == "v0003" and cur.manifest()["status"] == "published"
     assert integrity.verify(cur.path, cur.manifest(), deep=True)["ok"]
-    assert not list((root / "ldn").glob(".build-*"))
+    assert not list((root / CITY).glob(".build-*"))
