@@ -16,7 +16,7 @@ from bsdpipe.store import integrity
 from bsdpipe.store.artifacts import Artifacts
 from bsdpipe.store.warehouse import Warehouse
 
-CITY = "lon"
+CITY = "london-small"  # the name of the session build (conftest.london_small)
 
 
 def _cli(capsys, *argv) -> tuple[int, str, str]:
@@ -46,7 +46,8 @@ def _fake_trained_model(v, name: str, acc_junc: float, acc_bgap: float) -> None:
         (tmp / "metrics.json").write_text(json.dumps({"metrics": metrics}))
 
 
-def test_eval_model_estimates_survive_forced_rebuilds_keep_2(tmp_path, capsys, caplog):
+def test_eval_model_estimates_survive_forced_rebuilds_keep_2(tmp_path, capsys, caplog,
+                                                            copy_london_small):
     pytest.importorskip("torch")
     from bsdpipe.build import build_city
     from bsdpipe.core.config import LocaliseConfig, preset
@@ -55,9 +56,8 @@ def test_eval_model_estimates_survive_forced_rebuilds_keep_2(tmp_path, capsys, c
     from bsdpipe.vision.classify import load_model
     from bsdpipe.vision.models import find_model
 
-    root = tmp_path / "wh"
+    root = copy_london_small(tmp_path / "wh")  # v0001: the paper preset on the small clip
     cfg = preset("paper")
-    build_city(root, CITY, extract("london"), cfg, LONDON_SMALL_BBOX, keep=2)
     v1 = Warehouse(root).current(CITY)
     assert v1.name == "v0001"
     # 1. an evaluation run
