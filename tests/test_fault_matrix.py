@@ -63,7 +63,7 @@ CHILD = textwrap.dedent("""
     elif point == "flip":
         from bsdpipe.store.warehouse import City
         City.flip = die  # renamed to vNNNN, current not yet moved
-    build_city(root, "ldn", osm, Config.from_dict(json.loads(cfg)),
+    build_city(root, "london-small", osm, Config.from_dict(json.loads(cfg)),
                tuple(map(float, bbox.split(","))))
     sys.exit(3)  # the kill point was never reached
 """)
@@ -77,24 +77,22 @@ def cfg_b():
 def clean_b(tmp_path_factory):
     """The content hash of a clean build with config B."""
     root = tmp_path_factory.mktemp("clean")
-    build_city(root, "ldn", extract("london"), cfg_b(), LONDON_SMALL_BBOX)
-    return routes.content_hash(Warehouse(root).current("ldn"))
+    build_city(root, "london-small", extract("london"), cfg_b(), LONDON_SMALL_BBOX)
+    return routes.content_hash(Warehouse(root).current("london-small"))
 
 
 @pytest.fixture(scope="module")
-def built_a(tmp_path_factory):
-    """A warehouse with one build of config A (copied per test: its files name each other by
-    relative paths only)."""
-    root = tmp_path_factory.mktemp("a") / "wh"
-    build_city(root, "ldn", extract("london"), preset("paper"), LONDON_SMALL_BBOX)
-    return root
+def built_a(tmp_path_factory, copy_london_small):
+    """A warehouse with one build of config A, the paper preset: the session's small London
+    build (copied per test: its files name each other by relative paths only)."""
+    return copy_london_small(tmp_path_factory.mktemp("a") / "wh")
 
 
 @pytest.mark.parametrize("point", ["map", "graph", "pass", "write", "flip"])
 def test_kill9_leaves_current_whole_and_rerun_equals_clean_build(point, clean_b, built_a, tmp_path):
     root = tmp_path / "wh"
     shutil.copytree(built_a, root, symlinks=True)  # config A, published
-    city = Warehouse(root).city("ldn")
+    city = Warehouse(root).city("london-small")
     before = city.current()
     r = subprocess.run([sys.executable, "-c", CHILD, str(root), str(extract("london")),
                         ",".join(map(str, LONDON_SMALL_BBOX)), json.dumps(cfg_b().to_dict()),
@@ -109,7 +107,7 @@ def test_kill9_leaves_current_whole_and_rerun_equals_clean_build(point, clean_b,
     assert search(cur, [0, 0, 0], k=1)["hamming"].to_list() == [0]
 
     # the rerun completes and publishes what a clean build publishes
-    build_city(root, "ldn", extract("london"), cfg_b(), LONDON_SMALL_BBOX)
+    build_city(root, "london-small", extract("london"), cfg_b(), LONDON_SMALL_BBOX)
     cur = city.current()
     assert cur.path != before.path
     rep = integrity.verify(cur.path, cur.manifest(), deep=True)
