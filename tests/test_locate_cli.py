@@ -47,15 +47,14 @@ def _json(capsys, *argv: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def case(tmp_path_factory):
+def case(tmp_path_factory, copy_london_small):
     """(warehouse root, folder of the rendered route)."""
     pytest.importorskip("torch")
     from bsdpipe.build import build_city
     from bsdpipe.core.config import preset
 
-    root = tmp_path_factory.mktemp("locate-wh")
-    for city, bbox in (("lon-train", TRAIN_BBOX), ("london-small", LONDON_SMALL_BBOX)):
-        build_city(root, city, extract("london"), preset("paper"), bbox)
+    root = copy_london_small(tmp_path_factory.mktemp("locate-wh"))  # the paper preset
+    build_city(root, "lon-train", extract("london"), preset("paper"), TRAIN_BBOX)
     wh = ["--warehouse", str(root)]  # (capsys is function-scoped: main is called directly)
     for city in ("lon-train", "london-small"):
         assert main(["render", *wh, "--city", city, "--n", "40", "--size", "256", "--set", "t",
