@@ -106,4 +106,5 @@ def brute_search(index: GraphArrays, max_len: int):
         return c
 
     fn.routes = routes  # type: ignore[attr-defined]
+    fn.by_len = by_len  # type: ignore[attr-defined]
     return fn

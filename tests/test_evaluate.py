@@ -158,19 +158,23 @@ def test_batch_evaluation_equals_the_online_localiser(criterion):
     assert n_localised >= 5
 
 
+def _row_keys(bsd: np.ndarray, turns: np.ndarray) -> np.ndarray:
+    """One opaque, sortable key per row of (descriptors, turns)."""
+    k = np.ascontiguousarray(np.concatenate([bsd.astype(np.int64), turns.astype(np.int64)], 1))
+    return k.view(np.dtype((np.void, k.shape[1] * 8))).ravel()
+
+
 def unique_flags(idx, fn, routes, turns) -> np.ndarray:
     """(N, W) whether no other route of that length has the prefix's descriptor and turn
-    pattern, by brute force over all routes."""
-    count: dict = {}
-    for r in fn.routes:
-        key = (tuple(int(idx.bsd[v]) for v in r["nodes"]), tuple(r["turns"]))
-        count[key] = count.get(key, 0) + 1
+    pattern, by brute force over all routes (every prefix is itself one of them)."""
     out = np.zeros(routes.nodes.shape, bool)
-    for i in range(routes.n):
-        for n in range(1, routes.width + 1):
-            key = (tuple(idx.bsd[routes.nodes[i, :n]].tolist()),
-                   tuple(turns[i, :n - 1].tolist()))
-            out[i, n - 1] = count[key] == 1
+    for n in range(1, routes.width + 1):
+        t = fn.by_len[n]
+        have, count = np.unique(_row_keys(t["bsd"], t["turns"]), return_counts=True)
+        q = _row_keys(idx.bsd[routes.nodes[:, :n]], turns[:, :n - 1])
+        pos = np.searchsorted(have, q)
+        assert (pos < len(have)).all() and (have[pos] == q).all()
+        out[:, n - 1] = count[pos] == 1
     return out
 
 
