@@ -50,23 +50,25 @@ def grid_graph(side: int = 4, seed: int = 0) -> GraphArrays:
 def all_routes(index: GraphArrays, max_len: int) -> list[dict]:
     """Every route (no location twice) of 1..max_len nodes with its key, by recursion."""
     out = []
-    ip, dst, turn, loc = index.indptr, index.dst, index.turn, index.node_location
+    ip, dst, loc = index.indptr.tolist(), index.dst.tolist(), index.node_location.tolist()
+    turn = [bool(x) for x in index.turn.tolist()]
 
-    def rec(nodes, path, radix, tps):
+    def rec(nodes, seen, path, radix, tps):
         out.append({"nodes": list(nodes), "start": nodes[0], "path": path, "turns": list(tps)})
         if len(nodes) == max_len:
             return
-        v = nodes[-1]
-        deg = int(ip[v + 1] - ip[v])
-        seen = {int(loc[x]) for x in nodes}
+        lo = ip[nodes[-1]]
+        deg = ip[nodes[-1] + 1] - lo
         for c in range(deg):
-            w = int(dst[ip[v] + c])
-            if int(loc[w]) in seen:
+            w = dst[lo + c]
+            if loc[w] in seen:
                 continue
-            rec(nodes + [w], path + c * radix, radix * deg, tps + [bool(turn[ip[v] + c])])
+            seen.add(loc[w])
+            rec(nodes + [w], seen, path + c * radix, radix * deg, tps + [turn[lo + c]])
+            seen.discard(loc[w])
 
     for s in range(index.n_nodes):
-        rec([s], 0, 1, [])
+        rec([s], {loc[s]}, 0, 1, [])
     return out
 
 
