@@ -76,9 +76,12 @@ def brute_search(index: GraphArrays, max_len: int):
     """Every route enumerated by recursion; a query scores all routes of its length (numpy
     popcount of the per-step xor) and sorts by (hamming, start, path)."""
     routes = all_routes(index, max_len)
+    grouped: dict[int, list[dict]] = {}
+    for r in routes:
+        grouped.setdefault(len(r["nodes"]), []).append(r)
     by_len: dict[int, dict[str, np.ndarray]] = {}
     for n in range(1, max_len + 1):
-        rs = [r for r in routes if len(r["nodes"]) == n]
+        rs = grouped.get(n)
         if not rs:
             continue
         nodes = np.array([r["nodes"] for r in rs], np.int32)
