@@ -18,7 +18,9 @@ user + sys CPU of the command and its children, the largest process's peak RSS
 (``/usr/bin/time``), the largest pass task's peak RSS (manifest ``task_peak_rss_mb``), routes,
 files, passes, the partition hash (``bsdpipe.stages.routes.partition_hash``) and, with
 ``--file-digests``, whether every file is byte-identical to the first mode's. ``tasks``: the
-passes' timeline per process (``bench/pass_timeline.py``); ``process_cpu``: user, sys and
+passes' timeline per process (``bench/pass_timeline.py``); ``flow``: a flow run's graph,
+count, task submission and wait for its first pass (``pass_timeline.flow_marks``);
+``process_cpu``: user, sys and
 minor faults of the command's own process and of its Dask workers, before, during and after
 the passes (``bench/proc_sampler.py``, sampled every second). ``--keep``
 keeps the built warehouses (default: each is removed once compared).
@@ -44,7 +46,7 @@ sys.path.insert(0, str(REPO / "flows"))
 import _prefect_env  # noqa: E402,I001  (Prefect settings first)
 
 sys.path.insert(0, str(REPO / "bench"))
-from pass_timeline import task_breakdown  # noqa: E402
+from pass_timeline import flow_marks, task_breakdown  # noqa: E402
 from proc_sampler import ProcTreeSampler, at  # noqa: E402
 
 
@@ -194,6 +196,7 @@ def main() -> None:
                    "load_avg_end": round(os.getloadavg()[0], 2),
                    "tasks": task_breakdown(ri.get("pass_tasks", []))}
             pt = ri.get("pass_tasks") or []
+            row["flow"] = flow_marks(man.get("timings") or {}, pt)
             row["process_cpu"] = process_split(
                 sampler.processes(), min((t["start"] for t in pt), default=None),
                 max((t["end"] for t in pt), default=None))

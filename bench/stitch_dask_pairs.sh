@@ -53,4 +53,6 @@ for k in (1, 2):
                               f"{v['before'][0]}/{v['before'][1]}|{v['during'][0]}/{v['during'][1]}|"
                               f"{v['after'][0]}/{v['after'][1]}"
                               for role, v in pc.items() if role in ("main", "worker", "prefect_server")))
+        if x.get("flow"):
+            print(f"     {name}: flow " + ", ".join(f"{k} {v}" for k, v in x["flow"].items()))
 PY

@@ -210,6 +210,22 @@ def route_pass_count(plan: BuildPlan, workers: int = 1) -> int:
     return passtasks.pass_count(plan.version, plan.cfg, workers=workers)
 
 
+def route_pass_order(plan: BuildPlan, workers: int = 1) -> list[int]:
+    """The passes of the task-cut pass builder (planned once, as :func:`route_pass_count`),
+    the costliest first (``passtasks.pass_order``): the order to hand them to a cluster."""
+    from bsdpipe.stages import passtasks
+
+    return passtasks.pass_order(passtasks.plan(plan.version, plan.cfg, workers=workers))
+
+
+def warm_route_graph(plan: BuildPlan) -> dict[str, Any]:
+    """Load the build's graph arrays and the route search kernel into this process
+    (``passtasks.warm_worker``), so that a worker's first pass task starts searching at once."""
+    from bsdpipe.stages import passtasks
+
+    return passtasks.warm_worker(plan.version, plan.cfg)
+
+
 def step_route_pass(plan: BuildPlan, index: int, workers: int = 1) -> Path:
     from bsdpipe.stages import passtasks
 

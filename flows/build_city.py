@@ -80,13 +80,18 @@ def graph(p, _map_done):
 
 
 @task
-def pass_count(p, _graph_done) -> int:
-    return build.route_pass_count(p, workers=min(2, os.cpu_count() or 1))
+def pass_order(p, _graph_done) -> list[int]:
+    return build.route_pass_order(p, workers=min(2, os.cpu_count() or 1))
 
 
 @task
 def warm_worker() -> dict:
     return build.warm_route_worker()
+
+
+@task
+def warm_graph(p, _graph_done) -> dict:
+    return build.warm_route_graph(p)
 
 
 #: warm-up tasks a flow submits before its map / graph stage: one per worker of a 2-worker
@@ -98,6 +103,30 @@ WARM_TASKS = 2
 
 def warm_workers() -> list:
     return [warm_worker.submit() for _ in range(WARM_TASKS)]
+
+
+def warm_graphs(p, g) -> list:
+    """One task per worker that loads the graph and the search kernel
+    (``build.warm_route_graph``), submitted once the graph is written: they run while the
+    flow's own process counts the routes, so each worker's first pass starts searching at once
+    (a pass task loads the graph itself where these did not run)."""
+    return [warm_graph.submit(p, g) for _ in range(WARM_TASKS)]
+
+
+def run_passes(p, g, warm: list) -> tuple:
+    """The route passes of a flow run: the graph warm-up tasks, the plan (counted in the
+    flow's process), one task per pass submitted the costliest first
+    (``passtasks.pass_order``: longest processing time first, so the workers finish close
+    together), then the finalize task. Returns the finalize result and the epoch seconds at
+    which the count ended and the last pass was submitted."""
+    warm = warm + warm_graphs(p, g)
+    order = pass_order(p, g)
+    t_count = time.time()
+    futures = [route_pass.submit(p, i) for i in order]
+    t_submit = time.time()
+    for w in warm:
+        w.result()
+    return finalize_passes(p, [f.result() for f in futures]), t_count, t_submit
 
 
 #: threads each route pass task searches, sorts and writes with (the search kernel, the sort
@@ -118,8 +147,9 @@ def finalize_passes(p, passes):
 
 
 @task
-def timing(p, name: str, t0: float, _after=None) -> None:
-    build.record_timing(p, name, time.time() - t0)
+def timing(p, name: str, t0: float, _after=None, t1: float | None = None) -> None:
+    """Record ``name``: the seconds from ``t0`` to ``t1`` (default: now)."""
+    build.record_timing(p, name, (t1 if t1 is not None else time.time()) - t0)
 
 
 @task
@@ -155,12 +185,10 @@ def build_city(city: str, osm_path: str | None = None, config: dict | None = Non
         done = p.version.stage_path("routes")
     else:
         t_routes = time.time()
-        n = pass_count(p, g)
-        futures = [route_pass.submit(p, i) for i in range(n)]
-        for w in warm:
-            w.result()
-        done = finalize_passes(p, [f.result() for f in futures])
+        done, t_count, t_submit = run_passes(p, g, warm)
         timing(p, "routes", t_routes, done)
+        timing(p, "routes_counted", t0, done, t_count)
+        timing(p, "routes_submitted", t0, done, t_submit)
     timing(p, "total", t0, done)
     return report(publish(p, done, keep))
 

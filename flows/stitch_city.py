@@ -34,9 +34,7 @@ from bsdpipe.core.errors import BsdpipeError  # noqa: E402
 from bsdpipe.core.logfilter import one_line_input_errors  # noqa: E402
 from build_city import (  # noqa: E402
     dask_runner,
-    finalize_passes,
-    pass_count,
-    route_pass,
+    run_passes,
     warm_workers,
 )
 
@@ -76,14 +74,13 @@ def stitch_city(city: str, sources: list[str], tiles: int, cols: int | None = No
     warm = warm_workers()  # the cluster starts and its workers import while the graph is made
     g = graph(p)
     t1 = time.time()
-    n = pass_count(p, g)
-    futures = [route_pass.submit(p, i) for i in range(n)]
-    for w in warm:
-        w.result()
-    done = finalize_passes(p, [f.result() for f in futures])
+    done, t_count, t_submit = run_passes(p, g, warm)
     t2 = time.time()
     return report(publish(p, done, {"graph": round(t1 - t0, 3), "routes": round(t2 - t1, 3),
-                                    "total": round(t2 - t0, 3)}))
+                                    "total": round(t2 - t0, 3),
+                                    "routes_counted": round(t_count - t0, 3),
+                                    "routes_submitted": round(t_submit - t0, 3),
+                                    "start_epoch": round(t0, 3)}))
 
 
 def run(a: argparse.Namespace) -> dict:

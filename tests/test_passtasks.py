@@ -35,6 +35,8 @@ def test_tasks_give_the_one_process_files_in_any_order(tmp_path, monkeypatch):
     pl = PT.plan(v, cfg, workers=2)
     n = len(pl["passes"])
     assert n >= 6 and sum(pl["rows_per_length"]) == total
+    assert sorted(PT.pass_order(pl)) == list(range(n))
+    assert PT.warm_worker(v, cfg)["seconds"] >= 0  # graph and kernel loaded, nothing written
     # passes in reverse order, half of them in other processes (the plan read from disk)
     with ProcessPoolExecutor(2) as ex:
         far = [ex.submit(_pass_in_process, str(v.path), 11, i) for i in range(0, n, 2)]
@@ -55,6 +57,37 @@ def test_tasks_give_the_one_process_files_in_any_order(tmp_path, monkeypatch):
         assert sum(t["rows"] for t in tl) == total and len({t["pid"] for t in tl}) in pids
         assert all(t["start"] <= t["end"] and t["usage_start"][0] <= t["usage_end"][0]
                    for t in tl)
+    assert all(t["split_wall"]["search"] >= 0 and t["split_cpu"]["write"] >= 0
+               for t in info["pass_tasks"])
+
+
+def test_helper_threads_work_only_while_a_core_is_free(tmp_path, monkeypatch):
+    from bsdpipe.stages import coreshare as C
+
+    monkeypatch.setattr(C.tempfile, "gettempdir", lambda: str(tmp_path))
+    items = list(range(50))
+    assert C.map_shared(lambda x: x * x, items, 2, may_help=lambda: False) == (
+        [x * x for x in items], 0)  # the calling thread alone
+    out, helped = C.map_shared(lambda x: x * x, items, 3, may_help=lambda: True)
+    assert out == [x * x for x in items] and 0 <= helped <= len(items)
+    assert C.running_count() == 0
+    with C.running():
+        assert C.running_count() == 1
+        with C.running():  # a second task: no core free on a two-core machine
+            monkeypatch.setattr(C, "cores", lambda: 2)
+            assert C.running_count() == 2 and not C.core_free()
+    dead = C.folder() / "999999999-1"  # a killed task's marker is not counted, and removed
+    dead.touch()
+    assert C.running_count() == 0 and not dead.exists()
+
+
+def test_pass_order_is_the_costliest_first():
+    # a pass searches every route up to its longest length (1110 routes to length 3, 110 to
+    # length 2) and sorts and writes its rows (10 visits each)
+    info = {"rows_per_length": [10, 100, 1000],
+            "passes": [[[3, 0, 0, 8, 500]], [[2, 0, 0, 8, 100], [1, 0, 0, 8, 10]],
+                       [[3, 1, 8, 16, 500]], [[3, 2, 16, 24, 499]]]}
+    assert PT.pass_order(info) == [0, 2, 3, 1]
 
 
 def test_missing_pass_is_one_clear_error_and_done_passes_are_kept(tmp_path, monkeypatch):

@@ -43,12 +43,12 @@ import pyarrow as pa
 from bsdpipe.core.config import Config
 from bsdpipe.core.errors import InputError, WarehouseError, raise_all
 from bsdpipe.core.heap import small_page_array
+from bsdpipe.stages.coreshare import map_shared, running
 from bsdpipe.stages.passes import (
     CHUNKS_PER_WORKER,
     Unit,
     count_cells,
     csr_arrays,
-    map_threads,
     pass_layout,
     pass_rows_limit,
     pass_usage,
@@ -133,6 +133,38 @@ def pass_count(version: Version, cfg: Config, graph: Any = None, workers: int = 
     return len(plan(version, cfg, graph, workers)["passes"])
 
 
+#: the sort and write of one kept row, in routes the search visits (stitched 20x London, per
+#: pass: the search ~35 ns of CPU per route visited up to the pass's longest length, the sort
+#: and the write ~0.35 us per row kept)
+ROW_COST_IN_VISITS = 10
+
+
+def pass_order(info: dict[str, Any]) -> list[int]:
+    """The pass indexes of a plan (:func:`plan`'s dict), the costliest first, by estimate: a
+    pass's search visits every route up to its longest length, and it sorts and writes the
+    rows it keeps. Tasks handed to a cluster in this order (longest processing time first)
+    leave the cheapest passes for last, so that the workers finish close together."""
+    cum = np.cumsum([0, *info["rows_per_length"]])
+    cost = [int(cum[max(u[0] for u in units)]) + ROW_COST_IN_VISITS * sum(u[4] for u in units)
+            for units in info["passes"]]
+    return sorted(range(len(cost)), key=lambda i: (-cost[i], i))
+
+
+def warm_worker(version: Version, cfg: Config) -> dict[str, Any]:
+    """Load what this process's first pass of ``version`` would: the graph arrays (cached per
+    process, :func:`bsdpipe.stages.routes.graph_for`) and the search kernel (run on no start
+    node). A worker that runs this while the plan is counted starts its first pass at once.
+    Returns this process's id and the seconds it took."""
+    t0 = time.perf_counter()
+    ga = graph_for(version, None)
+    m = check_max_len(cfg.routes.max_len)
+    indptr, dst, turn, loc, bsd, n_loc = csr_arrays(ga)
+    range_pass(indptr, dst, turn, loc, bsd, n_loc, 0, 0, m, 3, np.zeros((1, 1), np.int64),
+               np.zeros((m, FINE), np.int64), np.zeros((1, ROW_WORDS), np.uint64),
+               np.ones(1, np.uint64), np.full((m, FINE), -1, np.int32))
+    return {"pid": os.getpid(), "seconds": round(time.perf_counter() - t0, 3)}
+
+
 def _name(index: int, n: int) -> str:
     return f"pass-{index:05d}-of-{n:05d}"
 
@@ -140,7 +172,8 @@ def _name(index: int, n: int) -> str:
 def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
                workers: int = 1) -> Path:
     """Run pass ``index`` of the plan into its scratch folder (atomic; skipped when done);
-    ``workers`` threads search and write."""
+    ``workers`` threads search and write: the calling thread, and helpers while fewer pass
+    tasks run on this machine than it has cores (``bsdpipe.stages.coreshare``)."""
     r0, t_start = pass_usage(), time.time()
     ga = graph_for(version, graph)
     graph_s = time.time() - t_start
@@ -158,13 +191,18 @@ def build_pass(version: Version, cfg: Config, index: int, graph: Any = None,
     tmp.mkdir(parents=True)
     t0 = time.perf_counter()
     try:
-        info = _run_pass(version, cfg, ga, pl_, index, tmp, max(1, workers))
+        with running():  # its helper threads work while a core of this machine is free
+            info = _run_pass(version, cfg, ga, pl_, index, tmp, max(1, workers))
         info["seconds"] = round(time.perf_counter() - t0, 3)
         info["process_peak_rss_mb"] = round(
             resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         info["task"] = {"pid": os.getpid(), "process_start": _process_start(),
                         "start": round(t_start, 3), "end": round(time.time(), 3),
                         "graph_s": round(graph_s, 3), "threads": max(1, workers),
+                        "split_cpu": info["split_cpu_seconds"],
+                        "split_wall": info["split_wall_seconds"],
+                        "search_usage_start": info.pop("search_usage_start"),
+                        "helped": info.pop("helped"),
                         "usage_start": r0, "usage_end": pass_usage()}
         (tmp / "done.json").write_text(json.dumps(info))
         if final.exists():
@@ -260,12 +298,18 @@ def _run_pass(version: Version, cfg: Config, ga: Any, pl_: dict[str, Any], index
             split["write"] += time.thread_time() - c1
         return r
 
-    map_threads(search, list(range(nch)), workers)
-    results = map_threads(write, [(u[0], u[1], lo, lo + u[4]) for u, lo in zip(units, starts)],
-                          workers)
+    usage0, t0 = pass_usage(), time.perf_counter()
+    _, helped_search = map_shared(search, list(range(nch)), workers)
+    t1 = time.perf_counter()
+    results, helped_write = map_shared(
+        write, [(u[0], u[1], lo, lo + u[4]) for u, lo in zip(units, starts)], workers)
     return {"digest": pl_["digest"], "pass": index, "results": [list(r) for r in results],
             "rows": rows, "max_radix": str(int(stats.max())),
-            "split_cpu_seconds": {k: round(v, 3) for k, v in split.items()}}
+            "split_cpu_seconds": {k: round(v, 3) for k, v in split.items()},
+            "split_wall_seconds": {"search": round(t1 - t0, 3),
+                                   "sort_write": round(time.perf_counter() - t1, 3)},
+            "helped": {"search": [helped_search, nch], "write": [helped_write, len(units)]},
+            "search_usage_start": usage0}
 
 
 def finalize(version: Version, cfg: Config, pass_folders: list[Path] | None = None,

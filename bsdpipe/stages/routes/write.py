@@ -71,6 +71,7 @@ GRAPH_CACHE: dict[tuple, GraphArrays] = {}
 
 
 GRAPH_CACHE_LOCK = threading.Lock()
+GRAPH_LOAD_LOCK = threading.Lock()
 
 
 def graph_for(version: Version, graph: Any) -> GraphArrays:
@@ -81,13 +82,14 @@ def graph_for(version: Version, graph: Any) -> GraphArrays:
     nodes = layout.graph_file(version.stage_path("graph"), "nodes")
     st = nodes.stat() if nodes.exists() else None
     key = (str(nodes), (st.st_mtime_ns, st.st_size) if st else None)
-    with GRAPH_CACHE_LOCK:
-        ga = GRAPH_CACHE.get(key)
-    if ga is None:
-        ga = load_graph_arrays(version)
+    with GRAPH_LOAD_LOCK:  # threads asking for the same graph at once load it once
         with GRAPH_CACHE_LOCK:
-            GRAPH_CACHE.clear()
-            GRAPH_CACHE[key] = ga
+            ga = GRAPH_CACHE.get(key)
+        if ga is None:
+            ga = load_graph_arrays(version)
+            with GRAPH_CACHE_LOCK:
+                GRAPH_CACHE.clear()
+                GRAPH_CACHE[key] = ga
     return ga
 
 
