@@ -132,7 +132,9 @@ def run_passes(p, g, warm: list) -> tuple:
 #: threads each route pass task searches, sorts and writes with (the search kernel, the sort
 #: and the Parquet writer release the GIL). Two: a pass running while the other worker of a
 #: 2-worker cluster is idle (the last pass, the gap while the next task is dispatched) uses
-#: both cores; while both run, four threads share the two cores.
+#: both cores; while both run, each pass's second thread waits (``bsdpipe.stages.coreshare``:
+#: it works only while fewer passes run on the machine than it has cores), so two threads,
+#: not four, share the two cores.
 PASS_THREADS = 2
 
 

@@ -6,9 +6,10 @@ while a core is free: while fewer pass tasks run on this machine than it has cor
 running task holds a marker file (:func:`running`) in a per-user folder of the machine's
 temporary directory; a helper checks the count before each item it takes (a search chunk, a
 partition to sort and write) and waits while the cores are taken. So two one-core workers
-each running a two-thread pass keep two threads on the two cores instead of four (the four
-cost ~1.6x the CPU of two in the deepest passes: docs/RESULTS.md), and a pass running alone
-(the last one, or while the other worker starts its next task) still gets both cores.
+each running a two-thread pass keep two threads on the two cores instead of four (four
+searching threads on two cores used 1.22x the CPU of two for the same search, stitched 100x
+London: docs/RESULTS.md), and a pass running alone (the last one, or while the other worker
+starts its next task) still gets both cores.
 """
 
 from __future__ import annotations
