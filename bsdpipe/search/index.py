@@ -12,8 +12,8 @@ offsets of their runs. A query is one call of a numba kernel:
   run (one serial kernel call, any run length);
 - no turn filter: the rows are split into one block per thread (``core.threads.over_ranges``:
   Python threads over the ``nogil`` kernel; one block on one thread), each keeping its own
-  top-k (``fastscan.scan_blocks``); the block results are merged. Threads start only for scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one
-  thread). The distance pass reads only the descriptor columns; ``start``/``path`` are read
+  top-k (``fastscan.scan_blocks``); the block results are merged. Threads start only for
+  scans of at least ``PARALLEL_MIN_ROWS`` rows (below that, one thread). The distance pass reads only the descriptor columns; ``start``/``path`` are read
   for rows that tie or beat the k-th best.
 - batches: turn-filtered queries run in parallel over chunks of queries; unfiltered ones in
   parallel over row blocks, every query of the batch scanning a block before the next.
@@ -269,25 +269,25 @@ class LengthIndex:
         """:meth:`query` of a turn-filtered query already in the kernel's types: ``q`` a
         C-contiguous (3,) uint64 array, ``tp`` a ``np.uint64``, ``k`` an int >= 1 (what
         ``search`` passes; nothing is converted or checked here)."""
-        call = self._entry
-        if call is None:
-            call = self._entry = _turns_entry(self)
-        s, p, h = np.empty(k, _U32), np.empty(k, _U64), np.empty(k, _I32)
-        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, q, tp,
-                 _NO_BSD, _NO_TURNS, k, s, p, h)
-        return (s, p, h) if c == k else (s[:c], p[:c], h[:c])
+        return self._turns_call(q, tp, _NO_BSD, _NO_TURNS, k)
 
     def query_bsd(self, bsd: np.ndarray, turns: np.ndarray, k: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """:meth:`query_packed` of a query given as its BSDs (1-D uint8 array of n = this
         index's length) and turn flags (1-D bool array of n - 1), packed by the kernel;
         None when a BSD is above 15 (the caller's parser then says what is wrong)."""
+        return self._turns_call(_NO_WORDS, _ZERO, bsd, turns, k)
+
+    def _turns_call(self, q: np.ndarray, tp: np.uint64, bsd: np.ndarray, turns: np.ndarray,
+                    k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The compiled ``query_turns`` into fresh arrays of k: (start, path, hamming) cut to
+        the count it answered, None when it refused the BSDs (-1)."""
         call = self._entry
         if call is None:
             call = self._entry = _turns_entry(self)
         s, p, h = np.empty(k, _U32), np.empty(k, _U64), np.empty(k, _I32)
-        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, _NO_WORDS,
-                 _ZERO, bsd, turns, k, s, p, h)
+        c = call(self.d0, self.d1, self.d2, self.table, self.start, self.path, q, tp, bsd,
+                 turns, k, s, p, h)
         if c == k:
             return s, p, h
         return None if c < 0 else (s[:c], p[:c], h[:c])
@@ -326,13 +326,9 @@ class LengthIndex:
         cnt = np.zeros(nblocks, np.int64)
         if rows:
             scan = _scans()
-            if par:
-                over_ranges(lambda b0, b1: scan(
-                    self.d0, self.d1, self.d2, self.start, self.path, q, k, block, b0, b1, oh,
-                    orr, cnt), nblocks, _numba().get_num_threads())
-            else:
-                scan(self.d0, self.d1, self.d2, self.start, self.path, q, k, block, 0, nblocks,
-                     oh, orr, cnt)
+            over_ranges(lambda b0, b1: scan(
+                self.d0, self.d1, self.d2, self.start, self.path, q, k, block, b0, b1, oh, orr,
+                cnt), nblocks, _numba().get_num_threads() if par else 1)
         if nblocks == 1:  # one block's top-k is already in the total order: nothing to merge
             c = int(cnt[0])
             return oh[0, :c].astype(np.int32), orr[0, :c]

@@ -1,6 +1,7 @@
 """Compiled kernels of the route index (``search.index``): the pattern table's lookup, one
 turn-filtered query, and the batch of turn-filtered queries (``nogil``: the index shares a
-batch's chunks out over threads). Imported by the index on first compiled use only (numba's import alone costs ~0.5 s)."""
+batch's chunks out over threads). Imported by the index on first compiled use only (numba's
+import alone costs ~0.5 s)."""
 
 from __future__ import annotations
 
