@@ -115,6 +115,30 @@ def test_a_teleport_is_followed_by_a_fix_at_the_new_place(london_small):
     assert relocalised >= 7, relocalised
 
 
+def test_a_sequence_that_leaves_the_map_ends_not_in_this_map(london_small, munich_small):
+    from bsdpipe.evaluate.knowing import _jumped, _leave, _spliced
+
+    ga, ff = _setup(london_small)
+    im = InMapFilter(ff, InMapConfig(evidence_nats=8.0))
+    rs = _routes(ga, 10, 100, 12)
+    away = _routes(load_graph_arrays(munich_small), 10, 100, 12)
+    left = _spliced(rs, away, 40, 12)
+    assert (left.nodes[:, :40] == rs.nodes[:, :40]).all()
+    assert (left.nodes[:, 40:] == away.nodes[:, :60]).all()
+    assert (left.heads[:, 40:] == away.heads[:, :59]).all()
+    lost = 0
+    for r in range(10):
+        run = im.run(cs.observations(left, r, [], ["heading", "odometry"]), threshold=0.9)
+        assert not (run.state[80:] == LOCALISED).any()  # 40 captures after leaving
+        lost += int(run.state[-1] == NOT_IN_MAP)
+    assert lost == 10, lost
+    out = _leave(im, ga, rs, away, [], ["heading", "odometry"], 0.9, 0.5, 40, 12)
+    assert out["declared_40_after"]["k"] == 0 and out["not_in_map_at_end"]["k"] == lost
+    # a jump is the same splice with the map's own routes as the donor
+    j = _jumped(rs, 40, 12)
+    assert (j.nodes[:, :40] == rs.nodes[:, :40]).all() and j.nodes.shape == rs.nodes.shape
+
+
 def test_bad_in_map_settings_are_one_error():
     with pytest.raises(ConfigError, match="evidence_nats"):
         InMapConfig(evidence_nats=0)

@@ -29,7 +29,12 @@ Protocol (driver ``inmap`` of ``bsdpipe.evaluate.experiment``):
 - **jump**: this city's routes whose captures after ``jump_at`` come from another route (a
   teleport): % re-localised correctly within 40 captures of the jump, % false (a fix, the
   first capture at or above the threshold after one below it, at a wrong location), % still
-  holding the old fix at the jump and the median captures until it is dropped.
+  holding the old fix at the jump and the median captures until it is dropped;
+- **leaving the map** (with a jump and other cities): this city's test routes whose captures
+  after ``jump_at`` are each other city's test routes': % "not in this map" and % declared
+  localised (false) at the last capture, % with a new fix after leaving (false), % still
+  declared 40 captures after it, and the median captures until "not in this map". Reported
+  only: no threshold is fitted on this kind.
 """
 
 from __future__ import annotations
@@ -257,9 +262,13 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
         out["in_map"]["with_model"].pop(k, None)
         out["in_map"]["without_model"].pop(k, None)
     wrong: dict[str, Any] = {}
+    leave: dict[str, Any] = {}
     for ov, og, ol in other:  # the test routes of the other cities
         oroutes, oinfo = draw_long_routes(og, n_routes, length, seed)
         ors = cs.simulate(og, oroutes.nodes, sim, seed, ol, oinfo)
+        if jump_at:  # this city's test routes leaving into the other city's
+            leave[_name(ov)] = _leave(im, ga, rs_test, ors, use, spec["motion"], thr, pmin,
+                                      jump_at, seed, hold)
         d = _with_conf(_run(im, ff, ors, ol, spec["motion"], None), pmin, thr)
         dp = _with_conf(_run(None, ff, ors, ol, spec["motion"], None), 0.0)
         wrong[_name(ov)] = {
@@ -272,6 +281,8 @@ def evaluate(version: Any, config: str, others: list[Any], n_routes: int = 150,
                                                            w["declared"]["n"] - w["declared"]["k"]])
                                  for w in wrong.values()])
         out["wrong_map"] = {"cities": wrong, "pooled_declared": cs.pct_ci(pooled)}
+    if leave:
+        out["leave"] = leave
     if jump_at:
         out["jump"] = _jump(im, ga, rs_test, use, spec["motion"], thr, pmin, jump_at, seed, hold)
     out["seconds"] = round(time.perf_counter() - t0, 1)
@@ -308,22 +319,57 @@ def _wrong_fixes(d: dict[str, np.ndarray], thr: float, hold: int = 1) -> np.ndar
 def _jumped(rs: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
     """The routes with their captures from ``at`` on taken from another route's first ones
     (a teleport; the jump's own heading change and distance are random)."""
-    R, W = rs.nodes.shape
+    R = rs.nodes.shape[0]
     perm = np.random.default_rng([int(seed), 0x7E1E]).permutation(R)
     perm = np.where(perm == np.arange(R), (perm + 1) % R, perm)
+    donor = cs.RouteSet(rs.nodes[perm], rs.est[perm], {k: v[perm] for k, v in rs.layer_est.items()},
+                        rs.signs[perm], rs.heads[perm], rs.compass[perm], rs.dists[perm],
+                        rs.seed, rs.info)
+    return _spliced(rs, donor, at, seed)
 
-    def cat(a: np.ndarray) -> np.ndarray:  # per capture
-        return np.concatenate([a[:, :at], a[perm, :W - at]], axis=1)
 
-    def move(a: np.ndarray, jump: np.ndarray) -> np.ndarray:  # per move: the jump between
-        return np.concatenate([a[:, :at - 1], jump[:, None], a[perm, :W - at - 1]], axis=1)
+def _spliced(rs: cs.RouteSet, donor: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
+    """Route r's captures up to ``at``, then donor route r's first ones (a jump within the map,
+    or, with another city's routes, the traveller leaving it); the move between them has a
+    random heading change and distance."""
+    R, W = rs.nodes.shape
+
+    def cat(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # per capture
+        return np.concatenate([a[:, :at], b[:, :W - at]], axis=1)
+
+    def move(a: np.ndarray, b: np.ndarray, jump: np.ndarray) -> np.ndarray:  # per move
+        return np.concatenate([a[:, :at - 1], jump[:, None], b[:, :W - at - 1]], axis=1)
 
     rng = np.random.default_rng([int(seed), 0x7E1F])
     jh = rng.uniform(-180.0, 180.0, R)
     jd = rng.uniform(0.0, 20.0, R)
-    return cs.RouteSet(cat(rs.nodes), cat(rs.est), {k: cat(v) for k, v in rs.layer_est.items()},
-                       move(rs.signs, np.zeros(R, rs.signs.dtype)), move(rs.heads, jh),
-                       cat(rs.compass), move(rs.dists, jd), rs.seed, rs.info)
+    return cs.RouteSet(cat(rs.nodes, donor.nodes), cat(rs.est, donor.est),
+                       {k: cat(v, donor.layer_est[k]) for k, v in rs.layer_est.items()},
+                       move(rs.signs, donor.signs, np.zeros(R, rs.signs.dtype)),
+                       move(rs.heads, donor.heads, jh), cat(rs.compass, donor.compass),
+                       move(rs.dists, donor.dists, jd), rs.seed, rs.info)
+
+
+def _leave(im: InMapFilter, ga: Any, rs: cs.RouteSet, donor: cs.RouteSet, use: list,
+           motion: list[str], thr: float, p_in_min: float, at: int, seed: int,
+           hold: int = 1) -> dict[str, Any]:
+    """The test routes leaving the map at ``at``: their captures from there on are another
+    city's test routes' (:func:`_spliced`). After it every declared localisation is false."""
+    j = _spliced(rs, donor, at, seed)
+    R, W = j.nodes.shape
+    truth = np.full((R, W), -2, np.int64)  # no location of this map after the exit
+    truth[:, :at] = ga.node_location[rs.nodes[:, :at]]
+    d = _with_conf(_run(im, im.ff, j, use, motion, truth), p_in_min, thr)
+    hit = _held(d["conf"] >= thr, hold)
+    new = hit & ~np.concatenate([np.zeros((R, 1), bool), hit[:, :-1]], axis=1)
+    lost = d["state"] == NOT_IN_MAP
+    to_lost = np.array([np.argmax(lost[r, at:]) if lost[r, at:].any() else W - at
+                        for r in range(R)])
+    return {"at": at, "not_in_map_at_end": cs.pct_ci(lost[:, -1]),
+            "declared_at_end": cs.pct_ci(hit[:, -1]),
+            "new_fix_after_leaving": cs.pct_ci(new[:, at:].any(1)),
+            "declared_40_after": cs.pct_ci(hit[:, at + 40:].any(1)),
+            "median_captures_to_not_in_map": float(np.median(to_lost))}
 
 
 def _jump(im: InMapFilter, ga: Any, rs: cs.RouteSet, use: list, motion: list[str],
@@ -377,5 +423,11 @@ def markdown(r: dict[str, Any]) -> str:
                   f"{_cell(j['relocalised_within_40'])}, false {_cell(j['false'])}, old fix "
                   f"dropped after {j['median_captures_to_leave_the_old_fix']:g} captures "
                   "(median)."]
+    for city, x in r.get("leave", {}).items():
+        lines += ["", f"Leaving the map for {city} at capture {x['at']}: 'not in this map' at the "
+                  f"end {_cell(x['not_in_map_at_end'])}, declared at the end (false) "
+                  f"{_cell(x['declared_at_end'])}, a new fix after leaving (false) "
+                  f"{_cell(x['new_fix_after_leaving'])}, 'not in this map' after "
+                  f"{x['median_captures_to_not_in_map']:g} captures (median)."]
     lines += ["", "Observations simulated (bits flipped at q)."]
     return "\n".join(lines) + "\n"

@@ -360,7 +360,10 @@ class InMapTracker:
         self.probation = 0  # captures left in doubt after the track beat a challenger
         self.confirming = False  # ... and in doubt until its evidence reaches confirm_nats
         self.restarts: list[int] = []
-        self.track_evidence = 0.0  # summed evidence since the track (re)started
+        # the capture since which P has stayed below restart_below (None: it is not) and the
+        # evidence summed since then, whatever restarts happened meanwhile
+        self.low_since: int | None = 0 if self.P < cfg.restart_below else None
+        self.low_evidence = 0.0
         self.log_z = None  # the last capture's log predictive under the track (None: first)
 
     @property
@@ -390,12 +393,15 @@ class InMapTracker:
 
     @property
     def lost(self) -> bool:
-        """Not in this map: P below ``lost_below`` after the track has run ``min_track``
-        captures and gathered less evidence than the background (a sequence just begun is
-        searching, not lost)."""
+        """Not in this map: P is below ``lost_below``, has stayed below ``restart_below`` for
+        ``min_track`` captures, and the evidence of those captures is below the
+        background's (a sequence just begun is searching, not lost). Restarts meanwhile (a
+        fresh track, every hypothesis eliminated) and P's flickers near the hazard's floor
+        do not reset it: a sequence that has left the map is reported so even while fresh
+        tracks keep starting."""
         c = self.cfg
-        return (self.P < c.lost_below and self.i - self.started >= c.min_track
-                and self.track_evidence < 0)
+        return (self.P < c.lost_below and self.low_since is not None
+                and self.i - self.low_since >= c.min_track and self.low_evidence < 0)
 
     def _from_change_point(self, ch: list, clz: float) -> tuple[Any, float, int]:
         """(belief, log z of this capture, start) of the track that replaces the current one.
@@ -470,7 +476,12 @@ class InMapTracker:
             nb_ = ff.initial(obs, self.prior)
             self.restarts.append(i)
             self.started, ch, restarted = i, None, True
-        self.track_evidence = 0.0 if restarted else self.track_evidence + bf
+        if self.P < c.restart_below:
+            if self.low_since is None:
+                self.low_since, self.low_evidence = i, 0.0
+            self.low_evidence += bf
+        else:
+            self.low_since = None
         self.belief = nb_
         self.recent = (self.recent + [bf])[-c.window:]
         if restarted or (self.confirming and self.probation == 0 and self.recent_fits):
