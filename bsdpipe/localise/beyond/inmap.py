@@ -123,6 +123,9 @@ class InMapConfig:
     #   window below 0 (InMapTracker.recent_fits; False: the window's sum alone)
     redeclare_on_evidence: bool = True  # a track's fix, once declared and lost, is declared
     #   again only where its recent captures fit (InMapTracker.recent_fits; False: at once)
+    handover_from_prior: bool = True  # a challenger that replaces the track restarts P(in
+    #   map) too: the prior, then the fresh track's evidence since the change point (a jump
+    #   within the map and leaving it look alike; False: P carries on from the old track)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.evidence_nats, (int, float)) and 0 < self.evidence_nats < 700):
@@ -364,6 +367,7 @@ class InMapTracker:
         # evidence summed since then, whatever restarts happened meanwhile
         self.low_since: int | None = 0 if self.P < cfg.restart_below else None
         self.low_evidence = 0.0
+        self.handover_evidence = 0.0  # a replacing track's evidence since its change point
         self.log_z = None  # the last capture's log predictive under the track (None: first)
 
     @property
@@ -421,8 +425,11 @@ class InMapTracker:
         k = int(np.flatnonzero(lead <= lead.min() + CHANGE_POINT_NATS)[-1]) + 1
         obs = ch[4][k:]  # (the last one is this capture; the lead there is above its minimum)
         b, lz = self.ff.initial(obs[0], self.prior), clz
-        for o in obs[1:]:
+        self.handover_evidence = 0.0  # the fresh track's, over the captures before this one
+        for j, o in enumerate(obs[1:]):
             nb, lz2 = self.step_fn(b, o)
+            if j < len(obs) - 2 and np.isfinite(lz2):
+                self.handover_evidence += lz2 - self.log_bg(o, obs[j])
             b, lz = (nb, lz2) if np.isfinite(lz2) else (self.ff.initial(o, self.prior), clz)
         return b, lz, ch[1] + k
 
@@ -455,6 +462,9 @@ class InMapTracker:
                 nb_, lz, self.started = self._from_change_point(ch, clz)
                 self.restarts.append(self.started)
                 restarted, ch = True, None
+                if c.handover_from_prior:  # P from the prior and the fresh track's evidence
+                    lo = -math.log((1 - c.prior_in) / c.prior_in) + self.handover_evidence
+                    self.P = 1.0 / (1.0 + math.exp(-max(min(lo, 700.0), -700.0)))
             elif ch is not None and (i - ch[1] >= c.challenger_captures
                                      or (ch[3] - ch[2] > c.switch_nats
                                          and i - ch[1] >= c.challenger_min)):
