@@ -141,7 +141,8 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     # the frozen trunk's activations are kept per set, and a retraining reads them back
     from bsdpipe.vision.eyes import cached_activations
 
-    names = [n for n in Artifacts.of(versions["lon-a"]).names("derived") if n.startswith("trunk-")]
+    names = [n for n in Artifacts.of(versions["lon-a"]).names("derived")
+             if n.startswith("trunk-") and "-flip-" not in n]
     assert len(names) == 1
     acts, nodes, _ = cached_activations(versions["lon-a"], "t", 64, 15, bb.load_backbone())
     assert acts.shape[0] == 4 * len(nodes) == 96 and acts.dtype == np.float16
@@ -162,6 +163,17 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
         assert np.abs(ref[k] - got[k]).max() < 1e-3
         assert np.array_equal(ref[k] >= 0.5, got[k] >= 0.5)
     assert np.array_equal(ref["tree"].argmax(1), got["tree"].argmax(1))
+    # flip test-time averaging: the mean of the crops' and their mirror images' logits
+    from bsdpipe.vision.eyes import mirrored
+
+    assert eyes.flip_test is False  # the model's meta says whether it averages
+    plain, flip = eyes.logits(x[:3]), eyes.logits(mirrored(x[:3]))
+    eyes.flip_test = True
+    avg, avg_ref = eyes.logits(x[:3]), eyes.logits_reference(x[:3])
+    eyes.flip_test = False
+    for k in plain:
+        assert np.allclose(avg[k], 0.5 * (plain[k] + flip[k]), atol=1e-6)
+        assert np.abs(avg[k] - avg_ref[k]).max() < 1e-2
     # classify through the CLI: the estimates carry the layer heads' columns
     rc = main(["classify", "--warehouse", str(root), "--city", "lon-c", "--model", "eyes",
                "--set", "t", "--json"])
@@ -257,14 +269,50 @@ def test_a_frozen_backbone_trains_the_heads_only(clips):
     net = bb.load_backbone()
     acts, nodes, _ = cached_activations(versions["lon-a"], "t", 64, spec.start, net)
     y = Targets(np.random.default_rng(0).integers(0, 2, (len(nodes), 4)))
-    model, hist = train_heads(acts, y, spec, net, epochs=1, batch_captures=8, lr=1e-2,
-                              weight_decay=0.0, seed=0)
+    model, hist, _ = train_heads(acts, y, spec, net, epochs=1, batch_captures=8, lr=1e-2,
+                                 weight_decay=0.0, seed=0)
     assert np.isfinite(hist).all()
     sd, ref = model.state_dict(), net.state_dict()
     for k in ("_conv_head.weight", "_bn1.running_mean", "_blocks.0._project_conv.weight"):
         rk = k if not k.startswith("_blocks.0") else "_blocks.14._project_conv.weight"
         assert torch.equal(sd[f"tail.{k}"], ref[rk]), k
     assert not torch.equal(sd["junc.weight"], torch.zeros_like(sd["junc.weight"]))
+    # the mirrored crops' activations: computed (not mirrored activations), same captures in
+    # the same order, cached apart from the unmirrored ones
+    from bsdpipe.vision.eyes import capture_crops, mirrored
+
+    flip, nodes_f, _ = cached_activations(versions["lon-a"], "t", 64, spec.start, net, flip=True)
+    assert np.array_equal(nodes_f, nodes) and flip.shape == acts.shape
+    x, _, _ = capture_crops(versions["lon-a"], "t", 64)
+    want = mt.trunk_activations(net, mirrored(x).reshape(-1, 64, 64, 3), spec.start)
+    assert np.array_equal(flip, want) and not np.array_equal(flip, acts)
+    names = Artifacts.of(versions["lon-a"]).names("derived")
+    assert sum(n.startswith("trunk-t-flip-") for n in names) == 1
+    assert np.array_equal(cached_activations(versions["lon-a"], "t", 64, spec.start, net)[0],
+                          acts)  # the unmirrored cache is untouched
+    # a step's mirror draws touch neither the labels nor the batches: mirrored activations
+    # equal to the crops' own train the very same weights
+    same, _, _ = train_heads(acts, y, spec, net, epochs=1, batch_captures=8, lr=1e-2,
+                             weight_decay=0.0, seed=0, acts_flip=acts)
+    assert all(torch.equal(v, same.state_dict()[k]) for k, v in sd.items())
+    z = mt.predict_logits(model, acts)
+    assert all(np.array_equal(v, mt.predict_logits(model, acts, acts_flip=acts)[k])
+               for k, v in z.items())
+    # epoch scores are recorded; keep_best returns the best epoch's weights
+    import copy
+
+    seen: list = []
+
+    def score(m) -> float:
+        seen.append(copy.deepcopy(m.state_dict()))
+        return -float(len(seen))  # the first epoch scores best
+
+    best, _, sc = train_heads(acts, y, spec, net, epochs=2, batch_captures=8, lr=1e-2,
+                              weight_decay=0.0, seed=0, acts_flip=flip, score=score,
+                              keep_best=True)
+    assert sc == [-1.0, -2.0]
+    assert all(torch.equal(v, seen[0][k]) for k, v in best.state_dict().items())
+    assert not all(torch.equal(v, seen[1][k]) for k, v in best.state_dict().items())
 
 
 def test_bits_at_chance_on_the_tuning_routes_carry_almost_no_evidence():

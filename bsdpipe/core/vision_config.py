@@ -265,6 +265,7 @@ def render_preset(name: str, **overrides: Any) -> RenderConfig:
 
 
 ARCHS = ("small", "alexnet", "effnet-lite0")
+EPOCH_RULES = ("last", "best-val")
 
 
 @dataclass(frozen=True)
@@ -282,7 +283,10 @@ class TrainConfig:
     weight_decay: float = 1e-4
     max_per_class: int = 1500  # balanced: at most this many positives (and as many negatives)
     val_fraction: float = 0.1
-    augment: bool = True  # horizontal flips + brightness jitter
+    # horizontal flips + brightness jitter; effnet-lite0: each training crop mirrored left
+    # to right with probability 1/2 (from the trunk's cached activations of the mirrored
+    # crops; no brightness jitter on cached activations)
+    augment: bool = True
     seed: int = 0
     # torch.set_num_threads. 1 by default: on this shared 2-core machine a 2-thread step was
     # 7x slower than a 1-thread one under load (threads wait for each other at every op)
@@ -297,6 +301,12 @@ class TrainConfig:
     # beside the F / B bits (the nearest junction by the F / B rule within each edge,
     # around the label's 30 m line); () trains none
     junction_bands: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 35.0, 40.0, 45.0, 60.0)
+    # effnet-lite0 only: classify each crop and its mirror image and average their logits
+    # (twice the classification cost; kept in the model file and used by every classify)
+    flip_test: bool = False
+    # effnet-lite0 only: "last" keeps the weights after the last epoch; "best-val" those of
+    # the epoch with the highest validation-city junction + gap balanced accuracy
+    epoch_rule: str = "last"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(self.layers))
@@ -315,6 +325,8 @@ class TrainConfig:
         _check(0 <= self.val_fraction < 0.5,
                f"train.val_fraction must be in [0, 0.5), got {self.val_fraction}.")
         _check(1 <= self.threads <= 64, f"train.threads must be in 1..64, got {self.threads}.")
+        _check(self.epoch_rule in EPOCH_RULES,
+               f"train.epoch_rule must be one of {EPOCH_RULES}, got {self.epoch_rule!r}.")
 
     @property
     def size(self) -> int:

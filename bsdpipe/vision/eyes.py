@@ -160,24 +160,36 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
 
 
 def _city_data(wh: Any, city: str, set_name: str | None, cfg: TrainConfig, spec: mt.HeadSpec,
-               net: Any, limit: int | None = None, seed: int = 0) -> dict[str, Any]:
+               net: Any, limit: int | None = None, seed: int = 0, flip: bool = False
+               ) -> dict[str, Any]:
+    """A city's cached activations and labels (``acts_flip``: of the mirrored crops, or
+    None), at most ``limit`` captures drawn with ``seed``."""
     v = wh.current(city)
     acts, nodes, panos = cached_activations(v, set_name, cfg.size, spec.start, net)
+    acts_f = cached_activations(v, set_name, cfg.size, spec.start, net, flip=True)[0] \
+        if flip else None
     if limit is not None and len(nodes) > limit:
         keep = np.sort(np.random.default_rng(seed).choice(len(nodes), limit, replace=False))
-        a4 = acts.reshape(len(nodes), 4, *acts.shape[1:])
-        acts = np.ascontiguousarray(a4[keep]).reshape(-1, *acts.shape[1:])
+
+        def take(a: np.ndarray) -> np.ndarray:
+            a4 = a.reshape(len(nodes), 4, *a.shape[1:])
+            return np.ascontiguousarray(a4[keep]).reshape(-1, *a.shape[1:])
+
+        acts, acts_f = take(acts), None if acts_f is None else take(acts_f)
         nodes, panos = nodes[keep], [panos[i] for i in keep]
     y = capture_targets(v, nodes, spec)
-    return {"version": v, "acts": acts, "y": y, "nodes": nodes, "panos": panos}
+    return {"version": v, "acts": acts, "acts_flip": acts_f, "y": y, "nodes": nodes,
+            "panos": panos}
 
 
-def cached_activations(version: Any, set_name: str | None, size: int, start: int, net: Any
-                       ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def cached_activations(version: Any, set_name: str | None, size: int, start: int, net: Any,
+                       flip: bool = False) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """The frozen trunk's activations of every capture of a panorama set (4n, C, h, w)
     float16, with the captures' nodes and pano ids: computed once per (set as written, input
     size, start block, backbone file) and kept as the city's derived artifact
-    ``trunk-<digest>`` (what a retraining of the heads reuses)."""
+    ``trunk-<set>-<digest>`` (what a retraining of the heads reuses). ``flip``: of the
+    crops mirrored left to right, in the same order (artifact ``trunk-<set>-flip-<digest>``;
+    the trunk's padding is not symmetric, so these are computed, not mirrored activations)."""
     import hashlib
 
     from bsdpipe.store.artifacts import Artifacts, resolve
@@ -186,8 +198,10 @@ def cached_activations(version: Any, set_name: str | None, size: int, start: int
     _, meta = resolve(version, "panoramas", set_key(set_name))
     key = json.dumps({"set": set_key(set_name), "created": (meta or {}).get("created"),
                       "size": size, "start": start, "backbone": bb.WEIGHTS_SHA256,
-                      "version": version.name}, sort_keys=True)
-    name = f"trunk-{set_key(set_name)}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
+                      "version": version.name, **({"flip": True} if flip else {})},
+                     sort_keys=True)
+    name = (f"trunk-{set_key(set_name)}-{'flip-' if flip else ''}"
+            f"{hashlib.sha256(key.encode()).hexdigest()[:12]}")
     area = Artifacts.of(version)
     folder = area.path("derived", name)
     if (folder / "acts.npy").is_file() and (folder / "panos.json").is_file():
@@ -197,12 +211,14 @@ def cached_activations(version: Any, set_name: str | None, size: int, start: int
         except (OSError, ValueError):  # a damaged cache is recomputed
             log.warning("%s: unreadable, recomputing it", folder)
     x, nodes, panos = capture_crops(version, set_name, size)
-    prog = Progress(len(x) * 4, f"backbone {set_key(set_name)}")
+    if flip:
+        x = mirrored(x)
+    prog = Progress(len(x) * 4, f"backbone {set_key(set_name)}{' mirrored' if flip else ''}")
     acts = mt.trunk_activations(net, x.reshape(-1, *x.shape[2:]), start, progress=prog)
     prog.close()
     with area.write("derived", name, version, {"panoramas": set_key(set_name)},
                     {"what": "backbone trunk activations", "size": size, "start": start,
-                     "captures": int(len(nodes))}) as tmp:
+                     "captures": int(len(nodes)), "mirrored": flip}) as tmp:
         np.save(tmp / "acts.npy", acts)
         np.save(tmp / "nodes.npy", nodes)
         (tmp / "panos.json").write_text(json.dumps(panos))
@@ -250,25 +266,33 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     t0 = time.perf_counter()
     net = bb.load_backbone()
     prov = bb.provenance()
-    train = [_city_data(wh, c, s, cfg, spec, net, cfg.max_per_class, cfg.seed)
+    train = [_city_data(wh, c, s, cfg, spec, net, cfg.max_per_class, cfg.seed, cfg.augment)
              for c in train_cities for s in train_sets]
     acts = np.concatenate([d["acts"] for d in train])
+    acts_f = np.concatenate([d["acts_flip"] for d in train]) if cfg.augment else None
     y = _concat_targets([d["y"] for d in train])
+    val = _city_data(wh, val_city, set_name, cfg, spec, net, flip=cfg.flip_test)
     t_feat = time.perf_counter() - t0
+
+    def val_score(m: Any) -> float:
+        r = mt.head_report(mt.predict_logits(m, val["acts"], acts_flip=val["acts_flip"]),
+                           val["y"], {})
+        return r["junc"]["balanced_accuracy"] + r["gap"]["balanced_accuracy"]
+
     prog = Progress(len(y.bsd) * cfg.epochs, "train heads")
-    model, hist = mt.train_heads(acts, y, spec, net, epochs=cfg.epochs,
-                                 batch_captures=cfg.batch_size, lr=cfg.lr,
-                                 weight_decay=cfg.weight_decay, seed=cfg.seed, progress=prog)
+    model, hist, scores = mt.train_heads(
+        acts, y, spec, net, epochs=cfg.epochs, batch_captures=cfg.batch_size, lr=cfg.lr,
+        weight_decay=cfg.weight_decay, seed=cfg.seed, progress=prog, acts_flip=acts_f,
+        score=val_score, keep_best=cfg.epoch_rule == "best-val")
     prog.close()
-    del acts
+    del acts, acts_f
     t_train = time.perf_counter() - t0
-    val = _city_data(wh, val_city, set_name, cfg, spec, net)
-    z_val = mt.predict_logits(model, val["acts"])
+    z_val = mt.predict_logits(model, val["acts"], acts_flip=val["acts_flip"])
     temps = mt.fit_temperatures(z_val, val["y"])
     rep_val = mt.head_report(z_val, val["y"], temps)
-    test = _city_data(wh, test_city, test_set, cfg, spec, net)
+    test = _city_data(wh, test_city, test_set, cfg, spec, net, flip=cfg.flip_test)
     t1 = time.perf_counter()
-    z_te = mt.predict_logits(model, test["acts"])
+    z_te = mt.predict_logits(model, test["acts"], acts_flip=test["acts_flip"])
     rep_te = mt.head_report(z_te, test["y"], temps)
     secs = time.perf_counter() - t0
     result: dict[str, Any] = {
@@ -278,6 +302,11 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
         "train_cities": list(train_cities), "val_city": val_city, "test_city": test_city,
         "config": to_dict(cfg), "spec": spec.to_meta(), "backbone": prov,
         "train_captures": int(len(y.bsd)), "loss_history": [round(h, 5) for h in hist],
+        # per epoch: the validation city's junction + gap balanced accuracy (sum), and the
+        # epoch kept by ``epoch_rule`` (1-based)
+        "val_score_history": [round(v, 5) for v in scores],
+        "epoch_kept": (int(np.argmax(scores)) + 1 if cfg.epoch_rule == "best-val"
+                       else cfg.epochs),
         "temperatures": temps, "validation": rep_val, "test": rep_te,
         "seconds": {"features": round(t_feat, 1), "train": round(t_train - t_feat, 1),
                     "total": round(secs, 1), "test_heads": round(time.perf_counter() - t1, 2)},
@@ -287,7 +316,7 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     }
     held = round(0.5 * (rep_te["junc"]["balanced_accuracy"] + rep_te["gap"]["balanced_accuracy"]), 6)
     meta = {"arch": mt.ARCH, "width": 1.0, "input_size": cfg.size, "spec": spec.to_meta(),
-            "crop": geo,
+            "crop": geo, "flip_test": bool(cfg.flip_test),
             "temperatures": temps, "confusion": _confusion_meta(rep_val),
             "backbone_sha256": prov["sha256"], "train_cities": list(train_cities),
             "val_city": val_city, "test_city": test_city, "set": stage_name(set_name),
@@ -350,7 +379,9 @@ def _confusion_meta(rep: dict[str, Any]) -> dict[str, Any]:
 class EyesClassifier:
     """A trained multi-task model, ready to classify captures: ``logits`` gives every
     head's logits of captures' crops, ``calibrated`` their calibrated probabilities,
-    ``probs_batch`` the calibrated P(bit) of each capture's four crops (FBLR).
+    ``probs_batch`` the calibrated P(bit) of each capture's four crops (FBLR). A model
+    trained with ``flip_test`` (its meta) averages the logits of each crop and of its
+    mirror image (twice the cost).
 
     Classification runs the model fused for inference (:mod:`bsdpipe.vision.fused`) on
     ``threads`` worker threads, each running torch on one thread; ``logits_reference`` is
@@ -394,7 +425,16 @@ class EyesClassifier:
         self.crop = dict(meta.get("crop") or {"hfov_deg": 90.0, "vfov_deg": 0.0,
                                                "centre_el_deg": 0.0})
         self.dir = Path(model_dir)
+        self.flip_test = bool(meta.get("flip_test", False))
         self.fused = fused.build(net, self.heads, spec.start, self.size)
+
+    def _run(self, n: int, load: Any) -> dict[str, np.ndarray]:
+        z = fused.run(self.fused, n, load, self.size, self.workers)
+        if not self.flip_test:
+            return z
+        zf = fused.run(self.fused, n, lambda i, j: mirrored(load(i, j)), self.size,
+                       self.workers)
+        return {k: 0.5 * (z[k] + zf[k]) for k in z}
 
     def logits(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:
         """Every head's logits of n captures' crops (n, 4, S, S, 3) uint8 RGB (S the
@@ -403,7 +443,7 @@ class EyesClassifier:
         if x.shape[1:] != (4, self.size, self.size, 3):
             raise InputError(f"classify: captures of shape {x.shape[1:]}, the model takes "
                              f"(4, {self.size}, {self.size}, 3) crops; resize them first.")
-        return fused.run(self.fused, len(x), lambda i, j: x[i:j], self.size, self.workers)
+        return self._run(len(x), lambda i, j: x[i:j])
 
     def logits_encoded(self, blobs: list[bytes]) -> dict[str, np.ndarray]:
         """``logits`` of the captures whose encoded crops are ``blobs`` (4 per capture, FBLR
@@ -415,7 +455,7 @@ class EyesClassifier:
             return decode_crops(blobs[4 * i:4 * j], self.size).reshape(j - i, 4, self.size,
                                                                          self.size, 3)
 
-        return fused.run(self.fused, len(blobs) // 4, load, self.size, self.workers)
+        return self._run(len(blobs) // 4, load)
 
     def logits_reference(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:
         """``logits`` the training code's way: the trunk's float16 activations in batches
@@ -423,7 +463,9 @@ class EyesClassifier:
         n = len(crops_rgb)
         flat = crops_rgb.reshape(n * 4, *crops_rgb.shape[2:])
         acts = mt.trunk_activations(self.trunk, flat, self.spec.start)
-        return mt.predict_logits(self.heads, acts)
+        acts_f = mt.trunk_activations(self.trunk, mirrored(flat), self.spec.start) \
+            if self.flip_test else None
+        return mt.predict_logits(self.heads, acts, acts_flip=acts_f)
 
     def calibrated(self, z: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = {}
@@ -449,6 +491,11 @@ class EyesClassifier:
 
     def probs(self, crops_bgr: np.ndarray, seen: np.ndarray) -> np.ndarray:
         return self.probs_batch(crops_bgr[None], np.asarray(seen)[None])[0]
+
+
+def mirrored(crops: np.ndarray) -> np.ndarray:
+    """Crops (..., S, S, 3) mirrored left to right (contiguous)."""
+    return np.ascontiguousarray(np.asarray(crops)[..., ::-1, :])
 
 
 def is_multitask(model_dir: str | Path) -> bool:

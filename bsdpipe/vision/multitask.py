@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -262,9 +263,20 @@ def _tensors(y: Targets, idx: np.ndarray, spec: HeadSpec):
 
 def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, epochs: int,
                 batch_captures: int, lr: float, weight_decay: float, seed: int,
-                progress: Any | None = None):
+                progress: Any | None = None, acts_flip: np.ndarray | None = None,
+                score: Callable[[Any], float] | None = None, keep_best: bool = False):
     """Train the heads (and the backbone's tail) on n captures' cached trunk activations
-    ``acts`` (4n, C, h, w); returns the model in eval mode and the per-epoch mean loss."""
+    ``acts`` (4n, C, h, w); returns the model in eval mode, the per-epoch mean loss and the
+    per-epoch ``score`` (empty without one).
+
+    ``acts_flip``: the trunk's activations of the same crops mirrored left to right; each
+    crop of a step is then drawn mirrored with probability 1/2 (every head's label is kept
+    by the mirror: the bits and layers of a view do not depend on its handedness).
+    ``score(model)``: called in eval mode after every epoch (e.g. a validation city's
+    balanced accuracy); ``keep_best``: return the weights of the epoch with the highest
+    score (the first on ties) instead of the last."""
+    import copy
+
     torch = _torch()
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -283,7 +295,14 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
     steps = max(epochs * math.ceil(n / batch_captures), 1)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
     a4 = acts.reshape(n, 4, *acts.shape[1:])
-    hist = []
+    if acts_flip is not None and acts_flip.shape != acts.shape:
+        raise ValueError(f"train_heads: mirrored activations {acts_flip.shape} do not match "
+                         f"the activations {acts.shape}")
+    f4 = None if acts_flip is None else acts_flip.reshape(a4.shape)
+    flips = np.random.default_rng([seed, 1])  # apart from torch's stream: no-flip runs as before
+    hist: list[float] = []
+    scores: list[float] = []
+    best: tuple[float, dict[str, Any]] | None = None
     for _ in range(epochs):
         model.train()
         perm = torch.randperm(n, generator=gen).numpy()
@@ -292,7 +311,11 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
             idx = np.sort(perm[i:i + batch_captures])
             if len(idx) < 2:
                 continue
-            h = torch.from_numpy(a4[idx].reshape(-1, *acts.shape[1:]).astype(np.float32))
+            xb = a4[idx]
+            if f4 is not None:
+                m = flips.random((len(idx), 4)) < 0.5
+                xb = np.where(m[:, :, None, None, None], f4[idx], xb)
+            h = torch.from_numpy(xb.reshape(-1, *acts.shape[1:]).astype(np.float32))
             out = model(h.contiguous(memory_format=torch.channels_last))
             t = _tensors(y, idx, spec)
             w = {k: (v[idx] if v.ndim >= 2 and len(v) == n else v) for k, v in wts.items()}
@@ -305,12 +328,26 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
             if progress is not None:
                 progress.update(len(idx))
         hist.append(tot / n)
+        if score is not None:
+            model.eval()
+            scores.append(float(score(model)))
+            if keep_best and (best is None or scores[-1] > best[0]):
+                best = (scores[-1], copy.deepcopy(model.state_dict()))
+    if best is not None:
+        model.load_state_dict(best[1])
     model.eval()
-    return model, hist
+    return model, hist, scores
 
 
-def predict_logits(model: Any, acts: np.ndarray, batch_captures: int = 64) -> dict[str, np.ndarray]:
-    """Every head's logits for n captures' trunk activations (4n, C, h, w)."""
+def predict_logits(model: Any, acts: np.ndarray, batch_captures: int = 64,
+                   acts_flip: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Every head's logits for n captures' trunk activations (4n, C, h, w); with
+    ``acts_flip`` (the activations of the crops mirrored left to right) the mean of the
+    logits of the crops and of their mirror images."""
+    if acts_flip is not None:
+        a, b = predict_logits(model, acts, batch_captures), \
+            predict_logits(model, acts_flip, batch_captures)
+        return {k: 0.5 * (a[k] + b[k]) for k in a}
     torch = _torch()
     n = len(acts) // 4
     a4 = acts.reshape(n, 4, *acts.shape[1:])
