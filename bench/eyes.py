@@ -65,6 +65,7 @@ def main(argv: list[str]) -> int:
         runs.append({"seed": s, "wall_s": round(time.perf_counter() - t0, 1),
                      "seconds": r["seconds"], "model_bytes": r["model_bytes"],
                      "train_captures": r["train_captures"], "temperatures": r["temperatures"],
+                     "val_score_history": r["val_score_history"], "epoch_kept": r["epoch_kept"],
                      "test": {k: {"balanced_accuracy": v["balanced_accuracy"], "ece": v["ece"],
                                   "n": v["n"]} for k, v in r["test"].items()},
                      "validation": {k: {"balanced_accuracy": v["balanced_accuracy"],

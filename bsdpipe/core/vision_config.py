@@ -297,6 +297,8 @@ class TrainConfig:
     finetune_blocks: int = 2
     layers: tuple[str, ...] = ()
     hidden: int = 256
+    # effnet-lite0 only: dropout on the crop embedding
+    dropout: float = 0.3
     # effnet-lite0 only: band edges (m) of the auxiliary junction-distance head trained
     # beside the F / B bits (the nearest junction by the F / B rule within each edge,
     # around the label's 30 m line); () trains none
@@ -314,6 +316,7 @@ class TrainConfig:
         _check(0 <= self.finetune_blocks <= 16,
                f"train.finetune_blocks must be in 0..16, got {self.finetune_blocks}.")
         _check(8 <= self.hidden <= 4096, f"train.hidden must be in 8..4096, got {self.hidden}.")
+        _check(0 <= self.dropout < 1, f"train.dropout must be in [0, 1), got {self.dropout}.")
         _check(self.arch in ARCHS, f"train.arch must be one of {ARCHS}, got {self.arch!r}.")
         _check(self.input_size == 0 or 32 <= self.input_size <= 512,
                f"train.input_size must be 0 (arch default) or in 32..512, got {self.input_size}.")

@@ -153,7 +153,7 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
     # runs of up to two blocks share one cache
     spec = mt.HeadSpec(layers=tuple(cfg.layers),
                        start=bb.N_BLOCKS - max(cfg.finetune_blocks, CACHE_BLOCKS),
-                       hidden=cfg.hidden, trainable=cfg.finetune_blocks,
+                       hidden=cfg.hidden, dropout=cfg.dropout, trainable=cfg.finetune_blocks,
                        junction_bands=tuple(cfg.junction_bands))
     spec.check()
     return spec
