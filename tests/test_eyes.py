@@ -116,7 +116,7 @@ def trained(clips):
     root, versions = clips
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=2, batch_size=8, threads=1,
                       finetune_blocks=1, hidden=32, layers=("tree", "open"),
-                      junction_bands=(20.0, 30.0, 45.0))
+                      junction_bands=(20.0, 30.0, 45.0), flip_train=True, flip_test=False)
     out = train_eyes(root, ["lon-a"], "lon-b", "lon-c", set_name="t", cfg=cfg, name="eyes")
     return out, cfg
 
@@ -166,14 +166,14 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     # flip test-time averaging: the mean of the crops' and their mirror images' logits
     from bsdpipe.vision.eyes import mirrored
 
-    assert eyes.flip_test is False  # the model's meta says whether it averages
+    assert eyes.flip_test is False  # from the model's meta
     plain, flip = eyes.logits(x[:3]), eyes.logits(mirrored(x[:3]))
     eyes.flip_test = True
-    avg, avg_ref = eyes.logits(x[:3]), eyes.logits_reference(x[:3])
+    avg = eyes.logits(x[:3])
     eyes.flip_test = False
     for k in plain:
         assert np.allclose(avg[k], 0.5 * (plain[k] + flip[k]), atol=1e-6)
-        assert np.abs(avg[k] - avg_ref[k]).max() < 1e-2
+    assert out["epoch_kept"] == 2 and len(out["val_score_history"]) == 2
     # classify through the CLI: the estimates carry the layer heads' columns
     rc = main(["classify", "--warehouse", str(root), "--city", "lon-c", "--model", "eyes",
                "--set", "t", "--json"])

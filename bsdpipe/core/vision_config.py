@@ -283,10 +283,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     max_per_class: int = 1500  # balanced: at most this many positives (and as many negatives)
     val_fraction: float = 0.1
-    # horizontal flips + brightness jitter; effnet-lite0: each training crop mirrored left
-    # to right with probability 1/2 (from the trunk's cached activations of the mirrored
-    # crops; no brightness jitter on cached activations)
-    augment: bool = True
+    augment: bool = True  # small / alexnet: horizontal flips + brightness jitter
     seed: int = 0
     # torch.set_num_threads. 1 by default: on this shared 2-core machine a 2-thread step was
     # 7x slower than a 1-thread one under load (threads wait for each other at every op)
@@ -303,6 +300,9 @@ class TrainConfig:
     # beside the F / B bits (the nearest junction by the F / B rule within each edge,
     # around the label's 30 m line); () trains none
     junction_bands: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 35.0, 40.0, 45.0, 60.0)
+    # effnet-lite0 only: each training crop mirrored left to right with probability 1/2
+    # (from the trunk's cached activations of the mirrored crops)
+    flip_train: bool = False
     # effnet-lite0 only: classify each crop and its mirror image and average their logits
     # (twice the classification cost; kept in the model file and used by every classify)
     flip_test: bool = False

@@ -266,10 +266,10 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
     t0 = time.perf_counter()
     net = bb.load_backbone()
     prov = bb.provenance()
-    train = [_city_data(wh, c, s, cfg, spec, net, cfg.max_per_class, cfg.seed, cfg.augment)
+    train = [_city_data(wh, c, s, cfg, spec, net, cfg.max_per_class, cfg.seed, cfg.flip_train)
              for c in train_cities for s in train_sets]
     acts = np.concatenate([d["acts"] for d in train])
-    acts_f = np.concatenate([d["acts_flip"] for d in train]) if cfg.augment else None
+    acts_f = np.concatenate([d["acts_flip"] for d in train]) if cfg.flip_train else None
     y = _concat_targets([d["y"] for d in train])
     val = _city_data(wh, val_city, set_name, cfg, spec, net, flip=cfg.flip_test)
     t_feat = time.perf_counter() - t0
