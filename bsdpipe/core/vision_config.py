@@ -265,6 +265,7 @@ def render_preset(name: str, **overrides: Any) -> RenderConfig:
 
 
 ARCHS = ("small", "alexnet", "effnet-lite0")
+EPOCH_RULES = ("last", "best-val")
 
 
 @dataclass(frozen=True)
@@ -282,7 +283,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     max_per_class: int = 1500  # balanced: at most this many positives (and as many negatives)
     val_fraction: float = 0.1
-    augment: bool = True  # horizontal flips + brightness jitter
+    augment: bool = True  # small / alexnet: horizontal flips + brightness jitter
     seed: int = 0
     # torch.set_num_threads. 1 by default: on this shared 2-core machine a 2-thread step was
     # 7x slower than a 1-thread one under load (threads wait for each other at every op)
@@ -293,10 +294,21 @@ class TrainConfig:
     finetune_blocks: int = 2
     layers: tuple[str, ...] = ()
     hidden: int = 256
+    # effnet-lite0 only: dropout on the crop embedding
+    dropout: float = 0.3
     # effnet-lite0 only: band edges (m) of the auxiliary junction-distance head trained
     # beside the F / B bits (the nearest junction by the F / B rule within each edge,
     # around the label's 30 m line); () trains none
     junction_bands: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 35.0, 40.0, 45.0, 60.0)
+    # effnet-lite0 only: each training crop mirrored left to right with probability 1/2
+    # (from the trunk's cached activations of the mirrored crops)
+    flip_train: bool = False
+    # effnet-lite0 only: classify each crop and its mirror image and average their logits
+    # (twice the classification cost; kept in the model file and used by every classify)
+    flip_test: bool = False
+    # effnet-lite0 only: "last" keeps the weights after the last epoch; "best-val" those of
+    # the epoch with the highest validation-city junction + gap balanced accuracy
+    epoch_rule: str = "last"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(self.layers))
@@ -304,6 +316,7 @@ class TrainConfig:
         _check(0 <= self.finetune_blocks <= 16,
                f"train.finetune_blocks must be in 0..16, got {self.finetune_blocks}.")
         _check(8 <= self.hidden <= 4096, f"train.hidden must be in 8..4096, got {self.hidden}.")
+        _check(0 <= self.dropout < 1, f"train.dropout must be in [0, 1), got {self.dropout}.")
         _check(self.arch in ARCHS, f"train.arch must be one of {ARCHS}, got {self.arch!r}.")
         _check(self.input_size == 0 or 32 <= self.input_size <= 512,
                f"train.input_size must be 0 (arch default) or in 32..512, got {self.input_size}.")
@@ -315,6 +328,8 @@ class TrainConfig:
         _check(0 <= self.val_fraction < 0.5,
                f"train.val_fraction must be in [0, 0.5), got {self.val_fraction}.")
         _check(1 <= self.threads <= 64, f"train.threads must be in 1..64, got {self.threads}.")
+        _check(self.epoch_rule in EPOCH_RULES,
+               f"train.epoch_rule must be one of {EPOCH_RULES}, got {self.epoch_rule!r}.")
 
     @property
     def size(self) -> int:
