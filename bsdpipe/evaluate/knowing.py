@@ -322,9 +322,9 @@ def _jumped(rs: cs.RouteSet, at: int, seed: int) -> cs.RouteSet:
     R = rs.nodes.shape[0]
     perm = np.random.default_rng([int(seed), 0x7E1E]).permutation(R)
     perm = np.where(perm == np.arange(R), (perm + 1) % R, perm)
-    donor = cs.RouteSet(rs.nodes[perm], rs.est[perm], {k: v[perm] for k, v in rs.layer_est.items()},
-                        rs.signs[perm], rs.heads[perm], rs.compass[perm], rs.dists[perm],
-                        rs.seed, rs.info)
+    donor = cs.RouteSet(rs.nodes[perm], rs.est[perm],
+                        {k: v[perm] for k, v in rs.layer_est.items()}, rs.signs[perm],
+                        rs.heads[perm], rs.compass[perm], rs.dists[perm], rs.seed, rs.info)
     return _spliced(rs, donor, at, seed)
 
 
