@@ -139,6 +139,23 @@ def test_a_sequence_that_leaves_the_map_ends_not_in_this_map(london_small, munic
     assert (j.nodes[:, :40] == rs.nodes[:, :40]).all() and j.nodes.shape == rs.nodes.shape
 
 
+def test_a_replacing_track_starts_p_in_map_again(london_small, munich_small):
+    """After leaving the map a challenger that fits the foreign captures to some street
+    replaces the track; with P(in map) carried on from the old track it is declared, with P
+    restarted from the prior and its own evidence it mostly is not."""
+    from bsdpipe.evaluate.knowing import _leave
+
+    ga, ff = _setup(london_small)
+    rs = _routes(ga, 30, 100, 12)
+    away = _routes(load_graph_arrays(munich_small), 30, 100, 12)
+    new = {}
+    for ho in (False, True):
+        im = InMapFilter(ff, InMapConfig(evidence_nats=8.0, handover_from_prior=ho))
+        out = _leave(im, ga, rs, away, [], ["heading", "odometry"], 0.9, 0.5, 40, 12)
+        new[ho] = out["new_fix_after_leaving"]["k"]
+    assert new[True] <= 2 < new[False], new
+
+
 def test_bad_in_map_settings_are_one_error():
     with pytest.raises(ConfigError, match="evidence_nats"):
         InMapConfig(evidence_nats=0)
