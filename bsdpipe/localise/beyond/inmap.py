@@ -367,7 +367,6 @@ class InMapTracker:
         # evidence summed since then, whatever restarts happened meanwhile
         self.low_since: int | None = 0 if self.P < cfg.restart_below else None
         self.low_evidence = 0.0
-        self.handover_evidence = 0.0  # a replacing track's evidence since its change point
         self.log_z = None  # the last capture's log predictive under the track (None: first)
 
     @property
@@ -407,8 +406,9 @@ class InMapTracker:
         return (self.P < c.lost_below and self.low_since is not None
                 and self.i - self.low_since >= c.min_track and self.low_evidence < 0)
 
-    def _from_change_point(self, ch: list, clz: float) -> tuple[Any, float, int]:
-        """(belief, log z of this capture, start) of the track that replaces the current one.
+    def _from_change_point(self, ch: list, clz: float) -> tuple[Any, float, int, float]:
+        """(belief, log z of this capture, start, its evidence over the captures from the
+        start to the one before this) of the track that replaces the current one.
 
         The challenger's lead over the track is the running sum of the per-capture
         differences of their log predictives since it started; the captures after that sum's
@@ -425,13 +425,13 @@ class InMapTracker:
         k = int(np.flatnonzero(lead <= lead.min() + CHANGE_POINT_NATS)[-1]) + 1
         obs = ch[4][k:]  # (the last one is this capture; the lead there is above its minimum)
         b, lz = self.ff.initial(obs[0], self.prior), clz
-        self.handover_evidence = 0.0  # the fresh track's, over the captures before this one
+        evidence = 0.0
         for j, o in enumerate(obs[1:]):
             nb, lz2 = self.step_fn(b, o)
             if j < len(obs) - 2 and np.isfinite(lz2):
-                self.handover_evidence += lz2 - self.log_bg(o, obs[j])
+                evidence += lz2 - self.log_bg(o, obs[j])
             b, lz = (nb, lz2) if np.isfinite(lz2) else (self.ff.initial(o, self.prior), clz)
-        return b, lz, ch[1] + k
+        return b, lz, ch[1] + k, evidence
 
     def push(self, obs: Observation) -> tuple[float, bool]:
         """One capture: (its evidence log BF, whether the track restarted here)."""
@@ -459,11 +459,11 @@ class InMapTracker:
             if ch is not None and ch[2] - ch[3] > c.switch_nats:
                 # the observations since the challenger started fit a fresh track better: the
                 # fresh track starts where its lead began to grow (the change point)
-                nb_, lz, self.started = self._from_change_point(ch, clz)
+                nb_, lz, self.started, fresh = self._from_change_point(ch, clz)
                 self.restarts.append(self.started)
                 restarted, ch = True, None
                 if c.handover_from_prior:  # P from the prior and the fresh track's evidence
-                    lo = -math.log((1 - c.prior_in) / c.prior_in) + self.handover_evidence
+                    lo = -math.log((1 - c.prior_in) / c.prior_in) + fresh
                     self.P = 1.0 / (1.0 + math.exp(-max(min(lo, 700.0), -700.0)))
             elif ch is not None and (i - ch[1] >= c.challenger_captures
                                      or (ch[3] - ch[2] > c.switch_nats
