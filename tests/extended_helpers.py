@@ -166,11 +166,13 @@ def unique_on_routes(ctx, routes, length: int = 20):
     return np.array(out)
 
 
-def walk_likelihood(ga: GraphArrays, est: np.ndarray, first, p_est) -> np.ndarray:
+def walk_likelihood(ga: GraphArrays, est: np.ndarray, first, p_est,
+                    by_step: bool = False) -> np.ndarray:
     """Unnormalised P(estimates, last node) by enumerating every walk (advance 1, no
     immediate reversal, uniform choice among the allowed successors, uniform start):
     ``first(true_bsd, est_bsd)`` scores the first capture, ``p_est(est, true, est_prev,
-    true_prev)`` every later one (error models that look one capture back)."""
+    true_prev)`` every later one (error models that look one capture back; with ``by_step``
+    ``p_est(k, est, true, est_prev, true_prev)``, k the capture's index)."""
     post = np.zeros(ga.n_nodes)
 
     def rec(pred, v, w, k):
@@ -181,8 +183,8 @@ def walk_likelihood(ga: GraphArrays, est: np.ndarray, first, p_est) -> np.ndarra
         if pred is not None:
             nb = nb[ga.node_location[nb] != ga.node_location[pred]]
         for x in nb:
-            rec(v, int(x), w / nb.size * p_est(int(est[k]), int(ga.bsd[x]), int(est[k - 1]),
-                                               int(ga.bsd[v])), k + 1)
+            args = (int(est[k]), int(ga.bsd[x]), int(est[k - 1]), int(ga.bsd[v]))
+            rec(v, int(x), w / nb.size * (p_est(k, *args) if by_step else p_est(*args)), k + 1)
 
     for v in range(ga.n_nodes):
         rec(None, v, first(ga.bsd[v], est[0]) / ga.n_nodes, 1)

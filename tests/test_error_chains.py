@@ -115,6 +115,55 @@ def test_factor_chain_emission_equals_brute_force(layer_chained):
     np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
 
 
+@pytest.mark.parametrize("layer_chained", [False, True])
+def test_soft_bsd_likelihoods_replace_the_bsd_factor(layer_chained):
+    """A capture's soft BSD likelihood (16,) takes the BSD factor's place (tempered like the
+    tables, T = 1.6) beside a 1-bit layer scored by its table or its chain; the node
+    posterior after the walk is the enumerated one. A chained BSD factor refuses it."""
+    import copy
+
+    from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
+    from bsdpipe.localise.beyond.fastfilter import FactorEmission, FastFilter, FastFilterConfig
+
+    ga = street_grid(2, 3, seed=7)
+    rng = np.random.default_rng(4)
+    layer = rng.integers(0, 2, ga.n_nodes)
+    lt = np.array([[0.8, 0.2], [0.3, 0.7]])
+    lc = FactorChain(1, ((((0.1, 0.6), (0.3, 0.5)), ((0.2, 0.7), (0.15, 0.4))),))
+    T = 1.6
+    codes = ga.bsd.astype(np.int64) | (layer << 4)
+    tables = [CONF.likelihood_table(), lt]
+    if layer_chained:
+        em = ChainFactorEmission(codes, tables, [None, lc], T)
+    else:
+        em = FactorEmission(codes, [t ** (1 / T) for t in tables])
+        em.soft_power = 1 / T
+    ff = FastFilter(ga, None, FastFilterConfig.from_filter_config(FC, 0.0), emission=em)
+    route = random_walk(ga, 5, np.random.default_rng(2))
+    est = rng.integers(0, 32, route.size)
+    soft = rng.uniform(0.05, 1.0, (route.size, 16))
+    caps = [Capture(bsd=int(e), bsd_lik=v) for e, v in zip(est, soft, strict=True)]
+    b = ff.initial(caps[0])
+    for j in range(1, est.size):
+        b, _ = ff.step(b, caps[j], caps[j - 1])
+
+    def first(t, e):
+        return (soft[0, t & 15] * lt[t >> 4, e >> 4]) ** (1 / T)
+
+    def p_est(k, e, t, e_prev, t_prev):
+        pl = np.asarray(lc.p[0])[t >> 4, t_prev >> 4, (e_prev ^ t_prev) >> 4]
+        lay = (pl if (e ^ t) >> 4 else 1 - pl) if layer_chained else lt[t >> 4, e >> 4]
+        return (soft[k, t & 15] * lay) ** (1 / T)
+
+    wide = copy.copy(ga)
+    object.__setattr__(wide, "bsd", codes)
+    bf = walk_likelihood(wide, est, first, p_est, by_step=True)
+    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+    with pytest.raises(InputError, match="soft BSD"):
+        ChainFactorEmission(codes, tables, [FactorChain(4, _chain(5).p), None], T).pair_rest(
+            caps[1])
+
+
 def test_factor_chain_is_counted_per_bit():
     """A 2-bit factor's chain: each bit's error counted given (true, previous true, previous
     error); the 4-bit factor chain's pair table equals the BSD bit chain's."""

@@ -245,6 +245,14 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert ch["error_model"]["kind"] == "chain" and set(chains) == {"bsd", "tree", "open"}
     assert {c["counts"]["pairs"] for c in chains.values()} == {4 * 11}
     assert "bsd+tree+open+heading" in ch["configs"]
+    # the BSD from its probabilities (recalibrated on the tuning routes), the layers chained
+    sc = X.run(versions["lon-c"], X.resolve("cityscale", None, {
+        **over, "assumptions.error_model": "soft-chain", "assumptions.temperatures": [1.0],
+        "run": "est-soft"}), show_progress=False, figures=False)
+    em = sc["error_model"]
+    assert em["kind"] == "soft-chain" and set(em["chains"]) == {"tree", "open"}
+    assert em["platt"]["fitted_on"] == "48 tuning-route captures"
+    assert all(0 < b < 1 for b in em["platt"]["base_rate"])
     with pytest.raises(ConfigError, match="error_model"):
         X.resolve("cityscale", None, {**over, "assumptions.error_model": "markov"})
     # estimates made for other routes are refused, naming the artifact
@@ -341,3 +349,37 @@ def test_junction_bands_grade_the_labels_and_are_checked():
     assert y.take(np.array([1])).junction_m.tolist() == [[35.0, 50.0]]
     with pytest.raises(ConfigError, match="junction_bands"):
         HeadSpec(junction_bands=(30.0, 20.0)).check()
+
+
+def test_context_heads_read_every_crop_and_keep_the_symmetries():
+    """With ``context`` a crop's junction / gap logit reads the capture's other crops; the
+    same function serves both crops of a pair, so a capture seen the other way round
+    (F <-> B, L <-> R) swaps the logits of each pair, and a mirrored one (L <-> R) swaps
+    the gap logits and keeps the junction logits."""
+    spec = mt.HeadSpec(hidden=8, context=True)
+    heads = mt.build_heads(spec).eval()
+    d = heads.embed[0].in_features
+    g = torch.Generator().manual_seed(0)
+    pooled = torch.randn(3 * 4, d, generator=g)  # 3 captures, FBLR crops
+
+    def bsd(p):
+        with torch.no_grad():
+            return heads.from_pooled(p)["bsd"]
+
+    base = bsd(pooled).reshape(3, 4)
+    crops = pooled.reshape(3, 4, d)
+    reverse = bsd(crops[:, [1, 0, 3, 2]].reshape(-1, d))
+    mirror = bsd(crops[:, [0, 1, 3, 2]].reshape(-1, d))
+    assert torch.allclose(reverse, base[:, [1, 0, 3, 2]], atol=1e-6)
+    assert torch.allclose(mirror, base[:, [0, 1, 3, 2]], atol=1e-6)
+    # the front logit moves with the side crops: context is read
+    side = crops.clone()
+    side[:, 2:] += 1.0
+    assert not torch.allclose(bsd(side.reshape(-1, d))[:, 0], base[:, 0])
+    # without context a crop's logit depends on its own crop only
+    own = mt.build_heads(mt.HeadSpec(hidden=8)).eval()
+    with torch.no_grad():
+        a = own.from_pooled(pooled)["bsd"]
+        b = own.from_pooled(side.reshape(-1, d))["bsd"]
+    assert torch.allclose(a[:, :2], b[:, :2]) and not torch.allclose(a[:, 2:], b[:, 2:])
+    assert spec.to_meta()["context"] is True

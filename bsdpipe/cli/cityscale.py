@@ -178,7 +178,8 @@ def _report(args) -> dict[str, Any]:
 
 
 def _prune(args) -> dict[str, Any]:
-    from bsdpipe.evaluate.cityscale import config_spec, tune_pruning
+    from bsdpipe.evaluate.cityscale import config_spec
+    from bsdpipe.evaluate.pruning import tune_pruning
     from bsdpipe.store.warehouse import Warehouse
 
     config_spec(args.config)

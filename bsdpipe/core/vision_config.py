@@ -309,6 +309,9 @@ class TrainConfig:
     # effnet-lite0 only: "last" keeps the weights after the last epoch; "best-val" those of
     # the epoch with the highest validation-city junction + gap balanced accuracy
     epoch_rule: str = "last"
+    # effnet-lite0 only: the junction and gap logits of a crop read the capture's other
+    # crops too (its own embedding, the opposite crop's, the mean of the two across)
+    context: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(self.layers))

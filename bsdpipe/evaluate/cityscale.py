@@ -36,7 +36,7 @@ import logging
 import math
 import time
 import zlib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -201,6 +201,7 @@ class RouteSet:
     dists: np.ndarray  # (R, W-1) observed travelled distance
     seed: int
     info: dict[str, Any]
+    bsd_lik: np.ndarray | None = None  # (R, W, 16) soft BSD likelihoods (error model soft*)
 
 
 def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
@@ -238,10 +239,12 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
         shift += bits
     use_h, use_c, use_d = "heading" in motion, "compass" in motion, "odometry" in motion
     use_s = "signed" in motion
-    out = [Capture(bsd=int(code[0]), compass_deg=float(rs.compass[r, 0]) if use_c else None)]
+    lik = rs.bsd_lik[r] if rs.bsd_lik is not None else [None] * code.size
+    out = [Capture(bsd=int(code[0]), compass_deg=float(rs.compass[r, 0]) if use_c else None,
+                   bsd_lik=lik[0])]
     for i in range(1, code.size):
         s = int(rs.signs[r, i - 1])
-        out.append(Capture(bsd=int(code[i]), sign=s if use_s else None,
+        out.append(Capture(bsd=int(code[i]), bsd_lik=lik[i], sign=s if use_s else None,
                            turn=(s != 0) if use_s else None,
                            heading_change=float(rs.heads[r, i - 1]) if use_h else None,
                            distance_m=float(rs.dists[r, i - 1]) if use_d else None,
@@ -292,6 +295,7 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
             raise ConfigError(f"emission temperature must be > 0, got {temperature}.")
         factors = [np.asarray(f, np.float64) ** (1.0 / temperature) for f in factors]
     em = FactorEmission(layer_codes(ga.bsd, use), factors, name=config)
+    em.soft_power = 1.0 / temperature
     return FastFilter(ga, model, cfg, emission=em)
 
 
@@ -541,7 +545,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     ``temperatures`` (``estimated_routes.fit_temperature``; one value: that one).
     ``error_model``: ``confusion`` (each capture's errors independent), ``chain-bsd`` (the BSD's
     errors a chain along the route) or ``chain`` (the BSD's and every layer's), the chains
-    fitted on the tuning routes' estimates alone (``estimated_routes.fit_route_chains``).
+    fitted on the tuning routes' estimates alone (``estimated_routes.fit_route_chains``);
+    ``soft`` / ``soft-chain``: the BSD scored by the images' probabilities recalibrated on the
+    tuning routes (``estimated_routes.soft_world``), the layers as ``confusion`` / ``chain``.
     Returns a JSON-able dict (curves included)."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
@@ -575,6 +581,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         rs_tune.est, rs_tune.layer_est = world["tune"]
         model, tables = world["model"], world["tables"]
         bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
+        if error_model.startswith("soft"):
+            rs_test.bsd_lik, rs_tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
     from bsdpipe.evaluate.estimated_routes import fit_route_chains
 
     chain = fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model)
@@ -628,7 +636,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         "rule": rule,
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
         "model": model.to_dict(), "configs": results, "error_model": {
-            "kind": error_model, "chains": {k: v.to_dict() for k, v in (chain or {}).items()}},
+            "kind": error_model, "chains": {k: v.to_dict() for k, v in (chain or {}).items()},
+            **({"platt": world["soft"]["platt"]} if rs_test.bsd_lik is not None else {})},
         "observations": ("simulated" if world is None else
                          f"estimated from rendered images (route estimates {estimates!r})"),
         **({} if world is None else {"estimates": world["artifact"],
@@ -658,40 +667,3 @@ def information_curve(run: RunArrays, ga: GraphArrays) -> dict[str, Any]:
             "median_steps_entropy_below_1bit": (int(np.median(first[first > 0]))
                                                 if (first > 0).any() else None),
             "share_entropy_below_1bit": round(float(np.mean(first > 0)), 3)}
-
-
-PRUNE_GRID = (1e-9, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3)
-
-
-def tune_pruning(version: Any, config: str, n_routes: int = 40, length: int = 100,
-                 seed: int = 2, threshold: float = 0.99, grid=PRUNE_GRID,
-                 sim: Simulation | None = None, ass: Assumptions | None = None
-                 ) -> dict[str, Any]:
-    """Pruning rule: run ``config`` on tuning routes (seed ``seed``) with every eps of
-    ``grid``; the chosen eps is the largest whose first-localised step and correctness (at
-    ``threshold``) equal those of the smallest eps on every route. Returns the table."""
-    sim = sim or Simulation()
-    ass = ass or Assumptions()
-    ga = load_graph_arrays(version)
-    layers = load_layers(version, ga, sorted(config_spec(config)["layers"]))
-    routes, info = draw_long_routes(ga, n_routes, length, seed)
-    u = np.random.default_rng([seed, 0xCA1]).random((ga.n_nodes, 1, 4))
-    model = calibrate(ga.bsd, simulate_estimates(ga.bsd[:, None], *sim.bsd_q, u)[:, 0])
-    rs = simulate(ga, routes.nodes, sim, seed, layers, info)
-    rows, ref = [], None
-    for eps in sorted(grid):
-        ff = make_filter(ga, model, config, replace(ass, prune_mass=eps), layers, sim)
-        run = run_config(ff, rs, config, layers)
-        f, ok = run.first(threshold)
-        if ref is None:
-            ref = (f, ok)
-        same = int(np.sum((f == ref[0]) & (ok == ref[1])))
-        rows.append({"prune_mass": eps, "same_routes": same, "routes": n_routes,
-                     "mean_ms_per_step": round(1e3 * float(run.seconds.mean()), 3),
-                     "median_states_10": int(np.median(run.states[:, min(9, length - 1)])),
-                     "localised_pct": round(100 * float(np.mean(f > 0)), 1),
-                     "false_pct": round(100 * float(np.mean((f > 0) & ~ok)), 1)})
-    agree = [r["prune_mass"] for r in rows if r["same_routes"] == n_routes]
-    return {"config": config, "threshold": threshold, "seed": seed, "rows": rows,
-            "chosen": max(agree), "rule": "largest eps with every tuning route's first "
-            "localised step and correctness equal to the smallest eps's"}

@@ -81,6 +81,34 @@ def route_arrays(df: pl.DataFrame, route_set: str, nodes: np.ndarray, layers: li
     return est, {n: part[n].to_numpy().astype(np.int64).reshape(R, W) for n in layers}
 
 
+PROBS = ("p_front", "p_back", "p_left", "p_right")
+
+
+def soft_world(df: pl.DataFrame, ga: Any, test_nodes: np.ndarray, tune_nodes: np.ndarray,
+               name: str) -> dict[str, Any]:
+    """The BSD's soft likelihoods of both route sets, (R, W, 16) over true BSDs: each
+    capture's FBLR probabilities recalibrated per bit type by a logistic fit on the tuning
+    routes' captures alone (``calibration.fit_platt``), each bit's tuning base rate divided
+    out (``calibration.soft_logliks``), scaled so a capture's largest value is 1."""
+    from bsdpipe.localise.beyond.calibration import fit_platt, soft_logliks
+
+    missing = [c for c in PROBS if c not in df.columns]
+    if missing:
+        raise InputError(f"route estimates {name!r}: no per-bit probabilities ({missing}); "
+                         "make them again with `bsdpipe estimate-routes`.")
+    probs = {rset: df.filter(pl.col("route_set") == rset).sort("route", "step")
+             .select(PROBS).to_numpy().astype(np.float64).reshape(*n.shape, 4)
+             for rset, n in (("test", test_nodes), ("tune", tune_nodes))}
+    platt = fit_platt(probs["tune"].reshape(-1, 4), ga.bsd[tune_nodes].ravel())
+    out: dict[str, Any] = {"platt": {"junction": list(platt.junction), "gap": list(platt.gap),
+                                     "base_rate": list(platt.base_rate),
+                                     "fitted_on": f"{tune_nodes.size} tuning-route captures"}}
+    for rset, p in probs.items():
+        ll = soft_logliks(platt, p)
+        out[rset] = np.exp(ll - ll.max(-1, keepdims=True))
+    return out
+
+
 def layer_confusion(true: np.ndarray, est: np.ndarray, bits: int, smoothing: float = 1.0
                     ) -> np.ndarray:
     """(K, K) P(estimate | true) of a layer from (true, estimated) pairs, smoothed."""
@@ -129,6 +157,7 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
     tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
               for n, v, bits in layers}
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
+            "soft": soft_world(df, ga, test_nodes, tune_nodes, name),
             "measured": measured_accuracies(ga, tune_nodes, est_u, lay_u, layers),
             "artifact": {"name": name, "created": meta.get("created"),
                          "info": {k: v for k, v in (meta.get("info") or {}).items()
@@ -161,7 +190,10 @@ def calibrate_capped(true_bsd: np.ndarray, est_bsd: np.ndarray, source: str) -> 
     return ObservationModel(confs["junction"], confs["gap"], source=source, counts=counts)
 
 
-ERROR_MODELS = ("confusion", "chain-bsd", "chain")
+#: confusion: errors independent; chain-bsd / chain: the BSD's / every factor's errors a chain
+#: along the route; soft / soft-chain: the BSD from its probabilities, the layers as
+#: confusion / chain
+ERROR_MODELS = ("confusion", "chain-bsd", "chain", "soft", "soft-chain")
 
 
 def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np.ndarray, int]],
@@ -169,18 +201,20 @@ def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np
     """The errors' chains along a route (``factorchain.FactorChain``: per bit, P(error at t |
     true bit at t, true bit at t-1, error at t-1), additive smoothing 1), counted over the
     consecutive captures of the tuning routes ``tune`` (a ``cityscale.RouteSet``; their true
-    BSDs ``true_bsd`` (R, W)): key ``bsd`` and, for ``kind`` ``chain``, every layer of
-    ``layers`` by name; None for ``confusion`` (errors independent)."""
+    BSDs ``true_bsd`` (R, W)): key ``bsd`` (not for ``soft-chain``) and, for ``kind``
+    ``chain`` and ``soft-chain``, every layer of ``layers`` by name; None for ``confusion``
+    and ``soft`` (errors independent)."""
     from bsdpipe.core.errors import ConfigError
     from bsdpipe.localise.beyond.factorchain import fit_factor_chain
 
     if kind not in ERROR_MODELS:
         raise ConfigError(f"error model {kind!r} unknown; choose from {list(ERROR_MODELS)}.")
-    if kind == "confusion":
+    if kind in ("confusion", "soft"):
         return None
     src = f"{tune.nodes.shape[0]} tuning routes"
-    out = {"bsd": fit_factor_chain(true_bsd, tune.est, 4, source=src)}
-    if kind == "chain":
+    out = {} if kind == "soft-chain" else {
+        "bsd": fit_factor_chain(true_bsd, tune.est, 4, source=src)}
+    if kind in ("chain", "soft-chain"):
         for n, v, bits in layers:
             out[n] = fit_factor_chain(np.asarray(v, np.int64)[tune.nodes], tune.layer_est[n],
                                       bits, source=src)

@@ -53,6 +53,7 @@ from bsdpipe.core.config import Config, dataclass_from_dict
 from bsdpipe.core.credit import OSM_CREDIT
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.jsonio import to_jsonable
+from bsdpipe.evaluate.estimated_routes import ERROR_MODELS
 
 DRIVERS = ("paper", "extended", "robust", "cityscale", "inmap")
 
@@ -111,7 +112,8 @@ class Assumptions:
     evidence_nats: float = 12.0  # inmap: the in-map model's lambda (localise.beyond.inmap)
     prior_nats: tuple[float, ...] = ()  # inmap: prior log-odds grid (-x) fitted on tuning
     mixture_classes: int = 3  # robust: classes of routes of the "mixture" error model
-    error_model: str = "confusion"  # cityscale: confusion | chain-bsd | chain (along a route)
+    # cityscale, estimated: confusion | chain-bsd | chain (along a route) | soft | soft-chain
+    error_model: str = "confusion"
 
 
 @dataclass(frozen=True)
@@ -161,8 +163,7 @@ class Experiment:
                    "world.captures": (w.captures, ("on", "off")),
                    "routes.tune": (r.tune, ("drawn", "folds", "area")),
                    "threshold.bound": (t.bound, ("point", "wilson")),
-                   "assumptions.error_model": (self.assumptions.error_model,
-                                               ("confusion", "chain-bsd", "chain")),
+                   "assumptions.error_model": (self.assumptions.error_model, ERROR_MODELS),
                    "engine": (self.engine, ("numpy", "duckdb"))}
         for what, (v, ok) in choices.items():
             if v not in ok:

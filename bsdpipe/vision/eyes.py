@@ -154,7 +154,7 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
     spec = mt.HeadSpec(layers=tuple(cfg.layers),
                        start=bb.N_BLOCKS - max(cfg.finetune_blocks, CACHE_BLOCKS),
                        hidden=cfg.hidden, dropout=cfg.dropout, trainable=cfg.finetune_blocks,
-                       junction_bands=tuple(cfg.junction_bands))
+                       junction_bands=tuple(cfg.junction_bands), context=cfg.context)
     spec.check()
     return spec
 
@@ -401,7 +401,8 @@ class EyesClassifier:
                                hidden=int(meta["spec"]["hidden"]),
                                dropout=float(meta["spec"]["dropout"]),
                                trainable=meta["spec"].get("trainable"),
-                               junction_bands=tuple(meta["spec"].get("junction_bands") or ()))
+                               junction_bands=tuple(meta["spec"].get("junction_bands") or ()),
+                               context=bool(meta["spec"].get("context", False)))
         except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(f"model file {p}: not a bsdpipe multi-task model ({first[:200]}); "

@@ -67,6 +67,8 @@ class HeadSpec:
     trainable: int | None = None
     #: band edges (m) of the auxiliary junction-distance head; () : no such head
     junction_bands: tuple[float, ...] = ()
+    #: the F / B and L / R logits read the capture's other crops too (:class:`Heads`)
+    context: bool = False
 
     @property
     def n_trainable(self) -> int:
@@ -100,7 +102,7 @@ class HeadSpec:
     def to_meta(self) -> dict[str, Any]:
         return {"layers": list(self.layers), "start": self.start, "hidden": self.hidden,
                 "dropout": self.dropout, "trainable": self.n_trainable,
-                "junction_bands": list(self.junction_bands)}
+                "junction_bands": list(self.junction_bands), "context": self.context}
 
 
 def build_heads(spec: HeadSpec, backbone: Any | None = None):
@@ -124,8 +126,9 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
             d = bb.FEATURES * (1 + POOL_GRID * POOL_GRID)
             self.embed = nn.Sequential(nn.Linear(d, spec.hidden), nn.ReLU(),
                                        nn.Dropout(spec.dropout))
-            self.junc = nn.Linear(spec.hidden, 1)
-            self.gap = nn.Linear(spec.hidden, 1)
+            width = (3 if spec.context else 1) * spec.hidden
+            self.junc = nn.Linear(width, 1)
+            self.gap = nn.Linear(width, 1)
             self.side = nn.ModuleDict({n: nn.Linear(spec.hidden, 1) for n in spec.side_layers})
             self.capture = nn.ModuleDict({n: nn.Linear(4 * spec.hidden, CAPTURE_LAYERS[n])
                                           for n in spec.capture_layers})
@@ -158,11 +161,27 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
         def forward(self, h):
             return self.from_pooled(self.pooled(h))
 
+        @staticmethod
+        def bit_input(e, first: int):
+            """(n, 2, width): what the logits of crops ``first`` and ``first + 1`` (the F / B
+            or the L / R pair) read from the (n, 4, hidden) crop embeddings. Without
+            ``context`` each crop's own embedding. With it, the crop's own, the opposite
+            crop's and the mean of the two crops across, so one function serves both crops
+            of a pair and a mirrored or reversed capture gives the same inputs: a junction a
+            few metres ahead lies below the front crop but at the edges of the side crops,
+            and a side crop sees the streets a front crop runs into."""
+            pair = e[:, first:first + 2]
+            if not spec.context:
+                return pair
+            other = e[:, 2 - first:4 - first].mean(1, keepdim=True).expand(-1, 2, -1)
+            return torch.cat([pair, pair.flip(1), other], 2)
+
         def from_pooled(self, pooled):
             """{head: logits}: ``bsd`` (n, 4) in FBLR order, side layers (n, 2) in LR order,
             capture layers (n, values), from the (4n, 6400) pooled crop features."""
             e = self.embed(pooled).reshape(-1, 4, spec.hidden)
-            out = {"bsd": torch.cat([self.junc(e[:, :2])[..., 0], self.gap(e[:, 2:])[..., 0]], 1)}
+            out = {"bsd": torch.cat([self.junc(self.bit_input(e, 0))[..., 0],
+                                     self.gap(self.bit_input(e, 2))[..., 0]], 1)}
             for n, lin in self.side.items():
                 out[n] = lin(e[:, 2:])[..., 0]
             flat = e.reshape(len(e), -1)

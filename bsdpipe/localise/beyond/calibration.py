@@ -378,14 +378,19 @@ def pair_table(mk: MarkovErrors | BitChainErrors) -> np.ndarray:
 
 def _soft_loglik(platt: Platt, probs: np.ndarray) -> np.ndarray:
     """(16,) log-likelihood over true BSDs of recalibrated per-bit probabilities (prior out)."""
-    p = platt.apply(np.asarray(probs, dtype=np.float64)[None, :])[0]
-    v = np.arange(16)
-    out = np.zeros(16)
-    for col, bit, k in ((0, 3, 0), (1, 2, 0), (2, 1, 1), (3, 0, 1)):
-        pi = platt.base_rate[k]
-        tb = (v >> bit) & 1
-        out += np.where(tb == 1, np.log(p[col] / pi), np.log((1 - p[col]) / (1 - pi)))
-    return out
+    return soft_logliks(platt, np.asarray(probs, dtype=np.float64)[None, :])[0]
+
+
+def soft_logliks(platt: Platt, probs: np.ndarray) -> np.ndarray:
+    """(..., 16) log-likelihoods over true BSDs of (..., 4) FBLR per-bit probabilities:
+    recalibrated by ``platt``, then each bit's base rate divided out, so ``log P(bit = 1 |
+    image) / base rate`` scores true 1s and ``log P(bit = 0 | image) / (1 - base rate)``
+    true 0s (the image's likelihood ratio, up to a constant)."""
+    p = platt.apply(probs)
+    tb = (np.arange(16)[:, None] >> np.array([3, 2, 1, 0])) & 1  # (16, 4) FBLR bits
+    pi = np.array([platt.base_rate[0]] * 2 + [platt.base_rate[1]] * 2)
+    one, zero = np.log(p / pi), np.log((1 - p) / (1 - pi))  # (..., 4)
+    return np.where(tb == 1, one[..., None, :], zero[..., None, :]).sum(-1)
 
 
 def symmetric_model(q: float, q_gap: float | None = None) -> ErrorModel:

@@ -113,6 +113,7 @@ class ChainFactorEmission(FactorEmission):
                              "factors (None for a factor without one).")
         super().__init__(codes, [np.asarray(x, np.float64) ** (1.0 / t) for x in tables], name)
         self.chains, self.temperature = list(chains), t
+        self.soft_power = 1.0 / t
         self._shift = np.concatenate([[0], np.cumsum(self.bits)[:-1]]).astype(np.int64)
         self._pairs, use = [], []
         for f, ch in enumerate(self.chains):
@@ -152,9 +153,12 @@ class ChainFactorEmission(FactorEmission):
         b = int(obs.bsd)
         if not 0 <= b < self.n_codes:
             raise InputError(f"observed {self.name} {b} outside 0..{self.n_codes - 1}.")
+        if self.chains[0] is not None and getattr(obs, "bsd_lik", None) is not None:
+            raise InputError(f"{self.name} emission: the BSD factor has an error chain over "
+                             "estimated bits; a soft BSD likelihood takes an unchained one.")
         col = np.ones(1)
         for f, (t, nb) in enumerate(zip(self.tables, self.bits, strict=True)):
-            v = np.ones(1 << nb) if self.chains[f] is not None else t[:, (b >> int(
-                self._shift[f])) & ((1 << nb) - 1)]
+            v = np.ones(1 << nb) if self.chains[f] is not None else self.column(
+                f, t, (b >> int(self._shift[f])) & ((1 << nb) - 1), obs)
             col = np.kron(v, col)
         return col

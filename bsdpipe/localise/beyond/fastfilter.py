@@ -165,9 +165,13 @@ class CompassModel:
 
 @dataclass
 class Capture(Observation):
-    """An :class:`~bsdpipe.localise.beyond.hmm.Observation` with an absolute heading reading (compass)."""
+    """An :class:`~bsdpipe.localise.beyond.hmm.Observation` with an absolute heading reading
+    (compass) and, optionally, the BSD's soft likelihood: ``bsd_lik`` (16,) over true BSDs,
+    which a :class:`FactorEmission` uses for its BSD factor (the code's low 4 bits) in place
+    of its confusion column of the estimated bits."""
 
     compass_deg: float | None = None
+    bsd_lik: np.ndarray | None = None
 
 
 class CodeEmission:
@@ -244,6 +248,9 @@ class FactorEmission(CodeEmission):
     def n_codes(self) -> int:
         return self._k
 
+    #: the power a capture's ``bsd_lik`` is taken to (1 / T of a tempered emission)
+    soft_power: float = 1.0
+
     def lik(self, obs: Observation) -> np.ndarray:
         if obs.likelihood is not None or obs.bsd is None:
             return super().lik(obs)
@@ -252,10 +259,22 @@ class FactorEmission(CodeEmission):
             raise InputError(f"observed {self.name} {b} outside 0..{self._k - 1}.")
         col = np.ones(1)
         shift = 0
-        for t, nb in zip(self.tables, self.bits):
-            col = np.kron(t[:, (b >> shift) & ((1 << nb) - 1)], col)
+        for f, (t, nb) in enumerate(zip(self.tables, self.bits)):
+            col = np.kron(self.column(f, t, (b >> shift) & ((1 << nb) - 1), obs), col)
             shift += nb
         return col
+
+    def column(self, f: int, table: np.ndarray, value: int, obs: Observation) -> np.ndarray:
+        """Factor ``f``'s likelihood over its true values: its table's column of the
+        estimated ``value``, or for the BSD factor (0, 4 bits) a capture's ``bsd_lik``."""
+        soft = getattr(obs, "bsd_lik", None)
+        if f or soft is None:
+            return table[:, value]
+        v = np.asarray(soft, dtype=np.float64)
+        if self.bits[0] != 4 or v.shape != (16,):
+            raise InputError(f"{self.name} emission: a soft BSD likelihood needs a 4-bit first "
+                             f"factor and 16 values, got {self.bits[0]} bits and {v.shape}.")
+        return v if self.soft_power == 1.0 else v ** self.soft_power
 
 
 class BsdEmission(CodeEmission):
