@@ -576,7 +576,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     if estimates is not None:
         from bsdpipe.evaluate.estimated_routes import estimated_world
 
-        world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers)
+        world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
+                                soft=error_model.startswith("soft"))
         rs_test.est, rs_test.layer_est = world["test"]
         rs_tune.est, rs_tune.layer_est = world["tune"]
         model, tables = world["model"], world["tables"]

@@ -143,11 +143,12 @@ def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
 
 
 def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
-                    tune_nodes: np.ndarray, layers: list[tuple[str, np.ndarray, int]]
-                    ) -> dict[str, Any]:
+                    tune_nodes: np.ndarray, layers: list[tuple[str, np.ndarray, int]],
+                    soft: bool = False) -> dict[str, Any]:
     """Everything the driver needs of an estimated world: the two route sets' BSD and layer
     estimates, the observation model and the layer tables calibrated on the tuning routes,
-    and the measured accuracies."""
+    and the measured accuracies; with ``soft`` the BSD's soft likelihoods (``soft_world``;
+    key ``soft``, else None)."""
     df, meta = read(version, name)
     names = [n for n, _, _ in layers]
     est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
@@ -157,7 +158,7 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
     tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
               for n, v, bits in layers}
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
-            "soft": soft_world(df, ga, test_nodes, tune_nodes, name),
+            "soft": soft_world(df, ga, test_nodes, tune_nodes, name) if soft else None,
             "measured": measured_accuracies(ga, tune_nodes, est_u, lay_u, layers),
             "artifact": {"name": name, "created": meta.get("created"),
                          "info": {k: v for k, v in (meta.get("info") or {}).items()

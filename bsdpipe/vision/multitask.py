@@ -9,7 +9,8 @@ head convolution's (1280, h, w) map is pooled to its mean and a 2 x 2 grid (6,40
 projected to a ``hidden``-wide crop embedding (ReLU, dropout) shared by every head:
 
 - ``junc``: one logit per front / back crop (bits F, B; one head for both views);
-- ``gap``: one logit per left / right crop (bits L, R; one head for both views);
+- ``gap``: one logit per left / right crop (bits L, R; one head for both views); with
+  ``context`` each of these reads the capture's other crops too (``Heads.bit_input``);
 - ``open`` (optional): one logit per left / right crop (the ``open`` layer's sides);
 - capture layers (optional: ``road``, ``oneway``, ``lanes``, ``signals``, ``crossing``,
   ``tree``, ``shop``, ``height``): one softmax over the layer's values from the four crop
