@@ -15,7 +15,9 @@ per-bit-type and per-layer accuracies on the tuning routes, for the simulated wo
 it (independent flips at those accuracies: the cost of correlated errors). With the
 error models ``chain-bsd`` / ``chain`` (``fit_route_chains``) the errors' chains along a route
 (the BSD's; the BSD's and each layer's) are counted over the same tuning routes' consecutive
-captures, and no test capture informs them either.
+captures, and no test capture informs them either; with ``soft`` / ``soft-chain``
+(``soft_world``) the BSD is scored by the captures' probabilities, recalibrated on the same
+tuning captures alone.
 """
 
 from __future__ import annotations
