@@ -236,6 +236,7 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert {1.0, 1.4, 2.0, 2.8, 4.0} <= set(tried) and fit["temperature"] in tried
     rank = {t: (r["qualified"], r["correct_area"]) for t, r in tried.items()}
     assert rank[fit["temperature"]] == max(rank.values())
+    assert res["configs"]["bsd+tree+open+heading"]["emission_temperature"] == fit["temperature"]
     # errors as chains along the route: BSD and every layer, counted on the tuning routes'
     # consecutive captures alone (4 routes x 11 pairs; the test routes would give 3 x 11)
     ch = X.run(versions["lon-c"], X.resolve("cityscale", None, {
@@ -247,8 +248,11 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert "bsd+tree+open+heading" in ch["configs"]
     # the BSD from its probabilities (recalibrated on the tuning routes), the layers chained
     sc = X.run(versions["lon-c"], X.resolve("cityscale", None, {
-        **over, "assumptions.error_model": "soft-chain", "assumptions.temperatures": [1.0],
+        **over, "assumptions.error_model": "soft-chain", "assumptions.temperatures": [2.0],
         "run": "est-soft"}), show_progress=False, figures=False)
+    # one temperature given: the filters run at it, no search
+    cfg = sc["configs"]["bsd+tree+open+heading"]
+    assert cfg["emission_temperature"] == 2.0 and "temperature" not in cfg
     em = sc["error_model"]
     assert em["kind"] == "soft-chain" and set(em["chains"]) == {"tree", "open"}
     assert em["platt"]["fitted_on"] == "48 tuning-route captures"

@@ -601,7 +601,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                 return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
 
             fit = fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
-        temp = 1.0 if fit is None else fit["temperature"]
+        temp = fit["temperature"] if fit is not None else (
+            float(temperatures[0]) if world is not None and len(temperatures) == 1 else 1.0)
         ff = make_filter(ga, model, c, ass, layers, sim, tables, temp, chain)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
@@ -611,6 +612,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         wall = time.perf_counter() - t0
         res = summarise(run, ch["threshold"], hold=hold)
         res["tuning"] = ch
+        res["emission_temperature"] = temp
         if fit is not None:
             res["temperature"] = fit
         res["rules"] = {}
