@@ -573,16 +573,17 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
     world, tables, bsd_q = None, None, sim.bsd_q
+    soft = error_model.startswith("soft")
     if estimates is not None:
         from bsdpipe.evaluate.estimated_routes import estimated_world
 
         world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
-                                soft=error_model.startswith("soft"))
+                                soft=soft)
         rs_test.est, rs_test.layer_est = world["test"]
         rs_tune.est, rs_tune.layer_est = world["tune"]
         model, tables = world["model"], world["tables"]
         bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
-        if error_model.startswith("soft"):
+        if soft:
             rs_test.bsd_lik, rs_tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
     from bsdpipe.evaluate.estimated_routes import fit_route_chains
 
@@ -590,7 +591,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     results: dict[str, Any] = {}
     for c in configs:
         hold, bound = RULES[rule]
-        fit = None
+        fit, temp = None, 1.0
         if world is not None and len(temperatures) > 1:
             from bsdpipe.evaluate.estimated_routes import fit_temperature
 
@@ -601,8 +602,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                 return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
 
             fit = fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
-        temp = fit["temperature"] if fit is not None else (
-            float(temperatures[0]) if world is not None and len(temperatures) == 1 else 1.0)
+            temp = fit["temperature"]
+        elif world is not None and len(temperatures) == 1:
+            temp = float(temperatures[0])
         ff = make_filter(ga, model, c, ass, layers, sim, tables, temp, chain)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
