@@ -72,7 +72,18 @@ def pytest_configure(config):
     os.environ[PREFECT_URL_ENV] = f"http://127.0.0.1:{port}/api"
 
 
+@pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
+    if hasattr(config, "workerinput"):
+        # an xdist worker: its results went to the controller when its session finished.
+        # Leave without the interpreter's teardown (joining Prefect's service threads, then
+        # freeing torch's, numba's and the tests' objects: 5-8 s a worker at the end of a
+        # run, which the controller waits for).
+        import sys
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     started = getattr(config, "_bsdpipe_prefect", None)
     if started is None:
         return
