@@ -387,3 +387,33 @@ def test_context_heads_read_every_crop_and_keep_the_symmetries():
         b = own.from_pooled(side.reshape(-1, d))["bsd"]
     assert torch.allclose(a[:, :2], b[:, :2]) and not torch.allclose(a[:, 2:], b[:, 2:])
     assert spec.to_meta()["context"] is True
+
+
+def _bench(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_calibration_bench_recovers_a_known_scaling_and_a_known_base_rate():
+    """Platt scaling finds the (a, b) that made the labels; EM finds a held-out city's base
+    rate from probabilities calibrated under another one (classes N(+-1, 1) on the logit)."""
+    cal = _bench("eyes_calibration")
+    rng = np.random.default_rng(5)
+    z = rng.normal(0, 2, 40_000)
+    y = (rng.random(z.size) < mt.sigmoid(2.0 * z - 1.0)).astype(np.float64)
+    a, b = cal.platt(z, y)
+    assert abs(a - 2.0) < 0.08 and abs(b + 1.0) < 0.06, (a, b)
+    source, target = 0.3, 0.6
+    yt = rng.random(40_000) < target
+    zt = np.where(yt, 1.0, -1.0) + rng.normal(0, 1, yt.size)
+    p = mt.sigmoid(2.0 * zt + np.log(source / (1 - source)))  # exact posterior at rate 0.3
+    moved, rate = cal.em_prior(p, source)
+    assert abs(rate - target) < 0.015, rate
+    assert abs(moved.mean() - rate) < 1e-6  # the fixed point
+    assert mt.expected_calibration_error(moved, yt) < mt.expected_calibration_error(p, yt)
