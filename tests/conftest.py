@@ -72,8 +72,26 @@ def pytest_configure(config):
     os.environ[PREFECT_URL_ENV] = f"http://127.0.0.1:{port}/api"
 
 
+_SCRATCH: list[str] = []
+
+
+def scratch_dir(prefix: str) -> Path:
+    """A temporary folder that lives as long as the test process (for what a module builds
+    once and copies into each test's ``tmp_path``); removed when the run ends."""
+    import tempfile
+
+    d = tempfile.mkdtemp(prefix=prefix)
+    _SCRATCH.append(d)
+    return Path(d)
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
+    import shutil
+
+    for d in _SCRATCH:
+        shutil.rmtree(d, ignore_errors=True)
+    _SCRATCH.clear()
     if hasattr(config, "workerinput"):
         # an xdist worker: its results went to the controller when its session finished.
         # Leave without the interpreter's teardown (joining Prefect's service threads, then

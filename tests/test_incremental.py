@@ -47,12 +47,9 @@ pytestmark = [pytest.mark.skipif(not LONDON.is_file(), reason="London extract no
 
 
 def _scratch() -> Path:
-    import atexit
-    import tempfile
+    from conftest import scratch_dir
 
-    scratch = tempfile.mkdtemp(prefix="bsdpipe-inc-")
-    atexit.register(shutil.rmtree, scratch, True)
-    return Path(scratch)
+    return scratch_dir("bsdpipe-inc-")
 
 
 _BASE: dict[int, Path] = {}  # base warehouses by bucket_rows, built once per process

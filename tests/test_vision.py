@@ -419,11 +419,9 @@ def _real_city(wh_root, name, bbox):
     """A published city ``name`` (map and graph of the London clip ``bbox``) in the warehouse
     at ``wh_root``: a copy of the city folder built once per process for each (name, bbox)
     (a city's files name each other by relative paths only)."""
-    import atexit
     import shutil
-    import tempfile
 
-    from conftest import extract
+    from conftest import extract, scratch_dir
 
     from bsdpipe.core.config import preset
     from bsdpipe.ingest.mapstream import ingest_stage
@@ -431,9 +429,7 @@ def _real_city(wh_root, name, bbox):
 
     key = (name, tuple(bbox))
     if key not in _REAL_CITIES:
-        scratch = tempfile.mkdtemp(prefix="bsdpipe-clip-")
-        atexit.register(shutil.rmtree, scratch, True)
-        first = Path(scratch) / "wh"
+        first = scratch_dir("bsdpipe-clip-") / "wh"
         cfg = preset("paper")
         city = Warehouse(first).city(name)
         v = city.build_dir(name)
