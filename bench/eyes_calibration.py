@@ -29,34 +29,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from eyes import interval  # noqa: E402
 
+# per bit, (a, b) of sigmoid(a z + b) by maximum likelihood
+from bsdpipe.localise.beyond.calibration import logistic_fit as platt  # noqa: E402
+
 METHODS = ("temperature", "task-temperature", "platt", "platt+em-prior", "temperature+em-prior")
-
-
-def platt(z: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(a, b) minimising the mean NLL of ``sigmoid(a z + b)``: Newton with backtracking."""
-    from bsdpipe.vision import multitask as mt
-
-    def nll(a: float, b: float) -> float:
-        u = a * z + b
-        return float(np.mean(np.logaddexp(0, u) - y * u))
-
-    a, b = 1.0, 0.0
-    f = nll(a, b)
-    for _ in range(200):
-        p = mt.sigmoid(a * z + b)
-        g = np.array([np.mean((p - y) * z), np.mean(p - y)])
-        w = p * (1 - p)
-        h = np.array([[np.mean(w * z * z), np.mean(w * z)], [np.mean(w * z), np.mean(w)]])
-        step = np.linalg.solve(h + 1e-9 * np.eye(2), g)
-        t = 1.0
-        while t > 1e-6 and nll(a - t * step[0], b - t * step[1]) > f:
-            t *= 0.5
-        a, b = a - t * step[0], b - t * step[1]
-        fn = nll(a, b)
-        if f - fn < 1e-12:
-            break
-        f = fn
-    return a, b
 
 
 def em_prior(p: np.ndarray, prior: float, iters: int = 500) -> tuple[np.ndarray, float]:

@@ -263,18 +263,32 @@ class Platt:
 
 
 def logistic_fit(x: np.ndarray, y: np.ndarray, iters: int = 50) -> tuple[float, float]:
-    """Maximum-likelihood (a, b) of y ~ sigmoid(a x + b) by Newton's method (tiny ridge)."""
-    a, b = 1.0, 0.0
+    """Maximum-likelihood (a, b) of y ~ sigmoid(a x + b) by Newton's method (tiny ridge),
+    each step halved while it would raise the loss (a full Newton step from a = 1 diverges
+    on inputs of large magnitude whose best slope is well below 1)."""
     X = np.column_stack([x, np.ones_like(x)])
+
+    def loss(w: np.ndarray) -> float:
+        u = np.clip(X @ w, -50, 50)
+        return float(np.sum(np.logaddexp(0.0, u) - y * u) + 0.5e-6 * (w @ w))
+
+    w = np.array([1.0, 0.0])
+    f = loss(w)
     for _ in range(iters):
-        p = 1.0 / (1.0 + np.exp(-np.clip(X @ np.array([a, b]), -50, 50)))
-        g = X.T @ (p - y) + 1e-6 * np.array([a, b])
+        p = 1.0 / (1.0 + np.exp(-np.clip(X @ w, -50, 50)))
+        g = X.T @ (p - y) + 1e-6 * w
         h = (X * (p * (1 - p))[:, None]).T @ X + 1e-6 * np.eye(2)
         step = np.linalg.solve(h, g)
-        a, b = a - step[0], b - step[1]
-        if np.abs(step).max() < 1e-9:
+        t = 1.0
+        while True:
+            fn = loss(w - t * step)
+            if fn <= f + 1e-12 * max(1.0, abs(f)) or t < 1e-8:
+                break
+            t *= 0.5
+        w, f = w - t * step, fn
+        if np.abs(t * step).max() < 1e-9:
             break
-    return float(a), float(b)
+    return float(w[0]), float(w[1])
 
 
 def fit_platt(probs: np.ndarray, true_bsd: np.ndarray) -> Platt:
