@@ -116,7 +116,8 @@ def trained(clips):
     root, versions = clips
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=2, batch_size=8, threads=1,
                       finetune_blocks=1, hidden=32, layers=("tree", "open"),
-                      junction_bands=(20.0, 30.0, 45.0), flip_train=True, flip_test=False)
+                      junction_bands=(20.0, 30.0, 45.0), flip_train=True, flip_test=False,
+                      gap_rays=True)
     out = train_eyes(root, ["lon-a"], "lon-b", "lon-c", set_name="t", cfg=cfg, name="eyes")
     return out, cfg
 
@@ -152,8 +153,10 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     # the junction-distance head is trained and saved, and not part of what is classified
     assert eyes.spec.junction_bands == (20.0, 30.0, 45.0)
     assert tuple(eyes.heads.jband.weight.shape) == (3, 32)
+    # so is the gap-ray head: 19 rays and 18 neighbouring pairs per side crop
+    assert eyes.spec.gap_rays == 19 and tuple(eyes.heads.gray.weight.shape) == (37, 32)
     z = eyes.logits(np.zeros((1, 4, 64, 64, 3), np.uint8))
-    assert "jband" not in z and z["bsd"].shape == (1, 4)
+    assert "jband" not in z and "gray" not in z and z["bsd"].shape == (1, 4)
     # the fused inference path decides as the training code's path, on the real crops
     from bsdpipe.vision.eyes import capture_crops
 
@@ -338,6 +341,33 @@ def test_bits_at_chance_on_the_tuning_routes_carry_almost_no_evidence():
     assert m.junction.p_fp + m.junction.p_fn == pytest.approx(0.999)
     assert m.counts["junction"]["at_chance"] and not m.counts["gap"]["at_chance"]
     assert m.gap.p_fp < 0.01 and m.gap.p_fn < 0.01
+
+
+def test_gap_ray_targets_reproduce_the_gap_bits_and_mirror(clips):
+    from bsdpipe.store.graph_io import load_graph_arrays
+    from bsdpipe.vision.eyes import capture_gap_rays
+    from bsdpipe.vision.multitask import mirror_rays
+
+    _, versions = clips
+    v = versions["lon-a"]
+    bsd = load_graph_arrays(v).bsd.astype(np.int64)
+    nodes = np.arange(0, len(bsd), 3)
+    lr = np.stack([(bsd[nodes] >> 1) & 1, bsd[nodes] & 1], 1).astype(bool)
+    g = capture_gap_rays(v, nodes, 19, lr)  # checked against the graph's L / R bits inside
+    assert g.shape == (len(nodes), 2, 37) and set(np.unique(g).tolist()) <= {0, 1}
+    near, split = g[..., :19].astype(bool), g[..., 19:].astype(bool)
+    # the label's rule on the targets: a wall within 30 m, and 3 open rays or a split
+    run3 = np.lib.stride_tricks.sliding_window_view(~near, 3, axis=2).all(3).any(2)
+    assert np.array_equal(near.any(2) & (run3 | split.any(2)), lr)
+    assert lr.any() and (~lr).any() and near.any() and (~near).any()
+    # a split needs walls on both rays
+    assert not (split & ~(near[..., :-1] & near[..., 1:])).any()
+    with pytest.raises(InputError, match="disagree with the graph's L / R bits"):
+        capture_gap_rays(v, nodes, 19, ~lr)
+    with pytest.raises(InputError, match="19 rays a side"):
+        capture_gap_rays(v, nodes, 13)
+    m = mirror_rays(np.arange(5)[None], 3)
+    assert m.tolist() == [[2, 1, 0, 4, 3]]
 
 
 def test_junction_bands_grade_the_labels_and_are_checked():

@@ -178,6 +178,55 @@ def test_oracle_gap_known_answers():
     assert gap["see_through_deg"] == pytest.approx(2 * math.degrees(math.atan(5 / 30)), abs=0.5)
     wall = O.node_views(inp, cfg, crop, E0 - 100, N0, 90.0, 0, 0, (48,))[2]
     assert wall["see_through_deg"] == 0.0
+    # the label's 19 rays: the middle one leaves through the gap (no wall within 60 m); the
+    # 45 deg one meets the block's front (y = 8 m) 8 sqrt(2) m away, its foot well below
+    # the 30 m line
+    rays = gap["rays"]
+    assert len(rays["depth_m"]) == 19 and rays["depth_m"][9] is None
+    assert rays["depth_m"][18] == pytest.approx(8 * math.sqrt(2), abs=0.05)
+    assert rays["rows_from_30m"][18] > 5 and not any(rays["foot_hidden"])
+    assert rays["building"][9] == -1 and rays["building"][18] >= 0
+    dcfg = DescriptorConfig()
+    for k in (0.5, 1.0):
+        assert O.depth_reader(rays, k, dcfg) and not O.depth_reader(wall["rays"], k, dcfg)
+        assert O.depth_reader(rays, k, dcfg, inp.touch, len(inp.buildings))
+        assert not O.depth_reader(wall["rays"], k, dcfg, inp.touch, len(inp.buildings))
+
+
+def _rays(depth, rows, building, hidden=None):
+    n = len(depth)
+    return {"depth_m": depth, "rows_from_30m": rows, "building": building,
+            "foot_hidden": hidden if hidden is not None else [False] * n}
+
+
+def test_depth_reader_rule_known_answers():
+    """The wall-foot reader on hand-made rays: what counts as near, open and a split."""
+    dcfg = DescriptorConfig()
+    no_touch = np.zeros(0, np.int64)
+    one = _rays([10.0] * 19, [8.0] * 19, [0] * 19)
+    assert not O.depth_reader(one, 1.0, dcfg) and not O.depth_reader(one, 1.0, dcfg, no_touch, 2)
+    # two coplanar facades, 10 m away, that do not touch: the map's identity sees the gap,
+    # the wall distances show no step
+    two = _rays([10.0] * 19, [8.0] * 19, [0] * 9 + [1] * 10)
+    assert not O.depth_reader(two, 1.0, dcfg) and O.depth_reader(two, 1.0, dcfg, no_touch, 2)
+    # the same two buildings touching: no gap for either reader
+    assert not O.depth_reader(two, 1.0, dcfg, np.array([0 * 2 + 1]), 2)
+    # a facade set back 6 m between rays 9 and 10: a step in distance
+    step = _rays([10.0] * 10 + [16.0] * 9, [8.0] * 10 + [3.0] * 9, [0] * 19)
+    assert O.depth_reader(step, 1.0, dcfg)
+    # three rays whose walls stand 40 m away (feet 2 rows above the line): open, a gap; at a
+    # fifth of the size the feet lie within half a row of the line and read as near (one
+    # building: only the map's identity reader, which sees no step, says no gap)
+    far = [10.0] * 8 + [40.0] * 3 + [10.0] * 8
+    rows = [8.0] * 8 + [-2.0] * 3 + [8.0] * 8
+    assert O.depth_reader(_rays(far, rows, [0] * 19), 1.0, dcfg)
+    assert O.depth_reader(_rays(far, rows, [0] * 19), 1.0, dcfg, no_touch, 1)
+    assert not O.depth_reader(_rays(far, rows, [0] * 19), 0.2, dcfg, no_touch, 1)
+    # feet hidden by parked cars: the far walls cannot be placed and count as near
+    hid = [False] * 8 + [True] * 3 + [False] * 8
+    assert not O.depth_reader(_rays(far, rows, [0] * 19, hid), 1.0, dcfg, no_touch, 1)
+    # no wall at all: open ground, not a gap between buildings
+    assert not O.depth_reader(_rays([None] * 19, [0.0] * 19, [-1] * 19), 1.0, dcfg)
 
 
 def test_view_set_is_a_panorama_set(tmp_path):

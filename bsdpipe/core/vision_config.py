@@ -300,6 +300,10 @@ class TrainConfig:
     # beside the F / B bits (the nearest junction by the F / B rule within each edge,
     # around the label's 30 m line); () trains none
     junction_bands: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 35.0, 40.0, 45.0, 60.0)
+    # effnet-lite0 only: an auxiliary head trained beside the L / R bits on the gap label's
+    # own rays: per side crop and ray "a wall within 30 m", and per pair of neighbouring
+    # rays "two buildings that do not touch" (what the label's rule reads)
+    gap_rays: bool = False
     # effnet-lite0 only: each training crop mirrored left to right with probability 1/2
     # (from the trunk's cached activations of the mirrored crops)
     flip_train: bool = False

@@ -462,6 +462,13 @@ def gap_from_hits(hits: np.ndarray, touch_keys: np.ndarray, n_buildings: int,
         long_open = win.all(axis=2).any(axis=1)
     else:
         long_open = np.zeros(s, bool)
+    split = ray_splits(hits, touch_keys, n_buildings).any(axis=1)
+    return any_hit & (long_open | split)
+
+
+def ray_splits(hits: np.ndarray, touch_keys: np.ndarray, n_buildings: int) -> np.ndarray:
+    """(S, n) first-hit ids (-1 = none) -> (S, n - 1) bool: neighbouring rays whose first
+    hits are two buildings that do not touch (``touching_pairs`` keys)."""
     a, b = hits[:, :-1], hits[:, 1:]
     both = (a >= 0) & (b >= 0) & (a != b)
     lo, hi = np.minimum(a, b), np.maximum(a, b)
@@ -471,8 +478,7 @@ def gap_from_hits(hits: np.ndarray, touch_keys: np.ndarray, n_buildings: int,
         k = keys[both]
         pos = np.clip(np.searchsorted(touch_keys, k), 0, len(touch_keys) - 1)
         touch[both] = touch_keys[pos] == k
-    split = (both & ~touch).any(axis=1)
-    return any_hit & (long_open | split)
+    return both & ~touch
 
 
 def gap_bits(x: Any, y: Any, grid_heading_deg: Any, buildings: Any,

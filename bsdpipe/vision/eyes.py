@@ -25,12 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from bsdpipe.core.config import DescriptorConfig
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import TrainConfig, to_dict
 from bsdpipe.vision import backbone as bb
 from bsdpipe.vision import fused
 from bsdpipe.vision import multitask as mt
+from bsdpipe.stages.descriptors import ray_offsets_deg
 from bsdpipe.vision.panorama import decode_crops, panorama_dir, read_crops, stage_name
 
 log = logging.getLogger(__name__)
@@ -94,6 +96,8 @@ def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Ta
     if spec.junction_bands:
         y.junction_m = capture_junction_m(version, nodes, max(spec.junction_bands),
                                           y.bsd[:, :2].astype(bool))
+    if spec.gap_rays:
+        y.gap_rays = capture_gap_rays(version, nodes, spec.gap_rays, y.bsd[:, 2:].astype(bool))
     for name, vals, _ in load_layers(version, ga, list(spec.layers)):
         v = np.asarray(vals, np.int64)[nodes]
         if name in mt.SIDE_LAYERS:
@@ -103,15 +107,11 @@ def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Ta
     return y
 
 
-def capture_junction_m(version: Any, nodes: np.ndarray, max_m: float,
-                       fb: np.ndarray | None = None) -> np.ndarray:
-    """(n, 2) metres to the nearest junction ahead / behind of the graph nodes ``nodes`` by
-    the F / B rule widened to ``max_m`` (:func:`bsdpipe.stages.descriptors.junction_distances`),
-    with the version's descriptor config and layer rule; checked against the nodes' F / B
-    bits ``fb`` (n, 2) when given."""
+def _node_frame(version: Any):
+    """The version's map, its graph nodes' x, y, grid heading and segment (indexed by node
+    id) and its descriptor config."""
     from bsdpipe.core.config import Config
     from bsdpipe.ingest.mapdata import load_map
-    from bsdpipe.stages.descriptors import junction_distances
     from bsdpipe.stages.graph import load_graph
 
     md = load_map(version.stage_path("map"))
@@ -121,7 +121,62 @@ def capture_junction_m(version: Any, nodes: np.ndarray, max_m: float,
     h = g.nodes["grid_heading_deg"].to_numpy()[order]
     seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()[order]]
     cfg_d = (version.manifest().get("config") or {}).get("descriptors", {})
-    dcfg = Config.from_dict({"descriptors": cfg_d}).descriptors
+    return md, x, y, h, seg, Config.from_dict({"descriptors": cfg_d}).descriptors
+
+
+def capture_gap_rays(version: Any, nodes: np.ndarray, n_rays: int,
+                     lr: np.ndarray | None = None) -> np.ndarray:
+    """(n, 2, 2 r - 1) 0/1 gap-ray targets (``Targets.gap_rays``) of the graph nodes
+    ``nodes``, left then right: the label's own rays (``ray_offsets_deg``, first hits of the
+    map's buildings within ``radius_m``) and neighbouring rays' non-touching buildings
+    (``ray_splits``), with the version's descriptor config; checked against the nodes' L / R
+    bits ``lr`` (n, 2) when given (the label's rule on the same hits)."""
+    from shapely import STRtree
+
+    from bsdpipe.stages.descriptors import (
+        first_hits,
+        gap_from_hits,
+        ray_offsets_deg,
+        ray_splits,
+        touching_pairs,
+    )
+
+    md, x, y, h, _, dcfg = _node_frame(version)
+    off = ray_offsets_deg(dcfg)
+    if len(off) != n_rays:
+        raise InputError(f"{version.path}: its gap rule casts {len(off)} rays a side, the "
+                         f"model's gap-ray head {n_rays}; train it with this city's rule.")
+    bld = md.building_geoms()
+    n = len(nodes)
+    if n == 0 or len(bld) == 0:
+        return np.zeros((n, 2, 2 * n_rays - 1), np.uint8)
+    btree = STRtree(bld)
+    centre = np.stack([h[nodes] - 90.0, h[nodes] + 90.0], 1)  # (n, 2): left, right
+    ang = (centre[:, :, None] + off[None, None, :]).reshape(-1)
+    org = np.repeat(np.stack([x[nodes], y[nodes]], 1), 2 * n_rays, axis=0)
+    hit, _ = first_hits(org, ang, bld, dcfg.radius_m, btree)
+    hit = hit.reshape(2 * n, n_rays)
+    touch = touching_pairs(bld, dcfg.touch_tolerance_m, btree)
+    if lr is not None:
+        gap = gap_from_hits(hit, touch, len(bld), dcfg.gap_min_open_rays).reshape(n, 2)
+        if not np.array_equal(gap, lr):
+            bad = int((gap != lr).any(1).sum())
+            raise InputError(f"{version.path}: the map's gap rays disagree with the graph's "
+                             f"L / R bits at {bad} capture node(s); the map or graph was "
+                             "rebuilt apart: rebuild the city.")
+    out = np.concatenate([hit >= 0, ray_splits(hit, touch, len(bld))], 1)
+    return out.reshape(n, 2, -1).astype(np.uint8)
+
+
+def capture_junction_m(version: Any, nodes: np.ndarray, max_m: float,
+                       fb: np.ndarray | None = None) -> np.ndarray:
+    """(n, 2) metres to the nearest junction ahead / behind of the graph nodes ``nodes`` by
+    the F / B rule widened to ``max_m`` (:func:`bsdpipe.stages.descriptors.junction_distances`),
+    with the version's descriptor config and layer rule; checked against the nodes' F / B
+    bits ``fb`` (n, 2) when given."""
+    from bsdpipe.stages.descriptors import junction_distances
+
+    md, x, y, h, seg, dcfg = _node_frame(version)
     d = junction_distances(x[nodes], y[nodes], h[nodes], md.junctions_xy(),
                            md.building_geoms(), dcfg, max_m=max_m,
                            node_layer=md.roads["layer"].to_numpy()[seg][nodes],
@@ -154,7 +209,8 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
     spec = mt.HeadSpec(layers=tuple(cfg.layers),
                        start=bb.N_BLOCKS - max(cfg.finetune_blocks, CACHE_BLOCKS),
                        hidden=cfg.hidden, dropout=cfg.dropout, trainable=cfg.finetune_blocks,
-                       junction_bands=tuple(cfg.junction_bands), context=cfg.context)
+                       junction_bands=tuple(cfg.junction_bands), context=cfg.context,
+                       gap_rays=len(ray_offsets_deg(DescriptorConfig())) if cfg.gap_rays else 0)
     spec.check()
     return spec
 
@@ -357,11 +413,12 @@ def train_eyes(warehouse: str | Path, train_cities: Sequence[str], val_city: str
 
 
 def _concat_targets(ts: list[mt.Targets]) -> mt.Targets:
-    jm = [t.junction_m for t in ts]
+    jm, gr = [t.junction_m for t in ts], [t.gap_rays for t in ts]
     return mt.Targets(np.concatenate([t.bsd for t in ts]),
                       {k: np.concatenate([t.side[k] for t in ts]) for k in ts[0].side},
                       {k: np.concatenate([t.capture[k] for t in ts]) for k in ts[0].capture},
-                      None if any(m is None for m in jm) else np.concatenate(jm))
+                      None if any(m is None for m in jm) else np.concatenate(jm),
+                      None if any(g is None for g in gr) else np.concatenate(gr))
 
 
 def _confusion_meta(rep: dict[str, Any]) -> dict[str, Any]:
@@ -402,7 +459,8 @@ class EyesClassifier:
                                dropout=float(meta["spec"]["dropout"]),
                                trainable=meta["spec"].get("trainable"),
                                junction_bands=tuple(meta["spec"].get("junction_bands") or ()),
-                               context=bool(meta["spec"].get("context", False)))
+                               context=bool(meta["spec"].get("context", False)),
+                               gap_rays=int(meta["spec"].get("gap_rays") or 0))
         except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(f"model file {p}: not a bsdpipe multi-task model ({first[:200]}); "

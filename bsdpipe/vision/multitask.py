@@ -19,7 +19,12 @@ projected to a ``hidden``-wide crop embedding (ReLU, dropout) shared by every he
   band edge ``t`` of "the nearest junction by the F / B rule lies within ``t`` m"
   (:func:`bsdpipe.stages.descriptors.junction_distances`): graded targets around the
   label's own 30 m edge (a junction 32 m ahead is a near miss, one 80 m ahead is not), so
-  the embedding learns how far a junction is, not only which side of the line.
+  the embedding learns how far a junction is, not only which side of the line;
+- ``gray`` (optional, training only: ``gap_rays``): per left / right crop one logit per ray
+  of the gap label (19 every 5 deg across the crop) for "the ray meets a wall within 30 m"
+  and one per pair of neighbouring rays for "their first walls belong to two buildings that
+  do not touch": the two things the label's rule reads, each ray in its place (a mirrored
+  crop reverses the ray order).
 
 Losses are class-balanced (each class weighs as much in total), so the decision ``logit >= 0``
 (``argmax``) targets balanced accuracy. Probabilities are calibrated after training by one
@@ -70,6 +75,8 @@ class HeadSpec:
     junction_bands: tuple[float, ...] = ()
     #: the F / B and L / R logits read the capture's other crops too (:class:`Heads`)
     context: bool = False
+    #: rays of the auxiliary gap-ray head (19 with the default label); 0: no such head
+    gap_rays: int = 0
 
     @property
     def n_trainable(self) -> int:
@@ -103,7 +110,8 @@ class HeadSpec:
     def to_meta(self) -> dict[str, Any]:
         return {"layers": list(self.layers), "start": self.start, "hidden": self.hidden,
                 "dropout": self.dropout, "trainable": self.n_trainable,
-                "junction_bands": list(self.junction_bands), "context": self.context}
+                "junction_bands": list(self.junction_bands), "context": self.context,
+                "gap_rays": self.gap_rays}
 
 
 def build_heads(spec: HeadSpec, backbone: Any | None = None):
@@ -135,6 +143,8 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
                                           for n in spec.capture_layers})
             self.jband = (nn.Linear(spec.hidden, len(spec.junction_bands))
                           if spec.junction_bands else None)
+            self.gray = (nn.Linear(spec.hidden, 2 * spec.gap_rays - 1)
+                         if spec.gap_rays else None)
             self.to(memory_format=torch.channels_last)
             n_fixed = len(self.tail._blocks) - spec.n_trainable
             self.fixed = list(self.tail._blocks)[:n_fixed]
@@ -190,6 +200,8 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
                 out[n] = lin(flat)
             if self.jband is not None and self.training:
                 out["jband"] = self.jband(e[:, :2])  # (n, 2, bands)
+            if self.gray is not None and self.training:
+                out["gray"] = self.gray(e[:, 2:])  # (n, 2, rays + rays - 1)
             return out
 
     return Heads()
@@ -225,11 +237,16 @@ class Targets:
     #: (n, 2) metres to the nearest junction ahead / behind (inf: none within range); what
     #: the ``jband`` head learns
     junction_m: np.ndarray | None = None
+    #: (n, 2, 2 r - 1) 0/1 per left / right crop: r "wall within 30 m" flags of the gap
+    #: label's rays, then r - 1 "two buildings that do not touch" flags of neighbouring rays;
+    #: what the ``gray`` head learns
+    gap_rays: np.ndarray | None = None
 
     def take(self, idx: np.ndarray) -> Targets:
         return Targets(self.bsd[idx], {k: v[idx] for k, v in self.side.items()},
                        {k: v[idx] for k, v in self.capture.items()},
-                       None if self.junction_m is None else self.junction_m[idx])
+                       None if self.junction_m is None else self.junction_m[idx],
+                       None if self.gap_rays is None else self.gap_rays[idx])
 
     def bands(self, edges: tuple[float, ...]) -> np.ndarray:
         """(n, 2, len(edges)) 0/1: the nearest junction ahead / behind within each edge."""
@@ -260,7 +277,7 @@ def loss_terms(out: dict[str, Any], t: dict[str, Any], w: dict[str, Any]):
     for k in t:
         if k == "bsd":
             continue
-        if k == "jband":
+        if k in ("jband", "gray"):
             total = total + F.binary_cross_entropy_with_logits(out[k], t[k], weight=w[k])
         elif out[k].ndim == 2 and out[k].shape[1] == 2 and k in SIDE_LAYERS:
             total = total + F.binary_cross_entropy_with_logits(out[k], t[k], weight=w[k])
@@ -278,7 +295,14 @@ def _tensors(y: Targets, idx: np.ndarray, spec: HeadSpec):
         t[n] = torch.from_numpy(y.capture[n][idx].astype(np.int64))
     if spec.junction_bands:
         t["jband"] = torch.from_numpy(y.take(idx).bands(spec.junction_bands))
+    if spec.gap_rays:
+        t["gray"] = torch.from_numpy(y.gap_rays[idx].astype(np.float32))
     return t
+
+
+def mirror_rays(g: np.ndarray, r: int) -> np.ndarray:
+    """Gap-ray targets (..., 2 r - 1) of a crop seen mirrored: both ray orders reversed."""
+    return np.concatenate([g[..., :r][..., ::-1], g[..., r:][..., ::-1]], -1)
 
 
 def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, epochs: int,
@@ -310,6 +334,9 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
     if spec.junction_bands:  # each band edge balanced on its own
         b = y.bands(spec.junction_bands)
         wts["jband"] = torch.from_numpy(binary_weights(b.reshape(n, -1)).reshape(b.shape))
+    if spec.gap_rays:  # each ray flag balanced on its own, both sides pooled
+        g = y.gap_rays.astype(np.float32)
+        wts["gray"] = torch.from_numpy(binary_weights(g.reshape(2 * n, -1)).reshape(g.shape))
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     steps = max(epochs * math.ceil(n / batch_captures), 1)
@@ -339,6 +366,12 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
             out = model(h.contiguous(memory_format=torch.channels_last))
             t = _tensors(y, idx, spec)
             w = {k: (v[idx] if v.ndim >= 2 and len(v) == n else v) for k, v in wts.items()}
+            if f4 is not None and spec.gap_rays:  # a mirrored side crop: its rays reversed
+                side = m[:, 2:, None]
+                t["gray"] = torch.from_numpy(np.where(
+                    side, mirror_rays(t["gray"].numpy(), spec.gap_rays), t["gray"].numpy()))
+                w["gray"] = torch.from_numpy(np.where(
+                    side, mirror_rays(w["gray"].numpy(), spec.gap_rays), w["gray"].numpy()))
             loss = loss_terms(out, t, w)
             opt.zero_grad()
             loss.backward()

@@ -28,6 +28,12 @@ the oracle asks what a perfect observer of the crop's pixels could see of the la
   lies at least half a row below the 30 m line; L/R: "gap" when a see-through run is >= 1 px
   wide. What the views let a perfect reader reach (map errors, occluders and the label rules
   bound it, not the network).
+- **A reader of wall feet** (L/R, ``depth_reader``): the camera height is fixed, so the row
+  where a wall meets the ground gives its distance. Along the label's own 19 rays it reads
+  each first wall as within 30 m or beyond (half a row from the 30 m line at the model size;
+  a foot hidden by a car or a tree counts as near) and applies the label's rule to what it
+  read, a step in wall distance standing for "two buildings" (or, for the upper bound, the
+  map's building identity).
 
 Counts are per labelled bit over a seeded sample of nodes; ``visibility_report`` runs it on a
 city version.
@@ -46,6 +52,7 @@ import shapely
 from bsdpipe.core.config import DescriptorConfig
 from bsdpipe.core.geo import wrap_signed_deg
 from bsdpipe.core.vision_config import VIEW_OFFSETS_DEG, VIEWS, CropConfig, RenderConfig
+from bsdpipe.stages.descriptors import first_hits, gap_from_hits, ray_offsets_deg, touching_pairs
 from bsdpipe.vision.panorama import pinhole_rays
 from bsdpipe.vision.props import KIND_BUILDING
 from bsdpipe.vision.roads import G_KERB, G_STOP, G_WHITE, G_YELLOW
@@ -91,6 +98,16 @@ def line_30m(crop: CropConfig, camera_height_m: float, model_sizes: tuple[int, .
 def _hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
           kinds: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All wall hits per ray (dense): t (R, E') metres (inf: none), z0, z1 of the object."""
+    t, ob = _segment_hits(scene, cx, cy, az, max_d, kinds)
+    if ob is None:
+        return t, t, t
+    return t, scene.obj_z0[ob][None, :], scene.obj_z1[ob][None, :]
+
+
+def _segment_hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
+                  kinds: tuple[int, ...] | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Hit distances per ray and wall segment, t (R, E') metres (inf: none), and each
+    segment's object (None when no segment is near)."""
     cand = scene.segments_near(cx, cy, max_d)
     near = (np.hypot(scene.seg_mid[cand, 0] - cx, scene.seg_mid[cand, 1] - cy)
             - 0.5 * scene.seg_len[cand] < max_d)
@@ -98,8 +115,7 @@ def _hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
         near &= np.isin(scene.obj_kind[scene.seg_obj[cand]], kinds)
     sel = cand[near]
     if len(sel) == 0:
-        z = np.zeros((len(az), 0))
-        return z, z, z
+        return np.zeros((len(az), 0)), None
     e = scene.seg_b[sel] - scene.seg_a[sel]
     w = scene.seg_a[sel] - np.array([cx, cy])
     dx, dy = np.sin(az)[:, None], np.cos(az)[:, None]
@@ -108,8 +124,7 @@ def _hits(scene: Scene, cx: float, cy: float, az: np.ndarray, max_d: float,
         t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / den
         s = (w[None, :, 0] * dy - w[None, :, 1] * dx) / den
     t = np.where((t > 0.05) & (t < max_d) & (s >= 0) & (s <= 1), t, np.inf)
-    ob = scene.seg_obj[sel]
-    return t, scene.obj_z0[ob][None, :], scene.obj_z1[ob][None, :]
+    return t, scene.seg_obj[sel]
 
 
 @dataclass
@@ -132,6 +147,7 @@ class OracleInputs:
         self.btree = shapely.STRtree(self.buildings) if len(self.buildings) else None
         self.jtree = shapely.STRtree(shapely.points(self.junction_xy))
         self.rtree = shapely.STRtree(self.road_geom)
+        self.touch = touching_pairs(self.buildings, self.dcfg.touch_tolerance_m, self.btree)
 
 
 def _sight_clear(inp: OracleInputs, p: np.ndarray, jxy: np.ndarray) -> np.ndarray:
@@ -228,6 +244,7 @@ def node_views(inp: OracleInputs, rcfg: RenderConfig, crop: CropConfig, x: float
                     "opening_px": px, "cue_px": cue, "stop_px": stp})
         else:
             rec["see_through_deg"] = _see_through(inp.scene, x, y, centre, crop, inp.dcfg.radius_m)
+            rec["rays"] = label_rays(inp, hc, x, y, centre, crop)
         out.append(rec)
     return out
 
@@ -289,6 +306,71 @@ def _see_through(scene: Scene, x: float, y: float, centre_deg: float, crop: Crop
     return round(best, 2)
 
 
+def label_rays(inp: OracleInputs, hc: float, x: float, y: float, centre_deg: float,
+               crop: CropConfig) -> dict[str, list]:
+    """The gap label's rays (``ray_offsets_deg``: 19 every 5 deg across the side sector) as
+    the crop shows them: per ray the first rendered wall's distance (None: none within
+    GAP_FAR_M), the map building the label's own ray meets first within 30 m (-1: none),
+    whether something nearer (a parked car, a tree, a pole, a person) hides the wall's foot
+    from the camera, and the rows (at the crop size; positive: nearer) between the wall's
+    foot and the 30 m line at the ray's azimuth."""
+    scene, dcfg = inp.scene, inp.dcfg
+    off = ray_offsets_deg(dcfg)
+    az = np.radians(centre_deg + off)
+    t, ob = _segment_hits(scene, x, y, az, GAP_FAR_M, (KIND_BUILDING,))
+    n = len(off)
+    depth = np.full(n, np.inf)
+    if ob is not None and t.shape[1]:
+        depth = t.min(axis=1)
+    building = np.full(n, -1, np.int64)
+    if len(inp.buildings):
+        building, _ = first_hits(np.repeat([[x, y]], n, axis=0), centre_deg + off,
+                                 inp.buildings, dcfg.radius_m, inp.btree)
+    hidden = np.zeros(n, bool)
+    fin = np.isfinite(depth)
+    if fin.any():
+        ta, z0, z1 = _hits(scene, x, y, az, float(depth[fin].max()), None)
+        zline = hc * (1.0 - ta / np.where(fin, depth, 1.0)[:, None])
+        hidden = fin & np.any(np.isfinite(ta) & (ta < depth[:, None] - 0.05)
+                              & (zline >= z0) & (zline <= z1), axis=1)
+    el = -np.degrees(np.arctan2(hc, np.where(fin, depth, dcfg.radius_m)))
+    el30 = np.full(n, -math.degrees(math.atan2(hc, dcfg.radius_m)))
+    _, v, _ = crop_pixel(off, el, crop)
+    _, v30, _ = crop_pixel(off, el30, crop)
+    return {"depth_m": [round(float(d), 2) if np.isfinite(d) else None for d in depth],
+            "building": building.tolist(), "foot_hidden": hidden.tolist(),
+            "rows_from_30m": [round(float(r), 2) for r in v - v30]}
+
+
+def depth_reader(rays: dict[str, list], scale: float, dcfg: DescriptorConfig,
+                 touch: np.ndarray | None = None, n_buildings: int = 0) -> bool:
+    """The gap bit an observer reads from the wall feet along the label's rays.
+
+    A ray's wall is *within 30 m* when its foot lies at least half a row (at the model size:
+    ``scale`` = model size / crop size) below the 30 m line, or lies within half a row of it,
+    or is hidden (an unplaceable wall counts as near); a ray with no wall is open. Then the
+    label's rule on what was read: some wall within 30 m, and ``gap_min_open_rays``
+    consecutive open rays or two adjacent near walls that are not one facade: with ``touch``
+    (the map's touching building pairs) the walls of two map buildings that do not touch
+    (the map's identity: an upper bound), else a step of more than GAP_DEPTH_M in their
+    distance (what the pixels show)."""
+    d = [np.inf if v is None else v for v in rays["depth_m"]]
+    rows = np.asarray(rays["rows_from_30m"]) * scale
+    near = np.isfinite(d) & ((rows > -0.5) | np.asarray(rays["foot_hidden"], bool))
+    if not near.any():
+        return False
+    if touch is not None:
+        hits = np.where(near, np.asarray(rays["building"]), -1)[None, :]
+        return bool(gap_from_hits(hits, touch, n_buildings, dcfg.gap_min_open_rays)[0])
+    open_ = ~near
+    m = dcfg.gap_min_open_rays
+    long_open = bool(np.lib.stride_tricks.sliding_window_view(open_, m).all(axis=1).any()
+                     ) if m <= len(open_) else False
+    both = near[:-1] & near[1:]
+    split = both & (np.abs(np.diff(np.where(near, np.asarray(d), 0.0))) > GAP_DEPTH_M)
+    return long_open or bool(split.any())
+
+
 def oracle_inputs(mapdata: Any, scene: Scene, rcfg: RenderConfig, dcfg: DescriptorConfig,
                   lanes: dict[int, int] | None = None) -> OracleInputs:
     from bsdpipe.vision import roads as rd
@@ -309,8 +391,12 @@ def oracle_inputs(mapdata: Any, scene: Scene, rcfg: RenderConfig, dcfg: Descript
 
 
 def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
-              crop: CropConfig) -> dict[str, Any]:
-    """Per-bit shares of visible labels (and near misses / confusers) over node records."""
+              crop: CropConfig, inp: OracleInputs | None = None) -> dict[str, Any]:
+    """Per-bit shares of visible labels (and near misses / confusers) over node records
+    (``inp``: the city's oracle inputs, for the gap readers' rule and touching buildings)."""
+    dcfg = inp.dcfg if inp is not None else DescriptorConfig()
+    touch = inp.touch if inp is not None else np.zeros(0, np.int64)
+    n_buildings = len(inp.buildings) if inp is not None else 0
     out: dict[str, Any] = {}
     for k, view in enumerate(VIEWS):
         recs = [r[k] for r in records]
@@ -360,9 +446,19 @@ def summarise(records: list[list[dict[str, Any]]], model_sizes: tuple[int, ...],
                 vis = [r["see_through_deg"] * ppd >= 1 for r in pos]
                 conf = [r["see_through_deg"] * ppd >= 1 for r in neg]
                 pred = [r["see_through_deg"] * ppd >= 1 for r in recs]
+                lab = [r["label"] for r in recs]
+                k = s / crop.size
+                depth = [depth_reader(r["rays"], k, dcfg) for r in recs]
+                exact = [depth_reader(r["rays"], k, dcfg, touch, n_buildings) for r in recs]
                 row[str(s)] = {
-                    "observer_balanced_accuracy": _bacc(pred, [r["label"] for r in recs]),
+                    "observer_balanced_accuracy": _bacc(pred, lab),
+                    "depth_reader_balanced_accuracy": _bacc(depth, lab),
+                    "depth_reader_with_building_identity_balanced_accuracy": _bacc(exact, lab),
                     "visible_pct": _pct(vis), "negatives_with_see_through_pct": _pct(conf)}
+            hid = [any(h and d is not None and d <= dcfg.radius_m
+                       for h, d in zip(r["rays"]["foot_hidden"], r["rays"]["depth_m"]))
+                   for r in pos]
+            row["positives_with_a_hidden_wall_foot_within_30m_pct"] = _pct(hid)
             st = [r["see_through_deg"] for r in pos]
             row["median_see_through_deg"] = float(np.median(st)) if st else None
         out[view] = row
@@ -421,7 +517,7 @@ def visibility_report(version: Any, rcfg: RenderConfig, crop: CropConfig, n: int
                                           "centre_el_deg": crop.centre_el_deg},
             "camera_height_m": rcfg.camera_height_m,
             "line_30m": line_30m(crop, rcfg.camera_height_m, model_sizes, dcfg.radius_m),
-            "bits": summarise(recs, model_sizes, crop)}
+            "bits": summarise(recs, model_sizes, crop, inp)}
 
 
 # ---------------------------------------------------------------------------------------
