@@ -117,7 +117,7 @@ def trained(clips):
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=2, batch_size=8, threads=1,
                       finetune_blocks=1, hidden=32, layers=("tree", "open"),
                       junction_bands=(20.0, 30.0, 45.0), flip_train=True, flip_test=False,
-                      gap_rays=True)
+                      gap_rays=True, pool_grid=(2, 1))
     out = train_eyes(root, ["lon-a"], "lon-b", "lon-c", set_name="t", cfg=cfg, name="eyes")
     return out, cfg
 
@@ -155,6 +155,8 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
     assert tuple(eyes.heads.jband.weight.shape) == (3, 32)
     # so is the gap-ray head: 19 rays and 18 neighbouring pairs per side crop
     assert eyes.spec.gap_rays == 19 and tuple(eyes.heads.gray.weight.shape) == (37, 32)
+    # the crop features pooled to their mean and a 2-row x 1-column grid
+    assert eyes.spec.pool_grid == (2, 1) and eyes.heads.embed[0].in_features == 1280 * 3
     z = eyes.logits(np.zeros((1, 4, 64, 64, 3), np.uint8))
     assert "jband" not in z and "gray" not in z and z["bsd"].shape == (1, 4)
     # the fused inference path decides as the training code's path, on the real crops
@@ -383,6 +385,8 @@ def test_junction_bands_grade_the_labels_and_are_checked():
     assert y.take(np.array([1])).junction_m.tolist() == [[35.0, 50.0]]
     with pytest.raises(ConfigError, match="junction_bands"):
         HeadSpec(junction_bands=(30.0, 20.0)).check()
+    with pytest.raises(ConfigError, match="pool_grid"):
+        HeadSpec(pool_grid=(0, 2)).check()
 
 
 def test_context_heads_read_every_crop_and_keep_the_symmetries():

@@ -304,6 +304,9 @@ class TrainConfig:
     # own rays: per side crop and ray "a wall within 30 m", and per pair of neighbouring
     # rays "two buildings that do not touch" (what the label's rule reads)
     gap_rays: bool = False
+    # effnet-lite0 only: rows x columns of the grid each crop's feature map is pooled to,
+    # beside its mean
+    pool_grid: tuple[int, int] = (2, 2)
     # effnet-lite0 only: each training crop mirrored left to right with probability 1/2
     # (from the trunk's cached activations of the mirrored crops)
     flip_train: bool = False
@@ -320,6 +323,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "layers", tuple(self.layers))
         object.__setattr__(self, "junction_bands", tuple(float(b) for b in self.junction_bands))
+        object.__setattr__(self, "pool_grid", tuple(int(k) for k in self.pool_grid))
         _check(0 <= self.finetune_blocks <= 16,
                f"train.finetune_blocks must be in 0..16, got {self.finetune_blocks}.")
         _check(8 <= self.hidden <= 4096, f"train.hidden must be in 8..4096, got {self.hidden}.")

@@ -210,7 +210,8 @@ def spec_of(cfg: TrainConfig) -> mt.HeadSpec:
                        start=bb.N_BLOCKS - max(cfg.finetune_blocks, CACHE_BLOCKS),
                        hidden=cfg.hidden, dropout=cfg.dropout, trainable=cfg.finetune_blocks,
                        junction_bands=tuple(cfg.junction_bands), context=cfg.context,
-                       gap_rays=len(ray_offsets_deg(DescriptorConfig())) if cfg.gap_rays else 0)
+                       gap_rays=len(ray_offsets_deg(DescriptorConfig())) if cfg.gap_rays else 0,
+                       pool_grid=tuple(cfg.pool_grid))
     spec.check()
     return spec
 
@@ -460,7 +461,8 @@ class EyesClassifier:
                                trainable=meta["spec"].get("trainable"),
                                junction_bands=tuple(meta["spec"].get("junction_bands") or ()),
                                context=bool(meta["spec"].get("context", False)),
-                               gap_rays=int(meta["spec"].get("gap_rays") or 0))
+                               gap_rays=int(meta["spec"].get("gap_rays") or 0),
+                               pool_grid=tuple(meta["spec"].get("pool_grid") or mt.POOL_GRID))
         except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(f"model file {p}: not a bsdpipe multi-task model ({first[:200]}); "

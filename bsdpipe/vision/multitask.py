@@ -5,8 +5,9 @@ backbone (:mod:`bsdpipe.vision.backbone`): the blocks before ``start`` run once 
 (their activations are cached), the blocks from ``start`` on run in every step, and of
 those the last ``trainable`` blocks (and the head convolution, unless ``trainable = 0``: a
 frozen backbone, heads only) are trained with the heads. The
-head convolution's (1280, h, w) map is pooled to its mean and a 2 x 2 grid (6,400 values) and
-projected to a ``hidden``-wide crop embedding (ReLU, dropout) shared by every head:
+head convolution's (1280, h, w) map is pooled to its mean and a ``pool_grid`` grid of rows x
+columns (2 x 2 by default: 6,400 values) and projected to a ``hidden``-wide crop embedding
+(ReLU, dropout) shared by every head:
 
 - ``junc``: one logit per front / back crop (bits F, B; one head for both views);
 - ``gap``: one logit per left / right crop (bits L, R; one head for both views); with
@@ -51,7 +52,7 @@ log = logging.getLogger(__name__)
 CAPTURE_LAYERS: dict[str, int] = {"road": 4, "oneway": 2, "lanes": 4, "signals": 2,
                                   "crossing": 2, "tree": 2, "shop": 2, "height": 4}
 SIDE_LAYERS = ("open",)
-POOL_GRID = 2
+POOL_GRID = (2, 2)
 ARCH = "effnet-lite0"
 
 
@@ -77,6 +78,10 @@ class HeadSpec:
     context: bool = False
     #: rays of the auxiliary gap-ray head (19 with the default label); 0: no such head
     gap_rays: int = 0
+    #: rows x columns of the grid the head convolution's map is average-pooled to (beside
+    #: its mean): more rows keep where in the crop a cue lies (a junction's opening against
+    #: the 30 m line is a matter of rows)
+    pool_grid: tuple[int, int] = POOL_GRID
 
     @property
     def n_trainable(self) -> int:
@@ -93,6 +98,9 @@ class HeadSpec:
                 list(self.junction_bands) != sorted(set(self.junction_bands)):
             raise ConfigError(f"train.junction_bands: band edges must be increasing and > 0 "
                               f"metres, got {list(self.junction_bands)}.")
+        if len(self.pool_grid) != 2 or not all(1 <= int(k) <= 8 for k in self.pool_grid):
+            raise ConfigError(f"train.pool_grid: rows and columns must be two integers in "
+                              f"1..8, got {list(self.pool_grid)}.")
         if not 0 <= self.start <= bb.N_BLOCKS or not 0 <= self.n_trainable <= bb.N_BLOCKS - \
                 self.start:
             raise ConfigError(f"train.finetune_blocks: {self.n_trainable} trained blocks "
@@ -111,7 +119,7 @@ class HeadSpec:
         return {"layers": list(self.layers), "start": self.start, "hidden": self.hidden,
                 "dropout": self.dropout, "trainable": self.n_trainable,
                 "junction_bands": list(self.junction_bands), "context": self.context,
-                "gap_rays": self.gap_rays}
+                "gap_rays": self.gap_rays, "pool_grid": list(self.pool_grid)}
 
 
 def build_heads(spec: HeadSpec, backbone: Any | None = None):
@@ -132,7 +140,7 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
             self.tail._conv_stem = None
             self.tail._bn0 = None
             self.tail._blocks = nn.ModuleList(list(self.tail._blocks)[spec.start:])
-            d = bb.FEATURES * (1 + POOL_GRID * POOL_GRID)
+            d = bb.FEATURES * (1 + spec.pool_grid[0] * spec.pool_grid[1])
             self.embed = nn.Sequential(nn.Linear(d, spec.hidden), nn.ReLU(),
                                        nn.Dropout(spec.dropout))
             width = (3 if spec.context else 1) * spec.hidden
@@ -162,8 +170,8 @@ def build_heads(spec: HeadSpec, backbone: Any | None = None):
 
         @staticmethod
         def pool(f):
-            """The head convolution's map pooled to its mean and a 2 x 2 grid."""
-            g = torch.nn.functional.adaptive_avg_pool2d(f, POOL_GRID).flatten(1)
+            """The head convolution's map pooled to its mean and the spec's grid."""
+            g = torch.nn.functional.adaptive_avg_pool2d(f, tuple(spec.pool_grid)).flatten(1)
             return torch.cat([f.mean((2, 3)), g], 1)
 
         def pooled(self, h):
