@@ -168,6 +168,20 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
         assert np.abs(ref[k] - got[k]).max() < 1e-3
         assert np.array_equal(ref[k] >= 0.5, got[k] >= 0.5)
     assert np.array_equal(ref["tree"].argmax(1), got["tree"].argmax(1))
+    # bfloat16 autocast: float32 logits near the float32 pass's; an unknown precision is
+    # refused before any work
+    zr = eyes.logits(x)
+    eyes.precision = "bf16"
+    zb = eyes.logits(x)
+    eyes.precision = "fp32"
+    for k in zr:
+        assert zb[k].dtype == np.float32 and zb[k].shape == zr[k].shape
+        assert np.abs(zb[k] - zr[k]).mean() < 0.1 * (np.abs(zr[k]).mean() + 0.1)
+        assert np.corrcoef(zb[k].ravel(), zr[k].ravel())[0, 1] > 0.98
+    from bsdpipe.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="precision 'int8'"):
+        EyesClassifier(folder, precision="int8")
     # flip test-time averaging: the mean of the crops' and their mirror images' logits
     from bsdpipe.vision.eyes import mirrored
 
@@ -184,6 +198,14 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
                "--set", "t", "--json"])
     assert rc == 0
     est = json.loads(capsys.readouterr().out)
+    rc = main(["classify", "--warehouse", str(root), "--city", "lon-c", "--model", "eyes",
+               "--set", "t", "--precision", "bf16", "--name", "eyes-bf16", "--json"])
+    assert rc == 0
+    est16 = json.loads(capsys.readouterr().out)
+    b16 = pl.read_parquet(est16["path"]).sort("node_id")
+    b32 = pl.read_parquet(est["path"]).sort("node_id")
+    assert b16["node_id"].to_list() == b32["node_id"].to_list()
+    assert (b16["p_front"] - b32["p_front"]).abs().max() < 0.1
     df = pl.read_parquet(est["path"])
     assert {"tree", "tree_p", "open", "open_p_left", "open_p_right"} <= set(df.columns)
     d = df.filter(pl.col("source") == "direct")

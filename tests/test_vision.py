@@ -486,6 +486,11 @@ def test_end_to_end_on_real_london_clip(tmp_path, capsys):
     recomputed = ((d["p_front"] >= 0.5).cast(pl.UInt8) * 8 + (d["p_back"] >= 0.5).cast(pl.UInt8) * 4
                   + (d["p_left"] >= 0.5).cast(pl.UInt8) * 2 + (d["p_right"] >= 0.5).cast(pl.UInt8))
     assert (recomputed == d["bsd"]).all()
+    # bfloat16 is for multi-task models: one clear error for this one, nothing written
+    rc = main(["classify", "--warehouse", str(root), "--city", "lon-b", "--model", "m",
+               "--set", "t", "--precision", "bf16", "--name", "m-bf16"])
+    assert rc == 2 and "needs a multi-task model" in capsys.readouterr().err
+    assert not Artifacts.of(vb).path("estimates", "m-bf16").exists()
 
 
 def test_ingest_without_travel_heading_uses_yaw_and_crops_relative_to_node(tmp_path):

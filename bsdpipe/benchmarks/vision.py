@@ -192,11 +192,12 @@ def _eyes_model(model: str | None, version: Any | None, size: int):
             self.spec = mt.HeadSpec(layers=tuple(mt.CAPTURE_LAYERS) + mt.SIDE_LAYERS, start=14,
                                     trainable=2)
             self.heads = mt.build_heads(self.spec, self.trunk).eval()
-            self.size, self.workers = size, 1
+            self.size, self.workers, self.precision = size, 1, "fp32"
             self.fused = fused.build(self.trunk, self.heads, self.spec.start, size)
 
         def logits(self, x):
-            return fused.run(self.fused, len(x), lambda i, j: x[i:j], self.size, self.workers)
+            return fused.run(self.fused, len(x), lambda i, j: x[i:j], self.size, self.workers,
+                             self.precision)
 
         def logits_reference(self, x):
             acts = mt.trunk_activations(self.trunk, x.reshape(-1, *x.shape[2:]), self.spec.start)
@@ -227,7 +228,8 @@ def bench_eyes(captures: int, runs: int, size: int = 128, model: str | None = No
     """Captures/s of the multi-task model (four crops a capture, every head), the training
     code's path (trunk float16 activations in batches of 128 crops, then the heads; 1 and 2
     torch threads) beside the fused inference path (:mod:`bsdpipe.vision.fused`; 1 and 2
-    worker threads of one torch thread), runs interleaved; wall-clock rate, CPU time per
+    worker threads of one torch thread; in float32 and under bfloat16 autocast), runs
+    interleaved; wall-clock rate, CPU time per
     capture (user + system, all threads) and system time per capture, and the load average.
     With a set of real crops, the two paths' outputs are compared on all of its captures."""
     import os
@@ -263,12 +265,17 @@ def bench_eyes(captures: int, runs: int, size: int = 128, model: str | None = No
         finally:
             torch.set_num_threads(1)
 
-    def fast(workers: int):
-        clf.workers = workers
-        return clf.logits(x)
+    def fast(workers: int, precision: str = "fp32"):
+        clf.workers, clf.precision = workers, precision
+        try:
+            return clf.logits(x)
+        finally:
+            clf.precision = "fp32"
 
     paths = {"reference_1thread": lambda: reference(1), "reference_2threads": lambda: reference(2),
-             "fused_1thread": lambda: fast(1), "fused_2threads": lambda: fast(2)}
+             "fused_1thread": lambda: fast(1), "fused_2threads": lambda: fast(2),
+             "fused_bf16_1thread": lambda: fast(1, "bf16"),
+             "fused_bf16_2threads": lambda: fast(2, "bf16")}
     torch.set_num_threads(1)
     stats: dict[str, dict[str, list[float]]] = {k: {"wall": [], "cpu": [], "sys": []}
                                                 for k in paths}
@@ -295,11 +302,14 @@ def bench_eyes(captures: int, runs: int, size: int = 128, model: str | None = No
                                                / statistics.median(stats["fused_2threads"]["wall"]), 2)
     out["eyes_fused_cpu_ratio_1thread"] = round(statistics.median(stats["reference_1thread"]["cpu"])
                                                 / statistics.median(stats["fused_1thread"]["cpu"]), 2)
+    out["eyes_bf16_speedup_2threads"] = round(statistics.median(stats["fused_2threads"]["wall"])
+                                              / statistics.median(stats["fused_bf16_2threads"]["wall"]), 2)
     if x_all is not None:
         x = x_all
-        clf.workers = 2
         temps = getattr(clf, "temps", {})
-        out["eyes_agreement"] = _agreement(reference(1), clf.logits(x), temps)
+        ref = reference(1)
+        out["eyes_agreement"] = _agreement(ref, fast(2), temps)
+        out["eyes_agreement_bf16"] = _agreement(ref, fast(2, "bf16"), temps)
     out["effnet-lite0_params"] = int(sum(p.numel() for p in clf.trunk.parameters()))
     return out
 

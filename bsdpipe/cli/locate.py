@@ -84,7 +84,7 @@ def _locator(args):
     cal = RadiusCalibration.load(args.radius_calibration) if args.radius_calibration else None
     loc = Locator(v, model_dir, args.method,
                   LocateConfig(threads=args.threads, narrow_views=args.narrow_views,
-                               evidence_nats=args.in_map_evidence),
+                               evidence_nats=args.in_map_evidence, precision=args.precision),
                   calibration=cal)
     return loc, [stale] if stale else []
 
@@ -329,6 +329,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "track.geojson, map.png here (a dataset: one folder per sequence + "
                    "summary.csv)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                   help="a multi-task model's forward pass: fp32 (default) or bf16 (CPU "
+                   "autocast; vision.fused)")
     p.add_argument("--in-map-evidence", type=float, default=12.0, metavar="NATS",
                    help="the in-map model: a fix needs this much more evidence for a track of "
                         "this map than for the city's background, and a sequence that fits no "

@@ -20,6 +20,12 @@ from bsdpipe.cli import command
 from bsdpipe.core.errors import ConfigError, InputError
 
 
+def _precision_arg(p) -> None:
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                   help="a multi-task model's forward pass: fp32 (default) or bf16 (CPU "
+                   "autocast: about 1.7x faster here, decisions within 2 %% of fp32's)")
+
+
 def _version(args):
     from bsdpipe.store.warehouse import Warehouse
 
@@ -281,7 +287,7 @@ def _estimate_routes(args) -> dict[str, Any]:
                         f"t{args.tuning_routes}-L{args.length}"
     res = estimate_routes(wh.current(args.city), model_dir, name, args.routes, args.length, seed,
                           args.tuning_routes, tune_seed, cfg, workers=args.workers,
-                          threads=args.threads)
+                          threads=args.threads, precision=args.precision)
     res["city"] = args.city
     res["next"] = (f"bsdpipe evaluate --city {args.city} --preset cityscale --set "
                    f"world.observations=estimated --set world.estimates={name} --set "
@@ -307,7 +313,7 @@ def _classify(args) -> dict[str, Any]:
 
     return classify_city(args.warehouse, args.city, args.model, set_name=args.set,
                          model_city=args.model_city, model_dir=args.model_dir,
-                         name=args.name, threads=args.threads)
+                         name=args.name, threads=args.threads, precision=args.precision)
 
 
 def _classify_text(r: dict[str, Any]) -> str:
@@ -452,6 +458,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", help="estimates name (default: the model name)")
     p.add_argument("--threads", type=int, default=1, help="classification threads (a "
                    "multi-task model: worker threads of one torch thread each; default 1)")
+    _precision_arg(p)
 
     p = command(sub, "estimate-routes", _estimate_routes, "render and classify every capture of "
                 "the city-scale evaluation's test and tuning routes -> the city's route-estimates "
@@ -474,4 +481,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="render threads (default 2)")
     p.add_argument("--threads", type=int, default=1, help="classification threads (worker "
                    "threads of one torch thread each; default 1)")
+    _precision_arg(p)
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help="render option")

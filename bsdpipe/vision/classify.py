@@ -430,9 +430,11 @@ def _with_layers(est: pl.DataFrame, layer_est: dict[str, Any]) -> pl.DataFrame:
 
 def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | None = None,
                   model_city: str | None = None, model_dir: str | Path | None = None,
-                  name: str | None = None, threads: int = 1) -> dict[str, Any]:
+                  name: str | None = None, threads: int = 1,
+                  precision: str = "fp32") -> dict[str, Any]:
     """Classify every ingested panorama of ``city`` into its estimates artifact ``<name>``;
-    ``model`` is a model name of ``model_city`` (or ``best``)."""
+    ``model`` is a model name of ``model_city`` (or ``best``); ``precision`` of a multi-task
+    model's forward pass (``fused.PRECISIONS``)."""
     from bsdpipe.stages.graph import load_graph
     from bsdpipe.store.warehouse import Warehouse
 
@@ -463,7 +465,10 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
 
     layer_est: dict[str, Any] = {}
     if is_multitask(model_dir):
-        probs, layer_est = classify_table(EyesClassifier(model_dir, threads), tab)
+        probs, layer_est = classify_table(EyesClassifier(model_dir, threads, precision), tab)
+    elif precision != "fp32":
+        raise InputError(f"{model_dir}: precision {precision} needs a multi-task model "
+                         "(`bsdpipe train --arch effnet-lite0`); this one runs in fp32.")
         n_crops = int(np.isfinite(probs).sum())
     for task, views in ({} if layer_est else TASKS).items():
         net, meta = load_model(model_dir, task)

@@ -445,10 +445,12 @@ class EyesClassifier:
     ``threads`` worker threads, each running torch on one thread; ``logits_reference`` is
     the training code's path (trunk activations, then the heads), kept as its reference."""
 
-    def __init__(self, model_dir: str | Path, threads: int = 1):
+    def __init__(self, model_dir: str | Path, threads: int = 1, precision: str = "fp32"):
         torch = _torch()
         torch.set_num_threads(1)
+        fused.check_precision(precision)
         self.workers = max(int(threads), 1)
+        self.precision = precision
         p = Path(model_dir) / MODEL_FILE
         if not p.is_file():
             raise InputError(f"model file {p} not found; train one with `bsdpipe train`.")
@@ -490,11 +492,11 @@ class EyesClassifier:
         self.fused = fused.build(net, self.heads, spec.start, self.size)
 
     def _run(self, n: int, load: Any) -> dict[str, np.ndarray]:
-        z = fused.run(self.fused, n, load, self.size, self.workers)
+        z = fused.run(self.fused, n, load, self.size, self.workers, self.precision)
         if not self.flip_test:
             return z
         zf = fused.run(self.fused, n, lambda i, j: mirrored(load(i, j)), self.size,
-                       self.workers)
+                       self.workers, self.precision)
         return {k: 0.5 * (z[k] + zf[k]) for k in z}
 
     def logits(self, crops_rgb: np.ndarray) -> dict[str, np.ndarray]:

@@ -168,9 +168,22 @@ def build(backbone: Any, heads: Any, start: int, size: int) -> Any:
                 if i == self.start:  # the training cache's float16 boundary
                     x = x.to(torch.float16).to(torch.float32)
                 x = b(x)
-            return self.heads.from_pooled(self.heads.pool(F.relu6(self.head(x), inplace=True)))
+            f = F.relu6(self.head(x), inplace=True)
+            with torch.autocast("cpu", enabled=False):  # pooling and heads in float32
+                return self.heads.from_pooled(self.heads.pool(f.float()))
 
     return Fused().eval().to(memory_format=torch.channels_last)
+
+
+#: what :func:`run` can compute in
+PRECISIONS = ("fp32", "bf16")
+
+
+def check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        from bsdpipe.core.errors import ConfigError
+
+        raise ConfigError(f"precision {precision!r}: expected one of {list(PRECISIONS)}.")
 
 
 @lru_cache(maxsize=4)
@@ -179,11 +192,14 @@ def _pool(workers: int) -> ThreadPoolExecutor:
 
 
 def run(net: Any, n: int, load: Callable[[int, int], np.ndarray], size: int,
-        workers: int = 1) -> dict[str, np.ndarray]:
+        workers: int = 1, precision: str = "fp32") -> dict[str, np.ndarray]:
     """Every head's logits of ``n`` captures; ``load(i, j)`` gives captures ``i .. j-1`` as
     (j - i, 4, S, S, 3) uint8 RGB (called in the worker threads: decoding runs in parallel
-    too). Chunks of ``CHUNK_CAPTURES`` captures, the last one padded."""
+    too). Chunks of ``CHUNK_CAPTURES`` captures, the last one padded. ``precision``
+    ``bf16`` runs the network under torch's CPU autocast to bfloat16 (the logits returned
+    as float32)."""
     torch = _torch()
+    check_precision(precision)
     keep_heap()
     c = CHUNK_CAPTURES
     spans = [(i, min(i + c, n)) for i in range(0, n, c)]
@@ -193,9 +209,10 @@ def run(net: Any, n: int, load: Callable[[int, int], np.ndarray], size: int,
         x = np.asarray(load(i, j), np.uint8)
         if len(x) < c:
             x = np.concatenate([x, np.zeros((c - len(x), *x.shape[1:]), np.uint8)])
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16,
+                                                    enabled=precision == "bf16"):
             out = net(bb.normalise(x.reshape(-1, size, size, 3)))
-        return {k: v[:j - i].numpy().copy() for k, v in out.items()}
+        return {k: v[:j - i].float().numpy().copy() for k, v in out.items()}
 
     if workers > 1 and len(spans) > 1:
         parts = list(_pool(workers).map(one, spans))

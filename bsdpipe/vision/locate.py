@@ -83,6 +83,8 @@ class LocateConfig:
     min_narrow_coverage: float = 0.4
     candidate_ratio: float = 0.01  # a location is a candidate while its posterior >= this x best
     threads: int = 1
+    #: a multi-task model's forward pass: "fp32" or "bf16" (CPU autocast; vision.fused)
+    precision: str = "fp32"
     #: the in-map model (bsdpipe.localise.beyond.inmap): P(in this map) per capture, a fix
     #: declared on confidence x P, "not in this map" below lost_below, a fresh track after a
     #: jump; 0 turns it off (the fast filter only)
@@ -242,7 +244,7 @@ def decode_image(path: Path, cap: Capture, crop_size: int = 227,
 class ViewClassifier:
     """The two nets of a trained model folder; ``probs`` -> (4,) P(bit) in FBLR view order."""
 
-    def __init__(self, model_dir: str | Path, threads: int = 1):
+    def __init__(self, model_dir: str | Path, threads: int = 1, precision: str = "fp32"):
         import torch
 
         from bsdpipe.vision.classify import load_model
@@ -251,7 +253,11 @@ class ViewClassifier:
         self.dir = Path(model_dir)
         from bsdpipe.vision.eyes import EyesClassifier, is_multitask
 
-        self.eyes = EyesClassifier(self.dir, threads) if is_multitask(self.dir) else None
+        self.eyes = (EyesClassifier(self.dir, threads, precision) if is_multitask(self.dir)
+                     else None)
+        if self.eyes is None and precision != "fp32":
+            raise InputError(f"{model_dir}: precision {precision} needs a multi-task model "
+                             "(`bsdpipe train --arch effnet-lite0`); this one runs in fp32.")
         if self.eyes is not None:
             self.size = self.eyes.size
             self.meta = {"multitask": self.eyes.meta}
@@ -480,7 +486,7 @@ class Locator:
         self.method = method
         self.version = version
         self.calibration = calibration
-        self.classifier = ViewClassifier(model_dir, self.cfg.threads)
+        self.classifier = ViewClassifier(model_dir, self.cfg.threads, self.cfg.precision)
         geo = (self.classifier.meta.get("multitask") or {}).get("crop")
         if geo and (self.cfg.crop_vfov_deg, self.cfg.crop_centre_el_deg) == (0.0, 0.0):
             from dataclasses import replace

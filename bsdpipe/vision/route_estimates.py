@@ -45,9 +45,10 @@ def _grid_headings(version: Any) -> np.ndarray:
 
 def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: int, length: int,
                     seed: int, n_tune: int, tune_seed: int, cfg: RenderConfig,
-                    workers: int = 2, threads: int = 1, batch: int = 32) -> dict[str, Any]:
+                    workers: int = 2, threads: int = 1, batch: int = 32,
+                    precision: str = "fp32") -> dict[str, Any]:
     """Render and classify every capture of the test and tuning routes; write the city's
-    ``route-estimates`` artifact ``name``."""
+    ``route-estimates`` artifact ``name`` (``precision``: of the model's forward pass)."""
     from bsdpipe.evaluate.longroutes import draw_long_routes
     from bsdpipe.store.artifacts import Artifacts, check_name
     from bsdpipe.store.graph_io import load_graph_arrays
@@ -66,7 +67,7 @@ def estimate_routes(version: Any, model_dir: str | Path, name: str, n_routes: in
                          f"captures, got {n_routes}, {n_tune}, length {length}.")
     version.require("map", "graph")
     t0 = time.perf_counter()
-    model = EyesClassifier(model_dir, threads)
+    model = EyesClassifier(model_dir, threads, precision)
     ga = load_graph_arrays(version)
     test, _ = draw_long_routes(ga, n_routes, length, seed)
     tune, _ = draw_long_routes(ga, n_tune, length, tune_seed)
