@@ -29,10 +29,10 @@ from bsdpipe.core.config import DescriptorConfig
 from bsdpipe.core.errors import InputError
 from bsdpipe.core.progress import Progress
 from bsdpipe.core.vision_config import TrainConfig, to_dict
+from bsdpipe.stages.descriptors import ray_offsets_deg
 from bsdpipe.vision import backbone as bb
 from bsdpipe.vision import fused
 from bsdpipe.vision import multitask as mt
-from bsdpipe.stages.descriptors import ray_offsets_deg
 from bsdpipe.vision.panorama import decode_crops, panorama_dir, read_crops, stage_name
 
 log = logging.getLogger(__name__)
