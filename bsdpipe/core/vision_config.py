@@ -303,7 +303,7 @@ class TrainConfig:
     # effnet-lite0 only: an auxiliary head trained beside the L / R bits on the gap label's
     # own rays: per side crop and ray "a wall within 30 m", and per pair of neighbouring
     # rays "two buildings that do not touch" (what the label's rule reads)
-    gap_rays: bool = False
+    gap_rays: bool = True
     # effnet-lite0 only: rows x columns of the grid each crop's feature map is pooled to,
     # beside its mean
     pool_grid: tuple[int, int] = (2, 2)
