@@ -302,12 +302,16 @@ def test_a_frozen_backbone_trains_the_heads_only(clips):
 
     root, versions = clips
     cfg = TrainConfig(arch="effnet-lite0", input_size=64, epochs=1, batch_size=8,
-                      finetune_blocks=0, hidden=16, junction_bands=())
+                      finetune_blocks=0, hidden=16, junction_bands=(), gap_rays=False)
     spec = spec_of(cfg)
     assert spec.start == 14 and spec.n_trainable == 0  # shares the two-block cache
     net = bb.load_backbone()
     acts, nodes, _ = cached_activations(versions["lon-a"], "t", 64, spec.start, net)
     y = Targets(np.random.default_rng(0).integers(0, 2, (len(nodes), 4)))
+    with pytest.raises(ValueError, match="gap-ray head"):
+        train_heads(acts, y, spec_of(TrainConfig(arch="effnet-lite0", finetune_blocks=0,
+                                                 junction_bands=())), net,
+                    epochs=1, batch_captures=8, lr=1e-2, weight_decay=0.0, seed=0)
     model, hist, _ = train_heads(acts, y, spec, net, epochs=1, batch_captures=8, lr=1e-2,
                                  weight_decay=0.0, seed=0)
     assert np.isfinite(hist).all()

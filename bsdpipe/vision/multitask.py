@@ -343,6 +343,8 @@ def train_heads(acts: np.ndarray, y: Targets, spec: HeadSpec, backbone: Any, *, 
         b = y.bands(spec.junction_bands)
         wts["jband"] = torch.from_numpy(binary_weights(b.reshape(n, -1)).reshape(b.shape))
     if spec.gap_rays:  # each ray flag balanced on its own, both sides pooled
+        if y.gap_rays is None:
+            raise ValueError("train_heads: the spec's gap-ray head needs Targets.gap_rays")
         g = y.gap_rays.astype(np.float32)
         wts["gray"] = torch.from_numpy(binary_weights(g.reshape(2 * n, -1)).reshape(g.shape))
     params = [p for p in model.parameters() if p.requires_grad]
