@@ -182,6 +182,11 @@ def test_train_calibrate_classify_and_locate(clips, trained, capsys):
 
     with pytest.raises(ConfigError, match="precision 'int8'"):
         EyesClassifier(folder, precision="int8")
+    # the precision bench: its fp32 accuracy is the training run's own test accuracy
+    prec = _bench("eyes_precision").one_model(str(folder), str(root), "lon-c:t", 1)
+    assert prec["decisions"] == 4 * 24 and 0 <= prec["decisions_differing"] <= 96
+    for t in ("junc", "gap"):
+        assert prec["fp32"][t] == pytest.approx(out["test"][t]["balanced_accuracy"], abs=1e-3)
     # flip test-time averaging: the mean of the crops' and their mirror images' logits
     from bsdpipe.vision.eyes import mirrored
 
