@@ -14,22 +14,20 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from eyes_calibration import bsd_logits  # noqa: E402
+
 
 def one_model(folder: str, warehouse: str, city_set: str, threads: int) -> dict:
-    from bsdpipe.store.warehouse import Warehouse
     from bsdpipe.vision import multitask as mt
-    from bsdpipe.vision.eyes import EyesClassifier, capture_crops, capture_targets
+    from bsdpipe.vision.eyes import EyesClassifier
+    from bsdpipe.vision.fused import PRECISIONS
 
-    city, set_name = city_set.split(":", 1)
-    v = Warehouse(warehouse).current(city)
     out: dict = {"model": Path(folder).name, "test": city_set}
     decisions = {}
-    for prec in ("fp32", "bf16"):
+    for prec in PRECISIONS:
         clf = EyesClassifier(folder, threads, prec)
-        if not decisions:
-            x, nodes, _ = capture_crops(v, set_name, clf.size)
-            y = capture_targets(v, nodes, clf.spec).bsd
-        z = clf.logits(x)["bsd"]
+        z, y = bsd_logits(clf, warehouse, city_set)
         p = clf.calibrated({"bsd": z})["bsd"]
         decisions[prec] = z >= 0
         out[prec] = {"junc": mt.balanced_accuracy(y[:, :2], z[:, :2] >= 0),

@@ -49,6 +49,13 @@ def command(sub: argparse._SubParsersAction, name: str, handler: Callable[[argpa
     return p
 
 
+def precision_arg(p) -> None:
+    """``--precision`` of a multi-task model's forward pass (``vision.fused.PRECISIONS``)."""
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                   help="a multi-task model's forward pass: fp32 (default) or bf16 (CPU "
+                   "autocast: 1.5-2x faster here, about 1.5 %% of the decisions change)")
+
+
 def _default_render(result: Any) -> str:
     if isinstance(result, str):
         return result

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from bsdpipe.cli import command
+from bsdpipe.cli import command, precision_arg
 from bsdpipe.core.errors import InputError
 
 CONVENTIONS_HELP = """manifest conventions (detected from the columns; --convention forces one):
@@ -329,9 +329,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "track.geojson, map.png here (a dataset: one folder per sequence + "
                    "summary.csv)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
-                   help="a multi-task model's forward pass: fp32 (default) or bf16 (CPU "
-                   "autocast; vision.fused)")
+    precision_arg(p)
     p.add_argument("--in-map-evidence", type=float, default=12.0, metavar="NATS",
                    help="the in-map model: a fix needs this much more evidence for a track of "
                         "this map than for the city's background, and a sequence that fits no "

@@ -16,14 +16,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bsdpipe.cli import command
+from bsdpipe.cli import command, precision_arg
 from bsdpipe.core.errors import ConfigError, InputError
-
-
-def _precision_arg(p) -> None:
-    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
-                   help="a multi-task model's forward pass: fp32 (default) or bf16 (CPU "
-                   "autocast: about 1.7x faster here, decisions within 2 %% of fp32's)")
 
 
 def _version(args):
@@ -458,7 +452,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", help="estimates name (default: the model name)")
     p.add_argument("--threads", type=int, default=1, help="classification threads (a "
                    "multi-task model: worker threads of one torch thread each; default 1)")
-    _precision_arg(p)
+    precision_arg(p)
 
     p = command(sub, "estimate-routes", _estimate_routes, "render and classify every capture of "
                 "the city-scale evaluation's test and tuning routes -> the city's route-estimates "
@@ -481,5 +475,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="render threads (default 2)")
     p.add_argument("--threads", type=int, default=1, help="classification threads (worker "
                    "threads of one torch thread each; default 1)")
-    _precision_arg(p)
+    precision_arg(p)
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help="render option")

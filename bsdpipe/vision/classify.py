@@ -466,10 +466,10 @@ def classify_city(warehouse: str | Path, city: str, model: str, set_name: str | 
     layer_est: dict[str, Any] = {}
     if is_multitask(model_dir):
         probs, layer_est = classify_table(EyesClassifier(model_dir, threads, precision), tab)
+        n_crops = int(np.isfinite(probs).sum())
     elif precision != "fp32":
         raise InputError(f"{model_dir}: precision {precision} needs a multi-task model "
                          "(`bsdpipe train --arch effnet-lite0`); this one runs in fp32.")
-        n_crops = int(np.isfinite(probs).sum())
     for task, views in ({} if layer_est else TASKS).items():
         net, meta = load_model(model_dir, task)
         sel = np.flatnonzero(np.isin(view, views))

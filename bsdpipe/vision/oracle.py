@@ -354,21 +354,19 @@ def depth_reader(rays: dict[str, list], scale: float, dcfg: DescriptorConfig,
     (the map's touching building pairs) the walls of two map buildings that do not touch
     (the map's identity: an upper bound), else a step of more than GAP_DEPTH_M in their
     distance (what the pixels show)."""
-    d = [np.inf if v is None else v for v in rays["depth_m"]]
+    d = np.array([np.inf if v is None else v for v in rays["depth_m"]])
     rows = np.asarray(rays["rows_from_30m"]) * scale
     near = np.isfinite(d) & ((rows > -0.5) | np.asarray(rays["foot_hidden"], bool))
     if not near.any():
         return False
     if touch is not None:
-        hits = np.where(near, np.asarray(rays["building"]), -1)[None, :]
-        return bool(gap_from_hits(hits, touch, n_buildings, dcfg.gap_min_open_rays)[0])
-    open_ = ~near
-    m = dcfg.gap_min_open_rays
-    long_open = bool(np.lib.stride_tricks.sliding_window_view(open_, m).all(axis=1).any()
-                     ) if m <= len(open_) else False
-    both = near[:-1] & near[1:]
-    split = both & (np.abs(np.diff(np.where(near, np.asarray(d), 0.0))) > GAP_DEPTH_M)
-    return long_open or bool(split.any())
+        ids = np.asarray(rays["building"])
+    else:  # a facade per run of near walls without a distance step: none touches another
+        step = near[:-1] & near[1:] & (np.abs(np.diff(np.where(near, d, 0.0))) > GAP_DEPTH_M)
+        ids = np.r_[0, np.cumsum(step)]
+        touch, n_buildings = np.zeros(0, np.int64), len(ids)
+    hits = np.where(near, ids, -1)[None, :]
+    return bool(gap_from_hits(hits, touch, n_buildings, dcfg.gap_min_open_rays)[0])
 
 
 def oracle_inputs(mapdata: Any, scene: Scene, rcfg: RenderConfig, dcfg: DescriptorConfig,
