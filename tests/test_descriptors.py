@@ -455,6 +455,38 @@ def test_tiled_equals_untiled_on_real_london(tile_m, min_tiles):
     assert (one & 8).any() and (one & 2).any()  # junction and gap bits both occur
     with pytest.raises(InputError, match="tile_m must be > 0"):
         compute_bsd(*args, tile_m=0.0)
+    # the graded BSDs: the same in tiles (their halo reaches the near misses), and their
+    # high bits are the BSDs; every grade occurs
+    from bsdpipe.stages.grades import bsd_of_grades, grade_bsd
+
+    graded = grade_bsd(*args, **kw, tile_m=None)
+    assert np.array_equal(graded, grade_bsd(*args, **kw, tile_m=tile_m))
+    assert np.array_equal(bsd_of_grades(graded), one)
+    for shift in (6, 4, 2, 0):
+        assert set(((graded >> shift) & 3).tolist()) == {0, 1, 2, 3}
+
+
+def test_graded_bsd_known_answers():
+    """Junction grades by distance bands of the radius (20 / 30 / 45 m); gap grades: a wide
+    opening 3, a passage between two buildings that do not touch 2, an opening too narrow
+    (or no building at all) 1, a wall 0."""
+    from bsdpipe.stages.grades import gap_grades_from_hits, grade_bsd, junction_grades
+
+    d = np.array([0.5, 20.0, 20.1, 30.0, 30.1, 45.0, 45.1, np.inf])
+    assert junction_grades(d, CFG).tolist() == [3, 3, 2, 2, 1, 1, 0, 0]
+    hits = np.array([[0, 0, -1, -1, -1, 0],     # open run of 3
+                     [0, 0, 1, 1, 1, 1],        # two buildings, adjacent rays
+                     [0, -1, -1, 1, 1, 1],      # two open rays only
+                     [-1] * 6,                  # open ground
+                     [0] * 6])                  # one wall
+    assert gap_grades_from_hits(hits, np.zeros(0, np.int64), 2, 3).tolist() == [3, 2, 1, 1, 0]
+    # touching buildings are no passage: the split row becomes a wall
+    assert gap_grades_from_hits(hits[1:2], np.array([1]), 2, 3).tolist() == [0]
+    # one node heading north: junction 25 m ahead (grade 2) and 40 m behind (grade 1); a
+    # wall on the left (0), a short building on the right with open rays around it (3)
+    g = grade_bsd([0.0], [0.0], [0.0], [(0.0, 25.0), (0.0, -40.0)],
+                  arr(box(-15, -20, -8, 20), box(8, -2, 15, 2)), CFG, tile_m=None)
+    assert [(int(g[0]) >> s) & 3 for s in (6, 4, 2, 0)] == [2, 1, 0, 3]
 
 
 def test_junction_distances_grade_the_bits():

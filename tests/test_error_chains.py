@@ -164,6 +164,81 @@ def test_soft_bsd_likelihoods_replace_the_bsd_factor(layer_chained):
             caps[1])
 
 
+@pytest.mark.parametrize("layer_chained", [False, True])
+def test_graded_likelihoods_score_the_nodes_graded_codes(layer_chained):
+    """A soft-only first factor of 8 bits (the graded BSD: no table, every capture's
+    likelihood over its 256 values) beside a 1-bit layer, the likelihood computed only at
+    the codes the nodes have (compact): the node posterior after the walk is the enumerated
+    one, and a capture without its likelihood is refused."""
+    import copy
+
+    from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
+    from bsdpipe.localise.beyond.fastfilter import FactorEmission, FastFilter, FastFilterConfig
+
+    ga = street_grid(2, 3, seed=7)
+    rng = np.random.default_rng(8)
+    graded = rng.integers(0, 256, ga.n_nodes)
+    layer = rng.integers(0, 2, ga.n_nodes)
+    lt = np.array([[0.8, 0.2], [0.3, 0.7]])
+    lc = FactorChain(1, ((((0.1, 0.6), (0.3, 0.5)), ((0.2, 0.7), (0.15, 0.4))),))
+    T = 1.6
+    codes = graded.astype(np.int64) | (layer << 8)
+    kw = {"soft_bits": 8, "compact": True}
+    if layer_chained:
+        em = ChainFactorEmission(codes, [None, lt], [None, lc], T, **kw)
+    else:
+        em = FactorEmission(codes, [None, lt ** (1 / T)], **kw)
+        em.soft_power = 1 / T
+    assert em.lik_index.max() < np.unique(codes).size
+    ff = FastFilter(ga, None, FastFilterConfig.from_filter_config(FC, 0.0), emission=em)
+    route = random_walk(ga, 5, np.random.default_rng(2))
+    est = rng.integers(0, 2, route.size) << 8
+    soft = rng.uniform(0.05, 1.0, (route.size, 256))
+    caps = [Capture(bsd=int(e), bsd_lik=v) for e, v in zip(est, soft, strict=True)]
+    b = ff.initial(caps[0])
+    for j in range(1, est.size):
+        b, _ = ff.step(b, caps[j], caps[j - 1])
+
+    def first(t, e):
+        return (soft[0, t & 255] * lt[t >> 8, e >> 8]) ** (1 / T)
+
+    def p_est(k, e, t, e_prev, t_prev):
+        pl = np.asarray(lc.p[0])[t >> 8, t_prev >> 8, (e_prev ^ t_prev) >> 8]
+        lay = (pl if (e ^ t) >> 8 else 1 - pl) if layer_chained else lt[t >> 8, e >> 8]
+        return (soft[k, t & 255] * lay) ** (1 / T)
+
+    wide = copy.copy(ga)
+    object.__setattr__(wide, "bsd", codes)
+    bf = walk_likelihood(wide, est, first, p_est, by_step=True)
+    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+    with pytest.raises(InputError, match="soft likelihood"):
+        ff.initial(Capture(bsd=int(est[0])))
+
+
+def test_graded_model_counts_the_logits_per_grade():
+    """Near misses (grade 1) called "junction" as often as true junctions (grade 3): the
+    fitted model scores a confident "junction" alike at both and below a clear "none" (grade
+    0); each grade's table is its smoothed histogram over the equal-count bins."""
+    from bsdpipe.localise.beyond.graded import fit_graded, grades_of
+
+    gf = np.repeat([0, 1, 3], 40)  # the F grade; B, L, R graded 0 with p 0.2
+    graded = gf << 6
+    p = np.full((gf.size, 4), 0.2)
+    p[:, 0] = np.where(gf == 0, 0.1, 0.9)
+    gm = fit_graded(p, graded, bins=2)
+    assert grades_of(graded)[:, 0].tolist() == gf.tolist()
+    jt = gm.table[0]  # junction: F and B pooled, 2 bins
+    assert gm.counts["junction"]["per_grade"] == [40 + 120, 40, 0, 40]
+    np.testing.assert_allclose(jt[1], [1 / 42, 41 / 42])
+    np.testing.assert_allclose(jt[2], [0.5, 0.5])  # no captures: uniform
+    assert gm.counts["junction"]["p_est1_given_grade"] == [0.0, 1.0, None, 1.0]
+    ll = gm.logliks(np.array([0.9, 0.2, 0.2, 0.2]))
+    assert ll.shape == (256,)
+    assert ll[1 << 6] == ll[3 << 6] > ll[0]
+    with pytest.raises(InputError, match="graded model"):
+        fit_graded(p[:, :3], graded)
+
+
 def test_factor_chain_is_counted_per_bit():
     """A 2-bit factor's chain: each bit's error counted given (true, previous true, previous
     error); the 4-bit factor chain's pair table equals the BSD bit chain's."""

@@ -289,6 +289,21 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert em["kind"] == "soft-chain" and set(em["chains"]) == {"tree", "open"}
     assert em["platt"]["fitted_on"] == "48 tuning-route captures"
     assert all(0 < b < 1 for b in em["platt"]["base_rate"])
+    # the same probabilities against the map's graded BSDs, fitted on the tuning captures
+    gr = X.run(versions["lon-c"], X.resolve("cityscale", None, {
+        **over, "assumptions.error_model": "graded-chain", "assumptions.temperatures": [2.0],
+        "run": "est-graded"}), show_progress=False, figures=False)
+    em = gr["error_model"]
+    assert em["kind"] == "graded-chain" and set(em["chains"]) == {"tree", "open"}
+    assert em["graded"]["source"] == "48 tuning-route captures"
+    assert sum(em["graded"]["counts"]["junction"]["per_grade"]) == 2 * 48
+    assert "bsd+tree+open+heading" in gr["configs"]
+    with pytest.raises(ConfigError, match="needs world.observations"):
+        X.run(versions["lon-c"], X.resolve("cityscale", None, {
+            "methods": "bsd+heading", "routes.count": 3, "routes.length": 12,
+            "routes.tuning_count": 4, "assumptions.error_model": "graded",
+            "paper_baseline": False, "run": "sim-graded"}), show_progress=False,
+            figures=False)
     with pytest.raises(ConfigError, match="error_model"):
         X.resolve("cityscale", None, {**over, "assumptions.error_model": "markov"})
     # estimates made for other routes are refused, naming the artifact

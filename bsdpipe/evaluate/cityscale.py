@@ -201,7 +201,9 @@ class RouteSet:
     dists: np.ndarray  # (R, W-1) observed travelled distance
     seed: int
     info: dict[str, Any]
-    bsd_lik: np.ndarray | None = None  # (R, W, 16) soft BSD likelihoods (error model soft*)
+    # (R, W, 16) soft BSD likelihoods (error model soft*), or (R, W, 256) over graded BSDs
+    # (graded*)
+    bsd_lik: np.ndarray | None = None
 
 
 def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
@@ -233,7 +235,8 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
                  motion: list[str]) -> list[Capture]:
     """Captures of route r for a configuration (only the sensors it uses)."""
     code = rs.est[r].astype(np.int64)
-    shift = 4
+    # the layers sit above the BSD's field: 4 bits, or the 8 of a graded BSD
+    shift = 4 if rs.bsd_lik is None else int(rs.bsd_lik.shape[-1]).bit_length() - 1
     for name, _, bits in layers:
         code = code | (rs.layer_est[name][r].astype(np.int64) << shift)
         shift += bits
@@ -258,8 +261,8 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
 def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assumptions,
                 layers: list[tuple[str, np.ndarray, int]], sim: Simulation | float,
                 tables: dict[str, np.ndarray] | None = None,
-                temperature: float = 1.0, chains: dict[str, Any] | None = None
-                ) -> FastFilter:
+                temperature: float = 1.0, chains: dict[str, Any] | None = None,
+                graded: np.ndarray | None = None) -> FastFilter:
     """The fast filter of a configuration; each layer's bits are assumed right with the
     simulated probability of that layer (``sim.layer_q``; a number: every layer's), or the
     layer's (K, K) confusion in ``tables`` when given. ``temperature`` T tempers what the
@@ -267,7 +270,10 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
     likelihood to the power 1 / T, i.e. its log-likelihood divided by T. ``chains``: the
     errors' chains along a route of the BSD (key ``bsd``) and of layers (their names;
     ``factorchain.FactorChain``): those factors of every capture after the first are then
-    scored per move (``factorchain.ChainFactorEmission``)."""
+    scored per move (``factorchain.ChainFactorEmission``). ``graded`` (N,): every node's
+    graded BSD (``grades.grade_bsd``); its 8 bits then take the BSD's place in the
+    node codes, scored only by each capture's likelihood over them (``bsd_lik``), at the
+    codes the nodes have (compact)."""
     if not isinstance(sim, Simulation):
         sim = Simulation(q_layer=float(sim))
     spec = config_spec(config)
@@ -281,20 +287,27 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
         odometry=OdometryModel(ass.distance_sigma_m) if "odometry" in motion else None,
         compass=CompassModel(ass.compass_sigma_deg) if "compass" in motion else None,
         prune_mass=ass.prune_mass, localise_radius_m=ass.localise_radius_m)
-    factors = [model.likelihood_table()] + [
+    factors = [None if graded is not None else model.likelihood_table()] + [
         tables[n] if tables and n in tables else bit_table(bits, sim.layer_q(n))
         for n, _, bits in use]
+    if graded is not None:
+        codes = layer_codes(np.zeros_like(ga.bsd), use) << 4 | np.asarray(graded, np.int64)
+        graded_kw = {"soft_bits": 8, "compact": True}
+    else:
+        codes, graded_kw = layer_codes(ga.bsd, use), {}
     if chains:
         from bsdpipe.localise.beyond.factorchain import ChainFactorEmission
 
-        em = ChainFactorEmission(layer_codes(ga.bsd, use), factors, [
-            chains.get(n) for n in ["bsd"] + [u[0] for u in use]], temperature, name=config)
+        em = ChainFactorEmission(codes, factors, [
+            chains.get(n) for n in ["bsd"] + [u[0] for u in use]], temperature, name=config,
+            **graded_kw)
         return FastFilter(ga, model, cfg, emission=em)
     if temperature != 1.0:
         if not (math.isfinite(temperature) and temperature > 0):
             raise ConfigError(f"emission temperature must be > 0, got {temperature}.")
-        factors = [np.asarray(f, np.float64) ** (1.0 / temperature) for f in factors]
-    em = FactorEmission(layer_codes(ga.bsd, use), factors, name=config)
+        factors = [None if f is None else np.asarray(f, np.float64) ** (1.0 / temperature)
+                   for f in factors]
+    em = FactorEmission(codes, factors, name=config, **graded_kw)
     em.soft_power = 1.0 / temperature
     return FastFilter(ga, model, cfg, emission=em)
 
@@ -547,7 +560,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     errors a chain along the route) or ``chain`` (the BSD's and every layer's), the chains
     fitted on the tuning routes' estimates alone (``estimated_routes.fit_route_chains``);
     ``soft`` / ``soft-chain``: the BSD scored by the images' probabilities recalibrated on the
-    tuning routes (``estimated_routes.soft_world``), the layers as ``confusion`` / ``chain``.
+    tuning routes (``estimated_routes.soft_world``), the layers as ``confusion`` / ``chain``;
+    ``graded`` / ``graded-chain``: the same probabilities scored against the map's graded
+    BSDs (``estimated_routes.graded_world``).
     Returns a JSON-able dict (curves included)."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
@@ -573,7 +588,11 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
     world, tables, bsd_q = None, None, sim.bsd_q
-    soft = error_model.startswith("soft")
+    soft = error_model.split("-")[0] if error_model.startswith(("soft", "graded")) else None
+    graded = None
+    if soft and estimates is None:
+        raise ConfigError(f"error model {error_model!r} scores the images' probabilities: it "
+                          "needs world.observations = 'estimated'.")
     if estimates is not None:
         from bsdpipe.evaluate.estimated_routes import estimated_world
 
@@ -585,6 +604,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
         if soft:
             rs_test.bsd_lik, rs_tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
+            graded = world["soft"].get("codes")
     from bsdpipe.evaluate.estimated_routes import fit_route_chains
 
     chain = fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model)
@@ -597,15 +617,15 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
 
             def run_at(t: float, c: str = c, hold: int = hold, bound: str = bound
                        ) -> tuple[RunArrays, dict[str, Any]]:
-                tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t, chain),
-                                rs_tune, c, layers)
+                tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t, chain,
+                                            graded), rs_tune, c, layers)
                 return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
 
             fit = fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
             temp = fit["temperature"]
         elif world is not None and len(temperatures) == 1:
             temp = float(temperatures[0])
-        ff = make_filter(ga, model, c, ass, layers, sim, tables, temp, chain)
+        ff = make_filter(ga, model, c, ass, layers, sim, tables, temp, chain, graded)
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
         t0 = time.perf_counter()
@@ -642,7 +662,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
         "model": model.to_dict(), "configs": results, "error_model": {
             "kind": error_model, "chains": {k: v.to_dict() for k, v in (chain or {}).items()},
-            **({"platt": world["soft"]["platt"]} if rs_test.bsd_lik is not None else {})},
+            **({k: world["soft"][k] for k in ("platt", "graded") if k in world["soft"]}
+               if rs_test.bsd_lik is not None else {})},
         "observations": ("simulated" if world is None else
                          f"estimated from rendered images (route estimates {estimates!r})"),
         **({} if world is None else {"estimates": world["artifact"],

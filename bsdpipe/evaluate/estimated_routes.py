@@ -17,7 +17,10 @@ error models ``chain-bsd`` / ``chain`` (``fit_route_chains``) the errors' chains
 (the BSD's; the BSD's and each layer's) are counted over the same tuning routes' consecutive
 captures, and no test capture informs them either; with ``soft`` / ``soft-chain``
 (``soft_world``) the BSD is scored by the captures' probabilities, recalibrated on the same
-tuning captures alone.
+tuning captures alone; with ``graded`` / ``graded-chain`` (``graded_world``) the same
+probabilities are scored against the map's graded BSDs (a junction 35 m ahead apart from
+none; a gap only by a passage apart from a wide opening), the logit's distribution per grade
+counted on the same tuning captures alone.
 """
 
 from __future__ import annotations
@@ -94,13 +97,7 @@ def soft_world(df: pl.DataFrame, ga: Any, test_nodes: np.ndarray, tune_nodes: np
     out (``calibration.soft_logliks``), scaled so a capture's largest value is 1."""
     from bsdpipe.localise.beyond.calibration import fit_platt, soft_logliks
 
-    missing = [c for c in PROBS if c not in df.columns]
-    if missing:
-        raise InputError(f"route estimates {name!r}: no per-bit probabilities ({missing}); "
-                         "make them again with `bsdpipe estimate-routes`.")
-    probs = {rset: df.filter(pl.col("route_set") == rset).sort("route", "step")
-             .select(PROBS).to_numpy().astype(np.float64).reshape(*n.shape, 4)
-             for rset, n in (("test", test_nodes), ("tune", tune_nodes))}
+    probs = _route_probs(df, test_nodes, tune_nodes, name)
     platt = fit_platt(probs["tune"].reshape(-1, 4), ga.bsd[tune_nodes].ravel())
     out: dict[str, Any] = {"platt": {"junction": list(platt.junction), "gap": list(platt.gap),
                                      "base_rate": list(platt.base_rate),
@@ -109,6 +106,39 @@ def soft_world(df: pl.DataFrame, ga: Any, test_nodes: np.ndarray, tune_nodes: np
         ll = soft_logliks(platt, p)
         out[rset] = np.exp(ll - ll.max(-1, keepdims=True))
     return out
+
+
+def graded_world(df: pl.DataFrame, version: Any, ga: Any, test_nodes: np.ndarray,
+                 tune_nodes: np.ndarray, name: str) -> dict[str, Any]:
+    """The BSD's likelihoods over graded BSDs of both route sets, (R, W, 256): each
+    capture's FBLR probabilities scored by the distribution of the classifier's logit per
+    grade (``graded.fit_graded``) fitted on the tuning routes' captures alone against their
+    graded ground truth (``layers.graded_bsd``), scaled so a capture's largest value is 1;
+    key ``codes``: every node's graded BSD (N,)."""
+    from bsdpipe.localise.beyond.graded import fit_graded
+    from bsdpipe.stages.layers import graded_bsd
+
+    probs = _route_probs(df, test_nodes, tune_nodes, name)
+    codes = graded_bsd(version, ga)
+    gm = fit_graded(probs["tune"].reshape(-1, 4), codes[tune_nodes].ravel(),
+                    source=f"{tune_nodes.size} tuning-route captures")
+    out: dict[str, Any] = {"graded": gm.to_dict(), "codes": codes}
+    for rset, p in probs.items():
+        ll = gm.logliks(p)
+        out[rset] = np.exp(ll - ll.max(-1, keepdims=True))
+    return out
+
+
+def _route_probs(df: pl.DataFrame, test_nodes: np.ndarray, tune_nodes: np.ndarray,
+                 name: str) -> dict[str, np.ndarray]:
+    """{route set: (R, W, 4) FBLR probabilities} of the test and tuning routes."""
+    missing = [c for c in PROBS if c not in df.columns]
+    if missing:
+        raise InputError(f"route estimates {name!r}: no per-bit probabilities ({missing}); "
+                         "make them again with `bsdpipe estimate-routes`.")
+    return {rset: df.filter(pl.col("route_set") == rset).sort("route", "step")
+            .select(PROBS).to_numpy().astype(np.float64).reshape(*n.shape, 4)
+            for rset, n in (("test", test_nodes), ("tune", tune_nodes))}
 
 
 def layer_confusion(true: np.ndarray, est: np.ndarray, bits: int, smoothing: float = 1.0
@@ -146,11 +176,12 @@ def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
 
 def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                     tune_nodes: np.ndarray, layers: list[tuple[str, np.ndarray, int]],
-                    soft: bool = False) -> dict[str, Any]:
+                    soft: str | None = None) -> dict[str, Any]:
     """Everything the driver needs of an estimated world: the two route sets' BSD and layer
     estimates, the observation model and the layer tables calibrated on the tuning routes,
-    and the measured accuracies; with ``soft`` the BSD's soft likelihoods (``soft_world``;
-    key ``soft``, else None)."""
+    and the measured accuracies; with ``soft`` the BSD's soft likelihoods (key ``soft``,
+    else None): ``"soft"`` recalibrated per bit (``soft_world``), ``"graded"`` over the
+    graded BSDs (``graded_world``)."""
     df, meta = read(version, name)
     names = [n for n, _, _ in layers]
     est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
@@ -160,7 +191,9 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
     tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
               for n, v, bits in layers}
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
-            "soft": soft_world(df, ga, test_nodes, tune_nodes, name) if soft else None,
+            "soft": (None if not soft else graded_world(df, version, ga, test_nodes, tune_nodes,
+                                                        name) if soft == "graded"
+                     else soft_world(df, ga, test_nodes, tune_nodes, name)),
             "measured": measured_accuracies(ga, tune_nodes, est_u, lay_u, layers),
             "artifact": {"name": name, "created": meta.get("created"),
                          "info": {k: v for k, v in (meta.get("info") or {}).items()
@@ -195,8 +228,10 @@ def calibrate_capped(true_bsd: np.ndarray, est_bsd: np.ndarray, source: str) -> 
 
 #: confusion: errors independent; chain-bsd / chain: the BSD's / every factor's errors a chain
 #: along the route; soft / soft-chain: the BSD from its probabilities, the layers as
-#: confusion / chain
-ERROR_MODELS = ("confusion", "chain-bsd", "chain", "soft", "soft-chain")
+#: confusion / chain; graded / graded-chain: the BSD's probabilities against the map's graded
+#: BSDs, the layers as confusion / chain
+ERROR_MODELS = ("confusion", "chain-bsd", "chain", "soft", "soft-chain", "graded",
+                "graded-chain")
 
 
 def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np.ndarray, int]],
@@ -212,12 +247,12 @@ def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np
 
     if kind not in ERROR_MODELS:
         raise ConfigError(f"error model {kind!r} unknown; choose from {list(ERROR_MODELS)}.")
-    if kind in ("confusion", "soft"):
+    if kind in ("confusion", "soft", "graded"):
         return None
     src = f"{tune.nodes.shape[0]} tuning routes"
-    out = {} if kind == "soft-chain" else {
+    out = {} if kind in ("soft-chain", "graded-chain") else {
         "bsd": fit_factor_chain(true_bsd, tune.est, 4, source=src)}
-    if kind in ("chain", "soft-chain"):
+    if kind in ("chain", "soft-chain", "graded-chain"):
         for n, v, bits in layers:
             out[n] = fit_factor_chain(np.asarray(v, np.int64)[tune.nodes], tune.layer_est[n],
                                       bits, source=src)

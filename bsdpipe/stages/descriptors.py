@@ -177,7 +177,7 @@ def _buildings(buildings: Any, offset: int = 0) -> np.ndarray:
     return b
 
 
-def _unique_locations(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def unique_locations(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distinct (x, y) -> (L, 2) coordinates and the per-node location index."""
     xy = np.column_stack([x, y])
     uxy, inv = np.unique(xy, axis=0, return_inverse=True)
@@ -257,7 +257,7 @@ def _junc_bits(x, y, h, jxy, bld, cfg, loc=None, btree=None, layers=None) -> np.
     out = np.zeros((n, 2), bool)
     if n == 0 or len(jxy) == 0:
         return out
-    uxy, inv = loc if loc is not None else _unique_locations(x, y)
+    uxy, inv = loc if loc is not None else unique_locations(x, y)
     loc_layer = keys = None
     if layers is not None:
         loc_layer = np.zeros(len(uxy), np.int64)
@@ -304,18 +304,25 @@ def junction_distances(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any,
     x, y, h = _nodes(x, y, grid_heading_deg)
     jxy = _junctions(junctions_xy)
     layers = _layers(node_layer, junction_layers, len(x), len(jxy), cfg)
+    return junction_distances_from(x, y, h, jxy, _buildings(buildings), cfg, max_m, layers=layers)
+
+
+def junction_distances_from(x, y, h, jxy, bld, cfg, max_m, loc=None, btree=None,
+                            layers=None) -> np.ndarray:
+    """:func:`junction_distances` of checked inputs (``loc``: :func:`unique_locations`,
+    ``btree`` of ``bld``, ``layers`` of ``_layers``, when already at hand)."""
     out = np.full((len(x), 2), np.inf)
     if len(x) == 0 or len(jxy) == 0:
         return out
-    uxy, inv = _unique_locations(x, y)
+    uxy, inv = loc if loc is not None else unique_locations(x, y)
     loc_layer = keys = None
     if layers is not None:
         loc_layer = np.zeros(len(uxy), np.int64)
         loc_layer[inv] = layers[0]
         keys = layers[1]
     wide = dataclasses.replace(cfg, radius_m=float(max_m))
-    li, bearing, dist = visible_junctions(uxy, jxy, _buildings(buildings), wide, None,
-                                          loc_layer, keys, with_distance=True)
+    li, bearing, dist = visible_junctions(uxy, jxy, bld, wide, btree, loc_layer, keys,
+                                          with_distance=True)
     if len(li) == 0:
         return out
     pair, node, front, back = _node_sectors(inv, len(uxy), li, bearing, h, cfg)
@@ -494,7 +501,17 @@ def _gap_bits(x, y, h, bld, cfg, loc=None, btree=None) -> np.ndarray:
     out = np.zeros((n, 2), bool)
     if n == 0 or len(bld) == 0:
         return out
-    uxy, inv = loc if loc is not None else _unique_locations(x, y)
+    hit, sidx, touch = gap_sector_hits(x, y, h, bld, cfg, loc, btree)
+    gap = gap_from_hits(hit, touch, len(bld), cfg.gap_min_open_rays)
+    out[:, 0] = gap[sidx[:n]]
+    out[:, 1] = gap[sidx[n:]]
+    return out
+
+
+def gap_sector_hits(x, y, h, bld, cfg, loc=None, btree=None) -> tuple[np.ndarray, ...]:
+    """(first hits (S, rays) of the distinct side sectors, sector of each node's left
+    (``[:n]``) and right (``[n:]``) side, touching-pair keys)."""
+    uxy, inv = loc if loc is not None else unique_locations(x, y)
     btree = btree if btree is not None else STRtree(bld)
     # Distinct sectors: (location, centre bearing rounded to 1e-6 deg). The reversed node of a
     # location has the same two sectors, swapped.
@@ -513,11 +530,7 @@ def _gap_bits(x, y, h, bld, cfg, loc=None, btree=None) -> np.ndarray:
     ang = (s_centre[:, None] + offs[None, :]).ravel()
     org = np.repeat(uxy[s_loc], nr, axis=0)
     hit, _ = first_hits(org, ang, bld, cfg.radius_m, btree, _Edges(bld))
-    touch = touching_pairs(bld, cfg.touch_tolerance_m, btree)
-    gap = gap_from_hits(hit.reshape(-1, nr), touch, len(bld), cfg.gap_min_open_rays)
-    out[:, 0] = gap[sidx[:n]]
-    out[:, 1] = gap[sidx[n:]]
-    return out
+    return hit.reshape(-1, nr), sidx, touching_pairs(bld, cfg.touch_tolerance_m, btree)
 
 
 # -- BSD -----------------------------------------------------------------------------------
@@ -542,6 +555,16 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
     every junction in its range is in its tile's set, and the tie rules read only the
     order of the buildings, so the BSDs equal the untiled ones bit for bit (tested)."""
     cfg = cfg or DescriptorConfig()
+    return per_tile(x, y, grid_heading_deg, junctions_xy, buildings, cfg, node_layer,
+                    junction_layers, tile_m, _bsd, cfg.radius_m + 1.0, "compute_bsd")
+
+
+def per_tile(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildings: Any,
+             cfg: DescriptorConfig, node_layer: Any, junction_layers: Any,
+             tile_m: float | None, fn: Any, halo_m: float, what: str) -> np.ndarray:
+    """(N,) uint8 ``fn(x, y, h, junctions_xy, buildings, cfg, layers)`` of the nodes (inputs
+    as :func:`compute_bsd`), in tiles of ``tile_m`` whose buildings and junctions are those
+    whose boxes come within ``halo_m`` of the tile's nodes (what ``fn`` can reach)."""
     x, y, h = _nodes(x, y, grid_heading_deg)
     jxy = _junctions(junctions_xy)
     wkb = buildings if isinstance(buildings, WkbBuildings) else None
@@ -551,12 +574,17 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
     if tiles is None or len(tiles) == 1:
         if wkb is not None:
             bld = wkb.geoms(np.arange(len(wkb)))
-        return _bsd(x, y, h, jxy, bld, cfg, layers)
+        return fn(x, y, h, jxy, bld, cfg, layers)
+    return _in_tiles(x, y, h, jxy, wkb, bld, layers, cfg, tiles, halo_m, fn, what, tile_m)
+
+
+def _in_tiles(x, y, h, jxy, wkb, bld, layers, cfg, tiles, halo, fn, what, tile_m):
+    """``fn`` of every tile's nodes, each tile with the
+    buildings and junctions whose boxes come within ``halo`` metres of its nodes."""
     t0 = time.perf_counter()
     out = np.zeros(len(x), np.uint8)
     btree = STRtree(bld) if wkb is None and len(bld) else None
     jtree = STRtree(shapely.points(jxy)) if len(jxy) else None
-    halo = cfg.radius_m + 1.0
     for idx in tiles:
         tx, ty = x[idx], y[idx]
         box = shapely.box(tx.min() - halo, ty.min() - halo, tx.max() + halo, ty.max() + halo)
@@ -566,9 +594,9 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
             bi = np.sort(btree.query(box)) if btree is not None else np.zeros(0, np.int64)
         out[idx] = tile_bsd(tx, ty, h[idx], None if layers is None else layers[0][idx], jxy,
                             jtree, None if layers is None else layers[1],
-                            bld[bi] if wkb is None else wkb.geoms(bi), box.bounds, cfg)
-    log.debug("compute_bsd: %d nodes in %d tiles of %.0f m, %d junctions, %d buildings: "
-              "%.2fs", len(x), len(tiles), tile_m, len(jxy), len(wkb if bld is None else bld),
+                            bld[bi] if wkb is None else wkb.geoms(bi), box.bounds, cfg, fn)
+    log.debug("%s: %d nodes in %d tiles of %.0f m, %d junctions, %d buildings: %.2fs", what,
+              len(x), len(tiles), tile_m, len(jxy), len(wkb if bld is None else bld),
               time.perf_counter() - t0)
     return out
 
@@ -576,13 +604,14 @@ def compute_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, buildi
 def tile_bsd(x: np.ndarray, y: np.ndarray, h: np.ndarray, node_layer: np.ndarray | None,
              jxy: np.ndarray, jtree: STRtree | None, junction_keys: np.ndarray | None,
              buildings: np.ndarray, box: tuple[float, float, float, float],
-             cfg: DescriptorConfig) -> np.ndarray:
+             cfg: DescriptorConfig, fn: Any = None) -> np.ndarray:
     """BSDs of one tile's nodes (metric x, y, grid heading ``h`` in [0, 360)): ``box`` (x0,
     y0, x1, y1) holds the tile's nodes grown by ``radius_m`` + 1 m; the junctions of
     ``jxy`` (all of them, ``jtree`` their STRtree) whose points lie in it are the tile's,
     ``buildings`` (in input order) at least every building whose box meets it.
     ``junction_keys`` (:func:`layer_keys` of all junctions) with ``node_layer`` apply the
-    layer rule; None: any layer."""
+    layer rule; None: any layer. ``fn``: what is computed of them (default the BSDs,
+    :func:`_bsd`; :func:`_grades` the graded ones)."""
     ji = (np.sort(jtree.query(shapely.box(*box))) if jtree is not None
           else np.zeros(0, np.int64))
     sub = None
@@ -591,7 +620,7 @@ def tile_bsd(x: np.ndarray, y: np.ndarray, h: np.ndarray, node_layer: np.ndarray
         pos = np.minimum(np.searchsorted(ji, j_of), max(len(ji) - 1, 0))
         mine = (ji[pos] == j_of) if len(ji) else np.zeros(len(junction_keys), bool)
         sub = (node_layer, pos[mine] * 512 + junction_keys[mine] % 512)
-    return _bsd(x, y, h, jxy[ji], buildings, cfg, sub)
+    return (fn or _bsd)(x, y, h, jxy[ji], buildings, cfg, sub)
 
 
 def checked_buildings(buildings: Any, offset: int = 0) -> np.ndarray:
@@ -641,7 +670,7 @@ def node_tiles(x: np.ndarray, y: np.ndarray, tile_m: float) -> list[np.ndarray]:
 
 def _bsd(x, y, h, jxy, bld, cfg, layers) -> np.ndarray:
     t0 = time.perf_counter()
-    loc = _unique_locations(x, y)
+    loc = unique_locations(x, y)
     btree = STRtree(bld) if len(bld) else None
     junc = _junc_bits(x, y, h, jxy, bld, cfg, loc, btree, layers)
     t1 = time.perf_counter()

@@ -28,6 +28,7 @@ estimates these layers yet: their accuracy is the simulated q.
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 import numpy as np
@@ -85,6 +86,43 @@ def _segment_layer(version: Any, ga: GraphArrays, rule, columns: list[str]) -> n
     per_loc = np.zeros(ga.loc_xy.shape[0], np.uint8)
     per_loc[j["location_id"].to_numpy()] = j["value"].fill_null(0).to_numpy()
     return per_loc[ga.node_location]
+
+
+def node_frame(version: Any):
+    """The version's map, its graph nodes' x, y, grid heading and segment (indexed by node
+    id) and its descriptor config."""
+    from bsdpipe.core.config import Config
+    from bsdpipe.ingest.mapdata import load_map
+    from bsdpipe.stages.graph import load_graph
+
+    md = load_map(version.stage_path("map"))
+    g = load_graph(version.stage_path("graph"))
+    order = np.argsort(g.nodes["node_id"].to_numpy())
+    x, y = (a[order] for a in g.node_xy())
+    h = g.nodes["grid_heading_deg"].to_numpy()[order]
+    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()[order]]
+    cfg_d = (version.manifest().get("config") or {}).get("descriptors", {})
+    return md, x, y, h, seg, Config.from_dict({"descriptors": cfg_d}).descriptors
+
+
+def graded_bsd(version: Any, ga: GraphArrays) -> np.ndarray:
+    """(N,) uint8 graded BSD of every node (``grades.grade_bsd``, with the version's
+    descriptor config and layer rule), checked against the graph's BSDs: one clear error if
+    the map and graph were rebuilt apart."""
+    from bsdpipe.stages.grades import bsd_of_grades, grade_bsd
+
+    t0 = time.perf_counter()
+    md, x, y, h, seg, dcfg = node_frame(version)
+    g = grade_bsd(x, y, h, md.junctions_xy(), md.building_geoms(), dcfg,
+                  node_layer=md.roads["layer"].to_numpy()[seg],
+                  junction_layers=md.junctions["layers"].to_list())
+    if g.shape != ga.bsd.shape or not np.array_equal(bsd_of_grades(g), ga.bsd):
+        bad = int(np.sum(bsd_of_grades(g) != ga.bsd)) if g.shape == ga.bsd.shape else g.size
+        raise InputError(f"{version.path}: the map's graded BSDs disagree with the graph's "
+                         f"BSDs at {bad} node(s); the map or graph was rebuilt apart: rebuild "
+                         "the city.")
+    log.info("graded BSDs of %d nodes: %.1f s", g.size, time.perf_counter() - t0)
+    return g
 
 
 def load_layers(version: Any, ga: GraphArrays, names: list[str]) -> list[tuple[str, np.ndarray,

@@ -108,20 +108,11 @@ def capture_targets(version: Any, nodes: np.ndarray, spec: mt.HeadSpec) -> mt.Ta
 
 
 def _node_frame(version: Any):
-    """The version's map, its graph nodes' x, y, grid heading and segment (indexed by node
-    id) and its descriptor config."""
-    from bsdpipe.core.config import Config
-    from bsdpipe.ingest.mapdata import load_map
-    from bsdpipe.stages.graph import load_graph
+    """The version's map, its graph nodes' frame and its descriptor config
+    (:func:`bsdpipe.stages.layers.node_frame`)."""
+    from bsdpipe.stages.layers import node_frame
 
-    md = load_map(version.stage_path("map"))
-    g = load_graph(version.stage_path("graph"))
-    order = np.argsort(g.nodes["node_id"].to_numpy())
-    x, y = (a[order] for a in g.node_xy())
-    h = g.nodes["grid_heading_deg"].to_numpy()[order]
-    seg = g.locations["segment_id"].to_numpy()[g.nodes["location_id"].to_numpy()[order]]
-    cfg_d = (version.manifest().get("config") or {}).get("descriptors", {})
-    return md, x, y, h, seg, Config.from_dict({"descriptors": cfg_d}).descriptors
+    return node_frame(version)
 
 
 def capture_gap_rays(version: Any, nodes: np.ndarray, n_rays: int,

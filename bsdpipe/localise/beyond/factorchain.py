@@ -103,15 +103,17 @@ class ChainFactorEmission(FactorEmission):
     after the first capture. Every factor's log-likelihood is divided by ``temperature``; each
     pair table is scaled by its largest entry (the posterior is normalised per step)."""
 
-    def __init__(self, codes: np.ndarray, tables: list[np.ndarray], chains: list,
-                 temperature: float = 1.0, name: str = "code"):
+    def __init__(self, codes: np.ndarray, tables: list[np.ndarray | None], chains: list,
+                 temperature: float = 1.0, name: str = "code", soft_bits: int = 0,
+                 compact: bool = False):
         t = float(temperature)
         if not (math.isfinite(t) and t > 0):
             raise InputError(f"{name} emission: temperature must be > 0, got {temperature}.")
         if len(chains) != len(tables):
             raise InputError(f"{name} emission: {len(chains)} chains for {len(tables)} "
                              "factors (None for a factor without one).")
-        super().__init__(codes, [np.asarray(x, np.float64) ** (1.0 / t) for x in tables], name)
+        super().__init__(codes, [None if x is None else np.asarray(x, np.float64) ** (1.0 / t)
+                                 for x in tables], name, soft_bits, compact)
         self.chains, self.temperature = list(chains), t
         self.soft_power = 1.0 / t
         self._shift = np.concatenate([[0], np.cumsum(self.bits)[:-1]]).astype(np.int64)
@@ -150,15 +152,8 @@ class ChainFactorEmission(FactorEmission):
         return buf, self.pair_shifts, self.pair_masks
 
     def pair_rest(self, obs: Any) -> np.ndarray:
-        b = int(obs.bsd)
-        if not 0 <= b < self.n_codes:
-            raise InputError(f"observed {self.name} {b} outside 0..{self.n_codes - 1}.")
         if self.chains[0] is not None and getattr(obs, "bsd_lik", None) is not None:
             raise InputError(f"{self.name} emission: the BSD factor has an error chain over "
                              "estimated bits; a soft BSD likelihood takes an unchained one.")
-        col = np.ones(1)
-        for f, (t, nb) in enumerate(zip(self.tables, self.bits, strict=True)):
-            v = np.ones(1 << nb) if self.chains[f] is not None else self.column(
-                f, t, (b >> int(self._shift[f])) & ((1 << nb) - 1), obs)
-            col = np.kron(v, col)
-        return col
+        return self._product(int(obs.bsd), obs,
+                             [f for f, ch in enumerate(self.chains) if ch is None])

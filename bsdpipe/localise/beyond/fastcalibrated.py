@@ -132,7 +132,7 @@ class MixtureFilter:
 
     def _initial(self, part: FastFilter, obs: Capture) -> tuple[Belief, float]:
         em = part.emission
-        a = em.lik(obs)[em.codes] / part.N
+        a = em.lik(obs)[em.lik_index] / part.N
         cm, r = part.cfg.compass, getattr(obs, "compass_deg", None)
         if cm is not None and r is not None and np.isfinite(r):
             a = a * cm.lik(part.ga.heading[np.arange(part.N)], r)

@@ -71,12 +71,16 @@ class FastEdgeFilter(FastFilter):
         self.node_of_state = d.node_of_state.astype(np.int64)
         self.loc_of_state = d.loc_of_state.astype(np.int64)
         self.code_of_state = self.emission.codes[self.node_of_state]
+        self.lik_of_state = self.emission.lik_index[self.node_of_state]
         if self._state_codes is not None:
             sc = np.asarray(self._state_codes, dtype=np.int64)
             if sc.shape != (self.S,):
                 raise InputError(f"edge filter: {sc.size} position codes for {self.S} "
                                  "positions (another bin size or graph?).")
-            self.code_of_state = sc
+            if self.emission.lik_index is not self.emission.codes:
+                raise InputError("edge filter: position codes need an emission scored by "
+                                 "code (not a compact one).")
+            self.code_of_state = self.lik_of_state = sc
         self._built_to = d._built_to
         for name, fill, dt in (("_acc", 0.0, np.float64), ("_vacc", -np.inf, np.float64),
                                ("_vbp", 0, np.int64), ("_vmid", 1 << 62, np.int64),
@@ -99,7 +103,7 @@ class FastEdgeFilter(FastFilter):
         return mp
 
     def initial(self, obs: Observation, prior: np.ndarray | None = None) -> Belief:
-        lik = self.emission.lik(obs)[self.code_of_state]
+        lik = self.emission.lik(obs)[self.lik_of_state]
         p = np.full(self.S, 1.0 / self.S) if prior is None else np.asarray(prior, float)
         a = p * lik
         nz = np.flatnonzero(a > 0)
@@ -111,6 +115,6 @@ class FastEdgeFilter(FastFilter):
 
     def _viterbi_start(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         with np.errstate(divide="ignore"):
-            d = np.log(self.emission.lik(obs)[self.code_of_state]) - math.log(self.S)
+            d = np.log(self.emission.lik(obs)[self.lik_of_state]) - math.log(self.S)
         keep = np.flatnonzero(np.isfinite(d))
         return keep.astype(np.int64), d[keep]

@@ -65,6 +65,12 @@ import numpy as np
 
 from bsdpipe.core.errors import ConfigError, InputError
 from bsdpipe.core.geo import wrap_signed_deg
+from bsdpipe.localise.beyond.emission import (  # noqa: F401 - re-exported
+    BsdEmission,
+    Capture,
+    CodeEmission,
+    FactorEmission,
+)
 from bsdpipe.localise.beyond.fastkernels import (
     argmax_kernel,
     backtrack_kernel,
@@ -161,128 +167,6 @@ class CompassModel:
     def lik(self, heading_deg: np.ndarray, reading_deg: float) -> np.ndarray:
         z = (wrap_signed_deg(float(reading_deg) - heading_deg)) / self.sigma_deg
         return np.exp(-0.5 * z * z) + self.floor
-
-
-@dataclass
-class Capture(Observation):
-    """An :class:`~bsdpipe.localise.beyond.hmm.Observation` with an absolute heading reading
-    (compass) and, optionally, the BSD's soft likelihood: ``bsd_lik`` (16,) over true BSDs,
-    which a :class:`FactorEmission` uses for its BSD factor (the code's low 4 bits) in place
-    of its confusion column of the estimated bits."""
-
-    compass_deg: float | None = None
-    bsd_lik: np.ndarray | None = None
-
-
-class CodeEmission:
-    """Descriptor likelihood over integer node codes: ``codes`` (N,) per node, ``table``
-    (K, K) ``P(estimate | true)`` indexed ``[true, estimate]``. An observation's ``bsd`` is
-    the estimated code; ``likelihood`` (K,) a soft vector."""
-
-    def __init__(self, codes: np.ndarray, table: np.ndarray, name: str = "code"):
-        self.codes = np.asarray(codes, dtype=np.int64)
-        self.table = np.asarray(table, dtype=np.float64)
-        self.name = name
-        k = self.table.shape[0]
-        if self.table.ndim != 2 or self.table.shape != (k, k):
-            raise InputError(f"{name} emission: the table must be square, got {self.table.shape}.")
-        if self.codes.size and (self.codes.min() < 0 or self.codes.max() >= k):
-            raise InputError(f"{name} emission: node codes outside 0..{k - 1}.")
-
-    @property
-    def n_codes(self) -> int:
-        return int(self.table.shape[0])
-
-    def pair(self, prev: Observation, obs: Observation) -> np.ndarray | None:
-        """(K, K) likelihood of ``obs`` over (code of the previous capture's state, code of
-        this one's) given the previous observation ``prev``; or, per factor f of the code,
-        (tables (F, P, P), shifts (F,), masks (F,)) int64: the move's likelihood the product of
-        ``tables[f]`` at the two codes' bits ``(code >> shifts[f]) & masks[f]``; None: the
-        per-code term alone (independent captures)."""
-        return None
-
-    def pair_rest(self, obs: Observation) -> np.ndarray:
-        """(K,) the per-code likelihood of what ``pair`` does not score (the factors of the
-        code without an error chain); all ones here."""
-        return np.ones(self.n_codes)
-
-    def lik(self, obs: Observation) -> np.ndarray:
-        """(K,) P(obs | true code)."""
-        k = self.n_codes
-        if obs.likelihood is not None:
-            v = np.asarray(obs.likelihood, dtype=np.float64)
-            if v.shape != (k,):
-                raise InputError(f"observation likelihood must have {k} entries, got {v.shape}.")
-            return v
-        if obs.bsd is None:
-            raise InputError("observation has neither an estimate nor a likelihood vector.")
-        b = int(obs.bsd)
-        if not 0 <= b < k:
-            raise InputError(f"observed {self.name} {b} outside 0..{k - 1}.")
-        return self.table[:, b]
-
-
-class FactorEmission(CodeEmission):
-    """A code made of independent factors (low bits first): ``tables[i]`` (2^b_i, 2^b_i)
-    ``P(estimate | true)`` of factor i; the likelihood of an estimated code is the product of
-    the factors' (their Kronecker product), computed per observation, so the (K, K) table of
-    a wide code is never formed."""
-
-    def __init__(self, codes: np.ndarray, tables: list[np.ndarray], name: str = "code"):
-        self.codes = np.asarray(codes, dtype=np.int64)
-        self.tables = [np.asarray(t, dtype=np.float64) for t in tables]
-        self.name = name
-        self.bits = []
-        for t in self.tables:
-            k = t.shape[0]
-            if t.ndim != 2 or t.shape != (k, k) or k & (k - 1):
-                raise InputError(f"{name} emission: each factor's table must be square with a "
-                                 f"power-of-two side, got {t.shape}.")
-            self.bits.append(k.bit_length() - 1)
-        k = 1 << sum(self.bits)
-        if self.codes.size and (self.codes.min() < 0 or self.codes.max() >= k):
-            raise InputError(f"{name} emission: node codes outside 0..{k - 1}.")
-        self._k = k
-
-    @property
-    def n_codes(self) -> int:
-        return self._k
-
-    #: the power a capture's ``bsd_lik`` is taken to (1 / T of a tempered emission)
-    soft_power: float = 1.0
-
-    def lik(self, obs: Observation) -> np.ndarray:
-        if obs.likelihood is not None or obs.bsd is None:
-            return super().lik(obs)
-        b = int(obs.bsd)
-        if not 0 <= b < self._k:
-            raise InputError(f"observed {self.name} {b} outside 0..{self._k - 1}.")
-        col = np.ones(1)
-        shift = 0
-        for f, (t, nb) in enumerate(zip(self.tables, self.bits)):
-            col = np.kron(self.column(f, t, (b >> shift) & ((1 << nb) - 1), obs), col)
-            shift += nb
-        return col
-
-    def column(self, f: int, table: np.ndarray, value: int, obs: Observation) -> np.ndarray:
-        """Factor ``f``'s likelihood over its true values: its table's column of the
-        estimated ``value``, or for the BSD factor (0, 4 bits) a capture's ``bsd_lik``."""
-        soft = getattr(obs, "bsd_lik", None)
-        if f or soft is None:
-            return table[:, value]
-        v = np.asarray(soft, dtype=np.float64)
-        if self.bits[0] != 4 or v.shape != (16,):
-            raise InputError(f"{self.name} emission: a soft BSD likelihood needs a 4-bit first "
-                             f"factor and 16 values, got {self.bits[0]} bits and {v.shape}.")
-        return v if self.soft_power == 1.0 else v ** self.soft_power
-
-
-class BsdEmission(CodeEmission):
-    """The paper's 4-bit BSD with an :class:`ObservationModel`'s confusion."""
-
-    def __init__(self, ga: GraphArrays, model: ObservationModel):
-        super().__init__(ga.bsd.astype(np.int64), model.likelihood_table(), name="BSD")
-        self.model = model
 
 
 # ---------------------------------------------------------------------------------------
@@ -408,6 +292,7 @@ class FastFilter:
         self.node_of_state = node_of_state.astype(np.int64)
         self.loc_of_state = ga.node_location[self.node_of_state].astype(np.int64)
         self.code_of_state = self.emission.codes[self.node_of_state]
+        self.lik_of_state = self.emission.lik_index[self.node_of_state]
         # scratch (reused by every step; slots are reset by the kernels)
         self._acc = np.zeros(self.S)
         self._vacc = np.full(self.S, -np.inf)
@@ -465,7 +350,7 @@ class FastFilter:
         """Fresh states at every node, weighted by ``prior`` (N,) (uniform if None) and the
         observation's likelihood. A prior with zeros (a district, a disc around the last
         known position) starts the filter on fewer states."""
-        lik = self.emission.lik(obs)[self.emission.codes]
+        lik = self.emission.lik(obs)[self.emission.lik_index]
         p = np.full(self.N, 1.0 / self.N) if prior is None else np.asarray(prior, float)
         if p.shape != (self.N,):
             raise InputError(f"fast filter: the prior must have one weight per node ({self.N}), "
@@ -517,7 +402,7 @@ class FastFilter:
             pt = np.ascontiguousarray(pt, dtype=np.float64)
         n, z = forward_kernel_for(self._flags(mp), pair is not None)(
             b.idx, b.mass, self.ptr, self.to, self.logw, self.change, self.sign, self.length,
-            self.code_of_state, lik, mp, self._acc, self._seen, self._out_idx, self._out_val,
+            self.code_of_state, self.lik_of_state, lik, mp, self._acc, self._seen, self._out_idx, self._out_val,
             pt, ps, pm)
         idx = self._out_idx[:n].copy()
         val = self._out_val[:n].copy()
@@ -585,7 +470,7 @@ class FastFilter:
     # -- Viterbi -----------------------------------------------------------------------
     def _viterbi_start(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         with np.errstate(divide="ignore"):
-            d = np.log(self.emission.lik(obs)[self.emission.codes]) - math.log(self.N)
+            d = np.log(self.emission.lik(obs)[self.emission.lik_index]) - math.log(self.N)
             c = self._compass(obs, np.arange(self.N))
             if c is not None:
                 d = d + np.log(c)
@@ -650,7 +535,8 @@ class FastFilter:
             with np.errstate(divide="ignore"):
                 ll = np.log(np.ascontiguousarray(self.emission.lik(obs), dtype=np.float64))
             m = self._vit_kernel(mp)(idx, delta, self.ptr, self.to, self.logw, self.change, self.sign,
-                                self.length, self.move_id, self.code_of_state, ll, mp,
+                                self.length, self.move_id, self.code_of_state,
+                                self.lik_of_state, ll, mp,
                                 self._vacc, self._vbp, self._vmid, self._seen, self._out_idx,
                                 self._out_val, self._out_bp)
             nidx, nd = self._out_idx[:m].copy(), self._out_val[:m].copy()

@@ -106,12 +106,14 @@ def _unpack(mp):
 
 
 @nb.njit(cache=True, inline="always")
-def _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                  code_of_state, lik_of_state, lik_code,
                   mp, acc, seen, out_idx, out_mass, pair, pshift, pmask, mode, hon, odo,
                   pon):
     """Sum-product step over the stored states (``act`` ascending); with ``pon`` each move
     also weighted by the product over the factors f of ``pair[f, source's code bits of f,
-    destination's code bits of f]`` (the bits ``(code >> pshift[f]) & pmask[f]``).
+    destination's code bits of f]`` (the bits ``(code >> pshift[f]) & pmask[f]``). A
+    state's likelihood is ``lik_code[lik_of_state[state]]``.
 
     ``acc`` (S,) zeros and ``seen`` (S,) False on entry and on return. With many stored
     states the destinations are read back by one scan of ``acc`` (dense mode), else from the
@@ -151,7 +153,7 @@ def _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
             v = acc[t]
             if v != 0.0:
                 acc[t] = 0.0
-                v *= lik_code[code_of_state[t]]
+                v *= lik_code[lik_of_state[t]]
                 if v > 0.0:
                     out_idx[n_out] = t
                     out_mass[n_out] = v
@@ -163,7 +165,7 @@ def _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
     for j in range(n_out):
         t = out_idx[j]
         seen[t] = False
-        v = acc[t] * lik_code[code_of_state[t]]
+        v = acc[t] * lik_code[lik_of_state[t]]
         acc[t] = 0.0
         if v > 0.0:
             out_idx[k] = t
@@ -230,7 +232,8 @@ def prune_kernel(idx, mass, n, eps, max_states):
 
 
 @nb.njit(cache=True, inline="always")
-def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code_of_state,
+def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id,
+                  code_of_state, lik_of_state,
                   loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx, out_delta, out_bp, mode,
                   hon, odo):
     """Max-product step (``act`` ascending). ``acc`` (S,) -inf, ``seen`` False on entry and
@@ -269,7 +272,7 @@ def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code
     for j in range(n_out):
         t = out_idx[j]
         seen[t] = False
-        out_delta[j] = acc[t] + loglik_code[code_of_state[t]]
+        out_delta[j] = acc[t] + loglik_code[lik_of_state[t]]
         out_bp[j] = acc_bp[t]
         acc[t] = -np.inf
         acc_mid[t] = 1 << 62
@@ -279,85 +282,105 @@ def _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id, code
 # The motion flags are compile-time constants in the specialised kernels (the branches fold
 # away: ~3x faster per move); ``_generic`` takes them at run time.
 @nb.njit(cache=True)
-def forward_generic(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_generic(act, mass, ptr, to, logw, change, sign, length,
+                    code_of_state, lik_of_state, lik_code,
                      mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
     u = _unpack(mp)
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask, u[0],
                          u[3], u[7], pair.shape[1] > 1)
 
 
 @nb.njit(cache=True)
-def forward_none(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_none(act, mass, ptr, to, logw, change, sign, length,
+                 code_of_state, lik_of_state, lik_code,
                  mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
                          0, False, False, False)
 
 
 @nb.njit(cache=True)
-def forward_signed(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_signed(act, mass, ptr, to, logw, change, sign, length,
+                   code_of_state, lik_of_state, lik_code,
                    mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
                          1, False, False, False)
 
 
 @nb.njit(cache=True)
-def forward_heading(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_heading(act, mass, ptr, to, logw, change, sign, length,
+                    code_of_state, lik_of_state, lik_code,
                     mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
                          0, True, False, False)
 
 
 @nb.njit(cache=True)
-def forward_heading_odo(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_heading_odo(act, mass, ptr, to, logw, change, sign, length,
+                        code_of_state, lik_of_state, lik_code,
                         mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
                          0, True, True, False)
 
 
 @nb.njit(cache=True)
-def forward_heading_pair(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_heading_pair(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state, lik_code,
                          mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
                          0, True, False, True)
 
 
 @nb.njit(cache=True)
-def forward_heading_odo_pair(act, mass, ptr, to, logw, change, sign, length, code_of_state, lik_code,
+def forward_heading_odo_pair(act, mass, ptr, to, logw, change, sign, length,
+                             code_of_state, lik_of_state, lik_code,
                              mp, acc, seen, out_idx, out_mass, pair, pshift, pmask):
-    return _forward_body(act, mass, ptr, to, logw, change, sign, length, code_of_state,
+    return _forward_body(act, mass, ptr, to, logw, change, sign, length,
+                         code_of_state, lik_of_state,
                          lik_code, mp, acc, seen, out_idx, out_mass, pair, pshift, pmask,
                          0, True, True, True)
 
 
 @nb.njit(cache=True)
-def viterbi_generic(act, delta, ptr, to, logw, change, sign, length, move_id, code_of_state,
+def viterbi_generic(act, delta, ptr, to, logw, change, sign, length, move_id,
+                    code_of_state, lik_of_state,
                      loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx, out_delta, out_bp):
     u = _unpack(mp)
     return _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id,
-                         code_of_state, loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
+                         code_of_state, lik_of_state,
+                         loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
                          out_delta, out_bp, u[0], u[3], u[7])
 
 
 @nb.njit(cache=True)
-def viterbi_heading(act, delta, ptr, to, logw, change, sign, length, move_id, code_of_state,
+def viterbi_heading(act, delta, ptr, to, logw, change, sign, length, move_id,
+                    code_of_state, lik_of_state,
                      loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx, out_delta, out_bp):
     return _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id,
-                         code_of_state, loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
+                         code_of_state, lik_of_state,
+                         loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
                          out_delta, out_bp, 0, True, False)
 
 
 @nb.njit(cache=True)
 def viterbi_heading_odo(act, delta, ptr, to, logw, change, sign, length, move_id,
-                         code_of_state, loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
+                         code_of_state, lik_of_state,
+                         loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
                          out_delta, out_bp):
     return _viterbi_body(act, delta, ptr, to, logw, change, sign, length, move_id,
-                         code_of_state, loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
+                         code_of_state, lik_of_state,
+                         loglik_code, mp, acc, acc_bp, acc_mid, seen, out_idx,
                          out_delta, out_bp, 0, True, True)
 
 
