@@ -721,6 +721,22 @@ def test_radius_calibrated_on_tuning_sequences(case, capsys, tmp_path):
                       "--images", str(data), "--model", "tiny", "--calibrate-foreign",
                       str(data))
     assert rc == 2 and "--calibrate-foreign fits the tracker beside the radius" in err
+    # the graded observation model: the classifier's logit per grade, fitted on the tuning
+    # sequences' true nodes, kept in the calibration and used by a run with it
+    gfile = tmp_path / "g.json"
+    _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
+          str(data), "--model", "tiny", "--truth", "truth.csv", "--calibrate-radius",
+          str(gfile), "--observation-model", "graded")
+    graded = json.loads(gfile.read_text())["graded"]
+    assert graded["source"].startswith(f"{3 * STEPS} tuning captures")
+    assert sum(graded["counts"]["junction"]["per_grade"]) == 2 * 3 * STEPS
+    g = _json(capsys, "locate", "--warehouse", str(root), "--city", "london-small", "--images",
+              str(data), "--model", "tiny", "--truth", "truth.csv", "--radius-calibration",
+              str(gfile), "--keep-steps")
+    assert [len(x["steps"]) for x in g["results"]] == [STEPS] * 3
+    rc, _, err = _cli(capsys, "locate", "--warehouse", str(root), "--city", "london-small",
+                      "--images", str(data), "--model", "tiny", "--observation-model", "graded")
+    assert rc == 2 and "--observation-model is fitted with --calibrate-radius" in err
 
 
 def test_phone_images_narrower_than_a_view_give_the_front_bit(case, capsys, tmp_path):

@@ -59,6 +59,9 @@ def _check_args(args) -> None:
     if args.calibrate_foreign and not Path(args.calibrate_foreign).exists():
         raise InputError(f"--calibrate-foreign {args.calibrate_foreign}: no such folder or "
                          "manifest file (sequences from another place than this map).")
+    if getattr(args, "observation_model", "soft") != "soft" and not args.calibrate_radius:
+        raise InputError("--observation-model is fitted with --calibrate-radius (a calibration "
+                         "file keeps it); leave it out otherwise.")
     if args.calibrate_radius and args.radius_calibration:
         raise InputError("--calibrate-radius writes a calibration; leave --radius-calibration "
                          "out.")
@@ -113,6 +116,11 @@ def _locate(args) -> dict[str, Any]:
     if items:
         truths = dataset_truth(args.truth, items)
         loc, warns = _locator(args)
+        if args.calibrate_radius and args.observation_model == "graded":
+            from bsdpipe.vision import locate_rule
+
+            loc.use_graded(locate_rule.fit_graded_model(
+                loc, locate_rule.classify(loc, items), truths, str(args.images)))
         res = locate_dataset(loc, items, truths, args.out, args.workers)
         res["artifact_warnings"] = warns
         if args.calibrate_radius:
@@ -149,6 +157,10 @@ def _calibrate(args, results: list[dict[str, Any]], dataset: tuple | None = None
     from bsdpipe.vision.locate import fit_radius
 
     cal = fit_radius(results, source=str(args.images))
+    if dataset is not None and dataset[0].graded is not None:
+        from dataclasses import replace
+
+        cal = replace(cal, graded=dataset[0].graded.to_dict())
     fitted = None
     if args.calibrate_foreign and dataset is not None:
         from dataclasses import replace
@@ -353,6 +365,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "tracker's prior, challenger and declaration rule are fitted on the tuning "
                    "sequences and these (none declared wrongly or at all) and written to the "
                    "calibration")
+    p.add_argument("--observation-model", dest="observation_model", choices=("soft", "graded"),
+                   default="soft", help="with --calibrate-radius on a dataset: how a capture "
+                   "is scored; soft (default): its probabilities over the 16 BSDs; graded: "
+                   "the classifier's logit per grade of every node's graded BSD (a junction "
+                   "35 m ahead apart from none), fitted on the tuning sequences (truth with "
+                   "node_id) and written to the calibration")
     p.add_argument("--keep-steps", action="store_true", help="a dataset: keep every sequence's "
                    "steps in the --json result (default: summary rows; steps are in "
                    "<out>/<sequence>/locate.json)")

@@ -368,7 +368,11 @@ class Track:
 
         loc = self.loc
         ga, ff = loc.ga, loc.ff
-        lik = soft_likelihood(np.asarray(p, float)[None])[0]
+        if loc.graded is not None:
+            ll = loc.graded.logliks(np.asarray(p, float), np.array([v in seen for v in VIEWS]))
+            lik = np.exp(ll - ll.max())
+        else:
+            lik = soft_likelihood(np.asarray(p, float)[None])[0]
         hc = None
         if self.prev is not None and cap.heading_deg is not None \
                 and self.prev.heading_deg is not None:
@@ -501,6 +505,26 @@ class Locator:
         self.ga = self.ctx.ga
         self._nohead: Any = None
         self._maps: dict = {}
+        self.graded: Any = None
+        if calibration is not None and calibration.graded is not None:
+            from bsdpipe.localise.beyond.graded import GradedModel
+
+            self.use_graded(GradedModel.from_dict(calibration.graded))
+
+    def use_graded(self, model: Any) -> None:
+        """Score each capture by ``model`` (``graded.GradedModel``) against every node's
+        graded BSD (``layers.graded_bsd``) instead of its probabilities over the 16 BSDs."""
+        from bsdpipe.localise.beyond.fastfilter import CodeEmission, FastFilter
+        from bsdpipe.stages.layers import graded_bsd
+
+        codes = graded_bsd(self.version, self.ga)
+        # captures bring their likelihood over the 256 graded codes; an observed graded code
+        # (never given here) would be exact
+        em = CodeEmission(codes, np.eye(256), name="graded BSD")
+        self.ff = FastFilter(self.ga, self.ff.model, self.ff.cfg, emission=em)
+        self._nohead = None
+        self._bg = self._bg_nohead = None
+        self.graded = model
 
     def base_map(self) -> Any:
         """Roads and buildings for ``map.png`` (loaded on first use, then kept)."""
@@ -639,7 +663,8 @@ def _truth_for(cap: Capture, truth: dict[str, dict] | None) -> tuple[float, floa
 
 
 def read_truth(path: str | Path) -> list[dict]:
-    """A truth table (CSV: capture_id, lon, lat); one clear error for anything else."""
+    """A truth table (CSV: capture_id, lon, lat, optionally node_id); one clear error for
+    anything else."""
     import polars as pl
 
     p = Path(path)
@@ -654,7 +679,8 @@ def read_truth(path: str | Path) -> list[dict]:
     if not need <= set(df.columns):
         raise InputError(f"`truth` {p}: need columns {sorted(need)}, found {df.columns[:8]} "
                          "(a CSV of capture_id, lon, lat).")
-    rows = df.select(sorted(need)).to_dicts()
+    # a rendered sequence's truth also names its graph node (what a graded fit reads)
+    rows = df.select(sorted(need) + [c for c in ("node_id",) if c in df.columns]).to_dicts()
     for i, r in enumerate(rows):
         try:
             lon, lat = float(r["lon"]), float(r["lat"])

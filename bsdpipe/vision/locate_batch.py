@@ -100,7 +100,8 @@ def dataset_truth(truth: str | Path | None, items: list) -> dict[str, list[dict]
         rows = pl.read_csv(t, infer_schema_length=0)
         read_truth(t)  # the same checks as for one sequence
         by: dict[str, list[dict]] = {}
-        for r in rows.select(col, "capture_id", "lon", "lat").to_dicts():
+        for r in rows.select(col, "capture_id", "lon", "lat",
+                             *[c for c in ("node_id",) if c in rows.columns]).to_dicts():
             by.setdefault(str(r[col]), []).append(r)
         return {n: by.get(n) for n in names}
     if len(t.parts) != 1:

@@ -69,7 +69,11 @@ class RadiusCalibration:
     sequences of this map and of another by ``locate_rule.fit``: ``prior_nats``,
     ``challenge_below`` (over the one above), ``challenger_min``, and ``mass_min`` with
     ``p_in_min`` (a fix when the mass near the best location and P(in this map) reach them,
-    instead of their product reaching the filter's threshold)."""
+    instead of their product reaching the filter's threshold).
+
+    ``graded`` (None: each capture scored by its probabilities over the 16 BSDs): the
+    classifier's logit per grade of the graded BSD (``graded.GradedModel.to_dict``), fitted
+    on the same tuning sequences; the filter then scores every node by its graded BSD."""
 
     level: float = RADIUS_LEVEL
     floor_m: float = RADIUS_FLOOR_M
@@ -80,6 +84,7 @@ class RadiusCalibration:
     evidence_threshold: float | None = None
     challenge_below: float | None = None
     tracker: dict[str, float] | None = None
+    graded: dict[str, Any] | None = None
 
     def radius(self, state: str, mass_r: float) -> float:
         k = (self.scale or {}).get(state, self.pooled)
@@ -91,7 +96,7 @@ class RadiusCalibration:
                 "evidence_window": EVIDENCE_WINDOW,
                 "evidence_threshold": self.evidence_threshold,
                 "challenge_window": CHALLENGE_WINDOW, "challenge_below": self.challenge_below,
-                "tracker": self.tracker}
+                "tracker": self.tracker, "graded": self.graded}
 
     @classmethod
     def load(cls, path: str | Path) -> RadiusCalibration:
@@ -105,7 +110,7 @@ class RadiusCalibration:
                       else float(d["evidence_threshold"]),
                       None if d.get("challenge_below") is None
                       else float(d["challenge_below"]),
-                      _tracker(d.get("tracker")))
+                      _tracker(d.get("tracker")), _graded(d.get("graded")))
         except FileNotFoundError:
             raise InputError(f"`radius_calibration` {p}: file not found (write one with "
                              "`bsdpipe locate ... --truth ... --calibrate-radius FILE`).") from None
@@ -121,6 +126,16 @@ class RadiusCalibration:
 
 TRACKER_KEYS = {"prior_nats": float, "challenge_below": float, "challenger_min": int,
                 "mass_min": float, "p_in_min": float}
+
+
+def _graded(d: Any) -> dict[str, Any] | None:
+    """A calibration file's ``graded`` model, checked (ValueError / KeyError when malformed)."""
+    if d is None:
+        return None
+    from bsdpipe.localise.beyond.graded import GradedModel
+
+    GradedModel.from_dict(d)
+    return d
 
 
 def _tracker(d: Any) -> dict[str, float] | None:

@@ -33,6 +33,8 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
+import numpy as np
+
 #: the grid of tracker settings (None: the value fitted by the radius calibration)
 GRID: dict[str, tuple] = {"prior_nats": (12.0, 9.0, 6.0, 3.0),
                           "challenge_below": (None, -4.0, -6.0, -8.0),
@@ -65,6 +67,39 @@ def classify(loc: Any, items: list) -> dict[str, tuple]:
         caps, probs, seen, _rej, _secs = loc.classify(seq)
         out[name] = (caps, probs, seen)
     return out
+
+
+def fit_graded_model(loc: Any, classified: dict[str, tuple], truths: dict[str, Any],
+                     source: str) -> Any:
+    """The classifier's logit per grade (``graded.fit_graded``, the seen views' bits only)
+    on the tuning sequences ``classified`` (:func:`classify`) against the graded BSDs
+    (``layers.graded_bsd``) of their true nodes (the truth's ``node_id`` column)."""
+    from bsdpipe.core.errors import InputError
+    from bsdpipe.core.vision_config import VIEWS
+    from bsdpipe.localise.beyond.graded import fit_graded
+    from bsdpipe.stages.layers import graded_bsd
+
+    codes = graded_bsd(loc.version, loc.ga)
+    probs, seen, nodes = [], [], []
+    for name, (caps, p, views) in classified.items():
+        rows = {str(t.get("capture_id")): t for t in (truths.get(name) or [])}
+        for i, c in enumerate(caps):
+            t = rows.get(str(c.capture_id))
+            node = None if t is None else t.get("node_id")
+            if node is None or str(node).strip() == "":
+                raise InputError(f"graded observation model: tuning sequence {name!r} capture "
+                                 f"{c.capture_id!r} has no true node_id; the fit needs a "
+                                 "truth table with a node_id column (rendered sequences have "
+                                 "one).")
+            nodes.append(int(node))
+            probs.append(p[i])
+            seen.append([v in views[i] for v in VIEWS])
+    nodes_a = np.asarray(nodes, np.int64)
+    if nodes_a.size == 0 or nodes_a.min() < 0 or nodes_a.max() >= codes.size:
+        raise InputError("graded observation model: no tuning captures, or true node ids "
+                         f"outside the graph's 0..{codes.size - 1}.")
+    return fit_graded(np.asarray(probs), codes[nodes_a], seen=np.asarray(seen),
+                      source=f"{nodes_a.size} tuning captures of {source}")
 
 
 def replay(loc: Any, classified: dict[str, tuple], truths: dict[str, Any]
