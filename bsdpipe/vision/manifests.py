@@ -575,3 +575,34 @@ def find_dataset(images: str | Path, manifest: str | None = None) -> list[tuple[
     if not seqs:
         return None
     return [(q.name, q) for q in sorted(seqs, key=lambda q: _natural_key(q.name))]
+
+
+def read_truth(path: str | Path) -> list[dict]:
+    """A truth table (CSV: capture_id, lon, lat, optionally node_id); one clear error for
+    anything else."""
+    import polars as pl
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"`truth` {p}: file not found (a CSV of capture_id, lon, lat).")
+    try:
+        df = pl.read_csv(p, infer_schema_length=0)
+    except Exception as e:  # noqa: BLE001 - any parse failure is one input error
+        raise InputError(f"`truth` {p}: not a CSV table ({type(e).__name__}); pass a CSV of "
+                         "capture_id, lon, lat.") from None
+    need = {"capture_id", "lon", "lat"}
+    if not need <= set(df.columns):
+        raise InputError(f"`truth` {p}: need columns {sorted(need)}, found {df.columns[:8]} "
+                         "(a CSV of capture_id, lon, lat).")
+    # a rendered sequence's truth also names its graph node (what a graded fit reads)
+    rows = df.select(sorted(need) + [c for c in ("node_id",) if c in df.columns]).to_dicts()
+    for i, r in enumerate(rows):
+        try:
+            lon, lat = float(r["lon"]), float(r["lat"])
+        except (TypeError, ValueError):
+            raise InputError(f"`truth` {p}: row {i + 1}: lon / lat {r['lon']!r}, {r['lat']!r} "
+                             "are not numbers.") from None
+        if not (-180 <= lon <= 180 and -90 <= lat <= 90):
+            raise InputError(f"`truth` {p}: row {i + 1}: ({lon}, {lat}) is not a lon / lat "
+                             "position.")
+    return rows
