@@ -239,6 +239,21 @@ def test_graded_model_counts_the_logits_per_grade():
         fit_graded(p[:, :3], graded)
 
 
+def test_information_per_capture_known_answer():
+    """The graded-information bench's score: log2 of the likelihood at the true code over
+    its mean over the nodes (two nodes of code 0, two of code 1)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "graded_information.py"
+    spec = importlib.util.spec_from_file_location("bench_graded_information", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ll = np.log(np.array([[1.0, 0.5], [1.0, 0.5]]))
+    bits = mod.information(ll, np.array([0, 0, 1, 1]), np.array([0, 1]))
+    np.testing.assert_allclose(bits, [np.log2(1 / 0.75), np.log2(0.5 / 0.75)])
+
+
 def test_factor_chain_is_counted_per_bit():
     """A 2-bit factor's chain: each bit's error counted given (true, previous true, previous
     error); the 4-bit factor chain's pair table equals the BSD bit chain's."""
