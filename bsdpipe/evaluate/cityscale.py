@@ -291,7 +291,7 @@ def make_filter(ga: GraphArrays, model: ObservationModel, config: str, ass: Assu
         tables[n] if tables and n in tables else bit_table(bits, sim.layer_q(n))
         for n, _, bits in use]
     if graded is not None:
-        codes = layer_codes(np.zeros_like(ga.bsd), use) << 4 | np.asarray(graded, np.int64)
+        codes = layer_codes(graded, use, base_bits=8)
         graded_kw = {"soft_bits": 8, "compact": True}
     else:
         codes, graded_kw = layer_codes(ga.bsd, use), {}

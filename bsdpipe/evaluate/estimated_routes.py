@@ -190,10 +190,13 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                              f"route estimates {name!r}: {tune_nodes.size} tuning-route captures")
     tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
               for n, v, bits in layers}
+    scored = None
+    if soft == "graded":
+        scored = graded_world(df, version, ga, test_nodes, tune_nodes, name)
+    elif soft:
+        scored = soft_world(df, ga, test_nodes, tune_nodes, name)
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
-            "soft": (None if not soft else graded_world(df, version, ga, test_nodes, tune_nodes,
-                                                        name) if soft == "graded"
-                     else soft_world(df, ga, test_nodes, tune_nodes, name)),
+            "soft": scored,
             "measured": measured_accuracies(ga, tune_nodes, est_u, lay_u, layers),
             "artifact": {"name": name, "created": meta.get("created"),
                          "info": {k: v for k, v in (meta.get("info") or {}).items()

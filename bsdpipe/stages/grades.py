@@ -77,9 +77,14 @@ def grade_bsd(x: Any, y: Any, grid_heading_deg: Any, junctions_xy: Any, building
     ahead (a near miss, grade 1) from none, and a gap only by a passage between two
     buildings (grade 2) from a wide opening (3)."""
     cfg = cfg or DescriptorConfig()
-    halo = cfg.radius_m * max(1.0, JUNCTION_GRADE_BANDS[-1]) + 1.0
+    halo = _reach_m(cfg) + 1.0
     return per_tile(x, y, grid_heading_deg, junctions_xy, buildings, cfg, node_layer,
                     junction_layers, tile_m, tile_grades, halo, "grade_bsd")
+
+
+def _reach_m(cfg: DescriptorConfig) -> float:
+    """How far the grades look for a junction: the last band."""
+    return cfg.radius_m * max(1.0, JUNCTION_GRADE_BANDS[-1])
 
 
 def tile_grades(x: np.ndarray, y: np.ndarray, h: np.ndarray, jxy: np.ndarray,
@@ -88,8 +93,7 @@ def tile_grades(x: np.ndarray, y: np.ndarray, h: np.ndarray, jxy: np.ndarray,
     n = len(x)
     loc = unique_locations(x, y)
     btree = STRtree(bld) if len(bld) else None
-    far = cfg.radius_m * max(1.0, JUNCTION_GRADE_BANDS[-1])
-    d = junction_distances_from(x, y, h, jxy, bld, cfg, far, loc, btree, layers)
+    d = junction_distances_from(x, y, h, jxy, bld, cfg, _reach_m(cfg), loc, btree, layers)
     g = (junction_grades(d[:, 0], cfg).astype(np.uint16) << GRADE_SHIFTS[0]
          | junction_grades(d[:, 1], cfg).astype(np.uint16) << GRADE_SHIFTS[1])
     if n and len(bld):

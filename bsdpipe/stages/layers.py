@@ -142,10 +142,12 @@ def load_layers(version: Any, ga: GraphArrays, names: list[str]) -> list[tuple[s
     return out
 
 
-def layer_codes(bsd: np.ndarray, layers: list[tuple[str, np.ndarray, int]]) -> np.ndarray:
-    """Extended descriptor code per node: ``bsd | layer_1 << 4 | ...``."""
+def layer_codes(bsd: np.ndarray, layers: list[tuple[str, np.ndarray, int]],
+                base_bits: int = 4) -> np.ndarray:
+    """Extended descriptor code per node: ``bsd | layer_1 << base_bits | ...`` (the BSD's
+    field 4 bits, or the 8 of a graded BSD)."""
     code = np.asarray(bsd, dtype=np.int64).copy()
-    shift = 4
+    shift = base_bits
     for name, v, bits in layers:
         v = np.asarray(v, dtype=np.int64)
         if v.shape != code.shape:

@@ -519,9 +519,8 @@ class Locator:
         """Score each capture by ``model`` (``graded.GradedModel``) against every node's
         graded BSD (``layers.graded_bsd``) instead of its probabilities over the 16 BSDs."""
         from bsdpipe.localise.beyond.fastfilter import CodeEmission, FastFilter
-        from bsdpipe.stages.layers import graded_bsd
 
-        codes = graded_bsd(self.version, self.ga)
+        codes = self.graded_codes()
         # captures bring their likelihood over the 256 graded codes; an observed graded code
         # (never given here) would be exact
         em = CodeEmission(codes, np.eye(256), name="graded BSD")
@@ -529,6 +528,14 @@ class Locator:
         self._nohead = None
         self._bg = self._bg_nohead = None
         self.graded = model
+
+    def graded_codes(self) -> np.ndarray:
+        """(N,) every node's graded BSD (``layers.graded_bsd``; computed once)."""
+        if getattr(self, "_graded_codes", None) is None:
+            from bsdpipe.stages.layers import graded_bsd
+
+            self._graded_codes = graded_bsd(self.version, self.ga)
+        return self._graded_codes
 
     def base_map(self) -> Any:
         """Roads and buildings for ``map.png`` (loaded on first use, then kept)."""

@@ -73,13 +73,12 @@ def fit_graded_model(loc: Any, classified: dict[str, tuple], truths: dict[str, A
                      source: str) -> Any:
     """The classifier's logit per grade (``graded.fit_graded``, the seen views' bits only)
     on the tuning sequences ``classified`` (:func:`classify`) against the graded BSDs
-    (``layers.graded_bsd``) of their true nodes (the truth's ``node_id`` column)."""
+    (``Locator.graded_codes``) of their true nodes (the truth's ``node_id`` column)."""
     from bsdpipe.core.errors import InputError
     from bsdpipe.core.vision_config import VIEWS
     from bsdpipe.localise.beyond.graded import fit_graded
-    from bsdpipe.stages.layers import graded_bsd
 
-    codes = graded_bsd(loc.version, loc.ga)
+    codes = loc.graded_codes()
     probs, seen, nodes = [], [], []
     for name, (caps, p, views) in classified.items():
         rows = {str(t.get("capture_id")): t for t in (truths.get(name) or [])}

@@ -116,7 +116,6 @@ class ChainFactorEmission(FactorEmission):
                                  for x in tables], name, soft_bits, compact)
         self.chains, self.temperature = list(chains), t
         self.soft_power = 1.0 / t
-        self._shift = np.concatenate([[0], np.cumsum(self.bits)[:-1]]).astype(np.int64)
         self._pairs, use = [], []
         for f, ch in enumerate(self.chains):
             if ch is None:
@@ -133,11 +132,11 @@ class ChainFactorEmission(FactorEmission):
         self._use = use
         side = max(1 << self.bits[f] for f in use)
         self._buf = np.ones((len(use), side, side))
-        self.pair_shifts = self._shift[use]
+        self.pair_shifts = self._shifts[use]
         self.pair_masks = np.array([(1 << self.bits[f]) - 1 for f in use], np.int64)
 
     def _factor_values(self, code: int) -> list[int]:
-        return [(code >> int(s)) & ((1 << nb) - 1) for s, nb in zip(self._shift, self.bits,
+        return [(code >> int(s)) & ((1 << nb) - 1) for s, nb in zip(self._shifts, self.bits,
                                                                     strict=True)]
 
     def pair(self, prev: Any, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
