@@ -289,12 +289,16 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert em["kind"] == "soft-chain" and set(em["chains"]) == {"tree", "open"}
     assert em["platt"]["fitted_on"] == "48 tuning-route captures"
     assert all(0 < b < 1 for b in em["platt"]["base_rate"])
-    # the same probabilities against the map's graded BSDs, fitted on the tuning captures
+    # the same probabilities against the map's graded BSDs, fitted on the tuning captures;
+    # the layers with a confidence column scored per confidence bin (2 of equal count)
     gr = X.run(versions["lon-c"], X.resolve("cityscale", None, {
         **over, "assumptions.error_model": "graded-chain", "assumptions.temperatures": [2.0],
-        "run": "est-graded"}), show_progress=False, figures=False)
+        "assumptions.confidence_bins": 2, "run": "est-graded"}), show_progress=False,
+        figures=False)
     em = gr["error_model"]
     assert em["kind"] == "graded-chain" and set(em["chains"]) == {"tree", "open"}
+    assert list(gr["confidence_bins"]["edges"]) == ["tree"]  # open has no confidence column
+    assert em["chains"]["tree"]["bins"] == 2 and "bins" not in em["chains"]["open"]
     assert em["graded"]["source"] == "48 tuning-route captures"
     assert sum(em["graded"]["counts"]["junction"]["per_grade"]) == 2 * 48
     assert "bsd+tree+open+heading" in gr["configs"]
@@ -306,6 +310,9 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
             figures=False)
     with pytest.raises(ConfigError, match="error_model"):
         X.resolve("cityscale", None, {**over, "assumptions.error_model": "markov"})
+    with pytest.raises(ConfigError, match="confidence_bins"):
+        X.resolve("cityscale", None, {**over, "world.observations": "simulated",
+                                      "world.estimates": [], "assumptions.confidence_bins": 4})
     # estimates made for other routes are refused, naming the artifact
     bad = X.resolve("cityscale", None, {**over, "routes.seed": 6, "run": "est2"})
     with pytest.raises(InputError, match="route estimates 're'"):

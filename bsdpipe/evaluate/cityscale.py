@@ -204,6 +204,7 @@ class RouteSet:
     # (R, W, 16) soft BSD likelihoods (error model soft*), or (R, W, 256) over graded BSDs
     # (graded*)
     bsd_lik: np.ndarray | None = None
+    layer_bins: dict[str, np.ndarray] | None = None  # layer -> (R, W) confidence bins
 
 
 def simulate(ga: GraphArrays, nodes: np.ndarray, sim: Simulation, seed: int,
@@ -243,11 +244,16 @@ def observations(rs: RouteSet, r: int, layers: list[tuple[str, np.ndarray, int]]
     use_h, use_c, use_d = "heading" in motion, "compass" in motion, "odometry" in motion
     use_s = "signed" in motion
     lik = rs.bsd_lik[r] if rs.bsd_lik is not None else [None] * code.size
+    fb, lb = [None] * code.size, rs.layer_bins  # per capture, each factor's confidence bin
+    if lb is not None:
+        fb = [tuple(map(int, b)) for b in np.stack([0 * code] + [
+            lb[n][r] if n in lb else 0 * code for n, _, _ in layers], 1)]
     out = [Capture(bsd=int(code[0]), compass_deg=float(rs.compass[r, 0]) if use_c else None,
-                   bsd_lik=lik[0])]
+                   bsd_lik=lik[0], factor_bins=fb[0])]
     for i in range(1, code.size):
         s = int(rs.signs[r, i - 1])
-        out.append(Capture(bsd=int(code[i]), bsd_lik=lik[i], sign=s if use_s else None,
+        out.append(Capture(bsd=int(code[i]), bsd_lik=lik[i], factor_bins=fb[i],
+                           sign=s if use_s else None,
                            turn=(s != 0) if use_s else None,
                            heading_change=float(rs.heads[r, i - 1]) if use_h else None,
                            distance_m=float(rs.dists[r, i - 1]) if use_d else None,
@@ -548,8 +554,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                   information: bool = True, show_progress: bool = True,
                   rule: str = "hold1", estimates: str | None = None,
                   temperatures: tuple[float, ...] = (1.0,),
-                  widen_temperatures: bool = False, error_model: str = "confusion"
-                  ) -> dict[str, Any]:
+                  widen_temperatures: bool = False, error_model: str = "confusion",
+                  confidence_bins: int = 1) -> dict[str, Any]:
     """Every configuration (and the paper's method) on the same test routes; thresholds on
     the tuning routes by ``rule`` (a name of RULES; the other variants are reported beside,
     under ``rules``). ``estimates``: the route-estimates artifact whose BSD and layer bits
@@ -562,14 +568,16 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     ``soft`` / ``soft-chain``: the BSD scored by the images' probabilities recalibrated on the
     tuning routes (``estimated_routes.soft_world``), the layers as ``confusion`` / ``chain``;
     ``graded`` / ``graded-chain``: the same probabilities scored against the map's graded
-    BSDs (``estimated_routes.graded_world``).
-    Returns a JSON-able dict (curves included)."""
+    BSDs (``estimated_routes.graded_world``). ``confidence_bins`` > 1: each layer scored with
+    its estimate's confidence bin (``estimated_routes.confidence_bins``). Returns a JSON dict."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
     sim = sim or Simulation()
     ass = ass or Assumptions()
     for c in configs:
         config_spec(c)
+    from bsdpipe.evaluate import estimated_routes as er
+
     tune_seed = seed + 1000 if tune_seed is None else tune_seed
     t_all = time.perf_counter()
     ga = load_graph_arrays(version)
@@ -594,10 +602,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         raise ConfigError(f"error model {error_model!r} scores the images' probabilities: it "
                           "needs world.observations = 'estimated'.")
     if estimates is not None:
-        from bsdpipe.evaluate.estimated_routes import estimated_world
-
-        world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
-                                soft=soft)
+        world = er.estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
+                                soft=soft, bins=confidence_bins)
+        rs_test.layer_bins, rs_tune.layer_bins = world["bins"]["test"], world["bins"]["tune"]
         rs_test.est, rs_test.layer_est = world["test"]
         rs_tune.est, rs_tune.layer_est = world["tune"]
         model, tables = world["model"], world["tables"]
@@ -605,23 +612,20 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         if soft:
             rs_test.bsd_lik, rs_tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
             graded = world["soft"].get("codes")
-    from bsdpipe.evaluate.estimated_routes import fit_route_chains
-
-    chain = fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model)
+    chain = er.fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model,
+                             confidence_bins)
     results: dict[str, Any] = {}
     for c in configs:
         hold, bound = RULES[rule]
         fit, temp = None, 1.0
         if world is not None and len(temperatures) > 1:
-            from bsdpipe.evaluate.estimated_routes import fit_temperature
-
             def run_at(t: float, c: str = c, hold: int = hold, bound: str = bound
                        ) -> tuple[RunArrays, dict[str, Any]]:
                 tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t, chain,
                                             graded), rs_tune, c, layers)
                 return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
 
-            fit = fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
+            fit = er.fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
             temp = fit["temperature"]
         elif world is not None and len(temperatures) == 1:
             temp = float(temperatures[0])
@@ -666,8 +670,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                if rs_test.bsd_lik is not None else {})},
         "observations": ("simulated" if world is None else
                          f"estimated from rendered images (route estimates {estimates!r})"),
-        **({} if world is None else {"estimates": world["artifact"],
-                                     "measured_accuracy": world["measured"]}),
+        **({} if world is None else {"estimates": world["artifact"], "confidence_bins":
+                                     world["bin_edges"], "measured_accuracy": world["measured"]}),
         "attribution": OSM_CREDIT}
     if paper:
         p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, bsd_q,

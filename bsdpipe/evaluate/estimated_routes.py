@@ -150,6 +150,39 @@ def layer_confusion(true: np.ndarray, est: np.ndarray, bits: int, smoothing: flo
     return c / c.sum(1, keepdims=True)
 
 
+def confidence_bins(df: pl.DataFrame, layers: list[tuple[str, np.ndarray, int]],
+                    shapes: dict[str, tuple[int, int]], bins: int
+                    ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, list[float]]]:
+    """({route set: {layer: (R, W) bin}}, {layer: edges}): each capture's confidence in its
+    layer estimate (the classifier's probability of the value it chose, column
+    ``<layer>_p``) cut into ``bins`` bins of equal count over the tuning routes' captures
+    alone. A layer without that column has none."""
+    out: dict[str, dict[str, np.ndarray]] = {rset: {} for rset in shapes}
+    edges: dict[str, list[float]] = {}
+    parts = {rset: df.filter(pl.col("route_set") == rset).sort("route", "step")
+             for rset in shapes}
+    for n, _, _ in layers:
+        if n + "_p" not in df.columns:
+            continue
+        conf = {rset: parts[rset][n + "_p"].to_numpy().astype(np.float64) for rset in shapes}
+        e = np.quantile(conf["tune"], np.linspace(0, 1, bins + 1)[1:-1])
+        edges[n] = [round(float(x), 5) for x in e]
+        for rset, c in conf.items():
+            out[rset][n] = np.searchsorted(e, c, side="right").reshape(shapes[rset])
+    return out, edges
+
+
+def binned_confusion(true: np.ndarray, est: np.ndarray, conf_bin: np.ndarray, bits: int,
+                     bins: int, smoothing: float = 1.0) -> np.ndarray:
+    """(bins, K, K) ``P(estimate, confidence bin | true)``, indexed ``[bin, true,
+    estimate]``, from (true, estimated, bin) triples, smoothed."""
+    k = 1 << bits
+    c = np.full((bins, k, k), float(smoothing))
+    np.add.at(c, (np.asarray(conf_bin, np.int64).ravel(), np.asarray(true, np.int64).ravel(),
+                  np.asarray(est, np.int64).ravel()), 1.0)
+    return c / c.sum((0, 2), keepdims=True)
+
+
 def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
                         layer_est: dict[str, np.ndarray],
                         layers: list[tuple[str, np.ndarray, int]]) -> dict[str, Any]:
@@ -176,12 +209,14 @@ def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
 
 def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                     tune_nodes: np.ndarray, layers: list[tuple[str, np.ndarray, int]],
-                    soft: str | None = None) -> dict[str, Any]:
+                    soft: str | None = None, bins: int = 1) -> dict[str, Any]:
     """Everything the driver needs of an estimated world: the two route sets' BSD and layer
     estimates, the observation model and the layer tables calibrated on the tuning routes,
     and the measured accuracies; with ``soft`` the BSD's soft likelihoods (key ``soft``,
     else None): ``"soft"`` recalibrated per bit (``soft_world``), ``"graded"`` over the
-    graded BSDs (``graded_world``)."""
+    graded BSDs (``graded_world``). With ``bins`` > 1 each layer with a confidence column
+    is scored with its estimate's confidence bin (``confidence_bins``; key ``bins``): its
+    table ``P(estimate, bin | true)`` (``binned_confusion``)."""
     df, meta = read(version, name)
     names = [n for n, _, _ in layers]
     est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
@@ -190,13 +225,22 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                              f"route estimates {name!r}: {tune_nodes.size} tuning-route captures")
     tables = {n: layer_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n], bits)
               for n, v, bits in layers}
+    binned, edges = ({"test": {}, "tune": {}}, {}) if bins < 2 else confidence_bins(
+        df, layers, {"test": test_nodes.shape, "tune": tune_nodes.shape}, bins)
+    for n, v, bits in layers:
+        if n in binned["tune"]:
+            tables[n] = binned_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n],
+                                         binned["tune"][n], bits, bins)
     scored = None
     if soft == "graded":
         scored = graded_world(df, version, ga, test_nodes, tune_nodes, name)
     elif soft:
         scored = soft_world(df, ga, test_nodes, tune_nodes, name)
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
-            "soft": scored,
+            "soft": scored, "bins": binned if edges else {"test": None, "tune": None},
+            "bin_edges": None if not edges else {
+                "bins": bins, "edges": edges,
+                "rule": "equal-count bins of the tuning captures' confidence"},
             "measured": measured_accuracies(ga, tune_nodes, est_u, lay_u, layers),
             "artifact": {"name": name, "created": meta.get("created"),
                          "info": {k: v for k, v in (meta.get("info") or {}).items()
@@ -238,13 +282,14 @@ ERROR_MODELS = ("confusion", "chain-bsd", "chain", "soft", "soft-chain", "graded
 
 
 def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np.ndarray, int]],
-                     kind: str = "chain") -> dict[str, Any] | None:
+                     kind: str = "chain", bins: int = 1) -> dict[str, Any] | None:
     """The errors' chains along a route (``factorchain.FactorChain``: per bit, P(error at t |
     true bit at t, true bit at t-1, error at t-1), additive smoothing 1), counted over the
     consecutive captures of the tuning routes ``tune`` (a ``cityscale.RouteSet``; their true
     BSDs ``true_bsd`` (R, W)): key ``bsd`` (not for ``soft-chain``) and, for ``kind``
     ``chain`` and ``soft-chain``, every layer of ``layers`` by name; None for ``confusion``
-    and ``soft`` (errors independent)."""
+    and ``soft`` (errors independent). A layer with confidence bins (``tune.layer_bins``,
+    ``bins`` > 1) has its chain counted per bin."""
     from bsdpipe.core.errors import ConfigError
     from bsdpipe.localise.beyond.factorchain import fit_factor_chain
 
@@ -257,8 +302,10 @@ def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np
         "bsd": fit_factor_chain(true_bsd, tune.est, 4, source=src)}
     if kind in ("chain", "soft-chain", "graded-chain"):
         for n, v, bits in layers:
+            cb = (getattr(tune, "layer_bins", None) or {}).get(n) if bins > 1 else None
             out[n] = fit_factor_chain(np.asarray(v, np.int64)[tune.nodes], tune.layer_est[n],
-                                      bits, source=src)
+                                      bits, source=src, conf_bin=cb,
+                                      bins=bins if cb is not None else 1)
     return out
 
 

@@ -114,6 +114,8 @@ class Assumptions:
     mixture_classes: int = 3  # robust: classes of routes of the "mixture" error model
     # cityscale, estimated: confusion | chain-bsd | chain (along a route) | soft | soft-chain
     error_model: str = "confusion"
+    # cityscale, estimated: each layer scored with its estimate's confidence bin (1: not)
+    confidence_bins: int = 1
 
 
 @dataclass(frozen=True)
@@ -148,7 +150,8 @@ class Experiment:
                             ("routes.tuning_count", r.tuning_count, 1),
                             ("routes.folds", r.folds, 2), ("threshold.at", t.at, 1),
                             ("threshold.hold", t.hold, 1),
-                            ("assumptions.n_temp", self.assumptions.n_temp, 1)):
+                            ("assumptions.n_temp", self.assumptions.n_temp, 1),
+                            ("assumptions.confidence_bins", self.assumptions.confidence_bins, 1)):
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"experiment.{what} must be an integer >= {lo}, got {v!r}.")
         for what, v in (("routes.seed", r.seed), ("routes.tuning_seed", r.tuning_seed)):
@@ -168,6 +171,9 @@ class Experiment:
         for what, (v, ok) in choices.items():
             if v not in ok:
                 raise ConfigError(f"experiment.{what} {v!r} unknown; choose from {list(ok)}.")
+        if self.assumptions.confidence_bins > 1 and w.observations != "estimated":
+            raise ConfigError("experiment.assumptions.confidence_bins > 1 bins the images' "
+                              "confidence: it needs world.observations = 'estimated'.")
         if w.observations == "estimated" and not w.estimates:
             raise ConfigError("experiment.world: observations = 'estimated' needs estimates = "
                               "[NAME, ...] (tables of the city's estimates artifacts).")
@@ -232,7 +238,8 @@ USED: dict[str, set[str]] = {
                             "assumptions.distance_sigma_m", "assumptions.prune_mass",
                             "assumptions.localise_radius_m", "threshold.max_false_pct",
                             "threshold.bound", "threshold.hold", "assumptions.temperatures",
-                            "assumptions.widen_temperatures", "assumptions.error_model"},
+                            "assumptions.widen_temperatures", "assumptions.error_model",
+                            "assumptions.confidence_bins"},
     "inmap": _COMMON | {"routes.length", "routes.tuning_count", "routes.tuning_seed",
                         "world.q_junction", "world.q_gap", "world.q_layer",
                         "world.heading_noise_deg", "world.odometry_noise_m",
@@ -495,7 +502,8 @@ def cityscale_args(exp: Experiment) -> dict[str, Any]:
                 max_false_tune_pct=t.max_false_pct, paper=exp.paper_baseline,
                 information=exp.information, rule=rule,
                 temperatures=tuple(a.temperatures) if est is not None else (1.0,),
-                widen_temperatures=a.widen_temperatures, error_model=a.error_model)
+                widen_temperatures=a.widen_temperatures, error_model=a.error_model,
+                confidence_bins=a.confidence_bins)
 
 
 def _cityscale(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]:

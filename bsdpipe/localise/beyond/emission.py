@@ -24,10 +24,12 @@ class Capture(Observation):
     (compass) and, optionally, the BSD's soft likelihood: ``bsd_lik`` (16,) over true BSDs,
     which a :class:`FactorEmission` uses for its BSD factor (the code's low 4 bits) in place
     of its confusion column of the estimated bits (or over the true values of a soft-only
-    first factor: 256 graded BSDs)."""
+    first factor: 256 graded BSDs); ``factor_bins``, per factor of the code, the confidence
+    bin of its estimate (for a factor whose table is binned)."""
 
     compass_deg: float | None = None
     bsd_lik: np.ndarray | None = None
+    factor_bins: tuple[int, ...] | None = None
 
 
 class CodeEmission:
@@ -85,7 +87,9 @@ class CodeEmission:
 
 class FactorEmission(CodeEmission):
     """A code made of independent factors (low bits first): ``tables[i]`` (2^b_i, 2^b_i)
-    ``P(estimate | true)`` of factor i; the likelihood of an estimated code is the product of
+    ``P(estimate | true)`` of factor i, or (bins, 2^b_i, 2^b_i) ``P(estimate, confidence bin
+    | true)`` indexed ``[bin, true, estimate]`` (each capture's bin in ``factor_bins``); the
+    likelihood of an estimated code is the product of
     the factors' (their Kronecker product), computed per observation, so the (K, K) table of
     a wide code is never formed.
 
@@ -110,10 +114,10 @@ class FactorEmission(CodeEmission):
                 self.bits.append(self.soft_bits)
                 continue
             t = np.asarray(t, dtype=np.float64)
-            k = t.shape[0]
-            if t.ndim != 2 or t.shape != (k, k) or k & (k - 1):
+            k = t.shape[-1]
+            if t.ndim not in (2, 3) or t.shape[-2:] != (k, k) or k & (k - 1):
                 raise InputError(f"{name} emission: each factor's table must be square with a "
-                                 f"power-of-two side, got {t.shape}.")
+                                 f"power-of-two side (per bin: bins x K x K), got {t.shape}.")
             self.tables.append(t)
             self.bits.append(k.bit_length() - 1)
         k = 1 << sum(self.bits)
@@ -177,6 +181,12 @@ class FactorEmission(CodeEmission):
             raise InputError(f"{self.name} emission: its first factor is scored by each "
                              "capture's soft likelihood, and a capture has none.")
         if f or soft is None:
+            if table.ndim == 3:
+                bins = getattr(obs, "factor_bins", None)
+                if bins is None:
+                    raise InputError(f"{self.name} emission: factor {f} is scored per "
+                                     "confidence bin, and a capture has no bins.")
+                return table[int(bins[f]), :, value]
             return table[:, value]
         v = np.asarray(soft, dtype=np.float64)
         want = self.soft_bits or 4

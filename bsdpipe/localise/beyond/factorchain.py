@@ -9,6 +9,11 @@ repeats while the scene stays, and lags where the scene changes. Per bit of a fa
 ``P(e_t = 1 | true bit_t, true bit_(t-1), e_(t-1))``, counted over the consecutive captures of
 tuning routes (:func:`fit_factor_chain`, additive smoothing).
 
+With confidence bins (``bins`` > 1: each capture's estimate of the factor comes with the
+bin of the classifier's confidence in it) the chain is counted per bin,
+``P(e_t = 1 | bin_t, true bit_t, true bit_(t-1), e_(t-1))``, and the bin itself is observed:
+``P(bin_t | true value_t)`` once per factor (``bin_given_true``). One bin is the chain above.
+
 Under it the likelihood of capture t depends on the hypothesis for capture t-1: per factor a
 (2^b, 2^b) table over (true value at the previous state, true value at this state) for the
 observed (previous estimate, estimate). :class:`ChainFactorEmission` gives the fast filter
@@ -35,27 +40,43 @@ _EPS = 1e-4
 @dataclass(frozen=True)
 class FactorChain:
     """``p[bit][true_t][true_(t-1)][e_(t-1)] = P(e_t = 1 | ...)`` for each of ``bits`` bits
-    (bit 0 the lowest of the factor)."""
+    (bit 0 the lowest of the factor); with ``bins`` > 1, ``p[bin][bit][...]`` per
+    confidence bin of the estimate at t, and ``bin_given_true[true_t][bin]`` =
+    ``P(bin_t | true value_t)``."""
 
     bits: int
-    p: tuple  # bits x (2 x 2 x 2) probabilities, nested tuples
+    p: tuple  # bits x (2 x 2 x 2) probabilities (bins x bits x ... with bins > 1)
     counts: dict[str, Any] = field(default_factory=dict, compare=False)
+    bins: int = 1
+    bin_given_true: tuple = ()  # (2^bits x bins) with bins > 1
 
     def __post_init__(self) -> None:
         a = np.asarray(self.p, dtype=float)
-        if not (isinstance(self.bits, int) and 1 <= self.bits <= 8) or a.shape != (
-                self.bits, 2, 2, 2) or not np.all((a > 0) & (a < 1)):
+        shape = (self.bits, 2, 2, 2) if self.bins == 1 else (self.bins, self.bits, 2, 2, 2)
+        if not (isinstance(self.bits, int) and 1 <= self.bits <= 8) or a.shape != shape \
+                or not np.all((a > 0) & (a < 1)):
             raise ConfigError(f"factor error chain: need bits in 1..8 and a bits x 2 x 2 x 2 "
-                              f"table of probabilities in (0, 1), got bits {self.bits!r}, "
-                              f"shape {a.shape}.")
+                              f"table of probabilities in (0, 1) (per bin with bins > 1), got "
+                              f"bits {self.bits!r}, shape {a.shape}.")
+        if self.bins > 1:
+            b = np.asarray(self.bin_given_true, dtype=float)
+            if b.shape != (1 << self.bits, self.bins) or not np.all(b > 0) or not np.allclose(
+                    b.sum(1), 1.0):
+                raise ConfigError(f"factor error chain: P(bin | true value) must be a "
+                                  f"{1 << self.bits} x {self.bins} table of positive rows "
+                                  f"summing to 1, got shape {b.shape}.")
 
-    def log_pair_table(self) -> np.ndarray:
-        """(K est_prev, K est, K true_prev, K true) log-likelihoods, K = 2^bits."""
+    def log_pair_table(self, bin: int = 0) -> np.ndarray:
+        """(K est_prev, K est, K true_prev, K true) log-likelihoods, K = 2^bits, of an
+        estimate in confidence bin ``bin`` (its ``P(bin | true)`` included)."""
         v = np.arange(1 << self.bits)
         ep, es = v[:, None, None, None], v[None, :, None, None]
         tp, tt = v[None, None, :, None], v[None, None, None, :]
         out = np.zeros((v.size,) * 4)
         a = np.asarray(self.p, dtype=np.float64)
+        if self.bins > 1:
+            a = a[bin]
+            out = out + np.log(np.asarray(self.bin_given_true, np.float64)[:, bin])[tt]
         for bit in range(self.bits):
             pe = a[bit][(tt >> bit) & 1, (tp >> bit) & 1, ((ep ^ tp) >> bit) & 1]
             out = out + np.log(np.where(((es ^ tt) >> bit) & 1, pe, 1 - pe))
@@ -65,35 +86,59 @@ class FactorChain:
         """Per bit, P(e_t | e_(t-1)) - P(e_t | no e_(t-1)), averaged over the true bits at t
         and t-1 (0: independent errors)."""
         a = np.asarray(self.p, dtype=np.float64)
+        a = a if self.bins == 1 else a.mean(0)
         return [round(float(np.mean(a[b][..., 1] - a[b][..., 0])), 4) for b in range(self.bits)]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"bits": self.bits, "p": np.round(np.asarray(self.p), 4).tolist(),
-                "index": "[bit][true bit][previous true bit][previous error] -> P(error)",
-                "persistence": self.persistence(), "counts": self.counts}
+        out = {"bits": self.bits, "p": np.round(np.asarray(self.p), 4).tolist(),
+               "index": "[bit][true bit][previous true bit][previous error] -> P(error)",
+               "persistence": self.persistence(), "counts": self.counts}
+        if self.bins > 1:
+            out.update(bins=self.bins, index="[bin][bit][true bit][previous true bit]"
+                       "[previous error] -> P(error)",
+                       bin_given_true=np.round(np.asarray(self.bin_given_true), 4).tolist())
+        return out
 
 
 def fit_factor_chain(true: np.ndarray, est: np.ndarray, bits: int, smoothing: float = 1.0,
-                     source: str = "") -> FactorChain:
+                     source: str = "", conf_bin: np.ndarray | None = None, bins: int = 1
+                     ) -> FactorChain:
     """Count ``e_t`` given (true bit at t, true bit at t-1, e_(t-1)) for each bit of a factor
-    over the consecutive captures of routes: ``true``, ``est`` (R, W) integer values."""
+    over the consecutive captures of routes: ``true``, ``est`` (R, W) integer values; with
+    ``bins`` > 1 also given the confidence bin at t, ``conf_bin`` (R, W) in 0..bins-1, and
+    ``P(bin | true value)`` over every capture (additive smoothing on both)."""
     t = np.asarray(true, dtype=np.int64)
     e = np.asarray(est, dtype=np.int64)
     if t.shape != e.shape or t.ndim != 2 or t.shape[1] < 2:
         raise InputError(f"factor error chain ({source}): true and estimated values must be "
                          f"(routes, steps >= 2) arrays of equal shape, got {t.shape} and "
                          f"{e.shape}.")
+    c = np.zeros_like(t) if bins == 1 else np.asarray(conf_bin, dtype=np.int64)
+    if c.shape != t.shape or c.min(initial=0) < 0 or c.max(initial=0) >= bins:
+        raise InputError(f"factor error chain ({source}): confidence bins must be a "
+                         f"{t.shape} array in 0..{bins - 1}.")
     s = float(smoothing)
     err = t ^ e
-    tabs, counts = [], {"pairs": int(t.shape[0] * (t.shape[1] - 1)), "source": source}
-    for b in range(bits):
-        n = np.zeros((2, 2, 2, 2))
-        np.add.at(n, (((t[:, 1:] >> b) & 1).ravel(), ((t[:, :-1] >> b) & 1).ravel(),
-                      ((err[:, :-1] >> b) & 1).ravel(), ((err[:, 1:] >> b) & 1).ravel()), 1)
-        p = np.clip((n[..., 1] + s) / (n.sum(-1) + 2 * s), _EPS, 1 - _EPS)
-        tabs.append(tuple(tuple(tuple(float(x) for x in r) for r in m) for m in p))
-        counts[str(b)] = n.astype(int).tolist()
-    return FactorChain(int(bits), tuple(tabs), counts)
+    per_bin = []
+    counts = {"pairs": int(t.shape[0] * (t.shape[1] - 1)), "source": source}
+    for k in range(bins):
+        at = (c[:, 1:] == k).ravel()
+        tabs = []
+        for b in range(bits):
+            n = np.zeros((2, 2, 2, 2))
+            np.add.at(n, (((t[:, 1:] >> b) & 1).ravel()[at], ((t[:, :-1] >> b) & 1).ravel()[at],
+                          ((err[:, :-1] >> b) & 1).ravel()[at],
+                          ((err[:, 1:] >> b) & 1).ravel()[at]), 1)
+            p = np.clip((n[..., 1] + s) / (n.sum(-1) + 2 * s), _EPS, 1 - _EPS)
+            tabs.append(tuple(tuple(tuple(float(x) for x in r) for r in m) for m in p))
+            counts[str(b) if bins == 1 else f"{k}/{b}"] = n.astype(int).tolist()
+        per_bin.append(tuple(tabs))
+    if bins == 1:
+        return FactorChain(int(bits), per_bin[0], counts)
+    nb = np.full((1 << bits, bins), s)
+    np.add.at(nb, (t.ravel(), c.ravel()), 1.0)
+    return FactorChain(int(bits), tuple(per_bin), counts, bins=int(bins),
+                       bin_given_true=tuple(map(tuple, (nb / nb.sum(1, keepdims=True)).tolist())))
 
 
 class ChainFactorEmission(FactorEmission):
@@ -123,8 +168,8 @@ class ChainFactorEmission(FactorEmission):
             if ch.bits != self.bits[f]:
                 raise InputError(f"{name} emission: factor {f} has {self.bits[f]} bits, its "
                                  f"chain {ch.bits}.")
-            p = ch.log_pair_table() / t
-            self._pairs.append(np.exp(p - p.max(axis=(2, 3), keepdims=True)))
+            p = np.stack([ch.log_pair_table(b) for b in range(ch.bins)]) / t
+            self._pairs.append(np.exp(p - p.max(axis=(3, 4), keepdims=True)))
             use.append(f)
         if not use:
             raise InputError(f"{name} emission: no factor has an error chain (use "
@@ -144,10 +189,12 @@ class ChainFactorEmission(FactorEmission):
             raise InputError(f"{self.name} emission with error chains: every capture needs "
                              "its estimated code.")
         vp, vo = self._factor_values(int(prev.bsd)), self._factor_values(int(obs.bsd))
+        bins = getattr(obs, "factor_bins", None)
         buf = self._buf.copy()
         for j, f in enumerate(self._use):
             k = 1 << self.bits[f]
-            buf[j, :k, :k] = self._pairs[j][vp[f], vo[f]]
+            b = int(bins[f]) if bins is not None and self._pairs[j].shape[0] > 1 else 0
+            buf[j, :k, :k] = self._pairs[j][b, vp[f], vo[f]]
         return buf, self.pair_shifts, self.pair_masks
 
     def pair_rest(self, obs: Any) -> np.ndarray:
