@@ -167,8 +167,8 @@ def test_soft_bsd_likelihoods_replace_the_bsd_factor(layer_chained):
 @pytest.mark.parametrize("layer_chained", [False, True])
 def test_confidence_binned_layer_equals_brute_force(layer_chained):
     """A 1-bit layer scored with each capture's confidence bin (3 bins) beside the BSD's
-    confusion: per capture by its table P(estimate, bin | true), or by its chain counted per
-    bin times P(bin | true); every factor tempered (T = 1.6). The node posterior after the
+    confusion: per capture by its table P(estimate | true, bin), or by its chain counted per
+    bin; every factor tempered (T = 1.6). The node posterior after the
     walk is the enumerated one; a binned table without the capture's bins is refused."""
     import copy
 
@@ -179,13 +179,10 @@ def test_confidence_binned_layer_equals_brute_force(layer_chained):
     rng = np.random.default_rng(6)
     layer = rng.integers(0, 2, ga.n_nodes)
     lt = rng.uniform(0.1, 1.0, (3, 2, 2))
-    lt /= lt.sum((0, 2), keepdims=True)  # [bin, true, estimate]: P(estimate, bin | true)
+    lt /= lt.sum(2, keepdims=True)  # [bin, true, estimate]: P(estimate | true, bin)
     pb = rng.uniform(0.1, 0.9, (3, 1, 2, 2, 2))
-    prior = rng.uniform(0.2, 1.0, (2, 3))
-    prior /= prior.sum(1, keepdims=True)
     lc = FactorChain(1, tuple(tuple(tuple(tuple(tuple(float(x) for x in r) for r in m)
-                                          for m in bit) for bit in b) for b in pb),
-                     bins=3, bin_given_true=tuple(map(tuple, prior.tolist())))
+                                          for m in bit) for bit in b) for b in pb), bins=3)
     T = 1.6
     codes = ga.bsd.astype(np.int64) | (layer << 4)
     conf = CONF.likelihood_table()
@@ -208,7 +205,7 @@ def test_confidence_binned_layer_equals_brute_force(layer_chained):
     def p_est(k, e, t, e_prev, t_prev):
         if layer_chained:
             pl = pb[cb[k], 0, t >> 4, t_prev >> 4, (e_prev ^ t_prev) >> 4]
-            lay = prior[t >> 4, cb[k]] * (pl if (e ^ t) >> 4 else 1 - pl)
+            lay = pl if (e ^ t) >> 4 else 1 - pl
         else:
             lay = lt[cb[k], t >> 4, e >> 4]
         return (conf[t & 15, e & 15] * lay) ** (1 / T)
@@ -222,8 +219,8 @@ def test_confidence_binned_layer_equals_brute_force(layer_chained):
 
 
 def test_confidence_bins_are_counted_per_bin():
-    """The per-bin chain, P(bin | true) and the binned table from hand-counted captures; the
-    bins cut the tuning captures' confidence into equal counts."""
+    """The per-bin chain and the binned table from hand-counted captures; the bins cut the
+    tuning captures' confidence into equal counts."""
     import polars as pl
 
     from bsdpipe.evaluate.estimated_routes import binned_confusion, confidence_bins
@@ -240,14 +237,14 @@ def test_confidence_bins_are_counted_per_bin():
     # bin 0 at t: (1, 1, 0) -> err 1; unseen cells stay at 1/2
     assert ch.p[0][0][1][1][0] == pytest.approx(0.75)
     assert ch.p[0][0][0][0][0] == pytest.approx(0.5)
-    # P(bin | true): true 0 in bins 0, 1; true 1 in bins 1, 0 (smoothing 0.5 each)
-    np.testing.assert_allclose(ch.bin_given_true, [[0.5, 0.5], [0.5, 0.5]])
     one = fit_factor_chain(true, est, 1, smoothing=0.5)
     np.testing.assert_allclose(fit_factor_chain(true, est, 1, smoothing=0.5, conf_bin=0 * cbin,
                                                 bins=1).log_pair_table(), one.log_pair_table())
     tab = binned_confusion(true, est, cbin, 1, 2, smoothing=0.0)
-    np.testing.assert_allclose(tab.sum((0, 2)), [1.0, 1.0])
-    assert tab[0, 0, 1] == pytest.approx(0.5) and tab[1, 1, 1] == pytest.approx(0.5)
+    np.testing.assert_allclose(tab.sum(2), np.ones((2, 2)))
+    # (true 0, bin 0): estimate 1; (true 1, bin 0): estimate 0; (true 1, bin 1): estimate 1
+    np.testing.assert_array_equal(tab[0], [[0, 1], [1, 0]])
+    np.testing.assert_array_equal(tab[1], [[0, 1], [0, 1]])
     df = pl.DataFrame({"route_set": ["tune"] * 4 + ["test"] * 2, "route": [0, 0, 0, 0, 0, 0],
                        "step": [0, 1, 2, 3, 0, 1], "tree_p": [0.6, 0.9, 0.7, 0.95, 0.5, 0.99]})
     bins, edges = confidence_bins(df, [("tree", None, 1), ("open", None, 2)],

@@ -118,6 +118,17 @@ def test_temperature_grid_is_widened_until_its_best_is_inside():
     # widening that runs out marks the edge it stopped at
     best, tries = choose_temperature(peak(1e6), (1.0, 2.0), widen=True, max_widen=2)
     assert best == 4.0 and tries[-1]["edge"]
+    # a rank that must meet a need (a qualifying threshold) first: while no try meets it the
+    # grid widens upward, even with the best inside it; met from 5.6569 on, whose best is then
+    # inside the grid (8.0 tried too)
+    def met_above(t):
+        return (t > 5.0, -abs(t - 2.0)), {}
+
+    best, tries = choose_temperature(met_above, (1.0, 2.0, 4.0), widen=True,
+                                     needs=lambda rank: rank[0])
+    assert [r["temperature"] for r in tries] == [1.0, 2.0, 4.0, 5.6569, 8.0]
+    assert best == 5.6569
+    assert choose_temperature(met_above, (1.0, 2.0, 4.0), widen=True)[0] == 2.0
 
 
 def test_fast_engine_equals_dense_reference_on_real_cnn_estimates(two_areas):

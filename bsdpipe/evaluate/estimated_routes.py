@@ -174,13 +174,14 @@ def confidence_bins(df: pl.DataFrame, layers: list[tuple[str, np.ndarray, int]],
 
 def binned_confusion(true: np.ndarray, est: np.ndarray, conf_bin: np.ndarray, bits: int,
                      bins: int, smoothing: float = 1.0) -> np.ndarray:
-    """(bins, K, K) ``P(estimate, confidence bin | true)``, indexed ``[bin, true,
-    estimate]``, from (true, estimated, bin) triples, smoothed."""
+    """(bins, K, K) ``P(estimate | true, confidence bin)``, indexed ``[bin, true,
+    estimate]``, from (true, estimated, bin) triples, smoothed: the bin sets how often the
+    estimate errs and is itself no evidence."""
     k = 1 << bits
     c = np.full((bins, k, k), float(smoothing))
     np.add.at(c, (np.asarray(conf_bin, np.int64).ravel(), np.asarray(true, np.int64).ravel(),
                   np.asarray(est, np.int64).ravel()), 1.0)
-    return c / c.sum((0, 2), keepdims=True)
+    return c / c.sum(2, keepdims=True)
 
 
 def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
@@ -216,7 +217,7 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
     else None): ``"soft"`` recalibrated per bit (``soft_world``), ``"graded"`` over the
     graded BSDs (``graded_world``). With ``bins`` > 1 each layer with a confidence column
     is scored with its estimate's confidence bin (``confidence_bins``; key ``bins``): its
-    table ``P(estimate, bin | true)`` (``binned_confusion``)."""
+    table ``P(estimate | true, bin)`` (``binned_confusion``)."""
     df, meta = read(version, name)
     names = [n for n, _, _ in layers]
     est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
@@ -322,7 +323,8 @@ def fit_temperature(run_at: Any, length: int, hold: int, temperatures: tuple[flo
     ``temperatures`` (widened by sqrt 2 while the best lies at an edge, with ``widen``) is
     ranked by: the rule met (a qualifying threshold), then the mean share of each route spent
     correctly localised from its first fix on (the area under the within-n curve), then the
-    lower T (ties go to the value listed first)."""
+    lower T (ties go to the value listed first). With ``widen``, while no T meets the rule the
+    grid also widens upward (up to 8 values), wherever the best lies."""
     from bsdpipe.evaluate.robust_tuning import choose_temperature
 
     def score(t: float) -> tuple[Any, dict[str, Any]]:
@@ -334,7 +336,8 @@ def fit_temperature(run_at: Any, length: int, hold: int, temperatures: tuple[flo
             "threshold": ch["threshold"], "qualified": bool(ch["qualified"]),
             "correct_area": round(area, 4), "false_k": wrong, "n": int(first.size)}
 
-    best, tries = choose_temperature(score, tuple(float(t) for t in temperatures), widen)
+    best, tries = choose_temperature(score, tuple(float(t) for t in temperatures), widen,
+                                     needs=lambda rank: rank[0])
     return {"temperature": best, "tries": tries,
             "rule": ("on the tuning routes: a qualifying threshold first, then the mean share "
                      "of each route correctly localised from its first fix, then the lower "

@@ -159,13 +159,16 @@ def motion_rule(cfg: Any) -> str | None:
 
 
 def choose_temperature(score: Any, temps: tuple[float, ...], widen: bool = False,
-                       max_widen: int = 8) -> tuple[float, list[dict[str, Any]]]:
+                       max_widen: int = 8, needs: Any = None
+                       ) -> tuple[float, list[dict[str, Any]]]:
     """The temperature of best rank ``score(t) -> (rank, row)`` over the grid ``temps``
     (ties: the first listed), and every try. One temperature: it, untried. ``widen``: while
     the best lies at the grid's top (bottom) edge, the next value out (x sqrt 2, / sqrt 2) is
     tried too (the edge times sqrt 2 ** k, rounded to 4 digits), at most ``max_widen`` in all,
     so that the choice is never an edge the grid
-    imposed (a best at the last widened value is reported as such: ``edge`` in its row)."""
+    imposed (a best at the last widened value is reported as such: ``edge`` in its row).
+    ``needs(rank) -> bool``: with ``widen``, while no try meets it, the grid widens upward
+    (more tempering) wherever its best lies."""
     if len(temps) <= 1:
         return float(temps[0]), []
     tries: list[dict[str, Any]] = []
@@ -187,7 +190,8 @@ def choose_temperature(score: Any, temps: tuple[float, ...], widen: bool = False
         up = down = 0
         for _ in range(max_widen):
             lo, hi = min(tried), max(tried)
-            if best_t == hi:
+            unmet = needs is not None and not any(needs(r) for r in tried.values())
+            if best_t == hi or unmet:
                 up += 1
                 attempt(round(top * 2 ** (up / 2), 4))
             elif best_t == lo:

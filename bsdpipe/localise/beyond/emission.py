@@ -87,8 +87,9 @@ class CodeEmission:
 
 class FactorEmission(CodeEmission):
     """A code made of independent factors (low bits first): ``tables[i]`` (2^b_i, 2^b_i)
-    ``P(estimate | true)`` of factor i, or (bins, 2^b_i, 2^b_i) ``P(estimate, confidence bin
-    | true)`` indexed ``[bin, true, estimate]`` (each capture's bin in ``factor_bins``); the
+    ``P(estimate | true)`` of factor i, or (bins, 2^b_i, 2^b_i) ``P(estimate | true,
+    confidence bin)`` indexed ``[bin, true, estimate]`` (each capture's bin in
+    ``factor_bins``); the
     likelihood of an estimated code is the product of
     the factors' (their Kronecker product), computed per observation, so the (K, K) table of
     a wide code is never formed.

@@ -11,8 +11,9 @@ tuning routes (:func:`fit_factor_chain`, additive smoothing).
 
 With confidence bins (``bins`` > 1: each capture's estimate of the factor comes with the
 bin of the classifier's confidence in it) the chain is counted per bin,
-``P(e_t = 1 | bin_t, true bit_t, true bit_(t-1), e_(t-1))``, and the bin itself is observed:
-``P(bin_t | true value_t)`` once per factor (``bin_given_true``). One bin is the chain above.
+``P(e_t = 1 | bin_t, true bit_t, true bit_(t-1), e_(t-1))``: the bin sets how often the
+estimate errs and is itself no evidence (the same scene gives the same confidence capture
+after capture). One bin is the chain above.
 
 Under it the likelihood of capture t depends on the hypothesis for capture t-1: per factor a
 (2^b, 2^b) table over (true value at the previous state, true value at this state) for the
@@ -41,14 +42,12 @@ _EPS = 1e-4
 class FactorChain:
     """``p[bit][true_t][true_(t-1)][e_(t-1)] = P(e_t = 1 | ...)`` for each of ``bits`` bits
     (bit 0 the lowest of the factor); with ``bins`` > 1, ``p[bin][bit][...]`` per
-    confidence bin of the estimate at t, and ``bin_given_true[true_t][bin]`` =
-    ``P(bin_t | true value_t)``."""
+    confidence bin of the estimate at t."""
 
     bits: int
     p: tuple  # bits x (2 x 2 x 2) probabilities (bins x bits x ... with bins > 1)
     counts: dict[str, Any] = field(default_factory=dict, compare=False)
     bins: int = 1
-    bin_given_true: tuple = ()  # (2^bits x bins) with bins > 1
 
     def __post_init__(self) -> None:
         a = np.asarray(self.p, dtype=float)
@@ -58,25 +57,16 @@ class FactorChain:
             raise ConfigError(f"factor error chain: need bits in 1..8 and a bits x 2 x 2 x 2 "
                               f"table of probabilities in (0, 1) (per bin with bins > 1), got "
                               f"bits {self.bits!r}, shape {a.shape}.")
-        if self.bins > 1:
-            b = np.asarray(self.bin_given_true, dtype=float)
-            if b.shape != (1 << self.bits, self.bins) or not np.all(b > 0) or not np.allclose(
-                    b.sum(1), 1.0):
-                raise ConfigError(f"factor error chain: P(bin | true value) must be a "
-                                  f"{1 << self.bits} x {self.bins} table of positive rows "
-                                  f"summing to 1, got shape {b.shape}.")
 
     def log_pair_table(self, bin: int = 0) -> np.ndarray:
         """(K est_prev, K est, K true_prev, K true) log-likelihoods, K = 2^bits, of an
-        estimate in confidence bin ``bin`` (its ``P(bin | true)`` included)."""
+        estimate in confidence bin ``bin``."""
         v = np.arange(1 << self.bits)
         ep, es = v[:, None, None, None], v[None, :, None, None]
         tp, tt = v[None, None, :, None], v[None, None, None, :]
         out = np.zeros((v.size,) * 4)
         a = np.asarray(self.p, dtype=np.float64)
-        if self.bins > 1:
-            a = a[bin]
-            out = out + np.log(np.asarray(self.bin_given_true, np.float64)[:, bin])[tt]
+        a = a[bin] if self.bins > 1 else a
         for bit in range(self.bits):
             pe = a[bit][(tt >> bit) & 1, (tp >> bit) & 1, ((ep ^ tp) >> bit) & 1]
             out = out + np.log(np.where(((es ^ tt) >> bit) & 1, pe, 1 - pe))
@@ -95,8 +85,7 @@ class FactorChain:
                "persistence": self.persistence(), "counts": self.counts}
         if self.bins > 1:
             out.update(bins=self.bins, index="[bin][bit][true bit][previous true bit]"
-                       "[previous error] -> P(error)",
-                       bin_given_true=np.round(np.asarray(self.bin_given_true), 4).tolist())
+                       "[previous error] -> P(error)")
         return out
 
 
@@ -105,8 +94,7 @@ def fit_factor_chain(true: np.ndarray, est: np.ndarray, bits: int, smoothing: fl
                      ) -> FactorChain:
     """Count ``e_t`` given (true bit at t, true bit at t-1, e_(t-1)) for each bit of a factor
     over the consecutive captures of routes: ``true``, ``est`` (R, W) integer values; with
-    ``bins`` > 1 also given the confidence bin at t, ``conf_bin`` (R, W) in 0..bins-1, and
-    ``P(bin | true value)`` over every capture (additive smoothing on both)."""
+    ``bins`` > 1 also given the confidence bin at t, ``conf_bin`` (R, W) in 0..bins-1."""
     t = np.asarray(true, dtype=np.int64)
     e = np.asarray(est, dtype=np.int64)
     if t.shape != e.shape or t.ndim != 2 or t.shape[1] < 2:
@@ -135,10 +123,7 @@ def fit_factor_chain(true: np.ndarray, est: np.ndarray, bits: int, smoothing: fl
         per_bin.append(tuple(tabs))
     if bins == 1:
         return FactorChain(int(bits), per_bin[0], counts)
-    nb = np.full((1 << bits, bins), s)
-    np.add.at(nb, (t.ravel(), c.ravel()), 1.0)
-    return FactorChain(int(bits), tuple(per_bin), counts, bins=int(bins),
-                       bin_given_true=tuple(map(tuple, (nb / nb.sum(1, keepdims=True)).tolist())))
+    return FactorChain(int(bits), tuple(per_bin), counts, bins=int(bins))
 
 
 class ChainFactorEmission(FactorEmission):
