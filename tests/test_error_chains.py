@@ -54,6 +54,17 @@ def _brute_force(ga, em, est):
 FC = FilterConfig(advance=(0.0, 1.0, 0.0), motion="none")
 
 
+def _enumerated(ga, codes, est, first, p_est, by_step=True):
+    """The node posterior after the walk by enumerating every walk, the nodes scored by their
+    wide ``codes`` (``walk_likelihood``'s ``first`` and ``p_est``)."""
+    import copy
+
+    wide = copy.copy(ga)
+    object.__setattr__(wide, "bsd", codes)
+    bf = walk_likelihood(wide, est, first, p_est, by_step=by_step)
+    return bf / bf.sum()
+
+
 def test_bit_chain_filter_equals_brute_force():
     """The pair table of the per-bit chain (previous true bit included) scores every move
     exactly: the node posterior after the walk is the enumerated one."""
@@ -75,8 +86,6 @@ def test_factor_chain_emission_equals_brute_force(layer_chained):
     chain scores it per move from the codes' low 4 bits; the layer by its own chain or its
     per-capture table; every factor tempered (T = 1.6). The node posterior after the walk is
     the enumerated one."""
-    import copy
-
     from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
     from bsdpipe.localise.beyond.fastfilter import FastFilter, FastFilterConfig
 
@@ -108,11 +117,9 @@ def test_factor_chain_emission_equals_brute_force(layer_chained):
             p = p / (pe if ((e ^ t) >> 4) & 1 else 1 - pe) * lt[t >> 4, e >> 4]
         return p ** (1 / T)
 
-    wide = copy.copy(ga)
-    object.__setattr__(wide, "bsd", codes)
-    bf = walk_likelihood(wide, est, lambda t, e: (conf[t & 15, e & 15] * lt[t >> 4, e >> 4])
-                         ** (1 / T), p_est)
-    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+    np.testing.assert_allclose(ff.node_posterior(b), _enumerated(
+        ga, codes, est, lambda t, e: (conf[t & 15, e & 15] * lt[t >> 4, e >> 4]) ** (1 / T),
+        p_est, by_step=False), atol=1e-10)
 
 
 @pytest.mark.parametrize("layer_chained", [False, True])
@@ -120,8 +127,6 @@ def test_soft_bsd_likelihoods_replace_the_bsd_factor(layer_chained):
     """A capture's soft BSD likelihood (16,) takes the BSD factor's place (tempered like the
     tables, T = 1.6) beside a 1-bit layer scored by its table or its chain; the node
     posterior after the walk is the enumerated one. A chained BSD factor refuses it."""
-    import copy
-
     from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
     from bsdpipe.localise.beyond.fastfilter import FactorEmission, FastFilter, FastFilterConfig
 
@@ -155,10 +160,8 @@ def test_soft_bsd_likelihoods_replace_the_bsd_factor(layer_chained):
         lay = (pl if (e ^ t) >> 4 else 1 - pl) if layer_chained else lt[t >> 4, e >> 4]
         return (soft[k, t & 15] * lay) ** (1 / T)
 
-    wide = copy.copy(ga)
-    object.__setattr__(wide, "bsd", codes)
-    bf = walk_likelihood(wide, est, first, p_est, by_step=True)
-    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+    np.testing.assert_allclose(ff.node_posterior(b), _enumerated(ga, codes, est, first, p_est),
+                               atol=1e-10)
     with pytest.raises(InputError, match="soft BSD"):
         ChainFactorEmission(codes, tables, [FactorChain(4, _chain(5).p), None], T).pair_rest(
             caps[1])
@@ -170,8 +173,6 @@ def test_confidence_binned_layer_equals_brute_force(layer_chained):
     confusion: per capture by its table P(estimate | true, bin), or by its chain counted per
     bin; every factor tempered (T = 1.6). The node posterior after the
     walk is the enumerated one; a binned table without the capture's bins is refused."""
-    import copy
-
     from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
     from bsdpipe.localise.beyond.fastfilter import FactorEmission, FastFilter, FastFilterConfig
 
@@ -210,10 +211,8 @@ def test_confidence_binned_layer_equals_brute_force(layer_chained):
             lay = lt[cb[k], t >> 4, e >> 4]
         return (conf[t & 15, e & 15] * lay) ** (1 / T)
 
-    wide = copy.copy(ga)
-    object.__setattr__(wide, "bsd", codes)
-    bf = walk_likelihood(wide, est, first, p_est, by_step=True)
-    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+    np.testing.assert_allclose(ff.node_posterior(b), _enumerated(ga, codes, est, first, p_est),
+                               atol=1e-10)
     with pytest.raises(InputError, match="confidence bin"):
         ff.initial(Capture(bsd=int(est[0])))
 
@@ -260,8 +259,6 @@ def test_graded_likelihoods_score_the_nodes_graded_codes(layer_chained):
     likelihood over its 256 values) beside a 1-bit layer, the likelihood computed only at
     the codes the nodes have (compact): the node posterior after the walk is the enumerated
     one, and a capture without its likelihood is refused."""
-    import copy
-
     from bsdpipe.localise.beyond.factorchain import ChainFactorEmission, FactorChain
     from bsdpipe.localise.beyond.fastfilter import FactorEmission, FastFilter, FastFilterConfig
 
@@ -297,10 +294,8 @@ def test_graded_likelihoods_score_the_nodes_graded_codes(layer_chained):
         lay = (pl if (e ^ t) >> 8 else 1 - pl) if layer_chained else lt[t >> 8, e >> 8]
         return (soft[k, t & 255] * lay) ** (1 / T)
 
-    wide = copy.copy(ga)
-    object.__setattr__(wide, "bsd", codes)
-    bf = walk_likelihood(wide, est, first, p_est, by_step=True)
-    np.testing.assert_allclose(ff.node_posterior(b), bf / bf.sum(), atol=1e-10)
+    np.testing.assert_allclose(ff.node_posterior(b), _enumerated(ga, codes, est, first, p_est),
+                               atol=1e-10)
     with pytest.raises(InputError, match="soft likelihood"):
         ff.initial(Capture(bsd=int(est[0])))
 
