@@ -603,7 +603,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                           "needs world.observations = 'estimated'.")
     if estimates is not None:
         world = er.estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
-                                soft=soft, bins=confidence_bins)
+                                   soft=soft, bins=confidence_bins)
         rs_test.layer_bins, rs_tune.layer_bins = world["bins"]["test"], world["bins"]["tune"]
         rs_test.est, rs_test.layer_est = world["test"]
         rs_tune.est, rs_tune.layer_est = world["tune"]
@@ -613,7 +613,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
             rs_test.bsd_lik, rs_tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
             graded = world["soft"].get("codes")
     chain = er.fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model,
-                             confidence_bins)
+                                confidence_bins)
     results: dict[str, Any] = {}
     for c in configs:
         hold, bound = RULES[rule]
