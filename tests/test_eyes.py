@@ -278,14 +278,22 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
     assert ch["error_model"]["kind"] == "chain" and set(chains) == {"bsd", "tree", "open"}
     assert {c["counts"]["pairs"] for c in chains.values()} == {4 * 11}
     assert "bsd+tree+open+heading" in ch["configs"]
-    # the BSD from its probabilities (recalibrated on the tuning routes), the layers chained
+    # the BSD from its probabilities (recalibrated on the tuning routes), the layers chained,
+    # as one of two candidate error models: each method's chosen on the tuning routes
     sc = X.run(versions["lon-c"], X.resolve("cityscale", None, {
-        **over, "assumptions.error_model": "soft-chain", "assumptions.temperatures": [2.0],
-        "run": "est-soft"}), show_progress=False, figures=False)
+        **over, "assumptions.error_models": ["soft-chain", "confusion"],
+        "assumptions.temperatures": [2.0], "run": "est-soft"}), show_progress=False,
+        figures=False)
     # one temperature given: the filters run at it, no search
     cfg = sc["configs"]["bsd+tree+open+heading"]
     assert cfg["emission_temperature"] == 2.0 and "temperature" not in cfg
-    em = sc["error_model"]
+    pick = cfg["error_model"]
+    assert set(pick["tried"]) == {"soft-chain", "confusion"}
+    rank = {k: (r["qualified"], r["correct_area"]) for k, r in pick["tried"].items()}
+    assert rank[pick["chosen"]] == max(rank.values())
+    assert pick["chosen"] == "soft-chain" or rank["confusion"] > rank["soft-chain"]
+    assert [c["kind"] for c in sc["error_model"]["candidates"]] == ["soft-chain", "confusion"]
+    em = sc["error_model"]["candidates"][0]
     assert em["kind"] == "soft-chain" and set(em["chains"]) == {"tree", "open"}
     assert em["platt"]["fitted_on"] == "48 tuning-route captures"
     assert all(0 < b < 1 for b in em["platt"]["base_rate"])
@@ -310,6 +318,8 @@ def test_estimated_routes_feed_the_city_scale_driver(clips, trained, capsys):
             figures=False)
     with pytest.raises(ConfigError, match="error_model"):
         X.resolve("cityscale", None, {**over, "assumptions.error_model": "markov"})
+    with pytest.raises(ConfigError, match="error_models"):
+        X.resolve("cityscale", None, {**over, "assumptions.error_models": ["chain", "markov"]})
     with pytest.raises(ConfigError, match="confidence_bins"):
         X.resolve("cityscale", None, {**over, "world.observations": "simulated",
                                       "world.estimates": [], "assumptions.confidence_bins": 4})

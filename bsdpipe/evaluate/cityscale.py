@@ -555,7 +555,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                   rule: str = "hold1", estimates: str | None = None,
                   temperatures: tuple[float, ...] = (1.0,),
                   widen_temperatures: bool = False, error_model: str = "confusion",
-                  confidence_bins: int = 1) -> dict[str, Any]:
+                  confidence_bins: int = 1, error_models: tuple[str, ...] = ()
+                  ) -> dict[str, Any]:
     """Every configuration (and the paper's method) on the same test routes; thresholds on
     the tuning routes by ``rule`` (a name of RULES; the other variants are reported beside,
     under ``rules``). ``estimates``: the route-estimates artifact whose BSD and layer bits
@@ -569,7 +570,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
     tuning routes (``estimated_routes.soft_world``), the layers as ``confusion`` / ``chain``;
     ``graded`` / ``graded-chain``: the same probabilities scored against the map's graded
     BSDs (``estimated_routes.graded_world``). ``confidence_bins`` > 1: each layer scored with
-    its estimate's confidence bin (``estimated_routes.confidence_bins``). Returns a JSON dict."""
+    its estimate's confidence bin (``estimated_routes.confidence_bins``). ``error_models``:
+    candidates, each method's chosen on the tuning routes (``choose_error_model``; result key
+    ``error_model`` per method). Returns a JSON dict."""
     if rule not in RULES:
         raise ConfigError(f"threshold rule {rule!r} unknown; choose from {list(RULES)}.")
     sim = sim or Simulation()
@@ -595,41 +598,32 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                       "non-test nodes")
     rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
-    world, tables, bsd_q = None, None, sim.bsd_q
-    soft = error_model.split("-")[0] if error_model.startswith(("soft", "graded")) else None
-    graded = None
-    if soft and estimates is None:
-        raise ConfigError(f"error model {error_model!r} scores the images' probabilities: it "
-                          "needs world.observations = 'estimated'.")
-    if estimates is not None:
-        world = er.estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
-                                   soft=soft, bins=confidence_bins)
-        rs_test.layer_bins, rs_tune.layer_bins = world["bins"]["test"], world["bins"]["tune"]
-        rs_test.est, rs_test.layer_est = world["test"]
-        rs_tune.est, rs_tune.layer_est = world["tune"]
-        model, tables = world["model"], world["tables"]
-        bsd_q = (world["measured"]["q_junction"], world["measured"]["q_gap"])
-        if soft:
-            rs_test.bsd_lik, rs_tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
-            graded = world["soft"].get("codes")
-    chain = er.fit_route_chains(ga.bsd[tune.nodes], rs_tune, layers, error_model,
-                                confidence_bins)
+    setups = [er.world_setup(version, estimates, ga, rs_test, rs_tune, layers, em,
+                             confidence_bins, model, sim.bsd_q)
+              for em in (error_models or (error_model,))]
     results: dict[str, Any] = {}
     for c in configs:
         hold, bound = RULES[rule]
-        fit, temp = None, 1.0
-        if world is not None and len(temperatures) > 1:
-            def run_at(t: float, c: str = c, hold: int = hold, bound: str = bound
-                       ) -> tuple[RunArrays, dict[str, Any]]:
-                tr = run_config(make_filter(ga, model, c, ass, layers, sim, tables, t, chain,
-                                            graded), rs_tune, c, layers)
+        tried = {}
+        for su in setups:
+            def run_at(t: float, c: str = c, hold: int = hold, bound: str = bound,
+                       su: dict = su) -> tuple[RunArrays, dict[str, Any]]:
+                tr = run_config(make_filter(ga, su["model"], c, ass, layers, sim, su["tables"],
+                                            t, su["chain"], su["graded"]), su["tune"], c, layers)
                 return tr, choose_threshold(tr, max_false_tune_pct, hold, bound)
 
-            fit = er.fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
-            temp = fit["temperature"]
-        elif world is not None and len(temperatures) == 1:
-            temp = float(temperatures[0])
-        ff = make_filter(ga, model, c, ass, layers, sim, tables, temp, chain, graded)
+            fit, temp = None, 1.0
+            if su["world"] is not None and len(temperatures) > 1:
+                fit = er.fit_temperature(run_at, length, hold, temperatures, widen_temperatures)
+                temp = fit["temperature"]
+            elif su["world"] is not None:
+                temp = float(temperatures[0])
+            tried[su["kind"]] = (su, fit, temp, run_at)
+        pick, choice = er.choose_error_model(tried, length, hold)
+        su, fit, temp, _ = tried[pick]
+        ff = make_filter(ga, su["model"], c, ass, layers, sim, su["tables"], temp, su["chain"],
+                         su["graded"])
+        rs_test, rs_tune = su["test"], su["tune"]
         tr = run_config(ff, rs_tune, c, layers, show_progress=show_progress)
         ch = choose_threshold(tr, max_false_tune_pct, hold, bound)
         t0 = time.perf_counter()
@@ -641,6 +635,8 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
         res["emission_temperature"] = temp
         if fit is not None:
             res["temperature"] = fit
+        if choice is not None:
+            res["error_model"] = choice
         res["rules"] = {}
         for rn, (h, bd) in RULES.items():
             cr = choose_threshold(tr, max_false_tune_pct, h, bd)
@@ -664,18 +660,16 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                               "above it" if RULES[rule][0] > 1 else "")),
         "rule": rule,
         "route_rule": tinfo["rule"], "route_info": {"test": tinfo, "tune": uinfo},
-        "model": model.to_dict(), "configs": results, "error_model": {
-            "kind": error_model, "chains": {k: v.to_dict() for k, v in (chain or {}).items()},
-            **({k: world["soft"][k] for k in ("platt", "graded") if k in world["soft"]}
-               if rs_test.bsd_lik is not None else {})},
-        "observations": ("simulated" if world is None else
+        "model": setups[0]["model"].to_dict(), "configs": results,
+        "error_model": er.error_model_report(setups),
+        "observations": ("simulated" if (world := setups[0]["world"]) is None else
                          f"estimated from rendered images (route estimates {estimates!r})"),
         **({} if world is None else {"estimates": world["artifact"], "confidence_bins":
                                      world["bin_edges"], "measured_accuracy": world["measured"]}),
         "attribution": OSM_CREDIT}
     if paper:
-        p = paper_run(version, test.nodes, rs_test.est, rs_test.signs, bsd_q,
-                      show_progress=show_progress)
+        p = paper_run(version, test.nodes, setups[0]["test"].est, rs_test.signs,
+                      setups[0]["bsd_q"], show_progress=show_progress)
         out["paper"] = summarise_paper(p)
     out["seconds"] = round(time.perf_counter() - t_all, 1)
     return out

@@ -249,6 +249,78 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                                            "captures_per_s", "observations")}}}
 
 
+def world_setup(version: Any, estimates: str | None, ga: Any, rs_test: Any, rs_tune: Any,
+                layers: list[tuple[str, np.ndarray, int]], error_model: str, bins: int,
+                model: Any, bsd_q: tuple[float, float]) -> dict[str, Any]:
+    """What the city-scale filters of one error model need: copies of the route sets
+    (``cityscale.RouteSet``) carrying the images' estimates (``estimates``: the
+    route-estimates artifact; None: the simulated ones kept), the BSD's observation model,
+    the layers' tables, the bits' measured accuracies, the graded codes and the error chains
+    (``fit_route_chains``), all from the tuning routes alone. ``model`` / ``bsd_q``: the
+    simulated world's, kept without estimates."""
+    from dataclasses import replace
+
+    from bsdpipe.core.errors import ConfigError
+
+    soft = error_model.split("-")[0] if error_model.startswith(("soft", "graded")) else None
+    if soft and estimates is None:
+        raise ConfigError(f"error model {error_model!r} scores the images' probabilities: it "
+                          "needs world.observations = 'estimated'.")
+    test, tune = replace(rs_test), replace(rs_tune)
+    out: dict[str, Any] = {"kind": error_model, "world": None, "model": model, "tables": None,
+                           "bsd_q": bsd_q, "graded": None, "test": test, "tune": tune}
+    if estimates is not None:
+        world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
+                                soft=soft, bins=bins)
+        test.layer_bins, tune.layer_bins = world["bins"]["test"], world["bins"]["tune"]
+        test.est, test.layer_est = world["test"]
+        tune.est, tune.layer_est = world["tune"]
+        out.update(world=world, model=world["model"], tables=world["tables"],
+                   bsd_q=(world["measured"]["q_junction"], world["measured"]["q_gap"]))
+        if soft:
+            test.bsd_lik, tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
+            out["graded"] = world["soft"].get("codes")
+    out["chain"] = fit_route_chains(ga.bsd[tune.nodes], tune, layers, error_model, bins)
+    return out
+
+
+def choose_error_model(tried: dict[str, tuple], length: int, hold: int
+                       ) -> tuple[str, dict[str, Any] | None]:
+    """(kind, report) of the error model a method uses: ``tried`` maps each candidate to
+    (setup, temperature fit or None, temperature, ``run_at``). One candidate: it (report
+    None). Several: each ranked on the tuning routes at its own temperature like the
+    temperatures (``tuning_score``: the rule met, then the mean share of each route correctly
+    localised from its first fix); ties go to the one listed first."""
+    kinds = list(tried)
+    if len(kinds) == 1:
+        return kinds[0], None
+    rows = {}
+    for k, (_, fit, temp, run_at) in tried.items():
+        row = next((r for r in (fit or {}).get("tries", ()) if r["temperature"] == temp), None)
+        rows[k] = {"temperature": temp,
+                   **(row if row is not None else tuning_score(run_at, temp, length, hold)[1])}
+    pick = max(kinds, key=lambda k: (rows[k]["qualified"], rows[k]["correct_area"]))
+    return pick, {"chosen": pick, "tried": rows,
+                  "rule": ("on the tuning routes, each at its own temperature: a qualifying "
+                           "threshold first, then the mean share of each route correctly "
+                           "localised from its first fix; ties to the first listed")}
+
+
+def error_model_report(setups: list[dict[str, Any]]) -> dict[str, Any]:
+    """The result's ``error_model``: the kind, its chains and fitted BSD model (``platt`` /
+    ``graded``); several candidates: ``candidates``, one such report each."""
+    def one(su: dict[str, Any]) -> dict[str, Any]:
+        soft = (su["world"] or {}).get("soft") or {}
+        return {"kind": su["kind"],
+                "chains": {k: v.to_dict() for k, v in (su["chain"] or {}).items()},
+                **{k: soft[k] for k in ("platt", "graded") if k in soft}}
+
+    if len(setups) == 1:
+        return one(setups[0])
+    return {"kind": "chosen per method on the tuning routes",
+            "candidates": [one(su) for su in setups]}
+
+
 def calibrate_capped(true_bsd: np.ndarray, est_bsd: np.ndarray, source: str) -> Any:
     """The per-bit-type confusion of ``calibrate`` (additive smoothing 1), with a bit type
     whose errors reach chance (p_fp + p_fn >= 1: the bits say nothing, or the opposite, on
@@ -310,6 +382,20 @@ def fit_route_chains(true_bsd: np.ndarray, tune: Any, layers: list[tuple[str, np
     return out
 
 
+def tuning_score(run_at: Any, t: float, length: int, hold: int
+                 ) -> tuple[tuple[bool, float], dict[str, Any]]:
+    """(rank, row) of the filter tempered at ``t`` on the tuning routes (``run_at`` as in
+    ``fit_temperature``): the rule met (a qualifying threshold), then the mean share of each
+    route spent correctly localised from its first fix on."""
+    tr, ch = run_at(t)
+    first, ok = tr.first(ch["threshold"], hold)
+    area = float(np.mean(np.where(ok, (length - first + 1) / length, 0.0)))
+    wrong = int(((first > 0) & ~ok).sum())
+    return (bool(ch["qualified"]), round(area, 6)), {
+        "threshold": ch["threshold"], "qualified": bool(ch["qualified"]),
+        "correct_area": round(area, 4), "false_k": wrong, "n": int(first.size)}
+
+
 def fit_temperature(run_at: Any, length: int, hold: int, temperatures: tuple[float, ...],
                     widen: bool) -> dict[str, Any]:
     """The emission temperature of one method chosen on the tuning routes alone.
@@ -328,13 +414,7 @@ def fit_temperature(run_at: Any, length: int, hold: int, temperatures: tuple[flo
     from bsdpipe.evaluate.robust_tuning import choose_temperature
 
     def score(t: float) -> tuple[Any, dict[str, Any]]:
-        tr, ch = run_at(t)
-        first, ok = tr.first(ch["threshold"], hold)
-        area = float(np.mean(np.where(ok, (length - first + 1) / length, 0.0)))
-        wrong = int(((first > 0) & ~ok).sum())
-        return (bool(ch["qualified"]), round(area, 6)), {
-            "threshold": ch["threshold"], "qualified": bool(ch["qualified"]),
-            "correct_area": round(area, 4), "false_k": wrong, "n": int(first.size)}
+        return tuning_score(run_at, t, length, hold)
 
     best, tries = choose_temperature(score, tuple(float(t) for t in temperatures), widen,
                                      needs=lambda rank: rank[0])

@@ -116,6 +116,8 @@ class Assumptions:
     error_model: str = "confusion"
     # cityscale, estimated: each layer scored with its estimate's confidence bin (1: not)
     confidence_bins: int = 1
+    # cityscale: candidate error models, each method's chosen on the tuning routes (): the one
+    error_models: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -171,6 +173,10 @@ class Experiment:
         for what, (v, ok) in choices.items():
             if v not in ok:
                 raise ConfigError(f"experiment.{what} {v!r} unknown; choose from {list(ok)}.")
+        for v in self.assumptions.error_models:
+            if v not in ERROR_MODELS:
+                raise ConfigError(f"experiment.assumptions.error_models: {v!r} unknown; choose "
+                                  f"from {list(ERROR_MODELS)}.")
         if self.assumptions.confidence_bins > 1 and w.observations != "estimated":
             raise ConfigError("experiment.assumptions.confidence_bins > 1 bins the images' "
                               "confidence: it needs world.observations = 'estimated'.")
@@ -239,7 +245,7 @@ USED: dict[str, set[str]] = {
                             "assumptions.localise_radius_m", "threshold.max_false_pct",
                             "threshold.bound", "threshold.hold", "assumptions.temperatures",
                             "assumptions.widen_temperatures", "assumptions.error_model",
-                            "assumptions.confidence_bins"},
+                            "assumptions.confidence_bins", "assumptions.error_models"},
     "inmap": _COMMON | {"routes.length", "routes.tuning_count", "routes.tuning_seed",
                         "world.q_junction", "world.q_gap", "world.q_layer",
                         "world.heading_noise_deg", "world.odometry_noise_m",
@@ -503,7 +509,7 @@ def cityscale_args(exp: Experiment) -> dict[str, Any]:
                 information=exp.information, rule=rule,
                 temperatures=tuple(a.temperatures) if est is not None else (1.0,),
                 widen_temperatures=a.widen_temperatures, error_model=a.error_model,
-                confidence_bins=a.confidence_bins)
+                confidence_bins=a.confidence_bins, error_models=tuple(a.error_models))
 
 
 def _cityscale(version: Any, exp: Experiment, show_progress: bool) -> dict[str, Any]:
