@@ -668,7 +668,7 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                                      world["bin_edges"], "measured_accuracy": world["measured"]}),
         "attribution": OSM_CREDIT}
     if paper:
-        p = paper_run(version, test.nodes, setups[0]["test"].est, rs_test.signs,
+        p = paper_run(version, test.nodes, setups[0]["test"].est, setups[0]["test"].signs,
                       setups[0]["bsd_q"], show_progress=show_progress)
         out["paper"] = summarise_paper(p)
     out["seconds"] = round(time.perf_counter() - t_all, 1)
