@@ -598,9 +598,9 @@ def evaluate_city(version: Any, configs: list[str], n_routes: int = 150, length:
                       "non-test nodes")
     rs_test = simulate(ga, test.nodes, sim, seed, layers, tinfo)
     rs_tune = simulate(ga, tune.nodes, sim, tune_seed, layers, uinfo)
-    setups = [er.world_setup(version, estimates, ga, rs_test, rs_tune, layers, em,
-                             confidence_bins, model, sim.bsd_q)
-              for em in (error_models or (error_model,))]
+    setups = er.world_setups(version, estimates, ga, rs_test, rs_tune, layers,
+                             list(error_models or (error_model,)), confidence_bins, model,
+                             sim.bsd_q)
     results: dict[str, Any] = {}
     for c in configs:
         hold, bound = RULES[rule]

@@ -208,17 +208,28 @@ def measured_accuracies(ga: Any, tune_nodes: np.ndarray, est: np.ndarray,
     return out
 
 
+def scored_world(df: pl.DataFrame, version: Any, ga: Any, test_nodes: np.ndarray,
+                 tune_nodes: np.ndarray, name: str, soft: str | None) -> dict[str, Any] | None:
+    """The BSD's likelihoods of both route sets for ``soft``: ``"graded"`` (``graded_world``),
+    ``"soft"`` (``soft_world``), None: none."""
+    if soft == "graded":
+        return graded_world(df, version, ga, test_nodes, tune_nodes, name)
+    return soft_world(df, ga, test_nodes, tune_nodes, name) if soft else None
+
+
 def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                     tune_nodes: np.ndarray, layers: list[tuple[str, np.ndarray, int]],
-                    soft: str | None = None, bins: int = 1) -> dict[str, Any]:
+                    soft: str | None = None, bins: int = 1,
+                    rows: tuple[pl.DataFrame, dict[str, Any]] | None = None) -> dict[str, Any]:
     """Everything the driver needs of an estimated world: the two route sets' BSD and layer
     estimates, the observation model and the layer tables calibrated on the tuning routes,
     and the measured accuracies; with ``soft`` the BSD's soft likelihoods (key ``soft``,
     else None): ``"soft"`` recalibrated per bit (``soft_world``), ``"graded"`` over the
     graded BSDs (``graded_world``). With ``bins`` > 1 each layer with a confidence column
     is scored with its estimate's confidence bin (``confidence_bins``; key ``bins``): its
-    table ``P(estimate | true, bin)`` (``binned_confusion``)."""
-    df, meta = read(version, name)
+    table ``P(estimate | true, bin)`` (``binned_confusion``). ``rows``: the artifact's
+    (rows, meta) when already read."""
+    df, meta = rows or read(version, name)
     names = [n for n, _, _ in layers]
     est_t, lay_t = route_arrays(df, "test", test_nodes, names, name)
     est_u, lay_u = route_arrays(df, "tune", tune_nodes, names, name)
@@ -232,13 +243,9 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
         if n in binned["tune"]:
             tables[n] = binned_confusion(np.asarray(v, np.int64)[tune_nodes], lay_u[n],
                                          binned["tune"][n], bits, bins)
-    scored = None
-    if soft == "graded":
-        scored = graded_world(df, version, ga, test_nodes, tune_nodes, name)
-    elif soft:
-        scored = soft_world(df, ga, test_nodes, tune_nodes, name)
     return {"test": (est_t, lay_t), "tune": (est_u, lay_u), "model": model, "tables": tables,
-            "soft": scored, "bins": binned if edges else {"test": None, "tune": None},
+            "soft": scored_world(df, version, ga, test_nodes, tune_nodes, name, soft),
+            "bins": binned if edges else {"test": None, "tune": None},
             "bin_edges": None if not edges else {
                 "bins": bins, "edges": edges,
                 "rule": "equal-count bins of the tuning captures' confidence"},
@@ -249,38 +256,49 @@ def estimated_world(version: Any, name: str, ga: Any, test_nodes: np.ndarray,
                                            "captures_per_s", "observations")}}}
 
 
-def world_setup(version: Any, estimates: str | None, ga: Any, rs_test: Any, rs_tune: Any,
-                layers: list[tuple[str, np.ndarray, int]], error_model: str, bins: int,
-                model: Any, bsd_q: tuple[float, float]) -> dict[str, Any]:
-    """What the city-scale filters of one error model need: copies of the route sets
-    (``cityscale.RouteSet``) carrying the images' estimates (``estimates``: the
-    route-estimates artifact; None: the simulated ones kept), the BSD's observation model,
-    the layers' tables, the bits' measured accuracies, the graded codes and the error chains
-    (``fit_route_chains``), all from the tuning routes alone. ``model`` / ``bsd_q``: the
-    simulated world's, kept without estimates."""
+def world_setups(version: Any, estimates: str | None, ga: Any, rs_test: Any, rs_tune: Any,
+                 layers: list[tuple[str, np.ndarray, int]], error_models: list[str], bins: int,
+                 model: Any, bsd_q: tuple[float, float]) -> list[dict[str, Any]]:
+    """What the city-scale filters of each error model of ``error_models`` need: copies of
+    the route sets (``cityscale.RouteSet``) carrying the images' estimates (``estimates``:
+    the route-estimates artifact, read once; None: the simulated ones kept), the BSD's
+    observation model, the layers' tables, the bits' measured accuracies, the graded codes
+    and the error chains (``fit_route_chains``), all from the tuning routes alone. ``model``
+    / ``bsd_q``: the simulated world's, kept without estimates. The estimates and each
+    likelihood kind (soft, graded) are computed once, whatever the models sharing them."""
     from dataclasses import replace
 
     from bsdpipe.core.errors import ConfigError
 
-    soft = error_model.split("-")[0] if error_model.startswith(("soft", "graded")) else None
-    if soft and estimates is None:
-        raise ConfigError(f"error model {error_model!r} scores the images' probabilities: it "
-                          "needs world.observations = 'estimated'.")
-    test, tune = replace(rs_test), replace(rs_tune)
-    out: dict[str, Any] = {"kind": error_model, "world": None, "model": model, "tables": None,
-                           "bsd_q": bsd_q, "graded": None, "test": test, "tune": tune}
-    if estimates is not None:
-        world = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
-                                soft=soft, bins=bins)
-        test.layer_bins, tune.layer_bins = world["bins"]["test"], world["bins"]["tune"]
-        test.est, test.layer_est = world["test"]
-        tune.est, tune.layer_est = world["tune"]
-        out.update(world=world, model=world["model"], tables=world["tables"],
-                   bsd_q=(world["measured"]["q_junction"], world["measured"]["q_gap"]))
-        if soft:
-            test.bsd_lik, tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
-            out["graded"] = world["soft"].get("codes")
-    out["chain"] = fit_route_chains(ga.bsd[tune.nodes], tune, layers, error_model, bins)
+    base, rows, scored, out = None, None, {}, []
+    for error_model in error_models:
+        soft = error_model.split("-")[0] if error_model.startswith(("soft", "graded")) else None
+        if soft and estimates is None:
+            raise ConfigError(f"error model {error_model!r} scores the images' probabilities: "
+                              "it needs world.observations = 'estimated'.")
+        test, tune = replace(rs_test), replace(rs_tune)
+        su: dict[str, Any] = {"kind": error_model, "world": None, "model": model,
+                              "tables": None, "bsd_q": bsd_q, "graded": None, "test": test,
+                              "tune": tune}
+        if estimates is not None:
+            if base is None:
+                rows = read(version, estimates)
+                base = estimated_world(version, estimates, ga, test.nodes, tune.nodes, layers,
+                                       bins=bins, rows=rows)
+            if soft not in scored:
+                scored[soft] = scored_world(rows[0], version, ga, test.nodes, tune.nodes,
+                                            estimates, soft)
+            world = {**base, "soft": scored[soft]}
+            test.layer_bins, tune.layer_bins = world["bins"]["test"], world["bins"]["tune"]
+            test.est, test.layer_est = world["test"]
+            tune.est, tune.layer_est = world["tune"]
+            su.update(world=world, model=world["model"], tables=world["tables"],
+                      bsd_q=(world["measured"]["q_junction"], world["measured"]["q_gap"]))
+            if soft:
+                test.bsd_lik, tune.bsd_lik = world["soft"]["test"], world["soft"]["tune"]
+                su["graded"] = world["soft"].get("codes")
+        su["chain"] = fit_route_chains(ga.bsd[tune.nodes], tune, layers, error_model, bins)
+        out.append(su)
     return out
 
 

@@ -107,20 +107,18 @@ def fit_factor_chain(true: np.ndarray, est: np.ndarray, bits: int, smoothing: fl
                          f"{t.shape} array in 0..{bins - 1}.")
     s = float(smoothing)
     err = t ^ e
-    per_bin = []
+    # n[bin at t, bit, true_t, true_(t-1), e_(t-1), e_t]
+    n = np.zeros((bins, bits, 2, 2, 2, 2))
+    for b in range(bits):
+        np.add.at(n[:, b], (c[:, 1:].ravel(), ((t[:, 1:] >> b) & 1).ravel(),
+                            ((t[:, :-1] >> b) & 1).ravel(), ((err[:, :-1] >> b) & 1).ravel(),
+                            ((err[:, 1:] >> b) & 1).ravel()), 1)
+    p = np.clip((n[..., 1] + s) / (n.sum(-1) + 2 * s), _EPS, 1 - _EPS)
     counts = {"pairs": int(t.shape[0] * (t.shape[1] - 1)), "source": source}
-    for k in range(bins):
-        at = (c[:, 1:] == k).ravel()
-        tabs = []
-        for b in range(bits):
-            n = np.zeros((2, 2, 2, 2))
-            np.add.at(n, (((t[:, 1:] >> b) & 1).ravel()[at], ((t[:, :-1] >> b) & 1).ravel()[at],
-                          ((err[:, :-1] >> b) & 1).ravel()[at],
-                          ((err[:, 1:] >> b) & 1).ravel()[at]), 1)
-            p = np.clip((n[..., 1] + s) / (n.sum(-1) + 2 * s), _EPS, 1 - _EPS)
-            tabs.append(tuple(tuple(tuple(float(x) for x in r) for r in m) for m in p))
-            counts[str(b) if bins == 1 else f"{k}/{b}"] = n.astype(int).tolist()
-        per_bin.append(tuple(tabs))
+    counts.update({str(b) if bins == 1 else f"{k}/{b}": n[k, b].astype(int).tolist()
+                   for k in range(bins) for b in range(bits)})
+    per_bin = [tuple(tuple(tuple(tuple(float(x) for x in r) for r in m) for m in p[k, b])
+                     for b in range(bits)) for k in range(bins)]
     if bins == 1:
         return FactorChain(int(bits), per_bin[0], counts)
     return FactorChain(int(bits), tuple(per_bin), counts, bins=int(bins))
